@@ -1,0 +1,42 @@
+"""`teamhoi` command line: one dispatcher, one module per command under `teamhoi.commands`.
+
+Each command module defines `add_arguments(parser)` and `run(args) -> int` (the exit code).
+Modules are imported only when their command runs, so `teamhoi conformance` does not pay
+for Ray or gRPC imports, and the library stays importable without the service extras.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# command name -> (module under teamhoi.commands, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("train", "train a policy (--single-process, --local or --cluster)"),
+    "conformance": ("conformance", "check rewards/observations/metrics/AMP features against reference vectors"),
+    "bench": ("bench", "benchmarks: env, learner, mover-formation, pipeline"),
+    "motions": ("motions", "reference motions: list, info, import, export, synth, play"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="teamhoi", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        mod = importlib.import_module(f"teamhoi.commands.{module}")
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    code = args._run(args)
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

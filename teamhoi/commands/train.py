@@ -1,0 +1,48 @@
+"""`teamhoi train`: one entry for the three ways to train (spec 8-9, ARCHITECTURE "runs three ways").
+
+--single-process  environments, learner and discriminators in this process (the reference
+                  the distributed service must match; `teamhoi.train.single_process`)
+--local           local single-node service: Ray locally, a redis-server on a free port,
+                  learner + discriminator gRPC services on loopback, N rollout actors
+                  (`services.common.launcher`)
+--cluster         the same service with addresses from config / environment (compose, Ray)
+"""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--single-process", action="store_true", help="run everything in this process")
+    mode.add_argument("--local", action="store_true", help="local single-node service (the default)")
+    mode.add_argument("--cluster", action="store_true", help="service on a cluster; addresses from config/env")
+    parser.add_argument("--preset", default="smoke", help="config preset (see teamhoi.config.PRESETS)")
+    parser.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="override one config field, e.g. --set ppo.learning_rate=1e-4 (repeatable)",
+    )
+    parser.add_argument("--iterations", type=int, default=None, help="stop after N iterations (default: the preset's)")
+    parser.add_argument("--output", default=None, help="run folder for checkpoints, logs and plots")
+    parser.add_argument("--resume", action="store_true", help="resume from the latest checkpoint in --output")
+    parser.add_argument("--seed", type=int, default=None, help="override the preset's seed")
+    parser.add_argument("--device", default=None, help="torch device for the learner: cpu, cuda, or auto")
+    parser.add_argument("--redis-url", default=None, help="(--local/--cluster) use this Redis instead of starting one")
+    parser.add_argument("--num-actors", type=int, default=None, help="(--local/--cluster) number of rollout actors")
+    parser.add_argument("--advantage-norm", choices=("team_size", "global"), default=None,
+                        help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from teamhoi.config import config_from_args
+
+    cfg = config_from_args(args)
+    if args.single_process:
+        from teamhoi.train.single_process import train_single_process
+
+        return int(train_single_process(cfg, args) or 0)
+    from services.common.launcher import launch
+
+    return int(launch(cfg, args, cluster=bool(args.cluster)) or 0)
