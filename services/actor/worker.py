@@ -1,0 +1,226 @@
+"""The rollout actor: environments grouped by team size + batched policy inference
+(`teamhoi.rl.rollout.Sampler`), streaming chunks to the learner and AMP windows to the
+discriminator service, weights from Redis.
+
+`RolloutWorker` is a plain class (unit-testable in-process); the launcher wraps it with
+`ray.remote(max_restarts=...)`. One iteration of `run()`:
+
+1. wait until the policy version it must collect with is published (pub/sub with a polling
+   fallback): iteration k needs version >= k - max_policy_lag (0: synchronous PPO);
+2. fetch the newest policy weights it does not have, and the newest discriminator weights
+   (never waits for those: style rewards use the version last fetched, stamped per chunk);
+3. `Sampler.collect()`: horizon T of every env group, task + blended style rewards;
+4. send one TrajectoryChunk per env group to the learner and one AmpWindowBatch per group
+   to the discriminator service.
+
+Restarts: Ray re-runs `__init__` after a crash. The actor id is stable (given by the
+launcher), its incarnation is counted in Redis, it registers again and starts from the
+newest published version; chunks it re-sends for a version it had already sent are
+deduplicated by the services (same ChunkId).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+import time
+from collections import defaultdict
+from typing import Any
+
+import grpc
+
+from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto
+from services.common.grpc_util import channel_options
+from services.common.metrics import ActorMetrics, serve_metrics
+from services.common.proto import service_pb2, service_pb2_grpc
+from services.common.settings import ServiceSettings
+from services.common.weight_store import WeightStore
+
+log = logging.getLogger(__name__)
+
+_RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.RESOURCE_EXHAUSTED)
+
+
+def group_name(team_size: int, table: str) -> str:
+    return f"n{team_size}/{table}"
+
+
+class RolloutWorker:
+    def __init__(self, cfg_dict: dict, actor_index: int, actor_id: str, team_sizes: list[int],
+                 settings: ServiceSettings, learner_address: str, discriminator_address: str | None):
+        import torch
+
+        from teamhoi.config import TrainConfig
+        from teamhoi.rl.rollout import Sampler
+
+        logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {actor_id} %(name)s: %(message)s")
+        self.cfg = TrainConfig.from_dict(cfg_dict)
+        if self.cfg.torch_threads:
+            torch.set_num_threads(self.cfg.torch_threads)
+        self.settings = settings
+        self.actor_id = actor_id
+        self.actor_index = int(actor_index)
+        self.team_sizes = list(team_sizes)
+        self.policy_store = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix)
+        self.disc_store = WeightStore(settings.redis_url, "discriminator", prefix=settings.key_prefix)
+        self.incarnation = int(self.policy_store._r.incr(f"{settings.key_prefix}:actor:{actor_id}:incarnation")) - 1
+        self.sampler = Sampler(self.cfg, actor_index=self.actor_index, team_sizes=self.team_sizes)
+        self.groups = [group_name(g.team_size, g.table) for g in self.sampler.groups]
+        opts = channel_options(settings.max_message_bytes)
+        self._learner_channel = grpc.insecure_channel(learner_address, options=opts)
+        self.learner = service_pb2_grpc.LearnerStub(self._learner_channel)
+        self.use_disc = discriminator_address is not None and self.sampler.use_amp
+        self._disc_channel = grpc.insecure_channel(discriminator_address, options=opts) if self.use_disc else None
+        self.disc = service_pb2_grpc.DiscriminatorStub(self._disc_channel) if self.use_disc else None
+        self.metrics = ActorMetrics(actor_id)
+        self.metrics_server = serve_metrics(self.metrics.registry, settings.metrics_host, 0) \
+            if settings.actor_metrics else None
+        self._stop = threading.Event()
+        self._sent: dict[tuple[str, int], int] = defaultdict(int)  # (group, version) -> chunks sent
+        self.iterations_done = 0
+        self.agent_steps = 0
+        self.max_policy_lag = self.cfg.max_policy_lag
+        self.next_round = self._register()
+        log.info("actor %s (index %d, incarnation %d, pid %d): groups %s, starts at policy v%d", actor_id,
+                 actor_index, self.incarnation, os.getpid(), self.groups, self.next_round)
+
+    # ------------------------------------------------------------------ control
+    def _register_request(self) -> service_pb2.RegisterRequest:
+        req = service_pb2.RegisterRequest(actor_id=self.actor_id, incarnation=self.incarnation)
+        for g, name in zip(self.sampler.groups, self.groups):
+            req.groups.add(env_group=name, team_size=g.team_size, num_envs=g.num_envs, table=g.table)
+        return req
+
+    def _register(self) -> int:
+        """Register with both services; returns the policy version to collect with next."""
+        req = self._register_request()
+        reply = self._call(self.learner.Register, req, self.settings.control_deadline_s, "learner")
+        if self.disc is not None:
+            self._call(self.disc.Register, req, self.settings.control_deadline_s, "discriminator")
+        self.max_policy_lag = int(reply.max_policy_lag)
+        return int(reply.policy_version)
+
+    def _call(self, method, request, deadline_s: float, service: str, attempts: int = 20):
+        """Unary call with a deadline; retries transient failures with capped back-off."""
+        delay = 0.2
+        for attempt in range(attempts):
+            try:
+                return method(request, timeout=deadline_s)
+            except grpc.RpcError as exc:
+                if exc.code() not in _RETRYABLE or attempt == attempts - 1 or self._stop.is_set():
+                    raise
+                log.warning("%s call failed (%s: %s); retry %d in %.1f s", service, exc.code().name,
+                            exc.details(), attempt + 1, delay)
+                time.sleep(delay)
+                delay = min(delay * 2, 5.0)
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "actor_id": self.actor_id, "incarnation": self.incarnation, "pid": os.getpid(),
+            "iterations": self.iterations_done, "agent_steps": self.agent_steps,
+            "policy_version": self.sampler.policy_version, "discriminator_version": self.sampler.discriminator_version,
+            "metrics_port": self.metrics_server.port if self.metrics_server else 0, "groups": list(self.groups),
+        }
+
+    # ------------------------------------------------------------------ weights
+    def _sync_policy(self, min_version: int) -> None:
+        if self.sampler.policy_version >= min_version and self._have_policy:
+            return
+        t0 = time.perf_counter()
+        self.policy_store.wait_for_version(min_version, self.settings.weight_wait_timeout_s,
+                                           poll_s=self.settings.weight_poll_s, should_stop=self._stop.is_set)
+        if self.policy_store.last_wait_polled:
+            self.metrics.weight_poll_fallbacks.inc()
+        header, state = self.policy_store.fetch_state_dict()  # the newest, possibly > min_version
+        self.sampler.set_policy(state, header.version)
+        self._have_policy = True
+        self.metrics.wait_seconds.observe(time.perf_counter() - t0)
+        self.metrics.weight_fetches.labels(self.actor_id, "policy").inc()
+        self.metrics.policy_version.set(header.version)
+
+    def _sync_discriminators(self) -> None:
+        if not self.sampler.use_amp:
+            return
+        latest = self.disc_store.latest_version()
+        if latest is None:
+            raise RuntimeError("no discriminator weights in Redis: the discriminator service publishes v0 at start")
+        if self._have_disc and latest <= self.sampler.discriminator_version:
+            return
+        header, state = self.disc_store.fetch_state_dict(latest)
+        self.sampler.set_discriminators(state, header.version)
+        self._have_disc = True
+        self.metrics.weight_fetches.labels(self.actor_id, "discriminator").inc()
+        self.metrics.discriminator_version.set(header.version)
+
+    _have_policy = False
+    _have_disc = False
+
+    # ------------------------------------------------------------------ streaming
+    def _send(self, result) -> None:
+        for gi, (chunk, name) in enumerate(zip(result.chunks, self.groups)):
+            seq_key = (name, chunk.policy_version)
+            meta = ChunkMeta(self.actor_id, name, sequence=self._sent[seq_key], incarnation=self.incarnation)
+            msg = chunk_to_proto(chunk, meta)
+            if gi == 0:
+                msg.rollout_metrics.update({k: float(v) for k, v in result.metrics.items()})
+                msg.rollout_metrics["agent_steps"] = float(result.agent_steps)
+            self._submit("learner", self.learner.SubmitChunk, msg)
+            if self.disc is not None:
+                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta))
+            self._sent[seq_key] += 1
+
+    def _submit(self, service: str, method, msg) -> None:
+        size = msg.ByteSize()
+        try:
+            reply = self._call(method, msg, self.settings.submit_deadline_s, service)
+        except grpc.RpcError as exc:
+            if exc.code() == grpc.StatusCode.FAILED_PRECONDITION:
+                # Deregistered after missing a batch deadline: register again; this chunk
+                # is dropped (its round is gone) and counted.
+                log.warning("%s: %s; registering again", service, exc.details())
+                self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
+                self.next_round = max(self.next_round, self._register())
+                return
+            raise
+        outcome = service_pb2.SubmitOutcome.Name(reply.outcome).removeprefix("SUBMIT_").lower()
+        self.metrics.chunks_sent.labels(self.actor_id, service, outcome).inc()
+        self.metrics.sent_bytes.labels(self.actor_id, service).inc(size)
+
+    # ------------------------------------------------------------------ main loop
+    def run(self, max_rounds: int | None = None) -> dict[str, Any]:
+        """Collect and stream until `stop()`, or until the round would reach `max_rounds`
+        (= the run's iteration budget: the learner makes no version >= it)."""
+        while not self._stop.is_set():
+            k = self.next_round
+            if max_rounds is not None and k >= max_rounds:
+                break
+            try:
+                self._sync_policy(max(k - self.max_policy_lag, 0))
+            except InterruptedError:
+                break
+            self._sync_discriminators()
+            t0 = time.perf_counter()
+            result = self.sampler.collect()
+            self.metrics.rollout_seconds.observe(time.perf_counter() - t0)
+            self.metrics.agent_steps.inc(result.agent_steps)
+            self._send(result)
+            self.iterations_done += 1
+            self.agent_steps += result.agent_steps
+            # Round k is done; a restarted actor may have been handed a newer version than k.
+            self.next_round = max(self.next_round, k + 1, self.sampler.policy_version + 1)
+        return self.status()
+
+    def close(self) -> None:
+        self._stop.set()
+        for ch in (self._learner_channel, self._disc_channel):
+            if ch is not None:
+                ch.close()
+        if self.metrics_server is not None:
+            self.metrics_server.stop()

@@ -1,0 +1,196 @@
+"""Assembling one update's batch from chunks streamed by many actors (docs/services.md).
+
+Shared by the learner (PPO batch) and the discriminator (AMP window batch). Pure logic, no
+sockets, so it is unit-tested alone; the gRPC servicers call it under their own threads.
+
+Rounds. Every chunk carries the policy version that produced it; the assembler builds the
+batch of `current` = the round it is assembling (for the learner, the newest published
+policy version). A chunk of round r is
+
+- STALE when current - r > max_policy_lag (dropped, counted);
+- in the FUTURE when r > current: the learner refuses it (no actor can have weights that
+  were not published yet); the discriminator, which may run behind the learner, buffers it
+  for its round;
+- a DUPLICATE when its key (actor id, env group, policy version, sequence) was accepted
+  before (a restarted actor re-sending what its previous incarnation sent);
+- otherwise ACCEPTED.
+
+Readiness. One update consumes one iteration of every registered actor: the batch is ready
+when every (actor, env group) registered has at least one buffered chunk of round <= current
+and at least `expected_actors` actors have registered (so the first update does not start
+with whichever actor registered first). A dead actor must not stall training: when the
+oldest buffered chunk has waited `actor_timeout_s`, actors that still owe a chunk are
+deregistered (counted; a restarted actor registers again) and the batch goes ahead.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Generic, TypeVar
+
+from services.common.codec import ChunkKey
+
+T = TypeVar("T")
+
+ACCEPTED, DUPLICATE, STALE, FUTURE = "accepted", "duplicate", "stale", "future"
+
+
+@dataclass
+class _Registration:
+    actor_id: str
+    incarnation: int
+    groups: tuple[str, ...]
+    time: float
+
+
+@dataclass
+class Batch(Generic[T]):
+    round: int  # the round this batch completes
+    items: list[T]
+    keys: list[ChunkKey]
+    wait_s: float  # first buffered chunk -> ready
+    timed_out_actors: list[str] = field(default_factory=list)
+
+
+class BatchAssembler(Generic[T]):
+    def __init__(
+        self,
+        max_policy_lag: int = 0,
+        expected_actors: int = 1,
+        actor_timeout_s: float = 60.0,
+        accept_future: bool = False,
+        start_round: int = 0,
+    ):
+        if max_policy_lag < 0:
+            raise ValueError(f"max_policy_lag must be >= 0, got {max_policy_lag}")
+        if expected_actors < 1:
+            raise ValueError(f"expected_actors must be >= 1, got {expected_actors}")
+        if actor_timeout_s <= 0:
+            raise ValueError(f"actor_timeout_s must be > 0, got {actor_timeout_s}")
+        self.max_policy_lag = int(max_policy_lag)
+        self.expected_actors = int(expected_actors)
+        self.actor_timeout_s = float(actor_timeout_s)
+        self.accept_future = accept_future
+        self.current = int(start_round)
+        self._registered: dict[str, _Registration] = {}
+        self._buffer: list[tuple[ChunkKey, T, float]] = []
+        self._seen: set[ChunkKey] = set()
+        self._group_order: dict[tuple[str, str], int] = {}
+        self.timed_out_total = 0
+        self.lock = threading.Condition()
+
+    # registration ---------------------------------------------------------------------------
+    def register(self, actor_id: str, incarnation: int, groups: list[str], now: float | None = None) -> None:
+        if not actor_id or not groups:
+            raise ValueError(f"register: actor_id and groups must be non-empty (got {actor_id!r}, {groups!r})")
+        with self.lock:
+            self._registered[actor_id] = _Registration(actor_id, int(incarnation), tuple(groups), time.monotonic() if now is None else now)
+            for i, g in enumerate(groups):
+                self._group_order[(actor_id, g)] = i
+            self.lock.notify_all()
+
+    def is_registered(self, actor_id: str) -> bool:
+        with self.lock:
+            return actor_id in self._registered
+
+    @property
+    def registered_actors(self) -> int:
+        with self.lock:
+            return len(self._registered)
+
+    @property
+    def buffered(self) -> int:
+        with self.lock:
+            return len(self._buffer)
+
+    # intake ---------------------------------------------------------------------------------
+    def offer(self, key: ChunkKey, item: T, now: float | None = None) -> str:
+        """Classify one chunk and buffer it when ACCEPTED (see module docstring)."""
+        with self.lock:
+            r = key.policy_version
+            if self.current - r > self.max_policy_lag:
+                return STALE
+            if r > self.current and not self.accept_future:
+                return FUTURE
+            if key in self._seen:
+                return DUPLICATE
+            self._seen.add(key)
+            self._buffer.append((key, item, time.monotonic() if now is None else now))
+            self.lock.notify_all()
+            return ACCEPTED
+
+    # batching -------------------------------------------------------------------------------
+    def _eligible(self) -> list[tuple[ChunkKey, T, float]]:
+        return [b for b in self._buffer if b[0].policy_version <= self.current]
+
+    def _missing(self, eligible) -> list[str]:
+        have = {(k.actor_id, k.env_group) for k, _, _ in eligible}
+        return [
+            reg.actor_id for reg in self._registered.values() if any((reg.actor_id, g) not in have for g in reg.groups)
+        ]
+
+    def ready(self, now: float | None = None) -> bool:
+        with self.lock:
+            eligible = self._eligible()
+            if not eligible:
+                return False
+            if not self._missing(eligible) and len(self._registered) >= self.expected_actors:
+                return True
+            now = time.monotonic() if now is None else now
+            return now - min(t for _, _, t in eligible) >= self.actor_timeout_s
+
+    def take(self, now: float | None = None) -> Batch[T]:
+        """Remove and return the ready batch, deregistering actors that missed the deadline,
+        and move on to the next round. Call only when ready()."""
+        with self.lock:
+            now = time.monotonic() if now is None else now
+            eligible = self._eligible()
+            if not eligible:
+                raise RuntimeError("take() called with no eligible chunks; check ready() first")
+            timed_out: list[str] = []
+            complete = not self._missing(eligible) and len(self._registered) >= self.expected_actors
+            if not complete:
+                timed_out = self._missing(eligible)
+                for a in timed_out:
+                    del self._registered[a]
+                self.timed_out_total += len(timed_out)
+            keep = [b for b in self._buffer if b[0].policy_version > self.current]
+            eligible.sort(key=lambda b: (b[0].actor_id, self._group_order.get((b[0].actor_id, b[0].env_group), 0),
+                                         b[0].policy_version, b[0].sequence))
+            batch = Batch(
+                round=self.current,
+                items=[b[1] for b in eligible],
+                keys=[b[0] for b in eligible],
+                wait_s=now - min(b[2] for b in eligible),
+                timed_out_actors=timed_out,
+            )
+            self._buffer = keep
+            self.current += 1
+            # Keys of rounds that can no longer be accepted need not be remembered.
+            floor = self.current - self.max_policy_lag
+            self._seen = {k for k in self._seen if k.policy_version >= floor}
+            return batch
+
+    def wait_ready(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
+        """Block until ready() (re-checked at least every 0.5 s for the timeout path)."""
+        deadline = time.monotonic() + timeout_s
+        with self.lock:
+            while not self.ready():
+                if stop is not None and stop.is_set():
+                    return False
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self.lock.wait(timeout=min(0.5, remaining))
+            return True
+
+    def snapshot(self) -> dict[str, Any]:
+        with self.lock:
+            return {
+                "current": self.current,
+                "registered": sorted(self._registered),
+                "buffered": len(self._buffer),
+                "timed_out_total": self.timed_out_total,
+            }

@@ -1,0 +1,240 @@
+"""The common body of the learner and discriminator gRPC services.
+
+Both services do the same thing around different learners: register actors, decode and
+validate chunks (INVALID_ARGUMENT naming the field), deduplicate and batch them
+(`BatchAssembler`), run one update per batch on a dedicated update thread (so Submit
+RPCs return at once and never hit their deadline behind a long update), publish the new
+weights to Redis, checkpoint, and export metrics. Subclasses supply `decode`, `update`,
+`weights` and the checkpoint state.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import grpc
+
+from services.common.assembler import ACCEPTED, DUPLICATE, FUTURE, STALE, Batch, BatchAssembler
+from services.common.codec import ChunkKey, ChunkSpec, ChunkValidationError
+from services.common.grpc_util import abort_invalid, add_health, bind, make_server, set_not_serving
+from services.common.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
+from services.common.proto import service_pb2
+from services.common.settings import ServiceSettings
+from services.common.weight_store import WeightStore
+
+log = logging.getLogger(__name__)
+
+_OUTCOME = {
+    ACCEPTED: service_pb2.SUBMIT_ACCEPTED,
+    DUPLICATE: service_pb2.SUBMIT_DUPLICATE,
+    STALE: service_pb2.SUBMIT_STALE,
+}
+
+
+@dataclass
+class Counters:
+    accepted: int = 0
+    duplicate: int = 0
+    stale: int = 0
+    invalid: int = 0
+    samples: int = 0
+    updates: int = 0
+
+
+class ChunkService:
+    """Base class; see the module docstring. `name` is 'learner' or 'discriminator'."""
+
+    name: str = ""
+    grpc_service_name: str = ""
+
+    def __init__(self, settings: ServiceSettings, spec: ChunkSpec, store: WeightStore, address: str,
+                 metrics_port: int, expected_actors: int, max_policy_lag: int, accept_future: bool,
+                 start_round: int = 0, start_version: int = 0):
+        self.settings = settings
+        self.spec = spec
+        self.store = store
+        self.metrics = ChunkServiceMetrics(self.name)
+        self.assembler: BatchAssembler[Any] = BatchAssembler(
+            max_policy_lag=max_policy_lag, expected_actors=expected_actors,
+            actor_timeout_s=settings.actor_timeout_s, accept_future=accept_future, start_round=start_round,
+        )
+        self.counters = Counters()
+        self.version = int(start_version)
+        self.last_stats: dict[str, float] = {}
+        self.stats_history: list[dict[str, float]] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._failed: BaseException | None = None
+        self._address = address
+        self._metrics_port_req = metrics_port
+        self.server: grpc.Server | None = None
+        self.port = 0
+        self.metrics_server: MetricsServer | None = None
+        self._thread: threading.Thread | None = None
+        self.health = None
+
+    # ------------------------------------------------------------------ subclass hooks
+    def decode(self, request) -> tuple[ChunkKey, Any, int]:
+        """(dedup key, decoded item, agent samples) or raise ChunkValidationError."""
+        raise NotImplementedError
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        raise NotImplementedError
+
+    def weights(self) -> dict[str, Any]:
+        """The state dict to publish for actors."""
+        raise NotImplementedError
+
+    def checkpoint(self) -> None:
+        """Write a checkpoint when due (optional)."""
+
+    def register_reply(self) -> service_pb2.RegisterReply:
+        raise NotImplementedError
+
+    def add_servicer(self, server: grpc.Server) -> None:
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> "ChunkService":
+        self.publish()  # actors need version `self.version` before the first rollout
+        self.server = make_server(self.settings.max_message_bytes, self.settings.server_workers)
+        self.add_servicer(self.server)
+        self.health = add_health(self.server, self.grpc_service_name)
+        host, self.port = bind(self.server, self._address)
+        self.address = f"{host}:{self.port}"
+        self.metrics_server = serve_metrics(self.metrics.registry, self.settings.metrics_host, self._metrics_port_req)
+        self.server.start()
+        self._thread = threading.Thread(target=self._update_loop, name=f"{self.name}-update", daemon=True)
+        self._thread.start()
+        log.info("%s service on %s (metrics :%d), version %d", self.name, self.address, self.metrics_server.port,
+                 self.version)
+        return self
+
+    def stop(self, grace_s: float = 2.0) -> None:
+        self._stop.set()
+        if self.health is not None:
+            set_not_serving(self.health, self.grpc_service_name)
+        if self.server is not None:
+            self.server.stop(grace_s).wait(grace_s + 1)
+        if self._thread is not None:
+            self._thread.join(timeout=60)
+        if self.metrics_server is not None:
+            self.metrics_server.stop()
+        self.store.close()
+
+    @property
+    def failed(self) -> BaseException | None:
+        return self._failed
+
+    def publish(self) -> None:
+        header = self.store.publish_state_dict(self.version, self.weights(), step=self.counters.updates)
+        self.metrics.version.set(self.version)
+        self.metrics.publish_bytes.set(header.size_bytes)
+        log.info("%s: published v%d (%d B, sha256 %s..)", self.name, self.version, header.size_bytes,
+                 header.sha256[:12])
+
+    def _update_loop(self) -> None:
+        try:
+            while not self._stop.is_set():
+                if not self.assembler.wait_ready(timeout_s=0.5, stop=self._stop):
+                    continue
+                batch = self.assembler.take()
+                if batch.timed_out_actors:
+                    self.metrics.actor_timeouts.inc(len(batch.timed_out_actors))
+                    log.warning("%s: update of round %d without actors %s (no chunk within %.0f s; deregistered)",
+                                self.name, batch.round, batch.timed_out_actors, self.settings.actor_timeout_s)
+                self.metrics.wait_seconds.observe(batch.wait_s)
+                t0 = time.perf_counter()
+                stats = self.update(batch)
+                self.metrics.update_seconds.observe(time.perf_counter() - t0)
+                with self._lock:
+                    self.version += 1
+                    self.counters.updates += 1
+                    self.last_stats = {k: float(v) for k, v in stats.items()}
+                    self.stats_history.append(self.last_stats)
+                self.metrics.updates.inc()
+                for k, v in self.last_stats.items():
+                    if math.isfinite(v):
+                        self.metrics.stat.labels(k).set(v)
+                self.checkpoint()
+                self.publish()
+                self.metrics.buffered_chunks.set(self.assembler.buffered)
+        except BaseException as exc:  # surface to Status/launcher instead of a silently dead thread
+            self._failed = exc
+            log.exception("%s update loop failed", self.name)
+            if self.health is not None:
+                set_not_serving(self.health, self.grpc_service_name)
+
+    # ------------------------------------------------------------------ RPC bodies
+    def rpc_register(self, request: service_pb2.RegisterRequest, context) -> service_pb2.RegisterReply:
+        groups = [g.env_group for g in request.groups]
+        bad = [g.team_size for g in request.groups if g.team_size not in self.spec.team_sizes]
+        if not request.actor_id or not groups:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "actor_id and groups must be non-empty")
+        if bad:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT,
+                          f"groups.team_size: {bad} not trained by this {self.name}; allowed {list(self.spec.team_sizes)}")
+        self.assembler.register(request.actor_id, request.incarnation, groups)
+        self.metrics.registered_actors.set(self.assembler.registered_actors)
+        log.info("%s: actor %s (incarnation %d) registered groups %s", self.name, request.actor_id,
+                 request.incarnation, groups)
+        return self.register_reply()
+
+    def rpc_submit(self, request, context) -> service_pb2.SubmitReply:
+        if self._failed is not None:
+            context.abort(grpc.StatusCode.UNAVAILABLE, f"{self.name} update loop failed: {self._failed!r}")
+        size = request.ByteSize()
+        self.metrics.received_bytes.inc(size)
+        self.metrics.chunk_bytes.observe(size)
+        try:
+            key, item, samples = self.decode(request)
+        except ChunkValidationError as err:
+            with self._lock:
+                self.counters.invalid += 1
+            self.metrics.chunks.labels("invalid").inc()
+            self.metrics.invalid.labels(err.field).inc()
+            log.warning("%s: refused chunk from %s: %s", self.name, request.id.actor_id or "?", err)
+            abort_invalid(context, err)
+        if not self.assembler.is_registered(key.actor_id):
+            # A deregistered (timed-out) or unknown actor must register (and so fetch the
+            # newest weights) before its chunks count.
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                          f"actor {key.actor_id!r} is not registered with the {self.name}; call Register first")
+        outcome = self.assembler.offer(key, (item, samples))
+        if outcome == FUTURE:
+            with self._lock:
+                self.counters.invalid += 1
+            self.metrics.chunks.labels("invalid").inc()
+            self.metrics.invalid.labels("policy_version").inc()
+            abort_invalid(context, ChunkValidationError(
+                "policy_version", f"{key.policy_version} is newer than this {self.name}'s round "
+                                  f"{self.assembler.current}"))
+        with self._lock:
+            setattr(self.counters, outcome, getattr(self.counters, outcome) + 1)
+        self.metrics.chunks.labels(outcome).inc()
+        self.metrics.buffered_chunks.set(self.assembler.buffered)
+        return service_pb2.SubmitReply(outcome=_OUTCOME[outcome], current_version=self.version)
+
+    def rpc_status(self, request, context) -> service_pb2.ServiceStatus:
+        with self._lock:
+            c = self.counters
+            return service_pb2.ServiceStatus(
+                service=self.name, version=self.version, updates=c.updates, chunks_accepted=c.accepted,
+                chunks_duplicate=c.duplicate, chunks_stale=c.stale, chunks_invalid=c.invalid, samples=c.samples,
+                registered_actors=self.assembler.registered_actors, buffered_chunks=self.assembler.buffered,
+                metrics_port=self.metrics_server.port if self.metrics_server else 0,
+                stats_json=json.dumps(self.last_stats), actors_timed_out=self.assembler.timed_out_total,
+            )
+
+    def count_samples(self, batch: Batch) -> int:
+        n = sum(s for _, s in batch.items)
+        with self._lock:
+            self.counters.samples += n
+        self.metrics.samples.inc(n)
+        return n

@@ -1,0 +1,295 @@
+"""ndarray <-> proto codec with validation (proto/teamhoi/v1/tensor.proto, trajectory.proto).
+
+Tensors travel as dtype + shape + raw little-endian bytes. Decoding validates everything a
+learner would otherwise trip over much later, and raises `ChunkValidationError` naming the
+field, so the gRPC servers can answer INVALID_ARGUMENT with a useful message:
+
+- dtype: every column has one allowed dtype (float32, bool for `dones`);
+- shape: each column's shape follows from (horizon T, num_envs E, team size n) and the
+  configured widths (`ChunkSpec`);
+- byte length matches prod(shape) * itemsize;
+- values: float columns must be finite (a NaN reward would poison GAE and the advantage
+  statistics of its whole team size, spec 8);
+- team size: must be one the receiving service was configured for.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from services.common.proto import tensor_pb2, trajectory_pb2
+from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.columns import BY_NAME, COLUMNS, FIXED_SIZES, Column
+
+# proto enum value <-> numpy dtype (always little-endian on the wire)
+_DTYPES: dict[int, np.dtype] = {
+    tensor_pb2.DTYPE_FLOAT32: np.dtype("<f4"),
+    tensor_pb2.DTYPE_FLOAT64: np.dtype("<f8"),
+    tensor_pb2.DTYPE_INT32: np.dtype("<i4"),
+    tensor_pb2.DTYPE_INT64: np.dtype("<i8"),
+    tensor_pb2.DTYPE_BOOL: np.dtype("bool"),
+    tensor_pb2.DTYPE_UINT8: np.dtype("u1"),
+    tensor_pb2.DTYPE_FLOAT16: np.dtype("<f2"),
+}
+_DTYPE_BY_KIND: dict[tuple[str, int], int] = {(dt.kind, dt.itemsize): code for code, dt in _DTYPES.items()}
+
+
+class ChunkValidationError(ValueError):
+    """A received message is malformed; `field` names the offending field."""
+
+    def __init__(self, field_name: str, message: str):
+        super().__init__(f"{field_name}: {message}")
+        self.field = field_name
+
+
+def dtype_name(code: int) -> str:
+    return tensor_pb2.DType.Name(code) if code in tensor_pb2.DType.values() else f"<unknown dtype {code}>"
+
+
+def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None) -> tensor_pb2.Tensor:
+    """Encode an ndarray (any supported dtype) as a Tensor message (C order, little-endian)."""
+    a = np.asarray(array)
+    key = (a.dtype.kind, a.dtype.itemsize)
+    if key not in _DTYPE_BY_KIND:
+        raise TypeError(f"cannot encode dtype {a.dtype}; supported: {sorted(str(d) for d in _DTYPES.values())}")
+    code = _DTYPE_BY_KIND[key]
+    wire = _DTYPES[code]
+    t = out if out is not None else tensor_pb2.Tensor()
+    t.dtype = code
+    del t.shape[:]
+    t.shape.extend(int(s) for s in a.shape)
+    t.data = np.ascontiguousarray(a, dtype=wire).tobytes()
+    return t
+
+
+def tensor_to_ndarray(
+    t: tensor_pb2.Tensor,
+    field_name: str,
+    expected_dtype: np.dtype | None = None,
+    expected_shape: tuple[int, ...] | None = None,
+    require_finite: bool = False,
+) -> np.ndarray:
+    """Decode and validate one Tensor; raises ChunkValidationError naming `field_name`."""
+    if t.dtype not in _DTYPES:
+        raise ChunkValidationError(field_name, f"dtype {dtype_name(t.dtype)} is not a supported tensor dtype")
+    dt = _DTYPES[t.dtype]
+    if expected_dtype is not None and dt != np.dtype(expected_dtype).newbyteorder("<") and dt != np.dtype(expected_dtype):
+        raise ChunkValidationError(
+            field_name, f"dtype {dtype_name(t.dtype)} not allowed; expected {np.dtype(expected_dtype).name}"
+        )
+    shape = tuple(int(s) for s in t.shape)
+    if any(s < 0 for s in shape):
+        raise ChunkValidationError(field_name, f"negative dimension in shape {shape}")
+    if expected_shape is not None and shape != tuple(expected_shape):
+        raise ChunkValidationError(field_name, f"shape {shape} does not match expected {tuple(expected_shape)}")
+    nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    if len(t.data) != nbytes:
+        raise ChunkValidationError(field_name, f"{len(t.data)} data bytes for shape {shape} {dt.name}; expected {nbytes}")
+    array = np.frombuffer(t.data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=True)
+    if require_finite and array.dtype.kind == "f" and not np.isfinite(array).all():
+        bad = int((~np.isfinite(array)).sum())
+        raise ChunkValidationError(field_name, f"{bad} non-finite value(s) (NaN or inf)")
+    return array
+
+
+@dataclass(frozen=True)
+class ChunkSpec:
+    """What a receiving service accepts: the team sizes it trains and the two config-dependent
+    column widths (proprio P, action A); the fixed widths come from `teamhoi.rl.columns`."""
+
+    team_sizes: tuple[int, ...]
+    proprio_dim: int
+    action_dim: int
+    max_horizon: int = 4096
+    max_num_envs: int = 65536
+
+    def __post_init__(self):
+        if not self.team_sizes or any(int(n) < 1 for n in self.team_sizes):
+            raise ValueError(f"ChunkSpec.team_sizes must be non-empty positive ints, got {self.team_sizes}")
+        for name in ("proprio_dim", "action_dim"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"ChunkSpec.{name} must be >= 1, got {getattr(self, name)}")
+
+    def sizes(self, T: int, E: int, n: int) -> dict[str, int]:
+        """Values of the symbolic dimensions of `teamhoi.rl.columns` for one chunk."""
+        return {**FIXED_SIZES, "T": T, "E": E, "n": n, "m": n - 1, "P": self.proprio_dim, "A": self.action_dim}
+
+
+def expected_shape(column: Column, sizes: dict[str, int]) -> tuple[int, ...]:
+    return tuple(sizes[s] for s in column.shape)
+
+
+# The learner gets every required column; the AMP columns go to the discriminator service.
+LEARNER_COLUMNS: tuple[Column, ...] = tuple(c for c in COLUMNS if not c.optional)
+AMP_COLUMNS: tuple[Column, ...] = (BY_NAME["amp_windows"], BY_NAME["np_dist_windows"])
+
+
+def _assert_proto_matches_columns() -> None:
+    """Every column must be a Tensor field of TrajectoryChunk (checked at import)."""
+    proto_fields = set(trajectory_pb2.TrajectoryChunk.DESCRIPTOR.fields_by_name)
+    missing = [c.name for c in COLUMNS if c.name not in proto_fields]
+    if missing:
+        raise RuntimeError(f"proto/teamhoi/v1/trajectory.proto lacks columns {missing} of teamhoi.rl.columns")
+
+
+_assert_proto_matches_columns()
+
+
+@dataclass(frozen=True)
+class ChunkKey:
+    """Dedup identity of a chunk (docs/services.md): (actor, env group, policy version, sequence)."""
+
+    actor_id: str
+    env_group: str
+    policy_version: int
+    sequence: int
+
+    @classmethod
+    def from_proto(cls, msg: trajectory_pb2.ChunkId) -> "ChunkKey":
+        return cls(msg.actor_id, msg.env_group, int(msg.policy_version), int(msg.sequence))
+
+
+@dataclass
+class ChunkMeta:
+    """Sender-side identity fields that travel with a chunk."""
+
+    actor_id: str
+    env_group: str
+    sequence: int = 0
+    incarnation: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def _fill_id(msg_id: trajectory_pb2.ChunkId, meta: ChunkMeta, policy_version: int) -> None:
+    msg_id.actor_id = meta.actor_id
+    msg_id.env_group = meta.env_group
+    msg_id.policy_version = int(policy_version)
+    msg_id.sequence = int(meta.sequence)
+    msg_id.incarnation = int(meta.incarnation)
+
+
+def chunk_to_proto(chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = False) -> trajectory_pb2.TrajectoryChunk:
+    """Encode a RolloutChunk for the learner (AMP windows only when `include_amp`)."""
+    msg = trajectory_pb2.TrajectoryChunk()
+    _fill_id(msg.id, meta, chunk.policy_version)
+    msg.team_size = int(chunk.team_size)
+    msg.table = str(chunk.table)
+    msg.policy_version = int(chunk.policy_version)
+    msg.discriminator_version = int(chunk.discriminator_version)
+    msg.horizon = chunk.horizon
+    msg.num_envs = chunk.num_envs
+    for col in LEARNER_COLUMNS:
+        ndarray_to_tensor(np.asarray(getattr(chunk, col.name), dtype=col.dtype), getattr(msg, col.name))
+    if include_amp:
+        for col in AMP_COLUMNS:
+            value = getattr(chunk, col.name)
+            if value is not None:
+                ndarray_to_tensor(np.asarray(value, dtype=col.dtype), getattr(msg, col.name))
+    return msg
+
+
+def _check_header(field_prefix: str, team_size: int, horizon: int, num_envs: int, spec: ChunkSpec) -> None:
+    if team_size not in spec.team_sizes:
+        raise ChunkValidationError(
+            f"{field_prefix}team_size", f"unknown team size {team_size}; this service trains {sorted(spec.team_sizes)}"
+        )
+    if not 1 <= horizon <= spec.max_horizon:
+        raise ChunkValidationError(f"{field_prefix}horizon", f"{horizon} not in [1, {spec.max_horizon}]")
+    if not 1 <= num_envs <= spec.max_num_envs:
+        raise ChunkValidationError(f"{field_prefix}num_envs", f"{num_envs} not in [1, {spec.max_num_envs}]")
+
+
+def _check_id(msg_id: trajectory_pb2.ChunkId, policy_version: int) -> None:
+    if not msg_id.actor_id:
+        raise ChunkValidationError("id.actor_id", "empty")
+    if not msg_id.env_group:
+        raise ChunkValidationError("id.env_group", "empty")
+    if msg_id.policy_version != policy_version:
+        raise ChunkValidationError(
+            "id.policy_version", f"{msg_id.policy_version} differs from policy_version {policy_version}"
+        )
+    if policy_version < 0 or msg_id.sequence < 0:
+        raise ChunkValidationError("id", f"negative policy_version {policy_version} or sequence {msg_id.sequence}")
+
+
+def proto_to_chunk(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec) -> RolloutChunk:
+    """Decode and fully validate a TrajectoryChunk (raises ChunkValidationError)."""
+    if not msg.HasField("id"):
+        raise ChunkValidationError("id", "missing")
+    _check_id(msg.id, int(msg.policy_version))
+    T, E, n = int(msg.horizon), int(msg.num_envs), int(msg.team_size)
+    _check_header("", n, T, E, spec)
+    if msg.discriminator_version < 0:
+        raise ChunkValidationError("discriminator_version", f"negative ({msg.discriminator_version})")
+    sizes = spec.sizes(T, E, n)
+    arrays: dict[str, np.ndarray | None] = {}
+    for col in COLUMNS:
+        if not msg.HasField(col.name):
+            if col.optional:
+                arrays[col.name] = None
+                continue
+            raise ChunkValidationError(col.name, "missing")
+        arrays[col.name] = tensor_to_ndarray(
+            getattr(msg, col.name), col.name, col.dtype, expected_shape(col, sizes), require_finite=True
+        )
+    return RolloutChunk(
+        team_size=n,
+        table=msg.table,
+        policy_version=int(msg.policy_version),
+        discriminator_version=int(msg.discriminator_version),
+        **arrays,
+    )
+
+
+@dataclass
+class AmpWindows:
+    """Decoded AmpWindowBatch: agent windows of one chunk, flattened per agent sample."""
+
+    key: ChunkKey
+    team_size: int
+    discriminator_version: int
+    amp_windows: np.ndarray  # (T, E, n, 625)
+    np_dist_windows: np.ndarray  # (T, E, n, 5)
+
+    @property
+    def num_samples(self) -> int:
+        return int(np.prod(self.amp_windows.shape[:3]))
+
+
+def amp_to_proto(chunk: RolloutChunk, meta: ChunkMeta) -> trajectory_pb2.AmpWindowBatch:
+    """The AMP part of a RolloutChunk, for the discriminator service."""
+    if chunk.amp_windows is None or chunk.np_dist_windows is None:
+        raise ValueError(
+            f"chunk of env group {meta.env_group!r} has no AMP windows (amp_windows / np_dist_windows is None)"
+        )
+    msg = trajectory_pb2.AmpWindowBatch()
+    _fill_id(msg.id, meta, chunk.policy_version)
+    msg.team_size = int(chunk.team_size)
+    msg.discriminator_version = int(chunk.discriminator_version)
+    ndarray_to_tensor(np.asarray(chunk.amp_windows, dtype=np.float32), msg.amp_windows)
+    ndarray_to_tensor(np.asarray(chunk.np_dist_windows, dtype=np.float32), msg.np_dist_windows)
+    return msg
+
+
+def proto_to_amp(msg: trajectory_pb2.AmpWindowBatch, spec: ChunkSpec) -> AmpWindows:
+    """Decode and validate an AmpWindowBatch (raises ChunkValidationError)."""
+    if not msg.HasField("id"):
+        raise ChunkValidationError("id", "missing")
+    _check_id(msg.id, int(msg.id.policy_version))
+    n = int(msg.team_size)
+    for name in ("amp_windows", "np_dist_windows"):
+        if not msg.HasField(name):
+            raise ChunkValidationError(name, "missing")
+    shape = tuple(int(s) for s in msg.amp_windows.shape)
+    if len(shape) != 4:
+        raise ChunkValidationError("amp_windows", f"rank {len(shape)} shape {shape}; expected (T, E, n, 625)")
+    T, E = shape[0], shape[1]
+    _check_header("", n, T, E, spec)
+    sizes = spec.sizes(T, E, n)
+    windows, dists = (
+        tensor_to_ndarray(getattr(msg, c.name), c.name, c.dtype, expected_shape(c, sizes), require_finite=True)
+        for c in AMP_COLUMNS
+    )
+    return AmpWindows(ChunkKey.from_proto(msg.id), n, int(msg.discriminator_version), windows, dists)

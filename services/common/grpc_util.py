@@ -1,0 +1,82 @@
+"""gRPC plumbing shared by the services: options, health checking, clients, error mapping."""
+
+from __future__ import annotations
+
+from concurrent import futures
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+
+from services.common.codec import ChunkValidationError
+
+LEARNER_SERVICE = "teamhoi.v1.Learner"
+DISCRIMINATOR_SERVICE = "teamhoi.v1.Discriminator"
+
+
+def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
+    """Explicit limits both ways (the defaults, 4 MB receive, are smaller than a chunk)."""
+    return [
+        ("grpc.max_send_message_length", int(max_message_bytes)),
+        ("grpc.max_receive_message_length", int(max_message_bytes)),
+        ("grpc.keepalive_time_ms", 30_000),
+        ("grpc.keepalive_timeout_ms", 10_000),
+    ]
+
+
+def make_server(max_message_bytes: int, workers: int) -> grpc.Server:
+    return grpc.server(
+        futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
+        options=channel_options(max_message_bytes),
+    )
+
+
+def bind(server: grpc.Server, address: str) -> tuple[str, int]:
+    """Bind an insecure port ("host:0" picks a free one); returns (host, bound port)."""
+    host = address.rpartition(":")[0]
+    port = server.add_insecure_port(address)
+    if port == 0:
+        raise RuntimeError(f"gRPC could not bind {address}")
+    return host, port
+
+
+def add_health(server: grpc.Server, service_name: str) -> health.HealthServicer:
+    """grpc.health.v1 with the overall status and the named service, both SERVING."""
+    servicer = health.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(servicer, server)
+    for name in ("", service_name):
+        servicer.set(name, health_pb2.HealthCheckResponse.SERVING)
+    return servicer
+
+
+def set_not_serving(servicer: health.HealthServicer, service_name: str) -> None:
+    for name in ("", service_name):
+        servicer.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+
+
+def check_health(address: str, service_name: str = "", timeout_s: float = 5.0) -> str:
+    """Health status name (SERVING, NOT_SERVING, ...) of a service at `address`."""
+    with grpc.insecure_channel(address) as ch:
+        stub = health_pb2_grpc.HealthStub(ch)
+        reply = stub.Check(health_pb2.HealthCheckRequest(service=service_name), timeout=timeout_s)
+        return health_pb2.HealthCheckResponse.ServingStatus.Name(reply.status)
+
+
+def wait_healthy(address: str, service_name: str, timeout_s: float = 30.0) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    last = None
+    while time.monotonic() < deadline:
+        try:
+            if check_health(address, service_name, timeout_s=2.0) == "SERVING":
+                return
+        except grpc.RpcError as exc:
+            last = exc
+        time.sleep(0.1)
+    raise TimeoutError(f"{service_name} at {address} not SERVING after {timeout_s:.0f} s ({last})")
+
+
+def abort_invalid(context: grpc.ServicerContext, err: ChunkValidationError):
+    """INVALID_ARGUMENT with the field in the message (and in trailing metadata)."""
+    context.set_trailing_metadata((("teamhoi-invalid-field", err.field),))
+    context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(err))

@@ -1,0 +1,313 @@
+"""`teamhoi train --local | --cluster`: the wiring of the distributed mode, in one place.
+
+local:   a redis-server on a free loopback port (or --redis-url), the learner and the
+         discriminator gRPC services in this process on 127.0.0.1 (free ports), a local Ray
+         session and N rollout actors (Ray actors, restarted by Ray when they crash).
+cluster: addresses from the environment (`ServiceSettings.from_env`: TEAMHOI_REDIS_URL,
+         TEAMHOI_RAY_ADDRESS, TEAMHOI_LEARNER_ADDRESS, ...); the services bind the configured
+         addresses (e.g. 0.0.0.0:50051 in a container) and actors join the existing Ray cluster.
+
+This process then supervises: it re-submits the loop of an actor that Ray restarted, logs
+one line per learner update (the single-process trainer's TrainLogger: console progress,
+metrics.jsonl/csv, curves), and stops everything at the iteration budget or on Ctrl-C, in
+reverse start order. The last line is the single-process trainer's
+`done: iterations=N samples=S policy_version=V discriminator_version=W`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+from services.common.settings import ServiceSettings
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def parse_actor_team_sizes(text: str | None, cfg, num_actors: int) -> list[list[int]]:
+    """Team sizes of each actor's env groups: "1,2,3;2,4" (one ';'-separated list per actor)
+    or None = every actor holds every configured team size."""
+    if not text:
+        return [list(cfg.envs.team_sizes) for _ in range(num_actors)]
+    per = [[int(x) for x in part.split(",") if x.strip()] for part in text.split(";")]
+    if len(per) != num_actors:
+        raise ValueError(f"--actor-team-sizes: {len(per)} lists for {num_actors} actors ({text!r})")
+    allowed = set(cfg.envs.team_sizes)
+    for i, sizes in enumerate(per):
+        if not sizes or set(sizes) - allowed:
+            raise ValueError(f"--actor-team-sizes: actor {i} team sizes {sizes} must be a non-empty subset of "
+                             f"envs.team_sizes {sorted(allowed)}")
+    return per
+
+
+@dataclass
+class IterationRecord:
+    iteration: int
+    metrics: dict[str, Any]
+
+
+@dataclass
+class ServiceRun:
+    """One distributed run: start(), run_until(iterations), stop(). Used by the launcher,
+    `teamhoi bench pipeline` and the integration tests (which share one Ray session)."""
+
+    cfg: Any
+    settings: ServiceSettings
+    actor_team_sizes: list[list[int]]
+    run_dir: Path | None = None
+    manage_ray: bool = True  # init/shutdown Ray here (False: the caller owns the session)
+    actor_options: dict = field(default_factory=dict)
+    redis: Any = None
+    learner: Any = None
+    disc: Any = None
+    actors: list = field(default_factory=list)
+    records: list[IterationRecord] = field(default_factory=list)
+    actor_restarts: int = 0
+    _ray_started: bool = False
+
+    # ------------------------------------------------------------------ start
+    def start(self) -> "ServiceRun":
+        from services.common.learners import build_run_learners
+        from services.common.redis_server import RedisServer
+        from services.discriminator.server import DiscriminatorService
+        from services.learner.server import LearnerService
+
+        if self.settings.redis_url is None:
+            self.redis = RedisServer().start()
+            self.settings = replace(self.settings, redis_url=self.redis.url)
+            log.info("started redis-server at %s", self.redis.url)
+        n_actors = len(self.actor_team_sizes)
+        built = build_run_learners(self.cfg)
+        self.learner = LearnerService(self.cfg, built.ppo, self.settings, expected_actors=n_actors,
+                                      run_dir=self.run_dir).start()
+        if built.disc is not None:
+            self.disc = DiscriminatorService(self.cfg, built.disc, self.settings, expected_actors=n_actors,
+                                             proprio_dim=built.proprio_dim, action_dim=built.action_dim,
+                                             start_round=int(built.ppo.policy_version), run_dir=self.run_dir).start()
+        self._start_ray()
+        self._start_actors()
+        return self
+
+    def _start_ray(self) -> None:
+        import ray
+
+        if ray.is_initialized():
+            return
+        if not self.manage_ray:
+            raise RuntimeError("ServiceRun(manage_ray=False) needs ray.init() by the caller")
+        # Local Ray workers inherit this environment: make the repo importable in them.
+        paths = [str(REPO_ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+        os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
+        kwargs: dict[str, Any] = dict(include_dashboard=False, logging_level=logging.WARNING)
+        if self.settings.ray_address:
+            ray.init(address=self.settings.ray_address, **kwargs)
+        else:
+            cpus = max(1, int(round(len(self.actor_team_sizes) * self.settings.actor_num_cpus)))
+            ray.init(num_cpus=cpus, **kwargs)
+        self._ray_started = True
+
+    def _actor_class(self):
+        import ray
+
+        from services.actor.worker import RolloutWorker
+
+        opts = dict(num_cpus=self.settings.actor_num_cpus, max_restarts=self.settings.actor_max_restarts,
+                    max_task_retries=0, max_concurrency=2)
+        opts.update(self.actor_options)
+        return ray.remote(**opts)(RolloutWorker)
+
+    def _start_actors(self) -> None:
+        cls = self._actor_class()
+        cfg_dict = self.cfg.to_dict()
+        disc_addr = self.disc.address if self.disc is not None else None
+        for i, sizes in enumerate(self.actor_team_sizes):
+            self.actors.append(cls.options(name=None).remote(
+                cfg_dict, i, f"actor-{i}", sizes, self.settings, self.learner.address, disc_addr))
+
+    # ------------------------------------------------------------------ run
+    def run_until(self, iterations: int, on_iteration: Callable[[IterationRecord], None] | None = None,
+                  timeout_s: float | None = None, on_tick: Callable[["ServiceRun"], None] | None = None) -> None:
+        """Supervise until the learner has made `iterations` updates (its policy version
+        reaches `iterations`)."""
+        import ray
+        from ray.exceptions import RayActorError
+
+        crashes: dict[int, int] = {}
+        runs = {i: a.run.remote(iterations) for i, a in enumerate(self.actors)}
+        logged = len(self.records)
+        t_last = time.perf_counter()
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            for svc in (self.learner, self.disc):
+                if svc is not None and svc.failed is not None:
+                    raise RuntimeError(f"{svc.name} service failed: {svc.failed!r}") from svc.failed
+            history = self.learner.stats_history
+            while logged < len(history):
+                now = time.perf_counter()
+                rec = self._record(logged, history[logged], now - t_last)
+                t_last = now
+                self.records.append(rec)
+                logged += 1
+                if on_iteration is not None:
+                    on_iteration(rec)
+            if self.learner.counters.updates >= iterations:
+                break
+            if on_tick is not None:
+                on_tick(self)
+            if deadline is not None and time.monotonic() > deadline:
+                raise TimeoutError(f"service run: {self.learner.counters.updates}/{iterations} updates after "
+                                   f"{timeout_s:.0f} s")
+            if not runs:
+                raise RuntimeError(f"every actor stopped before the learner reached {iterations} updates")
+            done, _ = ray.wait(list(runs.values()), num_returns=1, timeout=0.2)
+            for ref in done:
+                i = next(k for k, v in runs.items() if v == ref)
+                try:
+                    ray.get(ref)
+                    del runs[i]  # reached the budget
+                except RayActorError as exc:  # includes ActorDiedError
+                    crashes[i] = crashes.get(i, 0) + 1
+                    if crashes[i] > self.settings.actor_max_restarts:
+                        log.error("actor-%d died %d times (max_restarts %d); not resubmitting: %s", i, crashes[i],
+                                  self.settings.actor_max_restarts, exc)
+                        del runs[i]
+                        continue
+                    self.actor_restarts += 1
+                    log.warning("actor-%d crashed (%s); Ray restarts it, resubmitting its loop",
+                                i, type(exc).__name__)
+                    runs[i] = self.actors[i].run.remote(iterations)
+        self._wait_discriminator(iterations)
+
+    def _wait_discriminator(self, iterations: int, timeout_s: float = 120.0) -> None:
+        """The discriminator may lag the learner: let it finish the last round's windows."""
+        if self.disc is None:
+            return
+        deadline = time.monotonic() + timeout_s
+        while self.disc.counters.updates < iterations and time.monotonic() < deadline:
+            if self.disc.failed is not None:
+                raise RuntimeError(f"discriminator service failed: {self.disc.failed!r}") from self.disc.failed
+            time.sleep(0.05)
+        if self.disc.counters.updates < iterations:
+            log.warning("discriminator made %d of %d updates within %.0f s of the learner's last",
+                        self.disc.counters.updates, iterations, timeout_s)
+
+    def _record(self, index: int, stats: dict[str, float], dt: float) -> IterationRecord:
+        from teamhoi.train.single_process import _loss_prefixed
+
+        m: dict[str, Any] = {}
+        rollout = {k: v for k, v in stats.items() if not k.startswith(("ppo/", "service/"))}
+        m.update(rollout)
+        m.update(_loss_prefixed({k: v for k, v in stats.items() if k.startswith("ppo/")}))
+        if self.disc is not None and len(self.disc.stats_history) > index:
+            m.update(_loss_prefixed({k: v for k, v in self.disc.stats_history[index].items()
+                                     if k.startswith("disc/")}))
+        samples = sum(int(h.get("ppo/samples", 0)) for h in self.learner.stats_history[: index + 1])
+        m.update({
+            "iteration": index + 1,
+            "samples": samples,
+            "policy_version": int(stats.get("ppo/policy_version", index + 1)),
+            "discriminator_version": self.disc.version if self.disc is not None else 0,
+            "samples_per_second": float(stats.get("ppo/samples", 0)) / max(dt, 1e-9),
+        })
+        return IterationRecord(index + 1, m)
+
+    # ------------------------------------------------------------------ stop
+    def stop(self) -> None:
+        """Stop in reverse start order; every step runs even if an earlier one fails."""
+        import ray
+
+        if self.actors and ray.is_initialized():
+            for a in self.actors:
+                try:
+                    a.stop.remote()
+                except Exception:
+                    pass
+            for a in self.actors:
+                try:
+                    ray.kill(a, no_restart=True)
+                except Exception as exc:
+                    log.warning("ray.kill: %s", exc)
+            self.actors = []
+        if self._ray_started and ray.is_initialized():
+            ray.shutdown()
+            self._ray_started = False
+        for svc in (self.disc, self.learner):
+            if svc is not None:
+                try:
+                    svc.stop()
+                except Exception as exc:
+                    log.warning("stopping %s: %s", svc.name, exc)
+        if self.redis is not None:
+            self.redis.stop()
+            self.redis = None
+
+    # ------------------------------------------------------------------ summary
+    @property
+    def samples(self) -> int:
+        return int(self.learner.counters.samples)
+
+    def done_line(self) -> str:
+        return (f"done: iterations={self.learner.counters.updates} samples={self.samples} "
+                f"policy_version={self.learner.version} "
+                f"discriminator_version={self.disc.version if self.disc is not None else 0}")
+
+
+def settings_for(cfg, args: argparse.Namespace, cluster: bool) -> ServiceSettings:
+    base = ServiceSettings()
+    if cluster:
+        base = replace(base, ray_address="auto", learner_address="0.0.0.0:50051",
+                       discriminator_address="0.0.0.0:50052", metrics_host="0.0.0.0",
+                       learner_metrics_port=9101, discriminator_metrics_port=9102)
+    s = ServiceSettings.from_env(base)
+    if getattr(args, "redis_url", None):
+        s = replace(s, redis_url=args.redis_url)
+    if cluster and not s.redis_url:
+        raise ValueError("--cluster needs a Redis: pass --redis-url or set $TEAMHOI_REDIS_URL")
+    return s.validate()
+
+
+def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
+    """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py)."""
+    from teamhoi.train.logging import TrainLogger
+    from teamhoi.train.single_process import write_config
+
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if getattr(args, "resume", False):
+        raise NotImplementedError("--resume is implemented for --single-process only; the service mode "
+                                  "checkpoints (run folder learner/, discriminator/) but does not resume yet")
+    settings = settings_for(cfg, args, cluster)
+    team_sizes = parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, cfg.num_actors)
+    run_dir = Path(cfg.output_dir)
+    write_config(cfg, run_dir)
+    run = ServiceRun(cfg, settings, team_sizes, run_dir=run_dir)
+    logger = TrainLogger(run_dir, cfg.iterations)
+    interrupted = False
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        run.start()
+        logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
+                     f"{len(team_sizes)} team sizes per actor={team_sizes} redis={run.settings.redis_url} "
+                     f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
+                     f"{run.disc.address if run.disc else '-'} output={run_dir}")
+        run.run_until(cfg.iterations, on_iteration=lambda rec: logger.log_iteration(rec.metrics))
+    except KeyboardInterrupt:
+        interrupted = True
+        logger.print("interrupted: stopping actors, services and redis")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        try:
+            logger.close(plot=not interrupted)
+        finally:
+            run.stop()
+    if run.learner is not None:
+        print(run.done_line(), flush=True)
+    return 130 if interrupted else 0

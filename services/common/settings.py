@@ -1,0 +1,85 @@
+"""Service-level settings (addresses, ports, limits, deadlines): `ServiceSettings`.
+
+Training figures live in `teamhoi.config.TrainConfig`; these are the deployment knobs of
+the distributed mode. Local mode fills them with loopback addresses and free ports;
+`--cluster` reads them from the environment (docker-compose / Ray cluster), see
+`ServiceSettings.from_env` and docs/services.md.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from dataclasses import dataclass, fields, replace
+
+log = logging.getLogger(__name__)
+
+MiB = 1 << 20
+
+
+@dataclass(frozen=True)
+class ServiceSettings:
+    redis_url: str | None = None  # None in local mode: the launcher starts a redis-server
+    learner_address: str = "127.0.0.1:0"  # host:port the learner binds (0 = free port) / actors dial
+    discriminator_address: str = "127.0.0.1:0"
+    metrics_host: str = "127.0.0.1"
+    learner_metrics_port: int = 0  # 0 = free port (reported by Status and logged)
+    discriminator_metrics_port: int = 0
+    actor_metrics: bool = True  # each actor serves its own metrics on a free port
+    ray_address: str | None = None  # None: start a local Ray; "auto" or ray://... in cluster mode
+    key_prefix: str = "teamhoi"  # Redis key namespace, lets runs share one Redis
+    keep_versions: int = 3  # weight versions kept in Redis (older pruned)
+    # gRPC limits. A humanoid chunk of T=32, E=64, n=4 is ~16 MB (docs/services.md); the
+    # default leaves 16x headroom and anything larger is refused by gRPC before decoding.
+    max_message_bytes: int = 256 * MiB
+    submit_deadline_s: float = 60.0  # client deadline of SubmitChunk / SubmitWindows
+    control_deadline_s: float = 10.0  # Register / Status / health
+    server_workers: int = 8  # gRPC handler threads per service
+    # Liveness: a batch waits at most this long for an actor that owes a chunk (then the
+    # actor is deregistered and the update proceeds; a restarted actor re-registers).
+    actor_timeout_s: float = 120.0
+    weight_wait_timeout_s: float = 1800.0  # an actor gives up waiting for new weights after this
+    weight_poll_s: float = 1.0  # polling fallback period while waiting for an announcement
+    actor_max_restarts: int = 3  # Ray restarts of a crashed rollout actor
+    actor_num_cpus: float = 1.0
+
+    def validate(self) -> "ServiceSettings":
+        for name in ("learner_address", "discriminator_address"):
+            v = getattr(self, name)
+            host, _, port = v.rpartition(":")
+            if not host or not port.isdigit():
+                raise ValueError(f"ServiceSettings.{name}: {v!r} is not host:port")
+        for name in ("keep_versions", "max_message_bytes", "server_workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ServiceSettings.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("submit_deadline_s", "control_deadline_s", "actor_timeout_s", "weight_wait_timeout_s",
+                     "weight_poll_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"ServiceSettings.{name} must be > 0, got {getattr(self, name)}")
+        return self
+
+    # Environment variables read by --cluster (and honoured by --local when set).
+    ENV = {
+        "redis_url": "TEAMHOI_REDIS_URL",
+        "learner_address": "TEAMHOI_LEARNER_ADDRESS",
+        "discriminator_address": "TEAMHOI_DISCRIMINATOR_ADDRESS",
+        "metrics_host": "TEAMHOI_METRICS_HOST",
+        "learner_metrics_port": "TEAMHOI_LEARNER_METRICS_PORT",
+        "discriminator_metrics_port": "TEAMHOI_DISCRIMINATOR_METRICS_PORT",
+        "ray_address": "TEAMHOI_RAY_ADDRESS",
+        "key_prefix": "TEAMHOI_KEY_PREFIX",
+        "actor_timeout_s": "TEAMHOI_ACTOR_TIMEOUT_S",
+    }
+
+    @classmethod
+    def from_env(cls, base: "ServiceSettings | None" = None, environ=os.environ) -> "ServiceSettings":
+        base = base or cls()
+        types = {f.name: f.type for f in fields(cls)}
+        changes = {}
+        for name, var in cls.ENV.items():
+            if var in environ:
+                raw = environ[var]
+                tp = types[name]
+                changes[name] = float(raw) if "float" in str(tp) else int(raw) if tp in (int, "int") else raw
+                log.info("service setting %s = %r (from $%s)", name, changes[name], var)
+        return replace(base, **changes).validate()

@@ -1,0 +1,301 @@
+"""Versioned weight blobs in Redis with a pub/sub announcement (ARCHITECTURE "Weights").
+
+Layout for a weight set NAME ("policy", "discriminator") under a key prefix P:
+
+    P:NAME:blob:<version>     the bytes (safetensors of a flat tensor dict, see encode_state_dict)
+    P:NAME:header:<version>   JSON {"name", "version", "step", "sha256", "size_bytes", "format", "time"}
+    P:NAME:versions           sorted set of published versions (score = version)
+    P:NAME:latest             the newest version (integer string)
+    channel P:NAME:announce   a JSON header is published after blob, header and latest are set
+
+Publishing writes blob + header + versions + latest in one MULTI/EXEC transaction, so a
+reader that sees `latest` (or the announcement) always finds the blob. Readers verify the
+sha256 of what they fetched against the header. Only the newest `keep` versions are kept;
+older ones are deleted at publish time (a reader that asks for a pruned version gets a
+clear `WeightNotFound`, and should fetch `latest` instead).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import logging
+import threading
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class WeightNotFound(KeyError):
+    pass
+
+
+class WeightCorrupt(ValueError):
+    pass
+
+
+@dataclass(frozen=True)
+class WeightHeader:
+    name: str
+    version: int
+    step: int
+    sha256: str
+    size_bytes: int
+    format: str  # "safetensors" | "torch"
+    time: float
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str | bytes) -> "WeightHeader":
+        d = json.loads(text)
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+
+
+# ---------------------------------------------------------------------------------------------
+# state_dict <-> bytes
+# ---------------------------------------------------------------------------------------------
+
+
+def _flatten(prefix: str, obj: Any, out: dict[str, Any]) -> None:
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if not isinstance(k, str) or "/" in k:
+                raise TypeError(f"state dict key {prefix + str(k)!r}: keys must be str without '/'")
+            _flatten(f"{prefix}{k}/", v, out)
+    else:
+        out[prefix[:-1]] = obj
+
+
+def encode_state_dict(state: dict[str, Any]) -> tuple[bytes, str]:
+    """Serialise a (possibly nested) dict of tensors / arrays / numbers.
+
+    Nested dicts and plain numbers (normaliser counts) are flattened into a flat tensor dict
+    with '/'-joined keys and written as safetensors (no pickle: weights from Redis are data,
+    never code). Anything else (optimizer state with lists) falls back to torch.save; the
+    header's `format` says which.
+    """
+    import torch
+
+    flat: dict[str, Any] = {}
+    _flatten("", state, flat)
+    tensors: dict[str, torch.Tensor] = {}
+    for k, v in flat.items():
+        if isinstance(v, torch.Tensor):
+            tensors[k] = v.detach().cpu().contiguous()
+        elif isinstance(v, np.ndarray) or isinstance(v, (int, float, bool, np.generic)):
+            tensors[k] = torch.as_tensor(np.asarray(v)).contiguous()
+        else:
+            buf = io.BytesIO()
+            torch.save(state, buf)
+            return buf.getvalue(), "torch"
+    from safetensors.torch import save
+
+    return save(tensors), "safetensors"
+
+
+def decode_state_dict(blob: bytes, fmt: str) -> dict[str, Any]:
+    """Inverse of encode_state_dict: returns the nested dict of torch tensors."""
+    import torch
+
+    if fmt == "torch":
+        return torch.load(io.BytesIO(blob), weights_only=True)
+    if fmt != "safetensors":
+        raise ValueError(f"unknown weight format {fmt!r}; expected 'safetensors' or 'torch'")
+    from safetensors.torch import load
+
+    flat = load(blob)
+    nested: dict[str, Any] = {}
+    for key, value in flat.items():
+        node = nested
+        parts = key.split("/")
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = value
+    return nested
+
+
+# ---------------------------------------------------------------------------------------------
+# Redis store
+# ---------------------------------------------------------------------------------------------
+
+
+class WeightStore:
+    """Publish / fetch versioned weights of one weight set in Redis."""
+
+    def __init__(self, redis_url: str, name: str, prefix: str = "teamhoi", keep: int = 3):
+        import redis
+
+        if keep < 1:
+            raise ValueError(f"WeightStore.keep must be >= 1, got {keep}")
+        self.redis_url = redis_url
+        self.name = name
+        self.prefix = prefix
+        self.keep = keep
+        self._r = redis.Redis.from_url(redis_url, socket_timeout=30, socket_connect_timeout=10)
+        self.last_wait_polled = False  # did the last wait_for_version end by polling?
+
+    # keys ---------------------------------------------------------------------------------------
+    def _k(self, *parts: Any) -> str:
+        return ":".join([self.prefix, self.name, *map(str, parts)])
+
+    @property
+    def channel(self) -> str:
+        return self._k("announce")
+
+    # publish ------------------------------------------------------------------------------------
+    def publish_bytes(self, version: int, blob: bytes, step: int = 0, fmt: str = "safetensors") -> WeightHeader:
+        if version < 0:
+            raise ValueError(f"version must be >= 0, got {version}")
+        header = WeightHeader(
+            name=self.name, version=int(version), step=int(step), sha256=hashlib.sha256(blob).hexdigest(),
+            size_bytes=len(blob), format=fmt, time=time.time(),
+        )
+        pipe = self._r.pipeline(transaction=True)
+        pipe.set(self._k("blob", version), blob)
+        pipe.set(self._k("header", version), header.to_json())
+        pipe.zadd(self._k("versions"), {str(version): version})
+        pipe.set(self._k("latest"), str(version))
+        pipe.execute()
+        self._r.publish(self.channel, header.to_json())
+        self._prune()
+        return header
+
+    def publish_state_dict(self, version: int, state: dict[str, Any], step: int = 0) -> WeightHeader:
+        blob, fmt = encode_state_dict(state)
+        return self.publish_bytes(version, blob, step=step, fmt=fmt)
+
+    def _prune(self) -> None:
+        """Delete all but the newest `keep` versions."""
+        old = self._r.zrange(self._k("versions"), 0, -(self.keep + 1))
+        if not old:
+            return
+        pipe = self._r.pipeline(transaction=True)
+        for v in old:
+            v = v.decode()
+            pipe.delete(self._k("blob", v), self._k("header", v))
+            pipe.zrem(self._k("versions"), v)
+        pipe.execute()
+
+    # read ---------------------------------------------------------------------------------------
+    def latest_version(self) -> int | None:
+        v = self._r.get(self._k("latest"))
+        return None if v is None else int(v)
+
+    def versions(self) -> list[int]:
+        return [int(v) for v in self._r.zrange(self._k("versions"), 0, -1)]
+
+    def header(self, version: int) -> WeightHeader:
+        h = self._r.get(self._k("header", version))
+        if h is None:
+            raise WeightNotFound(f"{self.name} v{version} not in Redis (kept: {self.versions()})")
+        return WeightHeader.from_json(h)
+
+    def fetch_bytes(self, version: int | None = None) -> tuple[WeightHeader, bytes]:
+        """Fetch one version (default: latest) and verify its checksum."""
+        if version is None:
+            version = self.latest_version()
+            if version is None:
+                raise WeightNotFound(f"no {self.name} weights published yet at {self.redis_url}")
+        pipe = self._r.pipeline(transaction=True)
+        pipe.get(self._k("header", version))
+        pipe.get(self._k("blob", version))
+        h, blob = pipe.execute()
+        if h is None or blob is None:
+            raise WeightNotFound(f"{self.name} v{version} not in Redis (kept: {self.versions()})")
+        header = WeightHeader.from_json(h)
+        digest = hashlib.sha256(blob).hexdigest()
+        if digest != header.sha256 or len(blob) != header.size_bytes:
+            raise WeightCorrupt(
+                f"{self.name} v{version}: sha256 {digest[:12]}.. / {len(blob)} B, header says "
+                f"{header.sha256[:12]}.. / {header.size_bytes} B"
+            )
+        return header, blob
+
+    def fetch_state_dict(self, version: int | None = None) -> tuple[WeightHeader, dict[str, Any]]:
+        header, blob = self.fetch_bytes(version)
+        return header, decode_state_dict(blob, header.format)
+
+    def wait_for_version(
+        self, min_version: int, timeout_s: float, poll_s: float = 0.5, should_stop: Callable[[], bool] | None = None
+    ) -> int:
+        """Block until a version >= min_version is published; returns it.
+
+        Listens on the announcement channel; also polls `latest` every `poll_s` seconds, so a
+        missed message (subscribed after it was sent, connection blip) only costs one poll
+        period. Uses of the polling path are logged. Raises TimeoutError after `timeout_s`.
+        """
+        self.last_wait_polled = False
+        deadline = time.monotonic() + timeout_s
+        pubsub = self._r.pubsub(ignore_subscribe_messages=True)
+        pubsub.subscribe(self.channel)
+        try:
+            while True:
+                latest = self.latest_version()  # also covers announcements sent before we subscribed
+                if latest is not None and latest >= min_version:
+                    return latest
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(
+                        f"{self.name} v>={min_version} not published within {timeout_s:.0f} s (latest {latest})"
+                    )
+                if should_stop is not None and should_stop():
+                    raise InterruptedError(f"stopped while waiting for {self.name} v>={min_version}")
+                msg = pubsub.get_message(timeout=min(poll_s, remaining))
+                if msg is not None and msg.get("type") == "message":
+                    v = WeightHeader.from_json(msg["data"]).version
+                    if v >= min_version:
+                        return v
+                elif msg is None:
+                    latest = self.latest_version()
+                    if latest is not None and latest >= min_version:
+                        log.info("%s v%d found by polling (no announcement received)", self.name, latest)
+                        self.last_wait_polled = True
+                        return latest
+        finally:
+            pubsub.close()
+
+    def close(self) -> None:
+        self._r.close()
+
+
+class AnnouncementListener:
+    """Background thread that remembers the newest announced version of a weight set."""
+
+    def __init__(self, store: WeightStore):
+        self.store = store
+        self.latest: int | None = store.latest_version()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"announce-{store.name}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        pubsub = self.store._r.pubsub(ignore_subscribe_messages=True)
+        pubsub.subscribe(self.store.channel)
+        try:
+            while not self._stop.is_set():
+                try:
+                    msg = pubsub.get_message(timeout=0.5)
+                except Exception as exc:  # connection lost: fall back to polling, say so
+                    log.warning("announcement listener for %s: %s; polling latest", self.store.name, exc)
+                    time.sleep(0.5)
+                    try:
+                        self.latest = self.store.latest_version()
+                    except Exception:
+                        pass
+                    continue
+                if msg is not None and msg.get("type") == "message":
+                    v = WeightHeader.from_json(msg["data"]).version
+                    self.latest = v if self.latest is None else max(self.latest, v)
+        finally:
+            pubsub.close()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)

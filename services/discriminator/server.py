@@ -1,0 +1,110 @@
+"""The discriminator service: gRPC `teamhoi.v1.Discriminator` around
+`teamhoi.rl.amp.DiscriminatorLearner` (spec 6).
+
+It owns the reference motion datasets (the learner loads them from `amp.far_motions` /
+`amp.near_motions`), receives the agent AMP windows of every chunk as `AmpWindowBatch`es,
+trains D_full (on windows whose 5 frames are all far from the table) and D_masked (all
+windows, arm-masked) once per policy iteration, and publishes the `DiscriminatorPair`
+weights to Redis as version w+1.
+
+Batches are keyed by the policy version of the windows, like the learner's, but this
+service may run behind the learner (actors do not wait for it): windows of a newer policy
+version are buffered for their round instead of refused. Actors use whatever discriminator
+version they last fetched (bounded staleness, stamped on every chunk).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import grpc
+import numpy as np
+
+from services.common.chunk_service import ChunkService
+from services.common.codec import ChunkSpec, proto_to_amp
+from services.common.grpc_util import DISCRIMINATOR_SERVICE
+from services.common.proto import service_pb2, service_pb2_grpc
+from services.common.settings import ServiceSettings
+from services.common.weight_store import WeightStore
+
+log = logging.getLogger(__name__)
+
+
+class DiscriminatorService(ChunkService):
+    name = "discriminator"
+    grpc_service_name = DISCRIMINATOR_SERVICE
+
+    def __init__(self, cfg, disc, settings: ServiceSettings, expected_actors: int, proprio_dim: int,
+                 action_dim: int, start_round: int = 0, run_dir: str | Path | None = None,
+                 address: str | None = None, metrics_port: int | None = None):
+        """cfg: TrainConfig; disc: a constructed (or resumed) DiscriminatorLearner;
+        start_round: the policy version whose windows come first (0, or the resumed learner's)."""
+        spec = ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=proprio_dim, action_dim=action_dim)
+        store = WeightStore(settings.redis_url, "discriminator", prefix=settings.key_prefix,
+                            keep=settings.keep_versions)
+        super().__init__(
+            settings, spec, store,
+            address=address or settings.discriminator_address,
+            metrics_port=settings.discriminator_metrics_port if metrics_port is None else metrics_port,
+            expected_actors=expected_actors, max_policy_lag=cfg.max_policy_lag, accept_future=True,
+            start_round=start_round, start_version=int(disc.discriminator_version),
+        )
+        self.cfg = cfg
+        self.disc = disc
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+
+    def decode(self, request):
+        w = proto_to_amp(request, self.spec)
+        return w.key, w, w.num_samples
+
+    def update(self, batch) -> dict[str, float]:
+        windows = np.concatenate([w.amp_windows.reshape(-1, w.amp_windows.shape[-1]) for w, _ in batch.items])
+        np_dist = np.concatenate([w.np_dist_windows.reshape(-1, w.np_dist_windows.shape[-1]) for w, _ in batch.items])
+        stats = self.disc.update(windows, np_dist)
+        if int(self.disc.discriminator_version) != self.version + 1:
+            raise RuntimeError(f"DiscriminatorLearner.discriminator_version {self.disc.discriminator_version} != "
+                               f"service version {self.version} + 1 after an update")
+        self.count_samples(batch)
+        flat = stats.to_flat_dict("disc/")
+        flat["service/chunks"] = float(len(batch.items))
+        flat["service/round"] = float(batch.round)
+        log.info("discriminator: update %d from %d windows (policy round %d)", self.version + 1, len(windows),
+                 batch.round)
+        return flat
+
+    def weights(self) -> dict[str, Any]:
+        return self.disc.export_discriminators()
+
+    def checkpoint(self) -> None:
+        every = self.cfg.checkpoint_interval
+        it = self.counters.updates
+        if self.run_dir is None or not (it >= self.cfg.iterations or (every and it % every == 0)):
+            return
+        from teamhoi.train.checkpoint import save_checkpoint
+
+        save_checkpoint(self.run_dir / "discriminator", it, {
+            "config": self.cfg.to_dict(), "discriminators": self.disc.state_dict(),
+            "round": self.assembler.current, "counters": vars(self.counters).copy(),
+        }, keep=self.cfg.keep_checkpoints)
+
+    def register_reply(self) -> service_pb2.RegisterReply:
+        return service_pb2.RegisterReply(discriminator_version=self.version, max_policy_lag=self.cfg.max_policy_lag)
+
+    def add_servicer(self, server: grpc.Server) -> None:
+        service_pb2_grpc.add_DiscriminatorServicer_to_server(_DiscriminatorServicer(self), server)
+
+
+class _DiscriminatorServicer(service_pb2_grpc.DiscriminatorServicer):
+    def __init__(self, svc: DiscriminatorService):
+        self.svc = svc
+
+    def Register(self, request, context):
+        return self.svc.rpc_register(request, context)
+
+    def SubmitWindows(self, request, context):
+        return self.svc.rpc_submit(request, context)
+
+    def Status(self, request, context):
+        return self.svc.rpc_status(request, context)

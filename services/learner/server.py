@@ -1,0 +1,123 @@
+"""The learner service: gRPC `teamhoi.v1.Learner` around `teamhoi.rl.ppo.PPOLearner`.
+
+Actors register, stream `TrajectoryChunk`s, and wait for the next policy version in Redis.
+Per batch (one chunk from every registered (actor, env group), `BatchAssembler`):
+`PPOLearner.update(chunks)` (GAE, advantages normalised per team size, spec 8; clipped
+PPO), checkpoint when due, publish the new inference weights as version v+1. With
+`max_policy_lag` 0 every accepted chunk is on-policy (synchronous PPO).
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import grpc
+
+from services.common.chunk_service import ChunkService
+from services.common.codec import ChunkKey, ChunkSpec, proto_to_chunk
+from services.common.grpc_util import LEARNER_SERVICE
+from services.common.proto import service_pb2, service_pb2_grpc
+from services.common.settings import ServiceSettings
+from services.common.weight_store import WeightStore
+
+log = logging.getLogger(__name__)
+
+
+class LearnerService(ChunkService):
+    name = "learner"
+    grpc_service_name = LEARNER_SERVICE
+
+    def __init__(self, cfg, ppo, settings: ServiceSettings, expected_actors: int, run_dir: str | Path | None = None,
+                 address: str | None = None, metrics_port: int | None = None):
+        """cfg: TrainConfig; ppo: a constructed (or resumed) PPOLearner."""
+        net = ppo.net_cfg
+        spec = ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=net.proprio_dim, action_dim=net.action_dim)
+        store = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix, keep=settings.keep_versions)
+        start = int(ppo.policy_version)
+        super().__init__(
+            settings, spec, store,
+            address=address or settings.learner_address,
+            metrics_port=settings.learner_metrics_port if metrics_port is None else metrics_port,
+            expected_actors=expected_actors, max_policy_lag=cfg.max_policy_lag, accept_future=False,
+            start_round=start, start_version=start,
+        )
+        self.cfg = cfg
+        self.ppo = ppo
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+
+    # hooks ------------------------------------------------------------------------------------
+    def decode(self, request):
+        chunk = proto_to_chunk(request, self.spec)
+        return ChunkKey.from_proto(request.id), (chunk, dict(request.rollout_metrics)), chunk.num_agent_steps
+
+    def update(self, batch) -> dict[str, float]:
+        chunks = [chunk for (chunk, _), _ in batch.items]
+        stats = self.ppo.update(chunks)
+        if int(self.ppo.policy_version) != self.version + 1:
+            raise RuntimeError(f"PPOLearner.policy_version {self.ppo.policy_version} != service version "
+                               f"{self.version} + 1 after an update")
+        self.count_samples(batch)
+        for n, count in stats.samples_per_team_size.items():
+            self.metrics.samples_by_team_size.labels(str(n)).inc(count)
+        flat = stats.to_flat_dict("ppo/")
+        flat["service/chunks"] = float(len(chunks))
+        flat["service/round"] = float(batch.round)
+        flat["service/timed_out_actors"] = float(len(batch.timed_out_actors))
+        flat.update(merge_rollout_metrics([m for (_, m), _ in batch.items if m]))
+        log.info("learner: update %d from %d chunks, %d samples (%.2f s)", self.version + 1, len(chunks),
+                 stats.samples, stats.update_seconds)
+        return flat
+
+    def weights(self) -> dict[str, Any]:
+        return self.ppo.inference_state_dict()
+
+    def checkpoint(self) -> None:
+        every = self.cfg.checkpoint_interval
+        it = self.counters.updates
+        if self.run_dir is None or not (it >= self.cfg.iterations or (every and it % every == 0)):
+            return
+        from teamhoi.train.checkpoint import save_checkpoint
+
+        save_checkpoint(self.run_dir / "learner", it, {
+            "config": self.cfg.to_dict(), "learner": self.ppo.state_dict(),
+            "counters": vars(self.counters).copy(),
+        }, keep=self.cfg.keep_checkpoints)
+
+    def register_reply(self) -> service_pb2.RegisterReply:
+        return service_pb2.RegisterReply(policy_version=self.version, max_policy_lag=self.cfg.max_policy_lag)
+
+    def add_servicer(self, server: grpc.Server) -> None:
+        service_pb2_grpc.add_LearnerServicer_to_server(_LearnerServicer(self), server)
+
+
+def merge_rollout_metrics(per_actor: list[dict[str, float]]) -> dict[str, float]:
+    """Actors' collect() metrics of one iteration -> one set, weighted by agent steps.
+
+    Per-agent-step means (reward terms) combine exactly this way; per-episode figures
+    (returns, success) are approximated by the same weights. 'agent_steps' is summed."""
+    if not per_actor:
+        return {}
+    weights = [max(float(m.get("agent_steps", 1.0)), 1.0) for m in per_actor]
+    keys = sorted({k for m in per_actor for k in m if k != "agent_steps"})
+    out = {}
+    for k in keys:
+        pairs = [(w, m[k]) for w, m in zip(weights, per_actor) if k in m]
+        out[k] = sum(w * v for w, v in pairs) / sum(w for w, _ in pairs)
+    out["rollout/agent_steps"] = float(sum(m.get("agent_steps", 0.0) for m in per_actor))
+    return out
+
+
+class _LearnerServicer(service_pb2_grpc.LearnerServicer):
+    def __init__(self, svc: LearnerService):
+        self.svc = svc
+
+    def Register(self, request, context):
+        return self.svc.rpc_register(request, context)
+
+    def SubmitChunk(self, request, context):
+        return self.svc.rpc_submit(request, context)
+
+    def Status(self, request, context):
+        return self.svc.rpc_status(request, context)

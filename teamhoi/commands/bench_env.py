@@ -1,0 +1,120 @@
+"""`teamhoi bench env`: full environment step vs raw mj_step, agent-steps/s per team size.
+
+For each team size n it builds one CarryEnv (E environments, random actions drawn before
+the timed loop, so the policy and the RNG are excluded) and times S calls of `env.step`
+(physics + state extraction + observations + rewards + termination + AMP window + metrics +
+auto-reset). Against it, the same model and the same number of physics substeps per control
+step are timed as bare `mj_step` calls on copies of the environments' MjData, in the same
+process on the same core. Repeats alternate raw and env and the medians are reported,
+because the machine may be shared. The ratio env/raw is the fraction of the physics speed
+the environment keeps: 1.0 = the task costs nothing beyond physics. Last line:
+`env/raw min ratio: X` over the team sizes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+
+def _team_sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--team-sizes must be comma-separated integers in 1..16, got {text!r}")
+    if not sizes or any(not 1 <= n <= 16 for n in sizes):
+        raise argparse.ArgumentTypeError(f"--team-sizes must be comma-separated integers in 1..16, got {text!r}")
+    return sizes
+
+
+def _positive(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
+    return v
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--team-sizes", type=_team_sizes, default=[1, 2, 4, 8], help="comma-separated n (default 1,2,4,8)")
+    parser.add_argument("--num-envs", type=_positive, default=8, help="environments per CarryEnv (default 8)")
+    parser.add_argument("--steps", type=_positive, default=60, help="control steps per timed run (default 60)")
+    parser.add_argument("--repeats", type=_positive, default=3, help="alternating raw/env repeats; medians reported")
+    parser.add_argument("--table", default="round", help="table name (assets/tables), default round")
+    parser.add_argument("--body", default="humanoid", choices=["humanoid", "mover"], help="agent body (default humanoid)")
+    parser.add_argument("--stage", default="stage2", choices=["stage1", "stage2", "finetune"])
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", action="store_true", help="print a cProfile summary of the env step for the largest n")
+
+
+def _time_raw(model, datas, substeps: int, steps: int) -> float:
+    import mujoco
+
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        for d in datas:
+            mujoco.mj_step(model, d, nstep=substeps)
+    return time.perf_counter() - t0
+
+
+def _time_env(env, actions: np.ndarray) -> float:
+    t0 = time.perf_counter()
+    for a in actions:
+        env.step(a)
+    return time.perf_counter() - t0
+
+
+def bench_team_size(n: int, args: argparse.Namespace) -> dict:
+    import mujoco
+
+    from teamhoi.task.env import CarryEnv, EnvConfig
+
+    env = CarryEnv(EnvConfig(team_size=n, table=args.table, stage=args.stage, num_envs=args.num_envs, body=args.body, seed=args.seed))
+    env.reset()
+    rng = np.random.default_rng(args.seed)
+    E, S = args.num_envs, args.steps
+    actions = rng.uniform(-1, 1, size=(S, E, n, env.action_dim)).astype(np.float32)
+    for a in actions[:5]:  # warm-up (first-call allocations)
+        env.step(a)
+    raw_times, env_times = [], []
+    for _ in range(args.repeats):
+        copies = []
+        for d in env.datas:  # raw physics from the same states and controls as the env
+            c = mujoco.MjData(env.model)
+            mujoco.mj_copyData(c, env.model, d)
+            copies.append(c)
+        raw_times.append(_time_raw(env.model, copies, env.physics.substeps, S))
+        env_times.append(_time_env(env, actions))
+    agent_steps = S * E * n
+    raw_rate = agent_steps / statistics.median(raw_times)
+    env_rate = agent_steps / statistics.median(env_times)
+    return {"n": n, "E": E, "substeps": env.physics.substeps, "raw": raw_rate, "env": env_rate, "ratio": env_rate / raw_rate,
+            "env_obj": env, "actions": actions}  # fmt: skip
+
+
+def run(args: argparse.Namespace) -> int:
+    import mujoco
+
+    print(f"bench env: body={args.body} table={args.table} stage={args.stage} E={args.num_envs} steps={args.steps} "
+          f"repeats={args.repeats} (medians; one process, one core; MuJoCo {mujoco.__version__})")  # fmt: skip
+    rows = []
+    for n in args.team_sizes:
+        r = bench_team_size(n, args)
+        rows.append(r)
+    print(f"{'n':>3} {'E':>4} {'substeps':>8} {'raw agent-steps/s':>18} {'env agent-steps/s':>18} {'env/raw':>8}")
+    for r in rows:
+        print(f"{r['n']:>3} {r['E']:>4} {r['substeps']:>8} {r['raw']:>18.0f} {r['env']:>18.0f} {r['ratio']:>8.3f}")
+    if args.profile:
+        import cProfile
+        import pstats
+
+        big = max(rows, key=lambda r: r["n"])
+        prof = cProfile.Profile()
+        prof.enable()
+        _time_env(big["env_obj"], big["actions"])
+        prof.disable()
+        pstats.Stats(prof).sort_stats("tottime").print_stats(25)
+    print(f"env/raw min ratio: {min(r['ratio'] for r in rows):.3f}")
+    return 0

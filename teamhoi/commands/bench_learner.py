@@ -1,0 +1,142 @@
+"""`teamhoi bench learner`: learner throughput of one training iteration (spec 6, 7, 8).
+
+Measures, on CPU and on CUDA when present, the agent samples per second that one full
+update consumes: a PPO update of the paper-sized actor and critic (spec 7) plus a
+discriminator update of D_full and D_masked (spec 6), each with its epochs and minibatches.
+The batch is synthetic but shaped like a humanoid rollout: P = 223, A = 28, horizon 32,
+environment groups of several team sizes (teammate tokens (n-1, 9) per agent), AMP windows
+(625) with about half the windows far from the table (D_full's share), actions and
+log-probabilities produced by the policy itself so the probability ratios are realistic.
+
+    learner samples/s = samples / (PPO update seconds + discriminator update seconds)
+
+Medians over `--repeats` timed updates after one warm-up update. Last line:
+`learner samples/s: X (device)` for the last device measured (CUDA when present).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--devices", default="auto",
+                        help="comma list of torch devices, or 'auto' = cpu plus cuda when available")
+    parser.add_argument("--team-sizes", default="2,3,4", help="team sizes of the env groups (one group each)")
+    parser.add_argument("--envs-per-group", type=int, default=16, help="environments per group")
+    parser.add_argument("--horizon", type=int, default=32, help="steps per environment (spec 8: 32)")
+    parser.add_argument("--minibatch", type=int, default=4096, help="PPO and discriminator minibatch (agent samples)")
+    parser.add_argument("--epochs", type=int, default=6, help="PPO and discriminator epochs (spec 8: 6)")
+    parser.add_argument("--repeats", type=int, default=3, help="timed updates per device (median reported)")
+    parser.add_argument("--demo-buffer", type=int, default=20_000,
+                        help="demo buffer windows (spec: 200k; smaller here only to save memory and "
+                             "start-up time, sampling cost does not depend on it)")
+    parser.add_argument("--padding", choices=("zero", "mask"), default="zero", help="teammate padding mode")
+    parser.add_argument("--max-team-size", type=int, default=8, help="network max_team_size")
+    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _devices(spec: str) -> list[str]:
+    import torch
+
+    if spec == "auto":
+        return ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+    return [d.strip() for d in spec.split(",") if d.strip()]
+
+
+def synthetic_chunks(model, team_sizes, E: int, T: int, rng: np.random.Generator, device):
+    """Humanoid-shaped RolloutChunks whose actions / log-probs / values come from `model`."""
+    import torch
+
+    from teamhoi.nn.actor_critic import flatten_agent_obs
+    from teamhoi.rl.batch import RolloutChunk
+
+    P, A = model.cfg.proprio_dim, model.cfg.action_dim
+    chunks = []
+    g = torch.Generator(device="cpu").manual_seed(int(rng.integers(1 << 31)))
+    for n in team_sizes:
+        f = lambda *s: rng.standard_normal(s, dtype=np.float32)  # noqa: E731
+        obs = dict(proprio=f(T, E, n, P), object=f(T, E, n, 201), goal=f(T, E, n, 3), teammates=f(T, E, n, n - 1, 9))
+        with torch.no_grad():
+            inp = flatten_agent_obs(obs["proprio"], obs["object"], obs["goal"], obs["teammates"], device=device)
+            out = model.act(inp, generator=g if torch.device(device).type == "cpu" else None)
+        rewards = rng.random((T, E, n), dtype=np.float32)
+        np_dist = np.abs(rng.normal(1.2, 0.8, size=(T, E, n, 5))).astype(np.float32)
+        chunks.append(RolloutChunk(
+            team_size=n, table="square", policy_version=0, discriminator_version=0,
+            obs_proprio=obs["proprio"], obs_object=obs["object"], obs_goal=obs["goal"], obs_teammates=obs["teammates"],
+            actions=out.actions.cpu().numpy().reshape(T, E, n, A),
+            log_probs=out.log_probs.cpu().numpy().reshape(T, E, n),
+            values=out.values.cpu().numpy().reshape(T, E, n),
+            task_rewards=rewards, style_rewards=rewards, rewards=rewards,
+            dones=rng.random((T, E)) < 1.0 / 300.0,
+            bootstrap_values=rng.random((E, n), dtype=np.float32),
+            amp_windows=f(T, E, n, 625), np_dist_windows=np_dist,
+        ))
+    return chunks
+
+
+def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -> dict[str, float]:
+    import torch
+
+    from teamhoi.nn.actor_critic import NetworkConfig
+    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
+    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed))
+
+    def demo(count, r):
+        return r.standard_normal((count, 625), dtype=np.float32)
+
+    disc = DiscriminatorLearner(
+        DiscriminatorConfig(minibatch_size=args.minibatch, epochs=args.epochs, demo_buffer_size=args.demo_buffer,
+                            device=device, seed=args.seed),
+        demo, demo,
+    )
+    chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon, rng, ppo.device)
+    samples = sum(c.num_agent_steps for c in chunks)
+    t_ppo, t_disc = [], []
+    for i in range(args.repeats + 1):  # the first update is a warm-up
+        t0 = time.perf_counter()
+        ppo.update(chunks)
+        t1 = time.perf_counter()
+        disc.update_from_chunks(chunks)
+        t2 = time.perf_counter()
+        if i > 0:
+            t_ppo.append(t1 - t0)
+            t_disc.append(t2 - t1)
+    mp, md = statistics.median(t_ppo), statistics.median(t_disc)
+    return dict(samples=samples, ppo_s=mp, disc_s=md, ppo_sps=samples / mp, disc_sps=samples / md,
+                learner_sps=samples / (mp + md))
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    team_sizes = [int(x) for x in args.team_sizes.split(",") if x.strip()]
+    if not team_sizes or min(team_sizes) < 1 or max(team_sizes) > args.max_team_size:
+        raise SystemExit(f"--team-sizes must be integers in 1..--max-team-size ({args.max_team_size}), got {args.team_sizes!r}")
+    devices = _devices(args.devices)
+    print(f"learner benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon {args.horizon}, "
+          f"minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, torch threads "
+          f"{torch.get_num_threads()}, median of {args.repeats}")
+    print(f"{'device':<8} {'samples':>8} {'ppo s':>8} {'disc s':>8} {'ppo sps':>9} {'disc sps':>9} {'learner sps':>12}")
+    results = {}
+    for dev in devices:
+        r = bench_device(dev, args, team_sizes)
+        results[dev] = r
+        print(f"{dev:<8} {r['samples']:>8d} {r['ppo_s']:>8.2f} {r['disc_s']:>8.2f} {r['ppo_sps']:>9.0f} "
+              f"{r['disc_sps']:>9.0f} {r['learner_sps']:>12.0f}", flush=True)
+    last = devices[-1]
+    print(f"learner samples/s: {results[last]['learner_sps']:.0f} ({last})")
+    return 0

@@ -1,0 +1,148 @@
+"""`teamhoi bench mover-formation`: does the trainer LEARN? (issue #4 acceptance)
+
+Trains ONE policy with point-mass `mover` bodies on team sizes 2..6 over the three default
+tables (preset `mover_formation`, stage-1 rewards: walking + formation matter) for a wall-
+clock budget, then evaluates the end-of-episode formation reward r_form (spec 5) of every
+(team size, table) with the deterministic policy, also zero-shot at 8 agents, and divides
+each by the best achievable r_form of that table and team size (agents 0.3 m outside their
+perimeter points, best over the 64 points; recomputed here with the task package's search).
+
+Pass criteria (issue #4): min over trained sizes of mean-over-tables ratio >= 0.85, and the
+zero-shot-8 ratio >= 0.8. The last line is
+`mover formation: min trained X, zero-shot 8 Y`.
+
+Outputs in the run folder: metrics.jsonl / .csv, learning_curves.png (training curves,
+incl. end-of-episode r_form per team size), eval.json, formation_ratio.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+TRAINED_SIZES = (2, 3, 4, 5, 6)
+ZERO_SHOT = 8
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--minutes", type=float, default=20.0, help="training wall-clock budget (default 20)")
+    parser.add_argument("--advantage-norm", choices=("team_size", "global"), default="team_size",
+                        help="advantage normalisation: per team size (spec 8) or global (ablation)")
+    parser.add_argument("--output", default=None, help="run folder (default runs/bench_mover_<norm>)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--eval-envs", type=int, default=8, help="evaluation environments per (team size, table)")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (the acceptance uses 2 cores)")
+    parser.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a field of the mover_formation preset (repeatable)")
+
+
+def best_achievable(table: str, team_size: int) -> float:
+    """Best r_form for this table and team size (search over the 64 perimeter points, agents
+    0.3 m outside their points): the task package's function."""
+    from teamhoi.sim.tables import load_table
+    from teamhoi.task.formation_best import best_formation
+
+    spec = load_table(table)
+    return float(best_formation(spec.kind, tuple(spec.size), team_size).value)
+
+
+def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int) -> list[dict]:
+    from teamhoi.rl.rollout import Sampler
+
+    sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed)
+    sampler.set_policy(policy_state, 0)
+    return sampler.evaluate_episodes(deterministic=True)
+
+
+def summarise(results: list[dict], tables: list[str]) -> tuple[list[dict], dict[int, float]]:
+    rows, by_n = [], {}
+    for r in results:
+        best = best_achievable(r["table"], r["team_size"])
+        ratio = r["final/r_form"] / best if best > 0 else float("nan")
+        rows.append({**r, "best_r_form": best, "ratio": ratio})
+    for n in sorted({r["team_size"] for r in rows}):
+        vals = [r["ratio"] for r in rows if r["team_size"] == n and r["table"] in tables]
+        by_n[n] = float(sum(vals) / len(vals))
+    return rows, by_n
+
+
+def plot_ratios(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tables = sorted({r["table"] for r in rows})
+    sizes = sorted({r["team_size"] for r in rows})
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    w = 0.8 / len(tables)
+    for i, t in enumerate(tables):
+        ys = [next((r["ratio"] for r in rows if r["table"] == t and r["team_size"] == n), np.nan) for n in sizes]
+        ax.bar(np.arange(len(sizes)) + i * w - 0.4 + w / 2, ys, w, label=t)
+    ax.axhline(0.85, color="k", ls="--", lw=1, label="0.85 (trained)")
+    ax.axhline(0.80, color="gray", ls=":", lw=1, label="0.80 (zero-shot 8)")
+    ax.set_xticks(range(len(sizes)), [f"n={n}" + (" (0-shot)" if n == ZERO_SHOT else "") for n in sizes])
+    ax.set_ylabel("end-of-episode r_form / best")
+    ax.set_ylim(0, 1.1)
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from teamhoi.config import load_config
+    from teamhoi.train.logging import TrainLogger
+    from teamhoi.train.single_process import SingleProcessTrainer, check_finite, write_config
+
+    torch.set_num_threads(max(1, int(args.threads)))
+    out = Path(args.output or f"runs/bench_mover_{args.advantage_norm}")
+    overrides = [f"advantage_norm={args.advantage_norm}", f"seed={args.seed}", f"output_dir={out}",
+                 f"envs.team_sizes={list(TRAINED_SIZES)}"] + list(args.overrides)
+    cfg = load_config("mover_formation", overrides=overrides)
+    budget = float(args.minutes) * 60.0
+    max_it = args.max_iterations or cfg.iterations
+    write_config(cfg, out)
+    # A fresh run folder's history: the logger keeps records up to iteration 0 only.
+    logger = TrainLogger(out, max_it, start_iteration=0)
+    t0 = time.perf_counter()
+    trainer = SingleProcessTrainer(cfg)
+    logger.print(f"bench mover-formation: budget {args.minutes} min, advantage_norm={cfg.advantage_norm}, groups "
+                 f"{[(g.team_size, g.table, g.num_envs) for g in trainer.sampler.groups]}, "
+                 f"threads {torch.get_num_threads()}, output {out}")
+    try:
+        while time.perf_counter() - t0 < budget and trainer.iteration_count < max_it:
+            m = trainer.iteration()
+            check_finite(m)
+            m["wall_s"] = time.perf_counter() - t0
+            logger.log_iteration(m)
+    finally:
+        logger.close(plot=True)
+    train_s = time.perf_counter() - t0
+    trainer.save(out)
+    policy = trainer.learner.inference_state_dict()
+    results = evaluate(cfg, policy, list(TRAINED_SIZES) + [ZERO_SHOT], args.eval_envs, seed=cfg.seed + 12345)
+    rows, by_n = summarise(results, cfg.envs.tables)
+    print(f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
+          f"(shared 2-core machine); evaluation: {args.eval_envs} envs per (n, table), deterministic policy")
+    print(f"{'n':>3} {'table':>10} {'r_form_end':>10} {'best':>6} {'ratio':>6} {'episodes':>8}")
+    for r in rows:
+        print(f"{r['team_size']:>3} {r['table']:>10} {r['final/r_form']:>10.3f} {r['best_r_form']:>6.3f} "
+              f"{r['ratio']:>6.3f} {r['num_episodes']:>8}")
+    print("mean ratio over tables: " + ", ".join(f"n={n}: {v:.3f}" for n, v in by_n.items()))
+    with open(out / "eval.json", "w") as fh:
+        json.dump({"rows": rows, "mean_ratio_by_team_size": by_n, "iterations": trainer.iteration_count,
+                   "samples": trainer.samples, "train_seconds": train_s,
+                   "advantage_norm": cfg.advantage_norm}, fh, indent=1)
+    plot_ratios(rows, out / "formation_ratio.png", f"mover formation, advantage_norm={cfg.advantage_norm}")
+    print(f"learning curves: {out / 'learning_curves.png'}; ratios: {out / 'formation_ratio.png'}")
+    min_trained = min(by_n[n] for n in TRAINED_SIZES)
+    print(f"mover formation: min trained {min_trained:.3f}, zero-shot 8 {by_n[ZERO_SHOT]:.3f}")
+    return 0

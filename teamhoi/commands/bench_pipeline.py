@@ -1,0 +1,89 @@
+"""`teamhoi bench pipeline`: end-to-end agent-steps per second of the local distributed mode
+(Ray actors + gRPC learner/discriminator + Redis weights) against the single-process
+trainer on the same machine and config (issue #5).
+
+Both runs train `--iterations` iterations of the same preset; the figure of each is the
+median over iterations (the first, warm-up iteration excluded) of agent samples per
+iteration divided by the wall time between consecutive updates, so it includes rollout,
+serialisation, transfer, the update and the weight round trip. The service runs
+`--num-actors` actors, each holding every configured env group, so it simulates
+num_actors times the environments of the single process: the ratio measures what the
+distribution buys (or costs) on this machine. Last line: `pipeline/single-process ratio: X`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="smoke", help="config preset (default: smoke)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override (repeatable)")
+    parser.add_argument("--iterations", type=int, default=6, help="iterations per run (default 6; first is warm-up)")
+    parser.add_argument("--num-actors", type=int, default=2, help="rollout actors of the service run (default 2)")
+    parser.add_argument("--output", default="runs/bench_pipeline", help="run folder root")
+
+
+def _median_rate(samples: list[float], seconds: list[float]) -> float:
+    rates = [s / max(t, 1e-9) for s, t in zip(samples, seconds)]
+    rates = rates[1:] if len(rates) > 1 else rates  # drop the warm-up iteration
+    return float(statistics.median(rates))
+
+
+def run_single_process(cfg) -> tuple[float, int]:
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    trainer = SingleProcessTrainer(cfg)
+    samples, secs = [], []
+    for _ in range(cfg.iterations):
+        t0 = time.perf_counter()
+        m = trainer.iteration()
+        secs.append(time.perf_counter() - t0)
+        samples.append(float(m["samples"]) - sum(samples))
+    return _median_rate(samples, secs), trainer.samples
+
+
+def run_service(cfg, num_actors: int) -> tuple[float, int]:
+    from services.common.launcher import ServiceRun
+    from services.common.settings import ServiceSettings
+
+    run = ServiceRun(cfg, ServiceSettings(actor_metrics=False), [list(cfg.envs.team_sizes)] * num_actors)
+    samples, secs = [], []
+    last = [0.0]
+
+    def on_iteration(rec):
+        now = time.perf_counter()
+        samples.append(float(rec.metrics["samples"]) - sum(samples))
+        secs.append(now - last[0])
+        last[0] = now
+
+    try:
+        run.start()
+        last[0] = time.perf_counter()
+        run.run_until(cfg.iterations, on_iteration=on_iteration)
+        total = run.samples
+    finally:
+        run.stop()
+    return _median_rate(samples, secs), total
+
+
+def run(args: argparse.Namespace) -> int:
+    import logging
+
+    from teamhoi.config import load_config
+
+    logging.basicConfig(level=logging.WARNING)
+    over = list(args.overrides) + [f"train.iterations={args.iterations}", f"train.num_actors={args.num_actors}",
+                                   "train.checkpoint_interval=0"]
+    cfg_sp = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/single_process"])
+    cfg_svc = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/service"])
+    sp_rate, sp_total = run_single_process(cfg_sp)
+    svc_rate, svc_total = run_service(cfg_svc, args.num_actors)
+    print(f"{'mode':<16} {'agent-steps/s (median)':>24} {'samples':>10}")
+    print(f"{'single-process':<16} {sp_rate:>24.1f} {sp_total:>10d}")
+    print(f"{'local service':<16} {svc_rate:>24.1f} {svc_total:>10d}   ({args.num_actors} actors)")
+    print(f"pipeline/single-process ratio: {svc_rate / sp_rate:.3f}")
+    return 0

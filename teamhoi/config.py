@@ -1,0 +1,589 @@
+"""Typed training configuration: presets, YAML / command-line overrides, one validation pass.
+
+Every field carries its help text and its limits in the dataclass field metadata
+(`help`, and `min`/`max` or `choices`), so validation, error messages and the
+documentation all come from one place. A config is validated once, when it is built by
+`load_config` (and again by `TrainConfig.validate()` if a caller mutates it by hand);
+an invalid value raises `ConfigError` naming the dotted field, the bad value and what is
+allowed.
+
+Presets (spec 8 / 9 / 11):
+  stage1, stage2, finetune          the TeamHOI curriculum (humanoid, AMP on)
+  coohoi_star_2, _4, _8             the CooHOI* baseline: one team size, no cross-attention
+  smoke                             humanoid, CPU-sized: 3 iterations in well under a minute
+  mover_formation                   point-mass "mover" bodies, team sizes 2..6, formation
+                                    learning test (`teamhoi bench mover-formation`)
+
+Override syntax: `section.field=value` (e.g. `ppo.learning_rate=1e-4`,
+`envs.team_sizes=[2,3,4]`, `train.seed=3`; top-level fields may also be given without the
+`train.` prefix). Values are parsed by the field's declared type.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import logging
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
+
+
+class ConfigError(ValueError):
+    """A config value is unknown, mistyped or out of range (message names the field)."""
+
+
+def _f(default: Any = dataclasses.MISSING, *, help: str, min: float | None = None,
+       max: float | None = None, choices: tuple | None = None, factory: Any = None,
+       item_min: float | None = None, item_max: float | None = None,
+       item_choices: tuple | None = None, nonempty: bool = False):
+    """A dataclass field with its help text and limits in metadata.
+
+    `min`/`max` bound a number; `choices` a string; `item_*` bound each element of a list;
+    `nonempty` requires a list to have at least one element.
+    """
+    meta = {"help": help, "min": min, "max": max, "choices": choices, "item_min": item_min,
+            "item_max": item_max, "item_choices": item_choices, "nonempty": nonempty}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+# --------------------------------------------------------------------------- sections
+
+BODIES = ("humanoid", "mover")
+STAGES = ("stage1", "stage2", "finetune")
+DEFAULT_TABLES = ("square", "rectangle", "round")
+
+
+@dataclass
+class EnvGroupsConfig:
+    """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
+
+    body: str = _f("humanoid", choices=BODIES,
+                   help="agent body: 'humanoid' (spec 1, AMP style reward) or 'mover' (fast "
+                        "point-mass test body without AMP: style reward 0)")
+    stage: str = _f("stage1", choices=STAGES,
+                    help="curriculum stage (spec 9): selects reward weights, goal multiplier "
+                         "and default episode length in the environment")
+    team_sizes: list[int] = _f(factory=lambda: [1, 2, 3, 4], item_min=1, item_max=16, nonempty=True,
+                               help="team sizes trained; one env group per (team size, table). The "
+                                    "reference samples n per reset (spec 3); fixed groups give every "
+                                    "size the same share of samples and static array shapes")
+    tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
+                           help="table names (assets/tables/<name>.yaml), one group per table and team size")
+    envs_per_group: int = _f(64, min=1, max=65536,
+                             help="parallel environments in each (team size, table) group")
+    episode_length: int | None = _f(None, min=2, max=100000,
+                                    help="control steps per episode; null = the stage's default "
+                                         "(spec 3: 400 in stage 1, 600 otherwise)")
+    eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=16,
+                                    help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
+
+
+@dataclass
+class PPOConfig:
+    """PPO figures (spec 8)."""
+
+    horizon: int = _f(32, min=1, max=4096, help="control steps per environment per iteration (spec 8: 32)")
+    gamma: float = _f(0.99, min=0.0, max=1.0, help="discount (spec 8: 0.99)")
+    gae_lambda: float = _f(0.95, min=0.0, max=1.0, help="GAE lambda (spec 8: 0.95)")
+    clip: float = _f(0.2, min=0.0, max=1.0, help="PPO ratio clip epsilon (spec 8: 0.2)")
+    epochs: int = _f(6, min=1, max=100, help="passes over each iteration's samples (spec 8: 6)")
+    minibatch_size: int = _f(16384, min=1, max=1 << 22,
+                             help="agent samples per gradient step (spec 8: 16384; 8192 in fine-tune)")
+    learning_rate: float = _f(2e-5, min=1e-8, max=1e-1,
+                              help="Adam learning rate, constant (spec 8: 2e-5 for the humanoid)")
+    max_grad_norm: float = _f(1.0, min=0.0, max=1e6, help="gradient-norm clip (spec 8: 1.0); 0 disables")
+    critic_coef: float = _f(5.0, min=0.0, max=1e4, help="critic loss weight (spec 8: 5)")
+    bounds_loss_coef: float = _f(10.0, min=0.0, max=1e4,
+                                 help="weight of the penalty on action means outside [-1, 1] (spec 8: 10)")
+    value_normalization: bool = _f(True, help="running normalisation of value targets (spec 8)")
+    obs_normalization: bool = _f(True, help="running mean/std normalisation of observations (spec 4, 8)")
+    task_reward_weight: float = _f(0.5, min=0.0, max=1.0,
+                                   help="weight of r_task in the combined reward (spec 5: 0.5)")
+    style_reward_weight: float = _f(0.5, min=0.0, max=1.0,
+                                    help="weight of r_style in the combined reward (spec 5: 0.5); "
+                                         "unused for the mover body, which has no AMP")
+
+
+@dataclass
+class AMPConfig:
+    """Masked AMP discriminators (spec 6)."""
+
+    enabled: bool = _f(True, help="train D_full / D_masked and add the style reward; must be false for "
+                                  "the mover body (no AMP features)")
+    far_motions: str = _f("far_table_stage1.yaml",
+                          help="reference set of D_full: YAML under assets/motions/ (or a path); stage 1 "
+                               "uses far_table_stage1.yaml, later stages far_table.yaml (spec 6, 9)")
+    near_motions: str = _f("near_table_stage1.yaml",
+                           help="reference set of D_masked: near_table_stage1.yaml in stage 1, "
+                                "near_table.yaml later (spec 6, 9)")
+    hidden_sizes: list[int] = _f(factory=lambda: [1024, 512], item_min=1, item_max=65536, nonempty=True,
+                                 help="discriminator MLP hidden widths (spec 6: 1024-512, ReLU)")
+    learning_rate: float = _f(2e-5, min=1e-8, max=1e-1,
+                              help="discriminator Adam learning rate (the reference uses the policy's)")
+    loss_weight: float = _f(5.0, min=0.0, max=1e4, help="discriminator loss weight (spec 6: 5)")
+    gradient_penalty: float = _f(5.0, min=0.0, max=1e4, help="gradient penalty on demo inputs (spec 6: 5)")
+    logit_reg: float = _f(0.01, min=0.0, max=1e3, help="logit-layer weight regularisation (spec 6: 0.01)")
+    weight_decay: float = _f(1e-4, min=0.0, max=1.0, help="discriminator weight decay (spec 6: 1e-4)")
+    minibatch_size: int = _f(4096, min=1, max=1 << 22, help="discriminator minibatch (spec 6: 4096)")
+    epochs: int = _f(6, min=1, max=100, help="discriminator passes per iteration (matches PPO epochs)")
+    replay_size: int = _f(200000, min=1, max=1 << 24, help="agent replay buffer capacity (spec 6: 200k)")
+    replay_keep_prob: float = _f(0.01, min=0.0, max=1.0,
+                                 help="probability an agent sample enters the replay buffer (spec 6: 0.01)")
+    demo_buffer_size: int = _f(200000, min=1, max=1 << 24, help="reference-window buffer (spec 6: 200k)")
+    demo_refresh: int = _f(512, min=0, max=1 << 22,
+                           help="new reference windows drawn into the demo buffer per epoch (spec 6: 512)")
+    style_reward_scale: float = _f(2.0, min=0.0, max=1e3,
+                                   help="r = -log(max(1 - D, 1e-4)) * scale (spec 6: 2)")
+
+
+@dataclass
+class NetworkConfig:
+    """Actor / critic transformer (spec 7, 11). Field names follow
+    `teamhoi.nn.actor_critic.NetworkConfig`, which `network_config_for()` builds from this."""
+
+    architecture: str = _f("teamhoi", choices=("teamhoi", "coohoi_star"),
+                           help="'teamhoi': S C S C S C with teammate tokens (spec 7); 'coohoi_star': "
+                                "self-attention only, no teammate tokens (spec 11)")
+    token_dim: int = _f(64, min=1, max=4096, help="token width (spec 7: 64)")
+    tokenizer_hidden: list[int] = _f(factory=lambda: [256, 128], item_min=1, item_max=65536,
+                                     help="hidden widths of every tokeniser MLP (spec 7: 256-128)")
+    heads: int = _f(2, min=1, max=64, help="attention heads (spec 7: 2); must divide token_dim")
+    ffn_dim: int = _f(512, min=1, max=65536, help="attention-block feed-forward width (spec 7: 512)")
+    num_layers: int = _f(6, min=1, max=64,
+                         help="attention layers, alternating S, C (spec 7: 6 = three S/C stacks)")
+    head_hidden: list[int] = _f(factory=lambda: [1024, 512], item_min=1, item_max=65536,
+                                help="actor / critic head MLP widths (spec 7: 1024-512)")
+    log_std: float = _f(-2.9, min=-20.0, max=2.0, help="fixed Gaussian log-std of the actor (spec 7: -2.9)")
+    teammate_padding: str = _f("mask", choices=("mask", "zero"),
+                               help="variable team size (spec 7): key-padding mask, or zero-pad teammate "
+                                    "tokens up to max_team_size - 1 and attend them (the reference)")
+    max_team_size: int = _f(8, min=1, max=64,
+                            help="largest team the network accepts; 'zero' mode pads to it (>= every "
+                                 "trained and evaluated team size)")
+    obs_norm_parts: list[str] = _f(factory=lambda: ["proprio"], item_choices=("proprio", "object", "goal", "teammates"),
+                                   help="observation parts with running mean/std normalisation (spec 4: the "
+                                        "reference normalises only the proprioception)")
+    obs_norm_clip: float = _f(5.0, min=0.0, max=1e6, help="clip of normalised observations (rl_games: 5)")
+
+
+@dataclass
+class TrainConfig:
+    """One training run: the sections above plus run-level settings."""
+
+    preset: str = _f("custom", help="name of the preset this config was built from (informational)")
+    seed: int = _f(0, min=0, max=2**31 - 1, help="seed of every RNG (torch, numpy, envs, sampler)")
+    device: str = _f("cpu", choices=("cpu", "cuda", "auto"),
+                     help="torch device of the learner; 'auto' = cuda when available")
+    iterations: int = _f(1000, min=1, max=10**9,
+                         help="training iterations (one rollout of every env group + one update each)")
+    checkpoint_interval: int = _f(50, min=0, max=10**9,
+                                  help="write a checkpoint every K iterations (and at the end); 0 = only at the end")
+    keep_checkpoints: int = _f(3, min=1, max=1000, help="checkpoints kept in the run folder (oldest deleted)")
+    output_dir: str = _f("runs/default", help="run folder for checkpoints, metrics, logs and plots")
+    advantage_norm: str = _f("team_size", choices=("team_size", "global"),
+                             help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)")
+    max_policy_lag: int = _f(0, min=0, max=1000,
+                             help="(service) accepted policy-version lag of a chunk; 0 = synchronous PPO")
+    num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
+    torch_threads: int = _f(0, min=0, max=256,
+                            help="torch intra-op threads; 0 = leave torch's default")
+    eval_episodes: int = _f(0, min=0, max=10**6,
+                            help="episodes per eval group at the end of training (0 = no final eval)")
+    envs: EnvGroupsConfig = field(default_factory=EnvGroupsConfig, metadata={"help": "environment groups"})
+    ppo: PPOConfig = field(default_factory=PPOConfig, metadata={"help": "PPO"})
+    amp: AMPConfig = field(default_factory=AMPConfig, metadata={"help": "AMP discriminators"})
+    network: NetworkConfig = field(default_factory=NetworkConfig, metadata={"help": "actor/critic network"})
+
+    # ------------------------------------------------------------------ helpers
+    def validate(self) -> "TrainConfig":
+        _validate_dataclass(self, "")
+        _validate_cross_fields(self)
+        return self
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainConfig":
+        cfg = cls()
+        _apply_mapping(cfg, data, "")
+        return cfg.validate()
+
+    def resolved_device(self) -> str:
+        if self.device != "auto":
+            return self.device
+        import torch
+
+        dev = "cuda" if torch.cuda.is_available() else "cpu"
+        log.info("device 'auto' resolved to %s", dev)
+        return dev
+
+    def motion_path(self, name: str) -> Path:
+        """Motion-set YAML: a bare file name is looked up in assets/motions/."""
+        p = Path(name)
+        return p if p.is_absolute() or p.parent != Path(".") else MOTIONS_DIR / p
+
+
+SECTIONS = {"envs": EnvGroupsConfig, "ppo": PPOConfig, "amp": AMPConfig, "network": NetworkConfig}
+
+
+# --------------------------------------------------------------------------- validation
+
+def _field_type(cls, name: str):
+    hints = typing.get_type_hints(cls)
+    return hints[name]
+
+
+def _unwrap_optional(tp):
+    """(inner type, optional?) for `X | None`."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0], True
+    return tp, False
+
+
+def _describe_limits(meta: dict) -> str:
+    parts = []
+    if meta.get("choices"):
+        parts.append("one of " + ", ".join(repr(c) for c in meta["choices"]))
+    if meta.get("min") is not None or meta.get("max") is not None:
+        parts.append(f"in [{meta.get('min', '-inf')}, {meta.get('max', 'inf')}]")
+    if meta.get("item_min") is not None or meta.get("item_max") is not None:
+        parts.append(f"each item in [{meta.get('item_min')}, {meta.get('item_max')}]")
+    if meta.get("nonempty"):
+        parts.append("non-empty")
+    return "; ".join(parts) or "any value of the declared type"
+
+
+def _check_value(path: str, value, tp, meta: dict) -> None:
+    inner, optional = _unwrap_optional(tp)
+    if value is None:
+        if optional:
+            return
+        raise ConfigError(f"{path}: None is not allowed (expected {inner.__name__})")
+    origin = typing.get_origin(inner)
+    if origin is list:
+        (item_tp,) = typing.get_args(inner)
+        if not isinstance(value, list):
+            raise ConfigError(f"{path}: expected a list of {item_tp.__name__}, got {value!r}")
+        if meta.get("nonempty") and not value:
+            raise ConfigError(f"{path}: must be a non-empty list")
+        for i, item in enumerate(value):
+            _check_scalar(f"{path}[{i}]", item, item_tp,
+                          {"min": meta.get("item_min"), "max": meta.get("item_max"),
+                           "choices": meta.get("item_choices")})
+        return
+    _check_scalar(path, value, inner, meta)
+
+
+def _check_scalar(path: str, value, tp, meta: dict) -> None:
+    if tp is bool:
+        ok = isinstance(value, bool)
+    elif tp is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif tp is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    elif tp is str:
+        ok = isinstance(value, str)
+    else:  # pragma: no cover - only the types above are declared
+        ok = isinstance(value, tp)
+    if not ok:
+        raise ConfigError(f"{path}: expected {tp.__name__}, got {value!r} ({type(value).__name__})")
+    lo, hi, choices = meta.get("min"), meta.get("max"), meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ConfigError(f"{path}: {value!r} is not allowed; allowed values: "
+                          + ", ".join(repr(c) for c in choices))
+    if lo is not None and value < lo or hi is not None and value > hi:
+        raise ConfigError(f"{path}: {value!r} is out of range; allowed range [{lo}, {hi}]")
+
+
+def _validate_dataclass(obj, prefix: str) -> None:
+    for f in dataclasses.fields(obj):
+        path = f"{prefix}{f.name}"
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            _validate_dataclass(value, path + ".")
+            continue
+        _check_value(path, value, _field_type(type(obj), f.name), f.metadata)
+
+
+def _validate_cross_fields(cfg: TrainConfig) -> None:
+    """Constraints that involve more than one field."""
+    e, n, a = cfg.envs, cfg.network, cfg.amp
+    if len(set(e.team_sizes)) != len(e.team_sizes):
+        raise ConfigError(f"envs.team_sizes: duplicate team sizes in {e.team_sizes}")
+    if len(set(e.tables)) != len(e.tables):
+        raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
+    if n.token_dim % n.heads:
+        raise ConfigError(f"network.heads: {n.heads} must divide network.token_dim={n.token_dim}")
+    largest = max(e.team_sizes + e.eval_team_sizes)
+    if n.max_team_size < largest:
+        raise ConfigError(f"network.max_team_size: {n.max_team_size} is smaller than the largest "
+                          f"trained/evaluated team size {largest}; allowed range [{largest}, 64]")
+    if e.body == "mover" and a.enabled:
+        raise ConfigError("amp.enabled: True is not allowed with envs.body='mover' (the mover has no AMP "
+                          "features); allowed values: False")
+    if a.enabled:
+        for key in ("far_motions", "near_motions"):
+            p = cfg.motion_path(getattr(a, key))
+            if not p.exists():
+                raise ConfigError(f"amp.{key}: motion set {str(p)!r} does not exist")
+    samples = cfg.ppo.horizon * e.envs_per_group * len(e.tables) * sum(e.team_sizes)
+    if cfg.ppo.minibatch_size > samples:
+        raise ConfigError(f"ppo.minibatch_size: {cfg.ppo.minibatch_size} exceeds the {samples} agent "
+                          f"samples of one iteration (horizon x envs x sum(team sizes)); allowed range "
+                          f"[1, {samples}]")
+
+
+# --------------------------------------------------------------------------- overrides
+
+def _valid_keys() -> list[str]:
+    keys = [f"train.{f.name}" for f in dataclasses.fields(TrainConfig) if f.name not in SECTIONS]
+    for sec, cls in SECTIONS.items():
+        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls)]
+    return keys
+
+
+def _resolve_key(cfg: TrainConfig, key: str):
+    """(object holding the field, field name, dotted path) for an override key."""
+    parts = key.strip().split(".")
+    if len(parts) == 1:
+        parts = ["train", parts[0]]
+    if len(parts) != 2:
+        raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
+    sec, name = parts
+    obj = cfg if sec == "train" else getattr(cfg, sec, None) if sec in SECTIONS else None
+    names = {f.name for f in dataclasses.fields(obj)} if obj is not None else set()
+    if obj is None or name not in names or (sec == "train" and name in SECTIONS):
+        raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
+    return obj, name, f"{sec}.{name}" if sec != "train" else name
+
+
+def _parse_scalar(path: str, text: str, tp):
+    t = text.strip()
+    try:
+        if tp is bool:
+            low = t.lower()
+            if low in ("true", "1", "yes", "on"):
+                return True
+            if low in ("false", "0", "no", "off"):
+                return False
+            raise ValueError
+        if tp is int:
+            return int(t)
+        if tp is float:
+            return float(t)
+        if tp is str:
+            return t.strip("'\"")
+    except ValueError:
+        pass
+    raise ConfigError(f"{path}: cannot parse {text!r} as {tp.__name__}")
+
+
+def parse_value(path: str, text: str, tp):
+    """Parse the text of a command-line override by the field's declared type."""
+    inner, optional = _unwrap_optional(tp)
+    if optional and text.strip().lower() in ("none", "null", "~", ""):
+        return None
+    if typing.get_origin(inner) is list:
+        (item_tp,) = typing.get_args(inner)
+        body = text.strip()
+        if body.startswith("[") and body.endswith("]"):
+            body = body[1:-1]
+        items = [s for s in (x.strip() for x in body.split(",")) if s]
+        return [_parse_scalar(f"{path}[{i}]", s, item_tp) for i, s in enumerate(items)]
+    return _parse_scalar(path, text, inner)
+
+
+def _coerce_yaml(path: str, value, tp):
+    """YAML gives typed values already; only widen ints to floats (and ranges stay checked later)."""
+    inner, _ = _unwrap_optional(tp)
+    if inner is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if inner is float and isinstance(value, str):  # YAML 1.1 reads `1e-4` as a string
+        return _parse_scalar(path, value, float)
+    return value
+
+
+def apply_override(cfg: TrainConfig, text: str) -> None:
+    """Apply one `section.field=value` override in place (validated later, once)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. ppo.learning_rate=1e-4")
+    key, value = text.split("=", 1)
+    obj, name, path = _resolve_key(cfg, key)
+    setattr(obj, name, parse_value(path, value, _field_type(type(obj), name)))
+
+
+def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source or 'config'}: expected a mapping of sections, got {type(data).__name__}")
+    for key, value in data.items():
+        if key in SECTIONS:
+            if not isinstance(value, dict):
+                raise ConfigError(f"{key}: expected a mapping of fields, got {value!r}")
+            for sub, v in value.items():
+                obj, name, path = _resolve_key(cfg, f"{key}.{sub}")
+                setattr(obj, name, _coerce_yaml(path, v, _field_type(type(obj), name)))
+        else:
+            k = key if key.startswith("train.") else f"train.{key}"
+            obj, name, path = _resolve_key(cfg, k)
+            setattr(obj, name, _coerce_yaml(path, value, _field_type(type(obj), name)))
+
+
+# --------------------------------------------------------------------------- presets
+
+def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, minibatch: int) -> TrainConfig:
+    stage1 = stage == "stage1"
+    cfg = TrainConfig(preset=stage)
+    cfg.envs = EnvGroupsConfig(body="humanoid", stage=stage, team_sizes=team_sizes,
+                               tables=list(DEFAULT_TABLES), envs_per_group=64, episode_length=episode_length)
+    cfg.ppo = PPOConfig(minibatch_size=minibatch)
+    cfg.amp = AMPConfig(far_motions="far_table_stage1.yaml" if stage1 else "far_table.yaml",
+                        near_motions="near_table_stage1.yaml" if stage1 else "near_table.yaml")
+    cfg.output_dir = f"runs/{stage}"
+    return cfg
+
+
+def preset_stage1() -> TrainConfig:
+    """Spec 9 stage 1: 1..4 agents, 400 steps, walk/formation/hand/contact/lift rewards."""
+    return _humanoid_stage("stage1", [1, 2, 3, 4], 400, 16384)
+
+
+def preset_stage2() -> TrainConfig:
+    """Spec 9 stage 1+2: 2..4 agents, 600 steps, all rewards, goal multiplier 1."""
+    return _humanoid_stage("stage2", [2, 3, 4], 600, 16384)
+
+
+def preset_finetune() -> TrainConfig:
+    """Spec 9 fine-tune: 2..8 agents, 600 steps, minibatch 8192. Zero-pad teammates to 8."""
+    cfg = _humanoid_stage("finetune", [2, 3, 4, 5, 6, 7, 8], 600, 8192)
+    cfg.envs.envs_per_group = 32
+    return cfg
+
+
+def _preset_coohoi(n: int) -> TrainConfig:
+    """Spec 11 CooHOI*: one model per team size, self-attention only, no teammate tokens."""
+    cfg = _humanoid_stage("finetune", [n], 600, 16384 if n <= 4 else 8192)
+    cfg.preset = f"coohoi_star_{n}"
+    cfg.envs.envs_per_group = max(64, 512 // n)
+    cfg.network.architecture = "coohoi_star"
+    cfg.network.max_team_size = n
+    cfg.output_dir = f"runs/coohoi_star_{n}"
+    return cfg
+
+
+def preset_smoke() -> TrainConfig:
+    """Humanoid, CPU-sized: 2 groups (n = 1, 2) of 2 envs, horizon 8, small networks.
+
+    Exercises every path of the full trainer (AMP on, both discriminators, checkpoints) in
+    seconds; its numbers mean nothing.
+    """
+    cfg = TrainConfig(preset="smoke", iterations=3, checkpoint_interval=2, output_dir="runs/smoke")
+    cfg.envs = EnvGroupsConfig(body="humanoid", stage="stage1", team_sizes=[1, 2], tables=["square"],
+                               envs_per_group=2, episode_length=64)
+    cfg.ppo = PPOConfig(horizon=8, epochs=2, minibatch_size=16, learning_rate=1e-4)
+    cfg.amp = AMPConfig(hidden_sizes=[128, 64], minibatch_size=32, epochs=2, learning_rate=1e-4,
+                        replay_size=2048, replay_keep_prob=0.5, demo_buffer_size=2048, demo_refresh=64)
+    cfg.network = NetworkConfig(tokenizer_hidden=[64, 32], ffn_dim=64, num_layers=2, head_hidden=[64, 64],
+                                max_team_size=2)
+    return cfg
+
+
+def preset_mover_formation() -> TrainConfig:
+    """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
+
+    Team sizes 2..6 on the three default tables, zero-shot eval at 8. Stage-1 reward weights
+    (walking + formation matter; the table is never lifted by a mover). The learning rate is
+    1e-4 ... see ppo help: the humanoid's 2e-5 (spec 8) is tuned for days of training with
+    1024 envs; the mover's low-dimensional action space and a 20-minute budget on 2 cores
+    need larger steps, and 6 epochs of minibatches of a few thousand samples stay stable.
+    """
+    cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
+                      output_dir="runs/mover_formation", eval_episodes=0)
+    cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
+                               tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=200,
+                               eval_team_sizes=[8])
+    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=3e-4, critic_coef=2.0,
+                        max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
+                        style_reward_weight=0.0)
+    cfg.amp = AMPConfig(enabled=False)
+    cfg.network = NetworkConfig(tokenizer_hidden=[128, 64], ffn_dim=128, num_layers=4,
+                                head_hidden=[256, 128], log_std=-1.0, max_team_size=8)
+    return cfg
+
+
+PRESETS: dict[str, typing.Callable[[], TrainConfig]] = {
+    "stage1": preset_stage1,
+    "stage2": preset_stage2,
+    "finetune": preset_finetune,
+    "coohoi_star_2": lambda: _preset_coohoi(2),
+    "coohoi_star_4": lambda: _preset_coohoi(4),
+    "coohoi_star_8": lambda: _preset_coohoi(8),
+    "smoke": preset_smoke,
+    "mover_formation": preset_mover_formation,
+}
+
+
+# --------------------------------------------------------------------------- loading
+
+def load_config(preset: str, yaml_path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
+    """Build a preset, apply a YAML file then KEY=VALUE overrides, validate once."""
+    if preset not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {preset!r}; allowed values: " + ", ".join(PRESETS))
+    cfg = PRESETS[preset]()
+    if yaml_path is not None:
+        import yaml
+
+        with open(yaml_path) as fh:
+            data = yaml.safe_load(fh) or {}
+        _apply_mapping(cfg, data, str(yaml_path))
+    for text in overrides or []:
+        apply_override(cfg, text)
+    return cfg.validate()
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    """The config of `teamhoi train`: preset + --config YAML + --set overrides + dedicated flags.
+
+    Dedicated flags (--seed, --device, --iterations, --output, --num-actors,
+    --advantage-norm) are applied last, as overrides, so they win over the YAML file.
+    """
+    overrides = list(getattr(args, "overrides", None) or [])
+    flag_map = {"seed": "train.seed", "device": "train.device", "iterations": "train.iterations",
+                "output": "train.output_dir", "num_actors": "train.num_actors",
+                "advantage_norm": "train.advantage_norm"}
+    for attr, key in flag_map.items():
+        v = getattr(args, attr, None)
+        if v is not None:
+            overrides.append(f"{key}={v}")
+    return load_config(getattr(args, "preset", "smoke") or "smoke", getattr(args, "config", None), overrides)
+
+
+def describe(cfg_cls=TrainConfig, prefix: str = "") -> list[str]:
+    """One line per field: `key (type, limits): help` (used by docs and error messages)."""
+    lines = []
+    for f in dataclasses.fields(cfg_cls):
+        if f.name in SECTIONS and cfg_cls is TrainConfig:
+            lines += describe(SECTIONS[f.name], f"{f.name}.")
+            continue
+        tp = _field_type(cfg_cls, f.name)
+        lines.append(f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {_describe_limits(f.metadata)}): "
+                     f"{f.metadata.get('help', '')}")
+    return lines
+
+
+def clone(cfg: TrainConfig) -> TrainConfig:
+    return copy.deepcopy(cfg)

@@ -1,0 +1,343 @@
+"""The TeamHOI actor-critic (spec 7) and its CooHOI* variant (spec 11).
+
+- `NetworkConfig`: every architectural figure (paper-sized defaults), validated.
+- `PolicyInput`: one flat batch of agent observations, teammates padded to M with a mask.
+- `pack_observations(groups)`: many observation groups of different team sizes -> one
+  `PolicyInput` (the learner mixes team sizes in a minibatch; samplers batch all groups).
+- `TransformerNet`: tokenisers + backbone + head on the action token (one per actor/critic).
+- `ActorCritic`: observation normaliser, actor (Gaussian mean, fixed log-std), critic
+  (normalised value) and the value normaliser. It is both the learner's model and the
+  policy a sampler runs: `inference_state_dict()` is all a sampler needs (no optimiser).
+
+Observations enter raw; the model normalises them with its running statistics (the learner
+updates those), so samplers and learner apply exactly the same transform for a version.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from teamhoi.nn.backbone import TEAMMATE_PADDINGS, TeamBackbone
+from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, Tokenizers, mlp
+from teamhoi.rl.normalizers import OBS_PARTS, ObservationNormalizer, RunningMeanStd
+
+ARCHITECTURES: tuple[str, ...] = ("teamhoi", "coohoi_star")
+
+
+@dataclass
+class NetworkConfig:
+    """Architecture of the actor and the critic (spec 7; CooHOI*: spec 11).
+
+    proprio_dim / action_dim: 223 / 28 for the humanoid; the mover test body is smaller.
+    architecture: "teamhoi" (S C S C S C with teammate tokens) or "coohoi_star" (six S
+      layers, no teammate tokens).
+    teammate_padding: "zero" (the reference: pad teammates with zeros up to
+      max_team_size - 1 and attend them) or "mask" (key-padding mask, any M).
+    max_team_size: the largest team the "zero" mode pads to (training maximum, spec 7);
+      in "mask" mode it only bounds the inputs accepted.
+    goal_multiplier: scales the goal token (spec 4/9: 0 in stage 1, 1 otherwise).
+    obs_norm_parts: observation parts with running normalisation (spec 4: the reference
+      normalises only "proprio").
+    """
+
+    proprio_dim: int = 223
+    action_dim: int = 28
+    architecture: str = "teamhoi"
+    teammate_padding: str = "zero"
+    max_team_size: int = 8
+    token_dim: int = 64
+    tokenizer_hidden: tuple[int, ...] = (256, 128)
+    num_layers: int = 6
+    heads: int = 2
+    ffn_dim: int = 512
+    head_hidden: tuple[int, ...] = (1024, 512)
+    log_std: float = -2.9
+    goal_multiplier: float = 1.0
+    obs_norm_parts: tuple[str, ...] = ("proprio",)
+    obs_norm_clip: float | None = 5.0
+    value_norm: bool = True
+
+    def __post_init__(self) -> None:
+        self.tokenizer_hidden = tuple(self.tokenizer_hidden)
+        self.head_hidden = tuple(self.head_hidden)
+        self.obs_norm_parts = tuple(self.obs_norm_parts)
+        self.validate()
+
+    def validate(self) -> None:
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"NetworkConfig.architecture must be one of {list(ARCHITECTURES)}, got {self.architecture!r}")
+        if self.teammate_padding not in TEAMMATE_PADDINGS:
+            raise ValueError(
+                f"NetworkConfig.teammate_padding must be one of {list(TEAMMATE_PADDINGS)}, got {self.teammate_padding!r}"
+            )
+        for name in ("proprio_dim", "action_dim", "max_team_size", "token_dim", "num_layers", "heads", "ffn_dim"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.token_dim % self.heads:
+            raise ValueError(f"NetworkConfig.token_dim ({self.token_dim}) must be divisible by heads ({self.heads})")
+        bad = [p for p in self.obs_norm_parts if p not in OBS_PARTS]
+        if bad:
+            raise ValueError(f"NetworkConfig.obs_norm_parts: unknown {bad}; allowed {list(OBS_PARTS)}")
+
+    @property
+    def layer_kinds(self) -> tuple[str, ...]:
+        if self.architecture == "coohoi_star":
+            return ("S",) * self.num_layers  # spec 11: cross-attention replaced by self-attention
+        return tuple("S" if i % 2 == 0 else "C" for i in range(self.num_layers))
+
+    @property
+    def uses_teammates(self) -> bool:
+        return self.architecture == "teamhoi"
+
+    @property
+    def max_teammates(self) -> int:
+        return self.max_team_size - 1
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"NetworkConfig: unknown field(s) {unknown}; allowed {sorted(known)}")
+        return cls(**d)
+
+
+# ---------------------------------------------------------------------------------------
+# Batches of agent observations
+
+
+@dataclass
+class PolicyInput:
+    """A flat batch of B agent observations (raw, un-normalised).
+
+    teammates (B, M, 9) with teammate_mask (B, M) bool (True = a real teammate); padded
+    slots are zeros. M may be 0 (only single agents, or CooHOI*)."""
+
+    proprio: torch.Tensor  # (B, P)
+    object: torch.Tensor  # (B, 201)
+    goal: torch.Tensor  # (B, 3)
+    teammates: torch.Tensor  # (B, M, 9)
+    teammate_mask: torch.Tensor  # (B, M) bool
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.proprio.shape[0])
+
+    def to(self, device: torch.device | str) -> "PolicyInput":
+        return PolicyInput(*(getattr(self, f.name).to(device) for f in fields(self)))
+
+    def index(self, idx: torch.Tensor) -> "PolicyInput":
+        return PolicyInput(*(getattr(self, f.name)[idx] for f in fields(self)))
+
+    def pad_teammates(self, m: int) -> "PolicyInput":
+        """Zero-pad (never truncate) the teammate axis to m slots."""
+        M = self.teammates.shape[1]
+        if m < M:
+            raise ValueError(f"PolicyInput.pad_teammates: have {M} teammate slots, asked for {m}")
+        if m == M:
+            return self
+        B = self.batch_size
+        tm = torch.cat([self.teammates, self.teammates.new_zeros(B, m - M, self.teammates.shape[2])], dim=1)
+        mask = torch.cat([self.teammate_mask, self.teammate_mask.new_zeros(B, m - M)], dim=1)
+        return PolicyInput(self.proprio, self.object, self.goal, tm, mask)
+
+
+def flatten_agent_obs(
+    proprio: np.ndarray | torch.Tensor,
+    object: np.ndarray | torch.Tensor,
+    goal: np.ndarray | torch.Tensor,
+    teammates: np.ndarray | torch.Tensor,
+    pad_to: int | None = None,
+    device: torch.device | str = "cpu",
+) -> PolicyInput:
+    """Arrays with any equal leading shape L (e.g. (E, n) or (T, E, n)) -> PolicyInput of
+    prod(L) agents. teammates has shape (*L, n-1, 9); pad_to zero-pads the teammate axis."""
+
+    def t(x):
+        return torch.as_tensor(np.asarray(x) if not torch.is_tensor(x) else x, dtype=torch.float32, device=device)
+
+    proprio, object, goal, teammates = t(proprio), t(object), t(goal), t(teammates)
+    lead = proprio.shape[:-1]
+    if object.shape[:-1] != lead or goal.shape[:-1] != lead or teammates.shape[:-2] != lead:
+        raise ValueError(
+            "flatten_agent_obs: leading shapes differ: proprio "
+            f"{tuple(proprio.shape)}, object {tuple(object.shape)}, goal {tuple(goal.shape)}, "
+            f"teammates {tuple(teammates.shape)} (expected (*L, n-1, 9))"
+        )
+    B = int(np.prod(lead)) if len(lead) else 1
+    M = teammates.shape[-2]
+    inp = PolicyInput(
+        proprio.reshape(B, -1),
+        object.reshape(B, -1),
+        goal.reshape(B, -1),
+        teammates.reshape(B, M, teammates.shape[-1]),
+        torch.ones(B, M, dtype=torch.bool, device=device),
+    )
+    return inp if pad_to is None else inp.pad_teammates(pad_to)
+
+
+def concat_inputs(inputs: Sequence[PolicyInput], pad_to: int | None = None) -> PolicyInput:
+    """Concatenate batches, zero-padding teammates to max(M) (or pad_to when given)."""
+    if not inputs:
+        raise ValueError("concat_inputs: empty list")
+    m = max(x.teammates.shape[1] for x in inputs)
+    if pad_to is not None:
+        if pad_to < m:
+            raise ValueError(f"concat_inputs: pad_to={pad_to} < largest teammate count {m}")
+        m = pad_to
+    padded = [x.pad_teammates(m) for x in inputs]
+    return PolicyInput(*(torch.cat([getattr(x, f.name) for x in padded], dim=0) for f in fields(PolicyInput)))
+
+
+def pack_observations(groups: Sequence[Any], pad_to: int | None = None, device: torch.device | str = "cpu") -> PolicyInput:
+    """Observation groups of different team sizes -> one padded PolicyInput.
+
+    Each group is anything with attributes `proprio, object, goal, teammates` (e.g. the
+    environment's `AgentObs`, shapes (E, n, ...) with teammates (E, n, n-1, 9)) or a dict
+    with those keys. Agents are ordered group by group, then in each group's C order."""
+    flat = []
+    for g in groups:
+        get = g.__getitem__ if isinstance(g, dict) else lambda k, g=g: getattr(g, k)
+        flat.append(flatten_agent_obs(get("proprio"), get("object"), get("goal"), get("teammates"), device=device))
+    return concat_inputs(flat, pad_to=pad_to)
+
+
+# ---------------------------------------------------------------------------------------
+# Networks
+
+
+class TransformerNet(nn.Module):
+    """Tokenisers + backbone + head on the action token (spec 7). out_dim = A (actor mean)
+    or 1 (critic)."""
+
+    def __init__(self, cfg: NetworkConfig, out_dim: int):
+        super().__init__()
+        self.tokenizers = Tokenizers(
+            cfg.proprio_dim, OBJECT_DIM, GOAL_DIM, TEAMMATE_DIM, cfg.token_dim, cfg.tokenizer_hidden,
+            use_teammates=cfg.uses_teammates,
+        )
+        self.backbone = TeamBackbone(cfg.layer_kinds, cfg.token_dim, cfg.heads, cfg.ffn_dim, cfg.teammate_padding)
+        self.head = mlp(cfg.token_dim, cfg.head_hidden, out_dim)
+
+    def forward(self, proprio, object, goal, teammates, teammate_mask, goal_multiplier: float) -> torch.Tensor:
+        agent, tm = self.tokenizers(proprio, object, goal, teammates, goal_multiplier)
+        x = self.backbone(agent, tm, teammate_mask)
+        return self.head(x[:, 0])  # the action token (index 0)
+
+
+@dataclass
+class ActOutput:
+    actions: torch.Tensor  # (B, A) sampled (un-clipped) actions
+    log_probs: torch.Tensor  # (B,)
+    values: torch.Tensor  # (B,) de-normalised values (reward units)
+    mean: torch.Tensor  # (B, A)
+
+
+def gaussian_log_prob(actions: torch.Tensor, mean: torch.Tensor, log_std: float) -> torch.Tensor:
+    """Sum over action dims of log N(a; mean, exp(log_std)^2) (diagonal, fixed std)."""
+    std = math.exp(log_std)
+    z = (actions - mean) / std
+    A = actions.shape[-1]
+    return -0.5 * z.square().sum(-1) - A * (log_std + 0.5 * math.log(2 * math.pi))
+
+
+class ActorCritic(nn.Module):
+    """Observation normaliser + separate actor and critic transformers + value normaliser.
+
+    The actor's Gaussian has a fixed log-std (spec 7: -2.9), so it has no learnable std.
+    The critic predicts normalised values; `value_normalizer` (running mean/std of returns,
+    spec 8) maps them to reward units. `goal_multiplier` is a run-time setting of the stage
+    (not saved in the state dict)."""
+
+    def __init__(self, cfg: NetworkConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.goal_multiplier = float(cfg.goal_multiplier)
+        self.obs_normalizer = ObservationNormalizer(cfg.proprio_dim, parts=cfg.obs_norm_parts, clip=cfg.obs_norm_clip)
+        self.actor = TransformerNet(cfg, cfg.action_dim)
+        self.critic = TransformerNet(cfg, 1)
+        # clip None: values are not clamped when (de)normalised.
+        self.value_normalizer = RunningMeanStd((), clip=None) if cfg.value_norm else None
+
+    @property
+    def log_std(self) -> float:
+        return float(self.cfg.log_std)
+
+    # -- inputs -----------------------------------------------------------------------
+    def prepare(self, inp: PolicyInput) -> PolicyInput:
+        """Check the teammate width against the config and pad for "zero" mode."""
+        M = inp.teammates.shape[1]
+        if not self.cfg.uses_teammates:
+            return inp
+        if M > self.cfg.max_teammates:
+            raise ValueError(
+                f"input has {M} teammates but NetworkConfig.max_team_size={self.cfg.max_team_size} "
+                f"allows at most {self.cfg.max_teammates}"
+            )
+        if self.cfg.teammate_padding == "zero":
+            return inp.pad_teammates(self.cfg.max_teammates)
+        return inp
+
+    def _normalized(self, inp: PolicyInput):
+        inp = self.prepare(inp)
+        p, o, g, tm = self.obs_normalizer.normalize(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask)
+        if not self.cfg.uses_teammates:
+            tm = None
+        return p, o, g, tm, inp.teammate_mask
+
+    @torch.no_grad()
+    def update_obs_normalizer(self, inp: PolicyInput) -> None:
+        self.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask)
+
+    # -- heads ------------------------------------------------------------------------
+    def actor_mean(self, inp: PolicyInput) -> torch.Tensor:
+        return self.actor(*self._normalized(inp), self.goal_multiplier)
+
+    def value_normalized(self, inp: PolicyInput) -> torch.Tensor:
+        return self.critic(*self._normalized(inp), self.goal_multiplier).squeeze(-1)
+
+    def denormalize_value(self, v: torch.Tensor) -> torch.Tensor:
+        return v if self.value_normalizer is None else self.value_normalizer.denormalize(v)
+
+    def normalize_value(self, v: torch.Tensor) -> torch.Tensor:
+        return v if self.value_normalizer is None else self.value_normalizer.normalize(v)
+
+    def value(self, inp: PolicyInput) -> torch.Tensor:
+        """De-normalised value (reward units), as stored in RolloutChunk.values."""
+        return self.denormalize_value(self.value_normalized(inp))
+
+    def evaluate(self, inp: PolicyInput, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(log_probs (B,), normalised values (B,), means (B, A)) with gradients (learner)."""
+        p, o, g, tm, mask = self._normalized(inp)
+        mean = self.actor(p, o, g, tm, mask, self.goal_multiplier)
+        v = self.critic(p, o, g, tm, mask, self.goal_multiplier).squeeze(-1)
+        return gaussian_log_prob(actions, mean, self.log_std), v, mean
+
+    @torch.no_grad()
+    def act(self, inp: PolicyInput, generator: torch.Generator | None = None, deterministic: bool = False) -> ActOutput:
+        """Sample actions for samplers: a = mean + exp(log_std) * eps (un-clipped; the env
+        clips to [-1, 1]); deterministic=True returns the mean (evaluation)."""
+        p, o, g, tm, mask = self._normalized(inp)
+        mean = self.actor(p, o, g, tm, mask, self.goal_multiplier)
+        if deterministic:
+            actions = mean
+        else:
+            eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            actions = mean + math.exp(self.log_std) * eps
+        v = self.denormalize_value(self.critic(p, o, g, tm, mask, self.goal_multiplier).squeeze(-1))
+        return ActOutput(actions, gaussian_log_prob(actions, mean, self.log_std), v, mean)
+
+    # -- weights for samplers ------------------------------------------------------------
+    def inference_state_dict(self) -> dict[str, torch.Tensor]:
+        """Everything a sampler needs (networks + normalisers), detached CPU copies."""
+        return {k: v.detach().cpu().clone() for k, v in self.state_dict().items()}
+
+    def load_inference_state_dict(self, sd: dict[str, torch.Tensor]) -> None:
+        self.load_state_dict(sd, strict=True)

@@ -1,0 +1,137 @@
+"""The alternating self / cross-attention backbone of TeamHOI (spec 7) and its CooHOI*
+variant (spec 11).
+
+Layers: S, C, S, C, S, C with d = 64, 2 heads, feed-forward 512, ReLU, post-norm residual
+blocks, no dropout, no positional embedding:
+
+    x = LayerNorm(x + Attention(x, kv))
+    x = LayerNorm(x + FFN(x))
+
+S attends over the observer's 4 agent tokens; C uses the 4 agent tokens as queries and the
+teammate tokens as keys/values. Without positional embeddings both are invariant to the
+order of the teammate tokens, which is what lets one policy serve any team size.
+
+Teammate padding (spec 7), chosen by `teammate_padding`:
+- "mask": padded teammate tokens are excluded with a key-padding mask. An agent with no real
+  teammate (n = 1) skips its cross-attention blocks entirely (output = input), computed
+  without producing NaN (a row with every key masked would make softmax 0/0).
+- "zero": the reference's choice: teammate observations are zero-padded up to the configured
+  maximum and the padded tokens ARE attended (no mask).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+TeammatePadding = Literal["mask", "zero"]
+TEAMMATE_PADDINGS: tuple[str, ...] = ("mask", "zero")
+
+
+class MultiHeadAttention(nn.Module):
+    """Scaled dot-product multi-head attention with separate q / k / v / out projections."""
+
+    def __init__(self, dim: int, heads: int):
+        super().__init__()
+        if dim % heads != 0:
+            raise ValueError(f"MultiHeadAttention: dim {dim} must be divisible by heads {heads}")
+        self.dim, self.heads = dim, heads
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(dim, dim)
+        self.v = nn.Linear(dim, dim)
+        self.out = nn.Linear(dim, dim)
+
+    def _split(self, x: torch.Tensor) -> torch.Tensor:  # (B, L, D) -> (B, H, L, D/H)
+        B, L, _ = x.shape
+        return x.view(B, L, self.heads, self.dim // self.heads).transpose(1, 2)
+
+    def forward(self, query: torch.Tensor, kv: torch.Tensor, key_valid: torch.Tensor | None = None) -> torch.Tensor:
+        """query (B, Lq, D), kv (B, Lk, D), key_valid (B, Lk) bool (True = attend) or None.
+        Every row of key_valid must have at least one True (the caller guarantees it)."""
+        q, k, v = self._split(self.q(query)), self._split(self.k(kv)), self._split(self.v(kv))
+        mask = None if key_valid is None else key_valid[:, None, None, :]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        B, H, L, Dh = y.shape
+        return self.out(y.transpose(1, 2).reshape(B, L, H * Dh))
+
+
+class AttentionBlock(nn.Module):
+    """One post-norm transformer layer: attention sub-block then feed-forward sub-block."""
+
+    def __init__(self, dim: int, heads: int, ffn_dim: int):
+        super().__init__()
+        self.attn = MultiHeadAttention(dim, heads)
+        self.norm1 = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Linear(ffn_dim, dim))
+        self.norm2 = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, kv: torch.Tensor, key_valid: torch.Tensor | None = None) -> torch.Tensor:
+        x = self.norm1(x + self.attn(x, kv, key_valid))
+        return self.norm2(x + self.ffn(x))
+
+
+class TeamBackbone(nn.Module):
+    """`layers` = ("S", "C", ...) with "S" self-attention over the agent tokens and "C"
+    cross-attention to the teammate tokens. TeamHOI: S C S C S C. CooHOI* (spec 11): six S.
+
+    forward(agent (B, 4, D), teammates (B, M, D) or None, teammate_mask (B, M) bool or None)
+    -> (B, 4, D).
+    """
+
+    def __init__(
+        self,
+        layers: tuple[str, ...] = ("S", "C", "S", "C", "S", "C"),
+        dim: int = 64,
+        heads: int = 2,
+        ffn_dim: int = 512,
+        teammate_padding: str = "zero",
+    ):
+        super().__init__()
+        bad = [l for l in layers if l not in ("S", "C")]
+        if bad:
+            raise ValueError(f"TeamBackbone.layers: entries must be 'S' or 'C', got {bad}")
+        if teammate_padding not in TEAMMATE_PADDINGS:
+            raise ValueError(f"teammate_padding must be one of {list(TEAMMATE_PADDINGS)}, got {teammate_padding!r}")
+        self.kinds = tuple(layers)
+        self.teammate_padding = teammate_padding
+        self.blocks = nn.ModuleList(AttentionBlock(dim, heads, ffn_dim) for _ in layers)
+
+    @property
+    def uses_teammates(self) -> bool:
+        return "C" in self.kinds
+
+    def forward(
+        self,
+        agent: torch.Tensor,
+        teammates: torch.Tensor | None = None,
+        teammate_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        x = agent
+        cross_ctx = self._cross_context(teammates, teammate_mask) if self.uses_teammates else None
+        for kind, block in zip(self.kinds, self.blocks):
+            if kind == "S":
+                x = block(x, x)
+            elif cross_ctx is not None:
+                kv, key_valid, has_any = cross_ctx
+                y = block(x, kv, key_valid)
+                # Agents without any real teammate skip the block (mask mode only).
+                x = y if has_any is None else torch.where(has_any[:, None, None], y, x)
+            # else: no teammate tokens at all in this batch (M = 0): cross blocks are skipped.
+        return x
+
+    def _cross_context(self, teammates, teammate_mask):
+        """(kv, key_valid, has_any) for the cross blocks, or None when they are skipped."""
+        if teammates is None or teammates.shape[1] == 0:
+            return None
+        if self.teammate_padding == "zero":
+            return teammates, None, None  # padded tokens are attended (the reference's choice)
+        if teammate_mask is None:
+            raise ValueError("teammate_padding='mask' needs teammate_mask (B, M) bool")
+        has_any = teammate_mask.any(dim=1)
+        # Rows with every key masked would give softmax(-inf...) = NaN; let them attend to
+        # their (padding) keys and discard the result with `has_any` above.
+        key_valid = teammate_mask | ~has_any[:, None]
+        return teammates, key_valid, has_any

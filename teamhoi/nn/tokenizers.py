@@ -1,0 +1,81 @@
+"""Token encoders of the TeamHOI policy and critic (spec 7).
+
+Each observation part is turned into one 64-d token by its own MLP (hidden 256, 128, ReLU):
+self (P -> 64), object (201 -> 64), goal (3 -> 64, scaled by the goal multiplier, spec 4/9)
+and teammate (9 -> 64, one MLP shared by every teammate token). A learnable 64-d "action"
+token is the slot the head reads (spec 7).
+
+Design choice (not fixed by the spec): ReLU follows every hidden layer; the last layer of a
+tokeniser is linear so tokens can take either sign before the first residual LayerNorm.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+TOKEN_DIM = 64
+TOKENIZER_HIDDEN: tuple[int, ...] = (256, 128)  # spec 7
+OBJECT_DIM = 201  # spec 4: centre (3) + 64 perimeter points (192) + hand vectors (6)
+GOAL_DIM = 3
+TEAMMATE_DIM = 9  # spec 4: angle (1) + relative xy (2) + relative heading 6D (6)
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool = False) -> nn.Sequential:
+    """Linear layers in_dim -> hidden... -> out_dim with ReLU between them (and after the
+    last one when `final_activation`)."""
+    if in_dim <= 0 or out_dim <= 0:
+        raise ValueError(f"mlp: in_dim and out_dim must be positive, got {in_dim}, {out_dim}")
+    layers: list[nn.Module] = []
+    dims = [in_dim, *hidden, out_dim]
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2 or final_activation:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class Tokenizers(nn.Module):
+    """All token encoders of one network (actor or critic; each has its own, spec 7).
+
+    forward(proprio (B, P), object (B, 201), goal (B, 3), teammates (B, M, 9)) ->
+    (agent_tokens (B, 4, 64) ordered [action, self, object, goal], teammate_tokens (B, M, 64)).
+    `use_teammates=False` (CooHOI*, spec 11) builds no teammate encoder and returns None.
+    """
+
+    def __init__(
+        self,
+        proprio_dim: int,
+        object_dim: int = OBJECT_DIM,
+        goal_dim: int = GOAL_DIM,
+        teammate_dim: int = TEAMMATE_DIM,
+        token_dim: int = TOKEN_DIM,
+        hidden: Sequence[int] = TOKENIZER_HIDDEN,
+        use_teammates: bool = True,
+    ):
+        super().__init__()
+        self.token_dim = token_dim
+        self.self_mlp = mlp(proprio_dim, hidden, token_dim)
+        self.object_mlp = mlp(object_dim, hidden, token_dim)
+        self.goal_mlp = mlp(goal_dim, hidden, token_dim)
+        self.teammate_mlp = mlp(teammate_dim, hidden, token_dim) if use_teammates else None
+        # The learnable action token; small init like a learned embedding.
+        self.action_token = nn.Parameter(torch.randn(token_dim) * 0.02)
+
+    def forward(
+        self,
+        proprio: torch.Tensor,
+        object: torch.Tensor,
+        goal: torch.Tensor,
+        teammates: torch.Tensor | None,
+        goal_multiplier: float = 1.0,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        B = proprio.shape[0]
+        action = self.action_token.expand(B, -1)
+        goal_tok = self.goal_mlp(goal) * goal_multiplier  # spec 4/7: the goal TOKEN is scaled
+        agent = torch.stack([action, self.self_mlp(proprio), self.object_mlp(object), goal_tok], dim=1)
+        if self.teammate_mlp is None or teammates is None:
+            return agent, None
+        return agent, self.teammate_mlp(teammates)

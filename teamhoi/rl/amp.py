@@ -1,0 +1,415 @@
+"""Masked AMP discriminator learner (spec 6).
+
+Library code: no sockets, no Ray. The single-process trainer calls
+`DiscriminatorLearner.update` directly; the discriminator service (`services/discriminator`)
+wraps the same object. Samplers compute the style reward with a `DiscriminatorPair`
+snapshot (`teamhoi.nn.discriminator`, re-exported here with the pure reward functions).
+
+One update (`DiscriminatorLearner.update(agent_windows, far)`):
+1. draw `demo_refresh` (512) new reference windows into each demo buffer (spec 6; the
+   reference refreshes once per training iteration, its "epoch");
+2. fold the current agent windows, and as many demo windows from the buffer, into each
+   discriminator's input normaliser (D_masked's on masked windows);
+3. `epochs` passes; each minibatch of `minibatch_size` current agent windows is joined by as
+   many replay windows (once the replay holds any) and as many demo windows, and gets one
+   Adam step of the loss below. D_full uses only the agent windows whose 5 frames are all
+   farther than 1.0 m from the table (`far`); D_masked uses all of them, masked (spec 6);
+4. store the current agent windows in the replay buffers (D_full's: the far ones only);
+5. discriminator_version += 1.
+
+Loss of one discriminator on one minibatch (spec 6), agent -> 0 and demo -> 1:
+    L = loss_weight * ( 0.5 (BCE(agent, 0) + BCE(demo, 1))
+                        + gradient_penalty * mean_demo |d logit / d x_norm|^2
+                        + logit_reg * |W_logit|^2 + weight_decay * sum |W|^2 )
+x_norm is the normalised demo input; W are the Linear weights (not biases).
+
+An update without any far agent window leaves D_full unchanged (and reports NaN for it).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-side API)
+    AMP_INPUT_DIM,
+    Discriminator,
+    DiscriminatorPair,
+    StyleReward,
+    blend_style_rewards,
+    build_discriminators,
+    far_from_table,
+    masked_input,
+    style_blend,
+    style_reward_from_logits,
+)
+from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.ppo import clip_gradients, resolve_device
+
+log = logging.getLogger(__name__)
+
+DemoSampler = Callable[[int, np.random.Generator], np.ndarray]  # (count, rng) -> (count, 625)
+
+
+@dataclass
+class DiscriminatorConfig:
+    """Figures of spec 6 (field names match `teamhoi.config.AMPConfig`)."""
+
+    hidden_sizes: tuple[int, ...] = (1024, 512)
+    learning_rate: float = 2e-5
+    adam_eps: float = 1e-8
+    max_grad_norm: float = 1.0  # the reference clips all gradients at 1.0; 0 disables
+    loss_weight: float = 5.0
+    gradient_penalty: float = 5.0
+    logit_reg: float = 0.01
+    weight_decay: float = 1e-4
+    minibatch_size: int = 4096
+    epochs: int = 6
+    replay_size: int = 200_000
+    replay_keep_prob: float = 0.01
+    demo_buffer_size: int = 200_000
+    demo_refresh: int = 512
+    style_reward_scale: float = 2.0
+    far_distance: float = 1.0  # D_full trains on windows whose frames are all beyond this (m)
+    device: str = "cpu"
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
+        self.validate()
+
+    def validate(self) -> None:
+        for name in ("minibatch_size", "epochs", "replay_size", "demo_buffer_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"DiscriminatorConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.replay_keep_prob <= 1.0:
+            raise ValueError(f"DiscriminatorConfig.replay_keep_prob must lie in [0, 1], got {self.replay_keep_prob}")
+        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
+            raise ValueError(f"DiscriminatorConfig.hidden_sizes must be positive widths, got {self.hidden_sizes}")
+        for name in ("learning_rate", "adam_eps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"DiscriminatorConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("max_grad_norm", "loss_weight", "gradient_penalty", "logit_reg", "weight_decay", "demo_refresh"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"DiscriminatorConfig.{name} must be >= 0, got {getattr(self, name)}")
+
+    @classmethod
+    def from_config(cls, section: Any, **overrides: Any) -> "DiscriminatorConfig":
+        """From any object with (some of) these field names, e.g. `TrainConfig.amp`."""
+        names = {f.name for f in fields(cls)}
+        kw = {k: getattr(section, k) for k in names if hasattr(section, k)}
+        kw.update(overrides)
+        return cls(**kw)
+
+
+# ---------------------------------------------------------------------------------------
+# Buffers
+
+
+class WindowBuffer:
+    """Circular buffer of (capacity, dim) float32 windows on one device.
+
+    keep_prob < 1 gives the AMP replay rule (spec 6 / the reference): until `capacity`
+    windows have been stored everything is kept; after that each offered window is kept
+    with probability keep_prob (so the buffer keeps a long memory of old policies). A batch
+    larger than the capacity is subsampled to `capacity` windows first.
+    """
+
+    def __init__(self, capacity: int, dim: int = AMP_INPUT_DIM, keep_prob: float = 1.0, device: torch.device | str = "cpu"):
+        self.capacity, self.dim, self.keep_prob = int(capacity), int(dim), float(keep_prob)
+        self.device = torch.device(device)
+        self.data: torch.Tensor | None = None  # allocated on first store
+        self.size = 0
+        self.head = 0  # next write position
+        self.total_stored = 0  # windows ever written
+
+    def __len__(self) -> int:
+        return self.size
+
+    def store(self, x: torch.Tensor, generator: torch.Generator) -> int:
+        """Offer windows x (N, dim); returns how many were written."""
+        x = x.detach().to(self.device, torch.float32).reshape(-1, self.dim)
+        if self.keep_prob < 1.0 and self.total_stored >= self.capacity and x.shape[0] > 0:
+            keep = torch.rand(x.shape[0], generator=generator) < self.keep_prob
+            x = x[keep.to(self.device)]
+        if x.shape[0] > self.capacity:
+            x = x[torch.randperm(x.shape[0], generator=generator)[: self.capacity].to(self.device)]
+        n = int(x.shape[0])
+        if n == 0:
+            return 0
+        if self.data is None:
+            self.data = torch.empty(self.capacity, self.dim, dtype=torch.float32, device=self.device)
+        idx = (self.head + torch.arange(n, device=self.device)) % self.capacity
+        self.data[idx] = x
+        self.head = (self.head + n) % self.capacity
+        self.size = min(self.capacity, self.size + n)
+        self.total_stored += n
+        return n
+
+    def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """`count` windows drawn uniformly with replacement."""
+        if self.size == 0:
+            raise RuntimeError("WindowBuffer.sample: the buffer is empty")
+        idx = torch.randint(self.size, (count,), generator=generator).to(self.device)
+        return self.data[idx]
+
+    def state_dict(self) -> dict[str, Any]:
+        data = None if self.data is None else self.data[: self.size].cpu().clone()
+        return {"data": data, "size": self.size, "head": self.head, "total_stored": self.total_stored,
+                "capacity": self.capacity}
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        if int(sd["capacity"]) != self.capacity:
+            raise ValueError(f"WindowBuffer.load_state_dict: capacity {sd['capacity']} != configured {self.capacity}")
+        self.size, self.head, self.total_stored = int(sd["size"]), int(sd["head"]), int(sd["total_stored"])
+        self.data = None
+        if sd["data"] is not None:
+            self.data = torch.empty(self.capacity, self.dim, dtype=torch.float32, device=self.device)
+            self.data[: self.size] = sd["data"].to(self.device)
+
+
+# ---------------------------------------------------------------------------------------
+# Loss
+
+
+@dataclass
+class DiscLossTerms:
+    total: torch.Tensor  # loss_weight * (logistic + penalties)
+    logistic: torch.Tensor
+    grad_penalty: torch.Tensor
+    logit_reg: torch.Tensor
+    weight_decay: torch.Tensor
+    agent_logits: torch.Tensor
+    demo_logits: torch.Tensor
+
+
+def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Tensor, cfg: DiscriminatorConfig) -> DiscLossTerms:
+    """The spec-6 loss of one discriminator (module docstring) on raw agent / demo inputs
+    (already masked for D_masked)."""
+    agent_logits = disc(agent)
+    demo_norm = disc.normalize(demo).detach().requires_grad_(True)
+    demo_logits = disc.logits_from_normalized(demo_norm)
+    # BCE with logits: target 0 -> softplus(l); target 1 -> softplus(-l).
+    logistic = 0.5 * (F.softplus(agent_logits).mean() + F.softplus(-demo_logits).mean())
+    (grad,) = torch.autograd.grad(demo_logits.sum(), demo_norm, create_graph=True)
+    gp = grad.square().sum(dim=-1).mean()
+    logit_reg = disc.logit.weight.square().sum()
+    wd = torch.stack([w.square().sum() for w in disc.weight_tensors()]).sum()
+    total = cfg.loss_weight * (logistic + cfg.gradient_penalty * gp + cfg.logit_reg * logit_reg + cfg.weight_decay * wd)
+    return DiscLossTerms(total, logistic, gp, logit_reg, wd, agent_logits.detach(), demo_logits.detach())
+
+
+# ---------------------------------------------------------------------------------------
+# Stats
+
+
+@dataclass
+class DiscriminatorStats:
+    """One update. `_full` / `_masked` suffixes name the discriminator; NaN = not trained."""
+
+    discriminator_version: int
+    loss_full: float
+    loss_masked: float
+    logistic_full: float
+    logistic_masked: float
+    grad_penalty_full: float
+    grad_penalty_masked: float
+    agent_accuracy_full: float  # fraction of agent windows with logit < 0
+    agent_accuracy_masked: float
+    demo_accuracy_full: float  # fraction of demo windows with logit > 0
+    demo_accuracy_masked: float
+    agent_logit_full: float  # mean logits
+    agent_logit_masked: float
+    demo_logit_full: float
+    demo_logit_masked: float
+    samples_full: int  # current agent windows D_full trained on (the far ones)
+    samples_masked: int
+    replay_size_full: int
+    replay_size_masked: int
+    steps_full: int
+    steps_masked: int
+    update_seconds: float
+    samples_per_s: float  # current agent windows / update_seconds
+
+    def to_flat_dict(self, prefix: str = "amp/") -> dict[str, float]:
+        return {f"{prefix}{f.name}": float(getattr(self, f.name)) for f in fields(self)}
+
+
+# ---------------------------------------------------------------------------------------
+# Learner
+
+
+class DiscriminatorLearner:
+    """Trains D_full and D_masked (spec 6); owns their optimisers, buffers and version.
+
+    learner = DiscriminatorLearner(DiscriminatorConfig(...), demo_full=ds_far.sample_windows,
+                                   demo_masked=ds_near.sample_windows)
+    stats = learner.update(agent_windows (N, 625), far (N,) bool)   # or update_from_chunks
+    blob = learner.inference_state_dict()     # DiscriminatorPair weights for samplers
+    learner.state_dict() / load_state_dict()  # networks, optimisers, buffers, RNGs, version
+
+    demo_full / demo_masked: (count, rng) -> (count, 625) raw (un-masked) reference windows
+    of the far-table and near-table sets; the learner masks D_masked's itself. Both demo
+    buffers are filled to `demo_buffer_size` at construction.
+    """
+
+    def __init__(self, cfg: DiscriminatorConfig, demo_full: DemoSampler, demo_masked: DemoSampler):
+        self.cfg = cfg
+        self.device = resolve_device(cfg.device)
+        self.model = DiscriminatorPair(cfg.hidden_sizes, cfg.style_reward_scale).to(self.device)
+        self.opt_full = torch.optim.Adam(self.model.full.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps)
+        self.opt_masked = torch.optim.Adam(self.model.masked.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps)
+        self.demo_full, self.demo_masked = demo_full, demo_masked
+        self.generator = torch.Generator(device="cpu")
+        self.generator.manual_seed(int(cfg.seed))
+        self.rng = np.random.default_rng(int(cfg.seed))  # demo sampling
+        self.replay_full = WindowBuffer(cfg.replay_size, AMP_INPUT_DIM, cfg.replay_keep_prob, self.device)
+        self.replay_masked = WindowBuffer(cfg.replay_size, AMP_INPUT_DIM, cfg.replay_keep_prob, self.device)
+        self.demo_buf_full = WindowBuffer(cfg.demo_buffer_size, AMP_INPUT_DIM, 1.0, self.device)
+        self.demo_buf_masked = WindowBuffer(cfg.demo_buffer_size, AMP_INPUT_DIM, 1.0, self.device)
+        self._refill_demos(cfg.demo_buffer_size)
+        self.discriminator_version = 0
+
+    # -- demos ---------------------------------------------------------------------------
+    def _draw(self, sampler: DemoSampler, count: int, masked: bool) -> torch.Tensor:
+        w = np.asarray(sampler(count, self.rng), dtype=np.float32)
+        if w.shape != (count, AMP_INPUT_DIM):
+            raise ValueError(f"demo sampler returned shape {w.shape}, expected ({count}, {AMP_INPUT_DIM})")
+        x = torch.from_numpy(w).to(self.device)
+        return masked_input(x) if masked else x
+
+    def _refill_demos(self, count: int) -> None:
+        if count <= 0:
+            return
+        self.demo_buf_full.store(self._draw(self.demo_full, count, masked=False), self.generator)
+        self.demo_buf_masked.store(self._draw(self.demo_masked, count, masked=True), self.generator)
+
+    # -- update --------------------------------------------------------------------------
+    def update_from_chunks(self, chunks: Sequence[RolloutChunk]) -> DiscriminatorStats:
+        """All AMP windows of the chunks (spec 6: every agent step is a sample)."""
+        ws, ds = [], []
+        for c in chunks:
+            if c.amp_windows is None or c.np_dist_windows is None:
+                raise ValueError(f"chunk (team_size={c.team_size}, table={c.table}) has no AMP windows (mover body?)")
+            ws.append(np.asarray(c.amp_windows, np.float32).reshape(-1, AMP_INPUT_DIM))
+            ds.append(np.asarray(c.np_dist_windows, np.float32).reshape(ws[-1].shape[0], -1))
+        windows = torch.from_numpy(np.concatenate(ws))
+        far = far_from_table(torch.from_numpy(np.concatenate(ds)), self.cfg.far_distance)
+        return self.update(windows, far)
+
+    def update(self, agent_windows: torch.Tensor | np.ndarray, far: torch.Tensor | np.ndarray) -> DiscriminatorStats:
+        """agent_windows (N, 625) raw; far (N,) bool = all 5 frames beyond far_distance."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        x = torch.as_tensor(agent_windows, dtype=torch.float32).to(self.device).reshape(-1, AMP_INPUT_DIM)
+        far = torch.as_tensor(far, dtype=torch.bool).to(self.device).reshape(-1)
+        if far.shape[0] != x.shape[0]:
+            raise ValueError(f"DiscriminatorLearner.update: {x.shape[0]} windows but {far.shape[0]} far flags")
+        self.model.train()
+        self._refill_demos(cfg.demo_refresh)
+        x_full = x[far]
+        x_masked = masked_input(x)
+        self._update_normalizer(self.model.full, x_full, self.demo_buf_full)
+        self._update_normalizer(self.model.masked, x_masked, self.demo_buf_masked)
+        res_full = self._train_one(self.model.full, self.opt_full, x_full, self.replay_full, self.demo_buf_full, masked=False)
+        res_masked = self._train_one(
+            self.model.masked, self.opt_masked, x_masked, self.replay_masked, self.demo_buf_masked, masked=True
+        )
+        self.replay_full.store(x_full, self.generator)
+        self.replay_masked.store(x, self.generator)  # raw windows; masked when sampled
+        self.discriminator_version += 1
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        dt = time.perf_counter() - t0
+        return DiscriminatorStats(
+            discriminator_version=self.discriminator_version,
+            **{f"{k}_full": v for k, v in res_full.items()},
+            **{f"{k}_masked": v for k, v in res_masked.items()},
+            samples_full=int(x_full.shape[0]),
+            samples_masked=int(x.shape[0]),
+            replay_size_full=len(self.replay_full),
+            replay_size_masked=len(self.replay_masked),
+            update_seconds=dt,
+            samples_per_s=x.shape[0] / dt,
+        )
+
+    def _update_normalizer(self, disc: Discriminator, agent: torch.Tensor, demo_buf: WindowBuffer) -> None:
+        if agent.shape[0] == 0:
+            return
+        demo = demo_buf.sample(agent.shape[0], self.generator)
+        disc.normalizer.update(torch.cat([agent, demo]))
+
+    def _train_one(self, disc, opt, agent_cur, replay: WindowBuffer, demo_buf: WindowBuffer, masked: bool) -> dict[str, float]:
+        cfg = self.cfg
+        N = int(agent_cur.shape[0])
+        keys = ("loss", "logistic", "grad_penalty", "agent_accuracy", "demo_accuracy", "agent_logit", "demo_logit")
+        sums = dict.fromkeys(keys, 0.0)
+        steps = 0
+        if N > 0:
+            num_mb = max(1, math.ceil(N / cfg.minibatch_size))
+            for _ in range(cfg.epochs):
+                perm = torch.randperm(N, generator=self.generator).to(self.device)
+                for idx in torch.tensor_split(perm, num_mb):
+                    agent = agent_cur[idx]
+                    if len(replay) > 0:
+                        rep = replay.sample(agent.shape[0], self.generator)
+                        agent = torch.cat([agent, masked_input(rep) if masked else rep])
+                    demo = demo_buf.sample(agent.shape[0], self.generator)
+                    terms = discriminator_loss(disc, agent, demo, cfg)
+                    opt.zero_grad(set_to_none=True)
+                    terms.total.backward()
+                    clip_gradients(disc.parameters(), cfg.max_grad_norm)
+                    opt.step()
+                    sums["loss"] += float(terms.total.detach())
+                    sums["logistic"] += float(terms.logistic.detach())
+                    sums["grad_penalty"] += float(terms.grad_penalty.detach())
+                    sums["agent_accuracy"] += float((terms.agent_logits < 0).float().mean())
+                    sums["demo_accuracy"] += float((terms.demo_logits > 0).float().mean())
+                    sums["agent_logit"] += float(terms.agent_logits.mean())
+                    sums["demo_logit"] += float(terms.demo_logits.mean())
+                    steps += 1
+        out = {k: (v / steps if steps else float("nan")) for k, v in sums.items()}
+        out["steps"] = steps
+        return out
+
+    # -- weights -------------------------------------------------------------------------
+    def inference_state_dict(self) -> dict[str, torch.Tensor]:
+        """DiscriminatorPair weights + normalisers (CPU): samplers load it with
+        `DiscriminatorPair.load_state_dict` (or `build_discriminators(cfg)` then load)."""
+        return self.model.inference_state_dict()
+
+    def state_dict(self, include_buffers: bool = True) -> dict[str, Any]:
+        """For a bit-exact resume include the buffers (up to ~4 x 500 MB at paper sizes)."""
+        sd: dict[str, Any] = {
+            "model": self.model.state_dict(),
+            "opt_full": self.opt_full.state_dict(),
+            "opt_masked": self.opt_masked.state_dict(),
+            "generator": self.generator.get_state(),
+            "rng": self.rng.bit_generator.state,
+            "discriminator_version": self.discriminator_version,
+        }
+        if include_buffers:
+            for name in ("replay_full", "replay_masked", "demo_buf_full", "demo_buf_masked"):
+                sd[name] = getattr(self, name).state_dict()
+        return sd
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        self.model.load_state_dict(sd["model"])
+        self.opt_full.load_state_dict(sd["opt_full"])
+        self.opt_masked.load_state_dict(sd["opt_masked"])
+        self.generator.set_state(sd["generator"])
+        self.rng.bit_generator.state = sd["rng"]
+        self.discriminator_version = int(sd["discriminator_version"])
+        for name in ("replay_full", "replay_masked", "demo_buf_full", "demo_buf_masked"):
+            if name in sd:
+                getattr(self, name).load_state_dict(sd[name])
+            else:
+                log.warning("DiscriminatorLearner.load_state_dict: no %s in the checkpoint; keeping the current buffer", name)

@@ -1,0 +1,427 @@
+"""PPO learner of TeamHOI (spec 8): GAE per chunk, per-team-size advantage normalisation,
+clipped surrogate, normalised value loss, action-bounds loss, Adam with grad-norm clipping.
+
+Library code: no sockets, no Ray. The single-process trainer calls `PPOLearner.update`
+directly; the learner service (`services/learner`) wraps the same object.
+
+Order of one update (`PPOLearner.update(chunks)`):
+1. per chunk: GAE on the combined reward with the chunk's de-normalised values (spec 8);
+2. flatten every (t, env, agent) into one agent sample (spec 8: each agent is a sample);
+3. normalise advantages per team size (or globally / not, `advantage_norm`);
+4. fold this update's returns into the value normaliser, then normalise returns;
+5. `epochs` passes of shuffled minibatches of the loss below;
+6. fold this update's raw observations into the observation normaliser. This happens AFTER
+   the epochs so the first minibatch's probability ratio is exactly 1 (the samplers used the
+   same normaliser), i.e. the clipped objective sees only the parameter change;
+7. policy_version += 1.
+
+Loss per minibatch (spec 8):
+    L = L_clip + critic_coef * mean((V_n - R_n)^2) + bounds_loss_coef * L_bounds
+with L_clip = mean(max(-A r, -A clip(r, 1 - eps, 1 + eps))), r = exp(logp - logp_old),
+L_bounds = mean_b sum_a (relu(mu - 1)^2 + relu(-1 - mu)^2); no entropy bonus (the std is
+fixed, spec 7).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+import torch
+
+from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, PolicyInput, concat_inputs, flatten_agent_obs
+from teamhoi.rl.advantages import ADVANTAGE_NORMS, compute_gae, group_mean_std, normalize_advantages
+from teamhoi.rl.batch import RolloutChunk
+
+log = logging.getLogger(__name__)
+
+DEVICES = ("cpu", "cuda", "auto")
+
+
+def resolve_device(device: str) -> torch.device:
+    """'cpu', 'cuda', 'cuda:N' or 'auto' (cuda when available, else cpu; logged)."""
+    if device == "auto":
+        chosen = "cuda" if torch.cuda.is_available() else "cpu"
+        log.info("device 'auto' resolved to %s", chosen)
+        return torch.device(chosen)
+    if device == "cpu" or device.startswith("cuda"):
+        if device.startswith("cuda") and not torch.cuda.is_available():
+            raise ValueError(f"device={device!r} requested but CUDA is not available; use 'cpu' or 'auto'")
+        return torch.device(device)
+    raise ValueError(f"device must be one of {list(DEVICES)} (or 'cuda:N'), got {device!r}")
+
+
+@dataclass
+class PPOConfig:
+    """Figures of spec 8 (defaults = the paper's stage 1 / stage 1+2; fine-tune uses
+    minibatch_size 8192)."""
+
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip: float = 0.2
+    epochs: int = 6
+    minibatch_size: int = 16384
+    learning_rate: float = 2e-5
+    adam_eps: float = 1e-8
+    max_grad_norm: float = 1.0  # 0 disables clipping
+    critic_coef: float = 5.0
+    bounds_loss_coef: float = 10.0
+    bounds_soft_limit: float = 1.0  # penalise action means outside [-1, 1]
+    advantage_norm: str = "team_size"  # team_size | global | none
+    device: str = "cpu"  # cpu | cuda | cuda:N | auto
+    seed: int = 0  # minibatch shuffling
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if self.advantage_norm not in ADVANTAGE_NORMS:
+            raise ValueError(f"PPOConfig.advantage_norm must be one of {list(ADVANTAGE_NORMS)}, got {self.advantage_norm!r}")
+        if not (self.device in DEVICES or self.device.startswith("cuda:")):
+            raise ValueError(f"PPOConfig.device must be one of {list(DEVICES)} or 'cuda:N', got {self.device!r}")
+        for name in ("epochs", "minibatch_size"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("clip", "learning_rate", "adam_eps"):
+            if not float(getattr(self, name)) > 0:
+                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.max_grad_norm < 0 or self.critic_coef < 0 or self.bounds_loss_coef < 0:
+            raise ValueError("PPOConfig.max_grad_norm, critic_coef and bounds_loss_coef must be >= 0")
+        if not (0.0 <= self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
+            raise ValueError(f"PPOConfig.gamma and gae_lambda must lie in [0, 1], got {self.gamma}, {self.gae_lambda}")
+
+    @classmethod
+    def from_config(cls, section: Any, **overrides: Any) -> "PPOConfig":
+        """Build from any object with (some of) these field names, e.g. the run config's
+        `TrainConfig.ppo` (teamhoi.config); fields absent there keep their defaults unless
+        given in `overrides` (e.g. advantage_norm=..., device=..., seed=...)."""
+        names = {f.name for f in fields(cls)}
+        kw = {k: getattr(section, k) for k in names if hasattr(section, k)}
+        kw.update(overrides)
+        return cls(**kw)
+
+
+# ---------------------------------------------------------------------------------------
+# Loss terms (pure functions, one per term of spec 8)
+
+
+def clipped_surrogate_loss(log_probs: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor, clip: float) -> torch.Tensor:
+    """mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = exp(logp - logp_old)."""
+    ratio = torch.exp(log_probs - old_log_probs)
+    return torch.maximum(-advantages * ratio, -advantages * ratio.clamp(1.0 - clip, 1.0 + clip)).mean()
+
+
+def value_loss(values_normalized: torch.Tensor, returns_normalized: torch.Tensor) -> torch.Tensor:
+    """mean((V - R)^2) in normalised value units (no value clipping)."""
+    return (values_normalized - returns_normalized).square().mean()
+
+
+def action_bounds_loss(mean: torch.Tensor, soft_limit: float = 1.0) -> torch.Tensor:
+    """mean over samples of sum over action dims of relu(mu - l)^2 + relu(-l - mu)^2."""
+    high = torch.clamp_min(mean - soft_limit, 0.0).square()
+    low = torch.clamp_max(mean + soft_limit, 0.0).square()
+    return (high + low).sum(-1).mean()
+
+
+def approx_kl(log_probs: torch.Tensor, old_log_probs: torch.Tensor) -> torch.Tensor:
+    """k3 estimator of KL(old || new): mean((r - 1) - log r); >= 0, unbiased."""
+    log_ratio = log_probs - old_log_probs
+    return (torch.exp(log_ratio) - 1.0 - log_ratio).mean()
+
+
+def clip_fraction(log_probs: torch.Tensor, old_log_probs: torch.Tensor, clip: float) -> torch.Tensor:
+    return ((torch.exp(log_probs - old_log_probs) - 1.0).abs() > clip).float().mean()
+
+
+def explained_variance(values: torch.Tensor, returns: torch.Tensor) -> float:
+    """1 - Var(R - V) / Var(R); nan when the returns are constant."""
+    var_r = returns.var()
+    if float(var_r) == 0.0:
+        return float("nan")
+    return float(1.0 - (returns - values).var() / var_r)
+
+
+def clip_gradients(params, max_norm: float) -> torch.Tensor:
+    """Clip the global gradient norm to max_norm (0: no clipping); returns the pre-clip norm."""
+    params = [p for p in params if p.grad is not None]
+    if max_norm > 0:
+        return torch.nn.utils.clip_grad_norm_(params, max_norm)
+    return torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad) for p in params]))
+
+
+@dataclass
+class PPOLosses:
+    total: torch.Tensor
+    policy: torch.Tensor
+    value: torch.Tensor
+    bounds: torch.Tensor
+
+
+def ppo_loss(
+    log_probs: torch.Tensor,
+    old_log_probs: torch.Tensor,
+    advantages: torch.Tensor,
+    values_normalized: torch.Tensor,
+    returns_normalized: torch.Tensor,
+    mean: torch.Tensor,
+    cfg: PPOConfig,
+) -> PPOLosses:
+    """The full minibatch loss of spec 8 (see the module docstring)."""
+    pol = clipped_surrogate_loss(log_probs, old_log_probs, advantages, cfg.clip)
+    val = value_loss(values_normalized, returns_normalized)
+    bnd = action_bounds_loss(mean, cfg.bounds_soft_limit)
+    total = pol + cfg.critic_coef * val + cfg.bounds_loss_coef * bnd
+    return PPOLosses(total, pol, val, bnd)
+
+
+# ---------------------------------------------------------------------------------------
+# Stats
+
+
+@dataclass
+class PPOStats:
+    """What one update did. Per-team-size dicts are keyed by team size n."""
+
+    policy_version: int  # version AFTER this update
+    policy_loss: float
+    value_loss: float
+    bounds_loss: float
+    total_loss: float
+    approx_kl: float
+    clip_fraction: float
+    explained_variance: float
+    grad_norm: float  # mean pre-clip global grad norm over minibatches
+    advantage_mean_before: dict[int, float]
+    advantage_std_before: dict[int, float]
+    advantage_mean_after: dict[int, float]
+    advantage_std_after: dict[int, float]
+    return_mean: dict[int, float]
+    samples_per_team_size: dict[int, int]
+    samples: int  # agent samples in the update
+    minibatches: int  # optimiser steps taken
+    update_seconds: float
+    samples_per_s: float  # agent samples consumed per second (samples / update_seconds)
+    sample_passes_per_s: float  # samples * epochs / update_seconds
+
+    def to_flat_dict(self, prefix: str = "ppo/") -> dict[str, float]:
+        """Scalar view for loggers / metrics: per-team-size entries as '<name>/n<k>'."""
+        out: dict[str, float] = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, dict):
+                for n, x in v.items():
+                    out[f"{prefix}{f.name}/n{n}"] = float(x)
+            else:
+                out[f"{prefix}{f.name}"] = float(v)
+        return out
+
+
+# ---------------------------------------------------------------------------------------
+# Batch preparation
+
+
+@dataclass
+class PPOBatch:
+    """Every agent sample of one update, flattened, on the learner device."""
+
+    obs: PolicyInput
+    actions: torch.Tensor  # (N, A)
+    old_log_probs: torch.Tensor  # (N,)
+    old_values: torch.Tensor  # (N,) de-normalised
+    advantages: torch.Tensor  # (N,) raw GAE advantages
+    returns: torch.Tensor  # (N,) de-normalised
+    team_sizes: torch.Tensor  # (N,) int64
+
+    @property
+    def size(self) -> int:
+        return int(self.actions.shape[0])
+
+
+def _check_chunk(c: RolloutChunk, action_dim: int) -> None:
+    T, E, n = c.actions.shape[:3]
+    if n != c.team_size:
+        raise ValueError(f"RolloutChunk.team_size={c.team_size} but actions have n={n} (shape {c.actions.shape})")
+    if c.actions.shape[3] != action_dim:
+        raise ValueError(f"RolloutChunk.actions width {c.actions.shape[3]} != NetworkConfig.action_dim {action_dim}")
+    expect = {"log_probs": (T, E, n), "values": (T, E, n), "rewards": (T, E, n), "dones": (T, E), "bootstrap_values": (E, n)}
+    for name, shape in expect.items():
+        got = tuple(np.shape(getattr(c, name)))
+        if got != shape:
+            raise ValueError(f"RolloutChunk.{name} has shape {got}, expected {shape}")
+    if c.obs_teammates.shape[:4] != (T, E, n, n - 1):
+        raise ValueError(f"RolloutChunk.obs_teammates has shape {c.obs_teammates.shape}, expected ({T}, {E}, {n}, {n - 1}, 9)")
+
+
+def build_batch(chunks: Sequence[RolloutChunk], cfg: PPOConfig, action_dim: int, device: torch.device) -> PPOBatch:
+    """GAE per chunk (spec 8) and flattening of all chunks into agent samples."""
+    if not chunks:
+        raise ValueError("PPOLearner.update: no chunks")
+    parts: list[dict[str, Any]] = []
+    inputs: list[PolicyInput] = []
+    for c in chunks:
+        _check_chunk(c, action_dim)
+        adv, ret = compute_gae(c.rewards, c.values, c.dones, c.bootstrap_values, cfg.gamma, cfg.gae_lambda)
+        A = c.actions.shape[-1]
+        inputs.append(flatten_agent_obs(c.obs_proprio, c.obs_object, c.obs_goal, c.obs_teammates, device=device))
+        parts.append(
+            dict(
+                actions=np.asarray(c.actions, np.float32).reshape(-1, A),
+                old_log_probs=np.asarray(c.log_probs, np.float32).reshape(-1),
+                old_values=np.asarray(c.values, np.float32).reshape(-1),
+                advantages=adv.reshape(-1),
+                returns=ret.reshape(-1),
+                team_sizes=np.full(adv.size, c.team_size, dtype=np.int64),
+            )
+        )
+
+    def cat(name):
+        return torch.as_tensor(np.concatenate([p[name] for p in parts]), device=device)
+
+    return PPOBatch(
+        obs=concat_inputs(inputs),
+        actions=cat("actions"),
+        old_log_probs=cat("old_log_probs"),
+        old_values=cat("old_values"),
+        advantages=cat("advantages"),
+        returns=cat("returns"),
+        team_sizes=cat("team_sizes"),
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# Learner
+
+
+class PPOLearner:
+    """Owns the actor-critic, its Adam optimiser and the update counter (policy_version).
+
+    learner = PPOLearner(NetworkConfig(...), PPOConfig(...))
+    stats = learner.update(chunks)            # list[RolloutChunk] of any team sizes
+    blob = learner.inference_state_dict()     # for samplers: ActorCritic.load_inference_state_dict
+    ckpt = learner.state_dict(); learner.load_state_dict(ckpt)   # bit-exact resume
+    """
+
+    def __init__(self, net_cfg: NetworkConfig, cfg: PPOConfig | None = None, model: ActorCritic | None = None):
+        self.net_cfg = net_cfg
+        self.cfg = cfg or PPOConfig()
+        self.device = resolve_device(self.cfg.device)
+        self.model = (model or ActorCritic(net_cfg)).to(self.device)
+        if self.model.value_normalizer is None:
+            log.info("NetworkConfig.value_norm is False: the critic learns raw returns")
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate, eps=self.cfg.adam_eps)
+        # CPU generator: the same shuffles on any device, and its state is checkpointed.
+        self.generator = torch.Generator(device="cpu")
+        self.generator.manual_seed(int(self.cfg.seed))
+        self.policy_version = 0
+
+    # -- update --------------------------------------------------------------------------
+    def update(self, chunks: Sequence[RolloutChunk]) -> PPOStats:
+        t0 = time.perf_counter()
+        batch = build_batch(chunks, self.cfg, self.net_cfg.action_dim, self.device)
+        return self.update_batch(batch, t0)
+
+    def update_batch(self, batch: PPOBatch, t0: float | None = None) -> PPOStats:
+        t0 = time.perf_counter() if t0 is None else t0
+        cfg, model = self.cfg, self.model
+        model.train()
+        N = batch.size
+
+        before = group_mean_std(batch.advantages, batch.team_sizes)
+        adv = normalize_advantages(batch.advantages, batch.team_sizes, cfg.advantage_norm)
+        after = group_mean_std(adv, batch.team_sizes)
+        ret_stats = group_mean_std(batch.returns, batch.team_sizes)
+        ev = explained_variance(batch.old_values, batch.returns)
+
+        if model.value_normalizer is not None:
+            model.value_normalizer.update(batch.returns)
+        returns_n = model.normalize_value(batch.returns)
+        obs = model.prepare(batch.obs)  # pad once for "zero" mode
+
+        num_mb = max(1, math.ceil(N / cfg.minibatch_size))
+        sums = dict(policy=0.0, value=0.0, bounds=0.0, total=0.0, kl=0.0, clipfrac=0.0, grad=0.0)
+        steps = 0
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(N, generator=self.generator).to(self.device)
+            for idx in torch.tensor_split(perm, num_mb):
+                logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
+                old = batch.old_log_probs[idx]
+                losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg)
+                self.optimizer.zero_grad(set_to_none=True)
+                losses.total.backward()
+                grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                with torch.no_grad():
+                    sums["policy"] += float(losses.policy)
+                    sums["value"] += float(losses.value)
+                    sums["bounds"] += float(losses.bounds)
+                    sums["total"] += float(losses.total)
+                    sums["kl"] += float(approx_kl(logp, old))
+                    sums["clipfrac"] += float(clip_fraction(logp, old, cfg.clip))
+                    sums["grad"] += float(grad)
+                steps += 1
+
+        model.update_obs_normalizer(batch.obs)
+        self.policy_version += 1
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        dt = time.perf_counter() - t0
+        m = {k: v / steps for k, v in sums.items()}
+        return PPOStats(
+            policy_version=self.policy_version,
+            policy_loss=m["policy"],
+            value_loss=m["value"],
+            bounds_loss=m["bounds"],
+            total_loss=m["total"],
+            approx_kl=m["kl"],
+            clip_fraction=m["clipfrac"],
+            explained_variance=ev,
+            grad_norm=m["grad"],
+            advantage_mean_before={n: s[0] for n, s in before.items()},
+            advantage_std_before={n: s[1] for n, s in before.items()},
+            advantage_mean_after={n: s[0] for n, s in after.items()},
+            advantage_std_after={n: s[1] for n, s in after.items()},
+            return_mean={n: s[0] for n, s in ret_stats.items()},
+            samples_per_team_size={n: s[2] for n, s in before.items()},
+            samples=N,
+            minibatches=steps,
+            update_seconds=dt,
+            samples_per_s=N / dt,
+            sample_passes_per_s=N * cfg.epochs / dt,
+        )
+
+    # -- weights -------------------------------------------------------------------------
+    def inference_state_dict(self) -> dict[str, torch.Tensor]:
+        """Actor, critic and normalisers (CPU tensors): what samplers load into an
+        `ActorCritic(net_cfg)` with `load_inference_state_dict`."""
+        return self.model.inference_state_dict()
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything for a bit-exact resume: networks + normalisers, optimiser, shuffling
+        generator, policy_version, and the configs (checked on load)."""
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "generator": self.generator.get_state(),
+            "policy_version": self.policy_version,
+            "network_config": asdict(self.net_cfg),
+        }
+
+    def load_state_dict(self, sd: dict[str, Any]) -> None:
+        saved = sd.get("network_config")
+        if saved is not None:
+            saved_cfg = NetworkConfig.from_dict(saved)
+            if asdict(saved_cfg) != asdict(self.net_cfg):
+                diff = {k: (v, getattr(self.net_cfg, k)) for k, v in asdict(saved_cfg).items() if getattr(self.net_cfg, k) != v}
+                # goal_multiplier is a stage setting, not an architectural one.
+                diff.pop("goal_multiplier", None)
+                if diff:
+                    raise ValueError(f"PPOLearner.load_state_dict: network config differs (saved, current): {diff}")
+        self.model.load_state_dict(sd["model"])
+        self.optimizer.load_state_dict(sd["optimizer"])
+        self.generator.set_state(sd["generator"])
+        self.policy_version = int(sd["policy_version"])

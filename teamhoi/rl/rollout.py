@@ -1,0 +1,373 @@
+"""The sampler: env groups + an inference copy of the policy + a discriminator snapshot ->
+one `RolloutChunk` per env group per iteration (ARCHITECTURE "data flow"; INTERFACES
+"rl/rollout.py").
+
+Used unchanged by the single-process trainer (`teamhoi.train.single_process`) and by the
+Ray rollout actor (services/actor), which only moves weights in and chunks out: no Ray,
+sockets or files here.
+
+Environment groups: one `CarryEnv` per (team size, table) of the config, each with
+`envs.envs_per_group` environments. Every control step all agents of all groups are
+evaluated in ONE batched forward pass (teammate tokens padded to the largest team in the
+batch with a key-padding mask, or zero-padded to `network.max_team_size` in "zero" mode,
+spec 7), then actions are split back and each group is stepped.
+
+Rewards (spec 5, 6): combined r = w_task r_task + w_style r_style with the config's
+weights (0.5 / 0.5). The style reward is the spec-6 blend of D_full on the full AMP window
+and D_masked on the arm-masked window, computed with the discriminator snapshot the
+sampler was last given (its version is stamped on every chunk). The mover body has no AMP
+features: its style reward is 0 and its chunks carry `amp_windows=None`, and the config
+sets the combined reward to the task reward (ppo.task_reward_weight=1, style weight 0).
+
+Determinism: env seeds are derived from (config seed, actor index, group index), and the
+action noise comes from the sampler's own `torch.Generator`; nothing reads global RNGs.
+`state_dict()` captures environments mid-episode (pickled whole, MuJoCo data included),
+the pending observations, the generator and the metric accumulators, so a restored
+sampler continues bit-exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+import pickle
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from teamhoi.config import TrainConfig
+from teamhoi.rl.batch import RolloutChunk
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GroupSpec:
+    team_size: int
+    table: str
+    num_envs: int
+
+
+def group_specs(cfg: TrainConfig, team_sizes: list[int] | None = None,
+                num_envs: int | None = None) -> list[GroupSpec]:
+    """The (team size, table) groups of a config, team size major."""
+    sizes = cfg.envs.team_sizes if team_sizes is None else team_sizes
+    e = cfg.envs.envs_per_group if num_envs is None else num_envs
+    return [GroupSpec(n, t, e) for n in sizes for t in cfg.envs.tables]
+
+
+def env_seed(base_seed: int, actor_index: int, group_index: int) -> int:
+    """Distinct, reproducible seed per (run seed, actor, group)."""
+    return int((base_seed * 1_000_003 + actor_index * 10_007 + group_index * 101 + 17) % (2**31 - 1))
+
+
+@dataclass
+class SampleResult:
+    """What one `Sampler.collect()` returns."""
+
+    chunks: list[RolloutChunk]
+    metrics: dict[str, float]  # reward-term means, episode statistics, timing (for logging)
+    agent_steps: int
+    episodes: list[Any] = field(default_factory=list)  # EpisodeMetrics of finished episodes
+
+
+class Sampler:
+    """Steps env groups with batched policy inference; see the module docstring.
+
+    Parameters
+    ----------
+    cfg: the run config (envs, network, ppo reward weights, amp).
+    actor_index: distinguishes the env seeds of several samplers of one run (Ray actors).
+    team_sizes / num_envs: override the config's groups (evaluation at other team sizes).
+    """
+
+    def __init__(self, cfg: TrainConfig, actor_index: int = 0, team_sizes: list[int] | None = None,
+                 num_envs: int | None = None, episode_length: int | None = None, seed: int | None = None):
+        from teamhoi.task.env import CarryEnv, EnvConfig
+
+        self.cfg = cfg
+        self.actor_index = actor_index
+        base_seed = cfg.seed if seed is None else seed
+        self.groups = group_specs(cfg, team_sizes, num_envs)
+        ep_len = cfg.envs.episode_length if episode_length is None else episode_length
+        self.envs = [
+            CarryEnv(EnvConfig(team_size=g.team_size, table=g.table, stage=cfg.envs.stage, num_envs=g.num_envs,
+                               body=cfg.envs.body, seed=env_seed(base_seed, actor_index, i), episode_length=ep_len))
+            for i, g in enumerate(self.groups)
+        ]
+        self.obs_dims = self.envs[0].obs_dims
+        self.action_dim = int(self.envs[0].action_dim)
+        self.use_amp = bool(cfg.amp.enabled) and cfg.envs.body == "humanoid"
+        self.max_team = max(g.team_size for g in self.groups)
+        if cfg.network.max_team_size < self.max_team:
+            raise ValueError(f"network.max_team_size={cfg.network.max_team_size} is smaller than the largest "
+                             f"team of this sampler ({self.max_team}); raise network.max_team_size")
+        self.pad_teammates = self.max_team - 1
+        self.generator = torch.Generator().manual_seed(env_seed(base_seed, actor_index, 999_983))
+        self.policy = build_inference_policy(cfg, self.obs_dims, self.action_dim)
+        self.discriminators = build_inference_discriminators(cfg) if self.use_amp else None
+        self.policy_version = 0
+        self.discriminator_version = 0
+        self._pending = [env.reset() for env in self.envs]  # EnvStep whose obs are the next inputs
+        self._episode_return = [np.zeros((g.num_envs, g.team_size), np.float64) for g in self.groups]
+
+    # ------------------------------------------------------------------ weights
+    def set_policy(self, state_dict: dict[str, torch.Tensor], version: int) -> None:
+        """Load the learner's exported inference weights (actor, critic, normalisers)."""
+        self.policy.load_inference_state_dict(state_dict)
+        self.policy_version = int(version)
+
+    def set_discriminators(self, state_dict: dict[str, torch.Tensor] | None, version: int) -> None:
+        if self.discriminators is not None and state_dict is not None:
+            self.discriminators.load_state_dict(state_dict)
+        self.discriminator_version = int(version)
+
+    # ------------------------------------------------------------------ batching helpers
+    def _flat_obs(self):
+        """The pending observations of every group as ONE agent batch (teammates padded with
+        a mask to the largest team; the model pads further in 'zero' mode) + each group's
+        (start, stop) rows."""
+        from teamhoi.nn.actor_critic import pack_observations
+
+        inp = pack_observations([s.obs for s in self._pending], pad_to=self.pad_teammates)
+        spans, start = [], 0
+        for g in self.groups:
+            spans.append((start, start + g.num_envs * g.team_size))
+            start = spans[-1][1]
+        return inp, spans
+
+    @torch.no_grad()
+    def _infer(self, deterministic: bool):
+        inp, spans = self._flat_obs()
+        out = self.policy.act(inp, generator=self.generator, deterministic=deterministic)
+        return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
+
+    @torch.no_grad()
+    def _values(self):
+        inp, spans = self._flat_obs()
+        return self.policy.value(inp).numpy(), spans
+
+    @torch.no_grad()
+    def _style_rewards(self, steps) -> list[np.ndarray]:
+        """Spec 6 blended style reward per group, (E, n), from the post-step AMP windows."""
+        if not self.use_amp:
+            return [np.zeros((g.num_envs, g.team_size), np.float32) for g in self.groups]
+        windows = np.concatenate([s.amp_window.reshape(-1, 625) for s in steps], axis=0)
+        np_dist = np.concatenate([s.np_dist_window.reshape(-1, s.np_dist_window.shape[-1]) for s in steps], axis=0)
+        r = self.discriminators.style_reward(torch.from_numpy(windows), torch.from_numpy(np_dist)).numpy()
+        out, start = [], 0
+        for g in self.groups:
+            B = g.num_envs * g.team_size
+            out.append(r[start:start + B].reshape(g.num_envs, g.team_size).astype(np.float32))
+            start += B
+        return out
+
+    # ------------------------------------------------------------------ rollout
+    def collect(self, horizon: int | None = None, deterministic: bool = False) -> SampleResult:
+        """Step every group `horizon` times; return one chunk per group plus metrics."""
+        T = self.cfg.ppo.horizon if horizon is None else horizon
+        w_task, w_style = self.cfg.ppo.task_reward_weight, self.cfg.ppo.style_reward_weight
+        G = len(self.groups)
+        buf: list[dict[str, list]] = [defaultdict(list) for _ in range(G)]
+        term_sums: dict[str, float] = defaultdict(float)
+        term_count = 0
+        episodes = []
+        final_form: dict[int, list[float]] = defaultdict(list)
+        for _t in range(T):
+            actions, logp, values, spans = self._infer(deterministic)
+            steps = []
+            for gi, (g, env, (a, b)) in enumerate(zip(self.groups, self.envs, spans)):
+                E, n = g.num_envs, g.team_size
+                o = self._pending[gi].obs
+                act = actions[a:b].reshape(E, n, -1)
+                rec = buf[gi]
+                rec["obs_proprio"].append(o.proprio)
+                rec["obs_object"].append(o.object)
+                rec["obs_goal"].append(o.goal)
+                rec["obs_teammates"].append(o.teammates)
+                rec["actions"].append(act)
+                rec["log_probs"].append(logp[a:b].reshape(E, n))
+                rec["values"].append(values[a:b].reshape(E, n))
+                step = env.step(np.clip(act, -1.0, 1.0).astype(np.float32))
+                steps.append(step)
+            styles = self._style_rewards(steps)
+            for gi, (g, step) in enumerate(zip(self.groups, steps)):
+                rec = buf[gi]
+                task = np.asarray(step.task_reward, np.float32)
+                style = styles[gi]
+                rec["task_rewards"].append(task)
+                rec["style_rewards"].append(style)
+                rec["rewards"].append((w_task * task + w_style * style).astype(np.float32))
+                done = np.asarray(step.terminated) | np.asarray(step.truncated)
+                rec["dones"].append(done)
+                if self.use_amp:
+                    rec["amp_windows"].append(step.amp_window.reshape(g.num_envs, g.team_size, 625))
+                    rec["np_dist_windows"].append(step.np_dist_window)
+                terms = step.rewards
+                for name in terms.computed:
+                    term_sums[name] += float(np.asarray(getattr(terms, name), np.float64).sum())
+                term_sums["task"] += float(task.sum())
+                term_sums["style"] += float(style.sum())
+                term_count_g = g.num_envs * g.team_size
+                term_count += term_count_g
+                if done.any():
+                    final_form[g.team_size] += np.asarray(terms.r_form)[done].mean(axis=1).tolist()
+                episodes += list(step.episode_metrics)
+            self._pending = steps
+        boot, spans = self._values()
+        chunks = []
+        for gi, g in enumerate(self.groups):
+            rec = buf[gi]
+            a, b = spans[gi]
+            stack = {k: np.stack(v, axis=0) for k, v in rec.items()}
+            chunks.append(RolloutChunk(
+                team_size=g.team_size, table=g.table, policy_version=self.policy_version,
+                discriminator_version=self.discriminator_version,
+                obs_proprio=stack["obs_proprio"].astype(np.float32, copy=False),
+                obs_object=stack["obs_object"].astype(np.float32, copy=False),
+                obs_goal=stack["obs_goal"].astype(np.float32, copy=False),
+                obs_teammates=stack["obs_teammates"].astype(np.float32, copy=False),
+                actions=stack["actions"].astype(np.float32, copy=False),
+                log_probs=stack["log_probs"].astype(np.float32, copy=False),
+                values=stack["values"].astype(np.float32, copy=False),
+                task_rewards=stack["task_rewards"], style_rewards=stack["style_rewards"],
+                rewards=stack["rewards"], dones=stack["dones"].astype(bool),
+                bootstrap_values=boot[a:b].reshape(g.num_envs, g.team_size).astype(np.float32),
+                amp_windows=stack["amp_windows"].astype(np.float32, copy=False) if self.use_amp else None,
+                np_dist_windows=stack["np_dist_windows"].astype(np.float32, copy=False) if self.use_amp else None,
+            ))
+        metrics = {f"reward/{k}": v / max(term_count, 1) for k, v in term_sums.items()}
+        metrics["reward/combined"] = w_task * metrics.get("reward/task", 0.0) + w_style * metrics.get("reward/style", 0.0)
+        metrics.update(episode_statistics(episodes))
+        for n, vals in final_form.items():
+            metrics[f"final_r_form/n{n}"] = float(np.mean(vals))
+        return SampleResult(chunks=chunks, metrics=metrics, agent_steps=term_count, episodes=episodes)
+
+    # ------------------------------------------------------------------ evaluation
+    @torch.no_grad()
+    def evaluate_episodes(self, deterministic: bool = True, max_steps: int | None = None) -> list[dict[str, Any]]:
+        """Run every environment from a fresh reset until its first episode ends and report,
+        per group, the reward terms of that final step (end-of-episode r_form etc.), plus
+        the finished episodes' metrics. For evaluation samplers only: the envs are reset.
+
+        Returns one dict per group: team_size, table, num_episodes, `final/<term>` means
+        over environments (e.g. `final/r_form`), success, length.
+        """
+        self._pending = [env.reset() for env in self.envs]
+        finals: list[dict[str, list]] = [defaultdict(list) for _ in self.groups]
+        finished = [np.zeros(g.num_envs, bool) for g in self.groups]
+        lengths = [np.zeros(g.num_envs, np.int64) for g in self.groups]
+        episodes = [[] for _ in self.groups]
+        limit = max_steps or 10**7
+        t = 0
+        while not all(f.all() for f in finished) and t < limit:
+            actions, _, _, spans = self._infer(deterministic)
+            steps = []
+            for gi, (g, env, (a, b)) in enumerate(zip(self.groups, self.envs, spans)):
+                act = actions[a:b].reshape(g.num_envs, g.team_size, -1)
+                step = env.step(np.clip(act, -1.0, 1.0).astype(np.float32))
+                steps.append(step)
+                done = np.asarray(step.terminated) | np.asarray(step.truncated)
+                lengths[gi][~finished[gi]] += 1
+                new = done & ~finished[gi]
+                if new.any():
+                    for name in step.rewards.computed:
+                        finals[gi][name] += np.asarray(getattr(step.rewards, name))[new].mean(axis=1).tolist()
+                    first = {int(i) for i in np.nonzero(new)[0]}
+                    episodes[gi] += [m for m in step.episode_metrics if int(m.env_index) in first]
+                finished[gi] |= done
+            self._pending = steps
+            t += 1
+        out = []
+        for gi, g in enumerate(self.groups):
+            rec = {"team_size": g.team_size, "table": g.table, "num_episodes": int(finished[gi].sum()),
+                   "length": float(lengths[gi][finished[gi]].mean()) if finished[gi].any() else float("nan")}
+            for name, vals in finals[gi].items():
+                rec[f"final/{name}"] = float(np.mean(vals))
+            if episodes[gi]:
+                rec["success"] = float(np.mean([bool(m.success) for m in episodes[gi]]))
+            out.append(rec)
+        return out
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything the sampler's future depends on (for bit-exact resume)."""
+        return {
+            "envs": pickle.dumps(self.envs, protocol=pickle.HIGHEST_PROTOCOL),
+            "pending": pickle.dumps(self._pending, protocol=pickle.HIGHEST_PROTOCOL),
+            "generator": self.generator.get_state(),
+            "policy_version": self.policy_version,
+            "discriminator_version": self.discriminator_version,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.envs = pickle.loads(state["envs"])
+        self._pending = pickle.loads(state["pending"])
+        self.generator.set_state(state["generator"])
+        self.policy_version = int(state["policy_version"])
+        self.discriminator_version = int(state["discriminator_version"])
+
+
+def episode_statistics(episodes: list[Any]) -> dict[str, float]:
+    """Per-team-size mean return, length and success of finished episodes (spec 10)."""
+    by_n: dict[int, list] = defaultdict(list)
+    for ep in episodes:
+        by_n[int(ep.team_size)].append(ep)
+    out: dict[str, float] = {}
+    succ_all = []
+    for n, eps in sorted(by_n.items()):
+        out[f"return/n{n}"] = float(np.mean([e.return_mean for e in eps]))
+        out[f"episode_length/n{n}"] = float(np.mean([e.length for e in eps]))
+        s = [float(bool(e.success)) for e in eps]
+        out[f"success/n{n}"] = float(np.mean(s))
+        succ_all += s
+        out[f"episodes/n{n}"] = float(len(eps))
+    if succ_all:
+        out["success_rate"] = float(np.mean(succ_all))
+    return out
+
+
+# ---------------------------------------------------------------------- model builders
+
+def goal_multiplier(stage: str) -> float:
+    """Spec 4.3 / 9: the goal token is scaled by 0 in stage 1 and 1 afterwards."""
+    return 0.0 if stage == "stage1" else 1.0
+
+
+def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
+    """`teamhoi.nn.actor_critic.NetworkConfig` from the run config (same field names)."""
+    from teamhoi.nn.actor_critic import NetworkConfig
+
+    n = cfg.network
+    return NetworkConfig(
+        proprio_dim=int(proprio_dim), action_dim=int(action_dim), architecture=n.architecture,
+        teammate_padding=n.teammate_padding, max_team_size=n.max_team_size, token_dim=n.token_dim,
+        tokenizer_hidden=tuple(n.tokenizer_hidden), num_layers=n.num_layers, heads=n.heads, ffn_dim=n.ffn_dim,
+        head_hidden=tuple(n.head_hidden), log_std=n.log_std, goal_multiplier=goal_multiplier(cfg.envs.stage),
+        obs_norm_parts=tuple(n.obs_norm_parts) if cfg.ppo.obs_normalization else (),
+        obs_norm_clip=n.obs_norm_clip, value_norm=cfg.ppo.value_normalization,
+    )
+
+
+def build_actor_critic(cfg: TrainConfig, proprio_dim: int, action_dim: int):
+    from teamhoi.nn.actor_critic import ActorCritic
+
+    return ActorCritic(network_config(cfg, proprio_dim, action_dim))
+
+
+def build_inference_policy(cfg: TrainConfig, obs_dims, action_dim: int):
+    """The sampler's inference copy (actor + critic + normalisers); weights come from the
+    learner via `Sampler.set_policy`."""
+    model = build_actor_critic(cfg, obs_dims.proprio, action_dim)
+    model.eval()
+    return model
+
+
+def build_inference_discriminators(cfg: TrainConfig):
+    from teamhoi.nn.discriminator import build_discriminators
+
+    model = build_discriminators(cfg.amp)
+    model.eval()
+    return model

@@ -1,0 +1,278 @@
+"""The "mover": a TEST / WARM-UP body, not the product (the product is the AMP humanoid).
+
+A holonomic disc agent of human footprint used by the learning-core tests, the formation
+benchmark and warm-up runs, where the humanoid's 28-DoF control would take far too long to
+learn on two CPU cores. It shares the carrying task's observations (minus the humanoid's
+proprioception), termination on the table and rewards; it has no AMP (amp_window is None).
+
+Body (per agent, prefixed "a{i}/" in the scene):
+- "root": a cylinder of radius 0.2 m spanning z 0.09 .. 1.69 m (a standing person's
+  footprint and height), 50 kg, whose frame sits at the humanoid's root height 0.89 m; it
+  moves on slide x, slide y and hinge z joints ("root_x", "root_y", "root_yaw"), so it
+  collides with teammates and the table but never touches the floor (no ground friction).
+- "hands": a body on a vertical slide ("hand_z") carrying two hand spheres (r 0.04 m, the
+  humanoid's hand size) 0.30 m in front of the root and 0.25 m to either side (0.5 m apart,
+  the r_hand separation band), at the humanoid's standing hand height 0.85 m when hand_z = 0.
+  Hands collide with the table, so pushing them up under its rim lifts it.
+
+Action a in [-1, 1]^4 (heading frame of the agent):
+  a0 forward velocity * 2.5 m/s, a1 leftward velocity * 2.5 m/s, a2 yaw rate * 3 rad/s,
+  a3 hand-height target: 0.85 + 0.40 * a3 m (0.45 .. 1.25 m), approached at <= ~0.8 m/s.
+Velocities are tracked by MuJoCo `velocity` actuators (kv, force-limited) on the world slide
+joints: the heading-frame command is rotated into the world once per control step.
+
+Proprioception (MOVER_PROPRIO_DIM = 10 values, heading frame): root linear velocity xy (2),
+yaw rate (1), both hand positions relative to the root (6, left first), hand slide rate (1).
+
+Physics: timestep 1/60 s, 2 substeps per 30 Hz control step, implicitfast (the velocity
+actuators' kv is integrated implicitly). Measured in tests/unit/test_sim_mover.py: stable and
+bounded under random actions with 8 movers around a table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from teamhoi.sim.scene import PhysicsSetting, agent_prefix, table_indices
+from teamhoi.sim.humanoid import RawStateBuffers, wxyz_to_xyzw
+from teamhoi.sim.state import TableState
+
+MOVER_PHYSICS = PhysicsSetting(1.0 / 60.0, 2, int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST))
+
+MOVER_RADIUS = 0.2
+MOVER_ROOT_HEIGHT = 0.89  # the humanoid's root height (spec 1)
+MOVER_HALF_HEIGHT = 0.8
+MOVER_MASS = 50.0
+HAND_RADIUS = 0.04
+HAND_FORWARD = 0.30
+HAND_HALF_SEPARATION = 0.25
+HAND_HEIGHT_DEFAULT = 0.85
+HAND_HEIGHT_RANGE = 0.40  # target = default +- range
+
+MAX_SPEED = 2.5  # m/s
+MAX_YAW_RATE = 3.0  # rad/s
+BASE_KV = 800.0  # N s/m: time constant m / kv ~ 0.06 s
+BASE_FORCE = 1500.0  # N
+YAW_KV = 200.0
+YAW_TORQUE = 300.0
+HAND_KP = 4000.0
+HAND_KV = 400.0  # time constant kv / kp = 0.1 s
+# The slide target is at most this far from the current hand height (rate limit ~0.8 m/s):
+# an unlimited jump let the hands tunnel through the 4 cm table top in one 1/60 s substep.
+HAND_TARGET_MAX_LEAD = 0.08
+HAND_FORCE = 500.0  # N: eight hands lift a 5x heavy round table (~380 kg) only together
+HAND_MASS = 2.0
+
+MOVER_ACTION_DIM = 4
+MOVER_PROPRIO_DIM = 10
+MOVER_JOINTS = ("root_x", "root_y", "root_yaw", "hand_z")
+
+
+def mover_spec() -> mujoco.MjSpec:
+    """MjSpec of one mover, its root frame at (0, 0, 0.89)."""
+    spec = mujoco.MjSpec()
+    spec.modelname = "mover"
+    root = spec.worldbody.add_body(name="root", pos=[0.0, 0.0, MOVER_ROOT_HEIGHT])
+    root.add_joint(name="root_x", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[1, 0, 0], damping=0.0)
+    root.add_joint(name="root_y", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 1, 0], damping=0.0)
+    root.add_joint(name="root_yaw", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1], damping=0.0)
+    root.add_geom(
+        name="body",
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[MOVER_RADIUS, MOVER_HALF_HEIGHT, 0.0],
+        pos=[0.0, 0.0, MOVER_HALF_HEIGHT + 0.09 - MOVER_ROOT_HEIGHT],
+        mass=MOVER_MASS,
+        friction=[1.0, 0.005, 0.0001],
+        rgba=[0.3, 0.5, 0.8, 1.0],
+    )
+    # a nose, so the heading is visible in renders; it does not collide
+    root.add_geom(
+        name="nose", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.05, 0, 0], pos=[MOVER_RADIUS, 0, 0.7],
+        contype=0, conaffinity=0, mass=0.01, rgba=[0.9, 0.9, 0.2, 1.0],
+    )  # fmt: skip
+    hands = root.add_body(name="hands", pos=[0.0, 0.0, HAND_HEIGHT_DEFAULT - MOVER_ROOT_HEIGHT])
+    hands.add_joint(
+        name="hand_z",
+        type=mujoco.mjtJoint.mjJNT_SLIDE,
+        axis=[0, 0, 1],
+        range=[-HAND_HEIGHT_RANGE - 0.02, HAND_HEIGHT_RANGE + 0.02],
+        limited=mujoco.mjtLimited.mjLIMITED_TRUE,
+        damping=1.0,
+    )
+    for name, side in (("left_hand", 1.0), ("right_hand", -1.0)):
+        h = hands.add_body(name=name, pos=[HAND_FORWARD, side * HAND_HALF_SEPARATION, 0.0])
+        h.add_geom(
+            name=name,
+            type=mujoco.mjtGeom.mjGEOM_SPHERE,
+            size=[HAND_RADIUS, 0, 0],
+            mass=HAND_MASS / 2,
+            friction=[1.0, 0.005, 0.0001],
+            rgba=[0.9, 0.5, 0.3, 1.0],
+        )
+    for jn, kv, f in (("root_x", BASE_KV, BASE_FORCE), ("root_y", BASE_KV, BASE_FORCE), ("root_yaw", YAW_KV, YAW_TORQUE)):
+        a = spec.add_actuator(name=jn, target=jn, trntype=mujoco.mjtTrn.mjTRN_JOINT)
+        a.set_to_velocity(kv=kv)
+        a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        a.forcerange = [-f, f]
+    a = spec.add_actuator(name="hand_z", target="hand_z", trntype=mujoco.mjtTrn.mjTRN_JOINT)
+    a.set_to_position(kp=HAND_KP, kv=HAND_KV)
+    a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    a.forcerange = [-HAND_FORCE, HAND_FORCE]
+    return spec
+
+
+@dataclass(frozen=True)
+class MoverLayout:
+    team_size: int
+    qpos: np.ndarray  # (n, 4) qpos address of root_x, root_y, root_yaw, hand_z
+    dof: np.ndarray  # (n, 4)
+    actuator_ids: np.ndarray  # (n, 4)
+    root_body: np.ndarray  # (n,)
+    hand_bodies: np.ndarray  # (n, 2) left, right
+    table_body: int
+    table_qpos: int
+    table_dof: int
+
+
+def mover_layout(model: mujoco.MjModel, team_size: int) -> MoverLayout:
+    def jid(i, j):
+        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, agent_prefix(i) + j)
+
+    def bid(i, b):
+        return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, agent_prefix(i) + b)
+
+    joints = np.array([[jid(i, j) for j in MOVER_JOINTS] for i in range(team_size)])
+    if (joints < 0).any():
+        raise KeyError("scene is not a mover scene (missing a{i}/root_x ... joints)")
+    acts = np.array(
+        [[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, agent_prefix(i) + j) for j in MOVER_JOINTS] for i in range(team_size)]
+    )
+    tb, tq, td, _ = table_indices(model)
+    return MoverLayout(
+        team_size=team_size,
+        qpos=model.jnt_qposadr[joints].copy(),
+        dof=model.jnt_dofadr[joints].copy(),
+        actuator_ids=acts,
+        root_body=np.array([bid(i, "root") for i in range(team_size)]),
+        hand_bodies=np.array([[bid(i, "left_hand"), bid(i, "right_hand")] for i in range(team_size)]),
+        table_body=tb,
+        table_qpos=tq,
+        table_dof=td,
+    )
+
+
+@dataclass
+class MoverKinematics:
+    root_pos: np.ndarray  # (E, n, 3)
+    root_quat: np.ndarray  # (E, n, 4) xyzw, yaw only
+    hand_pos: np.ndarray  # (E, n, 2, 3) left first
+    proprio: np.ndarray  # (E, n, 10)
+
+
+def _rot_to_heading(yaw: np.ndarray, v_xy: np.ndarray) -> np.ndarray:
+    """World xy vectors (..., 2) into the frame rotated by yaw (..., )."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v_xy[..., 0] + s * v_xy[..., 1], -s * v_xy[..., 0] + c * v_xy[..., 1]], axis=-1)
+
+
+@dataclass
+class MoverBatch:
+    """The n movers of E environments sharing one model (same role as HumanoidBatch)."""
+
+    model: mujoco.MjModel
+    layout: MoverLayout
+    num_envs: int
+
+    @classmethod
+    def create(cls, model: mujoco.MjModel, team_size: int, num_envs: int) -> "MoverBatch":
+        return cls(model=model, layout=mover_layout(model, team_size), num_envs=num_envs)
+
+    @property
+    def action_dim(self) -> int:
+        return MOVER_ACTION_DIM
+
+    def controls(self, actions: np.ndarray, yaw: np.ndarray, hand_q: np.ndarray) -> np.ndarray:
+        """(E, n, 4) actuator controls: world vx, vy, yaw rate, hand slide target (rate
+        limited: at most HAND_TARGET_MAX_LEAD from the current slide position hand_q)."""
+        a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+        v_local = a[..., :2] * MAX_SPEED
+        c, s = np.cos(yaw), np.sin(yaw)
+        ctrl = np.empty(a.shape)
+        ctrl[..., 0] = c * v_local[..., 0] - s * v_local[..., 1]
+        ctrl[..., 1] = s * v_local[..., 0] + c * v_local[..., 1]
+        ctrl[..., 2] = a[..., 2] * MAX_YAW_RATE
+        lead = np.clip(a[..., 3] * HAND_HEIGHT_RANGE - hand_q, -HAND_TARGET_MAX_LEAD, HAND_TARGET_MAX_LEAD)
+        ctrl[..., 3] = hand_q + lead
+        return ctrl
+
+    def apply_actions(self, datas: list[mujoco.MjData], actions: np.ndarray, raw: RawStateBuffers) -> None:
+        yaw = raw.qpos[:, self.layout.qpos[:, 2]]
+        ctrl = self.controls(actions, yaw, raw.qpos[:, self.layout.qpos[:, 3]])
+        ids = self.layout.actuator_ids.ravel()
+        for e, d in enumerate(datas):
+            d.ctrl[ids] = ctrl[e].ravel()
+
+    def kinematics(self, raw: RawStateBuffers) -> MoverKinematics:
+        lay = self.layout
+        root_pos = raw.xpos[:, lay.root_body]
+        yaw = raw.qpos[:, lay.qpos[:, 2]]
+        hand = raw.xpos[:, lay.hand_bodies]  # (E, n, 2, 3)
+        qv = raw.qvel[:, lay.dof]  # (E, n, 4)
+        rel = hand - root_pos[:, :, None]
+        rel_local = np.concatenate(
+            [_rot_to_heading(yaw[..., None], rel[..., :2]), rel[..., 2:]], axis=-1
+        )  # (E, n, 2, 3)
+        proprio = np.concatenate(
+            [
+                _rot_to_heading(yaw, qv[..., :2]),
+                qv[..., 2:3],
+                rel_local.reshape(*rel_local.shape[:2], 6),
+                qv[..., 3:4],
+            ],
+            axis=-1,
+        )
+        quat = np.zeros(yaw.shape + (4,))
+        quat[..., 2] = np.sin(0.5 * yaw)
+        quat[..., 3] = np.cos(0.5 * yaw)
+        return MoverKinematics(
+            root_pos=root_pos.astype(np.float32),
+            root_quat=quat.astype(np.float32),
+            hand_pos=hand.astype(np.float32),
+            proprio=proprio.astype(np.float32),
+        )
+
+    def table_state(self, raw: RawStateBuffers) -> TableState:
+        from teamhoi.sim.humanoid import table_state
+
+        return table_state(raw, self.layout.table_body)
+
+    def write_reset(self, data: mujoco.MjData, root_xy: np.ndarray, yaw: np.ndarray, table_pos: np.ndarray) -> None:
+        """Movers at (x, y) with yaw, hands at the default height, at rest; table upright."""
+        mujoco.mj_resetData(self.model, data)
+        lay = self.layout
+        # the slides are relative to each mover's compiled default position (qpos0 = 0)
+        base = self.model.body_pos[lay.root_body]  # (n, 3) attach-frame offsets in world
+        data.qpos[lay.qpos[:, 0]] = root_xy[:, 0] - base[:, 0]
+        data.qpos[lay.qpos[:, 1]] = root_xy[:, 1] - base[:, 1]
+        data.qpos[lay.qpos[:, 2]] = yaw
+        data.qpos[lay.qpos[:, 3]] = 0.0
+        tq = lay.table_qpos
+        data.qpos[tq : tq + 3] = table_pos
+        data.qpos[tq + 3 : tq + 7] = (1.0, 0.0, 0.0, 0.0)
+        data.qvel[:] = 0.0
+        data.ctrl[:] = 0.0
+        mujoco.mj_forward(self.model, data)
+
+
+__all__ = [
+    "MOVER_ACTION_DIM",
+    "MOVER_PHYSICS",
+    "MOVER_PROPRIO_DIM",
+    "MoverBatch",
+    "MoverKinematics",
+    "mover_spec",
+    "wxyz_to_xyzw",
+]

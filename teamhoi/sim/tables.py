@@ -1,0 +1,103 @@
+"""Table definitions (spec 2) loaded from `assets/tables/<name>.yaml`.
+
+Tables are data: one YAML file per table, so adding a table needs no code change. The
+fields are fixed by docs/INTERFACES.md ("Tables"); unknown or missing fields are an error,
+not silently defaulted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from functools import lru_cache
+from pathlib import Path
+
+import yaml
+
+TABLES_DIR = Path(__file__).resolve().parents[2] / "assets" / "tables"
+TABLE_KINDS = ("box", "round")
+
+# The three tables the curriculum trains on (spec 2, first three rows); the others are the
+# heavy / large / small evaluation variants.
+DEFAULT_TABLES = ("square", "rectangle", "round")
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """One table: a top (box or cylinder) with four legs hanging from its bottom face."""
+
+    name: str
+    kind: str  # "box" | "round"
+    size: tuple[float, float]  # [width, depth] of the top (m); round: [2R, 2R]
+    thickness: float  # top thickness (m); the table body's frame is the top's centre
+    top_mass: float  # kg
+    leg_size: tuple[float, float]  # leg cross-section (m)
+    leg_length: float  # m, from the top's bottom face down
+    leg_inset: float  # m, leg centre from the top's edge (round: along the diagonals)
+    leg_mass: float  # kg per leg
+
+    def validate(self) -> None:
+        if self.kind not in TABLE_KINDS:
+            raise ValueError(f"table {self.name!r}: kind must be one of {TABLE_KINDS}, got {self.kind!r}")
+        if len(self.size) != 2 or min(self.size) <= 0:
+            raise ValueError(f"table {self.name!r}: size must be two positive numbers, got {self.size!r}")
+        if self.kind == "round" and abs(self.size[0] - self.size[1]) > 1e-9:
+            raise ValueError(f"table {self.name!r}: a round table's size must be [2R, 2R], got {self.size!r}")
+        for name in ("thickness", "top_mass", "leg_length", "leg_mass"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"table {self.name!r}: {name} must be > 0, got {getattr(self, name)!r}")
+        if len(self.leg_size) != 2 or min(self.leg_size) <= 0:
+            raise ValueError(f"table {self.name!r}: leg_size must be two positive numbers, got {self.leg_size!r}")
+        if not 0 < self.leg_inset < min(self.size) / 2:
+            raise ValueError(f"table {self.name!r}: leg_inset must be in (0, {min(self.size) / 2}), got {self.leg_inset!r}")
+
+    @property
+    def standing_centre_height(self) -> float:
+        """Height of the top's centre when the legs stand on the floor (0.84 m for spec 2)."""
+        return self.leg_length + 0.5 * self.thickness
+
+    def leg_positions(self) -> list[tuple[float, float]]:
+        """xy of the four leg centres in the table frame."""
+        if self.kind == "box":
+            hx = self.size[0] / 2 - self.leg_inset
+            hy = self.size[1] / 2 - self.leg_inset
+        else:  # on the diagonals, leg_inset in from the rim
+            r = self.size[0] / 2 - self.leg_inset
+            hx = hy = r / 2**0.5
+        return [(sx * hx, sy * hy) for sx in (-1, 1) for sy in (-1, 1)]
+
+
+def list_tables() -> list[str]:
+    """Names of every table defined under assets/tables, sorted."""
+    return sorted(p.stem for p in TABLES_DIR.glob("*.yaml"))
+
+
+@lru_cache(maxsize=None)
+def load_table(name: str) -> TableSpec:
+    """Load `assets/tables/<name>.yaml` as a validated TableSpec."""
+    path = TABLES_DIR / f"{name}.yaml"
+    if not path.is_file():
+        raise ValueError(f"unknown table {name!r}; allowed tables: {', '.join(list_tables())}")
+    with open(path) as fh:
+        raw = yaml.safe_load(fh)
+    expected = {f.name for f in fields(TableSpec)}
+    if not isinstance(raw, dict) or set(raw) != expected:
+        got = set(raw) if isinstance(raw, dict) else set()
+        raise ValueError(
+            f"{path}: table fields must be exactly {sorted(expected)}; "
+            f"missing {sorted(expected - got)}, unknown {sorted(got - expected)}"
+        )
+    if raw["name"] != name:
+        raise ValueError(f"{path}: field name is {raw['name']!r} but the file is named {name!r}")
+    spec = TableSpec(
+        name=str(raw["name"]),
+        kind=str(raw["kind"]),
+        size=(float(raw["size"][0]), float(raw["size"][1])),
+        thickness=float(raw["thickness"]),
+        top_mass=float(raw["top_mass"]),
+        leg_size=(float(raw["leg_size"][0]), float(raw["leg_size"][1])),
+        leg_length=float(raw["leg_length"]),
+        leg_inset=float(raw["leg_inset"]),
+        leg_mass=float(raw["leg_mass"]),
+    )
+    spec.validate()
+    return spec

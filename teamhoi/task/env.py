@@ -1,0 +1,506 @@
+"""The cooperative carrying environment, vectorised over E environments of one team size.
+
+`CarryEnv(EnvConfig(...))` holds ONE compiled MjModel (n agents + one table, spec 2/3) and E
+MjData. `reset()` / `step(actions)` return an `EnvStep` (docs/INTERFACES.md, "Environment").
+Per control step (30 Hz, spec 1):
+
+1. actions (E, n, A) in [-1, 1] -> PD targets (humanoid, spec 1) or mover velocity commands;
+2. physics: `substeps` mj_step per environment, then the kinematics / com / velocity stages
+   once more so positions and velocities describe the same (post-step) instant;
+3. state extraction for every environment at once (teamhoi.sim.humanoid / mover);
+4. putdown phase flag (spec 3), task rewards via teamhoi.task.rewards.compute_rewards with
+   the stage's weights (spec 5/9), termination (spec 3), AMP frame window (spec 6);
+5. per-episode metrics (spec 10) and auto-reset of finished environments, whose returned
+   observations are then the first of their new episode.
+
+Everything after the physics is numpy over (E, n, ...) arrays: the only Python loops are over
+environments for the C calls (mj_step, copies) and over the few environments that need a
+contact query (fall test candidates, open transport windows) or a reset.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from teamhoi.sim import humanoid_spec as hs
+from teamhoi.sim.humanoid import HumanoidBatch, RawStateBuffers
+from teamhoi.sim.mover import MOVER_PROPRIO_DIM, MoverBatch
+from teamhoi.sim.scene import BODY_KINDS, CONTROL_DT, MAX_TEAM_SIZE, build_scene, physics_setting
+from teamhoi.sim.state import BodyState, TableState
+from teamhoi.sim.tables import TableSpec, list_tables, load_table
+from teamhoi.task import geometry as geo
+from teamhoi.task import observations as obs_mod
+from teamhoi.task.metrics import EpisodeMetrics, EpisodeTracker
+from teamhoi.task.rewards import RewardInputs, RewardTerms, RewardWeights, compute_rewards
+
+log = logging.getLogger(__name__)
+
+STAGES = ("stage1", "stage2", "finetune")
+EPISODE_LENGTH = {"stage1": 400, "stage2": 600, "finetune": 600}  # spec 3 / 9
+GOAL_MULTIPLIER = {"stage1": 0.0, "stage2": 1.0, "finetune": 1.0}  # spec 4.3 / 9
+
+# spec 3: reset distribution
+SPAWN_RADIUS = 8.0
+SPAWN_MIN_SEPARATION = 0.4
+TABLE_RESET_HEIGHT = 0.85
+GOAL_DIST_RANGE = (3.0, 10.0)
+TARGET_HEIGHT = 0.94
+MAX_SPAWN_TRIES = 10_000
+# spec 3: termination
+TABLE_MIN_HEIGHT = 0.82 - 0.12
+TABLE_MAX_HEIGHT = 1.30
+NO_TERMINATION_STEPS = 2
+PUTDOWN_RADIUS = 0.03
+COOP_HAND_DIST = 0.12  # spec 10: t_coop needs every hand this close (metrics.cooperative_step)
+
+AMP_WINDOW = 5  # spec 6: 5 frames, newest first
+AMP_FRAME_DIM = 125
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration and result types
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EnvConfig:
+    """Configuration of one CarryEnv (one team size, one table, E environments)."""
+
+    team_size: int
+    table: str
+    stage: str
+    num_envs: int
+    body: str = "humanoid"
+    seed: int = 0
+    episode_length: int | None = None  # None: the stage's length (spec 3: 400 / 600)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        if isinstance(self.team_size, bool) or not isinstance(self.team_size, (int, np.integer)) or not (
+            1 <= self.team_size <= MAX_TEAM_SIZE
+        ):
+            raise ValueError(f"EnvConfig.team_size must be an integer in 1..{MAX_TEAM_SIZE}, got {self.team_size!r}")
+        tables = list_tables()
+        if self.table not in tables:
+            raise ValueError(f"EnvConfig.table must be one of {tables} (assets/tables/*.yaml), got {self.table!r}")
+        if self.stage not in STAGES:
+            raise ValueError(f"EnvConfig.stage must be one of {list(STAGES)}, got {self.stage!r}")
+        if isinstance(self.num_envs, bool) or not isinstance(self.num_envs, (int, np.integer)) or self.num_envs < 1:
+            raise ValueError(f"EnvConfig.num_envs must be an integer >= 1, got {self.num_envs!r}")
+        if self.body not in BODY_KINDS:
+            raise ValueError(f"EnvConfig.body must be one of {list(BODY_KINDS)}, got {self.body!r}")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool):
+            raise ValueError(f"EnvConfig.seed must be an integer, got {self.seed!r}")
+        if self.episode_length is not None and (
+            not isinstance(self.episode_length, (int, np.integer)) or self.episode_length < NO_TERMINATION_STEPS + 1
+        ):
+            raise ValueError(
+                f"EnvConfig.episode_length must be None (stage default) or an integer >= {NO_TERMINATION_STEPS + 1}, "
+                f"got {self.episode_length!r}"
+            )
+
+    @property
+    def resolved_episode_length(self) -> int:
+        return int(self.episode_length) if self.episode_length is not None else EPISODE_LENGTH[self.stage]
+
+
+@dataclass(frozen=True)
+class ObsDims:
+    proprio: int
+    object: int = obs_mod.OBJECT_DIM
+    goal: int = obs_mod.GOAL_DIM
+    teammate: int = obs_mod.TEAMMATE_DIM
+
+
+@dataclass
+class AgentObs:
+    proprio: np.ndarray  # (E, n, P)
+    object: np.ndarray  # (E, n, 201)
+    goal: np.ndarray  # (E, n, 3), scaled by the stage's goal multiplier
+    teammates: np.ndarray  # (E, n, n-1, 9), self dropped
+
+
+@dataclass
+class EnvStep:
+    obs: AgentObs
+    rewards: RewardTerms
+    task_reward: np.ndarray  # (E, n) = rewards.total
+    terminated: np.ndarray  # (E,) bool
+    truncated: np.ndarray  # (E,) bool
+    done: np.ndarray  # (E,) bool = terminated | truncated
+    np_dist: np.ndarray  # (E, n) post-step, pre-reset
+    amp_window: np.ndarray | None  # (E, n, 5, 125) newest first; None for the mover
+    np_dist_window: np.ndarray  # (E, n, 5)
+    episode_metrics: list[EpisodeMetrics] = field(default_factory=list)
+
+
+@dataclass
+class _Kinematics:
+    """What the task needs of the agents, for either body."""
+
+    root_pos: np.ndarray  # (E, n, 3)
+    root_quat: np.ndarray  # (E, n, 4) xyzw
+    hand_pos: np.ndarray  # (E, n, 2, 3) left first
+    proprio: np.ndarray  # (E, n, P)
+    body: BodyState | None  # humanoid only
+
+
+def _zero_terms(np_dist: np.ndarray, hand_dist: np.ndarray) -> RewardTerms:
+    e, n = np_dist.shape
+    z = np.zeros((e, n), dtype=np.float32)
+    names = ("r_pos", "r_vel", "r_face", "r_ang", "r_cov", "r_form", "r_hand", "r_contact", "r_lift",
+             "r_transport", "r_align", "r_putdown", "total")  # fmt: skip
+    return RewardTerms(
+        **{k: z.copy() for k in names},
+        np_dist=np_dist.astype(np.float32),
+        hand_dist=hand_dist.astype(np.float32),
+        hand_contact=(hand_dist < 0.04).astype(np.float32),
+        computed=(),
+    )
+
+
+def _slice_body_state(b: BodyState, idx: np.ndarray) -> BodyState:
+    return BodyState(*(getattr(b, f)[idx] for f in ("body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "dof_pos", "dof_vel")))
+
+
+# ---------------------------------------------------------------------------------------------
+# Reset distribution (spec 3)
+# ---------------------------------------------------------------------------------------------
+
+
+def sample_spawn_angles(rng: np.random.Generator, n: int, radius: float = SPAWN_RADIUS,
+                        min_sep: float = SPAWN_MIN_SEPARATION) -> np.ndarray:  # fmt: skip
+    """n uniform angles on the spawn circle, resampled until every pair of agents is at least
+    `min_sep` apart (chord length 2 r sin(dtheta / 2), spec 3)."""
+    for _ in range(MAX_SPAWN_TRIES):
+        th = rng.uniform(-np.pi, np.pi, size=n)
+        if n == 1:
+            return th
+        d = np.abs(th[:, None] - th[None, :])
+        chord = 2.0 * radius * np.sin(0.5 * d)
+        np.fill_diagonal(chord, np.inf)
+        if chord.min() >= min_sep:
+            return th
+    raise RuntimeError(f"could not place {n} agents {min_sep} m apart on a {radius} m circle in {MAX_SPAWN_TRIES} tries")
+
+
+def sample_goal(rng: np.random.Generator, start_xy: np.ndarray) -> np.ndarray:
+    """Goal of the table centre: uniform direction, distance uniform in 3..10 m (spec 3)."""
+    phi = rng.uniform(-np.pi, np.pi)
+    dist = rng.uniform(*GOAL_DIST_RANGE)
+    return np.array([start_xy[0] + dist * np.cos(phi), start_xy[1] + dist * np.sin(phi), TARGET_HEIGHT])
+
+
+# ---------------------------------------------------------------------------------------------
+# Environment
+# ---------------------------------------------------------------------------------------------
+
+
+class CarryEnv:
+    """E environments of n agents carrying one table each (see module docstring)."""
+
+    def __init__(self, cfg: EnvConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.num_envs = E = int(cfg.num_envs)
+        self.team_size = n = int(cfg.team_size)
+        self.table: TableSpec = load_table(cfg.table)
+        self.episode_length = cfg.resolved_episode_length
+        self.goal_multiplier = GOAL_MULTIPLIER[cfg.stage]
+        self.weights = RewardWeights.for_stage(cfg.stage)
+        self.physics = physics_setting(cfg.body)
+        self.rng = np.random.default_rng(cfg.seed)
+
+        self.model = build_scene(n, self.table, cfg.body)
+        self.datas = [mujoco.MjData(self.model) for _ in range(E)]
+        self.raw = RawStateBuffers(self.model, E)
+        if cfg.body == "humanoid":
+            self.agents: HumanoidBatch | MoverBatch = HumanoidBatch.create(self.model, n, E)
+            self._proprio_dim = obs_mod.PROPRIO_DIM
+        else:
+            self.agents = MoverBatch.create(self.model, n, E)
+            self._proprio_dim = MOVER_PROPRIO_DIM
+        self._table_body = self.agents.layout.table_body
+        self._table_qpos = self.agents.layout.table_qpos
+        self._table_geoms = np.flatnonzero(self.model.geom_bodyid == self._table_body)
+        self._touch_geoms = self._hand_touch_geoms()
+
+        # table geometry (spec 2), constant per env
+        self._kind_code = np.full(E, geo.table_kind_code(self.table.kind), dtype=np.int64)
+        self._size = np.tile(np.array(self.table.size, dtype=np.float64), (E, 1))
+        pts, nrm, _ = geo.perimeter_points(self.table.kind, self.table.size)
+        self._pts_local = np.broadcast_to(pts, (E,) + pts.shape)
+        self._nrm_local = np.broadcast_to(nrm, (E,) + nrm.shape)
+
+        # per-environment episode state
+        self.target = np.zeros((E, 3))
+        self.putdown = np.zeros(E, dtype=bool)
+        self.step_count = np.zeros(E, dtype=np.int64)
+        self.prev_root_pos = np.zeros((E, n, 3))
+        self.np_window = np.zeros((E, n, AMP_WINDOW), dtype=np.float32)
+        self.amp_window = np.zeros((E, n, AMP_WINDOW, AMP_FRAME_DIM), dtype=np.float32) if cfg.body == "humanoid" else None
+        self.tracker = EpisodeTracker(E, n, self.table.name, CONTROL_DT)  # spec 10
+        self._action_rng = np.random.default_rng([cfg.seed, 1])
+        self._kin: _Kinematics | None = None
+        self._table_state: TableState | None = None
+
+    # ---- dimensions ---------------------------------------------------------------------------
+
+    @property
+    def obs_dims(self) -> ObsDims:
+        return ObsDims(proprio=self._proprio_dim)
+
+    @property
+    def action_dim(self) -> int:
+        return self.agents.action_dim
+
+    # ---- state --------------------------------------------------------------------------------
+
+    def _hand_touch_geoms(self) -> np.ndarray:
+        """Geoms of the bodies that count as touching the table for t_coop (spec 10: hands
+        and forearms; the mover's hand spheres)."""
+        names = ("left_hand", "right_hand", "left_lower_arm", "right_lower_arm") if self.cfg.body == "humanoid" else (
+            "left_hand", "right_hand")  # fmt: skip
+        ids = []
+        for i in range(self.team_size):
+            for b in names:
+                bid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"a{i}/{b}")
+                ids.extend(np.flatnonzero(self.model.geom_bodyid == bid).tolist())
+        return np.array(sorted(ids))
+
+    def _refresh_derived(self, envs) -> None:
+        """Recompute positions, com and velocities for the current qpos/qvel (after mj_step
+        MuJoCo's xpos/cvel still describe the start of the last substep)."""
+        m = self.model
+        for e in envs:
+            d = self.datas[e]
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            mujoco.mj_comVel(m, d)
+
+    def _read(self) -> tuple[_Kinematics, TableState]:
+        self.raw.read(self.datas)
+        if isinstance(self.agents, HumanoidBatch):
+            body = self.agents.body_state(self.raw)
+            kin = _Kinematics(
+                root_pos=body.root_pos,
+                root_quat=body.root_quat,
+                hand_pos=self.agents.hand_pos(body),
+                proprio=obs_mod.proprio(body),
+                body=body,
+            )
+            from teamhoi.sim.humanoid import table_state
+
+            table = table_state(self.raw, self._table_body)
+        else:
+            mk = self.agents.kinematics(self.raw)
+            kin = _Kinematics(mk.root_pos, mk.root_quat, mk.hand_pos, mk.proprio, None)
+            table = self.agents.table_state(self.raw)
+        return kin, table
+
+    def _rim_world(self, table: TableState) -> np.ndarray:
+        rim, _ = geo.perimeter_to_world(self._pts_local, self._nrm_local, geo.as_f64(table.pos), geo.as_f64(table.quat))
+        return rim
+
+    def _observe(self, kin: _Kinematics, table: TableState, rim: np.ndarray) -> AgentObs:
+        t = obs_mod.task_obs(table.pos, rim, kin.root_pos, kin.root_quat, kin.hand_pos, self.target, self.putdown)
+        goal = t.goal * np.float32(self.goal_multiplier)
+        return AgentObs(
+            proprio=kin.proprio.astype(np.float32, copy=False),
+            object=t.object,
+            goal=goal.astype(np.float32, copy=False),
+            teammates=obs_mod.drop_self(t.teammates),
+        )
+
+    def _amp_frames(self, body: BodyState) -> np.ndarray:
+        from teamhoi.motion.amp import amp_frames_from_body_state
+
+        return amp_frames_from_body_state(body)
+
+    # ---- reset --------------------------------------------------------------------------------
+
+    def _reset_envs(self, envs: np.ndarray) -> None:
+        """Spec 3 reset of the given environments (physics state and episode bookkeeping)."""
+        n = self.team_size
+        table_pos = np.array([0.0, 0.0, TABLE_RESET_HEIGHT])
+        for e in envs:
+            th = sample_spawn_angles(self.rng, n)
+            root_xy = SPAWN_RADIUS * np.stack([np.cos(th), np.sin(th)], axis=-1) + table_pos[:2]
+            yaw = self.rng.uniform(-np.pi, np.pi, size=n)
+            self.target[e] = sample_goal(self.rng, table_pos[:2])
+            d = self.datas[e]
+            if isinstance(self.agents, HumanoidBatch):
+                self.agents.write_reset(d, root_xy, yaw, table_pos, self._table_qpos, self.agents.layout.table_dof)
+            else:
+                self.agents.write_reset(d, root_xy, yaw, table_pos)
+        self.putdown[envs] = False
+        self.step_count[envs] = 0
+        self.tracker.reset(envs, np.tile(table_pos, (len(envs), 1)))
+
+    def _fill_windows(self, envs: np.ndarray, kin: _Kinematics, np_dist: np.ndarray) -> None:
+        """After a reset the windows hold copies of the reset frame (docs/INTERFACES.md)."""
+        self.np_window[envs] = np_dist[envs][..., None]
+        if self.amp_window is not None and len(envs):
+            frames = self._amp_frames(_slice_body_state(kin.body, envs))
+            self.amp_window[envs] = frames[:, :, None, :]
+
+    def reset(self) -> EnvStep:
+        """Reset every environment; returns the first observations (rewards zero)."""
+        E = self.num_envs
+        all_envs = np.arange(E)
+        self._reset_envs(all_envs)
+        kin, table = self._read()
+        rim = self._rim_world(table)
+        self.prev_root_pos = kin.root_pos.astype(np.float64)
+        np_idx, np_dist = geo.nearest_perimeter_index(kin.root_pos[..., :2].astype(np.float64), rim[..., :2])
+        _, hd = geo.nearest_perimeter_index_3d(kin.hand_pos.reshape(E, -1, 3).astype(np.float64), rim)
+        self._fill_windows(all_envs, kin, np_dist)
+        self._kin, self._table_state = kin, table
+        return EnvStep(
+            obs=self._observe(kin, table, rim),
+            rewards=_zero_terms(np_dist, hd.reshape(E, self.team_size, 2)),
+            task_reward=np.zeros((E, self.team_size), dtype=np.float32),
+            terminated=np.zeros(E, dtype=bool),
+            truncated=np.zeros(E, dtype=bool),
+            done=np.zeros(E, dtype=bool),
+            np_dist=np_dist.astype(np.float32),
+            amp_window=None if self.amp_window is None else self.amp_window.copy(),
+            np_dist_window=self.np_window.copy(),
+            episode_metrics=[],
+        )
+
+    # ---- step ---------------------------------------------------------------------------------
+
+    def _check_actions(self, actions: np.ndarray) -> np.ndarray:
+        a = np.asarray(actions)
+        want = (self.num_envs, self.team_size, self.action_dim)
+        if a.shape != want:
+            raise ValueError(f"actions must have shape (E, n, action_dim) = {want}, got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("actions contain NaN or inf")
+        return a
+
+    def _physics(self, actions: np.ndarray) -> None:
+        if isinstance(self.agents, HumanoidBatch):
+            self.agents.apply_actions(self.datas, actions)
+        else:
+            self.agents.apply_actions(self.datas, actions, self.raw)
+        m, k = self.model, self.physics.substeps
+        for d in self.datas:
+            mujoco.mj_step(m, d, nstep=k)
+        self._refresh_derived(range(self.num_envs))
+
+    def _terminated(self, kin: _Kinematics, table: TableState) -> np.ndarray:
+        """Spec 3: any agent fallen, or the table centre below 0.70 m / above 1.30 m; never
+        in the first 2 steps of an episode."""
+        z = table.pos[:, 2]
+        term = (z < TABLE_MIN_HEIGHT) | (z > TABLE_MAX_HEIGHT)
+        if isinstance(self.agents, HumanoidBatch):
+            term |= self.agents.fallen(self.datas, kin.body)
+        return term & (self.step_count > NO_TERMINATION_STEPS)
+
+    def _table_touched(self, e: int) -> bool:
+        """Some hand / forearm geom of any agent is in contact with the table (spec 10)."""
+        d = self.datas[e]
+        if d.ncon == 0:
+            return False
+        g = d.contact.geom  # (ncon, 2)
+        t0, t1 = np.isin(g[:, 0], self._table_geoms), np.isin(g[:, 1], self._table_geoms)
+        h0, h1 = np.isin(g[:, 0], self._touch_geoms), np.isin(g[:, 1], self._touch_geoms)
+        return bool(np.any((t0 & h1) | (t1 & h0)))
+
+    def _touching(self, terms: RewardTerms) -> np.ndarray:
+        """(E,) some hand / forearm touches the table. Queried from the contacts only where
+        every hand is within 0.12 m of a perimeter point: elsewhere the step cannot be
+        cooperative whatever the contacts (metrics.cooperative_step), so the answer is unused."""
+        out = np.zeros(self.num_envs, dtype=bool)
+        for e in np.flatnonzero((terms.hand_dist < COOP_HAND_DIST).all(axis=(1, 2))):
+            out[e] = self._table_touched(int(e))
+        return out
+
+    def step(self, actions: np.ndarray) -> EnvStep:
+        if self._kin is None:
+            raise RuntimeError("call reset() before step()")
+        a = self._check_actions(actions)
+        E, n = self.num_envs, self.team_size
+        self._physics(a)
+        self.step_count += 1
+        kin, table = self._read()
+        rim = self._rim_world(table)
+
+        # spec 3: the putdown phase begins (and stays on) once the centre is within 0.03 m
+        self.putdown |= np.linalg.norm(table.pos[:, :2] - self.target[:, :2], axis=-1) < PUTDOWN_RADIUS
+        terms = compute_rewards(
+            RewardInputs(
+                table_kind=self._kind_code,
+                table_size=self._size,
+                table_pos=table.pos,
+                table_quat=table.quat,
+                root_pos=kin.root_pos,
+                prev_root_pos=self.prev_root_pos,
+                root_quat=kin.root_quat,
+                hand_pos=kin.hand_pos,
+                target_pos=self.target,
+                putdown=self.putdown,
+                dt=self.physics.control_dt,
+            ),
+            self.weights,
+        )
+        terminated = self._terminated(kin, table)
+        truncated = (self.step_count >= self.episode_length) & ~terminated
+        done = terminated | truncated
+        self.tracker.update(
+            table_pos=table.pos, target_pos=self.target, rim_world=rim, hand_dist=terms.hand_dist,
+            touching=self._touching(terms), putdown=self.putdown, task_reward=terms.total,
+        )  # fmt: skip
+        self._table_state = table
+
+        # windows of the post-step, pre-reset state (newest first)
+        self.np_window[:, :, 1:] = self.np_window[:, :, :-1]
+        self.np_window[:, :, 0] = terms.np_dist
+        if self.amp_window is not None:
+            self.amp_window[:, :, 1:] = self.amp_window[:, :, :-1]
+            self.amp_window[:, :, 0] = self._amp_frames(kin.body)
+        amp_out = None if self.amp_window is None else self.amp_window.copy()
+        np_window_out = self.np_window.copy()
+
+        episode_metrics: list[EpisodeMetrics] = []
+        done_envs = np.flatnonzero(done)
+        if len(done_envs):
+            episode_metrics = self.tracker.finish(done_envs)
+            self._reset_envs(done_envs)
+            kin, table = self._read()
+            rim = self._rim_world(table)
+            _, np_new = geo.nearest_perimeter_index(kin.root_pos[..., :2].astype(np.float64), rim[..., :2])
+            self._fill_windows(done_envs, kin, np_new)
+            self._table_state = table
+        self.prev_root_pos = kin.root_pos.astype(np.float64)
+        self._kin = kin
+        return EnvStep(
+            obs=self._observe(kin, table, rim),
+            rewards=terms,
+            task_reward=terms.total,
+            terminated=terminated,
+            truncated=truncated,
+            done=done,
+            np_dist=terms.np_dist,
+            amp_window=amp_out,
+            np_dist_window=np_window_out,
+            episode_metrics=episode_metrics,
+        )
+
+    # ---- conveniences -------------------------------------------------------------------------
+
+    def random_actions(self, rng: np.random.Generator | None = None) -> np.ndarray:
+        rng = rng or self._action_rng
+        return rng.uniform(-1.0, 1.0, size=(self.num_envs, self.team_size, self.action_dim)).astype(np.float32)
+
+    @property
+    def hand_body_ids(self) -> tuple[int, int]:
+        return hs.HAND_BODY_IDS

@@ -1,0 +1,315 @@
+"""Table geometry and quaternion helpers of the carrying task (pure numpy, no MuJoCo).
+
+Spec 2 defines the 64 candidate contact ("perimeter") points of a table, their inward
+normals and the table's `span`; spec 4 and 5 use them, expressed in world or in an agent's
+heading frame. Everything here is vectorised: leading batch dimensions broadcast, the last
+axis holds the vector (3), the quaternion (4, stored x, y, z, w as everywhere in the project)
+or the 2D vector (2).
+
+Precision: functions compute in the dtype they are given. The task code casts its inputs to
+float64 once (`as_f64`) so that thresholds (contact < 0.04 m, near condition, ...) are
+evaluated on well-conditioned numbers; outputs are cast back to float32 by the callers.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+# Spec 2: K = 64 candidate contact points, inset 0.02 m from the edge, 0.03 m below the
+# centre of the top (the lower edge of a 0.04 m thick top).
+NUM_PERIMETER_POINTS = 64
+PERIMETER_INSET = 0.02
+PERIMETER_Z_LOCAL = -0.03
+
+# Integer codes of the table kinds, as in the conformance files (`in_table_kind`).
+TABLE_KIND_BOX = 0
+TABLE_KIND_ROUND = 1
+TABLE_KIND_CODES: dict[str, int] = {"box": TABLE_KIND_BOX, "round": TABLE_KIND_ROUND}
+
+TableKind = Literal["box", "round"] | int
+
+
+def as_f64(x: np.ndarray | float) -> np.ndarray:
+    """View/copy `x` as a float64 array (the task maths' working precision)."""
+    return np.asarray(x, dtype=np.float64)
+
+
+def table_kind_code(kind: TableKind) -> int:
+    """Map "box" / "round" (or the integer codes 0 / 1) to the integer code; error otherwise."""
+    if isinstance(kind, str):
+        if kind not in TABLE_KIND_CODES:
+            raise ValueError(f"table kind must be one of {sorted(TABLE_KIND_CODES)}, got {kind!r}")
+        return TABLE_KIND_CODES[kind]
+    code = int(kind)
+    if code not in (TABLE_KIND_BOX, TABLE_KIND_ROUND):
+        raise ValueError(f"table kind code must be 0 (box) or 1 (round), got {kind!r}")
+    return code
+
+
+# ---------------------------------------------------------------------------------------------
+# Perimeter points (spec 2)
+# ---------------------------------------------------------------------------------------------
+
+
+def _box_perimeter_xy(hx: float, hy: float, k: int) -> np.ndarray:
+    """(k, 2) points at equal arc length perim/k on the rectangle |x| = hx, |y| = hy.
+
+    Start at (-hx, -hy), run along y = -hy towards +x, then up x = +hx, back along y = +hy
+    and down x = -hx: counter-clockwise seen from above (spec 2).
+    """
+    perim = 4.0 * (hx + hy)
+    s = np.arange(k, dtype=np.float64) * (perim / k)  # arc length of each point from the start
+    edges = np.array([2 * hx, 2 * hy, 2 * hx, 2 * hy])
+    ends = np.cumsum(edges)
+    starts = ends - edges
+    # Corner where each edge starts, and its direction of travel.
+    corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
+    dirs = np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0], [0.0, -1.0]])
+    edge = np.clip(np.searchsorted(ends, s, side="right"), 0, 3)
+    along = s - starts[edge]
+    return corners[edge] + along[:, None] * dirs[edge]
+
+
+def _round_perimeter_xy(r: float, k: int) -> np.ndarray:
+    """(k, 2) points at angle 2 pi i / k on the circle of radius r (spec 2)."""
+    ang = 2.0 * np.pi * np.arange(k, dtype=np.float64) / k
+    return np.stack([r * np.cos(ang), r * np.sin(ang)], axis=-1)
+
+
+def inward_normals(points_xy: np.ndarray) -> np.ndarray:
+    """Inward unit normals of a closed counter-clockwise polyline, shape (..., K, 2).
+
+    Spec 2: tangent of point k = (point k+1 - point k-1) normalised, rotated +90 degrees
+    ((tx, ty) -> (-ty, tx)); for a counter-clockwise order this points into the table.
+    """
+    tangent = np.roll(points_xy, -1, axis=-2) - np.roll(points_xy, 1, axis=-2)
+    tangent = tangent / np.linalg.norm(tangent, axis=-1, keepdims=True)
+    return np.stack([-tangent[..., 1], tangent[..., 0]], axis=-1)
+
+
+def perimeter_points(
+    kind: TableKind, size: tuple[float, float] | np.ndarray, k: int = NUM_PERIMETER_POINTS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Perimeter points of one table in its own frame (spec 2).
+
+    Args:
+        kind: "box" (rectangle / square) or "round" (or the codes 0 / 1).
+        size: full (width, depth) of the top in metres; round tables give (2R, 2R).
+        k: number of points (64 in the method).
+
+    Returns:
+        points_local (k, 3): on the lower edge of the top, z = -0.03, inset 0.02 m.
+        normals_local (k, 2): inward unit normals (xy).
+        span (2,): (hx, hy) for boxes, (r, r) for round tables (coverage normaliser, spec 5).
+    """
+    code = table_kind_code(kind)
+    w, d = (float(v) for v in np.asarray(size, dtype=np.float64).reshape(2))
+    if w <= 2 * PERIMETER_INSET or d <= 2 * PERIMETER_INSET:
+        raise ValueError(f"table size must exceed twice the inset {PERIMETER_INSET} m, got {(w, d)}")
+    if code == TABLE_KIND_BOX:
+        hx, hy = w / 2 - PERIMETER_INSET, d / 2 - PERIMETER_INSET
+        xy = _box_perimeter_xy(hx, hy, k)
+        span = np.array([hx, hy])
+    else:
+        if abs(w - d) > 1e-6:
+            raise ValueError(f"a round table needs size (2R, 2R), got {(w, d)}")
+        r = w / 2 - PERIMETER_INSET
+        xy = _round_perimeter_xy(r, k)
+        span = np.array([r, r])
+    points = np.concatenate([xy, np.full((k, 1), PERIMETER_Z_LOCAL)], axis=-1)
+    return points, inward_normals(xy), span
+
+
+def perimeter_points_batch(
+    kinds: np.ndarray, sizes: np.ndarray, k: int = NUM_PERIMETER_POINTS
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`perimeter_points` for E tables: (E, k, 3), (E, k, 2), (E, 2), float64.
+
+    Tables that share (kind, size) are computed once (an environment batch usually holds one
+    table type), so this is cheap to call every step.
+    """
+    kinds = np.asarray(kinds).reshape(-1)
+    sizes = np.asarray(sizes, dtype=np.float64).reshape(-1, 2)
+    if kinds.shape[0] != sizes.shape[0]:
+        raise ValueError(f"kinds {kinds.shape} and sizes {sizes.shape} disagree on E")
+    e = kinds.shape[0]
+    pts = np.empty((e, k, 3))
+    nrm = np.empty((e, k, 2))
+    span = np.empty((e, 2))
+    keys = np.concatenate([kinds.astype(np.float64)[:, None], sizes], axis=1)
+    uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+    for u, key in enumerate(uniq):
+        p, nl, s = perimeter_points(int(key[0]), key[1:], k)
+        sel = inverse.reshape(-1) == u
+        pts[sel], nrm[sel], span[sel] = p, nl, s
+    return pts, nrm, span
+
+
+# ---------------------------------------------------------------------------------------------
+# Quaternions (x, y, z, w)
+# ---------------------------------------------------------------------------------------------
+
+
+def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of (..., 4) quaternions (x, y, z, w)."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of (..., 4) unit quaternions (x, y, z, w)."""
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Conjugate (= inverse for unit quaternions) of (..., 4) quaternions."""
+    out = np.array(q, copy=True)
+    out[..., :3] *= -1.0
+    return out
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate (..., 3) vectors by (..., 4) unit quaternions: v' = q v q^-1."""
+    qv = q[..., :3]
+    w = q[..., 3:4]
+    t = 2.0 * np.cross(qv, v)
+    return v + w * t + np.cross(qv, t)
+
+
+def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate (..., 3) vectors by the inverse of (..., 4) unit quaternions."""
+    return quat_rotate(quat_conjugate(q), v)
+
+
+def quat_from_yaw(yaw: np.ndarray) -> np.ndarray:
+    """Quaternions (..., 4) of rotations by `yaw` radians about +z."""
+    yaw = np.asarray(yaw)
+    half = 0.5 * yaw
+    z = np.zeros_like(half)
+    return np.stack([z, z, np.sin(half), np.cos(half)], axis=-1)
+
+
+def quat_to_tan_norm(q: np.ndarray) -> np.ndarray:
+    """6D "tangent-normal" rotation features (spec 4): R(1,0,0) followed by R(0,0,1)."""
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    # Columns 0 and 2 of the rotation matrix, written out (faster than two quat_rotate calls).
+    tan = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=-1)
+    nrm = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+    return np.concatenate([tan, nrm], axis=-1)
+
+
+def heading_angle(q: np.ndarray) -> np.ndarray:
+    """Yaw (...,) of (..., 4) quaternions: atan2 of the rotated x axis's y and x (spec 4)."""
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    fx = 1 - 2 * (y * y + z * z)
+    fy = 2 * (x * y + w * z)
+    return np.arctan2(fy, fx)
+
+
+def heading_direction(q: np.ndarray) -> np.ndarray:
+    """Unit xy heading direction (..., 2) of (..., 4) quaternions (f of spec 5)."""
+    yaw = heading_angle(q)
+    return np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+
+
+def heading_quat(q: np.ndarray) -> np.ndarray:
+    """Yaw-only quaternion (..., 4) of (..., 4) quaternions (the heading rotation)."""
+    return quat_from_yaw(heading_angle(q))
+
+
+def heading_quat_inv(q: np.ndarray) -> np.ndarray:
+    """Inverse heading rotation: maps world vectors into the heading frame."""
+    return quat_from_yaw(-heading_angle(q))
+
+
+def rotate_2d(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotate (..., 2) vectors by `angle` (broadcast over the leading dims) about +z."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def to_heading_frame(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Express world (..., 3) vectors in a heading frame of yaw `yaw` (...,): rotate by -yaw."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, y = v[..., 0], v[..., 1]
+    return np.stack([c * x + s * y, -s * x + c * y, v[..., 2]], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# World transforms and nearest points
+# ---------------------------------------------------------------------------------------------
+
+
+def perimeter_to_world(
+    points_local: np.ndarray, normals_local: np.ndarray, table_pos: np.ndarray, table_quat: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Perimeter points and normals of E tables in world (spec 2).
+
+    Points (E, K, 3) are moved by the full pose; normals (E, K, 2) by the table's yaw only
+    (they stay horizontal even when the table tilts).
+    """
+    pts = np.matmul(points_local, np.swapaxes(quat_to_matrix(table_quat), -1, -2)) + table_pos[:, None, :]
+    nrm = rotate_2d(normals_local, heading_angle(table_quat)[:, None])
+    return pts, nrm
+
+
+def world_to_table_xy(xy: np.ndarray, table_pos: np.ndarray, table_quat: np.ndarray) -> np.ndarray:
+    """World xy points (E, ..., 2) in the table's yaw frame (E tables), relative to its centre."""
+    e = table_pos.shape[0]
+    yaw = heading_angle(table_quat).reshape((e,) + (1,) * (xy.ndim - 2))
+    return rotate_2d(xy - table_pos[:, :2].reshape((e,) + (1,) * (xy.ndim - 2) + (2,)), -yaw)
+
+
+def _nearest(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest of K points for every query, (E, M, C) x (E, K, C) -> index (E, M), distance.
+
+    Squared distances are accumulated one coordinate at a time over (E, M, K) (C = 2 or 3 is
+    too small for a matmul to pay off); the returned distance is that of the chosen point.
+    """
+    d2 = np.zeros(query.shape[:2] + points.shape[1:2])
+    for c in range(query.shape[-1]):
+        diff = query[:, :, None, c] - points[:, None, :, c]
+        d2 += diff * diff
+    idx = np.argmin(d2, axis=-1)
+    return idx, np.sqrt(np.take_along_axis(d2, idx[..., None], axis=-1)[..., 0])
+
+
+def nearest_perimeter_index(query_xy: np.ndarray, points_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest of K points by xy distance for every query (spec 5: "nearest point by xy").
+
+    Args:
+        query_xy: (E, M, 2) query positions (M = agents or agents x hands, flattened).
+        points_xy: (E, K, 2) perimeter points (world xy).
+
+    Returns: index (E, M) int64 and xy distance (E, M).
+    """
+    return _nearest(query_xy, points_xy)
+
+
+def nearest_perimeter_index_3d(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest of K points by 3D distance (hands, spec 5 h_k / e_k): (E, M, 3) x (E, K, 3)."""
+    return _nearest(query, points)
+
+
+def gather_points(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """points (E, K, C) gathered at idx (E, M) -> (E, M, C)."""
+    return np.take_along_axis(points, idx[..., None], axis=1)

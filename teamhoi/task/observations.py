@@ -1,0 +1,209 @@
+"""Observations of the carrying task (spec 4), pure numpy, vectorised over E scenes x n agents.
+
+Every quantity is expressed in the observing agent's heading frame (yaw-only rotation of its
+root, root at the origin). Layouts follow /work/shared/conformance/README.md:
+
+    proprio (223)  = root height (1) | 14 non-root body positions (42) | 15 body rotations
+                     as 6D (90; the root's entry is its GLOBAL rotation) | 15 linear (45) and
+                     15 angular (45) velocities
+    object (201)   = table centre with z := 1.0 (3) | 64 perimeter points rolled so index 0 is
+                     the one nearest the root, counter-clockwise after it (192) | nearest
+                     perimeter point -> hand vectors, left hand first (6; WORLD axes, as in
+                     the reference and the conformance vectors: see `object_obs`)
+    goal (3)       = target - table centre (xy, z = 0; during putdown z = 0.78 - max hand z)
+    teammates (9)  = angle about the table centre (1) | relative root xy (2) | relative
+                     heading as 6D (6), one block per agent j in index order, the observer's
+                     own block included (angle 0, offset 0, identity); `drop_self` removes it.
+                     The flat conformance layout puts the observer's block first, then the
+                     others in ascending index (`observer_first`).
+
+The conformance `out_task_obs` is object | goal | teammates flattened (204 + 9 n).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from teamhoi.sim.state import BodyState
+from teamhoi.task import geometry as geo
+
+PROPRIO_DIM = 223
+OBJECT_DIM = 201
+GOAL_DIM = 3
+TEAMMATE_DIM = 9
+OBJECT_CENTRE_HEIGHT = 1.0  # spec 4.2: the table centre's z is replaced by 1.0
+PUTDOWN_GOAL_HEIGHT = 0.78  # spec 3 / 4.3: target height during the putdown phase
+
+
+def _heading_yaw(root_quat: np.ndarray) -> np.ndarray:
+    return geo.heading_angle(geo.as_f64(root_quat))
+
+
+# ---- proprioception (spec 4.1) ------------------------------------------------------------------
+
+
+def proprio_from_arrays(body_pos: np.ndarray, body_quat: np.ndarray, body_vel: np.ndarray,
+                        body_ang_vel: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Self proprioception (E, n, 223) from (E, n, 15, 3 / 4) body arrays (body 0 = root)."""
+    pos, quat = geo.as_f64(body_pos), geo.as_f64(body_quat)
+    vel, ang = geo.as_f64(body_vel), geo.as_f64(body_ang_vel)
+    if pos.ndim != 4 or pos.shape[-2:] != (15, 3):
+        raise ValueError(f"body_pos must be (E, n, 15, 3), got {pos.shape}")
+    e, n = pos.shape[:2]
+    root_pos, root_quat = pos[:, :, 0], quat[:, :, 0]
+    yaw = geo.heading_angle(root_quat)[:, :, None]  # (E, n, 1) broadcast over bodies
+    local_pos = geo.to_heading_frame(yaw, pos[:, :, 1:] - root_pos[:, :, None])  # (E, n, 14, 3)
+    heading_inv = geo.quat_from_yaw(-yaw)  # (E, n, 1, 4)
+    local_rot = geo.quat_to_tan_norm(geo.quat_mul(heading_inv, quat))  # (E, n, 15, 6)
+    local_rot[:, :, 0] = geo.quat_to_tan_norm(root_quat)  # the root's entry is global (spec 4.1)
+    local_vel = geo.to_heading_frame(yaw, vel)
+    local_ang = geo.to_heading_frame(yaw, ang)
+    out = np.concatenate(
+        [
+            root_pos[..., 2:3],
+            local_pos.reshape(e, n, 42),
+            local_rot.reshape(e, n, 90),
+            local_vel.reshape(e, n, 45),
+            local_ang.reshape(e, n, 45),
+        ],
+        axis=-1,
+    )
+    return out.astype(np.float32)
+
+
+def proprio(body_state: BodyState) -> np.ndarray:
+    """Self proprioception (E, n, 223) of every agent (spec 4.1)."""
+    return proprio_from_arrays(body_state.body_pos, body_state.body_quat, body_state.body_lin_vel,
+                               body_state.body_ang_vel)  # fmt: skip
+
+
+# ---- task observations (spec 4.2 - 4.4) ---------------------------------------------------------
+
+
+@dataclass
+class TaskObs:
+    """Task parts of the observation, float32: object (E, n, 201), goal (E, n, 3) (NOT scaled
+    by the goal multiplier), teammates (E, n, n, 9) with the observer's own block."""
+
+    object: np.ndarray
+    goal: np.ndarray
+    teammates: np.ndarray
+
+    def flat(self) -> np.ndarray:
+        """The conformance layout (E, n, 204 + 9 n): object | goal | teammate blocks, the
+        blocks OBSERVER FIRST (own block, then the other agents in ascending index), as in
+        the conformance vectors; `teammates` itself is in plain index order [e, i, j]."""
+        e, n = self.object.shape[:2]
+        tm = observer_first(self.teammates).reshape(e, n, n * TEAMMATE_DIM)
+        return np.concatenate([self.object, self.goal, tm], axis=-1)
+
+
+def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
+               hand_pos: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Object token input (E, n, 201) (spec 4.2).
+
+    Args: table_pos (E, 3); rim_world (E, 64, 3) perimeter points in index order; root_pos
+    (E, n, 3); root_quat (E, n, 4); hand_pos (E, n, 2, 3) (left first).
+    """
+    table_pos, rim = geo.as_f64(table_pos), geo.as_f64(rim_world)
+    root, hands = geo.as_f64(root_pos), geo.as_f64(hand_pos)
+    e, n = root.shape[:2]
+    k = rim.shape[1]
+    yaw = _heading_yaw(root_quat)  # (E, n)
+    centre = np.broadcast_to(table_pos[:, None, :], (e, n, 3)).copy()
+    centre[..., 2] = OBJECT_CENTRE_HEIGHT
+    centre_local = geo.to_heading_frame(yaw, centre - root)
+    # Roll the points so index 0 is the one nearest to the root, then counter-clockwise. The
+    # reference (and the conformance vectors) pick it by 3D distance here, unlike the xy
+    # nearest point of the rewards (spec 5); the two differ only for near-ties.
+    near, _ = geo.nearest_perimeter_index_3d(root, rim)  # (E, n)
+    order = (near[..., None] + np.arange(k)) % k  # (E, n, K)
+    rolled = np.take_along_axis(rim[:, None], order[..., None], axis=2)  # (E, n, K, 3)
+    rim_local = geo.to_heading_frame(yaw[..., None], rolled - root[:, :, None])
+    # Hand vectors from each hand's nearest perimeter point (3D distance, as in r_hand).
+    # NOTE: these 6 values stay in WORLD axes. Spec 4 says "all in the agent's heading frame",
+    # but the reference implementation, and therefore the conformance vectors we must
+    # reproduce (`out_task_obs[..., 195:201]`), leave them unrotated; we follow the vectors.
+    hidx, _ = geo.nearest_perimeter_index_3d(hands.reshape(e, n * 2, 3), rim)
+    hand_vec = hands - geo.gather_points(rim, hidx).reshape(e, n, 2, 3)
+    out = np.concatenate([centre_local, rim_local.reshape(e, n, 3 * k), hand_vec.reshape(e, n, 6)], axis=-1)
+    return out.astype(np.float32)
+
+
+def goal_obs(table_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray, root_quat: np.ndarray,
+             hand_pos: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Goal token input (E, n, 3) (spec 4.3), before the stage's goal multiplier.
+
+    Before putdown: (target - c) in xy with z = 0; during putdown the target height is 0.78
+    and the z component is 0.78 minus the higher of the agent's two hand heights.
+    """
+    table_pos, target = geo.as_f64(table_pos), geo.as_f64(target_pos)
+    hands = geo.as_f64(hand_pos)
+    e, n = hands.shape[:2]
+    g = np.zeros((e, n, 3))
+    g[..., :2] = (target[:, :2] - table_pos[:, :2])[:, None, :]
+    put = np.asarray(putdown, dtype=bool)[:, None]
+    g[..., 2] = np.where(put, PUTDOWN_GOAL_HEIGHT - hands[..., 2].max(axis=-1), 0.0)
+    return geo.to_heading_frame(_heading_yaw(root_quat), g).astype(np.float32)
+
+
+def teammate_obs(table_pos: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray) -> np.ndarray:
+    """Teammate cues (E, n, n, 9) (spec 4.4), [e, i, j] = agent j seen by observer i.
+
+    angle: atan2(u_i x u_j, u_i . u_j) with u = unit(root_xy - c_xy) (1); j's root minus i's
+    root in i's heading frame, xy (2); inv(heading_i) * heading_j as 6D (6). Every block
+    describes one agent j throughout (the reference's mixed ordering is not reproduced).
+    """
+    table_pos, root = geo.as_f64(table_pos), geo.as_f64(root_pos)
+    yaw = _heading_yaw(root_quat)  # (E, n)
+    rel = root[..., :2] - table_pos[:, None, :2]
+    u = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
+    ui, uj = u[:, :, None, :], u[:, None, :, :]
+    cross = ui[..., 0] * uj[..., 1] - ui[..., 1] * uj[..., 0]
+    dot = np.sum(ui * uj, axis=-1)
+    angle = np.arctan2(cross, dot)  # (E, n, n)
+    diff = root[:, None, :, :] - root[:, :, None, :]  # [e, i, j] = root_j - root_i
+    offset = geo.to_heading_frame(yaw[:, :, None], diff)[..., :2]
+    rel_yaw = yaw[:, None, :] - yaw[:, :, None]  # heading_j relative to heading_i
+    rel_rot = geo.quat_to_tan_norm(geo.quat_from_yaw(rel_yaw))
+    out = np.concatenate([angle[..., None], offset, rel_rot], axis=-1)
+    return out.astype(np.float32)
+
+
+def observer_first(teammates: np.ndarray) -> np.ndarray:
+    """(E, n, n, 9) in index order -> the same blocks with each observer's own block first and
+    the others in ascending index (the conformance `out_task_obs` teammate layout)."""
+    n = teammates.shape[1]
+    order = np.array([[i] + [j for j in range(n) if j != i] for i in range(n)])  # (n, n)
+    return np.take_along_axis(teammates, order[None, :, :, None], axis=2)
+
+
+def drop_self(teammates: np.ndarray) -> np.ndarray:
+    """(E, n, n, 9) -> (E, n, n - 1, 9): remove each observer's own block (the network sees
+    only teammates; for n = 1 the result has zero teammate tokens)."""
+    e, n = teammates.shape[:2]
+    if teammates.shape[2] != n:
+        raise ValueError(f"teammates must be (E, n, n, 9), got {teammates.shape}")
+    keep = ~np.eye(n, dtype=bool)
+    return teammates[:, keep].reshape(e, n, n - 1, teammates.shape[-1])
+
+
+def task_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
+             hand_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray) -> TaskObs:  # fmt: skip
+    """All task observation parts (spec 4.2 - 4.4); `rim_world` (E, 64, 3) from
+    `geometry.perimeter_to_world` (the environment computes it once per step)."""
+    return TaskObs(
+        object=object_obs(table_pos, rim_world, root_pos, root_quat, hand_pos),
+        goal=goal_obs(table_pos, target_pos, putdown, root_quat, hand_pos),
+        teammates=teammate_obs(table_pos, root_pos, root_quat),
+    )
+
+
+def task_obs_from_arrays(data: dict[str, np.ndarray]) -> TaskObs:
+    """`task_obs` from the conformance layout (`in_table_kind`, `in_table_size`, ...)."""
+    pts, nrm, _ = geo.perimeter_points_batch(data["in_table_kind"], data["in_table_size"])
+    rim, _ = geo.perimeter_to_world(pts, nrm, geo.as_f64(data["in_table_pos"]), geo.as_f64(data["in_table_quat"]))
+    return task_obs(data["in_table_pos"], rim, data["in_root_pos"], data["in_root_quat"], data["in_hand_pos"],
+                    data["in_target_pos"], data["in_putdown"])  # fmt: skip

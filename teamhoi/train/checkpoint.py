@@ -1,0 +1,138 @@
+"""Atomic training checkpoints that make a resumed run bit-exact (issue #4 part 5).
+
+A checkpoint is one `torch.save` file `ckpt_<iteration:08d>.pt` in the run folder holding a
+dict with at least `iteration`, `config` (the TrainConfig as a dict) and `rng` (python,
+numpy and torch global RNG states); the trainer adds the learners' state dicts (policy,
+critic, optimisers, normalisers, discriminators, replay/demo buffers) and the sampler's
+state (environments mid-episode, their RNGs, the pending observations, the sampler's
+action-noise generator). Everything a run's future depends on is in it, so
+N iterations straight == N/2 + resume + N/2, tensor for tensor.
+
+Atomicity: write to a temporary file in the SAME folder (so the rename cannot cross file
+systems), flush + fsync it, `os.replace` it onto the final name, then fsync the folder so
+the rename itself is durable. A crash leaves either the old set of checkpoints or the new
+one, never a truncated file under a checkpoint name. Stale `*.tmp` files from a crash are
+ignored by `latest_checkpoint` and removed by the next save.
+
+Checkpoints contain pickled Python objects (environments, numpy generators): load only
+checkpoints you wrote yourself (`torch.load(weights_only=False)`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import random
+import re
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+log = logging.getLogger(__name__)
+
+_NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
+
+
+def checkpoint_name(iteration: int) -> str:
+    return f"ckpt_{iteration:08d}.pt"
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """Global RNG states (python `random`, numpy legacy, torch CPU and CUDA)."""
+    state = {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["torch_cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "torch_cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["torch_cuda"])
+
+
+def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
+    """(iteration, path) of every complete checkpoint in the folder, oldest first."""
+    d = Path(run_dir)
+    if not d.is_dir():
+        return []
+    out = []
+    for p in d.iterdir():
+        m = _NAME.match(p.name)
+        if m:
+            out.append((int(m.group(1)), p))
+    return sorted(out)
+
+
+def latest_checkpoint(run_dir: str | Path) -> Path | None:
+    ckpts = list_checkpoints(run_dir)
+    return ckpts[-1][1] if ckpts else None
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:  # e.g. platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> Path:
+    """torch.save `obj` to `path` atomically (temp file in the same folder, fsync, rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            torch.save(obj, fh)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def save_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3) -> Path:
+    """Write `state` (+ iteration, + global RNG states) as the checkpoint of `iteration`.
+
+    Keeps the newest `keep` checkpoints and deletes older ones (after the new one is durable).
+    """
+    if keep < 1:
+        raise ValueError(f"keep: {keep} is out of range; allowed range [1, inf)")
+    run_dir = Path(run_dir)
+    payload = dict(state)
+    payload["iteration"] = int(iteration)
+    payload.setdefault("rng", capture_rng_state())
+    path = atomic_torch_save(payload, run_dir / checkpoint_name(iteration))
+    for p in run_dir.glob("ckpt_*.tmp"):  # debris of an earlier crash
+        p.unlink(missing_ok=True)
+    ckpts = list_checkpoints(run_dir)
+    for _, old in ckpts[:-keep]:
+        old.unlink(missing_ok=True)
+    log.info("checkpoint written: %s", path)
+    return path
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    return torch.load(path, map_location=map_location, weights_only=False)
+
+
+def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any] | None:
+    """The newest checkpoint of the folder, or None when there is none."""
+    p = latest_checkpoint(run_dir)
+    if p is None:
+        return None
+    log.info("loading checkpoint %s", p)
+    return load_checkpoint(p, map_location)

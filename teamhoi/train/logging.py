@@ -1,0 +1,175 @@
+"""Training logs: progress bar, one line per iteration, metrics files and learning curves.
+
+- Console: a rich progress bar (only when stdout is a terminal, so piped output stays plain
+  text) and one log line per iteration with the headline figures.
+- `metrics.jsonl`: every metric of every iteration (one JSON object per line), appended and
+  flushed each iteration so a crashed run keeps its history; on resume the file is
+  truncated to the checkpoint's iteration so curves do not double up.
+- `metrics.csv`: the same records as a table (union of keys), written by `close()`.
+- `learning_curves.png`: matplotlib plots of the main curves, written by `close()`.
+
+Metric names: `reward/<term>` (mean per agent-step of each spec-5 term), `reward/style`,
+`reward/task`, `reward/combined`, `disc/agent_accuracy_full`, `disc/demo_accuracy_masked`, ... (the
+discriminator learner's stats), `return/n<k>`, `episode_length/n<k>`, `success/n<k>`, `success_rate`,
+`samples_per_second`, `iteration`, `samples`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        return f"{v:.4g}"
+    return str(v)
+
+
+# Headline figures shown on the console line (all metrics go to the files).
+_HEADLINE_PREFIXES = ("reward/task", "reward/style", "reward/r_form", "disc/agent_accuracy",
+                      "disc/demo_accuracy", "return/n", "episode_length/n", "success_rate", "final_r_form/n",
+                      "loss/ppo_total")
+
+
+class TrainLogger:
+    def __init__(self, run_dir: str | Path, total_iterations: int, start_iteration: int = 0,
+                 quiet: bool = False):
+        self.run_dir = Path(run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.jsonl_path = self.run_dir / "metrics.jsonl"
+        self.csv_path = self.run_dir / "metrics.csv"
+        self.plot_path = self.run_dir / "learning_curves.png"
+        self.total = total_iterations
+        self.quiet = quiet
+        self._truncate_history(start_iteration)
+        self._fh = open(self.jsonl_path, "a")
+        self._t0 = time.perf_counter()
+        self._progress = None
+        self._task = None
+        if sys.stdout.isatty() and not quiet:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self._progress = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(),
+                                      TimeRemainingColumn(), transient=True)
+            self._progress.start()
+            self._task = self._progress.add_task("train", total=total_iterations, completed=start_iteration)
+
+    def _truncate_history(self, start_iteration: int) -> None:
+        """Keep only records of iterations <= start_iteration (resume continues after them)."""
+        if not self.jsonl_path.exists():
+            return
+        keep = []
+        with open(self.jsonl_path) as fh:
+            for line in fh:
+                line = line.strip()
+                if not line:
+                    continue
+                rec = json.loads(line)
+                if int(rec.get("iteration", 0)) <= start_iteration:
+                    keep.append(line)
+        with open(self.jsonl_path, "w") as fh:
+            fh.write("".join(k + "\n" for k in keep))
+
+    def print(self, text: str) -> None:
+        if self._progress is not None:
+            self._progress.console.print(text, markup=False, highlight=False)
+        else:
+            print(text, flush=True)
+
+    def log_iteration(self, metrics: dict[str, Any]) -> None:
+        clean = {k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (int, bool)) else v)
+                 for k, v in metrics.items()}
+        self._fh.write(json.dumps(clean, allow_nan=True) + "\n")
+        self._fh.flush()
+        if not self.quiet:
+            head = [f"it {clean.get('iteration')}/{self.total}", f"samples {clean.get('samples')}",
+                    f"sps {_fmt(clean.get('samples_per_second', float('nan')))}"]
+            head += [f"{k} {_fmt(v)}" for k, v in sorted(clean.items()) if k.startswith(_HEADLINE_PREFIXES)]
+            self.print(" | ".join(head))
+        if self._progress is not None:
+            self._progress.update(self._task, completed=int(clean.get("iteration", 0)))
+
+    # ------------------------------------------------------------------ end of run
+    def records(self) -> list[dict[str, Any]]:
+        with open(self.jsonl_path) as fh:
+            return [json.loads(line) for line in fh if line.strip()]
+
+    def close(self, plot: bool = True) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None
+        self._fh.close()
+        recs = self.records()
+        if not recs:
+            return
+        keys: list[str] = []
+        for r in recs:
+            keys += [k for k in r if k not in keys]
+        with open(self.csv_path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=keys)
+            w.writeheader()
+            for r in recs:
+                w.writerow(r)
+        if plot:
+            plot_learning_curves(recs, self.plot_path)
+
+
+def plot_learning_curves(records: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
+    """One panel per metric family (reward terms, returns / lengths / success per team size,
+    discriminator accuracies, losses, throughput), x = agent samples."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    families = [
+        ("task reward terms", lambda k: k.startswith("reward/r_")),
+        ("rewards", lambda k: k in ("reward/task", "reward/style", "reward/combined")),
+        ("return per team size", lambda k: k.startswith("return/n")),
+        ("episode length per team size", lambda k: k.startswith("episode_length/n")),
+        ("end-of-episode r_form per team size", lambda k: k.startswith("final_r_form/n")),
+        ("success", lambda k: k.startswith("success")),
+        ("discriminator accuracy", lambda k: k.startswith("disc/") and "accuracy" in k),
+        ("losses", lambda k: k.startswith("loss/")),
+        ("samples per second", lambda k: k == "samples_per_second"),
+    ]
+    keys = sorted({k for r in records for k in r})
+    panels = [(name, [k for k in keys if pred(k)]) for name, pred in families]
+    panels = [(n, ks) for n, ks in panels if ks]
+    cols = 3
+    rows = max(1, math.ceil(len(panels) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.6 * rows), squeeze=False)
+    x_key = "samples" if all("samples" in r for r in records) else "iteration"
+    for ax, (name, ks) in zip(axes.flat, panels):
+        for k in ks:
+            xs = [r[x_key] for r in records if k in r and r[k] is not None and not _isnan(r[k])]
+            ys = [r[k] for r in records if k in r and r[k] is not None and not _isnan(r[k])]
+            if ys:
+                ax.plot(xs, ys, label=k.split("/", 1)[-1], linewidth=1.2)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel(f"agent {x_key}" if x_key == "samples" else x_key, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        if len(ks) > 1:
+            ax.legend(fontsize=6, ncol=2)
+    for ax in list(axes.flat)[len(panels):]:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _isnan(v: Any) -> bool:
+    return isinstance(v, float) and math.isnan(v)

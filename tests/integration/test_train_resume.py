@@ -1,0 +1,122 @@
+"""Bit-exact resume (issue #4 part 5): N iterations straight == N/2 + checkpoint + resume + N/2.
+
+Runs the real single-process trainer (real CarryEnv / MuJoCo, real PPO and, for the
+humanoid, real discriminators) on a tiny config; the resumed trainer is built from scratch
+after the global RNGs were deliberately disturbed, so only the checkpoint can make it agree.
+Every parameter / buffer of the actor-critic and the discriminators, the optimiser state and
+the last iteration's rewards must be identical, not just close.
+"""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from teamhoi import config as C
+from teamhoi.train import checkpoint as ckpt
+
+TINY = ["envs.team_sizes=[1,3]", "envs.tables=[square]", "envs.envs_per_group=2", "envs.episode_length=10",
+        "ppo.horizon=6", "ppo.minibatch_size=16", "ppo.epochs=2", "network.tokenizer_hidden=[16]",
+        "network.ffn_dim=16", "network.num_layers=2", "network.head_hidden=[16]", "network.token_dim=16",
+        "checkpoint_interval=0", "torch_threads=1"]
+HUMANOID_TINY = ["amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1", "amp.replay_size=256",
+                 "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
+
+
+def _cfg(body: str, tmp_path, iterations: int):
+    preset = "mover_formation" if body == "mover" else "smoke"
+    extra = [] if body == "mover" else HUMANOID_TINY
+    if body == "humanoid" and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
+        pytest.skip("assets/motions/far_table_stage1.yaml not present")
+    return C.load_config(preset, overrides=TINY + extra + [f"iterations={iterations}", f"output_dir={tmp_path}",
+                                                          "envs.eval_team_sizes=[]"])
+
+
+def _all_tensors(trainer) -> dict[str, torch.Tensor]:
+    out = {f"model.{k}": v for k, v in trainer.learner.model.state_dict().items()}
+    opt = trainer.learner.optimizer.state_dict()["state"]
+    for pid, st in opt.items():
+        for k, v in st.items():
+            if torch.is_tensor(v):
+                out[f"adam.{pid}.{k}"] = v
+    if trainer.disc is not None:
+        sd = trainer.disc.state_dict()
+        for name, val in _flatten(sd, "disc").items():
+            out[name] = val
+    return out
+
+
+def _flatten(obj, prefix):
+    out = {}
+    if torch.is_tensor(obj):
+        out[prefix] = obj
+    elif isinstance(obj, np.ndarray) and obj.dtype != object:
+        out[prefix] = torch.from_numpy(np.ascontiguousarray(obj))
+    elif isinstance(obj, dict):
+        for k, v in obj.items():
+            out.update(_flatten(v, f"{prefix}.{k}"))
+    elif isinstance(obj, (list, tuple)):
+        for i, v in enumerate(obj):
+            out.update(_flatten(v, f"{prefix}.{i}"))
+    return out
+
+
+@pytest.mark.parametrize("body", ["mover", "humanoid"])
+def test_resume_is_bit_exact(body, tmp_path):
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    N = 4
+    straight = SingleProcessTrainer(_cfg(body, tmp_path / "a", N))
+    last_a = [straight.iteration() for _ in range(N)][-1]
+
+    half = SingleProcessTrainer(_cfg(body, tmp_path / "b", N))
+    for _ in range(N // 2):
+        half.iteration()
+    path = half.save(tmp_path / "b")
+    assert path.name == ckpt.checkpoint_name(N // 2)
+    del half
+
+    # Disturb every global RNG: the resumed run must not depend on where they happen to be.
+    torch.manual_seed(12345)
+    np.random.seed(12345)
+    random.seed(12345)
+    resumed = SingleProcessTrainer(_cfg(body, tmp_path / "b", N))
+    resumed.load_state_dict(ckpt.load_latest(tmp_path / "b"))
+    assert resumed.iteration_count == N // 2
+    last_b = [resumed.iteration() for _ in range(N - N // 2)][-1]
+
+    a, b = _all_tensors(straight), _all_tensors(resumed)
+    assert a.keys() == b.keys() and len(a) > 10
+    differing = [k for k in a if not torch.equal(a[k], b[k])]
+    assert not differing, f"tensors differ after resume: {differing[:10]}"
+    assert straight.policy_version == resumed.policy_version == N
+    assert straight.samples == resumed.samples
+    for k in ("reward/task", "reward/combined", "samples"):
+        assert last_a[k] == last_b[k], k
+
+
+def test_resume_control_differs_without_checkpoint(tmp_path):
+    """The comparison above can fail: a run that skips the restore is not bit-identical."""
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    a = SingleProcessTrainer(_cfg("mover", tmp_path / "a", 2))
+    a.iteration(), a.iteration()
+    torch.manual_seed(7)
+    b = SingleProcessTrainer(C.load_config("mover_formation", overrides=TINY + ["seed=1", f"output_dir={tmp_path}/b",
+                                                                                    "envs.eval_team_sizes=[]"]))
+    b.iteration(), b.iteration()
+    ta, tb = _all_tensors(a), _all_tensors(b)
+    assert any(not torch.equal(ta[k], tb[k]) for k in ta)
+
+
+def test_checkpoint_files_are_atomic_and_pruned(tmp_path):
+    for it in range(1, 6):
+        ckpt.save_checkpoint(tmp_path, it, {"x": torch.tensor([it])}, keep=2)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [ckpt.checkpoint_name(4), ckpt.checkpoint_name(5)]
+    (tmp_path / "ckpt_00000009.pt.abc.tmp").write_bytes(b"partial")  # debris of a crash
+    state = ckpt.load_latest(tmp_path)
+    assert state["iteration"] == 5 and int(state["x"]) == 5 and "rng" in state

@@ -1,0 +1,158 @@
+"""ndarray <-> proto codec: exact round trips and refusal of malformed chunks naming the field."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.common.codec import (
+    ChunkMeta,
+    ChunkSpec,
+    ChunkValidationError,
+    amp_to_proto,
+    chunk_to_proto,
+    ndarray_to_tensor,
+    proto_to_amp,
+    proto_to_chunk,
+    tensor_to_ndarray,
+)
+from services.common.proto import tensor_pb2, trajectory_pb2
+from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.columns import check_chunk
+
+P, A = 11, 5
+SPEC = ChunkSpec(team_sizes=(1, 2, 3), proprio_dim=P, action_dim=A)
+
+
+def make_chunk(T=4, E=3, n=2, seed=0, amp=True) -> RolloutChunk:
+    rng = np.random.default_rng(seed)
+
+    def f(*shape):
+        return rng.standard_normal(shape).astype(np.float32)
+
+    return RolloutChunk(
+        team_size=n, table="square", policy_version=7, discriminator_version=3,
+        obs_proprio=f(T, E, n, P), obs_object=f(T, E, n, 201), obs_goal=f(T, E, n, 3),
+        obs_teammates=f(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
+        task_rewards=f(T, E, n), style_rewards=f(T, E, n), rewards=f(T, E, n),
+        dones=rng.random((T, E)) < 0.3, bootstrap_values=f(E, n),
+        amp_windows=f(T, E, n, 625) if amp else None, np_dist_windows=f(T, E, n, 5) if amp else None,
+    )
+
+
+META = ChunkMeta(actor_id="actor-0", env_group="n2/square", sequence=1, incarnation=2)
+
+
+def roundtrip(msg):
+    """Through the wire format, as gRPC does."""
+    out = type(msg)()
+    out.ParseFromString(msg.SerializeToString())
+    return out
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int32, np.int64, np.bool_, np.uint8, np.float16])
+def test_tensor_roundtrip_every_dtype(dtype):
+    a = (np.arange(24).reshape(2, 3, 4) % 3).astype(dtype)
+    t = roundtrip(ndarray_to_tensor(a))
+    b = tensor_to_ndarray(t, "x", expected_dtype=np.dtype(dtype), expected_shape=(2, 3, 4))
+    assert b.dtype == a.dtype and b.shape == a.shape and np.array_equal(a, b)
+    assert b.flags.writeable  # learners may modify decoded arrays in place
+
+
+def test_tensor_rejects_wrong_length_and_unknown_dtype():
+    t = ndarray_to_tensor(np.zeros((2, 3), np.float32))
+    t.data = t.data[:-4]
+    with pytest.raises(ChunkValidationError, match="data bytes") as e:
+        tensor_to_ndarray(t, "values")
+    assert e.value.field == "values"
+    t2 = tensor_pb2.Tensor(dtype=tensor_pb2.DTYPE_UNSPECIFIED, shape=[1], data=b"\0\0\0\0")
+    with pytest.raises(ChunkValidationError, match="not a supported"):
+        tensor_to_ndarray(t2, "x")
+
+
+def test_chunk_roundtrip_is_exact():
+    c = make_chunk()
+    msg = roundtrip(chunk_to_proto(c, META))
+    assert msg.id.actor_id == "actor-0" and msg.id.sequence == 1 and msg.id.policy_version == 7
+    d = proto_to_chunk(msg, SPEC)
+    check_chunk(d)
+    assert (d.team_size, d.table, d.policy_version, d.discriminator_version) == (2, "square", 7, 3)
+    for name, arr in c.array_fields().items():
+        if name in ("amp_windows", "np_dist_windows"):
+            continue  # not sent to the learner unless include_amp
+        got = getattr(d, name)
+        assert got.dtype == arr.dtype and np.array_equal(got, arr), name
+    assert d.amp_windows is None
+    full = proto_to_chunk(roundtrip(chunk_to_proto(c, META, include_amp=True)), SPEC)
+    assert np.array_equal(full.amp_windows, c.amp_windows)
+
+
+def test_single_agent_chunk_has_empty_teammates():
+    c = make_chunk(n=1)
+    d = proto_to_chunk(roundtrip(chunk_to_proto(c, ChunkMeta("a", "n1/square"))), SPEC)
+    assert d.obs_teammates.shape == (4, 3, 1, 0, 9)
+
+
+def _malformed(mutate) -> ChunkValidationError:
+    msg = chunk_to_proto(make_chunk(), META)
+    mutate(msg)
+    with pytest.raises(ChunkValidationError) as e:
+        proto_to_chunk(roundtrip(msg), SPEC)
+    return e.value
+
+
+def test_wrong_dtype_names_field():
+    def mutate(m):
+        ndarray_to_tensor(np.zeros((4, 3, 2), np.float64), m.rewards)
+
+    err = _malformed(mutate)
+    assert err.field == "rewards" and "DTYPE_FLOAT64" in str(err)
+
+
+def test_wrong_shape_names_field():
+    err = _malformed(lambda m: ndarray_to_tensor(np.zeros((4, 3, 2, A + 1), np.float32), m.actions))
+    assert err.field == "actions" and "shape" in str(err)
+
+
+def test_nan_reward_names_field():
+    def mutate(m):
+        r = np.zeros((4, 3, 2), np.float32)
+        r[1, 2, 0] = np.nan
+        ndarray_to_tensor(r, m.rewards)
+
+    err = _malformed(mutate)
+    assert err.field == "rewards" and "non-finite" in str(err)
+
+
+def test_unknown_team_size_names_field():
+    c = make_chunk(n=4)  # consistent arrays, but this service trains 1..3
+    with pytest.raises(ChunkValidationError) as e:
+        proto_to_chunk(chunk_to_proto(c, META), SPEC)
+    assert e.value.field == "team_size" and "[1, 2, 3]" in str(e.value)
+
+
+def test_missing_column_and_id_checks():
+    assert _malformed(lambda m: m.ClearField("dones")).field == "dones"
+    assert _malformed(lambda m: setattr(m.id, "actor_id", "")).field == "id.actor_id"
+    assert _malformed(lambda m: setattr(m.id, "policy_version", 8)).field == "id.policy_version"
+    assert _malformed(lambda m: setattr(m, "horizon", 5)).field == "obs_proprio"  # T disagrees with arrays
+
+
+def test_amp_roundtrip_and_validation():
+    c = make_chunk(n=3)
+    w = proto_to_amp(roundtrip(amp_to_proto(c, META)), SPEC)
+    assert w.num_samples == 4 * 3 * 3 and np.array_equal(w.amp_windows, c.amp_windows)
+    assert w.key.actor_id == "actor-0" and w.key.policy_version == 7
+    msg = amp_to_proto(c, META)
+    ndarray_to_tensor(np.zeros((4, 3, 3, 6), np.float32), msg.np_dist_windows)
+    with pytest.raises(ChunkValidationError) as e:
+        proto_to_amp(msg, SPEC)
+    assert e.value.field == "np_dist_windows"
+    with pytest.raises(ValueError, match="no AMP windows"):
+        amp_to_proto(make_chunk(amp=False), META)
+
+
+def test_proto_has_a_field_per_column():
+    from teamhoi.rl.columns import COLUMN_NAMES
+
+    assert set(COLUMN_NAMES) <= set(trajectory_pb2.TrajectoryChunk.DESCRIPTOR.fields_by_name)

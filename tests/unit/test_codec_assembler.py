@@ -1,0 +1,97 @@
+"""Batch assembly of the services (services/common/assembler.py): dedup, staleness,
+readiness over registered actors, and the dead-actor deadline. Pure logic, explicit clock."""
+
+from __future__ import annotations
+
+import pytest
+
+from services.common.assembler import ACCEPTED, DUPLICATE, FUTURE, STALE, BatchAssembler
+from services.common.codec import ChunkKey
+
+
+def key(actor, group, version, seq=0):
+    return ChunkKey(actor, group, version, seq)
+
+
+def two_actors(**kw) -> BatchAssembler:
+    a = BatchAssembler(expected_actors=2, actor_timeout_s=10.0, **kw)
+    a.register("a0", 0, ["n1", "n2"], now=0.0)
+    a.register("a1", 0, ["n2", "n4"], now=0.0)
+    return a
+
+
+def test_ready_only_when_every_registered_group_arrived():
+    a = two_actors()
+    assert a.offer(key("a0", "n1", 0), "x", now=1.0) == ACCEPTED
+    assert a.offer(key("a0", "n2", 0), "y", now=1.0) == ACCEPTED
+    assert not a.ready(now=2.0)
+    assert a.offer(key("a1", "n4", 0), "z", now=1.0) == ACCEPTED
+    assert not a.ready(now=2.0)
+    assert a.offer(key("a1", "n2", 0), "w", now=2.0) == ACCEPTED
+    assert a.ready(now=2.0)
+    b = a.take(now=3.0)
+    assert b.round == 0 and b.items == ["x", "y", "w", "z"]  # sorted by actor, then registered group order
+    assert b.timed_out_actors == [] and b.wait_s == pytest.approx(2.0)
+    assert a.current == 1 and a.buffered == 0
+
+
+def test_waits_for_expected_actors_before_first_update():
+    a = BatchAssembler(expected_actors=2, actor_timeout_s=10.0)
+    a.register("a0", 0, ["g"], now=0.0)
+    a.offer(key("a0", "g", 0), 1, now=0.0)
+    assert not a.ready(now=1.0)  # a1 has not registered yet
+
+
+def test_duplicates_stale_and_future():
+    a = two_actors()
+    assert a.offer(key("a0", "n1", 0), 1, now=0.0) == ACCEPTED
+    assert a.offer(key("a0", "n1", 0), 1, now=0.0) == DUPLICATE  # re-sent by a restarted actor
+    assert a.offer(key("a0", "n1", 0, seq=1), 1, now=0.0) == ACCEPTED
+    assert a.offer(key("a0", "n1", 1), 1, now=0.0) == FUTURE
+    for k in [("a0", "n2"), ("a1", "n2"), ("a1", "n4")]:
+        a.offer(key(*k, 0), 1, now=0.0)
+    assert len(a.take(now=0.0).items) == 5
+    assert a.offer(key("a1", "n4", 0), 1, now=0.0) == STALE  # lag 1 > max_policy_lag 0
+
+
+def test_policy_lag_window():
+    a = BatchAssembler(max_policy_lag=1, expected_actors=1, actor_timeout_s=10.0, start_round=5)
+    a.register("a0", 0, ["g"], now=0.0)
+    assert a.offer(key("a0", "g", 4), 1, now=0.0) == ACCEPTED
+    assert a.offer(key("a0", "g", 3), 1, now=0.0) == STALE
+
+
+def test_discriminator_buffers_future_rounds():
+    a = BatchAssembler(expected_actors=1, actor_timeout_s=10.0, accept_future=True)
+    a.register("a0", 0, ["g"], now=0.0)
+    assert a.offer(key("a0", "g", 1), "r1", now=0.0) == ACCEPTED
+    assert not a.ready(now=0.0)  # round 0 missing
+    a.offer(key("a0", "g", 0), "r0", now=0.0)
+    assert a.take(now=0.0).items == ["r0"]
+    assert a.ready(now=0.0) and a.take(now=0.0).items == ["r1"]
+
+
+def test_dead_actor_is_deregistered_after_timeout():
+    a = two_actors()
+    a.offer(key("a0", "n1", 0), 1, now=0.0)
+    a.offer(key("a0", "n2", 0), 1, now=0.0)
+    a.offer(key("a1", "n2", 0), 1, now=0.0)  # a1 dies before sending n4
+    assert not a.ready(now=9.9)
+    assert a.ready(now=10.0)
+    b = a.take(now=10.0)
+    assert b.timed_out_actors == ["a1"] and len(b.items) == 3
+    assert a.registered_actors == 1 and a.timed_out_total == 1
+    # The restarted a1 registers again and is expected in the next round.
+    a.register("a1", 1, ["n2", "n4"], now=11.0)
+    a.offer(key("a0", "n1", 1), 1, now=11.0)
+    a.offer(key("a0", "n2", 1), 1, now=11.0)
+    assert not a.ready(now=12.0)
+
+
+def test_validation_of_arguments():
+    with pytest.raises(ValueError, match="max_policy_lag"):
+        BatchAssembler(max_policy_lag=-1)
+    with pytest.raises(ValueError, match="actor_timeout_s"):
+        BatchAssembler(actor_timeout_s=0)
+    with pytest.raises(ValueError, match="non-empty"):
+        BatchAssembler().register("a", 0, [])

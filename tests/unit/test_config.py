@@ -1,0 +1,109 @@
+"""Config presets, validation messages and YAML / command-line overrides (issue #4 part 4)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+
+import pytest
+
+from teamhoi import config as C
+from teamhoi.config import ConfigError, load_config
+
+
+def _motions_present() -> bool:
+    return all((C.MOTIONS_DIR / n).exists() for n in
+               ("far_table.yaml", "near_table.yaml", "far_table_stage1.yaml", "near_table_stage1.yaml"))
+
+
+@pytest.mark.parametrize("name", sorted(C.PRESETS))
+def test_every_preset_validates(name):
+    cfg = C.PRESETS[name]()
+    if cfg.amp.enabled and not _motions_present():
+        pytest.skip("assets/motions/*.yaml not present yet (motion datasets)")
+    cfg = load_config(name)
+    assert cfg.preset == name
+
+
+def test_stage_presets_follow_spec():
+    s1, s2, ft = C.preset_stage1(), C.preset_stage2(), C.preset_finetune()
+    assert s1.envs.team_sizes == [1, 2, 3, 4] and s1.envs.episode_length == 400
+    assert s2.envs.team_sizes == [2, 3, 4] and s2.envs.episode_length == 600
+    assert ft.envs.team_sizes == list(range(2, 9)) and ft.ppo.minibatch_size == 8192
+    assert s1.amp.far_motions == "far_table_stage1.yaml" and s2.amp.far_motions == "far_table.yaml"
+    for c in (s1, s2, ft):
+        assert (c.ppo.horizon, c.ppo.gamma, c.ppo.gae_lambda, c.ppo.clip, c.ppo.epochs) == (32, 0.99, 0.95, 0.2, 6)
+        assert c.ppo.learning_rate == 2e-5 and c.ppo.critic_coef == 5.0 and c.ppo.bounds_loss_coef == 10.0
+        assert c.network.log_std == -2.9 and c.network.num_layers == 6 and c.network.head_hidden == [1024, 512]
+    for n in (2, 4, 8):
+        c = C.PRESETS[f"coohoi_star_{n}"]()
+        assert c.envs.team_sizes == [n] and c.network.architecture == "coohoi_star"
+
+
+def test_every_field_has_help_text():
+    for cls in (C.TrainConfig, *C.SECTIONS.values()):
+        for f in dataclasses.fields(cls):
+            assert f.metadata.get("help"), f"{cls.__name__}.{f.name} has no help text"
+    assert any("learning_rate" in line for line in C.describe())
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("ppo.clip=1.5", "ppo.clip: 1.5 is out of range; allowed range [0.0, 1.0]"),
+    ("envs.body=robot", "envs.body: 'robot' is not allowed; allowed values: 'humanoid', 'mover'"),
+    ("advantage_norm=batch", "advantage_norm: 'batch' is not allowed"),
+    ("envs.team_sizes=[2,0]", "envs.team_sizes[1]: 0 is out of range"),
+    ("envs.envs_per_group=many", "envs.envs_per_group: cannot parse 'many' as int"),
+    ("ppo.minibatch_size=100000000", "ppo.minibatch_size"),
+    ("amp.enabled=true", "amp.enabled: True is not allowed with envs.body='mover'"),
+    ("network.heads=3", "network.heads: 3 must divide network.token_dim=64"),
+])
+def test_bad_values_name_field_and_limits(override, fragment):
+    with pytest.raises(ConfigError) as e:
+        load_config("mover_formation", overrides=[override])
+    assert fragment in str(e.value)
+
+
+def test_unknown_key_lists_valid_keys():
+    with pytest.raises(ConfigError) as e:
+        load_config("mover_formation", overrides=["ppo.lr=1e-3"])
+    msg = str(e.value)
+    assert "unknown config key 'ppo.lr'" in msg and "ppo.learning_rate" in msg and "envs.team_sizes" in msg
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match="unknown preset 'stage9'.*stage1"):
+        load_config("stage9")
+
+
+def test_cli_overrides_are_typed():
+    cfg = load_config("mover_formation", overrides=[
+        "ppo.learning_rate=1e-3", "envs.team_sizes=[2, 3]", "seed=7", "envs.episode_length=null",
+        "ppo.value_normalization=false", "envs.tables=square,round"])
+    assert cfg.ppo.learning_rate == 1e-3 and isinstance(cfg.ppo.learning_rate, float)
+    assert cfg.envs.team_sizes == [2, 3] and cfg.seed == 7 and cfg.envs.episode_length is None
+    assert cfg.ppo.value_normalization is False and cfg.envs.tables == ["square", "round"]
+
+
+def test_yaml_file_then_cli(tmp_path):
+    p = tmp_path / "o.yaml"
+    p.write_text("seed: 11\nppo:\n  learning_rate: 1e-3\n  epochs: 2\nenvs:\n  team_sizes: [3, 4]\n")
+    cfg = load_config("mover_formation", yaml_path=p, overrides=["ppo.epochs=3"])
+    assert cfg.seed == 11 and cfg.ppo.learning_rate == 1e-3 and cfg.envs.team_sizes == [3, 4]
+    assert cfg.ppo.epochs == 3  # the command line wins over the file
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("ppo:\n  epoch: 2\n")
+    with pytest.raises(ConfigError, match="unknown config key 'ppo.epoch'"):
+        load_config("mover_formation", yaml_path=bad)
+
+
+def test_config_from_args_flags_win():
+    args = argparse.Namespace(preset="mover_formation", config=None, overrides=["seed=3"], iterations=5,
+                              output="/tmp/x", resume=False, seed=9, device=None, redis_url=None,
+                              num_actors=None, advantage_norm="global")
+    cfg = C.config_from_args(args)
+    assert (cfg.seed, cfg.iterations, cfg.output_dir, cfg.advantage_norm) == (9, 5, "/tmp/x", "global")
+
+
+def test_round_trip_dict():
+    cfg = load_config("mover_formation")
+    assert C.TrainConfig.from_dict(cfg.to_dict()) == cfg

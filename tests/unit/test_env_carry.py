@@ -1,0 +1,149 @@
+"""CarryEnv (teamhoi/task/env.py): shapes and finiteness of every EnvStep field across
+configurations, the reset distribution of spec 3, auto-reset, stage settings, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teamhoi.task.env import CarryEnv, EnvConfig
+from teamhoi.task.rewards import TERM_NAMES
+from teamhoi.sim.tables import DEFAULT_TABLES
+
+
+def _check_step(env: CarryEnv, s, E: int, n: int) -> None:
+    d = env.obs_dims
+    assert s.obs.proprio.shape == (E, n, d.proprio)
+    assert s.obs.object.shape == (E, n, 201)
+    assert s.obs.goal.shape == (E, n, 3)
+    assert s.obs.teammates.shape == (E, n, n - 1, 9)
+    for a in (s.obs.proprio, s.obs.object, s.obs.goal, s.obs.teammates):
+        assert a.dtype == np.float32 and np.isfinite(a).all()
+    for name in TERM_NAMES + ("total",):
+        r = getattr(s.rewards, name)
+        assert r.shape == (E, n) and np.isfinite(r).all(), name
+    assert s.task_reward.shape == (E, n) and np.isfinite(s.task_reward).all()
+    for f in ("terminated", "truncated", "done"):
+        assert getattr(s, f).shape == (E,) and getattr(s, f).dtype == bool
+    np.testing.assert_array_equal(s.done, s.terminated | s.truncated)
+    assert s.np_dist.shape == (E, n) and np.isfinite(s.np_dist).all()
+    assert s.np_dist_window.shape == (E, n, 5) and np.isfinite(s.np_dist_window).all()
+    if env.cfg.body == "humanoid":
+        assert s.amp_window.shape == (E, n, 5, 125) and s.amp_window.dtype == np.float32
+        assert np.isfinite(s.amp_window).all()
+    else:
+        assert s.amp_window is None
+
+
+@pytest.mark.parametrize("body", ["humanoid", "mover"])
+def test_every_configuration_steps_with_valid_shapes(body):
+    E = 2
+    for stage in ("stage1", "stage2", "finetune"):
+        for n in (1, 3):
+            for table in DEFAULT_TABLES:
+                env = CarryEnv(EnvConfig(team_size=n, table=table, stage=stage, num_envs=E, body=body, seed=3))
+                _check_step(env, env.reset(), E, n)
+                for _ in range(3):
+                    s = env.step(env.random_actions())
+                    _check_step(env, s, E, n)
+                assert env.action_dim == (28 if body == "humanoid" else 4)
+
+
+def test_reset_distribution_spec3():
+    n, E = 8, 16
+    env = CarryEnv(EnvConfig(team_size=n, table="rectangle", stage="stage2", num_envs=E, body="mover", seed=5))
+    s = env.reset()
+    root = env._kin.root_pos.astype(np.float64)
+    np.testing.assert_allclose(np.linalg.norm(root[..., :2], axis=-1), 8.0, atol=1e-4)
+    np.testing.assert_allclose(root[..., 2], 0.89, atol=1e-6)
+    pair = np.linalg.norm(root[:, :, None, :2] - root[:, None, :, :2], axis=-1)
+    pair[:, np.arange(n), np.arange(n)] = np.inf
+    assert pair.min() >= 0.4 - 1e-6
+    goal_dist = np.linalg.norm(env.target[:, :2], axis=-1)
+    assert np.all((goal_dist >= 3.0) & (goal_dist <= 10.0))
+    np.testing.assert_allclose(env.target[:, 2], 0.94)
+    np.testing.assert_allclose(env._table_state.pos, np.tile([0, 0, 0.85], (E, 1)), atol=1e-6)
+    # random angles and yaws: not all the same across envs / agents
+    ang = np.arctan2(root[..., 1], root[..., 0])
+    assert np.std(ang) > 1.0
+    yaw = np.arctan2(env._kin.root_quat[..., 2], env._kin.root_quat[..., 3]) * 2
+    assert np.std(np.sin(yaw)) > 0.3
+    # stage2 goal multiplier 1: goal token is target - centre rotated into the heading frame
+    np.testing.assert_allclose(np.linalg.norm(s.obs.goal[..., :2], axis=-1), np.repeat(goal_dist[:, None], n, 1), rtol=1e-4)
+    np.testing.assert_allclose(s.np_dist_window, np.repeat(s.np_dist[..., None], 5, axis=-1))
+
+
+def test_humanoid_reset_state_and_amp_window_copies():
+    env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=2, seed=0))
+    s = env.reset()
+    np.testing.assert_allclose(env._kin.root_pos[..., 2], 0.89, atol=1e-6)
+    np.testing.assert_allclose(env._kin.body.dof_pos, 0.0, atol=1e-7)
+    for k in range(1, 5):
+        np.testing.assert_array_equal(s.amp_window[:, :, k], s.amp_window[:, :, 0])
+    np.testing.assert_array_equal(s.obs.goal, 0.0)  # stage 1: goal multiplier 0
+    s1 = env.step(np.zeros((2, 2, 28), np.float32))
+    np.testing.assert_array_equal(s1.amp_window[:, :, 1], s.amp_window[:, :, 0])  # newest first
+    assert not s1.amp_window[:, :, 0].tolist() == s.amp_window[:, :, 0].tolist()
+    np.testing.assert_array_equal(s1.obs.goal, 0.0)
+    # stage 1 weights: transport, align and putdown terms not computed
+    assert "r_transport" not in s1.rewards.computed and "r_putdown" not in s1.rewards.computed
+
+
+def test_truncation_auto_reset_and_episode_metrics():
+    E, L = 3, 5
+    env = CarryEnv(EnvConfig(team_size=2, table="round", stage="stage2", num_envs=E, body="mover", seed=1, episode_length=L))
+    env.reset()
+    for t in range(L - 1):
+        s = env.step(env.random_actions())
+        assert not s.done.any()
+    s = env.step(env.random_actions())
+    assert s.truncated.all() and not s.terminated.any()
+    assert sorted(m.env_index for m in s.episode_metrics) == list(range(E))
+    for m in s.episode_metrics:
+        assert m.length == L and m.team_size == 2 and m.table == "round" and not m.success
+        assert m.distance >= 3.0 - 0.5 and np.isnan(m.coop_ratio) and np.isnan(m.mean_abs_jerk)
+        assert np.isfinite(m.return_mean)
+    # observations are the first of the new episode: agents back on the 8 m circle
+    np.testing.assert_allclose(np.linalg.norm(env._kin.root_pos[..., :2], axis=-1), 8.0, atol=1e-4)
+    assert (env.step_count == 0).all()
+
+
+def test_table_drop_terminates_after_two_steps():
+    env = CarryEnv(EnvConfig(team_size=1, table="round", stage="stage2", num_envs=2, body="mover", seed=0))
+    env.reset()
+    tq = env._table_qpos
+    env.datas[0].qpos[tq + 2] = 0.5  # table centre below 0.70 m in env 0
+    s = env.step(env.random_actions())
+    assert not s.terminated.any(), "no termination in the first 2 steps"
+    env.reset()
+    for _ in range(2):
+        env.step(env.random_actions())
+    env.datas[0].qpos[tq + 2] = 0.5
+    s = env.step(env.random_actions())
+    assert s.terminated.tolist() == [True, False]
+    assert len(s.episode_metrics) == 1 and s.episode_metrics[0].env_index == 0
+
+
+def test_same_seed_same_episode():
+    def rollout(seed):
+        env = CarryEnv(EnvConfig(team_size=3, table="square", stage="stage2", num_envs=2, seed=seed, episode_length=20))
+        out = [env.reset().obs.object]
+        rng = np.random.default_rng(0)
+        for _ in range(25):
+            s = env.step(rng.uniform(-1, 1, (2, 3, 28)).astype(np.float32))
+            out += [s.obs.proprio, s.task_reward, s.amp_window]
+        return out
+
+    a, b, c = rollout(7), rollout(7), rollout(8)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a[0], c[0])
+
+
+def test_bad_actions_rejected():
+    env = CarryEnv(EnvConfig(team_size=2, table="round", stage="stage1", num_envs=1, body="mover"))
+    env.reset()
+    with pytest.raises(ValueError, match=r"actions must have shape \(E, n, action_dim\) = \(1, 2, 4\)"):
+        env.step(np.zeros((1, 2, 28)))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.full((1, 2, 4), np.nan))

@@ -1,0 +1,39 @@
+"""EnvConfig validation: bad values raise errors naming the field and the allowed values."""
+
+from __future__ import annotations
+
+import pytest
+
+from teamhoi.task.env import EnvConfig
+
+
+def _cfg(**kw):
+    base = dict(team_size=2, table="round", stage="stage1", num_envs=1)
+    base.update(kw)
+    return EnvConfig(**base)
+
+
+@pytest.mark.parametrize(
+    "kw, pattern",
+    [
+        (dict(team_size=0), r"EnvConfig.team_size must be an integer in 1..16"),
+        (dict(team_size=17), r"EnvConfig.team_size must be an integer in 1..16"),
+        (dict(team_size=2.0), r"EnvConfig.team_size"),
+        (dict(table="kitchen"), r"EnvConfig.table must be one of \[.*'rectangle'.*'round'.*'square'.*\]"),
+        (dict(stage="stage3"), r"EnvConfig.stage must be one of \['stage1', 'stage2', 'finetune'\]"),
+        (dict(num_envs=0), r"EnvConfig.num_envs must be an integer >= 1"),
+        (dict(body="robot"), r"EnvConfig.body must be one of \['humanoid', 'mover'\]"),
+        (dict(episode_length=2), r"EnvConfig.episode_length"),
+        (dict(seed="x"), r"EnvConfig.seed must be an integer"),
+    ],
+)
+def test_bad_values_raise_clear_errors(kw, pattern):
+    with pytest.raises(ValueError, match=pattern):
+        _cfg(**kw)
+
+
+def test_episode_length_defaults_per_stage():
+    assert _cfg(stage="stage1").resolved_episode_length == 400
+    assert _cfg(stage="stage2").resolved_episode_length == 600
+    assert _cfg(stage="finetune").resolved_episode_length == 600
+    assert _cfg(episode_length=50).resolved_episode_length == 50

@@ -1,0 +1,137 @@
+"""Discriminator learner (spec 6): loss by hand, replay rule, far-only D_full, resume."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from teamhoi.nn.discriminator import Discriminator
+from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner, WindowBuffer, discriminator_loss
+
+torch.set_num_threads(1)
+
+
+def _relu(x):
+    return np.maximum(x, 0.0)
+
+
+def test_discriminator_loss_hand_computed():
+    torch.manual_seed(0)
+    disc = Discriminator(625, hidden=(3, 2)).double()
+    cfg = DiscriminatorConfig()
+    rng = np.random.default_rng(0)
+    agent, demo = rng.normal(size=(4, 625)) * 0.3, rng.normal(size=(5, 625)) * 0.3
+    terms = discriminator_loss(disc, torch.tensor(agent), torch.tensor(demo), cfg)
+
+    W1, b1 = disc.trunk[0].weight.detach().numpy(), disc.trunk[0].bias.detach().numpy()
+    W2, b2 = disc.trunk[2].weight.detach().numpy(), disc.trunk[2].bias.detach().numpy()
+    w3, b3 = disc.logit.weight.detach().numpy()[0], float(disc.logit.bias.detach())
+    std = np.sqrt(1.0 + 1e-5)  # fresh normaliser: mean 0, var 1, eps 1e-5
+
+    def forward(x):
+        xn = x / std
+        h1 = W1 @ xn + b1
+        h2 = W2 @ _relu(h1) + b2
+        logit = w3 @ _relu(h2) + b3
+        grad = W1.T @ ((h1 > 0) * (W2.T @ ((h2 > 0) * w3)))  # d logit / d xn
+        return logit, grad
+
+    la = np.array([forward(x)[0] for x in agent])
+    ld, gd = zip(*(forward(x) for x in demo))
+    ld = np.array(ld)
+    logistic = 0.5 * (np.mean(np.log1p(np.exp(la))) + np.mean(np.log1p(np.exp(-ld))))
+    gp = np.mean([np.sum(g**2) for g in gd])
+    logit_reg = np.sum(w3**2)
+    wd = np.sum(W1**2) + np.sum(W2**2) + np.sum(w3**2)
+    total = 5.0 * (logistic + 5.0 * gp + 0.01 * logit_reg + 1e-4 * wd)
+    np.testing.assert_allclose(float(terms.logistic), logistic, rtol=1e-10)
+    np.testing.assert_allclose(float(terms.grad_penalty), gp, rtol=1e-10)
+    np.testing.assert_allclose(float(terms.weight_decay), wd, rtol=1e-10)
+    np.testing.assert_allclose(float(terms.total), total, rtol=1e-10)
+    np.testing.assert_allclose(terms.agent_logits.numpy(), la, rtol=1e-10)
+
+
+def test_replay_keep_probability():
+    g = torch.Generator().manual_seed(0)
+    buf = WindowBuffer(capacity=100, dim=2, keep_prob=0.01)
+    assert buf.store(torch.zeros(100, 2), g) == 100  # everything is kept until the buffer is full
+    kept = sum(buf.store(torch.ones(1000, 2), g) for _ in range(100))  # 100k offered
+    assert 850 <= kept <= 1150  # binomial(100k, 0.01): mean 1000, sd 31.5
+    assert len(buf) == 100 and buf.total_stored == 100 + kept
+    big = WindowBuffer(capacity=10, dim=2, keep_prob=0.01)
+    assert big.store(torch.arange(60.0).reshape(30, 2), g) == 10  # a batch larger than capacity is subsampled
+
+
+def _demo(offset):
+    return lambda count, rng: (rng.normal(size=(count, 625)) + offset).astype(np.float32)
+
+
+def small_learner(seed=0, **kw):
+    base = dict(hidden_sizes=(32, 16), minibatch_size=32, epochs=2, replay_size=200, demo_buffer_size=300,
+                demo_refresh=16, learning_rate=1e-3, seed=seed)
+    base.update(kw)
+    return DiscriminatorLearner(DiscriminatorConfig(**base), _demo(1.0), _demo(-1.0))
+
+
+def test_full_discriminator_trains_only_on_far_windows():
+    torch.manual_seed(0)
+    learner = small_learner()
+    rng = np.random.default_rng(1)
+    windows = rng.normal(size=(100, 625)).astype(np.float32)
+    np_dist = np.full((100, 5), 3.0, np.float32)
+    np_dist[:70, 2] = 0.5  # 70 windows have a near frame
+    far = (np_dist > 1.0).all(-1)
+    before = {k: v.clone() for k, v in learner.model.full.state_dict().items()}
+    stats = learner.update(windows, far)
+    assert stats.samples_full == 30 and stats.samples_masked == 100
+    assert stats.replay_size_full == 30 and stats.replay_size_masked == 100
+    assert stats.steps_full == 2 * 1 and stats.steps_masked == 2 * 4
+    assert float(learner.model.full.normalizer.count) == 60  # 30 agent + 30 demo windows
+    assert learner.discriminator_version == 1
+    # no far window: D_full is left unchanged
+    snap = {k: v.clone() for k, v in learner.model.full.state_dict().items()}
+    stats2 = learner.update(windows, np.zeros(100, bool))
+    assert stats2.steps_full == 0 and np.isnan(stats2.loss_full)
+    for k, v in learner.model.full.state_dict().items():
+        assert torch.equal(v, snap[k]), k
+    assert any(not torch.equal(v, before[k]) for k, v in snap.items())
+
+
+def test_discriminators_learn_to_separate():
+    torch.manual_seed(0)
+    learner = small_learner(epochs=4)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        stats = learner.update(rng.normal(size=(128, 625)).astype(np.float32) - 1.0, np.ones(128, bool))
+    assert stats.agent_accuracy_full > 0.9 and stats.demo_accuracy_full > 0.9
+
+
+def test_state_dict_round_trip_is_bit_exact():
+    torch.manual_seed(0)
+    a = small_learner(seed=4)
+    rng = np.random.default_rng(3)
+    w1, w2 = (rng.normal(size=(64, 625)).astype(np.float32) for _ in range(2))
+    f1, f2 = rng.random(64) < 0.5, rng.random(64) < 0.5
+    a.update(w1, f1)
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    sa = a.update(w2, f2)
+    torch.manual_seed(99)
+    b = small_learner(seed=5)
+    buf.seek(0)
+    b.load_state_dict(torch.load(buf, weights_only=False))
+    sb = b.update(w2, f2)
+    assert sa.loss_masked == sb.loss_masked and b.discriminator_version == 2
+    for (k, x), (_, y) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
+        assert torch.equal(x, y), k
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ValueError, match="replay_keep_prob"):
+        DiscriminatorConfig(replay_keep_prob=2.0)
+    learner = small_learner()
+    with pytest.raises(ValueError, match="far flags"):
+        learner.update(np.zeros((4, 625), np.float32), np.zeros(3, bool))

@@ -1,0 +1,141 @@
+"""PPO learner (spec 8): loss terms by hand, learning direction, stats, bit-exact resume."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, flatten_agent_obs
+from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.ppo import PPOConfig, PPOLearner, action_bounds_loss, approx_kl, ppo_loss
+
+torch.set_num_threads(1)
+P, A = 8, 3
+
+
+def net_cfg(**kw):
+    base = dict(proprio_dim=P, action_dim=A, tokenizer_hidden=(32, 32), head_hidden=(64, 32), ffn_dim=64,
+                num_layers=2, max_team_size=4)
+    base.update(kw)
+    return NetworkConfig(**base)
+
+
+def test_ppo_loss_hand_computed():
+    cfg = PPOConfig(clip=0.2, critic_coef=5.0, bounds_loss_coef=10.0)
+    logp = torch.tensor([0.0, math.log(1.5), math.log(0.5)])
+    old = torch.zeros(3)
+    adv = torch.tensor([1.0, 1.0, -1.0])
+    # ratio 1 -> -1; ratio 1.5 with A>0 clipped -> -1.2; ratio 0.5 with A<0 clipped -> +0.8
+    expect_pol = (-1.0 - 1.2 + 0.8) / 3
+    v, ret = torch.tensor([1.0, 2.0, 0.0]), torch.tensor([0.0, 0.0, 0.0])
+    expect_val = (1 + 4 + 0) / 3
+    mean = torch.tensor([[1.5, -0.5, 0.0], [-2.0, 0.0, 0.0], [0.2, 1.1, -1.3]])
+    expect_bnd = (0.25 + 1.0 + (0.01 + 0.09)) / 3
+    losses = ppo_loss(logp, old, adv, v, ret, mean, cfg)
+    assert abs(float(losses.policy) - expect_pol) < 1e-6
+    assert abs(float(losses.value) - expect_val) < 1e-6
+    assert abs(float(losses.bounds) - expect_bnd) < 1e-6
+    assert abs(float(losses.total) - (expect_pol + 5 * expect_val + 10 * expect_bnd)) < 1e-5
+    assert float(action_bounds_loss(torch.tensor([[0.99, -1.0]]))) == 0.0
+    r = torch.exp(logp)
+    assert abs(float(approx_kl(logp, old)) - float(((r - 1) - logp).mean())) < 1e-7
+
+
+def make_chunks(model: ActorCritic, team_sizes=(1, 2, 3), T=4, E=3, seed=0, reward_fn=None):
+    """Chunks whose actions / log-probs / values come from `model`, like a sampler's."""
+    rng = np.random.default_rng(seed)
+    g = torch.Generator().manual_seed(seed)
+    chunks = []
+    for n in team_sizes:
+        obs = dict(proprio=rng.normal(size=(T, E, n, P)), object=rng.normal(size=(T, E, n, 201)),
+                   goal=rng.normal(size=(T, E, n, 3)), teammates=rng.normal(size=(T, E, n, n - 1, 9)))
+        obs = {k: v.astype(np.float32) for k, v in obs.items()}
+        out = model.act(flatten_agent_obs(obs["proprio"], obs["object"], obs["goal"], obs["teammates"]), generator=g)
+        actions = out.actions.numpy().reshape(T, E, n, A)
+        rewards = (reward_fn(actions) if reward_fn else rng.normal(size=(T, E, n))).astype(np.float32)
+        chunks.append(RolloutChunk(
+            team_size=n, table="square", policy_version=0, discriminator_version=0,
+            obs_proprio=obs["proprio"], obs_object=obs["object"], obs_goal=obs["goal"], obs_teammates=obs["teammates"],
+            actions=actions, log_probs=out.log_probs.numpy().reshape(T, E, n),
+            values=out.values.numpy().reshape(T, E, n), task_rewards=rewards, style_rewards=np.zeros_like(rewards),
+            rewards=rewards, dones=rng.random((T, E)) < 0.2, bootstrap_values=rng.normal(size=(E, n)).astype(np.float32),
+            amp_windows=None, np_dist_windows=None,
+        ))
+    return chunks
+
+
+def test_update_moves_policy_towards_rewarded_actions():
+    torch.manual_seed(0)
+    learner = PPOLearner(net_cfg(), PPOConfig(learning_rate=1e-3, epochs=4, minibatch_size=64, seed=1))
+    model = learner.model
+    chunks = make_chunks(model, T=1, E=64, reward_fn=lambda a: a[..., 0])
+    for c in chunks:
+        c.dones[:] = True  # one-step episodes: A = r - V
+    inp = flatten_agent_obs(chunks[2].obs_proprio, chunks[2].obs_object, chunks[2].obs_goal, chunks[2].obs_teammates)
+    with torch.no_grad():
+        before = model.actor_mean(inp)[:, 0].mean()
+    stats = learner.update(chunks)
+    with torch.no_grad():
+        after = model.actor_mean(inp)[:, 0].mean()
+    assert after > before + 1e-3
+    assert learner.policy_version == 1 and stats.policy_version == 1
+    assert stats.samples == 64 * (1 + 2 + 3) and stats.samples_per_team_size == {1: 64, 2: 128, 3: 192}
+    for n in (1, 2, 3):
+        assert abs(stats.advantage_mean_after[n]) < 1e-5 and abs(stats.advantage_std_after[n] - 1) < 1e-4
+    assert stats.minibatches == 4 * math.ceil(384 / 64)
+    flat = stats.to_flat_dict()
+    assert "ppo/advantage_std_before/n2" in flat and "ppo/policy_loss" in flat
+
+
+def test_first_minibatch_ratio_is_one_and_normalizers_update():
+    torch.manual_seed(0)
+    learner = PPOLearner(net_cfg(obs_norm_parts=("proprio", "teammates")), PPOConfig(epochs=1, minibatch_size=10_000))
+    chunks = make_chunks(learner.model)
+    stats = learner.update(chunks)  # one minibatch, one step: logp == old logp exactly before the step
+    assert stats.approx_kl < 1e-6 and stats.clip_fraction == 0.0
+    n_agents = sum(c.num_agent_steps for c in chunks)
+    assert float(learner.model.obs_normalizer.norms["proprio"].count) == n_agents
+    assert float(learner.model.value_normalizer.count) == n_agents
+
+
+@pytest.mark.parametrize("padding", ["zero", "mask"])
+def test_state_dict_round_trip_is_bit_exact(padding):
+    torch.manual_seed(0)
+    cfg = PPOConfig(epochs=2, minibatch_size=16, learning_rate=1e-3, seed=3)
+    a = PPOLearner(net_cfg(teammate_padding=padding), cfg)
+    c1, c2 = make_chunks(a.model, seed=1), make_chunks(a.model, seed=2)
+    a.update(c1)
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    a.update(c2)
+    torch.manual_seed(123)  # different init: everything must come from the checkpoint
+    b = PPOLearner(net_cfg(teammate_padding=padding), cfg)
+    buf.seek(0)
+    b.load_state_dict(torch.load(buf, weights_only=False))
+    assert b.policy_version == 1
+    b.update(c2)
+    assert b.policy_version == 2
+    for (k, x), (_, y) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
+        assert torch.equal(x, y), k
+    # inference export loads into a fresh sampler-side model
+    policy = ActorCritic(net_cfg(teammate_padding=padding))
+    policy.load_inference_state_dict(a.inference_state_dict())
+    inp = flatten_agent_obs(c1[1].obs_proprio, c1[1].obs_object, c1[1].obs_goal, c1[1].obs_teammates)
+    with torch.no_grad():
+        assert torch.equal(policy.value(inp), a.model.value(inp))
+
+
+def test_bad_inputs_name_the_field():
+    learner = PPOLearner(net_cfg(), PPOConfig())
+    c = make_chunks(learner.model, team_sizes=(2,))[0]
+    c.team_size = 3
+    with pytest.raises(ValueError, match="team_size"):
+        learner.update([c])
+    with pytest.raises(ValueError, match="advantage_norm"):
+        PPOConfig(advantage_norm="per_env")
+    with pytest.raises(ValueError, match="device"):
+        PPOConfig(device="tpu")

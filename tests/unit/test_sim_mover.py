@@ -1,0 +1,74 @@
+"""The mover test/warm-up body (teamhoi/sim/mover.py): commanded motion, collisions,
+lifting, and stability under random actions."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from teamhoi.sim.humanoid import RawStateBuffers
+from teamhoi.sim.mover import MAX_SPEED, MOVER_PHYSICS, MoverBatch
+from teamhoi.sim.scene import build_scene
+
+
+def _setup(n, table, root_xy, yaw):
+    m = build_scene(n, table, "mover")
+    b = MoverBatch.create(m, n, 1)
+    d = mujoco.MjData(m)
+    raw = RawStateBuffers(m, 1)
+    b.write_reset(d, np.asarray(root_xy, float), np.asarray(yaw, float), np.array([0.0, 0.0, 0.85]))
+    raw.read([d])
+    return m, b, d, raw
+
+
+def _run(m, b, d, raw, a, steps):
+    for _ in range(steps):
+        b.apply_actions([d], a, raw)
+        mujoco.mj_step(m, d, nstep=MOVER_PHYSICS.substeps)
+        mujoco.mj_kinematics(m, d)
+        raw.read([d])
+    return b.kinematics(raw)
+
+
+def test_moves_in_its_heading_frame_at_commanded_speed():
+    m, b, d, raw = _setup(1, "round", [[6.0, 0.0]], [np.pi / 2])  # facing +y
+    a = np.array([[[1.0, 0.0, 0.0, 0.0]]])
+    k0 = b.kinematics(raw).root_pos.copy()
+    k = _run(m, b, d, raw, a, 30)  # 1 s
+    moved = k.root_pos[0, 0] - k0[0, 0]
+    assert moved[1] == pytest.approx(MAX_SPEED, rel=0.1) and abs(moved[0]) < 0.05
+    assert k.root_pos[0, 0, 2] == pytest.approx(0.89)
+    # proprio: local forward velocity first
+    assert k.proprio[0, 0, 0] == pytest.approx(MAX_SPEED, rel=0.05)
+    # hands 0.3 m in front, left hand (index 0) on the left (-x when facing +y)
+    rel = k.hand_pos[0, 0] - k.root_pos[0, 0]
+    np.testing.assert_allclose(rel[:, 1], 0.3, atol=1e-3)
+    assert rel[0, 0] < 0 < rel[1, 0]
+
+
+def test_blocked_by_the_table_and_lifts_it_together():
+    dirs = np.array([[1.0, 0], [0, 1], [-1, 0], [0, -1]])
+    m, b, d, raw = _setup(4, "square", dirs * 1.3, np.arctan2(-dirs[:, 1], -dirs[:, 0]))
+    tq = b.layout.table_qpos
+    a = np.zeros((1, 4, 4))
+    a[..., 3] = -0.3  # hands below the rim
+    _run(m, b, d, raw, a, 15)
+    a[..., 0] = 0.3
+    k = _run(m, b, d, raw, a, 30)
+    # the disc (r 0.2) stops at the table edge (half size 0.8)
+    np.testing.assert_allclose(np.linalg.norm(k.root_pos[0, :, :2], axis=-1), 1.0, atol=0.02)
+    a[..., 0], a[..., 3] = 0.05, 0.3
+    _run(m, b, d, raw, a, 30)
+    assert d.qpos[tq + 2] > 0.90, "four movers pushing up under the rim lift the table"
+
+
+def test_random_actions_stay_finite_n8():
+    th = 2 * np.pi * np.arange(8) / 8
+    m, b, d, raw = _setup(8, "rectangle", 2.0 * np.stack([np.cos(th), np.sin(th)], -1), th + np.pi)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        k = _run(m, b, d, raw, rng.uniform(-1, 1, (1, 8, 4)), 30)
+        assert np.isfinite(d.qpos).all()
+    assert np.all(np.abs(k.root_pos[..., :2]) < 30)
+    assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
