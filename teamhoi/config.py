@@ -505,23 +505,36 @@ def preset_smoke() -> TrainConfig:
 def preset_mover_formation() -> TrainConfig:
     """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
 
-    Team sizes 2..6 on the three default tables, zero-shot eval at 8. Stage-1 reward weights
-    (walking + formation matter; the table is never lifted by a mover). The learning rate is
-    1e-4 ... see ppo help: the humanoid's 2e-5 (spec 8) is tuned for days of training with
-    1024 envs; the mover's low-dimensional action space and a 20-minute budget on 2 cores
-    need larger steps, and 6 epochs of minibatches of a few thousand samples stay stable.
+    Team sizes 2..6 on the three default tables (zero-shot eval at 8) with the stage-1
+    reward weights: walking (r_pos, r_vel, facing) and formation (r_form) are what a mover
+    can earn; hand / contact / lift terms exist but the table is not lifted. Choices, each
+    made for a 20-minute budget on 2 CPU cores instead of days on a GPU:
+
+    - learning rate 3e-4 (not the humanoid's 2e-5, spec 8): 2e-5 is tuned for a 28-DoF
+      body, minibatches of 16k and days of updates; the mover has 4 action dims and ~100
+      updates in the budget, and 3e-4 with grad-norm clip 1 and the PPO ratio clip is stable;
+    - every observation part normalised (the spec-4 default normalises only the humanoid's
+      proprioception; the object / teammate parts are metres up to ~9 and dominate the
+      mover's input);
+    - a small transformer (token 32, 2 layers S C, MLPs 64 / 128): the update is the cost
+      per sample on a CPU, and the task needs little capacity;
+    - log-std -1.0 (std 0.37 of a velocity command in [-1, 1]; the humanoid's -2.9 is for PD
+      targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 8 envs per group
+      (120 environments, 15 360 agent samples per iteration), 4 epochs of 2048-sample
+      minibatches.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
-                      output_dir="runs/mover_formation", eval_episodes=0)
+                      output_dir="runs/mover_formation", torch_threads=2)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
-                               tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=200,
+                               tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=240,
                                eval_team_sizes=[8])
     cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=3e-4, critic_coef=2.0,
                         max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
                         style_reward_weight=0.0)
     cfg.amp = AMPConfig(enabled=False)
-    cfg.network = NetworkConfig(tokenizer_hidden=[128, 64], ffn_dim=128, num_layers=4,
-                                head_hidden=[256, 128], log_std=-1.0, max_team_size=8)
+    cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
+                                head_hidden=[128, 128], log_std=-1.0, max_team_size=8,
+                                obs_norm_parts=["proprio", "object", "goal", "teammates"])
     return cfg
 
 

@@ -32,19 +32,26 @@ log = logging.getLogger(__name__)
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
-def parse_actor_team_sizes(text: str | None, cfg, num_actors: int) -> list[list[int]]:
-    """Team sizes of each actor's env groups: "1,2,3;2,4" (one ';'-separated list per actor)
-    or None = every actor holds every configured team size."""
+def parse_actor_team_sizes(text: str | None, cfg, num_actors: int | None = None) -> list[list[int]]:
+    """Team sizes of each actor's env groups.
+
+    text: "1,2,3;2,4" (one ','-list per actor, ';' between actors) or None = each of
+    `num_actors` (default `train.num_actors`) actors holds every configured team size.
+    """
     if not text:
-        return [list(cfg.envs.team_sizes) for _ in range(num_actors)]
+        n = cfg.num_actors if num_actors is None else num_actors
+        return [list(cfg.envs.team_sizes) for _ in range(n)]
     per = [[int(x) for x in part.split(",") if x.strip()] for part in text.split(";")]
-    if len(per) != num_actors:
-        raise ValueError(f"--actor-team-sizes: {len(per)} lists for {num_actors} actors ({text!r})")
+    if num_actors is not None and len(per) != num_actors:
+        raise ValueError(f"--actor-team-sizes: {len(per)} lists for --num-actors {num_actors} ({text!r})")
     allowed = set(cfg.envs.team_sizes)
     for i, sizes in enumerate(per):
-        if not sizes or set(sizes) - allowed:
-            raise ValueError(f"--actor-team-sizes: actor {i} team sizes {sizes} must be a non-empty subset of "
-                             f"envs.team_sizes {sorted(allowed)}")
+        if not sizes or set(sizes) - allowed or len(set(sizes)) != len(sizes):
+            raise ValueError(f"--actor-team-sizes: actor {i} team sizes {sizes} must be distinct and a non-empty "
+                             f"subset of envs.team_sizes {sorted(allowed)}")
+    missing = allowed - {n for sizes in per for n in sizes}
+    if missing:
+        raise ValueError(f"--actor-team-sizes: no actor holds team sizes {sorted(missing)} of envs.team_sizes")
     return per
 
 
@@ -80,6 +87,8 @@ class ServiceRun:
         from services.discriminator.server import DiscriminatorService
         from services.learner.server import LearnerService
 
+        # Ray first: its processes are forked before this process runs any gRPC threads.
+        self._start_ray()
         if self.settings.redis_url is None:
             self.redis = RedisServer().start()
             self.settings = replace(self.settings, redis_url=self.redis.url)
@@ -92,7 +101,6 @@ class ServiceRun:
             self.disc = DiscriminatorService(self.cfg, built.disc, self.settings, expected_actors=n_actors,
                                              proprio_dim=built.proprio_dim, action_dim=built.action_dim,
                                              start_round=int(built.ppo.policy_version), run_dir=self.run_dir).start()
-        self._start_ray()
         self._start_actors()
         return self
 
@@ -141,6 +149,7 @@ class ServiceRun:
         from ray.exceptions import RayActorError
 
         crashes: dict[int, int] = {}
+        all_done_at: float | None = None
         runs = {i: a.run.remote(iterations) for i, a in enumerate(self.actors)}
         logged = len(self.records)
         t_last = time.perf_counter()
@@ -166,7 +175,15 @@ class ServiceRun:
                 raise TimeoutError(f"service run: {self.learner.counters.updates}/{iterations} updates after "
                                    f"{timeout_s:.0f} s")
             if not runs:
-                raise RuntimeError(f"every actor stopped before the learner reached {iterations} updates")
+                # Every actor has sent its last round; the learner is finishing its updates
+                # (or waiting out the deadline of an actor that died for good).
+                if all_done_at is None:
+                    all_done_at = time.monotonic()
+                if time.monotonic() - all_done_at > self.settings.actor_timeout_s + 60:
+                    raise RuntimeError(f"every actor stopped, the learner is at {self.learner.counters.updates}"
+                                       f"/{iterations} updates")
+                time.sleep(0.05)
+                continue
             done, _ = ray.wait(list(runs.values()), num_returns=1, timeout=0.2)
             for ref in done:
                 i = next(k for k, v in runs.items() if v == ref)
@@ -284,7 +301,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
         raise NotImplementedError("--resume is implemented for --single-process only; the service mode "
                                   "checkpoints (run folder learner/, discriminator/) but does not resume yet")
     settings = settings_for(cfg, args, cluster)
-    team_sizes = parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, cfg.num_actors)
+    team_sizes = parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, getattr(args, "num_actors", None))
     run_dir = Path(cfg.output_dir)
     write_config(cfg, run_dir)
     run = ServiceRun(cfg, settings, team_sizes, run_dir=run_dir)

@@ -21,6 +21,7 @@ from typing import Any
 
 import grpc
 import numpy as np
+import torch
 
 from services.common.chunk_service import ChunkService
 from services.common.codec import ChunkSpec, proto_to_amp
@@ -62,7 +63,12 @@ class DiscriminatorService(ChunkService):
     def update(self, batch) -> dict[str, float]:
         windows = np.concatenate([w.amp_windows.reshape(-1, w.amp_windows.shape[-1]) for w, _ in batch.items])
         np_dist = np.concatenate([w.np_dist_windows.reshape(-1, w.np_dist_windows.shape[-1]) for w, _ in batch.items])
-        stats = self.disc.update(windows, np_dist)
+        from teamhoi.rl.amp import far_from_table
+
+        # As DiscriminatorLearner.update_from_chunks does for in-process chunks (spec 6:
+        # D_full trains only on windows whose 5 frames are all far from the table).
+        far = far_from_table(torch.from_numpy(np_dist), self.disc.cfg.far_distance)
+        stats = self.disc.update(torch.from_numpy(windows), far)
         if int(self.disc.discriminator_version) != self.version + 1:
             raise RuntimeError(f"DiscriminatorLearner.discriminator_version {self.disc.discriminator_version} != "
                                f"service version {self.version} + 1 after an update")
@@ -75,7 +81,7 @@ class DiscriminatorService(ChunkService):
         return flat
 
     def weights(self) -> dict[str, Any]:
-        return self.disc.export_discriminators()
+        return self.disc.inference_state_dict()
 
     def checkpoint(self) -> None:
         every = self.cfg.checkpoint_interval

@@ -3,12 +3,19 @@
 For each team size n it builds one CarryEnv (E environments, random actions drawn before
 the timed loop, so the policy and the RNG are excluded) and times S calls of `env.step`
 (physics + state extraction + observations + rewards + termination + AMP window + metrics +
-auto-reset). Against it, the same model and the same number of physics substeps per control
-step are timed as bare `mj_step` calls on copies of the environments' MjData, in the same
-process on the same core. Repeats alternate raw and env and the medians are reported,
-because the machine may be shared. The ratio env/raw is the fraction of the physics speed
-the environment keeps: 1.0 = the task costs nothing beyond physics. Last line:
-`env/raw min ratio: X` over the team sizes.
+auto-reset). Two raw-physics figures for the same scene, substeps and core:
+
+- raw: the wall time of the bare `mj_step(model, data, nstep=substeps)` calls made inside
+  those same env steps (CarryEnv.physics_seconds), i.e. raw physics on exactly the states
+  the environment visited. This is the baseline of the ratio.
+- raw(copies): bare `mj_step` loops on copies of the environments' MjData taken before each
+  timed run (a cross-check; its states drift from the env's, since fallen humanoids are
+  never reset there and piles of fallen bodies cost more contacts).
+
+Repeats alternate raw(copies) and env runs and the medians are reported, because the
+machine may be shared. env/raw is the fraction of the physics speed the full step keeps
+(1.0 = the task costs nothing beyond physics). Last line: `env/raw min ratio: X` over the
+team sizes.
 """
 
 from __future__ import annotations
@@ -78,20 +85,27 @@ def bench_team_size(n: int, args: argparse.Namespace) -> dict:
     actions = rng.uniform(-1, 1, size=(S, E, n, env.action_dim)).astype(np.float32)
     for a in actions[:5]:  # warm-up (first-call allocations)
         env.step(a)
-    raw_times, env_times = [], []
+    copy_times, env_times, phys_times = [], [], []
     for _ in range(args.repeats):
         copies = []
         for d in env.datas:  # raw physics from the same states and controls as the env
             c = mujoco.MjData(env.model)
             mujoco.mj_copyData(c, env.model, d)
             copies.append(c)
-        raw_times.append(_time_raw(env.model, copies, env.physics.substeps, S))
+        copy_times.append(_time_raw(env.model, copies, env.physics.substeps, S))
+        before = env.physics_seconds
         env_times.append(_time_env(env, actions))
+        phys_times.append(env.physics_seconds - before)
     agent_steps = S * E * n
-    raw_rate = agent_steps / statistics.median(raw_times)
-    env_rate = agent_steps / statistics.median(env_times)
-    return {"n": n, "E": E, "substeps": env.physics.substeps, "raw": raw_rate, "env": env_rate, "ratio": env_rate / raw_rate,
-            "env_obj": env, "actions": actions}  # fmt: skip
+    ratios = [p / t for p, t in zip(phys_times, env_times)]  # per run: env rate / raw rate
+    return {
+        "n": n, "E": E, "substeps": env.physics.substeps,
+        "raw": agent_steps / statistics.median(phys_times),
+        "raw_copies": agent_steps / statistics.median(copy_times),
+        "env": agent_steps / statistics.median(env_times),
+        "ratio": statistics.median(ratios),
+        "env_obj": env, "actions": actions,
+    }  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
@@ -103,9 +117,9 @@ def run(args: argparse.Namespace) -> int:
     for n in args.team_sizes:
         r = bench_team_size(n, args)
         rows.append(r)
-    print(f"{'n':>3} {'E':>4} {'substeps':>8} {'raw agent-steps/s':>18} {'env agent-steps/s':>18} {'env/raw':>8}")
+    print(f"{'n':>3} {'E':>4} {'substeps':>8} {'raw':>10} {'raw(copies)':>12} {'env':>10} {'env/raw':>8}   (agent-steps/s)")
     for r in rows:
-        print(f"{r['n']:>3} {r['E']:>4} {r['substeps']:>8} {r['raw']:>18.0f} {r['env']:>18.0f} {r['ratio']:>8.3f}")
+        print(f"{r['n']:>3} {r['E']:>4} {r['substeps']:>8} {r['raw']:>10.0f} {r['raw_copies']:>12.0f} {r['env']:>10.0f} {r['ratio']:>8.3f}")
     if args.profile:
         import cProfile
         import pstats

@@ -10,7 +10,9 @@ log-probabilities produced by the policy itself so the probability ratios are re
 
     learner samples/s = samples / (PPO update seconds + discriminator update seconds)
 
-Medians over `--repeats` timed updates after one warm-up update. Last line:
+Medians over `--repeats` timed updates after a small warm-up update. On a CPU the
+paper-sized networks cost about 3 M multiply-adds per agent sample and network (the
+feed-forward layers of the backbone dominate), so the default batch is kept small. Last line:
 `learner samples/s: X (device)` for the last device measured (CUDA when present).
 """
 
@@ -27,11 +29,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--devices", default="auto",
                         help="comma list of torch devices, or 'auto' = cpu plus cuda when available")
     parser.add_argument("--team-sizes", default="2,3,4", help="team sizes of the env groups (one group each)")
-    parser.add_argument("--envs-per-group", type=int, default=16, help="environments per group")
+    parser.add_argument("--envs-per-group", type=int, default=8,
+                        help="environments per group (default 8: 2304 samples with team sizes 2,3,4)")
     parser.add_argument("--horizon", type=int, default=32, help="steps per environment (spec 8: 32)")
     parser.add_argument("--minibatch", type=int, default=4096, help="PPO and discriminator minibatch (agent samples)")
     parser.add_argument("--epochs", type=int, default=6, help="PPO and discriminator epochs (spec 8: 6)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed updates per device (median reported)")
+    parser.add_argument("--repeats", type=int, default=1, help="timed updates per device (median reported)")
     parser.add_argument("--demo-buffer", type=int, default=20_000,
                         help="demo buffer windows (spec: 200k; smaller here only to save memory and "
                              "start-up time, sampling cost does not depend on it)")
@@ -103,16 +106,19 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
     )
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon, rng, ppo.device)
     samples = sum(c.num_agent_steps for c in chunks)
+    # Warm-up (kernels, allocator, CUDA context) on a small batch, not timed.
+    warm = synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device)
+    ppo.update(warm)
+    disc.update_from_chunks(warm)
     t_ppo, t_disc = [], []
-    for i in range(args.repeats + 1):  # the first update is a warm-up
+    for _ in range(args.repeats):
         t0 = time.perf_counter()
-        ppo.update(chunks)
+        ppo.update(chunks)  # synchronises CUDA before returning
         t1 = time.perf_counter()
         disc.update_from_chunks(chunks)
         t2 = time.perf_counter()
-        if i > 0:
-            t_ppo.append(t1 - t0)
-            t_disc.append(t2 - t1)
+        t_ppo.append(t1 - t0)
+        t_disc.append(t2 - t1)
     mp, md = statistics.median(t_ppo), statistics.median(t_disc)
     return dict(samples=samples, ppo_s=mp, disc_s=md, ppo_sps=samples / mp, disc_sps=samples / md,
                 learner_sps=samples / (mp + md))

@@ -31,6 +31,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default=None, help="torch device for the learner: cpu, cuda, or auto")
     parser.add_argument("--redis-url", default=None, help="(--local/--cluster) use this Redis instead of starting one")
     parser.add_argument("--num-actors", type=int, default=None, help="(--local/--cluster) number of rollout actors")
+    parser.add_argument("--actor-team-sizes", default=None, metavar="SIZES",
+                        help="(--local/--cluster) team sizes of each actor's env groups, one comma list per "
+                             "actor separated by ';', e.g. '1,2,3;2,4' (default: every actor holds all)")
     parser.add_argument("--advantage-norm", choices=("team_size", "global"), default=None,
                         help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)")
 

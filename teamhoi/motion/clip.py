@@ -231,7 +231,8 @@ class FrameTable:
         """Global frame indices (i0, i1) and blend in [0, 1] for each (clip, time)."""
         T = self.num_frames[clip_ids]
         fps = self.fps[clip_ids]
-        local0 = np.clip(np.floor(times * fps).astype(np.int64), 0, T - 1)
+        # 1e-6 frame of slack so that t = i / fps (computed in floating point) selects frame i
+        local0 = np.clip(np.floor(times * fps + 1e-6).astype(np.int64), 0, T - 1)
         local1 = np.minimum(local0 + 1, T - 1)
         blend = np.clip(times * fps - local0, 0.0, 1.0)
         base = self.start[clip_ids]

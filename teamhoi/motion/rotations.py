@@ -46,12 +46,19 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product on the last axis (faster than np.cross for large batches)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack((ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx), axis=-1)
+
+
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
     u = q[..., :3]
     w = q[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    t = 2.0 * _cross(u, v)
+    return v + w * t + _cross(u, t)
 
 
 def quat_rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -160,11 +167,16 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def tan_norm(q: np.ndarray) -> np.ndarray:
-    """6D 'tangent-normal' rotation feature: R(1,0,0) followed by R(0,0,1) (spec 4)."""
-    shape = q.shape[:-1] + (3,)
-    ex = np.broadcast_to(np.array([1.0, 0.0, 0.0]), shape)
-    ez = np.broadcast_to(np.array([0.0, 0.0, 1.0]), shape)
-    return np.concatenate((quat_rotate(q, ex), quat_rotate(q, ez)), axis=-1)
+    """6D 'tangent-normal' rotation feature: R(1,0,0) followed by R(0,0,1) (spec 4), i.e. the
+    first and third columns of the rotation matrix of the unit quaternion q."""
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return np.stack(
+        (
+            1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w),
+            2 * (x * z + y * w), 2 * (y * z - x * w), 1 - 2 * (x * x + y * y),
+        ),
+        axis=-1,
+    )
 
 
 def heading_angle(q: np.ndarray) -> np.ndarray:

@@ -13,12 +13,10 @@ forward passes stay cheap.
 
 from __future__ import annotations
 
-import logging
 
 import torch
 from torch import nn
 
-log = logging.getLogger(__name__)
 
 
 def merge_moments(

@@ -28,7 +28,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -100,6 +100,12 @@ class PPOConfig:
         """Build from any object with (some of) these field names, e.g. the run config's
         `TrainConfig.ppo` (teamhoi.config); fields absent there keep their defaults unless
         given in `overrides` (e.g. advantage_norm=..., device=..., seed=...)."""
+        entropy = float(getattr(section, "entropy_coef", 0.0) or 0.0)
+        if entropy != 0.0:
+            raise ValueError(
+                f"entropy_coef={entropy}: the actor's Gaussian has a fixed log-std (spec 7), so its entropy "
+                "is a constant with zero gradient; an entropy bonus has no effect. Set entropy_coef to 0."
+            )
         names = {f.name for f in fields(cls)}
         kw = {k: getattr(section, k) for k in names if hasattr(section, k)}
         kw.update(overrides)

@@ -34,6 +34,15 @@ def yaw_quat_wxyz(yaw: np.ndarray) -> np.ndarray:
     return q
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross has a large fixed cost for small arrays)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 class RawStateBuffers:
     """(E, ...) float64 copies of the MjData fields the task reads, refreshed by `read`."""
 
@@ -47,14 +56,24 @@ class RawStateBuffers:
         self.qvel = np.zeros((E, model.nv))
         self.root_of_body = model.body_rootid.copy()
 
-    def read(self, datas: list[mujoco.MjData]) -> None:
-        for e, d in enumerate(datas):
+    def read(self, datas: list[mujoco.MjData], envs=None) -> None:
+        """Refresh all rows, or only the rows `envs` (e.g. environments just reset)."""
+        for e in range(len(datas)) if envs is None else envs:
+            d = datas[e]
             self.xpos[e] = d.xpos
             self.xquat[e] = d.xquat
             self.cvel[e] = d.cvel
             self.subtree_com[e] = d.subtree_com
             self.qpos[e] = d.qpos
             self.qvel[e] = d.qvel
+
+    def subset(self, envs: np.ndarray) -> "RawStateBuffers":
+        """A copy holding only the rows `envs` (same model)."""
+        out = object.__new__(RawStateBuffers)
+        for name in ("xpos", "xquat", "cvel", "subtree_com", "qpos", "qvel"):
+            setattr(out, name, getattr(self, name)[envs])
+        out.root_of_body = self.root_of_body
+        return out
 
     def body_velocities(self, body_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World linear velocity of each body's frame origin and its angular velocity.
@@ -66,7 +85,8 @@ class RawStateBuffers:
         cv = self.cvel[:, body_ids]
         ang = cv[..., :3]
         c = self.subtree_com[:, self.root_of_body[body_ids]]
-        lin = cv[..., 3:] + np.cross(ang, self.xpos[:, body_ids] - c)
+        r = self.xpos[:, body_ids] - c
+        lin = cv[..., 3:] + _cross(ang, r)
         return lin, ang
 
 
@@ -138,7 +158,7 @@ class HumanoidBatch:
                 d.ctrl[self._act_flat] = targets[e]
 
     def body_state(self, raw: RawStateBuffers) -> BodyState:
-        E, n = self.num_envs, self._n
+        E, n = raw.xpos.shape[0], self._n
         ids = self.layout.body_ids
         lin, ang = raw.body_velocities(ids)
         return BodyState(

@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 
 from teamhoi.sim.scene import PhysicsSetting, agent_prefix, table_indices
-from teamhoi.sim.humanoid import RawStateBuffers, wxyz_to_xyzw
+from teamhoi.sim.humanoid import RawStateBuffers, table_state, wxyz_to_xyzw
 from teamhoi.sim.state import TableState
 
 MOVER_PHYSICS = PhysicsSetting(1.0 / 60.0, 2, int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST))
@@ -245,8 +245,6 @@ class MoverBatch:
         )
 
     def table_state(self, raw: RawStateBuffers) -> TableState:
-        from teamhoi.sim.humanoid import table_state
-
         return table_state(raw, self.layout.table_body)
 
     def write_reset(self, data: mujoco.MjData, root_xy: np.ndarray, yaw: np.ndarray, table_pos: np.ndarray) -> None:

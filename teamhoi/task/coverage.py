@@ -194,6 +194,29 @@ def principal_axes(samples: np.ndarray, masses: np.ndarray | None = None) -> tup
     return com, np.stack([u1, u2])
 
 
+def convex_hull_2d(points: np.ndarray) -> np.ndarray:
+    """Vertices (H, 2) of the convex hull of one planar point set, counter-clockwise
+    (Andrew's monotone chain; collinear points dropped). Used once per object shape, not per
+    step, so a Python loop is fine."""
+    pts = np.unique(np.asarray(points, dtype=np.float64).reshape(-1, 2), axis=0)  # sorted by x, then y
+    if len(pts) <= 2:
+        return pts
+
+    def half(seq: np.ndarray) -> list[np.ndarray]:
+        chain: list[np.ndarray] = []
+        for p in seq:
+            while len(chain) >= 2:
+                a, b = chain[-2], chain[-1]
+                if (b[0] - a[0]) * (p[1] - a[1]) - (b[1] - a[1]) * (p[0] - a[0]) > 1e-12:
+                    break
+                chain.pop()
+            chain.append(p)
+        return chain
+
+    lower, upper = half(pts), half(pts[::-1])
+    return np.array(lower[:-1] + upper[:-1])
+
+
 def coverage_frame_from_footprint(
     samples: np.ndarray, masses: np.ndarray | None = None, boundary: np.ndarray | None = None
 ) -> CoverageFrame:
@@ -206,7 +229,8 @@ def coverage_frame_from_footprint(
             `samples`); concave shapes such as an L are measured against their hull.
     """
     com, axes = principal_axes(samples, masses)
-    bnd = np.asarray(samples if boundary is None else boundary, dtype=np.float64).reshape(1, -1, 2)
+    bnd = np.asarray(samples if boundary is None else boundary, dtype=np.float64).reshape(-1, 2)
+    bnd = convex_hull_2d(bnd)[None]  # the pairwise ray test is quadratic: keep only hull vertices
     dirs = np.stack([axes[0], -axes[0], axes[1], -axes[1]])[None]
     extents = ray_hull_hits(bnd, com[None], dirs)
     return CoverageFrame(com[None], axes[None], extents)

@@ -21,13 +21,14 @@ contact query (fall test candidates, open transport windows) or a reset.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 
 from teamhoi.sim import humanoid_spec as hs
-from teamhoi.sim.humanoid import HumanoidBatch, RawStateBuffers
+from teamhoi.sim.humanoid import HumanoidBatch, RawStateBuffers, table_state
 from teamhoi.sim.mover import MOVER_PROPRIO_DIM, MoverBatch
 from teamhoi.sim.scene import BODY_KINDS, CONTROL_DT, MAX_TEAM_SIZE, build_scene, physics_setting
 from teamhoi.sim.state import BodyState, TableState
@@ -77,6 +78,10 @@ class EnvConfig:
     body: str = "humanoid"
     seed: int = 0
     episode_length: int | None = None  # None: the stage's length (spec 3: 400 / 600)
+    # False: finished environments are NOT reset inside step(); their observations are then
+    # the final ones of the episode and the caller must call reset() (the RLlib wrapper,
+    # which holds one environment and needs the terminal observation).
+    auto_reset: bool = True
 
     def __post_init__(self) -> None:
         self.validate()
@@ -95,6 +100,8 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.num_envs must be an integer >= 1, got {self.num_envs!r}")
         if self.body not in BODY_KINDS:
             raise ValueError(f"EnvConfig.body must be one of {list(BODY_KINDS)}, got {self.body!r}")
+        if not isinstance(self.auto_reset, bool):
+            raise ValueError(f"EnvConfig.auto_reset must be True or False, got {self.auto_reset!r}")
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool):
             raise ValueError(f"EnvConfig.seed must be an integer, got {self.seed!r}")
         if self.episode_length is not None and (
@@ -242,12 +249,16 @@ class CarryEnv:
         self.target = np.zeros((E, 3))
         self.putdown = np.zeros(E, dtype=bool)
         self.step_count = np.zeros(E, dtype=np.int64)
+        self._needs_reset = np.zeros(E, dtype=bool)
         self.prev_root_pos = np.zeros((E, n, 3))
         self.np_window = np.zeros((E, n, AMP_WINDOW), dtype=np.float32)
         self.amp_window = np.zeros((E, n, AMP_WINDOW, AMP_FRAME_DIM), dtype=np.float32) if cfg.body == "humanoid" else None
         self.tracker = EpisodeTracker(E, n, self.table.name, CONTROL_DT)  # spec 10
         self._action_rng = np.random.default_rng([cfg.seed, 1])
         self._kin: _Kinematics | None = None
+        # wall time spent inside mj_step (the raw physics of this env's own states), for
+        # `teamhoi bench env`; two perf_counter calls per step
+        self.physics_seconds = 0.0
         self._table_state: TableState | None = None
 
     # ---- dimensions ---------------------------------------------------------------------------
@@ -284,10 +295,13 @@ class CarryEnv:
             mujoco.mj_comPos(m, d)
             mujoco.mj_comVel(m, d)
 
-    def _read(self) -> tuple[_Kinematics, TableState]:
-        self.raw.read(self.datas)
+    def _read(self, envs: np.ndarray | None = None) -> tuple[_Kinematics, TableState]:
+        """Kinematics and table state of every environment (envs None), or of only `envs`
+        (then the returned arrays hold just those rows, in that order)."""
+        self.raw.read(self.datas, envs)
+        raw = self.raw if envs is None else self.raw.subset(envs)
         if isinstance(self.agents, HumanoidBatch):
-            body = self.agents.body_state(self.raw)
+            body = self.agents.body_state(raw)
             kin = _Kinematics(
                 root_pos=body.root_pos,
                 root_quat=body.root_quat,
@@ -295,14 +309,23 @@ class CarryEnv:
                 proprio=obs_mod.proprio(body),
                 body=body,
             )
-            from teamhoi.sim.humanoid import table_state
-
-            table = table_state(self.raw, self._table_body)
+            table = table_state(raw, self._table_body)
         else:
-            mk = self.agents.kinematics(self.raw)
+            mk = self.agents.kinematics(raw)
             kin = _Kinematics(mk.root_pos, mk.root_quat, mk.hand_pos, mk.proprio, None)
-            table = self.agents.table_state(self.raw)
+            table = self.agents.table_state(raw)
         return kin, table
+
+    def _read_into(self, envs: np.ndarray, kin: _Kinematics, table: TableState) -> None:
+        """Re-read the environments `envs` (just reset) into the full-batch kin / table."""
+        sub_kin, sub_table = self._read(envs)
+        for name in ("root_pos", "root_quat", "hand_pos", "proprio"):
+            getattr(kin, name)[envs] = getattr(sub_kin, name)
+        if kin.body is not None:
+            for name in ("body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "dof_pos", "dof_vel"):
+                getattr(kin.body, name)[envs] = getattr(sub_kin.body, name)
+        for name in ("pos", "quat", "lin_vel", "ang_vel"):
+            getattr(table, name)[envs] = getattr(sub_table, name)
 
     def _rim_world(self, table: TableState) -> np.ndarray:
         rim, _ = geo.perimeter_to_world(self._pts_local, self._nrm_local, geo.as_f64(table.pos), geo.as_f64(table.quat))
@@ -341,6 +364,7 @@ class CarryEnv:
                 self.agents.write_reset(d, root_xy, yaw, table_pos)
         self.putdown[envs] = False
         self.step_count[envs] = 0
+        self._needs_reset[envs] = False
         self.tracker.reset(envs, np.tile(table_pos, (len(envs), 1)))
 
     def _fill_windows(self, envs: np.ndarray, kin: _Kinematics, np_dist: np.ndarray) -> None:
@@ -349,6 +373,10 @@ class CarryEnv:
         if self.amp_window is not None and len(envs):
             frames = self._amp_frames(_slice_body_state(kin.body, envs))
             self.amp_window[envs] = frames[:, :, None, :]
+
+    def seed(self, seed: int) -> None:
+        """Restart the reset-distribution generator (the next reset() draws from it)."""
+        self.rng = np.random.default_rng(seed)
 
     def reset(self) -> EnvStep:
         """Reset every environment; returns the first observations (rewards zero)."""
@@ -392,8 +420,10 @@ class CarryEnv:
         else:
             self.agents.apply_actions(self.datas, actions, self.raw)
         m, k = self.model, self.physics.substeps
+        t0 = time.perf_counter()
         for d in self.datas:
             mujoco.mj_step(m, d, nstep=k)
+        self.physics_seconds += time.perf_counter() - t0
         self._refresh_derived(range(self.num_envs))
 
     def _terminated(self, kin: _Kinematics, table: TableState) -> np.ndarray:
@@ -428,7 +458,11 @@ class CarryEnv:
         if self._kin is None:
             raise RuntimeError("call reset() before step()")
         a = self._check_actions(actions)
-        E, n = self.num_envs, self.team_size
+        if self._needs_reset.any():
+            raise RuntimeError(
+                f"environments {np.flatnonzero(self._needs_reset).tolist()} finished their episode and "
+                "EnvConfig.auto_reset is False: call reset() before step()"
+            )
         self._physics(a)
         self.step_count += 1
         kin, table = self._read()
@@ -474,8 +508,11 @@ class CarryEnv:
         done_envs = np.flatnonzero(done)
         if len(done_envs):
             episode_metrics = self.tracker.finish(done_envs)
+        if len(done_envs) and not self.cfg.auto_reset:
+            self._needs_reset[done_envs] = True
+        if len(done_envs) and self.cfg.auto_reset:
             self._reset_envs(done_envs)
-            kin, table = self._read()
+            self._read_into(done_envs, kin, table)
             rim = self._rim_world(table)
             _, np_new = geo.nearest_perimeter_index(kin.root_pos[..., :2].astype(np.float64), rim[..., :2])
             self._fill_windows(done_envs, kin, np_new)

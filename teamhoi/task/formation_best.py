@@ -14,6 +14,7 @@ to `max_step` points.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from dataclasses import dataclass
@@ -88,10 +89,16 @@ def _count_exhaustive(k: int, n: int, sym: int) -> int:
 
 def best_formation(kind: str | int, size: tuple[float, float], n: int, *, k: int = geo.NUM_PERIMETER_POINTS,
                    exhaustive_limit: int = 300_000, max_step: int = 4) -> FormationBest:  # fmt: skip
-    """Best team-mean r_form of n agents around a table (see module docstring)."""
+    """Best team-mean r_form of n agents around a table (see module docstring). Cached: the
+    benchmark asks for the same (table, n) once per evaluated row."""
     if n < 1 or n > k:
         raise ValueError(f"team size n must be in 1..{k}, got {n}")
-    size = (float(size[0]), float(size[1]))
+    return _best_formation_cached(kind, (float(size[0]), float(size[1])), int(n), int(k), int(exhaustive_limit), int(max_step))
+
+
+@functools.lru_cache(maxsize=256)
+def _best_formation_cached(kind: str | int, size: tuple[float, float], n: int, k: int, exhaustive_limit: int,
+                           max_step: int) -> FormationBest:  # fmt: skip
     pts, nrm, span = geo.perimeter_points(kind, size, k)
     if n == 1:
         return FormationBest(1.0, (0,), True, 1)  # r_cov = r_ang = 1 for a single agent

@@ -251,7 +251,13 @@ def to_heading_frame(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Express world (..., 3) vectors in a heading frame of yaw `yaw` (...,): rotate by -yaw."""
     c, s = np.cos(yaw), np.sin(yaw)
     x, y = v[..., 0], v[..., 1]
-    return np.stack([c * x + s * y, -s * x + c * y, v[..., 2]], axis=-1)
+    out = np.empty(np.broadcast_shapes(v.shape, np.shape(yaw) + (3,)), dtype=np.result_type(v, yaw))
+    np.multiply(c, x, out=out[..., 0])
+    out[..., 0] += s * y
+    np.multiply(c, y, out=out[..., 1])
+    out[..., 1] -= s * x
+    out[..., 2] = v[..., 2]
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -311,5 +317,8 @@ def nearest_perimeter_index_3d(query: np.ndarray, points: np.ndarray) -> tuple[n
 
 
 def gather_points(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
-    """points (E, K, C) gathered at idx (E, M) -> (E, M, C)."""
-    return np.take_along_axis(points, idx[..., None], axis=1)
+    """points (E, K, C) gathered at idx (E, ...) -> (E, ..., C)."""
+    e, k = points.shape[:2]
+    flat = points.reshape((e * k,) + points.shape[2:])
+    offset = (np.arange(e) * k).reshape((e,) + (1,) * (idx.ndim - 1))
+    return flat[idx + offset]

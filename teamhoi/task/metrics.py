@@ -219,9 +219,12 @@ class EpisodeTracker:
         for i in np.asarray(env_ids, dtype=np.int64).tolist():
             had_window = bool(self._window_open[i] or self._window_done[i])
             ok = bool(self._min_dist[i] < SUCCESS_DIST)
-            jerk = self._jerk_sum[i] / self._jerk_cnt[i] if had_window and self._jerk_cnt[i] > 0 else float("nan")
-            if had_window and self._jerk_cnt[i] == 0:
-                jerk = 0.0  # a window too short for a third difference counts 0 (conformance rule)
+            if not had_window:
+                jerk = float("nan")  # left out of the jerk average (spec 10)
+            elif self._jerk_cnt[i] == 0:
+                jerk = 0.0  # a window too short for a third difference: 0, as `mean_abs_jerk`
+            else:
+                jerk = float(self._jerk_sum[i] / self._jerk_cnt[i])
             coop = self._coop_steps[i] / self._window_steps[i] if self._window_steps[i] > 0 else float("nan")
             out.append(
                 EpisodeMetrics(

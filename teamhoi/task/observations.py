@@ -120,7 +120,7 @@ def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarra
     # nearest point of the rewards (spec 5); the two differ only for near-ties.
     near, _ = geo.nearest_perimeter_index_3d(root, rim)  # (E, n)
     order = (near[..., None] + np.arange(k)) % k  # (E, n, K)
-    rolled = np.take_along_axis(rim[:, None], order[..., None], axis=2)  # (E, n, K, 3)
+    rolled = geo.gather_points(rim, order)  # (E, n, K, 3)
     rim_local = geo.to_heading_frame(yaw[..., None], rolled - root[:, :, None])
     # Hand vectors from each hand's nearest perimeter point (3D distance, as in r_hand).
     # NOTE: these 6 values stay in WORLD axes. Spec 4 says "all in the agent's heading frame",

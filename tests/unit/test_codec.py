@@ -24,14 +24,14 @@ P, A = 11, 5
 SPEC = ChunkSpec(team_sizes=(1, 2, 3), proprio_dim=P, action_dim=A)
 
 
-def make_chunk(T=4, E=3, n=2, seed=0, amp=True) -> RolloutChunk:
+def make_chunk(T=4, E=3, n=2, seed=0, amp=True, policy_version=7) -> RolloutChunk:
     rng = np.random.default_rng(seed)
 
     def f(*shape):
         return rng.standard_normal(shape).astype(np.float32)
 
     return RolloutChunk(
-        team_size=n, table="square", policy_version=7, discriminator_version=3,
+        team_size=n, table="square", policy_version=policy_version, discriminator_version=3,
         obs_proprio=f(T, E, n, P), obs_object=f(T, E, n, 201), obs_goal=f(T, E, n, 3),
         obs_teammates=f(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
         task_rewards=f(T, E, n), style_rewards=f(T, E, n), rewards=f(T, E, n),

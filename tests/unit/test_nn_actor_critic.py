@@ -167,3 +167,18 @@ def test_bad_config_names_field():
         NetworkConfig(teammate_padding="pad")
     with pytest.raises(ValueError, match="architecture"):
         NetworkConfig(architecture="mlp")
+
+
+def test_pack_observations_rows_and_mask():
+    groups = []
+    for n, E in ((1, 2), (3, 1), (2, 2)):
+        groups.append(dict(proprio=np.full((E, n, P), n, np.float32), object=np.zeros((E, n, 201), np.float32),
+                           goal=np.zeros((E, n, 3), np.float32), teammates=np.full((E, n, n - 1, 9), n, np.float32)))
+    inp = pack_observations(groups)
+    assert inp.batch_size == 2 + 3 + 4 and inp.teammates.shape == (9, 2, 9)
+    assert inp.proprio[:, 0].tolist() == [1, 1, 3, 3, 3, 2, 2, 2, 2]
+    assert inp.teammate_mask.sum(1).tolist() == [0, 0, 2, 2, 2, 1, 1, 1, 1]
+    assert torch.all(inp.teammates[~inp.teammate_mask] == 0)
+    assert pack_observations(groups, pad_to=7).teammates.shape == (9, 7, 9)
+    with pytest.raises(ValueError, match="pad_to"):
+        pack_observations(groups, pad_to=1)

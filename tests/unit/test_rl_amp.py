@@ -47,10 +47,10 @@ def test_discriminator_loss_hand_computed():
     logit_reg = np.sum(w3**2)
     wd = np.sum(W1**2) + np.sum(W2**2) + np.sum(w3**2)
     total = 5.0 * (logistic + 5.0 * gp + 0.01 * logit_reg + 1e-4 * wd)
-    np.testing.assert_allclose(float(terms.logistic), logistic, rtol=1e-10)
-    np.testing.assert_allclose(float(terms.grad_penalty), gp, rtol=1e-10)
-    np.testing.assert_allclose(float(terms.weight_decay), wd, rtol=1e-10)
-    np.testing.assert_allclose(float(terms.total), total, rtol=1e-10)
+    np.testing.assert_allclose(float(terms.logistic.detach()), logistic, rtol=1e-10)
+    np.testing.assert_allclose(float(terms.grad_penalty.detach()), gp, rtol=1e-10)
+    np.testing.assert_allclose(float(terms.weight_decay.detach()), wd, rtol=1e-10)
+    np.testing.assert_allclose(float(terms.total.detach()), total, rtol=1e-10)
     np.testing.assert_allclose(terms.agent_logits.numpy(), la, rtol=1e-10)
 
 

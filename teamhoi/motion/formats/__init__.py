@@ -27,7 +27,7 @@ def load_clip(path: str | Path, **kwargs) -> Clip:
 
         if amass.is_amass_file(path):
             return amass.load(path, **kwargs)
-        return npz.load(path)
+        return npz.load(path, **kwargs)
     if ext == ".bvh":
         from teamhoi.motion.formats import bvh
 

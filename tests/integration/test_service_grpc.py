@@ -1,0 +1,150 @@
+"""The learner service for real: a redis-server on a free port, the gRPC server on loopback,
+a real PPOLearner (tiny network). Malformed chunks are refused with INVALID_ARGUMENT naming
+the field and counted; the service keeps serving, deduplicates, updates once every
+registered group has sent its chunk, and publishes the new policy to Redis."""
+
+from __future__ import annotations
+
+import json
+import urllib.request
+from dataclasses import replace
+
+import grpc
+import numpy as np
+import pytest
+import torch
+
+from services.common.codec import ChunkMeta, chunk_to_proto, ndarray_to_tensor
+from services.common.grpc_util import LEARNER_SERVICE, channel_options, check_health
+from services.common.proto import service_pb2, service_pb2_grpc
+from services.common.redis_server import RedisServer
+from services.common.settings import ServiceSettings
+from services.common.weight_store import WeightStore
+from tests.unit.test_codec import A, P
+from tests.unit.test_codec import make_chunk as _make_chunk
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def redis_url():
+    with RedisServer() as r:
+        yield r.url
+
+
+@pytest.fixture()
+def learner(redis_url, request):
+    from teamhoi.config import TrainConfig
+    from teamhoi.nn.actor_critic import NetworkConfig
+    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+    from services.learner.server import LearnerService
+
+    torch.manual_seed(0)
+    torch.set_num_threads(1)
+    net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
+                        ffn_dim=8, head_hidden=(8,), max_team_size=4)
+    ppo = PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1))
+    cfg = TrainConfig()
+    cfg.envs.team_sizes = [1, 2, 3]
+    cfg.checkpoint_interval = 0
+    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix=f"t-{request.node.name}")
+    svc = LearnerService(cfg, ppo, settings, expected_actors=1).start()
+    yield svc
+    svc.stop()
+
+
+def make_chunk(**kw):
+    kw.setdefault("policy_version", 0)
+    return _make_chunk(**kw)
+
+
+def _stub(svc):
+    ch = grpc.insecure_channel(svc.address, options=channel_options(svc.settings.max_message_bytes))
+    return ch, service_pb2_grpc.LearnerStub(ch)
+
+
+def _register(stub, actor="actor-0", groups=(("n1/square", 1), ("n2/square", 2))):
+    req = service_pb2.RegisterRequest(actor_id=actor, incarnation=0)
+    for name, n in groups:
+        req.groups.add(env_group=name, team_size=n, num_envs=3, table="square")
+    return stub.Register(req, timeout=5)
+
+
+def _msg(n=2, group="n2/square", **kw):
+    return chunk_to_proto(make_chunk(n=n, **kw), ChunkMeta("actor-0", group))
+
+
+def _expect_invalid(stub, msg, field):
+    with pytest.raises(grpc.RpcError) as e:
+        stub.SubmitChunk(msg, timeout=10)
+    assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+    assert e.value.details().startswith(field + ":"), e.value.details()
+    assert dict(e.value.trailing_metadata())["teamhoi-invalid-field"] == field
+
+
+def test_health_and_initial_weights(learner):
+    assert check_health(learner.address, LEARNER_SERVICE) == "SERVING"
+    assert check_health(learner.address, "") == "SERVING"
+    store = WeightStore(learner.settings.redis_url, "policy", prefix=learner.settings.key_prefix)
+    header, state = store.fetch_state_dict()
+    assert header.version == 0 and set(state) == set(learner.ppo.inference_state_dict())
+
+
+def test_malformed_chunks_refused_counted_and_service_keeps_serving(learner):
+    ch, stub = _stub(learner)
+    with ch:
+        # Not registered yet: FAILED_PRECONDITION, not counted as a chunk.
+        with pytest.raises(grpc.RpcError) as e:
+            stub.SubmitChunk(_msg(), timeout=10)
+        assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+        _register(stub)
+
+        m = _msg()
+        ndarray_to_tensor(np.zeros((4, 3, 2), np.float64), m.rewards)
+        _expect_invalid(stub, m, "rewards")  # wrong dtype
+        m = _msg()
+        ndarray_to_tensor(np.zeros((4, 3, 2, A + 2), np.float32), m.actions)
+        _expect_invalid(stub, m, "actions")  # wrong shape
+        m = _msg()
+        r = np.zeros((4, 3, 2), np.float32)
+        r[0, 0, 1] = np.nan
+        ndarray_to_tensor(r, m.rewards)
+        _expect_invalid(stub, m, "rewards")  # NaN reward
+        _expect_invalid(stub, chunk_to_proto(make_chunk(n=4), ChunkMeta("actor-0", "n4/square")), "team_size")
+
+        st = stub.Status(service_pb2.StatusRequest(), timeout=5)
+        assert (st.chunks_invalid, st.chunks_accepted, st.updates) == (4, 0, 0)
+        text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
+        assert 'teamhoi_learner_chunks_total{outcome="invalid"} 4.0' in text
+        assert 'teamhoi_learner_invalid_chunks_total{field="rewards"} 2.0' in text
+        assert check_health(learner.address, LEARNER_SERVICE) == "SERVING"
+
+        # Valid chunks still go through: a large one (> gRPC's 4 MB default) and a duplicate.
+        big = chunk_to_proto(make_chunk(n=2, T=8, E=400, seed=1), ChunkMeta("actor-0", "n2/square"))
+        assert big.ByteSize() > 4 * 2**20
+        assert stub.SubmitChunk(big, timeout=30).outcome == service_pb2.SUBMIT_ACCEPTED
+        assert stub.SubmitChunk(big, timeout=30).outcome == service_pb2.SUBMIT_DUPLICATE
+        small = chunk_to_proto(make_chunk(n=1, seed=2), ChunkMeta("actor-0", "n1/square"))
+        assert stub.SubmitChunk(small, timeout=10).outcome == service_pb2.SUBMIT_ACCEPTED
+
+        store = WeightStore(learner.settings.redis_url, "policy", prefix=learner.settings.key_prefix)
+        assert store.wait_for_version(1, timeout_s=60) == 1
+        header, state = store.fetch_state_dict(1)
+        assert header.step == 1
+        from teamhoi.nn.actor_critic import ActorCritic
+
+        ActorCritic(learner.ppo.net_cfg).load_inference_state_dict(state)  # loadable by a sampler
+
+        st = stub.Status(service_pb2.StatusRequest(), timeout=5)
+        assert (st.version, st.updates, st.chunks_accepted, st.chunks_duplicate, st.chunks_invalid) == (1, 1, 2, 1, 4)
+        assert st.samples == 8 * 400 * 2 + 4 * 3 * 1
+        stats = json.loads(st.stats_json)
+        for n in (1, 2):  # spec 8: advantages normalised within each team size
+            assert abs(stats[f"ppo/advantage_mean_after/n{n}"]) < 1e-5
+            assert abs(stats[f"ppo/advantage_std_after/n{n}"] - 1.0) < 1e-3
+        assert stats["ppo/samples_per_team_size/n1"] == 12
+
+        # A chunk of the old version is now stale (max_policy_lag 0), one of a future version invalid.
+        assert stub.SubmitChunk(small, timeout=10).outcome == service_pb2.SUBMIT_STALE
+        _expect_invalid(stub, chunk_to_proto(replace(make_chunk(n=1), policy_version=5),
+                                             ChunkMeta("actor-0", "n1/square")), "policy_version")

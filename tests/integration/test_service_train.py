@@ -1,0 +1,177 @@
+"""The distributed mode end to end: a real redis-server, the real learner and discriminator
+gRPC services on loopback, a local Ray cluster and real rollout actors (MuJoCo CarryEnv).
+
+- acceptance: 2 actors with team sizes {1,2,3} and {2,4} train 3 iterations; both weight
+  versions advance; advantages are normalised within each team size; every chunk sent is
+  accepted exactly once (learner, discriminator, actor and Prometheus counters agree);
+- a killed actor process is restarted by Ray and training goes on, with no chunk counted twice;
+- with the same seed and max_policy_lag 0 the first PPO update sees the same batch as the
+  single-process trainer's.
+
+One Ray session (2 CPUs) and one redis-server are shared by the module (Ray start-up is the
+slow part); every test uses its own Redis key prefix.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+import urllib.request
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from services.common.redis_server import RedisServer
+from services.common.settings import ServiceSettings
+
+pytestmark = pytest.mark.integration
+
+TINY = ["envs.tables=[square]", "envs.envs_per_group=1", "envs.episode_length=12", "ppo.horizon=4",
+        "ppo.minibatch_size=8", "ppo.epochs=1", "network.tokenizer_hidden=[16]", "network.ffn_dim=16",
+        "network.num_layers=2", "network.head_hidden=[16]", "network.token_dim=16", "network.max_team_size=4",
+        "checkpoint_interval=0",
+        "torch_threads=1", "amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1",
+        "amp.replay_size=256", "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
+
+
+def tiny_cfg(tmp_path, team_sizes, iterations, **extra):
+    from teamhoi.config import load_config
+
+    over = TINY + [f"envs.team_sizes={list(team_sizes)}", f"iterations={iterations}",
+                   f"output_dir={tmp_path}"] + [f"{k}={v}" for k, v in extra.items()]
+    return load_config("smoke", overrides=over)
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray")
+    import services.common.launcher as launcher
+
+    # Workers must import this repository (the launcher does the same for its own session).
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def redis_url():
+    with RedisServer() as r:
+        yield r.url
+
+
+def service_run(cfg, redis_url, actor_team_sizes, prefix, **settings):
+    from services.common.launcher import ServiceRun
+
+    s = replace(ServiceSettings(redis_url=redis_url, key_prefix=prefix), **settings)
+    return ServiceRun(cfg, s, actor_team_sizes, manage_ray=False)
+
+
+def scrape(port: int) -> str:
+    return urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+
+
+def metric(text: str, line_prefix: str) -> float:
+    for line in text.splitlines():
+        if line.startswith(line_prefix):
+            return float(line.rsplit(" ", 1)[1])
+    raise AssertionError(f"{line_prefix} not exported")
+
+
+def test_two_actors_three_iterations(ray_session, redis_url, tmp_path):
+    cfg = tiny_cfg(tmp_path, [1, 2, 3, 4], iterations=3)
+    groups = {"actor-0": [1, 2, 3], "actor-1": [2, 4]}
+    run = service_run(cfg, redis_url, list(groups.values()), "accept")
+    try:
+        run.start()
+        run.run_until(3, timeout_s=240)
+        actor_status = ray_session.get([a.status.remote() for a in run.actors], timeout=30)
+        learner_text = scrape(run.learner.metrics_server.port)
+        disc_text = scrape(run.disc.metrics_server.port)
+    finally:
+        run.stop()
+
+    T, E = cfg.ppo.horizon, cfg.envs.envs_per_group
+    per_iter_chunks = sum(len(v) for v in groups.values())
+    per_iter_samples = sum(T * E * n for sizes in groups.values() for n in sizes)
+    # Versions advanced: 3 PPO updates, 3 discriminator updates, published to Redis.
+    assert run.learner.version == 3 and run.learner.store.latest_version() == 3
+    assert run.disc.version == 3 and run.disc.store.latest_version() == 3
+    # Per-team-size advantage statistics (spec 8) of every update.
+    for stats in run.learner.stats_history:
+        for n in (1, 2, 3, 4):
+            assert abs(stats[f"ppo/advantage_mean_after/n{n}"]) < 1e-5, (n, stats)
+            assert abs(stats[f"ppo/advantage_std_after/n{n}"] - 1.0) < 1e-3, (n, stats)
+        assert stats["ppo/samples_per_team_size/n2"] == 2 * T * E * 2  # both actors hold n = 2
+        assert stats["service/chunks"] == per_iter_chunks
+    # No chunk lost or double-counted.
+    for svc in (run.learner, run.disc):
+        c = svc.counters
+        assert (c.accepted, c.duplicate, c.stale, c.invalid) == (3 * per_iter_chunks, 0, 0, 0), svc.name
+        assert c.samples == 3 * per_iter_samples, svc.name
+        assert svc.assembler.timed_out_total == 0
+    assert sum(s["agent_steps"] for s in actor_status) == 3 * per_iter_samples
+    assert all(s["iterations"] == 3 and s["incarnation"] == 0 for s in actor_status)
+    assert metric(learner_text, 'teamhoi_learner_chunks_total{outcome="accepted"}') == 3 * per_iter_chunks
+    assert metric(learner_text, "teamhoi_learner_samples_total") == 3 * per_iter_samples
+    assert metric(learner_text, "teamhoi_learner_version") == 3
+    assert metric(disc_text, 'teamhoi_discriminator_chunks_total{outcome="accepted"}') == 3 * per_iter_chunks
+    # The display records carry the single-process trainer's keys.
+    assert [r.metrics["policy_version"] for r in run.records] == [1, 2, 3]
+    assert run.done_line() == f"done: iterations=3 samples={3 * per_iter_samples} policy_version=3 discriminator_version=3"
+
+
+def test_killed_actor_is_restarted_and_training_continues(ray_session, redis_url, tmp_path):
+    cfg = tiny_cfg(tmp_path, [1, 2], iterations=4)
+    run = service_run(cfg, redis_url, [[1, 2], [2]], "kill")
+    killed = {}
+
+    def kill_once(r):
+        if not killed and r.learner.counters.updates >= 1:
+            pid = ray_session.get(r.actors[1].pid.remote(), timeout=30)
+            os.kill(pid, signal.SIGKILL)
+            killed["pid"] = pid
+            killed["at_update"] = r.learner.counters.updates
+
+    try:
+        run.start()
+        run.run_until(4, on_tick=kill_once, timeout_s=240)
+        status = ray_session.get(run.actors[1].status.remote(), timeout=30)
+    finally:
+        run.stop()
+    assert killed, "the actor was never killed"
+    assert run.actor_restarts >= 1
+    assert status["pid"] != killed["pid"] and status["incarnation"] == 1  # a new process, re-registered
+    assert run.learner.version == 4 and run.learner.counters.updates == 4
+    c = run.learner.counters
+    # Every round has exactly one chunk per (actor, group): re-sent chunks were deduplicated.
+    assert c.accepted == 4 * 3 and c.invalid == 0
+    assert c.samples == 4 * cfg.ppo.horizon * cfg.envs.envs_per_group * (1 + 2 + 2)
+    assert run.learner.assembler.timed_out_total == 0
+
+
+def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path):
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    cfg = tiny_cfg(tmp_path / "svc", [1, 2], iterations=1, seed=3)
+    run = service_run(cfg, redis_url, [[1, 2]], "equiv")
+    try:
+        run.start()
+        run.run_until(1, timeout_s=240)
+    finally:
+        run.stop()
+    service = run.records[0].metrics  # the launcher's record: learner stats + the actor's rollout metrics
+
+    trainer = SingleProcessTrainer(tiny_cfg(tmp_path / "sp", [1, 2], iterations=1, seed=3))
+    single = trainer.iteration()
+
+    skip = ("update_seconds", "samples_per_s", "sample_passes_per_s")
+    keys = [k for k in service if k.startswith(("ppo/", "loss/ppo", "reward/")) and not k.endswith(skip)]
+    for required in ("ppo/advantage_mean_before/n1", "ppo/advantage_std_before/n2", "ppo/return_mean/n2",
+                     "ppo/samples", "loss/ppo_policy", "loss/ppo_value", "reward/task", "reward/style"):
+        assert required in keys, required
+    for k in keys:
+        assert k in single, k
+        np.testing.assert_allclose(service[k], single[k], rtol=1e-4, atol=1e-6, err_msg=k)

@@ -1,0 +1,76 @@
+"""Redis weight store against a real redis-server: versioned keys, JSON header with
+sha256, pub/sub announcement, pruning to the newest K, corruption detection."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+import redis
+import torch
+
+from services.common.redis_server import RedisServer
+from services.common.weight_store import WeightCorrupt, WeightNotFound, WeightStore
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture(scope="module")
+def server():
+    with RedisServer() as r:
+        yield r
+
+
+def test_redis_server_is_private_and_not_persistent(server):
+    c = redis.Redis.from_url(server.url)
+    assert server.port != 6379
+    assert c.config_get("save")["save"] == "" and c.config_get("appendonly")["appendonly"] == "no"
+
+
+def test_publish_fetch_prune(server):
+    s = WeightStore(server.url, "policy", prefix="ws1", keep=2)
+    with pytest.raises(WeightNotFound):
+        s.fetch_bytes()
+    for v in range(4):
+        s.publish_state_dict(v, {"w": torch.full((3,), float(v)), "norm": {"count": torch.tensor(v)}}, step=10 + v)
+    assert s.versions() == [2, 3] and s.latest_version() == 3
+    header, state = s.fetch_state_dict()
+    assert (header.version, header.step, header.format) == (3, 13, "safetensors")
+    assert torch.equal(state["w"], torch.full((3,), 3.0)) and int(state["norm"]["count"]) == 3
+    with pytest.raises(WeightNotFound, match="kept: \\[2, 3\\]"):
+        s.fetch_bytes(0)  # pruned
+    raw = redis.Redis.from_url(server.url)
+    assert raw.get("ws1:policy:blob:1") is None and raw.get("ws1:policy:header:1") is None
+    assert json.loads(raw.get("ws1:policy:header:3"))["sha256"] == header.sha256
+
+
+def test_corrupt_blob_detected(server):
+    s = WeightStore(server.url, "discriminator", prefix="ws2")
+    s.publish_bytes(0, b"abcdef")
+    redis.Redis.from_url(server.url).set("ws2:discriminator:blob:0", b"abcdeX")
+    with pytest.raises(WeightCorrupt, match="sha256"):
+        s.fetch_bytes(0)
+
+
+def test_announcement_wakes_waiter_and_poll_fallback(server):
+    s = WeightStore(server.url, "policy", prefix="ws3")
+    s.publish_bytes(0, b"v0")
+    got = {}
+
+    def waiter():
+        t0 = time.perf_counter()
+        got["v"] = WeightStore(server.url, "policy", prefix="ws3").wait_for_version(1, timeout_s=20, poll_s=10.0)
+        got["dt"] = time.perf_counter() - t0
+
+    th = threading.Thread(target=waiter)
+    th.start()
+    time.sleep(0.5)
+    s.publish_bytes(1, b"v1")
+    th.join(timeout=20)
+    assert got["v"] == 1 and got["dt"] < 5.0  # woken by pub/sub, well before the 10 s poll
+    # Published before anyone listened: found at once, without an announcement.
+    assert s.wait_for_version(1, timeout_s=1) == 1
+    with pytest.raises(TimeoutError):
+        s.wait_for_version(2, timeout_s=0.5, poll_s=0.1)

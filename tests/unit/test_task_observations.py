@@ -1,0 +1,138 @@
+"""Observation layouts of spec 4 (teamhoi.task.observations), on hand-built states."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from teamhoi.sim.state import BodyState
+from teamhoi.task import geometry as geo
+from teamhoi.task import observations as O
+
+
+def _body_state(rng: np.random.Generator, e: int, n: int) -> BodyState:
+    q = rng.normal(size=(e, n, 15, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return BodyState(
+        body_pos=rng.normal(size=(e, n, 15, 3)), body_quat=q, body_lin_vel=rng.normal(size=(e, n, 15, 3)),
+        body_ang_vel=rng.normal(size=(e, n, 15, 3)), dof_pos=np.zeros((e, n, 28)), dof_vel=np.zeros((e, n, 28)),
+    )  # fmt: skip
+
+
+def test_proprio_layout_hand_worked():
+    rng = np.random.default_rng(0)
+    s = _body_state(rng, 1, 1)
+    yaw = np.pi / 2  # root faces +y: world +y is local +x, world -x is local +y
+    s.body_quat[0, 0, 0] = geo.quat_from_yaw(np.array(yaw))
+    s.body_pos[0, 0, 0] = [1.0, 2.0, 0.9]
+    s.body_pos[0, 0, 1] = [1.0, 3.0, 1.1]  # body 1: 1 m along world +y, 0.2 m up
+    s.body_quat[0, 0, 1] = geo.quat_from_yaw(np.array(yaw + 0.3))
+    s.body_lin_vel[0, 0, 0] = [-2.0, 0.0, 0.5]
+    s.body_ang_vel[0, 0, 14] = [0.0, 0.0, 1.5]
+    p = O.proprio(s)[0, 0]
+    assert p.shape == (O.PROPRIO_DIM,) and p.dtype == np.float32
+    np.testing.assert_allclose(p[0], 0.9, atol=1e-6)  # root height
+    np.testing.assert_allclose(p[1:4], [1.0, 0.0, 0.2], atol=1e-6)  # body 1 relative to root
+    rot = p[43:133].reshape(15, 6)
+    np.testing.assert_allclose(rot[0], geo.quat_to_tan_norm(s.body_quat[0, 0, 0]), atol=1e-6)  # global root
+    np.testing.assert_allclose(rot[1], geo.quat_to_tan_norm(geo.quat_from_yaw(np.array(0.3))), atol=1e-6)
+    np.testing.assert_allclose(p[133:136], [0.0, 2.0, 0.5], atol=1e-6)  # root velocity, local
+    np.testing.assert_allclose(p[178 + 14 * 3 : 178 + 15 * 3], [0.0, 0.0, 1.5], atol=1e-6)
+
+
+def test_proprio_is_invariant_to_yaw_and_position_except_the_root_rotation():
+    rng = np.random.default_rng(1)
+    s = _body_state(rng, 2, 3)
+    p0 = O.proprio(s)
+    rot = geo.quat_from_yaw(np.array(1.1))
+    moved = BodyState(
+        body_pos=geo.quat_rotate(rot, s.body_pos) + np.array([3.0, -1.0, 0.0]),
+        body_quat=geo.quat_mul(np.broadcast_to(rot, s.body_quat.shape), s.body_quat),
+        body_lin_vel=geo.quat_rotate(rot, s.body_lin_vel), body_ang_vel=geo.quat_rotate(rot, s.body_ang_vel),
+        dof_pos=s.dof_pos, dof_vel=s.dof_vel,
+    )  # fmt: skip
+    p1 = O.proprio(moved)
+    keep = np.ones(223, dtype=bool)
+    keep[43:49] = False  # the root's global rotation changes
+    np.testing.assert_allclose(p1[..., keep], p0[..., keep], atol=1e-5)
+
+
+def _table_scene(n: int, rng: np.random.Generator):
+    pts, nrm, _ = geo.perimeter_points("box", (2.0, 1.2))
+    table_pos = np.array([[0.5, -0.3, 0.85]])
+    table_quat = geo.quat_from_yaw(np.array([0.4]))
+    rim, _ = geo.perimeter_to_world(pts[None], nrm[None], table_pos, table_quat)
+    root = np.concatenate([rng.uniform(-3, 3, size=(1, n, 2)), np.full((1, n, 1), 0.9)], -1)
+    quat = geo.quat_from_yaw(rng.uniform(-np.pi, np.pi, size=(1, n)))
+    hands = root[:, :, None, :] + rng.normal(scale=0.3, size=(1, n, 2, 3))
+    return table_pos, rim, root, quat, hands
+
+
+def test_object_obs_rolls_nearest_point_first_then_counter_clockwise():
+    rng = np.random.default_rng(2)
+    table_pos, rim, root, quat, hands = _table_scene(3, rng)
+    obj = O.object_obs(table_pos, rim, root, quat, hands)
+    assert obj.shape == (1, 3, O.OBJECT_DIM)
+    yaw = geo.heading_angle(quat)
+    for i in range(3):
+        local = geo.to_heading_frame(np.full(64, yaw[0, i]), rim[0] - root[0, i])
+        near = int(np.argmin(np.linalg.norm(rim[0] - root[0, i], axis=-1)))
+        np.testing.assert_allclose(obj[0, i, 3:195].reshape(64, 3), np.roll(local, -near, axis=0), atol=1e-5)
+        centre = table_pos[0].copy()
+        centre[2] = 1.0
+        np.testing.assert_allclose(obj[0, i, :3], geo.to_heading_frame(yaw[0, i], centre - root[0, i]), atol=1e-5)
+        # hand vectors: from each hand's nearest perimeter point to the hand, left first (world axes)
+        for h in range(2):
+            k = int(np.argmin(np.linalg.norm(rim[0] - hands[0, i, h], axis=-1)))
+            np.testing.assert_allclose(obj[0, i, 195 + 3 * h : 198 + 3 * h], hands[0, i, h] - rim[0, k], atol=1e-5)
+
+
+def test_goal_obs_before_and_during_putdown():
+    table_pos = np.array([[1.0, 1.0, 0.85]] * 2)
+    target = np.array([[4.0, 5.0, 0.94]] * 2)
+    quat = geo.quat_from_yaw(np.array([[np.pi / 2], [np.pi / 2]]))
+    hands = np.array([[[[0, 0, 0.7], [0, 0, 0.9]]]] * 2)
+    g = O.goal_obs(table_pos, target, np.array([False, True]), quat, hands)
+    # (3, 4) in world -> heading pi/2: local x = world y, local y = -world x
+    np.testing.assert_allclose(g[0, 0], [4.0, -3.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(g[1, 0], [4.0, -3.0, 0.78 - 0.9], atol=1e-6)
+
+
+def test_teammate_obs_blocks_and_layouts():
+    # two agents on opposite sides of the table, facing it
+    table_pos = np.array([[0.0, 0.0, 0.85]])
+    root = np.array([[[2.0, 0.0, 0.9], [-2.0, 0.0, 0.9], [0.0, 2.0, 0.9]]])
+    quat = geo.quat_from_yaw(np.array([[np.pi, 0.0, -np.pi / 2]]))
+    tm = O.teammate_obs(table_pos, root, quat)
+    assert tm.shape == (1, 3, 3, O.TEAMMATE_DIM)
+    identity = [0, 0, 0, 1, 0, 0, 0, 0, 1]
+    for i in range(3):
+        np.testing.assert_allclose(tm[0, i, i], identity, atol=1e-6)  # own block
+    np.testing.assert_allclose(abs(tm[0, 0, 1, 0]), np.pi, atol=1e-6)  # opposite: angle pi
+    np.testing.assert_allclose(tm[0, 0, 2, 0], np.pi / 2, atol=1e-6)  # agent 2 is 90 deg ccw of 0
+    np.testing.assert_allclose(tm[0, 0, 1, 1:3], [4.0, 0.0], atol=1e-5)  # 4 m straight ahead of agent 0
+    np.testing.assert_allclose(tm[0, 0, 1, 3:9], geo.quat_to_tan_norm(geo.quat_from_yaw(np.array(-np.pi))), atol=1e-6)
+    dropped = O.drop_self(tm)
+    assert dropped.shape == (1, 3, 2, 9)
+    np.testing.assert_array_equal(dropped[0, 1], tm[0, 1, [0, 2]])
+    first = O.observer_first(tm)
+    np.testing.assert_array_equal(first[0, 2], tm[0, 2, [2, 0, 1]])
+    np.testing.assert_array_equal(first[:, :, 1:], dropped)  # observer-first minus self = drop_self
+
+
+def test_task_obs_flat_layout_and_single_agent():
+    rng = np.random.default_rng(3)
+    for n in (1, 4):
+        table_pos, rim, root, quat, hands = _table_scene(n, rng)
+        t = O.task_obs(table_pos, rim, root, quat, hands, np.array([[3.0, 0.0, 0.94]]), np.array([False]))
+        flat = t.flat()
+        assert flat.shape == (1, n, 204 + 9 * n)
+        np.testing.assert_array_equal(flat[..., :201], t.object)
+        np.testing.assert_array_equal(flat[..., 201:204], t.goal)
+        np.testing.assert_array_equal(flat[..., 204:213], np.broadcast_to([0, 0, 0, 1, 0, 0, 0, 0, 1], (1, n, 9)))
+        assert O.drop_self(t.teammates).shape == (1, n, n - 1, 9)
+
+
+def test_drop_self_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="teammates must be"):
+        O.drop_self(np.zeros((1, 3, 2, 9)))
