@@ -11,6 +11,9 @@
   clamped to the reference's torque limit (forcerange). This is the reference's PD law with
   zero target velocity; with the implicitfast integrator MuJoCo integrates the kv term
   implicitly; kp is explicit, which is why the scene needs a 1/180 s step (teamhoi/sim/scene.py).
+  Explicit PD torques (motor actuators, torque computed in Python) were rejected: for the
+  ankle kd dt / I = 40 * (1/180) / 0.011 = 20, ten times explicit damping's stability limit
+  of 2, and they would need a Python call every substep.
   ctrl is the PD target (offset + scale * a, humanoid_spec.pd_action_scale_offset()); it is
   deliberately not limited, since the spec's scale lets targets exceed the joint range.
 

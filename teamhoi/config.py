@@ -524,7 +524,7 @@ def preset_mover_formation() -> TrainConfig:
       minibatches.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
-                      output_dir="runs/mover_formation", torch_threads=2)
+                      output_dir="runs/mover_formation", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
                                tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=240,
                                eval_team_sizes=[8])

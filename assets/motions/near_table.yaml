@@ -7,11 +7,15 @@ motions:
     weight: 1.0
   - file: walk_forward_1.4.npz
     weight: 1.0
+  - file: walk_start_stop.npz
+    weight: 1.0
   - file: walk_backward_0.6.npz
     weight: 1.0
   - file: walk_backward_1.0.npz
     weight: 1.0
   - file: walk_backward_1.4.npz
+    weight: 1.0
+  - file: walk_backward_start_stop.npz
     weight: 1.0
   - file: turn_left_walk.npz
     weight: 1.0

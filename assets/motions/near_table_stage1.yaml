@@ -7,6 +7,8 @@ motions:
     weight: 1.0
   - file: walk_forward_1.4.npz
     weight: 1.0
+  - file: walk_start_stop.npz
+    weight: 1.0
   - file: turn_left_walk.npz
     weight: 1.0
   - file: turn_right_walk.npz

@@ -54,7 +54,7 @@ class RolloutWorker:
         from teamhoi.config import TrainConfig
         from teamhoi.rl.rollout import Sampler
 
-        logging.basicConfig(level=logging.INFO, format=f"%(levelname)s {actor_id} %(name)s: %(message)s")
+        logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {actor_id} %(name)s: %(message)s")
         self.cfg = TrainConfig.from_dict(cfg_dict)
         if self.cfg.torch_threads:
             torch.set_num_threads(self.cfg.torch_threads)

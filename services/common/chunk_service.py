@@ -166,6 +166,9 @@ class ChunkService:
                 self.publish()
                 self.metrics.buffered_chunks.set(self.assembler.buffered)
         except BaseException as exc:  # surface to Status/launcher instead of a silently dead thread
+            if self._stop.is_set():
+                log.warning("%s update loop ended during shutdown: %r", self.name, exc)
+                return
             self._failed = exc
             log.exception("%s update loop failed", self.name)
             if self.health is not None:

@@ -87,6 +87,10 @@ class ServiceRun:
         from services.discriminator.server import DiscriminatorService
         from services.learner.server import LearnerService
 
+        if self.cfg.torch_threads:  # the services' learners run in this process
+            import torch
+
+            torch.set_num_threads(self.cfg.torch_threads)
         # Ray first: its processes are forked before this process runs any gRPC threads.
         self._start_ray()
         if self.settings.redis_url is None:
@@ -132,13 +136,24 @@ class ServiceRun:
         opts.update(self.actor_options)
         return ray.remote(**opts)(RolloutWorker)
 
+    def dial_address(self, bound: str) -> str:
+        """The address actors dial for a service bound to `bound` (wildcard -> this node)."""
+        host, _, port = bound.rpartition(":")
+        if host not in ("0.0.0.0", "[::]", "::", ""):
+            return bound
+        if self.settings.advertise_host:
+            return f"{self.settings.advertise_host}:{port}"
+        import ray
+
+        return f"{ray.util.get_node_ip_address()}:{port}"
+
     def _start_actors(self) -> None:
         cls = self._actor_class()
         cfg_dict = self.cfg.to_dict()
-        disc_addr = self.disc.address if self.disc is not None else None
+        learner_addr = self.dial_address(self.learner.address)
+        disc_addr = self.dial_address(self.disc.address) if self.disc is not None else None
         for i, sizes in enumerate(self.actor_team_sizes):
-            self.actors.append(cls.options(name=None).remote(
-                cfg_dict, i, f"actor-{i}", sizes, self.settings, self.learner.address, disc_addr))
+            self.actors.append(cls.remote(cfg_dict, i, f"actor-{i}", sizes, self.settings, learner_addr, disc_addr))
 
     # ------------------------------------------------------------------ run
     def run_until(self, iterations: int, on_iteration: Callable[[IterationRecord], None] | None = None,
@@ -253,15 +268,15 @@ class ServiceRun:
                 except Exception as exc:
                     log.warning("ray.kill: %s", exc)
             self.actors = []
-        if self._ray_started and ray.is_initialized():
-            ray.shutdown()
-            self._ray_started = False
         for svc in (self.disc, self.learner):
             if svc is not None:
                 try:
                     svc.stop()
                 except Exception as exc:
                     log.warning("stopping %s: %s", svc.name, exc)
+        if self._ray_started and ray.is_initialized():
+            ray.shutdown()
+            self._ray_started = False
         if self.redis is not None:
             self.redis.stop()
             self.redis = None
@@ -296,11 +311,11 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.single_process import write_config
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if getattr(args, "resume", False):
         raise NotImplementedError("--resume is implemented for --single-process only; the service mode "
                                   "checkpoints (run folder learner/, discriminator/) but does not resume yet")
     settings = settings_for(cfg, args, cluster)
+    logging.basicConfig(level=settings.log_level, format="%(levelname)s %(name)s: %(message)s")
     team_sizes = parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, getattr(args, "num_actors", None))
     run_dir = Path(cfg.output_dir)
     write_config(cfg, run_dir)

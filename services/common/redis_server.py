@@ -54,6 +54,9 @@ class RedisServer:
                 [exe, "--port", str(port), "--bind", self.host, "--save", "", "--appendonly", "no",
                  "--dir", self._dir.name, "--protected-mode", "yes", "--loglevel", "warning"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                # Own session: a Ctrl-C to the launcher's process group must not kill Redis
+                # before the services have stopped using it; stop() ends it.
+                start_new_session=True,
             )
             self.port = port
             if self._wait_ready(timeout_s):

@@ -23,6 +23,9 @@ class ServiceSettings:
     learner_address: str = "127.0.0.1:0"  # host:port the learner binds (0 = free port) / actors dial
     discriminator_address: str = "127.0.0.1:0"
     metrics_host: str = "127.0.0.1"
+    # Host actors dial when a service binds a wildcard address (0.0.0.0 in a container);
+    # None = this node's IP as Ray sees it.
+    advertise_host: str | None = None
     learner_metrics_port: int = 0  # 0 = free port (reported by Status and logged)
     discriminator_metrics_port: int = 0
     actor_metrics: bool = True  # each actor serves its own metrics on a free port
@@ -42,6 +45,9 @@ class ServiceSettings:
     weight_poll_s: float = 1.0  # polling fallback period while waiting for an announcement
     actor_max_restarts: int = 3  # Ray restarts of a crashed rollout actor
     actor_num_cpus: float = 1.0
+    # Log level of the services and actors. WARNING keeps the console to the one progress
+    # display (per-update INFO lines of the services are in the metrics instead).
+    log_level: str = "WARNING"
 
     def validate(self) -> "ServiceSettings":
         for name in ("learner_address", "discriminator_address"):
@@ -49,6 +55,8 @@ class ServiceSettings:
             host, _, port = v.rpartition(":")
             if not host or not port.isdigit():
                 raise ValueError(f"ServiceSettings.{name}: {v!r} is not host:port")
+        if self.log_level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
+            raise ValueError(f"ServiceSettings.log_level: {self.log_level!r}; allowed DEBUG, INFO, WARNING, ERROR")
         for name in ("keep_versions", "max_message_bytes", "server_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ServiceSettings.{name} must be >= 1, got {getattr(self, name)}")
@@ -64,11 +72,13 @@ class ServiceSettings:
         "learner_address": "TEAMHOI_LEARNER_ADDRESS",
         "discriminator_address": "TEAMHOI_DISCRIMINATOR_ADDRESS",
         "metrics_host": "TEAMHOI_METRICS_HOST",
+        "advertise_host": "TEAMHOI_ADVERTISE_HOST",
         "learner_metrics_port": "TEAMHOI_LEARNER_METRICS_PORT",
         "discriminator_metrics_port": "TEAMHOI_DISCRIMINATOR_METRICS_PORT",
         "ray_address": "TEAMHOI_RAY_ADDRESS",
         "key_prefix": "TEAMHOI_KEY_PREFIX",
         "actor_timeout_s": "TEAMHOI_ACTOR_TIMEOUT_S",
+        "log_level": "TEAMHOI_LOG_LEVEL",
     }
 
     @classmethod

@@ -33,7 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", default=None, help="run folder (default runs/bench_mover_<norm>)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-envs", type=int, default=8, help="evaluation environments per (team size, table)")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads (the acceptance uses 2 cores)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (default 1: on a shared 2-core machine 2 threads spin and cost "
+                             "4-8x the CPU time per update, measured)")
     parser.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field of the mover_formation preset (repeatable)")

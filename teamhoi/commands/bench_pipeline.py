@@ -14,6 +14,7 @@ distribution buys (or costs) on this machine. Last line: `pipeline/single-proces
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -76,8 +77,11 @@ def run(args: argparse.Namespace) -> int:
     from teamhoi.config import load_config
 
     logging.basicConfig(level=logging.WARNING)
-    over = list(args.overrides) + [f"train.iterations={args.iterations}", f"train.num_actors={args.num_actors}",
-                                   "train.checkpoint_interval=0"]
+    # One torch thread per process in both runs unless overridden: Ray gives each actor one
+    # CPU (OMP_NUM_THREADS=1), and on a small shared machine torch's default thread count makes
+    # the single process several times slower, which would flatter the ratio.
+    over = ["train.torch_threads=1"] + list(args.overrides) + [
+        f"train.iterations={args.iterations}", f"train.num_actors={args.num_actors}", "train.checkpoint_interval=0"]
     cfg_sp = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/single_process"])
     cfg_svc = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/service"])
     sp_rate, sp_total = run_single_process(cfg_sp)
@@ -85,5 +89,7 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'mode':<16} {'agent-steps/s (median)':>24} {'samples':>10}")
     print(f"{'single-process':<16} {sp_rate:>24.1f} {sp_total:>10d}")
     print(f"{'local service':<16} {svc_rate:>24.1f} {svc_total:>10d}   ({args.num_actors} actors)")
+    print(f"(preset {args.preset}, {args.iterations} iterations, torch_threads={cfg_sp.torch_threads}, "
+          f"{os.cpu_count()} CPUs; medians excluding the first iteration)")
     print(f"pipeline/single-process ratio: {svc_rate / sp_rate:.3f}")
     return 0

@@ -27,6 +27,7 @@ Unknown keys are an error.
 from __future__ import annotations
 
 import dataclasses
+import logging
 from typing import Any
 
 import gymnasium as gym
@@ -36,6 +37,10 @@ from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from teamhoi.task.env import AgentObs, CarryEnv, EnvConfig
 
 CONFIG_KEYS = ("team_sizes", "max_team_size", "table", "stage", "body", "seed", "episode_length")
+DEFAULTS: dict[str, Any] = {"team_sizes": [2, 3, 4], "table": "round", "stage": "stage2", "body": "humanoid",
+                            "seed": 0, "episode_length": None}  # fmt: skip
+
+log = logging.getLogger(__name__)
 
 
 def agent_id(i: int) -> str:
@@ -69,7 +74,11 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
         unknown = sorted(set(cfg) - set(CONFIG_KEYS))
         if unknown:
             raise ValueError(f"TeamHOIMultiAgentEnv: unknown config keys {unknown}; allowed keys: {list(CONFIG_KEYS)}")
-        team_sizes = [int(n) for n in cfg.get("team_sizes", [2, 3, 4])]
+        defaulted = {k: v for k, v in DEFAULTS.items() if k not in cfg}
+        if defaulted:
+            log.info("TeamHOIMultiAgentEnv: using defaults for %s", defaulted)
+        cfg = {**DEFAULTS, **cfg}
+        team_sizes = [int(n) for n in cfg["team_sizes"]]
         if not team_sizes:
             raise ValueError("TeamHOIMultiAgentEnv: team_sizes must list at least one team size in 1..16")
         self.max_team_size = int(cfg.get("max_team_size", max(team_sizes)))
@@ -78,19 +87,19 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
                 f"TeamHOIMultiAgentEnv: max_team_size ({self.max_team_size}) must be >= max(team_sizes) ({max(team_sizes)})"
             )
         self.team_sizes = sorted(set(team_sizes))
-        seed = int(cfg.get("seed", 0))
+        seed = int(cfg["seed"])
         self._rng = np.random.default_rng(seed)
         self._envs: dict[int, CarryEnv] = {}
         for n in self.team_sizes:
             self._envs[n] = CarryEnv(
                 EnvConfig(
                     team_size=n,
-                    table=cfg.get("table", "round"),
-                    stage=cfg.get("stage", "stage2"),
+                    table=cfg["table"],
+                    stage=cfg["stage"],
                     num_envs=1,
-                    body=cfg.get("body", "humanoid"),
+                    body=cfg["body"],
                     seed=seed * 1009 + n,
-                    episode_length=cfg.get("episode_length"),
+                    episode_length=cfg["episode_length"],
                     auto_reset=False,
                 )
             )

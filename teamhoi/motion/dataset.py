@@ -23,7 +23,7 @@ from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_FRAME_DT, AMP_WINDOW, amp_fram
 from teamhoi.motion.clip import Clip, FrameTable, MotionError
 
 WINDOW_OFFSETS = -AMP_FRAME_DT * np.arange(AMP_WINDOW)  # newest first
-_CHUNK = 16384  # windows per vectorised sampling pass (bounds temporary memory)
+_CHUNK = 4096  # windows per vectorised pass: bounds temporaries; measured fastest of 256..16384
 
 
 def window_times(t0: np.ndarray) -> np.ndarray:

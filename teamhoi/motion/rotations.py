@@ -109,11 +109,6 @@ def exp_map_to_quat(v: np.ndarray) -> np.ndarray:
     return quat_from_axis_angle(axis, angle)
 
 
-def quat_log(q: np.ndarray) -> np.ndarray:
-    """Same as `quat_to_exp_map`, computed stably with atan2 for tiny rotations."""
-    return quat_to_exp_map(q)
-
-
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     q = quat_normalize(q)
     x, y, z, w = np.moveaxis(q, -1, 0)

@@ -16,6 +16,8 @@ joint).
 
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 
 from teamhoi.motion import rotations as R
@@ -75,6 +77,20 @@ def one_dof_residual(joint_quat: np.ndarray) -> np.ndarray:
     back = R.quat_about_axis(R.quat_y_angle(q), Y_AXIS)
     _, angle = R.quat_to_axis_angle(R.quat_mul(R.quat_conj(back), q))
     return angle
+
+
+ONE_DOF_RESIDUAL_WARN_DEG = 1.0
+
+
+def warn_one_dof_residual(joint_quat: np.ndarray, where: str) -> float:
+    """Log (not silently drop) the off-y-axis part of imported elbow/knee rotations, which
+    our 1-DoF hinges cannot represent. Returns the largest residual in degrees."""
+    res = float(np.rad2deg(one_dof_residual(joint_quat).max())) if joint_quat.size else 0.0
+    if res > ONE_DOF_RESIDUAL_WARN_DEG:
+        logging.getLogger(__name__).warning(
+            "%s: elbow/knee rotations have up to %.1f deg off their y axis; only the y part is kept", where, res
+        )
+    return res
 
 
 def local_rot_to_joint_quat(local_rot: np.ndarray) -> np.ndarray:

@@ -82,6 +82,10 @@ class GaitParams:
     arm_swing: float = 0.3  # rad, shoulder flexion amplitude
     duration: float = 4.0  # s
     stepping: bool = True  # False: feet stay planted (standing)
+    # Optional speed profile: (time s, fraction of the speeds and yaw rate) keys, smoothstep
+    # between them. Step amplitude (clearance, foot pitches, sway, arm swing) follows the
+    # fraction, so at 0 the feet stay planted: starting from and stopping to a stand.
+    speed_keys: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass
@@ -97,8 +101,52 @@ class _Pose:
 # ---- pelvis and foot plan -----------------------------------------------------------------
 
 
+def _speed_fraction(p: GaitParams, t: np.ndarray) -> np.ndarray:
+    """The speed profile's fraction at times t (1 everywhere without keys)."""
+    t = np.asarray(t, dtype=np.float64)
+    if not p.speed_keys:
+        return np.ones_like(t)
+    times = [k[0] for k in p.speed_keys]
+    values = [k[1] for k in p.speed_keys]
+    return _keyframes(t, times, values)
+
+
+def activity(p: GaitParams, t: np.ndarray) -> np.ndarray:
+    """Step amplitude in [0, 1]: 0 when standing, full from 30 % of the speed up."""
+    if not p.stepping:
+        return np.zeros_like(np.asarray(t, dtype=np.float64))
+    return smoothstep(_speed_fraction(p, t) / 0.3) if p.speed_keys else np.ones_like(np.asarray(t, dtype=np.float64))
+
+
+_PROFILE_DT = 1e-3
+
+
+def _integrated_base_pose(p: GaitParams, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pelvis base pose under a speed profile: yaw and position integrated numerically on a
+    1 ms grid from t = 0 (trapezoidal rule), then interpolated."""
+    t = np.asarray(t, dtype=np.float64)
+    lo = min(0.0, float(t.min()) - 1.0)
+    hi = max(p.duration, float(t.max())) + 1.0
+    g = np.arange(lo, hi + _PROFILE_DT, _PROFILE_DT)
+    f = _speed_fraction(p, g)
+    i0 = int(np.argmin(np.abs(g)))
+
+    def integral(rate):
+        c = np.concatenate(([0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * _PROFILE_DT)))
+        return c - c[i0]
+
+    yaw = integral(p.yaw_rate * f)
+    vx = f * (p.speed_forward * np.cos(yaw) - p.speed_side * np.sin(yaw))
+    vy = f * (p.speed_forward * np.sin(yaw) + p.speed_side * np.cos(yaw))
+    x, y = integral(vx), integral(vy)
+    return np.stack((np.interp(t, g, x), np.interp(t, g, y)), axis=-1), np.interp(t, g, yaw)
+
+
 def _base_pose(p: GaitParams, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Closed-form pelvis base xy (..., 2) and yaw (...,) at times t (no oscillations)."""
+    """Pelvis base xy (..., 2) and yaw (...,) at times t (no oscillations): closed form for
+    constant speeds, numerical integration under a speed profile."""
+    if p.speed_keys:
+        return _integrated_base_pose(p, t)
     w = p.yaw_rate
     vx, vy = p.speed_forward, p.speed_side
     yaw = w * t
@@ -137,11 +185,16 @@ def _pivot_ankle(xy: np.ndarray, yaw: np.ndarray, pitch: np.ndarray, pivot: np.n
     return edge - R.quat_rotate(q, np.broadcast_to(pivot, flat.shape)), q
 
 
-def _stance_foot(p: GaitParams, xy, yaw, u) -> tuple[np.ndarray, np.ndarray]:
-    """Foot in stance at progress u in [0, 1]: heel rocker, flat, toe rocker."""
+def _stance_mid_time(p: GaitParams, side: int, k: np.ndarray) -> np.ndarray:
+    return (k + 1.0 - 0.5 * p.duty - 0.5 * side) * p.cycle
+
+
+def _stance_foot(p: GaitParams, xy, yaw, u, amp) -> tuple[np.ndarray, np.ndarray]:
+    """Foot in stance at progress u in [0, 1]: heel rocker, flat, toe rocker (rocker angles
+    scaled by the stance's step amplitude `amp`)."""
     u_heel, u_toe = 0.15, 0.65
-    heel_pitch = -p.heel_strike_pitch * np.clip(1.0 - u / u_heel, 0.0, 1.0) ** 2  # ease-out
-    toe_pitch = p.toe_off_pitch * np.clip((u - u_toe) / (1.0 - u_toe), 0.0, 1.0) ** 2  # ease-in
+    heel_pitch = -amp * p.heel_strike_pitch * np.clip(1.0 - u / u_heel, 0.0, 1.0) ** 2  # ease-out
+    toe_pitch = amp * p.toe_off_pitch * np.clip((u - u_toe) / (1.0 - u_toe), 0.0, 1.0) ** 2  # ease-in
     a_heel, q_heel = _pivot_ankle(xy, yaw, heel_pitch, HEEL)
     a_toe, q_toe = _pivot_ankle(xy, yaw, toe_pitch, TOE)
     on_toe = (u > 0.5)[..., None]
@@ -162,20 +215,26 @@ def _foot_targets(p: GaitParams, side: int, t: np.ndarray) -> tuple[np.ndarray, 
 
     # stance k
     xy_k, yaw_k = _foothold(p, side, k)
+    amp_k = activity(p, _stance_mid_time(p, side, k))
+    amp_prev = activity(p, _stance_mid_time(p, side, k - 1))
     u = np.clip((phi - swing_frac) / p.duty, 0.0, 1.0)
-    a_st, q_st = _stance_foot(p, xy_k, yaw_k, u)
+    a_st, q_st = _stance_foot(p, xy_k, yaw_k, u, amp_k)
 
     # swing from the end of stance k-1 to the start of stance k
     xy_prev, yaw_prev = _foothold(p, side, k - 1)
-    a0, _ = _stance_foot(p, xy_prev, yaw_prev, np.ones_like(t))
-    a1, _ = _stance_foot(p, xy_k, yaw_k, np.zeros_like(t))
+    a0, _ = _stance_foot(p, xy_prev, yaw_prev, np.ones_like(t), amp_prev)
+    a1, _ = _stance_foot(p, xy_k, yaw_k, np.zeros_like(t), amp_k)
     s = np.clip(phi / swing_frac, 0.0, 1.0)
     sigma = smoothstep((s - 0.1) / 0.75)[..., None]  # horizontal progress after lift-off
     pos = (1.0 - sigma) * a0 + sigma * a1
-    pos[..., 2] += p.clearance * np.sin(np.pi * s)
+    # Lift the foot whenever it travels: full clearance from 1 cm of travel, none for a foot
+    # that stays put (standing phases of a speed profile), so no swing ever shuffles.
+    travel = np.linalg.norm(a1[..., :2] - a0[..., :2], axis=-1)
+    lift = smoothstep(travel / 0.01) if p.speed_keys else 1.0
+    pos[..., 2] += lift * p.clearance * np.sin(np.pi * s)
     yaw_sw = yaw_prev + R.wrap_angle(yaw_k - yaw_prev) * sigma[..., 0]
     pitch_hold = smoothstep((s - 0.15) / 0.65)
-    pitch_sw = p.toe_off_pitch + (-p.heel_strike_pitch - p.toe_off_pitch) * pitch_hold
+    pitch_sw = amp_prev * p.toe_off_pitch + (-amp_k * p.heel_strike_pitch - amp_prev * p.toe_off_pitch) * pitch_hold
     q_sw = R.quat_mul(R.quat_about_axis(yaw_sw, 2), R.quat_about_axis(pitch_sw, 1))
 
     ankle = np.where(in_stance[..., None], a_st, pos)
@@ -205,7 +264,7 @@ def gait_pose(p: GaitParams, t: np.ndarray) -> _Pose:
     # Oscillations in the heading frame: sway towards the stance foot and pelvis yaw with the
     # stride (right foot forward <-> pelvis turned left), one period per stride.
     phase = 2.0 * np.pi * t / p.cycle
-    amp = 1.0 if p.stepping else 0.0
+    amp = activity(p, t)
     sway = amp * p.sway * np.sin(phase + 0.5 * np.pi * (1.0 - p.duty))
     side_dir = np.stack((-np.sin(yaw), np.cos(yaw)), axis=-1)
     xy = xy + sway[..., None] * side_dir
@@ -216,8 +275,13 @@ def gait_pose(p: GaitParams, t: np.ndarray) -> _Pose:
     hips = xy[:, None, :] + R.quat_rotate(q_pelvis[:, None, :], np.broadcast_to(_hip_offsets(), (len(t), 2, 3)))[..., :2]
     horiz2 = np.sum((ankle[..., :2] - hips) ** 2, axis=-1)
     reach_z = ankle[..., 2] + np.sqrt(np.maximum(LEG_REACH**2 - horiz2, 0.0))
-    z = np.minimum(p.pelvis_height, reach_z.min(axis=1))
-    z = _gaussian_smooth(z, sigma_frames=0.05 * FPS) - 0.006
+    z_max = np.minimum(p.pelvis_height, reach_z.min(axis=1))
+    # Smooth while never exceeding the reachable height (an over-reaching leg would lock
+    # its knee and lift the foot off its target): alternate smoothing and clipping.
+    z = z_max.copy()
+    for _ in range(4):
+        z = np.minimum(_gaussian_smooth(z, sigma_frames=0.05 * FPS), z_max)
+    z = _gaussian_smooth(z, sigma_frames=0.02 * FPS) - 0.004
     pelvis = np.concatenate((xy, z[:, None]), axis=-1)
     return _Pose(pelvis_pos=pelvis, pelvis_quat=q_pelvis, ankle_pos=ankle, foot_quat=foot_q)
 
@@ -294,9 +358,9 @@ def solve_arms(pelvis_pos, pelvis_quat, dof, hand_targets: np.ndarray) -> None:
 
 def _upper_body_walk(p: GaitParams, t: np.ndarray, dof: np.ndarray) -> None:
     """Torso lean and counter-rotation, neck keeping the gaze level, arm swing."""
-    speed = float(np.hypot(p.speed_forward, p.speed_side))
+    speed = float(np.hypot(p.speed_forward, p.speed_side)) * _speed_fraction(p, t)
     phase = 2.0 * np.pi * t / p.cycle
-    amp = 1.0 if p.stepping else 0.0
+    amp = activity(p, t)
     dof[:, _DOF["abdomen_y"]] = p.lean + (0.02 * np.sin(2 * np.pi * t / 3.1) if not p.stepping else 0.0)
     dof[:, _DOF["abdomen_z"]] = -amp * 0.7 * p.pelvis_yaw_osc * np.cos(phase)  # thorax counter-rotates
     dof[:, _DOF["neck_y"]] = -0.6 * p.lean
@@ -389,7 +453,7 @@ def _walk(name: str, v: float, cycle: float, **kw) -> GaitParams:
 FORWARD_WALKS = (
     _walk("walk_forward_0.6", 0.6, 1.30, toe_off_pitch=0.15, heel_strike_pitch=0.08),
     _walk("walk_forward_1.0", 1.0, 1.12, toe_off_pitch=0.3, heel_strike_pitch=0.15, pelvis_height=0.86),
-    _walk("walk_forward_1.4", 1.4, 1.0, toe_off_pitch=0.42, heel_strike_pitch=0.2, pelvis_height=0.85),
+    _walk("walk_forward_1.4", 1.4, 0.95, toe_off_pitch=0.5, heel_strike_pitch=0.25, pelvis_height=0.85),
 )
 TURN_LEFT = (
     GaitParams(name="turn_left_walk", speed_forward=0.8, yaw_rate=0.6, cycle=1.2, toe_off_pitch=0.2, heel_strike_pitch=0.1, lean=0.08, arm_swing=0.25, duration=5.0),
@@ -398,6 +462,10 @@ TURN_LEFT = (
 SIDESTEP_LEFT = GaitParams(
     name="sidestep_left", speed_side=0.4, cycle=0.8, duty=0.62, step_width=0.15, clearance=0.06,
     toe_off_pitch=0.0, heel_strike_pitch=0.0, sway=0.0, pelvis_yaw_osc=0.0, lean=0.05, arm_swing=0.0, duration=4.0,
+)
+START_STOP = GaitParams(
+    name="walk_start_stop", speed_forward=1.0, cycle=1.12, toe_off_pitch=0.3, heel_strike_pitch=0.15, pelvis_height=0.86,
+    lean=0.08, arm_swing=0.3, duration=7.0, speed_keys=((0.0, 0.0), (1.0, 0.0), (2.6, 1.0), (4.4, 1.0), (6.0, 0.0), (7.0, 0.0)),
 )
 STAND = GaitParams(name="stand", stepping=False, step_width=0.11, lean=0.04, arm_swing=0.0, pelvis_height=0.865, duration=4.0)
 
@@ -425,6 +493,9 @@ def builtin_clips() -> dict[str, Clip]:
         clips[p.name] = c
         right = p.name.replace("left", "right")
         clips[right] = ops.mirror(c, name=right)
+    c = locomotion_clip(START_STOP)
+    clips[START_STOP.name] = c
+    clips["walk_backward_start_stop"] = ops.reverse(c, name="walk_backward_start_stop")
     c = locomotion_clip(SIDESTEP_LEFT)
     clips[SIDESTEP_LEFT.name] = c
     clips["sidestep_right"] = ops.mirror(c, name="sidestep_right")
@@ -436,8 +507,8 @@ def builtin_clips() -> dict[str, Clip]:
 
 
 # Dataset composition (spec 6 / 9). Weights: 1, pickups 2 (spec 6).
-FORWARD = [p.name for p in FORWARD_WALKS]
-BACKWARD = [n.replace("forward", "backward") for n in FORWARD]
+FORWARD = [p.name for p in FORWARD_WALKS] + [START_STOP.name]
+BACKWARD = [p.name.replace("forward", "backward") for p in FORWARD_WALKS] + ["walk_backward_start_stop"]
 TURNS = ["turn_left_walk", "turn_right_walk", "turn_left_in_place", "turn_right_in_place"]
 SIDESTEPS = ["sidestep_left", "sidestep_right"]
 PICKUPS = ["lift", "lift_reversed"]

@@ -11,8 +11,8 @@ One update (`DiscriminatorLearner.update(agent_windows, far)`):
 2. fold the current agent windows, and as many demo windows from the buffer, into each
    discriminator's input normaliser (D_masked's on masked windows);
 3. `epochs` passes; each minibatch of `minibatch_size` current agent windows is joined by as
-   many replay windows (once the replay holds any) and as many demo windows, and gets one
-   Adam step of the loss below. D_full uses only the agent windows whose 5 frames are all
+   many replay windows (once the replay holds any), is matched by as many demo windows as
+   agent windows, and gets one Adam step of the loss below. D_full uses only the agent windows whose 5 frames are all
    farther than 1.0 m from the table (`far`); D_masked uses all of them, masked (spec 6);
 4. store the current agent windows in the replay buffers (D_full's: the far ones only);
 5. discriminator_version += 1.
@@ -351,7 +351,7 @@ class DiscriminatorLearner:
         cfg = self.cfg
         N = int(agent_cur.shape[0])
         keys = ("loss", "logistic", "grad_penalty", "agent_accuracy", "demo_accuracy", "agent_logit", "demo_logit")
-        sums = dict.fromkeys(keys, 0.0)
+        sums = {k: torch.zeros((), device=self.device) for k in keys}  # no per-step host sync
         steps = 0
         if N > 0:
             num_mb = max(1, math.ceil(N / cfg.minibatch_size))
@@ -368,15 +368,15 @@ class DiscriminatorLearner:
                     terms.total.backward()
                     clip_gradients(disc.parameters(), cfg.max_grad_norm)
                     opt.step()
-                    sums["loss"] += float(terms.total.detach())
-                    sums["logistic"] += float(terms.logistic.detach())
-                    sums["grad_penalty"] += float(terms.grad_penalty.detach())
-                    sums["agent_accuracy"] += float((terms.agent_logits < 0).float().mean())
-                    sums["demo_accuracy"] += float((terms.demo_logits > 0).float().mean())
-                    sums["agent_logit"] += float(terms.agent_logits.mean())
-                    sums["demo_logit"] += float(terms.demo_logits.mean())
+                    sums["loss"] += terms.total.detach()
+                    sums["logistic"] += terms.logistic.detach()
+                    sums["grad_penalty"] += terms.grad_penalty.detach()
+                    sums["agent_accuracy"] += (terms.agent_logits < 0).float().mean()
+                    sums["demo_accuracy"] += (terms.demo_logits > 0).float().mean()
+                    sums["agent_logit"] += terms.agent_logits.mean()
+                    sums["demo_logit"] += terms.demo_logits.mean()
                     steps += 1
-        out = {k: (v / steps if steps else float("nan")) for k, v in sums.items()}
+        out = {k: (float(v) / steps if steps else float("nan")) for k, v in sums.items()}
         out["steps"] = steps
         return out
 

@@ -116,9 +116,17 @@ class PPOConfig:
 # Loss terms (pure functions, one per term of spec 8)
 
 
+MAX_LOG_RATIO = 50.0
+
+
 def clipped_surrogate_loss(log_probs: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor, clip: float) -> torch.Tensor:
-    """mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = exp(logp - logp_old)."""
-    ratio = torch.exp(log_probs - old_log_probs)
+    """mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = exp(logp - logp_old).
+
+    Numerical guard: log r is clamped to +-50 before exp. With the small fixed std
+    (exp(-2.9) = 0.055) a stale sample can reach log r > 88, where exp overflows float32 and
+    a negative advantage would make the loss inf and the gradients NaN. Ratios beyond e^50
+    are far outside any trust region; the guard changes nothing below that."""
+    ratio = torch.exp((log_probs - old_log_probs).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO))
     return torch.maximum(-advantages * ratio, -advantages * ratio.clamp(1.0 - clip, 1.0 + clip)).mean()
 
 
@@ -349,7 +357,8 @@ class PPOLearner:
         obs = model.prepare(batch.obs)  # pad once for "zero" mode
 
         num_mb = max(1, math.ceil(N / cfg.minibatch_size))
-        sums = dict(policy=0.0, value=0.0, bounds=0.0, total=0.0, kl=0.0, clipfrac=0.0, grad=0.0)
+        # Accumulated on the device: no host synchronisation per minibatch.
+        sums = {k: torch.zeros((), device=self.device) for k in ("policy", "value", "bounds", "total", "kl", "clipfrac", "grad")}
         steps = 0
         for _ in range(cfg.epochs):
             perm = torch.randperm(N, generator=self.generator).to(self.device)
@@ -362,13 +371,13 @@ class PPOLearner:
                 grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
                 with torch.no_grad():
-                    sums["policy"] += float(losses.policy)
-                    sums["value"] += float(losses.value)
-                    sums["bounds"] += float(losses.bounds)
-                    sums["total"] += float(losses.total)
-                    sums["kl"] += float(approx_kl(logp, old))
-                    sums["clipfrac"] += float(clip_fraction(logp, old, cfg.clip))
-                    sums["grad"] += float(grad)
+                    sums["policy"] += losses.policy.detach()
+                    sums["value"] += losses.value.detach()
+                    sums["bounds"] += losses.bounds.detach()
+                    sums["total"] += losses.total.detach()
+                    sums["kl"] += approx_kl(logp, old).detach()
+                    sums["clipfrac"] += clip_fraction(logp, old, cfg.clip).detach()
+                    sums["grad"] += grad.detach().to(self.device)
                 steps += 1
 
         model.update_obs_normalizer(batch.obs)
@@ -376,7 +385,7 @@ class PPOLearner:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         dt = time.perf_counter() - t0
-        m = {k: v / steps for k, v in sums.items()}
+        m = {k: float(v) / steps for k, v in sums.items()}
         return PPOStats(
             policy_version=self.policy_version,
             policy_loss=m["policy"],

@@ -34,6 +34,16 @@ def yaw_quat_wxyz(yaw: np.ndarray) -> np.ndarray:
     return q
 
 
+def refresh_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Positions, com frames and velocities (xpos, xquat, subtree_com, cvel) for the current
+    qpos / qvel: what the task reads, at ~1/20 of mj_forward's cost (no collision, no
+    constraint solve). Needed after mj_step, whose xpos / cvel still describe the start of
+    its last substep, and after writing a reset state."""
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_comVel(model, data)
+
+
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a x b over the last axis (np.cross has a large fixed cost for small arrays)."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
@@ -210,4 +220,4 @@ class HumanoidBatch:
         q[table_qpos + 3 : table_qpos + 7] = (1.0, 0.0, 0.0, 0.0)
         data.qvel[:] = 0.0
         data.ctrl[:] = 0.0  # PD targets of the default pose until the first action
-        mujoco.mj_forward(self.model, data)
+        refresh_kinematics(self.model, data)

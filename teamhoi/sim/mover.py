@@ -37,7 +37,7 @@ import mujoco
 import numpy as np
 
 from teamhoi.sim.scene import PhysicsSetting, agent_prefix, table_indices
-from teamhoi.sim.humanoid import RawStateBuffers, table_state, wxyz_to_xyzw
+from teamhoi.sim.humanoid import RawStateBuffers, refresh_kinematics, table_state
 from teamhoi.sim.state import TableState
 
 MOVER_PHYSICS = PhysicsSetting(1.0 / 60.0, 2, int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST))
@@ -262,7 +262,7 @@ class MoverBatch:
         data.qpos[tq + 3 : tq + 7] = (1.0, 0.0, 0.0, 0.0)
         data.qvel[:] = 0.0
         data.ctrl[:] = 0.0
-        mujoco.mj_forward(self.model, data)
+        refresh_kinematics(self.model, data)
 
 
 __all__ = [
@@ -272,5 +272,4 @@ __all__ = [
     "MoverBatch",
     "MoverKinematics",
     "mover_spec",
-    "wxyz_to_xyzw",
 ]

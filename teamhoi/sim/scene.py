@@ -21,6 +21,12 @@ pyramidal cone, Newton solver. Measured on this project's 2-core machine (shared
                                of assets/humanoid.xml; ~0.9-1.0 s   <- chosen
     1/240 s x 8, implicitfast: finite, overshoot <= 0.58 rad (default limits), ~1.05 s
 
+Re-measured with the final asset (stiffer joint limits), 8 runs each of 600 steps (4 seeds
+on the spawn circle, 4 crowded 1.3 m around a square table): 1/120 s x 4 unstable 8/8;
+1/150 s x 5 stable 8/8, overshoot <= 0.60 rad; 1/180 s x 6 stable 8/8, overshoot <= 0.45
+rad. 1/150 s would save ~17% of the physics; 1/180 s keeps a margin for policies that
+explore far more violently than a trained one.
+
 The stiff light links (e.g. ankle x: kp 400 on ~0.011 kg m^2 incl. armature, omega * dt
 = 1.6 at 1/120 s) are what limit the step: PhysX integrates its PD drives implicitly,
 MuJoCo only the damping. The reference runs physics at 120 Hz. Stability is re-checked by

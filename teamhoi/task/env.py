@@ -20,25 +20,22 @@ contact query (fall test candidates, open transport windows) or a reset.
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 
-from teamhoi.sim import humanoid_spec as hs
-from teamhoi.sim.humanoid import HumanoidBatch, RawStateBuffers, table_state
+from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
+from teamhoi.sim.humanoid import HumanoidBatch, RawStateBuffers, refresh_kinematics, table_state
 from teamhoi.sim.mover import MOVER_PROPRIO_DIM, MoverBatch
-from teamhoi.sim.scene import BODY_KINDS, CONTROL_DT, MAX_TEAM_SIZE, build_scene, physics_setting
+from teamhoi.sim.scene import BODY_KINDS, CONTROL_DT, MAX_TEAM_SIZE, agent_prefix, build_scene, physics_setting
 from teamhoi.sim.state import BodyState, TableState
 from teamhoi.sim.tables import TableSpec, list_tables, load_table
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as obs_mod
 from teamhoi.task.metrics import EpisodeMetrics, EpisodeTracker
-from teamhoi.task.rewards import RewardInputs, RewardTerms, RewardWeights, compute_rewards
-
-log = logging.getLogger(__name__)
+from teamhoi.task.rewards import TERM_NAMES, RewardInputs, RewardTerms, RewardWeights, compute_rewards
 
 STAGES = ("stage1", "stage2", "finetune")
 EPISODE_LENGTH = {"stage1": 400, "stage2": 600, "finetune": 600}  # spec 3 / 9
@@ -58,8 +55,6 @@ NO_TERMINATION_STEPS = 2
 PUTDOWN_RADIUS = 0.03
 COOP_HAND_DIST = 0.12  # spec 10: t_coop needs every hand this close (metrics.cooperative_step)
 
-AMP_WINDOW = 5  # spec 6: 5 frames, newest first
-AMP_FRAME_DIM = 125
 
 
 # ---------------------------------------------------------------------------------------------
@@ -154,17 +149,15 @@ class _Kinematics:
     root_pos: np.ndarray  # (E, n, 3)
     root_quat: np.ndarray  # (E, n, 4) xyzw
     hand_pos: np.ndarray  # (E, n, 2, 3) left first
-    proprio: np.ndarray  # (E, n, P)
+    proprio: np.ndarray | None  # (E, n, P); humanoid: None until _observe (computed once per step)
     body: BodyState | None  # humanoid only
 
 
 def _zero_terms(np_dist: np.ndarray, hand_dist: np.ndarray) -> RewardTerms:
     e, n = np_dist.shape
     z = np.zeros((e, n), dtype=np.float32)
-    names = ("r_pos", "r_vel", "r_face", "r_ang", "r_cov", "r_form", "r_hand", "r_contact", "r_lift",
-             "r_transport", "r_align", "r_putdown", "total")  # fmt: skip
     return RewardTerms(
-        **{k: z.copy() for k in names},
+        **{k: z.copy() for k in TERM_NAMES + ("total",)},
         np_dist=np_dist.astype(np.float32),
         hand_dist=hand_dist.astype(np.float32),
         hand_contact=(hand_dist < 0.04).astype(np.float32),
@@ -172,8 +165,11 @@ def _zero_terms(np_dist: np.ndarray, hand_dist: np.ndarray) -> RewardTerms:
     )
 
 
-def _slice_body_state(b: BodyState, idx: np.ndarray) -> BodyState:
-    return BodyState(*(getattr(b, f)[idx] for f in ("body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "dof_pos", "dof_vel")))
+_BODY_FIELDS = ("body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "dof_pos", "dof_vel")
+
+
+def _concat_body_states(a: BodyState, b: BodyState) -> BodyState:
+    return BodyState(*(np.concatenate([getattr(a, f), getattr(b, f)]) for f in _BODY_FIELDS))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -281,19 +277,15 @@ class CarryEnv:
         ids = []
         for i in range(self.team_size):
             for b in names:
-                bid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, f"a{i}/{b}")
+                bid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, agent_prefix(i) + b)
                 ids.extend(np.flatnonzero(self.model.geom_bodyid == bid).tolist())
         return np.array(sorted(ids))
 
     def _refresh_derived(self, envs) -> None:
-        """Recompute positions, com and velocities for the current qpos/qvel (after mj_step
-        MuJoCo's xpos/cvel still describe the start of the last substep)."""
-        m = self.model
+        """Positions, com and velocities for the current qpos/qvel (after mj_step MuJoCo's
+        xpos/cvel still describe the start of the last substep)."""
         for e in envs:
-            d = self.datas[e]
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_comPos(m, d)
-            mujoco.mj_comVel(m, d)
+            refresh_kinematics(self.model, self.datas[e])
 
     def _read(self, envs: np.ndarray | None = None) -> tuple[_Kinematics, TableState]:
         """Kinematics and table state of every environment (envs None), or of only `envs`
@@ -306,7 +298,7 @@ class CarryEnv:
                 root_pos=body.root_pos,
                 root_quat=body.root_quat,
                 hand_pos=self.agents.hand_pos(body),
-                proprio=obs_mod.proprio(body),
+                proprio=None,
                 body=body,
             )
             table = table_state(raw, self._table_body)
@@ -316,24 +308,30 @@ class CarryEnv:
             table = self.agents.table_state(raw)
         return kin, table
 
-    def _read_into(self, envs: np.ndarray, kin: _Kinematics, table: TableState) -> None:
-        """Re-read the environments `envs` (just reset) into the full-batch kin / table."""
-        sub_kin, sub_table = self._read(envs)
-        for name in ("root_pos", "root_quat", "hand_pos", "proprio"):
+    def _scatter(self, envs: np.ndarray, kin: _Kinematics, table: TableState, sub_kin: _Kinematics,
+                 sub_table: TableState) -> None:  # fmt: skip
+        """Write the rows of `sub_kin` / `sub_table` (environments `envs`, just reset) into the
+        full-batch kin / table."""
+        for name in ("root_pos", "root_quat", "hand_pos"):
             getattr(kin, name)[envs] = getattr(sub_kin, name)
+        if kin.proprio is not None:
+            kin.proprio[envs] = sub_kin.proprio
         if kin.body is not None:
-            for name in ("body_pos", "body_quat", "body_lin_vel", "body_ang_vel", "dof_pos", "dof_vel"):
+            for name in _BODY_FIELDS:
                 getattr(kin.body, name)[envs] = getattr(sub_kin.body, name)
         for name in ("pos", "quat", "lin_vel", "ang_vel"):
             getattr(table, name)[envs] = getattr(sub_table, name)
 
     def _rim_world(self, table: TableState) -> np.ndarray:
-        rim, _ = geo.perimeter_to_world(self._pts_local, self._nrm_local, geo.as_f64(table.pos), geo.as_f64(table.quat))
+        k = table.pos.shape[0]  # all environments, or a reset subset
+        rim, _ = geo.perimeter_to_world(self._pts_local[:k], self._nrm_local[:k], geo.as_f64(table.pos), geo.as_f64(table.quat))
         return rim
 
     def _observe(self, kin: _Kinematics, table: TableState, rim: np.ndarray) -> AgentObs:
         t = obs_mod.task_obs(table.pos, rim, kin.root_pos, kin.root_quat, kin.hand_pos, self.target, self.putdown)
         goal = t.goal * np.float32(self.goal_multiplier)
+        if kin.proprio is None:
+            kin.proprio = obs_mod.proprio(kin.body)
         return AgentObs(
             proprio=kin.proprio.astype(np.float32, copy=False),
             object=t.object,
@@ -342,8 +340,7 @@ class CarryEnv:
         )
 
     def _amp_frames(self, body: BodyState) -> np.ndarray:
-        from teamhoi.motion.amp import amp_frames_from_body_state
-
+        """(rows, n, 125) AMP frames (spec 6), newest-first windows are kept by the env."""
         return amp_frames_from_body_state(body)
 
     # ---- reset --------------------------------------------------------------------------------
@@ -367,13 +364,6 @@ class CarryEnv:
         self._needs_reset[envs] = False
         self.tracker.reset(envs, np.tile(table_pos, (len(envs), 1)))
 
-    def _fill_windows(self, envs: np.ndarray, kin: _Kinematics, np_dist: np.ndarray) -> None:
-        """After a reset the windows hold copies of the reset frame (docs/INTERFACES.md)."""
-        self.np_window[envs] = np_dist[envs][..., None]
-        if self.amp_window is not None and len(envs):
-            frames = self._amp_frames(_slice_body_state(kin.body, envs))
-            self.amp_window[envs] = frames[:, :, None, :]
-
     def seed(self, seed: int) -> None:
         """Restart the reset-distribution generator (the next reset() draws from it)."""
         self.rng = np.random.default_rng(seed)
@@ -386,9 +376,12 @@ class CarryEnv:
         kin, table = self._read()
         rim = self._rim_world(table)
         self.prev_root_pos = kin.root_pos.astype(np.float64)
-        np_idx, np_dist = geo.nearest_perimeter_index(kin.root_pos[..., :2].astype(np.float64), rim[..., :2])
+        _, np_dist = geo.nearest_perimeter_index(kin.root_pos[..., :2].astype(np.float64), rim[..., :2])
         _, hd = geo.nearest_perimeter_index_3d(kin.hand_pos.reshape(E, -1, 3).astype(np.float64), rim)
-        self._fill_windows(all_envs, kin, np_dist)
+        # after a reset the windows hold copies of the reset frame (docs/INTERFACES.md)
+        self.np_window[:] = np_dist[..., None]
+        if self.amp_window is not None:
+            self.amp_window[:] = self._amp_frames(kin.body)[:, :, None, :]
         self._kin, self._table_state = kin, table
         return EnvStep(
             obs=self._observe(kin, table, rim),
@@ -493,30 +486,46 @@ class CarryEnv:
             table_pos=table.pos, target_pos=self.target, rim_world=rim, hand_dist=terms.hand_dist,
             touching=self._touching(terms), putdown=self.putdown, task_reward=terms.total,
         )  # fmt: skip
-        self._table_state = table
-
-        # windows of the post-step, pre-reset state (newest first)
-        self.np_window[:, :, 1:] = self.np_window[:, :, :-1]
-        self.np_window[:, :, 0] = terms.np_dist
-        if self.amp_window is not None:
-            self.amp_window[:, :, 1:] = self.amp_window[:, :, :-1]
-            self.amp_window[:, :, 0] = self._amp_frames(kin.body)
-        amp_out = None if self.amp_window is None else self.amp_window.copy()
-        np_window_out = self.np_window.copy()
 
         episode_metrics: list[EpisodeMetrics] = []
         done_envs = np.flatnonzero(done)
         if len(done_envs):
             episode_metrics = self.tracker.finish(done_envs)
-        if len(done_envs) and not self.cfg.auto_reset:
-            self._needs_reset[done_envs] = True
-        if len(done_envs) and self.cfg.auto_reset:
+            if not self.cfg.auto_reset:
+                self._needs_reset[done_envs] = True
+        resetting = self.cfg.auto_reset and len(done_envs) > 0
+        if resetting:
             self._reset_envs(done_envs)
-            self._read_into(done_envs, kin, table)
-            rim = self._rim_world(table)
-            _, np_new = geo.nearest_perimeter_index(kin.root_pos[..., :2].astype(np.float64), rim[..., :2])
-            self._fill_windows(done_envs, kin, np_new)
-            self._table_state = table
+            sub_kin, sub_table = self._read(done_envs)
+
+        # windows of the post-step, pre-reset state (newest first); one AMP feature call for
+        # the pre-reset frames of every environment and the reset frames of the reset ones
+        self.np_window[:, :, 1:] = self.np_window[:, :, :-1]
+        self.np_window[:, :, 0] = terms.np_dist
+        amp_reset = None
+        if self.amp_window is not None:
+            if resetting:
+                frames = self._amp_frames(_concat_body_states(kin.body, sub_kin.body))
+                frames, amp_reset = frames[: self.num_envs], frames[self.num_envs :]
+            else:
+                frames = self._amp_frames(kin.body)
+            self.amp_window[:, :, 1:] = self.amp_window[:, :, :-1]
+            self.amp_window[:, :, 0] = frames
+        amp_out = None if self.amp_window is None else self.amp_window.copy()
+        np_window_out = self.np_window.copy()
+
+        if resetting:
+            # the returned observations of reset environments are their first ones
+            self._scatter(done_envs, kin, table, sub_kin, sub_table)
+            rim = rim.copy()
+            rim[done_envs] = self._rim_world(sub_table)
+            _, np_new = geo.nearest_perimeter_index(
+                sub_kin.root_pos[..., :2].astype(np.float64), rim[done_envs][..., :2]
+            )
+            self.np_window[done_envs] = np_new[..., None]
+            if amp_reset is not None:
+                self.amp_window[done_envs] = amp_reset[:, :, None, :]
+        self._table_state = table
         self.prev_root_pos = kin.root_pos.astype(np.float64)
         self._kin = kin
         return EnvStep(
@@ -537,7 +546,3 @@ class CarryEnv:
     def random_actions(self, rng: np.random.Generator | None = None) -> np.ndarray:
         rng = rng or self._action_rng
         return rng.uniform(-1.0, 1.0, size=(self.num_envs, self.team_size, self.action_dim)).astype(np.float32)
-
-    @property
-    def hand_body_ids(self) -> tuple[int, int]:
-        return hs.HAND_BODY_IDS

@@ -21,7 +21,7 @@ from teamhoi.train import checkpoint as ckpt
 TINY = ["envs.team_sizes=[1,3]", "envs.tables=[square]", "envs.envs_per_group=2", "envs.episode_length=10",
         "ppo.horizon=6", "ppo.minibatch_size=16", "ppo.epochs=2", "network.tokenizer_hidden=[16]",
         "network.ffn_dim=16", "network.num_layers=2", "network.head_hidden=[16]", "network.token_dim=16",
-        "checkpoint_interval=0", "torch_threads=1"]
+        "checkpoint_interval=0", "torch_threads=1", "network.max_team_size=3"]
 HUMANOID_TINY = ["amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1", "amp.replay_size=256",
                  "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
 

@@ -147,3 +147,54 @@ def test_bad_actions_rejected():
         env.step(np.zeros((1, 2, 28)))
     with pytest.raises(ValueError, match="NaN"):
         env.step(np.full((1, 2, 4), np.nan))
+
+
+def test_humanoid_fall_terminates_and_standing_does_not():
+    env = CarryEnv(EnvConfig(team_size=2, table="round", stage="stage2", num_envs=2, seed=4))
+    env.reset()
+    # env 0, agent 1: lying on its back on the floor (rotated 90 deg about y, root 0.12 m up)
+    d = env.datas[0]
+    q = env.agents.layout.root_qpos[1]
+    d.qpos[q + 2] = 0.12
+    d.qpos[q + 3 : q + 7] = (np.cos(np.pi / 4), 0.0, np.sin(np.pi / 4), 0.0)
+    hold = np.zeros((2, 2, 28), np.float32)
+    scale, offset = env.agents.scale, env.agents.offset
+    hold[:] = (-offset / scale).astype(np.float32)  # PD targets of zero angles: the default pose
+    terminated = []
+    for _ in range(4):
+        s = env.step(hold)
+        terminated.append(s.terminated.tolist())
+    assert terminated[:2] == [[False, False], [False, False]], "no termination in the first 2 steps"
+    assert terminated[2] == [True, False]
+    assert env.step_count[0] == 1 and env.step_count[1] == 4  # env 0 auto-reset, env 1 standing
+
+
+@pytest.mark.parametrize("body", ["humanoid", "mover"])
+def test_auto_reset_outputs_match_a_fresh_read(body):
+    """After an auto-reset of some environments, the returned observations and windows equal
+    those computed from scratch from the simulator state (the subset re-read is exact)."""
+    from teamhoi.motion.amp import amp_frames_from_body_state
+
+    E = 3
+    env = CarryEnv(EnvConfig(team_size=2, table="rectangle", stage="stage2", num_envs=E, body=body, seed=2, episode_length=6))
+    env.reset()
+    for _ in range(3):
+        env.step(env.random_actions())
+    env.step_count[1] = 5  # env 1 ends at the next step, the others continue
+    s = env.step(env.random_actions())
+    assert s.done.tolist() == [False, True, False]
+    kin, table = env._read()
+    fresh = env._observe(kin, table, env._rim_world(table))
+    for f in ("proprio", "object", "goal", "teammates"):
+        np.testing.assert_allclose(getattr(s.obs, f), getattr(fresh, f), atol=1e-6, err_msg=f)
+    rim = env._rim_world(table)
+    d_np = np.min(np.linalg.norm(kin.root_pos[:, :, None, :2] - rim[:, None, :, :2], axis=-1), axis=-1)
+    np.testing.assert_allclose(env.np_window[1], np.repeat(d_np[1][:, None], 5, 1), atol=1e-5)
+    np.testing.assert_allclose(env.np_window[0, :, 0], d_np[0], atol=1e-5)
+    if body == "humanoid":
+        frames = amp_frames_from_body_state(kin.body)
+        for k in range(5):
+            np.testing.assert_allclose(env.amp_window[1, :, k], frames[1], atol=1e-6)
+        np.testing.assert_allclose(env.amp_window[0, :, 0], frames[0], atol=1e-6)
+        # the returned window is the pre-reset one of the finished episode
+        assert not np.allclose(s.amp_window[1, :, 0], frames[1])

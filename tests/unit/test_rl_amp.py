@@ -135,3 +135,14 @@ def test_config_errors_name_the_field():
     learner = small_learner()
     with pytest.raises(ValueError, match="far flags"):
         learner.update(np.zeros((4, 625), np.float32), np.zeros(3, bool))
+
+
+def test_config_from_run_config_section():
+    from teamhoi.config import TrainConfig
+
+    run = TrainConfig()
+    cfg = DiscriminatorConfig.from_config(run.amp, device="cpu")
+    for name in ("learning_rate", "loss_weight", "gradient_penalty", "logit_reg", "weight_decay", "minibatch_size",
+                 "replay_size", "replay_keep_prob", "demo_buffer_size", "demo_refresh", "style_reward_scale"):
+        assert getattr(cfg, name) == getattr(run.amp, name), name
+    assert cfg.hidden_sizes == tuple(run.amp.hidden_sizes)

@@ -139,3 +139,37 @@ def test_bad_inputs_name_the_field():
         PPOConfig(advantage_norm="per_env")
     with pytest.raises(ValueError, match="device"):
         PPOConfig(device="tpu")
+
+
+def test_surrogate_stays_finite_for_extreme_ratios():
+    from teamhoi.rl.ppo import clipped_surrogate_loss
+
+    logp = torch.tensor([200.0, -200.0, 0.0], requires_grad=True)
+    loss = clipped_surrogate_loss(logp, torch.zeros(3), torch.tensor([-1.0, 1.0, 1.0]), 0.2)
+    loss.backward()
+    assert torch.isfinite(loss) and torch.isfinite(logp.grad).all()
+
+
+def test_config_from_run_config_section():
+    """The run config's PPO section (teamhoi.config) maps onto PPOConfig by field name."""
+    from teamhoi.config import TrainConfig
+
+    run = TrainConfig()
+    cfg = PPOConfig.from_config(run.ppo, advantage_norm="global")
+    assert cfg.critic_coef == run.ppo.critic_coef and cfg.max_grad_norm == run.ppo.max_grad_norm
+    assert cfg.gae_lambda == run.ppo.gae_lambda and cfg.bounds_loss_coef == run.ppo.bounds_loss_coef
+    assert cfg.advantage_norm == "global"
+
+
+def test_advantage_norm_switch_reaches_the_learner():
+    torch.manual_seed(0)
+    stats = {}
+    for mode in ("team_size", "global"):
+        learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=1024, advantage_norm=mode))
+        torch.manual_seed(1)
+        chunks = make_chunks(learner.model, team_sizes=(1, 3), T=4, E=8)
+        chunks[1].rewards *= 10.0  # the 3-agent stream has a much larger advantage scale
+        stats[mode] = learner.update(chunks)
+    for n in (1, 3):
+        assert abs(stats["team_size"].advantage_std_after[n] - 1.0) < 1e-4
+    assert stats["global"].advantage_std_after[1] < 0.5 < 1.0 < stats["global"].advantage_std_after[3]

@@ -1,10 +1,12 @@
 """Physics stability of the chosen step (teamhoi/sim/scene.py docstring): 600 control steps
-of uniform random PD actions with 8 humanoids and a table stay finite and bounded."""
+of uniform random PD actions with 8 humanoids and a table stay finite and bounded, on the
+spawn circle and crowded around a table."""
 
 from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pytest
 
 from teamhoi.sim import humanoid_spec as hs
 from teamhoi.sim.humanoid import HumanoidBatch
@@ -18,18 +20,25 @@ STEPS = 600
 MAX_LIMIT_OVERSHOOT = 0.6
 
 
-def test_random_actions_600_steps_n8_stay_finite_and_bounded():
-    assert HUMANOID_PHYSICS.control_dt == np.float64(1 / 30) or abs(HUMANOID_PHYSICS.control_dt - 1 / 30) < 1e-12
-    m = build_scene(N, "round")
+@pytest.mark.parametrize(
+    "table, radius, seed, steps",
+    [
+        ("round", 8.0, 0, STEPS),  # spec 3 spawn circle
+        ("heavy_square", 1.3, 1, STEPS // 2),  # crowded around the table: agent-table and agent-agent contacts
+    ],
+)
+def test_random_actions_n8_stay_finite_and_bounded(table, radius, seed, steps):
+    assert abs(HUMANOID_PHYSICS.control_dt - 1 / 30) < 1e-12
+    m = build_scene(N, table)
     batch = HumanoidBatch.create(m, N, 1)
     d = mujoco.MjData(m)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     th = 2 * np.pi * np.arange(N) / N
-    batch.write_reset(d, 8 * np.stack([np.cos(th), np.sin(th)], -1), rng.uniform(-np.pi, np.pi, N),
+    batch.write_reset(d, radius * np.stack([np.cos(th), np.sin(th)], -1), th + np.pi,
                       np.array([0, 0, 0.85]), batch.layout.table_qpos, batch.layout.table_dof)  # fmt: skip
     agent_bodies = batch.layout.body_ids.ravel()
     worst = 0.0
-    for _ in range(STEPS):
+    for _ in range(steps):
         batch.apply_actions([d], rng.uniform(-1, 1, (1, N, hs.NUM_DOF)))
         mujoco.mj_step(m, d, nstep=HUMANOID_PHYSICS.substeps)
         assert np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()

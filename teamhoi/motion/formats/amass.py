@@ -121,6 +121,7 @@ def smpl_to_clip(poses: np.ndarray, trans: np.ndarray, fps: float, subject_leg_l
         b = S.JOINT_BODY_IDS[j]
         p = H.BODY_PARENTS[b]
         joint_quat[:, j] = R.quat_mul(R.quat_mul(R.quat_conj(REST_ALIGNMENT[p]), q), REST_ALIGNMENT[b])
+    S.warn_one_dof_residual(joint_quat, where)
     scale = OUR_LEG_LENGTH / subject_leg_length
     clip = Clip(fps=fps, root_pos=trans * scale, root_quat=root_quat, dof_pos=S.joint_quat_to_dof(joint_quat), name=name, source=source)
     if ground:

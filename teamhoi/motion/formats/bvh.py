@@ -271,6 +271,7 @@ def load(path: str | Path, mapping: str | Path | BvhMapping | None = None) -> Cl
             q = R.quat_mul(q, rots[:, bi])
         b = S.JOINT_BODY_IDS[j]
         joint_quat[:, j] = R.quat_mul(R.quat_mul(R.quat_conj(D[H.BODY_PARENTS[b]]), conv(q)), D[b])
+    S.warn_one_dof_residual(joint_quat, str(path))
     pos = (root_pos + data.joints[0].offset) @ C.T * m.scale
     fps = 1.0 / data.frame_time
     if abs(fps - round(fps)) < 1e-4 * fps:  # "Frame Time: 0.01666667" means 60 fps
@@ -332,4 +333,23 @@ def _dfs_order(children: dict[str, list[str]]) -> list[str]:
             visit(c)
 
     visit("pelvis")
+    return out
+
+
+def save_rollout(path: str | Path, fps: float, body_pos: np.ndarray, body_quat: np.ndarray) -> list[Path]:
+    """A simulated team (body_pos (T, n, 15, 3), body_quat (T, n, 15, 4)) as one BVH per
+    agent, `<stem>_agent<i>.bvh`; joint values are recovered from the relative body rotations."""
+    path = Path(path)
+    body_pos = np.asarray(body_pos, dtype=np.float64)
+    body_quat = np.asarray(body_quat, dtype=np.float64)
+    if body_pos.ndim != 4 or body_pos.shape[2:] != (H.NUM_BODIES, 3) or body_quat.shape != body_pos.shape[:3] + (4,):
+        raise MotionError(f"{path}: rollout needs body_pos (T, n, 15, 3) and body_quat (T, n, 15, 4), got {body_pos.shape}, {body_quat.shape}")
+    out = []
+    for i in range(body_pos.shape[1]):
+        q = R.quat_normalize(body_quat[:, i])
+        clip = Clip(fps=fps, root_pos=body_pos[:, i, 0], root_quat=q[:, 0],
+                    dof_pos=S.joint_quat_to_dof(S.joint_quat_from_body_quat(q)), name=f"{path.stem}_agent{i}")
+        p = path.with_name(f"{path.stem}_agent{i}.bvh")
+        save(clip, p)
+        out.append(p)
     return out

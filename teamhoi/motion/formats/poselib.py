@@ -19,7 +19,7 @@ import numpy as np
 
 from teamhoi.motion import rotations as R
 from teamhoi.motion import skeleton as S
-from teamhoi.motion.clip import Clip, MotionError
+from teamhoi.motion.clip import Clip, MotionError, world_angular_velocity
 from teamhoi.sim import humanoid_spec as H
 
 OFFSET_TOLERANCE = 1e-4  # m; the files store spec-1 offsets in float32
@@ -91,7 +91,9 @@ def load(path: str | Path) -> Clip:
         vel = _arr(d, "global_velocity", path).astype(np.float64)[:, 0]
         ang = _arr(d, "global_angular_velocity", path).astype(np.float64)[:, 0]
     rot = R.quat_normalize(rot)
-    dof = S.joint_quat_to_dof(S.local_rot_to_joint_quat(rot))
+    joint_quat = S.local_rot_to_joint_quat(rot)
+    S.warn_one_dof_residual(joint_quat, str(path))
+    dof = S.joint_quat_to_dof(joint_quat)
     return Clip(
         fps=fps,
         root_pos=root,
@@ -116,7 +118,7 @@ def save(clip: Clip, path: str | Path) -> None:
     local = S.joint_quat_to_local_rot(clip.joint_quat, clip.root_quat).astype(np.float32)
     body_pos = clip.body_pos
     vel = np.gradient(body_pos, clip.dt, axis=0).astype(np.float32)
-    ang = np.stack([_world_ang(clip.body_quat[:, b], clip.dt) for b in range(H.NUM_BODIES)], axis=1).astype(np.float32)
+    ang = np.stack([world_angular_velocity(clip.body_quat[:, b], clip.dt) for b in range(H.NUM_BODIES)], axis=1).astype(np.float32)
     vel[:, 0] = clip.root_lin_vel
     ang[:, 0] = clip.root_ang_vel
     f32 = {"dtype": "float32"}
@@ -137,8 +139,3 @@ def save(clip: Clip, path: str | Path) -> None:
     }
     np.save(Path(path), d, allow_pickle=True)
 
-
-def _world_ang(q: np.ndarray, dt: float) -> np.ndarray:
-    from teamhoi.motion.clip import world_angular_velocity
-
-    return world_angular_velocity(q, dt)
