@@ -85,6 +85,11 @@ class EnvGroupsConfig:
     episode_length: int | None = _f(None, min=2, max=100000,
                                     help="control steps per episode; null = the stage's default "
                                          "(spec 3: 400 in stage 1, 600 otherwise)")
+    stagger_episodes: bool = _f(True,
+                                help="start each environment's FIRST episode at a random step of its length, "
+                                     "so resets spread over time (IsaacGym practice); otherwise every "
+                                     "environment resets together and each iteration's batch holds one "
+                                     "phase of the episode (e.g. only the approach)")
     eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=16,
                                     help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
 

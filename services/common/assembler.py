@@ -17,8 +17,9 @@ policy version). A chunk of round r is
 
 Readiness. One update consumes one iteration of every registered actor: the batch is ready
 when every (actor, env group) registered has at least one buffered chunk of round <= current
-and at least `expected_actors` actors have registered (so the first update does not start
-with whichever actor registered first). A dead actor must not stall training: when the
+and, before the first update, at least `expected_actors` actors have registered (so the first
+update does not start with whichever actor registered first; later rounds expect exactly the
+registered set, so an actor lost for good costs one deadline, not one per round). A dead actor must not stall training: when the
 oldest buffered chunk has waited `actor_timeout_s`, actors that still owe a chunk are
 deregistered (counted; a restarted actor registers again) and the batch goes ahead.
 """
@@ -79,6 +80,7 @@ class BatchAssembler(Generic[T]):
         self._seen: set[ChunkKey] = set()
         self._group_order: dict[tuple[str, str], int] = {}
         self.timed_out_total = 0
+        self.batches_taken = 0
         self.lock = threading.Condition()
 
     # registration ---------------------------------------------------------------------------
@@ -125,6 +127,9 @@ class BatchAssembler(Generic[T]):
     def _eligible(self) -> list[tuple[ChunkKey, T, float]]:
         return [b for b in self._buffer if b[0].policy_version <= self.current]
 
+    def _enough_actors(self) -> bool:
+        return self.batches_taken > 0 or len(self._registered) >= self.expected_actors
+
     def _missing(self, eligible) -> list[str]:
         have = {(k.actor_id, k.env_group) for k, _, _ in eligible}
         return [
@@ -136,7 +141,7 @@ class BatchAssembler(Generic[T]):
             eligible = self._eligible()
             if not eligible:
                 return False
-            if not self._missing(eligible) and len(self._registered) >= self.expected_actors:
+            if not self._missing(eligible) and self._enough_actors():
                 return True
             now = time.monotonic() if now is None else now
             return now - min(t for _, _, t in eligible) >= self.actor_timeout_s
@@ -150,7 +155,7 @@ class BatchAssembler(Generic[T]):
             if not eligible:
                 raise RuntimeError("take() called with no eligible chunks; check ready() first")
             timed_out: list[str] = []
-            complete = not self._missing(eligible) and len(self._registered) >= self.expected_actors
+            complete = not self._missing(eligible) and self._enough_actors()
             if not complete:
                 timed_out = self._missing(eligible)
                 for a in timed_out:
@@ -168,6 +173,7 @@ class BatchAssembler(Generic[T]):
             )
             self._buffer = keep
             self.current += 1
+            self.batches_taken += 1
             # Keys of rounds that can no longer be accepted need not be remembered.
             floor = self.current - self.max_policy_lag
             self._seen = {k for k in self._seen if k.policy_version >= floor}

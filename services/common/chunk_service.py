@@ -30,6 +30,8 @@ from services.common.weight_store import WeightStore
 
 log = logging.getLogger(__name__)
 
+_HISTORY_PAGE = 100  # update statistics returned per Status call
+
 _OUTCOME = {
     ACCEPTED: service_pb2.SUBMIT_ACCEPTED,
     DUPLICATE: service_pb2.SUBMIT_DUPLICATE,
@@ -233,6 +235,9 @@ class ChunkService:
                 registered_actors=self.assembler.registered_actors, buffered_chunks=self.assembler.buffered,
                 metrics_port=self.metrics_server.port if self.metrics_server else 0,
                 stats_json=json.dumps(self.last_stats), actors_timed_out=self.assembler.timed_out_total,
+                history_json=[json.dumps(h) for h in self.stats_history[request.history_from:][:_HISTORY_PAGE]]
+                if request.history_from >= 0 else [],
+                healthy=self._failed is None, error=repr(self._failed) if self._failed is not None else "",
             )
 
     def count_samples(self, batch: Batch) -> int:

@@ -93,6 +93,10 @@ class ServiceRun:
             torch.set_num_threads(self.cfg.torch_threads)
         # Ray first: its processes are forked before this process runs any gRPC threads.
         self._start_ray()
+        if self.settings.external_services:
+            self._attach_external_services()
+            self._start_actors()
+            return self
         if self.settings.redis_url is None:
             self.redis = RedisServer().start()
             self.settings = replace(self.settings, redis_url=self.redis.url)
@@ -107,6 +111,20 @@ class ServiceRun:
                                              start_round=int(built.ppo.policy_version), run_dir=self.run_dir).start()
         self._start_actors()
         return self
+
+    def _attach_external_services(self) -> None:
+        """Services started by `python -m services.learner|discriminator` (compose): watch them."""
+        from services.common.remote import RemoteService
+
+        s = self.settings
+        self.learner = RemoteService("learner", s.learner_address, s.max_message_bytes, s.control_deadline_s)
+        self.learner.wait_ready()
+        if self.cfg.amp.enabled and self.cfg.envs.body == "humanoid":
+            self.disc = RemoteService("discriminator", s.discriminator_address, s.max_message_bytes,
+                                      s.control_deadline_s).wait_ready()
+        if self.learner.counters.updates:
+            raise RuntimeError(f"the learner at {s.learner_address} has already made {self.learner.counters.updates} "
+                               "updates; start a fresh one (resume is not implemented for the service mode)")
 
     def _start_ray(self) -> None:
         import ray
@@ -171,6 +189,8 @@ class ServiceRun:
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
             for svc in (self.learner, self.disc):
+                if svc is not None and hasattr(svc, "refresh"):  # RemoteService
+                    svc.refresh()
                 if svc is not None and svc.failed is not None:
                     raise RuntimeError(f"{svc.name} service failed: {svc.failed!r}") from svc.failed
             history = self.learner.stats_history
@@ -224,6 +244,8 @@ class ServiceRun:
             return
         deadline = time.monotonic() + timeout_s
         while self.disc.counters.updates < iterations and time.monotonic() < deadline:
+            if hasattr(self.disc, "refresh"):
+                self.disc.refresh()
             if self.disc.failed is not None:
                 raise RuntimeError(f"discriminator service failed: {self.disc.failed!r}") from self.disc.failed
             time.sleep(0.05)

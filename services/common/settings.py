@@ -29,6 +29,9 @@ class ServiceSettings:
     learner_metrics_port: int = 0  # 0 = free port (reported by Status and logged)
     discriminator_metrics_port: int = 0
     actor_metrics: bool = True  # each actor serves its own metrics on a free port
+    # cluster: the services run in their own processes (python -m services.learner /
+    # services.discriminator); the launcher only starts actors and watches Status.
+    external_services: bool = False
     ray_address: str | None = None  # None: start a local Ray; "auto" or ray://... in cluster mode
     key_prefix: str = "teamhoi"  # Redis key namespace, lets runs share one Redis
     keep_versions: int = 3  # weight versions kept in Redis (older pruned)
@@ -76,6 +79,7 @@ class ServiceSettings:
         "learner_metrics_port": "TEAMHOI_LEARNER_METRICS_PORT",
         "discriminator_metrics_port": "TEAMHOI_DISCRIMINATOR_METRICS_PORT",
         "ray_address": "TEAMHOI_RAY_ADDRESS",
+        "external_services": "TEAMHOI_EXTERNAL_SERVICES",
         "key_prefix": "TEAMHOI_KEY_PREFIX",
         "actor_timeout_s": "TEAMHOI_ACTOR_TIMEOUT_S",
         "log_level": "TEAMHOI_LOG_LEVEL",
@@ -90,6 +94,11 @@ class ServiceSettings:
             if var in environ:
                 raw = environ[var]
                 tp = types[name]
-                changes[name] = float(raw) if "float" in str(tp) else int(raw) if tp in (int, "int") else raw
+                if tp in (bool, "bool"):
+                    if raw.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                        raise ValueError(f"${var}: {raw!r} is not a boolean; allowed 1, 0, true, false, yes, no")
+                    changes[name] = raw.lower() in ("1", "true", "yes")
+                else:
+                    changes[name] = float(raw) if "float" in str(tp) else int(raw) if tp in (int, "int") else raw
                 log.info("service setting %s = %r (from $%s)", name, changes[name], var)
         return replace(base, **changes).validate()

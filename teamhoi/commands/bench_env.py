@@ -46,7 +46,7 @@ def _positive(text: str) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--team-sizes", type=_team_sizes, default=[1, 2, 4, 8], help="comma-separated n (default 1,2,4,8)")
-    parser.add_argument("--num-envs", type=_positive, default=32, help="environments per CarryEnv (default 32, as the training presets)")
+    parser.add_argument("--num-envs", type=_positive, default=64, help="environments per CarryEnv (default 64, envs_per_group of the stage presets)")
     parser.add_argument("--steps", type=_positive, default=30, help="control steps per timed run (default 30)")
     parser.add_argument("--repeats", type=_positive, default=3, help="alternating raw/env repeats; medians reported")
     parser.add_argument("--table", default="round", help="table name (assets/tables), default round")

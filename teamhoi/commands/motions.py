@@ -32,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("info", help="frames, fps, duration, speed, foot skating, joint limits per clip")
     p.add_argument("file", type=Path, help="a clip (.npy poselib, .npz, .bvh) or a dataset YAML")
     p.add_argument("--strict", action="store_true", help="exit 1 also when a quality check fails")
+    p.add_argument("--agent", type=int, default=None, help="team rollout .npz: which agent")
 
     p = sub.add_parser("import", help="convert a clip (poselib .npy, AMASS .npz, BVH) to our .npz")
     p.add_argument("src", type=Path)

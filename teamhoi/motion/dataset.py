@@ -14,6 +14,7 @@ shorter than a window clamp to their end frames.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,6 +23,7 @@ import numpy as np
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_FRAME_DT, AMP_WINDOW, amp_frames_from_clip_sample, mask_arm_features
 from teamhoi.motion.clip import Clip, FrameTable, MotionError
 
+log = logging.getLogger(__name__)
 WINDOW_OFFSETS = -AMP_FRAME_DT * np.arange(AMP_WINDOW)  # newest first
 _CHUNK = 4096  # windows per vectorised pass: bounds temporaries; measured fastest of 256..16384
 
@@ -79,6 +81,8 @@ def read_dataset_yaml(path: str | Path) -> list[MotionEntry]:
         unknown = set(m) - {"file", "weight"}
         if unknown:
             raise MotionError(f"{path}: motions[{i}] has unknown keys {sorted(unknown)}; allowed: file, weight")
+        if "weight" not in m:
+            log.warning("%s: motions[%d] (%s) has no weight; using 1.0", path, i, m["file"])
         weight = m.get("weight", 1.0)
         if not isinstance(weight, (int, float)) or not np.isfinite(weight) or weight <= 0:
             raise MotionError(f"{path}: motions[{i}].weight must be a positive number, got {weight!r}")

@@ -7,8 +7,9 @@ sideways stepping both ways, standing, and a bend-down-to-lift clip with its rev
 docs/motions.md explains how to switch to AMASS data instead.
 
 Gait model (all analytic in time, so a clip starts in steady state and is deterministic):
-1. Pelvis base trajectory: constant velocity (forward, sideways) in the heading frame and a
-   constant yaw rate, integrated in closed form (`_base_pose`).
+1. Pelvis base trajectory: velocity (forward, sideways) in the heading frame and a yaw rate,
+   constant (integrated in closed form) or scaled by a speed profile (integrated
+   numerically; the step amplitude follows it, so a clip can start and end standing).
 2. Foot plan: each foot alternates swing and stance with period `cycle` and duty factor
    `duty`, the feet half a cycle apart. The foothold of a stance is the pelvis base pose at
    the stance's midpoint offset sideways by `step_width` (so turning and sidestepping place
@@ -29,7 +30,7 @@ Every clip is then measured by teamhoi.motion.quality (skating, limits, penetrat
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -506,7 +507,8 @@ def builtin_clips() -> dict[str, Clip]:
     return clips
 
 
-# Dataset composition (spec 6 / 9). Weights: 1, pickups 2 (spec 6).
+# Dataset composition (spec 6 / 9). Weights: 1, pickups 2 (spec 6). The start/stop walk
+# counts as forward walking (its reversal as backward walking).
 FORWARD = [p.name for p in FORWARD_WALKS] + [START_STOP.name]
 BACKWARD = [p.name.replace("forward", "backward") for p in FORWARD_WALKS] + ["walk_backward_start_stop"]
 TURNS = ["turn_left_walk", "turn_right_walk", "turn_left_in_place", "turn_right_in_place"]

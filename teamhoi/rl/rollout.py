@@ -111,6 +111,9 @@ class Sampler:
         self.policy_version = 0
         self.discriminator_version = 0
         self._pending = [env.reset() for env in self.envs]  # EnvStep whose obs are the next inputs
+        if cfg.envs.stagger_episodes:
+            for i, env in enumerate(self.envs):
+                stagger_first_episode(env, np.random.default_rng([env_seed(base_seed, actor_index, i), 7]))
         self._episode_return = [np.zeros((g.num_envs, g.team_size), np.float64) for g in self.groups]
 
     # ------------------------------------------------------------------ weights
@@ -308,6 +311,15 @@ class Sampler:
         self.generator.set_state(state["generator"])
         self.policy_version = int(state["policy_version"])
         self.discriminator_version = int(state["discriminator_version"])
+
+
+def stagger_first_episode(env, rng: np.random.Generator) -> None:
+    """Advance each environment's step counter to a random point of its first episode
+    (uniform in [0, episode_length)), so the first episodes end at different times and
+    later resets stay spread out. Only the time-limit changes: the state is a fresh reset.
+    The first episodes are therefore shorter in the episode statistics."""
+    offsets = rng.integers(0, env.episode_length, size=env.num_envs)
+    env.step_count[:] = offsets
 
 
 def episode_statistics(episodes: list[Any]) -> dict[str, float]:

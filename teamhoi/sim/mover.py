@@ -26,7 +26,11 @@ yaw rate (1), both hand positions relative to the root (6, left first), hand sli
 
 Physics: timestep 1/60 s, 2 substeps per 30 Hz control step, implicitfast (the velocity
 actuators' kv is integrated implicitly). Measured in tests/unit/test_sim_mover.py: stable and
-bounded under random actions with 8 movers around a table.
+bounded under random actions with 8 movers around a table, and four movers lift a square
+table to 0.94 m. 1/30 s x 1 (half the physics cost) was measured too and rejected: with
+contacts that soft (MuJoCo clamps their time constant to 2 x timestep) the same four-mover
+lift leaves the table on the floor. Physics is ~1/3 of a mover env step; the rest is the
+task's observations and rewards (`teamhoi bench env --body mover`).
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ contact query (fall test candidates, open transport windows) or a reset.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 
@@ -37,6 +38,8 @@ from teamhoi.task import observations as obs_mod
 from teamhoi.task.metrics import EpisodeMetrics, EpisodeTracker
 from teamhoi.task.rewards import TERM_NAMES, RewardInputs, RewardTerms, RewardWeights, compute_rewards
 
+log = logging.getLogger(__name__)
+
 STAGES = ("stage1", "stage2", "finetune")
 EPISODE_LENGTH = {"stage1": 400, "stage2": 600, "finetune": 600}  # spec 3 / 9
 GOAL_MULTIPLIER = {"stage1": 0.0, "stage2": 1.0, "finetune": 1.0}  # spec 4.3 / 9
@@ -53,6 +56,8 @@ TABLE_MIN_HEIGHT = 0.82 - 0.12
 TABLE_MAX_HEIGHT = 1.30
 NO_TERMINATION_STEPS = 2
 PUTDOWN_RADIUS = 0.03
+_DIVERGENCE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                          mujoco.mjtWarning.mjWARN_BADQACC)]  # fmt: skip
 COOP_HAND_DIST = 0.12  # spec 10: t_coop needs every hand this close (metrics.cooperative_step)
 
 
@@ -255,6 +260,9 @@ class CarryEnv:
         # wall time spent inside mj_step (the raw physics of this env's own states), for
         # `teamhoi bench env`; two perf_counter calls per step
         self.physics_seconds = 0.0
+        self.diverged = 0  # episodes ended because the physics diverged (see _check_divergence)
+        self._warning_counts = np.zeros(E, dtype=np.int64)
+        self._diverged_now = np.zeros(E, dtype=bool)
         self._table_state: TableState | None = None
 
     # ---- dimensions ---------------------------------------------------------------------------
@@ -361,6 +369,7 @@ class CarryEnv:
                 self.agents.write_reset(d, root_xy, yaw, table_pos)
         self.putdown[envs] = False
         self.step_count[envs] = 0
+        self._warning_counts[envs] = 0  # mj_resetData cleared the MuJoCo warning counters
         self._needs_reset[envs] = False
         self.tracker.reset(envs, np.tile(table_pos, (len(envs), 1)))
 
@@ -417,7 +426,21 @@ class CarryEnv:
         for d in self.datas:
             mujoco.mj_step(m, d, nstep=k)
         self.physics_seconds += time.perf_counter() - t0
+        self._check_divergence()
         self._refresh_derived(range(self.num_envs))
+
+    def _check_divergence(self) -> None:
+        """Flag environments whose physics diverged during this step. MuJoCo then resets the
+        MjData to the model's default pose itself (warnings BADQPOS / BADQVEL / BADQACC);
+        such an episode is terminated and counted in `self.diverged`, never silently
+        continued from the default pose."""
+        counts = np.array([d.warning.number[_DIVERGENCE_WARNINGS].sum() for d in self.datas])
+        self._diverged_now = counts > self._warning_counts
+        self._warning_counts = counts
+        if self._diverged_now.any():
+            self.diverged += int(self._diverged_now.sum())
+            log.warning("physics diverged in environments %s (total %d); terminating those episodes",
+                        np.flatnonzero(self._diverged_now).tolist(), self.diverged)  # fmt: skip
 
     def _terminated(self, kin: _Kinematics, table: TableState) -> np.ndarray:
         """Spec 3: any agent fallen, or the table centre below 0.70 m / above 1.30 m; never
@@ -426,7 +449,7 @@ class CarryEnv:
         term = (z < TABLE_MIN_HEIGHT) | (z > TABLE_MAX_HEIGHT)
         if isinstance(self.agents, HumanoidBatch):
             term |= self.agents.fallen(self.datas, kin.body)
-        return term & (self.step_count > NO_TERMINATION_STEPS)
+        return (term & (self.step_count > NO_TERMINATION_STEPS)) | self._diverged_now
 
     def _table_touched(self, e: int) -> bool:
         """Some hand / forearm geom of any agent is in contact with the table (spec 10)."""

@@ -88,6 +88,17 @@ def test_dead_actor_is_deregistered_after_timeout():
     assert not a.ready(now=12.0)
 
 
+def test_actor_lost_for_good_costs_one_deadline():
+    a = two_actors()
+    for g in ("n1", "n2"):
+        a.offer(key("a0", g, 0), 1, now=0.0)
+    a.offer(key("a1", "n2", 0), 1, now=0.0)
+    assert a.take(now=10.0).timed_out_actors == ["a1"]
+    for g in ("n1", "n2"):  # a1 never comes back: the next round needs only a0
+        a.offer(key("a0", g, 1), 1, now=11.0)
+    assert a.ready(now=11.0)
+
+
 def test_validation_of_arguments():
     with pytest.raises(ValueError, match="max_policy_lag"):
         BatchAssembler(max_policy_lag=-1)

@@ -39,7 +39,7 @@ def _check_step(env: CarryEnv, s, E: int, n: int) -> None:
 def test_every_configuration_steps_with_valid_shapes(body):
     E = 2
     for stage in ("stage1", "stage2", "finetune"):
-        for n in (1, 3):
+        for n in (1, 3, 8):
             for table in DEFAULT_TABLES:
                 env = CarryEnv(EnvConfig(team_size=n, table=table, stage=stage, num_envs=E, body=body, seed=3))
                 _check_step(env, env.reset(), E, n)
@@ -198,3 +198,16 @@ def test_auto_reset_outputs_match_a_fresh_read(body):
         np.testing.assert_allclose(env.amp_window[0, :, 0], frames[0], atol=1e-6)
         # the returned window is the pre-reset one of the finished episode
         assert not np.allclose(s.amp_window[1, :, 0], frames[1])
+
+
+def test_diverged_physics_terminates_the_episode():
+    env = CarryEnv(EnvConfig(team_size=1, table="round", stage="stage2", num_envs=2, seed=0))
+    env.reset()
+    env.datas[1].qvel[:] = 1e12  # beyond MuJoCo's limit: it resets that MjData itself
+    s = env.step(env.random_actions())
+    assert s.terminated.tolist() == [False, True], "divergence ends the episode even in step 1"
+    assert env.diverged == 1
+    for f in ("proprio", "object", "teammates"):
+        assert np.isfinite(getattr(s.obs, f)).all()
+    s = env.step(env.random_actions())
+    assert not s.terminated.any() and env.diverged == 1

@@ -1,0 +1,68 @@
+"""`teamhoi train --local` as a user runs it: a subprocess that starts its own Ray,
+redis-server and services, exits 0 with the trainer's `done:` line, and on Ctrl-C (SIGINT to
+its whole process group, as a terminal sends it) stops everything and exits 130."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _start(tmp_path, iterations):
+    cmd = [sys.executable, "-m", "teamhoi.cli", "train", "--local", "--preset", "smoke",
+           "--iterations", str(iterations), "--output", str(tmp_path / "run"), "--set", "torch_threads=1"]
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
+                            start_new_session=True)
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def test_train_local_smoke_exits_zero(tmp_path):
+    p = _start(tmp_path, iterations=2)
+    out, _ = p.communicate(timeout=240)
+    assert p.returncode == 0, out[-3000:]
+    last = out.strip().splitlines()[-1]
+    assert re.fullmatch(r"done: iterations=2 samples=\d+ policy_version=2 discriminator_version=2", last), last
+    assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == 2
+
+
+def test_ctrl_c_stops_everything(tmp_path):
+    p = _start(tmp_path, iterations=1000)
+    lines, redis_port = [], None
+    deadline = time.monotonic() + 180
+    try:
+        for line in p.stdout:
+            lines.append(line)
+            m = re.search(r"redis=redis://127\.0\.0\.1:(\d+)/", line)
+            if m:
+                redis_port = int(m.group(1))
+            if line.startswith("it 1/"):
+                break
+            assert time.monotonic() < deadline, "no iteration within 180 s"
+        assert redis_port is not None and _port_open(redis_port)
+        os.killpg(p.pid, signal.SIGINT)
+        rest, _ = p.communicate(timeout=90)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    out = "".join(lines) + rest
+    assert p.returncode == 130, out[-3000:]
+    assert "interrupted: stopping" in out and re.search(r"^done: iterations=\d+", out, re.M)
+    assert not _port_open(redis_port)  # the private redis-server is gone
