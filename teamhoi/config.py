@@ -85,6 +85,11 @@ class EnvGroupsConfig:
     episode_length: int | None = _f(None, min=2, max=100000,
                                     help="control steps per episode; null = the stage's default "
                                          "(spec 3: 400 in stage 1, 600 otherwise)")
+    reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
+                                            help="override of the stage's ten task-reward weights, spec-5 order "
+                                                 "[pos, vel, face_ang, form, hand, contact, lift, transport, "
+                                                 "align, putdown]; a zero weight's term is not computed; null = "
+                                                 "the stage's weights (spec 5 / 9)")
     stagger_episodes: bool = _f(True,
                                 help="start each environment's FIRST episode at a random step of its length, "
                                      "so resets spread over time (IsaacGym practice); otherwise every "
@@ -330,6 +335,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
     e, n, a = cfg.envs, cfg.network, cfg.amp
     if len(set(e.team_sizes)) != len(e.team_sizes):
         raise ConfigError(f"envs.team_sizes: duplicate team sizes in {e.team_sizes}")
+    if e.reward_weights is not None and len(e.reward_weights) != 10:
+        raise ConfigError(f"envs.reward_weights: {e.reward_weights} has {len(e.reward_weights)} entries; expected 10 "
+                          "(pos, vel, face_ang, form, hand, contact, lift, transport, align, putdown) or null")
     if len(set(e.tables)) != len(e.tables):
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
     if n.token_dim % n.heads:
@@ -507,13 +515,19 @@ def preset_smoke() -> TrainConfig:
     return cfg
 
 
+# Stage-1 weights of the walking and formation terms (spec 5); the hand, contact and lift
+# terms are switched off for the mover, which is not meant to lift the table here.
+MOVER_FORMATION_WEIGHTS = (0.2, 0.4, 0.2, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+
 def preset_mover_formation() -> TrainConfig:
     """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
 
-    Team sizes 2..6 on the three default tables (zero-shot eval at 8) with the stage-1
-    reward weights: walking (r_pos, r_vel, facing) and formation (r_form) are what a mover
-    can earn; hand / contact / lift terms exist but the table is not lifted. Choices, each
-    made for a 20-minute budget on 2 CPU cores instead of days on a GPU:
+    Team sizes 2..6 on the three default tables (zero-shot eval at 8). Rewards: the stage-1
+    weights of walking (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and formation (r_form
+    0.6) only; hand / contact / lift are off (weight 0: not computed), so the only thing
+    that distinguishes places around the table is the formation. Choices, each made for a
+    20-minute budget on 2 CPU cores instead of days on a GPU:
 
     - learning rate 3e-4 (not the humanoid's 2e-5, spec 8): 2e-5 is tuned for a 28-DoF
       body, minibatches of 16k and days of updates; the mover has 4 action dims and ~100
@@ -532,7 +546,7 @@ def preset_mover_formation() -> TrainConfig:
                       output_dir="runs/mover_formation", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
                                tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=240,
-                               eval_team_sizes=[8])
+                               eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
     cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=3e-4, critic_coef=2.0,
                         max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
                         style_reward_weight=0.0)

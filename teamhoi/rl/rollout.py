@@ -97,6 +97,13 @@ class Sampler:
                                body=cfg.envs.body, seed=env_seed(base_seed, actor_index, i), episode_length=ep_len))
             for i, g in enumerate(self.groups)
         ]
+        if cfg.envs.reward_weights is not None:
+            from teamhoi.task.rewards import RewardWeights
+
+            weights = RewardWeights(*cfg.envs.reward_weights)
+            log.info("task reward weights overridden by envs.reward_weights: %s", weights)
+            for env in self.envs:
+                env.weights = weights  # CarryEnv.weights: the weights compute_rewards uses each step
         self.obs_dims = self.envs[0].obs_dims
         self.action_dim = int(self.envs[0].action_dim)
         self.use_amp = bool(cfg.amp.enabled) and cfg.envs.body == "humanoid"

@@ -20,8 +20,7 @@ from services.common.proto import service_pb2, service_pb2_grpc
 from services.common.redis_server import RedisServer
 from services.common.settings import ServiceSettings
 from services.common.weight_store import WeightStore
-from tests.unit.test_codec import A, P
-from tests.unit.test_codec import make_chunk as _make_chunk
+from teamhoi.rl.batch import RolloutChunk
 
 pytestmark = pytest.mark.integration
 
@@ -47,15 +46,30 @@ def learner(redis_url, request):
     cfg = TrainConfig()
     cfg.envs.team_sizes = [1, 2, 3]
     cfg.checkpoint_interval = 0
-    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix=f"t-{request.node.name}")
+    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix=f"t-{request.node.name}",
+                       actor_timeout_s=getattr(request, "param", 120.0))
     svc = LearnerService(cfg, ppo, settings, expected_actors=1).start()
     yield svc
     svc.stop()
 
 
-def make_chunk(**kw):
-    kw.setdefault("policy_version", 0)
-    return _make_chunk(**kw)
+P, A = 11, 5  # proprio / action widths of the tiny network below
+
+
+def make_chunk(T=4, E=3, n=2, seed=0, policy_version=0) -> RolloutChunk:
+    """A well-formed chunk of random data (learner columns only)."""
+    rng = np.random.default_rng(seed)
+
+    def f(*shape):
+        return rng.standard_normal(shape).astype(np.float32)
+
+    return RolloutChunk(
+        team_size=n, table="square", policy_version=policy_version, discriminator_version=0,
+        obs_proprio=f(T, E, n, P), obs_object=f(T, E, n, 201), obs_goal=f(T, E, n, 3),
+        obs_teammates=f(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
+        task_rewards=f(T, E, n), style_rewards=f(T, E, n), rewards=f(T, E, n), dones=rng.random((T, E)) < 0.3,
+        bootstrap_values=f(E, n), amp_windows=None, np_dist_windows=None,
+    )
 
 
 def _stub(svc):
@@ -148,3 +162,22 @@ def test_malformed_chunks_refused_counted_and_service_keeps_serving(learner):
         assert stub.SubmitChunk(small, timeout=10).outcome == service_pb2.SUBMIT_STALE
         _expect_invalid(stub, chunk_to_proto(replace(make_chunk(n=1), policy_version=5),
                                              ChunkMeta("actor-0", "n1/square")), "policy_version")
+
+
+@pytest.mark.parametrize("learner", [1.0], indirect=True)  # actor_timeout_s = 1 s
+def test_dead_actor_does_not_stall_the_learner(learner):
+    ch, stub = _stub(learner)
+    with ch:
+        _register(stub, "actor-0", (("n1/square", 1),))
+        _register(stub, "actor-1", (("n2/square", 2),))  # registers, then "dies" without sending
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=10)
+        store = WeightStore(learner.settings.redis_url, "policy", prefix=learner.settings.key_prefix)
+        assert store.wait_for_version(1, timeout_s=30) == 1  # after the 1 s deadline, without actor-1
+        st = stub.Status(service_pb2.StatusRequest(history_from=0), timeout=5)
+        assert (st.updates, st.actors_timed_out, st.registered_actors) == (1, 1, 1)
+        assert json.loads(st.history_json[0])["service/timed_out_actors"] == 1.0
+        # actor-1 is deregistered: its late chunk is refused until it registers again.
+        late = chunk_to_proto(make_chunk(n=2), ChunkMeta("actor-1", "n2/square"))
+        with pytest.raises(grpc.RpcError) as e:
+            stub.SubmitChunk(late, timeout=10)
+        assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
