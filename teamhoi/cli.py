@@ -14,6 +14,7 @@ import sys
 # command name -> (module under teamhoi.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train a policy (--single-process, --local or --cluster)"),
+    "eval": ("eval", "evaluate a checkpoint with the paper's metrics (SR, d, t_coop, |J|); optional rollout video"),
     "conformance": ("conformance", "check rewards/observations/metrics/AMP features against reference vectors"),
     "bench": ("bench", "benchmarks: env, learner, mover-formation, pipeline"),
     "motions": ("motions", "reference motions: list, info, import, export, synth, play"),
