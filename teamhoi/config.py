@@ -82,6 +82,11 @@ class EnvGroupsConfig:
                            help="table names (assets/tables/<name>.yaml), one group per table and team size")
     envs_per_group: int = _f(64, min=1, max=65536,
                              help="parallel environments in each (team size, table) group")
+    agents_per_group: int | None = _f(None, min=1, max=1 << 20,
+                                      help="balance the team sizes: when set, a group of team size n gets "
+                                           "ceil(agents_per_group / n) environments (about the same number of "
+                                           "agent samples per team size) instead of envs_per_group; null = "
+                                           "envs_per_group environments in every group")
     episode_length: int | None = _f(None, min=2, max=100000,
                                     help="control steps per episode; null = the stage's default "
                                          "(spec 3: 400 in stage 1, 600 otherwise)")
@@ -340,6 +345,13 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
                           "(pos, vel, face_ang, form, hand, contact, lift, transport, align, putdown) or null")
     if len(set(e.tables)) != len(e.tables):
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
+    from teamhoi.sim.tables import list_tables  # stdlib + yaml only
+
+    known = list_tables()
+    for i, t in enumerate(e.tables):
+        if t not in known:
+            raise ConfigError(f"envs.tables[{i}]: {t!r} is not allowed; allowed values (assets/tables/*.yaml): "
+                              + ", ".join(known))
     if n.token_dim % n.heads:
         raise ConfigError(f"network.heads: {n.heads} must divide network.token_dim={n.token_dim}")
     largest = max(e.team_sizes + e.eval_team_sizes)
@@ -354,11 +366,18 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             p = cfg.motion_path(getattr(a, key))
             if not p.exists():
                 raise ConfigError(f"amp.{key}: motion set {str(p)!r} does not exist")
-    samples = cfg.ppo.horizon * e.envs_per_group * len(e.tables) * sum(e.team_sizes)
+    samples = cfg.ppo.horizon * len(e.tables) * sum(n * envs_for_team_size(e, n) for n in e.team_sizes)
     if cfg.ppo.minibatch_size > samples:
         raise ConfigError(f"ppo.minibatch_size: {cfg.ppo.minibatch_size} exceeds the {samples} agent "
                           f"samples of one iteration (horizon x envs x sum(team sizes)); allowed range "
                           f"[1, {samples}]")
+
+
+def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
+    """Environments of a group of this team size (see `agents_per_group`)."""
+    if e.agents_per_group is None:
+        return e.envs_per_group
+    return max(1, -(-e.agents_per_group // team_size))
 
 
 # --------------------------------------------------------------------------- overrides
@@ -508,7 +527,8 @@ def preset_smoke() -> TrainConfig:
     cfg.envs = EnvGroupsConfig(body="humanoid", stage="stage1", team_sizes=[1, 2], tables=["square"],
                                envs_per_group=2, episode_length=64)
     cfg.ppo = PPOConfig(horizon=8, epochs=2, minibatch_size=16, learning_rate=1e-4)
-    cfg.amp = AMPConfig(hidden_sizes=[128, 64], minibatch_size=32, epochs=2, learning_rate=1e-4,
+    # Discriminator lr 1e-3: three tiny updates must already separate agent from demo windows.
+    cfg.amp = AMPConfig(hidden_sizes=[128, 64], minibatch_size=32, epochs=2, learning_rate=1e-3,
                         replay_size=2048, replay_keep_prob=0.5, demo_buffer_size=2048, demo_refresh=64)
     cfg.network = NetworkConfig(tokenizer_hidden=[64, 32], ffn_dim=64, num_layers=2, head_hidden=[64, 64],
                                 max_team_size=2)
@@ -538,14 +558,15 @@ def preset_mover_formation() -> TrainConfig:
     - a small transformer (token 32, 2 layers S C, MLPs 64 / 128): the update is the cost
       per sample on a CPU, and the task needs little capacity;
     - log-std -1.0 (std 0.37 of a velocity command in [-1, 1]; the humanoid's -2.9 is for PD
-      targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 8 envs per group
-      (120 environments, 15 360 agent samples per iteration), 4 epochs of 2048-sample
-      minibatches.
+      targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 32 agents per
+      group (ceil(32 / n) environments, so every team size gets the same share of samples;
+      16 320 agent samples per iteration), 4 epochs of 2048-sample minibatches.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
-                               tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=240,
+                               tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
+                               episode_length=240,
                                eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
     cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=3e-4, critic_coef=2.0,
                         max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,

@@ -115,6 +115,18 @@ class RolloutWorker:
                 time.sleep(delay)
                 delay = min(delay * 2, 5.0)
 
+    def _metrics_host(self) -> str:
+        """Where Prometheus reaches this actor's metrics (its node's IP when bound to a wildcard)."""
+        host = self.settings.metrics_host
+        if host in ("0.0.0.0", "::", ""):
+            try:
+                import ray
+
+                return ray.util.get_node_ip_address()
+            except Exception:  # not inside Ray (unit use): the loopback is all there is
+                return "127.0.0.1"
+        return host
+
     def pid(self) -> int:
         return os.getpid()
 
@@ -127,17 +139,23 @@ class RolloutWorker:
             "iterations": self.iterations_done, "agent_steps": self.agent_steps,
             "policy_version": self.sampler.policy_version, "discriminator_version": self.sampler.discriminator_version,
             "metrics_port": self.metrics_server.port if self.metrics_server else 0, "groups": list(self.groups),
+            "metrics_host": self._metrics_host(),
         }
 
     # ------------------------------------------------------------------ weights
     def _sync_policy(self, min_version: int) -> None:
-        if self.sampler.policy_version >= min_version and self._have_policy:
-            return
+        """Use the newest published policy; block only while it is older than `min_version`
+        (max_policy_lag 0: the version this round must be collected with)."""
         t0 = time.perf_counter()
-        self.policy_store.wait_for_version(min_version, self.settings.weight_wait_timeout_s,
-                                           poll_s=self.settings.weight_poll_s, should_stop=self._stop.is_set)
-        if self.policy_store.last_wait_polled:
-            self.metrics.weight_poll_fallbacks.inc()
+        if self._have_policy and self.sampler.policy_version >= min_version:
+            latest = self.policy_store.latest_version()
+            if latest is None or latest <= self.sampler.policy_version:
+                return  # within the lag and nothing newer announced: no wait, no fetch
+        else:
+            self.policy_store.wait_for_version(min_version, self.settings.weight_wait_timeout_s,
+                                               poll_s=self.settings.weight_poll_s, should_stop=self._stop.is_set)
+            if self.policy_store.last_wait_polled:
+                self.metrics.weight_poll_fallbacks.inc()
         header, state = self.policy_store.fetch_state_dict()  # the newest, possibly > min_version
         self.sampler.set_policy(state, header.version)
         self._have_policy = True

@@ -53,6 +53,7 @@ class Batch(Generic[T]):
     keys: list[ChunkKey]
     wait_s: float  # first buffered chunk -> ready
     timed_out_actors: list[str] = field(default_factory=list)
+    dropped_stale: int = 0  # buffered chunks that fell out of the lag window at this take
 
 
 class BatchAssembler(Generic[T]):
@@ -161,21 +162,33 @@ class BatchAssembler(Generic[T]):
                 for a in timed_out:
                     del self._registered[a]
                 self.timed_out_total += len(timed_out)
-            keep = [b for b in self._buffer if b[0].policy_version > self.current]
             eligible.sort(key=lambda b: (b[0].actor_id, self._group_order.get((b[0].actor_id, b[0].env_group), 0),
                                          b[0].policy_version, b[0].sequence))
+            # One chunk per (actor, group) per update: an actor running ahead (max_policy_lag
+            # > 0) keeps its newer chunks for the next updates, so every update is one
+            # iteration of every actor.
+            chosen, seen_groups = [], set()
+            for b in eligible:
+                g = (b[0].actor_id, b[0].env_group)
+                if g not in seen_groups:
+                    seen_groups.add(g)
+                    chosen.append(b)
+            chosen_ids = {id(b) for b in chosen}
             batch = Batch(
                 round=self.current,
-                items=[b[1] for b in eligible],
-                keys=[b[0] for b in eligible],
-                wait_s=now - min(b[2] for b in eligible),
+                items=[b[1] for b in chosen],
+                keys=[b[0] for b in chosen],
+                wait_s=now - min(b[2] for b in chosen),
                 timed_out_actors=timed_out,
             )
-            self._buffer = keep
             self.current += 1
             self.batches_taken += 1
-            # Keys of rounds that can no longer be accepted need not be remembered.
+            # What stays buffered must still be within the lag of the next round.
             floor = self.current - self.max_policy_lag
+            rest = [b for b in self._buffer if id(b) not in chosen_ids]
+            self._buffer = [b for b in rest if b[0].policy_version >= floor]
+            batch.dropped_stale = len(rest) - len(self._buffer)
+            # Keys of rounds that can no longer be accepted need not be remembered.
             self._seen = {k for k in self._seen if k.policy_version >= floor}
             return batch
 

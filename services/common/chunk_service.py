@@ -49,6 +49,13 @@ class Counters:
     updates: int = 0
 
 
+def _announcement(header) -> service_pb2.WeightAnnouncement:
+    if header is None:
+        return service_pb2.WeightAnnouncement()
+    return service_pb2.WeightAnnouncement(name=header.name, version=header.version, step=header.step,
+                                          sha256=header.sha256, size_bytes=header.size_bytes)
+
+
 class ChunkService:
     """Base class; see the module docstring. `name` is 'learner' or 'discriminator'."""
 
@@ -80,6 +87,8 @@ class ChunkService:
         self.metrics_server: MetricsServer | None = None
         self._thread: threading.Thread | None = None
         self.health = None
+        self.last_header = None  # WeightHeader of the newest publication
+        self._group_team_size: dict[tuple[str, str], int] = {}  # (actor, env group) -> registered n
 
     # ------------------------------------------------------------------ subclass hooks
     def decode(self, request) -> tuple[ChunkKey, Any, int]:
@@ -93,8 +102,8 @@ class ChunkService:
         """The state dict to publish for actors."""
         raise NotImplementedError
 
-    def checkpoint(self) -> None:
-        """Write a checkpoint when due (optional)."""
+    def checkpoint(self, updates: int) -> None:
+        """Write a checkpoint when due, `updates` = updates done including this one (optional)."""
 
     def register_reply(self) -> service_pb2.RegisterReply:
         raise NotImplementedError
@@ -104,7 +113,7 @@ class ChunkService:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "ChunkService":
-        self.publish()  # actors need version `self.version` before the first rollout
+        self.publish(self.version, step=self.counters.updates)  # actors need it before their first rollout
         self.server = make_server(self.settings.max_message_bytes, self.settings.server_workers)
         self.add_servicer(self.server)
         self.health = add_health(self.server, self.grpc_service_name)
@@ -130,15 +139,22 @@ class ChunkService:
             self.metrics_server.stop()
         self.store.close()
 
+    def restore_counters(self, saved: dict) -> None:
+        """Counters of a resumed run (from the checkpoint), before start()."""
+        for name in vars(self.counters):
+            if name in saved:
+                setattr(self.counters, name, int(saved[name]))
+
     @property
     def failed(self) -> BaseException | None:
         return self._failed
 
-    def publish(self) -> None:
-        header = self.store.publish_state_dict(self.version, self.weights(), step=self.counters.updates)
-        self.metrics.version.set(self.version)
+    def publish(self, version: int, step: int = 0) -> None:
+        header = self.store.publish_state_dict(version, self.weights(), step=step)
+        self.last_header = header
+        self.metrics.version.set(version)
         self.metrics.publish_bytes.set(header.size_bytes)
-        log.info("%s: published v%d (%d B, sha256 %s..)", self.name, self.version, header.size_bytes,
+        log.info("%s: published v%d (%d B, sha256 %s..)", self.name, version, header.size_bytes,
                  header.sha256[:12])
 
     def _update_loop(self) -> None:
@@ -151,21 +167,27 @@ class ChunkService:
                     self.metrics.actor_timeouts.inc(len(batch.timed_out_actors))
                     log.warning("%s: update of round %d without actors %s (no chunk within %.0f s; deregistered)",
                                 self.name, batch.round, batch.timed_out_actors, self.settings.actor_timeout_s)
+                if batch.dropped_stale:
+                    with self._lock:
+                        self.counters.stale += batch.dropped_stale
+                    self.metrics.chunks.labels(STALE).inc(batch.dropped_stale)
                 self.metrics.wait_seconds.observe(batch.wait_s)
                 t0 = time.perf_counter()
                 stats = self.update(batch)
                 self.metrics.update_seconds.observe(time.perf_counter() - t0)
-                with self._lock:
+                stats = {k: float(v) for k, v in stats.items()}
+                updates = self.counters.updates + 1
+                self.checkpoint(updates)
+                self.publish(self.version + 1, step=updates)  # in Redis before any status reports it
+                with self._lock:  # the version, the update count and the statistics change together
+                    self.counters.updates = updates
                     self.version += 1
-                    self.counters.updates += 1
-                    self.last_stats = {k: float(v) for k, v in stats.items()}
-                    self.stats_history.append(self.last_stats)
+                    self.last_stats = stats
+                    self.stats_history.append(stats)
                 self.metrics.updates.inc()
-                for k, v in self.last_stats.items():
+                for k, v in stats.items():
                     if math.isfinite(v):
                         self.metrics.stat.labels(k).set(v)
-                self.checkpoint()
-                self.publish()
                 self.metrics.buffered_chunks.set(self.assembler.buffered)
         except BaseException as exc:  # surface to Status/launcher instead of a silently dead thread
             if self._stop.is_set():
@@ -185,11 +207,23 @@ class ChunkService:
         if bad:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT,
                           f"groups.team_size: {bad} not trained by this {self.name}; allowed {list(self.spec.team_sizes)}")
+        with self._lock:
+            for g in request.groups:
+                self._group_team_size[(request.actor_id, g.env_group)] = int(g.team_size)
         self.assembler.register(request.actor_id, request.incarnation, groups)
         self.metrics.registered_actors.set(self.assembler.registered_actors)
         log.info("%s: actor %s (incarnation %d) registered groups %s", self.name, request.actor_id,
                  request.incarnation, groups)
         return self.register_reply()
+
+    def _refuse(self, context, request, err: ChunkValidationError):
+        """Count and answer INVALID_ARGUMENT naming the field (context.abort raises)."""
+        with self._lock:
+            self.counters.invalid += 1
+        self.metrics.chunks.labels("invalid").inc()
+        self.metrics.invalid.labels(err.field).inc()
+        log.warning("%s: refused chunk from %s: %s", self.name, request.id.actor_id or "?", err)
+        abort_invalid(context, err)
 
     def rpc_submit(self, request, context) -> service_pb2.SubmitReply:
         if self._failed is not None:
@@ -200,24 +234,23 @@ class ChunkService:
         try:
             key, item, samples = self.decode(request)
         except ChunkValidationError as err:
-            with self._lock:
-                self.counters.invalid += 1
-            self.metrics.chunks.labels("invalid").inc()
-            self.metrics.invalid.labels(err.field).inc()
-            log.warning("%s: refused chunk from %s: %s", self.name, request.id.actor_id or "?", err)
-            abort_invalid(context, err)
+            self._refuse(context, request, err)
         if not self.assembler.is_registered(key.actor_id):
             # A deregistered (timed-out) or unknown actor must register (and so fetch the
             # newest weights) before its chunks count.
             context.abort(grpc.StatusCode.FAILED_PRECONDITION,
                           f"actor {key.actor_id!r} is not registered with the {self.name}; call Register first")
+        registered_n = self._group_team_size.get((key.actor_id, key.env_group))
+        if registered_n is None:
+            self._refuse(context, request, ChunkValidationError(
+                "id.env_group", f"{key.env_group!r} is not an env group actor {key.actor_id!r} registered"))
+        if registered_n != request.team_size:
+            self._refuse(context, request, ChunkValidationError(
+                "team_size", f"{request.team_size}, but env group {key.env_group!r} was registered with team size "
+                             f"{registered_n}"))
         outcome = self.assembler.offer(key, (item, samples))
         if outcome == FUTURE:
-            with self._lock:
-                self.counters.invalid += 1
-            self.metrics.chunks.labels("invalid").inc()
-            self.metrics.invalid.labels("policy_version").inc()
-            abort_invalid(context, ChunkValidationError(
+            self._refuse(context, request, ChunkValidationError(
                 "policy_version", f"{key.policy_version} is newer than this {self.name}'s round "
                                   f"{self.assembler.current}"))
         with self._lock:
@@ -238,6 +271,7 @@ class ChunkService:
                 history_json=[json.dumps(h) for h in self.stats_history[request.history_from:][:_HISTORY_PAGE]]
                 if request.history_from >= 0 else [],
                 healthy=self._failed is None, error=repr(self._failed) if self._failed is not None else "",
+                published=_announcement(self.last_header),
             )
 
     def count_samples(self, batch: Batch) -> int:

@@ -87,6 +87,8 @@ def tensor_to_ndarray(
     nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
     if len(t.data) != nbytes:
         raise ChunkValidationError(field_name, f"{len(t.data)} data bytes for shape {shape} {dt.name}; expected {nbytes}")
+    if dt.kind == "b" and t.data and max(t.data) > 1:
+        raise ChunkValidationError(field_name, "bool tensor holds bytes other than 0 and 1")
     array = np.frombuffer(t.data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=True)
     if require_finite and array.dtype.kind == "f" and not np.isfinite(array).all():
         bad = int((~np.isfinite(array)).sum())

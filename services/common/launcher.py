@@ -5,7 +5,10 @@ local:   a redis-server on a free loopback port (or --redis-url), the learner an
          session and N rollout actors (Ray actors, restarted by Ray when they crash).
 cluster: addresses from the environment (`ServiceSettings.from_env`: TEAMHOI_REDIS_URL,
          TEAMHOI_RAY_ADDRESS, TEAMHOI_LEARNER_ADDRESS, ...); the services bind the configured
-         addresses (e.g. 0.0.0.0:50051 in a container) and actors join the existing Ray cluster.
+         addresses (e.g. 0.0.0.0:50051) and actors join the existing Ray cluster; with
+         TEAMHOI_EXTERNAL_SERVICES=1 the services run on their own (`python -m
+         services.learner` / `services.discriminator`, compose) and are watched via Status.
+--resume: the learner and discriminator continue from their newest checkpoints.
 
 This process then supervises: it re-submits the loop of an actor that Ray restarted, logs
 one line per learner update (the single-process trainer's TrainLogger: console progress,
@@ -78,6 +81,10 @@ class ServiceRun:
     actors: list = field(default_factory=list)
     records: list[IterationRecord] = field(default_factory=list)
     actor_restarts: int = 0
+    resume: bool = False  # continue from the newest checkpoints in run_dir/learner, run_dir/discriminator
+    start_updates: int = 0  # updates done before this process (resume)
+    start_samples: int = 0
+    disc_start_updates: int = 0
     _ray_started: bool = False
 
     # ------------------------------------------------------------------ start
@@ -103,14 +110,67 @@ class ServiceRun:
             log.info("started redis-server at %s", self.redis.url)
         n_actors = len(self.actor_team_sizes)
         built = build_run_learners(self.cfg)
+        learner_counters, disc_counters = self._load_checkpoints(built) if self.resume else ({}, {})
+        self._reset_redis_state()
         self.learner = LearnerService(self.cfg, built.ppo, self.settings, expected_actors=n_actors,
-                                      run_dir=self.run_dir).start()
+                                      run_dir=self.run_dir)
+        self.learner.restore_counters(learner_counters)
+        self.learner.start()
         if built.disc is not None:
             self.disc = DiscriminatorService(self.cfg, built.disc, self.settings, expected_actors=n_actors,
                                              proprio_dim=built.proprio_dim, action_dim=built.action_dim,
-                                             start_round=int(built.ppo.policy_version), run_dir=self.run_dir).start()
+                                             start_round=int(built.ppo.policy_version), run_dir=self.run_dir)
+            self.disc.restore_counters(disc_counters)
+            self.disc.start()
         self._start_actors()
         return self
+
+    def _load_checkpoints(self, built) -> tuple[dict, dict]:
+        """--resume: the learners' states from the newest checkpoints of the run folder.
+
+        The policy continues bit-exactly (networks, normalisers, optimiser, shuffling RNG,
+        version); the discriminators from their newest checkpoint, which may be a round
+        older than the learner's when the run stopped between the two (the discriminator then
+        simply continues with the learner's next round). The actors' environments start
+        new episodes: unlike --single-process, a resumed service run is not bit-exact."""
+        from teamhoi.train.checkpoint import load_latest
+
+        if self.run_dir is None:
+            raise ValueError("resume needs a run folder (train.output_dir)")
+        state = load_latest(self.run_dir / "learner")
+        if state is None:
+            raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
+        built.ppo.load_state_dict(state["learner"])
+        learner_counters = dict(state.get("counters", {}))
+        disc_counters: dict = {}
+        if built.disc is not None:
+            dstate = load_latest(self.run_dir / "discriminator")
+            if dstate is None:
+                raise FileNotFoundError(f"--resume: no discriminator checkpoint in {self.run_dir / 'discriminator'}")
+            built.disc.load_state_dict(dstate["discriminators"])
+            disc_counters = dict(dstate.get("counters", {}))
+        self.start_updates = int(learner_counters.get("updates", 0))
+        self.disc_start_updates = int(disc_counters.get("updates", 0))
+        self.start_samples = int(learner_counters.get("samples", 0))
+        log.info("resuming at policy v%d (%d updates, %d samples)", built.ppo.policy_version, self.start_updates,
+                 self.start_samples)
+        return learner_counters, disc_counters
+
+    def _reset_redis_state(self) -> None:
+        """Forget weights and actor incarnations a previous run left under this key prefix
+        (a reused --redis-url), so actors can only ever fetch this run's weights."""
+        import redis
+
+        r = redis.Redis.from_url(self.settings.redis_url)
+        try:
+            keys = []
+            for pattern in ("policy:*", "discriminator:*", "actor:*"):
+                keys += list(r.scan_iter(f"{self.settings.key_prefix}:{pattern}"))
+            if keys:
+                log.warning("removing %d keys of an earlier run under prefix %r", len(keys), self.settings.key_prefix)
+                r.delete(*keys)
+        finally:
+            r.close()
 
     def _attach_external_services(self) -> None:
         """Services started by `python -m services.learner|discriminator` (compose): watch them."""
@@ -124,7 +184,7 @@ class ServiceRun:
                                       s.control_deadline_s).wait_ready()
         if self.learner.counters.updates:
             raise RuntimeError(f"the learner at {s.learner_address} has already made {self.learner.counters.updates} "
-                               "updates; start a fresh one (resume is not implemented for the service mode)")
+                               "updates; start fresh services (resuming external services is not implemented)")
 
     def _start_ray(self) -> None:
         import ray
@@ -173,6 +233,29 @@ class ServiceRun:
         for i, sizes in enumerate(self.actor_team_sizes):
             self.actors.append(cls.remote(cfg_dict, i, f"actor-{i}", sizes, self.settings, learner_addr, disc_addr))
 
+    def write_prometheus_targets(self, path: Path, timeout_s: float = 60.0) -> Path:
+        """Prometheus file_sd targets of every metrics endpoint of this run (the services' and
+        each actor's free port), so a scrape config can `file_sd_configs: [{files: [path]}]`."""
+        import json
+
+        import ray
+
+        groups = []
+        for svc in (self.learner, self.disc):
+            if svc is not None and svc.metrics_server is not None and svc.metrics_server.port:
+                host = self.dial_address(f"{self.settings.metrics_host}:{svc.metrics_server.port}")
+                groups.append({"targets": [host], "labels": {"job": f"teamhoi-{svc.name}"}})
+        if self.actors:
+            statuses = ray.get([a.status.remote() for a in self.actors], timeout=timeout_s)
+            targets = [f"{st['metrics_host']}:{st['metrics_port']}" for st in statuses if st["metrics_port"]]
+            if targets:
+                groups.append({"targets": targets, "labels": {"job": "teamhoi-actor"}})
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(groups, indent=1))
+        tmp.replace(path)  # atomic: Prometheus never reads a half-written file
+        return path
+
     # ------------------------------------------------------------------ run
     def run_until(self, iterations: int, on_iteration: Callable[[IterationRecord], None] | None = None,
                   timeout_s: float | None = None, on_tick: Callable[["ServiceRun"], None] | None = None) -> None:
@@ -183,6 +266,7 @@ class ServiceRun:
 
         crashes: dict[int, int] = {}
         all_done_at: float | None = None
+        targets_stale = False
         runs = {i: a.run.remote(iterations) for i, a in enumerate(self.actors)}
         logged = len(self.records)
         t_last = time.perf_counter()
@@ -236,22 +320,30 @@ class ServiceRun:
                     log.warning("actor-%d crashed (%s); Ray restarts it, resubmitting its loop",
                                 i, type(exc).__name__)
                     runs[i] = self.actors[i].run.remote(iterations)
+                    targets_stale = True
+            if targets_stale and self.run_dir is not None:
+                try:  # the restarted actor serves its metrics on a new port
+                    self.write_prometheus_targets(self.run_dir / "prometheus_targets.json", timeout_s=1.0)
+                    targets_stale = False
+                except Exception:  # still restarting: try again on the next tick
+                    pass
         self._wait_discriminator(iterations)
 
     def _wait_discriminator(self, iterations: int, timeout_s: float = 120.0) -> None:
         """The discriminator may lag the learner: let it finish the last round's windows."""
         if self.disc is None:
             return
+        target = self.disc_start_updates + iterations - self.start_updates
         deadline = time.monotonic() + timeout_s
-        while self.disc.counters.updates < iterations and time.monotonic() < deadline:
+        while self.disc.counters.updates < target and time.monotonic() < deadline:
             if hasattr(self.disc, "refresh"):
                 self.disc.refresh()
             if self.disc.failed is not None:
                 raise RuntimeError(f"discriminator service failed: {self.disc.failed!r}") from self.disc.failed
             time.sleep(0.05)
-        if self.disc.counters.updates < iterations:
+        if self.disc.counters.updates < target:
             log.warning("discriminator made %d of %d updates within %.0f s of the learner's last",
-                        self.disc.counters.updates, iterations, timeout_s)
+                        self.disc.counters.updates, target, timeout_s)
 
     def _record(self, index: int, stats: dict[str, float], dt: float) -> IterationRecord:
         from teamhoi.train.single_process import _loss_prefixed
@@ -263,15 +355,15 @@ class ServiceRun:
         if self.disc is not None and len(self.disc.stats_history) > index:
             m.update(_loss_prefixed({k: v for k, v in self.disc.stats_history[index].items()
                                      if k.startswith("disc/")}))
-        samples = sum(int(h.get("ppo/samples", 0)) for h in self.learner.stats_history[: index + 1])
+        samples = self.start_samples + sum(int(h.get("ppo/samples", 0)) for h in self.learner.stats_history[: index + 1])
         m.update({
-            "iteration": index + 1,
+            "iteration": self.start_updates + index + 1,
             "samples": samples,
-            "policy_version": int(stats.get("ppo/policy_version", index + 1)),
+            "policy_version": int(stats.get("ppo/policy_version", self.start_updates + index + 1)),
             "discriminator_version": self.disc.version if self.disc is not None else 0,
             "samples_per_second": float(stats.get("ppo/samples", 0)) / max(dt, 1e-9),
         })
-        return IterationRecord(index + 1, m)
+        return IterationRecord(self.start_updates + index + 1, m)
 
     # ------------------------------------------------------------------ stop
     def stop(self) -> None:
@@ -328,38 +420,51 @@ def settings_for(cfg, args: argparse.Namespace, cluster: bool) -> ServiceSetting
     return s.validate()
 
 
+def _raise_keyboard_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
 def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py)."""
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.single_process import write_config
 
-    if getattr(args, "resume", False):
-        raise NotImplementedError("--resume is implemented for --single-process only; the service mode "
-                                  "checkpoints (run folder learner/, discriminator/) but does not resume yet")
     settings = settings_for(cfg, args, cluster)
     logging.basicConfig(level=settings.log_level, format="%(levelname)s %(name)s: %(message)s")
     team_sizes = parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, getattr(args, "num_actors", None))
     run_dir = Path(cfg.output_dir)
     write_config(cfg, run_dir)
-    run = ServiceRun(cfg, settings, team_sizes, run_dir=run_dir)
-    logger = TrainLogger(run_dir, cfg.iterations)
+    resume = bool(getattr(args, "resume", False))
+    if resume and settings.external_services:
+        raise ValueError("--resume with TEAMHOI_EXTERNAL_SERVICES: resume the services themselves (not implemented)")
+    run = ServiceRun(cfg, settings, team_sizes, run_dir=run_dir, resume=resume)
     interrupted = False
     previous = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)  # docker stop / kill: same clean path as Ctrl-C
+    logger = None
     try:
         run.start()
+        logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates)
+        if resume:
+            logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
         logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
                      f"{len(team_sizes)} team sizes per actor={team_sizes} redis={run.settings.redis_url} "
                      f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
                      f"{run.disc.address if run.disc else '-'} output={run_dir}")
+        try:
+            targets = run.write_prometheus_targets(run_dir / "prometheus_targets.json")
+            logger.print(f"prometheus targets: {targets}")
+        except Exception as exc:  # e.g. actors still building large env groups; rewritten on restarts
+            log.warning("prometheus targets not written yet: %r", exc)
         run.run_until(cfg.iterations, on_iteration=lambda rec: logger.log_iteration(rec.metrics))
     except KeyboardInterrupt:
         interrupted = True
-        logger.print("interrupted: stopping actors, services and redis")
+        print("interrupted: stopping actors, services and redis", flush=True)
     finally:
         signal.signal(signal.SIGTERM, previous)
         try:
-            logger.close(plot=not interrupted)
+            if logger is not None:
+                logger.close(plot=not interrupted)
         finally:
             run.stop()
     if run.learner is not None:

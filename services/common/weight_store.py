@@ -200,6 +200,17 @@ class WeightStore:
     def fetch_bytes(self, version: int | None = None) -> tuple[WeightHeader, bytes]:
         """Fetch one version (default: latest) and verify its checksum."""
         if version is None:
+            # `latest` and the blob are read in two steps; if that version was pruned in
+            # between (keep newer publications happened meanwhile), read `latest` again.
+            for _ in range(2):
+                try:
+                    return self._fetch_bytes(None)
+                except WeightNotFound:
+                    continue
+        return self._fetch_bytes(version)
+
+    def _fetch_bytes(self, version: int | None) -> tuple[WeightHeader, bytes]:
+        if version is None:
             version = self.latest_version()
             if version is None:
                 raise WeightNotFound(f"no {self.name} weights published yet at {self.redis_url}")

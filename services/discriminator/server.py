@@ -83,16 +83,19 @@ class DiscriminatorService(ChunkService):
     def weights(self) -> dict[str, Any]:
         return self.disc.inference_state_dict()
 
-    def checkpoint(self) -> None:
+    def checkpoint(self, updates: int) -> None:
         every = self.cfg.checkpoint_interval
-        it = self.counters.updates
-        if self.run_dir is None or not (it >= self.cfg.iterations or (every and it % every == 0)):
+        it = updates
+        # The last round of the run is policy version iterations - 1 (after a resume this
+        # service's own update count can be a round behind the learner's).
+        last_round = self.assembler.current >= self.cfg.iterations
+        if self.run_dir is None or not (last_round or (every and it % every == 0)):
             return
         from teamhoi.train.checkpoint import save_checkpoint
 
         save_checkpoint(self.run_dir / "discriminator", it, {
             "config": self.cfg.to_dict(), "discriminators": self.disc.state_dict(),
-            "round": self.assembler.current, "counters": vars(self.counters).copy(),
+            "round": self.assembler.current, "counters": {**vars(self.counters), "updates": it},
         }, keep=self.cfg.keep_checkpoints)
 
     def register_reply(self) -> service_pb2.RegisterReply:

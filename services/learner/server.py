@@ -65,6 +65,9 @@ class LearnerService(ChunkService):
         flat["service/chunks"] = float(len(chunks))
         flat["service/round"] = float(batch.round)
         flat["service/timed_out_actors"] = float(len(batch.timed_out_actors))
+        lags = [batch.round - k.policy_version for k in batch.keys]  # 0 = on-policy (max_policy_lag 0)
+        flat["service/policy_lag_mean"] = float(sum(lags) / len(lags))
+        flat["service/policy_lag_max"] = float(max(lags))
         flat.update(merge_rollout_metrics([m for (_, m), _ in batch.items if m]))
         log.info("learner: update %d from %d chunks, %d samples (%.2f s)", self.version + 1, len(chunks),
                  stats.samples, stats.update_seconds)
@@ -73,16 +76,16 @@ class LearnerService(ChunkService):
     def weights(self) -> dict[str, Any]:
         return self.ppo.inference_state_dict()
 
-    def checkpoint(self) -> None:
+    def checkpoint(self, updates: int) -> None:
         every = self.cfg.checkpoint_interval
-        it = self.counters.updates
+        it = updates
         if self.run_dir is None or not (it >= self.cfg.iterations or (every and it % every == 0)):
             return
         from teamhoi.train.checkpoint import save_checkpoint
 
         save_checkpoint(self.run_dir / "learner", it, {
             "config": self.cfg.to_dict(), "learner": self.ppo.state_dict(),
-            "counters": vars(self.counters).copy(),
+            "counters": {**vars(self.counters), "updates": it},
         }, keep=self.cfg.keep_checkpoints)
 
     def register_reply(self) -> service_pb2.RegisterReply:

@@ -32,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="advantage normalisation: per team size (spec 8) or global (ablation)")
     parser.add_argument("--output", default=None, help="run folder (default runs/bench_mover_<norm>)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--eval-envs", type=int, default=8, help="evaluation environments per (team size, table)")
+    parser.add_argument("--eval-envs", type=int, default=16, help="evaluation environments per (team size, table)")
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: on a shared 2-core machine 2 threads spin and cost "
                              "4-8x the CPU time per update, measured)")

@@ -66,9 +66,26 @@ def run_service(cfg, num_actors: int) -> tuple[float, int]:
         last[0] = time.perf_counter()
         run.run_until(cfg.iterations, on_iteration=on_iteration)
         total = run.samples
+        wire = _wire_figures(run, num_actors, sum(secs[1:]) or sum(secs), len(secs) - 1 or len(secs))
     finally:
         run.stop()
-    return _median_rate(samples, secs), total
+    return _median_rate(samples, secs), total, wire
+
+
+def _wire_figures(run, num_actors: int, seconds: float, iterations: int) -> dict[str, float]:
+    """Bytes per message and messages/s per actor, from the services' Prometheus counters."""
+    out = {}
+    for svc in (run.learner, run.disc):
+        if svc is None:
+            continue
+        reg = svc.metrics.registry
+        n = reg.get_sample_value(f"teamhoi_{svc.name}_chunks_total", {"outcome": "accepted"}) or 0.0
+        b = reg.get_sample_value(f"teamhoi_{svc.name}_received_bytes_total") or 0.0
+        out[f"{svc.name} bytes/message"] = b / max(n, 1.0)
+        # messages of the timed iterations only (the first is warm-up)
+        out[f"{svc.name} messages/s per actor"] = (n * iterations / max(svc.counters.updates, 1)) / max(
+            seconds, 1e-9) / num_actors
+    return out
 
 
 def run(args: argparse.Namespace) -> int:
@@ -85,10 +102,12 @@ def run(args: argparse.Namespace) -> int:
     cfg_sp = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/single_process"])
     cfg_svc = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/service"])
     sp_rate, sp_total = run_single_process(cfg_sp)
-    svc_rate, svc_total = run_service(cfg_svc, args.num_actors)
+    svc_rate, svc_total, wire = run_service(cfg_svc, args.num_actors)
     print(f"{'mode':<16} {'agent-steps/s (median)':>24} {'samples':>10}")
     print(f"{'single-process':<16} {sp_rate:>24.1f} {sp_total:>10d}")
     print(f"{'local service':<16} {svc_rate:>24.1f} {svc_total:>10d}   ({args.num_actors} actors)")
+    for k, v in wire.items():
+        print(f"{k:<40} {v:>12.1f}")
     print(f"(preset {args.preset}, {args.iterations} iterations, torch_threads={cfg_sp.torch_threads}, "
           f"{os.cpu_count()} CPUs; medians excluding the first iteration)")
     print(f"pipeline/single-process ratio: {svc_rate / sp_rate:.3f}")

@@ -53,9 +53,11 @@ class GroupSpec:
 def group_specs(cfg: TrainConfig, team_sizes: list[int] | None = None,
                 num_envs: int | None = None) -> list[GroupSpec]:
     """The (team size, table) groups of a config, team size major."""
+    from teamhoi.config import envs_for_team_size
+
     sizes = cfg.envs.team_sizes if team_sizes is None else team_sizes
-    e = cfg.envs.envs_per_group if num_envs is None else num_envs
-    return [GroupSpec(n, t, e) for n in sizes for t in cfg.envs.tables]
+    return [GroupSpec(n, t, envs_for_team_size(cfg.envs, n) if num_envs is None else num_envs)
+            for n in sizes for t in cfg.envs.tables]
 
 
 def env_seed(base_seed: int, actor_index: int, group_index: int) -> int:
@@ -121,7 +123,6 @@ class Sampler:
         if cfg.envs.stagger_episodes:
             for i, env in enumerate(self.envs):
                 stagger_first_episode(env, np.random.default_rng([env_seed(base_seed, actor_index, i), 7]))
-        self._episode_return = [np.zeros((g.num_envs, g.team_size), np.float64) for g in self.groups]
 
     # ------------------------------------------------------------------ weights
     def set_policy(self, state_dict: dict[str, torch.Tensor], version: int) -> None:

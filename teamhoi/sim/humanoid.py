@@ -56,6 +56,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class RawStateBuffers:
     """(E, ...) float64 copies of the MjData fields the task reads, refreshed by `read`."""
 
+    FIELDS = ("xpos", "xquat", "cvel", "subtree_com", "qpos", "qvel")
+
     def __init__(self, model: mujoco.MjModel, num_envs: int):
         E = num_envs
         self.xpos = np.zeros((E, model.nbody, 3))
@@ -65,24 +67,48 @@ class RawStateBuffers:
         self.qpos = np.zeros((E, model.nq))
         self.qvel = np.zeros((E, model.nv))
         self.root_of_body = model.body_rootid.copy()
+        self._views: dict[str, list[np.ndarray]] | None = None
+        self._views_of: list[mujoco.MjData] | None = None
+
+    def __getstate__(self) -> dict:
+        # the cached views point into this process's MjData memory: never pickle them
+        state = self.__dict__.copy()
+        state["_views"], state["_views_of"] = None, None
+        return state
+
+    def _field_views(self, datas: list[mujoco.MjData]) -> dict[str, list[np.ndarray]]:
+        """Per field, the numpy views of every MjData's array (MuJoCo returns views of the
+        MjData's own memory, valid for its lifetime: mj_resetData writes in place). Cached for
+        the `datas` list they were made for: reading a cached view skips the binding's
+        attribute lookup, which costs as much as the copy itself for these small arrays."""
+        if self._views is None or self._views_of is not datas or len(self._views["qpos"]) != len(datas):
+            self._views = {f: [getattr(d, f) for d in datas] for f in self.FIELDS}
+            self._views_of = datas
+        return self._views
 
     def read(self, datas: list[mujoco.MjData], envs=None) -> None:
         """Refresh all rows, or only the rows `envs` (e.g. environments just reset)."""
-        for e in range(len(datas)) if envs is None else envs:
-            d = datas[e]
-            self.xpos[e] = d.xpos
-            self.xquat[e] = d.xquat
-            self.cvel[e] = d.cvel
-            self.subtree_com[e] = d.subtree_com
-            self.qpos[e] = d.qpos
-            self.qvel[e] = d.qvel
+        views = self._field_views(datas)
+        rows = range(len(datas)) if envs is None else envs
+        for f in self.FIELDS:
+            buf, src = getattr(self, f), views[f]
+            for e in rows:
+                buf[e] = src[e]
+
+    def read_row(self, datas: list[mujoco.MjData], e: int) -> None:
+        """Refresh row e only (the environment loop copies each state right after stepping
+        it, while its MjData is still in cache)."""
+        views = self._field_views(datas)
+        for f in self.FIELDS:
+            getattr(self, f)[e] = views[f][e]
 
     def subset(self, envs: np.ndarray) -> "RawStateBuffers":
         """A copy holding only the rows `envs` (same model)."""
         out = object.__new__(RawStateBuffers)
-        for name in ("xpos", "xquat", "cvel", "subtree_com", "qpos", "qvel"):
+        for name in self.FIELDS:
             setattr(out, name, getattr(self, name)[envs])
         out.root_of_body = self.root_of_body
+        out._views, out._views_of = None, None
         return out
 
     def body_velocities(self, body_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

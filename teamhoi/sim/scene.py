@@ -132,6 +132,30 @@ def add_table(spec: mujoco.MjSpec, table: TableSpec) -> mujoco.MjsBody:
     return body
 
 
+TABLE_LEG_PRIORITY = 1  # above every other geom's default 0
+
+
+def set_table_leg_friction(spec: mujoco.MjSpec, friction: float) -> None:
+    """Give the table legs their own sliding friction in every contact (CooHOI* stage 1,
+    spec 11: "frictionless table legs").
+
+    MuJoCo mixes two geoms' friction by taking the larger coefficient, so lowering the legs'
+    own value alone would change nothing against the floor (friction 1); a higher geom
+    `priority` makes the legs' friction, condim and solver parameters the ones used. With
+    friction 0 the legs use condim 1 (frictionless normal contact) rather than a pyramidal
+    cone with a vanishing coefficient.
+    """
+    if not np.isfinite(friction) or friction < 0:
+        raise ValueError(f"table leg friction must be a finite number >= 0, got {friction!r}")
+    legs = [g for g in spec.geoms if g.name.startswith("table_leg")]
+    if not legs:
+        raise KeyError("scene spec has no table_leg* geoms")
+    for g in legs:
+        g.friction = [float(friction), g.friction[1], g.friction[2]]
+        g.priority = TABLE_LEG_PRIORITY
+        g.condim = 1 if friction == 0 else 3
+
+
 def humanoid_spec() -> mujoco.MjSpec:
     """A fresh MjSpec of the AMP humanoid asset."""
     return mujoco.MjSpec.from_file(str(HUMANOID_XML))

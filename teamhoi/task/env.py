@@ -5,8 +5,9 @@ MjData. `reset()` / `step(actions)` return an `EnvStep` (docs/INTERFACES.md, "En
 Per control step (30 Hz, spec 1):
 
 1. actions (E, n, A) in [-1, 1] -> PD targets (humanoid, spec 1) or mover velocity commands;
-2. physics: `substeps` mj_step per environment, then the kinematics / com / velocity stages
-   once more so positions and velocities describe the same (post-step) instant;
+2. physics: `substeps` mj_step per environment, then (in the same loop, while that MjData is
+   in cache) the kinematics / com / velocity stages once more so positions and velocities
+   describe the same (post-step) instant, and the copy of the fields the task reads;
 3. state extraction for every environment at once (teamhoi.sim.humanoid / mover);
 4. putdown phase flag (spec 3), task rewards via teamhoi.task.rewards.compute_rewards with
    the stage's weights (spec 5/9), termination (spec 3), AMP frame window (spec 6);
@@ -20,6 +21,7 @@ contact query (fall test candidates, open transport windows) or a reset.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
@@ -30,17 +32,37 @@ import numpy as np
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
 from teamhoi.sim.humanoid import HumanoidBatch, RawStateBuffers, refresh_kinematics, table_state
 from teamhoi.sim.mover import MOVER_PROPRIO_DIM, MoverBatch
-from teamhoi.sim.scene import BODY_KINDS, CONTROL_DT, MAX_TEAM_SIZE, agent_prefix, build_scene, physics_setting
+from teamhoi.sim.scene import (
+    BODY_KINDS,
+    CONTROL_DT,
+    MAX_TEAM_SIZE,
+    agent_prefix,
+    build_scene_spec,
+    physics_setting,
+    set_table_leg_friction,
+)
 from teamhoi.sim.state import BodyState, TableState
 from teamhoi.sim.tables import TableSpec, list_tables, load_table
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as obs_mod
 from teamhoi.task.metrics import EpisodeMetrics, EpisodeTracker
-from teamhoi.task.rewards import TERM_NAMES, RewardInputs, RewardTerms, RewardWeights, compute_rewards
+from teamhoi.task.rewards import (
+    TERM_NAMES,
+    PerimeterWorld,
+    RewardInputs,
+    RewardTerms,
+    RewardWeights,
+    coohoi_assign_contact_points,
+    coohoi_fixed_contact_points,
+    compute_rewards,
+)
 
 log = logging.getLogger(__name__)
 
 STAGES = ("stage1", "stage2", "finetune")
+# Task rewards: TeamHOI (spec 5) or the CooHOI* baseline (spec 11: fixed designated contact
+# points, approach-angle reward instead of the formation and walking-position terms).
+TASK_VARIANTS = ("teamhoi", "coohoi_star")
 EPISODE_LENGTH = {"stage1": 400, "stage2": 600, "finetune": 600}  # spec 3 / 9
 GOAL_MULTIPLIER = {"stage1": 0.0, "stage2": 1.0, "finetune": 1.0}  # spec 4.3 / 9
 
@@ -82,6 +104,14 @@ class EnvConfig:
     # the final ones of the episode and the caller must call reset() (the RLlib wrapper,
     # which holds one environment and needs the terminal observation).
     auto_reset: bool = True
+    # Reward variant (spec 5 TeamHOI, or spec 11 CooHOI*; see teamhoi.task.rewards).
+    task_variant: str = "teamhoi"
+    # Physics options for CooHOI* stage 1 (spec 11: "a single agent with frictionless table
+    # legs and half table mass"): None keeps the legs' friction of spec 1 (1.0); a number is
+    # the legs' sliding friction in every contact (0 = frictionless). The mass scale
+    # multiplies the top's and the legs' masses (0.5 = half table mass).
+    table_leg_friction: float | None = None
+    table_mass_scale: float = 1.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -111,6 +141,22 @@ class EnvConfig:
                 f"EnvConfig.episode_length must be None (stage default) or an integer >= {NO_TERMINATION_STEPS + 1}, "
                 f"got {self.episode_length!r}"
             )
+
+        if self.task_variant not in TASK_VARIANTS:
+            raise ValueError(f"EnvConfig.task_variant must be one of {list(TASK_VARIANTS)}, got {self.task_variant!r}")
+        if self.table_leg_friction is not None and (
+            isinstance(self.table_leg_friction, bool) or not isinstance(self.table_leg_friction, (int, float, np.number))
+            or not np.isfinite(self.table_leg_friction) or self.table_leg_friction < 0
+        ):  # fmt: skip
+            raise ValueError(
+                "EnvConfig.table_leg_friction must be None (spec 1 friction) or a finite number >= 0, "
+                f"got {self.table_leg_friction!r}"
+            )
+        if (
+            isinstance(self.table_mass_scale, bool) or not isinstance(self.table_mass_scale, (int, float, np.number))
+            or not np.isfinite(self.table_mass_scale) or not 0 < self.table_mass_scale <= 100
+        ):  # fmt: skip
+            raise ValueError(f"EnvConfig.table_mass_scale must be a number in (0, 100], got {self.table_mass_scale!r}")
 
     @property
     def resolved_episode_length(self) -> int:
@@ -177,6 +223,14 @@ def _concat_body_states(a: BodyState, b: BodyState) -> BodyState:
     return BodyState(*(np.concatenate([getattr(a, f), getattr(b, f)]) for f in _BODY_FIELDS))
 
 
+def _scaled_table(table: TableSpec, mass_scale: float) -> TableSpec:
+    """The table with its top and leg masses multiplied by `mass_scale` (spec 11 stage 1)."""
+    if mass_scale == 1.0:
+        return table
+    log.info("table %s: masses scaled by %.3g (EnvConfig.table_mass_scale)", table.name, mass_scale)
+    return dataclasses.replace(table, top_mass=table.top_mass * mass_scale, leg_mass=table.leg_mass * mass_scale)
+
+
 # ---------------------------------------------------------------------------------------------
 # Reset distribution (spec 3)
 # ---------------------------------------------------------------------------------------------
@@ -218,14 +272,18 @@ class CarryEnv:
         self.cfg = cfg
         self.num_envs = E = int(cfg.num_envs)
         self.team_size = n = int(cfg.team_size)
-        self.table: TableSpec = load_table(cfg.table)
+        self.table: TableSpec = _scaled_table(load_table(cfg.table), float(cfg.table_mass_scale))
         self.episode_length = cfg.resolved_episode_length
         self.goal_multiplier = GOAL_MULTIPLIER[cfg.stage]
         self.weights = RewardWeights.for_stage(cfg.stage)
         self.physics = physics_setting(cfg.body)
         self.rng = np.random.default_rng(cfg.seed)
 
-        self.model = build_scene(n, self.table, cfg.body)
+        scene = build_scene_spec(n, self.table, cfg.body)
+        if cfg.table_leg_friction is not None:
+            set_table_leg_friction(scene, float(cfg.table_leg_friction))
+            log.info("table legs: friction %.3g in every contact (EnvConfig.table_leg_friction)", cfg.table_leg_friction)
+        self.model = scene.compile()
         self.datas = [mujoco.MjData(self.model) for _ in range(E)]
         self.raw = RawStateBuffers(self.model, E)
         if cfg.body == "humanoid":
@@ -242,9 +300,15 @@ class CarryEnv:
         # table geometry (spec 2), constant per env
         self._kind_code = np.full(E, geo.table_kind_code(self.table.kind), dtype=np.int64)
         self._size = np.tile(np.array(self.table.size, dtype=np.float64), (E, 1))
-        pts, nrm, _ = geo.perimeter_points(self.table.kind, self.table.size)
+        pts, nrm, span = geo.perimeter_points(self.table.kind, self.table.size)
         self._pts_local = np.broadcast_to(pts, (E,) + pts.shape)
         self._nrm_local = np.broadcast_to(nrm, (E,) + nrm.shape)
+        self._span = np.broadcast_to(span, (E,) + span.shape)
+        # CooHOI* (spec 11): n fixed contact points; each episode assigns them one-to-one
+        # to the agents at reset (both sorted counter-clockwise from the bottom-left).
+        self.coohoi = cfg.task_variant == "coohoi_star"
+        self._coohoi_points = coohoi_fixed_contact_points(pts, n) if self.coohoi else None
+        self.designated_idx = np.zeros((E, n), dtype=np.int64)  # used only by CooHOI*
 
         # per-environment episode state
         self.target = np.zeros((E, 3))
@@ -295,10 +359,12 @@ class CarryEnv:
         for e in envs:
             refresh_kinematics(self.model, self.datas[e])
 
-    def _read(self, envs: np.ndarray | None = None) -> tuple[_Kinematics, TableState]:
+    def _read(self, envs: np.ndarray | None = None, raw_ready: bool = False) -> tuple[_Kinematics, TableState]:
         """Kinematics and table state of every environment (envs None), or of only `envs`
-        (then the returned arrays hold just those rows, in that order)."""
-        self.raw.read(self.datas, envs)
+        (then the returned arrays hold just those rows, in that order). raw_ready: the raw
+        buffers already hold the current state (copied by `_physics`)."""
+        if not raw_ready:
+            self.raw.read(self.datas, envs)
         raw = self.raw if envs is None else self.raw.subset(envs)
         if isinstance(self.agents, HumanoidBatch):
             body = self.agents.body_state(raw)
@@ -331,12 +397,19 @@ class CarryEnv:
             getattr(table, name)[envs] = getattr(sub_table, name)
 
     def _rim_world(self, table: TableState) -> np.ndarray:
+        return self._perimeter_world(table)[0]
+
+    def _perimeter_world(self, table: TableState) -> tuple[np.ndarray, np.ndarray]:
+        """World perimeter points (rows, K, 3) and inward normals (rows, K, 2) (spec 2)."""
         k = table.pos.shape[0]  # all environments, or a reset subset
-        rim, _ = geo.perimeter_to_world(self._pts_local[:k], self._nrm_local[:k], geo.as_f64(table.pos), geo.as_f64(table.quat))
-        return rim
+        return geo.perimeter_to_world(self._pts_local[:k], self._nrm_local[:k], geo.as_f64(table.pos),
+                                      geo.as_f64(table.quat))  # fmt: skip
 
     def _observe(self, kin: _Kinematics, table: TableState, rim: np.ndarray) -> AgentObs:
-        t = obs_mod.task_obs(table.pos, rim, kin.root_pos, kin.root_quat, kin.hand_pos, self.target, self.putdown)
+        # CooHOI*: each agent sees the perimeter rolled to its designated point (object_obs)
+        roll = self.designated_idx if self.coohoi else None
+        t = obs_mod.task_obs(table.pos, rim, kin.root_pos, kin.root_quat, kin.hand_pos, self.target, self.putdown,
+                             roll_start=roll)  # fmt: skip
         goal = t.goal * np.float32(self.goal_multiplier)
         if kin.proprio is None:
             kin.proprio = obs_mod.proprio(kin.body)
@@ -362,6 +435,8 @@ class CarryEnv:
             root_xy = SPAWN_RADIUS * np.stack([np.cos(th), np.sin(th)], axis=-1) + table_pos[:2]
             yaw = self.rng.uniform(-np.pi, np.pi, size=n)
             self.target[e] = sample_goal(self.rng, table_pos[:2])
+            if self.coohoi:
+                self.designated_idx[e] = self._assign_designated(root_xy, table_pos)
             d = self.datas[e]
             if isinstance(self.agents, HumanoidBatch):
                 self.agents.write_reset(d, root_xy, yaw, table_pos, self._table_qpos, self.agents.layout.table_dof)
@@ -372,6 +447,13 @@ class CarryEnv:
         self._warning_counts[envs] = 0  # mj_resetData cleared the MuJoCo warning counters
         self._needs_reset[envs] = False
         self.tracker.reset(envs, np.tile(table_pos, (len(envs), 1)))
+
+    def _assign_designated(self, root_xy: np.ndarray, table_pos: np.ndarray) -> np.ndarray:
+        """(n,) perimeter index designated to each agent for the episode (CooHOI*, spec 11),
+        from the spawn positions and the reset pose of the table (upright, zero yaw)."""
+        pts_world_xy = self._pts_local[0, :, :2] + table_pos[:2]
+        return coohoi_assign_contact_points(root_xy[None], table_pos[None, :2], self._coohoi_points,
+                                            pts_world_xy[None])[0]  # fmt: skip
 
     def seed(self, seed: int) -> None:
         """Restart the reset-distribution generator (the next reset() draws from it)."""
@@ -421,20 +503,38 @@ class CarryEnv:
             self.agents.apply_actions(self.datas, actions)
         else:
             self.agents.apply_actions(self.datas, actions, self.raw)
-        m, k = self.model, self.physics.substeps
-        t0 = time.perf_counter()
-        for d in self.datas:
+        m, k, datas = self.model, self.physics.substeps, self.datas
+        perf, raw, spent = time.perf_counter, self.raw, 0.0
+        for e, d in enumerate(datas):
+            t0 = perf()
             mujoco.mj_step(m, d, nstep=k)
-        self.physics_seconds += time.perf_counter() - t0
+            spent += perf() - t0  # only mj_step counts as physics (teamhoi bench env)
+            # While this MjData is still in cache: kinematics of the post-step instant (see
+            # _refresh_derived) and the copy of the state the task reads (_read(raw_ready=True)).
+            refresh_kinematics(m, d)
+            raw.read_row(datas, e)
+        self.physics_seconds += spent
         self._check_divergence()
-        self._refresh_derived(range(self.num_envs))
+
+    def _warning_views(self) -> list[np.ndarray]:
+        """Views of every MjData's warning counters (mjNWARNING,), cached: they point into the
+        MjData's own memory (valid for its lifetime; dropped on pickling, see __getstate__)."""
+        views = self.__dict__.get("_warn_views")
+        if views is None or len(views) != len(self.datas):
+            views = self._warn_views = [d.warning.number for d in self.datas]
+        return views
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_warn_views", None)  # views of this process's MjData memory
+        return state
 
     def _check_divergence(self) -> None:
         """Flag environments whose physics diverged during this step. MuJoCo then resets the
         MjData to the model's default pose itself (warnings BADQPOS / BADQVEL / BADQACC);
         such an episode is terminated and counted in `self.diverged`, never silently
         continued from the default pose."""
-        counts = np.array([d.warning.number[_DIVERGENCE_WARNINGS].sum() for d in self.datas])
+        counts = np.array(self._warning_views())[:, _DIVERGENCE_WARNINGS].sum(axis=1)
         self._diverged_now = counts > self._warning_counts
         self._warning_counts = counts
         if self._diverged_now.any():
@@ -481,8 +581,8 @@ class CarryEnv:
             )
         self._physics(a)
         self.step_count += 1
-        kin, table = self._read()
-        rim = self._rim_world(table)
+        kin, table = self._read(raw_ready=True)
+        rim, rim_normals = self._perimeter_world(table)
 
         # spec 3: the putdown phase begins (and stays on) once the centre is within 0.03 m
         self.putdown |= np.linalg.norm(table.pos[:, :2] - self.target[:, :2], axis=-1) < PUTDOWN_RADIUS
@@ -499,6 +599,8 @@ class CarryEnv:
                 target_pos=self.target,
                 putdown=self.putdown,
                 dt=self.physics.control_dt,
+                designated_idx=self.designated_idx if self.coohoi else None,
+                perimeter=PerimeterWorld(self._pts_local, self._span, rim, rim_normals),
             ),
             self.weights,
         )

@@ -154,30 +154,33 @@ def perimeter_points_batch(
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product a * b of (..., 4) quaternions (x, y, z, w)."""
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz,
-        ],
-        axis=-1,
-    )
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
+    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
+    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
+    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
+    return out
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of (..., 4) unit quaternions (x, y, z, w)."""
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
+    """Rotation matrices (..., 3, 3) of (..., 4) unit quaternions (x, y, z, w).
+
+    Written into one preallocated array (nine np.stack calls cost more than the arithmetic
+    for the small batches of an environment step)."""
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    m = np.empty(q.shape[:-1] + (3, 3), dtype=np.result_type(q, 1.0))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - w * z)
+    m[..., 0, 2] = 2 * (x * z + w * y)
+    m[..., 1, 0] = 2 * (x * y + w * z)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - w * x)
+    m[..., 2, 0] = 2 * (x * z - w * y)
+    m[..., 2, 1] = 2 * (y * z + w * x)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
 
 
 def quat_conjugate(q: np.ndarray) -> np.ndarray:
@@ -187,12 +190,22 @@ def quat_conjugate(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis, componentwise (np.cross has a large fixed cost for the small
+    arrays of an environment step; the products and differences are the same)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate (..., 3) vectors by (..., 4) unit quaternions: v' = q v q^-1."""
     qv = q[..., :3]
     w = q[..., 3:4]
-    t = 2.0 * np.cross(qv, v)
-    return v + w * t + np.cross(qv, t)
+    t = 2.0 * _cross(qv, v)
+    return v + w * t + _cross(qv, t)
 
 
 def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -204,22 +217,29 @@ def quat_from_yaw(yaw: np.ndarray) -> np.ndarray:
     """Quaternions (..., 4) of rotations by `yaw` radians about +z."""
     yaw = np.asarray(yaw)
     half = 0.5 * yaw
-    z = np.zeros_like(half)
-    return np.stack([z, z, np.sin(half), np.cos(half)], axis=-1)
+    out = np.zeros(half.shape + (4,), dtype=half.dtype)
+    out[..., 2] = np.sin(half)
+    out[..., 3] = np.cos(half)
+    return out
 
 
 def quat_to_tan_norm(q: np.ndarray) -> np.ndarray:
     """6D "tangent-normal" rotation features (spec 4): R(1,0,0) followed by R(0,0,1)."""
-    x, y, z, w = np.moveaxis(q, -1, 0)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     # Columns 0 and 2 of the rotation matrix, written out (faster than two quat_rotate calls).
-    tan = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], axis=-1)
-    nrm = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=-1)
-    return np.concatenate([tan, nrm], axis=-1)
+    out = np.empty(q.shape[:-1] + (6,), dtype=np.result_type(q, 1.0))
+    out[..., 0] = 1 - 2 * (y * y + z * z)
+    out[..., 1] = 2 * (x * y + w * z)
+    out[..., 2] = 2 * (x * z - w * y)
+    out[..., 3] = 2 * (x * z + w * y)
+    out[..., 4] = 2 * (y * z - w * x)
+    out[..., 5] = 1 - 2 * (x * x + y * y)
+    return out
 
 
 def heading_angle(q: np.ndarray) -> np.ndarray:
     """Yaw (...,) of (..., 4) quaternions: atan2 of the rotated x axis's y and x (spec 4)."""
-    x, y, z, w = np.moveaxis(q, -1, 0)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     fx = 1 - 2 * (y * y + z * z)
     fy = 2 * (x * y + w * z)
     return np.arctan2(fy, fx)
@@ -228,7 +248,10 @@ def heading_angle(q: np.ndarray) -> np.ndarray:
 def heading_direction(q: np.ndarray) -> np.ndarray:
     """Unit xy heading direction (..., 2) of (..., 4) quaternions (f of spec 5)."""
     yaw = heading_angle(q)
-    return np.stack([np.cos(yaw), np.sin(yaw)], axis=-1)
+    out = np.empty(yaw.shape + (2,), dtype=yaw.dtype)
+    out[..., 0] = np.cos(yaw)
+    out[..., 1] = np.sin(yaw)
+    return out
 
 
 def heading_quat(q: np.ndarray) -> np.ndarray:
@@ -244,7 +267,11 @@ def heading_quat_inv(q: np.ndarray) -> np.ndarray:
 def rotate_2d(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Rotate (..., 2) vectors by `angle` (broadcast over the leading dims) about +z."""
     c, s = np.cos(angle), np.sin(angle)
-    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
+    x, y = v[..., 0], v[..., 1]
+    out = np.empty(np.broadcast_shapes(x.shape, np.shape(c)) + (2,), dtype=np.result_type(v, c))
+    out[..., 0] = c * x - s * y
+    out[..., 1] = s * x + c * y
+    return out
 
 
 def to_heading_frame(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -289,14 +316,20 @@ def _nearest(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndar
     """Nearest of K points for every query, (E, M, C) x (E, K, C) -> index (E, M), distance.
 
     Squared distances are accumulated one coordinate at a time over (E, M, K) (C = 2 or 3 is
-    too small for a matmul to pay off); the returned distance is that of the chosen point.
+    too small for a matmul to pay off), in place in one buffer; the returned distance is that
+    of the chosen point.
     """
-    d2 = np.zeros(query.shape[:2] + points.shape[1:2])
-    for c in range(query.shape[-1]):
-        diff = query[:, :, None, c] - points[:, None, :, c]
-        d2 += diff * diff
+    d2 = np.subtract(query[:, :, None, 0], points[:, None, :, 0])
+    np.multiply(d2, d2, out=d2)
+    diff = np.empty_like(d2)
+    for c in range(1, query.shape[-1]):
+        np.subtract(query[:, :, None, c], points[:, None, :, c], out=diff)
+        np.multiply(diff, diff, out=diff)
+        d2 += diff
     idx = np.argmin(d2, axis=-1)
-    return idx, np.sqrt(np.take_along_axis(d2, idx[..., None], axis=-1)[..., 0])
+    e, m = idx.shape
+    best = d2.reshape(e * m, -1)[np.arange(e * m), idx.reshape(-1)].reshape(e, m)
+    return idx, np.sqrt(best)
 
 
 def nearest_perimeter_index(query_xy: np.ndarray, points_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -101,11 +101,14 @@ class TaskObs:
 
 
 def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
-               hand_pos: np.ndarray) -> np.ndarray:  # fmt: skip
+               hand_pos: np.ndarray, roll_start: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Object token input (E, n, 201) (spec 4.2).
 
     Args: table_pos (E, 3); rim_world (E, 64, 3) perimeter points in index order; root_pos
-    (E, n, 3); root_quat (E, n, 4); hand_pos (E, n, 2, 3) (left first).
+    (E, n, 3); root_quat (E, n, 4); hand_pos (E, n, 2, 3) (left first); roll_start (E, n)
+    optional perimeter index to put first instead of the nearest one (the CooHOI* baseline,
+    spec 11, shows each agent its designated contact point this way: without it the agent
+    could not tell which point the approach-angle reward asks for, having no teammate cues).
     """
     table_pos, rim = geo.as_f64(table_pos), geo.as_f64(rim_world)
     root, hands = geo.as_f64(root_pos), geo.as_f64(hand_pos)
@@ -118,7 +121,10 @@ def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarra
     # Roll the points so index 0 is the one nearest to the root, then counter-clockwise. The
     # reference (and the conformance vectors) pick it by 3D distance here, unlike the xy
     # nearest point of the rewards (spec 5); the two differ only for near-ties.
-    near, _ = geo.nearest_perimeter_index_3d(root, rim)  # (E, n)
+    if roll_start is None:
+        near, _ = geo.nearest_perimeter_index_3d(root, rim)  # (E, n)
+    else:
+        near = np.asarray(roll_start, dtype=np.int64).reshape(e, n)
     order = (near[..., None] + np.arange(k)) % k  # (E, n, K)
     rolled = geo.gather_points(rim, order)  # (E, n, K, 3)
     rim_local = geo.to_heading_frame(yaw[..., None], rolled - root[:, :, None])
@@ -191,11 +197,13 @@ def drop_self(teammates: np.ndarray) -> np.ndarray:
 
 
 def task_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
-             hand_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray) -> TaskObs:  # fmt: skip
+             hand_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray,
+             roll_start: np.ndarray | None = None) -> TaskObs:  # fmt: skip
     """All task observation parts (spec 4.2 - 4.4); `rim_world` (E, 64, 3) from
-    `geometry.perimeter_to_world` (the environment computes it once per step)."""
+    `geometry.perimeter_to_world` (the environment computes it once per step); `roll_start`
+    as in `object_obs` (None: the nearest point first, spec 4.2)."""
     return TaskObs(
-        object=object_obs(table_pos, rim_world, root_pos, root_quat, hand_pos),
+        object=object_obs(table_pos, rim_world, root_pos, root_quat, hand_pos, roll_start),
         goal=goal_obs(table_pos, target_pos, putdown, root_quat, hand_pos),
         teammates=teammate_obs(table_pos, root_pos, root_quat),
     )

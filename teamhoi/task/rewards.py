@@ -55,7 +55,7 @@ PUTDOWN_HEIGHT_WEIGHT, PUTDOWN_VEL_WEIGHT = 0.8, 0.2
 
 TERM_NAMES: tuple[str, ...] = (
     "r_pos", "r_vel", "r_face", "r_ang", "r_cov", "r_form", "r_hand",
-    "r_contact", "r_lift", "r_transport", "r_align", "r_putdown",
+    "r_contact", "r_lift", "r_transport", "r_align", "r_putdown", "r_approach",
 )  # fmt: skip
 
 
@@ -123,6 +123,17 @@ class RewardWeights:
 
 
 @dataclass
+class PerimeterWorld:
+    """The perimeter points of E tables (spec 2) for one step, when the caller has them already
+    (the environment transforms them once per step for the observations too)."""
+
+    points_local: np.ndarray  # (E, K, 3) in the table frame
+    span: np.ndarray  # (E, 2)
+    rim_world: np.ndarray  # (E, K, 3) float64, moved by the table's full pose
+    normals_world: np.ndarray  # (E, K, 2) float64, rotated by the table's yaw
+
+
+@dataclass
 class RewardInputs:
     """One control step of E scenes with n agents each (the conformance `in_*` arrays)."""
 
@@ -139,6 +150,13 @@ class RewardInputs:
     dt: float  # control step (s)
     # Coverage axes / extents per scene (spec 13); None = the table's own axes and span.
     coverage_frame: CoverageFrame | None = None
+    # CooHOI* baseline (spec 11): (E, n) perimeter index designated to each agent
+    # (`coohoi_assign_contact_points`); None = the TeamHOI rewards of spec 5. See
+    # `compute_rewards` for how the CooHOI* total differs.
+    designated_idx: np.ndarray | None = None
+    # Optional precomputed perimeter (from geometry.perimeter_points / perimeter_to_world for
+    # THIS table kind, size and pose); None = derived here from the fields above.
+    perimeter: PerimeterWorld | None = None
 
     def __post_init__(self) -> None:
         self.validate()
@@ -168,6 +186,21 @@ class RewardInputs:
                 raise ValueError(f"RewardInputs.{name} must have shape {shape} (E={e}, n={n}), got {got}")
         if not float(self.dt) > 0:
             raise ValueError(f"RewardInputs.dt must be > 0, got {self.dt!r}")
+        if self.perimeter is not None:
+            k = geo.NUM_PERIMETER_POINTS
+            want = {"points_local": (e, k, 3), "span": (e, 2), "rim_world": (e, k, 3), "normals_world": (e, k, 2)}
+            for name, shape in want.items():
+                got = np.shape(getattr(self.perimeter, name))
+                if got != shape:
+                    raise ValueError(f"RewardInputs.perimeter.{name} must have shape {shape}, got {got}")
+        if self.designated_idx is not None:
+            idx = np.asarray(self.designated_idx)
+            if idx.shape != (e, n) or not np.issubdtype(idx.dtype, np.integer):
+                raise ValueError(f"RewardInputs.designated_idx must be None or an integer array of shape {(e, n)}, "
+                                 f"got {idx.dtype} {idx.shape}")  # fmt: skip
+            if idx.size and (idx.min() < 0 or idx.max() >= geo.NUM_PERIMETER_POINTS):
+                raise ValueError(f"RewardInputs.designated_idx must index the {geo.NUM_PERIMETER_POINTS} perimeter "
+                                 f"points (0..{geo.NUM_PERIMETER_POINTS - 1}), got {idx.min()}..{idx.max()}")  # fmt: skip
 
     @classmethod
     def from_arrays(cls, data: dict[str, np.ndarray]) -> RewardInputs:
@@ -198,6 +231,7 @@ class RewardTerms:
     r_transport: np.ndarray  # shared
     r_align: np.ndarray  # shared
     r_putdown: np.ndarray
+    r_approach: np.ndarray  # CooHOI* approach-angle reward (spec 11); zeros for TeamHOI
     total: np.ndarray  # raw weighted sum (not divided by sum(w))
     np_dist: np.ndarray  # (E, n) xy distance root -> nearest perimeter point
     hand_dist: np.ndarray  # (E, n, 2) 3D distance hand -> its nearest perimeter point
@@ -237,9 +271,13 @@ def derive_scene(inp: RewardInputs) -> SceneGeometry:
     """Compute the spec 5 preamble quantities (nearest points, normals, velocities, ...)."""
     f64 = geo.as_f64
     e, n = inp.num_envs, inp.team_size
-    pts_local, nrm_local, span = geo.perimeter_points_batch(inp.table_kind, inp.table_size)
-    table_pos, table_quat = f64(inp.table_pos), f64(inp.table_quat)
-    rim, nrm = geo.perimeter_to_world(pts_local, nrm_local, table_pos, table_quat)
+    table_pos = f64(inp.table_pos)
+    if inp.perimeter is not None:  # the caller transformed the points already this step
+        p = inp.perimeter
+        pts_local, span, rim, nrm = p.points_local, p.span, f64(p.rim_world), f64(p.normals_world)
+    else:
+        pts_local, nrm_local, span = geo.perimeter_points_batch(inp.table_kind, inp.table_size)
+        rim, nrm = geo.perimeter_to_world(pts_local, nrm_local, table_pos, f64(inp.table_quat))
     root = f64(inp.root_pos)
     root_xy = root[..., :2]
     near_idx, np_dist = geo.nearest_perimeter_index(root_xy, rim[..., :2])
@@ -498,20 +536,39 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
       weight is non-zero;
     - in the putdown phase r_hand, r_contact, r_transport, r_lift, r_align, r_form, r_ang,
       r_cov and r_face are held at 1, only when the putdown weight is non-zero.
+
+    With `inputs.designated_idx` set, the CooHOI* variant of spec 11 is computed instead
+    (see `coohoi_required_terms` / `coohoi_total_reward` for our reading of the spec):
+    r_approach takes the places of r_pos and r_form, the formation terms r_form, r_cov and
+    r_ang are not computed (reported as zeros), and the walking terms r_vel / r_face use the
+    agent's designated point (distance and inward normal) instead of its nearest one.
     """
     g = derive_scene(inputs)
     e, n = inputs.num_envs, inputs.team_size
-    need = required_terms(weights)
+    coohoi = inputs.designated_idx is not None
+    need = coohoi_required_terms(weights) if coohoi else required_terms(weights)
     zeros = np.zeros((e, n))
     t: dict[str, np.ndarray] = {name: zeros for name in TERM_NAMES}
+    # The point the walking terms aim at: the nearest one (spec 5) or the designated one
+    # (spec 11), with its xy distance and inward normal.
+    walk_dist, walk_normal = g.np_dist, g.near_normal
+    if coohoi:
+        idx = np.asarray(inputs.designated_idx, dtype=np.int64)
+        designated_xy = geo.gather_points(g.rim_world[..., :2], idx)
+        walk_dist = np.linalg.norm(g.root_xy - designated_xy, axis=-1)
+        walk_normal = geo.gather_points(g.normals_world, idx)
+        if "r_approach" in need:
+            t["r_approach"] = coohoi_approach_reward(g.root_xy, g.centre_xy, designated_xy)
+            if weights.transport != 0.0:  # r_pos's carrying lock, for the term in its place
+                t["r_approach"] = np.where(g.team_carrying[:, None], 1.0, t["r_approach"])
     if "r_pos" in need:
         t["r_pos"] = r_pos(g.np_dist)
         if weights.transport != 0.0:
             t["r_pos"] = np.where(g.team_carrying[:, None], 1.0, t["r_pos"])
     if "r_vel" in need:
-        t["r_vel"] = r_vel(g.velocity, g.near_normal, g.np_dist)
+        t["r_vel"] = r_vel(g.velocity, walk_normal, walk_dist)
     if "r_face" in need:
-        t["r_face"] = r_face(g.heading, g.near_normal, g.root_xy, g.centre_xy, g.np_dist)
+        t["r_face"] = r_face(g.heading, walk_normal, g.root_xy, g.centre_xy, walk_dist)
     if "r_ang" in need:
         t["r_ang"] = r_ang(g.root_xy, g.centre_xy)
     if "r_cov" in need:
@@ -537,7 +594,7 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
         for name in PUTDOWN_HELD_TERMS:
             if name in need:
                 t[name] = np.where(putdown[:, None], 1.0, t[name])
-    total = total_reward(t, weights)
+    total = coohoi_total_reward(t, weights) if coohoi else total_reward(t, weights)
     f32 = lambda a: np.ascontiguousarray(a, dtype=np.float32)  # noqa: E731
     return RewardTerms(
         **{name: f32(t[name]) for name in TERM_NAMES},
@@ -547,6 +604,48 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
         hand_contact=f32(g.hand_contact),
         computed=tuple(name for name in TERM_NAMES if name in need),
     )
+
+
+# ---- CooHOI* reward total (spec 11) -----------------------------------------------------------
+#
+# Our reading of spec 11 ("an approach-angle reward replaces the formation and walking-position
+# terms; no formation reward"), written down because the spec gives no weights:
+# - r_approach takes the slots of r_pos and r_form, with their summed weight (0.2 + 0.6), so the
+#   total weight sum(w) and hence the reward scale match TeamHOI's stage for stage;
+# - the formation terms r_form, r_cov and r_ang are not computed: the face term
+#   sqrt(r_face r_ang) becomes r_face, and the coverage gates of r_hand and r_lift are dropped
+#   (the fixed designated points take over what coverage enforced);
+# - the walking terms r_vel and r_face aim at the designated point instead of the nearest one
+#   (distance, near condition and inward normal); the hand terms keep each hand's own nearest
+#   perimeter point (spec 5), since a hand grips wherever it is;
+# - r_approach inherits r_pos's lock (1 while the whole team carries, when the transport weight
+#   is non-zero); the putdown holds of spec 5 apply unchanged to the terms that remain.
+
+
+def coohoi_required_terms(w: RewardWeights) -> set[str]:
+    """Terms of the CooHOI* total (spec 11) that have a non-zero weight."""
+    need = required_terms(w) - {"r_pos", "r_form", "r_cov", "r_ang"}
+    if w.face_ang:
+        need.add("r_face")
+    if w.pos + w.form:
+        need.add("r_approach")
+    return need
+
+
+def coohoi_total_reward(t: dict[str, np.ndarray], w: RewardWeights) -> np.ndarray:
+    """Raw weighted sum of the CooHOI* variant (spec 11, read as documented above):
+    (w_pos + w_form) r_approach + w_vel r_vel + w_face_ang r_face + w_hand r_hand
+    + w_contact r_contact + w_lift r_lift + w_tr r_tr + w_al r_al + w_put r_put."""
+    parts = [
+        (w.pos + w.form, "r_approach"), (w.vel, "r_vel"), (w.face_ang, "r_face"), (w.hand, "r_hand"),
+        (w.contact, "r_contact"), (w.lift, "r_lift"), (w.transport, "r_transport"), (w.align, "r_align"),
+        (w.putdown, "r_putdown"),
+    ]  # fmt: skip
+    total = np.zeros_like(t["r_vel"])
+    for weight, name in parts:
+        if weight != 0.0:
+            total = total + weight * t[name]
+    return total
 
 
 # ---- CooHOI* baseline pieces (spec 11) ----------------------------------------------------------

@@ -4,6 +4,7 @@ its whole process group, as a terminal sends it) stops everything and exits 130.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -20,9 +21,9 @@ pytestmark = pytest.mark.integration
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _start(tmp_path, iterations):
+def _start(tmp_path, iterations, *extra):
     cmd = [sys.executable, "-m", "teamhoi.cli", "train", "--local", "--preset", "smoke",
-           "--iterations", str(iterations), "--output", str(tmp_path / "run"), "--set", "torch_threads=1"]
+           "--iterations", str(iterations), "--output", str(tmp_path / "run"), "--set", "torch_threads=1", *extra]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
                             start_new_session=True)
@@ -34,13 +35,24 @@ def _port_open(port: int) -> bool:
         return s.connect_ex(("127.0.0.1", port)) == 0
 
 
-def test_train_local_smoke_exits_zero(tmp_path):
+def test_train_local_smoke_exits_zero_and_resumes(tmp_path):
     p = _start(tmp_path, iterations=2)
     out, _ = p.communicate(timeout=240)
     assert p.returncode == 0, out[-3000:]
     last = out.strip().splitlines()[-1]
     assert re.fullmatch(r"done: iterations=2 samples=\d+ policy_version=2 discriminator_version=2", last), last
     assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == 2
+    targets = json.loads((tmp_path / "run" / "prometheus_targets.json").read_text())
+    jobs = {g["labels"]["job"]: g["targets"] for g in targets}
+    assert set(jobs) == {"teamhoi-learner", "teamhoi-discriminator", "teamhoi-actor"} and len(jobs["teamhoi-actor"]) == 2
+    # --resume continues from the final checkpoints of both services.
+    p = _start(tmp_path, 3, "--resume")
+    out, _ = p.communicate(timeout=240)
+    assert p.returncode == 0, out[-3000:]
+    assert "resumed from iteration 2" in out
+    last = out.strip().splitlines()[-1]
+    assert re.fullmatch(r"done: iterations=3 samples=\d+ policy_version=3 discriminator_version=3", last), last
+    assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == 3
 
 
 def test_ctrl_c_stops_everything(tmp_path):

@@ -88,6 +88,18 @@ def _msg(n=2, group="n2/square", **kw):
     return chunk_to_proto(make_chunk(n=n, **kw), ChunkMeta("actor-0", group))
 
 
+def _status_after(stub, updates: int, timeout_s: float = 30.0):
+    """Status once the service reports `updates` (weights reach Redis just before that)."""
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = stub.Status(service_pb2.StatusRequest(history_from=0), timeout=5)
+        if st.updates >= updates or time.monotonic() > deadline:
+            return st
+        time.sleep(0.02)
+
+
 def _expect_invalid(stub, msg, field):
     with pytest.raises(grpc.RpcError) as e:
         stub.SubmitChunk(msg, timeout=10)
@@ -125,11 +137,13 @@ def test_malformed_chunks_refused_counted_and_service_keeps_serving(learner):
         ndarray_to_tensor(r, m.rewards)
         _expect_invalid(stub, m, "rewards")  # NaN reward
         _expect_invalid(stub, chunk_to_proto(make_chunk(n=4), ChunkMeta("actor-0", "n4/square")), "team_size")
+        _expect_invalid(stub, chunk_to_proto(make_chunk(n=3), ChunkMeta("actor-0", "n3/square")), "id.env_group")
+        _expect_invalid(stub, chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n2/square")), "team_size")
 
         st = stub.Status(service_pb2.StatusRequest(), timeout=5)
-        assert (st.chunks_invalid, st.chunks_accepted, st.updates) == (4, 0, 0)
+        assert (st.chunks_invalid, st.chunks_accepted, st.updates) == (6, 0, 0)
         text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
-        assert 'teamhoi_learner_chunks_total{outcome="invalid"} 4.0' in text
+        assert 'teamhoi_learner_chunks_total{outcome="invalid"} 6.0' in text
         assert 'teamhoi_learner_invalid_chunks_total{field="rewards"} 2.0' in text
         assert check_health(learner.address, LEARNER_SERVICE) == "SERVING"
 
@@ -149,8 +163,9 @@ def test_malformed_chunks_refused_counted_and_service_keeps_serving(learner):
 
         ActorCritic(learner.ppo.net_cfg).load_inference_state_dict(state)  # loadable by a sampler
 
-        st = stub.Status(service_pb2.StatusRequest(), timeout=5)
-        assert (st.version, st.updates, st.chunks_accepted, st.chunks_duplicate, st.chunks_invalid) == (1, 1, 2, 1, 4)
+        st = _status_after(stub, 1)
+        assert (st.version, st.updates, st.chunks_accepted, st.chunks_duplicate, st.chunks_invalid) == (1, 1, 2, 1, 6)
+        assert (st.published.name, st.published.version, st.published.sha256) == ("policy", 1, header.sha256)
         assert st.samples == 8 * 400 * 2 + 4 * 3 * 1
         stats = json.loads(st.stats_json)
         for n in (1, 2):  # spec 8: advantages normalised within each team size
@@ -173,7 +188,7 @@ def test_dead_actor_does_not_stall_the_learner(learner):
         stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=10)
         store = WeightStore(learner.settings.redis_url, "policy", prefix=learner.settings.key_prefix)
         assert store.wait_for_version(1, timeout_s=30) == 1  # after the 1 s deadline, without actor-1
-        st = stub.Status(service_pb2.StatusRequest(history_from=0), timeout=5)
+        st = _status_after(stub, 1)
         assert (st.updates, st.actors_timed_out, st.registered_actors) == (1, 1, 1)
         assert json.loads(st.history_json[0])["service/timed_out_actors"] == 1.0
         # actor-1 is deregistered: its late chunk is refused until it registers again.

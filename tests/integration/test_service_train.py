@@ -101,6 +101,7 @@ def test_two_actors_three_iterations(ray_session, redis_url, tmp_path):
     assert run.disc.version == 3 and run.disc.store.latest_version() == 3
     # Per-team-size advantage statistics (spec 8) of every update.
     for stats in run.learner.stats_history:
+        assert stats["service/policy_lag_max"] == 0  # synchronous PPO
         for n in (1, 2, 3, 4):
             assert abs(stats[f"ppo/advantage_mean_after/n{n}"]) < 1e-5, (n, stats)
             assert abs(stats[f"ppo/advantage_std_after/n{n}"] - 1.0) < 1e-3, (n, stats)
@@ -150,6 +151,20 @@ def test_killed_actor_is_restarted_and_training_continues(ray_session, redis_url
     assert c.accepted == 4 * 3 and c.invalid == 0
     assert c.samples == 4 * cfg.ppo.horizon * cfg.envs.envs_per_group * (1 + 2 + 2)
     assert run.learner.assembler.timed_out_total == 0
+
+
+def test_policy_lag_one_trains_with_bounded_lag(ray_session, redis_url, tmp_path):
+    cfg = tiny_cfg(tmp_path, [1, 2], iterations=4, max_policy_lag=1)
+    run = service_run(cfg, redis_url, [[1, 2], [2]], "lag")
+    try:
+        run.start()
+        run.run_until(4, timeout_s=240)
+    finally:
+        run.stop()
+    c = run.learner.counters
+    assert run.learner.version == 4 and (c.accepted, c.stale, c.duplicate) == (4 * 3, 0, 0)
+    lags = [h["service/policy_lag_max"] for h in run.learner.stats_history]
+    assert max(lags) <= 1 and all(h["service/chunks"] == 3 for h in run.learner.stats_history)
 
 
 def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path):

@@ -98,17 +98,22 @@ def test_resume_is_bit_exact(body, tmp_path):
         assert last_a[k] == last_b[k], k
 
 
-def test_resume_control_differs_without_checkpoint(tmp_path):
-    """The comparison above can fail: a run that skips the restore is not bit-identical."""
+def test_restoring_only_the_learner_is_not_enough(tmp_path):
+    """Control: the comparison above can fail. Restoring the networks and optimiser but not
+    the sampler (environments mid-episode, action noise) gives different parameters."""
     from teamhoi.train.single_process import SingleProcessTrainer
 
-    a = SingleProcessTrainer(_cfg("mover", tmp_path / "a", 2))
-    a.iteration(), a.iteration()
-    torch.manual_seed(7)
-    b = SingleProcessTrainer(C.load_config("mover_formation", overrides=TINY + ["seed=1", f"output_dir={tmp_path}/b",
-                                                                                    "envs.eval_team_sizes=[]"]))
-    b.iteration(), b.iteration()
-    ta, tb = _all_tensors(a), _all_tensors(b)
+    straight = SingleProcessTrainer(_cfg("mover", tmp_path / "a", 4))
+    for _ in range(4):
+        straight.iteration()
+    half = SingleProcessTrainer(_cfg("mover", tmp_path / "b", 4))
+    half.iteration(), half.iteration()
+    state = half.state_dict()
+    partial = SingleProcessTrainer(_cfg("mover", tmp_path / "c", 4))
+    partial.learner.load_state_dict(state["learner"])
+    partial._sync_sampler()
+    partial.iteration(), partial.iteration()
+    ta, tb = _all_tensors(straight), _all_tensors(partial)
     assert any(not torch.equal(ta[k], tb[k]) for k in ta)
 
 

@@ -131,6 +131,13 @@ def test_unknown_team_size_names_field():
     assert e.value.field == "team_size" and "[1, 2, 3]" in str(e.value)
 
 
+def test_bool_bytes_must_be_zero_or_one():
+    def mutate(m):
+        m.dones.data = b"\x02" + m.dones.data[1:]
+
+    assert _malformed(mutate).field == "dones"
+
+
 def test_missing_column_and_id_checks():
     assert _malformed(lambda m: m.ClearField("dones")).field == "dones"
     assert _malformed(lambda m: setattr(m.id, "actor_id", "")).field == "id.actor_id"

@@ -50,7 +50,9 @@ def test_duplicates_stale_and_future():
     assert a.offer(key("a0", "n1", 1), 1, now=0.0) == FUTURE
     for k in [("a0", "n2"), ("a1", "n2"), ("a1", "n4")]:
         a.offer(key(*k, 0), 1, now=0.0)
-    assert len(a.take(now=0.0).items) == 5
+    b = a.take(now=0.0)
+    assert len(b.items) == 4  # one chunk per (actor, group) per update ...
+    assert b.dropped_stale == 1 and a.buffered == 0  # ... the extra v0 chunk is too old for round 1
     assert a.offer(key("a1", "n4", 0), 1, now=0.0) == STALE  # lag 1 > max_policy_lag 0
 
 
@@ -106,3 +108,28 @@ def test_validation_of_arguments():
         BatchAssembler(actor_timeout_s=0)
     with pytest.raises(ValueError, match="non-empty"):
         BatchAssembler().register("a", 0, [])
+
+
+def test_actor_running_ahead_gives_one_chunk_per_group_per_update():
+    a = BatchAssembler(max_policy_lag=1, expected_actors=2, actor_timeout_s=10.0)
+    a.register("fast", 0, ["g"], now=0.0)
+    a.register("slow", 0, ["g"], now=0.0)
+    a.offer(key("fast", "g", 0, seq=0), "f0", now=0.0)
+    a.offer(key("fast", "g", 0, seq=1), "f1", now=0.0)  # second rollout with v0 (lag 1 allows it)
+    a.offer(key("slow", "g", 0), "s0", now=0.0)
+    b = a.take(now=0.0)
+    assert b.items == ["f0", "s0"] and a.buffered == 1  # f1 waits for the next update
+    a.offer(key("slow", "g", 1), "s1", now=1.0)
+    b = a.take(now=1.0)
+    assert b.items == ["f1", "s1"] and b.dropped_stale == 0
+    # Buffered chunks that fall out of the lag window are dropped at take time and reported.
+    a.offer(key("fast", "g", 2, seq=0), "f2", now=2.0)
+    a.offer(key("fast", "g", 1, seq=5), "old", now=2.0)
+    a.offer(key("slow", "g", 2), "s2", now=2.0)
+    b = a.take(now=2.0)
+    assert b.items == ["old", "s2"] and b.dropped_stale == 0 and a.buffered == 1
+    a.offer(key("fast", "g", 2, seq=1), "f2b", now=3.0)
+    a.offer(key("slow", "g", 3), "s3", now=3.0)
+    b = a.take(now=3.0)
+    assert b.items == ["f2", "s3"]
+    assert b.dropped_stale == 1 and a.buffered == 0  # f2b (v2) is 2 behind round 4

@@ -55,6 +55,7 @@ def test_every_field_has_help_text():
     ("envs.envs_per_group=many", "envs.envs_per_group: cannot parse 'many' as int"),
     ("ppo.minibatch_size=100000000", "ppo.minibatch_size"),
     ("amp.enabled=true", "amp.enabled: True is not allowed with envs.body='mover'"),
+    ("envs.tables=[square,hexagon]", "envs.tables[1]: 'hexagon' is not allowed; allowed values"),
     ("network.heads=3", "network.heads: 3 must divide network.token_dim=32"),
 ])
 def test_bad_values_name_field_and_limits(override, fragment):

@@ -1,0 +1,147 @@
+"""Policies that `teamhoi eval` can run: a trained checkpoint, or uniform random actions.
+
+A checkpoint is H4b's training checkpoint (teamhoi/train/checkpoint.py): a torch file with
+`config` (the TrainConfig as a dict) and `learner` (PPOLearner.state_dict(): `model`, the
+ActorCritic weights and normalisers, and `network_config`). Only those entries are read, so
+evaluation does not depend on the trainer's other state (environments, buffers). A run folder
+resolves to its newest checkpoint.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+STAGES = ("stage1", "stage2", "finetune")
+
+
+class EvalPolicy(Protocol):
+    """What the evaluation loop needs of a policy."""
+
+    label: str  # one line saying what is being evaluated (printed and written to JSON)
+
+    def describe(self) -> dict[str, Any]: ...
+
+    def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None: ...
+
+    def actions(self, obs: Any, team_size: int) -> np.ndarray:
+        """(E, n, A) float32 actions in [-1, 1] for the environment's AgentObs."""
+        ...
+
+
+@dataclass
+class RandomPolicy:
+    """Uniform actions in [-1, 1]^A: a smoke-test / lower-bound baseline, NOT a trained policy."""
+
+    action_dim: int
+    seed: int = 0
+    label: str = "RANDOM POLICY (uniform actions in [-1, 1]; a baseline, not a trained policy)"
+    _rng: np.random.Generator = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng([self.seed, 17])
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": "random", "label": self.label, "action_dim": self.action_dim, "seed": self.seed}
+
+    def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None:
+        if action_dim != self.action_dim:
+            raise ValueError(f"random policy built for action_dim {self.action_dim}, environment has {action_dim}")
+
+    def actions(self, obs: Any, team_size: int) -> np.ndarray:
+        e = obs.proprio.shape[0]
+        return self._rng.uniform(-1.0, 1.0, size=(e, team_size, self.action_dim)).astype(np.float32)
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    """A checkpoint file, or a run folder's newest `ckpt_*.pt`; clear errors otherwise."""
+    from teamhoi.train.checkpoint import latest_checkpoint
+
+    p = Path(path)
+    if p.is_dir():
+        found = latest_checkpoint(p)
+        if found is None:
+            raise FileNotFoundError(f"--checkpoint {p}: the folder holds no ckpt_<iteration>.pt checkpoint")
+        return found
+    if not p.is_file():
+        raise FileNotFoundError(f"--checkpoint {p}: no such file or folder")
+    return p
+
+
+class CheckpointPolicy:
+    """The ActorCritic of a training checkpoint, run on CPU (one forward pass per step for all
+    E x n agents of an environment batch)."""
+
+    def __init__(self, path: str | Path, deterministic: bool = False, seed: int = 0, torch_threads: int | None = None):
+        import torch
+
+        from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig
+        from teamhoi.train.checkpoint import load_checkpoint
+
+        if torch_threads is not None:
+            torch.set_num_threads(int(torch_threads))
+        self.path = resolve_checkpoint(path)
+        ckpt = load_checkpoint(self.path, map_location="cpu")
+        missing = [k for k in ("config", "learner") if k not in ckpt]
+        if missing or "model" not in ckpt["learner"] or "network_config" not in ckpt["learner"]:
+            raise ValueError(f"{self.path}: not a TeamHOI training checkpoint (needs config, learner.model and "
+                             f"learner.network_config; has {sorted(ckpt)})")  # fmt: skip
+        self.config: dict[str, Any] = ckpt["config"]
+        self.iteration = int(ckpt.get("iteration", -1))
+        self.net_cfg = NetworkConfig.from_dict(dict(ckpt["learner"]["network_config"]))
+        self.model = ActorCritic(self.net_cfg)
+        self.model.load_inference_state_dict(ckpt["learner"]["model"])
+        self.model.eval()
+        envs = self.config.get("envs", {})
+        self.stage = str(envs.get("stage", "finetune"))
+        self.body = str(envs.get("body", "humanoid"))
+        # The goal multiplier is a stage setting, not saved with the weights (spec 4.3 / 9).
+        self.model.goal_multiplier = 0.0 if self.stage == "stage1" else 1.0
+        # CooHOI* checkpoints need the CooHOI* observations (designated point first); the run
+        # config says so once it carries envs.task_variant, else the architecture implies it.
+        self.task_variant = str(envs.get("task_variant", "coohoi_star" if self.net_cfg.architecture == "coohoi_star"
+                                         else "teamhoi"))  # fmt: skip
+        if "task_variant" not in envs:
+            log.info("checkpoint config has no envs.task_variant: using %r (network architecture %r)",
+                     self.task_variant, self.net_cfg.architecture)  # fmt: skip
+        self.deterministic = bool(deterministic)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        mode = "deterministic (mean actions)" if deterministic else "stochastic (Gaussian, fixed log-std)"
+        self.label = (f"checkpoint {self.path} (iteration {self.iteration}, preset {self.config.get('preset', '?')}, "
+                      f"stage {self.stage}, architecture {self.net_cfg.architecture}), {mode}")  # fmt: skip
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "kind": "checkpoint", "label": self.label, "path": str(self.path), "iteration": self.iteration,
+            "preset": self.config.get("preset"), "stage": self.stage, "body": self.body,
+            "architecture": self.net_cfg.architecture, "teammate_padding": self.net_cfg.teammate_padding,
+            "max_team_size": self.net_cfg.max_team_size, "task_variant": self.task_variant,
+            "deterministic": self.deterministic,
+        }  # fmt: skip
+
+    def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None:
+        c = self.net_cfg
+        if proprio_dim != c.proprio_dim or action_dim != c.action_dim:
+            raise ValueError(f"checkpoint network has proprio {c.proprio_dim} / action {c.action_dim} dims, the "
+                             f"environment {proprio_dim} / {action_dim}: pick the --body it was trained with "
+                             f"({self.body})")  # fmt: skip
+        if c.uses_teammates and c.teammate_padding == "zero" and team_size > c.max_team_size:
+            raise ValueError(f"team size {team_size} exceeds the checkpoint's max_team_size {c.max_team_size} "
+                             "(zero-padded teammates): evaluate team sizes up to that")  # fmt: skip
+
+    def actions(self, obs: Any, team_size: int) -> np.ndarray:
+        import torch
+
+        from teamhoi.nn.actor_critic import pack_observations
+
+        with torch.no_grad():
+            inp = pack_observations([obs])
+            out = self.model.act(inp, generator=self.generator, deterministic=self.deterministic)
+        a = out.actions.numpy().reshape(obs.proprio.shape[0], team_size, -1)
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
