@@ -55,7 +55,8 @@ def _add_goal_marker(mujoco, scene, target: np.ndarray) -> None:
 def render_episode(policy: Any, settings: Any, out: str | Path, width: int = 640, height: int = 360,
                    fps: float = 30.0, max_steps: int | None = None) -> dict[str, Any]:  # fmt: skip
     """Run ONE episode of `settings` (a runner.EvalSettings; one environment) with `policy` and
-    write it as an MP4 at `out`. Returns frames, steps, the episode's metrics (if it ended)."""
+    write it as an MP4 at `out`. Returns the path, the number of frames and the episode's
+    EpisodeMetrics (None if it did not end within `max_steps`)."""
     import imageio.v2 as imageio
     import mujoco
 

@@ -353,12 +353,6 @@ class CarryEnv:
                 ids.extend(np.flatnonzero(self.model.geom_bodyid == bid).tolist())
         return np.array(sorted(ids))
 
-    def _refresh_derived(self, envs) -> None:
-        """Positions, com and velocities for the current qpos/qvel (after mj_step MuJoCo's
-        xpos/cvel still describe the start of the last substep)."""
-        for e in envs:
-            refresh_kinematics(self.model, self.datas[e])
-
     def _read(self, envs: np.ndarray | None = None, raw_ready: bool = False) -> tuple[_Kinematics, TableState]:
         """Kinematics and table state of every environment (envs None), or of only `envs`
         (then the returned arrays hold just those rows, in that order). raw_ready: the raw
@@ -509,8 +503,9 @@ class CarryEnv:
             t0 = perf()
             mujoco.mj_step(m, d, nstep=k)
             spent += perf() - t0  # only mj_step counts as physics (teamhoi bench env)
-            # While this MjData is still in cache: kinematics of the post-step instant (see
-            # _refresh_derived) and the copy of the state the task reads (_read(raw_ready=True)).
+            # While this MjData is still in cache: positions, com and velocities of the
+            # post-step instant (after mj_step MuJoCo's xpos / cvel still describe the start of
+            # the last substep), then the copy of the state the task reads (_read(raw_ready=True)).
             refresh_kinematics(m, d)
             raw.read_row(datas, e)
         self.physics_seconds += spent

@@ -1,0 +1,103 @@
+"""Writes deploy/grafana/dashboards/teamhoi-training.json from the panel table below.
+
+The dashboard is generated so that its queries live in one readable list; the metric names
+it uses are the contract of docs/metrics.md (services/common/metrics.py), checked by
+tests/unit/test_deploy_compose.py. Run: python deploy/grafana/make_dashboards.py
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+DATASOURCE = {"type": "prometheus", "uid": "teamhoi-prometheus"}
+
+# (row title, [(panel title, unit, [(PromQL, legend)])])
+ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
+    ("Throughput", [
+        ("Learner samples/s", "ops", [("rate(teamhoi_learner_samples_total[1m])", "samples/s")]),
+        ("Samples/s by team size", "ops",
+         [("sum by (team_size) (rate(teamhoi_learner_team_size_samples_total[1m]))", "n={{team_size}}")]),
+        ("Agent steps/s by actor", "ops",
+         [("sum by (actor) (rate(teamhoi_actor_agent_steps_total[1m]))", "{{actor}}")]),
+        ("Ingest bandwidth", "Bps", [
+            ("rate(teamhoi_learner_received_bytes_total[1m])", "learner"),
+            ("rate(teamhoi_discriminator_received_bytes_total[1m])", "discriminator"),
+        ]),
+    ]),
+    ("Versions and synchronisation", [
+        ("Weight versions", "short", [
+            ("teamhoi_learner_version", "policy"),
+            ("teamhoi_discriminator_version", "discriminator"),
+            ("teamhoi_learner_version - teamhoi_discriminator_version", "discriminator lag (rounds)"),
+        ]),
+        ("Update time p50 / p95", "s", [
+            ("histogram_quantile(0.5, sum by (le) (rate(teamhoi_learner_update_seconds_bucket[5m])))", "PPO p50"),
+            ("histogram_quantile(0.95, sum by (le) (rate(teamhoi_learner_update_seconds_bucket[5m])))", "PPO p95"),
+            ("histogram_quantile(0.5, sum by (le) (rate(teamhoi_discriminator_update_seconds_bucket[5m])))",
+             "discriminator p50"),
+        ]),
+        ("Actor wait for weights p95", "s", [
+            ("histogram_quantile(0.95, sum by (le, actor) (rate(teamhoi_actor_weight_wait_seconds_bucket[5m])))",
+             "{{actor}}"),
+        ]),
+        ("Batch wait (stragglers) p95", "s", [
+            ("histogram_quantile(0.95, sum by (le) (rate(teamhoi_learner_batch_wait_seconds_bucket[5m])))", "learner"),
+        ]),
+        ("Registered actors", "short", [
+            ("teamhoi_learner_registered_actors", "learner"),
+            ("teamhoi_discriminator_registered_actors", "discriminator"),
+        ]),
+    ]),
+    ("Chunk intake", [
+        ("Chunks/s by outcome", "ops",
+         [("sum by (outcome) (rate(teamhoi_learner_chunks_total[1m]))", "{{outcome}}")]),
+        ("Refused chunks by field", "short",
+         [("sum by (field) (increase(teamhoi_learner_invalid_chunks_total[5m]))", "{{field}}")]),
+        ("Dropped fraction", "percentunit", [(
+            'sum(rate(teamhoi_learner_chunks_total{outcome!="accepted"}[5m])) / sum(rate(teamhoi_learner_chunks_total[5m]))',
+            "not accepted")]),
+        ("Actor timeouts", "short", [("increase(teamhoi_learner_actor_timeouts_total[15m])", "deregistered")]),
+    ]),
+    ("Learning", [
+        ("Task reward terms (reward/<name>)", "short",
+         [('teamhoi_learner_update_stat{stat=~"reward/.*"}', "{{stat}}")]),
+        ("PPO losses", "short",
+         [('teamhoi_learner_update_stat{stat=~"ppo/(policy_loss|value_loss|bounds_loss|approx_kl)"}', "{{stat}}")]),
+        ("Advantage std per team size (after normalisation)", "short",
+         [('teamhoi_learner_update_stat{stat=~"ppo/advantage_std_after/.*"}', "{{stat}}")]),
+        ("Discriminator accuracies", "percentunit",
+         [('teamhoi_discriminator_update_stat{stat=~"disc/.*accuracy.*"}', "{{stat}}")]),
+    ]),
+]
+
+
+def build() -> dict:
+    panels, y, pid = [], 0, 1
+    for row_title, row_panels in ROWS:
+        panels.append({"type": "row", "title": row_title, "id": pid, "collapsed": False,
+                       "gridPos": {"h": 1, "w": 24, "x": 0, "y": y}})
+        pid, y = pid + 1, y + 1
+        width = 24 // len(row_panels)
+        for i, (title, unit, queries) in enumerate(row_panels):
+            panels.append({
+                "type": "timeseries", "title": title, "id": pid, "datasource": DATASOURCE,
+                "gridPos": {"h": 8, "w": width, "x": i * width, "y": y},
+                "fieldConfig": {"defaults": {"unit": unit}, "overrides": []},
+                "targets": [{"refId": chr(65 + k), "datasource": DATASOURCE, "expr": expr, "legendFormat": legend}
+                            for k, (expr, legend) in enumerate(queries)],
+            })
+            pid += 1
+        y += 8
+    return {"uid": "teamhoi-training", "title": "TeamHOI / Training", "schemaVersion": 39, "version": 1,
+            "refresh": "10s", "time": {"from": "now-1h", "to": "now"}, "tags": ["teamhoi"], "panels": panels}
+
+
+def main() -> None:
+    out = Path(__file__).parent / "dashboards" / "teamhoi-training.json"
+    out.write_text(json.dumps(build(), indent=1) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

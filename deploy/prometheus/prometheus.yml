@@ -1,0 +1,25 @@
+# Scrapes the TeamHOI services of the compose cluster (docker-compose.yml).
+# The learner and discriminator have fixed ports (9101 / 9102, ServiceSettings cluster
+# defaults); rollout actors bind free ports on the Ray workers, so the launcher writes them
+# to <run>/prometheus_targets.json (file_sd format), which this container reads from the
+# shared runs volume.
+global:
+  scrape_interval: 5s
+  evaluation_interval: 15s
+
+scrape_configs:
+  - job_name: teamhoi-learner
+    static_configs:
+      - targets: ["learner:9101"]
+  - job_name: teamhoi-discriminator
+    static_configs:
+      - targets: ["discriminator:9102"]
+  - job_name: teamhoi-actors
+    file_sd_configs:
+      - files: ["/runs/*/prometheus_targets.json"]
+        refresh_interval: 10s
+    relabel_configs:
+      # prometheus_targets.json also lists the two services; keep only the actors here.
+      - source_labels: [job]
+        regex: teamhoi-actor
+        action: keep
