@@ -19,9 +19,13 @@ Readiness. One update consumes one iteration of every registered actor: the batc
 when every (actor, env group) registered has at least one buffered chunk of round <= current
 and, before the first update, at least `expected_actors` actors have registered (so the first
 update does not start with whichever actor registered first; later rounds expect exactly the
-registered set, so an actor lost for good costs one deadline, not one per round). A dead actor must not stall training: when the
-oldest buffered chunk has waited `actor_timeout_s`, actors that still owe a chunk are
-deregistered (counted; a restarted actor registers again) and the batch goes ahead.
+registered set, so an actor lost for good costs one deadline, not one per round). Each
+update takes at most one chunk per (actor, env group), the oldest; an actor running ahead
+(max_policy_lag > 0) keeps the rest buffered for the next updates.
+
+Dead actors must not stall training: when the oldest buffered chunk has waited
+`actor_timeout_s`, actors that still owe a chunk are deregistered (counted; a restarted
+actor registers again) and the batch goes ahead with the chunks present.
 """
 
 from __future__ import annotations
@@ -89,7 +93,8 @@ class BatchAssembler(Generic[T]):
         if not actor_id or not groups:
             raise ValueError(f"register: actor_id and groups must be non-empty (got {actor_id!r}, {groups!r})")
         with self.lock:
-            self._registered[actor_id] = _Registration(actor_id, int(incarnation), tuple(groups), time.monotonic() if now is None else now)
+            t = time.monotonic() if now is None else now
+            self._registered[actor_id] = _Registration(actor_id, int(incarnation), tuple(groups), t)
             for i, g in enumerate(groups):
                 self._group_order[(actor_id, g)] = i
             self.lock.notify_all()

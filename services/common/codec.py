@@ -15,7 +15,7 @@ field, so the gRPC servers can answer INVALID_ARGUMENT with a useful message:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -75,7 +75,8 @@ def tensor_to_ndarray(
     if t.dtype not in _DTYPES:
         raise ChunkValidationError(field_name, f"dtype {dtype_name(t.dtype)} is not a supported tensor dtype")
     dt = _DTYPES[t.dtype]
-    if expected_dtype is not None and dt != np.dtype(expected_dtype).newbyteorder("<") and dt != np.dtype(expected_dtype):
+    if expected_dtype is not None and (dt.kind, dt.itemsize) != (np.dtype(expected_dtype).kind,
+                                                                 np.dtype(expected_dtype).itemsize):
         raise ChunkValidationError(
             field_name, f"dtype {dtype_name(t.dtype)} not allowed; expected {np.dtype(expected_dtype).name}"
         )
@@ -161,7 +162,6 @@ class ChunkMeta:
     env_group: str
     sequence: int = 0
     incarnation: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def _fill_id(msg_id: trajectory_pb2.ChunkId, meta: ChunkMeta, policy_version: int) -> None:

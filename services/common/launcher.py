@@ -310,6 +310,8 @@ class ServiceRun:
                     ray.get(ref)
                     del runs[i]  # reached the budget
                 except RayActorError as exc:  # includes ActorDiedError
+                    if exc.actor_init_failed:  # a bug or bad config, not a crash: restarting cannot help
+                        raise RuntimeError(f"actor-{i} failed to start: {exc}") from exc
                     crashes[i] = crashes.get(i, 0) + 1
                     if crashes[i] > self.settings.actor_max_restarts:
                         log.error("actor-%d died %d times (max_restarts %d); not resubmitting: %s", i, crashes[i],

@@ -17,7 +17,6 @@ import argparse
 import logging
 import signal
 import threading
-from dataclasses import replace
 from pathlib import Path
 
 from services.common.settings import ServiceSettings
