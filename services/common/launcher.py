@@ -243,8 +243,11 @@ class ServiceRun:
         groups = []
         for svc in (self.learner, self.disc):
             if svc is not None and svc.metrics_server is not None and svc.metrics_server.port:
-                host = self.dial_address(f"{self.settings.metrics_host}:{svc.metrics_server.port}")
-                groups.append({"targets": [host], "labels": {"job": f"teamhoi-{svc.name}"}})
+                if hasattr(svc, "refresh"):  # RemoteService: metrics live on the service's host
+                    target = f"{svc.address.rpartition(':')[0]}:{svc.metrics_server.port}"
+                else:
+                    target = self.dial_address(f"{self.settings.metrics_host}:{svc.metrics_server.port}")
+                groups.append({"targets": [target], "labels": {"job": f"teamhoi-{svc.name}"}})
         if self.actors:
             statuses = ray.get([a.status.remote() for a in self.actors], timeout=timeout_s)
             targets = [f"{st['metrics_host']}:{st['metrics_port']}" for st in statuses if st["metrics_port"]]

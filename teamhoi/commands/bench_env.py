@@ -26,29 +26,14 @@ import time
 
 import numpy as np
 
-
-def _team_sizes(text: str) -> list[int]:
-    try:
-        sizes = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--team-sizes must be comma-separated integers in 1..16, got {text!r}")
-    if not sizes or any(not 1 <= n <= 16 for n in sizes):
-        raise argparse.ArgumentTypeError(f"--team-sizes must be comma-separated integers in 1..16, got {text!r}")
-    return sizes
-
-
-def _positive(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return v
+from teamhoi.commands.argtypes import positive_int, team_sizes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--team-sizes", type=_team_sizes, default=[1, 2, 4, 8], help="comma-separated n (default 1,2,4,8)")
-    parser.add_argument("--num-envs", type=_positive, default=64, help="environments per CarryEnv (default 64, envs_per_group of the stage presets)")
-    parser.add_argument("--steps", type=_positive, default=30, help="control steps per timed run (default 30)")
-    parser.add_argument("--repeats", type=_positive, default=3, help="alternating raw/env repeats; medians reported")
+    parser.add_argument("--team-sizes", type=team_sizes, default=[1, 2, 4, 8], help="comma-separated n (default 1,2,4,8)")
+    parser.add_argument("--num-envs", type=positive_int, default=64, help="environments per CarryEnv (default 64, envs_per_group of the stage presets)")
+    parser.add_argument("--steps", type=positive_int, default=30, help="control steps per timed run (default 30)")
+    parser.add_argument("--repeats", type=positive_int, default=3, help="alternating raw/env repeats; medians reported")
     parser.add_argument("--table", default="round", help="table name (assets/tables), default round")
     parser.add_argument("--body", default="humanoid", choices=["humanoid", "mover"], help="agent body (default humanoid)")
     parser.add_argument("--stage", default="stage2", choices=["stage1", "stage2", "finetune"])

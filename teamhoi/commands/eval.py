@@ -21,19 +21,11 @@ import os
 import sys
 import time
 
+from teamhoi.commands.argtypes import positive_int, team_sizes
+
 log = logging.getLogger(__name__)
 
 STAGES = ("stage1", "stage2", "finetune")
-
-
-def _int_list(text: str) -> list[int]:
-    try:
-        sizes = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--team-sizes must be comma-separated integers in 1..16, got {text!r}")
-    if not sizes or any(not 1 <= n <= 16 for n in sizes):
-        raise argparse.ArgumentTypeError(f"--team-sizes must be comma-separated integers in 1..16, got {text!r}")
-    return sizes
 
 
 def _name_list(text: str) -> list[str]:
@@ -43,26 +35,16 @@ def _name_list(text: str) -> list[str]:
     return names
 
 
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return v
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", metavar="PATH_OR_RUN_DIR",
                      help="training checkpoint (ckpt_*.pt) or run folder (its newest checkpoint)")
     src.add_argument("--random-policy", action="store_true",
                      help="uniform random actions: a labelled baseline / smoke test, not a trained policy")
-    parser.add_argument("--team-sizes", type=_int_list, default=[2, 4, 8], help="comma-separated n (default 2,4,8)")
+    parser.add_argument("--team-sizes", type=team_sizes, default=[2, 4, 8], help="comma-separated n (default 2,4,8)")
     parser.add_argument("--tables", type=_name_list, default=["square", "rectangle", "round"],
                         help="comma-separated table names (assets/tables; default square,rectangle,round)")
-    parser.add_argument("--episodes", type=_positive, default=100,
+    parser.add_argument("--episodes", type=positive_int, default=100,
                         help="episodes per (table, team size) (default 100; the paper uses 10,000)")
     parser.add_argument("--body", choices=["humanoid", "mover"], default=None,
                         help="agent body (default: the checkpoint's; humanoid for --random-policy)")
@@ -71,12 +53,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "finetune for --random-policy)")
     parser.add_argument("--task-variant", choices=["teamhoi", "coohoi_star"], default=None,
                         help="task observations/rewards (default: the checkpoint's; teamhoi for --random-policy)")
-    parser.add_argument("--episode-length", type=_positive, default=600,
+    parser.add_argument("--episode-length", type=positive_int, default=600,
                         help="control steps per episode (default 600: the metrics of spec 10)")
     parser.add_argument("--deterministic", action="store_true", help="mean actions instead of sampling")
-    parser.add_argument("--num-envs", type=_positive, default=16, help="parallel environments (default 16)")
+    parser.add_argument("--num-envs", type=positive_int, default=16, help="parallel environments (default 16)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the reset distribution and action noise")
-    parser.add_argument("--threads", type=_positive, default=1, help="torch CPU threads (default 1)")
+    parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
     parser.add_argument("--video", metavar="OUT.mp4", default=None,
                         help="also render one episode of the first table / team size as MP4")
     parser.add_argument("--video-size", default="640x360", help="video WIDTHxHEIGHT (default 640x360)")

@@ -153,13 +153,28 @@ def _load(src: Path, args):
     return load_clip(src, **kwargs)
 
 
-def _import(args) -> int:
-    from teamhoi.motion import ops
+def _load_edit_save(args, edit=None) -> int:
+    """Load args.src, apply `edit` (Clip -> Clip) if given, write args.dst: the body of both
+    `import` and `export`. A MotionError is printed and gives exit status 1."""
     from teamhoi.motion.clip import MotionError
     from teamhoi.motion.formats import save_clip
 
     try:
         clip = _load(args.src, args)
+        if edit is not None:
+            clip = edit(clip)
+        save_clip(clip, args.dst)
+    except MotionError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.dst}: {clip.num_frames} frames at {clip.fps:g} fps ({clip.duration:.2f} s)")
+    return 0
+
+
+def _import(args) -> int:
+    from teamhoi.motion import ops
+
+    def edit(clip):
         if args.trim is not None:
             clip = ops.trim(clip, *args.trim)
         if args.reverse:
@@ -170,29 +185,16 @@ def _import(args) -> int:
             clip = ops.resample(clip, args.fps)
         if args.ground is not None:
             clip = ops.ground_align(clip, mode=args.ground)
-        save_clip(clip, args.dst)
-    except MotionError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    print(f"wrote {args.dst}: {clip.num_frames} frames at {clip.fps:g} fps ({clip.duration:.2f} s)")
-    return 0
+        return clip
+
+    return _load_edit_save(args, edit)
 
 
 def _export(args) -> int:
-    from teamhoi.motion.clip import MotionError
-    from teamhoi.motion.formats import save_clip
-
     if args.dst.suffix.lower() not in (".bvh", ".npz"):
         print(f"error: {args.dst}: export writes .bvh or .npz", file=sys.stderr)
         return 1
-    try:
-        clip = _load(args.src, args)
-        save_clip(clip, args.dst)
-    except MotionError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    print(f"wrote {args.dst}: {clip.num_frames} frames at {clip.fps:g} fps")
-    return 0
+    return _load_edit_save(args)
 
 
 def _synth(args) -> int:

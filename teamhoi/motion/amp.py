@@ -33,7 +33,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.sim import humanoid_spec as H
 
@@ -96,15 +96,15 @@ def amp_frame_features(
     heading_inv = R.heading_quat_inv(root_quat)
 
     root_h = np.asarray(root_pos, dtype=np.float64)[..., 2:3]
-    root_rot = R.tan_norm(R.quat_mul(heading_inv, root_quat))
+    root_rot = R.quat_to_tan_norm(R.quat_mul(heading_inv, root_quat))
     lin_vel = R.quat_rotate(heading_inv, np.asarray(root_lin_vel, dtype=np.float64))
     ang_vel = R.quat_rotate(heading_inv, np.asarray(root_ang_vel, dtype=np.float64))
 
     joint_quat = np.asarray(joint_quat, dtype=np.float64)
     # 1-DoF joints are described by their rotation about y only (spec 6).
     joint_rot = joint_quat.copy()
-    joint_rot[..., S.ONE_DOF_JOINTS, :] = R.quat_about_axis(R.quat_y_angle(joint_quat[..., S.ONE_DOF_JOINTS, :]), S.Y_AXIS)
-    joint_feat = R.tan_norm(joint_rot).reshape(lead + (6 * S.NUM_JOINTS,))
+    joint_rot[..., S.ONE_DOF_JOINTS, :] = R.quat_about_axis(R.quat_y_angle(joint_quat[..., S.ONE_DOF_JOINTS, :]), R.Y_AXIS)
+    joint_feat = R.quat_to_tan_norm(joint_rot).reshape(lead + (6 * S.NUM_JOINTS,))
     joint_vel = S.joint_vel_to_dof_vel(np.asarray(joint_ang_vel, dtype=np.float64))
 
     rel_key = np.asarray(key_pos, dtype=np.float64) - np.asarray(root_pos, dtype=np.float64)[..., None, :]

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 
 
@@ -195,7 +195,7 @@ def world_angular_velocity(quat: np.ndarray, dt: float) -> np.ndarray:
     T = quat.shape[0]
     if T < 2:
         return np.zeros((T, 3))
-    fwd = R.quat_to_exp_map(R.quat_mul(quat[1:], R.quat_conj(quat[:-1]))) / dt  # (T-1, 3), between frames
+    fwd = R.quat_to_exp_map(R.quat_mul(quat[1:], R.quat_conjugate(quat[:-1]))) / dt  # (T-1, 3), between frames
     out = np.empty((T, 3))
     out[0] = fwd[0]
     out[-1] = fwd[-1]

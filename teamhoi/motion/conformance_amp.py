@@ -17,7 +17,7 @@ from teamhoi.motion import skeleton as S
 from teamhoi.motion.amp import mask_arm_features
 from teamhoi.motion.dataset import clip_windows
 from teamhoi.motion.formats import poselib
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 
 CONFORMANCE_CLIPS = ("walk", "run", "hop")
 

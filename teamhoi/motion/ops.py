@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import Clip, MotionError
 from teamhoi.sim import humanoid_spec as H

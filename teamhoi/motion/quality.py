@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import Clip
 from teamhoi.sim import humanoid_spec as H

@@ -20,7 +20,7 @@ import logging
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.sim import humanoid_spec as H
 
 NUM_BODIES = H.NUM_BODIES
@@ -37,7 +37,6 @@ THREE_DOF_JOINTS: np.ndarray = np.flatnonzero(JOINT_IS_3DOF)
 ONE_DOF_JOINTS: np.ndarray = np.flatnonzero(~JOINT_IS_3DOF)
 THREE_DOF_INDICES: np.ndarray = np.array([[H.DOF_OFFSETS[j] + k for k in range(3)] for j in THREE_DOF_JOINTS])
 ONE_DOF_INDICES: np.ndarray = np.array([H.DOF_OFFSETS[j] for j in ONE_DOF_JOINTS])
-Y_AXIS = 1
 
 
 def dof_to_joint_quat(dof_pos: np.ndarray) -> np.ndarray:
@@ -45,7 +44,7 @@ def dof_to_joint_quat(dof_pos: np.ndarray) -> np.ndarray:
     dof_pos = np.asarray(dof_pos, dtype=np.float64)
     out = np.empty(dof_pos.shape[:-1] + (NUM_JOINTS, 4))
     out[..., THREE_DOF_JOINTS, :] = R.hinge_xyz_to_quat(dof_pos[..., THREE_DOF_INDICES])
-    out[..., ONE_DOF_JOINTS, :] = R.quat_about_axis(dof_pos[..., ONE_DOF_INDICES], Y_AXIS)
+    out[..., ONE_DOF_JOINTS, :] = R.quat_about_axis(dof_pos[..., ONE_DOF_INDICES], R.Y_AXIS)
     return out
 
 
@@ -74,8 +73,8 @@ def joint_quat_to_reference_dof(joint_quat: np.ndarray) -> np.ndarray:
 def one_dof_residual(joint_quat: np.ndarray) -> np.ndarray:
     """Angle (rad) of the part of each 1-DoF joint's rotation that is not about y: (..., 2)."""
     q = joint_quat[..., ONE_DOF_JOINTS, :]
-    back = R.quat_about_axis(R.quat_y_angle(q), Y_AXIS)
-    _, angle = R.quat_to_axis_angle(R.quat_mul(R.quat_conj(back), q))
+    back = R.quat_about_axis(R.quat_y_angle(q), R.Y_AXIS)
+    _, angle = R.quat_to_axis_angle(R.quat_mul(R.quat_conjugate(back), q))
     return angle
 
 
@@ -132,7 +131,7 @@ def joint_quat_from_body_quat(body_quat: np.ndarray) -> np.ndarray:
     """World body rotations (..., 15, 4) -> joint rotations inv(q_parent) q_child (..., 12, 4)."""
     parent = body_quat[..., JOINT_PARENT_IDS, :]
     child = body_quat[..., JOINT_BODY_IDS, :]
-    return R.quat_mul(R.quat_conj(parent), child)
+    return R.quat_mul(R.quat_conjugate(parent), child)
 
 
 def joint_ang_vel_from_body_state(body_quat: np.ndarray, body_ang_vel: np.ndarray) -> np.ndarray:
@@ -144,7 +143,7 @@ def joint_ang_vel_from_body_state(body_quat: np.ndarray, body_ang_vel: np.ndarra
     """
     child_q = body_quat[..., JOINT_BODY_IDS, :]
     rel = body_ang_vel[..., JOINT_BODY_IDS, :] - body_ang_vel[..., JOINT_PARENT_IDS, :]
-    return R.quat_rotate_inv(child_q, rel)
+    return R.quat_rotate_inverse(child_q, rel)
 
 
 def joint_ang_vel_from_joint_quats(q0: np.ndarray, q1: np.ndarray, dt: float, frame: str = "child") -> np.ndarray:
@@ -154,9 +153,9 @@ def joint_ang_vel_from_joint_quats(q0: np.ndarray, q1: np.ndarray, dt: float, fr
     child frame, as the reference computes it. frame="parent": log(q1 q0^-1) / dt.
     """
     if frame == "parent":
-        d = R.quat_mul(q1, R.quat_conj(q0))
+        d = R.quat_mul(q1, R.quat_conjugate(q0))
     elif frame == "child":
-        d = R.quat_mul(R.quat_conj(q0), q1)
+        d = R.quat_mul(R.quat_conjugate(q0), q1)
     else:
         raise ValueError(f"frame must be 'parent' or 'child', got {frame!r}")
     return R.quat_to_exp_map(d) / dt
@@ -167,7 +166,7 @@ def joint_vel_to_dof_vel(joint_ang_vel: np.ndarray) -> np.ndarray:
     y part for 1-DoF joints (spec 6)."""
     out = np.empty(joint_ang_vel.shape[:-2] + (NUM_DOF,))
     out[..., THREE_DOF_INDICES] = joint_ang_vel[..., THREE_DOF_JOINTS, :]
-    out[..., ONE_DOF_INDICES] = joint_ang_vel[..., ONE_DOF_JOINTS, Y_AXIS]
+    out[..., ONE_DOF_INDICES] = joint_ang_vel[..., ONE_DOF_JOINTS, R.Y_AXIS]
     return out
 
 

@@ -22,7 +22,7 @@ Gait model (all analytic in time, so a clip starts in steady state and is determ
    (the knee keeps ~16 degrees of flexion), smoothed in time; plus sway and yaw oscillation.
 5. Legs: analytic two-link IK (thigh 0.4215 m, shin 0.4099 m, spec 1) with the knee axis
    aligned with the foot's lateral axis, then the exact x-y-z hinge decomposition of the
-   hip and ankle rotations (teamhoi.motion.rotations.quat_to_hinge_xyz).
+   hip and ankle rotations (teamhoi.rotations.quat_to_hinge_xyz).
 6. Upper body: torso lean growing with speed, counter-rotation, arm swing opposite to the
    legs; for the lift clip, two-link arm IK places the hands on a table edge in front.
 Every clip is then measured by teamhoi.motion.quality (skating, limits, penetration).
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from teamhoi.motion import ops
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion.clip import Clip
 from teamhoi.motion.quality import FOOT_BOX_CENTER, FOOT_BOX_HALF, FOOT_SOLE_Z
 from teamhoi.sim import humanoid_spec as H
@@ -331,10 +331,10 @@ def solve_legs(pose: _Pose, dof: np.ndarray) -> None:
         hint = R.quat_rotate(pose.foot_quat[:, side], np.broadcast_to([0.0, 1.0, 0.0], (T, 3)))
         hint[:, 2] = 0.0  # knee axis horizontal, along the foot's lateral direction
         q_thigh, knee = two_link_ik(hip, pose.ankle_pos[:, side], THIGH, SHIN, hint, bend_sign=1.0)
-        _set_hinges(dof, f"{name}_hip", R.quat_mul(R.quat_conj(pose.pelvis_quat), q_thigh))
+        _set_hinges(dof, f"{name}_hip", R.quat_mul(R.quat_conjugate(pose.pelvis_quat), q_thigh))
         dof[:, _DOF[f"{name}_knee"]] = knee
         q_shin = R.quat_mul(q_thigh, R.quat_about_axis(knee, 1))
-        _set_hinges(dof, f"{name}_ankle", R.quat_mul(R.quat_conj(q_shin), pose.foot_quat[:, side]))
+        _set_hinges(dof, f"{name}_ankle", R.quat_mul(R.quat_conjugate(q_shin), pose.foot_quat[:, side]))
 
 
 def _torso_frame(pelvis_pos, pelvis_quat, dof) -> tuple[np.ndarray, np.ndarray]:
@@ -353,7 +353,7 @@ def solve_arms(pelvis_pos, pelvis_quat, dof, hand_targets: np.ndarray) -> None:
         hint_local = np.array([0.0, 1.0, 0.0]) + np.array([0.0, 0.0, 0.35 * SIDE_SIGN[side]])
         hint = R.quat_rotate(torso_q, np.broadcast_to(hint_local / np.linalg.norm(hint_local), (T, 3)))
         q_upper, elbow = two_link_ik(shoulder, hand_targets[:, side], UPPER_ARM, FOREARM, hint, bend_sign=-1.0)
-        _set_hinges(dof, f"{name}_shoulder", R.quat_mul(R.quat_conj(torso_q), q_upper))
+        _set_hinges(dof, f"{name}_shoulder", R.quat_mul(R.quat_conjugate(torso_q), q_upper))
         dof[:, _DOF[f"{name}_elbow"]] = elbow
 
 

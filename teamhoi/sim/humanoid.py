@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from teamhoi import rotations as rot
 from teamhoi.sim import humanoid_spec as hs
 from teamhoi.sim.scene import HumanoidLayout, humanoid_layout
 from teamhoi.sim.state import BodyState, TableState
@@ -42,15 +43,6 @@ def refresh_kinematics(model: mujoco.MjModel, data: mujoco.MjData) -> None:
     mujoco.mj_kinematics(model, data)
     mujoco.mj_comPos(model, data)
     mujoco.mj_comVel(model, data)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis (np.cross has a large fixed cost for small arrays)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
 
 
 class RawStateBuffers:
@@ -122,7 +114,7 @@ class RawStateBuffers:
         ang = cv[..., :3]
         c = self.subtree_com[:, self.root_of_body[body_ids]]
         r = self.xpos[:, body_ids] - c
-        lin = cv[..., 3:] + _cross(ang, r)
+        lin = cv[..., 3:] + rot.cross(ang, r)
         return lin, ang
 
 

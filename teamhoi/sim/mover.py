@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from teamhoi import rotations as rot
 from teamhoi.sim.scene import PhysicsSetting, agent_prefix, table_indices
 from teamhoi.sim.humanoid import RawStateBuffers, refresh_kinematics, table_state
 from teamhoi.sim.state import TableState
@@ -176,12 +177,6 @@ class MoverKinematics:
     proprio: np.ndarray  # (E, n, 10)
 
 
-def _rot_to_heading(yaw: np.ndarray, v_xy: np.ndarray) -> np.ndarray:
-    """World xy vectors (..., 2) into the frame rotated by yaw (..., )."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c * v_xy[..., 0] + s * v_xy[..., 1], -s * v_xy[..., 0] + c * v_xy[..., 1]], axis=-1)
-
-
 @dataclass
 class MoverBatch:
     """The n movers of E environments sharing one model (same role as HumanoidBatch)."""
@@ -227,11 +222,11 @@ class MoverBatch:
         qv = raw.qvel[:, lay.dof]  # (E, n, 4)
         rel = hand - root_pos[:, :, None]
         rel_local = np.concatenate(
-            [_rot_to_heading(yaw[..., None], rel[..., :2]), rel[..., 2:]], axis=-1
+            [rot.rotate_2d(rel[..., :2], -yaw[..., None]), rel[..., 2:]], axis=-1
         )  # (E, n, 2, 3)
         proprio = np.concatenate(
             [
-                _rot_to_heading(yaw, qv[..., :2]),
+                rot.rotate_2d(qv[..., :2], -yaw),  # world xy -> heading frame
                 qv[..., 2:3],
                 rel_local.reshape(*rel_local.shape[:2], 6),
                 qv[..., 3:4],

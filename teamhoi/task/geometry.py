@@ -1,10 +1,10 @@
-"""Table geometry and quaternion helpers of the carrying task (pure numpy, no MuJoCo).
+"""Table geometry of the carrying task (pure numpy, no MuJoCo).
 
 Spec 2 defines the 64 candidate contact ("perimeter") points of a table, their inward
 normals and the table's `span`; spec 4 and 5 use them, expressed in world or in an agent's
 heading frame. Everything here is vectorised: leading batch dimensions broadcast, the last
 axis holds the vector (3), the quaternion (4, stored x, y, z, w as everywhere in the project)
-or the 2D vector (2).
+or the 2D vector (2). The generic quaternion / rotation helpers are in teamhoi.rotations.
 
 Precision: functions compute in the dtype they are given. The task code casts its inputs to
 float64 once (`as_f64`) so that thresholds (contact < 0.04 m, near condition, ...) are
@@ -16,6 +16,8 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
+
+from teamhoi import rotations as rot
 
 # Spec 2: K = 64 candidate contact points, inset 0.02 m from the edge, 0.03 m below the
 # centre of the top (the lower edge of a 0.04 m thick top).
@@ -148,130 +150,8 @@ def perimeter_points_batch(
 
 
 # ---------------------------------------------------------------------------------------------
-# Quaternions (x, y, z, w)
+# Heading frame (quaternion and rotation helpers live in teamhoi.rotations)
 # ---------------------------------------------------------------------------------------------
-
-
-def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b of (..., 4) quaternions (x, y, z, w)."""
-    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
-    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
-    out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
-    out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
-    out[..., 2] = aw * bz + ax * by - ay * bx + az * bw
-    out[..., 3] = aw * bw - ax * bx - ay * by - az * bz
-    return out
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of (..., 4) unit quaternions (x, y, z, w).
-
-    Written into one preallocated array (nine np.stack calls cost more than the arithmetic
-    for the small batches of an environment step)."""
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    m = np.empty(q.shape[:-1] + (3, 3), dtype=np.result_type(q, 1.0))
-    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    m[..., 0, 1] = 2 * (x * y - w * z)
-    m[..., 0, 2] = 2 * (x * z + w * y)
-    m[..., 1, 0] = 2 * (x * y + w * z)
-    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    m[..., 1, 2] = 2 * (y * z - w * x)
-    m[..., 2, 0] = 2 * (x * z - w * y)
-    m[..., 2, 1] = 2 * (y * z + w * x)
-    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return m
-
-
-def quat_conjugate(q: np.ndarray) -> np.ndarray:
-    """Conjugate (= inverse for unit quaternions) of (..., 4) quaternions."""
-    out = np.array(q, copy=True)
-    out[..., :3] *= -1.0
-    return out
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis, componentwise (np.cross has a large fixed cost for the small
-    arrays of an environment step; the products and differences are the same)."""
-    out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
-    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
-    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
-    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-    return out
-
-
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate (..., 3) vectors by (..., 4) unit quaternions: v' = q v q^-1."""
-    qv = q[..., :3]
-    w = q[..., 3:4]
-    t = 2.0 * _cross(qv, v)
-    return v + w * t + _cross(qv, t)
-
-
-def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate (..., 3) vectors by the inverse of (..., 4) unit quaternions."""
-    return quat_rotate(quat_conjugate(q), v)
-
-
-def quat_from_yaw(yaw: np.ndarray) -> np.ndarray:
-    """Quaternions (..., 4) of rotations by `yaw` radians about +z."""
-    yaw = np.asarray(yaw)
-    half = 0.5 * yaw
-    out = np.zeros(half.shape + (4,), dtype=half.dtype)
-    out[..., 2] = np.sin(half)
-    out[..., 3] = np.cos(half)
-    return out
-
-
-def quat_to_tan_norm(q: np.ndarray) -> np.ndarray:
-    """6D "tangent-normal" rotation features (spec 4): R(1,0,0) followed by R(0,0,1)."""
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    # Columns 0 and 2 of the rotation matrix, written out (faster than two quat_rotate calls).
-    out = np.empty(q.shape[:-1] + (6,), dtype=np.result_type(q, 1.0))
-    out[..., 0] = 1 - 2 * (y * y + z * z)
-    out[..., 1] = 2 * (x * y + w * z)
-    out[..., 2] = 2 * (x * z - w * y)
-    out[..., 3] = 2 * (x * z + w * y)
-    out[..., 4] = 2 * (y * z - w * x)
-    out[..., 5] = 1 - 2 * (x * x + y * y)
-    return out
-
-
-def heading_angle(q: np.ndarray) -> np.ndarray:
-    """Yaw (...,) of (..., 4) quaternions: atan2 of the rotated x axis's y and x (spec 4)."""
-    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    fx = 1 - 2 * (y * y + z * z)
-    fy = 2 * (x * y + w * z)
-    return np.arctan2(fy, fx)
-
-
-def heading_direction(q: np.ndarray) -> np.ndarray:
-    """Unit xy heading direction (..., 2) of (..., 4) quaternions (f of spec 5)."""
-    yaw = heading_angle(q)
-    out = np.empty(yaw.shape + (2,), dtype=yaw.dtype)
-    out[..., 0] = np.cos(yaw)
-    out[..., 1] = np.sin(yaw)
-    return out
-
-
-def heading_quat(q: np.ndarray) -> np.ndarray:
-    """Yaw-only quaternion (..., 4) of (..., 4) quaternions (the heading rotation)."""
-    return quat_from_yaw(heading_angle(q))
-
-
-def heading_quat_inv(q: np.ndarray) -> np.ndarray:
-    """Inverse heading rotation: maps world vectors into the heading frame."""
-    return quat_from_yaw(-heading_angle(q))
-
-
-def rotate_2d(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
-    """Rotate (..., 2) vectors by `angle` (broadcast over the leading dims) about +z."""
-    c, s = np.cos(angle), np.sin(angle)
-    x, y = v[..., 0], v[..., 1]
-    out = np.empty(np.broadcast_shapes(x.shape, np.shape(c)) + (2,), dtype=np.result_type(v, c))
-    out[..., 0] = c * x - s * y
-    out[..., 1] = s * x + c * y
-    return out
 
 
 def to_heading_frame(yaw: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -300,16 +180,16 @@ def perimeter_to_world(
     Points (E, K, 3) are moved by the full pose; normals (E, K, 2) by the table's yaw only
     (they stay horizontal even when the table tilts).
     """
-    pts = np.matmul(points_local, np.swapaxes(quat_to_matrix(table_quat), -1, -2)) + table_pos[:, None, :]
-    nrm = rotate_2d(normals_local, heading_angle(table_quat)[:, None])
+    pts = np.matmul(points_local, np.swapaxes(rot.quat_to_matrix(table_quat), -1, -2)) + table_pos[:, None, :]
+    nrm = rot.rotate_2d(normals_local, rot.heading_angle(table_quat)[:, None])
     return pts, nrm
 
 
 def world_to_table_xy(xy: np.ndarray, table_pos: np.ndarray, table_quat: np.ndarray) -> np.ndarray:
     """World xy points (E, ..., 2) in the table's yaw frame (E tables), relative to its centre."""
     e = table_pos.shape[0]
-    yaw = heading_angle(table_quat).reshape((e,) + (1,) * (xy.ndim - 2))
-    return rotate_2d(xy - table_pos[:, :2].reshape((e,) + (1,) * (xy.ndim - 2) + (2,)), -yaw)
+    yaw = rot.heading_angle(table_quat).reshape((e,) + (1,) * (xy.ndim - 2))
+    return rot.rotate_2d(xy - table_pos[:, :2].reshape((e,) + (1,) * (xy.ndim - 2) + (2,)), -yaw)
 
 
 def _nearest(query: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from teamhoi import rotations as rot
 from teamhoi.sim.state import BodyState
 from teamhoi.task import geometry as geo
 
@@ -38,7 +39,7 @@ PUTDOWN_GOAL_HEIGHT = 0.78  # spec 3 / 4.3: target height during the putdown pha
 
 
 def _heading_yaw(root_quat: np.ndarray) -> np.ndarray:
-    return geo.heading_angle(geo.as_f64(root_quat))
+    return rot.heading_angle(geo.as_f64(root_quat))
 
 
 # ---- proprioception (spec 4.1) ------------------------------------------------------------------
@@ -53,11 +54,11 @@ def proprio_from_arrays(body_pos: np.ndarray, body_quat: np.ndarray, body_vel: n
         raise ValueError(f"body_pos must be (E, n, 15, 3), got {pos.shape}")
     e, n = pos.shape[:2]
     root_pos, root_quat = pos[:, :, 0], quat[:, :, 0]
-    yaw = geo.heading_angle(root_quat)[:, :, None]  # (E, n, 1) broadcast over bodies
+    yaw = rot.heading_angle(root_quat)[:, :, None]  # (E, n, 1) broadcast over bodies
     local_pos = geo.to_heading_frame(yaw, pos[:, :, 1:] - root_pos[:, :, None])  # (E, n, 14, 3)
-    heading_inv = geo.quat_from_yaw(-yaw)  # (E, n, 1, 4)
-    local_rot = geo.quat_to_tan_norm(geo.quat_mul(heading_inv, quat))  # (E, n, 15, 6)
-    local_rot[:, :, 0] = geo.quat_to_tan_norm(root_quat)  # the root's entry is global (spec 4.1)
+    heading_inv = rot.quat_about_axis(-yaw, rot.Z_AXIS)  # (E, n, 1, 4)
+    local_rot = rot.quat_to_tan_norm(rot.quat_mul(heading_inv, quat))  # (E, n, 15, 6)
+    local_rot[:, :, 0] = rot.quat_to_tan_norm(root_quat)  # the root's entry is global (spec 4.1)
     local_vel = geo.to_heading_frame(yaw, vel)
     local_ang = geo.to_heading_frame(yaw, ang)
     out = np.concatenate(
@@ -173,7 +174,7 @@ def teammate_obs(table_pos: np.ndarray, root_pos: np.ndarray, root_quat: np.ndar
     diff = root[:, None, :, :] - root[:, :, None, :]  # [e, i, j] = root_j - root_i
     offset = geo.to_heading_frame(yaw[:, :, None], diff)[..., :2]
     rel_yaw = yaw[:, None, :] - yaw[:, :, None]  # heading_j relative to heading_i
-    rel_rot = geo.quat_to_tan_norm(geo.quat_from_yaw(rel_yaw))
+    rel_rot = rot.quat_to_tan_norm(rot.quat_about_axis(rel_yaw, rot.Z_AXIS))
     out = np.concatenate([angle[..., None], offset, rel_rot], axis=-1)
     return out.astype(np.float32)
 

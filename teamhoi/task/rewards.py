@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from teamhoi import rotations as rot
 from teamhoi.task import geometry as geo
 from teamhoi.task.coverage import (
     CoverageFrame,
@@ -283,7 +284,7 @@ def derive_scene(inp: RewardInputs) -> SceneGeometry:
     near_idx, np_dist = geo.nearest_perimeter_index(root_xy, rim[..., :2])
     near_normal = geo.gather_points(nrm, near_idx)
     velocity = (root_xy - f64(inp.prev_root_pos)[..., :2]) / float(inp.dt)
-    heading = geo.heading_direction(f64(inp.root_quat))
+    heading = rot.heading_direction(f64(inp.root_quat))
     hands = f64(inp.hand_pos)
     hidx, hdist = geo.nearest_perimeter_index_3d(hands.reshape(e, n * 2, 3), rim)
     hand_near = geo.gather_points(rim, hidx).reshape(e, n, 2, 3)

@@ -85,7 +85,7 @@ def discriminator_metrics(flat: dict[str, float]) -> dict[str, float]:
 class SingleProcessTrainer:
     """Sampler + learners of one run; `iteration()` does one collect + update."""
 
-    def __init__(self, cfg: TrainConfig, quiet: bool = False):
+    def __init__(self, cfg: TrainConfig):
         from teamhoi.rl.rollout import Sampler, build_actor_critic
 
         self.cfg = cfg

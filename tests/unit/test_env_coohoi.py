@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from teamhoi import rotations as rot
 from teamhoi.task import geometry as geo
 from teamhoi.task import rewards as R
 from teamhoi.task.env import CarryEnv, EnvConfig
@@ -120,7 +121,7 @@ def test_object_observation_starts_at_the_designated_point():
     kin, table = env._kin, env._table_state
     rim, _ = geo.perimeter_to_world(env._pts_local, env._nrm_local, table.pos, table.quat)
     first = geo.gather_points(rim, env.designated_idx)  # (E, n, 3)
-    yaw = geo.heading_angle(kin.root_quat.astype(np.float64))
+    yaw = rot.heading_angle(kin.root_quat.astype(np.float64))
     local = geo.to_heading_frame(yaw, first - kin.root_pos)
     np.testing.assert_allclose(s.obs.object[..., 3:6], local, atol=1e-5)
 

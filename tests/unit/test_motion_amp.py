@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from teamhoi.motion import amp
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.formats import load_clip
 from teamhoi.sim import humanoid_spec as H
@@ -104,7 +104,7 @@ def test_features_are_heading_invariant_and_joint_features_are_the_joint_rotatio
     # right hip 6D = rotated x and z axes of Rx Ry Rz(hinges)
     hip = H.DOF_OFFSETS[6]
     q = R.hinge_xyz_to_quat(s.dof_pos[:, hip : hip + 3])
-    np.testing.assert_allclose(f[:, 13 + 6 * 6 : 13 + 6 * 7], R.tan_norm(q), atol=1e-5)
+    np.testing.assert_allclose(f[:, 13 + 6 * 6 : 13 + 6 * 7], R.quat_to_tan_norm(q), atol=1e-5)
 
 
 def test_joint_velocity_definition_is_child_frame_relative_angular_velocity():
@@ -114,4 +114,4 @@ def test_joint_velocity_definition_is_child_frame_relative_angular_velocity():
     dq = R.quat_about_axis(np.array(0.01), 2)
     q1 = R.quat_mul(dq, q0)  # rotated in the parent frame
     w = S.joint_ang_vel_from_joint_quats(q0, q1, dt=0.01)
-    np.testing.assert_allclose(w, R.quat_rotate_inv(q0, np.array([0.0, 0.0, 1.0])), atol=1e-6)
+    np.testing.assert_allclose(w, R.quat_rotate_inverse(q0, np.array([0.0, 0.0, 1.0])), atol=1e-6)

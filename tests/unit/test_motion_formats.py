@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from teamhoi.motion import ops
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import MotionError
 from teamhoi.motion.dataset import MotionDataset
@@ -32,7 +32,7 @@ def test_poselib_import_reproduces_local_rotations():
         clip = poselib.load(path)
         local = R.quat_normalize(poselib.local_rotations(path))
         ours = S.joint_quat_to_local_rot(clip.joint_quat, clip.root_quat)
-        _, ang = R.quat_to_axis_angle(R.quat_mul(R.quat_conj(local), ours))
+        _, ang = R.quat_to_axis_angle(R.quat_mul(R.quat_conjugate(local), ours))
         assert ang.max() < 1e-5, name
         assert clip.fps == 60 and clip.num_frames == local.shape[0]
 

@@ -74,7 +74,7 @@ def _sim_vs_clip_errors(clip, humanoid, every):
     vs the clip's frames, at every `every`-th frame: abs errors (frames, 125)."""
     import mujoco
 
-    from teamhoi.motion import rotations as R
+    from teamhoi import rotations as R
     from teamhoi.motion.amp import amp_frames_from_body_state, amp_frames_from_clip_sample
     from teamhoi.sim import humanoid_spec as H
     from teamhoi.sim.state import BodyState
@@ -90,7 +90,7 @@ def _sim_vs_clip_errors(clip, humanoid, every):
         humanoid.set_pose(clip.root_pos[t], clip.root_quat[t], clip.dof_pos[t])
         d.qvel[:] = 0.0
         d.qvel[root_dof : root_dof + 3] = clip.root_lin_vel[t]  # free joint: world linear
-        d.qvel[root_dof + 3 : root_dof + 6] = R.quat_rotate_inv(clip.root_quat[t], clip.root_ang_vel[t])  # local angular
+        d.qvel[root_dof + 3 : root_dof + 6] = R.quat_rotate_inverse(clip.root_quat[t], clip.root_ang_vel[t])  # local angular
         d.qvel[dof_adr] = hinge_rate[t]
         mujoco.mj_forward(m, d)
         a, v = [], []

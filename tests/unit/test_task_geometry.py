@@ -1,10 +1,11 @@
-"""Perimeter points, normals and quaternion helpers of teamhoi.task.geometry (spec 2, 4)."""
+"""Perimeter points, normals, world and heading-frame transforms of teamhoi.task.geometry (spec 2, 4)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
+from teamhoi import rotations as rot
 from teamhoi.task import geometry as geo
 
 
@@ -81,36 +82,20 @@ def test_batch_matches_single_tables():
 def test_world_transform_points_full_pose_normals_yaw_only():
     pts, nrm, _ = geo.perimeter_points("box", (2.0, 1.2))
     yaw = 0.7
-    tilt = geo.quat_mul(geo.quat_from_yaw(np.array(yaw)), np.array([np.sin(0.05), 0, 0, np.cos(0.05)]))
+    tilt = rot.quat_mul(rot.quat_about_axis(np.array(yaw), rot.Z_AXIS), np.array([np.sin(0.05), 0, 0, np.cos(0.05)]))
     pos = np.array([[1.0, -2.0, 0.85]])
     wp, wn = geo.perimeter_to_world(pts[None], nrm[None], pos, tilt[None])
-    np.testing.assert_allclose(wp[0], geo.quat_rotate(tilt[None], pts) + pos, atol=1e-12)
-    np.testing.assert_allclose(wn[0], geo.rotate_2d(nrm, np.array(yaw)), atol=1e-9)
+    np.testing.assert_allclose(wp[0], rot.quat_rotate(tilt[None], pts) + pos, atol=1e-12)
+    np.testing.assert_allclose(wn[0], rot.rotate_2d(nrm, np.array(yaw)), atol=1e-9)
     assert np.allclose(np.linalg.norm(wn, axis=-1), 1.0)
 
 
-def test_quaternion_helpers_agree_with_each_other():
+def test_heading_frame_is_the_inverse_heading_rotation():
     rng = np.random.default_rng(0)
     q = _random_quats(rng, (50,))
     v = rng.normal(size=(50, 3))
-    # rotate == matrix, inverse undoes rotate, multiplication composes
-    np.testing.assert_allclose(geo.quat_rotate(q, v), np.einsum("bij,bj->bi", geo.quat_to_matrix(q), v), atol=1e-12)
-    np.testing.assert_allclose(geo.quat_rotate_inverse(q, geo.quat_rotate(q, v)), v, atol=1e-12)
-    p = _random_quats(rng, (50,))
-    np.testing.assert_allclose(geo.quat_rotate(geo.quat_mul(q, p), v), geo.quat_rotate(q, geo.quat_rotate(p, v)), atol=1e-12)
-    # tan-norm = rotated x axis then rotated z axis
-    tn = geo.quat_to_tan_norm(q)
-    np.testing.assert_allclose(tn[:, :3], geo.quat_rotate(q, np.tile([1.0, 0, 0], (50, 1))), atol=1e-12)
-    np.testing.assert_allclose(tn[:, 3:], geo.quat_rotate(q, np.tile([0, 0, 1.0], (50, 1))), atol=1e-12)
-    # heading: yaw of the rotated x axis; the heading quaternion has that yaw only
-    fx = geo.quat_rotate(q, np.tile([1.0, 0, 0], (50, 1)))
-    np.testing.assert_allclose(geo.heading_angle(q), np.arctan2(fx[:, 1], fx[:, 0]), atol=1e-12)
-    hq = geo.heading_quat(q)
-    np.testing.assert_allclose(hq[:, :2], 0.0, atol=1e-12)
-    np.testing.assert_allclose(geo.heading_angle(hq), geo.heading_angle(q), atol=1e-12)
-    # heading frame = inverse heading rotation
-    np.testing.assert_allclose(geo.to_heading_frame(geo.heading_angle(q), v),
-                               geo.quat_rotate(geo.heading_quat_inv(q), v), atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(geo.to_heading_frame(rot.heading_angle(q), v),
+                               rot.quat_rotate(rot.heading_quat_inv(q), v), atol=1e-12)  # fmt: skip
 
 
 def test_nearest_point_by_xy_and_3d():

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from teamhoi import rotations as rot
 from teamhoi.sim.state import BodyState
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as O
@@ -23,19 +24,19 @@ def test_proprio_layout_hand_worked():
     rng = np.random.default_rng(0)
     s = _body_state(rng, 1, 1)
     yaw = np.pi / 2  # root faces +y: world +y is local +x, world -x is local +y
-    s.body_quat[0, 0, 0] = geo.quat_from_yaw(np.array(yaw))
+    s.body_quat[0, 0, 0] = rot.quat_about_axis(np.array(yaw), rot.Z_AXIS)
     s.body_pos[0, 0, 0] = [1.0, 2.0, 0.9]
     s.body_pos[0, 0, 1] = [1.0, 3.0, 1.1]  # body 1: 1 m along world +y, 0.2 m up
-    s.body_quat[0, 0, 1] = geo.quat_from_yaw(np.array(yaw + 0.3))
+    s.body_quat[0, 0, 1] = rot.quat_about_axis(np.array(yaw + 0.3), rot.Z_AXIS)
     s.body_lin_vel[0, 0, 0] = [-2.0, 0.0, 0.5]
     s.body_ang_vel[0, 0, 14] = [0.0, 0.0, 1.5]
     p = O.proprio(s)[0, 0]
     assert p.shape == (O.PROPRIO_DIM,) and p.dtype == np.float32
     np.testing.assert_allclose(p[0], 0.9, atol=1e-6)  # root height
     np.testing.assert_allclose(p[1:4], [1.0, 0.0, 0.2], atol=1e-6)  # body 1 relative to root
-    rot = p[43:133].reshape(15, 6)
-    np.testing.assert_allclose(rot[0], geo.quat_to_tan_norm(s.body_quat[0, 0, 0]), atol=1e-6)  # global root
-    np.testing.assert_allclose(rot[1], geo.quat_to_tan_norm(geo.quat_from_yaw(np.array(0.3))), atol=1e-6)
+    rot6 = p[43:133].reshape(15, 6)
+    np.testing.assert_allclose(rot6[0], rot.quat_to_tan_norm(s.body_quat[0, 0, 0]), atol=1e-6)  # global root
+    np.testing.assert_allclose(rot6[1], rot.quat_to_tan_norm(rot.quat_about_axis(np.array(0.3), rot.Z_AXIS)), atol=1e-6)
     np.testing.assert_allclose(p[133:136], [0.0, 2.0, 0.5], atol=1e-6)  # root velocity, local
     np.testing.assert_allclose(p[178 + 14 * 3 : 178 + 15 * 3], [0.0, 0.0, 1.5], atol=1e-6)
 
@@ -44,11 +45,11 @@ def test_proprio_is_invariant_to_yaw_and_position_except_the_root_rotation():
     rng = np.random.default_rng(1)
     s = _body_state(rng, 2, 3)
     p0 = O.proprio(s)
-    rot = geo.quat_from_yaw(np.array(1.1))
+    turn = rot.quat_about_axis(np.array(1.1), rot.Z_AXIS)
     moved = BodyState(
-        body_pos=geo.quat_rotate(rot, s.body_pos) + np.array([3.0, -1.0, 0.0]),
-        body_quat=geo.quat_mul(np.broadcast_to(rot, s.body_quat.shape), s.body_quat),
-        body_lin_vel=geo.quat_rotate(rot, s.body_lin_vel), body_ang_vel=geo.quat_rotate(rot, s.body_ang_vel),
+        body_pos=rot.quat_rotate(turn, s.body_pos) + np.array([3.0, -1.0, 0.0]),
+        body_quat=rot.quat_mul(np.broadcast_to(turn, s.body_quat.shape), s.body_quat),
+        body_lin_vel=rot.quat_rotate(turn, s.body_lin_vel), body_ang_vel=rot.quat_rotate(turn, s.body_ang_vel),
         dof_pos=s.dof_pos, dof_vel=s.dof_vel,
     )  # fmt: skip
     p1 = O.proprio(moved)
@@ -60,10 +61,10 @@ def test_proprio_is_invariant_to_yaw_and_position_except_the_root_rotation():
 def _table_scene(n: int, rng: np.random.Generator):
     pts, nrm, _ = geo.perimeter_points("box", (2.0, 1.2))
     table_pos = np.array([[0.5, -0.3, 0.85]])
-    table_quat = geo.quat_from_yaw(np.array([0.4]))
+    table_quat = rot.quat_about_axis(np.array([0.4]), rot.Z_AXIS)
     rim, _ = geo.perimeter_to_world(pts[None], nrm[None], table_pos, table_quat)
     root = np.concatenate([rng.uniform(-3, 3, size=(1, n, 2)), np.full((1, n, 1), 0.9)], -1)
-    quat = geo.quat_from_yaw(rng.uniform(-np.pi, np.pi, size=(1, n)))
+    quat = rot.quat_about_axis(rng.uniform(-np.pi, np.pi, size=(1, n)), rot.Z_AXIS)
     hands = root[:, :, None, :] + rng.normal(scale=0.3, size=(1, n, 2, 3))
     return table_pos, rim, root, quat, hands
 
@@ -73,7 +74,7 @@ def test_object_obs_rolls_nearest_point_first_then_counter_clockwise():
     table_pos, rim, root, quat, hands = _table_scene(3, rng)
     obj = O.object_obs(table_pos, rim, root, quat, hands)
     assert obj.shape == (1, 3, O.OBJECT_DIM)
-    yaw = geo.heading_angle(quat)
+    yaw = rot.heading_angle(quat)
     for i in range(3):
         local = geo.to_heading_frame(np.full(64, yaw[0, i]), rim[0] - root[0, i])
         near = int(np.argmin(np.linalg.norm(rim[0] - root[0, i], axis=-1)))
@@ -90,7 +91,7 @@ def test_object_obs_rolls_nearest_point_first_then_counter_clockwise():
 def test_goal_obs_before_and_during_putdown():
     table_pos = np.array([[1.0, 1.0, 0.85]] * 2)
     target = np.array([[4.0, 5.0, 0.94]] * 2)
-    quat = geo.quat_from_yaw(np.array([[np.pi / 2], [np.pi / 2]]))
+    quat = rot.quat_about_axis(np.array([[np.pi / 2], [np.pi / 2]]), rot.Z_AXIS)
     hands = np.array([[[[0, 0, 0.7], [0, 0, 0.9]]]] * 2)
     g = O.goal_obs(table_pos, target, np.array([False, True]), quat, hands)
     # (3, 4) in world -> heading pi/2: local x = world y, local y = -world x
@@ -102,7 +103,7 @@ def test_teammate_obs_blocks_and_layouts():
     # two agents on opposite sides of the table, facing it
     table_pos = np.array([[0.0, 0.0, 0.85]])
     root = np.array([[[2.0, 0.0, 0.9], [-2.0, 0.0, 0.9], [0.0, 2.0, 0.9]]])
-    quat = geo.quat_from_yaw(np.array([[np.pi, 0.0, -np.pi / 2]]))
+    quat = rot.quat_about_axis(np.array([[np.pi, 0.0, -np.pi / 2]]), rot.Z_AXIS)
     tm = O.teammate_obs(table_pos, root, quat)
     assert tm.shape == (1, 3, 3, O.TEAMMATE_DIM)
     identity = [0, 0, 0, 1, 0, 0, 0, 0, 1]
@@ -111,7 +112,7 @@ def test_teammate_obs_blocks_and_layouts():
     np.testing.assert_allclose(abs(tm[0, 0, 1, 0]), np.pi, atol=1e-6)  # opposite: angle pi
     np.testing.assert_allclose(tm[0, 0, 2, 0], np.pi / 2, atol=1e-6)  # agent 2 is 90 deg ccw of 0
     np.testing.assert_allclose(tm[0, 0, 1, 1:3], [4.0, 0.0], atol=1e-5)  # 4 m straight ahead of agent 0
-    np.testing.assert_allclose(tm[0, 0, 1, 3:9], geo.quat_to_tan_norm(geo.quat_from_yaw(np.array(-np.pi))), atol=1e-6)
+    np.testing.assert_allclose(tm[0, 0, 1, 3:9], rot.quat_to_tan_norm(rot.quat_about_axis(np.array(-np.pi), rot.Z_AXIS)), atol=1e-6)
     dropped = O.drop_self(tm)
     assert dropped.shape == (1, 3, 2, 9)
     np.testing.assert_array_equal(dropped[0, 1], tm[0, 1, [0, 2]])

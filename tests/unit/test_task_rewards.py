@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from teamhoi import rotations as rot
 from teamhoi.task import geometry as geo
 from teamhoi.task import rewards as R
 from teamhoi.task.rewards import RewardInputs, RewardWeights, compute_rewards
@@ -24,7 +25,7 @@ def _scene(kind: str, size: tuple[float, float], root_xy, yaw=None, hands=None, 
     prev = root.copy() if prev_xy is None else np.concatenate([np.asarray(prev_xy, float).reshape(n, 2), np.full((n, 1), 0.9)], 1)[None]
     if yaw is None:  # face the table centre
         yaw = np.arctan2(-root_xy[:, 1], -root_xy[:, 0])
-    quat = geo.quat_from_yaw(np.asarray(yaw, dtype=np.float64).reshape(n))[None]
+    quat = rot.quat_about_axis(np.asarray(yaw, dtype=np.float64).reshape(n), rot.Z_AXIS)[None]
     if hands is None:  # hands far from the table, 0.5 m apart, level
         hands = np.stack([root[0] + [0, 0.25, 0.0], root[0] + [0, -0.25, 0.0]], axis=1)
         hands = hands + np.array([0, 0, 5.0])  # well away from the rim
@@ -32,7 +33,7 @@ def _scene(kind: str, size: tuple[float, float], root_xy, yaw=None, hands=None, 
         table_kind=np.array([geo.table_kind_code(kind)]),
         table_size=np.array([size], dtype=np.float64),
         table_pos=np.array([[0.0, 0.0, table_z]]),
-        table_quat=geo.quat_from_yaw(np.array([table_yaw])),
+        table_quat=rot.quat_about_axis(np.array([table_yaw]), rot.Z_AXIS),
         root_pos=root, prev_root_pos=prev, root_quat=quat,
         hand_pos=np.asarray(hands, dtype=np.float64).reshape(1, n, 2, 3),
         target_pos=np.array([target], dtype=np.float64), putdown=np.array([putdown]), dt=DT,
@@ -319,9 +320,9 @@ def test_rotated_table_gives_the_same_rewards():
     xy = _outside("box", size, [3, 20, 41]) + rng.normal(scale=0.2, size=(3, 2))
     base = _scene("box", size, xy, yaw=rng.uniform(-3, 3, 3))
     a = 0.9
-    rot = _scene("box", size, geo.rotate_2d(xy, np.array(a)), yaw=geo.heading_angle(base.root_quat[0]) + a,
-                 table_yaw=a, target=tuple(geo.rotate_2d(base.target_pos[0, :2], np.array(a))) + (0.94,))  # fmt: skip
-    t0, t1 = compute_rewards(base, RewardWeights()), compute_rewards(rot, RewardWeights())
+    turned = _scene("box", size, rot.rotate_2d(xy, np.array(a)), yaw=rot.heading_angle(base.root_quat[0]) + a,
+                    table_yaw=a, target=tuple(rot.rotate_2d(base.target_pos[0, :2], np.array(a))) + (0.94,))  # fmt: skip
+    t0, t1 = compute_rewards(base, RewardWeights()), compute_rewards(turned, RewardWeights())
     for name in R.TERM_NAMES + ("total", "np_dist"):
         np.testing.assert_allclose(getattr(t1, name), getattr(t0, name), atol=1e-5, err_msg=name)
 

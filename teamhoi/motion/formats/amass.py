@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import Clip, MotionError
 from teamhoi.sim import humanoid_spec as H
@@ -111,8 +111,8 @@ def smpl_to_clip(poses: np.ndarray, trans: np.ndarray, fps: float, subject_leg_l
     aa = poses[:, : 3 * len(SMPL_BODY_JOINTS)].reshape(T, len(SMPL_BODY_JOINTS), 3)
     c_quat = R.matrix_to_quat(C_SMPL_TO_OURS)
     local = R.exp_map_to_quat(aa)  # (T, 22, 4) in SMPL axes
-    local_ours = R.quat_mul(R.quat_mul(c_quat, local), R.quat_conj(c_quat))  # C L C^T
-    root_quat = R.quat_mul(R.exp_map_to_quat(aa[:, 0]), R.quat_conj(c_quat))  # G C^T
+    local_ours = R.quat_mul(R.quat_mul(c_quat, local), R.quat_conjugate(c_quat))  # C L C^T
+    root_quat = R.quat_mul(R.exp_map_to_quat(aa[:, 0]), R.quat_conjugate(c_quat))  # G C^T
     joint_quat = np.empty((T, S.NUM_JOINTS, 4))
     for j, spec in enumerate(H.JOINTS):
         q = R.quat_identity((T,))
@@ -120,7 +120,7 @@ def smpl_to_clip(poses: np.ndarray, trans: np.ndarray, fps: float, subject_leg_l
             q = R.quat_mul(q, local_ours[:, _J[smpl_name]])
         b = S.JOINT_BODY_IDS[j]
         p = H.BODY_PARENTS[b]
-        joint_quat[:, j] = R.quat_mul(R.quat_mul(R.quat_conj(REST_ALIGNMENT[p]), q), REST_ALIGNMENT[b])
+        joint_quat[:, j] = R.quat_mul(R.quat_mul(R.quat_conjugate(REST_ALIGNMENT[p]), q), REST_ALIGNMENT[b])
     S.warn_one_dof_residual(joint_quat, where)
     scale = OUR_LEG_LENGTH / subject_leg_length
     clip = Clip(fps=fps, root_pos=trans * scale, root_quat=root_quat, dof_pos=S.joint_quat_to_dof(joint_quat), name=name, source=source)

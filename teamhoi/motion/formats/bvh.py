@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import Clip, MotionError
 from teamhoi.sim import humanoid_spec as H
@@ -262,7 +262,7 @@ def load(path: str | Path, mapping: str | Path | BvhMapping | None = None) -> Cl
     c_q = R.matrix_to_quat(C)
     D = m.rest_quats()
     F = data.frames.shape[0]
-    conv = lambda q: R.quat_mul(R.quat_mul(c_q, q), R.quat_conj(c_q))  # noqa: E731  C L C^T
+    conv = lambda q: R.quat_mul(R.quat_mul(c_q, q), R.quat_conjugate(c_q))  # noqa: E731  C L C^T
     root_quat = R.quat_mul(conv(rots[:, 0]), D[0])
     joint_quat = np.empty((F, S.NUM_JOINTS, 4))
     for j, spec in enumerate(H.JOINTS):
@@ -270,7 +270,7 @@ def load(path: str | Path, mapping: str | Path | BvhMapping | None = None) -> Cl
         for bi in idx[spec.name]:
             q = R.quat_mul(q, rots[:, bi])
         b = S.JOINT_BODY_IDS[j]
-        joint_quat[:, j] = R.quat_mul(R.quat_mul(R.quat_conj(D[H.BODY_PARENTS[b]]), conv(q)), D[b])
+        joint_quat[:, j] = R.quat_mul(R.quat_mul(R.quat_conjugate(D[H.BODY_PARENTS[b]]), conv(q)), D[b])
     S.warn_one_dof_residual(joint_quat, str(path))
     pos = (root_pos + data.joints[0].offset) @ C.T * m.scale
     fps = 1.0 / data.frame_time

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from teamhoi.motion import rotations as R
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import Clip, MotionError, world_angular_velocity
 from teamhoi.sim import humanoid_spec as H

@@ -1,10 +1,22 @@
-"""Vectorised rotation helpers (numpy, quaternions stored (x, y, z, w) as in the spec).
+"""Quaternion and rotation helpers of the whole project (numpy; quaternions (x, y, z, w)).
 
-Every function accepts arbitrary leading batch dimensions and works in float64 internally
-when given float64 (callers cast to float32 at the feature boundary). The hinge helpers
-encode the MuJoCo convention used by our humanoid (spec 6): a 3-DoF joint is three hinges
-about the parent-aligned x, y, z axes in sequence, so the joint rotation is
-R = Rx(a) @ Ry(b) @ Rz(c) (intrinsic x-y-z), and `quat_to_hinge_xyz` is its exact inverse.
+The one home of every generic rotation helper: sim, task and motion all import from here, so
+this module imports nothing from the rest of teamhoi (it must stay a leaf).
+
+Conventions:
+- Quaternions are stored (x, y, z, w) as in the spec (MuJoCo's (w, x, y, z) is converted at
+  the sim boundary, teamhoi.sim.humanoid.wxyz_to_xyzw). Every function takes arbitrary leading
+  batch dimensions; the last axis holds the quaternion (4), the vector (3) or the 2D vector (2).
+- Precision: the arithmetic helpers compute in the dtype they are given (callers cast to
+  float64 where thresholds or long chains need it, and back to float32 at the feature
+  boundary); the constructors from angles / axes / matrices return float64.
+- Speed: the hot helpers (quat_mul, cross, quat_to_matrix, quat_to_tan_norm, heading_angle)
+  fill one preallocated array component by component. np.stack / np.cross have a fixed cost
+  that dominates for the small batches of an environment step; the products and sums are
+  the same, so the results are too.
+- Hinges: a 3-DoF joint of our humanoid (spec 6) is three MuJoCo hinges about the
+  parent-aligned x, y, z axes in sequence, so the joint rotation is R = Rx(a) @ Ry(b) @ Rz(c)
+  (intrinsic x-y-z); `quat_to_hinge_xyz` is the exact inverse of `hinge_xyz_to_quat`.
 """
 
 from __future__ import annotations
@@ -12,6 +24,12 @@ from __future__ import annotations
 import numpy as np
 
 _EPS = 1e-9
+
+# Axis indices for `quat_about_axis`.
+X_AXIS, Y_AXIS, Z_AXIS = 0, 1, 2
+
+
+# ---- basic algebra ----------------------------------------------------------------------------
 
 
 def quat_identity(shape: tuple[int, ...] = (), dtype=np.float64) -> np.ndarray:
@@ -24,18 +42,22 @@ def quat_normalize(q: np.ndarray) -> np.ndarray:
     return q / np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), _EPS)
 
 
-def quat_conj(q: np.ndarray) -> np.ndarray:
-    """Conjugate = inverse for unit quaternions."""
-    out = q.copy()
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    """Conjugate (= inverse for unit quaternions) of (..., 4) quaternions."""
+    out = np.array(q, copy=True)
     out[..., :3] = -out[..., :3]
     return out
 
 
+def quat_canonical(q: np.ndarray) -> np.ndarray:
+    """The representative with w >= 0 (q and -q are the same rotation)."""
+    return np.where(q[..., 3:4] < 0.0, -q, q)
+
+
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product a * b (apply b first, then a)."""
+    """Hamilton product a * b of (..., 4) quaternions (apply b first, then a)."""
     ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    # filled in place: np.stack of the four components costs more than the arithmetic here
     out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
     out[..., 0] = aw * bx + ax * bw + ay * bz - az * by
     out[..., 1] = aw * by - ax * bz + ay * bw + az * bx
@@ -44,33 +66,30 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product on the last axis (faster than np.cross for large batches)."""
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis, componentwise (np.cross has a large fixed cost for the small
+    arrays of an environment step; the products and differences are the same)."""
     out = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.result_type(a, b))
-    out[..., 0] = ay * bz - az * by
-    out[..., 1] = az * bx - ax * bz
-    out[..., 2] = ax * by - ay * bx
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
     return out
 
 
 def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v (..., 3) by unit quaternions q (..., 4)."""
-    u = q[..., :3]
+    """Rotate (..., 3) vectors by (..., 4) unit quaternions: v' = q v q^-1."""
+    qv = q[..., :3]
     w = q[..., 3:4]
-    t = 2.0 * _cross(u, v)
-    return v + w * t + _cross(u, t)
+    t = 2.0 * cross(qv, v)
+    return v + w * t + cross(qv, t)
 
 
-def quat_rotate_inv(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate v by the inverse of q (world -> frame of q)."""
-    return quat_rotate(quat_conj(q), v)
+def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate (..., 3) vectors by the inverse of q (world -> frame of q)."""
+    return quat_rotate(quat_conjugate(q), v)
 
 
-def quat_canonical(q: np.ndarray) -> np.ndarray:
-    """The representative with w >= 0 (q and -q are the same rotation)."""
-    return np.where(q[..., 3:4] < 0.0, -q, q)
+# ---- axis-angle, exponential map, matrices, slerp ---------------------------------------------
 
 
 def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -81,7 +100,9 @@ def quat_from_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
 
 
 def quat_about_axis(angle: np.ndarray, axis_index: int) -> np.ndarray:
-    """Rotation by `angle` about the unit axis x (0), y (1) or z (2)."""
+    """Rotation by `angle` (..., radians) about the unit axis x (0), y (1) or z (2); float64.
+
+    `quat_about_axis(yaw, Z_AXIS)` is the yaw-only (heading) rotation."""
     angle = np.asarray(angle, dtype=np.float64)
     q = np.zeros(angle.shape + (4,), dtype=np.float64)
     q[..., axis_index] = np.sin(0.5 * angle)
@@ -112,16 +133,19 @@ def exp_map_to_quat(v: np.ndarray) -> np.ndarray:
 
 
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    q = quat_normalize(q)
-    x, y, z, w = np.moveaxis(q, -1, 0)
-    return np.stack(
-        (
-            np.stack((1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)), axis=-1),
-            np.stack((2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)), axis=-1),
-            np.stack((2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)), axis=-1),
-        ),
-        axis=-2,
-    )
+    """Rotation matrices (..., 3, 3) of (..., 4) UNIT quaternions (normalise first otherwise)."""
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    m = np.empty(q.shape[:-1] + (3, 3), dtype=np.result_type(q, 1.0))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - w * z)
+    m[..., 0, 2] = 2 * (x * z + w * y)
+    m[..., 1, 0] = 2 * (x * y + w * z)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - w * x)
+    m[..., 2, 0] = 2 * (x * z - w * y)
+    m[..., 2, 1] = 2 * (y * z + w * x)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
 
 
 def matrix_to_quat(m: np.ndarray) -> np.ndarray:
@@ -163,35 +187,70 @@ def quat_slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
     return quat_normalize(w0 * q0 + w1 * q1)
 
 
-def tan_norm(q: np.ndarray) -> np.ndarray:
-    """6D 'tangent-normal' rotation feature: R(1,0,0) followed by R(0,0,1) (spec 4), i.e. the
-    first and third columns of the rotation matrix of the unit quaternion q."""
+# ---- observation features and heading (spec 4, 5, 6) ------------------------------------------
+
+
+def quat_to_tan_norm(q: np.ndarray) -> np.ndarray:
+    """6D "tangent-normal" rotation features (spec 4): R(1,0,0) followed by R(0,0,1), i.e.
+    columns 0 and 2 of the rotation matrix of the unit quaternion q, written out (faster than
+    two quat_rotate calls)."""
     x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     out = np.empty(q.shape[:-1] + (6,), dtype=np.result_type(q, 1.0))
     out[..., 0] = 1 - 2 * (y * y + z * z)
-    out[..., 1] = 2 * (x * y + z * w)
-    out[..., 2] = 2 * (x * z - y * w)
-    out[..., 3] = 2 * (x * z + y * w)
-    out[..., 4] = 2 * (y * z - x * w)
+    out[..., 1] = 2 * (x * y + w * z)
+    out[..., 2] = 2 * (x * z - w * y)
+    out[..., 3] = 2 * (x * z + w * y)
+    out[..., 4] = 2 * (y * z - w * x)
     out[..., 5] = 1 - 2 * (x * x + y * y)
     return out
 
 
 def heading_angle(q: np.ndarray) -> np.ndarray:
-    """Yaw = atan2 of the rotated x axis's y and x components (spec 4)."""
-    x_axis = quat_rotate(q, np.broadcast_to(np.array([1.0, 0.0, 0.0]), q.shape[:-1] + (3,)))
-    return np.arctan2(x_axis[..., 1], x_axis[..., 0])
+    """Yaw (...,) of (..., 4) quaternions: atan2 of the rotated x axis's y and x (spec 4).
+
+    The rotated x axis is column 0 of the rotation matrix, written out (the same numbers as
+    quat_rotate(q, (1, 0, 0)) at a fraction of the cost)."""
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    fx = 1 - 2 * (y * y + z * z)
+    fy = 2 * (x * y + w * z)
+    return np.arctan2(fy, fx)
+
+
+def heading_direction(q: np.ndarray) -> np.ndarray:
+    """Unit xy heading direction (..., 2) of (..., 4) quaternions (f of spec 5)."""
+    yaw = heading_angle(q)
+    out = np.empty(yaw.shape + (2,), dtype=yaw.dtype)
+    out[..., 0] = np.cos(yaw)
+    out[..., 1] = np.sin(yaw)
+    return out
 
 
 def heading_quat(q: np.ndarray) -> np.ndarray:
-    return quat_about_axis(heading_angle(q), 2)
+    """Yaw-only quaternion (..., 4) of (..., 4) quaternions (the heading rotation), float64."""
+    return quat_about_axis(heading_angle(q), Z_AXIS)
 
 
 def heading_quat_inv(q: np.ndarray) -> np.ndarray:
-    return quat_about_axis(-heading_angle(q), 2)
+    """Inverse heading rotation (float64): maps world vectors into the heading frame."""
+    return quat_about_axis(-heading_angle(q), Z_AXIS)
 
 
-# ---- hinge decomposition (MuJoCo's three hinges x, y, z in sequence) -------------------------
+def rotate_2d(v: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Rotate (..., 2) vectors by `angle` (broadcast over the leading dims) about +z."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = v[..., 0], v[..., 1]
+    out = np.empty(np.broadcast_shapes(x.shape, np.shape(c)) + (2,), dtype=np.result_type(v, c))
+    out[..., 0] = c * x - s * y
+    out[..., 1] = s * x + c * y
+    return out
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angle(s) wrapped to [-pi, pi)."""
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+# ---- hinge decomposition (MuJoCo's three hinges x, y, z in sequence) ---------------------------
 
 
 def hinge_xyz_to_quat(angles: np.ndarray) -> np.ndarray:
@@ -201,9 +260,9 @@ def hinge_xyz_to_quat(angles: np.ndarray) -> np.ndarray:
     axis in the frame left by the previous ones, so hinges x, y, z give exactly this product.
     """
     angles = np.asarray(angles, dtype=np.float64)
-    qx = quat_about_axis(angles[..., 0], 0)
-    qy = quat_about_axis(angles[..., 1], 1)
-    qz = quat_about_axis(angles[..., 2], 2)
+    qx = quat_about_axis(angles[..., 0], X_AXIS)
+    qy = quat_about_axis(angles[..., 1], Y_AXIS)
+    qz = quat_about_axis(angles[..., 2], Z_AXIS)
     return quat_mul(quat_mul(qx, qy), qz)
 
 
@@ -214,7 +273,7 @@ def quat_to_hinge_xyz(q: np.ndarray) -> np.ndarray:
     R[0,1] = -cos b sin c, R[0,0] = cos b cos c. At the gimbal lock (cos b ~ 0) a and c are
     not separable; we put the whole twist in a (c = 0), a valid exact solution.
     """
-    m = quat_to_matrix(q)
+    m = quat_to_matrix(quat_normalize(q))  # callers pass joint rotations of any norm
     sb = np.clip(m[..., 0, 2], -1.0, 1.0)
     b = np.arcsin(sb)
     cb = np.sqrt(np.maximum(0.0, 1.0 - sb * sb))
@@ -232,7 +291,3 @@ def quat_y_angle(q: np.ndarray) -> np.ndarray:
     """
     axis, angle = quat_to_axis_angle(q)
     return angle * axis[..., 1]
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
