@@ -33,9 +33,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from teamhoi.config import ConfigError
+
     parser = build_parser()
     args = parser.parse_args(argv)
-    code = args._run(args)
+    try:
+        code = args._run(args)
+    except ConfigError as e:
+        # A bad preset, YAML or --set value: one clear line naming the field, no traceback.
+        print(f"teamhoi {args.command}: config error: {e}", file=sys.stderr)
+        return 2
     return int(code or 0)
 
 

@@ -100,6 +100,15 @@ class EnvGroupsConfig:
                                      "so resets spread over time (IsaacGym practice); otherwise every "
                                      "environment resets together and each iteration's batch holds one "
                                      "phase of the episode (e.g. only the approach)")
+    task_variant: str = _f("teamhoi", choices=("teamhoi", "coohoi_star"),
+                           help="task rewards/observations: 'teamhoi' (spec 5) or 'coohoi_star' (spec 11: fixed "
+                                "contact point per agent, approach-angle reward instead of formation and walking "
+                                "position)")
+    table_leg_friction: float | None = _f(None, min=0.0, max=10.0,
+                                          help="friction of the table legs; null = spec 1 (1.0); 0 = frictionless "
+                                               "(CooHOI* stage 1, spec 11)")
+    table_mass_scale: float = _f(1.0, min=0.01, max=100.0,
+                                 help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)")
     eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=16,
                                     help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
 
@@ -358,6 +367,11 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
     if n.max_team_size < largest:
         raise ConfigError(f"network.max_team_size: {n.max_team_size} is smaller than the largest "
                           f"trained/evaluated team size {largest}; allowed range [{largest}, 64]")
+    # CooHOI* (spec 11) has no teammate tokens, so its network must not be asked to read
+    # formation cues, and the TeamHOI network gets the TeamHOI task: the two go together.
+    if (n.architecture == "coohoi_star") != (e.task_variant == "coohoi_star"):
+        raise ConfigError(f"envs.task_variant: {e.task_variant!r} does not match network.architecture="
+                          f"{n.architecture!r}; allowed: both 'coohoi_star' (spec 11) or both 'teamhoi'")
     if e.body == "mover" and a.enabled:
         raise ConfigError("amp.enabled: True is not allowed with envs.body='mover' (the mover has no AMP "
                           "features); allowed values: False")
@@ -512,6 +526,7 @@ def _preset_coohoi(n: int) -> TrainConfig:
     cfg.preset = f"coohoi_star_{n}"
     cfg.envs.envs_per_group = max(64, 512 // n)
     cfg.network.architecture = "coohoi_star"
+    cfg.envs.task_variant = "coohoi_star"
     cfg.network.max_team_size = n
     cfg.output_dir = f"runs/coohoi_star_{n}"
     return cfg

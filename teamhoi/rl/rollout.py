@@ -96,7 +96,9 @@ class Sampler:
         ep_len = cfg.envs.episode_length if episode_length is None else episode_length
         self.envs = [
             CarryEnv(EnvConfig(team_size=g.team_size, table=g.table, stage=cfg.envs.stage, num_envs=g.num_envs,
-                               body=cfg.envs.body, seed=env_seed(base_seed, actor_index, i), episode_length=ep_len))
+                               body=cfg.envs.body, seed=env_seed(base_seed, actor_index, i), episode_length=ep_len,
+                               task_variant=cfg.envs.task_variant, table_leg_friction=cfg.envs.table_leg_friction,
+                               table_mass_scale=cfg.envs.table_mass_scale))
             for i, g in enumerate(self.groups)
         ]
         if cfg.envs.reward_weights is not None:
