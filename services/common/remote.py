@@ -13,18 +13,9 @@ from dataclasses import dataclass
 
 import grpc
 
+from services.common.chunk_service import Counters
 from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
 from services.common.proto import service_pb2, service_pb2_grpc
-
-
-@dataclass
-class RemoteCounters:
-    accepted: int = 0
-    duplicate: int = 0
-    stale: int = 0
-    invalid: int = 0
-    samples: int = 0
-    updates: int = 0
 
 
 @dataclass
@@ -42,7 +33,7 @@ class RemoteService:
         self._channel = grpc.insecure_channel(address, options=channel_options(max_message_bytes))
         stub_cls = service_pb2_grpc.LearnerStub if name == "learner" else service_pb2_grpc.DiscriminatorStub
         self._stub = stub_cls(self._channel)
-        self.counters = RemoteCounters()
+        self.counters = Counters()
         self.version = 0
         self.stats_history: list[dict[str, float]] = []
         self.failed: BaseException | None = None
@@ -62,7 +53,7 @@ class RemoteService:
             if len(st.history_json) == 0 or len(self.stats_history) >= st.updates:
                 break
         self.version = int(st.version)
-        self.counters = RemoteCounters(st.chunks_accepted, st.chunks_duplicate, st.chunks_stale, st.chunks_invalid,
+        self.counters = Counters(st.chunks_accepted, st.chunks_duplicate, st.chunks_stale, st.chunks_invalid,
                                        st.samples, st.updates)
         self.metrics_server = _Port(int(st.metrics_port))
         if not st.healthy:
