@@ -111,6 +111,10 @@ class EnvGroupsConfig:
                                  help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)")
     eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=16,
                                     help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
+    spawn_radius: list[float] = _f(factory=lambda: [8.0, 8.0], item_min=0.0, item_max=100.0,
+                                   help="TRAINING spawn distance from the table centre [lo, hi] in m, each "
+                                        "agent's uniform in it; [8, 8] = spec 3's circle. Nearer spawns are a "
+                                        "curriculum choice; evaluation always spawns on spec 3's 8 m circle")
 
 
 @dataclass
@@ -361,6 +365,16 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if t not in known:
             raise ConfigError(f"envs.tables[{i}]: {t!r} is not allowed; allowed values (assets/tables/*.yaml): "
                               + ", ".join(known))
+    if len(e.spawn_radius) != 2 or e.spawn_radius[0] > e.spawn_radius[1]:
+        raise ConfigError(f"envs.spawn_radius: {e.spawn_radius} must be [lo, hi] with lo <= hi (m)")
+    from teamhoi.task.env import MIN_SPAWN_CLEARANCE, table_circumradius  # numpy + mujoco only
+    from teamhoi.sim.tables import load_table
+
+    for t in e.tables:
+        nearest = table_circumradius(load_table(t)) + MIN_SPAWN_CLEARANCE
+        if e.spawn_radius[0] < nearest:
+            raise ConfigError(f"envs.spawn_radius: lo {e.spawn_radius[0]} m is too near table {t!r}; allowed "
+                              f"range [{nearest:.2f}, 100] (circumradius + {MIN_SPAWN_CLEARANCE} m)")
     if n.token_dim % n.heads:
         raise ConfigError(f"network.heads: {n.heads} must divide network.token_dim={n.token_dim}")
     largest = max(e.team_sizes + e.eval_team_sizes)

@@ -86,7 +86,8 @@ class Sampler:
     """
 
     def __init__(self, cfg: TrainConfig, actor_index: int = 0, team_sizes: list[int] | None = None,
-                 num_envs: int | None = None, episode_length: int | None = None, seed: int | None = None):
+                 num_envs: int | None = None, episode_length: int | None = None, seed: int | None = None,
+                 spawn_radius: tuple[float, float] | None = None):
         from teamhoi.task.env import CarryEnv, EnvConfig
 
         self.cfg = cfg
@@ -94,11 +95,12 @@ class Sampler:
         base_seed = cfg.seed if seed is None else seed
         self.groups = group_specs(cfg, team_sizes, num_envs)
         ep_len = cfg.envs.episode_length if episode_length is None else episode_length
+        spawn = tuple(cfg.envs.spawn_radius) if spawn_radius is None else tuple(spawn_radius)
         self.envs = [
             CarryEnv(EnvConfig(team_size=g.team_size, table=g.table, stage=cfg.envs.stage, num_envs=g.num_envs,
                                body=cfg.envs.body, seed=env_seed(base_seed, actor_index, i), episode_length=ep_len,
                                task_variant=cfg.envs.task_variant, table_leg_friction=cfg.envs.table_leg_friction,
-                               table_mass_scale=cfg.envs.table_mass_scale))
+                               table_mass_scale=cfg.envs.table_mass_scale, spawn_radius=spawn))
             for i, g in enumerate(self.groups)
         ]
         if cfg.envs.reward_weights is not None:

@@ -152,3 +152,31 @@ def best_even_formation(kind: str | int, size: tuple[float, float], n: int, *,
     scores = formation_scores(pts, nrm, span, starts)
     best = int(np.argmax(scores))
     return FormationBest(float(scores[best]), tuple(sorted(int(v) for v in starts[best])), False, len(starts))
+
+
+def best_rotation_blind_formation(kind: str | int, size: tuple[float, float], n: int, *,
+                                  k: int = geo.NUM_PERIMETER_POINTS, max_team_size: int = 3) -> FormationBest:  # fmt: skip
+    """Best team-mean r_form a policy can EXPECT on a round table when it cannot see the
+    table's yaw: the best relative placement, averaged over all k rotations of it.
+
+    Why: r_cov measures along the table's own x and y axes, but on a round table nothing of
+    spec 4's observations shows where those axes are (the 64 perimeter points are rolled to
+    start at the point nearest the agent, so rotating the whole scene by one point spacing
+    leaves every observation unchanged; teammate and goal cues are relative; the table's yaw
+    at reset is 0 and spawn angles are uniform). A memoryless policy therefore places its team
+    at a uniformly random rotation, whatever it learned. Exhaustive over the relative
+    placements (first agent at index 0); n <= max_team_size (the count grows as k^(n-1)).
+    Box tables show their axes through their corners: there this bound is not needed.
+    """
+    if geo.table_kind_code(kind) != geo.TABLE_KIND_ROUND:
+        raise ValueError(f"kind must be 'round' (box tables show their axes), got {kind!r}")
+    if not 1 <= n <= max_team_size:
+        raise ValueError(f"team size n must be in 1..{max_team_size}, got {n}")
+    if n == 1:
+        return FormationBest(1.0, (0,), True, 1)
+    pts, nrm, span = geo.perimeter_points(kind, (float(size[0]), float(size[1])), k)
+    rel = np.array([(0,) + c for c in itertools.combinations(range(1, k), n - 1)], dtype=np.int64)
+    rotated = (rel[:, None, :] + np.arange(k)[None, :, None]) % k  # (R, k, n)
+    scores = formation_scores(pts, nrm, span, rotated.reshape(-1, n)).reshape(len(rel), k).mean(axis=1)
+    best = int(np.argmax(scores))
+    return FormationBest(float(scores[best]), tuple(int(v) for v in rel[best]), True, int(rotated.shape[0] * k))

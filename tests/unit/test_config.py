@@ -108,3 +108,13 @@ def test_config_from_args_flags_win():
 def test_round_trip_dict():
     cfg = load_config("mover_formation")
     assert C.TrainConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_spawn_radius_too_near_the_table_names_the_field_and_range():
+    from teamhoi.config import ConfigError, load_config
+
+    assert load_config("mover_formation", overrides=["envs.spawn_radius=[2.0,8.0]"]).envs.spawn_radius == [2.0, 8.0]
+    with pytest.raises(ConfigError, match=r"envs.spawn_radius: lo 1.0 m is too near table .*allowed range"):
+        load_config("mover_formation", overrides=["envs.spawn_radius=[1.0,8.0]"])
+    with pytest.raises(ConfigError, match="envs.spawn_radius"):
+        load_config("mover_formation", overrides=["envs.spawn_radius=[5.0,3.0]"])

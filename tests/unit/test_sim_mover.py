@@ -34,8 +34,9 @@ def _run(m, b, d, raw, a, steps):
 def test_moves_in_its_heading_frame_at_commanded_speed():
     m, b, d, raw = _setup(1, "round", [[6.0, 0.0]], [np.pi / 2])  # facing +y
     a = np.array([[[1.0, 0.0, 0.0, 0.0]]])
+    _run(m, b, d, raw, a, 15)  # 0.5 s: accelerates at <= 350 N / 52 kg (~7 m/s^2) to full speed
     k0 = b.kinematics(raw).root_pos.copy()
-    k = _run(m, b, d, raw, a, 30)  # 1 s
+    k = _run(m, b, d, raw, a, 30)  # then 1 s at full speed
     moved = k.root_pos[0, 0] - k0[0, 0]
     assert moved[1] == pytest.approx(MAX_SPEED, rel=0.1) and abs(moved[0]) < 0.05
     assert k.root_pos[0, 0, 2] == pytest.approx(0.89)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from teamhoi.task.formation_best import best_even_formation, best_formation
+from teamhoi.task.formation_best import best_even_formation, best_formation, best_rotation_blind_formation
 
 TABLES = {"square": ("box", (1.6, 1.6)), "rectangle": ("box", (2.0, 1.2)), "round": ("round", (2.0, 2.0))}
 
@@ -34,3 +34,17 @@ def test_evenly_spaced_round_five_and_exhaustive_flag():
     assert best_formation("box", (1.6, 1.6), 1).value == 1.0
     with pytest.raises(ValueError, match="team size"):
         best_formation("round", (2.0, 2.0), 0)
+
+
+def test_rotation_blind_bound_on_the_round_table():
+    """A policy that cannot see a round table's yaw (spec 4) can expect at most the mean over
+    rotations of its best relative placement: opposite agents for n = 2 (0.560, 80% of the
+    0.700 optimum, which needs the pair on one of the table's axes)."""
+    two = best_rotation_blind_formation("round", (2.0, 2.0), 2)
+    assert two.indices == (0, 32)
+    assert two.value == pytest.approx(0.560, abs=0.002)
+    assert two.value < best_formation("round", (2.0, 2.0), 2).value
+    three = best_rotation_blind_formation("round", (2.0, 2.0), 3)
+    assert three.value == pytest.approx(0.767, abs=0.002) and three.value <= 0.780
+    with pytest.raises(ValueError, match="round"):
+        best_rotation_blind_formation("box", (1.6, 1.6), 2)
