@@ -87,6 +87,10 @@ class EnvGroupsConfig:
                                            "ceil(agents_per_group / n) environments (about the same number of "
                                            "agent samples per team size) instead of envs_per_group; null = "
                                            "envs_per_group environments in every group")
+    team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
+                                             help="with agents_per_group: one factor per entry of team_sizes "
+                                                  "(same order) scaling that team size's agents, e.g. [2, 1, 1] "
+                                                  "gives the first size twice the samples; null = all 1")
     episode_length: int | None = _f(None, min=2, max=100000,
                                     help="control steps per episode; null = the stage's default "
                                          "(spec 3: 400 in stage 1, 600 otherwise)")
@@ -365,6 +369,13 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if t not in known:
             raise ConfigError(f"envs.tables[{i}]: {t!r} is not allowed; allowed values (assets/tables/*.yaml): "
                               + ", ".join(known))
+    if e.team_size_share is not None:
+        if len(e.team_size_share) != len(e.team_sizes):
+            raise ConfigError(f"envs.team_size_share: {e.team_size_share} has {len(e.team_size_share)} entries; "
+                              f"expected one per envs.team_sizes entry ({len(e.team_sizes)}) or null")
+        if e.agents_per_group is None:
+            raise ConfigError("envs.team_size_share: needs envs.agents_per_group (it scales agents per team "
+                              "size); allowed: null, or set agents_per_group")
     if len(e.spawn_radius) != 2 or e.spawn_radius[0] > e.spawn_radius[1]:
         raise ConfigError(f"envs.spawn_radius: {e.spawn_radius} must be [lo, hi] with lo <= hi (m)")
     from teamhoi.task.env import MIN_SPAWN_CLEARANCE, table_circumradius  # numpy + mujoco only
@@ -405,7 +416,10 @@ def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
     """Environments of a group of this team size (see `agents_per_group`)."""
     if e.agents_per_group is None:
         return e.envs_per_group
-    return max(1, -(-e.agents_per_group // team_size))
+    agents = e.agents_per_group
+    if e.team_size_share is not None and team_size in e.team_sizes:
+        agents = int(round(agents * e.team_size_share[e.team_sizes.index(team_size)]))
+    return max(1, -(-agents // team_size))
 
 
 # --------------------------------------------------------------------------- overrides
