@@ -159,14 +159,17 @@ def best_rotation_blind_formation(kind: str | int, size: tuple[float, float], n:
     """Best team-mean r_form a policy can EXPECT on a round table when it cannot see the
     table's yaw: the best relative placement, averaged over all k rotations of it.
 
-    Why: r_cov measures along the table's own x and y axes, but on a round table nothing of
-    spec 4's observations shows where those axes are (the 64 perimeter points are rolled to
-    start at the point nearest the agent, so rotating the whole scene by one point spacing
-    leaves every observation unchanged; teammate and goal cues are relative; the table's yaw
-    at reset is 0 and spawn angles are uniform). A memoryless policy therefore places its team
-    at a uniformly random rotation, whatever it learned. Exhaustive over the relative
-    placements (first agent at index 0); n <= max_team_size (the count grows as k^(n-1)).
-    Box tables show their axes through their corners: there this bound is not needed.
+    Why it matters (a question for the spec, see docs/results/mover_formation/README.md):
+    r_cov measures along the table's own x and y axes, and with spec 4's observations ALL in
+    the heading frame nothing would show where a round table's axes are (the 64 perimeter
+    points are rolled to start at the point nearest the agent, so turning the scene by one
+    point spacing changes no observation; teammate and goal cues are relative; the table's
+    yaw at reset is 0 and spawn angles uniform). Such a policy places its team at a uniformly
+    random rotation: n = 2 can expect 0.560 of the optimum's 0.700 (80%). Our object token
+    keeps the hand vectors in WORLD axes (the conformance vectors demand it), which reveals
+    the agent's world yaw and so the axes of an unmoved table: trained policies exceed this
+    bound (0.844 of best on round n = 2, measured). Exhaustive over relative placements
+    (first agent at index 0); n <= max_team_size (the count grows as k^(n-1)).
     """
     if geo.table_kind_code(kind) != geo.TABLE_KIND_ROUND:
         raise ValueError(f"kind must be 'round' (box tables show their axes), got {kind!r}")

@@ -37,9 +37,10 @@ def test_evenly_spaced_round_five_and_exhaustive_flag():
 
 
 def test_rotation_blind_bound_on_the_round_table():
-    """A policy that cannot see a round table's yaw (spec 4) can expect at most the mean over
-    rotations of its best relative placement: opposite agents for n = 2 (0.560, 80% of the
-    0.700 optimum, which needs the pair on one of the table's axes)."""
+    """A policy that cannot see a round table's yaw (spec 4's observations, were they all in
+    the heading frame) can expect at most the mean over rotations of its best relative
+    placement: opposite agents for n = 2 (0.560, 80% of the 0.700 optimum, which needs the
+    pair on one of the table's axes)."""
     two = best_rotation_blind_formation("round", (2.0, 2.0), 2)
     assert two.indices == (0, 32)
     assert two.value == pytest.approx(0.560, abs=0.002)

@@ -1,0 +1,42 @@
+"""`teamhoi bench mover-formation` end to end, shortened (issue #4): one training iteration with
+a nearer-spawn curriculum, then the evaluation of every (team size, table) from spec-3 spawns
+(8 m circle), its table, eval.json and the last line. The 20-minute learning figure itself is
+a benchmark, not a test."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[2]
+LAST = re.compile(r"^mover formation: min trained (\d\.\d{3}), zero-shot 8 (\d\.\d{3})$")
+
+
+def test_bench_mover_formation_one_iteration(tmp_path):
+    out = tmp_path / "bench"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "bench", "mover-formation", "--max-iterations", "1", "--eval-envs", "1",
+         "--output", str(out), "--set", "envs.spawn_radius=[2.0,8.0]", "--set", "envs.agents_per_group=8"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    lines = [l for l in proc.stdout.splitlines() if l.strip()]
+    m = LAST.match(lines[-1])
+    assert m, lines[-1]
+    data = json.loads((out / "eval.json").read_text())
+    rows = data["rows"]
+    assert sorted({r["team_size"] for r in rows}) == [2, 3, 4, 5, 6, 8]
+    assert {r["table"] for r in rows} == {"square", "rectangle", "round"}
+    for r in rows:
+        assert r["num_episodes"] == 1 and 3 <= r["length"] <= 240
+        assert 0.0 <= r["final/r_form"] <= 1.0 and np.isclose(r["ratio"], r["final/r_form"] / r["best_r_form"])
+    by_n = {int(k): v for k, v in data["mean_ratio_by_team_size"].items()}
+    assert abs(float(m.group(1)) - min(by_n[n] for n in (2, 3, 4, 5, 6))) <= 6e-4
+    assert abs(float(m.group(2)) - by_n[8]) <= 6e-4
+    assert (out / "formation_ratio.png").exists() and (out / "learning_curves.png").exists()
