@@ -580,21 +580,27 @@ def preset_smoke() -> TrainConfig:
 
 # Stage-1 weights of the walking and formation terms (spec 5); the hand, contact and lift
 # terms are switched off for the mover, which is not meant to lift the table here.
-MOVER_FORMATION_WEIGHTS = (0.2, 0.4, 0.2, 0.6, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+MOVER_FORMATION_WEIGHTS = (0.2, 0.4, 0.2, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def preset_mover_formation() -> TrainConfig:
     """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
 
     Team sizes 2..6 on the three default tables (zero-shot eval at 8). Rewards: the stage-1
-    weights of walking (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and formation (r_form
-    0.6) only; hand / contact / lift are off (weight 0: not computed), so the only thing
-    that distinguishes places around the table is the formation. Choices, each made for a
-    20-minute budget on 2 CPU cores instead of days on a GPU:
+    weights of walking (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and formation, r_form
+    at 1.2 (twice stage 1's 0.6); hand / contact / lift are off (weight 0: not computed), so
+    the only thing that distinguishes places around the table is the formation. Choices,
+    each made for a 20-minute budget on 2 CPU cores instead of days on a GPU (measured in
+    docs/results/mover_formation/README.md):
 
-    - learning rate 3e-4 (not the humanoid's 2e-5, spec 8): 2e-5 is tuned for a 28-DoF
-      body, minibatches of 16k and days of updates; the mover has 4 action dims and ~100
-      updates in the budget, and 3e-4 with grad-norm clip 1 and the PPO ratio clip is stable;
+    - r_form weight 1.2: at 0.6 two agents stayed at opposite corners of box tables (n = 2
+      reached 0.72 of best). For n = 2 every opposite pair is a strict local maximum for a
+      single agent's move (only both moving together climbs), so the formation's learning
+      signal is weak next to the walking terms'; doubling it gave 0.86-0.90 at n = 2;
+    - learning rate 2e-4 (not the humanoid's 2e-5, spec 8): 2e-5 is tuned for a 28-DoF
+      body, minibatches of 16k and days of updates; the mover has 4 action dims and ~200
+      updates in the budget. 3e-4 collapsed once mid-run with the larger r_form weight
+      (3..4 agents fell from 0.8 to 0.6 of best and had not recovered at 20 minutes);
     - every observation part normalised (the spec-4 default normalises only the humanoid's
       proprioception; the object / teammate parts are metres up to ~9 and dominate the
       mover's input);
@@ -611,7 +617,7 @@ def preset_mover_formation() -> TrainConfig:
                                tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
                                episode_length=240,
                                eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
-    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=3e-4, critic_coef=2.0,
+    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4, critic_coef=2.0,
                         max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
                         style_reward_weight=0.0)
     cfg.amp = AMPConfig(enabled=False)
