@@ -596,7 +596,8 @@ def preset_mover_formation() -> TrainConfig:
     - r_form weight 1.2: at 0.6 two agents stayed at opposite corners of box tables (n = 2
       reached 0.72 of best). For n = 2 every opposite pair is a strict local maximum for a
       single agent's move (only both moving together climbs), so the formation's learning
-      signal is weak next to the walking terms'; doubling it gave 0.86-0.90 at n = 2;
+      signal is weak next to the walking terms'; doubling it raised n = 2 from 0.65-0.72 to
+      0.68-0.90 of best (mean 0.78, six runs) but widened n = 3's spread (0.63-0.97);
     - learning rate 2e-4 (not the humanoid's 2e-5, spec 8): 2e-5 is tuned for a 28-DoF
       body, minibatches of 16k and days of updates; the mover has 4 action dims and ~200
       updates in the budget. 3e-4 collapsed once mid-run with the larger r_form weight
