@@ -36,6 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: on a shared 2-core machine 2 threads spin and cost "
                              "4-8x the CPU time per update, measured)")
+    parser.add_argument("--trainer", choices=("pipelined", "single"), default="pipelined",
+                        help="pipelined (default): the sampler in a second process collects the next batch while "
+                             "the learner updates (max_policy_lag 1, both cores busy); single: everything in one "
+                             "process, one core (synchronous PPO)")
     parser.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field of the mover_formation preset (repeatable)")
@@ -106,12 +110,14 @@ def run(args: argparse.Namespace) -> int:
 
     from teamhoi.config import load_config
     from teamhoi.train.logging import TrainLogger
+    from teamhoi.train.pipelined import PipelinedTrainer
     from teamhoi.train.single_process import SingleProcessTrainer, check_finite, write_config
 
     torch.set_num_threads(max(1, int(args.threads)))
     out = Path(args.output or f"runs/bench_mover_{args.advantage_norm}")
     overrides = [f"advantage_norm={args.advantage_norm}", f"seed={args.seed}", f"output_dir={out}",
-                 f"envs.team_sizes={list(TRAINED_SIZES)}"] + list(args.overrides)
+                 f"envs.team_sizes={list(TRAINED_SIZES)}",
+                 f"max_policy_lag={1 if args.trainer == 'pipelined' else 0}"] + list(args.overrides)
     cfg = load_config("mover_formation", overrides=overrides)
     budget = float(args.minutes) * 60.0
     max_it = args.max_iterations or cfg.iterations
@@ -119,25 +125,32 @@ def run(args: argparse.Namespace) -> int:
     # A fresh run folder's history: the logger keeps records up to iteration 0 only.
     logger = TrainLogger(out, max_it, start_iteration=0)
     t0 = time.perf_counter()
-    trainer = SingleProcessTrainer(cfg)
-    logger.print(f"bench mover-formation: budget {args.minutes} min, advantage_norm={cfg.advantage_norm}, groups "
-                 f"{[(g.team_size, g.table, g.num_envs) for g in trainer.sampler.groups]}, "
-                 f"threads {torch.get_num_threads()}, output {out}")
+    if args.trainer == "pipelined":
+        trainer = PipelinedTrainer(cfg)
+        groups = trainer.groups
+    else:
+        trainer = SingleProcessTrainer(cfg)
+        groups = [(g.team_size, g.table, g.num_envs) for g in trainer.sampler.groups]
+    logger.print(f"bench mover-formation: budget {args.minutes} min, trainer {args.trainer} "
+                 f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {groups}, "
+                 f"threads {torch.get_num_threads()} per process, output {out}")
     try:
         while time.perf_counter() - t0 < budget and trainer.iteration_count < max_it:
             m = trainer.iteration()
             check_finite(m)
             m["wall_s"] = time.perf_counter() - t0
             logger.log_iteration(m)
+        train_s = time.perf_counter() - t0
+        trainer.save(out)
     finally:
         logger.close(plot=True)
-    train_s = time.perf_counter() - t0
-    trainer.save(out)
+        if args.trainer == "pipelined":
+            trainer.close()
     policy = trainer.learner.inference_state_dict()
     results = evaluate(cfg, policy, list(TRAINED_SIZES) + [ZERO_SHOT], args.eval_envs, seed=cfg.seed + 12345)
     rows, by_n = summarise(results, cfg.envs.tables)
     print(f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
-          f"(shared 2-core machine); evaluation: {args.eval_envs} envs per (n, table), deterministic policy")
+          f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy")
     print(f"{'n':>3} {'table':>10} {'r_form_end':>10} {'best':>6} {'ratio':>6} {'episodes':>8}")
     for r in rows:
         print(f"{r['team_size']:>3} {r['table']:>10} {r['final/r_form']:>10.3f} {r['best_r_form']:>6.3f} "
