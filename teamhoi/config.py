@@ -226,7 +226,7 @@ class TrainConfig:
     advantage_norm: str = _f("team_size", choices=("team_size", "global"),
                              help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)")
     max_policy_lag: int = _f(0, min=0, max=1000,
-                             help="(service) accepted policy-version lag of a chunk; 0 = synchronous PPO")
+                             help="accepted policy-version lag of a chunk (service), or 1 = collect the next batch while updating (pipelined trainer); 0 = synchronous PPO")
     num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
     torch_threads: int = _f(0, min=0, max=256,
                             help="torch intra-op threads; 0 = leave torch's default")

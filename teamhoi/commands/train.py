@@ -2,6 +2,9 @@
 
 --single-process  environments, learner and discriminators in this process (the reference
                   the distributed service must match; `teamhoi.train.single_process`)
+--pipelined       the same loop with the sampler in a second local process collecting the
+                  next batch while the learner updates (`teamhoi.train.pipelined`;
+                  max_policy_lag 1 unless set: 0 reproduces --single-process exactly)
 --local           local single-node service: Ray locally, a redis-server on a free port,
                   learner + discriminator gRPC services on loopback, N rollout actors
                   (`services.common.launcher`)
@@ -16,6 +19,8 @@ import argparse
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--single-process", action="store_true", help="run everything in this process")
+    mode.add_argument("--pipelined", action="store_true",
+                      help="single node, two processes: the sampler collects ahead while the learner updates")
     mode.add_argument("--local", action="store_true", help="local single-node service (the default)")
     mode.add_argument("--cluster", action="store_true", help="service on a cluster; addresses from config/env")
     parser.add_argument("--preset", default="smoke", help="config preset (see teamhoi.config.PRESETS)")
@@ -42,10 +47,12 @@ def run(args: argparse.Namespace) -> int:
     from teamhoi.config import config_from_args
 
     cfg = config_from_args(args)
-    if args.single_process:
+    if args.single_process or args.pipelined:
         from teamhoi.train.single_process import train_single_process
 
-        return int(train_single_process(cfg, args) or 0)
+        if args.pipelined and not any(o.startswith("max_policy_lag=") for o in args.overrides):
+            cfg.max_policy_lag = 1
+        return int(train_single_process(cfg, args, pipelined=bool(args.pipelined)) or 0)
     from services.common.launcher import launch
 
     return int(launch(cfg, args, cluster=bool(args.cluster)) or 0)

@@ -117,17 +117,28 @@ class PPOConfig:
 
 
 MAX_LOG_RATIO = 50.0
+# Truncation of the behaviour-correction weight pi_prox / pi_behaviour of stale samples
+# (V-trace-style truncation bounds the variance; 2 leaves lag-1 weights, ~0.7-1.4, intact).
+STALE_WEIGHT_MAX = 2.0
 
 
-def clipped_surrogate_loss(log_probs: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor, clip: float) -> torch.Tensor:
+def clipped_surrogate_loss(log_probs: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor, clip: float,
+                           weights: torch.Tensor | None = None) -> torch.Tensor:
     """mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = exp(logp - logp_old).
+
+    `weights` (optional, detached): per-sample behaviour-correction weights of the decoupled
+    objective for stale samples (see `PPOLearner.update_batch`); then old_log_probs are the
+    proximal policy's and the loss is mean(w * max(...)). None = spec 8's loss.
 
     Numerical guard: log r is clamped to +-50 before exp. With the small fixed std
     (exp(-2.9) = 0.055) a stale sample can reach log r > 88, where exp overflows float32 and
     a negative advantage would make the loss inf and the gradients NaN. Ratios beyond e^50
     are far outside any trust region; the guard changes nothing below that."""
     ratio = torch.exp((log_probs - old_log_probs).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO))
-    return torch.maximum(-advantages * ratio, -advantages * ratio.clamp(1.0 - clip, 1.0 + clip)).mean()
+    per_sample = torch.maximum(-advantages * ratio, -advantages * ratio.clamp(1.0 - clip, 1.0 + clip))
+    if weights is not None:
+        per_sample = weights * per_sample
+    return per_sample.mean()
 
 
 def value_loss(values_normalized: torch.Tensor, returns_normalized: torch.Tensor) -> torch.Tensor:
@@ -184,9 +195,11 @@ def ppo_loss(
     returns_normalized: torch.Tensor,
     mean: torch.Tensor,
     cfg: PPOConfig,
+    weights: torch.Tensor | None = None,
 ) -> PPOLosses:
-    """The full minibatch loss of spec 8 (see the module docstring)."""
-    pol = clipped_surrogate_loss(log_probs, old_log_probs, advantages, cfg.clip)
+    """The full minibatch loss of spec 8 (see the module docstring); `weights`: behaviour
+    correction of stale samples (decoupled objective), None for on-policy batches."""
+    pol = clipped_surrogate_loss(log_probs, old_log_probs, advantages, cfg.clip, weights)
     val = value_loss(values_normalized, returns_normalized)
     bnd = action_bounds_loss(mean, cfg.bounds_soft_limit)
     total = pol + cfg.critic_coef * val + cfg.bounds_loss_coef * bnd
@@ -217,6 +230,7 @@ class PPOStats:
     return_mean: dict[int, float]
     samples_per_team_size: dict[int, int]
     samples: int  # agent samples in the update
+    stale_fraction: float  # share of samples collected by an older policy version (lag >= 1)
     minibatches: int  # optimiser steps taken
     update_seconds: float
     samples_per_s: float  # agent samples consumed per second (samples / update_seconds)
@@ -250,6 +264,7 @@ class PPOBatch:
     advantages: torch.Tensor  # (N,) raw GAE advantages
     returns: torch.Tensor  # (N,) de-normalised
     team_sizes: torch.Tensor  # (N,) int64
+    policy_versions: torch.Tensor | None = None  # (N,) int64: version that sampled each action
 
     @property
     def size(self) -> int:
@@ -290,6 +305,7 @@ def build_batch(chunks: Sequence[RolloutChunk], cfg: PPOConfig, action_dim: int,
                 advantages=adv.reshape(-1),
                 returns=ret.reshape(-1),
                 team_sizes=np.full(adv.size, c.team_size, dtype=np.int64),
+                policy_versions=np.full(adv.size, c.policy_version, dtype=np.int64),
             )
         )
 
@@ -304,6 +320,7 @@ def build_batch(chunks: Sequence[RolloutChunk], cfg: PPOConfig, action_dim: int,
         advantages=cat("advantages"),
         returns=cat("returns"),
         team_sizes=cat("team_sizes"),
+        policy_versions=cat("policy_versions"),
     )
 
 
@@ -355,6 +372,7 @@ class PPOLearner:
             model.value_normalizer.update(batch.returns)
         returns_n = model.normalize_value(batch.returns)
         obs = model.prepare(batch.obs)  # pad once for "zero" mode
+        prox_log_probs, weights, stale_fraction = self._proximal(batch, obs)
 
         num_mb = max(1, math.ceil(N / cfg.minibatch_size))
         # Accumulated on the device: no host synchronisation per minibatch.
@@ -364,8 +382,9 @@ class PPOLearner:
             perm = torch.randperm(N, generator=self.generator).to(self.device)
             for idx in torch.tensor_split(perm, num_mb):
                 logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
-                old = batch.old_log_probs[idx]
-                losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg)
+                old = prox_log_probs[idx]
+                losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
+                                  None if weights is None else weights[idx])
                 self.optimizer.zero_grad(set_to_none=True)
                 losses.total.backward()
                 grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
@@ -403,11 +422,39 @@ class PPOLearner:
             return_mean={n: s[0] for n, s in ret_stats.items()},
             samples_per_team_size={n: s[2] for n, s in before.items()},
             samples=N,
+            stale_fraction=stale_fraction,
             minibatches=steps,
             update_seconds=dt,
             samples_per_s=N / dt,
             sample_passes_per_s=N * cfg.epochs / dt,
         )
+
+    def _proximal(self, batch: PPOBatch, obs: PolicyInput) -> tuple[torch.Tensor, torch.Tensor | None, float]:
+        """Log-probs the clipped ratio is taken against, and behaviour-correction weights.
+
+        On-policy samples (collected by this learner's current version): the behaviour
+        log-probs themselves, no weights: spec 8's loss unchanged. Stale samples (a chunk of
+        an older version, max_policy_lag >= 1): the decoupled PPO objective of Hilton et al.
+        2021 ("Batch size-invariance for policy optimization", eq. 2): the trust region is
+        centred on the CURRENT policy (proximal log-probs recomputed here, no grad), and the
+        sample is weighted by pi_prox / pi_behaviour, truncated at STALE_WEIGHT_MAX. Clipping
+        against the behaviour policy instead made clip fractions oscillate up to 0.7 with
+        max_policy_lag 1 on the mover preset (measured; on-policy runs stay below 0.12)."""
+        pv = batch.policy_versions
+        if pv is None:
+            return batch.old_log_probs, None, 0.0
+        stale = pv != self.policy_version
+        n_stale = int(stale.sum())
+        if n_stale == 0:
+            return batch.old_log_probs, None, 0.0
+        prox = batch.old_log_probs.clone()
+        idx_all = torch.nonzero(stale).squeeze(1)
+        with torch.no_grad():
+            for idx in torch.split(idx_all, self.cfg.minibatch_size):
+                logp, _, _ = self.model.evaluate(obs.index(idx), batch.actions[idx])
+                prox[idx] = logp
+        log_w = (prox - batch.old_log_probs).clamp(-MAX_LOG_RATIO, math.log(STALE_WEIGHT_MAX))
+        return prox, torch.exp(log_w), n_stale / batch.size
 
     # -- weights -------------------------------------------------------------------------
     def inference_state_dict(self) -> dict[str, torch.Tensor]:

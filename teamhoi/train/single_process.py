@@ -200,12 +200,26 @@ def write_config(cfg: TrainConfig, run_dir: Path) -> None:
         yaml.safe_dump(cfg.to_dict(), fh, sort_keys=False)
 
 
-def train_single_process(cfg: TrainConfig, args: argparse.Namespace | None = None) -> int:
-    """Run (or resume, with `args.resume`) a training run; returns the exit code."""
+def train_single_process(cfg: TrainConfig, args: argparse.Namespace | None = None, pipelined: bool = False) -> int:
+    """Run (or resume, with `args.resume`) a training run; returns the exit code.
+    `pipelined`: the sampler runs in a second process (`teamhoi.train.pipelined`)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     run_dir = Path(cfg.output_dir)
     resume = bool(getattr(args, "resume", False))
-    trainer = SingleProcessTrainer(cfg)
+    if pipelined:
+        from teamhoi.train.pipelined import PipelinedTrainer
+
+        trainer = PipelinedTrainer(cfg)
+    else:
+        trainer = SingleProcessTrainer(cfg)
+    try:
+        return _train_loop(cfg, trainer, run_dir, resume)
+    finally:
+        if pipelined:
+            trainer.close()
+
+
+def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool) -> int:
     if resume:
         state = ckpt.load_latest(run_dir)
         if state is None:
@@ -214,8 +228,9 @@ def train_single_process(cfg: TrainConfig, args: argparse.Namespace | None = Non
         print(f"resumed from iteration {trainer.iteration_count} ({run_dir})", flush=True)
     write_config(cfg, run_dir)
     logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count)
-    logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups="
-                 f"{[(g.team_size, g.table, g.num_envs) for g in trainer.sampler.groups]} "
+    groups = getattr(trainer, "groups", None) or [(g.team_size, g.table, g.num_envs) for g in trainer.sampler.groups]
+    logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups={groups} "
+                 f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
                  f"device={trainer.device} output={run_dir}")
     try:
         while trainer.iteration_count < cfg.iterations:

@@ -22,9 +22,9 @@ REPO = Path(__file__).resolve().parents[2]
 DONE = re.compile(r"^done: iterations=(\d+) samples=(\d+) policy_version=(\d+) discriminator_version=(\d+)$")
 
 
-def _run(args, tmp_path, timeout=120):
+def _run(args, tmp_path, timeout=120, mode="--single-process"):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", "train", "--single-process", *args],
+    return subprocess.run([sys.executable, "-m", "teamhoi.cli", "train", mode, *args],
                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout)
 
 
@@ -64,3 +64,21 @@ def test_bad_override_fails_with_clear_message(tmp_path):
                  "--output", str(tmp_path / "x")], tmp_path, timeout=60)
     assert proc.returncode != 0
     assert "ppo.clip: 7.0 is out of range; allowed range [0.0, 1.0]" in proc.stderr
+
+
+def test_pipelined_smoke_three_iterations(tmp_path):
+    """`teamhoi train --pipelined`: the sampler in a second process, one batch ahead."""
+    if not (REPO / "assets" / "motions" / "far_table_stage1.yaml").exists():
+        pytest.skip("built-in motion sets (assets/motions/*.yaml) not present")
+    out = tmp_path / "run"
+    proc = _run(["--preset", "smoke", "--iterations", "3", "--output", str(out)], tmp_path, mode="--pipelined")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    lines = [l for l in proc.stdout.splitlines() if l.strip()]
+    m = DONE.match(lines[-1])
+    assert m and tuple(map(int, m.groups()))[::2] == (3, 3), lines[-1]
+    assert "trainer=PipelinedTrainer max_policy_lag=1" in proc.stdout
+    records = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines() if l.strip()]
+    assert [r["policy_lag"] for r in records] == [0.0, 1.0, 1.0]
+    for r in records:
+        assert all(math.isfinite(v) for k, v in r.items() if k.startswith("loss/"))
+    assert (out / "ckpt_00000003.pt").exists()
