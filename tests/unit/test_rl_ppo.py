@@ -173,3 +173,46 @@ def test_advantage_norm_switch_reaches_the_learner():
     for n in (1, 3):
         assert abs(stats["team_size"].advantage_std_after[n] - 1.0) < 1e-4
     assert stats["global"].advantage_std_after[1] < 0.5 < 1.0 < stats["global"].advantage_std_after[3]
+
+
+def test_weighted_surrogate_hand_computed():
+    """Decoupled objective (stale samples): mean(w * max(-A r, -A clip(r))), r against the proximal policy."""
+    from teamhoi.rl.ppo import clipped_surrogate_loss
+
+    logp = torch.tensor([0.0, math.log(1.5), math.log(0.5)])
+    prox = torch.zeros(3)
+    adv = torch.tensor([1.0, 1.0, -1.0])
+    w = torch.tensor([2.0, 0.5, 1.0])
+    expect = (2.0 * -1.0 + 0.5 * -1.2 + 1.0 * 0.8) / 3
+    assert abs(float(clipped_surrogate_loss(logp, prox, adv, 0.2, w)) - expect) < 1e-6
+    assert float(clipped_surrogate_loss(logp, prox, adv, 0.2, None)) == float(clipped_surrogate_loss(logp, prox, adv, 0.2))
+
+
+def test_stale_chunks_use_the_current_policy_as_proximal():
+    """A chunk collected by an older version (max_policy_lag 1): the first minibatch's ratio is
+    taken against the learner's CURRENT policy (ratio 1, no clipping, KL 0 before the step),
+    the behaviour weights are pi_current / pi_behaviour truncated at 2; on-policy chunks keep
+    spec 8's loss exactly."""
+    from teamhoi.rl.ppo import STALE_WEIGHT_MAX, build_batch
+
+    torch.manual_seed(0)
+    learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=10_000, learning_rate=1e-3))
+    old_chunks = make_chunks(learner.model, seed=3)  # behaviour: version 0
+    learner.update(make_chunks(learner.model, seed=4))  # learner moves to version 1
+    batch = build_batch(old_chunks, learner.cfg, A, learner.device)
+    obs = learner.model.prepare(batch.obs)
+    prox, w, stale = learner._proximal(batch, obs)
+    with torch.no_grad():
+        logp_now, _, _ = learner.model.evaluate(obs, batch.actions)
+    assert stale == 1.0 and torch.allclose(prox, logp_now)
+    assert not torch.allclose(prox, batch.old_log_probs)  # the policy did move
+    assert torch.allclose(w, torch.exp(prox - batch.old_log_probs).clamp(max=STALE_WEIGHT_MAX))
+    stats = learner.update(old_chunks)  # one minibatch: ratio vs proximal is exactly 1 at the start
+    assert stats.stale_fraction == 1.0 and stats.approx_kl < 1e-6 and stats.clip_fraction == 0.0
+    # on-policy chunks: no proximal recomputation, no weights
+    fresh = make_chunks(learner.model, seed=5)
+    for c in fresh:
+        c.policy_version = learner.policy_version
+    b2 = build_batch(fresh, learner.cfg, A, learner.device)
+    prox2, w2, stale2 = learner._proximal(b2, learner.model.prepare(b2.obs))
+    assert w2 is None and stale2 == 0.0 and torch.equal(prox2, b2.old_log_probs)
