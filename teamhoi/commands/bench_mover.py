@@ -7,6 +7,11 @@ clock budget, then evaluates the end-of-episode formation reward r_form (spec 5)
 each by the best achievable r_form of that table and team size (agents 0.3 m outside their
 perimeter points, best over the 64 points; recomputed here with the task package's search).
 
+Training uses both cores by default (`--trainer pipelined`, `teamhoi.train.pipelined`): the
+sampler runs in a second process and collects the next batch while the learner updates
+(max_policy_lag 1; stale samples use the decoupled PPO objective, `PPOLearner._proximal`).
+`--trainer single` runs everything in one process on one core (synchronous PPO).
+
 Pass criteria (issue #4): min over trained sizes of mean-over-tables ratio >= 0.85, and the
 zero-shot-8 ratio >= 0.8. The last line is
 `mover formation: min trained X, zero-shot 8 Y`.
