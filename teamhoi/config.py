@@ -611,11 +611,10 @@ def preset_mover_formation() -> TrainConfig:
       targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 32 agents per
       group (ceil(32 / n) environments, so every team size gets the same share of samples;
       16 320 agent samples per iteration), 2048-sample minibatches;
-    - 2 epochs (not 4): the benchmark runs the pipelined trainer (sampler in a second
-      process, max_policy_lag 1), where 2 epochs balance the learner's update with the
-      sampler's collection (~1.6 s each), so both cores stay busy: ~2x the samples of 4 epochs
-      at the same number of optimiser steps per second. Seed 2, 20 minutes: min trained 0.698
-      (single process, 4 epochs) -> 0.711, with n = 3..6 at 0.88-0.98 instead of 0.70-0.84.
+    - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
+      collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
+      0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
+      found at 3-4 M steps drifted away by 8 M); docs/results/mover_formation/README.md.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1)
@@ -623,7 +622,7 @@ def preset_mover_formation() -> TrainConfig:
                                tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
                                episode_length=240,
                                eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
-    cfg.ppo = PPOConfig(horizon=32, epochs=2, minibatch_size=2048, learning_rate=2e-4, critic_coef=2.0,
+    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4, critic_coef=2.0,
                         max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
                         style_reward_weight=0.0)
     cfg.amp = AMPConfig(enabled=False)
