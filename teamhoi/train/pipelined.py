@@ -40,10 +40,10 @@ import torch
 from teamhoi.config import TrainConfig
 from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.single_process import (
-    _loss_prefixed,
     build_discriminator_learner,
     build_ppo_learner,
-    discriminator_metrics,
+    iteration_metrics,
+    learn_from,
     seed_everything,
 )
 
@@ -186,28 +186,13 @@ class PipelinedTrainer:
             # Collect the next batch with the current weights while the learner updates on
             # this one: that batch will be one version old when it is used.
             self._request_collect()
-        metrics: dict[str, Any] = dict(result.metrics)
         lags = [self.policy_version - c.policy_version for c in result.chunks]
-        ppo_stats = self.learner.update(result.chunks)
-        metrics.update(_loss_prefixed(ppo_stats.to_flat_dict("ppo/")))
-        if self.disc is not None:
-            disc_stats = self.disc.update_from_chunks(result.chunks)
-            metrics.update(discriminator_metrics(disc_stats.to_flat_dict("disc/")))
+        metrics = learn_from(result, self.learner, self.disc)
         dt = time.perf_counter() - t0
         self.iteration_count += 1
         self.samples += result.agent_steps
-        metrics.update({
-            "iteration": self.iteration_count,
-            "samples": self.samples,
-            "policy_version": self.policy_version,
-            "discriminator_version": self.discriminator_version,
-            "policy_lag": float(max(lags)) if lags else 0.0,
-            "samples_per_second": result.agent_steps / max(dt, 1e-9),
-            "collect_samples_per_second": result.agent_steps / max(t_collect, 1e-9),
-            "time/collect_s": t_collect,
-            "time/wait_s": t_wait,
-            "time/iteration_s": dt,
-        })
+        metrics.update(iteration_metrics(self, result.agent_steps, t_collect, dt))
+        metrics.update({"policy_lag": float(max(lags)) if lags else 0.0, "time/wait_s": t_wait})
         return metrics
 
     # ------------------------------------------------------------------ state

@@ -121,26 +121,12 @@ class SingleProcessTrainer:
         t0 = time.perf_counter()
         result = self.sampler.collect()
         t_collect = time.perf_counter() - t0
-        metrics: dict[str, Any] = dict(result.metrics)
-        ppo_stats = self.learner.update(result.chunks)
-        metrics.update(_loss_prefixed(ppo_stats.to_flat_dict("ppo/")))
-        if self.disc is not None:
-            disc_stats = self.disc.update_from_chunks(result.chunks)
-            metrics.update(discriminator_metrics(disc_stats.to_flat_dict("disc/")))
+        metrics = learn_from(result, self.learner, self.disc)
         self._sync_sampler()
         dt = time.perf_counter() - t0
         self.iteration_count += 1
         self.samples += result.agent_steps
-        metrics.update({
-            "iteration": self.iteration_count,
-            "samples": self.samples,
-            "policy_version": self.policy_version,
-            "discriminator_version": self.discriminator_version,
-            "samples_per_second": result.agent_steps / max(dt, 1e-9),
-            "collect_samples_per_second": result.agent_steps / max(t_collect, 1e-9),
-            "time/collect_s": t_collect,
-            "time/iteration_s": dt,
-        })
+        metrics.update(iteration_metrics(self, result.agent_steps, t_collect, dt))
         return metrics
 
     # ------------------------------------------------------------------ state
@@ -170,6 +156,33 @@ class SingleProcessTrainer:
 
     def save(self, run_dir: str | Path) -> Path:
         return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints)
+
+
+def learn_from(result, learner, disc) -> dict[str, Any]:
+    """One PPO update (and discriminator update, when AMP is on) on a `SampleResult`; returns
+    the sampler's metrics plus the learners' stats (shared by both trainers)."""
+    metrics: dict[str, Any] = dict(result.metrics)
+    ppo_stats = learner.update(result.chunks)
+    metrics.update(_loss_prefixed(ppo_stats.to_flat_dict("ppo/")))
+    if disc is not None:
+        disc_stats = disc.update_from_chunks(result.chunks)
+        metrics.update(discriminator_metrics(disc_stats.to_flat_dict("disc/")))
+    return metrics
+
+
+def iteration_metrics(trainer, agent_steps: int, t_collect: float, dt: float) -> dict[str, Any]:
+    """Counters and timing of the iteration just done (after `iteration_count` / `samples`
+    were advanced)."""
+    return {
+        "iteration": trainer.iteration_count,
+        "samples": trainer.samples,
+        "policy_version": trainer.policy_version,
+        "discriminator_version": trainer.discriminator_version,
+        "samples_per_second": agent_steps / max(dt, 1e-9),
+        "collect_samples_per_second": agent_steps / max(t_collect, 1e-9),
+        "time/collect_s": t_collect,
+        "time/iteration_s": dt,
+    }
 
 
 def _loss_prefixed(flat: dict[str, float]) -> dict[str, float]:
