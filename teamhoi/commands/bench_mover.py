@@ -7,10 +7,11 @@ clock budget, then evaluates the end-of-episode formation reward r_form (spec 5)
 each by the best achievable r_form of that table and team size (agents 0.3 m outside their
 perimeter points, best over the 64 points; recomputed here with the task package's search).
 
-Training uses both cores by default (`--trainer pipelined`, `teamhoi.train.pipelined`): the
-sampler runs in a second process and collects the next batch while the learner updates
-(max_policy_lag 1; stale samples use the decoupled PPO objective, `PPOLearner._proximal`).
-`--trainer single` runs everything in one process on one core (synchronous PPO).
+`--trainer single` (default) runs everything in one process (synchronous PPO, spec 8).
+`--trainer pipelined` (`teamhoi.train.pipelined`) runs the sampler in a second process that
+collects the next batch while the learner updates (max_policy_lag 1; stale samples use the
+decoupled PPO objective, `PPOLearner._proximal`): 1.35-1.47x the samples with 4 epochs, and
+within seed noise of single on the figure (docs/results/mover_formation/README.md).
 
 Pass criteria (issue #4): min over trained sizes of mean-over-tables ratio >= 0.85, and the
 zero-shot-8 ratio >= 0.8. The last line is
@@ -41,10 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=int, default=1,
                         help="torch intra-op threads (default 1: on a shared 2-core machine 2 threads spin and cost "
                              "4-8x the CPU time per update, measured)")
-    parser.add_argument("--trainer", choices=("pipelined", "single"), default="pipelined",
-                        help="pipelined (default): the sampler in a second process collects the next batch while "
-                             "the learner updates (max_policy_lag 1, both cores busy); single: everything in one "
-                             "process, one core (synchronous PPO)")
+    parser.add_argument("--trainer", choices=("single", "pipelined"), default="single",
+                        help="single (default): everything in one process, synchronous PPO; pipelined: the sampler "
+                             "in a second process collects the next batch while the learner updates "
+                             "(max_policy_lag 1, both cores busy; within seed noise of single, measured)")
     parser.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a field of the mover_formation preset (repeatable)")
