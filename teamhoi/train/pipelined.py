@@ -44,7 +44,10 @@ from teamhoi.train.single_process import (
     build_ppo_learner,
     iteration_metrics,
     learn_from,
+    load_counters,
+    load_learners,
     seed_everything,
+    trainer_state,
 )
 
 log = logging.getLogger(__name__)
@@ -201,32 +204,19 @@ class PipelinedTrainer:
         which changes timing only, not results)."""
         self._drain()
         self._conn.send(("get_state", None))
-        sampler_state = self._expect("state")
-        return {
-            "config": self.cfg.to_dict(),
-            "learner": self.learner.state_dict(),
-            "discriminators": self.disc.state_dict() if self.disc is not None else None,
-            "sampler": sampler_state,
-            "pending_batch": self._ready_result,
-            "samples": self.samples,
-            "rng": ckpt.capture_rng_state(),
-        }
+        state = trainer_state(self, self._expect("state"))
+        state["pending_batch"] = self._ready_result
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.learner.load_state_dict(state["learner"])
-        if self.disc is not None:
-            if state["discriminators"] is None:
-                raise ValueError("checkpoint has no discriminator state but this config trains AMP")
-            self.disc.load_state_dict(state["discriminators"])
+        load_learners(self, state)
         if self._in_flight:
             self._expect("result")  # discard: the checkpoint's batch replaces it
             self._in_flight = False
         self._conn.send(("set_state", state["sampler"]))
         self._expect("ok")
         self._ready_result = state.get("pending_batch")
-        self.samples = int(state["samples"])
-        self.iteration_count = int(state["iteration"])
-        ckpt.restore_rng_state(state["rng"])
+        load_counters(self, state)
 
     def save(self, run_dir) -> Any:
         return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints)

@@ -131,25 +131,12 @@ class SingleProcessTrainer:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        return {
-            "config": self.cfg.to_dict(),
-            "learner": self.learner.state_dict(),
-            "discriminators": self.disc.state_dict() if self.disc is not None else None,
-            "sampler": self.sampler.state_dict(),
-            "samples": self.samples,
-            "rng": ckpt.capture_rng_state(),
-        }
+        return trainer_state(self, self.sampler.state_dict())
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.learner.load_state_dict(state["learner"])
-        if self.disc is not None:
-            if state["discriminators"] is None:
-                raise ValueError("checkpoint has no discriminator state but this config trains AMP")
-            self.disc.load_state_dict(state["discriminators"])
+        load_learners(self, state)
         self.sampler.load_state_dict(state["sampler"])
-        self.samples = int(state["samples"])
-        self.iteration_count = int(state["iteration"])
-        ckpt.restore_rng_state(state["rng"])
+        load_counters(self, state)
         # The sampler's weights come from the learner (not from the sampler's pickle) so
         # there is one source of truth; versions are part of the learner state.
         self._sync_sampler()
@@ -183,6 +170,35 @@ def iteration_metrics(trainer, agent_steps: int, t_collect: float, dt: float) ->
         "time/collect_s": t_collect,
         "time/iteration_s": dt,
     }
+
+
+def trainer_state(trainer, sampler_state: dict[str, Any]) -> dict[str, Any]:
+    """A trainer's checkpoint content (shared by both trainers): config, learners, sampler,
+    counters and the global RNG states."""
+    return {
+        "config": trainer.cfg.to_dict(),
+        "learner": trainer.learner.state_dict(),
+        "discriminators": trainer.disc.state_dict() if trainer.disc is not None else None,
+        "sampler": sampler_state,
+        "samples": trainer.samples,
+        "rng": ckpt.capture_rng_state(),
+    }
+
+
+def load_learners(trainer, state: dict[str, Any]) -> None:
+    """Restore the PPO learner and, when AMP is on, the discriminators."""
+    trainer.learner.load_state_dict(state["learner"])
+    if trainer.disc is not None:
+        if state["discriminators"] is None:
+            raise ValueError("checkpoint has no discriminator state but this config trains AMP")
+        trainer.disc.load_state_dict(state["discriminators"])
+
+
+def load_counters(trainer, state: dict[str, Any]) -> None:
+    """Restore the sample / iteration counters and the global RNG states (last)."""
+    trainer.samples = int(state["samples"])
+    trainer.iteration_count = int(state["iteration"])
+    ckpt.restore_rng_state(state["rng"])
 
 
 def _loss_prefixed(flat: dict[str, float]) -> dict[str, float]:
