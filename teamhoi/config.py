@@ -145,6 +145,13 @@ class PPOConfig:
     style_reward_weight: float = _f(0.5, min=0.0, max=1.0,
                                     help="weight of r_style in the combined reward (spec 5: 0.5); "
                                          "unused for the mover body, which has no AMP")
+    team_noise_correlation: float = _f(
+        0.0, min=0.0, max=1.0,
+        help="correlation rho of the exploration noise between the agents of one environment: "
+             "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
+             "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
+             "noise; > 0 makes agents facing the table turn round it together (see "
+             "teamhoi.rl.rollout.team_correlated_noise)")
 
 
 @dataclass

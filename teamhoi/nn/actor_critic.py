@@ -321,15 +321,23 @@ class ActorCritic(nn.Module):
         return gaussian_log_prob(actions, mean, self.log_std), v, mean
 
     @torch.no_grad()
-    def act(self, inp: PolicyInput, generator: torch.Generator | None = None, deterministic: bool = False) -> ActOutput:
+    def act(self, inp: PolicyInput, generator: torch.Generator | None = None, deterministic: bool = False,
+            noise: torch.Tensor | None = None) -> ActOutput:
         """Sample actions for samplers: a = mean + exp(log_std) * eps (un-clipped; the env
-        clips to [-1, 1]); deterministic=True returns the mean (evaluation)."""
+        clips to [-1, 1]); deterministic=True returns the mean (evaluation). `noise` (B, A):
+        the standard-normal eps to use (each element marginally N(0, 1), e.g. correlated
+        between teammates); None draws it i.i.d. from `generator`."""
         p, o, g, tm, mask = self._normalized(inp)
         mean = self.actor(p, o, g, tm, mask, self.goal_multiplier)
         if deterministic:
             actions = mean
         else:
-            eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
+            if noise is not None:
+                if noise.shape != mean.shape:
+                    raise ValueError(f"noise must have the actions' shape {tuple(mean.shape)}, got {tuple(noise.shape)}")
+                eps = noise.to(device=mean.device, dtype=mean.dtype)
+            else:
+                eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             actions = mean + math.exp(self.log_std) * eps
         v = self.denormalize_value(self.critic(p, o, g, tm, mask, self.goal_multiplier).squeeze(-1))
         return ActOutput(actions, gaussian_log_prob(actions, mean, self.log_std), v, mean)

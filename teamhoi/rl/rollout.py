@@ -29,6 +29,7 @@ sampler continues bit-exactly.
 from __future__ import annotations
 
 import logging
+import math
 import pickle
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -156,7 +157,12 @@ class Sampler:
     @torch.no_grad()
     def _infer(self, deterministic: bool):
         inp, spans = self._flat_obs()
-        out = self.policy.act(inp, generator=self.generator, deterministic=deterministic)
+        rho = self.cfg.ppo.team_noise_correlation
+        noise = None
+        if rho > 0.0 and not deterministic:
+            noise = team_correlated_noise([(g.num_envs, g.team_size) for g in self.groups], self.action_dim, rho,
+                                          self.generator)
+        out = self.policy.act(inp, generator=self.generator, deterministic=deterministic, noise=noise)
         return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
 
     @torch.no_grad()
@@ -323,6 +329,32 @@ class Sampler:
         self.generator.set_state(state["generator"])
         self.policy_version = int(state["policy_version"])
         self.discriminator_version = int(state["discriminator_version"])
+
+
+def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: float,
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+    """Standard-normal exploration noise (B, A), correlated between the agents of one env.
+
+    groups: (num_envs, team_size) per group, in the sampler's flat row order (env-major, then
+    agent). eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent with z_team drawn once per
+    environment and action dimension: every element is still marginally N(0, 1), so the
+    policy's Gaussian log-probs, the PPO ratio and the deterministic evaluation are unchanged;
+    teammates' noises have correlation rho. Actions are in each agent's heading frame, so agents
+    that face the table centre get the same "sideways" push and turn round it TOGETHER, the
+    one move that climbs r_cov for an opposite pair (a lone agent's move costs r_ang; see
+    docs/results/mover_formation/README.md). The likelihood-ratio gradient with marginal
+    log-probs then also credits each agent with its teammates' correlated action effects
+    (Stein's lemma: E[eps_i R] = sum_j Sigma_ij E[dR/da_j]), a bias toward team-coherent moves
+    of the shared policy; rho = 0 is the plain estimator of spec 8.
+    """
+    if not 0.0 <= rho <= 1.0:
+        raise ValueError(f"team_noise_correlation must be in [0, 1], got {rho}")
+    parts = []
+    for num_envs, team_size in groups:
+        team = torch.randn((num_envs, 1, action_dim), generator=generator)
+        own = torch.randn((num_envs, team_size, action_dim), generator=generator)
+        parts.append((math.sqrt(rho) * team + math.sqrt(1.0 - rho) * own).reshape(num_envs * team_size, action_dim))
+    return torch.cat(parts, dim=0)
 
 
 def stagger_first_episode(env, rng: np.random.Generator) -> None:

@@ -1,0 +1,81 @@
+"""Team-correlated exploration noise (`ppo.team_noise_correlation`, teamhoi.rl.rollout)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from teamhoi.config import ConfigError, load_config
+from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, flatten_agent_obs
+from teamhoi.rl.rollout import team_correlated_noise
+
+torch.set_num_threads(1)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.5, 0.9, 1.0])
+def test_marginals_standard_normal_and_teammate_correlation_rho(rho):
+    g = torch.Generator().manual_seed(3)
+    # Two groups in the sampler's row order: 4000 envs of 2 agents, 2000 envs of 3.
+    eps = team_correlated_noise([(4000, 2), (2000, 3)], 4, rho, g).numpy()
+    assert eps.shape == (4000 * 2 + 2000 * 3, 4)
+    assert abs(eps.mean()) < 0.02
+    assert abs(eps.std() - 1.0) < 0.02
+    pairs = eps[:8000].reshape(4000, 2, 4)
+    corr = np.corrcoef(pairs[:, 0].ravel(), pairs[:, 1].ravel())[0, 1]
+    assert abs(corr - rho) < 0.03
+    triples = eps[8000:].reshape(2000, 3, 4)
+    corr3 = np.corrcoef(triples[:, 0].ravel(), triples[:, 2].ravel())[0, 1]
+    assert abs(corr3 - rho) < 0.05
+    # different environments and different action dimensions stay independent
+    assert abs(np.corrcoef(pairs[:-1, 0].ravel(), pairs[1:, 0].ravel())[0, 1]) < 0.03
+    assert abs(np.corrcoef(pairs[:, 0, 0], pairs[:, 1, 1])[0, 1]) < 0.05
+
+
+def test_bad_rho_is_rejected_with_the_field_name():
+    with pytest.raises(ValueError, match="team_noise_correlation"):
+        team_correlated_noise([(1, 2)], 4, 1.5)
+    with pytest.raises(ConfigError, match="team_noise_correlation"):
+        load_config("mover_formation", overrides=["ppo.team_noise_correlation=-0.1"])
+
+
+def test_act_uses_given_noise_and_marginal_log_prob():
+    P, A = 12, 4
+    torch.manual_seed(0)
+    m = ActorCritic(NetworkConfig(proprio_dim=P, action_dim=A, tokenizer_hidden=(16,), head_hidden=(32,),
+                                  ffn_dim=32, log_std=-1.0)).eval()
+    inp = flatten_agent_obs(np.random.randn(2, 3, P), np.random.randn(2, 3, 201), np.random.randn(2, 3, 3),
+                            np.random.randn(2, 3, 2, 9))
+    noise = team_correlated_noise([(2, 3)], A, 1.0, torch.Generator().manual_seed(1))
+    out = m.act(inp, noise=noise)
+    std = np.exp(-1.0)
+    torch.testing.assert_close(out.actions, out.mean + std * noise)
+    z = noise.numpy()
+    expect = (-0.5 * z**2 - np.log(std) - 0.5 * np.log(2 * np.pi)).sum(-1)
+    np.testing.assert_allclose(out.log_probs.numpy(), expect, rtol=1e-5, atol=1e-4)
+    # rho = 1: the three agents of an env got the same noise, the two envs different noise
+    d = (out.actions - out.mean).reshape(2, 3, A)
+    torch.testing.assert_close(d[:, 0], d[:, 2])
+    assert not torch.allclose(d[0, 0], d[1, 0])
+    with pytest.raises(ValueError, match="noise must have"):
+        m.act(inp, noise=noise[:5])
+
+
+@pytest.mark.parametrize("rho", [0.0, 1.0])
+def test_sampler_on_mover_envs_correlates_teammates_only_when_asked(rho):
+    """A real MuJoCo mover rollout: log pi(a|s) depends only on eps, so with rho = 1 every
+    agent of an environment has the same log-prob at every step; with rho = 0 none do."""
+    from teamhoi.rl.rollout import Sampler
+
+    cfg = load_config("mover_formation", overrides=[f"ppo.team_noise_correlation={rho}", "envs.team_sizes=[2,3]",
+                                                    "envs.tables=[square]"])
+    sampler = Sampler(cfg, num_envs=2, seed=0)
+    res = sampler.collect(horizon=3)
+    for chunk in res.chunks:
+        lp = chunk.log_probs  # (T, E, n)
+        spread = lp.max(axis=-1) - lp.min(axis=-1)
+        if rho == 1.0:
+            assert np.all(spread < 1e-4), spread
+            assert abs(lp[0, 0, 0] - lp[0, 1, 0]) > 1e-3  # environments differ
+        else:
+            assert np.all(spread > 1e-4), spread
