@@ -133,7 +133,14 @@ class PPOConfig:
     minibatch_size: int = _f(16384, min=1, max=1 << 22,
                              help="agent samples per gradient step (spec 8: 16384; 8192 in fine-tune)")
     learning_rate: float = _f(2e-5, min=1e-8, max=1e-1,
-                              help="Adam learning rate, constant (spec 8: 2e-5 for the humanoid)")
+                              help="Adam learning rate at the start (spec 8: 2e-5 for the humanoid, constant)")
+    learning_rate_schedule: str = _f("constant", choices=("constant", "linear"),
+                                     help="'constant' (spec 8) or 'linear': from learning_rate down to "
+                                          "learning_rate * learning_rate_final over the run (progress = "
+                                          "iteration / iterations, or the wall-clock budget's fraction in "
+                                          "`bench mover-formation`)")
+    learning_rate_final: float = _f(0.1, min=0.0, max=1.0,
+                                    help="end of the linear schedule as a fraction of learning_rate")
     max_grad_norm: float = _f(1.0, min=0.0, max=1e6, help="gradient-norm clip (spec 8: 1.0); 0 disables")
     critic_coef: float = _f(5.0, min=0.0, max=1e4, help="critic loss weight (spec 8: 5)")
     bounds_loss_coef: float = _f(10.0, min=0.0, max=1e4,

@@ -142,6 +142,9 @@ def run(args: argparse.Namespace) -> int:
                  f"threads {torch.get_num_threads()} per process, output {out}")
     try:
         while time.perf_counter() - t0 < budget and trainer.iteration_count < max_it:
+            # The run's progress for a scheduled learning rate: its share of the time budget
+            # (or of --max-iterations, whichever is further).
+            trainer.progress = max((time.perf_counter() - t0) / budget, trainer.iteration_count / max_it)
             m = trainer.iteration()
             check_finite(m)
             m["wall_s"] = time.perf_counter() - t0

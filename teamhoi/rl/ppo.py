@@ -67,6 +67,8 @@ class PPOConfig:
     epochs: int = 6
     minibatch_size: int = 16384
     learning_rate: float = 2e-5
+    learning_rate_schedule: str = "constant"  # constant (spec 8) | linear
+    learning_rate_final: float = 0.1  # linear: the end value as a fraction of learning_rate
     adam_eps: float = 1e-8
     max_grad_norm: float = 1.0  # 0 disables clipping
     critic_coef: float = 5.0
@@ -90,6 +92,11 @@ class PPOConfig:
         for name in ("clip", "learning_rate", "adam_eps"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.learning_rate_schedule not in LR_SCHEDULES:
+            raise ValueError(f"PPOConfig.learning_rate_schedule must be one of {list(LR_SCHEDULES)}, "
+                             f"got {self.learning_rate_schedule!r}")
+        if not 0.0 <= self.learning_rate_final <= 1.0:
+            raise ValueError(f"PPOConfig.learning_rate_final must lie in [0, 1], got {self.learning_rate_final}")
         if self.max_grad_norm < 0 or self.critic_coef < 0 or self.bounds_loss_coef < 0:
             raise ValueError("PPOConfig.max_grad_norm, critic_coef and bounds_loss_coef must be >= 0")
         if not (0.0 <= self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
@@ -110,6 +117,20 @@ class PPOConfig:
         kw = {k: getattr(section, k) for k in names if hasattr(section, k)}
         kw.update(overrides)
         return cls(**kw)
+
+
+LR_SCHEDULES = ("constant", "linear")
+
+
+def scheduled_learning_rate(cfg: "PPOConfig", progress: float) -> float:
+    """Learning rate at `progress` in [0, 1] of the run (clamped). 'constant' is spec 8's;
+    'linear' anneals to learning_rate * learning_rate_final at progress 1 (the annealing of
+    PPO's original Atari / MuJoCo setups), so late updates cannot drift far from a formation
+    found earlier (measured: docs/results/mover_formation/README.md)."""
+    if cfg.learning_rate_schedule == "constant":
+        return float(cfg.learning_rate)
+    p = min(max(float(progress), 0.0), 1.0)
+    return float(cfg.learning_rate) * (1.0 - p * (1.0 - float(cfg.learning_rate_final)))
 
 
 # ---------------------------------------------------------------------------------------
@@ -349,6 +370,15 @@ class PPOLearner:
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
         self.policy_version = 0
+
+    # -- schedule ------------------------------------------------------------------------
+    def set_progress(self, progress: float) -> float:
+        """Set the optimiser's learning rate for `progress` in [0, 1] of the run (see
+        `scheduled_learning_rate`); returns it. A no-op for the constant schedule."""
+        lr = scheduled_learning_rate(self.cfg, progress)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        return lr
 
     # -- update --------------------------------------------------------------------------
     def update(self, chunks: Sequence[RolloutChunk]) -> PPOStats:

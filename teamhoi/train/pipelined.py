@@ -46,6 +46,7 @@ from teamhoi.train.single_process import (
     learn_from,
     load_counters,
     load_learners,
+    run_progress,
     seed_everything,
     trainer_state,
 )
@@ -128,6 +129,7 @@ class PipelinedTrainer:
         self.disc = build_discriminator_learner(cfg, self.device) if info["use_amp"] else None
         self.iteration_count = 0
         self.samples = 0
+        self.progress: float | None = None  # as SingleProcessTrainer.progress
         self._in_flight = False  # a collect request is out
         self._ready_result = None  # (SampleResult, collect seconds) received but not used yet
 
@@ -190,7 +192,7 @@ class PipelinedTrainer:
             # this one: that batch will be one version old when it is used.
             self._request_collect()
         lags = [self.policy_version - c.policy_version for c in result.chunks]
-        metrics = learn_from(result, self.learner, self.disc)
+        metrics = learn_from(result, self.learner, self.disc, run_progress(self))
         dt = time.perf_counter() - t0
         self.iteration_count += 1
         self.samples += result.agent_steps

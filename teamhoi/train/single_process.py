@@ -99,6 +99,9 @@ class SingleProcessTrainer:
         self.disc = build_discriminator_learner(cfg, self.device) if self.sampler.use_amp else None
         self.iteration_count = 0
         self.samples = 0
+        # Fraction of the run done, for the learning-rate schedule; None: iteration /
+        # cfg.iterations. `bench mover-formation` sets it from its wall-clock budget.
+        self.progress: float | None = None
         self._sync_sampler()
 
     # ------------------------------------------------------------------ versions
@@ -121,7 +124,7 @@ class SingleProcessTrainer:
         t0 = time.perf_counter()
         result = self.sampler.collect()
         t_collect = time.perf_counter() - t0
-        metrics = learn_from(result, self.learner, self.disc)
+        metrics = learn_from(result, self.learner, self.disc, run_progress(self))
         self._sync_sampler()
         dt = time.perf_counter() - t0
         self.iteration_count += 1
@@ -145,12 +148,23 @@ class SingleProcessTrainer:
         return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints)
 
 
-def learn_from(result, learner, disc) -> dict[str, Any]:
+def run_progress(trainer) -> float:
+    """Fraction of the run done before this iteration: the trainer's `progress` when set,
+    else iteration_count / cfg.iterations (deterministic, so resume stays bit-exact)."""
+    if trainer.progress is not None:
+        return float(trainer.progress)
+    return trainer.iteration_count / max(1, trainer.cfg.iterations)
+
+
+def learn_from(result, learner, disc, progress: float = 0.0) -> dict[str, Any]:
     """One PPO update (and discriminator update, when AMP is on) on a `SampleResult`; returns
-    the sampler's metrics plus the learners' stats (shared by both trainers)."""
+    the sampler's metrics plus the learners' stats (shared by both trainers). `progress`
+    sets the PPO learning rate of a scheduled run (`ppo.learning_rate_schedule`)."""
     metrics: dict[str, Any] = dict(result.metrics)
+    lr = learner.set_progress(progress)
     ppo_stats = learner.update(result.chunks)
     metrics.update(_loss_prefixed(ppo_stats.to_flat_dict("ppo/")))
+    metrics["ppo/learning_rate"] = lr
     if disc is not None:
         disc_stats = disc.update_from_chunks(result.chunks)
         metrics.update(discriminator_metrics(disc_stats.to_flat_dict("disc/")))

@@ -216,3 +216,27 @@ def test_stale_chunks_use_the_current_policy_as_proximal():
     b2 = build_batch(fresh, learner.cfg, A, learner.device)
     prox2, w2, stale2 = learner._proximal(b2, learner.model.prepare(b2.obs))
     assert w2 is None and stale2 == 0.0 and torch.equal(prox2, b2.old_log_probs)
+
+
+def test_learning_rate_schedule_constant_and_linear():
+    from teamhoi.rl.ppo import scheduled_learning_rate
+
+    const = PPOConfig(learning_rate=3e-4)
+    assert [scheduled_learning_rate(const, p) for p in (0.0, 0.5, 1.0)] == [3e-4, 3e-4, 3e-4]
+    lin = PPOConfig(learning_rate=2e-4, learning_rate_schedule="linear", learning_rate_final=0.25)
+    got = [scheduled_learning_rate(lin, p) for p in (-1.0, 0.0, 0.5, 1.0, 2.0)]
+    np.testing.assert_allclose(got, [2e-4, 2e-4, 2e-4 * 0.625, 5e-5, 5e-5])
+    with pytest.raises(ValueError, match="learning_rate_schedule"):
+        PPOConfig(learning_rate_schedule="cosine")
+    with pytest.raises(ValueError, match="learning_rate_final"):
+        PPOConfig(learning_rate_schedule="linear", learning_rate_final=1.5)
+
+
+def test_set_progress_sets_the_optimiser_learning_rate():
+    torch.manual_seed(0)
+    model = ActorCritic(NetworkConfig(proprio_dim=12, action_dim=4, tokenizer_hidden=(16,), head_hidden=(16,),
+                                      ffn_dim=16))
+    learner = PPOLearner(model.cfg, PPOConfig(learning_rate=1e-3, learning_rate_schedule="linear",
+                                              learning_rate_final=0.0), model=model)
+    assert learner.set_progress(0.75) == pytest.approx(2.5e-4)
+    assert all(g["lr"] == pytest.approx(2.5e-4) for g in learner.optimizer.param_groups)
