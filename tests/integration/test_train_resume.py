@@ -26,9 +26,15 @@ HUMANOID_TINY = ["amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epoch
                  "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
 
 
+# Sampler state beyond the environments: the persistent team noise component, and a
+# learning rate that changes every iteration.
+SCHEDULED_TEAM_NOISE = ["ppo.team_noise_correlation=0.5", "ppo.team_noise_persistence=0.9",
+                        "ppo.learning_rate_schedule=linear", "ppo.learning_rate_final=0.2"]
+
+
 def _cfg(body: str, tmp_path, iterations: int):
-    preset = "mover_formation" if body == "mover" else "smoke"
-    extra = [] if body == "mover" else HUMANOID_TINY
+    preset = "mover_formation" if body.startswith("mover") else "smoke"
+    extra = {"mover": [], "mover_team_noise": SCHEDULED_TEAM_NOISE}.get(body, HUMANOID_TINY)
     if body == "humanoid" and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
     return C.load_config(preset, overrides=TINY + extra + [f"iterations={iterations}", f"output_dir={tmp_path}",
@@ -64,7 +70,7 @@ def _flatten(obj, prefix):
     return out
 
 
-@pytest.mark.parametrize("body", ["mover", "humanoid"])
+@pytest.mark.parametrize("body", ["mover", "humanoid", "mover_team_noise"])
 def test_resume_is_bit_exact(body, tmp_path):
     from teamhoi.train.single_process import SingleProcessTrainer
 
