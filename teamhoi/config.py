@@ -159,12 +159,6 @@ class PPOConfig:
              "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
              "noise; > 0 makes agents facing the table turn round it together (see "
              "teamhoi.rl.rollout.team_correlated_noise)")
-    team_noise_persistence: float = _f(
-        0.0, min=0.0, max=0.999,
-        help="AR(1) coefficient alpha of the shared (team) noise component over control steps: "
-             "z_team(t) = alpha z_team(t-1) + sqrt(1 - alpha^2) fresh, still N(0, 1) per step; 0: "
-             "drawn afresh every step. Makes a team's joint moves persist (correlation time "
-             "1 / (1 - alpha) steps); only used when team_noise_correlation > 0")
 
 
 @dataclass

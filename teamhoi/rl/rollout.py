@@ -124,8 +124,6 @@ class Sampler:
         self.discriminators = build_inference_discriminators(cfg) if self.use_amp else None
         self.policy_version = 0
         self.discriminator_version = 0
-        # Team components of the exploration noise (ppo.team_noise_persistence), per group.
-        self._team_noise: list[torch.Tensor] | None = None
         self._pending = [env.reset() for env in self.envs]  # EnvStep whose obs are the next inputs
         if cfg.envs.stagger_episodes:
             for i, env in enumerate(self.envs):
@@ -162,9 +160,8 @@ class Sampler:
         rho = self.cfg.ppo.team_noise_correlation
         noise = None
         if rho > 0.0 and not deterministic:
-            noise, self._team_noise = team_correlated_noise(
-                [(g.num_envs, g.team_size) for g in self.groups], self.action_dim, rho, self.generator,
-                previous=self._team_noise, persistence=self.cfg.ppo.team_noise_persistence)
+            noise = team_correlated_noise([(g.num_envs, g.team_size) for g in self.groups], self.action_dim, rho,
+                                          self.generator)
         out = self.policy.act(inp, generator=self.generator, deterministic=deterministic, noise=noise)
         return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
 
@@ -322,7 +319,6 @@ class Sampler:
             "envs": pickle.dumps(self.envs, protocol=pickle.HIGHEST_PROTOCOL),
             "pending": pickle.dumps(self._pending, protocol=pickle.HIGHEST_PROTOCOL),
             "generator": self.generator.get_state(),
-            "team_noise": self._team_noise,
             "policy_version": self.policy_version,
             "discriminator_version": self.discriminator_version,
         }
@@ -331,16 +327,13 @@ class Sampler:
         self.envs = pickle.loads(state["envs"])
         self._pending = pickle.loads(state["pending"])
         self.generator.set_state(state["generator"])
-        self._team_noise = state.get("team_noise")
         self.policy_version = int(state["policy_version"])
         self.discriminator_version = int(state["discriminator_version"])
 
 
 def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: float,
-                          generator: torch.Generator | None = None, previous: list[torch.Tensor] | None = None,
-                          persistence: float = 0.0) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """Standard-normal exploration noise (B, A), correlated between the agents of one env;
-    returns it and the team components (one (E, 1, A) per group) to pass as `previous`.
+                          generator: torch.Generator | None = None) -> torch.Tensor:
+    """Standard-normal exploration noise (B, A), correlated between the agents of one env.
 
     groups: (num_envs, team_size) per group, in the sampler's flat row order (env-major, then
     agent). eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent with z_team drawn once per
@@ -353,27 +346,15 @@ def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: f
     log-probs then also credits each agent with its teammates' correlated action effects
     (Stein's lemma: E[eps_i R] = sum_j Sigma_ij E[dR/da_j]), a bias toward team-coherent moves
     of the shared policy; rho = 0 is the plain estimator of spec 8.
-
-    persistence alpha: z_team(t) = alpha z_team(t-1) + sqrt(1 - alpha^2) fresh (AR(1), still
-    N(0, 1) at every step), so a team's joint drift persists ~1 / (1 - alpha) steps: the
-    displacement it explores over T steps grows ~sqrt((1 + alpha) / (1 - alpha)) times (the
-    temporally correlated exploration of Eberhard et al. 2023, "Pink noise is all you need",
-    applied to the team component only). The per-step log-probs stay the marginal ones, as
-    above.
     """
     if not 0.0 <= rho <= 1.0:
         raise ValueError(f"team_noise_correlation must be in [0, 1], got {rho}")
-    if not 0.0 <= persistence < 1.0:
-        raise ValueError(f"team_noise_persistence must be in [0, 1), got {persistence}")
-    parts, teams = [], []
-    for gi, (num_envs, team_size) in enumerate(groups):
+    parts = []
+    for num_envs, team_size in groups:
         team = torch.randn((num_envs, 1, action_dim), generator=generator)
-        if previous is not None and persistence > 0.0:
-            team = persistence * previous[gi] + math.sqrt(1.0 - persistence**2) * team
         own = torch.randn((num_envs, team_size, action_dim), generator=generator)
-        teams.append(team)
         parts.append((math.sqrt(rho) * team + math.sqrt(1.0 - rho) * own).reshape(num_envs * team_size, action_dim))
-    return torch.cat(parts, dim=0), teams
+    return torch.cat(parts, dim=0)
 
 
 def stagger_first_episode(env, rng: np.random.Generator) -> None:

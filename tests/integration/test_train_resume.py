@@ -26,10 +26,9 @@ HUMANOID_TINY = ["amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epoch
                  "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
 
 
-# Sampler state beyond the environments: the persistent team noise component, and a
-# learning rate that changes every iteration.
-SCHEDULED_TEAM_NOISE = ["ppo.team_noise_correlation=0.5", "ppo.team_noise_persistence=0.9",
-                        "ppo.learning_rate_schedule=linear", "ppo.learning_rate_final=0.2"]
+# Team-correlated exploration noise, and a learning rate that changes every iteration.
+SCHEDULED_TEAM_NOISE = ["ppo.team_noise_correlation=0.5", "ppo.learning_rate_schedule=linear",
+                        "ppo.learning_rate_final=0.2"]
 
 
 def _cfg(body: str, tmp_path, iterations: int):

@@ -17,7 +17,7 @@ torch.set_num_threads(1)
 def test_marginals_standard_normal_and_teammate_correlation_rho(rho):
     g = torch.Generator().manual_seed(3)
     # Two groups in the sampler's row order: 4000 envs of 2 agents, 2000 envs of 3.
-    eps = team_correlated_noise([(4000, 2), (2000, 3)], 4, rho, g)[0].numpy()
+    eps = team_correlated_noise([(4000, 2), (2000, 3)], 4, rho, g).numpy()
     assert eps.shape == (4000 * 2 + 2000 * 3, 4)
     assert abs(eps.mean()) < 0.02
     assert abs(eps.std() - 1.0) < 0.02
@@ -32,31 +32,9 @@ def test_marginals_standard_normal_and_teammate_correlation_rho(rho):
     assert abs(np.corrcoef(pairs[:, 0, 0], pairs[:, 1, 1])[0, 1]) < 0.05
 
 
-def test_persistence_makes_the_team_component_ar1_with_unit_marginals():
-    g = torch.Generator().manual_seed(5)
-    alpha, rho, steps = 0.9, 0.5, 400
-    prev, series = None, []
-    for _ in range(steps):
-        eps, prev = team_correlated_noise([(200, 2)], 2, rho, g, previous=prev, persistence=alpha)
-        series.append(eps.numpy().reshape(200, 2, 2))
-    x = np.stack(series[50:])  # (T, E, n, A), past the start-up
-    assert abs(x.std() - 1.0) < 0.03
-    # teammates: correlation rho at every step; one agent over time: rho * alpha at lag 1
-    # (only the team component persists), and the team mean's lag-1 autocorrelation -> alpha
-    assert abs(np.corrcoef(x[:, :, 0].ravel(), x[:, :, 1].ravel())[0, 1] - rho) < 0.03
-    lag1 = np.corrcoef(x[1:, :, 0].ravel(), x[:-1, :, 0].ravel())[0, 1]
-    assert abs(lag1 - rho * alpha) < 0.03
-    # alpha = 0 with `previous` given draws exactly what no persistence draws
-    a, _ = team_correlated_noise([(3, 2)], 2, rho, torch.Generator().manual_seed(1), previous=prev, persistence=0.0)
-    b, _ = team_correlated_noise([(3, 2)], 2, rho, torch.Generator().manual_seed(1))
-    torch.testing.assert_close(a, b, rtol=0, atol=0)
-
-
 def test_bad_rho_is_rejected_with_the_field_name():
     with pytest.raises(ValueError, match="team_noise_correlation"):
         team_correlated_noise([(1, 2)], 4, 1.5)
-    with pytest.raises(ValueError, match="team_noise_persistence"):
-        team_correlated_noise([(1, 2)], 4, 0.5, persistence=1.0)
     with pytest.raises(ConfigError, match="team_noise_correlation"):
         load_config("mover_formation", overrides=["ppo.team_noise_correlation=-0.1"])
 
@@ -68,7 +46,7 @@ def test_act_uses_given_noise_and_marginal_log_prob():
                                   ffn_dim=32, log_std=-1.0)).eval()
     inp = flatten_agent_obs(np.random.randn(2, 3, P), np.random.randn(2, 3, 201), np.random.randn(2, 3, 3),
                             np.random.randn(2, 3, 2, 9))
-    noise, _ = team_correlated_noise([(2, 3)], A, 1.0, torch.Generator().manual_seed(1))
+    noise = team_correlated_noise([(2, 3)], A, 1.0, torch.Generator().manual_seed(1))
     out = m.act(inp, noise=noise)
     std = np.exp(-1.0)
     torch.testing.assert_close(out.actions, out.mean + std * noise)
