@@ -1,0 +1,62 @@
+"""Where do trained teams stand round the table? (diagnosis for `bench mover-formation`)
+
+Loads the newest checkpoint of a run folder, runs `--envs` environments of one team size on
+one table from spec-3 spawns (8 m circle) with the deterministic policy, and prints at a few
+steps each environment's agent angles about the table centre in the TABLE's frame (degrees;
+box-table edge midpoints at 0 / 90 / 180 / 270) plus the team-mean r_form.
+
+    .venv/bin/python scripts/pair_angles.py RUN_DIR [--table square] [--team-size 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+
+def table_yaw(quat_xyzw: np.ndarray) -> np.ndarray:
+    x, y, z, w = (quat_xyzw[:, i] for i in range(4))
+    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y**2 + z**2))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("run_dir")
+    ap.add_argument("--table", default="square", choices=("square", "rectangle", "round"))
+    ap.add_argument("--team-size", type=int, default=2)
+    ap.add_argument("--envs", type=int, default=16)
+    ap.add_argument("--seed", type=int, default=777)
+    args = ap.parse_args()
+
+    from teamhoi.config import TrainConfig
+    from teamhoi.rl.rollout import Sampler, build_actor_critic
+    from teamhoi.task.env import SPAWN_RADIUS
+    from teamhoi.train.checkpoint import load_latest
+
+    state = load_latest(args.run_dir)
+    if state is None:
+        raise SystemExit(f"no checkpoint in {args.run_dir}")
+    cfg = TrainConfig.from_dict(state["config"])
+    cfg.envs.tables = [args.table]
+    sampler = Sampler(cfg, team_sizes=[args.team_size], num_envs=args.envs, seed=args.seed,
+                      spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
+    model = build_actor_critic(cfg, sampler.obs_dims.proprio, sampler.action_dim)
+    model.load_state_dict(state["learner"]["model"])
+    sampler.set_policy(model.inference_state_dict(), 0)
+    env = sampler.envs[0]
+    marks = {60, 100, 140, 180, 220, cfg.envs.episode_length - 2}
+    for t in range(cfg.envs.episode_length - 1):
+        actions, _, _, _ = sampler._infer(True)
+        step = env.step(np.clip(actions.reshape(args.envs, args.team_size, -1), -1, 1).astype(np.float32))
+        sampler._pending = [step]
+        if t in marks:
+            kin, tab = env._kin, env._table_state
+            rel = kin.root_pos[..., :2] - tab.pos[:, None, :2]
+            ang = np.degrees(np.arctan2(rel[..., 1], rel[..., 0]) - table_yaw(tab.quat)[:, None]) % 360
+            cells = ["/".join(f"{a:3.0f}" for a in sorted(row)) for row in ang]
+            print(f"t={t:3d} r_form {np.asarray(step.rewards.r_form).mean():.3f} | " + "  ".join(cells))
+
+
+if __name__ == "__main__":
+    main()
