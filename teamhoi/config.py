@@ -158,7 +158,8 @@ class PPOConfig:
              "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
              "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
              "noise; > 0 makes agents facing the table turn round it together (see "
-             "teamhoi.rl.rollout.team_correlated_noise)")
+             "teamhoi.rl.rollout.team_correlated_noise; 0.5 was no better on the mover benchmark, "
+             "docs/results/mover_formation/README.md)")
 
 
 @dataclass
