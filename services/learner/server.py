@@ -54,6 +54,9 @@ class LearnerService(ChunkService):
 
     def update(self, batch) -> dict[str, float]:
         chunks = [chunk for (chunk, _), _ in batch.items]
+        # ppo.learning_rate_schedule: progress = updates done / iterations, as in the
+        # single-process trainer (teamhoi.train.single_process.run_progress).
+        lr = self.ppo.set_progress(self.version / max(1, self.cfg.iterations))
         stats = self.ppo.update(chunks)
         if int(self.ppo.policy_version) != self.version + 1:
             raise RuntimeError(f"PPOLearner.policy_version {self.ppo.policy_version} != service version "
@@ -62,6 +65,7 @@ class LearnerService(ChunkService):
         for n, count in stats.samples_per_team_size.items():
             self.metrics.samples_by_team_size.labels(str(n)).inc(count)
         flat = stats.to_flat_dict("ppo/")
+        flat["ppo/learning_rate"] = lr
         flat["service/chunks"] = float(len(chunks))
         flat["service/round"] = float(batch.round)
         flat["service/timed_out_actors"] = float(len(batch.timed_out_actors))

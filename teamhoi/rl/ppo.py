@@ -125,8 +125,9 @@ LR_SCHEDULES = ("constant", "linear")
 def scheduled_learning_rate(cfg: "PPOConfig", progress: float) -> float:
     """Learning rate at `progress` in [0, 1] of the run (clamped). 'constant' is spec 8's;
     'linear' anneals to learning_rate * learning_rate_final at progress 1 (the annealing of
-    PPO's original Atari / MuJoCo setups), so late updates cannot drift far from a formation
-    found earlier (measured: docs/results/mover_formation/README.md)."""
+    PPO's original Atari / MuJoCo setups), meant to keep late updates from drifting off a
+    formation found earlier; on the mover benchmark it did not stop that drift (measured,
+    docs/results/mover_formation/README.md)."""
     if cfg.learning_rate_schedule == "constant":
         return float(cfg.learning_rate)
     p = min(max(float(progress), 0.0), 1.0)

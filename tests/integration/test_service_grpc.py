@@ -191,6 +191,8 @@ def test_dead_actor_does_not_stall_the_learner(learner):
         st = _status_after(stub, 1)
         assert (st.updates, st.actors_timed_out, st.registered_actors) == (1, 1, 1)
         assert json.loads(st.history_json[0])["service/timed_out_actors"] == 1.0
+        # the learning rate it used is logged (constant schedule here: the configured value)
+        assert json.loads(st.history_json[0])["ppo/learning_rate"] == pytest.approx(learner.ppo.cfg.learning_rate)
         # actor-1 is deregistered: its late chunk is refused until it registers again.
         late = chunk_to_proto(make_chunk(n=2), ChunkMeta("actor-1", "n2/square"))
         with pytest.raises(grpc.RpcError) as e:
