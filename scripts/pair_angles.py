@@ -15,11 +15,6 @@ import argparse
 import numpy as np
 
 
-def table_yaw(quat_xyzw: np.ndarray) -> np.ndarray:
-    x, y, z, w = (quat_xyzw[:, i] for i in range(4))
-    return np.arctan2(2 * (w * z + x * y), 1 - 2 * (y**2 + z**2))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("run_dir")
@@ -30,6 +25,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from teamhoi.config import TrainConfig
+    from teamhoi.rotations import heading_angle
     from teamhoi.rl.rollout import Sampler, build_actor_critic
     from teamhoi.task.env import SPAWN_RADIUS
     from teamhoi.train.checkpoint import load_latest
@@ -53,7 +49,7 @@ def main() -> None:
         if t in marks:
             kin, tab = env._kin, env._table_state
             rel = kin.root_pos[..., :2] - tab.pos[:, None, :2]
-            ang = np.degrees(np.arctan2(rel[..., 1], rel[..., 0]) - table_yaw(tab.quat)[:, None]) % 360
+            ang = np.degrees(np.arctan2(rel[..., 1], rel[..., 0]) - heading_angle(tab.quat)[:, None]) % 360
             cells = ["/".join(f"{a:3.0f}" for a in sorted(row)) for row in ang]
             print(f"t={t:3d} r_form {np.asarray(step.rewards.r_form).mean():.3f} | " + "  ".join(cells))
 
