@@ -12,12 +12,13 @@ Body (per agent, prefixed "a{i}/" in the scene):
   collides with teammates and the table but never touches the floor (no ground friction).
 - "hands": a body on a vertical slide ("hand_z") carrying two hand spheres (r 0.04 m, the
   humanoid's hand size) 0.30 m in front of the root and 0.25 m to either side (0.5 m apart,
-  the r_hand separation band), at the humanoid's standing hand height 0.85 m when hand_z = 0.
+  the r_hand separation band), at 0.65 m when hand_z = 0: below the table top (0.82-0.86 m),
+  so a mover standing at the walking gap can step along the rim without touching the table.
   Hands collide with the table, so pushing them up under its rim lifts it.
 
 Action a in [-1, 1]^4 (heading frame of the agent):
   a0 forward velocity * 2.5 m/s, a1 leftward velocity * 2.5 m/s, a2 yaw rate * 3 rad/s,
-  a3 hand-height target: 0.85 + 0.40 * a3 m (0.45 .. 1.25 m), approached at <= ~0.8 m/s.
+  a3 hand-height target: 0.65 + 0.40 * a3 m (0.25 .. 1.05 m), approached at <= ~0.8 m/s.
 Velocities are tracked by MuJoCo `velocity` actuators (kv, force-limited) on the world slide
 joints: the heading-frame command is rotated into the world once per control step.
 
@@ -54,7 +55,16 @@ MOVER_MASS = 50.0
 HAND_RADIUS = 0.04
 HAND_FORWARD = 0.30
 HAND_HALF_SEPARATION = 0.25
-HAND_HEIGHT_DEFAULT = 0.85
+# Neutral hand height (a3 = 0). It was the humanoid's standing hand height 0.85 m, which is
+# the table top's height: standing at the walking gap (0.3 m, spec 5) the hands, 0.3 m in
+# front, then rubbed the top's edge, and a pair stepping sideways round the table dragged
+# it with them (table yaw -76 deg while the pair moved -84 deg about its centre in 100
+# steps, i.e. only 8 deg relative to the table; measured with a scripted walk). The
+# formation is measured in the table's frame, so that drag cancelled most of every turn a
+# team made to reach it. At 0.65 m the hands pass under the top (same walk: table -4 deg,
+# pair -122 deg relative to it; tests/unit/test_sim_mover.py), and 0.65 + 0.40 still lifts
+# the rim above the 0.94 m carrying height.
+HAND_HEIGHT_DEFAULT = 0.65
 HAND_HEIGHT_RANGE = 0.40  # target = default +- range
 
 MAX_SPEED = 2.5  # m/s

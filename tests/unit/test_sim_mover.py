@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from teamhoi.sim.humanoid import RawStateBuffers
-from teamhoi.sim.mover import MAX_SPEED, MOVER_PHYSICS, MoverBatch
+from teamhoi.sim.mover import HAND_HEIGHT_DEFAULT, HAND_HEIGHT_RANGE, MAX_SPEED, MOVER_PHYSICS, MoverBatch
 from teamhoi.sim.scene import build_scene
 
 
@@ -48,6 +48,10 @@ def test_moves_in_its_heading_frame_at_commanded_speed():
     assert rel[0, 0] < 0 < rel[1, 0]
 
 
+def _hand_action(height: float) -> float:
+    return (height - HAND_HEIGHT_DEFAULT) / HAND_HEIGHT_RANGE
+
+
 def test_blocked_by_the_table_and_lifts_it_together():
     dirs = np.array([[1.0, 0], [0, 1], [-1, 0], [0, -1]])
     m, b, d, raw = _setup(4, "square", dirs * 1.3, np.arctan2(-dirs[:, 1], -dirs[:, 0]))
@@ -59,7 +63,7 @@ def test_blocked_by_the_table_and_lifts_it_together():
     k = _run(m, b, d, raw, a, 30)
     # the disc (r 0.2) stops at the table edge (half size 0.8)
     np.testing.assert_allclose(np.linalg.norm(k.root_pos[0, :, :2], axis=-1), 1.0, atol=0.02)
-    a[..., 0], a[..., 3] = 0.05, 0.3
+    a[..., 0], a[..., 3] = 0.05, _hand_action(1.0)
     _run(m, b, d, raw, a, 30)
     assert d.qpos[tq + 2] > 0.90, "four movers pushing up under the rim lift the table"
 
@@ -73,3 +77,30 @@ def test_random_actions_stay_finite_n8():
         assert np.isfinite(d.qpos).all()
     assert np.all(np.abs(k.root_pos[..., :2]) < 30)
     assert d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number == 0
+
+
+def _table_yaw(d, tq):
+    w, x, y, z = d.qpos[tq + 3:tq + 7]
+    return np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+@pytest.mark.parametrize("hand_action, turns_table", [(0.0, False), (_hand_action(0.85), True)])
+def test_walking_along_the_rim_with_neutral_hands_leaves_the_table(hand_action, turns_table):
+    # Two movers at the standing gap (0.3 m) outside opposite edges of the square table,
+    # facing it, both stepping left at 1 m/s: a joint turn round the table. With the neutral
+    # hand height the hands pass under the top and the table stays put; hands at the top's
+    # height rub its edge and drag it round with the pair (why the neutral is 0.65 m).
+    m, b, d, raw = _setup(2, "square", [[1.1, 0.0], [-1.1, 0.0]], [np.pi, 0.0])
+    tq = b.layout.table_qpos
+    a = np.zeros((1, 2, 4))
+    a[..., 3] = hand_action
+    _run(m, b, d, raw, a, 15)
+    a[..., 1] = 1.0 / MAX_SPEED
+    y0 = _table_yaw(d, tq)
+    k = _run(m, b, d, raw, a, 15)  # 0.5 s
+    turned = abs(_table_yaw(d, tq) - y0)
+    assert np.all(np.abs(k.root_pos[0, :, 1]) > 0.3), "both movers walked along their edges"
+    if turns_table:
+        assert turned > 5.0
+    else:
+        assert turned < 1.0
