@@ -99,6 +99,11 @@ class EnvGroupsConfig:
                                                  "[pos, vel, face_ang, form, hand, contact, lift, transport, "
                                                  "align, putdown]; a zero weight's term is not computed; null = "
                                                  "the stage's weights (spec 5 / 9)")
+    still_weight: float = _f(0.0, min=0.0, max=100.0,
+                             help="weight of r_still = exp(-2 |v_xy|) inside the walking gap band, added to the "
+                                  "task reward; NOT part of spec 5 (0 = the spec): the mover preset's stand-in "
+                                  "for the style reward that keeps a humanoid still once in place "
+                                  "(teamhoi.task.rewards.r_still)")
     stagger_episodes: bool = _f(True,
                                 help="start each environment's FIRST episode at a random step of its length, "
                                      "so resets spread over time (IsaacGym practice); otherwise every "

@@ -28,6 +28,7 @@ sampler continues bit-exactly.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import pickle
@@ -111,6 +112,11 @@ class Sampler:
             log.info("task reward weights overridden by envs.reward_weights: %s", weights)
             for env in self.envs:
                 env.weights = weights  # CarryEnv.weights: the weights compute_rewards uses each step
+        if cfg.envs.still_weight:
+            for env in self.envs:
+                env.weights = dataclasses.replace(env.weights, still=float(cfg.envs.still_weight))
+            log.info("r_still (not in spec 5) added to the task reward with weight %g (envs.still_weight)",
+                     cfg.envs.still_weight)
         self.obs_dims = self.envs[0].obs_dims
         self.action_dim = int(self.envs[0].action_dim)
         self.use_amp = bool(cfg.amp.enabled) and cfg.envs.body == "humanoid"

@@ -56,7 +56,7 @@ PUTDOWN_HEIGHT_WEIGHT, PUTDOWN_VEL_WEIGHT = 0.8, 0.2
 
 TERM_NAMES: tuple[str, ...] = (
     "r_pos", "r_vel", "r_face", "r_ang", "r_cov", "r_form", "r_hand",
-    "r_contact", "r_lift", "r_transport", "r_align", "r_putdown", "r_approach",
+    "r_contact", "r_lift", "r_transport", "r_align", "r_putdown", "r_approach", "r_still",
 )  # fmt: skip
 
 
@@ -65,7 +65,8 @@ TERM_NAMES: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """The ten weights of the total task reward (spec 5 "Total"), in the spec's order.
+    """The ten weights of the total task reward (spec 5 "Total"), in the spec's order, plus
+    `still` (not in spec 5, 0 unless a preset sets it).
 
     total = pos r_pos + vel r_vel + face_ang sqrt(r_face r_ang) + form r_form
             + hand (r_hand r_cov) + contact r_contact + lift (r_lift r_cov)
@@ -82,6 +83,10 @@ class RewardWeights:
     transport: float = 1.0
     align: float = 0.4
     putdown: float = 1.0
+    # NOT part of spec 5 (0 in every spec stage): weight of r_still, the mover test preset's
+    # stand-in for the style prior (see `r_still`). Not in the ten-weight vector of
+    # envs.reward_weights; set through envs.still_weight.
+    still: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -233,6 +238,7 @@ class RewardTerms:
     r_align: np.ndarray  # shared
     r_putdown: np.ndarray
     r_approach: np.ndarray  # CooHOI* approach-angle reward (spec 11); zeros for TeamHOI
+    r_still: np.ndarray  # NOT spec 5: standing still at the spot (mover test preset only)
     total: np.ndarray  # raw weighted sum (not divided by sum(w))
     np_dist: np.ndarray  # (E, n) xy distance root -> nearest perimeter point
     hand_dist: np.ndarray  # (E, n, 2) 3D distance hand -> its nearest perimeter point
@@ -330,6 +336,26 @@ def r_vel(velocity: np.ndarray, near_normal: np.ndarray, np_dist: np.ndarray) ->
     err = _relu(VEL_MIN - s) + _relu(s - VEL_MAX)
     r = np.where(s <= 0.0, 0.0, np.exp(-VEL_SCALE * err**2))
     return np.where(near_condition(np_dist), 1.0, r)
+
+
+STILL_SCALE = 2.0  # r_still = exp(-2 |v_xy|): 0.37 at 0.5 m/s, 0.82 at 0.1 m/s
+
+
+def r_still(velocity: np.ndarray, np_dist: np.ndarray) -> np.ndarray:
+    """Standing still at the spot: exp(-2 |v_xy|) under r_pos's near condition, else 0.
+
+    NOT part of spec 5; weight `RewardWeights.still`, 0 in every spec stage, used only by
+    the mover test preset. Why: near the table spec 5 holds r_pos and r_vel at 1 whatever
+    the velocity, and for the humanoid the style reward (D_masked, trained on people
+    standing and reaching at a table) is what keeps a body from shuffling once in place.
+    The mover has no style reward, and trained mover teams kept drifting round the table
+    after reaching their formation (median 6-19 degrees in the last 2 s of an episode; for
+    3..5 agents r_form / best fell from 0.90-0.94 at step 100-144 to 0.80-0.86 at the end,
+    the step `bench mover-formation` scores; scripts/formation_over_time.py). Zero outside
+    the near band, so walking in is never penalised.
+    """
+    speed = np.linalg.norm(velocity, axis=-1)
+    return np.where(near_condition(np_dist), np.exp(-STILL_SCALE * speed), 0.0)
 
 
 def r_face(heading: np.ndarray, near_normal: np.ndarray, root_xy: np.ndarray, centre_xy: np.ndarray,
@@ -489,6 +515,7 @@ def total_reward(t: dict[str, np.ndarray], w: RewardWeights) -> np.ndarray:
         (w.transport, lambda: t["r_transport"]),
         (w.align, lambda: t["r_align"]),
         (w.putdown, lambda: t["r_putdown"]),
+        (w.still, lambda: t["r_still"]),
     ]
     for weight, value in parts:
         if weight != 0.0:
@@ -519,6 +546,8 @@ def required_terms(w: RewardWeights) -> set[str]:
         need.add("r_align")
     if w.putdown:
         need.add("r_putdown")
+    if w.still:
+        need.add("r_still")
     return need
 
 
@@ -568,6 +597,8 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
             t["r_pos"] = np.where(g.team_carrying[:, None], 1.0, t["r_pos"])
     if "r_vel" in need:
         t["r_vel"] = r_vel(g.velocity, walk_normal, walk_dist)
+    if "r_still" in need:
+        t["r_still"] = r_still(g.velocity, walk_dist)
     if "r_face" in need:
         t["r_face"] = r_face(g.heading, walk_normal, g.root_xy, g.centre_xy, walk_dist)
     if "r_ang" in need:
@@ -640,7 +671,7 @@ def coohoi_total_reward(t: dict[str, np.ndarray], w: RewardWeights) -> np.ndarra
     parts = [
         (w.pos + w.form, "r_approach"), (w.vel, "r_vel"), (w.face_ang, "r_face"), (w.hand, "r_hand"),
         (w.contact, "r_contact"), (w.lift, "r_lift"), (w.transport, "r_transport"), (w.align, "r_align"),
-        (w.putdown, "r_putdown"),
+        (w.putdown, "r_putdown"), (w.still, "r_still"),
     ]  # fmt: skip
     total = np.zeros_like(t["r_vel"])
     for weight, name in parts:

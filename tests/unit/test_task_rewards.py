@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -268,7 +269,8 @@ def test_putdown_hand_height_term():
 
 
 def test_stage_weight_tables():
-    assert RewardWeights().as_array().tolist() == [0.2, 0.4, 0.2, 0.6, 0.7, 0.7, 0.7, 1.0, 0.4, 1.0]
+    assert RewardWeights().as_array().tolist() == [0.2, 0.4, 0.2, 0.6, 0.7, 0.7, 0.7, 1.0, 0.4, 1.0, 0.0]
+    assert RewardWeights().still == 0.0  # r_still is not part of spec 5
     assert RewardWeights.stage2() == RewardWeights.finetune() == RewardWeights()
     s1 = RewardWeights.stage1()
     assert (s1.transport, s1.align, s1.putdown) == (0.0, 0.0, 0.0)
@@ -345,3 +347,25 @@ def test_coohoi_approach_reward():
     root = np.array([[[2.0, 0.0], [0.0, 2.0], [-2.0, 0.0]]])
     target = np.array([[[1.0, 0.0], [1.0, 0.0], [1.0, 0.0]]])
     np.testing.assert_allclose(R.coohoi_approach_reward(root, np.zeros((1, 2)), target), [[1.0, 0.5, 0.0]], atol=1e-12)
+
+
+# ---- r_still (not spec 5; mover test preset only) ----------------------------------------------
+
+
+def test_r_still_rewards_standing_still_only_at_the_spot():
+    v = np.array([[0.0, 0.0], [0.3, 0.4], [0.0, 0.0]])
+    d_np = np.array([0.3, 0.45, 0.9])  # at the spot, inside the band, outside it
+    np.testing.assert_allclose(R.r_still(v, d_np), [1.0, np.exp(-2.0 * 0.5), 0.0])
+
+
+def test_still_weight_adds_r_still_to_the_total_and_is_off_by_default():
+    size = (1.6, 1.6)
+    xy = _outside("box", size, [8, 40])
+    step = np.array([[0.0, 0.5 * DT], [0.0, 0.0]])  # agent 0 moves at 0.5 m/s, agent 1 stands
+    scene = _scene("box", size, xy, prev_xy=xy - step)
+    base = compute_rewards(scene, RewardWeights())
+    assert "r_still" not in base.computed and np.all(base.r_still == 0.0)
+    still = compute_rewards(scene, dataclasses.replace(RewardWeights(), still=0.5))
+    assert "r_still" in still.computed
+    np.testing.assert_allclose(still.r_still[0], [np.exp(-1.0), 1.0], rtol=1e-5)
+    np.testing.assert_allclose(still.total - base.total, 0.5 * still.r_still, atol=1e-6)
