@@ -27,26 +27,13 @@ def main() -> None:
     ap.add_argument("--stochastic", action="store_true", help="sample actions (default: the policy mean)")
     args = ap.parse_args()
 
-    import torch
+    from _run_policy import sampler_from_run
 
     from teamhoi.commands.bench_mover import best_achievable
-    from teamhoi.config import TrainConfig
     from teamhoi.rotations import heading_angle
-    from teamhoi.rl.rollout import Sampler, build_actor_critic
-    from teamhoi.task.env import SPAWN_RADIUS
-    from teamhoi.train.checkpoint import load_latest
 
-    torch.set_num_threads(1)
-    state = load_latest(args.run_dir)
-    if state is None:
-        raise SystemExit(f"no checkpoint in {args.run_dir}")
-    cfg = TrainConfig.from_dict(state["config"])
     sizes = [int(x) for x in args.team_sizes.split(",")]
-    sampler = Sampler(cfg, team_sizes=sizes, num_envs=args.envs, seed=args.seed,
-                      spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
-    model = build_actor_critic(cfg, sampler.obs_dims.proprio, sampler.action_dim)
-    model.load_state_dict(state["learner"]["model"])
-    sampler.set_policy(model.inference_state_dict(), 0)
+    cfg, sampler = sampler_from_run(args.run_dir, sizes, args.envs, args.seed)
     sampler._pending = [env.reset() for env in sampler.envs]
     length = cfg.envs.episode_length
     marks = sorted({min(100, length - 1), int(0.6 * length), int(0.75 * length), int(0.9 * length), length - 1})

@@ -24,22 +24,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=777)
     args = ap.parse_args()
 
-    from teamhoi.config import TrainConfig
-    from teamhoi.rotations import heading_angle
-    from teamhoi.rl.rollout import Sampler, build_actor_critic
-    from teamhoi.task.env import SPAWN_RADIUS
-    from teamhoi.train.checkpoint import load_latest
+    from _run_policy import sampler_from_run
 
-    state = load_latest(args.run_dir)
-    if state is None:
-        raise SystemExit(f"no checkpoint in {args.run_dir}")
-    cfg = TrainConfig.from_dict(state["config"])
-    cfg.envs.tables = [args.table]
-    sampler = Sampler(cfg, team_sizes=[args.team_size], num_envs=args.envs, seed=args.seed,
-                      spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
-    model = build_actor_critic(cfg, sampler.obs_dims.proprio, sampler.action_dim)
-    model.load_state_dict(state["learner"]["model"])
-    sampler.set_policy(model.inference_state_dict(), 0)
+    from teamhoi.rotations import heading_angle
+
+    cfg, sampler = sampler_from_run(args.run_dir, [args.team_size], args.envs, args.seed, tables=[args.table])
     env = sampler.envs[0]
     marks = {60, 100, 140, 180, 220, cfg.envs.episode_length - 2}
     for t in range(cfg.envs.episode_length - 1):
