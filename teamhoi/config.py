@@ -227,6 +227,10 @@ class NetworkConfig:
                                    help="observation parts with running mean/std normalisation (spec 4: the "
                                         "reference normalises only the proprioception)")
     obs_norm_clip: float = _f(5.0, min=0.0, max=1e6, help="clip of normalised observations (rl_games: 5)")
+    mirror_symmetry: bool = _f(False,
+                               help="make the actor mirror-equivariant and the critic mirror-invariant by "
+                                    "construction (left-right reflection of the scene, teamhoi.nn.mirror; "
+                                    "not in the spec); mover body only")
 
 
 @dataclass
@@ -406,6 +410,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if e.spawn_radius[0] < nearest:
             raise ConfigError(f"envs.spawn_radius: lo {e.spawn_radius[0]} m is too near table {t!r}; allowed "
                               f"range [{nearest:.2f}, 100] (circumradius + {MIN_SPAWN_CLEARANCE} m)")
+    if n.mirror_symmetry and e.body != "mover":
+        raise ConfigError(f"network.mirror_symmetry: true needs envs.body='mover' (the humanoid's left/right map "
+                          f"is not implemented), got envs.body={e.body!r}; allowed: false, or body 'mover'")
     if n.token_dim % n.heads:
         raise ConfigError(f"network.heads: {n.heads} must divide network.token_dim={n.token_dim}")
     largest = max(e.team_sizes + e.eval_team_sizes)

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from teamhoi.nn.backbone import TEAMMATE_PADDINGS, TeamBackbone
+from teamhoi.nn.mirror import MIRROR_BODIES, ObservationMirror
 from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, Tokenizers, mlp
 from teamhoi.rl.normalizers import OBS_PARTS, ObservationNormalizer, RunningMeanStd
 
@@ -45,6 +46,8 @@ class NetworkConfig:
     goal_multiplier: scales the goal token (spec 4/9: 0 in stage 1, 1 otherwise).
     obs_norm_parts: observation parts with running normalisation (spec 4: the reference
       normalises only "proprio").
+    mirror_symmetry: "none", or the body whose left-right reflection makes the actor
+      equivariant and the critic invariant by construction ("mover"; `teamhoi.nn.mirror`).
     """
 
     proprio_dim: int = 223
@@ -63,6 +66,7 @@ class NetworkConfig:
     obs_norm_parts: tuple[str, ...] = ("proprio",)
     obs_norm_clip: float | None = 5.0
     value_norm: bool = True
+    mirror_symmetry: str = "none"
 
     def __post_init__(self) -> None:
         self.tokenizer_hidden = tuple(self.tokenizer_hidden)
@@ -85,6 +89,14 @@ class NetworkConfig:
         bad = [p for p in self.obs_norm_parts if p not in OBS_PARTS]
         if bad:
             raise ValueError(f"NetworkConfig.obs_norm_parts: unknown {bad}; allowed {list(OBS_PARTS)}")
+        if self.mirror_symmetry not in MIRROR_BODIES:
+            raise ValueError(f"NetworkConfig.mirror_symmetry must be one of {list(MIRROR_BODIES)}, "
+                             f"got {self.mirror_symmetry!r}")  # fmt: skip
+        if self.mirror_symmetry != "none":
+            try:
+                ObservationMirror(self.mirror_symmetry, self.proprio_dim, self.action_dim)  # checks the dims
+            except ValueError as err:
+                raise ValueError(f"NetworkConfig.mirror_symmetry={self.mirror_symmetry!r}: {err}") from None
 
     @property
     def layer_kinds(self) -> tuple[str, ...]:
@@ -265,6 +277,8 @@ class ActorCritic(nn.Module):
         self.critic = TransformerNet(cfg, 1)
         # clip None: values are not clamped when (de)normalised.
         self.value_normalizer = RunningMeanStd((), clip=None) if cfg.value_norm else None
+        self.mirror = (None if cfg.mirror_symmetry == "none"
+                       else ObservationMirror(cfg.mirror_symmetry, cfg.proprio_dim, cfg.action_dim))  # fmt: skip
 
     @property
     def log_std(self) -> float:
@@ -297,11 +311,32 @@ class ActorCritic(nn.Module):
         self.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask)
 
     # -- heads ------------------------------------------------------------------------
+    def _heads(self, inp: PolicyInput, actor: bool, critic: bool) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(actor mean (B, A) or None, normalised value (B,) or None).
+
+        With mirror symmetry both nets also see the reflected batch (one forward of 2B rows):
+        mean = (mu(o) + M_a mu(M_o o)) / 2, value = (V(o) + V(M_o o)) / 2 (`teamhoi.nn.mirror`)."""
+        B = inp.batch_size
+        if self.mirror is not None:
+            inp = self.prepare(inp)
+            mp, mo, mg, mt = self.mirror.observe(inp.proprio, inp.object, inp.goal, inp.teammates)
+            inp = PolicyInput(torch.cat([inp.proprio, mp]), torch.cat([inp.object, mo]), torch.cat([inp.goal, mg]),
+                              torch.cat([inp.teammates, mt]), torch.cat([inp.teammate_mask, inp.teammate_mask]))  # fmt: skip
+        x = self._normalized(inp)
+        mean = self.actor(*x, self.goal_multiplier) if actor else None
+        v = self.critic(*x, self.goal_multiplier).squeeze(-1) if critic else None
+        if self.mirror is not None:
+            if mean is not None:
+                mean = 0.5 * (mean[:B] + self.mirror.actions(mean[B:]))
+            if v is not None:
+                v = 0.5 * (v[:B] + v[B:])
+        return mean, v
+
     def actor_mean(self, inp: PolicyInput) -> torch.Tensor:
-        return self.actor(*self._normalized(inp), self.goal_multiplier)
+        return self._heads(inp, actor=True, critic=False)[0]
 
     def value_normalized(self, inp: PolicyInput) -> torch.Tensor:
-        return self.critic(*self._normalized(inp), self.goal_multiplier).squeeze(-1)
+        return self._heads(inp, actor=False, critic=True)[1]
 
     def denormalize_value(self, v: torch.Tensor) -> torch.Tensor:
         return v if self.value_normalizer is None else self.value_normalizer.denormalize(v)
@@ -315,9 +350,7 @@ class ActorCritic(nn.Module):
 
     def evaluate(self, inp: PolicyInput, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(log_probs (B,), normalised values (B,), means (B, A)) with gradients (learner)."""
-        p, o, g, tm, mask = self._normalized(inp)
-        mean = self.actor(p, o, g, tm, mask, self.goal_multiplier)
-        v = self.critic(p, o, g, tm, mask, self.goal_multiplier).squeeze(-1)
+        mean, v = self._heads(inp, actor=True, critic=True)
         return gaussian_log_prob(actions, mean, self.log_std), v, mean
 
     @torch.no_grad()
@@ -327,8 +360,7 @@ class ActorCritic(nn.Module):
         clips to [-1, 1]); deterministic=True returns the mean (evaluation). `noise` (B, A):
         the standard-normal eps to use (each element marginally N(0, 1), e.g. correlated
         between teammates); None draws it i.i.d. from `generator`."""
-        p, o, g, tm, mask = self._normalized(inp)
-        mean = self.actor(p, o, g, tm, mask, self.goal_multiplier)
+        mean, v_norm = self._heads(inp, actor=True, critic=True)
         if deterministic:
             actions = mean
         else:
@@ -339,7 +371,7 @@ class ActorCritic(nn.Module):
             else:
                 eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             actions = mean + math.exp(self.log_std) * eps
-        v = self.denormalize_value(self.critic(p, o, g, tm, mask, self.goal_multiplier).squeeze(-1))
+        v = self.denormalize_value(v_norm)
         return ActOutput(actions, gaussian_log_prob(actions, mean, self.log_std), v, mean)
 
     # -- weights for samplers ------------------------------------------------------------

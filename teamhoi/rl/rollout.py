@@ -410,6 +410,7 @@ def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
         head_hidden=tuple(n.head_hidden), log_std=n.log_std, goal_multiplier=goal_multiplier(cfg.envs.stage),
         obs_norm_parts=tuple(n.obs_norm_parts) if cfg.ppo.obs_normalization else (),
         obs_norm_clip=n.obs_norm_clip, value_norm=cfg.ppo.value_normalization,
+        mirror_symmetry="mover" if n.mirror_symmetry else "none",
     )
 
 
