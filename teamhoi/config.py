@@ -133,6 +133,11 @@ class PPOConfig:
     horizon: int = _f(32, min=1, max=4096, help="control steps per environment per iteration (spec 8: 32)")
     gamma: float = _f(0.99, min=0.0, max=1.0, help="discount (spec 8: 0.99)")
     gae_lambda: float = _f(0.95, min=0.0, max=1.0, help="GAE lambda (spec 8: 0.95)")
+    bootstrap_truncated: bool = _f(
+        False,
+        help="an episode cut by the time limit (not a fall) gets gamma * V(its last observation) added to "
+             "its last reward (partial-episode bootstrapping, Pardo et al. 2018, 'Time limits in RL'); "
+             "false (spec 8 is silent): the return ends there as after a fall")
     clip: float = _f(0.2, min=0.0, max=1.0, help="PPO ratio clip epsilon (spec 8: 0.2)")
     epochs: int = _f(6, min=1, max=100, help="passes over each iteration's samples (spec 8: 6)")
     minibatch_size: int = _f(16384, min=1, max=1 << 22,

@@ -177,6 +177,35 @@ class Sampler:
         return self.policy.value(inp).numpy(), spans
 
     @torch.no_grad()
+    def _truncation_values(self, steps) -> list[np.ndarray | None]:
+        """Per group: (E, n) de-normalised V(last observation) of the environments this step
+        truncated by the time limit (zeros for the others), or None when none did; one
+        critic forward over every group's truncated agents (ppo.bootstrap_truncated)."""
+        from teamhoi.nn.actor_critic import pack_observations
+
+        picks = []
+        for step in steps:
+            trunc = np.asarray(step.truncated, bool)
+            if trunc.any() and step.final_obs is None:
+                raise RuntimeError("ppo.bootstrap_truncated needs EnvStep.final_obs on truncation (auto-reset envs)")
+            picks.append(np.flatnonzero(trunc))
+        if not any(len(p) for p in picks):
+            return [None] * len(steps)
+        groups = [{k: getattr(s.final_obs, k)[p] for k in ("proprio", "object", "goal", "teammates")}
+                  for s, p in zip(steps, picks) if len(p)]  # fmt: skip
+        values = self.policy.value(pack_observations(groups, pad_to=self.pad_teammates)).numpy()
+        out, start = [], 0
+        for g, p in zip(self.groups, picks):
+            if not len(p):
+                out.append(None)
+                continue
+            v = np.zeros((g.num_envs, g.team_size), np.float32)
+            v[p] = values[start:start + len(p) * g.team_size].reshape(len(p), g.team_size)
+            start += len(p) * g.team_size
+            out.append(v)
+        return out
+
+    @torch.no_grad()
     def _style_rewards(self, steps) -> list[np.ndarray]:
         """Spec 6 blended style reward per group, (E, n), from the post-step AMP windows."""
         if not self.use_amp:
@@ -220,13 +249,17 @@ class Sampler:
                 step = env.step(np.clip(act, -1.0, 1.0).astype(np.float32))
                 steps.append(step)
             styles = self._style_rewards(steps)
+            boot_final = self._truncation_values(steps) if self.cfg.ppo.bootstrap_truncated else None
             for gi, (g, step) in enumerate(zip(self.groups, steps)):
                 rec = buf[gi]
                 task = np.asarray(step.task_reward, np.float32)
                 style = styles[gi]
                 rec["task_rewards"].append(task)
                 rec["style_rewards"].append(style)
-                rec["rewards"].append((w_task * task + w_style * style).astype(np.float32))
+                reward = w_task * task + w_style * style
+                if boot_final is not None and boot_final[gi] is not None:
+                    reward = reward + self.cfg.ppo.gamma * boot_final[gi]  # zero except truncated envs
+                rec["rewards"].append(reward.astype(np.float32))
                 done = np.asarray(step.terminated) | np.asarray(step.truncated)
                 rec["dones"].append(done)
                 if self.use_amp:

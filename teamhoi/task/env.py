@@ -206,6 +206,10 @@ class EnvStep:
     amp_window: np.ndarray | None  # (E, n, 5, 125) newest first; None for the mover
     np_dist_window: np.ndarray  # (E, n, 5)
     episode_metrics: list[EpisodeMetrics] = field(default_factory=list)
+    # Observations of the post-step state BEFORE the auto-reset, set on steps where some
+    # environment was truncated (time limit) and reset: what a sampler needs to bootstrap
+    # the value of a truncated episode (rows of the other environments equal `obs`).
+    final_obs: AgentObs | None = None
 
 
 @dataclass
@@ -654,6 +658,11 @@ class CarryEnv:
             if not self.cfg.auto_reset:
                 self._needs_reset[done_envs] = True
         resetting = self.cfg.auto_reset and len(done_envs) > 0
+        # before the reset (which draws a new target): the truncated episodes' last observation
+        final_obs = None
+        if resetting and truncated.any():
+            final_obs = self._observe(kin, table, rim)
+            final_obs.proprio = final_obs.proprio.copy()  # it may alias kin.proprio, which the reset overwrites
         if resetting:
             self._reset_envs(done_envs)
             sub_kin, sub_table = self._read(done_envs)
@@ -699,6 +708,7 @@ class CarryEnv:
             amp_window=amp_out,
             np_dist_window=np_window_out,
             episode_metrics=episode_metrics,
+            final_obs=final_obs,
         )
 
     # ---- conveniences -------------------------------------------------------------------------
