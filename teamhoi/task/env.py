@@ -661,8 +661,10 @@ class CarryEnv:
         # before the reset (which draws a new target): the truncated episodes' last observation
         final_obs = None
         if resetting and truncated.any():
-            final_obs = self._observe(kin, table, rim)
-            final_obs.proprio = final_obs.proprio.copy()  # it may alias kin.proprio, which the reset overwrites
+            # on a shallow copy: _observe fills a lazily computed proprio in, and the reset
+            # below writes rows of kin in place (the returned proprio must not alias them)
+            final_obs = self._observe(dataclasses.replace(kin), table, rim)
+            final_obs.proprio = final_obs.proprio.copy()
         if resetting:
             self._reset_envs(done_envs)
             sub_kin, sub_table = self._read(done_envs)
