@@ -646,7 +646,18 @@ def preset_mover_formation() -> TrainConfig:
     - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
       collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
       0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
-      found at 3-4 M steps drifted away by 8 M); docs/results/mover_formation/README.md.
+      found at 3-4 M steps drifted away by 8 M); docs/results/mover_formation/README.md;
+    - a mirror-symmetric actor and critic (`network.mirror_symmetry`, teamhoi.nn.mirror; not
+      in the spec): without it trained teams kept turning round the table the same way
+      wherever they stood, so where they stopped was chance. Four seeds: min trained
+      0.826 / 0.747 / 0.737 / 0.877 (3..6 agents 0.78-0.99) against 0.58-0.87 before, at
+      ~40% fewer samples (every forward sees the reflected batch too);
+    - time-limit truncations bootstrapped (`ppo.bootstrap_truncated`; spec 8 is silent):
+      with the return cut at the 240-step limit the critic, which cannot see the time, was
+      asked for values from 1 to ~60 steps of reward in the same state, and a pair stood
+      still wherever it arrived although a push towards the edge midpoints would have
+      raised it from 0.81 to 1.0 of best (`scripts/pair_turn_probe.py`). Two agents went
+      from 0.747 / 0.737 to 0.934 / 0.894 (seeds 1 / 2).
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1)
@@ -656,11 +667,11 @@ def preset_mover_formation() -> TrainConfig:
                                eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
     cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4, critic_coef=2.0,
                         max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
-                        style_reward_weight=0.0)
+                        style_reward_weight=0.0, bootstrap_truncated=True)
     cfg.amp = AMPConfig(enabled=False)
     cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
                                 head_hidden=[128, 128], log_std=-1.0, max_team_size=8,
-                                obs_norm_parts=["proprio", "object", "goal", "teammates"])
+                                obs_norm_parts=["proprio", "object", "goal", "teammates"], mirror_symmetry=True)
     return cfg
 
 

@@ -160,8 +160,9 @@ def test_mirror_symmetry_is_rejected_for_the_humanoid():
         NetworkConfig(proprio_dim=10, action_dim=4, mirror_symmetry="humanoid")
 
 
-def test_mover_preset_accepts_mirror_symmetry_and_checkpoints_stay_compatible():
-    cfg = load_config("mover_formation", overrides=["network.mirror_symmetry=true"])
-    assert cfg.network.mirror_symmetry is True
+def test_mover_preset_uses_mirror_symmetry_and_checkpoints_stay_compatible():
+    assert load_config("mover_formation").network.mirror_symmetry is True
+    assert load_config("stage1").network.mirror_symmetry is False
+    assert load_config("mover_formation", overrides=["network.mirror_symmetry=false"]).network.mirror_symmetry is False
     plain, sym = _net(), _net(mirror_symmetry="mover")
     assert set(plain.state_dict()) == set(sym.state_dict()), "the maps are not saved"

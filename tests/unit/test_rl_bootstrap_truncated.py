@@ -64,7 +64,8 @@ def _collect(bootstrap: bool):
 def test_only_truncated_steps_get_the_discounted_value_of_the_last_observation():
     cfg, model, off, _ = _collect(False)
     _, _, on, finals = _collect(True)
-    assert load_config("mover_formation").ppo.bootstrap_truncated is False
+    assert load_config("stage1").ppo.bootstrap_truncated is False  # spec presets: off
+    assert load_config("mover_formation").ppo.bootstrap_truncated is True
     gamma = cfg.ppo.gamma
     seen = 0
     for c_off, c_on in zip(off.chunks, on.chunks):
