@@ -31,7 +31,7 @@ class RolloutChunk:
     values: np.ndarray  # (T, E, n) critic values, de-normalised (reward units)
     task_rewards: np.ndarray  # (T, E, n) raw weighted task reward (spec 5)
     style_rewards: np.ndarray  # (T, E, n) blended style reward (spec 6)
-    rewards: np.ndarray  # (T, E, n) combined reward 0.5 task + 0.5 style (spec 5)
+    rewards: np.ndarray  # (T, E, n) combined reward 0.5 task + 0.5 style (spec 5), + gamma V(final obs) at time-limit truncations with ppo.bootstrap_truncated
     dones: np.ndarray  # (T, E) bool: the episode ended with step t (terminated or truncated)
     bootstrap_values: np.ndarray  # (E, n) de-normalised values of the observation after step T-1
     amp_windows: np.ndarray | None  # (T, E, n, 625) agent AMP windows, newest frame first
