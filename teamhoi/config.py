@@ -657,7 +657,8 @@ def preset_mover_formation() -> TrainConfig:
       asked for values from 1 to ~60 steps of reward in the same state, and a pair stood
       still wherever it arrived although a push towards the edge midpoints would have
       raised it from 0.81 to 1.0 of best (`scripts/pair_turn_probe.py`). Two agents went
-      from 0.747 / 0.737 to 0.934 / 0.894 (seeds 1 / 2).
+      from 0.747 / 0.737 to 0.934 / 0.894 (seeds 1 / 2). With both, min trained over seeds
+      0..3 is 0.700 / 0.905 / 0.660 / 0.826: three to five agents slide late on some seeds.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1)
