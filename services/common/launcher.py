@@ -31,6 +31,10 @@ from typing import Any, Callable
 from services.common.settings import ServiceSettings
 
 log = logging.getLogger(__name__)
+# Seconds after a counted actor crash during which 'actor unavailable' answers are taken as
+# Ray still restarting it (not new crashes). Ray's own max_restarts ends a crash loop with
+# ActorDiedError, which always counts.
+ACTOR_RESTART_GRACE_S = 60.0
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
@@ -268,6 +272,10 @@ class ServiceRun:
         from ray.exceptions import RayActorError
 
         crashes: dict[int, int] = {}
+        # A killed actor answers ActorUnavailableError until Ray has restarted it; on a loaded
+        # machine that is several resubmissions of the same incident, which must count once
+        # (measured: four in 5 s exhausted max_restarts 3 while the actor was still coming up).
+        last_crash: dict[int, float] = {}
         all_done_at: float | None = None
         targets_stale = False
         runs = {i: a.run.remote(iterations) for i, a in enumerate(self.actors)}
@@ -315,7 +323,14 @@ class ServiceRun:
                 except RayActorError as exc:  # includes ActorDiedError
                     if exc.actor_init_failed:  # a bug or bad config, not a crash: restarting cannot help
                         raise RuntimeError(f"actor-{i} failed to start: {exc}") from exc
+                    restarting = (type(exc).__name__ == "ActorUnavailableError"
+                                  and time.monotonic() - last_crash.get(i, -1e9) < ACTOR_RESTART_GRACE_S)  # fmt: skip
+                    if restarting:  # the same incident: Ray is still bringing the actor back
+                        time.sleep(0.5)
+                        runs[i] = self.actors[i].run.remote(iterations)
+                        continue
                     crashes[i] = crashes.get(i, 0) + 1
+                    last_crash[i] = time.monotonic()
                     if crashes[i] > self.settings.actor_max_restarts:
                         log.error("actor-%d died %d times (max_restarts %d); not resubmitting: %s", i, crashes[i],
                                   self.settings.actor_max_restarts, exc)
