@@ -19,12 +19,11 @@ from teamhoi.nn.mirror import (
     SignedPermutation,
     object_mirror,
 )
-from teamhoi.sim.humanoid import RawStateBuffers
-from teamhoi.sim.mover import MOVER_PHYSICS, MoverBatch
-from teamhoi.sim.scene import build_scene
+from teamhoi.sim.mover import MOVER_PHYSICS
 from teamhoi.sim.tables import load_table
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as obs_mod
+from test_sim_mover import _setup  # one mover scene in MuJoCo (same folder)
 
 
 def _apply(m, x):
@@ -38,16 +37,6 @@ def test_every_map_is_an_involution(m):
     x = np.random.default_rng(0).normal(size=(5, len(m[0])))
     np.testing.assert_array_equal(_apply(m, _apply(m, x)), x)
     assert not np.array_equal(_apply(m, x), x)
-
-
-def _scene(n, table, root_xy, yaw):
-    m = build_scene(n, table, "mover")
-    b = MoverBatch.create(m, n, 1)
-    d = mujoco.MjData(m)
-    raw = RawStateBuffers(m, 1)
-    b.write_reset(d, np.asarray(root_xy, float), np.asarray(yaw, float), np.array([0.0, 0.0, 0.85]))
-    raw.read([d])
-    return m, b, d, raw
 
 
 def _observe(b, raw, table, target):
@@ -72,7 +61,7 @@ def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_at
     root_xy = 1.6 * np.stack([np.cos(th), np.sin(th)], -1)
     yaw = th + np.pi + np.array([0.2, -0.4, 0.1])
     flip = np.array([1.0, -1.0])
-    scenes = [_scene(n, table, root_xy, yaw), _scene(n, table, root_xy * flip, -yaw)]
+    scenes = [_setup(n, table, root_xy, yaw), _setup(n, table, root_xy * flip, -yaw)]
     target = np.array([[4.0, 3.0, 0.94]])
     amap = MOVER_ACTION_MIRROR
     for step in range(40):
