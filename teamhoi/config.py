@@ -152,6 +152,12 @@ class PPOConfig:
     learning_rate_final: float = _f(0.1, min=0.0, max=1.0,
                                     help="end of the linear schedule as a fraction of learning_rate")
     max_grad_norm: float = _f(1.0, min=0.0, max=1e6, help="gradient-norm clip (spec 8: 1.0); 0 disables")
+    policy_average_decay: float = _f(
+        0.0, min=0.0, max=0.999,
+        help="exponential moving average of the actor-critic's weights and normalisers, updated after "
+             "every PPO iteration with this decay (Polyak averaging of the iterates); the average is "
+             "what evaluation uses (checkpoint field learner.average) while training samples with the "
+             "current weights. 0 (spec 8 has none): off")
     critic_coef: float = _f(5.0, min=0.0, max=1e4, help="critic loss weight (spec 8: 5)")
     bounds_loss_coef: float = _f(10.0, min=0.0, max=1e4,
                                  help="weight of the penalty on action means outside [-1, 1] (spec 8: 10)")

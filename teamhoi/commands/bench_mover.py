@@ -155,20 +155,34 @@ def run(args: argparse.Namespace) -> int:
         logger.close(plot=True)
         if args.trainer == "pipelined":
             trainer.close()
-    policy = trainer.learner.inference_state_dict()
-    results = evaluate(cfg, policy, list(TRAINED_SIZES) + [ZERO_SHOT], args.eval_envs, seed=cfg.seed + 12345)
+    eval_sizes = list(TRAINED_SIZES) + [ZERO_SHOT]
+    averaged = trainer.learner.average is not None
+    # The figure is the evaluated policy's: the Polyak average of the iterates when
+    # ppo.policy_average_decay > 0 (what a checkpoint's user evaluates), else the last weights.
+    results = evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs, seed=cfg.seed + 12345)
     rows, by_n = summarise(results, cfg.envs.tables)
+    last_by_n = None
+    if averaged:
+        # The same episodes (same seed) with the last iterate's weights, for the comparison.
+        _, last_by_n = summarise(evaluate(cfg, trainer.learner.inference_state_dict(), eval_sizes, args.eval_envs,
+                                          seed=cfg.seed + 12345), cfg.envs.tables)
     print(f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
-          f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy")
+          f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy"
+          + (f", weights averaged over iterations (decay {cfg.ppo.policy_average_decay})" if averaged else ""))
     print(f"{'n':>3} {'table':>10} {'r_form_end':>10} {'best':>6} {'ratio':>6} {'episodes':>8}")
     for r in rows:
         print(f"{r['team_size']:>3} {r['table']:>10} {r['final/r_form']:>10.3f} {r['best_r_form']:>6.3f} "
               f"{r['ratio']:>6.3f} {r['num_episodes']:>8}")
     print("mean ratio over tables: " + ", ".join(f"n={n}: {v:.3f}" for n, v in by_n.items()))
+    if last_by_n is not None:
+        print("last iterate's weights instead (same episodes): "
+              + ", ".join(f"n={n}: {v:.3f}" for n, v in last_by_n.items()))
     with open(out / "eval.json", "w") as fh:
         json.dump({"rows": rows, "mean_ratio_by_team_size": by_n, "iterations": trainer.iteration_count,
                    "samples": trainer.samples, "train_seconds": train_s,
-                   "advantage_norm": cfg.advantage_norm}, fh, indent=1)
+                   "advantage_norm": cfg.advantage_norm,
+                   "policy_average_decay": cfg.ppo.policy_average_decay,
+                   "last_iterate_mean_ratio_by_team_size": last_by_n}, fh, indent=1)
     plot_ratios(rows, out / "formation_ratio.png", f"mover formation, advantage_norm={cfg.advantage_norm}")
     print(f"learning curves: {out / 'learning_curves.png'}; ratios: {out / 'formation_ratio.png'}")
     min_trained = min(by_n[n] for n in TRAINED_SIZES)

@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episode-length", type=positive_int, default=600,
                         help="control steps per episode (default 600: the metrics of spec 10)")
     parser.add_argument("--deterministic", action="store_true", help="mean actions instead of sampling")
+    parser.add_argument("--last-iterate", action="store_true",
+                        help="a checkpoint with averaged weights (ppo.policy_average_decay > 0): evaluate the last "
+                             "iterate's weights instead of the average")
     parser.add_argument("--num-envs", type=positive_int, default=16, help="parallel environments (default 16)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the reset distribution and action noise")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
@@ -114,7 +117,8 @@ def run(args: argparse.Namespace) -> int:
             import torch
 
             torch.set_num_threads(args.threads)
-            policy = CheckpointPolicy(args.checkpoint, deterministic=args.deterministic, seed=args.seed)
+            policy = CheckpointPolicy(args.checkpoint, deterministic=args.deterministic, seed=args.seed,
+                                      last_iterate=args.last_iterate)
             body, stage = args.body or policy.body, args.stage or policy.stage
             variant = args.task_variant or policy.task_variant
     except (FileNotFoundError, ValueError) as e:

@@ -78,7 +78,8 @@ class CheckpointPolicy:
     """The ActorCritic of a training checkpoint, run on CPU (one forward pass per step for all
     E x n agents of an environment batch)."""
 
-    def __init__(self, path: str | Path, deterministic: bool = False, seed: int = 0, torch_threads: int | None = None):
+    def __init__(self, path: str | Path, deterministic: bool = False, seed: int = 0, torch_threads: int | None = None,
+                 last_iterate: bool = False):
         import torch
 
         from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig
@@ -96,7 +97,14 @@ class CheckpointPolicy:
         self.iteration = int(ckpt.get("iteration", -1))
         self.net_cfg = NetworkConfig.from_dict(dict(ckpt["learner"]["network_config"]))
         self.model = ActorCritic(self.net_cfg)
-        self.model.load_inference_state_dict(ckpt["learner"]["model"])
+        # A run with ppo.policy_average_decay > 0 saves the Polyak average of its iterates
+        # (learner.average): that is the trained policy; `last_iterate` picks the last
+        # iterate's weights instead.
+        average = ckpt["learner"].get("average")
+        self.averaged = average is not None and not last_iterate
+        if average is None and last_iterate:
+            log.info("checkpoint %s has no averaged weights: --last-iterate changes nothing", self.path)
+        self.model.load_inference_state_dict(average if self.averaged else ckpt["learner"]["model"])
         self.model.eval()
         envs = self.config.get("envs", {})
         self.stage = str(envs.get("stage", "finetune"))
@@ -113,8 +121,9 @@ class CheckpointPolicy:
         self.deterministic = bool(deterministic)
         self.generator = torch.Generator().manual_seed(int(seed))
         mode = "deterministic (mean actions)" if deterministic else "stochastic (Gaussian, fixed log-std)"
+        weights = "averaged weights" if self.averaged else "last weights"
         self.label = (f"checkpoint {self.path} (iteration {self.iteration}, preset {self.config.get('preset', '?')}, "
-                      f"stage {self.stage}, architecture {self.net_cfg.architecture}), {mode}")  # fmt: skip
+                      f"stage {self.stage}, architecture {self.net_cfg.architecture}, {weights}), {mode}")  # fmt: skip
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -122,7 +131,7 @@ class CheckpointPolicy:
             "preset": self.config.get("preset"), "stage": self.stage, "body": self.body,
             "architecture": self.net_cfg.architecture, "teammate_padding": self.net_cfg.teammate_padding,
             "max_team_size": self.net_cfg.max_team_size, "task_variant": self.task_variant,
-            "deterministic": self.deterministic,
+            "deterministic": self.deterministic, "averaged_weights": self.averaged,
         }  # fmt: skip
 
     def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None:

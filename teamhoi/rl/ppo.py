@@ -71,6 +71,7 @@ class PPOConfig:
     learning_rate_final: float = 0.1  # linear: the end value as a fraction of learning_rate
     adam_eps: float = 1e-8
     max_grad_norm: float = 1.0  # 0 disables clipping
+    policy_average_decay: float = 0.0  # EMA of the weights for evaluation; 0 = off
     critic_coef: float = 5.0
     bounds_loss_coef: float = 10.0
     bounds_soft_limit: float = 1.0  # penalise action means outside [-1, 1]
@@ -97,6 +98,8 @@ class PPOConfig:
                              f"got {self.learning_rate_schedule!r}")
         if not 0.0 <= self.learning_rate_final <= 1.0:
             raise ValueError(f"PPOConfig.learning_rate_final must lie in [0, 1], got {self.learning_rate_final}")
+        if not 0.0 <= self.policy_average_decay < 1.0:
+            raise ValueError(f"PPOConfig.policy_average_decay must lie in [0, 1), got {self.policy_average_decay}")
         if self.max_grad_norm < 0 or self.critic_coef < 0 or self.bounds_loss_coef < 0:
             raise ValueError("PPOConfig.max_grad_norm, critic_coef and bounds_loss_coef must be >= 0")
         if not (0.0 <= self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
@@ -371,6 +374,9 @@ class PPOLearner:
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
         self.policy_version = 0
+        # Polyak average of the iterates (PPOConfig.policy_average_decay): None until the
+        # first update, then an EMA of every floating tensor of model.state_dict().
+        self.average: dict[str, torch.Tensor] | None = None
 
     # -- schedule ------------------------------------------------------------------------
     def set_progress(self, progress: float) -> float:
@@ -432,6 +438,7 @@ class PPOLearner:
 
         model.update_obs_normalizer(batch.obs)
         self.policy_version += 1
+        self._update_average()
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         dt = time.perf_counter() - t0
@@ -487,11 +494,39 @@ class PPOLearner:
         log_w = (prox - batch.old_log_probs).clamp(-MAX_LOG_RATIO, math.log(STALE_WEIGHT_MAX))
         return prox, torch.exp(log_w), n_stale / batch.size
 
+    def _update_average(self) -> None:
+        """avg <- d avg + (1 - d) theta after each iteration (weights AND normaliser
+        statistics, so the averaged network sees inputs scaled as its weights expect); the
+        first update starts it at the current weights, so there is no zero-start bias.
+        Integer tensors (sample counts) are copied, not averaged."""
+        d = float(self.cfg.policy_average_decay)
+        if d <= 0.0:
+            return
+        with torch.no_grad():
+            current = self.model.state_dict()
+            if self.average is None:
+                self.average = {k: v.detach().clone() for k, v in current.items()}
+                return
+            for k, v in current.items():
+                a = self.average[k]
+                if torch.is_floating_point(v):
+                    a.mul_(d).add_(v.detach(), alpha=1.0 - d)
+                else:
+                    a.copy_(v)
+
     # -- weights -------------------------------------------------------------------------
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
         """Actor, critic and normalisers (CPU tensors): what samplers load into an
         `ActorCritic(net_cfg)` with `load_inference_state_dict`."""
         return self.model.inference_state_dict()
+
+    def evaluation_state_dict(self) -> dict[str, torch.Tensor]:
+        """The weights to evaluate: the Polyak average when `policy_average_decay` > 0 (and
+        at least one update ran), else the current weights. Same layout as
+        `inference_state_dict`."""
+        if self.average is None:
+            return self.inference_state_dict()
+        return {k: v.detach().cpu().clone() for k, v in self.average.items()}
 
     def state_dict(self) -> dict[str, Any]:
         """Everything for a bit-exact resume: networks + normalisers, optimiser, shuffling
@@ -502,6 +537,7 @@ class PPOLearner:
             "generator": self.generator.get_state(),
             "policy_version": self.policy_version,
             "network_config": asdict(self.net_cfg),
+            "average": None if self.average is None else {k: v.detach().cpu().clone() for k, v in self.average.items()},
         }
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
@@ -518,3 +554,5 @@ class PPOLearner:
         self.optimizer.load_state_dict(sd["optimizer"])
         self.generator.set_state(sd["generator"])
         self.policy_version = int(sd["policy_version"])
+        avg = sd.get("average")
+        self.average = None if avg is None else {k: v.detach().clone().to(self.device) for k, v in avg.items()}

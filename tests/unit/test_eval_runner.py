@@ -112,3 +112,21 @@ def test_coohoi_checkpoint_evaluates_with_the_coohoi_task(tmp_path):
     _write_checkpoint(tmp_path, architecture="coohoi_star")
     pol = CheckpointPolicy(tmp_path)
     assert pol.task_variant == "coohoi_star"
+
+
+def test_checkpoint_with_averaged_weights_evaluates_the_average(tmp_path):
+    torch.set_num_threads(1)
+    model = _write_checkpoint(tmp_path)
+    ckpt_path = tmp_path / "ckpt_00000003.pt"
+    state = torch.load(ckpt_path, weights_only=False)
+    average = {k: (v + 0.5 if torch.is_floating_point(v) else v) for k, v in state["learner"]["model"].items()}
+    state["learner"]["average"] = average
+    torch.save(state, ckpt_path)
+    pol = CheckpointPolicy(tmp_path, deterministic=True)
+    assert pol.averaged and "averaged weights" in pol.label and pol.describe()["averaged_weights"]
+    for k, v in pol.model.state_dict().items():
+        torch.testing.assert_close(v, average[k])
+    last = CheckpointPolicy(tmp_path, deterministic=True, last_iterate=True)
+    assert not last.averaged and "last weights" in last.label
+    for k, v in last.model.state_dict().items():
+        torch.testing.assert_close(v, model.state_dict()[k])
