@@ -24,6 +24,11 @@ def sampler_from_run(run_dir: str, team_sizes: list[int], num_envs: int, seed: i
     sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed,
                       spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
     model = build_actor_critic(cfg, sampler.obs_dims.proprio, sampler.action_dim)
-    model.load_state_dict(state["learner"]["model"])
+    # A run with ppo.policy_average_decay > 0 is evaluated with its averaged weights (as
+    # `bench mover-formation` and `teamhoi eval` do).
+    average = state["learner"].get("average")
+    if average is not None:
+        print(f"{run_dir}: using the checkpoint's averaged weights (ppo.policy_average_decay)")
+    model.load_state_dict(average if average is not None else state["learner"]["model"])
     sampler.set_policy(model.inference_state_dict(), 0)
     return cfg, sampler

@@ -664,7 +664,13 @@ def preset_mover_formation() -> TrainConfig:
       still wherever it arrived although a push towards the edge midpoints would have
       raised it from 0.81 to 1.0 of best (`scripts/pair_turn_probe.py`). Two agents went
       from 0.747 / 0.737 to 0.934 / 0.894 (seeds 1 / 2). With both, min trained over seeds
-      0..3 is 0.700 / 0.905 / 0.660 / 0.826: three to five agents slide late on some seeds.
+      0..3 is 0.700 / 0.905 / 0.660 / 0.826: three to five agents slide late on some seeds;
+    - the learning rate annealed linearly to 2e-5 over the budget and the weights averaged
+      over iterations (`ppo.policy_average_decay` 0.95, about the last 20 iterations; the
+      average is what is evaluated): against the late slide. Seeds 0..3: min trained
+      0.812 / 0.917 / 0.888 / 0.735 (three to six agents 0.81-0.996; seed 3's pair stands
+      wherever it arrives). The average alone (constant rate) gave 0.742 / - / 0.726 on seeds
+      0 / 2, the last iterate of those runs 0.679 / 0.561.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1)
@@ -672,8 +678,9 @@ def preset_mover_formation() -> TrainConfig:
                                tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
                                episode_length=240,
                                eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
-    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4, critic_coef=2.0,
-                        max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
+    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4,
+                        learning_rate_schedule="linear", learning_rate_final=0.1, policy_average_decay=0.95,
+                        critic_coef=2.0, max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
                         style_reward_weight=0.0, bootstrap_truncated=True)
     cfg.amp = AMPConfig(enabled=False)
     cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,

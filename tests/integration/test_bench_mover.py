@@ -39,4 +39,9 @@ def test_bench_mover_formation_one_iteration(tmp_path):
     by_n = {int(k): v for k, v in data["mean_ratio_by_team_size"].items()}
     assert abs(float(m.group(1)) - min(by_n[n] for n in (2, 3, 4, 5, 6))) <= 6e-4
     assert abs(float(m.group(2)) - by_n[8]) <= 6e-4
+    # The preset averages the weights over iterations: the figure is the average's, and the
+    # last iterate's is reported beside it (after one update the two are the same weights).
+    assert data["policy_average_decay"] > 0
+    last = {int(k): v for k, v in data["last_iterate_mean_ratio_by_team_size"].items()}
+    assert last.keys() == by_n.keys() and all(np.isclose(last[n], by_n[n]) for n in by_n)
     assert (out / "formation_ratio.png").exists() and (out / "learning_curves.png").exists()
