@@ -667,9 +667,9 @@ def preset_mover_formation() -> TrainConfig:
       0..3 is 0.700 / 0.905 / 0.660 / 0.826: three to five agents slide late on some seeds;
     - the learning rate annealed linearly to 2e-5 over the budget and the weights averaged
       over iterations (`ppo.policy_average_decay` 0.95, about the last 20 iterations; the
-      average is what is evaluated): against the late slide. Seeds 0..3: min trained
-      0.812 / 0.917 / 0.888 / 0.735 (three to six agents 0.81-0.996; seed 3's pair stands
-      wherever it arrives). The average alone (constant rate) gave 0.742 / - / 0.726 on seeds
+      average is what is evaluated): against the late slide. Seeds 0..5: min trained
+      0.812 / 0.917 / 0.888 / 0.735 / 0.902 / 0.830 (three to six agents 0.81-0.996; the
+      pairs of seeds 3 and 5 stand wherever they arrive). The average alone (constant rate) gave 0.742 / - / 0.726 on seeds
       0 / 2, the last iterate of those runs 0.679 / 0.561.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
