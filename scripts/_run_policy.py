@@ -12,7 +12,7 @@ def sampler_from_run(run_dir: str, team_sizes: list[int], num_envs: int, seed: i
     from teamhoi.config import TrainConfig
     from teamhoi.rl.rollout import Sampler, build_actor_critic
     from teamhoi.task.env import SPAWN_RADIUS
-    from teamhoi.train.checkpoint import load_latest
+    from teamhoi.train.checkpoint import evaluation_weights, load_latest
 
     torch.set_num_threads(1)
     state = load_latest(run_dir)
@@ -24,11 +24,10 @@ def sampler_from_run(run_dir: str, team_sizes: list[int], num_envs: int, seed: i
     sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed,
                       spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
     model = build_actor_critic(cfg, sampler.obs_dims.proprio, sampler.action_dim)
-    # A run with ppo.policy_average_decay > 0 is evaluated with its averaged weights (as
-    # `bench mover-formation` and `teamhoi eval` do).
-    average = state["learner"].get("average")
-    if average is not None:
+    # Averaged weights when the run kept them, as `bench mover-formation` and `teamhoi eval`.
+    weights, averaged = evaluation_weights(state["learner"])
+    if averaged:
         print(f"{run_dir}: using the checkpoint's averaged weights (ppo.policy_average_decay)")
-    model.load_state_dict(average if average is not None else state["learner"]["model"])
+    model.load_state_dict(weights)
     sampler.set_policy(model.inference_state_dict(), 0)
     return cfg, sampler

@@ -27,17 +27,15 @@ def main() -> None:
 
     from teamhoi.commands.bench_mover import TRAINED_SIZES, ZERO_SHOT, evaluate, summarise
     from teamhoi.config import TrainConfig
-    from teamhoi.train.checkpoint import load_latest
+    from teamhoi.train.checkpoint import evaluation_weights, load_latest
 
     torch.set_num_threads(1)
     state = load_latest(args.run_dir)
     if state is None:
         raise SystemExit(f"no checkpoint in {args.run_dir}")
     cfg = TrainConfig.from_dict(state["config"])
-    average = state["learner"].get("average")
-    use_average = average is not None and not args.last_iterate
-    weights = average if use_average else state["learner"]["model"]
-    label = "averaged weights" if use_average else "last iterate's weights"
+    weights, averaged = evaluation_weights(state["learner"], args.last_iterate)
+    label = "averaged weights" if averaged else "last iterate's weights"
     out = []
     for seed in (int(s) for s in args.seeds.split(",")):
         rows, by_n = summarise(evaluate(cfg, weights, list(TRAINED_SIZES) + [ZERO_SHOT], args.eval_envs, seed=seed),

@@ -669,8 +669,8 @@ def preset_mover_formation() -> TrainConfig:
       over iterations (`ppo.policy_average_decay` 0.95, about the last 20 iterations; the
       average is what is evaluated): against the late slide. Seeds 0..5: min trained
       0.812 / 0.917 / 0.888 / 0.735 / 0.902 / 0.830 (three to six agents 0.81-0.996; the
-      pairs of seeds 3 and 5 stand wherever they arrive). The average alone (constant rate) gave 0.742 / - / 0.726 on seeds
-      0 / 2, the last iterate of those runs 0.679 / 0.561.
+      pairs of seeds 3 and 5 stand wherever they arrive). The average alone (constant rate)
+      gave 0.742 / 0.726 on seeds 0 / 2, the last iterate of those runs 0.679 / 0.561.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1)

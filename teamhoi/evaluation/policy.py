@@ -83,7 +83,7 @@ class CheckpointPolicy:
         import torch
 
         from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig
-        from teamhoi.train.checkpoint import load_checkpoint
+        from teamhoi.train.checkpoint import evaluation_weights, load_checkpoint
 
         if torch_threads is not None:
             torch.set_num_threads(int(torch_threads))
@@ -97,14 +97,10 @@ class CheckpointPolicy:
         self.iteration = int(ckpt.get("iteration", -1))
         self.net_cfg = NetworkConfig.from_dict(dict(ckpt["learner"]["network_config"]))
         self.model = ActorCritic(self.net_cfg)
-        # A run with ppo.policy_average_decay > 0 saves the Polyak average of its iterates
-        # (learner.average): that is the trained policy; `last_iterate` picks the last
-        # iterate's weights instead.
-        average = ckpt["learner"].get("average")
-        self.averaged = average is not None and not last_iterate
-        if average is None and last_iterate:
+        weights, self.averaged = evaluation_weights(ckpt["learner"], last_iterate)
+        if last_iterate and ckpt["learner"].get("average") is None:
             log.info("checkpoint %s has no averaged weights: --last-iterate changes nothing", self.path)
-        self.model.load_inference_state_dict(average if self.averaged else ckpt["learner"]["model"])
+        self.model.load_inference_state_dict(weights)
         self.model.eval()
         envs = self.config.get("envs", {})
         self.stage = str(envs.get("stage", "finetune"))

@@ -136,3 +136,14 @@ def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -
         return None
     log.info("loading checkpoint %s", p)
     return load_checkpoint(p, map_location)
+
+
+def evaluation_weights(learner_state: dict[str, Any], last_iterate: bool = False) -> tuple[dict[str, Any], bool]:
+    """(weights, averaged): the weights to evaluate from a checkpoint's `learner` entry. A run
+    with ppo.policy_average_decay > 0 saved the Polyak average of its iterates
+    (`learner.average`): that is the trained policy, unless `last_iterate` asks for the last
+    weights (`learner.model`)."""
+    average = learner_state.get("average")
+    if average is not None and not last_iterate:
+        return average, True
+    return learner_state["model"], False
