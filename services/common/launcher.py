@@ -269,7 +269,7 @@ class ServiceRun:
         """Supervise until the learner has made `iterations` updates (its policy version
         reaches `iterations`)."""
         import ray
-        from ray.exceptions import RayActorError
+        from ray.exceptions import ActorUnavailableError, RayActorError
 
         crashes: dict[int, int] = {}
         # A killed actor answers ActorUnavailableError until Ray has restarted it; on a loaded
@@ -323,7 +323,7 @@ class ServiceRun:
                 except RayActorError as exc:  # includes ActorDiedError
                     if exc.actor_init_failed:  # a bug or bad config, not a crash: restarting cannot help
                         raise RuntimeError(f"actor-{i} failed to start: {exc}") from exc
-                    restarting = (type(exc).__name__ == "ActorUnavailableError"
+                    restarting = (isinstance(exc, ActorUnavailableError)
                                   and time.monotonic() - last_crash.get(i, -1e9) < ACTOR_RESTART_GRACE_S)  # fmt: skip
                     if restarting:  # the same incident: Ray is still bringing the actor back
                         time.sleep(0.5)

@@ -526,6 +526,12 @@ class PPOLearner:
         `inference_state_dict`."""
         if self.average is None:
             return self.inference_state_dict()
+        return self._average_copy()
+
+    def _average_copy(self) -> dict[str, torch.Tensor] | None:
+        """Detached CPU copies of the average (None before it starts)."""
+        if self.average is None:
+            return None
         return {k: v.detach().cpu().clone() for k, v in self.average.items()}
 
     def state_dict(self) -> dict[str, Any]:
@@ -537,7 +543,7 @@ class PPOLearner:
             "generator": self.generator.get_state(),
             "policy_version": self.policy_version,
             "network_config": asdict(self.net_cfg),
-            "average": None if self.average is None else {k: v.detach().cpu().clone() for k, v in self.average.items()},
+            "average": self._average_copy(),
         }
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
