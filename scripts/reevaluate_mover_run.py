@@ -20,6 +20,8 @@ def main() -> None:
     ap.add_argument("--eval-envs", type=int, default=64, help="episodes per (team size, table) (default 64)")
     ap.add_argument("--seeds", default="0", help="comma-separated evaluation seeds (default 0)")
     ap.add_argument("--last-iterate", action="store_true", help="evaluate the last iterate, not the average")
+    ap.add_argument("--stochastic", action="store_true",
+                    help="sample actions from the policy's Gaussian (as in training) instead of its mean")
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args()
 
@@ -35,10 +37,11 @@ def main() -> None:
         raise SystemExit(f"no checkpoint in {args.run_dir}")
     cfg = TrainConfig.from_dict(state["config"])
     weights, averaged = evaluation_weights(state["learner"], args.last_iterate)
-    label = "averaged weights" if averaged else "last iterate's weights"
+    label = ("averaged weights" if averaged else "last iterate's weights") + (", stochastic" if args.stochastic else "")
     out = []
     for seed in (int(s) for s in args.seeds.split(",")):
-        rows, by_n = summarise(evaluate(cfg, weights, list(TRAINED_SIZES) + [ZERO_SHOT], args.eval_envs, seed=seed),
+        rows, by_n = summarise(evaluate(cfg, weights, list(TRAINED_SIZES) + [ZERO_SHOT], args.eval_envs, seed=seed,
+                                        deterministic=not args.stochastic),
                                cfg.envs.tables)
         min_trained = min(by_n[n] for n in TRAINED_SIZES)
         print(f"{args.run_dir} ({label}, {args.eval_envs} episodes per (n, table), eval seed {seed}): "

@@ -151,6 +151,12 @@ class PPOConfig:
                                           "`bench mover-formation`)")
     learning_rate_final: float = _f(0.1, min=0.0, max=1.0,
                                     help="end of the linear schedule as a fraction of learning_rate")
+    log_std_final: float | None = _f(
+        None, min=-20.0, max=2.0,
+        help="null (spec 7): the actor's log-std stays network.log_std. A number: it moves linearly from "
+             "network.log_std to this value over the run (the learning-rate schedule's progress), set "
+             "after each update so every batch is collected and updated with one std; it travels with "
+             "the weights (state key action_log_std)")
     max_grad_norm: float = _f(1.0, min=0.0, max=1e6, help="gradient-norm clip (spec 8: 1.0); 0 disables")
     policy_average_decay: float = _f(
         0.0, min=0.0, max=0.999,

@@ -61,7 +61,7 @@ def best_achievable(table: str, team_size: int) -> float:
     return float(best_formation(spec.kind, tuple(spec.size), team_size).value)
 
 
-def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int) -> list[dict]:
+def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, deterministic: bool = True) -> list[dict]:
     from teamhoi.rl.rollout import Sampler
 
     from teamhoi.task.env import SPAWN_RADIUS
@@ -70,7 +70,7 @@ def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int) -> list[di
     sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed,
                       spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
     sampler.set_policy(policy_state, 0)
-    return sampler.evaluate_episodes(deterministic=True)
+    return sampler.evaluate_episodes(deterministic=deterministic)
 
 
 def summarise(results: list[dict], tables: list[str]) -> tuple[list[dict], dict[int, float]]:
@@ -166,6 +166,12 @@ def run(args: argparse.Namespace) -> int:
         # The same episodes (same seed) with the last iterate's weights, for the comparison.
         _, last_by_n = summarise(evaluate(cfg, trainer.learner.inference_state_dict(), eval_sizes, args.eval_envs,
                                           seed=cfg.seed + 12345), cfg.envs.tables)
+    # The same spawns with actions SAMPLED from the evaluated policy's Gaussian (the policy PPO
+    # optimised). With the mover preset's large std (log-std -1) the mean action is a different
+    # policy, one that can settle where sampling keeps improving the formation (measured,
+    # docs/results/mover_formation/README.md), so both figures are reported.
+    _, sampled_by_n = summarise(evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs,
+                                         seed=cfg.seed + 12345, deterministic=False), cfg.envs.tables)
     print(f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
           f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy"
           + (f", weights averaged over iterations (decay {cfg.ppo.policy_average_decay})" if averaged else ""))
@@ -177,12 +183,15 @@ def run(args: argparse.Namespace) -> int:
     if last_by_n is not None:
         print("last iterate's weights instead (same episodes): "
               + ", ".join(f"n={n}: {v:.3f}" for n, v in last_by_n.items()))
+    print("sampled actions instead (the policy as trained, same spawns): "
+          + ", ".join(f"n={n}: {v:.3f}" for n, v in sampled_by_n.items()))
     with open(out / "eval.json", "w") as fh:
         json.dump({"rows": rows, "mean_ratio_by_team_size": by_n, "iterations": trainer.iteration_count,
                    "samples": trainer.samples, "train_seconds": train_s,
                    "advantage_norm": cfg.advantage_norm,
                    "policy_average_decay": cfg.ppo.policy_average_decay,
-                   "last_iterate_mean_ratio_by_team_size": last_by_n}, fh, indent=1)
+                   "last_iterate_mean_ratio_by_team_size": last_by_n,
+                   "sampled_mean_ratio_by_team_size": sampled_by_n}, fh, indent=1)
     plot_ratios(rows, out / "formation_ratio.png", f"mover formation, advantage_norm={cfg.advantage_norm}")
     print(f"learning curves: {out / 'learning_curves.png'}; ratios: {out / 'formation_ratio.png'}")
     min_trained = min(by_n[n] for n in TRAINED_SIZES)

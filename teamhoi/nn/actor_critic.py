@@ -279,10 +279,22 @@ class ActorCritic(nn.Module):
         self.value_normalizer = RunningMeanStd((), clip=None) if cfg.value_norm else None
         self.mirror = (None if cfg.mirror_symmetry == "none"
                        else ObservationMirror(cfg.mirror_symmetry, cfg.proprio_dim, cfg.action_dim))  # fmt: skip
+        # The Gaussian's log-std (spec 7: fixed at cfg.log_std). A buffer, not a parameter: no
+        # gradient, but it travels with the weights to samplers and into checkpoints, so a
+        # scheduled std (PPOConfig.log_std_final) reaches every process with its version.
+        self.register_buffer("action_log_std", torch.tensor(float(cfg.log_std)))
+        self._register_load_state_dict_pre_hook(self._default_log_std)
 
     @property
     def log_std(self) -> float:
-        return float(self.cfg.log_std)
+        return float(self.action_log_std)
+
+    def set_log_std(self, value: float) -> None:
+        self.action_log_std.fill_(float(value))
+
+    def _default_log_std(self, state_dict, prefix, *args) -> None:
+        """Weights saved before the log-std was a buffer carry none: theirs was cfg.log_std."""
+        state_dict.setdefault(prefix + "action_log_std", torch.tensor(float(self.cfg.log_std)))
 
     # -- inputs -----------------------------------------------------------------------
     def prepare(self, inp: PolicyInput) -> PolicyInput:

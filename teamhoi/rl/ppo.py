@@ -70,6 +70,7 @@ class PPOConfig:
     learning_rate_schedule: str = "constant"  # constant (spec 8) | linear
     learning_rate_final: float = 0.1  # linear: the end value as a fraction of learning_rate
     adam_eps: float = 1e-8
+    log_std_final: float | None = None  # None: fixed log-std (spec 7); else linear schedule to it
     max_grad_norm: float = 1.0  # 0 disables clipping
     policy_average_decay: float = 0.0  # EMA of the weights for evaluation; 0 = off
     critic_coef: float = 5.0
@@ -98,6 +99,8 @@ class PPOConfig:
                              f"got {self.learning_rate_schedule!r}")
         if not 0.0 <= self.learning_rate_final <= 1.0:
             raise ValueError(f"PPOConfig.learning_rate_final must lie in [0, 1], got {self.learning_rate_final}")
+        if self.log_std_final is not None and not -20.0 <= float(self.log_std_final) <= 2.0:
+            raise ValueError(f"PPOConfig.log_std_final must be None or lie in [-20, 2], got {self.log_std_final}")
         if not 0.0 <= self.policy_average_decay < 1.0:
             raise ValueError(f"PPOConfig.policy_average_decay must lie in [0, 1), got {self.policy_average_decay}")
         if self.max_grad_norm < 0 or self.critic_coef < 0 or self.bounds_loss_coef < 0:
@@ -135,6 +138,15 @@ def scheduled_learning_rate(cfg: "PPOConfig", progress: float) -> float:
         return float(cfg.learning_rate)
     p = min(max(float(progress), 0.0), 1.0)
     return float(cfg.learning_rate) * (1.0 - p * (1.0 - float(cfg.learning_rate_final)))
+
+
+def scheduled_log_std(initial: float, final: float | None, progress: float) -> float:
+    """The actor's log-std at `progress` in [0, 1] (clamped): `initial` when `final` is None
+    (spec 7's fixed std), else linear from `initial` to `final`."""
+    if final is None:
+        return float(initial)
+    p = min(max(float(progress), 0.0), 1.0)
+    return float(initial) + p * (float(final) - float(initial))
 
 
 # ---------------------------------------------------------------------------------------
@@ -374,6 +386,7 @@ class PPOLearner:
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
         self.policy_version = 0
+        self.progress = 0.0  # of the run, as last given to set_progress (log-std schedule)
         # Polyak average of the iterates (PPOConfig.policy_average_decay): None until the
         # first update, then an EMA of every floating tensor of model.state_dict().
         self.average: dict[str, torch.Tensor] | None = None
@@ -385,6 +398,7 @@ class PPOLearner:
         lr = scheduled_learning_rate(self.cfg, progress)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
+        self.progress = float(progress)
         return lr
 
     # -- update --------------------------------------------------------------------------
@@ -437,6 +451,10 @@ class PPOLearner:
                 steps += 1
 
         model.update_obs_normalizer(batch.obs)
+        if cfg.log_std_final is not None:
+            # Like the observation normaliser, the std changes only AFTER the epochs: the next
+            # batch is collected and then updated with it, so the first ratio is again exactly 1.
+            model.set_log_std(scheduled_log_std(self.net_cfg.log_std, cfg.log_std_final, self.progress))
         self.policy_version += 1
         self._update_average()
         if self.device.type == "cuda":

@@ -44,4 +44,8 @@ def test_bench_mover_formation_one_iteration(tmp_path):
     assert data["policy_average_decay"] > 0
     last = {int(k): v for k, v in data["last_iterate_mean_ratio_by_team_size"].items()}
     assert last.keys() == by_n.keys() and all(np.isclose(last[n], by_n[n]) for n in by_n)
+    # Sampled actions on the same spawns: every size scored, a ratio in [0, 1.05].
+    sampled = {int(k): v for k, v in data["sampled_mean_ratio_by_team_size"].items()}
+    assert sampled.keys() == by_n.keys() and all(0.0 <= v <= 1.05 for v in sampled.values())
+    assert any(l.startswith("sampled actions instead") for l in lines)
     assert (out / "formation_ratio.png").exists() and (out / "learning_curves.png").exists()
