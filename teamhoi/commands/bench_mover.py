@@ -13,6 +13,10 @@ collects the next batch while the learner updates (max_policy_lag 1; stale sampl
 decoupled PPO objective, `PPOLearner._proximal`): 1.35-1.47x the samples with 4 epochs, and
 within seed noise of single on the figure (docs/results/mover_formation/README.md).
 
+The same weights are also evaluated on the same spawns with actions sampled from the policy's
+Gaussian (printed and in eval.json as `sampled_mean_ratio_by_team_size`); the pass figure stays
+the deterministic one.
+
 Pass criteria (issue #4): min over trained sizes of mean-over-tables ratio >= 0.85, and the
 zero-shot-8 ratio >= 0.8. The last line is
 `mover formation: min trained X, zero-shot 8 Y`.

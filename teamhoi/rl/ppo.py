@@ -12,7 +12,8 @@ Order of one update (`PPOLearner.update(chunks)`):
 5. `epochs` passes of shuffled minibatches of the loss below;
 6. fold this update's raw observations into the observation normaliser. This happens AFTER
    the epochs so the first minibatch's probability ratio is exactly 1 (the samplers used the
-   same normaliser), i.e. the clipped objective sees only the parameter change;
+   same normaliser), i.e. the clipped objective sees only the parameter change; the
+   scheduled log-std (`log_std_final`, off by default) is set here too, for the same reason;
 7. policy_version += 1.
 
 Loss per minibatch (spec 8):
