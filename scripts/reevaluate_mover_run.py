@@ -6,6 +6,7 @@ Uses the bench's own evaluation and scoring (`evaluate`, `summarise`), the run's
 checkpoint and its averaged weights when the run kept them (ppo.policy_average_decay > 0).
 
     .venv/bin/python scripts/reevaluate_mover_run.py RUN_DIR [--eval-envs 64] [--seeds 0,1]
+        [--stochastic [--log-std X]]
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ def main() -> None:
     ap.add_argument("--last-iterate", action="store_true", help="evaluate the last iterate, not the average")
     ap.add_argument("--stochastic", action="store_true",
                     help="sample actions from the policy's Gaussian (as in training) instead of its mean")
+    ap.add_argument("--log-std", type=float, default=None,
+                    help="with --stochastic: sample with this log-std instead of the weights' own")
     ap.add_argument("--json", default=None, help="also write the results here")
     args = ap.parse_args()
 
@@ -37,7 +40,14 @@ def main() -> None:
         raise SystemExit(f"no checkpoint in {args.run_dir}")
     cfg = TrainConfig.from_dict(state["config"])
     weights, averaged = evaluation_weights(state["learner"], args.last_iterate)
+    if args.log_std is not None:
+        if not args.stochastic:
+            raise SystemExit("--log-std needs --stochastic (the mean action has no std)")
+        weights = dict(weights, action_log_std=torch.tensor(float(args.log_std)))
     label = ("averaged weights" if averaged else "last iterate's weights") + (", stochastic" if args.stochastic else "")
+    if args.log_std is not None:
+        label += f", log-std {args.log_std:g}"
+
     out = []
     for seed in (int(s) for s in args.seeds.split(",")):
         rows, by_n = summarise(evaluate(cfg, weights, list(TRAINED_SIZES) + [ZERO_SHOT], args.eval_envs, seed=seed,
