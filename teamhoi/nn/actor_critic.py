@@ -283,14 +283,22 @@ class ActorCritic(nn.Module):
         # gradient, but it travels with the weights to samplers and into checkpoints, so a
         # scheduled std (PPOConfig.log_std_final) reaches every process with its version.
         self.register_buffer("action_log_std", torch.tensor(float(cfg.log_std)))
+        # A host copy for the log-prob formula: reading the buffer every minibatch would
+        # synchronise with a CUDA device (the learner avoids host syncs per minibatch).
+        self._log_std_value = float(self.action_log_std)
         self._register_load_state_dict_pre_hook(self._default_log_std)
+        self.register_load_state_dict_post_hook(lambda module, _keys: module._sync_log_std())
 
     @property
     def log_std(self) -> float:
-        return float(self.action_log_std)
+        return self._log_std_value
 
     def set_log_std(self, value: float) -> None:
         self.action_log_std.fill_(float(value))
+        self._sync_log_std()
+
+    def _sync_log_std(self) -> None:
+        self._log_std_value = float(self.action_log_std)
 
     def _default_log_std(self, state_dict, prefix, *args) -> None:
         """Weights saved before the log-std was a buffer carry none: theirs was cfg.log_std."""

@@ -11,7 +11,7 @@ import torch
 
 from teamhoi.config import ConfigError, load_config
 from teamhoi.nn.actor_critic import ActorCritic, flatten_agent_obs
-from teamhoi.rl.ppo import PPOConfig, PPOLearner, approx_kl, scheduled_log_std
+from teamhoi.rl.ppo import PPOConfig, PPOLearner, scheduled_log_std
 
 from tests.unit.test_rl_ppo import make_chunks, net_cfg
 
