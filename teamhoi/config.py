@@ -652,9 +652,13 @@ def preset_mover_formation() -> TrainConfig:
     - a small transformer (token 32, 2 layers S C, MLPs 64 / 128): the update is the cost
       per sample on a CPU, and the task needs little capacity;
     - log-std -1.0 (std 0.37 of a velocity command in [-1, 1]; the humanoid's -2.9 is for PD
-      targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 32 agents per
-      group (ceil(32 / n) environments, so every team size gets the same share of samples;
-      16 320 agent samples per iteration), 2048-sample minibatches;
+      targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 2048-sample
+      minibatches;
+    - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]
+      (ceil(32 s / n) environments: pairs get twice the samples of three or four agents, five
+      and six agents 0.7 / 0.5; 16 512 agent samples per iteration). With equal shares pairs
+      were the weakest size in most failing runs (stuck wherever they arrived); over four
+      sessions the share passed 8 of 14 runs (mean min trained 0.847) against 3 of 11 (0.821);
     - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
       collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
       0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
@@ -682,7 +686,7 @@ def preset_mover_formation() -> TrainConfig:
                       output_dir="runs/mover_formation", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
                                tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
-                               episode_length=240,
+                               team_size_share=[2.0, 1.0, 1.0, 0.7, 0.5], episode_length=240,
                                eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
     cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4,
                         learning_rate_schedule="linear", learning_rate_final=0.1, policy_average_decay=0.95,

@@ -18,7 +18,8 @@ import torch
 
 from teamhoi import config as C
 
-TINY = ["envs.team_sizes=[2,3]", "envs.tables=[square]", "envs.envs_per_group=2", "envs.agents_per_group=6",
+TINY = ["envs.team_sizes=[2,3]", "envs.team_size_share=null", "envs.tables=[square]", "envs.envs_per_group=2",
+        "envs.agents_per_group=6",
         "envs.episode_length=10", "ppo.horizon=6", "ppo.minibatch_size=16", "ppo.epochs=2",
         "network.tokenizer_hidden=[16]", "network.ffn_dim=16", "network.num_layers=2", "network.head_hidden=[16]",
         "network.token_dim=16", "checkpoint_interval=0", "torch_threads=1", "network.max_team_size=3",

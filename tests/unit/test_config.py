@@ -78,16 +78,29 @@ def test_unknown_preset():
 
 def test_cli_overrides_are_typed():
     cfg = load_config("mover_formation", overrides=[
-        "ppo.learning_rate=1e-3", "envs.team_sizes=[2, 3]", "seed=7", "envs.episode_length=null",
+        "ppo.learning_rate=1e-3", "envs.team_sizes=[2, 3]", "envs.team_size_share=null", "seed=7",
+        "envs.episode_length=null",
         "ppo.value_normalization=false", "envs.tables=square,round"])
     assert cfg.ppo.learning_rate == 1e-3 and isinstance(cfg.ppo.learning_rate, float)
     assert cfg.envs.team_sizes == [2, 3] and cfg.seed == 7 and cfg.envs.episode_length is None
     assert cfg.ppo.value_normalization is False and cfg.envs.tables == ["square", "round"]
 
 
+def test_mover_preset_share_needs_one_entry_per_team_size():
+    # The preset gives pairs twice the samples (envs.team_size_share, one factor per team size).
+    cfg = load_config("mover_formation")
+    assert cfg.envs.team_sizes == [2, 3, 4, 5, 6] and cfg.envs.team_size_share == [2.0, 1.0, 1.0, 0.7, 0.5]
+    with pytest.raises(ConfigError, match=r"envs.team_size_share: .* has 5 entries; expected one per "
+                                          r"envs.team_sizes entry \(2\) or null"):
+        load_config("mover_formation", overrides=["envs.team_sizes=[2,3]"])
+    kept = load_config("mover_formation", overrides=["envs.team_sizes=[2,3]", "envs.team_size_share=[3,1]"])
+    assert C.envs_for_team_size(kept.envs, 2) == 48 and C.envs_for_team_size(kept.envs, 3) == 11
+
+
 def test_yaml_file_then_cli(tmp_path):
     p = tmp_path / "o.yaml"
-    p.write_text("seed: 11\nppo:\n  learning_rate: 1e-3\n  epochs: 2\nenvs:\n  team_sizes: [3, 4]\n")
+    p.write_text("seed: 11\nppo:\n  learning_rate: 1e-3\n  epochs: 2\n"
+                 "envs:\n  team_sizes: [3, 4]\n  team_size_share: null\n")
     cfg = load_config("mover_formation", yaml_path=p, overrides=["ppo.epochs=3"])
     assert cfg.seed == 11 and cfg.ppo.learning_rate == 1e-3 and cfg.envs.team_sizes == [3, 4]
     assert cfg.ppo.epochs == 3  # the command line wins over the file

@@ -36,7 +36,8 @@ def _collect(bootstrap: bool):
     from teamhoi.rl.rollout import Sampler
 
     cfg = load_config("mover_formation", overrides=[
-        f"ppo.bootstrap_truncated={str(bootstrap).lower()}", "envs.team_sizes=[2,3]", "envs.tables=[square]",
+        f"ppo.bootstrap_truncated={str(bootstrap).lower()}", "envs.team_sizes=[2,3]", "envs.team_size_share=null",
+        "envs.tables=[square]",
         "envs.episode_length=10", "envs.stagger_episodes=false", "envs.agents_per_group=null",
         "ppo.minibatch_size=64"])  # fmt: skip
     torch.manual_seed(0)

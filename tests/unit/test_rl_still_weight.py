@@ -19,7 +19,8 @@ def test_off_by_default_and_validated():
 def test_sampler_adds_r_still_only_when_weighted(weight):
     from teamhoi.rl.rollout import Sampler
 
-    cfg = load_config("mover_formation", overrides=[f"envs.still_weight={weight}", "envs.team_sizes=[2]", "ppo.minibatch_size=64",
+    cfg = load_config("mover_formation", overrides=[f"envs.still_weight={weight}", "envs.team_sizes=[2]",
+                                                    "envs.team_size_share=null", "ppo.minibatch_size=64",
                                                     "envs.tables=[square]"])
     sampler = Sampler(cfg, num_envs=2, seed=0)
     assert all(env.weights.still == weight for env in sampler.envs)
