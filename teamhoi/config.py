@@ -655,10 +655,10 @@ def preset_mover_formation() -> TrainConfig:
       targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 2048-sample
       minibatches;
     - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]
-      (ceil(32 s / n) environments: pairs get twice the samples of three or four agents, five
-      and six agents 0.7 / 0.5; 16 512 agent samples per iteration). With equal shares pairs
-      were the weakest size in most failing runs (stuck wherever they arrived); over four
-      sessions the share passed 8 of 14 runs (mean min trained 0.847) against 3 of 11 (0.821);
+      (ceil(round(32 s) / n) environments: pairs get twice the samples of three or four
+      agents, five and six agents 0.7 / 0.5; 16 512 agent samples per iteration). With equal
+      shares pairs were the weakest size in most failing runs (stuck wherever they arrived);
+      over four sessions the share passed 8 of 14 runs (mean min trained 0.847) against 3 of 11 (0.821);
     - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
       collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
       0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
