@@ -658,7 +658,12 @@ def preset_mover_formation() -> TrainConfig:
       (ceil(round(32 s) / n) environments: pairs get twice the samples of three or four
       agents, five and six agents 0.7 / 0.5; 16 512 agent samples per iteration). With equal
       shares pairs were the weakest size in most failing runs (stuck wherever they arrived);
-      over four sessions the share passed 8 of 14 runs (mean min trained 0.847) against 3 of 11 (0.821);
+      over five sessions the share passed 12 of 19 runs (mean min trained 0.857) against 3 of 11 (0.821);
+    - the facing term sqrt(r_face r_ang) kept at stage 1's 0.2, although in about half of the
+      runs the movers back up to the table and stand with their backs to it (r_face ~0.01):
+      those runs pass as often as the facing ones. At 0 the formation learnt more slowly and
+      two seeds ended at 0.747 / 0.565; a walking-forward prior that kept them facing slowed
+      it too (0.661 / 0.799); at 0.6 three of five seeds passed;
     - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
       collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
       0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
