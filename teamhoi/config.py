@@ -663,7 +663,7 @@ def preset_mover_formation() -> TrainConfig:
       runs the movers back up to the table and stand with their backs to it (r_face ~0.01):
       those runs pass as often as the facing ones. At 0 the formation learnt more slowly and
       two seeds ended at 0.747 / 0.565; a walking-forward prior that kept them facing slowed
-      it too (0.661 / 0.799); at 0.6 three of five seeds passed;
+      it too (0.661 / 0.799); at 0.4 one of two seeds passed, at 0.6 three of five;
     - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
       collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
       0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
