@@ -21,6 +21,9 @@ def sampler_from_run(run_dir: str, team_sizes: list[int], num_envs: int, seed: i
     cfg = TrainConfig.from_dict(state["config"])
     if tables is not None:
         cfg.envs.tables = list(tables)
+    # Every environment starts its episode at t = 0, as in the benchmark's evaluation: with the
+    # training sampler's staggered first episodes some would reset mid-print (fresh spawns).
+    cfg.envs.stagger_episodes = False
     sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed,
                       spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
     model = build_actor_critic(cfg, sampler.obs_dims.proprio, sampler.action_dim)
