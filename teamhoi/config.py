@@ -658,7 +658,7 @@ def preset_mover_formation() -> TrainConfig:
       (ceil(round(32 s) / n) environments: pairs get twice the samples of three or four
       agents, five and six agents 0.7 / 0.5; 16 512 agent samples per iteration). With equal
       shares pairs were the weakest size in most failing runs (stuck wherever they arrived);
-      over six sessions the share passed 17 of 25 runs (mean min trained 0.860) against 3 of 11 (0.821);
+      over six sessions the share passed 17 of 26 runs (mean min trained 0.859) against 3 of 11 (0.821);
     - the facing term sqrt(r_face r_ang) kept at stage 1's 0.2, although in about half of the
       runs the movers back up to the table and stand with their backs to it (r_face ~0.01):
       those runs pass as often as the facing ones. At 0 the formation learnt more slowly and
