@@ -27,10 +27,10 @@ def sampler_from_run(run_dir: str, team_sizes: list[int], num_envs: int, seed: i
     sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed,
                       spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
     model = build_actor_critic(cfg, sampler.obs_dims.proprio, sampler.action_dim)
-    # Averaged weights when the run kept them, as `bench mover-formation` and `teamhoi eval`.
-    weights, averaged = evaluation_weights(state["learner"])
-    if averaged:
-        print(f"{run_dir}: using the checkpoint's averaged weights (ppo.policy_average_decay)")
+    # The run's trained weights (selected snapshot, else averaged, else last), as
+    # `bench mover-formation` and `teamhoi eval`.
+    weights, kind = evaluation_weights(state)
+    print(f"{run_dir}: using the checkpoint's {kind} weights")
     model.load_state_dict(weights)
     sampler.set_policy(model.inference_state_dict(), 0)
     return cfg, sampler

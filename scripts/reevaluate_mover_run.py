@@ -3,7 +3,8 @@ episodes or other seeds (the bench's figure is a mean over 16 episodes per (team
 table) by default; this measures how much of a difference between runs is evaluation noise).
 
 Uses the bench's own evaluation and scoring (`evaluate`, `summarise`), the run's newest
-checkpoint and its averaged weights when the run kept them (ppo.policy_average_decay > 0).
+checkpoint and its trained weights (the selected snapshot when the run kept one, else the average of the
+iterates when kept, else the last weights; `--weights` picks).
 
     .venv/bin/python scripts/reevaluate_mover_run.py RUN_DIR [--eval-envs 64] [--seeds 0,1]
         [--stochastic [--log-std X]]
@@ -20,7 +21,9 @@ def main() -> None:
     ap.add_argument("run_dir")
     ap.add_argument("--eval-envs", type=int, default=64, help="episodes per (team size, table) (default 64)")
     ap.add_argument("--seeds", default="0", help="comma-separated evaluation seeds (default 0)")
-    ap.add_argument("--last-iterate", action="store_true", help="evaluate the last iterate, not the average")
+    ap.add_argument("--weights", choices=["trained", "average", "last"], default="trained",
+                    help="trained (default: the selected snapshot, else the average, else the last weights), "
+                         "average, or last")
     ap.add_argument("--stochastic", action="store_true",
                     help="sample actions from the policy's Gaussian (as in training) instead of its mean")
     ap.add_argument("--log-std", type=float, default=None,
@@ -39,12 +42,12 @@ def main() -> None:
     if state is None:
         raise SystemExit(f"no checkpoint in {args.run_dir}")
     cfg = TrainConfig.from_dict(state["config"])
-    weights, averaged = evaluation_weights(state["learner"], args.last_iterate)
+    weights, kind = evaluation_weights(state, args.weights)
     if args.log_std is not None:
         if not args.stochastic:
             raise SystemExit("--log-std needs --stochastic (the mean action has no std)")
         weights = dict(weights, action_log_std=torch.tensor(float(args.log_std)))
-    label = ("averaged weights" if averaged else "last iterate's weights") + (", stochastic" if args.stochastic else "")
+    label = f"{kind} weights" + (", stochastic" if args.stochastic else "")
     if args.log_std is not None:
         label += f", log-std {args.log_std:g}"
 

@@ -273,6 +273,14 @@ class TrainConfig:
                             help="torch intra-op threads; 0 = leave torch's default")
     eval_episodes: int = _f(0, min=0, max=10**6,
                             help="episodes per eval group at the end of training (0 = no final eval)")
+    select_best_window: int = _f(
+        0, min=0, max=100000,
+        help="keep the best snapshot of the run (teamhoi.train.selection): after every iteration, score "
+             "the training episodes that ended in the last W iterations by the minimum over team sizes "
+             "of the mean over tables of end-of-episode r_form / best achievable, and keep the evaluated "
+             "weights (the average when ppo.policy_average_decay > 0) whenever the score is the best so "
+             "far; checkpoints carry them (selection.best_state) and evaluation uses them. Training "
+             "continues from the current weights. 0 (spec 8 has none): off")
     envs: EnvGroupsConfig = field(default_factory=EnvGroupsConfig, metadata={"help": "environment groups"})
     ppo: PPOConfig = field(default_factory=PPOConfig, metadata={"help": "PPO"})
     amp: AMPConfig = field(default_factory=AMPConfig, metadata={"help": "AMP discriminators"})

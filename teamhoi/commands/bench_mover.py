@@ -58,11 +58,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def best_achievable(table: str, team_size: int) -> float:
     """Best r_form for this table and team size (search over the 64 perimeter points, agents
     0.3 m outside their points): the task package's function."""
-    from teamhoi.sim.tables import load_table
-    from teamhoi.task.formation_best import best_formation
+    from teamhoi.train.selection import formation_best_of
 
-    spec = load_table(table)
-    return float(best_formation(spec.kind, tuple(spec.size), team_size).value)
+    return formation_best_of(team_size, table)
 
 
 def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, deterministic: bool = True) -> list[dict]:
@@ -121,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     from teamhoi.config import load_config
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.pipelined import PipelinedTrainer
-    from teamhoi.train.single_process import SingleProcessTrainer, check_finite, write_config
+    from teamhoi.train.single_process import SingleProcessTrainer, check_finite, trained_weights, write_config
 
     torch.set_num_threads(max(1, int(args.threads)))
     out = Path(args.output or f"runs/bench_mover_{args.advantage_norm}")
@@ -161,12 +159,19 @@ def run(args: argparse.Namespace) -> int:
             trainer.close()
     eval_sizes = list(TRAINED_SIZES) + [ZERO_SHOT]
     averaged = trainer.learner.average is not None
-    # The figure is the evaluated policy's: the Polyak average of the iterates when
-    # ppo.policy_average_decay > 0 (what a checkpoint's user evaluates), else the last weights.
-    results = evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs, seed=cfg.seed + 12345)
+    # The figure is the trained policy's, what a checkpoint's user evaluates: the snapshot
+    # `select_best_window` kept (judged on training episodes only, teamhoi.train.selection),
+    # else the Polyak average of the iterates when ppo.policy_average_decay > 0, else the
+    # last weights.
+    weights, weights_kind = trained_weights(trainer)
+    results = evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=cfg.seed + 12345)
     rows, by_n = summarise(results, cfg.envs.tables)
-    last_by_n = None
-    if averaged:
+    final_by_n = last_by_n = None
+    if weights_kind == "selected" and averaged:
+        # The same episodes with the run's final averaged weights, for the comparison.
+        _, final_by_n = summarise(evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs,
+                                           seed=cfg.seed + 12345), cfg.envs.tables)
+    if averaged or weights_kind == "selected":
         # The same episodes (same seed) with the last iterate's weights, for the comparison.
         _, last_by_n = summarise(evaluate(cfg, trainer.learner.inference_state_dict(), eval_sizes, args.eval_envs,
                                           seed=cfg.seed + 12345), cfg.envs.tables)
@@ -174,16 +179,23 @@ def run(args: argparse.Namespace) -> int:
     # optimised). With the mover preset's large std (log-std -1) the mean action is a different
     # policy, one that can settle where sampling keeps improving the formation (measured,
     # docs/results/mover_formation/README.md), so both figures are reported.
-    _, sampled_by_n = summarise(evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs,
+    _, sampled_by_n = summarise(evaluate(cfg, weights, eval_sizes, args.eval_envs,
                                          seed=cfg.seed + 12345, deterministic=False), cfg.envs.tables)
+    selector = trainer.selector
     print(f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
           f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy"
-          + (f", weights averaged over iterations (decay {cfg.ppo.policy_average_decay})" if averaged else ""))
+          + (f", weights averaged over iterations (decay {cfg.ppo.policy_average_decay})" if averaged else "")
+          + (f"; selected snapshot of iteration {selector.best_iteration} (training-window score "
+             f"{selector.best_score:.3f}, window {selector.window})" if weights_kind == "selected" else ""))
     print(f"{'n':>3} {'table':>10} {'r_form_end':>10} {'best':>6} {'ratio':>6} {'episodes':>8}")
     for r in rows:
         print(f"{r['team_size']:>3} {r['table']:>10} {r['final/r_form']:>10.3f} {r['best_r_form']:>6.3f} "
               f"{r['ratio']:>6.3f} {r['num_episodes']:>8}")
     print("mean ratio over tables: " + ", ".join(f"n={n}: {v:.3f}" for n, v in by_n.items()))
+    if final_by_n is not None:
+        print("final averaged weights instead (same episodes): "
+              + ", ".join(f"n={n}: {v:.3f}" for n, v in final_by_n.items())
+              + f" | min trained {min(final_by_n[n] for n in TRAINED_SIZES):.3f}")
     if last_by_n is not None:
         print("last iterate's weights instead (same episodes): "
               + ", ".join(f"n={n}: {v:.3f}" for n, v in last_by_n.items()))
@@ -194,6 +206,11 @@ def run(args: argparse.Namespace) -> int:
                    "samples": trainer.samples, "train_seconds": train_s,
                    "advantage_norm": cfg.advantage_norm,
                    "policy_average_decay": cfg.ppo.policy_average_decay,
+                   "weights": weights_kind,
+                   "select_best_window": cfg.select_best_window,
+                   "selected_iteration": selector.best_iteration if selector is not None else None,
+                   "selected_score": selector.best_score if selector is not None else None,
+                   "final_average_mean_ratio_by_team_size": final_by_n,
                    "last_iterate_mean_ratio_by_team_size": last_by_n,
                    "sampled_mean_ratio_by_team_size": sampled_by_n}, fh, indent=1)
     plot_ratios(rows, out / "formation_ratio.png", f"mover formation, advantage_norm={cfg.advantage_norm}")

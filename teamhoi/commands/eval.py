@@ -58,7 +58,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--deterministic", action="store_true", help="mean actions instead of sampling")
     parser.add_argument("--last-iterate", action="store_true",
                         help="a checkpoint with averaged weights (ppo.policy_average_decay > 0): evaluate the last "
-                             "iterate's weights instead of the average")
+                             "iterate's weights instead of the average (same as --weights last)")
+    parser.add_argument("--weights", choices=["trained", "average", "last"], default="trained",
+                        help="which weights of the checkpoint: 'trained' (default) = the snapshot select_best_window "
+                             "kept when the run selected one, else the average when kept, else the last weights; "
+                             "'average' = the Polyak average; 'last' = the last iterate")
     parser.add_argument("--num-envs", type=positive_int, default=16, help="parallel environments (default 16)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the reset distribution and action noise")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads (default 1)")
@@ -118,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
 
             torch.set_num_threads(args.threads)
             policy = CheckpointPolicy(args.checkpoint, deterministic=args.deterministic, seed=args.seed,
-                                      last_iterate=args.last_iterate)
+                                      last_iterate=args.last_iterate, weights=args.weights)
             body, stage = args.body or policy.body, args.stage or policy.stage
             variant = args.task_variant or policy.task_variant
     except (FileNotFoundError, ValueError) as e:

@@ -79,7 +79,7 @@ class CheckpointPolicy:
     E x n agents of an environment batch)."""
 
     def __init__(self, path: str | Path, deterministic: bool = False, seed: int = 0, torch_threads: int | None = None,
-                 last_iterate: bool = False):
+                 last_iterate: bool = False, weights: str = "trained"):
         import torch
 
         from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig
@@ -97,10 +97,16 @@ class CheckpointPolicy:
         self.iteration = int(ckpt.get("iteration", -1))
         self.net_cfg = NetworkConfig.from_dict(dict(ckpt["learner"]["network_config"]))
         self.model = ActorCritic(self.net_cfg)
-        weights, self.averaged = evaluation_weights(ckpt["learner"], last_iterate)
-        if last_iterate and ckpt["learner"].get("average") is None:
-            log.info("checkpoint %s has no averaged weights: --last-iterate changes nothing", self.path)
-        self.model.load_inference_state_dict(weights)
+        which = "last" if last_iterate else weights
+        state_weights, self.weights_kind = evaluation_weights(ckpt, which)
+        self.averaged = self.weights_kind == "averaged"
+        if which == "last" and ckpt["learner"].get("average") is None and not (ckpt.get("selection") or {}).get("best_state"):
+            log.info("checkpoint %s has neither averaged nor selected weights: --last-iterate changes nothing", self.path)
+        if which == "trained" and self.weights_kind != "selected" and (ckpt.get("selection") or {}).get("window"):
+            log.info("checkpoint %s selected no snapshot (no window with every team size and table): using %s "
+                     "weights", self.path, self.weights_kind)
+        selected_it = (ckpt.get("selection") or {}).get("best_iteration")
+        self.model.load_inference_state_dict(state_weights)
         self.model.eval()
         envs = self.config.get("envs", {})
         self.stage = str(envs.get("stage", "finetune"))
@@ -117,7 +123,8 @@ class CheckpointPolicy:
         self.deterministic = bool(deterministic)
         self.generator = torch.Generator().manual_seed(int(seed))
         mode = "deterministic (mean actions)" if deterministic else "stochastic (Gaussian, fixed log-std)"
-        weights = "averaged weights" if self.averaged else "last weights"
+        weights = {"selected": f"selected weights (best training window, iteration {selected_it})",
+                   "averaged": "averaged weights", "last": "last weights"}[self.weights_kind]
         self.label = (f"checkpoint {self.path} (iteration {self.iteration}, preset {self.config.get('preset', '?')}, "
                       f"stage {self.stage}, architecture {self.net_cfg.architecture}, {weights}), {mode}")  # fmt: skip
 
@@ -127,7 +134,7 @@ class CheckpointPolicy:
             "preset": self.config.get("preset"), "stage": self.stage, "body": self.body,
             "architecture": self.net_cfg.architecture, "teammate_padding": self.net_cfg.teammate_padding,
             "max_team_size": self.net_cfg.max_team_size, "task_variant": self.task_variant,
-            "deterministic": self.deterministic, "averaged_weights": self.averaged,
+            "deterministic": self.deterministic, "averaged_weights": self.averaged, "weights": self.weights_kind,
         }  # fmt: skip
 
     def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None:

@@ -75,6 +75,9 @@ class SampleResult:
     metrics: dict[str, float]  # reward-term means, episode statistics, timing (for logging)
     agent_steps: int
     episodes: list[Any] = field(default_factory=list)  # EpisodeMetrics of finished episodes
+    # End-of-episode team-mean r_form of the episodes that ended, per (team_size, table)
+    # (the judge of `select_best_window`, teamhoi.train.selection).
+    final_r_form: dict[tuple[int, str], list[float]] = field(default_factory=dict)
 
 
 class Sampler:
@@ -230,7 +233,7 @@ class Sampler:
         term_sums: dict[str, float] = defaultdict(float)
         term_count = 0
         episodes = []
-        final_form: dict[int, list[float]] = defaultdict(list)
+        final_form: dict[tuple[int, str], list[float]] = defaultdict(list)
         for _t in range(T):
             actions, logp, values, spans = self._infer(deterministic)
             steps = []
@@ -273,7 +276,7 @@ class Sampler:
                 term_count_g = g.num_envs * g.team_size
                 term_count += term_count_g
                 if done.any():
-                    final_form[g.team_size] += np.asarray(terms.r_form)[done].mean(axis=1).tolist()
+                    final_form[(g.team_size, g.table)] += np.asarray(terms.r_form)[done].mean(axis=1).tolist()
                 episodes += list(step.episode_metrics)
             self._pending = steps
         boot, spans = self._values()
@@ -301,9 +304,10 @@ class Sampler:
         metrics = {f"reward/{k}": v / max(term_count, 1) for k, v in term_sums.items()}
         metrics["reward/combined"] = w_task * metrics.get("reward/task", 0.0) + w_style * metrics.get("reward/style", 0.0)
         metrics.update(episode_statistics(episodes))
-        for n, vals in final_form.items():
-            metrics[f"final_r_form/n{n}"] = float(np.mean(vals))
-        return SampleResult(chunks=chunks, metrics=metrics, agent_steps=term_count, episodes=episodes)
+        for n in sorted({n for n, _ in final_form}):
+            metrics[f"final_r_form/n{n}"] = float(np.mean([x for (m, _), v in final_form.items() if m == n for x in v]))
+        return SampleResult(chunks=chunks, metrics=metrics, agent_steps=term_count, episodes=episodes,
+                            final_r_form=dict(final_form))
 
     # ------------------------------------------------------------------ evaluation
     @torch.no_grad()

@@ -138,12 +138,25 @@ def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -
     return load_checkpoint(p, map_location)
 
 
-def evaluation_weights(learner_state: dict[str, Any], last_iterate: bool = False) -> tuple[dict[str, Any], bool]:
-    """(weights, averaged): the weights to evaluate from a checkpoint's `learner` entry. A run
-    with ppo.policy_average_decay > 0 saved the Polyak average of its iterates
-    (`learner.average`): that is the trained policy, unless `last_iterate` asks for the last
-    weights (`learner.model`)."""
+WEIGHT_CHOICES = ("trained", "average", "last")
+
+
+def evaluation_weights(state: dict[str, Any], which: str = "trained") -> tuple[dict[str, Any], str]:
+    """(weights, kind) to evaluate from a training checkpoint `state`; kind is 'selected',
+    'averaged' or 'last'.
+
+    which='trained' (default): the run's product, i.e. the snapshot `select_best_window` kept
+    (`selection.best_state`, teamhoi.train.selection) when the run selected one, else the
+    Polyak average of the iterates (`learner.average`, ppo.policy_average_decay > 0) when it
+    kept one, else the last weights (`learner.model`). 'average': the average (else the last
+    weights); 'last': the last iterate's weights."""
+    if which not in WEIGHT_CHOICES:
+        raise ValueError(f"weights must be one of {list(WEIGHT_CHOICES)}, got {which!r}")
+    learner_state = state["learner"]
+    selection = state.get("selection") or {}
+    if which == "trained" and selection.get("best_state") is not None:
+        return selection["best_state"], "selected"
     average = learner_state.get("average")
-    if average is not None and not last_iterate:
-        return average, True
-    return learner_state["model"], False
+    if which != "last" and average is not None:
+        return average, "averaged"
+    return learner_state["model"], "last"

@@ -42,10 +42,12 @@ from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.single_process import (
     build_discriminator_learner,
     build_ppo_learner,
+    build_selector,
     iteration_metrics,
     learn_from,
     load_counters,
     load_learners,
+    observe_selection,
     run_progress,
     seed_everything,
     trainer_state,
@@ -129,6 +131,7 @@ class PipelinedTrainer:
         self.disc = build_discriminator_learner(cfg, self.device) if info["use_amp"] else None
         self.iteration_count = 0
         self.samples = 0
+        self.selector = build_selector(cfg, [(n, t) for n, t, _ in self.groups])
         self.progress: float | None = None  # as SingleProcessTrainer.progress
         self._in_flight = False  # a collect request is out
         self._ready_result = None  # (SampleResult, collect seconds) received but not used yet
@@ -198,6 +201,7 @@ class PipelinedTrainer:
         self.samples += result.agent_steps
         metrics.update(iteration_metrics(self, result.agent_steps, t_collect, dt))
         metrics.update({"policy_lag": float(max(lags)) if lags else 0.0, "time/wait_s": t_wait})
+        metrics.update(observe_selection(self, result))
         return metrics
 
     # ------------------------------------------------------------------ state

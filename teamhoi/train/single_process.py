@@ -99,6 +99,7 @@ class SingleProcessTrainer:
         self.disc = build_discriminator_learner(cfg, self.device) if self.sampler.use_amp else None
         self.iteration_count = 0
         self.samples = 0
+        self.selector = build_selector(cfg, [(g.team_size, g.table) for g in self.sampler.groups])
         # Fraction of the run done, for the learning-rate schedule; None: iteration /
         # cfg.iterations. `bench mover-formation` sets it from its wall-clock budget.
         self.progress: float | None = None
@@ -130,6 +131,7 @@ class SingleProcessTrainer:
         self.iteration_count += 1
         self.samples += result.agent_steps
         metrics.update(iteration_metrics(self, result.agent_steps, t_collect, dt))
+        metrics.update(observe_selection(self, result))
         return metrics
 
     # ------------------------------------------------------------------ state
@@ -146,6 +148,34 @@ class SingleProcessTrainer:
 
     def save(self, run_dir: str | Path) -> Path:
         return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints)
+
+
+def build_selector(cfg: TrainConfig, groups: list[tuple[int, str]]):
+    """The run's best-snapshot keeper (`select_best_window` > 0), else None."""
+    if not cfg.select_best_window:
+        return None
+    from teamhoi.train.selection import BestPolicySelector, formation_best_of
+
+    return BestPolicySelector(cfg.select_best_window, groups, formation_best_of)
+
+
+def observe_selection(trainer, result) -> dict[str, float]:
+    """Score the iteration's finished training episodes; keep the evaluated weights when the
+    window's score is the best so far (teamhoi.train.selection). Returns `selection/*` metrics."""
+    if trainer.selector is None:
+        return {}
+    judged = trainer.selector.observe(trainer.iteration_count, result.final_r_form,
+                                      trainer.learner.evaluation_state_dict)
+    return trainer.selector.metrics(judged)
+
+
+def trained_weights(trainer) -> tuple[dict[str, Any], str]:
+    """(weights, kind): the run's product. The selected snapshot when one was kept, else the
+    learner's evaluation weights (the average when kept, else the last); kind as
+    `teamhoi.train.checkpoint.evaluation_weights`."""
+    if trainer.selector is not None and trainer.selector.best_state is not None:
+        return trainer.selector.best_state, "selected"
+    return trainer.learner.evaluation_state_dict(), "averaged" if trainer.learner.average is not None else "last"
 
 
 def run_progress(trainer) -> float:
@@ -196,6 +226,7 @@ def trainer_state(trainer, sampler_state: dict[str, Any]) -> dict[str, Any]:
         "discriminators": trainer.disc.state_dict() if trainer.disc is not None else None,
         "sampler": sampler_state,
         "samples": trainer.samples,
+        "selection": trainer.selector.state_dict() if trainer.selector is not None else None,
         "rng": ckpt.capture_rng_state(),
     }
 
@@ -213,6 +244,11 @@ def load_counters(trainer, state: dict[str, Any]) -> None:
     """Restore the sample / iteration counters and the global RNG states (last)."""
     trainer.samples = int(state["samples"])
     trainer.iteration_count = int(state["iteration"])
+    if trainer.selector is not None:
+        if state.get("selection") is None:
+            log.warning("checkpoint has no selection state (select_best_window was off): selection starts afresh")
+        else:
+            trainer.selector.load_state_dict(state["selection"])
     ckpt.restore_rng_state(state["rng"])
 
 

@@ -49,3 +49,27 @@ def test_bench_mover_formation_one_iteration(tmp_path):
     assert sampled.keys() == by_n.keys() and all(0.0 <= v <= 1.05 for v in sampled.values())
     assert any(l.startswith("sampled actions instead") for l in lines)
     assert (out / "formation_ratio.png").exists() and (out / "learning_curves.png").exists()
+
+
+def test_bench_mover_formation_evaluates_the_selected_snapshot(tmp_path):
+    """With `select_best_window` the figure is the selected snapshot's, and the final averaged
+    weights are evaluated beside it on the same episodes."""
+    out = tmp_path / "bench"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+    proc = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "bench", "mover-formation", "--max-iterations", "2", "--eval-envs", "1",
+         "--output", str(out), "--set", "envs.spawn_radius=[2.0,8.0]", "--set", "envs.agents_per_group=8",
+         "--set", "envs.episode_length=12", "--set", "select_best_window=1"],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    data = json.loads((out / "eval.json").read_text())
+    assert data["weights"] == "selected" and data["select_best_window"] == 1
+    assert data["selected_iteration"] in (1, 2) and 0.0 <= data["selected_score"] <= 1.05
+    final = {int(k): v for k, v in data["final_average_mean_ratio_by_team_size"].items()}
+    assert sorted(final) == [2, 3, 4, 5, 6, 8]
+    assert "selected snapshot of iteration" in proc.stdout and "final averaged weights instead" in proc.stdout
+    # The checkpoint carries the snapshot, and `teamhoi eval` would load it.
+    from teamhoi.train.checkpoint import evaluation_weights, load_latest
+
+    weights, kind = evaluation_weights(load_latest(out))
+    assert kind == "selected" and weights

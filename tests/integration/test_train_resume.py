@@ -34,7 +34,8 @@ SCHEDULED_TEAM_NOISE = ["ppo.team_noise_correlation=0.5", "ppo.learning_rate_sch
 
 def _cfg(body: str, tmp_path, iterations: int):
     preset = "mover_formation" if body.startswith("mover") else "smoke"
-    extra = {"mover": [], "mover_team_noise": SCHEDULED_TEAM_NOISE}.get(body, HUMANOID_TINY)
+    extra = {"mover": [], "mover_team_noise": SCHEDULED_TEAM_NOISE,
+             "mover_select_best": ["select_best_window=2"]}.get(body, HUMANOID_TINY)
     if body == "humanoid" and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
     return C.load_config(preset, overrides=TINY + extra + [f"iterations={iterations}", f"output_dir={tmp_path}",
@@ -52,6 +53,10 @@ def _all_tensors(trainer) -> dict[str, torch.Tensor]:
         sd = trainer.disc.state_dict()
         for name, val in _flatten(sd, "disc").items():
             out[name] = val
+    if trainer.selector is not None and trainer.selector.best_state is not None:
+        out.update(_flatten(trainer.selector.best_state, "selected"))
+        out["selected.score"] = torch.tensor(trainer.selector.best_score, dtype=torch.float64)
+        out["selected.iteration"] = torch.tensor(trainer.selector.best_iteration)
     return out
 
 
@@ -70,7 +75,7 @@ def _flatten(obj, prefix):
     return out
 
 
-@pytest.mark.parametrize("body", ["mover", "humanoid", "mover_team_noise"])
+@pytest.mark.parametrize("body", ["mover", "humanoid", "mover_team_noise", "mover_select_best"])
 def test_resume_is_bit_exact(body, tmp_path):
     from teamhoi.train.single_process import SingleProcessTrainer
 
@@ -96,6 +101,8 @@ def test_resume_is_bit_exact(body, tmp_path):
 
     a, b = _all_tensors(straight), _all_tensors(resumed)
     assert a.keys() == b.keys() and len(a) > 10
+    if body == "mover_select_best":
+        assert any(k.startswith("selected.") for k in a), "no snapshot was selected in the run"
     differing = [k for k in a if not torch.equal(a[k], b[k])]
     assert not differing, f"tensors differ after resume: {differing[:10]}"
     assert straight.policy_version == resumed.policy_version == N

@@ -130,3 +130,29 @@ def test_checkpoint_with_averaged_weights_evaluates_the_average(tmp_path):
     assert not last.averaged and "last weights" in last.label
     for k, v in last.model.state_dict().items():
         torch.testing.assert_close(v, model.state_dict()[k])
+
+
+def test_checkpoint_with_a_selected_snapshot_evaluates_it_by_default(tmp_path):
+    """select_best_window's snapshot is the run's product; --weights average / last pick the others."""
+    torch.set_num_threads(1)
+    model = _write_checkpoint(tmp_path)
+    ckpt_path = tmp_path / "ckpt_00000003.pt"
+    state = torch.load(ckpt_path, weights_only=False)
+    shift = lambda d, x: {k: (v + x if torch.is_floating_point(v) else v) for k, v in d.items()}  # noqa: E731
+    state["learner"]["average"] = shift(state["learner"]["model"], 0.5)
+    selected = shift(state["learner"]["model"], -0.25)
+    state["selection"] = {"window": 4, "history": [], "best_score": 0.9, "best_iteration": 2, "best_state": selected}
+    torch.save(state, ckpt_path)
+    pol = CheckpointPolicy(tmp_path, deterministic=True)
+    assert pol.weights_kind == "selected" and "iteration 2" in pol.label and pol.describe()["weights"] == "selected"
+    for k, v in pol.model.state_dict().items():
+        torch.testing.assert_close(v, selected[k])
+    avg = CheckpointPolicy(tmp_path, deterministic=True, weights="average")
+    assert avg.weights_kind == "averaged"
+    for k, v in avg.model.state_dict().items():
+        torch.testing.assert_close(v, state["learner"]["average"][k])
+    last = CheckpointPolicy(tmp_path, deterministic=True, last_iterate=True)
+    for k, v in last.model.state_dict().items():
+        torch.testing.assert_close(v, model.state_dict()[k])
+    with pytest.raises(ValueError, match="weights must be one of"):
+        CheckpointPolicy(tmp_path, weights="best")
