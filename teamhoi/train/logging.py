@@ -140,6 +140,8 @@ def plot_learning_curves(records: list[dict[str, Any]], path: str | Path, title:
         ("discriminator accuracy", lambda k: k.startswith("disc/") and "accuracy" in k),
         ("losses", lambda k: k.startswith("loss/")),
         ("samples per second", lambda k: k == "samples_per_second"),
+        # select_best_window (teamhoi.train.selection): the window's score and the best so far.
+        ("snapshot selection: training-window score", lambda k: k in ("selection/score", "selection/best_score")),
     ]
     keys = sorted({k for r in records for k in r})
     panels = [(name, [k for k in keys if pred(k)]) for name, pred in families]
