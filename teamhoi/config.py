@@ -139,6 +139,11 @@ class PPOConfig:
              "its last reward (partial-episode bootstrapping, Pardo et al. 2018, 'Time limits in RL'); "
              "false (spec 8 is silent): the return ends there as after a fall")
     clip: float = _f(0.2, min=0.0, max=1.0, help="PPO ratio clip epsilon (spec 8: 0.2)")
+    clip_final: float | None = _f(
+        None, min=1e-6, max=1.0,
+        help="null (spec 8): the clip epsilon stays `clip`. A number: it moves linearly from `clip` to "
+             "this value over the run (the learning-rate schedule's progress), as PPO's original Atari "
+             "setting anneals it with the learning rate")
     epochs: int = _f(6, min=1, max=100, help="passes over each iteration's samples (spec 8: 6)")
     minibatch_size: int = _f(16384, min=1, max=1 << 22,
                              help="agent samples per gradient step (spec 8: 16384; 8192 in fine-tune)")

@@ -72,6 +72,7 @@ class PPOConfig:
     learning_rate_final: float = 0.1  # linear: the end value as a fraction of learning_rate
     adam_eps: float = 1e-8
     log_std_final: float | None = None  # None: fixed log-std (spec 7); else linear schedule to it
+    clip_final: float | None = None  # None: constant clip (spec 8); else linear from clip to it
     max_grad_norm: float = 1.0  # 0 disables clipping
     policy_average_decay: float = 0.0  # EMA of the weights for evaluation; 0 = off
     critic_coef: float = 5.0
@@ -100,6 +101,8 @@ class PPOConfig:
                              f"got {self.learning_rate_schedule!r}")
         if not 0.0 <= self.learning_rate_final <= 1.0:
             raise ValueError(f"PPOConfig.learning_rate_final must lie in [0, 1], got {self.learning_rate_final}")
+        if self.clip_final is not None and not 0.0 < float(self.clip_final) <= 1.0:
+            raise ValueError(f"PPOConfig.clip_final must be None or lie in (0, 1], got {self.clip_final}")
         if self.log_std_final is not None and not -20.0 <= float(self.log_std_final) <= 2.0:
             raise ValueError(f"PPOConfig.log_std_final must be None or lie in [-20, 2], got {self.log_std_final}")
         if not 0.0 <= self.policy_average_decay < 1.0:
@@ -139,6 +142,17 @@ def scheduled_learning_rate(cfg: "PPOConfig", progress: float) -> float:
         return float(cfg.learning_rate)
     p = min(max(float(progress), 0.0), 1.0)
     return float(cfg.learning_rate) * (1.0 - p * (1.0 - float(cfg.learning_rate_final)))
+
+
+def scheduled_clip(cfg: "PPOConfig", progress: float) -> float:
+    """PPO's clip epsilon at `progress` in [0, 1] (clamped): `cfg.clip` when `clip_final` is
+    None (spec 8), else linear from `clip` to `clip_final`. Annealing the clip with the
+    learning rate is PPO's original Atari setting (Schulman et al. 2017, Table 5: epsilon =
+    0.1 alpha, alpha annealed from 1 to 0): late updates move the policy less."""
+    if cfg.clip_final is None:
+        return float(cfg.clip)
+    p = min(max(float(progress), 0.0), 1.0)
+    return float(cfg.clip) + p * (float(cfg.clip_final) - float(cfg.clip))
 
 
 def scheduled_log_std(initial: float, final: float | None, progress: float) -> float:
@@ -234,10 +248,13 @@ def ppo_loss(
     mean: torch.Tensor,
     cfg: PPOConfig,
     weights: torch.Tensor | None = None,
+    clip: float | None = None,
 ) -> PPOLosses:
     """The full minibatch loss of spec 8 (see the module docstring); `weights`: behaviour
-    correction of stale samples (decoupled objective), None for on-policy batches."""
-    pol = clipped_surrogate_loss(log_probs, old_log_probs, advantages, cfg.clip, weights)
+    correction of stale samples (decoupled objective), None for on-policy batches; `clip`:
+    the scheduled clip epsilon (`scheduled_clip`), None for `cfg.clip`."""
+    eps = cfg.clip if clip is None else float(clip)
+    pol = clipped_surrogate_loss(log_probs, old_log_probs, advantages, eps, weights)
     val = value_loss(values_normalized, returns_normalized)
     bnd = action_bounds_loss(mean, cfg.bounds_soft_limit)
     total = pol + cfg.critic_coef * val + cfg.bounds_loss_coef * bnd
@@ -387,7 +404,8 @@ class PPOLearner:
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
         self.policy_version = 0
-        self.progress = 0.0  # of the run, as last given to set_progress (log-std schedule)
+        self.progress = 0.0  # of the run, as last given to set_progress (log-std, clip schedules)
+        self.clip = float(cfg.clip)  # the clip epsilon of the last update (scheduled_clip)
         # Polyak average of the iterates (PPOConfig.policy_average_decay): None until the
         # first update, then an EMA of every floating tensor of model.state_dict().
         self.average: dict[str, torch.Tensor] | None = None
@@ -427,6 +445,8 @@ class PPOLearner:
         prox_log_probs, weights, stale_fraction = self._proximal(batch, obs)
 
         num_mb = max(1, math.ceil(N / cfg.minibatch_size))
+        clip = scheduled_clip(cfg, self.progress)
+        self.clip = clip
         # Accumulated on the device: no host synchronisation per minibatch.
         sums = {k: torch.zeros((), device=self.device) for k in ("policy", "value", "bounds", "total", "kl", "clipfrac", "grad")}
         steps = 0
@@ -436,7 +456,7 @@ class PPOLearner:
                 logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
                 old = prox_log_probs[idx]
                 losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
-                                  None if weights is None else weights[idx])
+                                  None if weights is None else weights[idx], clip)
                 self.optimizer.zero_grad(set_to_none=True)
                 losses.total.backward()
                 grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
@@ -447,7 +467,7 @@ class PPOLearner:
                     sums["bounds"] += losses.bounds.detach()
                     sums["total"] += losses.total.detach()
                     sums["kl"] += approx_kl(logp, old).detach()
-                    sums["clipfrac"] += clip_fraction(logp, old, cfg.clip).detach()
+                    sums["clipfrac"] += clip_fraction(logp, old, clip).detach()
                     sums["grad"] += grad.detach().to(self.device)
                 steps += 1
 

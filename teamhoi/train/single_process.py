@@ -195,6 +195,7 @@ def learn_from(result, learner, disc, progress: float = 0.0) -> dict[str, Any]:
     ppo_stats = learner.update(result.chunks)
     metrics.update(_loss_prefixed(ppo_stats.to_flat_dict("ppo/")))
     metrics["ppo/learning_rate"] = lr
+    metrics["ppo/clip"] = learner.clip  # the clip epsilon of this update (ppo.clip_final schedule)
     metrics["ppo/log_std"] = learner.model.log_std  # the std the next batch is collected with
     if disc is not None:
         disc_stats = disc.update_from_chunks(result.chunks)
