@@ -701,7 +701,7 @@ def preset_mover_formation() -> TrainConfig:
       gave 0.742 / 0.726 on seeds 0 / 2, the last iterate of those runs 0.679 / 0.561.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
-                      output_dir="runs/mover_formation", torch_threads=1)
+                      output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
                                tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
                                team_size_share=[2.0, 1.0, 1.0, 0.7, 0.5], episode_length=240,
