@@ -698,7 +698,16 @@ def preset_mover_formation() -> TrainConfig:
       average is what is evaluated): against the late slide. Seeds 0..5: min trained
       0.812 / 0.917 / 0.888 / 0.735 / 0.902 / 0.830 (three to six agents 0.81-0.996; the
       pairs of seeds 3 and 5 stand wherever they arrive). The average alone (constant rate)
-      gave 0.742 / 0.726 on seeds 0 / 2, the last iterate of those runs 0.679 / 0.561.
+      gave 0.742 / 0.726 on seeds 0 / 2, the last iterate of those runs 0.679 / 0.561;
+    - the best snapshot of the run kept (`select_best_window` 20, teamhoi.train.selection; not
+      in the spec): judged on the training episodes of the last 20 iterations only, by the
+      benchmark's criterion (min over team sizes of the mean over tables of end-of-episode
+      r_form / best). On a fast box (~145 iterations) three to five agents of some seeds
+      peak at iterations 60-95 and slide afterwards (r_ang falls: they bunch), with the clip
+      annealed to 0.05 too (per-iteration KL 0.0003-0.0007 while sliding), so the product of
+      the run is its best snapshot. Seed 2 slid in each of its four runs: selected 0.886 /
+      0.865 (clip annealed) against final averages 0.842 / 0.781. It cannot help a run that
+      never got there: seed 3's pairs stood at 0.68 of best from iteration 30 on (0.748).
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)

@@ -13,6 +13,12 @@ collects the next batch while the learner updates (max_policy_lag 1; stale sampl
 decoupled PPO objective, `PPOLearner._proximal`): 1.35-1.47x the samples with 4 epochs, and
 within seed noise of single on the figure (docs/results/mover_formation/README.md).
 
+The evaluated policy is the run's product (`teamhoi.train.single_process.trained_weights`):
+the snapshot the preset's `select_best_window` kept, judged on training episodes only
+(`teamhoi.train.selection`), else the Polyak average of the iterates, else the last weights.
+The final average and the last iterate are evaluated on the same episodes beside it (printed
+and in eval.json as `final_average_mean_ratio_by_team_size`, `last_iterate_...`).
+
 The same weights are also evaluated on the same spawns with actions sampled from the policy's
 Gaussian (printed and in eval.json as `sampled_mean_ratio_by_team_size`); the pass figure stays
 the deterministic one.
