@@ -32,6 +32,12 @@ def build_run_learners(cfg) -> RunLearners:
     from teamhoi.train.single_process import build_discriminator_learner, build_ppo_learner, seed_everything
 
     device = cfg.resolved_device()
+    if cfg.select_best_window:
+        # The judge needs every finished episode's end-of-episode r_form, which rollout
+        # chunks do not carry; the service keeps the average / last weights only.
+        log.warning("select_best_window=%d is a single-process / pipelined trainer setting: the distributed "
+                    "service does not keep a best snapshot; its checkpoints hold the averaged and last weights",
+                    cfg.select_best_window)
     seed_everything(cfg.seed)
     probe = Sampler(cfg, num_envs=1)
     model = build_actor_critic(cfg, probe.obs_dims.proprio, probe.action_dim)
