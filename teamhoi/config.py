@@ -705,9 +705,10 @@ def preset_mover_formation() -> TrainConfig:
       r_form / best). On a fast box (~145 iterations) three to five agents of some seeds
       peak at iterations 60-95 and slide afterwards (r_ang falls: they bunch), with the clip
       annealed to 0.05 too (per-iteration KL 0.0003-0.0007 while sliding), so the product of
-      the run is its best snapshot. Seed 2 slid in each of its four runs: selected 0.886 /
-      0.865 (clip annealed) against final averages 0.842 / 0.781. It cannot help a run that
-      never got there: seed 3's pairs stood at 0.68 of best from iteration 30 on (0.748).
+      the run is its best snapshot. Seeds 0..4: min trained 0.864 / 0.895 / 0.886 / 0.748 /
+      0.888 (4 of 5 pass) against 0.745 / 0.867 / 0.842 / 0.677 / 0.894 for the same runs'
+      final averages (2 of 5). It cannot help a run that never got there: seed 3's pairs
+      stood at 0.68 of best from iteration 30 on.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
