@@ -100,12 +100,13 @@ class CheckpointPolicy:
         which = "last" if last_iterate else weights
         state_weights, self.weights_kind = evaluation_weights(ckpt, which)
         self.averaged = self.weights_kind == "averaged"
-        if which == "last" and ckpt["learner"].get("average") is None and not (ckpt.get("selection") or {}).get("best_state"):
+        selection = ckpt.get("selection") or {}
+        if which == "last" and ckpt["learner"].get("average") is None and not selection.get("best_state"):
             log.info("checkpoint %s has neither averaged nor selected weights: --last-iterate changes nothing", self.path)
-        if which == "trained" and self.weights_kind != "selected" and (ckpt.get("selection") or {}).get("window"):
+        if which == "trained" and self.weights_kind != "selected" and selection.get("window"):
             log.info("checkpoint %s selected no snapshot (no window with every team size and table): using %s "
                      "weights", self.path, self.weights_kind)
-        selected_it = (ckpt.get("selection") or {}).get("best_iteration")
+        selected_it = selection.get("best_iteration")
         self.model.load_inference_state_dict(state_weights)
         self.model.eval()
         envs = self.config.get("envs", {})
