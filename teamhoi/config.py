@@ -179,6 +179,14 @@ class PPOConfig:
     style_reward_weight: float = _f(0.5, min=0.0, max=1.0,
                                     help="weight of r_style in the combined reward (spec 5: 0.5); "
                                          "unused for the mover body, which has no AMP")
+    spread_shaping: float = _f(
+        0.0, min=0.0, max=100.0,
+        help="weight k of potential-based shaping (Ng, Harada & Russell 1999; not in the spec) added to "
+             "the PPO reward only: k (gamma Phi(s') - Phi(s)) with Phi the angular-spread potential "
+             "(teamhoi.task.rewards.spread_potential, the exponent of r_ang; 0 after a fall). It leaves "
+             "the optimal policy unchanged but gives a badly spread team a direction where r_ang and "
+             "r_cov are flat at 0 (a pair less than ~100 degrees apart). 0 (spec 5): off; logged as "
+             "reward/spread_shaping, never part of reward/task")
     team_noise_correlation: float = _f(
         0.0, min=0.0, max=1.0,
         help="correlation rho of the exploration noise between the agents of one environment: "

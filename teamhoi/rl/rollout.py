@@ -41,6 +41,7 @@ import torch
 
 from teamhoi.config import TrainConfig
 from teamhoi.rl.batch import RolloutChunk
+from teamhoi.task.rewards import spread_potential
 
 log = logging.getLogger(__name__)
 
@@ -223,6 +224,30 @@ class Sampler:
             start += B
         return out
 
+    def _spread_shaping(self, steps) -> list[np.ndarray]:
+        """Potential-based shaping k (gamma Phi(s') - Phi(s)) per group, (E, n) (ppo.spread_shaping).
+
+        s is the state each action was taken in (the pending observations, the first ones after
+        a reset), s' the post-step state before any auto-reset: the next observations, or for a
+        time-limit truncation the final observations. After a fall (termination) Phi(s') = 0,
+        the terminal-state convention under which shaping leaves the optimal policy unchanged.
+        Phi depends only on the teammate tokens' angles (spec 4), so it is read off the raw
+        observations and needs nothing from the simulator.
+        """
+        k, gamma = self.cfg.ppo.spread_shaping, self.cfg.ppo.gamma
+        out = []
+        for gi, step in enumerate(steps):
+            phi_before = spread_potential(self._pending[gi].obs.teammates[..., 0])
+            phi_after = spread_potential(step.obs.teammates[..., 0])
+            truncated, terminated = np.asarray(step.truncated), np.asarray(step.terminated)
+            if truncated.any():
+                if step.final_obs is None:
+                    raise RuntimeError("ppo.spread_shaping needs EnvStep.final_obs on truncation (auto-reset envs)")
+                phi_after[truncated] = spread_potential(step.final_obs.teammates[truncated][..., 0])
+            phi_after[terminated] = 0.0
+            out.append((k * (gamma * phi_after - phi_before)).astype(np.float32))
+        return out
+
     # ------------------------------------------------------------------ rollout
     def collect(self, horizon: int | None = None, deterministic: bool = False) -> SampleResult:
         """Step every group `horizon` times; return one chunk per group plus metrics."""
@@ -251,6 +276,7 @@ class Sampler:
                 rec["values"].append(values[a:b].reshape(E, n))
                 step = env.step(np.clip(act, -1.0, 1.0).astype(np.float32))
                 steps.append(step)
+            shaping = self._spread_shaping(steps) if self.cfg.ppo.spread_shaping > 0 else None
             styles = self._style_rewards(steps)
             boot_final = self._truncation_values(steps) if self.cfg.ppo.bootstrap_truncated else None
             for gi, (g, step) in enumerate(zip(self.groups, steps)):
@@ -262,6 +288,9 @@ class Sampler:
                 reward = w_task * task + w_style * style
                 if boot_final is not None and boot_final[gi] is not None:
                     reward = reward + self.cfg.ppo.gamma * boot_final[gi]  # zero except truncated envs
+                if shaping is not None:
+                    reward = reward + shaping[gi]
+                    term_sums["spread_shaping"] += float(shaping[gi].sum())
                 rec["rewards"].append(reward.astype(np.float32))
                 done = np.asarray(step.terminated) | np.asarray(step.truncated)
                 rec["dones"].append(done)

@@ -399,6 +399,28 @@ def r_ang(root_xy: np.ndarray, centre_xy: np.ndarray) -> np.ndarray:
     return np.exp(-ANG_SCALE * 0.5 * ((g_plus - ideal) ** 2 + (g_minus - ideal) ** 2))
 
 
+def spread_potential(teammate_angles: np.ndarray) -> np.ndarray:
+    """Angular-spread potential Phi for reward shaping (not in the spec; `ppo.spread_shaping`).
+
+    teammate_angles (..., n-1): the observer-to-teammate angles about the table centre of the
+    teammate tokens (spec 4, part 1), in (-pi, pi]. Returns (...):
+        Phi = -0.5 ((g+ - 2pi/n)^2 + (g- - 2pi/n)^2) / pi^2,
+    the exponent of r_ang (r_ang = exp(3 pi^2 Phi)) without the exponential. Why: r_ang and
+    r_cov are both exactly 0 for a pair whose gap is under ~100 degrees (and r_ang < 0.04
+    under 120), so nothing in the reward says which way a badly placed agent should move;
+    Phi keeps that direction everywhere and peaks where r_ang does. 0 for n = 1 (no
+    teammates). Range for n = 2: [-1, 0].
+    """
+    a = np.asarray(teammate_angles, dtype=np.float64)
+    m = a.shape[-1]
+    if m == 0:
+        return np.zeros(a.shape[:-1])
+    ideal = 2 * np.pi / (m + 1)
+    g_plus = np.mod(a, 2 * np.pi).min(axis=-1)  # nearest counter-clockwise teammate
+    g_minus = np.mod(-a, 2 * np.pi).min(axis=-1)  # nearest clockwise teammate
+    return -0.5 * ((g_plus - ideal) ** 2 + (g_minus - ideal) ** 2) / np.pi**2
+
+
 COVERAGE_INDEX_OFFSET = 2  # each projected index i is replaced by i - 2 and i + 2 (spec 5)
 
 
