@@ -717,6 +717,10 @@ def preset_mover_formation() -> TrainConfig:
       0.888 (4 of 5 pass) against 0.745 / 0.867 / 0.842 / 0.677 / 0.894 for the same runs'
       final averages (2 of 5). It cannot help a run that never got there: seed 3's pairs
       stood at 0.68 of best from iteration 30 on.
+    - no spread shaping (`ppo.spread_shaping` stays 0): on a slow box (66-93 iterations)
+      k = 2 against the preset on the same seeds gave 0.892 / 0.787 / 0.872 / 0.806 against
+      0.866 / 0.793 / 0.875 / 0.866 (seeds 1 / 3 / 0 / 2), which is within seed noise. Pairs
+      ended opposite either way, and what failed was their turn onto the edge midpoints.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
