@@ -21,11 +21,36 @@ def _md5(p: Path) -> str:
     return hashlib.md5(p.read_bytes()).hexdigest()
 
 
-def test_synth_rebuilds_committed_assets_bit_identically(tmp_path):
+def _same_npz(a: Path, b: Path) -> str | None:
+    """None when the two archives hold the same arrays: same keys, shapes and dtypes, integer
+    and text arrays identical, floats within 1e-12. Not bit identity: numpy's vectorised sin /
+    cos / exp differ in the last bit between CPUs (an AVX-512 box and an AMD EPYC without it
+    differed by 1.8e-17 in one clip's dof_pos), so a byte hash fails on some machines."""
+    x, y = np.load(a), np.load(b)
+    if sorted(x.files) != sorted(y.files):
+        return f"keys {sorted(x.files)} != {sorted(y.files)}"
+    for k in x.files:
+        u, v = x[k], y[k]
+        if u.shape != v.shape or u.dtype != v.dtype:
+            return f"{k}: {u.shape} {u.dtype} != {v.shape} {v.dtype}"
+        if np.issubdtype(u.dtype, np.floating):
+            if not np.allclose(u, v, rtol=0.0, atol=1e-12):
+                return f"{k}: max difference {np.abs(u - v).max():.3g}"
+        elif not np.array_equal(u, v):
+            return f"{k}: values differ"
+    return None
+
+
+def test_synth_rebuilds_the_committed_assets(tmp_path):
     written = synth.write_builtin_set(tmp_path)
     assert {p.name for p in written} == {p.name for p in BUILTIN.iterdir() if p.suffix in (".npz", ".yaml")}
     for p in written:
-        assert _md5(p) == _md5(BUILTIN / p.name), f"{p.name} differs from the committed asset: run `{synth.SYNTH_COMMAND}`"
+        hint = f"{p.name} differs from the committed asset: run `{synth.SYNTH_COMMAND}`"
+        if p.suffix == ".npz":
+            diff = _same_npz(p, BUILTIN / p.name)
+            assert diff is None, f"{hint} ({diff})"
+        else:
+            assert _md5(p) == _md5(BUILTIN / p.name), hint
     total = sum(p.stat().st_size for p in written)
     assert total < 3_000_000
 
