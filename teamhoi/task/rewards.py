@@ -395,8 +395,13 @@ def r_ang(root_xy: np.ndarray, centre_xy: np.ndarray) -> np.ndarray:
     if n == 1:
         return np.ones((e, 1))
     g_plus, g_minus = angular_gaps(root_xy, centre_xy)
+    return np.exp(-ANG_SCALE * _gap_error(g_plus, g_minus, n))
+
+
+def _gap_error(g_plus: np.ndarray, g_minus: np.ndarray, n: int) -> np.ndarray:
+    """0.5 ((g+ - 2pi/n)^2 + (g- - 2pi/n)^2): r_ang's exponent and the spread potential's."""
     ideal = 2 * np.pi / n
-    return np.exp(-ANG_SCALE * 0.5 * ((g_plus - ideal) ** 2 + (g_minus - ideal) ** 2))
+    return 0.5 * ((g_plus - ideal) ** 2 + (g_minus - ideal) ** 2)
 
 
 def spread_potential(teammate_angles: np.ndarray) -> np.ndarray:
@@ -415,10 +420,9 @@ def spread_potential(teammate_angles: np.ndarray) -> np.ndarray:
     m = a.shape[-1]
     if m == 0:
         return np.zeros(a.shape[:-1])
-    ideal = 2 * np.pi / (m + 1)
     g_plus = np.mod(a, 2 * np.pi).min(axis=-1)  # nearest counter-clockwise teammate
     g_minus = np.mod(-a, 2 * np.pi).min(axis=-1)  # nearest clockwise teammate
-    return -0.5 * ((g_plus - ideal) ** 2 + (g_minus - ideal) ** 2) / np.pi**2
+    return -_gap_error(g_plus, g_minus, m + 1) / np.pi**2
 
 
 COVERAGE_INDEX_OFFSET = 2  # each projected index i is replaced by i - 2 and i + 2 (spec 5)
