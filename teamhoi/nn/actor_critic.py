@@ -240,7 +240,7 @@ class TransformerNet(nn.Module):
 
     def forward(self, proprio, object, goal, teammates, teammate_mask, goal_multiplier: float) -> torch.Tensor:
         agent, tm = self.tokenizers(proprio, object, goal, teammates, goal_multiplier)
-        x = self.backbone(agent, tm, teammate_mask)
+        x = self.backbone(agent, tm, teammate_mask, first_token_only=True)
         return self.head(x[:, 0])  # the action token (index 0)
 
 

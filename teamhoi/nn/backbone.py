@@ -108,19 +108,32 @@ class TeamBackbone(nn.Module):
         agent: torch.Tensor,
         teammates: torch.Tensor | None = None,
         teammate_mask: torch.Tensor | None = None,
+        first_token_only: bool = False,
     ) -> torch.Tensor:
+        """(B, 4, D), or (B, 1, D) with `first_token_only`: only the action token's output,
+        which is all the heads read (spec 7). Then the LAST block computes its query, output
+        projection, norms and feed-forward for token 0 alone: the other tokens' outputs of
+        the last layer feed nothing, and every row of a post-norm block depends only on its
+        own query row (the keys / values still come from every token), so the result is
+        the same as slicing the full output. It saves about a fifth of the small mover
+        network's update (measured with `teamhoi bench mover-formation`'s preset)."""
         x = agent
         cross_ctx = self._cross_context(teammates, teammate_mask) if self.uses_teammates else None
-        for kind, block in zip(self.kinds, self.blocks):
+        last = len(self.blocks) - 1
+        if first_token_only and cross_ctx is None:
+            # with the cross blocks skipped, the last block that runs is the last S block
+            last = max((i for i, kind in enumerate(self.kinds) if kind == "S"), default=-1)
+        for i, (kind, block) in enumerate(zip(self.kinds, self.blocks)):
+            query = x[:, :1] if first_token_only and i == last else x
             if kind == "S":
-                x = block(x, x)
+                x = block(query, x)
             elif cross_ctx is not None:
                 kv, key_valid, has_any = cross_ctx
-                y = block(x, kv, key_valid)
+                y = block(query, kv, key_valid)
                 # Agents without any real teammate skip the block (mask mode only).
-                x = y if has_any is None else torch.where(has_any[:, None, None], y, x)
+                x = y if has_any is None else torch.where(has_any[:, None, None], y, query)
             # else: no teammate tokens at all in this batch (M = 0): cross blocks are skipped.
-        return x
+        return x[:, :1] if first_token_only else x
 
     def _cross_context(self, teammates, teammate_mask):
         """(kv, key_valid, has_any) for the cross blocks, or None when they are skipped."""

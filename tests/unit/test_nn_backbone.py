@@ -59,3 +59,34 @@ def test_backbone_layer_order_and_all_masked_rows():
         if kind == "S":
             s_only = block(s_only, s_only)
     torch.testing.assert_close(y[:1], s_only, rtol=0, atol=1e-6)
+
+
+def test_first_token_only_equals_the_full_output_sliced():
+    """The heads read only the action token; the pruned last layer must give its output
+    exactly as the full backbone does, in every layout, with gradients to the same leaves."""
+    torch.manual_seed(2)
+    cases = [
+        (("S", "C", "S", "C", "S", "C"), "mask", 3),
+        (("S", "C"), "mask", 5),
+        (("S", "C"), "zero", 7),
+        (("S", "C", "S"), "mask", 2),  # last block S
+        (("S", "S", "S"), "zero", 0),  # CooHOI*: no teammate tokens
+        (("S", "C"), "mask", 0),  # M = 0: the cross blocks are skipped
+    ]
+    for kinds, padding, m in cases:
+        bb = TeamBackbone(kinds, dim=32, heads=2, ffn_dim=64, teammate_padding=padding)
+        x = torch.randn(6, 4, 32, requires_grad=True)
+        tm = torch.randn(6, m, 32, requires_grad=True) if m else None
+        mask = None
+        if m and padding == "mask":
+            mask = torch.rand(6, m) > 0.4
+            mask[0] = False  # an agent without teammates
+            mask[1, 0] = True
+        full = bb(x, tm, mask)
+        first = bb(x, tm, mask, first_token_only=True)
+        assert first.shape == (6, 1, 32), (kinds, first.shape)
+        torch.testing.assert_close(first, full[:, :1], rtol=1e-5, atol=1e-6)
+        g_full = torch.autograd.grad(full[:, 0].sum(), [x] + ([tm] if m else []))
+        g_first = torch.autograd.grad(first[:, 0].sum(), [x] + ([tm] if m else []))
+        for a, b in zip(g_full, g_first):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
