@@ -195,6 +195,17 @@ class PPOConfig:
              "noise; > 0 makes agents facing the table turn round it together (see "
              "teamhoi.rl.rollout.team_correlated_noise; 0.5 was no better on the mover benchmark, "
              "docs/results/mover_formation/README.md)")
+    team_noise_frame: str = _f(
+        "heading", choices=("heading", "table"),
+        help="frame of the team component of the correlated noise: 'heading' (every action dim in each "
+             "agent's heading frame), or 'table' (mover only: the planar velocity dims' team component is "
+             "drawn as radial / tangential about the table centre and rotated into each agent's heading "
+             "frame, so one draw moves the whole team round the table the same way whichever way each agent "
+             "faces; the other dims as 'heading')")
+    team_noise_team_sizes: list[int] | None = _f(
+        None, item_min=1, item_max=16,
+        help="team sizes whose environments get the correlated noise (the others independent noise); "
+             "null = every team size")
 
 
 @dataclass
@@ -448,6 +459,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if e.spawn_radius[0] < nearest:
             raise ConfigError(f"envs.spawn_radius: lo {e.spawn_radius[0]} m is too near table {t!r}; allowed "
                               f"range [{nearest:.2f}, 100] (circumradius + {MIN_SPAWN_CLEARANCE} m)")
+    if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
+        raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
+                          f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")
     if n.mirror_symmetry and e.body != "mover":
         raise ConfigError(f"network.mirror_symmetry: true needs envs.body='mover' (the humanoid's left/right map "
                           f"is not implemented), got envs.body={e.body!r}; allowed: false, or body 'mover'")

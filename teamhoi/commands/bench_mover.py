@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -49,9 +50,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", default=None, help="run folder (default runs/bench_mover_<norm>)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-envs", type=int, default=16, help="evaluation environments per (team size, table)")
-    parser.add_argument("--threads", type=int, default=1,
-                        help="torch intra-op threads (default 1: on a shared 2-core machine 2 threads spin and cost "
-                             "4-8x the CPU time per update, measured)")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch intra-op threads per process (default: with --trainer single every core this "
+                             "process may use, i.e. the issue's 2 cores: the update then takes 4.4 s instead of "
+                             "6.3 s per iteration, measured; with --trainer pipelined 1 per process, as its two "
+                             "processes use the two cores). Give 1 when two benchmarks share a 2-core machine")
     parser.add_argument("--trainer", choices=("single", "pipelined"), default="single",
                         help="single (default): everything in one process, synchronous PPO; pipelined: the sampler "
                              "in a second process collects the next batch while the learner updates "
@@ -119,6 +122,18 @@ def plot_ratios(rows: list[dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def bench_threads(requested: int | None, trainer: str) -> int:
+    """Torch threads per process: `requested`, else every usable core for the single-process
+    trainer and 1 for the pipelined one (sampler and learner each hold a core)."""
+    if requested is not None:
+        if requested < 1:
+            raise SystemExit(f"--threads must be >= 1, got {requested}")
+        return int(requested)
+    if trainer == "pipelined":
+        return 1
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
 def run(args: argparse.Namespace) -> int:
     import torch
 
@@ -127,11 +142,15 @@ def run(args: argparse.Namespace) -> int:
     from teamhoi.train.pipelined import PipelinedTrainer
     from teamhoi.train.single_process import SingleProcessTrainer, check_finite, trained_weights, write_config
 
-    torch.set_num_threads(max(1, int(args.threads)))
+    threads = bench_threads(args.threads, args.trainer)
+    torch.set_num_threads(threads)
     out = Path(args.output or f"runs/bench_mover_{args.advantage_norm}")
     overrides = [f"advantage_norm={args.advantage_norm}", f"seed={args.seed}", f"output_dir={out}",
                  f"envs.team_sizes={list(TRAINED_SIZES)}",
-                 f"max_policy_lag={1 if args.trainer == 'pipelined' else 0}"] + list(args.overrides)
+                 f"max_policy_lag={1 if args.trainer == 'pipelined' else 0}",
+                 # the trainer sets its threads from the config: without this the preset's
+                 # torch_threads=1 silently overrode --threads
+                 f"torch_threads={threads}"] + list(args.overrides)
     cfg = load_config("mover_formation", overrides=overrides)
     budget = float(args.minutes) * 60.0
     max_it = args.max_iterations or cfg.iterations

@@ -170,8 +170,11 @@ class Sampler:
         rho = self.cfg.ppo.team_noise_correlation
         noise = None
         if rho > 0.0 and not deterministic:
+            # the object token's first two values: the table centre relative to the agent, heading frame (spec 4)
+            inward = inp.object[:, :2] if self.cfg.ppo.team_noise_frame == "table" else None
             noise = team_correlated_noise([(g.num_envs, g.team_size) for g in self.groups], self.action_dim, rho,
-                                          self.generator)
+                                          self.generator, inward=inward,
+                                          team_sizes=self.cfg.ppo.team_noise_team_sizes)
         out = self.policy.act(inp, generator=self.generator, deterministic=deterministic, noise=noise)
         return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
 
@@ -404,7 +407,8 @@ class Sampler:
 
 
 def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: float,
-                          generator: torch.Generator | None = None) -> torch.Tensor:
+                          generator: torch.Generator | None = None, inward: torch.Tensor | None = None,
+                          team_sizes: list[int] | None = None) -> torch.Tensor:
     """Standard-normal exploration noise (B, A), correlated between the agents of one env.
 
     groups: (num_envs, team_size) per group, in the sampler's flat row order (env-major, then
@@ -418,14 +422,37 @@ def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: f
     log-probs then also credits each agent with its teammates' correlated action effects
     (Stein's lemma: E[eps_i R] = sum_j Sigma_ij E[dR/da_j]), a bias toward team-coherent moves
     of the shared policy; rho = 0 is the plain estimator of spec 8.
+
+    inward (B, 2), optional (the mover's "table" frame): each agent's vector to the table
+    centre in its heading frame. The team component of action dims 0 and 1 (forward and
+    leftward velocity) is then drawn as (radial, tangential) and rotated into each agent's
+    heading frame by the unit inward vector c and its +90 degree turn t: (z_r c + z_t t). The
+    same z_t moves every agent the same way round the table whether it faces the table, away
+    from it or along the rim (the heading frame's "sideways" does that only when all face
+    alike). (c, t) is orthonormal, so the marginal stays N(0, I).
+    team_sizes: only environments of these team sizes get the team component (the others
+    rho = 0); None = all.
     """
     if not 0.0 <= rho <= 1.0:
         raise ValueError(f"team_noise_correlation must be in [0, 1], got {rho}")
-    parts = []
+    total = sum(e * n for e, n in groups)
+    if inward is not None:
+        if action_dim < 2 or tuple(inward.shape) != (total, 2):
+            raise ValueError(f"team_correlated_noise: inward must be ({total}, 2) with action_dim >= 2, "
+                             f"got {tuple(inward.shape)} and {action_dim}")
+    parts, row = [], 0
     for num_envs, team_size in groups:
-        team = torch.randn((num_envs, 1, action_dim), generator=generator)
+        team = torch.randn((num_envs, 1, action_dim), generator=generator).expand(num_envs, team_size, action_dim)
         own = torch.randn((num_envs, team_size, action_dim), generator=generator)
-        parts.append((math.sqrt(rho) * team + math.sqrt(1.0 - rho) * own).reshape(num_envs * team_size, action_dim))
+        r = rho if team_sizes is None or team_size in team_sizes else 0.0
+        if inward is not None:
+            c = inward[row:row + num_envs * team_size].reshape(num_envs, team_size, 2).to(team.dtype)
+            c = c / torch.linalg.vector_norm(c, dim=-1, keepdim=True).clamp_min(1e-6)
+            t = torch.stack([-c[..., 1], c[..., 0]], dim=-1)
+            planar = team[..., 0:1] * c + team[..., 1:2] * t
+            team = torch.cat([planar, team[..., 2:]], dim=-1)
+        parts.append((math.sqrt(r) * team + math.sqrt(1.0 - r) * own).reshape(num_envs * team_size, action_dim))
+        row += num_envs * team_size
     return torch.cat(parts, dim=0)
 
 

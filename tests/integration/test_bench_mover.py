@@ -23,12 +23,15 @@ def test_bench_mover_formation_one_iteration(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     proc = subprocess.run(
         [sys.executable, "-m", "teamhoi.cli", "bench", "mover-formation", "--max-iterations", "1", "--eval-envs", "1",
-         "--output", str(out), "--set", "envs.spawn_radius=[2.0,8.0]", "--set", "envs.agents_per_group=8"],
+         "--output", str(out), "--set", "envs.spawn_radius=[2.0,8.0]", "--set", "envs.agents_per_group=8",
+         "--threads", "2"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     lines = [l for l in proc.stdout.splitlines() if l.strip()]
     m = LAST.match(lines[-1])
     assert m, lines[-1]
+    # --threads reaches the trainer (the preset's torch_threads=1 used to override it)
+    assert any("threads 2 per process" in l for l in lines), [l for l in lines if "threads" in l]
     data = json.loads((out / "eval.json").read_text())
     rows = data["rows"]
     assert sorted({r["team_size"] for r in rows}) == [2, 3, 4, 5, 6, 8]

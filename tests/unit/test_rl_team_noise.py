@@ -80,3 +80,80 @@ def test_sampler_on_mover_envs_correlates_teammates_only_when_asked(rho):
             assert abs(lp[0, 0, 0] - lp[0, 1, 0]) > 1e-3  # environments differ
         else:
             assert np.all(spread > 1e-4), spread
+
+
+def _world_planar(eps_xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """Heading-frame planar vectors -> world."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * eps_xy[..., 0] - s * eps_xy[..., 1], s * eps_xy[..., 0] + c * eps_xy[..., 1]], -1)
+
+
+def test_table_frame_moves_the_team_the_same_way_round_the_table_whatever_its_facing():
+    """rho = 1, 'table' frame: every agent's planar push has the same radial and tangential
+    components about the table centre although the agents face random ways."""
+    rng = np.random.default_rng(0)
+    E, n = 500, 3
+    angle = rng.uniform(-np.pi, np.pi, (E, n))  # where each agent stands about the centre
+    yaw = rng.uniform(-np.pi, np.pi, (E, n))  # where it faces
+    pos = 1.3 * np.stack([np.cos(angle), np.sin(angle)], -1)
+    to_centre_world = -pos
+    c, s = np.cos(-yaw), np.sin(-yaw)  # world -> heading frame
+    inward = np.stack([c * to_centre_world[..., 0] - s * to_centre_world[..., 1],
+                       s * to_centre_world[..., 0] + c * to_centre_world[..., 1]], -1)
+    eps = team_correlated_noise([(E, n)], 4, 1.0, torch.Generator().manual_seed(2),
+                                inward=torch.as_tensor(inward.reshape(E * n, 2), dtype=torch.float32)).numpy()
+    push = _world_planar(eps.reshape(E, n, 4)[..., :2], yaw)
+    radial_out = pos / np.linalg.norm(pos, axis=-1, keepdims=True)
+    ccw = np.stack([-radial_out[..., 1], radial_out[..., 0]], -1)
+    tangential = (push * ccw).sum(-1)
+    radial = (push * radial_out).sum(-1)
+    np.testing.assert_allclose(tangential - tangential[:, :1], 0.0, atol=1e-5)
+    np.testing.assert_allclose(radial - radial[:, :1], 0.0, atol=1e-5)
+    assert tangential[:, 0].std() > 0.8  # the team draw itself varies between environments
+    # yaw rate and hand height: the heading-frame team component, shared as before
+    np.testing.assert_allclose(eps.reshape(E, n, 4)[..., 2:] - eps.reshape(E, n, 4)[:, :1, 2:], 0.0, atol=1e-6)
+
+
+def test_table_frame_marginals_and_team_size_filter():
+    rng = np.random.default_rng(1)
+    groups = [(3000, 2), (1500, 4)]
+    B = 3000 * 2 + 1500 * 4
+    inward = torch.as_tensor(rng.normal(size=(B, 2)) * 2.0, dtype=torch.float32)
+    eps = team_correlated_noise(groups, 4, 0.8, torch.Generator().manual_seed(5), inward=inward,
+                                team_sizes=[2]).numpy()
+    assert abs(eps.mean()) < 0.03 and abs(eps.std() - 1.0) < 0.03
+    assert abs(np.corrcoef(eps[:, 0], eps[:, 1])[0, 1]) < 0.03  # the rotation keeps dims uncorrelated
+    pairs = eps[:6000].reshape(3000, 2, 4)
+    assert abs(np.corrcoef(pairs[:, 0, 2], pairs[:, 1, 2])[0, 1] - 0.8) < 0.04  # pairs: correlated
+    fours = eps[6000:].reshape(1500, 4, 4)
+    assert abs(np.corrcoef(fours[:, 0].ravel(), fours[:, 3].ravel())[0, 1]) < 0.05  # not listed: independent
+    with pytest.raises(ValueError, match="inward"):
+        team_correlated_noise(groups, 4, 0.8, inward=inward[:10])
+
+
+def test_table_frame_needs_the_mover():
+    with pytest.raises(ConfigError, match="team_noise_frame"):
+        load_config("smoke", overrides=["ppo.team_noise_frame=table"])
+    with pytest.raises(ConfigError, match="team_noise_frame"):
+        load_config("mover_formation", overrides=["ppo.team_noise_frame=polar"])
+    cfg = load_config("mover_formation", overrides=["ppo.team_noise_frame=table", "ppo.team_noise_team_sizes=[2]"])
+    assert cfg.ppo.team_noise_frame == "table" and cfg.ppo.team_noise_team_sizes == [2]
+
+
+def test_sampler_table_frame_on_mover_envs_only_for_the_listed_team_size():
+    """A real MuJoCo mover rollout, 'table' frame, rho = 1 for pairs only: the planar team
+    draw is rotated per agent but keeps its length, so a pair's agents share their log-prob
+    at every step while three agents do not."""
+    from teamhoi.rl.rollout import Sampler
+
+    cfg = load_config("mover_formation", overrides=["ppo.team_noise_correlation=1.0", "ppo.team_noise_frame=table",
+                                                    "ppo.team_noise_team_sizes=[2]", "envs.team_sizes=[2,3]",
+                                                    "envs.team_size_share=null", "envs.tables=[square]"])
+    sampler = Sampler(cfg, num_envs=2, seed=0)
+    res = sampler.collect(horizon=3)
+    for chunk in res.chunks:
+        spread = chunk.log_probs.max(axis=-1) - chunk.log_probs.min(axis=-1)
+        if chunk.team_size == 2:
+            assert np.all(spread < 1e-4), spread
+        else:
+            assert np.all(spread > 1e-4), spread
