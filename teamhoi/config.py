@@ -735,6 +735,18 @@ def preset_mover_formation() -> TrainConfig:
       k = 2 against the preset on the same seeds gave 0.892 / 0.787 / 0.872 / 0.806 against
       0.866 / 0.793 / 0.875 / 0.866 (seeds 1 / 3 / 0 / 2), which is within seed noise. Pairs
       ended opposite either way, and what failed was their turn onto the edge midpoints.
+    - pairs explore with team-correlated noise in the table frame (`ppo.team_noise_correlation`
+      0.8, `team_noise_frame` 'table', `team_noise_team_sizes` [2]; not in the spec): a pair
+      standing opposite only climbs by turning round the table together (r_cov takes the min
+      over the table's axes, so one agent moving alone loses), and with independent noise the
+      two agents' tangential pushes cancel on average. One draw of the team component now moves
+      both agents round the table the same way whichever way each faces; every agent's marginal
+      noise is unchanged. Two threads, ~165-195 iterations: seeds 3 / 1 / 2 min trained
+      0.880 / 0.902 / 0.874 (pairs 0.880 / 0.902 / 0.878; on seed 3 all 16 square pairs on
+      edge midpoints) against the preset's 0.778 on seed 3 (pairs at arbitrary angles, their
+      end-of-episode r_form in training 0.47-0.53 against 0.68). Heading-frame noise for every size (rho 0.5,
+      an earlier session) was neutral: agents facing the table turn with it, ones backing up to it
+      the other way.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
@@ -745,7 +757,8 @@ def preset_mover_formation() -> TrainConfig:
     cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4,
                         learning_rate_schedule="linear", learning_rate_final=0.1, policy_average_decay=0.95,
                         critic_coef=2.0, max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
-                        style_reward_weight=0.0, bootstrap_truncated=True)
+                        style_reward_weight=0.0, bootstrap_truncated=True,
+                        team_noise_correlation=0.8, team_noise_frame="table", team_noise_team_sizes=[2])
     cfg.amp = AMPConfig(enabled=False)
     cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
                                 head_hidden=[128, 128], log_std=-1.0, max_team_size=8,

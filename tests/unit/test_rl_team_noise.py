@@ -68,6 +68,7 @@ def test_sampler_on_mover_envs_correlates_teammates_only_when_asked(rho):
     from teamhoi.rl.rollout import Sampler
 
     cfg = load_config("mover_formation", overrides=[f"ppo.team_noise_correlation={rho}", "envs.team_sizes=[2,3]",
+                                                    "ppo.team_noise_frame=heading", "ppo.team_noise_team_sizes=null",
                                                     "envs.team_size_share=null",
                                                     "envs.tables=[square]"])
     sampler = Sampler(cfg, num_envs=2, seed=0)
