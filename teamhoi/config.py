@@ -744,9 +744,9 @@ def preset_mover_formation() -> TrainConfig:
       noise is unchanged. Two threads, ~165-195 iterations: seeds 3 / 1 / 2 min trained
       0.880 / 0.902 / 0.874 (pairs 0.880 / 0.902 / 0.878; on seed 3 all 16 square pairs on
       edge midpoints) against the preset's 0.778 on seed 3 (pairs at arbitrary angles, their
-      end-of-episode r_form in training 0.47-0.53 against 0.68). Heading-frame noise for every size (rho 0.5,
-      an earlier session) was neutral: agents facing the table turn with it, ones backing up to it
-      the other way.
+      end-of-episode r_form in training 0.47-0.53 against 0.68). In each agent's heading frame the same noise
+      (rho 0.8, pairs) was neutral (seeds 3 / 5: 0.881 / 0.865 against 0.883 / 0.888): a shared
+      sideways push turns a pair the same way only if both face the table the same way.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
