@@ -741,10 +741,11 @@ def preset_mover_formation() -> TrainConfig:
       over the table's axes, so one agent moving alone loses), and with independent noise the
       two agents' tangential pushes cancel on average. One draw of the team component now moves
       both agents round the table the same way whichever way each faces; every agent's marginal
-      noise is unchanged. Two threads, ~165-195 iterations: seeds 3 / 1 / 2 / 0 / 4 / 5 min trained
-      0.880 / 0.902 / 0.874 / 0.896 / 0.894 / 0.881 (pairs 0.880 / 0.902 / 0.878 / 0.896 / 0.894 / 0.898; on seed 3 all 16 square pairs on
-      edge midpoints) against the preset's 0.778 on seed 3 (pairs at arbitrary angles, their
-      end-of-episode r_form in training 0.47-0.53 against 0.68). In each agent's heading frame the same noise
+      noise is unchanged. Two threads, ~165-195 iterations: seeds 3 / 1 / 2 / 0 / 4 / 5 min
+      trained 0.880 / 0.902 / 0.874 / 0.896 / 0.894 / 0.881 (pairs 0.880 / 0.902 / 0.878 /
+      0.896 / 0.894 / 0.898; on seed 3 all 16 square pairs on edge midpoints) against the
+      preset's 0.778 on seed 3 (pairs at arbitrary angles, their end-of-episode r_form in
+      training 0.47-0.53 against 0.68). In each agent's heading frame the same noise
       (rho 0.8, pairs) was neutral (seeds 3 / 5: 0.881 / 0.865 against 0.883 / 0.888): a shared
       sideways push turns a pair the same way only if both face the table the same way.
     """
