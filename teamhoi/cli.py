@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "train a policy (--single-process, --local or --cluster)"),
     "eval": ("eval", "evaluate a checkpoint with the paper's metrics (SR, d, t_coop, |J|); optional rollout video"),
     "conformance": ("conformance", "check rewards/observations/metrics/AMP features against reference vectors"),
-    "bench": ("bench", "benchmarks: env, learner, mover-formation, pipeline"),
+    "bench": ("bench", "benchmarks: env, learner, mover-formation, pipeline, rllib"),
     "motions": ("motions", "reference motions: list, info, import, export, synth, play"),
     "status": ("status", "a running service run's state from the learner's (and discriminator's) Status RPC"),
     "config": ("config", "show the resolved training configuration (config show --preset P [--set k=v])"),

@@ -14,6 +14,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "learner": ("bench_learner", "PPO + discriminator update samples/s (CPU, and CUDA when present)"),
     "mover-formation": ("bench_mover", "learning test: formation reward with mover bodies, n = 2..6 and zero-shot 8"),
     "pipeline": ("bench_pipeline", "local distributed mode vs single-process trainer, agent-steps/s"),
+    "rllib": ("bench_rllib", "this project's sampler vs stock RLlib MultiAgentEnvRunners, agent-steps/s"),
 }
 
 

@@ -28,10 +28,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections import Counter
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from ray.rllib.env.env_context import EnvContext
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
 from teamhoi.task.env import AgentObs, CarryEnv, EnvConfig
@@ -40,7 +42,24 @@ CONFIG_KEYS = ("team_sizes", "max_team_size", "table", "stage", "body", "seed", 
 DEFAULTS: dict[str, Any] = {"team_sizes": [2, 3, 4], "table": "round", "stage": "stage2", "body": "humanoid",
                             "seed": 0, "episode_length": None}  # fmt: skip
 
+INFO_D_NP = "d_np"  # per-agent info key: distance to the nearest perimeter point (spec 5)
+INFO_TEAM_SIZE = "team_size"
+INFO_EPISODE_METRICS = "episode_metrics"
+
 log = logging.getLogger(__name__)
+
+# Copies built per (seed, worker_index, vector_index) from an RLlib EnvContext in this process.
+_CONTEXT_COPIES: Counter = Counter()
+
+
+def copy_seed_sequence(seed: int, worker_index: int, vector_index: int, ordinal: int) -> np.random.SeedSequence:
+    """The seed sequence of one environment copy (module docstring, "Seeds")."""
+    return np.random.SeedSequence([int(seed), int(worker_index), int(vector_index), int(ordinal)])
+
+
+def reset_seed_sequence(seed: int, worker_index: int) -> np.random.SeedSequence:
+    """The seed sequence of `reset(seed=seed)` on the runner `worker_index`."""
+    return np.random.SeedSequence([int(seed), int(worker_index), 1])
 
 
 def agent_id(i: int) -> str:
@@ -88,7 +107,17 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
             )
         self.team_sizes = sorted(set(team_sizes))
         seed = int(cfg["seed"])
-        self._rng = np.random.default_rng(seed)
+        if seed < 0:
+            raise ValueError(f"TeamHOIMultiAgentEnv: seed must be >= 0, got {seed}")
+        if isinstance(config, EnvContext):
+            self.worker_index, self.vector_index = int(config.worker_index or 0), int(config.vector_index or 0)
+            key = (seed, self.worker_index, self.vector_index)
+            self.copy_ordinal = _CONTEXT_COPIES[key]
+            _CONTEXT_COPIES[key] += 1
+        else:
+            self.worker_index = self.vector_index = self.copy_ordinal = 0
+        seeds = copy_seed_sequence(seed, self.worker_index, self.vector_index, self.copy_ordinal)
+        self._rng, env_seeds = self._generators(seeds)
         self._envs: dict[int, CarryEnv] = {}
         for n in self.team_sizes:
             self._envs[n] = CarryEnv(
@@ -98,7 +127,7 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
                     stage=cfg["stage"],
                     num_envs=1,
                     body=cfg["body"],
-                    seed=seed * 1009 + n,
+                    seed=env_seeds[n],
                     episode_length=cfg["episode_length"],
                     auto_reset=False,
                 )
@@ -114,6 +143,12 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
         self.action_spaces = {a: act_space for a in self.possible_agents}
         self._env: CarryEnv | None = None
 
+    def _generators(self, seeds: np.random.SeedSequence) -> tuple[np.random.Generator, dict[int, int]]:
+        """The team-size generator and one CarryEnv seed per team size, from one sequence."""
+        children = seeds.spawn(1 + len(self.team_sizes))
+        env_seeds = {n: int(c.generate_state(1)[0] % (2**31 - 1)) for n, c in zip(self.team_sizes, children[1:])}
+        return np.random.default_rng(children[0]), env_seeds
+
     @property
     def team_size(self) -> int:
         return len(self.agents)
@@ -124,15 +159,18 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self._rng = np.random.default_rng(seed)
+            self._rng, env_seeds = self._generators(reset_seed_sequence(seed, self.worker_index))
             for n, env in self._envs.items():
-                env.seed(int(seed) * 1009 + n)
+                env.seed(env_seeds[n])
         n = int(self._rng.choice(self.team_sizes))
         self._env = self._envs[n]
         self.agents = [agent_id(i) for i in range(n)]
         step = self._env.reset()
-        infos = {a: {"np_dist": float(step.np_dist[0, i]), "team_size": n} for i, a in enumerate(self.agents)}
-        return self._obs_dict(step.obs), infos
+        return self._obs_dict(step.obs), self._infos(step)
+
+    def _infos(self, step) -> dict[str, dict[str, Any]]:
+        n = self.team_size
+        return {a: {INFO_D_NP: float(step.np_dist[0, i]), INFO_TEAM_SIZE: n} for i, a in enumerate(self.agents)}
 
     def step(self, action_dict: dict[str, Any]):
         if self._env is None:
@@ -149,9 +187,9 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
         terminateds = {a: term for a in self.agents}
         truncateds = {a: trunc for a in self.agents}
         terminateds["__all__"], truncateds["__all__"] = term, trunc
-        infos = {a: {"np_dist": float(step.np_dist[0, i]), "team_size": self.team_size} for i, a in enumerate(self.agents)}
+        infos = self._infos(step)
         if step.episode_metrics:
             m = dataclasses.asdict(step.episode_metrics[0])
             for a in self.agents:
-                infos[a]["episode_metrics"] = m
+                infos[a][INFO_EPISODE_METRICS] = m
         return obs, rewards, terminateds, truncateds, infos
