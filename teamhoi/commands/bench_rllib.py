@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
 import time
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
@@ -104,6 +103,7 @@ class SamplingHost:
         self.sampler = Sampler(self.cfg, actor_index=self.worker_index - 1, team_sizes=[team_size])
         self.runner = MultiAgentEnvRunner(config=self.rllib_config(team_size), worker_index=self.worker_index,
                                           num_workers=self.num_workers)
+        self._instrument()
         module = self.runner.module["shared"]
         if self.rllib_module == "teamhoi":  # the same weights as our sampler's inference copy
             module.net.load_inference_state_dict(self.sampler.policy.inference_state_dict())
@@ -145,20 +145,61 @@ class SamplingHost:
             .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": spec}))
         )
 
-    def sample_ours(self, steps: int) -> int:
-        return int(self.sampler.collect(horizon=steps).agent_steps)
+    def sample_ours(self, steps: int) -> tuple[int, float, float, float]:
+        """(agent-steps, seconds in this call, in env steps, in network forwards)."""
+        t0 = time.perf_counter()
+        result = self.sampler.collect(horizon=steps)
+        total = time.perf_counter() - t0
+        return int(result.agent_steps), total, result.metrics["time/sim_s"], result.metrics["time/inference_s"]
 
-    def sample_rllib(self, steps: int) -> int:
+    def sample_rllib(self, steps: int) -> tuple[int, float, float, float]:
+        """As `sample_ours`; the env and network times from timers around the runner's
+        vector-env step and MultiRLModule exploration forward (`_instrument`)."""
+        self._clock = {"env": 0.0, "net": 0.0}
+        t0 = time.perf_counter()
         episodes = self.runner.sample(num_timesteps=steps * self.runner.num_envs, explore=True)
-        return int(sum(e.agent_steps() for e in episodes))
+        total = time.perf_counter() - t0
+        return int(sum(e.agent_steps() for e in episodes)), total, self._clock["env"], self._clock["net"]
+
+    def _instrument(self) -> None:
+        """Time the runner's two big callees (instance attributes shadow the methods; only a
+        perf_counter pair per call is added)."""
+        self._clock = {"env": 0.0, "net": 0.0}
+
+        def timed(fn, key):
+            def wrapper(*a, **k):
+                t0 = time.perf_counter()
+                try:
+                    return fn(*a, **k)
+                finally:
+                    self._clock[key] += time.perf_counter() - t0
+            return wrapper
+
+        self.runner.env.step = timed(self.runner.env.step, "env")
+        self.runner.module.forward_exploration = timed(self.runner.module.forward_exploration, "net")
 
 
-def _timed(hosts, method: str, steps: int) -> tuple[int, float]:
+def _timed(hosts, method: str, steps: int) -> dict[str, float]:
+    """One run of `method` on every host at once: agent-steps, driver wall time, and the
+    hosts' summed seconds in the call, in env steps and in network forwards."""
     import ray
 
     t0 = time.perf_counter()
-    counts = ray.get([getattr(h, method).remote(steps) for h in hosts])
-    return int(sum(counts)), time.perf_counter() - t0
+    parts = ray.get([getattr(h, method).remote(steps) for h in hosts])
+    wall = time.perf_counter() - t0
+    return {"steps": sum(p[0] for p in parts), "wall": wall, "host": sum(p[1] for p in parts),
+            "env": sum(p[2] for p in parts), "net": sum(p[3] for p in parts)}
+
+
+def _median_run(runs: list[dict[str, float]]) -> dict[str, float]:
+    """The run of median wall time (its own breakdown, not a mix of runs)."""
+    return sorted(runs, key=lambda r: r["wall"])[(len(runs) - 1) // 2]
+
+
+def _per_kilo_step(run: dict[str, float]) -> tuple[float, float, float]:
+    """Worker milliseconds per 1000 agent-steps in env steps, network forwards and the rest."""
+    k = 1e6 / max(run["steps"], 1)
+    return run["env"] * k, run["net"] * k, (run["host"] - run["env"] - run["net"]) * k
 
 
 def run(args: argparse.Namespace) -> int:
@@ -179,16 +220,11 @@ def run(args: argparse.Namespace) -> int:
             info = ray.get([h.build.remote(n) for h in hosts])
             _timed(hosts, "sample_ours", 2)  # warm-up: first-call allocations, torch kernels
             _timed(hosts, "sample_rllib", 2)
-            ours_t, rllib_t, ours_n, rllib_n = [], [], 0, 0
+            ours, rllib = [], []
             for _ in range(args.repeats):
-                c, t = _timed(hosts, "sample_ours", args.steps)
-                ours_t.append(t)
-                ours_n = c
-                c, t = _timed(hosts, "sample_rllib", args.steps)
-                rllib_t.append(t)
-                rllib_n = c
-            rows.append({"n": n, "info": info[0], "ours_steps": ours_n, "rllib_steps": rllib_n,
-                         "ours_s": statistics.median(ours_t), "rllib_s": statistics.median(rllib_t)})
+                ours.append(_timed(hosts, "sample_ours", args.steps))
+                rllib.append(_timed(hosts, "sample_rllib", args.steps))
+            rows.append({"n": n, "info": info[0], "ours": _median_run(ours), "rllib": _median_run(rllib)})
     finally:
         ray.shutdown()
     load = os.getloadavg()
@@ -200,12 +236,14 @@ def run(args: argparse.Namespace) -> int:
           f"rllib: MultiAgentEnvRunner, RLModule {args.rllib_module!r} ({i0['rllib_params']} parameters"
           + (", the same network and weights, actor+critic per step)" if args.rllib_module == "teamhoi"
              else ", actor only during sampling)"))
-    print(f"{'n':>3} {'ours':>12} {'rllib':>12} {'ours/rllib':>11}   (agent-steps/s)")
+    print(f"{'n':>3} {'ours':>10} {'rllib':>10} {'ours/rllib':>10}   agent-steps/s | per 1000 agent-steps, worker "
+          f"ms in env steps / network / rest: ours, rllib")
     for r in rows:
-        o, rl = r["ours_steps"] / r["ours_s"], r["rllib_steps"] / r["rllib_s"]
-        print(f"{r['n']:>3} {o:>12.1f} {rl:>12.1f} {o / rl:>11.3f}")
-    ours = sum(r["ours_steps"] for r in rows) / sum(r["ours_s"] for r in rows)
-    rllib = sum(r["rllib_steps"] for r in rows) / sum(r["rllib_s"] for r in rows)
+        o, rl = (r[k]["steps"] / r[k]["wall"] for k in ("ours", "rllib"))
+        split = "   ".join("{:>6.0f} {:>6.0f} {:>6.0f}".format(*_per_kilo_step(r[k])) for k in ("ours", "rllib"))
+        print(f"{r['n']:>3} {o:>10.1f} {rl:>10.1f} {o / rl:>10.3f}   {split}")
+    ours = sum(r["ours"]["steps"] for r in rows) / sum(r["ours"]["wall"] for r in rows)
+    rllib = sum(r["rllib"]["steps"] for r in rows) / sum(r["rllib"]["wall"] for r in rows)
     print(f"({os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; "
           f"wall {time.perf_counter() - t_start:.0f} s)")
     print(f"rllib: ours {ours:.1f} agent-steps/s, rllib {rllib:.1f}, ratio {ours / rllib:.3f}")

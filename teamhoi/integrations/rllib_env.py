@@ -16,12 +16,29 @@ N-1 blocks (the reference's zero-padding scheme, spec 7); mask[j] = 1 for a real
 block and 0 for padding; count = n / N. Action: Box(-1, 1, (A,)) with A = 28 (humanoid) or
 4 (mover). Reward: the task reward r_task of spec 5 only (the style reward needs the
 discriminators, which live in the training service, not in this wrapper). Infos per agent:
-d_np and the team size; on the last step also the episode metrics (spec 10).
+"d_np" (the agent's distance to the nearest table perimeter point, spec 5) and "team_size";
+on the last step of an episode also "episode_metrics" (spec 10, a dict).
 
 Config keys (RLlib EnvContext or dict): team_sizes (list of int, default [2, 3, 4]),
 max_team_size (default max(team_sizes)), table ("round"), stage ("stage2"),
 body ("humanoid" | "mover", default "humanoid"), seed (0), episode_length (None = stage's).
 Unknown keys are an error.
+
+Seeds. Every copy of the environment draws its own episodes: its generators (team size,
+reset distribution, CarryEnv) are seeded from (seed, worker_index, vector_index, ordinal),
+with seed the config's at construction and the argument of `reset(seed=...)` later;
+worker_index and vector_index come from the RLlib EnvContext, and ordinal counts the copies
+this process built from an EnvContext with the same (config seed, worker_index,
+vector_index). RLlib 2.60 needs all three:
+
+- its MultiAgentEnvRunner hands every sub-environment of its vector env the SAME
+  EnvContext (vector_index 0), so only the ordinal tells them apart;
+- its environment check (on by default) resets every copy with seed=42, and with
+  `.debugging(seed=s)` the first reset of sub-environment i of runner w gets s + w + i,
+  values that repeat across runners; mixed with (worker_index, ordinal) they do not.
+
+A plain dict config counts as worker 0, vector 0, ordinal 0: reproducible as given
+(`reset(seed=s)` draws the same episode on every such copy).
 """
 
 from __future__ import annotations
@@ -53,13 +70,9 @@ _CONTEXT_COPIES: Counter = Counter()
 
 
 def copy_seed_sequence(seed: int, worker_index: int, vector_index: int, ordinal: int) -> np.random.SeedSequence:
-    """The seed sequence of one environment copy (module docstring, "Seeds")."""
+    """The seed sequence of one environment copy for a construction or reset seed (module
+    docstring, "Seeds")."""
     return np.random.SeedSequence([int(seed), int(worker_index), int(vector_index), int(ordinal)])
-
-
-def reset_seed_sequence(seed: int, worker_index: int) -> np.random.SeedSequence:
-    """The seed sequence of `reset(seed=seed)` on the runner `worker_index`."""
-    return np.random.SeedSequence([int(seed), int(worker_index), 1])
 
 
 def agent_id(i: int) -> str:
@@ -159,7 +172,10 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self._rng, env_seeds = self._generators(reset_seed_sequence(seed, self.worker_index))
+            if int(seed) < 0:
+                raise ValueError(f"TeamHOIMultiAgentEnv.reset: seed must be >= 0, got {seed}")
+            self._rng, env_seeds = self._generators(
+                copy_seed_sequence(seed, self.worker_index, self.vector_index, self.copy_ordinal))
             for n, env in self._envs.items():
                 env.seed(env_seeds[n])
         n = int(self._rng.choice(self.team_sizes))

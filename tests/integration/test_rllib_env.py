@@ -76,3 +76,88 @@ def test_rllib_multi_agent_env_runner_samples_episodes():
     episodes = runner.sample(num_timesteps=64, random_actions=True)
     assert sum(e.env_steps() for e in episodes) >= 64
     assert all(set(e.agent_ids) <= {"agent_0", "agent_1", "agent_2"} for e in episodes)
+
+
+# --------------------------------------------------------------------- issue 27: seeds, info keys, stock PPO
+
+def _first_obs(env, **reset_kwargs) -> np.ndarray:
+    obs, _ = env.reset(**reset_kwargs)
+    return np.concatenate([obs[a] for a in sorted(obs)])
+
+
+def test_every_env_runner_and_sub_environment_draws_its_own_episodes():
+    """RLlib's MultiAgentEnvRunner hands its sub-environments one EnvContext (vector_index
+    0) and seeds resets with config.seed + worker_index + i: every copy must still differ."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
+
+    cfg = (
+        PPOConfig()
+        .environment(TeamHOIMultiAgentEnv, env_config={"team_sizes": [2, 3], "body": "mover", "seed": 5})
+        .multi_agent(policies={"shared"}, policy_mapping_fn=lambda aid, *a, **k: "shared")
+        .env_runners(num_env_runners=2, num_envs_per_env_runner=3)
+    )
+    unseeded, seeded = {}, {}
+    for worker in (1, 2):
+        runner = MultiAgentEnvRunner(config=cfg, worker_index=worker)
+        assert runner.num_envs == 3
+        for i, sub in enumerate(runner.env.envs):
+            env = sub.unwrapped
+            assert (env.worker_index, env.vector_index) == (worker, 0)
+            unseeded[(worker, i)] = _first_obs(env)
+            # RLlib resets with 42 (its env check), or 7 + worker_index + i with .debugging(seed=7).
+            seeded[(worker, i)] = _first_obs(env, seed=7 + worker + i)
+            np.testing.assert_array_equal(_first_obs(env, seed=7 + worker + i), seeded[(worker, i)])
+        runner.stop()
+    for draws in (unseeded, seeded):
+        keys = list(draws)
+        for a in range(len(keys)):
+            for b in range(a + 1, len(keys)):
+                x, y = draws[keys[a]], draws[keys[b]]
+                assert x.shape != y.shape or not np.allclose(x, y), f"copies {keys[a]} and {keys[b]} drew the same reset"
+
+
+def test_infos_carry_the_documented_keys():
+    from teamhoi.integrations import rllib_env
+
+    env = TeamHOIMultiAgentEnv({"team_sizes": [2], "body": "mover", "episode_length": 3})
+    _, infos = env.reset(seed=0)
+    assert rllib_env.INFO_D_NP == "d_np" and '"d_np"' in rllib_env.__doc__
+    assert all(set(infos[a]) == {"d_np", "team_size"} for a in env.agents)
+    for step in range(3):
+        _, _, _, trunc, infos = env.step({a: env.action_spaces[a].sample() for a in env.agents})
+    for a in env.agents:
+        assert set(infos[a]) == {"d_np", "team_size", "episode_metrics"}
+        assert infos[a]["team_size"] == 2 and infos[a]["d_np"] >= 0.0
+    assert trunc["__all__"]
+
+
+def test_stock_ppo_trains_the_wrapper_for_two_iterations_on_movers():
+    """The docs/rllib.md recipe (stock PPO, default RLModule, one shared policy), small."""
+    import ray
+    import torch
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    torch.set_num_threads(1)
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
+    try:
+        config = (
+            PPOConfig()
+            .environment(TeamHOIMultiAgentEnv, env_config={"team_sizes": [2, 3], "body": "mover", "stage": "stage1",
+                                                           "episode_length": 50})
+            .env_runners(num_env_runners=0, num_envs_per_env_runner=2, rollout_fragment_length=50)
+            .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, episode, **kwargs: "shared")
+            .training(train_batch_size_per_learner=200, minibatch_size=100, num_epochs=2, lr=3e-4)
+        )
+        algo = config.build_algo()
+        before = {k: v.clone() for k, v in algo.get_module("shared").state_dict().items()}
+        for _ in range(2):
+            result = algo.train()
+        after = algo.get_module("shared").state_dict()
+        algo.stop()
+    finally:
+        ray.shutdown()
+    assert result["training_iteration"] == 2
+    assert result["env_runners"]["num_env_steps_sampled_lifetime"] >= 400
+    assert np.isfinite(float(result["learners"]["shared"]["total_loss"]))
+    assert any(not torch.equal(before[k], after[k]) for k in before), "PPO updated no weight"
