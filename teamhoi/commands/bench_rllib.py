@@ -236,12 +236,15 @@ def run(args: argparse.Namespace) -> int:
           f"rllib: MultiAgentEnvRunner, RLModule {args.rllib_module!r} ({i0['rllib_params']} parameters"
           + (", the same network and weights, actor+critic per step)" if args.rllib_module == "teamhoi"
              else ", actor only during sampling)"))
-    print(f"{'n':>3} {'ours':>10} {'rllib':>10} {'ours/rllib':>10}   agent-steps/s | per 1000 agent-steps, worker "
-          f"ms in env steps / network / rest: ours, rllib")
+    print(f"{'':>3} {'agent-steps/s':^32}   {'worker ms per 1000 agent-steps: env / network / rest':^44}")
+    print(f"{'n':>3} {'ours':>10} {'rllib':>10} {'ours/rllib':>10}   {'ours':^20}   {'rllib':^20}")
     for r in rows:
         o, rl = (r[k]["steps"] / r[k]["wall"] for k in ("ours", "rllib"))
         split = "   ".join("{:>6.0f} {:>6.0f} {:>6.0f}".format(*_per_kilo_step(r[k])) for k in ("ours", "rllib"))
         print(f"{r['n']:>3} {o:>10.1f} {rl:>10.1f} {o / rl:>10.3f}   {split}")
+    print("(env: CarryEnv steps, ours E environments per call, rllib the vector env's step over E one-episode "
+          "copies; network: the policy forward; rest: ours buffers and noise, rllib connectors, action sampling "
+          "and episode bookkeeping)")
     ours = sum(r["ours"]["steps"] for r in rows) / sum(r["ours"]["wall"] for r in rows)
     rllib = sum(r["rllib"]["steps"] for r in rows) / sum(r["rllib"]["wall"] for r in rows)
     print(f"({os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; "

@@ -132,32 +132,66 @@ def test_infos_carry_the_documented_keys():
     assert trunc["__all__"]
 
 
-def test_stock_ppo_trains_the_wrapper_for_two_iterations_on_movers():
-    """The docs/rllib.md recipe (stock PPO, default RLModule, one shared policy), small."""
+@pytest.fixture(scope="module")
+def ray_one_cpu():
     import ray
     import torch
+
+    torch.set_num_threads(1)  # a shared 2-core machine: one thread per process
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
+    yield
+    ray.shutdown()
+
+
+def _mover_ppo_config():
     from ray.rllib.algorithms.ppo import PPOConfig
 
-    torch.set_num_threads(1)
-    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
+    return (
+        PPOConfig()
+        .environment(TeamHOIMultiAgentEnv, env_config={"team_sizes": [2, 3], "body": "mover", "stage": "stage1",
+                                                       "episode_length": 50})
+        .env_runners(num_env_runners=0, num_envs_per_env_runner=2, rollout_fragment_length=50)
+        .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, episode, **kwargs: "shared")
+        .training(train_batch_size_per_learner=200, minibatch_size=100, num_epochs=2, lr=3e-4)
+    )
+
+
+def _train(config, iterations: int):
+    import torch
+
+    algo = config.build_algo()
     try:
-        config = (
-            PPOConfig()
-            .environment(TeamHOIMultiAgentEnv, env_config={"team_sizes": [2, 3], "body": "mover", "stage": "stage1",
-                                                           "episode_length": 50})
-            .env_runners(num_env_runners=0, num_envs_per_env_runner=2, rollout_fragment_length=50)
-            .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, episode, **kwargs: "shared")
-            .training(train_batch_size_per_learner=200, minibatch_size=100, num_epochs=2, lr=3e-4)
-        )
-        algo = config.build_algo()
         before = {k: v.clone() for k, v in algo.get_module("shared").state_dict().items()}
-        for _ in range(2):
+        for _ in range(iterations):
             result = algo.train()
         after = algo.get_module("shared").state_dict()
-        algo.stop()
     finally:
-        ray.shutdown()
+        algo.stop()
+    changed = [k for k in before if not torch.equal(before[k], after[k])]
+    return result, changed
+
+
+def test_stock_ppo_trains_the_wrapper_for_two_iterations_on_movers(ray_one_cpu):
+    """The docs/rllib.md recipe (stock PPO, default RLModule, one shared policy), small."""
+    result, changed = _train(_mover_ppo_config(), 2)
     assert result["training_iteration"] == 2
     assert result["env_runners"]["num_env_steps_sampled_lifetime"] >= 400
     assert np.isfinite(float(result["learners"]["shared"]["total_loss"]))
-    assert any(not torch.equal(before[k], after[k]) for k in before), "PPO updated no weight"
+    assert changed, "PPO updated no weight"
+
+
+def test_ppo_trains_the_project_actor_critic_as_an_rl_module(ray_one_cpu):
+    from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
+    from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+
+    from teamhoi.integrations.rllib_module import TeamHOIActorCriticModule, model_config_for
+    from teamhoi.nn.actor_critic import NetworkConfig
+
+    net = NetworkConfig(proprio_dim=10, action_dim=4, tokenizer_hidden=(32,), ffn_dim=32, num_layers=2,
+                        head_hidden=(32,), max_team_size=3)
+    spec = RLModuleSpec(module_class=TeamHOIActorCriticModule, model_config=model_config_for(net, 3))
+    config = _mover_ppo_config().rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": spec}))
+    result, changed = _train(config, 1)
+    assert np.isfinite(float(result["learners"]["shared"]["vf_loss"]))
+    assert any(k.startswith("net.actor.") for k in changed) and any(k.startswith("net.critic.") for k in changed)
+    assert not any("normalizer" in k for k in changed), "RLlib's learner does not update ActorCritic's normalisers"
