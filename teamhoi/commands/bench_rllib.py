@@ -80,10 +80,13 @@ class SamplingHost:
     for one team size at a time (wrapped with ray.remote(num_cpus=1) by `run`)."""
 
     def __init__(self, cfg_dict: dict, worker_index: int, num_workers: int, rllib_module: str):
+        import logging
+
         import torch
 
         from teamhoi.config import TrainConfig
 
+        logging.getLogger("teamhoi.config").setLevel(logging.ERROR)  # see `run`
         torch.set_num_threads(1)
         self.cfg = TrainConfig.from_dict(cfg_dict)
         self.worker_index = int(worker_index)  # 1-based, as EnvRunnerGroup numbers remote runners
@@ -208,6 +211,8 @@ def run(args: argparse.Namespace) -> int:
     import ray
 
     logging.basicConfig(level=logging.WARNING)
+    # Nothing is trained here: the config's training-size warnings (minibatch vs batch) are noise.
+    logging.getLogger("teamhoi.config").setLevel(logging.ERROR)
     cfg = bench_config(args)
     t_start = time.perf_counter()
     ray.init(num_cpus=args.num_workers, include_dashboard=False, logging_level=logging.WARNING)
