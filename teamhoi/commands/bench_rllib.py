@@ -66,9 +66,10 @@ def bench_config(args: argparse.Namespace):
     """The TrainConfig both sides build their networks and environments from."""
     from teamhoi.config import load_config
 
-    # E environments per team size on both sides: no per-size shares or agent budgets.
+    # E environments per team size on both sides: no per-size shares or agent budgets; no
+    # staggered first episodes (the wrapper's copies all start at step 0).
     over = ["train.torch_threads=1", "amp.enabled=false", "envs.team_size_share=null", "envs.agents_per_group=null",
-            "envs.eval_team_sizes=[]", "ppo.task_reward_weight=1.0", "ppo.style_reward_weight=0.0",
+            "envs.eval_team_sizes=[]", "envs.stagger_episodes=false", "ppo.task_reward_weight=1.0", "ppo.style_reward_weight=0.0",
             f"envs.body={args.body}", f"envs.tables=[{args.table}]", f"envs.envs_per_group={args.num_envs}",
             f"envs.team_sizes=[{','.join(map(str, args.team_sizes))}]",
             f"network.max_team_size={max(args.team_sizes)}", f"train.seed={args.seed}"] + list(args.overrides)
