@@ -56,7 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="config override (repeatable)")
     parser.add_argument("--table", default="round", help="table name (assets/tables), default round")
-    parser.add_argument("--body", default="humanoid", choices=["humanoid", "mover"], help="agent body (default humanoid)")
+    parser.add_argument("--body", default="humanoid", choices=["humanoid", "mover"],
+                        help="agent body (default humanoid)")
     parser.add_argument("--rllib-module", default="teamhoi", choices=RLLIB_MODULES,
                         help="RLModule of the RLlib side (default teamhoi: this project's actor-critic)")
     parser.add_argument("--seed", type=int, default=0)
@@ -69,7 +70,8 @@ def bench_config(args: argparse.Namespace):
     # E environments per team size on both sides: no per-size shares or agent budgets; no
     # staggered first episodes (the wrapper's copies all start at step 0).
     over = ["train.torch_threads=1", "amp.enabled=false", "envs.team_size_share=null", "envs.agents_per_group=null",
-            "envs.eval_team_sizes=[]", "envs.stagger_episodes=false", "ppo.task_reward_weight=1.0", "ppo.style_reward_weight=0.0",
+            "envs.eval_team_sizes=[]", "envs.stagger_episodes=false",
+            "ppo.task_reward_weight=1.0", "ppo.style_reward_weight=0.0",
             f"envs.body={args.body}", f"envs.tables=[{args.table}]", f"envs.envs_per_group={args.num_envs}",
             f"envs.team_sizes=[{','.join(map(str, args.team_sizes))}]",
             f"network.max_team_size={max(args.team_sizes)}", f"train.seed={args.seed}"] + list(args.overrides)

@@ -114,7 +114,8 @@ def test_every_env_runner_and_sub_environment_draws_its_own_episodes():
         for a in range(len(keys)):
             for b in range(a + 1, len(keys)):
                 x, y = draws[keys[a]], draws[keys[b]]
-                assert x.shape != y.shape or not np.allclose(x, y), f"copies {keys[a]} and {keys[b]} drew the same reset"
+                same = x.shape == y.shape and np.allclose(x, y)
+                assert not same, f"copies {keys[a]} and {keys[b]} drew the same reset"
 
 
 def test_infos_carry_the_documented_keys():
