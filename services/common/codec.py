@@ -28,6 +28,8 @@ import numpy as np
 from services.common.proto import tensor_pb2, trajectory_pb2
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.columns import BY_NAME, COLUMNS, FIXED_SIZES, Column
+from teamhoi.rl.wire import (OBJECT_STATE_COLUMNS, WindowFrames, frames_to_windows, perimeter_count,
+                             rebuild_object_columns, windows_to_frames)
 
 # proto enum value <-> numpy dtype (always little-endian on the wire)
 _DTYPES: dict[int, np.dtype] = {
@@ -157,6 +159,17 @@ def expected_shape(column: Column, sizes: dict[str, int]) -> tuple[int, ...]:
 # The learner gets every required column; the AMP columns go to the discriminator service.
 LEARNER_COLUMNS: tuple[Column, ...] = tuple(c for c in COLUMNS if not c.optional)
 AMP_COLUMNS: tuple[Column, ...] = (BY_NAME["amp_windows"], BY_NAME["np_dist_windows"])
+# A chunk that carries its object state travels with it instead of the two columns rebuilt
+# from it (teamhoi.rl.wire); one without (not made by a sampler) sends the columns.
+OBJECT_STATE: tuple[Column, ...] = tuple(BY_NAME[name] for name in OBJECT_STATE_COLUMNS)
+REBUILT_FROM_STATE: tuple[Column, ...] = (BY_NAME["obs_object"], BY_NAME["obs_teammates"])
+
+
+def learner_wire_columns(chunk: RolloutChunk) -> tuple[Column, ...]:
+    """The columns `chunk_to_proto` sends for this chunk."""
+    if any(getattr(chunk, c.name) is None for c in OBJECT_STATE):
+        return LEARNER_COLUMNS
+    return tuple(c for c in LEARNER_COLUMNS if c not in REBUILT_FROM_STATE) + OBJECT_STATE
 
 
 def _assert_proto_matches_columns() -> None:
@@ -212,7 +225,7 @@ def chunk_to_proto(chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = Fal
     msg.discriminator_version = int(chunk.discriminator_version)
     msg.horizon = chunk.horizon
     msg.num_envs = chunk.num_envs
-    for col in LEARNER_COLUMNS:
+    for col in learner_wire_columns(chunk):
         ndarray_to_tensor(np.asarray(getattr(chunk, col.name), dtype=col.dtype), getattr(msg, col.name))
     if include_amp:
         for col in AMP_COLUMNS:
@@ -262,6 +275,8 @@ def proto_to_chunk(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec) -> Roll
     sizes = spec.sizes(T, E, n)
     arrays: dict[str, np.ndarray | None] = {}
     for col in COLUMNS:
+        if col in REBUILT_FROM_STATE or col in OBJECT_STATE:
+            continue
         if not msg.HasField(col.name):
             if col.optional:
                 arrays[col.name] = None
@@ -271,6 +286,7 @@ def proto_to_chunk(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec) -> Roll
             getattr(msg, col.name), col.name, col.dtype, expected_shape(col, sizes), require_finite=True,
             bounds=spec.bound(col),
         )
+    arrays.update(_decode_object_columns(msg, spec, sizes))
     return RolloutChunk(
         team_size=n,
         table=msg.table,
@@ -280,9 +296,46 @@ def proto_to_chunk(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec) -> Roll
     )
 
 
+def _decode_object_columns(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec,
+                           sizes: dict[str, int]) -> dict[str, np.ndarray | None]:
+    """obs_object and obs_teammates: decoded, or rebuilt from the object state (then the
+    state columns too); exactly one of the two forms must be present."""
+    def decode(col: Column) -> np.ndarray:
+        return tensor_to_ndarray(getattr(msg, col.name), col.name, col.dtype, expected_shape(col, sizes),
+                                 require_finite=True, bounds=spec.bound(col))
+
+    sent = [c for c in OBJECT_STATE if msg.HasField(c.name)]
+    if not sent:
+        out: dict[str, np.ndarray | None] = {c.name: None for c in OBJECT_STATE}
+        for col in REBUILT_FROM_STATE:
+            if not msg.HasField(col.name):
+                raise ChunkValidationError(col.name, f"missing (and no object state {list(OBJECT_STATE_COLUMNS)})")
+            out[col.name] = decode(col)
+        return out
+    for col in OBJECT_STATE:
+        if col not in sent:
+            raise ChunkValidationError(col.name, "missing (the object state needs all of "
+                                                 f"{list(OBJECT_STATE_COLUMNS)})")
+    for col in REBUILT_FROM_STATE:
+        if msg.HasField(col.name):
+            raise ChunkValidationError(col.name, "sent together with the object state it is rebuilt from; "
+                                                 "send one of the two")
+    from teamhoi.sim.tables import list_tables
+
+    if msg.table not in list_tables():  # the perimeter comes from the table's asset
+        raise ChunkValidationError("table", f"unknown table {msg.table[:40]!r}; known: {', '.join(list_tables())}")
+    out = {c.name: decode(c) for c in OBJECT_STATE}
+    k = perimeter_count(msg.table)
+    if out["rim_roll"].size and int(out["rim_roll"].max()) >= k:
+        raise ChunkValidationError("rim_roll", f"perimeter index {int(out['rim_roll'].max())} not in [0, {k})")
+    out["obs_object"], out["obs_teammates"] = rebuild_object_columns(
+        msg.table, out["table_pose"], out["agent_roots"], out["hand_vectors"], out["rim_roll"])
+    return out
+
+
 @dataclass
 class AmpWindows:
-    """Decoded AmpWindowBatch: agent windows of one chunk, flattened per agent sample."""
+    """Decoded AmpWindowBatch: agent windows of one chunk, rebuilt from their frames."""
 
     key: ChunkKey
     team_size: int
@@ -295,8 +348,20 @@ class AmpWindows:
         return int(np.prod(self.amp_windows.shape[:3]))
 
 
+# AmpWindowBatch fields of the frames form (teamhoi.rl.wire): (tensor field, symbolic shape,
+# bound symbol) for the AMP frames and the d_np frames; K = resets inside the chunk.
+_AMP_FRAME_FIELDS = {
+    "amp": (("amp_frames", ("T", "E", "n", "D")), ("amp_history", ("E", "n", "H", "D")),
+            ("amp_reset_frames", ("K", "n", "D"))),
+    "np_dist": (("np_dist_frames", ("T", "E", "n")), ("np_dist_history", ("E", "n", "H")),
+                ("np_dist_reset", ("K", "n"))),
+}
+_AMP_FRAME_DIM = FIXED_SIZES["W"] // FIXED_SIZES["F"]  # 125
+
+
 def amp_to_proto(chunk: RolloutChunk, meta: ChunkMeta) -> trajectory_pb2.AmpWindowBatch:
-    """The AMP part of a RolloutChunk, for the discriminator service."""
+    """The AMP part of a RolloutChunk, for the discriminator service, as frames (the windows
+    are checked to rebuild exactly from them, `teamhoi.rl.wire.windows_to_frames`)."""
     if chunk.amp_windows is None or chunk.np_dist_windows is None:
         raise ValueError(
             f"chunk of env group {meta.env_group!r} has no AMP windows (amp_windows / np_dist_windows is None)"
@@ -305,29 +370,44 @@ def amp_to_proto(chunk: RolloutChunk, meta: ChunkMeta) -> trajectory_pb2.AmpWind
     _fill_id(msg.id, meta, chunk.policy_version)
     msg.team_size = int(chunk.team_size)
     msg.discriminator_version = int(chunk.discriminator_version)
-    ndarray_to_tensor(np.asarray(chunk.amp_windows, dtype=np.float32), msg.amp_windows)
-    ndarray_to_tensor(np.asarray(chunk.np_dist_windows, dtype=np.float32), msg.np_dist_windows)
+    dones = np.asarray(chunk.dones, dtype=bool)
+    ndarray_to_tensor(dones, msg.dones)
+    amp = windows_to_frames(np.asarray(chunk.amp_windows, dtype=np.float32), dones, _AMP_FRAME_DIM)
+    dist = windows_to_frames(np.asarray(chunk.np_dist_windows, dtype=np.float32), dones, 1)
+    for compact, squeeze, names in ((amp, False, _AMP_FRAME_FIELDS["amp"]), (dist, True, _AMP_FRAME_FIELDS["np_dist"])):
+        for (name, _), value in zip(names, (compact.frames, compact.history, compact.reset_frames)):
+            ndarray_to_tensor(value[..., 0] if squeeze else value, getattr(msg, name))
     return msg
 
 
 def proto_to_amp(msg: trajectory_pb2.AmpWindowBatch, spec: ChunkSpec) -> AmpWindows:
-    """Decode and validate an AmpWindowBatch (raises ChunkValidationError)."""
+    """Decode and validate an AmpWindowBatch, rebuilding the windows (raises ChunkValidationError).
+
+    T and E come from `dones`, whose rank is checked before its shape is read; every other
+    tensor must then have the shape those and the team size imply (K from the dones), so
+    nothing is allocated from a size the sender merely declared."""
     if not msg.HasField("id"):
         raise ChunkValidationError("id", "missing")
     _check_id(msg.id, int(msg.id.policy_version), spec.max_id_chars)
     n = int(msg.team_size)
-    for name in ("amp_windows", "np_dist_windows"):
+    names = ["dones"] + [name for group in _AMP_FRAME_FIELDS.values() for name, _ in group]
+    for name in names:
         if not msg.HasField(name):
             raise ChunkValidationError(name, "missing")
-    rank = len(msg.amp_windows.shape)  # before reading the (possibly enormous) shape list
-    if rank != 4:
-        raise ChunkValidationError("amp_windows", f"rank {rank}; expected 4 (T, E, n, 625)")
-    T, E = int(msg.amp_windows.shape[0]), int(msg.amp_windows.shape[1])
+    rank = len(msg.dones.shape)  # before reading the (possibly enormous) shape list
+    if rank != 2:
+        raise ChunkValidationError("dones", f"rank {rank}; expected 2 (T, E)")
+    T, E = int(msg.dones.shape[0]), int(msg.dones.shape[1])
     _check_header("", n, T, E, spec)
-    sizes = spec.sizes(T, E, n)
-    windows, dists = (
-        tensor_to_ndarray(getattr(msg, c.name), c.name, c.dtype, expected_shape(c, sizes), require_finite=True,
-                          bounds=spec.bound(c))
-        for c in AMP_COLUMNS
-    )
-    return AmpWindows(ChunkKey.from_proto(msg.id), n, int(msg.discriminator_version), windows, dists)
+    dones = tensor_to_ndarray(msg.dones, "dones", np.dtype(np.bool_), (T, E))
+    K = int(np.count_nonzero(dones[:-1]))
+    sizes = {"T": T, "E": E, "n": n, "K": K, "D": _AMP_FRAME_DIM, "H": FIXED_SIZES["F"] - 1}
+    rebuilt = []
+    for group, column in ((_AMP_FRAME_FIELDS["amp"], BY_NAME["amp_windows"]),
+                          (_AMP_FRAME_FIELDS["np_dist"], BY_NAME["np_dist_windows"])):
+        parts = [tensor_to_ndarray(getattr(msg, name), name, column.dtype, tuple(sizes[s] for s in shape),
+                                   require_finite=True, bounds=spec.bound(column)) for name, shape in group]
+        if column.name == "np_dist_windows":
+            parts = [p[..., None] for p in parts]
+        rebuilt.append(frames_to_windows(WindowFrames(*parts), dones))
+    return AmpWindows(ChunkKey.from_proto(msg.id), n, int(msg.discriminator_version), rebuilt[0], rebuilt[1])

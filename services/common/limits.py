@@ -124,7 +124,10 @@ def largest_messages(cfg, proprio_dim: int, action_dim: int) -> tuple[int, int]:
         per_agent = proprio_dim + FIXED_SIZES["O"] + FIXED_SIZES["G"] + FIXED_SIZES["M"] * (n - 1) + action_dim + 6
         # + 1 byte of dones per env-step, + E n bootstrap values, + ids and tags (<= 64 KiB)
         chunk = max(chunk, 4 * T * E * n * per_agent + T * E + 4 * E * n + 64 * 1024)
-        amp = max(amp, 4 * T * E * n * (FIXED_SIZES["W"] + FIXED_SIZES["F"]) + 64 * 1024)
+        # AMP frames (teamhoi.rl.wire): T newest frames, 4 history frames, at most one reset
+        # frame per env-step, each 125 AMP + 1 d_np floats; + 1 byte of dones per env-step
+        per_frame = 4 * n * (FIXED_SIZES["W"] + FIXED_SIZES["F"]) // FIXED_SIZES["F"]
+        amp = max(amp, per_frame * E * (T + (FIXED_SIZES["F"] - 1) + (T - 1)) + T * E + 64 * 1024)
     return chunk, amp
 
 

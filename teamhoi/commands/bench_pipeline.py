@@ -8,7 +8,14 @@ iteration divided by the wall time between consecutive updates, so it includes r
 serialisation, transfer, the update and the weight round trip. The service runs
 `--num-actors` actors, each holding every configured env group, so it simulates
 num_actors times the environments of the single process: the ratio measures what the
-distribution buys (or costs) on this machine. Last line: `pipeline/single-process ratio: X`.
+distribution buys (or costs) on this machine.
+
+Wire. The bytes per agent-step of each stream: measured by the services' received-bytes
+counters during the service run, and, per team size of `--team-sizes` (default the preset's),
+from one chunk collected by a sampler of that team size (`--wire-envs` environments,
+`--wire-horizon` steps, default spec 8's 32) and encoded as the actor encodes it, beside
+what its full columns / AMP windows would cost (the wire before issue #27). Last line:
+`wire: n=N learner X B, discriminator Y B per agent-step` for the largest team size.
 """
 
 from __future__ import annotations
@@ -18,6 +25,8 @@ import os
 import statistics
 import time
 
+from teamhoi.commands.argtypes import positive_int, team_sizes
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="smoke", help="config preset (default: smoke)")
@@ -26,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--iterations", type=int, default=6, help="iterations per run (default 6; first is warm-up)")
     parser.add_argument("--num-actors", type=int, default=2, help="rollout actors of the service run (default 2)")
     parser.add_argument("--output", default="runs/bench_pipeline", help="run folder root")
+    parser.add_argument("--team-sizes", type=team_sizes, default=None, metavar="N,N,...",
+                        help="team sizes of the wire figures (default: the preset's)")
+    parser.add_argument("--wire-envs", type=positive_int, default=4, help="environments of each wire chunk (default 4)")
+    parser.add_argument("--wire-horizon", type=positive_int, default=32, help="steps of each wire chunk (default 32)")
 
 
 def _median_rate(samples: list[float], seconds: list[float]) -> float:
@@ -73,7 +86,8 @@ def run_service(cfg, num_actors: int) -> tuple[float, int]:
 
 
 def _wire_figures(run, num_actors: int, seconds: float, iterations: int) -> dict[str, float]:
-    """Bytes per message and messages/s per actor, from the services' Prometheus counters."""
+    """Bytes per message and per agent-step, messages/s per actor, from the services'
+    Prometheus counters."""
     out = {}
     for svc in (run.learner, run.disc):
         if svc is None:
@@ -82,10 +96,54 @@ def _wire_figures(run, num_actors: int, seconds: float, iterations: int) -> dict
         n = reg.get_sample_value(f"teamhoi_{svc.name}_chunks_total", {"outcome": "accepted"}) or 0.0
         b = reg.get_sample_value(f"teamhoi_{svc.name}_received_bytes_total") or 0.0
         out[f"{svc.name} bytes/message"] = b / max(n, 1.0)
+        out[f"{svc.name} bytes/agent-step"] = b / max(svc.counters.samples, 1)
         # messages of the timed iterations only (the first is warm-up)
         out[f"{svc.name} messages/s per actor"] = (n * iterations / max(svc.counters.updates, 1)) / max(
             seconds, 1e-9) / num_actors
     return out
+
+
+def chunk_wire_bytes(cfg, team_size: int, num_envs: int, horizon: int) -> dict[str, float]:
+    """Bytes per agent-step of one sampled chunk of `team_size`: `learner` / `discriminator`
+    as the actor sends them, `learner_columns` / `discriminator_windows` with the full obs
+    columns and the AMP windows (the payload before issue #27)."""
+    import dataclasses
+
+    import numpy as np
+
+    from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto
+    from teamhoi.rl.rollout import Sampler
+    from teamhoi.rl.wire import OBJECT_STATE_COLUMNS
+
+    sampler = Sampler(cfg, team_sizes=[team_size], num_envs=num_envs)
+    chunk = sampler.collect(horizon=horizon).chunks[0]
+    steps = chunk.num_agent_steps
+    meta = ChunkMeta(actor_id="bench-0", env_group=f"n{team_size}/{chunk.table}")
+    full = dataclasses.replace(chunk, **{name: None for name in OBJECT_STATE_COLUMNS})
+    out = {"learner": chunk_to_proto(chunk, meta).ByteSize() / steps,
+           "learner_columns": chunk_to_proto(full, meta).ByteSize() / steps}
+    if chunk.amp_windows is not None:
+        out["discriminator"] = amp_to_proto(chunk, meta).ByteSize() / steps
+        out["discriminator_windows"] = (np.asarray(chunk.amp_windows, np.float32).nbytes
+                                        + np.asarray(chunk.np_dist_windows, np.float32).nbytes) / steps
+    return out
+
+
+def print_wire_table(cfg, team_sizes: list[int], num_envs: int, horizon: int) -> None:
+    import dataclasses
+
+    cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, max_team_size=max(team_sizes)))
+    print(f"wire bytes per agent-step (one chunk per team size, E={num_envs}, T={horizon}; "
+          f"before = full obs columns / AMP windows)")
+    print(f"{'n':>3} {'learner':>9} {'(before)':>9} {'discriminator':>14} {'(before)':>9} {'total':>8}")
+    last = None
+    for n in team_sizes:
+        b = chunk_wire_bytes(cfg, n, num_envs, horizon)
+        disc, disc_before = b.get("discriminator", 0.0), b.get("discriminator_windows", 0.0)
+        print(f"{n:>3} {b['learner']:>9.1f} {b['learner_columns']:>9.1f} {disc:>14.1f} {disc_before:>9.1f} "
+              f"{b['learner'] + disc:>8.1f}")
+        last = (n, b["learner"], disc)
+    print(f"wire: n={last[0]} learner {last[1]:.0f} B, discriminator {last[2]:.0f} B per agent-step")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,4 +169,5 @@ def run(args: argparse.Namespace) -> int:
     print(f"(preset {args.preset}, {args.iterations} iterations, torch_threads={cfg_sp.torch_threads}, "
           f"{os.cpu_count()} CPUs; medians excluding the first iteration)")
     print(f"pipeline/single-process ratio: {svc_rate / sp_rate:.3f}")
+    print_wire_table(cfg_sp, args.team_sizes or list(cfg_sp.envs.team_sizes), args.wire_envs, args.wire_horizon)
     return 0

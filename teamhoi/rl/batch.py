@@ -36,6 +36,12 @@ class RolloutChunk:
     bootstrap_values: np.ndarray  # (E, n) de-normalised values of the observation after step T-1
     amp_windows: np.ndarray | None  # (T, E, n, 625) agent AMP windows, newest frame first
     np_dist_windows: np.ndarray | None  # (T, E, n, 5) d_np of the window's frames
+    # The object state obs_object and obs_teammates are functions of (teamhoi.rl.wire):
+    # what the wire carries instead of them; None for chunks not made by a sampler.
+    table_pose: np.ndarray | None = None  # (T, E, 7) float64 position | quaternion
+    agent_roots: np.ndarray | None = None  # (T, E, n, 4) float64 root position | heading yaw
+    hand_vectors: np.ndarray | None = None  # (T, E, n, 6) float32
+    rim_roll: np.ndarray | None = None  # (T, E, n) uint8 perimeter index shown first
 
     @property
     def horizon(self) -> int:

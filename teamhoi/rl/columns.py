@@ -4,7 +4,12 @@ Shared by the trainer, the Ray actor and the proto codec (services/common), so a
 be serialised column by column and checked on arrival without either side hard-coding the
 list. Symbols: T horizon, E environments, n team size, m = n - 1 teammates, P proprio
 width, O = 201 object width, G = 3 goal width, M = 9 teammate-cue width, A action width,
-W = 625 AMP window width (5 frames x 125), F = 5 frames.
+W = 625 AMP window width (5 frames x 125), F = 5 frames, Q = 7 table pose (position |
+quaternion), R = 4 agent root (position | heading yaw), V = 6 hand vectors.
+
+Object state. `table_pose`, `agent_roots`, `hand_vectors` and `rim_roll` are what
+`obs_object` and `obs_teammates` are functions of (teamhoi.rl.wire): the sampler records
+them, the wire carries them instead of those two columns and the learner rebuilds them.
 
 Bounds. Every float column names the value range it must lie in (`Column.bound`, a symbol
 resolved by the receiver from its configuration, `BOUND_HELP`): a finite but absurd value
@@ -38,6 +43,7 @@ class Column:
 
 
 F32 = np.dtype(np.float32)
+F64 = np.dtype(np.float64)
 
 # Scalar metadata of a chunk (not arrays).
 META_FIELDS: tuple[str, ...] = ("team_size", "table", "policy_version", "discriminator_version")
@@ -61,6 +67,14 @@ COLUMNS: tuple[Column, ...] = (
     Column("amp_windows", F32, ("T", "E", "n", "W"), optional=True, help="agent AMP windows (spec 6)", bound="obs"),
     Column("np_dist_windows", F32, ("T", "E", "n", "F"), optional=True, help="d_np of the window frames",
            bound="distance"),
+    Column("table_pose", F64, ("T", "E", "Q"), optional=True, help="table position | quaternion (object state)",
+           bound="obs"),
+    Column("agent_roots", F64, ("T", "E", "n", "R"), optional=True,
+           help="root position | heading yaw of every agent (object state)", bound="obs"),
+    Column("hand_vectors", F32, ("T", "E", "n", "V"), optional=True,
+           help="nearest perimeter point -> hand, world axes (object state, spec 4.2)", bound="obs"),
+    Column("rim_roll", np.dtype(np.uint8), ("T", "E", "n"), optional=True,
+           help="perimeter index shown first in the object token (object state)"),
 )
 
 BOUND_HELP: dict[str, str] = {
@@ -77,7 +91,7 @@ BOUND_HELP: dict[str, str] = {
 COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)
 BY_NAME: dict[str, Column] = {c.name: c for c in COLUMNS}
 
-FIXED_SIZES = {"O": 201, "G": 3, "M": 9, "W": 625, "F": 5}
+FIXED_SIZES = {"O": 201, "G": 3, "M": 9, "W": 625, "F": 5, "Q": 7, "R": 4, "V": 6}
 
 
 def _assert_matches_batch() -> None:

@@ -42,6 +42,7 @@ import torch
 
 from teamhoi.config import TrainConfig
 from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.wire import OBJECT_STATE_COLUMNS, object_state_columns
 from teamhoi.task.rewards import spread_potential
 
 log = logging.getLogger(__name__)
@@ -281,6 +282,9 @@ class Sampler:
                 rec["obs_object"].append(o.object)
                 rec["obs_goal"].append(o.goal)
                 rec["obs_teammates"].append(o.teammates)
+                if o.object_state is not None:  # what the wire carries instead (teamhoi.rl.wire)
+                    for name, value in object_state_columns(o).items():
+                        rec[name].append(value)
                 rec["actions"].append(act)
                 rec["log_probs"].append(logp[a:b].reshape(E, n))
                 rec["values"].append(values[a:b].reshape(E, n))
@@ -343,6 +347,7 @@ class Sampler:
                 bootstrap_values=boot[a:b].reshape(g.num_envs, g.team_size).astype(np.float32),
                 amp_windows=stack["amp_windows"].astype(np.float32, copy=False) if self.use_amp else None,
                 np_dist_windows=stack["np_dist_windows"].astype(np.float32, copy=False) if self.use_amp else None,
+                **{name: stack[name] for name in OBJECT_STATE_COLUMNS if name in stack},
             ))
         metrics = {f"reward/{k}": v / max(term_count, 1) for k, v in term_sums.items()}
         metrics["time/sim_s"] = t_sim

@@ -206,6 +206,10 @@ class AgentObs:
     object: np.ndarray  # (E, n, 201)
     goal: np.ndarray  # (E, n, 3), scaled by the stage's goal multiplier
     teammates: np.ndarray  # (E, n, n-1, 9), self dropped
+    # What `object` and `teammates` are functions of, with the table's orientation (E, 4):
+    # the compact form a sampler ships instead of them (teamhoi.rl.wire)
+    object_state: obs_mod.ObjectState | None = None
+    table_quat: np.ndarray | None = None
 
 
 @dataclass
@@ -415,6 +419,8 @@ class CarryEnv:
             object=t.object,
             goal=goal.astype(np.float32, copy=False),
             teammates=obs_mod.drop_self(t.teammates),
+            object_state=t.state,
+            table_quat=np.array(table.quat, dtype=np.float64),
         )
 
     def _amp_frames(self, body: BodyState) -> np.ndarray:

@@ -91,6 +91,7 @@ class TaskObs:
     object: np.ndarray
     goal: np.ndarray
     teammates: np.ndarray
+    state: "ObjectState | None" = None  # what `object` and `teammates` were computed from
 
     def flat(self) -> np.ndarray:
         """The conformance layout (E, n, 204 + 9 n): object | goal | teammate blocks, the
@@ -99,6 +100,60 @@ class TaskObs:
         e, n = self.object.shape[:2]
         tm = observer_first(self.teammates).reshape(e, n, n * TEAMMATE_DIM)
         return np.concatenate([self.object, self.goal, tm], axis=-1)
+
+
+@dataclass
+class ObjectState:
+    """The compact state the object token (spec 4.2) and the teammate cues (spec 4.4) are
+    functions of, given the world perimeter of the table: `object_obs_from_state` and
+    `teammate_obs_from_state` rebuild them exactly (the environment computes them with the
+    same two functions, so a receiver of this state, with the table's pose, gets the same
+    bits; teamhoi.rl.wire)."""
+
+    table_pos: np.ndarray  # (E, 3) float64
+    root_pos: np.ndarray  # (E, n, 3) float64
+    yaw: np.ndarray  # (E, n) float64 heading angle of every root
+    roll_start: np.ndarray  # (E, n) int64 perimeter index shown first in the object token
+    hand_vectors: np.ndarray  # (E, n, 6) float32: nearest perimeter point -> hand, left first
+
+
+def object_state(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
+                 hand_pos: np.ndarray, roll_start: np.ndarray | None = None) -> ObjectState:  # fmt: skip
+    """The `ObjectState` of the agents (arguments as in `object_obs`)."""
+    table_pos, rim = geo.as_f64(table_pos), geo.as_f64(rim_world)
+    root, hands = geo.as_f64(root_pos), geo.as_f64(hand_pos)
+    e, n = root.shape[:2]
+    # Roll the points so index 0 is the one nearest to the root, then counter-clockwise. The
+    # reference (and the conformance vectors) pick it by 3D distance here, unlike the xy
+    # nearest point of the rewards (spec 5); the two differ only for near-ties.
+    if roll_start is None:
+        near, _ = geo.nearest_perimeter_index_3d(root, rim)  # (E, n)
+    else:
+        near = np.array(roll_start, dtype=np.int64).reshape(e, n)  # a copy: the state outlives the step
+    # Hand vectors from each hand's nearest perimeter point (3D distance, as in r_hand).
+    # NOTE: these 6 values stay in WORLD axes. Spec 4 says "all in the agent's heading frame",
+    # but the reference implementation, and therefore the conformance vectors we must
+    # reproduce (`out_task_obs[..., 195:201]`), leave them unrotated; we follow the vectors.
+    hidx, _ = geo.nearest_perimeter_index_3d(hands.reshape(e, n * 2, 3), rim)
+    hand_vec = hands - geo.gather_points(rim, hidx).reshape(e, n, 2, 3)
+    return ObjectState(table_pos=table_pos.copy(), root_pos=root.copy(), yaw=_heading_yaw(root_quat), roll_start=near,
+                       hand_vectors=hand_vec.reshape(e, n, 6).astype(np.float32))
+
+
+def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarray:
+    """Object token input (E, n, 201) float32 of an `ObjectState` and the (E, K, 3) world
+    perimeter of the table (spec 4.2)."""
+    rim, root, yaw = geo.as_f64(rim_world), geo.as_f64(state.root_pos), geo.as_f64(state.yaw)
+    e, n = root.shape[:2]
+    k = rim.shape[1]
+    centre = np.broadcast_to(geo.as_f64(state.table_pos)[:, None, :], (e, n, 3)).copy()
+    centre[..., 2] = OBJECT_CENTRE_HEIGHT
+    centre_local = geo.to_heading_frame(yaw, centre - root)
+    order = (np.asarray(state.roll_start, dtype=np.int64)[..., None] + np.arange(k)) % k  # (E, n, K)
+    rolled = geo.gather_points(rim, order)  # (E, n, K, 3)
+    rim_local = geo.to_heading_frame(yaw[..., None], rolled - root[:, :, None])
+    out = np.concatenate([centre_local, rim_local.reshape(e, n, 3 * k), geo.as_f64(state.hand_vectors)], axis=-1)
+    return out.astype(np.float32)
 
 
 def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
@@ -111,32 +166,8 @@ def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarra
     spec 11, shows each agent its designated contact point this way: without it the agent
     could not tell which point the approach-angle reward asks for, having no teammate cues).
     """
-    table_pos, rim = geo.as_f64(table_pos), geo.as_f64(rim_world)
-    root, hands = geo.as_f64(root_pos), geo.as_f64(hand_pos)
-    e, n = root.shape[:2]
-    k = rim.shape[1]
-    yaw = _heading_yaw(root_quat)  # (E, n)
-    centre = np.broadcast_to(table_pos[:, None, :], (e, n, 3)).copy()
-    centre[..., 2] = OBJECT_CENTRE_HEIGHT
-    centre_local = geo.to_heading_frame(yaw, centre - root)
-    # Roll the points so index 0 is the one nearest to the root, then counter-clockwise. The
-    # reference (and the conformance vectors) pick it by 3D distance here, unlike the xy
-    # nearest point of the rewards (spec 5); the two differ only for near-ties.
-    if roll_start is None:
-        near, _ = geo.nearest_perimeter_index_3d(root, rim)  # (E, n)
-    else:
-        near = np.asarray(roll_start, dtype=np.int64).reshape(e, n)
-    order = (near[..., None] + np.arange(k)) % k  # (E, n, K)
-    rolled = geo.gather_points(rim, order)  # (E, n, K, 3)
-    rim_local = geo.to_heading_frame(yaw[..., None], rolled - root[:, :, None])
-    # Hand vectors from each hand's nearest perimeter point (3D distance, as in r_hand).
-    # NOTE: these 6 values stay in WORLD axes. Spec 4 says "all in the agent's heading frame",
-    # but the reference implementation, and therefore the conformance vectors we must
-    # reproduce (`out_task_obs[..., 195:201]`), leave them unrotated; we follow the vectors.
-    hidx, _ = geo.nearest_perimeter_index_3d(hands.reshape(e, n * 2, 3), rim)
-    hand_vec = hands - geo.gather_points(rim, hidx).reshape(e, n, 2, 3)
-    out = np.concatenate([centre_local, rim_local.reshape(e, n, 3 * k), hand_vec.reshape(e, n, 6)], axis=-1)
-    return out.astype(np.float32)
+    state = object_state(table_pos, rim_world, root_pos, root_quat, hand_pos, roll_start)
+    return object_obs_from_state(state, rim_world)
 
 
 def goal_obs(table_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray, root_quat: np.ndarray,
@@ -163,8 +194,12 @@ def teammate_obs(table_pos: np.ndarray, root_pos: np.ndarray, root_quat: np.ndar
     root in i's heading frame, xy (2); inv(heading_i) * heading_j as 6D (6). Every block
     describes one agent j throughout (the reference's mixed ordering is not reproduced).
     """
-    table_pos, root = geo.as_f64(table_pos), geo.as_f64(root_pos)
-    yaw = _heading_yaw(root_quat)  # (E, n)
+    return teammate_obs_from_state(table_pos, root_pos, _heading_yaw(root_quat))
+
+
+def teammate_obs_from_state(table_pos: np.ndarray, root_pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """`teammate_obs` from the roots' heading angles (E, n) (an `ObjectState`'s fields)."""
+    table_pos, root, yaw = geo.as_f64(table_pos), geo.as_f64(root_pos), geo.as_f64(yaw)
     rel = root[..., :2] - table_pos[:, None, :2]
     u = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
     ui, uj = u[:, :, None, :], u[:, None, :, :]
@@ -203,10 +238,12 @@ def task_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray,
     """All task observation parts (spec 4.2 - 4.4); `rim_world` (E, 64, 3) from
     `geometry.perimeter_to_world` (the environment computes it once per step); `roll_start`
     as in `object_obs` (None: the nearest point first, spec 4.2)."""
+    state = object_state(table_pos, rim_world, root_pos, root_quat, hand_pos, roll_start)
     return TaskObs(
-        object=object_obs(table_pos, rim_world, root_pos, root_quat, hand_pos, roll_start),
+        object=object_obs_from_state(state, rim_world),
         goal=goal_obs(table_pos, target_pos, putdown, root_quat, hand_pos),
-        teammates=teammate_obs(table_pos, root_pos, root_quat),
+        teammates=teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw),
+        state=state,
     )
 
 

@@ -19,24 +19,47 @@ from services.common.codec import (
 from services.common.proto import tensor_pb2, trajectory_pb2
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.columns import check_chunk
+from teamhoi.rl.wire import WindowFrames, frames_to_windows, rebuild_object_columns
 
 P, A = 11, 5
 SPEC = ChunkSpec(team_sizes=(1, 2, 3), proprio_dim=P, action_dim=A)
 
 
-def make_chunk(T=4, E=3, n=2, seed=0, amp=True, policy_version=7) -> RolloutChunk:
+def rule_windows(rng, T, E, n, D, dones) -> np.ndarray:
+    """Random (T, E, n, 5 D) windows that follow the environment's shift-and-reset rule."""
+    frames = WindowFrames(rng.standard_normal((T, E, n, D)).astype(np.float32),
+                          rng.standard_normal((E, n, 4, D)).astype(np.float32),
+                          rng.standard_normal((int(dones[:-1].sum()), n, D)).astype(np.float32))
+    return frames_to_windows(frames, dones)
+
+
+def make_chunk(T=4, E=3, n=2, seed=0, amp=True, policy_version=7, object_state=False) -> RolloutChunk:
+    """A random chunk; with object_state, obs_object / obs_teammates are those of a random
+    object state (as a sampler's chunk)."""
     rng = np.random.default_rng(seed)
 
     def f(*shape):
         return rng.standard_normal(shape).astype(np.float32)
 
+    dones = rng.random((T, E)) < 0.3
+    state = {}
+    obs_object, obs_teammates = f(T, E, n, 201), f(T, E, n, n - 1, 9)
+    if object_state:
+        quat = rng.standard_normal((T, E, 4))
+        quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+        state = dict(table_pose=np.concatenate([rng.standard_normal((T, E, 3)), quat], axis=-1),
+                     agent_roots=rng.standard_normal((T, E, n, 4)), hand_vectors=f(T, E, n, 6),
+                     rim_roll=rng.integers(0, 64, (T, E, n)).astype(np.uint8))
+        obs_object, obs_teammates = rebuild_object_columns("square", **state)
     return RolloutChunk(
         team_size=n, table="square", policy_version=policy_version, discriminator_version=3,
-        obs_proprio=f(T, E, n, P), obs_object=f(T, E, n, 201), obs_goal=f(T, E, n, 3),
-        obs_teammates=f(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
+        obs_proprio=f(T, E, n, P), obs_object=obs_object, obs_goal=f(T, E, n, 3),
+        obs_teammates=obs_teammates, actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
         task_rewards=f(T, E, n), style_rewards=f(T, E, n), rewards=f(T, E, n),
-        dones=rng.random((T, E)) < 0.3, bootstrap_values=f(E, n),
-        amp_windows=f(T, E, n, 625) if amp else None, np_dist_windows=f(T, E, n, 5) if amp else None,
+        dones=dones, bootstrap_values=f(E, n),
+        amp_windows=rule_windows(rng, T, E, n, 125, dones) if amp else None,
+        np_dist_windows=np.abs(rule_windows(rng, T, E, n, 1, dones)) if amp else None,
+        **state,
     )
 
 
@@ -147,16 +170,83 @@ def test_missing_column_and_id_checks():
 
 def test_amp_roundtrip_and_validation():
     c = make_chunk(n=3)
-    w = proto_to_amp(roundtrip(amp_to_proto(c, META)), SPEC)
-    assert w.num_samples == 4 * 3 * 3 and np.array_equal(w.amp_windows, c.amp_windows)
-    assert w.key.actor_id == "actor-0" and w.key.policy_version == 7
     msg = amp_to_proto(c, META)
-    ndarray_to_tensor(np.zeros((4, 3, 3, 6), np.float32), msg.np_dist_windows)
+    assert msg.amp_frames.shape == [4, 3, 3, 125] and msg.amp_history.shape == [3, 3, 4, 125]
+    assert msg.amp_reset_frames.shape == [int(c.dones[:-1].sum()), 3, 125]
+    w = proto_to_amp(roundtrip(msg), SPEC)
+    assert w.num_samples == 4 * 3 * 3 and np.array_equal(w.amp_windows, c.amp_windows)
+    assert np.array_equal(w.np_dist_windows, c.np_dist_windows)
+    assert w.key.actor_id == "actor-0" and w.key.policy_version == 7
+    # frames, not windows: T E + 4 E + K frames of 125 + 1 floats (instead of 5 T E), + dones
+    K = int(c.dones[:-1].sum())
+    assert msg.ByteSize() <= 4 * 3 * 126 * (4 * 3 + 4 * 3 + K) + 4 * 3 + 512
+    ndarray_to_tensor(np.zeros((4, 3, 3, 6), np.float32), msg.np_dist_frames)
     with pytest.raises(ChunkValidationError) as e:
         proto_to_amp(msg, SPEC)
-    assert e.value.field == "np_dist_windows"
+    assert e.value.field == "np_dist_frames"
     with pytest.raises(ValueError, match="no AMP windows"):
         amp_to_proto(make_chunk(amp=False), META)
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("amp_reset_frames", np.zeros((99, 3, 125), np.float32), "shape"),  # K must match the dones
+    ("amp_history", np.zeros((3, 3, 5, 125), np.float32), "shape"),
+    ("dones", np.zeros((4, 3, 1), bool), "rank"),
+    ("amp_frames", np.full((4, 3, 3, 125), np.nan, np.float32), "non-finite"),
+])
+def test_amp_frames_are_checked_before_use(field, value, match):
+    msg = amp_to_proto(make_chunk(n=3), META)
+    ndarray_to_tensor(value, getattr(msg, field))
+    with pytest.raises(ChunkValidationError, match=match) as e:
+        proto_to_amp(roundtrip(msg), SPEC)
+    assert e.value.field == field
+
+
+def test_amp_missing_field_named():
+    msg = amp_to_proto(make_chunk(n=2), META)
+    msg.ClearField("np_dist_reset")
+    with pytest.raises(ChunkValidationError) as e:
+        proto_to_amp(msg, SPEC)
+    assert e.value.field == "np_dist_reset"
+
+
+def test_chunk_with_object_state_travels_without_the_rebuilt_columns():
+    c = make_chunk(n=3, object_state=True)
+    msg = roundtrip(chunk_to_proto(c, META))
+    assert not msg.HasField("obs_object") and not msg.HasField("obs_teammates")
+    assert msg.rim_roll.dtype == tensor_pb2.DTYPE_UINT8
+    d = proto_to_chunk(msg, SPEC)
+    check_chunk(d)
+    for name, arr in c.array_fields().items():
+        if name not in ("amp_windows", "np_dist_windows"):
+            assert getattr(d, name).dtype == arr.dtype and np.array_equal(getattr(d, name), arr), name
+    full = chunk_to_proto(make_chunk(n=3), META)
+    assert msg.ByteSize() < 0.7 * full.ByteSize()
+
+
+def _lean_malformed(mutate) -> ChunkValidationError:
+    msg = chunk_to_proto(make_chunk(n=3, object_state=True), META)
+    mutate(msg)
+    with pytest.raises(ChunkValidationError) as e:
+        proto_to_chunk(roundtrip(msg), SPEC)
+    return e.value
+
+
+def test_object_state_is_validated():
+    def roll_out_of_range(m):
+        r = np.zeros((4, 3, 3), np.uint8)
+        r[2, 1, 0] = 64
+        ndarray_to_tensor(r, m.rim_roll)
+
+    assert _lean_malformed(roll_out_of_range).field == "rim_roll"
+    assert _lean_malformed(lambda m: setattr(m, "table", "../../etc/passwd")).field == "table"
+    assert _lean_malformed(lambda m: m.ClearField("hand_vectors")).field == "hand_vectors"
+    assert _lean_malformed(
+        lambda m: ndarray_to_tensor(np.zeros((4, 3, 3, 4), np.float32), m.agent_roots)).field == "agent_roots"
+    assert _lean_malformed(
+        lambda m: ndarray_to_tensor(np.zeros((4, 3, 8), np.float64), m.table_pose)).field == "table_pose"
+    both = _lean_malformed(lambda m: ndarray_to_tensor(np.zeros((4, 3, 3, 201), np.float32), m.obs_object))
+    assert both.field == "obs_object" and "one of the two" in str(both)
 
 
 def test_proto_has_a_field_per_column():
