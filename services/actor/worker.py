@@ -247,13 +247,14 @@ class RolloutWorker:
                 break
             seq_key = (name, chunk.policy_version)
             meta = ChunkMeta(self.actor_id, name, sequence=self._sent[seq_key], incarnation=self.incarnation)
-            msg = chunk_to_proto(chunk, meta)
+            compress = self.settings.wire_compression
+            msg = chunk_to_proto(chunk, meta, compress=compress)
             if gi == 0:
                 msg.rollout_metrics.update({k: float(v) for k, v in result.metrics.items()})
                 msg.rollout_metrics["agent_steps"] = float(result.agent_steps)
             self._submit("learner", self.learner.SubmitChunk, msg)
             if self.disc is not None:
-                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta))
+                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta, compress=compress))
             self._sent[seq_key] += 1
 
     def _submit(self, service: str, method, msg) -> None:

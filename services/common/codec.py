@@ -21,6 +21,7 @@ by its length alone), shapes before byte counts, byte counts before any array is
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,8 +57,27 @@ def dtype_name(code: int) -> str:
     return tensor_pb2.DType.Name(code) if code in tensor_pb2.DType.values() else f"<unknown dtype {code}>"
 
 
-def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None) -> tensor_pb2.Tensor:
-    """Encode an ndarray (any supported dtype) as a Tensor message (C order, little-endian)."""
+# zlib level of ENCODING_SHUFFLE_ZLIB: 1, the fastest (higher levels gain ~1 % on float data
+# at several times the actor's CPU)
+ZLIB_LEVEL = 1
+
+
+def shuffle_bytes(raw: np.ndarray) -> bytes:
+    """(N,) array -> its bytes grouped by significance (byte 0 of every element, then byte 1...)."""
+    b = raw.view(np.uint8).reshape(-1, raw.dtype.itemsize)
+    return np.ascontiguousarray(b.T).tobytes()
+
+
+def unshuffle_bytes(data: bytes, itemsize: int) -> np.ndarray:
+    """Inverse of `shuffle_bytes`: (itemsize x N) grouped bytes -> (N x itemsize) uint8."""
+    b = np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1)
+    return np.ascontiguousarray(b.T)
+
+
+def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
+                      compress: bool = False) -> tensor_pb2.Tensor:
+    """Encode an ndarray (any supported dtype) as a Tensor message (C order, little-endian);
+    `compress`: ENCODING_SHUFFLE_ZLIB (tensor.proto), lossless."""
     a = np.asarray(array)
     key = (a.dtype.kind, a.dtype.itemsize)
     if key not in _DTYPE_BY_KIND:
@@ -68,8 +88,33 @@ def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None) -
     t.dtype = code
     del t.shape[:]
     t.shape.extend(int(s) for s in a.shape)
-    t.data = np.ascontiguousarray(a, dtype=wire).tobytes()
+    flat = np.ascontiguousarray(a, dtype=wire).reshape(-1)
+    if compress:
+        t.encoding = tensor_pb2.ENCODING_SHUFFLE_ZLIB
+        t.data = zlib.compress(shuffle_bytes(flat), ZLIB_LEVEL)
+    else:
+        t.encoding = tensor_pb2.ENCODING_RAW
+        t.data = flat.tobytes()
     return t
+
+
+def _tensor_bytes(t: tensor_pb2.Tensor, field_name: str, nbytes: int, itemsize: int) -> bytes:
+    """The element bytes of a Tensor, `nbytes` of them exactly (inflating at most that many)."""
+    if t.encoding == tensor_pb2.ENCODING_RAW:
+        if len(t.data) != nbytes:
+            raise ChunkValidationError(field_name, f"{len(t.data)} data bytes; expected {nbytes}")
+        return t.data
+    if t.encoding != tensor_pb2.ENCODING_SHUFFLE_ZLIB:
+        raise ChunkValidationError(field_name, f"unknown encoding {t.encoding}; expected ENCODING_RAW (0) or "
+                                               "ENCODING_SHUFFLE_ZLIB (1)")
+    inflate = zlib.decompressobj()
+    try:
+        raw = inflate.decompress(t.data, nbytes) if nbytes else b""  # never more than the shape allows
+    except zlib.error as e:
+        raise ChunkValidationError(field_name, f"zlib stream is corrupt ({e})") from None
+    if len(raw) != nbytes or inflate.unconsumed_tail or not (inflate.eof or nbytes == 0) or inflate.unused_data:
+        raise ChunkValidationError(field_name, f"zlib stream does not inflate to exactly {nbytes} bytes")
+    return unshuffle_bytes(raw, itemsize).tobytes() if itemsize > 1 else raw
 
 
 def tensor_to_ndarray(
@@ -103,11 +148,12 @@ def tensor_to_ndarray(
     if expected_shape is not None and shape != tuple(expected_shape):
         raise ChunkValidationError(field_name, f"shape {shape} does not match expected {tuple(expected_shape)}")
     nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
-    if len(t.data) != nbytes:
+    if t.encoding == tensor_pb2.ENCODING_RAW and len(t.data) != nbytes:
         raise ChunkValidationError(field_name, f"{len(t.data)} data bytes for shape {shape} {dt.name}; expected {nbytes}")
-    if dt.kind == "b" and t.data and int(np.frombuffer(t.data, dtype=np.uint8).max()) > 1:
+    data = _tensor_bytes(t, field_name, nbytes, dt.itemsize)
+    if dt.kind == "b" and data and int(np.frombuffer(data, dtype=np.uint8).max()) > 1:
         raise ChunkValidationError(field_name, "bool tensor holds bytes other than 0 and 1")
-    array = np.frombuffer(t.data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=True)
+    array = np.frombuffer(data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=True)
     if require_finite and array.dtype.kind == "f" and not np.isfinite(array).all():
         bad = int((~np.isfinite(array)).sum())
         raise ChunkValidationError(field_name, f"{bad} non-finite value(s) (NaN or inf)")
@@ -215,8 +261,10 @@ def _fill_id(msg_id: trajectory_pb2.ChunkId, meta: ChunkMeta, policy_version: in
     msg_id.incarnation = int(meta.incarnation)
 
 
-def chunk_to_proto(chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = False) -> trajectory_pb2.TrajectoryChunk:
-    """Encode a RolloutChunk for the learner (AMP windows only when `include_amp`)."""
+def chunk_to_proto(chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = False,
+                   compress: bool = True) -> trajectory_pb2.TrajectoryChunk:
+    """Encode a RolloutChunk for the learner (AMP windows only when `include_amp`); every
+    tensor ENCODING_SHUFFLE_ZLIB when `compress` (ServiceSettings.wire_compression)."""
     msg = trajectory_pb2.TrajectoryChunk()
     _fill_id(msg.id, meta, chunk.policy_version)
     msg.team_size = int(chunk.team_size)
@@ -226,12 +274,12 @@ def chunk_to_proto(chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = Fal
     msg.horizon = chunk.horizon
     msg.num_envs = chunk.num_envs
     for col in learner_wire_columns(chunk):
-        ndarray_to_tensor(np.asarray(getattr(chunk, col.name), dtype=col.dtype), getattr(msg, col.name))
+        ndarray_to_tensor(np.asarray(getattr(chunk, col.name), dtype=col.dtype), getattr(msg, col.name), compress)
     if include_amp:
         for col in AMP_COLUMNS:
             value = getattr(chunk, col.name)
             if value is not None:
-                ndarray_to_tensor(np.asarray(value, dtype=col.dtype), getattr(msg, col.name))
+                ndarray_to_tensor(np.asarray(value, dtype=col.dtype), getattr(msg, col.name), compress)
     return msg
 
 
@@ -359,9 +407,10 @@ _AMP_FRAME_FIELDS = {
 _AMP_FRAME_DIM = FIXED_SIZES["W"] // FIXED_SIZES["F"]  # 125
 
 
-def amp_to_proto(chunk: RolloutChunk, meta: ChunkMeta) -> trajectory_pb2.AmpWindowBatch:
+def amp_to_proto(chunk: RolloutChunk, meta: ChunkMeta, compress: bool = True) -> trajectory_pb2.AmpWindowBatch:
     """The AMP part of a RolloutChunk, for the discriminator service, as frames (the windows
-    are checked to rebuild exactly from them, `teamhoi.rl.wire.windows_to_frames`)."""
+    are checked to rebuild exactly from them, `teamhoi.rl.wire.windows_to_frames`); `compress`
+    as in `chunk_to_proto`."""
     if chunk.amp_windows is None or chunk.np_dist_windows is None:
         raise ValueError(
             f"chunk of env group {meta.env_group!r} has no AMP windows (amp_windows / np_dist_windows is None)"
@@ -371,12 +420,12 @@ def amp_to_proto(chunk: RolloutChunk, meta: ChunkMeta) -> trajectory_pb2.AmpWind
     msg.team_size = int(chunk.team_size)
     msg.discriminator_version = int(chunk.discriminator_version)
     dones = np.asarray(chunk.dones, dtype=bool)
-    ndarray_to_tensor(dones, msg.dones)
+    ndarray_to_tensor(dones, msg.dones, compress)
     amp = windows_to_frames(np.asarray(chunk.amp_windows, dtype=np.float32), dones, _AMP_FRAME_DIM)
     dist = windows_to_frames(np.asarray(chunk.np_dist_windows, dtype=np.float32), dones, 1)
     for compact, squeeze, names in ((amp, False, _AMP_FRAME_FIELDS["amp"]), (dist, True, _AMP_FRAME_FIELDS["np_dist"])):
         for (name, _), value in zip(names, (compact.frames, compact.history, compact.reset_frames)):
-            ndarray_to_tensor(value[..., 0] if squeeze else value, getattr(msg, name))
+            ndarray_to_tensor(value[..., 0] if squeeze else value, getattr(msg, name), compress)
     return msg
 
 

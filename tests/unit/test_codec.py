@@ -155,10 +155,59 @@ def test_unknown_team_size_names_field():
 
 
 def test_bool_bytes_must_be_zero_or_one():
-    def mutate(m):
-        m.dones.data = b"\x02" + m.dones.data[1:]
+    for compress in (False, True):
+        bad = np.zeros((4, 3), np.uint8)
+        bad[0, 0] = 2
+        msg = chunk_to_proto(make_chunk(), META)
+        ndarray_to_tensor(bad, msg.dones, compress=compress)
+        msg.dones.dtype = tensor_pb2.DTYPE_BOOL
+        with pytest.raises(ChunkValidationError, match="other than 0 and 1") as e:
+            proto_to_chunk(roundtrip(msg), SPEC)
+        assert e.value.field == "dones"
 
-    assert _malformed(mutate).field == "dones"
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.uint8, np.bool_, np.int64])
+def test_compressed_tensor_roundtrip_is_exact(dtype):
+    a = (np.random.default_rng(0).standard_normal((3, 5, 7)) * 10).astype(dtype)
+    t = roundtrip(ndarray_to_tensor(a, compress=True))
+    assert t.encoding == tensor_pb2.ENCODING_SHUFFLE_ZLIB
+    b = tensor_to_ndarray(t, "x", expected_dtype=np.dtype(dtype), expected_shape=(3, 5, 7))
+    assert b.dtype == a.dtype and np.array_equal(a.view(np.uint8), b.view(np.uint8))
+    empty = tensor_to_ndarray(roundtrip(ndarray_to_tensor(np.zeros((0, 4), dtype), compress=True)), "x")
+    assert empty.shape == (0, 4)
+
+
+def test_compressed_tensor_must_inflate_to_exactly_its_shape():
+    import zlib
+
+    def tensor(payload: bytes, shape) -> tensor_pb2.Tensor:
+        return tensor_pb2.Tensor(dtype=tensor_pb2.DTYPE_FLOAT32, shape=list(shape), data=payload,
+                                 encoding=tensor_pb2.ENCODING_SHUFFLE_ZLIB)
+
+    bomb = zlib.compress(bytes(64 << 20), 9)  # 64 MiB of zeros in ~64 KiB
+    with pytest.raises(ChunkValidationError, match="exactly 16 bytes") as e:
+        tensor_to_ndarray(tensor(bomb, (4,)), "values")  # inflates no more than 16 bytes
+    assert e.value.field == "values"
+    with pytest.raises(ChunkValidationError, match="exactly"):
+        tensor_to_ndarray(tensor(zlib.compress(bytes(12)), (4,)), "values")  # short
+    with pytest.raises(ChunkValidationError, match="exactly"):
+        tensor_to_ndarray(tensor(zlib.compress(bytes(16)) + b"junk", (4,)), "values")  # trailing bytes
+    with pytest.raises(ChunkValidationError, match="corrupt"):
+        tensor_to_ndarray(tensor(b"not zlib at all", (4,)), "values")
+    with pytest.raises(ChunkValidationError, match="unknown encoding"):
+        t = tensor(zlib.compress(bytes(16)), (4,))
+        t.encoding = 7
+        tensor_to_ndarray(t, "values")
+
+
+def test_uncompressed_chunks_are_accepted_too():
+    c = make_chunk(n=2, object_state=True)
+    raw, packed = chunk_to_proto(c, META, compress=False), chunk_to_proto(c, META)
+    assert raw.obs_proprio.encoding == tensor_pb2.ENCODING_RAW and packed.ByteSize() != raw.ByteSize()
+    for msg in (raw, packed):
+        assert np.array_equal(proto_to_chunk(roundtrip(msg), SPEC).obs_object, c.obs_object)
+    w = proto_to_amp(roundtrip(amp_to_proto(c, META, compress=False)), SPEC)
+    assert np.array_equal(w.amp_windows, c.amp_windows)
 
 
 def test_missing_column_and_id_checks():
@@ -170,7 +219,7 @@ def test_missing_column_and_id_checks():
 
 def test_amp_roundtrip_and_validation():
     c = make_chunk(n=3)
-    msg = amp_to_proto(c, META)
+    msg = amp_to_proto(c, META, compress=False)
     assert msg.amp_frames.shape == [4, 3, 3, 125] and msg.amp_history.shape == [3, 3, 4, 125]
     assert msg.amp_reset_frames.shape == [int(c.dones[:-1].sum()), 3, 125]
     w = proto_to_amp(roundtrip(msg), SPEC)
@@ -220,8 +269,8 @@ def test_chunk_with_object_state_travels_without_the_rebuilt_columns():
     for name, arr in c.array_fields().items():
         if name not in ("amp_windows", "np_dist_windows"):
             assert getattr(d, name).dtype == arr.dtype and np.array_equal(getattr(d, name), arr), name
-    full = chunk_to_proto(make_chunk(n=3), META)
-    assert msg.ByteSize() < 0.7 * full.ByteSize()
+    full = chunk_to_proto(make_chunk(n=3), META, compress=False)
+    assert chunk_to_proto(c, META, compress=False).ByteSize() < 0.7 * full.ByteSize()
 
 
 def _lean_malformed(mutate) -> ChunkValidationError:
