@@ -21,9 +21,9 @@ by its length alone), shapes before byte counts, byte counts before any array is
 
 from __future__ import annotations
 
-import zlib
 from dataclasses import dataclass
 
+import lz4.block
 import numpy as np
 
 from services.common.proto import tensor_pb2, trajectory_pb2
@@ -57,11 +57,6 @@ def dtype_name(code: int) -> str:
     return tensor_pb2.DType.Name(code) if code in tensor_pb2.DType.values() else f"<unknown dtype {code}>"
 
 
-# zlib level of ENCODING_SHUFFLE_ZLIB: 1, the fastest (higher levels gain ~1 % on float data
-# at several times the actor's CPU)
-ZLIB_LEVEL = 1
-
-
 def shuffle_bytes(raw: np.ndarray) -> bytes:
     """(N,) array -> its bytes grouped by significance (byte 0 of every element, then byte 1...)."""
     b = raw.view(np.uint8).reshape(-1, raw.dtype.itemsize)
@@ -77,7 +72,7 @@ def unshuffle_bytes(data: bytes, itemsize: int) -> np.ndarray:
 def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
                       compress: bool = False) -> tensor_pb2.Tensor:
     """Encode an ndarray (any supported dtype) as a Tensor message (C order, little-endian);
-    `compress`: ENCODING_SHUFFLE_ZLIB (tensor.proto), lossless."""
+    `compress`: ENCODING_SHUFFLE_LZ4 (tensor.proto), lossless."""
     a = np.asarray(array)
     key = (a.dtype.kind, a.dtype.itemsize)
     if key not in _DTYPE_BY_KIND:
@@ -90,8 +85,8 @@ def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
     t.shape.extend(int(s) for s in a.shape)
     flat = np.ascontiguousarray(a, dtype=wire).reshape(-1)
     if compress:
-        t.encoding = tensor_pb2.ENCODING_SHUFFLE_ZLIB
-        t.data = zlib.compress(shuffle_bytes(flat), ZLIB_LEVEL)
+        t.encoding = tensor_pb2.ENCODING_SHUFFLE_LZ4
+        t.data = lz4.block.compress(shuffle_bytes(flat), store_size=False)
     else:
         t.encoding = tensor_pb2.ENCODING_RAW
         t.data = flat.tobytes()
@@ -104,16 +99,18 @@ def _tensor_bytes(t: tensor_pb2.Tensor, field_name: str, nbytes: int, itemsize: 
         if len(t.data) != nbytes:
             raise ChunkValidationError(field_name, f"{len(t.data)} data bytes; expected {nbytes}")
         return t.data
-    if t.encoding != tensor_pb2.ENCODING_SHUFFLE_ZLIB:
+    if t.encoding != tensor_pb2.ENCODING_SHUFFLE_LZ4:
         raise ChunkValidationError(field_name, f"unknown encoding {t.encoding}; expected ENCODING_RAW (0) or "
-                                               "ENCODING_SHUFFLE_ZLIB (1)")
-    inflate = zlib.decompressobj()
-    try:
-        raw = inflate.decompress(t.data, nbytes) if nbytes else b""  # never more than the shape allows
-    except zlib.error as e:
-        raise ChunkValidationError(field_name, f"zlib stream is corrupt ({e})") from None
-    if len(raw) != nbytes or inflate.unconsumed_tail or not (inflate.eof or nbytes == 0) or inflate.unused_data:
-        raise ChunkValidationError(field_name, f"zlib stream does not inflate to exactly {nbytes} bytes")
+                                               "ENCODING_SHUFFLE_LZ4 (1)")
+    if nbytes == 0:
+        raw = b""
+    else:
+        try:  # LZ4's safe decoder: never writes beyond the nbytes the checked shape allows
+            raw = lz4.block.decompress(t.data, uncompressed_size=nbytes)
+        except lz4.block.LZ4BlockError as e:
+            raise ChunkValidationError(field_name, f"LZ4 block does not decode to {nbytes} bytes ({e})") from None
+    if len(raw) != nbytes:
+        raise ChunkValidationError(field_name, f"LZ4 block decodes to {len(raw)} bytes; expected exactly {nbytes}")
     return unshuffle_bytes(raw, itemsize).tobytes() if itemsize > 1 else raw
 
 
@@ -264,7 +261,7 @@ def _fill_id(msg_id: trajectory_pb2.ChunkId, meta: ChunkMeta, policy_version: in
 def chunk_to_proto(chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = False,
                    compress: bool = True) -> trajectory_pb2.TrajectoryChunk:
     """Encode a RolloutChunk for the learner (AMP windows only when `include_amp`); every
-    tensor ENCODING_SHUFFLE_ZLIB when `compress` (ServiceSettings.wire_compression)."""
+    tensor ENCODING_SHUFFLE_LZ4 when `compress` (ServiceSettings.wire_compression)."""
     msg = trajectory_pb2.TrajectoryChunk()
     _fill_id(msg.id, meta, chunk.policy_version)
     msg.team_size = int(chunk.team_size)

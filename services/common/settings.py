@@ -39,8 +39,8 @@ class ServiceSettings:
     # default leaves 16x headroom and anything larger is refused by gRPC before decoding.
     max_message_bytes: int = 256 * MiB
     submit_deadline_s: float = 60.0  # client deadline of SubmitChunk / SubmitWindows
-    # Actors send every chunk tensor byte-shuffled + zlib (tensor.proto ENCODING_SHUFFLE_ZLIB,
-    # lossless, ~25 % fewer bytes for a few % of the actor's CPU); services accept both.
+    # Actors send every chunk tensor byte-shuffled + LZ4 (tensor.proto ENCODING_SHUFFLE_LZ4,
+    # lossless: ~20 % fewer bytes at ~1 GB/s); services accept both encodings.
     wire_compression: bool = True
     control_deadline_s: float = 10.0  # Register / Status / health
     server_workers: int = 8  # gRPC handler threads per service

@@ -22,6 +22,7 @@ import os
 import subprocess
 import sys
 import time
+import lz4.block
 from pathlib import Path
 
 import grpc
@@ -45,8 +46,11 @@ TOKEN = "fuzz-token"
 ALLOWED = {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.FAILED_PRECONDITION,
            grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAUTHENTICATED}
 FLOAT_COLUMNS = ("obs_proprio", "obs_object", "obs_goal", "obs_teammates", "actions", "log_probs", "values",
-                 "task_rewards", "style_rewards", "rewards", "bootstrap_values")
-AMP_FLOAT_COLUMNS = ("amp_windows", "np_dist_windows")
+                 "task_rewards", "style_rewards", "rewards", "bootstrap_values", "table_pose", "agent_roots",
+                 "hand_vectors")
+AMP_FLOAT_COLUMNS = ("amp_frames", "amp_history", "amp_reset_frames", "np_dist_frames", "np_dist_history",
+                     "np_dist_reset")
+_FLOAT_DTYPES = {tensor_pb2.DTYPE_FLOAT32: np.float32, tensor_pb2.DTYPE_FLOAT64: np.float64}
 
 
 def rss_mib(pid: int) -> float:
@@ -157,20 +161,24 @@ def prepare(lv: Live, result, groups) -> None:
     lv.sent = 0
 
 
-def base_message(lv: Live, result, groups, sequence: int):
+def base_message(lv: Live, result, groups, sequence: int, compress: bool = False):
+    """The first chunk as the actor sends it; uncompressed (compress=False) so that value
+    mutations edit the elements themselves."""
     meta = ChunkMeta("fuzz-0", groups[0][0], sequence=sequence)
     chunk = result.chunks[0]
-    return chunk_to_proto(chunk, meta) if lv.kind == "learner" else amp_to_proto(chunk, meta)
+    return chunk_to_proto(chunk, meta, compress=compress) if lv.kind == "learner" else \
+        amp_to_proto(chunk, meta, compress=compress)
 
 
 KINDS = ("random_bytes", "truncated", "huge_rank", "huge_dims", "wrong_dtype", "team_size", "future_version",
          "extreme_value", "nan", "unknown_field", "unregistered", "long_id", "metrics", "register_flood",
-         "register_groups", "register_bad_team", "data_length", "oversized", "no_token", "wrong_token")
+         "register_groups", "register_bad_team", "data_length", "oversized", "no_token", "wrong_token",
+         "lz4_bomb", "lz4_garbage", "object_state")
 
 
 def hostile(lv: Live, result, groups, kind: str, a: int, b: int, x: float, blob: bytes) -> tuple[str, bytes]:
     """One hostile (method, payload) from the drawn parameters."""
-    msg = base_message(lv, result, groups, sequence=1 + a % 1000)
+    msg = base_message(lv, result, groups, sequence=1 + a % 1000, compress=kind.startswith("lz4"))
     cols = [c for c in (FLOAT_COLUMNS if lv.kind == "learner" else AMP_FLOAT_COLUMNS) if getattr(msg, c).data]
     col = getattr(msg, cols[b % len(cols)])
     if kind == "random_bytes":
@@ -183,7 +191,7 @@ def hostile(lv: Live, result, groups, kind: str, a: int, b: int, x: float, blob:
     elif kind == "huge_dims":
         col.shape[b % len(col.shape)] = (1 << (20 + a % 43)) + b
     elif kind == "wrong_dtype":
-        col.dtype = [d for d in range(0, 12) if d != tensor_pb2.DTYPE_FLOAT32][a % 11]
+        col.dtype = [d for d in range(0, 12) if d != col.dtype][a % 11]
     elif kind == "team_size":
         msg.team_size = 3 + (a * 104729) % (2**31 - 4)
     elif kind == "future_version":
@@ -192,9 +200,29 @@ def hostile(lv: Live, result, groups, kind: str, a: int, b: int, x: float, blob:
         if lv.kind == "learner":
             msg.policy_version = v
     elif kind in ("extreme_value", "nan"):
-        arr = np.frombuffer(col.data, dtype=np.float32).copy()
-        arr[a % arr.size] = np.float32(np.nan) if kind == "nan" else np.float32(np.sign(x or 1.0) * 3e38 * (0.01 + abs(x) % 1))
+        dt = _FLOAT_DTYPES[col.dtype]
+        arr = np.frombuffer(col.data, dtype=dt).copy()
+        arr[a % arr.size] = dt(np.nan) if kind == "nan" else dt(np.sign(x or 1.0) * 3e38 * (0.01 + abs(x) % 1))
         col.data = arr.tobytes()
+    elif kind == "lz4_bomb":  # a compressed tensor decoding far beyond its declared shape
+        col.data = lz4.block.compress(bytes((1 + a % 16) << 20), store_size=False)
+    elif kind == "lz4_garbage":  # a corrupt, truncated or trailing-junk LZ4 block
+        variant = a % 3
+        col.data = blob if variant == 0 else col.data[: max(1, len(col.data) // 2)] if variant == 1 else \
+            col.data + blob[:1] + b"x"
+    elif kind == "object_state":
+        if lv.kind == "learner":
+            variant = a % 3
+            if variant == 0:  # a perimeter index beyond the table's 64 points
+                roll = np.frombuffer(msg.rim_roll.data, dtype=np.uint8).copy()
+                roll[a % roll.size] = 64 + b % 192
+                msg.rim_roll.data = roll.tobytes()
+            elif variant == 1:  # the object token sent beside the state it is rebuilt from
+                msg.obs_object.CopyFrom(msg.obs_goal)
+            else:
+                msg.table = ["../../../etc/passwd", "nope", "square.yaml", ""][b % 4]
+        else:  # reset frames that disagree with the dones
+            msg.amp_reset_frames.shape[0] = msg.amp_reset_frames.shape[0] + 1 + b % 3
     elif kind == "unknown_field":
         return "Submit", msg.SerializeToString() + bytes([0xF8, 0x3E]) + bytes([a % 128]) + blob[:0]
     elif kind == "unregistered":

@@ -170,32 +170,35 @@ def test_bool_bytes_must_be_zero_or_one():
 def test_compressed_tensor_roundtrip_is_exact(dtype):
     a = (np.random.default_rng(0).standard_normal((3, 5, 7)) * 10).astype(dtype)
     t = roundtrip(ndarray_to_tensor(a, compress=True))
-    assert t.encoding == tensor_pb2.ENCODING_SHUFFLE_ZLIB
+    assert t.encoding == tensor_pb2.ENCODING_SHUFFLE_LZ4
     b = tensor_to_ndarray(t, "x", expected_dtype=np.dtype(dtype), expected_shape=(3, 5, 7))
     assert b.dtype == a.dtype and np.array_equal(a.view(np.uint8), b.view(np.uint8))
     empty = tensor_to_ndarray(roundtrip(ndarray_to_tensor(np.zeros((0, 4), dtype), compress=True)), "x")
     assert empty.shape == (0, 4)
 
 
-def test_compressed_tensor_must_inflate_to_exactly_its_shape():
-    import zlib
+def test_compressed_tensor_must_decode_to_exactly_its_shape():
+    import lz4.block
 
     def tensor(payload: bytes, shape) -> tensor_pb2.Tensor:
         return tensor_pb2.Tensor(dtype=tensor_pb2.DTYPE_FLOAT32, shape=list(shape), data=payload,
-                                 encoding=tensor_pb2.ENCODING_SHUFFLE_ZLIB)
+                                 encoding=tensor_pb2.ENCODING_SHUFFLE_LZ4)
 
-    bomb = zlib.compress(bytes(64 << 20), 9)  # 64 MiB of zeros in ~64 KiB
-    with pytest.raises(ChunkValidationError, match="exactly 16 bytes") as e:
-        tensor_to_ndarray(tensor(bomb, (4,)), "values")  # inflates no more than 16 bytes
+    def block(raw: bytes) -> bytes:
+        return lz4.block.compress(raw, store_size=False)
+
+    bomb = block(bytes(64 << 20))  # 64 MiB of zeros in ~256 KiB
+    with pytest.raises(ChunkValidationError, match="does not decode to 16 bytes") as e:
+        tensor_to_ndarray(tensor(bomb, (4,)), "values")  # decoded into 16 bytes at most
     assert e.value.field == "values"
-    with pytest.raises(ChunkValidationError, match="exactly"):
-        tensor_to_ndarray(tensor(zlib.compress(bytes(12)), (4,)), "values")  # short
-    with pytest.raises(ChunkValidationError, match="exactly"):
-        tensor_to_ndarray(tensor(zlib.compress(bytes(16)) + b"junk", (4,)), "values")  # trailing bytes
-    with pytest.raises(ChunkValidationError, match="corrupt"):
-        tensor_to_ndarray(tensor(b"not zlib at all", (4,)), "values")
+    with pytest.raises(ChunkValidationError, match="expected exactly 16"):
+        tensor_to_ndarray(tensor(block(bytes(12)), (4,)), "values")  # short
+    with pytest.raises(ChunkValidationError, match="does not decode"):
+        tensor_to_ndarray(tensor(block(bytes(16)) + b"junk", (4,)), "values")  # trailing bytes
+    with pytest.raises(ChunkValidationError, match="does not decode"):
+        tensor_to_ndarray(tensor(b"not lz4 at all", (4,)), "values")
     with pytest.raises(ChunkValidationError, match="unknown encoding"):
-        t = tensor(zlib.compress(bytes(16)), (4,))
+        t = tensor(block(bytes(16)), (4,))
         t.encoding = 7
         tensor_to_ndarray(t, "values")
 
