@@ -14,7 +14,8 @@ Wire. The bytes per agent-step of each stream: measured by the services' receive
 counters during the service run, and, per team size of `--team-sizes` (default the preset's),
 from one chunk collected by a sampler of that team size (`--wire-envs` environments,
 `--wire-horizon` steps, default spec 8's 32) and encoded as the actor encodes it, beside
-what its full columns / AMP windows would cost (the wire before issue #27). Last line:
+the same uncompressed and what its full columns / AMP windows would cost (the wire before
+issue #27). Last line:
 `wire: n=N learner X B, discriminator Y B per agent-step` for the largest team size.
 """
 
@@ -37,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", default="runs/bench_pipeline", help="run folder root")
     parser.add_argument("--team-sizes", type=team_sizes, default=None, metavar="N,N,...",
                         help="team sizes of the wire figures (default: the preset's)")
-    parser.add_argument("--wire-envs", type=positive_int, default=4, help="environments of each wire chunk (default 4)")
+    parser.add_argument("--wire-envs", type=positive_int, default=2, help="environments of each wire chunk (default 2)")
     parser.add_argument("--wire-horizon", type=positive_int, default=32, help="steps of each wire chunk (default 32)")
 
 
@@ -104,9 +105,10 @@ def _wire_figures(run, num_actors: int, seconds: float, iterations: int) -> dict
 
 
 def chunk_wire_bytes(cfg, team_size: int, num_envs: int, horizon: int) -> dict[str, float]:
-    """Bytes per agent-step of one sampled chunk of `team_size`: `learner` / `discriminator`
-    as the actor sends them, `learner_columns` / `discriminator_windows` with the full obs
-    columns and the AMP windows (the payload before issue #27)."""
+    """Bytes per agent-step of one sampled chunk of `team_size`, per stream: as the actor
+    sends it (`learner` / `discriminator`: object state / AMP frames, LZ4), the same
+    uncompressed (`*_raw`), and the payload before issue #27 (`*_before`: full obs columns /
+    AMP windows, raw)."""
     import dataclasses
 
     import numpy as np
@@ -121,11 +123,14 @@ def chunk_wire_bytes(cfg, team_size: int, num_envs: int, horizon: int) -> dict[s
     meta = ChunkMeta(actor_id="bench-0", env_group=f"n{team_size}/{chunk.table}")
     full = dataclasses.replace(chunk, **{name: None for name in OBJECT_STATE_COLUMNS})
     out = {"learner": chunk_to_proto(chunk, meta).ByteSize() / steps,
-           "learner_columns": chunk_to_proto(full, meta).ByteSize() / steps}
+           "learner_raw": chunk_to_proto(chunk, meta, compress=False).ByteSize() / steps,
+           "learner_before": chunk_to_proto(full, meta, compress=False).ByteSize() / steps,
+           "discriminator": 0.0, "discriminator_raw": 0.0, "discriminator_before": 0.0}
     if chunk.amp_windows is not None:
         out["discriminator"] = amp_to_proto(chunk, meta).ByteSize() / steps
-        out["discriminator_windows"] = (np.asarray(chunk.amp_windows, np.float32).nbytes
-                                        + np.asarray(chunk.np_dist_windows, np.float32).nbytes) / steps
+        out["discriminator_raw"] = amp_to_proto(chunk, meta, compress=False).ByteSize() / steps
+        out["discriminator_before"] = (np.asarray(chunk.amp_windows, np.float32).nbytes
+                                       + np.asarray(chunk.np_dist_windows, np.float32).nbytes) / steps
     return out
 
 
@@ -133,16 +138,17 @@ def print_wire_table(cfg, team_sizes: list[int], num_envs: int, horizon: int) ->
     import dataclasses
 
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, max_team_size=max(team_sizes)))
-    print(f"wire bytes per agent-step (one chunk per team size, E={num_envs}, T={horizon}; "
-          f"before = full obs columns / AMP windows)")
-    print(f"{'n':>3} {'learner':>9} {'(before)':>9} {'discriminator':>14} {'(before)':>9} {'total':>8}")
+    print(f"wire bytes per agent-step, one sampled chunk per team size (E={num_envs}, T={horizon}): "
+          "before = full obs columns / AMP windows; raw = object state / AMP frames; sent = raw + LZ4")
+    print(f"{'n':>3} {'learner before':>15} {'raw':>7} {'sent':>7} {'discr. before':>14} {'raw':>7} {'sent':>7} "
+          f"{'total sent':>11}")
     last = None
     for n in team_sizes:
         b = chunk_wire_bytes(cfg, n, num_envs, horizon)
-        disc, disc_before = b.get("discriminator", 0.0), b.get("discriminator_windows", 0.0)
-        print(f"{n:>3} {b['learner']:>9.1f} {b['learner_columns']:>9.1f} {disc:>14.1f} {disc_before:>9.1f} "
-              f"{b['learner'] + disc:>8.1f}")
-        last = (n, b["learner"], disc)
+        print(f"{n:>3} {b['learner_before']:>15.1f} {b['learner_raw']:>7.1f} {b['learner']:>7.1f} "
+              f"{b['discriminator_before']:>14.1f} {b['discriminator_raw']:>7.1f} {b['discriminator']:>7.1f} "
+              f"{b['learner'] + b['discriminator']:>11.1f}")
+        last = (n, b["learner"], b["discriminator"])
     print(f"wire: n={last[0]} learner {last[1]:.0f} B, discriminator {last[2]:.0f} B per agent-step")
 
 

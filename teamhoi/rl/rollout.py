@@ -347,7 +347,9 @@ class Sampler:
                 bootstrap_values=boot[a:b].reshape(g.num_envs, g.team_size).astype(np.float32),
                 amp_windows=stack["amp_windows"].astype(np.float32, copy=False) if self.use_amp else None,
                 np_dist_windows=stack["np_dist_windows"].astype(np.float32, copy=False) if self.use_amp else None,
-                **{name: stack[name] for name in OBJECT_STATE_COLUMNS if name in stack},
+                # (every step's, or none: a sampler resumed from a checkpoint written before
+                # AgentObs had the state sends its first chunk with the full columns)
+                **{name: stack[name] for name in OBJECT_STATE_COLUMNS if len(rec.get(name, ())) == T},
             ))
         metrics = {f"reward/{k}": v / max(term_count, 1) for k, v in term_sums.items()}
         metrics["time/sim_s"] = t_sim
