@@ -14,6 +14,11 @@ field, so the gRPC servers can answer INVALID_ARGUMENT with a useful message:
 - value range: with `ChunkSpec.bounds`, every float column lies in the range its
   `Column.bound` symbol names (docs/reliability.md "Poisoning guard").
 
+Lean forms (docs/services.md "wire format", teamhoi.rl.wire): a learner chunk carries the
+object state instead of `obs_object` / `obs_teammates` (rebuilt here, exactly), an AMP
+batch carries frames instead of windows (rebuilt here, exactly), and tensors may be
+byte-shuffled LZ4 blocks (`Tensor.encoding`), decoded into at most the checked size.
+
 Memory: nothing is allocated from a declared size before it is checked. The rank is
 compared before the shape list is read (a packed shape of millions of entries is refused
 by its length alone), shapes before byte counts, byte counts before any array is built.
@@ -94,10 +99,9 @@ def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
 
 
 def _tensor_bytes(t: tensor_pb2.Tensor, field_name: str, nbytes: int, itemsize: int) -> bytes:
-    """The element bytes of a Tensor, `nbytes` of them exactly (inflating at most that many)."""
+    """The element bytes of a Tensor whose shape says `nbytes` (RAW: length checked by the
+    caller; LZ4: decoded into at most that many, and exactly that many or refused)."""
     if t.encoding == tensor_pb2.ENCODING_RAW:
-        if len(t.data) != nbytes:
-            raise ChunkValidationError(field_name, f"{len(t.data)} data bytes; expected {nbytes}")
         return t.data
     if t.encoding != tensor_pb2.ENCODING_SHUFFLE_LZ4:
         raise ChunkValidationError(field_name, f"unknown encoding {t.encoding}; expected ENCODING_RAW (0) or "
@@ -393,8 +397,8 @@ class AmpWindows:
         return int(np.prod(self.amp_windows.shape[:3]))
 
 
-# AmpWindowBatch fields of the frames form (teamhoi.rl.wire): (tensor field, symbolic shape,
-# bound symbol) for the AMP frames and the d_np frames; K = resets inside the chunk.
+# AmpWindowBatch fields of the frames form (teamhoi.rl.wire): (tensor field, symbolic shape)
+# of the AMP frames and of the d_np frames; K = resets inside the chunk, H = 4 older frames.
 _AMP_FRAME_FIELDS = {
     "amp": (("amp_frames", ("T", "E", "n", "D")), ("amp_history", ("E", "n", "H", "D")),
             ("amp_reset_frames", ("K", "n", "D"))),
