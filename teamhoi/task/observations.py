@@ -136,8 +136,8 @@ def object_state(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndar
     # reproduce (`out_task_obs[..., 195:201]`), leave them unrotated; we follow the vectors.
     hidx, _ = geo.nearest_perimeter_index_3d(hands.reshape(e, n * 2, 3), rim)
     hand_vec = hands - geo.gather_points(rim, hidx).reshape(e, n, 2, 3)
-    return ObjectState(table_pos=table_pos.copy(), root_pos=root.copy(), yaw=_heading_yaw(root_quat), roll_start=near,
-                       hand_vectors=hand_vec.reshape(e, n, 6).astype(np.float32))
+    return ObjectState(table_pos=table_pos.copy(), root_pos=root.copy(), yaw=_heading_yaw(root_quat),
+                       roll_start=near, hand_vectors=hand_vec.reshape(e, n, 6).astype(np.float32))
 
 
 def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarray:
