@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from teamhoi.constants import BODY_KINDS, STAGES
+
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -61,8 +63,7 @@ def _f(default: Any = dataclasses.MISSING, *, help: str, min: float | None = Non
 
 # --------------------------------------------------------------------------- sections
 
-BODIES = ("humanoid", "mover")
-STAGES = ("stage1", "stage2", "finetune")
+BODIES = BODY_KINDS  # the registry teamhoi.sim.bodies checks that it holds these
 DEFAULT_TABLES = ("square", "rectangle", "round")
 
 
@@ -101,11 +102,6 @@ class EnvGroupsConfig:
                                                  "[pos, vel, face_ang, form, hand, contact, lift, transport, "
                                                  "align, putdown]; a zero weight's term is not computed; null = "
                                                  "the stage's weights (spec 5 / 9)")
-    still_weight: float = _f(0.0, min=0.0, max=100.0,
-                             help="weight of r_still = exp(-2 |v_xy|) inside the walking gap band, added to the "
-                                  "task reward; NOT part of spec 5 (0 = the spec): the mover preset's stand-in "
-                                  "for the style reward that keeps a humanoid still once in place "
-                                  "(teamhoi.task.rewards.r_still)")
     stagger_episodes: bool = _f(True,
                                 help="start each environment's FIRST episode at a random step of its length, "
                                      "so resets spread over time (IsaacGym practice); otherwise every "
@@ -130,10 +126,6 @@ class EnvGroupsConfig:
                                   help="apply fall_grace_steps to the table-height test too (table centre below "
                                        "0.70 m / above 1.30 m); false = the reference, which tests the table from "
                                        "the first step")
-    spawn_radius: list[float] = _f(factory=lambda: [8.0, 8.0], item_min=0.0, item_max=100.0,
-                                   help="TRAINING spawn distance from the table centre [lo, hi] in m, each "
-                                        "agent's uniform in it; [8, 8] = spec 3's circle. Nearer spawns are a "
-                                        "curriculum choice; evaluation always spawns on spec 3's 8 m circle")
 
 
 @dataclass
@@ -149,11 +141,6 @@ class PPOConfig:
              "its last reward (partial-episode bootstrapping, Pardo et al. 2018, 'Time limits in RL'); true = "
              "spec 8 / the reference (next value x (1 - terminated)); false: the return ends there as after a fall")
     clip: float = _f(0.2, min=0.0, max=1.0, help="PPO ratio clip epsilon (spec 8: 0.2)")
-    clip_final: float | None = _f(
-        None, min=1e-6, max=1.0,
-        help="null (spec 8): the clip epsilon stays `clip`. A number: it moves linearly from `clip` to "
-             "this value over the run (the learning-rate schedule's progress), as PPO's original Atari "
-             "setting anneals it with the learning rate")
     epochs: int = _f(6, min=1, max=100, help="passes over each iteration's samples (spec 8: 6)")
     minibatch_size: int = _f(16384, min=1, max=1 << 22,
                              help="size of one gradient step's minibatch in `minibatch_unit`s (spec 8: 16384 "
@@ -171,12 +158,6 @@ class PPOConfig:
                                           "`bench mover-formation`)")
     learning_rate_final: float = _f(0.1, min=0.0, max=1.0,
                                     help="end of the linear schedule as a fraction of learning_rate")
-    log_std_final: float | None = _f(
-        None, min=-20.0, max=2.0,
-        help="null (spec 7): the actor's log-std stays network.log_std. A number: it moves linearly from "
-             "network.log_std to this value over the run (the learning-rate schedule's progress), set "
-             "after each update so every batch is collected and updated with one std; it travels with "
-             "the weights (state key action_log_std)")
     max_grad_norm: float = _f(0.0, min=0.0, max=1e6,
                               help="gradient-norm clip of the PPO step; 0 = none (spec 8 / the reference: grad_norm "
                                    "1.0 with truncate_grads False, never applied)")
@@ -202,22 +183,12 @@ class PPOConfig:
     style_reward_weight: float = _f(0.5, min=0.0, max=1.0,
                                     help="weight of r_style in the combined reward (spec 5: 0.5); "
                                          "unused for the mover body, which has no AMP")
-    spread_shaping: float = _f(
-        0.0, min=0.0, max=100.0,
-        help="weight k of potential-based shaping (Ng, Harada & Russell 1999; not in the spec) added to "
-             "the PPO reward only: k (gamma Phi(s') - Phi(s)) with Phi the angular-spread potential "
-             "(teamhoi.task.rewards.spread_potential, the exponent of r_ang; 0 after a fall). It leaves "
-             "the optimal policy unchanged but gives a badly spread team a direction where r_ang and "
-             "r_cov are flat at 0 (a pair less than ~100 degrees apart). 0 (spec 5): off; logged as "
-             "reward/spread_shaping, never part of reward/task")
     team_noise_correlation: float = _f(
         0.0, min=0.0, max=1.0,
         help="correlation rho of the exploration noise between the agents of one environment: "
              "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
              "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
-             "noise; > 0 makes agents facing the table turn round it together (see "
-             "teamhoi.rl.rollout.team_correlated_noise; 0.5 was no better on the mover benchmark, "
-             "docs/results/README.md)")
+             "noise; > 0 makes agents facing the table turn round it together (teamhoi.rl.exploration)")
     team_noise_frame: str = _f(
         "heading", choices=("heading", "table"),
         help="frame of the team component of the correlated noise: 'heading' (every action dim in each "
@@ -504,16 +475,6 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if e.agents_per_group is None:
             raise ConfigError("envs.team_size_share: needs envs.agents_per_group (it scales agents per team "
                               "size); allowed: null, or set agents_per_group")
-    if len(e.spawn_radius) != 2 or e.spawn_radius[0] > e.spawn_radius[1]:
-        raise ConfigError(f"envs.spawn_radius: {e.spawn_radius} must be [lo, hi] with lo <= hi (m)")
-    from teamhoi.task.env import MIN_SPAWN_CLEARANCE, table_circumradius  # numpy + mujoco only
-    from teamhoi.sim.tables import load_table
-
-    for t in e.tables:
-        nearest = table_circumradius(load_table(t)) + MIN_SPAWN_CLEARANCE
-        if e.spawn_radius[0] < nearest:
-            raise ConfigError(f"envs.spawn_radius: lo {e.spawn_radius[0]} m is too near table {t!r}; allowed "
-                              f"range [{nearest:.2f}, 100] (circumradius + {MIN_SPAWN_CLEARANCE} m)")
     if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
         raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
                           f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")
@@ -571,8 +532,27 @@ def _valid_keys() -> list[str]:
     return keys
 
 
+# Fields retired in issue 25 (experiments no preset used), with the value at which each was
+# a no-op. A run's saved config.yaml from before may still carry them: at that value they are
+# skipped (logged); any other value, and any `--set` of them, is an error naming the valid keys.
+RETIRED_KEYS: dict[str, Any] = {
+    "envs.still_weight": 0.0,
+    "envs.spawn_radius": [8.0, 8.0],
+    "ppo.clip_final": None,
+    "ppo.log_std_final": None,
+    "ppo.spread_shaping": 0.0,
+}
+
+
+def _retired_error(key: str) -> ConfigError:
+    return ConfigError(f"config key {key!r} was retired (no preset used it; spec value "
+                       f"{RETIRED_KEYS[key]!r}); valid keys: " + ", ".join(_valid_keys()))
+
+
 def _resolve_key(cfg: TrainConfig, key: str):
     """(object holding the field, field name, dotted path) for an override key."""
+    if key.strip() in RETIRED_KEYS:
+        raise _retired_error(key.strip())
     parts = key.strip().split(".")
     if len(parts) == 1:
         parts = ["train", parts[0]]
@@ -649,6 +629,9 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
             if not isinstance(value, dict):
                 raise ConfigError(f"{key}: expected a mapping of fields, got {value!r}")
             for sub, v in value.items():
+                if f"{key}.{sub}" in RETIRED_KEYS and v == RETIRED_KEYS[f"{key}.{sub}"]:
+                    log.info("%s: retired key %s.%s at its no-op value %r skipped", source or "config", key, sub, v)
+                    continue
                 obj, name, path = _resolve_key(cfg, f"{key}.{sub}")
                 setattr(obj, name, _coerce_yaml(path, v, _field_type(type(obj), name)))
         else:
@@ -709,8 +692,7 @@ def preset_smoke() -> TrainConfig:
     Exercises every path of the full trainer (AMP on, both discriminators, checkpoints) in
     seconds; its numbers mean nothing.
     """
-    # One torch thread: on a shared CPU box two threads per process spin against each other
-    # (a 10x slower discriminator step measured at load 12 on 2 cores).
+    # One torch thread: on a shared CPU box two threads per process spin against each other.
     cfg = TrainConfig(preset="smoke", iterations=3, checkpoint_interval=2, output_dir="runs/smoke", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="humanoid", stage="stage1", team_sizes=[1, 2], tables=["square"],
                                envs_per_group=2, episode_length=64)
@@ -733,89 +715,41 @@ MOVER_FORMATION_WEIGHTS = (0.2, 0.4, 0.2, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 def preset_mover_formation() -> TrainConfig:
     """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
 
-    Team sizes 2..6 on the three default tables (zero-shot eval at 8). Rewards: the stage-1
-    weights of walking (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and formation, r_form
-    at 1.2 (twice stage 1's 0.6); hand / contact / lift are off (weight 0: not computed), so
-    the only thing that distinguishes places around the table is the formation. Choices,
-    each made for a 20-minute budget on 2 CPU cores instead of days on a GPU (measured in
-    docs/results/README.md):
+    Team sizes 2..6 on the three default tables, zero-shot evaluation at 8. Sized for a
+    20-minute budget on 2 CPU cores (the humanoid presets assume days on a GPU), and aimed at
+    the one thing the benchmark scores, the formation. Each choice below says what it is and
+    why; what each was measured against is in docs/results/README.md ("mover-formation design
+    choices"), the figures of the preset itself in its benchmark table.
 
-    - r_form weight 1.2: at 0.6 two agents stayed at opposite corners of box tables (n = 2
-      reached 0.72 of best). For n = 2 every opposite pair is a strict local maximum for a
-      single agent's move (only both moving together climbs), so the formation's learning
-      signal is weak next to the walking terms'; doubling it raised n = 2 from 0.65-0.72 to
-      0.68-0.90 of best (mean 0.78, six runs) but widened n = 3's spread (0.63-0.97);
-    - learning rate 2e-4 (not the humanoid's 2e-5, spec 8): 2e-5 is tuned for a 28-DoF
-      body, minibatches of 16k and days of updates; the mover has 4 action dims and ~200
-      updates in the budget. 3e-4 collapsed once mid-run with the larger r_form weight
-      (3..4 agents fell from 0.8 to 0.6 of best and had not recovered at 20 minutes);
-    - every observation part normalised (the spec-4 default normalises only the humanoid's
-      proprioception; the object / teammate parts are metres up to ~9 and dominate the
-      mover's input);
-    - a small transformer (token 32, 2 layers S C, MLPs 64 / 128): the update is the cost
-      per sample on a CPU, and the task needs little capacity;
-    - log-std -1.0 (std 0.37 of a velocity command in [-1, 1]; the humanoid's -2.9 is for PD
-      targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 2048-sample
-      minibatches;
-    - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]
-      (ceil(round(32 s) / n) environments: pairs get twice the samples of three or four
-      agents, five and six agents 0.7 / 0.5; 16 512 agent samples per iteration). With equal
-      shares pairs were the weakest size in most failing runs (stuck wherever they arrived);
-      over six sessions the share passed 17 of 26 runs (mean min trained 0.859) against 3 of 11 (0.821);
-    - the facing term sqrt(r_face r_ang) kept at stage 1's 0.2, although in about half of the
-      runs the movers back up to the table and stand with their backs to it (r_face ~0.01):
-      those runs pass as often as the facing ones. At 0 the formation learnt more slowly and
-      two seeds ended at 0.747 / 0.565; a walking-forward prior that kept them facing slowed
-      it too (0.661 / 0.799); at 0.4 one of two seeds passed, at 0.6 three of five;
-    - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
-      collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
-      0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
-      found at 3-4 M steps drifted away by 8 M); docs/results/README.md;
-    - a mirror-symmetric actor and critic (`network.mirror_symmetry`, teamhoi.nn.mirror; not
-      in the spec): without it trained teams kept turning round the table the same way
-      wherever they stood, so where they stopped was chance. Four seeds: min trained
-      0.826 / 0.747 / 0.737 / 0.877 (3..6 agents 0.78-0.99) against 0.58-0.87 before, at
-      ~40% fewer samples (every forward sees the reflected batch too);
-    - time-limit truncations bootstrapped (`ppo.bootstrap_truncated`; spec 8 is silent):
-      with the return cut at the 240-step limit the critic, which cannot see the time, was
-      asked for values from 1 to ~60 steps of reward in the same state, and a pair stood
-      still wherever it arrived although a push towards the edge midpoints would have
-      raised it from 0.81 to 1.0 of best. Two agents went
-      from 0.747 / 0.737 to 0.934 / 0.894 (seeds 1 / 2). With both, min trained over seeds
-      0..3 is 0.700 / 0.905 / 0.660 / 0.826: three to five agents slide late on some seeds;
-    - the learning rate annealed linearly to 2e-5 over the budget and the weights averaged
-      over iterations (`ppo.policy_average_decay` 0.95, about the last 20 iterations; the
-      average is what is evaluated): against the late slide. Seeds 0..5: min trained
-      0.812 / 0.917 / 0.888 / 0.735 / 0.902 / 0.830 (three to six agents 0.81-0.996; the
-      pairs of seeds 3 and 5 stand wherever they arrive). The average alone (constant rate)
-      gave 0.742 / 0.726 on seeds 0 / 2, the last iterate of those runs 0.679 / 0.561;
-    - the best snapshot of the run kept (`select_best_window` 20, teamhoi.train.selection; not
-      in the spec): judged on the training episodes of the last 20 iterations only, by the
-      benchmark's criterion (min over team sizes of the mean over tables of end-of-episode
-      r_form / best). On a fast box (~145 iterations) three to five agents of some seeds
-      peak at iterations 60-95 and slide afterwards (r_ang falls: they bunch), with the clip
-      annealed to 0.05 too (per-iteration KL 0.0003-0.0007 while sliding), so the product of
-      the run is its best snapshot. Seeds 0..4: min trained 0.864 / 0.895 / 0.886 / 0.748 /
-      0.888 (4 of 5 pass) against 0.745 / 0.867 / 0.842 / 0.677 / 0.894 for the same runs'
-      final averages (2 of 5). It cannot help a run that never got there: seed 3's pairs
-      stood at 0.68 of best from iteration 30 on.
-    - no spread shaping (`ppo.spread_shaping` stays 0): on a slow box (66-93 iterations)
-      k = 2 against the preset on the same seeds gave 0.892 / 0.787 / 0.872 / 0.806 against
-      0.866 / 0.793 / 0.875 / 0.866 (seeds 1 / 3 / 0 / 2), which is within seed noise. Pairs
-      ended opposite either way, and what failed was their turn onto the edge midpoints.
-    - pairs explore with team-correlated noise in the table frame (`ppo.team_noise_correlation`
-      0.8, `team_noise_frame` 'table', `team_noise_team_sizes` [2]; not in the spec): a pair
-      standing opposite only climbs by turning round the table together (r_cov takes the min
-      over the table's axes, so one agent moving alone loses), and with independent noise the
-      two agents' tangential pushes cancel on average. One draw of the team component now moves
-      both agents round the table the same way whichever way each faces; every agent's marginal
-      noise is unchanged. Two threads, ~165-195 iterations: seeds 3 / 1 / 2 / 0 / 4 / 5 min
-      trained 0.880 / 0.902 / 0.874 / 0.896 / 0.894 / 0.881 (pairs 0.880 / 0.902 / 0.878 /
-      0.896 / 0.894 / 0.898; on seed 3 all 16 square pairs on edge midpoints) against the
-      preset's 0.778 on seed 3 (pairs at arbitrary angles, their end-of-episode r_form in
-      training 0.47-0.53 against 0.68). In each agent's heading frame the same noise
-      (rho 0.8, pairs) was neutral (seeds 3 / 5: 0.881 / 0.865 against 0.883 / 0.888): a shared
-      sideways push turns a pair the same way only if both face the table the same way.
+    - rewards: stage 1's walking terms (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and r_form
+      at 1.2, twice stage 1's 0.6: for a pair every opposite placement is a local maximum for
+      one agent's move, so the formation's signal is weak next to the walking terms'. Hand /
+      contact / lift are off (weight 0: not computed), so only the formation distinguishes
+      places round the table;
+    - learning rate 2e-4 (not spec 8's 2e-5, tuned for a 28-DoF body and days of updates: the
+      mover has 4 action dims and ~200 updates in the budget), annealed linearly to 2e-5, and
+      the weights averaged over iterations (`ppo.policy_average_decay` 0.95, about the last 20):
+      both against a late drift away from a formation found earlier;
+    - the best snapshot of the run kept (`select_best_window` 20, teamhoi.train.selection): the
+      run's product is its best window of training episodes, not its last iterate;
+    - every observation part normalised (spec 4 normalises the humanoid's proprioception and the
+      table; the teammate parts, metres up to ~9, would dominate the mover's input);
+    - a small transformer (token 32, 2 layers, MLPs 64 / 128): on a CPU the update is the cost
+      per sample, and the task needs little capacity; log-std -1.0 (the humanoid's -2.9 is for
+      PD targets, the mover's actions are velocity commands); 240-step episodes (walk 7-8 m,
+      then spread); minibatches of 2048 agent samples, 4 epochs;
+    - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]:
+      pairs, the hardest size, get twice the samples of three or four agents;
+    - a mirror-symmetric actor and critic (`network.mirror_symmetry`, teamhoi.nn.mirror; not in
+      the spec): without it trained teams turned round the table one way wherever they stood;
+    - time-limit truncations bootstrapped (`ppo.bootstrap_truncated`): the critic cannot see the
+      time, so a return cut at the limit asks it for different values in the same state;
+    - pairs explore with noise correlated between teammates in the table frame
+      (`ppo.team_noise_correlation` 0.8, `team_noise_frame` 'table', `team_noise_team_sizes` [2];
+      teamhoi.rl.exploration; not in the spec): a pair standing opposite climbs only by turning
+      round the table together, and independent tangential pushes cancel on average;
+    - fall grace of 2 steps applied to the table-height test too: the settings the benchmark was
+      tuned with (the paper recipe's, spec 3, are 1 and false).
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
@@ -834,8 +768,7 @@ def preset_mover_formation() -> TrainConfig:
                                 head_hidden=[128, 128], log_std=-1.0, max_team_size=8,
                                 obs_norm_parts=["proprio", "object", "goal", "teammates"], mirror_symmetry=True,
                                 teammate_padding="mask", tokenizer_final_relu=False, init="torch")
-    # The mover's benchmark was tuned with these; the paper recipe's values (spec 3 / 8) are
-    # not what `teamhoi bench mover-formation` measured, so it keeps them.
+    # The benchmark was tuned with these, not with the paper recipe's (spec 3).
     cfg.envs.fall_grace_steps = 2
     cfg.envs.grace_table_height = True
     return cfg

@@ -75,7 +75,7 @@ def _task_reward_weight_sum(cfg) -> float:
         weights = RewardWeights(*cfg.envs.reward_weights)
     else:
         weights = RewardWeights.for_stage(cfg.envs.stage)
-    return weights.total + float(cfg.envs.still_weight or 0.0)
+    return weights.total
 
 
 def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits) -> dict[str, tuple[float, float]]:
@@ -87,16 +87,14 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits) -> d
     ppo = cfg.ppo
     task = 2.0 * _task_reward_weight_sum(cfg) + 1.0
     style = -math.log(STYLE_PROB_FLOOR) * float(cfg.amp.style_reward_scale) * 1.01 + 1e-3
-    shaping = 2.0 * float(ppo.spread_shaping) * (1.0 + float(ppo.gamma))
-    per_step = ppo.task_reward_weight * task + ppo.style_reward_weight * style + shaping
+    per_step = ppo.task_reward_weight * task + ppo.style_reward_weight * style
     value = per_step / max(1.0 - float(ppo.gamma), 1e-3) + 1.0
     reward = per_step + float(ppo.gamma) * value
-    # Gaussian log-density of A dimensions with a fixed (or scheduled) log-std (spec 7): at most
-    # the peak -A (log_std + log(2 pi)/2); below, -A/2 z^2 with |z| <= 10 (a 10-sigma sample
-    # in every dimension is already impossible).
-    stds = [float(log_std)] + ([float(ppo.log_std_final)] if getattr(ppo, "log_std_final", None) is not None else [])
-    peak = max(-action_dim * (s + 0.5 * math.log(2 * math.pi)) for s in stds)
-    floor = min(-action_dim * (s + 0.5 * math.log(2 * math.pi)) for s in stds) - 0.5 * action_dim * 100.0
+    # Gaussian log-density of A dimensions with the fixed log-std (spec 7): at most the peak
+    # -A (log_std + log(2 pi)/2); below, -A/2 z^2 with |z| <= 10 (a 10-sigma sample in every
+    # dimension is already impossible).
+    peak = -action_dim * (float(log_std) + 0.5 * math.log(2 * math.pi))
+    floor = peak - 0.5 * action_dim * 100.0
     obs = float(limits.max_abs_observation)
     return {
         "obs": (-obs, obs),

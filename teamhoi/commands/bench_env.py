@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
+from teamhoi.constants import BODY_KINDS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=positive_int, default=30, help="control steps per timed run (default 30)")
     parser.add_argument("--repeats", type=positive_int, default=3, help="alternating raw/env repeats; medians reported")
     parser.add_argument("--table", default="round", help="table name (assets/tables), default round")
-    parser.add_argument("--body", default="humanoid", choices=["humanoid", "mover"], help="agent body (default humanoid)")
+    parser.add_argument("--body", default="humanoid", choices=list(BODY_KINDS), help="agent body (default humanoid)")
     parser.add_argument("--stage", default="stage2", choices=["stage1", "stage2", "finetune"])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="print a cProfile summary of the env step for the largest n")

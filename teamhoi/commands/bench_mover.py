@@ -75,11 +75,7 @@ def best_achievable(table: str, team_size: int) -> float:
 def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, deterministic: bool = True) -> list[dict]:
     from teamhoi.rl.rollout import Sampler
 
-    from teamhoi.task.env import SPAWN_RADIUS
-
-    # Spec 3 spawns (8 m circle) whatever the training curriculum used (envs.spawn_radius).
-    sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed,
-                      spawn_radius=(SPAWN_RADIUS, SPAWN_RADIUS))
+    sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed)  # spec 3 spawns
     sampler.set_policy(policy_state, 0)
     return sampler.evaluate_episodes(deterministic=deterministic)
 

@@ -30,10 +30,10 @@ import time
 from dataclasses import asdict
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
+from teamhoi.constants import BODY_KINDS, STAGES
 
 log = logging.getLogger(__name__)
 
-STAGES = ("stage1", "stage2", "finetune")
 DEFAULT_TABLES = ["square", "rectangle", "round"]
 DEFAULT_TEAM_SIZES = [2, 4, 8]
 
@@ -87,7 +87,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray-address", default=None,
                         help="join a running Ray cluster ('auto' or HOST:PORT; default: start a local Ray with one "
                              "CPU per worker); its nodes must read the checkpoint paths")
-    parser.add_argument("--body", choices=["humanoid", "mover"], default=None,
+    parser.add_argument("--body", choices=list(BODY_KINDS), default=None,
                         help="agent body (default: the checkpoint's; humanoid for --random-policy)")
     parser.add_argument("--stage", choices=list(STAGES), default=None,
                         help="environment stage (goal multiplier, reward weights; default: the checkpoint's, "

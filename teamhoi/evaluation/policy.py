@@ -16,9 +16,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from teamhoi.constants import goal_multiplier
+
 log = logging.getLogger(__name__)
 
-STAGES = ("stage1", "stage2", "finetune")
 
 
 class EvalPolicy(Protocol):
@@ -143,7 +144,7 @@ class CheckpointPolicy:
         self.stage = str(envs.get("stage", "finetune"))
         self.body = str(envs.get("body", "humanoid"))
         # The goal multiplier is a stage setting, not saved with the weights (spec 4.3 / 9).
-        self.model.goal_multiplier = 0.0 if self.stage == "stage1" else 1.0
+        self.model.goal_multiplier = goal_multiplier(self.stage)
         # CooHOI* checkpoints need the CooHOI* observations (designated point first); the run
         # config says so once it carries envs.task_variant, else the architecture implies it.
         self.task_variant = str(envs.get("task_variant", "coohoi_star" if self.net_cfg.architecture == "coohoi_star"

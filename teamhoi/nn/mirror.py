@@ -43,7 +43,7 @@ import torch
 from torch import nn
 
 from teamhoi.task.geometry import NUM_PERIMETER_POINTS
-from teamhoi.task.observations import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM
+from teamhoi.constants import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM
 
 MIRROR_BODIES: tuple[str, ...] = ("none", "mover")
 

@@ -18,11 +18,10 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from teamhoi.constants import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM
+
 TOKEN_DIM = 64
 TOKENIZER_HIDDEN: tuple[int, ...] = (256, 128)  # spec 7
-OBJECT_DIM = 201  # spec 4: centre (3) + 64 perimeter points (192) + hand vectors (6)
-GOAL_DIM = 3
-TEAMMATE_DIM = 9  # spec 4: angle (1) + relative xy (2) + relative heading 6D (6)
 
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool = False) -> nn.Sequential:

@@ -12,8 +12,7 @@ Order of one update (`PPOLearner.update(chunks)`):
 5. `epochs` passes of shuffled minibatches of the loss below;
 6. fold this update's raw observations into the observation normaliser. This happens AFTER
    the epochs so the first minibatch's probability ratio is exactly 1 (the samplers used the
-   same normaliser), i.e. the clipped objective sees only the parameter change; the
-   scheduled log-std (`log_std_final`, off by default) is set here too, for the same reason;
+   same normaliser), i.e. the clipped objective sees only the parameter change;
 7. policy_version += 1.
 
 Loss per minibatch (spec 8):
@@ -38,6 +37,7 @@ import torch
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, PolicyInput, concat_inputs, flatten_agent_obs
 from teamhoi.rl.advantages import ADVANTAGE_NORMS, compute_gae, group_mean_std, normalize_advantages
 from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.schedule import SCHEDULE_KINDS, Schedule
 
 log = logging.getLogger(__name__)
 
@@ -74,11 +74,9 @@ class PPOConfig:
     # reference's value_mean_std is fed the sampled values, then the returns).
     value_norm_update: str = "returns"
     learning_rate: float = 2e-5
-    learning_rate_schedule: str = "constant"  # constant (spec 8) | linear
+    learning_rate_schedule: str = "constant"  # constant (spec 8) | linear (teamhoi.rl.schedule)
     learning_rate_final: float = 0.1  # linear: the end value as a fraction of learning_rate
     adam_eps: float = 1e-8
-    log_std_final: float | None = None  # None: fixed log-std (spec 7); else linear schedule to it
-    clip_final: float | None = None  # None: constant clip (spec 8); else linear from clip to it
     max_grad_norm: float = 1.0  # 0 disables clipping
     policy_average_decay: float = 0.0  # EMA of the weights for evaluation; 0 = off
     critic_coef: float = 5.0
@@ -112,10 +110,6 @@ class PPOConfig:
                              f"got {self.learning_rate_schedule!r}")
         if not 0.0 <= self.learning_rate_final <= 1.0:
             raise ValueError(f"PPOConfig.learning_rate_final must lie in [0, 1], got {self.learning_rate_final}")
-        if self.clip_final is not None and not 0.0 < float(self.clip_final) <= 1.0:
-            raise ValueError(f"PPOConfig.clip_final must be None or lie in (0, 1], got {self.clip_final}")
-        if self.log_std_final is not None and not -20.0 <= float(self.log_std_final) <= 2.0:
-            raise ValueError(f"PPOConfig.log_std_final must be None or lie in [-20, 2], got {self.log_std_final}")
         if not 0.0 <= self.policy_average_decay < 1.0:
             raise ValueError(f"PPOConfig.policy_average_decay must lie in [0, 1), got {self.policy_average_decay}")
         if self.max_grad_norm < 0 or self.critic_coef < 0 or self.bounds_loss_coef < 0:
@@ -140,41 +134,20 @@ class PPOConfig:
         return cls(**kw)
 
 
-LR_SCHEDULES = ("constant", "linear")
+LR_SCHEDULES = SCHEDULE_KINDS
 MINIBATCH_UNITS = ("agent_samples", "env_rows")
 VALUE_NORM_UPDATES = ("returns", "values_and_returns")
 
 
+def learning_rate_schedule(cfg: "PPOConfig") -> Schedule:
+    """The learning rate over the run (`Schedule`): constant (spec 8), or linear down to
+    learning_rate * learning_rate_final at the end of the run."""
+    return Schedule(float(cfg.learning_rate), cfg.learning_rate_schedule, float(cfg.learning_rate_final))
+
+
 def scheduled_learning_rate(cfg: "PPOConfig", progress: float) -> float:
-    """Learning rate at `progress` in [0, 1] of the run (clamped). 'constant' is spec 8's;
-    'linear' anneals to learning_rate * learning_rate_final at progress 1 (the annealing of
-    PPO's original Atari / MuJoCo setups), meant to keep late updates from drifting off a
-    formation found earlier; on the mover benchmark it did not stop that drift (measured,
-    docs/results/README.md)."""
-    if cfg.learning_rate_schedule == "constant":
-        return float(cfg.learning_rate)
-    p = min(max(float(progress), 0.0), 1.0)
-    return float(cfg.learning_rate) * (1.0 - p * (1.0 - float(cfg.learning_rate_final)))
-
-
-def scheduled_clip(cfg: "PPOConfig", progress: float) -> float:
-    """PPO's clip epsilon at `progress` in [0, 1] (clamped): `cfg.clip` when `clip_final` is
-    None (spec 8), else linear from `clip` to `clip_final`. Annealing the clip with the
-    learning rate is PPO's original Atari setting (Schulman et al. 2017, Table 5: epsilon =
-    0.1 alpha, alpha annealed from 1 to 0): late updates move the policy less."""
-    if cfg.clip_final is None:
-        return float(cfg.clip)
-    p = min(max(float(progress), 0.0), 1.0)
-    return float(cfg.clip) + p * (float(cfg.clip_final) - float(cfg.clip))
-
-
-def scheduled_log_std(initial: float, final: float | None, progress: float) -> float:
-    """The actor's log-std at `progress` in [0, 1] (clamped): `initial` when `final` is None
-    (spec 7's fixed std), else linear from `initial` to `final`."""
-    if final is None:
-        return float(initial)
-    p = min(max(float(progress), 0.0), 1.0)
-    return float(initial) + p * (float(final) - float(initial))
+    """Learning rate at `progress` in [0, 1] of the run (clamped), see `learning_rate_schedule`."""
+    return learning_rate_schedule(cfg).at(progress)
 
 
 # ---------------------------------------------------------------------------------------
@@ -265,7 +238,7 @@ def ppo_loss(
 ) -> PPOLosses:
     """The full minibatch loss of spec 8 (see the module docstring); `weights`: behaviour
     correction of stale samples (decoupled objective), None for on-policy batches; `clip`:
-    the scheduled clip epsilon (`scheduled_clip`), None for `cfg.clip`."""
+    the clip epsilon, None for `cfg.clip`."""
     eps = cfg.clip if clip is None else float(clip)
     pol = clipped_surrogate_loss(log_probs, old_log_probs, advantages, eps, weights)
     val = value_loss(values_normalized, returns_normalized)
@@ -446,8 +419,9 @@ class PPOLearner:
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
         self.policy_version = 0
-        self.progress = 0.0  # of the run, as last given to set_progress (log-std, clip schedules)
-        self.clip = float(cfg.clip)  # the clip epsilon of the last update (scheduled_clip)
+        self.progress = 0.0  # of the run, as last given to set_progress
+        self.learning_rate = learning_rate_schedule(self.cfg)
+        self.clip = float(self.cfg.clip)  # the clip epsilon of the updates (spec 8: constant)
         # Polyak average of the iterates (PPOConfig.policy_average_decay): None until the
         # first update, then an EMA of every floating tensor of model.state_dict().
         self.average: dict[str, torch.Tensor] | None = None
@@ -455,8 +429,8 @@ class PPOLearner:
     # -- schedule ------------------------------------------------------------------------
     def set_progress(self, progress: float) -> float:
         """Set the optimiser's learning rate for `progress` in [0, 1] of the run (see
-        `scheduled_learning_rate`); returns it. A no-op for the constant schedule."""
-        lr = scheduled_learning_rate(self.cfg, progress)
+        `learning_rate_schedule`); returns it. A no-op for the constant schedule."""
+        lr = self.learning_rate.at(progress)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.progress = float(progress)
@@ -490,8 +464,7 @@ class PPOLearner:
 
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
         num_mb = max(1, math.ceil((batch.num_rows if by_rows else N) / cfg.minibatch_size))
-        clip = scheduled_clip(cfg, self.progress)
-        self.clip = clip
+        clip = self.clip
         # Accumulated on the device: no host synchronisation per minibatch.
         sums = {k: torch.zeros((), device=self.device) for k in ("policy", "value", "bounds", "total", "kl", "clipfrac", "grad")}
         steps = 0
@@ -521,10 +494,6 @@ class PPOLearner:
                 steps += 1
 
         model.update_obs_normalizer(batch.obs)
-        if cfg.log_std_final is not None:
-            # Like the observation normaliser, the std changes only AFTER the epochs: the next
-            # batch is collected and then updated with it, so the first ratio is again exactly 1.
-            model.set_log_std(scheduled_log_std(self.net_cfg.log_std, cfg.log_std_final, self.progress))
         self.policy_version += 1
         self._update_average()
         if self.device.type == "cuda":
@@ -564,8 +533,8 @@ class PPOLearner:
         2021 ("Batch size-invariance for policy optimization", eq. 2): the trust region is
         centred on the CURRENT policy (proximal log-probs recomputed here, no grad), and the
         sample is weighted by pi_prox / pi_behaviour, truncated at STALE_WEIGHT_MAX. Clipping
-        against the behaviour policy instead made clip fractions oscillate up to 0.7 with
-        max_policy_lag 1 on the mover preset (measured; on-policy runs stay below 0.12)."""
+        against the behaviour policy instead let the clip fraction oscillate with lagged
+        samples (docs/results/README.md, mover-formation design choices)."""
         pv = batch.policy_versions
         if pv is None:
             return batch.old_log_probs, None, 0.0

@@ -12,15 +12,21 @@ evaluated in ONE batched forward pass (teammate tokens padded to the largest tea
 batch with a key-padding mask, or zero-padded to `network.max_team_size` in "zero" mode,
 spec 7), then actions are split back and each group is stepped.
 
-Rewards (spec 5, 6): combined r = w_task r_task + w_style r_style with the config's
-weights (0.5 / 0.5). The style reward is the spec-6 blend of D_full on the full AMP window
+One control step of `collect()`: `_infer` (one forward; the exploration noise of
+`teamhoi.rl.exploration`), `_act` (record inputs, step the environments), the style rewards
+and the truncation values, `_record_outcome` per group (rewards combined by
+`teamhoi.rl.reward_transforms.RewardTransform`, the one place the PPO reward is made), then
+`_chunks` and `_collection_metrics` at the end.
+
+Rewards (spec 5, 6): the style reward is the spec-6 blend of D_full on the full AMP window
 and D_masked on the arm-masked window, computed with the discriminator snapshot the
 sampler was last given (its version is stamped on every chunk). The mover body has no AMP
 features: its style reward is 0 and its chunks carry `amp_windows=None`, and the config
 sets the combined reward to the task reward (ppo.task_reward_weight=1, style weight 0).
 
 Determinism: env seeds are derived from (config seed, actor index, group index), and the
-action noise comes from the sampler's own `torch.Generator`; nothing reads global RNGs.
+action noise comes from the sampler's own `torch.Generator` (drawn by its noise model);
+nothing reads global RNGs.
 `state_dict()` captures environments mid-episode (pickled whole, MuJoCo data included),
 the pending observations, the generator and the metric accumulators, so a restored
 sampler continues bit-exactly.
@@ -28,9 +34,7 @@ sampler continues bit-exactly.
 
 from __future__ import annotations
 
-import dataclasses
 import logging
-import math
 import pickle
 import time
 from collections import defaultdict
@@ -41,8 +45,10 @@ import numpy as np
 import torch
 
 from teamhoi.config import TrainConfig
+from teamhoi.constants import goal_multiplier
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.task.rewards import spread_potential
+from teamhoi.rl.exploration import ExplorationNoise, exploration_noise
+from teamhoi.rl.reward_transforms import RewardTransform
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +88,18 @@ class SampleResult:
     final_r_form: dict[tuple[int, str], list[float]] = field(default_factory=dict)
 
 
+@dataclass
+class _Accumulator:
+    """What one `collect()` sums over its steps for the metrics."""
+
+    term_sums: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+    term_count: int = 0
+    episodes: list[Any] = field(default_factory=list)
+    final_form: dict[tuple[int, str], list[float]] = field(default_factory=lambda: defaultdict(list))
+    t_sim: float = 0.0  # physics + task
+    t_net: float = 0.0  # networks
+
+
 class Sampler:
     """Steps env groups with batched policy inference; see the module docstring.
 
@@ -93,8 +111,7 @@ class Sampler:
     """
 
     def __init__(self, cfg: TrainConfig, actor_index: int = 0, team_sizes: list[int] | None = None,
-                 num_envs: int | None = None, episode_length: int | None = None, seed: int | None = None,
-                 spawn_radius: tuple[float, float] | None = None):
+                 num_envs: int | None = None, episode_length: int | None = None, seed: int | None = None):
         from teamhoi.task.env import CarryEnv, EnvConfig
 
         self.cfg = cfg
@@ -102,12 +119,11 @@ class Sampler:
         base_seed = cfg.seed if seed is None else seed
         self.groups = group_specs(cfg, team_sizes, num_envs)
         ep_len = cfg.envs.episode_length if episode_length is None else episode_length
-        spawn = tuple(cfg.envs.spawn_radius) if spawn_radius is None else tuple(spawn_radius)
         self.envs = [
             CarryEnv(EnvConfig(team_size=g.team_size, table=g.table, stage=cfg.envs.stage, num_envs=g.num_envs,
                                body=cfg.envs.body, seed=env_seed(base_seed, actor_index, i), episode_length=ep_len,
                                task_variant=cfg.envs.task_variant, table_leg_friction=cfg.envs.table_leg_friction,
-                               table_mass_scale=cfg.envs.table_mass_scale, spawn_radius=spawn,
+                               table_mass_scale=cfg.envs.table_mass_scale,
                                fall_grace_steps=cfg.envs.fall_grace_steps,
                                grace_table_height=cfg.envs.grace_table_height,
                                amp_frame_clip=cfg.amp.agent_frame_clip if cfg.amp.enabled else None))
@@ -120,11 +136,6 @@ class Sampler:
             log.info("task reward weights overridden by envs.reward_weights: %s", weights)
             for env in self.envs:
                 env.weights = weights  # CarryEnv.weights: the weights compute_rewards uses each step
-        if cfg.envs.still_weight:
-            for env in self.envs:
-                env.weights = dataclasses.replace(env.weights, still=float(cfg.envs.still_weight))
-            log.info("r_still (not in spec 5) added to the task reward with weight %g (envs.still_weight)",
-                     cfg.envs.still_weight)
         self.obs_dims = self.envs[0].obs_dims
         self.action_dim = int(self.envs[0].action_dim)
         self.use_amp = bool(cfg.amp.enabled) and cfg.envs.body == "humanoid"
@@ -134,6 +145,8 @@ class Sampler:
                              f"team of this sampler ({self.max_team}); raise network.max_team_size")
         self.pad_teammates = self.max_team - 1
         self.generator = torch.Generator().manual_seed(env_seed(base_seed, actor_index, 999_983))
+        self.exploration: ExplorationNoise = exploration_noise(cfg.ppo)
+        self.reward_transform = RewardTransform.from_config(cfg.ppo)
         self.policy = build_inference_policy(cfg, self.obs_dims, self.action_dim)
         self.discriminators = build_inference_discriminators(cfg) if self.use_amp else None
         self.policy_version = 0
@@ -171,14 +184,8 @@ class Sampler:
     @torch.no_grad()
     def _infer(self, deterministic: bool):
         inp, spans = self._flat_obs()
-        rho = self.cfg.ppo.team_noise_correlation
-        noise = None
-        if rho > 0.0 and not deterministic:
-            # the object token's first two values: the table centre relative to the agent, heading frame (spec 4)
-            inward = inp.object[:, :2] if self.cfg.ppo.team_noise_frame == "table" else None
-            noise = team_correlated_noise([(g.num_envs, g.team_size) for g in self.groups], self.action_dim, rho,
-                                          self.generator, inward=inward,
-                                          team_sizes=self.cfg.ppo.team_noise_team_sizes)
+        noise = None if deterministic else self.exploration.sample(
+            inp, [(g.num_envs, g.team_size) for g in self.groups], self.action_dim, self.generator)
         out = self.policy.act(inp, generator=self.generator, deterministic=deterministic, noise=noise)
         return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
 
@@ -231,97 +238,76 @@ class Sampler:
             start += B
         return out
 
-    def _spread_shaping(self, steps) -> list[np.ndarray]:
-        """Potential-based shaping k (gamma Phi(s') - Phi(s)) per group, (E, n) (ppo.spread_shaping).
-
-        s is the state each action was taken in (the pending observations, the first ones after
-        a reset), s' the post-step state before any auto-reset: the next observations, or for a
-        time-limit truncation the final observations. After a fall (termination) Phi(s') = 0,
-        the terminal-state convention under which shaping leaves the optimal policy unchanged.
-        Phi depends only on the teammate tokens' angles (spec 4), so it is read off the raw
-        observations and needs nothing from the simulator.
-        """
-        k, gamma = self.cfg.ppo.spread_shaping, self.cfg.ppo.gamma
-        out = []
-        for gi, step in enumerate(steps):
-            phi_before = spread_potential(self._pending[gi].obs.teammates[..., 0])
-            phi_after = spread_potential(step.obs.teammates[..., 0])
-            truncated, terminated = np.asarray(step.truncated), np.asarray(step.terminated)
-            if truncated.any():
-                if step.final_obs is None:
-                    raise RuntimeError("ppo.spread_shaping needs EnvStep.final_obs on truncation (auto-reset envs)")
-                phi_after[truncated] = spread_potential(step.final_obs.teammates[truncated][..., 0])
-            phi_after[terminated] = 0.0
-            out.append((k * (gamma * phi_after - phi_before)).astype(np.float32))
-        return out
-
     # ------------------------------------------------------------------ rollout
     def collect(self, horizon: int | None = None, deterministic: bool = False) -> SampleResult:
         """Step every group `horizon` times; return one chunk per group plus metrics."""
         T = self.cfg.ppo.horizon if horizon is None else horizon
-        w_task, w_style = self.cfg.ppo.task_reward_weight, self.cfg.ppo.style_reward_weight
-        G = len(self.groups)
-        buf: list[dict[str, list]] = [defaultdict(list) for _ in range(G)]
-        term_sums: dict[str, float] = defaultdict(float)
-        term_count = 0
-        episodes = []
-        final_form: dict[tuple[int, str], list[float]] = defaultdict(list)
-        t_sim = t_net = 0.0  # where the collection's time goes: physics + task, networks
+        buf: list[dict[str, list]] = [defaultdict(list) for _ in self.groups]
+        acc = _Accumulator()
         for _t in range(T):
             t0 = time.perf_counter()
             actions, logp, values, spans = self._infer(deterministic)
-            t_net += time.perf_counter() - t0
-            steps = []
-            for gi, (g, env, (a, b)) in enumerate(zip(self.groups, self.envs, spans)):
-                E, n = g.num_envs, g.team_size
-                o = self._pending[gi].obs
-                act = actions[a:b].reshape(E, n, -1)
-                rec = buf[gi]
-                rec["obs_proprio"].append(o.proprio)
-                rec["obs_object"].append(o.object)
-                rec["obs_goal"].append(o.goal)
-                rec["obs_teammates"].append(o.teammates)
-                rec["actions"].append(act)
-                rec["log_probs"].append(logp[a:b].reshape(E, n))
-                rec["values"].append(values[a:b].reshape(E, n))
-                t0 = time.perf_counter()
-                step = env.step(np.clip(act, -1.0, 1.0).astype(np.float32))
-                t_sim += time.perf_counter() - t0
-                steps.append(step)
-            shaping = self._spread_shaping(steps) if self.cfg.ppo.spread_shaping > 0 else None
+            acc.t_net += time.perf_counter() - t0
+            steps = self._act(buf, actions, logp, values, spans, acc)
             t0 = time.perf_counter()
             styles = self._style_rewards(steps)
-            boot_final = self._truncation_values(steps) if self.cfg.ppo.bootstrap_truncated else None
-            t_net += time.perf_counter() - t0
+            truncation = (self._truncation_values(steps) if self.reward_transform.bootstrap_truncated
+                          else [None] * len(steps))
+            acc.t_net += time.perf_counter() - t0
             for gi, (g, step) in enumerate(zip(self.groups, steps)):
-                rec = buf[gi]
-                task = np.asarray(step.task_reward, np.float32)
-                style = styles[gi]
-                rec["task_rewards"].append(task)
-                rec["style_rewards"].append(style)
-                reward = w_task * task + w_style * style
-                if boot_final is not None and boot_final[gi] is not None:
-                    reward = reward + self.cfg.ppo.gamma * boot_final[gi]  # zero except truncated envs
-                if shaping is not None:
-                    reward = reward + shaping[gi]
-                    term_sums["spread_shaping"] += float(shaping[gi].sum())
-                rec["rewards"].append(reward.astype(np.float32))
-                done = np.asarray(step.terminated) | np.asarray(step.truncated)
-                rec["dones"].append(done)
-                if self.use_amp:
-                    rec["amp_windows"].append(step.amp_window.reshape(g.num_envs, g.team_size, 625))
-                    rec["np_dist_windows"].append(step.np_dist_window)
-                terms = step.rewards
-                for name in terms.computed:
-                    term_sums[name] += float(np.asarray(getattr(terms, name), np.float64).sum())
-                term_sums["task"] += float(task.sum())
-                term_sums["style"] += float(style.sum())
-                term_count_g = g.num_envs * g.team_size
-                term_count += term_count_g
-                if done.any():
-                    final_form[(g.team_size, g.table)] += np.asarray(terms.r_form)[done].mean(axis=1).tolist()
-                episodes += list(step.episode_metrics)
+                self._record_outcome(buf[gi], g, step, styles[gi], truncation[gi], acc)
             self._pending = steps
+        chunks = self._chunks(buf)
+        return SampleResult(chunks=chunks, metrics=self._collection_metrics(acc), agent_steps=acc.term_count,
+                            episodes=acc.episodes, final_r_form=dict(acc.final_form))
+
+    def _act(self, buf, actions, logp, values, spans, acc: "_Accumulator") -> list:
+        """Record each group's inputs and sampled outputs, step its environments with the
+        actions clipped to [-1, 1]; the groups' EnvSteps."""
+        steps = []
+        for gi, (g, env, (a, b)) in enumerate(zip(self.groups, self.envs, spans)):
+            E, n = g.num_envs, g.team_size
+            o = self._pending[gi].obs
+            act = actions[a:b].reshape(E, n, -1)
+            rec = buf[gi]
+            rec["obs_proprio"].append(o.proprio)
+            rec["obs_object"].append(o.object)
+            rec["obs_goal"].append(o.goal)
+            rec["obs_teammates"].append(o.teammates)
+            rec["actions"].append(act)
+            rec["log_probs"].append(logp[a:b].reshape(E, n))
+            rec["values"].append(values[a:b].reshape(E, n))
+            t0 = time.perf_counter()
+            steps.append(env.step(np.clip(act, -1.0, 1.0).astype(np.float32)))
+            acc.t_sim += time.perf_counter() - t0
+        return steps
+
+    def _record_outcome(self, rec, g: GroupSpec, step, style: np.ndarray, truncation_values: np.ndarray | None,
+                        acc: "_Accumulator") -> None:
+        """One group's rewards (raw and combined, `reward_transform`), dones, AMP windows, and
+        its share of the metrics."""
+        task = np.asarray(step.task_reward, np.float32)
+        rec["task_rewards"].append(task)
+        rec["style_rewards"].append(style)
+        rec["rewards"].append(self.reward_transform.combined(task, style, truncation_values))
+        done = np.asarray(step.terminated) | np.asarray(step.truncated)
+        rec["dones"].append(done)
+        if self.use_amp:
+            rec["amp_windows"].append(step.amp_window.reshape(g.num_envs, g.team_size, 625))
+            rec["np_dist_windows"].append(step.np_dist_window)
+        terms = step.rewards
+        for name in terms.computed:
+            acc.term_sums[name] += float(np.asarray(getattr(terms, name), np.float64).sum())
+        acc.term_sums["task"] += float(task.sum())
+        acc.term_sums["style"] += float(style.sum())
+        acc.term_count += g.num_envs * g.team_size
+        if done.any():
+            acc.final_form[(g.team_size, g.table)] += np.asarray(terms.r_form)[done].mean(axis=1).tolist()
+        acc.episodes += list(step.episode_metrics)
+
+    def _chunks(self, buf) -> list[RolloutChunk]:
+        """One RolloutChunk per group from the recorded steps, with V(next observation) as
+        the bootstrap values."""
         boot, spans = self._values()
         chunks = []
         for gi, g in enumerate(self.groups):
@@ -344,15 +330,20 @@ class Sampler:
                 amp_windows=stack["amp_windows"].astype(np.float32, copy=False) if self.use_amp else None,
                 np_dist_windows=stack["np_dist_windows"].astype(np.float32, copy=False) if self.use_amp else None,
             ))
-        metrics = {f"reward/{k}": v / max(term_count, 1) for k, v in term_sums.items()}
-        metrics["time/sim_s"] = t_sim
-        metrics["time/inference_s"] = t_net
-        metrics["reward/combined"] = w_task * metrics.get("reward/task", 0.0) + w_style * metrics.get("reward/style", 0.0)
-        metrics.update(episode_statistics(episodes))
+        return chunks
+
+    def _collection_metrics(self, acc: "_Accumulator") -> dict[str, float]:
+        """Reward-term means per agent step, timing, episode statistics, end-of-episode r_form."""
+        metrics = {f"reward/{k}": v / max(acc.term_count, 1) for k, v in acc.term_sums.items()}
+        metrics["time/sim_s"] = acc.t_sim
+        metrics["time/inference_s"] = acc.t_net
+        metrics["reward/combined"] = self.reward_transform.combined_mean(metrics.get("reward/task", 0.0),
+                                                                         metrics.get("reward/style", 0.0))
+        metrics.update(episode_statistics(acc.episodes))
+        final_form = acc.final_form
         for n in sorted({n for n, _ in final_form}):
             metrics[f"final_r_form/n{n}"] = float(np.mean([x for (m, _), v in final_form.items() if m == n for x in v]))
-        return SampleResult(chunks=chunks, metrics=metrics, agent_steps=term_count, episodes=episodes,
-                            final_r_form=dict(final_form))
+        return metrics
 
     # ------------------------------------------------------------------ evaluation
     @torch.no_grad()
@@ -419,56 +410,6 @@ class Sampler:
         self.discriminator_version = int(state["discriminator_version"])
 
 
-def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: float,
-                          generator: torch.Generator | None = None, inward: torch.Tensor | None = None,
-                          team_sizes: list[int] | None = None) -> torch.Tensor:
-    """Standard-normal exploration noise (B, A), correlated between the agents of one env.
-
-    groups: (num_envs, team_size) per group, in the sampler's flat row order (env-major, then
-    agent). eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent with z_team drawn once per
-    environment and action dimension: every element is still marginally N(0, 1), so the
-    policy's Gaussian log-probs, the PPO ratio and the deterministic evaluation are unchanged;
-    teammates' noises have correlation rho. Actions are in each agent's heading frame, so agents
-    that face the table centre get the same "sideways" push and turn round it TOGETHER, the
-    one move that climbs r_cov for an opposite pair (a lone agent's move costs r_ang; see
-    docs/results/README.md). The likelihood-ratio gradient with marginal
-    log-probs then also credits each agent with its teammates' correlated action effects
-    (Stein's lemma: E[eps_i R] = sum_j Sigma_ij E[dR/da_j]), a bias toward team-coherent moves
-    of the shared policy; rho = 0 is the plain estimator of spec 8.
-
-    inward (B, 2), optional (the mover's "table" frame): each agent's vector to the table
-    centre in its heading frame. The team component of action dims 0 and 1 (forward and
-    leftward velocity) is then drawn as (radial, tangential) and rotated into each agent's
-    heading frame by the unit inward vector c and its +90 degree turn t: (z_r c + z_t t). The
-    same z_t moves every agent the same way round the table whether it faces the table, away
-    from it or along the rim (the heading frame's "sideways" does that only when all face
-    alike). (c, t) is orthonormal, so the marginal stays N(0, I).
-    team_sizes: only environments of these team sizes get the team component (the others
-    rho = 0); None = all.
-    """
-    if not 0.0 <= rho <= 1.0:
-        raise ValueError(f"team_noise_correlation must be in [0, 1], got {rho}")
-    total = sum(e * n for e, n in groups)
-    if inward is not None:
-        if action_dim < 2 or tuple(inward.shape) != (total, 2):
-            raise ValueError(f"team_correlated_noise: inward must be ({total}, 2) with action_dim >= 2, "
-                             f"got {tuple(inward.shape)} and {action_dim}")
-    parts, row = [], 0
-    for num_envs, team_size in groups:
-        team = torch.randn((num_envs, 1, action_dim), generator=generator).expand(num_envs, team_size, action_dim)
-        own = torch.randn((num_envs, team_size, action_dim), generator=generator)
-        r = rho if team_sizes is None or team_size in team_sizes else 0.0
-        if inward is not None:
-            c = inward[row:row + num_envs * team_size].reshape(num_envs, team_size, 2).to(team.dtype)
-            c = c / torch.linalg.vector_norm(c, dim=-1, keepdim=True).clamp_min(1e-6)
-            t = torch.stack([-c[..., 1], c[..., 0]], dim=-1)
-            planar = team[..., 0:1] * c + team[..., 1:2] * t
-            team = torch.cat([planar, team[..., 2:]], dim=-1)
-        parts.append((math.sqrt(r) * team + math.sqrt(1.0 - r) * own).reshape(num_envs * team_size, action_dim))
-        row += num_envs * team_size
-    return torch.cat(parts, dim=0)
-
-
 def stagger_first_episode(env, rng: np.random.Generator) -> None:
     """Advance each environment's step counter to a random point of its first episode
     (uniform in [0, episode_length)), so the first episodes end at different times and
@@ -499,11 +440,6 @@ def episode_statistics(episodes: list[Any]) -> dict[str, float]:
 
 
 # ---------------------------------------------------------------------- model builders
-
-def goal_multiplier(stage: str) -> float:
-    """Spec 4.3 / 9: the goal token is scaled by 0 in stage 1 and 1 afterwards."""
-    return 0.0 if stage == "stage1" else 1.0
-
 
 def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
     """`teamhoi.nn.actor_critic.NetworkConfig` from the run config (same field names)."""

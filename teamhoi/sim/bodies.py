@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import mujoco
 
+from teamhoi import constants
 from teamhoi.sim.body import AgentBody
 from teamhoi.sim.humanoid import HumanoidBatch
 from teamhoi.sim.mover import MoverBatch
@@ -17,6 +18,9 @@ from teamhoi.sim.tables import TableSpec
 
 BODIES: dict[str, type[AgentBody]] = {cls.name: cls for cls in (HumanoidBatch, MoverBatch)}
 BODY_KINDS: tuple[str, ...] = tuple(BODIES)
+if BODY_KINDS != constants.BODY_KINDS:  # the config validates body names without importing MuJoCo
+    raise ImportError(f"teamhoi.sim.bodies registers {BODY_KINDS}; teamhoi.constants.BODY_KINDS says "
+                      f"{constants.BODY_KINDS}: add the new body to both")
 
 
 def body_class(kind: str) -> type[AgentBody]:

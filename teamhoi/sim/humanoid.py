@@ -9,24 +9,9 @@ per-agent Python loop.
 Time stepping (spec 1: 30 Hz control; "any MuJoCo step that is stable ... must be measured").
 Humanoid: timestep 1/180 s, 6 substeps per control step, integrator `implicitfast` (the PD
 damping kv of the position actuators is integrated implicitly; the stiffness kp is not),
-pyramidal cone, Newton solver. Measured on this project's 2-core machine (shared; MuJoCo
-4.0.1; n = 8 humanoids + round table; 600 control steps of uniform random actions in
-[-1, 1]^28; 3 seeds; wall time per 600 steps, one environment):
-
-    1/120 s x 4, implicitfast: UNSTABLE in 3/3 seeds ("huge value in QACC" at 1.6-4.7 s)
-    1/120 s x 4, Euler / implicit: unstable likewise
-    1/150 s x 5, implicitfast: finite in 3/3 seeds but joint-limit overshoot up to 0.8 rad,
-                               ~0.65 s; too close to the edge for exploring policies
-    1/180 s x 6, implicitfast: finite in 3/3, overshoot <= 0.69 rad with MuJoCo's default
-                               limit softness, <= 0.39 rad (p99 0.25) with the stiffer limits
-                               of assets/humanoid.xml; ~0.9-1.0 s   <- chosen
-    1/240 s x 8, implicitfast: finite, overshoot <= 0.58 rad (default limits), ~1.05 s
-
-Re-measured with the final asset (stiffer joint limits), 8 runs each of 600 steps (4 seeds
-on the spawn circle, 4 crowded 1.3 m around a square table): 1/120 s x 4 unstable 8/8;
-1/150 s x 5 stable 8/8, overshoot <= 0.60 rad; 1/180 s x 6 stable 8/8, overshoot <= 0.45
-rad. 1/150 s would save ~17% of the physics; 1/180 s keeps a margin for policies that
-explore far more violently than a trained one.
+pyramidal cone, Newton solver. 1/120 s diverges under random actions and 1/150 s is close
+to the edge; 1/180 s keeps a margin for policies that explore far more violently than a
+trained one (the measurements: docs/results/README.md, "Humanoid physics step").
 
 The stiff light links (e.g. ankle x: kp 400 on ~0.011 kg m^2 incl. armature, omega * dt
 = 1.6 at 1/120 s) are what limit the step: PhysX integrates its PD drives implicitly,

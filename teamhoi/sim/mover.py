@@ -26,12 +26,11 @@ Proprioception (MOVER_PROPRIO_DIM = 10 values, heading frame): root linear veloc
 yaw rate (1), both hand positions relative to the root (6, left first), hand slide rate (1).
 
 Physics: timestep 1/60 s, 2 substeps per 30 Hz control step, implicitfast (the velocity
-actuators' kv is integrated implicitly). Measured in tests/unit/test_sim_mover.py: stable and
-bounded under random actions with 8 movers around a table, and four movers lift a square
-table to 0.94 m. 1/30 s x 1 (half the physics cost) was measured too and rejected: with
-contacts that soft (MuJoCo clamps their time constant to 2 x timestep) the same four-mover
-lift leaves the table on the floor. Physics is ~1/3 of a mover env step; the rest is the
-task's observations and rewards (`teamhoi bench env --body mover`).
+actuators' kv is integrated implicitly). tests/unit/test_sim_mover.py checks that it is stable
+and bounded under random actions with 8 movers around a table and that four movers lift a
+square table to 0.94 m. Not 1/30 s x 1: with contacts that soft (MuJoCo clamps their time
+constant to 2 x timestep) the movers cannot lift the table (docs/results/README.md,
+"mover-formation design choices"). Speed: `teamhoi bench env --body mover`.
 """
 
 from __future__ import annotations
@@ -57,27 +56,22 @@ MOVER_MASS = 50.0
 HAND_RADIUS = 0.04
 HAND_FORWARD = 0.30
 HAND_HALF_SEPARATION = 0.25
-# Neutral hand height (a3 = 0). It was the humanoid's standing hand height 0.85 m, which is
-# the table top's height: standing at the walking gap (0.3 m, spec 5) the hands, 0.3 m in
-# front, then rubbed the top's edge, and a pair stepping sideways round the table dragged
-# it with them (table yaw -76 deg while the pair moved -84 deg about its centre in 100
-# steps, i.e. only 8 deg relative to the table; measured with a scripted walk). The
-# formation is measured in the table's frame, so that drag cancelled most of every turn a
-# team made to reach it. At 0.65 m the hands pass under the top (same walk: table -4 deg,
-# pair -122 deg relative to it; tests/unit/test_sim_mover.py), and 0.65 + 0.40 still lifts
-# the rim above the 0.94 m carrying height.
+# Neutral hand height (a3 = 0): below the table top (0.82-0.86 m), so a mover standing at the
+# walking gap (0.3 m, spec 5) can step sideways round the table without its hands, 0.3 m in
+# front, dragging the top along (the formation is measured in the table's frame, so a dragged
+# table cancels a team's turn; tests/unit/test_sim_mover.py, docs/results/README.md). 0.65 +
+# 0.40 still lifts the rim above the 0.94 m carrying height.
 HAND_HEIGHT_DEFAULT = 0.65
 HAND_HEIGHT_RANGE = 0.40  # target = default +- range
 
 MAX_SPEED = 2.5  # m/s
 MAX_YAW_RATE = 3.0  # rad/s
 BASE_KV = 800.0  # N s/m: time constant m / kv ~ 0.06 s
-# Horizontal drive force per world axis (N): brakes from 2.5 m/s in 0.09 s. 350 N (a
-# person's friction-limited push, mu m g ~ 490 N) was measured too and rejected for this
-# test body: braking then takes 0.36 s / 0.45 m, the movers overshoot into the table and each
-# other, and the formation benchmark fell from >= 0.89 to 0.40-0.68 of best for 3..6 agents
-# in the same 20 minutes. The strong drive lets a team shove and turn a table; r_cov is
-# measured in the table's own frame, so that changes no reward by itself.
+# Horizontal drive force per world axis (N): brakes from 2.5 m/s in 0.09 s. Stronger than a
+# person's friction-limited push (mu m g ~ 490 N) because with that the movers overshoot into
+# the table and each other (docs/results/README.md, "mover-formation design choices"). The
+# strong drive lets a team shove and turn a table; r_cov is measured in the table's own
+# frame, so that changes no reward by itself.
 BASE_FORCE = 1500.0
 YAW_KV = 200.0
 YAW_TORQUE = 300.0

@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from teamhoi.constants import EPISODE_LENGTH, GOAL_MULTIPLIER, STAGES
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
 from teamhoi.sim.bodies import BODY_KINDS, body_class, build_scene_spec
 from teamhoi.sim.body import AgentBody
@@ -61,12 +62,9 @@ from teamhoi.task.rewards import (
 
 log = logging.getLogger(__name__)
 
-STAGES = ("stage1", "stage2", "finetune")
 # Task rewards: TeamHOI (spec 5) or the CooHOI* baseline (spec 11: fixed designated contact
 # points, approach-angle reward instead of the formation and walking-position terms).
 TASK_VARIANTS = ("teamhoi", "coohoi_star")
-EPISODE_LENGTH = {"stage1": 400, "stage2": 600, "finetune": 600}  # spec 3 / 9
-GOAL_MULTIPLIER = {"stage1": 0.0, "stage2": 1.0, "finetune": 1.0}  # spec 4.3 / 9
 
 # spec 3: reset distribution
 SPAWN_RADIUS = 8.0
@@ -75,7 +73,6 @@ TABLE_RESET_HEIGHT = 0.85
 GOAL_DIST_RANGE = (3.0, 10.0)
 TARGET_HEIGHT = 0.94
 MAX_SPAWN_TRIES = 10_000
-MIN_SPAWN_CLEARANCE = 0.8  # m beyond the table's circumradius: the nearest a spawn may be
 # spec 3: termination
 TABLE_MIN_HEIGHT = 0.82 - 0.12
 TABLE_MAX_HEIGHT = 1.30
@@ -115,11 +112,6 @@ class EnvConfig:
     # multiplies the top's and the legs' masses (0.5 = half table mass).
     table_leg_friction: float | None = None
     table_mass_scale: float = 1.0
-    # Spawn distance from the table centre (m): (lo, hi), each agent's drawn uniformly in it.
-    # (8, 8) is spec 3's circle (no extra random draw). A training curriculum may bring agents
-    # nearer (their arrival points then spread round the whole rim instead of converging on the
-    # corners a far, straight approach reaches); evaluation always uses spec 3.
-    spawn_radius: tuple[float, float] = (SPAWN_RADIUS, SPAWN_RADIUS)
     # Steps at the start of an episode without fall termination (spec 3: the reference's
     # `progress_buf > 1` is 1, i.e. falls count from the second step), and whether that grace
     # covers the table-height test too (the reference: no).
@@ -177,15 +169,6 @@ class EnvConfig:
             or not np.isfinite(self.table_mass_scale) or not 0 < self.table_mass_scale <= 100
         ):  # fmt: skip
             raise ValueError(f"EnvConfig.table_mass_scale must be a number in (0, 100], got {self.table_mass_scale!r}")
-        sr = tuple(self.spawn_radius) if isinstance(self.spawn_radius, (tuple, list)) else ()
-        if len(sr) != 2 or not all(isinstance(v, (int, float, np.number)) and not isinstance(v, bool) and np.isfinite(v)
-                                   for v in sr) or not sr[0] <= sr[1]:  # fmt: skip
-            raise ValueError(f"EnvConfig.spawn_radius must be (lo, hi) with lo <= hi, got {self.spawn_radius!r}")
-        outer = table_circumradius(load_table(self.table)) + MIN_SPAWN_CLEARANCE
-        if sr[0] < outer:
-            raise ValueError(f"EnvConfig.spawn_radius: lo {sr[0]} m must be at least {outer:.2f} m for table "
-                             f"{self.table!r} (its circumradius + {MIN_SPAWN_CLEARANCE} m)")
-        self.spawn_radius = (float(sr[0]), float(sr[1]))
 
     @property
     def resolved_episode_length(self) -> int:
@@ -272,30 +255,11 @@ def sample_spawn_angles(rng: np.random.Generator, n: int, radius: float = SPAWN_
     raise RuntimeError(f"could not place {n} agents {min_sep} m apart on a {radius} m circle in {MAX_SPAWN_TRIES} tries")
 
 
-def sample_spawn_positions(rng: np.random.Generator, n: int, radius: tuple[float, float],
-                           min_sep: float = SPAWN_MIN_SEPARATION) -> np.ndarray:  # fmt: skip
-    """(n, 2) spawn xy about the table centre. radius (8, 8) is spec 3 (uniform angles on the
-    circle, `sample_spawn_angles`); otherwise each agent's distance is uniform in radius too,
-    resampled until every pair is at least `min_sep` apart."""
-    lo, hi = radius
-    if lo == hi:
-        th = sample_spawn_angles(rng, n, lo, min_sep)
-        return lo * np.stack([np.cos(th), np.sin(th)], axis=-1)
-    for _ in range(MAX_SPAWN_TRIES):
-        th = rng.uniform(-np.pi, np.pi, size=n)
-        r = rng.uniform(lo, hi, size=n)
-        xy = r[:, None] * np.stack([np.cos(th), np.sin(th)], axis=-1)
-        d = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
-        np.fill_diagonal(d, np.inf)
-        if n == 1 or d.min() >= min_sep:
-            return xy
-    raise RuntimeError(f"could not place {n} agents {min_sep} m apart at {lo}..{hi} m in {MAX_SPAWN_TRIES} tries")
-
-
-def table_circumradius(table: TableSpec) -> float:
-    """Distance from the table centre to its farthest rim point (m)."""
-    w, d = table.size
-    return float(0.5 * w) if table.kind == "round" else float(0.5 * np.hypot(w, d))
+def sample_spawn_positions(rng: np.random.Generator, n: int, min_sep: float = SPAWN_MIN_SEPARATION) -> np.ndarray:
+    """(n, 2) spawn xy about the table centre: uniform angles on spec 3's 8 m circle
+    (`sample_spawn_angles`)."""
+    th = sample_spawn_angles(rng, n, SPAWN_RADIUS, min_sep)
+    return SPAWN_RADIUS * np.stack([np.cos(th), np.sin(th)], axis=-1)
 
 
 def sample_goal(rng: np.random.Generator, start_xy: np.ndarray) -> np.ndarray:
@@ -431,7 +395,7 @@ class CarryEnv:
         n = self.team_size
         table_pos = np.array([0.0, 0.0, TABLE_RESET_HEIGHT])
         for e in envs:
-            root_xy = sample_spawn_positions(self.rng, n, self.cfg.spawn_radius) + table_pos[:2]
+            root_xy = sample_spawn_positions(self.rng, n) + table_pos[:2]
             yaw = self.rng.uniform(-np.pi, np.pi, size=n)
             self.target[e] = sample_goal(self.rng, table_pos[:2])
             if self.coohoi:

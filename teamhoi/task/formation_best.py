@@ -167,8 +167,8 @@ def best_rotation_blind_formation(kind: str | int, size: tuple[float, float], n:
     yaw at reset is 0 and spawn angles uniform). Such a policy places its team at a uniformly
     random rotation: n = 2 can expect 0.560 of the optimum's 0.700 (80%). Our object token
     keeps the hand vectors in WORLD axes (the conformance vectors demand it), which reveals
-    the agent's world yaw and so the axes of an unmoved table: trained policies exceed this
-    bound (0.844 of best on round n = 2, measured). Exhaustive over relative placements
+    the agent's world yaw and so the axes of an unmoved table: trained policies can exceed this
+    bound (docs/results/README.md). Exhaustive over relative placements
     (first agent at index 0); n <= max_team_size (the count grows as k^(n-1)).
     """
     if geo.table_kind_code(kind) != geo.TABLE_KIND_ROUND:

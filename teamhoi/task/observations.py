@@ -27,13 +27,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from teamhoi import rotations as rot
+from teamhoi.constants import GOAL_DIM, HUMANOID_PROPRIO_DIM, OBJECT_DIM, TEAMMATE_DIM
 from teamhoi.sim.state import BodyState
 from teamhoi.task import geometry as geo
 
-PROPRIO_DIM = 223
-OBJECT_DIM = 201
-GOAL_DIM = 3
-TEAMMATE_DIM = 9
+PROPRIO_DIM = HUMANOID_PROPRIO_DIM  # the humanoid body's; the mover's is its own
 OBJECT_CENTRE_HEIGHT = 1.0  # spec 4.2: the table centre's z is replaced by 1.0
 PUTDOWN_GOAL_HEIGHT = 0.78  # spec 3 / 4.3: target height during the putdown phase
 

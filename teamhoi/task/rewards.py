@@ -56,7 +56,7 @@ PUTDOWN_HEIGHT_WEIGHT, PUTDOWN_VEL_WEIGHT = 0.8, 0.2
 
 TERM_NAMES: tuple[str, ...] = (
     "r_pos", "r_vel", "r_face", "r_ang", "r_cov", "r_form", "r_hand",
-    "r_contact", "r_lift", "r_transport", "r_align", "r_putdown", "r_approach", "r_still",
+    "r_contact", "r_lift", "r_transport", "r_align", "r_putdown", "r_approach",
 )  # fmt: skip
 
 
@@ -65,8 +65,7 @@ TERM_NAMES: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """The ten weights of the total task reward (spec 5 "Total"), in the spec's order, plus
-    `still` (not in spec 5, 0 unless a preset sets it).
+    """The ten weights of the total task reward (spec 5 "Total"), in the spec's order.
 
     total = pos r_pos + vel r_vel + face_ang sqrt(r_face r_ang) + form r_form
             + hand (r_hand r_cov) + contact r_contact + lift (r_lift r_cov)
@@ -83,11 +82,6 @@ class RewardWeights:
     transport: float = 1.0
     align: float = 0.4
     putdown: float = 1.0
-    # NOT part of spec 5 (0 in every spec stage): weight of r_still, the mover test preset's
-    # stand-in for the style prior (see `r_still`). Not in the ten-weight vector of
-    # envs.reward_weights; set through envs.still_weight.
-    still: float = 0.0
-
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -238,7 +232,6 @@ class RewardTerms:
     r_align: np.ndarray  # shared
     r_putdown: np.ndarray
     r_approach: np.ndarray  # CooHOI* approach-angle reward (spec 11); zeros for TeamHOI
-    r_still: np.ndarray  # NOT spec 5: standing still at the spot (mover test preset only)
     total: np.ndarray  # raw weighted sum (not divided by sum(w))
     np_dist: np.ndarray  # (E, n) xy distance root -> nearest perimeter point
     hand_dist: np.ndarray  # (E, n, 2) 3D distance hand -> its nearest perimeter point
@@ -338,26 +331,6 @@ def r_vel(velocity: np.ndarray, near_normal: np.ndarray, np_dist: np.ndarray) ->
     return np.where(near_condition(np_dist), 1.0, r)
 
 
-STILL_SCALE = 2.0  # r_still = exp(-2 |v_xy|): 0.37 at 0.5 m/s, 0.82 at 0.1 m/s
-
-
-def r_still(velocity: np.ndarray, np_dist: np.ndarray) -> np.ndarray:
-    """Standing still at the spot: exp(-2 |v_xy|) under r_pos's near condition, else 0.
-
-    NOT part of spec 5; weight `RewardWeights.still`, 0 in every spec stage, used only by
-    the mover test preset. Why: near the table spec 5 holds r_pos and r_vel at 1 whatever
-    the velocity, and for the humanoid the style reward (D_masked, trained on people
-    standing and reaching at a table) is what keeps a body from shuffling once in place.
-    The mover has no style reward, and trained mover teams kept drifting round the table
-    after reaching their formation (median 6-19 degrees in the last 2 s of an episode; for
-    3..5 agents r_form / best fell from 0.90-0.94 at step 100-144 to 0.80-0.86 at the end,
-    the step `bench mover-formation` scores). Zero outside
-    the near band, so walking in is never penalised.
-    """
-    speed = np.linalg.norm(velocity, axis=-1)
-    return np.where(near_condition(np_dist), np.exp(-STILL_SCALE * speed), 0.0)
-
-
 def r_face(heading: np.ndarray, near_normal: np.ndarray, root_xy: np.ndarray, centre_xy: np.ndarray,
            np_dist: np.ndarray) -> np.ndarray:  # fmt: skip
     """Facing (spec 5): face the rim's inward normal when near, the table centre when far.
@@ -399,30 +372,9 @@ def r_ang(root_xy: np.ndarray, centre_xy: np.ndarray) -> np.ndarray:
 
 
 def _gap_error(g_plus: np.ndarray, g_minus: np.ndarray, n: int) -> np.ndarray:
-    """0.5 ((g+ - 2pi/n)^2 + (g- - 2pi/n)^2): r_ang's exponent and the spread potential's."""
+    """0.5 ((g+ - 2pi/n)^2 + (g- - 2pi/n)^2): r_ang's exponent."""
     ideal = 2 * np.pi / n
     return 0.5 * ((g_plus - ideal) ** 2 + (g_minus - ideal) ** 2)
-
-
-def spread_potential(teammate_angles: np.ndarray) -> np.ndarray:
-    """Angular-spread potential Phi for reward shaping (not in the spec; `ppo.spread_shaping`).
-
-    teammate_angles (..., n-1): the observer-to-teammate angles about the table centre of the
-    teammate tokens (spec 4, part 1), in (-pi, pi]. Returns (...):
-        Phi = -0.5 ((g+ - 2pi/n)^2 + (g- - 2pi/n)^2) / pi^2,
-    the exponent of r_ang (r_ang = exp(3 pi^2 Phi)) without the exponential. Why: r_ang and
-    r_cov are both exactly 0 for a pair whose gap is under ~100 degrees (and r_ang < 0.04
-    under 120), so nothing in the reward says which way a badly placed agent should move;
-    Phi keeps that direction everywhere and peaks where r_ang does. 0 for n = 1 (no
-    teammates). Range for n = 2: [-1, 0].
-    """
-    a = np.asarray(teammate_angles, dtype=np.float64)
-    m = a.shape[-1]
-    if m == 0:
-        return np.zeros(a.shape[:-1])
-    g_plus = np.mod(a, 2 * np.pi).min(axis=-1)  # nearest counter-clockwise teammate
-    g_minus = np.mod(-a, 2 * np.pi).min(axis=-1)  # nearest clockwise teammate
-    return -_gap_error(g_plus, g_minus, m + 1) / np.pi**2
 
 
 COVERAGE_INDEX_OFFSET = 2  # each projected index i is replaced by i - 2 and i + 2 (spec 5)
@@ -570,7 +522,7 @@ def terms_needed(parts: list[WeightedTerm]) -> set[str]:
 
 
 def teamhoi_parts(w: RewardWeights) -> list[WeightedTerm]:
-    """The summands of spec 5 "Total" (see RewardWeights), plus r_still."""
+    """The summands of spec 5 "Total" (see RewardWeights)."""
     return [
         WeightedTerm(w.pos, ("r_pos",)),
         WeightedTerm(w.vel, ("r_vel",)),
@@ -582,7 +534,6 @@ def teamhoi_parts(w: RewardWeights) -> list[WeightedTerm]:
         WeightedTerm(w.transport, ("r_transport",)),
         WeightedTerm(w.align, ("r_align",)),
         WeightedTerm(w.putdown, ("r_putdown",)),
-        WeightedTerm(w.still, ("r_still",)),
     ]
 
 
@@ -642,8 +593,6 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
             t["r_pos"] = np.where(g.team_carrying[:, None], 1.0, t["r_pos"])
     if "r_vel" in need:
         t["r_vel"] = r_vel(g.velocity, walk_normal, walk_dist)
-    if "r_still" in need:
-        t["r_still"] = r_still(g.velocity, walk_dist)
     if "r_face" in need:
         t["r_face"] = r_face(g.heading, walk_normal, g.root_xy, g.centre_xy, walk_dist)
     if "r_ang" in need:
@@ -702,7 +651,7 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
 def coohoi_parts(w: RewardWeights) -> list[WeightedTerm]:
     """The summands of the CooHOI* total (spec 11, read as documented above):
     (w_pos + w_form) r_approach + w_vel r_vel + w_face_ang r_face + w_hand r_hand
-    + w_contact r_contact + w_lift r_lift + w_tr r_tr + w_al r_al + w_put r_put (+ w_still r_still)."""
+    + w_contact r_contact + w_lift r_lift + w_tr r_tr + w_al r_al + w_put r_put."""
     return [
         WeightedTerm(w.pos + w.form, ("r_approach",)),
         WeightedTerm(w.vel, ("r_vel",)),
@@ -713,7 +662,6 @@ def coohoi_parts(w: RewardWeights) -> list[WeightedTerm]:
         WeightedTerm(w.transport, ("r_transport",)),
         WeightedTerm(w.align, ("r_align",)),
         WeightedTerm(w.putdown, ("r_putdown",)),
-        WeightedTerm(w.still, ("r_still",)),
     ]
 
 

@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from teamhoi.constants import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, goal_multiplier
 from teamhoi.train.atomic import atomic_write
 
 POLICY_FILE = "policy.safetensors"
@@ -56,11 +57,11 @@ def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kin
         "format": FORMAT,
         "network_config": net,
         "observation_layout": {
-            "proprio": int(net["proprio_dim"]), "object": 201, "goal": 3, "teammate": 9,
+            "proprio": int(net["proprio_dim"]), "object": OBJECT_DIM, "goal": GOAL_DIM, "teammate": TEAMMATE_DIM,
             "normalised_parts": list(net.get("obs_norm_parts", [])), "teammate_padding": net["teammate_padding"],
             "max_team_size": int(net["max_team_size"]), "action": int(net["action_dim"]),
         },
-        "goal_multiplier": 0.0 if stage == "stage1" else 1.0,
+        "goal_multiplier": goal_multiplier(stage),
         "stage": stage, "body": envs.get("body", "humanoid"), "task_variant": envs.get("task_variant", "teamhoi"),
         "preset": config.get("preset"), "iteration": int(payload.get("iteration", -1)),
         "policy_version": int(payload["learner"].get("policy_version", -1)), "weights": kind,

@@ -1,7 +1,7 @@
-"""`teamhoi bench mover-formation` end to end, shortened (issue #4): one training iteration with
-a nearer-spawn curriculum, then the evaluation of every (team size, table) from spec-3 spawns
-(8 m circle), its table, eval.json and the last line. The 20-minute learning figure itself is
-a benchmark, not a test."""
+"""`teamhoi bench mover-formation` end to end, shortened (issue #4): one training iteration of
+the preset (agents spawn on spec 3's 8 m circle in training and evaluation alike), then the
+evaluation of every (team size, table), its table, eval.json and the last line. The 20-minute
+learning figure itself is a benchmark, not a test."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def test_bench_mover_formation_one_iteration(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     proc = subprocess.run(
         [sys.executable, "-m", "teamhoi.cli", "bench", "mover-formation", "--max-iterations", "1", "--eval-envs", "1",
-         "--output", str(out), "--set", "envs.spawn_radius=[2.0,8.0]", "--set", "envs.agents_per_group=8",
+         "--output", str(out), "--set", "envs.agents_per_group=8",
          "--threads", "2"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -61,7 +61,7 @@ def test_bench_mover_formation_evaluates_the_selected_snapshot(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     proc = subprocess.run(
         [sys.executable, "-m", "teamhoi.cli", "bench", "mover-formation", "--max-iterations", "2", "--eval-envs", "1",
-         "--output", str(out), "--set", "envs.spawn_radius=[2.0,8.0]", "--set", "envs.agents_per_group=8",
+         "--output", str(out), "--set", "envs.agents_per_group=8",
          "--set", "envs.episode_length=12", "--set", "select_best_window=1"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]

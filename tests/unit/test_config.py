@@ -123,11 +123,29 @@ def test_round_trip_dict():
     assert C.TrainConfig.from_dict(cfg.to_dict()) == cfg
 
 
-def test_spawn_radius_too_near_the_table_names_the_field_and_range():
+@pytest.mark.parametrize("key,value", [("envs.still_weight", "0.5"), ("envs.spawn_radius", "[2.0,8.0]"),
+                                       ("ppo.clip_final", "0.05"), ("ppo.log_std_final", "-2"),
+                                       ("ppo.spread_shaping", "2")])
+def test_retired_keys_are_refused_naming_the_valid_keys(key, value):
     from teamhoi.config import ConfigError, load_config
 
-    assert load_config("mover_formation", overrides=["envs.spawn_radius=[2.0,8.0]"]).envs.spawn_radius == [2.0, 8.0]
-    with pytest.raises(ConfigError, match=r"envs.spawn_radius: lo 1.0 m is too near table .*allowed range"):
-        load_config("mover_formation", overrides=["envs.spawn_radius=[1.0,8.0]"])
-    with pytest.raises(ConfigError, match="envs.spawn_radius"):
-        load_config("mover_formation", overrides=["envs.spawn_radius=[5.0,3.0]"])
+    with pytest.raises(ConfigError, match=rf"{key}' was retired.*valid keys: .*ppo.learning_rate_final"):
+        load_config("mover_formation", overrides=[f"{key}={value}"])
+    assert key.split(".")[1] not in {f.name for f in dataclasses.fields(C.SECTIONS[key.split(".")[0]])}
+
+
+def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(tmp_path):
+    """A config.yaml written before the retirement carries the keys at their spec values: they
+    are skipped; any other value is refused."""
+    import yaml
+
+    from teamhoi.config import ConfigError, load_config
+
+    old = {"envs": {"still_weight": 0.0, "spawn_radius": [8.0, 8.0]},
+           "ppo": {"clip_final": None, "log_std_final": None, "spread_shaping": 0.0, "epochs": 3}}
+    path = tmp_path / "old.yaml"
+    path.write_text(yaml.safe_dump(old))
+    assert load_config("mover_formation", path).ppo.epochs == 3
+    path.write_text(yaml.safe_dump({"ppo": {"spread_shaping": 2.0}}))
+    with pytest.raises(ConfigError, match="ppo.spread_shaping' was retired"):
+        load_config("mover_formation", path)

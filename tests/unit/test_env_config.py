@@ -39,25 +39,18 @@ def test_episode_length_defaults_per_stage():
     assert _cfg(episode_length=50).resolved_episode_length == 50
 
 
-def test_spawn_radius_curriculum_and_its_limits():
-    """envs.spawn_radius: (8, 8) is spec 3's circle; a range spreads agents' distances; a
-    range reaching into the table is refused with the allowed range."""
+def test_spawns_lie_on_the_spec3_circle():
+    """Every reset spawns the agents on spec 3's 8 m circle about the table, at least 0.4 m apart."""
     import numpy as np
 
-    from teamhoi.task.env import CarryEnv, EnvConfig, sample_spawn_positions
+    from teamhoi.task.env import SPAWN_MIN_SEPARATION, SPAWN_RADIUS, CarryEnv, EnvConfig, sample_spawn_positions
 
     rng = np.random.default_rng(0)
-    xy = sample_spawn_positions(rng, 4, (8.0, 8.0))
-    np.testing.assert_allclose(np.linalg.norm(xy, axis=-1), 8.0)
-    xy = np.concatenate([sample_spawn_positions(rng, 3, (2.0, 8.0)) for _ in range(200)])
-    r = np.linalg.norm(xy, axis=-1)
-    assert r.min() >= 2.0 and r.max() <= 8.0 and r.std() > 1.0
-    env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=3, body="mover",
-                             spawn_radius=(2.0, 4.0)))
+    xy = sample_spawn_positions(rng, 4)
+    np.testing.assert_allclose(np.linalg.norm(xy, axis=-1), SPAWN_RADIUS)
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(4) * 1e9
+    assert d.min() >= SPAWN_MIN_SEPARATION
+    env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=3, body="mover"))
     env.reset()
     r = np.linalg.norm(env._kin.root_pos[..., :2], axis=-1)
-    assert ((r >= 2.0 - 1e-6) & (r <= 4.0 + 1e-6)).all()
-    with pytest.raises(ValueError, match="spawn_radius"):
-        EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1, spawn_radius=(1.0, 8.0))
-    with pytest.raises(ValueError, match="spawn_radius"):
-        EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1, spawn_radius=(6.0, 3.0))
+    np.testing.assert_allclose(r, SPAWN_RADIUS, atol=1e-5)

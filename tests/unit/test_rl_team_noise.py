@@ -1,4 +1,4 @@
-"""Team-correlated exploration noise (`ppo.team_noise_correlation`, teamhoi.rl.rollout)."""
+"""Team-correlated exploration noise (`ppo.team_noise_correlation`, teamhoi.rl.exploration)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import torch
 
 from teamhoi.config import ConfigError, load_config
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, flatten_agent_obs
-from teamhoi.rl.rollout import team_correlated_noise
+from teamhoi.rl.exploration import team_correlated_noise
 
 torch.set_num_threads(1)
 

@@ -269,8 +269,7 @@ def test_putdown_hand_height_term():
 
 
 def test_stage_weight_tables():
-    assert RewardWeights().as_array().tolist() == [0.2, 0.4, 0.2, 0.6, 0.7, 0.7, 0.7, 1.0, 0.4, 1.0, 0.0]
-    assert RewardWeights().still == 0.0  # r_still is not part of spec 5
+    assert RewardWeights().as_array().tolist() == [0.2, 0.4, 0.2, 0.6, 0.7, 0.7, 0.7, 1.0, 0.4, 1.0]
     assert RewardWeights.stage2() == RewardWeights.finetune() == RewardWeights()
     s1 = RewardWeights.stage1()
     assert (s1.transport, s1.align, s1.putdown) == (0.0, 0.0, 0.0)
@@ -349,46 +348,23 @@ def test_coohoi_approach_reward():
     np.testing.assert_allclose(R.coohoi_approach_reward(root, np.zeros((1, 2)), target), [[1.0, 0.5, 0.0]], atol=1e-12)
 
 
-# ---- r_still (not spec 5; mover test preset only) ----------------------------------------------
-
-
-def test_r_still_rewards_standing_still_only_at_the_spot():
-    v = np.array([[0.0, 0.0], [0.3, 0.4], [0.0, 0.0]])
-    d_np = np.array([0.3, 0.45, 0.9])  # at the spot, inside the band, outside it
-    np.testing.assert_allclose(R.r_still(v, d_np), [1.0, np.exp(-2.0 * 0.5), 0.0])
-
-
-def test_still_weight_adds_r_still_to_the_total_and_is_off_by_default():
-    size = (1.6, 1.6)
-    xy = _outside("box", size, [8, 40])
-    step = np.array([[0.0, 0.5 * DT], [0.0, 0.0]])  # agent 0 moves at 0.5 m/s, agent 1 stands
-    scene = _scene("box", size, xy, prev_xy=xy - step)
-    base = compute_rewards(scene, RewardWeights())
-    assert "r_still" not in base.computed and np.all(base.r_still == 0.0)
-    still = compute_rewards(scene, dataclasses.replace(RewardWeights(), still=0.5))
-    assert "r_still" in still.computed
-    np.testing.assert_allclose(still.r_still[0], [np.exp(-1.0), 1.0], rtol=1e-5)
-    np.testing.assert_allclose(still.total - base.total, 0.5 * still.r_still, atol=1e-6)
-
-
 def test_one_weighted_sum_serves_both_totals_and_their_needed_terms():
     rng = np.random.default_rng(5)
     t = {name: rng.uniform(0, 1, (2, 3)) for name in R.TERM_NAMES}
-    w = RewardWeights(still=0.3)
+    w = RewardWeights()
     teamhoi = (w.pos * t["r_pos"] + w.vel * t["r_vel"] + w.face_ang * np.sqrt(t["r_face"] * t["r_ang"])
                + w.form * t["r_form"] + w.hand * t["r_hand"] * t["r_cov"] + w.contact * t["r_contact"]
                + w.lift * t["r_lift"] * t["r_cov"] + w.transport * t["r_transport"] + w.align * t["r_align"]
-               + w.putdown * t["r_putdown"] + w.still * t["r_still"])  # fmt: skip
+               + w.putdown * t["r_putdown"])  # fmt: skip
     np.testing.assert_allclose(R.total_reward(t, w), teamhoi, rtol=1e-12)
     coohoi = ((w.pos + w.form) * t["r_approach"] + w.vel * t["r_vel"] + w.face_ang * t["r_face"]
               + w.hand * t["r_hand"] + w.contact * t["r_contact"] + w.lift * t["r_lift"]
-              + w.transport * t["r_transport"] + w.align * t["r_align"] + w.putdown * t["r_putdown"]
-              + w.still * t["r_still"])  # fmt: skip
+              + w.transport * t["r_transport"] + w.align * t["r_align"] + w.putdown * t["r_putdown"])  # fmt: skip
     np.testing.assert_allclose(R.coohoi_total_reward(t, w), coohoi, rtol=1e-12)
     # each weight alone needs its product's terms (and r_form its inputs r_cov, r_ang)
     zero = {f.name: 0.0 for f in dataclasses.fields(RewardWeights)}
     alone = {"pos": {"r_pos"}, "face_ang": {"r_face", "r_ang"}, "form": {"r_form", "r_cov", "r_ang"},
-             "hand": {"r_hand", "r_cov"}, "lift": {"r_lift", "r_cov"}, "still": {"r_still"}}  # fmt: skip
+             "hand": {"r_hand", "r_cov"}, "lift": {"r_lift", "r_cov"}}  # fmt: skip
     for name, need in alone.items():
         only = RewardWeights(**{**zero, name: 1.0})
         assert R.required_terms(only) == need, name
