@@ -27,38 +27,20 @@ import argparse
 import copy
 import dataclasses
 import logging
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from teamhoi.constants import BODY_KINDS, STAGES
+from teamhoi.rl.ppo_config import PPOConfig
+from teamhoi.schema import ConfigError, describe_limits, field_type, unwrap_optional, validate_fields
+from teamhoi.schema import config_field as _f
 
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
-
-
-class ConfigError(ValueError):
-    """A config value is unknown, mistyped or out of range (message names the field)."""
-
-
-def _f(default: Any = dataclasses.MISSING, *, help: str, min: float | None = None,
-       max: float | None = None, choices: tuple | None = None, factory: Any = None,
-       item_min: float | None = None, item_max: float | None = None,
-       item_choices: tuple | None = None, nonempty: bool = False):
-    """A dataclass field with its help text and limits in metadata.
-
-    `min`/`max` bound a number; `choices` a string; `item_*` bound each element of a list;
-    `nonempty` requires a list to have at least one element.
-    """
-    meta = {"help": help, "min": min, "max": max, "choices": choices, "item_min": item_min,
-            "item_max": item_max, "item_choices": item_choices, "nonempty": nonempty}
-    if factory is not None:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
 
 
 # --------------------------------------------------------------------------- sections
@@ -126,80 +108,6 @@ class EnvGroupsConfig:
                                   help="apply fall_grace_steps to the table-height test too (table centre below "
                                        "0.70 m / above 1.30 m); false = the reference, which tests the table from "
                                        "the first step")
-
-
-@dataclass
-class PPOConfig:
-    """PPO figures (spec 8)."""
-
-    horizon: int = _f(32, min=1, max=4096, help="control steps per environment per iteration (spec 8: 32)")
-    gamma: float = _f(0.99, min=0.0, max=1.0, help="discount (spec 8: 0.99)")
-    gae_lambda: float = _f(0.95, min=0.0, max=1.0, help="GAE lambda (spec 8: 0.95)")
-    bootstrap_truncated: bool = _f(
-        True,
-        help="an episode cut by the time limit (not a fall) gets gamma * V(its last observation) added to "
-             "its last reward (partial-episode bootstrapping, Pardo et al. 2018, 'Time limits in RL'); true = "
-             "spec 8 / the reference (next value x (1 - terminated)); false: the return ends there as after a fall")
-    clip: float = _f(0.2, min=0.0, max=1.0, help="PPO ratio clip epsilon (spec 8: 0.2)")
-    epochs: int = _f(6, min=1, max=100, help="passes over each iteration's samples (spec 8: 6)")
-    minibatch_size: int = _f(16384, min=1, max=1 << 22,
-                             help="size of one gradient step's minibatch in `minibatch_unit`s (spec 8: 16384 "
-                                  "environment rows; 8192 in fine-tune)")
-    minibatch_unit: str = _f("env_rows", choices=("env_rows", "agent_samples"),
-                             help="what minibatch_size counts: 'env_rows' (spec 8 / the reference: one row = one "
-                                  "environment at one step with all its agents, so ~2 steps per epoch at paper "
-                                  "sizes) or 'agent_samples' (each agent sample counted)")
-    learning_rate: float = _f(2e-5, min=1e-8, max=1e-1,
-                              help="Adam learning rate at the start (spec 8: 2e-5 for the humanoid, constant)")
-    learning_rate_schedule: str = _f("constant", choices=("constant", "linear"),
-                                     help="'constant' (spec 8) or 'linear': from learning_rate down to "
-                                          "learning_rate * learning_rate_final over the run (progress = "
-                                          "iteration / iterations, or the wall-clock budget's fraction in "
-                                          "`bench mover-formation`)")
-    learning_rate_final: float = _f(0.1, min=0.0, max=1.0,
-                                    help="end of the linear schedule as a fraction of learning_rate")
-    max_grad_norm: float = _f(0.0, min=0.0, max=1e6,
-                              help="gradient-norm clip of the PPO step; 0 = none (spec 8 / the reference: grad_norm "
-                                   "1.0 with truncate_grads False, never applied)")
-    policy_average_decay: float = _f(
-        0.0, min=0.0, max=0.999,
-        help="exponential moving average of the actor-critic's weights and normalisers, updated after "
-             "every PPO iteration with this decay (Polyak averaging of the iterates); the average is "
-             "what evaluation uses (checkpoint field learner.average) while training samples with the "
-             "current weights. 0 (spec 8 has none): off")
-    critic_coef: float = _f(5.0, min=0.0, max=1e4, help="critic loss weight (spec 8: 5)")
-    bounds_loss_coef: float = _f(10.0, min=0.0, max=1e4,
-                                 help="weight of the penalty on action means outside [-1, 1] (spec 8: 10)")
-    value_normalization: bool = _f(True, help="running normalisation of value targets (spec 8)")
-    value_norm_update: str = _f("values_and_returns", choices=("values_and_returns", "returns"),
-                                help="what updates the value normaliser's running statistics each iteration: the "
-                                     "sampled values then the returns (spec 8 / the reference's value_mean_std), or "
-                                     "the returns only")
-    value_norm_clip: float | None = _f(5.0, min=1e-6, max=1e6,
-                                       help="clamp of normalised value targets (spec 8 / rl_games: 5); null = none")
-    obs_normalization: bool = _f(True, help="running mean/std normalisation of observations (spec 4, 8)")
-    task_reward_weight: float = _f(0.5, min=0.0, max=1.0,
-                                   help="weight of r_task in the combined reward (spec 5: 0.5)")
-    style_reward_weight: float = _f(0.5, min=0.0, max=1.0,
-                                    help="weight of r_style in the combined reward (spec 5: 0.5); "
-                                         "unused for the mover body, which has no AMP")
-    team_noise_correlation: float = _f(
-        0.0, min=0.0, max=1.0,
-        help="correlation rho of the exploration noise between the agents of one environment: "
-             "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
-             "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
-             "noise; > 0 makes agents facing the table turn round it together (teamhoi.rl.exploration)")
-    team_noise_frame: str = _f(
-        "heading", choices=("heading", "table"),
-        help="frame of the team component of the correlated noise: 'heading' (every action dim in each "
-             "agent's heading frame), or 'table' (mover only: the planar velocity dims' team component is "
-             "drawn as radial / tangential about the table centre and rotated into each agent's heading "
-             "frame, so one draw moves the whole team round the table the same way whichever way each agent "
-             "faces; the other dims as 'heading')")
-    team_noise_team_sizes: list[int] | None = _f(
-        None, item_min=1, item_max=16,
-        help="team sizes whose environments get the correlated noise (the others independent noise); "
-             "null = every team size")
 
 
 @dataclass
@@ -338,12 +246,18 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ helpers
     def validate(self) -> "TrainConfig":
-        _validate_dataclass(self, "")
+        _sync_run_level(self)
+        validate_fields(self, "")
         _validate_cross_fields(self)
         return self
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Every key of the config (the sections' run-level fields, copies of train.*, left out)."""
+        out = dataclasses.asdict(self)
+        for sec, cls in SECTIONS.items():
+            for name in _run_level_fields(cls):
+                out[sec].pop(name, None)
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":
@@ -369,87 +283,20 @@ class TrainConfig:
 SECTIONS = {"envs": EnvGroupsConfig, "ppo": PPOConfig, "amp": AMPConfig, "network": NetworkConfig}
 
 
+def _run_level_fields(cls) -> list[str]:
+    """Fields of a section that take the run-level field of the same name (schema `run_level`)."""
+    return [f.name for f in dataclasses.fields(cls) if f.metadata.get("run_level")]
+
+
+def _sync_run_level(cfg: TrainConfig) -> None:
+    """Copy train.<name> into every section field declared run-level (e.g. ppo.seed)."""
+    for sec in SECTIONS:
+        obj = getattr(cfg, sec)
+        for name in _run_level_fields(type(obj)):
+            setattr(obj, name, getattr(cfg, name))
+
+
 # --------------------------------------------------------------------------- validation
-
-def _field_type(cls, name: str):
-    hints = typing.get_type_hints(cls)
-    return hints[name]
-
-
-def _unwrap_optional(tp):
-    """(inner type, optional?) for `X | None`."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1 and len(typing.get_args(tp)) == 2:
-            return args[0], True
-    return tp, False
-
-
-def _describe_limits(meta: dict) -> str:
-    parts = []
-    if meta.get("choices"):
-        parts.append("one of " + ", ".join(repr(c) for c in meta["choices"]))
-    if meta.get("min") is not None or meta.get("max") is not None:
-        parts.append(f"in [{meta.get('min', '-inf')}, {meta.get('max', 'inf')}]")
-    if meta.get("item_min") is not None or meta.get("item_max") is not None:
-        parts.append(f"each item in [{meta.get('item_min')}, {meta.get('item_max')}]")
-    if meta.get("nonempty"):
-        parts.append("non-empty")
-    return "; ".join(parts) or "any value of the declared type"
-
-
-def _check_value(path: str, value, tp, meta: dict) -> None:
-    inner, optional = _unwrap_optional(tp)
-    if value is None:
-        if optional:
-            return
-        raise ConfigError(f"{path}: None is not allowed (expected {inner.__name__})")
-    origin = typing.get_origin(inner)
-    if origin is list:
-        (item_tp,) = typing.get_args(inner)
-        if not isinstance(value, list):
-            raise ConfigError(f"{path}: expected a list of {item_tp.__name__}, got {value!r}")
-        if meta.get("nonempty") and not value:
-            raise ConfigError(f"{path}: must be a non-empty list")
-        for i, item in enumerate(value):
-            _check_scalar(f"{path}[{i}]", item, item_tp,
-                          {"min": meta.get("item_min"), "max": meta.get("item_max"),
-                           "choices": meta.get("item_choices")})
-        return
-    _check_scalar(path, value, inner, meta)
-
-
-def _check_scalar(path: str, value, tp, meta: dict) -> None:
-    if tp is bool:
-        ok = isinstance(value, bool)
-    elif tp is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif tp is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    elif tp is str:
-        ok = isinstance(value, str)
-    else:  # pragma: no cover - only the types above are declared
-        ok = isinstance(value, tp)
-    if not ok:
-        raise ConfigError(f"{path}: expected {tp.__name__}, got {value!r} ({type(value).__name__})")
-    lo, hi, choices = meta.get("min"), meta.get("max"), meta.get("choices")
-    if choices is not None and value not in choices:
-        raise ConfigError(f"{path}: {value!r} is not allowed; allowed values: "
-                          + ", ".join(repr(c) for c in choices))
-    if lo is not None and value < lo or hi is not None and value > hi:
-        raise ConfigError(f"{path}: {value!r} is out of range; allowed range [{lo}, {hi}]")
-
-
-def _validate_dataclass(obj, prefix: str) -> None:
-    for f in dataclasses.fields(obj):
-        path = f"{prefix}{f.name}"
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            _validate_dataclass(value, path + ".")
-            continue
-        _check_value(path, value, _field_type(type(obj), f.name), f.metadata)
-
 
 def _validate_cross_fields(cfg: TrainConfig) -> None:
     """Constraints that involve more than one field."""
@@ -528,7 +375,7 @@ def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
 def _valid_keys() -> list[str]:
     keys = [f"train.{f.name}" for f in dataclasses.fields(TrainConfig) if f.name not in SECTIONS]
     for sec, cls in SECTIONS.items():
-        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls)]
+        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls) if not f.metadata.get("run_level")]
     return keys
 
 
@@ -559,8 +406,10 @@ def _resolve_key(cfg: TrainConfig, key: str):
     if len(parts) != 2:
         raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
     sec, name = parts
+    if sec in SECTIONS and name in _run_level_fields(SECTIONS[sec]):
+        raise ConfigError(f"config key {key!r} is set from train.{name}; give train.{name} instead")
     obj = cfg if sec == "train" else getattr(cfg, sec, None) if sec in SECTIONS else None
-    names = {f.name for f in dataclasses.fields(obj)} if obj is not None else set()
+    names = {f.name for f in dataclasses.fields(obj) if not f.metadata.get("run_level")} if obj is not None else set()
     if obj is None or name not in names or (sec == "train" and name in SECTIONS):
         raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
     return obj, name, f"{sec}.{name}" if sec != "train" else name
@@ -589,7 +438,7 @@ def _parse_scalar(path: str, text: str, tp):
 
 def parse_value(path: str, text: str, tp):
     """Parse the text of a command-line override by the field's declared type."""
-    inner, optional = _unwrap_optional(tp)
+    inner, optional = unwrap_optional(tp)
     if optional and text.strip().lower() in ("none", "null", "~", ""):
         return None
     if typing.get_origin(inner) is list:
@@ -604,7 +453,7 @@ def parse_value(path: str, text: str, tp):
 
 def _coerce_yaml(path: str, value, tp):
     """YAML gives typed values already; only widen ints to floats (and ranges stay checked later)."""
-    inner, _ = _unwrap_optional(tp)
+    inner, _ = unwrap_optional(tp)
     if inner is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if inner is float and isinstance(value, str):  # YAML 1.1 reads `1e-4` as a string
@@ -618,7 +467,7 @@ def apply_override(cfg: TrainConfig, text: str) -> None:
         raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. ppo.learning_rate=1e-4")
     key, value = text.split("=", 1)
     obj, name, path = _resolve_key(cfg, key)
-    setattr(obj, name, parse_value(path, value, _field_type(type(obj), name)))
+    setattr(obj, name, parse_value(path, value, field_type(type(obj), name)))
 
 
 def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
@@ -633,11 +482,11 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
                     log.info("%s: retired key %s.%s at its no-op value %r skipped", source or "config", key, sub, v)
                     continue
                 obj, name, path = _resolve_key(cfg, f"{key}.{sub}")
-                setattr(obj, name, _coerce_yaml(path, v, _field_type(type(obj), name)))
+                setattr(obj, name, _coerce_yaml(path, v, field_type(type(obj), name)))
         else:
             k = key if key.startswith("train.") else f"train.{key}"
             obj, name, path = _resolve_key(cfg, k)
-            setattr(obj, name, _coerce_yaml(path, value, _field_type(type(obj), name)))
+            setattr(obj, name, _coerce_yaml(path, value, field_type(type(obj), name)))
 
 
 # --------------------------------------------------------------------------- presets
@@ -839,8 +688,10 @@ def describe(cfg_cls=TrainConfig, prefix: str = "") -> list[str]:
         if f.name in SECTIONS and cfg_cls is TrainConfig:
             lines += describe(SECTIONS[f.name], f"{f.name}.")
             continue
-        tp = _field_type(cfg_cls, f.name)
-        lines.append(f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {_describe_limits(f.metadata)}): "
+        if f.metadata.get("run_level"):
+            continue
+        tp = field_type(cfg_cls, f.name)
+        lines.append(f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {describe_limits(f.metadata)}): "
                      f"{f.metadata.get('help', '')}")
     return lines
 

@@ -94,7 +94,8 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
-    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed))
+    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
+                                    minibatch_unit="agent_samples", max_grad_norm=1.0, value_norm_update="returns"))
 
     def demo(count, r):
         return r.standard_normal((count, 625), dtype=np.float32)

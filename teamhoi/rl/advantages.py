@@ -12,8 +12,9 @@ from typing import Literal
 import numpy as np
 import torch
 
+from teamhoi.rl.ppo_config import ADVANTAGE_NORMS
+
 AdvantageNorm = Literal["team_size", "global", "none"]
-ADVANTAGE_NORMS: tuple[str, ...] = ("team_size", "global", "none")
 ADV_EPS = 1e-8  # spec 8: A' = (A - mean_n) / (std_n + 1e-8)
 
 

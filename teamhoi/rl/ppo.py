@@ -35,13 +35,13 @@ import numpy as np
 import torch
 
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, PolicyInput, concat_inputs, flatten_agent_obs
-from teamhoi.rl.advantages import ADVANTAGE_NORMS, compute_gae, group_mean_std, normalize_advantages
+from teamhoi.rl.advantages import compute_gae, group_mean_std, normalize_advantages
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.rl.schedule import SCHEDULE_KINDS, Schedule
+from teamhoi.rl.ppo_config import DEVICES, PPOConfig
+from teamhoi.rl.schedule import Schedule
 
 log = logging.getLogger(__name__)
 
-DEVICES = ("cpu", "cuda", "auto")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -57,86 +57,6 @@ def resolve_device(device: str) -> torch.device:
     raise ValueError(f"device must be one of {list(DEVICES)} (or 'cuda:N'), got {device!r}")
 
 
-@dataclass
-class PPOConfig:
-    """Figures of spec 8 (defaults = the paper's stage 1 / stage 1+2; fine-tune uses
-    minibatch_size 8192)."""
-
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip: float = 0.2
-    epochs: int = 6
-    minibatch_size: int = 16384
-    # What minibatch_size counts: "agent_samples", or "env_rows" (spec 8 / the reference: an
-    # environment at one step with all its agents; the row's agents stay together).
-    minibatch_unit: str = "agent_samples"
-    # What updates the value normaliser: "returns", or "values_and_returns" (spec 8 / the
-    # reference's value_mean_std is fed the sampled values, then the returns).
-    value_norm_update: str = "returns"
-    learning_rate: float = 2e-5
-    learning_rate_schedule: str = "constant"  # constant (spec 8) | linear (teamhoi.rl.schedule)
-    learning_rate_final: float = 0.1  # linear: the end value as a fraction of learning_rate
-    adam_eps: float = 1e-8
-    max_grad_norm: float = 1.0  # 0 disables clipping
-    policy_average_decay: float = 0.0  # EMA of the weights for evaluation; 0 = off
-    critic_coef: float = 5.0
-    bounds_loss_coef: float = 10.0
-    bounds_soft_limit: float = 1.0  # penalise action means outside [-1, 1]
-    advantage_norm: str = "team_size"  # team_size | global | none
-    device: str = "cpu"  # cpu | cuda | cuda:N | auto
-    seed: int = 0  # minibatch shuffling
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        if self.advantage_norm not in ADVANTAGE_NORMS:
-            raise ValueError(f"PPOConfig.advantage_norm must be one of {list(ADVANTAGE_NORMS)}, got {self.advantage_norm!r}")
-        if not (self.device in DEVICES or self.device.startswith("cuda:")):
-            raise ValueError(f"PPOConfig.device must be one of {list(DEVICES)} or 'cuda:N', got {self.device!r}")
-        for name in ("epochs", "minibatch_size"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"PPOConfig.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("clip", "learning_rate", "adam_eps"):
-            if not float(getattr(self, name)) > 0:
-                raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.minibatch_unit not in MINIBATCH_UNITS:
-            raise ValueError(f"PPOConfig.minibatch_unit must be one of {list(MINIBATCH_UNITS)}, got {self.minibatch_unit!r}")
-        if self.value_norm_update not in VALUE_NORM_UPDATES:
-            raise ValueError(f"PPOConfig.value_norm_update must be one of {list(VALUE_NORM_UPDATES)}, "
-                             f"got {self.value_norm_update!r}")
-        if self.learning_rate_schedule not in LR_SCHEDULES:
-            raise ValueError(f"PPOConfig.learning_rate_schedule must be one of {list(LR_SCHEDULES)}, "
-                             f"got {self.learning_rate_schedule!r}")
-        if not 0.0 <= self.learning_rate_final <= 1.0:
-            raise ValueError(f"PPOConfig.learning_rate_final must lie in [0, 1], got {self.learning_rate_final}")
-        if not 0.0 <= self.policy_average_decay < 1.0:
-            raise ValueError(f"PPOConfig.policy_average_decay must lie in [0, 1), got {self.policy_average_decay}")
-        if self.max_grad_norm < 0 or self.critic_coef < 0 or self.bounds_loss_coef < 0:
-            raise ValueError("PPOConfig.max_grad_norm, critic_coef and bounds_loss_coef must be >= 0")
-        if not (0.0 <= self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
-            raise ValueError(f"PPOConfig.gamma and gae_lambda must lie in [0, 1], got {self.gamma}, {self.gae_lambda}")
-
-    @classmethod
-    def from_config(cls, section: Any, **overrides: Any) -> "PPOConfig":
-        """Build from any object with (some of) these field names, e.g. the run config's
-        `TrainConfig.ppo` (teamhoi.config); fields absent there keep their defaults unless
-        given in `overrides` (e.g. advantage_norm=..., device=..., seed=...)."""
-        entropy = float(getattr(section, "entropy_coef", 0.0) or 0.0)
-        if entropy != 0.0:
-            raise ValueError(
-                f"entropy_coef={entropy}: the actor's Gaussian has a fixed log-std (spec 7), so its entropy "
-                "is a constant with zero gradient; an entropy bonus has no effect. Set entropy_coef to 0."
-            )
-        names = {f.name for f in fields(cls)}
-        kw = {k: getattr(section, k) for k in names if hasattr(section, k)}
-        kw.update(overrides)
-        return cls(**kw)
-
-
-LR_SCHEDULES = SCHEDULE_KINDS
-MINIBATCH_UNITS = ("agent_samples", "env_rows")
-VALUE_NORM_UPDATES = ("returns", "values_and_returns")
 
 
 def learning_rate_schedule(cfg: "PPOConfig") -> Schedule:

@@ -219,7 +219,9 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
     torch.manual_seed(0)
     net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
                         ffn_dim=8, head_hidden=(8,), max_team_size=4)
-    ppo = PPOLearner(net, PPOConfig(minibatch_size=64, epochs=3, learning_rate=1e30))
+    diverging = PPOConfig(minibatch_size=64, epochs=3)
+    diverging.learning_rate = 1e30  # past the config's limit on purpose: the update must blow up
+    ppo = PPOLearner(net, diverging)
     cfg = TrainConfig()
     cfg.envs.team_sizes = [1, 2]
     cfg.checkpoint_interval = 1

@@ -48,7 +48,7 @@ def test_every_field_has_help_text():
 
 
 @pytest.mark.parametrize("override, fragment", [
-    ("ppo.clip=1.5", "ppo.clip: 1.5 is out of range; allowed range [0.0, 1.0]"),
+    ("ppo.clip=1.5", "ppo.clip: 1.5 is out of range; allowed range [1e-06, 1.0]"),
     ("envs.body=robot", "envs.body: 'robot' is not allowed; allowed values: 'humanoid', 'mover'"),
     ("advantage_norm=batch", "advantage_norm: 'batch' is not allowed"),
     ("envs.team_sizes=[2,0]", "envs.team_sizes[1]: 0 is out of range"),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import io
 import math
 
@@ -15,6 +17,13 @@ from teamhoi.rl.ppo import PPOConfig, PPOLearner, action_bounds_loss, approx_kl,
 
 torch.set_num_threads(1)
 P, A = 8, 3
+
+
+def learner_cfg(**kw) -> PPOConfig:
+    """PPOConfig with agent-sample minibatches, returns-only value statistics and grad-norm 1:
+    the setting these tests count minibatches and normaliser updates for (the spec defaults
+    are env rows, values and returns, no clip)."""
+    return PPOConfig(**{"minibatch_unit": "agent_samples", "value_norm_update": "returns", "max_grad_norm": 1.0, **kw})
 
 
 def net_cfg(**kw):
@@ -70,7 +79,7 @@ def make_chunks(model: ActorCritic, team_sizes=(1, 2, 3), T=4, E=3, seed=0, rewa
 
 def test_update_moves_policy_towards_rewarded_actions():
     torch.manual_seed(0)
-    learner = PPOLearner(net_cfg(), PPOConfig(learning_rate=1e-3, epochs=4, minibatch_size=64, seed=1))
+    learner = PPOLearner(net_cfg(), learner_cfg(learning_rate=1e-3, epochs=4, minibatch_size=64, seed=1))
     model = learner.model
     chunks = make_chunks(model, T=1, E=64, reward_fn=lambda a: a[..., 0])
     for c in chunks:
@@ -93,7 +102,7 @@ def test_update_moves_policy_towards_rewarded_actions():
 
 def test_first_minibatch_ratio_is_one_and_normalizers_update():
     torch.manual_seed(0)
-    learner = PPOLearner(net_cfg(obs_norm_parts=("proprio", "teammates")), PPOConfig(epochs=1, minibatch_size=10_000))
+    learner = PPOLearner(net_cfg(obs_norm_parts=("proprio", "teammates")), learner_cfg(epochs=1, minibatch_size=10_000))
     chunks = make_chunks(learner.model)
     stats = learner.update(chunks)  # one minibatch, one step: logp == old logp exactly before the step
     assert stats.approx_kl < 1e-6 and stats.clip_fraction == 0.0
@@ -105,7 +114,7 @@ def test_first_minibatch_ratio_is_one_and_normalizers_update():
 @pytest.mark.parametrize("padding", ["zero", "mask"])
 def test_state_dict_round_trip_is_bit_exact(padding):
     torch.manual_seed(0)
-    cfg = PPOConfig(epochs=2, minibatch_size=16, learning_rate=1e-3, seed=3)
+    cfg = learner_cfg(epochs=2, minibatch_size=16, learning_rate=1e-3, seed=3)
     a = PPOLearner(net_cfg(teammate_padding=padding), cfg)
     c1, c2 = make_chunks(a.model, seed=1), make_chunks(a.model, seed=2)
     a.update(c1)
@@ -130,7 +139,7 @@ def test_state_dict_round_trip_is_bit_exact(padding):
 
 
 def test_bad_inputs_name_the_field():
-    learner = PPOLearner(net_cfg(), PPOConfig())
+    learner = PPOLearner(net_cfg(), learner_cfg())
     c = make_chunks(learner.model, team_sizes=(2,))[0]
     c.team_size = 3
     with pytest.raises(ValueError, match="team_size"):
@@ -151,21 +160,24 @@ def test_surrogate_stays_finite_for_extreme_ratios():
 
 
 def test_config_from_run_config_section():
-    """The run config's PPO section (teamhoi.config) maps onto PPOConfig by field name."""
-    from teamhoi.config import TrainConfig
+    """The run config's PPO section IS the learner's PPOConfig (one schema); from_config fills
+    in the run-level settings and refuses anything else."""
+    from teamhoi.config import TrainConfig, load_config
 
-    run = TrainConfig()
-    cfg = PPOConfig.from_config(run.ppo, advantage_norm="global")
-    assert cfg.critic_coef == run.ppo.critic_coef and cfg.max_grad_norm == run.ppo.max_grad_norm
-    assert cfg.gae_lambda == run.ppo.gae_lambda and cfg.bounds_loss_coef == run.ppo.bounds_loss_coef
-    assert cfg.advantage_norm == "global"
+    run = load_config("mover_formation", overrides=["seed=4"])
+    assert type(run.ppo) is PPOConfig and run.ppo.seed == 4  # train.seed reaches the section
+    cfg = PPOConfig.from_config(run.ppo, advantage_norm="global", device="cpu")
+    assert cfg == dataclasses.replace(run.ppo, advantage_norm="global") and cfg is not run.ppo
+    assert "seed" not in TrainConfig().to_dict()["ppo"]  # run-level: not a key of the section
+    with pytest.raises(ValueError, match="not run-level"):
+        PPOConfig.from_config(run.ppo, clip=0.1)
 
 
 def test_advantage_norm_switch_reaches_the_learner():
     torch.manual_seed(0)
     stats = {}
     for mode in ("team_size", "global"):
-        learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=1024, advantage_norm=mode))
+        learner = PPOLearner(net_cfg(), learner_cfg(epochs=1, minibatch_size=1024, advantage_norm=mode))
         torch.manual_seed(1)
         chunks = make_chunks(learner.model, team_sizes=(1, 3), T=4, E=8)
         chunks[1].rewards *= 10.0  # the 3-agent stream has a much larger advantage scale
@@ -196,7 +208,7 @@ def test_stale_chunks_use_the_current_policy_as_proximal():
     from teamhoi.rl.ppo import STALE_WEIGHT_MAX, build_batch
 
     torch.manual_seed(0)
-    learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=10_000, learning_rate=1e-3))
+    learner = PPOLearner(net_cfg(), learner_cfg(epochs=1, minibatch_size=10_000, learning_rate=1e-3))
     old_chunks = make_chunks(learner.model, seed=3)  # behaviour: version 0
     learner.update(make_chunks(learner.model, seed=4))  # learner moves to version 1
     batch = build_batch(old_chunks, learner.cfg, A, learner.device)
@@ -236,7 +248,7 @@ def test_set_progress_sets_the_optimiser_learning_rate():
     torch.manual_seed(0)
     model = ActorCritic(NetworkConfig(proprio_dim=12, action_dim=4, tokenizer_hidden=(16,), head_hidden=(16,),
                                       ffn_dim=16))
-    learner = PPOLearner(model.cfg, PPOConfig(learning_rate=1e-3, learning_rate_schedule="linear",
+    learner = PPOLearner(model.cfg, learner_cfg(learning_rate=1e-3, learning_rate_schedule="linear",
                                               learning_rate_final=0.0), model=model)
     assert learner.set_progress(0.75) == pytest.approx(2.5e-4)
     assert all(g["lr"] == pytest.approx(2.5e-4) for g in learner.optimizer.param_groups)

@@ -1,0 +1,135 @@
+"""The PPO section's schema (spec 8): declared once here, used by the run config
+(teamhoi.config composes it as `TrainConfig.ppo`), the learner (teamhoi.rl.ppo) and the
+sampler (teamhoi.rl.rollout).
+
+Torch-free, so that building and validating a config stays light.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from teamhoi.rl.schedule import SCHEDULE_KINDS
+from teamhoi.schema import ConfigError, validate_fields
+from teamhoi.schema import config_field as _f
+
+ADVANTAGE_NORMS = ("team_size", "global", "none")
+DEVICES = ("cpu", "cuda", "auto")
+MINIBATCH_UNITS = ("env_rows", "agent_samples")
+VALUE_NORM_UPDATES = ("values_and_returns", "returns")
+TEAM_NOISE_FRAMES = ("heading", "table")
+
+
+@dataclass
+class PPOConfig:
+    """The `ppo` section of the run config and the settings of `PPOLearner` (spec 8).
+
+    The learner reads the update's figures; the sampler reads `horizon`, the reward weighting
+    and truncation bootstrap (teamhoi.rl.reward_transforms) and the exploration noise
+    (teamhoi.rl.exploration). `advantage_norm`, `device` and `seed` are run-level settings
+    (`train.*`): a run's learner gets them through `from_config`.
+    """
+
+    horizon: int = _f(32, min=1, max=4096, help="control steps per environment per iteration (spec 8: 32)")
+    gamma: float = _f(0.99, min=0.0, max=1.0, help="discount (spec 8: 0.99)")
+    gae_lambda: float = _f(0.95, min=0.0, max=1.0, help="GAE lambda (spec 8: 0.95)")
+    bootstrap_truncated: bool = _f(
+        True,
+        help="an episode cut by the time limit (not a fall) gets gamma * V(its last observation) added to "
+             "its last reward (partial-episode bootstrapping, Pardo et al. 2018, 'Time limits in RL'); true = "
+             "spec 8 / the reference (next value x (1 - terminated)); false: the return ends there as after a fall")
+    clip: float = _f(0.2, min=1e-6, max=1.0, help="PPO ratio clip epsilon (spec 8: 0.2)")
+    epochs: int = _f(6, min=1, max=100, help="passes over each iteration's samples (spec 8: 6)")
+    minibatch_size: int = _f(16384, min=1, max=1 << 22,
+                             help="size of one gradient step's minibatch in `minibatch_unit`s (spec 8: 16384 "
+                                  "environment rows; 8192 in fine-tune)")
+    minibatch_unit: str = _f("env_rows", choices=MINIBATCH_UNITS,
+                             help="what minibatch_size counts: 'env_rows' (spec 8 / the reference: one row = one "
+                                  "environment at one step with all its agents, so ~2 steps per epoch at paper "
+                                  "sizes) or 'agent_samples' (each agent sample counted)")
+    learning_rate: float = _f(2e-5, min=1e-8, max=1e-1,
+                              help="Adam learning rate at the start (spec 8: 2e-5 for the humanoid, constant)")
+    learning_rate_schedule: str = _f("constant", choices=SCHEDULE_KINDS,
+                                     help="'constant' (spec 8) or 'linear': from learning_rate down to "
+                                          "learning_rate * learning_rate_final over the run (progress = "
+                                          "iteration / iterations, or the wall-clock budget's fraction in "
+                                          "`bench mover-formation`)")
+    learning_rate_final: float = _f(0.1, min=0.0, max=1.0,
+                                    help="end of the linear schedule as a fraction of learning_rate "
+                                         "(teamhoi.rl.schedule.Schedule)")
+    adam_eps: float = _f(1e-8, min=1e-12, max=1.0, help="Adam epsilon (rl_games: 1e-8)")
+    max_grad_norm: float = _f(0.0, min=0.0, max=1e6,
+                              help="gradient-norm clip of the PPO step; 0 = none (spec 8 / the reference: grad_norm "
+                                   "1.0 with truncate_grads False, never applied)")
+    policy_average_decay: float = _f(
+        0.0, min=0.0, max=0.999,
+        help="exponential moving average of the actor-critic's weights and normalisers, updated after "
+             "every PPO iteration with this decay (Polyak averaging of the iterates); the average is "
+             "what evaluation uses (checkpoint field learner.average) while training samples with the "
+             "current weights. 0 (spec 8 has none): off")
+    critic_coef: float = _f(5.0, min=0.0, max=1e4, help="critic loss weight (spec 8: 5)")
+    bounds_loss_coef: float = _f(10.0, min=0.0, max=1e4,
+                                 help="weight of the penalty on action means outside [-bounds_soft_limit, "
+                                      "bounds_soft_limit] (spec 8: 10)")
+    bounds_soft_limit: float = _f(1.0, min=1e-3, max=100.0,
+                                  help="action means beyond +-this are penalised (spec 8: 1, the action range)")
+    value_normalization: bool = _f(True, help="running normalisation of value targets (spec 8)")
+    value_norm_update: str = _f("values_and_returns", choices=VALUE_NORM_UPDATES,
+                                help="what updates the value normaliser's running statistics each iteration: the "
+                                     "sampled values then the returns (spec 8 / the reference's value_mean_std), or "
+                                     "the returns only")
+    value_norm_clip: float | None = _f(5.0, min=1e-6, max=1e6,
+                                       help="clamp of normalised value targets (spec 8 / rl_games: 5); null = none")
+    obs_normalization: bool = _f(True, help="running mean/std normalisation of observations (spec 4, 8)")
+    task_reward_weight: float = _f(0.5, min=0.0, max=1.0,
+                                   help="weight of r_task in the combined reward (spec 5: 0.5)")
+    style_reward_weight: float = _f(0.5, min=0.0, max=1.0,
+                                    help="weight of r_style in the combined reward (spec 5: 0.5); "
+                                         "unused for the mover body, which has no AMP")
+    team_noise_correlation: float = _f(
+        0.0, min=0.0, max=1.0,
+        help="correlation rho of the exploration noise between the agents of one environment: "
+             "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
+             "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
+             "noise; > 0 makes agents facing the table turn round it together (teamhoi.rl.exploration)")
+    team_noise_frame: str = _f(
+        "heading", choices=TEAM_NOISE_FRAMES,
+        help="frame of the team component of the correlated noise: 'heading' (every action dim in each "
+             "agent's heading frame), or 'table' (mover only: the planar velocity dims' team component is "
+             "drawn as radial / tangential about the table centre and rotated into each agent's heading "
+             "frame, so one draw moves the whole team round the table the same way whichever way each agent "
+             "faces; the other dims as 'heading')")
+    team_noise_team_sizes: list[int] | None = _f(
+        None, item_min=1, item_max=16,
+        help="team sizes whose environments get the correlated noise (the others independent noise); "
+             "null = every team size")
+    advantage_norm: str = _f("team_size", choices=ADVANTAGE_NORMS, run_level=True,
+                             help="advantage normalisation (from train.advantage_norm; spec 8: per team size)")
+    device: str = _f("cpu", run_level=True, help="torch device of the learner (from train.device): cpu, cuda, "
+                                                 "cuda:N or auto")
+    seed: int = _f(0, min=0, max=2**31 - 1, run_level=True,
+                   help="seed of the minibatch shuffling (from train.seed)")
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> "PPOConfig":
+        validate_fields(self, "ppo.")
+        if not (self.device in DEVICES or self.device.startswith("cuda:")):
+            raise ConfigError(f"ppo.device: {self.device!r} is not allowed; allowed values: "
+                              + ", ".join(DEVICES) + ", cuda:N")
+        return self
+
+    @classmethod
+    def from_config(cls, section: "PPOConfig", **run_level: Any) -> "PPOConfig":
+        """The learner's copy of a run config's `ppo` section with the run-level settings
+        (advantage_norm, device, seed) filled in, e.g.
+        `PPOConfig.from_config(cfg.ppo, advantage_norm=cfg.advantage_norm, device=..., seed=cfg.seed)`."""
+        if not isinstance(section, cls):
+            raise TypeError(f"PPOConfig.from_config: expected a PPOConfig section, got {type(section).__name__}")
+        allowed = {f.name for f in fields(cls) if f.metadata.get("run_level")}
+        unknown = sorted(set(run_level) - allowed)
+        if unknown:
+            raise ValueError(f"PPOConfig.from_config: {unknown} are not run-level settings; allowed: {sorted(allowed)}")
+        return replace(section, **run_level)
