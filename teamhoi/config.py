@@ -32,8 +32,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from teamhoi.constants import BODY_KINDS, STAGES
 from teamhoi.rl.ppo_config import PPOConfig
+from teamhoi.sim.tables import DEFAULT_TABLES
+from teamhoi.task.env_config import EnvGroupsConfig
 from teamhoi.schema import ConfigError, describe_limits, field_type, unwrap_optional, validate_fields
 from teamhoi.schema import config_field as _f
 
@@ -44,71 +45,6 @@ MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 
 
 # --------------------------------------------------------------------------- sections
-
-BODIES = BODY_KINDS  # the registry teamhoi.sim.bodies checks that it holds these
-DEFAULT_TABLES = ("square", "rectangle", "round")
-
-
-@dataclass
-class EnvGroupsConfig:
-    """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
-
-    body: str = _f("humanoid", choices=BODIES,
-                   help="agent body: 'humanoid' (spec 1, AMP style reward) or 'mover' (fast "
-                        "point-mass test body without AMP: style reward 0)")
-    stage: str = _f("stage1", choices=STAGES,
-                    help="curriculum stage (spec 9): selects reward weights, goal multiplier "
-                         "and default episode length in the environment")
-    team_sizes: list[int] = _f(factory=lambda: [1, 2, 3, 4], item_min=1, item_max=16, nonempty=True,
-                               help="team sizes trained; one env group per (team size, table). The "
-                                    "reference samples n per reset (spec 3); fixed groups give every "
-                                    "size the same share of samples and static array shapes")
-    tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
-                           help="table names (assets/tables/<name>.yaml), one group per table and team size")
-    envs_per_group: int = _f(64, min=1, max=65536,
-                             help="parallel environments in each (team size, table) group")
-    agents_per_group: int | None = _f(None, min=1, max=1 << 20,
-                                      help="balance the team sizes: when set, a group of team size n gets "
-                                           "ceil(agents_per_group / n) environments (about the same number of "
-                                           "agent samples per team size) instead of envs_per_group; null = "
-                                           "envs_per_group environments in every group")
-    team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
-                                             help="with agents_per_group: one factor per entry of team_sizes "
-                                                  "(same order) scaling that team size's agents, e.g. [2, 1, 1] "
-                                                  "gives the first size twice the samples; null = all 1")
-    episode_length: int | None = _f(None, min=2, max=100000,
-                                    help="control steps per episode; null = the stage's default "
-                                         "(spec 3: 400 in stage 1, 600 otherwise)")
-    reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
-                                            help="override of the stage's ten task-reward weights, spec-5 order "
-                                                 "[pos, vel, face_ang, form, hand, contact, lift, transport, "
-                                                 "align, putdown]; a zero weight's term is not computed; null = "
-                                                 "the stage's weights (spec 5 / 9)")
-    stagger_episodes: bool = _f(True,
-                                help="start each environment's FIRST episode at a random step of its length, "
-                                     "so resets spread over time (IsaacGym practice); otherwise every "
-                                     "environment resets together and each iteration's batch holds one "
-                                     "phase of the episode (e.g. only the approach)")
-    task_variant: str = _f("teamhoi", choices=("teamhoi", "coohoi_star"),
-                           help="task rewards/observations: 'teamhoi' (spec 5) or 'coohoi_star' (spec 11: fixed "
-                                "contact point per agent, approach-angle reward instead of formation and walking "
-                                "position)")
-    table_leg_friction: float | None = _f(None, min=0.0, max=10.0,
-                                          help="friction of the table legs; null = spec 1 (1.0); 0 = frictionless "
-                                               "(CooHOI* stage 1, spec 11)")
-    table_mass_scale: float = _f(1.0, min=0.01, max=100.0,
-                                 help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)")
-    eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=16,
-                                    help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
-    fall_grace_steps: int = _f(1, min=0, max=100,
-                               help="steps at the start of an episode in which a fall does not end it: 1 = the "
-                                    "reference (falls count from the second step, `progress_buf > 1` in its "
-                                    "humanoid_multi_amp_teamhoi_task.py); 2 = spec 3's older text (from the third)")
-    grace_table_height: bool = _f(False,
-                                  help="apply fall_grace_steps to the table-height test too (table centre below "
-                                       "0.70 m / above 1.30 m); false = the reference, which tests the table from "
-                                       "the first step")
-
 
 @dataclass
 class AMPConfig:
@@ -361,13 +297,8 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
 
 
 def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
-    """Environments of a group of this team size (see `agents_per_group`)."""
-    if e.agents_per_group is None:
-        return e.envs_per_group
-    agents = e.agents_per_group
-    if e.team_size_share is not None and team_size in e.team_sizes:
-        agents = int(round(agents * e.team_size_share[e.team_sizes.index(team_size)]))
-    return max(1, -(-agents // team_size))
+    """Environments of a group of this team size (`EnvGroupsConfig.envs_for_team_size`)."""
+    return e.envs_for_team_size(team_size)
 
 
 # --------------------------------------------------------------------------- overrides

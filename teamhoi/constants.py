@@ -15,6 +15,9 @@ STAGES: tuple[str, ...] = ("stage1", "stage2", "finetune")
 # registers exactly these). "humanoid" is the product (spec 1); "mover" the point-mass test body.
 BODY_KINDS: tuple[str, ...] = ("humanoid", "mover")
 
+# Largest team a scene is built for (the agent colours, tables and limits are sized for it).
+MAX_TEAM_SIZE = 16
+
 # Default control steps per episode of each stage (spec 3 / 9).
 EPISODE_LENGTH: dict[str, int] = {"stage1": 400, "stage2": 600, "finetune": 600}
 

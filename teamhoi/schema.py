@@ -14,6 +14,8 @@ teamhoi.config, which composes the sections; it imports nothing from the package
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 import types
 import typing
 from dataclasses import field
@@ -95,10 +97,10 @@ def _check_value(path: str, value, tp, meta: dict) -> None:
 def _check_scalar(path: str, value, tp, meta: dict) -> None:
     if tp is bool:
         ok = isinstance(value, bool)
-    elif tp is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif tp is int:  # numbers.Integral: numpy integers too (an environment's size read off an array)
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
     elif tp is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
     elif tp is str:
         ok = isinstance(value, str)
     else:  # pragma: no cover - only the types above are declared

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-MAX_TEAM_SIZE = 16
+from teamhoi.constants import MAX_TEAM_SIZE
 
 
 def team_sizes(text: str) -> list[int]:

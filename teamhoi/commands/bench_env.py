@@ -62,9 +62,10 @@ def _time_env(env, actions: np.ndarray) -> float:
 def bench_team_size(n: int, args: argparse.Namespace) -> dict:
     import mujoco
 
-    from teamhoi.task.env import CarryEnv, EnvConfig
+    from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
 
-    env = CarryEnv(EnvConfig(team_size=n, table=args.table, stage=args.stage, num_envs=args.num_envs, body=args.body, seed=args.seed))
+    env = CarryEnv(EnvConfig(team_size=n, table=args.table, stage=args.stage, num_envs=args.num_envs, body=args.body,
+                             seed=args.seed, fall_grace_steps=NO_TERMINATION_STEPS, grace_table_height=True))
     env.reset()
     rng = np.random.default_rng(args.seed)
     E, S = args.num_envs, args.steps

@@ -70,12 +70,13 @@ def episode_quota(episodes: int, num_envs: int) -> np.ndarray:
 
 
 def make_env(s: EvalSettings, num_envs: int, auto_reset: bool = True, env_class=None):
-    from teamhoi.task.env import CarryEnv, EnvConfig
+    from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
 
     cls = CarryEnv if env_class is None else env_class
     return cls(EnvConfig(team_size=s.team_size, table=s.table, stage=s.stage, num_envs=num_envs, body=s.body,
                          seed=s.seed, episode_length=s.episode_length, task_variant=s.task_variant,
-                         auto_reset=auto_reset))  # fmt: skip
+                         auto_reset=auto_reset, fall_grace_steps=NO_TERMINATION_STEPS,
+                         grace_table_height=True))  # fmt: skip
 
 
 @dataclass

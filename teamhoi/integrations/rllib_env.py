@@ -34,7 +34,7 @@ import gymnasium as gym
 import numpy as np
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
-from teamhoi.task.env import AgentObs, CarryEnv, EnvConfig
+from teamhoi.task.env import NO_TERMINATION_STEPS, AgentObs, CarryEnv, EnvConfig
 
 CONFIG_KEYS = ("team_sizes", "max_team_size", "table", "stage", "body", "seed", "episode_length")
 DEFAULTS: dict[str, Any] = {"team_sizes": [2, 3, 4], "table": "round", "stage": "stage2", "body": "humanoid",
@@ -101,6 +101,8 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
                     seed=seed * 1009 + n,
                     episode_length=cfg["episode_length"],
                     auto_reset=False,
+                    fall_grace_steps=NO_TERMINATION_STEPS,
+                    grace_table_height=True,
                 )
             )
         any_env = self._envs[self.team_sizes[0]]

@@ -112,23 +112,17 @@ class Sampler:
 
     def __init__(self, cfg: TrainConfig, actor_index: int = 0, team_sizes: list[int] | None = None,
                  num_envs: int | None = None, episode_length: int | None = None, seed: int | None = None):
-        from teamhoi.task.env import CarryEnv, EnvConfig
+        from teamhoi.task.env import CarryEnv
 
         self.cfg = cfg
         self.actor_index = actor_index
         base_seed = cfg.seed if seed is None else seed
         self.groups = group_specs(cfg, team_sizes, num_envs)
         ep_len = cfg.envs.episode_length if episode_length is None else episode_length
-        self.envs = [
-            CarryEnv(EnvConfig(team_size=g.team_size, table=g.table, stage=cfg.envs.stage, num_envs=g.num_envs,
-                               body=cfg.envs.body, seed=env_seed(base_seed, actor_index, i), episode_length=ep_len,
-                               task_variant=cfg.envs.task_variant, table_leg_friction=cfg.envs.table_leg_friction,
-                               table_mass_scale=cfg.envs.table_mass_scale,
-                               fall_grace_steps=cfg.envs.fall_grace_steps,
-                               grace_table_height=cfg.envs.grace_table_height,
-                               amp_frame_clip=cfg.amp.agent_frame_clip if cfg.amp.enabled else None))
-            for i, g in enumerate(self.groups)
-        ]
+        amp_clip = cfg.amp.agent_frame_clip if cfg.amp.enabled else None
+        self.envs = [CarryEnv(cfg.envs.env_config(g.team_size, g.table, g.num_envs, env_seed(base_seed, actor_index, i),
+                                                  episode_length=ep_len, amp_frame_clip=amp_clip))
+                     for i, g in enumerate(self.groups)]
         if cfg.envs.reward_weights is not None:
             from teamhoi.task.rewards import RewardWeights
 

@@ -21,13 +21,13 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from teamhoi.constants import MAX_TEAM_SIZE
 from teamhoi.sim import humanoid_spec as hs
 from teamhoi.sim.tables import TableSpec, load_table
 
 ASSETS_DIR = Path(__file__).resolve().parents[2] / "assets"
 HUMANOID_XML = ASSETS_DIR / "humanoid.xml"
 
-MAX_TEAM_SIZE = 16
 CONTROL_DT = 1.0 / 30.0  # spec 1: policy at 30 Hz
 
 

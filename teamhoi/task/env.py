@@ -38,16 +38,17 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from teamhoi.constants import EPISODE_LENGTH, GOAL_MULTIPLIER, STAGES
+from teamhoi.constants import GOAL_MULTIPLIER
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
-from teamhoi.sim.bodies import BODY_KINDS, body_class, build_scene_spec
+from teamhoi.sim.bodies import body_class, build_scene_spec
 from teamhoi.sim.body import AgentBody
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics
-from teamhoi.sim.scene import CONTROL_DT, MAX_TEAM_SIZE, set_table_leg_friction
+from teamhoi.sim.scene import CONTROL_DT, set_table_leg_friction
 from teamhoi.sim.state import AgentKinematics, BodyState, TableState
-from teamhoi.sim.tables import TableSpec, list_tables, load_table
+from teamhoi.sim.tables import TableSpec, load_table
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as obs_mod
+from teamhoi.task.env_config import EnvConfig
 from teamhoi.task.metrics import EpisodeMetrics, EpisodeTracker
 from teamhoi.task.rewards import (
     TERM_NAMES,
@@ -62,9 +63,6 @@ from teamhoi.task.rewards import (
 
 log = logging.getLogger(__name__)
 
-# Task rewards: TeamHOI (spec 5) or the CooHOI* baseline (spec 11: fixed designated contact
-# points, approach-angle reward instead of the formation and walking-position terms).
-TASK_VARIANTS = ("teamhoi", "coohoi_star")
 
 # spec 3: reset distribution
 SPAWN_RADIUS = 8.0
@@ -76,6 +74,9 @@ MAX_SPAWN_TRIES = 10_000
 # spec 3: termination
 TABLE_MIN_HEIGHT = 0.82 - 0.12
 TABLE_MAX_HEIGHT = 1.30
+# Spec 3's older text: no fall termination in a new episode's first two steps, table test
+# included. The run config's default is the reference's one step (EnvSettings.fall_grace_steps);
+# `teamhoi eval`, the RLlib wrapper and `bench env` keep this setting explicitly.
 NO_TERMINATION_STEPS = 2
 PUTDOWN_RADIUS = 0.03
 _DIVERGENCE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
@@ -87,92 +88,6 @@ COOP_HAND_DIST = 0.12  # spec 10: t_coop needs every hand this close (metrics.co
 # ---------------------------------------------------------------------------------------------
 # Configuration and result types
 # ---------------------------------------------------------------------------------------------
-
-
-@dataclass
-class EnvConfig:
-    """Configuration of one CarryEnv (one team size, one table, E environments)."""
-
-    team_size: int
-    table: str
-    stage: str
-    num_envs: int
-    body: str = "humanoid"
-    seed: int = 0
-    episode_length: int | None = None  # None: the stage's length (spec 3: 400 / 600)
-    # False: finished environments are NOT reset inside step(); their observations are then
-    # the final ones of the episode and the caller must call reset() (the RLlib wrapper,
-    # which holds one environment and needs the terminal observation).
-    auto_reset: bool = True
-    # Reward variant (spec 5 TeamHOI, or spec 11 CooHOI*; see teamhoi.task.rewards).
-    task_variant: str = "teamhoi"
-    # Physics options for CooHOI* stage 1 (spec 11: "a single agent with frictionless table
-    # legs and half table mass"): None keeps the legs' friction of spec 1 (1.0); a number is
-    # the legs' sliding friction in every contact (0 = frictionless). The mass scale
-    # multiplies the top's and the legs' masses (0.5 = half table mass).
-    table_leg_friction: float | None = None
-    table_mass_scale: float = 1.0
-    # Steps at the start of an episode without fall termination (spec 3: the reference's
-    # `progress_buf > 1` is 1, i.e. falls count from the second step), and whether that grace
-    # covers the table-height test too (the reference: no).
-    fall_grace_steps: int = NO_TERMINATION_STEPS
-    grace_table_height: bool = True
-    # Agent AMP frames clamped to [-c, c] (spec 6 / the reference: 10); None = not clamped.
-    amp_frame_clip: float | None = None
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def validate(self) -> None:
-        if isinstance(self.team_size, bool) or not isinstance(self.team_size, (int, np.integer)) or not (
-            1 <= self.team_size <= MAX_TEAM_SIZE
-        ):
-            raise ValueError(f"EnvConfig.team_size must be an integer in 1..{MAX_TEAM_SIZE}, got {self.team_size!r}")
-        tables = list_tables()
-        if self.table not in tables:
-            raise ValueError(f"EnvConfig.table must be one of {tables} (assets/tables/*.yaml), got {self.table!r}")
-        if self.stage not in STAGES:
-            raise ValueError(f"EnvConfig.stage must be one of {list(STAGES)}, got {self.stage!r}")
-        if isinstance(self.num_envs, bool) or not isinstance(self.num_envs, (int, np.integer)) or self.num_envs < 1:
-            raise ValueError(f"EnvConfig.num_envs must be an integer >= 1, got {self.num_envs!r}")
-        if self.body not in BODY_KINDS:
-            raise ValueError(f"EnvConfig.body must be one of {list(BODY_KINDS)}, got {self.body!r}")
-        if not isinstance(self.auto_reset, bool):
-            raise ValueError(f"EnvConfig.auto_reset must be True or False, got {self.auto_reset!r}")
-        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool):
-            raise ValueError(f"EnvConfig.seed must be an integer, got {self.seed!r}")
-        if self.episode_length is not None and (
-            not isinstance(self.episode_length, (int, np.integer)) or self.episode_length < NO_TERMINATION_STEPS + 1
-        ):
-            raise ValueError(
-                f"EnvConfig.episode_length must be None (stage default) or an integer >= {NO_TERMINATION_STEPS + 1}, "
-                f"got {self.episode_length!r}"
-            )
-
-        if isinstance(self.fall_grace_steps, bool) or not isinstance(self.fall_grace_steps, (int, np.integer)) or \
-                self.fall_grace_steps < 0:
-            raise ValueError(f"EnvConfig.fall_grace_steps must be an integer >= 0, got {self.fall_grace_steps!r}")
-        if self.amp_frame_clip is not None and not float(self.amp_frame_clip) > 0:
-            raise ValueError(f"EnvConfig.amp_frame_clip must be None or > 0, got {self.amp_frame_clip!r}")
-        if self.task_variant not in TASK_VARIANTS:
-            raise ValueError(f"EnvConfig.task_variant must be one of {list(TASK_VARIANTS)}, got {self.task_variant!r}")
-        if self.table_leg_friction is not None and (
-            isinstance(self.table_leg_friction, bool) or not isinstance(self.table_leg_friction, (int, float, np.number))
-            or not np.isfinite(self.table_leg_friction) or self.table_leg_friction < 0
-        ):  # fmt: skip
-            raise ValueError(
-                "EnvConfig.table_leg_friction must be None (spec 1 friction) or a finite number >= 0, "
-                f"got {self.table_leg_friction!r}"
-            )
-        if (
-            isinstance(self.table_mass_scale, bool) or not isinstance(self.table_mass_scale, (int, float, np.number))
-            or not np.isfinite(self.table_mass_scale) or not 0 < self.table_mass_scale <= 100
-        ):  # fmt: skip
-            raise ValueError(f"EnvConfig.table_mass_scale must be a number in (0, 100], got {self.table_mass_scale!r}")
-
-    @property
-    def resolved_episode_length(self) -> int:
-        return int(self.episode_length) if self.episode_length is not None else EPISODE_LENGTH[self.stage]
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,7 @@ def test_seeded_reset_is_reproducible_and_bad_config_rejected():
         np.testing.assert_array_equal(oa[k], ob[k])
     with pytest.raises(ValueError, match="unknown config keys"):
         TeamHOIMultiAgentEnv({"team_size": 3})
-    with pytest.raises(ValueError, match="EnvConfig.table must be one of"):
+    with pytest.raises(ValueError, match="EnvConfig.table: 'desk' is not allowed; allowed values"):
         TeamHOIMultiAgentEnv({"table": "desk"})
 
 

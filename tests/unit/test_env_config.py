@@ -16,15 +16,15 @@ def _cfg(**kw):
 @pytest.mark.parametrize(
     "kw, pattern",
     [
-        (dict(team_size=0), r"EnvConfig.team_size must be an integer in 1..16"),
-        (dict(team_size=17), r"EnvConfig.team_size must be an integer in 1..16"),
+        (dict(team_size=0), r"EnvConfig.team_size: 0 is out of range; allowed range \[1, 16\]"),
+        (dict(team_size=17), r"EnvConfig.team_size: 17 is out of range; allowed range \[1, 16\]"),
         (dict(team_size=2.0), r"EnvConfig.team_size"),
-        (dict(table="kitchen"), r"EnvConfig.table must be one of \[.*'rectangle'.*'round'.*'square'.*\]"),
-        (dict(stage="stage3"), r"EnvConfig.stage must be one of \['stage1', 'stage2', 'finetune'\]"),
-        (dict(num_envs=0), r"EnvConfig.num_envs must be an integer >= 1"),
-        (dict(body="robot"), r"EnvConfig.body must be one of \['humanoid', 'mover'\]"),
-        (dict(episode_length=2), r"EnvConfig.episode_length"),
-        (dict(seed="x"), r"EnvConfig.seed must be an integer"),
+        (dict(table="kitchen"), r"EnvConfig.table: 'kitchen' is not allowed; allowed values .*rectangle.*round.*square"),
+        (dict(stage="stage3"), r"EnvConfig.stage: 'stage3' is not allowed; allowed values: 'stage1', 'stage2', 'finetune'"),
+        (dict(num_envs=0), r"EnvConfig.num_envs: 0 is out of range"),
+        (dict(body="robot"), r"EnvConfig.body: 'robot' is not allowed; allowed values: 'humanoid', 'mover'"),
+        (dict(episode_length=2), r"EnvConfig.episode_length: 2 is out of range"),
+        (dict(seed="x"), r"EnvConfig.seed: expected int, got 'x'"),
     ],
 )
 def test_bad_values_raise_clear_errors(kw, pattern):

@@ -25,7 +25,7 @@ def _env(body="mover", n=4, table="rectangle", stage="stage2", E=3, **kw) -> Car
 
 def test_task_variant_is_validated_with_the_allowed_values():
     assert EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1).task_variant == "teamhoi"
-    with pytest.raises(ValueError, match=r"task_variant must be one of \['teamhoi', 'coohoi_star'\]"):
+    with pytest.raises(ValueError, match=r"task_variant: 'coohoi' is not allowed; allowed values: 'teamhoi', 'coohoi_star'"):
         EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1, task_variant="coohoi")
 
 

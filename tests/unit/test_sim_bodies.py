@@ -37,7 +37,7 @@ def test_registry_names_its_bodies_and_rejects_others():
         assert issubclass(cls, AgentBody) and cls.name == name and body_class(name) is cls
     with pytest.raises(ValueError, match=r"body must be one of \('humanoid', 'mover'\), got 'robot'"):
         body_class("robot")
-    with pytest.raises(ValueError, match="EnvConfig.body must be one of"):
+    with pytest.raises(ValueError, match="EnvConfig.body: 'robot' is not allowed; allowed values"):
         EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1, body="robot")
 
 

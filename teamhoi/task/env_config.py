@@ -1,0 +1,142 @@
+"""The environment's settings, declared once (spec 3, 9, 11): `EnvSettings` holds what every
+environment of a run shares; `EnvConfig` is one `CarryEnv` (teamhoi.task.env: one team size,
+one table, E environments), `EnvGroupsConfig` the run config's `envs` section (teamhoi.config:
+one CarryEnv per (team size, table) group). Both extend `EnvSettings`, so a setting such as
+`fall_grace_steps` has one declaration, one help text and one set of limits, and
+`EnvGroupsConfig.env_config` hands it to each group's environment unchanged.
+
+Free of MuJoCo and torch, so that building and validating a run config stays light.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+from teamhoi.constants import BODY_KINDS, EPISODE_LENGTH, MAX_TEAM_SIZE, STAGES
+from teamhoi.schema import ConfigError, validate_fields
+from teamhoi.schema import config_field as _f
+from teamhoi.sim.tables import DEFAULT_TABLES, list_tables
+
+# Task rewards: TeamHOI (spec 5) or the CooHOI* baseline (spec 11: fixed designated contact
+# points, approach-angle reward instead of the formation and walking-position terms).
+TASK_VARIANTS = ("teamhoi", "coohoi_star")
+MIN_EPISODE_LENGTH = 3  # an episode outlasts the longest fall grace of spec 3 (two steps)
+
+
+@dataclass(kw_only=True)
+class EnvSettings:
+    """What every environment of a run shares."""
+
+    body: str = _f("humanoid", choices=BODY_KINDS,
+                   help="agent body: 'humanoid' (spec 1, AMP style reward) or 'mover' (fast "
+                        "point-mass test body without AMP: style reward 0)")
+    stage: str = _f("stage1", choices=STAGES,
+                    help="curriculum stage (spec 9): selects reward weights, goal multiplier "
+                         "and default episode length in the environment")
+    episode_length: int | None = _f(None, min=MIN_EPISODE_LENGTH, max=100000,
+                                    help="control steps per episode; null = the stage's default "
+                                         "(spec 3: 400 in stage 1, 600 otherwise)")
+    task_variant: str = _f("teamhoi", choices=TASK_VARIANTS,
+                           help="task rewards/observations: 'teamhoi' (spec 5) or 'coohoi_star' (spec 11: fixed "
+                                "contact point per agent, approach-angle reward instead of formation and walking "
+                                "position)")
+    table_leg_friction: float | None = _f(None, min=0.0, max=10.0,
+                                          help="friction of the table legs; null = spec 1 (1.0); 0 = frictionless "
+                                               "(CooHOI* stage 1, spec 11)")
+    table_mass_scale: float = _f(1.0, min=0.01, max=100.0,
+                                 help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)")
+    fall_grace_steps: int = _f(1, min=0, max=100,
+                               help="steps at the start of an episode in which a fall does not end it: 1 = the "
+                                    "reference (falls count from the second step, `progress_buf > 1` in its "
+                                    "humanoid_multi_amp_teamhoi_task.py); 2 = spec 3's older text (from the third)")
+    grace_table_height: bool = _f(False,
+                                  help="apply fall_grace_steps to the table-height test too (table centre below "
+                                       "0.70 m / above 1.30 m); false = the reference, which tests the table from "
+                                       "the first step")
+
+    @property
+    def resolved_episode_length(self) -> int:
+        return int(self.episode_length) if self.episode_length is not None else EPISODE_LENGTH[self.stage]
+
+
+def shared_settings(settings: EnvSettings) -> dict:
+    """The `EnvSettings` fields of any of its extensions, by name."""
+    return {f.name: getattr(settings, f.name) for f in fields(EnvSettings)}
+
+
+@dataclass(kw_only=True)
+class EnvConfig(EnvSettings):
+    """One CarryEnv: one team size, one table, E environments."""
+
+    team_size: int = _f(min=1, max=MAX_TEAM_SIZE, help="agents per environment")
+    table: str = _f(help="table name (assets/tables/<name>.yaml)")
+    num_envs: int = _f(min=1, max=1 << 20, help="environments E stepped together")
+    seed: int = _f(0, min=0, help="seed of the reset draws (spawn angles, headings, goals)")
+    auto_reset: bool = _f(True, help="reset finished environments inside step(); false: their observations are "
+                                     "the episode's final ones and the caller resets (the RLlib wrapper, which "
+                                     "needs the terminal observation)")
+    amp_frame_clip: float | None = _f(None, min=1e-6, help="agent AMP frames clamped to [-c, c] (spec 6 / the "
+                                                           "reference: 10); null = not clamped")
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        validate_fields(self, "EnvConfig.")
+        tables = list_tables()
+        if self.table not in tables:
+            raise ConfigError(f"EnvConfig.table: {self.table!r} is not allowed; allowed values "
+                              "(assets/tables/*.yaml): " + ", ".join(tables))
+
+
+@dataclass(kw_only=True)
+class EnvGroupsConfig(EnvSettings):
+    """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
+
+    team_sizes: list[int] = _f(factory=lambda: [1, 2, 3, 4], item_min=1, item_max=MAX_TEAM_SIZE, nonempty=True,
+                               help="team sizes trained; one env group per (team size, table). The "
+                                    "reference samples n per reset (spec 3); fixed groups give every "
+                                    "size the same share of samples and static array shapes")
+    tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
+                           help="table names (assets/tables/<name>.yaml), one group per table and team size")
+    envs_per_group: int = _f(64, min=1, max=65536,
+                             help="parallel environments in each (team size, table) group")
+    agents_per_group: int | None = _f(None, min=1, max=1 << 20,
+                                      help="balance the team sizes: when set, a group of team size n gets "
+                                           "ceil(agents_per_group / n) environments (about the same number of "
+                                           "agent samples per team size) instead of envs_per_group; null = "
+                                           "envs_per_group environments in every group")
+    team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
+                                             help="with agents_per_group: one factor per entry of team_sizes "
+                                                  "(same order) scaling that team size's agents, e.g. [2, 1, 1] "
+                                                  "gives the first size twice the samples; null = all 1")
+    reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
+                                            help="override of the stage's ten task-reward weights, spec-5 order "
+                                                 "[pos, vel, face_ang, form, hand, contact, lift, transport, "
+                                                 "align, putdown]; a zero weight's term is not computed; null = "
+                                                 "the stage's weights (spec 5 / 9)")
+    stagger_episodes: bool = _f(True,
+                                help="start each environment's FIRST episode at a random step of its length, "
+                                     "so resets spread over time (IsaacGym practice); otherwise every "
+                                     "environment resets together and each iteration's batch holds one "
+                                     "phase of the episode (e.g. only the approach)")
+    eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=MAX_TEAM_SIZE,
+                                    help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
+
+    def envs_for_team_size(self, team_size: int) -> int:
+        """Environments of a group of this team size (see `agents_per_group`)."""
+        if self.agents_per_group is None:
+            return self.envs_per_group
+        agents = self.agents_per_group
+        if self.team_size_share is not None and team_size in self.team_sizes:
+            agents = int(round(agents * self.team_size_share[self.team_sizes.index(team_size)]))
+        return max(1, -(-agents // team_size))
+
+    def env_config(self, team_size: int, table: str, num_envs: int, seed: int, episode_length: int | None = None,
+                   amp_frame_clip: float | None = None) -> EnvConfig:
+        """The EnvConfig of one group: these settings, for `team_size` agents at `table`."""
+        shared = shared_settings(self)
+        if episode_length is not None:
+            shared["episode_length"] = episode_length
+        return EnvConfig(**shared, team_size=team_size, table=table, num_envs=num_envs, seed=seed,
+                         amp_frame_clip=amp_frame_clip)
