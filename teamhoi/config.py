@@ -323,8 +323,8 @@ RETIRED_KEYS: dict[str, Any] = {
 
 
 def _retired_error(key: str) -> ConfigError:
-    return ConfigError(f"config key {key!r} was retired (no preset used it; spec value "
-                       f"{RETIRED_KEYS[key]!r}); valid keys: " + ", ".join(_valid_keys()))
+    return ConfigError(f"config key {key!r} was retired (no preset used it; every run now has its no-op "
+                       f"value {RETIRED_KEYS[key]!r}); valid keys: " + ", ".join(_valid_keys()))
 
 
 def _resolve_key(cfg: TrainConfig, key: str):

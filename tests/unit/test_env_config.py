@@ -54,3 +54,21 @@ def test_spawns_lie_on_the_spec3_circle():
     env.reset()
     r = np.linalg.norm(env._kin.root_pos[..., :2], axis=-1)
     np.testing.assert_allclose(r, SPAWN_RADIUS, atol=1e-5)
+
+
+def test_every_shared_setting_reaches_each_group_environment():
+    """EnvGroupsConfig and EnvConfig extend one EnvSettings: each of its fields, set to a
+    non-default value in the run config, arrives unchanged in every group's EnvConfig."""
+    import dataclasses
+
+    from teamhoi.config import load_config
+    from teamhoi.task.env_config import EnvSettings
+
+    cfg = load_config("smoke", overrides=["envs.stage=stage2", "envs.episode_length=77", "envs.table_mass_scale=0.5",
+                                          "envs.table_leg_friction=0.0", "envs.fall_grace_steps=3",
+                                          "envs.grace_table_height=true"])
+    env = cfg.envs.env_config(2, "square", 4, seed=11)
+    for f in dataclasses.fields(EnvSettings):
+        assert getattr(env, f.name) == getattr(cfg.envs, f.name), f.name
+    assert (env.team_size, env.table, env.num_envs, env.seed) == (2, "square", 4, 11)
+    assert cfg.envs.env_config(2, "square", 4, seed=11, episode_length=9).episode_length == 9
