@@ -10,8 +10,8 @@ perimeter points, best over the 64 points; recomputed here with the task package
 `--trainer single` (default) runs everything in one process (synchronous PPO, spec 8).
 `--trainer pipelined` (`teamhoi.train.pipelined`) runs the sampler in a second process that
 collects the next batch while the learner updates (max_policy_lag 1; stale samples use the
-decoupled PPO objective, `PPOLearner._proximal`): 1.35-1.47x the samples with 4 epochs, and
-within seed noise of single on the figure (docs/results/README.md).
+decoupled PPO objective, `PPOLearner._proximal`): more samples in the same budget, the
+figure within seed noise of single (docs/results/README.md).
 
 The evaluated policy is the run's product (`teamhoi.train.single_process.trained_weights`):
 the snapshot the preset's `select_best_window` kept, judged on training episodes only
@@ -52,9 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--eval-envs", type=int, default=16, help="evaluation environments per (team size, table)")
     parser.add_argument("--threads", type=int, default=None,
                         help="torch intra-op threads per process (default: with --trainer single every core this "
-                             "process may use, i.e. the issue's 2 cores: the update then takes 4.4 s instead of "
-                             "6.3 s per iteration, measured; with --trainer pipelined 1 per process, as its two "
-                             "processes use the two cores). Give 1 when two benchmarks share a 2-core machine")
+                             "process may use, i.e. the issue's 2 cores, which shortens the update; with --trainer "
+                             "pipelined 1 per process, as its two processes use the two cores). Give 1 when two "
+                             "benchmarks share a 2-core machine")
     parser.add_argument("--trainer", choices=("single", "pipelined"), default="single",
                         help="single (default): everything in one process, synchronous PPO; pipelined: the sampler "
                              "in a second process collects the next batch while the learner updates "

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from teamhoi.task.env import CarryEnv, EnvConfig
+from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
 from teamhoi.task.rewards import TERM_NAMES
 from teamhoi.sim.tables import DEFAULT_TABLES
 
@@ -108,8 +108,14 @@ def test_truncation_auto_reset_and_episode_metrics():
     assert (env.step_count == 0).all()
 
 
+# Spec 3's older text: two grace steps, the table test included (the default is the
+# reference's one step, table tested from the first; tests/unit/test_recipe_reference.py).
+OLDER_GRACE = dict(fall_grace_steps=NO_TERMINATION_STEPS, grace_table_height=True)
+
+
 def test_table_drop_terminates_after_two_steps():
-    env = CarryEnv(EnvConfig(team_size=1, table="round", stage="stage2", num_envs=2, body="mover", seed=0))
+    env = CarryEnv(EnvConfig(team_size=1, table="round", stage="stage2", num_envs=2, body="mover", seed=0,
+                             **OLDER_GRACE))
     env.reset()
     tq = env._table_qpos
     env.datas[0].qpos[tq + 2] = 0.5  # table centre below 0.70 m in env 0
@@ -150,7 +156,7 @@ def test_bad_actions_rejected():
 
 
 def test_humanoid_fall_terminates_and_standing_does_not():
-    env = CarryEnv(EnvConfig(team_size=2, table="round", stage="stage2", num_envs=2, seed=4))
+    env = CarryEnv(EnvConfig(team_size=2, table="round", stage="stage2", num_envs=2, seed=4, **OLDER_GRACE))
     env.reset()
     # env 0, agent 1: lying on its back on the floor (rotated 90 deg about y, root 0.12 m up)
     d = env.datas[0]
