@@ -1,11 +1,14 @@
 """Typed training configuration: presets, YAML / command-line overrides, one validation pass.
 
-Every field carries its help text and its limits in the dataclass field metadata
-(`help`, and `min`/`max` or `choices`), so validation, error messages and the
-documentation all come from one place. A config is validated once, when it is built by
-`load_config` (and again by `TrainConfig.validate()` if a caller mutates it by hand);
-an invalid value raises `ConfigError` naming the dotted field, the bad value and what is
-allowed.
+`TrainConfig` composes the sections, each declared once by its component with help text and
+limits in the field metadata (teamhoi.schema): `envs` = teamhoi.task.env_config.EnvGroupsConfig,
+`ppo` = teamhoi.rl.ppo_config.PPOConfig (also the learner's settings), `amp` and `network` here
+(their components, rl.amp.DiscriminatorConfig and nn.actor_critic.NetworkConfig, are built from
+them). This module keeps the cross-field validation, the overrides and the presets;
+validation, error messages and `teamhoi config show` all come from the declarations. A config
+is validated once, when it is built by `load_config` (and again by `TrainConfig.validate()` if
+a caller mutates it by hand); an invalid value raises `ConfigError` naming the dotted field,
+the bad value and what is allowed.
 
 Presets (spec 8 / 9 / 11):
   stage1, stage2, finetune          the TeamHOI curriculum (humanoid, AMP on), with the reference
@@ -33,10 +36,10 @@ from pathlib import Path
 from typing import Any
 
 from teamhoi.rl.ppo_config import PPOConfig
-from teamhoi.sim.tables import DEFAULT_TABLES
-from teamhoi.task.env_config import EnvGroupsConfig
 from teamhoi.schema import ConfigError, describe_limits, field_type, unwrap_optional, validate_fields
 from teamhoi.schema import config_field as _f
+from teamhoi.sim.tables import DEFAULT_TABLES
+from teamhoi.task.env_config import EnvGroupsConfig
 
 log = logging.getLogger(__name__)
 

@@ -340,7 +340,7 @@ class PPOLearner:
         self.generator.manual_seed(int(self.cfg.seed))
         self.policy_version = 0
         self.progress = 0.0  # of the run, as last given to set_progress
-        self.learning_rate = learning_rate_schedule(self.cfg)
+        self.lr_schedule = learning_rate_schedule(self.cfg)  # the learning rate over the run
         self.clip = float(self.cfg.clip)  # the clip epsilon of the updates (spec 8: constant)
         # Polyak average of the iterates (PPOConfig.policy_average_decay): None until the
         # first update, then an EMA of every floating tensor of model.state_dict().
@@ -350,7 +350,7 @@ class PPOLearner:
     def set_progress(self, progress: float) -> float:
         """Set the optimiser's learning rate for `progress` in [0, 1] of the run (see
         `learning_rate_schedule`); returns it. A no-op for the constant schedule."""
-        lr = self.learning_rate.at(progress)
+        lr = self.lr_schedule.at(progress)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         self.progress = float(progress)
