@@ -1,11 +1,14 @@
 """Typed training configuration: presets, YAML / command-line overrides, one validation pass.
 
-Every field carries its help text and its limits in the dataclass field metadata
-(`help`, and `min`/`max` or `choices`), so validation, error messages and the
-documentation all come from one place. A config is validated once, when it is built by
-`load_config` (and again by `TrainConfig.validate()` if a caller mutates it by hand);
-an invalid value raises `ConfigError` naming the dotted field, the bad value and what is
-allowed.
+`TrainConfig` composes the sections, each declared once by its component with help text and
+limits in the field metadata (teamhoi.schema): `envs` = teamhoi.task.env_config.EnvGroupsConfig,
+`ppo` = teamhoi.rl.ppo_config.PPOConfig (also the learner's settings), `amp` and `network` here
+(their components, rl.amp.DiscriminatorConfig and nn.actor_critic.NetworkConfig, are built from
+them). This module keeps the cross-field validation, the overrides and the presets;
+validation, error messages and `teamhoi config show` all come from the declarations. A config
+is validated once, when it is built by `load_config` (and again by `TrainConfig.validate()` if
+a caller mutates it by hand); an invalid value raises `ConfigError` naming the dotted field,
+the bad value and what is allowed.
 
 Presets (spec 8 / 9 / 11):
   stage1, stage2, finetune          the TeamHOI curriculum (humanoid, AMP on), with the reference
@@ -27,11 +30,16 @@ import argparse
 import copy
 import dataclasses
 import logging
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from teamhoi.rl.ppo_config import PPOConfig
+from teamhoi.schema import ConfigError, describe_limits, field_type, unwrap_optional, validate_fields
+from teamhoi.schema import config_field as _f
+from teamhoi.sim.tables import DEFAULT_TABLES
+from teamhoi.task.env_config import EnvGroupsConfig
 
 log = logging.getLogger(__name__)
 
@@ -39,197 +47,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 
 
-class ConfigError(ValueError):
-    """A config value is unknown, mistyped or out of range (message names the field)."""
-
-
-def _f(default: Any = dataclasses.MISSING, *, help: str, min: float | None = None,
-       max: float | None = None, choices: tuple | None = None, factory: Any = None,
-       item_min: float | None = None, item_max: float | None = None,
-       item_choices: tuple | None = None, nonempty: bool = False):
-    """A dataclass field with its help text and limits in metadata.
-
-    `min`/`max` bound a number; `choices` a string; `item_*` bound each element of a list;
-    `nonempty` requires a list to have at least one element.
-    """
-    meta = {"help": help, "min": min, "max": max, "choices": choices, "item_min": item_min,
-            "item_max": item_max, "item_choices": item_choices, "nonempty": nonempty}
-    if factory is not None:
-        return field(default_factory=factory, metadata=meta)
-    return field(default=default, metadata=meta)
-
-
 # --------------------------------------------------------------------------- sections
-
-BODIES = ("humanoid", "mover")
-STAGES = ("stage1", "stage2", "finetune")
-DEFAULT_TABLES = ("square", "rectangle", "round")
-
-
-@dataclass
-class EnvGroupsConfig:
-    """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
-
-    body: str = _f("humanoid", choices=BODIES,
-                   help="agent body: 'humanoid' (spec 1, AMP style reward) or 'mover' (fast "
-                        "point-mass test body without AMP: style reward 0)")
-    stage: str = _f("stage1", choices=STAGES,
-                    help="curriculum stage (spec 9): selects reward weights, goal multiplier "
-                         "and default episode length in the environment")
-    team_sizes: list[int] = _f(factory=lambda: [1, 2, 3, 4], item_min=1, item_max=16, nonempty=True,
-                               help="team sizes trained; one env group per (team size, table). The "
-                                    "reference samples n per reset (spec 3); fixed groups give every "
-                                    "size the same share of samples and static array shapes")
-    tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
-                           help="table names (assets/tables/<name>.yaml), one group per table and team size")
-    envs_per_group: int = _f(64, min=1, max=65536,
-                             help="parallel environments in each (team size, table) group")
-    agents_per_group: int | None = _f(None, min=1, max=1 << 20,
-                                      help="balance the team sizes: when set, a group of team size n gets "
-                                           "ceil(agents_per_group / n) environments (about the same number of "
-                                           "agent samples per team size) instead of envs_per_group; null = "
-                                           "envs_per_group environments in every group")
-    team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
-                                             help="with agents_per_group: one factor per entry of team_sizes "
-                                                  "(same order) scaling that team size's agents, e.g. [2, 1, 1] "
-                                                  "gives the first size twice the samples; null = all 1")
-    episode_length: int | None = _f(None, min=2, max=100000,
-                                    help="control steps per episode; null = the stage's default "
-                                         "(spec 3: 400 in stage 1, 600 otherwise)")
-    reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
-                                            help="override of the stage's ten task-reward weights, spec-5 order "
-                                                 "[pos, vel, face_ang, form, hand, contact, lift, transport, "
-                                                 "align, putdown]; a zero weight's term is not computed; null = "
-                                                 "the stage's weights (spec 5 / 9)")
-    still_weight: float = _f(0.0, min=0.0, max=100.0,
-                             help="weight of r_still = exp(-2 |v_xy|) inside the walking gap band, added to the "
-                                  "task reward; NOT part of spec 5 (0 = the spec): the mover preset's stand-in "
-                                  "for the style reward that keeps a humanoid still once in place "
-                                  "(teamhoi.task.rewards.r_still)")
-    stagger_episodes: bool = _f(True,
-                                help="start each environment's FIRST episode at a random step of its length, "
-                                     "so resets spread over time (IsaacGym practice); otherwise every "
-                                     "environment resets together and each iteration's batch holds one "
-                                     "phase of the episode (e.g. only the approach)")
-    task_variant: str = _f("teamhoi", choices=("teamhoi", "coohoi_star"),
-                           help="task rewards/observations: 'teamhoi' (spec 5) or 'coohoi_star' (spec 11: fixed "
-                                "contact point per agent, approach-angle reward instead of formation and walking "
-                                "position)")
-    table_leg_friction: float | None = _f(None, min=0.0, max=10.0,
-                                          help="friction of the table legs; null = spec 1 (1.0); 0 = frictionless "
-                                               "(CooHOI* stage 1, spec 11)")
-    table_mass_scale: float = _f(1.0, min=0.01, max=100.0,
-                                 help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)")
-    eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=16,
-                                    help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
-    fall_grace_steps: int = _f(1, min=0, max=100,
-                               help="steps at the start of an episode in which a fall does not end it: 1 = the "
-                                    "reference (falls count from the second step, `progress_buf > 1` in its "
-                                    "humanoid_multi_amp_teamhoi_task.py); 2 = spec 3's older text (from the third)")
-    grace_table_height: bool = _f(False,
-                                  help="apply fall_grace_steps to the table-height test too (table centre below "
-                                       "0.70 m / above 1.30 m); false = the reference, which tests the table from "
-                                       "the first step")
-    spawn_radius: list[float] = _f(factory=lambda: [8.0, 8.0], item_min=0.0, item_max=100.0,
-                                   help="TRAINING spawn distance from the table centre [lo, hi] in m, each "
-                                        "agent's uniform in it; [8, 8] = spec 3's circle. Nearer spawns are a "
-                                        "curriculum choice; evaluation always spawns on spec 3's 8 m circle")
-
-
-@dataclass
-class PPOConfig:
-    """PPO figures (spec 8)."""
-
-    horizon: int = _f(32, min=1, max=4096, help="control steps per environment per iteration (spec 8: 32)")
-    gamma: float = _f(0.99, min=0.0, max=1.0, help="discount (spec 8: 0.99)")
-    gae_lambda: float = _f(0.95, min=0.0, max=1.0, help="GAE lambda (spec 8: 0.95)")
-    bootstrap_truncated: bool = _f(
-        True,
-        help="an episode cut by the time limit (not a fall) gets gamma * V(its last observation) added to "
-             "its last reward (partial-episode bootstrapping, Pardo et al. 2018, 'Time limits in RL'); true = "
-             "spec 8 / the reference (next value x (1 - terminated)); false: the return ends there as after a fall")
-    clip: float = _f(0.2, min=0.0, max=1.0, help="PPO ratio clip epsilon (spec 8: 0.2)")
-    clip_final: float | None = _f(
-        None, min=1e-6, max=1.0,
-        help="null (spec 8): the clip epsilon stays `clip`. A number: it moves linearly from `clip` to "
-             "this value over the run (the learning-rate schedule's progress), as PPO's original Atari "
-             "setting anneals it with the learning rate")
-    epochs: int = _f(6, min=1, max=100, help="passes over each iteration's samples (spec 8: 6)")
-    minibatch_size: int = _f(16384, min=1, max=1 << 22,
-                             help="size of one gradient step's minibatch in `minibatch_unit`s (spec 8: 16384 "
-                                  "environment rows; 8192 in fine-tune)")
-    minibatch_unit: str = _f("env_rows", choices=("env_rows", "agent_samples"),
-                             help="what minibatch_size counts: 'env_rows' (spec 8 / the reference: one row = one "
-                                  "environment at one step with all its agents, so ~2 steps per epoch at paper "
-                                  "sizes) or 'agent_samples' (each agent sample counted)")
-    learning_rate: float = _f(2e-5, min=1e-8, max=1e-1,
-                              help="Adam learning rate at the start (spec 8: 2e-5 for the humanoid, constant)")
-    learning_rate_schedule: str = _f("constant", choices=("constant", "linear"),
-                                     help="'constant' (spec 8) or 'linear': from learning_rate down to "
-                                          "learning_rate * learning_rate_final over the run (progress = "
-                                          "iteration / iterations, or the wall-clock budget's fraction in "
-                                          "`bench mover-formation`)")
-    learning_rate_final: float = _f(0.1, min=0.0, max=1.0,
-                                    help="end of the linear schedule as a fraction of learning_rate")
-    log_std_final: float | None = _f(
-        None, min=-20.0, max=2.0,
-        help="null (spec 7): the actor's log-std stays network.log_std. A number: it moves linearly from "
-             "network.log_std to this value over the run (the learning-rate schedule's progress), set "
-             "after each update so every batch is collected and updated with one std; it travels with "
-             "the weights (state key action_log_std)")
-    max_grad_norm: float = _f(0.0, min=0.0, max=1e6,
-                              help="gradient-norm clip of the PPO step; 0 = none (spec 8 / the reference: grad_norm "
-                                   "1.0 with truncate_grads False, never applied)")
-    policy_average_decay: float = _f(
-        0.0, min=0.0, max=0.999,
-        help="exponential moving average of the actor-critic's weights and normalisers, updated after "
-             "every PPO iteration with this decay (Polyak averaging of the iterates); the average is "
-             "what evaluation uses (checkpoint field learner.average) while training samples with the "
-             "current weights. 0 (spec 8 has none): off")
-    critic_coef: float = _f(5.0, min=0.0, max=1e4, help="critic loss weight (spec 8: 5)")
-    bounds_loss_coef: float = _f(10.0, min=0.0, max=1e4,
-                                 help="weight of the penalty on action means outside [-1, 1] (spec 8: 10)")
-    value_normalization: bool = _f(True, help="running normalisation of value targets (spec 8)")
-    value_norm_update: str = _f("values_and_returns", choices=("values_and_returns", "returns"),
-                                help="what updates the value normaliser's running statistics each iteration: the "
-                                     "sampled values then the returns (spec 8 / the reference's value_mean_std), or "
-                                     "the returns only")
-    value_norm_clip: float | None = _f(5.0, min=1e-6, max=1e6,
-                                       help="clamp of normalised value targets (spec 8 / rl_games: 5); null = none")
-    obs_normalization: bool = _f(True, help="running mean/std normalisation of observations (spec 4, 8)")
-    task_reward_weight: float = _f(0.5, min=0.0, max=1.0,
-                                   help="weight of r_task in the combined reward (spec 5: 0.5)")
-    style_reward_weight: float = _f(0.5, min=0.0, max=1.0,
-                                    help="weight of r_style in the combined reward (spec 5: 0.5); "
-                                         "unused for the mover body, which has no AMP")
-    spread_shaping: float = _f(
-        0.0, min=0.0, max=100.0,
-        help="weight k of potential-based shaping (Ng, Harada & Russell 1999; not in the spec) added to "
-             "the PPO reward only: k (gamma Phi(s') - Phi(s)) with Phi the angular-spread potential "
-             "(teamhoi.task.rewards.spread_potential, the exponent of r_ang; 0 after a fall). It leaves "
-             "the optimal policy unchanged but gives a badly spread team a direction where r_ang and "
-             "r_cov are flat at 0 (a pair less than ~100 degrees apart). 0 (spec 5): off; logged as "
-             "reward/spread_shaping, never part of reward/task")
-    team_noise_correlation: float = _f(
-        0.0, min=0.0, max=1.0,
-        help="correlation rho of the exploration noise between the agents of one environment: "
-             "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
-             "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
-             "noise; > 0 makes agents facing the table turn round it together (see "
-             "teamhoi.rl.rollout.team_correlated_noise; 0.5 was no better on the mover benchmark, "
-             "docs/results/README.md)")
-    team_noise_frame: str = _f(
-        "heading", choices=("heading", "table"),
-        help="frame of the team component of the correlated noise: 'heading' (every action dim in each "
-             "agent's heading frame), or 'table' (mover only: the planar velocity dims' team component is "
-             "drawn as radial / tangential about the table centre and rotated into each agent's heading "
-             "frame, so one draw moves the whole team round the table the same way whichever way each agent "
-             "faces; the other dims as 'heading')")
-    team_noise_team_sizes: list[int] | None = _f(
-        None, item_min=1, item_max=16,
-        help="team sizes whose environments get the correlated noise (the others independent noise); "
-             "null = every team size")
-
 
 @dataclass
 class AMPConfig:
@@ -367,12 +185,18 @@ class TrainConfig:
 
     # ------------------------------------------------------------------ helpers
     def validate(self) -> "TrainConfig":
-        _validate_dataclass(self, "")
+        _sync_run_level(self)
+        validate_fields(self, "")
         _validate_cross_fields(self)
         return self
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """Every key of the config (the sections' run-level fields, copies of train.*, left out)."""
+        out = dataclasses.asdict(self)
+        for sec, cls in SECTIONS.items():
+            for name in _run_level_fields(cls):
+                out[sec].pop(name, None)
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> "TrainConfig":
@@ -398,87 +222,20 @@ class TrainConfig:
 SECTIONS = {"envs": EnvGroupsConfig, "ppo": PPOConfig, "amp": AMPConfig, "network": NetworkConfig}
 
 
+def _run_level_fields(cls) -> list[str]:
+    """Fields of a section that take the run-level field of the same name (schema `run_level`)."""
+    return [f.name for f in dataclasses.fields(cls) if f.metadata.get("run_level")]
+
+
+def _sync_run_level(cfg: TrainConfig) -> None:
+    """Copy train.<name> into every section field declared run-level (e.g. ppo.seed)."""
+    for sec in SECTIONS:
+        obj = getattr(cfg, sec)
+        for name in _run_level_fields(type(obj)):
+            setattr(obj, name, getattr(cfg, name))
+
+
 # --------------------------------------------------------------------------- validation
-
-def _field_type(cls, name: str):
-    hints = typing.get_type_hints(cls)
-    return hints[name]
-
-
-def _unwrap_optional(tp):
-    """(inner type, optional?) for `X | None`."""
-    origin = typing.get_origin(tp)
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        if len(args) == 1 and len(typing.get_args(tp)) == 2:
-            return args[0], True
-    return tp, False
-
-
-def _describe_limits(meta: dict) -> str:
-    parts = []
-    if meta.get("choices"):
-        parts.append("one of " + ", ".join(repr(c) for c in meta["choices"]))
-    if meta.get("min") is not None or meta.get("max") is not None:
-        parts.append(f"in [{meta.get('min', '-inf')}, {meta.get('max', 'inf')}]")
-    if meta.get("item_min") is not None or meta.get("item_max") is not None:
-        parts.append(f"each item in [{meta.get('item_min')}, {meta.get('item_max')}]")
-    if meta.get("nonempty"):
-        parts.append("non-empty")
-    return "; ".join(parts) or "any value of the declared type"
-
-
-def _check_value(path: str, value, tp, meta: dict) -> None:
-    inner, optional = _unwrap_optional(tp)
-    if value is None:
-        if optional:
-            return
-        raise ConfigError(f"{path}: None is not allowed (expected {inner.__name__})")
-    origin = typing.get_origin(inner)
-    if origin is list:
-        (item_tp,) = typing.get_args(inner)
-        if not isinstance(value, list):
-            raise ConfigError(f"{path}: expected a list of {item_tp.__name__}, got {value!r}")
-        if meta.get("nonempty") and not value:
-            raise ConfigError(f"{path}: must be a non-empty list")
-        for i, item in enumerate(value):
-            _check_scalar(f"{path}[{i}]", item, item_tp,
-                          {"min": meta.get("item_min"), "max": meta.get("item_max"),
-                           "choices": meta.get("item_choices")})
-        return
-    _check_scalar(path, value, inner, meta)
-
-
-def _check_scalar(path: str, value, tp, meta: dict) -> None:
-    if tp is bool:
-        ok = isinstance(value, bool)
-    elif tp is int:
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif tp is float:
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-    elif tp is str:
-        ok = isinstance(value, str)
-    else:  # pragma: no cover - only the types above are declared
-        ok = isinstance(value, tp)
-    if not ok:
-        raise ConfigError(f"{path}: expected {tp.__name__}, got {value!r} ({type(value).__name__})")
-    lo, hi, choices = meta.get("min"), meta.get("max"), meta.get("choices")
-    if choices is not None and value not in choices:
-        raise ConfigError(f"{path}: {value!r} is not allowed; allowed values: "
-                          + ", ".join(repr(c) for c in choices))
-    if lo is not None and value < lo or hi is not None and value > hi:
-        raise ConfigError(f"{path}: {value!r} is out of range; allowed range [{lo}, {hi}]")
-
-
-def _validate_dataclass(obj, prefix: str) -> None:
-    for f in dataclasses.fields(obj):
-        path = f"{prefix}{f.name}"
-        value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            _validate_dataclass(value, path + ".")
-            continue
-        _check_value(path, value, _field_type(type(obj), f.name), f.metadata)
-
 
 def _validate_cross_fields(cfg: TrainConfig) -> None:
     """Constraints that involve more than one field."""
@@ -504,16 +261,6 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if e.agents_per_group is None:
             raise ConfigError("envs.team_size_share: needs envs.agents_per_group (it scales agents per team "
                               "size); allowed: null, or set agents_per_group")
-    if len(e.spawn_radius) != 2 or e.spawn_radius[0] > e.spawn_radius[1]:
-        raise ConfigError(f"envs.spawn_radius: {e.spawn_radius} must be [lo, hi] with lo <= hi (m)")
-    from teamhoi.task.env import MIN_SPAWN_CLEARANCE, table_circumradius  # numpy + mujoco only
-    from teamhoi.sim.tables import load_table
-
-    for t in e.tables:
-        nearest = table_circumradius(load_table(t)) + MIN_SPAWN_CLEARANCE
-        if e.spawn_radius[0] < nearest:
-            raise ConfigError(f"envs.spawn_radius: lo {e.spawn_radius[0]} m is too near table {t!r}; allowed "
-                              f"range [{nearest:.2f}, 100] (circumradius + {MIN_SPAWN_CLEARANCE} m)")
     if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
         raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
                           f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")
@@ -553,13 +300,8 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
 
 
 def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
-    """Environments of a group of this team size (see `agents_per_group`)."""
-    if e.agents_per_group is None:
-        return e.envs_per_group
-    agents = e.agents_per_group
-    if e.team_size_share is not None and team_size in e.team_sizes:
-        agents = int(round(agents * e.team_size_share[e.team_sizes.index(team_size)]))
-    return max(1, -(-agents // team_size))
+    """Environments of a group of this team size (`EnvGroupsConfig.envs_for_team_size`)."""
+    return e.envs_for_team_size(team_size)
 
 
 # --------------------------------------------------------------------------- overrides
@@ -567,20 +309,41 @@ def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
 def _valid_keys() -> list[str]:
     keys = [f"train.{f.name}" for f in dataclasses.fields(TrainConfig) if f.name not in SECTIONS]
     for sec, cls in SECTIONS.items():
-        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls)]
+        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls) if not f.metadata.get("run_level")]
     return keys
+
+
+# Fields retired in issue 25 (experiments no preset used), with the value at which each was
+# a no-op. A run's saved config.yaml from before may still carry them: at that value they are
+# skipped (logged); any other value, and any `--set` of them, is an error naming the valid keys.
+RETIRED_KEYS: dict[str, Any] = {
+    "envs.still_weight": 0.0,
+    "envs.spawn_radius": [8.0, 8.0],
+    "ppo.clip_final": None,
+    "ppo.log_std_final": None,
+    "ppo.spread_shaping": 0.0,
+}
+
+
+def _retired_error(key: str) -> ConfigError:
+    return ConfigError(f"config key {key!r} was retired (no preset used it; every run now has its no-op "
+                       f"value {RETIRED_KEYS[key]!r}); valid keys: " + ", ".join(_valid_keys()))
 
 
 def _resolve_key(cfg: TrainConfig, key: str):
     """(object holding the field, field name, dotted path) for an override key."""
+    if key.strip() in RETIRED_KEYS:
+        raise _retired_error(key.strip())
     parts = key.strip().split(".")
     if len(parts) == 1:
         parts = ["train", parts[0]]
     if len(parts) != 2:
         raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
     sec, name = parts
+    if sec in SECTIONS and name in _run_level_fields(SECTIONS[sec]):
+        raise ConfigError(f"config key {key!r} is set from train.{name}; give train.{name} instead")
     obj = cfg if sec == "train" else getattr(cfg, sec, None) if sec in SECTIONS else None
-    names = {f.name for f in dataclasses.fields(obj)} if obj is not None else set()
+    names = {f.name for f in dataclasses.fields(obj) if not f.metadata.get("run_level")} if obj is not None else set()
     if obj is None or name not in names or (sec == "train" and name in SECTIONS):
         raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
     return obj, name, f"{sec}.{name}" if sec != "train" else name
@@ -609,7 +372,7 @@ def _parse_scalar(path: str, text: str, tp):
 
 def parse_value(path: str, text: str, tp):
     """Parse the text of a command-line override by the field's declared type."""
-    inner, optional = _unwrap_optional(tp)
+    inner, optional = unwrap_optional(tp)
     if optional and text.strip().lower() in ("none", "null", "~", ""):
         return None
     if typing.get_origin(inner) is list:
@@ -624,7 +387,7 @@ def parse_value(path: str, text: str, tp):
 
 def _coerce_yaml(path: str, value, tp):
     """YAML gives typed values already; only widen ints to floats (and ranges stay checked later)."""
-    inner, _ = _unwrap_optional(tp)
+    inner, _ = unwrap_optional(tp)
     if inner is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if inner is float and isinstance(value, str):  # YAML 1.1 reads `1e-4` as a string
@@ -638,7 +401,7 @@ def apply_override(cfg: TrainConfig, text: str) -> None:
         raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. ppo.learning_rate=1e-4")
     key, value = text.split("=", 1)
     obj, name, path = _resolve_key(cfg, key)
-    setattr(obj, name, parse_value(path, value, _field_type(type(obj), name)))
+    setattr(obj, name, parse_value(path, value, field_type(type(obj), name)))
 
 
 def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
@@ -649,12 +412,15 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
             if not isinstance(value, dict):
                 raise ConfigError(f"{key}: expected a mapping of fields, got {value!r}")
             for sub, v in value.items():
+                if f"{key}.{sub}" in RETIRED_KEYS and v == RETIRED_KEYS[f"{key}.{sub}"]:
+                    log.info("%s: retired key %s.%s at its no-op value %r skipped", source or "config", key, sub, v)
+                    continue
                 obj, name, path = _resolve_key(cfg, f"{key}.{sub}")
-                setattr(obj, name, _coerce_yaml(path, v, _field_type(type(obj), name)))
+                setattr(obj, name, _coerce_yaml(path, v, field_type(type(obj), name)))
         else:
             k = key if key.startswith("train.") else f"train.{key}"
             obj, name, path = _resolve_key(cfg, k)
-            setattr(obj, name, _coerce_yaml(path, value, _field_type(type(obj), name)))
+            setattr(obj, name, _coerce_yaml(path, value, field_type(type(obj), name)))
 
 
 # --------------------------------------------------------------------------- presets
@@ -709,8 +475,7 @@ def preset_smoke() -> TrainConfig:
     Exercises every path of the full trainer (AMP on, both discriminators, checkpoints) in
     seconds; its numbers mean nothing.
     """
-    # One torch thread: on a shared CPU box two threads per process spin against each other
-    # (a 10x slower discriminator step measured at load 12 on 2 cores).
+    # One torch thread: on a shared CPU box two threads per process spin against each other.
     cfg = TrainConfig(preset="smoke", iterations=3, checkpoint_interval=2, output_dir="runs/smoke", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="humanoid", stage="stage1", team_sizes=[1, 2], tables=["square"],
                                envs_per_group=2, episode_length=64)
@@ -733,89 +498,41 @@ MOVER_FORMATION_WEIGHTS = (0.2, 0.4, 0.2, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
 def preset_mover_formation() -> TrainConfig:
     """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
 
-    Team sizes 2..6 on the three default tables (zero-shot eval at 8). Rewards: the stage-1
-    weights of walking (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and formation, r_form
-    at 1.2 (twice stage 1's 0.6); hand / contact / lift are off (weight 0: not computed), so
-    the only thing that distinguishes places around the table is the formation. Choices,
-    each made for a 20-minute budget on 2 CPU cores instead of days on a GPU (measured in
-    docs/results/README.md):
+    Team sizes 2..6 on the three default tables, zero-shot evaluation at 8. Sized for a
+    20-minute budget on 2 CPU cores (the humanoid presets assume days on a GPU), and aimed at
+    the one thing the benchmark scores, the formation. Each choice below says what it is and
+    why; what each was measured against is in docs/results/README.md ("mover-formation design
+    choices"), the figures of the preset itself in its benchmark table.
 
-    - r_form weight 1.2: at 0.6 two agents stayed at opposite corners of box tables (n = 2
-      reached 0.72 of best). For n = 2 every opposite pair is a strict local maximum for a
-      single agent's move (only both moving together climbs), so the formation's learning
-      signal is weak next to the walking terms'; doubling it raised n = 2 from 0.65-0.72 to
-      0.68-0.90 of best (mean 0.78, six runs) but widened n = 3's spread (0.63-0.97);
-    - learning rate 2e-4 (not the humanoid's 2e-5, spec 8): 2e-5 is tuned for a 28-DoF
-      body, minibatches of 16k and days of updates; the mover has 4 action dims and ~200
-      updates in the budget. 3e-4 collapsed once mid-run with the larger r_form weight
-      (3..4 agents fell from 0.8 to 0.6 of best and had not recovered at 20 minutes);
-    - every observation part normalised (the spec-4 default normalises only the humanoid's
-      proprioception; the object / teammate parts are metres up to ~9 and dominate the
-      mover's input);
-    - a small transformer (token 32, 2 layers S C, MLPs 64 / 128): the update is the cost
-      per sample on a CPU, and the task needs little capacity;
-    - log-std -1.0 (std 0.37 of a velocity command in [-1, 1]; the humanoid's -2.9 is for PD
-      targets), 240-step episodes (walk 7-8 m at 1.5-2.5 m/s, then spread), 2048-sample
-      minibatches;
-    - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]
-      (ceil(round(32 s) / n) environments: pairs get twice the samples of three or four
-      agents, five and six agents 0.7 / 0.5; 16 512 agent samples per iteration). With equal
-      shares pairs were the weakest size in most failing runs (stuck wherever they arrived);
-      over six sessions the share passed 17 of 26 runs (mean min trained 0.859) against 3 of 11 (0.821);
-    - the facing term sqrt(r_face r_ang) kept at stage 1's 0.2, although in about half of the
-      runs the movers back up to the table and stand with their backs to it (r_face ~0.01):
-      those runs pass as often as the facing ones. At 0 the formation learnt more slowly and
-      two seeds ended at 0.747 / 0.565; a walking-forward prior that kept them facing slowed
-      it too (0.661 / 0.799); at 0.4 one of two seeds passed, at 0.6 three of five;
-    - 4 epochs. With the pipelined trainer 2 epochs balance the update against the
-      collection (~2x the samples in the budget), but on two seeds that was no better: seed 2
-      0.698 -> 0.711 min trained (n = 3..6 0.88-0.98), seed 0 0.869 -> 0.639 (the formation
-      found at 3-4 M steps drifted away by 8 M); docs/results/README.md;
-    - a mirror-symmetric actor and critic (`network.mirror_symmetry`, teamhoi.nn.mirror; not
-      in the spec): without it trained teams kept turning round the table the same way
-      wherever they stood, so where they stopped was chance. Four seeds: min trained
-      0.826 / 0.747 / 0.737 / 0.877 (3..6 agents 0.78-0.99) against 0.58-0.87 before, at
-      ~40% fewer samples (every forward sees the reflected batch too);
-    - time-limit truncations bootstrapped (`ppo.bootstrap_truncated`; spec 8 is silent):
-      with the return cut at the 240-step limit the critic, which cannot see the time, was
-      asked for values from 1 to ~60 steps of reward in the same state, and a pair stood
-      still wherever it arrived although a push towards the edge midpoints would have
-      raised it from 0.81 to 1.0 of best. Two agents went
-      from 0.747 / 0.737 to 0.934 / 0.894 (seeds 1 / 2). With both, min trained over seeds
-      0..3 is 0.700 / 0.905 / 0.660 / 0.826: three to five agents slide late on some seeds;
-    - the learning rate annealed linearly to 2e-5 over the budget and the weights averaged
-      over iterations (`ppo.policy_average_decay` 0.95, about the last 20 iterations; the
-      average is what is evaluated): against the late slide. Seeds 0..5: min trained
-      0.812 / 0.917 / 0.888 / 0.735 / 0.902 / 0.830 (three to six agents 0.81-0.996; the
-      pairs of seeds 3 and 5 stand wherever they arrive). The average alone (constant rate)
-      gave 0.742 / 0.726 on seeds 0 / 2, the last iterate of those runs 0.679 / 0.561;
-    - the best snapshot of the run kept (`select_best_window` 20, teamhoi.train.selection; not
-      in the spec): judged on the training episodes of the last 20 iterations only, by the
-      benchmark's criterion (min over team sizes of the mean over tables of end-of-episode
-      r_form / best). On a fast box (~145 iterations) three to five agents of some seeds
-      peak at iterations 60-95 and slide afterwards (r_ang falls: they bunch), with the clip
-      annealed to 0.05 too (per-iteration KL 0.0003-0.0007 while sliding), so the product of
-      the run is its best snapshot. Seeds 0..4: min trained 0.864 / 0.895 / 0.886 / 0.748 /
-      0.888 (4 of 5 pass) against 0.745 / 0.867 / 0.842 / 0.677 / 0.894 for the same runs'
-      final averages (2 of 5). It cannot help a run that never got there: seed 3's pairs
-      stood at 0.68 of best from iteration 30 on.
-    - no spread shaping (`ppo.spread_shaping` stays 0): on a slow box (66-93 iterations)
-      k = 2 against the preset on the same seeds gave 0.892 / 0.787 / 0.872 / 0.806 against
-      0.866 / 0.793 / 0.875 / 0.866 (seeds 1 / 3 / 0 / 2), which is within seed noise. Pairs
-      ended opposite either way, and what failed was their turn onto the edge midpoints.
-    - pairs explore with team-correlated noise in the table frame (`ppo.team_noise_correlation`
-      0.8, `team_noise_frame` 'table', `team_noise_team_sizes` [2]; not in the spec): a pair
-      standing opposite only climbs by turning round the table together (r_cov takes the min
-      over the table's axes, so one agent moving alone loses), and with independent noise the
-      two agents' tangential pushes cancel on average. One draw of the team component now moves
-      both agents round the table the same way whichever way each faces; every agent's marginal
-      noise is unchanged. Two threads, ~165-195 iterations: seeds 3 / 1 / 2 / 0 / 4 / 5 min
-      trained 0.880 / 0.902 / 0.874 / 0.896 / 0.894 / 0.881 (pairs 0.880 / 0.902 / 0.878 /
-      0.896 / 0.894 / 0.898; on seed 3 all 16 square pairs on edge midpoints) against the
-      preset's 0.778 on seed 3 (pairs at arbitrary angles, their end-of-episode r_form in
-      training 0.47-0.53 against 0.68). In each agent's heading frame the same noise
-      (rho 0.8, pairs) was neutral (seeds 3 / 5: 0.881 / 0.865 against 0.883 / 0.888): a shared
-      sideways push turns a pair the same way only if both face the table the same way.
+    - rewards: stage 1's walking terms (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and r_form
+      at 1.2, twice stage 1's 0.6: for a pair every opposite placement is a local maximum for
+      one agent's move, so the formation's signal is weak next to the walking terms'. Hand /
+      contact / lift are off (weight 0: not computed), so only the formation distinguishes
+      places round the table;
+    - learning rate 2e-4 (not spec 8's 2e-5, tuned for a 28-DoF body and days of updates: the
+      mover has 4 action dims and ~200 updates in the budget), annealed linearly to 2e-5, and
+      the weights averaged over iterations (`ppo.policy_average_decay` 0.95, about the last 20):
+      both against a late drift away from a formation found earlier;
+    - the best snapshot of the run kept (`select_best_window` 20, teamhoi.train.selection): the
+      run's product is its best window of training episodes, not its last iterate;
+    - every observation part normalised (spec 4 normalises the humanoid's proprioception and the
+      table; the teammate parts, metres up to ~9, would dominate the mover's input);
+    - a small transformer (token 32, 2 layers, MLPs 64 / 128): on a CPU the update is the cost
+      per sample, and the task needs little capacity; log-std -1.0 (the humanoid's -2.9 is for
+      PD targets, the mover's actions are velocity commands); 240-step episodes (walk 7-8 m,
+      then spread); minibatches of 2048 agent samples, 4 epochs;
+    - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]:
+      pairs, the hardest size, get twice the samples of three or four agents;
+    - a mirror-symmetric actor and critic (`network.mirror_symmetry`, teamhoi.nn.mirror; not in
+      the spec): without it trained teams turned round the table one way wherever they stood;
+    - time-limit truncations bootstrapped (`ppo.bootstrap_truncated`): the critic cannot see the
+      time, so a return cut at the limit asks it for different values in the same state;
+    - pairs explore with noise correlated between teammates in the table frame
+      (`ppo.team_noise_correlation` 0.8, `team_noise_frame` 'table', `team_noise_team_sizes` [2];
+      teamhoi.rl.exploration; not in the spec): a pair standing opposite climbs only by turning
+      round the table together, and independent tangential pushes cancel on average;
+    - fall grace of 2 steps applied to the table-height test too: the settings the benchmark was
+      tuned with (the paper recipe's, spec 3, are 1 and false).
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
                       output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
@@ -834,8 +551,7 @@ def preset_mover_formation() -> TrainConfig:
                                 head_hidden=[128, 128], log_std=-1.0, max_team_size=8,
                                 obs_norm_parts=["proprio", "object", "goal", "teammates"], mirror_symmetry=True,
                                 teammate_padding="mask", tokenizer_final_relu=False, init="torch")
-    # The mover's benchmark was tuned with these; the paper recipe's values (spec 3 / 8) are
-    # not what `teamhoi bench mover-formation` measured, so it keeps them.
+    # The benchmark was tuned with these, not with the paper recipe's (spec 3).
     cfg.envs.fall_grace_steps = 2
     cfg.envs.grace_table_height = True
     return cfg
@@ -906,8 +622,10 @@ def describe(cfg_cls=TrainConfig, prefix: str = "") -> list[str]:
         if f.name in SECTIONS and cfg_cls is TrainConfig:
             lines += describe(SECTIONS[f.name], f"{f.name}.")
             continue
-        tp = _field_type(cfg_cls, f.name)
-        lines.append(f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {_describe_limits(f.metadata)}): "
+        if f.metadata.get("run_level"):
+            continue
+        tp = field_type(cfg_cls, f.name)
+        lines.append(f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {describe_limits(f.metadata)}): "
                      f"{f.metadata.get('help', '')}")
     return lines
 

@@ -16,15 +16,15 @@ def _cfg(**kw):
 @pytest.mark.parametrize(
     "kw, pattern",
     [
-        (dict(team_size=0), r"EnvConfig.team_size must be an integer in 1..16"),
-        (dict(team_size=17), r"EnvConfig.team_size must be an integer in 1..16"),
+        (dict(team_size=0), r"EnvConfig.team_size: 0 is out of range; allowed range \[1, 16\]"),
+        (dict(team_size=17), r"EnvConfig.team_size: 17 is out of range; allowed range \[1, 16\]"),
         (dict(team_size=2.0), r"EnvConfig.team_size"),
-        (dict(table="kitchen"), r"EnvConfig.table must be one of \[.*'rectangle'.*'round'.*'square'.*\]"),
-        (dict(stage="stage3"), r"EnvConfig.stage must be one of \['stage1', 'stage2', 'finetune'\]"),
-        (dict(num_envs=0), r"EnvConfig.num_envs must be an integer >= 1"),
-        (dict(body="robot"), r"EnvConfig.body must be one of \['humanoid', 'mover'\]"),
-        (dict(episode_length=2), r"EnvConfig.episode_length"),
-        (dict(seed="x"), r"EnvConfig.seed must be an integer"),
+        (dict(table="kitchen"), r"EnvConfig.table: 'kitchen' is not allowed; allowed values .*rectangle.*round.*square"),
+        (dict(stage="stage3"), r"EnvConfig.stage: 'stage3' is not allowed; allowed values: 'stage1', 'stage2', 'finetune'"),
+        (dict(num_envs=0), r"EnvConfig.num_envs: 0 is out of range"),
+        (dict(body="robot"), r"EnvConfig.body: 'robot' is not allowed; allowed values: 'humanoid', 'mover'"),
+        (dict(episode_length=2), r"EnvConfig.episode_length: 2 is out of range"),
+        (dict(seed="x"), r"EnvConfig.seed: expected int, got 'x'"),
     ],
 )
 def test_bad_values_raise_clear_errors(kw, pattern):
@@ -39,25 +39,36 @@ def test_episode_length_defaults_per_stage():
     assert _cfg(episode_length=50).resolved_episode_length == 50
 
 
-def test_spawn_radius_curriculum_and_its_limits():
-    """envs.spawn_radius: (8, 8) is spec 3's circle; a range spreads agents' distances; a
-    range reaching into the table is refused with the allowed range."""
+def test_spawns_lie_on_the_spec3_circle():
+    """Every reset spawns the agents on spec 3's 8 m circle about the table, at least 0.4 m apart."""
     import numpy as np
 
-    from teamhoi.task.env import CarryEnv, EnvConfig, sample_spawn_positions
+    from teamhoi.task.env import SPAWN_MIN_SEPARATION, SPAWN_RADIUS, CarryEnv, EnvConfig, sample_spawn_positions
 
     rng = np.random.default_rng(0)
-    xy = sample_spawn_positions(rng, 4, (8.0, 8.0))
-    np.testing.assert_allclose(np.linalg.norm(xy, axis=-1), 8.0)
-    xy = np.concatenate([sample_spawn_positions(rng, 3, (2.0, 8.0)) for _ in range(200)])
-    r = np.linalg.norm(xy, axis=-1)
-    assert r.min() >= 2.0 and r.max() <= 8.0 and r.std() > 1.0
-    env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=3, body="mover",
-                             spawn_radius=(2.0, 4.0)))
+    xy = sample_spawn_positions(rng, 4)
+    np.testing.assert_allclose(np.linalg.norm(xy, axis=-1), SPAWN_RADIUS)
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=-1) + np.eye(4) * 1e9
+    assert d.min() >= SPAWN_MIN_SEPARATION
+    env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=3, body="mover"))
     env.reset()
     r = np.linalg.norm(env._kin.root_pos[..., :2], axis=-1)
-    assert ((r >= 2.0 - 1e-6) & (r <= 4.0 + 1e-6)).all()
-    with pytest.raises(ValueError, match="spawn_radius"):
-        EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1, spawn_radius=(1.0, 8.0))
-    with pytest.raises(ValueError, match="spawn_radius"):
-        EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1, spawn_radius=(6.0, 3.0))
+    np.testing.assert_allclose(r, SPAWN_RADIUS, atol=1e-5)
+
+
+def test_every_shared_setting_reaches_each_group_environment():
+    """EnvGroupsConfig and EnvConfig extend one EnvSettings: each of its fields, set to a
+    non-default value in the run config, arrives unchanged in every group's EnvConfig."""
+    import dataclasses
+
+    from teamhoi.config import load_config
+    from teamhoi.task.env_config import EnvSettings
+
+    cfg = load_config("smoke", overrides=["envs.stage=stage2", "envs.episode_length=77", "envs.table_mass_scale=0.5",
+                                          "envs.table_leg_friction=0.0", "envs.fall_grace_steps=3",
+                                          "envs.grace_table_height=true"])
+    env = cfg.envs.env_config(2, "square", 4, seed=11)
+    for f in dataclasses.fields(EnvSettings):
+        assert getattr(env, f.name) == getattr(cfg.envs, f.name), f.name
+    assert (env.team_size, env.table, env.num_envs, env.seed) == (2, "square", 4, 11)
+    assert cfg.envs.env_config(2, "square", 4, seed=11, episode_length=9).episode_length == 9
