@@ -27,7 +27,7 @@ from torch import nn
 from teamhoi.nn.backbone import TEAMMATE_PADDINGS, TeamBackbone
 from teamhoi.nn.mirror import MIRROR_BODIES, ObservationMirror
 from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, Tokenizers, mlp
-from teamhoi.rl.normalizers import OBS_PARTS, ObservationNormalizer, RunningMeanStd
+from teamhoi.nn.normalizers import OBS_PARTS, ObservationNormalizer, RunningMeanStd
 
 ARCHITECTURES: tuple[str, ...] = ("teamhoi", "coohoi_star")
 INITS: tuple[str, ...] = ("torch", "reference")

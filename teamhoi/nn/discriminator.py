@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from teamhoi.nn.tokenizers import mlp
-from teamhoi.rl.normalizers import RunningMeanStd
+from teamhoi.nn.normalizers import RunningMeanStd
 
 AMP_INPUT_DIM = 625  # spec 6: 5 frames x 125
 DISC_HIDDEN: tuple[int, ...] = (1024, 512)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from teamhoi.rl.normalizers import ObservationNormalizer, RunningMeanStd
+from teamhoi.nn.normalizers import ObservationNormalizer, RunningMeanStd
 
 
 def test_incremental_merge_equals_full_batch():
