@@ -242,7 +242,9 @@ class RolloutWorker:
 
     def _send(self, result) -> None:
         self._rewound = False
-        for gi, (chunk, name) in enumerate(zip(result.chunks, self.groups)):
+        from services.common.learners import episode_end_metrics
+
+        for gi, (chunk, name, group) in enumerate(zip(result.chunks, self.groups, self.sampler.groups)):
             if self._rewound:  # the rest of this round belongs to a timeline the learner forgot
                 break
             seq_key = (name, chunk.policy_version)
@@ -251,6 +253,8 @@ class RolloutWorker:
             if gi == 0:
                 msg.rollout_metrics.update({k: float(v) for k, v in result.metrics.items()})
                 msg.rollout_metrics["agent_steps"] = float(result.agent_steps)
+            # this group's finished episodes, for the learner's snapshot selection
+            msg.rollout_metrics.update(episode_end_metrics(result.final_r_form.get((group.team_size, group.table), [])))
             self._submit("learner", self.learner.SubmitChunk, msg)
             if self.disc is not None:
                 self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta))

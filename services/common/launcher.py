@@ -145,7 +145,7 @@ class ServiceRun:
                                                            self.cfg))
         self._reset_redis_state()
         self.learner = LearnerService(self.cfg, built.ppo, self.settings, expected_actors=n_actors,
-                                      run_dir=self.run_dir)
+                                      run_dir=self.run_dir, callbacks=built.callbacks)
         self.learner.restore_counters(learner_counters)
         self.learner.start()
         if built.disc is not None:
@@ -173,6 +173,9 @@ class ServiceRun:
         if state is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         built.ppo.load_state_dict(state["learner"])
+        from teamhoi.train.callbacks import load_callback_states
+
+        load_callback_states(built.callbacks, state)
         learner_counters = dict(state.get("counters", {}))
         disc_counters: dict = {}
         if built.disc is not None:
@@ -445,7 +448,7 @@ class ServiceRun:
                         self.disc.counters.updates, target, timeout_s)
 
     def _record(self, index: int, stats: dict[str, float], dt: float) -> IterationRecord:
-        from teamhoi.train.single_process import _loss_prefixed
+        from teamhoi.train.core import loss_prefixed as _loss_prefixed
 
         m: dict[str, Any] = {}
         rollout = {k: v for k, v in stats.items() if not k.startswith(("ppo/", "service/"))}
@@ -631,7 +634,7 @@ def _raise_keyboard_interrupt(signum, frame):
 def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py)."""
     from teamhoi.train.logging import TrainLogger
-    from teamhoi.train.single_process import write_config
+    from teamhoi.train.loop import write_config
 
     settings = settings_for(cfg, args, cluster)
     logging.basicConfig(level=settings.log_level, format="%(levelname)s %(name)s: %(message)s")

@@ -10,8 +10,8 @@ same environment as the launcher's (`settings.RUN_ENV`: TEAMHOI_ITERATIONS,
 TEAMHOI_NUM_ACTORS, TEAMHOI_DEVICE; `--set` still wins). The device defaults to `auto`
 (CUDA when the container sees a GPU, docker-compose.gpu.yml).
 
-Both processes build the run's learners in the single-process trainer's order
-(`build_run_learners`), so they start from the same v0 as every other mode. The launcher
+Both processes build the run's learners with the trainer core (`build_run_learners`,
+`teamhoi.train.core.build_learners`), so they start from the same v0 as every other mode. The launcher
 runs with `TEAMHOI_EXTERNAL_SERVICES=1 teamhoi train --cluster ...` and only starts actors.
 The run ends by itself: after the last iteration's update (and its final checkpoint) the
 service waits for the launcher's "done" (services.common.run_state) and exits 0; SIGTERM /
@@ -90,7 +90,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         from services.learner.server import LearnerService
 
         svc = LearnerService(cfg, built.ppo, settings, expected_actors=expected, run_dir=run_dir,
-                              limits=limits)
+                              limits=limits, callbacks=built.callbacks)
     elif kind == "discriminator":
         from services.discriminator.server import DiscriminatorService
 

@@ -33,8 +33,11 @@ class LearnerService(ChunkService):
     grpc_service_name = LEARNER_SERVICE
 
     def __init__(self, cfg, ppo, settings: ServiceSettings, expected_actors: int, run_dir: str | Path | None = None,
-                 address: str | None = None, metrics_port: int | None = None, limits: InputLimits | None = None):
-        """cfg: TrainConfig; ppo: a constructed (or resumed) PPOLearner."""
+                 address: str | None = None, metrics_port: int | None = None, limits: InputLimits | None = None,
+                 callbacks: list | None = None):
+        """cfg: TrainConfig; ppo: a constructed (or resumed) PPOLearner; callbacks: the run's
+        trainer callbacks (`services.common.learners.RunLearners.callbacks`), run after every
+        update as the trainers run them."""
         net = ppo.net_cfg
         limits = (limits or InputLimits()).validate()
         spec = service_chunk_spec(cfg, net.proprio_dim, net.action_dim, net.log_std, limits)
@@ -50,6 +53,7 @@ class LearnerService(ChunkService):
         )
         self.cfg = cfg
         self.ppo = ppo
+        self.callbacks = list(callbacks or [])
         self.run_dir = Path(run_dir) if run_dir is not None else None
 
     # hooks ------------------------------------------------------------------------------------
@@ -64,8 +68,12 @@ class LearnerService(ChunkService):
         return {"model": self.ppo.model}
 
     def snapshot(self):
+        from teamhoi.train.callbacks import callback_states
+
         sd = self.ppo.state_dict()
-        return copy.deepcopy({k: sd[k] for k in ("model", "optimizer", "generator", "policy_version", "average")})
+        snap = {k: sd[k] for k in ("model", "optimizer", "generator", "policy_version", "average")}
+        snap["callbacks"] = callback_states(self.callbacks)
+        return copy.deepcopy(snap)
 
     def restore(self, snap) -> None:
         self.ppo.model.load_state_dict(snap["model"])
@@ -73,30 +81,38 @@ class LearnerService(ChunkService):
         self.ppo.generator.set_state(snap["generator"])
         avg = snap["average"]
         self.ppo.average = None if avg is None else {k: v.to(self.ppo.device) for k, v in avg.items()}
+        from teamhoi.train.callbacks import load_callback_states
+
+        load_callback_states(self.callbacks, snap["callbacks"])
         # The version advances anyway: actors wait for it; it carries the previous weights.
         self.ppo.policy_version = int(snap["policy_version"]) + 1
 
     def update(self, batch) -> dict[str, float]:
+        from teamhoi.train.callbacks import UpdateEvent, run_callbacks
+        from teamhoi.train.core import policy_update
+
+        from services.common.learners import episode_ends_of_batch, split_episode_ends
+
         chunks = [chunk for (chunk, _), _ in batch.items]
-        # ppo.learning_rate_schedule: progress = updates done / iterations, as in the
-        # single-process trainer (teamhoi.train.single_process.run_progress).
-        lr = self.ppo.set_progress(self.version / max(1, self.cfg.iterations))
-        stats = self.ppo.update(chunks)
+        # the schedules' progress = updates done / iterations, as in the trainers
+        # (teamhoi.train.core.TrainerCore.run_progress)
+        stats, flat = policy_update(self.ppo, chunks, self.version / max(1, self.cfg.iterations))
         if int(self.ppo.policy_version) != self.version + 1:
             raise RuntimeError(f"PPOLearner.policy_version {self.ppo.policy_version} != service version "
                                f"{self.version} + 1 after an update")
         self.count_samples(batch)
         for n, count in stats.samples_per_team_size.items():
             self.metrics.samples_by_team_size.labels(str(n)).inc(count)
-        flat = stats.to_flat_dict("ppo/")
-        flat["ppo/learning_rate"] = lr
         flat["service/chunks"] = float(len(chunks))
         flat["service/round"] = float(batch.round)
         flat["service/timed_out_actors"] = float(len(batch.timed_out_actors))
         lags = [batch.round - k.policy_version for k in batch.keys]  # 0 = on-policy (max_policy_lag 0)
         flat["service/policy_lag_mean"] = float(sum(lags) / len(lags))
         flat["service/policy_lag_max"] = float(max(lags))
-        flat.update(merge_rollout_metrics([m for (_, m), _ in batch.items if m]))
+        rollout = [split_episode_ends(m)[1] for (_, m), _ in batch.items]
+        flat.update(merge_rollout_metrics([m for m in rollout if m]))
+        episode_ends = episode_ends_of_batch([(key.env_group, m) for ((_, m), _), key in zip(batch.items, batch.keys)])
+        flat.update(run_callbacks(self.callbacks, UpdateEvent(self.version + 1, self.ppo, episode_ends)))
         log.info("learner: update %d from %d chunks, %d samples (%.2f s)", self.version + 1, len(chunks),
                  stats.samples, stats.update_seconds)
         return flat
@@ -112,9 +128,11 @@ class LearnerService(ChunkService):
             return False
         from teamhoi.train.checkpoint import save_checkpoint
 
+        from teamhoi.train.callbacks import callback_states
+
         save_checkpoint(self.run_dir / "learner", it, {
             "config": self.cfg.to_dict(), "learner": self.ppo.state_dict(),
-            "counters": {**vars(self.counters), "updates": it},
+            "counters": {**vars(self.counters), "updates": it}, **callback_states(self.callbacks),
         }, keep=self.cfg.keep_checkpoints)
         return True
 

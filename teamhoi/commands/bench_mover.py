@@ -13,7 +13,7 @@ collects the next batch while the learner updates (max_policy_lag 1; stale sampl
 decoupled PPO objective, `PPOLearner._proximal`): 1.35-1.47x the samples with 4 epochs, and
 within seed noise of single on the figure (docs/results/README.md).
 
-The evaluated policy is the run's product (`teamhoi.train.single_process.trained_weights`):
+The evaluated policy is the run's product (`teamhoi.train.core.TrainerCore.trained_weights`):
 the snapshot the preset's `select_best_window` kept, judged on training episodes only
 (`teamhoi.train.selection`), else the Polyak average of the iterates, else the last weights.
 The final average and the last iterate are evaluated on the same episodes beside it (printed
@@ -139,8 +139,7 @@ def run(args: argparse.Namespace) -> int:
 
     from teamhoi.config import load_config
     from teamhoi.train.logging import TrainLogger
-    from teamhoi.train.pipelined import PipelinedTrainer
-    from teamhoi.train.single_process import SingleProcessTrainer, check_finite, trained_weights, write_config
+    from teamhoi.train.loop import build_trainer, check_finite, write_config
 
     threads = bench_threads(args.threads, args.trainer)
     torch.set_num_threads(threads)
@@ -158,12 +157,8 @@ def run(args: argparse.Namespace) -> int:
     # A fresh run folder's history: the logger keeps records up to iteration 0 only.
     logger = TrainLogger(out, max_it, start_iteration=0)
     t0 = time.perf_counter()
-    if args.trainer == "pipelined":
-        trainer = PipelinedTrainer(cfg)
-        groups = trainer.groups
-    else:
-        trainer = SingleProcessTrainer(cfg)
-        groups = [(g.team_size, g.table, g.num_envs) for g in trainer.sampler.groups]
+    trainer = build_trainer(cfg, pipelined=args.trainer == "pipelined")
+    groups = trainer.groups
     logger.print(f"bench mover-formation: budget {args.minutes} min, trainer {args.trainer} "
                  f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {groups}, "
                  f"threads {torch.get_num_threads()} per process, output {out}")
@@ -180,15 +175,14 @@ def run(args: argparse.Namespace) -> int:
         trainer.save(out)
     finally:
         logger.close(plot=True)
-        if args.trainer == "pipelined":
-            trainer.close()
+        trainer.close()
     eval_sizes = list(TRAINED_SIZES) + [ZERO_SHOT]
     averaged = trainer.learner.average is not None
     # The figure is the trained policy's, what a checkpoint's user evaluates: the snapshot
     # `select_best_window` kept (judged on training episodes only, teamhoi.train.selection),
     # else the Polyak average of the iterates when ppo.policy_average_decay > 0, else the
     # last weights.
-    weights, weights_kind = trained_weights(trainer)
+    weights, weights_kind = trainer.trained_weights()
     results = evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=cfg.seed + 12345)
     rows, by_n = summarise(results, cfg.envs.tables)
     final_by_n = last_by_n = None

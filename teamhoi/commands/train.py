@@ -1,7 +1,8 @@
 """`teamhoi train`: one entry for the three ways to train (spec 8-9, ARCHITECTURE "runs three ways").
 
 --single-process  environments, learner and discriminators in this process (the reference
-                  the distributed service must match; `teamhoi.train.single_process`)
+                  the distributed service must match; `teamhoi.train.single_process`,
+                  run by `teamhoi.train.loop`)
 --pipelined       the same loop with the sampler in a second local process collecting the
                   next batch while the learner updates (`teamhoi.train.pipelined`;
                   max_policy_lag 1 unless set: 0 reproduces --single-process exactly)
@@ -136,11 +137,11 @@ def _run_stages(args: argparse.Namespace, stages) -> int:
 def run_config(cfg, args: argparse.Namespace) -> int:
     """One run of `cfg` in the mode the flags chose."""
     if args.single_process or args.pipelined:
-        from teamhoi.train.single_process import train_single_process
+        from teamhoi.train.loop import train_local
 
         if args.pipelined and not any(o.startswith("max_policy_lag=") for o in args.overrides):
             cfg.max_policy_lag = 1
-        return int(train_single_process(cfg, args, pipelined=bool(args.pipelined)) or 0)
+        return int(train_local(cfg, args, pipelined=bool(args.pipelined)) or 0)
     from services.common.launcher import launch
 
     return int(launch(cfg, args, cluster=bool(args.cluster)) or 0)

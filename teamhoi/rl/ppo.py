@@ -80,7 +80,6 @@ class PPOConfig:
     log_std_final: float | None = None  # None: fixed log-std (spec 7); else linear schedule to it
     clip_final: float | None = None  # None: constant clip (spec 8); else linear from clip to it
     max_grad_norm: float = 1.0  # 0 disables clipping
-    policy_average_decay: float = 0.0  # EMA of the weights for evaluation; 0 = off
     critic_coef: float = 5.0
     bounds_loss_coef: float = 10.0
     bounds_soft_limit: float = 1.0  # penalise action means outside [-1, 1]
@@ -116,8 +115,6 @@ class PPOConfig:
             raise ValueError(f"PPOConfig.clip_final must be None or lie in (0, 1], got {self.clip_final}")
         if self.log_std_final is not None and not -20.0 <= float(self.log_std_final) <= 2.0:
             raise ValueError(f"PPOConfig.log_std_final must be None or lie in [-20, 2], got {self.log_std_final}")
-        if not 0.0 <= self.policy_average_decay < 1.0:
-            raise ValueError(f"PPOConfig.policy_average_decay must lie in [0, 1), got {self.policy_average_decay}")
         if self.max_grad_norm < 0 or self.critic_coef < 0 or self.bounds_loss_coef < 0:
             raise ValueError("PPOConfig.max_grad_norm, critic_coef and bounds_loss_coef must be >= 0")
         if not (0.0 <= self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
@@ -448,8 +445,8 @@ class PPOLearner:
         self.policy_version = 0
         self.progress = 0.0  # of the run, as last given to set_progress (log-std, clip schedules)
         self.clip = float(cfg.clip)  # the clip epsilon of the last update (scheduled_clip)
-        # Polyak average of the iterates (PPOConfig.policy_average_decay): None until the
-        # first update, then an EMA of every floating tensor of model.state_dict().
+        # Polyak average of the iterates, kept by the trainer callback that computes it
+        # (teamhoi.train.callbacks.PolicyAveraging); None when the run keeps none.
         self.average: dict[str, torch.Tensor] | None = None
 
     # -- schedule ------------------------------------------------------------------------
@@ -526,7 +523,6 @@ class PPOLearner:
             # batch is collected and then updated with it, so the first ratio is again exactly 1.
             model.set_log_std(scheduled_log_std(self.net_cfg.log_std, cfg.log_std_final, self.progress))
         self.policy_version += 1
-        self._update_average()
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         dt = time.perf_counter() - t0
@@ -582,26 +578,6 @@ class PPOLearner:
         log_w = (prox - batch.old_log_probs).clamp(-MAX_LOG_RATIO, math.log(STALE_WEIGHT_MAX))
         return prox, torch.exp(log_w), n_stale / batch.size
 
-    def _update_average(self) -> None:
-        """avg <- d avg + (1 - d) theta after each iteration (weights AND normaliser
-        statistics, so the averaged network sees inputs scaled as its weights expect); the
-        first update starts it at the current weights, so there is no zero-start bias.
-        Integer tensors (sample counts) are copied, not averaged."""
-        d = float(self.cfg.policy_average_decay)
-        if d <= 0.0:
-            return
-        with torch.no_grad():
-            current = self.model.state_dict()
-            if self.average is None:
-                self.average = {k: v.detach().clone() for k, v in current.items()}
-                return
-            for k, v in current.items():
-                a = self.average[k]
-                if torch.is_floating_point(v):
-                    a.mul_(d).add_(v.detach(), alpha=1.0 - d)
-                else:
-                    a.copy_(v)
-
     # -- weights -------------------------------------------------------------------------
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
         """Actor, critic and normalisers (CPU tensors): what samplers load into an
@@ -609,7 +585,7 @@ class PPOLearner:
         return self.model.inference_state_dict()
 
     def evaluation_state_dict(self) -> dict[str, torch.Tensor]:
-        """The weights to evaluate: the Polyak average when `policy_average_decay` > 0 (and
+        """The weights to evaluate: the Polyak average when one is kept (`average`, and
         at least one update ran), else the current weights. Same layout as
         `inference_state_dict`."""
         if self.average is None:

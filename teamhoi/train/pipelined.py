@@ -18,8 +18,9 @@ bounds the step as usual. With `max_policy_lag = 0` the child collects only afte
 weights arrived: nothing overlaps and the run equals `SingleProcessTrainer` bit for bit
 (tested), which is what makes this a faithful host of the same algorithm.
 
-The child builds the same `Sampler(cfg)` (same env seeds, same action-noise generator); the
-main process builds the learners after seeding exactly as the single-process trainer does.
+The child builds the same `Sampler(cfg)` (same env seeds, same action-noise generator) and
+reports its `RunShape`; the main process builds the same `TrainerCore` from it as the
+single-process trainer does (`teamhoi.train.core.build_learners`: same initial weights).
 Messages travel over a `multiprocessing` pipe between two local processes (pickled numpy
 chunks, ~20 MB per iteration for the mover preset); nothing else is shared.
 
@@ -38,20 +39,7 @@ from typing import Any
 import torch
 
 from teamhoi.config import TrainConfig
-from teamhoi.train import checkpoint as ckpt
-from teamhoi.train.single_process import (
-    build_discriminator_learner,
-    build_ppo_learner,
-    build_selector,
-    iteration_metrics,
-    learn_from,
-    load_counters,
-    load_learners,
-    observe_selection,
-    run_progress,
-    seed_everything,
-    trainer_state,
-)
+from teamhoi.train.core import CoreHost, RunShape, TrainerCore, iteration_timing
 
 log = logging.getLogger(__name__)
 
@@ -66,9 +54,7 @@ def _sampler_process(conn, cfg_dict: dict, torch_threads: int) -> None:
 
         cfg = TrainConfig.from_dict(cfg_dict)
         sampler = Sampler(cfg)
-        conn.send(("ready", {"obs_dims": sampler.obs_dims, "action_dim": sampler.action_dim,
-                             "use_amp": sampler.use_amp,
-                             "groups": [(g.team_size, g.table, g.num_envs) for g in sampler.groups]}))
+        conn.send(("ready", RunShape.of_sampler(sampler)))
         while True:
             kind, payload = conn.recv()
             if kind == "collect":
@@ -96,7 +82,7 @@ def _sampler_process(conn, cfg_dict: dict, torch_threads: int) -> None:
             pass
 
 
-class PipelinedTrainer:
+class PipelinedTrainer(CoreHost):
     """Same interface as `SingleProcessTrainer` (`iteration()`, `state_dict()`,
     `load_state_dict()`, `save()`, `close()`), the sampler in a child process."""
 
@@ -104,11 +90,7 @@ class PipelinedTrainer:
         if cfg.max_policy_lag not in PIPELINE_LAGS:
             raise ValueError(f"max_policy_lag={cfg.max_policy_lag}: the pipelined trainer overlaps one batch, "
                              f"allowed values {list(PIPELINE_LAGS)} (0 = no overlap, 1 = collect while updating)")
-        from teamhoi.rl.rollout import build_actor_critic, build_inference_discriminators, build_inference_policy
-
-        self.cfg = cfg
         self.lag = int(cfg.max_policy_lag)
-        self.device = cfg.resolved_device()
         threads = cfg.torch_threads or 1
         torch.set_num_threads(threads)
         ctx = mp.get_context("spawn")  # no fork of a process that already runs torch / MuJoCo
@@ -117,22 +99,7 @@ class PipelinedTrainer:
                                  name="teamhoi-sampler", daemon=True)
         self._proc.start()
         child.close()
-        info = self._expect("ready")
-        self.groups = info["groups"]
-        seed_everything(cfg.seed)  # as SingleProcessTrainer: same initial weights
-        # SingleProcessTrainer builds its Sampler (whose inference copies of the policy and
-        # discriminators draw their random initial weights from the global torch RNG) before
-        # the learners; make the same draws so both trainers start from the same weights.
-        build_inference_policy(cfg, info["obs_dims"], info["action_dim"])
-        if info["use_amp"]:
-            build_inference_discriminators(cfg)
-        model = build_actor_critic(cfg, info["obs_dims"].proprio, info["action_dim"])
-        self.learner = build_ppo_learner(cfg, model, self.device)
-        self.disc = build_discriminator_learner(cfg, self.device) if info["use_amp"] else None
-        self.iteration_count = 0
-        self.samples = 0
-        self.selector = build_selector(cfg, [(n, t) for n, t, _ in self.groups])
-        self.progress: float | None = None  # as SingleProcessTrainer.progress
+        self.core = TrainerCore(cfg, self._expect("ready"))
         self._in_flight = False  # a collect request is out
         self._ready_result = None  # (SampleResult, collect seconds) received but not used yet
 
@@ -151,10 +118,13 @@ class PipelinedTrainer:
             raise RuntimeError(f"sampler process answered {got!r}, expected {kind!r}")
         return payload
 
+    def sync_sampler(self) -> None:
+        """The newest weights travel with the next collect request: nothing to do now."""
+
     def _request_collect(self) -> None:
-        payload = {"policy": self.learner.inference_state_dict(), "policy_version": self.policy_version,
-                   "discriminators": self.disc.inference_state_dict() if self.disc is not None else None,
-                   "discriminator_version": self.discriminator_version}
+        policy, disc = self.core.weights()
+        payload = {"policy": policy, "policy_version": self.policy_version,
+                   "discriminators": disc, "discriminator_version": self.discriminator_version}
         self._conn.send(("collect", payload))
         self._in_flight = True
 
@@ -176,15 +146,6 @@ class PipelinedTrainer:
             self._ready_result = self._expect("result")
             self._in_flight = False
 
-    # ------------------------------------------------------------------ versions
-    @property
-    def policy_version(self) -> int:
-        return int(self.learner.policy_version)
-
-    @property
-    def discriminator_version(self) -> int:
-        return int(self.disc.discriminator_version) if self.disc is not None else 0
-
     # ------------------------------------------------------------------ one iteration
     def iteration(self) -> dict[str, Any]:
         t0 = time.perf_counter()
@@ -195,13 +156,9 @@ class PipelinedTrainer:
             # this one: that batch will be one version old when it is used.
             self._request_collect()
         lags = [self.policy_version - c.policy_version for c in result.chunks]
-        metrics = learn_from(result, self.learner, self.disc, run_progress(self))
-        dt = time.perf_counter() - t0
-        self.iteration_count += 1
-        self.samples += result.agent_steps
-        metrics.update(iteration_metrics(self, result.agent_steps, t_collect, dt))
+        metrics = self.core.learn(result)
+        metrics.update(iteration_timing(result.agent_steps, t_collect, time.perf_counter() - t0))
         metrics.update({"policy_lag": float(max(lags)) if lags else 0.0, "time/wait_s": t_wait})
-        metrics.update(observe_selection(self, result))
         return metrics
 
     # ------------------------------------------------------------------ state
@@ -210,21 +167,23 @@ class PipelinedTrainer:
         which changes timing only, not results)."""
         self._drain()
         self._conn.send(("get_state", None))
-        state = trainer_state(self, self._expect("state"))
+        state = self.core.state_dict(self._expect("state"))
         state["pending_batch"] = self._ready_result
         return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        load_learners(self, state)
+        self.core.load_learners(state)
         if self._in_flight:
             self._expect("result")  # discard: the checkpoint's batch replaces it
             self._in_flight = False
         self._conn.send(("set_state", state["sampler"]))
         self._expect("ok")
         self._ready_result = state.get("pending_batch")
-        load_counters(self, state)
+        self.core.load_counters(state)
 
     def save(self, run_dir) -> Any:
+        from teamhoi.train import checkpoint as ckpt
+
         return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints)
 
     def close(self) -> None:

@@ -1,4 +1,5 @@
-"""Polyak averaging of the PPO iterates (`ppo.policy_average_decay`, teamhoi.rl.ppo)."""
+"""Trainer callbacks (teamhoi.train.callbacks): Polyak averaging of the PPO iterates
+(`ppo.policy_average_decay`) and the snapshot selection hook, as every host runs them."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import torch
 
 from teamhoi.nn.actor_critic import ActorCritic, flatten_agent_obs
 from teamhoi.rl.ppo import PPOConfig, PPOLearner
+from teamhoi.train.callbacks import PolicyAveraging, UpdateEvent, build_callbacks, run_callbacks
 
 from tests.unit.test_rl_ppo import make_chunks, net_cfg
 
@@ -19,9 +21,18 @@ def _snapshot(learner: PPOLearner) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in learner.model.state_dict().items()}
 
 
+def _update(learner: PPOLearner, chunks, callbacks) -> None:
+    """One update as a host makes it: the PPO step, then the callbacks."""
+    learner.update(chunks)
+    run_callbacks(callbacks, UpdateEvent(learner.policy_version, learner, None))
+
+
 def test_off_by_default_evaluates_the_current_weights():
+    from teamhoi.config import load_config
+
+    assert build_callbacks(load_config("smoke"), [(2, "square")]) == []  # the smoke preset averages nothing
     learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=64, learning_rate=1e-3))
-    learner.update(make_chunks(learner.model, seed=1))
+    _update(learner, make_chunks(learner.model, seed=1), [])
     assert learner.average is None
     ev, cur = learner.evaluation_state_dict(), learner.inference_state_dict()
     assert ev.keys() == cur.keys() and all(torch.equal(ev[k], cur[k]) for k in ev)
@@ -30,11 +41,11 @@ def test_off_by_default_evaluates_the_current_weights():
 def test_average_is_the_exponential_moving_average_of_the_iterates():
     d = 0.8
     torch.manual_seed(0)
-    learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=64, learning_rate=1e-3,
-                                              policy_average_decay=d))
+    learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=64, learning_rate=1e-3))
+    callbacks = [PolicyAveraging(d)]
     iterates = []
     for seed in (1, 2, 3):
-        learner.update(make_chunks(learner.model, seed=seed))
+        _update(learner, make_chunks(learner.model, seed=seed), callbacks)
         iterates.append(_snapshot(learner))
     t1, t2, t3 = iterates
     avg = learner.evaluation_state_dict()
@@ -59,28 +70,43 @@ def test_average_is_the_exponential_moving_average_of_the_iterates():
 
 
 def test_average_survives_a_checkpoint_round_trip_bit_exactly():
-    cfg = PPOConfig(epochs=1, minibatch_size=32, learning_rate=1e-3, policy_average_decay=0.9, seed=2)
+    cfg = PPOConfig(epochs=1, minibatch_size=32, learning_rate=1e-3, seed=2)
+    callbacks = [PolicyAveraging(0.9)]
     torch.manual_seed(0)
     a = PPOLearner(net_cfg(), cfg)
     c1, c2, c3 = (make_chunks(a.model, seed=s) for s in (1, 2, 3))
-    a.update(c1)
-    a.update(c2)
+    _update(a, c1, callbacks)
+    _update(a, c2, callbacks)
     buf = io.BytesIO()
     torch.save(a.state_dict(), buf)
-    a.update(c3)
+    _update(a, c3, callbacks)
     torch.manual_seed(99)
     b = PPOLearner(net_cfg(), cfg)
     buf.seek(0)
     b.load_state_dict(torch.load(buf, weights_only=False))
-    b.update(c3)
+    assert b.average is not None  # checkpoint key learner.average
+    _update(b, c3, callbacks)
     ea, eb = a.evaluation_state_dict(), b.evaluation_state_dict()
     assert all(torch.equal(ea[k], eb[k]) for k in ea)
 
 
 def test_bad_decay_names_the_field():
     with pytest.raises(ValueError, match="policy_average_decay"):
-        PPOConfig(policy_average_decay=1.0)
+        PolicyAveraging(1.0)
     from teamhoi.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match="policy_average_decay"):
         load_config("smoke", overrides=["ppo.policy_average_decay=1.5"])
+
+
+def test_selection_callback_refuses_a_host_without_episode_ends():
+    """A host that cannot tell the batch's finished episodes must not silently skip selection."""
+    from teamhoi.config import load_config
+
+    cfg = load_config("mover_formation")
+    callbacks = build_callbacks(cfg, [(n, t) for n in cfg.envs.team_sizes for t in cfg.envs.tables])
+    assert [type(cb).__name__ for cb in callbacks] == ["PolicyAveraging", "SnapshotSelection"]
+    learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=64, learning_rate=1e-3))
+    learner.update(make_chunks(learner.model, seed=1))
+    with pytest.raises(ValueError, match="episode_ends"):
+        run_callbacks(callbacks, UpdateEvent(1, learner, None))

@@ -1,0 +1,343 @@
+"""The trainer core: the learners of one run, built in one place, and what one update does.
+
+Every host of the method drives the same core (docs/INTERFACES.md, "train"):
+
+- `teamhoi.train.single_process.SingleProcessTrainer`: sampler and core in one process;
+- `teamhoi.train.pipelined.PipelinedTrainer`: the sampler in a child process, the core here;
+- the learner / discriminator services (`services.common.learners.build_run_learners`):
+  `build_learners` and the callbacks, the update called from the gRPC service's loop.
+
+    shape   = RunShape.of_sampler(sampler)          # or RunShape.probe(cfg)
+    core    = TrainerCore(cfg, shape)               # learners + callbacks, built once
+    metrics = core.learn(sampler.collect())         # PPO (+ AMP) update, callbacks, counters
+    state   = core.state_dict(sampler_state)        # checkpoint content; load_state_dict back
+
+`build_learners` is the only function that creates the run's trainable networks, so the
+initial weights of every mode come from the same code with the same seed (spec 8: the
+single-process run is the reference the services must match).
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from teamhoi.config import TrainConfig
+from teamhoi.train import checkpoint as ckpt
+from teamhoi.train.callbacks import (
+    UpdateEvent,
+    build_callbacks,
+    callback_states,
+    load_callback_states,
+    run_callbacks,
+    selected_snapshot,
+)
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RunShape:
+    """What the learners need to know about a run's environments."""
+
+    proprio_dim: int
+    action_dim: int
+    use_amp: bool  # AMP discriminators are trained (humanoid body with amp.enabled)
+    groups: tuple[tuple[int, str, int], ...]  # (team_size, table, num_envs) per env group
+
+    @classmethod
+    def of_sampler(cls, sampler) -> "RunShape":
+        return cls(int(sampler.obs_dims.proprio), int(sampler.action_dim), bool(sampler.use_amp),
+                   tuple((int(g.team_size), str(g.table), int(g.num_envs)) for g in sampler.groups))
+
+    @classmethod
+    def probe(cls, cfg: TrainConfig) -> "RunShape":
+        """The shape of `cfg`'s run read from a one-environment-per-group sampler (hosts that
+        hold no sampler: the services); the group sizes are the config's."""
+        from teamhoi.rl.rollout import Sampler, group_specs
+
+        probe = Sampler(cfg, num_envs=1)
+        shape = cls.of_sampler(probe)
+        del probe
+        return cls(shape.proprio_dim, shape.action_dim, shape.use_amp,
+                   tuple((g.team_size, g.table, g.num_envs) for g in group_specs(cfg)))
+
+    @property
+    def selection_groups(self) -> list[tuple[int, str]]:
+        return [(n, t) for n, t, _ in self.groups]
+
+
+def seed_everything(seed: int) -> None:
+    """Seed the global RNGs (python, numpy legacy, torch)."""
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def build_ppo_learner(cfg: TrainConfig, model, device: str):
+    """The PPOLearner with the run's PPO section, advantage normalisation, device and seed."""
+    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+
+    ppo_cfg = PPOConfig.from_config(cfg.ppo, advantage_norm=cfg.advantage_norm, device=device, seed=cfg.seed)
+    return PPOLearner(model.cfg, ppo_cfg, model=model)
+
+
+def build_discriminator_learner(cfg: TrainConfig, device: str):
+    """The DiscriminatorLearner: D_full on the far-table set, D_masked on the near-table set
+    of the stage (spec 6 / 9), demo windows drawn from the motion datasets."""
+    from teamhoi.motion.dataset import MotionDataset
+    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+
+    far = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.far_motions))
+    near = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.near_motions))
+    # The per-PPO-minibatch schedule (spec 6 / 8) follows the PPO section's minibatching.
+    dcfg = DiscriminatorConfig.from_config(cfg.amp, device=device, seed=cfg.seed, ppo_epochs=cfg.ppo.epochs,
+                                           ppo_minibatch_size=cfg.ppo.minibatch_size,
+                                           ppo_minibatch_unit=cfg.ppo.minibatch_unit)
+    return DiscriminatorLearner(dcfg, demo_full=far.sample_windows, demo_masked=near.sample_windows)
+
+
+def build_learners(cfg: TrainConfig, shape: RunShape, device: str):
+    """(PPOLearner, DiscriminatorLearner or None) of the run, with their initial weights.
+
+    The networks draw their initial weights from the global torch RNG, seeded here. The
+    order of draws is the one the first single-process trainer made (the sampler's inference
+    copies of the policy and discriminators first, then the learners' networks), kept so
+    that checkpoints of earlier runs are reproduced bit for bit; the inference copies drawn
+    here are thrown away (every sampler loads the learner's weights before collecting)."""
+    from teamhoi.rl.rollout import build_actor_critic, build_inference_discriminators, build_inference_policy
+
+    seed_everything(cfg.seed)
+    build_inference_policy(cfg, _ProprioDims(shape.proprio_dim), shape.action_dim)
+    if shape.use_amp:
+        build_inference_discriminators(cfg)
+    model = build_actor_critic(cfg, shape.proprio_dim, shape.action_dim)
+    ppo = build_ppo_learner(cfg, model, device)
+    disc = build_discriminator_learner(cfg, device) if shape.use_amp else None
+    return ppo, disc
+
+
+@dataclass(frozen=True)
+class _ProprioDims:
+    proprio: int
+
+
+def discriminator_metrics(flat: dict[str, float]) -> dict[str, float]:
+    """Discriminator stats -> log metrics. A discriminator that took no step this update
+    (D_full when no agent window was far from the table) reports NaN losses by design;
+    those are logged under `disc/` only, so the finiteness check sees real losses only."""
+    out = {}
+    for k, v in flat.items():
+        name = k.split("/", 1)[1]
+        which = "full" if name.endswith("_full") else "masked" if name.endswith("_masked") else None
+        trained = which is None or flat.get(f"disc/steps_{which}", 1.0) > 0
+        if "loss" in name and trained:
+            out[f"loss/disc_{name}"] = float(v)
+        else:
+            out[k] = float(v)
+    return out
+
+
+def loss_prefixed(flat: dict[str, float]) -> dict[str, float]:
+    """Learner stats -> log metrics: `<section>/<x>_loss` becomes `loss/<section>_<x>_loss` so
+    every loss is found under `loss/` (checked for finiteness each iteration); the rest is kept."""
+    out = {}
+    for k, v in flat.items():
+        sec, _, name = k.partition("/")
+        if "loss" in name and "/" not in name:
+            out[f"loss/{sec}_{name}"] = float(v)
+        else:
+            out[k] = float(v)
+    return out
+
+
+def policy_update(learner, chunks, progress: float) -> tuple[Any, dict[str, float]]:
+    """One PPO update at `progress` of the run (learning-rate / clip / log-std schedules);
+    returns (PPOStats, the update's `ppo/*` scalars). Every host calls this."""
+    lr = learner.set_progress(progress)
+    stats = learner.update(chunks)
+    flat = stats.to_flat_dict("ppo/")
+    flat["ppo/learning_rate"] = lr
+    flat["ppo/clip"] = float(learner.clip)  # the clip epsilon of this update (ppo.clip_final schedule)
+    flat["ppo/log_std"] = float(learner.model.log_std)  # the std the next batch is collected with
+    return stats, flat
+
+
+class TrainerCore:
+    """The learners, callbacks and counters of one run; hosts feed it `SampleResult`s."""
+
+    def __init__(self, cfg: TrainConfig, shape: RunShape):
+        self.cfg = cfg
+        self.shape = shape
+        self.device = cfg.resolved_device()
+        self.learner, self.disc = build_learners(cfg, shape, self.device)
+        self.callbacks = build_callbacks(cfg, shape.selection_groups)
+        self.iteration_count = 0
+        self.samples = 0
+        # Fraction of the run done, for the schedules; None: iteration / cfg.iterations.
+        # `bench mover-formation` sets it from its wall-clock budget.
+        self.progress: float | None = None
+
+    # ------------------------------------------------------------------ versions
+    @property
+    def policy_version(self) -> int:
+        return int(self.learner.policy_version)
+
+    @property
+    def discriminator_version(self) -> int:
+        return int(self.disc.discriminator_version) if self.disc is not None else 0
+
+    def run_progress(self) -> float:
+        """Fraction of the run done before this iteration: `progress` when set, else
+        iteration_count / cfg.iterations (deterministic, so resume stays bit-exact)."""
+        if self.progress is not None:
+            return float(self.progress)
+        return self.iteration_count / max(1, self.cfg.iterations)
+
+    def weights(self) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor] | None]:
+        """(policy inference weights, discriminator weights or None): what samplers load."""
+        return self.learner.inference_state_dict(), self.disc.inference_state_dict() if self.disc is not None else None
+
+    # ------------------------------------------------------------------ one update
+    def learn(self, result) -> dict[str, Any]:
+        """One PPO update (and discriminator update, when AMP is on) on a `SampleResult`, then
+        the callbacks; advances the counters. Returns the sampler's metrics plus the
+        learners' and callbacks' (and `iteration`, `samples`, versions)."""
+        metrics: dict[str, Any] = dict(result.metrics)
+        _, flat = policy_update(self.learner, result.chunks, self.run_progress())
+        metrics.update(loss_prefixed(flat))
+        if self.disc is not None:
+            disc_stats = self.disc.update_from_chunks(result.chunks)
+            metrics.update(discriminator_metrics(disc_stats.to_flat_dict("disc/")))
+        self.iteration_count += 1
+        self.samples += result.agent_steps
+        metrics.update(run_callbacks(self.callbacks, UpdateEvent(self.iteration_count, self.learner,
+                                                                  result.final_r_form)))
+        metrics.update({"iteration": self.iteration_count, "samples": self.samples,
+                        "policy_version": self.policy_version, "discriminator_version": self.discriminator_version})
+        return metrics
+
+    def trained_weights(self) -> tuple[dict[str, Any], str]:
+        """(weights, kind): the run's product. The selected snapshot when one was kept, else
+        the learner's evaluation weights (the average when kept, else the last); kind as
+        `teamhoi.train.checkpoint.evaluation_weights`."""
+        selected = selected_snapshot(self.callbacks)
+        if selected is not None:
+            return selected, "selected"
+        return self.learner.evaluation_state_dict(), "averaged" if self.learner.average is not None else "last"
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self, sampler_state: Any) -> dict[str, Any]:
+        """A trainer checkpoint's content: config, learners, sampler, counters, callbacks and
+        the global RNG states (`iteration` is added by `checkpoint.save_checkpoint`)."""
+        state = {
+            "config": self.cfg.to_dict(),
+            "learner": self.learner.state_dict(),
+            "discriminators": self.disc.state_dict() if self.disc is not None else None,
+            "sampler": sampler_state,
+            "samples": self.samples,
+            "selection": None,
+        }
+        state.update(callback_states(self.callbacks))
+        state["rng"] = ckpt.capture_rng_state()
+        return state
+
+    def load_learners(self, state: dict[str, Any]) -> None:
+        """Restore the PPO learner and, when AMP is on, the discriminators."""
+        self.learner.load_state_dict(state["learner"])
+        if self.disc is not None:
+            if state["discriminators"] is None:
+                raise ValueError("checkpoint has no discriminator state but this config trains AMP")
+            self.disc.load_state_dict(state["discriminators"])
+
+    def load_counters(self, state: dict[str, Any]) -> None:
+        """Restore the counters, the callbacks' states and the global RNG states (last)."""
+        self.samples = int(state["samples"])
+        self.iteration_count = int(state["iteration"])
+        load_callback_states(self.callbacks, state)
+        ckpt.restore_rng_state(state["rng"])
+
+    def save(self, run_dir, sampler_state: Any):
+        return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(sampler_state),
+                                    keep=self.cfg.keep_checkpoints)
+
+
+class CoreHost:
+    """What the trainer hosts share: the core's learners, counters and product, by name
+    (`trainer.learner`, `trainer.iteration_count`, ...), so that code driving either host
+    (the training loop, `bench mover-formation`, tests) sees one interface."""
+
+    core: TrainerCore
+
+    @property
+    def cfg(self) -> TrainConfig:
+        return self.core.cfg
+
+    @property
+    def device(self) -> str:
+        return self.core.device
+
+    @property
+    def learner(self):
+        return self.core.learner
+
+    @property
+    def disc(self):
+        return self.core.disc
+
+    @property
+    def iteration_count(self) -> int:
+        return self.core.iteration_count
+
+    @property
+    def samples(self) -> int:
+        return self.core.samples
+
+    @property
+    def progress(self) -> float | None:
+        return self.core.progress
+
+    @progress.setter
+    def progress(self, value: float | None) -> None:
+        self.core.progress = value
+
+    @property
+    def policy_version(self) -> int:
+        return self.core.policy_version
+
+    @property
+    def discriminator_version(self) -> int:
+        return self.core.discriminator_version
+
+    @property
+    def groups(self) -> list[tuple[int, str, int]]:
+        return list(self.core.shape.groups)
+
+    @property
+    def selector(self):
+        """The run's `BestPolicySelector` (select_best_window > 0), else None."""
+        from teamhoi.train.callbacks import SnapshotSelection
+
+        return next((cb.selector for cb in self.core.callbacks if isinstance(cb, SnapshotSelection)), None)
+
+    def trained_weights(self) -> tuple[dict[str, Any], str]:
+        return self.core.trained_weights()
+
+    def sync_sampler(self) -> None:
+        """Hand the newest weights to the sampler (before the next collect)."""
+        raise NotImplementedError
+
+
+def iteration_timing(agent_steps: int, t_collect: float, dt: float) -> dict[str, float]:
+    """Throughput and timing of one iteration of a host."""
+    return {
+        "samples_per_second": agent_steps / max(dt, 1e-9),
+        "collect_samples_per_second": agent_steps / max(t_collect, 1e-9),
+        "time/collect_s": t_collect,
+        "time/iteration_s": dt,
+    }
