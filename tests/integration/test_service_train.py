@@ -261,3 +261,47 @@ def test_flushall_mid_run(ray_session, tmp_path):
     assert run.learner.counters.updates == 5 and latest == 5
     # The flush took `latest` away; unless the next update published first, the watchdog put it back.
     assert republished >= 1 or flushed["at"] < 5
+
+
+# ---------------------------------------------------------------------------- trainer callbacks
+
+
+def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, redis_url, tmp_path):
+    """Polyak averaging and snapshot selection (teamhoi.train.callbacks) run in the learner
+    service after every update as in the single-process trainer: the same judged episodes
+    (sent by the actor with each group's chunk), the average in the learner checkpoint, the
+    selection state beside it, and the `ppo/clip` / `selection/*` statistics logged."""
+    from services.common.launcher import ServiceRun
+    from teamhoi.train.checkpoint import load_latest
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    extra = dict(seed=5, select_best_window=2, **{"ppo.policy_average_decay": 0.5, "envs.episode_length": 8})
+    cfg = tiny_cfg(tmp_path / "svc", [1, 2], iterations=4, **extra)
+    run = ServiceRun(cfg, ServiceSettings(redis_url=redis_url, key_prefix="callbacks"), [[1, 2]],
+                     run_dir=tmp_path / "svc", manage_ray=False)
+    try:
+        run.start()
+        run.run_until(4, timeout_s=240)
+    finally:
+        run.stop()
+    state = load_latest(tmp_path / "svc" / "learner")
+    assert state["learner"]["average"] is not None
+    history = state["selection"]["history"]
+    assert len(history) == 2 and state["selection"]["window"] == 2
+
+    trainer = SingleProcessTrainer(tiny_cfg(tmp_path / "sp", [1, 2], iterations=4, **extra))
+    single = [trainer.iteration() for _ in range(4)]
+    expected = trainer.selector.state_dict()["history"]
+    # Episodes end at the same steps in both (fixed episode length): the same groups and
+    # counts; r_form values as close as the two hosts' float paths allow.
+    assert [sorted(h) for h in history] == [sorted(h) for h in expected] and any(expected)
+    for got, want in zip(history, expected):
+        for group, values in want.items():
+            assert len(got[group]) == len(values), group
+            np.testing.assert_allclose(got[group], values, rtol=1e-3, atol=1e-4, err_msg=str(group))
+    records = [r.metrics for r in run.records]
+    for key in ("ppo/clip", "ppo/log_std", "ppo/learning_rate"):
+        assert all(key in m for m in records), key
+    scored = [i for i, m in enumerate(single) if "selection/score" in m]
+    assert scored, "no window had a finished episode of every group: the test judges nothing"
+    assert [i for i, m in enumerate(records) if "selection/score" in m] == scored

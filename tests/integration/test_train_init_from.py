@@ -66,7 +66,7 @@ def test_init_takes_weights_optimiser_normalisers_discriminators_and_buffers(smo
                                           f"train.output_dir={cwd / 'other'}"])
     trainer = SingleProcessTrainer(cfg)
     init_learners(trainer.learner, trainer.disc, load_init_source(cwd / "runs/smoke"), cfg)
-    trainer._sync_sampler()
+    trainer.sync_sampler()
     for k, v in src["learner"]["model"].items():
         assert torch.equal(trainer.learner.model.state_dict()[k], v), k
         assert torch.equal(trainer.sampler.policy.state_dict()[k], v), k

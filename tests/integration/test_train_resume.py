@@ -124,7 +124,7 @@ def test_restoring_only_the_learner_is_not_enough(tmp_path):
     state = half.state_dict()
     partial = SingleProcessTrainer(_cfg("mover", tmp_path / "c", 4))
     partial.learner.load_state_dict(state["learner"])
-    partial._sync_sampler()
+    partial.sync_sampler()
     partial.iteration(), partial.iteration()
     ta, tb = _all_tensors(straight), _all_tensors(partial)
     assert any(not torch.equal(ta[k], tb[k]) for k in ta)

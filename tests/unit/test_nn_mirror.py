@@ -23,7 +23,6 @@ from teamhoi.sim.mover import MOVER_PHYSICS
 from teamhoi.sim.tables import load_table
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as obs_mod
-from test_sim_mover import _setup  # one mover scene in MuJoCo (same folder)
 
 
 def _apply(m, x):
@@ -50,7 +49,7 @@ def _observe(b, raw, table, target):
 
 @pytest.mark.parametrize("table, atol, hand_atol", [("square", 2e-3, 2e-3), ("round", 2e-3, 2e-3),
                                                    ("rectangle", 2.5e-2, 0.11)])  # fmt: skip
-def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_atol):
+def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_atol, mover_scene):
     """Movers walk into the table and push it; the scene reflected in the world x axis
     (through the table centre), driven by the mirrored actions, must observe exactly the
     mirrored observations. The rectangle's perimeter points are symmetric to 1 cm only, so
@@ -61,7 +60,7 @@ def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_at
     root_xy = 1.6 * np.stack([np.cos(th), np.sin(th)], -1)
     yaw = th + np.pi + np.array([0.2, -0.4, 0.1])
     flip = np.array([1.0, -1.0])
-    scenes = [_setup(n, table, root_xy, yaw), _setup(n, table, root_xy * flip, -yaw)]
+    scenes = [mover_scene(n, table, root_xy, yaw), mover_scene(n, table, root_xy * flip, -yaw)]
     target = np.array([[4.0, 3.0, 0.94]])
     amap = MOVER_ACTION_MIRROR
     for step in range(40):

@@ -9,7 +9,6 @@ import torch
 from teamhoi.config import ConfigError, load_config
 from teamhoi.rl.ppo import PPOConfig, PPOLearner, clip_fraction, ppo_loss, scheduled_clip
 
-from tests.unit.test_rl_ppo import make_chunks, net_cfg
 
 torch.set_num_threads(1)
 
@@ -33,7 +32,7 @@ def test_loss_uses_the_given_clip():
     assert float(ppo_loss(logp, old, adv, v, ret, mean, cfg, clip=0.1).policy) == pytest.approx(-1.1)
 
 
-def test_update_clips_with_the_scheduled_value():
+def test_update_clips_with_the_scheduled_value(net_cfg, make_chunks):
     cfg = PPOConfig(epochs=3, minibatch_size=64, learning_rate=3e-3, clip=0.3, clip_final=0.02)
     learner = PPOLearner(net_cfg(), cfg)
     learner.set_progress(1.0)

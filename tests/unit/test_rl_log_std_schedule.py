@@ -13,7 +13,6 @@ from teamhoi.config import ConfigError, load_config
 from teamhoi.nn.actor_critic import ActorCritic, flatten_agent_obs
 from teamhoi.rl.ppo import PPOConfig, PPOLearner, scheduled_log_std
 
-from tests.unit.test_rl_ppo import make_chunks, net_cfg
 
 torch.set_num_threads(1)
 
@@ -27,14 +26,14 @@ def test_schedule_formula():
     assert scheduled_log_std(-1.0, -2.0, -1.0) == -1.0
 
 
-def test_fixed_by_default():
+def test_fixed_by_default(net_cfg, make_chunks):
     learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=64, learning_rate=1e-3))
     learner.set_progress(0.5)
     learner.update(make_chunks(learner.model, seed=1))
     assert learner.model.log_std == pytest.approx(net_cfg().log_std)
 
 
-def test_set_after_the_epochs_and_carried_to_a_sampler():
+def test_set_after_the_epochs_and_carried_to_a_sampler(net_cfg, make_chunks):
     cfg = net_cfg()
     # A negligible learning rate: any KL would come from the std, not from the weights.
     learner = PPOLearner(cfg, PPOConfig(epochs=2, minibatch_size=64, learning_rate=1e-8, log_std_final=cfg.log_std - 1.0))
@@ -60,7 +59,7 @@ def test_set_after_the_epochs_and_carried_to_a_sampler():
     assert spread == pytest.approx(math.exp(cfg.log_std - 0.5), rel=0.2)
 
 
-def test_weights_without_the_buffer_load_with_the_config_std():
+def test_weights_without_the_buffer_load_with_the_config_std(net_cfg):
     model = ActorCritic(net_cfg())
     sd = model.state_dict()
     del sd["action_log_std"]  # a checkpoint written before the std was a buffer

@@ -10,19 +10,9 @@ import pytest
 import torch
 
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, flatten_agent_obs
-from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.ppo import PPOConfig, PPOLearner, action_bounds_loss, approx_kl, ppo_loss
 
 torch.set_num_threads(1)
-P, A = 8, 3
-
-
-def net_cfg(**kw):
-    base = dict(proprio_dim=P, action_dim=A, tokenizer_hidden=(32, 32), head_hidden=(64, 32), ffn_dim=64,
-                num_layers=2, max_team_size=4)
-    base.update(kw)
-    return NetworkConfig(**base)
-
 
 def test_ppo_loss_hand_computed():
     cfg = PPOConfig(clip=0.2, critic_coef=5.0, bounds_loss_coef=10.0)
@@ -45,30 +35,7 @@ def test_ppo_loss_hand_computed():
     assert abs(float(approx_kl(logp, old)) - float(((r - 1) - logp).mean())) < 1e-7
 
 
-def make_chunks(model: ActorCritic, team_sizes=(1, 2, 3), T=4, E=3, seed=0, reward_fn=None):
-    """Chunks whose actions / log-probs / values come from `model`, like a sampler's."""
-    rng = np.random.default_rng(seed)
-    g = torch.Generator().manual_seed(seed)
-    chunks = []
-    for n in team_sizes:
-        obs = dict(proprio=rng.normal(size=(T, E, n, P)), object=rng.normal(size=(T, E, n, 201)),
-                   goal=rng.normal(size=(T, E, n, 3)), teammates=rng.normal(size=(T, E, n, n - 1, 9)))
-        obs = {k: v.astype(np.float32) for k, v in obs.items()}
-        out = model.act(flatten_agent_obs(obs["proprio"], obs["object"], obs["goal"], obs["teammates"]), generator=g)
-        actions = out.actions.numpy().reshape(T, E, n, A)
-        rewards = (reward_fn(actions) if reward_fn else rng.normal(size=(T, E, n))).astype(np.float32)
-        chunks.append(RolloutChunk(
-            team_size=n, table="square", policy_version=0, discriminator_version=0,
-            obs_proprio=obs["proprio"], obs_object=obs["object"], obs_goal=obs["goal"], obs_teammates=obs["teammates"],
-            actions=actions, log_probs=out.log_probs.numpy().reshape(T, E, n),
-            values=out.values.numpy().reshape(T, E, n), task_rewards=rewards, style_rewards=np.zeros_like(rewards),
-            rewards=rewards, dones=rng.random((T, E)) < 0.2, bootstrap_values=rng.normal(size=(E, n)).astype(np.float32),
-            amp_windows=None, np_dist_windows=None,
-        ))
-    return chunks
-
-
-def test_update_moves_policy_towards_rewarded_actions():
+def test_update_moves_policy_towards_rewarded_actions(net_cfg, make_chunks):
     torch.manual_seed(0)
     learner = PPOLearner(net_cfg(), PPOConfig(learning_rate=1e-3, epochs=4, minibatch_size=64, seed=1))
     model = learner.model
@@ -91,7 +58,7 @@ def test_update_moves_policy_towards_rewarded_actions():
     assert "ppo/advantage_std_before/n2" in flat and "ppo/policy_loss" in flat
 
 
-def test_first_minibatch_ratio_is_one_and_normalizers_update():
+def test_first_minibatch_ratio_is_one_and_normalizers_update(net_cfg, make_chunks):
     torch.manual_seed(0)
     learner = PPOLearner(net_cfg(obs_norm_parts=("proprio", "teammates")), PPOConfig(epochs=1, minibatch_size=10_000))
     chunks = make_chunks(learner.model)
@@ -103,7 +70,7 @@ def test_first_minibatch_ratio_is_one_and_normalizers_update():
 
 
 @pytest.mark.parametrize("padding", ["zero", "mask"])
-def test_state_dict_round_trip_is_bit_exact(padding):
+def test_state_dict_round_trip_is_bit_exact(padding, net_cfg, make_chunks):
     torch.manual_seed(0)
     cfg = PPOConfig(epochs=2, minibatch_size=16, learning_rate=1e-3, seed=3)
     a = PPOLearner(net_cfg(teammate_padding=padding), cfg)
@@ -129,7 +96,7 @@ def test_state_dict_round_trip_is_bit_exact(padding):
         assert torch.equal(policy.value(inp), a.model.value(inp))
 
 
-def test_bad_inputs_name_the_field():
+def test_bad_inputs_name_the_field(net_cfg, make_chunks):
     learner = PPOLearner(net_cfg(), PPOConfig())
     c = make_chunks(learner.model, team_sizes=(2,))[0]
     c.team_size = 3
@@ -161,7 +128,7 @@ def test_config_from_run_config_section():
     assert cfg.advantage_norm == "global"
 
 
-def test_advantage_norm_switch_reaches_the_learner():
+def test_advantage_norm_switch_reaches_the_learner(net_cfg, make_chunks):
     torch.manual_seed(0)
     stats = {}
     for mode in ("team_size", "global"):
@@ -188,7 +155,7 @@ def test_weighted_surrogate_hand_computed():
     assert float(clipped_surrogate_loss(logp, prox, adv, 0.2, None)) == float(clipped_surrogate_loss(logp, prox, adv, 0.2))
 
 
-def test_stale_chunks_use_the_current_policy_as_proximal():
+def test_stale_chunks_use_the_current_policy_as_proximal(net_cfg, make_chunks):
     """A chunk collected by an older version (max_policy_lag 1): the first minibatch's ratio is
     taken against the learner's CURRENT policy (ratio 1, no clipping, KL 0 before the step),
     the behaviour weights are pi_current / pi_behaviour truncated at 2; on-policy chunks keep
@@ -199,7 +166,7 @@ def test_stale_chunks_use_the_current_policy_as_proximal():
     learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=10_000, learning_rate=1e-3))
     old_chunks = make_chunks(learner.model, seed=3)  # behaviour: version 0
     learner.update(make_chunks(learner.model, seed=4))  # learner moves to version 1
-    batch = build_batch(old_chunks, learner.cfg, A, learner.device)
+    batch = build_batch(old_chunks, learner.cfg, learner.net_cfg.action_dim, learner.device)
     obs = learner.model.prepare(batch.obs)
     prox, w, stale = learner._proximal(batch, obs)
     with torch.no_grad():
@@ -213,7 +180,7 @@ def test_stale_chunks_use_the_current_policy_as_proximal():
     fresh = make_chunks(learner.model, seed=5)
     for c in fresh:
         c.policy_version = learner.policy_version
-    b2 = build_batch(fresh, learner.cfg, A, learner.device)
+    b2 = build_batch(fresh, learner.cfg, learner.net_cfg.action_dim, learner.device)
     prox2, w2, stale2 = learner._proximal(b2, learner.model.prepare(b2.obs))
     assert w2 is None and stale2 == 0.0 and torch.equal(prox2, b2.old_log_probs)
 

@@ -7,19 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from teamhoi.sim.mover import HAND_HEIGHT_DEFAULT, HAND_HEIGHT_RANGE, MAX_SPEED, MOVER_PHYSICS, MoverBatch
-from teamhoi.sim.bodies import build_scene
-from teamhoi.sim.raw_state import RawStateBuffers
-
-
-def _setup(n, table, root_xy, yaw):
-    m = build_scene(n, table, "mover")
-    b = MoverBatch.create(m, n, 1)
-    d = mujoco.MjData(m)
-    raw = RawStateBuffers(m, 1)
-    b.write_reset(d, np.asarray(root_xy, float), np.asarray(yaw, float), np.array([0.0, 0.0, 0.85]))
-    raw.read([d])
-    return m, b, d, raw
+from teamhoi.sim.mover import HAND_HEIGHT_DEFAULT, HAND_HEIGHT_RANGE, MAX_SPEED, MOVER_PHYSICS
 
 
 def _run(m, b, d, raw, a, steps):
@@ -31,8 +19,8 @@ def _run(m, b, d, raw, a, steps):
     return b.kinematics(raw)
 
 
-def test_moves_in_its_heading_frame_at_commanded_speed():
-    m, b, d, raw = _setup(1, "round", [[6.0, 0.0]], [np.pi / 2])  # facing +y
+def test_moves_in_its_heading_frame_at_commanded_speed(mover_scene):
+    m, b, d, raw = mover_scene(1, "round", [[6.0, 0.0]], [np.pi / 2])  # facing +y
     a = np.array([[[1.0, 0.0, 0.0, 0.0]]])
     _run(m, b, d, raw, a, 15)  # 0.5 s: accelerates at <= 350 N / 52 kg (~7 m/s^2) to full speed
     k0 = b.kinematics(raw).root_pos.copy()
@@ -52,9 +40,9 @@ def _hand_action(height: float) -> float:
     return (height - HAND_HEIGHT_DEFAULT) / HAND_HEIGHT_RANGE
 
 
-def test_blocked_by_the_table_and_lifts_it_together():
+def test_blocked_by_the_table_and_lifts_it_together(mover_scene):
     dirs = np.array([[1.0, 0], [0, 1], [-1, 0], [0, -1]])
-    m, b, d, raw = _setup(4, "square", dirs * 1.3, np.arctan2(-dirs[:, 1], -dirs[:, 0]))
+    m, b, d, raw = mover_scene(4, "square", dirs * 1.3, np.arctan2(-dirs[:, 1], -dirs[:, 0]))
     tq = b.layout.table_qpos
     a = np.zeros((1, 4, 4))
     a[..., 3] = -0.3  # hands below the rim
@@ -68,9 +56,9 @@ def test_blocked_by_the_table_and_lifts_it_together():
     assert d.qpos[tq + 2] > 0.90, "four movers pushing up under the rim lift the table"
 
 
-def test_random_actions_stay_finite_n8():
+def test_random_actions_stay_finite_n8(mover_scene):
     th = 2 * np.pi * np.arange(8) / 8
-    m, b, d, raw = _setup(8, "rectangle", 2.0 * np.stack([np.cos(th), np.sin(th)], -1), th + np.pi)
+    m, b, d, raw = mover_scene(8, "rectangle", 2.0 * np.stack([np.cos(th), np.sin(th)], -1), th + np.pi)
     rng = np.random.default_rng(0)
     for _ in range(20):
         k = _run(m, b, d, raw, rng.uniform(-1, 1, (1, 8, 4)), 30)
@@ -85,12 +73,12 @@ def _table_yaw(d, tq):
 
 
 @pytest.mark.parametrize("hand_action, turns_table", [(0.0, False), (_hand_action(0.85), True)])
-def test_walking_along_the_rim_with_neutral_hands_leaves_the_table(hand_action, turns_table):
+def test_walking_along_the_rim_with_neutral_hands_leaves_the_table(hand_action, turns_table, mover_scene):
     # Two movers at the standing gap (0.3 m) outside opposite edges of the square table,
     # facing it, both stepping left at 1 m/s: a joint turn round the table. With the neutral
     # hand height the hands pass under the top and the table stays put; hands at the top's
     # height rub its edge and drag it round with the pair (why the neutral is 0.65 m).
-    m, b, d, raw = _setup(2, "square", [[1.1, 0.0], [-1.1, 0.0]], [np.pi, 0.0])
+    m, b, d, raw = mover_scene(2, "square", [[1.1, 0.0], [-1.1, 0.0]], [np.pi, 0.0])
     tq = b.layout.table_qpos
     a = np.zeros((1, 2, 4))
     a[..., 3] = hand_action

@@ -12,7 +12,6 @@ from teamhoi.nn.actor_critic import ActorCritic, flatten_agent_obs
 from teamhoi.rl.ppo import PPOConfig, PPOLearner
 from teamhoi.train.callbacks import PolicyAveraging, UpdateEvent, build_callbacks, run_callbacks
 
-from tests.unit.test_rl_ppo import make_chunks, net_cfg
 
 torch.set_num_threads(1)
 
@@ -27,7 +26,7 @@ def _update(learner: PPOLearner, chunks, callbacks) -> None:
     run_callbacks(callbacks, UpdateEvent(learner.policy_version, learner, None))
 
 
-def test_off_by_default_evaluates_the_current_weights():
+def test_off_by_default_evaluates_the_current_weights(net_cfg, make_chunks):
     from teamhoi.config import load_config
 
     assert build_callbacks(load_config("smoke"), [(2, "square")]) == []  # the smoke preset averages nothing
@@ -38,7 +37,7 @@ def test_off_by_default_evaluates_the_current_weights():
     assert ev.keys() == cur.keys() and all(torch.equal(ev[k], cur[k]) for k in ev)
 
 
-def test_average_is_the_exponential_moving_average_of_the_iterates():
+def test_average_is_the_exponential_moving_average_of_the_iterates(net_cfg, make_chunks):
     d = 0.8
     torch.manual_seed(0)
     learner = PPOLearner(net_cfg(), PPOConfig(epochs=1, minibatch_size=64, learning_rate=1e-3))
@@ -69,7 +68,7 @@ def test_average_is_the_exponential_moving_average_of_the_iterates():
                                   learner.model.act(inp, deterministic=True).mean)
 
 
-def test_average_survives_a_checkpoint_round_trip_bit_exactly():
+def test_average_survives_a_checkpoint_round_trip_bit_exactly(net_cfg, make_chunks):
     cfg = PPOConfig(epochs=1, minibatch_size=32, learning_rate=1e-3, seed=2)
     callbacks = [PolicyAveraging(0.9)]
     torch.manual_seed(0)
@@ -99,7 +98,7 @@ def test_bad_decay_names_the_field():
         load_config("smoke", overrides=["ppo.policy_average_decay=1.5"])
 
 
-def test_selection_callback_refuses_a_host_without_episode_ends():
+def test_selection_callback_refuses_a_host_without_episode_ends(net_cfg, make_chunks):
     """A host that cannot tell the batch's finished episodes must not silently skip selection."""
     from teamhoi.config import load_config
 
