@@ -16,8 +16,31 @@ from teamhoi.integrations.rllib_env import TeamHOIMultiAgentEnv  # noqa: E402
 
 @pytest.mark.parametrize("body", ["mover", "humanoid"])
 def test_rllib_check_passes(body):
+    """RLlib's check really runs on the env (it returns early, with only a warning, on an env
+    without the MultiAgentEnv base attributes) and what it sees fits the declared spaces."""
     env = TeamHOIMultiAgentEnv({"team_sizes": [1, 2, 3], "body": body, "stage": "stage2", "seed": 0})
-    check_multiagent_environments(env)
+    assert all(hasattr(env, a) for a in ("observation_space", "action_space", "_agent_ids"))
+    seen = {"reset": [], "step": []}
+    reset, step = env.reset, env.step
+
+    def counted_reset(**kw):
+        out = reset(**kw)
+        seen["reset"].append(out[0])
+        return out
+
+    def counted_step(actions):
+        out = step(actions)
+        seen["step"].append((actions, out[0]))
+        return out
+
+    env.reset, env.step = counted_reset, counted_step
+    check_multiagent_environments(env)  # raises ValueError on a violation
+    assert len(seen["reset"]) == 1 and len(seen["step"]) == 1, "the check did not exercise the env"
+    (obs,), ((actions, next_obs),) = seen["reset"], seen["step"]
+    assert set(obs) == set(actions) and set(obs) <= set(env.possible_agents) and obs
+    for a in obs:
+        assert env.observation_spaces[a].contains(obs[a]) and env.action_spaces[a].contains(actions[a])
+    assert all(env.observation_spaces[a].contains(o) for a, o in next_obs.items())
 
 
 def test_variable_team_sizes_padding_and_episode_end():

@@ -29,12 +29,53 @@ def test_columns_name_every_array_field():
     names = [f.name for f in dataclasses.fields(RolloutChunk) if f.name not in col.META_FIELDS]
     assert list(col.COLUMN_NAMES) == names
     assert col.BY_NAME["dones"].dtype == np.bool_ and col.BY_NAME["obs_teammates"].rank == 5
+    # Every float column names a value range the receivers check (docs/reliability.md); the
+    # bool column has none; only the AMP columns may be absent.
+    for c in col.COLUMNS:
+        if c.dtype == np.bool_:
+            assert c.bound is None, c.name
+        else:
+            assert c.dtype == np.float32 and c.bound in col.BOUND_HELP, c.name
+    assert {c.name for c in col.COLUMNS if c.optional} == {"amp_windows", "np_dist_windows"}
 
 
-def test_check_chunk_accepts_valid_chunks():
-    col.check_chunk(_chunk())
-    col.check_chunk(_chunk(n=1))  # no teammates: (T, E, 1, 0, 9)
-    col.check_chunk(_chunk(amp=False))  # mover: AMP columns absent
+@pytest.fixture(scope="module")
+def sampled_chunks():
+    """The chunks a real mover Sampler collects (team sizes 1 and 3, two steps)."""
+    from teamhoi.config import load_config
+    from teamhoi.rl.rollout import Sampler
+
+    cfg = load_config("mover_formation", overrides=["envs.team_sizes=[1,3]", "envs.team_size_share=null", "envs.tables=[square]",
+                                                    "envs.envs_per_group=2", "ppo.horizon=2"])
+    return Sampler(cfg).collect().chunks
+
+
+def test_the_table_describes_the_chunks_a_sampler_makes(sampled_chunks):
+    """Each column's dtype and symbolic shape match a real sampler's arrays (the codec and
+    the services rely on it), and check_chunk accepts them."""
+    assert [c.team_size for c in sampled_chunks] == [1, 3]
+    for chunk in sampled_chunks:
+        assert col.check_chunk(chunk) is None
+        T, E, n = chunk.dones.shape + (chunk.team_size,)
+        sizes = {**col.FIXED_SIZES, "T": T, "E": E, "n": n, "m": n - 1,
+                 "P": chunk.obs_proprio.shape[-1], "A": chunk.actions.shape[-1]}
+        assert T == 2 and E >= 1
+        for c in col.COLUMNS:
+            arr = getattr(chunk, c.name)
+            if arr is None:
+                assert c.optional, c.name  # the mover carries no AMP windows
+                continue
+            assert arr.dtype == c.dtype, c.name
+            assert arr.shape == tuple(sizes[s] for s in c.shape), c.name
+
+
+def test_check_chunk_accepts_the_edge_shapes_and_refuses_a_mutated_one():
+    for chunk in (_chunk(), _chunk(n=1), _chunk(amp=False)):  # n=1: (T, E, 1, 0, 9); mover: no AMP
+        assert col.check_chunk(chunk) is None
+    c = _chunk()
+    c.dones = np.zeros((3, 5), bool)  # one column disagrees on E
+    with pytest.raises(ValueError, match="column dones"):
+        col.check_chunk(c)
 
 
 @pytest.mark.parametrize("name, bad, fragment", [

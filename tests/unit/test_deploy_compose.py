@@ -137,11 +137,35 @@ def test_prometheus_scrapes_the_service_ports_of_cluster_mode():
     assert "metrics_host" in {f for f in ServiceSettings.__dataclass_fields__}
 
 
-@pytest.mark.parametrize("path", ["deploy/grafana/provisioning/datasources/prometheus.yml",
-                                  "deploy/grafana/provisioning/dashboards/teamhoi.yml"])
-def test_grafana_provisioning_parses(path):
-    data = yaml.safe_load((REPO / path).read_text())
-    assert data["apiVersion"] == 1
+def _container_mounts(service: dict) -> dict[str, Path]:
+    """container path -> host path (repository-relative binds) of a compose service."""
+    out = {}
+    for v in service.get("volumes", []):
+        src, dst = (v["source"], v["target"]) if isinstance(v, dict) else v.split(":")[:2]
+        if str(src).startswith("./"):
+            out[dst] = REPO / src
+    return out
+
+
+def test_grafana_provisioning_wires_prometheus_and_the_dashboards():
+    """What Grafana reads in the compose cluster: the datasource is the compose Prometheus
+    (service name and listen port) under the uid every dashboard panel queries, and the
+    dashboard provider's folder is the mount that holds the generated dashboards."""
+    compose = _compose()["services"]
+    grafana_mounts = _container_mounts(compose["grafana"])
+    ds = yaml.safe_load((REPO / "deploy/grafana/provisioning/datasources/prometheus.yml").read_text())
+    assert ds["apiVersion"] == 1 and len(ds["datasources"]) == 1
+    source = ds["datasources"][0]
+    listen = next(a for a in compose["prometheus"]["command"] if a.startswith("--web.listen-address="))
+    assert source["type"] == "prometheus" and source["url"] == f"http://prometheus:{listen.rsplit(':', 1)[1]}"
+    dashboard = json.loads((REPO / "deploy/grafana/dashboards/teamhoi-training.json").read_text())
+    uids = {p["datasource"]["uid"] for p in dashboard["panels"] if "datasource" in p}
+    assert uids == {source["uid"]}, uids
+    prov = yaml.safe_load((REPO / "deploy/grafana/provisioning/dashboards/teamhoi.yml").read_text())
+    assert prov["apiVersion"] == 1 and [p["type"] for p in prov["providers"]] == ["file"]
+    folder = grafana_mounts[prov["providers"][0]["options"]["path"]]
+    assert sorted(p.name for p in folder.glob("*.json")) == ["teamhoi-training.json"]
+    assert grafana_mounts["/etc/grafana/provisioning"] == REPO / "deploy/grafana/provisioning"
 
 
 _AGGREGATIONS = ("sum", "max", "min", "avg", "count", "topk", "bottomk", "quantile", "histogram_quantile")

@@ -10,14 +10,24 @@ from teamhoi.cli import build_parser
 
 
 def test_bench_env_prints_table_and_min_ratio(capsys):
+    """One row per team size; env/raw is the share of the step spent in physics (the raw
+    mj_step calls are part of every env step, so it lies in (0, 1]); with one repeat it is
+    exactly env rate / raw rate of the same row; the last line is the minimum over rows."""
     parser = build_parser()
     args = parser.parse_args(["bench", "env", "--team-sizes", "1,2", "--num-envs", "2", "--steps", "3", "--repeats", "1"])
     assert args._run(args) == 0
     out = capsys.readouterr().out.strip().splitlines()
-    rows = [l for l in out if re.match(r"^\s+[12]\s+2\s+6\s", l)]
-    assert len(rows) == 2, out
+    rows = [l.split() for l in out if re.match(r"^\s+[12]\s+2\s+6\s", l)]
+    assert [r[0] for r in rows] == ["1", "2"], out
+    ratios = []
+    for n, E, substeps, raw, raw_copies, env, ratio in rows:
+        raw, env, ratio = float(raw), float(env), float(ratio)
+        assert float(raw_copies) > 0 and 0.0 < env <= raw, (n, raw, env)
+        assert 0.0 < ratio <= 1.0, (n, ratio)
+        assert ratio == pytest.approx(env / raw, abs=2e-3 + 1.0 / env), n  # rates are printed rounded
+        ratios.append(ratio)
     m = re.fullmatch(r"env/raw min ratio: (\d+\.\d+)", out[-1])
-    assert m and 0.0 < float(m.group(1)) < 2.0
+    assert m and float(m.group(1)) == pytest.approx(min(ratios), abs=1e-3)
 
 
 def test_bench_env_rejects_bad_team_sizes():
