@@ -1,7 +1,8 @@
 """`teamhoi bench mover-formation` end to end, shortened (issue #4): one training iteration with
 a nearer-spawn curriculum, then the evaluation of every (team size, table) from spec-3 spawns
 (8 m circle), its table, eval.json and the last line. The 20-minute learning figure itself is
-a benchmark, not a test."""
+a benchmark, not a test. Both tests train the mover preset and evaluate 15 (team size, table)
+cells several times over (selected, averaged, last and sampled weights): `slow`, run by CI."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
 
 REPO = Path(__file__).resolve().parents[2]
 LAST = re.compile(r"^mover formation: min trained (\d\.\d{3}), zero-shot 8 (\d\.\d{3})$")

@@ -57,7 +57,7 @@ def test_cluster_in_a_box_trains_to_the_end_and_every_panel_has_data():
     _no_leftovers(out)
 
 
-@pytest.mark.slow
+@pytest.mark.manual  # kept out of CI: a 120-iteration soak of the eight-namespace cluster on top of the run above
 def test_cluster_in_a_box_survives_a_killed_worker():
     r = _run("--kill-worker")
     out = r.stdout + r.stderr
