@@ -19,6 +19,8 @@ single-process run is the reference the services must match).
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import logging
 import random
 from dataclasses import dataclass
@@ -102,29 +104,45 @@ def build_discriminator_learner(cfg: TrainConfig, device: str):
     return DiscriminatorLearner(dcfg, demo_full=far.sample_windows, demo_masked=near.sample_windows)
 
 
+def model_seed(run_seed: int, name: str) -> int:
+    """The seed of one model's initial weights, derived from the run's seed and the model's
+    name (a 63-bit slice of sha256("<run seed>/<name>")): distinct models get independent
+    streams, and no model's weights depend on what was drawn before it."""
+    digest = hashlib.sha256(f"{int(run_seed)}/{name}".encode()).digest()
+    return int.from_bytes(digest[:8], "little") & ((1 << 63) - 1)
+
+
+@contextlib.contextmanager
+def own_generator(run_seed: int, name: str):
+    """Build a model inside this block to draw its initial weights from its own generator:
+    torch's global CPU generator is forked (its state is restored on exit, so the caller's
+    stream is untouched) and seeded with `model_seed(run_seed, name)`. torch's layers draw
+    their initialisation from the global generator, hence the fork rather than a
+    `torch.Generator` passed to every layer."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(model_seed(run_seed, name))
+        yield
+
+
 def build_learners(cfg: TrainConfig, shape: RunShape, device: str):
     """(PPOLearner, DiscriminatorLearner or None) of the run, with their initial weights.
 
-    The networks draw their initial weights from the global torch RNG, seeded here. The
-    order of draws is the one the first single-process trainer made (the sampler's inference
-    copies of the policy and discriminators first, then the learners' networks), kept so
-    that checkpoints of earlier runs are reproduced bit for bit; the inference copies drawn
-    here are thrown away (every sampler loads the learner's weights before collecting)."""
-    from teamhoi.rl.rollout import build_actor_critic, build_inference_discriminators, build_inference_policy
+    Each model draws its initial weights from its own generator seeded from the run's seed
+    and the model's name, so the weights do not depend on the order in which the models are
+    built, nor on anything built before them (a host's sampler, a probe, another run in the
+    same process): every host gets the same v0 from the same seed. The global RNGs are
+    seeded too, for anything else that draws from them."""
+    from teamhoi.rl.rollout import build_actor_critic
 
     seed_everything(cfg.seed)
-    build_inference_policy(cfg, _ProprioDims(shape.proprio_dim), shape.action_dim)
-    if shape.use_amp:
-        build_inference_discriminators(cfg)
-    model = build_actor_critic(cfg, shape.proprio_dim, shape.action_dim)
+    with own_generator(cfg.seed, "actor_critic"):
+        model = build_actor_critic(cfg, shape.proprio_dim, shape.action_dim)
     ppo = build_ppo_learner(cfg, model, device)
-    disc = build_discriminator_learner(cfg, device) if shape.use_amp else None
+    disc = None
+    if shape.use_amp:
+        with own_generator(cfg.seed, "discriminators"):
+            disc = build_discriminator_learner(cfg, device)
     return ppo, disc
-
-
-@dataclass(frozen=True)
-class _ProprioDims:
-    proprio: int
 
 
 def discriminator_metrics(flat: dict[str, float]) -> dict[str, float]:
