@@ -10,10 +10,11 @@ Every host of the method drives the same core (docs/INTERFACES.md, "train"):
     shape   = RunShape.of_sampler(sampler)          # or RunShape.probe(cfg)
     core    = TrainerCore(cfg, shape)               # learners + callbacks, built once
     metrics = core.learn(sampler.collect())         # PPO (+ AMP) update, callbacks, counters
-    state   = core.state_dict(sampler_state)        # checkpoint content; load_state_dict back
+    state   = core.state_dict(sampler_state)        # checkpoint content
+    core.load_learners(state); core.load_counters(state)   # resume (sampler state between)
 
 `build_learners` is the only function that creates the run's trainable networks, so the
-initial weights of every mode come from the same code with the same seed (spec 8: the
+initial weights of every mode come from the same code with the same seed (the
 single-process run is the reference the services must match).
 """
 
