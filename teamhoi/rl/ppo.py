@@ -342,8 +342,8 @@ class PPOLearner:
         self.progress = 0.0  # of the run, as last given to set_progress
         self.lr_schedule = learning_rate_schedule(self.cfg)  # the learning rate over the run
         self.clip = float(self.cfg.clip)  # the clip epsilon of the updates (spec 8: constant)
-        # Polyak average of the iterates (PPOConfig.policy_average_decay): None until the
-        # first update, then an EMA of every floating tensor of model.state_dict().
+        # Polyak average of the iterates, kept by the trainer callback that computes it
+        # (teamhoi.train.callbacks.PolicyAveraging); None when the run keeps none.
         self.average: dict[str, torch.Tensor] | None = None
 
     # -- schedule ------------------------------------------------------------------------
@@ -415,7 +415,6 @@ class PPOLearner:
 
         model.update_obs_normalizer(batch.obs)
         self.policy_version += 1
-        self._update_average()
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         dt = time.perf_counter() - t0
@@ -471,26 +470,6 @@ class PPOLearner:
         log_w = (prox - batch.old_log_probs).clamp(-MAX_LOG_RATIO, math.log(STALE_WEIGHT_MAX))
         return prox, torch.exp(log_w), n_stale / batch.size
 
-    def _update_average(self) -> None:
-        """avg <- d avg + (1 - d) theta after each iteration (weights AND normaliser
-        statistics, so the averaged network sees inputs scaled as its weights expect); the
-        first update starts it at the current weights, so there is no zero-start bias.
-        Integer tensors (sample counts) are copied, not averaged."""
-        d = float(self.cfg.policy_average_decay)
-        if d <= 0.0:
-            return
-        with torch.no_grad():
-            current = self.model.state_dict()
-            if self.average is None:
-                self.average = {k: v.detach().clone() for k, v in current.items()}
-                return
-            for k, v in current.items():
-                a = self.average[k]
-                if torch.is_floating_point(v):
-                    a.mul_(d).add_(v.detach(), alpha=1.0 - d)
-                else:
-                    a.copy_(v)
-
     # -- weights -------------------------------------------------------------------------
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
         """Actor, critic and normalisers (CPU tensors): what samplers load into an
@@ -498,7 +477,7 @@ class PPOLearner:
         return self.model.inference_state_dict()
 
     def evaluation_state_dict(self) -> dict[str, torch.Tensor]:
-        """The weights to evaluate: the Polyak average when `policy_average_decay` > 0 (and
+        """The weights to evaluate: the Polyak average when one is kept (`average`, and
         at least one update ran), else the current weights. Same layout as
         `inference_state_dict`."""
         if self.average is None:
