@@ -59,6 +59,7 @@ from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-
 )
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.ppo import clip_gradients, resolve_device, row_agent_indices
+from teamhoi.rl.reducer import Reducer, is_group
 
 log = logging.getLogger(__name__)
 
@@ -300,8 +301,13 @@ class DiscriminatorLearner:
     buffers are filled to `demo_buffer_size` at construction.
     """
 
-    def __init__(self, cfg: DiscriminatorConfig, demo_full: DemoSampler, demo_masked: DemoSampler):
+    def __init__(self, cfg: DiscriminatorConfig, demo_full: DemoSampler, demo_masked: DemoSampler,
+                 reducer: Reducer | None = None):
+        """`reducer`: one replica of a learner group (`teamhoi.rl.reducer`, `teamhoi.rl.amp_group`):
+        `update` takes this replica's shard of the windows; every replica must be built with
+        the same config and demo samplers (identical demo buffers)."""
         self.cfg = cfg
+        self.reducer = reducer
         self.device = resolve_device(cfg.device)
         self.model = DiscriminatorPair(cfg.hidden_sizes, cfg.style_reward_scale,
                                        logit_init_scale=cfg.logit_init_scale).to(self.device)
@@ -356,6 +362,10 @@ class DiscriminatorLearner:
         far = torch.as_tensor(far, dtype=torch.bool).to(self.device).reshape(-1)
         if far.shape[0] != x.shape[0]:
             raise ValueError(f"DiscriminatorLearner.update: {x.shape[0]} windows but {far.shape[0]} far flags")
+        if is_group(self.reducer):
+            from teamhoi.rl.amp_group import update_group
+
+            return update_group(self, x, far, row_sizes, t0)
         self.model.train()
         self._refill_demos(cfg.demo_refresh)
         x_full = x[far]

@@ -13,10 +13,10 @@ forward passes stay cheap.
 
 from __future__ import annotations
 
-
 import torch
 from torch import nn
 
+from teamhoi.rl.reducer import Reducer, is_group, moments
 
 
 def merge_moments(
@@ -64,21 +64,28 @@ class RunningMeanStd(nn.Module):
         return f"shape={self.shape}, epsilon={self.epsilon}, clip={self.clip}"
 
     @torch.no_grad()
-    def update(self, x: torch.Tensor, valid: torch.Tensor | None = None) -> None:
+    def update(self, x: torch.Tensor, valid: torch.Tensor | None = None, reducer: Reducer | None = None) -> None:
         """Fold the vectors of `x` (..., *shape) into the statistics. `valid` (x's leading
-        shape, bool) selects the rows that count (e.g. real teammate tokens, not padding)."""
+        shape, bool) selects the rows that count (e.g. real teammate tokens, not padding).
+        `reducer` (a learner group, `teamhoi.rl.reducer`): fold the rows of every replica's
+        `x` instead, so all replicas keep the same statistics."""
         nd = len(self.shape)
         if tuple(x.shape[x.dim() - nd :]) != self.shape:
             raise ValueError(f"RunningMeanStd.update: expected trailing shape {self.shape}, got {tuple(x.shape)}")
         flat = x.detach().reshape(-1, *self.shape).to(device=self.mean.device, dtype=torch.float64)
         if valid is not None:
             flat = flat[valid.reshape(-1).to(flat.device)]
-        n = flat.shape[0]
-        if n == 0:
-            return
-        batch_mean = flat.mean(dim=0)
-        batch_var = flat.var(dim=0, unbiased=False)
-        batch_count = torch.tensor(float(n), dtype=torch.float64, device=flat.device)
+        if is_group(reducer):
+            batch_count, batch_mean, batch_var = moments(reducer, flat)
+            if float(batch_count) == 0.0:
+                return
+        else:
+            n = flat.shape[0]
+            if n == 0:
+                return
+            batch_mean = flat.mean(dim=0)
+            batch_var = flat.var(dim=0, unbiased=False)
+            batch_count = torch.tensor(float(n), dtype=torch.float64, device=flat.device)
         if float(self.count) == 0.0:
             self.count.copy_(batch_count)
             self.mean.copy_(batch_mean)
@@ -138,14 +145,17 @@ class ObservationNormalizer(nn.Module):
         self.norms = nn.ModuleDict({p: RunningMeanStd(dims[p], epsilon=epsilon, clip=clip) for p in self.parts})
 
     @torch.no_grad()
-    def update(self, proprio, object, goal, teammates, teammate_mask) -> None:
+    def update(self, proprio, object, goal, teammates, teammate_mask, reducer: Reducer | None = None) -> None:
+        """`reducer`: fold every replica's observations of a learner group (RunningMeanStd.update)."""
         values = {"proprio": proprio, "object": object, "goal": goal, "teammates": teammates}
         for p, norm in self.norms.items():
             if p == "teammates":
-                if teammates.shape[-2] > 0:
-                    norm.update(teammates, valid=teammate_mask)
+                # A group reduces even a replica whose shard has no teammate slots (n = 1
+                # only): every replica must take part in every reduction.
+                if teammates.shape[-2] > 0 or is_group(reducer):
+                    norm.update(teammates, valid=teammate_mask, reducer=reducer)
             else:
-                norm.update(values[p])
+                norm.update(values[p], reducer=reducer)
 
     def normalize(self, proprio, object, goal, teammates, teammate_mask):
         out = {"proprio": proprio, "object": object, "goal": goal, "teammates": teammates}

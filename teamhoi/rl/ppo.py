@@ -36,8 +36,9 @@ import numpy as np
 import torch
 
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, PolicyInput, concat_inputs, flatten_agent_obs
-from teamhoi.rl.advantages import ADVANTAGE_NORMS, compute_gae, group_mean_std, normalize_advantages
+from teamhoi.rl.advantages import ADV_EPS, ADVANTAGE_NORMS, compute_gae, group_mean_std, normalize_advantages
 from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.reducer import Reducer, gather_cat, group_moments, is_group, moments, sum_gradients
 
 log = logging.getLogger(__name__)
 
@@ -347,6 +348,38 @@ class PPOBatch:
         return self.size if self.row_sizes is None else int(self.row_sizes.shape[0])
 
 
+def sum_rows_before(reducer: Reducer, count: int) -> int:
+    """Samples held by the replicas of lower rank: this replica's offset in the group's batch."""
+    counts = torch.zeros(int(reducer.world_size), dtype=torch.float64)
+    counts[int(reducer.rank)] = float(count)
+    return int(reducer.sum_(counts)[: int(reducer.rank)].sum())
+
+
+def _group_stats(reducer: Reducer, x: torch.Tensor, team_sizes: torch.Tensor,
+                 labels: int) -> dict[int, tuple[float, float, int]]:
+    """`group_mean_std` over every replica's samples (unbiased std, 0 for one sample)."""
+    count, mean, ss = group_moments(reducer, x, team_sizes, labels)
+    out = {}
+    for n in torch.nonzero(count > 0).squeeze(1).tolist():
+        c = float(count[n])
+        out[int(n)] = (float(mean[n]), math.sqrt(float(ss[n]) / (c - 1)) if c > 1 else 0.0, int(c))
+    return out
+
+
+def _normalize_advantages_group(reducer: Reducer, adv: torch.Tensor, team_sizes: torch.Tensor, labels: int,
+                                mode: str) -> torch.Tensor:
+    """`normalize_advantages` with the mean / std (ddof 1) of every replica's samples: per
+    team size (spec 8), over all samples ('global'), or none."""
+    if mode == "none":
+        return adv
+    if mode not in ADVANTAGE_NORMS:
+        raise ValueError(f"advantage_norm must be one of {list(ADVANTAGE_NORMS)}, got {mode!r}")
+    lab = team_sizes if mode == "team_size" else torch.zeros_like(team_sizes)
+    count, mean, ss = group_moments(reducer, adv, lab, labels)
+    std = torch.where(count > 1, torch.sqrt(ss / (count - 1).clamp_min(1.0)), torch.zeros_like(ss))
+    return ((adv.to(torch.float64) - mean[lab]) / (std[lab] + ADV_EPS)).to(adv.dtype)
+
+
 def row_minibatches(row_starts: torch.Tensor, row_sizes: torch.Tensor, num_mb: int,
                     generator: torch.Generator) -> list[torch.Tensor]:
     """Shuffle the environment rows and split them into `num_mb` minibatches; each is
@@ -434,8 +467,13 @@ class PPOLearner:
     ckpt = learner.state_dict(); learner.load_state_dict(ckpt)   # bit-exact resume
     """
 
-    def __init__(self, net_cfg: NetworkConfig, cfg: PPOConfig | None = None, model: ActorCritic | None = None):
+    def __init__(self, net_cfg: NetworkConfig, cfg: PPOConfig | None = None, model: ActorCritic | None = None,
+                 reducer: Reducer | None = None):
+        """`reducer`: this learner is one replica of a learner group (`teamhoi.rl.reducer`);
+        `update` then takes this replica's shard of the chunks and every replica applies
+        the update of all shards together (`_update_batch_group`). None: one learner."""
         self.net_cfg = net_cfg
+        self.reducer = reducer
         self.cfg = cfg or PPOConfig()
         self.device = resolve_device(self.cfg.device)
         self.model = (model or ActorCritic(net_cfg)).to(self.device)
@@ -470,6 +508,8 @@ class PPOLearner:
 
     def update_batch(self, batch: PPOBatch, t0: float | None = None) -> PPOStats:
         t0 = time.perf_counter() if t0 is None else t0
+        if is_group(self.reducer):
+            return self._update_batch_group(batch, t0)
         cfg, model = self.cfg, self.model
         model.train()
         N = batch.size
@@ -553,6 +593,105 @@ class PPOLearner:
             update_seconds=dt,
             samples_per_s=N / dt,
             sample_passes_per_s=N * cfg.epochs / dt,
+        )
+
+    def _update_batch_group(self, batch: PPOBatch, t0: float) -> PPOStats:
+        """`update_batch` as one replica of a learner group: `batch` is this replica's shard
+        and the shards, concatenated in rank order, are the update's batch.
+
+        Every replica draws the same permutation of ALL samples (same generator state) and
+        splits it into the same minibatches as one learner would; each evaluates the rows
+        of a minibatch it holds and scales its loss by (its rows / the minibatch's rows), so
+        the gradient sum over replicas is the gradient of the minibatch mean (spec 8's
+        losses are means over rows). Advantage statistics per team size, the explained
+        variance and both normalisers' moments are reduced over the group (spec 8)."""
+        R = self.reducer
+        cfg, model = self.cfg, self.model
+        model.train()
+        labels = int(self.net_cfg.max_team_size) + 1
+        if batch.size and int(batch.team_sizes.max()) >= labels:
+            raise ValueError(f"PPOLearner: team size {int(batch.team_sizes.max())} > NetworkConfig.max_team_size "
+                             f"{self.net_cfg.max_team_size}")
+        row_sizes = batch.row_sizes if batch.row_sizes is not None else torch.ones(batch.size, dtype=torch.int64)
+        all_row_sizes, _ = gather_cat(R, row_sizes.to(torch.int64))
+        N = int(all_row_sizes.sum())
+        offset = int(sum_rows_before(R, batch.size))
+
+        before = _group_stats(R, batch.advantages, batch.team_sizes, labels)
+        adv = _normalize_advantages_group(R, batch.advantages, batch.team_sizes, labels, cfg.advantage_norm)
+        after = _group_stats(R, adv, batch.team_sizes, labels)
+        ret_stats = _group_stats(R, batch.returns, batch.team_sizes, labels)
+        _, _, var = moments(R, torch.stack([batch.returns, batch.returns - batch.old_values], dim=1))
+        ev = float("nan") if float(var[0]) == 0.0 else float(1.0 - var[1] / var[0])
+
+        if model.value_normalizer is not None:
+            if cfg.value_norm_update == "values_and_returns":
+                model.value_normalizer.update(batch.old_values, reducer=R)
+            model.value_normalizer.update(batch.returns, reducer=R)
+        returns_n = model.normalize_value(batch.returns)
+        obs = model.prepare(batch.obs)
+        prox_log_probs, weights, stale_local = self._proximal(batch, obs)
+
+        by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
+        num_mb = max(1, math.ceil((int(all_row_sizes.shape[0]) if by_rows else N) / cfg.minibatch_size))
+        all_row_starts = torch.cumsum(all_row_sizes, 0) - all_row_sizes
+        clip = scheduled_clip(cfg, self.progress)
+        self.clip = clip
+        keys = ("policy", "value", "bounds", "total", "kl", "clipfrac")
+        sums = torch.zeros(len(keys) + 1, dtype=torch.float64, device=self.device)
+        grad_sum = torch.zeros((), device=self.device)
+        steps = 0
+        for _ in range(cfg.epochs):
+            if by_rows:
+                splits = row_minibatches(all_row_starts, all_row_sizes, num_mb, self.generator)
+            else:
+                splits = torch.tensor_split(torch.randperm(N, generator=self.generator), num_mb)
+            for global_idx in splits:
+                mine = global_idx[(global_idx >= offset) & (global_idx < offset + batch.size)]
+                idx = (mine - offset).to(self.device)
+                share = idx.numel() / max(1, global_idx.numel())  # this replica's rows / the minibatch's
+                self.optimizer.zero_grad(set_to_none=True)
+                if idx.numel():
+                    logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
+                    old = prox_log_probs[idx]
+                    losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
+                                      None if weights is None else weights[idx], clip)
+                    (losses.total * share).backward()
+                    with torch.no_grad():
+                        part = torch.stack([losses.policy, losses.value, losses.bounds, losses.total,
+                                            approx_kl(logp, old), clip_fraction(logp, old, clip)]).detach()
+                        sums[: len(keys)] += part.to(torch.float64) * share
+                sum_gradients(R, model.parameters())
+                grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
+                self.optimizer.step()
+                grad_sum += grad.detach().to(self.device)
+                steps += 1
+
+        sums[len(keys)] = stale_local * batch.size
+        R.sum_(sums)
+        inp = batch.obs
+        model.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask, reducer=R)
+        if cfg.log_std_final is not None:
+            model.set_log_std(scheduled_log_std(self.net_cfg.log_std, cfg.log_std_final, self.progress))
+        self.policy_version += 1
+        self._update_average()
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        dt = time.perf_counter() - t0
+        m = {k: float(sums[i]) / steps for i, k in enumerate(keys)}
+        return PPOStats(
+            policy_version=self.policy_version,
+            policy_loss=m["policy"], value_loss=m["value"], bounds_loss=m["bounds"], total_loss=m["total"],
+            approx_kl=m["kl"], clip_fraction=m["clipfrac"], explained_variance=ev,
+            grad_norm=float(grad_sum) / steps,
+            advantage_mean_before={n: s[0] for n, s in before.items()},
+            advantage_std_before={n: s[1] for n, s in before.items()},
+            advantage_mean_after={n: s[0] for n, s in after.items()},
+            advantage_std_after={n: s[1] for n, s in after.items()},
+            return_mean={n: s[0] for n, s in ret_stats.items()},
+            samples_per_team_size={n: s[2] for n, s in before.items()},
+            samples=N, stale_fraction=float(sums[len(keys)]) / max(1, N), minibatches=steps,
+            update_seconds=dt, samples_per_s=N / dt, sample_passes_per_s=N * cfg.epochs / dt,
         )
 
     def _proximal(self, batch: PPOBatch, obs: PolicyInput) -> tuple[torch.Tensor, torch.Tensor | None, float]:

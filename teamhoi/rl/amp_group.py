@@ -1,0 +1,205 @@
+"""The discriminator update of spec 6 as one replica of a learner group (issue 27).
+
+`DiscriminatorLearner.update` calls `update_group` when its reducer has more than one
+replica. Each replica holds a shard of the update's agent windows (the shards,
+concatenated in rank order, are the update's windows) and identical demo and replay
+buffers: the demo buffers because every replica draws them from the same seeded sampler,
+the replay buffers because every replica stores the gathered windows of every update. So
+every random draw (permutations, replay and demo samples) is the single learner's, on
+every replica.
+
+Each minibatch of the single learner is then split across the group: the current windows
+by their owner, the replay and demo samples in equal contiguous slices by rank. Every
+mean of the loss becomes (this replica's sum) / (the minibatch's count), the parameter
+penalties (logit_reg, weight_decay) are added on rank 0 only, and the gradients are summed
+over the group: the step equals the single learner's (spec 6's loss, including the
+gradient penalty, is a mean over demo rows).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from teamhoi.nn.discriminator import Discriminator, masked_input
+from teamhoi.rl.ppo import clip_gradients, row_agent_indices
+from teamhoi.rl.reducer import Reducer, gather_cat, sum_gradients
+
+if TYPE_CHECKING:
+    from teamhoi.rl.amp import DiscriminatorLearner, DiscriminatorStats, WindowBuffer
+
+KEYS = ("loss", "logistic", "grad_penalty", "agent_accuracy", "demo_accuracy", "agent_logit", "demo_logit")
+
+
+def rank_slice(x: torch.Tensor, reducer: Reducer) -> torch.Tensor:
+    """This replica's contiguous share of a tensor every replica holds identically."""
+    m, k, r = int(x.shape[0]), int(reducer.world_size), int(reducer.rank)
+    return x[r * m // k: (r + 1) * m // k]
+
+
+class _GroupSums:
+    """Step statistics of one discriminator: per-replica partial sums over the group's
+    counts, summed over the group once at the end of the update."""
+
+    def __init__(self, device: torch.device):
+        self.sums = torch.zeros(len(KEYS), dtype=torch.float64, device=device)
+        self.steps = 0
+
+    def add(self, part: torch.Tensor) -> None:
+        self.sums += part.detach().to(torch.float64)
+        self.steps += 1
+
+    def means(self, reducer: Reducer) -> dict[str, float]:
+        reducer.sum_(self.sums)
+        vals = self.sums.tolist()
+        out = {k: (v / self.steps if self.steps else float("nan")) for k, v in zip(KEYS, vals)}
+        out["steps"] = self.steps
+        return out
+
+
+def group_step(learner: "DiscriminatorLearner", disc: Discriminator, opt: torch.optim.Optimizer, agent: torch.Tensor,
+               demo: torch.Tensor, agent_total: int, demo_total: int, acc: _GroupSums) -> None:
+    """One Adam step of spec 6's loss on this replica's rows of a minibatch of `agent_total`
+    agent and `demo_total` demo rows (module docstring)."""
+    cfg, reducer = learner.cfg, learner.reducer
+    opt.zero_grad(set_to_none=True)
+    agent_logits = disc(agent)
+    demo_norm = disc.normalize(demo).detach().requires_grad_(True)
+    demo_logits = disc.logits_from_normalized(demo_norm)
+    logistic = 0.5 * (F.softplus(agent_logits).sum() / agent_total + F.softplus(-demo_logits).sum() / demo_total)
+    (grad,) = torch.autograd.grad(demo_logits.sum(), demo_norm, create_graph=True)
+    gp = grad.square().sum(dim=-1).sum() / demo_total
+    total = logistic + cfg.gradient_penalty * gp
+    if reducer.rank == 0:
+        total = total + cfg.logit_reg * disc.logit.weight.square().sum() \
+            + cfg.weight_decay * torch.stack([w.square().sum() for w in disc.weight_tensors()]).sum()
+    total = cfg.loss_weight * total
+    total.backward()
+    sum_gradients(reducer, disc.parameters())
+    clip_gradients(disc.parameters(), cfg.max_grad_norm)
+    opt.step()
+    with torch.no_grad():
+        acc.add(torch.stack([
+            total, logistic, gp,
+            (agent_logits < 0).float().sum() / agent_total, (demo_logits > 0).float().sum() / demo_total,
+            agent_logits.sum() / agent_total, demo_logits.sum() / demo_total,
+        ]))
+
+
+def _normalizer_update(learner: "DiscriminatorLearner", disc: Discriminator, agent_local: torch.Tensor,
+                       agent_total: int, demo_buf: "WindowBuffer") -> None:
+    """`DiscriminatorLearner._update_normalizer` over the group: every replica's agent rows
+    and (once, on rank 0) as many demo windows as agent windows in the group."""
+    if agent_total == 0:
+        return
+    reducer = learner.reducer
+    demo = demo_buf.sample(agent_total, learner.generator)
+    rows = torch.cat([agent_local, demo]) if reducer.rank == 0 else agent_local
+    disc.normalizer.update(rows, reducer=reducer)
+
+
+def _train_epochs(learner: "DiscriminatorLearner", disc, opt, cur: torch.Tensor, offset: int, total: int,
+                  replay: "WindowBuffer", demo_buf: "WindowBuffer", masked: bool) -> dict[str, float]:
+    """`DiscriminatorLearner._train_one` (schedule 'epochs') over the group; `cur` is this
+    replica's rows offset..offset+len of the group's `total` current windows."""
+    cfg, reducer = learner.cfg, learner.reducer
+    acc = _GroupSums(learner.device)
+    if total > 0:
+        num_mb = max(1, math.ceil(total / cfg.minibatch_size))
+        for _ in range(cfg.epochs):
+            perm = torch.randperm(total, generator=learner.generator)
+            for gidx in torch.tensor_split(perm, num_mb):
+                mine = (gidx[(gidx >= offset) & (gidx < offset + cur.shape[0])] - offset).to(learner.device)
+                agent = cur[mine]
+                count = int(gidx.numel())
+                if len(replay) > 0:
+                    rep = rank_slice(replay.sample(count, learner.generator), reducer)
+                    agent = torch.cat([agent, masked_input(rep) if masked else rep])
+                    count *= 2
+                demo = rank_slice(demo_buf.sample(count, learner.generator), reducer)
+                group_step(learner, disc, opt, agent, demo, count, count, acc)
+    return acc.means(reducer)
+
+
+def _train_per_ppo_minibatch(learner: "DiscriminatorLearner", x: torch.Tensor, offset: int, far_all: torch.Tensor,
+                             sizes: torch.Tensor) -> tuple[dict[str, float], dict[str, float]]:
+    """`DiscriminatorLearner._train_per_ppo_minibatch` over the group: `sizes` are the
+    group's row sizes, `far_all` the group's far flags, `x` this replica's windows."""
+    cfg, reducer, gen = learner.cfg, learner.reducer, learner.generator
+    N = int(sizes.sum())
+    starts = torch.cumsum(sizes, 0) - sizes
+    rows_per_step = min(int(sizes.shape[0]), max(1, int(cfg.ppo_rows_factor * cfg.minibatch_size)))
+    acc = {"full": _GroupSums(learner.device), "masked": _GroupSums(learner.device)}
+    local = (offset, offset + int(x.shape[0]))
+    for _ in range(learner.ppo_steps(int(sizes.shape[0]), N)):
+        rows = torch.randperm(int(sizes.shape[0]), generator=gen)[:rows_per_step]
+        gidx = row_agent_indices(starts[rows], sizes[rows])
+        own = (gidx >= local[0]) & (gidx < local[1])
+        cur = x[(gidx[own] - offset).to(learner.device)]
+        n_cur = int(gidx.numel())
+        n_rep = n_cur if len(learner.replay_masked) else 0
+        rep = rank_slice(learner.replay_masked.sample(n_cur, gen), reducer) if n_rep else cur[:0]
+        agent = masked_input(torch.cat([cur, rep]))
+        demo = rank_slice(learner.demo_buf_masked.sample(cfg.minibatch_size, gen), reducer)
+        group_step(learner, learner.model.masked, learner.opt_masked, agent, demo, n_cur + n_rep, cfg.minibatch_size,
+                   acc["masked"])
+        far_g = far_all[gidx]
+        n_far = int(far_g.sum())
+        if n_far > cfg.full_min_samples and len(learner.replay_full) > cfg.full_min_samples:
+            cur_far = x[(gidx[own & far_g] - offset).to(learner.device)]
+            n_rep_far = min(n_cur, len(learner.replay_full))
+            rep_far = rank_slice(learner.replay_full.sample(n_rep_far, gen), reducer)
+            demo_far = rank_slice(learner.demo_buf_full.sample(n_far, gen), reducer)
+            group_step(learner, learner.model.full, learner.opt_full, torch.cat([cur_far, rep_far]), demo_far,
+                       n_far + n_rep_far, n_far, acc["full"])
+    return acc["full"].means(reducer), acc["masked"].means(reducer)
+
+
+def update_group(learner: "DiscriminatorLearner", x: torch.Tensor, far: torch.Tensor,
+                 row_sizes: np.ndarray | None, t0: float) -> "DiscriminatorStats":
+    """`DiscriminatorLearner.update` on this replica's shard (x (n, 625) raw, far (n,))."""
+    from teamhoi.rl.amp import DiscriminatorStats
+
+    cfg, reducer = learner.cfg, learner.reducer
+    learner.model.train()
+    learner._refill_demos(cfg.demo_refresh)
+    sizes = torch.ones(x.shape[0], dtype=torch.int64) if row_sizes is None else torch.as_tensor(row_sizes, dtype=torch.int64)
+    if int(sizes.sum()) != int(x.shape[0]):
+        raise ValueError(f"DiscriminatorLearner.update: row_sizes sum to {int(sizes.sum())}, not {x.shape[0]} windows")
+    all_sizes, _ = gather_cat(reducer, sizes)
+    far_all_f, offset = gather_cat(reducer, far.to(torch.float32).cpu())
+    far_all = far_all_f > 0.5
+    N = int(far_all.shape[0])
+    x_full = x[far]
+    far_offset = int(far_all[:offset].sum())
+    n_far = int(far_all.sum())
+    _normalizer_update(learner, learner.model.full, x_full, n_far, learner.demo_buf_full)
+    _normalizer_update(learner, learner.model.masked, masked_input(x), N, learner.demo_buf_masked)
+    if cfg.schedule == "per_ppo_minibatch":
+        res_full, res_masked = _train_per_ppo_minibatch(learner, x, offset, far_all, all_sizes)
+    else:
+        res_full = _train_epochs(learner, learner.model.full, learner.opt_full, x_full, far_offset, n_far,
+                                 learner.replay_full, learner.demo_buf_full, masked=False)
+        res_masked = _train_epochs(learner, learner.model.masked, learner.opt_masked, masked_input(x), offset, N,
+                                   learner.replay_masked, learner.demo_buf_masked, masked=True)
+    # Replicated replay buffers: every replica stores the group's windows, in rank order.
+    x_all, _ = gather_cat(reducer, x)
+    learner.replay_full.store(x_all[far_all.to(x_all.device)], learner.generator)
+    learner.replay_masked.store(x_all, learner.generator)
+    learner.discriminator_version += 1
+    if learner.device.type == "cuda":
+        torch.cuda.synchronize(learner.device)
+    dt = time.perf_counter() - t0
+    return DiscriminatorStats(
+        discriminator_version=learner.discriminator_version,
+        **{f"{k}_full": v for k, v in res_full.items()},
+        **{f"{k}_masked": v for k, v in res_masked.items()},
+        samples_full=n_far, samples_masked=N,
+        replay_size_full=len(learner.replay_full), replay_size_masked=len(learner.replay_masked),
+        update_seconds=dt, samples_per_s=N / dt,
+    )

@@ -1,0 +1,166 @@
+"""Learner group (issue 27): K = 2 replica processes over real gloo all-reduce give the
+update of one learner on the same chunks (weights, normalisers, statistics within 1e-5)."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "unit"))
+
+from services.common.learner_group import run_replicas  # noqa: E402
+from teamhoi.rl.ppo import PPOConfig, PPOLearner  # noqa: E402
+from teamhoi.rl.reducer import LOCAL, gather_cat, group_moments, moments  # noqa: E402
+
+torch.set_num_threads(1)
+
+# Two settings cover both minibatch units, both advantage normalisations that reduce, the
+# masked teammate normaliser and the value normaliser fed values and returns; the second
+# update of each runs on stale chunks (decoupled objective, proximal log-probs).
+PPO_SETTINGS = [
+    dict(minibatch_unit="agent_samples", advantage_norm="team_size", value_norm_update="values_and_returns",
+         epochs=2, minibatch_size=40, learning_rate=1e-3, seed=3),
+    dict(minibatch_unit="env_rows", advantage_norm="global", epochs=2, minibatch_size=9, learning_rate=1e-3, seed=4),
+]
+NET_SETTINGS = [dict(), dict(obs_norm_parts=("proprio", "teammates"))]
+
+
+def _net(i):
+    from test_rl_ppo import net_cfg
+
+    return net_cfg(**NET_SETTINGS[i])
+
+
+def _chunks():
+    from teamhoi.nn.actor_critic import ActorCritic
+    from test_rl_ppo import make_chunks
+
+    torch.manual_seed(11)
+    # Uneven shards: rank 0 holds team sizes 1 and 3 (36 samples), rank 1 team sizes 2 and 4 (72 samples).
+    return make_chunks(ActorCritic(_net(1)), team_sizes=(1, 3, 2, 4), T=4, E=3, seed=5)
+
+
+def _learner(i, reducer=None):
+    torch.manual_seed(100 + i)
+    return PPOLearner(_net(i), PPOConfig(**PPO_SETTINGS[i]), reducer=reducer)
+
+
+def _ppo_run(learner, chunks):
+    stats = [learner.update(chunks) for _ in range(2)]
+    return {k: v.detach().clone() for k, v in learner.model.state_dict().items()}, stats
+
+
+def _ppo_replica(reducer, shards, out_dir):
+    results = [_ppo_run(_learner(i, reducer), shards[reducer.rank]) for i in range(len(PPO_SETTINGS))]
+    torch.save(results, os.path.join(out_dir, f"ppo_rank{reducer.rank}.pt"))
+
+
+def test_ppo_two_replicas_equal_one(tmp_path):
+    chunks = _chunks()
+    shards = [chunks[:2], chunks[2:]]
+    run_replicas(_ppo_replica, 2, shards, str(tmp_path), threads=1)
+    for i in range(len(PPO_SETTINGS)):
+        ref_sd, ref_stats = _ppo_run(_learner(i), chunks)
+        moved = 0.0
+        for rank in range(2):
+            sd, stats = torch.load(tmp_path / f"ppo_rank{rank}.pt", weights_only=False)[i]
+            for k, v in ref_sd.items():
+                assert torch.allclose(sd[k].double(), v.double(), atol=1e-5, rtol=0), \
+                    f"setting {i} rank {rank}: {k} differs by {float((sd[k].double() - v.double()).abs().max())}"
+            for a, b in zip(stats, ref_stats):
+                assert a.samples == b.samples == 108
+                assert a.minibatches == b.minibatches
+                assert a.samples_per_team_size == b.samples_per_team_size
+                for n in b.advantage_std_before:
+                    assert a.advantage_mean_before[n] == pytest.approx(b.advantage_mean_before[n], abs=1e-5)
+                    assert a.advantage_std_before[n] == pytest.approx(b.advantage_std_before[n], rel=1e-5)
+                    assert a.advantage_std_after[n] == pytest.approx(b.advantage_std_after[n], rel=1e-4, abs=1e-6)
+                for name in ("policy_loss", "value_loss", "approx_kl", "grad_norm", "explained_variance",
+                             "stale_fraction"):
+                    assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-4, abs=1e-6), name
+        # The update moved the weights (the equality above is not that of two untouched nets).
+        start = _learner(i).model.state_dict()
+        moved = max(float((ref_sd[k] - start[k]).abs().max()) for k in start if torch.is_floating_point(start[k]))
+        assert moved > 1e-4
+
+
+def test_local_reducer_helpers_are_identities():
+    x = torch.arange(10, dtype=torch.float32).reshape(5, 2)
+    cat, off = gather_cat(LOCAL, x)
+    assert off == 0 and torch.equal(cat, x)
+    count, mean, var = moments(LOCAL, x)
+    assert float(count) == 5 and torch.allclose(mean, x.double().mean(0)) and \
+        torch.allclose(var, x.double().var(0, unbiased=False))
+    labels = torch.tensor([1, 1, 2, 2, 2])
+    c, m, ss = group_moments(LOCAL, x[:, 0], labels, 3)
+    assert c.tolist() == [0, 2, 3] and m[1] == 1.0 and m[2] == 6.0
+    assert float(ss[2]) == pytest.approx(float(np.sum((np.array([4.0, 6.0, 8.0]) - 6.0) ** 2)))
+
+
+# -- discriminator --------------------------------------------------------------------
+
+AMP_SETTINGS = [
+    dict(schedule="per_ppo_minibatch", minibatch_size=16, ppo_rows_factor=1.5, ppo_epochs=2, ppo_minibatch_size=20,
+         full_min_samples=3),
+    dict(schedule="epochs", minibatch_size=24, epochs=2),
+]
+
+
+def _demo(count, rng):
+    return rng.standard_normal((count, 625)).astype(np.float32) * 0.5 + 0.1
+
+
+def _disc(i, reducer=None):
+    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+
+    torch.manual_seed(200 + i)
+    cfg = DiscriminatorConfig(hidden_sizes=(32, 16), learning_rate=1e-3, replay_size=500, replay_keep_prob=0.5,
+                              demo_buffer_size=300, demo_refresh=32, seed=7 + i, **AMP_SETTINGS[i])
+    return DiscriminatorLearner(cfg, _demo, _demo, reducer=reducer)
+
+
+def _windows(seed):
+    """Two shards: (windows, far, row sizes) of teams of 2 (rank 0) and 3 (rank 1)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for n, rows in ((2, 10), (3, 14)):
+        x = rng.standard_normal((rows * n, 625)).astype(np.float32)
+        far = rng.random(rows * n) < 0.5
+        out.append((x, far, np.full(rows, n, dtype=np.int64)))
+    return out
+
+
+def _disc_run(learner, shard_of_update):
+    stats = [learner.update(*shard_of_update(u)) for u in range(2)]
+    return {k: v.detach().clone() for k, v in learner.model.state_dict().items()}, stats
+
+
+def _amp_replica(reducer, out_dir):
+    res = [_disc_run(_disc(i, reducer), lambda u: _windows(u)[reducer.rank]) for i in range(len(AMP_SETTINGS))]
+    torch.save(res, os.path.join(out_dir, f"amp_rank{reducer.rank}.pt"))
+
+
+def _whole(u):
+    parts = _windows(u)
+    return tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
+
+
+def test_discriminator_two_replicas_equal_one(tmp_path):
+    run_replicas(_amp_replica, 2, str(tmp_path), threads=1)
+    for i in range(len(AMP_SETTINGS)):
+        ref_sd, ref_stats = _disc_run(_disc(i), _whole)
+        for rank in range(2):
+            sd, stats = torch.load(tmp_path / f"amp_rank{rank}.pt", weights_only=False)[i]
+            for k, v in ref_sd.items():
+                assert torch.allclose(sd[k].double(), v.double(), atol=1e-5, rtol=0), \
+                    f"setting {i} rank {rank}: {k} differs by {float((sd[k].double() - v.double()).abs().max())}"
+            for a, b in zip(stats, ref_stats):
+                for name in ("samples_full", "samples_masked", "steps_full", "steps_masked", "replay_size_full"):
+                    assert getattr(a, name) == getattr(b, name), name
+                for name in ("loss_masked", "grad_penalty_masked", "agent_accuracy_masked", "demo_logit_full"):
+                    assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-4, abs=1e-6), name
+        assert ref_stats[1].steps_full > 0 and ref_stats[1].steps_masked > 0
