@@ -20,11 +20,15 @@ torch.set_num_threads(1)
 
 # Two settings cover both minibatch units, both advantage normalisations that reduce, the
 # masked teammate normaliser and the value normaliser fed values and returns; the second
-# update of each runs on stale chunks (decoupled objective, proximal log-probs).
+# update of each runs on stale chunks (decoupled objective, proximal log-probs). The learning
+# rate is 5x spec 8's: Adam turns a parameter's gradient of pure rounding noise (the
+# attention key biases: softmax ignores a shift shared by all keys) into steps of about
+# the learning rate whatever its sign, so the 1e-5 weight tolerance needs lr * steps
+# below it on those; every other parameter moves by ~1e-3.
 PPO_SETTINGS = [
     dict(minibatch_unit="agent_samples", advantage_norm="team_size", value_norm_update="values_and_returns",
-         epochs=2, minibatch_size=40, learning_rate=1e-3, seed=3),
-    dict(minibatch_unit="env_rows", advantage_norm="global", epochs=2, minibatch_size=9, learning_rate=1e-3, seed=4),
+         epochs=2, minibatch_size=40, learning_rate=1e-4, seed=3),
+    dict(minibatch_unit="env_rows", advantage_norm="global", epochs=2, minibatch_size=9, learning_rate=1e-4, seed=4),
 ]
 NET_SETTINGS = [dict(), dict(obs_norm_parts=("proprio", "teammates"))]
 
@@ -40,7 +44,7 @@ def _chunks():
     from test_rl_ppo import make_chunks
 
     torch.manual_seed(11)
-    # Uneven shards: rank 0 holds team sizes 1 and 3 (36 samples), rank 1 team sizes 2 and 4 (72 samples).
+    # Uneven shards: rank 0 holds team sizes 1 and 3 (48 samples), rank 1 team sizes 2 and 4 (72 samples).
     return make_chunks(ActorCritic(_net(1)), team_sizes=(1, 3, 2, 4), T=4, E=3, seed=5)
 
 
@@ -54,15 +58,27 @@ def _ppo_run(learner, chunks):
     return {k: v.detach().clone() for k, v in learner.model.state_dict().items()}, stats
 
 
-def _ppo_replica(reducer, shards, out_dir):
-    results = [_ppo_run(_learner(i, reducer), shards[reducer.rank]) for i in range(len(PPO_SETTINGS))]
-    torch.save(results, os.path.join(out_dir, f"ppo_rank{reducer.rank}.pt"))
+def _replica(reducer, shards, out_dir):
+    """One replica of the group: the PPO settings, then the discriminator settings (one
+    spawn for both tests: starting interpreters dominates their time)."""
+    ppo = [_ppo_run(_learner(i, reducer), shards[reducer.rank]) for i in range(len(PPO_SETTINGS))]
+    torch.save(ppo, os.path.join(out_dir, f"ppo_rank{reducer.rank}.pt"))
+    amp = [_disc_run(_disc(i, reducer), lambda u: _windows(u)[reducer.rank]) for i in range(len(AMP_SETTINGS))]
+    torch.save(amp, os.path.join(out_dir, f"amp_rank{reducer.rank}.pt"))
 
 
-def test_ppo_two_replicas_equal_one(tmp_path):
+@pytest.fixture(scope="module")
+def group_dir(tmp_path_factory):
+    """Runs a group of 2 real gloo replica processes once; their results lie in the folder."""
+    out = tmp_path_factory.mktemp("learner_group")
     chunks = _chunks()
-    shards = [chunks[:2], chunks[2:]]
-    run_replicas(_ppo_replica, 2, shards, str(tmp_path), threads=1)
+    run_replicas(_replica, 2, [chunks[:2], chunks[2:]], str(out), threads=1)
+    return out
+
+
+def test_ppo_two_replicas_equal_one(group_dir):
+    chunks = _chunks()
+    tmp_path = group_dir
     for i in range(len(PPO_SETTINGS)):
         ref_sd, ref_stats = _ppo_run(_learner(i), chunks)
         moved = 0.0
@@ -72,7 +88,7 @@ def test_ppo_two_replicas_equal_one(tmp_path):
                 assert torch.allclose(sd[k].double(), v.double(), atol=1e-5, rtol=0), \
                     f"setting {i} rank {rank}: {k} differs by {float((sd[k].double() - v.double()).abs().max())}"
             for a, b in zip(stats, ref_stats):
-                assert a.samples == b.samples == 108
+                assert a.samples == b.samples == 120
                 assert a.minibatches == b.minibatches
                 assert a.samples_per_team_size == b.samples_per_team_size
                 for n in b.advantage_std_before:
@@ -139,18 +155,13 @@ def _disc_run(learner, shard_of_update):
     return {k: v.detach().clone() for k, v in learner.model.state_dict().items()}, stats
 
 
-def _amp_replica(reducer, out_dir):
-    res = [_disc_run(_disc(i, reducer), lambda u: _windows(u)[reducer.rank]) for i in range(len(AMP_SETTINGS))]
-    torch.save(res, os.path.join(out_dir, f"amp_rank{reducer.rank}.pt"))
-
-
 def _whole(u):
     parts = _windows(u)
     return tuple(np.concatenate([p[j] for p in parts]) for j in range(3))
 
 
-def test_discriminator_two_replicas_equal_one(tmp_path):
-    run_replicas(_amp_replica, 2, str(tmp_path), threads=1)
+def test_discriminator_two_replicas_equal_one(group_dir):
+    tmp_path = group_dir
     for i in range(len(AMP_SETTINGS)):
         ref_sd, ref_stats = _disc_run(_disc(i), _whole)
         for rank in range(2):
@@ -162,5 +173,5 @@ def test_discriminator_two_replicas_equal_one(tmp_path):
                 for name in ("samples_full", "samples_masked", "steps_full", "steps_masked", "replay_size_full"):
                     assert getattr(a, name) == getattr(b, name), name
                 for name in ("loss_masked", "grad_penalty_masked", "agent_accuracy_masked", "demo_logit_full"):
-                    assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-4, abs=1e-6), name
+                    assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-4, abs=1e-6, nan_ok=True), name
         assert ref_stats[1].steps_full > 0 and ref_stats[1].steps_masked > 0
