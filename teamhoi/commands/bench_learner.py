@@ -14,6 +14,14 @@ Medians over `--repeats` timed updates after a small warm-up update. On a CPU th
 paper-sized networks cost about 3 M multiply-adds per agent sample and network (the
 feed-forward layers of the backbone dominate), so the default batch is kept small. Last line:
 `learner samples/s: X (device)` for the last device measured (CUDA when present).
+
+`--replicas 1,2` measures the learner group instead (issue 27, `services.common.learner_group`):
+for each K, K local replica processes with one torch thread each update the same batch
+(each its 1/K of every environment group: `--envs-per-group` must divide by K), reducing
+over gloo. It prints samples/s per K, the fp32 matmul peak of one thread (GEMMs of the
+networks' layer shapes) and the fraction of K times that peak the group achieves (FLOPs of
+one update counted with torch's FlopCounterMode). Last line:
+`learner scaling: K replicas R x one; fraction of peak F` for the largest K.
 """
 
 from __future__ import annotations
@@ -42,6 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-team-size", type=int, default=8, help="network max_team_size")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--replicas", default="",
+                        help="comma list of learner-group sizes (e.g. 1,2): measure K replica processes of one "
+                             "torch thread each on CPU instead of --devices (issue 27)")
 
 
 def _devices(spec: str) -> list[str]:
@@ -127,6 +138,8 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
 def run(args: argparse.Namespace) -> int:
     import torch
 
+    if args.replicas:
+        return run_group(args)
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     team_sizes = [int(x) for x in args.team_sizes.split(",") if x.strip()]
@@ -145,4 +158,165 @@ def run(args: argparse.Namespace) -> int:
               f"{r['disc_sps']:>9.0f} {r['learner_sps']:>12.0f}", flush=True)
     last = devices[-1]
     print(f"learner samples/s: {results[last]['learner_sps']:.0f} ({last})")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------
+# Learner group (`--replicas`, issue 27)
+
+
+def _team_sizes(args: argparse.Namespace) -> list[int]:
+    team_sizes = [int(x) for x in args.team_sizes.split(",") if x.strip()]
+    if not team_sizes or min(team_sizes) < 1 or max(team_sizes) > args.max_team_size:
+        raise SystemExit(f"--team-sizes must be integers in 1..--max-team-size ({args.max_team_size}), got {args.team_sizes!r}")
+    return team_sizes
+
+
+def _learners(args: argparse.Namespace, reducer=None, epochs: int | None = None):
+    """The benchmark's PPO and discriminator learners (same seed: same weights everywhere)."""
+    import torch
+
+    from teamhoi.nn.actor_critic import NetworkConfig
+    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+
+    torch.manual_seed(args.seed)
+    ep = args.epochs if epochs is None else epochs
+    net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
+    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=ep, device="cpu", seed=args.seed),
+                     reducer=reducer)
+
+    def demo(count, r):
+        return r.standard_normal((count, 625), dtype=np.float32)
+
+    disc = DiscriminatorLearner(DiscriminatorConfig(minibatch_size=args.minibatch, epochs=ep,
+                                                    demo_buffer_size=args.demo_buffer, device="cpu", seed=args.seed),
+                                demo, demo, reducer=reducer)
+    return ppo, disc
+
+
+def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out_path: str) -> None:
+    """One replica of a benchmarked group: its share of every environment group, a warm-up
+    update, then `--repeats` timed updates (rank 0 writes the times)."""
+    import json
+
+    import torch.distributed as dist
+
+    K = int(reducer.world_size)
+    ppo, disc = _learners(args, reducer)
+    rng = np.random.default_rng(args.seed + 1000 * int(reducer.rank))
+    chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group // K, args.horizon, rng, ppo.device)
+    warm = synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device)
+    ppo.update(warm)
+    disc.update_from_chunks(warm)
+    times = []
+    for _ in range(args.repeats):
+        dist.barrier()
+        t0 = time.perf_counter()
+        ppo.update(chunks)
+        disc.update_from_chunks(chunks)
+        times.append(time.perf_counter() - t0)
+    if reducer.rank == 0:
+        with open(out_path, "w") as f:
+            json.dump({"seconds": statistics.median(times),
+                       "samples": sum(c.num_agent_steps for c in chunks) * K}, f)
+
+
+def update_flops(args: argparse.Namespace, team_sizes: list[int]) -> float:
+    """FLOPs of one update of the benchmark's batch (PPO + discriminator): one epoch counted
+    with torch's per-operator FLOP formulas (`torch.utils.flop_counter.flop_registry`: mm,
+    addmm, bmm, attention, ...), times the epochs (every epoch does the same minibatch
+    work). A bare dispatch mode, not FlopCounterMode: the latter's module hooks refuse the
+    gradient penalty's autograd.grad."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils.flop_counter import flop_registry
+
+    class Count(TorchDispatchMode):
+        total = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            out = func(*args, **kwargs)
+            rule = flop_registry.get(func._overloadpacket)
+            if rule is not None:
+                self.total += int(rule(*args, **kwargs, out_val=out))
+            return out
+
+    ppo, disc = _learners(args, epochs=1)
+    chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon,
+                              np.random.default_rng(args.seed), ppo.device)
+    counter = Count()
+    with counter:
+        ppo.update(chunks)
+        disc.update_from_chunks(chunks)
+    return float(counter.total) * args.epochs
+
+
+def matmul_peak_flops(args: argparse.Namespace, seconds_per_shape: float = 0.3) -> float:
+    """fp32 FLOP/s of this process's torch threads on the networks' GEMMs: for every
+    distinct Linear shape of the actor-critic and the discriminators, (minibatch, in) x
+    (in, out) timed for about `seconds_per_shape`; the best shape's rate."""
+    import torch
+
+    ppo, disc = _learners(args, epochs=1)
+    shapes = sorted({(m.in_features, m.out_features) for net in (ppo.model, disc.model)
+                     for m in net.modules() if isinstance(m, torch.nn.Linear)})
+    best = 0.0
+    rows = int(args.minibatch)
+    for k, n in shapes:
+        a, b = torch.randn(rows, k), torch.randn(k, n)
+        torch.mm(a, b)
+        reps, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < seconds_per_shape:
+            torch.mm(a, b)
+            reps += 1
+        best = max(best, 2.0 * rows * k * n * reps / (time.perf_counter() - t0))
+    return best
+
+
+def run_group(args: argparse.Namespace) -> int:
+    import json
+    import tempfile
+
+    import torch
+
+    from services.common.learner_group import run_replicas
+
+    team_sizes = _team_sizes(args)
+    try:
+        sizes = [int(x) for x in args.replicas.split(",") if x.strip()]
+    except ValueError:
+        raise SystemExit(f"--replicas must be a comma list of integers >= 1, got {args.replicas!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise SystemExit(f"--replicas must be a comma list of integers >= 1, got {args.replicas!r}")
+    for K in sizes:
+        if args.envs_per_group % K:
+            raise SystemExit(f"--envs-per-group {args.envs_per_group} must be a multiple of every --replicas value "
+                             f"(each replica takes 1/K of every environment group), got K = {K}")
+    torch.set_num_threads(1)
+    args = argparse.Namespace(**{k: v for k, v in vars(args).items() if not callable(v)})  # picklable for the replicas
+    print(f"learner group benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon "
+          f"{args.horizon}, minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, cpu, one torch "
+          f"thread per replica, median of {args.repeats}", flush=True)
+    flops = update_flops(args, team_sizes)
+    peak = matmul_peak_flops(args)
+    print(f"update: {flops / 1e9:.1f} GFLOP; fp32 matmul peak of one thread: {peak / 1e9:.1f} GFLOP/s", flush=True)
+    print(f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'frac of peak':>13}")
+    rates: dict[int, float] = {}
+    fractions: dict[int, float] = {}
+    with tempfile.TemporaryDirectory(prefix="teamhoi-bench-group-") as tmp:
+        for K in sizes:
+            out = f"{tmp}/k{K}.json"
+            run_replicas(_group_replica, K, args, team_sizes, out, threads=1)
+            with open(out) as f:
+                r = json.load(f)
+            rates[K] = r["samples"] / r["seconds"]
+            fractions[K] = flops / r["seconds"] / (K * peak)
+            base = rates.get(1)
+            ratio = f"{rates[K] / base:6.2f}" if base else f"{'-':>6}"
+            print(f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rates[K]:>10.0f} {ratio} {fractions[K]:>13.2f}",
+                  flush=True)
+    top = max(sizes)
+    scale = f"{rates[top] / rates[1]:.2f}" if 1 in rates else "n/a (no K = 1 run)"
+    print(f"learner scaling: {top} replicas {scale} x one; fraction of peak {fractions[top]:.2f}")
     return 0

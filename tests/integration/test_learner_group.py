@@ -175,3 +175,21 @@ def test_discriminator_two_replicas_equal_one(group_dir):
                 for name in ("loss_masked", "grad_penalty_masked", "agent_accuracy_masked", "demo_logit_full"):
                     assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-4, abs=1e-6, nan_ok=True), name
         assert ref_stats[1].steps_full > 0 and ref_stats[1].steps_masked > 0
+
+
+def test_bench_learner_replicas_tiny(capsys):
+    """`teamhoi bench learner --replicas 1,2` end to end on a tiny batch: its table and last line."""
+    import argparse
+    import re
+
+    from teamhoi.commands import bench_learner
+
+    parser = argparse.ArgumentParser()
+    bench_learner.add_arguments(parser)
+    args = parser.parse_args(["--replicas", "1,2", "--team-sizes", "1,3", "--envs-per-group", "2", "--horizon", "4",
+                              "--minibatch", "64", "--epochs", "1", "--demo-buffer", "256"])
+    assert bench_learner.run(args) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert re.fullmatch(r"learner scaling: 2 replicas \d+\.\d\d x one; fraction of peak \d+\.\d\d", lines[-1]), lines[-1]
+    rows = [ln.split() for ln in lines if re.match(r"\s+[12]\s+32\s", ln)]
+    assert [r[0] for r in rows] == ["1", "2"]  # both group sizes update the same 32 samples
