@@ -14,8 +14,10 @@ the equivalence tests use it. See docs/services.md ("Learner group").
 from __future__ import annotations
 
 import datetime
+import hashlib
 import logging
 import os
+import pickle
 import socket
 from collections.abc import Callable
 from typing import Any
@@ -37,36 +39,66 @@ class ProcessGroupReducer:
     """`Reducer` over a torch.distributed process group (all-reduce SUM).
 
     address: "host:port" of rank 0's rendezvous. With NCCL, CPU tensors are summed through
-    a copy on `device` (NCCL reduces only CUDA tensors); gloo sums them in place."""
+    a copy on `device` (NCCL reduces only CUDA tensors); gloo sums them in place.
+
+    The group is its own process group object (a TCPStore under `name` and a gloo / NCCL
+    backend), not torch's default group, so one process can lead several groups (local
+    mode: the PPO learner's and the discriminator's)."""
 
     def __init__(self, rank: int, world_size: int, address: str, backend: str = "gloo",
-                 device: str | torch.device = "cpu", timeout_s: float = 300.0):
+                 device: str | torch.device = "cpu", timeout_s: float = 300.0, name: str = "learner"):
         if backend not in BACKENDS:
             raise ValueError(f"learner group backend must be one of {list(BACKENDS)}, got {backend!r}")
         if not 0 <= int(rank) < int(world_size):
             raise ValueError(f"learner group rank must lie in [0, {world_size}), got {rank}")
         self.rank, self.world_size, self.backend = int(rank), int(world_size), backend
         self.device = torch.device(device)
-        if not dist.is_initialized():
-            dist.init_process_group(backend, init_method=f"tcp://{address}", rank=self.rank,
-                                    world_size=self.world_size, timeout=datetime.timedelta(seconds=timeout_s))
-        log.info("learner group: replica %d of %d joined %s (%s)", self.rank, self.world_size, address, backend)
+        host, port = address.rsplit(":", 1)
+        timeout = datetime.timedelta(seconds=timeout_s)
+        self._store = dist.TCPStore(host, int(port), self.world_size, self.rank == 0, timeout=timeout)
+        store = dist.PrefixStore(name, self._store)
+        if backend == "nccl":
+            self._pg = dist.ProcessGroupNCCL(store, self.rank, self.world_size)
+        else:
+            self._pg = dist.ProcessGroupGloo(store, self.rank, self.world_size, timeout)
+        log.info("learner group %s: replica %d of %d joined %s (%s)", name, self.rank, self.world_size, address, backend)
+
+    def _on_backend(self, tensor: torch.Tensor) -> torch.Tensor:
+        """NCCL reduces only CUDA tensors: a CUDA copy of a CPU tensor there."""
+        return tensor.to(self.device) if self.backend == "nccl" and tensor.device.type != "cuda" else tensor
 
     def sum_(self, tensor: torch.Tensor) -> torch.Tensor:
-        if self.backend == "nccl" and tensor.device.type != "cuda":
-            work = tensor.to(self.device)
-            dist.all_reduce(work, op=dist.ReduceOp.SUM)
+        work = self._on_backend(tensor)
+        self._pg.allreduce([work]).wait()
+        if work is not tensor:
             tensor.copy_(work.to(tensor.device))
-            return tensor
-        dist.all_reduce(tensor, op=dist.ReduceOp.SUM)
         return tensor
 
+    def broadcast_object(self, obj: Any = None) -> Any:
+        """Rank 0's `obj` on every replica (pickled; the others pass None)."""
+        if self.rank == 0:
+            data = torch.frombuffer(bytearray(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)), dtype=torch.uint8)
+            size = torch.tensor([data.numel()], dtype=torch.int64)
+        else:
+            size = torch.zeros(1, dtype=torch.int64)
+        self._broadcast(size)
+        if self.rank != 0:
+            data = torch.empty(int(size[0]), dtype=torch.uint8)
+        self._broadcast(data)
+        return obj if self.rank == 0 else pickle.loads(data.numpy().tobytes())
+
+    def _broadcast(self, tensor: torch.Tensor) -> None:
+        work = self._on_backend(tensor)
+        self._pg.broadcast(work, 0).wait()
+        if work is not tensor:
+            tensor.copy_(work.to(tensor.device))
+
     def barrier(self) -> None:
-        dist.barrier()
+        self.sum_(torch.zeros(1))
 
     def close(self) -> None:
-        if dist.is_initialized():
-            dist.destroy_process_group()
+        self._pg = None
+        self._store = None
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -82,6 +114,7 @@ def _replica_main(rank: int, fn: Callable[..., Any], world_size: int, address: s
     reducer = ProcessGroupReducer(rank, world_size, address, backend=backend, device=device)
     try:
         fn(reducer, *args)
+        reducer.barrier()  # no replica tears its group down while another still reduces
     finally:
         reducer.close()
 

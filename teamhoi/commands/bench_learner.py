@@ -200,8 +200,6 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
     update, then `--repeats` timed updates (rank 0 writes the times)."""
     import json
 
-    import torch.distributed as dist
-
     K = int(reducer.world_size)
     ppo, disc = _learners(args, reducer)
     rng = np.random.default_rng(args.seed + 1000 * int(reducer.rank))
@@ -211,7 +209,7 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
     disc.update_from_chunks(warm)
     times = []
     for _ in range(args.repeats):
-        dist.barrier()
+        reducer.barrier()
         t0 = time.perf_counter()
         ppo.update(chunks)
         disc.update_from_chunks(chunks)
