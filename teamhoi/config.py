@@ -281,6 +281,21 @@ class AMPConfig:
                            help="new reference windows drawn into the demo buffer per epoch (spec 6: 512)")
     style_reward_scale: float = _f(2.0, min=0.0, max=1e3,
                                    help="r = -log(max(1 - D, 1e-4)) * scale (spec 6: 2)")
+    replicas: int = _f(1, min=1, max=1024,
+                       help="discriminator learner group: K replica processes share each update's windows and "
+                            "all-reduce gradients and normaliser moments (the update equals one learner's; "
+                            "docs/services.md 'Learner group'); local service mode only; 1 = one process")
+
+
+@dataclass
+class LearnerGroupConfig:
+    """The PPO learner as a group of replica processes (issue 27, docs/services.md)."""
+
+    replicas: int = _f(1, min=1, max=1024,
+                       help="PPO learner group: K replica processes share each update's chunks and all-reduce "
+                            "gradients, advantage statistics per team size and normaliser moments (the update "
+                            "equals one learner's; docs/services.md 'Learner group'); local service mode only; "
+                            "1 = one process")
 
 
 @dataclass
@@ -364,6 +379,8 @@ class TrainConfig:
     ppo: PPOConfig = field(default_factory=PPOConfig, metadata={"help": "PPO"})
     amp: AMPConfig = field(default_factory=AMPConfig, metadata={"help": "AMP discriminators"})
     network: NetworkConfig = field(default_factory=NetworkConfig, metadata={"help": "actor/critic network"})
+    learner: LearnerGroupConfig = field(default_factory=LearnerGroupConfig,
+                                        metadata={"help": "PPO learner group (replica processes)"})
 
     # ------------------------------------------------------------------ helpers
     def validate(self) -> "TrainConfig":
@@ -395,7 +412,8 @@ class TrainConfig:
         return p if p.is_absolute() or p.parent != Path(".") else MOTIONS_DIR / p
 
 
-SECTIONS = {"envs": EnvGroupsConfig, "ppo": PPOConfig, "amp": AMPConfig, "network": NetworkConfig}
+SECTIONS = {"envs": EnvGroupsConfig, "ppo": PPOConfig, "amp": AMPConfig, "network": NetworkConfig,
+            "learner": LearnerGroupConfig}
 
 
 # --------------------------------------------------------------------------- validation
@@ -891,7 +909,8 @@ def args_overrides(args: argparse.Namespace) -> list[str]:
     overrides = list(getattr(args, "overrides", None) or [])
     flag_map = {"seed": "train.seed", "device": "train.device", "iterations": "train.iterations",
                 "output": "train.output_dir", "num_actors": "train.num_actors",
-                "advantage_norm": "train.advantage_norm", "init_from": "train.init_from"}
+                "advantage_norm": "train.advantage_norm", "init_from": "train.init_from",
+                "learner_replicas": "learner.replicas"}
     for attr, key in flag_map.items():
         v = getattr(args, attr, None)
         if v is not None:

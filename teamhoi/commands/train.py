@@ -51,6 +51,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actor-team-sizes", default=None, metavar="SIZES",
                         help="(--local/--cluster) team sizes of each actor's env groups, one comma list per "
                              "actor separated by ';', e.g. '1,2,3;2,4' (default: every actor holds all)")
+    parser.add_argument("--learner-replicas", type=int, default=None, metavar="K",
+                        help="(--local) the PPO learner as K replica processes (learner.replicas; amp.replicas for "
+                             "the discriminator): the same update, its work shared (docs/services.md)")
     parser.add_argument("--advantage-norm", choices=("team_size", "global"), default=None,
                         help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)")
 
@@ -138,12 +141,23 @@ def run_config(cfg, args: argparse.Namespace) -> int:
     if args.single_process or args.pipelined:
         from teamhoi.train.single_process import train_single_process
 
+        _one_learner_process(cfg, "--pipelined" if args.pipelined else "--single-process")
         if args.pipelined and not any(o.startswith("max_policy_lag=") for o in args.overrides):
             cfg.max_policy_lag = 1
         return int(train_single_process(cfg, args, pipelined=bool(args.pipelined)) or 0)
     from services.common.launcher import launch
 
     return int(launch(cfg, args, cluster=bool(args.cluster)) or 0)
+
+
+def _one_learner_process(cfg, mode: str) -> None:
+    """Learner groups run in the local service mode only (services.common.learner_group)."""
+    from teamhoi.config import ConfigError
+
+    for key, k in (("learner.replicas", cfg.learner.replicas), ("amp.replicas", cfg.amp.replicas)):
+        if k != 1:
+            raise ConfigError(f"{key}={k}: learner groups run in the local service mode (--local), not with {mode}; "
+                              "allowed here: 1")
 
 
 def _new_run_folder(output_dir: str, init_from: str) -> str:
