@@ -93,6 +93,7 @@ class ServiceRun:
     learner: Any = None
     disc: Any = None
     actors: list = field(default_factory=list)
+    groups: list = field(default_factory=list)  # learner-group leaders (learner.replicas, amp.replicas > 1)
     records: list[IterationRecord] = field(default_factory=list)
     actor_restarts: int = 0
     resume: bool = False  # continue from the newest checkpoints in run_dir/learner, run_dir/discriminator
@@ -144,6 +145,7 @@ class ServiceRun:
             record_init(self.run_dir or ".", init_learners(built.ppo, built.disc, load_init_source(self.cfg.init_from),
                                                            self.cfg))
         self._reset_redis_state()
+        self._start_learner_groups(built)
         self.learner = LearnerService(self.cfg, built.ppo, self.settings, expected_actors=n_actors,
                                       run_dir=self.run_dir)
         self.learner.restore_counters(learner_counters)
@@ -156,6 +158,13 @@ class ServiceRun:
             self.disc.start()
         self._start_actors()
         return self
+
+    def _start_learner_groups(self, built) -> None:
+        """learner.replicas / amp.replicas > 1: the learners become rank 0 of local groups of
+        follower processes (services.common.learner_group; docs/services.md)."""
+        from services.common.learner_group import lead_groups
+
+        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"))
 
     def _load_checkpoints(self, built) -> tuple[dict, dict]:
         """--resume: the learners' states from the newest checkpoints of the run folder.
@@ -487,6 +496,12 @@ class ServiceRun:
                     svc.stop()
                 except Exception as exc:
                     log.warning("stopping %s: %s", svc.name, exc)
+        for group in self.groups:
+            try:
+                group.close()
+            except Exception as exc:
+                log.warning("stopping learner group %s: %s", group.kind, exc)
+        self.groups = []
         if self._ray_started and ray.is_initialized():
             ray.shutdown()
             self._ray_started = False

@@ -84,6 +84,10 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         from teamhoi.train.init_from import init_learners, load_init_source, record_init
 
         record_init(run_dir, init_learners(built.ppo, built.disc, load_init_source(cfg.init_from), cfg))
+    from services.common.learner_group import lead_groups
+
+    # learner.replicas / amp.replicas > 1: follower processes on this node (docs/services.md)
+    groups = lead_groups(built, cfg, ("ppo",) if kind == "learner" else ("disc",))
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
     expected = fixed_actors if fixed_actors is not None else _UNKNOWN_ACTORS
     if kind == "learner":
@@ -113,6 +117,8 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         return _serve_until_done(kind, svc, cfg, state, stop, fixed_actors is None)
     finally:
         svc.stop()
+        for group in groups:
+            group.close()
         state.close()
 
 
