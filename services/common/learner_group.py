@@ -290,6 +290,7 @@ def _follower_main(kind: str, rank: int, world_size: int, address: str, cfg_dict
     reducer = ProcessGroupReducer(rank, world_size, address, backend, device, timeout_s=timeout_s, name=kind)
     built = build_run_learners(cfg)
     learner = built.ppo if kind == "ppo" else built.disc
+    del built  # the other learner (and its buffers) is rank 0's business
     learner.reducer = reducer
     while True:
         msg = reducer.broadcast_object(None)

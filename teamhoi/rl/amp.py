@@ -59,6 +59,7 @@ from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-
 )
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.ppo import clip_gradients, resolve_device, row_agent_indices
+from teamhoi.rl.amp_group import update_group
 from teamhoi.rl.reducer import Reducer, is_group
 
 log = logging.getLogger(__name__)
@@ -363,9 +364,7 @@ class DiscriminatorLearner:
         if far.shape[0] != x.shape[0]:
             raise ValueError(f"DiscriminatorLearner.update: {x.shape[0]} windows but {far.shape[0]} far flags")
         if is_group(self.reducer):
-            from teamhoi.rl.amp_group import update_group
-
-            return update_group(self, x, far, row_sizes, t0)
+            return DiscriminatorStats(**update_group(self, x, far, row_sizes, t0))
         self.model.train()
         self._refill_demos(cfg.demo_refresh)
         x_full = x[far]

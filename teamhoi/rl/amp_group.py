@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import TYPE_CHECKING
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,8 +30,9 @@ from teamhoi.nn.discriminator import Discriminator, masked_input
 from teamhoi.rl.ppo import clip_gradients, row_agent_indices
 from teamhoi.rl.reducer import Reducer, gather_cat, sum_gradients
 
-if TYPE_CHECKING:
-    from teamhoi.rl.amp import DiscriminatorLearner, DiscriminatorStats, WindowBuffer
+# The learner and its buffers (teamhoi.rl.amp.DiscriminatorLearner, WindowBuffer) are
+# passed in; this module does not import teamhoi.rl.amp (which imports it).
+DiscriminatorLearner = WindowBuffer = Any
 
 KEYS = ("loss", "logistic", "grad_penalty", "agent_accuracy", "demo_accuracy", "agent_logit", "demo_logit")
 
@@ -161,10 +162,9 @@ def _train_per_ppo_minibatch(learner: "DiscriminatorLearner", x: torch.Tensor, o
 
 
 def update_group(learner: "DiscriminatorLearner", x: torch.Tensor, far: torch.Tensor,
-                 row_sizes: np.ndarray | None, t0: float) -> "DiscriminatorStats":
-    """`DiscriminatorLearner.update` on this replica's shard (x (n, 625) raw, far (n,))."""
-    from teamhoi.rl.amp import DiscriminatorStats
-
+                 row_sizes: np.ndarray | None, t0: float) -> dict[str, Any]:
+    """`DiscriminatorLearner.update` on this replica's shard (x (n, 625) raw, far (n,));
+    returns the fields of its DiscriminatorStats."""
     cfg, reducer = learner.cfg, learner.reducer
     learner.model.train()
     learner._refill_demos(cfg.demo_refresh)
@@ -195,7 +195,7 @@ def update_group(learner: "DiscriminatorLearner", x: torch.Tensor, far: torch.Te
     if learner.device.type == "cuda":
         torch.cuda.synchronize(learner.device)
     dt = time.perf_counter() - t0
-    return DiscriminatorStats(
+    return dict(
         discriminator_version=learner.discriminator_version,
         **{f"{k}_full": v for k, v in res_full.items()},
         **{f"{k}_masked": v for k, v in res_masked.items()},
