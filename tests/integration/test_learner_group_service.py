@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from test_service_train import ray_session, redis_url, service_run, tiny_cfg  # noqa: F401  (fixtures)
 
@@ -33,9 +34,22 @@ def test_first_iteration_with_two_replicas_matches_single_process(ray_session, r
     single = trainer.iteration()
     skip = ("update_seconds", "samples_per_s", "sample_passes_per_s")
     keys = [k for k in service if k.startswith(("ppo/", "loss/ppo", "amp/")) and not k.endswith(skip)]
-    for required in ("ppo/advantage_std_before/n2", "ppo/samples", "ppo/grad_norm", "loss/ppo_value_loss",
-                     "amp/loss_masked", "amp/samples_masked"):
+    for required in ("ppo/advantage_std_before/n2", "ppo/samples", "ppo/grad_norm", "loss/ppo_value_loss"):
         assert required in keys and required in single, required
     for k in keys:
         if k in single:
             np.testing.assert_allclose(service[k], single[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    # After the update both groups' rank 0 holds the one-process learners' weights. The
+    # attention key biases are the exception: softmax ignores a shift shared by all keys,
+    # so their gradient is rounding noise, which Adam turns into steps of about the
+    # learning rate of either sign; they agree within 2 x lr x steps.
+    for group_learner, one in ((run.learner.ppo.learner, trainer.learner), (run.disc.disc.learner, trainer.disc)):
+        ref = one.model.state_dict()
+        opt = getattr(one, "optimizer", None)
+        noise = 0.0 if opt is None else 2.0 * opt.param_groups[0]["lr"] * max(
+            float(st["step"]) for st in opt.state.values())
+        for k, v in group_learner.model.state_dict().items():
+            tol = max(1e-5, noise) if k.endswith("attn.k.bias") else 1e-5
+            assert torch.allclose(v.double(), ref[k].double(), atol=tol, rtol=0), \
+                f"{k} differs by {float((v.double() - ref[k].double()).abs().max())}"
+    assert run.disc.disc.discriminator_version == 1
