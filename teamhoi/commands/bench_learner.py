@@ -16,7 +16,8 @@ feed-forward layers of the backbone dominate), so the default batch is kept smal
 `learner samples/s: X (device)` for the last device measured (CUDA when present).
 
 `--replicas 1,2` measures the learner group instead (issue 27, `services.common.learner_group`):
-for each K, K local replica processes with one torch thread each update the same batch
+for each K, K local replica processes with one torch thread each (K = 1: this process, no
+group) update the same batch
 (each its 1/K of every environment group: `--envs-per-group` must divide by K), reducing
 over gloo. It prints samples/s per K, the fp32 matmul peak of one thread (GEMMs of the
 networks' layer shapes) and the fraction of K times that peak the group achieves (FLOPs of
@@ -209,7 +210,8 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
     disc.update_from_chunks(warm)
     times = []
     for _ in range(args.repeats):
-        reducer.barrier()
+        if K > 1:
+            reducer.barrier()
         t0 = time.perf_counter()
         ppo.update(chunks)
         disc.update_from_chunks(chunks)
@@ -305,7 +307,12 @@ def run_group(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="teamhoi-bench-group-") as tmp:
         for K in sizes:
             out = f"{tmp}/k{K}.json"
-            run_replicas(_group_replica, K, args, team_sizes, out, threads=1)
+            if K == 1:  # one learner: this process (one thread), no group
+                from teamhoi.rl.reducer import LOCAL
+
+                _group_replica(LOCAL, args, team_sizes, out)
+            else:
+                run_replicas(_group_replica, K, args, team_sizes, out, threads=1)
             with open(out) as f:
                 r = json.load(f)
             rates[K] = r["samples"] / r["seconds"]
