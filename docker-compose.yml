@@ -72,6 +72,8 @@ services:
       timeout: 2s
       retries: 30
 
+  # learner.replicas=K / amp.replicas=K (docs/services.md "Learner group"): the service runs
+  # K replica processes inside its container (rank 0 serves gRPC); give the container K cores.
   learner:
     <<: *teamhoi
     command: ["python", "-m", "services.learner", "--preset", "${TEAMHOI_PRESET:-stage1}", "--output", "/runs/cluster"]
