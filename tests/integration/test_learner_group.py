@@ -193,3 +193,14 @@ def test_bench_learner_replicas_tiny(capsys):
     assert re.fullmatch(r"learner scaling: 2 replicas \d+\.\d\d x one; fraction of peak \d+\.\d\d", lines[-1]), lines[-1]
     rows = [ln.split() for ln in lines if re.match(r"\s+[12]\s+32\s", ln)]
     assert [r[0] for r in rows] == ["1", "2"]  # both group sizes update the same 32 samples
+
+
+def test_shard_sizes_contiguous_balanced_and_refusing_empty_replicas():
+    from services.common.learner_group import shard_sizes
+
+    assert shard_sizes([12, 36, 24, 48], 2) == [3, 1]  # 72 | 48: the cut nearest half of 120
+    assert shard_sizes([10, 10, 10, 10], 2) == [2, 2]
+    assert shard_sizes([1, 1, 100], 3) == [1, 1, 1]  # every replica gets an item
+    assert sum(shard_sizes([5] * 7, 3)) == 7
+    with pytest.raises(ValueError, match="2 items for 3 replicas"):
+        shard_sizes([4, 4], 3)
