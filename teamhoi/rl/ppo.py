@@ -523,8 +523,7 @@ class PPOLearner:
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
         num_mb = max(1, math.ceil((int(all_row_sizes.shape[0]) if by_rows else N) / cfg.minibatch_size))
         all_row_starts = torch.cumsum(all_row_sizes, 0) - all_row_sizes
-        clip = scheduled_clip(cfg, self.progress)
-        self.clip = clip
+        clip = self.clip
         keys = ("policy", "value", "bounds", "total", "kl", "clipfrac")
         sums = torch.zeros(len(keys) + 1, dtype=torch.float64, device=self.device)
         grad_sum = torch.zeros((), device=self.device)
@@ -559,10 +558,7 @@ class PPOLearner:
         R.sum_(sums)
         inp = batch.obs
         model.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask, reducer=R)
-        if cfg.log_std_final is not None:
-            model.set_log_std(scheduled_log_std(self.net_cfg.log_std, cfg.log_std_final, self.progress))
         self.policy_version += 1
-        self._update_average()
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
         dt = time.perf_counter() - t0

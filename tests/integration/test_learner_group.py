@@ -4,14 +4,14 @@ update of one learner on the same chunks (weights, normalisers, statistics withi
 from __future__ import annotations
 
 import os
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "unit"))
-
+# The spawned replicas unpickle this module's functions, so they take the shared helpers as
+# plain functions from tests/conftest.py (on sys.path under pytest), not as fixtures.
+from conftest import _make_chunks, _net_cfg  # noqa: E402
 from services.common.learner_group import run_replicas  # noqa: E402
 from teamhoi.rl.ppo import PPOConfig, PPOLearner  # noqa: E402
 from teamhoi.nn.reducer import LOCAL, gather_cat, group_moments, moments  # noqa: E402
@@ -27,25 +27,22 @@ torch.set_num_threads(1)
 # below it on those; every other parameter moves by ~1e-3.
 PPO_SETTINGS = [
     dict(minibatch_unit="agent_samples", advantage_norm="team_size", value_norm_update="values_and_returns",
-         epochs=2, minibatch_size=40, learning_rate=1e-4, seed=3),
+         epochs=2, minibatch_size=40, learning_rate=1e-4, max_grad_norm=1.0, seed=3),
     dict(minibatch_unit="env_rows", advantage_norm="global", epochs=2, minibatch_size=9, learning_rate=1e-4, seed=4),
 ]
 NET_SETTINGS = [dict(), dict(obs_norm_parts=("proprio", "teammates"))]
 
 
 def _net(i):
-    from test_rl_ppo import net_cfg
-
-    return net_cfg(**NET_SETTINGS[i])
+    return _net_cfg(**NET_SETTINGS[i])
 
 
 def _chunks():
     from teamhoi.nn.actor_critic import ActorCritic
-    from test_rl_ppo import make_chunks
 
     torch.manual_seed(11)
     # Uneven shards: rank 0 holds team sizes 1 and 3 (48 samples), rank 1 team sizes 2 and 4 (72 samples).
-    return make_chunks(ActorCritic(_net(1)), team_sizes=(1, 3, 2, 4), T=4, E=3, seed=5)
+    return _make_chunks(ActorCritic(_net(1)), team_sizes=(1, 3, 2, 4), T=4, E=3, seed=5)
 
 
 def _learner(i, reducer=None):
@@ -84,8 +81,13 @@ def test_ppo_two_replicas_equal_one(group_dir):
         moved = 0.0
         for rank in range(2):
             sd, stats = torch.load(tmp_path / f"ppo_rank{rank}.pt", weights_only=False)[i]
+            # The attention key biases have a zero gradient in exact arithmetic (softmax ignores
+            # a shift shared by all keys): Adam turns their rounding noise into steps of up to
+            # the learning rate each, so they are held to lr x steps instead (comment above).
+            noise = 2 * PPO_SETTINGS[i]["learning_rate"] * sum(b.minibatches for b in ref_stats)
             for k, v in ref_sd.items():
-                assert torch.allclose(sd[k].double(), v.double(), atol=1e-5, rtol=0), \
+                tol = max(1e-5, noise) if k.endswith("attn.k.bias") else 1e-5
+                assert torch.allclose(sd[k].double(), v.double(), atol=tol, rtol=0), \
                     f"setting {i} rank {rank}: {k} differs by {float((sd[k].double() - v.double()).abs().max())}"
             for a, b in zip(stats, ref_stats):
                 assert a.samples == b.samples == 120
