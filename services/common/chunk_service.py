@@ -105,6 +105,9 @@ class ChunkService:
         self.version = int(start_version)
         self.last_stats: dict[str, float] = {}
         self.stats_history: list[dict[str, float]] = []
+        # Updates made before this process started (resumed from a checkpoint): entry i of
+        # stats_history is update history_start + i + 1; Status pages it by update number.
+        self.history_start = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._failed: BaseException | None = None
@@ -186,6 +189,17 @@ class ChunkService:
         for name in vars(self.counters):
             if name in saved:
                 setattr(self.counters, name, int(saved[name]))
+        self.history_start = self.counters.updates
+        # The Prometheus counters continue from the checkpoint too, so what a scrape says
+        # equals what Status says after a restart (docs/reliability.md).
+        c = self.counters
+        for outcome in ("accepted", "duplicate", "stale", "invalid"):
+            if getattr(c, outcome):
+                self.metrics.chunks.labels(outcome).inc(getattr(c, outcome))
+        if c.samples:
+            self.metrics.samples.inc(c.samples)
+        if c.updates:
+            self.metrics.updates.inc(c.updates)
 
     @property
     def failed(self) -> BaseException | None:
@@ -341,6 +355,7 @@ class ChunkService:
                 self.metrics.update_seconds.observe(time.perf_counter() - t0)
                 stats = {k: float(v) for k, v in stats.items()}
                 updates = self.counters.updates + 1
+                stats["service/update"] = float(updates)  # its place in the run (history after a restart)
                 self._safe_checkpoint(updates)
                 t0 = time.perf_counter()
                 self.publish(self.version + 1, step=updates)  # in Redis before any status reports it
@@ -498,7 +513,10 @@ class ChunkService:
                 registered_actors=self.assembler.registered_actors, buffered_chunks=self.assembler.buffered,
                 metrics_port=self.metrics_server.port if self.metrics_server else 0,
                 stats_json=json.dumps(self.last_stats), actors_timed_out=self.assembler.timed_out_total,
-                history_json=[json.dumps(h) for h in self.stats_history[request.history_from:][:_HISTORY_PAGE]]
+                # history_from counts updates of the whole run: a resumed service serves the
+                # updates it made itself (each carries service/update).
+                history_json=[json.dumps(h) for h in
+                              self.stats_history[max(0, request.history_from - self.history_start):][:_HISTORY_PAGE]]
                 if request.history_from >= 0 else [],
                 healthy=self._failed is None, error=repr(self._failed) if self._failed is not None else "",
                 published=_announcement(self.last_header),

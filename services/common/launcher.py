@@ -1,8 +1,10 @@
 """`teamhoi train --local | --cluster`: the wiring of the distributed mode, in one place.
 
 local:   a redis-server on a free loopback port (or --redis-url), the learner and the
-         discriminator gRPC services in this process on 127.0.0.1 (free ports), a local Ray
-         session and N rollout actors (Ray actors, restarted by Ray when they crash).
+         discriminator gRPC services as their own processes (`python -m services.learner|
+         discriminator`, as in the cluster) on 127.0.0.1 (free ports) under a supervisor that
+         restarts a dead one from its newest checkpoint (services.common.supervisor), a local
+         Ray session and N rollout actors (Ray actors, restarted by Ray when they crash).
 cluster: addresses from the environment (`ServiceSettings.from_env`: TEAMHOI_REDIS_URL,
          TEAMHOI_RAY_ADDRESS, TEAMHOI_LEARNER_ADDRESS, ...); the services bind the configured
          addresses (e.g. 0.0.0.0:50051) and actors join the existing Ray cluster; with
@@ -16,7 +18,9 @@ cluster: addresses from the environment (`ServiceSettings.from_env`: TEAMHOI_RED
          Redis (services.common.run_state), and the actors are spread over the nodes.
 --resume: the learner and discriminator continue from their newest checkpoints.
 
-This process then supervises: it re-submits the loop of an actor that Ray restarted, logs
+This process then supervises: it restarts a dead service (local mode), waits for a service
+that does not answer (at most `service_down_timeout_s`), re-submits the loop of an actor
+that Ray restarted or whose calls failed while a service was down, logs
 one line per learner update (the single-process trainer's TrainLogger: console progress,
 metrics.jsonl/csv, curves), and stops everything at the iteration budget or on Ctrl-C, in
 reverse start order. The last line is the single-process trainer's
@@ -102,6 +106,10 @@ class ServiceRun:
     start_updates: int = 0  # updates done before this process (resume)
     start_samples: int = 0
     disc_start_updates: int = 0
+    # The learner and the discriminator as supervised processes (`teamhoi train --local`);
+    # False: in this process (tests and benchmarks that look inside the services).
+    supervised: bool = False
+    supervisor: Any = None
     _ray_started: bool = False
 
     # ------------------------------------------------------------------ start
@@ -136,6 +144,10 @@ class ServiceRun:
 
             self.settings = replace(self.settings, auth_token=new_secret())
         n_actors = len(self.actor_team_sizes)
+        if self.supervised:
+            self._start_supervised_services()
+            self._start_actors()
+            return self
         built = build_run_learners(self.cfg)
         learner_counters, disc_counters = self._load_checkpoints(built) if self.resume else ({}, {})
         if self.cfg.init_from and not self.resume:
@@ -188,6 +200,45 @@ class ServiceRun:
                  self.start_samples)
         return learner_counters, disc_counters
 
+    def _start_supervised_services(self) -> None:
+        """The learner and the discriminator as their own processes under a supervisor; they
+        resume from the run folder's newest checkpoints themselves (--resume, and after a
+        restart). A fresh run refuses a folder that already holds service checkpoints."""
+        from services.common.remote import RemoteService
+        from services.common.supervisor import ServiceSupervisor
+        from teamhoi.train.checkpoint import latest_checkpoint
+        from teamhoi.train.single_process import write_config
+
+        if self.run_dir is None:
+            raise ValueError("supervised services need a run folder (train.output_dir)")
+        kinds = ["learner"] + (["discriminator"] if self.cfg.amp.enabled and self.cfg.envs.body == "humanoid" else [])
+        if not self.resume:
+            old = [str(latest_checkpoint(self.run_dir / k)) for k in kinds if latest_checkpoint(self.run_dir / k)]
+            if old:
+                raise ValueError(f"{self.run_dir} already holds service checkpoints ({', '.join(old)}): pass --resume "
+                                 "to continue that run, or choose another --output")
+        elif latest_checkpoint(self.run_dir / "learner") is None:
+            raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
+        write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
+        self._reset_redis_state()
+        self.supervisor = ServiceSupervisor(self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds,
+                                            on_change=self._services_changed)
+        s = self.settings
+        remotes = {}
+        for kind in kinds:  # in turn: a resumed discriminator takes the learner's published round
+            svc = self.supervisor.start(kind)
+            remotes[kind] = RemoteService(kind, svc.address, s.max_message_bytes, s.control_deadline_s, s.auth_token,
+                                          s.tls, down_timeout_s=s.service_down_timeout_s).wait_ready()
+        self.learner, self.disc = remotes["learner"], remotes.get("discriminator")
+        self.start_updates = int(self.learner.counters.updates)
+        self.start_samples = int(self.learner.counters.samples)
+        self.disc_start_updates = int(self.disc.counters.updates) if self.disc is not None else 0
+        self._services_changed()
+
+    def _services_changed(self) -> None:
+        if self.run_dir is not None and self.learner is not None:
+            self.write_services_json(self.run_dir / "services.json")
+
     def _reset_redis_state(self) -> None:
         """Forget weights and actor incarnations a previous run left under this key prefix
         (a reused --redis-url), so actors can only ever fetch this run's weights."""
@@ -210,11 +261,12 @@ class ServiceRun:
 
         s = self.settings
         self.learner = RemoteService("learner", s.learner_address, s.max_message_bytes, s.control_deadline_s,
-                                     s.auth_token, s.tls)
+                                     s.auth_token, s.tls, down_timeout_s=s.service_down_timeout_s)
         self.learner.wait_ready()
         if self.cfg.amp.enabled and self.cfg.envs.body == "humanoid":
             self.disc = RemoteService("discriminator", s.discriminator_address, s.max_message_bytes,
-                                      s.control_deadline_s, s.auth_token, s.tls).wait_ready()
+                                      s.control_deadline_s, s.auth_token, s.tls,
+                                      down_timeout_s=s.service_down_timeout_s).wait_ready()
         if self.learner.counters.updates:
             raise RuntimeError(f"the learner at {s.learner_address} has already made {self.learner.counters.updates} "
                                "updates; start fresh services (resuming external services is not implemented)")
@@ -330,6 +382,10 @@ class ServiceRun:
         def entry(svc):
             if svc is None:
                 return None
+            child = self.supervisor.services.get(svc.name) if self.supervisor is not None else None
+            if child is not None:  # a supervised process of this host
+                return {"pid": child.pid, "address": child.address, "metrics_port": child.metrics_port,
+                        "incarnation": child.incarnation}
             external = hasattr(svc, "refresh")  # RemoteService: another container / host
             return {"pid": None if external else os.getpid(), "address": self.dial_address(svc.address),
                     "metrics_port": svc.metrics_server.port if svc.metrics_server else 0,
@@ -341,7 +397,7 @@ class ServiceRun:
                          "password_required": bool(urlsplit(self.settings.redis_url or "").password)}}
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(doc, indent=1))
-        tmp.replace(path)  # atomic, like the Prometheus targets
+        tmp.replace(path)  # atomic, like the Prometheus targets; rewritten after every service restart
         return path
 
     # ------------------------------------------------------------------ run
@@ -350,9 +406,12 @@ class ServiceRun:
         """Supervise until the learner has made `iterations` updates (its policy version
         reaches `iterations`)."""
         import ray
-        from ray.exceptions import ActorUnavailableError, RayActorError
+        from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
 
         crashes: dict[int, list[float]] = {}  # actor -> times of its counted crashes
+        # actor -> (time, learner updates) of the first of its loops that failed because a
+        # service did not answer, until the learner makes progress again
+        outage: dict[int, tuple[float, int]] = {}
         # A killed actor answers ActorUnavailableError until Ray has restarted it; on a loaded
         # machine that is several resubmissions of the same incident, which must count once
         # (measured: four in 5 s exhausted max_restarts 3 while the actor was still coming up).
@@ -364,12 +423,19 @@ class ServiceRun:
         t_last = time.perf_counter()
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
+            if self.supervisor is not None:
+                self.supervisor.poll()  # restarts a dead service (ServiceCrashLoop past the bound)
             for svc in (self.learner, self.disc):
                 if svc is not None and hasattr(svc, "refresh"):  # RemoteService
-                    svc.refresh()
+                    svc.refresh()  # tolerates a service that is down (ServiceUnreachable past the bound)
                 if svc is not None and svc.failed is not None:
                     raise RuntimeError(f"{svc.name} service failed: {svc.failed!r}") from svc.failed
             history = self.learner.stats_history
+            if logged > len(history):  # the learner came back from an older checkpoint: it redoes these
+                log.warning("learner resumed at update %d: iterations %d..%d are redone", self.start_updates
+                            + len(history), self.start_updates + len(history) + 1, self.start_updates + logged)
+                del self.records[len(history):]
+                logged = len(history)
             while logged < len(history):
                 now = time.perf_counter()
                 rec = self._record(logged, history[logged], now - t_last)
@@ -403,6 +469,10 @@ class ServiceRun:
                 try:
                     ray.get(ref)
                     del runs[i]  # reached the budget
+                except RayTaskError as exc:
+                    if not self._service_outage(i, exc, outage):
+                        raise
+                    runs[i] = self.actors[i].run.remote(iterations)
                 except RayActorError as exc:  # includes ActorDiedError
                     if exc.actor_init_failed:  # a bug or bad config, not a crash: restarting cannot help
                         raise RuntimeError(f"actor-{i} failed to start: {exc}") from exc
@@ -428,13 +498,43 @@ class ServiceRun:
                     runs[i] = self.actors[i].run.remote(iterations)
         self._wait_discriminator(iterations)
 
+    def _service_outage(self, i: int, exc, outage: dict[int, tuple[float, int]]) -> bool:
+        """True when actor i's loop failed only because a service did not answer (its calls
+        ran out of retries while the service restarted): the actor is fine, its loop is
+        resubmitted. Bounded: service_down_timeout_s without learner progress ends the run."""
+        import grpc
+
+        cause = getattr(exc, "cause", None)
+        if not (isinstance(cause, grpc.RpcError) and cause.code() in (grpc.StatusCode.UNAVAILABLE,
+                                                                       grpc.StatusCode.DEADLINE_EXCEEDED)):
+            return False
+        now, updates = time.monotonic(), int(self.learner.counters.updates)
+        first = outage.get(i)
+        if first is None or updates > first[1]:
+            first = outage[i] = (now, updates)
+        if now - first[0] > self.settings.service_down_timeout_s:
+            log.error("actor-%d: a service has not answered for %.0f s (service_down_timeout_s)", i, now - first[0])
+            return False
+        log.warning("actor-%d: a service did not answer (%s); resubmitting its loop", i, cause.code().name)
+        time.sleep(1.0)
+        return True
+
+    def _disc_round_done(self, iterations: int) -> bool:
+        """The discriminator trained on the last policy round (after a restart it skips the
+        rounds whose windows died with it, so its update count may stay below the learner's)."""
+        h = self.disc.stats_history
+        return bool(h) and h[-1].get("service/round", -1) >= iterations - 1
+
     def _wait_discriminator(self, iterations: int, timeout_s: float = 120.0) -> None:
         """The discriminator may lag the learner: let it finish the last round's windows."""
         if self.disc is None:
             return
         target = self.disc_start_updates + iterations - self.start_updates
         deadline = time.monotonic() + timeout_s
-        while self.disc.counters.updates < target and time.monotonic() < deadline:
+        while (self.disc.counters.updates < target and not self._disc_round_done(iterations)
+               and time.monotonic() < deadline):
+            if self.supervisor is not None:
+                self.supervisor.poll()
             if hasattr(self.disc, "refresh"):
                 self.disc.refresh()
             if self.disc.failed is not None:
@@ -487,6 +587,8 @@ class ServiceRun:
                     svc.stop()
                 except Exception as exc:
                     log.warning("stopping %s: %s", svc.name, exc)
+        if self.supervisor is not None:
+            self.supervisor.stop()  # SIGTERM: each service leaves cleanly (its last checkpoint is on disk)
         if self._ray_started and ray.is_initialized():
             ray.shutdown()
             self._ray_started = False
@@ -645,14 +747,14 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     if resume and settings.external_services:
         raise ValueError("--resume with TEAMHOI_EXTERNAL_SERVICES: resume the services themselves (not implemented)")
     run = ServiceRun(cfg, settings, team_sizes, run_dir=run_dir, resume=resume,
-                     actors_from_cluster=actors_from_cluster)
+                     actors_from_cluster=actors_from_cluster, supervised=not cluster)
     interrupted = finished = False
     previous = signal.getsignal(signal.SIGTERM)
     signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)  # docker stop / kill: same clean path as Ctrl-C
     logger = None
     try:
         run.start()
-        run.write_services_json(run_dir / "services.json")
+        run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
         logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates)
         if resume:
             logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")

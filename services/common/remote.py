@@ -1,14 +1,23 @@
-"""A service run elsewhere (its own container / process), seen through its Status RPC.
+"""A service run elsewhere (its own process or container), seen through its Status RPC.
 
-`teamhoi train --cluster` with `TEAMHOI_EXTERNAL_SERVICES=1` supervises actors against a
-learner and a discriminator started by `python -m services.learner` /
-`python -m services.discriminator`; `RemoteService` gives the launcher the same view of them
-(version, counters, per-update statistics, failure) as of the in-process services.
+`teamhoi train --local` (the learner and the discriminator under a supervisor,
+services.common.supervisor) and `teamhoi train --cluster` with `TEAMHOI_EXTERNAL_SERVICES=1`
+(`python -m services.learner` / `python -m services.discriminator`, compose) watch their
+services through `RemoteService`: the same view (version, counters, per-update statistics,
+failure) as of in-process services.
+
+A service may die and come back (supervisor, compose `restart: on-failure`), resumed from
+its newest checkpoint: `refresh` then keeps answering from what it saw last while the
+service is unreachable, for at most `down_timeout_s` (`ServiceSettings.service_down_timeout_s`),
+and when the service is back at an older update count it drops the statistics of the
+updates the service will redo (`redone_updates` counts them).
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import time
 from dataclasses import dataclass
 
 import grpc
@@ -17,20 +26,30 @@ from services.common.chunk_service import Counters
 from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
 from services.common.proto import service_pb2, service_pb2_grpc
 
+log = logging.getLogger(__name__)
+
+_PAGE = 100  # the services' history page (services.common.chunk_service._HISTORY_PAGE)
+_UNREACHABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+
 
 @dataclass
 class _Port:
     port: int
 
 
+class ServiceUnreachable(RuntimeError):
+    """The service did not answer for longer than its bound (down_timeout_s)."""
+
+
 class RemoteService:
     def __init__(self, name: str, address: str, max_message_bytes: int, deadline_s: float,
-                 auth_token: str | None = None, tls=None):
+                 auth_token: str | None = None, tls=None, down_timeout_s: float = 300.0):
         if name not in ("learner", "discriminator"):
             raise ValueError(f"RemoteService name must be 'learner' or 'discriminator', got {name!r}")
         self.name = name
         self.address = address
         self.deadline_s = deadline_s
+        self.down_timeout_s = float(down_timeout_s)
         from services.common.auth import client_channel
 
         self.tls = tls
@@ -39,9 +58,15 @@ class RemoteService:
         self._stub = stub_cls(self._channel)
         self.counters = Counters()
         self.version = 0
+        # stats_history[i]: the statistics of update base + i + 1 (base: the service's update
+        # count when this monitor first saw it; 0 for a fresh run).
+        self.base: int | None = None
         self.stats_history: list[dict[str, float]] = []
         self.failed: BaseException | None = None
         self.metrics_server = _Port(0)
+        self.down_since: float | None = None
+        self.redone_updates = 0  # updates the service made, lost (restart) and makes again
+        self.lost_statistics = 0  # updates whose statistics died with a killed service before being read
 
     def wait_ready(self, timeout_s: float = 120.0) -> "RemoteService":
         wait_healthy(self.address, LEARNER_SERVICE if self.name == "learner" else DISCRIMINATOR_SERVICE, timeout_s,
@@ -49,20 +74,67 @@ class RemoteService:
         self.refresh()
         return self
 
+    @property
+    def is_down(self) -> bool:
+        return self.down_since is not None
+
     def refresh(self) -> None:
-        """Fetch the status and every update's statistics not seen yet."""
-        while True:
-            st = self._stub.Status(service_pb2.StatusRequest(history_from=len(self.stats_history)),
-                                   timeout=self.deadline_s)
-            self.stats_history += [json.loads(h) for h in st.history_json]
-            if len(st.history_json) == 0 or len(self.stats_history) >= st.updates:
-                break
+        """Fetch the status and every update's statistics not seen yet. While the service is
+        unreachable keep the last view (ServiceUnreachable after down_timeout_s)."""
+        try:
+            st = self._fetch()
+        except grpc.RpcError as exc:
+            if exc.code() not in _UNREACHABLE:
+                raise
+            now = time.monotonic()
+            if self.down_since is None:
+                self.down_since = now
+                log.warning("%s at %s unreachable (%s); waiting up to %.0f s for it to come back", self.name,
+                            self.address, exc.code().name, self.down_timeout_s)
+            elif now - self.down_since > self.down_timeout_s:
+                raise ServiceUnreachable(f"{self.name} at {self.address} unreachable for {now - self.down_since:.0f} "
+                                         f"s (service_down_timeout_s {self.down_timeout_s:g})") from exc
+            return
+        if self.down_since is not None:
+            log.warning("%s at %s answers again (after %.1f s), at update %d", self.name, self.address,
+                        time.monotonic() - self.down_since, st.updates)
+            self.down_since = None
         self.version = int(st.version)
         self.counters = Counters(st.chunks_accepted, st.chunks_duplicate, st.chunks_stale, st.chunks_invalid,
-                                       st.samples, st.updates)
+                                 st.samples, st.updates)
         self.metrics_server = _Port(int(st.metrics_port))
         if not st.healthy:
             self.failed = RuntimeError(f"{self.name} at {self.address}: {st.error}")
+
+    def _status(self, history_from: int):
+        return self._stub.Status(service_pb2.StatusRequest(history_from=history_from), timeout=self.deadline_s)
+
+    def _fetch(self):
+        if self.base is None:
+            self.base = int(self._status(-1).updates)
+        while True:
+            seen = self.base + len(self.stats_history)
+            st = self._status(seen)
+            if st.updates < seen:  # restarted from an older checkpoint: it redoes these updates
+                redo = seen - int(st.updates)
+                self.redone_updates += redo
+                log.warning("%s is back at update %d (had made %d): %d updates are redone", self.name, st.updates,
+                            seen, redo)
+                if st.updates < self.base:
+                    self.base, self.stats_history = int(st.updates), []
+                else:
+                    del self.stats_history[int(st.updates) - self.base:]
+                continue
+            for text in st.history_json:
+                h = json.loads(text)
+                n = int(h.get("service/update", self.base + len(self.stats_history) + 1))
+                while self.base + len(self.stats_history) + 1 < n:  # died before we read them
+                    self.lost_statistics += 1
+                    self.stats_history.append({"service/update": float(self.base + len(self.stats_history) + 1)})
+                if n == self.base + len(self.stats_history) + 1:
+                    self.stats_history.append(h)
+            if len(st.history_json) < _PAGE or self.base + len(self.stats_history) >= st.updates:
+                return st
 
     def stop(self) -> None:
         """The service is not ours to stop; just close the channel."""

@@ -16,12 +16,22 @@ runs with `TEAMHOI_EXTERNAL_SERVICES=1 teamhoi train --cluster ...` and only sta
 The run ends by itself: after the last iteration's update (and its final checkpoint) the
 service waits for the launcher's "done" (services.common.run_state) and exits 0; SIGTERM /
 SIGINT stop it earlier (exit 0 too: an operator's stop is not a failure).
+
+Restarts (docs/reliability.md): when `<output>/<kind>/` holds a checkpoint the service resumes
+from the newest one (weights, optimiser, RNG, counters), so a process restarted after a crash
+(the local supervisor, compose `restart: on-failure`) continues where its last checkpoint
+left off instead of at v0; it publishes that version with rewind (versions above it, left by
+the dead process, are deleted in the same transaction, so nothing it serves is pruned) and
+actors follow it back. A resumed discriminator takes the windows of the round the actors
+are collecting (the learner's newest version in Redis) or its checkpoint's round, whichever
+is newer: the windows sent to the dead process are gone with it.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import threading
 import time
@@ -76,11 +86,14 @@ def main(kind: str, argv: list[str] | None = None) -> int:
 
     state = RunState(settings.redis_url, settings.key_prefix)
     fixed_actors = num_actors_from_env()
-    if kind == "learner":  # one of the two clears: the discriminator may start later and must not
-        state.reset()      # erase a count the launcher already published
+    if kind not in ("learner", "discriminator"):
+        raise ValueError(f"kind must be 'learner' or 'discriminator', got {kind!r}")
     built = build_run_learners(cfg)
     run_dir = Path(cfg.output_dir)
-    if cfg.init_from:  # --set init_from=RUN: every mode starts a stage the same way (spec 9)
+    resumed = resume_learner(kind, built, run_dir)
+    if kind == "learner" and resumed is None:  # one of the two clears: the discriminator may start later
+        state.reset()  # and must not erase a count the launcher already published; a restart keeps it
+    if cfg.init_from and resumed is None:  # --set init_from=RUN: every mode starts a stage the same way (spec 9)
         from teamhoi.train.init_from import init_learners, load_init_source, record_init
 
         record_init(run_dir, init_learners(built.ppo, built.disc, load_init_source(cfg.init_from), cfg))
@@ -91,23 +104,33 @@ def main(kind: str, argv: list[str] | None = None) -> int:
 
         svc = LearnerService(cfg, built.ppo, settings, expected_actors=expected, run_dir=run_dir,
                               limits=limits)
-    elif kind == "discriminator":
+    else:
         from services.discriminator.server import DiscriminatorService
 
         if built.disc is None:
             raise SystemExit("services.discriminator: this config trains no discriminators (amp.enabled false "
                              "or the mover body)")
+        start_round = 0
+        if resumed is not None:
+            from services.common.weight_store import WeightStore
+
+            policy = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix)
+            try:
+                live = policy.latest_version()
+            finally:
+                policy.close()
+            start_round = max(int(resumed.get("round", 0)), int(live or 0))
         svc = DiscriminatorService(cfg, built.disc, settings, expected_actors=expected,
                                    proprio_dim=built.proprio_dim, action_dim=built.action_dim, run_dir=run_dir,
-                                   limits=limits)
-    else:
-        raise ValueError(f"kind must be 'learner' or 'discriminator', got {kind!r}")
+                                   limits=limits, start_round=start_round)
+    if resumed is not None:
+        svc.restore_counters(resumed.get("counters", {}))
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     svc.start()
-    print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}, "
-          f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
+    print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}"
+          f"{' (resumed at update %d)' % svc.counters.updates if resumed is not None else ''}, device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
           f"{fixed_actors if fixed_actors is not None else 'from the launcher'}", flush=True)
     try:
         return _serve_until_done(kind, svc, cfg, state, stop, fixed_actors is None)
@@ -119,10 +142,39 @@ def main(kind: str, argv: list[str] | None = None) -> int:
 _UNKNOWN_ACTORS = 1 << 30
 
 
+def resume_learner(kind: str, built, run_dir: Path) -> dict | None:
+    """Load the newest checkpoint of `<run_dir>/<kind>/` into the built learner (weights_only
+    load, teamhoi.train.checkpoint). Returns the checkpoint (counters, round), or None when
+    the folder holds none (a fresh start at v0)."""
+    from teamhoi.train.checkpoint import latest_checkpoint, load_checkpoint
+
+    path = latest_checkpoint(run_dir / kind)
+    if path is None:
+        return None
+    state = load_checkpoint(path)
+    if kind == "learner":
+        built.ppo.load_state_dict(state["learner"])
+        version = int(built.ppo.policy_version)
+    else:
+        if built.disc is None:
+            raise SystemExit(f"services.discriminator: {path} is a discriminator checkpoint but this config "
+                             "trains no discriminators")
+        built.disc.load_state_dict(state["discriminators"])
+        version = int(built.disc.discriminator_version)
+    counters = state.get("counters", {})
+    log.warning("%s: resuming from %s: version %d, %d updates, %d samples", kind, path, version,
+                int(counters.get("updates", 0)), int(counters.get("samples", 0)))
+    return state
+
+
 def _serve_until_done(kind: str, svc, cfg, state, stop: threading.Event, actors_from_launcher: bool) -> int:
     """Serve until the run is over (0), the update loop fails (1) or a signal arrives (0)."""
     last_update_at = None
+    supervisor = os.environ.get("TEAMHOI_SUPERVISOR_PID", "").strip()
     while not stop.wait(1.0):
+        if supervisor and os.getppid() != int(supervisor):  # the local launcher died: nothing to serve
+            print(f"{kind}: supervisor (pid {supervisor}) gone; exiting", flush=True)
+            return 0
         if svc.failed is not None:
             log.error("%s update loop failed: %r", kind, svc.failed)
             return 1

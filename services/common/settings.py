@@ -50,6 +50,15 @@ class ServiceSettings:
     # service loses at most this much training (docs/reliability.md). 0 disables.
     checkpoint_every_s: float = 60.0
     actor_max_restarts: int = 10  # crashes of one actor within 10 min before it is given up (a crash loop)
+    # Supervised services (local mode, services.common.supervisor; docs/reliability.md): a
+    # learner / discriminator process that dies is restarted from its newest checkpoint; more
+    # than service_max_restarts deaths of one service within 10 min end the run (a crash
+    # loop). A (re)start must answer its health check within service_start_timeout_s; the
+    # launcher waits at most service_down_timeout_s for a service that does not answer
+    # (local or cluster) before it ends the run.
+    service_max_restarts: int = 5
+    service_start_timeout_s: float = 300.0
+    service_down_timeout_s: float = 300.0
     actor_num_cpus: float = 1.0  # Ray CPUs per rollout actor (cluster: actors = cluster CPUs / this)
     # cluster, $TEAMHOI_NUM_ACTORS empty: the actor count is read from the Ray cluster once its
     # CPU total has not changed for this long (workers still joining), at most 10 minutes.
@@ -88,10 +97,10 @@ class ServiceSettings:
             if getattr(self, name) < 1:
                 raise ValueError(f"ServiceSettings.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("submit_deadline_s", "control_deadline_s", "actor_timeout_s", "weight_wait_timeout_s",
-                     "weight_poll_s", "actor_num_cpus"):
+                     "weight_poll_s", "actor_num_cpus", "service_start_timeout_s", "service_down_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ServiceSettings.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("cluster_settle_s", "final_scrape_s"):
+        for name in ("cluster_settle_s", "final_scrape_s", "service_max_restarts"):
             if getattr(self, name) < 0:
                 raise ValueError(f"ServiceSettings.{name} must be >= 0, got {getattr(self, name)}")
         return self
@@ -110,6 +119,9 @@ class ServiceSettings:
         "key_prefix": "TEAMHOI_KEY_PREFIX",
         "actor_timeout_s": "TEAMHOI_ACTOR_TIMEOUT_S",
         "checkpoint_every_s": "TEAMHOI_CHECKPOINT_EVERY_S",
+        "service_max_restarts": "TEAMHOI_SERVICE_MAX_RESTARTS",
+        "service_start_timeout_s": "TEAMHOI_SERVICE_START_TIMEOUT_S",
+        "service_down_timeout_s": "TEAMHOI_SERVICE_DOWN_TIMEOUT_S",
         "log_level": "TEAMHOI_LOG_LEVEL",
         "actor_num_cpus": "TEAMHOI_ACTOR_NUM_CPUS",
         "cluster_settle_s": "TEAMHOI_CLUSTER_SETTLE_S",

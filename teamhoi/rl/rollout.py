@@ -21,9 +21,10 @@ sets the combined reward to the task reward (ppo.task_reward_weight=1, style wei
 
 Determinism: env seeds are derived from (config seed, actor index, group index), and the
 action noise comes from the sampler's own `torch.Generator`; nothing reads global RNGs.
-`state_dict()` captures environments mid-episode (pickled whole, MuJoCo data included),
-the pending observations, the generator and the metric accumulators, so a restored
-sampler continues bit-exactly.
+`state_dict()` captures environments mid-episode (as plain data, MuJoCo data included:
+teamhoi.rl.plain_state, so checkpoints load with weights_only=True), the pending
+observations, the generator and the metric accumulators, so a restored sampler continues
+bit-exactly.
 """
 
 from __future__ import annotations
@@ -31,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import pickle
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -403,17 +403,26 @@ class Sampler:
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
         """Everything the sampler's future depends on (for bit-exact resume)."""
+        from teamhoi.rl import plain_state
+
         return {
-            "envs": pickle.dumps(self.envs, protocol=pickle.HIGHEST_PROTOCOL),
-            "pending": pickle.dumps(self._pending, protocol=pickle.HIGHEST_PROTOCOL),
+            "envs": plain_state.capture(self.envs),
+            "pending": plain_state.capture(self._pending),
             "generator": self.generator.get_state(),
             "policy_version": self.policy_version,
             "discriminator_version": self.discriminator_version,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.envs = pickle.loads(state["envs"])
-        self._pending = pickle.loads(state["pending"])
+        """Restore onto this sampler's freshly built environments (same configuration)."""
+        from teamhoi.rl import plain_state
+
+        if isinstance(state["envs"], (bytes, bytearray)):
+            raise ValueError("sampler.envs: this checkpoint stores the environments pickled (written before "
+                             "checkpoints became plain data); resuming would unpickle them, which is refused. "
+                             "Continue from its weights with --init-from RUN (a new run folder) instead")
+        self.envs = plain_state.restore(state["envs"], self.envs)
+        self._pending = plain_state.restore(state["pending"], self._pending)
         self.generator.set_state(state["generator"])
         self.policy_version = int(state["policy_version"])
         self.discriminator_version = int(state["discriminator_version"])

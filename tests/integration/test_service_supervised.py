@@ -1,0 +1,205 @@
+"""Supervised services (docs/reliability.md): the learner and the discriminator as their own
+processes (`python -m services.learner|discriminator`) under the local launcher's
+supervisor, SIGKILLed for real mid-run; `python -m services.learner` restarted on its
+folder resumes at its checkpoint; a crash loop ends with a clear error.
+
+The run test shares nothing with test_service_train.py (own Ray session, own redis-server);
+it uses the smoke preset shrunk as there and a handful of iterations.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from services.common.redis_server import RedisServer, free_port
+from services.common.settings import ServiceSettings
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[2]
+TINY = ["envs.tables=[square]", "envs.envs_per_group=1", "envs.episode_length=12", "ppo.horizon=4",
+        "ppo.minibatch_size=8", "ppo.epochs=1", "network.tokenizer_hidden=[16]", "network.ffn_dim=16",
+        "network.num_layers=2", "network.head_hidden=[16]", "network.token_dim=16", "network.max_team_size=4",
+        "torch_threads=1", "amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1",
+        "amp.replay_size=256", "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
+
+
+def tiny_cfg(out, iterations, **extra):
+    from teamhoi.config import load_config
+
+    over = TINY + ["envs.team_sizes=[1,2]", f"iterations={iterations}", f"output_dir={out}"] + \
+        [f"{k}={v}" for k, v in extra.items()]
+    return load_config("smoke", overrides=over)
+
+
+def scrape(port: int) -> str:
+    return urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+
+
+def metric(text: str, line_prefix: str) -> float:
+    for line in text.splitlines():
+        if line.startswith(line_prefix):
+            return float(line.rsplit(" ", 1)[1])
+    raise AssertionError(f"{line_prefix} not exported")
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray")
+    import services.common.launcher as launcher
+
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
+
+
+def test_learner_then_discriminator_sigkilled_mid_run(ray_session, tmp_path):
+    """SIGKILL of the learner process after update 3, then of the discriminator's after update
+    5 (checkpoints every 2 updates): each is restarted from its newest checkpoint, the run
+    reaches its last iteration, at most one checkpoint interval is redone, and the sample
+    counts of Status, Prometheus and the update history agree."""
+    from services.common.launcher import ServiceRun
+
+    iterations, interval = 8, 2
+    cfg = tiny_cfg(tmp_path / "run", iterations, checkpoint_interval=interval)
+    with RedisServer() as redis:
+        settings = ServiceSettings(redis_url=redis.url, key_prefix="supervised")
+        run = ServiceRun(cfg, settings, [[1, 2]], run_dir=tmp_path / "run", manage_ray=False, supervised=True)
+        killed: dict[str, tuple[int, int]] = {}  # service -> (pid, learner updates when killed)
+
+        def kill(r):
+            updates = r.learner.counters.updates
+            for kind, at in (("learner", 3), ("discriminator", 5)):
+                if kind not in killed and updates >= at and (kind == "learner" or "learner" in killed):
+                    if kind == "discriminator" and r.supervisor.services["learner"].incarnation < 1:
+                        return
+                    pid = r.supervisor.services[kind].pid
+                    os.kill(pid, signal.SIGKILL)
+                    killed[kind] = (pid, updates)
+                    return
+
+        try:
+            run.start()
+            first = json.loads((tmp_path / "run" / "services.json").read_text())
+            run.run_until(iterations, on_tick=kill, timeout_s=400)
+            learner_text = scrape(run.supervisor.services["learner"].metrics_port)
+            disc_text = scrape(run.supervisor.services["discriminator"].metrics_port)
+            where = json.loads((tmp_path / "run" / "services.json").read_text())
+            pids = {k: s.pid for k, s in run.supervisor.services.items()}
+        finally:
+            run.stop()
+
+    assert set(killed) == {"learner", "discriminator"}, killed
+    # services.json: incarnation 0 at start, 1 after the restart, the live pids (not the killed ones)
+    assert first["learner"]["incarnation"] == 0 and first["discriminator"]["incarnation"] == 0
+    for kind in ("learner", "discriminator"):
+        assert where[kind]["incarnation"] == 1, where
+        assert where[kind]["pid"] == pids[kind] != killed[kind][0]
+        assert where[kind]["address"] == first[kind]["address"]  # same port: actors keep dialling it
+    assert where["redis"]["url"].startswith("redis://:***@127.0.0.1:")
+    # The run reached its last iteration; at most one checkpoint interval was redone.
+    c = run.learner.counters
+    assert c.updates == iterations and run.learner.version == iterations
+    assert run.learner.redone_updates <= interval, run.learner.redone_updates
+    assert [r.metrics["iteration"] for r in run.records] == list(range(1, iterations + 1))
+    # Samples: one round is T x E x (1 + 2) agent steps; the learner's count is that per update
+    # (the redone updates replaced the lost ones), the discriminator's per update it made; the
+    # Prometheus counters (restored from the checkpoint at the restart) say the same.
+    per_round = cfg.ppo.horizon * cfg.envs.envs_per_group * (1 + 2)
+    assert c.samples == iterations * per_round
+    assert sum(int(r.metrics["samples"] > 0) for r in run.records) == iterations
+    assert run.records[-1].metrics["samples"] == c.samples
+    assert metric(learner_text, "teamhoi_learner_samples_total") == c.samples
+    d = run.disc.counters
+    assert d.samples == d.updates * per_round and d.updates >= iterations - 2 * interval
+    assert metric(disc_text, "teamhoi_discriminator_samples_total") == d.samples
+    assert run.disc.stats_history[-1]["service/round"] == iterations - 1  # it trained on the last round
+    assert c.invalid == 0 and d.invalid == 0
+
+
+def _learner_checkpoint(run_dir: Path, version: int, samples: int):
+    """A learner checkpoint at `version`, as the service writes it."""
+    from services.common.learners import build_run_learners
+    from teamhoi.train.checkpoint import save_checkpoint
+
+    cfg = tiny_cfg(run_dir, iterations=10)
+    built = build_run_learners(cfg)
+    built.ppo.policy_version = version
+    save_checkpoint(run_dir / "learner", version, {
+        "config": cfg.to_dict(), "learner": built.ppo.state_dict(),
+        "counters": {"accepted": 2 * version, "duplicate": 0, "stale": 0, "invalid": 0, "samples": samples,
+                     "updates": version}}, keep=3)
+    return cfg
+
+
+def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(tmp_path):
+    """`python -m services.learner` on a folder with a checkpoint at v3, against a Redis that an
+    earlier incarnation left at v5: it serves v3 (not v0), publishes v3 with v4, v5 deleted,
+    its counters and Prometheus counters continue from the checkpoint; SIGKILLed and started
+    again, the same."""
+    import redis as redis_lib
+
+    from services.common.remote import RemoteService
+    from services.common.weight_store import WeightStore
+
+    run_dir = tmp_path / "run"
+    _learner_checkpoint(run_dir, version=3, samples=123)
+    with RedisServer() as redis:
+        store = WeightStore(redis.url, "policy", prefix="restart", keep=3)
+        for v in (3, 4, 5):  # what the dead incarnation had published
+            store.publish_bytes(v, b"old", fmt="safetensors")
+        port, metrics_port = free_port(), free_port()
+        env = dict(os.environ, PYTHONUNBUFFERED="1", TEAMHOI_REDIS_URL=redis.url, TEAMHOI_KEY_PREFIX="restart",
+                   TEAMHOI_LEARNER_ADDRESS=f"127.0.0.1:{port}", TEAMHOI_LEARNER_METRICS_PORT=str(metrics_port),
+                   TEAMHOI_METRICS_HOST="127.0.0.1", TEAMHOI_AUTH_TOKEN="restart-token", TEAMHOI_NUM_ACTORS="1")
+        cmd = [sys.executable, "-m", "services.learner", "--preset", "smoke", "--output", str(run_dir),
+               *[a for o in TINY + ["envs.team_sizes=[1,2]", "iterations=10"] for a in ("--set", o)]]
+        for attempt in range(2):
+            p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            try:
+                remote = RemoteService("learner", f"127.0.0.1:{port}", 1 << 24, 5.0, "restart-token").wait_ready(120)
+                assert remote.version == 3 and remote.counters.updates == 3 and remote.counters.samples == 123
+                assert store.latest_version() == 3 and store.versions() == [3]  # rewound, nothing pruned served
+                text = scrape(metrics_port)
+                assert metric(text, "teamhoi_learner_samples_total") == 123
+                assert metric(text, 'teamhoi_learner_chunks_total{outcome="accepted"}') == 6
+                remote.stop()
+            finally:
+                p.send_signal(signal.SIGKILL)
+                out = p.communicate(timeout=60)[0]
+            assert "resuming from" in out and "ckpt_00000003.pt" in out, out[-2000:]
+            assert "version 3 (resumed at update 3)" in out, out[-2000:]
+            if attempt == 0:  # the dead process's versions are back in Redis for the second start
+                store.publish_bytes(4, b"old", fmt="safetensors")
+        store.close()
+        redis_lib.Redis.from_url(redis.url).close()
+
+
+def test_crash_loop_ends_with_a_clear_error(tmp_path):
+    """A service process that keeps dying is restarted service_max_restarts times, then
+    ServiceCrashLoop names it, its exit code and its log."""
+    from services.common.supervisor import ServiceCrashLoop, SupervisedService
+
+    svc = SupervisedService("learner", f"127.0.0.1:{free_port()}", free_port(),
+                            [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"], dict(os.environ),
+                            tmp_path / "logs" / "learner.log", max_restarts=2, start_timeout_s=30)
+    svc.start()
+    restarts = 0
+    with pytest.raises(ServiceCrashLoop, match=r"learner died 3 times .*service_max_restarts 2.*exit code 3"):
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            restarts += svc.poll()
+            time.sleep(0.05)
+    assert restarts == 2 and svc.incarnation == 2
+    assert svc.log_path.read_text().count("boom") == 3
