@@ -264,7 +264,8 @@ class RolloutWorker:
             if exc.code() == grpc.StatusCode.FAILED_PRECONDITION:
                 # Deregistered after missing a batch deadline, or the service was restarted
                 # (forgot its registrations, maybe resumed an older checkpoint): register
-                # again; this chunk is dropped (its round is gone) and counted.
+                # again, then send this chunk once more unless the learner went back (a
+                # restarted service still needs it; a round that is gone answers STALE).
                 log.warning("%s: %s; registering again", service, exc.details())
                 self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
                 served = self._register()
@@ -274,10 +275,17 @@ class RolloutWorker:
                     self.next_round = served
                     self._have_policy = False
                     self._rewound = True
-                else:
-                    self.next_round = max(self.next_round, served)
-                return
-            raise
+                    return
+                self.next_round = max(self.next_round, served)
+                try:
+                    reply = self._call(method, msg, self.settings.submit_deadline_s, service)
+                except grpc.RpcError as again:
+                    if again.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                        raise
+                    self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
+                    return
+            else:
+                raise
         outcome = service_pb2.SubmitOutcome.Name(reply.outcome).removeprefix("SUBMIT_").lower()
         self.metrics.chunks_sent.labels(self.actor_id, service, outcome).inc()
         self.metrics.sent_bytes.labels(self.actor_id, service).inc(size)

@@ -89,6 +89,8 @@ class _Capture:
         if isinstance(v, (np.ndarray, torch.Tensor)):
             if isinstance(v, np.ndarray) and v.dtype == object:
                 raise PlainStateError("an object-dtype numpy array cannot be stored as plain data")
+            if isinstance(v, np.ndarray) and v.size == 0:  # numpy pickles empty data as a bytes() call
+                return {_TAG: "np_empty", "dtype": v.dtype.str, "shape": list(v.shape)}
             return v.copy() if isinstance(v, np.ndarray) else v.detach().clone()
         if isinstance(v, np.dtype):
             return {_TAG: "dtype", "name": v.str}
@@ -154,6 +156,8 @@ class _Restore:
             return p["value"][()]
         if kind == "dtype":
             return np.dtype(p["name"])
+        if kind == "np_empty":
+            return np.empty(tuple(p["shape"]), dtype=np.dtype(p["dtype"]))
         if kind == "fresh":
             if fresh is None:
                 raise PlainStateError("a model / class / function is taken from the freshly built object, which "
