@@ -116,7 +116,7 @@ class _Capture:
             spec = mj.mjtState.mjSTATE_INTEGRATION
             state = np.empty(mj.mj_stateSize(v.model, spec))
             mj.mj_getState(v.model, v, state, spec)
-            return {_TAG: "mjdata", "id": idx, "arrays": {k: a.copy() for k, a in _mjdata_arrays(v).items()},
+            return {_TAG: "mjdata", "id": idx, "arrays": {k: a.copy() for k, a in _mjdata_arrays(v).items() if a.size},
                     "state": state, "time": float(v.time)}
         cls = type(v)
         if not cls.__module__.startswith("teamhoi."):
