@@ -220,6 +220,12 @@ class ServiceRun:
         elif latest_checkpoint(self.run_dir / "learner") is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
+        # For `teamhoi status --run DIR` of this local run: the token, readable by its owner only.
+        token_path = self.run_dir / ".auth_token"
+        fd = os.open(token_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(self.settings.auth_token or "")
+        os.chmod(token_path, 0o600)
         self._reset_redis_state()
         self.supervisor = ServiceSupervisor(self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds,
                                             on_change=self._services_changed)

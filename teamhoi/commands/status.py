@@ -1,4 +1,9 @@
-"""`teamhoi status --learner HOST:PORT [--discriminator HOST:PORT]`: a running run's state.
+"""`teamhoi status --learner HOST:PORT [--discriminator HOST:PORT]` or `teamhoi status --run DIR`:
+a running run's state.
+
+`--run DIR` takes the addresses from the run folder's `services.json` (kept current by the
+launcher: a restarted service's new pid and incarnation) and, for a local run, the token from
+`DIR/.auth_token` (owner-only) when $TEAMHOI_AUTH_TOKEN is not set.
 
 Asks each service's Status RPC twice, `--interval` seconds apart, and prints its health,
 versions, update count, registered actors and their env groups, chunk counters, the
@@ -16,7 +21,9 @@ import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--learner", required=True, metavar="HOST:PORT",
+    parser.add_argument("--run", default=None, metavar="DIR",
+                        help="a run folder: addresses from its services.json (instead of --learner/--discriminator)")
+    parser.add_argument("--learner", default=None, metavar="HOST:PORT",
                         help="the learner's gRPC address (compose: learner:50051 from inside the compose network)")
     parser.add_argument("--discriminator", default=None, metavar="HOST:PORT",
                         help="also the discriminator's (compose: discriminator:50052)")
@@ -33,7 +40,7 @@ def _address(text: str, flag: str) -> str:
     return text
 
 
-def _ask(name: str, address: str, timeout_s: float):
+def _ask(name: str, address: str, timeout_s: float, token: str | None = None):
 
     from services.common.proto import service_pb2, service_pb2_grpc
 
@@ -41,7 +48,7 @@ def _ask(name: str, address: str, timeout_s: float):
 
     # The services refuse calls without the run's shared token (docs/reliability.md): the same
     # $TEAMHOI_AUTH_TOKEN / $TEAMHOI_AUTH_TOKEN_FILE (and TLS files) the services were given.
-    with client_channel(address, options=[], token=token_from_env(), tls=TlsFiles.from_env()) as channel:
+    with client_channel(address, options=[], token=token or token_from_env(), tls=TlsFiles.from_env()) as channel:
         stub = (service_pb2_grpc.LearnerStub if name == "learner" else service_pb2_grpc.DiscriminatorStub)(channel)
         return stub.Status(service_pb2.StatusRequest(history_from=-1), timeout=timeout_s)
 
@@ -72,16 +79,45 @@ def describe(name: str, address: str, first, second, dt: float, max_stats: int) 
     return lines
 
 
+def from_run_folder(run_dir: str) -> tuple[list[tuple[str, str]], str | None]:
+    """(service, address) of a run folder's services.json, and its local token (or None)."""
+    import os
+    from pathlib import Path
+
+    path = Path(run_dir) / "services.json"
+    if not path.is_file():
+        raise SystemExit(f"teamhoi status: --run {run_dir}: no services.json (not a distributed run folder, or it "
+                         "has not started yet)")
+    where = json.loads(path.read_text())
+    targets = []
+    for name in ("learner", "discriminator"):
+        entry = where.get(name)
+        if entry:
+            print(f"{name}: pid {entry.get('pid')}, incarnation {entry.get('incarnation')}, {entry['address']}")
+            targets.append((name, entry["address"]))
+    token_file = Path(run_dir) / ".auth_token"
+    token = None
+    if not os.environ.get("TEAMHOI_AUTH_TOKEN") and token_file.is_file():
+        token = token_file.read_text().strip()
+    return targets, token
+
+
 def run(args: argparse.Namespace) -> int:
-    targets = [("learner", _address(args.learner, "--learner"))]
-    if args.discriminator:
-        targets.append(("discriminator", _address(args.discriminator, "--discriminator")))
+    token = None
+    if args.run:
+        targets, token = from_run_folder(args.run)
+    else:
+        if not args.learner:
+            raise SystemExit("teamhoi status: give --learner HOST:PORT or --run DIR")
+        targets = [("learner", _address(args.learner, "--learner"))]
+        if args.discriminator:
+            targets.append(("discriminator", _address(args.discriminator, "--discriminator")))
     code = 0
     firsts = {}
     t0 = time.monotonic()
     for name, address in targets:
         try:
-            firsts[name] = _ask(name, address, args.timeout)
+            firsts[name] = _ask(name, address, args.timeout, token)
         except Exception as exc:  # grpc.RpcError: unreachable, deadline
             print(f"{name} {address}: unreachable ({getattr(exc, 'code', lambda: type(exc).__name__)()})")
             code = 1
@@ -91,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
         if name not in firsts:
             continue
         try:
-            second = _ask(name, address, args.timeout)
+            second = _ask(name, address, args.timeout, token)
         except Exception as exc:
             print(f"{name} {address}: unreachable ({getattr(exc, 'code', lambda: type(exc).__name__)()})")
             code = 1

@@ -8,7 +8,8 @@ numbers, strings, numpy arrays and tensors (what weights_only loading accepts), 
 `restore(plain, fresh)` writes it back onto a freshly built object of the same
 configuration (`Sampler(cfg, ...)`):
 
-- numpy arrays, tensors, numbers, strings, None: as they are (numpy scalars keep their dtype);
+- numpy arrays, tensors, numbers, strings, None: as they are (numpy scalars keep their dtype,
+  empty arrays are stored by dtype and shape);
 - lists, tuples, dicts (any keys): element by element;
 - `numpy.random.Generator`: its bit generator's state (a dict of integers);
 - `mujoco.MjData`: every fixed-size array field plus `mj_getState(mjSTATE_INTEGRATION)`,
@@ -86,12 +87,6 @@ class _Capture:
             return v
         if isinstance(v, np.generic):
             return {_TAG: "np_scalar", "value": np.array(v)}
-        if isinstance(v, (np.ndarray, torch.Tensor)):
-            if isinstance(v, np.ndarray) and v.dtype == object:
-                raise PlainStateError("an object-dtype numpy array cannot be stored as plain data")
-            if isinstance(v, np.ndarray) and v.size == 0:  # numpy pickles empty data as a bytes() call
-                return {_TAG: "np_empty", "dtype": v.dtype.str, "shape": list(v.shape)}
-            return v.copy() if isinstance(v, np.ndarray) else v.detach().clone()
         if isinstance(v, np.dtype):
             return {_TAG: "dtype", "name": v.str}
         if isinstance(v, (type, types.FunctionType, types.BuiltinFunctionType, types.MethodType, types.ModuleType)) \
@@ -103,6 +98,12 @@ class _Capture:
         idx = len(self.memo)
         self.memo[id(v)] = idx
         self.keep.append(v)
+        if isinstance(v, (np.ndarray, torch.Tensor)):
+            if isinstance(v, np.ndarray) and v.dtype == object:
+                raise PlainStateError("an object-dtype numpy array cannot be stored as plain data")
+            if isinstance(v, np.ndarray) and v.size == 0:  # numpy pickles empty data as a bytes() call
+                return {_TAG: "np_empty", "id": idx, "dtype": v.dtype.str, "shape": list(v.shape)}
+            return {_TAG: "array", "id": idx, "value": v.copy() if isinstance(v, np.ndarray) else v.detach().clone()}
         if isinstance(v, list):
             return {_TAG: "list", "id": idx, "items": [self.encode(x) for x in v]}
         if isinstance(v, tuple):
@@ -157,7 +158,11 @@ class _Restore:
         if kind == "dtype":
             return np.dtype(p["name"])
         if kind == "np_empty":
-            return np.empty(tuple(p["shape"]), dtype=np.dtype(p["dtype"]))
+            self.objects[p["id"]] = out_e = np.empty(tuple(p["shape"]), dtype=np.dtype(p["dtype"]))
+            return out_e
+        if kind == "array":
+            self.objects[p["id"]] = p["value"]
+            return p["value"]
         if kind == "fresh":
             if fresh is None:
                 raise PlainStateError("a model / class / function is taken from the freshly built object, which "

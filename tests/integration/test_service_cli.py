@@ -47,7 +47,11 @@ def test_train_local_smoke_exits_zero_and_resumes(tmp_path):
     assert set(jobs) == {"teamhoi-learner", "teamhoi-discriminator", "teamhoi-actor"} and len(jobs["teamhoi-actor"]) == 2
     # services.json (docs/reliability.md): where each part lives; secrets never written or printed.
     where = json.loads((tmp_path / "run" / "services.json").read_text())
-    assert where["learner"]["address"].startswith("127.0.0.1:") and where["learner"]["pid"] == p.pid
+    # the services are their own processes (the supervisor's children), incarnation 0: none died
+    assert where["learner"]["address"].startswith("127.0.0.1:") and where["learner"]["pid"] not in (None, p.pid)
+    assert where["learner"]["incarnation"] == 0 and where["discriminator"]["incarnation"] == 0
+    assert where["discriminator"]["pid"] not in (None, p.pid, where["learner"]["pid"])
+    assert oct((tmp_path / "run" / ".auth_token").stat().st_mode & 0o777) == "0o600"
     assert where["discriminator"]["metrics_port"] > 0 and where["redis"]["password_required"] is True
     assert where["redis"]["url"].startswith("redis://:***@127.0.0.1:") and "redis=redis://:***@127.0.0.1:" in out
     # --resume continues from the final checkpoints of both services.
