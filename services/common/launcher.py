@@ -230,11 +230,10 @@ class ServiceRun:
         self.supervisor = ServiceSupervisor(self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds,
                                             on_change=self._services_changed)
         s = self.settings
-        remotes = {}
-        for kind in kinds:  # in turn: a resumed discriminator takes the learner's published round
-            svc = self.supervisor.start(kind)
-            remotes[kind] = RemoteService(kind, svc.address, s.max_message_bytes, s.control_deadline_s, s.auth_token,
-                                          s.tls, down_timeout_s=s.service_down_timeout_s).wait_ready()
+        self.supervisor.start(in_turn=self.resume)  # resumed: the discriminator reads the learner's round
+        remotes = {kind: RemoteService(kind, svc.address, s.max_message_bytes, s.control_deadline_s, s.auth_token,
+                                       s.tls, down_timeout_s=s.service_down_timeout_s).wait_ready()
+                   for kind, svc in self.supervisor.services.items()}
         self.learner, self.disc = remotes["learner"], remotes.get("discriminator")
         self.start_updates = int(self.learner.counters.updates)
         self.start_samples = int(self.learner.counters.samples)

@@ -211,13 +211,15 @@ class ServiceSupervisor:
                 run_dir / "logs" / f"{kind}.log", settings.service_max_restarts, settings.service_start_timeout_s,
                 tls=settings.tls)
 
-    def start(self, kind: str) -> SupervisedService:
-        svc = self.services[kind]
-        svc.start()
-        svc.wait_healthy()
-        if self.on_change is not None:
-            self.on_change()
-        return svc
+    def start(self, in_turn: bool) -> None:
+        """Start every service and wait until each answers; `in_turn`: one after the other
+        (a resumed discriminator reads the round the resumed learner published)."""
+        for svc in self.services.values():
+            svc.start()
+            if in_turn:
+                svc.wait_healthy()
+        for svc in self.services.values():
+            svc.wait_healthy()
 
     def poll(self, finished: bool = False) -> None:
         changed = False
