@@ -366,7 +366,12 @@ class ServiceRun:
             self.actors.append(cls.remote(cfg_dict, i, f"actor-{i}", sizes, self.settings, learner_addr, disc_addr))
 
     def service_targets(self) -> list[dict]:
-        """file_sd groups of the learner's and the discriminator's metrics endpoints."""
+        """file_sd groups of the learner's and the discriminator's metrics endpoints (for
+        supervised services: their services.json entries, so both always agree)."""
+        if self.supervisor is not None:
+            doc = self.services_doc()
+            return [{"targets": [f"{doc[k]['address'].rpartition(':')[0]}:{doc[k]['metrics_port']}"],
+                     "labels": {"job": f"teamhoi-{k}"}} for k in ("learner", "discriminator") if doc.get(k)]
         groups = []
         for svc in (self.learner, self.disc):
             if svc is not None and svc.metrics_server is not None and svc.metrics_server.port:
@@ -379,9 +384,17 @@ class ServiceRun:
 
     def write_services_json(self, path: Path) -> Path:
         """`<run>/services.json`: where each part of this run lives (tools, Prometheus and tests
-        read it; docs/reliability.md). pid is null for a process not on this host; the Redis
-        URL is written without its password."""
+        read it; docs/reliability.md), written atomically."""
         import json
+
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.services_doc(), indent=1))
+        tmp.replace(path)  # atomic, like the Prometheus targets; rewritten after every service restart
+        return path
+
+    def services_doc(self) -> dict:
+        """services.json's content: pid is null for a process not on this host; the Redis URL
+        is written without its password."""
         from urllib.parse import urlsplit
 
         def entry(svc):
@@ -400,10 +413,7 @@ class ServiceRun:
                "redis": {"pid": self.redis.proc.pid if self.redis is not None and self.redis.proc else None,
                          "url": _without_password(self.settings.redis_url),
                          "password_required": bool(urlsplit(self.settings.redis_url or "").password)}}
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(doc, indent=1))
-        tmp.replace(path)  # atomic, like the Prometheus targets; rewritten after every service restart
-        return path
+        return doc
 
     # ------------------------------------------------------------------ run
     def run_until(self, iterations: int, on_iteration: Callable[[IterationRecord], None] | None = None,

@@ -160,8 +160,8 @@ def assemble_scene_spec(team_size: int, table: str | TableSpec, agent_spec: Call
 
 
 # The humanoid asset's index layout stays in this module although it serves only
-# teamhoi.sim.humanoid: checkpoints pickle the environments whole (teamhoi.rl.rollout), and
-# those written before the AgentBody interface name this class here.
+# teamhoi.sim.humanoid: checkpoints name the environments' classes (teamhoi.rl.plain_state),
+# and those written before the AgentBody interface name this class here.
 @dataclass(frozen=True)
 class HumanoidLayout:
     """Index arrays into a compiled humanoid scene, agents in index order.

@@ -226,8 +226,9 @@ class EnvStep:
     final_obs: AgentObs | None = None
 
 
-# Checkpoints pickle the environments whole (teamhoi.rl.rollout); those written before the
-# AgentBody interface hold env._kin under this name.
+# Checkpoints name the environments' classes (teamhoi.rl.plain_state); older ones (pickled,
+# refused by --resume but read by tools) written before the AgentBody interface hold env._kin
+# under this name.
 _Kinematics = AgentKinematics
 
 

@@ -16,8 +16,11 @@ ignored by `latest_checkpoint` and removed by the next save.
 
 Loading uses `torch.load(weights_only=True)` with the few non-tensor globals a training
 checkpoint holds allow-listed (`safe_globals()`: numpy arrays and dtypes of the RNG states
-and buffers, the pipelined trainer's pending batch dataclasses). The sampler's environments travel inside it as bytes (`Sampler.state_dict`) that
-only `--resume` of a run unpickles; `--init-from` and `teamhoi eval` never do.
+and buffers, the pipelined trainer's pending batch dataclasses). Nothing is unpickled: the
+sampler's environments travel inside it as plain data (`teamhoi.rl.plain_state`: arrays,
+numbers, RNG states, MuJoCo integration state) that `--resume` writes back onto freshly
+built environments. Checkpoints written before that held the environments pickled (bytes):
+their weights still load (`--init-from`, `teamhoi eval`), `--resume` refuses them.
 
 With every checkpoint the deployable policy is written too (`teamhoi.train.policy_export`):
 `policy.safetensors` (actor + observation normaliser + log-std) and `policy.json`.
