@@ -78,6 +78,14 @@ def test_ctrl_c_stops_everything(tmp_path):
                 break
             assert time.monotonic() < deadline, "no iteration within 180 s"
         assert redis_port is not None and _port_open(redis_port)
+        # `teamhoi status --run DIR`: addresses from services.json, the local run's token file
+        env = {k: v for k, v in os.environ.items() if not k.startswith("TEAMHOI_AUTH_TOKEN")}
+        status = subprocess.run([sys.executable, "-m", "teamhoi.cli", "status", "--run", str(tmp_path / "run"),
+                                 "--interval", "0.5"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+        assert status.returncode == 0, status.stdout + status.stderr
+        assert re.search(r"^learner: pid \d+, incarnation 0, 127\.0\.0\.1:\d+$", status.stdout, re.M), status.stdout
+        assert re.search(r"^learner 127\.0\.0\.1:\d+: healthy", status.stdout, re.M), status.stdout
+        assert re.search(r"^discriminator 127\.0\.0\.1:\d+: healthy", status.stdout, re.M), status.stdout
         os.killpg(p.pid, signal.SIGINT)
         rest, _ = p.communicate(timeout=90)
     finally:
