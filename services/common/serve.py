@@ -129,8 +129,9 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     svc.start()
-    print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}"
-          f"{' (resumed at update %d)' % svc.counters.updates if resumed is not None else ''}, device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
+    resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
+    print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
+          f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
           f"{fixed_actors if fixed_actors is not None else 'from the launcher'}", flush=True)
     try:
         return _serve_until_done(kind, svc, cfg, state, stop, fixed_actors is None)
