@@ -190,7 +190,7 @@ class RolloutWorker:
         while True:
             self._redis_retry("policy", lambda: self.policy_store.wait_for_version(
                 min_version, self.settings.weight_wait_timeout_s, poll_s=self.settings.weight_poll_s,
-                should_stop=self._stop.is_set))
+                should_stop=lambda: self._stop.is_set() or self._learner_went_back()))
             if self.policy_store.last_wait_polled:
                 self.metrics.weight_poll_fallbacks.inc()
             try:
@@ -203,6 +203,19 @@ class RolloutWorker:
         self.metrics.wait_seconds.observe(time.perf_counter() - t0)
         self.metrics.weight_fetches.labels(self.actor_id, "policy").inc()
         self.metrics.policy_version.set(header.version)
+
+    def _learner_went_back(self) -> bool:
+        """Redis' newest policy is older than ours: the learner restarted from an older
+        checkpoint (it published with rewind) and will never publish the version awaited."""
+        latest = self.policy_store.latest_version()
+        return latest is not None and latest < self.sampler.policy_version
+
+    def _follow_learner_back(self) -> None:
+        served = self._register()
+        log.warning("learner serves v%d, older than this actor's v%d (restarted from a checkpoint); collecting "
+                    "with v%d", served, self.sampler.policy_version, served)
+        self.next_round = served
+        self._have_policy = False
 
     def _sync_discriminators(self) -> None:
         """Take the newest discriminator weights without waiting; keep the ones in use when
@@ -301,7 +314,10 @@ class RolloutWorker:
             try:
                 self._sync_policy(max(k - self.max_policy_lag, 0))
             except InterruptedError:
-                break
+                if self._stop.is_set():
+                    break
+                self._follow_learner_back()  # waiting for a version the restarted learner will not make
+                continue
             self._sync_discriminators()
             t0 = time.perf_counter()
             result = self.sampler.collect()
