@@ -23,6 +23,11 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
         ("grpc.max_receive_message_length", int(max_message_bytes)),
         ("grpc.keepalive_time_ms", 30_000),
         ("grpc.keepalive_timeout_ms", 10_000),
+        # A restarted service (supervisor, compose) is back within seconds: reconnect at most
+        # 1 s apart, not gRPC's default back-off of up to 120 s (docs/reliability.md).
+        ("grpc.initial_reconnect_backoff_ms", 200),
+        ("grpc.min_reconnect_backoff_ms", 200),
+        ("grpc.max_reconnect_backoff_ms", 1000),
     ]
 
 

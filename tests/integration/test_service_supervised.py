@@ -65,8 +65,8 @@ def ray_session():
 
 
 def test_learner_then_discriminator_sigkilled_mid_run(ray_session, tmp_path):
-    """SIGKILL of the learner process after update 3, then of the discriminator's after update
-    5 (checkpoints every 2 updates): each is restarted from its newest checkpoint, the run
+    """SIGKILL of the learner process after update 3, then of the discriminator's once the
+    restarted learner is at update 4 (checkpoints every 2 updates): each is restarted from its newest checkpoint, the run
     reaches its last iteration, at most one checkpoint interval is redone, and the sample
     counts of Status, Prometheus and the update history agree."""
     from services.common.launcher import ServiceRun
@@ -80,7 +80,7 @@ def test_learner_then_discriminator_sigkilled_mid_run(ray_session, tmp_path):
 
         def kill(r):
             updates = r.learner.counters.updates
-            for kind, at in (("learner", 3), ("discriminator", 5)):
+            for kind, at in (("learner", 3), ("discriminator", 4)):
                 if kind not in killed and updates >= at and (kind == "learner" or "learner" in killed):
                     if kind == "discriminator" and r.supervisor.services["learner"].incarnation < 1:
                         return
