@@ -190,7 +190,7 @@ class RolloutWorker:
         while True:
             self._redis_retry("policy", lambda: self.policy_store.wait_for_version(
                 min_version, self.settings.weight_wait_timeout_s, poll_s=self.settings.weight_poll_s,
-                should_stop=self._stop.is_set))
+                should_stop=lambda: self._stop.is_set() or self._learner_went_back()))
             if self.policy_store.last_wait_polled:
                 self.metrics.weight_poll_fallbacks.inc()
             try:
@@ -203,6 +203,19 @@ class RolloutWorker:
         self.metrics.wait_seconds.observe(time.perf_counter() - t0)
         self.metrics.weight_fetches.labels(self.actor_id, "policy").inc()
         self.metrics.policy_version.set(header.version)
+
+    def _learner_went_back(self) -> bool:
+        """Redis' newest policy is older than ours: the learner restarted from an older
+        checkpoint (it published with rewind) and will never publish the version awaited."""
+        latest = self.policy_store.latest_version()
+        return latest is not None and latest < self.sampler.policy_version
+
+    def _follow_learner_back(self) -> None:
+        served = self._register()
+        log.warning("learner serves v%d, older than this actor's v%d (restarted from a checkpoint); collecting "
+                    "with v%d", served, self.sampler.policy_version, served)
+        self.next_round = served
+        self._have_policy = False
 
     def _sync_discriminators(self) -> None:
         """Take the newest discriminator weights without waiting; keep the ones in use when
@@ -269,7 +282,8 @@ class RolloutWorker:
             if exc.code() == grpc.StatusCode.FAILED_PRECONDITION:
                 # Deregistered after missing a batch deadline, or the service was restarted
                 # (forgot its registrations, maybe resumed an older checkpoint): register
-                # again; this chunk is dropped (its round is gone) and counted.
+                # again, then send this chunk once more unless the learner went back (a
+                # restarted service still needs it; a round that is gone answers STALE).
                 log.warning("%s: %s; registering again", service, exc.details())
                 self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
                 served = self._register()
@@ -279,10 +293,17 @@ class RolloutWorker:
                     self.next_round = served
                     self._have_policy = False
                     self._rewound = True
-                else:
-                    self.next_round = max(self.next_round, served)
-                return
-            raise
+                    return
+                self.next_round = max(self.next_round, served)
+                try:
+                    reply = self._call(method, msg, self.settings.submit_deadline_s, service)
+                except grpc.RpcError as again:
+                    if again.code() != grpc.StatusCode.FAILED_PRECONDITION:
+                        raise
+                    self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
+                    return
+            else:
+                raise
         outcome = service_pb2.SubmitOutcome.Name(reply.outcome).removeprefix("SUBMIT_").lower()
         self.metrics.chunks_sent.labels(self.actor_id, service, outcome).inc()
         self.metrics.sent_bytes.labels(self.actor_id, service).inc(size)
@@ -298,7 +319,10 @@ class RolloutWorker:
             try:
                 self._sync_policy(max(k - self.max_policy_lag, 0))
             except InterruptedError:
-                break
+                if self._stop.is_set():
+                    break
+                self._follow_learner_back()  # waiting for a version the restarted learner will not make
+                continue
             self._sync_discriminators()
             t0 = time.perf_counter()
             result = self.sampler.collect()
