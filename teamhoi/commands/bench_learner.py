@@ -10,7 +10,10 @@ log-probabilities produced by the policy itself so the probability ratios are re
 
     learner samples/s = samples / (PPO update seconds + discriminator update seconds)
 
-Medians over `--repeats` timed updates after a small warm-up update. On a CPU the
+Medians over `--repeats` timed updates after a small warm-up update. Then (unless
+`--no-peak`) one more, untimed update counts the FLOPs and the machine's fp32 matmul peak is
+measured on the learner's GEMM shapes at the same thread count (`teamhoi.commands.bench_flops`);
+the table's `fraction` is the timed update's achieved FLOP/s over that peak. On a CPU the
 paper-sized networks cost about 3 M multiply-adds per agent sample and network (the
 feed-forward layers of the backbone dominate), so the default batch is kept small. Last line:
 `learner samples/s: X (device)` for the last device measured (CUDA when present).
@@ -24,10 +27,16 @@ import time
 
 import numpy as np
 
+AUTOCASTS = ("none", "bf16")  # teamhoi.rl.ppo.AUTOCASTS (not imported here: the CLI parses without torch)
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--devices", default="auto",
+    parser.add_argument("--devices", "--device", dest="devices", default="auto",
                         help="comma list of torch devices, or 'auto' = cpu plus cuda when available")
+    parser.add_argument("--autocast", choices=AUTOCASTS, default="none",
+                        help="mixed precision of the learners' forward passes (PPOConfig / DiscriminatorConfig.autocast)")
+    parser.add_argument("--no-peak", dest="peak", action="store_false",
+                        help="skip the FLOP count and the matmul-peak measurement (saves one update and ~10 s)")
     parser.add_argument("--team-sizes", default="2,3,4", help="team sizes of the env groups (one group each)")
     parser.add_argument("--envs-per-group", type=int, default=8,
                         help="environments per group (default 8: 2304 samples with team sizes 2,3,4)")
@@ -84,6 +93,14 @@ def synthetic_chunks(model, team_sizes, E: int, T: int, rng: np.random.Generator
     return chunks
 
 
+def on_policy(chunks, version: int):
+    """The chunks as collected by policy `version`: an on-policy update (spec 8's loss, no
+    proximal re-evaluation of stale samples)."""
+    from dataclasses import replace
+
+    return [replace(c, policy_version=version) for c in chunks]
+
+
 def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -> dict[str, float]:
     import torch
 
@@ -94,24 +111,26 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
     torch.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
-    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed))
+    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
+                                    autocast=args.autocast))
 
     def demo(count, r):
         return r.standard_normal((count, 625), dtype=np.float32)
 
     disc = DiscriminatorLearner(
         DiscriminatorConfig(minibatch_size=args.minibatch, epochs=args.epochs, demo_buffer_size=args.demo_buffer,
-                            device=device, seed=args.seed),
+                            device=device, seed=args.seed, autocast=args.autocast),
         demo, demo,
     )
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon, rng, ppo.device)
     samples = sum(c.num_agent_steps for c in chunks)
     # Warm-up (kernels, allocator, CUDA context) on a small batch, not timed.
     warm = synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device)
-    ppo.update(warm)
+    ppo.update(on_policy(warm, ppo.policy_version))
     disc.update_from_chunks(warm)
     t_ppo, t_disc = [], []
     for _ in range(args.repeats):
+        chunks = on_policy(chunks, ppo.policy_version)
         t0 = time.perf_counter()
         ppo.update(chunks)  # synchronises CUDA before returning
         t1 = time.perf_counter()
@@ -120,8 +139,24 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
         t_ppo.append(t1 - t0)
         t_disc.append(t2 - t1)
     mp, md = statistics.median(t_ppo), statistics.median(t_disc)
-    return dict(samples=samples, ppo_s=mp, disc_s=md, ppo_sps=samples / mp, disc_sps=samples / md,
-                learner_sps=samples / (mp + md))
+    result = dict(samples=samples, ppo_s=mp, disc_s=md, ppo_sps=samples / mp, disc_sps=samples / md,
+                  learner_sps=samples / (mp + md))
+    if args.peak:
+        result.update(efficiency_of(ppo, disc, on_policy(chunks, ppo.policy_version), mp + md, min(args.minibatch, samples), args.autocast))
+    return result
+
+
+def efficiency_of(ppo, disc, chunks, seconds: float, minibatch: int, autocast: str) -> dict[str, float]:
+    """FLOPs, achieved FLOP/s, the matmul peak and the fraction of it (`bench_flops`)."""
+    import torch
+
+    from teamhoi.commands.bench_flops import update_efficiency
+
+    eff = update_efficiency(ppo, disc, chunks, seconds, minibatch,
+                            peak_dtype=torch.bfloat16 if autocast == "bf16" else torch.float32)
+    best = eff.peak.best
+    return dict(gflop=eff.flops / 1e9, gflops=eff.flops_per_s / 1e9, peak_gflops=eff.peak.flops_per_s / 1e9,
+                peak_shape=f"{best.m}x{best.k}x{best.n}", fraction_of_peak=eff.fraction)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -134,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit(f"--team-sizes must be integers in 1..--max-team-size ({args.max_team_size}), got {args.team_sizes!r}")
     devices = _devices(args.devices)
     print(f"learner benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon {args.horizon}, "
-          f"minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, torch threads "
+          f"minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, autocast {args.autocast}, torch threads "
           f"{torch.get_num_threads()}, median of {args.repeats}")
     print(f"{'device':<8} {'samples':>8} {'ppo s':>8} {'disc s':>8} {'ppo sps':>9} {'disc sps':>9} {'learner sps':>12}")
     results = {}
@@ -143,6 +178,14 @@ def run(args: argparse.Namespace) -> int:
         results[dev] = r
         print(f"{dev:<8} {r['samples']:>8d} {r['ppo_s']:>8.2f} {r['disc_s']:>8.2f} {r['ppo_sps']:>9.0f} "
               f"{r['disc_sps']:>9.0f} {r['learner_sps']:>12.0f}", flush=True)
+    if args.peak:
+        print("FLOPs: matmul-class operators of one PPO + discriminator update, counted with torch.utils.flop_counter's formulas; "
+              "peak: best torch.mm rate on the learner's GEMM shapes (teamhoi.commands.bench_flops)")
+        print(f"{'device':<8} {'GFLOP':>8} {'GFLOP/s':>8} {'peak GFLOP/s':>13} {'peak shape':>16} {'fraction':>9}")
+        for dev, r in results.items():
+            print(f"{dev:<8} {r['gflop']:>8.1f} {r['gflops']:>8.1f} {r['peak_gflops']:>13.1f} {r['peak_shape']:>16} "
+                  f"{r['fraction_of_peak']:>9.3f}")
+        print(f"fraction of peak: {results[devices[-1]]['fraction_of_peak']:.3f} ({devices[-1]})")
     last = devices[-1]
     print(f"learner samples/s: {results[last]['learner_sps']:.0f} ({last})")
     return 0

@@ -58,7 +58,7 @@ from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-
     style_reward_from_logits,
 )
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.rl.ppo import clip_gradients, resolve_device, row_agent_indices
+from teamhoi.rl.ppo import AUTOCASTS, autocast_context, clip_gradients, resolve_device, row_agent_indices
 
 log = logging.getLogger(__name__)
 
@@ -94,6 +94,7 @@ class DiscriminatorConfig:
     ppo_minibatch_unit: str = "env_rows"
     logit_init_scale: float | None = None  # logit weights U(-s, s), bias 0 (the reference: 1); None = torch
     device: str = "cpu"
+    autocast: str = "none"  # none | bf16: mixed precision of the loss (teamhoi.rl.ppo.AUTOCASTS)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -103,6 +104,8 @@ class DiscriminatorConfig:
     def validate(self) -> None:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"DiscriminatorConfig.schedule must be one of {list(SCHEDULES)}, got {self.schedule!r}")
+        if self.autocast not in AUTOCASTS:
+            raise ValueError(f"DiscriminatorConfig.autocast must be one of {list(AUTOCASTS)}, got {self.autocast!r}")
         if self.ppo_minibatch_unit not in ("env_rows", "agent_samples"):
             raise ValueError("DiscriminatorConfig.ppo_minibatch_unit must be 'env_rows' or 'agent_samples', "
                              f"got {self.ppo_minibatch_unit!r}")
@@ -428,7 +431,8 @@ class DiscriminatorLearner:
         return acc["full"].means(), acc["masked"].means()
 
     def _step(self, disc, opt, agent: torch.Tensor, demo: torch.Tensor, acc: "_StepSums") -> None:
-        terms = discriminator_loss(disc, agent, demo, self.cfg)
+        with autocast_context(self.device, self.cfg.autocast):
+            terms = discriminator_loss(disc, agent, demo, self.cfg)
         opt.zero_grad(set_to_none=True)
         terms.total.backward()
         clip_gradients(disc.parameters(), self.cfg.max_grad_norm)

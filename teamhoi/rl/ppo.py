@@ -42,6 +42,16 @@ from teamhoi.rl.batch import RolloutChunk
 log = logging.getLogger(__name__)
 
 DEVICES = ("cpu", "cuda", "auto")
+# Mixed precision of the learners' forward passes and losses (torch.autocast; weights, Adam
+# state and gradients stay fp32): "none" = fp32 throughout, "bf16" = bfloat16 matmuls.
+AUTOCASTS = ("none", "bf16")
+
+
+def autocast_context(device: torch.device, autocast: str):
+    """The autocast context of a learner's forward pass and loss on `device`."""
+    if autocast not in AUTOCASTS:
+        raise ValueError(f"autocast must be one of {list(AUTOCASTS)}, got {autocast!r}")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast == "bf16")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -86,6 +96,7 @@ class PPOConfig:
     bounds_soft_limit: float = 1.0  # penalise action means outside [-1, 1]
     advantage_norm: str = "team_size"  # team_size | global | none
     device: str = "cpu"  # cpu | cuda | cuda:N | auto
+    autocast: str = "none"  # none | bf16 (AUTOCASTS)
     seed: int = 0  # minibatch shuffling
 
     def __post_init__(self) -> None:
@@ -102,6 +113,8 @@ class PPOConfig:
         for name in ("clip", "learning_rate", "adam_eps"):
             if not float(getattr(self, name)) > 0:
                 raise ValueError(f"PPOConfig.{name} must be > 0, got {getattr(self, name)}")
+        if self.autocast not in AUTOCASTS:
+            raise ValueError(f"PPOConfig.autocast must be one of {list(AUTOCASTS)}, got {self.autocast!r}")
         if self.minibatch_unit not in MINIBATCH_UNITS:
             raise ValueError(f"PPOConfig.minibatch_unit must be one of {list(MINIBATCH_UNITS)}, got {self.minibatch_unit!r}")
         if self.value_norm_update not in VALUE_NORM_UPDATES:
@@ -502,10 +515,11 @@ class PPOLearner:
             else:
                 splits = torch.tensor_split(torch.randperm(N, generator=self.generator).to(self.device), num_mb)
             for idx in splits:
-                logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
-                old = prox_log_probs[idx]
-                losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
-                                  None if weights is None else weights[idx], clip)
+                with autocast_context(self.device, cfg.autocast):
+                    logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
+                    old = prox_log_probs[idx]
+                    losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
+                                      None if weights is None else weights[idx], clip)
                 self.optimizer.zero_grad(set_to_none=True)
                 losses.total.backward()
                 grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
