@@ -249,9 +249,12 @@ class TransformerNet(nn.Module):
         )
         self.backbone = TeamBackbone(cfg.layer_kinds, cfg.token_dim, cfg.heads, cfg.ffn_dim, cfg.teammate_padding)
         self.head = mlp(cfg.token_dim, cfg.head_hidden, out_dim)
+        self.mask_padding = cfg.teammate_padding == "mask"
 
     def forward(self, proprio, object, goal, teammates, teammate_mask, goal_multiplier: float) -> torch.Tensor:
-        agent, tm = self.tokenizers(proprio, object, goal, teammates, goal_multiplier)
+        # "mask" mode: padded teammate slots are never attended, so they are not encoded either.
+        agent, tm = self.tokenizers(proprio, object, goal, teammates, goal_multiplier,
+                                    teammate_mask if self.mask_padding else None)
         x = self.backbone(agent, tm, teammate_mask, first_token_only=True)
         return self.head(x[:, 0])  # the action token (index 0)
 

@@ -32,7 +32,14 @@ TEAMMATE_PADDINGS: tuple[str, ...] = ("mask", "zero")
 
 
 class MultiHeadAttention(nn.Module):
-    """Scaled dot-product multi-head attention with separate q / k / v / out projections."""
+    """Scaled dot-product multi-head attention with q / k / v / out projections.
+
+    The projections are separate parameters (`q`, `k`, `v`, `out`: the checkpoint layout),
+    applied as ONE product per input: self-attention (kv is query) projects q, k and v with
+    their weights concatenated, cross-attention projects k and v together. One (rows, 64) x
+    (64, 192) product instead of three (64, 64) ones: fewer, wider GEMMs, one bias pass and
+    one bias gradient, the same values up to float rounding. The attention itself is
+    `torch.nn.functional.scaled_dot_product_attention` (a fused kernel)."""
 
     def __init__(self, dim: int, heads: int):
         super().__init__()
@@ -48,10 +55,20 @@ class MultiHeadAttention(nn.Module):
         B, L, _ = x.shape
         return x.view(B, L, self.heads, self.dim // self.heads).transpose(1, 2)
 
+    def _project(self, query: torch.Tensor, kv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if kv is query:
+            w = torch.cat([self.q.weight, self.k.weight, self.v.weight])
+            b = torch.cat([self.q.bias, self.k.bias, self.v.bias])
+            return F.linear(query, w, b).chunk(3, dim=-1)
+        w = torch.cat([self.k.weight, self.v.weight])
+        b = torch.cat([self.k.bias, self.v.bias])
+        k, v = F.linear(kv, w, b).chunk(2, dim=-1)
+        return self.q(query), k, v
+
     def forward(self, query: torch.Tensor, kv: torch.Tensor, key_valid: torch.Tensor | None = None) -> torch.Tensor:
         """query (B, Lq, D), kv (B, Lk, D), key_valid (B, Lk) bool (True = attend) or None.
         Every row of key_valid must have at least one True (the caller guarantees it)."""
-        q, k, v = self._split(self.q(query)), self._split(self.k(kv)), self._split(self.v(kv))
+        q, k, v = (self._split(t) for t in self._project(query, kv))
         mask = None if key_valid is None else key_valid[:, None, None, :]
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         B, H, L, Dh = y.shape
@@ -65,7 +82,7 @@ class AttentionBlock(nn.Module):
         super().__init__()
         self.attn = MultiHeadAttention(dim, heads)
         self.norm1 = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(), nn.Linear(ffn_dim, dim))
+        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(inplace=True), nn.Linear(ffn_dim, dim))
         self.norm2 = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, kv: torch.Tensor, key_valid: torch.Tensor | None = None) -> torch.Tensor:

@@ -27,7 +27,8 @@ TEAMMATE_DIM = 9  # spec 4: angle (1) + relative xy (2) + relative heading 6D (6
 
 def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool = False) -> nn.Sequential:
     """Linear layers in_dim -> hidden... -> out_dim with ReLU between them (and after the
-    last one when `final_activation`)."""
+    last one when `final_activation`). The ReLUs work in place on their Linear's output
+    (which nothing else reads): one activation tensor less per layer."""
     if in_dim <= 0 or out_dim <= 0:
         raise ValueError(f"mlp: in_dim and out_dim must be positive, got {in_dim}, {out_dim}")
     layers: list[nn.Module] = []
@@ -35,7 +36,7 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool
     for i in range(len(dims) - 1):
         layers.append(nn.Linear(dims[i], dims[i + 1]))
         if i < len(dims) - 2 or final_activation:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))
     return nn.Sequential(*layers)
 
 
@@ -45,6 +46,8 @@ class Tokenizers(nn.Module):
     forward(proprio (B, P), object (B, 201), goal (B, 3), teammates (B, M, 9)) ->
     (agent_tokens (B, 4, 64) ordered [action, self, object, goal], teammate_tokens (B, M, 64)).
     `use_teammates=False` (CooHOI*, spec 11) builds no teammate encoder and returns None.
+    With `teammate_mask` (B, M) bool ("mask" padding, spec 7: padded tokens are never
+    attended) only the real teammates are encoded; padded slots get zero tokens.
     """
 
     def __init__(
@@ -79,6 +82,7 @@ class Tokenizers(nn.Module):
         goal: torch.Tensor,
         teammates: torch.Tensor | None,
         goal_multiplier: float = 1.0,
+        teammate_mask: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         B = proprio.shape[0]
         action = self.action_token.expand(B, -1)
@@ -86,4 +90,8 @@ class Tokenizers(nn.Module):
         agent = torch.stack([action, self.self_mlp(proprio), self.object_mlp(object), goal_tok], dim=1)
         if self.teammate_mlp is None or teammates is None:
             return agent, None
-        return agent, self.teammate_mlp(teammates)
+        if teammate_mask is None:
+            return agent, self.teammate_mlp(teammates)
+        tokens = agent.new_zeros(*teammates.shape[:2], self.token_dim)
+        tokens[teammate_mask] = self.teammate_mlp(teammates[teammate_mask])
+        return agent, tokens
