@@ -176,9 +176,12 @@ def test_policy_lag_one_trains_with_bounded_lag(ray_session, redis_url, tmp_path
 
 
 def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path):
+    """TEAMHOI_TEST_DEVICE (default cpu): the learners' device in both runs
+    (scripts/device-check.sh runs this test on cuda)."""
     from teamhoi.train.single_process import SingleProcessTrainer
 
-    cfg = tiny_cfg(tmp_path / "svc", [1, 2], iterations=1, seed=3)
+    device = os.environ.get("TEAMHOI_TEST_DEVICE", "cpu")
+    cfg = tiny_cfg(tmp_path / "svc", [1, 2], iterations=1, seed=3, device=device)
     run = service_run(cfg, redis_url, [[1, 2]], "equiv")
     try:
         run.start()
@@ -187,7 +190,8 @@ def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path
         run.stop()
     service = run.records[0].metrics  # the launcher's record: learner stats + the actor's rollout metrics
 
-    trainer = SingleProcessTrainer(tiny_cfg(tmp_path / "sp", [1, 2], iterations=1, seed=3))
+    trainer = SingleProcessTrainer(tiny_cfg(tmp_path / "sp", [1, 2], iterations=1, seed=3, device=device))
+    assert str(trainer.learner.device).startswith(device)
     single = trainer.iteration()
 
     skip = ("update_seconds", "samples_per_s", "sample_passes_per_s")
