@@ -43,7 +43,9 @@ log = logging.getLogger(__name__)
 
 DEVICES = ("cpu", "cuda", "auto")
 # Mixed precision of the learners' forward passes and losses (torch.autocast; weights, Adam
-# state and gradients stay fp32): "none" = fp32 throughout, "bf16" = bfloat16 matmuls.
+# state and gradients stay fp32): "none" = fp32 throughout, "bf16" = bfloat16 matmuls. With
+# bf16 the actor's mean carries ~3 significant digits, so the first minibatch's probability
+# ratio is no longer exactly 1 (the samplers evaluate in fp32); a GPU throughput option.
 AUTOCASTS = ("none", "bf16")
 
 
