@@ -197,9 +197,10 @@ class UpdateEfficiency:
 
 
 def update_efficiency(ppo, disc, chunks, seconds: float, minibatch: int, peak_dtype=torch.float32) -> UpdateEfficiency:
-    """`minibatch`: the rows of one PPO minibatch (at most the batch's samples). Counts one more (untimed) PPO + discriminator update of `chunks` (the same work as a
-    timed one) and measures the peak on the learner's GEMM shapes; `seconds`: the timed
-    update's duration. The learners' state advances by that extra update."""
+    """Counts one more (untimed) PPO + discriminator update of `chunks` (the same work as a
+    timed one) and measures the peak on the learner's GEMM shapes. `seconds`: the timed
+    update's duration; `minibatch`: the rows of one PPO minibatch (at most the batch's
+    samples). The learners' state advances by that extra update."""
     flops = counted_flops(lambda: ppo.update(chunks))
     if disc is not None:
         flops += counted_flops(lambda: disc.update_from_chunks(chunks))

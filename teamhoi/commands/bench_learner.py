@@ -34,7 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--devices", "--device", dest="devices", default="auto",
                         help="comma list of torch devices, or 'auto' = cpu plus cuda when available")
     parser.add_argument("--autocast", choices=AUTOCASTS, default="none",
-                        help="mixed precision of the learners' forward passes (PPOConfig / DiscriminatorConfig.autocast)")
+                        help="mixed precision of the learners' forward passes "
+                             "(PPOConfig / DiscriminatorConfig.autocast)")
     parser.add_argument("--no-peak", dest="peak", action="store_false",
                         help="skip the FLOP count and the matmul-peak measurement (saves one update and ~10 s)")
     parser.add_argument("--team-sizes", default="2,3,4", help="team sizes of the env groups (one group each)")
@@ -142,7 +143,8 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
     result = dict(samples=samples, ppo_s=mp, disc_s=md, ppo_sps=samples / mp, disc_sps=samples / md,
                   learner_sps=samples / (mp + md))
     if args.peak:
-        result.update(efficiency_of(ppo, disc, on_policy(chunks, ppo.policy_version), mp + md, min(args.minibatch, samples), args.autocast))
+        result.update(efficiency_of(ppo, disc, on_policy(chunks, ppo.policy_version), mp + md,
+                                    min(args.minibatch, samples), args.autocast))
     return result
 
 
@@ -179,8 +181,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{dev:<8} {r['samples']:>8d} {r['ppo_s']:>8.2f} {r['disc_s']:>8.2f} {r['ppo_sps']:>9.0f} "
               f"{r['disc_sps']:>9.0f} {r['learner_sps']:>12.0f}", flush=True)
     if args.peak:
-        print("FLOPs: matmul-class operators of one PPO + discriminator update, counted with torch.utils.flop_counter's formulas; "
-              "peak: best torch.mm rate on the learner's GEMM shapes (teamhoi.commands.bench_flops)")
+        print("FLOPs: matmul-class operators of one PPO + discriminator update, counted with "
+              "torch.utils.flop_counter's formulas; peak: best torch.mm rate on the learner's GEMM shapes "
+              "(teamhoi.commands.bench_flops)")
         print(f"{'device':<8} {'GFLOP':>8} {'GFLOP/s':>8} {'peak GFLOP/s':>13} {'peak shape':>16} {'fraction':>9}")
         for dev, r in results.items():
             print(f"{dev:<8} {r['gflop']:>8.1f} {r['gflops']:>8.1f} {r['peak_gflops']:>13.1f} {r['peak_shape']:>16} "
