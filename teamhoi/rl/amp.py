@@ -308,8 +308,11 @@ class DiscriminatorLearner:
         self.device = resolve_device(cfg.device)
         self.model = DiscriminatorPair(cfg.hidden_sizes, cfg.style_reward_scale,
                                        logit_init_scale=cfg.logit_init_scale).to(self.device)
-        self.opt_full = torch.optim.Adam(self.model.full.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps)
-        self.opt_masked = torch.optim.Adam(self.model.masked.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps)
+        # foreach: multi-tensor Adam kernels (as in PPOLearner), the same arithmetic bit for bit.
+        self.opt_full = torch.optim.Adam(self.model.full.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+                                         foreach=True)
+        self.opt_masked = torch.optim.Adam(self.model.masked.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+                                           foreach=True)
         self.demo_full, self.demo_masked = demo_full, demo_masked
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(cfg.seed))

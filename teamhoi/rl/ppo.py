@@ -456,7 +456,10 @@ class PPOLearner:
         self.model = (model or ActorCritic(net_cfg)).to(self.device)
         if self.model.value_normalizer is None:
             log.info("NetworkConfig.value_norm is False: the critic learns raw returns")
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate, eps=self.cfg.adam_eps)
+        # foreach: one multi-tensor kernel per Adam operation instead of one per parameter
+        # (torch's default on CUDA, not on CPU); the same arithmetic, bit for bit.
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate, eps=self.cfg.adam_eps,
+                                          foreach=True)
         # CPU generator: the same shuffles on any device, and its state is checkpointed.
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
