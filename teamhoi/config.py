@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from teamhoi.rl.ppo_config import PPOConfig
+from teamhoi.rl.ppo_config import AUTOCASTS, PPOConfig
 from teamhoi.schema import ConfigError, describe_limits, field_type, unwrap_optional, validate_fields
 from teamhoi.schema import config_field as _f
 from teamhoi.sim.tables import DEFAULT_TABLES
@@ -99,6 +99,9 @@ class AMPConfig:
                            help="new reference windows drawn into the demo buffer per epoch (spec 6: 512)")
     style_reward_scale: float = _f(2.0, min=0.0, max=1e3,
                                    help="r = -log(max(1 - D, 1e-4)) * scale (spec 6: 2)")
+    autocast: str = _f("none", choices=AUTOCASTS,
+                       help="mixed precision of the discriminator learner's forward passes and losses: none (fp32) "
+                            "or bf16 (torch.autocast; a GPU throughput option, like ppo.autocast)")
     replicas: int = _f(1, min=1, max=1024,
                        help="discriminator learner group: K replica processes share each update's windows and "
                             "all-reduce gradients and normaliser moments (the update equals one learner's; "

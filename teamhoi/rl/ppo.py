@@ -38,11 +38,18 @@ from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, PolicyInput, con
 from teamhoi.nn.reducer import Reducer, gather_cat, group_moments, is_group, moments, sum_gradients
 from teamhoi.rl.advantages import ADV_EPS, compute_gae, group_mean_std, normalize_advantages
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.rl.ppo_config import ADVANTAGE_NORMS, DEVICES, PPOConfig
+from teamhoi.rl.ppo_config import ADVANTAGE_NORMS, AUTOCASTS, DEVICES, PPOConfig
 from teamhoi.rl.schedule import Schedule
 
 log = logging.getLogger(__name__)
 
+
+def autocast_context(device: torch.device, autocast: str):
+    """The autocast context of a learner's forward pass and loss on `device` (`ppo.autocast`,
+    `AUTOCASTS`: weights, Adam state and gradients stay fp32)."""
+    if autocast not in AUTOCASTS:
+        raise ValueError(f"autocast must be one of {list(AUTOCASTS)}, got {autocast!r}")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=autocast == "bf16")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -372,7 +379,10 @@ class PPOLearner:
         self.model = (model or ActorCritic(net_cfg)).to(self.device)
         if self.model.value_normalizer is None:
             log.info("NetworkConfig.value_norm is False: the critic learns raw returns")
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate, eps=self.cfg.adam_eps)
+        # foreach: one multi-tensor kernel per Adam operation instead of one per parameter
+        # (torch's default on CUDA, not on CPU); the same arithmetic, bit for bit.
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate, eps=self.cfg.adam_eps,
+                                          foreach=True)
         # CPU generator: the same shuffles on any device, and its state is checkpointed.
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
@@ -435,10 +445,11 @@ class PPOLearner:
             else:
                 splits = torch.tensor_split(torch.randperm(N, generator=self.generator).to(self.device), num_mb)
             for idx in splits:
-                logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
-                old = prox_log_probs[idx]
-                losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
-                                  None if weights is None else weights[idx], clip)
+                with autocast_context(self.device, cfg.autocast):
+                    logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
+                    old = prox_log_probs[idx]
+                    losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
+                                      None if weights is None else weights[idx], clip)
                 self.optimizer.zero_grad(set_to_none=True)
                 losses.total.backward()
                 grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
@@ -539,10 +550,11 @@ class PPOLearner:
                 share = idx.numel() / max(1, global_idx.numel())  # this replica's rows / the minibatch's
                 self.optimizer.zero_grad(set_to_none=True)
                 if idx.numel():
-                    logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
-                    old = prox_log_probs[idx]
-                    losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
-                                      None if weights is None else weights[idx], clip)
+                    with autocast_context(self.device, cfg.autocast):
+                        logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
+                        old = prox_log_probs[idx]
+                        losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
+                                          None if weights is None else weights[idx], clip)
                     (losses.total * share).backward()
                     with torch.no_grad():
                         part = torch.stack([losses.policy, losses.value, losses.bounds, losses.total,

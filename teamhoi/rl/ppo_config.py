@@ -16,6 +16,11 @@ from teamhoi.schema import config_field as _f
 
 ADVANTAGE_NORMS = ("team_size", "global", "none")
 DEVICES = ("cpu", "cuda", "auto")
+# Mixed precision of the learners' forward passes and losses (torch.autocast): "none" = fp32
+# throughout, "bf16" = bfloat16 matmuls. With bf16 the actor's mean carries ~3 significant
+# digits, so the first minibatch's probability ratio is no longer exactly 1 (the samplers
+# evaluate in fp32): a GPU throughput option, off in every preset.
+AUTOCASTS = ("none", "bf16")
 MINIBATCH_UNITS = ("env_rows", "agent_samples")
 VALUE_NORM_UPDATES = ("values_and_returns", "returns")
 TEAM_NOISE_FRAMES = ("heading", "table")
@@ -110,6 +115,10 @@ class PPOConfig:
                                                  "cuda:N or auto")
     seed: int = _f(0, min=0, max=2**31 - 1, run_level=True,
                    help="seed of the minibatch shuffling (from train.seed)")
+    autocast: str = _f("none", choices=AUTOCASTS,
+                       help="mixed precision of the PPO learner's forward passes and losses: none (fp32) or bf16 "
+                            "(torch.autocast; weights, Adam state and gradients stay fp32; the first ratio is no "
+                            "longer exactly 1). A GPU throughput option; spec 8 trains in fp32")
 
     def __post_init__(self) -> None:
         self.validate()
