@@ -16,7 +16,7 @@ from services.common.limits import InputLimits
 from services.learner.server import service_chunk_spec
 from teamhoi.config import load_config
 from teamhoi.rl.rollout import Sampler, build_actor_critic
-from teamhoi.train.single_process import build_discriminator_learner, build_ppo_learner, seed_everything
+from teamhoi.train.core import build_discriminator_learner, build_ppo_learner, seed_everything
 
 
 def _through_the_wire(msg):
