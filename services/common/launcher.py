@@ -219,7 +219,7 @@ class ServiceRun:
         from services.common.remote import RemoteService
         from services.common.supervisor import ServiceSupervisor
         from teamhoi.train.checkpoint import latest_checkpoint
-        from teamhoi.train.single_process import write_config
+        from teamhoi.train.loop import write_config
 
         if self.run_dir is None:
             raise ValueError("supervised services need a run folder (train.output_dir)")
