@@ -63,7 +63,7 @@ def test_bad_override_fails_with_clear_message(tmp_path):
     proc = _run(["--preset", "mover_formation", "--set", "ppo.clip=7", "--iterations", "1",
                  "--output", str(tmp_path / "x")], tmp_path, timeout=60)
     assert proc.returncode != 0
-    assert "ppo.clip: 7.0 is out of range; allowed range [0.0, 1.0]" in proc.stderr
+    assert "ppo.clip: 7.0 is out of range; allowed range [1e-06, 1.0]" in proc.stderr
 
 
 def test_pipelined_smoke_three_iterations(tmp_path):

@@ -30,13 +30,18 @@ def test_columns_name_every_array_field():
     assert list(col.COLUMN_NAMES) == names
     assert col.BY_NAME["dones"].dtype == np.bool_ and col.BY_NAME["obs_teammates"].rank == 5
     # Every float column names a value range the receivers check (docs/reliability.md); the
-    # bool column has none; only the AMP columns may be absent.
+    # bool and index columns have none (the perimeter index is range-checked by the codec);
+    # only the AMP columns and the object state of the lean wire (teamhoi.rl.wire) may be absent.
+    from teamhoi.rl.wire import OBJECT_STATE_COLUMNS
+
     for c in col.COLUMNS:
-        if c.dtype == np.bool_:
+        if c.dtype in (np.bool_, np.uint8):
             assert c.bound is None, c.name
         else:
-            assert c.dtype == np.float32 and c.bound in col.BOUND_HELP, c.name
-    assert {c.name for c in col.COLUMNS if c.optional} == {"amp_windows", "np_dist_windows"}
+            assert c.dtype in (np.float32, np.float64) and c.bound in col.BOUND_HELP, c.name
+    float64 = {c.name for c in col.COLUMNS if c.dtype == np.float64}
+    assert float64 <= set(OBJECT_STATE_COLUMNS), float64  # poses kept exact for the rebuild
+    assert {c.name for c in col.COLUMNS if c.optional} == {"amp_windows", "np_dist_windows", *OBJECT_STATE_COLUMNS}
 
 
 @pytest.fixture(scope="module")
