@@ -15,7 +15,6 @@ import signal
 import subprocess
 import sys
 import time
-import urllib.request
 from dataclasses import replace
 from pathlib import Path
 
@@ -42,17 +41,6 @@ def tiny_cfg(out, iterations, **extra):
     return load_config("smoke", overrides=over)
 
 
-def scrape(port: int) -> str:
-    return urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
-
-
-def metric(text: str, line_prefix: str) -> float:
-    for line in text.splitlines():
-        if line.startswith(line_prefix):
-            return float(line.rsplit(" ", 1)[1])
-    raise AssertionError(f"{line_prefix} not exported")
-
-
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray")
@@ -64,7 +52,7 @@ def ray_session():
     ray.shutdown()
 
 
-def test_learner_then_discriminator_sigkilled_mid_run(ray_session, tmp_path):
+def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_session, tmp_path):
     """SIGKILL of the learner process after update 3, then of the discriminator's once the
     restarted learner is at update 4 (checkpoints every 2 updates): each is restarted from its newest checkpoint, the run
     reaches its last iteration, at most one checkpoint interval is redone, and the sample
@@ -143,7 +131,7 @@ def _learner_checkpoint(run_dir: Path, version: int, samples: int):
     return cfg
 
 
-def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(tmp_path):
+def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(scrape, metric, tmp_path):
     """`python -m services.learner` on a folder with a checkpoint at v3, against a Redis that an
     earlier incarnation left at v5: it serves v3 (not v0), publishes v3 with v4, v5 deleted,
     its counters and Prometheus counters continue from the checkpoint; SIGKILLed and started

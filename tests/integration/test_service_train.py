@@ -19,7 +19,6 @@ from __future__ import annotations
 import os
 import signal
 import time
-import urllib.request
 from dataclasses import replace
 
 import numpy as np
@@ -73,18 +72,7 @@ def service_run(cfg, redis_url, actor_team_sizes, prefix, **settings):
     return ServiceRun(cfg, s, actor_team_sizes, manage_ray=False)
 
 
-def scrape(port: int) -> str:
-    return urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
-
-
-def metric(text: str, line_prefix: str) -> float:
-    for line in text.splitlines():
-        if line.startswith(line_prefix):
-            return float(line.rsplit(" ", 1)[1])
-    raise AssertionError(f"{line_prefix} not exported")
-
-
-def test_two_actors_three_iterations(ray_session, redis_url, tmp_path):
+def test_two_actors_three_iterations(scrape, metric, ray_session, redis_url, tmp_path):
     cfg = tiny_cfg(tmp_path, [1, 2, 3, 4], iterations=3)
     groups = {"actor-0": [1, 2, 3], "actor-1": [2, 4]}
     run = service_run(cfg, redis_url, list(groups.values()), "accept")
@@ -209,7 +197,7 @@ def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path
 # ---------------------------------------------------------------------------- faults (docs/reliability.md)
 
 
-def test_redis_killed_and_restarted_mid_run(ray_session, tmp_path):
+def test_redis_killed_and_restarted_mid_run(scrape, metric, ray_session, tmp_path):
     server = RedisServer().start()
     port, password = server.port, server.password
     cfg = tiny_cfg(tmp_path, [1, 2], iterations=6)
@@ -244,7 +232,7 @@ def test_redis_killed_and_restarted_mid_run(ray_session, tmp_path):
     assert run.learner.counters.invalid == 0
 
 
-def test_flushall_mid_run(ray_session, tmp_path):
+def test_flushall_mid_run(scrape, metric, ray_session, tmp_path):
     with RedisServer() as server:
         cfg = tiny_cfg(tmp_path, [1, 2], iterations=5)
         run = service_run(cfg, server.url, [[1, 2]], "flush")
