@@ -5,7 +5,10 @@ parameter; no test module imports another).
 - `make_chunks(model, team_sizes, T, E, seed, reward_fn)`: `RolloutChunk`s whose actions,
   log-probs and values come from `model`, as a sampler's would;
 - `mover_scene(n, table, root_xy, yaw)`: one mover scene in MuJoCo after a reset write,
-  `(model, MoverBatch, MjData, RawStateBuffers)` with the raw state read.
+  `(model, MoverBatch, MjData, RawStateBuffers)` with the raw state read;
+- `scrape(port)`: the text a service's Prometheus endpoint serves on loopback, and
+  `metric(text, line_prefix)`: the value of the first exported line with that prefix (an
+  AssertionError naming it when it is not exported).
 
 Markers (pyproject.toml): `integration` (real Redis / gRPC / Ray on loopback), `slow` (long
 trainings: left out of a plain `pytest` run, run by CI, `.ci/run`), `manual` (kept out of
@@ -13,6 +16,8 @@ CI, each with its reason).
 """
 
 from __future__ import annotations
+
+import urllib.request
 
 import numpy as np
 import pytest
@@ -85,3 +90,24 @@ def make_chunks():
 @pytest.fixture
 def mover_scene():
     return _mover_scene
+
+
+def _scrape(port: int) -> str:
+    return urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+
+
+def _metric(text: str, line_prefix: str) -> float:
+    for line in text.splitlines():
+        if line.startswith(line_prefix):
+            return float(line.rsplit(" ", 1)[1])
+    raise AssertionError(f"{line_prefix} not exported")
+
+
+@pytest.fixture
+def scrape():
+    return _scrape
+
+
+@pytest.fixture
+def metric():
+    return _metric

@@ -115,27 +115,8 @@ def on_policy(chunks, version: int):
 
 
 def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -> dict[str, float]:
-    import torch
-
-    from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
-
-    torch.manual_seed(args.seed)
+    ppo, disc = _learners(args, device=device, autocast=args.autocast)
     rng = np.random.default_rng(args.seed)
-    net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
-    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
-                                    minibatch_unit="agent_samples", max_grad_norm=1.0, value_norm_update="returns",
-                                    autocast=args.autocast))
-
-    def demo(count, r):
-        return r.standard_normal((count, 625), dtype=np.float32)
-
-    disc = DiscriminatorLearner(
-        DiscriminatorConfig(minibatch_size=args.minibatch, epochs=args.epochs, demo_buffer_size=args.demo_buffer,
-                            device=device, seed=args.seed, autocast=args.autocast),
-        demo, demo,
-    )
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon, rng, ppo.device)
     samples = sum(c.num_agent_steps for c in chunks)
     # Warm-up (kernels, allocator, CUDA context) on a small batch, not timed.
@@ -220,8 +201,10 @@ def _team_sizes(args: argparse.Namespace) -> list[int]:
     return team_sizes
 
 
-def _learners(args: argparse.Namespace, reducer=None, epochs: int | None = None):
-    """The benchmark's PPO and discriminator learners (same seed: same weights everywhere)."""
+def _learners(args: argparse.Namespace, reducer=None, device: str = "cpu", autocast: str = "none"):
+    """The benchmark's PPO and discriminator learners, for every mode of the bench (same
+    seed: same weights everywhere): agent-sample minibatches, returns-only value
+    statistics, grad-norm 1 (the learner's settings these figures were first taken with)."""
     import torch
 
     from teamhoi.nn.actor_critic import NetworkConfig
@@ -229,17 +212,18 @@ def _learners(args: argparse.Namespace, reducer=None, epochs: int | None = None)
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(args.seed)
-    ep = args.epochs if epochs is None else epochs
     net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
-    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=ep, device="cpu", seed=args.seed),
-                     reducer=reducer)
+    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
+                                    minibatch_unit="agent_samples", max_grad_norm=1.0, value_norm_update="returns",
+                                    autocast=autocast), reducer=reducer)
 
     def demo(count, r):
         return r.standard_normal((count, 625), dtype=np.float32)
 
-    disc = DiscriminatorLearner(DiscriminatorConfig(minibatch_size=args.minibatch, epochs=ep,
-                                                    demo_buffer_size=args.demo_buffer, device="cpu", seed=args.seed),
-                                demo, demo, reducer=reducer)
+    disc = DiscriminatorLearner(
+        DiscriminatorConfig(minibatch_size=args.minibatch, epochs=args.epochs, demo_buffer_size=args.demo_buffer,
+                            device=device, seed=args.seed, autocast=autocast),
+        demo, demo, reducer=reducer)
     return ppo, disc
 
 
@@ -253,10 +237,11 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
     rng = np.random.default_rng(args.seed + 1000 * int(reducer.rank))
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group // K, args.horizon, rng, ppo.device)
     warm = synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device)
-    ppo.update(warm)
+    ppo.update(on_policy(warm, ppo.policy_version))
     disc.update_from_chunks(warm)
     times = []
     for _ in range(args.repeats):
+        chunks = on_policy(chunks, ppo.policy_version)
         if K > 1:
             reducer.barrier()
         t0 = time.perf_counter()
@@ -269,56 +254,19 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
                        "samples": sum(c.num_agent_steps for c in chunks) * K}, f)
 
 
-def update_flops(args: argparse.Namespace, team_sizes: list[int]) -> float:
-    """FLOPs of one update of the benchmark's batch (PPO + discriminator): one epoch counted
-    with torch's per-operator FLOP formulas (`torch.utils.flop_counter.flop_registry`: mm,
-    addmm, bmm, attention, ...), times the epochs (every epoch does the same minibatch
-    work). A bare dispatch mode, not FlopCounterMode: the latter's module hooks refuse the
-    gradient penalty's autograd.grad."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-    from torch.utils.flop_counter import flop_registry
+def group_flops_and_peak(args: argparse.Namespace, team_sizes: list[int]) -> tuple[float, float]:
+    """FLOPs of one update of the whole benchmark batch (PPO + discriminator, counted by
+    `bench_flops.counted_flops` on an untimed update, as the device bench counts them) and the
+    one-thread fp32 matmul peak on the learner's GEMM shapes (`bench_flops.matmul_peak`)."""
+    from teamhoi.commands.bench_flops import counted_flops, learner_gemm_shapes, matmul_peak
 
-    class Count(TorchDispatchMode):
-        total = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            kwargs = kwargs or {}
-            out = func(*args, **kwargs)
-            rule = flop_registry.get(func._overloadpacket)
-            if rule is not None:
-                self.total += int(rule(*args, **kwargs, out_val=out))
-            return out
-
-    ppo, disc = _learners(args, epochs=1)
-    chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon,
-                              np.random.default_rng(args.seed), ppo.device)
-    counter = Count()
-    with counter:
-        ppo.update(chunks)
-        disc.update_from_chunks(chunks)
-    return float(counter.total) * args.epochs
-
-
-def matmul_peak_flops(args: argparse.Namespace, seconds_per_shape: float = 0.3) -> float:
-    """fp32 FLOP/s of this process's torch threads on the networks' GEMMs: for every
-    distinct Linear shape of the actor-critic and the discriminators, (minibatch, in) x
-    (in, out) timed for about `seconds_per_shape`; the best shape's rate."""
-    import torch
-
-    ppo, disc = _learners(args, epochs=1)
-    shapes = sorted({(m.in_features, m.out_features) for net in (ppo.model, disc.model)
-                     for m in net.modules() if isinstance(m, torch.nn.Linear)})
-    best = 0.0
-    rows = int(args.minibatch)
-    for k, n in shapes:
-        a, b = torch.randn(rows, k), torch.randn(k, n)
-        torch.mm(a, b)
-        reps, t0 = 0, time.perf_counter()
-        while time.perf_counter() - t0 < seconds_per_shape:
-            torch.mm(a, b)
-            reps += 1
-        best = max(best, 2.0 * rows * k * n * reps / (time.perf_counter() - t0))
-    return best
+    ppo, disc = _learners(args)
+    chunks = on_policy(synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon,
+                                        np.random.default_rng(args.seed), ppo.device), ppo.policy_version)
+    flops = counted_flops(lambda: ppo.update(chunks)) + counted_flops(lambda: disc.update_from_chunks(chunks))
+    samples = sum(c.num_agent_steps for c in chunks)
+    peak = matmul_peak(learner_gemm_shapes(ppo.net_cfg, min(args.minibatch, samples), disc.cfg.hidden_sizes), "cpu")
+    return float(flops), float(peak.flops_per_s)
 
 
 def run_group(args: argparse.Namespace) -> int:
@@ -345,8 +293,7 @@ def run_group(args: argparse.Namespace) -> int:
     print(f"learner group benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon "
           f"{args.horizon}, minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, cpu, one torch "
           f"thread per replica, median of {args.repeats}", flush=True)
-    flops = update_flops(args, team_sizes)
-    peak = matmul_peak_flops(args)
+    flops, peak = group_flops_and_peak(args, team_sizes)
     print(f"update: {flops / 1e9:.1f} GFLOP; fp32 matmul peak of one thread: {peak / 1e9:.1f} GFLOP/s", flush=True)
     print(f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'frac of peak':>13}")
     rates: dict[int, float] = {}
