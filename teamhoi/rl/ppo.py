@@ -44,6 +44,26 @@ from teamhoi.rl.schedule import Schedule
 log = logging.getLogger(__name__)
 
 
+def _update_stats(version: int, m: dict[str, float], ev: float, before: dict, after: dict, ret_stats: dict,
+                  samples: int, stale_fraction: float, steps: int, seconds: float, epochs: int) -> "PPOStats":
+    """PPOStats of one update (the one-learner and the learner-group paths alike): `m` the
+    per-minibatch means of the losses, KL, clip fraction and gradient norm; `before`,
+    `after`, `ret_stats` per team size (mean, std, count)."""
+    return PPOStats(
+        policy_version=version, policy_loss=m["policy"], value_loss=m["value"], bounds_loss=m["bounds"],
+        total_loss=m["total"], approx_kl=m["kl"], clip_fraction=m["clipfrac"], explained_variance=ev,
+        grad_norm=m["grad"],
+        advantage_mean_before={n: s[0] for n, s in before.items()},
+        advantage_std_before={n: s[1] for n, s in before.items()},
+        advantage_mean_after={n: s[0] for n, s in after.items()},
+        advantage_std_after={n: s[1] for n, s in after.items()},
+        return_mean={n: s[0] for n, s in ret_stats.items()},
+        samples_per_team_size={n: s[2] for n, s in before.items()},
+        samples=samples, stale_fraction=stale_fraction, minibatches=steps, update_seconds=seconds,
+        samples_per_s=samples / seconds, sample_passes_per_s=samples * epochs / seconds,
+    )
+
+
 def autocast_context(device: torch.device, autocast: str):
     """The autocast context of a learner's forward pass and loss on `device` (`ppo.autocast`,
     `AUTOCASTS`: weights, Adam state and gradients stay fp32)."""
@@ -470,29 +490,8 @@ class PPOLearner:
             torch.cuda.synchronize(self.device)
         dt = time.perf_counter() - t0
         m = {k: float(v) / steps for k, v in sums.items()}
-        return PPOStats(
-            policy_version=self.policy_version,
-            policy_loss=m["policy"],
-            value_loss=m["value"],
-            bounds_loss=m["bounds"],
-            total_loss=m["total"],
-            approx_kl=m["kl"],
-            clip_fraction=m["clipfrac"],
-            explained_variance=ev,
-            grad_norm=m["grad"],
-            advantage_mean_before={n: s[0] for n, s in before.items()},
-            advantage_std_before={n: s[1] for n, s in before.items()},
-            advantage_mean_after={n: s[0] for n, s in after.items()},
-            advantage_std_after={n: s[1] for n, s in after.items()},
-            return_mean={n: s[0] for n, s in ret_stats.items()},
-            samples_per_team_size={n: s[2] for n, s in before.items()},
-            samples=N,
-            stale_fraction=stale_fraction,
-            minibatches=steps,
-            update_seconds=dt,
-            samples_per_s=N / dt,
-            sample_passes_per_s=N * cfg.epochs / dt,
-        )
+        return _update_stats(self.policy_version, m, ev, before, after, ret_stats, N, stale_fraction, steps, dt,
+                             cfg.epochs)
 
     def _update_batch_group(self, batch: PPOBatch, t0: float) -> PPOStats:
         """`update_batch` as one replica of a learner group: `batch` is this replica's shard
@@ -575,20 +574,9 @@ class PPOLearner:
             torch.cuda.synchronize(self.device)
         dt = time.perf_counter() - t0
         m = {k: float(sums[i]) / steps for i, k in enumerate(keys)}
-        return PPOStats(
-            policy_version=self.policy_version,
-            policy_loss=m["policy"], value_loss=m["value"], bounds_loss=m["bounds"], total_loss=m["total"],
-            approx_kl=m["kl"], clip_fraction=m["clipfrac"], explained_variance=ev,
-            grad_norm=float(grad_sum) / steps,
-            advantage_mean_before={n: s[0] for n, s in before.items()},
-            advantage_std_before={n: s[1] for n, s in before.items()},
-            advantage_mean_after={n: s[0] for n, s in after.items()},
-            advantage_std_after={n: s[1] for n, s in after.items()},
-            return_mean={n: s[0] for n, s in ret_stats.items()},
-            samples_per_team_size={n: s[2] for n, s in before.items()},
-            samples=N, stale_fraction=float(sums[len(keys)]) / max(1, N), minibatches=steps,
-            update_seconds=dt, samples_per_s=N / dt, sample_passes_per_s=N * cfg.epochs / dt,
-        )
+        m["grad"] = float(grad_sum) / steps
+        return _update_stats(self.policy_version, m, ev, before, after, ret_stats, N,
+                             float(sums[len(keys)]) / max(1, N), steps, dt, cfg.epochs)
 
     def _proximal(self, batch: PPOBatch, obs: PolicyInput) -> tuple[torch.Tensor, torch.Tensor | None, float]:
         """Log-probs the clipped ratio is taken against, and behaviour-correction weights.
