@@ -2,9 +2,12 @@
 
 `TrainConfig` composes the sections, each declared once by its component with help text and
 limits in the field metadata (teamhoi.schema): `envs` = teamhoi.task.env_config.EnvGroupsConfig,
-`ppo` = teamhoi.rl.ppo_config.PPOConfig (also the learner's settings), `amp` and `network` here
-(their components, rl.amp.DiscriminatorConfig and nn.actor_critic.NetworkConfig, are built from
-them). This module keeps the cross-field validation, the overrides and the presets;
+`ppo` = teamhoi.rl.ppo_config.PPOConfig, `amp` = teamhoi.rl.amp_config.AMPConfig and `network` =
+teamhoi.nn.network_config.NetworkConfig; each is also its component's settings (the PPO learner,
+the discriminator learner, the actor-critic), whose `from_config` adds what the run supplies
+beside the section's keys (run-level train.* values, the body's dimensions, the stage, another
+section's values). `learner` is declared here. This module keeps the cross-field validation, the
+overrides and the presets;
 validation, error messages and `teamhoi config show` all come from the declarations. A config
 is validated once, when it is built by `load_config` (and again by `TrainConfig.validate()` if
 a caller mutates it by hand); an invalid value raises `ConfigError` naming the dotted field,
@@ -35,8 +38,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from teamhoi.rl.ppo_config import AUTOCASTS, PPOConfig
-from teamhoi.schema import ConfigError, describe_limits, field_type, unwrap_optional, validate_fields
+from teamhoi.nn.network_config import NetworkConfig
+from teamhoi.rl.amp_config import AMPConfig
+from teamhoi.rl.ppo_config import PPOConfig
+from teamhoi.schema import ConfigError, describe_limits, field_type, is_key, unwrap_optional, validate_fields
 from teamhoi.schema import config_field as _f
 from teamhoi.sim.tables import DEFAULT_TABLES
 from teamhoi.task.env_config import EnvGroupsConfig
@@ -50,65 +55,6 @@ MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 # --------------------------------------------------------------------------- sections
 
 @dataclass
-class AMPConfig:
-    """Masked AMP discriminators (spec 6)."""
-
-    enabled: bool = _f(True, help="train D_full / D_masked and add the style reward; must be false for "
-                                  "the mover body (no AMP features)")
-    far_motions: str = _f("far_table_stage1.yaml",
-                          help="reference set of D_full: YAML under assets/motions/ (or a path); stage 1 "
-                               "uses far_table_stage1.yaml, later stages far_table.yaml (spec 6, 9)")
-    near_motions: str = _f("near_table_stage1.yaml",
-                           help="reference set of D_masked: near_table_stage1.yaml in stage 1, "
-                                "near_table.yaml later (spec 6, 9)")
-    hidden_sizes: list[int] = _f(factory=lambda: [1024, 512], item_min=1, item_max=65536, nonempty=True,
-                                 help="discriminator MLP hidden widths (spec 6: 1024-512, ReLU)")
-    learning_rate: float = _f(2e-5, min=1e-8, max=1e-1,
-                              help="discriminator Adam learning rate (the reference uses the policy's)")
-    loss_weight: float = _f(5.0, min=0.0, max=1e4, help="discriminator loss weight (spec 6: 5)")
-    gradient_penalty: float = _f(5.0, min=0.0, max=1e4, help="gradient penalty on demo inputs (spec 6: 5)")
-    logit_reg: float = _f(0.01, min=0.0, max=1e3, help="logit-layer weight regularisation (spec 6: 0.01)")
-    weight_decay: float = _f(1e-4, min=0.0, max=1.0, help="discriminator weight decay (spec 6: 1e-4)")
-    minibatch_size: int = _f(4096, min=1, max=1 << 22, help="discriminator minibatch (spec 6: 4096)")
-    epochs: int = _f(6, min=1, max=100, help="schedule 'epochs': discriminator passes per iteration")
-    schedule: str = _f("per_ppo_minibatch", choices=("per_ppo_minibatch", "epochs"),
-                       help="'per_ppo_minibatch' (spec 6 / 8, the reference): one step per PPO minibatch, on the "
-                            "agents of ppo_rows_factor x minibatch_size random environment rows plus as many replay "
-                            "samples, against minibatch_size demo windows; 'epochs': `epochs` passes over the "
-                            "iteration's agent windows in minibatches of minibatch_size")
-    ppo_rows_factor: float = _f(1.5, min=0.01, max=100.0,
-                                help="schedule 'per_ppo_minibatch': environment rows per step as a multiple of "
-                                     "minibatch_size (the reference's amp_multiplier 1.5)")
-    full_min_samples: int = _f(500, min=0, max=1 << 22,
-                               help="schedule 'per_ppo_minibatch': D_full steps only when more than this many of the "
-                                    "step's current AND replay samples are far from the table (the reference: 500)")
-    max_grad_norm: float = _f(0.0, min=0.0, max=1e6,
-                              help="gradient-norm clip of the discriminator steps; 0 = none (the reference trains "
-                                   "them in the PPO step, which is never clipped)")
-    agent_frame_clip: float | None = _f(10.0, min=1e-3, max=1e6,
-                                        help="agent AMP frames clamped to [-c, c] before the discriminators and the "
-                                             "style reward (the reference: 10); null = not clamped")
-    logit_init_scale: float | None = _f(1.0, min=1e-6, max=100.0,
-                                        help="the logit layer's weights start uniform in [-s, s] and its bias at 0 "
-                                             "(the reference: 1.0); null = torch's default init")
-    replay_size: int = _f(200000, min=1, max=1 << 24, help="agent replay buffer capacity (spec 6: 200k)")
-    replay_keep_prob: float = _f(0.01, min=0.0, max=1.0,
-                                 help="probability an agent sample enters the replay buffer (spec 6: 0.01)")
-    demo_buffer_size: int = _f(200000, min=1, max=1 << 24, help="reference-window buffer (spec 6: 200k)")
-    demo_refresh: int = _f(512, min=0, max=1 << 22,
-                           help="new reference windows drawn into the demo buffer per epoch (spec 6: 512)")
-    style_reward_scale: float = _f(2.0, min=0.0, max=1e3,
-                                   help="r = -log(max(1 - D, 1e-4)) * scale (spec 6: 2)")
-    autocast: str = _f("none", choices=AUTOCASTS,
-                       help="mixed precision of the discriminator learner's forward passes and losses: none (fp32) "
-                            "or bf16 (torch.autocast; a GPU throughput option, like ppo.autocast)")
-    replicas: int = _f(1, min=1, max=1024,
-                       help="discriminator learner group: K replica processes share each update's windows and "
-                            "all-reduce gradients and normaliser moments (the update equals one learner's; "
-                            "docs/services.md 'Learner group'); local service mode only; 1 = one process")
-
-
-@dataclass
 class LearnerGroupConfig:
     """The PPO learner as a group of replica processes (issue 27, docs/services.md)."""
 
@@ -117,47 +63,6 @@ class LearnerGroupConfig:
                             "gradients, advantage statistics per team size and normaliser moments (the update "
                             "equals one learner's; docs/services.md 'Learner group'); local service mode only; "
                             "1 = one process")
-
-
-@dataclass
-class NetworkConfig:
-    """Actor / critic transformer (spec 7, 11). Field names follow
-    `teamhoi.nn.actor_critic.NetworkConfig`, which `network_config_for()` builds from this."""
-
-    architecture: str = _f("teamhoi", choices=("teamhoi", "coohoi_star"),
-                           help="'teamhoi': S C S C S C with teammate tokens (spec 7); 'coohoi_star': "
-                                "self-attention only, no teammate tokens (spec 11)")
-    token_dim: int = _f(64, min=1, max=4096, help="token width (spec 7: 64)")
-    tokenizer_hidden: list[int] = _f(factory=lambda: [256, 128], item_min=1, item_max=65536,
-                                     help="hidden widths of every tokeniser MLP (spec 7: 256-128)")
-    heads: int = _f(2, min=1, max=64, help="attention heads (spec 7: 2); must divide token_dim")
-    ffn_dim: int = _f(512, min=1, max=65536, help="attention-block feed-forward width (spec 7: 512)")
-    num_layers: int = _f(6, min=1, max=64,
-                         help="attention layers, alternating S, C (spec 7: 6 = three S/C stacks)")
-    head_hidden: list[int] = _f(factory=lambda: [1024, 512], item_min=1, item_max=65536,
-                                help="actor / critic head MLP widths (spec 7: 1024-512)")
-    log_std: float = _f(-2.9, min=-20.0, max=2.0, help="fixed Gaussian log-std of the actor (spec 7: -2.9)")
-    teammate_padding: str = _f("zero", choices=("mask", "zero"),
-                               help="variable team size (spec 7): key-padding mask, or zero-pad teammate "
-                                    "tokens up to max_team_size - 1 and attend them (the reference)")
-    max_team_size: int = _f(8, min=1, max=64,
-                            help="largest team the network accepts; 'zero' mode pads to it (>= every "
-                                 "trained and evaluated team size)")
-    obs_norm_parts: list[str] = _f(factory=lambda: ["proprio", "object", "goal"],
-                                   item_choices=("proprio", "object", "goal", "teammates"),
-                                   help="observation parts with running mean/std normalisation (spec 4: the "
-                                        "reference normalises proprioception + object + goal, its 427 entries)")
-    tokenizer_final_relu: bool = _f(True,
-                                    help="a ReLU after each tokeniser's last (token_dim) layer too (spec 7 / rl_games, "
-                                         "which builds an activation after every layer); false = that layer linear")
-    init: str = _f("reference", choices=("reference", "torch"),
-                   help="'reference' (spec 7): the tokenisers' and heads' biases start at 0 (weights torch's "
-                        "default); 'torch': torch's default init everywhere")
-    obs_norm_clip: float = _f(5.0, min=0.0, max=1e6, help="clip of normalised observations (rl_games: 5)")
-    mirror_symmetry: bool = _f(False,
-                               help="make the actor mirror-equivariant and the critic mirror-invariant by "
-                                    "construction (left-right reflection of the scene, teamhoi.nn.mirror; "
-                                    "not in the spec); mover body only")
 
 
 @dataclass
@@ -207,15 +112,21 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         _sync_run_level(self)
         validate_fields(self, "")
+        for sec in SECTIONS:  # a section's own checks beyond its fields' (e.g. network.heads)
+            section_check = getattr(getattr(self, sec), "validate", None)
+            if section_check is not None:
+                section_check()
         _validate_cross_fields(self)
         return self
 
     def to_dict(self) -> dict:
-        """Every key of the config (the sections' run-level fields, copies of train.*, left out)."""
+        """Every key of the config (the sections' run-level fields, copies of train.*, and their
+        derived fields, set by the components' builders, left out)."""
         out = dataclasses.asdict(self)
         for sec, cls in SECTIONS.items():
-            for name in _run_level_fields(cls):
-                out[sec].pop(name, None)
+            for f in dataclasses.fields(cls):
+                if not is_key(f):
+                    out[sec].pop(f.name, None)
         return out
 
     @classmethod
@@ -288,8 +199,6 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
     if n.mirror_symmetry and e.body != "mover":
         raise ConfigError(f"network.mirror_symmetry: true needs envs.body='mover' (the humanoid's left/right map "
                           f"is not implemented), got envs.body={e.body!r}; allowed: false, or body 'mover'")
-    if n.token_dim % n.heads:
-        raise ConfigError(f"network.heads: {n.heads} must divide network.token_dim={n.token_dim}")
     largest = max(e.team_sizes + e.eval_team_sizes)
     if n.max_team_size < largest:
         raise ConfigError(f"network.max_team_size: {n.max_team_size} is smaller than the largest "
@@ -330,7 +239,7 @@ def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
 def _valid_keys() -> list[str]:
     keys = [f"train.{f.name}" for f in dataclasses.fields(TrainConfig) if f.name not in SECTIONS]
     for sec, cls in SECTIONS.items():
-        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls) if not f.metadata.get("run_level")]
+        keys += [f"{sec}.{f.name}" for f in dataclasses.fields(cls) if is_key(f)]
     return keys
 
 
@@ -363,8 +272,13 @@ def _resolve_key(cfg: TrainConfig, key: str):
     sec, name = parts
     if sec in SECTIONS and name in _run_level_fields(SECTIONS[sec]):
         raise ConfigError(f"config key {key!r} is set from train.{name}; give train.{name} instead")
+    derived = {f.name: f.metadata["help"] for f in dataclasses.fields(SECTIONS[sec])
+               if f.metadata.get("derived")} if sec in SECTIONS else {}
+    if name in derived:
+        raise ConfigError(f"config key {key!r} is not set in the run config: {derived[name]}; valid keys: "
+                          + ", ".join(_valid_keys()))
     obj = cfg if sec == "train" else getattr(cfg, sec, None) if sec in SECTIONS else None
-    names = {f.name for f in dataclasses.fields(obj) if not f.metadata.get("run_level")} if obj is not None else set()
+    names = {f.name for f in dataclasses.fields(obj) if is_key(f)} if obj is not None else set()
     if obj is None or name not in names or (sec == "train" and name in SECTIONS):
         raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
     return obj, name, f"{sec}.{name}" if sec != "train" else name
@@ -644,7 +558,7 @@ def describe(cfg_cls=TrainConfig, prefix: str = "") -> list[str]:
         if f.name in SECTIONS and cfg_cls is TrainConfig:
             lines += describe(SECTIONS[f.name], f"{f.name}.")
             continue
-        if f.metadata.get("run_level"):
+        if not is_key(f):
             continue
         tp = field_type(cfg_cls, f.name)
         lines.append(f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {describe_limits(f.metadata)}): "

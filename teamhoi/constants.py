@@ -39,3 +39,5 @@ HUMANOID_PROPRIO_DIM = 223
 OBJECT_DIM = 201  # table centre (3) + 64 perimeter points (192) + nearest point -> hand vectors (6)
 GOAL_DIM = 3  # target - table centre
 TEAMMATE_DIM = 9  # angle about the centre (1) + relative root xy (2) + relative heading 6D (6)
+# The observation parts a network may normalise (teamhoi.nn.normalizers, network.obs_norm_parts).
+OBS_PARTS: tuple[str, ...] = ("proprio", "object", "goal", "teammates")

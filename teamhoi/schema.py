@@ -29,20 +29,43 @@ class ConfigError(ValueError):
 def config_field(default: Any = dataclasses.MISSING, *, help: str, min: float | None = None,
                  max: float | None = None, choices: tuple | None = None, factory: Any = None,
                  item_min: float | None = None, item_max: float | None = None,
-                 item_choices: tuple | None = None, nonempty: bool = False, run_level: bool = False):
+                 item_choices: tuple | None = None, nonempty: bool = False, run_level: bool = False,
+                 derived: bool = False):
     """A dataclass field with its help text and limits in metadata.
 
     `min`/`max` bound a number; `choices` a string; `item_*` bound each element of a list;
-    `nonempty` requires a list to have at least one element; `run_level` marks a field that
-    a section carries for its component but takes from the run-level field of the same name
-    (`train.<name>`): it is not a key of the section (teamhoi.config).
+    `nonempty` requires a list to have at least one element. Two kinds of field are not keys
+    of their section (teamhoi.config leaves them out of overrides, `to_dict` and
+    `config show`), though the component reads them: `run_level` marks one taken from the
+    run-level field of the same name (`train.<name>`, copied in when the run config is
+    validated); `derived` one that the section's `from_config` builder sets from the run
+    (the body's dimensions, the stage, another section's value; its help says which).
     """
     meta = {"help": help, "min": min, "max": max, "choices": choices, "item_min": item_min,
             "item_max": item_max, "item_choices": item_choices, "nonempty": nonempty,
-            "run_level": run_level}
+            "run_level": run_level, "derived": derived}
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
+
+
+def is_key(f: dataclasses.Field) -> bool:
+    """Whether a section's field is a key of the run config (not `run_level`, not `derived`)."""
+    return not (f.metadata.get("run_level") or f.metadata.get("derived"))
+
+
+def with_run_values(cls, section, **values: Any):
+    """A copy of the `cls` section `section` with its non-key fields (`run_level`, `derived`)
+    set to `values`: what a component's `from_config` builder returns. TypeError for a section
+    of another type; ValueError naming the allowed names for a key field or an unknown name."""
+    if not isinstance(section, cls):
+        raise TypeError(f"{cls.__name__}.from_config: expected a section of type {cls.__name__}, got {type(section).__name__}")
+    allowed = {f.name for f in dataclasses.fields(cls) if not is_key(f)}
+    unknown = sorted(set(values) - allowed)
+    if unknown:
+        raise ValueError(f"{cls.__name__}.from_config: {unknown} are not run-level or derived settings "
+                         f"(section keys come from the section); allowed: {sorted(allowed)}")
+    return dataclasses.replace(section, **values)
 
 
 def field_type(cls, name: str):

@@ -30,7 +30,8 @@ def _net_cfg(**kw):
     from teamhoi.nn.actor_critic import NetworkConfig
 
     base = dict(proprio_dim=PROPRIO_DIM, action_dim=ACTION_DIM, tokenizer_hidden=(32, 32), head_hidden=(64, 32),
-                ffn_dim=64, num_layers=2, max_team_size=4)
+                ffn_dim=64, num_layers=2, max_team_size=4, init="torch", tokenizer_final_relu=False,
+                obs_norm_parts=["proprio"])
     base.update(kw)
     return NetworkConfig(**base)
 

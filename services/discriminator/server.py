@@ -74,7 +74,7 @@ class DiscriminatorService(ChunkService):
 
         # As DiscriminatorLearner.update_from_chunks does for in-process chunks (spec 6:
         # D_full trains only on windows whose 5 frames are all far from the table).
-        far = far_from_table(torch.from_numpy(np_dist), self.disc.cfg.far_distance)
+        far = far_from_table(torch.from_numpy(np_dist))
         stats = self.disc.update(torch.from_numpy(windows), far, row_sizes_of([w.amp_windows.shape for w, _ in batch.items]))
         if int(self.disc.discriminator_version) != self.version + 1:
             raise RuntimeError(f"DiscriminatorLearner.discriminator_version {self.disc.discriminator_version} != "

@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma list of torch devices, or 'auto' = cpu plus cuda when available")
     parser.add_argument("--autocast", choices=AUTOCASTS, default="none",
                         help="mixed precision of the learners' forward passes "
-                             "(PPOConfig / DiscriminatorConfig.autocast)")
+                             "(PPOConfig / AMPConfig.autocast)")
     parser.add_argument("--no-peak", dest="peak", action="store_false",
                         help="skip the FLOP count and the matmul-peak measurement (saves one update and ~10 s)")
     parser.add_argument("--team-sizes", default="2,3,4", help="team sizes of the env groups (one group each)")
@@ -208,11 +208,16 @@ def _learners(args: argparse.Namespace, reducer=None, device: str = "cpu", autoc
     import torch
 
     from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+    from teamhoi.rl.amp import DiscriminatorLearner
+    from teamhoi.rl.amp_config import AMPConfig
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(args.seed)
-    net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
+    # The network and discriminator settings these figures were first taken with (torch init,
+    # linear last tokeniser layer, proprioception normalised; discriminator steps by epochs,
+    # grad-norm 1, torch's logit init), not the method's defaults.
+    net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size,
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
                                     minibatch_unit="agent_samples", max_grad_norm=1.0, value_norm_update="returns",
                                     autocast=autocast), reducer=reducer)
@@ -221,8 +226,9 @@ def _learners(args: argparse.Namespace, reducer=None, device: str = "cpu", autoc
         return r.standard_normal((count, 625), dtype=np.float32)
 
     disc = DiscriminatorLearner(
-        DiscriminatorConfig(minibatch_size=args.minibatch, epochs=args.epochs, demo_buffer_size=args.demo_buffer,
-                            device=device, seed=args.seed, autocast=autocast),
+        AMPConfig(minibatch_size=args.minibatch, epochs=args.epochs, demo_buffer_size=args.demo_buffer,
+                  device=device, seed=args.seed, autocast=autocast, schedule="epochs", max_grad_norm=1.0,
+                  full_min_samples=0, logit_init_scale=None),
         demo, demo, reducer=reducer)
     return ppo, disc
 

@@ -15,8 +15,8 @@ default distribution of a Box action space), with the network's fixed log-std (s
 value in reward units.
 
 model_config keys (RLModuleSpec.model_config, a dict):
-- "network": the NetworkConfig fields as a dict (`dataclasses.asdict(NetworkConfig(...))`,
-  e.g. from `teamhoi.rl.rollout.network_config(cfg, proprio_dim, action_dim)`);
+- "network": a NetworkConfig as its stored dict (`NetworkConfig(...).to_dict()`, e.g. of
+  `teamhoi.rl.rollout.network_config(cfg, proprio_dim, action_dim)`);
 - "max_team_size": N of the environment's observation layout (its `max_team_size`);
 - "values_at_sampling" (default False): also run the critic in the env runners'
   exploration forward and return VF_PREDS. RLlib's PPO does not need it (its learner
@@ -48,7 +48,7 @@ OBJECT_DIM, GOAL_DIM, TEAMMATE_DIM = 201, 3, 9
 
 def model_config_for(network: NetworkConfig, max_team_size: int, values_at_sampling: bool = False) -> dict[str, Any]:
     """The model_config of this module for a NetworkConfig and an env's max_team_size."""
-    return {"network": dataclasses.asdict(network), "max_team_size": int(max_team_size),
+    return {"network": network.to_dict(), "max_team_size": int(max_team_size),
             "values_at_sampling": bool(values_at_sampling)}  # fmt: skip
 
 

@@ -1,6 +1,7 @@
 """The TeamHOI actor-critic (spec 7) and its CooHOI* variant (spec 11).
 
-- `NetworkConfig`: every architectural figure (paper-sized defaults), validated.
+- `NetworkConfig` (declared in teamhoi.nn.network_config, the run config's `network`
+  section; re-exported here): every architectural figure, validated.
 - `PolicyInput`: one flat batch of agent observations, teammates padded to M with a mask.
 - `pack_observations(groups)`: many observation groups of different team sizes -> one
   `PolicyInput` (the learner mixes team sizes in a minibatch; samplers batch all groups).
@@ -24,114 +25,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from teamhoi.nn.backbone import TEAMMATE_PADDINGS, TeamBackbone
-from teamhoi.nn.mirror import MIRROR_BODIES, ObservationMirror
+from teamhoi.nn.backbone import TeamBackbone
+from teamhoi.nn.mirror import ObservationMirror
+from teamhoi.nn.network_config import MIRROR_BODY, NetworkConfig  # noqa: F401  (re-exported: the network's API)
 from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, Tokenizers, mlp
-from teamhoi.nn.normalizers import OBS_PARTS, ObservationNormalizer, RunningMeanStd
-
-ARCHITECTURES: tuple[str, ...] = ("teamhoi", "coohoi_star")
-INITS: tuple[str, ...] = ("torch", "reference")
-# Fields that do not change any tensor's shape: a checkpoint of one setting initialises a
-# network of another (`--init-from`: the stage's padding maximum and team sizes may differ).
-NON_ARCHITECTURAL_FIELDS: tuple[str, ...] = ("goal_multiplier", "max_team_size", "teammate_padding", "log_std",
-                                             "obs_norm_clip", "value_norm_clip", "init")
-
-
-@dataclass
-class NetworkConfig:
-    """Architecture of the actor and the critic (spec 7; CooHOI*: spec 11).
-
-    proprio_dim / action_dim: 223 / 28 for the humanoid; the mover test body is smaller.
-    architecture: "teamhoi" (S C S C S C with teammate tokens) or "coohoi_star" (six S
-      layers, no teammate tokens).
-    teammate_padding: "zero" (the reference: pad teammates with zeros up to
-      max_team_size - 1 and attend them) or "mask" (key-padding mask, any M).
-    max_team_size: the largest team the "zero" mode pads to (training maximum, spec 7);
-      in "mask" mode it only bounds the inputs accepted.
-    goal_multiplier: scales the goal token (spec 4/9: 0 in stage 1, 1 otherwise).
-    obs_norm_parts: observation parts with running normalisation (spec 4: the reference
-      normalises only "proprio").
-    mirror_symmetry: "none", or the body whose left-right reflection makes the actor
-      equivariant and the critic invariant by construction ("mover"; `teamhoi.nn.mirror`).
-    """
-
-    proprio_dim: int = 223
-    action_dim: int = 28
-    architecture: str = "teamhoi"
-    teammate_padding: str = "zero"
-    max_team_size: int = 8
-    token_dim: int = 64
-    tokenizer_hidden: tuple[int, ...] = (256, 128)
-    num_layers: int = 6
-    heads: int = 2
-    ffn_dim: int = 512
-    head_hidden: tuple[int, ...] = (1024, 512)
-    log_std: float = -2.9
-    goal_multiplier: float = 1.0
-    obs_norm_parts: tuple[str, ...] = ("proprio",)
-    obs_norm_clip: float | None = 5.0
-    value_norm: bool = True
-    value_norm_clip: float | None = None  # clamp of normalised value targets (spec 8: 5); None = none
-    tokenizer_final_relu: bool = False  # spec 7 / the reference: True
-    init: str = "torch"  # "reference" (spec 7): tokeniser biases start at 0; "torch": torch defaults
-    mirror_symmetry: str = "none"
-
-    def __post_init__(self) -> None:
-        self.tokenizer_hidden = tuple(self.tokenizer_hidden)
-        self.head_hidden = tuple(self.head_hidden)
-        self.obs_norm_parts = tuple(self.obs_norm_parts)
-        self.validate()
-
-    def validate(self) -> None:
-        if self.architecture not in ARCHITECTURES:
-            raise ValueError(f"NetworkConfig.architecture must be one of {list(ARCHITECTURES)}, got {self.architecture!r}")
-        if self.teammate_padding not in TEAMMATE_PADDINGS:
-            raise ValueError(
-                f"NetworkConfig.teammate_padding must be one of {list(TEAMMATE_PADDINGS)}, got {self.teammate_padding!r}"
-            )
-        for name in ("proprio_dim", "action_dim", "max_team_size", "token_dim", "num_layers", "heads", "ffn_dim"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"NetworkConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.token_dim % self.heads:
-            raise ValueError(f"NetworkConfig.token_dim ({self.token_dim}) must be divisible by heads ({self.heads})")
-        bad = [p for p in self.obs_norm_parts if p not in OBS_PARTS]
-        if bad:
-            raise ValueError(f"NetworkConfig.obs_norm_parts: unknown {bad}; allowed {list(OBS_PARTS)}")
-        if self.init not in INITS:
-            raise ValueError(f"NetworkConfig.init must be one of {list(INITS)}, got {self.init!r}")
-        if self.value_norm_clip is not None and not float(self.value_norm_clip) > 0:
-            raise ValueError(f"NetworkConfig.value_norm_clip must be None or > 0, got {self.value_norm_clip}")
-        if self.mirror_symmetry not in MIRROR_BODIES:
-            raise ValueError(f"NetworkConfig.mirror_symmetry must be one of {list(MIRROR_BODIES)}, "
-                             f"got {self.mirror_symmetry!r}")  # fmt: skip
-        if self.mirror_symmetry != "none":
-            try:
-                ObservationMirror(self.mirror_symmetry, self.proprio_dim, self.action_dim)  # checks the dims
-            except ValueError as err:
-                raise ValueError(f"NetworkConfig.mirror_symmetry={self.mirror_symmetry!r}: {err}") from None
-
-    @property
-    def layer_kinds(self) -> tuple[str, ...]:
-        if self.architecture == "coohoi_star":
-            return ("S",) * self.num_layers  # spec 11: cross-attention replaced by self-attention
-        return tuple("S" if i % 2 == 0 else "C" for i in range(self.num_layers))
-
-    @property
-    def uses_teammates(self) -> bool:
-        return self.architecture == "teamhoi"
-
-    @property
-    def max_teammates(self) -> int:
-        return self.max_team_size - 1
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "NetworkConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"NetworkConfig: unknown field(s) {unknown}; allowed {sorted(known)}")
-        return cls(**d)
-
+from teamhoi.nn.normalizers import ObservationNormalizer, RunningMeanStd
 
 # ---------------------------------------------------------------------------------------
 # Batches of agent observations
@@ -243,6 +141,7 @@ class TransformerNet(nn.Module):
 
     def __init__(self, cfg: NetworkConfig, out_dim: int):
         super().__init__()
+        cfg.require_dims()
         self.tokenizers = Tokenizers(
             cfg.proprio_dim, OBJECT_DIM, GOAL_DIM, TEAMMATE_DIM, cfg.token_dim, cfg.tokenizer_hidden,
             use_teammates=cfg.uses_teammates, final_relu=cfg.tokenizer_final_relu, zero_biases=cfg.init == "reference",
@@ -285,6 +184,7 @@ class ActorCritic(nn.Module):
 
     def __init__(self, cfg: NetworkConfig):
         super().__init__()
+        cfg.require_dims()
         self.cfg = cfg
         self.goal_multiplier = float(cfg.goal_multiplier)
         self.obs_normalizer = ObservationNormalizer(cfg.proprio_dim, parts=cfg.obs_norm_parts, clip=cfg.obs_norm_clip)
@@ -292,8 +192,7 @@ class ActorCritic(nn.Module):
         self.critic = TransformerNet(cfg, 1)
         # clip None: values are not clamped when (de)normalised.
         self.value_normalizer = RunningMeanStd((), clip=cfg.value_norm_clip) if cfg.value_norm else None
-        self.mirror = (None if cfg.mirror_symmetry == "none"
-                       else ObservationMirror(cfg.mirror_symmetry, cfg.proprio_dim, cfg.action_dim))  # fmt: skip
+        self.mirror = ObservationMirror(MIRROR_BODY, cfg.proprio_dim, cfg.action_dim) if cfg.mirror_symmetry else None
         # The Gaussian's log-std (spec 7: fixed at cfg.log_std). A buffer, not a parameter: no
         # gradient, but it travels with the weights to samplers and into checkpoints, so a
         # scheduled std (PPOConfig.log_std_final) reaches every process with its version.

@@ -27,8 +27,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from teamhoi.nn.network_config import TEAMMATE_PADDINGS
+
 TeammatePadding = Literal["mask", "zero"]
-TEAMMATE_PADDINGS: tuple[str, ...] = ("mask", "zero")
 
 
 class MultiHeadAttention(nn.Module):

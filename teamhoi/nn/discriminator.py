@@ -67,6 +67,7 @@ STYLE_REWARD_SCALE = 2.0  # spec 6
 STYLE_PROB_FLOOR = 1e-4  # spec 6: max(1 - D, 1e-4)
 BLEND_DISTANCE = 1.0  # spec 6: m from the table where the blend is 1/2
 BLEND_SHARPNESS = 15.0  # spec 6
+FAR_DISTANCE = 1.0  # spec 6: D_full trains on the agent windows whose 5 frames are all farther (m)
 
 
 def style_reward_from_logits(logits: torch.Tensor, scale: float = STYLE_REWARD_SCALE) -> torch.Tensor:
@@ -85,7 +86,7 @@ def blend_style_rewards(r_full: torch.Tensor, r_masked: torch.Tensor, blend: tor
     return (1.0 - blend) * r_full + blend * r_masked
 
 
-def far_from_table(np_dist_windows: torch.Tensor, distance: float = BLEND_DISTANCE) -> torch.Tensor:
+def far_from_table(np_dist_windows: torch.Tensor, distance: float = FAR_DISTANCE) -> torch.Tensor:
     """True where every frame of the window is farther than `distance` from the table: the
     agent windows D_full is trained on (spec 6). (..., 5) -> (...) bool."""
     return (np_dist_windows > distance).all(dim=-1)
@@ -148,5 +149,5 @@ class DiscriminatorPair(nn.Module):
 
 def build_discriminators(amp_cfg: Any) -> DiscriminatorPair:
     """DiscriminatorPair from a config section with `hidden_sizes` and `style_reward_scale`
-    (e.g. `teamhoi.config.AMPConfig` or `teamhoi.rl.amp.DiscriminatorConfig`)."""
+    (e.g. `teamhoi.rl.amp_config.AMPConfig`, the run config's `amp` section)."""
     return DiscriminatorPair(hidden=tuple(amp_cfg.hidden_sizes), style_reward_scale=float(amp_cfg.style_reward_scale))

@@ -16,6 +16,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from teamhoi.constants import OBS_PARTS
 from teamhoi.nn.reducer import Reducer, is_group, moments
 
 
@@ -112,9 +113,6 @@ class RunningMeanStd(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - alias
         return self.normalize(x)
-
-
-OBS_PARTS: tuple[str, ...] = ("proprio", "object", "goal", "teammates")
 
 
 class ObservationNormalizer(nn.Module):

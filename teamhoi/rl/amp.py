@@ -57,84 +57,19 @@ from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-
     style_blend,
     style_reward_from_logits,
 )
+from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.nn.reducer import Reducer, is_group
 from teamhoi.rl.amp_group import update_group
-from teamhoi.rl.ppo import AUTOCASTS, autocast_context, clip_gradients, resolve_device, row_agent_indices
+from teamhoi.rl.ppo import autocast_context, clip_gradients, resolve_device, row_agent_indices
 
 log = logging.getLogger(__name__)
 
 DemoSampler = Callable[[int, np.random.Generator], np.ndarray]  # (count, rng) -> (count, 625)
 
 
-@dataclass
-class DiscriminatorConfig:
-    """Figures of spec 6 (field names match `teamhoi.config.AMPConfig`)."""
-
-    hidden_sizes: tuple[int, ...] = (1024, 512)
-    learning_rate: float = 2e-5
-    adam_eps: float = 1e-8
-    max_grad_norm: float = 1.0  # 0 disables (the reference never clips: truncate_grads False)
-    loss_weight: float = 5.0
-    gradient_penalty: float = 5.0
-    logit_reg: float = 0.01
-    weight_decay: float = 1e-4
-    minibatch_size: int = 4096
-    epochs: int = 6
-    replay_size: int = 200_000
-    replay_keep_prob: float = 0.01
-    demo_buffer_size: int = 200_000
-    demo_refresh: int = 512
-    style_reward_scale: float = 2.0
-    far_distance: float = 1.0  # D_full trains on windows whose frames are all beyond this (m)
-    schedule: str = "epochs"  # "epochs" | "per_ppo_minibatch" (spec 6 / 8: the reference's)
-    ppo_rows_factor: float = 1.5  # per_ppo_minibatch: rows per step / minibatch_size (amp_multiplier)
-    full_min_samples: int = 0  # per_ppo_minibatch: D_full needs more far samples than this (ref.: 500)
-    # The PPO minibatching the per_ppo_minibatch schedule follows (teamhoi.rl.ppo.PPOConfig).
-    ppo_epochs: int = 6
-    ppo_minibatch_size: int = 16384
-    ppo_minibatch_unit: str = "env_rows"
-    logit_init_scale: float | None = None  # logit weights U(-s, s), bias 0 (the reference: 1); None = torch
-    device: str = "cpu"
-    autocast: str = "none"  # none | bf16: mixed precision of the loss (teamhoi.rl.ppo.AUTOCASTS)
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        self.hidden_sizes = tuple(int(h) for h in self.hidden_sizes)
-        self.validate()
-
-    def validate(self) -> None:
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"DiscriminatorConfig.schedule must be one of {list(SCHEDULES)}, got {self.schedule!r}")
-        if self.autocast not in AUTOCASTS:
-            raise ValueError(f"DiscriminatorConfig.autocast must be one of {list(AUTOCASTS)}, got {self.autocast!r}")
-        if self.ppo_minibatch_unit not in ("env_rows", "agent_samples"):
-            raise ValueError("DiscriminatorConfig.ppo_minibatch_unit must be 'env_rows' or 'agent_samples', "
-                             f"got {self.ppo_minibatch_unit!r}")
-        for name in ("minibatch_size", "epochs", "replay_size", "demo_buffer_size", "ppo_epochs", "ppo_minibatch_size"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"DiscriminatorConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not 0.0 <= self.replay_keep_prob <= 1.0:
-            raise ValueError(f"DiscriminatorConfig.replay_keep_prob must lie in [0, 1], got {self.replay_keep_prob}")
-        if not self.hidden_sizes or min(self.hidden_sizes) < 1:
-            raise ValueError(f"DiscriminatorConfig.hidden_sizes must be positive widths, got {self.hidden_sizes}")
-        for name in ("learning_rate", "adam_eps"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"DiscriminatorConfig.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("max_grad_norm", "loss_weight", "gradient_penalty", "logit_reg", "weight_decay", "demo_refresh"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"DiscriminatorConfig.{name} must be >= 0, got {getattr(self, name)}")
-
-    @classmethod
-    def from_config(cls, section: Any, **overrides: Any) -> "DiscriminatorConfig":
-        """From any object with (some of) these field names, e.g. `TrainConfig.amp`."""
-        names = {f.name for f in fields(cls)}
-        kw = {k: getattr(section, k) for k in names if hasattr(section, k)}
-        kw.update(overrides)
-        return cls(**kw)
-
-
-SCHEDULES = ("epochs", "per_ppo_minibatch")
+# Adam epsilon of both discriminators (rl_games: 1e-8, as the PPO learner's default).
+DISC_ADAM_EPS = 1e-8
 
 
 # ---------------------------------------------------------------------------------------
@@ -235,7 +170,7 @@ class DiscLossTerms:
     demo_logits: torch.Tensor
 
 
-def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Tensor, cfg: DiscriminatorConfig) -> DiscLossTerms:
+def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Tensor, cfg: AMPConfig) -> DiscLossTerms:
     """The spec-6 loss of one discriminator (module docstring) on raw agent / demo inputs
     (already masked for D_masked)."""
     agent_logits = disc(agent)
@@ -294,7 +229,7 @@ class DiscriminatorStats:
 class DiscriminatorLearner:
     """Trains D_full and D_masked (spec 6); owns their optimisers, buffers and version.
 
-    learner = DiscriminatorLearner(DiscriminatorConfig(...), demo_full=ds_far.sample_windows,
+    learner = DiscriminatorLearner(AMPConfig(...), demo_full=ds_far.sample_windows,
                                    demo_masked=ds_near.sample_windows)
     stats = learner.update(agent_windows (N, 625), far (N,) bool)   # or update_from_chunks
     blob = learner.inference_state_dict()     # DiscriminatorPair weights for samplers
@@ -305,7 +240,7 @@ class DiscriminatorLearner:
     buffers are filled to `demo_buffer_size` at construction.
     """
 
-    def __init__(self, cfg: DiscriminatorConfig, demo_full: DemoSampler, demo_masked: DemoSampler,
+    def __init__(self, cfg: AMPConfig, demo_full: DemoSampler, demo_masked: DemoSampler,
                  reducer: Reducer | None = None):
         """`reducer`: one replica of a learner group (`teamhoi.nn.reducer`, `teamhoi.rl.amp_group`):
         `update` takes this replica's shard of the windows; every replica must be built with
@@ -316,9 +251,9 @@ class DiscriminatorLearner:
         self.model = DiscriminatorPair(cfg.hidden_sizes, cfg.style_reward_scale,
                                        logit_init_scale=cfg.logit_init_scale).to(self.device)
         # foreach: multi-tensor Adam kernels (as in PPOLearner), the same arithmetic bit for bit.
-        self.opt_full = torch.optim.Adam(self.model.full.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+        self.opt_full = torch.optim.Adam(self.model.full.parameters(), lr=cfg.learning_rate, eps=DISC_ADAM_EPS,
                                          foreach=True)
-        self.opt_masked = torch.optim.Adam(self.model.masked.parameters(), lr=cfg.learning_rate, eps=cfg.adam_eps,
+        self.opt_masked = torch.optim.Adam(self.model.masked.parameters(), lr=cfg.learning_rate, eps=DISC_ADAM_EPS,
                                            foreach=True)
         self.demo_full, self.demo_masked = demo_full, demo_masked
         self.generator = torch.Generator(device="cpu")
@@ -355,12 +290,12 @@ class DiscriminatorLearner:
             ws.append(np.asarray(c.amp_windows, np.float32).reshape(-1, AMP_INPUT_DIM))
             ds.append(np.asarray(c.np_dist_windows, np.float32).reshape(ws[-1].shape[0], -1))
         windows = torch.from_numpy(np.concatenate(ws))
-        far = far_from_table(torch.from_numpy(np.concatenate(ds)), self.cfg.far_distance)
+        far = far_from_table(torch.from_numpy(np.concatenate(ds)))
         return self.update(windows, far, row_sizes_of([np.shape(c.amp_windows) for c in chunks]))
 
     def update(self, agent_windows: torch.Tensor | np.ndarray, far: torch.Tensor | np.ndarray,
                row_sizes: np.ndarray | None = None) -> DiscriminatorStats:
-        """agent_windows (N, 625) raw; far (N,) bool = all 5 frames beyond far_distance;
+        """agent_windows (N, 625) raw; far (N,) bool = all 5 frames beyond FAR_DISTANCE (spec 6: 1 m);
         row_sizes (R,): agents of each environment row, rows contiguous in agent_windows
         (`row_sizes_of`); None = one window per row."""
         t0 = time.perf_counter()

@@ -633,7 +633,7 @@ class PPOLearner:
             "optimizer": self.optimizer.state_dict(),
             "generator": self.generator.get_state(),
             "policy_version": self.policy_version,
-            "network_config": asdict(self.net_cfg),
+            "network_config": self.net_cfg.to_dict(),
             "average": self._average_copy(),
         }
 
@@ -641,7 +641,7 @@ class PPOLearner:
         saved = sd.get("network_config")
         if saved is not None:
             saved_cfg = NetworkConfig.from_dict(saved)
-            if asdict(saved_cfg) != asdict(self.net_cfg):
+            if saved_cfg != self.net_cfg:
                 diff = {k: (v, getattr(self.net_cfg, k)) for k, v in asdict(saved_cfg).items() if getattr(self.net_cfg, k) != v}
                 # goal_multiplier is a stage setting, not an architectural one.
                 diff.pop("goal_multiplier", None)

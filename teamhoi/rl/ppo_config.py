@@ -7,11 +7,11 @@ Torch-free, so that building and validating a config stays light.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from typing import Any
 
 from teamhoi.rl.schedule import SCHEDULE_KINDS
-from teamhoi.schema import ConfigError, validate_fields
+from teamhoi.schema import ConfigError, validate_fields, with_run_values
 from teamhoi.schema import config_field as _f
 
 ADVANTAGE_NORMS = ("team_size", "global", "none")
@@ -24,6 +24,12 @@ AUTOCASTS = ("none", "bf16")
 MINIBATCH_UNITS = ("env_rows", "agent_samples")
 VALUE_NORM_UPDATES = ("values_and_returns", "returns")
 TEAM_NOISE_FRAMES = ("heading", "table")
+
+
+def check_device(path: str, device: str) -> None:
+    """A learner's torch device: cpu, cuda, cuda:N or auto; ConfigError naming `path` otherwise."""
+    if not (device in DEVICES or device.startswith("cuda:")):
+        raise ConfigError(f"{path}: {device!r} is not allowed; allowed values: " + ", ".join(DEVICES) + ", cuda:N")
 
 
 @dataclass
@@ -125,9 +131,7 @@ class PPOConfig:
 
     def validate(self) -> "PPOConfig":
         validate_fields(self, "ppo.")
-        if not (self.device in DEVICES or self.device.startswith("cuda:")):
-            raise ConfigError(f"ppo.device: {self.device!r} is not allowed; allowed values: "
-                              + ", ".join(DEVICES) + ", cuda:N")
+        check_device("ppo.device", self.device)
         return self
 
     @classmethod
@@ -135,10 +139,4 @@ class PPOConfig:
         """The learner's copy of a run config's `ppo` section with the run-level settings
         (advantage_norm, device, seed) filled in, e.g.
         `PPOConfig.from_config(cfg.ppo, advantage_norm=cfg.advantage_norm, device=..., seed=cfg.seed)`."""
-        if not isinstance(section, cls):
-            raise TypeError(f"PPOConfig.from_config: expected a PPOConfig section, got {type(section).__name__}")
-        allowed = {f.name for f in fields(cls) if f.metadata.get("run_level")}
-        unknown = sorted(set(run_level) - allowed)
-        if unknown:
-            raise ValueError(f"PPOConfig.from_config: {unknown} are not run-level settings; allowed: {sorted(allowed)}")
-        return replace(section, **run_level)
+        return with_run_values(cls, section, **run_level)

@@ -453,20 +453,15 @@ def episode_statistics(episodes: list[Any]) -> dict[str, float]:
 # ---------------------------------------------------------------------- model builders
 
 def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
-    """`teamhoi.nn.actor_critic.NetworkConfig` from the run config (same field names)."""
-    from teamhoi.nn.actor_critic import NetworkConfig
+    """The run's `NetworkConfig` (teamhoi.nn.network_config): its `network` section with the
+    values the run derives beside it, the body's dimensions, the stage's goal multiplier
+    (spec 4.3 / 9) and PPO's observation / value normalisation switches."""
+    from teamhoi.nn.network_config import NetworkConfig
 
-    n = cfg.network
-    return NetworkConfig(
-        proprio_dim=int(proprio_dim), action_dim=int(action_dim), architecture=n.architecture,
-        teammate_padding=n.teammate_padding, max_team_size=n.max_team_size, token_dim=n.token_dim,
-        tokenizer_hidden=tuple(n.tokenizer_hidden), num_layers=n.num_layers, heads=n.heads, ffn_dim=n.ffn_dim,
-        head_hidden=tuple(n.head_hidden), log_std=n.log_std, goal_multiplier=goal_multiplier(cfg.envs.stage),
-        obs_norm_parts=tuple(n.obs_norm_parts) if cfg.ppo.obs_normalization else (),
-        obs_norm_clip=n.obs_norm_clip, value_norm=cfg.ppo.value_normalization, value_norm_clip=cfg.ppo.value_norm_clip,
-        tokenizer_final_relu=n.tokenizer_final_relu, init=n.init,
-        mirror_symmetry="mover" if n.mirror_symmetry else "none",
-    )
+    return NetworkConfig.from_config(
+        cfg.network, proprio_dim=int(proprio_dim), action_dim=int(action_dim),
+        goal_multiplier=goal_multiplier(cfg.envs.stage), value_norm=cfg.ppo.value_normalization,
+        value_norm_clip=cfg.ppo.value_norm_clip, obs_normalization=cfg.ppo.obs_normalization)
 
 
 def build_actor_critic(cfg: TrainConfig, proprio_dim: int, action_dim: int):

@@ -94,14 +94,13 @@ def build_discriminator_learner(cfg: TrainConfig, device: str):
     """The DiscriminatorLearner: D_full on the far-table set, D_masked on the near-table set
     of the stage (spec 6 / 9), demo windows drawn from the motion datasets."""
     from teamhoi.motion.dataset import MotionDataset
-    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+    from teamhoi.rl.amp import DiscriminatorLearner
+    from teamhoi.rl.amp_config import AMPConfig
 
     far = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.far_motions))
     near = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.near_motions))
     # The per-PPO-minibatch schedule (spec 6 / 8) follows the PPO section's minibatching.
-    dcfg = DiscriminatorConfig.from_config(cfg.amp, device=device, seed=cfg.seed, ppo_epochs=cfg.ppo.epochs,
-                                           ppo_minibatch_size=cfg.ppo.minibatch_size,
-                                           ppo_minibatch_unit=cfg.ppo.minibatch_unit)
+    dcfg = AMPConfig.from_config(cfg.amp, ppo=cfg.ppo, device=device, seed=cfg.seed)
     return DiscriminatorLearner(dcfg, demo_full=far.sample_windows, demo_masked=near.sample_windows)
 
 

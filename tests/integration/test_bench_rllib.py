@@ -25,7 +25,8 @@ def test_rllib_module_runs_the_project_network_on_the_wrapper_observations():
 
     env = TeamHOIMultiAgentEnv({"team_sizes": [2], "max_team_size": 4, "body": "mover"})  # its spaces
     net_cfg = NetworkConfig(proprio_dim=10, action_dim=4, tokenizer_hidden=(32,), ffn_dim=32, num_layers=2,
-                            head_hidden=(32,), max_team_size=4, teammate_padding="mask")
+                            head_hidden=(32,), max_team_size=4, teammate_padding="mask",
+                            init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     space = env.observation_spaces["agent_0"]
     module = TeamHOIActorCriticModule(observation_space=space, action_space=env.action_spaces["agent_0"],
                                       inference_only=False, model_config=model_config_for(net_cfg, 4, True))

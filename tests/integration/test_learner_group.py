@@ -133,11 +133,15 @@ def _demo(count, rng):
 
 
 def _disc(i, reducer=None):
-    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+    from teamhoi.rl.amp import DiscriminatorLearner
+    from teamhoi.rl.amp_config import AMPConfig
 
     torch.manual_seed(200 + i)
-    cfg = DiscriminatorConfig(hidden_sizes=(32, 16), learning_rate=1e-3, replay_size=500, replay_keep_prob=0.5,
-                              demo_buffer_size=300, demo_refresh=32, seed=7 + i, **AMP_SETTINGS[i])
+    # Grad-norm 1, torch's logit init, no far-sample gate unless a setting has one: the
+    # settings this test was written with.
+    settings = {"max_grad_norm": 1.0, "logit_init_scale": None, "full_min_samples": 0, **AMP_SETTINGS[i]}
+    cfg = AMPConfig(hidden_sizes=(32, 16), learning_rate=1e-3, replay_size=500, replay_keep_prob=0.5,
+                    demo_buffer_size=300, demo_refresh=32, seed=7 + i, **settings)
     return DiscriminatorLearner(cfg, _demo, _demo, reducer=reducer)
 
 

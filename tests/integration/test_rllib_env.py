@@ -212,7 +212,8 @@ def test_ppo_trains_the_project_actor_critic_as_an_rl_module(ray_one_cpu):
     from teamhoi.nn.actor_critic import NetworkConfig
 
     net = NetworkConfig(proprio_dim=10, action_dim=4, tokenizer_hidden=(32,), ffn_dim=32, num_layers=2,
-                        head_hidden=(32,), max_team_size=3)
+                        head_hidden=(32,), max_team_size=3,
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     spec = RLModuleSpec(module_class=TeamHOIActorCriticModule, model_config=model_config_for(net, 3))
     config = _mover_ppo_config().rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": spec}))
     result, changed = _train(config, 1)

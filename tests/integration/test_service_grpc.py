@@ -42,7 +42,8 @@ def learner(redis_url, request):
     torch.manual_seed(0)
     torch.set_num_threads(1)
     net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4)
+                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     ppo = PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1))
     cfg = TrainConfig()
     cfg.envs.team_sizes = [1, 2, 3]
@@ -218,7 +219,8 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
 
     torch.manual_seed(0)
     net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4)
+                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     diverging = PPOConfig(minibatch_size=64, epochs=3)
     diverging.learning_rate = 1e30  # past the config's limit on purpose: the update must blow up
     ppo = PPOLearner(net, diverging)
@@ -279,7 +281,8 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
     try:
         torch.manual_seed(0)
         net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                            ffn_dim=8, head_hidden=(8,), max_team_size=4)
+                            ffn_dim=8, head_hidden=(8,), max_team_size=4,
+                            init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
         cfg = TrainConfig()
         cfg.envs.team_sizes = [1]
         cfg.checkpoint_interval = 1
@@ -353,7 +356,8 @@ def test_time_based_checkpoints(redis_url, tmp_path):
     from teamhoi.train.checkpoint import list_checkpoints
 
     net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4)
+                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     cfg = TrainConfig()
     cfg.envs.team_sizes = [1]
     cfg.checkpoint_interval = 0

@@ -44,9 +44,10 @@ def test_peak_and_fraction():
 
 
 def test_learner_gemm_shapes_cover_every_network():
-    shapes = learner_gemm_shapes(NetworkConfig(), 128)
+    paper = NetworkConfig(proprio_dim=223, action_dim=28)  # only the shapes matter (spec 7 sizes)
+    shapes = learner_gemm_shapes(paper, 128)
     assert GemmShape(128, 223, 256) in shapes  # self tokeniser, forward
     assert GemmShape(4 * 128, 64, 512) in shapes  # backbone feed-forward
     assert GemmShape(256, 128 * 7, 9) in shapes  # teammate tokeniser weight gradient
     assert GemmShape(2 * 128, 625, 1024) in shapes  # discriminator, forward
-    assert not any(s.k == 625 for s in learner_gemm_shapes(NetworkConfig(), 128, disc_hidden=()))
+    assert not any(s.k == 625 for s in learner_gemm_shapes(paper, 128, disc_hidden=()))

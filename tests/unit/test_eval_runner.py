@@ -79,7 +79,8 @@ def _write_checkpoint(run_dir, architecture="teamhoi"):
 
     torch.manual_seed(0)
     cfg = NetworkConfig(proprio_dim=10, action_dim=4, architecture=architecture, max_team_size=4, token_dim=16,
-                        tokenizer_hidden=(16,), num_layers=2, heads=2, ffn_dim=32, head_hidden=(32,))  # fmt: skip
+                        tokenizer_hidden=(16,), num_layers=2, heads=2, ffn_dim=32, head_hidden=(32,),
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])  # fmt: skip
     model = ActorCritic(cfg)
     state = {"config": {"preset": "test", "envs": {"stage": "stage2", "body": "mover"}},
              "learner": {"model": model.state_dict(), "network_config": asdict(cfg)}}  # fmt: skip

@@ -19,7 +19,8 @@ P, A = 12, 4
 
 
 def small_cfg(**kw) -> NetworkConfig:
-    base = dict(proprio_dim=P, action_dim=A, tokenizer_hidden=(32, 32), head_hidden=(64, 32), ffn_dim=64)
+    base = dict(proprio_dim=P, action_dim=A, tokenizer_hidden=(32, 32), head_hidden=(64, 32), ffn_dim=64,
+                init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     base.update(kw)
     return NetworkConfig(**base)
 
@@ -137,7 +138,8 @@ def test_goal_multiplier_zero_removes_goal_information():
 
 
 def test_paper_sized_network_shapes():
-    m = ActorCritic(NetworkConfig())
+    m = ActorCritic(NetworkConfig(proprio_dim=223, action_dim=28, init="torch", tokenizer_final_relu=False,
+                                  obs_norm_parts=["proprio"]))
     assert m.actor.tokenizers.self_mlp[0].in_features == 223
     assert [l.out_features for l in m.actor.head if isinstance(l, torch.nn.Linear)] == [1024, 512, 28]
     assert m.actor.backbone.kinds == ("S", "C", "S", "C", "S", "C")

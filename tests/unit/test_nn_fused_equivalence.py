@@ -98,7 +98,8 @@ def small_net(padding):
     """Paper token width and heads (d = 64, 2 heads: the fused products' shapes), narrower
     MLPs (test speed)."""
     cfg = NetworkConfig(proprio_dim=31, action_dim=5, teammate_padding=padding, max_team_size=8,
-                        tokenizer_hidden=(32, 16), ffn_dim=96, head_hidden=(48, 24))
+                        tokenizer_hidden=(32, 16), ffn_dim=96, head_hidden=(48, 24),
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     torch.manual_seed(0)
     net = TransformerNet(cfg, cfg.action_dim)
     net.cfg = cfg
@@ -132,7 +133,8 @@ def test_optimised_forward_backward_equals_reference(padding, team_sizes):
 def test_checkpoint_keys_unchanged():
     """The fused products read the separate q / k / v parameters: the state-dict layout is the
     one older checkpoints have."""
-    net = TransformerNet(NetworkConfig(proprio_dim=31, action_dim=5), 5)
+    net = TransformerNet(NetworkConfig(proprio_dim=31, action_dim=5,
+                                       init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"]), 5)
     keys = set(net.state_dict())
     for i in range(6):
         for proj in ("q", "k", "v", "out"):

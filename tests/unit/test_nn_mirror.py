@@ -85,8 +85,9 @@ def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_at
 
 
 def _net(**kw):
-    cfg = NetworkConfig(proprio_dim=10, action_dim=4, token_dim=16, tokenizer_hidden=(16,), ffn_dim=16,
-                        num_layers=2, head_hidden=(16,), max_team_size=4, **kw)  # fmt: skip
+    base = dict(proprio_dim=10, action_dim=4, token_dim=16, tokenizer_hidden=(16,), ffn_dim=16, num_layers=2,
+                head_hidden=(16,), max_team_size=4, init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    cfg = NetworkConfig(**{**base, **kw})
     torch.manual_seed(0)
     return ActorCritic(cfg)
 
@@ -104,7 +105,7 @@ def _mirrored(inp):
 
 
 def test_symmetric_actor_critic_is_equivariant():
-    net = _net(mirror_symmetry="mover")
+    net = _net(mirror_symmetry=True)
     inp = _inputs()
     act = SignedPermutation(*MOVER_ACTION_MIRROR)
     with torch.no_grad():
@@ -128,7 +129,7 @@ def test_plain_actor_critic_is_not_equivariant():
 def test_symmetric_policy_has_no_sideways_command_on_a_symmetric_input():
     """An input equal to its own mirror image (everything on the agent's axis, one teammate
     straight ahead) gets zero leftward velocity and yaw rate."""
-    net = _net(mirror_symmetry="mover")
+    net = _net(mirror_symmetry=True)
     inp = _inputs(b=1, mates=1)
     inp = flatten_agent_obs(*(0.5 * (x + y) for x, y in zip(
         (inp.proprio, inp.object, inp.goal, inp.teammates),
@@ -142,15 +143,18 @@ def test_symmetric_policy_has_no_sideways_command_on_a_symmetric_input():
 def test_mirror_symmetry_is_rejected_for_the_humanoid():
     with pytest.raises(ConfigError, match="network.mirror_symmetry"):
         load_config("stage1", overrides=["network.mirror_symmetry=true"])
-    with pytest.raises(ValueError, match="mirror_symmetry"):
-        NetworkConfig(proprio_dim=223, action_dim=28, mirror_symmetry="mover")
-    with pytest.raises(ValueError, match="one of"):
-        NetworkConfig(proprio_dim=10, action_dim=4, mirror_symmetry="humanoid")
+    with pytest.raises(ValueError, match="mirror_symmetry: mirror symmetry 'mover' needs proprio_dim"):
+        NetworkConfig(proprio_dim=223, action_dim=28, mirror_symmetry=True)
+    with pytest.raises(ValueError, match="network.mirror_symmetry: expected bool"):
+        NetworkConfig(proprio_dim=10, action_dim=4, mirror_symmetry="mover")
+    # A stored config names the mirror's body: only 'none' and 'mover' exist.
+    with pytest.raises(ValueError, match="network.mirror_symmetry: 'humanoid' is not allowed; allowed values: 'none'"):
+        NetworkConfig.from_dict({"proprio_dim": 10, "action_dim": 4, "mirror_symmetry": "humanoid"})
 
 
 def test_mover_preset_uses_mirror_symmetry_and_checkpoints_stay_compatible():
     assert load_config("mover_formation").network.mirror_symmetry is True
     assert load_config("stage1").network.mirror_symmetry is False
     assert load_config("mover_formation", overrides=["network.mirror_symmetry=false"]).network.mirror_symmetry is False
-    plain, sym = _net(), _net(mirror_symmetry="mover")
+    plain, sym = _net(), _net(mirror_symmetry=True)
     assert set(plain.state_dict()) == set(sym.state_dict()), "the maps are not saved"

@@ -120,8 +120,9 @@ def _chunks(T=4, E=3, sizes=(1, 2, 3), seed=0):
 def _small_net():
     from teamhoi.nn.actor_critic import NetworkConfig
 
-    return NetworkConfig(tokenizer_hidden=(16,), token_dim=8, ffn_dim=16, num_layers=2, head_hidden=(16,),
-                         max_team_size=4)
+    return NetworkConfig(proprio_dim=223, action_dim=28, tokenizer_hidden=(16,), token_dim=8, ffn_dim=16,
+                         num_layers=2, head_hidden=(16,), max_team_size=4, init="torch", tokenizer_final_relu=False,
+                         obs_norm_parts=["proprio"])
 
 
 def test_env_row_minibatches_keep_each_rows_agents_together():
@@ -192,14 +193,15 @@ def test_discriminator_logit_init_uniform():
 
 
 def test_discriminator_steps_once_per_ppo_minibatch_and_gates_d_full():
-    from teamhoi.rl.amp import AMP_INPUT_DIM, DiscriminatorConfig, DiscriminatorLearner
+    from teamhoi.rl.amp import AMP_INPUT_DIM, DiscriminatorLearner
+    from teamhoi.rl.amp_config import AMPConfig
 
     def demos(count, rng):
         return rng.normal(size=(count, AMP_INPUT_DIM)).astype(np.float32)
 
-    cfg = DiscriminatorConfig(hidden_sizes=(32, 16), minibatch_size=8, replay_size=512, demo_buffer_size=256,
-                              demo_refresh=8, schedule="per_ppo_minibatch", ppo_epochs=3, ppo_minibatch_size=10,
-                              full_min_samples=4)
+    cfg = AMPConfig(hidden_sizes=(32, 16), minibatch_size=8, replay_size=512, demo_buffer_size=256,
+                    demo_refresh=8, schedule="per_ppo_minibatch", ppo_epochs=3, ppo_minibatch_size=10,
+                    full_min_samples=4, max_grad_norm=1.0, logit_init_scale=None)
     learner = DiscriminatorLearner(cfg, demo_full=demos, demo_masked=demos)
     rows = np.array([1, 2, 3] * 10)  # 30 environment rows, 60 windows
     x = torch.randn(int(rows.sum()), AMP_INPUT_DIM)

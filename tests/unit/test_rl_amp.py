@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from teamhoi.nn.discriminator import Discriminator
-from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner, WindowBuffer, discriminator_loss
+from teamhoi.rl.amp import DiscriminatorLearner, WindowBuffer, discriminator_loss
+from teamhoi.rl.amp_config import AMPConfig
 
 torch.set_num_threads(1)
 
@@ -21,7 +22,7 @@ def _relu(x):
 def test_discriminator_loss_hand_computed():
     torch.manual_seed(0)
     disc = Discriminator(625, hidden=(3, 2)).double()
-    cfg = DiscriminatorConfig()
+    cfg = AMPConfig()
     rng = np.random.default_rng(0)
     agent, demo = rng.normal(size=(4, 625)) * 0.3, rng.normal(size=(5, 625)) * 0.3
     terms = discriminator_loss(disc, torch.tensor(agent), torch.tensor(demo), cfg)
@@ -71,9 +72,10 @@ def _demo(offset):
 
 def small_learner(seed=0, **kw):
     base = dict(hidden_sizes=(32, 16), minibatch_size=32, epochs=2, replay_size=200, demo_buffer_size=300,
-                demo_refresh=16, learning_rate=1e-3, seed=seed)
+                demo_refresh=16, learning_rate=1e-3, seed=seed, schedule="epochs", max_grad_norm=1.0,
+                full_min_samples=0, logit_init_scale=None)
     base.update(kw)
-    return DiscriminatorLearner(DiscriminatorConfig(**base), _demo(1.0), _demo(-1.0))
+    return DiscriminatorLearner(AMPConfig(**base), _demo(1.0), _demo(-1.0))
 
 
 def test_full_discriminator_trains_only_on_far_windows():
@@ -131,18 +133,29 @@ def test_state_dict_round_trip_is_bit_exact():
 
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="replay_keep_prob"):
-        DiscriminatorConfig(replay_keep_prob=2.0)
+        AMPConfig(replay_keep_prob=2.0)
     learner = small_learner()
     with pytest.raises(ValueError, match="far flags"):
         learner.update(np.zeros((4, 625), np.float32), np.zeros(3, bool))
 
 
 def test_config_from_run_config_section():
-    from teamhoi.config import TrainConfig
+    """The run config's amp section IS the learner's AMPConfig (one schema); from_config adds the
+    PPO minibatching of the ppo section and the run-level settings, and refuses anything else."""
+    from teamhoi.config import TrainConfig, load_config
 
-    run = TrainConfig()
-    cfg = DiscriminatorConfig.from_config(run.amp, device="cpu")
+    run = load_config("smoke", overrides=["ppo.epochs=3", "ppo.minibatch_unit=agent_samples", "train.seed=4"])
+    assert isinstance(run.amp, AMPConfig) and TrainConfig.__dataclass_fields__["amp"].type in ("AMPConfig", AMPConfig)
+    cfg = AMPConfig.from_config(run.amp, ppo=run.ppo, device="cpu", seed=run.seed)
+    assert (cfg.ppo_epochs, cfg.ppo_minibatch_size, cfg.ppo_minibatch_unit) == (3, 16, "agent_samples")
+    assert (cfg.device, cfg.seed, run.amp.seed) == ("cpu", 4, 4)  # seed: run-level, synced from train.seed
     for name in ("learning_rate", "loss_weight", "gradient_penalty", "logit_reg", "weight_decay", "minibatch_size",
-                 "replay_size", "replay_keep_prob", "demo_buffer_size", "demo_refresh", "style_reward_scale"):
+                 "replay_size", "replay_keep_prob", "demo_buffer_size", "demo_refresh", "style_reward_scale",
+                 "hidden_sizes", "full_min_samples", "schedule", "max_grad_norm", "logit_init_scale"):
         assert getattr(cfg, name) == getattr(run.amp, name), name
-    assert cfg.hidden_sizes == tuple(run.amp.hidden_sizes)
+    keys = run.to_dict()["amp"]
+    assert not {"ppo_epochs", "ppo_minibatch_size", "ppo_minibatch_unit", "device", "seed"} & set(keys)
+    with pytest.raises(ValueError, match="not run-level or derived"):
+        AMPConfig.from_config(run.amp, ppo=run.ppo, learning_rate=1e-3)
+    with pytest.raises(TypeError, match="expected a section of type AMPConfig, got PPOConfig"):
+        AMPConfig.from_config(run.ppo, ppo=run.ppo)

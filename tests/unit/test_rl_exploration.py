@@ -30,7 +30,8 @@ def test_the_config_picks_the_model():
 def _model_and_input(rows_per_env=3, envs=2, P=12, A=4):
     torch.manual_seed(0)
     m = ActorCritic(NetworkConfig(proprio_dim=P, action_dim=A, tokenizer_hidden=(16,), head_hidden=(32,),
-                                  ffn_dim=32, log_std=-1.0)).eval()
+                                  ffn_dim=32, log_std=-1.0,
+                                  init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])).eval()
     rng = np.random.default_rng(0)
     n = rows_per_env
     inp = flatten_agent_obs(rng.normal(size=(envs, n, P)), rng.normal(size=(envs, n, 201)),

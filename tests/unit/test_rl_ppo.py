@@ -214,7 +214,8 @@ def test_learning_rate_schedule_constant_and_linear():
 def test_set_progress_sets_the_optimiser_learning_rate():
     torch.manual_seed(0)
     model = ActorCritic(NetworkConfig(proprio_dim=12, action_dim=4, tokenizer_hidden=(16,), head_hidden=(16,),
-                                      ffn_dim=16))
+                                      ffn_dim=16,
+                                      init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"]))
     learner = PPOLearner(model.cfg, learner_cfg(learning_rate=1e-3, learning_rate_schedule="linear",
                                               learning_rate_final=0.0), model=model)
     assert learner.set_progress(0.75) == pytest.approx(2.5e-4)

@@ -43,7 +43,8 @@ def test_act_uses_given_noise_and_marginal_log_prob():
     P, A = 12, 4
     torch.manual_seed(0)
     m = ActorCritic(NetworkConfig(proprio_dim=P, action_dim=A, tokenizer_hidden=(16,), head_hidden=(32,),
-                                  ffn_dim=32, log_std=-1.0)).eval()
+                                  ffn_dim=32, log_std=-1.0,
+                                  init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])).eval()
     inp = flatten_agent_obs(np.random.randn(2, 3, P), np.random.randn(2, 3, 201), np.random.randn(2, 3, 3),
                             np.random.randn(2, 3, 2, 9))
     noise = team_correlated_noise([(2, 3)], A, 1.0, torch.Generator().manual_seed(1))
