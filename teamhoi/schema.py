@@ -59,7 +59,8 @@ def with_run_values(cls, section, **values: Any):
     set to `values`: what a component's `from_config` builder returns. TypeError for a section
     of another type; ValueError naming the allowed names for a key field or an unknown name."""
     if not isinstance(section, cls):
-        raise TypeError(f"{cls.__name__}.from_config: expected a section of type {cls.__name__}, got {type(section).__name__}")
+        raise TypeError(f"{cls.__name__}.from_config: expected a section of type {cls.__name__}, "
+                        f"got {type(section).__name__}")
     allowed = {f.name for f in dataclasses.fields(cls) if not is_key(f)}
     unknown = sorted(set(values) - allowed)
     if unknown:

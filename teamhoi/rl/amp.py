@@ -4,6 +4,8 @@ Library code: no sockets, no Ray. The single-process trainer calls
 `DiscriminatorLearner.update` directly; the discriminator service (`services/discriminator`)
 wraps the same object. Samplers compute the style reward with a `DiscriminatorPair`
 snapshot (`teamhoi.nn.discriminator`, re-exported here with the pure reward functions).
+Its settings are `teamhoi.rl.amp_config.AMPConfig`, the run config's `amp` section (built for
+a run by `AMPConfig.from_config`).
 
 One update (`DiscriminatorLearner.update(agent_windows, far)`):
 1. draw `demo_refresh` (512) new reference windows into each demo buffer (spec 6; the

@@ -86,7 +86,8 @@ def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_at
 
 def _net(**kw):
     base = dict(proprio_dim=10, action_dim=4, token_dim=16, tokenizer_hidden=(16,), ffn_dim=16, num_layers=2,
-                head_hidden=(16,), max_team_size=4, init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+                head_hidden=(16,), max_team_size=4, init="torch", tokenizer_final_relu=False,
+                obs_norm_parts=["proprio"])
     cfg = NetworkConfig(**{**base, **kw})
     torch.manual_seed(0)
     return ActorCritic(cfg)
