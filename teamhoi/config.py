@@ -105,7 +105,16 @@ class AMPConfig:
     replicas: int = _f(1, min=1, max=1024,
                        help="discriminator learner group: K replica processes share each update's windows and "
                             "all-reduce gradients and normaliser moments (the update equals one learner's; "
-                            "docs/services.md 'Learner group'); local service mode only; 1 = one process")
+                            "docs/services.md 'Learner group'); 1 = one process")
+    group_address: str | None = _f(None, help="discriminator learner group on several nodes: HOST:PORT its "
+                                              "rendezvous listens on (a name or address the followers reach); "
+                                              "the service then waits for replicas - 1 followers started with "
+                                              "`python -m services.discriminator --follow HOST:PORT` instead of "
+                                              "spawning local ones; null = local follower processes")
+    group_timeout_s: float = _f(300.0, min=1.0, max=86400.0,
+                                help="discriminator learner group: seconds the leader waits for its followers "
+                                     "to join, and any replica waits in one collective for the others (a dead "
+                                     "or hung replica ends the update with an error naming it)")
 
 
 @dataclass
@@ -115,8 +124,17 @@ class LearnerGroupConfig:
     replicas: int = _f(1, min=1, max=1024,
                        help="PPO learner group: K replica processes share each update's chunks and all-reduce "
                             "gradients, advantage statistics per team size and normaliser moments (the update "
-                            "equals one learner's; docs/services.md 'Learner group'); local service mode only; "
-                            "1 = one process")
+                            "equals one learner's; docs/services.md 'Learner group'); service modes only "
+                            "(--local, --cluster); 1 = one process")
+    group_address: str | None = _f(None, help="PPO learner group on several nodes: HOST:PORT its rendezvous "
+                                              "listens on (a name or address the followers reach); the service "
+                                              "then waits for replicas - 1 followers started with `python -m "
+                                              "services.learner --follow HOST:PORT` instead of spawning local "
+                                              "ones; null = local follower processes")
+    group_timeout_s: float = _f(300.0, min=1.0, max=86400.0,
+                                help="PPO learner group: seconds the leader waits for its followers to join, "
+                                     "and any replica waits in one collective for the others (a dead or hung "
+                                     "replica ends the update with an error naming it)")
 
 
 @dataclass
@@ -299,6 +317,11 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
     if (n.architecture == "coohoi_star") != (e.task_variant == "coohoi_star"):
         raise ConfigError(f"envs.task_variant: {e.task_variant!r} does not match network.architecture="
                           f"{n.architecture!r}; allowed: both 'coohoi_star' (spec 11) or both 'teamhoi'")
+    for key, group in (("learner.group_address", cfg.learner), ("amp.group_address", a)):
+        problem = group_address_problem(group.group_address)
+        if problem:
+            raise ConfigError(f"{key}: {group.group_address!r} {problem}; allowed: null (local followers) or "
+                              "HOST:PORT with a port in [1, 65535]")
     if e.body == "mover" and a.enabled:
         raise ConfigError("amp.enabled: True is not allowed with envs.body='mover' (the mover has no AMP "
                           "features); allowed values: False")
@@ -318,6 +341,19 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
                 else "agent samples of one iteration (horizon x envs x sum(team sizes))")
         log.warning("ppo.minibatch_size %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
                     cfg.ppo.minibatch_size, samples, what)
+
+
+def group_address_problem(address: str | None) -> str | None:
+    """Why `address` is not a learner group's HOST:PORT (None: it is, or it is null). Only
+    the form is checked here: the library opens no sockets (services.common.learner_group)."""
+    if address is None:
+        return None
+    host, sep, port = str(address).rpartition(":")
+    if not sep or not host or any(c.isspace() for c in host):
+        return "is not HOST:PORT"
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        return f"has port {port!r}, not an integer in [1, 65535]"
+    return None
 
 
 def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:

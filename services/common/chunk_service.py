@@ -32,6 +32,7 @@ import torch
 from services.common.assembler import ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
 from services.common.codec import ChunkKey, ChunkSpec, ChunkValidationError
 from services.common.grpc_util import abort_invalid, add_health, bind, make_server, set_not_serving
+from services.common.learner_group import LearnerGroupError
 from services.common.limits import InputLimits, id_problem
 from services.common.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
 from services.common.proto import service_pb2
@@ -308,12 +309,16 @@ class ChunkService:
         """update(batch), rolled back when it leaves any weight non-finite or raises: the
         version still advances (actors wait for it) but carries the previous weights, and the
         rejected update is counted (teamhoi_<svc>_rejected_updates_total). An update that
-        raises MAX_CONSECUTIVE_UPDATE_ERRORS times in a row fails the service."""
+        raises MAX_CONSECUTIVE_UPDATE_ERRORS times in a row fails the service, and so does
+        at once a learner group that lost a replica (LearnerGroupError: rolling back cannot
+        mend the group; a restart from the checkpoint builds a new one, docs/reliability.md)."""
         snap = self.snapshot()
         try:
             stats = self.update(batch)
             bad = self.non_finite_weights()
             self._consecutive_errors = 0
+        except LearnerGroupError:
+            raise
         except Exception as exc:
             self._consecutive_errors = getattr(self, "_consecutive_errors", 0) + 1
             if self._consecutive_errors >= self.MAX_CONSECUTIVE_UPDATE_ERRORS:

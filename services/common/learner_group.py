@@ -1,14 +1,28 @@
 """A learner group over torch.distributed (issue 27): K replica processes of the PPO or AMP
-learner that reduce their updates with all-reduce (gloo on CPU, NCCL on CUDA).
+learner that reduce their updates with all-reduce (gloo on CPU, NCCL on CUDA), on one node
+or several.
 
 The learners see the group only as a `teamhoi.nn.reducer.Reducer`; this module is the one
 place that opens the process group (a TCP rendezvous, hence in services/, not in the
-library). Every replica of a group calls `ProcessGroupReducer(rank, world_size, address)`
-with the same address (rank 0 listens on it), then passes the reducer to its learner.
+library).
 
-`run_replicas(fn, K, *args)` starts K local processes (torch.multiprocessing spawn, one
-free port) and calls `fn(reducer, *args)` in each: local mode, the learner benchmark and
-the equivalence tests use it. See docs/services.md ("Learner group").
+- `run_replicas(fn, K, *args)` starts K local processes (torch.multiprocessing spawn, one
+  free port) and calls `fn(reducer, *args)` in each: the learner benchmark and the
+  equivalence tests use it.
+- `GroupLeader` is rank 0 in the service's process: it opens the group's rendezvous (a
+  TCPStore), either spawns K-1 local followers (`learner.group_address` null) or waits for
+  K-1 followers that join it by address (`python -m services.learner --follow HOST:PORT`,
+  `follow`), then sends each follower only its own shard of every update.
+
+Rendezvous keys (one TCPStore per group, on the leader): `group/kind`, `group/world_size`,
+`group/config` (the run's TrainConfig: a follower needs no preset of its own),
+`group/backend`, `group/device`, `group/timeout_s`; a follower takes its rank from the
+counter `group/next_rank` (no per-container configuration: a compose service with N
+replicas works), says where it runs in `group/where/<rank>`, counts `group/joined` and
+beats `group/alive/<rank>` once a second (the leader names a dead or hung rank by the beat
+that stopped). Messages to follower r: the key `msg/<r>/<seq>` holds the pickle's size, the
+bytes follow over a gloo control group (point to point; CPU, also beside an NCCL group).
+See docs/services.md ("Learner group") and docs/reliability.md.
 """
 
 from __future__ import annotations
@@ -19,6 +33,8 @@ import logging
 import os
 import pickle
 import socket
+import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -29,11 +45,58 @@ import torch.distributed as dist
 log = logging.getLogger(__name__)
 
 BACKENDS = ("gloo", "nccl")
+KINDS = {"ppo": ("learner", "learner.replicas", "learner.group_address", "learner.group_timeout_s",
+                 "TEAMHOI_LEARNER_FOLLOWERS"),
+         "disc": ("discriminator", "amp.replicas", "amp.group_address", "amp.group_timeout_s",
+                  "TEAMHOI_DISCRIMINATOR_FOLLOWERS")}
+HEARTBEAT_S = 1.0  # a follower's beat; the leader calls a rank gone after 2.5 beats without one
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
+
+
+class LearnerGroupError(RuntimeError):
+    """The group lost a replica (died, hung past the timeout, never joined) or left its lock
+    step: no update can continue on it. Not a bad update to roll back (the chunk service
+    fails on it; a restart builds a new group from the checkpoint, docs/reliability.md)."""
 
 
 def default_backend(device: str) -> str:
     """NCCL for CUDA learners, gloo for CPU ones."""
     return "nccl" if str(device).startswith("cuda") else "gloo"
+
+
+def split_address(address: str, what: str = "learner group address") -> tuple[str, int]:
+    host, sep, port = str(address).rpartition(":")
+    if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{what}: {address!r} is not HOST:PORT with a port in [1, 65535]")
+    return host.strip("[]"), int(port)
+
+
+def gloo_device(bind_host: str | None):
+    """The gloo device a replica's peers connect to: $GLOO_SOCKET_IFNAME's interface when
+    set, else the address `bind_host` resolves to, else (wildcard) the one this machine's
+    hostname resolves to (a container's own address under Docker)."""
+    interface = os.environ.get("GLOO_SOCKET_IFNAME", "").strip()
+    if interface:
+        return dist.ProcessGroupGloo.create_device(interface=interface.split(",")[0])
+    if bind_host and bind_host not in WILDCARD_HOSTS:
+        return dist.ProcessGroupGloo.create_device(hostname=bind_host)
+    return dist.ProcessGroupGloo.create_default_device()
+
+
+def source_address(host: str, port: int) -> str:
+    """This machine's address on the route to host:port (a UDP connect sends nothing)."""
+    infos = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_DGRAM) as s:
+        s.connect(addr)
+        return str(s.getsockname()[0])
+
+
+def gloo_group(store, prefix: str, rank: int, world_size: int, timeout: datetime.timedelta, bind_host: str | None):
+    opts = dist.ProcessGroupGloo._Options()
+    opts._timeout = timeout
+    opts._devices = [gloo_device(bind_host)]
+    return dist.ProcessGroupGloo(dist.PrefixStore(prefix, store), rank, world_size, opts)
 
 
 class ProcessGroupReducer:
@@ -44,24 +107,28 @@ class ProcessGroupReducer:
 
     The group is its own process group object (a TCPStore under `name` and a gloo / NCCL
     backend), not torch's default group, so one process can lead several groups (local
-    mode: the PPO learner's and the discriminator's)."""
+    mode: the PPO learner's and the discriminator's). `store`: an open rendezvous
+    (GroupLeader, follow); None opens one that waits for `world_size` members.
+    `bind_host`: the address gloo listens on for its peers (default: the address's host)."""
 
     def __init__(self, rank: int, world_size: int, address: str, backend: str = "gloo",
-                 device: str | torch.device = "cpu", timeout_s: float = 300.0, name: str = "learner"):
+                 device: str | torch.device = "cpu", timeout_s: float = 300.0, name: str = "learner",
+                 store=None, bind_host: str | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"learner group backend must be one of {list(BACKENDS)}, got {backend!r}")
         if not 0 <= int(rank) < int(world_size):
             raise ValueError(f"learner group rank must lie in [0, {world_size}), got {rank}")
         self.rank, self.world_size, self.backend = int(rank), int(world_size), backend
         self.device = torch.device(device)
-        host, port = address.rsplit(":", 1)
+        host, port = split_address(address)
         timeout = datetime.timedelta(seconds=timeout_s)
-        self._store = dist.TCPStore(host, int(port), self.world_size, self.rank == 0, timeout=timeout)
-        store = dist.PrefixStore(name, self._store)
+        if store is None:
+            store = dist.TCPStore(host, port, self.world_size, self.rank == 0, timeout=timeout)
+        self._store = store
         if backend == "nccl":
-            self._pg = dist.ProcessGroupNCCL(store, self.rank, self.world_size)
+            self._pg = dist.ProcessGroupNCCL(dist.PrefixStore(name, store), self.rank, self.world_size)
         else:
-            self._pg = dist.ProcessGroupGloo(store, self.rank, self.world_size, timeout)
+            self._pg = gloo_group(store, name, self.rank, self.world_size, timeout, bind_host or host)
         log.info("learner group %s: replica %d of %d joined %s (%s)", name, self.rank, self.world_size, address, backend)
 
     def _on_backend(self, tensor: torch.Tensor) -> torch.Tensor:
@@ -74,25 +141,6 @@ class ProcessGroupReducer:
         if work is not tensor:
             tensor.copy_(work.to(tensor.device))
         return tensor
-
-    def broadcast_object(self, obj: Any = None) -> Any:
-        """Rank 0's `obj` on every replica (pickled; the others pass None)."""
-        if self.rank == 0:
-            data = torch.frombuffer(bytearray(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)), dtype=torch.uint8)
-            size = torch.tensor([data.numel()], dtype=torch.int64)
-        else:
-            size = torch.zeros(1, dtype=torch.int64)
-        self._broadcast(size)
-        if self.rank != 0:
-            data = torch.empty(int(size[0]), dtype=torch.uint8)
-        self._broadcast(data)
-        return obj if self.rank == 0 else pickle.loads(data.numpy().tobytes())
-
-    def _broadcast(self, tensor: torch.Tensor) -> None:
-        work = self._on_backend(tensor)
-        self._pg.broadcast(work, 0).wait()
-        if work is not tensor:
-            tensor.copy_(work.to(tensor.device))
 
     def barrier(self) -> None:
         self.sum_(torch.zeros(1))
@@ -146,7 +194,7 @@ def run_replicas(fn: Callable[..., Any], world_size: int, *args: Any, device: st
 
 
 # ---------------------------------------------------------------------------------------
-# Local mode: the service's learner as rank 0 of a group of local follower processes
+# The service's learner as rank 0 of a group of follower processes (local or on other nodes)
 
 
 def shard_sizes(weights: list[int], parts: int) -> list[int]:
@@ -196,33 +244,97 @@ def _full_state(learner: Any) -> dict:
     return learner.state_dict()
 
 
+def _pickle(obj: Any) -> torch.Tensor:
+    return torch.frombuffer(bytearray(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)), dtype=torch.uint8)
+
+
+def _count(store, key: str) -> int:
+    return int(store.add(key, 0))
+
+
 class GroupLeader:
     """Rank 0 of a learner group in the service's process: stands in for the PPOLearner
     (kind 'ppo') or DiscriminatorLearner (kind 'disc') the service holds. `update` sends
-    every follower its shard (contiguous, balanced by samples) and updates on shard 0;
-    every other attribute is the wrapped learner's."""
+    every follower its own shard (contiguous, balanced by samples) and updates on shard 0;
+    every other attribute is the wrapped learner's.
 
-    def __init__(self, learner: Any, kind: str, replicas: int, cfg: Any, timeout_s: float = 300.0):
-        if kind not in ("ppo", "disc"):
-            raise ValueError(f"GroupLeader kind must be 'ppo' or 'disc', got {kind!r}")
-        import multiprocessing as mp
+    address None: spawn replicas - 1 local followers on a loopback port; "HOST:PORT": listen
+    there and wait up to timeout_s for replicas - 1 followers to join (`follow`)."""
 
-        self.__dict__.update(learner=learner, kind=kind, replicas=int(replicas), _fingerprint=None)
+    def __init__(self, learner: Any, kind: str, replicas: int, cfg: Any, timeout_s: float = 300.0,
+                 address: str | None = None):
+        if kind not in KINDS:
+            raise ValueError(f"GroupLeader kind must be one of {list(KINDS)}, got {kind!r}")
+        service, size_key, address_key, timeout_key, followers_var = KINDS[kind]
+        if int(replicas) < 2:
+            raise ValueError(f"{size_key}: a learner group needs >= 2 replicas, got {replicas}")
+        external = address is not None
+        if not external:
+            address = f"127.0.0.1:{free_port()}"
+        host, port = split_address(address, address_key)
+        self.__dict__.update(learner=learner, kind=kind, replicas=int(replicas), address=address, external=external,
+                             timeout_s=float(timeout_s), procs=[], _fingerprint=None, _seq=0, _broken=None,
+                             _updates=0)
+        timeout = datetime.timedelta(seconds=timeout_s)
+        try:
+            store = dist.TCPStore(host, port, None, True, timeout=timeout, wait_for_workers=False)
+        except Exception as exc:  # the port is taken, the host is not this machine's
+            raise LearnerGroupError(f"learner group {kind}: cannot listen on {address} ({address_key}): {exc}") from exc
+        self.__dict__["store"] = store
         device = str(learner.device)
-        address = f"127.0.0.1:{free_port()}"
-        ctx = mp.get_context("spawn")
-        self.__dict__["procs"] = [
-            ctx.Process(target=_follower_main, name=f"learner-group-{kind}-{r}", daemon=True,
-                        args=(kind, r, self.replicas, address, cfg.to_dict(), default_backend(device), device,
-                              timeout_s))
-            for r in range(1, self.replicas)
-        ]
-        for p in self.procs:
-            p.start()
-        self.__dict__["reducer"] = ProcessGroupReducer(0, self.replicas, address, default_backend(device), device,
-                                                       timeout_s=timeout_s, name=kind)
+        backend = default_backend(device)
+        for key, value in (("kind", kind), ("world_size", str(self.replicas)), ("backend", backend),
+                           ("device", device), ("timeout_s", repr(float(timeout_s)))):
+            store.set(f"group/{key}", value)
+        store.set("group/config", pickle.dumps(cfg.to_dict(), protocol=pickle.HIGHEST_PROTOCOL))
+        if not external:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            self.procs.extend(ctx.Process(target=_local_follower_main, name=f"learner-group-{kind}-{r}", daemon=True,
+                                          args=(kind, address, timeout_s)) for r in range(1, self.replicas))
+            for p in self.procs:
+                p.start()
+        self._wait_for_followers(service, size_key, address_key, timeout_key, followers_var)
+        # Both groups in the order every follower opens them: the learner's reductions, then
+        # the control messages (gloo also when the reductions run on NCCL).
+        self.__dict__["reducer"] = ProcessGroupReducer(0, self.replicas, address, backend, device, timeout_s=timeout_s,
+                                                       name="reduce", store=store, bind_host=host)
+        self.__dict__["control"] = gloo_group(store, "control", 0, self.replicas, timeout, host)
         learner.reducer = self.reducer
-        log.info("learner group %s: %d replicas (%d follower processes)", kind, self.replicas, len(self.procs))
+        where = "local processes" if not external else "followers joined by address"
+        log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)
+
+    def _wait_for_followers(self, service: str, size_key: str, address_key: str, timeout_key: str,
+                            followers_var: str) -> None:
+        want = self.replicas - 1
+        deadline = time.monotonic() + self.timeout_s
+        while (joined := _count(self.store, "group/joined")) < want:
+            dead = [(p.name, p.exitcode) for p in self.procs if p.exitcode is not None]
+            if dead:
+                self._stop_local()
+                raise LearnerGroupError(f"learner group {self.kind}: local follower process(es) {dead} (name, exit "
+                                        f"code) ended before joining {self.address}; see their log above")
+            if time.monotonic() > deadline:
+                missing = list(range(joined + 1, self.replicas))
+                how = (f"start {want - joined} more with `python -m services.{service} --follow {self.address}` "
+                       f"(compose: ${followers_var}={want} sizes {service}-replica)" if self.external
+                       else "the local follower processes did not start in time")
+                self._stop_local()
+                raise LearnerGroupError(
+                    f"learner group {self.kind} ({size_key}={self.replicas}): {joined} of {want} followers joined "
+                    f"{self.address} within {self.timeout_s:.0f} s ({timeout_key}); missing rank(s) {missing}: {how}")
+            time.sleep(0.05)
+        log.info("learner group %s: %d followers joined %s: %s", self.kind, want, self.address,
+                 ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas)))
+
+    def _where(self, rank: int) -> str:
+        try:
+            if self.store.check([f"group/where/{rank}"]):
+                return self.store.get(f"group/where/{rank}").decode()
+        except Exception:  # a diagnosis must not raise instead of the error it explains
+            pass
+        return "(unknown)"
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.__dict__["learner"], name)
@@ -230,24 +342,42 @@ class GroupLeader:
     def __setattr__(self, name: str, value: Any) -> None:
         setattr(self.learner, name, value)
 
+    # messages --------------------------------------------------------------------------------
+    def _send(self, messages: dict[int, torch.Tensor]) -> None:
+        """One message (a pickle as uint8) to each follower rank: its size under
+        msg/<rank>/<seq> (the follower polls the store for it), the bytes point to point."""
+        seq = self._seq
+        self.__dict__["_seq"] = seq + 1
+        for rank, data in messages.items():
+            self.store.set(f"msg/{rank}/{seq}", str(int(data.numel())))
+        works = [self.control.send([data], rank, 0) for rank, data in messages.items()]
+        for work in works:
+            work.wait()
+
+    def _to_all(self, obj: Any) -> None:
+        data = _pickle(obj)
+        self._send({r: data for r in range(1, self.replicas)})
+
     def _sync(self) -> None:
         fp = state_fingerprint(self.learner)
         if fp != self._fingerprint:
-            self.reducer.broadcast_object(("state", _full_state(self.learner)))
+            self._to_all(("state", _full_state(self.learner)))
 
     def _after(self) -> None:
         self.__dict__["_fingerprint"] = state_fingerprint(self.learner)
 
     def update(self, *args: Any) -> Any:
-        """PPO: update(chunks); discriminator: update(windows (N, 625), far (N,), row_sizes (R,))."""
-        self._sync()
+        """PPO: update(chunks); discriminator: update(windows (N, 625), far (N,), row_sizes (R,)).
+        Raises LearnerGroupError (naming the group and the missing ranks) when a follower
+        died or hung: the group left its lock step and cannot update again."""
+        if self._broken is not None:
+            raise LearnerGroupError(f"learner group {self.kind} is broken since an earlier update: {self._broken}")
         if self.kind == "ppo":
             (chunks,) = args
             sizes = shard_sizes([c.num_agent_steps for c in chunks], self.replicas)
             cuts = np.cumsum([0, *sizes])
             shards = [list(chunks[cuts[r]:cuts[r + 1]]) for r in range(self.replicas)]
-            self.reducer.broadcast_object(("update", float(self.learner.progress), shards))
-            stats = self.learner.update(shards[0])
+            head = ("update", float(self.learner.progress))
         else:
             windows, far, row_sizes = args
             rows = np.asarray(row_sizes, dtype=np.int64)
@@ -257,66 +387,197 @@ class GroupLeader:
             w, f = np.asarray(windows, np.float32), np.asarray(far, bool)
             shards = [(w[win_cuts[r]:win_cuts[r + 1]], f[win_cuts[r]:win_cuts[r + 1]], rows[row_cuts[r]:row_cuts[r + 1]])
                       for r in range(self.replicas)]
-            self.reducer.broadcast_object(("update", None, shards))
-            stats = self.learner.update(*shards[0])
+            head = ("update", None)
+        try:
+            self._sync()
+            self._send({r: _pickle((*head, shards[r])) for r in range(1, self.replicas)})
+            stats = self.learner.update(shards[0]) if self.kind == "ppo" else self.learner.update(*shards[0])
+        except Exception as exc:
+            # Any failure here leaves the followers mid-update (or without their message):
+            # the replicas no longer run the same steps, so the group is done.
+            raise self._group_failed(exc) from exc
         self._after()
+        self.__dict__["_updates"] = self._updates + 1
         return stats
 
-    def close(self) -> None:
-        """Stop the followers (they exit after the message)."""
+    def _silent_ranks(self) -> list[int]:
+        """Followers whose heartbeat stopped (2.5 beats without one) or whose local process ended."""
+        keys = [f"group/alive/{r}" for r in range(1, self.replicas)]
+        before = [_count(self.store, k) for k in keys]
+        time.sleep(2.5 * HEARTBEAT_S)
+        silent = [r for r, k, b in zip(range(1, self.replicas), keys, before) if _count(self.store, k) == b]
+        return silent
+
+    def _group_failed(self, exc: BaseException) -> LearnerGroupError:
+        _, size_key, _, timeout_key, _ = KINDS[self.kind]
         try:
-            self.reducer.broadcast_object(("stop",))
-        except Exception as exc:  # a follower already gone: terminate the rest below
-            log.warning("learner group %s: stop message failed: %s", self.kind, exc)
+            silent = self._silent_ranks()
+        except Exception as probe:  # the store itself failed: nothing more to tell
+            silent, exc = [], RuntimeError(f"{exc}; the rendezvous store failed too: {probe}")
+        if silent:
+            who = ", ".join(f"rank {r} {self._where(r)}" for r in silent)
+            what = f"follower {who} stopped (died, or hung past {timeout_key}={self.timeout_s:g} s)"
+        else:
+            what = "every follower is still alive (the failure is rank 0's or the network's)"
+        msg = (f"learner group {self.kind} ({size_key}={self.replicas}, {self.address}) failed in update "
+               f"{self._updates + 1}: {what}: {type(exc).__name__}: {exc}")
+        self.__dict__["_broken"] = msg
+        log.error("%s", msg)
+        return LearnerGroupError(msg)
+
+    def close(self) -> None:
+        """Stop the followers (they exit 0 after the message)."""
+        if self._broken is None:
+            try:
+                self._to_all(("stop",))
+            except Exception as exc:  # a follower already gone: terminate the rest below
+                log.warning("learner group %s: stop message failed: %s", self.kind, exc)
         for p in self.procs:
             p.join(timeout=30)
+        self._stop_local()
+        self.reducer.close()
+        self.__dict__["control"] = None
+
+    def _stop_local(self) -> None:
+        for p in self.procs:
             if p.is_alive():
                 p.terminate()
-        self.reducer.close()
+                p.join(timeout=10)
 
 
-def _follower_main(kind: str, rank: int, world_size: int, address: str, cfg_dict: dict, backend: str, device: str,
-                   timeout_s: float) -> None:
-    """A follower replica: build the run's learner as the service does, then follow rank 0's
-    messages: ('state', full state), ('update', progress, shards), ('stop',)."""
-    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s learner-group-{kind}-{rank} %(levelname)s %(message)s")
+# ---------------------------------------------------------------------------------------
+# Followers
+
+
+def _local_follower_main(kind: str, address: str, timeout_s: float) -> None:
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s learner-group-{kind} %(levelname)s %(message)s")
+    follow(kind, address, join_timeout_s=timeout_s)
+
+
+def _heartbeat(host: str, port: int, rank: int, timeout: datetime.timedelta, stop: threading.Event) -> None:
+    """Beat group/alive/<rank> on a connection of its own (a store client serialises its
+    calls; the main thread's polls must not delay a beat)."""
+    try:
+        store = dist.TCPStore(host, port, None, False, timeout=timeout)
+        while not stop.wait(HEARTBEAT_S):
+            store.add(f"group/alive/{rank}", 1)
+    except Exception as exc:  # the leader is gone: the main loop fails on its own next call
+        log.warning("learner group follower %d: heartbeat stopped: %s", rank, exc)
+
+
+def _poll(store, key: str) -> None:
+    """Wait for `key` by polling (a timed-out TCPStore wait leaves its answer in the socket):
+    as long as the leader lives; its death breaks the connection and raises here."""
+    delay = 0.001
+    while not store.check([key]):
+        time.sleep(delay)
+        delay = min(0.05, delay * 2)
+
+
+def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
+    """A follower replica: join the group rank 0 leads at `address` (rank from its counter,
+    the run's config from its store), build the run's learner as the service does, then
+    follow rank 0's messages: ('state', full state), ('update', progress, shard), ('stop',).
+    Returns 0 after 'stop'; a leader that dies or a failed update raises."""
+    if kind not in KINDS:
+        raise ValueError(f"learner group kind must be one of {list(KINDS)}, got {kind!r}")
+    service, size_key, address_key, _, followers_var = KINDS[kind]
+    host, port = split_address(address, f"--follow of services.{service}")
+    join = datetime.timedelta(seconds=join_timeout_s)
+    try:
+        store = dist.TCPStore(host, port, None, False, timeout=join)  # retries until the leader listens
+        store.wait(["group/kind", "group/world_size", "group/config"])
+    except Exception as exc:
+        raise LearnerGroupError(f"learner group follower: no leader answered at {address} within {join_timeout_s:g} "
+                                f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}") from exc
+    leads = store.get("group/kind").decode()
+    if leads != kind:
+        raise LearnerGroupError(f"learner group follower: {address} leads a {KINDS[leads][0]!r} group, not a "
+                                f"{service!r} one (use python -m services.{KINDS[leads][0]} --follow)")
+    world_size = int(store.get("group/world_size"))
+    rank = int(store.add("group/next_rank", 1))
+    if rank >= world_size:
+        raise LearnerGroupError(f"learner group {kind} at {address} is full: {size_key}={world_size} has "
+                                f"{world_size - 1} followers and this is number {rank}; start {world_size - 1} "
+                                f"(${followers_var})")
+    backend, device = store.get("group/backend").decode(), store.get("group/device").decode()
+    timeout_s = float(store.get("group/timeout_s"))
+    timeout = datetime.timedelta(seconds=timeout_s)
     from teamhoi.config import TrainConfig
 
-    from services.common.learners import build_run_learners
-
-    cfg = TrainConfig.from_dict(cfg_dict)
+    cfg = TrainConfig.from_dict(pickle.loads(store.get("group/config")))
+    bind_host = source_address(host, port)
+    store.set(f"group/where/{rank}", f"on {socket.gethostname()} ({bind_host}) pid {os.getpid()}")
+    stop = threading.Event()
+    threading.Thread(target=_heartbeat, args=(host, port, rank, join, stop), daemon=True,
+                     name=f"learner-group-{kind}-{rank}-heartbeat").start()
+    store.add("group/joined", 1)
+    try:
+        reducer = ProcessGroupReducer(rank, world_size, address, backend, device, timeout_s=timeout_s, name="reduce",
+                                      store=store, bind_host=bind_host)
+        control = gloo_group(store, "control", rank, world_size, timeout, bind_host)
+    except Exception as exc:  # the leader gave up waiting for the others, or cannot reach us back
+        stop.set()
+        raise LearnerGroupError(f"learner group {kind} rank {rank}: the group of {world_size} did not form at "
+                                f"{address} within {timeout_s:g} s: {exc}") from exc
+    log.warning("learner group %s: follower rank %d of %d joined %s from %s", kind, rank, world_size, address, bind_host)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    reducer = ProcessGroupReducer(rank, world_size, address, backend, device, timeout_s=timeout_s, name=kind)
+    from services.common.learners import build_run_learners
+
     built = build_run_learners(cfg)
     learner = built.ppo if kind == "ppo" else built.disc
     del built  # the other learner (and its buffers) is rank 0's business
     learner.reducer = reducer
-    while True:
-        msg = reducer.broadcast_object(None)
-        if msg[0] == "stop":
-            break
-        if msg[0] == "state":
-            learner.load_state_dict(msg[1])
-            continue
-        _, progress, shards = msg
-        if kind == "ppo":
-            learner.set_progress(progress)
-            learner.update(shards[rank])
-        else:
-            learner.update(*shards[rank])
-    reducer.close()
+    seq = 0
+    try:
+        while True:
+            key = f"msg/{rank}/{seq}"
+            try:
+                _poll(store, key)
+                size = int(store.get(key))
+                store.delete_key(key)
+            except Exception as exc:
+                raise LearnerGroupError(f"learner group {kind} rank {rank}: leader at {address} gone: {exc}") from exc
+            try:
+                data = torch.empty(size, dtype=torch.uint8)
+                control.recv([data], 0, 0).wait()
+                msg = pickle.loads(data.numpy().tobytes())
+                seq += 1
+                if msg[0] == "stop":
+                    log.warning("learner group %s rank %d: stopped by the leader after %d messages", kind, rank, seq)
+                    return 0
+                if msg[0] == "state":
+                    learner.load_state_dict(msg[1])
+                    continue
+                _, progress, shard = msg
+                if kind == "ppo":
+                    learner.set_progress(progress)
+                    learner.update(shard)
+                else:
+                    learner.update(*shard)
+            except Exception as exc:  # a replica (rank 0 included) died or hung mid-update
+                raise LearnerGroupError(f"learner group {kind} rank {rank}: message {seq} from {address} "
+                                        f"failed: {type(exc).__name__}: {exc}") from exc
+    finally:
+        stop.set()
+        reducer.close()
 
 
 def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...]) -> list[GroupLeader]:
-    """For each of `kinds` ('ppo': learner.replicas, 'disc': amp.replicas) above 1, replace
+    """For each of `kinds` ('ppo': learner.*, 'disc': amp.*) with replicas above 1, replace
     the built learner (services.common.learners.RunLearners) by a GroupLeader of that many
-    local replicas; returns the leaders (close them when the service stops)."""
+    replicas: local followers, or followers joining `group_address`; returns the leaders
+    (close them when the service stops)."""
     leaders = []
     if "ppo" in kinds and cfg.learner.replicas > 1:
-        built.ppo = GroupLeader(built.ppo, "ppo", cfg.learner.replicas, cfg)
+        g = cfg.learner
+        built.ppo = GroupLeader(built.ppo, "ppo", g.replicas, cfg, timeout_s=g.group_timeout_s,
+                                address=g.group_address)
         leaders.append(built.ppo)
     if "disc" in kinds and built.disc is not None and cfg.amp.replicas > 1:
-        built.disc = GroupLeader(built.disc, "disc", cfg.amp.replicas, cfg)
+        g = cfg.amp
+        built.disc = GroupLeader(built.disc, "disc", g.replicas, cfg, timeout_s=g.group_timeout_s,
+                                 address=g.group_address)
         leaders.append(built.disc)
     return leaders

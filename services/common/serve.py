@@ -2,6 +2,7 @@
 
     python -m services.learner --preset stage1 [--config Y] [--set K=V ...] [--output DIR]
     python -m services.discriminator --preset stage1 ...
+    python -m services.learner --follow HOST:PORT      # a learner group follower replica
 
 Addresses and ports come from the environment (`ServiceSettings.from_env`, cluster
 defaults: learner 0.0.0.0:50051 / metrics 9101, discriminator 0.0.0.0:50052 / metrics 9102);
@@ -58,7 +59,13 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=None)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--output", default=None, help="run folder for this service's checkpoints")
+    parser.add_argument("--follow", default=None, metavar="HOST:PORT",
+                        help="run as a follower replica of the learner group whose leader (this service run with "
+                             "learner.group_address / amp.group_address = HOST:PORT) listens there; the run's config "
+                             "comes from the leader (--preset, --config, --set are ignored)")
     args = parser.parse_args(argv)
+    if args.follow is not None:
+        return follow_main(kind, args.follow)
     from services.common.settings import num_actors_from_env, run_overrides_from_env
 
     # Precedence: the service's default device (auto) < the run figures of the environment <
@@ -99,7 +106,8 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         record_init(run_dir, init_learners(built.ppo, built.disc, load_init_source(cfg.init_from), cfg))
     from services.common.learner_group import lead_groups
 
-    # learner.replicas / amp.replicas > 1: follower processes on this node (docs/services.md)
+    # learner.replicas / amp.replicas > 1: follower processes on this node, or joining the
+    # group address from other nodes (docs/services.md "Learner group")
     groups = lead_groups(built, cfg, ("ppo",) if kind == "learner" else ("disc",))
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
     expected = fixed_actors if fixed_actors is not None else _UNKNOWN_ACTORS
@@ -147,6 +155,24 @@ def main(kind: str, argv: list[str] | None = None) -> int:
 
 
 _UNKNOWN_ACTORS = 1 << 30
+
+
+def follow_main(kind: str, address: str) -> int:
+    """`python -m services.<kind> --follow HOST:PORT`: one follower replica of the service's
+    learner group (services.common.learner_group.follow). Needs neither Redis nor the auth
+    token: it talks to its leader only. Exit 0 when the leader stops the group, 1 when the
+    leader or another replica is lost (compose `restart: on-failure` then joins it again)."""
+    from services.common.learner_group import LearnerGroupError, follow
+
+    settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
+    logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind}-replica %(name)s: %(message)s")
+    group = {"learner": "ppo", "discriminator": "disc"}[kind]
+    print(f"{kind} replica: following the {kind} group at {address}", flush=True)
+    try:
+        return follow(group, address, join_timeout_s=settings.group_join_timeout_s)
+    except LearnerGroupError as exc:
+        print(f"{kind} replica: {exc}", flush=True)
+        return 1
 
 
 def resume_learner(kind: str, built, run_dir: Path) -> dict | None:

@@ -62,6 +62,9 @@ class ServiceSettings:
     service_max_restarts: int = 5
     service_start_timeout_s: float = 300.0
     service_down_timeout_s: float = 300.0
+    # A learner group follower (`python -m services.learner --follow HOST:PORT`) waits this long
+    # for its leader's rendezvous to answer (it may start first) and for its config there.
+    group_join_timeout_s: float = 600.0
     actor_num_cpus: float = 1.0  # Ray CPUs per rollout actor (cluster: actors = cluster CPUs / this)
     # cluster, $TEAMHOI_NUM_ACTORS empty: the actor count is read from the Ray cluster once its
     # CPU total has not changed for this long (workers still joining), at most 10 minutes.
@@ -100,7 +103,8 @@ class ServiceSettings:
             if getattr(self, name) < 1:
                 raise ValueError(f"ServiceSettings.{name} must be >= 1, got {getattr(self, name)}")
         for name in ("submit_deadline_s", "control_deadline_s", "actor_timeout_s", "weight_wait_timeout_s",
-                     "weight_poll_s", "actor_num_cpus", "service_start_timeout_s", "service_down_timeout_s"):
+                     "weight_poll_s", "actor_num_cpus", "service_start_timeout_s", "service_down_timeout_s",
+                     "group_join_timeout_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ServiceSettings.{name} must be > 0, got {getattr(self, name)}")
         for name in ("cluster_settle_s", "final_scrape_s", "service_max_restarts"):
@@ -126,6 +130,7 @@ class ServiceSettings:
         "service_start_timeout_s": "TEAMHOI_SERVICE_START_TIMEOUT_S",
         "service_down_timeout_s": "TEAMHOI_SERVICE_DOWN_TIMEOUT_S",
         "log_level": "TEAMHOI_LOG_LEVEL",
+        "group_join_timeout_s": "TEAMHOI_GROUP_JOIN_TIMEOUT_S",
         "actor_num_cpus": "TEAMHOI_ACTOR_NUM_CPUS",
         "cluster_settle_s": "TEAMHOI_CLUSTER_SETTLE_S",
         "final_scrape_s": "TEAMHOI_FINAL_SCRAPE_S",
@@ -170,6 +175,18 @@ RUN_ENV = {
     "TEAMHOI_NUM_ACTORS": "train.num_actors",
     "TEAMHOI_DEVICE": "train.device",
     "TEAMHOI_TORCH_THREADS": "train.torch_threads",
+    # Learner groups on several nodes (docs/services.md "Learner group"): where each
+    # service's group rendezvous listens (the followers dial the same HOST:PORT).
+    "TEAMHOI_LEARNER_GROUP_ADDRESS": "learner.group_address",
+    "TEAMHOI_DISCRIMINATOR_GROUP_ADDRESS": "amp.group_address",
+}
+# Followers per group (compose sizes `learner-replica` / `discriminator-replica` with the same
+# variable): N > 0 makes the group N + 1 replicas, the service being rank 0; 0 or empty = the
+# config's learner.replicas / amp.replicas. One variable, so the count of replica containers
+# and the group size the leader waits for cannot disagree.
+FOLLOWER_ENV = {
+    "TEAMHOI_LEARNER_FOLLOWERS": "learner.replicas",
+    "TEAMHOI_DISCRIMINATOR_FOLLOWERS": "amp.replicas",
 }
 
 
@@ -181,6 +198,16 @@ def run_overrides_from_env(environ=os.environ) -> list[str]:
         if raw:
             out.append(f"{key}={raw}")
             log.info("run figure %s = %s (from $%s)", key, raw, var)
+    for var, key in FOLLOWER_ENV.items():
+        raw = environ.get(var, "").strip()
+        if not raw:
+            continue
+        if not raw.isdigit():
+            raise ValueError(f"${var}: {raw!r} is not a non-negative integer (followers of the group; the group "
+                             f"is {key} = followers + 1; 0 or empty = the config's {key})")
+        if int(raw) > 0:
+            out.append(f"{key}={int(raw) + 1}")
+            log.info("run figure %s = %d (from $%s = %s followers)", key, int(raw) + 1, var, raw)
     return out
 
 
