@@ -18,3 +18,7 @@ services:
     <<: *gpu
   discriminator:
     <<: *gpu
+  learner-replica:  # each follower replica of a learner group updates on its own GPU too
+    <<: *gpu
+  discriminator-replica:
+    <<: *gpu

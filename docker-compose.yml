@@ -51,6 +51,13 @@ x-teamhoi: &teamhoi
     TEAMHOI_ACTOR_TIMEOUT_S: ${TEAMHOI_ACTOR_TIMEOUT_S:-120}
     TEAMHOI_CLUSTER_SETTLE_S: ${TEAMHOI_CLUSTER_SETTLE_S:-10}
     TEAMHOI_FINAL_SCRAPE_S: ${TEAMHOI_FINAL_SCRAPE_S:-30}
+    # Learner groups across containers (docs/services.md "Learner group"): N followers make
+    # the group N + 1 replicas; the same variables size learner-replica / discriminator-replica.
+    # An empty group address (set to "") keeps a group of learner.replicas inside the container.
+    TEAMHOI_LEARNER_FOLLOWERS: ${TEAMHOI_LEARNER_FOLLOWERS:-0}
+    TEAMHOI_DISCRIMINATOR_FOLLOWERS: ${TEAMHOI_DISCRIMINATOR_FOLLOWERS:-0}
+    TEAMHOI_LEARNER_GROUP_ADDRESS: ${TEAMHOI_LEARNER_GROUP_ADDRESS-learner:29500}
+    TEAMHOI_DISCRIMINATOR_GROUP_ADDRESS: ${TEAMHOI_DISCRIMINATOR_GROUP_ADDRESS-discriminator:29501}
     RAY_USAGE_STATS_ENABLED: "0"
   volumes:
     - ${TEAMHOI_RUNS:-./runs}:/runs
@@ -72,8 +79,9 @@ services:
       timeout: 2s
       retries: 30
 
-  # learner.replicas=K / amp.replicas=K (docs/services.md "Learner group"): the service runs
-  # K replica processes inside its container (rank 0 serves gRPC); give the container K cores.
+  # A learner group of K = N + 1 replicas (docs/services.md "Learner group"): the learner is
+  # rank 0 (it serves gRPC) and listens on TEAMHOI_LEARNER_GROUP_ADDRESS for N followers, the
+  # learner-replica containers (TEAMHOI_LEARNER_FOLLOWERS=N); likewise the discriminator.
   learner:
     <<: *teamhoi
     command: ["python", "-m", "services.learner", "--preset", "${TEAMHOI_PRESET:-stage1}", "--output", "/runs/cluster"]
@@ -93,6 +101,28 @@ services:
       timeout: 5s
       start_period: 120s
       retries: 5
+
+  # Follower replicas of the learner group: each joins the learner's group rendezvous, takes
+  # its rank from the rendezvous' counter and the run's config from the learner (no preset
+  # of its own), then updates on its shard of every batch. 0 by default; they need no Redis.
+  learner-replica:
+    <<: *teamhoi
+    command: ["python", "-m", "services.learner", "--follow", "${TEAMHOI_LEARNER_GROUP_ADDRESS-learner:29500}"]
+    deploy:
+      replicas: ${TEAMHOI_LEARNER_FOLLOWERS:-0}
+    depends_on:
+      learner:  # started, not healthy: the learner answers its health check once they joined
+        condition: service_started
+
+  discriminator-replica:
+    <<: *teamhoi
+    command: ["python", "-m", "services.discriminator", "--follow",
+              "${TEAMHOI_DISCRIMINATOR_GROUP_ADDRESS-discriminator:29501}"]
+    deploy:
+      replicas: ${TEAMHOI_DISCRIMINATOR_FOLLOWERS:-0}
+    depends_on:
+      discriminator:
+        condition: service_started
 
   ray-head:
     <<: *teamhoi

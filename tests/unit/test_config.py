@@ -149,3 +149,19 @@ def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(
     path.write_text(yaml.safe_dump({"ppo": {"spread_shaping": 2.0}}))
     with pytest.raises(ConfigError, match="ppo.spread_shaping' was retired"):
         load_config("mover_formation", path)
+
+
+def test_learner_group_addresses_are_host_port_or_null():
+    cfg = load_config("smoke", None, ["learner.group_address=learner:29500", "amp.group_address=10.0.0.7:29501",
+                                      "learner.group_timeout_s=30"])
+    assert cfg.learner.group_address == "learner:29500" and cfg.amp.group_address == "10.0.0.7:29501"
+    assert cfg.learner.group_timeout_s == 30.0
+    assert load_config("smoke").learner.group_address is None  # local followers by default
+    for bad, why in (("learner", "is not HOST:PORT"), (":29500", "is not HOST:PORT"),
+                     ("learner:0", "has port '0'"), ("learner:http", "has port 'http'")):
+        with pytest.raises(ConfigError, match=rf"learner.group_address: '{bad}' {why}.*allowed: null"):
+            load_config("smoke", None, [f"learner.group_address={bad}"])
+    with pytest.raises(ConfigError, match="amp.group_address: 'x:70000' has port '70000'"):
+        load_config("smoke", None, ["amp.group_address=x:70000"])
+    with pytest.raises(ConfigError, match="learner.group_timeout_s"):
+        load_config("smoke", None, ["learner.group_timeout_s=0"])

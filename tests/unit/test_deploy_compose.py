@@ -39,7 +39,8 @@ def _compose() -> dict:
 def test_compose_has_every_role_and_mounted_files_exist():
     compose = _compose()
     services = compose["services"]
-    for role in ("redis", "learner", "discriminator", "ray-head", "ray-worker", "launcher", "prometheus", "grafana"):
+    for role in ("redis", "learner", "discriminator", "learner-replica", "discriminator-replica", "ray-head",
+                 "ray-worker", "launcher", "prometheus", "grafana"):
         assert role in services, f"docker-compose.yml lacks service {role!r}"
     for name, svc in services.items():
         build = svc.get("build")
@@ -58,9 +59,9 @@ def test_compose_has_every_role_and_mounted_files_exist():
 
 
 def test_compose_commands_and_environment_match_the_code():
-    from services.common.settings import RUN_ENV, ServiceSettings
+    from services.common.settings import FOLLOWER_ENV, RUN_ENV, ServiceSettings
 
-    known_vars = set(ServiceSettings.ENV.values()) | set(RUN_ENV)
+    known_vars = set(ServiceSettings.ENV.values()) | set(RUN_ENV) | set(FOLLOWER_ENV)
     services = _compose()["services"]
     for name, svc in services.items():
         for var in (svc.get("environment") or {}):
@@ -83,6 +84,49 @@ def test_compose_commands_and_environment_match_the_code():
     # One environment for the run figures: the launcher's is the services' plus its own two.
     for var in ("TEAMHOI_ITERATIONS", "TEAMHOI_NUM_ACTORS", "TEAMHOI_DEVICE"):
         assert services["launcher"]["environment"][var] == services["learner"]["environment"][var]
+
+
+def test_replica_services_follow_their_leaders_group_address_sized_by_one_variable():
+    """learner-replica / discriminator-replica dial the address their leader's config listens
+    on (TEAMHOI_*_GROUP_ADDRESS -> learner.group_address / amp.group_address), and the count
+    of replica containers is the variable that makes the leader's group N + 1 replicas."""
+    from teamhoi.config import load_config
+
+    from services.common.learner_group import split_address
+    from services.common.settings import FOLLOWER_ENV, RUN_ENV, run_overrides_from_env
+
+    raw = yaml.safe_load((REPO / "docker-compose.yml").read_text())["services"]
+    for leader, replica, var, prefix in (("learner", "learner-replica", "TEAMHOI_LEARNER_FOLLOWERS", "LEARNER"),
+                                         ("discriminator", "discriminator-replica", "TEAMHOI_DISCRIMINATOR_FOLLOWERS",
+                                          "DISCRIMINATOR")):
+        address_var = f"TEAMHOI_{prefix}_GROUP_ADDRESS"
+        assert raw[replica]["deploy"]["replicas"] == f"${{{var}:-0}}", raw[replica]
+        assert raw[replica]["depends_on"] == {leader: {"condition": "service_started"}}  # not healthy: a deadlock
+        for env in ({}, {address_var: "10.0.0.5:4000", var: "3"}):  # compose's default, and set by the user
+            services = _cluster_box().load_compose(REPO / "docker-compose.yml", {**COMPOSE_SECRETS, **env})["services"]
+            cmd = services[replica]["command"]
+            assert cmd[:4] == ["python", "-m", f"services.{leader}", "--follow"], cmd
+            leader_env = services[leader]["environment"]
+            assert cmd[4] == leader_env[address_var]
+            host, _ = split_address(cmd[4])
+            assert host in (leader, "10.0.0.5")  # the leader's compose name by default
+            assert services[replica]["deploy"]["replicas"] == env.get(var, "0") == leader_env[var]
+            cfg = load_config("smoke", None, run_overrides_from_env(leader_env))
+            group = cfg.learner if leader == "learner" else cfg.amp
+            assert group.group_address == cmd[4]
+            assert group.replicas == int(env.get(var, "0")) + 1
+            assert FOLLOWER_ENV[var] == ("learner.replicas" if leader == "learner" else "amp.replicas")
+            assert RUN_ENV[address_var].endswith(".group_address")
+
+
+def test_follower_counts_from_the_environment_refuse_what_is_not_a_count():
+    from services.common.settings import run_overrides_from_env
+
+    assert run_overrides_from_env({"TEAMHOI_LEARNER_FOLLOWERS": "0"}) == []  # 0 = the config's replicas
+    assert run_overrides_from_env({"TEAMHOI_DISCRIMINATOR_FOLLOWERS": "2"}) == ["amp.replicas=3"]
+    for bad in ("-1", "two", "1.5"):
+        with pytest.raises(ValueError, match=r"\$TEAMHOI_LEARNER_FOLLOWERS: .* not a non-negative integer"):
+            run_overrides_from_env({"TEAMHOI_LEARNER_FOLLOWERS": bad})
 
 
 def _exported_metric_names() -> set[str]:
