@@ -10,6 +10,7 @@ MODE ...`) inside its namespace; the test process compares what it saved."""
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import re
@@ -40,8 +41,8 @@ def _cfg(extra=()):
 # ----------------------------------------------------------------------------- leader side
 def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     """In the leader's namespace. `equal`: two K = 2 updates, saved with the chunks and the
-    start state. `failures`: a group of 3 with one follower (the join times out), then a
-    group of 2 whose follower the test kills between two updates."""
+    start state. `failures`: a group of 2 whose follower the test kills between two updates,
+    then a group of 3 with one follower (the join times out)."""
     sys.path.insert(0, str(REPO / "tests"))
     from conftest import _make_chunks
 
@@ -55,19 +56,15 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     chunks = _make_chunks(built.ppo.model, team_sizes=TEAM_SIZES, T=8, E=3, seed=5)
     result = {}
     if mode == "equal":
-        start = {k: v.clone() for k, v in built.ppo.state_dict()["model"].items()}
+        one = copy.deepcopy(built.ppo)  # the one-learner reference: the same start, no group
+        start = {k: v.clone() for k, v in one.model.state_dict().items()}
         leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address)
         stats = [leader.update(chunks) for _ in range(2)]
         leader.close()
-        torch.save({"start": start, "chunks": chunks, "stats": stats,
-                    "model": {k: v.clone() for k, v in built.ppo.model.state_dict().items()}}, out / "equal.pt")
+        ref_stats = [one.update(chunks) for _ in range(2)]
+        torch.save({"start": start, "stats": stats, "ref_stats": ref_stats, "ref": one.model.state_dict(),
+                    "model": built.ppo.model.state_dict(), "lr": cfg.ppo.learning_rate}, out / "equal.pt")
         return
-    t0 = time.monotonic()
-    try:
-        GroupLeader(built.ppo, "ppo", 3, cfg, timeout_s=8.0, address=address)
-        result["join"] = "no error"
-    except LearnerGroupError as exc:
-        result["join"], result["join_s"] = str(exc), time.monotonic() - t0
     leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}")
     leader.update(chunks)
     (out / "ready").write_text("one update done\n")
@@ -85,6 +82,12 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     except LearnerGroupError as exc:
         result["after"] = str(exc)
     leader.close()
+    t0 = time.monotonic()
+    try:
+        GroupLeader(built.ppo, "ppo", 3, cfg, timeout_s=5.0, address=address)
+        result["join"] = "no error"
+    except LearnerGroupError as exc:
+        result["join"], result["join_s"] = str(exc), time.monotonic() - t0
     (out / "failures.json").write_text(json.dumps(result))
 
 
@@ -163,16 +166,8 @@ def test_two_node_group_update_equals_one_learner(two_nodes, tmp_path):
     assert f"follower rank 1 of 2 joined {LEADER_IP}:29511 from {FOLLOWER_IP}" in text, text[-2000:]
     assert "stopped by the leader after 4 messages" in text  # state, update, update, stop: one shard each
 
-    from services.common.learners import build_run_learners
-
     saved = torch.load(tmp_path / "equal.pt", weights_only=False)
-    cfg = _cfg()
-    one = build_run_learners(cfg).ppo
-    one.model.load_state_dict(saved["start"])
-    assert all(torch.equal(v, saved["start"][k]) for k, v in one.model.state_dict().items())
-    ref_stats = [one.update(saved["chunks"]) for _ in range(2)]
-    ref = one.model.state_dict()
-    lr = cfg.ppo.learning_rate
+    ref, ref_stats, lr = saved["ref"], saved["ref_stats"], saved["lr"]
     noise = 2 * lr * sum(s.minibatches for s in ref_stats)
     noisy = []
     for k, v in ref.items():
@@ -203,8 +198,8 @@ def test_two_node_group_update_equals_one_learner(two_nodes, tmp_path):
 def test_a_follower_that_never_arrives_or_dies_ends_the_group_with_its_rank(two_nodes, tmp_path):
     leader_ns, follower_ns = two_nodes
     lone_log, victim_log = tmp_path / "lone.log", tmp_path / "victim.log"
-    lone = _start_follower(follower_ns, 29521, lone_log)  # the only follower of a group of 3
-    victim = _start_follower(follower_ns, 29522, victim_log)  # waits for the second group to listen
+    victim = _start_follower(follower_ns, 29522, victim_log)
+    lone = _start_follower(follower_ns, 29521, lone_log)  # the only follower of the later group of 3
     leader = _start_leader(leader_ns, "failures", tmp_path, 29521, 29522)
     deadline = time.monotonic() + 90
     while not (tmp_path / "ready").exists():
@@ -222,7 +217,7 @@ def test_a_follower_that_never_arrives_or_dies_ends_the_group_with_its_rank(two_
     assert "learner group ppo (learner.replicas=3): 1 of 2 followers joined" in join, join
     assert "missing rank(s) [2]" in join and "learner.group_timeout_s" in join, join
     assert f"python -m services.learner --follow {LEADER_IP}:29521" in join, join
-    assert 8.0 <= result["join_s"] < 20.0, result
+    assert 5.0 <= result["join_s"] < 15.0, result
     # The lone follower then loses its leader's rendezvous and exits 1 with a message, not a hang.
     assert _wait(lone, lone_log, timeout=60) == 1, lone_log.read_text()[-3000:]
     assert "learner replica: " in lone_log.read_text()
