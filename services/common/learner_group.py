@@ -506,6 +506,9 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
     from teamhoi.config import TrainConfig
 
     cfg = TrainConfig.from_dict(pickle.loads(store.get("group/config")))
+    # The leader's device kind, not this node's `auto`: the backend (NCCL or gloo) is the
+    # leader's choice and every replica must hold its tensors where that backend reduces.
+    cfg.device = "cuda" if device.startswith("cuda") else "cpu"
     bind_host = source_address(host, port)
     store.set(f"group/where/{rank}", f"on {socket.gethostname()} ({bind_host}) pid {os.getpid()}")
     stop = threading.Event()
