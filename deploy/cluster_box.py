@@ -62,6 +62,25 @@ SUBNET = "10.213.0"  # /24 on the box's own bridge; the host has no address on i
 HOSTS = [("redis", "redis"), ("prometheus", "prometheus"), ("ray-head", "ray-head"), ("ray-worker-1", "ray-worker"),
          ("ray-worker-2", "ray-worker"), ("learner", "learner"), ("discriminator", "discriminator"),
          ("launcher", "launcher")]
+# Services scaled by their compose `deploy.replicas` (the learner groups' followers, 0 by
+# default: TEAMHOI_LEARNER_FOLLOWERS / TEAMHOI_DISCRIMINATOR_FOLLOWERS), one host each,
+# started after their leader and before the launcher (which waits for the leader's health).
+SCALED = ("learner-replica", "discriminator-replica")
+
+
+def topology(compose: dict) -> list[tuple[str, str]]:
+    """HOSTS plus one `<service>-<i>` host per replica of each SCALED service."""
+    extra = []
+    for service in SCALED:
+        svc = compose["services"].get(service)
+        if svc is None:
+            continue
+        count = int((svc.get("deploy") or {}).get("replicas", 1))
+        extra += [(f"{service}-{i}", service) for i in range(1, count + 1)]
+    at = [name for name, _ in HOSTS].index("launcher")
+    return HOSTS[:at] + extra + HOSTS[at:]
+
+
 # Programs the compose images provide, taken from this machine (image -> entrypoint prefix).
 MAX_RESTARTS = 3
 IMAGE_PROGRAMS = {"redis-server": shutil.which("redis-server") or "redis-server",
@@ -194,8 +213,9 @@ class Box:
         self.prefix, self.workdir, self.log, self.env = prefix, workdir, log, env
         self.compose = load_compose(REPO / "docker-compose.yml", env)
         self.bridge = f"{prefix}br"
+        self.topology = topology(self.compose)
         self.hosts = {name: Host(name, svc, f"{prefix}-{name}", f"{SUBNET}.{10 + i}", f"{prefix}h{i}",
-                                 workdir / "h" / name) for i, (name, svc) in enumerate(HOSTS)}
+                                 workdir / "h" / name) for i, (name, svc) in enumerate(self.topology)}
         self.runs = workdir / "runs"  # the compose `runs` volume
         self.t0 = time.time()
 
@@ -339,7 +359,7 @@ class Box:
         """Start in depends_on order; service_healthy waits for the dependency's healthcheck."""
         started: set[str] = set()
         healthy: set[str] = set()
-        for name, service in HOSTS:
+        for name, service in self.topology:
             deps = self.compose["services"][service].get("depends_on") or {}
             if isinstance(deps, list):
                 deps = {d: {"condition": "service_started"} for d in deps}
@@ -485,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
         env.setdefault(name, secrets.token_hex(32))
     box = Box(args.prefix, Path(args.workdir), env)
     iterations = int(box.compose["services"]["learner"]["environment"]["TEAMHOI_ITERATIONS"] or 0)
-    print(f"box: {len(HOSTS)} hosts on {SUBNET}.0/24 (bridge {box.bridge}), work dir {box.workdir}", flush=True)
+    print(f"box: {len(box.topology)} hosts on {SUBNET}.0/24 (bridge {box.bridge}), work dir {box.workdir}", flush=True)
     box.up_network()
     box.start_all()
     launcher = box.hosts["launcher"]
@@ -536,6 +556,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"box: {name} exited {code}; final checkpoint {ckpts[-1].name if ckpts else 'MISSING'}", flush=True)
         if code != 0 or not ckpts:
             raise RuntimeError(f"{name}: exit {code}, checkpoints {ckpts}:\n{box.tail(h)}")
+    for h in box.hosts.values():  # learner group followers: stopped by their leader as it exits
+        if h.service in SCALED:
+            try:
+                code = h.procs[-1].wait(timeout=60)
+            except subprocess.TimeoutExpired:
+                raise RuntimeError(f"{h.name} still running 60 s after its leader's end:\n{box.tail(h)}") from None
+            joined = re.findall(r"follower rank (\d+) of (\d+) joined (\S+) from (\S+)", (h.dir / "log.txt").read_text())
+            print(f"box: {h.name} exited {code}; joined as {joined[-1] if joined else 'NEVER'}", flush=True)
+            if code != 0 or not joined:
+                raise RuntimeError(f"{h.name}: exit {code}:\n{box.tail(h)}")
     time.sleep(1.0)
     end = time.time()
     # Actors: where each ran (the node part of its scrape target), samples per node.
@@ -611,7 +641,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:
         print(f"box: FAILED: {exc}", flush=True)
-        for name, _ in HOSTS:
+        for name in sorted(p.name for p in (Path(args.workdir) / "h").glob("*")):
             log = Path(args.workdir) / "h" / name / "log.txt"
             if log.exists():
                 print(f"--- {name} (last lines)\n" + "\n".join(log.read_text(errors="replace").splitlines()[-15:]))

@@ -18,11 +18,11 @@ REPO = Path(__file__).resolve().parents[2]
 LAST = re.compile(r"cluster: nodes=(\d+) actors=(\d+) iterations=(\d+) panels with data=(\d+)/(\d+)")
 
 
-def _run(*args: str, timeout: float = 900) -> subprocess.CompletedProcess:
+def _run(*args: str, timeout: float = 900, **env: str) -> subprocess.CompletedProcess:
     if os.geteuid() != 0 or shutil.which("ip") is None:
         pytest.skip("cluster-in-a-box needs root and iproute2 (network namespaces)")
     return subprocess.run(["bash", "deploy/cluster-in-a-box.sh", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env=dict(os.environ, TEAMHOI_BOX_DISCARD="1", **SECRETS))
+                          timeout=timeout, env=dict(os.environ, TEAMHOI_BOX_DISCARD="1", **SECRETS, **env))
 
 
 # The compose file requires these (docs/reliability.md); given here so the test can check that
@@ -66,4 +66,20 @@ def test_cluster_in_a_box_survives_a_killed_worker():
     assert m and int(m.group(1)) == 2 and int(m.group(3)) == 120 and m.group(4) == m.group(5), out[-3000:]
     assert re.search(r"restarted on the other worker: \['actor-\d'\]", out)
     assert re.search(r"actor-\d ran on ray-worker-1 -> ray-worker-2", out)
+    _no_leftovers(out)
+
+
+@pytest.mark.manual  # kept out of CI: a third full box run (about 2.5 min here) on top of the one above
+def test_cluster_in_a_box_with_learner_groups_on_follower_hosts():
+    """TEAMHOI_*_FOLLOWERS=1: the compose learner-replica and discriminator-replica, each on a
+    host of its own, join their leaders' groups by compose name (K = 2 each); the run trains
+    to its end and every follower is stopped by its leader (exit 0)."""
+    r = _run(TEAMHOI_LEARNER_FOLLOWERS="1", TEAMHOI_DISCRIMINATOR_FOLLOWERS="1", TEAMHOI_ITERATIONS="20")
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-6000:]
+    assert "box: 10 hosts" in out
+    for replica, leader in (("learner-replica-1", "learner:29500"), ("discriminator-replica-1", "discriminator:29501")):
+        assert re.search(rf"box: {replica} exited 0; joined as \('1', '2', '{leader}', '10\.213\.0\.\d+'\)", out), \
+            out[-4000:]
+    assert "learner exited 0; final checkpoint ckpt_00000020.pt" in out
     _no_leftovers(out)

@@ -297,3 +297,13 @@ def test_compose_refuses_to_start_without_the_run_secrets():
         env = {k: v for k, v in COMPOSE_SECRETS.items() if k != name}
         with pytest.raises(ValueError, match=re.escape(f"${name} must be set")):
             _cluster_box().load_compose(REPO / "docker-compose.yml", env)
+
+
+def test_cluster_box_gives_each_follower_replica_a_host_before_the_launcher():
+    box = _cluster_box()
+    assert [n for n, _ in box.topology(_compose())] == [n for n, _ in box.HOSTS]  # no followers by default
+    scaled = box.load_compose(REPO / "docker-compose.yml", {**COMPOSE_SECRETS, "TEAMHOI_LEARNER_FOLLOWERS": "2",
+                                                            "TEAMHOI_DISCRIMINATOR_FOLLOWERS": "1"})
+    names = [n for n, _ in box.topology(scaled)]
+    assert names[-4:] == ["learner-replica-1", "learner-replica-2", "discriminator-replica-1", "launcher"]
+    assert names.index("learner") < names.index("learner-replica-1")  # depends_on: the leader starts first
