@@ -274,7 +274,7 @@ class GroupLeader:
         host, port = split_address(address, address_key)
         self.__dict__.update(learner=learner, kind=kind, replicas=int(replicas), address=address, external=external,
                              timeout_s=float(timeout_s), procs=[], _fingerprint=None, _seq=0, _broken=None,
-                             _updates=0)
+                             _updates=0, sent_bytes={r: 0 for r in range(1, int(replicas))})
         timeout = datetime.timedelta(seconds=timeout_s)
         try:
             store = dist.TCPStore(host, port, None, True, timeout=timeout, wait_for_workers=False)
@@ -350,6 +350,7 @@ class GroupLeader:
         self.__dict__["_seq"] = seq + 1
         for rank, data in messages.items():
             self.store.set(f"msg/{rank}/{seq}", str(int(data.numel())))
+            self.sent_bytes[rank] += int(data.numel())  # message bytes to each follower, for the record
         works = [self.control.send([data], rank, 0) for rank, data in messages.items()]
         for work in works:
             work.wait()

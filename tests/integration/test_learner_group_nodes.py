@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import pickle
 import re
 import shutil
 import signal
@@ -59,11 +60,18 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
         one = copy.deepcopy(built.ppo)  # the one-learner reference: the same start, no group
         start = {k: v.clone() for k, v in one.model.state_dict().items()}
         leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address)
-        stats = [leader.update(chunks) for _ in range(2)]
+        stats = [leader.update(chunks)]
+        after_state = leader.sent_bytes[1]  # the state message and the first update's
+        stats.append(leader.update(chunks))
+        update_bytes = leader.sent_bytes[1] - after_state
         leader.close()
+        # What one update message would weigh with one shard, and with every shard (the old broadcast).
+        half = len(pickle.dumps(("update", 0.0, chunks[2:]), protocol=pickle.HIGHEST_PROTOCOL))
+        whole = len(pickle.dumps(("update", 0.0, [chunks[:2], chunks[2:]]), protocol=pickle.HIGHEST_PROTOCOL))
         ref_stats = [one.update(chunks) for _ in range(2)]
         torch.save({"start": start, "stats": stats, "ref_stats": ref_stats, "ref": one.model.state_dict(),
-                    "model": built.ppo.model.state_dict(), "lr": cfg.ppo.learning_rate}, out / "equal.pt")
+                    "model": built.ppo.model.state_dict(), "lr": cfg.ppo.learning_rate,
+                    "bytes": (update_bytes, half, whole)}, out / "equal.pt")
         return
     leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}")
     leader.update(chunks)
@@ -168,6 +176,9 @@ def test_two_node_group_update_equals_one_learner(two_nodes, tmp_path):
 
     saved = torch.load(tmp_path / "equal.pt", weights_only=False)
     ref, ref_stats, lr = saved["ref"], saved["ref_stats"], saved["lr"]
+    # The follower got its own shard (chunks 2 and 3 of the batch), not every shard.
+    update_bytes, half, whole = saved["bytes"]
+    assert update_bytes == half and half < 0.6 * whole, saved["bytes"]
     noise = 2 * lr * sum(s.minibatches for s in ref_stats)
     noisy = []
     for k, v in ref.items():
