@@ -13,6 +13,9 @@
 # --kill-worker: SIGKILL every process of ray-worker-1 after iteration 2; the run must
 # still end, its actor restarted by Ray on ray-worker-2.
 #
+# TEAMHOI_LEARNER_FOLLOWERS=N / TEAMHOI_DISCRIMINATOR_FOLLOWERS=N: N learner-replica /
+# discriminator-replica hosts more, the followers of the learner groups (docs/services.md).
+#
 # Figures: the compose variables, small by default here (set them to change the run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
