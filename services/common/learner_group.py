@@ -298,9 +298,18 @@ class GroupLeader:
         self._wait_for_followers(service, size_key, address_key, timeout_key, followers_var)
         # Both groups in the order every follower opens them: the learner's reductions, then
         # the control messages (gloo also when the reductions run on NCCL).
-        self.__dict__["reducer"] = ProcessGroupReducer(0, self.replicas, address, backend, device, timeout_s=timeout_s,
-                                                       name="reduce", store=store, bind_host=host)
-        self.__dict__["control"] = gloo_group(store, "control", 0, self.replicas, timeout, host)
+        try:
+            self.__dict__["reducer"] = ProcessGroupReducer(0, self.replicas, address, backend, device,
+                                                           timeout_s=timeout_s, name="reduce", store=store,
+                                                           bind_host=host)
+            self.__dict__["control"] = gloo_group(store, "control", 0, self.replicas, timeout, host)
+        except Exception as exc:  # every follower joined the rendezvous, but not every pair connected
+            self._stop_local()
+            who = ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas))
+            raise LearnerGroupError(f"learner group {kind} ({size_key}={self.replicas}): the process group did not "
+                                    f"form on {address} with {who} within {timeout_s:g} s ({timeout_key}): {exc}; "
+                                    "every replica must reach every other one (a follower binds the address of "
+                                    "its route to the leader; $GLOO_SOCKET_IFNAME names an interface)") from exc
         learner.reducer = self.reducer
         where = "local processes" if not external else "followers joined by address"
         log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)

@@ -127,7 +127,8 @@ def test_every_teamhoi_service_restarts_on_failure_and_services_have_grpc_health
         _sys.path.pop(0)
     services = cluster_box.load_compose(REPO / "docker-compose.yml", COMPOSE_SECRETS)["services"]
     teamhoi = [n for n, s in services.items() if s.get("image") == "teamhoi:latest"]
-    assert set(teamhoi) == {"learner", "discriminator", "ray-head", "ray-worker", "launcher"}
+    assert set(teamhoi) == {"learner", "discriminator", "learner-replica", "discriminator-replica", "ray-head",
+                            "ray-worker", "launcher"}
     for name in teamhoi:
         assert services[name]["restart"] == "on-failure", name
     for name in ("learner", "discriminator"):
