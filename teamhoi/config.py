@@ -112,9 +112,9 @@ class AMPConfig:
                                               "`python -m services.discriminator --follow HOST:PORT` instead of "
                                               "spawning local ones; null = local follower processes")
     group_timeout_s: float = _f(300.0, min=1.0, max=86400.0,
-                                help="discriminator learner group: seconds the leader waits for its followers "
-                                     "to join, and any replica waits in one collective for the others (a dead "
-                                     "or hung replica ends the update with an error naming it)")
+                                help="discriminator learner group: seconds any replica waits in one message or "
+                                     "collective for the others (a dead or hung replica ends the update with an "
+                                     "error naming it; joining is bounded by $TEAMHOI_GROUP_JOIN_TIMEOUT_S)")
 
 
 @dataclass
@@ -132,9 +132,9 @@ class LearnerGroupConfig:
                                               "services.learner --follow HOST:PORT` instead of spawning local "
                                               "ones; null = local follower processes")
     group_timeout_s: float = _f(300.0, min=1.0, max=86400.0,
-                                help="PPO learner group: seconds the leader waits for its followers to join, "
-                                     "and any replica waits in one collective for the others (a dead or hung "
-                                     "replica ends the update with an error naming it)")
+                                help="PPO learner group: seconds any replica waits in one message or collective "
+                                     "for the others (a dead or hung replica ends the update with an error naming "
+                                     "it; joining is bounded by $TEAMHOI_GROUP_JOIN_TIMEOUT_S)")
 
 
 @dataclass

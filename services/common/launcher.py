@@ -176,7 +176,8 @@ class ServiceRun:
         follower processes (services.common.learner_group; docs/services.md)."""
         from services.common.learner_group import lead_groups
 
-        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"))
+        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"),
+                                  join_timeout_s=self.settings.group_join_timeout_s)
 
     def _load_checkpoints(self, built) -> tuple[dict, dict]:
         """--resume: the learners' states from the newest checkpoints of the run folder.

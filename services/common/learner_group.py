@@ -259,10 +259,12 @@ class GroupLeader:
     every other attribute is the wrapped learner's.
 
     address None: spawn replicas - 1 local followers on a loopback port; "HOST:PORT": listen
-    there and wait up to timeout_s for replicas - 1 followers to join (`follow`)."""
+    there. Either way wait up to join_timeout_s for replicas - 1 followers to join (`follow`:
+    a follower joins once its learner is built, so the group starts ready). timeout_s bounds
+    every collective and message after that (a dead or hung replica)."""
 
     def __init__(self, learner: Any, kind: str, replicas: int, cfg: Any, timeout_s: float = 300.0,
-                 address: str | None = None):
+                 address: str | None = None, join_timeout_s: float = 600.0):
         if kind not in KINDS:
             raise ValueError(f"GroupLeader kind must be one of {list(KINDS)}, got {kind!r}")
         service, size_key, address_key, timeout_key, followers_var = KINDS[kind]
@@ -273,7 +275,8 @@ class GroupLeader:
             address = f"127.0.0.1:{free_port()}"
         host, port = split_address(address, address_key)
         self.__dict__.update(learner=learner, kind=kind, replicas=int(replicas), address=address, external=external,
-                             timeout_s=float(timeout_s), procs=[], _fingerprint=None, _seq=0, _broken=None,
+                             timeout_s=float(timeout_s), join_timeout_s=float(join_timeout_s), procs=[],
+                             _fingerprint=None, _seq=0, _broken=None,
                              _updates=0, sent_bytes={r: 0 for r in range(1, int(replicas))})
         timeout = datetime.timedelta(seconds=timeout_s)
         try:
@@ -292,10 +295,10 @@ class GroupLeader:
 
             ctx = mp.get_context("spawn")
             self.procs.extend(ctx.Process(target=_local_follower_main, name=f"learner-group-{kind}-{r}", daemon=True,
-                                          args=(kind, address, timeout_s)) for r in range(1, self.replicas))
+                                          args=(kind, address, join_timeout_s)) for r in range(1, self.replicas))
             for p in self.procs:
                 p.start()
-        self._wait_for_followers(service, size_key, address_key, timeout_key, followers_var)
+        self._wait_for_followers(service, size_key, followers_var)
         # Both groups in the order every follower opens them: the learner's reductions, then
         # the control messages (gloo also when the reductions run on NCCL).
         try:
@@ -314,10 +317,9 @@ class GroupLeader:
         where = "local processes" if not external else "followers joined by address"
         log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)
 
-    def _wait_for_followers(self, service: str, size_key: str, address_key: str, timeout_key: str,
-                            followers_var: str) -> None:
+    def _wait_for_followers(self, service: str, size_key: str, followers_var: str) -> None:
         want = self.replicas - 1
-        deadline = time.monotonic() + self.timeout_s
+        deadline = time.monotonic() + self.join_timeout_s
         while (joined := _count(self.store, "group/joined")) < want:
             dead = [(p.name, p.exitcode) for p in self.procs if p.exitcode is not None]
             if dead:
@@ -325,14 +327,19 @@ class GroupLeader:
                 raise LearnerGroupError(f"learner group {self.kind}: local follower process(es) {dead} (name, exit "
                                         f"code) ended before joining {self.address}; see their log above")
             if time.monotonic() > deadline:
-                missing = list(range(joined + 1, self.replicas))
-                how = (f"start {want - joined} more with `python -m services.{service} --follow {self.address}` "
+                # arrived: took a rank; joined: built its learner too (follow)
+                arrived = min(want, _count(self.store, "group/next_rank"))
+                missing = list(range(arrived + 1, self.replicas))
+                how = (f"start {want - arrived} more with `python -m services.{service} --follow {self.address}` "
                        f"(compose: ${followers_var}={want} sizes {service}-replica)" if self.external
                        else "the local follower processes did not start in time")
+                if not missing:
+                    how = "every follower arrived but not all built their learner in time: raise the timeout"
                 self._stop_local()
                 raise LearnerGroupError(
-                    f"learner group {self.kind} ({size_key}={self.replicas}): {joined} of {want} followers joined "
-                    f"{self.address} within {self.timeout_s:.0f} s ({timeout_key}); missing rank(s) {missing}: {how}")
+                    f"learner group {self.kind} ({size_key}={self.replicas}): {arrived} of {want} followers arrived "
+                    f"at {self.address} within {self.join_timeout_s:.0f} s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S), {joined} "
+                    f"of them ready (learner built); missing rank(s) {missing}: {how}")
             time.sleep(0.05)
         log.info("learner group %s: %d followers joined %s: %s", self.kind, want, self.address,
                  ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas)))
@@ -459,9 +466,9 @@ class GroupLeader:
 # Followers
 
 
-def _local_follower_main(kind: str, address: str, timeout_s: float) -> None:
+def _local_follower_main(kind: str, address: str, join_timeout_s: float) -> None:
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s learner-group-{kind} %(levelname)s %(message)s")
-    follow(kind, address, join_timeout_s=timeout_s)
+    follow(kind, address, join_timeout_s=join_timeout_s)
 
 
 def _heartbeat(host: str, port: int, rank: int, timeout: datetime.timedelta, stop: threading.Event) -> None:
@@ -524,8 +531,17 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
     stop = threading.Event()
     threading.Thread(target=_heartbeat, args=(host, port, rank, join, stop), daemon=True,
                      name=f"learner-group-{kind}-{rank}-heartbeat").start()
-    store.add("group/joined", 1)
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    from services.common.learners import build_run_learners
+
+    # Built before joining: the leader's first message then finds every replica ready, and
+    # the build's time counts against the join timeout, not against the collective one.
+    built = build_run_learners(cfg)
+    learner = built.ppo if kind == "ppo" else built.disc
+    del built  # the other learner (and its buffers) is rank 0's business
     try:
+        store.add("group/joined", 1)
         reducer = ProcessGroupReducer(rank, world_size, address, backend, device, timeout_s=timeout_s, name="reduce",
                                       store=store, bind_host=bind_host)
         control = gloo_group(store, "control", rank, world_size, timeout, bind_host)
@@ -534,13 +550,6 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
         raise LearnerGroupError(f"learner group {kind} rank {rank}: the group of {world_size} did not form at "
                                 f"{address} within {timeout_s:g} s: {exc}") from exc
     log.warning("learner group %s: follower rank %d of %d joined %s from %s", kind, rank, world_size, address, bind_host)
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
-    from services.common.learners import build_run_learners
-
-    built = build_run_learners(cfg)
-    learner = built.ppo if kind == "ppo" else built.disc
-    del built  # the other learner (and its buffers) is rank 0's business
     learner.reducer = reducer
     seq = 0
     try:
@@ -577,20 +586,21 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
         reducer.close()
 
 
-def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...]) -> list[GroupLeader]:
+def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: float = 600.0) -> list[GroupLeader]:
     """For each of `kinds` ('ppo': learner.*, 'disc': amp.*) with replicas above 1, replace
     the built learner (services.common.learners.RunLearners) by a GroupLeader of that many
-    replicas: local followers, or followers joining `group_address`; returns the leaders
-    (close them when the service stops)."""
+    replicas: local followers, or followers joining `group_address` (waited for up to
+    join_timeout_s, ServiceSettings.group_join_timeout_s); returns the leaders (close them
+    when the service stops)."""
     leaders = []
     if "ppo" in kinds and cfg.learner.replicas > 1:
         g = cfg.learner
         built.ppo = GroupLeader(built.ppo, "ppo", g.replicas, cfg, timeout_s=g.group_timeout_s,
-                                address=g.group_address)
+                                address=g.group_address, join_timeout_s=join_timeout_s)
         leaders.append(built.ppo)
     if "disc" in kinds and built.disc is not None and cfg.amp.replicas > 1:
         g = cfg.amp
         built.disc = GroupLeader(built.disc, "disc", g.replicas, cfg, timeout_s=g.group_timeout_s,
-                                 address=g.group_address)
+                                 address=g.group_address, join_timeout_s=join_timeout_s)
         leaders.append(built.disc)
     return leaders

@@ -108,7 +108,8 @@ def main(kind: str, argv: list[str] | None = None) -> int:
 
     # learner.replicas / amp.replicas > 1: follower processes on this node, or joining the
     # group address from other nodes (docs/services.md "Learner group")
-    groups = lead_groups(built, cfg, ("ppo",) if kind == "learner" else ("disc",))
+    groups = lead_groups(built, cfg, ("ppo",) if kind == "learner" else ("disc",),
+                         join_timeout_s=settings.group_join_timeout_s)
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
     expected = fixed_actors if fixed_actors is not None else _UNKNOWN_ACTORS
     if kind == "learner":

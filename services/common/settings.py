@@ -62,8 +62,9 @@ class ServiceSettings:
     service_max_restarts: int = 5
     service_start_timeout_s: float = 300.0
     service_down_timeout_s: float = 300.0
-    # A learner group follower (`python -m services.learner --follow HOST:PORT`) waits this long
-    # for its leader's rendezvous to answer (it may start first) and for its config there.
+    # Learner groups: a follower (`python -m services.learner --follow HOST:PORT`) waits this
+    # long for its leader's rendezvous to answer (it may start first), and a leader this long
+    # for its followers to join (start, fetch the config, build their learners).
     group_join_timeout_s: float = 600.0
     actor_num_cpus: float = 1.0  # Ray CPUs per rollout actor (cluster: actors = cluster CPUs / this)
     # cluster, $TEAMHOI_NUM_ACTORS empty: the actor count is read from the Ray cluster once its

@@ -42,8 +42,9 @@ def _cfg(extra=()):
 # ----------------------------------------------------------------------------- leader side
 def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     """In the leader's namespace. `equal`: two K = 2 updates, saved with the chunks and the
-    start state. `failures`: a group of 2 whose follower the test kills between two updates,
-    then a group of 3 with one follower (the join times out)."""
+    start state. `failures`: two groups of 2, whose followers the test kills (SIGKILL) and
+    stops (SIGSTOP: hung) between two updates, then a group of 3 with one follower (the
+    join times out)."""
     sys.path.insert(0, str(REPO / "tests"))
     from conftest import _make_chunks
 
@@ -73,26 +74,31 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
                     "model": built.ppo.model.state_dict(), "lr": cfg.ppo.learning_rate,
                     "bytes": (update_bytes, half, whole)}, out / "equal.pt")
         return
-    leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}")
-    leader.update(chunks)
-    (out / "ready").write_text("one update done\n")
-    while not (out / "go").exists():  # the test kills the follower meanwhile
+    spare = copy.deepcopy(built.ppo)  # the learner of the second group (one reducer per learner)
+    killed = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}")
+    hung = GroupLeader(spare, "ppo", 2, cfg, timeout_s=5.0, address=f"{LEADER_IP}:{second_port + 1}")
+    killed.update(chunks)
+    hung.update(chunks)
+    (out / "ready").write_text("one update of each group done\n")
+    while not (out / "go").exists():  # the test kills one follower and stops the other meanwhile
         time.sleep(0.05)
-    t0 = time.monotonic()
+    for name, group in (("kill", killed), ("hang", hung)):
+        t0 = time.monotonic()
+        try:
+            group.update(chunks)
+            result[name] = "no error"
+        except LearnerGroupError as exc:
+            result[name], result[f"{name}_s"] = str(exc), time.monotonic() - t0
     try:
-        leader.update(chunks)
-        result["kill"] = "no error"
-    except LearnerGroupError as exc:
-        result["kill"], result["kill_s"] = str(exc), time.monotonic() - t0
-    try:
-        leader.update(chunks)
+        killed.update(chunks)
         result["after"] = "no error"
     except LearnerGroupError as exc:
         result["after"] = str(exc)
-    leader.close()
+    hung.close()
+    killed.close()
     t0 = time.monotonic()
     try:
-        GroupLeader(built.ppo, "ppo", 3, cfg, timeout_s=5.0, address=address)
+        GroupLeader(built.ppo, "ppo", 3, cfg, address=address, join_timeout_s=5.0)
         result["join"] = "no error"
     except LearnerGroupError as exc:
         result["join"], result["join_s"] = str(exc), time.monotonic() - t0
@@ -206,12 +212,13 @@ def test_two_node_group_update_equals_one_learner(two_nodes, tmp_path):
             assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-4, abs=1e-6), name
 
 
-def test_a_follower_that_never_arrives_or_dies_ends_the_group_with_its_rank(two_nodes, tmp_path):
+def test_a_follower_that_never_arrives_dies_or_hangs_ends_the_group_with_its_rank(two_nodes, tmp_path):
     leader_ns, follower_ns = two_nodes
-    lone_log, victim_log = tmp_path / "lone.log", tmp_path / "victim.log"
+    lone_log, victim_log, sleeper_log = tmp_path / "lone.log", tmp_path / "victim.log", tmp_path / "sleeper.log"
     victim = _start_follower(follower_ns, 29522, victim_log)
+    sleeper = _start_follower(follower_ns, 29523, sleeper_log)
     lone = _start_follower(follower_ns, 29521, lone_log)  # the only follower of the later group of 3
-    leader = _start_leader(leader_ns, "failures", tmp_path, 29521, 29522)
+    leader = _start_leader(leader_ns, "failures", tmp_path, 29521, 29522)  # and 29523
     deadline = time.monotonic() + 90
     while not (tmp_path / "ready").exists():
         assert leader.poll() is None, (tmp_path / "leader-failures.log").read_text()[-4000:]
@@ -219,19 +226,21 @@ def test_a_follower_that_never_arrives_or_dies_ends_the_group_with_its_rank(two_
         time.sleep(0.1)
     victim.kill()  # SIGKILL between two updates: no goodbye, its sockets just close
     victim.wait()
+    sleeper.send_signal(signal.SIGSTOP)  # hung: its sockets stay open, nothing answers
     (tmp_path / "go").write_text("")
     assert _wait(leader, tmp_path / "leader-failures.log") == 0, (tmp_path / "leader-failures.log").read_text()[-4000:]
     result = json.loads((tmp_path / "failures.json").read_text())
 
     # Never arrives: the join waits its timeout, then names the rank, the setting and the fix.
     join = result["join"]
-    assert "learner group ppo (learner.replicas=3): 1 of 2 followers joined" in join, join
-    assert "missing rank(s) [2]" in join and "learner.group_timeout_s" in join, join
+    assert "learner group ppo (learner.replicas=3): 1 of 2 followers arrived" in join, join
+    assert "missing rank(s) [2]" in join and "within 5 s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S)" in join, join
     assert f"python -m services.learner --follow {LEADER_IP}:29521" in join, join
     assert 5.0 <= result["join_s"] < 15.0, result
     # The lone follower then loses its leader's rendezvous and exits 1 with a message, not a hang.
     assert _wait(lone, lone_log, timeout=60) == 1, lone_log.read_text()[-3000:]
-    assert "learner replica: " in lone_log.read_text()
+    assert f"learner replica: learner group ppo rank 1: the group of 3 did not form at {LEADER_IP}:29521" in \
+        lone_log.read_text(), lone_log.read_text()[-3000:]
 
     # Dies: the next update ends at once (not at the 60 s collective timeout) naming rank 1
     # and where it ran; the group refuses every later update.
@@ -239,6 +248,13 @@ def test_a_follower_that_never_arrives_or_dies_ends_the_group_with_its_rank(two_
     assert re.search(rf"learner group ppo \(learner\.replicas=2, {LEADER_IP}:29522\) failed in update 2: "
                      rf"follower rank 1 on \S+ \({FOLLOWER_IP}\) pid \d+ stopped", kill), kill
     assert result["kill_s"] < 15.0, result
+    # Hangs: the update waits the group's collective timeout (5 s here), then names rank 1.
+    hang = result["hang"]
+    assert re.search(rf"learner group ppo \(learner\.replicas=2, {LEADER_IP}:29523\) failed in update 2: "
+                     rf"follower rank 1 on \S+ \({FOLLOWER_IP}\) pid {sleeper.pid} stopped \(died, or hung past "
+                     r"learner\.group_timeout_s=5 s\)", hang), hang
+    assert "Timed out" in hang and 5.0 <= result["hang_s"] < 15.0, result
+    sleeper.kill()
     assert "is broken since an earlier update" in result["after"]
 
 
