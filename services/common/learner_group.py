@@ -491,6 +491,20 @@ def _poll(store, key: str) -> None:
         delay = min(0.05, delay * 2)
 
 
+def _wait_listening(host: str, port: int, deadline: float) -> None:
+    """Until host:port accepts a connection. A TCPStore client retries by itself, but its
+    back-off grows to about 12 s between tries: a follower started before its leader would
+    join that much late (past a short join timeout). Plain connects every 0.2 s instead."""
+    while True:
+        try:
+            socket.create_connection((host, port), timeout=1.0).close()
+            return
+        except OSError as exc:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"nothing listens on {host}:{port}: {exc}") from exc
+            time.sleep(0.2)
+
+
 def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
     """A follower replica: join the group rank 0 leads at `address` (rank from its counter,
     the run's config from its store), build the run's learner as the service does, then
@@ -498,11 +512,12 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
     Returns 0 after 'stop'; a leader that dies or a failed update raises."""
     if kind not in KINDS:
         raise ValueError(f"learner group kind must be one of {list(KINDS)}, got {kind!r}")
-    service, size_key, address_key, _, followers_var = KINDS[kind]
+    service, size_key, _, _, followers_var = KINDS[kind]
     host, port = split_address(address, f"--follow of services.{service}")
     join = datetime.timedelta(seconds=join_timeout_s)
     try:
-        store = dist.TCPStore(host, port, None, False, timeout=join)  # retries until the leader listens
+        _wait_listening(host, port, time.monotonic() + join_timeout_s)
+        store = dist.TCPStore(host, port, None, False, timeout=join)
         store.wait(["group/kind", "group/world_size", "group/config"])
     except Exception as exc:
         raise LearnerGroupError(f"learner group follower: no leader answered at {address} within {join_timeout_s:g} "
