@@ -78,7 +78,16 @@ class AMPConfig:
     replicas: int = _f(1, min=1, max=1024,
                        help="discriminator learner group: K replica processes share each update's windows and "
                             "all-reduce gradients and normaliser moments (the update equals one learner's; "
-                            "docs/services.md 'Learner group'); local service mode only; 1 = one process")
+                            "docs/services.md 'Learner group'); 1 = one process")
+    group_address: str | None = _f(None, help="discriminator learner group on several nodes: HOST:PORT its "
+                                              "rendezvous listens on (a name or address the followers reach); "
+                                              "the service then waits for replicas - 1 followers started with "
+                                              "`python -m services.discriminator --follow HOST:PORT` instead of "
+                                              "spawning local ones; null = local follower processes")
+    group_timeout_s: float = _f(300.0, min=1.0, max=86400.0,
+                                help="discriminator learner group: seconds any replica waits in one message or "
+                                     "collective for the others (a dead or hung replica ends the update with an "
+                                     "error naming it; joining is bounded by $TEAMHOI_GROUP_JOIN_TIMEOUT_S)")
     # Not keys of the section: set by from_config for a run.
     ppo_epochs: int = _f(6, min=1, max=100, derived=True,
                          help="schedule 'per_ppo_minibatch': PPO epochs of the iteration (from ppo.epochs)")
