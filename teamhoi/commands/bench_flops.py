@@ -3,7 +3,10 @@
 How the learner's efficiency is measured:
 
 - FLOPs: counted with the formulas of `torch.utils.flop_counter` during one untimed
-  update (PPO + discriminator) on the same batch as the timed ones. It counts every
+  update (PPO + discriminator) that repeats a timed one: the learners are put back in the
+  state that timed update started from (`learner_snapshot` / `restore_learners`), so the
+  count has its minibatches, its replay fill (the discriminator's agent rows double once its
+  replay holds windows) and its far-window counts. It counts every
   matmul-class operator the update executes, forward and backward (mm, addmm, bmm and the
   scaled-dot-product-attention kernels, including the double backward of the
   discriminator's gradient penalty); element-wise work (ReLU, LayerNorm, Adam) is not
@@ -22,6 +25,7 @@ How the learner's efficiency is measured:
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -196,14 +200,42 @@ class UpdateEfficiency:
         return fraction_of_peak(self.flops, self.seconds, self.peak.flops_per_s)
 
 
-def update_efficiency(ppo, disc, chunks, seconds: float, minibatch: int, peak_dtype=torch.float32) -> UpdateEfficiency:
-    """Counts one more (untimed) PPO + discriminator update of `chunks` (the same work as a
-    timed one) and measures the peak on the learner's GEMM shapes. `seconds`: the timed
-    update's duration; `minibatch`: the rows of one PPO minibatch (at most the batch's
-    samples). The learners' state advances by that extra update."""
+def learner_snapshot(*learners) -> list[dict]:
+    """Deep copies of the learners' whole state (`state_dict()`: networks, normalisers,
+    optimisers, generators, versions and the discriminator's replay and demo buffers)."""
+    return [copy.deepcopy(learner.state_dict()) for learner in learners]
+
+
+def restore_learners(learners, snapshot: list[dict]) -> None:
+    """Put the learners back in the state of `learner_snapshot(*learners)`: an update run
+    next repeats the one that followed the snapshot (same draws, same shapes). The
+    snapshot serves one restore (the optimisers may adopt its tensors)."""
+    if len(snapshot) != len(learners):
+        raise ValueError(f"restore_learners: {len(snapshot)} saved states for {len(learners)} learners")
+    for learner, sd in zip(learners, snapshot):
+        learner.load_state_dict(sd)
+
+
+def update_flops(ppo, disc, chunks) -> int:
+    """Counted FLOPs of one PPO update and (disc not None) one discriminator update of `chunks`."""
     flops = counted_flops(lambda: ppo.update(chunks))
     if disc is not None:
         flops += counted_flops(lambda: disc.update_from_chunks(chunks))
+    return flops
+
+
+def update_efficiency(ppo, disc, chunks, seconds: float, minibatch: int, peak_dtype=torch.float32,
+                      before: list[dict] | None = None) -> UpdateEfficiency:
+    """Counts the FLOPs of the timed update of `chunks` and measures the peak on the
+    learner's GEMM shapes. `before`: `learner_snapshot(ppo, disc)` taken just before that
+    timed update; the learners are restored to it and the update is repeated under the
+    counter (without it the count is of one more update from the current state, whose
+    discriminator work may differ: its replay fill). `seconds`: the timed update's
+    duration; `minibatch`: the rows of one PPO minibatch (at most the batch's samples).
+    The learners end one update further than the timed one (or than now, without `before`)."""
+    if before is not None:
+        restore_learners([ppo] if disc is None else [ppo, disc], before)
+    flops = update_flops(ppo, disc, chunks)
     shapes = learner_gemm_shapes(ppo.net_cfg, minibatch, disc.cfg.hidden_sizes if disc is not None else ())
     peak = matmul_peak(shapes, str(ppo.device), dtype=peak_dtype)
     return UpdateEfficiency(flops, seconds, peak)

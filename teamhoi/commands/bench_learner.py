@@ -31,6 +31,7 @@ one update counted with torch's FlopCounterMode). Last line:
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -115,6 +116,8 @@ def on_policy(chunks, version: int):
 
 
 def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -> dict[str, float]:
+    from teamhoi.commands.bench_flops import learner_snapshot
+
     ppo, disc = _learners(args, device=device, autocast=args.autocast)
     rng = np.random.default_rng(args.seed)
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon, rng, ppo.device)
@@ -124,8 +127,11 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
     ppo.update(on_policy(warm, ppo.policy_version))
     disc.update_from_chunks(warm)
     t_ppo, t_disc = [], []
+    before = None
     for _ in range(args.repeats):
         chunks = on_policy(chunks, ppo.policy_version)
+        if args.peak:  # the state the last timed update starts from: its FLOPs are counted on a repeat of it
+            before = learner_snapshot(ppo, disc)
         t0 = time.perf_counter()
         ppo.update(chunks)  # synchronises CUDA before returning
         t1 = time.perf_counter()
@@ -137,19 +143,20 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
     result = dict(samples=samples, ppo_s=mp, disc_s=md, ppo_sps=samples / mp, disc_sps=samples / md,
                   learner_sps=samples / (mp + md))
     if args.peak:
-        result.update(efficiency_of(ppo, disc, on_policy(chunks, ppo.policy_version), mp + md,
-                                    min(args.minibatch, samples), args.autocast))
+        result.update(efficiency_of(ppo, disc, chunks, mp + md, min(args.minibatch, samples), args.autocast, before))
     return result
 
 
-def efficiency_of(ppo, disc, chunks, seconds: float, minibatch: int, autocast: str) -> dict[str, float]:
-    """FLOPs, achieved FLOP/s, the matmul peak and the fraction of it (`bench_flops`)."""
+def efficiency_of(ppo, disc, chunks, seconds: float, minibatch: int, autocast: str,
+                  before: list[dict] | None = None) -> dict[str, float]:
+    """FLOPs of the timed update that started from `before` (`bench_flops.update_efficiency`),
+    achieved FLOP/s, the matmul peak and the fraction of it."""
     import torch
 
     from teamhoi.commands.bench_flops import update_efficiency
 
     eff = update_efficiency(ppo, disc, chunks, seconds, minibatch,
-                            peak_dtype=torch.bfloat16 if autocast == "bf16" else torch.float32)
+                            peak_dtype=torch.bfloat16 if autocast == "bf16" else torch.float32, before=before)
     best = eff.peak.best
     return dict(gflop=eff.flops / 1e9, gflops=eff.flops_per_s / 1e9, peak_gflops=eff.peak.flops_per_s / 1e9,
                 peak_shape=f"{best.m}x{best.k}x{best.n}", fraction_of_peak=eff.fraction)
@@ -207,13 +214,11 @@ def _learners(args: argparse.Namespace, reducer=None, device: str = "cpu", autoc
     statistics, grad-norm 1 (the learner's settings these figures were first taken with)."""
     import torch
 
-    from teamhoi.nn.actor_critic import NetworkConfig
     from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(args.seed)
-    net = NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size)
-    ppo = PPOLearner(net, PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
+    ppo = PPOLearner(_network_config(args), PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
                                     minibatch_unit="agent_samples", max_grad_norm=1.0, value_norm_update="returns",
                                     autocast=autocast), reducer=reducer)
 
@@ -227,46 +232,108 @@ def _learners(args: argparse.Namespace, reducer=None, device: str = "cpu", autoc
     return ppo, disc
 
 
+def machine_cpu_seconds() -> tuple[float, float] | None:
+    """(busy, steal): CPU seconds of the whole machine since boot, all cores together, from
+    /proc/stat (busy = user + nice + system + irq + softirq; steal = time the hypervisor
+    ran something else on this machine's virtual cores); None without /proc/stat."""
+    try:
+        with open("/proc/stat") as f:
+            head = f.readline().split()
+    except OSError:
+        return None
+    if len(head) < 9 or head[0] != "cpu":
+        return None
+    user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in head[1:9])
+    hz = float(os.sysconf("SC_CLK_TCK"))
+    return (user + nice + system + irq + softirq) / hz, steal / hz
+
+
+def _per_replica(reducer, values: list[float]) -> list[list[float]]:
+    """Every replica's `values`, in rank order (one reduction)."""
+    import torch
+
+    table = torch.zeros(int(reducer.world_size), len(values), dtype=torch.float64)
+    table[int(reducer.rank)] = torch.tensor([float(v) for v in values], dtype=torch.float64)
+    return reducer.sum_(table).tolist()
+
+
 def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out_path: str) -> None:
-    """One replica of a benchmarked group: its share of every environment group, a warm-up
-    update, then `--repeats` timed updates (rank 0 writes the times)."""
+    """One replica of a benchmarked group (K = 1: one learner, no group): its share of every
+    environment group, a warm-up update, then `--repeats` timed updates, each measured in
+    wall and CPU seconds on every replica and in CPU seconds of the whole machine; with
+    --peak, the last timed update once more under the FLOP counter (every replica restored
+    to the state it started from) and then the one-thread matmul peak measured by every
+    replica at once. Rank 0 writes the figures."""
     import json
 
+    from teamhoi.commands.bench_flops import (
+        learner_gemm_shapes,
+        learner_snapshot,
+        matmul_peak,
+        restore_learners,
+        update_flops,
+    )
+
     K = int(reducer.world_size)
-    ppo, disc = _learners(args, reducer)
+    ppo, disc = _learners(args, reducer if K > 1 else None)
     rng = np.random.default_rng(args.seed + 1000 * int(reducer.rank))
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group // K, args.horizon, rng, ppo.device)
+    samples = sum(c.num_agent_steps for c in chunks) * K
     warm = synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device)
     ppo.update(on_policy(warm, ppo.policy_version))
     disc.update_from_chunks(warm)
-    times = []
+    updates = []  # per timed update: (wall s, CPU s, machine busy s, machine steal s) of every replica
+    before = None
     for _ in range(args.repeats):
         chunks = on_policy(chunks, ppo.policy_version)
+        if args.peak:
+            before = learner_snapshot(ppo, disc)
         if K > 1:
             reducer.barrier()
-        t0 = time.perf_counter()
+        m0, c0, t0 = machine_cpu_seconds(), time.process_time(), time.perf_counter()
         ppo.update(chunks)
         disc.update_from_chunks(chunks)
-        times.append(time.perf_counter() - t0)
+        t1, c1, m1 = time.perf_counter(), time.process_time(), machine_cpu_seconds()
+        busy, steal = (m1[0] - m0[0], m1[1] - m0[1]) if m0 and m1 else (float("nan"), float("nan"))
+        updates.append(_per_replica(reducer, [t1 - t0, c1 - c0, busy, steal]))
+    figures = dict(samples=samples)
+    # Rank 0's wall clock; the others' CPU seconds; the machine seen by rank 0 over its window.
+    figures["seconds"] = statistics.median(u[0][0] for u in updates)
+    figures["cpu_seconds"] = statistics.median(max(r[1] for r in u) for u in updates)
+    figures["idle_seconds"] = statistics.median(statistics.fmean(r[0] - r[1] for r in u) for u in updates)
+    figures["other_cores"] = statistics.median((u[0][2] - sum(r[1] for r in u) + u[0][3]) / u[0][0] for u in updates)
+    if args.peak:
+        restore_learners([ppo, disc], before)
+        figures["flops"] = sum(r[0] for r in _per_replica(reducer, [update_flops(ppo, disc, chunks)]))
+        shapes = learner_gemm_shapes(ppo.net_cfg, min(args.minibatch, samples), disc.cfg.hidden_sizes)
+        if K > 1:
+            reducer.barrier()
+        figures["peak_each"] = statistics.fmean(r[0] for r in _per_replica(reducer, [matmul_peak(shapes).flops_per_s]))
     if reducer.rank == 0:
         with open(out_path, "w") as f:
-            json.dump({"seconds": statistics.median(times),
-                       "samples": sum(c.num_agent_steps for c in chunks) * K}, f)
+            json.dump(figures, f)
 
 
-def group_flops_and_peak(args: argparse.Namespace, team_sizes: list[int]) -> tuple[float, float]:
-    """FLOPs of one update of the whole benchmark batch (PPO + discriminator, counted by
-    `bench_flops.counted_flops` on an untimed update, as the device bench counts them) and the
-    one-thread fp32 matmul peak on the learner's GEMM shapes (`bench_flops.matmul_peak`)."""
-    from teamhoi.commands.bench_flops import counted_flops, learner_gemm_shapes, matmul_peak
+def _network_config(args: argparse.Namespace):
+    from teamhoi.nn.actor_critic import NetworkConfig
 
-    ppo, disc = _learners(args)
-    chunks = on_policy(synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon,
-                                        np.random.default_rng(args.seed), ppo.device), ppo.policy_version)
-    flops = counted_flops(lambda: ppo.update(chunks)) + counted_flops(lambda: disc.update_from_chunks(chunks))
-    samples = sum(c.num_agent_steps for c in chunks)
-    peak = matmul_peak(learner_gemm_shapes(ppo.net_cfg, min(args.minibatch, samples), disc.cfg.hidden_sizes), "cpu")
-    return float(flops), float(peak.flops_per_s)
+    return NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding,
+                         max_team_size=args.max_team_size)
+
+
+GROUP_LEGEND = """\
+  update s     rank 0's wall seconds of one update (PPO + discriminators; median of --repeats)
+  GFLOP        counted on a repeat of that update from the same state (bench_flops), all replicas
+  frac of peak GFLOP / update s / (K x the one-thread matmul peak above)
+  cpu s        CPU seconds of the busiest replica in the update (all its threads, gloo's included)
+  idle s       update s minus a replica's CPU seconds, mean over replicas: waiting for the others at
+               an all-reduce, or runnable but descheduled (other processes, hypervisor steal)
+  cpu x one    K = 1's cpu s / this cpu s: the scaling the group would reach if no replica waited
+  gemm x one   K x the one-thread matmul peak that K replicas measure at the same time, over the
+               peak of one thread alone: what K busy cores of this machine give on GEMMs alone
+  other cores  CPU that other processes (and the hypervisor's steal) took during the update, in
+               cores (/proc/stat); K replicas need K free cores, so above ~0.1 the figures are not
+               those of a quiet machine"""
 
 
 def run_group(args: argparse.Namespace) -> int:
@@ -276,6 +343,8 @@ def run_group(args: argparse.Namespace) -> int:
     import torch
 
     from services.common.learner_group import run_replicas
+    from teamhoi.commands.bench_flops import learner_gemm_shapes, matmul_peak
+    from teamhoi.rl.amp import DiscriminatorConfig
 
     team_sizes = _team_sizes(args)
     try:
@@ -290,32 +359,48 @@ def run_group(args: argparse.Namespace) -> int:
                              f"(each replica takes 1/K of every environment group), got K = {K}")
     torch.set_num_threads(1)
     args = argparse.Namespace(**{k: v for k, v in vars(args).items() if not callable(v)})  # picklable for the replicas
+    cores = os.cpu_count() or 0
     print(f"learner group benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon "
-          f"{args.horizon}, minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, cpu, one torch "
-          f"thread per replica, median of {args.repeats}", flush=True)
-    flops, peak = group_flops_and_peak(args, team_sizes)
-    print(f"update: {flops / 1e9:.1f} GFLOP; fp32 matmul peak of one thread: {peak / 1e9:.1f} GFLOP/s", flush=True)
-    print(f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'frac of peak':>13}")
+          f"{args.horizon}, minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, cpu ({cores} "
+          f"cores), one torch thread per replica, every K in fresh processes, median of {args.repeats}", flush=True)
+    if max(sizes) > cores:
+        print(f"warning: {max(sizes)} replicas on {cores} cores: replicas share cores, the scaling is not the group's")
+    peak = None
+    if args.peak:
+        samples = args.envs_per_group * args.horizon * sum(team_sizes)
+        shapes = learner_gemm_shapes(_network_config(args), min(args.minibatch, samples),
+                                     DiscriminatorConfig().hidden_sizes)
+        peak = matmul_peak(shapes).flops_per_s
+        print(f"fp32 matmul peak of one thread alone (best over the learner's GEMM shapes): {peak / 1e9:.1f} GFLOP/s",
+              flush=True)
+    print(GROUP_LEGEND)
+    print(f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'GFLOP':>7} "
+          f"{'frac of peak':>12} {'cpu s':>6} {'idle s':>6} {'cpu x one':>9} {'gemm x one':>10} {'other cores':>11}")
     rates: dict[int, float] = {}
     fractions: dict[int, float] = {}
+    cpu: dict[int, float] = {}
     with tempfile.TemporaryDirectory(prefix="teamhoi-bench-group-") as tmp:
         for K in sizes:
+            # K = 1 too: one learner (no group) in a fresh process started like the replicas
+            # (one intra-op thread before torch loads), not in this one.
             out = f"{tmp}/k{K}.json"
-            if K == 1:  # one learner: this process (one thread), no group
-                from teamhoi.nn.reducer import LOCAL
-
-                _group_replica(LOCAL, args, team_sizes, out)
-            else:
-                run_replicas(_group_replica, K, args, team_sizes, out, threads=1)
+            run_replicas(_group_replica, K, args, team_sizes, out, threads=1)
             with open(out) as f:
                 r = json.load(f)
-            rates[K] = r["samples"] / r["seconds"]
-            fractions[K] = flops / r["seconds"] / (K * peak)
-            base = rates.get(1)
-            ratio = f"{rates[K] / base:6.2f}" if base else f"{'-':>6}"
-            print(f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rates[K]:>10.0f} {ratio} {fractions[K]:>13.2f}",
+            rates[K], cpu[K] = r["samples"] / r["seconds"], r["cpu_seconds"]
+            ratio = f"{rates[K] / rates[1]:6.2f}" if 1 in rates else f"{'-':>6}"
+            cpu_ratio = f"{cpu[1] / cpu[K]:9.2f}" if 1 in cpu else f"{'-':>9}"
+            if peak is not None:
+                fractions[K] = r["flops"] / r["seconds"] / (K * peak)
+                flop_cols = f"{r['flops'] / 1e9:>7.1f} {fractions[K]:>12.2f}"
+                gemm = f"{K * r['peak_each'] / peak:>10.2f}"
+            else:
+                flop_cols, gemm = f"{'-':>7} {'-':>12}", f"{'-':>10}"
+            print(f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rates[K]:>10.0f} {ratio} {flop_cols} "
+                  f"{r['cpu_seconds']:>6.2f} {r['idle_seconds']:>6.2f} {cpu_ratio} {gemm} {r['other_cores']:>11.2f}",
                   flush=True)
     top = max(sizes)
     scale = f"{rates[top] / rates[1]:.2f}" if 1 in rates else "n/a (no K = 1 run)"
-    print(f"learner scaling: {top} replicas {scale} x one; fraction of peak {fractions[top]:.2f}")
+    frac = f"{fractions[top]:.2f}" if top in fractions else "n/a (--no-peak)"
+    print(f"learner scaling: {top} replicas {scale} x one; fraction of peak {frac}")
     return 0

@@ -183,10 +183,19 @@ class WindowBuffer:
 
     def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
         """`count` windows drawn uniformly with replacement."""
+        return self.take(self.sample_indices(count, generator))
+
+    def sample_indices(self, count: int, generator: torch.Generator) -> torch.Tensor:
+        """The rows (count,) that `sample(count, generator)` returns, drawn with the same
+        generator calls: a learner-group replica draws a whole minibatch's rows (every
+        replica the same draws) and gathers only its share of them (`take`)."""
         if self.size == 0:
             raise RuntimeError("WindowBuffer.sample: the buffer is empty")
-        idx = torch.randint(self.size, (count,), generator=generator).to(self.device)
-        return self.data[idx]
+        return torch.randint(self.size, (count,), generator=generator)
+
+    def take(self, idx: torch.Tensor) -> torch.Tensor:
+        """The windows at rows `idx` (from `sample_indices`)."""
+        return self.data[idx.to(self.device)]
 
     def state_dict(self) -> dict[str, Any]:
         data = None if self.data is None else self.data[: self.size].cpu().clone()

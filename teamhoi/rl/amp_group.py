@@ -9,7 +9,9 @@ every random draw (permutations, replay and demo samples) is the single learner'
 every replica.
 
 Each minibatch of the single learner is then split across the group: the current windows
-by their owner, the replay and demo samples in equal contiguous slices by rank. Every
+by their owner, the replay and demo samples in equal contiguous slices by rank (each
+replica draws the rows of the whole minibatch, the single learner's draws, and gathers
+only those of its slice: `sample_share`). Every
 mean of the loss becomes (this replica's sum) / (the minibatch's count), the parameter
 penalties (logit_reg, weight_decay) are added on rank 0 only, and the gradients are summed
 over the group: the step equals the single learner's (spec 6's loss, including the
@@ -41,6 +43,13 @@ def rank_slice(x: torch.Tensor, reducer: Reducer) -> torch.Tensor:
     """This replica's contiguous share of a tensor every replica holds identically."""
     m, k, r = int(x.shape[0]), int(reducer.world_size), int(reducer.rank)
     return x[r * m // k: (r + 1) * m // k]
+
+
+def sample_share(buf: "WindowBuffer", count: int, generator: torch.Generator, reducer: Reducer) -> torch.Tensor:
+    """`rank_slice(buf.sample(count, generator), reducer)` without gathering the other
+    replicas' rows: the generator advances exactly as for the whole sample (every replica
+    keeps the single learner's random stream), the copy is this replica's 1/K of it."""
+    return buf.take(rank_slice(buf.sample_indices(count, generator), reducer))
 
 
 class _GroupSums:
@@ -95,13 +104,13 @@ def group_step(learner: "DiscriminatorLearner", disc: Discriminator, opt: torch.
 def _normalizer_update(learner: "DiscriminatorLearner", disc: Discriminator, agent_local: torch.Tensor,
                        agent_total: int, demo_buf: "WindowBuffer") -> None:
     """`DiscriminatorLearner._update_normalizer` over the group: every replica's agent rows
-    and (once, on rank 0) as many demo windows as agent windows in the group."""
+    and its rank slice of the single learner's draw of as many demo windows as agent
+    windows in the group (together the single learner's rows; the float64 moments of
+    `teamhoi.nn.reducer.moments` differ from its only by the order of the sums)."""
     if agent_total == 0:
         return
-    reducer = learner.reducer
-    demo = demo_buf.sample(agent_total, learner.generator)
-    rows = torch.cat([agent_local, demo]) if reducer.rank == 0 else agent_local
-    disc.normalizer.update(rows, reducer=reducer)
+    demo = sample_share(demo_buf, agent_total, learner.generator, learner.reducer)
+    disc.normalizer.update(torch.cat([agent_local, demo]), reducer=learner.reducer)
 
 
 def _train_epochs(learner: "DiscriminatorLearner", disc, opt, cur: torch.Tensor, offset: int, total: int,
@@ -119,10 +128,10 @@ def _train_epochs(learner: "DiscriminatorLearner", disc, opt, cur: torch.Tensor,
                 agent = cur[mine]
                 count = int(gidx.numel())
                 if len(replay) > 0:
-                    rep = rank_slice(replay.sample(count, learner.generator), reducer)
+                    rep = sample_share(replay, count, learner.generator, reducer)
                     agent = torch.cat([agent, masked_input(rep) if masked else rep])
                     count *= 2
-                demo = rank_slice(demo_buf.sample(count, learner.generator), reducer)
+                demo = sample_share(demo_buf, count, learner.generator, reducer)
                 group_step(learner, disc, opt, agent, demo, count, count, acc)
     return acc.means(reducer)
 
@@ -144,9 +153,9 @@ def _train_per_ppo_minibatch(learner: "DiscriminatorLearner", x: torch.Tensor, o
         cur = x[(gidx[own] - offset).to(learner.device)]
         n_cur = int(gidx.numel())
         n_rep = n_cur if len(learner.replay_masked) else 0
-        rep = rank_slice(learner.replay_masked.sample(n_cur, gen), reducer) if n_rep else cur[:0]
+        rep = sample_share(learner.replay_masked, n_cur, gen, reducer) if n_rep else cur[:0]
         agent = masked_input(torch.cat([cur, rep]))
-        demo = rank_slice(learner.demo_buf_masked.sample(cfg.minibatch_size, gen), reducer)
+        demo = sample_share(learner.demo_buf_masked, cfg.minibatch_size, gen, reducer)
         group_step(learner, learner.model.masked, learner.opt_masked, agent, demo, n_cur + n_rep, cfg.minibatch_size,
                    acc["masked"])
         far_g = far_all[gidx]
@@ -154,8 +163,8 @@ def _train_per_ppo_minibatch(learner: "DiscriminatorLearner", x: torch.Tensor, o
         if n_far > cfg.full_min_samples and len(learner.replay_full) > cfg.full_min_samples:
             cur_far = x[(gidx[own & far_g] - offset).to(learner.device)]
             n_rep_far = min(n_cur, len(learner.replay_full))
-            rep_far = rank_slice(learner.replay_full.sample(n_rep_far, gen), reducer)
-            demo_far = rank_slice(learner.demo_buf_full.sample(n_far, gen), reducer)
+            rep_far = sample_share(learner.replay_full, n_rep_far, gen, reducer)
+            demo_far = sample_share(learner.demo_buf_full, n_far, gen, reducer)
             group_step(learner, learner.model.full, learner.opt_full, torch.cat([cur_far, rep_far]), demo_far,
                        n_far + n_rep_far, n_far, acc["full"])
     return acc["full"].means(reducer), acc["masked"].means(reducer)
