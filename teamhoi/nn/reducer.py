@@ -115,27 +115,22 @@ def sum_gradients(reducer: Reducer, params: Iterable[torch.nn.Parameter]) -> Non
     """Sum the gradients of `params` over the group in one reduction. A parameter without a
     gradient on this replica (e.g. its shard of the minibatch was empty) contributes zeros;
     one without a gradient on every replica keeps grad None, as in a single learner (Adam
-    then skips it there too)."""
+    then skips it there too).
+
+    One bucket per step: every gradient flattened and one has-a-gradient flag per parameter,
+    packed by one `torch.cat`; afterwards each gradient is a view of the summed bucket (no
+    copy back). Per-parameter slice copies in and out cost more than gloo's all-reduce of
+    the bucket itself at the paper's 254 PPO tensors (issue 27)."""
     params = [p for p in params if p.requires_grad]
     if not params:
         return
-    device = params[0].device
-    sizes = [p.numel() for p in params]
-    flat = torch.zeros(sum(sizes) + len(params), dtype=params[0].dtype, device=device)
-    pos = 0
-    for i, (p, n) in enumerate(zip(params, sizes)):
-        if p.grad is not None:
-            flat[pos: pos + n] = p.grad.reshape(-1)
-            flat[sum(sizes) + i] = 1.0
-        pos += n
-    reducer.sum_(flat)
-    flags = flat[sum(sizes):].tolist()  # one host read, not one per parameter
-    pos = 0
-    for i, (p, n) in enumerate(zip(params, sizes)):
-        if flags[i] > 0:
-            g = flat[pos: pos + n].view_as(p)
-            if p.grad is None:
-                p.grad = g.clone()
-            else:
-                p.grad.copy_(g)
-        pos += n
+    dtype, device = params[0].dtype, params[0].device
+    parts = [p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=dtype, device=device)
+             for p in params]
+    parts.append(torch.tensor([float(p.grad is not None) for p in params], dtype=dtype, device=device))
+    flat = reducer.sum_(torch.cat(parts))
+    total = flat.numel() - len(params)
+    flags = flat[total:].tolist()  # one host read, not one per parameter
+    for p, summed, flag in zip(params, flat[:total].split([p.numel() for p in params]), flags):
+        if flag > 0:
+            p.grad = summed.view_as(p)

@@ -50,3 +50,70 @@ def test_learner_gemm_shapes_cover_every_network():
     assert GemmShape(256, 128 * 7, 9) in shapes  # teammate tokeniser weight gradient
     assert GemmShape(2 * 128, 625, 1024) in shapes  # discriminator, forward
     assert not any(s.k == 625 for s in learner_gemm_shapes(NetworkConfig(), 128, disc_hidden=()))
+
+
+def _tiny_discriminator(seed=0):
+    import numpy as np
+
+    from teamhoi.rl.amp import DiscriminatorConfig, DiscriminatorLearner
+
+    def demo(count, rng):
+        return rng.standard_normal((count, 625)).astype(np.float32)
+
+    torch.manual_seed(seed)
+    cfg = DiscriminatorConfig(hidden_sizes=(32, 16), minibatch_size=16, epochs=2, replay_size=200,
+                              demo_buffer_size=100, demo_refresh=8, seed=seed)
+    return DiscriminatorLearner(cfg, demo, demo)
+
+
+def _windows(n, seed):
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    return rng.standard_normal((n, 625)).astype(np.float32), rng.random(n) < 0.5
+
+
+def test_flops_counted_on_a_repeat_of_the_timed_update():
+    """The count repeats the timed update from its starting state: the same FLOPs and the same
+    result, where one more update from the state after it (or a fresh learner's) differs in
+    work: the discriminator's agent rows double once its replay holds windows (issue 27)."""
+    from teamhoi.commands.bench_flops import learner_snapshot, restore_learners
+
+    x, far = _windows(40, 1)
+    fresh = counted_flops(lambda: _tiny_discriminator().update(x, far))  # empty replay: current rows only
+    disc = _tiny_discriminator()
+    disc.update(*_windows(12, 2))  # warm-up: the replay now holds windows
+    before = learner_snapshot(disc)
+    stats = {}
+    timed = counted_flops(lambda: stats.setdefault("timed", disc.update(x, far)))
+    restore_learners([disc], before)
+    repeat = counted_flops(lambda: stats.setdefault("repeat", disc.update(x, far)))
+    assert repeat == timed
+    assert stats["repeat"].loss_masked == stats["timed"].loss_masked  # the same update, not just the same shapes
+    assert fresh < timed
+    with pytest.raises(ValueError, match="2 saved states for 1 learners"):
+        restore_learners([disc], before * 2)
+
+
+def test_update_efficiency_counts_the_timed_update():
+    """`update_efficiency(before=snapshot)` counts the PPO + discriminator update timed from
+    that snapshot, not one more update after it."""
+    import numpy as np
+
+    from conftest import _make_chunks, _net_cfg
+    from teamhoi.commands.bench_flops import learner_snapshot, update_efficiency, update_flops
+    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+
+    torch.manual_seed(0)
+    ppo = PPOLearner(_net_cfg(), PPOConfig(minibatch_size=16, epochs=1, minibatch_unit="agent_samples"))
+    disc = _tiny_discriminator()
+    chunks = _make_chunks(ppo.model, team_sizes=(2,), T=4, E=3)
+    rng = np.random.default_rng(3)
+    for c in chunks:
+        c.amp_windows = rng.standard_normal((*c.rewards.shape, 625)).astype(np.float32)
+        c.np_dist_windows = np.abs(rng.normal(1.2, 0.8, size=(*c.rewards.shape, 5))).astype(np.float32)
+    disc.update_from_chunks(chunks[:1])  # the replay holds windows from here on
+    before = learner_snapshot(ppo, disc)
+    timed = update_flops(ppo, disc, chunks)  # stands for the timed update
+    eff = update_efficiency(ppo, disc, chunks, seconds=1.0, minibatch=16, before=before)
+    assert eff.flops == timed and eff.fraction == pytest.approx(timed / eff.peak.flops_per_s)
