@@ -5,27 +5,34 @@ update consumes: a PPO update of the paper-sized actor and critic (spec 7) plus 
 discriminator update of D_full and D_masked (spec 6), each with its epochs and minibatches.
 The batch is synthetic but shaped like a humanoid rollout: P = 223, A = 28, horizon 32,
 environment groups of several team sizes (teammate tokens (n-1, 9) per agent), AMP windows
-(625) with about half the windows far from the table (D_full's share), actions and
-log-probabilities produced by the policy itself so the probability ratios are realistic.
+(625) of which about 8 % are far from the table (D_full's share: all 5 frames beyond 1 m),
+actions and log-probabilities produced by the policy itself so the probability ratios are
+realistic.
 
     learner samples/s = samples / (PPO update seconds + discriminator update seconds)
 
 Medians over `--repeats` timed updates after a small warm-up update. Then (unless
-`--no-peak`) one more, untimed update counts the FLOPs and the machine's fp32 matmul peak is
-measured on the learner's GEMM shapes at the same thread count (`teamhoi.commands.bench_flops`);
-the table's `fraction` is the timed update's achieved FLOP/s over that peak. On a CPU the
-paper-sized networks cost about 3 M multiply-adds per agent sample and network (the
-feed-forward layers of the backbone dominate), so the default batch is kept small. Last line:
-`learner samples/s: X (device)` for the last device measured (CUDA when present).
+`--no-peak`) the last timed update is repeated under the FLOP counter from the state it
+started in (a snapshot of both learners: the same minibatches and replay fill, so the
+counted work is the timed work; the discriminator's rows double once its replay holds
+windows) and the machine's fp32 matmul peak is measured on the learner's GEMM shapes at the
+same thread count (`teamhoi.commands.bench_flops`); the table's `fraction` is the timed
+update's achieved FLOP/s over that peak. On a CPU the paper-sized networks cost about 3 M
+multiply-adds per agent sample and network (the feed-forward layers of the backbone
+dominate), so the default batch is kept small. Last line: `learner samples/s: X (device)`
+for the last device measured (CUDA when present).
 
 `--replicas 1,2` measures the learner group instead (issue 27, `services.common.learner_group`):
-for each K, K local replica processes with one torch thread each (K = 1: this process, no
-group) update the same batch
-(each its 1/K of every environment group: `--envs-per-group` must divide by K), reducing
-over gloo. It prints samples/s per K, the fp32 matmul peak of one thread (GEMMs of the
-networks' layer shapes) and the fraction of K times that peak the group achieves (FLOPs of
-one update counted with torch's FlopCounterMode). Last line:
-`learner scaling: K replicas R x one; fraction of peak F` for the largest K.
+for each K, K fresh local processes with one torch thread each (K = 1: one learner, no
+group, in a process started the same way) update the same batch (each its 1/K of every
+environment group: `--envs-per-group` must divide by K), reducing over gloo. Per K it
+prints samples/s, the FLOPs of the timed update (counted on a repeat of it, all replicas),
+the fraction of K times one thread's fp32 matmul peak, and what explains the scaling on a
+shared machine: the busiest replica's CPU seconds (`cpu x one`: the scaling if no replica
+waited), the seconds a replica spent not running (waiting at an all-reduce or
+descheduled), the GEMM peak K replicas reach at the same time (`gemm x one`: what K busy
+cores give at all) and the CPU other processes took meanwhile (`other cores`, /proc/stat).
+Last line: `learner scaling: K replicas R x one; fraction of peak F` for the largest K.
 """
 
 from __future__ import annotations
