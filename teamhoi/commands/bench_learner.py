@@ -72,6 +72,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--replicas", default="",
                         help="comma list of learner-group sizes (e.g. 1,2): measure K replica processes of one "
                              "torch thread each on CPU instead of --devices (issue 27)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="--replicas: measure every K this many times, in turn (K=1, K=2, K=1, ...), and "
+                             "report medians over the rounds: on a shared machine load drifts between runs")
 
 
 def _devices(spec: str) -> list[str]:
@@ -343,6 +346,21 @@ GROUP_LEGEND = """\
                those of a quiet machine"""
 
 
+def _group_row(K: int, r: dict, one: dict | None, counted: dict, peak: float | None) -> str:
+    """One row of the group table: figures `r` of K replicas, `one` those of K = 1 (None:
+    not measured), `counted` the run of this K that holds its FLOPs and concurrent peak."""
+    rate = r["samples"] / r["seconds"]
+    ratio = f"{rate / (one['samples'] / one['seconds']):6.2f}" if one else f"{'-':>6}"
+    cpu_ratio = f"{one['cpu_seconds'] / r['cpu_seconds']:9.2f}" if one else f"{'-':>9}"
+    if peak is not None and "flops" in counted:
+        flop_cols = f"{counted['flops'] / 1e9:>7.1f} {counted['flops'] / r['seconds'] / (K * peak):>12.2f}"
+        gemm = f"{K * counted['peak_each'] / peak:>10.2f}"
+    else:
+        flop_cols, gemm = f"{'-':>7} {'-':>12}", f"{'-':>10}"
+    return (f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rate:>10.0f} {ratio} {flop_cols} "
+            f"{r['cpu_seconds']:>6.2f} {r['idle_seconds']:>6.2f} {cpu_ratio} {gemm} {r['other_cores']:>11.2f}")
+
+
 def run_group(args: argparse.Namespace) -> int:
     import json
     import tempfile
@@ -360,6 +378,8 @@ def run_group(args: argparse.Namespace) -> int:
         raise SystemExit(f"--replicas must be a comma list of integers >= 1, got {args.replicas!r}") from None
     if not sizes or min(sizes) < 1:
         raise SystemExit(f"--replicas must be a comma list of integers >= 1, got {args.replicas!r}")
+    if args.rounds < 1:
+        raise SystemExit(f"--rounds must be an integer >= 1, got {args.rounds}")
     for K in sizes:
         if args.envs_per_group % K:
             raise SystemExit(f"--envs-per-group {args.envs_per_group} must be a multiple of every --replicas value "
@@ -383,31 +403,44 @@ def run_group(args: argparse.Namespace) -> int:
     print(GROUP_LEGEND)
     print(f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'GFLOP':>7} "
           f"{'frac of peak':>12} {'cpu s':>6} {'idle s':>6} {'cpu x one':>9} {'gemm x one':>10} {'other cores':>11}")
-    rates: dict[int, float] = {}
-    fractions: dict[int, float] = {}
-    cpu: dict[int, float] = {}
+    runs: dict[int, list[dict]] = {K: [] for K in sizes}
     with tempfile.TemporaryDirectory(prefix="teamhoi-bench-group-") as tmp:
+        for rnd in range(args.rounds):
+            # FLOPs and the concurrent peak once (round 1): the work of a K does not change.
+            round_args = argparse.Namespace(**{**vars(args), "peak": args.peak and rnd == 0})
+            if args.rounds > 1:
+                print(f"round {rnd + 1} of {args.rounds}", flush=True)
+            for K in sizes:
+                # K = 1 too: one learner (no group) in a fresh process started like the replicas
+                # (one intra-op thread before torch loads), not in this one.
+                out = f"{tmp}/r{rnd}k{K}.json"
+                run_replicas(_group_replica, K, round_args, team_sizes, out, threads=1)
+                with open(out) as f:
+                    runs[K].append(json.load(f))
+                one = runs[1][rnd] if len(runs.get(1, [])) > rnd else None  # K = 1 of this round
+                print(_group_row(K, runs[K][-1], one, runs[K][0], peak), flush=True)
+    if args.rounds > 1:
+        print(f"median of the {args.rounds} rounds (every round measures every K in turn, so the machine's drifts "
+              "reach every K alike):")
         for K in sizes:
-            # K = 1 too: one learner (no group) in a fresh process started like the replicas
-            # (one intra-op thread before torch loads), not in this one.
-            out = f"{tmp}/k{K}.json"
-            run_replicas(_group_replica, K, args, team_sizes, out, threads=1)
-            with open(out) as f:
-                r = json.load(f)
-            rates[K], cpu[K] = r["samples"] / r["seconds"], r["cpu_seconds"]
-            ratio = f"{rates[K] / rates[1]:6.2f}" if 1 in rates else f"{'-':>6}"
-            cpu_ratio = f"{cpu[1] / cpu[K]:9.2f}" if 1 in cpu else f"{'-':>9}"
-            if peak is not None:
-                fractions[K] = r["flops"] / r["seconds"] / (K * peak)
-                flop_cols = f"{r['flops'] / 1e9:>7.1f} {fractions[K]:>12.2f}"
-                gemm = f"{K * r['peak_each'] / peak:>10.2f}"
-            else:
-                flop_cols, gemm = f"{'-':>7} {'-':>12}", f"{'-':>10}"
-            print(f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rates[K]:>10.0f} {ratio} {flop_cols} "
-                  f"{r['cpu_seconds']:>6.2f} {r['idle_seconds']:>6.2f} {cpu_ratio} {gemm} {r['other_cores']:>11.2f}",
-                  flush=True)
+            med = {k: statistics.median(r[k] for r in runs[K])
+                   for k in ("seconds", "cpu_seconds", "idle_seconds", "other_cores")}
+            med["samples"] = runs[K][0]["samples"]
+            base = None
+            if 1 in runs:
+                base = {k: statistics.median(r[k] for r in runs[1]) for k in ("seconds", "cpu_seconds")}
+                base["samples"] = runs[1][0]["samples"]
+            print(_group_row(K, med, base, runs[K][0], peak))
     top = max(sizes)
-    scale = f"{rates[top] / rates[1]:.2f}" if 1 in rates else "n/a (no K = 1 run)"
-    frac = f"{fractions[top]:.2f}" if top in fractions else "n/a (--no-peak)"
+    seconds = {K: statistics.median(r["seconds"] for r in runs[K]) for K in sizes}
+    rate = {K: runs[K][0]["samples"] / seconds[K] for K in sizes}
+    if 1 in runs and args.rounds > 1:
+        per_round = ", ".join(f"{b['seconds'] / a['seconds'] * a['samples'] / b['samples']:.2f}"
+                              for a, b in zip(runs[top], runs[1]))
+        print(f"scaling of {top} replicas in each round: {per_round}")
+    scale = f"{rate[top] / rate[1]:.2f}" if 1 in rate else "n/a (no K = 1 run)"
+    frac = "n/a (--no-peak)"
+    if peak is not None:
+        frac = f"{runs[top][0]['flops'] / seconds[top] / (top * peak):.2f}"
     print(f"learner scaling: {top} replicas {scale} x one; fraction of peak {frac}")
     return 0

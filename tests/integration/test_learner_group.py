@@ -180,7 +180,8 @@ def test_discriminator_two_replicas_equal_one(group_dir):
 
 
 def test_bench_learner_replicas_tiny(capsys):
-    """`teamhoi bench learner --replicas 1,2` end to end on a tiny batch: its table and last line."""
+    """`teamhoi bench learner --replicas 1,2 --rounds 2` end to end on a tiny batch: a row per
+    K and round, the median rows, the per-round scaling and the last line."""
     import argparse
     import re
 
@@ -188,13 +189,20 @@ def test_bench_learner_replicas_tiny(capsys):
 
     parser = argparse.ArgumentParser()
     bench_learner.add_arguments(parser)
-    args = parser.parse_args(["--replicas", "1,2", "--team-sizes", "1,3", "--envs-per-group", "2", "--horizon", "4",
-                              "--minibatch", "64", "--epochs", "1", "--demo-buffer", "256"])
-    assert bench_learner.run(args) == 0
+    argv = ["--replicas", "1,2", "--team-sizes", "1,3", "--envs-per-group", "2", "--horizon", "4",
+            "--minibatch", "64", "--epochs", "1", "--demo-buffer", "256"]
+    with pytest.raises(SystemExit, match="--rounds must be an integer >= 1, got 0"):
+        bench_learner.run(parser.parse_args([*argv, "--rounds", "0"]))
+    assert bench_learner.run(parser.parse_args([*argv, "--rounds", "2"])) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert re.fullmatch(r"learner scaling: 2 replicas \d+\.\d\d x one; fraction of peak \d+\.\d\d", lines[-1]), lines[-1]
+    assert re.fullmatch(r"scaling of 2 replicas in each round: \d+\.\d\d, \d+\.\d\d", lines[-2]), lines[-2]
     rows = [ln.split() for ln in lines if re.match(r"\s+[12]\s+32\s", ln)]
-    assert [r[0] for r in rows] == ["1", "2"]  # both group sizes update the same 32 samples
+    # Both group sizes update the same 32 samples: round 1, round 2, then the medians.
+    assert [r[0] for r in rows] == ["1", "2"] * 3
+    for k in ("1", "2"):  # the GFLOP of K's timed update, counted in round 1, shown on each of its rows
+        gflop = {r[5] for r in rows if r[0] == k}
+        assert len(gflop) == 1 and float(gflop.pop()) > 0
 
 
 def test_shard_sizes_contiguous_balanced_and_refusing_empty_replicas():
