@@ -32,7 +32,10 @@ shared machine: the busiest replica's CPU seconds (`cpu x one`: the scaling if n
 waited), the seconds a replica spent not running (waiting at an all-reduce or
 descheduled), the GEMM peak K replicas reach at the same time (`gemm x one`: what K busy
 cores give at all) and the CPU other processes took meanwhile (`other cores`, /proc/stat).
-Last line: `learner scaling: K replicas R x one; fraction of peak F` for the largest K.
+`--rounds R` measures every K R times in turn (K = 1, K = 2, K = 1, ...) and adds the
+medians and the scaling of each round: on a shared machine the load drifts between runs.
+Last line: `learner scaling: K replicas R x one; fraction of peak F` for the largest K
+(medians over the rounds).
 """
 
 from __future__ import annotations
