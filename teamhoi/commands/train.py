@@ -152,12 +152,12 @@ def run_config(cfg, args: argparse.Namespace) -> int:
 
 
 def _one_learner_process(cfg, mode: str) -> None:
-    """Learner groups run in the local service mode only (services.common.learner_group)."""
+    """Learner groups run in the service modes only (--local, --cluster; services.common.learner_group)."""
     from teamhoi.config import ConfigError
 
     for key, k in (("learner.replicas", cfg.learner.replicas), ("amp.replicas", cfg.amp.replicas)):
         if k != 1:
-            raise ConfigError(f"{key}={k}: learner groups run in the local service mode (--local), not with {mode}; "
+            raise ConfigError(f"{key}={k}: learner groups run in the service modes (--local, --cluster), not with {mode}; "
                               "allowed here: 1")
 
 
