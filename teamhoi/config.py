@@ -40,6 +40,7 @@ from typing import Any
 
 from teamhoi.nn.network_config import NetworkConfig
 from teamhoi.rl.amp_config import AMPConfig
+from teamhoi.rl.group_config import ReplicaGroupConfig
 from teamhoi.rl.ppo_config import PPOConfig
 from teamhoi.schema import ConfigError, describe_limits, field_type, is_key, unwrap_optional, validate_fields
 from teamhoi.schema import config_field as _f
@@ -55,23 +56,9 @@ MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 # --------------------------------------------------------------------------- sections
 
 @dataclass
-class LearnerGroupConfig:
-    """The PPO learner as a group of replica processes (issue 27, docs/services.md)."""
-
-    replicas: int = _f(1, min=1, max=1024,
-                       help="PPO learner group: K replica processes share each update's chunks and all-reduce "
-                            "gradients, advantage statistics per team size and normaliser moments (the update "
-                            "equals one learner's; docs/services.md 'Learner group'); service modes only "
-                            "(--local, --cluster); 1 = one process")
-    group_address: str | None = _f(None, help="PPO learner group on several nodes: HOST:PORT its rendezvous "
-                                              "listens on (a name or address the followers reach); the service "
-                                              "then waits for replicas - 1 followers started with `python -m "
-                                              "services.learner --follow HOST:PORT` instead of spawning local "
-                                              "ones; null = local follower processes")
-    group_timeout_s: float = _f(300.0, min=1.0, max=86400.0,
-                                help="PPO learner group: seconds any replica waits in one message or collective "
-                                     "for the others (a dead or hung replica ends the update with an error naming "
-                                     "it; joining is bounded by $TEAMHOI_GROUP_JOIN_TIMEOUT_S)")
+class LearnerGroupConfig(ReplicaGroupConfig):
+    """The PPO learner as a group of replica processes (issue 27, docs/services.md); its
+    fields are `teamhoi.rl.group_config.ReplicaGroupConfig`'s, which the `amp` section shares."""
 
 
 @dataclass

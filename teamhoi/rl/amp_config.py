@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from teamhoi.rl.group_config import ReplicaGroupConfig
 from teamhoi.rl.ppo_config import AUTOCASTS, MINIBATCH_UNITS, PPOConfig, check_device
 from teamhoi.schema import validate_fields, with_run_values
 from teamhoi.schema import config_field as _f
@@ -23,8 +24,10 @@ SCHEDULES = ("per_ppo_minibatch", "epochs")
 
 
 @dataclass
-class AMPConfig:
-    """The `amp` section of the run config and the settings of `DiscriminatorLearner` (spec 6)."""
+class AMPConfig(ReplicaGroupConfig):
+    """The `amp` section of the run config and the settings of `DiscriminatorLearner` (spec 6);
+    its learner-group fields (`replicas`, `group_address`, `group_timeout_s`) are
+    `ReplicaGroupConfig`'s, shared with the `learner` section."""
 
     enabled: bool = _f(True, help="train D_full / D_masked and add the style reward; must be false for "
                                   "the mover body (no AMP features)")
@@ -75,19 +78,6 @@ class AMPConfig:
     autocast: str = _f("none", choices=AUTOCASTS,
                        help="mixed precision of the discriminator learner's forward passes and losses: none (fp32) "
                             "or bf16 (torch.autocast; a GPU throughput option, like ppo.autocast)")
-    replicas: int = _f(1, min=1, max=1024,
-                       help="discriminator learner group: K replica processes share each update's windows and "
-                            "all-reduce gradients and normaliser moments (the update equals one learner's; "
-                            "docs/services.md 'Learner group'); 1 = one process")
-    group_address: str | None = _f(None, help="discriminator learner group on several nodes: HOST:PORT its "
-                                              "rendezvous listens on (a name or address the followers reach); "
-                                              "the service then waits for replicas - 1 followers started with "
-                                              "`python -m services.discriminator --follow HOST:PORT` instead of "
-                                              "spawning local ones; null = local follower processes")
-    group_timeout_s: float = _f(300.0, min=1.0, max=86400.0,
-                                help="discriminator learner group: seconds any replica waits in one message or "
-                                     "collective for the others (a dead or hung replica ends the update with an "
-                                     "error naming it; joining is bounded by $TEAMHOI_GROUP_JOIN_TIMEOUT_S)")
     # Not keys of the section: set by from_config for a run.
     ppo_epochs: int = _f(6, min=1, max=100, derived=True,
                          help="schedule 'per_ppo_minibatch': PPO epochs of the iteration (from ppo.epochs)")
