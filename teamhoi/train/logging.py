@@ -6,15 +6,17 @@
   flushed each iteration so a crashed run keeps its history; on resume the file is
   truncated to the checkpoint's iteration so curves do not double up.
 - `metrics.csv`: the same records as a table (union of keys), written by `close()`.
-- `learning_curves.png`: matplotlib plots of the main curves, rewritten (atomically) at
-  most every `plot_every_s` seconds during the run and once more by `close()`.
+- `learning_curves.png`: matplotlib plots of the main curves (`learning_curves_figure`), rewritten
+  (atomically) at most every `plot_every_s` seconds during the run and once more by `close()`.
+  The success-rate and fall-rate panels are always there (every mode logs the same episode
+  statistics); a series of few points gets a marker per point, so a one-point series shows.
 - `events.out.tfevents.*`: the same scalars as metrics.jsonl for TensorBoard (step =
   iteration; `tensorboard --logdir runs` shows every run folder), flushed each iteration;
   on resume the events after the checkpoint's iteration are purged.
 
 Metric names: `reward/<term>` (mean per agent-step of each spec-5 term), `reward/style`,
 `reward/task`, `reward/combined`, `disc/agent_accuracy_full`, `disc/demo_accuracy_masked`, ... (the
-discriminator learner's stats), `return/n<k>`, `episode_length/n<k>`, `success/n<k>`, `success_rate`,
+discriminator learner's stats), `return/n<k>`, `episode_length/n<k>`, `success/n<k>`, `fall_rate/n<k>`, `episodes/n<k>`, `success_rate`,
 `samples_per_second`, `iteration`, `samples`.
 """
 
@@ -25,6 +27,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -140,51 +143,87 @@ class TrainLogger:
             plot_learning_curves(recs, self.plot_path)
 
 
-def plot_learning_curves(records: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
-    """One panel per metric family (reward terms, returns / lengths / success per team size,
-    discriminator accuracies, losses, throughput), x = agent samples."""
+# (panel title, which metric keys it draws, y range or None). Every family is drawn when the
+# run has one of its keys, except ALWAYS_SHOWN: success and fall rate, the figures a user
+# reads first, have their panel from the first iteration on (empty with a note until an
+# episode has ended, which a short single-process run may never see).
+_FAMILIES: tuple[tuple[str, Callable[[str], bool], tuple[float, float] | None], ...] = (
+    ("success rate", lambda k: k == "success_rate" or k.startswith("success/n"), (-0.03, 1.03)),
+    ("fall rate per team size", lambda k: k.startswith("fall_rate/n"), (-0.03, 1.03)),
+    # reward/r_<term> only: the totals (reward/task, reward/style, ...) have their own panel
+    ("task reward terms", lambda k: k.startswith("reward/r_"), None),
+    ("rewards", lambda k: k in ("reward/task", "reward/style", "reward/combined"), None),
+    ("return per team size", lambda k: k.startswith("return/n"), None),
+    ("episode length per team size", lambda k: k.startswith("episode_length/n"), None),
+    ("episodes ended per team size", lambda k: k.startswith("episodes/n"), None),
+    ("end-of-episode r_form per team size", lambda k: k.startswith("final_r_form/n"), None),
+    ("discriminator accuracy", lambda k: k.startswith("disc/") and "accuracy" in k, (-0.03, 1.03)),
+    ("losses", lambda k: k.startswith("loss/"), None),
+    ("samples per second", lambda k: k == "samples_per_second", None),
+    # select_best_window (teamhoi.train.selection): the window's score and the best so far.
+    ("snapshot selection: training-window score", lambda k: k in ("selection/score", "selection/best_score"), None),
+)
+ALWAYS_SHOWN = ("success rate", "fall rate per team size")
+# A series with at most this many points is drawn with a marker on every point: a line needs
+# two points, so without markers a one-point series (a short run, or a team size whose first
+# episode just ended) would be invisible.
+MARKER_POINTS = 60
+
+
+def learning_curves_figure(records: list[dict[str, Any]], title: str = ""):
+    """The matplotlib Figure of `plot_learning_curves` (module docstring): one panel per metric
+    family, x = agent samples (or iteration), every panel over the run's whole x range."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    families = [
-        ("task reward terms", lambda k: k.startswith("reward/r_")),
-        ("rewards", lambda k: k in ("reward/task", "reward/style", "reward/combined")),
-        ("return per team size", lambda k: k.startswith("return/n")),
-        ("episode length per team size", lambda k: k.startswith("episode_length/n")),
-        ("end-of-episode r_form per team size", lambda k: k.startswith("final_r_form/n")),
-        ("success", lambda k: k.startswith("success")),
-        ("discriminator accuracy", lambda k: k.startswith("disc/") and "accuracy" in k),
-        ("losses", lambda k: k.startswith("loss/")),
-        ("samples per second", lambda k: k == "samples_per_second"),
-        # select_best_window (teamhoi.train.selection): the window's score and the best so far.
-        ("snapshot selection: training-window score", lambda k: k in ("selection/score", "selection/best_score")),
-    ]
     keys = sorted({k for r in records for k in r})
-    panels = [(name, [k for k in keys if pred(k)]) for name, pred in families]
-    panels = [(n, ks) for n, ks in panels if ks]
+    panels = [(name, [k for k in keys if pred(k)], ylim) for name, pred, ylim in _FAMILIES]
+    panels = [(n, ks, ylim) for n, ks, ylim in panels if ks or n in ALWAYS_SHOWN]
     cols = 3
     rows = max(1, math.ceil(len(panels) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.6 * rows), squeeze=False)
-    x_key = "samples" if all("samples" in r for r in records) else "iteration"
-    for ax, (name, ks) in zip(axes.flat, panels):
+    x_key = "samples" if records and all("samples" in r for r in records) else "iteration"
+    run_x = [r[x_key] for r in records if isinstance(r.get(x_key), (int, float))]
+    for ax, (name, ks, ylim) in zip(axes.flat, panels):
+        drawn = 0
         for k in ks:
-            xs = [r[x_key] for r in records if k in r and r[k] is not None and not _isnan(r[k])]
-            ys = [r[k] for r in records if k in r and r[k] is not None and not _isnan(r[k])]
-            if ys:
-                ax.plot(xs, ys, label=k.split("/", 1)[-1], linewidth=1.2)
+            pts = [(r[x_key], r[k]) for r in records
+                   if x_key in r and isinstance(r.get(k), (int, float)) and not _isnan(r[k])]
+            if not pts:
+                continue
+            xs, ys = zip(*pts)
+            ax.plot(xs, ys, label=k.split("/", 1)[-1], linewidth=1.2,
+                    marker="o" if len(pts) <= MARKER_POINTS else None, markersize=3.5)
+            drawn += 1
         ax.set_title(name, fontsize=10)
         ax.set_xlabel(f"agent {x_key}" if x_key == "samples" else x_key, fontsize=8)
+        if run_x:  # one x range for all panels (empty ones too): comparable at a glance
+            pad = 0.03 * (max(run_x) - min(run_x)) or max(1.0, 0.05 * abs(max(run_x)))
+            ax.set_xlim(min(run_x) - pad, max(run_x) + pad)
+        if ylim is not None:
+            ax.set_ylim(*ylim)
+        if not drawn:
+            ax.text(0.5, 0.5, "no episode has ended yet" if name in ALWAYS_SHOWN else "no finite values yet",
+                    transform=ax.transAxes, ha="center", va="center", fontsize=9, color="0.4")
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
-        if len(ks) > 1:
+        if drawn > 1 or (drawn == 1 and name in ALWAYS_SHOWN):
             ax.legend(fontsize=6, ncol=2)
     for ax in list(axes.flat)[len(panels):]:
         ax.axis("off")
     if title:
         fig.suptitle(title)
     fig.tight_layout()
+    return fig
+
+
+def plot_learning_curves(records: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
+    """Write `learning_curves_figure(records, title)` to `path` (PNG), atomically."""
+    import matplotlib.pyplot as plt
+
+    fig = learning_curves_figure(records, title)
     path = Path(path)
     tmp = path.with_name(path.stem + ".tmp" + path.suffix)
     fig.savefig(tmp, dpi=110)
