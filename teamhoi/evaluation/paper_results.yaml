@@ -7,7 +7,7 @@
 #
 # condition: normal (spec 2 default tables), heavy (5x top mass), small / large (zero-shot
 # sizes, spec 2). paper_table: the table of the paper the figure is from.
-source: "TeamHOI (CVPR 2026), Tables 1, 3 and 4, as listed in spec 12 (docs/method.md, Reported results)"
+source: "TeamHOI (CVPR 2026), Tables 1, 3 and 4, as listed in docs/method.md, section 12 (Reported results)"
 figures:
   # Table 1: TeamHOI vs CooHOI*, normal weight: SR / d, t_coop, |J|
   - {paper_table: 1, method: TeamHOI, condition: normal, team_size: 2, success_rate: 99.1, distance: 0.06, coop_ratio: 95.2, mean_abs_jerk: 51.0}

@@ -10,7 +10,8 @@ i.e. early falls. The per-episode metrics come from the environment's EpisodeTra
 `summarize` gives, per (table, team size): SR with a 95% Wilson score interval, the mean
 final distance d (0.03 m for successes), the mean cooperative-time ratio t_coop and the mean
 absolute jerk |J| over the episodes that had a transport window (the others are left out,
-spec 10), each with a 95% Student-t interval of the mean (`mean_interval`).
+spec 10), each with a 95% percentile-bootstrap interval of the mean (`mean_interval`), which
+stays inside the quantity's range (d, |J| >= 0; t_coop in [0, 1]).
 """
 
 from __future__ import annotations
@@ -136,19 +137,34 @@ def _nanmean(x: list[float]) -> float:
     return float(v.mean()) if v.size else float("nan")
 
 
-def mean_interval(x: list[float]) -> list[float]:
-    """95% Student-t interval of the mean of the finite values, [lo, hi]: mean +- t_{0.975, m-1}
-    s / sqrt(m) with the sample standard deviation s (close to the normal interval at the
-    paper's 10,000 episodes, honest about small runs); [nan, nan] with fewer than 2 values."""
-    from scipy.stats import t as student_t
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0
+_BOOTSTRAP_CHUNK = 2_000_000  # resampled values per numpy call (bounded memory at 30,000 episodes)
 
-    v = np.asarray(x, dtype=np.float64)
+
+def mean_interval(x: list[float]) -> list[float]:
+    """95% percentile-bootstrap interval of the mean of the finite values, [lo, hi]: the 2.5th
+    and 97.5th percentiles of the means of BOOTSTRAP_RESAMPLES resamples (with replacement,
+    of the same size). Every resample mean lies between the smallest and largest value, so
+    the interval stays inside the quantity's range: d and |J| are never negative and t_coop
+    stays in [0, 1] (a Student-t interval, mean +- t s / sqrt(m), went below zero for skewed
+    small samples, e.g. d `6.33 [-10.74, 23.40]`). Deterministic: a fixed seed and the values
+    sorted first, so the same episodes give the same interval whatever order they arrive in
+    (shards merged from Ray workers). [nan, nan] with fewer than 2 values."""
+    v = np.sort(np.asarray(x, dtype=np.float64))
     v = v[np.isfinite(v)]
     if v.size < 2:
         return [float("nan"), float("nan")]
-    half = float(student_t.ppf(0.975, v.size - 1)) * float(v.std(ddof=1)) / math.sqrt(v.size)
-    mean = float(v.mean())
-    return [mean - half, mean + half]
+    if v[0] == v[-1]:
+        return [float(v[0]), float(v[0])]
+    rng = np.random.default_rng(BOOTSTRAP_SEED)
+    per_call = max(1, _BOOTSTRAP_CHUNK // v.size)
+    means = np.empty(BOOTSTRAP_RESAMPLES)
+    for start in range(0, BOOTSTRAP_RESAMPLES, per_call):
+        k = min(per_call, BOOTSTRAP_RESAMPLES - start)
+        means[start:start + k] = v[rng.integers(0, v.size, size=(k, v.size))].mean(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return [float(lo), float(hi)]
 
 
 def summarize(episodes: list[Any], team_size: int, table: str) -> dict[str, Any]:

@@ -4,8 +4,14 @@ paper's reported ones (spec 12), per paper table, condition, team size and table
 Every row of a paper table is one condition and team size; its first line pools the three
 shapes (the paper reports one figure per team size over its mixed-shape evaluation, so the
 paper's figure sits on that line), the next three lines are the shapes alone. Intervals: SR
-with the 95% Wilson score interval, d / t_coop / |J| with the 95% Student-t interval of the
-mean (teamhoi.evaluation.runner). Rates are in % and d in m as in the paper.
+with the 95% Wilson score interval, d / t_coop / |J| with the 95% percentile-bootstrap
+interval of the mean (teamhoi.evaluation.runner): each stays inside its quantity's range
+(SR and t_coop in [0, 100] %, d and |J| >= 0). Rates are in % and d in m as in the paper.
+
+tables.md marks (`MARKS`, explained in its legend): `n.r.` the paper reports no figure,
+`n/a` not defined for these episodes, `not evaluated` the policy did not run the cell; each
+paper figure has a gap column (this run minus the paper, † when the paper's figure is
+outside this run's interval).
 """
 
 from __future__ import annotations
@@ -25,15 +31,16 @@ from teamhoi.evaluation.grid import (
     paper_source,
     reported,
 )
-from teamhoi.evaluation.runner import json_safe, summarize
+from teamhoi.evaluation.runner import BOOTSTRAP_RESAMPLES, json_safe, summarize
 from teamhoi.evaluation.shards import CellEpisodes
 
 FORMAT = "teamhoi-eval-tables-v1"
+_BOOTSTRAP = "95% percentile-bootstrap interval of the mean"
 INTERVALS = {
     "success_rate": "95% Wilson score interval",
-    "distance": "95% Student-t interval of the mean",
-    "coop_ratio": "95% Student-t interval of the mean (episodes with a transport window)",
-    "mean_abs_jerk": "95% Student-t interval of the mean (episodes with a transport window)",
+    "distance": f"{_BOOTSTRAP} ({BOOTSTRAP_RESAMPLES} resamples)",
+    "coop_ratio": f"{_BOOTSTRAP} ({BOOTSTRAP_RESAMPLES} resamples; episodes with a transport window)",
+    "mean_abs_jerk": f"{_BOOTSTRAP} ({BOOTSTRAP_RESAMPLES} resamples; episodes with a transport window)",
 }
 UNITS = {"success_rate": "%", "distance": "m", "coop_ratio": "%", "mean_abs_jerk": "m/s^3"}
 # summary key of each metric's value and interval, and its scale to the paper's units
@@ -151,15 +158,85 @@ def build_document(merged: dict[tuple[int, Cell], CellEpisodes], policies: list[
     }
 
 
-def _num(v: float | None, digits: int) -> str:
-    return "–" if v is None else f"{v:.{digits}f}"
-
-
+NOT_REPORTED = "n.r."
+UNDEFINED = "n/a"
+NOT_EVALUATED = "not evaluated"
+OUTSIDE = "†"
+MARKS = {
+    NOT_REPORTED: "not reported: the paper gives no figure for this row",
+    UNDEFINED: "not defined for these episodes: t_coop and |J| need at least one episode with a transport "
+               "window; an interval needs at least 2 values (`[n/a]`)",
+    NOT_EVALUATED: "the policy did not run this cell (the reason is under the table)",
+    OUTSIDE: "after a gap: the paper's figure lies outside this run's 95% interval",
+}
 _DIGITS = {"success_rate": 1, "distance": 2, "coop_ratio": 1, "mean_abs_jerk": 1}
+# what each metric is, for the legend (docs/method.md section 10 "Metrics" defines them)
+_DEFINITIONS = {
+    "success_rate": "success rate: the table centre came within 0.03 m of the goal",
+    "distance": "final distance of the table centre to the goal (0.03 m for a success)",
+    "coop_ratio": "cooperative time ratio: share of the transport window in which every agent holds the table",
+    "mean_abs_jerk": "mean absolute jerk of the table's perimeter points over the transport window",
+}
+_RANGES = {"success_rate": "within [0, 100]", "distance": "never below 0", "coop_ratio": "within [0, 100]",
+           "mean_abs_jerk": "never below 0"}
+
+
+def _num(v: float | None, digits: int) -> str:
+    return UNDEFINED if v is None else f"{v:.{digits}f}"
+
+
+def _ours(v: dict[str, Any], digits: int) -> str:
+    """`value [lo, hi]`, `value [n/a]` (no interval), or `n/a` (no value)."""
+    if v["value"] is None:
+        return UNDEFINED
+    lo, hi = v["ci95"]
+    ci = UNDEFINED if lo is None or hi is None else f"{lo:.{digits}f}, {hi:.{digits}f}"
+    return f"{v['value']:.{digits}f} [{ci}]"
+
+
+def _gap(v: dict[str, Any], paper: float | None, digits: int) -> str:
+    """This run minus the paper, signed, with OUTSIDE when the paper's figure is outside this
+    run's interval."""
+    if paper is None:
+        return NOT_REPORTED
+    if v["value"] is None:
+        return UNDEFINED
+    lo, hi = v["ci95"]
+    outside = lo is not None and hi is not None and not lo <= paper <= hi
+    return f"{v['value'] - paper:+.{digits}f}" + (f" {OUTSIDE}" if outside else "")
+
+
+def _label(m: str) -> str:
+    return METRIC_LABELS[m].replace("|", "\\|")  # a literal | in a cell would split it
+
+
+def legend(doc: dict[str, Any], metrics: list[str]) -> list[str]:
+    """The lines of tables.md's legend: every column, interval and mark."""
+    out = ["## Legend", ""]
+    for m in metrics:
+        unit = "percentage points" if UNITS[m] == "%" else UNITS[m]
+        out.append(f"- **{_label(m)}**: {_DEFINITIONS[m]}. `value [lo, hi]`: this run's figure and its "
+                   f"{doc['intervals'][m]}, {_RANGES[m]}; gap in {unit}.")
+    out += [
+        "- **paper (M)**: the figure the paper reports for method M. The paper gives one figure per team size "
+        "over its mixed-shape evaluation, so it sits on the `all (3 shapes)` line (this run's episodes of the "
+        "three shapes pooled); the single-shape lines leave the paper and gap columns empty.",
+        "- **gap**: this run minus the paper's figure (negative SR / t_coop gap: below the paper; positive "
+        "d / |J| gap: worse than the paper).",
+        "- **transport window**: from the first step at which a hand is within 0.16 m of the table, the table "
+        "centre is above 0.86 m and has moved more than 0.2 m, to the start of the putdown; episodes without "
+        "one are left out of t_coop and |J|.",
+        "- **[k]** after a column name: policy k of the list above.",
+    ]
+    out += [f"- `{mark}`: {text}" for mark, text in MARKS.items()]
+    out += ["- Definitions: docs/method.md, section 10 (Metrics); the paper's figures: section 12 (Reported "
+            "results).", ""]
+    return out
 
 
 def render_markdown(doc: dict[str, Any]) -> str:
-    """tables.md: one Markdown table per paper table, ours (value [95% CI]) next to the paper."""
+    """tables.md: one Markdown table per paper table, ours (value [95% CI]) next to the paper's
+    figure and the gap, then a legend of every column and mark."""
     pols = doc["policies"]
     out = ["# TeamHOI evaluation", ""]
     for p in pols:
@@ -169,45 +246,44 @@ def render_markdown(doc: dict[str, Any]) -> str:
     s = doc["settings"]
     out += [f"- {s.get('episodes')} episodes per cell of {s.get('episode_length')} steps, seed {s.get('seed')}, "
             f"body {s.get('body')}; shards of {s.get('shard_episodes')} episodes, run {s.get('runner')}",
-            "- intervals: SR 95% Wilson score interval; d, t_coop, |J| 95% Student-t interval of the mean "
-            "(t_coop and |J| over the episodes with a transport window, spec 10)",
-            f"- paper figures: {doc['paper_source']}; the paper gives one figure per team size over its "
-            "three table shapes, so it sits on the 'all' line (the pooled episodes of the three shapes); "
-            "'–': not reported / not defined", ""]  # fmt: skip
+            f"- paper figures: {doc['paper_source']}", "- every column and mark: see the legend at the end", ""]
+    used: list[str] = []
     for t in doc["tables"]:
         out.append(f"## {t['title']}")
         out.append("")
         metrics = t["metrics"]
+        used += [m for m in metrics if m not in used]
         head = ["condition", "n", "table", "episodes"]
         for p in pols:
             tag = "" if len(pols) == 1 else f" [{p['index']}]"
             for m in metrics:
-                head.append(f"{METRIC_LABELS[m]}{tag} (95% CI)".replace("|", "\\|"))  # a literal | in a cell
+                head.append(f"{_label(m)}{tag} (95% CI)")
                 if t["number"] is not None and p["paper_method"]:
-                    head.append(f"paper {p['paper_method']}")
+                    head += [f"{_label(m)} paper ({p['paper_method']})", f"{_label(m)}{tag} gap"]
         out.append("| " + " | ".join(head) + " |")
         out.append("|" + "---|" * len(head))
         for r in t["rows"]:
-            shape = "all (3 shapes)" if r["shape"] == "all" else r["shape"]
+            pooled = r["shape"] == "all"
+            shape = "all (3 shapes)" if pooled else r["shape"]
             eps = r["policies"][0]["episodes"]
-            line = [r["condition"], str(r["team_size"]), shape, "–" if eps is None else str(eps)]
+            line = [r["condition"], str(r["team_size"]), shape, NOT_EVALUATED if eps is None else str(eps)]
             for p, pp in zip(pols, r["policies"]):
                 for m in metrics:
-                    v = pp["ours"][m]
-                    if pp["error"]:
-                        line.append("not evaluated")
-                    else:
-                        d = _DIGITS[m]
-                        ci = v["ci95"]
-                        line.append("–" if v["value"] is None else
-                                    f"{_num(v['value'], d)} [{_num(ci[0], d)}, {_num(ci[1], d)}]")  # fmt: skip
+                    d = _DIGITS[m]
+                    line.append(NOT_EVALUATED if pp["error"] else _ours(pp["ours"][m], d))
                     if t["number"] is not None and p["paper_method"]:
-                        line.append(_num(pp["paper"][m], _DIGITS[m]))
+                        if not pooled:
+                            line += ["", ""]
+                            continue
+                        paper = pp["paper"][m]
+                        line.append(NOT_REPORTED if paper is None else f"{paper:.{d}f}")
+                        line.append(NOT_EVALUATED if pp["error"] else _gap(pp["ours"][m], paper, d))
             out.append("| " + " | ".join(line) + " |")
         errors = sorted({pp["error"] for r in t["rows"] for pp in r["policies"] if pp["error"]})
         if errors:
             out += ["", "Not evaluated: " + "; ".join(errors)]
         out.append("")
+    out += legend(doc, used or list(METRICS))
     return "\n".join(out)
 
 

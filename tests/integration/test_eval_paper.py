@@ -88,11 +88,13 @@ def test_paper_tables_random_policy_full_grid(tmp_path):
     rows = [l for l in md.splitlines() if l.startswith("| normal | 2 | all (3 shapes) |")]
     assert len(rows) == 2  # Table 1 and Table 3
     cols = [c.strip() for c in rows[0].strip("|").split(" | ")]
-    assert len(cols) == 4 + 2 * 4  # keys + (ours, paper) for SR, d, t_coop, |J|
+    assert len(cols) == 4 + 3 * 4  # keys + (ours, paper, gap) for SR, d, t_coop, |J|
     assert re.fullmatch(r"\d+\.\d \[\d+\.\d, \d+\.\d\]", cols[4]) and cols[5] == "99.1"
-    assert cols[7] == "0.06" and cols[9] == "95.2" and cols[11] == "51.0"
+    assert re.fullmatch(r"[-+]\d+\.\d( †)?", cols[6])
+    assert cols[8] == "0.06" and cols[11] == "95.2" and cols[14] == "51.0"
     head = [l for l in md.splitlines() if l.startswith("| condition |")][0]
-    assert head.count("|") - head.count("\\|") == 13  # |J| is escaped: the table keeps its columns
+    assert head.count("|") - head.count("\\|") == 17  # |J| is escaped: the table keeps its columns
+    assert "SR % paper (TeamHOI)" in head and "## Legend" in md
 
 
 def test_mover_checkpoint_on_ray_matches_one_worker_and_one_process(mover_checkpoint):

@@ -1,5 +1,5 @@
 """The paper's evaluation grid and reported figures (spec 12), the shard plan and its exact
-merge, and the Student-t interval of means (teamhoi.evaluation.grid / shards / runner)."""
+merge, and the bootstrap interval of means (teamhoi.evaluation.grid / shards / runner)."""
 
 from __future__ import annotations
 
@@ -97,10 +97,26 @@ def test_merge_is_exact_and_rejects_missing_duplicate_or_unplanned_shards():
     assert len(m[(0, cells[0])].episodes) == 5
 
 
-def test_mean_interval_is_the_student_t_interval():
-    x = [0.5, 1.0, 2.0, 4.0, float("nan")]
-    lo, hi = mean_interval(x)
+def test_mean_interval_is_a_percentile_bootstrap_inside_the_quantitys_range():
+    """d, |J| >= 0 and t_coop in [0, 1]: the interval of a skewed small sample stays inside,
+    where the Student-t interval went below zero (issue 37: `6.33 [-10.74, 23.40]`)."""
+    x = [0.03, 0.03, 0.05, 25.0, float("nan")]
     v = np.array(x[:4])
-    ref = stats.t.interval(0.95, len(v) - 1, loc=v.mean(), scale=stats.sem(v))
-    assert lo == pytest.approx(ref[0]) and hi == pytest.approx(ref[1])
+    t_lo, _ = stats.t.interval(0.95, len(v) - 1, loc=v.mean(), scale=stats.sem(v))
+    assert t_lo < 0  # the old interval of this sample
+    lo, hi = mean_interval(x)
+    assert v.min() <= lo < v.mean() < hi <= v.max()
+    # the bootstrap percentiles, computed here the plain way
+    rng = np.random.default_rng(0)
+    means = np.sort(v)[rng.integers(0, 4, size=(2000, 4))].mean(axis=1)
+    assert [lo, hi] == pytest.approx(list(np.percentile(means, [2.5, 97.5])))
+    assert mean_interval(x[::-1]) == [lo, hi]  # order does not matter (Ray shards arrive in any order)
+    ratios = np.random.default_rng(3).beta(0.3, 0.3, size=7)  # t_coop-like: piled at 0 and 1
+    lo, hi = mean_interval(list(ratios))
+    assert 0.0 <= ratios.min() <= lo <= hi <= ratios.max() <= 1.0
+    big = np.random.default_rng(4).normal(5.0, 1.0, size=5000)  # large n: close to the normal interval
+    lo, hi = mean_interval(list(big))
+    half = 1.96 * big.std(ddof=1) / np.sqrt(big.size)
+    assert lo == pytest.approx(big.mean() - half, abs=0.2 * half) and hi == pytest.approx(big.mean() + half, abs=0.2 * half)
     assert all(math.isnan(t) for t in mean_interval([3.0]))
+    assert mean_interval([2.0, 2.0]) == [2.0, 2.0]
