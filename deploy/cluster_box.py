@@ -27,7 +27,8 @@ emulated, and only that:
 
 Then it waits for the launcher to exit, for the learner and discriminator to exit after
 their final checkpoint, and asks the namespace's Prometheus (the Debian package) for every
-PromQL expression of every panel of every provisioned Grafana dashboard over the run's time
+PromQL expression of every panel of every provisioned Grafana dashboard (its template
+variables at "All") over the run's time
 range (as Grafana's panels do), and prints the per-node figures and the last line
 `cluster: nodes=N actors=A iterations=I panels with data=P/Q`.
 
@@ -186,8 +187,18 @@ def dashboard_queries(compose: dict) -> list[tuple[str, str, str]]:
                     stack += panel.get("panels", [])
                     for target in panel.get("targets", []):
                         if target.get("expr"):
-                            out.append((dash.get("title", dash_file.stem), panel.get("title", ""), target["expr"]))
+                            out.append((dash.get("title", dash_file.stem), panel.get("title", ""),
+                                        with_all_values(target["expr"], dash)))
     return out
+
+
+def with_all_values(expr: str, dashboard: dict) -> str:
+    """`expr` as Grafana sends it with every template variable at "All": `$name` / `${name}`
+    replaced by the variable's allValue (the dashboard's default selection)."""
+    for var in dashboard.get("templating", {}).get("list", []):
+        value = var.get("allValue") or ".*"
+        expr = expr.replace("${" + var["name"] + "}", value).replace("$" + var["name"], value)
+    return expr
 
 
 # ----------------------------------------------------------------------------- the box

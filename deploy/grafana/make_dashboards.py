@@ -8,6 +8,7 @@ tests/unit/test_deploy_compose.py. Run: python deploy/grafana/make_dashboards.py
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 DATASOURCE = {"type": "prometheus", "uid": "teamhoi-prometheus"}
@@ -20,6 +21,12 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
         ("Success rate by team size", "percentunit",
          [('teamhoi_learner_update_stat{stat=~"success/n[0-9]+"}', "{{stat}}"),
           ('teamhoi_learner_update_stat{stat="success_rate"}', "all team sizes")]),
+        ("Fall rate by team size", "percentunit",
+         [('teamhoi_learner_update_stat{stat=~"fall_rate/n[0-9]+"}', "{{stat}}")]),
+        ("Episodes ended per update by team size", "short",
+         [('teamhoi_learner_update_stat{stat=~"episodes/n[0-9]+"}', "{{stat}}")]),
+    ]),
+    ("Episodes", [
         ("Episode return by team size", "short",
          [('teamhoi_learner_update_stat{stat=~"return/n[0-9]+"}', "{{stat}}")]),
         ("Episode length by team size", "short",
@@ -62,6 +69,8 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
             ("histogram_quantile(0.95, sum by (le) (rate(teamhoi_learner_update_seconds_bucket[5m])))", "PPO p95"),
             ("histogram_quantile(0.5, sum by (le) (rate(teamhoi_discriminator_update_seconds_bucket[5m])))",
              "discriminator p50"),
+            ("histogram_quantile(0.95, sum by (le) (rate(teamhoi_discriminator_update_seconds_bucket[5m])))",
+             "discriminator p95"),
         ]),
         ("Actor wait for weights p95", "s", [
             ("histogram_quantile(0.95, sum by (le, actor) (rate(teamhoi_actor_weight_wait_seconds_bucket[5m])))",
@@ -86,8 +95,11 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
         ("Actor timeouts", "short", [("sum(increase(teamhoi_learner_actor_timeouts_total[15m]))", "deregistered")]),
     ]),
     ("Learning", [
-        ("Task reward terms (reward/<name>)", "short",
-         [('teamhoi_learner_update_stat{stat=~"reward/.*"}', "{{stat}}")]),
+        # reward/r_<term> only (method section 5's terms); the totals have their own panel
+        ("Task reward terms (reward/r_<term>)", "short",
+         [('teamhoi_learner_update_stat{stat=~"reward/r_.*"}', "{{stat}}")]),
+        ("Rewards: task, style, combined", "short",
+         [('teamhoi_learner_update_stat{stat=~"reward/(task|style|combined)"}', "{{stat}}")]),
         ("PPO losses", "short",
          [('teamhoi_learner_update_stat{stat=~"ppo/(policy_loss|value_loss|bounds_loss|approx_kl)"}', "{{stat}}")]),
         ("Advantage std per team size (after normalisation)", "short",
@@ -98,6 +110,35 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
 ]
 
 
+# Dashboard variables (a multi-value pick, "All" = every value): `run` (the run folder's name,
+# a target label: services/common/launcher.py PrometheusTargets, deploy/prometheus), `job`
+# (teamhoi-learner / -discriminator / -actor) and `instance` (host:port of one process).
+VARIABLES = (
+    ("run", 'label_values(up{job=~"teamhoi-.*"}, run)'),
+    ("job", 'label_values(up{job=~"teamhoi-.*", run=~"$run"}, job)'),
+    ("instance", 'label_values(up{job=~"teamhoi-.*", run=~"$run", job=~"$job"}, instance)'),
+)
+SELECTOR = ", ".join(f'{name}=~"${name}"' for name, _ in VARIABLES)
+# every metric selector of a query: a TeamHOI metric or `up`, with its label matchers if any
+_METRIC = re.compile(r"\b(teamhoi_[a-z_]+|up)\b(\{[^}]*\})?")
+
+
+def with_variables(expr: str) -> str:
+    """`expr` with the variables' matchers added to every metric selector, e.g.
+    `teamhoi_learner_version` -> `teamhoi_learner_version{run=~"$run", job=~"$job", instance=~"$instance"}`."""
+    def add(m: re.Match) -> str:
+        inner = (m.group(2) or "{}")[1:-1].strip()
+        return m.group(1) + "{" + (inner + ", " if inner else "") + SELECTOR + "}"
+
+    return _METRIC.sub(add, expr)
+
+
+def _variable(name: str, query: str) -> dict:
+    return {"name": name, "label": name, "type": "query", "datasource": DATASOURCE, "definition": query,
+            "query": {"query": query, "refId": f"{name}-values"}, "refresh": 2, "includeAll": True, "multi": True,
+            "allValue": ".*", "current": {"text": ["All"], "value": ["$__all"]}, "sort": 1}
+
+
 def build() -> dict:
     panels, y, pid = [], 0, 1
     for row_title, row_panels in ROWS:
@@ -106,17 +147,21 @@ def build() -> dict:
         pid, y = pid + 1, y + 1
         width = 24 // len(row_panels)
         for i, (title, unit, queries) in enumerate(row_panels):
+            defaults = {"unit": unit}
+            if unit == "percentunit":  # rates and accuracies: the axis spans 0-100 %, whatever the data
+                defaults |= {"min": 0, "max": 1}
             panels.append({
                 "type": "timeseries", "title": title, "id": pid, "datasource": DATASOURCE,
                 "gridPos": {"h": 8, "w": width, "x": i * width, "y": y},
-                "fieldConfig": {"defaults": {"unit": unit}, "overrides": []},
-                "targets": [{"refId": chr(65 + k), "datasource": DATASOURCE, "expr": expr, "legendFormat": legend}
-                            for k, (expr, legend) in enumerate(queries)],
+                "fieldConfig": {"defaults": defaults, "overrides": []},
+                "targets": [{"refId": chr(65 + k), "datasource": DATASOURCE, "expr": with_variables(expr),
+                             "legendFormat": legend} for k, (expr, legend) in enumerate(queries)],
             })
             pid += 1
         y += 8
     return {"uid": "teamhoi-training", "title": "TeamHOI / Training", "schemaVersion": 39, "version": 1,
-            "refresh": "10s", "time": {"from": "now-1h", "to": "now"}, "tags": ["teamhoi"], "panels": panels}
+            "refresh": "10s", "time": {"from": "now-1h", "to": "now"}, "tags": ["teamhoi"],
+            "templating": {"list": [_variable(name, q) for name, q in VARIABLES]}, "panels": panels}
 
 
 def main() -> None:

@@ -13,9 +13,11 @@ scrape_configs:
   - job_name: teamhoi-learner
     static_configs:
       - targets: ["learner:9101"]
+        labels: {run: cluster}  # the compose run folder (/runs/cluster), as file_sd labels actors
   - job_name: teamhoi-discriminator
     static_configs:
       - targets: ["discriminator:9102"]
+        labels: {run: cluster}
   - job_name: teamhoi-actors
     file_sd_configs:
       - files: ["/runs/cluster/prometheus_targets.json"]

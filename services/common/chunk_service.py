@@ -20,7 +20,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass
@@ -371,9 +370,7 @@ class ChunkService:
                     self.last_stats = stats
                     self.stats_history.append(stats)
                 self.metrics.updates.inc()
-                for k, v in stats.items():
-                    if math.isfinite(v):
-                        self.metrics.stat.labels(k).set(v)
+                self.metrics.set_update_stats(stats)
                 self.metrics.buffered_chunks.set(self.assembler.buffered)
         except BaseException as exc:  # surface to Status/launcher instead of a silently dead thread
             if self._stop.is_set():

@@ -642,7 +642,8 @@ class ServiceRun:
 
 
 class PrometheusTargets:
-    """`<run>/prometheus_targets.json` (file_sd) kept current while the run goes on.
+    """`<run>/prometheus_targets.json` (file_sd) kept current while the run goes on; every
+    group is labelled `run` = the run folder's name (deploy/grafana's `run` variable).
 
     Every `period_s` each actor is asked for its status (non-blocking: `tick()` is called from
     the supervision loop); the file is rewritten, atomically, whenever the set of answering
@@ -682,6 +683,9 @@ class PrometheusTargets:
         groups = self.run.service_targets()
         if targets:
             groups.append({"targets": sorted(targets), "labels": {"job": "teamhoi-actor"}})
+        # every series of this run carries run=<run folder name> (the folder that holds this
+        # file): the dashboard's `run` variable picks one run among several scraped ones
+        groups = [g | {"labels": g["labels"] | {"run": self.path.parent.name}} for g in groups]
         if groups != self._written:
             self.write(groups)
 

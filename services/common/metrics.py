@@ -12,6 +12,7 @@ discriminator, actor}. The learner and the discriminator share the chunk-intake 
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
@@ -92,6 +93,19 @@ class ChunkServiceMetrics:
                                              ["reason"], registry=r)
         self.stat = Gauge(p + "update_stat", "Scalar statistics of the last update (loss terms etc.)",
                           ["stat"], registry=r)
+        self._stat_names: set[str] = set()
+
+    def set_update_stats(self, stats: dict[str, float]) -> None:
+        """`update_stat{stat=...}` = the finite statistics of this update, and only those: a
+        statistic the last update did not report (or reported as NaN, e.g. `success/n3` when no
+        3-agent episode ended in its rollouts) is removed, so Prometheus marks its series stale
+        and a dashboard shows a gap instead of the old value as a flat line."""
+        finite = {k: float(v) for k, v in stats.items() if math.isfinite(v)}
+        for name in self._stat_names - finite.keys():
+            self.stat.remove(name)
+        for name, v in finite.items():
+            self.stat.labels(name).set(v)
+        self._stat_names = set(finite)
 
 
 class ActorMetrics:

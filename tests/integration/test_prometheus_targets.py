@@ -53,8 +53,11 @@ def test_targets_follow_actors_that_start_slowly_and_die(tmp_path):
         path = tmp_path / "prometheus_targets.json"
         keeper = PrometheusTargets(run, path, period_s=0.2, answer_s=0.5)
         _tick_until(keeper, path, ["10.0.0.1:9001"])  # the slow one has not answered yet
-        assert json.loads(path.read_text())[0]["targets"] == ["learner:9101"]
+        assert json.loads(path.read_text())[0] == {"targets": ["learner:9101"],
+                                                 "labels": {"job": "teamhoi-learner", "run": tmp_path.name}}
         _tick_until(keeper, path, ["10.0.0.1:9001", "10.0.0.1:9002"])
+        # every group names its run (the folder of the file): the dashboard's `run` variable
+        assert {g["labels"]["run"] for g in json.loads(path.read_text())} == {tmp_path.name}
         ray.kill(fast, no_restart=True)
         _tick_until(keeper, path, ["10.0.0.1:9002"])
         writes = keeper.writes

@@ -269,10 +269,11 @@ def test_dashboard_has_the_panels_a_user_looks_for_first():
 
     stats = set(episode_statistics([Ep()]))
     for title, stat in (("Success rate by team size", "success/n2"), ("Episode return by team size", "return/n2"),
-                        ("Episode length by team size", "episode_length/n2")):
+                        ("Episode length by team size", "episode_length/n2"), ("Fall rate by team size", "fall_rate/n2"),
+                        ("Episodes ended per update by team size", "episodes/n2")):
         pattern = re.search(r'stat=~"([^"]+)"', panels[title][0]).group(1)
         assert re.fullmatch(pattern, stat) and stat in stats, (title, pattern)
-    assert any('up{job="teamhoi-actor"}' in e for e in panels["Actors alive"])
+    assert any('up{job="teamhoi-actor", ' in e for e in panels["Actors alive"])
     assert "teamhoi_actor_agent_steps_total" in panels["Agent samples/s by actor"][0]
     split = panels["Update time split (mean per update)"]
     for metric in ("batch_wait_seconds", "update_seconds", "publish_seconds"):
