@@ -7,7 +7,7 @@ or over the grids of the paper's tables (spec 12) side by side with the reported
                  [--cells 'large_*:16,square:*'] [--episodes 10000] [--ray --workers 8 [--ray-address auto]]
     teamhoi eval ... --export DIR [--export-episodes K]          # scene npz + BVH per agent + table
     teamhoi eval ... --video out.mp4 [--video-episodes 4 --video-layout tile|sequence]
-                 [--camera follow|top|fixed] [--video-cell square:4]
+                 [--camera follow|team|top|fixed] [--video-cell square:4]
     teamhoi eval --random-policy --team-sizes 2 --episodes 8      # labelled baseline / smoke run
 
 Episodes of every cell run in shards of --shard-episodes, each seeded from (seed, cell, shard)
@@ -116,8 +116,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video-episodes", type=positive_int, default=1, help="episodes in the video (default 1)")
     parser.add_argument("--video-layout", choices=["tile", "sequence"], default="tile",
                         help="several episodes side by side (tile, default) or one after another")
-    parser.add_argument("--camera", choices=["follow", "top", "fixed"], default="follow",
-                        help="follow the team (default), from straight above, or fixed on the first frame")
+    parser.add_argument("--camera", choices=["follow", "team", "top", "fixed"], default="follow",
+                        help="follow the team, table and goal (default); 'team': closer, the agents and the table "
+                             "only; from straight above; or fixed on the first frame")
     parser.add_argument("--video-cell", default=None, metavar="TABLE:N",
                         help="which cell the video shows (default: the first evaluated)")
     parser.add_argument("--video-size", default="640x360", help="video WIDTHxHEIGHT (default 640x360)")
@@ -381,7 +382,8 @@ def _run(args: argparse.Namespace, video_size) -> int:
         short = "random policy" if args.random_policy else f"{os.path.basename(str(runs[0][1].path))}"
         try:
             video = render_recordings(recs, args.video, width=video_size[0], height=video_size[1],
-                                      camera=args.camera, layout=args.video_layout, title=short)  # fmt: skip
+                                      camera=args.camera, layout=args.video_layout, title=short,
+                                      episode_length=args.episode_length)  # fmt: skip
         except RuntimeError as e:
             print(f"teamhoi eval: {e}", file=sys.stderr)
             return 1

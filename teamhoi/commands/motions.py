@@ -9,7 +9,7 @@
                                                   as DST_agent<i>.bvh, the table as DST_table.bvh/.csv
     teamhoi motions synth [--out assets/motions] [--check]
     teamhoi motions play FILE --out clip.mp4 [--width 640 --height 480 --fps 30]
-    teamhoi motions play scene.npz --out team.mp4 [--camera follow|top|fixed]   the whole team + table
+    teamhoi motions play scene.npz --out team.mp4 [--camera follow|team|top|fixed]   the whole team + table
 
 `info` exits 1 if any clip fails to load or validate; with --strict also if a quality check
 (foot skating, joint limits, ground penetration; teamhoi.motion.quality) fails.
@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate (clip is sampled at it)")
     p.add_argument("--agent", type=int, default=None, help="team rollout .npz: which agent")
-    p.add_argument("--camera", choices=["follow", "top", "fixed"], default="follow",
+    p.add_argument("--camera", choices=["follow", "team", "top", "fixed"], default="follow",
                    help="eval scene .npz without --agent: camera of the team video")
 
 

@@ -4,18 +4,27 @@
 What is drawn: the whole scene of each episode replayed from its recorded qpos (every agent,
 the table), each agent in its own colour (`AGENT_COLOURS`, the same agent index always the same
 colour), the table-centre goal as a green disc on the floor (a decoration added to the rendered
-scene only), and a caption: team size, table, control step, and the success rate so far over
-the episodes of the video that have ended (with the outcome of each ended episode).
+scene only), a checker floor of 1 m squares and shadows from a light that follows the table
+(teamhoi.sim.scene.decorate_for_rendering: visual only, on the renderer's own model; the
+training scenes are not touched), and a caption: team size, table, control step, and the
+success rate so far over the episodes of the video that have ended (with the outcome of each
+ended episode). After an episode's last frame, that frame is held for `hold_s` seconds (1 s)
+with its outcome written large (`episode_outcome`): SUCCESS, FELL (an agent fell), TABLE OUT
+(the table centre left 0.70-1.30 m), TIMEOUT (the episode's length ran out) or ENDED.
 
-Cameras (`CAMERAS`): "follow" looks at the centre of the bounding circle of every agent's
-root, the table and the goal, backing off far enough for that circle to fit the vertical
-field of view (with a margin), its target and distance smoothed exponentially so the view
-does not jump when an agent falls; "top" is the same fit seen from straight above; "fixed"
-is the follow camera's view of the first frame (the spawn circle, the table and the goal),
-kept for the whole episode.
+Cameras (`CAMERAS`), all with the same azimuth and elevation except "top": "follow" keeps every
+agent, the table and the goal in the image, "team" keeps every agent and the table (not the
+goal: closer, the bodies larger), both tracking the scene frame by frame; "top" is "follow"
+seen from straight above; "fixed" is the follow camera's view of the first frame (the spawn
+circle, the table and the goal), kept for the whole episode. The fit (`fit_free_camera`)
+projects every geom's bounding sphere through the camera's perspective (vertical field of
+view and the image's aspect ratio) and takes the smallest distance at which all of them are
+inside the image with a margin; the camera's target is smoothed exponentially so the view
+does not jump when an agent falls, and the distance is never less than the fit of the
+current frame needs, so no agent leaves the image.
 
 Several episodes: "tile" renders them side by side in a grid (all start together; one that
-has ended holds its last frame, captioned SUCCESS or FAILED), "sequence" one after another.
+has ended holds its last frame, captioned with its outcome), "sequence" one after another.
 
 MuJoCo chooses its GL backend when it is first imported; set MUJOCO_GL (egl on a GPU or
 headless EGL machine, osmesa with libosmesa6) before anything imports MuJoCo. The `teamhoi
@@ -34,13 +43,18 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
-CAMERAS = ("follow", "top", "fixed")
+CAMERAS = ("follow", "team", "top", "fixed")
 LAYOUTS = ("tile", "sequence")
-FIT_MARGIN = 1.1  # the bounding circle fills 1 / 1.1 of the view's half height
-MIN_DISTANCE = 4.0  # m
+FIT_MARGIN = 1.08  # every bounding sphere within 1 / 1.08 of the image's half width / height
+MIN_DISTANCE = {"follow": 4.0, "team": 2.5, "top": 4.0, "fixed": 4.0}  # m
 SMOOTHING = 0.15  # per frame, of the camera target and distance
-ELEVATION = -35.0  # degrees
+ELEVATION = -30.0  # degrees
 AZIMUTH = 135.0
+GOAL_RADIUS = 0.3  # m, the goal disc drawn on the floor (a point of the follow camera's fit)
+HOLD_S = 1.0  # s the last frame of an episode is held with its outcome
+# episode outcomes, with the colour of their caption (RGB)
+OUTCOME_COLOURS = {"SUCCESS": (90, 230, 110), "FELL": (255, 90, 80), "TABLE OUT": (255, 150, 60),
+                   "TIMEOUT": (255, 210, 80), "ENDED": (220, 220, 220)}
 # 16 distinguishable colours (one per agent, up to MAX_TEAM_SIZE), RGBA
 AGENT_COLOURS = np.array([
     (0.90, 0.20, 0.20), (0.20, 0.45, 0.90), (0.95, 0.75, 0.10), (0.20, 0.70, 0.30),
@@ -50,15 +64,49 @@ AGENT_COLOURS = np.array([
 ], dtype=np.float32)  # fmt: skip
 
 
-def camera_fit(points_xy: np.ndarray, fovy_deg: float) -> tuple[np.ndarray, float]:
-    """(centre (2,), distance) of a camera that keeps every xy point in view: the centre of
-    the points' bounding box and the distance at which the enclosing radius spans the vertical
-    half field of view, with FIT_MARGIN (at least MIN_DISTANCE)."""
-    lo, hi = points_xy.min(axis=0), points_xy.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    radius = float(np.linalg.norm(points_xy - centre, axis=-1).max()) + 0.5  # bodies have extent
-    dist = FIT_MARGIN * radius / math.tan(math.radians(0.5 * fovy_deg))
-    return centre, max(MIN_DISTANCE, dist)
+def camera_axes(azimuth_deg: float, elevation_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(forward, up, right) unit vectors of MuJoCo's free camera at this azimuth / elevation
+    (mjv_updateCamera: forward = (ce ca, ce sa, se), up = (-se ca, -se sa, ce))."""
+    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
+    forward = np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+    up = np.array([-math.sin(e) * math.cos(a), -math.sin(e) * math.sin(a), math.cos(e)])
+    return forward, up, np.cross(forward, up)
+
+
+def fit_distance(centres: np.ndarray, radii: np.ndarray, lookat: np.ndarray, axes, fovy_deg: float,
+                 aspect: float, margin: float = FIT_MARGIN) -> float:
+    """The smallest distance from `lookat` (along -forward) at which every sphere (centres
+    (k, 3), radii (k,)) is inside the image: for each, |lateral offset| + r <= tan(half fov) /
+    margin * (depth - r), vertically with fovy and horizontally with aspect * tan(fovy / 2)."""
+    forward, up, right = axes
+    d = np.asarray(centres, dtype=np.float64) - lookat
+    along, x, y = d @ forward, np.abs(d @ right), np.abs(d @ up)
+    tan_y = math.tan(math.radians(0.5 * fovy_deg)) / margin
+    tan_x = tan_y * aspect
+    need = np.maximum((x + radii) / tan_x, (y + radii) / tan_y) - along + radii
+    return float(need.max())
+
+
+def fit_free_camera(centres: np.ndarray, radii: np.ndarray, azimuth_deg: float, elevation_deg: float,
+                    fovy_deg: float, aspect: float, lookat: np.ndarray | None = None,
+                    min_distance: float = 0.0) -> tuple[np.ndarray, float]:
+    """(lookat (3,), distance) of a free camera at this azimuth / elevation that keeps every
+    sphere in the image (`fit_distance`). Without `lookat`, the target is the spheres' bounding
+    box centre moved so that their projection is centred in the image (two refinements)."""
+    axes = camera_axes(azimuth_deg, elevation_deg)
+    forward, up, right = axes
+    centres = np.asarray(centres, dtype=np.float64)
+    fixed = lookat is not None
+    look = np.asarray(lookat, dtype=np.float64) if fixed else 0.5 * (centres.min(axis=0) + centres.max(axis=0))
+    dist = max(min_distance, fit_distance(centres, radii, look, axes, fovy_deg, aspect))
+    for _ in range(0 if fixed else 2):
+        d = centres - look
+        depth = dist + d @ forward
+        u = np.concatenate([(d @ right - radii) / depth, (d @ right + radii) / depth])
+        v = np.concatenate([(d @ up - radii) / depth, (d @ up + radii) / depth])
+        look = look + dist * (0.5 * (u.min() + u.max()) * right + 0.5 * (v.min() + v.max()) * up)
+        dist = max(min_distance, fit_distance(centres, radii, look, axes, fovy_deg, aspect))
+    return look, dist
 
 
 class SceneRenderer:
@@ -71,30 +119,34 @@ class SceneRenderer:
 
         mujoco = self.mujoco = offscreen_mujoco()
         from teamhoi.evaluation.export import scene_model
-        from teamhoi.sim.bodies import build_scene
-        from teamhoi.sim.scene import agent_prefix
+        from teamhoi.sim.bodies import build_scene_spec
+        from teamhoi.sim.scene import agent_prefix, decorate_for_rendering, limit_shadow_area
 
-        self.model = build_scene(team_size, table, body)  # its own model: colours are set on it
+        # its own model, compiled for rendering only: colours, floor texture and light are set on it
+        spec = build_scene_spec(team_size, table, body)
+        decorate_for_rendering(spec)
+        self.model = spec.compile()
         _, self.layout = scene_model(team_size, table, body)
         m = self.model
         m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
         m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
-        # the view of a whole spawn circle and goal reaches past the 50 m floor's edge: draw a
-        # larger floor (the plane collides as an infinite one anyway; this model only renders)
-        floor = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "floor")
-        m.geom_size[floor, :2] = 500.0
         m.vis.map.zfar = max(float(m.vis.map.zfar), 1500.0 / max(float(m.stat.extent), 1e-3))
-        # a brighter headlight than MuJoCo's default (the scene has no lights of its own)
-        m.vis.headlight.ambient[:] = 0.35
-        m.vis.headlight.diffuse[:] = 0.7
+        limit_shadow_area(m)
+        # a dimmer headlight than MuJoCo's default beside the shadow-casting light of the scene
+        m.vis.headlight.ambient[:] = 0.25
+        m.vis.headlight.diffuse[:] = 0.25
+        agent_geoms = []
         for i in range(team_size):
             prefix = agent_prefix(i)
             bodies = [b for b in range(m.nbody) if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b).startswith(prefix)]
             geoms = np.flatnonzero(np.isin(m.geom_bodyid, bodies))
             m.geom_rgba[geoms, :3] = AGENT_COLOURS[i % len(AGENT_COLOURS)]
             m.geom_rgba[geoms, 3] = 1.0
-        self.root_bodies = self.layout.body_ids[:, 0] if body == "humanoid" else self.layout.root_body
+            agent_geoms.append(geoms)
+        self.agent_geoms = agent_geoms  # geom ids of each agent (what the camera keeps in view)
+        self.table_geoms = np.flatnonzero(m.geom_bodyid == self.layout.table_body)
         self.table_body = self.layout.table_body
+        self.table_qpos = int(self.layout.table_qpos)
         self.data = mujoco.MjData(m)
         try:
             self.renderer = mujoco.Renderer(m, height=height, width=width)
@@ -103,6 +155,7 @@ class SceneRenderer:
                                f"(try MUJOCO_GL=egl or MUJOCO_GL=osmesa): {e}") from e  # fmt: skip
         self.camera_mode = camera
         self.fovy = float(m.vis.global_.fovy)
+        self.aspect = width / height
         self.cam = mujoco.MjvCamera()
         self.cam.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.reset_camera()
@@ -111,27 +164,49 @@ class SceneRenderer:
         self._centre: np.ndarray | None = None
         self._dist: float | None = None
 
+    def _spheres(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bounding spheres (centres, radii) the camera keeps in view: every agent's geoms and
+        the table's, and for every camera but "team" the goal disc."""
+        geoms = np.concatenate(self.agent_geoms + [self.table_geoms])
+        centres = self.data.geom_xpos[geoms]
+        radii = self.model.geom_rbound[geoms]
+        if self.camera_mode != "team":
+            goal = np.array([target[0], target[1], 0.0])
+            centres, radii = np.vstack([centres, goal]), np.append(radii, GOAL_RADIUS)
+        return centres, radii
+
     def _aim(self, target: np.ndarray) -> None:
-        pts = np.concatenate([self.data.xpos[self.root_bodies, :2], self.data.xpos[[self.table_body], :2],
-                              np.asarray(target, dtype=np.float64)[None, :2]], axis=0)  # fmt: skip
-        c, d = camera_fit(pts, self.fovy)
-        if self._centre is None or self.camera_mode != "fixed":
-            smooth = self._centre is not None and self.camera_mode == "follow"
-            self._centre = (1 - SMOOTHING) * self._centre + SMOOTHING * c if smooth else c
-            self._dist = (1 - SMOOTHING) * self._dist + SMOOTHING * d if smooth else d
         top = self.camera_mode == "top"
-        self.cam.azimuth, self.cam.elevation = (90.0, -89.9) if top else (AZIMUTH, ELEVATION)
-        self.cam.lookat[:] = (self._centre[0], self._centre[1], 0.0 if top else 0.6)
-        self.cam.distance = self._dist
+        az, el = (90.0, -89.9) if top else (AZIMUTH, ELEVATION)
+        self.cam.azimuth, self.cam.elevation = az, el
+        if self._centre is not None and self.camera_mode == "fixed":
+            return
+        centres, radii = self._spheres(target)
+        min_d = MIN_DISTANCE[self.camera_mode]
+        look, dist = fit_free_camera(centres, radii, az, el, self.fovy, self.aspect, min_distance=min_d)
+        if self._centre is not None and self.camera_mode in ("follow", "team"):
+            look = (1 - SMOOTHING) * self._centre + SMOOTHING * look
+            # smoothed, but never closer than this frame's fit from the smoothed target needs
+            need = fit_free_camera(centres, radii, az, el, self.fovy, self.aspect, lookat=look, min_distance=min_d)[1]
+            dist = max(need, (1 - SMOOTHING) * self._dist + SMOOTHING * dist)
+        self._centre, self._dist = look, dist
+        self.cam.lookat[:] = look
+        self.cam.distance = dist
 
     def render(self, qpos: np.ndarray, target: np.ndarray) -> np.ndarray:
         mujoco = self.mujoco
         self.data.qpos[:] = qpos
         mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)  # the light that follows the table (mj_kinematics leaves it)
         self._aim(target)
         self.renderer.update_scene(self.data, camera=self.cam)
         _add_goal_marker(mujoco, self.renderer.scene, target)
         return self.renderer.render().copy()
+
+    def table_height(self, qpos: np.ndarray) -> float:
+        """The table centre's height (m) in the pose `qpos`."""
+        return float(qpos[self.table_qpos + 2])
 
     def close(self) -> None:
         self.renderer.close()
@@ -182,8 +257,54 @@ def draw_caption(frame: np.ndarray, lines: list[str], bottom: bool = False, colo
     return np.asarray(img)
 
 
-def _outcome(rec: Any) -> str:
-    return "SUCCESS" if rec.metrics.get("success") else "FAILED"
+def episode_outcome(metrics: dict[str, Any], final_table_height: float, episode_length: int | None = None) -> str:
+    """Why an episode ended (a key of OUTCOME_COLOURS), from its metrics (EpisodeMetrics as a
+    dict) and the table centre's height in its last frame: SUCCESS; else FELL (an agent fell,
+    spec 3's termination); else TABLE OUT (the centre below 0.70 m or above 1.30 m); else
+    TIMEOUT when the episode ran its full length (`episode_length`, or unknown); else ENDED
+    (an early end with neither, e.g. diverged physics)."""
+    from teamhoi.task.env import TABLE_MAX_HEIGHT, TABLE_MIN_HEIGHT
+
+    if metrics.get("success"):
+        return "SUCCESS"
+    if metrics.get("fell"):
+        return "FELL"
+    if not TABLE_MIN_HEIGHT <= final_table_height <= TABLE_MAX_HEIGHT:
+        return "TABLE OUT"
+    if episode_length is None or int(metrics.get("length", 0)) >= episode_length:
+        return "TIMEOUT"
+    return "ENDED"
+
+
+def outcome_text(outcome: str, metrics: dict[str, Any]) -> str:
+    """The held frame's caption: the outcome, the step it ended at and the final distance."""
+    steps = metrics.get("length")
+    d = metrics.get("distance")
+    detail = {"SUCCESS": "table at the goal", "FELL": "an agent fell", "TABLE OUT": "table dropped or lifted too high",
+              "TIMEOUT": "time limit reached", "ENDED": "episode ended early"}[outcome]
+    where = f" at step {steps}" if steps is not None else ""
+    dist = f", {d:.2f} m from the goal" if isinstance(d, (int, float)) and math.isfinite(d) and outcome != "SUCCESS" else ""
+    return f"{outcome}: {detail}{where}{dist}"
+
+
+def draw_outcome(frame: np.ndarray, text: str, outcome: str) -> np.ndarray:
+    """`text` large, centred on a dark band across the middle of the frame, in the outcome's colour."""
+    from PIL import Image, ImageDraw
+
+    img = Image.fromarray(frame)
+    draw = ImageDraw.Draw(img, "RGBA")
+    h, w = frame.shape[:2]
+    size = max(8, h // 14)
+    font = _font(size)
+    while size > 8 and draw.textlength(text, font=font) > 0.94 * w:
+        size -= 1
+        font = _font(size)
+    tw = draw.textlength(text, font=font)
+    pad = max(2, size // 3)
+    y0 = h // 2 - size // 2 - pad
+    draw.rectangle([0, y0, w, y0 + size + 2 * pad], fill=(0, 0, 0, 170))
+    draw.text(((w - tw) / 2, y0 + pad), text, font=font, fill=OUTCOME_COLOURS[outcome])
+    return np.asarray(img)
 
 
 def _sr_text(ended: list[bool]) -> str:
@@ -203,15 +324,22 @@ def _grid(k: int) -> tuple[int, int]:
 
 def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, height: int = 360,
                       fps: float = 30.0, camera: str = "follow", layout: str = "tile",
-                      title: str = "") -> dict[str, Any]:  # fmt: skip
+                      title: str = "", hold_s: float = HOLD_S,
+                      episode_length: int | None = None) -> dict[str, Any]:  # fmt: skip
     """Write the episodes (teamhoi.evaluation.export.SceneRecording, all of one scene: same
-    team size, table and body) as one MP4 (module docstring). Returns path, frames, layout."""
+    team size, table and body) as one MP4 (module docstring). After each episode's last frame
+    ("sequence") or after the last frame of the longest ("tile"), round(hold_s * fps) more
+    frames hold it with the outcome written large; `episode_length`: the episodes' step limit,
+    which tells TIMEOUT from an early end (unknown: an end with no other cause is a TIMEOUT).
+    Returns path, frames, layout, camera, episodes, hold_frames, outcomes."""
     import imageio.v2 as imageio
 
     if not recordings:
         raise ValueError("render_recordings needs at least one recording")
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {list(LAYOUTS)}, got {layout!r}")
+    if not (math.isfinite(hold_s) and hold_s >= 0):
+        raise ValueError(f"hold_s must be a number of seconds >= 0, got {hold_s!r}")
     first = recordings[0]
     scene = (first.team_size, first.table, first.body)
     if any((r.team_size, r.table, r.body) != scene for r in recordings):
@@ -221,6 +349,8 @@ def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, 
     tw, th = width // cols, height // rows
     tw, th = tw - tw % 2, th - th % 2  # even tiles (H.264 with 4:2:0 chroma)
     renderers = [SceneRenderer(*scene, tw, th, camera) for _ in range(len(recordings) if layout == "tile" else 1)]
+    outcomes = [episode_outcome(r.metrics, renderers[0].table_height(r.qpos[-1]), episode_length) for r in recordings]
+    hold = int(round(hold_s * fps))
     head = (title + " | " if title else "") + f"n={n} | {table}"
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -236,26 +366,41 @@ def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, 
                         img = renderers[0].render(rec.qpos[t], rec.target)
                         shown = ended + [bool(rec.metrics.get("success"))] if last else ended
                         lines = [head, f"episode {k + 1}/{len(recordings)} | step {t}/{rec.num_frames - 1}",
-                                 _sr_text(shown) + (f" | {_outcome(rec)}" if last else "")]  # fmt: skip
-                        writer.append_data(draw_caption(img, lines))
+                                 _sr_text(shown) + (f" | {outcomes[k]}" if last else "")]  # fmt: skip
+                        frame = draw_caption(img, lines)
+                        writer.append_data(frame)
                         frames += 1
+                    held = draw_outcome(frame, outcome_text(outcomes[k], rec.metrics), outcomes[k])
+                    for _ in range(hold):
+                        writer.append_data(held)
+                    frames += hold
                     ended.append(bool(rec.metrics.get("success")))
             else:
                 T = max(r.num_frames for r in recordings)
                 canvas = np.zeros((rows * th, cols * tw, 3), dtype=np.uint8)
-                for t in range(T):
-                    ended = [bool(r.metrics.get("success")) for r in recordings if t >= r.num_frames - 1]
+                shown: list[np.ndarray | None] = [None] * len(recordings)  # each tile's latest render
+                for t in range(T + (1 if hold else 0)):
+                    holding = t == T  # the hold: every tile's last frame with its outcome, written once
+                    ended = [bool(r.metrics.get("success")) for r in recordings if min(t, T - 1) >= r.num_frames - 1]
                     for k, (rec, ren) in enumerate(zip(recordings, renderers)):
-                        tt = min(t, rec.num_frames - 1)
-                        img = ren.render(rec.qpos[tt], rec.target)
-                        label = [f"episode {k + 1}" + (f": {_outcome(rec)}" if t >= rec.num_frames - 1 else "")]
+                        if not holding:
+                            shown[k] = ren.render(rec.qpos[min(t, rec.num_frames - 1)], rec.target)
+                        img = shown[k]
+                        label = [f"episode {k + 1}" + (f": {outcomes[k]}" if t >= rec.num_frames - 1 else "")]
+                        tile = draw_caption(img, label, bottom=True)
+                        if holding:
+                            tile = draw_outcome(tile, outcomes[k] if len(recordings) > 1 else
+                                                outcome_text(outcomes[k], rec.metrics), outcomes[k])
                         r_, c_ = divmod(k, cols)
-                        canvas[r_ * th:(r_ + 1) * th, c_ * tw:(c_ + 1) * tw] = draw_caption(img, label, bottom=True)
-                    banner = [f"{head} | step {t}/{T - 1}", _sr_text(ended)]
-                    writer.append_data(draw_caption(canvas, banner))
-                    frames += 1
+                        canvas[r_ * th:(r_ + 1) * th, c_ * tw:(c_ + 1) * tw] = tile
+                    banner = [f"{head} | step {min(t, T - 1)}/{T - 1}", _sr_text(ended)]
+                    frame = draw_caption(canvas, banner)
+                    for _ in range(hold if holding else 1):
+                        writer.append_data(frame)
+                    frames += hold if holding else 1
     finally:
         for ren in renderers:
             ren.close()
     log.info("video: %d frames of %d episode(s) written to %s", frames, len(recordings), out)
-    return {"path": str(out), "frames": frames, "layout": layout, "camera": camera, "episodes": len(recordings)}
+    return {"path": str(out), "frames": frames, "layout": layout, "camera": camera, "episodes": len(recordings),
+            "hold_frames": hold, "outcomes": outcomes}

@@ -64,6 +64,41 @@ def add_floor(spec: mujoco.MjSpec) -> None:
     )
 
 
+RENDER_FLOOR_HALF_SIZE = 500.0  # m: a wide view of the spawn circle and goal reaches past 50 m
+GRID_CELL = 1.0  # m, one square of the rendered floor's checker
+
+
+def decorate_for_rendering(spec: mujoco.MjSpec) -> None:
+    """Visual-only additions to a scene spec compiled for rendering (teamhoi.evaluation.video),
+    never for stepping: a checker floor of GRID_CELL squares with grid lines (a texture and a
+    material: MuJoCo's collision and dynamics read neither), a wider floor to draw, and a
+    directional light that casts shadows, following the table (mode "track": a fixed offset
+    from it in world orientation) so the team's shadows fall wherever it carries the table.
+    The training scenes (`assemble_scene_spec`) stay exactly as built, so no figure changes."""
+    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     rgb1=[0.42, 0.45, 0.48], rgb2=[0.36, 0.39, 0.42], mark=mujoco.mjtMark.mjMARK_EDGE,
+                     markrgb=[0.6, 0.63, 0.66], width=512, height=512)
+    # texuniform: texrepeat counts repeats per metre; a checker texture holds 2 x 2 squares
+    spec.add_material(name="grid", textures=["", "grid"], texrepeat=[0.5 / GRID_CELL, 0.5 / GRID_CELL],
+                      texuniform=True, reflectance=0.0)
+    floor = next(g for g in spec.geoms if g.name == "floor")
+    floor.material = "grid"
+    floor.rgba = [1.0, 1.0, 1.0, 1.0]  # the texture's own colours
+    floor.size = [RENDER_FLOOR_HALF_SIZE, RENDER_FLOOR_HALF_SIZE, floor.size[2]]
+    table = next(b for b in spec.bodies if b.name == "table")
+    table.add_light(name="sun", mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACK, type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+                    pos=[-1.5, -5.5, 10.0], dir=[0.15, 0.55, -1.0], castshadow=True,
+                    diffuse=[0.75, 0.75, 0.75], ambient=[0.05, 0.05, 0.05], specular=[0.1, 0.1, 0.1])
+    spec.visual.quality.shadowsize = 4096
+
+
+def limit_shadow_area(model: mujoco.MjModel, half_size_m: float = 15.0) -> None:
+    """A directional light's shadow map spans +- shadowclip * extent around its target; the
+    wide rendered floor makes the extent large, so the map's texels would be coarse: keep it
+    to +- `half_size_m` around the light (which follows the table)."""
+    model.vis.map.shadowclip = half_size_m / max(float(model.stat.extent), 1e-6)
+
+
 def add_table(spec: mujoco.MjSpec, table: TableSpec) -> mujoco.MjsBody:
     """The table as one free body whose frame is the top's centre (spec 2).
 
