@@ -109,6 +109,80 @@ def fit_free_camera(centres: np.ndarray, radii: np.ndarray, azimuth_deg: float, 
     return look, dist
 
 
+class TrackingCamera:
+    """The free camera's target, distance and angles for each frame (no rendering: module
+    docstring, "Cameras"). `aim(centres, radii)` with the bounding spheres to keep in view."""
+
+    def __init__(self, mode: str, fovy_deg: float, aspect: float):
+        if mode not in CAMERAS:
+            raise ValueError(f"camera must be one of {list(CAMERAS)}, got {mode!r}")
+        self.mode, self.fovy, self.aspect = mode, float(fovy_deg), float(aspect)
+        top = mode == "top"
+        self.azimuth, self.elevation = (90.0, -89.9) if top else (AZIMUTH, ELEVATION)
+        self.reset()
+
+    def reset(self) -> None:
+        self.lookat: np.ndarray | None = None
+        self.distance: float | None = None
+
+    def aim(self, centres: np.ndarray, radii: np.ndarray) -> tuple[np.ndarray, float]:
+        if self.lookat is not None and self.mode == "fixed":
+            return self.lookat, self.distance
+        args = (self.azimuth, self.elevation, self.fovy, self.aspect)
+        min_d = MIN_DISTANCE[self.mode]
+        look, dist = fit_free_camera(centres, radii, *args, min_distance=min_d)
+        if self.lookat is not None and self.mode in ("follow", "team"):
+            look = (1 - SMOOTHING) * self.lookat + SMOOTHING * look
+            # smoothed, but never closer than this frame's fit from the smoothed target needs
+            need = fit_free_camera(centres, radii, *args, lookat=look, min_distance=min_d)[1]
+            dist = max(need, (1 - SMOOTHING) * self.distance + SMOOTHING * dist)
+        self.lookat, self.distance = look, dist
+        return look, dist
+
+
+def view_spheres(model, data, agent_geoms: list[np.ndarray], table_geoms: np.ndarray, target: np.ndarray,
+                 with_goal: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Bounding spheres (centres (k, 3), radii (k,)) a camera keeps in view: every agent's
+    geoms and the table's (at `data`'s pose), and with `with_goal` the goal disc."""
+    geoms = np.concatenate(list(agent_geoms) + [table_geoms])
+    centres, radii = data.geom_xpos[geoms], model.geom_rbound[geoms]
+    if with_goal:
+        goal = np.array([target[0], target[1], 0.0])
+        centres, radii = np.vstack([centres, goal]), np.append(radii, GOAL_RADIUS)
+    return centres, radii
+
+
+def render_model(team_size: int, table: str, body: str):
+    """(model, layout, agent geom ids per agent, table geom ids) of the scene compiled for
+    rendering only: the training scene's spec with teamhoi.sim.scene.decorate_for_rendering
+    (floor grid, shadow light), each agent in its AGENT_COLOURS colour, a far clipping plane
+    beyond the wide floor, the shadow map kept around the table and a dim headlight."""
+    import mujoco
+
+    from teamhoi.evaluation.export import scene_model
+    from teamhoi.sim.bodies import build_scene_spec
+    from teamhoi.sim.scene import agent_prefix, decorate_for_rendering, limit_shadow_area
+
+    spec = build_scene_spec(team_size, table, body)
+    decorate_for_rendering(spec)
+    m = spec.compile()
+    _, layout = scene_model(team_size, table, body)
+    m.vis.map.zfar = max(float(m.vis.map.zfar), 1500.0 / max(float(m.stat.extent), 1e-3))
+    limit_shadow_area(m)
+    # a dimmer headlight than MuJoCo's default beside the shadow-casting light of the scene
+    m.vis.headlight.ambient[:] = 0.25
+    m.vis.headlight.diffuse[:] = 0.25
+    agent_geoms = []
+    for i in range(team_size):
+        prefix = agent_prefix(i)
+        bodies = [b for b in range(m.nbody) if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b).startswith(prefix)]
+        geoms = np.flatnonzero(np.isin(m.geom_bodyid, bodies))
+        m.geom_rgba[geoms, :3] = AGENT_COLOURS[i % len(AGENT_COLOURS)]
+        m.geom_rgba[geoms, 3] = 1.0
+        agent_geoms.append(geoms)
+    return m, layout, agent_geoms, np.flatnonzero(m.geom_bodyid == layout.table_body)
+
+
 class SceneRenderer:
     """Renders frames of one scene (team size, table, body) from qpos, at one image size."""
 
@@ -118,33 +192,10 @@ class SceneRenderer:
         from teamhoi.motion.play import offscreen_mujoco
 
         mujoco = self.mujoco = offscreen_mujoco()
-        from teamhoi.evaluation.export import scene_model
-        from teamhoi.sim.bodies import build_scene_spec
-        from teamhoi.sim.scene import agent_prefix, decorate_for_rendering, limit_shadow_area
-
-        # its own model, compiled for rendering only: colours, floor texture and light are set on it
-        spec = build_scene_spec(team_size, table, body)
-        decorate_for_rendering(spec)
-        self.model = spec.compile()
-        _, self.layout = scene_model(team_size, table, body)
+        self.model, self.layout, self.agent_geoms, self.table_geoms = render_model(team_size, table, body)
         m = self.model
         m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), width)
         m.vis.global_.offheight = max(int(m.vis.global_.offheight), height)
-        m.vis.map.zfar = max(float(m.vis.map.zfar), 1500.0 / max(float(m.stat.extent), 1e-3))
-        limit_shadow_area(m)
-        # a dimmer headlight than MuJoCo's default beside the shadow-casting light of the scene
-        m.vis.headlight.ambient[:] = 0.25
-        m.vis.headlight.diffuse[:] = 0.25
-        agent_geoms = []
-        for i in range(team_size):
-            prefix = agent_prefix(i)
-            bodies = [b for b in range(m.nbody) if mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b).startswith(prefix)]
-            geoms = np.flatnonzero(np.isin(m.geom_bodyid, bodies))
-            m.geom_rgba[geoms, :3] = AGENT_COLOURS[i % len(AGENT_COLOURS)]
-            m.geom_rgba[geoms, 3] = 1.0
-            agent_geoms.append(geoms)
-        self.agent_geoms = agent_geoms  # geom ids of each agent (what the camera keeps in view)
-        self.table_geoms = np.flatnonzero(m.geom_bodyid == self.layout.table_body)
         self.table_body = self.layout.table_body
         self.table_qpos = int(self.layout.table_qpos)
         self.data = mujoco.MjData(m)
@@ -154,42 +205,18 @@ class SceneRenderer:
             raise RuntimeError(f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
                                f"(try MUJOCO_GL=egl or MUJOCO_GL=osmesa): {e}") from e  # fmt: skip
         self.camera_mode = camera
-        self.fovy = float(m.vis.global_.fovy)
-        self.aspect = width / height
+        self.tracker = TrackingCamera(camera, float(m.vis.global_.fovy), width / height)
         self.cam = mujoco.MjvCamera()
         self.cam.type = mujoco.mjtCamera.mjCAMERA_FREE
-        self.reset_camera()
 
     def reset_camera(self) -> None:
-        self._centre: np.ndarray | None = None
-        self._dist: float | None = None
-
-    def _spheres(self, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bounding spheres (centres, radii) the camera keeps in view: every agent's geoms and
-        the table's, and for every camera but "team" the goal disc."""
-        geoms = np.concatenate(self.agent_geoms + [self.table_geoms])
-        centres = self.data.geom_xpos[geoms]
-        radii = self.model.geom_rbound[geoms]
-        if self.camera_mode != "team":
-            goal = np.array([target[0], target[1], 0.0])
-            centres, radii = np.vstack([centres, goal]), np.append(radii, GOAL_RADIUS)
-        return centres, radii
+        self.tracker.reset()
 
     def _aim(self, target: np.ndarray) -> None:
-        top = self.camera_mode == "top"
-        az, el = (90.0, -89.9) if top else (AZIMUTH, ELEVATION)
-        self.cam.azimuth, self.cam.elevation = az, el
-        if self._centre is not None and self.camera_mode == "fixed":
-            return
-        centres, radii = self._spheres(target)
-        min_d = MIN_DISTANCE[self.camera_mode]
-        look, dist = fit_free_camera(centres, radii, az, el, self.fovy, self.aspect, min_distance=min_d)
-        if self._centre is not None and self.camera_mode in ("follow", "team"):
-            look = (1 - SMOOTHING) * self._centre + SMOOTHING * look
-            # smoothed, but never closer than this frame's fit from the smoothed target needs
-            need = fit_free_camera(centres, radii, az, el, self.fovy, self.aspect, lookat=look, min_distance=min_d)[1]
-            dist = max(need, (1 - SMOOTHING) * self._dist + SMOOTHING * dist)
-        self._centre, self._dist = look, dist
+        centres, radii = view_spheres(self.model, self.data, self.agent_geoms, self.table_geoms, target,
+                                      with_goal=self.camera_mode != "team")
+        look, dist = self.tracker.aim(centres, radii)
+        self.cam.azimuth, self.cam.elevation = self.tracker.azimuth, self.tracker.elevation
         self.cam.lookat[:] = look
         self.cam.distance = dist
 

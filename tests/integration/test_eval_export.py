@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from teamhoi.evaluation import video as V
+
 REPO = Path(__file__).resolve().parents[2]
 ENV = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1",
            PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))  # fmt: skip
@@ -123,7 +125,8 @@ def test_motions_export_and_play_read_the_scene(exported, tmp_path):
     from teamhoi.evaluation.export import load_scene
 
     frames = [f for f in imageio.get_reader(str(tmp_path / "team.mp4"))]
-    assert len(frames) == load_scene(folder / "scene.npz").num_frames and frames[0].shape == (64, 96, 3)
+    # every recorded frame, then the last one held 1 s (30 frames at the default 30 fps) with the outcome
+    assert len(frames) == load_scene(folder / "scene.npz").num_frames + 30 and frames[0].shape == (64, 96, 3)
 
 
 def test_recording_changes_no_figure():
@@ -151,10 +154,20 @@ def test_video_tiles_and_sequences_several_episodes(tmp_path):
                     "--no-progress")  # fmt: skip
         skip_without_gl(r)
         assert r.returncode == 0, r.stderr[-2000:]
-        lengths = [e["length"] for e in json.loads(out_json.read_text())["episodes"]]
+        episodes = json.loads(out_json.read_text())["episodes"]
+        lengths = [e["length"] for e in episodes]
         frames = [f for f in imageio.get_reader(str(out_mp4))]
-        expected = max(lengths) + 1 if layout == "tile" else sum(n + 1 for n in lengths)
+        hold = 30  # 1 s at 30 fps: the last frame held with the outcome
+        expected = max(lengths) + 1 + hold if layout == "tile" else sum(n + 1 + hold for n in lengths)
         assert len(frames) == expected, (layout, lengths)
+        # the held frames: all alike, the outcome written across the middle in its colour
+        held = np.stack(frames[-hold:]).astype(np.int16)
+        assert np.abs(held - held[0]).max() <= 12  # (H.264 noise)
+        outcome = "FELL" if episodes[-1]["fell"] else "TIMEOUT"  # random policy: never a success
+        colour = np.array(V.OUTCOME_COLOURS[outcome])
+        middle = held[0][40:56] if layout == "sequence" else held[0][:48][16:32]
+        assert (np.abs(middle - colour).sum(axis=-1) < 90).any(), (layout, outcome)
+        assert not (np.abs(frames[0][40:56].astype(np.int16) - colour).sum(axis=-1) < 40).all()
         assert frames[0].shape == (96, 128, 3) and frames[-1].std() > 1.0
         # a caption: white text on a dark band at the top left
         band = frames[0][: 96 // 12, : 128 // 3].max(axis=-1)
