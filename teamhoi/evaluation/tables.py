@@ -227,6 +227,8 @@ def legend(doc: dict[str, Any], metrics: list[str]) -> list[str]:
         "centre is above 0.86 m and has moved more than 0.2 m, to the start of the putdown; episodes without "
         "one are left out of t_coop and |J|.",
         "- **[k]** after a column name: policy k of the list above.",
+        "- The bootstrap interval lies between the smallest and largest episode value; with few episodes "
+        "(under about 20) it is too narrow (with 2 it is their range): read it as their spread then.",
     ]
     out += [f"- `{mark}`: {text}" for mark, text in MARKS.items()]
     out += ["- Definitions: docs/method.md, section 10 (Metrics); the paper's figures: section 12 (Reported "
