@@ -194,8 +194,11 @@ def learning_curves_figure(records: list[dict[str, Any]], title: str = ""):
             if not pts:
                 continue
             xs, ys = zip(*pts)
-            ax.plot(xs, ys, label=k.split("/", 1)[-1], linewidth=1.2,
-                    marker="o" if len(pts) <= MARKER_POINTS else None, markersize=3.5)
+            # the pooled success rate in black, dashed: visible over the per-team-size lines it averages
+            style = dict(color="k", linestyle="--", label="all team sizes") if k == "success_rate" else \
+                dict(label=k.split("/", 1)[-1])
+            ax.plot(xs, ys, linewidth=1.2, marker="o" if len(pts) <= MARKER_POINTS else None, markersize=3.5,
+                    **style)
             drawn += 1
         ax.set_title(name, fontsize=10)
         ax.set_xlabel(f"agent {x_key}" if x_key == "samples" else x_key, fontsize=8)

@@ -90,7 +90,7 @@ def test_one_point_series_are_drawn_with_markers_and_rates_per_team_size():
     fig = learning_curves_figure(recs)
     axes = {ax.get_title(): ax for ax in fig.axes if ax.axison}
     success = {ln.get_label(): ln for ln in axes["success rate"].get_lines()}
-    assert set(success) == {"n2", "n3", "success_rate"}
+    assert set(success) == {"n2", "n3", "all team sizes"} and success["all team sizes"].get_linestyle() == "--"
     assert list(success["n3"].get_ydata()) == [0.25] and success["n3"].get_marker() == "o"
     assert sorted(ln.get_label() for ln in axes["fall rate per team size"].get_lines()) == ["n2", "n3"]
     assert [ln.get_label() for ln in axes["episodes ended per team size"].get_lines()] == ["n2", "n3"]
