@@ -1,48 +1,65 @@
-"""Let no one in (docs/reliability.md "Authentication"): a shared token on every gRPC call,
-optional TLS, and the secrets' sources.
+"""Let no one in (docs/reliability.md "Authentication", "Least privilege"): a bearer token on
+every gRPC call, each token a role's with the methods that role may call, TLS, and the
+secrets' sources.
 
 - Server: `TokenAuthInterceptor` answers UNAUTHENTICATED to every call that lacks the metadata
-  `authorization: Bearer <token>` (compared in constant time). `grpc.health.v1.Health/Check`
-  is exempt: it reveals only SERVING / NOT_SERVING and orchestrators' probes cannot send
-  metadata.
-- Client: `client_channel` adds the header to every call (and uses TLS when a CA is given).
-- Token: `$TEAMHOI_AUTH_TOKEN`, or the file named by `$TEAMHOI_AUTH_TOKEN_FILE` (a mounted
-  secret); local mode draws a random one per run (`new_secret`), so it needs no set-up.
+  `authorization: Bearer <token>` or carries a token of no role it knows (compared in
+  constant time), and PERMISSION_DENIED to a known token calling a method its role may not
+  (services.common.credentials.GRPC_RIGHTS). `grpc.health.v1.Health/Check` is exempt: it
+  reveals only SERVING / NOT_SERVING and orchestrators' probes cannot send metadata.
+- Client: `client_channel` sends the token as gRPC call credentials on a TLS channel when a CA
+  is given; without TLS only to a loopback address (this host), and refuses before it
+  connects to send a token in plaintext anywhere else (`PlaintextTokenRefused`).
+- Tokens: `$TEAMHOI_AUTH_TOKEN[_FILE]` is a process's own; a service reads the tokens it
+  accepts by role from `$TEAMHOI_<ROLE>_TOKEN[_FILE]` (credentials.RunCredentials); local mode
+  draws every role's per run, so it needs no set-up.
 - TLS: server certificate and key files (`$TEAMHOI_TLS_CERT`, `$TEAMHOI_TLS_KEY`), clients
-  verify with `$TEAMHOI_TLS_CA`.
+  verify with `$TEAMHOI_TLS_CA` (deploy/make-certs.sh makes them for docker-compose.yml).
 """
 
 from __future__ import annotations
 
 import hmac
+import ipaddress
 import os
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Mapping
 
 import grpc
+
+from services.common.credentials import GRPC_CALLERS, GRPC_RIGHTS, Role, secret_from_env
+from services.common.credentials import new_secret  # noqa: F401  (the one generator of secrets)
 
 HEADER = "authorization"
 EXEMPT_METHODS = frozenset({"/grpc.health.v1.Health/Check"})
 
 
-def new_secret() -> str:
-    """A random token / password (256 bits, URL-safe: usable inside a redis:// URL)."""
-    return secrets.token_urlsafe(32)
+class PlaintextTokenRefused(ValueError):
+    """A bearer token would have been sent unencrypted to another host."""
 
 
 def token_from_env(environ=os.environ) -> str | None:
     """$TEAMHOI_AUTH_TOKEN, else the stripped content of $TEAMHOI_AUTH_TOKEN_FILE, else None."""
-    token = environ.get("TEAMHOI_AUTH_TOKEN")
-    if token:
-        return token
-    path = environ.get("TEAMHOI_AUTH_TOKEN_FILE")
-    if path:
-        text = Path(path).read_text().strip()
-        if not text:
-            raise ValueError(f"$TEAMHOI_AUTH_TOKEN_FILE: {path} is empty")
-        return text
-    return None
+    return secret_from_env("TEAMHOI_AUTH_TOKEN", environ)
+
+
+def is_loopback(address: str) -> bool:
+    """Whether a gRPC target HOST:PORT (or unix:...) names this host: 127.0.0.0/8, ::1,
+    localhost. Other names are not resolved: what they resolve to can change."""
+    if address.startswith(("unix:", "unix-abstract:")):
+        return True
+    host = address.rpartition(":")[0] if ":" in address else address
+    for scheme in ("dns:///", "ipv4:", "ipv6:"):
+        if host.startswith(scheme):
+            host = host[len(scheme):]
+    host = host.strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 @dataclass(frozen=True)
@@ -77,15 +94,32 @@ def _deny(message: str):
 
 
 class TokenAuthInterceptor(grpc.ServerInterceptor):
-    def __init__(self, token: str):
-        if not token:
-            raise ValueError("TokenAuthInterceptor: empty token")
-        self._expected = f"Bearer {token}".encode()
+    """Serves a call whose token is a role's in `tokens` and whose method that role may call.
+
+    `tokens` maps caller roles to their tokens; a token shared by several roles has the rights
+    of all of them (`shared`: one token for every caller, in-process tests)."""
+
+    def __init__(self, tokens: Mapping[Role, str]):
+        if not tokens or not all(tokens.values()):
+            raise ValueError("TokenAuthInterceptor: no tokens, or an empty one")
+        unknown = set(tokens) - set(GRPC_CALLERS)
+        if unknown:
+            raise ValueError(f"TokenAuthInterceptor: {sorted(r.value for r in unknown)} call no gRPC method")
+        self._expected = [(role, f"Bearer {token}".encode()) for role, token in tokens.items()]
         self._no_token = _deny("authorization: missing; send the metadata 'authorization: Bearer <token>'")
         self._bad_token = _deny("authorization: wrong token")
 
+    @staticmethod
+    def shared(token: str) -> "TokenAuthInterceptor":
+        return TokenAuthInterceptor({role: token for role in GRPC_CALLERS})
+
+    def roles_of(self, sent: bytes) -> list[Role]:
+        # every comparison runs (constant time per token), whichever matches
+        return [role for role, expected in self._expected if hmac.compare_digest(sent, expected)]
+
     def intercept_service(self, continuation, handler_call_details):
-        if handler_call_details.method in EXEMPT_METHODS:
+        method = handler_call_details.method
+        if method in EXEMPT_METHODS:
             return continuation(handler_call_details)
         sent = None
         for key, value in handler_call_details.invocation_metadata or ():
@@ -94,9 +128,21 @@ class TokenAuthInterceptor(grpc.ServerInterceptor):
                 break
         if sent is None:
             return self._no_token
-        if not hmac.compare_digest(sent.encode() if isinstance(sent, str) else sent, self._expected):
+        roles = self.roles_of(sent.encode() if isinstance(sent, str) else sent)
+        if not roles:
             return self._bad_token
+        if not any(method in GRPC_RIGHTS[role] for role in roles):
+            allowed = sorted(set().union(*(GRPC_RIGHTS[r] for r in roles)))
+            return _forbid(f"authorization: the {'/'.join(r.value for r in roles)} token may not call {method} "
+                           f"(it may call {', '.join(allowed)})")
         return continuation(handler_call_details)
+
+
+def _forbid(message: str):
+    def handler(request, context):
+        context.abort(grpc.StatusCode.PERMISSION_DENIED, message)
+
+    return grpc.unary_unary_rpc_method_handler(handler)
 
 
 class _TokenClientInterceptor(grpc.UnaryUnaryClientInterceptor):
@@ -123,10 +169,21 @@ class _CallDetails(grpc.ClientCallDetails):
 
 
 def client_channel(address: str, options, token: str | None = None, tls: TlsFiles | None = None) -> grpc.Channel:
-    """A channel to a service: TLS when `tls.ca` is set, the token on every call when given."""
+    """A channel to a service: TLS when `tls.ca` is set, the token on every call when given.
+
+    With TLS the token travels as gRPC call credentials (which gRPC itself sends only over a
+    secure channel); without, only to a loopback address: a token for another host over
+    plaintext is refused here, before any connection (PlaintextTokenRefused)."""
     creds = tls.channel_credentials() if tls is not None else None
-    channel = grpc.secure_channel(address, creds, options=options) if creds is not None \
-        else grpc.insecure_channel(address, options=options)
+    if creds is not None:
+        if token:
+            creds = grpc.composite_channel_credentials(creds, grpc.access_token_call_credentials(token))
+        return grpc.secure_channel(address, creds, options=options)
+    if token and not is_loopback(address):
+        raise PlaintextTokenRefused(
+            f"refusing to send the bearer token in plaintext to {address}: set $TEAMHOI_TLS_CA (the CA of the "
+            "service's certificate, deploy/make-certs.sh) or dial a loopback address")
+    channel = grpc.insecure_channel(address, options=options)
     if token:
         channel = grpc.intercept_channel(channel, _TokenClientInterceptor(token))
     return channel

@@ -156,7 +156,7 @@ class ChunkService:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "ChunkService":
         self.publish(self.version, step=self.counters.updates)  # actors need it before their first rollout
-        self.server = make_server(self.max_message_bytes, self.settings.server_workers, self.settings.auth_token)
+        self.server = make_server(self.max_message_bytes, self.settings.server_workers, self.settings.caller_tokens())
         self.add_servicer(self.server)
         self.health = add_health(self.server, self.grpc_service_name)
         host, self.port = bind(self.server, self._address, self.settings.tls)

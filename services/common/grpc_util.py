@@ -31,14 +31,15 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
     ]
 
 
-def make_server(max_message_bytes: int, workers: int, auth_token: str | None = None) -> grpc.Server:
-    """A gRPC server; with `auth_token` every call but health checks must carry it (auth.py)."""
+def make_server(max_message_bytes: int, workers: int, caller_tokens=None) -> grpc.Server:
+    """A gRPC server; with `caller_tokens` (role -> token, ServiceSettings.caller_tokens) every
+    call but health checks must carry a role's token and call a method of that role (auth.py)."""
     from services.common.auth import TokenAuthInterceptor
 
     return grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
         options=channel_options(max_message_bytes),
-        interceptors=[TokenAuthInterceptor(auth_token)] if auth_token else None,
+        interceptors=[TokenAuthInterceptor(caller_tokens)] if caller_tokens else None,
     )
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import os
 import sys
 
+from services.common.auth import TlsFiles
 from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
 
 SERVICES = {"learner": (LEARNER_SERVICE, "TEAMHOI_LEARNER_ADDRESS", "127.0.0.1:50051"),
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     if host in ("0.0.0.0", "[::]", "::"):  # bound to every interface: ask over the loopback
         address = f"127.0.0.1:{port}"
     try:
-        state = check_health(address, name, timeout_s=3.0)
+        state = check_health(address, name, timeout_s=3.0, tls=TlsFiles.from_env())  # TLS: $TEAMHOI_TLS_CA
     except Exception as exc:  # unreachable, deadline: not healthy
         print(f"{argv[0]} at {address}: {type(exc).__name__}", file=sys.stderr)
         return 1

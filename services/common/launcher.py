@@ -38,6 +38,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from services.common.credentials import Role, RunCredentials, redis_url_without_secret
 from services.common.settings import ServiceSettings
 
 log = logging.getLogger(__name__)
@@ -134,16 +135,19 @@ class ServiceRun:
             self._publish_actor_count()
             self._start_actors()
             return self
+        if not self.settings.credentials.tokens:
+            # Local mode: random secrets per run and per role, known only to this process, which
+            # hands each service and actor its own (ServiceSettings.for_role, docs/reliability.md
+            # "Least privilege"); the user sets nothing up.
+            creds = RunCredentials.generate()
+            if self.settings.redis_url is not None:  # the user's Redis: its URL is every role's
+                creds = creds.only(tokens=creds.tokens)
+            self.settings = replace(self.settings, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
         if self.settings.redis_url is None:
-            self.redis = RedisServer().start()  # password-protected (random), loopback only
+            # loopback only, one ACL user per role; this process keeps the admin's URL
+            self.redis = RedisServer(credentials=self.settings.credentials, prefix=self.settings.key_prefix).start()
             self.settings = replace(self.settings, redis_url=self.redis.url)
             log.info("started redis-server on %s:%d", self.redis.host, self.redis.port)
-        if not self.settings.auth_token:
-            # Local mode: a random token per run, known only to this process, its services and
-            # its actors (docs/reliability.md); the user sets nothing up.
-            from services.common.auth import new_secret
-
-            self.settings = replace(self.settings, auth_token=new_secret())
         n_actors = len(self.actor_team_sizes)
         if self.supervised:
             self._start_supervised_services()
@@ -158,12 +162,13 @@ class ServiceRun:
                                                            self.cfg))
         self._reset_redis_state()
         self._start_learner_groups(built)
-        self.learner = LearnerService(self.cfg, built.ppo, self.settings, expected_actors=n_actors,
+        self.learner = LearnerService(self.cfg, built.ppo, self.settings.for_role(Role.LEARNER), expected_actors=n_actors,
                                       run_dir=self.run_dir, callbacks=built.callbacks)
         self.learner.restore_counters(learner_counters)
         self.learner.start()
         if built.disc is not None:
-            self.disc = DiscriminatorService(self.cfg, built.disc, self.settings, expected_actors=n_actors,
+            self.disc = DiscriminatorService(self.cfg, built.disc, self.settings.for_role(Role.DISCRIMINATOR),
+                                             expected_actors=n_actors,
                                              proprio_dim=built.proprio_dim, action_dim=built.action_dim,
                                              start_round=int(built.ppo.policy_version), run_dir=self.run_dir)
             self.disc.restore_counters(disc_counters)
@@ -233,11 +238,11 @@ class ServiceRun:
         elif latest_checkpoint(self.run_dir / "learner") is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
-        # For `teamhoi status --run DIR` of this local run: the token, readable by its owner only.
+        # For `teamhoi status --run DIR` of this local run: the operator's token, readable by its owner only.
         token_path = self.run_dir / ".auth_token"
         fd = os.open(token_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
         with os.fdopen(fd, "w") as fh:
-            fh.write(self.settings.auth_token or "")
+            fh.write(self.settings.credentials.tokens.get(Role.OPERATOR, self.settings.auth_token) or "")
         os.chmod(token_path, 0o600)
         self._reset_redis_state()
         self.supervisor = ServiceSupervisor(self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds,
@@ -373,10 +378,11 @@ class ServiceRun:
     def _start_actors(self) -> None:
         cls = self._actor_class()
         cfg_dict = self.cfg.to_dict()
+        actor_settings = self.settings.for_role(Role.ACTOR)  # its token and Redis user, no other secret
         learner_addr = self.dial_address(self.learner.address)
         disc_addr = self.dial_address(self.disc.address) if self.disc is not None else None
         for i, sizes in enumerate(self.actor_team_sizes):
-            self.actors.append(cls.remote(cfg_dict, i, f"actor-{i}", sizes, self.settings, learner_addr, disc_addr))
+            self.actors.append(cls.remote(cfg_dict, i, f"actor-{i}", sizes, actor_settings, learner_addr, disc_addr))
 
     def service_targets(self) -> list[dict]:
         """file_sd groups of the learner's and the discriminator's metrics endpoints (for
@@ -710,8 +716,8 @@ def settings_for(cfg, args: argparse.Namespace, cluster: bool) -> ServiceSetting
     if cluster and not s.redis_url:
         raise ValueError("--cluster needs a Redis: pass --redis-url or set $TEAMHOI_REDIS_URL")
     if cluster and not s.auth_token:
-        raise ValueError("--cluster needs the services' shared secret: set $TEAMHOI_AUTH_TOKEN or "
-                         "$TEAMHOI_AUTH_TOKEN_FILE (docs/reliability.md)")
+        raise ValueError("--cluster needs the launcher's token: set $TEAMHOI_AUTH_TOKEN_FILE (or $TEAMHOI_AUTH_TOKEN; "
+                         "docs/reliability.md)")
     return s.validate()
 
 
@@ -735,13 +741,7 @@ def _cluster_run_figures(cfg, args: argparse.Namespace, settings: ServiceSetting
 
 def _without_password(url: str | None) -> str:
     """A Redis URL fit for logs and files: the password replaced by ***."""
-    from urllib.parse import urlsplit, urlunsplit
-
-    u = urlsplit(url or "")
-    if not u.password:
-        return url or ""
-    host = f"{u.hostname}:{u.port}" if u.port else (u.hostname or "")
-    return urlunsplit((u.scheme, f":***@{host}", u.path, u.query, ""))
+    return redis_url_without_secret(url) or ""
 
 
 def start_ray(settings: ServiceSettings, num_actors: int) -> None:

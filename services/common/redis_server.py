@@ -2,19 +2,29 @@
 
 The server listens on 127.0.0.1 on a free port with persistence off (`--save ""
 --appendonly no`): weights in Redis are a cache of what the learner and discriminator hold,
-not a store of record (checkpoints are on disk). It requires a password (`--requirepass`,
-random per server unless given), carried by `url` (redis://:<password>@host:port/0), so
-another user of the machine cannot read or replace weights (docs/reliability.md).
+not a store of record (checkpoints are on disk). Its users are in an ACL file written per
+server into its private (owner-only) folder, SHA-256 hashes only, never on its command line
+(which every local user can read): `default` is the admin (random password unless given,
+`url`), and with `credentials` one user per role with that role's rights
+(services.common.credentials.redis_acl_rules; `url_for(role)`), so another user of the
+machine cannot read or replace weights and an actor cannot write them (docs/reliability.md).
+With `tls` (cert, key, CA files) it listens with TLS only and its URLs are rediss://.
 """
 
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import socket
 import subprocess
 import tempfile
 import time
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import quote
+
+from services.common.credentials import RunCredentials, Role, acl_file_text, new_secret, redis_url_as
 
 log = logging.getLogger(__name__)
 
@@ -26,24 +36,61 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+@dataclass(frozen=True)
+class RedisTls:
+    cert: str  # server certificate chain (PEM)
+    key: str  # its private key
+    ca: str  # the CA clients verify the server with
+
+
 class RedisServer:
     """A redis-server child process. Use as a context manager or call start()/stop()."""
 
     def __init__(self, port: int | None = None, host: str = "127.0.0.1", executable: str = "redis-server",
-                 password: str | None = None):
-        from services.common.auth import new_secret
-
+                 password: str | None = None, credentials: RunCredentials | None = None, prefix: str = "teamhoi",
+                 tls: RedisTls | None = None):
+        if password == "":
+            raise ValueError("RedisServer: an empty admin password; pass None for a random one")
         self.password = password if password is not None else new_secret()
+        self.credentials = credentials or RunCredentials()
+        self.prefix = prefix
+        self.tls = tls
         self.host = host
         self.port = port
         self.executable = executable
         self.proc: subprocess.Popen | None = None
         self._dir: tempfile.TemporaryDirectory | None = None
 
+    def __repr__(self) -> str:
+        return f"RedisServer({self.host}:{self.port}, users={['default'] + sorted(r.value for r in self.credentials.redis_passwords)})"
+
     @property
     def url(self) -> str:
-        auth = f":{self.password}@" if self.password else ""
-        return f"redis://{auth}{self.host}:{self.port}/0"
+        """The admin's URL (every right): the launcher's own, for set-up and clean-up only."""
+        return self._url(f":{quote(self.password, safe='')}@")
+
+    def url_for(self, role: Role) -> str:
+        """The URL of `role`'s ACL user (KeyError: this server has no user for it)."""
+        password = self.credentials.redis_passwords.get(role)
+        if password is None:
+            raise KeyError(f"this redis-server has no user for role {role.value!r}")
+        return redis_url_as(self._url(""), role.value, password)
+
+    def _url(self, auth: str) -> str:
+        if self.tls is None:
+            return f"redis://{auth}{self.host}:{self.port}/0"
+        return f"rediss://{auth}{self.host}:{self.port}/0?ssl_ca_certs={quote(self.tls.ca, safe='/')}"
+
+    def _args(self, port: int, folder: str) -> list[str]:
+        acl = Path(folder) / "users.acl"
+        fd = os.open(acl, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "w") as fh:
+            fh.write(acl_file_text(self.credentials, self.prefix, admin_password=self.password))
+        listen = ["--port", str(port)] if self.tls is None else [
+            "--port", "0", "--tls-port", str(port), "--tls-cert-file", self.tls.cert, "--tls-key-file", self.tls.key,
+            "--tls-ca-cert-file", self.tls.ca, "--tls-auth-clients", "no"]
+        return listen + ["--bind", self.host, "--save", "", "--appendonly", "no", "--dir", folder,
+                         "--protected-mode", "yes", "--loglevel", "warning", "--aclfile", str(acl)]
 
     def start(self, timeout_s: float = 10.0) -> "RedisServer":
         exe = shutil.which(self.executable)
@@ -56,11 +103,9 @@ class RedisServer:
         err = ""
         for attempt in range(attempts):
             port = requested if requested is not None else free_port(self.host)
-            self._dir = tempfile.TemporaryDirectory(prefix="teamhoi-redis-")
+            self._dir = tempfile.TemporaryDirectory(prefix="teamhoi-redis-")  # mode 0700
             self.proc = subprocess.Popen(
-                [exe, "--port", str(port), "--bind", self.host, "--save", "", "--appendonly", "no",
-                 "--dir", self._dir.name, "--protected-mode", "yes", "--loglevel", "warning"]
-                + (["--requirepass", self.password] if self.password else []),
+                [exe] + self._args(port, self._dir.name),
                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                 # Own session: a Ctrl-C to the launcher's process group must not kill Redis
                 # before the services have stopped using it; stop() ends it.
@@ -68,7 +113,7 @@ class RedisServer:
             )
             self.port = port
             if self._wait_ready(timeout_s):
-                log.info("redis-server pid %d on %s:%d (password required)", self.proc.pid, self.host, self.port)
+                log.info("redis-server pid %d on %s:%d (ACL users, passwords required)", self.proc.pid, self.host, self.port)
                 return self
             err = self._kill()
             if attempt + 1 < attempts:
@@ -79,8 +124,7 @@ class RedisServer:
         import redis
 
         deadline = time.monotonic() + timeout_s
-        client = redis.Redis(host=self.host, port=self.port, password=self.password or None,
-                             socket_connect_timeout=0.5)
+        client = redis.Redis.from_url(self.url, socket_connect_timeout=0.5)
         try:
             while time.monotonic() < deadline:
                 if self.proc.poll() is not None:

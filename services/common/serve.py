@@ -77,9 +77,10 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind} %(name)s: %(message)s")
     if not settings.redis_url:
         raise SystemExit(f"services.{kind}: set $TEAMHOI_REDIS_URL (e.g. redis://redis:6379/0)")
-    if not settings.auth_token:
-        raise SystemExit(f"services.{kind}: set $TEAMHOI_AUTH_TOKEN (or $TEAMHOI_AUTH_TOKEN_FILE): every call to "
-                         "a service must carry this shared secret (docs/reliability.md)")
+    if not settings.caller_tokens():
+        raise SystemExit(f"services.{kind}: set the callers' tokens, $TEAMHOI_ACTOR_TOKEN_FILE, "
+                         "$TEAMHOI_LAUNCHER_TOKEN_FILE, $TEAMHOI_OPERATOR_TOKEN_FILE (or one $TEAMHOI_AUTH_TOKEN for "
+                         "every caller): every call to a service must carry one (docs/reliability.md)")
     if cfg.torch_threads:
         import torch
 

@@ -12,6 +12,9 @@ import logging
 import os
 from dataclasses import dataclass, field, fields, replace
 
+from services.common.credentials import (GRPC_CALLERS, Role, RunCredentials, credential_variables, redis_url_as,
+                                         redis_url_without_secret, secret_from_env)
+
 log = logging.getLogger(__name__)
 
 MiB = 1 << 20
@@ -78,10 +81,14 @@ class ServiceSettings:
     # Log level of the services and actors. WARNING keeps the console to the one progress
     # display (per-update INFO lines of the services are in the metrics instead).
     log_level: str = "WARNING"
-    # Authentication (services/common/auth.py, docs/reliability.md): the shared token every
-    # gRPC call must carry (None: no check; local mode draws a random one, cluster mode
-    # requires one), and optional TLS files for gRPC.
+    # Authentication (services/common/auth.py, docs/reliability.md): the token this process's
+    # gRPC calls carry (its role's); a service without `credentials.tokens` accepts this one
+    # token with every caller's rights (None: no check). Local mode draws one per role.
     auth_token: str | None = field(default=None, repr=False)
+    # Least privilege (services/common/credentials.py): the other roles' secrets this process
+    # needs: a service the tokens it accepts, by caller role; the launcher the actors' token
+    # and Redis password, which it hands to the actors it starts (`for_role`).
+    credentials: RunCredentials = field(default_factory=RunCredentials, repr=False)
     tls_cert: str | None = None
     tls_key: str | None = None
     tls_ca: str | None = None
@@ -91,6 +98,30 @@ class ServiceSettings:
         from services.common.auth import TlsFiles
 
         return TlsFiles(self.tls_cert, self.tls_key, self.tls_ca)
+
+    def caller_tokens(self) -> dict[Role, str] | None:
+        """The tokens a service accepts, by caller role (auth.TokenAuthInterceptor)."""
+        if self.credentials.tokens:
+            return dict(self.credentials.tokens)
+        if self.auth_token:
+            return {role: self.auth_token for role in GRPC_CALLERS}  # one token, every caller's rights
+        return None
+
+    def for_role(self, role: Role) -> "ServiceSettings":
+        """The settings of a process of `role` started by this one: its own Redis user and
+        token, and of the other roles' secrets only those it uses (actors none, services the
+        callers' tokens they check). A secret this process does not hold stays as it is (a
+        user's --redis-url, one shared token)."""
+        password = self.credentials.redis_passwords.get(role)
+        redis_url = redis_url_as(self.redis_url, role.value, password) if password and self.redis_url \
+            else self.redis_url
+        if role is Role.ACTOR or role is Role.OPERATOR or role is Role.LAUNCHER:
+            token = self.credentials.tokens.get(role, self.auth_token)
+            keep = RunCredentials()
+        else:  # a service: calls nothing, checks every caller's token
+            token = None if self.credentials.tokens else self.auth_token
+            keep = self.credentials.only(tokens=GRPC_CALLERS)
+        return replace(self, redis_url=redis_url, auth_token=token, credentials=keep)
 
     def validate(self) -> "ServiceSettings":
         for name in ("learner_address", "discriminator_address"):
@@ -140,7 +171,11 @@ class ServiceSettings:
         "tls_key": "TEAMHOI_TLS_KEY",
         "tls_ca": "TEAMHOI_TLS_CA",
     }
-    SECRETS = ("auth_token", "redis_url")  # never logged in clear (a redis URL may carry a password)
+    # Read by from_env besides ENV: this process's token file, Redis user and password, and the
+    # other roles' secrets (credentials.RunCredentials.from_env).
+    CREDENTIAL_ENV = ("TEAMHOI_AUTH_TOKEN_FILE", "TEAMHOI_REDIS_USER", "TEAMHOI_REDIS_PASSWORD",
+                      "TEAMHOI_REDIS_PASSWORD_FILE") + credential_variables()
+    SECRETS = ("auth_token",)  # never logged; a redis URL is logged without its password
 
     @classmethod
     def from_env(cls, base: "ServiceSettings | None" = None, environ=os.environ) -> "ServiceSettings":
@@ -158,12 +193,25 @@ class ServiceSettings:
                 else:
                     changes[name] = float(raw) if "float" in str(tp) else int(raw) if tp in (int, "int") else raw
                 log.info("service setting %s = %r (from $%s)", name,
-                         "<secret>" if name in cls.SECRETS else changes[name], var)
+                         "<secret>" if name in cls.SECRETS else redis_url_without_secret(changes[name])
+                         if name == "redis_url" else changes[name], var)
         if "auth_token" not in changes and environ.get("TEAMHOI_AUTH_TOKEN_FILE"):
-            from services.common.auth import token_from_env
-
-            changes["auth_token"] = token_from_env(environ)
+            changes["auth_token"] = secret_from_env("TEAMHOI_AUTH_TOKEN", environ)
             log.info("service setting auth_token = <secret> (from $TEAMHOI_AUTH_TOKEN_FILE)")
+        # This process's Redis user: $TEAMHOI_REDIS_USER and $TEAMHOI_REDIS_PASSWORD[_FILE] go
+        # into the URL (compose gives the URL without them and the password as a file).
+        redis_password = secret_from_env("TEAMHOI_REDIS_PASSWORD", environ)
+        if redis_password:
+            url = changes.get("redis_url", base.redis_url)
+            if not url:
+                raise ValueError("$TEAMHOI_REDIS_PASSWORD[_FILE] is set but $TEAMHOI_REDIS_URL is not")
+            changes["redis_url"] = redis_url_as(url, environ.get("TEAMHOI_REDIS_USER", "default"), redis_password)
+            log.info("service setting redis_url = %s (user and password from the environment)",
+                     redis_url_without_secret(changes["redis_url"]))
+        credentials = RunCredentials.from_env(environ)
+        if credentials:
+            changes["credentials"] = credentials
+            log.info("service setting credentials = %r (from the environment)", credentials)
         return replace(base, **changes).validate()
 
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from services.common.credentials import Role
 from services.common.settings import RUN_ENV, ServiceSettings
 
 log = logging.getLogger(__name__)
@@ -47,9 +48,12 @@ class ServiceCrashLoop(RuntimeError):
 def service_environment(settings: ServiceSettings, kind: str, num_actors: int, base_env=None) -> dict[str, str]:
     """The environment of a supervised child: every ServiceSettings field that has a
     variable, the actor count, this process as the supervisor; no run figures of the
-    caller's environment (the child takes them from the run's config.yaml)."""
+    caller's environment (the child takes them from the run's config.yaml). `settings` are the
+    child's own (ServiceSettings.for_role): its Redis user, the callers' tokens it checks, and
+    no secret of the caller's environment."""
     env = {k: v for k, v in (os.environ if base_env is None else base_env).items()
-           if k not in RUN_ENV and k not in ServiceSettings.ENV.values() and k != "TEAMHOI_AUTH_TOKEN_FILE"}
+           if k not in RUN_ENV and k not in ServiceSettings.ENV.values() and k not in ServiceSettings.CREDENTIAL_ENV}
+    env.update(settings.credentials.environment())
     for name, var in ServiceSettings.ENV.items():
         if name in ("ray_address", "external_services", "advertise_host"):
             continue
@@ -207,7 +211,7 @@ class ServiceSupervisor:
             command = [sys.executable, "-m", f"services.{kind}", "--preset", cfg.preset, "--config", str(config_path),
                        "--set", f"train.device={cfg.device}", "--output", str(run_dir)]
             self.services[kind] = SupervisedService(
-                kind, address, metrics_port, command, service_environment(s, kind, num_actors),
+                kind, address, metrics_port, command, service_environment(s.for_role(Role(kind)), kind, num_actors),
                 run_dir / "logs" / f"{kind}.log", settings.service_max_restarts, settings.service_start_timeout_s,
                 tls=settings.tls)
 

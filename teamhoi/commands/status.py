@@ -45,10 +45,12 @@ def _ask(name: str, address: str, timeout_s: float, token: str | None = None):
     from services.common.proto import service_pb2, service_pb2_grpc
 
     from services.common.auth import TlsFiles, client_channel, token_from_env
+    from services.common.credentials import secret_from_env
 
-    # The services refuse calls without the run's shared token (docs/reliability.md): the same
-    # $TEAMHOI_AUTH_TOKEN / $TEAMHOI_AUTH_TOKEN_FILE (and TLS files) the services were given.
-    with client_channel(address, options=[], token=token or token_from_env(), tls=TlsFiles.from_env()) as channel:
+    # The services refuse calls without a caller's token (docs/reliability.md): the operator's,
+    # $TEAMHOI_OPERATOR_TOKEN[_FILE] (or $TEAMHOI_AUTH_TOKEN[_FILE]); TLS with $TEAMHOI_TLS_CA.
+    token = token or token_from_env() or secret_from_env("TEAMHOI_OPERATOR_TOKEN")
+    with client_channel(address, options=[], token=token, tls=TlsFiles.from_env()) as channel:
         stub = (service_pb2_grpc.LearnerStub if name == "learner" else service_pb2_grpc.DiscriminatorStub)(channel)
         return stub.Status(service_pb2.StatusRequest(history_from=-1), timeout=timeout_s)
 
