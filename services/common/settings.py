@@ -22,7 +22,7 @@ MiB = 1 << 20
 
 @dataclass(frozen=True)
 class ServiceSettings:
-    redis_url: str | None = None  # None in local mode: the launcher starts a redis-server
+    redis_url: str | None = field(default=None, repr=False)  # None in local mode: the launcher starts a redis-server
     learner_address: str = "127.0.0.1:0"  # host:port the learner binds (0 = free port) / actors dial
     discriminator_address: str = "127.0.0.1:0"
     metrics_host: str = "127.0.0.1"

@@ -1,0 +1,374 @@
+"""Least privilege (docs/reliability.md "Least privilege"): each role's Redis user can do what
+the role does and nothing else (a real redis-server with the run's ACL file), each caller
+role's token calls only its gRPC methods (a real learner service), a bearer token never goes
+in plaintext to another host, TLS for gRPC and Redis with deploy/make-certs.sh's
+certificates, secrets from files and never in reprs, and a local run whose processes get
+only their own secrets trains to its end."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import stat
+import subprocess
+from dataclasses import replace
+from pathlib import Path
+
+import grpc
+import pytest
+import redis as redis_lib
+import torch
+
+from services.common.auth import PlaintextTokenRefused, TlsFiles, client_channel
+from services.common.credentials import (GRPC_CALLERS, GRPC_RIGHTS, Role, RunCredentials, redis_url_without_secret,
+                                         secret_from_env)
+from services.common.grpc_util import LEARNER_SERVICE, channel_options, check_health
+from services.common.proto import service_pb2, service_pb2_grpc, trajectory_pb2
+from services.common.redis_server import RedisServer, RedisTls
+from services.common.settings import ServiceSettings
+from services.common.weight_store import WeightStore
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[2]
+PREFIX = "t-lp"
+NOPERM = redis_lib.exceptions.NoPermissionError
+
+
+@pytest.fixture(scope="module")
+def creds():
+    return RunCredentials.generate()
+
+
+@pytest.fixture(scope="module")
+def acl_redis(creds):
+    with RedisServer(credentials=creds, prefix=PREFIX) as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    """deploy/make-certs.sh's CA, server certificates and secrets."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl missing")
+    out = tmp_path_factory.mktemp("secrets") / "s"
+    r = subprocess.run(["bash", "deploy/make-certs.sh", str(out)], cwd=REPO, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return out
+
+
+def _client(server: RedisServer, role: Role) -> redis_lib.Redis:
+    return redis_lib.Redis.from_url(server.url_for(role))
+
+
+def _denied(fn) -> str:
+    with pytest.raises(NOPERM) as e:
+        fn()
+    return str(e.value)
+
+
+def test_redis_users_per_role_can_do_only_their_part(acl_redis):
+    """Publish as the learner and the discriminator, then every role tries what it must not."""
+    policy = WeightStore(acl_redis.url_for(Role.LEARNER), "policy", prefix=PREFIX)
+    disc = WeightStore(acl_redis.url_for(Role.DISCRIMINATOR), "discriminator", prefix=PREFIX)
+    policy.publish_bytes(1, b"policy-v1")
+    disc.publish_bytes(1, b"disc-v1")
+    p = f"{PREFIX}:policy"
+
+    # actor: reads both weight sets, subscribes to their announcements, counts its incarnation
+    actor_policy = WeightStore(acl_redis.url_for(Role.ACTOR), "policy", prefix=PREFIX)
+    actor_disc = WeightStore(acl_redis.url_for(Role.ACTOR), "discriminator", prefix=PREFIX)
+    assert actor_policy.fetch_bytes()[1] == b"policy-v1" and actor_disc.fetch_bytes()[1] == b"disc-v1"
+    assert actor_policy.wait_for_version(1, timeout_s=5) == 1
+    a = _client(acl_redis, Role.ACTOR)
+    assert a.incr(f"{PREFIX}:actor:actor-0:incarnation") == 1
+    for attempt in (lambda: a.set(f"{p}:latest", "99"), lambda: a.delete(f"{p}:latest", f"{p}:blob:1"),
+                    lambda: a.publish(f"{p}:announce", "{}"), lambda: actor_policy.publish_bytes(2, b"evil"),
+                    lambda: a.set(f"{PREFIX}:discriminator:latest", "9"), lambda: a.flushall(),
+                    lambda: a.set(f"{PREFIX}:actor:actor-0:incarnation", "0"), lambda: a.keys("*"),
+                    lambda: a.get(f"{PREFIX}:run:num_actors")):
+        _denied(attempt)
+
+    # learner: its own keys only
+    lrn = _client(acl_redis, Role.LEARNER)
+    assert "no permissions to access one of the keys" in _denied(lambda: disc.__class__(
+        acl_redis.url_for(Role.LEARNER), "discriminator", prefix=PREFIX).publish_bytes(2, b"x"))
+    _denied(lambda: lrn.delete(f"{PREFIX}:discriminator:latest"))
+    _denied(lambda: lrn.publish(f"{PREFIX}:discriminator:announce", "{}"))
+    _denied(lambda: lrn.config_get("*"))
+    lrn.set(f"{PREFIX}:run:num_actors", 2)  # clears/sets the run keys (serve.py) ...
+    # discriminator: its weights; reads the policy and the run keys, writes neither
+    dsc = _client(acl_redis, Role.DISCRIMINATOR)
+    assert int(dsc.get(f"{p}:latest")) == 1 and int(dsc.get(f"{PREFIX}:run:num_actors")) == 2
+    _denied(lambda: WeightStore(acl_redis.url_for(Role.DISCRIMINATOR), "policy", prefix=PREFIX).publish_bytes(3, b"x"))
+    _denied(lambda: dsc.set(f"{PREFIX}:run:done", 1))
+    # launcher: the run keys; reads the rest
+    lau = _client(acl_redis, Role.LAUNCHER)
+    lau.set(f"{PREFIX}:run:done", 1)
+    assert lau.get(f"{p}:latest") == b"1"
+    _denied(lambda: lau.set(f"{p}:latest", "5"))
+    _denied(lambda: lau.delete(f"{PREFIX}:discriminator:latest"))
+    # operator: reads, writes nothing
+    op = _client(acl_redis, Role.OPERATOR)
+    assert op.get(f"{p}:latest") == b"1" and op.zrange(f"{p}:versions", 0, -1) == [b"1"]
+    for attempt in (lambda: op.set(f"{p}:latest", "5"), lambda: op.delete(f"{PREFIX}:run:done"),
+                    lambda: op.incr(f"{PREFIX}:actor:x:incarnation")):
+        _denied(attempt)
+    # nothing any of them tried changed the weights
+    assert policy.latest_version() == 1 and policy.fetch_bytes()[1] == b"policy-v1"
+    assert disc.latest_version() == 1 and disc.fetch_bytes()[1] == b"disc-v1"
+    # no password, a wrong one, or another key prefix: nothing
+    with pytest.raises((redis_lib.exceptions.AuthenticationError, redis_lib.exceptions.ResponseError)):
+        redis_lib.Redis(host=acl_redis.host, port=acl_redis.port).get(f"{p}:latest")
+    with pytest.raises((redis_lib.exceptions.AuthenticationError, redis_lib.exceptions.ResponseError)):
+        redis_lib.Redis(host=acl_redis.host, port=acl_redis.port, username="actor", password="wrong").ping()
+    _denied(lambda: a.get("teamhoi:policy:latest"))
+
+
+def test_redis_passwords_never_on_the_command_line(acl_redis, creds):
+    """Every local user can read a process's arguments (ps): the users are in an owner-only
+    ACL file of hashes."""
+    argv = acl_redis.proc.args
+    for secret in [acl_redis.password, *creds.redis_passwords.values()]:
+        assert secret not in " ".join(argv) and secret not in Path(f"/proc/{acl_redis.proc.pid}/cmdline").read_text()
+    acl = Path(argv[argv.index("--aclfile") + 1])
+    admin = redis_lib.Redis.from_url(acl_redis.url)
+    assert admin.config_get("aclfile")["aclfile"] == str(acl)
+    assert stat.S_IMODE(acl.stat().st_mode) == 0o600 and stat.S_IMODE(acl.parent.stat().st_mode) == 0o700
+    text = acl.read_text()
+    assert not [s for s in creds.redis_passwords.values() if s in text] and text.count(" #") == 6
+    assert acl_redis.password not in repr(acl_redis) and "actor" in repr(acl_redis)
+
+
+def _learner(redis_url, settings: ServiceSettings):
+    from services.learner.server import LearnerService
+    from teamhoi.config import TrainConfig
+    from teamhoi.nn.actor_critic import NetworkConfig
+    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+
+    torch.manual_seed(0)
+    net = NetworkConfig(proprio_dim=11, action_dim=5, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
+                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
+                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    cfg = TrainConfig()
+    cfg.envs.team_sizes = [1, 2]
+    cfg.checkpoint_interval = 0
+    s = replace(settings, redis_url=redis_url, key_prefix=PREFIX)
+    return LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1).start()
+
+
+def _register_request() -> service_pb2.RegisterRequest:
+    req = service_pb2.RegisterRequest(actor_id="a-0", incarnation=0)
+    req.groups.add(env_group="n1/square", team_size=1, num_envs=3, table="square")
+    return req
+
+
+def _calls(address: str, token: str | None, tls: TlsFiles | None = None) -> dict[str, grpc.StatusCode]:
+    """The status code of each Learner method called with `token` (OK when served)."""
+    out = {}
+    with client_channel(address, channel_options(16 << 20), token, tls) as ch:
+        stub = service_pb2_grpc.LearnerStub(ch)
+        for name, call, req in (("Register", stub.Register, _register_request()),
+                                ("SubmitChunk", stub.SubmitChunk, trajectory_pb2.TrajectoryChunk()),
+                                ("Status", stub.Status, service_pb2.StatusRequest())):
+            try:
+                call(req, timeout=20)
+                out[name] = grpc.StatusCode.OK
+            except grpc.RpcError as exc:
+                out[name] = exc.code()
+    return out
+
+
+def test_each_caller_role_calls_only_its_methods(acl_redis, creds):
+    """A learner that holds the three callers' tokens (as the supervised child does): the
+    actor's token registers and submits (an empty chunk is refused on its content, not its
+    rights) but cannot ask Status; the launcher's and the operator's ask Status and nothing else."""
+    launcher = ServiceSettings(redis_url=acl_redis.url, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
+    learner_settings = launcher.for_role(Role.LEARNER)
+    svc = _learner(learner_settings.redis_url, learner_settings)
+    denied = grpc.StatusCode.PERMISSION_DENIED
+    try:
+        actor = _calls(svc.address, creds.tokens[Role.ACTOR])
+        assert actor["Register"] == grpc.StatusCode.OK and actor["Status"] == denied
+        assert actor["SubmitChunk"] not in (denied, grpc.StatusCode.UNAUTHENTICATED), actor
+        for role in (Role.LAUNCHER, Role.OPERATOR):
+            assert _calls(svc.address, creds.tokens[role]) == {"Register": denied, "SubmitChunk": denied,
+                                                                "Status": grpc.StatusCode.OK}, role
+        for token in (None, "not-a-token", acl_redis.password):
+            assert set(_calls(svc.address, token).values()) == {grpc.StatusCode.UNAUTHENTICATED}
+        with client_channel(svc.address, None, creds.tokens[Role.OPERATOR]) as ch:
+            with pytest.raises(grpc.RpcError) as e:
+                service_pb2_grpc.LearnerStub(ch).Register(service_pb2.RegisterRequest(actor_id="x"), timeout=20)
+        assert e.value.code() == denied and "the operator token may not call /teamhoi.v1.Learner/Register" \
+            in e.value.details()
+        assert check_health(svc.address, LEARNER_SERVICE) == "SERVING"  # probes need no token
+        assert svc.assembler.registered_actors == 1  # only the actor's Register got in
+    finally:
+        svc.stop()
+
+
+def test_grpc_rights_name_every_method_of_the_proto_and_no_other():
+    from services.common.proto import service_pb2 as pb
+
+    methods = {f"/{s.full_name}/{m.name}" for s in pb.DESCRIPTOR.services_by_name.values() for m in s.methods}
+    granted = set().union(*GRPC_RIGHTS.values())
+    assert granted == methods, (granted ^ methods)
+    assert not GRPC_RIGHTS[Role.ACTOR] & GRPC_RIGHTS[Role.OPERATOR]  # an actor's token asks no Status
+    assert set(GRPC_CALLERS) == {Role.ACTOR, Role.LAUNCHER, Role.OPERATOR}
+
+
+def test_no_token_in_plaintext_to_another_host():
+    """Refused in client_channel, before a channel exists (so before any connection): the
+    address and what to set are named. Loopback is allowed, and so is a call without a token
+    (a health check)."""
+    for address in ("192.0.2.7:50051", "learner:50051", "[2001:db8::1]:50051", "dns:///learner:50051"):
+        with pytest.raises(PlaintextTokenRefused) as e:
+            client_channel(address, None, "tok")
+        assert str(e.value) == (f"refusing to send the bearer token in plaintext to {address}: set $TEAMHOI_TLS_CA "
+                                "(the CA of the service's certificate, deploy/make-certs.sh) or dial a loopback "
+                                "address")
+        client_channel(address, None, None).close()
+    for address in ("127.0.0.1:1", "127.8.9.10:1", "localhost:1", "[::1]:1", "unix:/tmp/x.sock"):
+        client_channel(address, None, "tok").close()
+
+
+def test_grpc_tls_with_the_scripts_certificates(acl_redis, creds, certs):
+    """The learner serves TLS with deploy/make-certs.sh's learner certificate; a client that
+    trusts the script's CA calls it with its token as call credentials; a plaintext client
+    gets nothing; a certificate for another name is refused."""
+    launcher = ServiceSettings(redis_url=acl_redis.url, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
+    s = replace(launcher.for_role(Role.LEARNER), tls_cert=str(certs / "learner.crt"), tls_key=str(certs / "learner.key"))
+    svc = _learner(s.redis_url, s)
+    ca = TlsFiles(ca=str(certs / "ca.crt"))
+    try:
+        host_port = svc.address.replace("0.0.0.0", "127.0.0.1")
+        assert _calls(host_port, creds.tokens[Role.OPERATOR], ca)["Status"] == grpc.StatusCode.OK
+        assert _calls(host_port, creds.tokens[Role.ACTOR], ca)["Status"] == grpc.StatusCode.PERMISSION_DENIED
+        assert set(_calls(host_port, None, ca).values()) == {grpc.StatusCode.UNAUTHENTICATED}
+        assert _calls(host_port, creds.tokens[Role.OPERATOR])["Status"] == grpc.StatusCode.UNAVAILABLE  # plaintext
+        # the learner's certificate does not pass for the discriminator
+        opts = channel_options(16 << 20) + [("grpc.ssl_target_name_override", "discriminator")]
+        with client_channel(host_port, opts, creds.tokens[Role.OPERATOR], ca) as ch:
+            with pytest.raises(grpc.RpcError) as e:
+                service_pb2_grpc.LearnerStub(ch).Status(service_pb2.StatusRequest(), timeout=20)
+        assert e.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert check_health(host_port, LEARNER_SERVICE, tls=ca) == "SERVING"
+    finally:
+        svc.stop()
+
+
+def test_redis_tls_with_the_scripts_certificates(creds, certs):
+    tls = RedisTls(cert=str(certs / "redis.crt"), key=str(certs / "redis.key"), ca=str(certs / "ca.crt"))
+    server = RedisServer(credentials=creds, prefix=PREFIX, tls=tls)
+    try:
+        server.start()
+    except RuntimeError as exc:
+        if "Bad directive" in str(exc):  # Debian's redis-server has TLS; a build without says so
+            pytest.skip(f"this redis-server is built without TLS: {exc}")
+        raise
+    with server:
+        url = server.url_for(Role.LEARNER)
+        assert url.startswith("rediss://learner:") and "ssl_ca_certs=" in url
+        WeightStore(url, "policy", prefix=PREFIX).publish_bytes(1, b"over-tls")
+        assert WeightStore(server.url_for(Role.ACTOR), "policy", prefix=PREFIX).fetch_bytes()[1] == b"over-tls"
+        _denied(lambda: redis_lib.Redis.from_url(server.url_for(Role.ACTOR)).set(f"{PREFIX}:policy:latest", 7))
+        plain = server.url_for(Role.ACTOR).replace("rediss://", "redis://").split("?")[0]
+        with pytest.raises(redis_lib.exceptions.ConnectionError):
+            redis_lib.Redis.from_url(plain, socket_timeout=5).ping()
+        untrusted = url.split("?")[0] + f"?ssl_ca_certs={certs / 'learner.crt'}"  # not the CA
+        with pytest.raises(redis_lib.exceptions.ConnectionError):
+            redis_lib.Redis.from_url(untrusted, socket_timeout=5).ping()
+
+
+def test_secrets_from_files_and_never_in_reprs(tmp_path, certs):
+    token = (certs / "actor_token").read_text().strip()
+    env = {"TEAMHOI_REDIS_URL": "rediss://redis:6379/0?ssl_ca_certs=/run/secrets/ca.crt",
+           "TEAMHOI_REDIS_USER": "learner", "TEAMHOI_REDIS_PASSWORD_FILE": str(certs / "redis_learner_password"),
+           "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
+           "TEAMHOI_LAUNCHER_TOKEN_FILE": str(certs / "launcher_token"),
+           "TEAMHOI_OPERATOR_TOKEN_FILE": str(certs / "operator_token")}
+    s = ServiceSettings.from_env(environ=env)
+    password = (certs / "redis_learner_password").read_text().strip()
+    assert redis_url_without_secret(s.redis_url) == \
+        "rediss://learner:***@redis:6379/0?ssl_ca_certs=/run/secrets/ca.crt"
+    assert s.caller_tokens()[Role.ACTOR] == token and s.auth_token is None
+    for text in (repr(s), str(s), repr(s.credentials)):
+        assert token not in text and password not in text, text
+    assert repr(s.credentials) == "RunCredentials(tokens=['actor', 'launcher', 'operator'], redis_passwords=[])"
+    (tmp_path / "empty").write_text("\n")
+    with pytest.raises(ValueError, match=r"^\$TEAMHOI_ACTOR_TOKEN_FILE: .*empty$"):
+        secret_from_env("TEAMHOI_ACTOR_TOKEN", {"TEAMHOI_ACTOR_TOKEN_FILE": str(tmp_path / "empty")})
+    with pytest.raises(ValueError, match=r"^\$TEAMHOI_ACTOR_TOKEN_FILE: cannot read .*/missing: No such file"):
+        secret_from_env("TEAMHOI_ACTOR_TOKEN", {"TEAMHOI_ACTOR_TOKEN_FILE": str(tmp_path / "missing")})
+    # an actor started by the launcher gets its own token and Redis user and nothing else
+    creds = RunCredentials.generate()
+    launcher = ServiceSettings(redis_url="redis://:admin@127.0.0.1:1/0", credentials=creds,
+                               auth_token=creds.tokens[Role.LAUNCHER])
+    actor = launcher.for_role(Role.ACTOR)
+    assert actor.auth_token == creds.tokens[Role.ACTOR] and not actor.credentials
+    assert actor.redis_url.startswith("redis://actor:") and "admin" not in actor.redis_url
+    learner = launcher.for_role(Role.LEARNER)
+    assert learner.auth_token is None and set(learner.credentials.tokens) == set(GRPC_CALLERS)
+    assert not learner.credentials.redis_passwords and learner.redis_url.startswith("redis://learner:")
+
+
+def test_make_certs_refuses_to_overwrite(certs):
+    before = (certs / "actor_token").read_text()
+    r = subprocess.run(["bash", "deploy/make-certs.sh", str(certs)], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 1 and "already holds certificates" in r.stderr
+    assert (certs / "actor_token").read_text() == before
+    assert {stat.S_IMODE(p.stat().st_mode) for p in certs.iterdir()} == {0o600}
+    assert not (certs / "ca.key").exists()  # no one can sign another certificate
+    text = (certs / "redis_users.acl").read_text()
+    assert "user default on nopass resetkeys resetchannels -@all +ping" in text  # compose's health check only
+    assert not [p for p in certs.glob("*password") if p.read_text().strip() in text]
+
+
+def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
+    """A supervised local run with its own ACL'd redis-server trains to its end; the learner
+    and discriminator children's environments hold their own Redis user and the callers'
+    tokens, none of the other roles' passwords, and the actors' settings only theirs."""
+    from services.common.launcher import ServiceRun
+    from tests.integration.test_service_supervised import tiny_cfg
+
+    iterations = 3
+    cfg = tiny_cfg(tmp_path / "run", iterations)
+    run = ServiceRun(cfg, ServiceSettings(key_prefix="lp-run"), [[1, 2]], run_dir=tmp_path / "run",
+                     manage_ray=False, supervised=True)
+    try:
+        run.start()
+        run.run_until(iterations, timeout_s=400)
+        creds = run.settings.credentials
+        envs = {k: svc.env for k, svc in run.supervisor.services.items()}
+        actor_settings = run.settings.for_role(Role.ACTOR)
+        r = redis_lib.Redis.from_url(run.redis.url_for(Role.ACTOR))
+        assert int(r.get("lp-run:policy:latest")) == iterations
+        _denied(lambda: r.set("lp-run:policy:latest", 0))
+    finally:
+        run.stop()
+    assert run.learner.counters.updates == iterations
+    assert set(envs) == {"learner", "discriminator"}
+    for kind, env in envs.items():
+        assert env["TEAMHOI_REDIS_URL"].startswith(f"redis://{kind}:"), redis_url_without_secret(
+            env["TEAMHOI_REDIS_URL"])
+        values = "\n".join(env.values())
+        others = [r for r, pw in creds.redis_passwords.items() if pw in values and r.value != kind]
+        assert not others, others
+        assert run.redis.password not in values  # not the admin's
+        assert {v for k, v in env.items() if k.endswith("_TOKEN")} == set(creds.tokens.values())
+        assert "TEAMHOI_AUTH_TOKEN" not in env  # services call nothing
+    assert actor_settings.auth_token == creds.tokens[Role.ACTOR] and not actor_settings.credentials
+    assert actor_settings.redis_url.startswith("redis://actor:")
+    assert (tmp_path / "run" / ".auth_token").read_text() == creds.tokens[Role.OPERATOR]
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray")
+    import services.common.launcher as launcher
+
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()
