@@ -4,16 +4,23 @@
 # with the provisioned dashboards (README "Cluster").
 #
 #   mkdir -p runs
-#   export TEAMHOI_AUTH_TOKEN=$(openssl rand -hex 32) TEAMHOI_REDIS_PASSWORD=$(openssl rand -hex 32) \
-#          TEAMHOI_RAY_AUTH_TOKEN=$(openssl rand -hex 32) GRAFANA_ADMIN_PASSWORD=...
+#   bash deploy/make-certs.sh          # once: CA, certificates and secrets into deploy/secrets
 #   TEAMHOI_UID=$(id -u) TEAMHOI_GID=$(id -g) docker compose up --build --scale ray-worker=2 \
 #       --exit-code-from launcher
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up ...   # learner/discriminator on a GPU
-#   open http://localhost:3000 (Grafana, admin / $GRAFANA_ADMIN_PASSWORD) -> TeamHOI / Training
+#   open http://localhost:3000 (Grafana, admin / the password in deploy/secrets/grafana_admin_password)
 #
-# Secrets (docs/reliability.md): every gRPC call carries TEAMHOI_AUTH_TOKEN, Redis requires
-# TEAMHOI_REDIS_PASSWORD, Ray runs with token auth; only Grafana and Prometheus are published,
-# on loopback unless TEAMHOI_PUBLISH_HOST says otherwise; Grafana has no anonymous access.
+# Least privilege (docs/reliability.md): every secret is a file (compose `secrets:`, from
+# TEAMHOI_SECRETS, default ./deploy/secrets, made by deploy/make-certs.sh) that only the
+# containers which use it mount, named by a *_FILE variable, never a value in the environment.
+# gRPC and Redis use TLS (certificates for the compose service names, signed by the
+# deployment's own CA). Each caller role has its own gRPC token (actors Register/Submit, the
+# launcher and operators Status) and each role its own Redis user (redis_users.acl: hashes;
+# actors read the weights, each service writes only its own keys). The actors' token and Redis
+# password reach them from the launcher through Ray: the Ray workers hold only the Ray token and
+# the CA; the learner-group followers hold none. Ray runs with token auth; only Grafana and
+# Prometheus are published, on loopback unless TEAMHOI_PUBLISH_HOST says otherwise; Grafana
+# has no anonymous access.
 #
 # The run figures are set once, here, for every process (services/common/settings.py
 # RUN_ENV): TEAMHOI_PRESET, TEAMHOI_ITERATIONS (empty = the preset's), TEAMHOI_NUM_ACTORS
@@ -32,11 +39,9 @@ x-teamhoi: &teamhoi
     dockerfile: deploy/Dockerfile
   image: teamhoi:latest
   user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"
+  # No secret here: each service below adds the *_FILE variables of the secrets it mounts.
   environment: &teamhoi-env
-    TEAMHOI_REDIS_URL: redis://:${TEAMHOI_REDIS_PASSWORD:?set TEAMHOI_REDIS_PASSWORD}@redis:6379/0
-    TEAMHOI_AUTH_TOKEN: ${TEAMHOI_AUTH_TOKEN:?set TEAMHOI_AUTH_TOKEN}
-    RAY_AUTH_MODE: token
-    RAY_AUTH_TOKEN: ${TEAMHOI_RAY_AUTH_TOKEN:?set TEAMHOI_RAY_AUTH_TOKEN}
+    TEAMHOI_TLS_CA: /run/secrets/ca_crt  # every gRPC client verifies the services with the deployment's CA
     TEAMHOI_LEARNER_ADDRESS: learner:50051
     TEAMHOI_DISCRIMINATOR_ADDRESS: discriminator:50052
     TEAMHOI_METRICS_HOST: 0.0.0.0
@@ -66,15 +71,26 @@ x-teamhoi: &teamhoi
     redis:
       condition: service_healthy
 
+# Redis over TLS; each process adds its user (TEAMHOI_REDIS_USER) and password file.
+x-redis-url: &redis-url rediss://redis:6379/0?ssl_ca_certs=/run/secrets/ca_crt
+# Ray with token auth, the token from a file.
+x-ray-env: &ray-env
+  RAY_AUTH_MODE: token
+  RAY_AUTH_TOKEN_PATH: /run/secrets/ray_token
+
 services:
+  # TLS only; users from the ACL file (SHA-256 hashes): `default` may only PING (the health
+  # check), every role's user has its rights (services/common/credentials.py).
   redis:
     image: redis:7
-    command: ["redis-server", "--save", "", "--appendonly", "no", "--requirepass",
-              "${TEAMHOI_REDIS_PASSWORD:?set TEAMHOI_REDIS_PASSWORD}"]
-    environment:
-      REDISCLI_AUTH: ${TEAMHOI_REDIS_PASSWORD:?set TEAMHOI_REDIS_PASSWORD}
+    user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"  # reads the secrets, owner-only files
+    command: ["redis-server", "--port", "0", "--tls-port", "6379", "--tls-cert-file", "/run/secrets/redis_crt",
+              "--tls-key-file", "/run/secrets/redis_key", "--tls-ca-cert-file", "/run/secrets/ca_crt",
+              "--tls-auth-clients", "no", "--aclfile", "/run/secrets/redis_users_acl", "--protected-mode", "no",
+              "--save", "", "--appendonly", "no"]
+    secrets: [ca_crt, redis_crt, redis_key, redis_users_acl]
     healthcheck:
-      test: ["CMD", "redis-cli", "ping"]
+      test: ["CMD", "redis-cli", "--tls", "--cacert", "/run/secrets/ca_crt", "-h", "localhost", "-p", "6379", "ping"]
       interval: 2s
       timeout: 2s
       retries: 30
@@ -85,6 +101,18 @@ services:
   learner:
     <<: *teamhoi
     command: ["python", "-m", "services.learner", "--preset", "${TEAMHOI_PRESET:-stage1}", "--output", "/runs/cluster"]
+    environment:
+      <<: *teamhoi-env
+      TEAMHOI_REDIS_URL: *redis-url
+      TEAMHOI_REDIS_USER: learner
+      TEAMHOI_REDIS_PASSWORD_FILE: /run/secrets/redis_learner_password
+      TEAMHOI_TLS_CERT: /run/secrets/learner_crt
+      TEAMHOI_TLS_KEY: /run/secrets/learner_key
+      # the callers' tokens it accepts, each with its role's methods
+      TEAMHOI_ACTOR_TOKEN_FILE: /run/secrets/actor_token
+      TEAMHOI_LAUNCHER_TOKEN_FILE: /run/secrets/launcher_token
+      TEAMHOI_OPERATOR_TOKEN_FILE: /run/secrets/operator_token
+    secrets: [ca_crt, learner_crt, learner_key, redis_learner_password, actor_token, launcher_token, operator_token]
     healthcheck:
       test: ["CMD", "python", "-m", "services.common.healthcheck", "learner"]
       interval: 5s
@@ -95,6 +123,18 @@ services:
   discriminator:
     <<: *teamhoi
     command: ["python", "-m", "services.discriminator", "--preset", "${TEAMHOI_PRESET:-stage1}", "--output", "/runs/cluster"]
+    environment:
+      <<: *teamhoi-env
+      TEAMHOI_REDIS_URL: *redis-url
+      TEAMHOI_REDIS_USER: discriminator
+      TEAMHOI_REDIS_PASSWORD_FILE: /run/secrets/redis_discriminator_password
+      TEAMHOI_TLS_CERT: /run/secrets/discriminator_crt
+      TEAMHOI_TLS_KEY: /run/secrets/discriminator_key
+      TEAMHOI_ACTOR_TOKEN_FILE: /run/secrets/actor_token
+      TEAMHOI_LAUNCHER_TOKEN_FILE: /run/secrets/launcher_token
+      TEAMHOI_OPERATOR_TOKEN_FILE: /run/secrets/operator_token
+    secrets: [ca_crt, discriminator_crt, discriminator_key, redis_discriminator_password, actor_token, launcher_token,
+              operator_token]
     healthcheck:
       test: ["CMD", "python", "-m", "services.common.healthcheck", "discriminator"]
       interval: 5s
@@ -104,7 +144,8 @@ services:
 
   # Follower replicas of the learner group: each joins the learner's group rendezvous, takes
   # its rank from the rendezvous' counter and the run's config from the learner (no preset
-  # of its own), then updates on its shard of every batch. 0 by default; they need no Redis.
+  # of its own), then updates on its shard of every batch. 0 by default; they need no Redis,
+  # no token and no certificate: they mount no secret.
   learner-replica:
     <<: *teamhoi
     command: ["python", "-m", "services.learner", "--follow", "${TEAMHOI_LEARNER_GROUP_ADDRESS-learner:29500}"]
@@ -124,8 +165,13 @@ services:
       discriminator:
         condition: service_started
 
+  # The Ray nodes hold the Ray token and the CA (the actors verify the services and Redis with
+  # it); the actors' own token and Redis password come from the launcher with each actor.
   ray-head:
     <<: *teamhoi
+    environment:
+      <<: [*teamhoi-env, *ray-env]
+    secrets: [ray_token]
     command: ["ray", "start", "--head", "--port=6379", "--num-cpus=0", "--include-dashboard=false",
               "--disable-usage-stats", "--block"]
     shm_size: 2gb
@@ -138,6 +184,9 @@ services:
 
   ray-worker:
     <<: *teamhoi
+    environment:
+      <<: [*teamhoi-env, *ray-env]
+    secrets: [ray_token, ca_crt]
     command: ["ray", "start", "--address=ray-head:6379", "--num-cpus=${TEAMHOI_WORKER_CPUS:-2}",
               "--disable-usage-stats", "--block"]
     shm_size: 2gb
@@ -154,9 +203,17 @@ services:
   launcher:
     <<: *teamhoi
     environment:
-      <<: *teamhoi-env
+      <<: [*teamhoi-env, *ray-env]
       TEAMHOI_EXTERNAL_SERVICES: "1"
       TEAMHOI_RAY_ADDRESS: auto
+      TEAMHOI_AUTH_TOKEN_FILE: /run/secrets/launcher_token  # its own calls: Status
+      TEAMHOI_REDIS_URL: *redis-url
+      TEAMHOI_REDIS_USER: launcher
+      TEAMHOI_REDIS_PASSWORD_FILE: /run/secrets/redis_launcher_password
+      # handed to each actor it starts (ServiceSettings.for_role)
+      TEAMHOI_ACTOR_TOKEN_FILE: /run/secrets/actor_token
+      TEAMHOI_ACTOR_REDIS_PASSWORD_FILE: /run/secrets/redis_actor_password
+    secrets: [ray_token, ca_crt, launcher_token, redis_launcher_password, actor_token, redis_actor_password]
     # A Ray 2.60 driver needs a raylet on its own host: join as a node without CPUs (no
     # actor lands here), then drive the cluster through it (TEAMHOI_RAY_ADDRESS=auto).
     command: ["sh", "-c", "ray start --address=ray-head:6379 --num-cpus=0 --disable-usage-stats && exec teamhoi train --cluster --preset ${TEAMHOI_PRESET:-stage1} --output /runs/cluster"]
@@ -181,10 +238,32 @@ services:
   grafana:
     image: grafana/grafana:11.1.0
     environment:
-      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD}
+      GF_SECURITY_ADMIN_PASSWORD__FILE: /run/secrets/grafana_admin_password
       GF_AUTH_ANONYMOUS_ENABLED: "false"
+    secrets: [grafana_admin_password]
     volumes:
       - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
       - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
     ports: ["${TEAMHOI_PUBLISH_HOST:-127.0.0.1}:3000:3000"]
     depends_on: [prometheus]
+
+# deploy/make-certs.sh writes every one of these files (owner-only); compose mounts each at
+# /run/secrets/<name> in the services that list it.
+secrets:
+  ca_crt: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/ca.crt"}
+  learner_crt: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/learner.crt"}
+  learner_key: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/learner.key"}
+  discriminator_crt: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/discriminator.crt"}
+  discriminator_key: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/discriminator.key"}
+  redis_crt: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis.crt"}
+  redis_key: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis.key"}
+  redis_users_acl: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_users.acl"}
+  actor_token: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/actor_token"}
+  launcher_token: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/launcher_token"}
+  operator_token: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/operator_token"}
+  redis_actor_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_actor_password"}
+  redis_learner_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_learner_password"}
+  redis_discriminator_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_discriminator_password"}
+  redis_launcher_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_launcher_password"}
+  ray_token: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/ray_token"}
+  grafana_admin_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/grafana_admin_password"}

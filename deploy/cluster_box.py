@@ -13,6 +13,9 @@ emulated, and only that:
 - volumes: a container path of a volume (/runs, /etc/prometheus/prometheus.yml,
   /prometheus) is replaced by a host path in the command line and in the one mounted
   config file (deploy/prometheus/prometheus.yml, where only the run path changes);
+- secrets: /run/secrets/<name> of each secret a service lists is replaced by the host file
+  compose would mount there (drawn per run by deploy/make-certs.sh into the box's work dir,
+  $TEAMHOI_SECRETS); a service that does not list a secret gets no path to it;
 - a private /tmp (the host's folder h/<name>/tmp bind-mounted over /tmp in the mount
   namespace `ip netns exec` creates) and, for `shm_size`, a private /dev/shm of that size:
   a Ray worker node puts its session under the head's temp dir path (/tmp/ray), which is
@@ -265,6 +268,8 @@ class Box:
                 out[dst] = str(copy)
             else:
                 raise ValueError(f"{h.service}: no box mapping for volume {vol}")
+        for name in self.compose["services"][h.service].get("secrets", []):
+            out[f"/run/secrets/{name}"] = str((REPO / self.compose["secrets"][name]["file"]).resolve())
         if h.service == "prometheus":
             out["/prometheus"] = str(h.dir / "data")
         return out
@@ -292,9 +297,6 @@ class Box:
         argv, env = self.argv_env(h, as_argv(svc.get("entrypoint")) + as_argv(svc.get("command")))
         logf = open(h.dir / "log.txt", "ab")
         shown = shlex.join(as_argv(svc.get('entrypoint')) + as_argv(svc.get('command')))
-        for name in SECRET_VARS:  # the run's secrets never reach the console (docs/reliability.md)
-            if self.env.get(name):
-                shown = shown.replace(self.env[name], "***")
         self.log(f"box: {h.name:<13} {h.ip:<12} $ {shown}")
         private = f'mount --bind "$0" /tmp'
         shm = svc.get("shm_size")
@@ -491,18 +493,30 @@ def _wait_launcher(box: Box, timeout_s: float, victim: str | None) -> int:
             raise TimeoutError(f"the launcher still runs after {timeout_s:.0f} s")
 
 
-# The secrets the compose file requires (docs/reliability.md).
-SECRET_VARS = ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD", "TEAMHOI_RAY_AUTH_TOKEN", "GRAFANA_ADMIN_PASSWORD")
+def draw_secrets(directory: Path) -> list[str]:
+    """The secrets and certificates of the deployment, as a user makes them before `docker
+    compose up` (deploy/make-certs.sh); returns the secret values (never to be printed)."""
+    r = subprocess.run(["bash", str(REPO / "deploy" / "make-certs.sh"), str(directory)], cwd=REPO,
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"deploy/make-certs.sh failed: {r.stdout[-2000:]}")
+    return [p.read_text().strip() for p in sorted(directory.iterdir())
+            if p.is_file() and not p.name.endswith((".crt", ".acl"))]
+
+
+def secrets_in_logs(box: "Box", values: list[str], console: str) -> list[str]:
+    """Where a secret's value appears: a host's log or the box's own output."""
+    found = []
+    for h in box.hosts.values():
+        text = (h.dir / "log.txt").read_text(errors="replace") if (h.dir / "log.txt").exists() else ""
+        found += [h.name for v in values if v in text]
+    return found + ["console" for v in values if v in console]
 
 
 def run(args: argparse.Namespace) -> int:
     env = dict(os.environ)
-    # The compose file requires the run's secrets (docs/reliability.md); a box run draws its own
-    # unless the caller gave them, as a user exports them before `docker compose up`.
-    import secrets
-
-    for name in SECRET_VARS:
-        env.setdefault(name, secrets.token_hex(32))
+    env["TEAMHOI_SECRETS"] = str(Path(args.workdir) / "secrets")
+    secret_values = draw_secrets(Path(env["TEAMHOI_SECRETS"]))
     box = Box(args.prefix, Path(args.workdir), env)
     iterations = int(box.compose["services"]["learner"]["environment"]["TEAMHOI_ITERATIONS"] or 0)
     print(f"box: {len(box.topology)} hosts on {SUBNET}.0/24 (bridge {box.bridge}), work dir {box.workdir}", flush=True)
@@ -599,12 +613,16 @@ def run(args: argparse.Namespace) -> int:
         with_data += ok
         print(f"box: panel {'ok  ' if ok else 'NONE'} {panel}: {expr}", flush=True)
     nodes = sum(1 for steps in per_node.values() if steps > 0)
+    leaks = secrets_in_logs(box, secret_values, st.stdout + st.stderr)
+    print(f"box: secrets found in the hosts' logs and the console: {len(leaks)} {sorted(set(leaks))}", flush=True)
+    if leaks:
+        print("box: FAILED: a secret reached a log", flush=True)
     if nodes < 2:
         print(f"box: FAILED: actors ran on {nodes} node(s); the cluster has two workers", flush=True)
     if with_data < len(queries):
         print(f"box: FAILED: {len(queries) - with_data} panel queries returned no series", flush=True)
     line = f"cluster: nodes={nodes} actors={len(placements)} iterations={its} panels with data={with_data}/{len(queries)}"
-    return (0 if with_data == len(queries) and nodes >= 2 else 1), line
+    return (0 if with_data == len(queries) and nodes >= 2 and not leaks else 1), line
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -243,15 +243,15 @@ def write_secrets(directory: Path, prefix: str = "teamhoi") -> list[Path]:
     creds = RunCredentials.generate()
     written = []
     for role, token in creds.tokens.items():
-        _write_private(directory / token_file(role), token + "\n")
+        _write_private(directory / token_file(role), token)
         written.append(directory / token_file(role))
     for role, password in creds.redis_passwords.items():
-        _write_private(directory / redis_password_file(role), password + "\n")
+        _write_private(directory / redis_password_file(role), password)
         written.append(directory / redis_password_file(role))
     _write_private(directory / ACL_FILE, acl_file_text(creds, prefix))
     written.append(directory / ACL_FILE)
     for name in OTHER_SECRETS:
-        _write_private(directory / name, new_secret() + "\n")
+        _write_private(directory / name, new_secret())  # no newline: Ray and Grafana read the file as is
         written.append(directory / name)
     return written
 

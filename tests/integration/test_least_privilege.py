@@ -342,6 +342,7 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
         creds = run.settings.credentials
         envs = {k: svc.env for k, svc in run.supervisor.services.items()}
         actor_settings = run.settings.for_role(Role.ACTOR)
+        admin_password = run.redis.password
         r = redis_lib.Redis.from_url(run.redis.url_for(Role.ACTOR))
         assert int(r.get("lp-run:policy:latest")) == iterations
         _denied(lambda: r.set("lp-run:policy:latest", 0))
@@ -355,7 +356,7 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
         values = "\n".join(env.values())
         others = [r for r, pw in creds.redis_passwords.items() if pw in values and r.value != kind]
         assert not others, others
-        assert run.redis.password not in values  # not the admin's
+        assert admin_password not in values  # not the admin's
         assert {v for k, v in env.items() if k.endswith("_TOKEN")} == set(creds.tokens.values())
         assert "TEAMHOI_AUTH_TOKEN" not in env  # services call nothing
     assert actor_settings.auth_token == creds.tokens[Role.ACTOR] and not actor_settings.credentials
