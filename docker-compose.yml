@@ -41,7 +41,6 @@ x-teamhoi: &teamhoi
   user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"
   # No secret here: each service below adds the *_FILE variables of the secrets it mounts.
   environment: &teamhoi-env
-    TEAMHOI_TLS_CA: /run/secrets/ca_crt  # every gRPC client verifies the services with the deployment's CA
     TEAMHOI_LEARNER_ADDRESS: learner:50051
     TEAMHOI_DISCRIMINATOR_ADDRESS: discriminator:50052
     TEAMHOI_METRICS_HOST: 0.0.0.0
@@ -105,6 +104,7 @@ services:
       <<: *teamhoi-env
       TEAMHOI_REDIS_URL: *redis-url
       TEAMHOI_REDIS_USER: learner
+      TEAMHOI_TLS_CA: /run/secrets/ca_crt  # its health check verifies it with the deployment's CA
       TEAMHOI_REDIS_PASSWORD_FILE: /run/secrets/redis_learner_password
       TEAMHOI_TLS_CERT: /run/secrets/learner_crt
       TEAMHOI_TLS_KEY: /run/secrets/learner_key
@@ -127,6 +127,7 @@ services:
       <<: *teamhoi-env
       TEAMHOI_REDIS_URL: *redis-url
       TEAMHOI_REDIS_USER: discriminator
+      TEAMHOI_TLS_CA: /run/secrets/ca_crt
       TEAMHOI_REDIS_PASSWORD_FILE: /run/secrets/redis_discriminator_password
       TEAMHOI_TLS_CERT: /run/secrets/discriminator_crt
       TEAMHOI_TLS_KEY: /run/secrets/discriminator_key
@@ -209,6 +210,7 @@ services:
       TEAMHOI_AUTH_TOKEN_FILE: /run/secrets/launcher_token  # its own calls: Status
       TEAMHOI_REDIS_URL: *redis-url
       TEAMHOI_REDIS_USER: launcher
+      TEAMHOI_TLS_CA: /run/secrets/ca_crt  # it and the actors it starts verify the services with it
       TEAMHOI_REDIS_PASSWORD_FILE: /run/secrets/redis_launcher_password
       # handed to each actor it starts (ServiceSettings.for_role)
       TEAMHOI_ACTOR_TOKEN_FILE: /run/secrets/actor_token

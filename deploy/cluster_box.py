@@ -289,6 +289,7 @@ class Box:
         if "build" in svc:
             env.update(image_env(REPO / svc["build"]["context"] / svc["build"]["dockerfile"]))
         env["PATH"] = f"{REPO / '.venv' / 'bin'}:/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin"  # the image's programs
+        env["PYTHONPATH"] = str(REPO)  # the image's code is this checkout's (a worktree's venv may point elsewhere)
         env.update({k: self._substitute(v, mounts) for k, v in environment(svc).items()})
         return argv, env
 

@@ -74,6 +74,9 @@ def main(kind: str, argv: list[str] | None = None) -> int:
                  + ([f"train.output_dir={args.output}"] if args.output else []))
     cfg = load_config(args.preset, args.config, overrides)
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
+    from services.common.settings import scrub_credentials
+
+    scrub_credentials()  # read once: the local followers it spawns (lead_groups) inherit no secret
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind} %(name)s: %(message)s")
     if not settings.redis_url:
         raise SystemExit(f"services.{kind}: set $TEAMHOI_REDIS_URL (e.g. redis://redis:6379/0)")

@@ -215,6 +215,17 @@ class ServiceSettings:
         return replace(base, **changes).validate()
 
 
+def scrub_credentials(environ=os.environ) -> list[str]:
+    """Remove every credential variable from `environ` (this process's environment by default)
+    once ServiceSettings.from_env has read them, so the processes it spawns later (local
+    learner-group followers, which need no Redis and no token) inherit none. Returns the
+    names removed."""
+    names = [v for v in ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_URL", *ServiceSettings.CREDENTIAL_ENV) if v in environ]
+    for name in names:
+        del environ[name]
+    return names
+
+
 # Run figures that every process of a cluster run must agree on (compose passes them to the
 # learner, the discriminator and the launcher from one environment, docker-compose.yml
 # x-teamhoi). Empty = the preset's value; TEAMHOI_NUM_ACTORS empty = as many actors as the

@@ -22,13 +22,7 @@ def _run(*args: str, timeout: float = 900, **env: str) -> subprocess.CompletedPr
     if os.geteuid() != 0 or shutil.which("ip") is None:
         pytest.skip("cluster-in-a-box needs root and iproute2 (network namespaces)")
     return subprocess.run(["bash", "deploy/cluster-in-a-box.sh", *args], cwd=REPO, capture_output=True, text=True,
-                          timeout=timeout, env=dict(os.environ, TEAMHOI_BOX_DISCARD="1", **SECRETS, **env))
-
-
-# The compose file requires these (docs/reliability.md); given here so the test can check that
-# none of them reaches the console.
-SECRETS = {"TEAMHOI_AUTH_TOKEN": "box-token-" + "7" * 24, "TEAMHOI_REDIS_PASSWORD": "box-redis-" + "8" * 24,
-           "TEAMHOI_RAY_AUTH_TOKEN": "box-ray-" + "9" * 24, "GRAFANA_ADMIN_PASSWORD": "box-grafana-" + "6" * 24}
+                          timeout=timeout, env=dict(os.environ, TEAMHOI_BOX_DISCARD="1", **env))
 
 
 def _no_leftovers(out: str) -> None:
@@ -52,8 +46,10 @@ def test_cluster_in_a_box_trains_to_the_end_and_every_panel_has_data():
     assert "discriminator exited 0; final checkpoint ckpt_00000060.pt" in out
     assert re.search(r"box: status\| learner learner:50051: healthy, version \d+", out), out[-4000:]
     assert re.search(r"box: status\|   groups: actor-\d: n1/square, n2/square", out)
-    assert "--requirepass ***" in out  # Redis ran with the password, which is masked
-    assert not [name for name, value in SECRETS.items() if value in out]
+    # Redis on TLS only with the ACL file; the box drew the secrets with deploy/make-certs.sh and
+    # found none of them in any host's log nor in the console (docs/reliability.md)
+    assert re.search(r"box: redis .*--port 0 --tls-port 6379 .*--aclfile /run/secrets/redis_users_acl", out)
+    assert "box: secrets found in the hosts' logs and the console: 0 []" in out
     _no_leftovers(out)
 
 

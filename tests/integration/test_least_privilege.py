@@ -313,6 +313,22 @@ def test_secrets_from_files_and_never_in_reprs(tmp_path, certs):
     assert not learner.credentials.redis_passwords and learner.redis_url.startswith("redis://learner:")
 
 
+def test_credentials_leave_the_environment_once_read(certs):
+    """A service reads its secrets, then removes them from its environment (serve.py), so the
+    learner-group followers it spawns inherit none."""
+    from services.common.settings import scrub_credentials
+
+    env = {"TEAMHOI_REDIS_URL": "redis://redis:6379/0", "TEAMHOI_REDIS_USER": "learner",
+           "TEAMHOI_REDIS_PASSWORD": "pw-1", "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
+           "TEAMHOI_AUTH_TOKEN": "tok-2", "TEAMHOI_ITERATIONS": "5", "PATH": "/bin"}
+    s = ServiceSettings.from_env(environ=env)
+    assert sorted(scrub_credentials(env)) == ["TEAMHOI_ACTOR_TOKEN_FILE", "TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD",
+                                              "TEAMHOI_REDIS_URL", "TEAMHOI_REDIS_USER"]
+    assert env == {"TEAMHOI_ITERATIONS": "5", "PATH": "/bin"}
+    assert s.auth_token == "tok-2" and s.redis_url == "redis://learner:pw-1@redis:6379/0"
+    assert s.caller_tokens()[Role.ACTOR] == (certs / "actor_token").read_text()
+
+
 def test_make_certs_refuses_to_overwrite(certs):
     before = (certs / "actor_token").read_text()
     r = subprocess.run(["bash", "deploy/make-certs.sh", str(certs)], cwd=REPO, capture_output=True, text=True)

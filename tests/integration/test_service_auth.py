@@ -100,9 +100,10 @@ def test_tls_from_certificate_files(redis_server, tmp_path):
 
 
 def test_compose_requires_the_secrets():
-    """docker-compose.yml (not runnable here: no Docker engine): the token, the Redis password,
-    Ray token auth and the Grafana password come from the environment; Grafana has no
-    anonymous access; only Grafana and Prometheus are published, on loopback by default."""
+    """docker-compose.yml (not runnable here: no Docker engine): the callers' tokens, the Redis
+    users' passwords, the Ray token and the Grafana password are files (compose `secrets:`);
+    Grafana has no anonymous access; only Grafana and Prometheus are published, on loopback by
+    default. The wiring of each secret: tests/unit/test_deploy_compose.py."""
     from pathlib import Path
 
     import yaml
@@ -110,11 +111,15 @@ def test_compose_requires_the_secrets():
     compose = yaml.safe_load((Path(__file__).resolve().parents[2] / "docker-compose.yml").read_text())
     svc = compose["services"]
     env = svc["learner"]["environment"]
-    assert env["TEAMHOI_AUTH_TOKEN"].startswith("${TEAMHOI_AUTH_TOKEN:?")
-    assert "${TEAMHOI_REDIS_PASSWORD:?" in env["TEAMHOI_REDIS_URL"] and env["RAY_AUTH_MODE"] == "token"
-    assert "--requirepass" in svc["redis"]["command"]
+    for var in ("TEAMHOI_ACTOR_TOKEN_FILE", "TEAMHOI_LAUNCHER_TOKEN_FILE", "TEAMHOI_OPERATOR_TOKEN_FILE",
+                "TEAMHOI_REDIS_PASSWORD_FILE"):
+        assert env[var].startswith("/run/secrets/"), var
+    assert "TEAMHOI_AUTH_TOKEN" not in env and "TEAMHOI_REDIS_PASSWORD" not in env
+    assert svc["launcher"]["environment"]["RAY_AUTH_MODE"] == "token"
+    assert svc["launcher"]["environment"]["RAY_AUTH_TOKEN_PATH"] == "/run/secrets/ray_token"
+    assert "--aclfile" in svc["redis"]["command"] and "--requirepass" not in svc["redis"]["command"]
     assert svc["grafana"]["environment"]["GF_AUTH_ANONYMOUS_ENABLED"] == "false"
-    assert svc["grafana"]["environment"]["GF_SECURITY_ADMIN_PASSWORD"].startswith("${GRAFANA_ADMIN_PASSWORD:?")
+    assert svc["grafana"]["environment"]["GF_SECURITY_ADMIN_PASSWORD__FILE"] == "/run/secrets/grafana_admin_password"
     published = {name: s["ports"] for name, s in svc.items() if s.get("ports")}
     assert set(published) == {"grafana", "prometheus"}
     assert all(p.startswith("${TEAMHOI_PUBLISH_HOST:-127.0.0.1}:") for ports in published.values() for p in ports)

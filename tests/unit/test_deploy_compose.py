@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
+import subprocess
 import sys
 from pathlib import Path
 
@@ -17,9 +18,8 @@ import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
-# The secrets the compose file requires (${VAR:?...}); a user exports them before `docker compose up`.
-COMPOSE_SECRETS = {name: "test-secret" for name in ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD",
-                                                  "TEAMHOI_RAY_AUTH_TOKEN", "GRAFANA_ADMIN_PASSWORD")}
+# Every secret is a file (compose `secrets:`, deploy/make-certs.sh): nothing to export.
+COMPOSE_SECRETS: dict[str, str] = {}
 
 
 def _cluster_box():
@@ -61,7 +61,7 @@ def test_compose_has_every_role_and_mounted_files_exist():
 def test_compose_commands_and_environment_match_the_code():
     from services.common.settings import FOLLOWER_ENV, RUN_ENV, ServiceSettings
 
-    known_vars = set(ServiceSettings.ENV.values()) | set(RUN_ENV) | set(FOLLOWER_ENV)
+    known_vars = set(ServiceSettings.ENV.values()) | set(RUN_ENV) | set(FOLLOWER_ENV) | set(ServiceSettings.CREDENTIAL_ENV)
     services = _compose()["services"]
     for name, svc in services.items():
         for var in (svc.get("environment") or {}):
@@ -291,12 +291,79 @@ def test_compose_interpolation_follows_the_specification():
         box.interpolate("${UNSET:?needed}", env)
 
 
-def test_compose_refuses_to_start_without_the_run_secrets():
-    """Compose's ${VAR:?...}: no default secret; a missing one is named (docs/reliability.md)."""
-    for name in COMPOSE_SECRETS:
-        env = {k: v for k, v in COMPOSE_SECRETS.items() if k != name}
-        with pytest.raises(ValueError, match=re.escape(f"${name} must be set")):
-            _cluster_box().load_compose(REPO / "docker-compose.yml", env)
+def _secret_paths(svc: dict) -> set[str]:
+    """The /run/secrets/<name> a service's environment, command and health check name."""
+    text = json.dumps([svc.get("environment") or {}, svc.get("command") or [], svc.get("healthcheck") or {}])
+    return set(re.findall(r"/run/secrets/(\w+)", text))
+
+
+def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
+    """No secret value in any environment: every token / password variable is a *_FILE or
+    *_PATH naming /run/secrets/<name>; each service mounts exactly the secrets it names (none
+    for the learner-group followers, only the Ray token and the CA for the Ray nodes; the
+    actors' Redis password only in the launcher); deploy/make-certs.sh writes every file the
+    compose file mounts (docs/reliability.md "Least privilege")."""
+    compose = _compose()
+    services = compose["services"]
+    for name, svc in services.items():
+        for var, value in (svc.get("environment") or {}).items():
+            if var.endswith(("_FILE", "_PATH")) or var.startswith("TEAMHOI_TLS_"):  # a path to a mounted secret
+                assert value.startswith("/run/secrets/"), (name, var, value)
+            else:
+                assert not re.search(r"TOKEN|PASSWORD|SECRET", var), f"{name}: {var} holds a secret's value"
+        listed = set(svc.get("secrets") or [])
+        used = _secret_paths(svc) | ({"ca_crt"} if name == "ray-worker" else set())  # the actors' settings name it
+        assert listed == used, f"{name}: mounts {sorted(listed)}, uses {sorted(used)}"
+        assert listed <= set(compose["secrets"]), name
+    assert not services["learner-replica"].get("secrets") and not services["discriminator-replica"].get("secrets")
+    assert set(services["ray-worker"]["secrets"]) == {"ray_token", "ca_crt"}
+    assert set(services["ray-head"]["secrets"]) == {"ray_token"}
+    assert [n for n, s in services.items() if "redis_actor_password" in (s.get("secrets") or [])] == ["launcher"]
+    assert [n for n, s in services.items() if "actor_token" in (s.get("secrets") or [])] == \
+        ["learner", "discriminator", "launcher"]
+    for name in ("ray-head", "ray-worker", "learner-replica", "discriminator-replica"):
+        assert "TEAMHOI_REDIS_URL" not in services[name]["environment"], name
+    # each process's Redis user is its role's
+    from services.common.credentials import Role
+
+    for name in ("learner", "discriminator", "launcher"):
+        env = services[name]["environment"]
+        assert env["TEAMHOI_REDIS_USER"] == Role(name).value
+        assert env["TEAMHOI_REDIS_PASSWORD_FILE"] == f"/run/secrets/redis_{name}_password"
+    # the script makes every file the compose file mounts
+    r = subprocess.run(["bash", "deploy/make-certs.sh", str(tmp_path / "s")], cwd=REPO, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    made = _cluster_box().load_compose(REPO / "docker-compose.yml", {"TEAMHOI_SECRETS": str(tmp_path / "s")})
+    missing = [n for n, s in made["secrets"].items() if not Path(s["file"]).is_file()]
+    assert not missing, missing
+    unmounted = {p.name for p in (tmp_path / "s").iterdir()} - {Path(s["file"]).name for s in made["secrets"].values()}
+    assert unmounted == {"redis_operator_password"}  # a person's redis-cli, no container's
+
+
+def test_compose_tls_and_redis_acl_wiring():
+    """gRPC and Redis over TLS with the deployment's CA; Redis listens on TLS only, its users
+    from the ACL file, no password on its command line."""
+    services = _compose()["services"]
+    redis_cmd = services["redis"]["command"]
+    flag = {redis_cmd[i]: redis_cmd[i + 1] for i in range(1, len(redis_cmd) - 1) if redis_cmd[i].startswith("--")}
+    assert flag["--port"] == "0" and flag["--tls-port"] == "6379" and flag["--aclfile"] == "/run/secrets/redis_users_acl"
+    assert "--requirepass" not in redis_cmd
+    assert flag["--tls-cert-file"] == "/run/secrets/redis_crt" and flag["--tls-ca-cert-file"] == "/run/secrets/ca_crt"
+    hc = services["redis"]["healthcheck"]["test"]
+    assert "--tls" in hc and hc[hc.index("--cacert") + 1] == "/run/secrets/ca_crt"
+    for name in ("learner", "discriminator"):
+        env = services[name]["environment"]
+        assert (env["TEAMHOI_TLS_CERT"], env["TEAMHOI_TLS_KEY"]) == (f"/run/secrets/{name}_crt", f"/run/secrets/{name}_key")
+    for name in ("learner", "discriminator", "launcher"):
+        env = services[name]["environment"]
+        assert env["TEAMHOI_REDIS_URL"] == "rediss://redis:6379/0?ssl_ca_certs=/run/secrets/ca_crt", name
+        assert env["TEAMHOI_TLS_CA"] == "/run/secrets/ca_crt"
+        assert "@" not in env["TEAMHOI_REDIS_URL"]
+    # the launcher's and the actors' dial addresses are names, not loopback: a token goes only over TLS
+    from services.common.auth import is_loopback
+
+    assert not is_loopback(services["launcher"]["environment"]["TEAMHOI_LEARNER_ADDRESS"])
 
 
 def test_cluster_box_gives_each_follower_replica_a_host_before_the_launcher():
