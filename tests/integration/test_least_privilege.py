@@ -208,6 +208,51 @@ def test_each_caller_role_calls_only_its_methods(acl_redis, creds):
         svc.stop()
 
 
+def test_discriminator_methods_per_caller_role(creds):
+    """The same interceptor on a real gRPC server of the Discriminator service (answering
+    bodies: the rights are what is under test): the actor's token calls Register and
+    SubmitWindows, not Status; the operator's and the launcher's only Status."""
+    from services.common.grpc_util import add_unary_service, bind, make_server
+
+    served = []
+
+    def body(reply):
+        def fn(request, context):
+            served.append(type(request).__name__)
+            return reply
+
+        return fn
+
+    server = make_server(16 << 20, 2, ServiceSettings(credentials=creds.only(tokens=GRPC_CALLERS)).caller_tokens())
+    add_unary_service(server, service_pb2.DESCRIPTOR, "Discriminator", {
+        "Register": body(service_pb2.RegisterReply()), "SubmitWindows": body(service_pb2.SubmitReply()),
+        "Status": body(service_pb2.ServiceStatus())})
+    host, port = bind(server, "127.0.0.1:0")
+    server.start()
+    ok, denied = grpc.StatusCode.OK, grpc.StatusCode.PERMISSION_DENIED
+    try:
+        results = {}
+        for role in GRPC_CALLERS:
+            with client_channel(f"{host}:{port}", None, creds.tokens[role]) as ch:
+                stub = service_pb2_grpc.DiscriminatorStub(ch)
+                out = {}
+                for name, call, req in (("Register", stub.Register, service_pb2.RegisterRequest()),
+                                        ("SubmitWindows", stub.SubmitWindows, trajectory_pb2.AmpWindowBatch()),
+                                        ("Status", stub.Status, service_pb2.StatusRequest())):
+                    try:
+                        call(req, timeout=20)
+                        out[name] = ok
+                    except grpc.RpcError as exc:
+                        out[name] = exc.code()
+                results[role] = out
+    finally:
+        server.stop(None)
+    assert results[Role.ACTOR] == {"Register": ok, "SubmitWindows": ok, "Status": denied}
+    for role in (Role.LAUNCHER, Role.OPERATOR):
+        assert results[role] == {"Register": denied, "SubmitWindows": denied, "Status": ok}, role
+    assert sorted(served) == ["AmpWindowBatch", "RegisterRequest", "StatusRequest", "StatusRequest"]
+
+
 def test_grpc_rights_name_every_method_of_the_proto_and_no_other():
     from services.common.proto import service_pb2 as pb
 
