@@ -37,7 +37,7 @@ from services.common.limits import InputLimits, id_problem
 from services.common.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
 from services.common.proto import service_pb2
 from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.common.weight_store import WeightPermissionDenied, WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -225,6 +225,8 @@ class ChunkService:
                     header = self.store.publish_bytes(version, blob, step=step, fmt=fmt, rewind=True)
                     self._last_blob = (version, step, blob, fmt)
                 break
+            except WeightPermissionDenied:  # this process's Redis user may not write: configuration, no retry
+                raise
             except Exception as exc:  # redis ConnectionError / TimeoutError / BusyLoading ...
                 self.metrics.publish_failures.inc()
                 if self._stop.is_set():

@@ -145,7 +145,12 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    svc.start()
+    from services.common.weight_store import WeightPermissionDenied
+
+    try:
+        svc.start()
+    except WeightPermissionDenied as exc:  # its Redis user's rights: a configuration error, one line
+        raise SystemExit(f"services.{kind}: {exc}") from None
     resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
     print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
           f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "

@@ -39,6 +39,11 @@ class WeightCorrupt(ValueError):
     pass
 
 
+class WeightPermissionDenied(PermissionError):
+    """Redis refused this process's user a write (its ACL rules, services/common/credentials.py):
+    a configuration error, never retried."""
+
+
 @dataclass(frozen=True)
 class WeightHeader:
     name: str
@@ -126,6 +131,12 @@ def decode_state_dict(blob: bytes, fmt: str) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 
 
+def _redis_errors():
+    import redis  # on demand, as everywhere in this module
+
+    return redis.exceptions
+
+
 class WeightStore:
     """Publish / fetch versioned weights of one weight set in Redis."""
 
@@ -158,6 +169,16 @@ class WeightStore:
         at once and readers would fetch the dead incarnation's weights."""
         if version < 0:
             raise ValueError(f"version must be >= 0, got {version}")
+        try:
+            return self._publish_bytes(version, blob, step, fmt, rewind)
+        except _redis_errors().NoPermissionError as exc:
+            user = self._r.connection_pool.connection_kwargs.get("username") or "default"
+            raise WeightPermissionDenied(
+                f"Redis user {user!r} may not publish {self._k('*')} ({exc}): run it as the {self.name} service's "
+                f"user, with the key prefix its ACL rules were drawn for ($TEAMHOI_KEY_PREFIX={self.prefix}; "
+                "deploy/make-certs.sh --prefix)") from None
+
+    def _publish_bytes(self, version: int, blob: bytes, step: int, fmt: str, rewind: bool) -> WeightHeader:
         newer = self._r.zrangebyscore(self._k("versions"), f"({int(version)}", "+inf") if rewind else []
         header = WeightHeader(
             name=self.name, version=int(version), step=int(step), sha256=hashlib.sha256(blob).hexdigest(),

@@ -141,7 +141,7 @@ def test_redis_passwords_never_on_the_command_line(acl_redis, creds):
     assert acl_redis.password not in repr(acl_redis) and "actor" in repr(acl_redis)
 
 
-def _learner(redis_url, settings: ServiceSettings):
+def _learner(redis_url, settings: ServiceSettings, prefix: str = PREFIX):
     from services.learner.server import LearnerService
     from teamhoi.config import TrainConfig
     from teamhoi.nn.actor_critic import NetworkConfig
@@ -154,7 +154,7 @@ def _learner(redis_url, settings: ServiceSettings):
     cfg = TrainConfig()
     cfg.envs.team_sizes = [1, 2]
     cfg.checkpoint_interval = 0
-    s = replace(settings, redis_url=redis_url, key_prefix=PREFIX)
+    s = replace(settings, redis_url=redis_url, key_prefix=prefix)
     return LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1).start()
 
 
@@ -251,6 +251,26 @@ def test_discriminator_methods_per_caller_role(creds):
     for role in (Role.LAUNCHER, Role.OPERATOR):
         assert results[role] == {"Register": denied, "SubmitWindows": denied, "Status": ok}, role
     assert sorted(served) == ["AmpWindowBatch", "RegisterRequest", "StatusRequest", "StatusRequest"]
+
+
+def test_a_service_whose_redis_user_may_not_publish_fails_at_once_naming_it(acl_redis, creds):
+    """A learner under another key prefix than its ACL rules (or with another role's user) is
+    a configuration error: its first publication raises at start, naming the user, the keys
+    and the setting, instead of retrying as it does while Redis is down."""
+    from services.common.weight_store import WeightPermissionDenied
+
+    launcher = ServiceSettings(redis_url=acl_redis.url, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
+    s = launcher.for_role(Role.LEARNER)
+    with pytest.raises(WeightPermissionDenied) as e:  # the learner service's start
+        _learner(s.redis_url, s, prefix="another-prefix")
+    errors = [(Role.LEARNER, "another-prefix", e)]
+    with pytest.raises(WeightPermissionDenied) as e:  # the discriminator's user writing the policy
+        WeightStore(launcher.for_role(Role.DISCRIMINATOR).redis_url, "policy", prefix=PREFIX).publish_bytes(0, b"x")
+    errors.append((Role.DISCRIMINATOR, PREFIX, e))
+    for role, prefix, e in errors:
+        assert str(e.value).startswith(f"Redis user {role.value!r} may not publish {prefix}:policy:* (")
+        assert f"$TEAMHOI_KEY_PREFIX={prefix}" in str(e.value)
+        assert creds.redis_passwords[role] not in str(e.value)
 
 
 def test_grpc_rights_name_every_method_of_the_proto_and_no_other():

@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import re
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -331,6 +332,8 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
         assert env["TEAMHOI_REDIS_USER"] == Role(name).value
         assert env["TEAMHOI_REDIS_PASSWORD_FILE"] == f"/run/secrets/redis_{name}_password"
     # the script makes every file the compose file mounts
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl missing (deploy/make-certs.sh needs it)")
     r = subprocess.run(["bash", "deploy/make-certs.sh", str(tmp_path / "s")], cwd=REPO, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
