@@ -174,8 +174,8 @@ class WeightStore:
         except _redis_errors().NoPermissionError as exc:
             user = self._r.connection_pool.connection_kwargs.get("username") or "default"
             raise WeightPermissionDenied(
-                f"Redis user {user!r} may not publish {self._k('*')} ({exc}): run it as the {self.name} service's "
-                f"user, with the key prefix its ACL rules were drawn for ($TEAMHOI_KEY_PREFIX={self.prefix}; "
+                f"Redis user {user!r} may not publish {self._k('*')} ({exc}): only the user of the service that "
+                f"publishes the {self.name} weights may, with the key prefix its ACL rules were drawn for ($TEAMHOI_KEY_PREFIX={self.prefix}; "
                 "deploy/make-certs.sh --prefix)") from None
 
     def _publish_bytes(self, version: int, blob: bytes, step: int, fmt: str, rewind: bool) -> WeightHeader:

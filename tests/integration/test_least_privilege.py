@@ -63,7 +63,9 @@ def _client(server: RedisServer, role: Role) -> redis_lib.Redis:
 
 
 def _denied(fn) -> str:
-    with pytest.raises(NOPERM) as e:
+    from services.common.weight_store import WeightPermissionDenied
+
+    with pytest.raises((NOPERM, WeightPermissionDenied)) as e:
         fn()
     return str(e.value)
 
