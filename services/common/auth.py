@@ -29,7 +29,6 @@ from typing import Mapping
 import grpc
 
 from services.common.credentials import GRPC_CALLERS, GRPC_RIGHTS, Role, secret_from_env
-from services.common.credentials import new_secret  # noqa: F401  (the one generator of secrets)
 
 HEADER = "authorization"
 EXEMPT_METHODS = frozenset({"/grpc.health.v1.Health/Check"})
