@@ -115,7 +115,7 @@ class ServiceSettings:
         password = self.credentials.redis_passwords.get(role)
         redis_url = redis_url_as(self.redis_url, role.value, password) if password and self.redis_url \
             else self.redis_url
-        if role is Role.ACTOR or role is Role.OPERATOR or role is Role.LAUNCHER:
+        if role in GRPC_CALLERS:  # a caller: its own token, no other secret
             token = self.credentials.tokens.get(role, self.auth_token)
             keep = RunCredentials()
         else:  # a service: calls nothing, checks every caller's token
