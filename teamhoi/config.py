@@ -189,6 +189,14 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if e.agents_per_group is None:
             raise ConfigError("envs.team_size_share: needs envs.agents_per_group (it scales agents per team "
                               "size); allowed: null, or set agents_per_group")
+    if e.total_envs is not None:
+        if e.agents_per_group is not None:
+            raise ConfigError(f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "
+                              "size the groups; allowed: one of them, the other null")
+        groups = len(e.team_sizes) * len(e.tables)  # every group needs one environment
+        if e.total_envs < groups:
+            raise ConfigError(f"envs.total_envs: {e.total_envs} is fewer than the {groups} (team size, table) groups; "
+                              f"allowed: at least {groups}, or null")
     if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
         raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
                           f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")
@@ -218,8 +226,7 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             if not p.exists():
                 raise ConfigError(f"amp.{key}: motion set {str(p)!r} does not exist")
     rows = cfg.ppo.minibatch_unit == "env_rows"
-    samples = cfg.ppo.horizon * len(e.tables) * sum((1 if rows else n) * envs_for_team_size(e, n)
-                                                    for n in e.team_sizes)
+    samples = cfg.ppo.horizon * sum((1 if rows else n) * envs for n, _, envs in e.group_envs())
     if cfg.ppo.minibatch_size > samples:
         # A preset run with fewer environments than the paper's (a CPU box): the whole batch
         # is then one minibatch per epoch. Said once, loudly, rather than refused, so that a
@@ -377,8 +384,11 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
 def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, minibatch: int) -> TrainConfig:
     stage1 = stage == "stage1"
     cfg = TrainConfig(preset=stage)
+    # The reference's batch (its README: --num_envs 1024; horizon 32): 1024 environments split
+    # as evenly as possible over the (team size, table) groups (`EnvGroupsConfig.group_envs`),
+    # so one iteration is 32768 rows, 2 minibatches of 16384 (4 of 8192 in fine-tune) per epoch.
     cfg.envs = EnvGroupsConfig(body="humanoid", stage=stage, team_sizes=team_sizes,
-                               tables=list(DEFAULT_TABLES), envs_per_group=64, episode_length=episode_length)
+                               tables=list(DEFAULT_TABLES), total_envs=REFERENCE_ENVS, episode_length=episode_length)
     cfg.ppo = PPOConfig(minibatch_size=minibatch)
     cfg.amp = AMPConfig(far_motions="far_table_stage1.yaml" if stage1 else "far_table.yaml",
                         near_motions="near_table_stage1.yaml" if stage1 else "near_table.yaml")
@@ -387,6 +397,10 @@ def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, mini
     cfg.network = NetworkConfig(teammate_padding="zero", max_team_size=max(team_sizes))
     cfg.output_dir = f"runs/{stage}"
     return cfg
+
+
+# Environments of the reference's training commands (sail-sg/TeamHOI README: --num_envs 1024).
+REFERENCE_ENVS = 1024
 
 
 def preset_stage1() -> TrainConfig:
@@ -401,16 +415,13 @@ def preset_stage2() -> TrainConfig:
 
 def preset_finetune() -> TrainConfig:
     """Spec 9 fine-tune: 2..8 agents, 600 steps, minibatch 8192 rows. Zero-pad teammates to 7."""
-    cfg = _humanoid_stage("finetune", [2, 3, 4, 5, 6, 7, 8], 600, 8192)
-    cfg.envs.envs_per_group = 32
-    return cfg
+    return _humanoid_stage("finetune", [2, 3, 4, 5, 6, 7, 8], 600, 8192)
 
 
 def _preset_coohoi(n: int) -> TrainConfig:
     """Spec 11 CooHOI*: one model per team size, self-attention only, no teammate tokens."""
     cfg = _humanoid_stage("finetune", [n], 600, 16384 if n <= 4 else 8192)
     cfg.preset = f"coohoi_star_{n}"
-    cfg.envs.envs_per_group = max(64, 512 // n)
     cfg.network.architecture = "coohoi_star"
     cfg.envs.task_variant = "coohoi_star"
     cfg.network.max_team_size = n

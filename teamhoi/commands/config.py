@@ -1,12 +1,14 @@
 """`teamhoi config show`: the resolved training configuration, every field, as it would run.
 
     teamhoi config show --preset stage1 [--config Y] [--set k=v ...] [--preset-scale smoke]
-                        [--init-from RUN_OR_CHECKPOINT] [--format yaml|json]
+                        [--init-from RUN_OR_CHECKPOINT] [--format yaml|json] [--schedule]
 
 The same resolution as `teamhoi train` (preset, then the YAML file, then --set, then the
 dedicated flags; `teamhoi.config.config_from_args`). With --init-from, the source run is
 named and every field the new run sets differently from it is listed (what starting from
-it changes); its weights are read (weights_only=True) but go nowhere.
+it changes); its weights are read (weights_only=True) but go nowhere. With --schedule, one
+line instead: the batch of one iteration as the learner would split it (environments, rows,
+agent steps, minibatches per epoch, discriminator steps; teamhoi.rl.iteration_schedule).
 """
 
 from __future__ import annotations
@@ -26,6 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     show.add_argument("--init-from", default=None, metavar="RUN_OR_CHECKPOINT",
                       help="also list what starting from this run changes")
     show.add_argument("--format", choices=("yaml", "json"), default="yaml")
+    show.add_argument("--schedule", action="store_true",
+                      help="print only the batch of one iteration (a dry run of the learner's minibatch split)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,6 +37,11 @@ def run(args: argparse.Namespace) -> int:
     from teamhoi.train.curriculum import scaled_config
 
     cfg = scaled_config(args.preset, args.preset_scale, args.config, args_overrides(args))
+    if args.schedule:
+        from teamhoi.rl.iteration_schedule import iteration_schedule
+
+        print(iteration_schedule(cfg).line())
+        return 0
     out: dict = cfg.to_dict()
     if args.init_from:
         from teamhoi.train.init_from import config_changes, load_init_source

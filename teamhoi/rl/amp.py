@@ -63,7 +63,7 @@ from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.nn.reducer import Reducer, is_group
 from teamhoi.rl.amp_group import update_group
-from teamhoi.rl.ppo import autocast_context, clip_gradients, resolve_device, row_agent_indices
+from teamhoi.rl.ppo import autocast_context, clip_gradients, ppo_gradient_steps, resolve_device, row_agent_indices
 
 log = logging.getLogger(__name__)
 
@@ -358,8 +358,7 @@ class DiscriminatorLearner:
     def ppo_steps(self, num_rows: int, num_samples: int) -> int:
         """Gradient steps of the PPO update of a batch of this size (PPOLearner.update_batch)."""
         cfg = self.cfg
-        units = num_rows if cfg.ppo_minibatch_unit == "env_rows" else num_samples
-        return cfg.ppo_epochs * max(1, math.ceil(units / cfg.ppo_minibatch_size))
+        return ppo_gradient_steps(cfg.ppo_epochs, num_rows, num_samples, cfg.ppo_minibatch_size, cfg.ppo_minibatch_unit)
 
     def _train_per_ppo_minibatch(self, x: torch.Tensor, far: torch.Tensor,
                                  row_sizes: np.ndarray | None) -> tuple[dict[str, float], dict[str, float]]:

@@ -38,7 +38,7 @@ from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, PolicyInput, con
 from teamhoi.nn.reducer import Reducer, gather_cat, group_moments, is_group, moments, sum_gradients
 from teamhoi.rl.advantages import ADV_EPS, compute_gae, group_mean_std, normalize_advantages
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.rl.ppo_config import ADVANTAGE_NORMS, AUTOCASTS, DEVICES, PPOConfig
+from teamhoi.rl.ppo_config import ADVANTAGE_NORMS, AUTOCASTS, DEVICES, MINIBATCH_UNITS, PPOConfig
 from teamhoi.rl.schedule import Schedule
 
 log = logging.getLogger(__name__)
@@ -300,6 +300,24 @@ def _normalize_advantages_group(reducer: Reducer, adv: torch.Tensor, team_sizes:
     return ((adv.to(torch.float64) - mean[lab]) / (std[lab] + ADV_EPS)).to(adv.dtype)
 
 
+def minibatches_per_epoch(num_rows: int, num_samples: int, minibatch_size: int, unit: str) -> int:
+    """Minibatches of one PPO epoch over a batch of `num_rows` environment rows holding
+    `num_samples` agent samples (spec 8): ceil(units / minibatch_size), at least 1, where the
+    units are rows ('env_rows', the reference: 32768 rows / 16384 = 2) or agent samples. The
+    learner (`PPOLearner.update_batch`, one replica or a group), the discriminator's
+    per-PPO-minibatch schedule and the dry run of `teamhoi.rl.iteration_schedule` all count
+    with this function."""
+    if unit not in MINIBATCH_UNITS:
+        raise ValueError(f"minibatch unit must be one of {list(MINIBATCH_UNITS)}, got {unit!r}")
+    units = num_rows if unit == "env_rows" else num_samples
+    return max(1, math.ceil(units / minibatch_size))
+
+
+def ppo_gradient_steps(epochs: int, num_rows: int, num_samples: int, minibatch_size: int, unit: str) -> int:
+    """Gradient steps of one PPO update: epochs x `minibatches_per_epoch`."""
+    return int(epochs) * minibatches_per_epoch(num_rows, num_samples, minibatch_size, unit)
+
+
 def row_minibatches(row_starts: torch.Tensor, row_sizes: torch.Tensor, num_mb: int,
                     generator: torch.Generator) -> list[torch.Tensor]:
     """Shuffle the environment rows and split them into `num_mb` minibatches; each is
@@ -453,7 +471,7 @@ class PPOLearner:
         prox_log_probs, weights, stale_fraction = self._proximal(batch, obs)
 
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
-        num_mb = max(1, math.ceil((batch.num_rows if by_rows else N) / cfg.minibatch_size))
+        num_mb = minibatches_per_epoch(batch.num_rows, N, cfg.minibatch_size, cfg.minibatch_unit)
         clip = self.clip
         # Accumulated on the device: no host synchronisation per minibatch.
         sums = {k: torch.zeros((), device=self.device) for k in ("policy", "value", "bounds", "total", "kl", "clipfrac", "grad")}
@@ -531,7 +549,7 @@ class PPOLearner:
         prox_log_probs, weights, stale_local = self._proximal(batch, obs)
 
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
-        num_mb = max(1, math.ceil((int(all_row_sizes.shape[0]) if by_rows else N) / cfg.minibatch_size))
+        num_mb = minibatches_per_epoch(int(all_row_sizes.shape[0]), N, cfg.minibatch_size, cfg.minibatch_unit)
         all_row_starts = torch.cumsum(all_row_sizes, 0) - all_row_sizes
         clip = self.clip
         keys = ("policy", "value", "bounds", "total", "kl", "clipfrac")

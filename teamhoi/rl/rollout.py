@@ -64,11 +64,12 @@ class GroupSpec:
 
 def group_specs(cfg: TrainConfig, team_sizes: list[int] | None = None,
                 num_envs: int | None = None) -> list[GroupSpec]:
-    """The (team size, table) groups of a config, team size major."""
-    from teamhoi.config import envs_for_team_size
-
+    """The (team size, table) groups of a config, team size major: the config's layout
+    (`EnvGroupsConfig.group_envs`) for its own groups, `num_envs` each when given."""
     sizes = cfg.envs.team_sizes if team_sizes is None else team_sizes
-    return [GroupSpec(n, t, envs_for_team_size(cfg.envs, n) if num_envs is None else num_envs)
+    layout = {(n, t): e for n, t, e in cfg.envs.group_envs()}
+    return [GroupSpec(n, t, num_envs if num_envs is not None
+                      else layout.get((n, t), cfg.envs.envs_for_team_size(n)))
             for n in sizes for t in cfg.envs.tables]
 
 

@@ -38,7 +38,6 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from teamhoi.constants import GOAL_MULTIPLIER
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
 from teamhoi.sim.bodies import body_class, build_scene_spec
 from teamhoi.sim.body import AgentBody
@@ -204,7 +203,6 @@ class CarryEnv:
         self.team_size = n = int(cfg.team_size)
         self.table: TableSpec = _scaled_table(load_table(cfg.table), float(cfg.table_mass_scale))
         self.episode_length = cfg.resolved_episode_length
-        self.goal_multiplier = GOAL_MULTIPLIER[cfg.stage]
         self.weights = RewardWeights.for_stage(cfg.stage)
         body_cls = body_class(cfg.body)
         self.physics = body_cls.physics
@@ -291,7 +289,11 @@ class CarryEnv:
         roll = self.designated_idx if self.coohoi else None
         t = obs_mod.task_obs(table.pos, rim, kin.root_pos, kin.root_quat, kin.hand_pos, self.target, self.putdown,
                              roll_start=roll)  # fmt: skip
-        goal = t.goal * np.float32(self.goal_multiplier)
+        # The goal OBSERVATION is the real goal in every stage; the stage's multiplier (spec 4.3 / 9)
+        # scales only the goal TOKEN inside the network (teamhoi.nn.tokenizers), as the reference
+        # does. Zeroing it here too would teach the goal normaliser mean 0 and variance ~0 in
+        # stage 1, which `--init-from` carries into stage 2, where real goals then saturate at +-5.
+        goal = t.goal
         if kin.proprio is None:  # a body with a skeleton: spec 4.1 proprioception from it
             kin.proprio = obs_mod.proprio(kin.body)
         return AgentObs(

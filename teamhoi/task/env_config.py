@@ -89,6 +89,12 @@ class EnvConfig(EnvSettings):
                               "(assets/tables/*.yaml): " + ", ".join(tables))
 
 
+def _even_split(total: int, parts: int) -> list[int]:
+    """`total` as `parts` integers differing by at most 1, the larger first."""
+    base, extra = divmod(total, parts)
+    return [base + (1 if i < extra else 0) for i in range(parts)]
+
+
 @dataclass(kw_only=True)
 class EnvGroupsConfig(EnvSettings):
     """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
@@ -106,6 +112,11 @@ class EnvGroupsConfig(EnvSettings):
                                            "ceil(agents_per_group / n) environments (about the same number of "
                                            "agent samples per team size) instead of envs_per_group; null = "
                                            "envs_per_group environments in every group")
+    total_envs: int | None = _f(None, min=1, max=1 << 20,
+                                help="environments of one iteration in all, split as evenly as possible over the team "
+                                     "sizes, then each size's over the tables (`group_envs`; where they do not "
+                                     "divide, the first sizes / tables get one more); the reference trains 1024 "
+                                     "(its README's --num_envs); null = envs_per_group (or agents_per_group) per group")
     team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
                                              help="with agents_per_group: one factor per entry of team_sizes "
                                                   "(same order) scaling that team size's agents, e.g. [2, 1, 1] "
@@ -123,8 +134,25 @@ class EnvGroupsConfig(EnvSettings):
     eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=MAX_TEAM_SIZE,
                                     help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
 
+    def group_envs(self) -> list[tuple[int, str, int]]:
+        """(team size, table, environments) of every group, team size major: the one place
+        the environments of a run are laid out (the sampler's groups, the schedule of
+        `teamhoi config show --schedule`, the services' size limits)."""
+        if self.total_envs is None:
+            return [(n, t, self._envs_per_size(n)) for n in self.team_sizes for t in self.tables]
+        out = []
+        for n, per_size in zip(self.team_sizes, _even_split(int(self.total_envs), len(self.team_sizes))):
+            out += [(n, t, e) for t, e in zip(self.tables, _even_split(per_size, len(self.tables)))]
+        return out
+
     def envs_for_team_size(self, team_size: int) -> int:
-        """Environments of a group of this team size (see `agents_per_group`)."""
+        """The most environments of any group of this team size (`group_envs`; a size that
+        is not trained: `envs_per_group` / `agents_per_group`'s)."""
+        counts = [e for n, _, e in self.group_envs() if n == team_size]
+        return max(counts) if counts else self._envs_per_size(team_size)
+
+    def _envs_per_size(self, team_size: int) -> int:
+        """Environments of a group of this team size without `total_envs` (see `agents_per_group`)."""
         if self.agents_per_group is None:
             return self.envs_per_group
         agents = self.agents_per_group

@@ -30,7 +30,7 @@ CURRICULA: dict[str, tuple[str, ...]] = {"paper": ("stage1", "stage2", "finetune
 # episode length, rewards, motion sets, recipe options stay the stage's).
 SCALE_FIELDS: dict[str, tuple[str, ...]] = {
     "train": ("iterations", "checkpoint_interval", "torch_threads"),
-    "envs": ("tables", "envs_per_group", "agents_per_group"),
+    "envs": ("tables", "envs_per_group", "agents_per_group", "total_envs"),
     "ppo": ("horizon", "epochs", "minibatch_size"),
     "amp": ("hidden_sizes", "minibatch_size", "epochs", "replay_size", "replay_keep_prob", "demo_buffer_size",
             "demo_refresh", "full_min_samples"),
