@@ -95,8 +95,12 @@ class TrainConfig:
     init_from: str | None = _f(
         None,
         help="start from another run's learners (a run folder or checkpoint: actor-critic, normalisers, Adam, "
-             "both discriminators and their buffers; fresh environments, counters at 0; spec 9's stage "
-             "chaining, teamhoi.train.init_from); null = fresh weights")
+             "both discriminators; their buffers with init_from_buffers; fresh environments, counters at 0; "
+             "spec 9's stage chaining, teamhoi.train.init_from); null = fresh weights")
+    init_from_buffers: bool = _f(
+        False,
+        help="with init_from: also take the source's AMP agent replay and (same motion sets) demo buffers; "
+             "false = the reference's stage change: an empty replay and fresh demo draws")
     envs: EnvGroupsConfig = field(default_factory=EnvGroupsConfig, metadata={"help": "environment groups"})
     ppo: PPOConfig = field(default_factory=PPOConfig, metadata={"help": "PPO"})
     amp: AMPConfig = field(default_factory=AMPConfig, metadata={"help": "AMP discriminators"})
@@ -505,7 +509,8 @@ def preset_mover_formation() -> TrainConfig:
                         critic_coef=2.0, max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
                         style_reward_weight=0.0, bootstrap_truncated=True,
                         team_noise_correlation=0.8, team_noise_frame="table", team_noise_team_sizes=[2],
-                        minibatch_unit="agent_samples", value_norm_update="returns", value_norm_clip=None)
+                        minibatch_unit="agent_samples", value_norm_update="returns", value_norm_clip=None,
+                        obs_norm_update="per_update")
     cfg.amp = AMPConfig(enabled=False)
     cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
                                 head_hidden=[128, 128], log_std=-1.0, max_team_size=8,

@@ -35,7 +35,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true", help="resume from the latest checkpoint in --output")
     parser.add_argument("--init-from", default=None, metavar="RUN_OR_CHECKPOINT",
                         help="start this run from another run's learners (weights, optimiser, normalisers, "
-                             "discriminators and their buffers; fresh environments; iteration 0)")
+                             "discriminators; an empty AMP replay unless --set train.init_from_buffers=true; fresh "
+                             "environments; iteration 0)")
     parser.add_argument("--curriculum", default=None, choices=("paper",),
                         help="run the curriculum's stages in turn (paper: stage1 -> stage2 -> finetune, spec 9), "
                              "each in <output>/<stage> (default output runs/curriculum), each started from the "

@@ -139,15 +139,28 @@ class TransformerNet(nn.Module):
     """Tokenisers + backbone + head on the action token (spec 7). out_dim = A (actor mean)
     or 1 (critic)."""
 
-    def __init__(self, cfg: NetworkConfig, out_dim: int):
+    def __init__(self, cfg: NetworkConfig, out_dim: int, critic: bool = False):
+        """`critic`: the critic's network; with `init` 'reference' its action token starts at
+        zero (the reference initialises the actor's weight token twice and the critic's never,
+        teamhoi_transformer.py `_build_Transformer_critic`)."""
         super().__init__()
         cfg.require_dims()
+        reference = cfg.init == "reference"
         self.tokenizers = Tokenizers(
             cfg.proprio_dim, OBJECT_DIM, GOAL_DIM, TEAMMATE_DIM, cfg.token_dim, cfg.tokenizer_hidden,
-            use_teammates=cfg.uses_teammates, final_relu=cfg.tokenizer_final_relu, zero_biases=cfg.init == "reference",
+            use_teammates=cfg.uses_teammates, final_relu=cfg.tokenizer_final_relu, zero_biases=reference,
         )
-        self.backbone = TeamBackbone(cfg.layer_kinds, cfg.token_dim, cfg.heads, cfg.ffn_dim, cfg.teammate_padding)
+        self.backbone = TeamBackbone(cfg.layer_kinds, cfg.token_dim, cfg.heads, cfg.ffn_dim, cfg.teammate_padding,
+                                     torch_mha_init=reference)
         self.head = mlp(cfg.token_dim, cfg.head_hidden, out_dim)
+        if reference:
+            # The reference's Composer: "default" weight init (torch's), every bias 0.
+            for m in self.head.modules():
+                if isinstance(m, nn.Linear):
+                    nn.init.zeros_(m.bias)
+            if critic:
+                with torch.no_grad():
+                    self.tokenizers.action_token.zero_()
         self.mask_padding = cfg.teammate_padding == "mask"
 
     def forward(self, proprio, object, goal, teammates, teammate_mask, goal_multiplier: float) -> torch.Tensor:
@@ -189,7 +202,7 @@ class ActorCritic(nn.Module):
         self.goal_multiplier = float(cfg.goal_multiplier)
         self.obs_normalizer = ObservationNormalizer(cfg.proprio_dim, parts=cfg.obs_norm_parts, clip=cfg.obs_norm_clip)
         self.actor = TransformerNet(cfg, cfg.action_dim)
-        self.critic = TransformerNet(cfg, 1)
+        self.critic = TransformerNet(cfg, 1, critic=True)
         # clip None: values are not clamped when (de)normalised.
         self.value_normalizer = RunningMeanStd((), clip=cfg.value_norm_clip) if cfg.value_norm else None
         self.mirror = ObservationMirror(MIRROR_BODY, cfg.proprio_dim, cfg.action_dim) if cfg.mirror_symmetry else None

@@ -42,7 +42,7 @@ class MultiHeadAttention(nn.Module):
     one bias gradient, the same values up to float rounding. The attention itself is
     `torch.nn.functional.scaled_dot_product_attention` (a fused kernel)."""
 
-    def __init__(self, dim: int, heads: int):
+    def __init__(self, dim: int, heads: int, torch_mha_init: bool = False):
         super().__init__()
         if dim % heads != 0:
             raise ValueError(f"MultiHeadAttention: dim {dim} must be divisible by heads {heads}")
@@ -51,6 +51,21 @@ class MultiHeadAttention(nn.Module):
         self.k = nn.Linear(dim, dim)
         self.v = nn.Linear(dim, dim)
         self.out = nn.Linear(dim, dim)
+        if torch_mha_init:
+            self.reset_like_multihead_attention()
+
+    @torch.no_grad()
+    def reset_like_multihead_attention(self) -> None:
+        """The initial values `torch.nn.MultiheadAttention` gives its projections (the
+        reference's attention layers, spec 7): Xavier-uniform over the stacked (3 dim, dim)
+        q / k / v weight (bound sqrt(6 / (4 dim))), q / k / v biases 0, the output
+        projection's weight torch's Linear default and its bias 0."""
+        stacked = torch.empty(3 * self.dim, self.dim)
+        nn.init.xavier_uniform_(stacked)
+        for i, lin in enumerate((self.q, self.k, self.v)):
+            lin.weight.copy_(stacked[i * self.dim:(i + 1) * self.dim])
+            nn.init.zeros_(lin.bias)
+        nn.init.zeros_(self.out.bias)
 
     def _split(self, x: torch.Tensor) -> torch.Tensor:  # (B, L, D) -> (B, H, L, D/H)
         B, L, _ = x.shape
@@ -79,9 +94,9 @@ class MultiHeadAttention(nn.Module):
 class AttentionBlock(nn.Module):
     """One post-norm transformer layer: attention sub-block then feed-forward sub-block."""
 
-    def __init__(self, dim: int, heads: int, ffn_dim: int):
+    def __init__(self, dim: int, heads: int, ffn_dim: int, torch_mha_init: bool = False):
         super().__init__()
-        self.attn = MultiHeadAttention(dim, heads)
+        self.attn = MultiHeadAttention(dim, heads, torch_mha_init)
         self.norm1 = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(inplace=True), nn.Linear(ffn_dim, dim))
         self.norm2 = nn.LayerNorm(dim)
@@ -106,7 +121,10 @@ class TeamBackbone(nn.Module):
         heads: int = 2,
         ffn_dim: int = 512,
         teammate_padding: str = "zero",
+        torch_mha_init: bool = False,
     ):
+        """`torch_mha_init`: projections initialised as torch.nn.MultiheadAttention's (the
+        reference, `MultiHeadAttention.reset_like_multihead_attention`); False: nn.Linear's."""
         super().__init__()
         bad = [l for l in layers if l not in ("S", "C")]
         if bad:
@@ -115,7 +133,7 @@ class TeamBackbone(nn.Module):
             raise ValueError(f"teammate_padding must be one of {list(TEAMMATE_PADDINGS)}, got {teammate_padding!r}")
         self.kinds = tuple(layers)
         self.teammate_padding = teammate_padding
-        self.blocks = nn.ModuleList(AttentionBlock(dim, heads, ffn_dim) for _ in layers)
+        self.blocks = nn.ModuleList(AttentionBlock(dim, heads, ffn_dim, torch_mha_init) for _ in layers)
 
     @property
     def uses_teammates(self) -> bool:

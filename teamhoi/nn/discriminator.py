@@ -36,7 +36,12 @@ class Discriminator(nn.Module):
         self.trunk = mlp(self.input_dim, tuple(hidden)[:-1], tuple(hidden)[-1], final_activation=True)
         self.logit = nn.Linear(tuple(hidden)[-1], 1)
         if logit_init_scale is not None:
-            # Spec 7 / the reference (DISC_LOGIT_INIT_SCALE 1.0): logit weights U(-s, s), bias 0.
+            # The reference's discriminator init (teamhoi_transformer.py _build_disc): trunk
+            # weights torch's default ("default" initializer) with biases 0, logit weights
+            # U(-s, s) (DISC_LOGIT_INIT_SCALE 1.0), logit bias 0.
+            for m in self.trunk.modules():
+                if isinstance(m, nn.Linear):
+                    nn.init.zeros_(m.bias)
             nn.init.uniform_(self.logit.weight, -float(logit_init_scale), float(logit_init_scale))
             nn.init.zeros_(self.logit.bias)
 

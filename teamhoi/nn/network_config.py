@@ -73,8 +73,10 @@ class NetworkConfig:
                                     help="a ReLU after each tokeniser's last (token_dim) layer too (spec 7 / rl_games, "
                                          "which builds an activation after every layer); false = that layer linear")
     init: str = _f("reference", choices=INITS,
-                   help="'reference' (spec 7): the tokenisers' and heads' biases start at 0 (weights torch's "
-                        "default); 'torch': torch's default init everywhere")
+                   help="'reference' (spec 7, teamhoi_transformer.py / composer.py): the tokenisers' and heads' "
+                        "biases start at 0 (weights torch's default), the attention projections as "
+                        "torch.nn.MultiheadAttention's (Xavier-uniform q/k/v, zero biases) and the critic's action "
+                        "token at 0; 'torch': torch's default init everywhere")
     obs_norm_clip: float = _f(5.0, min=0.0, max=1e6, help="clip of normalised observations (rl_games: 5)")
     mirror_symmetry: bool = _f(False,
                                help="make the actor mirror-equivariant and the critic mirror-invariant by "

@@ -41,7 +41,9 @@ class RunningMeanStd(nn.Module):
     """Running mean and variance of vectors of shape `shape`, over every leading dimension.
 
     normalize(x) = clamp((x - mean) / sqrt(var + epsilon), -clip, clip)   (clip None: no clamp)
-    denormalize(y) = y * sqrt(var + epsilon) + mean
+    denormalize(y) = clamp(y, -clip, clip) * sqrt(var + epsilon) + mean
+    (rl_games' RunningMeanStd clamps the normalised input of its un-normalisation too, so a
+    critic output beyond +-clip maps to the edge of the range the targets were clamped to.)
 
     Before the first `update` the statistics are mean 0, variance 1 (identity map up to eps).
     """
@@ -109,6 +111,8 @@ class RunningMeanStd(nn.Module):
         return y
 
     def denormalize(self, y: torch.Tensor) -> torch.Tensor:
+        if self.clip is not None:
+            y = y.clamp(-self.clip, self.clip)
         return y * self.std().to(y.dtype) + self.mean.to(y.dtype)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - alias

@@ -70,6 +70,17 @@ log = logging.getLogger(__name__)
 DemoSampler = Callable[[int, np.random.Generator], np.ndarray]  # (count, rng) -> (count, 625)
 
 
+# The learner's window buffers, as named in its state_dict.
+BUFFERS = ("replay", "demo_buf_full", "demo_buf_masked")
+
+
+def replay_capacity(cfg: AMPConfig) -> int:
+    """Windows the agent replay holds: `replay_size` environment rows (the reference's 200k
+    rows of its team slots) of `replay_agents_per_row` agents each (the run's mean team size
+    per row, `AMPConfig.from_config`)."""
+    return max(1, int(round(cfg.replay_size * cfg.replay_agents_per_row)))
+
+
 # Adam epsilon of both discriminators (rl_games: 1e-8, as the PPO learner's default).
 DISC_ADAM_EPS = 1e-8
 
@@ -79,18 +90,21 @@ DISC_ADAM_EPS = 1e-8
 
 
 class WindowBuffer:
-    """Circular buffer of (capacity, dim) float32 windows on one device.
+    """Circular buffer of (capacity, dim) float32 windows on one device, each with a flag
+    (the agent replay: far from the table; demo buffers: unused).
 
-    keep_prob < 1 gives the AMP replay rule (spec 6 / the reference): until `capacity`
-    windows have been stored everything is kept; after that each offered window is kept
-    with probability keep_prob (so the buffer keeps a long memory of old policies). A batch
-    larger than the capacity is subsampled to `capacity` windows first.
+    keep_prob < 1 gives the AMP replay rule (spec 6 / the reference's `_store_replay_amp_obs`):
+    until `capacity` windows have been stored everything is kept; after that each offered
+    environment ROW (all its agents' windows together; `row_sizes`, or one window per row)
+    is kept with probability keep_prob, so the buffer keeps a long memory of old policies. A
+    batch larger than the capacity is subsampled to `capacity` windows first.
     """
 
     def __init__(self, capacity: int, dim: int = AMP_INPUT_DIM, keep_prob: float = 1.0, device: torch.device | str = "cpu"):
         self.capacity, self.dim, self.keep_prob = int(capacity), int(dim), float(keep_prob)
         self.device = torch.device(device)
         self.data: torch.Tensor | None = None  # allocated on first store
+        self.flags: torch.Tensor | None = None  # (capacity,) bool, with data
         self.size = 0
         self.head = 0  # next write position
         self.total_stored = 0  # windows ever written
@@ -98,25 +112,42 @@ class WindowBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def store(self, x: torch.Tensor, generator: torch.Generator) -> int:
-        """Offer windows x (N, dim); returns how many were written."""
+    def store(self, x: torch.Tensor, generator: torch.Generator, row_sizes: torch.Tensor | np.ndarray | None = None,
+              flags: torch.Tensor | None = None) -> int:
+        """Offer windows x (N, dim), rows of `row_sizes` agents (contiguous; None: one window
+        per row) with per-window `flags` (N,) bool (None: False); returns how many were written."""
         x = x.detach().to(self.device, torch.float32).reshape(-1, self.dim)
+        f = (torch.zeros(x.shape[0], dtype=torch.bool, device=self.device) if flags is None
+             else flags.detach().to(self.device, torch.bool).reshape(-1))
         if self.keep_prob < 1.0 and self.total_stored >= self.capacity and x.shape[0] > 0:
-            keep = torch.rand(x.shape[0], generator=generator) < self.keep_prob
-            x = x[keep.to(self.device)]
+            if row_sizes is None:
+                keep = torch.rand(x.shape[0], generator=generator) < self.keep_prob
+            else:
+                sizes = torch.as_tensor(row_sizes, dtype=torch.int64)
+                keep_row = torch.rand(int(sizes.shape[0]), generator=generator) < self.keep_prob
+                keep = torch.repeat_interleave(keep_row, sizes)
+            keep = keep.to(self.device)
+            x, f = x[keep], f[keep]
         if x.shape[0] > self.capacity:
-            x = x[torch.randperm(x.shape[0], generator=generator)[: self.capacity].to(self.device)]
+            pick = torch.randperm(x.shape[0], generator=generator)[: self.capacity].to(self.device)
+            x, f = x[pick], f[pick]
         n = int(x.shape[0])
         if n == 0:
             return 0
         if self.data is None:
             self.data = torch.empty(self.capacity, self.dim, dtype=torch.float32, device=self.device)
+            self.flags = torch.zeros(self.capacity, dtype=torch.bool, device=self.device)
         idx = (self.head + torch.arange(n, device=self.device)) % self.capacity
         self.data[idx] = x
+        self.flags[idx] = f
         self.head = (self.head + n) % self.capacity
         self.size = min(self.capacity, self.size + n)
         self.total_stored += n
         return n
+
+    def flagged(self) -> int:
+        """Windows held whose flag is set (the replay: far from the table)."""
+        return 0 if self.flags is None else int(self.flags[: self.size].sum())
 
     def sample(self, count: int, generator: torch.Generator) -> torch.Tensor:
         """`count` windows drawn uniformly with replacement."""
@@ -134,36 +165,49 @@ class WindowBuffer:
         """The windows at rows `idx` (from `sample_indices`)."""
         return self.data[idx.to(self.device)]
 
+    def take_flags(self, idx: torch.Tensor) -> torch.Tensor:
+        """The flags of the windows at rows `idx`."""
+        return self.flags[idx.to(self.device)]
+
     def state_dict(self) -> dict[str, Any]:
         data = None if self.data is None else self.data[: self.size].cpu().clone()
-        return {"data": data, "size": self.size, "head": self.head, "total_stored": self.total_stored,
+        flags = None if self.flags is None else self.flags[: self.size].cpu().clone()
+        return {"data": data, "flags": flags, "size": self.size, "head": self.head, "total_stored": self.total_stored,
                 "capacity": self.capacity}
 
     def adopt(self, sd: dict[str, Any]) -> None:
         """Take another buffer's windows (`state_dict()` of any capacity): the newest
-        min(capacity, its size) of them, oldest first (`--init-from`: stages may size them
-        differently)."""
-        self.data, self.size, self.head, self.total_stored = None, 0, 0, 0
+        min(capacity, its size) of them, oldest first (`--init-from` with
+        `train.init_from_buffers`: stages may size them differently)."""
+        self.data, self.flags, self.size, self.head, self.total_stored = None, None, 0, 0, 0
         if sd["data"] is None or int(sd["size"]) == 0:
             return
         data = sd["data"]
+        flags = sd.get("flags")
+        flags = torch.zeros(data.shape[0], dtype=torch.bool) if flags is None else flags
         if int(sd["size"]) == int(sd["capacity"]):  # full: oldest at head
             h = int(sd["head"])
-            data = torch.cat([data[h:], data[:h]])
+            data, flags = torch.cat([data[h:], data[:h]]), torch.cat([flags[h:], flags[:h]])
         data = data[-self.capacity:].to(self.device, torch.float32)
+        flags = flags[-self.capacity:].to(self.device, torch.bool)
         self.data = torch.empty(self.capacity, self.dim, dtype=torch.float32, device=self.device)
+        self.flags = torch.zeros(self.capacity, dtype=torch.bool, device=self.device)
         n = int(data.shape[0])
         self.data[:n] = data
+        self.flags[:n] = flags
         self.size, self.head, self.total_stored = n, n % self.capacity, n
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
         if int(sd["capacity"]) != self.capacity:
             raise ValueError(f"WindowBuffer.load_state_dict: capacity {sd['capacity']} != configured {self.capacity}")
         self.size, self.head, self.total_stored = int(sd["size"]), int(sd["head"]), int(sd["total_stored"])
-        self.data = None
+        self.data, self.flags = None, None
         if sd["data"] is not None:
             self.data = torch.empty(self.capacity, self.dim, dtype=torch.float32, device=self.device)
             self.data[: self.size] = sd["data"].to(self.device)
+            self.flags = torch.zeros(self.capacity, dtype=torch.bool, device=self.device)
+            if sd.get("flags") is not None:
+                self.flags[: self.size] = sd["flags"].to(self.device)
 
 
 # ---------------------------------------------------------------------------------------
@@ -270,8 +314,10 @@ class DiscriminatorLearner:
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(cfg.seed))
         self.rng = np.random.default_rng(int(cfg.seed))  # demo sampling
-        self.replay_full = WindowBuffer(cfg.replay_size, AMP_INPUT_DIM, cfg.replay_keep_prob, self.device)
-        self.replay_masked = WindowBuffer(cfg.replay_size, AMP_INPUT_DIM, cfg.replay_keep_prob, self.device)
+        # ONE agent replay for both discriminators, as the reference's (its amp_replay_buffer):
+        # replay_size environment rows of the run's mean team size, kept row by row; each
+        # window flagged far / near, D_full draws the far ones of the step's replay sample.
+        self.replay = WindowBuffer(replay_capacity(cfg), AMP_INPUT_DIM, cfg.replay_keep_prob, self.device)
         self.demo_buf_full = WindowBuffer(cfg.demo_buffer_size, AMP_INPUT_DIM, 1.0, self.device)
         self.demo_buf_masked = WindowBuffer(cfg.demo_buffer_size, AMP_INPUT_DIM, 1.0, self.device)
         self._refill_demos(cfg.demo_buffer_size)
@@ -321,18 +367,16 @@ class DiscriminatorLearner:
         self._refill_demos(cfg.demo_refresh)
         x_full = x[far]
         x_masked = masked_input(x)
-        self._update_normalizer(self.model.full, x_full, self.demo_buf_full)
-        self._update_normalizer(self.model.masked, x_masked, self.demo_buf_masked)
-        if cfg.schedule == "per_ppo_minibatch":
+        if cfg.schedule == "per_ppo_minibatch":  # the normalisers are updated in every step
             res_full, res_masked = self._train_per_ppo_minibatch(x, far, row_sizes)
         else:
-            res_full = self._train_one(self.model.full, self.opt_full, x_full, self.replay_full, self.demo_buf_full,
-                                       masked=False)
-            res_masked = self._train_one(
-                self.model.masked, self.opt_masked, x_masked, self.replay_masked, self.demo_buf_masked, masked=True
-            )
-        self.replay_full.store(x_full, self.generator)
-        self.replay_masked.store(x, self.generator)  # raw windows; masked when sampled
+            self._update_normalizer(self.model.full, x_full, self.demo_buf_full)
+            self._update_normalizer(self.model.masked, x_masked, self.demo_buf_masked)
+            res_full = self._train_one(self.model.full, self.opt_full, x_full, self.demo_buf_full, masked=False)
+            res_masked = self._train_one(self.model.masked, self.opt_masked, x_masked, self.demo_buf_masked,
+                                         masked=True)
+        # raw windows (masked when drawn for D_masked), far flags for D_full, kept row by row
+        self.replay.store(x, self.generator, row_sizes=row_sizes, flags=far)
         self.discriminator_version += 1
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -343,8 +387,8 @@ class DiscriminatorLearner:
             **{f"{k}_masked": v for k, v in res_masked.items()},
             samples_full=int(x_full.shape[0]),
             samples_masked=int(x.shape[0]),
-            replay_size_full=len(self.replay_full),
-            replay_size_masked=len(self.replay_masked),
+            replay_size_full=self.replay.flagged(),
+            replay_size_masked=len(self.replay),
             update_seconds=dt,
             samples_per_s=x.shape[0] / dt,
         )
@@ -363,7 +407,17 @@ class DiscriminatorLearner:
     def _train_per_ppo_minibatch(self, x: torch.Tensor, far: torch.Tensor,
                                  row_sizes: np.ndarray | None) -> tuple[dict[str, float], dict[str, float]]:
         """The reference's schedule (module docstring, step 3): one step of each
-        discriminator per PPO minibatch, D_full only where enough of the step is far."""
+        discriminator per PPO minibatch, D_full only where enough of the step is far.
+
+        Each step draws `ppo_rows_factor` x minibatch_size random environment rows of the
+        iteration (their agents' windows: the current samples) and as many replay windows
+        (the reference: the same number of replay rows; with an empty replay, the current
+        windows themselves, as the reference uses its current batch then). D_masked: all of
+        them, masked, against minibatch_size demo windows. D_full: the far ones of each, when
+        more than `full_min_samples` of the current AND of the replay windows are far,
+        against as many demo windows as far current ones. Each discriminator's input
+        normaliser folds in the step's agent, replay and demo windows before its loss (the
+        reference's RunningMeanStd updates on every call in training mode)."""
         cfg = self.cfg
         N = int(x.shape[0])
         sizes = torch.ones(N, dtype=torch.int64) if row_sizes is None else torch.as_tensor(row_sizes, dtype=torch.int64)
@@ -375,16 +429,24 @@ class DiscriminatorLearner:
         for _ in range(self.ppo_steps(int(sizes.shape[0]), N)):
             rows = torch.randperm(int(sizes.shape[0]), generator=self.generator)[:rows_per_step]
             idx = row_agent_indices(starts[rows], sizes[rows]).to(self.device)
-            cur = x[idx]
-            rep = self.replay_masked.sample(cur.shape[0], self.generator) if len(self.replay_masked) else cur[:0]
+            cur, cur_is_far = x[idx], far[idx]
+            if len(self.replay):
+                ridx = self.replay.sample_indices(cur.shape[0], self.generator)
+                rep, rep_is_far = self.replay.take(ridx), self.replay.take_flags(ridx)
+            else:
+                rep, rep_is_far = cur, cur_is_far
             agent = masked_input(torch.cat([cur, rep]))
-            self._step(self.model.masked, self.opt_masked, agent,
-                       self.demo_buf_masked.sample(cfg.minibatch_size, self.generator), acc["masked"])
-            cur_far = cur[far[idx]]
-            if cur_far.shape[0] > cfg.full_min_samples and len(self.replay_full) > cfg.full_min_samples:
-                rep_far = self.replay_full.sample(min(cur.shape[0], len(self.replay_full)), self.generator)
-                self._step(self.model.full, self.opt_full, torch.cat([cur_far, rep_far]),
-                           self.demo_buf_full.sample(cur_far.shape[0], self.generator), acc["full"])
+            demo = self.demo_buf_masked.sample(cfg.minibatch_size, self.generator)
+            self.model.masked.normalizer.update(torch.cat([agent, demo]))
+            self._step(self.model.masked, self.opt_masked, agent, demo, acc["masked"])
+            cur_far, rep_far = cur[cur_is_far], rep[rep_is_far]
+            if cur_far.shape[0] > cfg.full_min_samples:
+                demo_far = self.demo_buf_full.sample(cur_far.shape[0], self.generator)
+                enough_replay = rep_far.shape[0] > cfg.full_min_samples
+                self.model.full.normalizer.update(torch.cat([cur_far, rep_far, demo_far] if enough_replay
+                                                            else [cur_far, demo_far]))
+                if enough_replay:
+                    self._step(self.model.full, self.opt_full, torch.cat([cur_far, rep_far]), demo_far, acc["full"])
         return acc["full"].means(), acc["masked"].means()
 
     def _step(self, disc, opt, agent: torch.Tensor, demo: torch.Tensor, acc: "_StepSums") -> None:
@@ -396,7 +458,9 @@ class DiscriminatorLearner:
         opt.step()
         acc.add(terms)
 
-    def _train_one(self, disc, opt, agent_cur, replay: WindowBuffer, demo_buf: WindowBuffer, masked: bool) -> dict[str, float]:
+    def _train_one(self, disc, opt, agent_cur, demo_buf: WindowBuffer, masked: bool) -> dict[str, float]:
+        """Schedule 'epochs': `epochs` passes over the current windows; each minibatch is
+        joined by as many replay draws (D_full: the far ones among them)."""
         cfg = self.cfg
         N = int(agent_cur.shape[0])
         acc = _StepSums(self.device)
@@ -406,9 +470,11 @@ class DiscriminatorLearner:
                 perm = torch.randperm(N, generator=self.generator).to(self.device)
                 for idx in torch.tensor_split(perm, num_mb):
                     agent = agent_cur[idx]
-                    if len(replay) > 0:
-                        rep = replay.sample(agent.shape[0], self.generator)
-                        agent = torch.cat([agent, masked_input(rep) if masked else rep])
+                    if len(self.replay) > 0:
+                        ridx = self.replay.sample_indices(agent.shape[0], self.generator)
+                        rep = self.replay.take(ridx)
+                        rep = masked_input(rep) if masked else rep[self.replay.take_flags(ridx)]
+                        agent = torch.cat([agent, rep])
                     self._step(disc, opt, agent, demo_buf.sample(agent.shape[0], self.generator), acc)
         return acc.means()
 
@@ -429,7 +495,7 @@ class DiscriminatorLearner:
             "discriminator_version": self.discriminator_version,
         }
         if include_buffers:
-            for name in ("replay_full", "replay_masked", "demo_buf_full", "demo_buf_masked"):
+            for name in BUFFERS:
                 sd[name] = getattr(self, name).state_dict()
         return sd
 
@@ -440,7 +506,7 @@ class DiscriminatorLearner:
         self.generator.set_state(sd["generator"])
         self.rng.bit_generator.state = sd["rng"]
         self.discriminator_version = int(sd["discriminator_version"])
-        for name in ("replay_full", "replay_masked", "demo_buf_full", "demo_buf_masked"):
+        for name in BUFFERS:
             if name in sd:
                 getattr(self, name).load_state_dict(sd[name])
             else:

@@ -65,11 +65,16 @@ class AMPConfig(ReplicaGroupConfig):
                                         help="agent AMP frames clamped to [-c, c] before the discriminators and the "
                                              "style reward (the reference: 10); null = not clamped")
     logit_init_scale: float | None = _f(1.0, min=1e-6, max=100.0,
-                                        help="the logit layer's weights start uniform in [-s, s] and its bias at 0 "
-                                             "(the reference: 1.0); null = torch's default init")
-    replay_size: int = _f(200000, min=1, max=1 << 24, help="agent replay buffer capacity (spec 6: 200k)")
+                                        help="the reference's discriminator init: the logit layer's weights start "
+                                             "uniform in [-s, s], its bias and every trunk bias at 0 (the reference: "
+                                             "1.0); null = torch's default init")
+    replay_size: int = _f(200000, min=1, max=1 << 24,
+                          help="agent replay capacity in environment rows (spec 6 / the reference: 200k rows of "
+                               "its team slots): one buffer for both discriminators of replay_size x the run's mean "
+                               "agents per row windows, each flagged far / near")
     replay_keep_prob: float = _f(0.01, min=0.0, max=1.0,
-                                 help="probability an agent sample enters the replay buffer (spec 6: 0.01)")
+                                 help="once the replay has been filled, the probability that an environment row (all "
+                                      "its agents' windows) enters it (spec 6 / the reference: 0.01)")
     demo_buffer_size: int = _f(200000, min=1, max=1 << 24, help="reference-window buffer (spec 6: 200k)")
     demo_refresh: int = _f(512, min=0, max=1 << 22,
                            help="new reference windows drawn into the demo buffer per epoch (spec 6: 512)")
@@ -86,6 +91,9 @@ class AMPConfig(ReplicaGroupConfig):
     ppo_minibatch_unit: str = _f("env_rows", choices=MINIBATCH_UNITS, derived=True,
                                  help="schedule 'per_ppo_minibatch': what the PPO minibatch counts (from "
                                       "ppo.minibatch_unit)")
+    replay_agents_per_row: float = _f(1.0, min=1.0, max=1024.0, derived=True,
+                                      help="mean agents per environment row of one iteration (from the envs "
+                                           "section's groups): sizes the replay in windows")
     device: str = _f("cpu", run_level=True, help="torch device of the discriminator learner (from train.device): "
                                                  "cpu, cuda, cuda:N or auto")
     seed: int = _f(0, min=0, max=2**31 - 1, run_level=True,
@@ -103,9 +111,13 @@ class AMPConfig(ReplicaGroupConfig):
         return self
 
     @classmethod
-    def from_config(cls, section: "AMPConfig", *, ppo: PPOConfig, **run_level: Any) -> "AMPConfig":
+    def from_config(cls, section: "AMPConfig", *, ppo: PPOConfig, agents_per_row: float = 1.0,
+                    **run_level: Any) -> "AMPConfig":
         """The discriminator learner's copy of a run config's `amp` section: the PPO
-        minibatching from its `ppo` section and the run-level settings (device, seed) filled
-        in, e.g. `AMPConfig.from_config(cfg.amp, ppo=cfg.ppo, device=..., seed=cfg.seed)`."""
+        minibatching from its `ppo` section, the mean agents per environment row of the run
+        (`agents_per_row`, from `EnvGroupsConfig.group_envs`) and the run-level settings
+        (device, seed) filled in, e.g.
+        `AMPConfig.from_config(cfg.amp, ppo=cfg.ppo, agents_per_row=2.5, device=..., seed=cfg.seed)`."""
         return with_run_values(cls, section, ppo_epochs=ppo.epochs, ppo_minibatch_size=ppo.minibatch_size,
-                               ppo_minibatch_unit=ppo.minibatch_unit, **run_level)
+                               ppo_minibatch_unit=ppo.minibatch_unit, replay_agents_per_row=float(agents_per_row),
+                               **run_level)

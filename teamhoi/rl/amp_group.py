@@ -114,10 +114,10 @@ def _normalizer_update(learner: "DiscriminatorLearner", disc: Discriminator, age
 
 
 def _train_epochs(learner: "DiscriminatorLearner", disc, opt, cur: torch.Tensor, offset: int, total: int,
-                  replay: "WindowBuffer", demo_buf: "WindowBuffer", masked: bool) -> dict[str, float]:
+                  demo_buf: "WindowBuffer", masked: bool) -> dict[str, float]:
     """`DiscriminatorLearner._train_one` (schedule 'epochs') over the group; `cur` is this
     replica's rows offset..offset+len of the group's `total` current windows."""
-    cfg, reducer = learner.cfg, learner.reducer
+    cfg, reducer, replay = learner.cfg, learner.reducer, learner.replay
     acc = _GroupSums(learner.device)
     if total > 0:
         num_mb = max(1, math.ceil(total / cfg.minibatch_size))
@@ -128,9 +128,15 @@ def _train_epochs(learner: "DiscriminatorLearner", disc, opt, cur: torch.Tensor,
                 agent = cur[mine]
                 count = int(gidx.numel())
                 if len(replay) > 0:
-                    rep = sample_share(replay, count, learner.generator, reducer)
-                    agent = torch.cat([agent, masked_input(rep) if masked else rep])
-                    count *= 2
+                    ridx = replay.sample_indices(count, learner.generator)
+                    share = rank_slice(ridx, reducer)
+                    rep = replay.take(share)
+                    if masked:
+                        rep, n_rep = masked_input(rep), count
+                    else:  # the far ones of the draw (every replica holds the flags of all of it)
+                        rep, n_rep = rep[replay.take_flags(share)], int(replay.take_flags(ridx).sum())
+                    agent = torch.cat([agent, rep])
+                    count += n_rep
                 demo = sample_share(demo_buf, count, learner.generator, reducer)
                 group_step(learner, disc, opt, agent, demo, count, count, acc)
     return acc.means(reducer)
@@ -139,34 +145,45 @@ def _train_epochs(learner: "DiscriminatorLearner", disc, opt, cur: torch.Tensor,
 def _train_per_ppo_minibatch(learner: "DiscriminatorLearner", x: torch.Tensor, offset: int, far_all: torch.Tensor,
                              sizes: torch.Tensor) -> tuple[dict[str, float], dict[str, float]]:
     """`DiscriminatorLearner._train_per_ppo_minibatch` over the group: `sizes` are the
-    group's row sizes, `far_all` the group's far flags, `x` this replica's windows."""
-    cfg, reducer, gen = learner.cfg, learner.reducer, learner.generator
+    group's row sizes, `far_all` the group's far flags, `x` this replica's windows. The
+    replay draw is split by rank like the demo draws; with an empty replay each replica's
+    current rows stand in for it (the single learner's)."""
+    cfg, reducer, gen, replay = learner.cfg, learner.reducer, learner.generator, learner.replay
     N = int(sizes.sum())
     starts = torch.cumsum(sizes, 0) - sizes
     rows_per_step = min(int(sizes.shape[0]), max(1, int(cfg.ppo_rows_factor * cfg.minibatch_size)))
     acc = {"full": _GroupSums(learner.device), "masked": _GroupSums(learner.device)}
     local = (offset, offset + int(x.shape[0]))
+    far_local = far_all[local[0]:local[1]].to(learner.device)
     for _ in range(learner.ppo_steps(int(sizes.shape[0]), N)):
         rows = torch.randperm(int(sizes.shape[0]), generator=gen)[:rows_per_step]
         gidx = row_agent_indices(starts[rows], sizes[rows])
         own = (gidx >= local[0]) & (gidx < local[1])
-        cur = x[(gidx[own] - offset).to(learner.device)]
+        lidx = (gidx[own] - offset).to(learner.device)
+        cur, cur_is_far = x[lidx], far_local[lidx]
         n_cur = int(gidx.numel())
-        n_rep = n_cur if len(learner.replay_masked) else 0
-        rep = sample_share(learner.replay_masked, n_cur, gen, reducer) if n_rep else cur[:0]
+        n_far = int(far_all[gidx].sum())
+        if len(replay):
+            ridx = replay.sample_indices(n_cur, gen)
+            share = rank_slice(ridx, reducer)
+            rep, rep_is_far = replay.take(share), replay.take_flags(share)
+            n_rep_far = int(replay.take_flags(ridx).sum())
+        else:
+            rep, rep_is_far, n_rep_far = cur, cur_is_far, n_far
         agent = masked_input(torch.cat([cur, rep]))
         demo = sample_share(learner.demo_buf_masked, cfg.minibatch_size, gen, reducer)
-        group_step(learner, learner.model.masked, learner.opt_masked, agent, demo, n_cur + n_rep, cfg.minibatch_size,
+        learner.model.masked.normalizer.update(torch.cat([agent, demo]), reducer=reducer)
+        group_step(learner, learner.model.masked, learner.opt_masked, agent, demo, 2 * n_cur, cfg.minibatch_size,
                    acc["masked"])
-        far_g = far_all[gidx]
-        n_far = int(far_g.sum())
-        if n_far > cfg.full_min_samples and len(learner.replay_full) > cfg.full_min_samples:
-            cur_far = x[(gidx[own & far_g] - offset).to(learner.device)]
-            n_rep_far = min(n_cur, len(learner.replay_full))
-            rep_far = sample_share(learner.replay_full, n_rep_far, gen, reducer)
+        if n_far > cfg.full_min_samples:
+            cur_far, rep_far = cur[cur_is_far], rep[rep_is_far]
             demo_far = sample_share(learner.demo_buf_full, n_far, gen, reducer)
-            group_step(learner, learner.model.full, learner.opt_full, torch.cat([cur_far, rep_far]), demo_far,
-                       n_far + n_rep_far, n_far, acc["full"])
+            enough_replay = n_rep_far > cfg.full_min_samples
+            learner.model.full.normalizer.update(torch.cat([cur_far, rep_far, demo_far] if enough_replay
+                                                           else [cur_far, demo_far]), reducer=reducer)
+            if enough_replay:
+                group_step(learner, learner.model.full, learner.opt_full, torch.cat([cur_far, rep_far]), demo_far,
+                           n_far + n_rep_far, n_far, acc["full"])
     return acc["full"].means(reducer), acc["masked"].means(reducer)
 
 
@@ -187,19 +204,18 @@ def update_group(learner: "DiscriminatorLearner", x: torch.Tensor, far: torch.Te
     x_full = x[far]
     far_offset = int(far_all[:offset].sum())
     n_far = int(far_all.sum())
-    _normalizer_update(learner, learner.model.full, x_full, n_far, learner.demo_buf_full)
-    _normalizer_update(learner, learner.model.masked, masked_input(x), N, learner.demo_buf_masked)
-    if cfg.schedule == "per_ppo_minibatch":
+    if cfg.schedule == "per_ppo_minibatch":  # the normalisers are updated in every step
         res_full, res_masked = _train_per_ppo_minibatch(learner, x, offset, far_all, all_sizes)
     else:
+        _normalizer_update(learner, learner.model.full, x_full, n_far, learner.demo_buf_full)
+        _normalizer_update(learner, learner.model.masked, masked_input(x), N, learner.demo_buf_masked)
         res_full = _train_epochs(learner, learner.model.full, learner.opt_full, x_full, far_offset, n_far,
-                                 learner.replay_full, learner.demo_buf_full, masked=False)
+                                 learner.demo_buf_full, masked=False)
         res_masked = _train_epochs(learner, learner.model.masked, learner.opt_masked, masked_input(x), offset, N,
-                                   learner.replay_masked, learner.demo_buf_masked, masked=True)
-    # Replicated replay buffers: every replica stores the group's windows, in rank order.
+                                   learner.demo_buf_masked, masked=True)
+    # Replicated replay buffer: every replica stores the group's windows, in rank order.
     x_all, _ = gather_cat(reducer, x)
-    learner.replay_full.store(x_all[far_all.to(x_all.device)], learner.generator)
-    learner.replay_masked.store(x_all, learner.generator)
+    learner.replay.store(x_all, learner.generator, row_sizes=all_sizes, flags=far_all.to(x_all.device))
     learner.discriminator_version += 1
     if learner.device.type == "cuda":
         torch.cuda.synchronize(learner.device)
@@ -209,6 +225,6 @@ def update_group(learner: "DiscriminatorLearner", x: torch.Tensor, far: torch.Te
         **{f"{k}_full": v for k, v in res_full.items()},
         **{f"{k}_masked": v for k, v in res_masked.items()},
         samples_full=n_far, samples_masked=N,
-        replay_size_full=len(learner.replay_full), replay_size_masked=len(learner.replay_masked),
+        replay_size_full=learner.replay.flagged(), replay_size_masked=len(learner.replay),
         update_seconds=dt, samples_per_s=N / dt,
     )

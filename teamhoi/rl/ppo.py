@@ -10,9 +10,11 @@ Order of one update (`PPOLearner.update(chunks)`):
 3. normalise advantages per team size (or globally / not, `advantage_norm`);
 4. fold this update's returns into the value normaliser, then normalise returns;
 5. `epochs` passes of shuffled minibatches of the loss below;
-6. fold this update's raw observations into the observation normaliser. This happens AFTER
-   the epochs so the first minibatch's probability ratio is exactly 1 (the samplers used the
-   same normaliser), i.e. the clipped objective sees only the parameter change;
+6. the observation normaliser (`ppo.obs_norm_update`): 'per_minibatch' (the reference) folds
+   each minibatch's raw observations in just before its loss, so the first minibatch's
+   ratio already sees the new statistics; 'per_update' folds the whole batch in once AFTER
+   the epochs, so the first minibatch's probability ratio is exactly 1 (the samplers used the
+   same normaliser) and the clipped objective sees only the parameter change;
 7. policy_version += 1.
 
 Loss per minibatch (spec 8):
@@ -472,6 +474,7 @@ class PPOLearner:
 
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
         num_mb = minibatches_per_epoch(batch.num_rows, N, cfg.minibatch_size, cfg.minibatch_unit)
+        per_minibatch_norm = cfg.obs_norm_update == "per_minibatch"
         clip = self.clip
         # Accumulated on the device: no host synchronisation per minibatch.
         sums = {k: torch.zeros((), device=self.device) for k in ("policy", "value", "bounds", "total", "kl", "clipfrac", "grad")}
@@ -483,8 +486,11 @@ class PPOLearner:
             else:
                 splits = torch.tensor_split(torch.randperm(N, generator=self.generator).to(self.device), num_mb)
             for idx in splits:
+                mb_obs = obs.index(idx)
+                if per_minibatch_norm:
+                    model.update_obs_normalizer(mb_obs)
                 with autocast_context(self.device, cfg.autocast):
-                    logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
+                    logp, v, mean = model.evaluate(mb_obs, batch.actions[idx])
                     old = prox_log_probs[idx]
                     losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
                                       None if weights is None else weights[idx], clip)
@@ -502,7 +508,8 @@ class PPOLearner:
                     sums["grad"] += grad.detach().to(self.device)
                 steps += 1
 
-        model.update_obs_normalizer(batch.obs)
+        if not per_minibatch_norm:
+            model.update_obs_normalizer(batch.obs)
         self.policy_version += 1
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -550,6 +557,7 @@ class PPOLearner:
 
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
         num_mb = minibatches_per_epoch(int(all_row_sizes.shape[0]), N, cfg.minibatch_size, cfg.minibatch_unit)
+        per_minibatch_norm = cfg.obs_norm_update == "per_minibatch"
         all_row_starts = torch.cumsum(all_row_sizes, 0) - all_row_sizes
         clip = self.clip
         keys = ("policy", "value", "bounds", "total", "kl", "clipfrac")
@@ -565,6 +573,10 @@ class PPOLearner:
                 mine = global_idx[(global_idx >= offset) & (global_idx < offset + batch.size)]
                 idx = (mine - offset).to(self.device)
                 share = idx.numel() / max(1, global_idx.numel())  # this replica's rows / the minibatch's
+                if per_minibatch_norm:  # every replica takes part, with its rows of the minibatch
+                    mb = obs.index(idx)
+                    model.obs_normalizer.update(mb.proprio, mb.object, mb.goal, mb.teammates, mb.teammate_mask,
+                                                reducer=R)
                 self.optimizer.zero_grad(set_to_none=True)
                 if idx.numel():
                     with autocast_context(self.device, cfg.autocast):
@@ -585,8 +597,10 @@ class PPOLearner:
 
         sums[len(keys)] = stale_local * batch.size
         R.sum_(sums)
-        inp = batch.obs
-        model.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask, reducer=R)
+        if not per_minibatch_norm:
+            inp = batch.obs
+            model.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask,
+                                        reducer=R)
         self.policy_version += 1
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)

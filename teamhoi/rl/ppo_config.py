@@ -23,6 +23,7 @@ DEVICES = ("cpu", "cuda", "auto")
 AUTOCASTS = ("none", "bf16")
 MINIBATCH_UNITS = ("env_rows", "agent_samples")
 VALUE_NORM_UPDATES = ("values_and_returns", "returns")
+OBS_NORM_UPDATES = ("per_minibatch", "per_update")
 TEAM_NOISE_FRAMES = ("heading", "table")
 
 
@@ -93,6 +94,12 @@ class PPOConfig:
     value_norm_clip: float | None = _f(5.0, min=1e-6, max=1e6,
                                        help="clamp of normalised value targets (spec 8 / rl_games: 5); null = none")
     obs_normalization: bool = _f(True, help="running mean/std normalisation of observations (spec 4, 8)")
+    obs_norm_update: str = _f("per_minibatch", choices=OBS_NORM_UPDATES,
+                              help="when the learner folds observations into the observation normaliser: "
+                                   "'per_minibatch' (the reference: each minibatch's observations, just before its "
+                                   "loss, common_agent.py / trans_agent.py calc_gradients in training mode; the "
+                                   "first ratio is then not exactly 1) or 'per_update' (the whole batch once, after "
+                                   "the epochs: the first minibatch's ratio is exactly 1)")
     task_reward_weight: float = _f(0.5, min=0.0, max=1.0,
                                    help="weight of r_task in the combined reward (spec 5: 0.5)")
     style_reward_weight: float = _f(0.5, min=0.0, max=1.0,

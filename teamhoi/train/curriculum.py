@@ -4,7 +4,8 @@
 
 Each stage is its own run folder (`<output>/<stage>`), and each stage after the first
 starts from the previous stage's final checkpoint (`train.init_from`, teamhoi.train.init_from:
-weights, optimiser, normalisers, discriminators and their buffers; fresh environments), as
+weights, optimiser, normalisers, discriminators; empty AMP replay and fresh demo draws unless
+`train.init_from_buffers`; fresh environments), as
 the reference trains them. `--iterations-per-stage A,B,C` sets each stage's iterations;
 `--preset-scale P` gives every stage preset P's sizes (`scale_to`) while keeping the stage's
 recipe: `--preset-scale smoke` runs the whole curriculum on a CPU in minutes.

@@ -6,10 +6,12 @@ that: it continues the same run, environments, counters and RNG streams included
 
 Taken from the source: the actor-critic (actor, critic, action log-std, observation and value
 normalisers), its Adam state, both discriminators with their input normalisers and Adam
-states, and the agent replay buffers; the demo buffers too when the source drew them from
-the same reference sets (a stage with another motion set, spec 9, keeps its own fresh
-draws). Not taken: the iteration / sample counters and versions (all start at 0), the
-environments, the shuffling generators, the Polyak average and the selected snapshot.
+states. The agent replay and the demo buffers start empty / freshly drawn, as each of the
+reference's stages does (a new process); `train.init_from_buffers: true` takes the replay
+too, and the demo buffers when the source drew them from the same reference sets (a stage
+with another motion set, spec 9, keeps its own fresh draws). Not taken: the iteration /
+sample counters and versions (all start at 0), the environments, the shuffling generators,
+the Polyak average and the selected snapshot.
 
 The stage's padding maximum, team sizes, tables and episode length may differ from the
 source's: none of them changes a tensor (no positional embedding, spec 7). A network of
@@ -123,21 +125,28 @@ def init_learners(ppo, disc, source: InitSource, cfg) -> dict[str, Any]:
             for group in opt.param_groups:
                 group["lr"] = float(cfg.amp.learning_rate)
         taken += ["D_full", "D_masked", "discriminator input normalisers", "discriminator Adam states"]
-        for name in ("replay_full", "replay_masked"):
-            if d.get(name) is not None:
-                getattr(disc, name).adopt(d[name])
-                taken.append(f"{name} buffer ({len(getattr(disc, name))} windows)")
-        src_amp = source.config.get("amp", {})
-        same_demos = (src_amp.get("far_motions") == cfg.amp.far_motions
-                      and src_amp.get("near_motions") == cfg.amp.near_motions)
-        if same_demos and d.get("demo_buf_full") is not None:
-            for name in ("demo_buf_full", "demo_buf_masked"):
-                getattr(disc, name).adopt(d[name])
-            taken.append("demo buffers")
+        if not cfg.init_from_buffers:
+            # The reference starts every stage with an empty agent replay and freshly drawn
+            # demo buffers (a new process: its _build_amp_buffers / _init_amp_demo_buf).
+            skipped.append("agent replay and demo buffers (train.init_from_buffers false: the new run starts "
+                           "with an empty replay and fresh demo draws, as the reference's stages do)")
         else:
-            skipped.append(f"demo buffers (the source drew them from {src_amp.get('far_motions')} / "
-                           f"{src_amp.get('near_motions')}, this stage uses {cfg.amp.far_motions} / "
-                           f"{cfg.amp.near_motions}: fresh draws)")
+            if d.get("replay") is not None:
+                disc.replay.adopt(d["replay"])
+                taken.append(f"replay buffer ({len(disc.replay)} windows)")
+            else:
+                skipped.append("replay buffer (the source has none of this layout)")
+            src_amp = source.config.get("amp", {})
+            same_demos = (src_amp.get("far_motions") == cfg.amp.far_motions
+                          and src_amp.get("near_motions") == cfg.amp.near_motions)
+            if same_demos and d.get("demo_buf_full") is not None:
+                for name in ("demo_buf_full", "demo_buf_masked"):
+                    getattr(disc, name).adopt(d[name])
+                taken.append("demo buffers")
+            else:
+                skipped.append(f"demo buffers (the source drew them from {src_amp.get('far_motions')} / "
+                               f"{src_amp.get('near_motions')}, this stage uses {cfg.amp.far_motions} / "
+                               f"{cfg.amp.near_motions}: fresh draws)")
     elif source.discriminators is not None:
         skipped.append("discriminators (this run trains none)")
     return {"source": source.description, "source_iteration": source.iteration,

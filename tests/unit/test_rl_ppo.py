@@ -16,10 +16,12 @@ from teamhoi.rl.ppo import PPOConfig, PPOLearner, action_bounds_loss, approx_kl,
 
 torch.set_num_threads(1)
 def learner_cfg(**kw) -> PPOConfig:
-    """PPOConfig with agent-sample minibatches, returns-only value statistics and grad-norm 1:
-    the setting these tests count minibatches and normaliser updates for (the spec defaults
-    are env rows, values and returns, no clip)."""
-    return PPOConfig(**{"minibatch_unit": "agent_samples", "value_norm_update": "returns", "max_grad_norm": 1.0, **kw})
+    """PPOConfig with agent-sample minibatches, returns-only value statistics, grad-norm 1 and
+    the observation normaliser folded in after the epochs: the setting these tests count
+    minibatches, ratios and normaliser updates for (the spec defaults are env rows, values and
+    returns, no clip, the observation statistics updated per minibatch)."""
+    return PPOConfig(**{"minibatch_unit": "agent_samples", "value_norm_update": "returns", "max_grad_norm": 1.0,
+                        "obs_norm_update": "per_update", **kw})
 
 
 
@@ -76,6 +78,20 @@ def test_first_minibatch_ratio_is_one_and_normalizers_update(net_cfg, make_chunk
     n_agents = sum(c.num_agent_steps for c in chunks)
     assert float(learner.model.obs_normalizer.norms["proprio"].count) == n_agents
     assert float(learner.model.value_normalizer.count) == n_agents
+
+
+def test_per_minibatch_observation_statistics_come_before_each_loss(net_cfg, make_chunks):
+    """ppo.obs_norm_update 'per_minibatch' (the reference's calc_gradients in training mode):
+    every minibatch's observations are folded in before its loss, so after the update the
+    normaliser has counted every sample once per epoch, and the first ratio already moved."""
+    torch.manual_seed(0)
+    learner = PPOLearner(net_cfg(obs_norm_parts=("proprio",)),
+                         learner_cfg(epochs=2, minibatch_size=10_000, obs_norm_update="per_minibatch"))
+    chunks = make_chunks(learner.model)
+    stats = learner.update(chunks)
+    n_agents = sum(c.num_agent_steps for c in chunks)
+    assert float(learner.model.obs_normalizer.norms["proprio"].count) == 2 * n_agents  # 2 epochs x 1 minibatch
+    assert stats.approx_kl > 1e-6  # the first step's ratio saw the new statistics
 
 
 @pytest.mark.parametrize("padding", ["zero", "mask"])
