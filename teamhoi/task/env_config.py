@@ -145,6 +145,13 @@ class EnvGroupsConfig(EnvSettings):
             out += [(n, t, e) for t, e in zip(self.tables, _even_split(per_size, len(self.tables)))]
         return out
 
+    def agents_per_row(self) -> float:
+        """Mean agents per environment row of one iteration (`group_envs`): every row of a
+        group of n agents holds n (the reference's rows hold its padded slots, of which the
+        real ones average this); sizes the AMP replay in windows."""
+        groups = self.group_envs()
+        return sum(n * e for n, _, e in groups) / sum(e for _, _, e in groups)
+
     def envs_for_team_size(self, team_size: int) -> int:
         """The most environments of any group of this team size (`group_envs`; a size that
         is not trained: `envs_per_group` / `agents_per_group`'s)."""

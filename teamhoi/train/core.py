@@ -101,9 +101,8 @@ def build_discriminator_learner(cfg: TrainConfig, device: str):
     near = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.near_motions))
     # The per-PPO-minibatch schedule (spec 6 / 8) follows the PPO section's minibatching.
     # The replay holds amp.replay_size environment rows of the run's mean team size.
-    groups = cfg.envs.group_envs()
-    agents_per_row = sum(n * e for n, _, e in groups) / sum(e for _, _, e in groups)
-    dcfg = AMPConfig.from_config(cfg.amp, ppo=cfg.ppo, agents_per_row=agents_per_row, device=device, seed=cfg.seed)
+    dcfg = AMPConfig.from_config(cfg.amp, ppo=cfg.ppo, agents_per_row=cfg.envs.agents_per_row(), device=device,
+                                 seed=cfg.seed)
     return DiscriminatorLearner(dcfg, demo_full=far.sample_windows, demo_masked=near.sample_windows)
 
 

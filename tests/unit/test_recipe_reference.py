@@ -235,3 +235,217 @@ def test_agent_amp_frames_are_clamped_and_falls_count_from_the_second_step():
         e.agents.fallen = lambda datas, body: np.ones(1, bool)  # every step a fall
         ended = [bool(e.step(np.zeros((1, 1, 28), np.float32)).terminated[0]) for _ in range(3)]
         assert ended.index(True) + 1 == first, (grace, ended)
+
+
+# --------------------------------------------------------------------------- the recipe's effects (issue 33)
+
+REFERENCE_SCHEDULE = {  # envs, rows, minibatches per epoch, rows per minibatch, discriminator steps
+    "stage1": (1024, 32768, 2, 16384, 12), "stage2": (1024, 32768, 2, 16384, 12),
+    "finetune": (1024, 32768, 4, 8192, 24),
+    "coohoi_star_2": (1024, 32768, 2, 16384, 12), "coohoi_star_4": (1024, 32768, 2, 16384, 12),
+    "coohoi_star_8": (1024, 32768, 4, 8192, 24),
+}
+
+
+@pytest.mark.parametrize("preset", sorted(REFERENCE_SCHEDULE))
+def test_one_iteration_at_full_size_is_the_references_batch(preset):
+    """The README's 1024 environments x horizon 32, minibatches of 16384 rows (8192 with more
+    than 4 agents) drawn as a permutation of the rows, one discriminator step each: a dry run
+    of the learner's own split (teamhoi.rl.iteration_schedule), no training."""
+    from teamhoi.rl.iteration_schedule import iteration_schedule
+
+    cfg = load_config(preset)
+    envs, rows, mbs, mb_rows, d_steps = REFERENCE_SCHEDULE[preset]
+    s = iteration_schedule(cfg)
+    assert (s.envs, s.rows, s.minibatches_per_epoch, s.discriminator_steps) == (envs, rows, mbs, d_steps)
+    assert s.minibatch_rows == (mb_rows,) * mbs  # every row once, the reference's exact minibatch
+    assert s.ppo_steps == 6 * mbs
+    # The 1024 environments: the same number per team size (+-1), each size's split over the tables (+-1).
+    per_size = {n: sum(e for m, _, e in s.groups if m == n) for n in cfg.envs.team_sizes}
+    assert max(per_size.values()) - min(per_size.values()) <= 1 and sum(per_size.values()) == 1024
+    assert s.agent_steps == 32 * sum(n * e for n, _, e in s.groups) == sum(s.minibatch_agent_steps)
+
+
+def test_schedule_line_of_config_show(capsys):
+    import argparse
+
+    from teamhoi.commands import config as config_cmd
+
+    args = argparse.Namespace(preset="finetune", config=None, overrides=[], preset_scale=None, init_from=None,
+                              format="yaml", schedule=True)
+    assert config_cmd.run(args) == 0
+    assert capsys.readouterr().out == ("schedule: envs 1024, rows per iteration 32768, agent-steps per iteration "
+                                       "163680, minibatches per epoch 4, discriminator steps per iteration 24\n")
+
+
+def test_the_dry_run_counts_what_the_learners_do():
+    """The schedule of a small config equals the PPO learner's and the discriminator's counts
+    on a batch of that layout (one code path, not a separate formula)."""
+    from teamhoi.rl.iteration_schedule import iteration_schedule
+    from teamhoi.rl.ppo import PPOLearner
+
+    cfg = load_config("smoke", overrides=["envs.team_sizes=[1,2,3]", "envs.envs_per_group=3", "ppo.horizon=4",
+                                          "ppo.minibatch_size=10", "ppo.epochs=2", "network.max_team_size=3"])
+    s = iteration_schedule(cfg)
+    assert (s.rows, s.agent_steps, s.minibatches_per_epoch) == (36, 72, 4)
+    learner = PPOLearner(_small_net(), cfg.ppo)
+    assert learner.update(_chunks(T=4, E=3, sizes=(1, 2, 3))).minibatches == s.ppo_steps == 8
+    assert s.discriminator_steps == s.ppo_steps
+
+
+def test_replay_holds_200k_rows_kept_row_by_row():
+    from teamhoi.rl.amp import WindowBuffer, replay_capacity
+    from teamhoi.rl.amp_config import AMPConfig
+
+    for preset, agents_per_row in (("stage1", 2.5), ("stage2", 98272 / 32768), ("finetune", 163680 / 32768)):
+        cfg = load_config(preset)
+        assert cfg.envs.agents_per_row() == pytest.approx(agents_per_row)
+        amp = AMPConfig.from_config(cfg.amp, ppo=cfg.ppo, agents_per_row=cfg.envs.agents_per_row())
+        assert replay_capacity(amp) == round(200_000 * agents_per_row)  # 200k rows of the run's teams
+        assert amp.replay_keep_prob == 0.01
+    g = torch.Generator().manual_seed(0)
+    buf = WindowBuffer(capacity=300, dim=2, keep_prob=0.1)
+    rows = np.full(100, 3)
+    assert buf.store(torch.zeros(300, 2), g, row_sizes=rows) == 300  # filled first, everything kept
+    kept = [buf.store(torch.ones(300, 2), g, row_sizes=rows) for _ in range(200)]
+    assert all(k % 3 == 0 for k in kept)  # a row's windows are kept or dropped together
+    assert 0.08 < sum(kept) / (200 * 300) < 0.12  # keep probability per row
+
+
+def _ratio_learner(**kw):
+    from teamhoi.rl.amp import AMP_INPUT_DIM, DiscriminatorLearner
+    from teamhoi.rl.amp_config import AMPConfig
+
+    def demos(count, rng):
+        return rng.normal(size=(count, AMP_INPUT_DIM)).astype(np.float32)
+
+    cfg = AMPConfig(hidden_sizes=(32, 16), minibatch_size=40, replay_size=400, replay_keep_prob=0.5,
+                    demo_buffer_size=256, demo_refresh=8, ppo_epochs=2, ppo_minibatch_size=30, full_min_samples=10,
+                    **kw)
+    return DiscriminatorLearner(cfg, demo_full=demos, demo_masked=demos)
+
+
+def test_discriminator_replay_to_current_is_one_to_one_and_normalisers_see_all_three():
+    from teamhoi.rl.amp import AMP_INPUT_DIM
+
+    learner = _ratio_learner()
+    steps = []
+    inner = learner._step
+
+    def record(disc, opt, agent, demo, acc):
+        steps.append((disc is learner.model.full, int(agent.shape[0]), int(demo.shape[0])))
+        inner(disc, opt, agent, demo, acc)
+
+    learner._step = record
+    rng = np.random.default_rng(0)
+    rows = np.full(60, 2)  # 60 rows of 2 agents; a step takes 1.5 x 40 = 60 rows = 120 windows
+    for _ in range(4):
+        x = torch.from_numpy(rng.normal(size=(120, AMP_INPUT_DIM)).astype(np.float32))
+        far = torch.from_numpy(rng.random(120) < 0.5)
+        before = float(learner.model.masked.normalizer.count)
+        steps.clear()
+        learner.update(x, far, rows)
+    masked = [s for s in steps if not s[0]]
+    full = [s for s in steps if s[0]]
+    assert len(masked) == 4 and all(agent == 2 * 120 and demo == 40 for _, agent, demo in masked)  # 120 + 120 replay
+    # D_masked's normaliser folded in each step's agent, replay and demo windows
+    assert float(learner.model.masked.normalizer.count) - before == 4 * (240 + 40)
+    assert full, "D_full never stepped"
+    for _, agent, demo in full:  # demo = the current far windows; the rest are far replay windows
+        assert 0.6 < (agent - demo) / demo < 1.6  # about 1:1 (both about half of 120 draws)
+    assert len(learner.replay) == learner.replay.capacity == 400  # replay_size rows x 1 agent per row (default)
+
+
+def test_stage_change_starts_with_empty_buffers_unless_asked(tmp_path):
+    from teamhoi.train.init_from import init_learners, load_init_source
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    tiny = ["amp.hidden_sizes=[32,16]", "amp.replay_size=256", "amp.demo_buffer_size=256", "amp.demo_refresh=16",
+            "train.iterations=1", "train.checkpoint_interval=0"]
+    src = SingleProcessTrainer(load_config("smoke", overrides=tiny + [f"train.output_dir={tmp_path / 'a'}"]))
+    src.iteration()
+    src.save(tmp_path / "a")
+    assert len(src.disc.replay) > 0
+    for take, expected in ((False, 0), (True, len(src.disc.replay))):
+        cfg = load_config("smoke", overrides=tiny + [f"train.output_dir={tmp_path / str(take)}",
+                                                     f"train.init_from_buffers={str(take).lower()}"])
+        trainer = SingleProcessTrainer(cfg)
+        record = init_learners(trainer.learner, trainer.disc, load_init_source(tmp_path / "a"), cfg)
+        assert len(trainer.disc.replay) == expected, record
+        assert any("replay" in t for t in (record["taken"] if take else record["not_taken"]))
+
+
+def test_initial_biases_and_tokens_are_the_references():
+    from teamhoi.nn.discriminator import DiscriminatorPair
+    from teamhoi.rl.rollout import build_actor_critic
+
+    cfg = load_config("stage1")
+    model = build_actor_critic(cfg, 223, 28)
+    for net in (model.actor, model.critic):
+        heads = [m for m in net.head.modules() if isinstance(m, torch.nn.Linear)]
+        assert heads and all(float(m.bias.detach().abs().max()) == 0 for m in heads)  # composer.py: zeros_(bias)
+        for block in net.backbone.blocks:
+            a = block.attn
+            for lin in (a.q, a.k, a.v, a.out):
+                assert float(lin.bias.abs().max()) == 0  # nn.MultiheadAttention: in_proj / out_proj bias 0
+            w = torch.cat([a.q.weight, a.k.weight, a.v.weight])
+            bound = math.sqrt(6.0 / (4 * 64))  # xavier_uniform_ over the (192, 64) in_proj_weight
+            assert bound * 0.95 < float(w.abs().max()) <= bound
+    assert float(model.critic.tokenizers.action_token.abs().max()) == 0  # never initialised in the reference
+    assert 0 < float(model.actor.tokenizers.action_token.abs().max()) < 0.2  # trunc_normal_(std=0.02)
+    pair = DiscriminatorPair(cfg.amp.hidden_sizes, logit_init_scale=cfg.amp.logit_init_scale)  # as the learner builds it
+    for disc in (pair.full, pair.masked):
+        trunk = [m for m in disc.trunk.modules() if isinstance(m, torch.nn.Linear)]
+        assert len(trunk) == 2 and all(float(m.bias.abs().max()) == 0 for m in trunk)
+        assert float(disc.logit.bias.abs().max()) == 0
+    # The mover keeps torch's init (its benchmark's): non-zero head biases.
+    mover = build_actor_critic(load_config("mover_formation"), 10, 4)
+    assert any(float(m.bias.abs().max()) > 0 for m in mover.actor.head.modules() if isinstance(m, torch.nn.Linear))
+
+
+def test_value_denormalisation_clamps_its_input():
+    from teamhoi.rl.rollout import build_actor_critic
+
+    model = build_actor_critic(load_config("stage1"), 223, 28)
+    vn = model.value_normalizer
+    vn.update(torch.tensor([0.0, 2.0, 4.0]))
+    edge = float(model.denormalize_value(torch.tensor(5.0)))
+    assert float(model.denormalize_value(torch.tensor(1e3))) == edge  # rl_games: clamp(input, -5, 5) first
+    assert float(model.denormalize_value(torch.tensor(-1e3))) == float(model.denormalize_value(torch.tensor(-5.0)))
+
+
+def test_paper_presets_update_observation_statistics_per_minibatch():
+    for preset in PAPER:
+        assert load_config(preset).ppo.obs_norm_update == "per_minibatch", preset
+    assert load_config("mover_formation").ppo.obs_norm_update == "per_update"
+
+
+def test_chained_stage_two_starts_with_real_goal_statistics(tmp_path):
+    """`--curriculum paper` (smoke sizes): stage 1 has goal multiplier 0 on the goal TOKEN only,
+    so its goal normaliser, which stage 2 starts from, has the real goals' variance, and a
+    goal of (0.3, 0.02) m is not saturated at the normaliser's clamp."""
+    import json
+    import subprocess
+    import sys
+
+    from teamhoi.nn.normalizers import RunningMeanStd
+    from teamhoi.rl.iteration_schedule import iteration_schedule
+    from teamhoi.train.checkpoint import load_checkpoint
+    from teamhoi.train.curriculum import scaled_config
+    from teamhoi.train.init_from import state_digest
+
+    out = subprocess.run([sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--curriculum", "paper",
+                          "--preset-scale", "smoke", "--iterations-per-stage", "2,1,1", "--output", "cur"],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    final1 = load_checkpoint(tmp_path / "cur/stage1/ckpt_00000002.pt")["learner"]["model"]
+    record = json.loads((tmp_path / "cur/stage2/init_from.json").read_text())
+    assert record["start_weights_sha256"] == state_digest(final1)  # stage 2 starts from these statistics
+    goal = RunningMeanStd(3)
+    goal.load_state_dict({k.rsplit(".", 1)[1]: v for k, v in final1.items() if k.startswith("obs_normalizer.norms.goal.")})
+    # Goals lie 3..10 m away in a random direction: each horizontal axis has variance ~ E[r^2] / 2 = 23.
+    stage1 = scaled_config("stage1", "smoke")  # every agent sample of stage 1, once per epoch (per minibatch)
+    assert float(goal.count) == 2 * stage1.ppo.epochs * iteration_schedule(stage1).agent_steps
+    assert all(5.0 < float(v) < 80.0 for v in goal.var[:2]), goal.var
+    z = goal.normalize(torch.tensor([0.3, 0.02, 0.0]))
+    assert float(z[:2].abs().max()) < 1.0, z  # before the fix: variance ~0, (0.3, 0.02) -> (5, 5)
