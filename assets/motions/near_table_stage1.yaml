@@ -21,8 +21,6 @@ motions:
     weight: 1.0
   - file: sidestep_right.npz
     weight: 1.0
-  - file: stand.npz
-    weight: 1.0
   - file: lift.npz
     weight: 2.0
   - file: lift_reversed.npz

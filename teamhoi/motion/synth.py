@@ -519,10 +519,12 @@ DATASETS: dict[str, list[tuple[str, float]]] = {
     # spec adds backward walking only to D_masked, so both stages share this set.
     "far_table_stage1": [(n, 1.0) for n in FORWARD + TURNS + SIDESTEPS],
     "far_table": [(n, 1.0) for n in FORWARD + TURNS + SIDESTEPS],
-    # D_masked: the near-table set: walking + pickup (+ standing at the table).
-    "near_table_stage1": [(n, 1.0) for n in FORWARD + TURNS + SIDESTEPS + ["stand"]] + [(n, 2.0) for n in PICKUPS],
+    # D_masked: the near-table set: walking + pickup and its reversal (spec 6: "3 ACCAD pickup
+    # clips (trimmed; also reversed as lifting)"). The `stand` clip is not in it: neither the
+    # spec nor the reference's near_table*.yaml has a standing clip (issue 33).
+    "near_table_stage1": [(n, 1.0) for n in FORWARD + TURNS + SIDESTEPS] + [(n, 2.0) for n in PICKUPS],
     # stage 1+2: backward walking joins D_masked.
-    "near_table": [(n, 1.0) for n in FORWARD + BACKWARD + TURNS + SIDESTEPS + ["stand"]] + [(n, 2.0) for n in PICKUPS],
+    "near_table": [(n, 1.0) for n in FORWARD + BACKWARD + TURNS + SIDESTEPS] + [(n, 2.0) for n in PICKUPS],
 }
 SYNTH_COMMAND = "teamhoi motions synth --out assets/motions"
 

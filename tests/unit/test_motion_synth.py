@@ -84,6 +84,8 @@ def test_dataset_sets_follow_spec_split():
     assert any("backward" in n for n in entries["near_table"])
     assert not any("backward" in n for n in entries["near_table_stage1"])
     assert entries["near_table"]["lift"] == 2.0 and entries["near_table_stage1"]["lift_reversed"] == 2.0
+    # no standing clip: neither spec 6 nor the reference's near_table*.yaml has one (issue 33)
+    assert not any("stand" == n for s in SETS for n in entries[s])
     assert any("sidestep" in n for n in entries["far_table_stage1"])
 
 
