@@ -190,9 +190,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if len(e.team_size_share) != len(e.team_sizes):
             raise ConfigError(f"envs.team_size_share: {e.team_size_share} has {len(e.team_size_share)} entries; "
                               f"expected one per envs.team_sizes entry ({len(e.team_sizes)}) or null")
-        if e.agents_per_group is None:
-            raise ConfigError("envs.team_size_share: needs envs.agents_per_group (it scales agents per team "
-                              "size); allowed: null, or set agents_per_group")
+        if e.agents_per_group is None and e.total_envs is None:
+            raise ConfigError("envs.team_size_share: needs envs.agents_per_group or envs.total_envs (it scales "
+                              "agents or environments per team size); allowed: null, or set one of them")
     if e.total_envs is not None:
         if e.agents_per_group is not None:
             raise ConfigError(f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "
@@ -201,6 +201,11 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if e.total_envs < groups:
             raise ConfigError(f"envs.total_envs: {e.total_envs} is fewer than the {groups} (team size, table) groups; "
                               f"allowed: at least {groups}, or null")
+        empty = [(n, t) for n, t, envs in e.group_envs() if envs == 0]
+        if empty:
+            raise ConfigError(f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
+                              f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
+                              "every (team size, table) group at least one")
     if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
         raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
                           f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")

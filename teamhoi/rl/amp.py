@@ -7,23 +7,26 @@ snapshot (`teamhoi.nn.discriminator`, re-exported here with the pure reward func
 Its settings are `teamhoi.rl.amp_config.AMPConfig`, the run config's `amp` section (built for
 a run by `AMPConfig.from_config`).
 
-One update (`DiscriminatorLearner.update(agent_windows, far)`):
+One update (`DiscriminatorLearner.update(agent_windows, far, row_sizes)`):
 1. draw `demo_refresh` (512) new reference windows into each demo buffer (spec 6; the
    reference refreshes once per training iteration, its "epoch");
-2. fold the current agent windows, and as many demo windows from the buffer, into each
-   discriminator's input normaliser (D_masked's on masked windows);
-3. schedule "epochs": `epochs` passes; each minibatch of `minibatch_size` current agent windows is joined by as
-   many replay windows (once the replay holds any), is matched by as many demo windows as
-   agent windows, and gets one Adam step of the loss below. D_full uses only the agent windows whose 5 frames are all
-   farther than 1.0 m from the table (`far`); D_masked uses all of them, masked (spec 6);
-   schedule "per_ppo_minibatch" (spec 6 / 8, the reference): one step per PPO minibatch
-   of this iteration (ppo_epochs x ceil(rows / ppo_minibatch_size)); each step takes the
-   agents of `ppo_rows_factor` x minibatch_size random environment rows plus as many replay
-   windows, against minibatch_size demo windows (D_masked); D_full steps only when more than
-   `full_min_samples` of the step's current and of its replay windows are far, against as
-   many demo windows as far current ones;
-4. store the current agent windows in the replay buffers (D_full's: the far ones only);
-5. discriminator_version += 1.
+2. schedule "per_ppo_minibatch" (spec 6 / 8, the reference): one step per PPO minibatch
+   of this iteration (ppo_epochs x ceil(rows / ppo_minibatch_size),
+   `teamhoi.rl.ppo.ppo_gradient_steps`); each step takes the agents of `ppo_rows_factor` x
+   minibatch_size random environment rows plus as many replay windows (replay : current
+   1 : 1; the current windows again while the replay is empty, as the reference does). D_masked
+   trains on all of them, masked, against minibatch_size demo windows; D_full on the far ones
+   of each, only when more than `full_min_samples` of the current AND of the replay windows
+   are far, against as many demo windows as far current ones. Before its loss each
+   discriminator's input normaliser folds in the step's agent, replay and demo windows;
+   schedule "epochs": the normalisers fold in the current agent windows and as many demo
+   windows once, then `epochs` passes; each minibatch of `minibatch_size` current agent
+   windows is joined by as many replay draws (D_full: the far ones of them) and matched by as
+   many demo windows as agent windows;
+3. store the current agent windows, with their far flags, in the ONE agent replay (the
+   reference's amp_replay_buffer): `amp.replay_size` environment rows of the run's mean team
+   size, everything kept until it is full, then each row with probability `replay_keep_prob`;
+4. discriminator_version += 1.
 
 Loss of one discriminator on one minibatch (spec 6), agent -> 0 and demo -> 1:
     L = loss_weight * ( 0.5 (BCE(agent, 0) + BCE(demo, 1))

@@ -95,6 +95,17 @@ def _even_split(total: int, parts: int) -> list[int]:
     return [base + (1 if i < extra else 0) for i in range(parts)]
 
 
+def _weighted_split(total: int, weights: list[float]) -> list[int]:
+    """`total` in proportion to `weights` (largest remainder; ties to the earlier entry);
+    equal weights give `_even_split`."""
+    exact = [total * w / sum(weights) for w in weights]
+    out = [int(x) for x in exact]
+    by_remainder = sorted(range(len(weights)), key=lambda i: (-(exact[i] - out[i]), i))
+    for i in by_remainder[: total - sum(out)]:
+        out[i] += 1
+    return out
+
+
 @dataclass(kw_only=True)
 class EnvGroupsConfig(EnvSettings):
     """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
@@ -106,7 +117,8 @@ class EnvGroupsConfig(EnvSettings):
     tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
                            help="table names (assets/tables/<name>.yaml), one group per table and team size")
     envs_per_group: int = _f(64, min=1, max=65536,
-                             help="parallel environments in each (team size, table) group")
+                             help="parallel environments in each (team size, table) group (unused when "
+                                  "agents_per_group or total_envs is set)")
     agents_per_group: int | None = _f(None, min=1, max=1 << 20,
                                       help="balance the team sizes: when set, a group of team size n gets "
                                            "ceil(agents_per_group / n) environments (about the same number of "
@@ -118,9 +130,12 @@ class EnvGroupsConfig(EnvSettings):
                                      "divide, the first sizes / tables get one more); the reference trains 1024 "
                                      "(its README's --num_envs); null = envs_per_group (or agents_per_group) per group")
     team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
-                                             help="with agents_per_group: one factor per entry of team_sizes "
-                                                  "(same order) scaling that team size's agents, e.g. [2, 1, 1] "
-                                                  "gives the first size twice the samples; null = all 1")
+                                             help="one factor per entry of team_sizes (same order): with "
+                                                  "agents_per_group it scales that team size's agents, e.g. [2, 1, 1] "
+                                                  "gives the first size twice the samples; with total_envs the "
+                                                  "environments are split over the sizes in these proportions (e.g. "
+                                                  "their mean episode lengths: the share the reference's uniform "
+                                                  "draw at each reset gives a size in the long run); null = all 1")
     reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
                                             help="override of the stage's ten task-reward weights, spec-5 order "
                                                  "[pos, vel, face_ang, form, hand, contact, lift, transport, "
@@ -141,7 +156,8 @@ class EnvGroupsConfig(EnvSettings):
         if self.total_envs is None:
             return [(n, t, self._envs_per_size(n)) for n in self.team_sizes for t in self.tables]
         out = []
-        for n, per_size in zip(self.team_sizes, _even_split(int(self.total_envs), len(self.team_sizes))):
+        shares = [1.0] * len(self.team_sizes) if self.team_size_share is None else self.team_size_share
+        for n, per_size in zip(self.team_sizes, _weighted_split(int(self.total_envs), shares)):
             out += [(n, t, e) for t, e in zip(self.tables, _even_split(per_size, len(self.tables)))]
         return out
 

@@ -55,7 +55,8 @@ def scale_to(cfg: TrainConfig, scale_preset: str) -> TrainConfig:
         dst = out if section == "train" else getattr(out, section)
         for name in names:
             setattr(dst, name, copy.deepcopy(getattr(src, name)))
-    out.envs.team_size_share = None if out.envs.agents_per_group is None else out.envs.team_size_share
+    if out.envs.agents_per_group is None and out.envs.total_envs is None:
+        out.envs.team_size_share = None
     return out.validate()
 
 

@@ -75,7 +75,12 @@ def test_init_takes_weights_optimiser_normalisers_discriminators_and_buffers(smo
         assert torch.equal(opt[i]["exp_avg"], s["exp_avg"])
     for k, v in src["discriminators"]["model"].items():
         assert torch.equal(trainer.disc.model.state_dict()[k], v), k
-    assert len(trainer.disc.replay_masked) == src["discriminators"]["replay_masked"]["size"]
+    # The reference's stage change: an empty agent replay (issue 33), unless asked for it.
+    assert len(trainer.disc.replay) == 0
+    cfg.init_from_buffers = True
+    again = SingleProcessTrainer(cfg)
+    init_learners(again.learner, again.disc, load_init_source(cwd / "runs/smoke"), cfg)
+    assert len(again.disc.replay) == src["discriminators"]["replay"]["size"] > 0
     assert trainer.iteration_count == 0 and trainer.learner.policy_version == 0
 
 
