@@ -27,7 +27,7 @@ torch.set_num_threads(1)
 # below it on those; every other parameter moves by ~1e-3.
 PPO_SETTINGS = [
     dict(minibatch_unit="agent_samples", advantage_norm="team_size", value_norm_update="values_and_returns",
-         epochs=2, minibatch_size=40, learning_rate=1e-4, max_grad_norm=1.0, seed=3),
+         epochs=2, minibatch_size=40, learning_rate=1e-4, max_grad_norm=1.0, seed=3, obs_norm_update="per_update"),
     dict(minibatch_unit="env_rows", advantage_norm="global", epochs=2, minibatch_size=9, learning_rate=1e-4, seed=4),
 ]
 NET_SETTINGS = [dict(), dict(obs_norm_parts=("proprio", "teammates"))]

@@ -449,3 +449,22 @@ def test_chained_stage_two_starts_with_real_goal_statistics(tmp_path):
     assert all(5.0 < float(v) < 80.0 for v in goal.var[:2]), goal.var
     z = goal.normalize(torch.tensor([0.3, 0.02, 0.0]))
     assert float(z[:2].abs().max()) < 1.0, z  # before the fix: variance ~0, (0.3, 0.02) -> (5, 5)
+
+
+def test_total_envs_layout_and_its_refusals():
+    from teamhoi.config import ConfigError
+
+    shared = load_config("stage1", overrides=["envs.team_size_share=[1,1,2,2]"]).envs.group_envs()
+    per_size = {n: sum(e for m, _, e in shared if m == n) for n in (1, 2, 3, 4)}
+    assert per_size == {1: 171, 2: 171, 3: 341, 4: 341} and sum(per_size.values()) == 1024
+    with pytest.raises(ConfigError, match="envs.total_envs: 1024 and envs.agents_per_group 32"):
+        load_config("stage1", overrides=["envs.agents_per_group=32"])
+    with pytest.raises(ConfigError, match="fewer than the 12"):
+        load_config("stage1", overrides=["envs.total_envs=11"])
+    with pytest.raises(ConfigError, match="without an environment"):
+        load_config("stage1", overrides=["envs.total_envs=20", "envs.team_size_share=[0.1,10,10,10]"])
+    # sized down in environments alone: the schedule follows
+    from teamhoi.rl.iteration_schedule import iteration_schedule
+
+    small = iteration_schedule(load_config("stage1", overrides=["envs.total_envs=96"]))
+    assert (small.envs, small.rows, small.minibatches_per_epoch, small.discriminator_steps) == (96, 3072, 1, 6)
