@@ -550,15 +550,28 @@ def load_config(preset: str, yaml_path: str | Path | None = None, overrides: lis
 
 def apply_overrides(cfg: TrainConfig, yaml_path: str | Path | None = None,
                     overrides: list[str] | None = None) -> TrainConfig:
-    """Apply a YAML file then KEY=VALUE overrides to `cfg` in place; validate once."""
+    """Apply a YAML file then KEY=VALUE overrides to `cfg` in place; validate once.
+
+    Sizing a preset by groups (`envs.envs_per_group` or `envs.agents_per_group` given here)
+    replaces its `envs.total_envs` unless that is given too: a per-group size would
+    otherwise be ignored in silence (the paper presets lay out 1024 environments in all)."""
+    given: set[str] = set()
     if yaml_path is not None:
         import yaml
 
         with open(yaml_path) as fh:
             data = yaml.safe_load(fh) or {}
         _apply_mapping(cfg, data, str(yaml_path))
+        envs = data.get("envs") if isinstance(data, dict) else None
+        given |= {f"envs.{k}" for k in envs} if isinstance(envs, dict) else set()
     for text in overrides or []:
         apply_override(cfg, text)
+        given.add(text.split("=", 1)[0].strip())
+    if ("envs.envs_per_group" in given or "envs.agents_per_group" in given) and "envs.total_envs" not in given \
+            and cfg.envs.total_envs is not None:
+        log.info("envs.total_envs=%d of the preset replaced by the per-group size given (envs.total_envs=null)",
+                 cfg.envs.total_envs)
+        cfg.envs.total_envs = None
     return cfg.validate()
 
 

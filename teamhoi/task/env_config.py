@@ -128,7 +128,9 @@ class EnvGroupsConfig(EnvSettings):
                                 help="environments of one iteration in all, split as evenly as possible over the team "
                                      "sizes, then each size's over the tables (`group_envs`; where they do not "
                                      "divide, the first sizes / tables get one more); the reference trains 1024 "
-                                     "(its README's --num_envs); null = envs_per_group (or agents_per_group) per group")
+                                     "(its README's --num_envs); null = envs_per_group (or agents_per_group) per group. A "
+                                     "per-group size given with --set or a YAML file replaces a preset's total_envs "
+                                     "unless total_envs is given too")
     team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
                                              help="one factor per entry of team_sizes (same order): with "
                                                   "agents_per_group it scales that team size's agents, e.g. [2, 1, 1] "

@@ -80,11 +80,13 @@ def test_humanoid_reset_state_and_amp_window_copies():
     np.testing.assert_allclose(env._kin.body.dof_pos, 0.0, atol=1e-7)
     for k in range(1, 5):
         np.testing.assert_array_equal(s.amp_window[:, :, k], s.amp_window[:, :, 0])
-    np.testing.assert_array_equal(s.obs.goal, 0.0)  # stage 1: goal multiplier 0
+    # stage 1: the goal multiplier 0 scales the goal TOKEN (the network); the observation is the
+    # real goal, 3..10 m away (issue 33: the goal normaliser learns real goals in stage 1 too)
+    assert np.all((np.linalg.norm(s.obs.goal[..., :2], axis=-1) > 2.9) & (np.linalg.norm(s.obs.goal[..., :2], axis=-1) < 10.1))
     s1 = env.step(np.zeros((2, 2, 28), np.float32))
     np.testing.assert_array_equal(s1.amp_window[:, :, 1], s.amp_window[:, :, 0])  # newest first
     assert not s1.amp_window[:, :, 0].tolist() == s.amp_window[:, :, 0].tolist()
-    np.testing.assert_array_equal(s1.obs.goal, 0.0)
+    assert np.all(np.linalg.norm(s1.obs.goal[..., :2], axis=-1) > 2.9)
     # stage 1 weights: transport, align and putdown terms not computed
     assert "r_transport" not in s1.rewards.computed and "r_putdown" not in s1.rewards.computed
 

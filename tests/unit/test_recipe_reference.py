@@ -457,8 +457,8 @@ def test_total_envs_layout_and_its_refusals():
     shared = load_config("stage1", overrides=["envs.team_size_share=[1,1,2,2]"]).envs.group_envs()
     per_size = {n: sum(e for m, _, e in shared if m == n) for n in (1, 2, 3, 4)}
     assert per_size == {1: 171, 2: 171, 3: 341, 4: 341} and sum(per_size.values()) == 1024
-    with pytest.raises(ConfigError, match="envs.total_envs: 1024 and envs.agents_per_group 32"):
-        load_config("stage1", overrides=["envs.agents_per_group=32"])
+    with pytest.raises(ConfigError, match="envs.total_envs: 100 and envs.agents_per_group 32"):
+        load_config("stage1", overrides=["envs.agents_per_group=32", "envs.total_envs=100"])
     with pytest.raises(ConfigError, match="fewer than the 12"):
         load_config("stage1", overrides=["envs.total_envs=11"])
     with pytest.raises(ConfigError, match="without an environment"):
@@ -468,3 +468,8 @@ def test_total_envs_layout_and_its_refusals():
 
     small = iteration_schedule(load_config("stage1", overrides=["envs.total_envs=96"]))
     assert (small.envs, small.rows, small.minibatches_per_epoch, small.discriminator_steps) == (96, 3072, 1, 6)
+    # a per-group size given on a paper preset replaces its total (not ignored in silence)
+    per_group = load_config("stage1", overrides=["envs.envs_per_group=8"]).envs
+    assert per_group.total_envs is None and per_group.group_envs()[0] == (1, "square", 8)
+    both = load_config("stage1", overrides=["envs.envs_per_group=8", "envs.total_envs=48"]).envs
+    assert sum(e for _, _, e in both.group_envs()) == 48
