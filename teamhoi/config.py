@@ -95,8 +95,12 @@ class TrainConfig:
     init_from: str | None = _f(
         None,
         help="start from another run's learners (a run folder or checkpoint: actor-critic, normalisers, Adam, "
-             "both discriminators and their buffers; fresh environments, counters at 0; spec 9's stage "
-             "chaining, teamhoi.train.init_from); null = fresh weights")
+             "both discriminators; their buffers with init_from_buffers; fresh environments, counters at 0; "
+             "spec 9's stage chaining, teamhoi.train.init_from); null = fresh weights")
+    init_from_buffers: bool = _f(
+        False,
+        help="with init_from: also take the source's AMP agent replay and (same motion sets) demo buffers; "
+             "false = the reference's stage change: an empty replay and fresh demo draws")
     envs: EnvGroupsConfig = field(default_factory=EnvGroupsConfig, metadata={"help": "environment groups"})
     ppo: PPOConfig = field(default_factory=PPOConfig, metadata={"help": "PPO"})
     amp: AMPConfig = field(default_factory=AMPConfig, metadata={"help": "AMP discriminators"})
@@ -186,9 +190,22 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if len(e.team_size_share) != len(e.team_sizes):
             raise ConfigError(f"envs.team_size_share: {e.team_size_share} has {len(e.team_size_share)} entries; "
                               f"expected one per envs.team_sizes entry ({len(e.team_sizes)}) or null")
-        if e.agents_per_group is None:
-            raise ConfigError("envs.team_size_share: needs envs.agents_per_group (it scales agents per team "
-                              "size); allowed: null, or set agents_per_group")
+        if e.agents_per_group is None and e.total_envs is None:
+            raise ConfigError("envs.team_size_share: needs envs.agents_per_group or envs.total_envs (it scales "
+                              "agents or environments per team size); allowed: null, or set one of them")
+    if e.total_envs is not None:
+        if e.agents_per_group is not None:
+            raise ConfigError(f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "
+                              "size the groups; allowed: one of them, the other null")
+        groups = len(e.team_sizes) * len(e.tables)  # every group needs one environment
+        if e.total_envs < groups:
+            raise ConfigError(f"envs.total_envs: {e.total_envs} is fewer than the {groups} (team size, table) groups; "
+                              f"allowed: at least {groups}, or null")
+        empty = [(n, t) for n, t, envs in e.group_envs() if envs == 0]
+        if empty:
+            raise ConfigError(f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
+                              f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
+                              "every (team size, table) group at least one")
     if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
         raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
                           f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")
@@ -218,8 +235,7 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             if not p.exists():
                 raise ConfigError(f"amp.{key}: motion set {str(p)!r} does not exist")
     rows = cfg.ppo.minibatch_unit == "env_rows"
-    samples = cfg.ppo.horizon * len(e.tables) * sum((1 if rows else n) * envs_for_team_size(e, n)
-                                                    for n in e.team_sizes)
+    samples = cfg.ppo.horizon * sum((1 if rows else n) * envs for n, _, envs in e.group_envs())
     if cfg.ppo.minibatch_size > samples:
         # A preset run with fewer environments than the paper's (a CPU box): the whole batch
         # is then one minibatch per epoch. Said once, loudly, rather than refused, so that a
@@ -377,8 +393,11 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
 def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, minibatch: int) -> TrainConfig:
     stage1 = stage == "stage1"
     cfg = TrainConfig(preset=stage)
+    # The reference's batch (its README: --num_envs 1024; horizon 32): 1024 environments split
+    # as evenly as possible over the (team size, table) groups (`EnvGroupsConfig.group_envs`),
+    # so one iteration is 32768 rows, 2 minibatches of 16384 (4 of 8192 in fine-tune) per epoch.
     cfg.envs = EnvGroupsConfig(body="humanoid", stage=stage, team_sizes=team_sizes,
-                               tables=list(DEFAULT_TABLES), envs_per_group=64, episode_length=episode_length)
+                               tables=list(DEFAULT_TABLES), total_envs=REFERENCE_ENVS, episode_length=episode_length)
     cfg.ppo = PPOConfig(minibatch_size=minibatch)
     cfg.amp = AMPConfig(far_motions="far_table_stage1.yaml" if stage1 else "far_table.yaml",
                         near_motions="near_table_stage1.yaml" if stage1 else "near_table.yaml")
@@ -387,6 +406,10 @@ def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, mini
     cfg.network = NetworkConfig(teammate_padding="zero", max_team_size=max(team_sizes))
     cfg.output_dir = f"runs/{stage}"
     return cfg
+
+
+# Environments of the reference's training commands (sail-sg/TeamHOI README: --num_envs 1024).
+REFERENCE_ENVS = 1024
 
 
 def preset_stage1() -> TrainConfig:
@@ -401,16 +424,13 @@ def preset_stage2() -> TrainConfig:
 
 def preset_finetune() -> TrainConfig:
     """Spec 9 fine-tune: 2..8 agents, 600 steps, minibatch 8192 rows. Zero-pad teammates to 7."""
-    cfg = _humanoid_stage("finetune", [2, 3, 4, 5, 6, 7, 8], 600, 8192)
-    cfg.envs.envs_per_group = 32
-    return cfg
+    return _humanoid_stage("finetune", [2, 3, 4, 5, 6, 7, 8], 600, 8192)
 
 
 def _preset_coohoi(n: int) -> TrainConfig:
     """Spec 11 CooHOI*: one model per team size, self-attention only, no teammate tokens."""
     cfg = _humanoid_stage("finetune", [n], 600, 16384 if n <= 4 else 8192)
     cfg.preset = f"coohoi_star_{n}"
-    cfg.envs.envs_per_group = max(64, 512 // n)
     cfg.network.architecture = "coohoi_star"
     cfg.envs.task_variant = "coohoi_star"
     cfg.network.max_team_size = n
@@ -494,7 +514,8 @@ def preset_mover_formation() -> TrainConfig:
                         critic_coef=2.0, max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
                         style_reward_weight=0.0, bootstrap_truncated=True,
                         team_noise_correlation=0.8, team_noise_frame="table", team_noise_team_sizes=[2],
-                        minibatch_unit="agent_samples", value_norm_update="returns", value_norm_clip=None)
+                        minibatch_unit="agent_samples", value_norm_update="returns", value_norm_clip=None,
+                        obs_norm_update="per_update")
     cfg.amp = AMPConfig(enabled=False)
     cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
                                 head_hidden=[128, 128], log_std=-1.0, max_team_size=8,
@@ -529,15 +550,28 @@ def load_config(preset: str, yaml_path: str | Path | None = None, overrides: lis
 
 def apply_overrides(cfg: TrainConfig, yaml_path: str | Path | None = None,
                     overrides: list[str] | None = None) -> TrainConfig:
-    """Apply a YAML file then KEY=VALUE overrides to `cfg` in place; validate once."""
+    """Apply a YAML file then KEY=VALUE overrides to `cfg` in place; validate once.
+
+    Sizing a preset by groups (`envs.envs_per_group` or `envs.agents_per_group` given here)
+    replaces its `envs.total_envs` unless that is given too: a per-group size would
+    otherwise be ignored in silence (the paper presets lay out 1024 environments in all)."""
+    given: set[str] = set()
     if yaml_path is not None:
         import yaml
 
         with open(yaml_path) as fh:
             data = yaml.safe_load(fh) or {}
         _apply_mapping(cfg, data, str(yaml_path))
+        envs = data.get("envs") if isinstance(data, dict) else None
+        given |= {f"envs.{k}" for k in envs} if isinstance(envs, dict) else set()
     for text in overrides or []:
         apply_override(cfg, text)
+        given.add(text.split("=", 1)[0].strip())
+    if ("envs.envs_per_group" in given or "envs.agents_per_group" in given) and "envs.total_envs" not in given \
+            and cfg.envs.total_envs is not None:
+        log.info("envs.total_envs=%d of the preset replaced by the per-group size given (envs.total_envs=null)",
+                 cfg.envs.total_envs)
+        cfg.envs.total_envs = None
     return cfg.validate()
 
 

@@ -89,6 +89,23 @@ class EnvConfig(EnvSettings):
                               "(assets/tables/*.yaml): " + ", ".join(tables))
 
 
+def _even_split(total: int, parts: int) -> list[int]:
+    """`total` as `parts` integers differing by at most 1, the larger first."""
+    base, extra = divmod(total, parts)
+    return [base + (1 if i < extra else 0) for i in range(parts)]
+
+
+def _weighted_split(total: int, weights: list[float]) -> list[int]:
+    """`total` in proportion to `weights` (largest remainder; ties to the earlier entry);
+    equal weights give `_even_split`."""
+    exact = [total * w / sum(weights) for w in weights]
+    out = [int(x) for x in exact]
+    by_remainder = sorted(range(len(weights)), key=lambda i: (-(exact[i] - out[i]), i))
+    for i in by_remainder[: total - sum(out)]:
+        out[i] += 1
+    return out
+
+
 @dataclass(kw_only=True)
 class EnvGroupsConfig(EnvSettings):
     """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
@@ -100,16 +117,27 @@ class EnvGroupsConfig(EnvSettings):
     tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
                            help="table names (assets/tables/<name>.yaml), one group per table and team size")
     envs_per_group: int = _f(64, min=1, max=65536,
-                             help="parallel environments in each (team size, table) group")
+                             help="parallel environments in each (team size, table) group (unused when "
+                                  "agents_per_group or total_envs is set)")
     agents_per_group: int | None = _f(None, min=1, max=1 << 20,
                                       help="balance the team sizes: when set, a group of team size n gets "
                                            "ceil(agents_per_group / n) environments (about the same number of "
                                            "agent samples per team size) instead of envs_per_group; null = "
                                            "envs_per_group environments in every group")
+    total_envs: int | None = _f(None, min=1, max=1 << 20,
+                                help="environments of one iteration in all, split as evenly as possible over the team "
+                                     "sizes, then each size's over the tables (`group_envs`; where they do not "
+                                     "divide, the first sizes / tables get one more); the reference trains 1024 "
+                                     "(its README's --num_envs); null = envs_per_group (or agents_per_group) per group. A "
+                                     "per-group size given with --set or a YAML file replaces a preset's total_envs "
+                                     "unless total_envs is given too")
     team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
-                                             help="with agents_per_group: one factor per entry of team_sizes "
-                                                  "(same order) scaling that team size's agents, e.g. [2, 1, 1] "
-                                                  "gives the first size twice the samples; null = all 1")
+                                             help="one factor per entry of team_sizes (same order): with "
+                                                  "agents_per_group it scales that team size's agents, e.g. [2, 1, 1] "
+                                                  "gives the first size twice the samples; with total_envs the "
+                                                  "environments are split over the sizes in these proportions (e.g. "
+                                                  "their mean episode lengths: the share the reference's uniform "
+                                                  "draw at each reset gives a size in the long run); null = all 1")
     reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
                                             help="override of the stage's ten task-reward weights, spec-5 order "
                                                  "[pos, vel, face_ang, form, hand, contact, lift, transport, "
@@ -123,8 +151,33 @@ class EnvGroupsConfig(EnvSettings):
     eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=MAX_TEAM_SIZE,
                                     help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
 
+    def group_envs(self) -> list[tuple[int, str, int]]:
+        """(team size, table, environments) of every group, team size major: the one place
+        the environments of a run are laid out (the sampler's groups, the schedule of
+        `teamhoi config show --schedule`, the services' size limits)."""
+        if self.total_envs is None:
+            return [(n, t, self._envs_per_size(n)) for n in self.team_sizes for t in self.tables]
+        out = []
+        shares = [1.0] * len(self.team_sizes) if self.team_size_share is None else self.team_size_share
+        for n, per_size in zip(self.team_sizes, _weighted_split(int(self.total_envs), shares)):
+            out += [(n, t, e) for t, e in zip(self.tables, _even_split(per_size, len(self.tables)))]
+        return out
+
+    def agents_per_row(self) -> float:
+        """Mean agents per environment row of one iteration (`group_envs`): every row of a
+        group of n agents holds n (the reference's rows hold its padded slots, of which the
+        real ones average this); sizes the AMP replay in windows."""
+        groups = self.group_envs()
+        return sum(n * e for n, _, e in groups) / sum(e for _, _, e in groups)
+
     def envs_for_team_size(self, team_size: int) -> int:
-        """Environments of a group of this team size (see `agents_per_group`)."""
+        """The most environments of any group of this team size (`group_envs`; a size that
+        is not trained: `envs_per_group` / `agents_per_group`'s)."""
+        counts = [e for n, _, e in self.group_envs() if n == team_size]
+        return max(counts) if counts else self._envs_per_size(team_size)
+
+    def _envs_per_size(self, team_size: int) -> int:
+        """Environments of a group of this team size without `total_envs` (see `agents_per_group`)."""
         if self.agents_per_group is None:
             return self.envs_per_group
         agents = self.agents_per_group

@@ -4,7 +4,8 @@
 
 Each stage is its own run folder (`<output>/<stage>`), and each stage after the first
 starts from the previous stage's final checkpoint (`train.init_from`, teamhoi.train.init_from:
-weights, optimiser, normalisers, discriminators and their buffers; fresh environments), as
+weights, optimiser, normalisers, discriminators; empty AMP replay and fresh demo draws unless
+`train.init_from_buffers`; fresh environments), as
 the reference trains them. `--iterations-per-stage A,B,C` sets each stage's iterations;
 `--preset-scale P` gives every stage preset P's sizes (`scale_to`) while keeping the stage's
 recipe: `--preset-scale smoke` runs the whole curriculum on a CPU in minutes.
@@ -30,7 +31,7 @@ CURRICULA: dict[str, tuple[str, ...]] = {"paper": ("stage1", "stage2", "finetune
 # episode length, rewards, motion sets, recipe options stay the stage's).
 SCALE_FIELDS: dict[str, tuple[str, ...]] = {
     "train": ("iterations", "checkpoint_interval", "torch_threads"),
-    "envs": ("tables", "envs_per_group", "agents_per_group"),
+    "envs": ("tables", "envs_per_group", "agents_per_group", "total_envs"),
     "ppo": ("horizon", "epochs", "minibatch_size"),
     "amp": ("hidden_sizes", "minibatch_size", "epochs", "replay_size", "replay_keep_prob", "demo_buffer_size",
             "demo_refresh", "full_min_samples"),
@@ -54,7 +55,8 @@ def scale_to(cfg: TrainConfig, scale_preset: str) -> TrainConfig:
         dst = out if section == "train" else getattr(out, section)
         for name in names:
             setattr(dst, name, copy.deepcopy(getattr(src, name)))
-    out.envs.team_size_share = None if out.envs.agents_per_group is None else out.envs.team_size_share
+    if out.envs.agents_per_group is None and out.envs.total_envs is None:
+        out.envs.team_size_share = None
     return out.validate()
 
 
