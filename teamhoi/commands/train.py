@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,8 +32,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="override one config field, e.g. --set ppo.learning_rate=1e-4 (repeatable)",
     )
     parser.add_argument("--iterations", type=int, default=None, help="stop after N iterations (default: the preset's)")
-    parser.add_argument("--output", default=None, help="run folder for checkpoints, logs and plots")
-    parser.add_argument("--resume", action="store_true", help="resume from the latest checkpoint in --output")
+    parser.add_argument("--output", default=None,
+                        help="run folder for checkpoints, logs and plots; one that holds a run is refused unless "
+                             "--resume or --force (default: the preset's folder, e.g. runs/smoke, or the first free "
+                             "runs/smoke-<k> when that holds a run; runs/latest points at the newest)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --output (default: the newest run of the preset's folder) from its "
+                             "newest checkpoint that loads")
+    parser.add_argument("--force", action="store_true",
+                        help="delete the run that --output holds and start a new one there")
     parser.add_argument("--init-from", default=None, metavar="RUN_OR_CHECKPOINT",
                         help="start this run from another run's learners (weights, optimiser, normalisers, "
                              "discriminators and their buffers; fresh environments; iteration 0)")
@@ -77,14 +85,69 @@ def run(args: argparse.Namespace) -> int:
         cfg = config_from_args(args)
     if cfg.init_from and not args.resume:
         cfg.output_dir = _new_run_folder(cfg.output_dir, cfg.init_from)
+    cfg.output_dir = str(_claim_output(args, cfg.output_dir))
+    if args.resume:
+        from teamhoi.train.run_folder import resume_source
+
+        resume_source(cfg.output_dir, service=not (args.single_process or args.pipelined))
     return run_config(cfg, args)
+
+
+def _output_given(args: argparse.Namespace) -> bool:
+    """The run folder was named by the user (--output, --set [train.]output_dir=...), not
+    taken from the preset."""
+    keys = {o.split("=", 1)[0].strip() for o in args.overrides}
+    return args.output is not None or bool(keys & {"output_dir", "train.output_dir"})
+
+
+def _claim_output(args: argparse.Namespace, output: str, holds=None) -> Path:
+    """The run folder of this command (teamhoi.train.run_folder.choose_output), decided before
+    anything is written or started; points `<parent>/latest` at it and keeps the command that
+    resumes it (printed when the run is interrupted)."""
+    from teamhoi.train.run_folder import choose_output, point_latest, run_contents
+
+    choice = choose_output(output, explicit=_output_given(args), resume=bool(args.resume), force=bool(args.force),
+                           holds=holds or run_contents)
+    if choice.note:
+        print(choice.note, flush=True)
+    point_latest(choice.path)
+    args.resume_command = resume_command(args, str(choice.path))
+    return choice.path
+
+
+def resume_command(args: argparse.Namespace, output: str) -> str:
+    """The command line that continues this run: this command's own arguments (when it was
+    run as `teamhoi train ...`) with --output pointing at the run and --resume, without
+    --force; else the mode, preset and run folder."""
+    import shlex
+    import sys
+
+    argv = sys.argv[1:]
+    if argv[:1] != ["train"]:
+        mode = next((f"--{m.replace('_', '-')}" for m in ("single_process", "pipelined", "cluster", "local")
+                     if getattr(args, m, False)), None)
+        argv = ["train"] + ([mode] if mode else []) + ["--preset", args.preset] + (
+            ["--curriculum", args.curriculum] if args.curriculum else [])
+    kept, skip = [], False
+    for a in argv:
+        if skip:
+            skip = False
+            continue
+        if a in ("--output", "--init-from"):  # a resumed run does not start from another's weights again
+            skip = True
+            continue
+        if a in ("--force", "--resume") or a.startswith(("--output=", "--init-from=")):
+            continue
+        kept.append(a)
+    return "teamhoi " + " ".join(shlex.quote(a) for a in kept + ["--output", output, "--resume"])
 
 
 def run_curriculum(args: argparse.Namespace) -> int:
     """--curriculum: each stage in turn (teamhoi.train.curriculum); stops at the first
     stage that does not exit 0."""
     from teamhoi.config import ConfigError
-    from teamhoi.train.curriculum import parse_iterations, plan
+    from teamhoi.train.curriculum import CURRICULA, parse_iterations, plan
+    from teamhoi.train.run_folder import run_contents
 
     if args.init_from:
         raise ConfigError("--init-from: not with --curriculum (its first stage starts fresh, the others from "
@@ -96,10 +159,15 @@ def run_curriculum(args: argparse.Namespace) -> int:
     overrides = args_overrides(argparse.Namespace(**{**vars(args), "output": None, "iterations": None}))
     if args.iterations is not None and per_stage is None:
         per_stage = [args.iterations] * 3
-    stages = plan(args.curriculum, args.output or "runs/curriculum", overrides, args.config, per_stage,
-                  args.preset_scale, resume=bool(args.resume))
+    if args.curriculum not in CURRICULA:
+        raise ConfigError(f"--curriculum: unknown curriculum {args.curriculum!r}; allowed values: "
+                          + ", ".join(CURRICULA))
+    root = _claim_output(args, args.output or "runs/curriculum", holds=lambda d: [
+        f"{stage}/{name}" for stage in CURRICULA[args.curriculum] for name in run_contents(Path(d) / stage)])
+    stages = plan(args.curriculum, str(root), overrides, args.config, per_stage, args.preset_scale,
+                  resume=bool(args.resume))
     if not stages:
-        print(f"curriculum {args.curriculum}: every stage in {args.output or 'runs/curriculum'} is finished", flush=True)
+        print(f"curriculum {args.curriculum}: every stage in {root} is finished", flush=True)
         return 0
     ray_session = _curriculum_ray(stages[0].cfg, args)
     try:
@@ -165,8 +233,6 @@ def _new_run_folder(output_dir: str, init_from: str) -> str:
     """The run folder of an --init-from run: `output_dir`, unless that is the source's own
     folder (e.g. `--preset smoke --init-from runs/smoke`), which is kept intact: then the
     first free `<output_dir>-init<k>`."""
-    from pathlib import Path
-
     from teamhoi.train.init_from import source_folder
 
     out = Path(output_dir)

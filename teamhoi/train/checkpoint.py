@@ -29,8 +29,9 @@ With every checkpoint the deployable policy is written too (`teamhoi.train.polic
 from __future__ import annotations
 
 import logging
+import pickle
 import random
-import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -38,14 +39,18 @@ import numpy as np
 import torch
 
 from teamhoi.train.atomic import atomic_write
+# checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
+from teamhoi.train.checkpoint_index import (  # noqa: F401
+    CheckpointEntry,
+    RunFolderError,
+    checkpoint_name,
+    kind_folder,
+    list_checkpoints,
+    run_index,
+    update_index,
+)
 
 log = logging.getLogger(__name__)
-
-_NAME = re.compile(r"^ckpt_(\d{8})\.pt$")
-
-
-def checkpoint_name(iteration: int) -> str:
-    return f"ckpt_{iteration:08d}.pt"
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -64,19 +69,6 @@ def restore_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["torch_cuda"])
 
 
-def list_checkpoints(run_dir: str | Path) -> list[tuple[int, Path]]:
-    """(iteration, path) of every complete checkpoint in the folder, oldest first."""
-    d = Path(run_dir)
-    if not d.is_dir():
-        return []
-    out = []
-    for p in d.iterdir():
-        m = _NAME.match(p.name)
-        if m:
-            out.append((int(m.group(1)), p))
-    return sorted(out)
-
-
 def latest_checkpoint(run_dir: str | Path) -> Path | None:
     ckpts = list_checkpoints(run_dir)
     return ckpts[-1][1] if ckpts else None
@@ -87,10 +79,14 @@ def atomic_torch_save(obj: Any, path: str | Path) -> Path:
     return atomic_write(path, lambda fh: torch.save(obj, fh))
 
 
-def save_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3) -> Path:
+def save_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3,
+                    kind: str = "trainer") -> Path:
     """Write `state` (+ iteration, + global RNG states) as the checkpoint of `iteration`.
 
-    Keeps the newest `keep` checkpoints and deletes older ones (after the new one is durable).
+    Keeps the newest `keep` checkpoints and deletes older ones (after the new one is durable),
+    then rewrites the run's index (teamhoi.train.checkpoint_index). `run_dir` is the folder of
+    the checkpoints: the run folder for kind "trainer", `<run>/learner` or
+    `<run>/discriminator` for the services' kinds (the index lives in the run folder above).
     """
     if keep < 1:
         raise ValueError(f"keep: {keep} is out of range; allowed range [1, inf)")
@@ -108,6 +104,7 @@ def save_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], 
     ckpts = list_checkpoints(run_dir)
     for _, old in ckpts[:-keep]:
         old.unlink(missing_ok=True)
+    update_index(run_dir if kind == "trainer" else run_dir.parent, kind=kind)
     log.info("checkpoint written: %s", path)
     return path
 
@@ -141,6 +138,37 @@ def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -
         return None
     log.info("loading checkpoint %s", p)
     return load_checkpoint(p, map_location)
+
+
+# What a damaged checkpoint file raises from torch.load: a truncated or empty zip
+# ("PytorchStreamReader failed ..." is a RuntimeError), a file that is no torch file at all.
+UNREADABLE = (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, KeyError)
+
+
+def load_newest(run_dir: str | Path, kind: str = "trainer", map_location: str | torch.device = "cpu",
+                announce=print) -> tuple[CheckpointEntry, dict[str, Any]] | None:
+    """The newest checkpoint of `kind` in the run folder that loads, with its entry; None
+    when the run has none of that kind. A newer file that does not load (truncated, empty,
+    not a checkpoint) is skipped with one line naming it and the one taken instead
+    (`announce`); RunFolderError when none of them loads."""
+    entries = run_index(run_dir).of_kind(kind)
+    if not entries:
+        return None
+    failures = []
+    for entry in reversed(entries):
+        try:
+            state = load_checkpoint(entry.path, map_location)
+            if not isinstance(state, dict) or "iteration" not in state:
+                raise ValueError("no 'iteration' entry: not a training checkpoint")
+        except UNREADABLE as exc:
+            failures.append(f"{entry.path} ({type(exc).__name__}: {str(exc).split(". ")[0][:100]})")
+            continue
+        if failures:
+            announce(f"checkpoint {failures[0]} does not load; taking the newest that does: {entry.path} "
+                     f"(iteration {entry.iteration})")
+        return entry, state
+    raise RunFolderError(f"{kind_folder(run_dir, kind)}: none of the {len(entries)} checkpoint(s) loads: "
+                         + "; ".join(failures))
 
 
 WEIGHT_CHOICES = ("trained", "average", "last")

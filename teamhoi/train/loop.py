@@ -5,9 +5,11 @@ Builds the host (`SingleProcessTrainer` or `PipelinedTrainer`, both driving the 
 run (`init_from`), and runs iterations until `train.iterations`, logging each and
 checkpointing every `checkpoint_interval` and at the end.
 
-Run folder (`train.output_dir`): `config.yaml`, `ckpt_<it>.pt` (`teamhoi.train.checkpoint`),
-`metrics.jsonl` / `metrics.csv`, `learning_curves.png` (`teamhoi.train.logging`). The last
-printed line is `done: iterations=N samples=S policy_version=V discriminator_version=W`.
+Run folder (`train.output_dir`): `config.yaml`, `ckpt_<it>.pt` (`teamhoi.train.checkpoint`)
+listed in `checkpoints.json` (`teamhoi.train.checkpoint_index`), `metrics.jsonl` /
+`metrics.csv`, `learning_curves.png` (`teamhoi.train.logging`). The last printed line is
+`done: iterations=N samples=S policy_version=V discriminator_version=W`; after Ctrl-C or
+SIGTERM (teamhoi.train.interrupt) it is the command that resumes the run, exit 130 / 143.
 """
 
 from __future__ import annotations
@@ -15,11 +17,14 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import signal
 from pathlib import Path
 from typing import Any
 
 from teamhoi.config import TrainConfig
 from teamhoi.train import checkpoint as ckpt
+from teamhoi.train.checkpoint_index import update_index
+from teamhoi.train.interrupt import StopRequest, exit_code
 from teamhoi.train.logging import TrainLogger
 
 
@@ -51,44 +56,73 @@ def build_trainer(cfg: TrainConfig, pipelined: bool):
 
 
 def train_local(cfg: TrainConfig, args: argparse.Namespace | None = None, pipelined: bool = False) -> int:
-    """Run (or resume, with `args.resume`) a training run; returns the exit code.
+    """Run (or resume, with `args.resume`) a training run; returns the exit code (0, or
+    130 / 143 after SIGINT / SIGTERM: teamhoi.train.interrupt).
     `pipelined`: the sampler runs in a second process (`teamhoi.train.pipelined`)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    trainer = build_trainer(cfg, pipelined)
-    try:
-        return _train_loop(cfg, trainer, Path(cfg.output_dir), bool(getattr(args, "resume", False)))
-    finally:
-        trainer.close()
+    run_dir = Path(cfg.output_dir)
+    resume_command = getattr(args, "resume_command", None)
+    with StopRequest() as stop:
+        try:
+            trainer = build_trainer(cfg, pipelined)
+            try:
+                return _train_loop(cfg, trainer, run_dir, bool(getattr(args, "resume", False)), stop,
+                                   "pipelined" if pipelined else "single-process", resume_command)
+            finally:
+                trainer.close()
+        except KeyboardInterrupt:  # a second signal: the iteration in progress is given up
+            newest = ckpt.run_index(run_dir).newest("trainer")
+            update_index(run_dir, state="interrupted")
+            print(f"interrupted ({stop.name or 'SIGINT'} twice): the iteration in progress is not checkpointed; "
+                  f"newest checkpoint: {newest.path if newest else 'none'}", flush=True)
+            if newest is not None and resume_command:
+                print(f"resume with: {resume_command}", flush=True)
+            return exit_code(stop.signum or signal.SIGINT)
 
 
-def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool) -> int:
+def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: StopRequest, mode: str,
+                resume_command: str | None) -> int:
     if resume:
-        state = ckpt.load_latest(run_dir)
-        if state is None:
-            raise FileNotFoundError(f"--resume: no checkpoint (ckpt_*.pt) in {run_dir}")
+        found = ckpt.load_newest(run_dir, "trainer")
+        if found is None:
+            raise ckpt.RunFolderError(f"--resume: no checkpoint (ckpt_*.pt) in {run_dir}")
+        entry, state = found
         trainer.load_state_dict(state)
-        print(f"resumed from iteration {trainer.iteration_count} ({run_dir})", flush=True)
+        print(f"resumed from iteration {trainer.iteration_count} ({entry.path})", flush=True)
     elif cfg.init_from:
         from teamhoi.train.init_from import init_learners, load_init_source, record_init
 
         record_init(run_dir, init_learners(trainer.learner, trainer.disc, load_init_source(cfg.init_from), cfg))
         trainer.sync_sampler()
     write_config(cfg, run_dir)
+    update_index(run_dir, mode=mode, iterations=cfg.iterations, state="running")
     logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count)
     logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups={trainer.groups} "
                  f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
                  f"device={trainer.device} output={run_dir}")
+    saved_at = trainer.iteration_count if resume else -1
     try:
-        while trainer.iteration_count < cfg.iterations:
+        while trainer.iteration_count < cfg.iterations and stop.signum is None:
             metrics = trainer.iteration()
             check_finite(metrics)
             logger.log_iteration(metrics)
             it = trainer.iteration_count
             if cfg.checkpoint_interval and it % cfg.checkpoint_interval == 0 and it < cfg.iterations:
                 trainer.save(run_dir)
-        trainer.save(run_dir)
+                saved_at = it
+        if trainer.iteration_count != saved_at:  # the final one, or the last completed before a stop
+            trainer.save(run_dir)
     finally:
         logger.close(plot=True)
+    newest = ckpt.run_index(run_dir).newest("trainer")
+    if stop.signum is not None and trainer.iteration_count < cfg.iterations:
+        update_index(run_dir, state="interrupted")
+        print(f"interrupted ({stop.name}) after iteration {trainer.iteration_count}/{cfg.iterations}: checkpoint "
+              f"{newest.path if newest else 'none'}", flush=True)
+        if resume_command and newest is not None:
+            print(f"resume with: {resume_command}", flush=True)
+        return exit_code(stop.signum)
+    update_index(run_dir, state="finished")
     print(f"done: iterations={trainer.iteration_count} samples={trainer.samples} "
           f"policy_version={trainer.policy_version} discriminator_version={trainer.discriminator_version}",
           flush=True)

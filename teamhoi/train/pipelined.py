@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import signal
 import time
 import traceback
 from typing import Any
@@ -48,6 +49,11 @@ PIPELINE_LAGS = (0, 1)
 
 def _sampler_process(conn, cfg_dict: dict, torch_threads: int) -> None:
     """Child process: owns one `Sampler` and answers the trainer's requests until "stop"."""
+    # A terminal's Ctrl-C (and a SIGTERM to the process group) reaches this process too: the
+    # trainer decides when to stop (it finishes the iteration and checkpoints the sampler's
+    # state, teamhoi.train.interrupt); this process leaves on "stop" or when the pipe closes.
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     try:
         torch.set_num_threads(max(1, torch_threads))
         from teamhoi.rl.rollout import Sampler
@@ -198,7 +204,8 @@ class PipelinedTrainer(CoreHost):
             log.warning("sampler process did not stop cleanly: %s", exc)
         self._proc.join(timeout=10)
         if self._proc.is_alive():
-            self._proc.terminate()
+            self._proc.kill()  # it ignores SIGTERM (_sampler_process)
+            self._proc.join(timeout=10)
         self._proc = None
 
     def __enter__(self) -> "PipelinedTrainer":
