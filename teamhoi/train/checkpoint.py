@@ -161,7 +161,7 @@ def load_newest(run_dir: str | Path, kind: str = "trainer", map_location: str | 
             if not isinstance(state, dict) or "iteration" not in state:
                 raise ValueError("no 'iteration' entry: not a training checkpoint")
         except UNREADABLE as exc:
-            failures.append(f"{entry.path} ({type(exc).__name__}: {str(exc).split(". ")[0][:100]})")
+            failures.append(f"{entry.path} ({type(exc).__name__}: {str(exc).split('. ')[0][:100]})")
             continue
         if failures:
             announce(f"checkpoint {failures[0]} does not load; taking the newest that does: {entry.path} "
