@@ -111,6 +111,8 @@ class ChunkService:
         self.history_start = 0
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._in_update = False  # between assembler.take() and the counters' increment
+        self._checkpointed_updates = 0  # updates of the newest checkpoint this process wrote or resumed from
         self._failed: BaseException | None = None
         self._address = address
         self._metrics_port_req = metrics_port
@@ -142,9 +144,10 @@ class ChunkService:
         """The state dict to publish for actors."""
         raise NotImplementedError
 
-    def checkpoint(self, updates: int) -> bool:
+    def checkpoint(self, updates: int, force: bool = False) -> bool:
         """Write a checkpoint when due (every checkpoint_interval updates, the last one, or
-        checkpoint_due_by_time()); `updates` = updates done including this one. True if written."""
+        checkpoint_due_by_time()) or `force`d (the service is stopping); `updates` = updates
+        done including this one. True if written."""
         return False
 
     def register_reply(self) -> service_pb2.RegisterReply:
@@ -179,6 +182,12 @@ class ChunkService:
             self.server.stop(grace_s).wait(grace_s + 1)
         if self._thread is not None:
             self._thread.join(timeout=60)
+            # Stopped (SIGTERM, Ctrl-C) between updates: the last completed update is
+            # checkpointed, so a --resume loses nothing (an update cut short by the stop is
+            # checkpointed in the loop itself, before its publish).
+            if (not self._thread.is_alive() and not self._in_update and self._failed is None
+                    and self.counters.updates > self._checkpointed_updates):
+                self._safe_checkpoint(self.counters.updates, force=True)
         if self._watchdog is not None:
             self._watchdog.join(timeout=10)
         if self.metrics_server is not None:
@@ -191,6 +200,7 @@ class ChunkService:
             if name in saved:
                 setattr(self.counters, name, int(saved[name]))
         self.history_start = self.counters.updates
+        self._checkpointed_updates = self.counters.updates
         # The Prometheus counters continue from the checkpoint too, so what a scrape says
         # equals what Status says after a restart (docs/reliability.md).
         c = self.counters
@@ -272,12 +282,13 @@ class ChunkService:
         every = self.settings.checkpoint_every_s
         return bool(every) and time.monotonic() - self._last_checkpoint_time >= every
 
-    def _safe_checkpoint(self, updates: int) -> None:
+    def _safe_checkpoint(self, updates: int, force: bool = False) -> None:
         """A failed checkpoint write (disk full, I/O error) leaves the previous checkpoint in
         place (writes are atomic) and training continues: warning + metric, never a crash."""
         try:
-            if self.checkpoint(updates):
+            if self.checkpoint(updates, force):
                 self._last_checkpoint_time = time.monotonic()
+                self._checkpointed_updates = updates
         except Exception as exc:
             self.metrics.checkpoint_failures.inc()
             log.warning("%s: checkpoint after update %d failed (%r); the previous checkpoint stays, training "
@@ -346,6 +357,7 @@ class ChunkService:
                 if not self.assembler.wait_ready(timeout_s=0.5, stop=self._stop):
                     continue
                 batch = self.assembler.take()
+                self._in_update = True
                 if batch.timed_out_actors:
                     self.metrics.actor_timeouts.inc(len(batch.timed_out_actors))
                     log.warning("%s: update of round %d without actors %s (no chunk within %.0f s; deregistered)",
@@ -361,7 +373,7 @@ class ChunkService:
                 stats = {k: float(v) for k, v in stats.items()}
                 updates = self.counters.updates + 1
                 stats["service/update"] = float(updates)  # its place in the run (history after a restart)
-                self._safe_checkpoint(updates)
+                self._safe_checkpoint(updates, force=self._stop.is_set())
                 t0 = time.perf_counter()
                 self.publish(self.version + 1, step=updates)  # in Redis before any status reports it
                 self.metrics.publish_seconds.observe(time.perf_counter() - t0)
@@ -370,6 +382,7 @@ class ChunkService:
                     self.version += 1
                     self.last_stats = stats
                     self.stats_history.append(stats)
+                self._in_update = False
                 self.metrics.updates.inc()
                 for k, v in stats.items():
                     if math.isfinite(v):

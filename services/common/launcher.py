@@ -32,13 +32,13 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
 from services.common.settings import ServiceSettings
+from services.common.shutdown import StopGuard, stop_guard
 
 log = logging.getLogger(__name__)
 # Seconds after a counted actor crash during which 'actor unavailable' answers are taken as
@@ -187,25 +187,25 @@ class ServiceRun:
         older than the learner's when the run stopped between the two (the discriminator then
         simply continues with the learner's next round). The actors' environments start
         new episodes: unlike --single-process, a resumed service run is not bit-exact."""
-        from teamhoi.train.checkpoint import load_latest
+        from teamhoi.train.checkpoint import load_newest
+        from teamhoi.train.callbacks import load_callback_states
 
         if self.run_dir is None:
             raise ValueError("resume needs a run folder (train.output_dir)")
-        state = load_latest(self.run_dir / "learner")
-        if state is None:
+        found = load_newest(self.run_dir, "learner")
+        if found is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
+        state = found[1]
         built.ppo.load_state_dict(state["learner"])
-        from teamhoi.train.callbacks import load_callback_states
-
         load_callback_states(built.callbacks, state)
         learner_counters = dict(state.get("counters", {}))
         disc_counters: dict = {}
         if built.disc is not None:
-            dstate = load_latest(self.run_dir / "discriminator")
-            if dstate is None:
+            dfound = load_newest(self.run_dir, "discriminator")
+            if dfound is None:
                 raise FileNotFoundError(f"--resume: no discriminator checkpoint in {self.run_dir / 'discriminator'}")
-            built.disc.load_state_dict(dstate["discriminators"])
-            disc_counters = dict(dstate.get("counters", {}))
+            built.disc.load_state_dict(dfound[1]["discriminators"])
+            disc_counters = dict(dfound[1].get("counters", {}))
         self.start_updates = int(learner_counters.get("updates", 0))
         self.disc_start_updates = int(disc_counters.get("updates", 0))
         self.start_samples = int(learner_counters.get("samples", 0))
@@ -219,18 +219,19 @@ class ServiceRun:
         restart). A fresh run refuses a folder that already holds service checkpoints."""
         from services.common.remote import RemoteService
         from services.common.supervisor import ServiceSupervisor
-        from teamhoi.train.checkpoint import latest_checkpoint
+        from teamhoi.train.checkpoint import run_index
         from teamhoi.train.loop import write_config
 
         if self.run_dir is None:
             raise ValueError("supervised services need a run folder (train.output_dir)")
         kinds = ["learner"] + (["discriminator"] if self.cfg.amp.enabled and self.cfg.envs.body == "humanoid" else [])
+        index = run_index(self.run_dir)
         if not self.resume:
-            old = [str(latest_checkpoint(self.run_dir / k)) for k in kinds if latest_checkpoint(self.run_dir / k)]
-            if old:
+            old = [str(index.newest(k).path) for k in kinds if index.newest(k)]
+            if old:  # `teamhoi train` refuses such a folder before anything starts; this guards other callers
                 raise ValueError(f"{self.run_dir} already holds service checkpoints ({', '.join(old)}): pass --resume "
                                  "to continue that run, or choose another --output")
-        elif latest_checkpoint(self.run_dir / "learner") is None:
+        elif index.newest("learner") is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
         # For `teamhoi status --run DIR` of this local run: the token, readable by its owner only.
@@ -593,8 +594,10 @@ class ServiceRun:
         return IterationRecord(self.start_updates + index + 1, m)
 
     # ------------------------------------------------------------------ stop
-    def stop(self) -> None:
-        """Stop in reverse start order; every step runs even if an earlier one fails."""
+    def stop(self, service_grace_s: float | None = None) -> None:
+        """Stop in reverse start order; every step runs even if an earlier one fails.
+        `service_grace_s`: how long the supervised services get after SIGTERM (default
+        supervisor.STOP_GRACE_S; after Ctrl-C supervisor.INTERRUPT_GRACE_S)."""
         import ray
 
         if self.actors and ray.is_initialized():
@@ -622,7 +625,11 @@ class ServiceRun:
                 log.warning("stopping learner group %s: %s", group.kind, exc)
         self.groups = []
         if self.supervisor is not None:
-            self.supervisor.stop()  # SIGTERM: each service leaves cleanly (its last checkpoint is on disk)
+            # SIGTERM: each service checkpoints its last completed update and leaves
+            if service_grace_s is None:
+                self.supervisor.stop()
+            else:
+                self.supervisor.stop(service_grace_s)
         if self._ray_started and ray.is_initialized():
             ray.shutdown()
             self._ray_started = False
@@ -758,16 +765,18 @@ def start_ray(settings: ServiceSettings, num_actors: int) -> None:
         ray.init(address=settings.ray_address, **kwargs)
     else:
         ray.init(num_cpus=max(1, int(round(num_actors * settings.actor_num_cpus))), **kwargs)
-
-
-def _raise_keyboard_interrupt(signum, frame):
-    raise KeyboardInterrupt(f"signal {signum}")
+    StopGuard.reinstall()  # ray.init replaced SIGTERM's handler with its own sys.exit
 
 
 def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
-    """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py)."""
+    """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py). Exit 0, or
+    130 / 143 after SIGINT / SIGTERM (services.common.shutdown: everything stopped within
+    HARD_STOP_S, the last completed update checkpointed, the resume command printed)."""
+    from teamhoi.train.checkpoint_index import run_index, update_index
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import write_config
+
+    from services.common.supervisor import INTERRUPT_GRACE_S
 
     settings = settings_for(cfg, args, cluster)
     logging.basicConfig(level=settings.log_level, format="%(levelname)s %(name)s: %(message)s")
@@ -776,45 +785,54 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
         cfg, actors_from_cluster = _cluster_run_figures(cfg, args, settings)
     team_sizes = parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, getattr(args, "num_actors", None))
     run_dir = Path(cfg.output_dir)
-    write_config(cfg, run_dir)
     resume = bool(getattr(args, "resume", False))
     if resume and settings.external_services:
         raise ValueError("--resume with TEAMHOI_EXTERNAL_SERVICES: resume the services themselves (not implemented)")
+    write_config(cfg, run_dir)
+    update_index(run_dir, mode="cluster" if cluster else "local", iterations=cfg.iterations, state="running")
     run = ServiceRun(cfg, settings, team_sizes, run_dir=run_dir, resume=resume,
                      actors_from_cluster=actors_from_cluster, supervised=not cluster)
-    interrupted = finished = False
-    previous = signal.getsignal(signal.SIGTERM)
-    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)  # docker stop / kill: same clean path as Ctrl-C
+    finished = False
     logger = None
-    try:
-        run.start()
-        run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
-        logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates)
-        if resume:
-            logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
-        logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
-                     f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={_without_password(run.settings.redis_url)} "
-                     f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
-                     f"{run.disc.address if run.disc else '-'} output={run_dir}")
-        logger.print(f"prometheus targets: {run_dir / 'prometheus_targets.json'} (kept current)")
-        run.run_until(cfg.iterations, on_iteration=lambda rec: logger.log_iteration(rec.metrics))
-        finished = True
-        if run.settings.final_scrape_s > 0:
-            logger.print(f"keeping the actors up {run.settings.final_scrape_s:g} s for Prometheus' last scrape "
-                         "(TEAMHOI_FINAL_SCRAPE_S)")
-            time.sleep(run.settings.final_scrape_s)
-    except KeyboardInterrupt:
-        interrupted = True
-        print("interrupted: stopping actors, services and redis", flush=True)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    with stop_guard() as guard:
         try:
-            if logger is not None:
-                logger.close(plot=not interrupted)
+            run.start()
+            run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
+            logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates)
+            if resume:
+                logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
+            logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
+                         f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={_without_password(run.settings.redis_url)} "
+                         f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
+                         f"{run.disc.address if run.disc else '-'} output={run_dir}")
+            logger.print(f"prometheus targets: {run_dir / 'prometheus_targets.json'} (kept current)")
+            run.run_until(cfg.iterations, on_iteration=lambda rec: logger.log_iteration(rec.metrics))
+            finished = True
+            if run.settings.final_scrape_s > 0:
+                logger.print(f"keeping the actors up {run.settings.final_scrape_s:g} s for Prometheus' last scrape "
+                             "(TEAMHOI_FINAL_SCRAPE_S)")
+                time.sleep(run.settings.final_scrape_s)
+        except KeyboardInterrupt:
+            print(f"interrupted ({guard.name or 'SIGINT'}): stopping actors, services and redis", flush=True)
         finally:
-            run.stop()
+            interrupted = guard.signum is not None
+            try:
+                if logger is not None:
+                    logger.close(plot=not interrupted)
+            finally:
+                guard.note_processes()  # Ray's agents are found under its raylet only while that lives
+                run.stop(INTERRUPT_GRACE_S if interrupted else None)
     if run.learner is not None:
         print(run.done_line(), flush=True)
+    newest = run_index(run_dir).newest("learner")
+    if interrupted and not finished:
+        update_index(run_dir, state="interrupted")
+        print(f"interrupted ({guard.name}) at update {run.learner.counters.updates if run.learner else 0}/"
+              f"{cfg.iterations}: newest checkpoint {newest.path if newest else 'none'}", flush=True)
+        if newest is not None and getattr(args, "resume_command", None):
+            print(f"resume with: {args.resume_command}", flush=True)
+        return guard.exit_code
     if finished:  # last: external services leave after this (compose --exit-code-from sees the launcher first)
+        update_index(run_dir, state="finished")
         run.mark_done()
-    return 130 if interrupted else 0
+    return 0

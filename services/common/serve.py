@@ -177,15 +177,16 @@ def follow_main(kind: str, address: str) -> int:
 
 
 def resume_learner(kind: str, built, run_dir: Path) -> dict | None:
-    """Load the newest checkpoint of `<run_dir>/<kind>/` into the built learner (weights_only
-    load, teamhoi.train.checkpoint). Returns the checkpoint (counters, round), or None when
+    """Load the newest checkpoint of `<run_dir>/<kind>/` that loads into the built learner
+    (weights_only load, teamhoi.train.checkpoint.load_newest). Returns the checkpoint (counters, round), or None when
     the folder holds none (a fresh start at v0)."""
-    from teamhoi.train.checkpoint import latest_checkpoint, load_checkpoint
+    from teamhoi.train.checkpoint import load_newest
 
-    path = latest_checkpoint(run_dir / kind)
-    if path is None:
+    # The newest that loads: a truncated newest file beside a good older one falls back (said in one line).
+    found = load_newest(run_dir, kind, announce=lambda line: log.warning("%s: %s", kind, line))
+    if found is None:
         return None
-    state = load_checkpoint(path)
+    path, state = found[0].path, found[1]
     if kind == "learner":
         built.ppo.load_state_dict(state["learner"])
         from teamhoi.train.callbacks import load_callback_states

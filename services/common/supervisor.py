@@ -37,7 +37,8 @@ log = logging.getLogger(__name__)
 
 RESTART_WINDOW_S = 600.0  # deaths counted towards service_max_restarts (as ACTOR_CRASH_WINDOW_S)
 HEALTH_CHECK_EVERY_S = 0.5  # while a (re)started child has not answered yet
-STOP_GRACE_S = 20.0  # SIGTERM, then SIGKILL
+STOP_GRACE_S = 20.0  # SIGTERM, then SIGKILL (a run that finished: its services leave by themselves)
+INTERRUPT_GRACE_S = 5.0  # the same after Ctrl-C / SIGTERM (services.common.shutdown.HARD_STOP_S bounds it all)
 
 
 class ServiceCrashLoop(RuntimeError):
@@ -170,16 +171,26 @@ class SupervisedService:
             self.proc.kill()
             self.proc.wait(timeout=30)
 
-    def stop(self) -> None:
-        """SIGTERM (the service stops cleanly, exit 0), SIGKILL after STOP_GRACE_S."""
+    def terminate(self) -> None:
+        """SIGTERM (the service checkpoints its last completed update and exits 0); no wait."""
         self._stopping = True
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+
+    def stop(self, grace_s: float = STOP_GRACE_S) -> None:
+        """SIGTERM, SIGKILL after `grace_s`."""
+        self.terminate()
+        self.wait_or_kill(time.monotonic() + grace_s)
+
+    def wait_or_kill(self, deadline: float) -> None:
+        """Wait until `deadline` (monotonic) for the child to leave, then SIGKILL it."""
         if self.proc is None or self.proc.poll() is not None:
             return
-        self.proc.send_signal(signal.SIGTERM)
         try:
-            self.proc.wait(timeout=STOP_GRACE_S)
+            self.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            log.warning("%s (pid %d) ignored SIGTERM for %.0f s; killing it", self.kind, self.proc.pid, STOP_GRACE_S)
+            log.warning("%s (pid %d) did not leave within its stop grace after SIGTERM; killing it", self.kind,
+                        self.proc.pid)
             self.kill()
 
 
@@ -228,9 +239,18 @@ class ServiceSupervisor:
         if changed and self.on_change is not None:
             self.on_change()
 
-    def stop(self) -> None:
-        for svc in reversed(list(self.services.values())):
+    def stop(self, grace_s: float = STOP_GRACE_S) -> None:
+        """SIGTERM to every service at once, SIGKILL to those still running `grace_s` later
+        (one bound for all: a stop never takes longer because there are two services)."""
+        services = list(reversed(list(self.services.values())))
+        for svc in services:
             try:
-                svc.stop()
+                svc.terminate()
+            except Exception as exc:
+                log.warning("stopping %s: %s", svc.kind, exc)
+        deadline = time.monotonic() + grace_s
+        for svc in services:
+            try:
+                svc.wait_or_kill(deadline)
             except Exception as exc:
                 log.warning("stopping %s: %s", svc.kind, exc)

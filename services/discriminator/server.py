@@ -107,20 +107,21 @@ class DiscriminatorService(ChunkService):
         self.disc.rng.bit_generator.state = snap["rng"]
         self.disc.discriminator_version = int(snap["discriminator_version"]) + 1
 
-    def checkpoint(self, updates: int) -> bool:
+    def checkpoint(self, updates: int, force: bool = False) -> bool:
         every = self.cfg.checkpoint_interval
         it = updates
         # The last round of the run is policy version iterations - 1 (after a resume this
         # service's own update count can be a round behind the learner's).
         last_round = self.assembler.current >= self.cfg.iterations
-        if self.run_dir is None or not (last_round or (every and it % every == 0) or self.checkpoint_due_by_time()):
+        if self.run_dir is None or not (force or last_round or (every and it % every == 0)
+                                        or self.checkpoint_due_by_time()):
             return False
         from teamhoi.train.checkpoint import save_checkpoint
 
         save_checkpoint(self.run_dir / "discriminator", it, {
             "config": self.cfg.to_dict(), "discriminators": self.disc.state_dict(),
             "round": self.assembler.current, "counters": {**vars(self.counters), "updates": it},
-        }, keep=self.cfg.keep_checkpoints)
+        }, keep=self.cfg.keep_checkpoints, kind="discriminator")
         return True
 
     def register_reply(self) -> service_pb2.RegisterReply:

@@ -120,10 +120,10 @@ class LearnerService(ChunkService):
     def weights(self) -> dict[str, Any]:
         return self.ppo.inference_state_dict()
 
-    def checkpoint(self, updates: int) -> bool:
+    def checkpoint(self, updates: int, force: bool = False) -> bool:
         every = self.cfg.checkpoint_interval
         it = updates
-        if self.run_dir is None or not (it >= self.cfg.iterations or (every and it % every == 0)
+        if self.run_dir is None or not (force or it >= self.cfg.iterations or (every and it % every == 0)
                                         or self.checkpoint_due_by_time()):
             return False
         from teamhoi.train.checkpoint import save_checkpoint
@@ -133,7 +133,7 @@ class LearnerService(ChunkService):
         save_checkpoint(self.run_dir / "learner", it, {
             "config": self.cfg.to_dict(), "learner": self.ppo.state_dict(),
             "counters": {**vars(self.counters), "updates": it}, **callback_states(self.callbacks),
-        }, keep=self.cfg.keep_checkpoints)
+        }, keep=self.cfg.keep_checkpoints, kind="learner")
         return True
 
     def register_reply(self) -> service_pb2.RegisterReply:

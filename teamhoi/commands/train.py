@@ -169,14 +169,19 @@ def run_curriculum(args: argparse.Namespace) -> int:
     if not stages:
         print(f"curriculum {args.curriculum}: every stage in {root} is finished", flush=True)
         return 0
-    ray_session = _curriculum_ray(stages[0].cfg, args)
-    try:
+    if args.single_process or args.pipelined:
         return _run_stages(args, stages)
-    finally:
-        if ray_session:
-            import ray
+    from services.common.shutdown import stop_guard
 
-            ray.shutdown()
+    with stop_guard():  # one Ctrl-C / SIGTERM handling for every stage (services.common.shutdown)
+        ray_session = _curriculum_ray(stages[0].cfg, args)
+        try:
+            return _run_stages(args, stages)
+        finally:
+            if ray_session:
+                import ray
+
+                ray.shutdown()
 
 
 def _curriculum_ray(cfg, args: argparse.Namespace) -> bool:

@@ -68,19 +68,22 @@ class RandomPolicy:
 
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint file (`ckpt_*.pt` or `policy.safetensors`), or a run folder's newest
-    `ckpt_*.pt` (else its `policy.safetensors`); clear errors otherwise."""
-    from teamhoi.train.checkpoint import latest_checkpoint
+    checkpoint from its index (teamhoi.train.checkpoint_index: the trainer's of a
+    single-process / pipelined run, the learner's of a service run), else its
+    `policy.safetensors`; clear errors otherwise."""
+    from teamhoi.train.checkpoint import run_index
     from teamhoi.train.policy_export import POLICY_FILE
 
     p = Path(path)
     if p.is_dir():
-        found = latest_checkpoint(p)
+        index = run_index(p)
+        found = index.newest("trainer") or index.newest("learner")
         if found is None and (p / POLICY_FILE).is_file():
             return p / POLICY_FILE
         if found is None:
-            raise FileNotFoundError(f"--checkpoint {p}: the folder holds no ckpt_<iteration>.pt checkpoint "
-                                    f"and no {POLICY_FILE}")
-        return found
+            raise FileNotFoundError(f"--checkpoint {p}: the folder holds no checkpoint (ckpt_<iteration>.pt, "
+                                    f"learner/ckpt_<iteration>.pt) and no {POLICY_FILE}")
+        return found.path
     if not p.is_file():
         raise FileNotFoundError(f"--checkpoint {p}: no such file or folder")
     return p

@@ -69,11 +69,11 @@ def scaled_config(preset: str, scale: str | None, yaml_path: str | None = None,
 
 
 def completed_iterations(run_dir: str | Path) -> int:
-    """Iterations of the newest checkpoint of a run folder (single-process / pipelined
-    layout, or the service's `learner/`), 0 when there is none."""
-    d = Path(run_dir)
-    found = ckpt.list_checkpoints(d) or ckpt.list_checkpoints(d / "learner")
-    return found[-1][0] if found else 0
+    """Iterations of the newest checkpoint of a run folder (its index: the trainer's, or the
+    learner service's), 0 when there is none."""
+    index = ckpt.run_index(run_dir)
+    newest = index.newest("trainer") or index.newest("learner")
+    return newest.iteration if newest else 0
 
 
 def plan(name: str, output: str, overrides: list[str], yaml_path: str | None = None,

@@ -54,32 +54,30 @@ class InitSource:
     config: dict[str, Any] = field(default_factory=dict)  # the source's TrainConfig as a dict
 
 
-def _resolve_file(path: Path, what: str) -> Path:
-    if path.is_file():
-        return path
-    found = ckpt.latest_checkpoint(path)
-    if found is None:
-        raise FileNotFoundError(f"--init-from {path}: no {what} checkpoint (ckpt_*.pt) there")
-    return found
-
-
 def load_init_source(path: str | Path) -> InitSource:
-    """The learners of a run folder (single-process, pipelined or service) or checkpoint file."""
+    """The learners of a run folder (single-process, pipelined or service: its checkpoint
+    index, teamhoi.train.checkpoint_index; the newest checkpoint that loads) or checkpoint file."""
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"--init-from {p}: no such file or folder")
-    if p.is_dir() and ckpt.latest_checkpoint(p) is None and (p / "learner").is_dir():
-        lfile = _resolve_file(p / "learner", "learner")
-        lstate = ckpt.load_checkpoint(lfile)
-        dstate, desc = None, f"{lfile}"
-        if (p / "discriminator").is_dir():
-            dfile = _resolve_file(p / "discriminator", "discriminator")
-            dstate = ckpt.load_checkpoint(dfile).get("discriminators")
-            desc += f" + {dfile}"
-        return InitSource(desc, lstate["learner"], dstate, int(lstate.get("iteration", -1)),
-                          dict(lstate.get("config") or {}))
-    f = _resolve_file(p, "training")
-    state = ckpt.load_checkpoint(f)
+    if p.is_dir():
+        kinds = ckpt.run_index(p).kinds
+        if "trainer" not in kinds and "learner" in kinds:  # a service run: learner/ + discriminator/
+            lentry, lstate = ckpt.load_newest(p, "learner")
+            dstate, desc = None, f"{lentry.path}"
+            found = ckpt.load_newest(p, "discriminator")
+            if found is not None:
+                dstate = found[1].get("discriminators")
+                desc += f" + {found[0].path}"
+            return InitSource(desc, lstate["learner"], dstate, int(lstate.get("iteration", -1)),
+                              dict(lstate.get("config") or {}))
+        found = ckpt.load_newest(p, "trainer")
+        if found is None:
+            raise FileNotFoundError(f"--init-from {p}: no training checkpoint there (ckpt_*.pt, "
+                                    "learner/ckpt_*.pt, checkpoints.json)")
+        f, state = found[0].path, found[1]
+    else:
+        f, state = p, ckpt.load_checkpoint(p)
     if "learner" not in state:
         raise InitFromError(f"--init-from {f}: not a TeamHOI training checkpoint (keys {sorted(state)})")
     return InitSource(str(f), state["learner"], state.get("discriminators"), int(state.get("iteration", -1)),
