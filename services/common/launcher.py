@@ -634,7 +634,8 @@ class ServiceRun:
             ray.shutdown()
             self._ray_started = False
         if self.redis is not None:
-            self.redis.stop()
+            # interrupted: Redis holds nothing of record (persistence off), so no long grace
+            self.redis.stop(5.0 if service_grace_s is None else 1.0)
             self.redis = None
 
     # ------------------------------------------------------------------ summary
@@ -768,11 +769,24 @@ def start_ray(settings: ServiceSettings, num_actors: int) -> None:
     StopGuard.reinstall()  # ray.init replaced SIGTERM's handler with its own sys.exit
 
 
+def _report_interrupted(run: ServiceRun, run_dir: Path, signal_name: str, resume_command: str | None) -> None:
+    """Mark the run interrupted in its index; print its newest checkpoint and how to resume it."""
+    from teamhoi.train.checkpoint_index import run_index, update_index
+
+    update_index(run_dir, state="interrupted")
+    newest = run_index(run_dir).newest("learner")
+    updates = run.learner.counters.updates if run.learner is not None else 0
+    print(f"interrupted ({signal_name}) at update {updates}/{run.cfg.iterations}: newest checkpoint "
+          f"{newest.path if newest else 'none'}", flush=True)
+    if newest is not None and resume_command:
+        print(f"resume with: {resume_command}", flush=True)
+
+
 def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py). Exit 0, or
     130 / 143 after SIGINT / SIGTERM (services.common.shutdown: everything stopped within
     HARD_STOP_S, the last completed update checkpointed, the resume command printed)."""
-    from teamhoi.train.checkpoint_index import run_index, update_index
+    from teamhoi.train.checkpoint_index import update_index
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import write_config
 
@@ -795,6 +809,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     finished = False
     logger = None
     with stop_guard() as guard:
+        guard.farewell = lambda: _report_interrupted(run, run_dir, guard.name, getattr(args, "resume_command", None))
         try:
             run.start()
             run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
@@ -824,13 +839,8 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
                 run.stop(INTERRUPT_GRACE_S if interrupted else None)
     if run.learner is not None:
         print(run.done_line(), flush=True)
-    newest = run_index(run_dir).newest("learner")
     if interrupted and not finished:
-        update_index(run_dir, state="interrupted")
-        print(f"interrupted ({guard.name}) at update {run.learner.counters.updates if run.learner else 0}/"
-              f"{cfg.iterations}: newest checkpoint {newest.path if newest else 'none'}", flush=True)
-        if newest is not None and getattr(args, "resume_command", None):
-            print(f"resume with: {args.resume_command}", flush=True)
+        _report_interrupted(run, run_dir, guard.name, getattr(args, "resume_command", None))
         return guard.exit_code
     if finished:  # last: external services leave after this (compose --exit-code-from sees the launcher first)
         update_index(run_dir, state="finished")

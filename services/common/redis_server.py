@@ -94,13 +94,13 @@ class RedisServer:
         finally:
             client.close()
 
-    def _kill(self) -> str:
+    def _kill(self, grace_s: float = 5.0) -> str:
         err = ""
         if self.proc is not None:
             if self.proc.poll() is None:
                 self.proc.terminate()
                 try:
-                    self.proc.wait(timeout=5)
+                    self.proc.wait(timeout=grace_s)
                 except subprocess.TimeoutExpired:
                     self.proc.kill()
                     self.proc.wait()
@@ -113,10 +113,11 @@ class RedisServer:
             self._dir = None
         return err
 
-    def stop(self) -> None:
+    def stop(self, grace_s: float = 5.0) -> None:
+        """SIGTERM, SIGKILL after `grace_s` (a stopped or hung server does not hold a stop up)."""
         if self.proc is not None:
             log.info("stopping redis-server pid %d", self.proc.pid)
-        self._kill()
+        self._kill(grace_s)
 
     def __enter__(self) -> "RedisServer":
         return self.start() if self.proc is None else self

@@ -27,8 +27,10 @@ import contextlib
 import logging
 import os
 import signal
+import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 log = logging.getLogger(__name__)
@@ -122,6 +124,8 @@ class StopGuard:
         self.known: dict[int, Proc] = {}  # descendants seen (note_processes, the signal)
         self._previous: dict[int, object] = {}
         self._done = threading.Event()
+        # Last words of a hard stop (the launcher's: the newest checkpoint, the resume command).
+        self.farewell: Callable[[], None] | None = None
 
     def __enter__(self) -> "StopGuard":
         StopGuard._active = self
@@ -185,7 +189,12 @@ class StopGuard:
         killed = signal_all(list(self.known.values()), signal.SIGKILL)
         names = ", ".join(sorted({p.name for p in killed})) or "none"
         print(f"stop: {reason}: killed {len(killed)} process(es) still running ({names}); exiting", flush=True)
-        os._exit(self.exit_code or 130)
+        try:
+            if self.farewell is not None:
+                self.farewell()
+        finally:
+            sys.stdout.flush()
+            os._exit(self.exit_code or 130)
 
 
 @contextlib.contextmanager

@@ -82,6 +82,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resume", action="store_true",
                         help="with --out: take the shards an earlier run of the same command finished from "
                              "DIR/shards/ and run only the others")
+    parser.add_argument("--force", action="store_true",
+                        help="with --out: replace the tables.md / tables.json an earlier evaluation wrote there "
+                             "(without it such a DIR is refused)")
     parser.add_argument("--ray", action="store_true", help="run the shards on Ray workers (each its own process)")
     parser.add_argument("--workers", type=positive_int, default=2, help="Ray workers (default 2)")
     parser.add_argument("--ray-address", default=None,
@@ -237,6 +240,11 @@ def _run(args: argparse.Namespace, video_size) -> int:
         raise _Usage("--tables paper needs --out DIR (tables.md and tables.json are written there)")
     if args.resume and not args.out:
         raise _Usage("--resume needs --out DIR (the folder of the run to resume)")
+    if args.out and not (args.resume or args.force):
+        held = [name for name in ("tables.md", "tables.json") if os.path.exists(os.path.join(args.out, name))]
+        if held:  # refused before anything is evaluated or written
+            raise _Usage(f"--out {args.out} already holds {' and '.join(held)} of an earlier evaluation: pass --force "
+                         "to replace them, --resume to finish that evaluation, or choose another --out")
     try:
         runs = _policies(args)
     except (FileNotFoundError, ValueError) as e:

@@ -1,5 +1,10 @@
 """`teamhoi status --learner HOST:PORT [--discriminator HOST:PORT]` or `teamhoi status --run DIR`:
-a running run's state.
+a run's state.
+
+`--run DIR` first prints what the run folder's checkpoint index says (teamhoi.train.
+checkpoint_index): `finished I/I` with the final checkpoint, `interrupted at I/N` with the
+newest, or `running`; a finished or interrupted run (and a single-process run, which has no
+services) is reported from it alone, exit 0.
 
 `--run DIR` takes the addresses from the run folder's `services.json` (kept current by the
 launcher: a restarted service's new pid and incarnation) and, for a local run, the token from
@@ -102,9 +107,39 @@ def from_run_folder(run_dir: str) -> tuple[list[tuple[str, str]], str | None]:
     return targets, token
 
 
+def run_folder_state(run_dir: str) -> tuple[str | None, list[str]]:
+    """(the run's state in its checkpoint index, the lines saying it): how far the run got,
+    its newest checkpoint (teamhoi.train.checkpoint_index). (None, []) without an index."""
+    from teamhoi.train.checkpoint_index import read_index
+
+    index = read_index(run_dir)
+    if index is None:
+        return None, []
+    kind = "learner" if "learner" in index.kinds else "trainer"
+    newest = index.newest(kind)
+    done = newest.iteration if newest else 0
+    total = index.iterations if index.iterations is not None else "?"
+    where = f"{'final' if index.state == 'finished' else 'newest'} checkpoint {newest.path if newest else 'none'}"
+    if index.state == "finished":
+        line = f"run {run_dir} ({index.mode or '?'}): finished {done}/{total}, {where}"
+    elif index.state == "interrupted":
+        line = f"run {run_dir} ({index.mode or '?'}): interrupted at {done}/{total}, {where}; continue it with --resume"
+    else:
+        line = f"run {run_dir} ({index.mode or '?'}): running, {where} (iteration {done}/{total})"
+    return index.state, [line]
+
+
 def run(args: argparse.Namespace) -> int:
     token = None
     if args.run:
+        from pathlib import Path
+
+        state, lines = run_folder_state(args.run)
+        for line in lines:
+            print(line)
+        # A run that is over has no services to ask; a single-process run never has any.
+        if state in ("finished", "interrupted") or (state is not None and not (Path(args.run) / "services.json").is_file()):
+            return 0
         targets, token = from_run_folder(args.run)
     else:
         if not args.learner:
