@@ -121,8 +121,9 @@ def safe_globals() -> list[Any]:
     dtypes = [type(np.dtype(t)) for t in (np.float32, np.float64, np.int32, np.int64, np.uint32, np.uint64,
                                           np.bool_, np.uint8, np.int8, np.int16, np.float16)]
     # The pipelined trainer's batch collected ahead (`pending_batch`): plain dataclasses of
-    # arrays, rebuilt field by field (no code of theirs runs on load).
-    return [_reconstruct, np.ndarray, np.dtype, *dtypes, SampleResult, RolloutChunk, EpisodeMetrics]
+    # arrays, rebuilt field by field (no code of theirs runs on load). `bytes`: an empty
+    # bytes value in it pickles as the call `bytes()` (pickle protocol 2), which runs no code.
+    return [_reconstruct, np.ndarray, np.dtype, *dtypes, SampleResult, RolloutChunk, EpisodeMetrics, bytes]
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -134,7 +134,10 @@ def test_checkpoint_files_are_atomic_and_pruned(tmp_path):
     for it in range(1, 6):
         ckpt.save_checkpoint(tmp_path, it, {"x": torch.tensor([it])}, keep=2)
     names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == [ckpt.checkpoint_name(4), ckpt.checkpoint_name(5)]
+    assert names == ["checkpoints.json", ckpt.checkpoint_name(4), ckpt.checkpoint_name(5)]
+    # the index lists exactly the checkpoints kept (teamhoi.train.checkpoint_index)
+    assert [(e.kind, e.iteration, e.path.name) for e in ckpt.run_index(tmp_path).entries] == [
+        ("trainer", 4, ckpt.checkpoint_name(4)), ("trainer", 5, ckpt.checkpoint_name(5))]
     (tmp_path / "ckpt_00000009.pt.abc.tmp").write_bytes(b"partial")  # debris of a crash
     state = ckpt.load_latest(tmp_path)
     assert state["iteration"] == 5 and int(state["x"]) == 5 and "rng" in state
