@@ -375,6 +375,9 @@ def test_time_based_checkpoints(redis_url, tmp_path):
             stub.SubmitChunk(chunk_to_proto(replace(make_chunk(n=1), policy_version=1),
                                             ChunkMeta("actor-0", "n1/square")), timeout=30)
             _status_after(stub, 2)  # right after the first checkpoint: not due
+            during = [it for it, _ in list_checkpoints(tmp_path / "learner")]
     finally:
         svc.stop()
-    assert [it for it, _ in list_checkpoints(tmp_path / "learner")] == [1]
+    assert during == [1]
+    # stopping checkpoints the last completed update (a resume loses nothing)
+    assert [it for it, _ in list_checkpoints(tmp_path / "learner")] == [1, 2]
