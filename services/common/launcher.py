@@ -22,9 +22,12 @@ This process then supervises: it restarts a dead service (local mode), waits for
 that does not answer (at most `service_down_timeout_s`), re-submits the loop of an actor
 that Ray restarted or whose calls failed while a service was down, logs
 one line per learner update (the single-process trainer's TrainLogger: console progress,
-metrics.jsonl/csv, curves), and stops everything at the iteration budget or on Ctrl-C, in
-reverse start order. The last line is the single-process trainer's
-`done: iterations=N samples=S policy_version=V discriminator_version=W`.
+metrics.jsonl/csv, curves), and stops everything at the iteration budget or on Ctrl-C /
+SIGTERM, in reverse start order (bounded, services.common.shutdown; then the resume command
+and exit 130 / 143). The run folder is chosen, and one that holds a run refused, by
+`teamhoi train` before this runs (teamhoi.train.run_folder). The last line of a finished run
+is the single-process trainer's `done: iterations=N samples=S policy_version=V
+discriminator_version=W`.
 """
 
 from __future__ import annotations

@@ -22,6 +22,11 @@ numbers, RNG states, MuJoCo integration state) that `--resume` writes back onto 
 built environments. Checkpoints written before that held the environments pickled (bytes):
 their weights still load (`--init-from`, `teamhoi eval`), `--resume` refuses them.
 
+Every save (and prune) rewrites the run's index, `checkpoints.json`
+(`teamhoi.train.checkpoint_index`), which readers go by; `load_newest(run, kind)` loads the
+newest checkpoint of a kind that loads, naming and skipping a newer one that does not
+(truncated, empty, not a checkpoint): what `--resume` and a restarted service use.
+
 With every checkpoint the deployable policy is written too (`teamhoi.train.policy_export`):
 `policy.safetensors` (actor + observation normaliser + log-std) and `policy.json`.
 """
