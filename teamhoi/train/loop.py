@@ -23,7 +23,7 @@ from typing import Any
 
 from teamhoi.config import TrainConfig
 from teamhoi.train import checkpoint as ckpt
-from teamhoi.train.checkpoint_index import update_index
+from teamhoi.train.checkpoint_index import INDEX_NAME, update_index
 from teamhoi.train.interrupt import StopRequest, exit_code
 from teamhoi.train.logging import TrainLogger
 
@@ -72,7 +72,8 @@ def train_local(cfg: TrainConfig, args: argparse.Namespace | None = None, pipeli
                 trainer.close()
         except KeyboardInterrupt:  # a second signal: the iteration in progress is given up
             newest = ckpt.run_index(run_dir).newest("trainer")
-            update_index(run_dir, state="interrupted")
+            if (run_dir / INDEX_NAME).is_file():  # a run that had not started yet leaves no folder behind
+                update_index(run_dir, state="interrupted")
             print(f"interrupted ({stop.name or 'SIGINT'} twice): the iteration in progress is not checkpointed; "
                   f"newest checkpoint: {newest.path if newest else 'none'}", flush=True)
             if newest is not None and resume_command:
@@ -110,7 +111,7 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: St
             if cfg.checkpoint_interval and it % cfg.checkpoint_interval == 0 and it < cfg.iterations:
                 trainer.save(run_dir)
                 saved_at = it
-        if trainer.iteration_count != saved_at:  # the final one, or the last completed before a stop
+        if trainer.iteration_count not in (saved_at, 0):  # the final one, or the last completed before a stop
             trainer.save(run_dir)
     finally:
         logger.close(plot=True)
