@@ -15,6 +15,8 @@
 from __future__ import annotations
 
 import argparse
+import shlex
+import sys
 from pathlib import Path
 
 
@@ -119,9 +121,6 @@ def resume_command(args: argparse.Namespace, output: str) -> str:
     """The command line that continues this run: this command's own arguments (when it was
     run as `teamhoi train ...`) with --output pointing at the run and --resume, without
     --force; else the mode, preset and run folder."""
-    import shlex
-    import sys
-
     argv = sys.argv[1:]
     if argv[:1] != ["train"]:
         mode = next((f"--{m.replace('_', '-')}" for m in ("single_process", "pipelined", "cluster", "local")
