@@ -57,7 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
     src.add_argument("--checkpoint", metavar="PATH_OR_RUN_DIR",
                      help="training checkpoint (ckpt_*.pt), deployable policy (policy.safetensors + policy.json) "
-                          "or run folder (its newest checkpoint)")
+                          "or run folder (its newest checkpoint: a --single-process / --pipelined run's, or a "
+                          "--local / --cluster run's learner/)")
     src.add_argument("--random-policy", action="store_true",
                      help="uniform random actions: a labelled baseline / smoke test, not a trained policy")
     parser.add_argument("--baseline", action="append", default=[], metavar="CHECKPOINT",
