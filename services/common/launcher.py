@@ -778,9 +778,11 @@ def _report_interrupted(run: ServiceRun, run_dir: Path, signal_name: str, resume
 
     update_index(run_dir, state="interrupted")
     newest = run_index(run_dir).newest("learner")
-    updates = run.learner.counters.updates if run.learner is not None else 0
-    print(f"interrupted ({signal_name}) at update {updates}/{run.cfg.iterations}: newest checkpoint "
-          f"{newest.path if newest else 'none'}", flush=True)
+    # The learner's own checkpoint, not the launcher's last view of it: a service finishes
+    # the update it is in and checkpoints it when stopped.
+    where = f"newest checkpoint {newest.path} (update {newest.iteration}/{run.cfg.iterations})" if newest else \
+        "no checkpoint yet"
+    print(f"interrupted ({signal_name}): {where}", flush=True)
     if newest is not None and resume_command:
         print(f"resume with: {resume_command}", flush=True)
 
