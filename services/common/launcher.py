@@ -174,10 +174,10 @@ class ServiceRun:
     def _start_learner_groups(self, built) -> None:
         """learner.replicas / amp.replicas > 1: the learners become rank 0 of local groups of
         follower processes (services.common.learner_group; docs/services.md)."""
-        from services.common.learner_group import lead_groups
+        from services.common.learner_group import group_secret, lead_groups
 
-        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"),
-                                  join_timeout_s=self.settings.group_join_timeout_s)
+        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"), join_timeout_s=self.settings.group_join_timeout_s,
+                                  secret=group_secret(self.settings))
 
     def _load_checkpoints(self, built) -> tuple[dict, dict]:
         """--resume: the learners' states from the newest checkpoints of the run folder.

@@ -14,14 +14,24 @@ library).
   K-1 followers that join it by address (`python -m services.learner --follow HOST:PORT`,
   `follow`), then sends each follower only its own shard of every update.
 
-Rendezvous keys (one TCPStore per group, on the leader): `group/kind`, `group/world_size`,
-`group/config` (the run's TrainConfig: a follower needs no preset of its own),
-`group/backend`, `group/device`, `group/timeout_s`; a follower takes its rank from the
-counter `group/next_rank` (no per-container configuration: a compose service with N
-replicas works), says where it runs in `group/where/<rank>`, counts `group/joined` and
-beats `group/alive/<rank>` once a second (the leader names a dead or hung rank by the beat
-that stopped). Messages to follower r: the key `msg/<r>/<seq>` holds the pickle's size, the
-bytes follow over a gloo control group (point to point; CPU, also beside an NCCL group).
+Rendezvous (one TCPStore per group, on the leader, listening only on the group's address:
+loopback in local mode) and protocol, without pickle (services.common.group_wire; issue 32):
+anyone who reaches the store can write any key, so every value is signed (HMAC) with the
+group secret derived from the run's auth token, checked before it is parsed, and a follower
+builds nothing but tensors, numbers, strings and `RolloutChunk`s from what it receives.
+`group/config` (signed with the group secret): the session id, kind, world size, backend,
+device, timeout and the run's TrainConfig as JSON (a follower needs no preset of its own).
+Ranks: a follower claims the first free slot `group/claim/<r>` (compare-and-set; a value
+not signed by a follower of this session is taken over, so no outsider can fill the group),
+the leader confirms the first genuine claim of each slot in `group/rank/<r>` (rewritten if
+tampered with), the follower says it is ready in `group/ready/<r>` and beats
+`group/alive/<r>` once a second (the leader names a dead or hung rank by the beat that
+stopped). Messages to follower r: the key `msg/<r>/<seq>` holds the signed frame (message
+type, header and total bytes, the payload's HMAC); the follower checks the frame, then the
+byte count against a limit derived from the config, allocates, receives the bytes over a gloo
+control group (point to point; CPU, also beside an NCCL group), checks the payload's HMAC and
+only then reads the header (group_wire.unpack). Unsigned values are refused with a warning
+(nothing allocated) and the follower keeps waiting for the genuine one.
 See docs/services.md ("Learner group") and docs/reliability.md.
 """
 
@@ -29,9 +39,11 @@ from __future__ import annotations
 
 import datetime
 import hashlib
+import hmac
+import json
 import logging
 import os
-import pickle
+import secrets
 import socket
 import threading
 import time
@@ -41,6 +53,8 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+
+from services.common.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +113,28 @@ def gloo_group(store, prefix: str, rank: int, world_size: int, timeout: datetime
     return dist.ProcessGroupGloo(dist.PrefixStore(prefix, store), rank, world_size, opts)
 
 
+def listen_store(host: str, port: int, timeout: datetime.timedelta) -> dist.TCPStore:
+    """A TCPStore server that listens on host:port only (port 0: one the kernel picks, read
+    it from `.port`). torch's own server binds every interface whatever its host argument
+    (issue 32), so the socket is bound here and handed over (`master_listen_fd`; the store
+    owns it from then on and closes it when it is freed): no port is chosen first and bound
+    later."""
+    family, kind, proto, _, addr = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
+                                                      flags=socket.AI_PASSIVE)[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+        sock.listen(512)
+        store = dist.TCPStore(host, int(sock.getsockname()[1]), None, True, timeout=timeout,
+                              wait_for_workers=False, master_listen_fd=sock.fileno())
+    except BaseException:
+        sock.close()
+        raise
+    sock.detach()
+    return store
+
+
 class ProcessGroupReducer:
     """`Reducer` over a torch.distributed process group (all-reduce SUM).
 
@@ -123,7 +159,10 @@ class ProcessGroupReducer:
         host, port = split_address(address)
         timeout = datetime.timedelta(seconds=timeout_s)
         if store is None:
-            store = dist.TCPStore(host, port, self.world_size, self.rank == 0, timeout=timeout)
+            if self.rank == 0:
+                store = listen_store(host, port, timeout)
+            else:
+                store = dist.TCPStore(host, port, None, False, timeout=timeout)
         self._store = store
         if backend == "nccl":
             self._pg = dist.ProcessGroupNCCL(dist.PrefixStore(name, store), self.rank, self.world_size)
@@ -150,17 +189,13 @@ class ProcessGroupReducer:
         self._store = None
 
 
-def free_port(host: str = "127.0.0.1") -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((host, 0))
-        return int(s.getsockname()[1])
-
-
 def _replica_main(rank: int, fn: Callable[..., Any], world_size: int, address: str, backend: str, device: str,
                   threads: int, args: tuple) -> None:
     if threads > 0:
         torch.set_num_threads(threads)
-    reducer = ProcessGroupReducer(rank, world_size, address, backend=backend, device=device)
+    host, port = split_address(address)
+    store = dist.TCPStore(host, port, None, False, timeout=datetime.timedelta(seconds=300))
+    reducer = ProcessGroupReducer(rank, world_size, address, backend=backend, device=device, store=store)
     try:
         fn(reducer, *args)
         reducer.barrier()  # no replica tears its group down while another still reduces
@@ -176,7 +211,9 @@ def run_replicas(fn: Callable[..., Any], world_size: int, *args: Any, device: st
     `threads` > 0 sets torch's CPU threads per replica (one core each: threads=1)."""
     if world_size < 1:
         raise ValueError(f"learner group replicas must be >= 1, got {world_size}")
-    address = f"127.0.0.1:{free_port()}"
+    # The rendezvous is this process's, on loopback (no port chosen here and bound later).
+    store = listen_store("127.0.0.1", 0, datetime.timedelta(seconds=300))
+    address = f"127.0.0.1:{store.port}"
     # Each replica's intra-op pool; inherited by the spawned interpreters before torch loads.
     env_threads = os.environ.get("OMP_NUM_THREADS")
     if threads > 0:
@@ -186,6 +223,7 @@ def run_replicas(fn: Callable[..., Any], world_size: int, *args: Any, device: st
                                                          device, threads, args),
                                     nprocs=world_size, join=True)
     finally:
+        del store  # closes its listening socket
         if threads > 0:
             if env_threads is None:
                 os.environ.pop("OMP_NUM_THREADS", None)
@@ -244,12 +282,54 @@ def _full_state(learner: Any) -> dict:
     return learner.state_dict()
 
 
-def _pickle(obj: Any) -> torch.Tensor:
-    return torch.frombuffer(bytearray(pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)), dtype=torch.uint8)
+MESSAGE_TYPES = ("state", "update", "stop")
 
 
-def _count(store, key: str) -> int:
-    return int(store.add(key, 0))
+def _beat(store, signer: Signer, rank: int) -> int:
+    """Follower `rank`'s signed heartbeat count (-1: none, or not signed by it)."""
+    key = f"group/alive/{rank}"
+    try:
+        if not store.check([key]):
+            return -1
+        return int(signer.open(key, store.get(key))["n"])
+    except (ForgedValue, KeyError, TypeError, ValueError):
+        return -1
+
+
+def _tensor_bytes(tree: Any) -> int:
+    if isinstance(tree, torch.Tensor):
+        return tree.numel() * tree.element_size()
+    if isinstance(tree, dict):
+        return sum(_tensor_bytes(v) for v in tree.values())
+    if isinstance(tree, (list, tuple)):
+        return sum(_tensor_bytes(v) for v in tree)
+    return 0
+
+
+def group_message_limit(kind: str, cfg: Any, learner: Any, proprio_dim: int, action_dim: int) -> int:
+    """The most bytes one message of the leader may declare to a follower of this config:
+    the learner's full state (weights and normalisers, Adam's two moments, the policy
+    average: 4x the model; the discriminators' window buffers at capacity) plus one update's
+    shard at most (every actor the services may admit, InputLimits.max_actors or the
+    configured count, one chunk per team size and round, twice for stale chunks), plus 1 MiB
+    of header. A frame declaring more is refused before anything is allocated."""
+    from services.common.limits import InputLimits, largest_messages
+    from teamhoi.config import envs_for_team_size
+    from teamhoi.rl.columns import FIXED_SIZES
+
+    state = 4 * _tensor_bytes(learner.model.state_dict())
+    for name in ("replay_full", "replay_masked", "demo_buf_full", "demo_buf_masked"):
+        buf = getattr(learner, name, None)
+        if buf is not None:
+            state += 4 * int(buf.capacity) * int(buf.dim)
+    actors = max(int(cfg.num_actors), InputLimits.from_env().max_actors)
+    sizes = list(cfg.envs.team_sizes)
+    if kind == "ppo":
+        update = largest_messages(cfg, proprio_dim, action_dim)[0] * len(sizes)
+    else:
+        T = int(cfg.ppo.horizon)
+        update = sum(T * envs_for_team_size(cfg.envs, n) * (n * (4 * FIXED_SIZES["W"] + 1) + 8) for n in sizes)
+    return int(state + 2 * actors * update + (1 << 20))
 
 
 class GroupLeader:
@@ -258,44 +338,55 @@ class GroupLeader:
     every follower its own shard (contiguous, balanced by samples) and updates on shard 0;
     every other attribute is the wrapped learner's.
 
-    address None: spawn replicas - 1 local followers on a loopback port; "HOST:PORT": listen
-    there. Either way wait up to join_timeout_s for replicas - 1 followers to join (`follow`:
-    a follower joins once its learner is built, so the group starts ready). timeout_s bounds
-    every collective and message after that (a dead or hung replica)."""
+    address None: spawn replicas - 1 local followers, the rendezvous on a loopback port the
+    kernel picks; "HOST:PORT": listen there (only there). Either way wait up to
+    join_timeout_s for replicas - 1 followers to join (`follow`: a follower joins once its
+    learner is built, so the group starts ready). timeout_s bounds every collective and
+    message after that (a dead or hung replica). `secret`: the group secret
+    (group_wire.group_key of the run's auth token); followers by address need it, local
+    followers get a random one when it is None."""
 
     def __init__(self, learner: Any, kind: str, replicas: int, cfg: Any, timeout_s: float = 300.0,
-                 address: str | None = None, join_timeout_s: float = 600.0):
+                 address: str | None = None, join_timeout_s: float = 600.0, secret: bytes | None = None):
         if kind not in KINDS:
             raise ValueError(f"GroupLeader kind must be one of {list(KINDS)}, got {kind!r}")
         service, size_key, address_key, timeout_key, followers_var = KINDS[kind]
         if int(replicas) < 2:
             raise ValueError(f"{size_key}: a learner group needs >= 2 replicas, got {replicas}")
         external = address is not None
-        if not external:
-            address = f"127.0.0.1:{free_port()}"
-        host, port = split_address(address, address_key)
-        self.__dict__.update(learner=learner, kind=kind, replicas=int(replicas), address=address, external=external,
+        if secret is None:
+            if external:
+                raise LearnerGroupError(f"learner group {kind}: followers joining {address} ({address_key}) need the "
+                                        "group secret: set the run's auth token ($TEAMHOI_AUTH_TOKEN or "
+                                        "$TEAMHOI_AUTH_TOKEN_FILE) for the service and its followers")
+            secret = secrets.token_bytes(32)  # handed to the local followers by their parent only
+        host, port = split_address(address, address_key) if external else ("127.0.0.1", 0)
+        session = secrets.token_hex(16)
+        self.__dict__.update(learner=learner, kind=kind, replicas=int(replicas), external=external,
                              timeout_s=float(timeout_s), join_timeout_s=float(join_timeout_s), procs=[],
-                             _fingerprint=None, _seq=0, _broken=None,
-                             _updates=0, sent_bytes={r: 0 for r in range(1, int(replicas))})
+                             _fingerprint=None, _seq=0, _broken=None, _claims={}, _refused=set(),
+                             signer=Signer(secret, session), _updates=0,
+                             sent_bytes={r: 0 for r in range(1, int(replicas))})
         timeout = datetime.timedelta(seconds=timeout_s)
         try:
-            store = dist.TCPStore(host, port, None, True, timeout=timeout, wait_for_workers=False)
+            store = listen_store(host, port, timeout)
         except Exception as exc:  # the port is taken, the host is not this machine's
-            raise LearnerGroupError(f"learner group {kind}: cannot listen on {address} ({address_key}): {exc}") from exc
-        self.__dict__["store"] = store
+            raise LearnerGroupError(f"learner group {kind}: cannot listen on {host}:{port} ({address_key}): "
+                                    f"{exc}") from exc
+        if not external:
+            address = f"127.0.0.1:{store.port}"
+        self.__dict__.update(store=store, address=address)
         device = str(learner.device)
         backend = default_backend(device)
-        for key, value in (("kind", kind), ("world_size", str(self.replicas)), ("backend", backend),
-                           ("device", device), ("timeout_s", repr(float(timeout_s)))):
-            store.set(f"group/{key}", value)
-        store.set("group/config", pickle.dumps(cfg.to_dict(), protocol=pickle.HIGHEST_PROTOCOL))
+        store.set("group/config", Signer(secret).sign("group/config", {
+            "session": session, "kind": kind, "world_size": self.replicas, "backend": backend, "device": device,
+            "timeout_s": float(timeout_s), "config": cfg.to_dict()}))
         if not external:
             import multiprocessing as mp
 
             ctx = mp.get_context("spawn")
             self.procs.extend(ctx.Process(target=_local_follower_main, name=f"learner-group-{kind}-{r}", daemon=True,
-                                          args=(kind, address, join_timeout_s)) for r in range(1, self.replicas))
+                                          args=(kind, address, join_timeout_s, secret)) for r in range(1, self.replicas))
             for p in self.procs:
                 p.start()
         self._wait_for_followers(service, size_key, followers_var)
@@ -317,19 +408,54 @@ class GroupLeader:
         where = "local processes" if not external else "followers joined by address"
         log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)
 
+    def _open(self, key: str) -> Any:
+        """The signed value under `key` (None: absent or not signed for this session)."""
+        if not self.store.check([key]):
+            return None
+        raw = self.store.get(key)
+        try:
+            return self.signer.open(key, raw)
+        except (ForgedValue, ValueError) as exc:
+            if (key, raw) not in self._refused:  # once per value: an outsider may write many
+                self._refused.add((key, raw))
+                log.warning("learner group %s: refused %s: %s", self.kind, key, _stranger(exc, raw))
+            return None
+
+    def _admit(self) -> int:
+        """One pass over the rank slots: confirm the first genuine claim of each (rewriting a
+        confirmation someone overwrote); returns how many confirmed ranks are ready."""
+        ready = 0
+        for r in range(1, self.replicas):
+            claim = self._claims.get(r)
+            if claim is None:
+                body = self._open(f"group/claim/{r}")
+                if not (isinstance(body, dict) and body.get("rank") == r and isinstance(body.get("nonce"), str)
+                        and isinstance(body.get("where"), str)):
+                    continue
+                claim = self._claims[r] = {"nonce": body["nonce"], "where": body["where"][:200], "ready": False}
+            key = f"group/rank/{r}"
+            confirm = self.signer.sign(key, {"rank": r, "nonce": claim["nonce"]})
+            if not (self.store.check([key]) and self.store.get(key) == confirm):
+                self.store.set(key, confirm)
+            if not claim["ready"]:
+                body = self._open(f"group/ready/{r}")
+                claim["ready"] = isinstance(body, dict) and body.get("nonce") == claim["nonce"]
+            ready += claim["ready"]
+        return ready
+
     def _wait_for_followers(self, service: str, size_key: str, followers_var: str) -> None:
         want = self.replicas - 1
         deadline = time.monotonic() + self.join_timeout_s
-        while (joined := _count(self.store, "group/joined")) < want:
+        while (joined := self._admit()) < want:
             dead = [(p.name, p.exitcode) for p in self.procs if p.exitcode is not None]
             if dead:
                 self._stop_local()
                 raise LearnerGroupError(f"learner group {self.kind}: local follower process(es) {dead} (name, exit "
                                         f"code) ended before joining {self.address}; see their log above")
             if time.monotonic() > deadline:
-                # arrived: took a rank; joined: built its learner too (follow)
-                arrived = min(want, _count(self.store, "group/next_rank"))
-                missing = list(range(arrived + 1, self.replicas))
+                # arrived: holds a confirmed rank; joined: built its learner too (follow)
+                arrived = len(self._claims)
+                missing = [r for r in range(1, self.replicas) if r not in self._claims]
                 how = (f"start {want - arrived} more with `python -m services.{service} --follow {self.address}` "
                        f"(compose: ${followers_var}={want} sizes {service}-replica)" if self.external
                        else "the local follower processes did not start in time")
@@ -345,12 +471,8 @@ class GroupLeader:
                  ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas)))
 
     def _where(self, rank: int) -> str:
-        try:
-            if self.store.check([f"group/where/{rank}"]):
-                return self.store.get(f"group/where/{rank}").decode()
-        except Exception:  # a diagnosis must not raise instead of the error it explains
-            pass
-        return "(unknown)"
+        claim = self._claims.get(rank)
+        return claim["where"] if claim else "(unknown)"
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self.__dict__["learner"], name)
@@ -359,26 +481,29 @@ class GroupLeader:
         setattr(self.learner, name, value)
 
     # messages --------------------------------------------------------------------------------
-    def _send(self, messages: dict[int, torch.Tensor]) -> None:
-        """One message (a pickle as uint8) to each follower rank: its size under
-        msg/<rank>/<seq> (the follower polls the store for it), the bytes point to point."""
+    def _send(self, what: str, messages: dict[int, tuple[torch.Tensor, int]]) -> None:
+        """One message (group_wire.pack: buffer, header bytes) to each follower rank: its
+        signed frame under msg/<rank>/<seq> (the follower polls the store for it), the bytes
+        point to point."""
         seq = self._seq
         self.__dict__["_seq"] = seq + 1
-        for rank, data in messages.items():
-            self.store.set(f"msg/{rank}/{seq}", str(int(data.numel())))
+        for rank, (data, header) in messages.items():
+            key = f"msg/{rank}/{seq}"
+            self.store.set(key, self.signer.sign(key, {"type": what, "header": int(header), "bytes": int(data.numel()),
+                                                       "mac": self.signer.payload_mac(key, data)}))
             self.sent_bytes[rank] += int(data.numel())  # message bytes to each follower, for the record
-        works = [self.control.send([data], rank, 0) for rank, data in messages.items()]
+        works = [self.control.send([data], rank, 0) for rank, (data, _) in messages.items()]
         for work in works:
             work.wait()
 
-    def _to_all(self, obj: Any) -> None:
-        data = _pickle(obj)
-        self._send({r: data for r in range(1, self.replicas)})
+    def _to_all(self, what: str, obj: Any) -> None:
+        packed = pack(obj)
+        self._send(what, {r: packed for r in range(1, self.replicas)})
 
     def _sync(self) -> None:
         fp = state_fingerprint(self.learner)
         if fp != self._fingerprint:
-            self._to_all(("state", _full_state(self.learner)))
+            self._to_all("state", _full_state(self.learner))
 
     def _after(self) -> None:
         self.__dict__["_fingerprint"] = state_fingerprint(self.learner)
@@ -394,7 +519,7 @@ class GroupLeader:
             sizes = shard_sizes([c.num_agent_steps for c in chunks], self.replicas)
             cuts = np.cumsum([0, *sizes])
             shards = [list(chunks[cuts[r]:cuts[r + 1]]) for r in range(self.replicas)]
-            head = ("update", float(self.learner.progress))
+            messages = [{"progress": float(self.learner.progress), "shard": shard} for shard in shards]
         else:
             windows, far, row_sizes = args
             rows = np.asarray(row_sizes, dtype=np.int64)
@@ -404,10 +529,10 @@ class GroupLeader:
             w, f = np.asarray(windows, np.float32), np.asarray(far, bool)
             shards = [(w[win_cuts[r]:win_cuts[r + 1]], f[win_cuts[r]:win_cuts[r + 1]], rows[row_cuts[r]:row_cuts[r + 1]])
                       for r in range(self.replicas)]
-            head = ("update", None)
+            messages = [{"shard": shard} for shard in shards]
         try:
             self._sync()
-            self._send({r: _pickle((*head, shards[r])) for r in range(1, self.replicas)})
+            self._send("update", {r: pack(messages[r]) for r in range(1, self.replicas)})
             stats = self.learner.update(shards[0]) if self.kind == "ppo" else self.learner.update(*shards[0])
         except Exception as exc:
             # Any failure here leaves the followers mid-update (or without their message):
@@ -418,12 +543,11 @@ class GroupLeader:
         return stats
 
     def _silent_ranks(self) -> list[int]:
-        """Followers whose heartbeat stopped (2.5 beats without one) or whose local process ended."""
-        keys = [f"group/alive/{r}" for r in range(1, self.replicas)]
-        before = [_count(self.store, k) for k in keys]
+        """Followers whose signed heartbeat stopped (2.5 beats without one) or whose local process ended."""
+        ranks = range(1, self.replicas)
+        before = [_beat(self.store, self.signer, r) for r in ranks]
         time.sleep(2.5 * HEARTBEAT_S)
-        silent = [r for r, k, b in zip(range(1, self.replicas), keys, before) if _count(self.store, k) == b]
-        return silent
+        return [r for r, b in zip(ranks, before) if _beat(self.store, self.signer, r) <= b]
 
     def _group_failed(self, exc: BaseException) -> LearnerGroupError:
         _, size_key, _, timeout_key, _ = KINDS[self.kind]
@@ -446,7 +570,7 @@ class GroupLeader:
         """Stop the followers (they exit 0 after the message)."""
         if self._broken is None:
             try:
-                self._to_all(("stop",))
+                self._to_all("stop", None)
             except Exception as exc:  # a follower already gone: terminate the rest below
                 log.warning("learner group %s: stop message failed: %s", self.kind, exc)
         for p in self.procs:
@@ -454,6 +578,7 @@ class GroupLeader:
         self._stop_local()
         self.reducer.close()
         self.__dict__["control"] = None
+        self.__dict__["store"] = None  # the rendezvous stops listening once freed
 
     def _stop_local(self) -> None:
         for p in self.procs:
@@ -462,22 +587,38 @@ class GroupLeader:
                 p.join(timeout=10)
 
 
+def _stranger(exc: BaseException, raw: bytes) -> str:
+    """A refusal's text: the reason, and what the value says of its writer (unverified)."""
+    said = ""
+    try:
+        body = json.loads(bytes(raw)[MAC_HEX + 1:]) if len(raw) < 4096 else None
+        if isinstance(body, dict) and isinstance(body.get("where"), str):
+            said = f"; it says it comes from {body['where'][:120]!r} (unverified)"
+    except ValueError:
+        pass
+    return f"{exc} (a process without the run's group secret wrote it){said}"
+
+
 # ---------------------------------------------------------------------------------------
 # Followers
 
 
-def _local_follower_main(kind: str, address: str, join_timeout_s: float) -> None:
+def _local_follower_main(kind: str, address: str, join_timeout_s: float, secret: bytes) -> None:
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s learner-group-{kind} %(levelname)s %(message)s")
-    follow(kind, address, join_timeout_s=join_timeout_s)
+    follow(kind, address, join_timeout_s=join_timeout_s, secret=secret)
 
 
-def _heartbeat(host: str, port: int, rank: int, timeout: datetime.timedelta, stop: threading.Event) -> None:
-    """Beat group/alive/<rank> on a connection of its own (a store client serialises its
-    calls; the main thread's polls must not delay a beat)."""
+def _heartbeat(host: str, port: int, rank: int, timeout: datetime.timedelta, stop: threading.Event,
+               signer: Signer) -> None:
+    """Beat group/alive/<rank> (a signed count) on a connection of its own (a store client
+    serialises its calls; the main thread's polls must not delay a beat)."""
+    key = f"group/alive/{rank}"
     try:
         store = dist.TCPStore(host, port, None, False, timeout=timeout)
+        n = 0
         while not stop.wait(HEARTBEAT_S):
-            store.add(f"group/alive/{rank}", 1)
+            n += 1
+            store.set(key, signer.sign(key, {"n": n}))
     except Exception as exc:  # the leader is gone: the main loop fails on its own next call
         log.warning("learner group follower %d: heartbeat stopped: %s", rank, exc)
 
@@ -505,46 +646,115 @@ def _wait_listening(host: str, port: int, deadline: float) -> None:
             time.sleep(0.2)
 
 
-def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
-    """A follower replica: join the group rank 0 leads at `address` (rank from its counter,
-    the run's config from its store), build the run's learner as the service does, then
-    follow rank 0's messages: ('state', full state), ('update', progress, shard), ('stop',).
-    Returns 0 after 'stop'; a leader that dies or a failed update raises."""
+def _group_config(body: Any) -> dict:
+    """The signed group config's fields, each of its declared type (ForgedValue otherwise)."""
+    types = {"session": str, "kind": str, "world_size": int, "backend": str, "device": str, "timeout_s": float,
+             "config": dict}
+    if not isinstance(body, dict) or set(body) != set(types):
+        raise ForgedValue(f"group/config: fields {sorted(body) if isinstance(body, dict) else body!r}, expected "
+                          f"{sorted(types)}")
+    for name, tp in types.items():
+        if not isinstance(body[name], tp) or isinstance(body[name], bool):
+            raise ForgedValue(f"group/config: {name} = {body[name]!r} is not a {tp.__name__}")
+    if body["kind"] not in KINDS or body["backend"] not in BACKENDS or body["world_size"] < 2 \
+            or not body["timeout_s"] > 0:
+        raise ForgedValue(f"group/config: kind {body['kind']!r}, backend {body['backend']!r}, world size "
+                          f"{body['world_size']}, timeout {body['timeout_s']}")
+    return body
+
+
+def _claim_rank(store, signer: Signer, world_size: int, nonce: str, where: str, deadline: float) -> int | None:
+    """The rank slot the leader confirms for this follower (None: every slot is held by a
+    genuine follower). A slot whose claim is not signed for this session (an outsider's
+    write) is taken over by compare-and-set; the leader's confirmation decides between two
+    genuine claims of one slot."""
+    for r in range(1, world_size):
+        key = f"group/claim/{r}"
+        mine = signer.sign(key, {"rank": r, "nonce": nonce, "where": where})
+        held = store.compare_set(key, "", mine)
+        for _ in range(1000):
+            if held == mine:
+                break
+            try:
+                signer.open(key, held)
+                break  # another genuine follower's
+            except ForgedValue:
+                held = store.compare_set(key, held, mine)
+        if held != mine:
+            continue
+        confirm_key = f"group/rank/{r}"
+        while True:
+            if store.check([confirm_key]):
+                try:
+                    body = signer.open(confirm_key, store.get(confirm_key))
+                    if isinstance(body, dict) and body.get("rank") == r:
+                        if body.get("nonce") == nonce:
+                            return r
+                        break  # the leader gave the slot to a follower that claimed it before
+                except ForgedValue:
+                    pass  # an outsider's: the leader rewrites its own
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"the leader did not confirm rank {r}")
+            time.sleep(0.05)
+    return None
+
+
+def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes | None = None) -> int:
+    """A follower replica: join the group rank 0 leads at `address` (a rank slot, the run's
+    config from its store, both signed with the group secret `secret`), build the run's
+    learner as the service does, then follow rank 0's signed messages: 'state' (full
+    state), 'update' (progress, shard), 'stop'. Returns 0 after 'stop'; a leader that dies,
+    a failed update, a missing or wrong secret raise."""
     if kind not in KINDS:
         raise ValueError(f"learner group kind must be one of {list(KINDS)}, got {kind!r}")
     service, size_key, _, _, followers_var = KINDS[kind]
     host, port = split_address(address, f"--follow of services.{service}")
+    me = f"on {socket.gethostname()} pid {os.getpid()}"
+    if not secret:
+        raise LearnerGroupError(f"learner group follower {me}: refused to join {address}: no group secret (set the "
+                                "run's auth token, $TEAMHOI_AUTH_TOKEN or $TEAMHOI_AUTH_TOKEN_FILE)")
     join = datetime.timedelta(seconds=join_timeout_s)
+    deadline = time.monotonic() + join_timeout_s
     try:
-        _wait_listening(host, port, time.monotonic() + join_timeout_s)
+        _wait_listening(host, port, deadline)
         store = dist.TCPStore(host, port, None, False, timeout=join)
-        store.wait(["group/kind", "group/world_size", "group/config"])
+        store.wait(["group/config"])
+        raw = store.get("group/config")
     except Exception as exc:
         raise LearnerGroupError(f"learner group follower: no leader answered at {address} within {join_timeout_s:g} "
                                 f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}") from exc
-    leads = store.get("group/kind").decode()
+    try:
+        conf = _group_config(Signer(secret).open("group/config", raw))
+    except (ForgedValue, ValueError) as exc:
+        raise LearnerGroupError(f"learner group follower {me}: refused to join {address}: its group/config is not "
+                                f"signed with this follower's group secret ({exc}): this follower's auth token is not "
+                                "the leader's run's, or another process wrote the key; nothing of it was used") from exc
+    leads, world_size = conf["kind"], conf["world_size"]
     if leads != kind:
         raise LearnerGroupError(f"learner group follower: {address} leads a {KINDS[leads][0]!r} group, not a "
                                 f"{service!r} one (use python -m services.{KINDS[leads][0]} --follow)")
-    world_size = int(store.get("group/world_size"))
-    rank = int(store.add("group/next_rank", 1))
-    if rank >= world_size:
+    signer = Signer(secret, conf["session"])
+    bind_host = source_address(host, port)
+    where = f"on {socket.gethostname()} ({bind_host}) pid {os.getpid()}"
+    try:
+        nonce = secrets.token_hex(16)  # names this follower's claims, confirmation and readiness
+        rank = _claim_rank(store, signer, world_size, nonce, where, deadline)
+    except Exception as exc:
+        raise LearnerGroupError(f"learner group follower {where}: no rank at {address} within {join_timeout_s:g} s "
+                                f"($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}") from exc
+    if rank is None:
         raise LearnerGroupError(f"learner group {kind} at {address} is full: {size_key}={world_size} has "
-                                f"{world_size - 1} followers and this is number {rank}; start {world_size - 1} "
-                                f"(${followers_var})")
-    backend, device = store.get("group/backend").decode(), store.get("group/device").decode()
-    timeout_s = float(store.get("group/timeout_s"))
+                                f"{world_size - 1} followers already; start {world_size - 1} (${followers_var})")
+    backend, device, timeout_s = conf["backend"], conf["device"], conf["timeout_s"]
     timeout = datetime.timedelta(seconds=timeout_s)
     from teamhoi.config import TrainConfig
 
-    cfg = TrainConfig.from_dict(pickle.loads(store.get("group/config")))
+    cfg = TrainConfig.from_dict(conf["config"])
     # The leader's device kind, not this node's `auto`: the backend (NCCL or gloo) is the
     # leader's choice and every replica must hold its tensors where that backend reduces.
     cfg.device = "cuda" if device.startswith("cuda") else "cpu"
-    bind_host = source_address(host, port)
-    store.set(f"group/where/{rank}", f"on {socket.gethostname()} ({bind_host}) pid {os.getpid()}")
     stop = threading.Event()
-    threading.Thread(target=_heartbeat, args=(host, port, rank, join, stop), daemon=True,
+    threading.Thread(target=_heartbeat, args=(host, port, rank, join, stop, signer), daemon=True,
                      name=f"learner-group-{kind}-{rank}-heartbeat").start()
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
@@ -554,9 +764,11 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
     # the build's time counts against the join timeout, not against the collective one.
     built = build_run_learners(cfg)
     learner = built.ppo if kind == "ppo" else built.disc
+    limit = group_message_limit(kind, cfg, learner, built.proprio_dim, built.action_dim)
     del built  # the other learner (and its buffers) is rank 0's business
     try:
-        store.add("group/joined", 1)
+        ready_key = f"group/ready/{rank}"
+        store.set(ready_key, signer.sign(ready_key, {"rank": rank, "nonce": nonce}))
         reducer = ProcessGroupReducer(rank, world_size, address, backend, device, timeout_s=timeout_s, name="reduce",
                                       store=store, bind_host=bind_host)
         control = gloo_group(store, "control", rank, world_size, timeout, bind_host)
@@ -572,27 +784,34 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
             key = f"msg/{rank}/{seq}"
             try:
                 _poll(store, key)
-                size = int(store.get(key))
+                raw = store.get(key)
                 store.delete_key(key)
             except Exception as exc:
                 raise LearnerGroupError(f"learner group {kind} rank {rank}: leader at {address} gone: {exc}") from exc
             try:
+                what, header, size, mac = _frame(signer.open(key, raw), limit)
+            except ForgedValue as exc:
+                # Nothing is allocated from an unsigned frame; the leader's own follows.
+                log.warning("learner group %s rank %d: refused %s: %s; nothing allocated", kind, rank, key,
+                            _stranger(exc, raw))
+                continue
+            try:
                 data = torch.empty(size, dtype=torch.uint8)
                 control.recv([data], 0, 0).wait()
-                msg = pickle.loads(data.numpy().tobytes())
+                if not hmac.compare_digest(signer.payload_mac(key, data), mac):
+                    raise ForgedValue(f"{key}: the {size} bytes received do not match the signed frame's HMAC")
                 seq += 1
-                if msg[0] == "stop":
+                if what == "stop":
                     log.warning("learner group %s rank %d: stopped by the leader after %d messages", kind, rank, seq)
                     return 0
-                if msg[0] == "state":
-                    learner.load_state_dict(msg[1])
-                    continue
-                _, progress, shard = msg
-                if kind == "ppo":
-                    learner.set_progress(progress)
-                    learner.update(shard)
+                msg = unpack(data, header)
+                if what == "state":
+                    learner.load_state_dict(msg)
+                elif kind == "ppo":
+                    learner.set_progress(msg["progress"])
+                    learner.update(msg["shard"])
                 else:
-                    learner.update(*shard)
+                    learner.update(*msg["shard"])
             except Exception as exc:  # a replica (rank 0 included) died or hung mid-update
                 raise LearnerGroupError(f"learner group {kind} rank {rank}: message {seq} from {address} "
                                         f"failed: {type(exc).__name__}: {exc}") from exc
@@ -601,21 +820,41 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0) -> int:
         reducer.close()
 
 
-def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: float = 600.0) -> list[GroupLeader]:
+def _frame(body: Any, limit: int) -> tuple[str, int, int, str]:
+    """A signed message frame's (type, header bytes, total bytes, payload HMAC), each checked:
+    the total against `limit` (group_message_limit) before anything is allocated."""
+    if not (isinstance(body, dict) and set(body) == {"type", "header", "bytes", "mac"} and body["type"] in MESSAGE_TYPES
+            and isinstance(body["mac"], str)):
+        raise ForgedValue(f"frame {str(body)[:120]} is not {{type in {list(MESSAGE_TYPES)}, header, bytes, mac}}")
+    size, header = body["bytes"], body["header"]
+    if not (isinstance(size, int) and isinstance(header, int) and 0 < header <= size <= limit):
+        raise ForgedValue(f"frame declares {size!r} bytes with a header of {header!r}; allowed: 0 < header <= "
+                          f"bytes <= {limit} (group_message_limit of this config)")
+    return body["type"], header, size, body["mac"]
+
+
+def group_secret(settings: Any) -> bytes | None:
+    """The group secret of a service's settings: derived from its auth token (None without one)."""
+    return group_key(settings.auth_token) if settings.auth_token else None
+
+
+def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: float = 600.0,
+                secret: bytes | None = None) -> list[GroupLeader]:
     """For each of `kinds` ('ppo': learner.*, 'disc': amp.*) with replicas above 1, replace
     the built learner (services.common.learners.RunLearners) by a GroupLeader of that many
     replicas: local followers, or followers joining `group_address` (waited for up to
     join_timeout_s, ServiceSettings.group_join_timeout_s); returns the leaders (close them
-    when the service stops)."""
+    when the service stops). `secret`: the group secret (`group_secret(settings)`; None:
+    local followers only, with a random one)."""
     leaders = []
     if "ppo" in kinds and cfg.learner.replicas > 1:
         g = cfg.learner
         built.ppo = GroupLeader(built.ppo, "ppo", g.replicas, cfg, timeout_s=g.group_timeout_s,
-                                address=g.group_address, join_timeout_s=join_timeout_s)
+                                address=g.group_address, join_timeout_s=join_timeout_s, secret=secret)
         leaders.append(built.ppo)
     if "disc" in kinds and built.disc is not None and cfg.amp.replicas > 1:
         g = cfg.amp
         built.disc = GroupLeader(built.disc, "disc", g.replicas, cfg, timeout_s=g.group_timeout_s,
-                                 address=g.group_address, join_timeout_s=join_timeout_s)
+                                 address=g.group_address, join_timeout_s=join_timeout_s, secret=secret)
         leaders.append(built.disc)
     return leaders

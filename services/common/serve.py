@@ -104,12 +104,12 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         from teamhoi.train.init_from import init_learners, load_init_source, record_init
 
         record_init(run_dir, init_learners(built.ppo, built.disc, load_init_source(cfg.init_from), cfg))
-    from services.common.learner_group import lead_groups
+    from services.common.learner_group import group_secret, lead_groups
 
     # learner.replicas / amp.replicas > 1: follower processes on this node, or joining the
     # group address from other nodes (docs/services.md "Learner group")
     groups = lead_groups(built, cfg, ("ppo",) if kind == "learner" else ("disc",),
-                         join_timeout_s=settings.group_join_timeout_s)
+                         join_timeout_s=settings.group_join_timeout_s, secret=group_secret(settings))
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
     expected = fixed_actors if fixed_actors is not None else _UNKNOWN_ACTORS
     if kind == "learner":
@@ -160,17 +160,17 @@ _UNKNOWN_ACTORS = 1 << 30
 
 def follow_main(kind: str, address: str) -> int:
     """`python -m services.<kind> --follow HOST:PORT`: one follower replica of the service's
-    learner group (services.common.learner_group.follow). Needs neither Redis nor the auth
-    token: it talks to its leader only. Exit 0 when the leader stops the group, 1 when the
+    learner group (services.common.learner_group.follow). Needs no Redis: it talks to its
+    leader only, with the group secret derived from the run's auth token. Exit 0 when the leader stops the group, 1 when the
     leader or another replica is lost (compose `restart: on-failure` then joins it again)."""
-    from services.common.learner_group import LearnerGroupError, follow
+    from services.common.learner_group import LearnerGroupError, follow, group_secret
 
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind}-replica %(name)s: %(message)s")
     group = {"learner": "ppo", "discriminator": "disc"}[kind]
     print(f"{kind} replica: following the {kind} group at {address}", flush=True)
     try:
-        return follow(group, address, join_timeout_s=settings.group_join_timeout_s)
+        return follow(group, address, join_timeout_s=settings.group_join_timeout_s, secret=group_secret(settings))
     except LearnerGroupError as exc:
         print(f"{kind} replica: {exc}", flush=True)
         return 1
