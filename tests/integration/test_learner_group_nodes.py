@@ -13,8 +13,8 @@ from __future__ import annotations
 import copy
 import json
 import os
-import pickle
 import re
+import secrets
 import shutil
 import signal
 import subprocess
@@ -24,6 +24,8 @@ from pathlib import Path
 
 import pytest
 import torch
+
+from services.common.group_wire import ALIGN
 
 REPO = Path(__file__).resolve().parents[2]
 PYTHON = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
@@ -48,11 +50,13 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     sys.path.insert(0, str(REPO / "tests"))
     from conftest import _make_chunks
 
+    from services.common.group_wire import group_key, pack
     from services.common.learner_group import GroupLeader, LearnerGroupError
     from services.common.learners import build_run_learners
 
     torch.set_num_threads(1)
     address = f"{LEADER_IP}:{port}"
+    secret = group_key(os.environ["TEAMHOI_AUTH_TOKEN"])  # the run's token, the followers' too
     cfg = _cfg([f"learner.group_address={address}", "learner.replicas=2"])
     built = build_run_learners(cfg)
     chunks = _make_chunks(built.ppo.model, team_sizes=TEAM_SIZES, T=8, E=3, seed=5)
@@ -60,23 +64,25 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     if mode == "equal":
         one = copy.deepcopy(built.ppo)  # the one-learner reference: the same start, no group
         start = {k: v.clone() for k, v in one.model.state_dict().items()}
-        leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address)
+        leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address, secret=secret)
         stats = [leader.update(chunks)]
         after_state = leader.sent_bytes[1]  # the state message and the first update's
         stats.append(leader.update(chunks))
         update_bytes = leader.sent_bytes[1] - after_state
         leader.close()
-        # What one update message would weigh with one shard, and with every shard (the old broadcast).
-        half = len(pickle.dumps(("update", 0.0, chunks[2:]), protocol=pickle.HIGHEST_PROTOCOL))
-        whole = len(pickle.dumps(("update", 0.0, [chunks[:2], chunks[2:]]), protocol=pickle.HIGHEST_PROTOCOL))
+        # What one update message would weigh with one shard, and with every shard (the old
+        # broadcast); the progress figure's digits may move the tensors by one alignment step.
+        half = int(pack({"progress": 0.0, "shard": chunks[2:]})[0].numel())
+        whole = int(pack({"progress": 0.0, "shard": chunks})[0].numel())
         ref_stats = [one.update(chunks) for _ in range(2)]
         torch.save({"start": start, "stats": stats, "ref_stats": ref_stats, "ref": one.model.state_dict(),
                     "model": built.ppo.model.state_dict(), "lr": cfg.ppo.learning_rate,
                     "bytes": (update_bytes, half, whole)}, out / "equal.pt")
         return
     spare = copy.deepcopy(built.ppo)  # the learner of the second group (one reducer per learner)
-    killed = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}")
-    hung = GroupLeader(spare, "ppo", 2, cfg, timeout_s=5.0, address=f"{LEADER_IP}:{second_port + 1}")
+    killed = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}",
+                         secret=secret)
+    hung = GroupLeader(spare, "ppo", 2, cfg, timeout_s=5.0, address=f"{LEADER_IP}:{second_port + 1}", secret=secret)
     killed.update(chunks)
     hung.update(chunks)
     (out / "ready").write_text("one update of each group done\n")
@@ -98,7 +104,7 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     killed.close()
     t0 = time.monotonic()
     try:
-        GroupLeader(built.ppo, "ppo", 3, cfg, address=address, join_timeout_s=5.0)
+        GroupLeader(built.ppo, "ppo", 3, cfg, address=address, join_timeout_s=5.0, secret=secret)
         result["join"] = "no error"
     except LearnerGroupError as exc:
         result["join"], result["join_s"] = str(exc), time.monotonic() - t0
@@ -143,9 +149,12 @@ def two_nodes():
         assert tag not in left, f"namespaces left behind: {left}"
 
 
+RUN_TOKEN = secrets.token_urlsafe(32)  # the run's auth token: the group secret derives from it
+
+
 def _env() -> dict[str, str]:
     return dict(os.environ, OMP_NUM_THREADS="1", TEAMHOI_LOG_LEVEL="WARNING", PYTHONUNBUFFERED="1",
-                TEAMHOI_GROUP_JOIN_TIMEOUT_S="60")
+                TEAMHOI_GROUP_JOIN_TIMEOUT_S="60", TEAMHOI_AUTH_TOKEN=RUN_TOKEN)
 
 
 def _start_leader(ns: str, mode: str, out: Path, port: int, second_port: int = 0) -> subprocess.Popen:
@@ -184,7 +193,8 @@ def test_two_node_group_update_equals_one_learner(two_nodes, tmp_path):
     ref, ref_stats, lr = saved["ref"], saved["ref_stats"], saved["lr"]
     # The follower got its own shard (chunks 2 and 3 of the batch), not every shard.
     update_bytes, half, whole = saved["bytes"]
-    assert update_bytes == half and half < 0.6 * whole, saved["bytes"]
+    # (the progress figure's digits in the header may move the tensors by one alignment step)
+    assert abs(update_bytes - half) <= ALIGN and half < 0.6 * whole, saved["bytes"]
     noise = 2 * lr * sum(s.minibatches for s in ref_stats)
     noisy = []
     for k, v in ref.items():
