@@ -590,12 +590,13 @@ class GroupLeader:
 def _stranger(exc: BaseException, raw: bytes) -> str:
     """A refusal's text: the reason, and what the value says of its writer (unverified)."""
     said = ""
-    try:
-        body = json.loads(bytes(raw)[MAC_HEX + 1:]) if len(raw) < 4096 else None
+    for body in (bytes(raw), bytes(raw)[MAC_HEX + 1:]) if len(raw) < 4096 else ():  # unsigned, or signed wrongly
+        try:
+            body = json.loads(body)
+        except ValueError:
+            continue
         if isinstance(body, dict) and isinstance(body.get("where"), str):
             said = f"; it says it comes from {body['where'][:120]!r} (unverified)"
-    except ValueError:
-        pass
     return f"{exc} (a process without the run's group secret wrote it){said}"
 
 
