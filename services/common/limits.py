@@ -158,6 +158,34 @@ def id_problem(value: str, limits: InputLimits) -> str | None:
     return None
 
 
+class MetricNames:
+    """The rollout-metric names one service keeps over a run: at most `cap` distinct ones
+    (InputLimits.max_rollout_metrics), admitted first come; within one batch the names more
+    chunks carry come first, so honest actors' names (all of them send the same) win over one
+    actor's inventions. A name beyond the cap is dropped (and counted), never a new permanent
+    Prometheus label or a history field (issue 32 item 5)."""
+
+    ALWAYS = frozenset({"agent_steps"})  # the weight of each actor's metrics (merge_rollout_metrics)
+
+    def __init__(self, cap: int):
+        self.cap = int(cap)
+        self.names: set[str] = set()
+
+    def admit(self, per_chunk: list[dict[str, float]]) -> tuple[list[dict[str, float]], int]:
+        """The maps with only the admitted names, and how many names were dropped."""
+        counts: dict[str, int] = {}
+        for m in per_chunk:
+            for k in m:
+                counts[k] = counts.get(k, 0) + 1
+        for k, _ in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])):
+            if len(self.names) >= self.cap:
+                break
+            if k not in self.ALWAYS:
+                self.names.add(k)
+        keep = self.names | self.ALWAYS
+        return [{k: v for k, v in m.items() if k in keep} for m in per_chunk], sum(k not in keep for k in counts)
+
+
 def rollout_metrics_problem(metrics, limits: InputLimits) -> str | None:
     """Why a rollout_metrics map is not acceptable (None when it is)."""
     if len(metrics) > limits.max_rollout_metrics:

@@ -92,6 +92,9 @@ class ChunkServiceMetrics:
                                              ["reason"], registry=r)
         self.stat = Gauge(p + "update_stat", "Scalar statistics of the last update (loss terms etc.)",
                           ["stat"], registry=r)
+        self.dropped_rollout_metrics = Counter(p + "dropped_rollout_metrics", "Rollout-metric names of chunks "
+                                               "dropped: beyond the run's max_rollout_metrics distinct names (no new "
+                                               "label, no history field)", registry=r)
 
 
 class ActorMetrics:

@@ -19,7 +19,7 @@ import copy
 
 from services.common.chunk_service import ChunkService
 from services.common.codec import ChunkKey, ChunkSpec, ChunkValidationError, proto_to_chunk
-from services.common.limits import InputLimits, message_limit, rollout_metrics_problem, value_bounds
+from services.common.limits import InputLimits, MetricNames, message_limit, rollout_metrics_problem, value_bounds
 from services.common.grpc_util import LEARNER_SERVICE, add_unary_service
 from services.common.proto import service_pb2
 from services.common.settings import ServiceSettings
@@ -55,6 +55,7 @@ class LearnerService(ChunkService):
         self.ppo = ppo
         self.callbacks = list(callbacks or [])
         self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.rollout_names = MetricNames(limits.max_rollout_metrics)  # the actors' names, bounded over the run
 
     # hooks ------------------------------------------------------------------------------------
     def decode(self, request):
@@ -110,7 +111,10 @@ class LearnerService(ChunkService):
         flat["service/policy_lag_mean"] = float(sum(lags) / len(lags))
         flat["service/policy_lag_max"] = float(max(lags))
         rollout = [split_episode_ends(m)[1] for (_, m), _ in batch.items]
-        flat.update(merge_rollout_metrics([m for m in rollout if m]))
+        kept, dropped = self.rollout_names.admit([m for m in rollout if m])
+        if dropped:
+            self.metrics.dropped_rollout_metrics.inc(dropped)
+        flat.update(merge_rollout_metrics([m for m in kept if m]))
         episode_ends = episode_ends_of_batch([(key.env_group, m) for ((_, m), _), key in zip(batch.items, batch.keys)])
         flat.update(run_callbacks(self.callbacks, UpdateEvent(self.version + 1, self.ppo, episode_ends)))
         log.info("learner: update %d from %d chunks, %d samples (%.2f s)", self.version + 1, len(chunks),

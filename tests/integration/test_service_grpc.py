@@ -378,3 +378,33 @@ def test_time_based_checkpoints(redis_url, tmp_path):
     finally:
         svc.stop()
     assert [it for it, _ in list_checkpoints(tmp_path / "learner")] == [1]
+
+
+def test_invented_rollout_metric_names_are_bounded_over_the_run(learner):
+    """An actor inventing new rollout-metric names every round adds at most
+    max_rollout_metrics names over the run to the exported labels and the history (issue
+    32 item 5); the names every chunk carries are kept, the rest dropped and counted."""
+    cap = learner.limits.max_rollout_metrics
+    ch, stub = _stub(learner)
+
+    def stat_labels():
+        return {s.labels["stat"] for m in learner.metrics.registry.collect() if m.name == "teamhoi_learner_update_stat"
+                for s in m.samples}
+
+    with ch:
+        _register(stub)
+        for rnd in range(3):
+            for n, group in ((1, "n1/square"), (2, "n2/square")):
+                msg = chunk_to_proto(make_chunk(n=n, policy_version=rnd, seed=rnd), ChunkMeta("actor-0", group, sequence=rnd))
+                msg.rollout_metrics["reward/task"] = 0.5  # what every honest chunk carries
+                for i in range(200):  # 200 names of its own per chunk and round
+                    msg.rollout_metrics[f"junk/r{rnd}n{n}/{i}"] = 1.0
+                stub.SubmitChunk(msg, timeout=10)
+            st = _status_after(stub, rnd + 1)
+            assert st.updates == rnd + 1
+    rollout = {k for k in stat_labels() if k.startswith(("junk/", "reward/"))}
+    assert "reward/task" in rollout and len(rollout) == cap, len(rollout)
+    history = [json.loads(h) for h in st.history_json]
+    assert all(sum(k.startswith(("junk/", "reward/")) for k in h) <= cap for h in history)
+    assert history[1].keys() == history[2].keys()  # later rounds' inventions: no new field
+    assert learner.metrics.dropped_rollout_metrics._value.get() == 3 * 400 - (cap - 1)
