@@ -70,10 +70,13 @@ class TlsFiles:
 
 
 def _deny(message: str):
-    def handler(request, context):
+    # A client-streaming handler: gRPC runs it as soon as the call's metadata has arrived,
+    # before any request message is read; a unary one would first receive the whole request
+    # (up to the message limit) just to refuse it (issue 32 item 5).
+    def handler(request_iterator, context):
         context.abort(grpc.StatusCode.UNAUTHENTICATED, message)
 
-    return grpc.unary_unary_rpc_method_handler(handler)
+    return grpc.stream_unary_rpc_method_handler(handler)
 
 
 class TokenAuthInterceptor(grpc.ServerInterceptor):

@@ -147,6 +147,13 @@ class ChunkService:
         checkpoint_due_by_time()); `updates` = updates done including this one. True if written."""
         return False
 
+    @property
+    def max_concurrent_rpcs(self) -> int:
+        """Calls in flight at once: one submission and one control call per admitted actor,
+        plus a handler thread's worth for operators and probes; beyond it RESOURCE_EXHAUSTED
+        at once (docs/reliability.md "Bounded memory on every input")."""
+        return 2 * self.limits.max_actors + self.settings.server_workers
+
     def register_reply(self) -> service_pb2.RegisterReply:
         raise NotImplementedError
 
@@ -156,7 +163,8 @@ class ChunkService:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "ChunkService":
         self.publish(self.version, step=self.counters.updates)  # actors need it before their first rollout
-        self.server = make_server(self.max_message_bytes, self.settings.server_workers, self.settings.auth_token)
+        self.server = make_server(self.max_message_bytes, self.settings.server_workers, self.settings.auth_token,
+                                  max_concurrent_rpcs=self.max_concurrent_rpcs)
         self.add_servicer(self.server)
         self.health = add_health(self.server, self.grpc_service_name)
         host, self.port = bind(self.server, self._address, self.settings.tls)

@@ -31,14 +31,18 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
     ]
 
 
-def make_server(max_message_bytes: int, workers: int, auth_token: str | None = None) -> grpc.Server:
-    """A gRPC server; with `auth_token` every call but health checks must carry it (auth.py)."""
+def make_server(max_message_bytes: int, workers: int, auth_token: str | None = None,
+                max_concurrent_rpcs: int | None = None) -> grpc.Server:
+    """A gRPC server; with `auth_token` every call but health checks must carry it (auth.py).
+    `max_concurrent_rpcs`: calls beyond it are answered RESOURCE_EXHAUSTED at once, which
+    bounds the requests held in memory to it x `max_message_bytes`."""
     from services.common.auth import TokenAuthInterceptor
 
     return grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
         options=channel_options(max_message_bytes),
         interceptors=[TokenAuthInterceptor(auth_token)] if auth_token else None,
+        maximum_concurrent_rpcs=max_concurrent_rpcs,
     )
 
 

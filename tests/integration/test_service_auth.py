@@ -6,6 +6,8 @@ from certificate files (a plaintext client cannot talk to a TLS service)."""
 from __future__ import annotations
 
 import subprocess
+import threading
+import time
 from dataclasses import replace
 
 import grpc
@@ -30,7 +32,7 @@ def redis_server():
         yield r
 
 
-def make_learner(redis_url, **settings):
+def make_learner(redis_url, limits=None, **settings):
     from services.learner.server import LearnerService
     from teamhoi.config import TrainConfig
     from teamhoi.nn.actor_critic import NetworkConfig
@@ -44,7 +46,8 @@ def make_learner(redis_url, **settings):
     cfg.envs.team_sizes = [1, 2]
     cfg.checkpoint_interval = 0
     s = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-auth", **settings)
-    return LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1).start()
+    return LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1,
+                          limits=limits).start()
 
 
 def _status(address, token=None, tls=None):
@@ -118,3 +121,77 @@ def test_compose_requires_the_secrets():
     published = {name: s["ports"] for name, s in svc.items() if s.get("ports")}
     assert set(published) == {"grafana", "prometheus"}
     assert all(p.startswith("${TEAMHOI_PUBLISH_HOST:-127.0.0.1}:") for ports in published.values() for p in ports)
+
+
+class _HeldStream:
+    """A call's request held back: gRPC sends the call's metadata at once, the message (6 MiB)
+    only once released. A verdict before release is one given before reading any request."""
+
+    def __init__(self, message: bytes):
+        self.message, self.release = message, threading.Event()
+
+    def __iter__(self):
+        self.release.wait(120)
+        yield self.message
+
+
+def test_the_verdict_on_a_call_without_the_token_comes_before_its_request_is_read(redis_server):
+    """UNAUTHENTICATED arrives while the caller is still sending: the refusal reads no request
+    (issue 32 item 5: a 6 MiB call without a token was read before the verdict)."""
+    svc = make_learner(redis_server.url, auth_token=TOKEN)
+    try:
+        for token, why in ((None, "missing"), ("wrong", "wrong token")):
+            with grpc.insecure_channel(svc.address, channel_options(16 << 20)) as ch:
+                held = _HeldStream(b"\0" * (6 << 20))
+                metadata = () if token is None else (("authorization", f"Bearer {token}"),)
+                call = ch.stream_unary("/teamhoi.v1.Learner/SubmitChunk").future(iter(held), timeout=60,
+                                                                                 metadata=metadata)
+                exc = call.exception(timeout=90)
+                answered_while_held = not held.release.is_set()
+                held.release.set()
+                assert exc is not None and exc.code() == grpc.StatusCode.UNAUTHENTICATED, exc
+                assert why in exc.details() and answered_while_held
+    finally:
+        svc.stop()
+
+
+def test_calls_beyond_the_concurrency_bound_are_refused_at_once(redis_server):
+    """A server of make_server(max_concurrent_rpcs=3) with three calls in flight answers the
+    next RESOURCE_EXHAUSTED without waiting, so the requests in memory stay bounded; the
+    services bound theirs at 2 x max_actors + server_workers."""
+    from services.common.grpc_util import make_server
+    from services.common.limits import InputLimits
+
+    svc = make_learner(redis_server.url, limits=InputLimits(max_actors=5), auth_token=TOKEN, server_workers=2)
+    try:
+        assert svc.max_concurrent_rpcs == 12 and svc.server._state.maximum_concurrent_rpcs == 12
+    finally:
+        svc.stop()
+    release, entered = threading.Event(), threading.Semaphore(0)
+
+    def hold(request, context):
+        entered.release()
+        release.wait(60)
+        return b"done"
+
+    server = make_server(1 << 20, workers=4, auth_token=TOKEN, max_concurrent_rpcs=3)
+    server.add_generic_rpc_handlers([grpc.method_handlers_generic_handler(
+        "test.Hold", {"Hold": grpc.unary_unary_rpc_method_handler(hold)})])
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    try:
+        with client_channel(f"127.0.0.1:{port}", None, TOKEN) as ch:
+            call = ch.unary_unary("/test.Hold/Hold")
+            held = [call.future(b"x", timeout=90) for _ in range(3)]
+            for _ in range(3):
+                assert entered.acquire(timeout=60)  # all three are in the handler
+            with pytest.raises(grpc.RpcError) as e:
+                call(b"x", timeout=30)
+            assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, e.value
+            assert not any(h.done() for h in held)
+            release.set()
+            assert [h.result(timeout=60) for h in held] == [b"done"] * 3
+            assert call(b"x", timeout=30) == b"done"  # served again below the bound
+    finally:
+        release.set()
+        server.stop(0)
