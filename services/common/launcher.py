@@ -38,7 +38,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from services.common.settings import ServiceSettings
+from services.common.settings import ServiceSettings, without_password
 
 log = logging.getLogger(__name__)
 # Seconds after a counted actor crash during which 'actor unavailable' answers are taken as
@@ -424,7 +424,7 @@ class ServiceRun:
 
         doc = {"learner": entry(self.learner), "discriminator": entry(self.disc),
                "redis": {"pid": self.redis.proc.pid if self.redis is not None and self.redis.proc else None,
-                         "url": _without_password(self.settings.redis_url),
+                         "url": without_password(self.settings.redis_url),
                          "password_required": bool(urlsplit(self.settings.redis_url or "").password)}}
         return doc
 
@@ -733,17 +733,6 @@ def _cluster_run_figures(cfg, args: argparse.Namespace, settings: ServiceSetting
     return cfg, from_cluster
 
 
-def _without_password(url: str | None) -> str:
-    """A Redis URL fit for logs and files: the password replaced by ***."""
-    from urllib.parse import urlsplit, urlunsplit
-
-    u = urlsplit(url or "")
-    if not u.password:
-        return url or ""
-    host = f"{u.hostname}:{u.port}" if u.port else (u.hostname or "")
-    return urlunsplit((u.scheme, f":***@{host}", u.path, u.query, ""))
-
-
 def start_ray(settings: ServiceSettings, num_actors: int) -> None:
     """ray.init for `num_actors` rollout actors (or attach to settings.ray_address). A caller
     that runs several services in turn (`--curriculum`) starts it once: a ServiceRun then
@@ -793,7 +782,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
         if resume:
             logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
         logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
-                     f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={_without_password(run.settings.redis_url)} "
+                     f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={without_password(run.settings.redis_url)} "
                      f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
                      f"{run.disc.address if run.disc else '-'} output={run_dir}")
         logger.print(f"prometheus targets: {run_dir / 'prometheus_targets.json'} (kept current)")

@@ -17,6 +17,20 @@ log = logging.getLogger(__name__)
 MiB = 1 << 20
 
 
+def without_password(url: str | None) -> str:
+    """A Redis URL fit for logs, files, reprs and exception texts: its password (in the
+    authority or a `password=` query field) replaced by ***, the user name kept."""
+    from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+    u = urlsplit(url or "")
+    query = [(k, "***" if k == "password" else v) for k, v in parse_qsl(u.query, keep_blank_values=True)]
+    netloc = u.netloc
+    if u.password is not None:
+        host = f"{u.hostname}:{u.port}" if u.port else (u.hostname or "")
+        netloc = f"{u.username or ''}:***@{host}"
+    return urlunsplit((u.scheme, netloc, u.path, urlencode(query, safe="*"), u.fragment)) if url else ""
+
+
 @dataclass(frozen=True)
 class ServiceSettings:
     redis_url: str | None = None  # None in local mode: the launcher starts a redis-server
@@ -85,6 +99,18 @@ class ServiceSettings:
     tls_cert: str | None = None
     tls_key: str | None = None
     tls_ca: str | None = None
+
+    def __repr__(self) -> str:
+        # Every field, the secrets masked (SECRETS; issue 32: a repr reaches logs and tracebacks).
+        shown = []
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "redis_url" and value:
+                value = without_password(value)
+            elif f.name in self.SECRETS and value is not None:
+                value = "<secret>"
+            shown.append(f"{f.name}={value!r}")
+        return f"ServiceSettings({', '.join(shown)})"
 
     @property
     def tls(self):

@@ -28,6 +28,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from services.common.settings import without_password
+
 log = logging.getLogger(__name__)
 
 
@@ -229,7 +231,7 @@ class WeightStore:
         if version is None:
             version = self.latest_version()
             if version is None:
-                raise WeightNotFound(f"no {self.name} weights published yet at {self.redis_url}")
+                raise WeightNotFound(f"no {self.name} weights published yet at {without_password(self.redis_url)}")
         pipe = self._r.pipeline(transaction=True)
         pipe.get(self._k("header", version))
         pipe.get(self._k("blob", version))
