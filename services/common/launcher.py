@@ -746,7 +746,28 @@ def start_ray(settings: ServiceSettings, num_actors: int) -> None:
     if settings.ray_address:
         ray.init(address=settings.ray_address, **kwargs)
     else:
+        use_run_ray_token()
         ray.init(num_cpus=max(1, int(round(num_actors * settings.actor_num_cpus))), **kwargs)
+
+
+def use_run_ray_token() -> None:
+    """Token authentication for the local Ray of this run with a token of its own, in this
+    process's environment (Ray's processes and workers inherit it): not the user's shared
+    ~/.ray/auth_token, which Ray 2.60 otherwise reads, or writes on first use, for every local
+    cluster of that user (issue 32 item 5; docs.ray.io "Ray token authentication":
+    RAY_AUTH_MODE=token, the token from $RAY_AUTH_TOKEN before $RAY_AUTH_TOKEN_PATH and the
+    default file)."""
+    from ray._raylet import AuthenticationTokenLoader, Config
+
+    from services.common.auth import new_secret
+
+    os.environ["RAY_AUTH_MODE"] = "token"
+    os.environ["RAY_AUTH_TOKEN"] = new_secret()
+    os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+    # What Ray itself does when it turns token auth on (ray._private.authentication): this
+    # process's cached RayConfig and any token read earlier must see the new environment.
+    Config.initialize("")
+    AuthenticationTokenLoader.instance().reset_cache()
 
 
 def _raise_keyboard_interrupt(signum, frame):

@@ -49,7 +49,8 @@ def service_environment(settings: ServiceSettings, kind: str, num_actors: int, b
     variable, the actor count, this process as the supervisor; no run figures of the
     caller's environment (the child takes them from the run's config.yaml)."""
     env = {k: v for k, v in (os.environ if base_env is None else base_env).items()
-           if k not in RUN_ENV and k not in ServiceSettings.ENV.values() and k != "TEAMHOI_AUTH_TOKEN_FILE"}
+           if k not in RUN_ENV and k not in ServiceSettings.ENV.values() and k != "TEAMHOI_AUTH_TOKEN_FILE"
+           and not k.startswith("RAY_AUTH_")}  # the services use no Ray: not its token either
     for name, var in ServiceSettings.ENV.items():
         if name in ("ray_address", "external_services", "advertise_host"):
             continue
