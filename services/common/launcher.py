@@ -233,12 +233,7 @@ class ServiceRun:
         elif latest_checkpoint(self.run_dir / "learner") is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
-        # For `teamhoi status --run DIR` of this local run: the token, readable by its owner only.
-        token_path = self.run_dir / ".auth_token"
-        fd = os.open(token_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(self.settings.auth_token or "")
-        os.chmod(token_path, 0o600)
+        write_run_token(self.run_dir, self.settings.auth_token or "")
         self._reset_redis_state()
         self.supervisor = ServiceSupervisor(self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds,
                                             on_change=self._services_changed)
@@ -731,6 +726,24 @@ def _cluster_run_figures(cfg, args: argparse.Namespace, settings: ServiceSetting
     from_cluster = (getattr(args, "num_actors", None) is None and num_actors_from_env() is None
                     and not getattr(args, "actor_team_sizes", None) and bool(settings.ray_address))
     return cfg, from_cluster
+
+
+def write_run_token(run_dir: Path, token: str) -> Path:
+    """`<run>/.auth_token` for `teamhoi status --run DIR` of a local run: a new regular file
+    of mode 0600 holding the token. An earlier run's file (or a link someone put there) is
+    removed, not written through: O_CREAT | O_EXCL | O_NOFOLLOW create the file afresh or
+    fail, so the token never lands in a file another user prepared or a link points to."""
+    path = Path(run_dir) / ".auth_token"
+    path.unlink(missing_ok=True)  # removes a link itself, never its target
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    except FileExistsError:
+        raise RuntimeError(f"{path} was created by someone else while this run wrote its token; refusing to "
+                           "write the token (is the run folder writable by other users?)") from None
+    with os.fdopen(fd, "w") as fh:
+        os.fchmod(fd, 0o600)  # the mode whatever the umask
+        fh.write(token)
+    return path
 
 
 def start_ray(settings: ServiceSettings, num_actors: int) -> None:
