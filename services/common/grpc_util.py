@@ -40,7 +40,9 @@ def make_server(max_message_bytes: int, workers: int, auth_token: str | None = N
 
     return grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
-        options=channel_options(max_message_bytes),
+        # No SO_REUSEPORT (gRPC's default on Linux): no other process can bind the port beside
+        # the service and take a share of its calls (and their tokens).
+        options=channel_options(max_message_bytes) + [("grpc.so_reuseport", 0)],
         interceptors=[TokenAuthInterceptor(auth_token)] if auth_token else None,
         maximum_concurrent_rpcs=max_concurrent_rpcs,
     )

@@ -142,6 +142,9 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     svc.start()
+    from services.common.supervisor import report_ports
+
+    report_ports(svc.port, svc.metrics_server.port)  # to a local supervisor: the ports this process bound
     resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
     print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
           f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "

@@ -2,9 +2,14 @@
 processes (`python -m services.learner` / `python -m services.discriminator`, as in the
 cluster), restarted when they die.
 
-Each `SupervisedService` owns one child process on fixed loopback ports (chosen once, kept
-over restarts: actors and Prometheus keep dialling the same addresses). The child reads its
-addresses, the Redis URL, the run's token and every other `ServiceSettings` field from the
+Each `SupervisedService` owns one child process on loopback ports that its first
+incarnation binds itself (port 0: the kernel picks, so no port is chosen here and bound
+later, when another user could have taken it) and reports back through a pipe
+(`$TEAMHOI_PORTS_FD`, `report_ports`); restarts bind the same ports (actors and
+Prometheus keep dialling the same addresses). A child counts as healthy only when the
+ports answering are held by that child (services.common.proc_net), so a process that took
+a port while the service was down is never taken for it. The child reads its addresses,
+the Redis URL, the run's token and every other `ServiceSettings` field from the
 environment (`ServiceSettings.ENV`) and the run's configuration from `<run>/config.yaml`;
 its output goes to `<run>/logs/<kind>.log`.
 
@@ -21,6 +26,7 @@ launcher dies (`TEAMHOI_SUPERVISOR_PID`, services.common.serve).
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -38,6 +44,23 @@ log = logging.getLogger(__name__)
 RESTART_WINDOW_S = 600.0  # deaths counted towards service_max_restarts (as ACTOR_CRASH_WINDOW_S)
 HEALTH_CHECK_EVERY_S = 0.5  # while a (re)started child has not answered yet
 STOP_GRACE_S = 20.0  # SIGTERM, then SIGKILL
+
+
+PORTS_FD_VAR = "TEAMHOI_PORTS_FD"
+ADDRESS_VAR = {"learner": ("TEAMHOI_LEARNER_ADDRESS", "TEAMHOI_LEARNER_METRICS_PORT"),
+               "discriminator": ("TEAMHOI_DISCRIMINATOR_ADDRESS", "TEAMHOI_DISCRIMINATOR_METRICS_PORT")}
+
+
+def report_ports(grpc_port: int, metrics_port: int, environ=os.environ) -> None:
+    """The child's side: write the ports it bound to its supervisor's pipe (a no-op when not
+    supervised), once."""
+    fd = environ.pop(PORTS_FD_VAR, None)
+    if fd is None:
+        return
+    try:
+        os.write(int(fd), (json.dumps({"grpc": int(grpc_port), "metrics": int(metrics_port)}) + "\n").encode())
+    finally:
+        os.close(int(fd))
 
 
 class ServiceCrashLoop(RuntimeError):
@@ -86,6 +109,8 @@ class SupervisedService:
     _started_at: float = 0.0
     _checked_at: float = -1e9
     _stopping: bool = False
+    _ports_fd: int | None = None  # the pipe the child reports its bound ports on
+    _ports_read: bytes = b""
 
     @property
     def pid(self) -> int | None:
@@ -94,20 +119,76 @@ class SupervisedService:
     def start(self) -> None:
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         self.incarnation += 1
-        with open(self.log_path, "ab") as out:
-            out.write(f"--- {self.kind} incarnation {self.incarnation} ---\n".encode())
-            out.flush()
-            self.proc = subprocess.Popen(self.command, env=self.env, stdout=out, stderr=subprocess.STDOUT,
-                                         stdin=subprocess.DEVNULL, start_new_session=True)
+        self._close_ports_pipe()
+        read_end, write_end = os.pipe()
+        try:
+            with open(self.log_path, "ab") as out:
+                out.write(f"--- {self.kind} incarnation {self.incarnation} ---\n".encode())
+                out.flush()
+                self.proc = subprocess.Popen(self.command, env={**self.env, PORTS_FD_VAR: str(write_end)}, stdout=out,
+                                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                             start_new_session=True, pass_fds=(write_end,))
+        except BaseException:
+            os.close(read_end)
+            raise
+        finally:
+            os.close(write_end)
+        os.set_blocking(read_end, False)
+        self._ports_fd, self._ports_read = read_end, b""
         self.healthy = False
         self._started_at = time.monotonic()
         log.info("started %s (pid %d, incarnation %d) on %s", self.kind, self.proc.pid, self.incarnation,
                  self.address)
 
+    def _close_ports_pipe(self) -> None:
+        if self._ports_fd is not None:
+            os.close(self._ports_fd)
+            self._ports_fd = None
+
+    def _take_ports(self) -> bool:
+        """Read the child's report of its bound ports (non-blocking); True once it came. The
+        first incarnation's ports become the service's, later ones must bind the same."""
+        if self._ports_fd is None:
+            return True
+        try:
+            data = os.read(self._ports_fd, 4096)
+        except BlockingIOError:
+            return False
+        self._ports_read += data
+        if b"\n" not in self._ports_read:
+            if not data:  # the child closed its end without a report: it died or is not a service
+                self._close_ports_pipe()
+                log.error("%s (pid %d) closed its port report without one", self.kind, self.proc.pid)
+                self.kill()
+            return False
+        self._close_ports_pipe()
+        report = json.loads(self._ports_read.split(b"\n")[0])
+        grpc_port, metrics_port = int(report["grpc"]), int(report["metrics"])
+        host, _, port = self.address.rpartition(":")
+        if int(port) == 0:  # the first incarnation: these are the service's ports from now on
+            self.address, self.metrics_port = f"{host}:{grpc_port}", metrics_port
+            address_var, metrics_var = ADDRESS_VAR[self.kind]
+            self.env = {**self.env, address_var: self.address, metrics_var: str(metrics_port)}
+        elif (grpc_port, metrics_port) != (int(port), self.metrics_port):
+            log.error("%s (pid %d) bound ports %d / %d, not its service's %s / %d; killing it", self.kind,
+                      self.proc.pid, grpc_port, metrics_port, self.address, self.metrics_port)
+            self.kill()
+            return False
+        return True
+
+    def holds_its_ports(self) -> bool:
+        """Whether the ports of the service are listened on by this very child."""
+        from services.common.proc_net import listening_sockets
+
+        held = {port for _, port in listening_sockets(self.proc.pid)}
+        return int(self.address.rpartition(":")[2]) in held and self.metrics_port in held
+
     def _check_health(self) -> bool:
         from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
 
         name = LEARNER_SERVICE if self.kind == "learner" else DISCRIMINATOR_SERVICE
+        if self.proc is None or self.proc.poll() is not None or not self._take_ports() or not self.holds_its_ports():
+            return False  # not reported yet, or someone else answers on the port
         try:
             return check_health(self.address, name, timeout_s=1.0, tls=self.tls) == "SERVING"
         except Exception:
@@ -190,13 +271,11 @@ class ServiceSupervisor:
 
     def __init__(self, cfg, settings: ServiceSettings, run_dir: Path, num_actors: int, kinds: list[str],
                  on_change: Callable[[], None] | None = None):
-        from services.common.redis_server import free_port
-
         self.services: dict[str, SupervisedService] = {}
         self.on_change = on_change
         config_path = run_dir / "config.yaml"  # written by the launcher (write_config) before this
         for kind in kinds:
-            port, metrics_port = free_port(), free_port()
+            port, metrics_port = 0, 0  # the first incarnation binds and reports them (module docstring)
             address = f"127.0.0.1:{port}"
             s = settings
             from dataclasses import replace

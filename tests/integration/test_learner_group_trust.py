@@ -9,13 +9,14 @@ docs/reliability.md "Learner group rendezvous"). Real processes, a real TCPStore
   genuine follower still takes rank 1, refuses the planted frames without allocating, and
   the group updates and stops as usual;
 - the listening sockets of a local group (leader and follower processes, read from
-  /proc/net/tcp{,6} by the sockets' inodes, not from any address in a file) are all on
-  loopback, the rendezvous's among them.
+  /proc/PID/net/tcp{,6} by the sockets' inodes, services.common.proc_net; not from any
+  address in a file) are all on loopback, the rendezvous's among them.
 """
 
 from __future__ import annotations
 
 import datetime
+import ipaddress
 import logging
 import os
 import pickle
@@ -34,6 +35,7 @@ from conftest import _make_chunks
 from services.common.group_wire import group_key
 from services.common.learner_group import GroupLeader
 from services.common.learners import build_run_learners
+from services.common.proc_net import listening_sockets
 from services.common.redis_server import free_port
 from teamhoi.config import load_config
 
@@ -162,48 +164,18 @@ def test_outsiders_of_the_rendezvous_run_nothing_fill_no_rank_and_feed_nothing(t
     assert not marker.exists()
 
 
-def _listening(pid: int) -> list[tuple[str, int]]:
-    """(address, port) of every TCP socket in LISTEN that process `pid` holds: its socket
-    inodes (/proc/PID/fd) matched to /proc/net/tcp and tcp6 as its network namespace shows them."""
-    inodes = set()
-    for fd in os.listdir(f"/proc/{pid}/fd"):
-        try:
-            target = os.readlink(f"/proc/{pid}/fd/{fd}")
-        except OSError:
-            continue
-        if target.startswith("socket:["):
-            inodes.add(target[8:-1])
-    out = []
-    for table, width in (("tcp", 8), ("tcp6", 32)):
-        for line in Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]:
-            parts = line.split()
-            local, state, inode = parts[1], parts[3], parts[9]
-            if state != "0A" or inode not in inodes:  # 0A: TCP_LISTEN
-                continue
-            hex_addr, hex_port = local.split(":")
-            raw = bytes.fromhex(hex_addr)
-            # /proc prints each 32-bit word in host (little-endian) order
-            words = b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4))
-            import ipaddress
-
-            out.append((str(ipaddress.ip_address(words)), int(hex_port, 16)))
-    return out
-
-
 def test_a_local_groups_listening_sockets_are_all_on_loopback():
     cfg = load_config("smoke", None, OVERRIDES + ["learner.replicas=2"])
     built = build_run_learners(cfg)
-    before = set(_listening(os.getpid()))
+    before = set(listening_sockets(os.getpid()))
     leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, join_timeout_s=240.0)
     try:
-        ours = set(_listening(os.getpid())) - before
-        theirs = {(p.pid, sock) for p in leader.procs for sock in _listening(p.pid)}
+        ours = set(listening_sockets(os.getpid())) - before
+        theirs = {(p.pid, sock) for p in leader.procs for sock in listening_sockets(p.pid)}
         rendezvous = int(leader.address.rsplit(":", 1)[1])
         assert ("127.0.0.1", rendezvous) in ours, (ours, leader.address)
         # gloo's listeners too: the reduce and control groups of both ranks
         assert len(ours) >= 2 and theirs, (ours, theirs)
-        import ipaddress
-
         off_loopback = [s for s in ours | {sock for _, sock in theirs} if not ipaddress.ip_address(s[0]).is_loopback]
         assert not off_loopback, f"listening off loopback: {off_loopback} (leader {ours}, follower {theirs})"
         stats = leader.update(_make_chunks(built.ppo.model, team_sizes=(1, 2), T=4, E=3, seed=1))
@@ -211,4 +183,4 @@ def test_a_local_groups_listening_sockets_are_all_on_loopback():
     finally:
         leader.close()
     assert all(p.exitcode == 0 for p in leader.procs), [p.exitcode for p in leader.procs]
-    assert not set(_listening(os.getpid())) - before  # the rendezvous stopped listening with the group
+    assert not set(listening_sockets(os.getpid())) - before  # the rendezvous stopped listening with the group

@@ -85,6 +85,9 @@ def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_sessio
             disc_text = scrape(run.supervisor.services["discriminator"].metrics_port)
             where = json.loads((tmp_path / "run" / "services.json").read_text())
             pids = {k: s.pid for k, s in run.supervisor.services.items()}
+            from services.common.proc_net import listening_sockets
+
+            held = {k: listening_sockets(pid) for k, pid in pids.items()}
         finally:
             run.stop()
 
@@ -95,6 +98,9 @@ def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_sessio
         assert where[kind]["incarnation"] == 1, where
         assert where[kind]["pid"] == pids[kind] != killed[kind][0]
         assert where[kind]["address"] == first[kind]["address"]  # same port: actors keep dialling it
+        # the ports the child bound itself (the supervisor chose none), held by the live child on loopback
+        host, _, port = where[kind]["address"].rpartition(":")
+        assert {(host, int(port)), (host, where[kind]["metrics_port"])} <= held[kind], (where[kind], held[kind])
     assert where["redis"]["url"].startswith("redis://:***@127.0.0.1:")
     # The run reached its last iteration; at most one checkpoint interval was redone.
     c = run.learner.counters
@@ -191,3 +197,62 @@ def test_crash_loop_ends_with_a_clear_error(tmp_path):
             time.sleep(0.05)
     assert restarts == 2 and svc.incarnation == 2
     assert svc.log_path.read_text().count("boom") == 3
+
+
+_MINI_SERVICE = r'''
+import os, socket, time
+from services.common.grpc_util import LEARNER_SERVICE, add_health, bind, make_server
+from services.common.supervisor import report_ports
+
+server = make_server(1 << 20, 2)
+add_health(server, LEARNER_SERVICE)
+_, port = bind(server, os.environ["TEAMHOI_LEARNER_ADDRESS"])
+metrics = socket.create_server(("127.0.0.1", int(os.environ["TEAMHOI_LEARNER_METRICS_PORT"])))
+server.start()
+report_ports(port, metrics.getsockname()[1])
+time.sleep(3600)
+'''
+
+
+def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_path):
+    """The supervisor chooses no port: the child binds port 0 and reports what it bound
+    (issue 32 item 5: a port chosen ~20 s before the child binds it can be taken by another
+    local user, who then answers SERVING and receives the token). A process that takes the
+    port while the service is down and answers SERVING is not taken for the service (the
+    port must be the child's own, /proc); the restart cannot bind and the run ends."""
+    import grpc
+
+    from services.common.grpc_util import LEARNER_SERVICE, add_health, check_health
+    from services.common.proc_net import listening_sockets
+    from services.common.supervisor import ServiceCrashLoop, SupervisedService
+
+    env = dict(os.environ, TEAMHOI_LEARNER_ADDRESS="127.0.0.1:0", TEAMHOI_LEARNER_METRICS_PORT="0",
+               PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+    svc = SupervisedService("learner", "127.0.0.1:0", 0, [sys.executable, "-c", _MINI_SERVICE], env,
+                            tmp_path / "logs" / "learner.log", max_restarts=1, start_timeout_s=60)
+    svc.start()
+    svc.wait_healthy()
+    port = int(svc.address.rpartition(":")[2])
+    assert port != 0 and svc.metrics_port != 0
+    assert {("127.0.0.1", port), ("127.0.0.1", svc.metrics_port)} <= listening_sockets(svc.pid)
+    assert svc.env["TEAMHOI_LEARNER_ADDRESS"] == svc.address  # restarts bind the same ports
+    first = svc.pid
+    svc.proc.kill()
+    svc.proc.wait(timeout=30)
+    from concurrent import futures
+
+    squatter = grpc.server(futures.ThreadPoolExecutor(max_workers=2), options=[("grpc.so_reuseport", 0)])
+    add_health(squatter, LEARNER_SERVICE)
+    assert squatter.add_insecure_port(svc.address) == port
+    squatter.start()
+    try:
+        assert check_health(svc.address, LEARNER_SERVICE) == "SERVING"  # it answers like the service
+        with pytest.raises(ServiceCrashLoop, match=r"learner died 2 times"):
+            for _ in range(1200):  # restarts fail to bind; the squatter is never healthy
+                svc.poll()
+                assert not svc.healthy and svc.pid != first
+                time.sleep(0.05)
+        assert "could not bind" in svc.log_tail(40) or "Address already in use" in svc.log_tail(40), svc.log_tail(40)
+    finally:
+        squatter.stop(0)
+        svc.stop()
