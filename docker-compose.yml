@@ -102,9 +102,10 @@ services:
       start_period: 120s
       retries: 5
 
-  # Follower replicas of the learner group: each joins the learner's group rendezvous, takes
-  # its rank from the rendezvous' counter and the run's config from the learner (no preset
-  # of its own), then updates on its shard of every batch. 0 by default; they need no Redis.
+  # Follower replicas of the learner group: each joins the learner's group rendezvous (with
+  # the run's token, from which the group secret derives), takes a rank slot and the run's
+  # config from the learner (no preset of its own), then updates on its shard of every
+  # batch. 0 by default; they need no Redis.
   learner-replica:
     <<: *teamhoi
     command: ["python", "-m", "services.learner", "--follow", "${TEAMHOI_LEARNER_GROUP_ADDRESS-learner:29500}"]
