@@ -416,7 +416,7 @@ class GroupLeader:
         try:
             return self.signer.open(key, raw)
         except (ForgedValue, ValueError) as exc:
-            if (key, raw) not in self._refused:  # once per value: an outsider may write many
+            if (key, raw) not in self._refused and len(self._refused) < 100:  # once per value, a few at most
                 self._refused.add((key, raw))
                 log.warning("learner group %s: refused %s: %s", self.kind, key, _stranger(exc, raw))
             return None
