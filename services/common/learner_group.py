@@ -6,9 +6,9 @@ The learners see the group only as a `teamhoi.nn.reducer.Reducer`; this module i
 place that opens the process group (a TCP rendezvous, hence in services/, not in the
 library).
 
-- `run_replicas(fn, K, *args)` starts K local processes (torch.multiprocessing spawn, one
-  free port) and calls `fn(reducer, *args)` in each: the learner benchmark and the
-  equivalence tests use it.
+- `run_replicas(fn, K, *args)` starts K local processes (torch.multiprocessing spawn; the
+  rendezvous in this process on a loopback port the kernel picks) and calls `fn(reducer,
+  *args)` in each: the learner benchmark and the equivalence tests use it.
 - `GroupLeader` is rank 0 in the service's process: it opens the group's rendezvous (a
   TCPStore), either spawns K-1 local followers (`learner.group_address` null) or waits for
   K-1 followers that join it by address (`python -m services.learner --follow HOST:PORT`,
