@@ -96,7 +96,7 @@ class SupervisedService:
     address: str  # 127.0.0.1:port, fixed over restarts
     metrics_port: int
     command: list[str]
-    env: dict[str, str]
+    env: dict[str, str] = field(repr=False)  # holds the token and the Redis URL
     log_path: Path
     max_restarts: int
     start_timeout_s: float

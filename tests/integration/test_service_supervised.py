@@ -227,9 +227,10 @@ def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_p
     from services.common.supervisor import ServiceCrashLoop, SupervisedService
 
     env = dict(os.environ, TEAMHOI_LEARNER_ADDRESS="127.0.0.1:0", TEAMHOI_LEARNER_METRICS_PORT="0",
-               PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
+               PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", TEAMHOI_AUTH_TOKEN="supervised-token-in-env")
     svc = SupervisedService("learner", "127.0.0.1:0", 0, [sys.executable, "-c", _MINI_SERVICE], env,
                             tmp_path / "logs" / "learner.log", max_restarts=1, start_timeout_s=60)
+    assert "supervised-token-in-env" not in repr(svc)  # its environment holds the secrets: not in its repr
     svc.start()
     svc.wait_healthy()
     port = int(svc.address.rpartition(":")[2])
