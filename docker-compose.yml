@@ -18,7 +18,7 @@
 # launcher and operators Status) and each role its own Redis user (redis_users.acl: hashes;
 # actors read the weights, each service writes only its own keys). The actors' token and Redis
 # password reach them from the launcher through Ray: the Ray workers hold only the Ray token and
-# the CA; the learner-group followers hold none. Ray runs with token auth; only Grafana and
+# the CA; the learner-group followers hold only the group secret. Ray runs with token auth; only Grafana and
 # Prometheus are published, on loopback unless TEAMHOI_PUBLISH_HOST says otherwise; Grafana
 # has no anonymous access.
 #
@@ -112,7 +112,9 @@ services:
       TEAMHOI_ACTOR_TOKEN_FILE: /run/secrets/actor_token
       TEAMHOI_LAUNCHER_TOKEN_FILE: /run/secrets/launcher_token
       TEAMHOI_OPERATOR_TOKEN_FILE: /run/secrets/operator_token
-    secrets: [ca_crt, learner_crt, learner_key, redis_learner_password, actor_token, launcher_token, operator_token]
+      TEAMHOI_GROUP_SECRET_FILE: /run/secrets/group_secret  # leads its learner group
+    secrets: [ca_crt, learner_crt, learner_key, redis_learner_password, actor_token, launcher_token, operator_token,
+              group_secret]
     healthcheck:
       test: ["CMD", "python", "-m", "services.common.healthcheck", "learner"]
       interval: 5s
@@ -134,8 +136,9 @@ services:
       TEAMHOI_ACTOR_TOKEN_FILE: /run/secrets/actor_token
       TEAMHOI_LAUNCHER_TOKEN_FILE: /run/secrets/launcher_token
       TEAMHOI_OPERATOR_TOKEN_FILE: /run/secrets/operator_token
+      TEAMHOI_GROUP_SECRET_FILE: /run/secrets/group_secret
     secrets: [ca_crt, discriminator_crt, discriminator_key, redis_discriminator_password, actor_token, launcher_token,
-              operator_token]
+              operator_token, group_secret]
     healthcheck:
       test: ["CMD", "python", "-m", "services.common.healthcheck", "discriminator"]
       interval: 5s
@@ -143,13 +146,18 @@ services:
       start_period: 120s
       retries: 5
 
-  # Follower replicas of the learner group: each joins the learner's group rendezvous, takes
-  # its rank from the rendezvous' counter and the run's config from the learner (no preset
-  # of its own), then updates on its shard of every batch. 0 by default; they need no Redis,
-  # no token and no certificate: they mount no secret.
+  # Follower replicas of the learner group: each joins the learner's group rendezvous with the
+  # run's group secret (every rendezvous value and message is signed with a key derived from
+  # it), takes a rank slot and the run's config from the learner (no preset of its own), then
+  # updates on its shard of every batch. 0 by default; they need no Redis, no token and no
+  # certificate: the group secret is the one secret they mount.
   learner-replica:
     <<: *teamhoi
     command: ["python", "-m", "services.learner", "--follow", "${TEAMHOI_LEARNER_GROUP_ADDRESS-learner:29500}"]
+    environment:
+      <<: *teamhoi-env
+      TEAMHOI_GROUP_SECRET_FILE: /run/secrets/group_secret
+    secrets: [group_secret]
     deploy:
       replicas: ${TEAMHOI_LEARNER_FOLLOWERS:-0}
     depends_on:
@@ -160,6 +168,10 @@ services:
     <<: *teamhoi
     command: ["python", "-m", "services.discriminator", "--follow",
               "${TEAMHOI_DISCRIMINATOR_GROUP_ADDRESS-discriminator:29501}"]
+    environment:
+      <<: *teamhoi-env
+      TEAMHOI_GROUP_SECRET_FILE: /run/secrets/group_secret
+    secrets: [group_secret]
     deploy:
       replicas: ${TEAMHOI_DISCRIMINATOR_FOLLOWERS:-0}
     depends_on:
@@ -267,5 +279,6 @@ secrets:
   redis_learner_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_learner_password"}
   redis_discriminator_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_discriminator_password"}
   redis_launcher_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/redis_launcher_password"}
+  group_secret: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/group_secret"}
   ray_token: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/ray_token"}
   grafana_admin_password: {file: "${TEAMHOI_SECRETS:-./deploy/secrets}/grafana_admin_password"}

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import Mapping
-from urllib.parse import quote, urlsplit, urlunsplit
+from urllib.parse import parse_qsl, quote, urlencode, urlsplit, urlunsplit
 
 
 class Role(str, Enum):
@@ -95,6 +95,9 @@ def new_secret() -> str:
     return secrets.token_urlsafe(32)
 
 
+GROUP_SECRET_VAR = "TEAMHOI_GROUP_SECRET"
+
+
 def _token_var(role: Role) -> str:
     return f"TEAMHOI_{role.name}_TOKEN"
 
@@ -126,42 +129,49 @@ class RunCredentials:
 
     tokens: Mapping[Role, str] = field(default_factory=dict)  # gRPC bearer tokens of caller roles
     redis_passwords: Mapping[Role, str] = field(default_factory=dict)  # Redis ACL users' passwords
+    # The learner groups' secret (services/common/learner_group.py signs every rendezvous value
+    # and message with a key derived from it): the two services and their followers only.
+    group_secret: str | None = None
 
     def __repr__(self) -> str:
         return (f"RunCredentials(tokens={sorted(r.value for r in self.tokens)}, "
-                f"redis_passwords={sorted(r.value for r in self.redis_passwords)})")
+                f"redis_passwords={sorted(r.value for r in self.redis_passwords)}, "
+                f"group_secret={'set' if self.group_secret else None})")
 
     __str__ = __repr__
 
     @classmethod
     def generate(cls) -> "RunCredentials":
         """Fresh secrets for every role (local mode: per run, known to this process only)."""
-        return cls({r: new_secret() for r in GRPC_CALLERS}, {r: new_secret() for r in Role})
+        return cls({r: new_secret() for r in GRPC_CALLERS}, {r: new_secret() for r in Role}, new_secret())
 
     @classmethod
     def from_env(cls, environ: Mapping[str, str] = os.environ) -> "RunCredentials":
         tokens = {r: v for r in GRPC_CALLERS if (v := secret_from_env(_token_var(r), environ))}
         passwords = {r: v for r in Role if (v := secret_from_env(_redis_var(r), environ))}
-        return cls(tokens, passwords)
+        return cls(tokens, passwords, secret_from_env(GROUP_SECRET_VAR, environ))
 
-    def only(self, tokens=(), redis_passwords=()) -> "RunCredentials":
+    def only(self, tokens=(), redis_passwords=(), group_secret: bool = False) -> "RunCredentials":
         """The subset another process needs (what it does not use it does not get)."""
         return RunCredentials({r: self.tokens[r] for r in tokens if r in self.tokens},
-                              {r: self.redis_passwords[r] for r in redis_passwords if r in self.redis_passwords})
+                              {r: self.redis_passwords[r] for r in redis_passwords if r in self.redis_passwords},
+                              self.group_secret if group_secret else None)
 
     def environment(self) -> dict[str, str]:
         """The variables that give a child process these credentials (from_env reads them)."""
         env = {_token_var(r): v for r, v in self.tokens.items()}
         env.update({_redis_var(r): v for r, v in self.redis_passwords.items()})
+        if self.group_secret:
+            env[GROUP_SECRET_VAR] = self.group_secret
         return env
 
     def __bool__(self) -> bool:
-        return bool(self.tokens or self.redis_passwords)
+        return bool(self.tokens or self.redis_passwords or self.group_secret)
 
 
 def credential_variables() -> tuple[str, ...]:
     """Every variable RunCredentials.from_env reads (for the compose checks)."""
-    names = [_token_var(r) for r in GRPC_CALLERS] + [_redis_var(r) for r in Role]
+    names = [_token_var(r) for r in GRPC_CALLERS] + [_redis_var(r) for r in Role] + [GROUP_SECRET_VAR]
     return tuple(names + [n + "_FILE" for n in names])
 
 
@@ -175,16 +185,18 @@ def redis_url_as(url: str, user: str, password: str) -> str:
     return urlunsplit((parts.scheme, netloc, parts.path, parts.query, parts.fragment))
 
 
-def redis_url_without_secret(url: str | None) -> str | None:
-    """A Redis URL fit for logs and files: the user kept, the password replaced by ***."""
+def redis_url_without_secret(url: str | None) -> str:
+    """A Redis URL fit for logs, files, reprs and exception texts: its password (in the
+    authority or a `password=` query field) replaced by ***, the user name kept ("" for None)."""
     if not url:
-        return url
-    parts = urlsplit(url)
-    if parts.password is None:
-        return url
-    host = parts.netloc.rpartition("@")[2]
-    user = parts.username or ""
-    return urlunsplit((parts.scheme, f"{user}:***@{host}", parts.path, parts.query, parts.fragment))
+        return ""
+    u = urlsplit(url)
+    query = [(k, "***" if k == "password" else v) for k, v in parse_qsl(u.query, keep_blank_values=True)]
+    netloc = u.netloc
+    if u.password is not None:
+        host = f"{u.hostname}:{u.port}" if u.port else (u.hostname or "")
+        netloc = f"{u.username or ''}:***@{host}"
+    return urlunsplit((u.scheme, netloc, u.path, urlencode(query, safe="*"), u.fragment))
 
 
 def sha256_hex(password: str) -> str:
@@ -225,7 +237,8 @@ def redis_password_file(role: Role) -> str:
 
 
 ACL_FILE = "redis_users.acl"
-OTHER_SECRETS = ("ray_token", "grafana_admin_password")
+# The learner groups' secret, the Ray token, Grafana's admin password (no role of this module's).
+OTHER_SECRETS = ("group_secret", "ray_token", "grafana_admin_password")
 
 
 def write_secrets(directory: Path, prefix: str = "teamhoi") -> list[Path]:

@@ -31,15 +31,21 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
     ]
 
 
-def make_server(max_message_bytes: int, workers: int, caller_tokens=None) -> grpc.Server:
+def make_server(max_message_bytes: int, workers: int, caller_tokens=None,
+                max_concurrent_rpcs: int | None = None) -> grpc.Server:
     """A gRPC server; with `caller_tokens` (role -> token, ServiceSettings.caller_tokens) every
-    call but health checks must carry a role's token and call a method of that role (auth.py)."""
+    call but health checks must carry a role's token and call a method of that role (auth.py).
+    `max_concurrent_rpcs`: calls beyond it are answered RESOURCE_EXHAUSTED at once, which
+    bounds the requests held in memory to it x `max_message_bytes`."""
     from services.common.auth import TokenAuthInterceptor
 
     return grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
-        options=channel_options(max_message_bytes),
+        # No SO_REUSEPORT (gRPC's default on Linux): no other process can bind the port beside
+        # the service and take a share of its calls (and their tokens).
+        options=channel_options(max_message_bytes) + [("grpc.so_reuseport", 0)],
         interceptors=[TokenAuthInterceptor(caller_tokens)] if caller_tokens else None,
+        maximum_concurrent_rpcs=max_concurrent_rpcs,
     )
 
 

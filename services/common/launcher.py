@@ -144,7 +144,7 @@ class ServiceRun:
             # "Least privilege"); the user sets nothing up.
             creds = RunCredentials.generate()
             if self.settings.redis_url is not None:  # the user's Redis: its URL is every role's
-                creds = creds.only(tokens=creds.tokens)
+                creds = creds.only(tokens=creds.tokens, group_secret=True)
             self.settings = replace(self.settings, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
         if self.settings.redis_url is None:
             # loopback only, one ACL user per role; this process keeps the admin's URL
@@ -182,10 +182,10 @@ class ServiceRun:
     def _start_learner_groups(self, built) -> None:
         """learner.replicas / amp.replicas > 1: the learners become rank 0 of local groups of
         follower processes (services.common.learner_group; docs/services.md)."""
-        from services.common.learner_group import lead_groups
+        from services.common.learner_group import group_secret, lead_groups
 
-        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"),
-                                  join_timeout_s=self.settings.group_join_timeout_s)
+        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"), join_timeout_s=self.settings.group_join_timeout_s,
+                                  secret=group_secret(self.settings))
 
     def _load_checkpoints(self, built) -> tuple[dict, dict]:
         """--resume: the learners' states from the newest checkpoints of the run folder.
@@ -243,11 +243,7 @@ class ServiceRun:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
         # For `teamhoi status --run DIR` of this local run: the operator's token, readable by its owner only.
-        token_path = self.run_dir / ".auth_token"
-        fd = os.open(token_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(fd, "w") as fh:
-            fh.write(self.settings.credentials.tokens.get(Role.OPERATOR, self.settings.auth_token) or "")
-        os.chmod(token_path, 0o600)
+        write_run_token(self.run_dir, self.settings.credentials.tokens.get(Role.OPERATOR, self.settings.auth_token) or "")
         self._reset_redis_state()
         self.supervisor = ServiceSupervisor(self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds,
                                             on_change=self._services_changed)
@@ -434,7 +430,7 @@ class ServiceRun:
 
         doc = {"learner": entry(self.learner), "discriminator": entry(self.disc),
                "redis": {"pid": self.redis.proc.pid if self.redis is not None and self.redis.proc else None,
-                         "url": _without_password(self.settings.redis_url),
+                         "url": redis_url_without_secret(self.settings.redis_url),
                          "password_required": bool(urlsplit(self.settings.redis_url or "").password)}}
         return doc
 
@@ -754,9 +750,22 @@ def _cluster_run_figures(cfg, args: argparse.Namespace, settings: ServiceSetting
     return cfg, from_cluster
 
 
-def _without_password(url: str | None) -> str:
-    """A Redis URL fit for logs and files: the password replaced by ***."""
-    return redis_url_without_secret(url) or ""
+def write_run_token(run_dir: Path, token: str) -> Path:
+    """`<run>/.auth_token` for `teamhoi status --run DIR` of a local run: a new regular file
+    of mode 0600 holding the token. An earlier run's file (or a link someone put there) is
+    removed, not written through: O_CREAT | O_EXCL | O_NOFOLLOW create the file afresh or
+    fail, so the token never lands in a file another user prepared or a link points to."""
+    path = Path(run_dir) / ".auth_token"
+    path.unlink(missing_ok=True)  # removes a link itself, never its target
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
+    except FileExistsError:
+        raise RuntimeError(f"{path} was created by someone else while this run wrote its token; refusing to "
+                           "write the token (is the run folder writable by other users?)") from None
+    with os.fdopen(fd, "w") as fh:
+        os.fchmod(fd, 0o600)  # the mode whatever the umask
+        fh.write(token)
+    return path
 
 
 def start_ray(settings: ServiceSettings, num_actors: int) -> None:
@@ -772,6 +781,7 @@ def start_ray(settings: ServiceSettings, num_actors: int) -> None:
     if settings.ray_address:
         ray.init(address=settings.ray_address, **kwargs)
     else:
+        use_run_ray_token()
         ray.init(num_cpus=max(1, int(round(num_actors * settings.actor_num_cpus))), **kwargs)
     StopGuard.reinstall()  # ray.init replaced SIGTERM's handler with its own sys.exit
 
@@ -789,6 +799,27 @@ def _report_interrupted(run: ServiceRun, run_dir: Path, signal_name: str, resume
     print(f"interrupted ({signal_name}): {where}", flush=True)
     if newest is not None and resume_command:
         print(f"resume with: {resume_command}", flush=True)
+
+
+def use_run_ray_token() -> None:
+    """Token authentication for the local Ray of this run with a token of its own, in this
+    process's environment (Ray's processes and workers inherit it): not the user's shared
+    ~/.ray/auth_token, which Ray 2.60 otherwise reads, or writes on first use, for every local
+    cluster of that user (issue 32 item 5; docs.ray.io "Ray token authentication":
+    RAY_AUTH_MODE=token, the token from $RAY_AUTH_TOKEN before $RAY_AUTH_TOKEN_PATH and the
+    default file)."""
+    from ray._raylet import AuthenticationTokenLoader, Config
+
+    from services.common.auth import new_secret
+
+    os.environ["RAY_AUTH_MODE"] = "token"
+    os.environ["RAY_AUTH_TOKEN"] = new_secret()
+    os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+    # What Ray itself does when it turns token auth on (ray._private.authentication): this
+    # process's cached RayConfig and any token read earlier must see the new environment.
+    Config.initialize("")
+    AuthenticationTokenLoader.instance().reset_cache()
+
 
 
 def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
@@ -826,7 +857,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
             if resume:
                 logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
             logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
-                         f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={_without_password(run.settings.redis_url)} "
+                         f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={redis_url_without_secret(run.settings.redis_url)} "
                          f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
                          f"{run.disc.address if run.disc else '-'} output={run_dir}")
             logger.print(f"prometheus targets: {run_dir / 'prometheus_targets.json'} (kept current)")

@@ -93,6 +93,18 @@ class ServiceSettings:
     tls_key: str | None = None
     tls_ca: str | None = None
 
+    def __repr__(self) -> str:
+        # Every field, the secrets masked (SECRETS; issue 32: a repr reaches logs and tracebacks).
+        shown = []
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "redis_url" and value:
+                value = redis_url_without_secret(value)
+            elif f.name in self.SECRETS and value is not None:
+                value = "<secret>"
+            shown.append(f"{f.name}={value!r}")
+        return f"ServiceSettings({', '.join(shown)})"
+
     @property
     def tls(self):
         from services.common.auth import TlsFiles
@@ -110,7 +122,7 @@ class ServiceSettings:
     def for_role(self, role: Role) -> "ServiceSettings":
         """The settings of a process of `role` started by this one: its own Redis user and
         token, and of the other roles' secrets only those it uses (actors none, services the
-        callers' tokens they check). A secret this process does not hold stays as it is (a
+        callers' tokens they check, the learner groups' secret). A secret this process does not hold stays as it is (a
         user's --redis-url, one shared token)."""
         password = self.credentials.redis_passwords.get(role)
         redis_url = redis_url_as(self.redis_url, role.value, password) if password and self.redis_url \
@@ -120,7 +132,7 @@ class ServiceSettings:
             keep = RunCredentials()
         else:  # a service: calls nothing, checks every caller's token
             token = None if self.credentials.tokens else self.auth_token
-            keep = self.credentials.only(tokens=GRPC_CALLERS)
+            keep = self.credentials.only(tokens=GRPC_CALLERS, group_secret=True)  # and leads its learner group
         return replace(self, redis_url=redis_url, auth_token=token, credentials=keep)
 
     def validate(self) -> "ServiceSettings":

@@ -28,6 +28,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from services.common.credentials import redis_url_without_secret
+
 log = logging.getLogger(__name__)
 
 
@@ -250,7 +252,7 @@ class WeightStore:
         if version is None:
             version = self.latest_version()
             if version is None:
-                raise WeightNotFound(f"no {self.name} weights published yet at {self.redis_url}")
+                raise WeightNotFound(f"no {self.name} weights published yet at {redis_url_without_secret(self.redis_url)}")
         pipe = self._r.pipeline(transaction=True)
         pipe.get(self._k("header", version))
         pipe.get(self._k("blob", version))

@@ -301,8 +301,8 @@ def _secret_paths(svc: dict) -> set[str]:
 
 def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
     """No secret value in any environment: every token / password variable is a *_FILE or
-    *_PATH naming /run/secrets/<name>; each service mounts exactly the secrets it names (none
-    for the learner-group followers, only the Ray token and the CA for the Ray nodes; the
+    *_PATH naming /run/secrets/<name>; each service mounts exactly the secrets it names (the
+    learner-group followers only the group secret, only the Ray token and the CA for the Ray nodes; the
     actors' Redis password only in the launcher); deploy/make-certs.sh writes every file the
     compose file mounts (docs/reliability.md "Least privilege")."""
     compose = _compose()
@@ -317,7 +317,9 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
         used = _secret_paths(svc) | ({"ca_crt"} if name == "ray-worker" else set())  # the actors' settings name it
         assert listed == used, f"{name}: mounts {sorted(listed)}, uses {sorted(used)}"
         assert listed <= set(compose["secrets"]), name
-    assert not services["learner-replica"].get("secrets") and not services["discriminator-replica"].get("secrets")
+    assert services["learner-replica"]["secrets"] == services["discriminator-replica"]["secrets"] == ["group_secret"]
+    assert [n for n, s in services.items() if "group_secret" in (s.get("secrets") or [])] == \
+        ["learner", "discriminator", "learner-replica", "discriminator-replica"]
     assert set(services["ray-worker"]["secrets"]) == {"ray_token", "ca_crt"}
     assert set(services["ray-head"]["secrets"]) == {"ray_token"}
     assert [n for n, s in services.items() if "redis_actor_password" in (s.get("secrets") or [])] == ["launcher"]
