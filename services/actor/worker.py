@@ -36,7 +36,7 @@ from typing import Any
 import grpc
 
 from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto
-from services.common.grpc_util import channel_options
+from services.common.grpc_util import channel_options, retry_after_s
 from services.common.metrics import ActorMetrics, serve_metrics
 from services.common.proto import service_pb2, service_pb2_grpc
 from services.common.settings import ServiceSettings
@@ -44,10 +44,12 @@ from services.common.weight_store import WeightStore
 
 log = logging.getLogger(__name__)
 
-# RESOURCE_EXHAUSTED is not retried: it is a refusal beyond a cap (docs/reliability.md), and
+# RESOURCE_EXHAUSTED is not retried when it is a refusal beyond a cap (docs/reliability.md):
 # sending the same message again cannot succeed (a message above the size limit is refused
-# the same way).
+# the same way). With a retry-after (grpc_util.abort_retry_after) it is back-pressure: the
+# discriminator is too far behind this chunk's round; the actor waits and sends it again.
 _RETRYABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+BACKPRESSURE_MAX_DELAY_S = 5.0  # cap of the back-off while a service asks to wait
 
 
 def _redis_errors() -> tuple[type[BaseException], ...]:
@@ -120,16 +122,34 @@ class RolloutWorker:
         return int(reply.policy_version)
 
     def _call(self, method, request, deadline_s: float, service: str, attempts: int = 20):
-        """Unary call with a deadline; retries transient failures with capped back-off."""
+        """Unary call with a deadline; retries transient failures with capped back-off, and
+        waits out back-pressure (a retry-after answer) for up to weight_wait_timeout_s, as
+        long as it waits for new weights: a service that holds a chunk back longer is stuck."""
         delay = 0.2
-        for attempt in range(attempts):
+        attempt = 0
+        held_since = None
+        while True:
             try:
                 return method(request, timeout=deadline_s)
             except grpc.RpcError as exc:
-                if exc.code() not in _RETRYABLE or attempt == attempts - 1 or self._stop.is_set():
+                wait = retry_after_s(exc)
+                if wait is not None and not self._stop.is_set():
+                    now = time.monotonic()
+                    if held_since is None:
+                        held_since = now
+                        log.info("%s asks to wait (%s)", service, exc.details())
+                    elif now - held_since > self.settings.weight_wait_timeout_s:
+                        raise
+                    self.metrics.backpressure_waits.labels(self.actor_id, service).inc()
+                    # the service's hint, doubled while it keeps asking, at most the cap
+                    time.sleep(min(max(wait, delay), BACKPRESSURE_MAX_DELAY_S))
+                    delay = min(delay * 2, BACKPRESSURE_MAX_DELAY_S)
+                    continue
+                attempt += 1
+                if exc.code() not in _RETRYABLE or attempt >= attempts or self._stop.is_set():
                     raise
                 log.warning("%s call failed (%s: %s); retry %d in %.1f s", service, exc.code().name,
-                            exc.details(), attempt + 1, delay)
+                            exc.details(), attempt, delay)
                 time.sleep(delay)
                 delay = min(delay * 2, 5.0)
 

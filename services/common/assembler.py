@@ -11,24 +11,36 @@ policy version). A chunk of round r is
 - in the FUTURE when r > current: the learner refuses it (no actor can have weights that
   were not published yet); the discriminator, which may run behind the learner, buffers it
   for its round;
+- AHEAD (not buffered; the sender waits and sends it again) when it is more than
+  `max_future_rounds` ahead of the round being assembled: back-pressure of a discriminator
+  that is slower than the learner, never an error that ends an actor's loop;
 - OVERFLOW (refused, RESOURCE_EXHAUSTED) when its (actor, env group) already has
-  `max_buffered_per_group` chunks buffered, or it is more than `max_future_rounds` ahead:
-  whatever a client sends, the buffer holds at most that many chunks per registered group;
+  `max_buffered_per_group` chunks buffered: an honest actor sends one chunk per group and
+  round, so whatever a client sends, the buffer holds at most that many per registered group;
 - a DUPLICATE when its key (actor id, env group, policy version, sequence) was accepted
   before (a restarted actor re-sending what its previous incarnation sent);
 - otherwise ACCEPTED.
 
-Readiness. One update consumes one iteration of every registered actor: the batch is ready
-when every (actor, env group) registered has at least one buffered chunk of round <= current
-and, before the first update, at least `expected_actors` actors have registered (so the first
-update does not start with whichever actor registered first; later rounds expect exactly the
-registered set, so an actor lost for good costs one deadline, not one per round). Each
-update takes at most one chunk per (actor, env group), the oldest; an actor running ahead
-(max_policy_lag > 0) keeps the rest buffered for the next updates.
+Readiness. One update consumes one iteration of every counted actor: the batch is ready when
+every (actor, env group) of a counted actor has at least one buffered chunk of round <=
+current and, before the first update, at least `expected_actors` actors are counted (so the
+first update does not start with whichever actor came first). An actor is counted once it is
+registered and one of its chunks has arrived (accepted, duplicate or stale; an id that
+delivered before is counted again as soon as it registers again, so a restarted actor is
+awaited in the next round). A registration alone costs nothing: a caller that registers and
+never sends is awaited by no round (docs/reliability.md "No single caller stalls a run"), and
+when the registration table is full the oldest such idle registration makes room
+(`evict_idle`). Later rounds expect exactly the counted set, so an actor lost for good costs
+one deadline, not one per round. Each update takes at most one chunk per (actor, env group),
+the oldest; an actor running ahead (max_policy_lag > 0) keeps the rest buffered for the next
+updates.
 
-Dead actors must not stall training: when the oldest buffered chunk has waited
-`actor_timeout_s`, actors that still owe a chunk are deregistered (counted; a restarted
-actor registers again) and the batch goes ahead with the chunks present.
+Every round is bounded whatever any caller does: when the oldest buffered chunk of the round
+has waited `actor_timeout_s`, counted actors that still owe a chunk are deregistered
+(counted; a restarted actor registers again) and the batch goes ahead with the chunks
+present; a round of the discriminator for which no chunk arrived at all (every actor skipped
+it) is skipped once the oldest chunk of a later round has waited `actor_timeout_s`
+(`skipped_rounds_total`), so actors held back by AHEAD are never held for ever.
 """
 
 from __future__ import annotations
@@ -42,7 +54,9 @@ from services.common.codec import ChunkKey
 
 T = TypeVar("T")
 
-ACCEPTED, DUPLICATE, STALE, FUTURE, OVERFLOW = "accepted", "duplicate", "stale", "future", "overflow"
+ACCEPTED, DUPLICATE, STALE, FUTURE, AHEAD, OVERFLOW = "accepted", "duplicate", "stale", "future", "ahead", "overflow"
+# Outcomes that show the sender is a live actor of this run (it is then counted for rounds).
+_DELIVERED = (ACCEPTED, DUPLICATE, STALE)
 
 
 @dataclass
@@ -73,6 +87,7 @@ class BatchAssembler(Generic[T]):
         start_round: int = 0,
         max_future_rounds: int = 8,
         max_buffered_per_group: int | None = None,
+        remember_delivered: int = 4096,
     ):
         if max_policy_lag < 0:
             raise ValueError(f"max_policy_lag must be >= 0, got {max_policy_lag}")
@@ -97,7 +112,14 @@ class BatchAssembler(Generic[T]):
         self._buffer: list[tuple[ChunkKey, T, float]] = []
         self._seen: set[ChunkKey] = set()
         self._group_order: dict[tuple[str, str], int] = {}
+        # Ids whose chunks have arrived (insertion order = first delivery), kept after a
+        # deadline deregistration so that the restarted actor is awaited at once; at most
+        # `remember_delivered` (the oldest ids not registered now are forgotten first).
+        self._delivered: dict[str, None] = {}
+        self.remember_delivered = int(remember_delivered)
         self.timed_out_total = 0
+        self.skipped_rounds_total = 0
+        self.evicted_total = 0
         self.batches_taken = 0
         self.lock = threading.Condition()
 
@@ -120,6 +142,46 @@ class BatchAssembler(Generic[T]):
         with self.lock:
             return actor_id in self._registered
 
+    def is_counted(self, actor_id: str) -> bool:
+        """Registered and delivered: rounds wait for this actor."""
+        with self.lock:
+            return actor_id in self._registered and actor_id in self._delivered
+
+    def evict_idle(self) -> str | None:
+        """Deregister the oldest registration whose actor never delivered a chunk (it is
+        awaited by no round; a real actor that is evicted before its first chunk is answered
+        FAILED_PRECONDITION and registers again). Returns its id, or None when every
+        registered actor has delivered."""
+        with self.lock:
+            idle = [r for r in self._registered.values() if r.actor_id not in self._delivered]
+            if not idle:
+                return None
+            victim = min(idle, key=lambda r: r.time).actor_id
+            self._deregister(victim)
+            self.evicted_total += 1
+            self.lock.notify_all()
+            return victim
+
+    def _deregister(self, actor_id: str) -> None:
+        reg = self._registered.pop(actor_id)
+        for g in reg.groups:
+            self._group_order.pop((actor_id, g), None)
+
+    def _mark_delivered(self, actor_id: str) -> None:
+        if actor_id not in self._registered or actor_id in self._delivered:
+            return
+        self._delivered[actor_id] = None
+        if len(self._delivered) > self.remember_delivered:
+            for old in [a for a in self._delivered if a not in self._registered]:
+                if len(self._delivered) <= self.remember_delivered:
+                    break
+                del self._delivered[old]
+
+    @property
+    def counted_actors(self) -> int:
+        with self.lock:
+            return sum(1 for a in self._registered if a in self._delivered)
+
     @property
     def registered_actors(self) -> int:
         with self.lock:
@@ -134,44 +196,74 @@ class BatchAssembler(Generic[T]):
     def offer(self, key: ChunkKey, item: T, now: float | None = None) -> str:
         """Classify one chunk and buffer it when ACCEPTED (see module docstring)."""
         with self.lock:
-            r = key.policy_version
-            if self.current - r > self.max_policy_lag:
-                return STALE
-            if r > self.current and not self.accept_future:
-                return FUTURE
-            if key in self._seen:
-                return DUPLICATE
+            outcome = self._classify(key)
+            if outcome in _DELIVERED:
+                self._mark_delivered(key.actor_id)
+            if outcome != ACCEPTED:
+                return outcome
             group = (key.actor_id, key.env_group)
-            if r - self.current > self.max_future_rounds or \
-                    self._per_group.get(group, 0) >= self.max_buffered_per_group:
-                return OVERFLOW
             self._seen.add(key)
             self._per_group[group] = self._per_group.get(group, 0) + 1
             self._buffer.append((key, item, time.monotonic() if now is None else now))
             self.lock.notify_all()
             return ACCEPTED
 
+    def _classify(self, key: ChunkKey) -> str:
+        r = key.policy_version
+        if self.current - r > self.max_policy_lag:
+            return STALE
+        if r > self.current and not self.accept_future:
+            return FUTURE
+        if key in self._seen:
+            return DUPLICATE
+        if r - self.current > self.max_future_rounds:
+            return AHEAD
+        if self._per_group.get((key.actor_id, key.env_group), 0) >= self.max_buffered_per_group:
+            return OVERFLOW
+        return ACCEPTED
+
+    def is_ahead(self, policy_version: int) -> bool:
+        """A chunk of this version would be AHEAD (checked before it is decoded)."""
+        with self.lock:
+            return self.accept_future and policy_version - self.current > self.max_future_rounds
+
     # batching -------------------------------------------------------------------------------
     def _eligible(self) -> list[tuple[ChunkKey, T, float]]:
         return [b for b in self._buffer if b[0].policy_version <= self.current]
 
     def _enough_actors(self) -> bool:
-        return self.batches_taken > 0 or len(self._registered) >= self.expected_actors
+        return self.batches_taken > 0 or \
+            sum(1 for a in self._registered if a in self._delivered) >= self.expected_actors
 
     def _missing(self, eligible) -> list[str]:
+        """Counted actors with a group that has no eligible chunk (registered-only ones are not
+        awaited: a registration alone must not hold a round)."""
         have = {(k.actor_id, k.env_group) for k, _, _ in eligible}
         return [
-            reg.actor_id for reg in self._registered.values() if any((reg.actor_id, g) not in have for g in reg.groups)
+            reg.actor_id for reg in self._registered.values()
+            if reg.actor_id in self._delivered and any((reg.actor_id, g) not in have for g in reg.groups)
         ]
+
+    def _skip_empty_rounds(self, now: float) -> None:
+        """Discriminator: no chunk of the current round can come any more when every buffered
+        chunk is of a later round and the oldest has waited actor_timeout_s; move to it."""
+        if not self.accept_future or not self._buffer or self._eligible():
+            return
+        if now - min(t for _, _, t in self._buffer) < self.actor_timeout_s:
+            return
+        first = min(k.policy_version for k, _, _ in self._buffer)
+        self.skipped_rounds_total += first - self.current
+        self.current = first
 
     def ready(self, now: float | None = None) -> bool:
         with self.lock:
+            now = time.monotonic() if now is None else now
+            self._skip_empty_rounds(now)
             eligible = self._eligible()
             if not eligible:
                 return False
             if not self._missing(eligible) and self._enough_actors():
                 return True
-            now = time.monotonic() if now is None else now
             return now - min(t for _, _, t in eligible) >= self.actor_timeout_s
 
     def take(self, now: float | None = None) -> Batch[T]:
@@ -187,7 +279,7 @@ class BatchAssembler(Generic[T]):
             if not complete:
                 timed_out = self._missing(eligible)
                 for a in timed_out:
-                    del self._registered[a]
+                    self._deregister(a)
                 self.timed_out_total += len(timed_out)
             eligible.sort(key=lambda b: (b[0].actor_id, self._group_order.get((b[0].actor_id, b[0].env_group), 0),
                                          b[0].policy_version, b[0].sequence))
@@ -241,7 +333,10 @@ class BatchAssembler(Generic[T]):
             return {
                 "current": self.current,
                 "registered": sorted(self._registered),
+                "counted": sorted(a for a in self._registered if a in self._delivered),
                 "groups": {a: list(reg.groups) for a, reg in sorted(self._registered.items())},
                 "buffered": len(self._buffer),
                 "timed_out_total": self.timed_out_total,
+                "skipped_rounds_total": self.skipped_rounds_total,
+                "evicted_total": self.evicted_total,
             }

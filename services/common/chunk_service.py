@@ -9,7 +9,10 @@ weights to Redis, checkpoint, and export metrics. Subclasses supply `decode`, `u
 
 Trust (docs/reliability.md): nothing a client sends is decoded before the sender is known
 (registered actor, registered env group, matching team size), every buffer is capped
-(`InputLimits`, `BatchAssembler` caps: RESOURCE_EXHAUSTED beyond), every update is checked
+(`InputLimits`, `BatchAssembler` caps: RESOURCE_EXHAUSTED beyond), no single caller can hold
+a round (a registration that never delivers is awaited by none and evicted when the table is
+full; a chunk too far ahead of the discriminator is back-pressure, RESOURCE_EXHAUSTED with a
+retry-after the actor waits on, grpc_util.abort_retry_after), every update is checked
 (non-finite weights are rolled back, counted, never published or checkpointed), publishing
 retries while Redis is away and a watchdog re-publishes the current version when Redis lost
 it (flush, restart), and a failed checkpoint write (disk full) is a warning and a metric.
@@ -29,9 +32,9 @@ from typing import Any
 import grpc
 import torch
 
-from services.common.assembler import ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
+from services.common.assembler import AHEAD, ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
 from services.common.codec import ChunkKey, ChunkSpec, ChunkValidationError
-from services.common.grpc_util import abort_invalid, add_health, bind, make_server, set_not_serving
+from services.common.grpc_util import abort_invalid, abort_retry_after, add_health, bind, make_server, set_not_serving
 from services.common.learner_group import LearnerGroupError
 from services.common.limits import InputLimits, id_problem
 from services.common.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
@@ -42,6 +45,9 @@ from services.common.weight_store import WeightStore
 log = logging.getLogger(__name__)
 
 _HISTORY_PAGE = 100  # update statistics returned per Status call
+# Back-off asked of an actor whose chunk is too far ahead of the discriminator's round: the
+# discriminator makes one update in about that time or more; the actor caps its own back-off.
+AHEAD_RETRY_S = 0.5
 
 _OUTCOME = {
     ACCEPTED: service_pb2.SUBMIT_ACCEPTED,
@@ -128,6 +134,7 @@ class ChunkService:
         self._last_refusal_log = -1e9
         self._suppressed_refusals = 0
         self.republish_check_s = 1.0  # watchdog period: is our version still in Redis?
+        self._skipped_reported = 0
         self._watchdog: threading.Thread | None = None
 
     # ------------------------------------------------------------------ subclass hooks
@@ -345,7 +352,13 @@ class ChunkService:
             while not self._stop.is_set():
                 if not self.assembler.wait_ready(timeout_s=0.5, stop=self._stop):
                     continue
+                skipped = self.assembler.skipped_rounds_total
                 batch = self.assembler.take()
+                if skipped > self._skipped_reported:
+                    self.metrics.skipped_rounds.inc(skipped - self._skipped_reported)
+                    log.warning("%s: skipped %d round(s) no chunk arrived for (now at round %d)", self.name,
+                                skipped - self._skipped_reported, batch.round)
+                    self._skipped_reported = skipped
                 if batch.timed_out_actors:
                     self.metrics.actor_timeouts.inc(len(batch.timed_out_actors))
                     log.warning("%s: update of round %d without actors %s (no chunk within %.0f s; deregistered)",
@@ -416,6 +429,17 @@ class ChunkService:
             for a in [a for a in self._actor_groups if not self.assembler.is_registered(a)]:
                 del self._actor_groups[a]
             if request.actor_id not in self._actor_groups and len(self._actor_groups) >= lim.max_actors:
+                # A registration that never delivered a chunk holds no round; it must not
+                # hold a table slot against an actor of the run either.
+                victim = self.assembler.evict_idle()
+                if victim is not None:
+                    self._actor_groups.pop(victim, None)
+                    self.metrics.evicted_registrations.inc()
+                    n = self.assembler.evicted_total
+                    if n & (n - 1) == 0:  # 1st, 2nd, 4th, 8th ...: a register flood must not flood the log
+                        log.warning("%s: registration table full (%d); evicted %r, which never sent a chunk "
+                                    "(%d evictions so far)", self.name, lim.max_actors, victim, n)
+            if request.actor_id not in self._actor_groups and len(self._actor_groups) >= lim.max_actors:
                 self.metrics.refused_registrations.labels("actors").inc()
                 context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
                               f"actor_id: {lim.max_actors} actors already registered with the {self.name} "
@@ -479,18 +503,15 @@ class ChunkService:
             self._refuse(context, request, ChunkValidationError(
                 "team_size", f"{request.team_size}, but env group {env_group!r} was registered with team size "
                              f"{registered_n}"))
-        if request.id.policy_version > self.assembler.current + self.assembler.max_future_rounds:
-            if not self.assembler.accept_future:
-                # The service is behind this actor: it was restarted from an older checkpoint.
-                # The actor must register again and collect with the version served now.
-                self._count("unregistered")
-                context.abort(grpc.StatusCode.FAILED_PRECONDITION,
-                              f"policy_version {request.id.policy_version} is newer than this {self.name}'s round "
-                              f"{self.assembler.current} (restarted from a checkpoint?); call Register again")
-            self._count("overflow")
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                          f"policy_version {request.id.policy_version} is more than {self.assembler.max_future_rounds}"
-                          f" rounds ahead of this {self.name}'s round {self.assembler.current}")
+        if not self.assembler.accept_future and request.id.policy_version > self.assembler.current:
+            # The service is behind this actor: it was restarted from an older checkpoint.
+            # The actor must register again and collect with the version served now.
+            self._count("unregistered")
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION,
+                          f"policy_version {request.id.policy_version} is newer than this {self.name}'s round "
+                          f"{self.assembler.current} (restarted from a checkpoint?); call Register again")
+        if self.assembler.is_ahead(request.id.policy_version):
+            self._ahead(context, request.id.policy_version)
         try:
             key, item, samples = self.decode(request)
         except ChunkValidationError as err:
@@ -500,6 +521,8 @@ class ChunkService:
             self._refuse(context, request, ChunkValidationError(
                 "policy_version", f"{key.policy_version} is newer than this {self.name}'s round "
                                   f"{self.assembler.current}"))
+        if outcome == AHEAD:
+            self._ahead(context, key.policy_version)
         if outcome == OVERFLOW:
             self._count("overflow")
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
@@ -508,6 +531,14 @@ class ChunkService:
         self._count(outcome)
         self.metrics.buffered_chunks.set(self.assembler.buffered)
         return service_pb2.SubmitReply(outcome=_OUTCOME[outcome], current_version=self.version)
+
+    def _ahead(self, context, policy_version: int):
+        """Back-pressure (context.abort raises): the discriminator is more than
+        max_future_rounds behind this chunk; the actor waits and sends it again."""
+        self._count(AHEAD)
+        abort_retry_after(context, f"policy_version {policy_version} is more than {self.assembler.max_future_rounds} "
+                                   f"rounds ahead of this {self.name}'s round {self.assembler.current}; send it again "
+                                   "later", AHEAD_RETRY_S)
 
     def rpc_status(self, request, context) -> service_pb2.ServiceStatus:
         with self._lock:

@@ -99,6 +99,30 @@ def abort_invalid(context: grpc.ServicerContext, err: ChunkValidationError):
     context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(err))
 
 
+RETRY_AFTER_KEY = "teamhoi-retry-after-ms"
+
+
+def abort_retry_after(context: grpc.ServicerContext, message: str, retry_after_s: float):
+    """RESOURCE_EXHAUSTED that is back-pressure, not a refusal: the trailing metadata says
+    after how long the same message may be sent again (`retry_after_s`)."""
+    context.set_trailing_metadata(((RETRY_AFTER_KEY, str(max(1, int(retry_after_s * 1000)))),))
+    context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, message)
+
+
+def retry_after_s(exc: grpc.RpcError) -> float | None:
+    """The back-off a RESOURCE_EXHAUSTED answer asks for (`abort_retry_after`), or None for
+    any other error (a cap refusal is not retried: sending it again cannot succeed)."""
+    if not isinstance(exc, grpc.Call) or exc.code() != grpc.StatusCode.RESOURCE_EXHAUSTED:
+        return None
+    for k, v in exc.trailing_metadata() or ():
+        if k == RETRY_AFTER_KEY:
+            try:
+                return max(0.001, int(v) / 1000.0)
+            except ValueError:
+                return None
+    return None
+
+
 class _Undecodable:
     """Stands in for a request whose bytes are not a valid protobuf of the method's type."""
 

@@ -18,7 +18,7 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, star
 
 log = logging.getLogger(__name__)
 
-SUBMIT_OUTCOMES = ("accepted", "duplicate", "stale", "invalid", "overflow", "unregistered")
+SUBMIT_OUTCOMES = ("accepted", "duplicate", "stale", "invalid", "overflow", "unregistered", "ahead")
 _SECONDS_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30, 60, 120, 300)
 _BYTES_BUCKETS = tuple(2**k for k in range(10, 31, 2))  # 1 KiB .. 1 GiB
 
@@ -54,7 +54,8 @@ class ChunkServiceMetrics:
         p = f"teamhoi_{service}_"
         r = self.registry
         self.chunks = Counter(p + "chunks", "Chunks received, by outcome "
-                              "(accepted|duplicate|stale|invalid|overflow|unregistered)",
+                              "(accepted|duplicate|stale|invalid|overflow|unregistered|ahead: too far ahead, the "
+                              "actor waits and sends it again)",
                               ["outcome"], registry=r)
         for o in SUBMIT_OUTCOMES:
             self.chunks.labels(o)  # export zeros from the start: rate() needs the series to exist
@@ -90,6 +91,10 @@ class ChunkServiceMetrics:
                                            "I/O error); the previous checkpoint stays", registry=r)
         self.refused_registrations = Counter(p + "refused_registrations", "Register calls refused, by reason",
                                              ["reason"], registry=r)
+        self.evicted_registrations = Counter(p + "evicted_registrations", "Registrations that never delivered a "
+                                             "chunk, removed to make room for a new one (table full)", registry=r)
+        self.skipped_rounds = Counter(p + "skipped_rounds", "Rounds no chunk arrived for, skipped after the "
+                                      "round deadline (discriminator)", registry=r)
         self.stat = Gauge(p + "update_stat", "Scalar statistics of the last update (loss terms etc.)",
                           ["stat"], registry=r)
 
@@ -103,6 +108,9 @@ class ActorMetrics:
         self.agent_steps = Counter(p + "agent_steps", "Agent steps simulated", ["actor"], registry=r).labels(actor_id)
         self.chunks_sent = Counter(p + "chunks_sent", "Messages sent, by destination service and outcome",
                                    ["actor", "service", "outcome"], registry=r)
+        self.backpressure_waits = Counter(p + "backpressure_waits", "Waits before sending a message again because "
+                                          "the service asked to (too far ahead of its round)",
+                                          ["actor", "service"], registry=r)
         self.sent_bytes = Counter(p + "sent_bytes", "Serialized bytes sent, by service",
                                   ["actor", "service"], registry=r)
         self.weight_fetches = Counter(p + "weight_fetches", "Weight sets fetched from Redis, by name",

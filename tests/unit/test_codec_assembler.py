@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from services.common.assembler import ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, BatchAssembler
+from services.common.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, BatchAssembler
 from services.common.codec import ChunkKey
 
 
@@ -147,6 +147,70 @@ def test_buffer_per_group_is_capped():
     assert a.offer(key("a0", "g", 1, seq=1), 9, now=0.0) == OVERFLOW
     d = BatchAssembler(expected_actors=1, actor_timeout_s=10.0, accept_future=True, max_future_rounds=3)
     d.register("a0", 0, ["g"], now=0.0)
-    assert d.offer(key("a0", "g", 4), 1, now=0.0) == OVERFLOW  # 4 rounds ahead > 3
+    assert d.offer(key("a0", "g", 4), 1, now=0.0) == AHEAD  # 4 rounds ahead > 3: back-pressure, not buffered
     assert [d.offer(key("a0", "g", r), r, now=0.0) for r in range(4)] == [ACCEPTED] * 4
     assert d.offer(key("a0", "g", 0, seq=1), 1, now=0.0) == OVERFLOW  # 1 + 3 buffered already
+
+
+def test_registration_that_never_delivers_holds_no_round():
+    """A caller that registers and sends nothing is awaited by no round (docs/reliability.md
+    "No single caller stalls a run"), before and after the first update."""
+    a = BatchAssembler(expected_actors=1, actor_timeout_s=1000.0)
+    a.register("fake-before", 0, ["g"], now=0.0)
+    a.register("a0", 0, ["g"], now=0.0)
+    a.offer(key("a0", "g", 0), "x", now=1.0)
+    assert a.ready(now=1.0)  # not after 1000 s: the fake is not counted
+    b = a.take(now=1.0)
+    assert b.items == ["x"] and b.timed_out_actors == []
+    a.register("fake-after", 0, ["g", "h"], now=2.0)
+    a.offer(key("a0", "g", 1), "y", now=2.0)
+    assert a.ready(now=2.0) and a.take(now=2.0).timed_out_actors == []
+    assert a.registered_actors == 3 and a.counted_actors == 1 and a.timed_out_total == 0
+
+
+def test_first_update_waits_for_expected_actors_that_delivered():
+    a = BatchAssembler(expected_actors=2, actor_timeout_s=10.0)
+    for name in ("a0", "a1", "fake"):
+        a.register(name, 0, ["g"], now=0.0)
+    a.offer(key("a0", "g", 0), 1, now=0.0)
+    assert not a.ready(now=1.0)  # two registered besides a0, but only a0 delivered
+    a.offer(key("a1", "g", 0), 2, now=1.0)
+    assert a.ready(now=1.0) and a.take(now=1.0).items == [1, 2]
+
+
+def test_late_first_chunk_counts_even_when_stale():
+    """An actor whose first chunk misses its round (STALE) is awaited from the next round on:
+    it must not lose every race against the actors counted before it."""
+    a = BatchAssembler(expected_actors=1, actor_timeout_s=10.0)
+    a.register("a0", 0, ["g"], now=0.0)
+    a.register("late", 0, ["g"], now=0.0)
+    a.offer(key("a0", "g", 0), 1, now=0.0)
+    a.take(now=0.0)
+    assert a.offer(key("late", "g", 0), 1, now=1.0) == STALE
+    a.offer(key("a0", "g", 1), 1, now=1.0)
+    assert not a.ready(now=1.0)  # round 1 waits for `late` now
+    a.offer(key("late", "g", 1), 2, now=2.0)
+    assert a.ready(now=2.0)
+
+
+def test_idle_registration_evicted_first():
+    a = BatchAssembler(expected_actors=1, actor_timeout_s=10.0)
+    a.register("a0", 0, ["g"], now=0.0)
+    a.offer(key("a0", "g", 0), 1, now=0.0)
+    a.register("idle-old", 0, ["g"], now=1.0)
+    a.register("idle-new", 0, ["g"], now=2.0)
+    assert a.evict_idle() == "idle-old" and a.evict_idle() == "idle-new"
+    assert a.evict_idle() is None  # a0 delivered: never evicted
+    assert a.registered_actors == 1 and a.evicted_total == 2
+
+
+def test_discriminator_skips_a_round_nobody_sent_after_the_deadline():
+    """Every round has a bound: a round no chunk arrived for cannot hold the discriminator (and
+    with it the actors it holds back with AHEAD) for ever."""
+    d = BatchAssembler(expected_actors=1, actor_timeout_s=10.0, accept_future=True, max_future_rounds=3)
+    d.register("a0", 0, ["g"], now=0.0)
+    assert d.offer(key("a0", "g", 2), "r2", now=0.0) == ACCEPTED  # rounds 0 and 1 never come
+    assert not d.ready(now=9.0)
+    assert d.ready(now=10.0) and d.skipped_rounds_total == 2
+    b = d.take(now=10.0)
+    assert b.round == 2 and b.items == ["r2"] and d.current == 3
