@@ -158,14 +158,18 @@ class ServiceRun:
                                                            self.cfg))
         self._reset_redis_state()
         self._start_learner_groups(built)
+        from services.common.limits import InputLimits
+
+        limits = InputLimits.from_env()  # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...)
         self.learner = LearnerService(self.cfg, built.ppo, self.settings, expected_actors=n_actors,
-                                      run_dir=self.run_dir, callbacks=built.callbacks)
+                                      run_dir=self.run_dir, callbacks=built.callbacks, limits=limits)
         self.learner.restore_counters(learner_counters)
         self.learner.start()
         if built.disc is not None:
             self.disc = DiscriminatorService(self.cfg, built.disc, self.settings, expected_actors=n_actors,
                                              proprio_dim=built.proprio_dim, action_dim=built.action_dim,
-                                             start_round=int(built.ppo.policy_version), run_dir=self.run_dir)
+                                             start_round=int(built.ppo.policy_version), run_dir=self.run_dir,
+                                             limits=limits)
             self.disc.restore_counters(disc_counters)
             self.disc.start()
         self._start_actors()

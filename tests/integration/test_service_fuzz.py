@@ -12,7 +12,9 @@ SERVING, and its resident memory grew by less than MEMORY_BOUND_MIB.
 To leave no message that could be valid, the fuzzing actor's group `n1` is filled to its
 buffer cap first (a message that survives every check is then RESOURCE_EXHAUSTED), every
 mutated chunk carries a new sequence number (never a DUPLICATE), and the actor cap is reached
-with placeholder actors (any new registration is RESOURCE_EXHAUSTED).
+with placeholder actors that each delivered a chunk (a registration that never delivered would
+make room for a new one; with every slot held by a delivering actor any new registration is
+RESOURCE_EXHAUSTED).
 """
 
 from __future__ import annotations
@@ -147,9 +149,6 @@ def register_request(actor: str, groups) -> bytes:
 def prepare(lv: Live, result, groups) -> None:
     """Register the fuzzing actor (+ placeholders up to the actor cap) and fill group n1's buffer."""
     lv.call("Register", register_request("fuzz-0", groups))
-    for i in range(1, MAX_ACTORS):
-        lv.call("Register", register_request(f"placeholder-{i}", groups))
-    lv.refused("Register", register_request("one-too-many", groups))  # the cap holds
     chunk = result.chunks[0]
     rounds = 1 if lv.kind == "learner" else 1 + 8  # max_policy_lag + 1 (+ InputLimits.max_future_rounds)
     for r in range(rounds):
@@ -158,6 +157,13 @@ def prepare(lv: Live, result, groups) -> None:
         msg = chunk_to_proto(c, meta) if lv.kind == "learner" else amp_to_proto(c, meta)
         reply = service_pb2.SubmitReply.FromString(lv.call("Submit", msg.SerializeToString()))
         assert reply.outcome == service_pb2.SUBMIT_ACCEPTED
+    for i in range(1, MAX_ACTORS):
+        lv.call("Register", register_request(f"placeholder-{i}", groups))
+        meta = ChunkMeta(f"placeholder-{i}", groups[0][0], sequence=0)
+        c = dataclasses.replace(chunk, policy_version=0)
+        msg = chunk_to_proto(c, meta) if lv.kind == "learner" else amp_to_proto(c, meta)
+        lv.call("Submit", msg.SerializeToString())  # delivered: its slot is never given to a newcomer
+    lv.refused("Register", register_request("one-too-many", groups))  # the cap holds
     lv.sent = 0
 
 

@@ -191,20 +191,63 @@ def test_dead_actor_does_not_stall_the_learner(learner):
     ch, stub = _stub(learner)
     with ch:
         _register(stub, "actor-0", (("n1/square", 1),))
-        _register(stub, "actor-1", (("n2/square", 2),))  # registers, then "dies" without sending
+        _register(stub, "actor-1", (("n2/square", 2),))
         stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=10)
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=2), ChunkMeta("actor-1", "n2/square")), timeout=10)
+        _status_after(stub, 1)
+        # round 1: actor-1, which delivered in round 0, "dies" without sending
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=1), ChunkMeta("actor-0", "n1/square")),
+                         timeout=10)
         store = WeightStore(learner.settings.redis_url, "policy", prefix=learner.settings.key_prefix)
-        assert store.wait_for_version(1, timeout_s=30) == 1  # after the 1 s deadline, without actor-1
-        st = _status_after(stub, 1)
-        assert (st.updates, st.actors_timed_out, st.registered_actors) == (1, 1, 1)
-        assert json.loads(st.history_json[0])["service/timed_out_actors"] == 1.0
+        assert store.wait_for_version(2, timeout_s=30) == 2  # after the 1 s deadline, without actor-1
+        st = _status_after(stub, 2)
+        assert (st.updates, st.actors_timed_out, st.registered_actors) == (2, 1, 1)
+        assert json.loads(st.history_json[1])["service/timed_out_actors"] == 1.0
         # the learning rate it used is logged (constant schedule here: the configured value)
-        assert json.loads(st.history_json[0])["ppo/learning_rate"] == pytest.approx(learner.ppo.cfg.learning_rate)
+        assert json.loads(st.history_json[1])["ppo/learning_rate"] == pytest.approx(learner.ppo.cfg.learning_rate)
         # actor-1 is deregistered: its late chunk is refused until it registers again.
-        late = chunk_to_proto(make_chunk(n=2), ChunkMeta("actor-1", "n2/square"))
+        late = chunk_to_proto(make_chunk(n=2, policy_version=1), ChunkMeta("actor-1", "n2/square"))
         with pytest.raises(grpc.RpcError) as e:
             stub.SubmitChunk(late, timeout=10)
         assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+
+
+def test_registration_that_never_delivers_costs_nothing(learner):
+    """A caller that registers (with the token) and never sends holds no round, however long
+    actor_timeout_s (120 s here), and cannot fill the registration table against the run's
+    actors (docs/reliability.md "No single caller stalls a run")."""
+    ch, stub = _stub(learner)
+    with ch:
+        _register(stub, "fake", (("n1/square", 1), ("n2/square", 2)))  # before the first update
+        _register(stub, "actor-0", (("n1/square", 1),))
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=10)
+        st = _status_after(stub, 1, timeout_s=60)
+        assert st.updates == 1 and st.actors_timed_out == 0
+        for v in (1, 2):  # and after it, registering again before every round
+            _register(stub, "fake", (("n1/square", 1), ("n2/square", 2)))
+            stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=v), ChunkMeta("actor-0", "n1/square")),
+                             timeout=10)
+            st = _status_after(stub, v + 1, timeout_s=60)
+            assert st.updates == v + 1 and st.actors_timed_out == 0
+        waits = [h["service/round"] for h in map(json.loads, st.history_json)]
+        assert waits == [0.0, 1.0, 2.0]
+        # A full table: idle registrations make room for a new actor, one that delivered never does.
+        learner.limits = replace(learner.limits, max_actors=3)
+        _register(stub, "idle-1", (("n1/square", 1),))
+        _register(stub, "actor-new", (("n2/square", 2),))  # table full (actor-0, fake, idle-1): evicts fake
+        snapshot = learner.assembler.snapshot()
+        assert snapshot["registered"] == ["actor-0", "actor-new", "idle-1"] and snapshot["evicted_total"] == 1
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=2, policy_version=3), ChunkMeta("actor-new", "n2/square")),
+                         timeout=10)
+        _register(stub, "actor-2", (("n1/square", 1),))  # evicts idle-1, then delivers
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=3), ChunkMeta("actor-2", "n1/square")),
+                         timeout=10)
+        with pytest.raises(grpc.RpcError) as e:  # every registered actor has delivered: the cap holds
+            _register(stub, "idle-3", (("n1/square", 1),))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        st = stub.Status(service_pb2.StatusRequest(), timeout=5)
+        text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
+        assert "teamhoi_learner_evicted_registrations_total 2.0" in text
 
 
 def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_path):

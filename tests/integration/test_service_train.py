@@ -197,6 +197,90 @@ def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path
 # ---------------------------------------------------------------------------- faults (docs/reliability.md)
 
 
+def _register_fake(svc, token: str, groups) -> None:
+    """A token holder registering an actor of its own with `svc` that never sends a chunk."""
+    from services.common.auth import client_channel
+    from services.common.proto import service_pb2, service_pb2_grpc
+
+    req = service_pb2.RegisterRequest(actor_id="fake-actor", incarnation=0)
+    for name, n in groups:
+        req.groups.add(env_group=name, team_size=n, num_envs=1, table="square")
+    stub_cls = service_pb2_grpc.LearnerStub if svc.name == "learner" else service_pb2_grpc.DiscriminatorStub
+    with client_channel(svc.address, None, token) as ch:
+        stub_cls(ch).Register(req, timeout=10)
+
+
+def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
+    """issue 32 item 2: a fake actor registered with the learner and with the discriminator
+    before every update (actor_timeout_s 120 s) costs no round a deadline: the run ends with
+    every update, no actor is timed out, and no round waited anywhere near 120 s."""
+    cfg = tiny_cfg(tmp_path, [1, 2], iterations=4)
+    run = service_run(cfg, redis_url, [[1, 2]], "fakereg", actor_timeout_s=120.0)
+    fakes: list[int] = []
+
+    def fake(r):
+        if len(fakes) < 3 and r.learner.counters.updates >= len(fakes):  # before updates 1, 2, 3
+            for svc in (r.learner, r.disc):
+                _register_fake(svc, r.settings.auth_token, [("n1/square", 1), ("n2/square", 2)])
+            fakes.append(r.learner.counters.updates)
+
+    try:
+        run.start()
+        run.run_until(4, on_tick=fake, timeout_s=200)  # a stalled round alone would take 120 s
+        run._wait_discriminator(4)
+        snaps = {svc.name: svc.assembler.snapshot() for svc in (run.learner, run.disc)}
+        waits = {svc.name: [svc.metrics.wait_seconds.collect()[0]] for svc in (run.learner, run.disc)}
+    finally:
+        run.stop()
+    assert len(fakes) == 3
+    assert run.learner.counters.updates == 4 and run.disc.counters.updates == 4
+    for name, snap in snaps.items():
+        assert "fake-actor" in snap["registered"] and "fake-actor" not in snap["counted"], (name, snap)
+        assert snap["timed_out_total"] == 0, (name, snap)
+    for svc in (run.learner, run.disc):
+        assert all(h["service/chunks"] == 2 for h in svc.stats_history), svc.name
+        assert svc.assembler.timed_out_total == 0
+    for name, (family,) in waits.items():  # no round waited for the fake (bucket 60 s: every round below it)
+        below = {s.labels["le"]: s.value for s in family.samples if s.name.endswith("_bucket")}
+        assert below["60.0"] == below["+Inf"] == 4, (name, below)
+
+
+def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url, tmp_path, monkeypatch, scrape,
+                                                         metric):
+    """issue 32 item 2: a discriminator slower than the learner (each update delayed 1 s, at
+    most 1 round buffered ahead) holds the actors back (RESOURCE_EXHAUSTED with a retry-after,
+    which they wait on) instead of ending their loops: the run ends with every update of both
+    services."""
+    from services.discriminator.server import DiscriminatorService
+
+    real_update = DiscriminatorService.update
+
+    def slow_update(self, batch):
+        stats = real_update(self, batch)
+        time.sleep(1.0)  # the artificial delay: nothing else of the update changes
+        return stats
+
+    monkeypatch.setattr(DiscriminatorService, "update", slow_update)
+    monkeypatch.setenv("TEAMHOI_MAX_FUTURE_ROUNDS", "1")  # InputLimits.from_env, as the services read it
+    iterations = 6
+    cfg = tiny_cfg(tmp_path, [1, 2], iterations=iterations)
+    run = service_run(cfg, redis_url, [[1, 2], [2]], "slowdisc")
+    try:
+        run.start()
+        assert run.disc.limits.max_future_rounds == 1
+        run.run_until(iterations, timeout_s=300)
+        run._wait_discriminator(iterations)
+        disc_text = scrape(run.disc.metrics_server.port)
+    finally:
+        run.stop()
+    assert run.learner.counters.updates == iterations and run.disc.counters.updates == iterations
+    ahead = metric(disc_text, 'teamhoi_discriminator_chunks_total{outcome="ahead"}')
+    assert ahead > 0  # the back-pressure was exercised: the old answer here ended the actor loops
+    c = run.disc.counters
+    assert (c.accepted, c.invalid, c.stale) == (iterations * 3, 0, 0)
+    assert run.disc.assembler.timed_out_total == 0 and run.actor_restarts == 0
+
+
 def test_redis_killed_and_restarted_mid_run(scrape, metric, ray_session, tmp_path):
     server = RedisServer().start()
     port, password = server.port, server.password
