@@ -129,7 +129,8 @@ def tensor_to_ndarray(
 ) -> np.ndarray:
     """Decode and validate one Tensor; raises ChunkValidationError naming `field_name`.
 
-    `bounds` (low, high): every value must lie in [low, high] (float tensors)."""
+    `bounds` (low, high): every value must lie in [low, high] (float tensors); low / high are
+    scalars or arrays over the last axis (one range per element)."""
     if t.dtype not in _DTYPES:
         raise ChunkValidationError(field_name, f"dtype {dtype_name(t.dtype)} is not a supported tensor dtype")
     dt = _DTYPES[t.dtype]
@@ -160,10 +161,20 @@ def tensor_to_ndarray(
         raise ChunkValidationError(field_name, f"{bad} non-finite value(s) (NaN or inf)")
     if bounds is not None and array.dtype.kind == "f" and array.size:
         lo, hi = bounds
-        amin, amax = float(array.min()), float(array.max())
-        if amin < lo or amax > hi:
-            raise ChunkValidationError(
-                field_name, f"values in [{amin:.6g}, {amax:.6g}] leave the allowed range [{lo:.6g}, {hi:.6g}]")
+        if np.ndim(lo) == 0 and np.ndim(hi) == 0:
+            amin, amax = float(array.min()), float(array.max())
+            if amin < lo or amax > hi:
+                raise ChunkValidationError(
+                    field_name, f"values in [{amin:.6g}, {amax:.6g}] leave the allowed range [{lo:.6g}, {hi:.6g}]")
+        else:  # one range per element of the last axis (observation bounds of the body and task)
+            bad = (array < lo) | (array > hi)
+            if bad.any():
+                flat = int(np.flatnonzero(bad)[0])
+                j = flat % array.shape[-1]
+                lo_j, hi_j = float(np.broadcast_to(lo, array.shape[-1:])[j]), float(np.broadcast_to(hi, array.shape[-1:])[j])
+                raise ChunkValidationError(
+                    field_name, f"{int(bad.sum())} value(s) leave their element's range, first element {j}: "
+                                f"{float(array.reshape(-1)[flat]):.6g} not in [{lo_j:.6g}, {hi_j:.6g}]")
     return array
 
 

@@ -7,7 +7,8 @@ not let a well-formed but absurd chunk reach the learner:
 - `InputLimits`: caps on registered actors, env groups per actor, id lengths, buffered rounds
   and rollout-metric maps (RESOURCE_EXHAUSTED / INVALID_ARGUMENT beyond them);
 - `value_bounds(cfg)`: the range every float column of `teamhoi.rl.columns` may take, derived
-  from the configuration (spec 5 reward weights, spec 6 style reward cap, spec 7 log-std);
+  from the configuration (spec 5 reward weights, spec 6 style reward cap, spec 7 log-std;
+  observations per element from the body and the task, teamhoi.task.observation_bounds);
 - `message_limit(cfg, ...)`: the gRPC receive limit, twice the largest message this
   configuration can produce (instead of a fixed 256 MiB).
 """
@@ -18,6 +19,8 @@ import math
 import os
 import re
 from dataclasses import dataclass, fields, replace
+
+import numpy as np
 
 from teamhoi.rl.columns import FIXED_SIZES
 
@@ -37,7 +40,10 @@ class InputLimits:
     # max_policy_lag + 1 (+ max_future_rounds for the discriminator) chunks are buffered.
     max_future_rounds: int = 8
     max_rollout_metrics: int = 256  # entries of TrajectoryChunk.rollout_metrics
-    max_abs_observation: float = 1.0e4  # bound of raw observations, actions, AMP windows, distances
+    # Bound of the sampled actions (a network's mean + noise: no physical figure bounds it).
+    # Observations have per-element bounds from the body and the task instead
+    # (teamhoi.task.observation_bounds).
+    max_abs_action: float = 1.0e4
     message_floor_bytes: int = 4 * MiB  # the derived message limit is never below this
 
     ENV_PREFIX = "TEAMHOI_"
@@ -78,12 +84,16 @@ def _task_reward_weight_sum(cfg) -> float:
     return weights.total
 
 
-def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits) -> dict[str, tuple[float, float]]:
-    """(low, high) per bound symbol of `teamhoi.rl.columns.BOUND_HELP` for this configuration.
+def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
+                 proprio_dim: int | None = None) -> dict[str, tuple]:
+    """(low, high) per bound symbol of `teamhoi.rl.columns.BOUND_HELP` for this configuration;
+    observation symbols hold per-element arrays over the last axis (`observation_bounds`).
 
     Reward bounds have a margin of 2x + 1 (the coohoi variant and the locking rules reorder
     terms but never exceed the weight sum); what they exist to stop is values orders of
     magnitude outside, which poison GAE and the advantage statistics (spec 8)."""
+    from teamhoi.task.observation_bounds import observation_bounds
+
     ppo = cfg.ppo
     task = 2.0 * _task_reward_weight_sum(cfg) + 1.0
     style = -math.log(STYLE_PROB_FLOOR) * float(cfg.amp.style_reward_scale) * 1.01 + 1e-3
@@ -95,17 +105,37 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits) -> d
     # dimension is already impossible).
     peak = -action_dim * (float(log_std) + 0.5 * math.log(2 * math.pi))
     floor = peak - 0.5 * action_dim * 100.0
-    obs = float(limits.max_abs_observation)
+    act = float(limits.max_abs_action)
+    ob = observation_bounds(cfg, proprio_dim if proprio_dim is not None else _body_proprio_dim(cfg))
+
+    def sym(b):
+        b = np.asarray(b, dtype=np.float64)
+        return (-b, b)
+
     return {
-        "obs": (-obs, obs),
-        "action": (-obs, obs),
+        "obs_proprio": sym(ob.proprio),
+        "obs_object": sym(ob.object),
+        "obs_goal": sym(ob.goal),
+        "obs_teammates": sym(ob.teammates),
+        "amp_frame": sym(ob.amp_frame),
+        "table_pose": sym(ob.table_pose),
+        "agent_roots": sym(ob.agent_roots),
+        "hand_vectors": (-ob.hand_vectors, ob.hand_vectors),
+        "action": (-act, act),
         "log_prob": (floor, peak + 1e-3),
         "task_reward": (-task, task),
         "style_reward": (0.0 - 1e-3, style),
         "reward": (-reward, reward),
         "value": (-value, value),
-        "distance": (0.0, obs),
+        "distance": (0.0, ob.distance),
     }
+
+
+def _body_proprio_dim(cfg) -> int:
+    from teamhoi.constants import HUMANOID_PROPRIO_DIM
+    from teamhoi.sim.mover import MOVER_PROPRIO_DIM
+
+    return MOVER_PROPRIO_DIM if cfg.envs.body == "mover" else HUMANOID_PROPRIO_DIM
 
 
 # ------------------------------------------------------------------------------- message limit

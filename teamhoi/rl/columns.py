@@ -17,6 +17,9 @@ resolved by the receiver from its configuration, `BOUND_HELP`): a finite but abs
 update later, so receivers refuse a chunk whose values leave the range the producing code
 can reach (spec 5 rewards, spec 6 style reward cap, spec 7 Gaussian log-density).
 
+Observation bounds are per element (teamhoi.task.observation_bounds: the body and the task),
+the others one range per column.
+
 `check_chunk(chunk)` verifies a chunk against this table (dtypes and mutually consistent
 sizes) and raises `ValueError` naming the column.
 """
@@ -49,12 +52,12 @@ F64 = np.dtype(np.float64)
 META_FIELDS: tuple[str, ...] = ("team_size", "table", "policy_version", "discriminator_version")
 
 COLUMNS: tuple[Column, ...] = (
-    Column("obs_proprio", F32, ("T", "E", "n", "P"), help="raw proprioception (spec 4.1)", bound="obs"),
-    Column("obs_object", F32, ("T", "E", "n", "O"), help="raw object-token input (spec 4.2)", bound="obs"),
+    Column("obs_proprio", F32, ("T", "E", "n", "P"), help="raw proprioception (spec 4.1)", bound="obs_proprio"),
+    Column("obs_object", F32, ("T", "E", "n", "O"), help="raw object-token input (spec 4.2)", bound="obs_object"),
     Column("obs_goal", F32, ("T", "E", "n", "G"), help="goal-token input, goal multiplier applied (spec 4.3)",
-           bound="obs"),
+           bound="obs_goal"),
     Column("obs_teammates", F32, ("T", "E", "n", "m", "M"), help="teammate cues, self dropped (spec 4.4)",
-           bound="obs"),
+           bound="obs_teammates"),
     Column("actions", F32, ("T", "E", "n", "A"), help="sampled actions, before clipping", bound="action"),
     Column("log_probs", F32, ("T", "E", "n"), help="log pi(a|s) under policy_version", bound="log_prob"),
     Column("values", F32, ("T", "E", "n"), help="critic values, de-normalised", bound="value"),
@@ -64,28 +67,35 @@ COLUMNS: tuple[Column, ...] = (
     Column("rewards", F32, ("T", "E", "n"), help="combined reward used by PPO (spec 5)", bound="reward"),
     Column("dones", np.dtype(np.bool_), ("T", "E"), help="episode ended with step t"),
     Column("bootstrap_values", F32, ("E", "n"), help="de-normalised values after the last step", bound="value"),
-    Column("amp_windows", F32, ("T", "E", "n", "W"), optional=True, help="agent AMP windows (spec 6)", bound="obs"),
+    Column("amp_windows", F32, ("T", "E", "n", "W"), optional=True, help="agent AMP windows (spec 6)", bound="amp_frame"),
     Column("np_dist_windows", F32, ("T", "E", "n", "F"), optional=True, help="d_np of the window frames",
            bound="distance"),
     Column("table_pose", F64, ("T", "E", "Q"), optional=True, help="table position | quaternion (object state)",
-           bound="obs"),
+           bound="table_pose"),
     Column("agent_roots", F64, ("T", "E", "n", "R"), optional=True,
-           help="root position | heading yaw of every agent (object state)", bound="obs"),
+           help="root position | heading yaw of every agent (object state)", bound="agent_roots"),
     Column("hand_vectors", F32, ("T", "E", "n", "V"), optional=True,
-           help="nearest perimeter point -> hand, world axes (object state, spec 4.2)", bound="obs"),
+           help="nearest perimeter point -> hand, world axes (object state, spec 4.2)", bound="hand_vectors"),
     Column("rim_roll", np.dtype(np.uint8), ("T", "E", "n"), optional=True,
            help="perimeter index shown first in the object token (object state)"),
 )
 
 BOUND_HELP: dict[str, str] = {
-    "obs": "raw observations: |x| <= the configured observation bound",
-    "action": "sampled actions before clipping: |a| <= the configured observation bound",
+    "obs_proprio": "proprioception: |x| <= what the body reaches per element (teamhoi.task.observation_bounds)",
+    "obs_object": "object token: |x| <= twice the task's reach + the largest table + the body's extent",
+    "obs_goal": "goal token: |x| <= the task's reach x the stage's goal multiplier",
+    "obs_teammates": "teammate cues: angle <= pi, offsets <= twice the reach, 6D <= 1",
+    "amp_frame": "AMP frame features per element (spec 6): the body's figures, capped by the agent frame clip",
+    "table_pose": "table position <= the reach, quaternion <= 1",
+    "agent_roots": "root position <= the reach, heading <= pi",
+    "hand_vectors": "hand vectors: <= twice the reach + the largest table + the body's extent",
+    "action": "sampled actions before clipping: |a| <= InputLimits.max_abs_action",
     "log_prob": "Gaussian log-density (spec 7): at most the density peak -A (log_std + log(2 pi)/2)",
     "task_reward": "weighted task reward (spec 5): terms in [0, 1], so within [0, sum of the weights]",
     "style_reward": "blended style reward (spec 6): within [0, -log(1e-4) x style_reward_scale]",
     "reward": "combined reward: w_task r_task + w_style r_style + gamma V (truncation) + shaping",
     "value": "de-normalised critic values: |V| <= max |reward| / (1 - gamma)",
-    "distance": "table distances d_np: within [0, the configured observation bound]",
+    "distance": "table distances d_np: within [0, twice the reach + the largest table + the body's extent]",
 }
 
 COLUMN_NAMES: tuple[str, ...] = tuple(c.name for c in COLUMNS)

@@ -46,6 +46,7 @@ def learner(redis_url, request):
                         init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     ppo = PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1))
     cfg = TrainConfig()
+    cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1, 2, 3]
     cfg.envs.envs_per_group = 400  # the big chunk below: the services accept what the config produces
     cfg.checkpoint_interval = 0
@@ -56,7 +57,7 @@ def learner(redis_url, request):
     svc.stop()
 
 
-P, A = 11, 5  # proprio / action widths of the tiny network below
+P, A = 10, 5  # proprio / action widths of the tiny network below: the mover body's (cfg.envs.body)
 
 
 def make_chunk(T=4, E=3, n=2, seed=0, policy_version=0) -> RolloutChunk:
@@ -66,10 +67,13 @@ def make_chunk(T=4, E=3, n=2, seed=0, policy_version=0) -> RolloutChunk:
     def f(*shape):
         return rng.standard_normal(shape).astype(np.float32)
 
+    def obs(*shape):  # inside every element's bound (6D rotations: |x| <= 1, teamhoi.task.observation_bounds)
+        return rng.uniform(-0.9, 0.9, shape).astype(np.float32)
+
     return RolloutChunk(
         team_size=n, table="square", policy_version=policy_version, discriminator_version=0,
-        obs_proprio=f(T, E, n, P), obs_object=f(T, E, n, 201), obs_goal=f(T, E, n, 3),
-        obs_teammates=f(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
+        obs_proprio=obs(T, E, n, P), obs_object=obs(T, E, n, 201), obs_goal=obs(T, E, n, 3),
+        obs_teammates=obs(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
         task_rewards=f(T, E, n), style_rewards=np.abs(f(T, E, n)), rewards=f(T, E, n), dones=rng.random((T, E)) < 0.3,
         bootstrap_values=f(E, n), amp_windows=None, np_dist_windows=None,
     )
@@ -268,6 +272,7 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
     diverging.learning_rate = 1e30  # past the config's limit on purpose: the update must blow up
     ppo = PPOLearner(net, diverging)
     cfg = TrainConfig()
+    cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1, 2]
     cfg.checkpoint_interval = 1
     settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-rollback")
@@ -327,6 +332,7 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
                             ffn_dim=8, head_hidden=(8,), max_team_size=4,
                             init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
         cfg = TrainConfig()
+        cfg.envs.body = "mover"  # the network's proprio width P
         cfg.envs.team_sizes = [1]
         cfg.checkpoint_interval = 1
         cfg.keep_checkpoints = 3
@@ -402,6 +408,7 @@ def test_time_based_checkpoints(redis_url, tmp_path):
                         ffn_dim=8, head_hidden=(8,), max_team_size=4,
                         init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     cfg = TrainConfig()
+    cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1]
     cfg.checkpoint_interval = 0
     settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-timeckpt", checkpoint_every_s=0.5)
