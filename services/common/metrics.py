@@ -93,6 +93,9 @@ class ChunkServiceMetrics:
                                              ["reason"], registry=r)
         self.evicted_registrations = Counter(p + "evicted_registrations", "Registrations that never delivered a "
                                              "chunk, removed to make room for a new one (table full)", registry=r)
+        self.outlier_chunks = Counter(p + "outlier_chunks", "Chunks dropped from an update: their observations "
+                                      "stray too far from the observation normaliser's statistics (learner)",
+                                      registry=r)
         self.skipped_rounds = Counter(p + "skipped_rounds", "Rounds no chunk arrived for, skipped after the "
                                       "round deadline (discriminator)", registry=r)
         self.stat = Gauge(p + "update_stat", "Scalar statistics of the last update (loss terms etc.)",

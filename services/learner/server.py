@@ -5,6 +5,16 @@ Per batch (one chunk from every registered (actor, env group), `BatchAssembler`)
 `PPOLearner.update(chunks)` (GAE, advantages normalised per team size, spec 8; clipped
 PPO), checkpoint when due, publish the new inference weights as version v+1. With
 `max_policy_lag` 0 every accepted chunk is on-policy (synchronous PPO).
+
+Poisoning guard (docs/reliability.md, issue 32 item 3): before an update every chunk is
+measured against the observation normaliser (`ObservationNormalizer.outlier_scores`): a chunk
+whose observations stray more than OUTLIER_Z floored standard deviations (RMS over the chunk,
+on any element; the floor is OUTLIER_FLOOR of the element's physical bound) is dropped from
+the update and counted (teamhoi_learner_outlier_chunks_total, stat service/outlier_chunks),
+the round goes on with the others. Honest rollouts score below about 5 (measured, tests), so
+the guard is inactive for honest data and the service's updates equal the single-process
+trainer's, which has no such guard; before the first update the normaliser has no
+statistics and only the value bounds apply.
 """
 
 from __future__ import annotations
@@ -14,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import grpc
+import torch
 
 import copy
 
@@ -26,6 +37,9 @@ from services.common.settings import ServiceSettings
 from services.common.weight_store import WeightStore
 
 log = logging.getLogger(__name__)
+
+OUTLIER_Z = 8.0  # honest chunks score <= ~5 (tests/unit/test_nn_normalizers.py, measured rollouts)
+OUTLIER_FLOOR = 0.1  # of the element's bound (teamhoi.task.observation_bounds)
 
 
 class LearnerService(ChunkService):
@@ -55,6 +69,12 @@ class LearnerService(ChunkService):
         self.ppo = ppo
         self.callbacks = list(callbacks or [])
         self.run_dir = Path(run_dir) if run_dir is not None else None
+        from teamhoi.task.observation_bounds import observation_bounds
+
+        bounds = observation_bounds(cfg, net.proprio_dim)
+        self.outlier_floors = {part: OUTLIER_FLOOR * torch.as_tensor(bounds.part(part), dtype=torch.float64)
+                               for part in ("proprio", "object", "goal", "teammates")}
+        self.outlier_chunks = 0
 
     # hooks ------------------------------------------------------------------------------------
     def decode(self, request):
@@ -87,12 +107,43 @@ class LearnerService(ChunkService):
         # The version advances anyway: actors wait for it; it carries the previous weights.
         self.ppo.policy_version = int(snap["policy_version"]) + 1
 
+    def screen_outliers(self, batch):
+        """The batch without the chunks whose observations are outliers of the normaliser's
+        statistics (module docstring); returns (batch, dropped keys)."""
+        import dataclasses
+
+        norm = self.ppo.model.obs_normalizer
+        keep, dropped = [], []
+        for item, key in zip(batch.items, batch.keys):
+            c = item[0][0]
+            parts = {"proprio": torch.from_numpy(c.obs_proprio), "object": torch.from_numpy(c.obs_object),
+                     "goal": torch.from_numpy(c.obs_goal), "teammates": torch.from_numpy(c.obs_teammates)}
+            scores = norm.outlier_scores(parts, self.outlier_floors)
+            worst = max(scores.items(), key=lambda kv: kv[1], default=("", 0.0))
+            if worst[1] > OUTLIER_Z:
+                dropped.append(key)
+                log.warning("learner: dropped chunk %s/%s v%d seq %d from update %d: its %s observations stray %.3g "
+                            "floored standard deviations from the normaliser's (> %g)", key.actor_id, key.env_group,
+                            key.policy_version, key.sequence, self.version + 1, worst[0], worst[1], OUTLIER_Z)
+            else:
+                keep.append((item, key))
+        if not dropped:
+            return batch, dropped
+        self.outlier_chunks += len(dropped)
+        self.metrics.outlier_chunks.inc(len(dropped))
+        return dataclasses.replace(batch, items=[i for i, _ in keep], keys=[k for _, k in keep]), dropped
+
     def update(self, batch) -> dict[str, float]:
         from teamhoi.train.callbacks import UpdateEvent, run_callbacks
         from teamhoi.train.core import policy_update
 
         from services.common.learners import episode_ends_of_batch, split_episode_ends
 
+        batch, dropped = self.screen_outliers(batch)
+        if not batch.items:  # every chunk an outlier: no update; the version advances with the same weights
+            self.ppo.policy_version = self.version + 1
+            return {"service/outlier_chunks": float(len(dropped)), "service/chunks": 0.0,
+                    "service/round": float(batch.round)}
         chunks = [chunk for (chunk, _), _ in batch.items]
         # the schedules' progress = updates done / iterations, as in the trainers
         # (teamhoi.train.core.TrainerCore.run_progress)
@@ -104,6 +155,7 @@ class LearnerService(ChunkService):
         for n, count in stats.samples_per_team_size.items():
             self.metrics.samples_by_team_size.labels(str(n)).inc(count)
         flat["service/chunks"] = float(len(chunks))
+        flat["service/outlier_chunks"] = float(len(dropped))
         flat["service/round"] = float(batch.round)
         flat["service/timed_out_actors"] = float(len(batch.timed_out_actors))
         lags = [batch.round - k.policy_version for k in batch.keys]  # 0 = on-policy (max_policy_lag 0)

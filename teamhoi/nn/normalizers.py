@@ -155,6 +155,28 @@ class ObservationNormalizer(nn.Module):
             else:
                 norm.update(values[p], reducer=reducer)
 
+    @torch.no_grad()
+    def outlier_scores(self, parts: dict[str, torch.Tensor], floors: dict[str, torch.Tensor]) -> dict[str, float]:
+        """How far a set of observations (one chunk) strays from the statistics, per normalised
+        part that has statistics: max over elements of RMS(x - mean) / sqrt(var + floor^2).
+
+        `parts`: part -> (..., width) rows (teammate rows: real tokens only); `floors`: part ->
+        (width,) scale below which a deviation is not judged (a fraction of the element's
+        physical bound, teamhoi.task.observation_bounds), so an element that was constant so
+        far (a standing agent's height) does not make the first fall an outlier. An honest
+        chunk scores a few units; values placed near the bounds score (bound / std) (the
+        learner service drops chunks above a threshold, docs/reliability.md "Poisoning guard")."""
+        out: dict[str, float] = {}
+        for p, norm in self.norms.items():
+            x = parts.get(p)
+            if x is None or float(norm.count) == 0.0 or x.numel() == 0:
+                continue
+            flat = x.detach().reshape(-1, *norm.shape).to(device=norm.mean.device, dtype=torch.float64)
+            rms = (flat - norm.mean).square().mean(dim=0).sqrt()
+            floor = floors[p].to(device=norm.mean.device, dtype=torch.float64)
+            out[p] = float((rms / torch.sqrt(norm.var + floor.square())).max())
+        return out
+
     def normalize(self, proprio, object, goal, teammates, teammate_mask):
         out = {"proprio": proprio, "object": object, "goal": goal, "teammates": teammates}
         for p, norm in self.norms.items():

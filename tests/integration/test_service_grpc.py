@@ -5,6 +5,7 @@ registered group has sent its chunk, and publishes the new policy to Redis."""
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 import urllib.request
@@ -428,3 +429,56 @@ def test_time_based_checkpoints(redis_url, tmp_path):
     finally:
         svc.stop()
     assert [it for it, _ in list_checkpoints(tmp_path / "learner")] == [1]
+
+
+def _poison_chunk(bounds, fraction: float, policy_version: int, group: str):
+    """A well-formed chunk whose every observation element sits at `fraction` of its bound
+    (issue 32 item 3's probe), or at `fraction` itself when the bound is None."""
+    c = make_chunk(n=1, seed=99, policy_version=policy_version)
+    for col, part in (("obs_proprio", "proprio"), ("obs_object", "object"), ("obs_goal", "goal")):
+        x = getattr(c, col)
+        value = fraction if bounds is None else fraction * np.asarray(bounds.part(part), dtype=np.float32)
+        setattr(c, col, np.broadcast_to(np.float32(value), x.shape).astype(np.float32).copy())
+    return c, chunk_to_proto(c, ChunkMeta("poisoner", group))
+
+
+def test_six_chunk_poisoning_probe_moves_the_normaliser_less_than_2x(learner, scrape, metric):
+    """issue 32 item 3: six chunks of one registered actor with every observation at 0.99 of
+    its bound (the probe sent 9.9e3 under the old single bound of 1e4, now refused) are
+    dropped from the update and counted; the proprio normaliser's variance moves by less than
+    2x in every element (folded in, they would have moved it by orders of magnitude), and the
+    round goes on with the honest chunk."""
+    from teamhoi.task.observation_bounds import observation_bounds
+
+    bounds = observation_bounds(learner.cfg, P)
+    norm = learner.ppo.model.obs_normalizer.norms["proprio"]
+    ch, stub = _stub(learner)
+    with ch:
+        _register(stub, "actor-0", (("n1/square", 1),))
+        for v in range(3):  # honest rounds: the normaliser's statistics
+            stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, seed=v, policy_version=v), ChunkMeta("actor-0", "n1/square")),
+                             timeout=10)
+            _status_after(stub, v + 1)
+        var0, unguarded = norm.var.clone(), copy.deepcopy(norm)
+        groups = [(f"p{i}/square", 1) for i in range(6)]
+        _register(stub, "poisoner", groups)
+        _expect_invalid(stub, _poison_chunk(None, 9.9e3, 3, groups[0][0])[1], "obs_proprio")  # the old probe
+        poison = [_poison_chunk(bounds, 0.99, 3, g) for g, _ in groups]
+        for _, msg in poison:
+            assert stub.SubmitChunk(msg, timeout=10).outcome == service_pb2.SUBMIT_ACCEPTED
+        honest = make_chunk(n=1, seed=3, policy_version=3)
+        stub.SubmitChunk(chunk_to_proto(honest, ChunkMeta("actor-0", "n1/square")), timeout=10)
+        st = _status_after(stub, 4)
+        text = scrape(st.metrics_port)
+    ratio = float((norm.var / var0).max())
+    rows = [torch.from_numpy(honest.obs_proprio.reshape(-1, P))] + \
+        [torch.from_numpy(c.obs_proprio.reshape(-1, P)) for c, _ in poison]
+    unguarded.update(torch.cat(rows))
+    unguarded_ratio = float((unguarded.var / var0).max())
+    print(f"\nproprio variance, max ratio over elements: guarded {ratio:.3f}, unguarded {unguarded_ratio:.3g}")
+    assert ratio < 2.0 and unguarded_ratio > 10.0
+    stats = json.loads(st.history_json[3])
+    assert stats["service/outlier_chunks"] == 6.0 and stats["service/chunks"] == 1.0
+    assert stats["service/rejected_update"] == 0.0  # dropped, not rolled back
+    assert metric(text, "teamhoi_learner_outlier_chunks_total") == 6
+    assert all(json.loads(h)["service/outlier_chunks"] == 0.0 for h in st.history_json[:3])  # honest: none

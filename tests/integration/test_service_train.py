@@ -240,6 +240,8 @@ def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
     for svc in (run.learner, run.disc):
         assert all(h["service/chunks"] == 2 for h in svc.stats_history), svc.name
         assert svc.assembler.timed_out_total == 0
+    # honest rollouts: the poisoning guard drops nothing (item 3)
+    assert all(h["service/outlier_chunks"] == 0 for h in run.learner.stats_history)
     for name, (family,) in waits.items():  # no round waited for the fake (bucket 60 s: every round below it)
         below = {s.labels["le"]: s.value for s in family.samples if s.name.endswith("_bucket")}
         assert below["60.0"] == below["+Inf"] == 4, (name, below)
@@ -279,6 +281,7 @@ def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url,
     c = run.disc.counters
     assert (c.accepted, c.invalid, c.stale) == (iterations * 3, 0, 0)
     assert run.disc.assembler.timed_out_total == 0 and run.actor_restarts == 0
+    assert all(h["service/outlier_chunks"] == 0 for h in run.learner.stats_history)
 
 
 def test_redis_killed_and_restarted_mid_run(scrape, metric, ray_session, tmp_path):

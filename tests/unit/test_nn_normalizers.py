@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from teamhoi.nn.normalizers import ObservationNormalizer, RunningMeanStd
@@ -50,3 +51,28 @@ def test_observation_normalizer_parts_and_padding():
     p2, o2, g2, tm2 = norm.normalize(p, o, g, tm, mask)
     assert torch.equal(o2, o) and torch.equal(g2, g)  # parts not listed pass through
     assert torch.all(tm2[~mask] == 0)  # padded slots stay exactly zero
+
+
+def test_outlier_scores_judge_a_chunk_against_the_statistics():
+    """ObservationNormalizer.outlier_scores (the learner service's poisoning guard): an honest
+    chunk of the same distribution scores about 1, one placed far away scores its distance in
+    floored standard deviations, and nothing is judged before the first update."""
+    from teamhoi.nn.normalizers import ObservationNormalizer
+
+    torch.manual_seed(0)
+    norm = ObservationNormalizer(proprio_dim=4, parts=("proprio",))
+    floors = {"proprio": torch.full((4,), 0.1)}
+    assert norm.outlier_scores({"proprio": torch.randn(16, 4)}, floors) == {}  # no statistics yet
+    z = torch.zeros(1, 0, 9)
+    norm.update(torch.randn(4096, 4), torch.zeros(4096, 201), torch.zeros(4096, 3), z.expand(4096, 0, 9),
+                torch.zeros(4096, 0, dtype=torch.bool))
+    honest = norm.outlier_scores({"proprio": torch.randn(64, 4)}, floors)["proprio"]
+    assert 0.8 < honest < 1.5
+    far = torch.randn(64, 4)
+    far[:, 2] = 50.0
+    assert norm.outlier_scores({"proprio": far}, floors)["proprio"] == pytest.approx(50.0 / (1 + 0.01) ** 0.5, rel=0.05)
+    # a constant element: the floor, not its zero variance, is the scale of a deviation
+    norm.norms["proprio"].var[1] = 0.0
+    step = torch.randn(64, 4) * 0.01
+    step[:, 1] = norm.norms["proprio"].mean[1] + 0.3
+    assert norm.outlier_scores({"proprio": step}, floors)["proprio"] == pytest.approx(3.0, rel=0.05)
