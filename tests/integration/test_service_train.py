@@ -249,8 +249,8 @@ def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
 
 def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url, tmp_path, monkeypatch, scrape,
                                                          metric):
-    """issue 32 item 2: a discriminator slower than the learner (each update delayed 1 s, at
-    most 1 round buffered ahead) holds the actors back (RESOURCE_EXHAUSTED with a retry-after,
+    """issue 32 item 2: a discriminator slower than the learner (its updates delayed, at most
+    1 round buffered ahead) holds the actors back (RESOURCE_EXHAUSTED with a retry-after,
     which they wait on) instead of ending their loops: the run ends with every update of both
     services."""
     from services.discriminator.server import DiscriminatorService
@@ -259,7 +259,14 @@ def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url,
 
     def slow_update(self, batch):
         stats = real_update(self, batch)
-        time.sleep(1.0)  # the artificial delay: nothing else of the update changes
+        # The artificial delay (nothing else of the update changes): the first update lasts
+        # until the learner has run so far ahead that an actor was told to wait (bounded), the
+        # others 0.5 s; so the back-pressure is exercised however fast this machine is.
+        deadline = time.monotonic() + 120
+        while (not self.metrics.registry.get_sample_value("teamhoi_discriminator_chunks_total", {"outcome": "ahead"})
+               and time.monotonic() < deadline):
+            time.sleep(0.05)
+        time.sleep(0.5)
         return stats
 
     monkeypatch.setattr(DiscriminatorService, "update", slow_update)
