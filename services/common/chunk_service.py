@@ -527,7 +527,7 @@ class ChunkService:
             self._count("overflow")
             context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
                           f"env group {key.env_group!r} of actor {key.actor_id!r} already has "
-                          f"{self.assembler.max_buffered_per_group} chunks buffered (or is too far ahead)")
+                          f"{self.assembler.max_buffered_per_group} chunks buffered (one per round an honest actor sends)")
         self._count(outcome)
         self.metrics.buffered_chunks.set(self.assembler.buffered)
         return service_pb2.SubmitReply(outcome=_OUTCOME[outcome], current_version=self.version)
