@@ -23,7 +23,6 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import math
 import threading
 import time
 from dataclasses import dataclass
@@ -40,7 +39,7 @@ from services.common.limits import InputLimits, id_problem
 from services.common.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
 from services.common.proto import service_pb2
 from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.common.weight_store import WeightPermissionDenied, WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -163,7 +162,7 @@ class ChunkService:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> "ChunkService":
         self.publish(self.version, step=self.counters.updates)  # actors need it before their first rollout
-        self.server = make_server(self.max_message_bytes, self.settings.server_workers, self.settings.auth_token)
+        self.server = make_server(self.max_message_bytes, self.settings.server_workers, self.settings.caller_tokens())
         self.add_servicer(self.server)
         self.health = add_health(self.server, self.grpc_service_name)
         host, self.port = bind(self.server, self._address, self.settings.tls)
@@ -232,6 +231,8 @@ class ChunkService:
                     header = self.store.publish_bytes(version, blob, step=step, fmt=fmt, rewind=True)
                     self._last_blob = (version, step, blob, fmt)
                 break
+            except WeightPermissionDenied:  # this process's Redis user may not write: configuration, no retry
+                raise
             except Exception as exc:  # redis ConnectionError / TimeoutError / BusyLoading ...
                 self.metrics.publish_failures.inc()
                 if self._stop.is_set():
@@ -384,9 +385,7 @@ class ChunkService:
                     self.last_stats = stats
                     self.stats_history.append(stats)
                 self.metrics.updates.inc()
-                for k, v in stats.items():
-                    if math.isfinite(v):
-                        self.metrics.stat.labels(k).set(v)
+                self.metrics.set_update_stats(stats)
                 self.metrics.buffered_chunks.set(self.assembler.buffered)
         except BaseException as exc:  # surface to Status/launcher instead of a silently dead thread
             if self._stop.is_set():

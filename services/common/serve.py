@@ -74,12 +74,16 @@ def main(kind: str, argv: list[str] | None = None) -> int:
                  + ([f"train.output_dir={args.output}"] if args.output else []))
     cfg = load_config(args.preset, args.config, overrides)
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
+    from services.common.settings import scrub_credentials
+
+    scrub_credentials()  # read once: the local followers it spawns (lead_groups) inherit no secret
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind} %(name)s: %(message)s")
     if not settings.redis_url:
         raise SystemExit(f"services.{kind}: set $TEAMHOI_REDIS_URL (e.g. redis://redis:6379/0)")
-    if not settings.auth_token:
-        raise SystemExit(f"services.{kind}: set $TEAMHOI_AUTH_TOKEN (or $TEAMHOI_AUTH_TOKEN_FILE): every call to "
-                         "a service must carry this shared secret (docs/reliability.md)")
+    if not settings.caller_tokens():
+        raise SystemExit(f"services.{kind}: set the callers' tokens, $TEAMHOI_ACTOR_TOKEN_FILE, "
+                         "$TEAMHOI_LAUNCHER_TOKEN_FILE, $TEAMHOI_OPERATOR_TOKEN_FILE (or one $TEAMHOI_AUTH_TOKEN for "
+                         "every caller): every call to a service must carry one (docs/reliability.md)")
     if cfg.torch_threads:
         import torch
 
@@ -141,7 +145,12 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    svc.start()
+    from services.common.weight_store import WeightPermissionDenied
+
+    try:
+        svc.start()
+    except WeightPermissionDenied as exc:  # its Redis user's rights: a configuration error, one line
+        raise SystemExit(f"services.{kind}: {exc}") from None
     resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
     print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
           f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "

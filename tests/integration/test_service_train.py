@@ -219,9 +219,12 @@ def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
     fakes: list[int] = []
 
     def fake(r):
+        from services.common.credentials import Role
+
         if len(fakes) < 3 and r.learner.counters.updates >= len(fakes):  # before updates 1, 2, 3
+            token = r.settings.for_role(Role.ACTOR).auth_token  # a holder of the actors' token
             for svc in (r.learner, r.disc):
-                _register_fake(svc, r.settings.auth_token, [("n1/square", 1), ("n2/square", 2)])
+                _register_fake(svc, token, [("n1/square", 1), ("n2/square", 2)])
             fakes.append(r.learner.counters.updates)
 
     try:
