@@ -150,10 +150,11 @@ def _learner(redis_url, settings: ServiceSettings, prefix: str = PREFIX):
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(0)
-    net = NetworkConfig(proprio_dim=11, action_dim=5, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
+    net = NetworkConfig(proprio_dim=10, action_dim=5, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
                         ffn_dim=8, head_hidden=(8,), max_team_size=4,
                         init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     cfg = TrainConfig()
+    cfg.envs.body = "mover"  # the network's proprio width (observation bounds are the body's)
     cfg.envs.team_sizes = [1, 2]
     cfg.checkpoint_interval = 0
     s = replace(settings, redis_url=redis_url, key_prefix=prefix)
