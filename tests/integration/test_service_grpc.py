@@ -5,6 +5,7 @@ registered group has sent its chunk, and publishes the new policy to Redis."""
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 import urllib.request
@@ -46,6 +47,7 @@ def learner(redis_url, request):
                         init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     ppo = PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1))
     cfg = TrainConfig()
+    cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1, 2, 3]
     cfg.envs.envs_per_group = 400  # the big chunk below: the services accept what the config produces
     cfg.checkpoint_interval = 0
@@ -56,7 +58,7 @@ def learner(redis_url, request):
     svc.stop()
 
 
-P, A = 11, 5  # proprio / action widths of the tiny network below
+P, A = 10, 5  # proprio / action widths of the tiny network below: the mover body's (cfg.envs.body)
 
 
 def make_chunk(T=4, E=3, n=2, seed=0, policy_version=0) -> RolloutChunk:
@@ -66,10 +68,13 @@ def make_chunk(T=4, E=3, n=2, seed=0, policy_version=0) -> RolloutChunk:
     def f(*shape):
         return rng.standard_normal(shape).astype(np.float32)
 
+    def obs(*shape):  # inside every element's bound (6D rotations: |x| <= 1, teamhoi.task.observation_bounds)
+        return rng.uniform(-0.9, 0.9, shape).astype(np.float32)
+
     return RolloutChunk(
         team_size=n, table="square", policy_version=policy_version, discriminator_version=0,
-        obs_proprio=f(T, E, n, P), obs_object=f(T, E, n, 201), obs_goal=f(T, E, n, 3),
-        obs_teammates=f(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
+        obs_proprio=obs(T, E, n, P), obs_object=obs(T, E, n, 201), obs_goal=obs(T, E, n, 3),
+        obs_teammates=obs(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
         task_rewards=f(T, E, n), style_rewards=np.abs(f(T, E, n)), rewards=f(T, E, n), dones=rng.random((T, E)) < 0.3,
         bootstrap_values=f(E, n), amp_windows=None, np_dist_windows=None,
     )
@@ -191,20 +196,63 @@ def test_dead_actor_does_not_stall_the_learner(learner):
     ch, stub = _stub(learner)
     with ch:
         _register(stub, "actor-0", (("n1/square", 1),))
-        _register(stub, "actor-1", (("n2/square", 2),))  # registers, then "dies" without sending
+        _register(stub, "actor-1", (("n2/square", 2),))
         stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=10)
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=2), ChunkMeta("actor-1", "n2/square")), timeout=10)
+        _status_after(stub, 1)
+        # round 1: actor-1, which delivered in round 0, "dies" without sending
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=1), ChunkMeta("actor-0", "n1/square")),
+                         timeout=10)
         store = WeightStore(learner.settings.redis_url, "policy", prefix=learner.settings.key_prefix)
-        assert store.wait_for_version(1, timeout_s=30) == 1  # after the 1 s deadline, without actor-1
-        st = _status_after(stub, 1)
-        assert (st.updates, st.actors_timed_out, st.registered_actors) == (1, 1, 1)
-        assert json.loads(st.history_json[0])["service/timed_out_actors"] == 1.0
+        assert store.wait_for_version(2, timeout_s=30) == 2  # after the 1 s deadline, without actor-1
+        st = _status_after(stub, 2)
+        assert (st.updates, st.actors_timed_out, st.registered_actors) == (2, 1, 1)
+        assert json.loads(st.history_json[1])["service/timed_out_actors"] == 1.0
         # the learning rate it used is logged (constant schedule here: the configured value)
-        assert json.loads(st.history_json[0])["ppo/learning_rate"] == pytest.approx(learner.ppo.cfg.learning_rate)
+        assert json.loads(st.history_json[1])["ppo/learning_rate"] == pytest.approx(learner.ppo.cfg.learning_rate)
         # actor-1 is deregistered: its late chunk is refused until it registers again.
-        late = chunk_to_proto(make_chunk(n=2), ChunkMeta("actor-1", "n2/square"))
+        late = chunk_to_proto(make_chunk(n=2, policy_version=1), ChunkMeta("actor-1", "n2/square"))
         with pytest.raises(grpc.RpcError) as e:
             stub.SubmitChunk(late, timeout=10)
         assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION
+
+
+def test_registration_that_never_delivers_costs_nothing(learner):
+    """A caller that registers (with the token) and never sends holds no round, however long
+    actor_timeout_s (120 s here), and cannot fill the registration table against the run's
+    actors (docs/reliability.md "No single caller stalls a run")."""
+    ch, stub = _stub(learner)
+    with ch:
+        _register(stub, "fake", (("n1/square", 1), ("n2/square", 2)))  # before the first update
+        _register(stub, "actor-0", (("n1/square", 1),))
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=10)
+        st = _status_after(stub, 1, timeout_s=60)
+        assert st.updates == 1 and st.actors_timed_out == 0
+        for v in (1, 2):  # and after it, registering again before every round
+            _register(stub, "fake", (("n1/square", 1), ("n2/square", 2)))
+            stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=v), ChunkMeta("actor-0", "n1/square")),
+                             timeout=10)
+            st = _status_after(stub, v + 1, timeout_s=60)
+            assert st.updates == v + 1 and st.actors_timed_out == 0
+        waits = [h["service/round"] for h in map(json.loads, st.history_json)]
+        assert waits == [0.0, 1.0, 2.0]
+        # A full table: idle registrations make room for a new actor, one that delivered never does.
+        learner.limits = replace(learner.limits, max_actors=3)
+        _register(stub, "idle-1", (("n1/square", 1),))
+        _register(stub, "actor-new", (("n2/square", 2),))  # table full (actor-0, fake, idle-1): evicts fake
+        snapshot = learner.assembler.snapshot()
+        assert snapshot["registered"] == ["actor-0", "actor-new", "idle-1"] and snapshot["evicted_total"] == 1
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=2, policy_version=3), ChunkMeta("actor-new", "n2/square")),
+                         timeout=10)
+        _register(stub, "actor-2", (("n1/square", 1),))  # evicts idle-1, then delivers
+        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=3), ChunkMeta("actor-2", "n1/square")),
+                         timeout=10)
+        with pytest.raises(grpc.RpcError) as e:  # every registered actor has delivered: the cap holds
+            _register(stub, "idle-3", (("n1/square", 1),))
+        assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        st = stub.Status(service_pb2.StatusRequest(), timeout=5)
+        text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
+        assert "teamhoi_learner_evicted_registrations_total 2.0" in text
 
 
 def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_path):
@@ -225,6 +273,7 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
     diverging.learning_rate = 1e30  # past the config's limit on purpose: the update must blow up
     ppo = PPOLearner(net, diverging)
     cfg = TrainConfig()
+    cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1, 2]
     cfg.checkpoint_interval = 1
     settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-rollback")
@@ -284,6 +333,7 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
                             ffn_dim=8, head_hidden=(8,), max_team_size=4,
                             init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
         cfg = TrainConfig()
+        cfg.envs.body = "mover"  # the network's proprio width P
         cfg.envs.team_sizes = [1]
         cfg.checkpoint_interval = 1
         cfg.keep_checkpoints = 3
@@ -359,6 +409,7 @@ def test_time_based_checkpoints(redis_url, tmp_path):
                         ffn_dim=8, head_hidden=(8,), max_team_size=4,
                         init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
     cfg = TrainConfig()
+    cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1]
     cfg.checkpoint_interval = 0
     settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-timeckpt", checkpoint_every_s=0.5)
@@ -411,3 +462,56 @@ def test_invented_rollout_metric_names_are_bounded_over_the_run(learner):
     assert all(sum(k.startswith(("junk/", "reward/")) for k in h) <= cap for h in history)
     assert history[1].keys() == history[2].keys()  # later rounds' inventions: no new field
     assert learner.metrics.dropped_rollout_metrics._value.get() == 3 * 400 - (cap - 1)
+
+
+def _poison_chunk(bounds, fraction: float, policy_version: int, group: str):
+    """A well-formed chunk whose every observation element sits at `fraction` of its bound
+    (issue 32 item 3's probe), or at `fraction` itself when the bound is None."""
+    c = make_chunk(n=1, seed=99, policy_version=policy_version)
+    for col, part in (("obs_proprio", "proprio"), ("obs_object", "object"), ("obs_goal", "goal")):
+        x = getattr(c, col)
+        value = fraction if bounds is None else fraction * np.asarray(bounds.part(part), dtype=np.float32)
+        setattr(c, col, np.broadcast_to(np.float32(value), x.shape).astype(np.float32).copy())
+    return c, chunk_to_proto(c, ChunkMeta("poisoner", group))
+
+
+def test_six_chunk_poisoning_probe_moves_the_normaliser_less_than_2x(learner, scrape, metric):
+    """issue 32 item 3: six chunks of one registered actor with every observation at 0.99 of
+    its bound (the probe sent 9.9e3 under the old single bound of 1e4, now refused) are
+    dropped from the update and counted; the proprio normaliser's variance moves by less than
+    2x in every element (folded in, they would have moved it by orders of magnitude), and the
+    round goes on with the honest chunk."""
+    from teamhoi.task.observation_bounds import observation_bounds
+
+    bounds = observation_bounds(learner.cfg, P)
+    norm = learner.ppo.model.obs_normalizer.norms["proprio"]
+    ch, stub = _stub(learner)
+    with ch:
+        _register(stub, "actor-0", (("n1/square", 1),))
+        for v in range(3):  # honest rounds: the normaliser's statistics
+            stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, seed=v, policy_version=v), ChunkMeta("actor-0", "n1/square")),
+                             timeout=10)
+            _status_after(stub, v + 1)
+        var0, unguarded = norm.var.clone(), copy.deepcopy(norm)
+        groups = [(f"p{i}/square", 1) for i in range(6)]
+        _register(stub, "poisoner", groups)
+        _expect_invalid(stub, _poison_chunk(None, 9.9e3, 3, groups[0][0])[1], "obs_proprio")  # the old probe
+        poison = [_poison_chunk(bounds, 0.99, 3, g) for g, _ in groups]
+        for _, msg in poison:
+            assert stub.SubmitChunk(msg, timeout=10).outcome == service_pb2.SUBMIT_ACCEPTED
+        honest = make_chunk(n=1, seed=3, policy_version=3)
+        stub.SubmitChunk(chunk_to_proto(honest, ChunkMeta("actor-0", "n1/square")), timeout=10)
+        st = _status_after(stub, 4)
+        text = scrape(st.metrics_port)
+    ratio = float((norm.var / var0).max())
+    rows = [torch.from_numpy(honest.obs_proprio.reshape(-1, P))] + \
+        [torch.from_numpy(c.obs_proprio.reshape(-1, P)) for c, _ in poison]
+    unguarded.update(torch.cat(rows))
+    unguarded_ratio = float((unguarded.var / var0).max())
+    print(f"\nproprio variance, max ratio over elements: guarded {ratio:.3f}, unguarded {unguarded_ratio:.3g}")
+    assert ratio < 2.0 and unguarded_ratio > 10.0
+    stats = json.loads(st.history_json[3])
+    assert stats["service/outlier_chunks"] == 6.0 and stats["service/chunks"] == 1.0
+    assert stats["service/rejected_update"] == 0.0  # dropped, not rolled back
+    assert metric(text, "teamhoi_learner_outlier_chunks_total") == 6
+    assert all(json.loads(h)["service/outlier_chunks"] == 0.0 for h in st.history_json[:3])  # honest: none
