@@ -191,12 +191,14 @@ def redis_url_without_secret(url: str | None) -> str:
     if not url:
         return ""
     u = urlsplit(url)
-    query = [(k, "***" if k == "password" else v) for k, v in parse_qsl(u.query, keep_blank_values=True)]
+    pairs = parse_qsl(u.query, keep_blank_values=True)
+    query = urlencode([(k, "***" if k == "password" else v) for k, v in pairs], safe="*") \
+        if any(k == "password" for k, _ in pairs) else u.query  # e.g. ssl_ca_certs=/path kept as written
     netloc = u.netloc
     if u.password is not None:
         host = f"{u.hostname}:{u.port}" if u.port else (u.hostname or "")
         netloc = f"{u.username or ''}:***@{host}"
-    return urlunsplit((u.scheme, netloc, u.path, urlencode(query, safe="*"), u.fragment))
+    return urlunsplit((u.scheme, netloc, u.path, query, u.fragment))
 
 
 def sha256_hex(password: str) -> str:

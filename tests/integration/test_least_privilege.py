@@ -355,15 +355,19 @@ def test_secrets_from_files_and_never_in_reprs(tmp_path, certs):
            "TEAMHOI_REDIS_USER": "learner", "TEAMHOI_REDIS_PASSWORD_FILE": str(certs / "redis_learner_password"),
            "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
            "TEAMHOI_LAUNCHER_TOKEN_FILE": str(certs / "launcher_token"),
-           "TEAMHOI_OPERATOR_TOKEN_FILE": str(certs / "operator_token")}
+           "TEAMHOI_OPERATOR_TOKEN_FILE": str(certs / "operator_token"),
+           "TEAMHOI_GROUP_SECRET_FILE": str(certs / "group_secret")}
     s = ServiceSettings.from_env(environ=env)
+    group = (certs / "group_secret").read_text().strip()
+    assert s.credentials.group_secret == group
     password = (certs / "redis_learner_password").read_text().strip()
     assert redis_url_without_secret(s.redis_url) == \
         "rediss://learner:***@redis:6379/0?ssl_ca_certs=/run/secrets/ca.crt"
     assert s.caller_tokens()[Role.ACTOR] == token and s.auth_token is None
     for text in (repr(s), str(s), repr(s.credentials)):
-        assert token not in text and password not in text, text
-    assert repr(s.credentials) == "RunCredentials(tokens=['actor', 'launcher', 'operator'], redis_passwords=[])"
+        assert token not in text and password not in text and group not in text, text
+    assert repr(s.credentials) == \
+        "RunCredentials(tokens=['actor', 'launcher', 'operator'], redis_passwords=[], group_secret=set)"
     (tmp_path / "empty").write_text("\n")
     with pytest.raises(ValueError, match=r"^\$TEAMHOI_ACTOR_TOKEN_FILE: .*empty$"):
         secret_from_env("TEAMHOI_ACTOR_TOKEN", {"TEAMHOI_ACTOR_TOKEN_FILE": str(tmp_path / "empty")})

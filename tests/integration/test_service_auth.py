@@ -180,7 +180,7 @@ def test_calls_beyond_the_concurrency_bound_are_refused_at_once(redis_server):
         release.wait(60)
         return b"done"
 
-    server = make_server(1 << 20, workers=4, auth_token=TOKEN, max_concurrent_rpcs=3)
+    server = make_server(1 << 20, workers=4, max_concurrent_rpcs=3)  # no interceptor: /test.Hold is no role's
     server.add_generic_rpc_handlers([grpc.method_handlers_generic_handler(
         "test.Hold", {"Hold": grpc.unary_unary_rpc_method_handler(hold)})])
     port = server.add_insecure_port("127.0.0.1:0")

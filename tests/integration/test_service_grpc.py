@@ -445,6 +445,7 @@ def test_invented_rollout_metric_names_are_bounded_over_the_run(learner):
         return {s.labels["stat"] for m in learner.metrics.registry.collect() if m.name == "teamhoi_learner_update_stat"
                 for s in m.samples}
 
+    labels = []
     with ch:
         _register(stub)
         for rnd in range(3):
@@ -456,8 +457,16 @@ def test_invented_rollout_metric_names_are_bounded_over_the_run(learner):
                 stub.SubmitChunk(msg, timeout=10)
             st = _status_after(stub, rnd + 1)
             assert st.updates == rnd + 1
-    rollout = {k for k in stat_labels() if k.startswith(("junk/", "reward/"))}
-    assert "reward/task" in rollout and len(rollout) == cap, len(rollout)
+            # the gauges are set right after the update count: wait for this update's last one
+            deadline = time.monotonic() + 30
+            while learner.metrics.stat.labels("service/update")._value.get() != rnd + 1:
+                assert time.monotonic() < deadline, "update_stat never reached this update"
+                time.sleep(0.05)
+            labels.append({k for k in stat_labels() if k.startswith(("junk/", "reward/"))})
+    # round 0 admits the first `cap` names (reward/task first: every chunk carries it); later
+    # rounds' inventions add no label (an update's labels are its own statistics only)
+    assert "reward/task" in labels[0] and len(labels[0]) == cap, len(labels[0])
+    assert labels[1] == labels[2] == {"reward/task"}, (len(labels[1]), len(labels[2]))
     history = [json.loads(h) for h in st.history_json]
     assert all(sum(k.startswith(("junk/", "reward/")) for k in h) <= cap for h in history)
     assert history[1].keys() == history[2].keys()  # later rounds' inventions: no new field
