@@ -175,13 +175,7 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
                           "(pos, vel, face_ang, form, hand, contact, lift, transport, align, putdown) or null")
     if len(set(e.tables)) != len(e.tables):
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
-    from teamhoi.sim.tables import list_tables  # stdlib + yaml only
-
-    known = list_tables()
-    for i, t in enumerate(e.tables):
-        if t not in known:
-            raise ConfigError(f"envs.tables[{i}]: {t!r} is not allowed; allowed values (assets/tables/*.yaml): "
-                              + ", ".join(known))
+    _check_tables(e)
     if e.team_size_share is not None:
         if len(e.team_size_share) != len(e.team_sizes):
             raise ConfigError(f"envs.team_size_share: {e.team_size_share} has {len(e.team_size_share)} entries; "
@@ -230,6 +224,39 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
                     cfg.ppo.minibatch_size, samples, what)
 
 
+def _check_tables(e: EnvGroupsConfig) -> None:
+    """Every envs.tables entry names a table of assets/tables or a table file that loads
+    (teamhoi.sim.tables). A table file's path is made absolute here, once: the rollout actors
+    and services that build its environments may run in another working directory."""
+    from teamhoi.sim.tables import is_table_path, list_tables, load_table  # stdlib + yaml only
+
+    known = list_tables()
+    for i, t in enumerate(e.tables):
+        if not is_table_path(t):
+            if t not in known:
+                raise ConfigError(f"envs.tables[{i}]: {t!r} is not allowed{did_you_mean(t, known) or ';'} allowed "
+                                  "values (assets/tables/*.yaml): " + ", ".join(known) + ", or the path of a "
+                                  "table YAML file")
+        else:
+            e.tables[i] = t = str(Path(t).expanduser().resolve())
+        try:
+            load_table(t)
+        except ValueError as err:
+            raise ConfigError(f"envs.tables[{i}]: {err}") from err
+
+
+def did_you_mean(word: str, choices: typing.Iterable[str]) -> str:
+    """'; did you mean X?' (or 'X or Y?') for the choices closest to a mistyped word (difflib), else ''."""
+    import difflib
+
+    choices = list(choices)
+    close = difflib.get_close_matches(word, choices, n=3, cutoff=0.6)
+    if not close and "." in word:  # the right field name under another section, e.g. ppo.seed
+        tail = word.rsplit(".", 1)[1]
+        close = [c for c in choices if difflib.get_close_matches(tail, [c.rsplit(".", 1)[-1]], cutoff=0.8)][:3]
+    return f"; did you mean {' or '.join(close)}?" if close else ""
+
+
 def group_address_problem(address: str | None) -> str | None:
     """Why `address` is not a learner group's HOST:PORT (None: it is, or it is null). Only
     the form is checked here: the library opens no sockets (services.common.learner_group)."""
@@ -259,7 +286,7 @@ def _valid_keys() -> list[str]:
 
 # Fields retired in issue 25 (experiments no preset used), with the value at which each was
 # a no-op. A run's saved config.yaml from before may still carry them: at that value they are
-# skipped (logged); any other value, and any `--set` of them, is an error naming the valid keys.
+# skipped (logged); any other value, and any `--set` of them, is an error (with the closest valid keys).
 RETIRED_KEYS: dict[str, Any] = {
     "envs.still_weight": 0.0,
     "envs.spawn_radius": [8.0, 8.0],
@@ -269,9 +296,17 @@ RETIRED_KEYS: dict[str, Any] = {
 }
 
 
+# Where the valid keys are listed, instead of listing ~100 of them in an error.
+KEYS_HINT = "`teamhoi config show` prints every key with its value"
+
+
+def _unknown_key_error(key: str, why: str = "unknown config key") -> ConfigError:
+    return ConfigError(f"{why} {key!r}{did_you_mean(key.strip(), _valid_keys())} ({KEYS_HINT})")
+
+
 def _retired_error(key: str) -> ConfigError:
     return ConfigError(f"config key {key!r} was retired (no preset used it; every run now has its no-op "
-                       f"value {RETIRED_KEYS[key]!r}); valid keys: " + ", ".join(_valid_keys()))
+                       f"value {RETIRED_KEYS[key]!r}){did_you_mean(key, _valid_keys())} ({KEYS_HINT})")
 
 
 def _resolve_key(cfg: TrainConfig, key: str):
@@ -282,19 +317,18 @@ def _resolve_key(cfg: TrainConfig, key: str):
     if len(parts) == 1:
         parts = ["train", parts[0]]
     if len(parts) != 2:
-        raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
+        raise _unknown_key_error(key)
     sec, name = parts
     if sec in SECTIONS and name in _run_level_fields(SECTIONS[sec]):
         raise ConfigError(f"config key {key!r} is set from train.{name}; give train.{name} instead")
     derived = {f.name: f.metadata["help"] for f in dataclasses.fields(SECTIONS[sec])
                if f.metadata.get("derived")} if sec in SECTIONS else {}
     if name in derived:
-        raise ConfigError(f"config key {key!r} is not set in the run config: {derived[name]}; valid keys: "
-                          + ", ".join(_valid_keys()))
+        raise ConfigError(f"config key {key!r} is not set in the run config: {derived[name]} ({KEYS_HINT})")
     obj = cfg if sec == "train" else getattr(cfg, sec, None) if sec in SECTIONS else None
     names = {f.name for f in dataclasses.fields(obj) if is_key(f)} if obj is not None else set()
     if obj is None or name not in names or (sec == "train" and name in SECTIONS):
-        raise ConfigError(f"unknown config key {key!r}; valid keys: " + ", ".join(_valid_keys()))
+        raise _unknown_key_error(key)
     return obj, name, f"{sec}.{name}" if sec != "train" else name
 
 
@@ -418,6 +452,21 @@ def _preset_coohoi(n: int) -> TrainConfig:
     return cfg
 
 
+def preset_coohoi_star_2() -> TrainConfig:
+    """Spec 11 CooHOI* baseline: one model for 2 agents, self-attention only, no teammate tokens."""
+    return _preset_coohoi(2)
+
+
+def preset_coohoi_star_4() -> TrainConfig:
+    """Spec 11 CooHOI* baseline: one model for 4 agents, self-attention only, no teammate tokens."""
+    return _preset_coohoi(4)
+
+
+def preset_coohoi_star_8() -> TrainConfig:
+    """Spec 11 CooHOI* baseline: one model for 8 agents, self-attention only, no teammate tokens."""
+    return _preset_coohoi(8)
+
+
 def preset_smoke() -> TrainConfig:
     """Humanoid, CPU-sized: 2 groups (n = 1, 2) of 2 envs, horizon 8, small networks.
 
@@ -510,12 +559,26 @@ PRESETS: dict[str, typing.Callable[[], TrainConfig]] = {
     "stage1": preset_stage1,
     "stage2": preset_stage2,
     "finetune": preset_finetune,
-    "coohoi_star_2": lambda: _preset_coohoi(2),
-    "coohoi_star_4": lambda: _preset_coohoi(4),
-    "coohoi_star_8": lambda: _preset_coohoi(8),
+    "coohoi_star_2": preset_coohoi_star_2,
+    "coohoi_star_4": preset_coohoi_star_4,
+    "coohoi_star_8": preset_coohoi_star_8,
     "smoke": preset_smoke,
     "mover_formation": preset_mover_formation,
 }
+
+
+def preset_summary(name: str) -> str:
+    """One line about a preset (`teamhoi config list`): its sizes, read from the config it
+    builds, and the first line of its function's docstring."""
+    cfg = PRESETS[name]()
+    e = cfg.envs
+    sizes = e.team_sizes
+    teams = f"n={sizes[0]}" if len(sizes) == 1 else f"n={sizes[0]}..{sizes[-1]}" if sizes == list(
+        range(sizes[0], sizes[-1] + 1)) else "n=" + ",".join(map(str, sizes))
+    per_group = f"{e.agents_per_group} agents" if e.agents_per_group else f"{e.envs_per_group} envs"
+    doc = (PRESETS[name].__doc__ or "").strip().splitlines()
+    return (f"{e.body}, {teams}, {len(e.tables)} table(s), {per_group}/group, {cfg.iterations} it, "
+            f"AMP {'on' if cfg.amp.enabled else 'off'} -- {doc[0] if doc else ''}")
 
 
 # --------------------------------------------------------------------------- loading
@@ -523,7 +586,8 @@ PRESETS: dict[str, typing.Callable[[], TrainConfig]] = {
 def load_config(preset: str, yaml_path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
     """Build a preset, apply a YAML file then KEY=VALUE overrides, validate once."""
     if preset not in PRESETS:
-        raise ConfigError(f"preset: unknown preset {preset!r}; allowed values: " + ", ".join(PRESETS))
+        raise ConfigError(f"--preset: unknown preset {preset!r}{did_you_mean(preset, PRESETS) or ';'} allowed values: "
+                          + ", ".join(PRESETS) + " (`teamhoi config list` describes them)")
     return apply_overrides(PRESETS[preset](), yaml_path, overrides)
 
 
@@ -531,14 +595,30 @@ def apply_overrides(cfg: TrainConfig, yaml_path: str | Path | None = None,
                     overrides: list[str] | None = None) -> TrainConfig:
     """Apply a YAML file then KEY=VALUE overrides to `cfg` in place; validate once."""
     if yaml_path is not None:
-        import yaml
-
-        with open(yaml_path) as fh:
-            data = yaml.safe_load(fh) or {}
-        _apply_mapping(cfg, data, str(yaml_path))
+        _apply_mapping(cfg, read_yaml_file(yaml_path, "--config"), str(yaml_path))
     for text in overrides or []:
         apply_override(cfg, text)
     return cfg.validate()
+
+
+def read_yaml_file(path: str | Path, what: str) -> Any:
+    """The YAML document of a file the user named (`what`: the flag), or one ConfigError line:
+    the file is missing or not a file, or the parser's problem and its line and column."""
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} {str(path)!r}: " + ("is a folder; expected a YAML file" if p.is_dir()
+                                                      else "no such file; expected a YAML file of config overrides"))
+    try:
+        with open(p) as fh:
+            return yaml.safe_load(fh) or {}
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark is not None else "?"
+        raise ConfigError(f"{what} {str(path)!r}: not valid YAML at {where}: {e.problem}") from e
+    except (yaml.YAMLError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{what} {str(path)!r}: not valid YAML ({' '.join(str(e).split())})") from e
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:

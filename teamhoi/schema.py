@@ -8,7 +8,7 @@ validation, error messages and `teamhoi config show` all come from the one decla
 raises `ConfigError` naming the dotted field, the bad value and what is allowed.
 
 A leaf module: the component modules that declare a section import it, and so does
-teamhoi.config, which composes the sections; it imports nothing from the package.
+teamhoi.config, which composes the sections; it imports only the leaf teamhoi.errors.
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ import typing
 from dataclasses import field
 from typing import Any
 
+from teamhoi.errors import UserError
 
-class ConfigError(ValueError):
+
+class ConfigError(UserError):
     """A config value is unknown, mistyped or out of range (message names the field)."""
 
 

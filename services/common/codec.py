@@ -181,6 +181,8 @@ class ChunkSpec:
     # finiteness only (unit tests of the codec alone).
     bounds: dict[str, tuple[float, float]] | None = None
     max_id_chars: int = 128
+    # The run's tables (envs.tables); empty: the tables of assets/tables (the codec's own tests).
+    tables: tuple[str, ...] = ()
 
     def __post_init__(self):
         if not self.team_sizes or any(int(n) < 1 for n in self.team_sizes):
@@ -371,8 +373,11 @@ def _decode_object_columns(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec,
                                                  "send one of the two")
     from teamhoi.sim.tables import list_tables
 
-    if msg.table not in list_tables():  # the perimeter comes from the table's asset
-        raise ChunkValidationError("table", f"unknown table {msg.table[:40]!r}; known: {', '.join(list_tables())}")
+    # The perimeter comes from the table's file: only the run's tables (which may be table
+    # files by path, teamhoi.sim.tables) are read, never a path a chunk names.
+    known = list(spec.tables) or list_tables()
+    if msg.table not in known:
+        raise ChunkValidationError("table", f"unknown table {msg.table[:40]!r}; known: {', '.join(known)}")
     out = {c.name: decode(c) for c in OBJECT_STATE}
     k = perimeter_count(msg.table)
     if out["rim_roll"].size and int(out["rim_roll"].max()) >= k:

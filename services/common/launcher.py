@@ -59,20 +59,28 @@ def parse_actor_team_sizes(text: str | None, cfg, num_actors: int | None = None)
     text: "1,2,3;2,4" (one ','-list per actor, ';' between actors) or None = each of
     `num_actors` (default `train.num_actors`) actors holds every configured team size.
     """
+    from teamhoi.config import ConfigError
+
     if not text:
         n = cfg.num_actors if num_actors is None else num_actors
         return [list(cfg.envs.team_sizes) for _ in range(n)]
-    per = [[int(x) for x in part.split(",") if x.strip()] for part in text.split(";")]
+    form = "one comma list of team sizes per actor, ';' between actors, e.g. '1,2;2'"
+    try:
+        per = [[int(x) for x in part.split(",") if x.strip()] for part in text.split(";")]
+    except ValueError:
+        raise ConfigError(f"--actor-team-sizes {text!r}: not integers; expected {form}") from None
     if num_actors is not None and len(per) != num_actors:
-        raise ValueError(f"--actor-team-sizes: {len(per)} lists for --num-actors {num_actors} ({text!r})")
+        raise ConfigError(f"--actor-team-sizes {text!r}: {len(per)} lists for --num-actors {num_actors}; expected "
+                          "one list per actor")
     allowed = set(cfg.envs.team_sizes)
     for i, sizes in enumerate(per):
         if not sizes or set(sizes) - allowed or len(set(sizes)) != len(sizes):
-            raise ValueError(f"--actor-team-sizes: actor {i} team sizes {sizes} must be distinct and a non-empty "
-                             f"subset of envs.team_sizes {sorted(allowed)}")
+            raise ConfigError(f"--actor-team-sizes {text!r}: actor {i} team sizes {sizes} must be distinct and a "
+                              f"non-empty subset of envs.team_sizes {sorted(allowed)}")
     missing = allowed - {n for sizes in per for n in sizes}
     if missing:
-        raise ValueError(f"--actor-team-sizes: no actor holds team sizes {sorted(missing)} of envs.team_sizes")
+        raise ConfigError(f"--actor-team-sizes {text!r}: no actor holds team sizes {sorted(missing)} of "
+                          f"envs.team_sizes {sorted(allowed)}")
     return per
 
 

@@ -152,7 +152,8 @@ def service_chunk_spec(cfg, proprio_dim: int, action_dim: int, log_std: float, l
     return ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=proprio_dim, action_dim=action_dim,
                      max_horizon=int(cfg.ppo.horizon),
                      max_num_envs=max(envs_for_team_size(cfg.envs, n) for n in cfg.envs.team_sizes),
-                     bounds=value_bounds(cfg, log_std, action_dim, limits), max_id_chars=limits.max_id_chars)
+                     bounds=value_bounds(cfg, log_std, action_dim, limits), max_id_chars=limits.max_id_chars,
+                     tables=tuple(cfg.envs.tables))
 
 
 def merge_rollout_metrics(per_actor: list[dict[str, float]]) -> dict[str, float]:

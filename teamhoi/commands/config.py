@@ -1,9 +1,11 @@
-"""`teamhoi config show`: the resolved training configuration, every field, as it would run.
+"""`teamhoi config list | show`: the presets, and the resolved training configuration.
+
+    teamhoi config list                 one line per preset: sizes and what it is for
 
     teamhoi config show --preset stage1 [--config Y] [--set k=v ...] [--preset-scale smoke]
                         [--init-from RUN_OR_CHECKPOINT] [--format yaml|json]
 
-The same resolution as `teamhoi train` (preset, then the YAML file, then --set, then the
+`show` resolves as `teamhoi train` does (preset, then the YAML file, then --set, then the
 dedicated flags; `teamhoi.config.config_from_args`). With --init-from, the source run is
 named and every field the new run sets differently from it is listed (what starting from
 it changes); its weights are read (weights_only=True) but go nowhere.
@@ -17,8 +19,10 @@ import json
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="config_command", required=True, metavar="SUBCOMMAND")
+    sub.add_parser("list", help="one line per preset: its sizes and what it is for",
+                   description="the presets of --preset (teamhoi.config.PRESETS), one line each")
     show = sub.add_parser("show", help="print the resolved configuration", description=__doc__.splitlines()[0])
-    show.add_argument("--preset", default="smoke", help="config preset (see teamhoi.config.PRESETS)")
+    show.add_argument("--preset", default="smoke", help="config preset (`teamhoi config list`)")
     show.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
     show.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                       help="override one config field (repeatable)")
@@ -29,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.config_command == "list":
+        return list_presets()
     from teamhoi.config import args_overrides
     from teamhoi.train.curriculum import scaled_config
 
@@ -47,4 +53,13 @@ def run(args: argparse.Namespace) -> int:
         import yaml
 
         print(yaml.safe_dump(out, sort_keys=False), end="")
+    return 0
+
+
+def list_presets() -> int:
+    from teamhoi.config import PRESETS, preset_summary
+
+    width = max(map(len, PRESETS))
+    for name in PRESETS:
+        print(f"{name:<{width}}  {preset_summary(name)}")
     return 0

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import argparse
 
+from teamhoi.commands.preflight import check_train
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
@@ -24,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="single node, two processes: the sampler collects ahead while the learner updates")
     mode.add_argument("--local", action="store_true", help="local single-node service (the default)")
     mode.add_argument("--cluster", action="store_true", help="service on a cluster; addresses from config/env")
-    parser.add_argument("--preset", default="smoke", help="config preset (see teamhoi.config.PRESETS)")
+    parser.add_argument("--preset", default="smoke", help="config preset (`teamhoi config list`)")
     parser.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
     parser.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -75,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = scaled_config(args.preset, args.preset_scale, args.config, args_overrides(args))
     else:
         cfg = config_from_args(args)
+    check_train(args, cfg)  # every input a user gave, before anything is written or started
     if cfg.init_from and not args.resume:
         cfg.output_dir = _new_run_folder(cfg.output_dir, cfg.init_from)
     return run_config(cfg, args)
@@ -101,6 +104,8 @@ def run_curriculum(args: argparse.Namespace) -> int:
     if not stages:
         print(f"curriculum {args.curriculum}: every stage in {args.output or 'runs/curriculum'} is finished", flush=True)
         return 0
+    for i, st in enumerate(stages):  # a later stage's source is its predecessor's run, not written yet
+        check_train(args, st.cfg, resume=st.resume, check_source=i == 0)
     ray_session = _curriculum_ray(stages[0].cfg, args)
     try:
         return _run_stages(args, stages)

@@ -1,8 +1,11 @@
-"""Table definitions (spec 2) loaded from `assets/tables/<name>.yaml`.
+"""Table definitions (spec 2) loaded from `assets/tables/<name>.yaml` or from a table file by path.
 
 Tables are data: one YAML file per table, so adding a table needs no code change. The
 fields are fixed by docs/INTERFACES.md ("Tables"); unknown or missing fields are an error,
-not silently defaulted.
+not silently defaulted. A table is named either by its name under assets/tables (`square`)
+or by the path of its YAML file (`my/tables/desk.yaml`, anything with a `/` or a `.yaml` /
+`.yml` suffix; its `name` field must be the file's stem), so a user's table needs no file
+added to the package.
 """
 
 from __future__ import annotations
@@ -66,6 +69,19 @@ class TableSpec:
         return [(sx * hx, sy * hy) for sx in (-1, 1) for sy in (-1, 1)]
 
 
+TABLE_SUFFIXES = (".yaml", ".yml")
+
+
+def is_table_path(table: str) -> bool:
+    """True when `table` names a table file by path rather than a table of assets/tables."""
+    return "/" in table or table.endswith(TABLE_SUFFIXES)
+
+
+def table_file(table: str) -> Path:
+    """The YAML file of a table name or table path (module docstring)."""
+    return Path(table) if is_table_path(table) else TABLES_DIR / f"{table}.yaml"
+
+
 def list_tables() -> list[str]:
     """Names of every table defined under assets/tables, sorted."""
     return sorted(p.stem for p in TABLES_DIR.glob("*.yaml"))
@@ -73,12 +89,17 @@ def list_tables() -> list[str]:
 
 @lru_cache(maxsize=None)
 def load_table(name: str) -> TableSpec:
-    """Load `assets/tables/<name>.yaml` as a validated TableSpec."""
-    path = TABLES_DIR / f"{name}.yaml"
+    """Load a table (a name under assets/tables or a table file's path) as a validated TableSpec."""
+    path = table_file(name)
     if not path.is_file():
-        raise ValueError(f"unknown table {name!r}; allowed tables: {', '.join(list_tables())}")
-    with open(path) as fh:
-        raw = yaml.safe_load(fh)
+        if is_table_path(name):
+            raise ValueError(f"table file {name!r} does not exist")
+        raise ValueError(f"unknown table {name!r}; allowed tables: {', '.join(list_tables())} or a table file's path")
+    try:
+        with open(path) as fh:
+            raw = yaml.safe_load(fh)
+    except yaml.YAMLError as e:
+        raise ValueError(f"{path}: not valid YAML ({' '.join(str(e).split())})") from e
     expected = {f.name for f in fields(TableSpec)}
     if not isinstance(raw, dict) or set(raw) != expected:
         got = set(raw) if isinstance(raw, dict) else set()
@@ -86,9 +107,21 @@ def load_table(name: str) -> TableSpec:
             f"{path}: table fields must be exactly {sorted(expected)}; "
             f"missing {sorted(expected - got)}, unknown {sorted(got - expected)}"
         )
-    if raw["name"] != name:
-        raise ValueError(f"{path}: field name is {raw['name']!r} but the file is named {name!r}")
-    spec = TableSpec(
+    if raw["name"] != path.stem:
+        raise ValueError(f"{path}: field name is {raw['name']!r} but the file is named {path.stem!r}")
+    try:
+        spec = _spec_of(raw)
+    except (TypeError, ValueError, IndexError) as e:
+        raise ValueError(f"{path}: a field is not of its type (numbers; size and leg_size two numbers): {e}") from e
+    try:
+        spec.validate()
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from e
+    return spec
+
+
+def _spec_of(raw: dict) -> TableSpec:
+    return TableSpec(
         name=str(raw["name"]),
         kind=str(raw["kind"]),
         size=(float(raw["size"][0]), float(raw["size"][1])),
@@ -99,5 +132,3 @@ def load_table(name: str) -> TableSpec:
         leg_inset=float(raw["leg_inset"]),
         leg_mass=float(raw["leg_mass"]),
     )
-    spec.validate()
-    return spec

@@ -15,7 +15,7 @@ from dataclasses import dataclass, fields
 from teamhoi.constants import BODY_KINDS, EPISODE_LENGTH, MAX_TEAM_SIZE, STAGES
 from teamhoi.schema import ConfigError, validate_fields
 from teamhoi.schema import config_field as _f
-from teamhoi.sim.tables import DEFAULT_TABLES, list_tables
+from teamhoi.sim.tables import DEFAULT_TABLES, is_table_path, list_tables
 
 # Task rewards: TeamHOI (spec 5) or the CooHOI* baseline (spec 11: fixed designated contact
 # points, approach-angle reward instead of the formation and walking-position terms).
@@ -84,7 +84,7 @@ class EnvConfig(EnvSettings):
     def validate(self) -> None:
         validate_fields(self, "EnvConfig.")
         tables = list_tables()
-        if self.table not in tables:
+        if not is_table_path(self.table) and self.table not in tables:  # a table file: loaded by the env
             raise ConfigError(f"EnvConfig.table: {self.table!r} is not allowed; allowed values "
                               "(assets/tables/*.yaml): " + ", ".join(tables))
 
@@ -98,7 +98,8 @@ class EnvGroupsConfig(EnvSettings):
                                     "reference samples n per reset (spec 3); fixed groups give every "
                                     "size the same share of samples and static array shapes")
     tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
-                           help="table names (assets/tables/<name>.yaml), one group per table and team size")
+                           help="tables: names under assets/tables (square, ...) or paths of table YAML files "
+                                "(teamhoi.sim.tables), one group per table and team size")
     envs_per_group: int = _f(64, min=1, max=65536,
                              help="parallel environments in each (team size, table) group")
     agents_per_group: int | None = _f(None, min=1, max=1 << 20,

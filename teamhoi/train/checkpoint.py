@@ -29,14 +29,17 @@ With every checkpoint the deployable policy is written too (`teamhoi.train.polic
 from __future__ import annotations
 
 import logging
+import pickle
 import random
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from teamhoi.errors import UserError
 from teamhoi.train.atomic import atomic_write
 
 log = logging.getLogger(__name__)
@@ -128,10 +131,42 @@ def safe_globals() -> list[Any]:
     return [_reconstruct, np.ndarray, np.dtype, *dtypes, SampleResult, RolloutChunk, EpisodeMetrics]
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint loaded with `weights_only=True` (module docstring)."""
-    with torch.serialization.safe_globals(safe_globals()):
-        return torch.load(path, map_location=map_location, weights_only=True)
+class CheckpointError(UserError):
+    """A file given as a checkpoint is not a readable TeamHOI checkpoint (truncated, empty,
+    not a torch file, or another program's); the message names the file and the problem."""
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", mmap: bool = False) -> dict[str, Any]:
+    """A checkpoint loaded with `weights_only=True` (module docstring). `mmap`: the tensors
+    are mapped, not read (a cheap check that the file loads, `teamhoi.commands.preflight`).
+
+    A file that does not load raises `CheckpointError` naming it and what torch found: a
+    truncated or empty file fails in torch's zip reader or unpickler, a foreign pickle in
+    the weights-only unpickler (which refuses its globals), and a torch file that is not a
+    dict of a training run's state is refused here."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(f"checkpoint {str(p)!r}: no such file")
+    if p.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {str(p)!r}: the file is empty (an interrupted copy?)")
+    if not zipfile.is_zipfile(p):  # torch.save writes a zip archive whose index is at its end
+        with open(p, "rb") as fh:
+            head = fh.read(4)
+        raise CheckpointError(f"checkpoint {str(p)!r}: " + (
+            "truncated (a zip archive without its end: an interrupted copy or write?)" if head == b"PK\x03\x04"
+            else f"not a torch checkpoint (a torch.save zip archive; this file starts with {head!r})"))
+    try:
+        with torch.serialization.safe_globals(safe_globals()):
+            state = torch.load(p, map_location=map_location, weights_only=True, mmap=mmap)
+    except (RuntimeError, EOFError, KeyError, ValueError, pickle.UnpicklingError, OSError) as e:
+        cause = " ".join(str(e).split())[:200] or type(e).__name__
+        raise CheckpointError(f"checkpoint {str(p)!r}: not a readable torch checkpoint (truncated, or not one "
+                              f"written by teamhoi train): {type(e).__name__}: {cause}") from e
+    if not isinstance(state, dict) or "iteration" not in state:
+        what = f"a dict with keys {sorted(map(str, state))[:6]}" if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(f"checkpoint {str(p)!r}: holds {what}, not a teamhoi training checkpoint "
+                              "(expected the keys iteration, config, learner, ...)")
+    return state
 
 
 def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any] | None:

@@ -59,27 +59,30 @@ def _resolve_file(path: Path, what: str) -> Path:
         return path
     found = ckpt.latest_checkpoint(path)
     if found is None:
-        raise FileNotFoundError(f"--init-from {path}: no {what} checkpoint (ckpt_*.pt) there")
+        raise InitFromError(f"--init-from {path}: no {what} checkpoint (ckpt_*.pt) there; expected a run folder "
+                            "or a ckpt_*.pt file")
     return found
 
 
-def load_init_source(path: str | Path) -> InitSource:
-    """The learners of a run folder (single-process, pipelined or service) or checkpoint file."""
+def load_init_source(path: str | Path, mmap: bool = False) -> InitSource:
+    """The learners of a run folder (single-process, pipelined or service) or checkpoint file.
+    `mmap`: tensors mapped, not read (the early check of `teamhoi.commands.preflight`)."""
     p = Path(path)
     if not p.exists():
-        raise FileNotFoundError(f"--init-from {p}: no such file or folder")
+        raise InitFromError(f"--init-from {str(p)!r}: no such file or folder; expected a run folder or a "
+                            "ckpt_*.pt file")
     if p.is_dir() and ckpt.latest_checkpoint(p) is None and (p / "learner").is_dir():
         lfile = _resolve_file(p / "learner", "learner")
-        lstate = ckpt.load_checkpoint(lfile)
+        lstate = ckpt.load_checkpoint(lfile, mmap=mmap)
         dstate, desc = None, f"{lfile}"
         if (p / "discriminator").is_dir():
             dfile = _resolve_file(p / "discriminator", "discriminator")
-            dstate = ckpt.load_checkpoint(dfile).get("discriminators")
+            dstate = ckpt.load_checkpoint(dfile, mmap=mmap).get("discriminators")
             desc += f" + {dfile}"
         return InitSource(desc, lstate["learner"], dstate, int(lstate.get("iteration", -1)),
                           dict(lstate.get("config") or {}))
     f = _resolve_file(p, "training")
-    state = ckpt.load_checkpoint(f)
+    state = ckpt.load_checkpoint(f, mmap=mmap)
     if "learner" not in state:
         raise InitFromError(f"--init-from {f}: not a TeamHOI training checkpoint (keys {sorted(state)})")
     return InitSource(str(f), state["learner"], state.get("discriminators"), int(state.get("iteration", -1)),

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import json
-import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -85,7 +84,7 @@ def test_incompatible_network_fails_with_one_line_naming_the_tensor(smoke_runs):
            "runs/smoke", "--set", "network.ffn_dim=32", "--output", "runs/wider"]
     out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 2
-    errors = [line for line in out.stderr.splitlines() if "config error" in line]
+    errors = [line for line in out.stderr.splitlines() if "teamhoi train: error:" in line]
     assert len(errors) == 1 and "Traceback" not in out.stderr
     assert "actor-critic tensor 'actor.backbone.blocks.0.ffn.0.weight' has shape (64, 64) in the source but (32, 64)" in errors[0]
 
@@ -115,14 +114,14 @@ def test_policy_safetensors_is_the_actor_and_eval_accepts_it(smoke_runs):
 
 
 def test_checkpoints_load_weights_only(tmp_path):
-    from teamhoi.train.checkpoint import atomic_torch_save, load_checkpoint
+    from teamhoi.train.checkpoint import CheckpointError, atomic_torch_save, load_checkpoint
 
     class Payload:  # any class outside the allow-list
         def __reduce__(self):
             return (print, ("unpickled!",))
 
     atomic_torch_save({"config": {}, "evil": Payload()}, tmp_path / "ckpt_00000001.pt")
-    with pytest.raises(pickle.UnpicklingError, match="Weights only load failed"):
+    with pytest.raises(CheckpointError, match="UnpicklingError: Weights only load failed"):
         load_checkpoint(tmp_path / "ckpt_00000001.pt")
 
 

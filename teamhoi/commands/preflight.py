@@ -1,0 +1,105 @@
+"""Checks of what a user gave `teamhoi train`, run before anything is written or started.
+
+Issue 37: every mistake a user can make with the run's inputs is reported in one line naming
+the input and what is expected (a `teamhoi.errors.UserError`; `teamhoi.cli.main` exits 2),
+before Ray, Redis or a service starts and before the run folder is touched. The config's own
+values (presets, `--config` YAML, `--set` keys, table files) are checked when it is built
+(`teamhoi.config.load_config`); what is checked here needs more than the config: files it
+names (checkpoints, motion clips), the machine (CUDA) and the launcher's flags.
+
+Each check does the least that proves the input usable: a checkpoint is loaded with its
+tensors memory-mapped (`torch.load(mmap=True)`: not read), a motion set's clips are loaded
+(small files; what the trainer does first).
+"""
+
+from __future__ import annotations
+
+import argparse
+import zipfile
+from pathlib import Path
+
+from teamhoi.errors import UserError
+
+
+def check_train(args: argparse.Namespace, cfg, resume: bool | None = None, check_source: bool = True) -> None:
+    """All checks of one run of `cfg` in the mode `args` chose. For a curriculum stage:
+    `resume` overrides args.resume, and `check_source` False skips train.init_from (the
+    previous stage's run, which this command writes first)."""
+    resume = bool(getattr(args, "resume", False)) if resume is None else resume
+    check_device(cfg.device)
+    if resume:
+        check_resume_folder(cfg.output_dir)
+    elif cfg.init_from and check_source:
+        check_init_from(cfg.init_from)
+    if not (getattr(args, "single_process", False) or getattr(args, "pipelined", False)):
+        check_actor_team_sizes(args, cfg)
+    check_motions(cfg)
+
+
+def check_device(device: str) -> None:
+    """`cuda` needs a GPU torch can see ('auto' falls back to the CPU, said in the log)."""
+    if device != "cuda":
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise UserError("--device cuda: torch sees no CUDA GPU on this machine (torch.cuda.is_available() is "
+                        f"False, torch {torch.__version__}); allowed here: cpu, or auto (cuda when there is one)")
+
+
+def check_resume_folder(output_dir: str) -> None:
+    """`--resume` needs the folder of a run that wrote a checkpoint (single-process and
+    pipelined runs keep them in the folder, service runs in its learner/; which one loads is
+    the trainer's choice)."""
+    from teamhoi.train.checkpoint import list_checkpoints
+
+    run = Path(output_dir)
+    if not run.is_dir():
+        raise UserError(f"--resume: the run folder {output_dir!r} (--output) does not exist; expected the folder "
+                        "of the run to continue")
+    if not list_checkpoints(run) and not list_checkpoints(run / "learner"):
+        raise UserError(f"--resume: {output_dir!r} holds no checkpoint (ckpt_*.pt, or learner/ckpt_*.pt of a "
+                        "service run); expected the folder of a run that saved one")
+
+
+def check_init_from(source: str) -> None:
+    """The source loads: it exists, holds a checkpoint, and that checkpoint is a training
+    run's (`teamhoi.train.init_from.load_init_source`, tensors memory-mapped). Whether its
+    network fits this run's is checked when the learners are built (one line too)."""
+    from teamhoi.train.init_from import load_init_source
+
+    load_init_source(source, mmap=True)
+
+
+def check_actor_team_sizes(args: argparse.Namespace, cfg) -> None:
+    """The service modes' --actor-team-sizes parse and cover envs.team_sizes."""
+    from services.common.launcher import parse_actor_team_sizes
+
+    parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, getattr(args, "num_actors", None))
+
+
+def check_motions(cfg) -> None:
+    """With AMP on, both reference motion sets read and every clip they name loads (the
+    discriminator service would otherwise crash-loop on it after the start-up)."""
+    if not cfg.amp.enabled:
+        return
+    from teamhoi.motion.clip import MotionError
+    from teamhoi.motion.dataset import read_dataset_yaml
+    from teamhoi.motion.formats import load_clip
+
+    for key in ("far_motions", "near_motions"):
+        path = cfg.motion_path(getattr(cfg.amp, key))
+        try:
+            entries = read_dataset_yaml(path)
+        except MotionError as e:
+            raise UserError(f"amp.{key}: {e}") from e
+        for i, entry in enumerate(entries):
+            if not entry.file.is_file():
+                raise UserError(f"amp.{key}: {str(path)!r} motions[{i}].file names {str(entry.file)!r}, which does "
+                                "not exist; expected a motion clip (.npz, .npy, .bvh) beside the YAML or by "
+                                "absolute path")
+            try:
+                load_clip(entry.file)
+            except (MotionError, OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+                raise UserError(f"amp.{key}: {str(path)!r} motions[{i}].file {str(entry.file)!r} does not load as "
+                                f"a motion clip: {' '.join(str(e).split())[:200]}") from e
