@@ -300,8 +300,17 @@ RETIRED_KEYS: dict[str, Any] = {
 KEYS_HINT = "`teamhoi config show` prints every key with its value"
 
 
-def _unknown_key_error(key: str, why: str = "unknown config key") -> ConfigError:
-    return ConfigError(f"{why} {key!r}{did_you_mean(key.strip(), _valid_keys())} ({KEYS_HINT})")
+def _unknown_key_error(key: str) -> ConfigError:
+    """The closest valid keys (difflib); with none close, the keys of the section named (or
+    the sections), so the message stays one readable line instead of ~100 keys."""
+    key = key.strip()
+    hint = did_you_mean(key, _valid_keys())
+    if not hint:
+        sec = key.split(".")[0] if "." in key else "train"
+        keys = [k for k in _valid_keys() if k.split(".")[0] == sec]
+        hint = (f"; the keys of {sec}: " + ", ".join(k.split(".", 1)[1] for k in keys) if keys
+                else "; the sections: " + ", ".join(["train", *SECTIONS]))
+    return ConfigError(f"unknown config key {key!r}{hint} ({KEYS_HINT})")
 
 
 def _retired_error(key: str) -> ConfigError:

@@ -797,7 +797,8 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     try:
         run.start()
         run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
-        logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates)
+        logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates,
+                             team_sizes=cfg.envs.team_sizes, config=cfg.to_dict())
         if resume:
             logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
         logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="

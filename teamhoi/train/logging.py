@@ -1,7 +1,9 @@
 """Training logs: progress bar, one line per iteration, metrics files and learning curves.
 
 - Console: a rich progress bar (only when stdout is a terminal, so piped output stays plain
-  text) and one log line per iteration with the headline figures.
+  text) and one fixed-column row per iteration with the headline figures
+  (`teamhoi.train.console`: iteration, agent-steps, elapsed, ETA, rate, SR, return, episode
+  length, fall rate per team size), the same in every training mode.
 - `metrics.jsonl`: every metric of every iteration (one JSON object per line), appended and
   flushed each iteration so a crashed run keeps its history; on resume the file is
   truncated to the checkpoint's iteration so curves do not double up.
@@ -28,24 +30,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        return f"{v:.4g}"
-    return str(v)
-
-
-# Headline figures shown on the console line (all metrics go to the files).
-_HEADLINE_PREFIXES = ("reward/task", "reward/style", "reward/r_form", "disc/agent_accuracy",
-                      "disc/demo_accuracy", "return/n", "episode_length/n", "success_rate", "final_r_form/n",
-                      "loss/ppo_total")
+from teamhoi.train.console import ConsoleTable
 
 
 class TrainLogger:
     def __init__(self, run_dir: str | Path, total_iterations: int, start_iteration: int = 0,
-                 quiet: bool = False, plot_every_s: float = 60.0):
+                 quiet: bool = False, plot_every_s: float = 60.0, team_sizes: list[int] | None = None,
+                 config: dict[str, Any] | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl_path = self.run_dir / "metrics.jsonl"
@@ -58,16 +49,21 @@ class TrainLogger:
         from torch.utils.tensorboard import SummaryWriter
 
         self._tb = SummaryWriter(str(self.run_dir), purge_step=start_iteration + 1 if start_iteration else None)
+        if config is not None:
+            write_tensorboard_config(self._tb, config)
         self.plot_every_s = plot_every_s
         self._last_plot = time.monotonic()
         self._t0 = time.perf_counter()
+        # The headline figures in fixed columns (teamhoi.train.console); every metric goes to the files.
+        self._console = ConsoleTable(total_iterations, start_iteration, list(team_sizes) if team_sizes else None)
         self._progress = None
         self._task = None
         if sys.stdout.isatty() and not quiet:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                       TimeRemainingColumn)
 
-            self._progress = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(),
-                                      TimeRemainingColumn(), transient=True)
+            self._progress = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                                      TextColumn("ETA"), TimeRemainingColumn(), transient=True)
             self._progress.start()
             self._task = self._progress.add_task("train", total=total_iterations, completed=start_iteration)
 
@@ -107,10 +103,8 @@ class TrainLogger:
             self._last_plot = time.monotonic()
             plot_learning_curves(self.records(), self.plot_path)
         if not self.quiet:
-            head = [f"it {clean.get('iteration')}/{self.total}", f"samples {clean.get('samples')}",
-                    f"sps {_fmt(clean.get('samples_per_second', float('nan')))}"]
-            head += [f"{k} {_fmt(v)}" for k, v in sorted(clean.items()) if k.startswith(_HEADLINE_PREFIXES)]
-            self.print(" | ".join(head))
+            for line in self._console.lines(clean, time.perf_counter() - self._t0):
+                self.print(line)
         if self._progress is not None:
             self._progress.update(self._task, completed=int(clean.get("iteration", 0)))
 
@@ -138,6 +132,34 @@ class TrainLogger:
                 w.writerow(r)
         if plot:
             plot_learning_curves(recs, self.plot_path)
+
+
+# The scalars TensorBoard's HParams tab shows beside each run's hyperparameters.
+HPARAM_METRICS = ("success_rate", "reward/task", "reward/style", "samples_per_second")
+
+
+def flat_config(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """`{"ppo": {"horizon": 32}}` -> `{"ppo.horizon": 32}`; lists and None as text (TensorBoard's
+    hyperparameters are numbers, booleans or strings)."""
+    out: dict[str, Any] = {}
+    for k, v in config.items():
+        if isinstance(v, dict):
+            out.update(flat_config(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v if isinstance(v, (bool, int, float, str)) else str(v)
+    return out
+
+
+def write_tensorboard_config(writer, config: dict[str, Any]) -> None:
+    """The run's configuration in its event file: every key as a hyperparameter (the HParams
+    tab, against the HPARAM_METRICS scalars of the same run) and the whole as YAML text."""
+    import yaml
+    from torch.utils.tensorboard.summary import hparams
+
+    for summary in hparams(flat_config(config), {k: 0.0 for k in HPARAM_METRICS}):
+        writer.file_writer.add_summary(summary)
+    writer.add_text("config", "```yaml\n" + yaml.safe_dump(config, sort_keys=False) + "```", 0)
+    writer.flush()
 
 
 def plot_learning_curves(records: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:

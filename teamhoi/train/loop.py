@@ -74,7 +74,8 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool) -> int:
         record_init(run_dir, init_learners(trainer.learner, trainer.disc, load_init_source(cfg.init_from), cfg))
         trainer.sync_sampler()
     write_config(cfg, run_dir)
-    logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count)
+    logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count,
+                         team_sizes=cfg.envs.team_sizes, config=cfg.to_dict())
     logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups={trainer.groups} "
                  f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
                  f"device={trainer.device} output={run_dir}")

@@ -64,16 +64,30 @@ def test_bad_values_name_field_and_limits(override, fragment):
     assert fragment in str(e.value)
 
 
-def test_unknown_key_lists_valid_keys():
+def test_unknown_key_suggests_the_closest_keys_not_all_of_them():
     with pytest.raises(ConfigError) as e:
-        load_config("mover_formation", overrides=["ppo.lr=1e-3"])
+        load_config("mover_formation", overrides=["ppo.learnig_rate=1e-3"])
     msg = str(e.value)
-    assert "unknown config key 'ppo.lr'" in msg and "ppo.learning_rate" in msg and "envs.team_sizes" in msg
+    assert "unknown config key 'ppo.learnig_rate'; did you mean ppo.learning_rate" in msg
+    assert "envs.team_sizes" not in msg and "\n" not in msg
+    # The right field under the wrong section, and a bare field name.
+    with pytest.raises(ConfigError, match=r"'envs.horizon'; did you mean .*ppo.horizon"):
+        load_config("mover_formation", overrides=["envs.horizon=8"])
+    with pytest.raises(ConfigError, match=r"'horizon'; did you mean .*ppo.horizon"):
+        load_config("mover_formation", overrides=["horizon=8"])
+    # Nothing close: the keys of that section only.
+    with pytest.raises(ConfigError) as e:
+        load_config("mover_formation", overrides=["ppo.xyzzy=1e-3"])
+    msg = str(e.value)
+    assert "unknown config key 'ppo.xyzzy'; the keys of ppo: " in msg and "learning_rate" in msg
+    assert "envs_per_group" not in msg
 
 
 def test_unknown_preset():
-    with pytest.raises(ConfigError, match="unknown preset 'stage9'.*stage1"):
+    with pytest.raises(ConfigError, match="unknown preset 'stage9'; did you mean stage2 or stage1.*teamhoi config list"):
         load_config("stage9")
+    with pytest.raises(ConfigError, match="unknown preset 'robot'; allowed values: stage1"):
+        load_config("robot")
 
 
 def test_cli_overrides_are_typed():
@@ -126,10 +140,10 @@ def test_round_trip_dict():
 @pytest.mark.parametrize("key,value", [("envs.still_weight", "0.5"), ("envs.spawn_radius", "[2.0,8.0]"),
                                        ("ppo.clip_final", "0.05"), ("ppo.log_std_final", "-2"),
                                        ("ppo.spread_shaping", "2")])
-def test_retired_keys_are_refused_naming_the_valid_keys(key, value):
+def test_retired_keys_are_refused(key, value):
     from teamhoi.config import ConfigError, load_config
 
-    with pytest.raises(ConfigError, match=rf"{key}' was retired.*valid keys: .*ppo.learning_rate_final"):
+    with pytest.raises(ConfigError, match=rf"{key}' was retired.*teamhoi config show"):
         load_config("mover_formation", overrides=[f"{key}={value}"])
     assert key.split(".")[1] not in {f.name for f in dataclasses.fields(C.SECTIONS[key.split(".")[0]])}
 
