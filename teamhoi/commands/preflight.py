@@ -26,14 +26,34 @@ def check_train(args: argparse.Namespace, cfg, resume: bool | None = None, check
     `resume` overrides args.resume, and `check_source` False skips train.init_from (the
     previous stage's run, which this command writes first)."""
     resume = bool(getattr(args, "resume", False)) if resume is None else resume
+    check_output(cfg.output_dir)
     check_device(cfg.device)
     if resume:
         check_resume_folder(cfg.output_dir)
     elif cfg.init_from and check_source:
         check_init_from(cfg.init_from)
     if not (getattr(args, "single_process", False) or getattr(args, "pipelined", False)):
+        check_service_settings(args, cfg)
         check_actor_team_sizes(args, cfg)
     check_motions(cfg)
+
+
+def check_output(output_dir: str) -> None:
+    """The run folder is a folder (or not there yet)."""
+    out = Path(output_dir)
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--output {output_dir!r}: is a file; expected a run folder (new, or the run to --resume)")
+
+
+def check_service_settings(args: argparse.Namespace, cfg) -> None:
+    """The service modes' settings (addresses, Redis, the shared secret for --cluster; from
+    the flags and TEAMHOI_* environment, `services.common.settings`) are complete and valid."""
+    from services.common.launcher import settings_for
+
+    try:
+        settings_for(cfg, args, bool(getattr(args, "cluster", False)))
+    except ValueError as e:  # its messages name the flag or the TEAMHOI_* setting
+        raise UserError(str(e)) from e
 
 
 def check_device(device: str) -> None:

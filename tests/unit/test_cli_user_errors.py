@@ -147,6 +147,22 @@ def test_bad_actor_team_sizes_before_ray_starts(cwd, capsys, sizes, fragment):
     assert fragment in _one_line_error(capsys, argv, cwd)
 
 
+def test_cluster_without_redis_or_secret(cwd, capsys, monkeypatch):
+    for name in ("TEAMHOI_REDIS_URL", "TEAMHOI_AUTH_TOKEN", "TEAMHOI_AUTH_TOKEN_FILE"):
+        monkeypatch.delenv(name, raising=False)
+    argv = ["train", "--cluster", "--preset", "smoke", "--output", "runs/new"]
+    assert "--cluster needs a Redis: pass --redis-url or set $TEAMHOI_REDIS_URL" in _one_line_error(capsys, argv, cwd)
+    argv += ["--redis-url", "redis://127.0.0.1:1/0"]
+    assert "--cluster needs the services' shared secret" in _one_line_error(capsys, argv, cwd)
+
+
+def test_output_that_is_a_file(cwd, capsys):
+    (cwd / "notes.txt").write_text("mine\n")
+    line = _one_line_error(capsys, SP[:-1] + ["notes.txt"], cwd)
+    assert "--output 'notes.txt': is a file; expected a run folder" in line
+    assert (cwd / "notes.txt").read_text() == "mine\n"
+
+
 def test_motion_set_naming_a_missing_clip_before_the_services_start(cwd, capsys):
     (cwd / "far.yaml").write_text("motions:\n  - file: walk.npz\n    weight: 1.0\n")
     argv = ["train", "--local", "--preset", "smoke", "--output", "runs/new", "--set", f"amp.far_motions={cwd}/far.yaml"]
