@@ -594,10 +594,15 @@ def preset_summary(name: str) -> str:
 
 def load_config(preset: str, yaml_path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
     """Build a preset, apply a YAML file then KEY=VALUE overrides, validate once."""
-    if preset not in PRESETS:
-        raise ConfigError(f"--preset: unknown preset {preset!r}{did_you_mean(preset, PRESETS) or ';'} allowed values: "
-                          + ", ".join(PRESETS) + " (`teamhoi config list` describes them)")
+    check_preset(preset)
     return apply_overrides(PRESETS[preset](), yaml_path, overrides)
+
+
+def check_preset(name: str, flag: str = "--preset") -> None:
+    """A ConfigError naming the flag, the closest presets and all of them, unless `name` is one."""
+    if name not in PRESETS:
+        raise ConfigError(f"{flag}: unknown preset {name!r}{did_you_mean(name, PRESETS) or ';'} allowed values: "
+                          + ", ".join(PRESETS) + " (`teamhoi config list` describes them)")
 
 
 def apply_overrides(cfg: TrainConfig, yaml_path: str | Path | None = None,

@@ -28,6 +28,7 @@ import os
 import sys
 import time
 from dataclasses import asdict
+from pathlib import Path
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
 from teamhoi.constants import BODY_KINDS, STAGES
@@ -68,7 +69,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated n (default 2,4,8); with --tables paper: keep only these sizes")
     parser.add_argument("--tables", type=_name_list, default=None,
                         help="'paper' (the grids of the paper's Tables 1, 3, 4; see --paper-tables) or "
-                             "comma-separated table names (assets/tables; default square,rectangle,round)")
+                             "comma-separated tables: names (assets/tables; default square,rectangle,round) or "
+                             "paths of table YAML files")
     parser.add_argument("--paper-tables", default="1,3,4", help="with --tables paper: which tables (default 1,3,4)")
     parser.add_argument("--cells", type=_patterns, default=None,
                         help="keep only the cells whose TABLE:N matches one of these fnmatch patterns, e.g. "
@@ -142,7 +144,7 @@ class _Usage(Exception):
 def _grid(args):
     """(cells, paper table numbers or None)."""
     from teamhoi.evaluation import grid as G
-    from teamhoi.sim.tables import list_tables
+    from teamhoi.sim.tables import is_table_path, list_tables, load_table
 
     if args.tables == ["paper"]:
         try:
@@ -153,11 +155,16 @@ def _grid(args):
         if args.team_sizes is not None:
             cells = [c for c in cells if c.team_size in args.team_sizes]
     else:
-        tables = args.tables or DEFAULT_TABLES
+        tables = [str(Path(t).resolve()) if is_table_path(t) else t for t in args.tables or DEFAULT_TABLES]
         known = list_tables()
-        bad = [t for t in tables if t not in known]
+        bad = [t for t in tables if t not in known and not is_table_path(t)]
         if bad:
-            raise _Usage(f"unknown table(s) {bad}; allowed {known} or 'paper'")
+            raise _Usage(f"unknown table(s) {bad}; allowed {known}, a table file's path, or 'paper'")
+        for t in tables:
+            try:
+                load_table(t)
+            except ValueError as e:
+                raise _Usage(f"--tables: {e}")
         numbers = None
         cells = [G.Cell(t, n) for t in tables for n in (args.team_sizes or DEFAULT_TEAM_SIZES)]
     cells = G.select_cells(cells, args.cells)
@@ -243,7 +250,10 @@ def _run(args: argparse.Namespace, video_size) -> int:
         raise _Usage(str(e))
     video_cell = cells[0]
     if args.video_cell:
+        from teamhoi.sim.tables import is_table_path
+
         table, _, n = args.video_cell.rpartition(":")
+        table = str(Path(table).resolve()) if is_table_path(table) else table  # as the cells hold it
         video_cell = Cell(table, int(n)) if n.isdigit() else None
         if video_cell not in cells:
             raise _Usage(f"--video-cell {args.video_cell!r} is not an evaluated cell; evaluated: "

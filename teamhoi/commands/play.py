@@ -30,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--team-size", type=positive_int, required=True, metavar="N",
                         help=f"agents in the team (1..{MAX_TEAM_SIZE}; sizes the policy was not trained on are "
                              "zero-shot)")
-    parser.add_argument("--table", default="square", help="table name (assets/tables)")
+    parser.add_argument("--table", default="square", help="table: a name (assets/tables) or a table YAML file's path")
     parser.add_argument("--episodes", type=positive_int, default=1, help="episodes shown side by side")
     parser.add_argument("--out", default=None, metavar="OUT.mp4", help="video file (default: play_<table>_n<N>.mp4)")
     parser.add_argument("--camera", choices=["follow", "top", "fixed"], default="follow", help="camera")

@@ -77,7 +77,8 @@ class RecordingCarryEnv(CarryEnv):
         for e in np.asarray(envs).tolist():
             if self._frames[e]:  # an episode was running: datas[e] still holds its final state
                 self._frames[e].append(self.datas[e].qpos.copy())
-                self._finished[e] = SceneRecording(self.table.name, self.team_size, self.cfg.body,
+                # cfg.table, not the spec's name: a table file's path, so the scene can be rebuilt
+                self._finished[e] = SceneRecording(self.cfg.table, self.team_size, self.cfg.body,
                                                    np.stack(self._frames[e]), self._targets[e].copy())  # fmt: skip
         super()._reset_envs(envs)
         for e in np.asarray(envs).tolist():
@@ -242,7 +243,9 @@ def write_episode(rec: SceneRecording, folder: str | Path) -> dict[str, Any]:
 
 
 def episode_folder(out: str | Path, table: str, team_size: int, index: int, policy_tag: str = "") -> Path:
-    sub = f"{table}_n{team_size}" + (f"_{policy_tag}" if policy_tag else "")
+    from teamhoi.sim.tables import table_label
+
+    sub = f"{table_label(table)}_n{team_size}" + (f"_{policy_tag}" if policy_tag else "")
     return Path(out) / sub / f"episode_{index:05d}"
 
 

@@ -196,7 +196,9 @@ def run_local(plan: list[Shard], policies: list[Any], envs: list[EnvChoice],
 
 
 def shard_path(folder: str | Path, shard: Shard) -> Path:
-    return Path(folder) / f"p{shard.policy}_{shard.cell.table}_n{shard.cell.team_size}_s{shard.index:05d}.json"
+    from teamhoi.sim.tables import table_label
+
+    return Path(folder) / f"p{shard.policy}_{table_label(shard.cell.table)}_n{shard.cell.team_size}_s{shard.index:05d}.json"
 
 
 def save_shard(folder: str | Path, result: ShardResult, run_key: dict[str, Any]) -> Path:

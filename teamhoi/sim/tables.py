@@ -10,6 +10,7 @@ added to the package.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass, fields
 from functools import lru_cache
 from pathlib import Path
@@ -80,6 +81,14 @@ def is_table_path(table: str) -> bool:
 def table_file(table: str) -> Path:
     """The YAML file of a table name or table path (module docstring)."""
     return Path(table) if is_table_path(table) else TABLES_DIR / f"{table}.yaml"
+
+
+def table_label(table: str) -> str:
+    """A table as a file-name part: its name, or for a table file the file's stem and a
+    checksum of its path (two files of one stem in different folders stay apart)."""
+    if not is_table_path(table):
+        return table
+    return f"{Path(table).stem}-{zlib.crc32(table.encode()):08x}"
 
 
 def list_tables() -> list[str]:

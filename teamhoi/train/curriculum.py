@@ -20,7 +20,7 @@ import copy
 from dataclasses import dataclass
 from pathlib import Path
 
-from teamhoi.config import ConfigError, TrainConfig, apply_override, apply_overrides, load_config
+from teamhoi.config import ConfigError, TrainConfig, apply_override, apply_overrides, check_preset, load_config
 from teamhoi.train import checkpoint as ckpt
 
 CURRICULA: dict[str, tuple[str, ...]] = {"paper": ("stage1", "stage2", "finetune")}
@@ -47,6 +47,7 @@ class Stage:
 
 def scale_to(cfg: TrainConfig, scale_preset: str) -> TrainConfig:
     """`cfg` with the sizes of `scale_preset` (SCALE_FIELDS), validated."""
+    check_preset(scale_preset, "--preset-scale")
     ref = load_config(scale_preset)
     out = copy.deepcopy(cfg)
     for section, names in SCALE_FIELDS.items():

@@ -53,3 +53,25 @@ def test_viewer_without_a_display_is_refused_before_anything_runs(run_dir):
     assert r.stderr.strip() == ("teamhoi play: error: --viewer: no display ($DISPLAY / $WAYLAND_DISPLAY unset); the "
                                 "MP4 (--out) is the way to watch here (--debug for the traceback)")
     assert not (run_dir / "v.mp4").exists()
+
+
+def test_eval_and_play_on_a_table_file_outside_the_assets(run_dir):
+    """A table given by path (issue 37): evaluated, exported and rebuilt from its recording."""
+    import json
+
+    from teamhoi.evaluation.export import load_scene, scene_arrays
+    from teamhoi.sim.tables import TABLES_DIR, table_label
+
+    (run_dir / "mine").mkdir(exist_ok=True)
+    text = (TABLES_DIR / "square.yaml").read_text().replace("name: square", "name: desk")
+    (run_dir / "mine" / "desk.yaml").write_text(text)
+    desk = str((run_dir / "mine" / "desk.yaml").resolve())
+    r = teamhoi(run_dir, "eval", "--checkpoint", "runs/one", "--tables", "mine/desk.yaml", "--team-sizes", "2",
+                "--episodes", "2", "--episode-length", "30", "--out", "ev", "--export", "ev/motion", "--no-progress")
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    doc = json.loads((run_dir / "ev" / "tables.json").read_text())
+    assert desk in json.dumps(doc)
+    scenes = sorted((run_dir / "ev" / "motion" / f"{table_label(desk)}_n2").glob("episode_*/scene.npz"))
+    assert len(scenes) == 2 and table_label(desk).startswith("desk-")
+    rec = load_scene(scenes[0])
+    assert rec.table == desk and scene_arrays(rec)["table_pos"].shape == (rec.num_frames, 3)

@@ -212,7 +212,9 @@ def test_unknown_set_key_and_preset_say_did_you_mean(cwd, capsys):
     assert "unknown config key 'ppo.learnig_rate'; did you mean ppo.learning_rate" in line
     assert len(line) < 300  # not the ~100 valid keys
     line = _one_line_error(capsys, ["train", "--single-process", "--preset", "stage_1"], cwd)
-    assert "unknown preset 'stage_1'; did you mean stage1" in line
+    assert "--preset: unknown preset 'stage_1'; did you mean stage1" in line
+    line = _one_line_error(capsys, SP + ["--preset-scale", "smok"], cwd)
+    assert "--preset-scale: unknown preset 'smok'; did you mean smoke?" in line
 
 
 def test_debug_shows_the_traceback(cwd):
