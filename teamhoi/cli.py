@@ -55,8 +55,8 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     def _get_help_string(self, action: argparse.Action) -> str:
         text = action.help or ""
         default = action.default
-        if ("default" in text or default in (None, False, [], argparse.SUPPRESS)
-                or not action.option_strings or isinstance(action, argparse._HelpAction)):
+        says_nothing = default is None or default is False or default is argparse.SUPPRESS or default == []
+        if "default" in text or says_nothing or not action.option_strings or isinstance(action, argparse._HelpAction):
             return text
         return f"{text} (default: %(default)s)"
 

@@ -29,7 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     show.add_argument("--preset-scale", default=None, metavar="PRESET", help="the sizes of PRESET (as train)")
     show.add_argument("--init-from", default=None, metavar="RUN_OR_CHECKPOINT",
                       help="also list what starting from this run changes")
-    show.add_argument("--format", choices=("yaml", "json"), default="yaml")
+    show.add_argument("--format", choices=("yaml", "json"), default="yaml", help="output format")
 
 
 def run(args: argparse.Namespace) -> int:
