@@ -68,18 +68,40 @@ def check_device(device: str) -> None:
 
 
 def check_resume_folder(output_dir: str) -> None:
-    """`--resume` needs the folder of a run that wrote a checkpoint (single-process and
-    pipelined runs keep them in the folder, service runs in its learner/; which one loads is
-    the trainer's choice)."""
+    """`--resume` needs the folder of a run that wrote a checkpoint that loads (single-process
+    and pipelined runs keep them in the folder, service runs in its learner/ and
+    discriminator/). Which one it continues from is the trainer's choice; this only refuses
+    a folder where none would do."""
     from teamhoi.train.checkpoint import list_checkpoints
 
     run = Path(output_dir)
     if not run.is_dir():
         raise UserError(f"--resume: the run folder {output_dir!r} (--output) does not exist; expected the folder "
                         "of the run to continue")
-    if not list_checkpoints(run) and not list_checkpoints(run / "learner"):
+    folders = [run] if list_checkpoints(run) else [run / "learner", run / "discriminator"]
+    if not list_checkpoints(folders[0]):
         raise UserError(f"--resume: {output_dir!r} holds no checkpoint (ckpt_*.pt, or learner/ckpt_*.pt of a "
                         "service run); expected the folder of a run that saved one")
+    for folder in folders:
+        if folder.is_dir():
+            _check_some_checkpoint_loads(folder)
+
+
+def _check_some_checkpoint_loads(folder: Path) -> None:
+    """One of the folder's checkpoints loads (tensors mapped), else the newest one's problem."""
+    from teamhoi.train.checkpoint import CheckpointError, list_checkpoints, load_checkpoint
+
+    found = list_checkpoints(folder)
+    problems = []
+    for _, path in reversed(found):
+        try:
+            load_checkpoint(path, mmap=True)
+            return
+        except CheckpointError as e:
+            problems.append(e)
+    if problems:
+        raise UserError(f"--resume: none of the {len(found)} checkpoint(s) in {str(folder)!r} loads; the newest: "
+                        f"{problems[0]}")
 
 
 def check_init_from(source: str) -> None:

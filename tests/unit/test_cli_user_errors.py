@@ -95,6 +95,17 @@ def test_resume_of_a_folder_without_checkpoints(cwd, capsys):
     assert "--resume: 'runs/started' holds no checkpoint (ckpt_*.pt, or learner/ckpt_*.pt" in line
 
 
+def test_resume_where_no_checkpoint_loads(cwd, capsys):
+    run = cwd / "runs/broken"
+    run.mkdir(parents=True)
+    data = _checkpoint(cwd / "whole.pt").read_bytes()
+    (run / "ckpt_00000002.pt").write_bytes(data[:100])
+    (run / "ckpt_00000004.pt").write_bytes(b"")
+    line = _one_line_error(capsys, SP[:-1] + ["runs/broken", "--resume"], cwd)
+    assert "--resume: none of the 2 checkpoint(s) in 'runs/broken' loads; the newest: checkpoint " in line
+    assert "ckpt_00000004.pt': the file is empty" in line
+
+
 @pytest.mark.parametrize("damage, fragment", [
     ("truncated", "truncated (a zip archive without its end"),
     ("empty", "the file is empty"),
