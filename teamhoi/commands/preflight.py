@@ -30,9 +30,10 @@ def check_train(args: argparse.Namespace, cfg, resume: bool | None = None, check
     check_device(cfg.device)
     if resume:
         check_resume_folder(cfg.output_dir)
-    elif cfg.init_from and check_source:
-        check_init_from(cfg.init_from)
-    if not (getattr(args, "single_process", False) or getattr(args, "pipelined", False)):
+    service = not (getattr(args, "single_process", False) or getattr(args, "pipelined", False))
+    if not resume and cfg.init_from and check_source:
+        check_init_from(cfg.init_from, cfg if service else None)
+    if service:
         check_service_settings(args, cfg)
         check_actor_team_sizes(args, cfg)
     check_motions(cfg)
@@ -104,13 +105,25 @@ def _check_some_checkpoint_loads(folder: Path) -> None:
                         f"{problems[0]}")
 
 
-def check_init_from(source: str) -> None:
+def check_init_from(source: str, cfg=None) -> None:
     """The source loads: it exists, holds a checkpoint, and that checkpoint is a training
-    run's (`teamhoi.train.init_from.load_init_source`, tensors memory-mapped). Whether its
-    network fits this run's is checked when the learners are built (one line too)."""
-    from teamhoi.train.init_from import load_init_source
+    run's (`teamhoi.train.init_from.load_init_source`, tensors memory-mapped).
 
-    load_init_source(source, mmap=True)
+    With `cfg` (the service modes, whose learner service loads the source in its own process,
+    after Ray and Redis started) its actor-critic must also fit this run's network, tensor for
+    tensor (`check_same_tensors`, on a network built from the config); the single-process hosts
+    check that themselves when they load it, before they write anything."""
+    from teamhoi.train.init_from import check_same_tensors, load_init_source
+
+    src = load_init_source(source, mmap=True)
+    if cfg is None:
+        return
+    from teamhoi.rl.rollout import build_actor_critic
+    from teamhoi.train.core import RunShape
+
+    shape = RunShape.probe(cfg)
+    check_same_tensors(build_actor_critic(cfg, shape.proprio_dim, shape.action_dim).state_dict(),
+                       src.learner["model"], "actor-critic")
 
 
 def check_actor_team_sizes(args: argparse.Namespace, cfg) -> None:

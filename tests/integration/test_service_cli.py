@@ -74,7 +74,7 @@ def test_ctrl_c_stops_everything(tmp_path):
             m = re.search(r"redis=redis://:\*\*\*@127\.0\.0\.1:(\d+)/", line)  # password masked
             if m:
                 redis_port = int(m.group(1))
-            if line.startswith("it 1/"):
+            if re.match(r"1/\d+ ", line):  # the first console row (teamhoi.train.console)
                 break
             assert time.monotonic() < deadline, "no iteration within 180 s"
         assert redis_port is not None and _port_open(redis_port)

@@ -131,6 +131,15 @@ def test_unreadable_init_from_checkpoint(cwd, capsys, damage, fragment):
     assert fragment in line and "src/ckpt_00000001.pt" in line
 
 
+def test_init_from_a_network_that_does_not_fit_before_the_services_start(cwd, capsys):
+    """--local: the learner service would load the source in its own process after Ray and
+    Redis started; the mismatch is found first, on a network built from the config."""
+    _checkpoint(cwd / "ckpt_00000001.pt")  # an actor-critic of one 64x64 tensor 'w'
+    argv = ["train", "--local", "--preset", "smoke", "--output", "runs/new", "--init-from", "ckpt_00000001.pt"]
+    line = _one_line_error(capsys, argv, cwd)
+    assert "--init-from: actor-critic tensor '" in line and "is missing in the source" in line
+
+
 def test_eval_of_a_truncated_checkpoint(cwd, capsys):
     data = _checkpoint(cwd / "whole.pt").read_bytes()
     (cwd / "cut.pt").write_bytes(data[:1000])
