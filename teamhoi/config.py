@@ -173,9 +173,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
     if e.reward_weights is not None and len(e.reward_weights) != 10:
         raise ConfigError(f"envs.reward_weights: {e.reward_weights} has {len(e.reward_weights)} entries; expected 10 "
                           "(pos, vel, face_ang, form, hand, contact, lift, transport, align, putdown) or null")
+    _check_tables(e)  # first: it makes table files' paths absolute, so duplicates compare equal
     if len(set(e.tables)) != len(e.tables):
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
-    _check_tables(e)
     if e.team_size_share is not None:
         if len(e.team_size_share) != len(e.team_sizes):
             raise ConfigError(f"envs.team_size_share: {e.team_size_share} has {len(e.team_size_share)} entries; "

@@ -140,10 +140,11 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
     """A checkpoint loaded with `weights_only=True` (module docstring). `mmap`: the tensors
     are mapped, not read (a cheap check that the file loads, `teamhoi.commands.preflight`).
 
-    A file that does not load raises `CheckpointError` naming it and what torch found: a
-    truncated or empty file fails in torch's zip reader or unpickler, a foreign pickle in
-    the weights-only unpickler (which refuses its globals), and a torch file that is not a
-    dict of a training run's state is refused here."""
+    A file that does not load raises `CheckpointError` naming it and the problem: empty; not
+    a zip archive (torch.save writes one, its index at the end: a truncated file, or another
+    program's, e.g. a plain pickle); refused by torch's weights-only unpickler (globals
+    outside `safe_globals()`) or its reader; or a torch file that is not a training run's
+    state dict (no `iteration`: every `save_checkpoint` writes one)."""
     p = Path(path)
     if not p.is_file():
         raise CheckpointError(f"checkpoint {str(p)!r}: no such file")
