@@ -26,6 +26,16 @@ def free_port(host: str = "127.0.0.1") -> int:
         return int(s.getsockname()[1])
 
 
+def find_redis_server(executable: str = "redis-server") -> str:
+    """The redis-server executable on PATH (also `teamhoi train`'s check before it starts anything)."""
+    exe = shutil.which(executable)
+    if exe is None:
+        raise FileNotFoundError(
+            f"{executable!r} not found on PATH; install redis-server (scripts/setup.sh does) or pass --redis-url"
+        )
+    return exe
+
+
 class RedisServer:
     """A redis-server child process. Use as a context manager or call start()/stop()."""
 
@@ -46,11 +56,7 @@ class RedisServer:
         return f"redis://{auth}{self.host}:{self.port}/0"
 
     def start(self, timeout_s: float = 10.0) -> "RedisServer":
-        exe = shutil.which(self.executable)
-        if exe is None:
-            raise FileNotFoundError(
-                f"{self.executable!r} not found on PATH; install redis-server (scripts/setup.sh does) or pass --redis-url"
-            )
+        exe = find_redis_server(self.executable)
         requested = self.port
         attempts = 1 if requested is not None else 3  # a free port can be taken before redis binds it
         err = ""

@@ -48,12 +48,16 @@ def check_output(output_dir: str) -> None:
 
 def check_service_settings(args: argparse.Namespace, cfg) -> None:
     """The service modes' settings (addresses, Redis, the shared secret for --cluster; from
-    the flags and TEAMHOI_* environment, `services.common.settings`) are complete and valid."""
+    the flags and TEAMHOI_* environment, `services.common.settings`) are complete and valid,
+    and --local without --redis-url finds the redis-server it starts."""
     from services.common.launcher import settings_for
+    from services.common.redis_server import find_redis_server
 
     try:
-        settings_for(cfg, args, bool(getattr(args, "cluster", False)))
-    except ValueError as e:  # its messages name the flag or the TEAMHOI_* setting
+        settings = settings_for(cfg, args, bool(getattr(args, "cluster", False)))
+        if settings.redis_url is None and not settings.external_services:  # --local starts its own
+            find_redis_server()
+    except (ValueError, FileNotFoundError) as e:  # the messages name the flag or the TEAMHOI_* setting
         raise UserError(str(e)) from e
 
 

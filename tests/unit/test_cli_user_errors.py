@@ -176,6 +176,14 @@ def test_cluster_without_redis_or_secret(cwd, capsys, monkeypatch):
     assert "--cluster needs the services' shared secret" in _one_line_error(capsys, argv, cwd)
 
 
+def test_local_without_redis_server_on_path(cwd, capsys, monkeypatch):
+    monkeypatch.setenv("PATH", str(cwd))  # nothing on it
+    monkeypatch.delenv("TEAMHOI_REDIS_URL", raising=False)
+    argv = ["train", "--local", "--preset", "smoke", "--output", "runs/new"]
+    line = _one_line_error(capsys, argv, cwd)
+    assert "'redis-server' not found on PATH; install redis-server (scripts/setup.sh does) or pass --redis-url" in line
+
+
 def test_output_that_is_a_file(cwd, capsys):
     (cwd / "notes.txt").write_text("mine\n")
     line = _one_line_error(capsys, SP[:-1] + ["notes.txt"], cwd)
