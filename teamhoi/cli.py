@@ -122,9 +122,24 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _unknown_command(argv: list[str]) -> str | None:
+    """The one-line error of a mistyped command (argparse of Python 3.11 suggests none)."""
+    from teamhoi.config import did_you_mean
+
+    word = next((a for a in argv if not a.startswith("-")), None)
+    if word is None or word in COMMANDS:
+        return None
+    return f"teamhoi: unknown command {word!r}{did_you_mean(word, COMMANDS) or ';'} commands: {', '.join(COMMANDS)}"
+
+
 def main(argv: list[str] | None = None) -> int:
     from teamhoi.errors import UserError
 
+    argv = sys.argv[1:] if argv is None else list(argv)
+    unknown = _unknown_command(argv)
+    if unknown:
+        print(unknown, file=sys.stderr)
+        return 2
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -54,3 +54,12 @@ def test_top_level_help_is_for_users(capsys):
         assert text in top, text
     commands = [a for a in build_parser()._actions if a.dest == "command"][0].choices
     assert {"train", "eval", "play", "config", "status"} <= set(commands)
+
+
+def test_mistyped_command_says_did_you_mean(capsys):
+    assert main(["trian", "--preset", "smoke"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == ("teamhoi: unknown command 'trian'; did you mean train? commands: train, eval, play, status, "
+                   "config, motions, conformance, bench")
+    assert main(["--debug", "xyzzy"]) == 2
+    assert "unknown command 'xyzzy'; commands: train," in capsys.readouterr().err
