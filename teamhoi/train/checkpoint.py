@@ -155,7 +155,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
             head = fh.read(4)
         raise CheckpointError(f"checkpoint {str(p)!r}: " + (
             "truncated (a zip archive without its end: an interrupted copy or write?)" if head == b"PK\x03\x04"
-            else f"not a torch checkpoint (a torch.save zip archive; this file starts with {head!r})"))
+            else f"not a torch checkpoint (torch.save writes a zip archive; this file starts with {head!r})"))
     try:
         with torch.serialization.safe_globals(safe_globals()):
             state = torch.load(p, map_location=map_location, weights_only=True, mmap=mmap)

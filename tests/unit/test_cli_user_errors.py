@@ -109,7 +109,7 @@ def test_resume_where_no_checkpoint_loads(cwd, capsys):
 @pytest.mark.parametrize("damage, fragment", [
     ("truncated", "truncated (a zip archive without its end"),
     ("empty", "the file is empty"),
-    ("pickle", "not a torch checkpoint (a torch.save zip archive; this file starts with b'\\x80"),
+    ("pickle", "not a torch checkpoint (torch.save writes a zip archive; this file starts with b'\\x80"),
     ("foreign_torch", "holds a dict with keys ['weight'], not a teamhoi training checkpoint"),
     ("no_learner", "not a TeamHOI training checkpoint (keys ['config', 'iteration'])"),
 ])
