@@ -41,7 +41,10 @@ def test_play_renders_the_policy_to_an_mp4(run_dir):
     frames = iio.imread(run_dir / "two.mp4")
     line = next(x for x in r.stdout.splitlines() if x.startswith("video: "))
     assert line.startswith(f"video: {len(frames)} frames of 1 episode(s) of square:2 ")
-    assert frames.shape[1:] == (360, 640, 3) and 2 <= len(frames) <= 31
+    # at most the 31 frames of a 30-step episode, then its last frame held (teamhoi.evaluation.video.HOLD_S)
+    from teamhoi.evaluation.video import HOLD_S
+
+    assert frames.shape[1:] == (360, 640, 3) and 2 <= len(frames) <= 31 + round(HOLD_S * 30)
     assert "square        2        1" in r.stdout  # the episode's figures, eval's table row
 
 
