@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from teamhoi.errors import UserError
 from teamhoi.train.atomic import atomic_write
 # checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
 from teamhoi.train.checkpoint_index import (  # noqa: F401
@@ -131,10 +132,48 @@ def safe_globals() -> list[Any]:
     return [_reconstruct, np.ndarray, np.dtype, *dtypes, SampleResult, RolloutChunk, EpisodeMetrics, bytes]
 
 
-def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """A checkpoint loaded with `weights_only=True` (module docstring)."""
-    with torch.serialization.safe_globals(safe_globals()):
-        return torch.load(path, map_location=map_location, weights_only=True)
+class CheckpointError(UserError):
+    """A file given as a checkpoint is not a readable TeamHOI checkpoint (truncated, empty,
+    not a torch file, or another program's), or none of a run's checkpoints of a kind is; the
+    message names the file (or folder) and the problem, which `load_newest` also reports alone."""
+
+    def __init__(self, path: str | Path, problem: str, what: str = "checkpoint"):
+        self.path, self.problem = Path(path), problem
+        super().__init__(f"{what} {str(path)!r}: {problem}")
+
+
+def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", mmap: bool = False) -> dict[str, Any]:
+    """A checkpoint loaded with `weights_only=True` (module docstring). `mmap`: the tensors
+    are mapped, not read (a cheap check that the file loads, `teamhoi.commands.preflight`).
+
+    A file that does not load raises `CheckpointError` naming it and the problem: empty; not
+    a zip archive (torch.save writes one, its index at the end: a truncated file, or another
+    program's, e.g. a plain pickle); refused by torch's weights-only unpickler (globals
+    outside `safe_globals()`) or its reader; or a torch file that is not a training run's
+    state dict (no `iteration`: every `save_checkpoint` writes one)."""
+    p = Path(path)
+    if not p.is_file():
+        raise CheckpointError(p, "no such file")
+    if p.stat().st_size == 0:
+        raise CheckpointError(p, "the file is empty (an interrupted copy?)")
+    if not zipfile.is_zipfile(p):  # torch.save writes a zip archive whose index is at its end
+        with open(p, "rb") as fh:
+            head = fh.read(4)
+        raise CheckpointError(p, (
+            "truncated (a zip archive without its end: an interrupted copy or write?)" if head == b"PK\x03\x04"
+            else f"not a torch checkpoint (torch.save writes a zip archive; this file starts with {head!r})"))
+    try:
+        with torch.serialization.safe_globals(safe_globals()):
+            state = torch.load(p, map_location=map_location, weights_only=True, mmap=mmap)
+    except (RuntimeError, EOFError, KeyError, ValueError, pickle.UnpicklingError, OSError, zipfile.BadZipFile) as e:
+        cause = " ".join(str(e).split())[:200] or type(e).__name__
+        raise CheckpointError(p, "not a readable torch checkpoint (truncated, or not one "
+                              f"written by teamhoi train): {type(e).__name__}: {cause}") from e
+    if not isinstance(state, dict) or "iteration" not in state:
+        what = f"a dict with keys {sorted(map(str, state))[:6]}" if isinstance(state, dict) else type(state).__name__
+        raise CheckpointError(p, f"holds {what}, not a teamhoi training checkpoint "
+                              "(expected the keys iteration, config, learner, ...)")
+    return state
 
 
 def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any] | None:
@@ -146,35 +185,29 @@ def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -
     return load_checkpoint(p, map_location)
 
 
-# What a damaged checkpoint file raises from torch.load: a truncated or empty zip
-# ("PytorchStreamReader failed ..." is a RuntimeError), a file that is no torch file at all.
-UNREADABLE = (RuntimeError, EOFError, OSError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, KeyError)
-
-
 def load_newest(run_dir: str | Path, kind: str = "trainer", map_location: str | torch.device = "cpu",
-                announce=print) -> tuple[CheckpointEntry, dict[str, Any]] | None:
+                announce=print, mmap: bool = False) -> tuple[CheckpointEntry, dict[str, Any]] | None:
     """The newest checkpoint of `kind` in the run folder that loads, with its entry; None
-    when the run has none of that kind. A newer file that does not load (truncated, empty,
-    not a checkpoint) is skipped with one line naming it and the one taken instead
-    (`announce`); RunFolderError when none of them loads."""
+    when the run has none of that kind. A newer file that does not load (`load_checkpoint`'s
+    CheckpointError: truncated, empty, not a checkpoint) is skipped with one line naming it,
+    its problem and the one taken instead (`announce`); CheckpointError when none of them loads.
+    `mmap`: as load_checkpoint."""
     entries = run_index(run_dir).of_kind(kind)
     if not entries:
         return None
     failures = []
     for entry in reversed(entries):
         try:
-            state = load_checkpoint(entry.path, map_location)
-            if not isinstance(state, dict) or "iteration" not in state:
-                raise ValueError("no 'iteration' entry: not a training checkpoint")
-        except UNREADABLE as exc:
-            failures.append(f"{entry.path} ({type(exc).__name__}: {str(exc).split('. ')[0][:100]})")
+            state = load_checkpoint(entry.path, map_location, mmap=mmap)
+        except CheckpointError as exc:
+            failures.append(f"{entry.path} ({exc.problem})")
             continue
         if failures:
             announce(f"checkpoint {failures[0]} does not load; taking the newest that does: {entry.path} "
                      f"(iteration {entry.iteration})")
         return entry, state
-    raise RunFolderError(f"{kind_folder(run_dir, kind)}: none of the {len(entries)} checkpoint(s) loads: "
-                         + "; ".join(failures))
+    raise CheckpointError(kind_folder(run_dir, kind), f"none of the {len(entries)} checkpoint(s) loads: "
+                          + "; ".join(failures), what=f"the {kind} checkpoints in")
 
 
 WEIGHT_CHOICES = ("trained", "average", "last")

@@ -56,30 +56,34 @@ class InitSource:
     config: dict[str, Any] = field(default_factory=dict)  # the source's TrainConfig as a dict
 
 
-def load_init_source(path: str | Path) -> InitSource:
+def load_init_source(path: str | Path, mmap: bool = False, announce=print) -> InitSource:
     """The learners of a run folder (single-process, pipelined or service: its checkpoint
-    index, teamhoi.train.checkpoint_index; the newest checkpoint that loads) or checkpoint file."""
+    index, teamhoi.train.checkpoint_index; the newest checkpoint that loads, a newer one that
+    does not named through `announce`) or checkpoint file. `mmap`: tensors mapped, not read
+    (the early check of `teamhoi.commands.preflight`)."""
     p = Path(path)
     if not p.exists():
-        raise FileNotFoundError(f"--init-from {p}: no such file or folder")
+        raise InitFromError(f"--init-from {str(p)!r}: no such file or folder; expected a run folder or a "
+                            "ckpt_*.pt file")
     if p.is_dir():
         kinds = ckpt.run_index(p).kinds
         if "trainer" not in kinds and "learner" in kinds:  # a service run: learner/ + discriminator/
-            lentry, lstate = ckpt.load_newest(p, "learner")
+            lentry, lstate = ckpt.load_newest(p, "learner", mmap=mmap, announce=announce)
             dstate, desc = None, f"{lentry.path}"
-            found = ckpt.load_newest(p, "discriminator")
+            found = ckpt.load_newest(p, "discriminator", mmap=mmap, announce=announce)
             if found is not None:
                 dstate = found[1].get("discriminators")
                 desc += f" + {found[0].path}"
             return InitSource(desc, lstate["learner"], dstate, int(lstate.get("iteration", -1)),
                               dict(lstate.get("config") or {}))
-        found = ckpt.load_newest(p, "trainer")
+        found = ckpt.load_newest(p, "trainer", mmap=mmap, announce=announce)
         if found is None:
-            raise FileNotFoundError(f"--init-from {p}: no training checkpoint there (ckpt_*.pt, "
-                                    "learner/ckpt_*.pt, checkpoints.json)")
+            raise InitFromError(f"--init-from {p}: no training checkpoint (ckpt_*.pt) there; expected a run folder "
+                                "(ckpt_*.pt, a service run's learner/ckpt_*.pt, listed in checkpoints.json) or a "
+                                "ckpt_*.pt file")
         f, state = found[0].path, found[1]
     else:
-        f, state = p, ckpt.load_checkpoint(p)
+        f, state = p, ckpt.load_checkpoint(p, mmap=mmap)
     if "learner" not in state:
         raise InitFromError(f"--init-from {f}: not a TeamHOI training checkpoint (keys {sorted(state)})")
     return InitSource(str(f), state["learner"], state.get("discriminators"), int(state.get("iteration", -1)),

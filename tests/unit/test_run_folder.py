@@ -13,7 +13,7 @@ import torch
 
 from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.checkpoint_index import INDEX_NAME, RunFolderError, read_index, update_index
-from teamhoi.train.run_folder import choose_output, point_latest, resume_source, run_contents
+from teamhoi.train.run_folder import choose_output, point_latest, remove_replaced_run, resume_source, run_contents
 
 
 def _save(folder, it, kind="trainer", keep=3):
@@ -113,6 +113,8 @@ def test_force_deletes_the_run_but_never_the_working_directory(tmp_path, monkeyp
     _save(run, 3)
     choice = choose_output(run, explicit=True, resume=False, force=True)
     assert choice.note.startswith(f"--force: removed the earlier run in {run} (checkpoints.json, ckpt_00000003.pt")
+    assert choice.replace and run.exists()  # deciding deletes nothing (the checks come first)
+    remove_replaced_run(choice)
     assert not run.exists()
     monkeypatch.chdir(tmp_path)
     _save(tmp_path, 1)
@@ -146,5 +148,5 @@ def test_resume_falls_back_past_a_damaged_newest_checkpoint(tmp_path, damage):
     assert len(said) == 1 and said[0].startswith(f"checkpoint {newest} (") and said[0].endswith(
         f"does not load; taking the newest that does: {tmp_path / 'ckpt_00000001.pt'} (iteration 1)")
     (tmp_path / "ckpt_00000001.pt").write_bytes(b"")
-    with pytest.raises(RunFolderError, match=r"none of the 2 checkpoint\(s\) loads"):
+    with pytest.raises(ckpt.CheckpointError, match=r"none of the 2 checkpoint\(s\) loads"):
         ckpt.load_newest(tmp_path, announce=said.append)
