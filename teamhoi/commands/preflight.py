@@ -91,10 +91,7 @@ def check_resume_folder(output_dir: str, service: bool) -> None:
     checkpoint index (teamhoi.train.checkpoint_index) lists a checkpoint that loads, of each
     kind it has. Which one it continues from is the trainer's choice (`load_newest` skips a
     newer one that does not load, saying so); this only refuses a folder where none would do."""
-    run = Path(output_dir)
-    if not run.is_dir():
-        raise UserError(f"--resume: the run folder {output_dir!r} (--output) does not exist; expected the folder "
-                        "of the run to continue")
+    run = Path(output_dir)  # there: check_run_folder (choose_output) refused a missing one
     resume_source(run, service)
     index = run_index(run)
     kinds = ["trainer"] if index.of_kind("trainer") else ["learner", "discriminator"]

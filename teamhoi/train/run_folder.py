@@ -82,6 +82,9 @@ def choose_output(output: str | Path, *, explicit: bool, resume: bool, force: bo
     if resume:
         candidates = [base] if explicit else [p for p in _numbered_runs(base) if holds(p)]
         target = candidates[-1] if candidates else base
+        if not target.is_dir():
+            raise RunFolderError(f"--resume: the run folder {str(target)!r} ({flag}) does not exist; expected the "
+                                 "folder of the run to continue")
         if not holds(target):
             raise RunFolderError(f"--resume: {target} holds no run to continue (no checkpoint, no {INDEX_NAME}); "
                                  f"start a new run without --resume")

@@ -173,7 +173,7 @@ def test_cluster_without_redis_or_secret(cwd, capsys, monkeypatch):
     argv = ["train", "--cluster", "--preset", "smoke", "--output", "runs/new"]
     assert "--cluster needs a Redis: pass --redis-url or set $TEAMHOI_REDIS_URL" in _one_line_error(capsys, argv, cwd)
     argv += ["--redis-url", "redis://127.0.0.1:1/0"]
-    assert "--cluster needs the services' shared secret" in _one_line_error(capsys, argv, cwd)
+    assert "--cluster needs the launcher's token: set $TEAMHOI_AUTH_TOKEN_FILE" in _one_line_error(capsys, argv, cwd)
 
 
 def test_local_without_redis_server_on_path(cwd, capsys, monkeypatch):

@@ -271,8 +271,8 @@ def test_schedule_line_of_config_show(capsys):
 
     from teamhoi.commands import config as config_cmd
 
-    args = argparse.Namespace(preset="finetune", config=None, overrides=[], preset_scale=None, init_from=None,
-                              format="yaml", schedule=True)
+    args = argparse.Namespace(config_command="show", preset="finetune", config=None, overrides=[], preset_scale=None,
+                              init_from=None, format="yaml", schedule=True)
     assert config_cmd.run(args) == 0
     assert capsys.readouterr().out == ("schedule: envs 1024, rows per iteration 32768, agent-steps per iteration "
                                        "163680, minibatches per epoch 4, discriminator steps per iteration 24\n")
