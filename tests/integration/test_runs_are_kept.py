@@ -69,8 +69,9 @@ def test_a_run_is_never_overwritten_in_any_mode(tmp_path):
                      cwd=tmp_path)
         assert r.returncode == 2, (mode, r.stdout[-2000:], r.stderr[-2000:])
         assert r.stderr.strip().splitlines() == [
-            f"teamhoi train: config error: --output runs/smoke already holds a run ({held}): pass --resume to "
-            "continue it, --force to replace it, or choose another --output"], (mode, r.stderr)
+            f"teamhoi train: error: --output runs/smoke already holds a run ({held}): pass --resume to "
+            "continue it, --force to replace it, or choose another --output (--debug for the traceback)"], (
+            mode, r.stderr)
         assert "train:" not in r.stdout and "redis" not in r.stdout, (mode, r.stdout)  # nothing started
         assert _digest(runs / "smoke") == before, mode
     # A curriculum's root holding a stage's run is refused the same way.
@@ -92,7 +93,7 @@ def test_a_run_is_never_overwritten_in_any_mode(tmp_path):
     assert r.returncode == 0 and r.stdout.strip() == (
         "run runs/smoke (single-process): finished 1/1, final checkpoint runs/smoke/ckpt_00000001.pt"), r.stdout
     r = _teamhoi("train", "--single-process", "--output", "runs/none", "--resume", cwd=tmp_path)
-    assert r.returncode == 2 and "--resume: runs/none holds no run to continue" in r.stderr and not (
+    assert r.returncode == 2 and "--resume: the run folder 'runs/none' (--output) does not exist" in r.stderr and not (
         runs / "none").exists()
 
 
@@ -113,15 +114,16 @@ def test_eval_out_refuses_an_earlier_evaluation(tmp_path):
     assert (out / "tables.md").read_text() != "my earlier table\n" and (out / "tables.json").is_file()
 
 
-def _interrupt(cmd: list[str], cwd: Path, after_line: str, sig: int, group: bool = False):
-    """Start `cmd`, send `sig` once a line starts with `after_line`; (exit code, output)."""
+def _interrupt(cmd: list[str], cwd: Path, after_row: int, sig: int, group: bool = False):
+    """Start `cmd`, send `sig` once the console row of iteration `after_row` is printed
+    (teamhoi.train.console: the row starts `<it>/<total> `); (exit code, output)."""
     p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                          env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
     lines = []
     try:
         for line in p.stdout:
             lines.append(line)
-            if line.startswith(after_line):
+            if re.match(rf"{after_row}/\d+ ", line):
                 break
         (os.killpg if group else os.kill)(p.pid, sig)
         rest, _ = p.communicate(timeout=300)
@@ -136,7 +138,7 @@ def test_ctrl_c_and_sigterm_checkpoint_the_last_iteration_and_print_the_resume_c
     cmd = [sys.executable, "-m", "teamhoi.cli", "train", mode, "--preset", "smoke", "--iterations", "1000",
            "--output", "run", "--set", "checkpoint_interval=0"]
     # a terminal's Ctrl-C reaches the whole process group (the pipelined sampler too)
-    code, out = _interrupt(cmd, tmp_path, "it 1/", signal.SIGINT, group=True)
+    code, out = _interrupt(cmd, tmp_path, 1, signal.SIGINT, group=True)
     assert code == 130, out[-3000:]
     assert "Traceback" not in out, out[-3000:]
     m = re.search(r"^interrupted \(SIGINT\) after iteration (\d+)/1000: checkpoint (\S+)$", out, re.M)
@@ -151,7 +153,7 @@ def test_ctrl_c_and_sigterm_checkpoint_the_last_iteration_and_print_the_resume_c
                       "--output run --resume")
     # The printed command continues the run; SIGTERM (docker stop, a scheduler) ends it as cleanly.
     argv = shlex.split(resume)
-    code, out = _interrupt([sys.executable, "-m", "teamhoi.cli", *argv[1:]], tmp_path, f"it {done + 1}/",
+    code, out = _interrupt([sys.executable, "-m", "teamhoi.cli", *argv[1:]], tmp_path, done + 1,
                            signal.SIGTERM)
     assert code == 143, out[-3000:]
     assert f"resumed from iteration {done} (run/ckpt_{done:08d}.pt)" in out and "Traceback" not in out
