@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from services.common.credentials import Role, RunCredentials, redis_url_without_secret
+from services.common.credentials import Role, RunCredentials, new_secret, redis_url_without_secret
 from services.common.settings import ServiceSettings
 from services.common.shutdown import StopGuard, stop_guard
 
@@ -817,8 +817,6 @@ def use_run_ray_token() -> None:
     RAY_AUTH_MODE=token, the token from $RAY_AUTH_TOKEN before $RAY_AUTH_TOKEN_PATH and the
     default file)."""
     from ray._raylet import AuthenticationTokenLoader, Config
-
-    from services.common.auth import new_secret
 
     os.environ["RAY_AUTH_MODE"] = "token"
     os.environ["RAY_AUTH_TOKEN"] = new_secret()
