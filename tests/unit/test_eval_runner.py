@@ -90,7 +90,7 @@ def _write_checkpoint(run_dir, architecture="teamhoi"):
 
 def test_checkpoint_policy_loads_the_newest_checkpoint_of_a_run_folder(tmp_path):
     torch.set_num_threads(1)
-    with pytest.raises(FileNotFoundError, match="no ckpt"):
+    with pytest.raises(FileNotFoundError, match="the folder holds no checkpoint"):
         resolve_checkpoint(tmp_path)
     model = _write_checkpoint(tmp_path)
     pol = CheckpointPolicy(tmp_path, deterministic=True)
