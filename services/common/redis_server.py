@@ -43,6 +43,16 @@ class RedisTls:
     ca: str  # the CA clients verify the server with
 
 
+def find_redis_server(executable: str = "redis-server") -> str:
+    """The redis-server executable on PATH (also `teamhoi train`'s check before it starts anything)."""
+    exe = shutil.which(executable)
+    if exe is None:
+        raise FileNotFoundError(
+            f"{executable!r} not found on PATH; install redis-server (scripts/setup.sh does) or pass --redis-url"
+        )
+    return exe
+
+
 class RedisServer:
     """A redis-server child process. Use as a context manager or call start()/stop()."""
 
@@ -93,11 +103,7 @@ class RedisServer:
                          "--protected-mode", "yes", "--loglevel", "warning", "--aclfile", str(acl)]
 
     def start(self, timeout_s: float = 10.0) -> "RedisServer":
-        exe = shutil.which(self.executable)
-        if exe is None:
-            raise FileNotFoundError(
-                f"{self.executable!r} not found on PATH; install redis-server (scripts/setup.sh does) or pass --redis-url"
-            )
+        exe = find_redis_server(self.executable)
         requested = self.port
         attempts = 1 if requested is not None else 3  # a free port can be taken before redis binds it
         err = ""

@@ -19,6 +19,9 @@ import shlex
 import sys
 from pathlib import Path
 
+from teamhoi.commands.preflight import check_run_folder, check_train
+from teamhoi.train.run_folder import OutputChoice, point_latest, remove_replaced_run
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
@@ -27,7 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       help="single node, two processes: the sampler collects ahead while the learner updates")
     mode.add_argument("--local", action="store_true", help="local single-node service (the default)")
     mode.add_argument("--cluster", action="store_true", help="service on a cluster; addresses from config/env")
-    parser.add_argument("--preset", default="smoke", help="config preset (see teamhoi.config.PRESETS)")
+    parser.add_argument("--preset", default="smoke", help="config preset (`teamhoi config list`)")
     parser.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
     parser.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -88,11 +91,10 @@ def run(args: argparse.Namespace) -> int:
         cfg = config_from_args(args)
     if cfg.init_from and not args.resume:
         cfg.output_dir = _new_run_folder(cfg.output_dir, cfg.init_from)
-    cfg.output_dir = str(_claim_output(args, cfg.output_dir))
-    if args.resume:
-        from teamhoi.train.run_folder import resume_source
-
-        resume_source(cfg.output_dir, service=not (args.single_process or args.pipelined))
+    choice = _choose_output(args, cfg.output_dir)
+    cfg.output_dir = str(choice.path)
+    check_train(args, cfg)  # every input a user gave, before anything is written or started
+    _claim_output(args, choice)
     return run_config(cfg, args)
 
 
@@ -103,14 +105,18 @@ def _output_given(args: argparse.Namespace) -> bool:
     return args.output is not None or bool(keys & {"output_dir", "train.output_dir"})
 
 
-def _claim_output(args: argparse.Namespace, output: str, holds=None) -> Path:
-    """The run folder of this command (teamhoi.train.run_folder.choose_output), decided before
-    anything is written or started; points `<parent>/latest` at it and keeps the command that
-    resumes it (printed when the run is interrupted)."""
-    from teamhoi.train.run_folder import choose_output, point_latest, run_contents
+def _choose_output(args: argparse.Namespace, output: str, holds=None) -> OutputChoice:
+    """The run folder of this command, decided (teamhoi.commands.preflight.check_run_folder:
+    a folder holding a run is refused unless --resume / --force) before anything is written."""
+    return check_run_folder(output, explicit=_output_given(args), resume=bool(args.resume), force=bool(args.force),
+                            holds=holds)
 
-    choice = choose_output(output, explicit=_output_given(args), resume=bool(args.resume), force=bool(args.force),
-                           holds=holds or run_contents)
+
+def _claim_output(args: argparse.Namespace, choice: OutputChoice) -> Path:
+    """Take the chosen run folder once every check passed: delete the run --force replaces,
+    point `<parent>/latest` at it and keep the command that resumes it (printed when the run
+    is interrupted)."""
+    remove_replaced_run(choice)
     if choice.note:
         print(choice.note, flush=True)
     point_latest(choice.path)
@@ -162,10 +168,14 @@ def run_curriculum(args: argparse.Namespace) -> int:
     if args.curriculum not in CURRICULA:
         raise ConfigError(f"--curriculum: unknown curriculum {args.curriculum!r}; allowed values: "
                           + ", ".join(CURRICULA))
-    root = _claim_output(args, args.output or "runs/curriculum", holds=lambda d: [
+    choice = _choose_output(args, args.output or "runs/curriculum", holds=lambda d: [
         f"{stage}/{name}" for stage in CURRICULA[args.curriculum] for name in run_contents(Path(d) / stage)])
+    root = choice.path
     stages = plan(args.curriculum, str(root), overrides, args.config, per_stage, args.preset_scale,
                   resume=bool(args.resume))
+    for i, st in enumerate(stages):  # a later stage's source is its predecessor's run, not written yet
+        check_train(args, st.cfg, resume=st.resume, check_source=i == 0)
+    _claim_output(args, choice)
     if not stages:
         print(f"curriculum {args.curriculum}: every stage in {root} is finished", flush=True)
         return 0

@@ -1,12 +1,13 @@
 """Where a training run writes, decided before anything is written or started.
 
-`choose_output` is called by `teamhoi train` in every mode (and once for a curriculum's
-root) before the config is written, Ray or a service is started:
+`choose_output` is called by `teamhoi train`'s checks (teamhoi.commands.preflight) in every
+mode (and once for a curriculum's root) before the config is written, Ray or a service is
+started; it only decides (`remove_replaced_run` deletes what --force replaces, afterwards):
 
 - a folder that holds a run (`run_contents`: its config, index, checkpoints, metrics, service
   files) is never overwritten: with `--resume` it is continued; with `--force` its run is
   deleted first (said in one line); an `--output` given on the command line is otherwise
-  refused (RunFolderError, one line, exit 2);
+  refused (RunFolderError, a UserError: one line, exit 2);
 - without `--output` the preset's folder (e.g. `runs/smoke`) is used while it holds no run,
   else the first free numbered one (`runs/smoke-2`, `runs/smoke-3`, ...); `--resume` without
   `--output` continues the newest of them;
@@ -52,6 +53,7 @@ def holds_checkpoints(folder: str | Path) -> bool:
 class OutputChoice:
     path: Path
     note: str | None  # one line to print (a numbered folder chosen, a run replaced), or None
+    replace: bool = False  # --force: the run in `path` is to be deleted (`remove_replaced_run`)
 
 
 def numbered(base: Path, k: int) -> Path:
@@ -80,6 +82,9 @@ def choose_output(output: str | Path, *, explicit: bool, resume: bool, force: bo
     if resume:
         candidates = [base] if explicit else [p for p in _numbered_runs(base) if holds(p)]
         target = candidates[-1] if candidates else base
+        if not target.is_dir():
+            raise RunFolderError(f"--resume: the run folder {str(target)!r} ({flag}) does not exist; expected the "
+                                 "folder of the run to continue")
         if not holds(target):
             raise RunFolderError(f"--resume: {target} holds no run to continue (no checkpoint, no {INDEX_NAME}); "
                                  f"start a new run without --resume")
@@ -90,8 +95,7 @@ def choose_output(output: str | Path, *, explicit: bool, resume: bool, force: bo
         return OutputChoice(base, None)
     if force:
         _check_removable(base)
-        shutil.rmtree(base)
-        return OutputChoice(base, f"--force: removed the earlier run in {base} ({', '.join(found)})")
+        return OutputChoice(base, f"--force: removed the earlier run in {base} ({', '.join(found)})", replace=True)
     if explicit:
         raise RunFolderError(f"{flag} {base} already holds a run ({', '.join(found)}): pass --resume to continue it, "
                              f"--force to replace it, or choose another {flag}")
@@ -100,6 +104,15 @@ def choose_output(output: str | Path, *, explicit: bool, resume: bool, force: bo
         k += 1
     chosen = numbered(base, k)
     return OutputChoice(chosen, f"output: {base} holds an earlier run; this run writes to {chosen}")
+
+
+def remove_replaced_run(choice: OutputChoice) -> None:
+    """Delete the run that --force replaces. Separate from `choose_output`, which only decides,
+    so that `teamhoi train` deletes nothing until every input has been checked
+    (teamhoi.commands.preflight)."""
+    if choice.replace and choice.path.exists():
+        _check_removable(choice.path)
+        shutil.rmtree(choice.path)
 
 
 def _check_removable(folder: Path) -> None:

@@ -105,7 +105,7 @@ def _wait_for_iteration(p, lines: list[str]) -> int | None:
         m = re.search(r"redis=redis://:\*\*\*@127\.0\.0\.1:(\d+)/", line)  # password masked
         if m:
             redis_port = int(m.group(1))
-        if line.startswith("it 1/"):
+        if re.match(r"1/\d+ ", line):  # the first console row (teamhoi.train.console)
             return redis_port
     raise AssertionError("the launcher ended before its first iteration:\n" + "".join(lines)[-3000:])
 
