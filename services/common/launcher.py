@@ -826,6 +826,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py). Exit 0, or
     130 / 143 after SIGINT / SIGTERM (services.common.shutdown: everything stopped within
     HARD_STOP_S, the last completed update checkpointed, the resume command printed)."""
+    from teamhoi.integrations.tracking import open_tracker
     from teamhoi.train.checkpoint_index import update_index
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import write_config
@@ -853,7 +854,8 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
         try:
             run.start()
             run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
-            logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates)
+            logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates,
+                                 tracker=open_tracker(cfg, run_dir, resume))
             if resume:
                 logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
             logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
@@ -873,7 +875,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
             interrupted = guard.signum is not None
             try:
                 if logger is not None:
-                    logger.close(plot=not interrupted)
+                    logger.close(plot=not interrupted, interrupted=interrupted)
             finally:
                 guard.note_processes()  # Ray's agents are found under its raylet only while that lives
                 run.stop(INTERRUPT_GRACE_S if interrupted else None)

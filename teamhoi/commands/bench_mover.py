@@ -134,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from teamhoi.config import load_config
+    from teamhoi.integrations.tracking import open_tracker
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import build_trainer, check_finite, write_config
 
@@ -151,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
     max_it = args.max_iterations or cfg.iterations
     write_config(cfg, out)
     # A fresh run folder's history: the logger keeps records up to iteration 0 only.
-    logger = TrainLogger(out, max_it, start_iteration=0)
+    logger = TrainLogger(out, max_it, start_iteration=0, tracker=open_tracker(cfg, out))
     t0 = time.perf_counter()
     trainer = build_trainer(cfg, pipelined=args.trainer == "pipelined")
     groups = trainer.groups

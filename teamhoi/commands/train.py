@@ -72,6 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from teamhoi.config import config_from_args
+    from teamhoi.integrations.tracking import require_tracker
 
     if args.curriculum:
         return run_curriculum(args)
@@ -86,6 +87,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = scaled_config(args.preset, args.preset_scale, args.config, args_overrides(args))
     else:
         cfg = config_from_args(args)
+    require_tracker(cfg)  # a missing optional package: one line before anything is written or started
     if cfg.init_from and not args.resume:
         cfg.output_dir = _new_run_folder(cfg.output_dir, cfg.init_from)
     cfg.output_dir = str(_claim_output(args, cfg.output_dir))
@@ -146,6 +148,7 @@ def run_curriculum(args: argparse.Namespace) -> int:
     """--curriculum: each stage in turn (teamhoi.train.curriculum); stops at the first
     stage that does not exit 0."""
     from teamhoi.config import ConfigError
+    from teamhoi.integrations.tracking import require_tracker
     from teamhoi.train.curriculum import CURRICULA, parse_iterations, plan
     from teamhoi.train.run_folder import run_contents
 
@@ -169,6 +172,8 @@ def run_curriculum(args: argparse.Namespace) -> int:
     if not stages:
         print(f"curriculum {args.curriculum}: every stage in {root} is finished", flush=True)
         return 0
+    for st in stages:  # before Ray or a stage starts
+        require_tracker(st.cfg)
     if args.single_process or args.pipelined:
         return _run_stages(args, stages)
     from services.common.shutdown import stop_guard

@@ -13,6 +13,8 @@
 - `events.out.tfevents.*`: the same scalars as metrics.jsonl for TensorBoard (step =
   iteration; `tensorboard --logdir runs` shows every run folder), flushed each iteration;
   on resume the events after the checkpoint's iteration are purged.
+- an experiment tracker when the run has one (`train.tracker`, teamhoi.integrations.tracking):
+  the same records, the curves' PNG at the end and how the run ended.
 
 Metric names: `reward/<term>` (mean per agent-step of each spec-5 term), `reward/style`,
 `reward/task`, `reward/combined`, `disc/agent_accuracy_full`, `disc/demo_accuracy_masked`, ... (the
@@ -31,6 +33,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from teamhoi.integrations.tracking import ExperimentTracker, RunStatus
+
 
 def _fmt(v: Any) -> str:
     if isinstance(v, float):
@@ -48,7 +52,7 @@ _HEADLINE_PREFIXES = ("reward/task", "reward/style", "reward/r_form", "disc/agen
 
 class TrainLogger:
     def __init__(self, run_dir: str | Path, total_iterations: int, start_iteration: int = 0,
-                 quiet: bool = False, plot_every_s: float = 60.0):
+                 quiet: bool = False, plot_every_s: float = 60.0, tracker: ExperimentTracker | None = None):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl_path = self.run_dir / "metrics.jsonl"
@@ -56,6 +60,7 @@ class TrainLogger:
         self.plot_path = self.run_dir / "learning_curves.png"
         self.total = total_iterations
         self.quiet = quiet
+        self.tracker = tracker
         self._truncate_history(start_iteration)
         self._fh = open(self.jsonl_path, "a")
         from torch.utils.tensorboard import SummaryWriter
@@ -106,6 +111,8 @@ class TrainLogger:
             if k != "iteration" and isinstance(v, (int, float)) and not isinstance(v, bool):
                 self._tb.add_scalar(k, float(v), step)
         self._tb.flush()
+        if self.tracker is not None:
+            self.tracker.log_iteration(clean)
         if self.plot_every_s and time.monotonic() - self._last_plot >= self.plot_every_s:
             self._last_plot = time.monotonic()
             plot_learning_curves(self.records(), self.plot_path)
@@ -122,12 +129,31 @@ class TrainLogger:
         with open(self.jsonl_path) as fh:
             return [json.loads(line) for line in fh if line.strip()]
 
-    def close(self, plot: bool = True) -> None:
+    def close(self, plot: bool = True, interrupted: bool = False) -> None:
+        """Write the end-of-run files; `interrupted`: the run was stopped by a signal (the
+        tracker's status: KILLED, else FAILED when an exception is on its way out, else FINISHED)."""
         if self._progress is not None:
             self._progress.stop()
             self._progress = None
         self._fh.close()
         self._tb.close()
+        try:
+            self._write_files(plot)
+        finally:
+            if self.tracker is not None:
+                self._end_tracker(interrupted)
+
+    def _end_tracker(self, interrupted: bool) -> None:
+        pending = sys.exc_info()[1]  # close() runs in the callers' `finally`: an error on its way out
+        if interrupted or isinstance(pending, KeyboardInterrupt):
+            status = RunStatus.KILLED
+        else:
+            status = RunStatus.FAILED if pending is not None else RunStatus.FINISHED
+        if self.plot_path.is_file():
+            self.tracker.log_artifact(self.plot_path)
+        self.tracker.end(status)
+
+    def _write_files(self, plot: bool) -> None:
         recs = self.records()
         if not recs:
             return

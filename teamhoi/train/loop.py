@@ -25,6 +25,7 @@ from teamhoi.config import TrainConfig
 from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.checkpoint_index import INDEX_NAME, update_index
 from teamhoi.train.interrupt import StopRequest, exit_code
+from teamhoi.integrations.tracking import open_tracker
 from teamhoi.train.logging import TrainLogger
 
 
@@ -97,7 +98,8 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: St
         trainer.sync_sampler()
     write_config(cfg, run_dir)
     update_index(run_dir, mode=mode, iterations=cfg.iterations, state="running")
-    logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count)
+    logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count,
+                         tracker=open_tracker(cfg, run_dir, resume))
     logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups={trainer.groups} "
                  f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
                  f"device={trainer.device} output={run_dir}")
@@ -114,7 +116,7 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: St
         if trainer.iteration_count not in (saved_at, 0):  # the final one, or the last completed before a stop
             trainer.save(run_dir)
     finally:
-        logger.close(plot=True)
+        logger.close(plot=True, interrupted=stop.signum is not None and trainer.iteration_count < cfg.iterations)
     newest = ckpt.run_index(run_dir).newest("trainer")
     if stop.signum is not None and trainer.iteration_count < cfg.iterations:
         update_index(run_dir, state="interrupted")
