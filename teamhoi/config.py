@@ -102,7 +102,7 @@ class TrainConfig:
         help="with init_from: also take the source's AMP agent replay and (same motion sets) demo buffers; "
              "false = the reference's stage change: an empty replay and fresh demo draws")
     tracker: str = _f("none", choices=("none", "mlflow"),
-                      help="experiment tracker the run is also logged to (teamhoi.integrations.tracking): 'mlflow' "
+                      help="experiment tracker the run is also logged to (teamhoi.train.tracking): 'mlflow' "
                            "(pip install 'teamhoi[tracking]') logs the config, every iteration's metrics, the "
                            "learning curves and the run's status; 'none' = the run folder only")
     tracker_uri: str | None = _f(None, help="with tracker=mlflow: the MLflow tracking URI (sqlite:///..., http://..., "

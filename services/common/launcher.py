@@ -826,10 +826,10 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py). Exit 0, or
     130 / 143 after SIGINT / SIGTERM (services.common.shutdown: everything stopped within
     HARD_STOP_S, the last completed update checkpointed, the resume command printed)."""
-    from teamhoi.integrations.tracking import open_tracker
     from teamhoi.train.checkpoint_index import update_index
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import write_config
+    from teamhoi.train.tracking import open_tracker
 
     from services.common.supervisor import INTERRUPT_GRACE_S
 

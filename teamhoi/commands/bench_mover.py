@@ -134,9 +134,9 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from teamhoi.config import load_config
-    from teamhoi.integrations.tracking import open_tracker
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import build_trainer, check_finite, write_config
+    from teamhoi.train.tracking import open_tracker
 
     threads = bench_threads(args.threads, args.trainer)
     torch.set_num_threads(threads)

@@ -72,7 +72,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from teamhoi.config import config_from_args
-    from teamhoi.integrations.tracking import require_tracker
+    from teamhoi.train.tracking import require_tracker
 
     if args.curriculum:
         return run_curriculum(args)
@@ -148,7 +148,7 @@ def run_curriculum(args: argparse.Namespace) -> int:
     """--curriculum: each stage in turn (teamhoi.train.curriculum); stops at the first
     stage that does not exit 0."""
     from teamhoi.config import ConfigError
-    from teamhoi.integrations.tracking import require_tracker
+    from teamhoi.train.tracking import require_tracker
     from teamhoi.train.curriculum import CURRICULA, parse_iterations, plan
     from teamhoi.train.run_folder import run_contents
 

@@ -13,7 +13,7 @@
 - `events.out.tfevents.*`: the same scalars as metrics.jsonl for TensorBoard (step =
   iteration; `tensorboard --logdir runs` shows every run folder), flushed each iteration;
   on resume the events after the checkpoint's iteration are purged.
-- an experiment tracker when the run has one (`train.tracker`, teamhoi.integrations.tracking):
+- an experiment tracker when the run has one (`train.tracker`, teamhoi.train.tracking):
   the same records, the curves' PNG at the end and how the run ended.
 
 Metric names: `reward/<term>` (mean per agent-step of each spec-5 term), `reward/style`,
@@ -33,7 +33,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from teamhoi.integrations.tracking import ExperimentTracker, RunStatus
+from teamhoi.train.tracking import ExperimentTracker, RunStatus
 
 
 def _fmt(v: Any) -> str:

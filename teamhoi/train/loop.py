@@ -25,8 +25,8 @@ from teamhoi.config import TrainConfig
 from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.checkpoint_index import INDEX_NAME, update_index
 from teamhoi.train.interrupt import StopRequest, exit_code
-from teamhoi.integrations.tracking import open_tracker
 from teamhoi.train.logging import TrainLogger
+from teamhoi.train.tracking import open_tracker
 
 
 def check_finite(metrics: dict[str, Any]) -> None:

@@ -11,8 +11,9 @@ is a view of the run, never the only copy):
 
 The store is `train.tracker_uri`, any MLflow tracking URI; by default the run's own SQLite
 store, `<run>/mlflow/mlflow.db` with the artifacts in `<run>/mlflow/artifacts` (read it with
-`mlflow ui --backend-store-uri sqlite:///<run>/mlflow/mlflow.db`), so nothing leaves the machine
-unless the user names a server. SQLite, not a `file:` store: MLflow 3 refuses a file store
+MLflow's client API, or browse it with `mlflow ui --backend-store-uri sqlite:///<run>/mlflow/mlflow.db`
+of the full `mlflow` package: mlflow-skinny has no UI), so nothing leaves the machine unless the
+user names a server. SQLite, not a `file:` store: MLflow 3 refuses a file store
 unless MLFLOW_ALLOW_FILE_STORE=true (maintenance mode). The MLflow run's id is kept in
 `<run>/mlflow/run_id`, so `--resume` continues the same MLflow run (the metrics of the
 iterations after the checkpoint are logged again at the same steps: MLflow keeps both values).
