@@ -839,6 +839,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     from teamhoi.train.checkpoint_index import update_index
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import write_config
+    from teamhoi.train.tracking import open_tracker
 
     from services.common.supervisor import INTERRUPT_GRACE_S
 
@@ -864,7 +865,8 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
             run.start()
             run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
             logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates,
-                                 team_sizes=cfg.envs.team_sizes, config=cfg.to_dict())
+                                 team_sizes=cfg.envs.team_sizes, config=cfg.to_dict(),
+                                 tracker=open_tracker(cfg, run_dir, resume))
             if resume:
                 logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
             logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
@@ -884,7 +886,7 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
             interrupted = guard.signum is not None
             try:
                 if logger is not None:
-                    logger.close(plot=not interrupted)
+                    logger.close(plot=not interrupted, interrupted=interrupted)
             finally:
                 guard.note_processes()  # Ray's agents are found under its raylet only while that lives
                 run.stop(INTERRUPT_GRACE_S if interrupted else None)

@@ -26,6 +26,7 @@ from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.checkpoint_index import INDEX_NAME, update_index
 from teamhoi.train.interrupt import StopRequest, exit_code
 from teamhoi.train.logging import TrainLogger
+from teamhoi.train.tracking import open_tracker
 
 
 def check_finite(metrics: dict[str, Any]) -> None:
@@ -98,7 +99,8 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: St
     write_config(cfg, run_dir)
     update_index(run_dir, mode=mode, iterations=cfg.iterations, state="running")
     logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count,
-                         team_sizes=cfg.envs.team_sizes, config=cfg.to_dict())
+                         team_sizes=cfg.envs.team_sizes, config=cfg.to_dict(),
+                         tracker=open_tracker(cfg, run_dir, resume))
     logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups={trainer.groups} "
                  f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
                  f"device={trainer.device} output={run_dir}")
@@ -115,7 +117,7 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: St
         if trainer.iteration_count not in (saved_at, 0):  # the final one, or the last completed before a stop
             trainer.save(run_dir)
     finally:
-        logger.close(plot=True)
+        logger.close(plot=True, interrupted=stop.signum is not None and trainer.iteration_count < cfg.iterations)
     newest = ckpt.run_index(run_dir).newest("trainer")
     if stop.signum is not None and trainer.iteration_count < cfg.iterations:
         update_index(run_dir, state="interrupted")
