@@ -41,3 +41,7 @@ GOAL_DIM = 3  # target - table centre
 TEAMMATE_DIM = 9  # angle about the centre (1) + relative root xy (2) + relative heading 6D (6)
 # The observation parts a network may normalise (teamhoi.nn.normalizers, network.obs_norm_parts).
 OBS_PARTS: tuple[str, ...] = ("proprio", "object", "goal", "teammates")
+
+# Cameras of the video renderer (teamhoi.evaluation.video): the choices of every command that
+# renders (eval --camera, motions play --camera, play --camera).
+VIDEO_CAMERAS = ("follow", "team", "top", "fixed")

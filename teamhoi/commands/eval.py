@@ -31,7 +31,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
-from teamhoi.constants import BODY_KINDS, STAGES
+from teamhoi.constants import BODY_KINDS, STAGES, VIDEO_CAMERAS
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +122,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video-episodes", type=positive_int, default=1, help="episodes in the video (default 1)")
     parser.add_argument("--video-layout", choices=["tile", "sequence"], default="tile",
                         help="several episodes side by side (tile, default) or one after another")
-    parser.add_argument("--camera", choices=["follow", "team", "top", "fixed"], default="follow",
+    parser.add_argument("--camera", choices=VIDEO_CAMERAS, default="follow",
                         help="follow the team, table and goal (default); 'team': closer, the agents and the table "
                              "only; from straight above; or fixed on the first frame")
     parser.add_argument("--video-cell", default=None, metavar="TABLE:N",

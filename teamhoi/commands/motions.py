@@ -22,6 +22,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from teamhoi.constants import VIDEO_CAMERAS
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 
@@ -65,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate (clip is sampled at it)")
     p.add_argument("--agent", type=int, default=None, help="team rollout .npz: which agent")
-    p.add_argument("--camera", choices=["follow", "team", "top", "fixed"], default="follow",
+    p.add_argument("--camera", choices=VIDEO_CAMERAS, default="follow",
                    help="eval scene .npz without --agent: camera of the team video")
 
 

@@ -1,7 +1,7 @@
 """`teamhoi play`: watch a trained policy: one team size on one table, rendered to an MP4.
 
     teamhoi play --checkpoint runs/smoke --team-size 2 [--table square] [--episodes 1]
-                 [--out play.mp4] [--camera follow|top|fixed] [--stochastic] [--viewer]
+                 [--out play.mp4] [--camera follow|team|top|fixed] [--stochastic] [--viewer]
 
 The episodes are `teamhoi eval`'s (the same policy loading, environments, seeds and video
 renderer, `teamhoi.evaluation.video`): `play` is `eval --video` on one cell, with the mean
@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from teamhoi.commands.argtypes import positive_int
-from teamhoi.constants import MAX_TEAM_SIZE
+from teamhoi.constants import MAX_TEAM_SIZE, VIDEO_CAMERAS
 from teamhoi.errors import UserError
 
 
@@ -33,7 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--table", default="square", help="table: a name (assets/tables) or a table YAML file's path")
     parser.add_argument("--episodes", type=positive_int, default=1, help="episodes shown side by side")
     parser.add_argument("--out", default=None, metavar="OUT.mp4", help="video file (default: play_<table>_n<N>.mp4)")
-    parser.add_argument("--camera", choices=["follow", "top", "fixed"], default="follow", help="camera")
+    parser.add_argument("--camera", choices=VIDEO_CAMERAS, default="follow",
+                        help="follow the team, table and goal; 'team': closer, the agents and the table only; "
+                             "from straight above; or fixed on the first frame")
     parser.add_argument("--video-size", default="640x360", metavar="WxH", help="video size")
     parser.add_argument("--episode-length", type=positive_int, default=600, help="control steps per episode")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes' resets and action noise")

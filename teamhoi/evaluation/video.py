@@ -41,9 +41,11 @@ from typing import Any
 
 import numpy as np
 
+from teamhoi.constants import VIDEO_CAMERAS
+
 log = logging.getLogger(__name__)
 
-CAMERAS = ("follow", "team", "top", "fixed")
+CAMERAS = VIDEO_CAMERAS
 LAYOUTS = ("tile", "sequence")
 FIT_MARGIN = 1.08  # every bounding sphere within 1 / 1.08 of the image's half width / height
 MIN_DISTANCE = {"follow": 4.0, "team": 2.5, "top": 4.0, "fixed": 4.0}  # m
