@@ -165,7 +165,7 @@ def _signal_after(cmd: list[str], cwd: Path, after_line: str, sig: int) -> tuple
                          env=dict(_env(), PYTHONUNBUFFERED="1"), start_new_session=True)
     lines = []
     try:
-        for line in p.stdout:
+        for line in p.stdout:  # a line never seen: the run's 1000 iterations end it (the asserts fail)
             lines.append(line)
             if line.startswith(after_line):
                 break
@@ -182,7 +182,7 @@ def test_ctrl_c_is_killed_and_resume_continues_the_mlflow_run(tmp_path):
         pytest.skip("built-in motion sets (assets/motions/*.yaml) not present")
     cmd = [sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--preset", "smoke", "--iterations",
            "1000", "--output", "run", "--set", "checkpoint_interval=0", "--set", "tracker=mlflow"]
-    code, out = _signal_after(cmd, tmp_path, "it 1/", signal.SIGINT)
+    code, out = _signal_after(cmd, tmp_path, "1/1000 ", signal.SIGINT)  # the console's first row
     assert code == 130, out[-3000:]
     run_dir = tmp_path / "run"
     client = MlflowClient(tracking_uri=store_uri(_cfg(run_dir), run_dir))
@@ -191,7 +191,7 @@ def test_ctrl_c_is_killed_and_resume_continues_the_mlflow_run(tmp_path):
     done = len((run_dir / "metrics.jsonl").read_text().splitlines())
     assert sorted(m.step for m in client.get_metric_history(run.info.run_id, "samples")) == list(range(1, done + 1))
     assert [a.path for a in client.list_artifacts(run.info.run_id)] == ["learning_curves.png"]
-    code, out = _signal_after(cmd + ["--resume"], tmp_path, f"it {done + 1}/", signal.SIGTERM)
+    code, out = _signal_after(cmd + ["--resume"], tmp_path, f"{done + 1}/1000 ", signal.SIGTERM)
     assert code == 143, out[-3000:]
     again = _only_run(client)  # the same MLflow run, continued
     assert again.info.run_id == run.info.run_id and again.info.status == "KILLED"
