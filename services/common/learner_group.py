@@ -730,8 +730,9 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
         conf = _group_config(Signer(secret).open("group/config", raw))
     except (ForgedValue, ValueError) as exc:
         raise LearnerGroupError(f"learner group follower {me}: refused to join {address}: its group/config is not "
-                                f"signed with this follower's group secret ({exc}): this follower's auth token is not "
-                                "the leader's run's, or another process wrote the key; nothing of it was used") from exc
+                                f"signed with this follower's group secret ({exc}): this follower's group secret (or "
+                                "shared auth token) is not the leader run's, or another process wrote the key; nothing "
+                                "of it was used") from exc
     leads, world_size = conf["kind"], conf["world_size"]
     if leads != kind:
         raise LearnerGroupError(f"learner group follower: {address} leads a {KINDS[leads][0]!r} group, not a "
