@@ -17,6 +17,7 @@ CI, each with its reason).
 
 from __future__ import annotations
 
+import os
 import urllib.request
 
 import numpy as np
@@ -112,3 +113,16 @@ def scrape():
 @pytest.fixture
 def metric():
     return _metric
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    """A local Ray of one CPU for a test module (test_service_train.py has its own of two);
+    its workers import this repository, as the launcher's own session does."""
+    ray = pytest.importorskip("ray")
+    import services.common.launcher as launcher
+
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
+    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
+    yield ray
+    ray.shutdown()

@@ -7,7 +7,6 @@ only their own secrets trains to its end."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import stat
 import subprocess
@@ -450,14 +449,3 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
     assert actor_settings.auth_token == creds.tokens[Role.ACTOR] and not actor_settings.credentials
     assert actor_settings.redis_url.startswith("redis://actor:")
     assert (tmp_path / "run" / ".auth_token").read_text() == creds.tokens[Role.OPERATOR]
-
-
-@pytest.fixture(scope="module")
-def ray_session():
-    ray = pytest.importorskip("ray")
-    import services.common.launcher as launcher
-
-    os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
-    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
-    yield ray
-    ray.shutdown()

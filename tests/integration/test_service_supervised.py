@@ -41,17 +41,6 @@ def tiny_cfg(out, iterations, **extra):
     return load_config("smoke", overrides=over)
 
 
-@pytest.fixture(scope="module")
-def ray_session():
-    ray = pytest.importorskip("ray")
-    import services.common.launcher as launcher
-
-    os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
-    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
-    yield ray
-    ray.shutdown()
-
-
 def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_session, tmp_path):
     """SIGKILL of the learner process after update 3, then of the discriminator's once the
     restarted learner is at update 4 (checkpoints every 2 updates): each is restarted from its newest checkpoint, the run
