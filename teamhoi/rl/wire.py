@@ -140,21 +140,29 @@ def rebuild_object_columns(table: str, table_pose: np.ndarray, agent_roots: np.n
                            rim_roll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(obs_object (T, E, n, 201), obs_teammates (T, E, n, n - 1, 9)) float32 from the
     object-state columns (`object_state_columns`, stacked over T) of a chunk of `table`.
-    Step by step, with the environment's (E, n) shapes and the environment's functions."""
+
+    With the environment's functions, in one call over all T x E rows: every one of them
+    treats each environment row on its own (element-wise arithmetic, per-row 3 x 3
+    matmuls, gathers), so the T steps of E environments are T x E environments and the
+    values are the bits the environment computed step by step (tests/unit/test_rl_wire.py:
+    against the environment, and against a step-by-step rebuild at T = 32, E = 16). One call instead of T: the decode cost per
+    agent-step no longer carries T times the functions' fixed cost (issue 36)."""
     pts, nrm = _table_perimeter(table)
     T, E, n = agent_roots.shape[:3]
-    pts_local = np.broadcast_to(pts, (E,) + pts.shape)  # as CarryEnv holds them
-    nrm_local = np.broadcast_to(nrm, (E,) + nrm.shape)
-    objects = np.empty((T, E, n, obs_mod.OBJECT_DIM), dtype=np.float32)
-    mates = np.empty((T, E, n, n - 1, obs_mod.TEAMMATE_DIM), dtype=np.float32)
-    for t in range(T):
-        table_pos = np.ascontiguousarray(table_pose[t, :, :3], dtype=np.float64)
-        table_quat = np.ascontiguousarray(table_pose[t, :, 3:], dtype=np.float64)
-        rim, _ = geo.perimeter_to_world(pts_local, nrm_local, table_pos, table_quat)
-        state = obs_mod.ObjectState(
-            table_pos=table_pos, root_pos=np.ascontiguousarray(agent_roots[t, ..., :3], dtype=np.float64),
-            yaw=np.ascontiguousarray(agent_roots[t, ..., 3], dtype=np.float64),
-            roll_start=np.asarray(rim_roll[t], dtype=np.int64), hand_vectors=hand_vectors[t])
-        objects[t] = obs_mod.object_obs_from_state(state, rim)
-        mates[t] = obs_mod.drop_self(obs_mod.teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw))
-    return objects, mates
+    rows = T * E
+    pts_local = np.broadcast_to(pts, (rows,) + pts.shape)  # as CarryEnv holds them, one per row
+    nrm_local = np.broadcast_to(nrm, (rows,) + nrm.shape)
+    pose = np.asarray(table_pose, dtype=np.float64).reshape(rows, -1)
+    roots = np.asarray(agent_roots, dtype=np.float64).reshape(rows, n, -1)
+    table_pos = np.ascontiguousarray(pose[:, :3])
+    table_quat = np.ascontiguousarray(pose[:, 3:])
+    rim, _ = geo.perimeter_to_world(pts_local, nrm_local, table_pos, table_quat)
+    state = obs_mod.ObjectState(
+        table_pos=table_pos, root_pos=np.ascontiguousarray(roots[..., :3]),
+        yaw=np.ascontiguousarray(roots[..., 3]),
+        roll_start=np.asarray(rim_roll, dtype=np.int64).reshape(rows, n),
+        hand_vectors=np.asarray(hand_vectors).reshape(rows, n, -1))
+    objects = obs_mod.object_obs_from_state(state, rim).reshape(T, E, n, obs_mod.OBJECT_DIM)
+    mates = obs_mod.drop_self(obs_mod.teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw))
+    return objects, mates.reshape(T, E, n, n - 1, obs_mod.TEAMMATE_DIM)
+

@@ -95,3 +95,47 @@ def test_object_state_columns_are_copies():
     assert not any(np.shares_memory(cols["agent_roots"], getattr(obs[-1].object_state, f))
                    for f in ("root_pos", "yaw"))
     assert cols["table_pose"].dtype == np.float64 and cols["rim_roll"].dtype == np.uint8
+
+
+def _stepwise_rebuild(table, table_pose, agent_roots, hand_vectors, rim_roll):
+    """The rebuild one step at a time with the environment's (E, n) shapes (the form before
+    issue 36, which called the environment's functions T times)."""
+    from teamhoi.rl.wire import _table_perimeter
+    from teamhoi.task import geometry as geo
+    from teamhoi.task import observations as obs_mod
+
+    pts, nrm = _table_perimeter(table)
+    T, E, n = agent_roots.shape[:3]
+    objects, mates = [], []
+    for t in range(T):
+        table_pos = np.ascontiguousarray(table_pose[t, :, :3])
+        rim, _ = geo.perimeter_to_world(np.broadcast_to(pts, (E,) + pts.shape), np.broadcast_to(nrm, (E,) + nrm.shape),
+                                        table_pos, np.ascontiguousarray(table_pose[t, :, 3:]))
+        state = obs_mod.ObjectState(table_pos=table_pos, root_pos=np.ascontiguousarray(agent_roots[t, ..., :3]),
+                                    yaw=np.ascontiguousarray(agent_roots[t, ..., 3]),
+                                    roll_start=rim_roll[t].astype(np.int64), hand_vectors=hand_vectors[t])
+        objects.append(obs_mod.object_obs_from_state(state, rim))
+        mates.append(obs_mod.drop_self(obs_mod.teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw)))
+    return np.stack(objects), np.stack(mates)
+
+
+@pytest.mark.parametrize("table,n", [("square", 8), ("round", 3), ("square", 1)])
+def test_one_call_rebuild_equals_the_step_by_step_one(table, n):
+    """The rebuild over all T x E rows at once gives the bits of T calls over E rows."""
+    from teamhoi.rl.wire import perimeter_count
+    from teamhoi.rotations import quat_about_axis, Z_AXIS
+
+    rng = np.random.default_rng(3)
+    T, E = 32, 16
+    quat = quat_about_axis(rng.uniform(-np.pi, np.pi, (T, E)), Z_AXIS)
+    quat = quat + rng.normal(0, 0.05, quat.shape)  # tilted tables too
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    cols = {"table_pose": np.concatenate([rng.normal(0, 2, (T, E, 3)), quat], axis=-1),
+            "agent_roots": np.concatenate([rng.normal(0, 2, (T, E, n, 3)), rng.uniform(-4, 4, (T, E, n, 1))], axis=-1),
+            "hand_vectors": rng.normal(0, 0.3, (T, E, n, 6)).astype(np.float32),
+            "rim_roll": rng.integers(0, perimeter_count(table), (T, E, n)).astype(np.uint8)}
+    objects, mates = rebuild_object_columns(table, **cols)
+    want_obj, want_mates = _stepwise_rebuild(table, **cols)
+    assert objects.shape == want_obj.shape and mates.shape == want_mates.shape
+    assert np.array_equal(objects.view(np.uint32), want_obj.view(np.uint32))
+    assert np.array_equal(mates.view(np.uint32), want_mates.view(np.uint32))
