@@ -41,6 +41,13 @@ has waited `actor_timeout_s`, counted actors that still owe a chunk are deregist
 present; a round of the discriminator for which no chunk arrived at all (every actor skipped
 it) is skipped once the oldest chunk of a later round has waited `actor_timeout_s`
 (`skipped_rounds_total`), so actors held back by AHEAD are never held for ever.
+
+Cost (issue 36). A chunk costs O(1) here, whatever the number of actors or of buffered
+chunks: readiness is a count of the (actor, env group) pairs of counted actors that owe a
+chunk of the round (`_owed`, kept up to date by every offer, registration and
+deregistration), plus the arrival time of the oldest eligible chunk; the O(buffered +
+registered) work (sorting the batch, re-counting for the next round) happens once per
+round, in `take`.
 """
 
 from __future__ import annotations
@@ -121,6 +128,14 @@ class BatchAssembler(Generic[T]):
         self.skipped_rounds_total = 0
         self.evicted_total = 0
         self.batches_taken = 0
+        # O(1) readiness (module docstring "Cost"): eligible buffered chunks per (actor,
+        # group); the registered (actor, group) pairs of counted actors without one; counted
+        # actors; arrival of the oldest eligible chunk and of the oldest buffered one.
+        self._have: dict[tuple[str, str], int] = {}
+        self._owed = 0
+        self._n_counted = 0
+        self._first_eligible: float | None = None
+        self._first_buffered: float | None = None
         self.lock = threading.Condition()
 
     # registration ---------------------------------------------------------------------------
@@ -131,12 +146,47 @@ class BatchAssembler(Generic[T]):
             t = time.monotonic() if now is None else now
             old = self._registered.get(actor_id)
             if old is not None:  # a re-registration replaces the group list: forget the old order
+                self._uncount(actor_id)
                 for g in old.groups:
                     self._group_order.pop((actor_id, g), None)
             self._registered[actor_id] = _Registration(actor_id, int(incarnation), tuple(groups), t)
             for i, g in enumerate(groups):
                 self._group_order[(actor_id, g)] = i
+            self._count_in(actor_id)
             self.lock.notify_all()
+
+    # the O(1) readiness counts ----------------------------------------------------------------
+    def _owed_by(self, actor_id: str) -> int:
+        reg = self._registered[actor_id]
+        return sum(1 for g in reg.groups if not self._have.get((actor_id, g)))
+
+    def _count_in(self, actor_id: str) -> None:
+        """`actor_id` (registered) is counted now if it has delivered: add what it owes."""
+        if actor_id in self._registered and actor_id in self._delivered:
+            self._n_counted += 1
+            self._owed += self._owed_by(actor_id)
+
+    def _uncount(self, actor_id: str) -> None:
+        """Before `actor_id`'s registration changes or goes: take out what it owed."""
+        if actor_id in self._registered and actor_id in self._delivered:
+            self._n_counted -= 1
+            self._owed -= self._owed_by(actor_id)
+
+    def _recount(self) -> None:
+        """Everything the counts hold, from the buffer and the tables (once per round)."""
+        self._have = {}
+        self._first_eligible = self._first_buffered = None
+        for k, _, t in self._buffer:
+            if self._first_buffered is None or t < self._first_buffered:
+                self._first_buffered = t
+            if k.policy_version <= self.current:
+                g = (k.actor_id, k.env_group)
+                self._have[g] = self._have.get(g, 0) + 1
+                if self._first_eligible is None or t < self._first_eligible:
+                    self._first_eligible = t
+        counted = [a for a in self._registered if a in self._delivered]
+        self._n_counted = len(counted)
+        self._owed = sum(self._owed_by(a) for a in counted)
 
     def is_registered(self, actor_id: str) -> bool:
         with self.lock:
@@ -153,16 +203,20 @@ class BatchAssembler(Generic[T]):
         FAILED_PRECONDITION and registers again). Returns its id, or None when every
         registered actor has delivered."""
         with self.lock:
-            idle = [r for r in self._registered.values() if r.actor_id not in self._delivered]
-            if not idle:
+            victim = None  # O(registered), only when the registration table is full
+            for r in self._registered.values():
+                if r.actor_id not in self._delivered and (victim is None or r.time < victim.time):
+                    victim = r
+            if victim is None:
                 return None
-            victim = min(idle, key=lambda r: r.time).actor_id
+            victim = victim.actor_id
             self._deregister(victim)
             self.evicted_total += 1
             self.lock.notify_all()
             return victim
 
     def _deregister(self, actor_id: str) -> None:
+        self._uncount(actor_id)
         reg = self._registered.pop(actor_id)
         for g in reg.groups:
             self._group_order.pop((actor_id, g), None)
@@ -171,6 +225,7 @@ class BatchAssembler(Generic[T]):
         if actor_id not in self._registered or actor_id in self._delivered:
             return
         self._delivered[actor_id] = None
+        self._count_in(actor_id)
         if len(self._delivered) > self.remember_delivered:
             for old in [a for a in self._delivered if a not in self._registered]:
                 if len(self._delivered) <= self.remember_delivered:
@@ -180,7 +235,7 @@ class BatchAssembler(Generic[T]):
     @property
     def counted_actors(self) -> int:
         with self.lock:
-            return sum(1 for a in self._registered if a in self._delivered)
+            return self._n_counted
 
     @property
     def registered_actors(self) -> int:
@@ -204,7 +259,17 @@ class BatchAssembler(Generic[T]):
             group = (key.actor_id, key.env_group)
             self._seen.add(key)
             self._per_group[group] = self._per_group.get(group, 0) + 1
-            self._buffer.append((key, item, time.monotonic() if now is None else now))
+            t = time.monotonic() if now is None else now
+            self._buffer.append((key, item, t))
+            if self._first_buffered is None or t < self._first_buffered:
+                self._first_buffered = t
+            if key.policy_version <= self.current:  # eligible for the round being assembled
+                have = self._have.get(group, 0)
+                self._have[group] = have + 1
+                if (not have and group in self._group_order and key.actor_id in self._delivered):
+                    self._owed -= 1  # a registered group of a counted actor: it owes no more
+                if self._first_eligible is None or t < self._first_eligible:
+                    self._first_eligible = t
             self.lock.notify_all()
             return ACCEPTED
 
@@ -232,39 +297,37 @@ class BatchAssembler(Generic[T]):
         return [b for b in self._buffer if b[0].policy_version <= self.current]
 
     def _enough_actors(self) -> bool:
-        return self.batches_taken > 0 or \
-            sum(1 for a in self._registered if a in self._delivered) >= self.expected_actors
+        return self.batches_taken > 0 or self._n_counted >= self.expected_actors
 
-    def _missing(self, eligible) -> list[str]:
+    def _missing(self) -> list[str]:
         """Counted actors with a group that has no eligible chunk (registered-only ones are not
-        awaited: a registration alone must not hold a round)."""
-        have = {(k.actor_id, k.env_group) for k, _, _ in eligible}
+        awaited: a registration alone must not hold a round). O(registered): at a take only."""
         return [
             reg.actor_id for reg in self._registered.values()
-            if reg.actor_id in self._delivered and any((reg.actor_id, g) not in have for g in reg.groups)
+            if reg.actor_id in self._delivered and any(not self._have.get((reg.actor_id, g)) for g in reg.groups)
         ]
 
     def _skip_empty_rounds(self, now: float) -> None:
         """Discriminator: no chunk of the current round can come any more when every buffered
         chunk is of a later round and the oldest has waited actor_timeout_s; move to it."""
-        if not self.accept_future or not self._buffer or self._eligible():
+        if not self.accept_future or self._first_buffered is None or self._first_eligible is not None:
             return
-        if now - min(t for _, _, t in self._buffer) < self.actor_timeout_s:
+        if now - self._first_buffered < self.actor_timeout_s:
             return
         first = min(k.policy_version for k, _, _ in self._buffer)
         self.skipped_rounds_total += first - self.current
         self.current = first
+        self._recount()
 
     def ready(self, now: float | None = None) -> bool:
         with self.lock:
             now = time.monotonic() if now is None else now
             self._skip_empty_rounds(now)
-            eligible = self._eligible()
-            if not eligible:
+            if self._first_eligible is None:
                 return False
-            if not self._missing(eligible) and self._enough_actors():
+            if self._owed == 0 and self._enough_actors():
                 return True
-            return now - min(t for _, _, t in eligible) >= self.actor_timeout_s
+            return now - self._first_eligible >= self.actor_timeout_s
 
     def take(self, now: float | None = None) -> Batch[T]:
         """Remove and return the ready batch, deregistering actors that missed the deadline,
@@ -275,9 +338,9 @@ class BatchAssembler(Generic[T]):
             if not eligible:
                 raise RuntimeError("take() called with no eligible chunks; check ready() first")
             timed_out: list[str] = []
-            complete = not self._missing(eligible) and self._enough_actors()
+            complete = self._owed == 0 and self._enough_actors()
             if not complete:
-                timed_out = self._missing(eligible)
+                timed_out = self._missing()
                 for a in timed_out:
                     self._deregister(a)
                 self.timed_out_total += len(timed_out)
@@ -313,6 +376,7 @@ class BatchAssembler(Generic[T]):
                 self._per_group[g] = self._per_group.get(g, 0) + 1
             # Keys of rounds that can no longer be accepted need not be remembered.
             self._seen = {k for k in self._seen if k.policy_version >= floor}
+            self._recount()
             return batch
 
     def wait_ready(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
@@ -327,6 +391,11 @@ class BatchAssembler(Generic[T]):
                     return False
                 self.lock.wait(timeout=min(0.5, remaining))
             return True
+
+    def registered_groups(self) -> list[str]:
+        """"<actor id>/<env group>" of every registered actor's groups (the operator's view)."""
+        with self.lock:
+            return [f"{a}/{g}" for a, reg in sorted(self._registered.items()) for g in reg.groups]
 
     def snapshot(self) -> dict[str, Any]:
         with self.lock:

@@ -20,6 +20,7 @@ it (flush, restart), and a failed checkpoint write (disk full) is a warning and 
 
 from __future__ import annotations
 
+import collections
 import copy
 import json
 import logging
@@ -53,6 +54,57 @@ _OUTCOME = {
     DUPLICATE: service_pb2.SUBMIT_DUPLICATE,
     STALE: service_pb2.SUBMIT_STALE,
 }
+
+
+# Update statistics a service (and a monitor of it) keeps in memory: enough for any reader
+# that is not hours behind (the launcher reads them every 0.2 s, a remote monitor pages them
+# by 100), bounded over a run of any length (issue 36: 20k iterations x ~100 figures each).
+STATS_KEPT = 1024
+
+
+class StatsHistory:
+    """The statistics of updates 1..len(self) (index i = update i + 1, as a list's), of
+    which the newest `keep` stay in memory; an index older than those raises IndexError."""
+
+    def __init__(self, keep: int = STATS_KEPT):
+        if keep < 1:
+            raise ValueError(f"StatsHistory keeps at least one entry, got {keep}")
+        self._kept: collections.deque = collections.deque(maxlen=int(keep))
+        self._total = 0
+
+    def __len__(self) -> int:
+        return self._total
+
+    @property
+    def first_kept(self) -> int:
+        """Index of the oldest entry still in memory."""
+        return self._total - len(self._kept)
+
+    def append(self, stats: dict[str, float]) -> None:
+        self._kept.append(stats)
+        self._total += 1
+
+    def _slot(self, i: int) -> int:
+        i = i + self._total if i < 0 else i
+        if not self.first_kept <= i < self._total:
+            raise IndexError(f"update statistics {i} not kept (kept: {self.first_kept}..{self._total - 1})")
+        return i - self.first_kept
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):  # an absolute range; what is no longer kept is left out
+            start, stop, step = i.indices(self._total)
+            return [self._kept[j - self.first_kept] for j in range(max(start, self.first_kept), stop, step)]
+        return self._kept[self._slot(i)]
+
+    def __iter__(self):
+        return iter(self._kept)
+
+    def truncate(self, n: int) -> None:
+        """Forget the entries of index >= n (a service resumed from an older checkpoint redoes them)."""
+        while self._total > max(n, 0) and self._kept:
+            self._kept.pop()
+            self._total -= 1
+        self._total = min(self._total, max(n, 0))
 
 
 @dataclass
@@ -110,7 +162,7 @@ class ChunkService:
         self.counters = Counters()
         self.version = int(start_version)
         self.last_stats: dict[str, float] = {}
-        self.stats_history: list[dict[str, float]] = []
+        self.stats_history = StatsHistory()
         # Updates made before this process started (resumed from a checkpoint): entry i of
         # stats_history is update history_start + i + 1; Status pages it by update number.
         self.history_start = 0
@@ -444,10 +496,12 @@ class ChunkService:
         if request.incarnation < 0:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"incarnation: {request.incarnation} is negative")
         with self._lock:
-            # Actors the assembler deregistered (deadline) are forgotten here too, so the
-            # table holds only registered actors and the cap counts the live ones.
-            for a in [a for a in self._actor_groups if not self.assembler.is_registered(a)]:
-                del self._actor_groups[a]
+            if request.actor_id not in self._actor_groups and len(self._actor_groups) >= lim.max_actors:
+                # Actors the assembler deregistered (deadline) are forgotten here, so the cap
+                # counts the live ones: only when the table looks full, so a registration
+                # costs O(1), not O(registered actors) (issue 36).
+                for a in [a for a in self._actor_groups if not self.assembler.is_registered(a)]:
+                    del self._actor_groups[a]
             if request.actor_id not in self._actor_groups and len(self._actor_groups) >= lim.max_actors:
                 # A registration that never delivered a chunk holds no round; it must not
                 # hold a table slot against an actor of the run either.
@@ -465,7 +519,10 @@ class ChunkService:
                               f"actor_id: {lim.max_actors} actors already registered with the {self.name} "
                               f"(InputLimits.max_actors)")
             self._actor_groups[request.actor_id] = {g.env_group: int(g.team_size) for g in request.groups}
-        self.assembler.register(request.actor_id, request.incarnation, groups)
+            # Inside the lock: between the two tables a concurrent registration's prune above
+            # would forget this actor's groups (seen with 1,024 actors registering at once:
+            # their first chunks were refused as of unregistered groups).
+            self.assembler.register(request.actor_id, request.incarnation, groups)
         self.metrics.registered_actors.set(self.assembler.registered_actors)
         log.info("%s: actor %s (incarnation %d) registered groups %s", self.name, request.actor_id,
                  request.incarnation, groups)
@@ -571,13 +628,14 @@ class ChunkService:
                 stats_json=json.dumps(self.last_stats), actors_timed_out=self.assembler.timed_out_total,
                 # history_from counts updates of the whole run: a resumed service serves the
                 # updates it made itself (each carries service/update).
-                history_json=[json.dumps(h) for h in
-                              self.stats_history[max(0, request.history_from - self.history_start):][:_HISTORY_PAGE]]
+                history_json=[json.dumps(h) for h in self.stats_history[
+                    max(0, request.history_from - self.history_start):][:_HISTORY_PAGE]]
                 if request.history_from >= 0 else [],
                 healthy=self._failed is None, error=repr(self._failed) if self._failed is not None else "",
                 published=_announcement(self.last_header),
-                registered_groups=[f"{a}/{g}" for a, groups in self.assembler.snapshot()["groups"].items()
-                                   for g in groups],
+                # Per-actor strings only when asked (`teamhoi status`): the launcher's monitor
+                # asks five times a second, and at thousands of actors the list is megabytes.
+                registered_groups=self.assembler.registered_groups() if request.include_groups else [],
             )
 
     def count_samples_done(self, batch: Batch) -> bool:

@@ -62,16 +62,26 @@ def dtype_name(code: int) -> str:
     return tensor_pb2.DType.Name(code) if code in tensor_pb2.DType.values() else f"<unknown dtype {code}>"
 
 
+# Both directions copy one byte plane at a time: numpy's strided 1-D byte copies are about
+# 4x faster than its copy of the transposed (N, itemsize) byte matrix (measured, issue 36).
+
 def shuffle_bytes(raw: np.ndarray) -> bytes:
     """(N,) array -> its bytes grouped by significance (byte 0 of every element, then byte 1...)."""
-    b = raw.view(np.uint8).reshape(-1, raw.dtype.itemsize)
-    return np.ascontiguousarray(b.T).tobytes()
+    size = raw.dtype.itemsize
+    b = raw.view(np.uint8).reshape(-1, size)
+    out = np.empty((size, b.shape[0]), dtype=np.uint8)
+    for j in range(size):
+        out[j] = b[:, j]
+    return out.tobytes()
 
 
 def unshuffle_bytes(data: bytes, itemsize: int) -> np.ndarray:
     """Inverse of `shuffle_bytes`: (itemsize x N) grouped bytes -> (N x itemsize) uint8."""
     b = np.frombuffer(data, dtype=np.uint8).reshape(itemsize, -1)
-    return np.ascontiguousarray(b.T)
+    out = np.empty((b.shape[1], itemsize), dtype=np.uint8)
+    for j in range(itemsize):
+        out[:, j] = b[j]
+    return out
 
 
 def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
@@ -98,24 +108,55 @@ def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
     return t
 
 
-def _tensor_bytes(t: tensor_pb2.Tensor, field_name: str, nbytes: int, itemsize: int) -> bytes:
-    """The element bytes of a Tensor whose shape says `nbytes` (RAW: length checked by the
-    caller; LZ4: decoded into at most that many, and exactly that many or refused)."""
+def _tensor_array(t: tensor_pb2.Tensor, field_name: str, nbytes: int, dt: np.dtype,
+                  shape: tuple[int, ...]) -> np.ndarray:
+    """The elements of a Tensor whose shape says `nbytes`, as a new native-order array of
+    `shape` (RAW: length checked by the caller; LZ4: decoded into at most that many bytes,
+    and exactly that many or refused). One copy after LZ4: the unshuffle's transpose writes
+    the array itself (issue 36: the decode made three copies of every column)."""
+    native = dt.newbyteorder("=")
     if t.encoding == tensor_pb2.ENCODING_RAW:
-        return t.data
+        return np.frombuffer(t.data, dtype=dt).reshape(shape).astype(native, copy=True)
     if t.encoding != tensor_pb2.ENCODING_SHUFFLE_LZ4:
         raise ChunkValidationError(field_name, f"unknown encoding {t.encoding}; expected ENCODING_RAW (0) or "
                                                "ENCODING_SHUFFLE_LZ4 (1)")
     if nbytes == 0:
-        raw = b""
-    else:
-        try:  # LZ4's safe decoder: never writes beyond the nbytes the checked shape allows
-            raw = lz4.block.decompress(t.data, uncompressed_size=nbytes)
-        except lz4.block.LZ4BlockError as e:
-            raise ChunkValidationError(field_name, f"LZ4 block does not decode to {nbytes} bytes ({e})") from None
+        return np.zeros(shape, dtype=native)
+    try:  # LZ4's safe decoder: never writes beyond the nbytes the checked shape allows
+        raw = lz4.block.decompress(t.data, uncompressed_size=nbytes)
+    except lz4.block.LZ4BlockError as e:
+        raise ChunkValidationError(field_name, f"LZ4 block does not decode to {nbytes} bytes ({e})") from None
     if len(raw) != nbytes:
         raise ChunkValidationError(field_name, f"LZ4 block decodes to {len(raw)} bytes; expected exactly {nbytes}")
-    return unshuffle_bytes(raw, itemsize).tobytes() if itemsize > 1 else raw
+    if dt.itemsize == 1:
+        return np.frombuffer(raw, dtype=dt).reshape(shape).copy()
+    return unshuffle_bytes(raw, dt.itemsize).view(dt).reshape(shape).astype(native, copy=False)
+
+
+def _finite_and_in_range(array: np.ndarray, require_finite: bool, bounds) -> bool:
+    """True when the float `array` is finite (if required) and within `bounds` (if given),
+    judged from its minimum and maximum (per element of the last axis for per-element
+    bounds): two read passes, no array-sized temporaries. NaN propagates through min / max
+    and an infinity is a minimum or a maximum, so a non-finite min / max is exactly a
+    non-finite array. False: the exact checks find and name the offending values."""
+    if not array.size:
+        return True
+    per_element = bounds is not None and (np.ndim(bounds[0]) or np.ndim(bounds[1]))
+    if per_element:
+        rows = array.reshape(-1, array.shape[-1])
+        lo_seen, hi_seen = rows.min(axis=0), rows.max(axis=0)
+    else:
+        lo_seen, hi_seen = array.min(), array.max()
+    finite = bool(np.isfinite(lo_seen).all() and np.isfinite(hi_seen).all())
+    if require_finite and not finite:
+        return False
+    if bounds is not None:
+        if not finite:  # NaN compares False: let the exact element-wise check judge
+            return False
+        lo, hi = bounds
+        if bool(np.any(lo_seen < lo)) or bool(np.any(hi_seen > hi)):
+            return False
+    return True
 
 
 def tensor_to_ndarray(
@@ -152,11 +193,13 @@ def tensor_to_ndarray(
     nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
     if t.encoding == tensor_pb2.ENCODING_RAW and len(t.data) != nbytes:
         raise ChunkValidationError(field_name, f"{len(t.data)} data bytes for shape {shape} {dt.name}; expected {nbytes}")
-    data = _tensor_bytes(t, field_name, nbytes, dt.itemsize)
-    if dt.kind == "b" and data and int(np.frombuffer(data, dtype=np.uint8).max()) > 1:
+    array = _tensor_array(t, field_name, nbytes, dt, shape)
+    if dt.kind == "b" and array.size and int(array.view(np.uint8).max()) > 1:
         raise ChunkValidationError(field_name, "bool tensor holds bytes other than 0 and 1")
-    array = np.frombuffer(data, dtype=dt).reshape(shape).astype(dt.newbyteorder("="), copy=True)
-    if require_finite and array.dtype.kind == "f" and not np.isfinite(array).all():
+    if array.dtype.kind != "f" or _finite_and_in_range(array, require_finite, bounds):
+        return array
+    # Something is off: the exact checks find it and name it.
+    if require_finite and not np.isfinite(array).all():
         bad = int((~np.isfinite(array)).sum())
         raise ChunkValidationError(field_name, f"{bad} non-finite value(s) (NaN or inf)")
     if bounds is not None and array.dtype.kind == "f" and array.size:

@@ -597,10 +597,13 @@ class ServiceRun:
         rollout = {k: v for k, v in stats.items() if not k.startswith(("ppo/", "service/"))}
         m.update(rollout)
         m.update(_loss_prefixed({k: v for k, v in stats.items() if k.startswith("ppo/")}))
-        if self.disc is not None and len(self.disc.stats_history) > index:
+        if self.disc is not None and self.disc.stats_history.first_kept <= index < len(self.disc.stats_history):
             m.update(_loss_prefixed({k: v for k, v in self.disc.stats_history[index].items()
                                      if k.startswith("disc/")}))
-        samples = self.start_samples + sum(int(h.get("ppo/samples", 0)) for h in self.learner.stats_history[: index + 1])
+        # Cumulative from the previous record (records are made in update order, and after a
+        # redo the list is cut back with the history): O(1) per iteration, not O(iterations).
+        prev = self.records[index - 1].metrics["samples"] if 0 < index <= len(self.records) else self.start_samples
+        samples = int(prev) + int(stats.get("ppo/samples", 0))
         m.update({
             "iteration": self.start_updates + index + 1,
             "samples": samples,

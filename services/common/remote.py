@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import grpc
 
-from services.common.chunk_service import Counters
+from services.common.chunk_service import Counters, StatsHistory
 from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
 from services.common.proto import service_pb2, service_pb2_grpc
 
@@ -61,7 +61,7 @@ class RemoteService:
         # stats_history[i]: the statistics of update base + i + 1 (base: the service's update
         # count when this monitor first saw it; 0 for a fresh run).
         self.base: int | None = None
-        self.stats_history: list[dict[str, float]] = []
+        self.stats_history = StatsHistory()  # the newest STATS_KEPT kept (bounded over the run)
         self.failed: BaseException | None = None
         self.metrics_server = _Port(0)
         self.down_since: float | None = None
@@ -121,9 +121,9 @@ class RemoteService:
                 log.warning("%s is back at update %d (had made %d): %d updates are redone", self.name, st.updates,
                             seen, redo)
                 if st.updates < self.base:
-                    self.base, self.stats_history = int(st.updates), []
+                    self.base, self.stats_history = int(st.updates), StatsHistory()
                 else:
-                    del self.stats_history[int(st.updates) - self.base:]
+                    self.stats_history.truncate(int(st.updates) - self.base)
                 continue
             for text in st.history_json:
                 h = json.loads(text)

@@ -50,12 +50,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="actor counts to measure (default 64,256,1024,4096)")
     parser.add_argument("--preset", default="finetune", help="config preset of the chunk and services (default finetune)")
     parser.add_argument("--team-size", type=positive_int, default=8, help="team size of the chunk (default 8)")
-    parser.add_argument("--envs", type=positive_int, default=1, help="environments per actor chunk (default 1)")
+    parser.add_argument("--envs", type=positive_int, default=4,
+                        help="environments per actor chunk (default 4: 1,024 agent-steps at n = 8, T = 32, about "
+                             "0.7 s of one actor core)")
     parser.add_argument("--horizon", type=positive_int, default=32, help="steps per chunk (default 32, spec 8)")
     parser.add_argument("--rounds", type=positive_int, default=3, help="measured rounds per count (default 3; "
                                                                        "one warm-up round more)")
-    parser.add_argument("--spread-s", type=float, default=1.0,
-                        help="actors send within this many seconds of a round's start (default 1.0)")
+    parser.add_argument("--spread-s", type=float, default=2.0,
+                        help="actors send within this many seconds of a round's start (default 2.0)")
     parser.add_argument("--time-limit-s", type=float, default=300.0, help="wall-time bound per count (default 300)")
 
 
@@ -210,14 +212,26 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
         lat: list[float] = []
         deadline = time.monotonic() + time_limit_s
 
+        errors: list[str] = []
+        # Sends in flight at once from this process (each holds its message): the bound keeps
+        # the fake actors' memory in check; a latency counts from the moment the actor would
+        # have sent, so waiting here is part of it, as waiting in a server queue would be.
+        in_flight = asyncio.Semaphore(512)
+
         async def actor(i, r, out):
-            await asyncio.sleep(rng.random() * spread_s)
-            t0 = time.perf_counter()
-            await learner[i](payload["learner"] + id_suffix(trajectory_pb2.TrajectoryChunk, names[i], r, True),
-                             timeout=600)
-            t1 = time.perf_counter()
-            await disc[i](payload["amp"] + id_suffix(trajectory_pb2.AmpWindowBatch, names[i], r, False), timeout=600)
-            out.extend((t1 - t0, time.perf_counter() - t1))
+            t0 = time.perf_counter() + rng.random() * spread_s
+            await asyncio.sleep(max(0.0, t0 - time.perf_counter()))
+            try:
+                async with in_flight:
+                    await learner[i](payload["learner"] + id_suffix(trajectory_pb2.TrajectoryChunk, names[i], r, True),
+                                     timeout=600)
+                t1 = time.perf_counter()
+                async with in_flight:
+                    await disc[i](payload["amp"] + id_suffix(trajectory_pb2.AmpWindowBatch, names[i], r, False),
+                                  timeout=600)
+                out.extend((t1 - t0, time.perf_counter() - t1))
+            except grpc.aio.AioRpcError as exc:
+                errors.append(f"{exc.code().name}: {exc.details()}")
 
         async def wait_version(fn, v):
             while (await fn(service_pb2.StatusRequest(history_from=-1).SerializeToString(), timeout=60)).version < v:
@@ -237,17 +251,17 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
                 if r >= 1:
                     lat.extend(out)
                     done += 1
-                if time.monotonic() > deadline:
+                if time.monotonic() > deadline or errors:
                     break
             await wait_version(status_d, rounds + 1)
         except TimeoutError:
             pass
         for ch in chans:
             await ch.close()
-        return lat, done
+        return lat, done, errors
 
-    lat, done = asyncio.run(main())
-    conn.send(("done", lat, done, time.process_time()))
+    lat, done, errors = asyncio.run(main())
+    conn.send(("done", lat, done, errors))
 
 
 # ---------------------------------------------------------------------------- orchestration
@@ -307,8 +321,8 @@ def measure(cfg, payload: dict, dims, redis_url: str, count: int, rounds: int, s
         a.send("go")
         if not a.poll(time_limit_s + 120):
             raise RuntimeError(f"{count} fake actors did not finish within {time_limit_s + 120:.0f} s")
-        _, lat, done, _ = a.recv()
-        out = {"count": count, "rounds": done}
+        _, lat, done, errors = a.recv()
+        out = {"count": count, "rounds": done, "errors": errors}
         for kind, c in conns.items():
             c.send("cpu")
             after = c.recv()
@@ -366,8 +380,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{r['learner']['ms_per_chunk']:>9.2f} {r['discriminator']['us_per_step']:>15.2f} "
                   f"{r['discriminator']['ms_per_chunk']:>9.2f} {total:>14.2f} {r['p50_ms']:>8.1f} {r['p99_ms']:>8.1f} "
                   f"{r['learner']['maxrss_mb']:>5.0f}/{r['discriminator']['maxrss_mb']:<5.0f}", flush=True)
-            if r["learner"]["invalid"] or r["discriminator"]["invalid"]:
-                print(f"bench ingest: {r['learner']['invalid']} + {r['discriminator']['invalid']} chunks refused")
+            if r["learner"]["invalid"] or r["discriminator"]["invalid"] or r["errors"]:
+                print(f"bench ingest: {r['learner']['invalid']} + {r['discriminator']['invalid']} chunks refused, "
+                      f"{len(r['errors'])} failed Submits (first: {r['errors'][:1]})")
                 return 1
     last, first = rows[-1], rows[0]
     print(f"ingest: {last[0]} actors {last[1]:.2f} us/agent-step ({first[0]} actors {first[1]:.2f}), "

@@ -57,7 +57,7 @@ def _ask(name: str, address: str, timeout_s: float, token: str | None = None):
     token = token or token_from_env() or secret_from_env("TEAMHOI_OPERATOR_TOKEN")
     with client_channel(address, options=[], token=token, tls=TlsFiles.from_env()) as channel:
         stub = (service_pb2_grpc.LearnerStub if name == "learner" else service_pb2_grpc.DiscriminatorStub)(channel)
-        return stub.Status(service_pb2.StatusRequest(history_from=-1), timeout=timeout_s)
+        return stub.Status(service_pb2.StatusRequest(history_from=-1, include_groups=True), timeout=timeout_s)
 
 
 def describe(name: str, address: str, first, second, dt: float, max_stats: int) -> list[str]:

@@ -140,18 +140,43 @@ def object_state(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndar
 
 def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarray:
     """Object token input (E, n, 201) float32 of an `ObjectState` and the (E, K, 3) world
-    perimeter of the table (spec 4.2)."""
+    perimeter of the table (spec 4.2).
+
+    The rolled perimeter is gathered one coordinate plane at a time from the perimeter laid
+    out twice (index start .. start + K - 1, no modulo array) and rotated into the heading
+    frame straight into the float32 output: the float64 operations of `geometry.
+    to_heading_frame` on the same operands, so the same bits, with about a third of the
+    array passes (issue 36: the learner rebuilds this column for every agent-step it
+    receives; tests/unit/test_task_observations.py holds the plain form it must equal)."""
     rim, root, yaw = geo.as_f64(rim_world), geo.as_f64(state.root_pos), geo.as_f64(state.yaw)
     e, n = root.shape[:2]
     k = rim.shape[1]
+    out = np.empty((e, n, 3 + 3 * k + 6), dtype=np.float32)
     centre = np.broadcast_to(geo.as_f64(state.table_pos)[:, None, :], (e, n, 3)).copy()
     centre[..., 2] = OBJECT_CENTRE_HEIGHT
-    centre_local = geo.to_heading_frame(yaw, centre - root)
-    order = (np.asarray(state.roll_start, dtype=np.int64)[..., None] + np.arange(k)) % k  # (E, n, K)
-    rolled = geo.gather_points(rim, order)  # (E, n, K, 3)
-    rim_local = geo.to_heading_frame(yaw[..., None], rolled - root[:, :, None])
-    out = np.concatenate([centre_local, rim_local.reshape(e, n, 3 * k), geo.as_f64(state.hand_vectors)], axis=-1)
-    return out.astype(np.float32)
+    out[..., :3] = geo.to_heading_frame(yaw, centre - root)
+    start = np.asarray(state.roll_start, dtype=np.int64) % k  # (E, n)
+    planes = np.moveaxis(rim, -1, 0)  # (3, E, K)
+    doubled = np.concatenate([planes, planes], axis=-1).reshape(3, -1)  # (3, E * 2K)
+    idx = (np.arange(e)[:, None] * (2 * k) + start)[..., None] + np.arange(k)  # (E, n, K)
+    dx = np.take(doubled[0], idx)
+    dx -= root[..., 0, None]
+    dy = np.take(doubled[1], idx)
+    dy -= root[..., 1, None]
+    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    rim_out = out[..., 3:3 + 3 * k]
+    rim_out.shape = (e, n, k, 3)  # a view (raises rather than copy)
+    tmp = c * dx
+    tmp += s * dy
+    rim_out[..., 0] = tmp
+    np.multiply(c, dy, out=tmp)
+    tmp -= s * dx
+    rim_out[..., 1] = tmp
+    dz = np.take(doubled[2], idx, out=dx)
+    dz -= root[..., 2, None]
+    rim_out[..., 2] = dz
+    out[..., 3 + 3 * k:] = geo.as_f64(state.hand_vectors)
+    return out
 
 
 def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,

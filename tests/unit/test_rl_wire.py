@@ -119,14 +119,14 @@ def _stepwise_rebuild(table, table_pose, agent_roots, hand_vectors, rim_roll):
     return np.stack(objects), np.stack(mates)
 
 
-@pytest.mark.parametrize("table,n", [("square", 8), ("round", 3), ("square", 1)])
-def test_one_call_rebuild_equals_the_step_by_step_one(table, n):
+@pytest.mark.parametrize("table,n,E", [("square", 8, 16), ("round", 3, 5), ("square", 1, 7)])
+def test_one_call_rebuild_equals_the_step_by_step_one(table, n, E):
     """The rebuild over all T x E rows at once gives the bits of T calls over E rows."""
     from teamhoi.rl.wire import perimeter_count
     from teamhoi.rotations import quat_about_axis, Z_AXIS
 
     rng = np.random.default_rng(3)
-    T, E = 32, 16
+    T = 32
     quat = quat_about_axis(rng.uniform(-np.pi, np.pi, (T, E)), Z_AXIS)
     quat = quat + rng.normal(0, 0.05, quat.shape)  # tilted tables too
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)

@@ -137,3 +137,32 @@ def test_task_obs_flat_layout_and_single_agent():
 def test_drop_self_rejects_bad_shapes():
     with pytest.raises(ValueError, match="teammates must be"):
         O.drop_self(np.zeros((1, 3, 2, 9)))
+
+
+def _plain_object_obs(state, rim_world):
+    """The object token as spec 4.2 states it, written plainly (the form before issue 36):
+    the fast `object_obs_from_state` must give these bits."""
+    rim, root, yaw = geo.as_f64(rim_world), geo.as_f64(state.root_pos), geo.as_f64(state.yaw)
+    e, n = root.shape[:2]
+    k = rim.shape[1]
+    centre = np.broadcast_to(geo.as_f64(state.table_pos)[:, None, :], (e, n, 3)).copy()
+    centre[..., 2] = O.OBJECT_CENTRE_HEIGHT
+    centre_local = geo.to_heading_frame(yaw, centre - root)
+    order = (np.asarray(state.roll_start, dtype=np.int64)[..., None] + np.arange(k)) % k
+    rolled = geo.gather_points(rim, order)
+    rim_local = geo.to_heading_frame(yaw[..., None], rolled - root[:, :, None])
+    out = np.concatenate([centre_local, rim_local.reshape(e, n, 3 * k), geo.as_f64(state.hand_vectors)], axis=-1)
+    return out.astype(np.float32)
+
+
+@pytest.mark.parametrize("e,n", [(1, 1), (5, 3), (7, 8), (33, 2)])
+def test_object_obs_from_state_equals_the_plain_form_bit_for_bit(e, n):
+    rng = np.random.default_rng(e * 10 + n)
+    k = 64
+    rim = rng.normal(0, 1.5, (e, k, 3))
+    state = O.ObjectState(table_pos=rng.normal(0, 2, (e, 3)), root_pos=rng.normal(0, 2, (e, n, 3)),
+                          yaw=rng.uniform(-7, 7, (e, n)), roll_start=rng.integers(0, k, (e, n)),
+                          hand_vectors=rng.normal(0, 0.3, (e, n, 6)).astype(np.float32))
+    got, want = O.object_obs_from_state(state, rim), _plain_object_obs(state, rim)
+    assert got.dtype == np.float32 and got.shape == want.shape == (e, n, 201)
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
