@@ -22,7 +22,7 @@
 # Prometheus are published, on loopback unless TEAMHOI_PUBLISH_HOST says otherwise; Grafana
 # has no anonymous access.
 #
-# The run figures are set once, here, for every process (services/common/settings.py
+# The run figures are set once, here, for every process (services/wire/settings.py
 # RUN_ENV): TEAMHOI_PRESET, TEAMHOI_ITERATIONS (empty = the preset's), TEAMHOI_NUM_ACTORS
 # (empty = the workers' CPUs / TEAMHOI_ACTOR_NUM_CPUS), TEAMHOI_WORKER_CPUS (CPUs each Ray
 # worker advertises). The run folder is ./runs/cluster (TEAMHOI_RUNS), written as
@@ -79,7 +79,7 @@ x-ray-env: &ray-env
 
 services:
   # TLS only; users from the ACL file (SHA-256 hashes): `default` may only PING (the health
-  # check), every role's user has its rights (services/common/credentials.py).
+  # check), every role's user has its rights (services/wire/credentials.py).
   redis:
     image: redis:7
     user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"  # reads the secrets, owner-only files
@@ -116,7 +116,7 @@ services:
     secrets: [ca_crt, learner_crt, learner_key, redis_learner_password, actor_token, launcher_token, operator_token,
               group_secret]
     healthcheck:
-      test: ["CMD", "python", "-m", "services.common.healthcheck", "learner"]
+      test: ["CMD", "python", "-m", "services.wire.healthcheck", "learner"]
       interval: 5s
       timeout: 5s
       start_period: 120s
@@ -140,7 +140,7 @@ services:
     secrets: [ca_crt, discriminator_crt, discriminator_key, redis_discriminator_password, actor_token, launcher_token,
               operator_token, group_secret]
     healthcheck:
-      test: ["CMD", "python", "-m", "services.common.healthcheck", "discriminator"]
+      test: ["CMD", "python", "-m", "services.wire.healthcheck", "discriminator"]
       interval: 5s
       timeout: 5s
       start_period: 120s
@@ -204,7 +204,7 @@ services:
               "--disable-usage-stats", "--block"]
     shm_size: 2gb
     healthcheck:
-      test: ["CMD", "python", "-m", "services.common.healthcheck", "ray-node", "ray-head:6379"]
+      test: ["CMD", "python", "-m", "services.wire.healthcheck", "ray-node", "ray-head:6379"]
       interval: 5s
       timeout: 10s
       start_period: 60s

@@ -24,7 +24,7 @@ COPY pyproject.toml README.md ./
 COPY proto ./proto
 COPY services ./services
 COPY teamhoi ./teamhoi
-RUN pip install -q --no-deps -e . && python -m services.common.build_proto
+RUN pip install -q --no-deps -e . && python -m services.wire.build_proto
 
 FROM python:3.11-slim-bookworm
 # OSMesa for offscreen MuJoCo rendering (eval videos), ffmpeg for MP4, redis-tools for

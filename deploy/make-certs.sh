@@ -9,7 +9,7 @@
 # - learner.crt/key, discriminator.crt/key, redis.crt/key: server certificates whose subject
 #   alternative names are the compose service name, localhost and 127.0.0.1 (the containers'
 #   own health checks dial the loopback).
-# - python -m services.common.credentials write DIR: a bearer token per caller role (actor,
+# - python -m services.wire.credentials write DIR: a bearer token per caller role (actor,
 #   launcher, operator), a Redis password per role, the Redis ACL file (SHA-256 hashes only),
 #   the Ray token and Grafana's admin password.
 #
@@ -40,6 +40,6 @@ for name in learner discriminator redis; do
   openssl x509 -req -in "$WORK/$name.csr" -CA "$DIR/ca.crt" -CAkey "$WORK/ca.key" -CAcreateserial \
     -CAserial "$WORK/ca.srl" -days "$DAYS" -extfile "$WORK/$name.ext" -out "$DIR/$name.crt" 2>/dev/null
 done
-PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" "$PY" -m services.common.credentials write "$DIR" \
+PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}" "$PY" -m services.wire.credentials write "$DIR" \
   --prefix "${TEAMHOI_KEY_PREFIX:-teamhoi}"
 echo "make-certs: CA and server certificates for learner, discriminator, redis in $DIR"

@@ -30,5 +30,5 @@ fi
 # Every transitive pin first (the same lock as deploy/Dockerfile), then the project itself.
 .venv/bin/python -m pip install -q -r deploy/requirements.lock -r deploy/requirements-test.lock
 .venv/bin/python -m pip install -q -e ".[test]"
-.venv/bin/python -m services.common.build_proto
+.venv/bin/python -m services.wire.build_proto
 echo "setup: done (.venv ready)"

@@ -281,7 +281,7 @@ def did_you_mean(word: str, choices: typing.Iterable[str]) -> str:
 
 def group_address_problem(address: str | None) -> str | None:
     """Why `address` is not a learner group's HOST:PORT (None: it is, or it is null). Only
-    the form is checked here: the library opens no sockets (services.common.learner_group)."""
+    the form is checked here: the library opens no sockets (services.update.learner_group)."""
     if address is None:
         return None
     host, sep, port = str(address).rpartition(":")

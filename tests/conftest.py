@@ -120,7 +120,7 @@ def ray_session():
     """A local Ray of one CPU for a test module (test_service_train.py has its own of two);
     its workers import this repository, as the launcher's own session does."""
     ray = pytest.importorskip("ray")
-    import services.common.launcher as launcher
+    import services.run.launcher as launcher
 
     os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
     ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")

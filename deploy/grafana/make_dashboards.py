@@ -1,7 +1,7 @@
 """Writes deploy/grafana/dashboards/teamhoi-training.json from the panel table below.
 
 The dashboard is generated so that its queries live in one readable list; the metric names
-it uses are the contract of docs/metrics.md (services/common/metrics.py), checked by
+it uses are the contract of docs/metrics.md (services/wire/metrics.py), checked by
 tests/unit/test_deploy_compose.py. Run: python deploy/grafana/make_dashboards.py
 """
 
@@ -111,7 +111,7 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
 
 
 # Dashboard variables (a multi-value pick, "All" = every value): `run` (the run folder's name,
-# a target label: services/common/launcher.py PrometheusTargets, deploy/prometheus), `job`
+# a target label: services/run/launcher.py PrometheusTargets, deploy/prometheus), `job`
 # (teamhoi-learner / -discriminator / -actor) and `instance` (host:port of one process).
 VARIABLES = (
     ("run", 'label_values(up{job=~"teamhoi-.*"}, run)'),

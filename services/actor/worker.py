@@ -35,12 +35,12 @@ from typing import Any
 
 import grpc
 
-from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto
-from services.common.grpc_util import channel_options, retry_after_s
-from services.common.metrics import ActorMetrics, serve_metrics
-from services.common.proto import service_pb2, service_pb2_grpc
-from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
+from services.wire.grpc_util import channel_options, retry_after_s
+from services.wire.metrics import ActorMetrics, serve_metrics
+from services.wire.proto import service_pb2, service_pb2_grpc
+from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -86,7 +86,7 @@ class RolloutWorker:
         self.sampler = Sampler(self.cfg, actor_index=self.actor_index, team_sizes=self.team_sizes)
         self.groups = [group_name(g.team_size, g.table) for g in self.sampler.groups]
         opts = channel_options(settings.max_message_bytes)
-        from services.common.auth import client_channel
+        from services.wire.auth import client_channel
 
         self._learner_channel = client_channel(learner_address, opts, settings.auth_token, settings.tls)
         self.learner = service_pb2_grpc.LearnerStub(self._learner_channel)
@@ -200,7 +200,7 @@ class RolloutWorker:
     def _sync_policy(self, min_version: int) -> None:
         """Use the newest published policy; block only while it is older than `min_version`
         (max_policy_lag 0: the version this round must be collected with)."""
-        from services.common.weight_store import WeightNotFound
+        from services.weights.weight_store import WeightNotFound
 
         t0 = time.perf_counter()
         if self._have_policy and self.sampler.policy_version >= min_version:
@@ -240,7 +240,7 @@ class RolloutWorker:
     def _sync_discriminators(self) -> None:
         """Take the newest discriminator weights without waiting; keep the ones in use when
         Redis has none (flushed, restarting). Only the very first fetch waits for v0."""
-        from services.common.weight_store import WeightNotFound
+        from services.weights.weight_store import WeightNotFound
 
         if not self.sampler.use_amp:
             return
@@ -275,7 +275,7 @@ class RolloutWorker:
 
     def _send(self, result) -> None:
         self._rewound = False
-        from services.common.learners import episode_end_metrics
+        from services.update.learners import episode_end_metrics
 
         for gi, (chunk, name, group) in enumerate(zip(result.chunks, self.groups, self.sampler.groups)):
             if self._rewound:  # the rest of this round belongs to a timeline the learner forgot

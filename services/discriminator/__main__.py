@@ -1,7 +1,7 @@
-"""`python -m services.discriminator`: the discriminator service on its own (see services/common/serve.py)."""
+"""`python -m services.discriminator`: the discriminator service on its own (see services/run/serve.py)."""
 
 import sys
 
-from services.common.serve import main
+from services.run.serve import main
 
 sys.exit(main("discriminator"))

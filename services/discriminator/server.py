@@ -25,13 +25,13 @@ import torch
 
 import copy
 
-from services.common.chunk_service import ChunkService
-from services.common.codec import proto_to_amp
-from services.common.limits import InputLimits, message_limit
-from services.common.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
-from services.common.proto import service_pb2
-from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.update.chunk_service import ChunkService
+from services.wire.codec import proto_to_amp
+from services.wire.limits import InputLimits, message_limit, service_chunk_spec
+from services.wire.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
+from services.wire.proto import service_pb2
+from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -45,8 +45,6 @@ class DiscriminatorService(ChunkService):
                  address: str | None = None, metrics_port: int | None = None, limits: InputLimits | None = None):
         """cfg: TrainConfig; disc: a constructed (or resumed) DiscriminatorLearner;
         start_round: the policy version whose windows come first (0, or the resumed learner's)."""
-        from services.learner.server import service_chunk_spec
-
         limits = (limits or InputLimits()).validate()
         spec = service_chunk_spec(cfg, proprio_dim, action_dim, cfg.network.log_std, limits)
         store = WeightStore(settings.redis_url, "discriminator", prefix=settings.key_prefix,

@@ -1,7 +1,7 @@
-"""`python -m services.learner`: the learner service on its own (see services/common/serve.py)."""
+"""`python -m services.learner`: the learner service on its own (see services/run/serve.py)."""
 
 import sys
 
-from services.common.serve import main
+from services.run.serve import main
 
 sys.exit(main("learner"))

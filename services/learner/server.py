@@ -28,13 +28,14 @@ import torch
 
 import copy
 
-from services.common.chunk_service import ChunkService
-from services.common.codec import ChunkKey, ChunkSpec, ChunkValidationError, proto_to_chunk
-from services.common.limits import InputLimits, MetricNames, message_limit, rollout_metrics_problem, value_bounds
-from services.common.grpc_util import LEARNER_SERVICE, add_unary_service
-from services.common.proto import service_pb2
-from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.update.chunk_service import ChunkService
+from services.wire.codec import ChunkKey, ChunkValidationError, proto_to_chunk
+from services.wire.limits import (InputLimits, MetricNames, message_limit, rollout_metrics_problem,
+                                  service_chunk_spec)
+from services.wire.grpc_util import LEARNER_SERVICE, add_unary_service
+from services.wire.proto import service_pb2
+from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +51,7 @@ class LearnerService(ChunkService):
                  address: str | None = None, metrics_port: int | None = None, limits: InputLimits | None = None,
                  callbacks: list | None = None):
         """cfg: TrainConfig; ppo: a constructed (or resumed) PPOLearner; callbacks: the run's
-        trainer callbacks (`services.common.learners.RunLearners.callbacks`), run after every
+        trainer callbacks (`services.update.learners.RunLearners.callbacks`), run after every
         update as the trainers run them."""
         net = ppo.net_cfg
         limits = (limits or InputLimits()).validate()
@@ -138,7 +139,7 @@ class LearnerService(ChunkService):
         from teamhoi.train.callbacks import UpdateEvent, run_callbacks
         from teamhoi.train.core import policy_update
 
-        from services.common.learners import episode_ends_of_batch, split_episode_ends
+        from services.update.learners import episode_ends_of_batch, split_episode_ends
 
         batch, dropped = self.screen_outliers(batch)
         if not batch.items:  # every chunk an outlier: no update; the version advances with the same weights
@@ -198,18 +199,6 @@ class LearnerService(ChunkService):
     def add_servicer(self, server: grpc.Server) -> None:
         add_unary_service(server, service_pb2.DESCRIPTOR, "Learner",
                           {"Register": self.rpc_register, "SubmitChunk": self.rpc_submit, "Status": self.rpc_status})
-
-
-def service_chunk_spec(cfg, proprio_dim: int, action_dim: int, log_std: float, limits: InputLimits) -> ChunkSpec:
-    """What the services accept from this configuration: its team sizes, widths, horizon,
-    group sizes and the value range of every column (docs/reliability.md)."""
-    from teamhoi.config import envs_for_team_size
-
-    return ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=proprio_dim, action_dim=action_dim,
-                     max_horizon=int(cfg.ppo.horizon),
-                     max_num_envs=max(envs_for_team_size(cfg.envs, n) for n in cfg.envs.team_sizes),
-                     bounds=value_bounds(cfg, log_std, action_dim, limits, proprio_dim), max_id_chars=limits.max_id_chars,
-                     tables=tuple(cfg.envs.tables))
 
 
 def merge_rollout_metrics(per_actor: list[dict[str, float]]) -> dict[str, float]:

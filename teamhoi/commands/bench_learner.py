@@ -22,7 +22,7 @@ multiply-adds per agent sample and network (the feed-forward layers of the backb
 dominate), so the default batch is kept small. Last line: `learner samples/s: X (device)`
 for the last device measured (CUDA when present).
 
-`--replicas 1,2` measures the learner group instead (issue 27, `services.common.learner_group`):
+`--replicas 1,2` measures the learner group instead (issue 27, `services.update.learner_group`):
 for each K, K fresh local processes with one torch thread each (K = 1: one learner, no
 group, in a process started the same way) update the same batch (each its 1/K of every
 environment group: `--envs-per-group` must divide by K), reducing over gloo. Per K it
@@ -375,7 +375,7 @@ def run_group(args: argparse.Namespace) -> int:
 
     import torch
 
-    from services.common.learner_group import run_replicas
+    from services.update.learner_group import run_replicas
     from teamhoi.commands.bench_flops import learner_gemm_shapes, matmul_peak
     from teamhoi.rl.amp_config import AMPConfig
 

@@ -62,8 +62,8 @@ def run_single_process(cfg) -> tuple[float, int]:
 
 
 def run_service(cfg, num_actors: int) -> tuple[float, int]:
-    from services.common.launcher import ServiceRun
-    from services.common.settings import ServiceSettings
+    from services.run.launcher import ServiceRun
+    from services.wire.settings import ServiceSettings
 
     run = ServiceRun(cfg, ServiceSettings(actor_metrics=False), [list(cfg.envs.team_sizes)] * num_actors)
     samples, secs = [], []
@@ -113,7 +113,7 @@ def chunk_wire_bytes(cfg, team_size: int, num_envs: int, horizon: int) -> dict[s
 
     import numpy as np
 
-    from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto
+    from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
     from teamhoi.rl.rollout import Sampler
     from teamhoi.rl.wire import OBJECT_STATE_COLUMNS
 

@@ -61,10 +61,10 @@ def check_output(output_dir: str) -> None:
 
 def check_service_settings(args: argparse.Namespace, cfg) -> None:
     """The service modes' settings (addresses, Redis, the shared secret for --cluster; from
-    the flags and TEAMHOI_* environment, `services.common.settings`) are complete and valid,
+    the flags and TEAMHOI_* environment, `services.wire.settings`) are complete and valid,
     and --local without --redis-url finds the redis-server it starts."""
-    from services.common.launcher import settings_for
-    from services.common.redis_server import find_redis_server
+    from services.run.launcher import settings_for
+    from services.weights.redis_server import find_redis_server
 
     try:
         settings = settings_for(cfg, args, bool(getattr(args, "cluster", False)))
@@ -144,7 +144,7 @@ def check_init_from(source: str, cfg=None) -> None:
 
 def check_actor_team_sizes(args: argparse.Namespace, cfg) -> None:
     """The service modes' --actor-team-sizes parse and cover envs.team_sizes."""
-    from services.common.launcher import parse_actor_team_sizes
+    from services.run.launcher import parse_actor_team_sizes
 
     parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, getattr(args, "num_actors", None))
 

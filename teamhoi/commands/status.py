@@ -47,10 +47,10 @@ def _address(text: str, flag: str) -> str:
 
 def _ask(name: str, address: str, timeout_s: float, token: str | None = None):
 
-    from services.common.proto import service_pb2, service_pb2_grpc
+    from services.wire.proto import service_pb2, service_pb2_grpc
 
-    from services.common.auth import TlsFiles, client_channel, token_from_env
-    from services.common.credentials import secret_from_env
+    from services.wire.auth import TlsFiles, client_channel, token_from_env
+    from services.wire.credentials import secret_from_env
 
     # The services refuse calls without a caller's token (docs/reliability.md): the operator's,
     # $TEAMHOI_OPERATOR_TOKEN[_FILE] (or $TEAMHOI_AUTH_TOKEN[_FILE]); TLS with $TEAMHOI_TLS_CA.

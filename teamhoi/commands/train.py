@@ -8,7 +8,7 @@
                   max_policy_lag 1 unless set: 0 reproduces --single-process exactly)
 --local           local single-node service: Ray locally, a redis-server on a free port,
                   learner + discriminator gRPC services on loopback, N rollout actors
-                  (`services.common.launcher`)
+                  (`services.run.launcher`)
 --cluster         the same service with addresses from config / environment (compose, Ray)
 """
 
@@ -186,9 +186,9 @@ def run_curriculum(args: argparse.Namespace) -> int:
         require_tracker(st.cfg)
     if args.single_process or args.pipelined:
         return _run_stages(args, stages)
-    from services.common.shutdown import stop_guard
+    from services.run.shutdown import stop_guard
 
-    with stop_guard():  # one Ctrl-C / SIGTERM handling for every stage (services.common.shutdown)
+    with stop_guard():  # one Ctrl-C / SIGTERM handling for every stage (services.run.shutdown)
         ray_session = _curriculum_ray(stages[0].cfg, args)
         try:
             return _run_stages(args, stages)
@@ -204,7 +204,7 @@ def _curriculum_ray(cfg, args: argparse.Namespace) -> bool:
     leaves it up), so a stage does not pay for Ray's start. True when started here."""
     if args.single_process or args.pipelined:
         return False
-    from services.common.launcher import parse_actor_team_sizes, settings_for, start_ray
+    from services.run.launcher import parse_actor_team_sizes, settings_for, start_ray
 
     settings = settings_for(cfg, args, bool(args.cluster))
     if settings.external_services:
@@ -234,13 +234,13 @@ def run_config(cfg, args: argparse.Namespace) -> int:
         if args.pipelined and not any(o.startswith("max_policy_lag=") for o in args.overrides):
             cfg.max_policy_lag = 1
         return int(train_local(cfg, args, pipelined=bool(args.pipelined)) or 0)
-    from services.common.launcher import launch
+    from services.run.launcher import launch
 
     return int(launch(cfg, args, cluster=bool(args.cluster)) or 0)
 
 
 def _one_learner_process(cfg, mode: str) -> None:
-    """Learner groups run in the service modes only (--local, --cluster; services.common.learner_group)."""
+    """Learner groups run in the service modes only (--local, --cluster; services.update.learner_group)."""
     from teamhoi.config import ConfigError
 
     for key, k in (("learner.replicas", cfg.learner.replicas), ("amp.replicas", cfg.amp.replicas)):

@@ -9,7 +9,7 @@ from sums, so one update of K replicas equals the single-replica update on the s
 up to float rounding.
 
 Library code: no sockets. The torch.distributed implementation (gloo on CPU, NCCL on CUDA)
-lives in `services.common.learner_group`; `LOCAL` (one replica) is the identity, and the
+lives in `services.update.learner_group`; `LOCAL` (one replica) is the identity, and the
 learners keep their single-process code path for it, bit for bit.
 """
 

@@ -1,6 +1,6 @@
 """The columns of a `RolloutChunk` (teamhoi/rl/batch.py): name, dtype and symbolic shape.
 
-Shared by the trainer, the Ray actor and the proto codec (services/common), so a chunk can
+Shared by the trainer, the Ray actor and the proto codec (services/wire/codec.py), so a chunk can
 be serialised column by column and checked on arrival without either side hard-coding the
 list. Symbols: T horizon, E environments, n team size, m = n - 1 teammates, P proprio
 width, O = 201 object width, G = 3 goal width, M = 9 teammate-cue width, A action width,

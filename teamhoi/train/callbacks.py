@@ -5,7 +5,7 @@ Two parts of the method sit around the PPO update rather than inside it (docs/me
 (`ppo.policy_average_decay`) and the best-snapshot keeper judged on the training episodes
 (`select_best_window`, `teamhoi.train.selection`). Each is a `TrainerCallback`; the hosts
 (the single-process and pipelined trainers through `teamhoi.train.core.TrainerCore`, the
-learner service through `services.common.learners`) build them with `build_callbacks(cfg,
+learner service through `services.update.learners`) build them with `build_callbacks(cfg,
 groups)` and call `after_update` once per update, in list order (averaging before
 selection: the snapshot selection keeps is the averaged one).
 

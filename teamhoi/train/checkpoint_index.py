@@ -11,7 +11,7 @@ Run-folder layout (every mode):
     <run>/discriminator/ckpt_<it>.pt          kind "discriminator": the discriminator service
 
 The service modes keep two folders because the learner and the discriminator are separate
-processes that checkpoint on their own (services/common/serve.py); the index lists them
+processes that checkpoint on their own (services/run/serve.py); the index lists them
 side by side. The file (format `teamhoi-checkpoints`, version 1):
 
     {"format": "teamhoi-checkpoints", "version": 1, "mode": "single-process", "iterations": 100,

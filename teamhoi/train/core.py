@@ -4,7 +4,7 @@ Every host of the method drives the same core (docs/INTERFACES.md, "train"):
 
 - `teamhoi.train.single_process.SingleProcessTrainer`: sampler and core in one process;
 - `teamhoi.train.pipelined.PipelinedTrainer`: the sampler in a child process, the core here;
-- the learner / discriminator services (`services.common.learners.build_run_learners`):
+- the learner / discriminator services (`services.update.learners.build_run_learners`):
   `build_learners` and the callbacks, the update called from the gRPC service's loop.
 
     shape   = RunShape.of_sampler(sampler)          # or RunShape.probe(cfg)

@@ -12,7 +12,7 @@ import torch
 # The spawned replicas unpickle this module's functions, so they take the shared helpers as
 # plain functions from tests/conftest.py (on sys.path under pytest), not as fixtures.
 from conftest import _make_chunks, _net_cfg  # noqa: E402
-from services.common.learner_group import run_replicas  # noqa: E402
+from services.update.learner_group import run_replicas  # noqa: E402
 from teamhoi.rl.ppo import PPOConfig, PPOLearner  # noqa: E402
 from teamhoi.nn.reducer import LOCAL, gather_cat, group_moments, moments  # noqa: E402
 
@@ -210,7 +210,7 @@ def test_bench_learner_replicas_tiny(capsys):
 
 
 def test_shard_sizes_contiguous_balanced_and_refusing_empty_replicas():
-    from services.common.learner_group import shard_sizes
+    from services.update.learner_group import shard_sizes
 
     assert shard_sizes([12, 36, 24, 48], 2) == [3, 1]  # 72 | 48: the cut nearest half of 120
     assert shard_sizes([10, 10, 10, 10], 2) == [2, 2]

@@ -25,7 +25,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from services.common.group_wire import ALIGN
+from services.wire.group_wire import ALIGN
 
 REPO = Path(__file__).resolve().parents[2]
 PYTHON = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
@@ -50,9 +50,9 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     sys.path.insert(0, str(REPO / "tests"))
     from conftest import _make_chunks
 
-    from services.common.group_wire import group_key, pack
-    from services.common.learner_group import GroupLeader, LearnerGroupError
-    from services.common.learners import build_run_learners
+    from services.wire.group_wire import group_key, pack
+    from services.update.learner_group import GroupLeader, LearnerGroupError
+    from services.update.learners import build_run_learners
 
     torch.set_num_threads(1)
     address = f"{LEADER_IP}:{port}"

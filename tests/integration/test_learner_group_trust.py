@@ -9,7 +9,7 @@ docs/reliability.md "Learner group rendezvous"). Real processes, a real TCPStore
   genuine follower still takes rank 1, refuses the planted frames without allocating, and
   the group updates and stops as usual;
 - the listening sockets of a local group (leader and follower processes, read from
-  /proc/PID/net/tcp{,6} by the sockets' inodes, services.common.proc_net; not from any
+  /proc/PID/net/tcp{,6} by the sockets' inodes, services.run.proc_net; not from any
   address in a file) are all on loopback, the rendezvous's among them.
 """
 
@@ -32,11 +32,11 @@ import torch
 import torch.distributed as dist
 
 from conftest import _make_chunks
-from services.common.group_wire import group_key
-from services.common.learner_group import GroupLeader
-from services.common.learners import build_run_learners
-from services.common.proc_net import listening_sockets
-from services.common.redis_server import free_port
+from services.wire.group_wire import group_key
+from services.update.learner_group import GroupLeader
+from services.update.learners import build_run_learners
+from services.run.proc_net import listening_sockets
+from services.weights.redis_server import free_port
 from teamhoi.config import load_config
 
 REPO = Path(__file__).resolve().parents[2]
@@ -93,7 +93,7 @@ def _consumed(store: dist.TCPStore, key: str) -> None:
 
 
 def test_outsiders_of_the_rendezvous_run_nothing_fill_no_rank_and_feed_nothing(tmp_path, caplog):
-    caplog.set_level(logging.WARNING, logger="services.common.learner_group")
+    caplog.set_level(logging.WARNING, logger="services.update.learner_group")
     token = secrets.token_urlsafe(32)
     port = free_port()
     address = f"127.0.0.1:{port}"

@@ -18,14 +18,14 @@ import pytest
 import redis as redis_lib
 import torch
 
-from services.common.auth import PlaintextTokenRefused, TlsFiles, client_channel
-from services.common.credentials import (GRPC_CALLERS, GRPC_RIGHTS, Role, RunCredentials, redis_url_without_secret,
+from services.wire.auth import PlaintextTokenRefused, TlsFiles, client_channel
+from services.wire.credentials import (GRPC_CALLERS, GRPC_RIGHTS, Role, RunCredentials, redis_url_without_secret,
                                          secret_from_env)
-from services.common.grpc_util import LEARNER_SERVICE, channel_options, check_health
-from services.common.proto import service_pb2, service_pb2_grpc, trajectory_pb2
-from services.common.redis_server import RedisServer, RedisTls
-from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
+from services.wire.proto import service_pb2, service_pb2_grpc, trajectory_pb2
+from services.weights.redis_server import RedisServer, RedisTls
+from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightStore
 
 pytestmark = pytest.mark.integration
 
@@ -62,7 +62,7 @@ def _client(server: RedisServer, role: Role) -> redis_lib.Redis:
 
 
 def _denied(fn) -> str:
-    from services.common.weight_store import WeightPermissionDenied
+    from services.weights.weight_store import WeightPermissionDenied
 
     with pytest.raises((NOPERM, WeightPermissionDenied)) as e:
         fn()
@@ -214,7 +214,7 @@ def test_discriminator_methods_per_caller_role(creds):
     """The same interceptor on a real gRPC server of the Discriminator service (answering
     bodies: the rights are what is under test): the actor's token calls Register and
     SubmitWindows, not Status; the operator's and the launcher's only Status."""
-    from services.common.grpc_util import add_unary_service, bind, make_server
+    from services.wire.grpc_util import add_unary_service, bind, make_server
 
     served = []
 
@@ -259,7 +259,7 @@ def test_a_service_whose_redis_user_may_not_publish_fails_at_once_naming_it(acl_
     """A learner under another key prefix than its ACL rules (or with another role's user) is
     a configuration error: its first publication raises at start, naming the user, the keys
     and the setting, instead of retrying as it does while Redis is down."""
-    from services.common.weight_store import WeightPermissionDenied
+    from services.weights.weight_store import WeightPermissionDenied
 
     launcher = ServiceSettings(redis_url=acl_redis.url, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
     s = launcher.for_role(Role.LEARNER)
@@ -276,7 +276,7 @@ def test_a_service_whose_redis_user_may_not_publish_fails_at_once_naming_it(acl_
 
 
 def test_grpc_rights_name_every_method_of_the_proto_and_no_other():
-    from services.common.proto import service_pb2 as pb
+    from services.wire.proto import service_pb2 as pb
 
     methods = {f"/{s.full_name}/{m.name}" for s in pb.DESCRIPTOR.services_by_name.values() for m in s.methods}
     granted = set().union(*GRPC_RIGHTS.values())
@@ -387,7 +387,7 @@ def test_secrets_from_files_and_never_in_reprs(tmp_path, certs):
 def test_credentials_leave_the_environment_once_read(certs):
     """A service reads its secrets, then removes them from its environment (serve.py), so the
     learner-group followers it spawns inherit none."""
-    from services.common.settings import scrub_credentials
+    from services.wire.settings import scrub_credentials
 
     env = {"TEAMHOI_REDIS_URL": "redis://redis:6379/0", "TEAMHOI_REDIS_USER": "learner",
            "TEAMHOI_REDIS_PASSWORD": "pw-1", "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
@@ -416,7 +416,7 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
     """A supervised local run with its own ACL'd redis-server trains to its end; the learner
     and discriminator children's environments hold their own Redis user and the callers'
     tokens, none of the other roles' passwords, and the actors' settings only theirs."""
-    from services.common.launcher import ServiceRun
+    from services.run.launcher import ServiceRun
     from tests.integration.test_service_supervised import tiny_cfg
 
     iterations = 3

@@ -21,9 +21,9 @@ REPO = Path(__file__).resolve().parents[2]
 
 SCRIPT = r'''
 import json, os, subprocess, sys
-from services.common.launcher import start_ray
-from services.common.settings import ServiceSettings
-from services.common.supervisor import service_environment
+from services.run.launcher import start_ray
+from services.wire.settings import ServiceSettings
+from services.run.supervisor import service_environment
 import ray
 
 start_ray(ServiceSettings(), 1)

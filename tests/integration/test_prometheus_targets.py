@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from services.common.launcher import PrometheusTargets
+from services.run.launcher import PrometheusTargets
 
 pytestmark = pytest.mark.integration
 

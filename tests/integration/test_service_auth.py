@@ -15,11 +15,11 @@ import pytest
 import redis as redis_lib
 import torch
 
-from services.common.auth import TlsFiles, client_channel
-from services.common.grpc_util import LEARNER_SERVICE, channel_options, check_health
-from services.common.proto import service_pb2, service_pb2_grpc, trajectory_pb2
-from services.common.redis_server import RedisServer
-from services.common.settings import ServiceSettings
+from services.wire.auth import TlsFiles, client_channel
+from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
+from services.wire.proto import service_pb2, service_pb2_grpc, trajectory_pb2
+from services.weights.redis_server import RedisServer
+from services.wire.settings import ServiceSettings
 
 pytestmark = pytest.mark.integration
 
@@ -165,8 +165,8 @@ def test_calls_beyond_the_concurrency_bound_are_refused_at_once(redis_server):
     """A server of make_server(max_concurrent_rpcs=3) with three calls in flight answers the
     next RESOURCE_EXHAUSTED without waiting, so the requests in memory stay bounded; the
     services bound theirs at 2 x max_actors + server_workers."""
-    from services.common.grpc_util import make_server
-    from services.common.limits import InputLimits
+    from services.wire.grpc_util import make_server
+    from services.wire.limits import InputLimits
 
     svc = make_learner(redis_server.url, limits=InputLimits(max_actors=5), auth_token=TOKEN, server_workers=2)
     try:

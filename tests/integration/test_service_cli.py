@@ -129,7 +129,7 @@ def _assert_stopped(tree, out: str, code: int, signal_name: str, run_dir: Path) 
 def test_ctrl_c_stops_everything(tmp_path):
     """SIGINT to the launcher's process group (a terminal's Ctrl-C): exit 130, and every process
     the run started (Ray with its agents, the redis-server, the services) is gone."""
-    from services.common.shutdown import descendants
+    from services.run.shutdown import descendants
 
     p = _start(tmp_path, iterations=1000)
     lines: list[str] = []
@@ -147,7 +147,7 @@ def test_ctrl_c_stops_everything(tmp_path):
         assert re.search(r"^discriminator 127\.0\.0\.1:\d+: healthy", status.stdout, re.M), status.stdout
         tree = descendants(p.pid)
         os.killpg(p.pid, signal.SIGINT)
-        # generous: the launcher's own bound (services.common.shutdown.HARD_STOP_S) is what holds
+        # generous: the launcher's own bound (services.run.shutdown.HARD_STOP_S) is what holds
         rest, _ = p.communicate(timeout=300)
     finally:
         if p.poll() is None:
@@ -162,7 +162,7 @@ def test_ctrl_c_stops_everything(tmp_path):
 def test_sigterm_to_the_launcher_stops_everything_even_with_redis_hung(tmp_path):
     """SIGTERM to the launcher's pid only (docker stop, a scheduler, `timeout`) while its
     redis-server does not answer (SIGSTOP): exit 143, nothing left running."""
-    from services.common.shutdown import descendants
+    from services.run.shutdown import descendants
 
     p = _start(tmp_path, 1000, "--set", "checkpoint_interval=1")  # a checkpoint by the first iteration line
     lines: list[str] = []

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from services.common.redis_server import RedisServer, free_port
+from services.weights.redis_server import RedisServer, free_port
 
 pytestmark = pytest.mark.integration
 

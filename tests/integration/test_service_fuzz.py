@@ -33,10 +33,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto
-from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health, wait_healthy
-from services.common.proto import service_pb2, tensor_pb2
-from services.common.redis_server import RedisServer, free_port
+from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
+from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health, wait_healthy
+from services.wire.proto import service_pb2, tensor_pb2
+from services.weights.redis_server import RedisServer, free_port
 
 pytestmark = pytest.mark.integration
 
@@ -67,7 +67,7 @@ class Live:
 
     def __init__(self, kind: str, proc: subprocess.Popen, address: str):
         self.kind, self.proc, self.address = kind, proc, address
-        from services.common.auth import client_channel
+        from services.wire.auth import client_channel
 
         self.channel = client_channel(address, [("grpc.max_send_message_length", 64 << 20),
                                                 ("grpc.max_receive_message_length", 64 << 20)], TOKEN)

@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import torch
 
-from services.common.codec import ChunkMeta, chunk_to_proto, ndarray_to_tensor
-from services.common.grpc_util import LEARNER_SERVICE, channel_options, check_health
-from services.common.proto import service_pb2, service_pb2_grpc
-from services.common.redis_server import RedisServer
-from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.wire.codec import ChunkMeta, chunk_to_proto, ndarray_to_tensor
+from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
+from services.wire.proto import service_pb2, service_pb2_grpc
+from services.weights.redis_server import RedisServer
+from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightStore
 from teamhoi.rl.batch import RolloutChunk
 
 pytestmark = pytest.mark.integration

@@ -20,8 +20,8 @@ from pathlib import Path
 
 import pytest
 
-from services.common.redis_server import RedisServer, free_port
-from services.common.settings import ServiceSettings
+from services.weights.redis_server import RedisServer, free_port
+from services.wire.settings import ServiceSettings
 
 pytestmark = pytest.mark.integration
 
@@ -46,7 +46,7 @@ def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_sessio
     restarted learner is at update 4 (checkpoints every 2 updates): each is restarted from its newest checkpoint, the run
     reaches its last iteration, at most one checkpoint interval is redone, and the sample
     counts of Status, Prometheus and the update history agree."""
-    from services.common.launcher import ServiceRun
+    from services.run.launcher import ServiceRun
 
     iterations, interval = 8, 2
     cfg = tiny_cfg(tmp_path / "run", iterations, checkpoint_interval=interval)
@@ -74,7 +74,7 @@ def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_sessio
             disc_text = scrape(run.supervisor.services["discriminator"].metrics_port)
             where = json.loads((tmp_path / "run" / "services.json").read_text())
             pids = {k: s.pid for k, s in run.supervisor.services.items()}
-            from services.common.proc_net import listening_sockets
+            from services.run.proc_net import listening_sockets
 
             held = {k: listening_sockets(pid) for k, pid in pids.items()}
         finally:
@@ -113,7 +113,7 @@ def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_sessio
 
 def _learner_checkpoint(run_dir: Path, version: int, samples: int):
     """A learner checkpoint at `version`, as the service writes it."""
-    from services.common.learners import build_run_learners
+    from services.update.learners import build_run_learners
     from teamhoi.train.checkpoint import save_checkpoint
 
     cfg = tiny_cfg(run_dir, iterations=10)
@@ -133,8 +133,8 @@ def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(scrap
     again, the same."""
     import redis as redis_lib
 
-    from services.common.remote import RemoteService
-    from services.common.weight_store import WeightStore
+    from services.run.remote import RemoteService
+    from services.weights.weight_store import WeightStore
 
     run_dir = tmp_path / "run"
     _learner_checkpoint(run_dir, version=3, samples=123)
@@ -172,7 +172,7 @@ def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(scrap
 def test_crash_loop_ends_with_a_clear_error(tmp_path):
     """A service process that keeps dying is restarted service_max_restarts times, then
     ServiceCrashLoop names it, its exit code and its log."""
-    from services.common.supervisor import ServiceCrashLoop, SupervisedService
+    from services.run.supervisor import ServiceCrashLoop, SupervisedService
 
     svc = SupervisedService("learner", f"127.0.0.1:{free_port()}", free_port(),
                             [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"], dict(os.environ),
@@ -190,8 +190,8 @@ def test_crash_loop_ends_with_a_clear_error(tmp_path):
 
 _MINI_SERVICE = r'''
 import os, socket, time
-from services.common.grpc_util import LEARNER_SERVICE, add_health, bind, make_server
-from services.common.supervisor import report_ports
+from services.wire.grpc_util import LEARNER_SERVICE, add_health, bind, make_server
+from services.run.supervisor import report_ports
 
 server = make_server(1 << 20, 2)
 add_health(server, LEARNER_SERVICE)
@@ -211,9 +211,9 @@ def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_p
     port must be the child's own, /proc); the restart cannot bind and the run ends."""
     import grpc
 
-    from services.common.grpc_util import LEARNER_SERVICE, add_health, check_health
-    from services.common.proc_net import listening_sockets
-    from services.common.supervisor import ServiceCrashLoop, SupervisedService
+    from services.wire.grpc_util import LEARNER_SERVICE, add_health, check_health
+    from services.run.proc_net import listening_sockets
+    from services.run.supervisor import ServiceCrashLoop, SupervisedService
 
     env = dict(os.environ, TEAMHOI_LEARNER_ADDRESS="127.0.0.1:0", TEAMHOI_LEARNER_METRICS_PORT="0",
                PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", TEAMHOI_AUTH_TOKEN="supervised-token-in-env")

@@ -26,8 +26,8 @@ import pytest
 import redis as redis_lib
 import torch
 
-from services.common.redis_server import RedisServer
-from services.common.settings import ServiceSettings
+from services.weights.redis_server import RedisServer
+from services.wire.settings import ServiceSettings
 
 pytestmark = pytest.mark.integration
 
@@ -50,7 +50,7 @@ def tiny_cfg(tmp_path, team_sizes, iterations, **extra):
 @pytest.fixture(scope="module")
 def ray_session():
     ray = pytest.importorskip("ray")
-    import services.common.launcher as launcher
+    import services.run.launcher as launcher
 
     # Workers must import this repository (the launcher does the same for its own session).
     os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
@@ -66,7 +66,7 @@ def redis_url():
 
 
 def service_run(cfg, redis_url, actor_team_sizes, prefix, **settings):
-    from services.common.launcher import ServiceRun
+    from services.run.launcher import ServiceRun
 
     s = replace(ServiceSettings(redis_url=redis_url, key_prefix=prefix), **settings)
     return ServiceRun(cfg, s, actor_team_sizes, manage_ray=False)
@@ -199,8 +199,8 @@ def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path
 
 def _register_fake(svc, token: str, groups) -> None:
     """A token holder registering an actor of its own with `svc` that never sends a chunk."""
-    from services.common.auth import client_channel
-    from services.common.proto import service_pb2, service_pb2_grpc
+    from services.wire.auth import client_channel
+    from services.wire.proto import service_pb2, service_pb2_grpc
 
     req = service_pb2.RegisterRequest(actor_id="fake-actor", incarnation=0)
     for name, n in groups:
@@ -219,7 +219,7 @@ def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
     fakes: list[int] = []
 
     def fake(r):
-        from services.common.credentials import Role
+        from services.wire.credentials import Role
 
         if len(fakes) < 3 and r.learner.counters.updates >= len(fakes):  # before updates 1, 2, 3
             token = r.settings.for_role(Role.ACTOR).auth_token  # a holder of the actors' token
@@ -361,7 +361,7 @@ def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, red
     service after every update as in the single-process trainer: the same judged episodes
     (sent by the actor with each group's chunk), the average in the learner checkpoint, the
     selection state beside it, and the `ppo/clip` / `selection/*` statistics logged."""
-    from services.common.launcher import ServiceRun
+    from services.run.launcher import ServiceRun
     from teamhoi.train.checkpoint import load_latest
     from teamhoi.train.single_process import SingleProcessTrainer
 

@@ -11,8 +11,8 @@ import pytest
 import redis
 import torch
 
-from services.common.redis_server import RedisServer
-from services.common.weight_store import WeightCorrupt, WeightNotFound, WeightStore
+from services.weights.redis_server import RedisServer
+from services.weights.weight_store import WeightCorrupt, WeightNotFound, WeightStore
 
 pytestmark = pytest.mark.integration
 
@@ -108,9 +108,9 @@ def test_weight_store_never_unpickles_code(server, tmp_path):
 def test_the_redis_password_is_in_no_exception_text_or_repr(server):
     """WeightNotFound names the Redis it asked without its password; repr(ServiceSettings)
     masks the password and the token (issue 32 item 5)."""
-    from services.common.credentials import redis_url_without_secret
-    from services.common.settings import ServiceSettings
-    from services.common.weight_store import WeightNotFound
+    from services.wire.credentials import redis_url_without_secret
+    from services.wire.settings import ServiceSettings
+    from services.weights.weight_store import WeightNotFound
 
     assert server.password and server.password in server.url
     store = WeightStore(server.url, "policy", prefix="t-secret-text")

@@ -11,9 +11,9 @@ import dataclasses
 import numpy as np
 import torch
 
-from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto, proto_to_amp, proto_to_chunk
-from services.common.limits import InputLimits
-from services.learner.server import service_chunk_spec
+from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto, proto_to_amp, proto_to_chunk
+from services.wire.limits import InputLimits
+from services.wire.limits import service_chunk_spec
 from teamhoi.config import load_config
 from teamhoi.rl.rollout import Sampler, build_actor_critic
 from teamhoi.train.core import build_discriminator_learner, build_ppo_learner, seed_everything

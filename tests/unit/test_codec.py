@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.common.codec import (
+from services.wire.codec import (
     ChunkMeta,
     ChunkSpec,
     ChunkValidationError,
@@ -16,7 +16,7 @@ from services.common.codec import (
     proto_to_chunk,
     tensor_to_ndarray,
 )
-from services.common.proto import tensor_pb2, trajectory_pb2
+from services.wire.proto import tensor_pb2, trajectory_pb2
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.columns import check_chunk
 from teamhoi.rl.wire import WindowFrames, frames_to_windows, rebuild_object_columns

@@ -1,12 +1,12 @@
-"""Batch assembly of the services (services/common/assembler.py): dedup, staleness,
+"""Batch assembly of the services (services/update/assembler.py): dedup, staleness,
 readiness over registered actors, and the dead-actor deadline. Pure logic, explicit clock."""
 
 from __future__ import annotations
 
 import pytest
 
-from services.common.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, BatchAssembler
-from services.common.codec import ChunkKey
+from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, BatchAssembler
+from services.wire.codec import ChunkKey
 
 
 def key(actor, group, version, seq=0):

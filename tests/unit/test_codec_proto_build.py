@@ -1,9 +1,9 @@
 """The install step's proto build works from scratch (a fresh clone has no proto_gen/) and
-its output imports as `services.common.proto_gen...`, never as our library `teamhoi`."""
+its output imports as `services.wire.proto_gen...`, never as our library `teamhoi`."""
 
 from __future__ import annotations
 
-from services.common import build_proto
+from services.wire import build_proto
 
 
 def test_build_from_scratch(tmp_path):
@@ -15,6 +15,6 @@ def test_build_from_scratch(tmp_path):
     for p in files:
         text = p.read_text()
         assert "from teamhoi.v1 import" not in text, p.name  # would resolve to the library package
-    assert "from services.common.proto_gen.teamhoi.v1 import trajectory_pb2" in (
+    assert "from services.wire.proto_gen.teamhoi.v1 import trajectory_pb2" in (
         out / "teamhoi" / "v1" / "service_pb2_grpc.py").read_text()
     assert (out / "teamhoi" / "v1" / "__init__.py").exists()

@@ -60,7 +60,7 @@ def test_compose_has_every_role_and_mounted_files_exist():
 
 
 def test_compose_commands_and_environment_match_the_code():
-    from services.common.settings import FOLLOWER_ENV, RUN_ENV, ServiceSettings
+    from services.wire.settings import FOLLOWER_ENV, RUN_ENV, ServiceSettings
 
     known_vars = set(ServiceSettings.ENV.values()) | set(RUN_ENV) | set(FOLLOWER_ENV) | set(ServiceSettings.CREDENTIAL_ENV)
     services = _compose()["services"]
@@ -93,8 +93,8 @@ def test_replica_services_follow_their_leaders_group_address_sized_by_one_variab
     of replica containers is the variable that makes the leader's group N + 1 replicas."""
     from teamhoi.config import load_config
 
-    from services.common.learner_group import split_address
-    from services.common.settings import FOLLOWER_ENV, RUN_ENV, run_overrides_from_env
+    from services.update.learner_group import split_address
+    from services.wire.settings import FOLLOWER_ENV, RUN_ENV, run_overrides_from_env
 
     raw = yaml.safe_load((REPO / "docker-compose.yml").read_text())["services"]
     for leader, replica, var, prefix in (("learner", "learner-replica", "TEAMHOI_LEARNER_FOLLOWERS", "LEARNER"),
@@ -121,7 +121,7 @@ def test_replica_services_follow_their_leaders_group_address_sized_by_one_variab
 
 
 def test_follower_counts_from_the_environment_refuse_what_is_not_a_count():
-    from services.common.settings import run_overrides_from_env
+    from services.wire.settings import run_overrides_from_env
 
     assert run_overrides_from_env({"TEAMHOI_LEARNER_FOLLOWERS": "0"}) == []  # 0 = the config's replicas
     assert run_overrides_from_env({"TEAMHOI_DISCRIMINATOR_FOLLOWERS": "2"}) == ["amp.replicas=3"]
@@ -133,7 +133,7 @@ def test_follower_counts_from_the_environment_refuse_what_is_not_a_count():
 def _exported_metric_names() -> set[str]:
     from prometheus_client import CollectorRegistry
 
-    from services.common.metrics import ActorMetrics, ChunkServiceMetrics
+    from services.wire.metrics import ActorMetrics, ChunkServiceMetrics
 
     names: set[str] = set()
     for make in (lambda r: ChunkServiceMetrics("learner", r), lambda r: ChunkServiceMetrics("discriminator", r),
@@ -170,7 +170,7 @@ def test_dashboard_is_generated_and_queries_only_exported_metrics():
 
 
 def test_prometheus_scrapes_the_service_ports_of_cluster_mode():
-    from services.common.settings import ServiceSettings
+    from services.wire.settings import ServiceSettings
 
     prom = yaml.safe_load((REPO / "deploy/prometheus/prometheus.yml").read_text())
     jobs = {j["job_name"]: j for j in prom["scrape_configs"]}
@@ -328,7 +328,7 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
     for name in ("ray-head", "ray-worker", "learner-replica", "discriminator-replica"):
         assert "TEAMHOI_REDIS_URL" not in services[name]["environment"], name
     # each process's Redis user is its role's
-    from services.common.credentials import Role
+    from services.wire.credentials import Role
 
     for name in ("learner", "discriminator", "launcher"):
         env = services[name]["environment"]
@@ -367,7 +367,7 @@ def test_compose_tls_and_redis_acl_wiring():
         assert env["TEAMHOI_TLS_CA"] == "/run/secrets/ca_crt"
         assert "@" not in env["TEAMHOI_REDIS_URL"]
     # the launcher's and the actors' dial addresses are names, not loopback: a token goes only over TLS
-    from services.common.auth import is_loopback
+    from services.wire.auth import is_loopback
 
     assert not is_loopback(services["launcher"]["environment"]["TEAMHOI_LEARNER_ADDRESS"])
 

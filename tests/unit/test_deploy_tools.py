@@ -132,7 +132,7 @@ def test_every_teamhoi_service_restarts_on_failure_and_services_have_grpc_health
     for name in teamhoi:
         assert services[name]["restart"] == "on-failure", name
     for name in ("learner", "discriminator"):
-        assert services[name]["healthcheck"]["test"] == ["CMD", "python", "-m", "services.common.healthcheck", name]
+        assert services[name]["healthcheck"]["test"] == ["CMD", "python", "-m", "services.wire.healthcheck", name]
         assert services[name]["environment"]["TEAMHOI_DEVICE"] == "auto"
     gpu = yaml.safe_load((REPO / "docker-compose.gpu.yml").read_text())["services"]
     for name in ("learner", "discriminator"):

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from services.common.metrics import ChunkServiceMetrics, serve_metrics
+from services.wire.metrics import ChunkServiceMetrics, serve_metrics
 
 REPO = Path(__file__).resolve().parents[2]
 BIN = Path(sys.executable).parent

@@ -1,4 +1,4 @@
-"""The learner group's pickle-free wire (services.common.group_wire, issue 32): signed values
+"""The learner group's pickle-free wire (services.wire.group_wire, issue 32): signed values
 refuse every change, other keys and other sessions; messages round-trip state and chunks
 exactly; every declared dtype, shape, byte count and extent is checked before a tensor is
 viewed; a frame declaring more than the config's limit is refused before allocation."""
@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from conftest import _make_chunks, _net_cfg
-from services.common.group_wire import ALIGN, ForgedValue, Signer, group_key, pack, unpack
-from services.common.learner_group import _frame
+from services.wire.group_wire import ALIGN, ForgedValue, Signer, group_key, pack, unpack
+from services.update.learner_group import _frame
 
 
 def test_signed_values_refuse_changes_other_keys_other_sessions_and_other_secrets():

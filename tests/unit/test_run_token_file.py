@@ -7,7 +7,7 @@ from __future__ import annotations
 import os
 import stat
 
-from services.common.launcher import write_run_token
+from services.run.launcher import write_run_token
 
 
 def test_the_token_file_is_new_private_and_never_written_through_a_link(tmp_path):

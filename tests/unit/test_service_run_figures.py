@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from services.common.proto import service_pb2
-from services.common.settings import ServiceSettings, num_actors_from_env, run_overrides_from_env
+from services.wire.proto import service_pb2
+from services.wire.settings import ServiceSettings, num_actors_from_env, run_overrides_from_env
 
 
 def test_run_overrides_from_env_skip_empty_values():

@@ -15,7 +15,7 @@ library).
   `follow`), then sends each follower only its own shard of every update.
 
 Rendezvous (one TCPStore per group, on the leader, listening only on the group's address:
-loopback in local mode) and protocol, without pickle (services.common.group_wire; issue 32):
+loopback in local mode) and protocol, without pickle (services.wire.group_wire; issue 32):
 anyone who reaches the store can write any key, so every value is signed (HMAC) with the
 group secret derived from the run's auth token, checked before it is parsed, and a follower
 builds nothing but tensors, numbers, strings and `RolloutChunk`s from what it receives.
@@ -54,7 +54,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
-from services.common.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
+from services.wire.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
 
 log = logging.getLogger(__name__)
 
@@ -313,7 +313,7 @@ def group_message_limit(kind: str, cfg: Any, learner: Any, proprio_dim: int, act
     shard at most (every actor the services may admit, InputLimits.max_actors or the
     configured count, one chunk per team size and round, twice for stale chunks), plus 1 MiB
     of header. A frame declaring more is refused before anything is allocated."""
-    from services.common.limits import InputLimits, largest_messages
+    from services.wire.limits import InputLimits, largest_messages
     from teamhoi.config import envs_for_team_size
     from teamhoi.rl.columns import FIXED_SIZES
 
@@ -762,7 +762,7 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
                      name=f"learner-group-{kind}-{rank}-heartbeat").start()
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    from services.common.learners import build_run_learners
+    from services.update.learners import build_run_learners
 
     # Built before joining: the leader's first message then finds every replica ready, and
     # the build's time counts against the join timeout, not against the collective one.
@@ -848,7 +848,7 @@ def group_secret(settings: Any) -> bytes | None:
 def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: float = 600.0,
                 secret: bytes | None = None) -> list[GroupLeader]:
     """For each of `kinds` ('ppo': learner.*, 'disc': amp.*) with replicas above 1, replace
-    the built learner (services.common.learners.RunLearners) by a GroupLeader of that many
+    the built learner (services.update.learners.RunLearners) by a GroupLeader of that many
     replicas: local followers, or followers joining `group_address` (waited for up to
     join_timeout_s, ServiceSettings.group_join_timeout_s); returns the leaders (close them
     when the service stops). `secret`: the group secret (`group_secret(settings)`; None:

@@ -10,7 +10,7 @@ from google.protobuf import message_factory
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
-from services.common.codec import ChunkValidationError
+from services.wire.codec import ChunkValidationError
 
 LEARNER_SERVICE = "teamhoi.v1.Learner"
 DISCRIMINATOR_SERVICE = "teamhoi.v1.Discriminator"
@@ -37,7 +37,7 @@ def make_server(max_message_bytes: int, workers: int, caller_tokens=None,
     call but health checks must carry a role's token and call a method of that role (auth.py).
     `max_concurrent_rpcs`: calls beyond it are answered RESOURCE_EXHAUSTED at once, which
     bounds the requests held in memory to it x `max_message_bytes`."""
-    from services.common.auth import TokenAuthInterceptor
+    from services.wire.auth import TokenAuthInterceptor
 
     return grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
@@ -77,7 +77,7 @@ def set_not_serving(servicer: health.HealthServicer, service_name: str) -> None:
 def check_health(address: str, service_name: str = "", timeout_s: float = 5.0, tls=None) -> str:
     """Health status name (SERVING, NOT_SERVING, ...) of a service at `address` (no token
     needed: health checks are exempt, auth.EXEMPT_METHODS)."""
-    from services.common.auth import client_channel
+    from services.wire.auth import client_channel
 
     with client_channel(address, None, tls=tls) as ch:
         stub = health_pb2_grpc.HealthStub(ch)

@@ -50,7 +50,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
-from services.common.codec import ChunkKey
+from services.wire.codec import ChunkKey
 
 T = TypeVar("T")
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import lz4.block
 import numpy as np
 
-from services.common.proto import tensor_pb2, trajectory_pb2
+from services.wire.proto import tensor_pb2, trajectory_pb2
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.columns import BY_NAME, COLUMNS, FIXED_SIZES, Column
 from teamhoi.rl.wire import (OBJECT_STATE_COLUMNS, WindowFrames, frames_to_windows, perimeter_count,
@@ -188,7 +188,7 @@ class ChunkSpec:
     action_dim: int
     max_horizon: int = 4096
     max_num_envs: int = 65536
-    # (low, high) per `Column.bound` symbol (services.common.limits.value_bounds); None:
+    # (low, high) per `Column.bound` symbol (services.wire.limits.value_bounds); None:
     # finiteness only (unit tests of the codec alone).
     bounds: dict[str, tuple[float, float]] | None = None
     max_id_chars: int = 128

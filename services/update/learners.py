@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 
 EPISODE_END_PREFIX = "episode_end/r_form/"
 # Finished episodes one chunk carries at most (rollout_metrics holds 256 entries by default,
-# services.common.limits); more in one collect of one env group are left out with a warning.
+# services.wire.limits); more in one collect of one env group are left out with a warning.
 MAX_EPISODE_ENDS_PER_CHUNK = 128
 
 

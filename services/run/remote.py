@@ -1,7 +1,7 @@
 """A service run elsewhere (its own process or container), seen through its Status RPC.
 
 `teamhoi train --local` (the learner and the discriminator under a supervisor,
-services.common.supervisor) and `teamhoi train --cluster` with `TEAMHOI_EXTERNAL_SERVICES=1`
+services.run.supervisor) and `teamhoi train --cluster` with `TEAMHOI_EXTERNAL_SERVICES=1`
 (`python -m services.learner` / `python -m services.discriminator`, compose) watch their
 services through `RemoteService`: the same view (version, counters, per-update statistics,
 failure) as of in-process services.
@@ -22,13 +22,13 @@ from dataclasses import dataclass
 
 import grpc
 
-from services.common.chunk_service import Counters
-from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
-from services.common.proto import service_pb2, service_pb2_grpc
+from services.update.chunk_service import Counters
+from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
+from services.wire.proto import service_pb2, service_pb2_grpc
 
 log = logging.getLogger(__name__)
 
-_PAGE = 100  # the services' history page (services.common.chunk_service._HISTORY_PAGE)
+_PAGE = 100  # the services' history page (services.update.chunk_service._HISTORY_PAGE)
 _UNREACHABLE = (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
 
 
@@ -50,7 +50,7 @@ class RemoteService:
         self.address = address
         self.deadline_s = deadline_s
         self.down_timeout_s = float(down_timeout_s)
-        from services.common.auth import client_channel
+        from services.wire.auth import client_channel
 
         self.tls = tls
         self._channel = client_channel(address, channel_options(max_message_bytes), auth_token, tls)

@@ -1,7 +1,7 @@
 """Compose healthchecks, exit 0 = healthy:
 
-    python -m services.common.healthcheck learner|discriminator [HOST:PORT]
-    python -m services.common.healthcheck ray-node HEAD_HOST:PORT
+    python -m services.wire.healthcheck learner|discriminator [HOST:PORT]
+    python -m services.wire.healthcheck ray-node HEAD_HOST:PORT
 
 learner/discriminator: the service answers the standard gRPC health check with SERVING.
 ray-node: the Ray head's GCS lists this host's raylet as ALIVE (a worker container is
@@ -18,8 +18,8 @@ from __future__ import annotations
 import os
 import sys
 
-from services.common.auth import TlsFiles
-from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
+from services.wire.auth import TlsFiles
+from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
 
 SERVICES = {"learner": (LEARNER_SERVICE, "TEAMHOI_LEARNER_ADDRESS", "127.0.0.1:50051"),
             "discriminator": (DISCRIMINATOR_SERVICE, "TEAMHOI_DISCRIMINATOR_ADDRESS", "127.0.0.1:50052")}
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ray-node: {'joined' if ok else 'not joined'} {argv[1]}")
         return 0 if ok else 1
     if not argv or argv[0] not in SERVICES or len(argv) > 2:
-        print(f"usage: python -m services.common.healthcheck {{{'|'.join(SERVICES)}}} [HOST:PORT] | ray-node HEAD:PORT",
+        print(f"usage: python -m services.wire.healthcheck {{{'|'.join(SERVICES)}}} [HOST:PORT] | ray-node HEAD:PORT",
               file=sys.stderr)
         return 2
     name, var, default = SERVICES[argv[0]]

@@ -6,7 +6,7 @@ and a gloo peer's bytes are whatever arrives. So a follower executes nothing it 
 believes nothing unsigned:
 
 - `group_key(token)`: the group secret, HMAC-SHA256 of the run's gRPC auth token
-  (services.common.auth) under a fixed label: one-way, so a process holding the group secret
+  (services.wire.auth) under a fixed label: one-way, so a process holding the group secret
   alone cannot call the services.
 - `Signer`: `sign(key, obj)` -> `<hex HMAC>.<JSON>`, the MAC over the store key's name and the
   JSON (a value copied to another key fails); `open(key, raw)` checks the MAC in constant time

@@ -28,7 +28,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from services.common.credentials import redis_url_without_secret
+from services.wire.credentials import redis_url_without_secret
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ class WeightCorrupt(ValueError):
 
 
 class WeightPermissionDenied(PermissionError):
-    """Redis refused this process's user a write (its ACL rules, services/common/credentials.py):
+    """Redis refused this process's user a write (its ACL rules, services/wire/credentials.py):
     a configuration error, never retried."""
 
 

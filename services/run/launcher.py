@@ -3,7 +3,7 @@
 local:   a redis-server on a free loopback port (or --redis-url), the learner and the
          discriminator gRPC services as their own processes (`python -m services.learner|
          discriminator`, as in the cluster) on 127.0.0.1 (free ports) under a supervisor that
-         restarts a dead one from its newest checkpoint (services.common.supervisor), a local
+         restarts a dead one from its newest checkpoint (services.run.supervisor), a local
          Ray session and N rollout actors (Ray actors, restarted by Ray when they crash).
 cluster: addresses from the environment (`ServiceSettings.from_env`: TEAMHOI_REDIS_URL,
          TEAMHOI_RAY_ADDRESS, TEAMHOI_LEARNER_ADDRESS, ...); the services bind the configured
@@ -15,7 +15,7 @@ cluster: addresses from the environment (`ServiceSettings.from_env`: TEAMHOI_RED
          a cluster from a host without a raylet. The run figures come from the environment
          shared with the services (settings.RUN_ENV); with TEAMHOI_NUM_ACTORS empty the actor
          count is the cluster's CPUs / actor_num_cpus, published to the services through
-         Redis (services.common.run_state), and the actors are spread over the nodes.
+         Redis (services.run.run_state), and the actors are spread over the nodes.
 --resume: the learner and discriminator continue from their newest checkpoints.
 
 This process then supervises: it restarts a dead service (local mode), waits for a service
@@ -23,7 +23,7 @@ that does not answer (at most `service_down_timeout_s`), re-submits the loop of 
 that Ray restarted or whose calls failed while a service was down, logs
 one line per learner update (the single-process trainer's TrainLogger: console progress,
 metrics.jsonl/csv, curves), and stops everything at the iteration budget or on Ctrl-C /
-SIGTERM, in reverse start order (bounded, services.common.shutdown; then the resume command
+SIGTERM, in reverse start order (bounded, services.run.shutdown; then the resume command
 and exit 130 / 143). The run folder is chosen, and one that holds a run refused, by
 `teamhoi train` before this runs (teamhoi.train.run_folder). The last line of a finished run
 is the single-process trainer's `done: iterations=N samples=S policy_version=V
@@ -40,9 +40,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from services.common.credentials import Role, RunCredentials, new_secret, redis_url_without_secret
-from services.common.settings import ServiceSettings
-from services.common.shutdown import StopGuard, stop_guard
+from services.wire.credentials import Role, RunCredentials, new_secret, redis_url_without_secret
+from services.wire.settings import ServiceSettings
+from services.run.shutdown import StopGuard, stop_guard
 
 log = logging.getLogger(__name__)
 # Seconds after a counted actor crash during which 'actor unavailable' answers are taken as
@@ -127,8 +127,8 @@ class ServiceRun:
 
     # ------------------------------------------------------------------ start
     def start(self) -> "ServiceRun":
-        from services.common.learners import build_run_learners
-        from services.common.redis_server import RedisServer
+        from services.update.learners import build_run_learners
+        from services.weights.redis_server import RedisServer
         from services.discriminator.server import DiscriminatorService
         from services.learner.server import LearnerService
 
@@ -173,7 +173,7 @@ class ServiceRun:
                                                            self.cfg))
         self._reset_redis_state()
         self._start_learner_groups(built)
-        from services.common.limits import InputLimits
+        from services.wire.limits import InputLimits
 
         limits = InputLimits.from_env()  # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...)
         self.learner = LearnerService(self.cfg, built.ppo, self.settings.for_role(Role.LEARNER), expected_actors=n_actors,
@@ -193,8 +193,8 @@ class ServiceRun:
 
     def _start_learner_groups(self, built) -> None:
         """learner.replicas / amp.replicas > 1: the learners become rank 0 of local groups of
-        follower processes (services.common.learner_group; docs/services.md)."""
-        from services.common.learner_group import group_secret, lead_groups
+        follower processes (services.update.learner_group; docs/services.md)."""
+        from services.update.learner_group import group_secret, lead_groups
 
         self.groups = lead_groups(built, self.cfg, ("ppo", "disc"), join_timeout_s=self.settings.group_join_timeout_s,
                                   secret=group_secret(self.settings))
@@ -237,8 +237,8 @@ class ServiceRun:
         """The learner and the discriminator as their own processes under a supervisor; they
         resume from the run folder's newest checkpoints themselves (--resume, and after a
         restart). A fresh run refuses a folder that already holds service checkpoints."""
-        from services.common.remote import RemoteService
-        from services.common.supervisor import ServiceSupervisor
+        from services.run.remote import RemoteService
+        from services.run.supervisor import ServiceSupervisor
         from teamhoi.train.checkpoint import run_index
         from teamhoi.train.loop import write_config
 
@@ -292,7 +292,7 @@ class ServiceRun:
 
     def _attach_external_services(self) -> None:
         """Services started by `python -m services.learner|discriminator` (compose): watch them."""
-        from services.common.remote import RemoteService
+        from services.run.remote import RemoteService
 
         s = self.settings
         self.learner = RemoteService("learner", s.learner_address, s.max_message_bytes, s.control_deadline_s,
@@ -332,7 +332,7 @@ class ServiceRun:
         return n
 
     def _publish_actor_count(self) -> None:
-        from services.common.run_state import RunState
+        from services.run.run_state import RunState
 
         state = RunState(self.settings.redis_url, self.settings.key_prefix)
         try:
@@ -341,10 +341,10 @@ class ServiceRun:
             state.close()
 
     def mark_done(self) -> None:
-        """Tell external services that the run is over (they exit 0, services.common.run_state)."""
+        """Tell external services that the run is over (they exit 0, services.run.run_state)."""
         if not self.settings.external_services:
             return
-        from services.common.run_state import RunState
+        from services.run.run_state import RunState
 
         state = RunState(self.settings.redis_url, self.settings.key_prefix)
         try:
@@ -749,7 +749,7 @@ def _cluster_run_figures(cfg, args: argparse.Namespace, settings: ServiceSetting
     where the command line does not give them. Returns (cfg, actors_from_cluster)."""
     from teamhoi.config import apply_override
 
-    from services.common.settings import num_actors_from_env, run_overrides_from_env
+    from services.wire.settings import num_actors_from_env, run_overrides_from_env
 
     given = {key: getattr(args, flag, None) for key, flag in
              (("train.iterations", "iterations"), ("train.num_actors", "num_actors"), ("train.device", "device"))}
@@ -834,14 +834,14 @@ def use_run_ray_token() -> None:
 
 def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py). Exit 0, or
-    130 / 143 after SIGINT / SIGTERM (services.common.shutdown: everything stopped within
+    130 / 143 after SIGINT / SIGTERM (services.run.shutdown: everything stopped within
     HARD_STOP_S, the last completed update checkpointed, the resume command printed)."""
     from teamhoi.train.checkpoint_index import update_index
     from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import write_config
     from teamhoi.train.tracking import open_tracker
 
-    from services.common.supervisor import INTERRUPT_GRACE_S
+    from services.run.supervisor import INTERRUPT_GRACE_S
 
     settings = settings_for(cfg, args, cluster)
     logging.basicConfig(level=settings.log_level, format="%(levelname)s %(name)s: %(message)s")

@@ -22,6 +22,7 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from services.wire.codec import ChunkSpec
 from teamhoi.rl.columns import FIXED_SIZES
 
 MiB = 1 << 20
@@ -228,3 +229,15 @@ def rollout_metrics_problem(metrics, limits: InputLimits) -> str | None:
         if not math.isfinite(v) or abs(v) > 1e12:
             return f"value of {k!r} is {v!r}; must be finite and within +-1e12"
     return None
+
+
+def service_chunk_spec(cfg, proprio_dim: int, action_dim: int, log_std: float, limits: InputLimits) -> ChunkSpec:
+    """What the services accept from this configuration: its team sizes, widths, horizon,
+    group sizes and the value range of every column (docs/reliability.md)."""
+    from teamhoi.config import envs_for_team_size
+
+    return ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=proprio_dim, action_dim=action_dim,
+                     max_horizon=int(cfg.ppo.horizon),
+                     max_num_envs=max(envs_for_team_size(cfg.envs, n) for n in cfg.envs.team_sizes),
+                     bounds=value_bounds(cfg, log_std, action_dim, limits, proprio_dim), max_id_chars=limits.max_id_chars,
+                     tables=tuple(cfg.envs.tables))

@@ -10,7 +10,7 @@ descended from this one is killed (SIGKILL) and the process exits 128 + signal a
 second signal does that immediately.
 
 Ray's driver installs its own SIGTERM handler (`sys.exit`) in `ray.init`; `reinstall()` puts
-the guard's back afterwards (services.common.launcher.start_ray).
+the guard's back afterwards (services.run.launcher.start_ray).
 
 Descendants are read from /proc (Linux): the supervised services and the private
 redis-server run in sessions of their own (a terminal's Ctrl-C must not reach them before

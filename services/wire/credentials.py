@@ -15,7 +15,7 @@ Roles: `actor` (rollout actors), `learner`, `discriminator` (the two services), 
 - Secrets: `RunCredentials` holds the tokens and Redis passwords a process knows (its repr
   names roles, never a value); `from_env` reads `$TEAMHOI_<ROLE>_TOKEN[_FILE]` and
   `$TEAMHOI_<ROLE>_REDIS_PASSWORD[_FILE]` (a `_FILE` variable names a mounted secret).
-  `python -m services.common.credentials write DIR` draws a set for docker-compose.yml
+  `python -m services.wire.credentials write DIR` draws a set for docker-compose.yml
   (deploy/make-certs.sh calls it): one file per secret and the Redis ACL file with SHA-256
   hashes only, so the Redis container never holds a password.
 
@@ -57,7 +57,7 @@ GRPC_RIGHTS: dict[Role, frozenset[str]] = {
 }
 GRPC_CALLERS = tuple(GRPC_RIGHTS)
 
-# Commands of the Redis users (services/common/weight_store.py, run_state.py, actor/worker.py
+# Commands of the Redis users (services/weights/weight_store.py, run_state.py, actor/worker.py
 # use no others; redis-py's connection set-up is AUTH, and its CLIENT SETINFO may fail).
 _READ = ("+get", "+exists", "+zrange", "+zrangebyscore", "+ping")
 _TRANSACTION = ("+multi", "+exec", "+discard")
@@ -129,7 +129,7 @@ class RunCredentials:
 
     tokens: Mapping[Role, str] = field(default_factory=dict)  # gRPC bearer tokens of caller roles
     redis_passwords: Mapping[Role, str] = field(default_factory=dict)  # Redis ACL users' passwords
-    # The learner groups' secret (services/common/learner_group.py signs every rendezvous value
+    # The learner groups' secret (services/update/learner_group.py signs every rendezvous value
     # and message with a key derived from it): the two services and their followers only.
     group_secret: str | None = None
 
@@ -272,7 +272,7 @@ def write_secrets(directory: Path, prefix: str = "teamhoi") -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.common.credentials",
+    parser = argparse.ArgumentParser(prog="python -m services.wire.credentials",
                                      description="draw the secrets of a docker-compose.yml deployment")
     sub = parser.add_subparsers(dest="cmd", required=True)
     w = sub.add_parser("write", help="tokens, Redis passwords, the Redis ACL file, the Ray token, Grafana's password")

@@ -6,7 +6,7 @@ not a store of record (checkpoints are on disk). Its users are in an ACL file wr
 server into its private (owner-only) folder, SHA-256 hashes only, never on its command line
 (which every local user can read): `default` is the admin (random password unless given,
 `url`), and with `credentials` one user per role with that role's rights
-(services.common.credentials.redis_acl_rules; `url_for(role)`), so another user of the
+(services.wire.credentials.redis_acl_rules; `url_for(role)`), so another user of the
 machine cannot read or replace weights and an actor cannot write them (docs/reliability.md).
 With `tls` (cert, key, CA files) it listens with TLS only and its URLs are rediss://.
 """
@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
-from services.common.credentials import RunCredentials, Role, acl_file_text, new_secret, redis_url_as
+from services.wire.credentials import RunCredentials, Role, acl_file_text, new_secret, redis_url_as
 
 log = logging.getLogger(__name__)
 

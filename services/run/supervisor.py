@@ -7,7 +7,7 @@ incarnation binds itself (port 0: the kernel picks, so no port is chosen here an
 later, when another user could have taken it) and reports back through a pipe
 (`$TEAMHOI_PORTS_FD`, `report_ports`); restarts bind the same ports (actors and
 Prometheus keep dialling the same addresses). A child counts as healthy only when the
-ports answering are held by that child (services.common.proc_net), so a process that took
+ports answering are held by that child (services.run.proc_net), so a process that took
 a port while the service was down is never taken for it. The child reads its addresses,
 the Redis URL, the run's token and every other `ServiceSettings` field from the
 environment (`ServiceSettings.ENV`) and the run's configuration from `<run>/config.yaml`;
@@ -15,13 +15,13 @@ its output goes to `<run>/logs/<kind>.log`.
 
 `poll()` (called from the launcher's supervision loop, never blocking) notices a child that
 exited without being asked to, and starts it again: the new process resumes from the newest
-checkpoint of `<run>/<kind>/` (services.common.serve), and its incarnation is one higher.
+checkpoint of `<run>/<kind>/` (services.run.serve), and its incarnation is one higher.
 More than `service_max_restarts` deaths of one service within `RESTART_WINDOW_S` are a crash
 loop: `ServiceCrashLoop` ends the run, naming the service, its exit code and its log. A
 (re)started child that does not answer its health check within `service_start_timeout_s` is
 killed and counted as a death. Children run in their own session (a terminal's Ctrl-C
 reaches the launcher, which stops them with SIGTERM) and leave by themselves when the
-launcher dies (`TEAMHOI_SUPERVISOR_PID`, services.common.serve).
+launcher dies (`TEAMHOI_SUPERVISOR_PID`, services.run.serve).
 """
 
 from __future__ import annotations
@@ -37,15 +37,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from services.common.credentials import Role
-from services.common.settings import RUN_ENV, ServiceSettings
+from services.wire.credentials import Role
+from services.wire.settings import RUN_ENV, ServiceSettings
 
 log = logging.getLogger(__name__)
 
 RESTART_WINDOW_S = 600.0  # deaths counted towards service_max_restarts (as ACTOR_CRASH_WINDOW_S)
 HEALTH_CHECK_EVERY_S = 0.5  # while a (re)started child has not answered yet
 STOP_GRACE_S = 20.0  # SIGTERM, then SIGKILL (a run that finished: its services leave by themselves)
-INTERRUPT_GRACE_S = 5.0  # the same after Ctrl-C / SIGTERM (services.common.shutdown.HARD_STOP_S bounds it all)
+INTERRUPT_GRACE_S = 5.0  # the same after Ctrl-C / SIGTERM (services.run.shutdown.HARD_STOP_S bounds it all)
 
 
 PORTS_FD_VAR = "TEAMHOI_PORTS_FD"
@@ -183,13 +183,13 @@ class SupervisedService:
 
     def holds_its_ports(self) -> bool:
         """Whether the ports of the service are listened on by this very child."""
-        from services.common.proc_net import listening_sockets
+        from services.run.proc_net import listening_sockets
 
         held = {port for _, port in listening_sockets(self.proc.pid)}
         return int(self.address.rpartition(":")[2]) in held and self.metrics_port in held
 
     def _check_health(self) -> bool:
-        from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
+        from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
 
         name = LEARNER_SERVICE if self.kind == "learner" else DISCRIMINATOR_SERVICE
         if self.proc is None or self.proc.poll() is not None or not self._take_ports() or not self.holds_its_ports():

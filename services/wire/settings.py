@@ -12,7 +12,7 @@ import logging
 import os
 from dataclasses import dataclass, field, fields, replace
 
-from services.common.credentials import (GRPC_CALLERS, Role, RunCredentials, credential_variables, redis_url_as,
+from services.wire.credentials import (GRPC_CALLERS, Role, RunCredentials, credential_variables, redis_url_as,
                                          redis_url_without_secret, secret_from_env)
 
 log = logging.getLogger(__name__)
@@ -56,7 +56,7 @@ class ServiceSettings:
     # service loses at most this much training (docs/reliability.md). 0 disables.
     checkpoint_every_s: float = 60.0
     actor_max_restarts: int = 10  # crashes of one actor within 10 min before it is given up (a crash loop)
-    # Supervised services (local mode, services.common.supervisor; docs/reliability.md): a
+    # Supervised services (local mode, services.run.supervisor; docs/reliability.md): a
     # learner / discriminator process that dies is restarted from its newest checkpoint; more
     # than service_max_restarts deaths of one service within 10 min end the run (a crash
     # loop). A (re)start must answer its health check within service_start_timeout_s; the
@@ -81,11 +81,11 @@ class ServiceSettings:
     # Log level of the services and actors. WARNING keeps the console to the one progress
     # display (per-update INFO lines of the services are in the metrics instead).
     log_level: str = "WARNING"
-    # Authentication (services/common/auth.py, docs/reliability.md): the token this process's
+    # Authentication (services/wire/auth.py, docs/reliability.md): the token this process's
     # gRPC calls carry (its role's); a service without `credentials.tokens` accepts this one
     # token with every caller's rights (None: no check). Local mode draws one per role.
     auth_token: str | None = field(default=None, repr=False)
-    # Least privilege (services/common/credentials.py): the other roles' secrets this process
+    # Least privilege (services/wire/credentials.py): the other roles' secrets this process
     # needs: a service the tokens it accepts, by caller role; the launcher the actors' token
     # and Redis password, which it hands to the actors it starts (`for_role`).
     credentials: RunCredentials = field(default_factory=RunCredentials, repr=False)
@@ -107,7 +107,7 @@ class ServiceSettings:
 
     @property
     def tls(self):
-        from services.common.auth import TlsFiles
+        from services.wire.auth import TlsFiles
 
         return TlsFiles(self.tls_cert, self.tls_key, self.tls_ca)
 
@@ -241,7 +241,7 @@ def scrub_credentials(environ=os.environ) -> list[str]:
 # Run figures that every process of a cluster run must agree on (compose passes them to the
 # learner, the discriminator and the launcher from one environment, docker-compose.yml
 # x-teamhoi). Empty = the preset's value; TEAMHOI_NUM_ACTORS empty = as many actors as the
-# Ray cluster's CPUs hold (`teamhoi train --cluster` publishes the count, services.common.run_state).
+# Ray cluster's CPUs hold (`teamhoi train --cluster` publishes the count, services.run.run_state).
 RUN_ENV = {
     "TEAMHOI_ITERATIONS": "train.iterations",
     "TEAMHOI_NUM_ACTORS": "train.num_actors",

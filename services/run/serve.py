@@ -15,7 +15,7 @@ Both processes build the run's learners with the trainer core (`build_run_learne
 `teamhoi.train.core.build_learners`), so they start from the same v0 as every other mode. The launcher
 runs with `TEAMHOI_EXTERNAL_SERVICES=1 teamhoi train --cluster ...` and only starts actors.
 The run ends by itself: after the last iteration's update (and its final checkpoint) the
-service waits for the launcher's "done" (services.common.run_state) and exits 0; SIGTERM /
+service waits for the launcher's "done" (services.run.run_state) and exits 0; SIGTERM /
 SIGINT stop it earlier (exit 0 too: an operator's stop is not a failure).
 
 Restarts (docs/reliability.md): when `<output>/<kind>/` holds a checkpoint the service resumes
@@ -38,7 +38,7 @@ import threading
 import time
 from pathlib import Path
 
-from services.common.settings import ServiceSettings
+from services.wire.settings import ServiceSettings
 
 log = logging.getLogger(__name__)
 # After its last update a service keeps answering Status until the launcher has read the
@@ -66,7 +66,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.follow is not None:
         return follow_main(kind, args.follow)
-    from services.common.settings import num_actors_from_env, run_overrides_from_env
+    from services.wire.settings import num_actors_from_env, run_overrides_from_env
 
     # Precedence: the service's default device (auto) < the run figures of the environment <
     # --output / --set on the command line.
@@ -74,7 +74,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
                  + ([f"train.output_dir={args.output}"] if args.output else []))
     cfg = load_config(args.preset, args.config, overrides)
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
-    from services.common.settings import scrub_credentials
+    from services.wire.settings import scrub_credentials
 
     scrub_credentials()  # read once: the local followers it spawns (lead_groups) inherit no secret
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind} %(name)s: %(message)s")
@@ -88,12 +88,12 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         import torch
 
         torch.set_num_threads(cfg.torch_threads)
-    from services.common.learners import build_run_learners
-    from services.common.limits import InputLimits
+    from services.update.learners import build_run_learners
+    from services.wire.limits import InputLimits
 
     limits = InputLimits.from_env()  # caps, $TEAMHOI_MAX_ACTORS etc. (docs/reliability.md)
 
-    from services.common.run_state import RunState
+    from services.run.run_state import RunState
 
     state = RunState(settings.redis_url, settings.key_prefix)
     fixed_actors = num_actors_from_env()
@@ -108,7 +108,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         from teamhoi.train.init_from import init_learners, load_init_source, record_init
 
         record_init(run_dir, init_learners(built.ppo, built.disc, load_init_source(cfg.init_from), cfg))
-    from services.common.learner_group import group_secret, lead_groups
+    from services.update.learner_group import group_secret, lead_groups
 
     # learner.replicas / amp.replicas > 1: follower processes on this node, or joining the
     # group address from other nodes (docs/services.md "Learner group")
@@ -129,7 +129,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
                              "or the mover body)")
         start_round = 0
         if resumed is not None:
-            from services.common.weight_store import WeightStore
+            from services.weights.weight_store import WeightStore
 
             policy = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix)
             try:
@@ -145,13 +145,13 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    from services.common.weight_store import WeightPermissionDenied
+    from services.weights.weight_store import WeightPermissionDenied
 
     try:
         svc.start()
     except WeightPermissionDenied as exc:  # its Redis user's rights: a configuration error, one line
         raise SystemExit(f"services.{kind}: {exc}") from None
-    from services.common.supervisor import report_ports
+    from services.run.supervisor import report_ports
 
     report_ports(svc.port, svc.metrics_server.port)  # to a local supervisor: the ports this process bound
     resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
@@ -172,10 +172,10 @@ _UNKNOWN_ACTORS = 1 << 30
 
 def follow_main(kind: str, address: str) -> int:
     """`python -m services.<kind> --follow HOST:PORT`: one follower replica of the service's
-    learner group (services.common.learner_group.follow). Needs no Redis: it talks to its
+    learner group (services.update.learner_group.follow). Needs no Redis: it talks to its
     leader only, with the group secret derived from the run's auth token. Exit 0 when the leader stops the group, 1 when the
     leader or another replica is lost (compose `restart: on-failure` then joins it again)."""
-    from services.common.learner_group import LearnerGroupError, follow, group_secret
+    from services.update.learner_group import LearnerGroupError, follow, group_secret
 
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind}-replica %(name)s: %(message)s")

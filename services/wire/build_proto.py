@@ -1,11 +1,11 @@
 """Generate the Python protobuf / gRPC modules from `proto/teamhoi/v1/*.proto`.
 
-Run by the install step (`scripts/setup.sh`): `python -m services.common.build_proto`.
-The output goes to `services/common/proto_gen/` (git-ignored; never hand-edited).
+Run by the install step (`scripts/setup.sh`): `python -m services.wire.build_proto`.
+The output goes to `services/wire/proto_gen/` (git-ignored; never hand-edited).
 
 protoc writes absolute imports named after the proto package (`from teamhoi.v1 import
 tensor_pb2`), which would resolve to our *library* package `teamhoi`. The generated files
-are therefore rewritten to import from `services.common.proto_gen.teamhoi.v1`; the proto
+are therefore rewritten to import from `services.wire.proto_gen.teamhoi.v1`; the proto
 package (and so every full message name on the wire) stays `teamhoi.v1`.
 """
 
@@ -18,7 +18,7 @@ from pathlib import Path
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PROTO_ROOT = REPO_ROOT / "proto"
 OUT_ROOT = Path(__file__).resolve().parent / "proto_gen"
-GEN_PACKAGE = "services.common.proto_gen"
+GEN_PACKAGE = "services.wire.proto_gen"
 
 _IMPORT_RE = re.compile(r"^from teamhoi\.v1 import (\w+_pb2)", re.MULTILINE)
 
@@ -58,7 +58,7 @@ def build(out_root: Path = OUT_ROOT) -> list[Path]:
     code = protoc.main(argv)
     if code != 0:
         raise RuntimeError(f"grpc_tools.protoc failed with exit code {code}: {' '.join(argv)}")
-    # Package markers so `services.common.proto_gen.teamhoi.v1` imports.
+    # Package markers so `services.wire.proto_gen.teamhoi.v1` imports.
     for d in (out_root, out_root / "teamhoi", out_root / "teamhoi" / "v1"):
         (d / "__init__.py").touch()
     generated = sorted((out_root / "teamhoi" / "v1").glob("*_pb2*.py*"))

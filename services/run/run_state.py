@@ -4,7 +4,7 @@
 - `<prefix>:run:num_actors`: written by `teamhoi train --cluster` before it starts the
   actors, when $TEAMHOI_NUM_ACTORS is empty and the count comes from the Ray cluster's CPUs.
   The learner and discriminator (`python -m services.learner|discriminator`) hold their
-  first update until they know it (services/common/assembler.py `expected_actors`), so the
+  first update until they know it (services/update/assembler.py `expected_actors`), so the
   first batch is not made of whichever actor registered first.
 - `<prefix>:run:done`: written by the launcher once it has logged the last update. The
   services wrote their final checkpoint at that update; they leave when they read this

@@ -31,15 +31,15 @@ from typing import Any
 import grpc
 import torch
 
-from services.common.assembler import AHEAD, ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
-from services.common.codec import ChunkKey, ChunkSpec, ChunkValidationError
-from services.common.grpc_util import abort_invalid, abort_retry_after, add_health, bind, make_server, set_not_serving
-from services.common.learner_group import LearnerGroupError
-from services.common.limits import InputLimits, id_problem
-from services.common.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
-from services.common.proto import service_pb2
-from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightPermissionDenied, WeightStore
+from services.update.assembler import AHEAD, ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
+from services.wire.codec import ChunkKey, ChunkSpec, ChunkValidationError
+from services.wire.grpc_util import abort_invalid, abort_retry_after, add_health, bind, make_server, set_not_serving
+from services.update.learner_group import LearnerGroupError
+from services.wire.limits import InputLimits, id_problem
+from services.wire.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
+from services.wire.proto import service_pb2
+from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightPermissionDenied, WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +94,7 @@ class ChunkService:
         self.store = store
         self.limits = (limits or InputLimits()).validate()
         # The receive limit: derived from the configuration by the subclass (twice the largest
-        # message, services.common.limits.message_limit), never above the settings' ceiling.
+        # message, services.wire.limits.message_limit), never above the settings' ceiling.
         self.max_message_bytes = min(int(max_message_bytes or settings.max_message_bytes),
                                      int(settings.max_message_bytes))
         self.metrics = ChunkServiceMetrics(self.name)
@@ -233,7 +233,7 @@ class ChunkService:
     def publish(self, version: int, step: int = 0) -> None:
         """Publish `version`, retrying (capped back-off) while Redis is unreachable: a Redis
         restart must cost a wait, not the update loop. Gives up only when the service stops."""
-        from services.common.weight_store import encode_state_dict
+        from services.weights.weight_store import encode_state_dict
 
         blob, fmt = encode_state_dict(self.weights())
         self._publish_blob(version, step, blob, fmt)

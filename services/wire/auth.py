@@ -5,7 +5,7 @@ secrets' sources.
 - Server: `TokenAuthInterceptor` answers UNAUTHENTICATED to every call that lacks the metadata
   `authorization: Bearer <token>` or carries a token of no role it knows (compared in
   constant time), and PERMISSION_DENIED to a known token calling a method its role may not
-  (services.common.credentials.GRPC_RIGHTS). `grpc.health.v1.Health/Check` is exempt: it
+  (services.wire.credentials.GRPC_RIGHTS). `grpc.health.v1.Health/Check` is exempt: it
   reveals only SERVING / NOT_SERVING and orchestrators' probes cannot send metadata.
 - Client: `client_channel` sends the token as gRPC call credentials on a TLS channel when a CA
   is given; without TLS only to a loopback address (this host), and refuses before it
@@ -28,7 +28,7 @@ from typing import Mapping
 
 import grpc
 
-from services.common.credentials import GRPC_CALLERS, GRPC_RIGHTS, Role, secret_from_env
+from services.wire.credentials import GRPC_CALLERS, GRPC_RIGHTS, Role, secret_from_env
 
 HEADER = "authorization"
 EXEMPT_METHODS = frozenset({"/grpc.health.v1.Health/Check"})

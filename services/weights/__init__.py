@@ -1,0 +1,1 @@
+"""Weights between processes: the versioned weight store in Redis and a private redis-server."""
