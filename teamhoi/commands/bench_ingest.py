@@ -120,8 +120,8 @@ def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, pre
     from types import SimpleNamespace
 
     logging.basicConfig(level=logging.WARNING)
-    from services.common.limits import InputLimits
-    from services.common.settings import ServiceSettings
+    from services.wire.limits import InputLimits
+    from services.wire.settings import ServiceSettings
     from teamhoi.config import TrainConfig
 
     cfg = TrainConfig.from_dict(cfg_dict)
@@ -165,8 +165,8 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
 
     import grpc
 
-    from services.common.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options
-    from services.common.proto import service_pb2, trajectory_pb2
+    from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options
+    from services.wire.proto import service_pb2, trajectory_pb2
 
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     resource.setrlimit(resource.RLIMIT_NOFILE, (hard, hard))  # two sockets per fake actor
@@ -268,8 +268,8 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
 
 def _payload(cfg, team_size: int, num_envs: int, horizon: int) -> tuple[dict, tuple[int, int]]:
     """One real chunk, collected by a sampler and encoded as the actor encodes it."""
-    from services.common.codec import ChunkMeta, amp_to_proto, chunk_to_proto
-    from services.common.limits import InputLimits, message_limit
+    from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
+    from services.wire.limits import InputLimits, message_limit
     from services.actor.worker import group_name
     from teamhoi.rl.rollout import Sampler
 
@@ -353,7 +353,7 @@ def measure(cfg, payload: dict, dims, redis_url: str, count: int, rounds: int, s
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    from services.common.redis_server import RedisServer
+    from services.weights.redis_server import RedisServer
     from teamhoi.config import load_config
 
     logging.basicConfig(level=logging.WARNING)
