@@ -58,6 +58,27 @@ def _redis_errors() -> tuple[type[BaseException], ...]:
     return (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, redis.exceptions.BusyLoadingError)
 
 
+def _progress_mark(progress):
+    """progress() or None when it cannot say (Redis away: no evidence either way)."""
+    if progress is None:
+        return None
+    try:
+        return progress()
+    except Exception:  # noqa: BLE001 - a failed look is no progress, never an error of the call
+        return None
+
+
+def prune_sent(sent: dict, oldest_version: int | None) -> None:
+    """Forget the chunk counts of policy versions older than `oldest_version` (the oldest
+    this round sent): versions only grow (a rewound learner is a new process whose dedup
+    table is empty), so an older key is never used again and the map stays one round's
+    groups instead of growing by them every iteration (issue 36)."""
+    if oldest_version is None:
+        return
+    for key in [k for k in sent if k[1] < oldest_version]:
+        del sent[key]
+
+
 def group_name(team_size: int, table: str) -> str:
     return f"n{team_size}/{table}"
 
@@ -121,13 +142,17 @@ class RolloutWorker:
         self.max_policy_lag = int(reply.max_policy_lag)
         return int(reply.policy_version)
 
-    def _call(self, method, request, deadline_s: float, service: str, attempts: int = 20):
+    def _call(self, method, request, deadline_s: float, service: str, attempts: int = 20, progress=None):
         """Unary call with a deadline; retries transient failures with capped back-off, and
-        waits out back-pressure (a retry-after answer) for up to weight_wait_timeout_s, as
-        long as it waits for new weights: a service that holds a chunk back longer is stuck."""
+        waits out back-pressure (a retry-after answer) for as long as the service makes
+        progress (`progress()`: a value that changes when it does, e.g. its published
+        version): a discriminator rounds behind holds the actor back, never ends the run
+        (issue 36). Without progress for weight_wait_timeout_s (as long as it waits for new
+        weights) the service is stuck and the call raises."""
         delay = 0.2
         attempt = 0
         held_since = None
+        seen = None
         while True:
             try:
                 return method(request, timeout=deadline_s)
@@ -135,9 +160,11 @@ class RolloutWorker:
                 wait = retry_after_s(exc)
                 if wait is not None and not self._stop.is_set():
                     now = time.monotonic()
-                    if held_since is None:
-                        held_since = now
-                        log.info("%s asks to wait (%s)", service, exc.details())
+                    mark = _progress_mark(progress)
+                    if held_since is None or (mark is not None and mark != seen):
+                        if held_since is None:
+                            log.info("%s asks to wait (%s)", service, exc.details())
+                        held_since, seen = now, mark
                     elif now - held_since > self.settings.weight_wait_timeout_s:
                         raise
                     self.metrics.backpressure_waits.labels(self.actor_id, service).inc()
@@ -291,13 +318,15 @@ class RolloutWorker:
             msg.rollout_metrics.update(episode_end_metrics(result.final_r_form.get((group.team_size, group.table), [])))
             self._submit("learner", self.learner.SubmitChunk, msg)
             if self.disc is not None:
-                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta, compress=compress))
+                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta, compress=compress),
+                             progress=self.disc_store.latest_version)
             self._sent[seq_key] += 1
+        prune_sent(self._sent, min(c.policy_version for c in result.chunks) if result.chunks else None)
 
-    def _submit(self, service: str, method, msg) -> None:
+    def _submit(self, service: str, method, msg, progress=None) -> None:
         size = msg.ByteSize()
         try:
-            reply = self._call(method, msg, self.settings.submit_deadline_s, service)
+            reply = self._call(method, msg, self.settings.submit_deadline_s, service, progress=progress)
         except grpc.RpcError as exc:
             if exc.code() == grpc.StatusCode.FAILED_PRECONDITION:
                 # Deregistered after missing a batch deadline, or the service was restarted

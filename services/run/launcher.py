@@ -175,7 +175,8 @@ class ServiceRun:
         self._start_learner_groups(built)
         from services.wire.limits import InputLimits
 
-        limits = InputLimits.from_env()  # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...)
+        # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...), sized from the run
+        limits = InputLimits.from_env(actors=n_actors)
         self.learner = LearnerService(self.cfg, built.ppo, self.settings.for_role(Role.LEARNER), expected_actors=n_actors,
                                       run_dir=self.run_dir, callbacks=built.callbacks, limits=limits)
         self.learner.restore_counters(learner_counters)

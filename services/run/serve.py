@@ -91,12 +91,13 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     from services.update.learners import build_run_learners
     from services.wire.limits import InputLimits
 
-    limits = InputLimits.from_env()  # caps, $TEAMHOI_MAX_ACTORS etc. (docs/reliability.md)
-
     from services.run.run_state import RunState
 
     state = RunState(settings.redis_url, settings.key_prefix)
     fixed_actors = num_actors_from_env()
+    # caps, $TEAMHOI_MAX_ACTORS etc. (docs/reliability.md); the actor cap sized from the run's
+    # count when it is known here ($TEAMHOI_NUM_ACTORS, else train.num_actors)
+    limits = InputLimits.from_env(actors=fixed_actors if fixed_actors is not None else int(cfg.num_actors))
     if kind not in ("learner", "discriminator"):
         raise ValueError(f"kind must be 'learner' or 'discriminator', got {kind!r}")
     built = build_run_learners(cfg)

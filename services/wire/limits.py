@@ -57,8 +57,14 @@ class InputLimits:
         return self
 
     @classmethod
-    def from_env(cls, environ=os.environ) -> "InputLimits":
+    def from_env(cls, environ=os.environ, actors: int | None = None) -> "InputLimits":
+        """The caps of $TEAMHOI_<NAME>; `actors` (the run's actor count, when known): without
+        $TEAMHOI_MAX_ACTORS the actor cap is sized from it (twice the count, at least the
+        default), so a run of thousands of actors is not walled at 256 in any layout
+        (issue 36) while a registration flood stays bounded."""
         changes = {}
+        if actors is not None and int(actors) > 0:
+            changes["max_actors"] = max(cls.max_actors, 2 * int(actors))
         for f in fields(cls):
             var = cls.ENV_PREFIX + f.name.upper()
             if var in environ:

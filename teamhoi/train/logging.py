@@ -60,6 +60,12 @@ class TrainLogger:
             write_tensorboard_config(self._tb, config)
         self.plot_every_s = plot_every_s
         self._last_plot = time.monotonic()
+        # What the periodic plot draws, in memory and thinned (`_thin_plot_points`): the plot
+        # no longer re-reads the whole metrics.jsonl every plot_every_s (issue 36: O(run
+        # length) every minute, in the launcher's loop); read once here (a resumed run).
+        self._plot_points: list[dict[str, Any]] = (
+            [_plot_point(r) for r in self.records()] if plot_every_s and self.jsonl_path.exists() else [])
+        self._plot_points = _thin_plot_points(self._plot_points)
         self._t0 = time.perf_counter()
         # The headline figures in fixed columns (teamhoi.train.console); every metric goes to the files.
         self._console = ConsoleTable(total_iterations, start_iteration, list(team_sizes) if team_sizes else None)
@@ -108,9 +114,11 @@ class TrainLogger:
         self._tb.flush()
         if self.tracker is not None:
             self.tracker.log_iteration(clean)
+        if self.plot_every_s:
+            self._plot_points = _thin_plot_points(self._plot_points + [_plot_point(clean)])
         if self.plot_every_s and time.monotonic() - self._last_plot >= self.plot_every_s:
             self._last_plot = time.monotonic()
-            plot_learning_curves(self.records(), self.plot_path)
+            plot_learning_curves(self._plot_points, self.plot_path)
         if not self.quiet:
             for line in self._console.lines(clean, time.perf_counter() - self._t0):
                 self.print(line)
@@ -267,6 +275,23 @@ def learning_curves_figure(records: list[dict[str, Any]], title: str = ""):
         fig.suptitle(title)
     fig.tight_layout()
     return fig
+
+
+PLOT_POINTS = 2048  # records the periodic plot keeps (thinned by halves beyond twice that)
+
+
+def _plot_point(record: dict[str, Any]) -> dict[str, Any]:
+    """The entries of a metrics record that the learning-curve panels draw (`_FAMILIES`)."""
+    return {k: v for k, v in record.items()
+            if k in ("iteration", "samples") or any(pred(k) for _, pred, _ in _FAMILIES)}
+
+
+def _thin_plot_points(points: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """At most 2 x PLOT_POINTS points: beyond, every other one is dropped (the newest kept),
+    so a run of any length plots from bounded memory at an even density over the run."""
+    if len(points) <= 2 * PLOT_POINTS:
+        return points
+    return points[:-1][::2] + points[-1:]
 
 
 def plot_learning_curves(records: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
