@@ -251,6 +251,9 @@ def test_registration_that_never_delivers_costs_nothing(learner):
             _register(stub, "idle-3", (("n1/square", 1),))
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
         st = stub.Status(service_pb2.StatusRequest(), timeout=5)
+        assert not st.registered_groups  # a monitor's poll carries no per-actor strings (issue 36)
+        groups = stub.Status(service_pb2.StatusRequest(include_groups=True), timeout=5).registered_groups
+        assert "actor-new/n2/square" in groups and "actor-2/n1/square" in groups
         text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
         assert "teamhoi_learner_evicted_registrations_total 2.0" in text
 
