@@ -113,7 +113,8 @@ def _stub_services():
     return StubLearner, StubDiscriminator
 
 
-def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, prefix: str, actors: int, conn) -> None:
+def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, prefix: str, actors: int,
+           time_limit_s: float, conn) -> None:
     """One stub service in this (spawned) process; answers 'cpu' and 'stop' on `conn`."""
     import logging
     import resource
@@ -128,7 +129,10 @@ def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, pre
     proprio_dim, action_dim = dims
     settings = ServiceSettings(redis_url=redis_url, key_prefix=prefix, metrics_host=LOOPBACK,
                                learner_address=f"{LOOPBACK}:0", discriminator_address=f"{LOOPBACK}:0",
-                               checkpoint_every_s=0.0, actor_metrics=False)
+                               checkpoint_every_s=0.0, actor_metrics=False,
+                               # a round may take longer than the default deadline when one
+                               # process decodes thousands of chunks: measure, do not deregister
+                               actor_timeout_s=max(120.0, time_limit_s))
     limits = InputLimits(max_actors=max(actors, InputLimits.max_actors))
     StubLearner, StubDiscriminator = _stub_services()
     if kind == "learner":
@@ -297,7 +301,7 @@ def measure(cfg, payload: dict, dims, redis_url: str, count: int, rounds: int, s
         for kind in ("learner", "discriminator"):
             a, b = ctx.Pipe()
             p = ctx.Process(target=_serve, args=(kind, cfg.to_dict(), dims, redis_url, f"ingest{count}{kind[0]}",
-                                                 count, b), daemon=True)
+                                                 count, time_limit_s, b), daemon=True)
             p.start()
             procs.append(p)
             conns[kind] = a
