@@ -19,8 +19,8 @@ time, so a loaded machine does not spoil them) divided by the agent-steps it rec
 and the p99 latency of a Submit as the fake actors saw it (wall time: this one is
 sensitive to the machine's load). Bounded: `--rounds` rounds per count and
 `--time-limit-s` per count. Last line:
-`ingest: 4096 actors X us/agent-step (64 actors Y), p99 submit Z ms` (X and Y: both
-streams together; the table splits them).
+`ingest: 4096 actors X us/agent-step (64 actors Y), p99 submit Z ms` (X and Y: the costlier
+stream's figure, per stream as issue 36 states its goal; the table has both and their sum).
 """
 
 from __future__ import annotations
@@ -379,7 +379,7 @@ def run(args: argparse.Namespace) -> int:
         for count in args.fake_actors:
             r = measure(cfg, payload, dims, redis.url, count, args.rounds, args.spread_s, args.time_limit_s)
             total = r["learner"]["us_per_step"] + r["discriminator"]["us_per_step"]
-            rows.append((count, total, r["p99_ms"]))
+            rows.append((count, max(r["learner"]["us_per_step"], r["discriminator"]["us_per_step"]), r["p99_ms"]))
             print(f"{count:>7} {r['rounds']:>6} {r['learner']['us_per_step']:>16.2f} "
                   f"{r['learner']['ms_per_chunk']:>9.2f} {r['discriminator']['us_per_step']:>15.2f} "
                   f"{r['discriminator']['ms_per_chunk']:>9.2f} {total:>14.2f} {r['p50_ms']:>8.1f} {r['p99_ms']:>8.1f} "
