@@ -237,7 +237,7 @@ class Box:
     def up_network(self) -> None:
         sh("ip", "link", "add", self.bridge, "type", "bridge")
         sh("ip", "link", "set", self.bridge, "up")
-        names = {}
+        names: dict[str, str] = {}
         for h in self.hosts.values():
             names.setdefault(h.service, h.ip)  # a scaled service's name -> its first replica
             names[h.name] = h.ip
@@ -407,7 +407,7 @@ class Box:
         url = f"http://127.0.0.1:{port.group(1) if port else 9090}"
         payload = json.dumps({"url": url, "exprs": exprs, "start": start, "end": end, "step": step})
         r = subprocess.run(["ip", "netns", "exec", h.ns, sys.executable, __file__, "promql"], input=payload,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, timeout=300)
+                           capture_output=True, text=True, timeout=300)
         if r.returncode != 0:
             raise RuntimeError(f"promql in {h.ns}: {r.stderr[-2000:]}")
         return json.loads(r.stdout)
@@ -525,7 +525,7 @@ def secrets_in_logs(box: "Box", values: list[str], console: str) -> list[str]:
     return found + ["console" for v in values if v in console]
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace) -> tuple[int, str]:
     env = dict(os.environ)
     env["TEAMHOI_SECRETS"] = str(Path(args.workdir) / "secrets")
     secret_values = draw_secrets(Path(env["TEAMHOI_SECRETS"]))
@@ -620,7 +620,7 @@ def run(args: argparse.Namespace) -> int:
     queries = dashboard_queries(box.compose)
     results = box.promql_range([q[2] for q in queries], box.t0, end)
     with_data = 0
-    for (dash, panel, expr), res in zip(queries, results):
+    for (_dash, panel, expr), res in zip(queries, results):
         ok = any(any(v not in ("NaN", "+Inf", "-Inf") for _, v in s["values"]) for s in res)
         with_data += ok
         print(f"box: panel {'ok  ' if ok else 'NONE'} {panel}: {expr}", flush=True)

@@ -37,7 +37,7 @@ from typing import Mapping
 from urllib.parse import parse_qsl, quote, urlencode, urlsplit, urlunsplit
 
 
-class Role(str, Enum):
+class Role(str, Enum):  # noqa: UP042 (StrEnum's str() and format() differ from this one's)
     ACTOR = "actor"
     LEARNER = "learner"
     DISCRIMINATOR = "discriminator"

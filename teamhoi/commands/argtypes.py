@@ -14,7 +14,7 @@ def team_sizes(text: str) -> list[int]:
     try:
         sizes = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
-        raise argparse.ArgumentTypeError(error)
+        raise argparse.ArgumentTypeError(error) from None
     if not sizes or any(not 1 <= n <= MAX_TEAM_SIZE for n in sizes):
         raise argparse.ArgumentTypeError(error)
     return sizes

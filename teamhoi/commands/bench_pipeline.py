@@ -52,7 +52,8 @@ def run_single_process(cfg) -> tuple[float, int]:
     from teamhoi.train.single_process import SingleProcessTrainer
 
     trainer = SingleProcessTrainer(cfg)
-    samples, secs = [], []
+    samples: list[float] = []
+    secs: list[float] = []
     for _ in range(cfg.iterations):
         t0 = time.perf_counter()
         m = trainer.iteration()
@@ -66,7 +67,8 @@ def run_service(cfg, num_actors: int) -> tuple[float, int]:
     from services.common.settings import ServiceSettings
 
     run = ServiceRun(cfg, ServiceSettings(actor_metrics=False), [list(cfg.envs.team_sizes)] * num_actors)
-    samples, secs = [], []
+    samples: list[float] = []
+    secs: list[float] = []
     last = [0.0]
 
     def on_iteration(rec):

@@ -136,7 +136,7 @@ def _video_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise SystemExit(f"--video-size must be WIDTHxHEIGHT, e.g. 640x360; got {text!r}")
+        raise SystemExit(f"--video-size must be WIDTHxHEIGHT, e.g. 640x360; got {text!r}") from None
     if w < 16 or h < 16:
         raise SystemExit(f"--video-size must be at least 16x16, got {text!r}")
     return w, h
@@ -155,7 +155,7 @@ def _grid(args):
         try:
             numbers = G.parse_paper_tables(args.paper_tables)
         except ValueError as e:
-            raise _Usage(str(e))
+            raise _Usage(str(e)) from None
         cells = G.paper_cells(numbers)
         if args.team_sizes is not None:
             cells = [c for c in cells if c.team_size in args.team_sizes]
@@ -169,7 +169,7 @@ def _grid(args):
             try:
                 load_table(t)
             except ValueError as e:
-                raise _Usage(f"--tables: {e}")
+                raise _Usage(f"--tables: {e}") from None
         numbers = None
         cells = [G.Cell(t, n) for t in tables for n in (args.team_sizes or DEFAULT_TEAM_SIZES)]
     cells = G.select_cells(cells, args.cells)
@@ -257,7 +257,7 @@ def _run(args: argparse.Namespace, video_size) -> int:
     try:
         runs = _policies(args)
     except (FileNotFoundError, ValueError) as e:
-        raise _Usage(str(e))
+        raise _Usage(str(e)) from None
     video_cell = cells[0]
     if args.video_cell:
         from teamhoi.sim.tables import is_table_path
@@ -284,7 +284,7 @@ def _run(args: argparse.Namespace, video_size) -> int:
         try:
             resumed = load_shards(shards_dir, plan, run_key)
         except ValueError as e:
-            raise _Usage(str(e))
+            raise _Usage(str(e)) from None
         print(f"resume: {len(resumed)} of {len(plan)} shard(s) taken from {shards_dir}")
     todo = [s for s in plan if s.key not in {r.shard.key for r in resumed}]
     for i, (_, pol, env, _) in enumerate(runs):
@@ -362,7 +362,7 @@ def _run(args: argparse.Namespace, video_size) -> int:
     print(f"\n{len(rows)} configuration(s) in {seconds:.1f} s. SR: success rate with a 95% "
           "Wilson interval; d: final distance (0.03 m for successes); t_coop and |J| over the episodes with a "
           "transport window ('windows'), the others left out (spec 10).")  # fmt: skip
-    for error in sorted({merged[(0, c)].error for c in cells if merged[(0, c)].error}):
+    for error in sorted({e for c in cells if (e := merged[(0, c)].error)}):
         keys = [c.key for c in cells if merged[(0, c)].error == error]
         print(f"not evaluated ({len(keys)} cell(s): {', '.join(keys)}): {error}")
     if args.random_policy:

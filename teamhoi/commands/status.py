@@ -131,6 +131,12 @@ def run_folder_state(run_dir: str) -> tuple[str | None, list[str]]:
     return index.state, [line]
 
 
+def _why(exc: Exception) -> str:
+    """A grpc.RpcError's status code (unreachable, deadline), else the exception's type."""
+    code = getattr(exc, "code", None)
+    return f"{code()}" if callable(code) else type(exc).__name__
+
+
 def run(args: argparse.Namespace) -> int:
     token = None
     if args.run:
@@ -156,7 +162,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             firsts[name] = _ask(name, address, args.timeout, token)
         except Exception as exc:  # grpc.RpcError: unreachable, deadline
-            print(f"{name} {address}: unreachable ({getattr(exc, 'code', lambda: type(exc).__name__)()})")
+            print(f"{name} {address}: unreachable ({_why(exc)})")
             code = 1
     time.sleep(max(0.0, args.interval))
     dt = time.monotonic() - t0
@@ -166,7 +172,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             second = _ask(name, address, args.timeout, token)
         except Exception as exc:
-            print(f"{name} {address}: unreachable ({getattr(exc, 'code', lambda: type(exc).__name__)()})")
+            print(f"{name} {address}: unreachable ({_why(exc)})")
             code = 1
             continue
         for line in describe(name, address, firsts[name], second, dt, args.stats):

@@ -407,14 +407,14 @@ def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, 
             else:
                 T = max(r.num_frames for r in recordings)
                 canvas = np.zeros((rows * th, cols * tw, 3), dtype=np.uint8)
-                shown: list[np.ndarray | None] = [None] * len(recordings)  # each tile's latest render
+                latest: list[np.ndarray | None] = [None] * len(recordings)  # each tile's latest render
                 for t in range(T + (1 if hold else 0)):
                     holding = t == T  # the hold: every tile's last frame with its outcome, written once
                     ended = [bool(r.metrics.get("success")) for r in recordings if min(t, T - 1) >= r.num_frames - 1]
                     for k, (rec, ren) in enumerate(zip(recordings, renderers)):
                         if not holding:
-                            shown[k] = ren.render(rec.qpos[min(t, rec.num_frames - 1)], rec.target)
-                        img = shown[k]
+                            latest[k] = ren.render(rec.qpos[min(t, rec.num_frames - 1)], rec.target)
+                        img = latest[k]
                         label = [f"episode {k + 1}" + (f": {outcomes[k]}" if t >= rec.num_frames - 1 else "")]
                         tile = draw_caption(img, label, bottom=True)
                         if holding:

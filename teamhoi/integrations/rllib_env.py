@@ -151,7 +151,7 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
         d = any_env.obs_dims
         self.obs_dim = flat_obs_dim(d.proprio, d.object, d.goal, d.teammate, self.max_team_size)
         self.possible_agents = [agent_id(i) for i in range(self.max_team_size)]
-        self.agents = []
+        self.agents: list[str] = []
         obs_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
         act_space = gym.spaces.Box(-1.0, 1.0, (any_env.action_dim,), np.float32)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}

@@ -126,7 +126,7 @@ class TeamBackbone(nn.Module):
         """`torch_mha_init`: projections initialised as torch.nn.MultiheadAttention's (the
         reference, `MultiHeadAttention.reset_like_multihead_attention`); False: nn.Linear's."""
         super().__init__()
-        bad = [l for l in layers if l not in ("S", "C")]
+        bad = [kind for kind in layers if kind not in ("S", "C")]
         if bad:
             raise ValueError(f"TeamBackbone.layers: entries must be 'S' or 'C', got {bad}")
         if teammate_padding not in TEAMMATE_PADDINGS:

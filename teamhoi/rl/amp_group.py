@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 import torch
@@ -34,7 +34,8 @@ from teamhoi.nn.reducer import Reducer, gather_cat, sum_gradients
 
 # The learner and its buffers (teamhoi.rl.amp.DiscriminatorLearner, WindowBuffer) are
 # passed in; this module does not import teamhoi.rl.amp (which imports it).
-DiscriminatorLearner = WindowBuffer = Any
+DiscriminatorLearner: TypeAlias = Any
+WindowBuffer: TypeAlias = Any
 
 KEYS = ("loss", "logistic", "grad_penalty", "agent_accuracy", "demo_accuracy", "agent_logit", "demo_logit")
 

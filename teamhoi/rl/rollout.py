@@ -209,7 +209,8 @@ class Sampler:
         groups = [{k: getattr(s.final_obs, k)[p] for k in ("proprio", "object", "goal", "teammates")}
                   for s, p in zip(steps, picks) if len(p)]  # fmt: skip
         values = self.policy.value(pack_observations(groups, pad_to=self.pad_teammates)).numpy()
-        out, start = [], 0
+        out: list[np.ndarray | None] = []
+        start = 0
         for g, p in zip(self.groups, picks):
             if not len(p):
                 out.append(None)
@@ -362,7 +363,7 @@ class Sampler:
         finals: list[dict[str, list]] = [defaultdict(list) for _ in self.groups]
         finished = [np.zeros(g.num_envs, bool) for g in self.groups]
         lengths = [np.zeros(g.num_envs, np.int64) for g in self.groups]
-        episodes = [[] for _ in self.groups]
+        episodes: list[list[Any]] = [[] for _ in self.groups]  # EpisodeMetrics of each group
         limit = max_steps or 10**7
         t = 0
         while not all(f.all() for f in finished) and t < limit:

@@ -174,7 +174,7 @@ def _wait(p: subprocess.Popen, log: Path, timeout: float = 90) -> int:
         return p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         p.kill()
-        raise AssertionError(f"{log.name} did not end within {timeout} s:\n{log.read_text()[-3000:]}")
+        raise AssertionError(f"{log.name} did not end within {timeout} s:\n{log.read_text()[-3000:]}") from None
 
 
 def test_two_node_group_update_equals_one_learner(two_nodes, tmp_path):

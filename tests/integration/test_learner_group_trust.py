@@ -69,7 +69,7 @@ def _ended(p: subprocess.Popen, log: Path, timeout: float = 180) -> int:
         return p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
         p.kill()
-        raise AssertionError(f"{log.name} did not end within {timeout} s:\n{log.read_text()[-3000:]}")
+        raise AssertionError(f"{log.name} did not end within {timeout} s:\n{log.read_text()[-3000:]}") from None
 
 
 def _outsider(port: int) -> dist.TCPStore:

@@ -13,8 +13,8 @@ def key(actor, group, version, seq=0):
     return ChunkKey(actor, group, version, seq)
 
 
-def two_actors(**kw) -> BatchAssembler:
-    a = BatchAssembler(expected_actors=2, actor_timeout_s=10.0, **kw)
+def two_actors(**kw) -> BatchAssembler[object]:
+    a: BatchAssembler[object] = BatchAssembler(expected_actors=2, actor_timeout_s=10.0, **kw)
     a.register("a0", 0, ["n1", "n2"], now=0.0)
     a.register("a1", 0, ["n2", "n4"], now=0.0)
     return a

@@ -20,7 +20,7 @@ def test_bench_env_prints_table_and_min_ratio(capsys):
     rows = [l.split() for l in out if re.match(r"^\s+[12]\s+2\s+6\s", l)]
     assert [r[0] for r in rows] == ["1", "2"], out
     ratios = []
-    for n, E, substeps, raw, raw_copies, env, ratio in rows:
+    for n, _E, _substeps, raw, raw_copies, env, ratio in rows:
         raw, env, ratio = float(raw), float(env), float(ratio)
         assert float(raw_copies) > 0 and 0.0 < env <= raw, (n, raw, env)
         assert 0.0 < ratio <= 1.0, (n, ratio)

@@ -95,7 +95,7 @@ def test_truncation_auto_reset_and_episode_metrics():
     E, L = 3, 5
     env = CarryEnv(EnvConfig(team_size=2, table="round", stage="stage2", num_envs=E, body="mover", seed=1, episode_length=L))
     env.reset()
-    for t in range(L - 1):
+    for _t in range(L - 1):
         s = env.step(env.random_actions())
         assert not s.done.any()
     s = env.step(env.random_actions())

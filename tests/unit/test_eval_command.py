@@ -63,8 +63,10 @@ def test_eval_resumes_from_the_finished_shards(tmp_path):
             "--cells", "square:2,rectangle:2,round:2", "--episodes", "4", "--shard-episodes", "2", "--num-envs", "2",
             "--episode-length", "30", "--out", str(out), "--no-progress"]  # fmt: skip
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    run = lambda *extra: subprocess.run(base + list(extra), cwd=REPO, env=env, capture_output=True, text=True,
-                                        timeout=300)  # noqa: E731
+
+    def run(*extra):
+        return subprocess.run(base + list(extra), cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+
     r = run()
     assert r.returncode == 0, r.stderr
     first = json.loads((out / "tables.json").read_text())["tables"]

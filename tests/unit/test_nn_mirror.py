@@ -63,7 +63,7 @@ def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_at
     scenes = [mover_scene(n, table, root_xy, yaw), mover_scene(n, table, root_xy * flip, -yaw)]
     target = np.array([[4.0, 3.0, 0.94]])
     amap = MOVER_ACTION_MIRROR
-    for step in range(40):
+    for _step in range(40):
         a = rng.uniform(-1, 1, (1, n, 4))
         a[..., 0] = 0.6  # into the table: contacts and a pushed table are part of the check
         for (m, b, d, raw), act in zip(scenes, (a, _apply(amap, a))):

@@ -320,7 +320,7 @@ def save(clip: Clip, path: str | Path) -> None:
         order.append((j, start, H.JOINTS[j].num_dof))
     for t in range(T):
         vals = list(clip.root_pos[t]) + list(root_xyz[t])
-        for j, start, n in order:
+        for _j, start, n in order:
             vals += list(dof_deg[t, start : start + 3]) if n == 3 else [0.0, dof_deg[t, start], 0.0]
         lines.append(" ".join(f"{v:.6f}" for v in vals))
     Path(path).write_text("\n".join(lines) + "\n")
