@@ -1,8 +1,9 @@
 """`teamhoi` command line: one dispatcher, one module per command under `teamhoi.commands`.
 
 Each command module defines `add_arguments(parser)` and `run(args) -> int` (the exit code).
-Modules are imported only when their command runs, so `teamhoi conformance` does not pay
-for Ray or gRPC imports, and the library stays importable without the service extras.
+`main` imports only the module of the command given (`build_parser(command)`), so a command
+pays only for its own imports (`teamhoi conformance` does not import Ray, gRPC or the
+services); `teamhoi --help` and `build_parser()` import every command module.
 
 A user's mistake (`teamhoi.errors.UserError`, which `ConfigError` and `CheckpointError` are)
 is printed as one line naming the input and what is expected, exit 2; `--debug` re-raises it
@@ -102,7 +103,9 @@ def _use_formatter(parser: argparse.ArgumentParser) -> None:
                 _use_formatter(sub)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """Every command's parser; with `command`, that command's arguments only (the others are
+    listed, their modules not imported)."""
     parser = argparse.ArgumentParser(prog="teamhoi", description=DESCRIPTION, formatter_class=HelpFormatter)
     parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
     parser.add_argument("--debug", action="store_true",
@@ -115,6 +118,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text, parents=[common])
+        if command is not None and name != command:
+            continue
         mod = importlib.import_module(f"teamhoi.commands.{module}")
         mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
@@ -122,11 +127,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _command_word(argv: list[str]) -> str | None:
+    """The command the user typed: the first word that is not an option (the top-level
+    options, --debug and --version, take no value)."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
 def _unknown_command(argv: list[str]) -> str | None:
     """The one-line error of a mistyped command (argparse of Python 3.11 suggests none)."""
     from teamhoi.config import did_you_mean
 
-    word = next((a for a in argv if not a.startswith("-")), None)
+    word = _command_word(argv)
     if word is None or word in COMMANDS:
         return None
     return f"teamhoi: unknown command {word!r}{did_you_mean(word, COMMANDS) or ';'} commands: {', '.join(COMMANDS)}"
@@ -140,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         print(unknown, file=sys.stderr)
         return 2
-    parser = build_parser()
+    parser = build_parser(_command_word(argv))
     args = parser.parse_args(argv)
     try:
         code = args._run(args)
