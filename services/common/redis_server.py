@@ -1,4 +1,4 @@
-"""Start and stop a private `redis-server` (local mode and tests; ARCHITECTURE "Real components").
+"""Start and stop a private `redis-server` (local mode and tests; docs/ARCHITECTURE.md "Real components").
 
 The server listens on 127.0.0.1 on a free port with persistence off (`--save ""
 --appendonly no`): weights in Redis are a cache of what the learner and discriminator hold,

@@ -1,4 +1,4 @@
-"""Versioned weight blobs in Redis with a pub/sub announcement (ARCHITECTURE "Weights").
+"""Versioned weight blobs in Redis with a pub/sub announcement (docs/ARCHITECTURE.md "Weights").
 
 Layout for a weight set NAME ("policy", "discriminator") under a key prefix P:
 

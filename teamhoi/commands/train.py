@@ -1,4 +1,4 @@
-"""`teamhoi train`: one entry for the three ways to train (spec 8-9, ARCHITECTURE "runs three ways").
+"""`teamhoi train`: one entry for the four ways to train (spec 8-9, docs/ARCHITECTURE.md "Ways to run").
 
 --single-process  environments, learner and discriminators in this process (the reference
                   the distributed service must match; `teamhoi.train.single_process`,

@@ -276,7 +276,7 @@ class DiscriminatorStats:
     update_seconds: float
     samples_per_s: float  # current agent windows / update_seconds
 
-    def to_flat_dict(self, prefix: str = "amp/") -> dict[str, float]:
+    def to_flat_dict(self, prefix: str = "disc/") -> dict[str, float]:
         return {f"{prefix}{f.name}": float(getattr(self, f.name)) for f in fields(self)}
 
 

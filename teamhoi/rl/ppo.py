@@ -8,7 +8,10 @@ Order of one update (`PPOLearner.update(chunks)`):
 1. per chunk: GAE on the combined reward with the chunk's de-normalised values (spec 8);
 2. flatten every (t, env, agent) into one agent sample (spec 8: each agent is a sample);
 3. normalise advantages per team size (or globally / not, `advantage_norm`);
-4. fold this update's returns into the value normaliser, then normalise returns;
+4. fold this update's de-normalised sampled values (`ppo.value_norm_update`
+   'values_and_returns', the default; 'returns': skipped) and then its returns into the value
+   normaliser (one running mean / variance over every team size), then normalise the returns
+   with it (clamped to +-`ppo.value_norm_clip`, default 5; the critic's targets);
 5. `epochs` passes of shuffled minibatches of the loss below;
 6. the observation normaliser (`ppo.obs_norm_update`): 'per_minibatch' (the reference) folds
    each minibatch's raw observations in just before its loss, so the first minibatch's

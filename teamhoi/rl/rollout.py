@@ -1,6 +1,6 @@
 """The sampler: env groups + an inference copy of the policy + a discriminator snapshot ->
-one `RolloutChunk` per env group per iteration (ARCHITECTURE "data flow"; INTERFACES
-"rl/rollout.py").
+one `RolloutChunk` per env group per iteration (docs/ARCHITECTURE.md "Data flow";
+docs/INTERFACES.md "Sampler -> update").
 
 Used unchanged by the single-process trainer (`teamhoi.train.single_process`) and by the
 Ray rollout actor (services/actor), which only moves weights in and chunks out: no Ray,

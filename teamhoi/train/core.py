@@ -1,6 +1,6 @@
 """The trainer core: the learners of one run, built in one place, and what one update does.
 
-Every host of the method drives the same core (docs/INTERFACES.md, "train"):
+Every host of the method drives the same core (docs/INTERFACES.md, "The update"):
 
 - `teamhoi.train.single_process.SingleProcessTrainer`: sampler and core in one process;
 - `teamhoi.train.pipelined.PipelinedTrainer`: the sampler in a child process, the core here;
