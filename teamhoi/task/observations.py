@@ -27,7 +27,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from teamhoi import rotations as rot
-from teamhoi.constants import GOAL_DIM, HUMANOID_PROPRIO_DIM, OBJECT_DIM, TEAMMATE_DIM
+# GOAL_DIM and OBJECT_DIM are read as observations.GOAL_DIM / .OBJECT_DIM (task/env.py, rl/wire.py):
+# explicit re-exports, which the linter does not remove as unused.
+from teamhoi.constants import GOAL_DIM as GOAL_DIM
+from teamhoi.constants import HUMANOID_PROPRIO_DIM, TEAMMATE_DIM
+from teamhoi.constants import OBJECT_DIM as OBJECT_DIM
 from teamhoi.sim.state import BodyState
 from teamhoi.task import geometry as geo
 
