@@ -165,7 +165,11 @@ class ProcessGroupReducer:
                 store = dist.TCPStore(host, port, None, False, timeout=timeout)
         self._store = store
         if backend == "nccl":
-            self._pg = dist.ProcessGroupNCCL(dist.PrefixStore(name, store), self.rank, self.world_size)
+            # torch's stub lists only the (store, rank, size, options) constructor; the binding also
+            # takes (store, rank, size, timeout=its 10-minute default), the one called here.
+            self._pg = dist.ProcessGroupNCCL(  # type: ignore[call-arg]
+                dist.PrefixStore(name, store), self.rank, self.world_size
+            )
         else:
             self._pg = gloo_group(store, name, self.rank, self.world_size, timeout, bind_host or host)
         log.info("learner group %s: replica %d of %d joined %s (%s)", name, self.rank, self.world_size, address, backend)

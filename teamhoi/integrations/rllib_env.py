@@ -190,7 +190,7 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
         n = self.team_size
         return {a: {INFO_D_NP: float(step.np_dist[0, i]), INFO_TEAM_SIZE: n} for i, a in enumerate(self.agents)}
 
-    def step(self, action_dict: dict[str, Any]):
+    def step(self, action_dict: dict[Any, Any]):  # MultiAgentEnv's signature: keyed by agent id
         if self._env is None:
             raise RuntimeError("call reset() before step()")
         missing = [a for a in self.agents if a not in action_dict]
