@@ -37,6 +37,7 @@ import grpc
 
 from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
 from services.wire.grpc_util import channel_options, retry_after_s
+from services.wire.limits import MAX_EPISODE_ENDS_PER_CHUNK
 from services.wire.metrics import ActorMetrics, serve_metrics
 from services.wire.proto import service_pb2, service_pb2_grpc
 from services.wire.settings import ServiceSettings
@@ -59,7 +60,18 @@ def _redis_errors() -> tuple[type[BaseException], ...]:
 
 
 def group_name(team_size: int, table: str) -> str:
+    """The env group's id in ChunkId.env_group (unique within the actor, readable in logs);
+    no one parses it: team size and table travel as the chunk's typed fields."""
     return f"n{team_size}/{table}"
+
+
+def episode_ends_to_send(values) -> list[float]:
+    """One env group's finished episodes' r_form, at most what the learner accepts."""
+    if len(values) > MAX_EPISODE_ENDS_PER_CHUNK:
+        log.warning("%d episodes ended in one env group's collect; the chunk carries the first %d for snapshot "
+                    "selection", len(values), MAX_EPISODE_ENDS_PER_CHUNK)
+        values = values[:MAX_EPISODE_ENDS_PER_CHUNK]
+    return [float(v) for v in values]
 
 
 class RolloutWorker:
@@ -275,8 +287,6 @@ class RolloutWorker:
 
     def _send(self, result) -> None:
         self._rewound = False
-        from services.update.learners import episode_end_metrics
-
         for gi, (chunk, name, group) in enumerate(zip(result.chunks, self.groups, self.sampler.groups)):
             if self._rewound:  # the rest of this round belongs to a timeline the learner forgot
                 break
@@ -288,7 +298,7 @@ class RolloutWorker:
                 msg.rollout_metrics.update({k: float(v) for k, v in result.metrics.items()})
                 msg.rollout_metrics["agent_steps"] = float(result.agent_steps)
             # this group's finished episodes, for the learner's snapshot selection
-            msg.rollout_metrics.update(episode_end_metrics(result.final_r_form.get((group.team_size, group.table), [])))
+            msg.episode_end_r_form.extend(episode_ends_to_send(result.final_r_form.get((group.team_size, group.table), [])))
             self._submit("learner", self.learner.SubmitChunk, msg)
             if self.disc is not None:
                 self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta, compress=compress))

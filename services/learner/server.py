@@ -19,6 +19,8 @@ statistics and only the value bounds apply.
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Any
@@ -26,21 +28,34 @@ from typing import Any
 import grpc
 import torch
 
-import copy
-
 from services.update.chunk_service import ChunkService
+from services.update.learners import episode_ends_of_batch
+from services.weights.weight_store import WeightStore
 from services.wire.codec import ChunkKey, ChunkValidationError, proto_to_chunk
-from services.wire.limits import (InputLimits, MetricNames, message_limit, rollout_metrics_problem,
-                                  service_chunk_spec)
 from services.wire.grpc_util import LEARNER_SERVICE, add_unary_service
+from services.wire.limits import (InputLimits, MetricNames, episode_ends_problem, message_limit,
+                                  rollout_metrics_problem, service_chunk_spec)
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightStore
+from teamhoi.rl.batch import RolloutChunk
+from teamhoi.task.observation_bounds import observation_bounds
+from teamhoi.train.callbacks import UpdateEvent, callback_states, load_callback_states, run_callbacks
+from teamhoi.train.checkpoint import save_checkpoint
+from teamhoi.train.core import policy_update
 
 log = logging.getLogger(__name__)
 
 OUTLIER_Z = 8.0  # honest chunks score <= ~5 (tests/unit/test_nn_normalizers.py, measured rollouts)
 OUTLIER_FLOOR = 0.1  # of the element's bound (teamhoi.task.observation_bounds)
+
+
+@dataclasses.dataclass(frozen=True)
+class Submitted:
+    """One accepted TrajectoryChunk as the update uses it."""
+
+    chunk: RolloutChunk
+    rollout_metrics: dict[str, float]  # the actor's collect() metrics (on its first env group's chunk)
+    episode_ends: tuple[float, ...]  # r_form at the end of each episode of this env group in this collect
 
 
 class LearnerService(ChunkService):
@@ -71,8 +86,6 @@ class LearnerService(ChunkService):
         self.callbacks = list(callbacks or [])
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.rollout_names = MetricNames(limits.max_rollout_metrics)  # the actors' names, bounded over the run
-        from teamhoi.task.observation_bounds import observation_bounds
-
         bounds = observation_bounds(cfg, net.proprio_dim)
         self.outlier_floors = {part: OUTLIER_FLOOR * torch.as_tensor(bounds.part(part), dtype=torch.float64)
                                for part in ("proprio", "object", "goal", "teammates")}
@@ -83,15 +96,17 @@ class LearnerService(ChunkService):
         problem = rollout_metrics_problem(request.rollout_metrics, self.limits)
         if problem is not None:
             raise ChunkValidationError("rollout_metrics", problem)
+        problem = episode_ends_problem(request.episode_end_r_form)
+        if problem is not None:
+            raise ChunkValidationError("episode_end_r_form", problem)
         chunk = proto_to_chunk(request, self.spec)
-        return ChunkKey.from_proto(request.id), (chunk, dict(request.rollout_metrics)), chunk.num_agent_steps
+        item = Submitted(chunk, dict(request.rollout_metrics), tuple(request.episode_end_r_form))
+        return ChunkKey.from_proto(request.id), item, chunk.num_agent_steps
 
     def modules_to_check(self):
         return {"model": self.ppo.model}
 
     def snapshot(self):
-        from teamhoi.train.callbacks import callback_states
-
         sd = self.ppo.state_dict()
         snap = {k: sd[k] for k in ("model", "optimizer", "generator", "policy_version", "average")}
         snap["callbacks"] = callback_states(self.callbacks)
@@ -103,8 +118,6 @@ class LearnerService(ChunkService):
         self.ppo.generator.set_state(snap["generator"])
         avg = snap["average"]
         self.ppo.average = None if avg is None else {k: v.to(self.ppo.device) for k, v in avg.items()}
-        from teamhoi.train.callbacks import load_callback_states
-
         load_callback_states(self.callbacks, snap["callbacks"])
         # The version advances anyway: actors wait for it; it carries the previous weights.
         self.ppo.policy_version = int(snap["policy_version"]) + 1
@@ -112,12 +125,10 @@ class LearnerService(ChunkService):
     def screen_outliers(self, batch):
         """The batch without the chunks whose observations are outliers of the normaliser's
         statistics (module docstring); returns (batch, dropped keys)."""
-        import dataclasses
-
         norm = self.ppo.model.obs_normalizer
         keep, dropped = [], []
         for item, key in zip(batch.items, batch.keys):
-            c = item[0][0]
+            c = item[0].chunk
             parts = {"proprio": torch.from_numpy(c.obs_proprio), "object": torch.from_numpy(c.obs_object),
                      "goal": torch.from_numpy(c.obs_goal), "teammates": torch.from_numpy(c.obs_teammates)}
             scores = norm.outlier_scores(parts, self.outlier_floors)
@@ -136,17 +147,12 @@ class LearnerService(ChunkService):
         return dataclasses.replace(batch, items=[i for i, _ in keep], keys=[k for _, k in keep]), dropped
 
     def update(self, batch) -> dict[str, float]:
-        from teamhoi.train.callbacks import UpdateEvent, run_callbacks
-        from teamhoi.train.core import policy_update
-
-        from services.update.learners import episode_ends_of_batch, split_episode_ends
-
         batch, dropped = self.screen_outliers(batch)
         if not batch.items:  # every chunk an outlier: no update; the version advances with the same weights
             self.ppo.policy_version = self.version + 1
             return {"service/outlier_chunks": float(len(dropped)), "service/chunks": 0.0,
                     "service/round": float(batch.round)}
-        chunks = [chunk for (chunk, _), _ in batch.items]
+        chunks = [sub.chunk for sub, _ in batch.items]
         # the schedules' progress = updates done / iterations, as in the trainers
         # (teamhoi.train.core.TrainerCore.run_progress)
         stats, flat = policy_update(self.ppo, chunks, self.version / max(1, self.cfg.iterations))
@@ -163,12 +169,13 @@ class LearnerService(ChunkService):
         lags = [batch.round - k.policy_version for k in batch.keys]  # 0 = on-policy (max_policy_lag 0)
         flat["service/policy_lag_mean"] = float(sum(lags) / len(lags))
         flat["service/policy_lag_max"] = float(max(lags))
-        rollout = [split_episode_ends(m)[1] for (_, m), _ in batch.items]
+        rollout = [sub.rollout_metrics for sub, _ in batch.items]
         kept, dropped = self.rollout_names.admit([m for m in rollout if m])
         if dropped:
             self.metrics.dropped_rollout_metrics.inc(dropped)
         flat.update(merge_rollout_metrics([m for m in kept if m]))
-        episode_ends = episode_ends_of_batch([(key.env_group, m) for ((_, m), _), key in zip(batch.items, batch.keys)])
+        episode_ends = episode_ends_of_batch((sub.chunk.team_size, sub.chunk.table, sub.episode_ends)
+                                             for sub, _ in batch.items)
         flat.update(run_callbacks(self.callbacks, UpdateEvent(self.version + 1, self.ppo, episode_ends)))
         log.info("learner: update %d from %d chunks, %d samples (%.2f s)", self.version + 1, len(chunks),
                  stats.samples, stats.update_seconds)
@@ -183,10 +190,6 @@ class LearnerService(ChunkService):
         if self.run_dir is None or not (force or it >= self.cfg.iterations or (every and it % every == 0)
                                         or self.checkpoint_due_by_time()):
             return False
-        from teamhoi.train.checkpoint import save_checkpoint
-
-        from teamhoi.train.callbacks import callback_states
-
         save_checkpoint(self.run_dir / "learner", it, {
             "config": self.cfg.to_dict(), "learner": self.ppo.state_dict(),
             "counters": {**vars(self.counters), "updates": it}, **callback_states(self.callbacks),

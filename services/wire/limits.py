@@ -231,6 +231,25 @@ def rollout_metrics_problem(metrics, limits: InputLimits) -> str | None:
     return None
 
 
+# Finished episodes one chunk carries at most (the actor leaves out more, with a warning; the
+# learner refuses more): an env group of E environments ends at most E episodes per step.
+MAX_EPISODE_ENDS_PER_CHUNK = 128
+# r_form is a convex combination of terms in [0, 1] (spec 5); the slack absorbs round-off.
+_R_FORM_SLACK = 1e-6
+
+
+def episode_ends_problem(values) -> str | None:
+    """Why a chunk's `episode_end_r_form` is not acceptable (None when it is): at most
+    MAX_EPISODE_ENDS_PER_CHUNK values, each in r_form's range [0, 1]. A forged value would
+    steer the snapshot selection (docs/reliability.md "Poisoning guard")."""
+    if len(values) > MAX_EPISODE_ENDS_PER_CHUNK:
+        return f"{len(values)} values; at most {MAX_EPISODE_ENDS_PER_CHUNK}"
+    for j, v in enumerate(values):
+        if not (-_R_FORM_SLACK <= v <= 1.0 + _R_FORM_SLACK):  # NaN fails too
+            return f"value {j} is {v!r}; r_form lies in [0, 1]"
+    return None
+
+
 def service_chunk_spec(cfg, proprio_dim: int, action_dim: int, log_std: float, limits: InputLimits) -> ChunkSpec:
     """What the services accept from this configuration: its team sizes, widths, horizon,
     group sizes and the value range of every column (docs/reliability.md)."""

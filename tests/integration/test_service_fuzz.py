@@ -237,14 +237,18 @@ def hostile(lv: Live, result, groups, kind: str, a: int, b: int, x: float, blob:
         msg.id.actor_id = "x" * (200 + a % 20_000)
     elif kind == "metrics":
         if lv.kind == "learner":
-            variant = a % 3
+            variant = a % 5
             if variant == 0:
                 for i in range(300 + b % 3000):
                     msg.rollout_metrics[f"m{i}"] = 1.0
             elif variant == 1:
                 msg.rollout_metrics["ppo/kl"] = 0.0  # would overwrite the learner's statistic
-            else:
+            elif variant == 2:
                 msg.rollout_metrics["reward/task"] = float("nan")
+            elif variant == 3:  # episode ends that would steer the snapshot selection
+                msg.episode_end_r_form.extend([0.5, (float("nan"), 1e9, -x - 1.0)[b % 3]])
+            else:
+                msg.episode_end_r_form.extend([1.0] * (129 + b % 10_000))
         else:
             msg.team_size = 1000 + a % 10**9
     elif kind == "register_flood":

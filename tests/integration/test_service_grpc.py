@@ -144,15 +144,21 @@ def test_malformed_chunks_refused_counted_and_service_keeps_serving(learner):
         r[0, 0, 1] = np.nan
         ndarray_to_tensor(r, m.rewards)
         _expect_invalid(stub, m, "rewards")  # NaN reward
+        m = _msg()
+        m.episode_end_r_form.extend([0.5, 1.5])
+        _expect_invalid(stub, m, "episode_end_r_form")  # r_form lies in [0, 1]
+        m = _msg()
+        m.episode_end_r_form.extend([0.5] * 129)
+        _expect_invalid(stub, m, "episode_end_r_form")  # more than MAX_EPISODE_ENDS_PER_CHUNK
         # registration is checked before decoding: an unregistered group is refused first
         _expect_invalid(stub, chunk_to_proto(make_chunk(n=4), ChunkMeta("actor-0", "n4/square")), "id.env_group")
         _expect_invalid(stub, chunk_to_proto(make_chunk(n=3), ChunkMeta("actor-0", "n3/square")), "id.env_group")
         _expect_invalid(stub, chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n2/square")), "team_size")
 
         st = stub.Status(service_pb2.StatusRequest(), timeout=5)
-        assert (st.chunks_invalid, st.chunks_accepted, st.updates) == (6, 0, 0)
+        assert (st.chunks_invalid, st.chunks_accepted, st.updates) == (8, 0, 0)
         text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
-        assert 'teamhoi_learner_chunks_total{outcome="invalid"} 6.0' in text
+        assert 'teamhoi_learner_chunks_total{outcome="invalid"} 8.0' in text
         assert 'teamhoi_learner_invalid_chunks_total{field="rewards"} 2.0' in text
         assert check_health(learner.address, LEARNER_SERVICE) == "SERVING"
 
@@ -173,7 +179,7 @@ def test_malformed_chunks_refused_counted_and_service_keeps_serving(learner):
         ActorCritic(learner.ppo.net_cfg).load_inference_state_dict(state)  # loadable by a sampler
 
         st = _status_after(stub, 1)
-        assert (st.version, st.updates, st.chunks_accepted, st.chunks_duplicate, st.chunks_invalid) == (1, 1, 2, 1, 6)
+        assert (st.version, st.updates, st.chunks_accepted, st.chunks_duplicate, st.chunks_invalid) == (1, 1, 2, 1, 8)
         assert (st.published.name, st.published.version, st.published.sha256) == ("policy", 1, header.sha256)
         assert st.samples == 8 * 400 * 2 + 4 * 3 * 1
         stats = json.loads(st.stats_json)
