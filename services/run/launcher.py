@@ -42,6 +42,7 @@ from typing import Any, Callable
 
 from services.wire.credentials import Role, RunCredentials, new_secret, redis_url_without_secret
 from services.wire.settings import ServiceSettings
+from services.run.remote import ServiceView
 from services.run.shutdown import StopGuard, stop_guard
 
 log = logging.getLogger(__name__)
@@ -106,8 +107,8 @@ class ServiceRun:
     manage_ray: bool = True  # init/shutdown Ray here (False: the caller owns the session)
     actor_options: dict = field(default_factory=dict)
     redis: Any = None
-    learner: Any = None
-    disc: Any = None
+    learner: ServiceView | None = None  # LearnerService in this process, else a RemoteService
+    disc: ServiceView | None = None  # DiscriminatorService / RemoteService; None without AMP
     actors: list = field(default_factory=list)
     groups: list = field(default_factory=list)  # learner-group leaders (learner.replicas, amp.replicas > 1)
     records: list[IterationRecord] = field(default_factory=list)
@@ -406,7 +407,7 @@ class ServiceRun:
         groups = []
         for svc in (self.learner, self.disc):
             if svc is not None and svc.metrics_server is not None and svc.metrics_server.port:
-                if hasattr(svc, "refresh"):  # RemoteService: metrics live on the service's host
+                if not svc.in_process:  # metrics live on the service's host
                     target = f"{svc.address.rpartition(':')[0]}:{svc.metrics_server.port}"
                 else:
                     target = self.dial_address(f"{self.settings.metrics_host}:{svc.metrics_server.port}")
@@ -435,10 +436,9 @@ class ServiceRun:
             if child is not None:  # a supervised process of this host
                 return {"pid": child.pid, "address": child.address, "metrics_port": child.metrics_port,
                         "incarnation": child.incarnation}
-            external = hasattr(svc, "refresh")  # RemoteService: another container / host
-            return {"pid": None if external else os.getpid(), "address": self.dial_address(svc.address),
-                    "metrics_port": svc.metrics_server.port if svc.metrics_server else 0,
-                    "incarnation": int(getattr(svc, "incarnation", 0))}
+            # not supervised here: the service itself, or a RemoteService of another container / host
+            return {"pid": os.getpid() if svc.in_process else None, "address": self.dial_address(svc.address),
+                    "metrics_port": svc.metrics_server.port if svc.metrics_server else 0, "incarnation": 0}
 
         doc = {"learner": entry(self.learner), "discriminator": entry(self.disc),
                "redis": {"pid": self.redis.proc.pid if self.redis is not None and self.redis.proc else None,
@@ -472,8 +472,8 @@ class ServiceRun:
             if self.supervisor is not None:
                 self.supervisor.poll()  # restarts a dead service (ServiceCrashLoop past the bound)
             for svc in (self.learner, self.disc):
-                if svc is not None and hasattr(svc, "refresh"):  # RemoteService
-                    svc.refresh()  # tolerates a service that is down (ServiceUnreachable past the bound)
+                if svc is not None:
+                    svc.refresh()  # a RemoteService tolerates a service that is down (ServiceUnreachable past the bound)
                 if svc is not None and svc.failed is not None:
                     raise RuntimeError(f"{svc.name} service failed: {svc.failed!r}") from svc.failed
             history = self.learner.stats_history
@@ -581,8 +581,7 @@ class ServiceRun:
                and time.monotonic() < deadline):
             if self.supervisor is not None:
                 self.supervisor.poll()
-            if hasattr(self.disc, "refresh"):
-                self.disc.refresh()
+            self.disc.refresh()
             if self.disc.failed is not None:
                 raise RuntimeError(f"discriminator service failed: {self.disc.failed!r}") from self.disc.failed
             time.sleep(0.05)

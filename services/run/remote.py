@@ -19,6 +19,7 @@ import json
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import grpc
 
@@ -37,11 +38,39 @@ class _Port:
     port: int
 
 
+class ServiceView(Protocol):
+    """What the launcher watches of the learner or the discriminator, wherever it runs: the
+    service object itself (`ChunkService`, in this process: tests and benchmarks) or its
+    Status RPC (`RemoteService`: a supervised process, a container, another host)."""
+
+    name: str  # "learner" | "discriminator"
+    in_process: bool  # True: the service itself, its metrics served by this process
+    version: int
+    counters: Counters
+    stats_history: list[dict[str, float]]  # statistics of every update seen, in order
+    metrics_server: Any  # `.port`: the service's metrics port (0: none yet)
+
+    @property
+    def address(self) -> str: ...
+
+    @property
+    def failed(self) -> BaseException | None: ...
+
+    def refresh(self) -> None:
+        """Bring the view up to date (a no-op for the service itself)."""
+
+    def stop(self) -> None: ...
+
+
 class ServiceUnreachable(RuntimeError):
     """The service did not answer for longer than its bound (down_timeout_s)."""
 
 
 class RemoteService:
+    """A `ServiceView` of a service in another process, through its Status RPC."""
+
+    in_process = False
+
     def __init__(self, name: str, address: str, max_message_bytes: int, deadline_s: float,
                  auth_token: str | None = None, tls=None, down_timeout_s: float = 300.0):
         if name not in ("learner", "discriminator"):

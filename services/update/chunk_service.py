@@ -84,6 +84,7 @@ class ChunkService:
 
     name: str = ""
     grpc_service_name: str = ""
+    in_process = True  # the launcher's view of it is the service itself (services.run.remote.ServiceView)
 
     def __init__(self, settings: ServiceSettings, spec: ChunkSpec, store: WeightStore, address: str,
                  metrics_port: int, expected_actors: int, max_policy_lag: int, accept_future: bool,
@@ -207,6 +208,9 @@ class ChunkService:
         if self.metrics_server is not None:
             self.metrics_server.stop()
         self.store.close()
+
+    def refresh(self) -> None:
+        """ServiceView: the service is its own view; nothing to fetch."""
 
     def restore_counters(self, saved: dict) -> None:
         """Counters of a resumed run (from the checkpoint), before start()."""
