@@ -34,14 +34,20 @@ from collections import defaultdict
 from typing import Any
 
 import grpc
+import ray
+import redis
+import torch
 
+from services.weights.weight_store import WeightNotFound, WeightStore
+from services.wire.auth import client_channel
 from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
 from services.wire.grpc_util import channel_options, retry_after_s
 from services.wire.limits import MAX_EPISODE_ENDS_PER_CHUNK
 from services.wire.metrics import ActorMetrics, serve_metrics
 from services.wire.proto import service_pb2, service_pb2_grpc
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightStore
+from teamhoi.config import TrainConfig
+from teamhoi.rl.rollout import Sampler
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +60,6 @@ BACKPRESSURE_MAX_DELAY_S = 5.0  # cap of the back-off while a service asks to wa
 
 
 def _redis_errors() -> tuple[type[BaseException], ...]:
-    import redis
-
     return (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, redis.exceptions.BusyLoadingError)
 
 
@@ -77,11 +81,6 @@ def episode_ends_to_send(values) -> list[float]:
 class RolloutWorker:
     def __init__(self, cfg_dict: dict, actor_index: int, actor_id: str, team_sizes: list[int],
                  settings: ServiceSettings, learner_address: str, discriminator_address: str | None):
-        import torch
-
-        from teamhoi.config import TrainConfig
-        from teamhoi.rl.rollout import Sampler
-
         logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {actor_id} %(name)s: %(message)s")
         self.cfg = TrainConfig.from_dict(cfg_dict)
         if self.cfg.torch_threads:
@@ -98,7 +97,6 @@ class RolloutWorker:
         self.sampler = Sampler(self.cfg, actor_index=self.actor_index, team_sizes=self.team_sizes)
         self.groups = [group_name(g.team_size, g.table) for g in self.sampler.groups]
         opts = channel_options(settings.max_message_bytes)
-        from services.wire.auth import client_channel
 
         self._learner_channel = client_channel(learner_address, opts, settings.auth_token, settings.tls)
         self.learner = service_pb2_grpc.LearnerStub(self._learner_channel)
@@ -186,8 +184,6 @@ class RolloutWorker:
         host = self.settings.metrics_host
         if host in ("0.0.0.0", "::", ""):
             try:
-                import ray
-
                 return ray.util.get_node_ip_address()
             except Exception:  # not inside Ray (unit use): the loopback is all there is
                 return "127.0.0.1"
@@ -212,8 +208,6 @@ class RolloutWorker:
     def _sync_policy(self, min_version: int) -> None:
         """Use the newest published policy; block only while it is older than `min_version`
         (max_policy_lag 0: the version this round must be collected with)."""
-        from services.weights.weight_store import WeightNotFound
-
         t0 = time.perf_counter()
         if self._have_policy and self.sampler.policy_version >= min_version:
             latest = self._redis_retry("policy", self.policy_store.latest_version)
@@ -252,8 +246,6 @@ class RolloutWorker:
     def _sync_discriminators(self) -> None:
         """Take the newest discriminator weights without waiting; keep the ones in use when
         Redis has none (flushed, restarting). Only the very first fetch waits for v0."""
-        from services.weights.weight_store import WeightNotFound
-
         if not self.sampler.use_amp:
             return
         deadline = time.monotonic() + self.settings.weight_wait_timeout_s

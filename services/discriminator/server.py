@@ -15,6 +15,7 @@ version they last fetched (bounded staleness, stamped on every chunk).
 
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 from typing import Any
@@ -23,15 +24,15 @@ import grpc
 import numpy as np
 import torch
 
-import copy
-
 from services.update.chunk_service import ChunkService
+from services.weights.weight_store import WeightStore
 from services.wire.codec import proto_to_amp
-from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
+from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightStore
+from teamhoi.rl.amp import far_from_table, row_sizes_of
+from teamhoi.train.checkpoint import save_checkpoint
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +69,6 @@ class DiscriminatorService(ChunkService):
     def update(self, batch) -> dict[str, float]:
         windows = np.concatenate([w.amp_windows.reshape(-1, w.amp_windows.shape[-1]) for w, _ in batch.items])
         np_dist = np.concatenate([w.np_dist_windows.reshape(-1, w.np_dist_windows.shape[-1]) for w, _ in batch.items])
-        from teamhoi.rl.amp import far_from_table, row_sizes_of
 
         # As DiscriminatorLearner.update_from_chunks does for in-process chunks (spec 6:
         # D_full trains only on windows whose 5 frames are all far from the table).
@@ -114,7 +114,6 @@ class DiscriminatorService(ChunkService):
         if self.run_dir is None or not (force or last_round or (every and it % every == 0)
                                         or self.checkpoint_due_by_time()):
             return False
-        from teamhoi.train.checkpoint import save_checkpoint
 
         save_checkpoint(self.run_dir / "discriminator", it, {
             "config": self.cfg.to_dict(), "discriminators": self.disc.state_dict(),

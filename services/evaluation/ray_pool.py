@@ -17,9 +17,14 @@ from __future__ import annotations
 
 import logging
 import os
+import socket
 from collections import deque
 from pathlib import Path
 from typing import Callable
+
+import ray
+import torch
+from ray.exceptions import RayActorError
 
 from teamhoi.evaluation.policy import PolicySpec
 from teamhoi.evaluation.shards import EnvChoice, Shard, ShardResult, run_shard
@@ -33,8 +38,6 @@ class EvalWorker:
     """One evaluation process: the run's policies, built once, and `run(shard)`."""
 
     def __init__(self, name: str, specs: list[PolicySpec], envs: list[EnvChoice], torch_threads: int = 1):
-        import torch
-
         torch.set_num_threads(int(torch_threads))
         self.name = name
         self.envs = envs
@@ -44,8 +47,6 @@ class EvalWorker:
         return run_shard(self.policies[shard.policy], shard, self.envs[shard.policy], worker=self.name)
 
     def node(self) -> str:
-        import socket
-
         return f"{self.name}@{socket.gethostname()}:{os.getpid()}"
 
 
@@ -53,9 +54,6 @@ def run_on_ray(plan: list[Shard], specs: list[PolicySpec], envs: list[EnvChoice]
                address: str | None = None, torch_threads: int = 1, max_retries: int = 2,
                on_result: Callable[[ShardResult], None] | None = None) -> list[ShardResult]:  # fmt: skip
     """Run every shard of `plan` on `workers` Ray workers; results in arrival order."""
-    import ray
-    from ray.exceptions import RayActorError
-
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     started = False

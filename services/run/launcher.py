@@ -33,17 +33,44 @@ discriminator_version=W`.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
+from urllib.parse import urlsplit
 
-from services.wire.credentials import Role, RunCredentials, new_secret, redis_url_without_secret
-from services.wire.settings import ServiceSettings
-from services.run.remote import ServiceView
+import grpc
+import ray
+import redis
+import torch
+from ray._raylet import AuthenticationTokenLoader, Config
+from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
+
+from services.actor.worker import RolloutWorker
+from services.discriminator.server import DiscriminatorService
+from services.learner.server import LearnerService
+from services.run.remote import RemoteService, ServiceView
+from services.run.run_state import RunState
 from services.run.shutdown import StopGuard, stop_guard
+from services.run.supervisor import INTERRUPT_GRACE_S, ServiceSupervisor
+from services.update.learner_group import group_secret, lead_groups
+from services.update.learners import build_run_learners
+from services.weights.redis_server import RedisServer
+from services.wire.credentials import Role, RunCredentials, new_secret, redis_url_without_secret
+from services.wire.limits import InputLimits
+from services.wire.settings import ServiceSettings, num_actors_from_env, run_overrides_from_env
+from teamhoi.config import ConfigError, apply_override
+from teamhoi.train.callbacks import load_callback_states
+from teamhoi.train.checkpoint import load_newest
+from teamhoi.train.checkpoint_index import run_index, update_index
+from teamhoi.train.core import loss_prefixed as _loss_prefixed
+from teamhoi.train.init_from import init_learners, load_init_source, record_init
+from teamhoi.train.logging import TrainLogger
+from teamhoi.train.loop import write_config
+from teamhoi.train.tracking import open_tracker
 
 log = logging.getLogger(__name__)
 # Seconds after a counted actor crash during which 'actor unavailable' answers are taken as
@@ -64,8 +91,6 @@ def parse_actor_team_sizes(text: str | None, cfg, num_actors: int | None = None)
     text: "1,2,3;2,4" (one ','-list per actor, ';' between actors) or None = each of
     `num_actors` (default `train.num_actors`) actors holds every configured team size.
     """
-    from teamhoi.config import ConfigError
-
     if not text:
         n = cfg.num_actors if num_actors is None else num_actors
         return [list(cfg.envs.team_sizes) for _ in range(n)]
@@ -128,14 +153,7 @@ class ServiceRun:
 
     # ------------------------------------------------------------------ start
     def start(self) -> "ServiceRun":
-        from services.update.learners import build_run_learners
-        from services.weights.redis_server import RedisServer
-        from services.discriminator.server import DiscriminatorService
-        from services.learner.server import LearnerService
-
         if self.cfg.torch_threads:  # the services' learners run in this process
-            import torch
-
             torch.set_num_threads(self.cfg.torch_threads)
         # Ray first: its processes are forked before this process runs any gRPC threads.
         self._start_ray()
@@ -168,13 +186,10 @@ class ServiceRun:
         built = build_run_learners(self.cfg)
         learner_counters, disc_counters = self._load_checkpoints(built) if self.resume else ({}, {})
         if self.cfg.init_from and not self.resume:
-            from teamhoi.train.init_from import init_learners, load_init_source, record_init
-
             record_init(self.run_dir or ".", init_learners(built.ppo, built.disc, load_init_source(self.cfg.init_from),
                                                            self.cfg))
         self._reset_redis_state()
         self._start_learner_groups(built)
-        from services.wire.limits import InputLimits
 
         limits = InputLimits.from_env()  # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...)
         self.learner = LearnerService(self.cfg, built.ppo, self.settings.for_role(Role.LEARNER), expected_actors=n_actors,
@@ -195,8 +210,6 @@ class ServiceRun:
     def _start_learner_groups(self, built) -> None:
         """learner.replicas / amp.replicas > 1: the learners become rank 0 of local groups of
         follower processes (services.update.learner_group; docs/services.md)."""
-        from services.update.learner_group import group_secret, lead_groups
-
         self.groups = lead_groups(built, self.cfg, ("ppo", "disc"), join_timeout_s=self.settings.group_join_timeout_s,
                                   secret=group_secret(self.settings))
 
@@ -208,9 +221,6 @@ class ServiceRun:
         older than the learner's when the run stopped between the two (the discriminator then
         simply continues with the learner's next round). The actors' environments start
         new episodes: unlike --single-process, a resumed service run is not bit-exact."""
-        from teamhoi.train.checkpoint import load_newest
-        from teamhoi.train.callbacks import load_callback_states
-
         if self.run_dir is None:
             raise ValueError("resume needs a run folder (train.output_dir)")
         found = load_newest(self.run_dir, "learner")
@@ -238,11 +248,6 @@ class ServiceRun:
         """The learner and the discriminator as their own processes under a supervisor; they
         resume from the run folder's newest checkpoints themselves (--resume, and after a
         restart). A fresh run refuses a folder that already holds service checkpoints."""
-        from services.run.remote import RemoteService
-        from services.run.supervisor import ServiceSupervisor
-        from teamhoi.train.checkpoint import run_index
-        from teamhoi.train.loop import write_config
-
         if self.run_dir is None:
             raise ValueError("supervised services need a run folder (train.output_dir)")
         kinds = ["learner"] + (["discriminator"] if self.cfg.amp.enabled and self.cfg.envs.body == "humanoid" else [])
@@ -278,8 +283,6 @@ class ServiceRun:
     def _reset_redis_state(self) -> None:
         """Forget weights and actor incarnations a previous run left under this key prefix
         (a reused --redis-url), so actors can only ever fetch this run's weights."""
-        import redis
-
         r = redis.Redis.from_url(self.settings.redis_url)
         try:
             keys = []
@@ -293,8 +296,6 @@ class ServiceRun:
 
     def _attach_external_services(self) -> None:
         """Services started by `python -m services.learner|discriminator` (compose): watch them."""
-        from services.run.remote import RemoteService
-
         s = self.settings
         self.learner = RemoteService("learner", s.learner_address, s.max_message_bytes, s.control_deadline_s,
                                      s.auth_token, s.tls, down_timeout_s=s.service_down_timeout_s)
@@ -311,8 +312,6 @@ class ServiceRun:
         """Actors the Ray cluster's CPUs hold, read once the CPU total has settled (workers
         join one by one); each worker advertises its CPUs (`ray start --num-cpus`,
         $TEAMHOI_WORKER_CPUS in docker-compose.yml)."""
-        import ray
-
         settle, per = self.settings.cluster_settle_s, self.settings.actor_num_cpus
         t_end = time.monotonic() + 600.0
         last, since = None, time.monotonic()
@@ -333,8 +332,6 @@ class ServiceRun:
         return n
 
     def _publish_actor_count(self) -> None:
-        from services.run.run_state import RunState
-
         state = RunState(self.settings.redis_url, self.settings.key_prefix)
         try:
             state.publish_num_actors(len(self.actor_team_sizes))
@@ -345,7 +342,6 @@ class ServiceRun:
         """Tell external services that the run is over (they exit 0, services.run.run_state)."""
         if not self.settings.external_services:
             return
-        from services.run.run_state import RunState
 
         state = RunState(self.settings.redis_url, self.settings.key_prefix)
         try:
@@ -354,8 +350,6 @@ class ServiceRun:
             state.close()
 
     def _start_ray(self) -> None:
-        import ray
-
         if ray.is_initialized():
             return
         if not self.manage_ray:
@@ -364,10 +358,6 @@ class ServiceRun:
         self._ray_started = True
 
     def _actor_class(self):
-        import ray
-
-        from services.actor.worker import RolloutWorker
-
         # Unlimited Ray restarts; run_until gives an actor up after actor_max_restarts crashes
         # within ACTOR_CRASH_WINDOW_S (a crash loop), not after that many per whole run.
         opts = dict(num_cpus=self.settings.actor_num_cpus, max_restarts=-1,
@@ -384,7 +374,6 @@ class ServiceRun:
             return bound
         if self.settings.advertise_host:
             return f"{self.settings.advertise_host}:{port}"
-        import ray
 
         return f"{ray.util.get_node_ip_address()}:{port}"
 
@@ -417,8 +406,6 @@ class ServiceRun:
     def write_services_json(self, path: Path) -> Path:
         """`<run>/services.json`: where each part of this run lives (tools, Prometheus and tests
         read it; docs/reliability.md), written atomically."""
-        import json
-
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.services_doc(), indent=1))
         tmp.replace(path)  # atomic, like the Prometheus targets; rewritten after every service restart
@@ -427,8 +414,6 @@ class ServiceRun:
     def services_doc(self) -> dict:
         """services.json's content: pid is null for a process not on this host; the Redis URL
         is written without its password."""
-        from urllib.parse import urlsplit
-
         def entry(svc):
             if svc is None:
                 return None
@@ -451,9 +436,6 @@ class ServiceRun:
                   timeout_s: float | None = None, on_tick: Callable[["ServiceRun"], None] | None = None) -> None:
         """Supervise until the learner has made `iterations` updates (its policy version
         reaches `iterations`)."""
-        import ray
-        from ray.exceptions import ActorUnavailableError, RayActorError, RayTaskError
-
         crashes: dict[int, list[float]] = {}  # actor -> times of its counted crashes
         # actor -> (time, learner updates) of the first of its loops that failed because a
         # service did not answer, until the learner makes progress again
@@ -548,8 +530,6 @@ class ServiceRun:
         """True when actor i's loop failed only because a service did not answer (its calls
         ran out of retries while the service restarted): the actor is fine, its loop is
         resubmitted. Bounded: service_down_timeout_s without learner progress ends the run."""
-        import grpc
-
         cause = getattr(exc, "cause", None)
         if not (isinstance(cause, grpc.RpcError) and cause.code() in (grpc.StatusCode.UNAVAILABLE,
                                                                        grpc.StatusCode.DEADLINE_EXCEEDED)):
@@ -590,8 +570,6 @@ class ServiceRun:
                         self.disc.counters.updates, target, timeout_s)
 
     def _record(self, index: int, stats: dict[str, float], dt: float) -> IterationRecord:
-        from teamhoi.train.core import loss_prefixed as _loss_prefixed
-
         m: dict[str, Any] = {}
         rollout = {k: v for k, v in stats.items() if not k.startswith(("ppo/", "service/"))}
         m.update(rollout)
@@ -614,8 +592,6 @@ class ServiceRun:
         """Stop in reverse start order; every step runs even if an earlier one fails.
         `service_grace_s`: how long the supervised services get after SIGTERM (default
         supervisor.STOP_GRACE_S; after Ctrl-C supervisor.INTERRUPT_GRACE_S)."""
-        import ray
-
         if self.actors and ray.is_initialized():
             for a in self.actors:
                 try:
@@ -683,8 +659,6 @@ class PrometheusTargets:
         self.writes = 0
 
     def tick(self) -> None:
-        import ray
-
         now = time.monotonic()
         if self._asked is None:
             if now - self._asked_at < self.period_s:
@@ -714,8 +688,6 @@ class PrometheusTargets:
             self.write(groups)
 
     def write(self, groups: list[dict]) -> None:
-        import json
-
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(groups, indent=1))
@@ -746,10 +718,6 @@ def settings_for(cfg, args: argparse.Namespace, cluster: bool) -> ServiceSetting
 def _cluster_run_figures(cfg, args: argparse.Namespace, settings: ServiceSettings):
     """--cluster: the run figures of the environment the services share (settings.RUN_ENV)
     where the command line does not give them. Returns (cfg, actors_from_cluster)."""
-    from teamhoi.config import apply_override
-
-    from services.wire.settings import num_actors_from_env, run_overrides_from_env
-
     given = {key: getattr(args, flag, None) for key, flag in
              (("train.iterations", "iterations"), ("train.num_actors", "num_actors"), ("train.device", "device"))}
     for text in run_overrides_from_env():
@@ -783,8 +751,6 @@ def start_ray(settings: ServiceSettings, num_actors: int) -> None:
     """ray.init for `num_actors` rollout actors (or attach to settings.ray_address). A caller
     that runs several services in turn (`--curriculum`) starts it once: a ServiceRun then
     uses the running session and leaves it up."""
-    import ray
-
     # Local Ray workers inherit this environment: make the repo importable in them.
     paths = [str(REPO_ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
     os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
@@ -799,8 +765,6 @@ def start_ray(settings: ServiceSettings, num_actors: int) -> None:
 
 def _report_interrupted(run: ServiceRun, run_dir: Path, signal_name: str, resume_command: str | None) -> None:
     """Mark the run interrupted in its index; print its newest checkpoint and how to resume it."""
-    from teamhoi.train.checkpoint_index import run_index, update_index
-
     update_index(run_dir, state="interrupted")
     newest = run_index(run_dir).newest("learner")
     # The learner's own checkpoint, not the launcher's last view of it: a service finishes
@@ -819,8 +783,6 @@ def use_run_ray_token() -> None:
     cluster of that user (issue 32 item 5; docs.ray.io "Ray token authentication":
     RAY_AUTH_MODE=token, the token from $RAY_AUTH_TOKEN before $RAY_AUTH_TOKEN_PATH and the
     default file)."""
-    from ray._raylet import AuthenticationTokenLoader, Config
-
     os.environ["RAY_AUTH_MODE"] = "token"
     os.environ["RAY_AUTH_TOKEN"] = new_secret()
     os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
@@ -835,13 +797,6 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py). Exit 0, or
     130 / 143 after SIGINT / SIGTERM (services.run.shutdown: everything stopped within
     HARD_STOP_S, the last completed update checkpointed, the resume command printed)."""
-    from teamhoi.train.checkpoint_index import update_index
-    from teamhoi.train.logging import TrainLogger
-    from teamhoi.train.loop import write_config
-    from teamhoi.train.tracking import open_tracker
-
-    from services.run.supervisor import INTERRUPT_GRACE_S
-
     settings = settings_for(cfg, args, cluster)
     logging.basicConfig(level=settings.log_level, format="%(levelname)s %(name)s: %(message)s")
     actors_from_cluster = False

@@ -24,6 +24,7 @@ from typing import Any, Protocol
 import grpc
 
 from services.update.chunk_service import Counters
+from services.wire.auth import client_channel
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
 from services.wire.proto import service_pb2, service_pb2_grpc
 
@@ -79,7 +80,6 @@ class RemoteService:
         self.address = address
         self.deadline_s = deadline_s
         self.down_timeout_s = float(down_timeout_s)
-        from services.wire.auth import client_channel
 
         self.tls = tls
         self._channel = client_channel(address, channel_options(max_message_bytes), auth_token, tls)

@@ -38,7 +38,21 @@ import threading
 import time
 from pathlib import Path
 
-from services.wire.settings import ServiceSettings
+import torch
+
+from services.discriminator.server import DiscriminatorService
+from services.learner.server import LearnerService
+from services.run.run_state import RunState
+from services.run.supervisor import report_ports
+from services.update.learner_group import LearnerGroupError, follow, group_secret, lead_groups
+from services.update.learners import build_run_learners
+from services.weights.weight_store import WeightPermissionDenied, WeightStore
+from services.wire.limits import InputLimits
+from services.wire.settings import ServiceSettings, num_actors_from_env, run_overrides_from_env, scrub_credentials
+from teamhoi.config import load_config
+from teamhoi.train.callbacks import load_callback_states
+from teamhoi.train.checkpoint import load_newest
+from teamhoi.train.init_from import init_learners, load_init_source, record_init
 
 log = logging.getLogger(__name__)
 # After its last update a service keeps answering Status until the launcher has read the
@@ -52,8 +66,6 @@ CLUSTER_DEFAULTS = ServiceSettings(learner_address="0.0.0.0:50051", discriminato
 
 
 def main(kind: str, argv: list[str] | None = None) -> int:
-    from teamhoi.config import load_config
-
     parser = argparse.ArgumentParser(prog=f"python -m services.{kind}", description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="smoke")
     parser.add_argument("--config", default=None)
@@ -66,7 +78,6 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.follow is not None:
         return follow_main(kind, args.follow)
-    from services.wire.settings import num_actors_from_env, run_overrides_from_env
 
     # Precedence: the service's default device (auto) < the run figures of the environment <
     # --output / --set on the command line.
@@ -74,7 +85,6 @@ def main(kind: str, argv: list[str] | None = None) -> int:
                  + ([f"train.output_dir={args.output}"] if args.output else []))
     cfg = load_config(args.preset, args.config, overrides)
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
-    from services.wire.settings import scrub_credentials
 
     scrub_credentials()  # read once: the local followers it spawns (lead_groups) inherit no secret
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind} %(name)s: %(message)s")
@@ -85,15 +95,9 @@ def main(kind: str, argv: list[str] | None = None) -> int:
                          "$TEAMHOI_LAUNCHER_TOKEN_FILE, $TEAMHOI_OPERATOR_TOKEN_FILE (or one $TEAMHOI_AUTH_TOKEN for "
                          "every caller): every call to a service must carry one (docs/reliability.md)")
     if cfg.torch_threads:
-        import torch
-
         torch.set_num_threads(cfg.torch_threads)
-    from services.update.learners import build_run_learners
-    from services.wire.limits import InputLimits
 
     limits = InputLimits.from_env()  # caps, $TEAMHOI_MAX_ACTORS etc. (docs/reliability.md)
-
-    from services.run.run_state import RunState
 
     state = RunState(settings.redis_url, settings.key_prefix)
     fixed_actors = num_actors_from_env()
@@ -105,10 +109,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     if kind == "learner" and resumed is None:  # one of the two clears: the discriminator may start later
         state.reset()  # and must not erase a count the launcher already published; a restart keeps it
     if cfg.init_from and resumed is None:  # --set init_from=RUN: every mode starts a stage the same way (spec 9)
-        from teamhoi.train.init_from import init_learners, load_init_source, record_init
-
         record_init(run_dir, init_learners(built.ppo, built.disc, load_init_source(cfg.init_from), cfg))
-    from services.update.learner_group import group_secret, lead_groups
 
     # learner.replicas / amp.replicas > 1: follower processes on this node, or joining the
     # group address from other nodes (docs/services.md "Learner group")
@@ -117,20 +118,14 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
     expected = fixed_actors if fixed_actors is not None else _UNKNOWN_ACTORS
     if kind == "learner":
-        from services.learner.server import LearnerService
-
         svc = LearnerService(cfg, built.ppo, settings, expected_actors=expected, run_dir=run_dir,
                               limits=limits, callbacks=built.callbacks)
     else:
-        from services.discriminator.server import DiscriminatorService
-
         if built.disc is None:
             raise SystemExit("services.discriminator: this config trains no discriminators (amp.enabled false "
                              "or the mover body)")
         start_round = 0
         if resumed is not None:
-            from services.weights.weight_store import WeightStore
-
             policy = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix)
             try:
                 live = policy.latest_version()
@@ -145,13 +140,11 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    from services.weights.weight_store import WeightPermissionDenied
 
     try:
         svc.start()
     except WeightPermissionDenied as exc:  # its Redis user's rights: a configuration error, one line
         raise SystemExit(f"services.{kind}: {exc}") from None
-    from services.run.supervisor import report_ports
 
     report_ports(svc.port, svc.metrics_server.port)  # to a local supervisor: the ports this process bound
     resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
@@ -175,8 +168,6 @@ def follow_main(kind: str, address: str) -> int:
     learner group (services.update.learner_group.follow). Needs no Redis: it talks to its
     leader only, with the group secret derived from the run's auth token. Exit 0 when the leader stops the group, 1 when the
     leader or another replica is lost (compose `restart: on-failure` then joins it again)."""
-    from services.update.learner_group import LearnerGroupError, follow, group_secret
-
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
     logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {kind}-replica %(name)s: %(message)s")
     group = {"learner": "ppo", "discriminator": "disc"}[kind]
@@ -192,8 +183,6 @@ def resume_learner(kind: str, built, run_dir: Path) -> dict | None:
     """Load the newest checkpoint of `<run_dir>/<kind>/` that loads into the built learner
     (weights_only load, teamhoi.train.checkpoint.load_newest). Returns the checkpoint (counters, round), or None when
     the folder holds none (a fresh start at v0)."""
-    from teamhoi.train.checkpoint import load_newest
-
     # The newest that loads: a truncated newest file beside a good older one falls back (said in one line).
     found = load_newest(run_dir, kind, announce=lambda line: log.warning("%s: %s", kind, line))
     if found is None:
@@ -201,7 +190,6 @@ def resume_learner(kind: str, built, run_dir: Path) -> dict | None:
     path, state = found[0].path, found[1]
     if kind == "learner":
         built.ppo.load_state_dict(state["learner"])
-        from teamhoi.train.callbacks import load_callback_states
 
         load_callback_states(built.callbacks, state)  # the snapshot selection's window and best so far
         version = int(built.ppo.policy_version)

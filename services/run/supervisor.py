@@ -33,11 +33,13 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
+from services.run.proc_net import listening_sockets
 from services.wire.credentials import Role
+from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
 from services.wire.settings import RUN_ENV, ServiceSettings
 
 log = logging.getLogger(__name__)
@@ -183,14 +185,10 @@ class SupervisedService:
 
     def holds_its_ports(self) -> bool:
         """Whether the ports of the service are listened on by this very child."""
-        from services.run.proc_net import listening_sockets
-
         held = {port for _, port in listening_sockets(self.proc.pid)}
         return int(self.address.rpartition(":")[2]) in held and self.metrics_port in held
 
     def _check_health(self) -> bool:
-        from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
-
         name = LEARNER_SERVICE if self.kind == "learner" else DISCRIMINATOR_SERVICE
         if self.proc is None or self.proc.poll() is not None or not self._take_ports() or not self.holds_its_ports():
             return False  # not reported yet, or someone else answers on the port
@@ -293,7 +291,6 @@ class ServiceSupervisor:
             port, metrics_port = 0, 0  # the first incarnation binds and reports them (module docstring)
             address = f"127.0.0.1:{port}"
             s = settings
-            from dataclasses import replace
 
             s = replace(s, metrics_host="127.0.0.1", learner_address=address if kind == "learner" else s.learner_address,
                         discriminator_address=address if kind == "discriminator" else s.discriminator_address,

@@ -31,15 +31,15 @@ from typing import Any
 import grpc
 import torch
 
-from services.update.assembler import AHEAD, ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
+from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
+from services.update.learner_group import LearnerGroupError
+from services.weights.weight_store import WeightPermissionDenied, WeightStore, encode_state_dict
 from services.wire.codec import ChunkKey, ChunkSpec, ChunkValidationError
 from services.wire.grpc_util import abort_invalid, abort_retry_after, add_health, bind, make_server, set_not_serving
-from services.update.learner_group import LearnerGroupError
 from services.wire.limits import InputLimits, id_problem
 from services.wire.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightPermissionDenied, WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -237,8 +237,6 @@ class ChunkService:
     def publish(self, version: int, step: int = 0) -> None:
         """Publish `version`, retrying (capped back-off) while Redis is unreachable: a Redis
         restart must cost a wait, not the update loop. Gives up only when the service stops."""
-        from services.weights.weight_store import encode_state_dict
-
         blob, fmt = encode_state_dict(self.weights())
         self._publish_blob(version, step, blob, fmt)
 

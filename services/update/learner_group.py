@@ -42,6 +42,7 @@ import hashlib
 import hmac
 import json
 import logging
+import multiprocessing as mp
 import os
 import secrets
 import socket
@@ -54,7 +55,11 @@ import numpy as np
 import torch
 import torch.distributed as dist
 
+from services.update.learners import build_run_learners
 from services.wire.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
+from services.wire.limits import InputLimits, largest_messages
+from teamhoi.config import TrainConfig, envs_for_team_size
+from teamhoi.rl.columns import FIXED_SIZES
 
 log = logging.getLogger(__name__)
 
@@ -313,10 +318,6 @@ def group_message_limit(kind: str, cfg: Any, learner: Any, proprio_dim: int, act
     shard at most (every actor the services may admit, InputLimits.max_actors or the
     configured count, one chunk per team size and round, twice for stale chunks), plus 1 MiB
     of header. A frame declaring more is refused before anything is allocated."""
-    from services.wire.limits import InputLimits, largest_messages
-    from teamhoi.config import envs_for_team_size
-    from teamhoi.rl.columns import FIXED_SIZES
-
     state = 4 * _tensor_bytes(learner.model.state_dict())
     for name in ("replay_full", "replay_masked", "demo_buf_full", "demo_buf_masked"):
         buf = getattr(learner, name, None)
@@ -383,8 +384,6 @@ class GroupLeader:
             "session": session, "kind": kind, "world_size": self.replicas, "backend": backend, "device": device,
             "timeout_s": float(timeout_s), "config": cfg.to_dict()}))
         if not external:
-            import multiprocessing as mp
-
             ctx = mp.get_context("spawn")
             self.procs.extend(ctx.Process(target=_local_follower_main, name=f"learner-group-{kind}-{r}", daemon=True,
                                           args=(kind, address, join_timeout_s, secret)) for r in range(1, self.replicas))
@@ -751,7 +750,6 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
                                 f"{world_size - 1} followers already; start {world_size - 1} (${followers_var})")
     backend, device, timeout_s = conf["backend"], conf["device"], conf["timeout_s"]
     timeout = datetime.timedelta(seconds=timeout_s)
-    from teamhoi.config import TrainConfig
 
     cfg = TrainConfig.from_dict(conf["config"])
     # The leader's device kind, not this node's `auto`: the backend (NCCL or gloo) is the
@@ -762,7 +760,6 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
                      name=f"learner-group-{kind}-{rank}-heartbeat").start()
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    from services.update.learners import build_run_learners
 
     # Built before joining: the leader's first message then finds every replica ready, and
     # the build's time counts against the join timeout, not against the collective one.

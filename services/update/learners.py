@@ -18,6 +18,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Iterable, Sequence
 
+from teamhoi.train.callbacks import build_callbacks
+from teamhoi.train.core import RunShape, build_learners
+
 
 @dataclass
 class RunLearners:
@@ -30,9 +33,6 @@ class RunLearners:
 
 
 def build_run_learners(cfg) -> RunLearners:
-    from teamhoi.train.callbacks import build_callbacks
-    from teamhoi.train.core import RunShape, build_learners
-
     device = cfg.resolved_device()
     shape = RunShape.probe(cfg)
     ppo, disc = build_learners(cfg, shape, device)

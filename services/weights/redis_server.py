@@ -24,7 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote
 
-from services.wire.credentials import RunCredentials, Role, acl_file_text, new_secret, redis_url_as
+import redis
+
+from services.wire.credentials import Role, RunCredentials, acl_file_text, new_secret, redis_url_as
 
 log = logging.getLogger(__name__)
 
@@ -127,8 +129,6 @@ class RedisServer:
         raise RuntimeError(f"redis-server did not become ready on {self.host}: {err}")
 
     def _wait_ready(self, timeout_s: float) -> bool:
-        import redis
-
         deadline = time.monotonic() + timeout_s
         client = redis.Redis.from_url(self.url, socket_connect_timeout=0.5)
         try:

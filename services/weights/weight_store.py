@@ -27,6 +27,9 @@ from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 import numpy as np
+import redis
+import torch
+from safetensors.torch import load, save
 
 from services.wire.credentials import redis_url_without_secret
 
@@ -88,8 +91,6 @@ def encode_state_dict(state: dict[str, Any]) -> tuple[bytes, str]:
     never code). Anything else (optimizer state with lists) falls back to torch.save; the
     header's `format` says which.
     """
-    import torch
-
     flat: dict[str, Any] = {}
     _flatten("", state, flat)
     tensors: dict[str, torch.Tensor] = {}
@@ -102,20 +103,16 @@ def encode_state_dict(state: dict[str, Any]) -> tuple[bytes, str]:
             buf = io.BytesIO()
             torch.save(state, buf)
             return buf.getvalue(), "torch"
-    from safetensors.torch import save
 
     return save(tensors), "safetensors"
 
 
 def decode_state_dict(blob: bytes, fmt: str) -> dict[str, Any]:
     """Inverse of encode_state_dict: returns the nested dict of torch tensors."""
-    import torch
-
     if fmt == "torch":
         return torch.load(io.BytesIO(blob), weights_only=True)
     if fmt != "safetensors":
         raise ValueError(f"unknown weight format {fmt!r}; expected 'safetensors' or 'torch'")
-    from safetensors.torch import load
 
     flat = load(blob)
     nested: dict[str, Any] = {}
@@ -134,8 +131,6 @@ def decode_state_dict(blob: bytes, fmt: str) -> dict[str, Any]:
 
 
 def _redis_errors():
-    import redis  # on demand, as everywhere in this module
-
     return redis.exceptions
 
 
@@ -143,8 +138,6 @@ class WeightStore:
     """Publish / fetch versioned weights of one weight set in Redis."""
 
     def __init__(self, redis_url: str, name: str, prefix: str = "teamhoi", keep: int = 3):
-        import redis
-
         if keep < 1:
             raise ValueError(f"WeightStore.keep must be >= 1, got {keep}")
         self.redis_url = redis_url

@@ -15,6 +15,9 @@ import re
 import sys
 from pathlib import Path
 
+import grpc_tools
+from grpc_tools import protoc  # install-time dependency (grpcio-tools)
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 PROTO_ROOT = REPO_ROOT / "proto"
 OUT_ROOT = Path(__file__).resolve().parent / "proto_gen"
@@ -39,9 +42,6 @@ def _rewrite_imports(path: Path) -> None:
 
 def build(out_root: Path = OUT_ROOT) -> list[Path]:
     """Run grpc_tools.protoc on every proto file; return the generated module paths."""
-    from grpc_tools import protoc  # install-time dependency (grpcio-tools)
-    import grpc_tools
-
     out_root.mkdir(parents=True, exist_ok=True)
     include_std = Path(grpc_tools.__file__).resolve().parent / "_proto"
     files = proto_files()

@@ -36,6 +36,7 @@ from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.columns import BY_NAME, COLUMNS, FIXED_SIZES, Column
 from teamhoi.rl.wire import (OBJECT_STATE_COLUMNS, WindowFrames, frames_to_windows, perimeter_count,
                              rebuild_object_columns, windows_to_frames)
+from teamhoi.sim.tables import list_tables
 
 # proto enum value <-> numpy dtype (always little-endian on the wire)
 _DTYPES: dict[int, np.dtype] = {
@@ -382,7 +383,6 @@ def _decode_object_columns(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec,
         if msg.HasField(col.name):
             raise ChunkValidationError(col.name, "sent together with the object state it is rebuilt from; "
                                                  "send one of the two")
-    from teamhoi.sim.tables import list_tables
 
     # The perimeter comes from the table's file: only the run's tables (which may be table
     # files by path, teamhoi.sim.tables) are read, never a path a chunk names.

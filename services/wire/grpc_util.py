@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from concurrent import futures
 from typing import Callable
 
@@ -10,6 +11,7 @@ from google.protobuf import message_factory
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 
+from services.wire.auth import TokenAuthInterceptor, client_channel
 from services.wire.codec import ChunkValidationError
 
 LEARNER_SERVICE = "teamhoi.v1.Learner"
@@ -37,8 +39,6 @@ def make_server(max_message_bytes: int, workers: int, caller_tokens=None,
     call but health checks must carry a role's token and call a method of that role (auth.py).
     `max_concurrent_rpcs`: calls beyond it are answered RESOURCE_EXHAUSTED at once, which
     bounds the requests held in memory to it x `max_message_bytes`."""
-    from services.wire.auth import TokenAuthInterceptor
-
     return grpc.server(
         futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="grpc"),
         # No SO_REUSEPORT (gRPC's default on Linux): no other process can bind the port beside
@@ -77,8 +77,6 @@ def set_not_serving(servicer: health.HealthServicer, service_name: str) -> None:
 def check_health(address: str, service_name: str = "", timeout_s: float = 5.0, tls=None) -> str:
     """Health status name (SERVING, NOT_SERVING, ...) of a service at `address` (no token
     needed: health checks are exempt, auth.EXEMPT_METHODS)."""
-    from services.wire.auth import client_channel
-
     with client_channel(address, None, tls=tls) as ch:
         stub = health_pb2_grpc.HealthStub(ch)
         reply = stub.Check(health_pb2.HealthCheckRequest(service=service_name), timeout=timeout_s)
@@ -86,8 +84,6 @@ def check_health(address: str, service_name: str = "", timeout_s: float = 5.0, t
 
 
 def wait_healthy(address: str, service_name: str, timeout_s: float = 30.0, tls=None) -> None:
-    import time
-
     deadline = time.monotonic() + timeout_s
     last = None
     while time.monotonic() < deadline:

@@ -16,6 +16,7 @@ address only, not on the loopback), else its cluster port on the loopback."""
 from __future__ import annotations
 
 import os
+import socket
 import sys
 
 from services.wire.auth import TlsFiles
@@ -27,12 +28,12 @@ SERVICES = {"learner": (LEARNER_SERVICE, "TEAMHOI_LEARNER_ADDRESS", "127.0.0.1:5
 
 def ray_node_joined(head: str, timeout_s: float = 5.0) -> bool:
     """Whether the GCS at `head` lists a live raylet on this host's IP."""
+    # Deferred (heavy): importing Ray costs seconds, and the learner and discriminator
+    # containers run this probe every few seconds without ever needing it.
     import ray._private.services as ray_services
     from ray._raylet import GcsClient  # no public API reads the node table without a driver
 
     host, _, port = head.rpartition(":")
-    import socket
-
     gcs = GcsClient(address=f"{socket.gethostbyname(host)}:{port}")
     my_ip = ray_services.get_node_ip_address()
     nodes = gcs.get_all_node_info(timeout=timeout_s).values()

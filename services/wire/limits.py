@@ -23,7 +23,12 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from services.wire.codec import ChunkSpec
+from teamhoi.config import envs_for_team_size
+from teamhoi.constants import HUMANOID_PROPRIO_DIM
 from teamhoi.rl.columns import FIXED_SIZES
+from teamhoi.sim.mover import MOVER_PROPRIO_DIM
+from teamhoi.task.observation_bounds import observation_bounds
+from teamhoi.task.rewards import RewardWeights
 
 MiB = 1 << 20
 STYLE_PROB_FLOOR = 1e-4  # spec 6: r_style = -log(max(1 - D, 1e-4)) x scale
@@ -76,8 +81,6 @@ class InputLimits:
 def _task_reward_weight_sum(cfg) -> float:
     """Largest possible raw task reward: every spec 5 term lies in [0, 1] (kernels, products
     of kernels, clipped ratios), so r_task <= sum of the weights in force."""
-    from teamhoi.task.rewards import RewardWeights
-
     if cfg.envs.reward_weights is not None:
         weights = RewardWeights(*cfg.envs.reward_weights)
     else:
@@ -93,8 +96,6 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
     Reward bounds have a margin of 2x + 1 (the coohoi variant and the locking rules reorder
     terms but never exceed the weight sum); what they exist to stop is values orders of
     magnitude outside, which poison GAE and the advantage statistics (spec 8)."""
-    from teamhoi.task.observation_bounds import observation_bounds
-
     ppo = cfg.ppo
     task = 2.0 * _task_reward_weight_sum(cfg) + 1.0
     style = -math.log(STYLE_PROB_FLOOR) * float(cfg.amp.style_reward_scale) * 1.01 + 1e-3
@@ -133,9 +134,6 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
 
 
 def _body_proprio_dim(cfg) -> int:
-    from teamhoi.constants import HUMANOID_PROPRIO_DIM
-    from teamhoi.sim.mover import MOVER_PROPRIO_DIM
-
     return MOVER_PROPRIO_DIM if cfg.envs.body == "mover" else HUMANOID_PROPRIO_DIM
 
 
@@ -144,8 +142,6 @@ def _body_proprio_dim(cfg) -> int:
 
 def largest_messages(cfg, proprio_dim: int, action_dim: int) -> tuple[int, int]:
     """Upper bounds (bytes) of one TrajectoryChunk and one AmpWindowBatch of this config."""
-    from teamhoi.config import envs_for_team_size
-
     T = int(cfg.ppo.horizon)
     chunk, amp = 0, 0
     for n in cfg.envs.team_sizes:
@@ -253,8 +249,6 @@ def episode_ends_problem(values) -> str | None:
 def service_chunk_spec(cfg, proprio_dim: int, action_dim: int, log_std: float, limits: InputLimits) -> ChunkSpec:
     """What the services accept from this configuration: its team sizes, widths, horizon,
     group sizes and the value range of every column (docs/reliability.md)."""
-    from teamhoi.config import envs_for_team_size
-
     return ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=proprio_dim, action_dim=action_dim,
                      max_horizon=int(cfg.ppo.horizon),
                      max_num_envs=max(envs_for_team_size(cfg.envs, n) for n in cfg.envs.team_sizes),

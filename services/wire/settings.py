@@ -12,8 +12,9 @@ import logging
 import os
 from dataclasses import dataclass, field, fields, replace
 
+from services.wire.auth import TlsFiles
 from services.wire.credentials import (GRPC_CALLERS, Role, RunCredentials, credential_variables, redis_url_as,
-                                         redis_url_without_secret, secret_from_env)
+                                       redis_url_without_secret, secret_from_env)
 
 log = logging.getLogger(__name__)
 
@@ -107,8 +108,6 @@ class ServiceSettings:
 
     @property
     def tls(self):
-        from services.wire.auth import TlsFiles
-
         return TlsFiles(self.tls_cert, self.tls_key, self.tls_ca)
 
     def caller_tokens(self) -> dict[Role, str] | None:
