@@ -25,7 +25,7 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import grpc
@@ -63,6 +63,11 @@ class Counters:
     invalid: int = 0
     samples: int = 0
     updates: int = 0
+
+
+# Submit outcomes with a Counters field (the others, e.g. "unregistered", "overflow", "ahead",
+# are counted in the metrics only).
+COUNTED_OUTCOMES = frozenset(f.name for f in fields(Counters))
 
 
 def _announcement(header) -> service_pb2.WeightAnnouncement:
@@ -495,7 +500,7 @@ class ChunkService:
 
     def _count(self, outcome: str) -> None:
         with self._lock:
-            if hasattr(self.counters, outcome):
+            if outcome in COUNTED_OUTCOMES:
                 setattr(self.counters, outcome, getattr(self.counters, outcome) + 1)
         self.metrics.chunks.labels(outcome).inc()
 
