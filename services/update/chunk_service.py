@@ -26,21 +26,21 @@ import json
 import logging
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any
 
 import grpc
 import torch
 
-from services.update.assembler import AHEAD, ACCEPTED, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
+from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
+from services.update.learner_group import LearnerGroupError
+from services.weights.weight_store import WeightPermissionDenied, WeightStore, encode_state_dict
 from services.wire.codec import ChunkKey, ChunkSpec, ChunkValidationError
 from services.wire.grpc_util import abort_invalid, abort_retry_after, add_health, bind, make_server, set_not_serving
-from services.update.learner_group import LearnerGroupError
 from services.wire.limits import InputLimits, id_problem
 from services.wire.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightPermissionDenied, WeightStore
 
 log = logging.getLogger(__name__)
 
@@ -117,6 +117,11 @@ class Counters:
     updates: int = 0
 
 
+# Submit outcomes with a Counters field (the others, e.g. "unregistered", "overflow", "ahead",
+# are counted in the metrics only).
+COUNTED_OUTCOMES = frozenset(f.name for f in fields(Counters))
+
+
 def _announcement(header) -> service_pb2.WeightAnnouncement:
     if header is None:
         return service_pb2.WeightAnnouncement()
@@ -136,6 +141,7 @@ class ChunkService:
 
     name: str = ""
     grpc_service_name: str = ""
+    in_process = True  # the launcher's view of it is the service itself (services.run.remote.ServiceView)
 
     def __init__(self, settings: ServiceSettings, spec: ChunkSpec, store: WeightStore, address: str,
                  metrics_port: int, expected_actors: int, max_policy_lag: int, accept_future: bool,
@@ -260,6 +266,9 @@ class ChunkService:
             self.metrics_server.stop()
         self.store.close()
 
+    def refresh(self) -> None:
+        """ServiceView: the service is its own view; nothing to fetch."""
+
     def restore_counters(self, saved: dict) -> None:
         """Counters of a resumed run (from the checkpoint), before start()."""
         for name in vars(self.counters):
@@ -285,8 +294,6 @@ class ChunkService:
     def publish(self, version: int, step: int = 0) -> None:
         """Publish `version`, retrying (capped back-off) while Redis is unreachable: a Redis
         restart must cost a wait, not the update loop. Gives up only when the service stops."""
-        from services.weights.weight_store import encode_state_dict
-
         blob, fmt = encode_state_dict(self.weights())
         self._publish_blob(version, step, blob, fmt)
 
@@ -550,7 +557,7 @@ class ChunkService:
 
     def _count(self, outcome: str) -> None:
         with self._lock:
-            if hasattr(self.counters, outcome):
+            if outcome in COUNTED_OUTCOMES:
                 setattr(self.counters, outcome, getattr(self.counters, outcome) + 1)
         self.metrics.chunks.labels(outcome).inc()
 
