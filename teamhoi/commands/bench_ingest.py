@@ -220,7 +220,7 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
         # Sends in flight at once from this process (each holds its message): the bound keeps
         # the fake actors' memory in check; a latency counts from the moment the actor would
         # have sent, so waiting here is part of it, as waiting in a server queue would be.
-        in_flight = asyncio.Semaphore(512)
+        in_flight = asyncio.Semaphore(256)
 
         async def actor(i, r, out):
             t0 = time.perf_counter() + rng.random() * spread_s
