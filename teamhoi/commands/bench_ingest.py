@@ -46,22 +46,39 @@ def _counts(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--fake-actors", type=_counts, default=[64, 256, 1024, 4096], metavar="N,N,...",
-                        help="actor counts to measure (default 64,256,1024,4096)")
-    parser.add_argument("--preset", default="finetune", help="config preset of the chunk and services (default finetune)")
+    parser.add_argument(
+        "--fake-actors",
+        type=_counts,
+        default=[64, 256, 1024, 4096],
+        metavar="N,N,...",
+        help="actor counts to measure (default 64,256,1024,4096)",
+    )
+    parser.add_argument(
+        "--preset", default="finetune", help="config preset of the chunk and services (default finetune)"
+    )
     parser.add_argument("--team-size", type=positive_int, default=8, help="team size of the chunk (default 8)")
-    parser.add_argument("--envs", type=positive_int, default=4,
-                        help="environments per actor chunk (default 4: 1,024 agent-steps at n = 8, T = 32, about "
-                             "0.7 s of one actor core)")
+    parser.add_argument(
+        "--envs",
+        type=positive_int,
+        default=4,
+        help="environments per actor chunk (default 4: 1,024 agent-steps at n = 8, T = 32, about "
+        "0.7 s of one actor core)",
+    )
     parser.add_argument("--horizon", type=positive_int, default=32, help="steps per chunk (default 32, spec 8)")
-    parser.add_argument("--rounds", type=positive_int, default=3, help="measured rounds per count (default 3; "
-                                                                       "one warm-up round more)")
-    parser.add_argument("--spread-s", type=float, default=2.0,
-                        help="actors send within this many seconds of a round's start (default 2.0)")
+    parser.add_argument(
+        "--rounds", type=positive_int, default=3, help="measured rounds per count (default 3; one warm-up round more)"
+    )
+    parser.add_argument(
+        "--spread-s",
+        type=float,
+        default=2.0,
+        help="actors send within this many seconds of a round's start (default 2.0)",
+    )
     parser.add_argument("--time-limit-s", type=float, default=300.0, help="wall-time bound per count (default 300)")
 
 
 # ---------------------------------------------------------------------------- service processes
+
 
 def _stub_services():
     """The two service classes with the update stubbed out (module docstring)."""
@@ -113,8 +130,16 @@ def _stub_services():
     return StubLearner, StubDiscriminator
 
 
-def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, prefix: str, actors: int,
-           time_limit_s: float, conn) -> None:
+def _serve(
+    kind: str,
+    cfg_dict: dict,
+    dims: tuple[int, int],
+    redis_url: str,
+    prefix: str,
+    actors: int,
+    time_limit_s: float,
+    conn,
+) -> None:
     """One stub service in this (spawned) process; answers 'cpu' and 'stop' on `conn`."""
     import logging
     import resource
@@ -127,21 +152,36 @@ def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, pre
 
     cfg = TrainConfig.from_dict(cfg_dict)
     proprio_dim, action_dim = dims
-    settings = ServiceSettings(redis_url=redis_url, key_prefix=prefix, metrics_host=LOOPBACK,
-                               learner_address=f"{LOOPBACK}:0", discriminator_address=f"{LOOPBACK}:0",
-                               checkpoint_every_s=0.0, actor_metrics=False,
-                               # a round may take longer than the default deadline when one
-                               # process decodes thousands of chunks: measure, do not deregister
-                               actor_timeout_s=max(120.0, time_limit_s))
+    settings = ServiceSettings(
+        redis_url=redis_url,
+        key_prefix=prefix,
+        metrics_host=LOOPBACK,
+        learner_address=f"{LOOPBACK}:0",
+        discriminator_address=f"{LOOPBACK}:0",
+        checkpoint_every_s=0.0,
+        actor_metrics=False,
+        # a round may take longer than the default deadline when one
+        # process decodes thousands of chunks: measure, do not deregister
+        actor_timeout_s=max(120.0, time_limit_s),
+    )
     limits = InputLimits(max_actors=max(actors, InputLimits.max_actors))
     StubLearner, StubDiscriminator = _stub_services()
     if kind == "learner":
-        ppo = SimpleNamespace(net_cfg=SimpleNamespace(proprio_dim=proprio_dim, action_dim=action_dim,
-                                                      log_std=cfg.network.log_std), policy_version=0)
+        ppo = SimpleNamespace(
+            net_cfg=SimpleNamespace(proprio_dim=proprio_dim, action_dim=action_dim, log_std=cfg.network.log_std),
+            policy_version=0,
+        )
         svc = StubLearner(cfg, ppo, settings, expected_actors=actors, limits=limits)
     else:
-        svc = StubDiscriminator(cfg, SimpleNamespace(discriminator_version=0), settings, expected_actors=actors,
-                                proprio_dim=proprio_dim, action_dim=action_dim, limits=limits)
+        svc = StubDiscriminator(
+            cfg,
+            SimpleNamespace(discriminator_version=0),
+            settings,
+            expected_actors=actors,
+            proprio_dim=proprio_dim,
+            action_dim=action_dim,
+            limits=limits,
+        )
     svc.start()
     conn.send(("ready", svc.port))
     try:
@@ -149,8 +189,16 @@ def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, pre
             cmd = conn.recv()
             if cmd == "cpu":
                 c = svc.counters
-                conn.send((time.process_time(), c.accepted, c.samples, c.updates, c.invalid,
-                           resource.getrusage(resource.RUSAGE_SELF).ru_maxrss))
+                conn.send(
+                    (
+                        time.process_time(),
+                        c.accepted,
+                        c.samples,
+                        c.updates,
+                        c.invalid,
+                        resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+                    )
+                )
             elif cmd == "stop":
                 break
     finally:
@@ -160,8 +208,10 @@ def _serve(kind: str, cfg_dict: dict, dims: tuple[int, int], redis_url: str, pre
 
 # ---------------------------------------------------------------------------- fake actors
 
-def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int, spread_s: float,
-                 time_limit_s: float, conn) -> None:
+
+def _fake_actors(
+    count: int, ports: tuple[int, int], payload: dict, rounds: int, spread_s: float, time_limit_s: float, conn
+) -> None:
     """`count` asyncio actors (module docstring); reports per-Submit latencies on `conn`."""
     import asyncio
     import random
@@ -193,8 +243,9 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
         def stub(port, service, method, reply):
             ch = grpc.aio.insecure_channel(f"{LOOPBACK}:{port}", options=opts)
             chans.append(ch)
-            return ch.unary_unary(f"/{service}/{method}", request_serializer=None,
-                                  response_deserializer=reply.FromString)
+            return ch.unary_unary(
+                f"/{service}/{method}", request_serializer=None, response_deserializer=reply.FromString
+            )
 
         names = [f"fake-{i}" for i in range(count)]
         learner = [stub(ports[0], LEARNER_SERVICE, "SubmitChunk", service_pb2.SubmitReply) for _ in names]
@@ -227,12 +278,14 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
             await asyncio.sleep(max(0.0, t0 - time.perf_counter()))
             try:
                 async with in_flight:
-                    await learner[i](payload["learner"] + id_suffix(trajectory_pb2.TrajectoryChunk, names[i], r, True),
-                                     timeout=600)
+                    await learner[i](
+                        payload["learner"] + id_suffix(trajectory_pb2.TrajectoryChunk, names[i], r, True), timeout=600
+                    )
                 t1 = time.perf_counter()
                 async with in_flight:
-                    await disc[i](payload["amp"] + id_suffix(trajectory_pb2.AmpWindowBatch, names[i], r, False),
-                                  timeout=600)
+                    await disc[i](
+                        payload["amp"] + id_suffix(trajectory_pb2.AmpWindowBatch, names[i], r, False), timeout=600
+                    )
                 out.extend((t1 - t0, time.perf_counter() - t1))
             except grpc.aio.AioRpcError as exc:
                 errors.append(f"{exc.code().name}: {exc.details()}")
@@ -270,11 +323,12 @@ def _fake_actors(count: int, ports: tuple[int, int], payload: dict, rounds: int,
 
 # ---------------------------------------------------------------------------- orchestration
 
+
 def _payload(cfg, team_size: int, num_envs: int, horizon: int) -> tuple[dict, tuple[int, int]]:
     """One real chunk, collected by a sampler and encoded as the actor encodes it."""
+    from services.actor.worker import group_name
     from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
     from services.wire.limits import InputLimits, message_limit
-    from services.actor.worker import group_name
     from teamhoi.rl.rollout import Sampler
 
     sampler = Sampler(cfg, team_sizes=[team_size], num_envs=num_envs)
@@ -288,20 +342,31 @@ def _payload(cfg, team_size: int, num_envs: int, horizon: int) -> tuple[dict, tu
     amp = amp_to_proto(chunk, meta)
     amp.id.actor_id = ""
     dims = (int(sampler.obs_dims.proprio), int(sampler.action_dim))
-    return {"learner": msg.SerializeToString(), "amp": amp.SerializeToString(), "env_group": meta.env_group,
-            "team_size": team_size, "num_envs": num_envs, "table": chunk.table, "steps": chunk.num_agent_steps,
-            "max_message_bytes": message_limit(cfg, dims[0], dims[1], InputLimits(), 256 << 20)}, dims
+    return {
+        "learner": msg.SerializeToString(),
+        "amp": amp.SerializeToString(),
+        "env_group": meta.env_group,
+        "team_size": team_size,
+        "num_envs": num_envs,
+        "table": chunk.table,
+        "steps": chunk.num_agent_steps,
+        "max_message_bytes": message_limit(cfg, dims[0], dims[1], InputLimits(), 256 << 20),
+    }, dims
 
 
-def measure(cfg, payload: dict, dims, redis_url: str, count: int, rounds: int, spread_s: float,
-            time_limit_s: float) -> dict:
+def measure(
+    cfg, payload: dict, dims, redis_url: str, count: int, rounds: int, spread_s: float, time_limit_s: float
+) -> dict:
     ctx = mp.get_context("spawn")
     procs, conns = [], {}
     try:
         for kind in ("learner", "discriminator"):
             a, b = ctx.Pipe()
-            p = ctx.Process(target=_serve, args=(kind, cfg.to_dict(), dims, redis_url, f"ingest{count}{kind[0]}",
-                                                 count, time_limit_s, b), daemon=True)
+            p = ctx.Process(
+                target=_serve,
+                args=(kind, cfg.to_dict(), dims, redis_url, f"ingest{count}{kind[0]}", count, time_limit_s, b),
+                daemon=True,
+            )
             p.start()
             procs.append(p)
             conns[kind] = a
@@ -311,8 +376,9 @@ def measure(cfg, payload: dict, dims, redis_url: str, count: int, rounds: int, s
                 raise RuntimeError(f"the {kind} service did not start within 180 s")
             ports.append(conns[kind].recv()[1])
         a, b = ctx.Pipe()
-        client = ctx.Process(target=_fake_actors, args=(count, tuple(ports), payload, rounds, spread_s,
-                                                        time_limit_s, b), daemon=True)
+        client = ctx.Process(
+            target=_fake_actors, args=(count, tuple(ports), payload, rounds, spread_s, time_limit_s, b), daemon=True
+        )
         client.start()
         procs.append(client)
         if not a.poll(time_limit_s + 300):
@@ -330,12 +396,17 @@ def measure(cfg, payload: dict, dims, redis_url: str, count: int, rounds: int, s
         for kind, c in conns.items():
             c.send("cpu")
             after = c.recv()
-            cpu, chunks, steps = after[0] - before[kind][0], after[1] - before[kind][1], after[2] - before[kind][2]
-            chunks = max(chunks, 1)
+            cpu, chunks = after[0] - before[kind][0], max(after[1] - before[kind][1], 1)
             # agent-steps received: accepted chunks x the chunk's agent-steps (the stub's
             # samples count lags by the round still being assembled)
-            out[kind] = {"cpu_s": cpu, "chunks": chunks, "us_per_step": 1e6 * cpu / (chunks * payload["steps"]),
-                         "ms_per_chunk": 1e3 * cpu / chunks, "invalid": after[4], "maxrss_mb": after[5] / 1024}
+            out[kind] = {
+                "cpu_s": cpu,
+                "chunks": chunks,
+                "us_per_step": 1e6 * cpu / (chunks * payload["steps"]),
+                "ms_per_chunk": 1e3 * cpu / chunks,
+                "invalid": after[4],
+                "maxrss_mb": after[5] / 1024,
+            }
         lat.sort()
         out["p50_ms"] = 1e3 * lat[len(lat) // 2] if lat else float("nan")
         out["p99_ms"] = 1e3 * lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else float("nan")
@@ -366,29 +437,41 @@ def run(args: argparse.Namespace) -> int:
         return 2
     cfg = load_config(args.preset, overrides=["train.torch_threads=1", f"ppo.horizon={max(args.horizon, 1)}"])
     if args.team_size not in cfg.envs.team_sizes:
-        print(f"bench ingest: team size {args.team_size} is not one of preset {args.preset}'s "
-              f"{list(cfg.envs.team_sizes)}")
+        print(
+            f"bench ingest: team size {args.team_size} is not one of preset {args.preset}'s {list(cfg.envs.team_sizes)}"
+        )
         return 2
     payload, dims = _payload(cfg, args.team_size, args.envs, args.horizon)
-    print(f"chunk: n={args.team_size}, E={args.envs}, T={args.horizon} ({payload['steps']} agent-steps); learner "
-          f"{len(payload['learner'])} B, discriminator {len(payload['amp'])} B; {os.cpu_count()} CPUs")
-    print(f"{'actors':>7} {'rounds':>6} {'learner us/step':>16} {'ms/chunk':>9} {'discr. us/step':>15} "
-          f"{'ms/chunk':>9} {'total us/step':>14} {'p50 ms':>8} {'p99 ms':>8} {'RSS MB l/d':>11}")
+    print(
+        f"chunk: n={args.team_size}, E={args.envs}, T={args.horizon} ({payload['steps']} agent-steps); learner "
+        f"{len(payload['learner'])} B, discriminator {len(payload['amp'])} B; {os.cpu_count()} CPUs"
+    )
+    print(
+        f"{'actors':>7} {'rounds':>6} {'learner us/step':>16} {'ms/chunk':>9} {'discr. us/step':>15} "
+        f"{'ms/chunk':>9} {'total us/step':>14} {'p50 ms':>8} {'p99 ms':>8} {'RSS MB l/d':>11}"
+    )
     rows = []
     with RedisServer() as redis:
         for count in args.fake_actors:
             r = measure(cfg, payload, dims, redis.url, count, args.rounds, args.spread_s, args.time_limit_s)
             total = r["learner"]["us_per_step"] + r["discriminator"]["us_per_step"]
             rows.append((count, max(r["learner"]["us_per_step"], r["discriminator"]["us_per_step"]), r["p99_ms"]))
-            print(f"{count:>7} {r['rounds']:>6} {r['learner']['us_per_step']:>16.2f} "
-                  f"{r['learner']['ms_per_chunk']:>9.2f} {r['discriminator']['us_per_step']:>15.2f} "
-                  f"{r['discriminator']['ms_per_chunk']:>9.2f} {total:>14.2f} {r['p50_ms']:>8.1f} {r['p99_ms']:>8.1f} "
-                  f"{r['learner']['maxrss_mb']:>5.0f}/{r['discriminator']['maxrss_mb']:<5.0f}", flush=True)
+            print(
+                f"{count:>7} {r['rounds']:>6} {r['learner']['us_per_step']:>16.2f} "
+                f"{r['learner']['ms_per_chunk']:>9.2f} {r['discriminator']['us_per_step']:>15.2f} "
+                f"{r['discriminator']['ms_per_chunk']:>9.2f} {total:>14.2f} {r['p50_ms']:>8.1f} {r['p99_ms']:>8.1f} "
+                f"{r['learner']['maxrss_mb']:>5.0f}/{r['discriminator']['maxrss_mb']:<5.0f}",
+                flush=True,
+            )
             if r["learner"]["invalid"] or r["discriminator"]["invalid"] or r["errors"]:
-                print(f"bench ingest: {r['learner']['invalid']} + {r['discriminator']['invalid']} chunks refused, "
-                      f"{len(r['errors'])} failed Submits (first: {r['errors'][:1]})")
+                print(
+                    f"bench ingest: {r['learner']['invalid']} + {r['discriminator']['invalid']} chunks refused, "
+                    f"{len(r['errors'])} failed Submits (first: {r['errors'][:1]})"
+                )
                 return 1
     last, first = rows[-1], rows[0]
-    print(f"ingest: {last[0]} actors {last[1]:.2f} us/agent-step ({first[0]} actors {first[1]:.2f}), "
-          f"p99 submit {last[2]:.0f} ms")
+    print(
+        f"ingest: {last[0]} actors {last[1]:.2f} us/agent-step ({first[0]} actors {first[1]:.2f}), "
+        f"p99 submit {last[2]:.0f} ms"
+    )
     return 0

@@ -20,7 +20,7 @@ def test_stats_history_keeps_the_newest_and_indexes_by_update():
     assert len(h) == 10 * STATS_KEPT and h.first_kept == 9 * STATS_KEPT
     assert len(list(h)) == STATS_KEPT  # memory: the newest STATS_KEPT only
     assert h[-1]["service/update"] == 10 * STATS_KEPT and h[len(h) - 1] is h[-1]
-    assert [x["service/update"] for x in h[len(h) - 3:]] == [len(h) - 2, len(h) - 1, len(h)]
+    assert [x["service/update"] for x in h[len(h) - 3 :]] == [len(h) - 2, len(h) - 1, len(h)]
     with pytest.raises(IndexError):
         h[0]
     h.truncate(len(h) - 10)  # a service resumed 10 updates back redoes them

@@ -123,7 +123,7 @@ def _stepwise_rebuild(table, table_pose, agent_roots, hand_vectors, rim_roll):
 def test_one_call_rebuild_equals_the_step_by_step_one(table, n, E):
     """The rebuild over all T x E rows at once gives the bits of T calls over E rows."""
     from teamhoi.rl.wire import perimeter_count
-    from teamhoi.rotations import quat_about_axis, Z_AXIS
+    from teamhoi.rotations import Z_AXIS, quat_about_axis
 
     rng = np.random.default_rng(3)
     T = 32
