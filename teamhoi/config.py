@@ -193,6 +193,10 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if e.agents_per_group is None and e.total_envs is None:
             raise ConfigError("envs.team_size_share: needs envs.agents_per_group or envs.total_envs (it scales "
                               "agents or environments per team size); allowed: null, or set one of them")
+    if e.team_size_draw == "per_reset" and e.team_size_share is not None:
+        raise ConfigError(f"envs.team_size_share: {e.team_size_share} fixes each team size's share, but "
+                          "envs.team_size_draw='per_reset' lets the episode lengths set it; allowed: null with "
+                          "per_reset, or envs.team_size_draw='fixed'")
     if e.total_envs is not None:
         if e.agents_per_group is not None:
             raise ConfigError(f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "

@@ -47,9 +47,19 @@ def check_train(args: argparse.Namespace, cfg, resume: bool | None = None, check
     if not resume and cfg.init_from and check_source:
         check_init_from(cfg.init_from, cfg if service else None)
     if service:
+        check_team_size_draw(cfg)
         check_service_settings(args, cfg)
         check_actor_team_sizes(args, cfg)
     check_motions(cfg)
+
+
+def check_team_size_draw(cfg) -> None:
+    """envs.team_size_draw='per_reset' resizes the env groups between iterations
+    (teamhoi.rl.team_size_draw); the services size their limits, registrations and buffers
+    from the config's fixed groups, so it runs in the local modes only."""
+    if cfg.envs.team_size_draw != "fixed":
+        raise UserError(f"envs.team_size_draw={cfg.envs.team_size_draw!r} runs with --single-process or --pipelined "
+                        "(the services' env groups have fixed sizes); allowed in the service modes: 'fixed'")
 
 
 def check_output(output_dir: str) -> None:

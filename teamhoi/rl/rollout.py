@@ -149,6 +149,14 @@ class Sampler:
         self.policy_version = 0
         self.discriminator_version = 0
         self._pending = [env.reset() for env in self.envs]  # EnvStep whose obs are the next inputs
+        # envs.team_size_draw='per_reset' (spec 3, teamhoi.rl.team_size_draw): the run's own
+        # groups only (an evaluation sampler's team sizes / environments are fixed)
+        self.redraw = None
+        if cfg.envs.team_size_draw == "per_reset" and team_sizes is None and num_envs is None:
+            from teamhoi.rl.team_size_draw import TeamSizeRedraw
+
+            self.redraw = TeamSizeRedraw([(g.team_size, g.table) for g in self.groups],
+                                         [g.num_envs for g in self.groups], env_seed(base_seed, actor_index, 999_979))
         if cfg.envs.stagger_episodes:
             for i, env in enumerate(self.envs):
                 stagger_first_episode(env, np.random.default_rng([env_seed(base_seed, actor_index, i), 7]))
@@ -253,10 +261,31 @@ class Sampler:
             acc.t_net += time.perf_counter() - t0
             for gi, (g, step) in enumerate(zip(self.groups, steps)):
                 self._record_outcome(buf[gi], g, step, styles[gi], truncation[gi], acc)
+                if self.redraw is not None:
+                    self.redraw.observe(gi, step.done)
             self._pending = steps
         chunks = self._chunks(buf)
-        return SampleResult(chunks=chunks, metrics=self._collection_metrics(acc), agent_steps=acc.term_count,
+        metrics = self._collection_metrics(acc)
+        if self.redraw is not None:
+            metrics.update(self._regroup())
+        return SampleResult(chunks=chunks, metrics=metrics, agent_steps=acc.term_count,
                             episodes=acc.episodes, final_r_form=dict(acc.final_form))
+
+    def _regroup(self) -> dict[str, float]:
+        """envs.team_size_draw='per_reset': move the environments that drew another team size
+        this iteration to that size's group (teamhoi.rl.team_size_draw), after the chunks
+        (whose bootstrap values are of the states before the move). Metrics: environments
+        moved, and per team size the environments of the next iteration."""
+        for gi, (keep, add) in enumerate(self.redraw.plan()):
+            g = self.groups[gi]
+            if add == 0 and len(keep) == g.num_envs:
+                continue
+            self._pending[gi] = self.envs[gi].regroup(keep, add)
+            self.groups[gi] = GroupSpec(g.team_size, g.table, len(keep) + add)
+        out = {"team_size_draw/moved": float(self.redraw.moved)}
+        for n in sorted({g.team_size for g in self.groups}):
+            out[f"team_size_draw/envs_n{n}"] = float(sum(g.num_envs for g in self.groups if g.team_size == n))
+        return out
 
     def _act(self, buf, actions, logp, values, spans, acc: "_Accumulator") -> list:
         """Record each group's inputs and sampled outputs, step its environments with the
@@ -399,13 +428,16 @@ class Sampler:
         """Everything the sampler's future depends on (for bit-exact resume)."""
         from teamhoi.rl import plain_state
 
-        return {
+        state = {
             "envs": plain_state.capture(self.envs),
             "pending": plain_state.capture(self._pending),
             "generator": self.generator.get_state(),
             "policy_version": self.policy_version,
             "discriminator_version": self.discriminator_version,
         }
+        if self.redraw is not None:  # the groups' sizes now, the draws' generator and marks
+            state["team_size_draw"] = self.redraw.state_dict()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore onto this sampler's freshly built environments (same configuration)."""
@@ -415,6 +447,22 @@ class Sampler:
             raise ValueError("sampler.envs: this checkpoint stores the environments pickled (written before "
                              "checkpoints became plain data); resuming would unpickle them, which is refused. "
                              "Continue from its weights with --init-from RUN (a new run folder) instead")
+        if self.redraw is not None:
+            draw = state.get("team_size_draw")
+            if draw is None:
+                raise ValueError("sampler: this checkpoint was written with envs.team_size_draw='fixed', the config "
+                                 "says 'per_reset'; resume with the checkpoint's setting")
+            # the fresh environments take the checkpoint's group sizes first, so that every
+            # saved MjData has its counterpart to be restored onto
+            for gi, e in enumerate(draw["num_envs"]):
+                g = self.groups[gi]
+                if e != g.num_envs:
+                    self.envs[gi].regroup(np.arange(min(e, g.num_envs)), max(0, e - g.num_envs))
+                    self.groups[gi] = GroupSpec(g.team_size, g.table, int(e))
+            self.redraw.load_state_dict(draw)
+        elif "team_size_draw" in state:
+            raise ValueError("sampler: this checkpoint was written with envs.team_size_draw='per_reset', the config "
+                             "says 'fixed'; resume with the checkpoint's setting")
         self.envs = plain_state.restore(state["envs"], self.envs)
         self._pending = plain_state.restore(state["pending"], self._pending)
         self.generator.set_state(state["generator"])

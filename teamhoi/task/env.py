@@ -222,12 +222,7 @@ class CarryEnv:
         self._touch_geoms = self.agents.touch_geoms()  # spec 10: hands (and forearms) on the table
 
         # table geometry (spec 2), constant per env
-        self._kind_code = np.full(E, geo.table_kind_code(self.table.kind), dtype=np.int64)
-        self._size = np.tile(np.array(self.table.size, dtype=np.float64), (E, 1))
-        pts, nrm, span = geo.perimeter_points(self.table.kind, self.table.size)
-        self._pts_local = np.broadcast_to(pts, (E,) + pts.shape)
-        self._nrm_local = np.broadcast_to(nrm, (E,) + nrm.shape)
-        self._span = np.broadcast_to(span, (E,) + span.shape)
+        pts = self._table_rows(E)
         # CooHOI* (spec 11): n fixed contact points; each episode assigns them one-to-one
         # to the agents at reset (both sorted counter-clockwise from the bottom-left).
         self.coohoi = cfg.task_variant == "coohoi_star"
@@ -253,6 +248,17 @@ class CarryEnv:
         self._diverged_now = np.zeros(E, dtype=bool)
         self._fell_now = np.zeros(E, dtype=bool)  # an agent fell this step (past the grace steps)
         self._table_state: TableState | None = None
+
+    def _table_rows(self, E: int) -> np.ndarray:
+        """The table's geometry (spec 2) repeated for E environments; returns the local
+        perimeter points."""
+        self._kind_code = np.full(E, geo.table_kind_code(self.table.kind), dtype=np.int64)
+        self._size = np.tile(np.array(self.table.size, dtype=np.float64), (E, 1))
+        pts, nrm, span = geo.perimeter_points(self.table.kind, self.table.size)
+        self._pts_local = np.broadcast_to(pts, (E,) + pts.shape)
+        self._nrm_local = np.broadcast_to(nrm, (E,) + nrm.shape)
+        self._span = np.broadcast_to(span, (E,) + span.shape)
+        return pts
 
     # ---- dimensions ---------------------------------------------------------------------------
 
@@ -356,6 +362,68 @@ class CarryEnv:
         self.np_window[:] = np_dist[..., None]
         if self.amp_window is not None:
             self.amp_window[:] = self._amp_frames(kin.body)[:, :, None, :]
+        self._kin, self._table_state = kin, table
+        return EnvStep(
+            obs=self._observe(kin, table, rim),
+            rewards=_zero_terms(np_dist, hd.reshape(E, self.team_size, 2)),
+            task_reward=np.zeros((E, self.team_size), dtype=np.float32),
+            terminated=np.zeros(E, dtype=bool),
+            truncated=np.zeros(E, dtype=bool),
+            done=np.zeros(E, dtype=bool),
+            np_dist=np_dist.astype(np.float32),
+            amp_window=None if self.amp_window is None else self.amp_window.copy(),
+            np_dist_window=self.np_window.copy(),
+            episode_metrics=[],
+        )
+
+    # ---- regrouping (envs.team_size_draw='per_reset', teamhoi.rl.team_size_draw) ------------------
+
+    # Per-environment state, (E, ...) rows: what `regroup` carries over for the kept rows.
+    # Everything else per environment is rebuilt there (MjData list, raw buffers, table
+    # geometry, the body's batch size, the episode tracker's own rows); tests check that no
+    # (E, ...) array is left out (tests/unit/test_team_size_draw.py).
+    _PER_ENV_ROWS = ("target", "putdown", "step_count", "_needs_reset", "prev_root_pos", "np_window", "amp_window",
+                     "designated_idx", "_warning_counts", "_diverged_now", "_fell_now")
+
+    def regroup(self, keep: np.ndarray, add: int) -> EnvStep:
+        """Keep the environments `keep` (in that order; their MjData, episode state and
+        windows carry over untouched) and append `add` freshly reset ones (spec 3 reset,
+        drawn from this env's reset generator): E becomes len(keep) + add. Returns the
+        observations of every row now (as `reset()` does; rewards zero), the next inputs of
+        a sampler. Used between iterations to move environments between team-size groups."""
+        keep = np.asarray(keep, dtype=np.int64)
+        add = int(add)
+        E = len(keep) + add
+        if E < 1:
+            raise ValueError("CarryEnv.regroup: a group keeps at least one environment")
+
+        def rows(a: np.ndarray) -> np.ndarray:
+            return np.concatenate([a[keep], np.zeros((add,) + a.shape[1:], dtype=a.dtype)])
+
+        for name in self._PER_ENV_ROWS:
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, rows(value))
+        self.datas = [self.datas[i] for i in keep] + [mujoco.MjData(self.model) for _ in range(add)]
+        self.__dict__.pop("_warn_views", None)  # views of the old list's MjData
+        self.raw = RawStateBuffers(self.model, E)
+        self.agents = dataclasses.replace(self.agents, num_envs=E)
+        self.tracker.regroup(keep, add)
+        self._table_rows(E)
+        self.num_envs = E
+        self.cfg = dataclasses.replace(self.cfg, num_envs=E)
+        new = np.arange(len(keep), E)
+        if add:
+            self._reset_envs(new)
+        kin, table = self._read()
+        rim = self._rim_world(table)
+        _, np_dist = geo.nearest_perimeter_index(kin.root_pos[..., :2].astype(np.float64), rim[..., :2])
+        _, hd = geo.nearest_perimeter_index_3d(kin.hand_pos.reshape(E, -1, 3).astype(np.float64), rim)
+        if add:  # a new episode's windows hold copies of its reset frame, as after reset()
+            self.np_window[new] = np_dist[new][..., None]
+            if self.amp_window is not None:
+                self.amp_window[new] = self._amp_frames(kin.body)[new][:, :, None, :]
+        self.prev_root_pos = kin.root_pos.astype(np.float64)
         self._kin, self._table_state = kin, table
         return EnvStep(
             obs=self._observe(kin, table, rim),

@@ -20,6 +20,8 @@ from teamhoi.sim.tables import DEFAULT_TABLES, is_table_path, list_tables
 # Task rewards: TeamHOI (spec 5) or the CooHOI* baseline (spec 11: fixed designated contact
 # points, approach-angle reward instead of the formation and walking-position terms).
 TASK_VARIANTS = ("teamhoi", "coohoi_star")
+# How an environment gets its team size: kept for the run, or redrawn at each reset (spec 3).
+TEAM_SIZE_DRAWS = ("fixed", "per_reset")
 MIN_EPISODE_LENGTH = 3  # an episode outlasts the longest fall grace of spec 3 (two steps)
 
 
@@ -139,6 +141,14 @@ class EnvGroupsConfig(EnvSettings):
                                                   "environments are split over the sizes in these proportions (e.g. "
                                                   "their mean episode lengths: the share the reference's uniform "
                                                   "draw at each reset gives a size in the long run); null = all 1")
+    team_size_draw: str = _f("fixed", choices=TEAM_SIZE_DRAWS,
+                             help="how environments get their team size: 'fixed' = every environment stays in "
+                                  "its (team size, table) group, so each size keeps the share `group_envs` gives "
+                                  "it; 'per_reset' = the reference's rule (spec 3): an environment that resets "
+                                  "draws its next team size uniformly from team_sizes and moves to that size's "
+                                  "group at the end of the iteration (teamhoi.rl.team_size_draw), so a size's "
+                                  "share of environments grows with its episode length. per_reset runs with "
+                                  "--single-process or --pipelined (the services' groups have static shapes)")
     reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
                                             help="override of the stage's ten task-reward weights, spec-5 order "
                                                  "[pos, vel, face_ang, form, hand, contact, lift, transport, "

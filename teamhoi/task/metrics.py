@@ -152,6 +152,15 @@ class EpisodeTracker:
         self._return = np.zeros((e, team_size))
         self._start_xy = np.zeros((e, 2))
 
+    def regroup(self, keep: np.ndarray, add: int) -> None:
+        """Keep the rows `keep` (in that order) and append `add` rows, to be `reset` by the
+        caller (CarryEnv.regroup); the kept rows' episodes continue."""
+        keep = np.asarray(keep, dtype=np.int64)
+        for name, value in list(vars(self).items()):
+            if isinstance(value, np.ndarray) and value.shape[:1] == (self.num_envs,):
+                setattr(self, name, np.concatenate([value[keep], np.zeros((add,) + value.shape[1:], value.dtype)]))
+        self.num_envs = len(keep) + int(add)
+
     def reset(self, env_ids: np.ndarray, table_pos: np.ndarray) -> None:
         """Start new episodes for `env_ids`; table_pos (len(env_ids), 3) at reset."""
         ids = np.asarray(env_ids, dtype=np.int64)
