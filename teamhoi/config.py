@@ -449,6 +449,9 @@ def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, mini
     # The reference's batch (its README: --num_envs 1024; horizon 32): 1024 environments split
     # as evenly as possible over the (team size, table) groups (`EnvGroupsConfig.group_envs`),
     # so one iteration is 32768 rows, 2 minibatches of 16384 (4 of 8192 in fine-tune) per epoch.
+    # Team sizes stay fixed per group (envs.team_size_draw 'fixed', equal shares): it runs in
+    # every mode, the services included; 'per_reset' is the reference's draw at each reset
+    # (spec 3, docs/method.md sections 3 and 14), in the local modes only.
     cfg.envs = EnvGroupsConfig(body="humanoid", stage=stage, team_sizes=team_sizes,
                                tables=list(DEFAULT_TABLES), total_envs=REFERENCE_ENVS, episode_length=episode_length)
     cfg.ppo = PPOConfig(minibatch_size=minibatch)

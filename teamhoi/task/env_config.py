@@ -114,8 +114,7 @@ class EnvGroupsConfig(EnvSettings):
 
     team_sizes: list[int] = _f(factory=lambda: [1, 2, 3, 4], item_min=1, item_max=MAX_TEAM_SIZE, nonempty=True,
                                help="team sizes trained; one env group per (team size, table). The "
-                                    "reference samples n per reset (spec 3); fixed groups give every "
-                                    "size the same share of samples and static array shapes")
+                                    "reference samples n per reset (spec 3): see team_size_draw")
     tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
                            help="tables: names under assets/tables (square, ...) or paths of table YAML files "
                                 "(teamhoi.sim.tables), one group per table and team size")
@@ -140,7 +139,8 @@ class EnvGroupsConfig(EnvSettings):
                                                   "gives the first size twice the samples; with total_envs the "
                                                   "environments are split over the sizes in these proportions (e.g. "
                                                   "their mean episode lengths: the share the reference's uniform "
-                                                  "draw at each reset gives a size in the long run); null = all 1")
+                                                  "draw at each reset gives a size in the long run, which "
+                                                  "team_size_draw='per_reset' follows instead); null = all 1")
     team_size_draw: str = _f("fixed", choices=TEAM_SIZE_DRAWS,
                              help="how environments get their team size: 'fixed' = every environment stays in "
                                   "its (team size, table) group, so each size keeps the share `group_envs` gives "

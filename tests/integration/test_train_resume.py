@@ -35,8 +35,11 @@ SCHEDULED_TEAM_NOISE = ["ppo.team_noise_correlation=0.5", "ppo.learning_rate_sch
 def _cfg(body: str, tmp_path, iterations: int):
     preset = "mover_formation" if body.startswith("mover") else "smoke"
     extra = {"mover": [], "mover_team_noise": SCHEDULED_TEAM_NOISE,
-             "mover_select_best": ["select_best_window=2"]}.get(body, HUMANOID_TINY)
-    if body == "humanoid" and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
+             "mover_select_best": ["select_best_window=2"],
+             # the groups change size between iterations (teamhoi.rl.team_size_draw)
+             "mover_per_reset": ["envs.team_size_draw=per_reset"],
+             "humanoid_per_reset": HUMANOID_TINY + ["envs.team_size_draw=per_reset"]}.get(body, HUMANOID_TINY)
+    if body.startswith("humanoid") and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
     return C.load_config(preset, overrides=TINY + extra + [f"iterations={iterations}", f"output_dir={tmp_path}",
                                                           "envs.eval_team_sizes=[]"])
@@ -75,7 +78,8 @@ def _flatten(obj, prefix):
     return out
 
 
-@pytest.mark.parametrize("body", ["mover", "humanoid", "mover_team_noise", "mover_select_best"])
+@pytest.mark.parametrize("body", ["mover", "humanoid", "mover_team_noise", "mover_select_best", "mover_per_reset",
+                                  "humanoid_per_reset"])
 def test_resume_is_bit_exact(body, tmp_path):
     from teamhoi.train.single_process import SingleProcessTrainer
 
@@ -109,6 +113,10 @@ def test_resume_is_bit_exact(body, tmp_path):
     assert straight.samples == resumed.samples
     for k in ("reward/task", "reward/combined", "samples"):
         assert last_a[k] == last_b[k], k
+    if body.endswith("per_reset"):  # environments did move, and the resumed groups are the straight run's
+        assert last_a["team_size_draw/moved"] == last_b["team_size_draw/moved"]
+        assert [g.num_envs for g in straight.sampler.groups] == [g.num_envs for g in resumed.sampler.groups]
+        assert last_a["team_size_draw/moved"] > 0
 
 
 def test_restoring_only_the_learner_is_not_enough(tmp_path):
