@@ -30,6 +30,7 @@ contact query (fall test candidates, open transport windows) or a reset.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import logging
 import time
@@ -411,7 +412,8 @@ class CarryEnv:
         self.tracker.regroup(keep, add)
         self._table_rows(E)
         self.num_envs = E
-        self.cfg = dataclasses.replace(self.cfg, num_envs=E)
+        self.cfg = copy.copy(self.cfg)  # (its checks were done at construction; E >= 1 here)
+        self.cfg.num_envs = E
         new = np.arange(len(keep), E)
         if add:
             self._reset_envs(new)

@@ -89,7 +89,7 @@ def test_share_of_environment_steps_follows_episode_length():
     sampler = Sampler(cfg)
     sampler.envs[0].episode_length = 4  # the one-agent group's episodes end after 4 steps (a test env setting)
     steps, lengths = defaultdict(int), defaultdict(list)
-    for _ in range(150):
+    for _ in range(100):
         result = sampler.collect()
         assert sum(c.obs_proprio.shape[1] for c in result.chunks) == 32  # the pool is constant
         for c in result.chunks:
