@@ -28,12 +28,13 @@ HUMANOID_TINY = ["amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epoch
                  "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
 
 
-def _cfg(tmp_path, lag: int, body: str = "mover"):
+def _cfg(tmp_path, lag: int, body: str = "mover", draw: str = "fixed"):
     preset = "mover_formation" if body == "mover" else "smoke"
     extra = [] if body == "mover" else HUMANOID_TINY
     if body == "humanoid" and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
-    return C.load_config(preset, overrides=TINY + extra + [f"output_dir={tmp_path}", f"max_policy_lag={lag}"])
+    return C.load_config(preset, overrides=TINY + extra + [f"output_dir={tmp_path}", f"max_policy_lag={lag}",
+                                                          f"envs.team_size_draw={draw}"])
 
 
 def _params(trainer) -> list[torch.Tensor]:
@@ -44,13 +45,17 @@ def _same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
     return len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b))
 
 
-def test_lag0_equals_single_process(tmp_path):
+# per_reset: the sampler's groups change size between iterations (teamhoi.rl.team_size_draw)
+@pytest.mark.parametrize("draw", ["fixed", "per_reset"])
+def test_lag0_equals_single_process(tmp_path, draw):
     from teamhoi.train.pipelined import PipelinedTrainer
     from teamhoi.train.single_process import SingleProcessTrainer
 
-    single = SingleProcessTrainer(_cfg(tmp_path / "a", 0))
+    single = SingleProcessTrainer(_cfg(tmp_path / "a", 0, draw=draw))
     m_single = [single.iteration() for _ in range(3)]
-    with PipelinedTrainer(_cfg(tmp_path / "b", 0)) as piped:
+    if draw == "per_reset":
+        assert sum(m["team_size_draw/moved"] for m in m_single) > 0
+    with PipelinedTrainer(_cfg(tmp_path / "b", 0, draw=draw)) as piped:
         m_piped = [piped.iteration() for _ in range(3)]
         assert _same(_params(single), _params(piped))
         assert piped.samples == single.samples and piped.policy_version == single.policy_version == 3
