@@ -47,6 +47,10 @@ def run(args: argparse.Namespace) -> int:
         from teamhoi.rl.iteration_schedule import iteration_schedule
 
         print(iteration_schedule(cfg).line())
+        if cfg.envs.team_size_draw == "per_reset":  # teamhoi.rl.team_size_draw
+            print("schedule: envs.team_size_draw=per_reset moves environments between team sizes at each iteration's "
+                  "end: the rows stay, the agent-steps (and counts sized by agent samples) vary; the figures above "
+                  "are the first iteration's")
         return 0
     out: dict = cfg.to_dict()
     if args.init_from:
