@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "config": ("config", "the presets (config list) and the resolved training configuration (config show)"),
     "motions": ("motions", "reference motions: list, info, import, export, synth, play"),
     "conformance": ("conformance", "check rewards/observations/metrics/AMP features against reference vectors"),
-    "bench": ("bench", "benchmarks: env, learner, mover-formation, pipeline, rllib"),
+    "bench": ("bench", "benchmarks: env, fanout, learner, mover-formation, pipeline, rllib"),
 }
 
 DESCRIPTION = """\

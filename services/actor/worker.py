@@ -83,6 +83,17 @@ class RolloutWorker:
         self._stop = threading.Event()
         self.incarnation = int(self._redis_retry(
             "incarnation", lambda: self.policy_store._r.incr(f"{settings.key_prefix}:actor:{actor_id}:incarnation"))) - 1
+        # Where this actor reads weights: its node's copy (one process per node fetches each
+        # version from Redis, services/common/node_weights.py) or Redis itself.
+        self.policy_weights, self.disc_weights = self.policy_store, self.disc_store
+        if settings.node_weight_cache:
+            from services.common.node_weights import NodeWeightCache
+
+            self.policy_weights = NodeWeightCache(self.policy_store, settings.weight_cache_root,
+                                                  poll_s=settings.weight_poll_s)
+            self.disc_weights = NodeWeightCache(self.disc_store, settings.weight_cache_root,
+                                                poll_s=settings.weight_poll_s)
+            self.policy_store.release_connections()  # the node's leader talks to Redis; this one need not
         self.sampler = Sampler(self.cfg, actor_index=self.actor_index, team_sizes=self.team_sizes)
         self.groups = [group_name(g.team_size, g.table) for g in self.sampler.groups]
         opts = channel_options(settings.max_message_bytes)
@@ -204,17 +215,17 @@ class RolloutWorker:
 
         t0 = time.perf_counter()
         if self._have_policy and self.sampler.policy_version >= min_version:
-            latest = self._redis_retry("policy", self.policy_store.latest_version)
+            latest = self._redis_retry("policy", self.policy_weights.latest_version)
             if latest is None or latest <= self.sampler.policy_version:
                 return  # within the lag and nothing newer announced (or Redis flushed): keep the weights
         while True:
-            self._redis_retry("policy", lambda: self.policy_store.wait_for_version(
+            self._redis_retry("policy", lambda: self.policy_weights.wait_for_version(
                 min_version, self.settings.weight_wait_timeout_s, poll_s=self.settings.weight_poll_s,
                 should_stop=lambda: self._stop.is_set() or self._learner_went_back()))
-            if self.policy_store.last_wait_polled:
+            if self.policy_weights.last_wait_polled:
                 self.metrics.weight_poll_fallbacks.inc()
             try:
-                header, state = self._redis_retry("policy", self.policy_store.fetch_state_dict)  # newest
+                header, state = self._redis_retry("policy", self.policy_weights.fetch_state_dict)  # newest
                 break
             except WeightNotFound:  # flushed between the wait and the fetch: wait for the re-publication
                 log.warning("policy weights vanished from Redis (flush?); waiting for the learner to re-publish")
@@ -227,7 +238,7 @@ class RolloutWorker:
     def _learner_went_back(self) -> bool:
         """Redis' newest policy is older than ours: the learner restarted from an older
         checkpoint (it published with rewind) and will never publish the version awaited."""
-        latest = self.policy_store.latest_version()
+        latest = self.policy_weights.latest_version()
         return latest is not None and latest < self.sampler.policy_version
 
     def _follow_learner_back(self) -> None:
@@ -247,11 +258,11 @@ class RolloutWorker:
         deadline = time.monotonic() + self.settings.weight_wait_timeout_s
         while True:
             try:
-                latest = self.disc_store.latest_version()
+                latest = self.disc_weights.latest_version()
                 if latest is not None and self._have_disc and latest <= self.sampler.discriminator_version:
                     return
                 if latest is not None:
-                    header, state = self.disc_store.fetch_state_dict(latest)
+                    header, state = self.disc_weights.fetch_state_dict(latest)
                     break
             except (WeightNotFound, *_redis_errors()) as exc:
                 log.warning("discriminator weights unavailable (%s)%s", exc,
@@ -358,6 +369,9 @@ class RolloutWorker:
 
     def close(self) -> None:
         self._stop.set()
+        for weights in {id(w): w for w in (self.policy_weights, self.disc_weights, self.policy_store,
+                                           self.disc_store)}.values():
+            weights.close()
         for ch in (self._learner_channel, self._disc_channel):
             if ch is not None:
                 ch.close()

@@ -651,6 +651,10 @@ class ServiceRun:
             ray.shutdown()
             self._ray_started = False
         if self.redis is not None:
+            if self.settings.node_weight_cache:  # the actors' copies of this Redis' weights
+                from services.common.node_weights import remove_node_folder
+
+                remove_node_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
             # interrupted: Redis holds nothing of record (persistence off), so no long grace
             self.redis.stop(5.0 if service_grace_s is None else 1.0)
             self.redis = None

@@ -52,6 +52,16 @@ class ServiceSettings:
     actor_timeout_s: float = 120.0
     weight_wait_timeout_s: float = 1800.0  # an actor gives up waiting for new weights after this
     weight_poll_s: float = 1.0  # polling fallback period while waiting for an announcement
+    # Weights once per node (services/common/node_weights.py, issue 36): one process per node
+    # fetches each version from Redis into a folder under weight_cache_root (None: /dev/shm,
+    # else the temporary folder), the node's other actors read it there. False: every actor
+    # fetches from Redis itself (egress actors x blob per version).
+    node_weight_cache: bool = True
+    weight_cache_root: str | None = None
+    # The blob actors load: float32, or bfloat16 / float16 weight matrices (half the bytes;
+    # weight_store.cast_for_inference, tolerance in tests/unit/test_inference_dtype.py).
+    # Checkpoints and the learners keep float32 whatever this says.
+    inference_dtype: str = "float32"
     # Time-based checkpoints on top of the iteration ones (checkpoint_interval): a killed
     # service loses at most this much training (docs/reliability.md). 0 disables.
     checkpoint_every_s: float = 60.0
@@ -141,6 +151,11 @@ class ServiceSettings:
             host, _, port = v.rpartition(":")
             if not host or not port.isdigit():
                 raise ValueError(f"ServiceSettings.{name}: {v!r} is not host:port")
+        from services.common.weight_store import INFERENCE_DTYPES
+
+        if self.inference_dtype not in INFERENCE_DTYPES:
+            raise ValueError(f"ServiceSettings.inference_dtype: {self.inference_dtype!r}; allowed "
+                             f"{', '.join(INFERENCE_DTYPES)}")
         if self.log_level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
             raise ValueError(f"ServiceSettings.log_level: {self.log_level!r}; allowed DEBUG, INFO, WARNING, ERROR")
         for name in ("keep_versions", "max_message_bytes", "server_workers"):
@@ -178,6 +193,9 @@ class ServiceSettings:
         "actor_num_cpus": "TEAMHOI_ACTOR_NUM_CPUS",
         "cluster_settle_s": "TEAMHOI_CLUSTER_SETTLE_S",
         "final_scrape_s": "TEAMHOI_FINAL_SCRAPE_S",
+        "node_weight_cache": "TEAMHOI_NODE_WEIGHT_CACHE",
+        "weight_cache_root": "TEAMHOI_WEIGHT_CACHE_ROOT",
+        "inference_dtype": "TEAMHOI_INFERENCE_DTYPE",
         "auth_token": "TEAMHOI_AUTH_TOKEN",
         "tls_cert": "TEAMHOI_TLS_CERT",
         "tls_key": "TEAMHOI_TLS_KEY",

@@ -128,6 +128,34 @@ def decode_state_dict(blob: bytes, fmt: str) -> dict[str, Any]:
     return nested
 
 
+INFERENCE_DTYPES = ("float32", "bfloat16", "float16")
+
+
+def cast_for_inference(state: dict[str, Any], dtype: str) -> dict[str, Any]:
+    """The blob actors load, optionally smaller (issue 36): float32 tensors of two or more
+    dimensions (the weight matrices: nearly all the bytes) in `dtype`; biases, norms, scalars
+    (the action log-std) and the float64 normaliser statistics stay as they are. Samplers
+    load it into their float32 modules (load_state_dict copies with a cast), so inference
+    still runs in float32 on weights rounded once; tests/unit/test_inference_dtype.py states
+    how far actions and log-probs move (bfloat16: 8 significant bits, float16: 11)."""
+    import torch
+
+    if dtype not in INFERENCE_DTYPES:
+        raise ValueError(f"inference dtype {dtype!r}; allowed {', '.join(INFERENCE_DTYPES)}")
+    if dtype == "float32":
+        return state
+    target = getattr(torch, dtype)
+
+    def cast(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: cast(x) for k, x in v.items()}
+        if isinstance(v, torch.Tensor) and v.dtype == torch.float32 and v.dim() >= 2:
+            return v.to(target)
+        return v
+
+    return cast(state)
+
+
 # ---------------------------------------------------------------------------------------------
 # Redis store
 # ---------------------------------------------------------------------------------------------
@@ -142,7 +170,10 @@ def _redis_errors():
 class WeightStore:
     """Publish / fetch versioned weights of one weight set in Redis."""
 
-    def __init__(self, redis_url: str, name: str, prefix: str = "teamhoi", keep: int = 3):
+    def __init__(self, redis_url: str, name: str, prefix: str = "teamhoi", keep: int = 3,
+                 subscribe_per_wait: bool = False):
+        """subscribe_per_wait: open and close a subscription in every wait_for_version, as
+        before issue 36 (bench fanout --per-actor measures that behaviour); default one kept."""
         import redis
 
         if keep < 1:
@@ -153,6 +184,7 @@ class WeightStore:
         self.keep = keep
         self._r = redis.Redis.from_url(redis_url, socket_timeout=30, socket_connect_timeout=10)
         self.last_wait_polled = False  # did the last wait_for_version end by polling?
+        self.subscribe_per_wait = subscribe_per_wait
 
     # keys ---------------------------------------------------------------------------------------
     def _k(self, *parts: Any) -> str:
@@ -277,15 +309,18 @@ class WeightStore:
     ) -> int:
         """Block until a version >= min_version is published; returns it.
 
-        Listens on the announcement channel; also polls `latest` every `poll_s` seconds, so a
-        missed message (subscribed after it was sent, connection blip) only costs one poll
-        period. Uses of the polling path are logged. Raises TimeoutError after `timeout_s`.
+        Listens on the announcement channel through one subscription this store keeps for
+        its lifetime (issue 36: a subscription per wait meant a new Redis connection per
+        actor per version, against Redis' 10,000 clients); also polls `latest` every
+        `poll_s` seconds, so a missed message (sent between waits, connection blip) only
+        costs one poll period. Announcements queued since the last wait are older than
+        `latest`, which is read first. Uses of the polling path are logged. Raises
+        TimeoutError after `timeout_s`.
         """
         self.last_wait_polled = False
         deadline = time.monotonic() + timeout_s
-        pubsub = self._r.pubsub(ignore_subscribe_messages=True)
-        pubsub.subscribe(self.channel)
         try:
+            pubsub = self._subscription()
             while True:
                 latest = self.latest_version()  # also covers announcements sent before we subscribed
                 if latest is not None and latest >= min_version:
@@ -308,10 +343,38 @@ class WeightStore:
                         log.info("%s v%d found by polling (no announcement received)", self.name, latest)
                         self.last_wait_polled = True
                         return latest
+        except (_redis_errors().ConnectionError, _redis_errors().TimeoutError):
+            self._drop_subscription()  # subscribe again on the next wait, on a new connection
+            raise
         finally:
-            pubsub.close()
+            if self.subscribe_per_wait:
+                self._drop_subscription()
+
+    _pubsub = None
+
+    def _subscription(self):
+        """This store's subscription to its announcement channel (made on first use)."""
+        if self._pubsub is None:
+            pubsub = self._r.pubsub(ignore_subscribe_messages=True)
+            pubsub.subscribe(self.channel)
+            self._pubsub = pubsub
+        return self._pubsub
+
+    def _drop_subscription(self) -> None:
+        pubsub, self._pubsub = self._pubsub, None
+        if pubsub is not None:
+            try:
+                pubsub.close()
+            except Exception:  # closing a broken connection: nothing left to release
+                pass
+
+    def release_connections(self) -> None:
+        """Close this store's idle Redis connections (the client opens new ones when used
+        again): a process that reads its node's copy (node_weights) holds none meanwhile."""
+        self._r.connection_pool.disconnect(inuse_connections=False)  # a leader's subscription stays
 
     def close(self) -> None:
+        self._drop_subscription()
         self._r.close()
 
 

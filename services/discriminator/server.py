@@ -31,7 +31,7 @@ from services.common.limits import InputLimits, message_limit
 from services.common.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
 from services.common.proto import service_pb2
 from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.common.weight_store import WeightStore, cast_for_inference
 
 log = logging.getLogger(__name__)
 
@@ -88,7 +88,7 @@ class DiscriminatorService(ChunkService):
         return flat
 
     def weights(self) -> dict[str, Any]:
-        return self.disc.inference_state_dict()
+        return cast_for_inference(self.disc.inference_state_dict(), self.settings.inference_dtype)
 
     def modules_to_check(self):
         return {"discriminators": self.disc.model}

@@ -34,7 +34,7 @@ from services.common.limits import InputLimits, MetricNames, message_limit, roll
 from services.common.grpc_util import LEARNER_SERVICE, add_unary_service
 from services.common.proto import service_pb2
 from services.common.settings import ServiceSettings
-from services.common.weight_store import WeightStore
+from services.common.weight_store import WeightStore, cast_for_inference
 
 log = logging.getLogger(__name__)
 
@@ -174,7 +174,7 @@ class LearnerService(ChunkService):
         return flat
 
     def weights(self) -> dict[str, Any]:
-        return self.ppo.inference_state_dict()
+        return cast_for_inference(self.ppo.inference_state_dict(), self.settings.inference_dtype)
 
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         every = self.cfg.checkpoint_interval

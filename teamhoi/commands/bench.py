@@ -11,6 +11,7 @@ import importlib
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "env": ("bench_env", "environment step vs raw mj_step, agent-steps/s per team size"),
+    "fanout": ("bench_fanout", "Redis egress, peak memory and clients per weight version, N actors on M nodes"),
     "learner": ("bench_learner", "PPO + discriminator update samples/s (CPU, and CUDA when present)"),
     "mover-formation": ("bench_mover", "learning test: formation reward with mover bodies, n = 2..6 and zero-shot 8"),
     "pipeline": ("bench_pipeline", "local distributed mode vs single-process trainer, agent-steps/s"),
