@@ -18,7 +18,7 @@ Figures per setting, from Redis' own counters (`INFO`), not wall time:
   `used_memory` with every reader gone);
 - clients: the most `connected_clients` seen while the readers waited.
 
-Modes: by default readers share their node's copy (services/common/node_weights.py): one
+Modes: by default readers share their node's copy (services/weights/node_weights.py): one
 process per node fetches, the others open the node's file (they stat it rather than
 decode it: decoding is node-local CPU, no Redis bytes). `--per-actor` is the behaviour
 before issue 36: every reader fetches both blobs from Redis and opens a new subscription
@@ -70,7 +70,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _blobs(preset: str, dtype: str) -> tuple[bytes, bytes]:
     """(policy, discriminator) blobs as the services publish them for this preset's models."""
-    from services.common.weight_store import cast_for_inference, encode_state_dict
+    from services.weights.weight_store import cast_for_inference, encode_state_dict
     from teamhoi.config import PRESETS
     from teamhoi.train.core import RunShape, build_learners
 
@@ -110,8 +110,8 @@ class _Reader(threading.Thread):
                     pass
 
     def _run(self) -> None:
-        from services.common.node_weights import NodeWeightCache
-        from services.common.weight_store import WeightStore
+        from services.weights.node_weights import NodeWeightCache
+        from services.weights.weight_store import WeightStore
 
         per_wait = self.node_root is None
         policy = WeightStore(self.url, "policy", prefix=self.prefix, subscribe_per_wait=per_wait)
@@ -140,7 +140,7 @@ class _Reader(threading.Thread):
     def _take(weights, version):
         """The actor's fetch_state_dict without the decoding: from Redis the bytes, from the
         node's copy its file (checked for size)."""
-        from services.common.node_weights import NodeWeightCache
+        from services.weights.node_weights import NodeWeightCache
 
         if isinstance(weights, NodeWeightCache):
             try:
@@ -194,9 +194,9 @@ def run_setting(readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: 
                 timeout_s: float) -> dict:
     import redis
 
-    from services.common.node_weights import default_cache_root
-    from services.common.redis_server import RedisServer
-    from services.common.weight_store import WeightStore
+    from services.weights.node_weights import default_cache_root
+    from services.weights.redis_server import RedisServer
+    from services.weights.weight_store import WeightStore
 
     prefix = "fanout"
     poll_s = 1.0  # ServiceSettings.weight_poll_s

@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any, Callable
 from urllib.parse import urlsplit
 
-from services.common.weight_store import WeightHeader, WeightNotFound, WeightStore, decode_state_dict
+from services.weights.weight_store import WeightHeader, WeightNotFound, WeightStore, decode_state_dict
 
 log = logging.getLogger(__name__)
 
