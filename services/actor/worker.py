@@ -84,7 +84,7 @@ class RolloutWorker:
         self.incarnation = int(self._redis_retry(
             "incarnation", lambda: self.policy_store._r.incr(f"{settings.key_prefix}:actor:{actor_id}:incarnation"))) - 1
         # Where this actor reads weights: its node's copy (one process per node fetches each
-        # version from Redis, services/common/node_weights.py) or Redis itself.
+        # version from Redis, services/weights/node_weights.py) or Redis itself.
         self.policy_weights, self.disc_weights = self.policy_store, self.disc_store
         if settings.node_weight_cache:
             from services.weights.node_weights import NodeWeightCache
