@@ -66,6 +66,7 @@ def cache_folder(root: str, redis_url: str, prefix: str) -> Path:
 
 def _private_dir(path: Path) -> None:
     """Create `path` (and its parent) owner-only, or refuse one that another user could write."""
+    path.parent.parent.mkdir(parents=True, exist_ok=True)  # the root (/dev/shm, or a folder given)
     for p in (path.parent, path):
         p.mkdir(mode=0o700, exist_ok=True)
         st = p.stat()
