@@ -229,7 +229,9 @@ def run_setting(readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: 
             for v in range(1, versions + 1):
                 clients = max(clients, int(_info(admin, "clients")["connected_clients"]) - 1)  # all waiting
                 before = _info(admin, "stats")["total_net_output_bytes"]
-                for store, blob in zip(pub, blobs):
+                # discriminators first: an actor woken by the policy takes the newest of those
+                # it finds, and the bench's version is done when every reader holds both
+                for store, blob in reversed(list(zip(pub, blobs))):
                     store.publish_bytes(v, blob, step=v)
                 progress.wait_all(v, timeout_s)
                 after = _info(admin, "stats")["total_net_output_bytes"]
