@@ -115,20 +115,30 @@ class WindowBuffer:
     def __len__(self) -> int:
         return self.size
 
+    def keep_mask(self, count: int, generator: torch.Generator,
+                  row_sizes: torch.Tensor | np.ndarray | None = None) -> torch.Tensor | None:
+        """Which windows of an offer of `count` `store` keeps ((count,) bool on the CPU, drawn
+        with store's generator calls), None: all. A learner-group replica draws it (every
+        replica the same) and gathers only the kept windows (amp_group.update_group), then
+        stores them with `kept=True`: the same buffer as storing the whole offer."""
+        if not (self.keep_prob < 1.0 and self.total_stored >= self.capacity and count > 0):
+            return None
+        if row_sizes is None:
+            return torch.rand(count, generator=generator) < self.keep_prob
+        sizes = torch.as_tensor(row_sizes, dtype=torch.int64)
+        keep_row = torch.rand(int(sizes.shape[0]), generator=generator) < self.keep_prob
+        return torch.repeat_interleave(keep_row, sizes)
+
     def store(self, x: torch.Tensor, generator: torch.Generator, row_sizes: torch.Tensor | np.ndarray | None = None,
-              flags: torch.Tensor | None = None) -> int:
+              flags: torch.Tensor | None = None, kept: bool = False) -> int:
         """Offer windows x (N, dim), rows of `row_sizes` agents (contiguous; None: one window
-        per row) with per-window `flags` (N,) bool (None: False); returns how many were written."""
+        per row) with per-window `flags` (N,) bool (None: False); returns how many were written.
+        kept: x is what `keep_mask` kept of an offer (its draw already made)."""
         x = x.detach().to(self.device, torch.float32).reshape(-1, self.dim)
         f = (torch.zeros(x.shape[0], dtype=torch.bool, device=self.device) if flags is None
              else flags.detach().to(self.device, torch.bool).reshape(-1))
-        if self.keep_prob < 1.0 and self.total_stored >= self.capacity and x.shape[0] > 0:
-            if row_sizes is None:
-                keep = torch.rand(x.shape[0], generator=generator) < self.keep_prob
-            else:
-                sizes = torch.as_tensor(row_sizes, dtype=torch.int64)
-                keep_row = torch.rand(int(sizes.shape[0]), generator=generator) < self.keep_prob
-                keep = torch.repeat_interleave(keep_row, sizes)
+        keep = None if kept else self.keep_mask(int(x.shape[0]), generator, row_sizes)
+        if keep is not None:
             keep = keep.to(self.device)
             x, f = x[keep], f[keep]
         if x.shape[0] > self.capacity:

@@ -213,9 +213,16 @@ def update_group(learner: "DiscriminatorLearner", x: torch.Tensor, far: torch.Te
                                  learner.demo_buf_full, masked=False)
         res_masked = _train_epochs(learner, learner.model.masked, learner.opt_masked, masked_input(x), offset, N,
                                    learner.demo_buf_masked, masked=True)
-    # Replicated replay buffer: every replica stores the group's windows, in rank order.
-    x_all, _ = gather_cat(reducer, x)
-    learner.replay.store(x_all, learner.generator, row_sizes=all_sizes, flags=far_all.to(x_all.device))
+    # Replicated replay buffer: every replica stores the group's windows, in rank order. Once
+    # the replay is full it keeps each row with probability replay_keep_prob (~1 %): the keep
+    # draw is replicated, so only the kept windows are gathered (issue 36), not the batch.
+    keep = learner.replay.keep_mask(N, learner.generator, all_sizes)
+    if keep is None:
+        x_kept, far_kept = gather_cat(reducer, x)[0], far_all
+    else:
+        x_kept = gather_cat(reducer, x[keep[offset: offset + int(x.shape[0])].to(x.device)])[0]
+        far_kept = far_all[keep]
+    learner.replay.store(x_kept, learner.generator, flags=far_kept.to(x_kept.device), kept=True)
     learner.discriminator_version += 1
     if learner.device.type == "cuda":
         torch.cuda.synchronize(learner.device)

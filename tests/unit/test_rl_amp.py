@@ -159,3 +159,28 @@ def test_config_from_run_config_section():
         AMPConfig.from_config(run.amp, ppo=run.ppo, learning_rate=1e-3)
     with pytest.raises(TypeError, match="expected a section of type AMPConfig, got PPOConfig"):
         AMPConfig.from_config(run.ppo, ppo=run.ppo)
+
+
+def test_replay_keep_mask_then_kept_store_equals_storing_the_offer():
+    """amp_group gathers only the windows the replay keeps (issue 36): drawing the keep mask
+    first and storing the kept windows leaves the buffer (data, flags, head, size) and the
+    generator exactly as storing the whole offer does."""
+    from teamhoi.rl.amp import WindowBuffer
+
+    rng = np.random.default_rng(3)
+    a, b = WindowBuffer(40, 4, keep_prob=0.3), WindowBuffer(40, 4, keep_prob=0.3)
+    ga, gb = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
+    for _ in range(6):  # fills the buffer, then the keep rule applies
+        sizes = torch.as_tensor(rng.integers(1, 4, size=7), dtype=torch.int64)
+        x = torch.as_tensor(rng.standard_normal((int(sizes.sum()), 4)), dtype=torch.float32)
+        far = torch.as_tensor(rng.random(int(sizes.sum())) < 0.5)
+        a.store(x, ga, row_sizes=sizes, flags=far)
+        keep = b.keep_mask(int(x.shape[0]), gb, sizes)
+        if keep is None:
+            b.store(x, gb, flags=far, kept=True)
+        else:
+            b.store(x[keep], gb, flags=far[keep], kept=True)
+    assert a.total_stored > a.capacity  # the keep path ran
+    assert torch.equal(a.data, b.data) and torch.equal(a.flags, b.flags)
+    assert (a.head, a.size, a.total_stored) == (b.head, b.size, b.total_stored)
+    assert torch.equal(ga.get_state(), gb.get_state())
