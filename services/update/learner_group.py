@@ -482,20 +482,27 @@ class GroupLeader:
         setattr(self.learner, name, value)
 
     # messages --------------------------------------------------------------------------------
-    def _send(self, what: str, messages: dict[int, tuple[torch.Tensor, int]]) -> None:
+    def _send(self, what: str, messages: Any, wait: bool = True) -> list:
         """One message (group_wire.pack: buffer, header bytes) to each follower rank: its
         signed frame under msg/<rank>/<seq> (the follower polls the store for it), the bytes
-        point to point."""
+        point to point. `messages`: {rank: packed} or (rank, packed) pairs, packed one after
+        another as they are sent: each follower starts on its message as soon as it is out,
+        not after every follower's is packed (issue 36). wait=False: returns the sends'
+        (work, buffer) pairs still in flight, for the caller to wait on after its own work."""
         seq = self._seq
         self.__dict__["_seq"] = seq + 1
-        for rank, (data, header) in messages.items():
+        works = []
+        for rank, (data, header) in (messages.items() if isinstance(messages, dict) else messages):
             key = f"msg/{rank}/{seq}"
             self.store.set(key, self.signer.sign(key, {"type": what, "header": int(header), "bytes": int(data.numel()),
                                                        "mac": self.signer.payload_mac(key, data)}))
             self.sent_bytes[rank] += int(data.numel())  # message bytes to each follower, for the record
-        works = [self.control.send([data], rank, 0) for rank, (data, _) in messages.items()]
-        for work in works:
+            works.append((self.control.send([data], rank, 0), data))  # the buffer lives until its send ends
+        if not wait:
+            return works
+        for work, _ in works:
             work.wait()
+        return []
 
     def _to_all(self, what: str, obj: Any) -> None:
         packed = pack(obj)
@@ -533,8 +540,12 @@ class GroupLeader:
             messages = [{"shard": shard} for shard in shards]
         try:
             self._sync()
-            self._send("update", {r: pack(messages[r]) for r in range(1, self.replicas)})
+            # rank 0 starts its own update while the followers' bytes are still on the wire (the
+            # control group's sends run beside the reduce group's collectives)
+            sending = self._send("update", ((r, pack(messages[r])) for r in range(1, self.replicas)), wait=False)
             stats = self.learner.update(shards[0]) if self.kind == "ppo" else self.learner.update(*shards[0])
+            for work, _ in sending:
+                work.wait()
         except Exception as exc:
             # Any failure here leaves the followers mid-update (or without their message):
             # the replicas no longer run the same steps, so the group is done.

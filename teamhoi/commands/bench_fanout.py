@@ -69,17 +69,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _blobs(preset: str, dtype: str) -> tuple[bytes, bytes]:
-    """(policy, discriminator) blobs as the services publish them for this preset's models."""
+    """(policy, discriminator) blobs as the services publish them for this preset's models:
+    the actor-critic's and the discriminator pair's inference state dicts (the learners'
+    `inference_state_dict` is their model's), with the body's dimensions, no environment built."""
     from services.weights.weight_store import cast_for_inference, encode_state_dict
     from teamhoi.config import PRESETS
-    from teamhoi.train.core import RunShape, build_learners
+    from teamhoi.rl.rollout import build_actor_critic, build_inference_discriminators
+    from teamhoi.sim.humanoid import HumanoidBatch
+    from teamhoi.sim.mover import MoverBatch
 
     if preset not in PRESETS:
         raise SystemExit(f"bench fanout: unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     cfg = PRESETS[preset]()
-    ppo, disc = build_learners(cfg, RunShape.probe(cfg), "cpu")
-    policy, _ = encode_state_dict(cast_for_inference(ppo.inference_state_dict(), dtype))
-    discs = encode_state_dict(cast_for_inference(disc.inference_state_dict(), dtype))[0] if disc is not None else b""
+    body = {"humanoid": HumanoidBatch, "mover": MoverBatch}[cfg.envs.body]
+    model = build_actor_critic(cfg, body.proprio_dim, body.action_dim)
+    policy, _ = encode_state_dict(cast_for_inference(model.inference_state_dict(), dtype))
+    discs = b""
+    if body.has_amp and cfg.amp.enabled:
+        discs, _ = encode_state_dict(cast_for_inference(build_inference_discriminators(cfg).inference_state_dict(), dtype))
     return policy, discs
 
 
