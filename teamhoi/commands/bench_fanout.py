@@ -138,8 +138,14 @@ class _Reader(threading.Thread):
                                 should_stop=lambda: self.progress.failed or _went_back(pw, have_policy))
             header = self._take(pw, None)
             have_policy = header.version
-            latest = dw.latest_version()
-            if latest is not None and latest > have_disc:
+            # the actor takes the newest discriminator weights without waiting (its very first
+            # fetch waits for v0); here each reader waits for version k of both, so that a
+            # version is done when every reader holds both: the same Redis calls (the
+            # discriminators are published first), a node-local wait where the node's leader
+            # is still writing them
+            latest = dw.wait_for_version(k, self.timeout_s, poll_s=self.poll_s,
+                                         should_stop=lambda: self.progress.failed)
+            if latest > have_disc:
                 have_disc = self._take(dw, latest).version
             self.progress.done(self.index, have_policy, have_disc)
 
