@@ -650,11 +650,13 @@ class ServiceRun:
         if self._ray_started and ray.is_initialized():
             ray.shutdown()
             self._ray_started = False
-        if self.redis is not None:
-            if self.settings.node_weight_cache:  # the actors' copies of this Redis' weights
-                from services.weights.node_weights import remove_node_folder
+        if self.settings.node_weight_cache and self.settings.redis_url:
+            # this node's copies of the run's weights (Ray kills the actors: none closes its
+            # own; a folder another process still uses stays)
+            from services.weights.node_weights import remove_node_folder
 
-                remove_node_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
+            remove_node_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
+        if self.redis is not None:
             # interrupted: Redis holds nothing of record (persistence off), so no long grace
             self.redis.stop(5.0 if service_grace_s is None else 1.0)
             self.redis = None

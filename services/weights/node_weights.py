@@ -111,8 +111,24 @@ class NodeWeightCache:
         self._leader: threading.Thread | None = None
         self._seen: tuple[int, int] | None = None  # (inode, mtime_ns) of the last <name>.latest read
         self._header: WeightHeader | None = None
+        self._distrust: tuple[int, int] | None = None
         self._users_fd = self._join()
+        self._check_against_redis()
         self._try_lead()
+
+    def _check_against_redis(self) -> None:
+        """A copy left by processes that are gone (or going) may be older than Redis (a new
+        run on the same Redis and prefix, a rewind): it is not served until it is replaced, by
+        the live leader or by this process once it leads. One small read of Redis per start."""
+        local = self._read_latest()
+        if local is None:
+            return
+        try:
+            remote = self.store.header(self.store.latest_version()) if self.store.latest_version() is not None else None
+        except Exception:  # Redis away or flushed: the node's copy is all there is
+            return
+        if remote is None or (remote.version, remote.sha256) != (local.version, local.sha256):
+            self._distrust = self._seen
 
     # ------------------------------------------------------------------ folder membership
     def _join(self) -> int:
@@ -154,6 +170,10 @@ class NodeWeightCache:
             os.close(fd)
             return False
         self._leader_fd = fd
+        try:  # the folder is current before this process (or its node) reads it
+            self._sync(self.store.latest_version())
+        except Exception as exc:  # Redis away: the leader's thread retries
+            log.warning("%s: node weight leader's first sync: %s: %s", self.name, type(exc).__name__, exc)
         self._leader = threading.Thread(target=self._lead, name=f"node-weights-{self.name}", daemon=True)
         self._leader.start()
         log.info("%s: this process (pid %d) fetches the weights for node folder %s", self.name, os.getpid(), self.folder)
@@ -239,6 +259,10 @@ class NodeWeightCache:
             st = os.stat(path)
         except FileNotFoundError:
             return None
+        if self._distrust is not None:
+            if self._distrust == (st.st_ino, st.st_mtime_ns):
+                return None  # the copy found at start, older than Redis: wait for its replacement
+            self._distrust = None
         if self._seen == (st.st_ino, st.st_mtime_ns) and self._header is not None:
             return self._header
         try:

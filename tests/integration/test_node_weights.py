@@ -164,3 +164,26 @@ def test_one_subscription_per_store_not_one_per_wait(server):
     assert before.wait_for_version(3, timeout_s=5) == 3 and _subscribers(admin, before.channel) == 0
     before.close()
     pub.close()
+
+
+def test_a_copy_older_than_redis_is_not_served(server, tmp_path):
+    """A node's copy left by a leader that stopped following (a process being killed) while
+    Redis moved on (a new run on the same Redis and prefix rewound to v0): a process that
+    joins serves nothing until the copy is replaced, then Redis' version."""
+    pub = WeightStore(server.url, "policy", prefix="nw5")
+    pub.publish_bytes(5, b"old run v5")
+    (old,) = _readers(server, "nw5", [str(tmp_path)], 1)
+    assert old.is_leader and old.wait_for_version(5, timeout_s=10) == 5
+    old._stop.set()  # frozen: still holds the leader lock, follows Redis no more
+    old._leader.join(timeout=10)
+    pub.publish_bytes(0, b"new run v0", rewind=True)
+    (new,) = _readers(server, "nw5", [str(tmp_path)], 1)
+    try:
+        assert not new.is_leader and new.latest_version() is None  # v5 is not served
+        old.close()  # the killed process is gone: its lock with it
+        assert new.wait_for_version(0, timeout_s=10, poll_s=0.1) == 0
+        assert new.is_leader and new.fetch_bytes()[1] == b"new run v0"
+    finally:
+        _close([new])
+        old.store.close()
+        pub.close()
