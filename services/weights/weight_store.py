@@ -1,4 +1,4 @@
-"""Versioned weight blobs in Redis with a pub/sub announcement (ARCHITECTURE "Weights").
+"""Versioned weight blobs in Redis with a pub/sub announcement (docs/ARCHITECTURE.md "Weights").
 
 Layout for a weight set NAME ("policy", "discriminator") under a key prefix P:
 
@@ -27,8 +27,12 @@ from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
 import numpy as np
+import redis
+import torch
+from safetensors.torch import load, save
 
 from services.wire.credentials import redis_url_without_secret
+from services.wire.settings import INFERENCE_DTYPES
 
 log = logging.getLogger(__name__)
 
@@ -88,8 +92,6 @@ def encode_state_dict(state: dict[str, Any]) -> tuple[bytes, str]:
     never code). Anything else (optimizer state with lists) falls back to torch.save; the
     header's `format` says which.
     """
-    import torch
-
     flat: dict[str, Any] = {}
     _flatten("", state, flat)
     tensors: dict[str, torch.Tensor] = {}
@@ -102,20 +104,16 @@ def encode_state_dict(state: dict[str, Any]) -> tuple[bytes, str]:
             buf = io.BytesIO()
             torch.save(state, buf)
             return buf.getvalue(), "torch"
-    from safetensors.torch import save
 
     return save(tensors), "safetensors"
 
 
 def decode_state_dict(blob: bytes, fmt: str) -> dict[str, Any]:
     """Inverse of encode_state_dict: returns the nested dict of torch tensors."""
-    import torch
-
     if fmt == "torch":
         return torch.load(io.BytesIO(blob), weights_only=True)
     if fmt != "safetensors":
         raise ValueError(f"unknown weight format {fmt!r}; expected 'safetensors' or 'torch'")
-    from safetensors.torch import load
 
     flat = load(blob)
     nested: dict[str, Any] = {}
@@ -128,9 +126,6 @@ def decode_state_dict(blob: bytes, fmt: str) -> dict[str, Any]:
     return nested
 
 
-INFERENCE_DTYPES = ("float32", "bfloat16", "float16")
-
-
 def cast_for_inference(state: dict[str, Any], dtype: str) -> dict[str, Any]:
     """The blob actors load, optionally smaller (issue 36): float32 tensors of two or more
     dimensions (the weight matrices: nearly all the bytes) in `dtype`; biases, norms, scalars
@@ -138,8 +133,6 @@ def cast_for_inference(state: dict[str, Any], dtype: str) -> dict[str, Any]:
     load it into their float32 modules (load_state_dict copies with a cast), so inference
     still runs in float32 on weights rounded once; tests/unit/test_inference_dtype.py states
     how far actions and log-probs move (bfloat16: 8 significant bits, float16: 11)."""
-    import torch
-
     if dtype not in INFERENCE_DTYPES:
         raise ValueError(f"inference dtype {dtype!r}; allowed {', '.join(INFERENCE_DTYPES)}")
     if dtype == "float32":
@@ -162,8 +155,6 @@ def cast_for_inference(state: dict[str, Any], dtype: str) -> dict[str, Any]:
 
 
 def _redis_errors():
-    import redis  # on demand, as everywhere in this module
-
     return redis.exceptions
 
 
@@ -174,8 +165,6 @@ class WeightStore:
                  subscribe_per_wait: bool = False):
         """subscribe_per_wait: open and close a subscription in every wait_for_version, as
         before issue 36 (bench fanout --per-actor measures that behaviour); default one kept."""
-        import redis
-
         if keep < 1:
             raise ValueError(f"WeightStore.keep must be >= 1, got {keep}")
         self.redis_url = redis_url

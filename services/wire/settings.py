@@ -12,12 +12,14 @@ import logging
 import os
 from dataclasses import dataclass, field, fields, replace
 
+from services.wire.auth import TlsFiles
 from services.wire.credentials import (GRPC_CALLERS, Role, RunCredentials, credential_variables, redis_url_as,
-                                         redis_url_without_secret, secret_from_env)
+                                       redis_url_without_secret, secret_from_env)
 
 log = logging.getLogger(__name__)
 
 MiB = 1 << 20
+INFERENCE_DTYPES = ("float32", "bfloat16", "float16")  # ServiceSettings.inference_dtype
 
 
 @dataclass(frozen=True)
@@ -117,8 +119,6 @@ class ServiceSettings:
 
     @property
     def tls(self):
-        from services.wire.auth import TlsFiles
-
         return TlsFiles(self.tls_cert, self.tls_key, self.tls_ca)
 
     def caller_tokens(self) -> dict[Role, str] | None:
@@ -151,8 +151,6 @@ class ServiceSettings:
             host, _, port = v.rpartition(":")
             if not host or not port.isdigit():
                 raise ValueError(f"ServiceSettings.{name}: {v!r} is not host:port")
-        from services.weights.weight_store import INFERENCE_DTYPES
-
         if self.inference_dtype not in INFERENCE_DTYPES:
             raise ValueError(f"ServiceSettings.inference_dtype: {self.inference_dtype!r}; allowed "
                              f"{', '.join(INFERENCE_DTYPES)}")

@@ -151,7 +151,7 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
         d = any_env.obs_dims
         self.obs_dim = flat_obs_dim(d.proprio, d.object, d.goal, d.teammate, self.max_team_size)
         self.possible_agents = [agent_id(i) for i in range(self.max_team_size)]
-        self.agents = []
+        self.agents: list[str] = []
         obs_space = gym.spaces.Box(-np.inf, np.inf, (self.obs_dim,), np.float32)
         act_space = gym.spaces.Box(-1.0, 1.0, (any_env.action_dim,), np.float32)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
@@ -190,7 +190,7 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
         n = self.team_size
         return {a: {INFO_D_NP: float(step.np_dist[0, i]), INFO_TEAM_SIZE: n} for i, a in enumerate(self.agents)}
 
-    def step(self, action_dict: dict[str, Any]):
+    def step(self, action_dict: dict[Any, Any]):  # MultiAgentEnv's signature: keyed by agent id
         if self._env is None:
             raise RuntimeError("call reset() before step()")
         missing = [a for a in self.agents if a not in action_dict]
