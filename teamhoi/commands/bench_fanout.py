@@ -65,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the behaviour before issue 36: every reader fetches from Redis, a subscription per wait")
     parser.add_argument("--memory-budget-mb", type=positive_int, default=4096,
                         help="skip settings estimated above this much memory (default 4096)")
-    parser.add_argument("--timeout-s", type=positive_int, default=300, help="limit per version (default 300)")
+    parser.add_argument("--timeout-s", type=positive_int, default=600, help="limit per version (default 600)")
 
 
 def _blobs(preset: str, dtype: str) -> tuple[bytes, bytes]:
@@ -127,8 +127,10 @@ class _Reader(threading.Thread):
         policy._r.incr(f"{self.prefix}:actor:reader-{self.index}:incarnation")
         pw, dw = policy, disc
         if self.node_root is not None:
-            pw = NodeWeightCache(policy, self.node_root, poll_s=self.poll_s)
-            dw = NodeWeightCache(disc, self.node_root, poll_s=self.poll_s)
+            # 0.25 s between looks at the node's copy, not an actor's 50 ms: here a thousand
+            # readers share one process and its GIL, which would starve the leaders' fetches
+            pw = NodeWeightCache(policy, self.node_root, poll_s=self.poll_s, local_poll_s=0.25)
+            dw = NodeWeightCache(disc, self.node_root, poll_s=self.poll_s, local_poll_s=0.25)
             self._closers[:0] = [pw, dw]
             policy.release_connections()
         self.ready.set()
