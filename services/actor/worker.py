@@ -104,7 +104,6 @@ class RolloutWorker:
                                                   poll_s=settings.weight_poll_s)
             self.disc_weights = NodeWeightCache(self.disc_store, settings.weight_cache_root,
                                                 poll_s=settings.weight_poll_s)
-            self.policy_store.release_connections()  # the node's leader talks to Redis; this one need not
         self.sampler = Sampler(self.cfg, actor_index=self.actor_index, team_sizes=self.team_sizes)
         self.groups = [group_name(g.team_size, g.table) for g in self.sampler.groups]
         opts = channel_options(settings.max_message_bytes)

@@ -114,7 +114,10 @@ class NodeWeightCache:
         self._distrust: tuple[int, int] | None = None
         self._users_fd = self._join()
         self._check_against_redis()
-        self._try_lead()
+        if not self._try_lead():
+            # a follower talks to Redis no more (the leader does): its idle connections go (a
+            # leader's own stay, its thread uses them)
+            store.release_connections()
 
     def _check_against_redis(self) -> None:
         """A copy left by processes that are gone (or going) may be older than Redis (a new

@@ -132,7 +132,6 @@ class _Reader(threading.Thread):
             pw = NodeWeightCache(policy, self.node_root, poll_s=self.poll_s, local_poll_s=0.25)
             dw = NodeWeightCache(disc, self.node_root, poll_s=self.poll_s, local_poll_s=0.25)
             self._closers[:0] = [pw, dw]
-            policy.release_connections()
         self.ready.set()
         have_policy = have_disc = -1
         for k in range(self.versions + 1):
