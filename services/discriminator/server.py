@@ -31,6 +31,7 @@ from services.wire.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
 from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightStore, cast_for_inference
 from teamhoi.rl.amp import far_from_table, row_sizes_of
 from teamhoi.train.checkpoint import save_checkpoint
 
@@ -86,7 +87,7 @@ class DiscriminatorService(ChunkService):
         return flat
 
     def weights(self) -> dict[str, Any]:
-        return self.disc.inference_state_dict()
+        return cast_for_inference(self.disc.inference_state_dict(), self.settings.inference_dtype)
 
     def modules_to_check(self):
         return {"discriminators": self.disc.model}

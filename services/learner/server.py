@@ -37,6 +37,7 @@ from services.wire.limits import (InputLimits, MetricNames, episode_ends_problem
                                   rollout_metrics_problem, service_chunk_spec)
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
+from services.weights.weight_store import WeightStore, cast_for_inference
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.task.observation_bounds import observation_bounds
 from teamhoi.train.callbacks import UpdateEvent, callback_states, load_callback_states, run_callbacks
@@ -182,7 +183,7 @@ class LearnerService(ChunkService):
         return flat
 
     def weights(self) -> dict[str, Any]:
-        return self.ppo.inference_state_dict()
+        return cast_for_inference(self.ppo.inference_state_dict(), self.settings.inference_dtype)
 
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         every = self.cfg.checkpoint_interval
