@@ -37,6 +37,8 @@ x-teamhoi: &teamhoi
   build:
     context: .
     dockerfile: deploy/Dockerfile
+    args:
+      PYTHON_IMAGE: ${TEAMHOI_PYTHON_IMAGE:-python:3.11-slim-bookworm}
   image: teamhoi:latest
   user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"
   # No secret here: each service below adds the *_FILE variables of the secrets it mounts.
@@ -81,7 +83,7 @@ services:
   # TLS only; users from the ACL file (SHA-256 hashes): `default` may only PING (the health
   # check), every role's user has its rights (services/common/credentials.py).
   redis:
-    image: redis:7
+    image: ${TEAMHOI_REDIS_IMAGE:-redis:7}
     user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"  # reads the secrets, owner-only files
     command: ["redis-server", "--port", "0", "--tls-port", "6379", "--tls-cert-file", "/run/secrets/redis_crt",
               "--tls-key-file", "/run/secrets/redis_key", "--tls-ca-cert-file", "/run/secrets/ca_crt",
@@ -240,17 +242,21 @@ services:
         condition: service_healthy
 
   prometheus:
-    image: prom/prometheus:v2.53.0
+    image: ${TEAMHOI_PROMETHEUS_IMAGE:-prom/prometheus:v2.53.0}
     entrypoint: ["/bin/prometheus"]
     command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
               "--web.listen-address=0.0.0.0:9090"]
     volumes:
       - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - ${TEAMHOI_RUNS:-./runs}:/runs:ro
-    ports: ["${TEAMHOI_PUBLISH_HOST:-127.0.0.1}:9090:9090"]
+    ports: ["${TEAMHOI_PUBLISH_HOST:-127.0.0.1}:${TEAMHOI_PROMETHEUS_PORT:-9090}:9090"]
 
+  # Behind a profile (`--profile grafana`): Grafana has no Debian, PyPI or npm build, so where
+  # no registry is reachable it cannot exist; deploy/compose-check.sh asks the compose
+  # Prometheus for every query of its provisioned dashboards instead.
   grafana:
     image: grafana/grafana:11.1.0
+    profiles: [grafana]
     environment:
       GF_SECURITY_ADMIN_PASSWORD__FILE: /run/secrets/grafana_admin_password
       GF_AUTH_ANONYMOUS_ENABLED: "false"

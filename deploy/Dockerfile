@@ -1,37 +1,38 @@
 # syntax=docker/dockerfile:1
 # One image for every TeamHOI role (learner, discriminator, Ray head/workers, launcher); the
-# role is the compose service's command. Two stages: the build stage has the compilers and
-# makes /opt/venv; the final image copies the venv and the code, and has no compiler.
+# role is the compose service's command. Two stages: the build stage makes /opt/venv from
+# wheels; the final image copies the venv (not the wheelhouse), then the code.
 #
-# Layers: the dependencies come from deploy/requirements.lock alone (the same pins as
-# scripts/setup.sh), before any code is copied, so an edit of the code rebuilds only the
-# last layers and never reinstalls torch or Ray. torch==2.13.0 resolves to PyPI's CUDA
-# build here: the learner and discriminator (device auto) use a GPU when compose passes
-# one through (docker-compose.gpu.yml).
-
-FROM python:3.11-slim-bookworm AS build
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PATH=/opt/venv/bin:$PATH
-# Compilers for any wheel-less pin; Debian's security updates should flow, so no version pins.
-# hadolint ignore=DL3008
-RUN apt-get update -qq \
- && apt-get install -y -qq --no-install-recommends gcc g++ \
- && rm -rf /var/lib/apt/lists/* \
- && python -m venv /opt/venv
+# Build it with `bash deploy/images.sh` (README "Cluster"): the Python packages come from
+# deploy/wheels, a wheelhouse that script fills on the host from deploy/requirements.lock
+# (the same wheels as scripts/setup.sh, CPU torch), and PIP_NO_INDEX=1 keeps every pip call
+# of the build off the network. PYTHON_IMAGE is the base: python:3.11-slim-bookworm, or the
+# stand-in images.sh makes from Debian's own python3 where no registry can be reached.
+# Without the script (`docker compose build` with an empty deploy/wheels) pip uses the
+# index: torch==2.13.0 then resolves to PyPI's CUDA build (~7 GB image; for a GPU host,
+# docker-compose.gpu.yml).
+#
+# Layers: the dependencies come from the lock and the wheelhouse alone, before any code is
+# copied, so an edit of the code rebuilds only the last layers and never reinstalls torch
+# or Ray.
+ARG PYTHON_IMAGE=python:3.11-slim-bookworm
+FROM ${PYTHON_IMAGE} AS build
+ARG PIP_NO_INDEX=
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_INDEX=${PIP_NO_INDEX} \
+    PIP_FIND_LINKS=/wheels PATH=/opt/venv/bin:$PATH
+RUN python3 -m venv /opt/venv
 WORKDIR /opt/teamhoi
 COPY deploy/requirements.lock deploy/requirements.lock
-RUN pip install -q -r deploy/requirements.lock
-COPY pyproject.toml README.md ./
-COPY proto ./proto
-COPY services ./services
-COPY teamhoi ./teamhoi
-RUN pip install -q --no-deps -e . && python -m services.common.build_proto
+COPY deploy/wheels /wheels
+# --only-binary: every pin has a wheel (no compiler in the image)
+RUN pip install -q --only-binary=:all: -r deploy/requirements.lock
 
-FROM python:3.11-slim-bookworm
+FROM ${PYTHON_IMAGE}
 # OSMesa for offscreen MuJoCo rendering (eval videos), ffmpeg for MP4, redis-tools for
 # checks against the compose Redis.
 # hadolint ignore=DL3008
 RUN apt-get update -qq \
- && apt-get install -y -qq --no-install-recommends libosmesa6 libgl1 libegl1 ffmpeg redis-tools \
+ && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libosmesa6 libgl1 libegl1 ffmpeg redis-tools \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --uid 1000 --create-home --shell /usr/sbin/nologin teamhoi
 # HOME=/tmp: compose runs the container as the launching user (TEAMHOI_UID), who may have no
@@ -41,9 +42,15 @@ ENV PATH=/opt/venv/bin:$PATH \
     MUJOCO_GL=osmesa \
     HOME=/tmp
 COPY --from=build /opt/venv /opt/venv
-COPY --from=build /opt/teamhoi /opt/teamhoi
-COPY assets /opt/teamhoi/assets
 WORKDIR /opt/teamhoi
+COPY assets ./assets
+# The code last: a code change rebuilds from here (seconds), the venv layer above stays.
+# --no-deps --no-build-isolation: nothing fetched (setuptools is in the lock, so in the venv).
+COPY pyproject.toml README.md ./
+COPY proto ./proto
+COPY services ./services
+COPY teamhoi ./teamhoi
+RUN pip install -q --no-deps --no-build-isolation -e . && python -m services.common.build_proto
 USER 1000:1000
 EXPOSE 50051 50052 9101 9102
 CMD ["teamhoi", "--help"]

@@ -26,6 +26,10 @@ if missing:
 for path, names in (("deploy/requirements.lock", runtime), ("deploy/requirements-test.lock", set(pins) - runtime - {"pip"})):
     lines = Path(path).read_text().splitlines()
     header = [l for l in lines if l.startswith("#")]
-    Path(path).write_text("\n".join(header + sorted((pins[n] for n in names), key=str.lower)) + "\n")
+    # Pins with an environment marker (async-timeout for Python < 3.11.3) are not in this
+    # venv's freeze when its Python is newer: kept as written.
+    marked = {norm(l.split("==")[0].strip()): l for l in lines if ";" in l and not l.startswith("#")}
+    rows = [pins[n] for n in names if n not in marked] + list(marked.values())
+    Path(path).write_text("\n".join(header + sorted(rows, key=str.lower)) + "\n")
     print(f"make_lock: {path}: {len(names)} pins")
 PY

@@ -1,0 +1,287 @@
+"""The engine of deploy/compose-check.sh: docker-compose.yml run by a real compose on a real
+Docker engine, a short training to the launcher's exit 0, then every dashboard panel query
+asked of the compose Prometheus.
+
+The shell script has the engine, the images, the secrets and the run folder ready and the
+compose variables exported; it tears everything down afterwards. This part:
+
+1. `compose up -d --no-build --scale ray-worker=2`: compose starts the services in their
+   depends_on order, health-gated as the file says, and returns once the launcher started.
+2. Follows the launcher to its exit (its exit status is the run's verdict); with --chaos,
+   meanwhile, SIGKILLs (`docker kill`) one random container among the ray workers, the
+   learner, the discriminator, Redis and a learner-group follower every K seconds; compose's
+   restart policy (`restart: on-failure`) brings each back.
+3. The learner and discriminator must then exit 0 with a final checkpoint; the launcher's
+   `done: iterations=I` must be the requested count.
+4. Every PromQL expression of every panel of the provisioned Grafana dashboards (variables at
+   "All", as Grafana sends them) is asked over the run's time range through the HTTP API of
+   the compose Prometheus (published on 127.0.0.1:$TEAMHOI_PROMETHEUS_PORT).
+5. No secret value (tokens, passwords) may appear in any container's log.
+
+Last line: `compose: containers=C iterations=I panels with data=P/Q image MB=S`
+(with --chaos: ` kills=K redone updates=R`). Exit 0 only when every step worked and P = Q.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import re
+import subprocess
+import sys
+import threading
+import time
+import urllib.parse
+import urllib.request
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from compose_file import REPO, dashboard_queries, load_compose  # noqa: E402
+
+DONE = re.compile(r"done: iterations=(\d+) samples=(\d+) policy_version=(\d+) discriminator_version=(\d+)")
+# Kill candidates (compose service names); a follower only when the run has one.
+CHAOS_SERVICES = ("ray-worker", "learner", "discriminator", "redis", "learner-replica")
+
+
+def say(msg: str) -> None:
+    print(f"compose: {msg}", flush=True)
+
+
+class Compose:
+    def __init__(self, argv: list[str], project: str):
+        self.base = [*argv, "-p", project, "-f", str(REPO / "docker-compose.yml")]
+        self.project = project
+
+    def run(self, *args: str, timeout: float = 900, check: bool = True) -> subprocess.CompletedProcess:
+        r = subprocess.run([*self.base, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
+        if check and r.returncode != 0:
+            raise RuntimeError(f"{' '.join(self.base[:2])} {' '.join(args)} exited {r.returncode}:\n"
+                               f"{(r.stdout + r.stderr)[-3000:]}")
+        return r
+
+    def containers(self, service: str | None = None, all_: bool = True) -> list[str]:
+        """Container ids of the project (of one service), by compose's labels."""
+        argv = ["docker", "ps", "-q", "--no-trunc", "--filter", f"label=com.docker.compose.project={self.project}"]
+        if all_:
+            argv.insert(2, "-a")
+        if service:
+            argv += ["--filter", f"label=com.docker.compose.service={service}"]
+        return subprocess.run(argv, capture_output=True, text=True, check=True).stdout.split()
+
+
+def inspect(cid: str, fmt: str) -> str:
+    return subprocess.run(["docker", "inspect", "--format", fmt, cid], capture_output=True, text=True,
+                          check=True).stdout.strip()
+
+
+def logs(cid: str) -> str:
+    r = subprocess.run(["docker", "logs", cid], capture_output=True, text=True)
+    return r.stdout + r.stderr
+
+
+def name_of(cid: str) -> str:
+    return inspect(cid, "{{.Name}}").lstrip("/")
+
+
+def wait_exit(cid: str, timeout_s: float) -> int | None:
+    """The container's exit code once it has stopped for good (not restarting), None on timeout."""
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        state = inspect(cid, "{{.State.Status}} {{.State.ExitCode}} {{.State.Restarting}}").split()
+        if state[0] == "exited" and state[2] == "false":
+            return int(state[1])
+        time.sleep(2.0)
+    return None
+
+
+def promql_range(port: int, expr: str, start: float, end: float, step: float = 5.0) -> list:
+    q = urllib.parse.urlencode({"query": expr, "start": f"{start:.3f}", "end": f"{end:.3f}", "step": step})
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/query_range?{q}", timeout=60) as resp:
+        body = json.load(resp)
+    if body.get("status") != "success":
+        raise RuntimeError(f"Prometheus: {expr}: {body}")
+    return body["data"]["result"]
+
+
+def has_data(series: list) -> bool:
+    return any(any(v not in ("NaN", "+Inf", "-Inf") for _, v in s["values"]) for s in series)
+
+
+def secret_values(directory: Path) -> list[str]:
+    """The values that must never be logged: every token and password file (not the certificates)."""
+    out = []
+    for f in directory.iterdir():
+        if f.suffix in (".crt", ".key", ".acl") or not f.is_file():
+            continue
+        value = f.read_text().strip()
+        if len(value) >= 12:
+            out.append(value)
+    return out
+
+
+class Chaos(threading.Thread):
+    """Every `every_s` seconds, SIGKILL one running container picked at random among the
+    candidates (docker kill: the container's whole process tree at once, as a host crash)."""
+
+    def __init__(self, compose: Compose, every_s: float, services: list[str], seed: int):
+        super().__init__(daemon=True)
+        self.compose, self.every_s, self.services = compose, every_s, services
+        self.rng = random.Random(seed)
+        self.stop = threading.Event()
+        self.kills: list[tuple[float, str]] = []
+
+    def run(self) -> None:
+        while not self.stop.wait(self.every_s):
+            service = self.rng.choice(self.services)
+            running = self.compose.containers(service, all_=False)
+            if not running:
+                continue  # down at the moment (restarting, or ended): pick again next time
+            cid = self.rng.choice(running)
+            name = name_of(cid)
+            r = subprocess.run(["docker", "kill", cid], capture_output=True, text=True)
+            if r.returncode == 0:
+                self.kills.append((time.time(), service))
+                say(f"chaos: docker kill {name} (kill {len(self.kills)})")
+
+
+def redone_updates(learner_log: str) -> int:
+    """Updates made twice: after a learner restart it resumes from its last checkpoint, and
+    the iterations between that checkpoint and the kill are trained again. The learner logs
+    `resumed from ... at iteration N` on each resume; the redone updates are the iterations
+    it had passed before the kill minus N (from its `iteration N` progress lines)."""
+    redone = 0
+    last_seen = 0
+    for line in learner_log.splitlines():
+        m = re.search(r"resum\w* .*?iteration[= ](\d+)", line)
+        if m:
+            redone += max(0, last_seen - int(m.group(1)))
+            last_seen = int(m.group(1))
+            continue
+        m = re.search(r"\biteration[= ](\d+)", line)
+        if m:
+            last_seen = max(last_seen, int(m.group(1)))
+    return redone
+
+
+def run(args: argparse.Namespace) -> tuple[int, str | None]:
+    compose = Compose(args.compose.split(), args.project)
+    env = dict(os.environ)
+    cfg = load_compose(REPO / "docker-compose.yml", env)
+    iterations = int(env.get("TEAMHOI_ITERATIONS") or 0)
+    port = int(env.get("TEAMHOI_PROMETHEUS_PORT", "9090"))
+    secrets_dir = Path(env["TEAMHOI_SECRETS"])
+    run_dir = Path(env["TEAMHOI_RUNS"]) / "cluster"
+    t0 = time.time()
+    say(f"{args.compose} up -d --no-build --scale ray-worker={args.workers} (project {args.project})")
+    up = compose.run("up", "-d", "--no-build", "--scale", f"ray-worker={args.workers}", timeout=1200, check=False)
+    if up.returncode != 0:
+        raise RuntimeError(f"compose up exited {up.returncode}:\n{(up.stdout + up.stderr)[-3000:]}")
+    say(f"up in {time.time() - t0:.0f} s: {len(compose.containers())} containers")
+    launcher = compose.containers("launcher")
+    if not launcher:
+        raise RuntimeError("no launcher container")
+    launcher = launcher[0]
+    chaos = None
+    if args.chaos:
+        services = [s for s in CHAOS_SERVICES if compose.containers(s)]
+        chaos = Chaos(compose, args.chaos_every, services, args.seed)
+        say(f"chaos: a docker kill every {args.chaos_every:.0f} s among {services}")
+        chaos.start()
+    rc = wait_exit(launcher, args.timeout)
+    if chaos:
+        chaos.stop.set()
+        chaos.join()
+    text = logs(launcher)
+    print("\n".join("launcher| " + line for line in text.splitlines()[-10:]), flush=True)
+    if rc is None:
+        raise RuntimeError(f"the launcher did not end in {args.timeout:.0f} s")
+    if rc != 0:
+        raise RuntimeError(f"the launcher exited {rc}")
+    done = DONE.findall(text)
+    if not done:
+        raise RuntimeError("the launcher printed no 'done:' line")
+    its = int(done[-1][0])
+    if iterations and its != iterations:
+        raise RuntimeError(f"the launcher ended at {its} iterations, TEAMHOI_ITERATIONS={iterations}")
+    for service in ("learner", "discriminator"):
+        for cid in compose.containers(service):
+            code = wait_exit(cid, 180)
+            ckpts = sorted((run_dir / service).glob("ckpt_*.pt"))
+            say(f"{name_of(cid)} exited {code}, restarts {inspect(cid, '{{.RestartCount}}')}; "
+                f"final checkpoint {ckpts[-1].name if ckpts else 'MISSING'}")
+            if code != 0 or not ckpts:
+                raise RuntimeError(f"{service}: exit {code}, checkpoints {len(ckpts)}:\n{logs(cid)[-3000:]}")
+    for service in ("learner-replica", "discriminator-replica"):
+        for cid in compose.containers(service):
+            code = wait_exit(cid, 120)
+            say(f"{name_of(cid)} exited {code}, restarts {inspect(cid, '{{.RestartCount}}')}")
+            if code != 0:
+                raise RuntimeError(f"{name_of(cid)}: exit {code}:\n{logs(cid)[-3000:]}")
+    end = time.time()
+    # Per Ray worker container: the agent steps of the actors Prometheus scraped there.
+    steps = promql_range(port, "sum by (instance) (teamhoi_actor_agent_steps_total)", t0, end)
+    for s in steps:
+        say(f"actors at {s['metric'].get('instance')}: agent steps {int(max(float(v) for _, v in s['values']))}")
+    queries = dashboard_queries(cfg)
+    with_data = 0
+    for _dash, panel, expr in queries:
+        ok = has_data(promql_range(port, expr, t0, end))
+        with_data += ok
+        say(f"panel {'ok  ' if ok else 'NONE'} {panel}: {expr}")
+    all_ids = compose.containers()
+    values = secret_values(secrets_dir)
+    leaks = sorted({name_of(c) for c in all_ids for v in values if v in logs(c)})
+    say(f"secrets found in the containers' logs: {len(leaks)} {leaks}")
+    restarts = {name_of(c): int(inspect(c, "{{.RestartCount}}")) for c in all_ids}
+    say("restarts: " + " ".join(f"{n}={k}" for n, k in sorted(restarts.items())))
+    mb = int(inspect("teamhoi:latest", "{{.Size}}")) // 1_000_000
+    line = f"compose: containers={len(all_ids)} iterations={its} panels with data={with_data}/{len(queries)} image MB={mb}"
+    if chaos:
+        learner_logs = "".join(logs(c) for c in compose.containers("learner"))
+        line += f" kills={len(chaos.kills)} redone updates={redone_updates(learner_logs)}"
+        hits = sum(1 for _, s in chaos.kills if s in ("learner", "discriminator"))
+        say(f"chaos: kills per service: "
+            + " ".join(f"{s}={sum(1 for _, k in chaos.kills if k == s)}" for s in CHAOS_SERVICES)
+            + f"; learner/discriminator hits {hits}; run {end - t0:.0f} s")
+    if with_data < len(queries):
+        say(f"FAILED: {len(queries) - with_data} panel queries returned no series")
+    if leaks:
+        say("FAILED: a secret reached a log")
+    return (0 if with_data == len(queries) and not leaks else 1), line
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="deploy/compose_check.py")
+    p.add_argument("--compose", required=True, help="the compose command, e.g. 'docker-compose --compatibility'")
+    p.add_argument("--project", required=True)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--timeout", type=float, default=1800.0)
+    p.add_argument("--chaos", action="store_true")
+    p.add_argument("--chaos-every", type=float, default=45.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--line-file", help="write the last line here (the shell prints it after its teardown)")
+    args = p.parse_args(argv)
+    line = None
+    try:
+        code, line = run(args)
+    except KeyboardInterrupt:
+        say("interrupted")
+        return 130
+    except (RuntimeError, subprocess.SubprocessError, OSError) as exc:
+        say(f"FAILED: {exc}")
+        compose = Compose(args.compose.split(), args.project)
+        for cid in compose.containers():
+            say(f"--- {name_of(cid)} ({inspect(cid, '{{.State.Status}} {{.State.ExitCode}}')}), last lines")
+            print("\n".join(logs(cid).splitlines()[-12:]), flush=True)
+        return 1
+    if line and args.line_file:
+        Path(args.line_file).write_text(line + "\n")
+    elif line:
+        print(line, flush=True)
+    return code
+
+
+if __name__ == "__main__":
+    sys.exit(main())
