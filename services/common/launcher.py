@@ -156,7 +156,9 @@ class ServiceRun:
             self.settings = replace(self.settings, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
         if self.settings.redis_url is None:
             # loopback only, one ACL user per role; this process keeps the admin's URL
-            self.redis = RedisServer(credentials=self.settings.credentials, prefix=self.settings.key_prefix).start()
+            # kept alive: a SIGKILLed Redis comes back on the same port with the same passwords
+            self.redis = RedisServer(credentials=self.settings.credentials,
+                                     prefix=self.settings.key_prefix).start().keep_alive()
             self.settings = replace(self.settings, redis_url=self.redis.url)
             log.info("started redis-server on %s:%d", self.redis.host, self.redis.port)
         n_actors = len(self.actor_team_sizes)

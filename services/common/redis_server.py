@@ -19,6 +19,7 @@ import shutil
 import socket
 import subprocess
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,6 +71,10 @@ class RedisServer:
         self.executable = executable
         self.proc: subprocess.Popen | None = None
         self._dir: tempfile.TemporaryDirectory | None = None
+        self.restarts = 0  # by keep_alive()
+        self._lock = threading.Lock()  # start/stop against the keep_alive watcher
+        self._stopping = threading.Event()
+        self._watcher: threading.Thread | None = None
 
     def __repr__(self) -> str:
         return f"RedisServer({self.host}:{self.port}, users={['default'] + sorted(r.value for r in self.credentials.redis_passwords)})"
@@ -163,11 +168,55 @@ class RedisServer:
             self._dir = None
         return err
 
+    def keep_alive(self, poll_s: float = 0.5, max_restarts: int = 100) -> "RedisServer":
+        """Start the server again whenever its process dies (SIGKILL, the OOM killer) until
+        stop(): on the same port, with the same users and passwords, so every client's URL
+        stays valid and reconnects. Persistence is off, so it comes back empty; the weights
+        are a cache the learner and discriminator publish again with their next version
+        (docs/reliability.md "Redis"). The launcher's local mode uses it for the Redis it
+        started; a Redis the user gave (--redis-url) is the user's to keep up."""
+        self._stopping.clear()
+        self._watcher = threading.Thread(target=self._watch, args=(poll_s, max_restarts), name="redis-keep-alive",
+                                         daemon=True)
+        self._watcher.start()
+        return self
+
+    def _watch(self, poll_s: float, max_restarts: int) -> None:
+        while not self._stopping.wait(poll_s):
+            with self._lock:
+                if self._stopping.is_set() or self.proc is None or self.proc.poll() is None:
+                    continue
+                if self.restarts >= max_restarts:
+                    log.error("redis-server exited %s; not restarted: %d restarts already", self.proc.returncode,
+                              self.restarts)
+                    return
+                pid, code = self.proc.pid, self.proc.returncode
+                self._kill(0.0)
+                self.restarts += 1
+                for attempt in range(20):  # the port is ours again once the dead server's socket is gone
+                    try:
+                        self.start()
+                        break
+                    except RuntimeError as exc:
+                        if attempt == 19:
+                            log.error("redis-server exited %s and could not be started again on port %d: %s",
+                                      code, self.port, exc)
+                            return
+                        time.sleep(0.5)
+                log.warning("redis-server pid %d exited %s; started again on %s:%d (pid %d, same users and "
+                            "passwords, empty: the services publish their weights again)", pid, code, self.host,
+                            self.port, self.proc.pid)
+
     def stop(self, grace_s: float = 5.0) -> None:
         """SIGTERM, SIGKILL after `grace_s` (a stopped or hung server does not hold a stop up)."""
-        if self.proc is not None:
-            log.info("stopping redis-server pid %d", self.proc.pid)
-        self._kill(grace_s)
+        self._stopping.set()
+        with self._lock:
+            if self.proc is not None:
+                log.info("stopping redis-server pid %d", self.proc.pid)
+            self._kill(grace_s)
+        if self._watcher is not None and self._watcher is not threading.current_thread():
+            self._watcher.join(timeout=5.0)
+            self._watcher = None
 
     def __enter__(self) -> "RedisServer":
         return self.start() if self.proc is None else self
