@@ -90,6 +90,9 @@ services:
               "--tls-auth-clients", "no", "--aclfile", "/run/secrets/redis_users_acl", "--protected-mode", "no",
               "--save", "", "--appendonly", "no"]
     secrets: [ca_crt, redis_crt, redis_key, redis_users_acl]
+    # Back after a crash, empty (no persistence: the weights are a cache the learner and
+    # discriminator publish again, docs/reliability.md); the users come from the ACL file.
+    restart: on-failure
     healthcheck:
       test: ["CMD", "redis-cli", "--tls", "--cacert", "/run/secrets/ca_crt", "-h", "localhost", "-p", "6379", "ping"]
       interval: 2s

@@ -8,9 +8,9 @@ compose variables exported; it tears everything down afterwards. This part:
 1. `compose up -d --no-build --scale ray-worker=2`: compose starts the services in their
    depends_on order, health-gated as the file says, and returns once the launcher started.
 2. Follows the launcher to its exit (its exit status is the run's verdict); with --chaos,
-   meanwhile, SIGKILLs (`docker kill`) one random container among the ray workers, the
-   learner, the discriminator, Redis and a learner-group follower every K seconds; compose's
-   restart policy (`restart: on-failure`) brings each back.
+   meanwhile, SIGKILLs one random container (its init process, see Chaos) among the ray
+   workers, the learner, the discriminator, Redis and a learner-group follower every K
+   seconds; compose's restart policy (`restart: on-failure`) brings each back.
 3. The learner and discriminator must then exit 0 with a final checkpoint; the launcher's
    `done: iterations=I` must be the requested count.
 4. Every PromQL expression of every panel of the provisioned Grafana dashboards (variables at
@@ -29,6 +29,7 @@ import json
 import os
 import random
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -88,12 +89,13 @@ def name_of(cid: str) -> str:
 def wait_exit(cid: str, timeout_s: float) -> int | None:
     """The container's exit code once it has stopped for good (not restarting), None on timeout."""
     t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
+    while True:
         state = inspect(cid, "{{.State.Status}} {{.State.ExitCode}} {{.State.Restarting}}").split()
         if state[0] == "exited" and state[2] == "false":
             return int(state[1])
+        if time.monotonic() >= t_end:
+            return None
         time.sleep(2.0)
-    return None
 
 
 def promql_range(port: int, expr: str, start: float, end: float, step: float = 5.0) -> list:
@@ -123,7 +125,11 @@ def secret_values(directory: Path) -> list[str]:
 
 class Chaos(threading.Thread):
     """Every `every_s` seconds, SIGKILL one running container picked at random among the
-    candidates (docker kill: the container's whole process tree at once, as a host crash)."""
+    candidates: the container's init process, from the host. Its PID namespace goes with it
+    (the kernel kills every process of the container at once, as a crash would), the engine
+    sees exit 137, and the restart policy applies. Not `docker kill`: the engine takes that
+    for an operator's stop and the restart policy ignores the container (Docker 20.10, seen
+    here: `restart: on-failure`, `docker kill` -> exited, RestartCount 0)."""
 
     def __init__(self, compose: Compose, every_s: float, services: list[str], seed: int):
         super().__init__(daemon=True)
@@ -140,10 +146,15 @@ class Chaos(threading.Thread):
                 continue  # down at the moment (restarting, or ended): pick again next time
             cid = self.rng.choice(running)
             name = name_of(cid)
-            r = subprocess.run(["docker", "kill", cid], capture_output=True, text=True)
-            if r.returncode == 0:
-                self.kills.append((time.time(), service))
-                say(f"chaos: docker kill {name} (kill {len(self.kills)})")
+            pid = int(inspect(cid, "{{.State.Pid}}") or 0)
+            if pid <= 0:
+                continue
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                continue
+            self.kills.append((time.time(), service))
+            say(f"chaos: SIGKILL {name} (its init, pid {pid} on the host; kill {len(self.kills)})")
 
 
 def redone_updates(learner_log: str) -> int:
@@ -183,6 +194,23 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     if not launcher:
         raise RuntimeError("no launcher container")
     launcher = launcher[0]
+    # A user's view of the running run, from inside the compose network: `teamhoi status`
+    # in the launcher's container (its token, the deployment's CA), once two iterations are in.
+    metrics = run_dir / "metrics.jsonl"
+    t_end = time.monotonic() + 900
+    while time.monotonic() < t_end and (not metrics.exists() or metrics.read_text().count("\n") < 2):
+        if wait_exit(launcher, 0) is not None:
+            break
+        time.sleep(2.0)
+    if wait_exit(launcher, 0) is not None:
+        raise RuntimeError(f"the launcher exited {wait_exit(launcher, 0)} before its second iteration:\n"
+                           f"{logs(launcher)[-3000:]}")
+    st = subprocess.run(["docker", "exec", launcher, "teamhoi", "status", "--learner", "learner:50051",
+                         "--discriminator", "discriminator:50052", "--stats", "6"], capture_output=True, text=True,
+                        timeout=120)
+    print("\n".join(f"status| {line}" for line in (st.stdout + st.stderr).splitlines()), flush=True)
+    if st.returncode != 0:
+        raise RuntimeError(f"teamhoi status in the launcher's container exited {st.returncode}")
     chaos = None
     if args.chaos:
         services = [s for s in CHAOS_SERVICES if compose.containers(s)]

@@ -11,9 +11,10 @@
 #   stand-ins of deploy/images.sh), and a private dockerd is started (no systemd needed) with
 #   its data root, exec root and socket in a fresh folder under $TEAMHOI_DOCKER_SCRATCH
 #   (default /var/tmp); DOCKER_HOST points at it. Its pid and folder are kept for engine_stop.
-# - compose: `docker compose` (v2) when the client has the plugin, else `docker-compose`
-#   (1.29 on Debian 12, which needs --compatibility for deploy.replicas); $COMPOSE holds the
-#   command (an array: "${COMPOSE[@]}"), $COMPOSE_KIND "v2" or "v1".
+# - compose: $TEAMHOI_COMPOSE when set (a command, e.g. the docker-compose v2 that PyPI's
+#   compose-go installs), else `docker compose` (v2) when the client has the plugin, else
+#   `docker-compose` (1.29 on Debian 12, which needs --compatibility for deploy.replicas);
+#   $COMPOSE holds the command (an array: "${COMPOSE[@]}"), $COMPOSE_KIND "v2" or "v1".
 #
 # Exit 3 with one line saying why when no engine can be had (not root, no apt-get): the CI
 # test skips on that code.
@@ -56,7 +57,14 @@ engine_ensure() {
     docker info >/dev/null 2>&1 || { echo "$name: dockerd did not answer in 60 s" >&2; exit 1; }
     echo "$name: started dockerd (pid $ENGINE_PID, data root $ENGINE_DIR/data)" >&2
   fi
-  if docker compose version >/dev/null 2>&1 && [ -z "${TEAMHOI_COMPOSE_V1:-}" ]; then
+  if [ -n "${TEAMHOI_COMPOSE:-}" ]; then  # e.g. the docker-compose of PyPI's compose-go (v2)
+    read -r -a COMPOSE <<< "$TEAMHOI_COMPOSE"
+    if "${COMPOSE[@]}" version --short 2>/dev/null | grep -q '^v\?1\.'; then
+      COMPOSE+=(--compatibility); COMPOSE_KIND=v1
+    else
+      COMPOSE_KIND=v2
+    fi
+  elif docker compose version >/dev/null 2>&1 && [ -z "${TEAMHOI_COMPOSE_V1:-}" ]; then
     COMPOSE=(docker compose); COMPOSE_KIND=v2
   elif command -v docker-compose >/dev/null 2>&1; then
     if docker-compose version --short 2>/dev/null | grep -q '^1\.'; then

@@ -79,7 +79,7 @@ debian_base() {
   fi
   # No package cache or lists in the image (the Dockerfiles update before they install).
   rm -rf "$root"/var/cache/apt/archives/*.deb "$root"/var/lib/apt/lists/*
-  tar -C "$root" --numeric-owner -c . | docker import -q - teamhoi-base/debian:bookworm >/dev/null
+  tar -C "$root" --numeric-owner -c . | docker import - teamhoi-base/debian:bookworm >/dev/null
   rm -rf "$root" "$root.log"
   echo "images: teamhoi-base/debian:bookworm in $(( $(date +%s) - t0 )) s" >&2
 }

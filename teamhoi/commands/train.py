@@ -77,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     from teamhoi.config import config_from_args
     from teamhoi.train.tracking import require_tracker
 
+    _refuse_compose_resume(args)
     if args.curriculum:
         return run_curriculum(args)
     if args.iterations_per_stage:
@@ -98,6 +99,24 @@ def run(args: argparse.Namespace) -> int:
     check_train(args, cfg)  # every input a user gave, before anything is written or started
     _claim_output(args, choice)
     return run_config(cfg, args)
+
+
+def _refuse_compose_resume(args: argparse.Namespace) -> None:
+    """`--resume` on the launcher of a run whose services run on their own (compose:
+    TEAMHOI_EXTERNAL_SERVICES) is refused before anything starts: the learner and the
+    discriminator resume from their own folders whenever their containers restart
+    (services/common/serve.py), and the launcher holds nothing to resume (docs/reliability.md)."""
+    if not (getattr(args, "resume", False) and getattr(args, "cluster", False)):
+        return
+    from services.common.settings import ServiceSettings
+
+    if ServiceSettings.from_env().external_services:
+        from teamhoi.errors import UserError
+
+        raise UserError("--resume with TEAMHOI_EXTERNAL_SERVICES (a compose run) is refused: the learner and the "
+                        "discriminator resume by themselves from their folders when their containers restart "
+                        "(restart: on-failure); a compose run that was taken down cannot be continued from the "
+                        "launcher: start a new one (another TEAMHOI_RUNS folder, or remove runs/cluster)")
 
 
 def _output_given(args: argparse.Namespace) -> bool:

@@ -271,3 +271,13 @@ def test_a_table_file_by_path_trains_like_an_asset(cwd):
     assert a.table.name == "my_square" and a.table.top_mass == b.table.top_mass
     assert np.array_equal(a.reset().obs.proprio, b.reset().obs.proprio)
     shutil.rmtree(cwd / "mine")
+
+
+def test_resume_of_a_compose_run_is_refused_with_what_to_do(cwd, capsys, monkeypatch):
+    """docs/reliability.md: `--resume` on a compose run's launcher (services of their own,
+    TEAMHOI_EXTERNAL_SERVICES) is refused before anything starts, saying how the services
+    resume and what to do instead (issue 38)."""
+    monkeypatch.setenv("TEAMHOI_EXTERNAL_SERVICES", "1")
+    line = _one_line_error(capsys, ["train", "--cluster", "--resume", "--preset", "smoke", "--output", "runs/cluster"],
+                           cwd)
+    assert "resume by themselves" in line and "start a new one" in line
