@@ -50,7 +50,7 @@ COPY pyproject.toml README.md ./
 COPY proto ./proto
 COPY services ./services
 COPY teamhoi ./teamhoi
-RUN pip install -q --no-deps --no-build-isolation -e . && python -m services.common.build_proto
+RUN pip install -q --no-cache-dir --no-deps --no-build-isolation -e . && python -m services.common.build_proto
 USER 1000:1000
 EXPOSE 50051 50052 9101 9102
 CMD ["teamhoi", "--help"]

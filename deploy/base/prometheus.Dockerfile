@@ -6,8 +6,8 @@ FROM teamhoi-base/debian:bookworm
 RUN apt-get update -qq \
  && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends prometheus \
  && rm -rf /var/lib/apt/lists/* \
- && mkdir -p /prometheus /etc/prometheus && chown nobody:nogroup /prometheus
-USER nobody
+ && mkdir -p /prometheus /etc/prometheus && chown 65534:65534 /prometheus
+USER 65534:65534
 EXPOSE 9090
 VOLUME ["/prometheus"]
 ENTRYPOINT ["/bin/prometheus"]

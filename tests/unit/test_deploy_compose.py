@@ -23,18 +23,19 @@ REPO = Path(__file__).resolve().parents[2]
 COMPOSE_SECRETS: dict[str, str] = {}
 
 
-def _cluster_box():
+def _compose_file():
+    """deploy/compose_file.py: the compose file as compose reads it (interpolation, merge keys)."""
     sys.path.insert(0, str(REPO / "deploy"))
     try:
-        import cluster_box
+        import compose_file
     finally:
         sys.path.pop(0)
-    return cluster_box
+    return compose_file
 
 
 def _compose() -> dict:
     """docker-compose.yml as compose reads it with nothing set in the environment."""
-    return _cluster_box().load_compose(REPO / "docker-compose.yml", COMPOSE_SECRETS)
+    return _compose_file().load_compose(REPO / "docker-compose.yml", COMPOSE_SECRETS)
 
 
 def test_compose_has_every_role_and_mounted_files_exist():
@@ -104,7 +105,7 @@ def test_replica_services_follow_their_leaders_group_address_sized_by_one_variab
         assert raw[replica]["deploy"]["replicas"] == f"${{{var}:-0}}", raw[replica]
         assert raw[replica]["depends_on"] == {leader: {"condition": "service_started"}}  # not healthy: a deadlock
         for env in ({}, {address_var: "10.0.0.5:4000", var: "3"}):  # compose's default, and set by the user
-            services = _cluster_box().load_compose(REPO / "docker-compose.yml", {**COMPOSE_SECRETS, **env})["services"]
+            services = _compose_file().load_compose(REPO / "docker-compose.yml", {**COMPOSE_SECRETS, **env})["services"]
             cmd = services[replica]["command"]
             assert cmd[:4] == ["python", "-m", f"services.{leader}", "--follow"], cmd
             leader_env = services[leader]["environment"]
@@ -282,7 +283,7 @@ def test_dashboard_has_the_panels_a_user_looks_for_first():
 
 
 def test_compose_interpolation_follows_the_specification():
-    box = _cluster_box()
+    box = _compose_file()
     env = {"SET": "x", "EMPTY": ""}
     cases = {"${SET}": "x", "$SET": "x", "${UNSET:-d}": "d", "${EMPTY:-d}": "d", "${EMPTY-d}": "",
              "${UNSET-d}": "d", "${SET:+alt}": "alt", "${EMPTY:+alt}": "", "${EMPTY+alt}": "alt",
@@ -340,7 +341,7 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
     r = subprocess.run(["bash", "deploy/make-certs.sh", str(tmp_path / "s")], cwd=REPO, capture_output=True,
                        text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    made = _cluster_box().load_compose(REPO / "docker-compose.yml", {"TEAMHOI_SECRETS": str(tmp_path / "s")})
+    made = _compose_file().load_compose(REPO / "docker-compose.yml", {"TEAMHOI_SECRETS": str(tmp_path / "s")})
     missing = [n for n, s in made["secrets"].items() if not Path(s["file"]).is_file()]
     assert not missing, missing
     unmounted = {p.name for p in (tmp_path / "s").iterdir()} - {Path(s["file"]).name for s in made["secrets"].values()}
@@ -370,13 +371,3 @@ def test_compose_tls_and_redis_acl_wiring():
     from services.common.auth import is_loopback
 
     assert not is_loopback(services["launcher"]["environment"]["TEAMHOI_LEARNER_ADDRESS"])
-
-
-def test_cluster_box_gives_each_follower_replica_a_host_before_the_launcher():
-    box = _cluster_box()
-    assert [n for n, _ in box.topology(_compose())] == [n for n, _ in box.HOSTS]  # no followers by default
-    scaled = box.load_compose(REPO / "docker-compose.yml", {**COMPOSE_SECRETS, "TEAMHOI_LEARNER_FOLLOWERS": "2",
-                                                            "TEAMHOI_DISCRIMINATOR_FOLLOWERS": "1"})
-    names = [n for n, _ in box.topology(scaled)]
-    assert names[-4:] == ["learner-replica-1", "learner-replica-2", "discriminator-replica-1", "launcher"]
-    assert names.index("learner") < names.index("learner-replica-1")  # depends_on: the leader starts first

@@ -64,18 +64,26 @@ def _stages(text: str) -> list[list[str]]:
             continue
         if line.upper().startswith("FROM "):
             stages.append([])
-        stages[-1].append(line)
+        if stages:  # an ARG before the first FROM (the base image's name) belongs to no stage
+            stages[-1].append(line)
     return stages
 
 
 def test_dockerfile_layers_dependencies_before_code_and_final_image_is_lean():
+    """The dependency layer (build stage) sees only the lock and the wheelhouse; the final
+    stage copies the venv before any code, so a code change never reinstalls a dependency;
+    no compiler and no wheelhouse in the final image; pip offline when PIP_NO_INDEX=1."""
     build, final = _stages((REPO / "deploy/Dockerfile").read_text())
-    first_code = min(i for i, ins in enumerate(build) if re.match(r"COPY (teamhoi|services|proto|pyproject)", ins))
     lock_install = next(i for i, ins in enumerate(build) if "pip install" in ins and "requirements.lock" in ins)
-    assert lock_install < first_code, "the lock's install must come before any code is copied"
-    assert all(not ins.startswith(("COPY", "ADD")) or "requirements.lock" in ins for ins in build[:lock_install]), \
-        "only the lock may be in the build context of the dependency layer"
+    copies = [ins for ins in build[:lock_install] if ins.startswith(("COPY", "ADD"))]
+    assert copies == ["COPY deploy/requirements.lock deploy/requirements.lock", "COPY deploy/wheels /wheels"], copies
+    assert not any(re.match(r"COPY (teamhoi|services|proto|pyproject)", ins) for ins in build)
+    venv = next(i for i, ins in enumerate(final) if ins.startswith("COPY --from=build /opt/venv"))
+    first_code = min(i for i, ins in enumerate(final) if re.match(r"COPY (teamhoi|services|proto|pyproject)", ins))
+    assert venv < first_code, "the venv must be copied before any code"
+    assert "PIP_NO_INDEX=${PIP_NO_INDEX}" in "\n".join(build) and "PIP_FIND_LINKS=/wheels" in "\n".join(build)
     final_text = "\n".join(final)
+    assert "/wheels" not in final_text
     assert not re.search(r"\b(gcc|g\+\+|build-essential|clang)\b", final_text), "a compiler in the final image"
     user = [ins for ins in final if ins.startswith("USER ")]
     assert user and user[-1].split()[1].split(":")[0] not in ("0", "root")
@@ -86,10 +94,17 @@ def _normal(name: str) -> str:
 
 
 def _lock(path: str) -> dict[str, str]:
+    """name -> version of every pin that applies to this Python (a pin with an environment
+    marker, e.g. async-timeout for Python < 3.11.3, only where its marker holds)."""
+    from packaging.markers import Marker
+
     pins = {}
     for line in (REPO / path).read_text().splitlines():
         if line and not line.startswith("#"):
-            name, _, version = line.partition("==")
+            line, _, marker = line.partition(";")
+            if marker and not Marker(marker.strip()).evaluate():
+                continue
+            name, _, version = line.strip().partition("==")
             assert version, f"{path}: {line!r} is not name==version"
             pins[_normal(name)] = version
     return pins
@@ -122,10 +137,10 @@ def test_every_teamhoi_service_restarts_on_failure_and_services_have_grpc_health
 
     _sys.path.insert(0, str(REPO / "deploy"))
     try:
-        import cluster_box
+        import compose_file
     finally:
         _sys.path.pop(0)
-    services = cluster_box.load_compose(REPO / "docker-compose.yml", COMPOSE_SECRETS)["services"]
+    services = compose_file.load_compose(REPO / "docker-compose.yml", COMPOSE_SECRETS)["services"]
     teamhoi = [n for n, s in services.items() if s.get("image") == "teamhoi:latest"]
     assert set(teamhoi) == {"learner", "discriminator", "learner-replica", "discriminator-replica", "ray-head",
                             "ray-worker", "launcher"}

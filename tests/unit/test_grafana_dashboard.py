@@ -179,17 +179,17 @@ def test_a_wrong_expectation_fails_promtool(tmp_path):
     assert r.returncode != 0 and "reward/task" in r.stdout + r.stderr
 
 
-def test_cluster_box_asks_prometheus_for_every_query_with_the_variables_at_all():
-    """deploy/cluster_box.py checks every panel against the box's Prometheus: it sends the
+def test_compose_check_asks_prometheus_for_every_query_with_the_variables_at_all():
+    """deploy/compose_check.py checks every panel against the compose Prometheus: it sends the
     queries as Grafana does with the default selection ("All" = the variables' allValue)."""
     sys.path.insert(0, str(REPO / "deploy"))
     try:
-        import cluster_box
+        import compose_file
     finally:
         sys.path.pop(0)
     secrets = {n: "x" for n in ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD", "TEAMHOI_RAY_AUTH_TOKEN",
                                 "GRAFANA_ADMIN_PASSWORD")}
-    queries = cluster_box.dashboard_queries(cluster_box.load_compose(REPO / "docker-compose.yml", secrets))
+    queries = compose_file.dashboard_queries(compose_file.load_compose(REPO / "docker-compose.yml", secrets))
     assert len(queries) == sum(len(p.get("targets", [])) for p in _dashboard()["panels"])
     for _, panel, expr in queries:
         assert "$" not in expr and 'run=~".*"' in expr, (panel, expr)
