@@ -5,10 +5,12 @@
 #
 #   mkdir -p runs
 #   bash deploy/make-certs.sh          # once: CA, certificates and secrets into deploy/secrets
-#   TEAMHOI_UID=$(id -u) TEAMHOI_GID=$(id -g) docker compose up --build --scale ray-worker=2 \
-#       --exit-code-from launcher
+#   bash deploy/images.sh              # the images, no registry needed
+#   TEAMHOI_UID=$(id -u) TEAMHOI_GID=$(id -g) docker compose --env-file deploy/images.env up \
+#       --no-build --scale ray-worker=2 --exit-code-from launcher
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up ...   # learner/discriminator on a GPU
-#   open http://localhost:3000 (Grafana, admin / the password in deploy/secrets/grafana_admin_password)
+#   --profile grafana: Grafana too (an image from a registry);
+#   open http://localhost:3000 (admin / the password in deploy/secrets/grafana_admin_password)
 #
 # Least privilege (docs/reliability.md): every secret is a file (compose `secrets:`, from
 # TEAMHOI_SECRETS, default ./deploy/secrets, made by deploy/make-certs.sh) that only the
@@ -29,9 +31,12 @@
 # TEAMHOI_UID:TEAMHOI_GID. Every service ends by itself after the last iteration: the
 # launcher exits 0, the learner and discriminator write their final checkpoint and exit 0.
 #
-# deploy/cluster-in-a-box.sh runs the commands below as written (read from this file, with
-# ${VAR:-default} expanded as compose does) in one Linux network namespace per service;
-# tests/integration/test_cluster_in_a_box.py runs it in CI.
+# Where no registry is reachable: `bash deploy/images.sh` builds every image (base stand-ins
+# from Debian, the project image from a host wheelhouse) and writes deploy/images.env (the
+# image names: `docker compose --env-file deploy/images.env ...`). `bash deploy/compose-check.sh`
+# runs this file end to end and removes everything again; CI runs it
+# (tests/integration/test_compose_check.py). Compose 1.29 (Debian 12): add --compatibility
+# (deploy.replicas of the followers).
 
 x-teamhoi: &teamhoi
   build:

@@ -157,23 +157,12 @@ class Chaos(threading.Thread):
             say(f"chaos: SIGKILL {name} (its init, pid {pid} on the host; kill {len(self.kills)})")
 
 
-def redone_updates(learner_log: str) -> int:
-    """Updates made twice: after a learner restart it resumes from its last checkpoint, and
-    the iterations between that checkpoint and the kill are trained again. The learner logs
-    `resumed from ... at iteration N` on each resume; the redone updates are the iterations
-    it had passed before the kill minus N (from its `iteration N` progress lines)."""
-    redone = 0
-    last_seen = 0
-    for line in learner_log.splitlines():
-        m = re.search(r"resum\w* .*?iteration[= ](\d+)", line)
-        if m:
-            redone += max(0, last_seen - int(m.group(1)))
-            last_seen = int(m.group(1))
-            continue
-        m = re.search(r"\biteration[= ](\d+)", line)
-        if m:
-            last_seen = max(last_seen, int(m.group(1)))
-    return redone
+def redone_updates(service_logs: str) -> tuple[int, int]:
+    """(updates made twice, resumes): a restarted learner or discriminator resumes from its
+    newest checkpoint and says how many updates past it the killed process had published
+    (`... (resumed at update U), N updates redone`, services/common/serve.py)."""
+    found = [int(n) for n in re.findall(r"\(resumed at update \d+\), (\d+) updates redone", service_logs)]
+    return sum(found), len(found)
 
 
 def run(args: argparse.Namespace) -> tuple[int, str | None]:
@@ -267,8 +256,10 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     mb = int(inspect("teamhoi:latest", "{{.Size}}")) // 1_000_000
     line = f"compose: containers={len(all_ids)} iterations={its} panels with data={with_data}/{len(queries)} image MB={mb}"
     if chaos:
-        learner_logs = "".join(logs(c) for c in compose.containers("learner"))
-        line += f" kills={len(chaos.kills)} redone updates={redone_updates(learner_logs)}"
+        service_logs = "".join(logs(c) for s in ("learner", "discriminator") for c in compose.containers(s))
+        redone, resumes = redone_updates(service_logs)
+        say(f"chaos: {resumes} resumes of the learner / discriminator from a checkpoint")
+        line += f" kills={len(chaos.kills)} redone updates={redone}"
         hits = sum(1 for _, s in chaos.kills if s in ("learner", "discriminator"))
         say(f"chaos: kills per service: "
             + " ".join(f"{s}={sum(1 for _, k in chaos.kills if k == s)}" for s in CHAOS_SERVICES)

@@ -5,7 +5,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# prometheus + iproute2: deploy/cluster-in-a-box.sh (a real Prometheus, network namespaces)
+# prometheus: promtool (tests/unit/test_deploy_tools.py, the dashboard's queries); iproute2: the
+# two-namespace learner-group test (tests/integration/test_learner_group_nodes.py)
 APT_PACKAGES="redis-server libosmesa6 libgl1 libegl1 ffmpeg prometheus iproute2"
 if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
   missing=""

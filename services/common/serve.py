@@ -102,6 +102,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     built = build_run_learners(cfg)
     run_dir = Path(cfg.output_dir)
     resumed = resume_learner(kind, built, run_dir)
+    redone = _redone_updates(kind, settings, built) if resumed is not None else None
     if kind == "learner" and resumed is None:  # one of the two clears: the discriminator may start later
         state.reset()  # and must not erase a count the launcher already published; a restart keeps it
     if cfg.init_from and resumed is None:  # --set init_from=RUN: every mode starts a stage the same way (spec 9)
@@ -155,6 +156,8 @@ def main(kind: str, argv: list[str] | None = None) -> int:
 
     report_ports(svc.port, svc.metrics_server.port)  # to a local supervisor: the ports this process bound
     resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
+    if redone is not None:
+        resumed_at += f", {redone} updates redone"
     print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
           f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
           f"{fixed_actors if fixed_actors is not None else 'from the launcher'}", flush=True)
@@ -186,6 +189,27 @@ def follow_main(kind: str, address: str) -> int:
     except LearnerGroupError as exc:
         print(f"{kind} replica: {exc}", flush=True)
         return 1
+
+
+def _redone_updates(kind: str, settings, built) -> int | None:
+    """Updates a resumed service makes a second time: its weight set's newest version in
+    Redis (what the killed process had published, one version per update) minus the
+    checkpoint's. None when Redis holds none (it was restarted too: empty) or cannot be read."""
+    from services.common.weight_store import WeightStore
+
+    version = int(built.ppo.policy_version) if kind == "learner" else int(built.disc.discriminator_version)
+    store = None
+    try:
+        store = WeightStore(settings.redis_url, "policy" if kind == "learner" else "discriminator",
+                            prefix=settings.key_prefix)
+        live = store.latest_version()
+    except Exception as exc:  # noqa: BLE001 - a figure for the log only; the service starts anyway
+        log.warning("%s: could not read the published version from Redis: %s", kind, type(exc).__name__)
+        return None
+    finally:
+        if store is not None:
+            store.close()
+    return None if live is None else max(0, int(live) - version)
 
 
 def resume_learner(kind: str, built, run_dir: Path) -> dict | None:

@@ -1,8 +1,9 @@
 """The compose cluster, Prometheus config and Grafana dashboard are consistent with the code.
 
-No Docker engine runs in this workplace, so the compose file is validated rather than run:
-its structure, the files it mounts, the commands and environment variables it passes, and
-every metric name the dashboard queries against the metrics the services really export.
+Quick checks without an engine (deploy/compose-check.sh runs the file for real,
+tests/integration/test_compose_check.py): its structure, the files it mounts, the commands
+and environment variables it passes, and every metric name the dashboard queries against the
+metrics the services really export.
 """
 
 from __future__ import annotations
