@@ -160,7 +160,7 @@ class Chaos(threading.Thread):
 def redone_updates(service_logs: str) -> tuple[int, int]:
     """(updates made twice, resumes): a restarted learner or discriminator resumes from its
     newest checkpoint and says how many updates past it the killed process had published
-    (`... (resumed at update U), N updates redone`, services/common/serve.py)."""
+    (`... (resumed at update U), N updates redone`, services/run/serve.py)."""
     found = [int(n) for n in re.findall(r"\(resumed at update \d+\), (\d+) updates redone", service_logs)]
     return sum(found), len(found)
 
