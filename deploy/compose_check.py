@@ -204,7 +204,7 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     if args.chaos:
         services = [s for s in CHAOS_SERVICES if compose.containers(s)]
         chaos = Chaos(compose, args.chaos_every, services, args.seed)
-        say(f"chaos: a docker kill every {args.chaos_every:.0f} s among {services}")
+        say(f"chaos: a SIGKILL every {args.chaos_every:.0f} s among {services}")
         chaos.start()
     rc = wait_exit(launcher, args.timeout)
     if chaos:

@@ -65,6 +65,7 @@ class RemoteService:
         self.failed: BaseException | None = None
         self.metrics_server = _Port(0)
         self.down_since: float | None = None
+        self.failing_since: float | None = None  # reports unhealthy (about to exit and be restarted)
         self.redone_updates = 0  # updates the service made, lost (restart) and makes again
         self.lost_statistics = 0  # updates whose statistics died with a killed service before being read
 
@@ -103,7 +104,20 @@ class RemoteService:
         self.counters = Counters(st.chunks_accepted, st.chunks_duplicate, st.chunks_stale, st.chunks_invalid,
                                  st.samples, st.updates)
         self.metrics_server = _Port(int(st.metrics_port))
-        if not st.healthy:
+        if st.healthy:
+            self.failing_since = None
+            return
+        # A service that reports a failure (its update loop failed: e.g. a learner group
+        # whose follower was killed) exits non-zero next, and its supervisor (compose
+        # `restart: on-failure`) starts it again from its checkpoint: wait for that as for a
+        # service that is down, and fail only when it still reports the failure after
+        # down_timeout_s (issue 38: a SIGKILLed follower must not end a compose run).
+        now = time.monotonic()
+        if self.failing_since is None:
+            self.failing_since = now
+            log.warning("%s at %s reports a failure (%s); waiting up to %.0f s for its restart", self.name,
+                        self.address, st.error[:300], self.down_timeout_s)
+        elif now - self.failing_since > self.down_timeout_s:
             self.failed = RuntimeError(f"{self.name} at {self.address}: {st.error}")
 
     def _status(self, history_from: int):
