@@ -60,5 +60,5 @@ def test_compose_check_chaos_every_service_comes_back(tmp_path):
     assert kills >= 10 and with_data == panels, out[-3000:]
     hits = int(re.search(r"learner/discriminator hits (\d+)", out).group(1))
     # goal (issue 38): at most one checkpoint interval of updates redone per learner/discriminator kill
-    interval = int(os.environ.get("TEAMHOI_CHECKPOINT_EVERY", "10"))
+    interval = 2  # the smoke preset's checkpoint_interval (teamhoi/config.py), the check's preset
     assert redone <= hits * interval, out[-3000:]
