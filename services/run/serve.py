@@ -161,12 +161,15 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
           f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
           f"{fixed_actors if fixed_actors is not None else 'from the launcher'}", flush=True)
+    finished = False
     try:
-        return _serve_until_done(kind, svc, cfg, state, stop, fixed_actors is None)
+        code = _serve_until_done(kind, svc, cfg, state, stop, fixed_actors is None)
+        finished = code == 0
+        return code
     finally:
         svc.stop()
         for group in groups:
-            group.close()
+            group.close(stop_followers=finished)  # a failing leader leaves its followers to be restarted
         state.close()
 
 

@@ -567,9 +567,13 @@ class GroupLeader:
         log.error("%s", msg)
         return LearnerGroupError(msg)
 
-    def close(self) -> None:
-        """Stop the followers (they exit 0 after the message)."""
-        if self._broken is None:
+    def close(self, stop_followers: bool = True) -> None:
+        """With stop_followers (the run is over), a 'stop' message: the followers exit 0.
+        Without (this leader fails: its service's start or loop raised), no message: each
+        follower finds the leader gone and exits 1, so its supervisor (compose `restart:
+        on-failure`) starts it again to join the leader's next incarnation; a follower that
+        exited 0 would not be restarted, and the restarted leader would wait for it in vain."""
+        if self._broken is None and stop_followers:
             try:
                 self._to_all("stop", None)
             except Exception as exc:  # a follower already gone: terminate the rest below
