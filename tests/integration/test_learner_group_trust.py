@@ -184,3 +184,23 @@ def test_a_local_groups_listening_sockets_are_all_on_loopback():
         leader.close()
     assert all(p.exitcode == 0 for p in leader.procs), [p.exitcode for p in leader.procs]
     assert not set(listening_sockets(os.getpid())) - before  # the rendezvous stopped listening with the group
+
+
+def test_a_failing_leader_leaves_its_follower_to_be_restarted(tmp_path):
+    """close(stop_followers=False), what a service whose update loop failed does
+    (services/run/serve.py): no 'stop' message, so the follower finds its leader gone and
+    exits 1; compose's `restart: on-failure` then starts it again to join the restarted
+    leader. A follower stopped with exit 0 would never come back (issue 38's chaos run)."""
+    token = secrets.token_urlsafe(32)
+    address = f"127.0.0.1:{free_port()}"
+    cfg = load_config("smoke", None, OVERRIDES + [f"learner.group_address={address}", "learner.replicas=2"])
+    built = build_run_learners(cfg)
+    log = tmp_path / "follower.log"
+    follower = _follower(address, log, token)
+    leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address, join_timeout_s=240.0,
+                         secret=group_key(token))
+    leader.update(_make_chunks(built.ppo.model, team_sizes=(1, 2), T=4, E=3, seed=1))
+    leader.close(stop_followers=False)
+    assert _ended(follower, log) == 1, log.read_text()[-3000:]
+    text = log.read_text()
+    assert "stopped by the leader" not in text and f"leader at {address} gone" in text, text[-3000:]
