@@ -60,6 +60,8 @@ x-teamhoi: &teamhoi
     TEAMHOI_DEVICE: ${TEAMHOI_DEVICE:-auto}
     TEAMHOI_TORCH_THREADS: ${TEAMHOI_TORCH_THREADS:-}
     TEAMHOI_ACTOR_TIMEOUT_S: ${TEAMHOI_ACTOR_TIMEOUT_S:-120}
+    # how long the launcher waits for a restarting service to make progress again
+    TEAMHOI_SERVICE_DOWN_TIMEOUT_S: ${TEAMHOI_SERVICE_DOWN_TIMEOUT_S:-300}
     TEAMHOI_CLUSTER_SETTLE_S: ${TEAMHOI_CLUSTER_SETTLE_S:-10}
     TEAMHOI_FINAL_SCRAPE_S: ${TEAMHOI_FINAL_SCRAPE_S:-30}
     # Learner groups across containers (docs/services.md "Learner group"): N followers make

@@ -26,11 +26,14 @@
 #
 # --chaos: a run of at least M minutes (default 10: TEAMHOI_ITERATIONS sized for it unless
 # set) with a `docker kill` of a random container among ray-worker, learner, discriminator,
-# redis and the learner-group follower (TEAMHOI_LEARNER_FOLLOWERS=1) every K s (default 45).
+# redis and the learner-group follower (TEAMHOI_LEARNER_FOLLOWERS=1) every K s (default 90:
+# a learner restart with its group's re-forming takes 1-2 min on 2 loaded cores, and kills
+# faster than that starve the run; the launcher then waits up to TEAMHOI_SERVICE_DOWN_TIMEOUT_S,
+# 900 s here, for progress).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-CHAOS=""; EVERY=45; MINUTES=10
+CHAOS=""; EVERY=90; MINUTES=10
 while [ $# -gt 0 ]; do
   case "$1" in
     --chaos) CHAOS=1 ;;
@@ -96,6 +99,7 @@ export TEAMHOI_FINAL_SCRAPE_S="${TEAMHOI_FINAL_SCRAPE_S:-20}"
 CHECK_ARGS=()
 if [ -n "$CHAOS" ]; then
   export TEAMHOI_LEARNER_FOLLOWERS="${TEAMHOI_LEARNER_FOLLOWERS:-1}"
+  export TEAMHOI_SERVICE_DOWN_TIMEOUT_S="${TEAMHOI_SERVICE_DOWN_TIMEOUT_S:-900}"
   # A smoke iteration takes ~1-3 s in these containers on 2 shared cores: enough for M minutes.
   export TEAMHOI_ITERATIONS="${TEAMHOI_ITERATIONS:-$(( MINUTES * 60 / 2 ))}"
   CHECK_ARGS=(--chaos --chaos-every "$EVERY" --timeout "$(( MINUTES * 60 * 4 + 1200 ))")

@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--timeout", type=float, default=1800.0)
     p.add_argument("--chaos", action="store_true")
-    p.add_argument("--chaos-every", type=float, default=45.0)
+    p.add_argument("--chaos-every", type=float, default=90.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--line-file", help="write the last line here (the shell prints it after its teardown)")
     args = p.parse_args(argv)

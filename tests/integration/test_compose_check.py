@@ -53,11 +53,11 @@ def test_compose_check_trains_to_the_end_and_every_panel_has_data(tmp_path):
     assert "secrets found in the containers' logs: 0 []" in out
 
 
-@pytest.mark.manual  # kept out of CI: a >= 10-minute run with a docker kill every 45 s (figures in docs/reliability.md)
+@pytest.mark.manual  # kept out of CI: a >= 10-minute run with a SIGKILL every 90 s (figures in docs/reliability.md)
 def test_compose_check_chaos_every_service_comes_back(tmp_path):
     m, out = _check(tmp_path, "--chaos", timeout=7200)
     containers, iterations, with_data, panels, mb, kills, redone = map(int, m.groups())
-    assert kills >= 10 and with_data == panels, out[-3000:]
+    assert kills >= 5 and with_data == panels, out[-3000:]
     hits = int(re.search(r"learner/discriminator hits (\d+)", out).group(1))
     # goal (issue 38): at most one checkpoint interval of updates redone per learner/discriminator kill
     interval = 2  # the smoke preset's checkpoint_interval (teamhoi/config.py), the check's preset
