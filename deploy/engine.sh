@@ -9,8 +9,8 @@
 # - Otherwise, as root with apt-get, Debian's packages are installed when dockerd is missing
 #   (docker.io: dockerd, containerd, runc; docker-compose: compose 1.29; debootstrap: the base
 #   stand-ins of deploy/images.sh), and a private dockerd is started (no systemd needed) with
-#   its data root, exec root and socket in a fresh folder under $TEAMHOI_DOCKER_SCRATCH
-#   (default /var/tmp); DOCKER_HOST points at it. Its pid and folder are kept for engine_stop.
+#   its data root in a fresh folder under $TEAMHOI_DOCKER_SCRATCH (default /var/tmp), its
+#   exec root and socket in a fresh /run/thd.* folder; DOCKER_HOST points at it. Its pid and folder are kept for engine_stop.
 # - compose: $TEAMHOI_COMPOSE when set (a command, e.g. the docker-compose v2 that PyPI's
 #   compose-go installs), else `docker compose` (v2) when the client has the plugin, else
 #   `docker-compose` (1.29 on Debian 12, which needs --compatibility for deploy.replicas);
@@ -21,6 +21,7 @@
 
 ENGINE_PID=""
 ENGINE_DIR=""
+ENGINE_RUN=""
 
 engine_ensure() {
   local name="$1"
@@ -39,13 +40,16 @@ engine_ensure() {
       echo "$name: no Docker daemon answers and starting one needs root" >&2
       exit 3
     fi
-    # A short path: containerd's shim sockets live under the exec root (108-byte limit).
     mkdir -p "${TEAMHOI_DOCKER_SCRATCH:-/var/tmp}"
     ENGINE_DIR="$(mktemp -d "${TEAMHOI_DOCKER_SCRATCH:-/var/tmp}/thd.XXXXXX")"
-    dockerd --data-root "$ENGINE_DIR/data" --exec-root "$ENGINE_DIR/x" --pidfile "$ENGINE_DIR/dockerd.pid" \
-      --host "unix://$ENGINE_DIR/docker.sock" >"$ENGINE_DIR/dockerd.log" 2>&1 &
+    # The exec root and the socket on a short path of their own: containerd's sockets live
+    # under the exec root, and a unix socket path has at most 107 bytes (a deep scratch folder,
+    # such as pytest's, would not start containerd).
+    ENGINE_RUN="$(mktemp -d /run/thd.XXXXXX)"
+    dockerd --data-root "$ENGINE_DIR/data" --exec-root "$ENGINE_RUN/x" --pidfile "$ENGINE_RUN/dockerd.pid" \
+      --host "unix://$ENGINE_RUN/docker.sock" >"$ENGINE_DIR/dockerd.log" 2>&1 &
     ENGINE_PID=$!
-    export DOCKER_HOST="unix://$ENGINE_DIR/docker.sock"
+    export DOCKER_HOST="unix://$ENGINE_RUN/docker.sock"
     local i
     for i in $(seq 1 60); do
       docker info >/dev/null 2>&1 && break
@@ -91,9 +95,12 @@ engine_stop() {
   kill -KILL "$ENGINE_PID" 2>/dev/null || true
   wait "$ENGINE_PID" 2>/dev/null || true
   # Whatever the daemon left mounted under its folder (overlay layers, shm, netns), deepest first.
-  awk -v d="$ENGINE_DIR/" 'index($2, d) == 1 {print $2}' /proc/mounts | sort -r | while read -r m; do
-    umount -l "$m" 2>/dev/null || true
+  local d
+  for d in "$ENGINE_RUN" "$ENGINE_DIR"; do
+    awk -v d="$d/" 'index($2, d) == 1 {print $2}' /proc/mounts | sort -r | while read -r m; do
+      umount -l "$m" 2>/dev/null || true
+    done
   done
-  rm -rf "$ENGINE_DIR"
+  rm -rf "$ENGINE_DIR" "$ENGINE_RUN"
   ENGINE_PID=""
 }
