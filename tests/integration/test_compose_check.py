@@ -31,6 +31,10 @@ def _check(tmp_path: Path, *args: str, timeout: float, **env: str) -> tuple[re.M
     assert r.returncode == 0, out[-8000:]
     m = LAST.fullmatch(r.stdout.strip().splitlines()[-1])
     assert m, out[-3000:]
+    # The figures for the record (pytest -rP shows them): build times, image size, the last line.
+    print("\n".join(line for line in out.splitlines() if line.startswith(("images: ", "compose: chaos: kills",
+                                                                          "compose-check: "))))
+    print(r.stdout.strip().splitlines()[-1])
     # Nothing left behind: no data root, no run folder, no secrets, no container of the project.
     assert not scratch.exists() or not any(scratch.iterdir()), list(scratch.iterdir())
     project = re.search(r"project (teamhoi-check-\d+)", out).group(1)
