@@ -58,8 +58,9 @@ class Compose:
     def run(self, *args: str, timeout: float = 900, check: bool = True) -> subprocess.CompletedProcess:
         r = subprocess.run([*self.base, *args], cwd=REPO, capture_output=True, text=True, timeout=timeout)
         if check and r.returncode != 0:
-            raise RuntimeError(f"{' '.join(self.base[:2])} {' '.join(args)} exited {r.returncode}:\n"
-                               f"{(r.stdout + r.stderr)[-3000:]}")
+            raise RuntimeError(
+                f"{' '.join(self.base[:2])} {' '.join(args)} exited {r.returncode}:\n{(r.stdout + r.stderr)[-3000:]}"
+            )
         return r
 
     def containers(self, service: str | None = None, all_: bool = True) -> list[str]:
@@ -73,8 +74,9 @@ class Compose:
 
 
 def inspect(cid: str, fmt: str) -> str:
-    return subprocess.run(["docker", "inspect", "--format", fmt, cid], capture_output=True, text=True,
-                          check=True).stdout.strip()
+    return subprocess.run(
+        ["docker", "inspect", "--format", fmt, cid], capture_output=True, text=True, check=True
+    ).stdout.strip()
 
 
 def logs(cid: str) -> str:
@@ -179,10 +181,10 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     if up.returncode != 0:
         raise RuntimeError(f"compose up exited {up.returncode}:\n{(up.stdout + up.stderr)[-3000:]}")
     say(f"up in {time.time() - t0:.0f} s: {len(compose.containers())} containers")
-    launcher = compose.containers("launcher")
-    if not launcher:
+    launchers = compose.containers("launcher")
+    if not launchers:
         raise RuntimeError("no launcher container")
-    launcher = launcher[0]
+    launcher = launchers[0]
     # A user's view of the running run, from inside the compose network: `teamhoi status`
     # in the launcher's container (its token, the deployment's CA), once two iterations are in.
     metrics = run_dir / "metrics.jsonl"
@@ -192,11 +194,27 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
             break
         time.sleep(2.0)
     if wait_exit(launcher, 0) is not None:
-        raise RuntimeError(f"the launcher exited {wait_exit(launcher, 0)} before its second iteration:\n"
-                           f"{logs(launcher)[-3000:]}")
-    st = subprocess.run(["docker", "exec", launcher, "teamhoi", "status", "--learner", "learner:50051",
-                         "--discriminator", "discriminator:50052", "--stats", "6"], capture_output=True, text=True,
-                        timeout=120)
+        raise RuntimeError(
+            f"the launcher exited {wait_exit(launcher, 0)} before its second iteration:\n{logs(launcher)[-3000:]}"
+        )
+    st = subprocess.run(
+        [
+            "docker",
+            "exec",
+            launcher,
+            "teamhoi",
+            "status",
+            "--learner",
+            "learner:50051",
+            "--discriminator",
+            "discriminator:50052",
+            "--stats",
+            "6",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     print("\n".join(f"status| {line}" for line in (st.stdout + st.stderr).splitlines()), flush=True)
     if st.returncode != 0:
         raise RuntimeError(f"teamhoi status in the launcher's container exited {st.returncode}")
@@ -226,8 +244,10 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
         for cid in compose.containers(service):
             code = wait_exit(cid, 180)
             ckpts = sorted((run_dir / service).glob("ckpt_*.pt"))
-            say(f"{name_of(cid)} exited {code}, restarts {inspect(cid, '{{.RestartCount}}')}; "
-                f"final checkpoint {ckpts[-1].name if ckpts else 'MISSING'}")
+            say(
+                f"{name_of(cid)} exited {code}, restarts {inspect(cid, '{{.RestartCount}}')}; "
+                f"final checkpoint {ckpts[-1].name if ckpts else 'MISSING'}"
+            )
             if code != 0 or not ckpts:
                 raise RuntimeError(f"{service}: exit {code}, checkpoints {len(ckpts)}:\n{logs(cid)[-3000:]}")
     for service in ("learner-replica", "discriminator-replica"):
@@ -254,16 +274,20 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     restarts = {name_of(c): int(inspect(c, "{{.RestartCount}}")) for c in all_ids}
     say("restarts: " + " ".join(f"{n}={k}" for n, k in sorted(restarts.items())))
     mb = int(inspect("teamhoi:latest", "{{.Size}}")) // 1_000_000
-    line = f"compose: containers={len(all_ids)} iterations={its} panels with data={with_data}/{len(queries)} image MB={mb}"
+    line = (
+        f"compose: containers={len(all_ids)} iterations={its} panels with data={with_data}/{len(queries)} image MB={mb}"
+    )
     if chaos:
         service_logs = "".join(logs(c) for s in ("learner", "discriminator") for c in compose.containers(s))
         redone, resumes = redone_updates(service_logs)
         say(f"chaos: {resumes} resumes of the learner / discriminator from a checkpoint")
         line += f" kills={len(chaos.kills)} redone updates={redone}"
         hits = sum(1 for _, s in chaos.kills if s in ("learner", "discriminator"))
-        say(f"chaos: kills per service: "
+        say(
+            "chaos: kills per service: "
             + " ".join(f"{s}={sum(1 for _, k in chaos.kills if k == s)}" for s in CHAOS_SERVICES)
-            + f"; learner/discriminator hits {hits}; run {end - t0:.0f} s")
+            + f"; learner/discriminator hits {hits}; run {end - t0:.0f} s"
+        )
     if with_data < len(queries):
         say(f"FAILED: {len(queries) - with_data} panel queries returned no series")
     if leaks:

@@ -18,8 +18,10 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 
-_VAR = re.compile(r"\$(?:(?P<esc>\$)|\{(?P<name>[A-Za-z_]\w*)(?:(?P<op>:?[-?+])(?P<arg>(?:[^{}]|\{[^{}]*\})*))?\}"
-                  r"|(?P<bare>[A-Za-z_]\w*))")
+_VAR = re.compile(
+    r"\$(?:(?P<esc>\$)|\{(?P<name>[A-Za-z_]\w*)(?:(?P<op>:?[-?+])(?P<arg>(?:[^{}]|\{[^{}]*\})*))?\}"
+    r"|(?P<bare>[A-Za-z_]\w*))"
+)
 
 
 def interpolate(text: str, env: dict[str, str]) -> str:
@@ -102,7 +104,7 @@ def dashboard_queries(compose: dict) -> list[tuple[str, str, str]]:
     def host(path: str) -> Path:
         for dst, src in sorted(mounts.items(), key=lambda kv: -len(kv[0])):
             if path == dst or path.startswith(dst + "/"):
-                return src / path[len(dst):].lstrip("/")
+                return src / path[len(dst) :].lstrip("/")
         raise ValueError(f"grafana path {path} is not in a mounted volume")
 
     out = []
@@ -116,8 +118,13 @@ def dashboard_queries(compose: dict) -> list[tuple[str, str, str]]:
                     stack += panel.get("panels", [])
                     for target in panel.get("targets", []):
                         if target.get("expr"):
-                            out.append((dash.get("title", dash_file.stem), panel.get("title", ""),
-                                        with_all_values(target["expr"], dash)))
+                            out.append(
+                                (
+                                    dash.get("title", dash_file.stem),
+                                    panel.get("title", ""),
+                                    with_all_values(target["expr"], dash),
+                                )
+                            )
     return out
 
 

@@ -17,14 +17,22 @@ import pytest
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
-LAST = re.compile(r"compose: containers=(\d+) iterations=(\d+) panels with data=(\d+)/(\d+) image MB=(\d+)"
-                  r"(?: kills=(\d+) redone updates=(\d+))?")
+LAST = re.compile(
+    r"compose: containers=(\d+) iterations=(\d+) panels with data=(\d+)/(\d+) image MB=(\d+)"
+    r"(?: kills=(\d+) redone updates=(\d+))?"
+)
 
 
 def _check(tmp_path: Path, *args: str, timeout: float, **env: str) -> tuple[re.Match, str]:
     scratch = tmp_path / "scratch"  # the engine's data root and the run's files, all removed at the end
-    r = subprocess.run(["bash", "deploy/compose-check.sh", *args], cwd=REPO, capture_output=True, text=True,
-                       timeout=timeout, env=dict(os.environ, TEAMHOI_DOCKER_SCRATCH=str(scratch), **env))
+    r = subprocess.run(
+        ["bash", "deploy/compose-check.sh", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, TEAMHOI_DOCKER_SCRATCH=str(scratch), **env),
+    )
     out = r.stdout + r.stderr
     if r.returncode == 3:
         pytest.skip(r.stderr.strip().splitlines()[-1])
@@ -32,15 +40,23 @@ def _check(tmp_path: Path, *args: str, timeout: float, **env: str) -> tuple[re.M
     m = LAST.fullmatch(r.stdout.strip().splitlines()[-1])
     assert m, out[-3000:]
     # The figures for the record (pytest -rP shows them): build times, image size, the last line.
-    print("\n".join(line for line in out.splitlines() if line.startswith(("images: ", "compose: chaos: kills",
-                                                                          "compose-check: "))))
+    print(
+        "\n".join(
+            line
+            for line in out.splitlines()
+            if line.startswith(("images: ", "compose: chaos: kills", "compose-check: "))
+        )
+    )
     print(r.stdout.strip().splitlines()[-1])
     # Nothing left behind: no data root, no run folder, no secrets, no container of the project.
     assert not scratch.exists() or not any(scratch.iterdir()), list(scratch.iterdir())
     project = re.search(r"project (teamhoi-check-\d+)", out).group(1)
     if "the dockerd it started" not in out:  # a daemon that was here: it must hold nothing of the run
-        ps = subprocess.run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={project}"],
-                            capture_output=True, text=True)
+        ps = subprocess.run(
+            ["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={project}"],
+            capture_output=True,
+            text=True,
+        )
         assert ps.stdout.strip() == ""
     return m, out
 

@@ -11,8 +11,8 @@ import time
 import pytest
 import redis
 
-from services.wire.credentials import Role, RunCredentials
 from services.weights.redis_server import RedisServer, find_redis_server
+from services.wire.credentials import Role, RunCredentials
 
 
 @pytest.fixture()
