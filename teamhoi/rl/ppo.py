@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, PolicyInput, concat_inputs, flatten_agent_obs
-from teamhoi.nn.reducer import Reducer, gather_cat, group_moments, is_group, moments, sum_gradients
+from teamhoi.nn.reducer import LOCAL, Reducer, gather_cat, group_moments, is_group, moments, sum_gradients
 from teamhoi.rl.advantages import ADV_EPS, compute_gae, group_mean_std, normalize_advantages
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.ppo_config import ADVANTAGE_NORMS, AUTOCASTS, DEVICES, MINIBATCH_UNITS, PPOConfig
@@ -302,6 +302,29 @@ def _normalize_advantages_group(reducer: Reducer, adv: torch.Tensor, team_sizes:
     return ((adv.to(torch.float64) - mean[lab]) / (std[lab] + ADV_EPS)).to(adv.dtype)
 
 
+def _team_stats(reducer: Reducer, x: torch.Tensor, team_sizes: torch.Tensor,
+               labels: int) -> dict[int, tuple[float, float, int]]:
+    """Per team size (mean, std, count) of the update's samples: `group_mean_std` for one
+    learner, `_group_stats` over every replica of a group."""
+    return _group_stats(reducer, x, team_sizes, labels) if is_group(reducer) else group_mean_std(x, team_sizes)
+
+
+def _normalized_advantages(reducer: Reducer, adv: torch.Tensor, team_sizes: torch.Tensor, labels: int,
+                           mode: str) -> torch.Tensor:
+    """`normalize_advantages` for one learner, `_normalize_advantages_group` for a group."""
+    if is_group(reducer):
+        return _normalize_advantages_group(reducer, adv, team_sizes, labels, mode)
+    return normalize_advantages(adv, team_sizes, mode)
+
+
+def _explained_variance(reducer: Reducer, values: torch.Tensor, returns: torch.Tensor) -> float:
+    """`explained_variance` of the update's samples, over every replica of a group."""
+    if not is_group(reducer):
+        return explained_variance(values, returns)
+    _, _, var = moments(reducer, torch.stack([returns, returns - values], dim=1))
+    return float("nan") if float(var[0]) == 0.0 else float(1.0 - var[1] / var[0])
+
+
 def minibatches_per_epoch(num_rows: int, num_samples: int, minibatch_size: int, unit: str) -> int:
     """Minibatches of one PPO epoch over a batch of `num_rows` environment rows holding
     `num_samples` agent samples (spec 8): ceil(units / minibatch_size), at least 1, where the
@@ -411,7 +434,7 @@ class PPOLearner:
                  reducer: Reducer | None = None):
         """`reducer`: this learner is one replica of a learner group (`teamhoi.nn.reducer`);
         `update` then takes this replica's shard of the chunks and every replica applies
-        the update of all shards together (`_update_batch_group`). None: one learner."""
+        the update of all shards together (`update_batch`). None: one learner, a group of one."""
         self.net_cfg = net_cfg
         self.reducer = reducer
         self.cfg = cfg or PPOConfig()
@@ -451,108 +474,44 @@ class PPOLearner:
         return self.update_batch(batch, t0)
 
     def update_batch(self, batch: PPOBatch, t0: float | None = None) -> PPOStats:
-        t0 = time.perf_counter() if t0 is None else t0
-        if is_group(self.reducer):
-            return self._update_batch_group(batch, t0)
-        cfg, model = self.cfg, self.model
-        model.train()
-        N = batch.size
-
-        before = group_mean_std(batch.advantages, batch.team_sizes)
-        adv = normalize_advantages(batch.advantages, batch.team_sizes, cfg.advantage_norm)
-        after = group_mean_std(adv, batch.team_sizes)
-        ret_stats = group_mean_std(batch.returns, batch.team_sizes)
-        ev = explained_variance(batch.old_values, batch.returns)
-
-        if model.value_normalizer is not None:
-            if cfg.value_norm_update == "values_and_returns":
-                model.value_normalizer.update(batch.old_values)
-            model.value_normalizer.update(batch.returns)
-        returns_n = model.normalize_value(batch.returns)
-        obs = model.prepare(batch.obs)  # pad once for "zero" mode
-        prox_log_probs, weights, stale_fraction = self._proximal(batch, obs)
-
-        by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
-        num_mb = minibatches_per_epoch(batch.num_rows, N, cfg.minibatch_size, cfg.minibatch_unit)
-        per_minibatch_norm = cfg.obs_norm_update == "per_minibatch"
-        clip = self.clip
-        # Accumulated on the device: no host synchronisation per minibatch.
-        sums = {k: torch.zeros((), device=self.device) for k in ("policy", "value", "bounds", "total", "kl", "clipfrac", "grad")}
-        steps = 0
-        for _ in range(cfg.epochs):
-            if by_rows:
-                splits = [i.to(self.device) for i in row_minibatches(batch.row_starts, batch.row_sizes, num_mb,
-                                                                     self.generator)]
-            else:
-                splits = torch.tensor_split(torch.randperm(N, generator=self.generator).to(self.device), num_mb)
-            for idx in splits:
-                mb_obs = obs.index(idx)
-                if per_minibatch_norm:
-                    model.update_obs_normalizer(mb_obs)
-                with autocast_context(self.device, cfg.autocast):
-                    logp, v, mean = model.evaluate(mb_obs, batch.actions[idx])
-                    old = prox_log_probs[idx]
-                    losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
-                                      None if weights is None else weights[idx], clip)
-                self.optimizer.zero_grad(set_to_none=True)
-                losses.total.backward()
-                grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
-                self.optimizer.step()
-                with torch.no_grad():
-                    sums["policy"] += losses.policy.detach()
-                    sums["value"] += losses.value.detach()
-                    sums["bounds"] += losses.bounds.detach()
-                    sums["total"] += losses.total.detach()
-                    sums["kl"] += approx_kl(logp, old).detach()
-                    sums["clipfrac"] += clip_fraction(logp, old, clip).detach()
-                    sums["grad"] += grad.detach().to(self.device)
-                steps += 1
-
-        if not per_minibatch_norm:
-            model.update_obs_normalizer(batch.obs)
-        self.policy_version += 1
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
-        dt = time.perf_counter() - t0
-        m = {k: float(v) / steps for k, v in sums.items()}
-        return _update_stats(self.policy_version, m, ev, before, after, ret_stats, N, stale_fraction, steps, dt,
-                             cfg.epochs)
-
-    def _update_batch_group(self, batch: PPOBatch, t0: float) -> PPOStats:
-        """`update_batch` as one replica of a learner group: `batch` is this replica's shard
-        and the shards, concatenated in rank order, are the update's batch.
+        """One update on `batch`. A single learner is a learner group of one: with a group
+        (`reducer`, issue 27) `batch` is this replica's shard and the shards, concatenated in
+        rank order, are the update's batch; alone, it is the whole batch.
 
         Every replica draws the same permutation of ALL samples (same generator state) and
         splits it into the same minibatches as one learner would; each evaluates the rows
         of a minibatch it holds and scales its loss by (its rows / the minibatch's rows), so
         the gradient sum over replicas is the gradient of the minibatch mean (spec 8's
         losses are means over rows). Advantage statistics per team size, the explained
-        variance and both normalisers' moments are reduced over the group (spec 8)."""
-        R = self.reducer
+        variance and both normalisers' moments are reduced over the group (spec 8). For a
+        group of one every reduction is the identity and the statistics are the single
+        learner's own (`_team_stats`, `_normalized_advantages`), bit for bit."""
+        t0 = time.perf_counter() if t0 is None else t0
+        R = self.reducer if self.reducer is not None else LOCAL
+        group = is_group(R)
         cfg, model = self.cfg, self.model
         model.train()
         labels = int(self.net_cfg.max_team_size) + 1
-        if batch.size and int(batch.team_sizes.max()) >= labels:
+        if group and batch.size and int(batch.team_sizes.max()) >= labels:
             raise ValueError(f"PPOLearner: team size {int(batch.team_sizes.max())} > NetworkConfig.max_team_size "
                              f"{self.net_cfg.max_team_size}")
         row_sizes = batch.row_sizes if batch.row_sizes is not None else torch.ones(batch.size, dtype=torch.int64)
-        all_row_sizes, _ = gather_cat(R, row_sizes.to(torch.int64))
+        all_row_sizes = gather_cat(R, row_sizes.to(torch.int64))[0] if group else row_sizes.to(torch.int64)
         N = int(all_row_sizes.sum())
-        offset = int(sum_rows_before(R, batch.size))
+        offset = int(sum_rows_before(R, batch.size)) if group else 0
 
-        before = _group_stats(R, batch.advantages, batch.team_sizes, labels)
-        adv = _normalize_advantages_group(R, batch.advantages, batch.team_sizes, labels, cfg.advantage_norm)
-        after = _group_stats(R, adv, batch.team_sizes, labels)
-        ret_stats = _group_stats(R, batch.returns, batch.team_sizes, labels)
-        _, _, var = moments(R, torch.stack([batch.returns, batch.returns - batch.old_values], dim=1))
-        ev = float("nan") if float(var[0]) == 0.0 else float(1.0 - var[1] / var[0])
+        before = _team_stats(R, batch.advantages, batch.team_sizes, labels)
+        adv = _normalized_advantages(R, batch.advantages, batch.team_sizes, labels, cfg.advantage_norm)
+        after = _team_stats(R, adv, batch.team_sizes, labels)
+        ret_stats = _team_stats(R, batch.returns, batch.team_sizes, labels)
+        ev = _explained_variance(R, batch.old_values, batch.returns)
 
         if model.value_normalizer is not None:
             if cfg.value_norm_update == "values_and_returns":
                 model.value_normalizer.update(batch.old_values, reducer=R)
             model.value_normalizer.update(batch.returns, reducer=R)
         returns_n = model.normalize_value(batch.returns)
-        obs = model.prepare(batch.obs)
+        obs = model.prepare(batch.obs)  # pad once for "zero" mode
         prox_log_probs, weights, stale_local = self._proximal(batch, obs)
 
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
@@ -561,7 +520,9 @@ class PPOLearner:
         all_row_starts = torch.cumsum(all_row_sizes, 0) - all_row_sizes
         clip = self.clip
         keys = ("policy", "value", "bounds", "total", "kl", "clipfrac")
-        sums = torch.zeros(len(keys) + 1, dtype=torch.float64, device=self.device)
+        # Accumulated on the device (no host synchronisation per minibatch); a group sums
+        # partial sums over its replicas, in float64, once at the end.
+        sums = torch.zeros(len(keys) + 1, dtype=torch.float64 if group else torch.float32, device=self.device)
         grad_sum = torch.zeros((), device=self.device)
         steps = 0
         for _ in range(cfg.epochs):
@@ -570,7 +531,7 @@ class PPOLearner:
             else:
                 splits = torch.tensor_split(torch.randperm(N, generator=self.generator), num_mb)
             for global_idx in splits:
-                mine = global_idx[(global_idx >= offset) & (global_idx < offset + batch.size)]
+                mine = global_idx[(global_idx >= offset) & (global_idx < offset + batch.size)] if group else global_idx
                 idx = (mine - offset).to(self.device)
                 share = idx.numel() / max(1, global_idx.numel())  # this replica's rows / the minibatch's
                 if per_minibatch_norm:  # every replica takes part, with its rows of the minibatch
@@ -588,8 +549,9 @@ class PPOLearner:
                     with torch.no_grad():
                         part = torch.stack([losses.policy, losses.value, losses.bounds, losses.total,
                                             approx_kl(logp, old), clip_fraction(logp, old, clip)]).detach()
-                        sums[: len(keys)] += part.to(torch.float64) * share
-                sum_gradients(R, model.parameters())
+                        sums[: len(keys)] += part.to(sums.dtype) * share
+                if group:
+                    sum_gradients(R, model.parameters())
                 grad = clip_gradients(model.parameters(), cfg.max_grad_norm)
                 self.optimizer.step()
                 grad_sum += grad.detach().to(self.device)
@@ -607,8 +569,9 @@ class PPOLearner:
         dt = time.perf_counter() - t0
         m = {k: float(sums[i]) / steps for i, k in enumerate(keys)}
         m["grad"] = float(grad_sum) / steps
-        return _update_stats(self.policy_version, m, ev, before, after, ret_stats, N,
-                             float(sums[len(keys)]) / max(1, N), steps, dt, cfg.epochs)
+        stale_fraction = float(sums[len(keys)]) / max(1, N) if group else stale_local
+        return _update_stats(self.policy_version, m, ev, before, after, ret_stats, N, stale_fraction, steps, dt,
+                             cfg.epochs)
 
     def _proximal(self, batch: PPOBatch, obs: PolicyInput) -> tuple[torch.Tensor, torch.Tensor | None, float]:
         """Log-probs the clipped ratio is taken against, and behaviour-correction weights.
