@@ -208,7 +208,7 @@ class ServiceRun:
         simply continues with the learner's next round). The actors' environments start
         new episodes: unlike --single-process, a resumed service run is not bit-exact."""
         from teamhoi.train.checkpoint import load_newest
-        from teamhoi.train.callbacks import load_callback_states
+        from teamhoi.train.core import DiscriminatorLearning, PolicyLearning
 
         if self.run_dir is None:
             raise ValueError("resume needs a run folder (train.output_dir)")
@@ -216,15 +216,14 @@ class ServiceRun:
         if found is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         state = found[1]
-        built.ppo.load_state_dict(state["learner"])
-        load_callback_states(built.callbacks, state)
+        PolicyLearning(built.ppo, built.callbacks).load_state_dict(state)  # the learner service's component
         learner_counters = dict(state.get("counters", {}))
         disc_counters: dict = {}
         if built.disc is not None:
             dfound = load_newest(self.run_dir, "discriminator")
             if dfound is None:
                 raise FileNotFoundError(f"--resume: no discriminator checkpoint in {self.run_dir / 'discriminator'}")
-            built.disc.load_state_dict(dfound[1]["discriminators"])
+            DiscriminatorLearning(built.disc).load_state_dict(dfound[1])
             disc_counters = dict(dfound[1].get("counters", {}))
         self.start_updates = int(learner_counters.get("updates", 0))
         self.disc_start_updates = int(disc_counters.get("updates", 0))
@@ -591,15 +590,16 @@ class ServiceRun:
                         self.disc.counters.updates, target, timeout_s)
 
     def _record(self, index: int, stats: dict[str, float], dt: float) -> IterationRecord:
-        from teamhoi.train.core import loss_prefixed as _loss_prefixed
+        from teamhoi.train.core import update_metrics
 
+        # The trainers' names (teamhoi.train.core.update_metrics), so both modes log alike.
         m: dict[str, Any] = {}
         rollout = {k: v for k, v in stats.items() if not k.startswith(("ppo/", "service/"))}
         m.update(rollout)
-        m.update(_loss_prefixed({k: v for k, v in stats.items() if k.startswith("ppo/")}))
+        m.update(update_metrics(ppo={k: v for k, v in stats.items() if k.startswith("ppo/")}))
         if self.disc is not None and len(self.disc.stats_history) > index:
-            m.update(_loss_prefixed({k: v for k, v in self.disc.stats_history[index].items()
-                                     if k.startswith("disc/")}))
+            m.update(update_metrics(disc={k: v for k, v in self.disc.stats_history[index].items()
+                                          if k.startswith("disc/")}))
         samples = self.start_samples + sum(int(h.get("ppo/samples", 0)) for h in self.learner.stats_history[: index + 1])
         m.update({
             "iteration": self.start_updates + index + 1,

@@ -199,17 +199,18 @@ def resume_learner(kind: str, built, run_dir: Path) -> dict | None:
     if found is None:
         return None
     path, state = found[0].path, found[1]
-    if kind == "learner":
-        built.ppo.load_state_dict(state["learner"])
-        from teamhoi.train.callbacks import load_callback_states
+    from teamhoi.train.core import DiscriminatorLearning, PolicyLearning
 
-        load_callback_states(built.callbacks, state)  # the snapshot selection's window and best so far
+    if kind == "learner":
+        # the learner component's state: the policy and the callbacks' (the snapshot
+        # selection's window and best so far)
+        PolicyLearning(built.ppo, built.callbacks).load_state_dict(state)
         version = int(built.ppo.policy_version)
     else:
         if built.disc is None:
             raise SystemExit(f"services.discriminator: {path} is a discriminator checkpoint but this config "
                              "trains no discriminators")
-        built.disc.load_state_dict(state["discriminators"])
+        DiscriminatorLearning(built.disc).load_state_dict(state)
         version = int(built.disc.discriminator_version)
     counters = state.get("counters", {})
     log.warning("%s: resuming from %s: version %d, %d updates, %d samples", kind, path, version,

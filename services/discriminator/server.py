@@ -20,10 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import grpc
-import numpy as np
-import torch
-
-import copy
 
 from services.common.chunk_service import ChunkService
 from services.common.codec import proto_to_amp
@@ -32,6 +28,7 @@ from services.common.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
 from services.common.proto import service_pb2
 from services.common.settings import ServiceSettings
 from services.common.weight_store import WeightStore
+from teamhoi.train.core import DiscriminatorLearning
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +57,9 @@ class DiscriminatorService(ChunkService):
             max_message_bytes=message_limit(cfg, proprio_dim, action_dim, limits, settings.max_message_bytes),
         )
         self.cfg = cfg
+        # The discriminator half of the learner component the trainers host
+        # (teamhoi.train.core): the same update and state; this service adds the transport.
+        self.learning = DiscriminatorLearning(disc)
         self.disc = disc
         self.run_dir = Path(run_dir) if run_dir is not None else None
 
@@ -68,23 +68,18 @@ class DiscriminatorService(ChunkService):
         return w.key, w, w.num_samples
 
     def update(self, batch) -> dict[str, float]:
-        windows = np.concatenate([w.amp_windows.reshape(-1, w.amp_windows.shape[-1]) for w, _ in batch.items])
-        np_dist = np.concatenate([w.np_dist_windows.reshape(-1, w.np_dist_windows.shape[-1]) for w, _ in batch.items])
-        from teamhoi.rl.amp import far_from_table, row_sizes_of
-
-        # As DiscriminatorLearner.update_from_chunks does for in-process chunks (spec 6:
+        # The windows of each chunk, as the trainers update from their chunks' (spec 6:
         # D_full trains only on windows whose 5 frames are all far from the table).
-        far = far_from_table(torch.from_numpy(np_dist))
-        stats = self.disc.update(torch.from_numpy(windows), far, row_sizes_of([w.amp_windows.shape for w, _ in batch.items]))
+        windows = [w for w, _ in batch.items]
+        stats, flat = self.learning.update(windows)
         if int(self.disc.discriminator_version) != self.version + 1:
             raise RuntimeError(f"DiscriminatorLearner.discriminator_version {self.disc.discriminator_version} != "
                                f"service version {self.version} + 1 after an update")
         self.count_samples(batch)
-        flat = stats.to_flat_dict("disc/")
         flat["service/chunks"] = float(len(batch.items))
         flat["service/round"] = float(batch.round)
-        log.info("discriminator: update %d from %d windows (policy round %d)", self.version + 1, len(windows),
-                 batch.round)
+        log.info("discriminator: update %d from %d windows (policy round %d)", self.version + 1,
+                 int(stats.samples_masked), batch.round)
         return flat
 
     def weights(self) -> dict[str, Any]:
@@ -94,18 +89,11 @@ class DiscriminatorService(ChunkService):
         return {"discriminators": self.disc.model}
 
     def snapshot(self):
-        # Networks and optimisers only: the replay buffers (up to ~2 GB at paper size) are
-        # data the update reads, and the windows just added passed the codec's bounds.
-        sd = self.disc.state_dict(include_buffers=False)
-        return copy.deepcopy(sd)
+        return self.learning.snapshot()
 
     def restore(self, snap) -> None:
-        self.disc.model.load_state_dict(snap["model"])
-        self.disc.opt_full.load_state_dict(snap["opt_full"])
-        self.disc.opt_masked.load_state_dict(snap["opt_masked"])
-        self.disc.generator.set_state(snap["generator"])
-        self.disc.rng.bit_generator.state = snap["rng"]
-        self.disc.discriminator_version = int(snap["discriminator_version"]) + 1
+        self.learning.restore(snap)
+        self.disc.discriminator_version = int(snap["discriminators"]["discriminator_version"]) + 1
 
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         every = self.cfg.checkpoint_interval
@@ -116,12 +104,12 @@ class DiscriminatorService(ChunkService):
         if self.run_dir is None or not (force or last_round or (every and it % every == 0)
                                         or self.checkpoint_due_by_time()):
             return False
-        from teamhoi.train.checkpoint import save_checkpoint
+        from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
 
-        save_checkpoint(self.run_dir / "discriminator", it, {
-            "config": self.cfg.to_dict(), "discriminators": self.disc.state_dict(),
-            "round": self.assembler.current, "counters": {**vars(self.counters), "updates": it},
-        }, keep=self.cfg.keep_checkpoints, kind="discriminator")
+        save_checkpoint(self.run_dir / "discriminator", it, checkpoint_state(
+            "discriminator", self.cfg.to_dict(),
+            {**vars(self.counters), "updates": it, "round": self.assembler.current}, self.learning.state_dict(),
+        ), keep=self.cfg.keep_checkpoints, kind="discriminator")
         return True
 
     def register_reply(self) -> service_pb2.RegisterReply:

@@ -26,8 +26,6 @@ from typing import Any
 import grpc
 import torch
 
-import copy
-
 from services.common.chunk_service import ChunkService
 from services.common.codec import ChunkKey, ChunkSpec, ChunkValidationError, proto_to_chunk
 from services.common.limits import InputLimits, MetricNames, message_limit, rollout_metrics_problem, value_bounds
@@ -35,6 +33,7 @@ from services.common.grpc_util import LEARNER_SERVICE, add_unary_service
 from services.common.proto import service_pb2
 from services.common.settings import ServiceSettings
 from services.common.weight_store import WeightStore
+from teamhoi.train.core import PolicyLearning
 
 log = logging.getLogger(__name__)
 
@@ -66,8 +65,11 @@ class LearnerService(ChunkService):
             max_message_bytes=message_limit(cfg, net.proprio_dim, net.action_dim, limits, settings.max_message_bytes),
         )
         self.cfg = cfg
+        # The policy half of the learner component the trainers host (teamhoi.train.core):
+        # the same update, callbacks and state; this service adds the transport.
+        self.learning = PolicyLearning(ppo, callbacks)
         self.ppo = ppo
-        self.callbacks = list(callbacks or [])
+        self.callbacks = self.learning.callbacks
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.rollout_names = MetricNames(limits.max_rollout_metrics)  # the actors' names, bounded over the run
         from teamhoi.task.observation_bounds import observation_bounds
@@ -89,24 +91,12 @@ class LearnerService(ChunkService):
         return {"model": self.ppo.model}
 
     def snapshot(self):
-        from teamhoi.train.callbacks import callback_states
-
-        sd = self.ppo.state_dict()
-        snap = {k: sd[k] for k in ("model", "optimizer", "generator", "policy_version", "average")}
-        snap["callbacks"] = callback_states(self.callbacks)
-        return copy.deepcopy(snap)
+        return self.learning.snapshot()
 
     def restore(self, snap) -> None:
-        self.ppo.model.load_state_dict(snap["model"])
-        self.ppo.optimizer.load_state_dict(snap["optimizer"])
-        self.ppo.generator.set_state(snap["generator"])
-        avg = snap["average"]
-        self.ppo.average = None if avg is None else {k: v.to(self.ppo.device) for k, v in avg.items()}
-        from teamhoi.train.callbacks import load_callback_states
-
-        load_callback_states(self.callbacks, snap["callbacks"])
+        self.learning.restore(snap)
         # The version advances anyway: actors wait for it; it carries the previous weights.
-        self.ppo.policy_version = int(snap["policy_version"]) + 1
+        self.ppo.policy_version = int(snap["learner"]["policy_version"]) + 1
 
     def screen_outliers(self, batch):
         """The batch without the chunks whose observations are outliers of the normaliser's
@@ -135,9 +125,6 @@ class LearnerService(ChunkService):
         return dataclasses.replace(batch, items=[i for i, _ in keep], keys=[k for _, k in keep]), dropped
 
     def update(self, batch) -> dict[str, float]:
-        from teamhoi.train.callbacks import UpdateEvent, run_callbacks
-        from teamhoi.train.core import policy_update
-
         from services.common.learners import episode_ends_of_batch, split_episode_ends
 
         batch, dropped = self.screen_outliers(batch)
@@ -148,7 +135,7 @@ class LearnerService(ChunkService):
         chunks = [chunk for (chunk, _), _ in batch.items]
         # the schedules' progress = updates done / iterations, as in the trainers
         # (teamhoi.train.core.TrainerCore.run_progress)
-        stats, flat = policy_update(self.ppo, chunks, self.version / max(1, self.cfg.iterations))
+        stats, flat = self.learning.update(chunks, self.version / max(1, self.cfg.iterations))
         if int(self.ppo.policy_version) != self.version + 1:
             raise RuntimeError(f"PPOLearner.policy_version {self.ppo.policy_version} != service version "
                                f"{self.version} + 1 after an update")
@@ -168,7 +155,7 @@ class LearnerService(ChunkService):
             self.metrics.dropped_rollout_metrics.inc(dropped)
         flat.update(merge_rollout_metrics([m for m in kept if m]))
         episode_ends = episode_ends_of_batch([(key.env_group, m) for ((_, m), _), key in zip(batch.items, batch.keys)])
-        flat.update(run_callbacks(self.callbacks, UpdateEvent(self.version + 1, self.ppo, episode_ends)))
+        flat.update(self.learning.after_update(self.version + 1, episode_ends))
         log.info("learner: update %d from %d chunks, %d samples (%.2f s)", self.version + 1, len(chunks),
                  stats.samples, stats.update_seconds)
         return flat
@@ -182,14 +169,11 @@ class LearnerService(ChunkService):
         if self.run_dir is None or not (force or it >= self.cfg.iterations or (every and it % every == 0)
                                         or self.checkpoint_due_by_time()):
             return False
-        from teamhoi.train.checkpoint import save_checkpoint
+        from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
 
-        from teamhoi.train.callbacks import callback_states
-
-        save_checkpoint(self.run_dir / "learner", it, {
-            "config": self.cfg.to_dict(), "learner": self.ppo.state_dict(),
-            "counters": {**vars(self.counters), "updates": it}, **callback_states(self.callbacks),
-        }, keep=self.cfg.keep_checkpoints, kind="learner")
+        save_checkpoint(self.run_dir / "learner", it, checkpoint_state(
+            "learner", self.cfg.to_dict(), {**vars(self.counters), "updates": it}, self.learning.state_dict(),
+        ), keep=self.cfg.keep_checkpoints, kind="learner")
         return True
 
     def register_reply(self) -> service_pb2.RegisterReply:

@@ -64,8 +64,7 @@ from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-
 )
 from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.nn.reducer import Reducer, is_group
-from teamhoi.rl.amp_group import update_group
+from teamhoi.nn.reducer import LOCAL, Reducer, gather_cat, is_group, sum_gradients
 from teamhoi.rl.ppo import autocast_context, clip_gradients, ppo_gradient_steps, resolve_device, row_agent_indices
 
 log = logging.getLogger(__name__)
@@ -228,19 +227,33 @@ class DiscLossTerms:
     demo_logits: torch.Tensor
 
 
-def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Tensor, cfg: AMPConfig) -> DiscLossTerms:
+def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Tensor, cfg: AMPConfig,
+                       agent_total: int | None = None, demo_total: int | None = None,
+                       penalties: bool = True) -> DiscLossTerms:
     """The spec-6 loss of one discriminator (module docstring) on raw agent / demo inputs
-    (already masked for D_masked)."""
+    (already masked for D_masked).
+
+    A learner-group replica holds a share of the minibatch's rows: `agent_total` /
+    `demo_total` are the minibatch's row counts, every mean becomes (this replica's sum) /
+    (that count), so the replicas' losses add up to the minibatch's, and the parameter
+    penalties are added on one replica only (`penalties`). None: the rows are the whole
+    minibatch (plain means)."""
+    def mean_over(x: torch.Tensor, total: int | None) -> torch.Tensor:
+        return x.mean() if total is None else x.sum() / total
+
     agent_logits = disc(agent)
     demo_norm = disc.normalize(demo).detach().requires_grad_(True)
     demo_logits = disc.logits_from_normalized(demo_norm)
     # BCE with logits: target 0 -> softplus(l); target 1 -> softplus(-l).
-    logistic = 0.5 * (F.softplus(agent_logits).mean() + F.softplus(-demo_logits).mean())
+    logistic = 0.5 * (mean_over(F.softplus(agent_logits), agent_total) + mean_over(F.softplus(-demo_logits), demo_total))
     (grad,) = torch.autograd.grad(demo_logits.sum(), demo_norm, create_graph=True)
-    gp = grad.square().sum(dim=-1).mean()
+    gp = mean_over(grad.square().sum(dim=-1), demo_total)
     logit_reg = disc.logit.weight.square().sum()
     wd = torch.stack([w.square().sum() for w in disc.weight_tensors()]).sum()
-    total = cfg.loss_weight * (logistic + cfg.gradient_penalty * gp + cfg.logit_reg * logit_reg + cfg.weight_decay * wd)
+    inner = logistic + cfg.gradient_penalty * gp
+    if penalties:
+        inner = inner + cfg.logit_reg * logit_reg + cfg.weight_decay * wd
+    total = cfg.loss_weight * inner
     return DiscLossTerms(total, logistic, gp, logit_reg, wd, agent_logits.detach(), demo_logits.detach())
 
 
@@ -300,7 +313,7 @@ class DiscriminatorLearner:
 
     def __init__(self, cfg: AMPConfig, demo_full: DemoSampler, demo_masked: DemoSampler,
                  reducer: Reducer | None = None):
-        """`reducer`: one replica of a learner group (`teamhoi.nn.reducer`, `teamhoi.rl.amp_group`):
+        """`reducer`: one replica of a learner group (`teamhoi.nn.reducer`, `update`):
         `update` takes this replica's shard of the windows; every replica must be built with
         the same config and demo samplers (identical demo buffers)."""
         self.cfg = cfg
@@ -342,44 +355,79 @@ class DiscriminatorLearner:
 
     # -- update --------------------------------------------------------------------------
     def update_from_chunks(self, chunks: Sequence[RolloutChunk]) -> DiscriminatorStats:
-        """All AMP windows of the chunks (spec 6: every agent step is a sample)."""
+        """All AMP windows of the chunks (spec 6: every agent step is a sample): rollout
+        chunks, or the discriminator service's `AmpWindows` (the same two fields)."""
         ws, ds = [], []
         for c in chunks:
             if c.amp_windows is None or c.np_dist_windows is None:
-                raise ValueError(f"chunk (team_size={c.team_size}, table={c.table}) has no AMP windows (mover body?)")
+                raise ValueError(f"chunk (team_size={getattr(c, 'team_size', '?')}, table={getattr(c, 'table', '?')}) "
+                                 "has no AMP windows (mover body?)")
             ws.append(np.asarray(c.amp_windows, np.float32).reshape(-1, AMP_INPUT_DIM))
             ds.append(np.asarray(c.np_dist_windows, np.float32).reshape(ws[-1].shape[0], -1))
         windows = torch.from_numpy(np.concatenate(ws))
         far = far_from_table(torch.from_numpy(np.concatenate(ds)))
         return self.update(windows, far, row_sizes_of([np.shape(c.amp_windows) for c in chunks]))
 
+    @property
+    def group(self) -> bool:
+        """True when this learner is one replica of a learner group of more than one."""
+        return is_group(self.reducer)
+
     def update(self, agent_windows: torch.Tensor | np.ndarray, far: torch.Tensor | np.ndarray,
                row_sizes: np.ndarray | None = None) -> DiscriminatorStats:
         """agent_windows (N, 625) raw; far (N,) bool = all 5 frames beyond FAR_DISTANCE (spec 6: 1 m);
         row_sizes (R,): agents of each environment row, rows contiguous in agent_windows
-        (`row_sizes_of`); None = one window per row."""
+        (`row_sizes_of`); None = one window per row.
+
+        A single learner is a learner group of one. In a group (`reducer`, issue 27) each
+        replica holds a shard of the update's windows (the shards, concatenated in rank
+        order, are the update's windows) and identical demo and replay buffers: the demo
+        buffers because every replica draws them from the same seeded sampler, the replay
+        because every replica stores the gathered windows of every update. So every random
+        draw (permutations, replay and demo samples) is the single learner's, on every
+        replica; each minibatch is split across the group, the current windows by their
+        owner, the replay and demo samples in equal contiguous slices by rank (`_share`),
+        and the gradients are summed over the group (`_step`): the step equals the single
+        learner's (spec 6's loss, gradient penalty included, is a mean over rows). For a
+        group of one every slice is the whole and every reduction the identity."""
         t0 = time.perf_counter()
-        cfg = self.cfg
+        cfg, R = self.cfg, self._reducer
         x = torch.as_tensor(agent_windows, dtype=torch.float32).to(self.device).reshape(-1, AMP_INPUT_DIM)
         far = torch.as_tensor(far, dtype=torch.bool).to(self.device).reshape(-1)
         if far.shape[0] != x.shape[0]:
             raise ValueError(f"DiscriminatorLearner.update: {x.shape[0]} windows but {far.shape[0]} far flags")
-        if is_group(self.reducer):
-            return DiscriminatorStats(**update_group(self, x, far, row_sizes, t0))
+        sizes = torch.ones(x.shape[0], dtype=torch.int64) if row_sizes is None else torch.as_tensor(row_sizes, dtype=torch.int64)
+        if int(sizes.sum()) != int(x.shape[0]):
+            raise ValueError(f"DiscriminatorLearner.update: row_sizes sum to {int(sizes.sum())}, not {x.shape[0]} windows")
         self.model.train()
         self._refill_demos(cfg.demo_refresh)
-        x_full = x[far]
-        x_masked = masked_input(x)
-        if cfg.schedule == "per_ppo_minibatch":  # the normalisers are updated in every step
-            res_full, res_masked = self._train_per_ppo_minibatch(x, far, row_sizes)
+        if self.group:
+            all_sizes, _ = gather_cat(R, sizes)
+            far_all_f, offset = gather_cat(R, far.to(torch.float32).cpu())
+            far_all = far_all_f > 0.5
         else:
-            self._update_normalizer(self.model.full, x_full, self.demo_buf_full)
-            self._update_normalizer(self.model.masked, x_masked, self.demo_buf_masked)
-            res_full = self._train_one(self.model.full, self.opt_full, x_full, self.demo_buf_full, masked=False)
-            res_masked = self._train_one(self.model.masked, self.opt_masked, x_masked, self.demo_buf_masked,
-                                         masked=True)
-        # raw windows (masked when drawn for D_masked), far flags for D_full, kept row by row
-        self.replay.store(x, self.generator, row_sizes=row_sizes, flags=far)
+            all_sizes, far_all, offset = sizes, far.cpu(), 0
+        N = int(far_all.shape[0])
+        x_full = x[far]
+        far_offset = int(far_all[:offset].sum())
+        n_far = int(far_all.sum())
+        if cfg.schedule == "per_ppo_minibatch":  # the normalisers are updated in every step
+            res_full, res_masked = self._train_per_ppo_minibatch(x, offset, far_all, all_sizes)
+        else:
+            x_masked = masked_input(x)
+            self._update_normalizer(self.model.full, x_full, n_far, self.demo_buf_full)
+            self._update_normalizer(self.model.masked, x_masked, N, self.demo_buf_masked)
+            res_full = self._train_epochs(self.model.full, self.opt_full, x_full, far_offset, n_far,
+                                          self.demo_buf_full, masked=False)
+            res_masked = self._train_epochs(self.model.masked, self.opt_masked, x_masked, offset, N,
+                                            self.demo_buf_masked, masked=True)
+        # raw windows (masked when drawn for D_masked), far flags for D_full, kept row by row;
+        # a group's replay is replicated: every replica stores the group's windows, in rank order.
+        if self.group:
+            x_all, _ = gather_cat(R, x)
+            self.replay.store(x_all, self.generator, row_sizes=all_sizes, flags=far_all.to(x_all.device))
+        else:
+            self.replay.store(x, self.generator, row_sizes=row_sizes, flags=far)
         self.discriminator_version += 1
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -388,27 +436,48 @@ class DiscriminatorLearner:
             discriminator_version=self.discriminator_version,
             **{f"{k}_full": v for k, v in res_full.items()},
             **{f"{k}_masked": v for k, v in res_masked.items()},
-            samples_full=int(x_full.shape[0]),
-            samples_masked=int(x.shape[0]),
+            samples_full=n_far,
+            samples_masked=N,
             replay_size_full=self.replay.flagged(),
             replay_size_masked=len(self.replay),
             update_seconds=dt,
-            samples_per_s=x.shape[0] / dt,
+            samples_per_s=N / dt,
         )
 
-    def _update_normalizer(self, disc: Discriminator, agent: torch.Tensor, demo_buf: WindowBuffer) -> None:
-        if agent.shape[0] == 0:
+    @property
+    def _reducer(self) -> Reducer:
+        return self.reducer if self.reducer is not None else LOCAL
+
+    def _slice(self, x: torch.Tensor) -> torch.Tensor:
+        """This replica's contiguous share of a tensor every replica holds identically (all
+        of it for a group of one)."""
+        if not self.group:
+            return x
+        m, k, r = int(x.shape[0]), int(self.reducer.world_size), int(self.reducer.rank)
+        return x[r * m // k: (r + 1) * m // k]
+
+    def _share(self, buf: WindowBuffer, count: int) -> torch.Tensor:
+        """This replica's slice of `buf.sample(count, generator)` without gathering the other
+        replicas' rows: the generator advances exactly as for the whole sample (every replica
+        keeps the single learner's random stream), the copy is this replica's 1/K of it."""
+        return buf.take(self._slice(buf.sample_indices(count, self.generator)))
+
+    def _update_normalizer(self, disc: Discriminator, agent: torch.Tensor, agent_total: int,
+                           demo_buf: WindowBuffer) -> None:
+        """Fold this replica's agent rows (`agent_total` over the group) and its share of as
+        many demo windows into `disc`'s input normaliser (moments over the group)."""
+        if agent_total == 0:
             return
-        demo = demo_buf.sample(agent.shape[0], self.generator)
-        disc.normalizer.update(torch.cat([agent, demo]))
+        demo = self._share(demo_buf, agent_total)
+        disc.normalizer.update(torch.cat([agent, demo]), reducer=self._reducer)
 
     def ppo_steps(self, num_rows: int, num_samples: int) -> int:
         """Gradient steps of the PPO update of a batch of this size (PPOLearner.update_batch)."""
         cfg = self.cfg
         return ppo_gradient_steps(cfg.ppo_epochs, num_rows, num_samples, cfg.ppo_minibatch_size, cfg.ppo_minibatch_unit)
 
-    def _train_per_ppo_minibatch(self, x: torch.Tensor, far: torch.Tensor,
-                                 row_sizes: np.ndarray | None) -> tuple[dict[str, float], dict[str, float]]:
+    def _train_per_ppo_minibatch(self, x: torch.Tensor, offset: int, far_all: torch.Tensor,
+                                 sizes: torch.Tensor) -> tuple[dict[str, float], dict[str, float]]:
         """The reference's schedule (module docstring, step 3): one step of each
         discriminator per PPO minibatch, D_full only where enough of the step is far.
 
@@ -420,66 +489,95 @@ class DiscriminatorLearner:
         more than `full_min_samples` of the current AND of the replay windows are far,
         against as many demo windows as far current ones. Each discriminator's input
         normaliser folds in the step's agent, replay and demo windows before its loss (the
-        reference's RunningMeanStd updates on every call in training mode)."""
-        cfg = self.cfg
-        N = int(x.shape[0])
-        sizes = torch.ones(N, dtype=torch.int64) if row_sizes is None else torch.as_tensor(row_sizes, dtype=torch.int64)
-        if int(sizes.sum()) != N:
-            raise ValueError(f"DiscriminatorLearner.update: row_sizes sum to {int(sizes.sum())}, not {N} windows")
+        reference's RunningMeanStd updates on every call in training mode).
+
+        `sizes` are the group's row sizes, `far_all` the group's far flags, `x` this
+        replica's windows (rows offset.. of the group's)."""
+        cfg, gen, replay = self.cfg, self.generator, self.replay
+        N = int(sizes.sum())
         starts = torch.cumsum(sizes, 0) - sizes
         rows_per_step = min(int(sizes.shape[0]), max(1, int(cfg.ppo_rows_factor * cfg.minibatch_size)))
-        acc = {"full": _StepSums(self.device), "masked": _StepSums(self.device)}
+        acc = {"full": _StepSums(self.device, self.group), "masked": _StepSums(self.device, self.group)}
+        local = (offset, offset + int(x.shape[0]))
+        far_local = far_all[local[0]:local[1]].to(self.device)
         for _ in range(self.ppo_steps(int(sizes.shape[0]), N)):
-            rows = torch.randperm(int(sizes.shape[0]), generator=self.generator)[:rows_per_step]
-            idx = row_agent_indices(starts[rows], sizes[rows]).to(self.device)
-            cur, cur_is_far = x[idx], far[idx]
-            if len(self.replay):
-                ridx = self.replay.sample_indices(cur.shape[0], self.generator)
-                rep, rep_is_far = self.replay.take(ridx), self.replay.take_flags(ridx)
+            rows = torch.randperm(int(sizes.shape[0]), generator=gen)[:rows_per_step]
+            gidx = row_agent_indices(starts[rows], sizes[rows])
+            if self.group:
+                gidx_own = gidx[(gidx >= local[0]) & (gidx < local[1])] - offset
             else:
-                rep, rep_is_far = cur, cur_is_far
+                gidx_own = gidx
+            lidx = gidx_own.to(self.device)
+            cur, cur_is_far = x[lidx], far_local[lidx]
+            n_cur = int(gidx.numel())
+            n_far = int(far_all[gidx].sum())
+            if len(replay):
+                ridx = replay.sample_indices(n_cur, gen)
+                share = self._slice(ridx)
+                rep, rep_is_far = replay.take(share), replay.take_flags(share)
+                n_rep_far = int(replay.take_flags(ridx).sum())
+            else:
+                rep, rep_is_far, n_rep_far = cur, cur_is_far, n_far
             agent = masked_input(torch.cat([cur, rep]))
-            demo = self.demo_buf_masked.sample(cfg.minibatch_size, self.generator)
-            self.model.masked.normalizer.update(torch.cat([agent, demo]))
-            self._step(self.model.masked, self.opt_masked, agent, demo, acc["masked"])
-            cur_far, rep_far = cur[cur_is_far], rep[rep_is_far]
-            if cur_far.shape[0] > cfg.full_min_samples:
-                demo_far = self.demo_buf_full.sample(cur_far.shape[0], self.generator)
-                enough_replay = rep_far.shape[0] > cfg.full_min_samples
+            demo = self._share(self.demo_buf_masked, cfg.minibatch_size)
+            self.model.masked.normalizer.update(torch.cat([agent, demo]), reducer=self._reducer)
+            self._step(self.model.masked, self.opt_masked, agent, demo, 2 * n_cur, cfg.minibatch_size, acc["masked"])
+            if n_far > cfg.full_min_samples:
+                cur_far, rep_far = cur[cur_is_far], rep[rep_is_far]
+                demo_far = self._share(self.demo_buf_full, n_far)
+                enough_replay = n_rep_far > cfg.full_min_samples
                 self.model.full.normalizer.update(torch.cat([cur_far, rep_far, demo_far] if enough_replay
-                                                            else [cur_far, demo_far]))
+                                                            else [cur_far, demo_far]), reducer=self._reducer)
                 if enough_replay:
-                    self._step(self.model.full, self.opt_full, torch.cat([cur_far, rep_far]), demo_far, acc["full"])
-        return acc["full"].means(), acc["masked"].means()
+                    self._step(self.model.full, self.opt_full, torch.cat([cur_far, rep_far]), demo_far,
+                               n_far + n_rep_far, n_far, acc["full"])
+        return acc["full"].means(self._reducer), acc["masked"].means(self._reducer)
 
-    def _step(self, disc, opt, agent: torch.Tensor, demo: torch.Tensor, acc: "_StepSums") -> None:
+    def _step(self, disc, opt, agent: torch.Tensor, demo: torch.Tensor, agent_total: int, demo_total: int,
+              acc: "_StepSums") -> None:
+        """One Adam step of spec 6's loss on this replica's rows of a minibatch of
+        `agent_total` agent and `demo_total` demo rows: the loss of a group's replica is its
+        share of the minibatch's (`discriminator_loss`), the gradients are summed over the
+        group, then clipped and applied as by a single learner."""
+        group = self.group
         with autocast_context(self.device, self.cfg.autocast):
-            terms = discriminator_loss(disc, agent, demo, self.cfg)
+            terms = discriminator_loss(disc, agent, demo, self.cfg, agent_total if group else None,
+                                       demo_total if group else None, penalties=not group or self.reducer.rank == 0)
         opt.zero_grad(set_to_none=True)
         terms.total.backward()
+        if group:
+            sum_gradients(self.reducer, disc.parameters())
         clip_gradients(disc.parameters(), self.cfg.max_grad_norm)
         opt.step()
-        acc.add(terms)
+        acc.add(terms, agent_total, demo_total)
 
-    def _train_one(self, disc, opt, agent_cur, demo_buf: WindowBuffer, masked: bool) -> dict[str, float]:
-        """Schedule 'epochs': `epochs` passes over the current windows; each minibatch is
-        joined by as many replay draws (D_full: the far ones among them)."""
-        cfg = self.cfg
-        N = int(agent_cur.shape[0])
-        acc = _StepSums(self.device)
-        if N > 0:
-            num_mb = max(1, math.ceil(N / cfg.minibatch_size))
+    def _train_epochs(self, disc, opt, cur: torch.Tensor, offset: int, total: int, demo_buf: WindowBuffer,
+                      masked: bool) -> dict[str, float]:
+        """Schedule 'epochs': `epochs` passes over the current windows (`cur`: this
+        replica's rows offset.. of the group's `total`); each minibatch is joined by as many
+        replay draws (D_full: the far ones among them) and matched by as many demo windows."""
+        cfg, replay = self.cfg, self.replay
+        acc = _StepSums(self.device, self.group)
+        if total > 0:
+            num_mb = max(1, math.ceil(total / cfg.minibatch_size))
             for _ in range(cfg.epochs):
-                perm = torch.randperm(N, generator=self.generator).to(self.device)
-                for idx in torch.tensor_split(perm, num_mb):
-                    agent = agent_cur[idx]
-                    if len(self.replay) > 0:
-                        ridx = self.replay.sample_indices(agent.shape[0], self.generator)
-                        rep = self.replay.take(ridx)
-                        rep = masked_input(rep) if masked else rep[self.replay.take_flags(ridx)]
+                perm = torch.randperm(total, generator=self.generator)
+                for gidx in torch.tensor_split(perm, num_mb):
+                    mine = gidx[(gidx >= offset) & (gidx < offset + cur.shape[0])] - offset if self.group else gidx
+                    agent = cur[mine.to(self.device)]
+                    count = int(gidx.numel())
+                    if len(replay) > 0:
+                        ridx = replay.sample_indices(count, self.generator)
+                        share = self._slice(ridx)
+                        rep = replay.take(share)
+                        if masked:
+                            rep, n_rep = masked_input(rep), count
+                        else:  # the far ones of the draw (every replica holds the flags of all of it)
+                            rep, n_rep = rep[replay.take_flags(share)], int(replay.take_flags(ridx).sum())
                         agent = torch.cat([agent, rep])
-                    self._step(disc, opt, agent, demo_buf.sample(agent.shape[0], self.generator), acc)
-        return acc.means()
+                        count += n_rep
+                    self._step(disc, opt, agent, self._share(demo_buf, count), count, count, acc)
+        return acc.means(self._reducer)
 
     # -- weights -------------------------------------------------------------------------
     def inference_state_dict(self) -> dict[str, torch.Tensor]:
@@ -500,6 +598,8 @@ class DiscriminatorLearner:
         if include_buffers:
             for name in BUFFERS:
                 sd[name] = getattr(self, name).state_dict()
+        else:
+            sd["buffers"] = False  # loading it keeps the current buffers, as asked
         return sd
 
     def load_state_dict(self, sd: dict[str, Any]) -> None:
@@ -512,32 +612,39 @@ class DiscriminatorLearner:
         for name in BUFFERS:
             if name in sd:
                 getattr(self, name).load_state_dict(sd[name])
-            else:
+            elif sd.get("buffers", True):
                 log.warning("DiscriminatorLearner.load_state_dict: no %s in the checkpoint; keeping the current buffer", name)
 
 
 class _StepSums:
-    """Running sums of one discriminator's step statistics (on the device: no host sync)."""
+    """Running sums of one discriminator's step statistics, on the device (no host sync
+    per step). A single learner sums the steps' means in float32; a group's replica sums
+    its partial sums over the minibatch's counts in float64, summed over the group once at
+    the end (`means`)."""
 
     KEYS = ("loss", "logistic", "grad_penalty", "agent_accuracy", "demo_accuracy", "agent_logit", "demo_logit")
 
-    def __init__(self, device: torch.device):
-        self.sums = {k: torch.zeros((), device=device) for k in self.KEYS}
+    def __init__(self, device: torch.device, group: bool = False):
+        self.group = group
+        self.sums = torch.zeros(len(self.KEYS), dtype=torch.float64 if group else torch.float32, device=device)
         self.steps = 0
 
-    def add(self, terms: DiscLossTerms) -> None:
-        s = self.sums
-        s["loss"] += terms.total.detach()
-        s["logistic"] += terms.logistic.detach()
-        s["grad_penalty"] += terms.grad_penalty.detach()
-        s["agent_accuracy"] += (terms.agent_logits < 0).float().mean()
-        s["demo_accuracy"] += (terms.demo_logits > 0).float().mean()
-        s["agent_logit"] += terms.agent_logits.mean()
-        s["demo_logit"] += terms.demo_logits.mean()
+    def add(self, terms: DiscLossTerms, agent_total: int, demo_total: int) -> None:
+        a, d = terms.agent_logits, terms.demo_logits
+        if self.group:
+            part = torch.stack([terms.total.detach(), terms.logistic.detach(), terms.grad_penalty.detach(),
+                                (a < 0).float().sum() / agent_total, (d > 0).float().sum() / demo_total,
+                                a.sum() / agent_total, d.sum() / demo_total])
+        else:
+            part = torch.stack([terms.total.detach(), terms.logistic.detach(), terms.grad_penalty.detach(),
+                                (a < 0).float().mean(), (d > 0).float().mean(), a.mean(), d.mean()])
+        self.sums += part.to(self.sums.dtype)
         self.steps += 1
 
-    def means(self) -> dict[str, float]:
-        out = {k: (float(v) / self.steps if self.steps else float("nan")) for k, v in self.sums.items()}
+    def means(self, reducer: Reducer) -> dict[str, float]:
+        if self.group:
+            reducer.sum_(self.sums)
+        out = {k: (v / self.steps if self.steps else float("nan")) for k, v in zip(self.KEYS, self.sums.tolist())}
         out["steps"] = self.steps
         return out
 

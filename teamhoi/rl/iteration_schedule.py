@@ -75,7 +75,7 @@ def iteration_schedule(cfg, seed: int = 0) -> IterationSchedule:
         d_steps = 0
     elif amp.schedule == "per_ppo_minibatch":
         d_steps = ppo_gradient_steps(ppo.epochs, rows, samples, ppo.minibatch_size, ppo.minibatch_unit)
-    else:  # "epochs": passes over the iteration's agent windows (DiscriminatorLearner._train_one)
+    else:  # "epochs": passes over the iteration's agent windows (DiscriminatorLearner._train_epochs)
         d_steps = amp.epochs * max(1, math.ceil(samples / amp.minibatch_size))
     return IterationSchedule(
         groups=tuple(groups), envs=sum(e for _, _, e in groups), rows=rows, agent_steps=samples,

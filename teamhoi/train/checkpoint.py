@@ -1,12 +1,27 @@
 """Atomic training checkpoints that make a resumed run bit-exact (issue #4 part 5).
 
-A checkpoint is one `torch.save` file `ckpt_<iteration:08d>.pt` in the run folder holding a
-dict with at least `iteration`, `config` (the TrainConfig as a dict) and `rng` (python,
-numpy and torch global RNG states); the trainer adds the learners' state dicts (policy,
-critic, optimisers, normalisers, discriminators, replay/demo buffers) and the sampler's
-state (environments mid-episode, their RNGs, the pending observations, the sampler's
-action-noise generator). Everything a run's future depends on is in it, so
-N iterations straight == N/2 + resume + N/2, tensor for tensor.
+A checkpoint is one `torch.save` file `ckpt_<iteration:08d>.pt` in the folder of its kind
+(`teamhoi.train.checkpoint_index`: the run folder for "trainer", `learner/`,
+`discriminator/`), one schema for every kind (`SCHEMA_VERSION` 2):
+
+    schema: "teamhoi-checkpoint"  schema_version: 2   kind: trainer | learner | discriminator
+    iteration: int                config: the TrainConfig as a dict
+    counters: {"updates": int, "samples": int, ...}    (a service adds its own counters;
+                                                        the discriminator its policy "round")
+    rng: python, numpy and torch global RNG states
+    and the parts of the learner component the writer hosts (teamhoi.train.core), under the
+    same names in every kind:
+    learner: PPOLearner.state_dict()   + the callbacks' entries (selection, ...)   trainer, learner
+    discriminators: DiscriminatorLearner.state_dict() (None without AMP)            trainer, discriminator
+    sampler: the sampler's state (environments mid-episode, their RNGs, the pending
+             observations, the action-noise generator)                           trainer
+
+Everything a run's future depends on is in a trainer checkpoint, so N iterations straight
+== N/2 + resume + N/2, tensor for tensor. Checkpoints of schema 1 (written before
+`schema_version` existed: the trainer's `samples` at the top, the discriminator's `round`
+beside its counters, no `kind`) load through `upgrade` into schema 2
+(tests/unit/test_checkpoint_schema.py keeps files of each kind written by the schema-1
+writers); a schema newer than this teamhoi reads is refused in one line.
 
 Atomicity: write to a temporary file in the SAME folder (so the rename cannot cross file
 systems), flush + fsync it, `os.replace` it onto the final name, then fsync the folder so
@@ -47,6 +62,7 @@ from teamhoi.errors import UserError
 from teamhoi.train.atomic import atomic_write
 # checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
 from teamhoi.train.checkpoint_index import (  # noqa: F401
+    KINDS,
     CheckpointEntry,
     RunFolderError,
     checkpoint_name,
@@ -57,6 +73,50 @@ from teamhoi.train.checkpoint_index import (  # noqa: F401
 )
 
 log = logging.getLogger(__name__)
+
+SCHEMA = "teamhoi-checkpoint"
+SCHEMA_VERSION = 2
+
+
+def checkpoint_state(kind: str, config: dict[str, Any], counters: dict[str, Any], parts: dict[str, Any]) -> dict[str, Any]:
+    """The content of a checkpoint of `kind` in the one schema (module docstring):
+    `parts` are the learner component's entries the writer hosts (`learner` and the
+    callbacks', `discriminators`, `sampler`); `iteration` and `rng` are added on save."""
+    if kind not in KINDS:
+        raise ValueError(f"checkpoint kind must be one of {list(KINDS)}, got {kind!r}")
+    return {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "kind": kind, "config": config,
+            "counters": dict(counters), **parts}
+
+
+def _kind_of_v1(state: dict[str, Any]) -> str:
+    """The writer of a schema-1 checkpoint, from its keys: the trainers' held the sampler,
+    the learner service's its counters, the discriminator service's its round."""
+    if "sampler" in state:
+        return "trainer"
+    if "learner" in state:
+        return "learner"
+    return "discriminator" if "discriminators" in state else "trainer"
+
+
+def upgrade(state: dict[str, Any], path: str | Path = "checkpoint") -> dict[str, Any]:
+    """`state` in the current schema (module docstring), from any schema this teamhoi reads;
+    CheckpointError for a newer one."""
+    version = state.get("schema_version", 1)
+    if not isinstance(version, int) or version < 1 or version > SCHEMA_VERSION:
+        raise CheckpointError(path, f"checkpoint schema {version!r}: this teamhoi reads schemas 1..{SCHEMA_VERSION} "
+                              "(written by a newer teamhoi? upgrade teamhoi to read it)")
+    if version == SCHEMA_VERSION:
+        return state
+    out = dict(state)
+    kind = _kind_of_v1(out)
+    counters = dict(out.pop("counters", None) or {})
+    counters.setdefault("updates", int(out["iteration"]))
+    if "samples" in out:  # the trainers kept theirs at the top
+        counters["samples"] = int(out.pop("samples"))
+    if "round" in out:  # the discriminator service kept its policy round beside its counters
+        counters["round"] = int(out.pop("round"))
+    out.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, kind=kind, counters=counters)
+    return out
 
 
 def capture_rng_state() -> dict[str, Any]:
@@ -100,17 +160,21 @@ def save_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], 
     payload = dict(state)
     payload["iteration"] = int(iteration)
     payload.setdefault("rng", capture_rng_state())
+    payload.setdefault("schema", SCHEMA)
+    payload.setdefault("schema_version", SCHEMA_VERSION)
+    payload.setdefault("kind", kind)
     path = atomic_torch_save(payload, run_dir / checkpoint_name(iteration))
-    if "learner" in payload:
+    run_root = run_dir if kind == "trainer" else run_dir.parent
+    if "learner" in payload:  # the deployable policy, in the run folder whichever kind holds the policy
         from teamhoi.train.policy_export import export_policy
 
-        export_policy(payload, *evaluation_weights(payload), run_dir)
+        export_policy(payload, *evaluation_weights(payload), run_root)
     for p in run_dir.glob("ckpt_*.tmp"):  # debris of an earlier crash
         p.unlink(missing_ok=True)
     ckpts = list_checkpoints(run_dir)
     for _, old in ckpts[:-keep]:
         old.unlink(missing_ok=True)
-    update_index(run_dir if kind == "trainer" else run_dir.parent, kind=kind)
+    update_index(run_root, kind=kind)
     log.info("checkpoint written: %s", path)
     return path
 
@@ -173,7 +237,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
         what = f"a dict with keys {sorted(map(str, state))[:6]}" if isinstance(state, dict) else type(state).__name__
         raise CheckpointError(p, f"holds {what}, not a teamhoi training checkpoint "
                               "(expected the keys iteration, config, learner, ...)")
-    return state
+    return upgrade(state, p)
 
 
 def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any] | None:

@@ -21,6 +21,7 @@ single-process run is the reference the services must match).
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import logging
 import random
@@ -188,6 +189,84 @@ def policy_update(learner, chunks, progress: float) -> tuple[Any, dict[str, floa
     return stats, flat
 
 
+def update_metrics(ppo: dict[str, float] | None = None, disc: dict[str, float] | None = None) -> dict[str, float]:
+    """The log names of one update's learner statistics, in every mode (the trainers'
+    `TrainerCore.learn`, the service launcher's records): `ppo/*` through `loss_prefixed`,
+    `disc/*` through `discriminator_metrics` (a discriminator that took no step keeps its NaN
+    losses under `disc/`, out of the finiteness check)."""
+    out = loss_prefixed(ppo) if ppo else {}
+    if disc:
+        out.update(discriminator_metrics(disc))
+    return out
+
+
+class PolicyLearning:
+    """The policy half of a run's learner component: the PPO learner and the trainer
+    callbacks that follow its updates (snapshot selection, policy averaging). The trainer
+    core hosts it beside the discriminators; the learner service hosts it alone. Its state
+    is the checkpoint's `learner` entry and the callbacks' entries (`state_dict`)."""
+
+    def __init__(self, learner, callbacks: list | None = None):
+        self.learner = learner
+        self.callbacks = list(callbacks or [])
+
+    def update(self, chunks, progress: float) -> tuple[Any, dict[str, float]]:
+        """One PPO update (`policy_update`): (PPOStats, its `ppo/*` scalars)."""
+        return policy_update(self.learner, chunks, progress)
+
+    def after_update(self, iteration: int, episode_ends: dict[tuple[int, str], list[float]]) -> dict[str, float]:
+        """The callbacks of update `iteration`; `episode_ends`: the batch's finished
+        episodes' r_form per (team size, table) (`SampleResult.final_r_form`)."""
+        return run_callbacks(self.callbacks, UpdateEvent(iteration, self.learner, episode_ends))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"learner": self.learner.state_dict(), **callback_states(self.callbacks)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.learner.load_state_dict(state["learner"])
+        load_callback_states(self.callbacks, state)
+
+    def snapshot(self) -> dict[str, Any]:
+        """A detached copy of the state (`restore` rolls an update back to it)."""
+        return copy.deepcopy(self.state_dict())
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        self.load_state_dict(snap)
+
+
+class DiscriminatorLearning:
+    """The discriminator half of a run's learner component: the AMP discriminators (spec 6).
+    The trainer core hosts it beside the policy; the discriminator service hosts it alone.
+    Its state is the checkpoint's `discriminators` entry."""
+
+    def __init__(self, disc):
+        self.disc = disc
+
+    def update(self, chunks) -> tuple[Any, dict[str, float]]:
+        """One update on the AMP windows of `chunks` (anything with `amp_windows` and
+        `np_dist_windows`: rollout chunks, or the windows the service receives):
+        (DiscriminatorStats, its `disc/*` scalars)."""
+        stats = self.disc.update_from_chunks(chunks)
+        return stats, stats.to_flat_dict("disc/")
+
+    def state_dict(self, include_buffers: bool = True) -> dict[str, Any]:
+        return {"discriminators": self.disc.state_dict(include_buffers=include_buffers)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("discriminators") is None:
+            raise ValueError("checkpoint has no discriminator state but this config trains AMP")
+        self.disc.load_state_dict(state["discriminators"])
+
+    def snapshot(self) -> dict[str, Any]:
+        """Networks, optimisers and RNGs, detached. Not the replay and demo buffers (up to
+        ~2 GB at paper size): they are data the update reads, and a rolled-back update's
+        windows passed the codec's bounds."""
+        return copy.deepcopy(self.state_dict(include_buffers=False))
+
+    def restore(self, snap: dict[str, Any]) -> None:
+        self.load_state_dict(snap)
+
+
 class TrainerCore:
     """The learners, callbacks and counters of one run; hosts feed it `SampleResult`s."""
 
@@ -197,6 +276,9 @@ class TrainerCore:
         self.device = cfg.resolved_device()
         self.learner, self.disc = build_learners(cfg, shape, self.device)
         self.callbacks = build_callbacks(cfg, shape.selection_groups)
+        # The learner component, composed as the services compose it (one part each).
+        self.policy = PolicyLearning(self.learner, self.callbacks)
+        self.discriminator = DiscriminatorLearning(self.disc) if self.disc is not None else None
         self.iteration_count = 0
         self.samples = 0
         # Fraction of the run done, for the schedules; None: iteration / cfg.iterations.
@@ -229,15 +311,14 @@ class TrainerCore:
         the callbacks; advances the counters. Returns the sampler's metrics plus the
         learners' and callbacks' (and `iteration`, `samples`, versions)."""
         metrics: dict[str, Any] = dict(result.metrics)
-        _, flat = policy_update(self.learner, result.chunks, self.run_progress())
-        metrics.update(loss_prefixed(flat))
-        if self.disc is not None:
-            disc_stats = self.disc.update_from_chunks(result.chunks)
-            metrics.update(discriminator_metrics(disc_stats.to_flat_dict("disc/")))
+        _, flat = self.policy.update(result.chunks, self.run_progress())
+        metrics.update(update_metrics(ppo=flat))
+        if self.discriminator is not None:
+            _, disc_flat = self.discriminator.update(result.chunks)
+            metrics.update(update_metrics(disc=disc_flat))
         self.iteration_count += 1
         self.samples += result.agent_steps
-        metrics.update(run_callbacks(self.callbacks, UpdateEvent(self.iteration_count, self.learner,
-                                                                  result.final_r_form)))
+        metrics.update(self.policy.after_update(self.iteration_count, result.final_r_form))
         metrics.update({"iteration": self.iteration_count, "samples": self.samples,
                         "policy_version": self.policy_version, "discriminator_version": self.discriminator_version})
         return metrics
@@ -253,31 +334,27 @@ class TrainerCore:
 
     # ------------------------------------------------------------------ state
     def state_dict(self, sampler_state: Any) -> dict[str, Any]:
-        """A trainer checkpoint's content: config, learners, sampler, counters, callbacks and
-        the global RNG states (`iteration` is added by `checkpoint.save_checkpoint`)."""
-        state = {
-            "config": self.cfg.to_dict(),
-            "learner": self.learner.state_dict(),
-            "discriminators": self.disc.state_dict() if self.disc is not None else None,
-            "sampler": sampler_state,
-            "samples": self.samples,
-            "selection": None,
-        }
-        state.update(callback_states(self.callbacks))
+        """A trainer checkpoint's content (`teamhoi.train.checkpoint`'s schema): config,
+        counters, the learner component's parts (`learner` and the callbacks',
+        `discriminators`), the sampler and the global RNG states (`iteration` is added by
+        `checkpoint.save_checkpoint`)."""
+        parts: dict[str, Any] = {"selection": None, **self.policy.state_dict(),
+                                 "discriminators": self.disc.state_dict() if self.disc is not None else None,
+                                 "sampler": sampler_state}
+        state = ckpt.checkpoint_state("trainer", self.cfg.to_dict(),
+                                      {"updates": self.iteration_count, "samples": self.samples}, parts)
         state["rng"] = ckpt.capture_rng_state()
         return state
 
     def load_learners(self, state: dict[str, Any]) -> None:
         """Restore the PPO learner and, when AMP is on, the discriminators."""
         self.learner.load_state_dict(state["learner"])
-        if self.disc is not None:
-            if state["discriminators"] is None:
-                raise ValueError("checkpoint has no discriminator state but this config trains AMP")
-            self.disc.load_state_dict(state["discriminators"])
+        if self.discriminator is not None:
+            self.discriminator.load_state_dict(state)
 
     def load_counters(self, state: dict[str, Any]) -> None:
         """Restore the counters, the callbacks' states and the global RNG states (last)."""
-        self.samples = int(state["samples"])
+        self.samples = int(state["counters"]["samples"])
         self.iteration_count = int(state["iteration"])
         load_callback_states(self.callbacks, state)
         ckpt.restore_rng_state(state["rng"])
