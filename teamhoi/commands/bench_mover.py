@@ -135,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
 
     from teamhoi.config import load_config
     from teamhoi.train.logging import TrainLogger
-    from teamhoi.train.loop import build_trainer, check_finite, write_config
+    from teamhoi.train.loop import build_trainer, run_iterations, write_config
     from teamhoi.train.tracking import open_tracker
 
     threads = bench_threads(args.threads, args.trainer)
@@ -160,16 +160,11 @@ def run(args: argparse.Namespace) -> int:
                  f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {groups}, "
                  f"threads {torch.get_num_threads()} per process, output {out}")
     try:
-        while time.perf_counter() - t0 < budget and trainer.iteration_count < max_it:
-            # The run's progress for a scheduled learning rate: its share of the time budget
-            # (or of --max-iterations, whichever is further).
-            trainer.progress = max((time.perf_counter() - t0) / budget, trainer.iteration_count / max_it)
-            m = trainer.iteration()
-            check_finite(m)
-            m["wall_s"] = time.perf_counter() - t0
-            logger.log_iteration(m)
+        # The training loop of `teamhoi train`, within the time budget: the run's progress for
+        # a scheduled learning rate is its share of the budget (or of --max-iterations,
+        # whichever is further); the final checkpoint once the budget is spent.
+        run_iterations(trainer, logger, out, max_it, cfg.checkpoint_interval, budget_s=budget, started=t0)
         train_s = time.perf_counter() - t0
-        trainer.save(out)
     finally:
         logger.close(plot=True)
         trainer.close()

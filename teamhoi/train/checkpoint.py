@@ -160,9 +160,6 @@ def save_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], 
     payload = dict(state)
     payload["iteration"] = int(iteration)
     payload.setdefault("rng", capture_rng_state())
-    payload.setdefault("schema", SCHEMA)
-    payload.setdefault("schema_version", SCHEMA_VERSION)
-    payload.setdefault("kind", kind)
     path = atomic_torch_save(payload, run_dir / checkpoint_name(iteration))
     run_root = run_dir if kind == "trainer" else run_dir.parent
     if "learner" in payload:  # the deployable policy, in the run folder whichever kind holds the policy

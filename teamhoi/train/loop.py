@@ -18,6 +18,7 @@ import argparse
 import logging
 import math
 import signal
+import time
 from pathlib import Path
 from typing import Any
 
@@ -82,6 +83,38 @@ def train_local(cfg: TrainConfig, args: argparse.Namespace | None = None, pipeli
             return exit_code(stop.signum or signal.SIGINT)
 
 
+def run_iterations(trainer, logger, run_dir: Path, iterations: int, checkpoint_interval: int = 0, *,
+                   stop: StopRequest | None = None, budget_s: float | None = None, started: float | None = None,
+                   saved_at: int = -1) -> None:
+    """The training loop of every local run (`teamhoi train`, `teamhoi bench mover-formation`):
+    iterate until `iterations`, a stop request, or `budget_s` seconds of wall clock; check
+    every iteration's losses are finite, log it, checkpoint every `checkpoint_interval` and
+    once at the end (the final iteration, or the last completed before a stop).
+
+    `budget_s` (the benchmark's time budget): the schedules' progress is the run's share of
+    the budget or of `iterations`, whichever is further, and each record carries `wall_s`;
+    without it the progress is iteration / cfg.iterations (`TrainerCore.run_progress`,
+    deterministic, so a resume stays bit-exact); `started`: the `time.perf_counter()` the
+    budget counts from (default: now). `saved_at`: the iteration already on disk (a resumed
+    run's)."""
+    t0 = time.perf_counter() if started is None else started
+    while trainer.iteration_count < iterations and (stop is None or stop.signum is None) \
+            and (budget_s is None or time.perf_counter() - t0 < budget_s):
+        if budget_s is not None:
+            trainer.progress = max((time.perf_counter() - t0) / budget_s, trainer.iteration_count / iterations)
+        metrics = trainer.iteration()
+        check_finite(metrics)
+        if budget_s is not None:
+            metrics["wall_s"] = time.perf_counter() - t0
+        logger.log_iteration(metrics)
+        it = trainer.iteration_count
+        if checkpoint_interval and it % checkpoint_interval == 0 and it < iterations:
+            trainer.save(run_dir)
+            saved_at = it
+    if trainer.iteration_count not in (saved_at, 0):  # the final one, or the last completed before a stop
+        trainer.save(run_dir)
+
+
 def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: StopRequest, mode: str,
                 resume_command: str | None) -> int:
     if resume:
@@ -104,18 +137,9 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: St
     logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups={trainer.groups} "
                  f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
                  f"device={trainer.device} output={run_dir}")
-    saved_at = trainer.iteration_count if resume else -1
     try:
-        while trainer.iteration_count < cfg.iterations and stop.signum is None:
-            metrics = trainer.iteration()
-            check_finite(metrics)
-            logger.log_iteration(metrics)
-            it = trainer.iteration_count
-            if cfg.checkpoint_interval and it % cfg.checkpoint_interval == 0 and it < cfg.iterations:
-                trainer.save(run_dir)
-                saved_at = it
-        if trainer.iteration_count not in (saved_at, 0):  # the final one, or the last completed before a stop
-            trainer.save(run_dir)
+        run_iterations(trainer, logger, run_dir, cfg.iterations, cfg.checkpoint_interval, stop=stop,
+                       saved_at=trainer.iteration_count if resume else -1)
     finally:
         logger.close(plot=True, interrupted=stop.signum is not None and trainer.iteration_count < cfg.iterations)
     newest = ckpt.run_index(run_dir).newest("trainer")
