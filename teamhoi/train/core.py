@@ -7,6 +7,13 @@ Every host of the method drives the same core (docs/INTERFACES.md, "train"):
 - the learner / discriminator services (`services.update.learners.build_run_learners`):
   `build_learners` and the callbacks, the update called from the gRPC service's loop.
 
+The learner component is two parts: `PolicyLearning` (the PPO learner and the trainer
+callbacks) and `DiscriminatorLearning` (the AMP discriminators). The core composes both; the
+learner service hosts the first and the discriminator service the second, with the same
+update, the same state dicts (checkpoint parts, rollback snapshots) and the same log names
+(`update_metrics`): local, pipelined and service modes differ only in how chunks and
+weights travel.
+
     shape   = RunShape.of_sampler(sampler)          # or RunShape.probe(cfg)
     core    = TrainerCore(cfg, shape)               # learners + callbacks, built once
     metrics = core.learn(sampler.collect())         # PPO (+ AMP) update, callbacks, counters

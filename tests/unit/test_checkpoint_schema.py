@@ -113,3 +113,32 @@ def test_a_newer_schema_is_refused_in_one_line(tmp_path):
     with pytest.raises(ckpt.CheckpointError) as e:
         ckpt.load_checkpoint(tmp_path / "ckpt_00000001.pt")
     assert "checkpoint schema 99: this teamhoi reads schemas 1..2" in str(e.value) and "\n" not in str(e.value)
+
+
+def test_the_components_roll_an_update_back_through_their_state_dicts(v1_runs):
+    """What the services do with an update that left a weight non-finite: restore the
+    snapshot taken before it (`PolicyLearning` / `DiscriminatorLearning`, the components the
+    trainer core hosts too), buffers kept as they are."""
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    state = ckpt.load_newest(v1_runs / "trainer", "trainer")[1]
+    cfg = _config(state)
+    cfg.output_dir = str(v1_runs / "rollback")
+    trainer = SingleProcessTrainer(cfg)
+    trainer.load_state_dict(state)
+    core = trainer.core
+    snaps = core.policy.snapshot(), core.discriminator.snapshot()
+    assert "replay" not in snaps[1]["discriminators"]  # the buffers are data, not rolled back
+    result = trainer.sampler.collect()
+    core.learn(result)
+    moved = [k for k, v in core.learner.model.state_dict().items() if not torch.equal(v, snaps[0]["learner"]["model"][k])]
+    assert moved
+    replay_after = core.disc.replay.state_dict()
+    core.policy.restore(snaps[0])
+    core.discriminator.restore(snaps[1])
+    for k, v in core.learner.model.state_dict().items():
+        assert torch.equal(v, snaps[0]["learner"]["model"][k]), k
+    for k, v in core.disc.model.state_dict().items():
+        assert torch.equal(v, snaps[1]["discriminators"]["model"][k]), k
+    assert (core.learner.policy_version, core.disc.discriminator_version) == (1, 1)
+    assert torch.equal(core.disc.replay.state_dict()["data"], replay_after["data"])
