@@ -355,18 +355,8 @@ class DiscriminatorLearner:
 
     # -- update --------------------------------------------------------------------------
     def update_from_chunks(self, chunks: Sequence[RolloutChunk]) -> DiscriminatorStats:
-        """All AMP windows of the chunks (spec 6: every agent step is a sample): rollout
-        chunks, or the discriminator service's `AmpWindows` (the same two fields)."""
-        ws, ds = [], []
-        for c in chunks:
-            if c.amp_windows is None or c.np_dist_windows is None:
-                raise ValueError(f"chunk (team_size={getattr(c, 'team_size', '?')}, table={getattr(c, 'table', '?')}) "
-                                 "has no AMP windows (mover body?)")
-            ws.append(np.asarray(c.amp_windows, np.float32).reshape(-1, AMP_INPUT_DIM))
-            ds.append(np.asarray(c.np_dist_windows, np.float32).reshape(ws[-1].shape[0], -1))
-        windows = torch.from_numpy(np.concatenate(ws))
-        far = far_from_table(torch.from_numpy(np.concatenate(ds)))
-        return self.update(windows, far, row_sizes_of([np.shape(c.amp_windows) for c in chunks]))
+        """All AMP windows of the chunks (spec 6: every agent step is a sample; `windows_of_chunks`)."""
+        return self.update(*windows_of_chunks(chunks))
 
     @property
     def group(self) -> bool:
@@ -647,6 +637,22 @@ class _StepSums:
         out = {k: (v / self.steps if self.steps else float("nan")) for k, v in zip(self.KEYS, self.sums.tolist())}
         out["steps"] = self.steps
         return out
+
+
+def windows_of_chunks(chunks: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """(agent windows (N, 625), far flags (N,), row sizes (R,)): the arguments of
+    `DiscriminatorLearner.update` for the AMP windows of `chunks`: rollout chunks, or the
+    discriminator service's `AmpWindows` (the same two fields)."""
+    ws, ds = [], []
+    for c in chunks:
+        if c.amp_windows is None or c.np_dist_windows is None:
+            raise ValueError(f"chunk (team_size={getattr(c, 'team_size', '?')}, table={getattr(c, 'table', '?')}) "
+                             "has no AMP windows (mover body?)")
+        ws.append(np.asarray(c.amp_windows, np.float32).reshape(-1, AMP_INPUT_DIM))
+        ds.append(np.asarray(c.np_dist_windows, np.float32).reshape(ws[-1].shape[0], -1))
+    windows = torch.from_numpy(np.concatenate(ws))
+    far = far_from_table(torch.from_numpy(np.concatenate(ds)))
+    return windows, far, row_sizes_of([np.shape(c.amp_windows) for c in chunks])
 
 
 def row_sizes_of(shapes: Sequence[tuple[int, ...]]) -> np.ndarray:

@@ -253,7 +253,11 @@ class DiscriminatorLearning:
         """One update on the AMP windows of `chunks` (anything with `amp_windows` and
         `np_dist_windows`: rollout chunks, or the windows the service receives):
         (DiscriminatorStats, its `disc/*` scalars)."""
-        stats = self.disc.update_from_chunks(chunks)
+        from teamhoi.rl.amp import windows_of_chunks
+
+        # `disc.update` itself: a learner group's leader (services.update.learner_group)
+        # stands in for the learner there and shards the windows to its followers.
+        stats = self.disc.update(*windows_of_chunks(chunks))
         return stats, stats.to_flat_dict("disc/")
 
     def state_dict(self, include_buffers: bool = True) -> dict[str, Any]:
