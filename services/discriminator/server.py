@@ -22,12 +22,13 @@ from typing import Any
 import grpc
 
 from services.update.chunk_service import ChunkService
+from services.weights.weight_store import WeightStore
 from services.wire.codec import proto_to_amp
-from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
+from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightStore
+from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
 from teamhoi.train.core import DiscriminatorLearning
 
 log = logging.getLogger(__name__)
@@ -102,7 +103,6 @@ class DiscriminatorService(ChunkService):
         if self.run_dir is None or not (force or last_round or (every and it % every == 0)
                                         or self.checkpoint_due_by_time()):
             return False
-        from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
 
         save_checkpoint(self.run_dir / "discriminator", it, checkpoint_state(
             "discriminator", self.cfg.to_dict(),

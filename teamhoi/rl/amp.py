@@ -62,9 +62,9 @@ from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-
     style_blend,
     style_reward_from_logits,
 )
+from teamhoi.nn.reducer import LOCAL, Reducer, gather_cat, is_group, sum_gradients
 from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.nn.reducer import LOCAL, Reducer, gather_cat, is_group, sum_gradients
 from teamhoi.rl.ppo import autocast_context, clip_gradients, ppo_gradient_steps, resolve_device, row_agent_indices
 
 log = logging.getLogger(__name__)
@@ -289,7 +289,7 @@ class DiscriminatorStats:
     update_seconds: float
     samples_per_s: float  # current agent windows / update_seconds
 
-    def to_flat_dict(self, prefix: str = "amp/") -> dict[str, float]:
+    def to_flat_dict(self, prefix: str = "disc/") -> dict[str, float]:
         return {f"{prefix}{f.name}": float(getattr(self, f.name)) for f in fields(self)}
 
 

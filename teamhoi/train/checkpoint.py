@@ -60,6 +60,7 @@ import torch
 
 from teamhoi.errors import UserError
 from teamhoi.train.atomic import atomic_write
+
 # checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
 from teamhoi.train.checkpoint_index import (  # noqa: F401
     KINDS,

@@ -73,8 +73,8 @@ def test_schema_1_trainer_checkpoint_resumes(v1_runs):
 
 
 def test_schema_1_service_checkpoints_restore_the_components(v1_runs):
-    from teamhoi.train.core import DiscriminatorLearning, PolicyLearning, RunShape, build_learners
     from teamhoi.train.callbacks import build_callbacks
+    from teamhoi.train.core import DiscriminatorLearning, PolicyLearning, RunShape, build_learners
 
     learner_state = ckpt.load_newest(v1_runs / "service", "learner")[1]
     disc_state = ckpt.load_newest(v1_runs / "service", "discriminator")[1]
