@@ -63,10 +63,9 @@ from services.wire.credentials import Role, RunCredentials, new_secret, redis_ur
 from services.wire.limits import InputLimits
 from services.wire.settings import ServiceSettings, num_actors_from_env, run_overrides_from_env
 from teamhoi.config import ConfigError, apply_override
-from teamhoi.train.callbacks import load_callback_states
 from teamhoi.train.checkpoint import load_newest
 from teamhoi.train.checkpoint_index import run_index, update_index
-from teamhoi.train.core import loss_prefixed as _loss_prefixed
+from teamhoi.train.core import DiscriminatorLearning, PolicyLearning, update_metrics
 from teamhoi.train.init_from import init_learners, load_init_source, record_init
 from teamhoi.train.logging import TrainLogger
 from teamhoi.train.loop import write_config
@@ -230,15 +229,14 @@ class ServiceRun:
         if found is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         state = found[1]
-        built.ppo.load_state_dict(state["learner"])
-        load_callback_states(built.callbacks, state)
+        PolicyLearning(built.ppo, built.callbacks).load_state_dict(state)  # the learner service's component
         learner_counters = dict(state.get("counters", {}))
         disc_counters: dict = {}
         if built.disc is not None:
             dfound = load_newest(self.run_dir, "discriminator")
             if dfound is None:
                 raise FileNotFoundError(f"--resume: no discriminator checkpoint in {self.run_dir / 'discriminator'}")
-            built.disc.load_state_dict(dfound[1]["discriminators"])
+            DiscriminatorLearning(built.disc).load_state_dict(dfound[1])
             disc_counters = dict(dfound[1].get("counters", {}))
         self.start_updates = int(learner_counters.get("updates", 0))
         self.disc_start_updates = int(disc_counters.get("updates", 0))
@@ -573,13 +571,14 @@ class ServiceRun:
                         self.disc.counters.updates, target, timeout_s)
 
     def _record(self, index: int, stats: dict[str, float], dt: float) -> IterationRecord:
+        # The trainers' names (teamhoi.train.core.update_metrics), so both modes log alike.
         m: dict[str, Any] = {}
         rollout = {k: v for k, v in stats.items() if not k.startswith(("ppo/", "service/"))}
         m.update(rollout)
-        m.update(_loss_prefixed({k: v for k, v in stats.items() if k.startswith("ppo/")}))
+        m.update(update_metrics(ppo={k: v for k, v in stats.items() if k.startswith("ppo/")}))
         if self.disc is not None and self.disc.stats_history.first_kept <= index < len(self.disc.stats_history):
-            m.update(_loss_prefixed({k: v for k, v in self.disc.stats_history[index].items()
-                                     if k.startswith("disc/")}))
+            m.update(update_metrics(disc={k: v for k, v in self.disc.stats_history[index].items()
+                                          if k.startswith("disc/")}))
         # Cumulative from the previous record (records are made in update order, and after a
         # redo the list is cut back with the history): O(1) per iteration, not O(iterations).
         prev = self.records[index - 1].metrics["samples"] if 0 < index <= len(self.records) else self.start_samples

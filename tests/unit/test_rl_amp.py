@@ -162,7 +162,7 @@ def test_config_from_run_config_section():
 
 
 def test_replay_keep_mask_then_kept_store_equals_storing_the_offer():
-    """amp_group gathers only the windows the replay keeps (issue 36): drawing the keep mask
+    """A learner group gathers only the windows the replay keeps (issue 36): drawing the keep mask
     first and storing the kept windows leaves the buffer (data, flags, head, size) and the
     generator exactly as storing the whole offer does."""
     from teamhoi.rl.amp import WindowBuffer
