@@ -189,7 +189,7 @@ def test_bench_learner_replicas_tiny(capsys):
     import argparse
     import re
 
-    from teamhoi.commands import bench_learner
+    from teamhoi.bench import learner as bench_learner
 
     parser = argparse.ArgumentParser()
     bench_learner.add_arguments(parser)

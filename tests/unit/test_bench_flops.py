@@ -1,4 +1,4 @@
-"""FLOP counting and the matmul peak of `teamhoi bench learner` (teamhoi.commands.bench_flops)."""
+"""FLOP counting and the matmul peak of `teamhoi bench learner` (teamhoi.bench.flops)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from teamhoi.commands.bench_flops import (
+from teamhoi.bench.flops import (
     GemmShape,
     counted_flops,
     fraction_of_peak,
@@ -82,7 +82,7 @@ def test_flops_counted_on_a_repeat_of_the_timed_update():
     """The count repeats the timed update from its starting state: the same FLOPs and the same
     result, where one more update from the state after it (or a fresh learner's) differs in
     work: the discriminator's agent rows double once its replay holds windows (issue 27)."""
-    from teamhoi.commands.bench_flops import learner_snapshot, restore_learners
+    from teamhoi.bench.flops import learner_snapshot, restore_learners
 
     x, far = _windows(40, 1)
     fresh = counted_flops(lambda: _tiny_discriminator().update(x, far))  # empty replay: current rows only
@@ -100,19 +100,18 @@ def test_flops_counted_on_a_repeat_of_the_timed_update():
         restore_learners([disc], before * 2)
 
 
-def test_update_efficiency_counts_the_timed_update():
+def test_update_efficiency_counts_the_timed_update(make_chunks, net_cfg):
     """`update_efficiency(before=snapshot)` counts the PPO + discriminator update timed from
     that snapshot, not one more update after it."""
     import numpy as np
 
-    from conftest import _make_chunks, _net_cfg
-    from teamhoi.commands.bench_flops import learner_snapshot, update_efficiency, update_flops
+    from teamhoi.bench.flops import learner_snapshot, update_efficiency, update_flops
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(0)
-    ppo = PPOLearner(_net_cfg(), PPOConfig(minibatch_size=16, epochs=1, minibatch_unit="agent_samples"))
+    ppo = PPOLearner(net_cfg(), PPOConfig(minibatch_size=16, epochs=1, minibatch_unit="agent_samples"))
     disc = _tiny_discriminator()
-    chunks = _make_chunks(ppo.model, team_sizes=(2,), T=4, E=3)
+    chunks = make_chunks(ppo.model, team_sizes=(2,), T=4, E=3)
     rng = np.random.default_rng(3)
     for c in chunks:
         c.amp_windows = rng.standard_normal((*c.rewards.shape, 625)).astype(np.float32)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-from teamhoi.commands.bench_pipeline import chunk_wire_bytes, print_wire_table
+from teamhoi.bench.pipeline import chunk_wire_bytes, print_wire_table
 from teamhoi.config import load_config
 
 

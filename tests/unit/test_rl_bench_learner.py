@@ -7,7 +7,7 @@ import re
 
 import torch
 
-from teamhoi.commands import bench_learner
+from teamhoi.bench import learner as bench_learner
 
 
 def test_bench_learner_tiny(capsys):

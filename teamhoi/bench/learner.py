@@ -16,7 +16,7 @@ Medians over `--repeats` timed updates after a small warm-up update. Then (unles
 started in (a snapshot of both learners: the same minibatches and replay fill, so the
 counted work is the timed work; the discriminator's rows double once its replay holds
 windows) and the machine's fp32 matmul peak is measured on the learner's GEMM shapes at the
-same thread count (`teamhoi.commands.bench_flops`); the table's `fraction` is the timed
+same thread count (`teamhoi.bench.flops`); the table's `fraction` is the timed
 update's achieved FLOP/s over that peak. On a CPU the paper-sized networks cost about 3 M
 multiply-adds per agent sample and network (the feed-forward layers of the backbone
 dominate), so the default batch is kept small. Last line: `learner samples/s: X (device)`
@@ -129,7 +129,7 @@ def on_policy(chunks, version: int):
 
 
 def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -> dict[str, float]:
-    from teamhoi.commands.bench_flops import learner_snapshot
+    from teamhoi.bench.flops import learner_snapshot
 
     ppo, disc = _learners(args, device=device, autocast=args.autocast)
     rng = np.random.default_rng(args.seed)
@@ -166,7 +166,7 @@ def efficiency_of(ppo, disc, chunks, seconds: float, minibatch: int, autocast: s
     achieved FLOP/s, the matmul peak and the fraction of it."""
     import torch
 
-    from teamhoi.commands.bench_flops import update_efficiency
+    from teamhoi.bench.flops import update_efficiency
 
     eff = update_efficiency(ppo, disc, chunks, seconds, minibatch,
                             peak_dtype=torch.bfloat16 if autocast == "bf16" else torch.float32, before=before)
@@ -199,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
     if args.peak:
         print("FLOPs: matmul-class operators of one PPO + discriminator update, counted with "
               "torch.utils.flop_counter's formulas; peak: best torch.mm rate on the learner's GEMM shapes "
-              "(teamhoi.commands.bench_flops)")
+              "(teamhoi.bench.flops)")
         print(f"{'device':<8} {'GFLOP':>8} {'GFLOP/s':>8} {'peak GFLOP/s':>13} {'peak shape':>16} {'fraction':>9}")
         for dev, r in results.items():
             print(f"{dev:<8} {r['gflop']:>8.1f} {r['gflops']:>8.1f} {r['peak_gflops']:>13.1f} {r['peak_shape']:>16} "
@@ -281,7 +281,7 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
     replica at once. Rank 0 writes the figures."""
     import json
 
-    from teamhoi.commands.bench_flops import (
+    from teamhoi.bench.flops import (
         learner_gemm_shapes,
         learner_snapshot,
         matmul_peak,
@@ -376,7 +376,7 @@ def run_group(args: argparse.Namespace) -> int:
     import torch
 
     from services.common.learner_group import run_replicas
-    from teamhoi.commands.bench_flops import learner_gemm_shapes, matmul_peak
+    from teamhoi.bench.flops import learner_gemm_shapes, matmul_peak
     from teamhoi.rl.amp_config import AMPConfig
 
     team_sizes = _team_sizes(args)
