@@ -82,8 +82,6 @@ class TrainConfig:
     num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
     torch_threads: int = _f(0, min=0, max=256,
                             help="torch intra-op threads; 0 = leave torch's default")
-    eval_episodes: int = _f(0, min=0, max=10**6,
-                            help="episodes per eval group at the end of training (0 = no final eval)")
     select_best_window: int = _f(
         0, min=0, max=100000,
         help="keep the best snapshot of the run (teamhoi.train.selection): after every iteration, score "
@@ -306,15 +304,17 @@ def _valid_keys() -> list[str]:
     return keys
 
 
-# Fields retired in issue 25 (experiments no preset used), with the value at which each was
-# a no-op. A run's saved config.yaml from before may still carry them: at that value they are
-# skipped (logged); any other value, and any `--set` of them, is an error (with the closest valid keys).
+# Fields retired in issue 25 (experiments no preset used) and issue 34 (train.eval_episodes:
+# nothing read it, no final evaluation ever ran), with the value at which each was a no-op.
+# A run's saved config.yaml from before may still carry them: at that value they are skipped
+# (logged); any other value, and any `--set` of them, is an error (with the closest valid keys).
 RETIRED_KEYS: dict[str, Any] = {
     "envs.still_weight": 0.0,
     "envs.spawn_radius": [8.0, 8.0],
     "ppo.clip_final": None,
     "ppo.log_std_final": None,
     "ppo.spread_shaping": 0.0,
+    "train.eval_episodes": 0,
 }
 
 
@@ -335,6 +335,15 @@ def _unknown_key_error(key: str) -> ConfigError:
     return ConfigError(f"unknown config key {key!r}{hint} ({KEYS_HINT})")
 
 
+def _retired_key(key: str) -> str | None:
+    """The RETIRED_KEYS entry `key` names (a top-level field may be given without `train.`)."""
+    key = key.strip()
+    for k in (key, f"train.{key}"):
+        if k in RETIRED_KEYS:
+            return k
+    return None
+
+
 def _retired_error(key: str) -> ConfigError:
     return ConfigError(f"config key {key!r} was retired (no preset used it; every run now has its no-op "
                        f"value {RETIRED_KEYS[key]!r}){did_you_mean(key, _valid_keys())} ({KEYS_HINT})")
@@ -342,8 +351,9 @@ def _retired_error(key: str) -> ConfigError:
 
 def _resolve_key(cfg: TrainConfig, key: str):
     """(object holding the field, field name, dotted path) for an override key."""
-    if key.strip() in RETIRED_KEYS:
-        raise _retired_error(key.strip())
+    retired = _retired_key(key)
+    if retired is not None:
+        raise _retired_error(retired)
     parts = key.strip().split(".")
     if len(parts) == 1:
         parts = ["train", parts[0]]
@@ -433,6 +443,9 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
                 setattr(obj, name, _coerce_yaml(path, v, field_type(type(obj), name)))
         else:
             k = key if key.startswith("train.") else f"train.{key}"
+            if k in RETIRED_KEYS and value == RETIRED_KEYS[k]:
+                log.info("%s: retired key %s at its no-op value %r skipped", source or "config", k, value)
+                continue
             obj, name, path = _resolve_key(cfg, k)
             setattr(obj, name, _coerce_yaml(path, value, field_type(type(obj), name)))
 

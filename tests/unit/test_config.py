@@ -139,13 +139,21 @@ def test_round_trip_dict():
 
 @pytest.mark.parametrize("key,value", [("envs.still_weight", "0.5"), ("envs.spawn_radius", "[2.0,8.0]"),
                                        ("ppo.clip_final", "0.05"), ("ppo.log_std_final", "-2"),
-                                       ("ppo.spread_shaping", "2")])
+                                       ("ppo.spread_shaping", "2"), ("train.eval_episodes", "8")])
 def test_retired_keys_are_refused(key, value):
     from teamhoi.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match=rf"{key}' was retired.*teamhoi config show"):
         load_config("mover_formation", overrides=[f"{key}={value}"])
-    assert key.split(".")[1] not in {f.name for f in dataclasses.fields(C.SECTIONS[key.split(".")[0]])}
+    sec, name = key.split(".")
+    assert name not in {f.name for f in dataclasses.fields(C.SECTIONS.get(sec, C.TrainConfig))}
+
+
+def test_a_retired_top_level_key_is_named_without_its_section():
+    from teamhoi.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match=r"^config key 'train.eval_episodes' was retired"):
+        load_config("smoke", overrides=["eval_episodes=4"])
 
 
 def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(tmp_path):
@@ -155,13 +163,16 @@ def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(
 
     from teamhoi.config import ConfigError, load_config
 
-    old = {"envs": {"still_weight": 0.0, "spawn_radius": [8.0, 8.0]},
+    old = {"envs": {"still_weight": 0.0, "spawn_radius": [8.0, 8.0]}, "eval_episodes": 0,
            "ppo": {"clip_final": None, "log_std_final": None, "spread_shaping": 0.0, "epochs": 3}}
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
     assert load_config("mover_formation", path).ppo.epochs == 3
     path.write_text(yaml.safe_dump({"ppo": {"spread_shaping": 2.0}}))
     with pytest.raises(ConfigError, match="ppo.spread_shaping' was retired"):
+        load_config("mover_formation", path)
+    path.write_text(yaml.safe_dump({"eval_episodes": 5}))
+    with pytest.raises(ConfigError, match="train.eval_episodes' was retired"):
         load_config("mover_formation", path)
 
 
