@@ -24,7 +24,8 @@ Presets (spec 8 / 9 / 11):
 
 Override syntax: `section.field=value` (e.g. `ppo.learning_rate=1e-4`,
 `envs.team_sizes=[2,3,4]`, `train.seed=3`; top-level fields may also be given without the
-`train.` prefix). Values are parsed by the field's declared type.
+`train.` prefix); one entry of a mapping field as `section.field.name=value` (e.g.
+`envs.reward_weights.form=1.2`). Values are parsed by the field's declared type.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from teamhoi.constants import REWARD_TERMS
 from teamhoi.nn.network_config import NetworkConfig
 from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.group_config import ReplicaGroupConfig
@@ -178,9 +180,6 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
     e, n, a = cfg.envs, cfg.network, cfg.amp
     if len(set(e.team_sizes)) != len(e.team_sizes):
         raise ConfigError(f"envs.team_sizes: duplicate team sizes in {e.team_sizes}")
-    if e.reward_weights is not None and len(e.reward_weights) != 10:
-        raise ConfigError(f"envs.reward_weights: {e.reward_weights} has {len(e.reward_weights)} entries; expected 10 "
-                          "(pos, vel, face_ang, form, hand, contact, lift, transport, align, putdown) or null")
     _check_tables(e)  # first: it makes table files' paths absolute, so duplicates compare equal
     if len(set(e.tables)) != len(e.tables):
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
@@ -399,6 +398,15 @@ def parse_value(path: str, text: str, tp):
     inner, optional = unwrap_optional(tp)
     if optional and text.strip().lower() in ("none", "null", "~", ""):
         return None
+    if typing.get_origin(inner) is dict:  # a YAML flow mapping, e.g. {form: 1.2, lift: 0}
+        import yaml
+
+        try:
+            value = yaml.safe_load(text) if text.strip() else {}
+        except yaml.YAMLError:
+            raise ConfigError(f"{path}: cannot parse {text!r} as a mapping; expected e.g. {{name: 1.0}}, or "
+                              f"give one entry as {path}.NAME=VALUE") from None
+        return _coerce_yaml(path, {} if value is None else value, tp)
     if typing.get_origin(inner) is list:
         (item_tp,) = typing.get_args(inner)
         body = text.strip()
@@ -412,6 +420,18 @@ def parse_value(path: str, text: str, tp):
 def _coerce_yaml(path: str, value, tp):
     """YAML gives typed values already; only widen ints to floats (and ranges stay checked later)."""
     inner, _ = unwrap_optional(tp)
+    if typing.get_origin(inner) is dict:
+        _, item_tp = typing.get_args(inner)
+        if path == "envs.reward_weights" and value is None:  # a config.yaml from before issue 34
+            return {}
+        if path == "envs.reward_weights" and isinstance(value, list) and len(value) == len(REWARD_TERMS):
+            # Before issue 34 the weights were a positional list in spec 5's order: a saved
+            # config.yaml of such a run still loads (the ten names given, each its own value).
+            log.info("envs.reward_weights: positional list %s read as the mapping by term name", value)
+            value = dict(zip(REWARD_TERMS, value))
+        if isinstance(value, dict):
+            return {k: _coerce_yaml(f"{path}.{k}", v, item_tp) for k, v in value.items()}
+        return value
     if inner is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if inner is float and isinstance(value, str):  # YAML 1.1 reads `1e-4` as a string
@@ -424,8 +444,25 @@ def apply_override(cfg: TrainConfig, text: str) -> None:
     if "=" not in text:
         raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. ppo.learning_rate=1e-4")
     key, value = text.split("=", 1)
+    head, _, entry = key.strip().rpartition(".")
+    if head.count(".") == 1 and head.split(".")[0] in SECTIONS and _is_mapping_field(cfg, head):
+        # one entry of a mapping field, e.g. envs.reward_weights.form=1.2 (its name checked at validation)
+        obj, name, path = _resolve_key(cfg, head)
+        item_tp = typing.get_args(unwrap_optional(field_type(type(obj), name))[0])[1]
+        setattr(obj, name, {**(getattr(obj, name) or {}),
+                            entry: _parse_scalar(f"{path}.{entry}", value, item_tp)})
+        return
     obj, name, path = _resolve_key(cfg, key)
     setattr(obj, name, parse_value(path, value, field_type(type(obj), name)))
+
+
+def _is_mapping_field(cfg: TrainConfig, key: str) -> bool:
+    """Whether `section.field` names a field of mapping type (e.g. envs.reward_weights)."""
+    sec, name = key.split(".")
+    cls = SECTIONS[sec]
+    if name not in {f.name for f in dataclasses.fields(cls)}:
+        return False
+    return typing.get_origin(unwrap_optional(field_type(cls, name))[0]) is dict
 
 
 def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
@@ -536,9 +573,10 @@ def preset_smoke() -> TrainConfig:
     return cfg
 
 
-# Stage-1 weights of the walking and formation terms (spec 5); the hand, contact and lift
-# terms are switched off for the mover, which is not meant to lift the table here.
-MOVER_FORMATION_WEIGHTS = (0.2, 0.4, 0.2, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+# Stage 1's weights (spec 5 / 9: walking terms 0.2, 0.4, 0.2; transport, align, putdown off)
+# with r_form doubled and the hand, contact and lift terms switched off: the mover is not
+# meant to lift the table here.
+MOVER_FORMATION_WEIGHTS = {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0}
 
 
 def preset_mover_formation() -> TrainConfig:
@@ -585,7 +623,7 @@ def preset_mover_formation() -> TrainConfig:
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
                                tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
                                team_size_share=[2.0, 1.0, 1.0, 0.7, 0.5], episode_length=240,
-                               eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
+                               eval_team_sizes=[8], reward_weights=dict(MOVER_FORMATION_WEIGHTS))
     cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4,
                         learning_rate_schedule="linear", learning_rate_final=0.1, policy_average_decay=0.95,
                         critic_coef=2.0, max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,

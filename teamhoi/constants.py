@@ -15,6 +15,11 @@ STAGES: tuple[str, ...] = ("stage1", "stage2", "finetune")
 # registers exactly these). "humanoid" is the product (spec 1); "mover" the point-mass test body.
 BODY_KINDS: tuple[str, ...] = ("humanoid", "mover")
 
+# The ten task-reward terms' weights of spec 5 ("Total"), in the spec's order: the fields of
+# teamhoi.task.rewards.RewardWeights and the names `envs.reward_weights` accepts.
+REWARD_TERMS: tuple[str, ...] = ("pos", "vel", "face_ang", "form", "hand", "contact", "lift", "transport", "align",
+                                 "putdown")
+
 # Largest team a scene is built for (the agent colours, tables and limits are sized for it).
 MAX_TEAM_SIZE = 16
 

@@ -4,7 +4,8 @@ Every config section (the run config's `envs`, `ppo`, `amp`, `network`, teamhoi.
 dataclass whose fields are made by `config_field` (imported as `_f`): the help text and the
 limits (`min`/`max`, `choices`, `item_*`, `nonempty`) sit in the field's metadata, so
 validation, error messages and `teamhoi config show` all come from the one declaration.
-`validate_fields` checks a section (or the whole run config) against it; an invalid value
+A mapping field (`dict[str, float]`) names its allowed keys in `keys`, and `item_*` bound its
+values. `validate_fields` checks a section (or the whole run config) against it; an invalid value
 raises `ConfigError` naming the dotted field, the bad value and what is allowed.
 
 A leaf module: the component modules that declare a section import it, and so does
@@ -32,20 +33,21 @@ def config_field(default: Any = dataclasses.MISSING, *, help: str, min: float | 
                  max: float | None = None, choices: tuple | None = None, factory: Any = None,
                  item_min: float | None = None, item_max: float | None = None,
                  item_choices: tuple | None = None, nonempty: bool = False, run_level: bool = False,
-                 derived: bool = False):
+                 derived: bool = False, keys: tuple[str, ...] | None = None):
     """A dataclass field with its help text and limits in metadata.
 
-    `min`/`max` bound a number; `choices` a string; `item_*` bound each element of a list;
-    `nonempty` requires a list to have at least one element. Two kinds of field are not keys
-    of their section (teamhoi.config leaves them out of overrides, `to_dict` and
-    `config show`), though the component reads them: `run_level` marks one taken from the
-    run-level field of the same name (`train.<name>`, copied in when the run config is
-    validated); `derived` one that the section's `from_config` builder sets from the run
-    (the body's dimensions, the stage, another section's value; its help says which).
+    `min`/`max` bound a number; `choices` a string; `item_*` bound each element of a list (or
+    each value of a mapping); `keys` are the names a mapping may hold; `nonempty` requires a
+    list to have at least one element. Two kinds of field are not keys of their section
+    (teamhoi.config leaves them out of overrides, `to_dict` and `config show`), though the
+    component reads them: `run_level` marks one taken from the run-level field of the same
+    name (`train.<name>`, copied in when the run config is validated); `derived` one that the
+    section's `from_config` builder sets from the run (the body's dimensions, the stage,
+    another section's value; its help says which).
     """
     meta = {"help": help, "min": min, "max": max, "choices": choices, "item_min": item_min,
             "item_max": item_max, "item_choices": item_choices, "nonempty": nonempty,
-            "run_level": run_level, "derived": derived}
+            "run_level": run_level, "derived": derived, "keys": keys}
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -92,8 +94,11 @@ def describe_limits(meta: dict) -> str:
         parts.append("one of " + ", ".join(repr(c) for c in meta["choices"]))
     if meta.get("min") is not None or meta.get("max") is not None:
         parts.append(f"in [{meta.get('min', '-inf')}, {meta.get('max', 'inf')}]")
+    if meta.get("keys"):
+        parts.append("keys " + ", ".join(meta["keys"]))
     if meta.get("item_min") is not None or meta.get("item_max") is not None:
-        parts.append(f"each item in [{meta.get('item_min')}, {meta.get('item_max')}]")
+        parts.append(f"each {'value' if meta.get('keys') else 'item'} in [{meta.get('item_min')}, "
+                     f"{meta.get('item_max')}]")
     if meta.get("nonempty"):
         parts.append("non-empty")
     return "; ".join(parts) or "any value of the declared type"
@@ -106,6 +111,18 @@ def _check_value(path: str, value, tp, meta: dict) -> None:
             return
         raise ConfigError(f"{path}: None is not allowed (expected {inner.__name__})")
     origin = typing.get_origin(inner)
+    if origin is dict:
+        _, item_tp = typing.get_args(inner)
+        keys = meta.get("keys")
+        if not isinstance(value, dict):
+            example = f"{{{keys[0]}: 1.0}}" if keys else "{name: value}"
+            raise ConfigError(f"{path}: expected a mapping of name -> {item_tp.__name__} (e.g. {example}), "
+                              f"got {value!r}")
+        for k, item in value.items():
+            if keys is not None and k not in keys:
+                raise ConfigError(f"{path}: unknown name {k!r}; allowed names: " + ", ".join(keys))
+            _check_scalar(f"{path}.{k}", item, item_tp, {"min": meta.get("item_min"), "max": meta.get("item_max")})
+        return
     if origin is list:
         (item_tp,) = typing.get_args(inner)
         if not isinstance(value, list):

@@ -77,11 +77,7 @@ def _task_reward_weight_sum(cfg) -> float:
     of kernels, clipped ratios), so r_task <= sum of the weights in force."""
     from teamhoi.task.rewards import RewardWeights
 
-    if cfg.envs.reward_weights is not None:
-        weights = RewardWeights(*cfg.envs.reward_weights)
-    else:
-        weights = RewardWeights.for_stage(cfg.envs.stage)
-    return weights.total
+    return RewardWeights.for_config(cfg.envs.stage, cfg.envs.reward_weights).total
 
 
 def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,

@@ -126,13 +126,8 @@ class Sampler:
         self.envs = [CarryEnv(cfg.envs.env_config(g.team_size, g.table, g.num_envs, env_seed(base_seed, actor_index, i),
                                                   episode_length=ep_len, amp_frame_clip=amp_clip))
                      for i, g in enumerate(self.groups)]
-        if cfg.envs.reward_weights is not None:
-            from teamhoi.task.rewards import RewardWeights
-
-            weights = RewardWeights(*cfg.envs.reward_weights)
-            log.info("task reward weights overridden by envs.reward_weights: %s", weights)
-            for env in self.envs:
-                env.weights = weights  # CarryEnv.weights: the weights compute_rewards uses each step
+        if cfg.envs.reward_weights:  # each CarryEnv applies them (EnvConfig.reward_weights)
+            log.info("task reward weights overridden by envs.reward_weights: %s", self.envs[0].weights)
         self.obs_dims = self.envs[0].obs_dims
         self.action_dim = int(self.envs[0].action_dim)
         self.use_amp = bool(cfg.amp.enabled) and cfg.envs.body == "humanoid"

@@ -203,7 +203,9 @@ class CarryEnv:
         self.team_size = n = int(cfg.team_size)
         self.table: TableSpec = _scaled_table(load_table(cfg.table), float(cfg.table_mass_scale))
         self.episode_length = cfg.resolved_episode_length
-        self.weights = RewardWeights.for_stage(cfg.stage)
+        # The weights compute_rewards uses each step: the stage's (spec 9), terms named in
+        # cfg.reward_weights replaced (envs.reward_weights).
+        self.weights = RewardWeights.for_config(cfg.stage, cfg.reward_weights)
         body_cls = body_class(cfg.body)
         self.physics = body_cls.physics
         self.rng = np.random.default_rng(cfg.seed)

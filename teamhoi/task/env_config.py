@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-from teamhoi.constants import BODY_KINDS, EPISODE_LENGTH, MAX_TEAM_SIZE, STAGES
+from teamhoi.constants import BODY_KINDS, EPISODE_LENGTH, MAX_TEAM_SIZE, REWARD_TERMS, STAGES
 from teamhoi.schema import ConfigError, validate_fields
 from teamhoi.schema import config_field as _f
 from teamhoi.sim.tables import DEFAULT_TABLES, is_table_path, list_tables
@@ -49,6 +49,13 @@ class EnvSettings:
                                help="steps at the start of an episode in which a fall does not end it: 1 = the "
                                     "reference (falls count from the second step, `progress_buf > 1` in its "
                                     "humanoid_multi_amp_teamhoi_task.py); 2 = spec 3's older text (from the third)")
+    reward_weights: dict[str, float] = _f(factory=dict, keys=REWARD_TERMS, item_min=0.0, item_max=100.0,
+                                          help="task-reward weights by term name (spec 5), each replacing the "
+                                               "stage's weight of that term (spec 9), e.g. {form: 1.2, lift: 0} or "
+                                               "--set envs.reward_weights.form=1.2 (that term only; a whole "
+                                               "mapping given replaces the preset's); terms not named keep the "
+                                               "stage's weight; a zero weight's term is not computed; {} = the "
+                                               "stage's weights")
     grace_table_height: bool = _f(False,
                                   help="apply fall_grace_steps to the table-height test too (table centre below "
                                        "0.70 m / above 1.30 m); false = the reference, which tests the table from "
@@ -139,11 +146,6 @@ class EnvGroupsConfig(EnvSettings):
                                                   "environments are split over the sizes in these proportions (e.g. "
                                                   "their mean episode lengths: the share the reference's uniform "
                                                   "draw at each reset gives a size in the long run); null = all 1")
-    reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
-                                            help="override of the stage's ten task-reward weights, spec-5 order "
-                                                 "[pos, vel, face_ang, form, hand, contact, lift, transport, "
-                                                 "align, putdown]; a zero weight's term is not computed; null = "
-                                                 "the stage's weights (spec 5 / 9)")
     stagger_episodes: bool = _f(True,
                                 help="start each environment's FIRST episode at a random step of its length, "
                                      "so resets spread over time (IsaacGym practice); otherwise every "

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from teamhoi import rotations as rot
+from teamhoi.constants import REWARD_TERMS
 from teamhoi.task import geometry as geo
 from teamhoi.task.coverage import (
     CoverageFrame,
@@ -109,6 +110,16 @@ class RewardWeights:
         if stage not in table:
             raise ValueError(f"stage must be one of {sorted(table)}, got {stage!r}")
         return table[stage]()
+
+    @classmethod
+    def for_config(cls, stage: str, overrides: dict[str, float] | None = None) -> RewardWeights:
+        """The stage's weights with the terms named in `overrides` (`envs.reward_weights`)
+        replaced; ValueError naming the allowed terms for an unknown name."""
+        overrides = dict(overrides or {})
+        unknown = sorted(set(overrides) - set(REWARD_TERMS))
+        if unknown:
+            raise ValueError(f"unknown reward term(s) {unknown}; allowed: {', '.join(REWARD_TERMS)}")
+        return dataclasses.replace(cls.for_stage(stage), **overrides)
 
     def as_array(self) -> np.ndarray:
         return np.array([getattr(self, f.name) for f in dataclasses.fields(self)])

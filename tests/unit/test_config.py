@@ -176,6 +176,39 @@ def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(
         load_config("mover_formation", path)
 
 
+def test_reward_weights_are_a_mapping_by_term_name(tmp_path):
+    """`envs.reward_weights`: one term by `--set envs.reward_weights.NAME=W`, or a mapping (YAML
+    or `--set` flow); unknown names get one line listing the allowed ones; a saved config.yaml
+    with the old positional list of ten still loads, as the same weights by name."""
+    import yaml
+
+    from teamhoi.config import ConfigError, load_config
+    from teamhoi.constants import REWARD_TERMS
+
+    assert load_config("smoke").envs.reward_weights == {}
+    mover = load_config("mover_formation").envs.reward_weights
+    assert mover == {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0}
+    one = load_config("mover_formation", overrides=["envs.reward_weights.form=0.5"]).envs.reward_weights
+    assert one == {**mover, "form": 0.5}  # one entry changes that term only
+    flow = load_config("smoke", overrides=["envs.reward_weights={pos: 1, align: 0.3}"]).envs.reward_weights
+    assert flow == {"pos": 1.0, "align": 0.3} and isinstance(flow["pos"], float)
+    path = tmp_path / "w.yaml"
+    path.write_text(yaml.safe_dump({"envs": {"reward_weights": {"putdown": 2}}}))
+    assert load_config("mover_formation", path).envs.reward_weights == {"putdown": 2.0}  # a whole mapping replaces
+    with pytest.raises(ConfigError, match=r"^envs.reward_weights: unknown name 'frm'; allowed names: "
+                                          + ", ".join(REWARD_TERMS) + "$"):
+        load_config("smoke", overrides=["envs.reward_weights.frm=1"])
+    with pytest.raises(ConfigError, match=r"^envs.reward_weights.form: -1.0 is out of range"):
+        load_config("smoke", overrides=["envs.reward_weights.form=-1"])
+    with pytest.raises(ConfigError, match=r"^envs.reward_weights: expected a mapping of name -> float"):
+        load_config("smoke", overrides=["envs.reward_weights=[1, 2]"])
+    old = [0.2, 0.4, 0.2, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # a config.yaml from before the mapping
+    path.write_text(yaml.safe_dump({"envs": {"reward_weights": old}}))
+    assert load_config("smoke", path).envs.reward_weights == dict(zip(REWARD_TERMS, old))
+    path.write_text(yaml.safe_dump({"envs": {"reward_weights": None}}))
+    assert load_config("smoke", path).envs.reward_weights == {}
+
+
 def test_learner_group_addresses_are_host_port_or_null():
     cfg = load_config("smoke", None, ["learner.group_address=learner:29500", "amp.group_address=10.0.0.7:29501",
                                       "learner.group_timeout_s=30"])

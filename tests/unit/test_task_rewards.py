@@ -281,6 +281,21 @@ def test_stage_weight_tables():
         RewardWeights(lift=-1.0)
 
 
+def test_weights_by_term_name():
+    """`envs.reward_weights` names the terms of teamhoi.constants.REWARD_TERMS, RewardWeights'
+    fields in spec 5's order; a named term replaces the stage's weight, the others keep it."""
+    import dataclasses
+
+    from teamhoi.constants import REWARD_TERMS
+
+    assert tuple(f.name for f in dataclasses.fields(RewardWeights)) == REWARD_TERMS
+    w = RewardWeights.for_config("stage1", {"form": 1.2, "lift": 0.0})
+    assert w.as_array().tolist() == [0.2, 0.4, 0.2, 1.2, 0.7, 0.7, 0.0, 0.0, 0.0, 0.0]
+    assert RewardWeights.for_config("stage2", {}) == RewardWeights.for_config("stage2") == RewardWeights()
+    with pytest.raises(ValueError, match=r"unknown reward term\(s\) \['frm'\]; allowed: pos, vel"):
+        RewardWeights.for_config("stage1", {"frm": 1.0})
+
+
 def test_total_is_the_raw_weighted_sum():
     rng = np.random.default_rng(3)
     pos = rng.uniform(-3, 3, size=(3, 2))
