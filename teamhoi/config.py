@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from teamhoi.constants import REWARD_TERMS
+from teamhoi.constants import BODIES, REWARD_TERMS, body_kind
 from teamhoi.nn.network_config import NetworkConfig
 from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.group_config import ReplicaGroupConfig
@@ -141,6 +141,11 @@ class TrainConfig:
         _apply_mapping(cfg, data, "")
         return cfg.validate()
 
+    def uses_amp(self) -> bool:
+        """Whether the run trains with the AMP style prior (spec 6): amp.enabled and a body that
+        has one (`BodyKind.has_amp`; validation refuses amp.enabled for any other)."""
+        return bool(self.amp.enabled) and body_kind(self.envs.body).has_amp
+
     def resolved_device(self) -> str:
         if self.device != "auto":
             return self.device
@@ -203,12 +208,17 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             raise ConfigError(f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
                               f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
                               "every (team size, table) group at least one")
-    if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
-        raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
-                          f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")
-    if n.mirror_symmetry and e.body != "mover":
-        raise ConfigError(f"network.mirror_symmetry: true needs envs.body='mover' (the humanoid's left/right map "
-                          f"is not implemented), got envs.body={e.body!r}; allowed: false, or body 'mover'")
+    body = body_kind(e.body)
+    planar = [k for k, b in BODIES.items() if b.planar_actions]
+    if cfg.ppo.team_noise_frame == "table" and not body.planar_actions:
+        raise ConfigError(f"ppo.team_noise_frame: 'table' needs a body whose actions 0 and 1 are planar velocities "
+                          f"({', '.join(planar)}), got envs.body={e.body!r}; allowed: 'heading', or envs.body "
+                          + " / ".join(repr(k) for k in planar))
+    mirrored = [k for k, b in BODIES.items() if b.mirror]
+    if n.mirror_symmetry and not body.mirror:
+        raise ConfigError(f"network.mirror_symmetry: true needs a body with a left/right map "
+                          f"({', '.join(mirrored)}; the {e.body}'s is not implemented), got envs.body={e.body!r}; "
+                          "allowed: false, or envs.body " + " / ".join(repr(k) for k in mirrored))
     largest = max(e.team_sizes + e.eval_team_sizes)
     if n.max_team_size < largest:
         raise ConfigError(f"network.max_team_size: {n.max_team_size} is smaller than the largest "
@@ -223,8 +233,8 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if problem:
             raise ConfigError(f"{key}: {group.group_address!r} {problem}; allowed: null (local followers) or "
                               "HOST:PORT with a port in [1, 65535]")
-    if e.body == "mover" and a.enabled:
-        raise ConfigError("amp.enabled: True is not allowed with envs.body='mover' (the mover has no AMP "
+    if a.enabled and not body.has_amp:
+        raise ConfigError(f"amp.enabled: True is not allowed with envs.body={e.body!r} (the {e.body} has no AMP "
                           "features); allowed values: False")
     if a.enabled:
         for key in ("far_motions", "near_motions"):

@@ -1,19 +1,19 @@
 """The method's constants that more than one layer needs (docs/method.md): curriculum stages,
 agent bodies, observation widths, goal multipliers, episode lengths.
 
-A leaf module: it imports nothing from the package, so every layer (sim, task, nn, rl,
-config, evaluation, commands) reads these names from here instead of keeping a copy.
+A leaf module: it imports nothing from the package (only the standard library), so every
+layer (sim, task, nn, rl, config, evaluation, commands) reads these names from here instead
+of keeping a copy.
 Constants that only one module uses stay in that module.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 # Curriculum stages (spec 9), in training order.
 STAGES: tuple[str, ...] = ("stage1", "stage2", "finetune")
 
-# Agent bodies: the names of the registry teamhoi.sim.bodies.BODIES (which checks that it
-# registers exactly these). "humanoid" is the product (spec 1); "mover" the point-mass test body.
-BODY_KINDS: tuple[str, ...] = ("humanoid", "mover")
 
 # The ten task-reward terms' weights of spec 5 ("Total"), in the spec's order: the fields of
 # teamhoi.task.rewards.RewardWeights and the names `envs.reward_weights` accepts.
@@ -46,6 +46,46 @@ GOAL_DIM = 3  # target - table centre
 TEAMMATE_DIM = 9  # angle about the centre (1) + relative root xy (2) + relative heading 6D (6)
 # The observation parts a network may normalise (teamhoi.nn.normalizers, network.obs_norm_parts).
 OBS_PARTS: tuple[str, ...] = ("proprio", "object", "goal", "teammates")
+
+
+@dataclass(frozen=True)
+class BodyKind:
+    """What the layers above the simulation need to know of an agent body, without MuJoCo:
+    every per-body decision (the config's checks, the AMP services, the evaluation's
+    dimensions, the export's files) reads one of these attributes instead of the body's name.
+    Its simulation (teamhoi.sim.body.AgentBody) is `teamhoi.sim.bodies.body_class(name)`,
+    whose `kind` is this entry."""
+
+    name: str  # EnvConfig.body
+    action_dim: int  # actions per agent, in [-1, 1]
+    proprio_dim: int  # P of AgentObs.proprio (spec 4.1 for the humanoid)
+    has_amp: bool  # the AMP style prior applies (spec 6): AMP frames, discriminators and their service
+    skeleton: bool  # the humanoid skeleton: one BVH per agent, dof/body arrays in scene.npz (motions export)
+    mirror: bool  # a left/right map of its proprio and actions exists (network.mirror_symmetry, teamhoi.nn.mirror)
+    planar_actions: bool  # actions 0 and 1 are planar velocities (ppo.team_noise_frame 'table')
+    help: str
+
+
+# The mover's widths (teamhoi.sim.mover: velocity commands, heading-frame proprioception).
+MOVER_ACTION_DIM = 4
+MOVER_PROPRIO_DIM = 10
+
+# Agent bodies, the one registry: "humanoid" is the product (spec 1); "mover" the point-mass
+# test body. teamhoi.sim.bodies checks at import that every entry has exactly one simulation.
+BODIES: dict[str, BodyKind] = {k.name: k for k in (
+    BodyKind("humanoid", action_dim=28, proprio_dim=HUMANOID_PROPRIO_DIM, has_amp=True, skeleton=True, mirror=False,
+             planar_actions=False, help="the AMP humanoid (spec 1): 28 PD targets, style reward"),
+    BodyKind("mover", action_dim=MOVER_ACTION_DIM, proprio_dim=MOVER_PROPRIO_DIM, has_amp=False, skeleton=False,
+             mirror=True, planar_actions=True, help="fast point-mass test body without AMP: style reward 0"),
+)}
+BODY_KINDS: tuple[str, ...] = tuple(BODIES)  # the names, for choices
+
+
+def body_kind(name: str) -> BodyKind:
+    """The registered body `name`; ValueError naming the allowed names otherwise."""
+    if name not in BODIES:
+        raise ValueError(f"body must be one of {BODY_KINDS}, got {name!r}")
+    return BODIES[name]
 
 # Cameras of the video renderer (teamhoi.evaluation.video): the choices of every command that
 # renders (eval --camera, motions play --camera, play --camera).

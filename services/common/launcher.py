@@ -244,7 +244,7 @@ class ServiceRun:
 
         if self.run_dir is None:
             raise ValueError("supervised services need a run folder (train.output_dir)")
-        kinds = ["learner"] + (["discriminator"] if self.cfg.amp.enabled and self.cfg.envs.body == "humanoid" else [])
+        kinds = ["learner"] + (["discriminator"] if self.cfg.uses_amp() else [])
         index = run_index(self.run_dir)
         if not self.resume:
             old = [str(index.newest(k).path) for k in kinds if index.newest(k)]
@@ -298,7 +298,7 @@ class ServiceRun:
         self.learner = RemoteService("learner", s.learner_address, s.max_message_bytes, s.control_deadline_s,
                                      s.auth_token, s.tls, down_timeout_s=s.service_down_timeout_s)
         self.learner.wait_ready()
-        if self.cfg.amp.enabled and self.cfg.envs.body == "humanoid":
+        if self.cfg.uses_amp():
             self.disc = RemoteService("discriminator", s.discriminator_address, s.max_message_bytes,
                                       s.control_deadline_s, s.auth_token, s.tls,
                                       down_timeout_s=s.service_down_timeout_s).wait_ready()

@@ -128,10 +128,9 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
 
 
 def _body_proprio_dim(cfg) -> int:
-    from teamhoi.constants import HUMANOID_PROPRIO_DIM
-    from teamhoi.sim.mover import MOVER_PROPRIO_DIM
+    from teamhoi.constants import body_kind
 
-    return MOVER_PROPRIO_DIM if cfg.envs.body == "mover" else HUMANOID_PROPRIO_DIM
+    return body_kind(cfg.envs.body).proprio_dim
 
 
 # ------------------------------------------------------------------------------- message limit

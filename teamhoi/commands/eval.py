@@ -31,7 +31,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
-from teamhoi.constants import BODY_KINDS, STAGES, VIDEO_CAMERAS
+from teamhoi.constants import BODY_KINDS, STAGES, VIDEO_CAMERAS, body_kind
 
 log = logging.getLogger(__name__)
 
@@ -187,11 +187,8 @@ def _policies(args):
     weights = "last" if args.last_iterate else args.weights
     out = []
     if args.random_policy:
-        from teamhoi.sim.humanoid_spec import NUM_DOF
-        from teamhoi.sim.mover import MOVER_ACTION_DIM
-
         body = args.body or "humanoid"
-        spec = PolicySpec("random", action_dim=NUM_DOF if body == "humanoid" else MOVER_ACTION_DIM, seed=args.seed)
+        spec = PolicySpec("random", action_dim=body_kind(body).action_dim, seed=args.seed)
         env = EnvChoice(args.stage or "finetune", body, args.task_variant or "teamhoi", args.episode_length,
                         args.num_envs)  # fmt: skip
         pol = spec.build()

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from teamhoi.constants import body_kind
 from teamhoi.evaluation.runner import json_safe
 from teamhoi.task.env import CarryEnv
 
@@ -105,57 +106,29 @@ class RecordingCarryEnv(CarryEnv):
 @lru_cache(maxsize=8)
 def scene_model(team_size: int, table: str, body: str):
     """(MjModel, layout) of a scene, as CarryEnv builds it (masses do not enter kinematics)."""
-    from teamhoi.sim.bodies import build_scene
-    from teamhoi.sim.scene import humanoid_layout
+    from teamhoi.sim.bodies import body_class, build_scene
 
     model = build_scene(team_size, table, body)
-    if body == "humanoid":
-        return model, humanoid_layout(model, team_size)
-    from teamhoi.sim.mover import mover_layout
-
-    return model, mover_layout(model, team_size)
-
-
-def _xyzw(q_wxyz: np.ndarray) -> np.ndarray:
-    return np.concatenate([q_wxyz[..., 1:], q_wxyz[..., :1]], axis=-1)
+    return model, body_class(body).scene_layout(model, team_size)
 
 
 def scene_arrays(rec: SceneRecording) -> dict[str, np.ndarray]:
-    """Semantic arrays of a recording (module docstring, scene.npz), by replaying its qpos."""
-    import mujoco
+    """Semantic arrays of a recording (module docstring, scene.npz), by replaying its qpos:
+    the table's and the target here, the agents' by their body (`AgentBody.replay_arrays`)."""
+    from teamhoi.sim.bodies import body_class
+    from teamhoi.sim.raw_state import wxyz_to_xyzw
 
     model, lay = scene_model(rec.team_size, rec.table, rec.body)
     if rec.qpos.shape[1] != model.nq:
         raise ValueError(f"recording has qpos of width {rec.qpos.shape[1]}, the {rec.table} n={rec.team_size} "
                          f"{rec.body} scene {model.nq}")  # fmt: skip
-    data = mujoco.MjData(model)
-    T, n = rec.num_frames, rec.team_size
-    humanoid = rec.body == "humanoid"
-    bodies = lay.body_ids if humanoid else np.concatenate([lay.root_body[:, None], lay.hand_bodies], axis=1)
-    xpos = np.empty((T,) + bodies.shape + (3,))
-    xquat = np.empty((T,) + bodies.shape + (4,))
-    for t in range(T):
-        data.qpos[:] = rec.qpos[t]
-        mujoco.mj_kinematics(model, data)
-        xpos[t] = data.xpos[bodies]
-        xquat[t] = data.xquat[bodies]
     tq = lay.table_qpos
     out = {
         "table_pos": rec.qpos[:, tq : tq + 3].copy(),
-        "table_quat": _xyzw(rec.qpos[:, tq + 3 : tq + 7]),
+        "table_quat": wxyz_to_xyzw(rec.qpos[:, tq + 3 : tq + 7]),
         "target_pos": np.asarray(rec.target, dtype=np.float64),
     }
-    if humanoid:
-        rq = lay.root_qpos[:, None] + np.arange(7)  # (n, 7) free joints
-        root = rec.qpos[:, rq]  # (T, n, 7)
-        out.update(root_pos=root[..., :3], root_quat=_xyzw(root[..., 3:]),
-                   dof_pos=rec.qpos[:, lay.hinge_qpos].reshape(T, n, -1),
-                   body_pos=xpos, body_quat=_xyzw(xquat))  # fmt: skip
-    else:
-        yaw = rec.qpos[:, lay.qpos[:, 2]]  # (T, n)
-        quat = np.zeros((T, n, 4))
-        quat[..., 2], quat[..., 3] = np.sin(0.5 * yaw), np.cos(0.5 * yaw)
-        out.update(root_pos=xpos[:, :, 0], root_quat=quat, hand_pos=xpos[:, :, 1:])
+    out.update(body_class(rec.body).replay_arrays(model, lay, rec.qpos))
     return out
 
 
@@ -164,30 +137,23 @@ def scene_arrays(rec: SceneRecording) -> dict[str, np.ndarray]:
 
 def scene_npz_arrays(rec: SceneRecording, arrays: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
     from teamhoi.motion.formats import npz
-    from teamhoi.sim import humanoid_spec as H
+    from teamhoi.sim.bodies import body_class
 
     a = scene_arrays(rec) if arrays is None else arrays
+    skeleton = body_kind(rec.body).skeleton
     out = {
         "scene_format": np.array(SCENE_FORMAT),
-        "format": np.array(npz.FORMAT if rec.body == "humanoid" else SCENE_FORMAT),
+        # a team rollout of teamhoi.motion.formats.npz too where the body has the skeleton
+        "format": np.array(npz.FORMAT if skeleton else SCENE_FORMAT),
         "fps": np.array(float(rec.fps)),
         "team_size": np.array(int(rec.team_size)),
         "table_name": np.array(rec.table),
         "body": np.array(rec.body),
         "qpos": rec.qpos.astype(np.float64),
         "metrics_json": np.array(json.dumps(json_safe(rec.metrics), sort_keys=True)),
-        "table_pos": a["table_pos"].astype(np.float32),
-        "table_quat": a["table_quat"].astype(np.float32),
-        "target_pos": a["target_pos"].astype(np.float32),
-        "root_pos": a["root_pos"].astype(np.float32),
-        "root_quat": a["root_quat"].astype(np.float32),
     }
-    if rec.body == "humanoid":
-        out.update(dof_pos=a["dof_pos"].astype(np.float32), dof_names=np.array(H.DOF_NAMES),
-                   body_names=np.array(H.BODY_NAMES), body_pos=a["body_pos"].astype(np.float32),
-                   body_quat=a["body_quat"].astype(np.float32))  # fmt: skip
-    else:
-        out["hand_pos"] = a["hand_pos"].astype(np.float32)
+    out.update({k: v.astype(np.float32) for k, v in a.items()})  # the table's, the target's and the agents' arrays
+    out.update(body_class(rec.body).scene_names())
     return out
 
 
@@ -228,13 +194,13 @@ def write_episode(rec: SceneRecording, folder: str | Path) -> dict[str, Any]:
     arrays = scene_arrays(rec)
     write_npz_deterministic(folder / "scene.npz", scene_npz_arrays(rec, arrays))
     files = ["scene.npz"]
-    if rec.body == "humanoid":
+    if body_kind(rec.body).skeleton:
         for i, clip in enumerate(agent_clips(arrays, rec.fps)):
             bvh.save(clip, folder / f"agent_{i}.bvh")
             files.append(f"agent_{i}.bvh")
     else:
-        log.info("%s: mover bodies have no humanoid skeleton; no agent BVH written (scene.npz has root and hands)",
-                 folder)  # fmt: skip
+        log.info("%s: %s bodies have no humanoid skeleton; no agent BVH written (scene.npz has their root "
+                 "and their own arrays)", folder, rec.body)  # fmt: skip
     table_paths = write_table_files(folder, rec.fps, arrays["table_pos"], arrays["table_quat"],
                                     load_table(rec.table).size)  # fmt: skip
     files += [p.name for p in table_paths]
@@ -285,7 +251,7 @@ def export_scene_bvh(scene_path: str | Path, dst: str | Path) -> list[Path]:
     from teamhoi.sim.tables import load_table
 
     rec = load_scene(scene_path)
-    if rec.body != "humanoid":
+    if not body_kind(rec.body).skeleton:
         raise ValueError(f"{scene_path}: a {rec.body} scene has no humanoid skeleton to write as BVH")
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)

@@ -129,11 +129,10 @@ def run_shard(policy: Any, shard: Shard, env: EnvChoice, progress: Callable[[int
 
 def _env_dims(s: EvalSettings) -> tuple[int, int]:
     """(proprio, action) dims of the body, without building an environment."""
-    from teamhoi.sim.humanoid_spec import NUM_DOF
-    from teamhoi.sim.mover import MOVER_ACTION_DIM, MOVER_PROPRIO_DIM
-    from teamhoi.task.observations import PROPRIO_DIM
+    from teamhoi.constants import body_kind
 
-    return (PROPRIO_DIM, NUM_DOF) if s.body == "humanoid" else (MOVER_PROPRIO_DIM, MOVER_ACTION_DIM)
+    kind = body_kind(s.body)
+    return kind.proprio_dim, kind.action_dim
 
 
 @dataclass

@@ -130,7 +130,7 @@ class Sampler:
             log.info("task reward weights overridden by envs.reward_weights: %s", self.envs[0].weights)
         self.obs_dims = self.envs[0].obs_dims
         self.action_dim = int(self.envs[0].action_dim)
-        self.use_amp = bool(cfg.amp.enabled) and cfg.envs.body == "humanoid"
+        self.use_amp = cfg.uses_amp()
         self.max_team = max(g.team_size for g in self.groups)
         if cfg.network.max_team_size < self.max_team:
             raise ValueError(f"network.max_team_size={cfg.network.max_team_size} is smaller than the largest "

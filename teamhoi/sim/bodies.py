@@ -1,33 +1,33 @@
-"""The registry of agent bodies (name -> teamhoi.sim.body.AgentBody implementation) and the
-scene of one environment built for a body named there.
+"""The simulation of every agent body of the registry teamhoi.constants.BODIES (name ->
+`BodyKind`), and the scene of one environment built for a body named there.
 
-`EnvConfig.body` names an entry; tests/unit/test_sim_bodies.py sweeps every entry through
-the whole interface, so a new body is added here and nowhere else.
+The registry is the constants' (the config, the services and the evaluation read a body's
+traits there without importing MuJoCo); this module maps each entry to its
+teamhoi.sim.body.AgentBody implementation and checks, at import, that every entry has exactly
+one and no implementation is unregistered. tests/unit/test_sim_bodies.py sweeps every entry
+through the whole interface, so a new body is its `BodyKind` there plus its class here.
 """
 
 from __future__ import annotations
 
 import mujoco
 
-from teamhoi import constants
+from teamhoi.constants import BODIES, BODY_KINDS, body_kind
 from teamhoi.sim.body import AgentBody
 from teamhoi.sim.humanoid import HumanoidBatch
 from teamhoi.sim.mover import MoverBatch
 from teamhoi.sim.scene import assemble_scene_spec
 from teamhoi.sim.tables import TableSpec
 
-BODIES: dict[str, type[AgentBody]] = {cls.name: cls for cls in (HumanoidBatch, MoverBatch)}
-BODY_KINDS: tuple[str, ...] = tuple(BODIES)
-if BODY_KINDS != constants.BODY_KINDS:  # the config validates body names without importing MuJoCo
-    raise ImportError(f"teamhoi.sim.bodies registers {BODY_KINDS}; teamhoi.constants.BODY_KINDS says "
-                      f"{constants.BODY_KINDS}: add the new body to both")
+_IMPLEMENTATIONS: dict[str, type[AgentBody]] = {cls.kind.name: cls for cls in (HumanoidBatch, MoverBatch)}
+if tuple(_IMPLEMENTATIONS) != BODY_KINDS or any(c.kind is not BODIES[k] for k, c in _IMPLEMENTATIONS.items()):
+    raise ImportError(f"teamhoi.sim.bodies implements {tuple(_IMPLEMENTATIONS)}; teamhoi.constants.BODIES "
+                      f"registers {BODY_KINDS}: give every registered body exactly one AgentBody class")
 
 
 def body_class(kind: str) -> type[AgentBody]:
-    """The registered body named `kind`; ValueError naming the allowed names otherwise."""
-    if kind not in BODIES:
-        raise ValueError(f"body must be one of {BODY_KINDS}, got {kind!r}")
-    return BODIES[kind]
+    """The simulation of the registered body `kind`; ValueError naming the allowed names otherwise."""
+    return _IMPLEMENTATIONS[body_kind(kind).name]
 
 
 def build_scene_spec(team_size: int, table: str | TableSpec, body_kind: str = "humanoid") -> mujoco.MjSpec:

@@ -17,12 +17,17 @@ What the two bodies really differ in, and so what the interface holds:
 - the reset write: spawn pose and table pose into one MjData (`write_reset`);
 - the fall test (spec 3; a body that cannot fall answers False);
 - the bodies that count as touching the table for t_coop (spec 10, `touch_body_names`);
+- the export of an evaluated episode (teamhoi.evaluation.export): `scene_layout` and
+  `replay_arrays`, the body's own arrays of a scene.npz from the recorded qpos;
 - AMP frames or none: `has_amp` says whether the body is the AMP humanoid, whose style frames
   (spec 6) teamhoi.motion.amp computes from `AgentKinematics.body`. The frames and the
   humanoid's spec 4.1 proprioception are computed above this layer (motion, task), so the
   body hands over the skeleton state they are made from rather than computing them here.
 
 What both share is implemented once here: the table's state and geoms, and the touch geoms.
+What the layers above need without MuJoCo (dimensions, AMP or not, a skeleton or not) is the
+body's `kind`, its entry of the one registry teamhoi.constants.BODIES; the class attributes
+`name`, `action_dim`, `proprio_dim` and `has_amp` are read from it.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from typing import Any, ClassVar
 import mujoco
 import numpy as np
 
+from teamhoi.constants import BodyKind
 from teamhoi.sim.raw_state import RawStateBuffers, table_state
 from teamhoi.sim.scene import PhysicsSetting, agent_prefix
 from teamhoi.sim.state import AgentKinematics, TableState
@@ -45,7 +51,8 @@ class AgentBody(abc.ABC):
     by `create(model, team_size, num_envs)`.
     """
 
-    name: ClassVar[str]  # registry key (EnvConfig.body)
+    kind: ClassVar[BodyKind]  # its entry of teamhoi.constants.BODIES
+    name: ClassVar[str]  # registry key (EnvConfig.body): kind.name
     physics: ClassVar[PhysicsSetting]
     action_dim: ClassVar[int]
     proprio_dim: ClassVar[int]  # P of AgentObs.proprio (E, n, P)
@@ -99,6 +106,25 @@ class AgentBody(abc.ABC):
         yaw[i] (n,), at rest in its default pose; the table upright at table_pos (3,), at
         rest; the kinematics refreshed so the state can be read at once."""
 
+    # ---- export of a recorded episode -----------------------------------------------------------
+
+    @staticmethod
+    @abc.abstractmethod
+    def scene_layout(model: mujoco.MjModel, team_size: int) -> Any:
+        """The layout of a compiled scene of `team_size` agents (what `create` binds to)."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def replay_arrays(model: mujoco.MjModel, layout: Any, qpos: np.ndarray) -> dict[str, np.ndarray]:
+        """The agents' arrays of a scene.npz (teamhoi.evaluation.export) from the qpos (T, nq)
+        of an episode: `root_pos` (T, n, 3) and `root_quat` (T, n, 4) xyzw, and the body's own
+        (the humanoid's dof and body arrays, the mover's hands); float64."""
+
+    @staticmethod
+    def scene_names() -> dict[str, np.ndarray]:
+        """Constant name arrays the body adds to a scene.npz (the humanoid's dof and body names)."""
+        return {}
+
     # ---- contacts -----------------------------------------------------------------------------
 
     def table_geoms(self) -> np.ndarray:
@@ -114,3 +140,19 @@ class AgentBody(abc.ABC):
                 bid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, agent_prefix(i) + b)
                 ids.extend(np.flatnonzero(self.model.geom_bodyid == bid).tolist())
         return np.array(sorted(ids))
+
+
+def replay_kinematics(model: mujoco.MjModel, qpos: np.ndarray, bodies: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (T, *bodies.shape, 3) and wxyz rotations (.., 4) of the body ids `bodies`
+    at every frame of `qpos` (T, nq): qpos is the whole state the kinematics depend on
+    (`mj_kinematics`), so a recording keeps only it."""
+    data = mujoco.MjData(model)
+    T = qpos.shape[0]
+    xpos = np.empty((T,) + bodies.shape + (3,))
+    xquat = np.empty((T,) + bodies.shape + (4,))
+    for t in range(T):
+        data.qpos[:] = qpos[t]
+        mujoco.mj_kinematics(model, data)
+        xpos[t] = data.xpos[bodies]
+        xquat[t] = data.xquat[bodies]
+    return xpos, xquat

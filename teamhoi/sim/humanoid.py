@@ -29,7 +29,8 @@ import mujoco
 import numpy as np
 
 from teamhoi.sim import humanoid_spec as hs
-from teamhoi.sim.body import AgentBody
+from teamhoi.constants import BODIES, BodyKind
+from teamhoi.sim.body import AgentBody, replay_kinematics
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics, wxyz_to_xyzw
 from teamhoi.sim.scene import HumanoidLayout, PhysicsSetting, humanoid_layout, humanoid_spec
 from teamhoi.sim.state import AgentKinematics, BodyState
@@ -65,13 +66,14 @@ def body_contact_forces(model: mujoco.MjModel, data: mujoco.MjData, body_ids: np
 class HumanoidBatch(AgentBody):
     """The n humanoids of E environments sharing one model (AgentBody "humanoid")."""
 
-    name: ClassVar[str] = "humanoid"
+    kind: ClassVar[BodyKind] = BODIES["humanoid"]
+    name: ClassVar[str] = kind.name
     physics: ClassVar[PhysicsSetting] = HUMANOID_PHYSICS
-    action_dim: ClassVar[int] = hs.NUM_DOF
-    proprio_dim: ClassVar[int] = HUMANOID_PROPRIO_DIM
+    action_dim: ClassVar[int] = kind.action_dim  # hs.NUM_DOF (tests/unit/test_constants.py)
+    proprio_dim: ClassVar[int] = kind.proprio_dim  # HUMANOID_PROPRIO_DIM
     # spec 10: hands and forearms count as touching the table
     touch_body_names: ClassVar[tuple[str, ...]] = ("left_hand", "right_hand", "left_lower_arm", "right_lower_arm")
-    has_amp: ClassVar[bool] = True
+    has_amp: ClassVar[bool] = kind.has_amp
 
     model: mujoco.MjModel
     layout: HumanoidLayout
@@ -84,6 +86,25 @@ class HumanoidBatch(AgentBody):
     @classmethod
     def create(cls, model: mujoco.MjModel, team_size: int, num_envs: int) -> "HumanoidBatch":
         return cls(model=model, layout=humanoid_layout(model, team_size), num_envs=num_envs)
+
+    @staticmethod
+    def scene_layout(model: mujoco.MjModel, team_size: int) -> HumanoidLayout:
+        return humanoid_layout(model, team_size)
+
+    @staticmethod
+    def replay_arrays(model: mujoco.MjModel, layout: HumanoidLayout, qpos: np.ndarray) -> dict[str, np.ndarray]:
+        """Root (free joint), hinge angles and the 15 bodies' world poses (a team rollout of
+        teamhoi.motion.formats.npz)."""
+        T, n = qpos.shape[0], layout.team_size
+        xpos, xquat = replay_kinematics(model, qpos, layout.body_ids)
+        root = qpos[:, layout.root_qpos[:, None] + np.arange(7)]  # (T, n, 7) free joints
+        return {"root_pos": root[..., :3], "root_quat": wxyz_to_xyzw(root[..., 3:]),
+                "dof_pos": qpos[:, layout.hinge_qpos].reshape(T, n, -1), "body_pos": xpos,
+                "body_quat": wxyz_to_xyzw(xquat)}
+
+    @staticmethod
+    def scene_names() -> dict[str, np.ndarray]:
+        return {"dof_names": np.array(hs.DOF_NAMES), "body_names": np.array(hs.BODY_NAMES)}
 
     def __post_init__(self) -> None:
         self.scale, self.offset = hs.pd_action_scale_offset()

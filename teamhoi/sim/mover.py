@@ -42,7 +42,8 @@ import mujoco
 import numpy as np
 
 from teamhoi import rotations as rot
-from teamhoi.sim.body import AgentBody
+from teamhoi.constants import BODIES, MOVER_ACTION_DIM, MOVER_PROPRIO_DIM, BodyKind
+from teamhoi.sim.body import AgentBody, replay_kinematics
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics
 from teamhoi.sim.scene import PhysicsSetting, agent_prefix, table_indices
 from teamhoi.sim.state import AgentKinematics
@@ -83,8 +84,7 @@ HAND_TARGET_MAX_LEAD = 0.08
 HAND_FORCE = 500.0  # N: eight hands lift a 5x heavy round table (~380 kg) only together
 HAND_MASS = 2.0
 
-MOVER_ACTION_DIM = 4
-MOVER_PROPRIO_DIM = 10
+# The widths are declared with the body's kind (teamhoi.constants.BODIES["mover"]).
 MOVER_JOINTS = ("root_x", "root_y", "root_yaw", "hand_z")
 
 
@@ -185,12 +185,13 @@ def mover_layout(model: mujoco.MjModel, team_size: int) -> MoverLayout:
 class MoverBatch(AgentBody):
     """The n movers of E environments sharing one model (AgentBody "mover")."""
 
-    name: ClassVar[str] = "mover"
+    kind: ClassVar[BodyKind] = BODIES["mover"]
+    name: ClassVar[str] = kind.name
     physics: ClassVar[PhysicsSetting] = MOVER_PHYSICS
-    action_dim: ClassVar[int] = MOVER_ACTION_DIM
-    proprio_dim: ClassVar[int] = MOVER_PROPRIO_DIM
+    action_dim: ClassVar[int] = kind.action_dim  # MOVER_ACTION_DIM
+    proprio_dim: ClassVar[int] = kind.proprio_dim  # MOVER_PROPRIO_DIM
     touch_body_names: ClassVar[tuple[str, ...]] = ("left_hand", "right_hand")  # the hand spheres
-    has_amp: ClassVar[bool] = False  # no style prior: amp_window is None
+    has_amp: ClassVar[bool] = kind.has_amp  # False: no style prior, amp_window is None
 
     model: mujoco.MjModel
     layout: MoverLayout
@@ -203,6 +204,20 @@ class MoverBatch(AgentBody):
     @classmethod
     def create(cls, model: mujoco.MjModel, team_size: int, num_envs: int) -> "MoverBatch":
         return cls(model=model, layout=mover_layout(model, team_size), num_envs=num_envs)
+
+    @staticmethod
+    def scene_layout(model: mujoco.MjModel, team_size: int) -> MoverLayout:
+        return mover_layout(model, team_size)
+
+    @staticmethod
+    def replay_arrays(model: mujoco.MjModel, layout: MoverLayout, qpos: np.ndarray) -> dict[str, np.ndarray]:
+        """Root position and heading, and both hands' world positions (no skeleton)."""
+        T, n = qpos.shape[0], layout.team_size
+        xpos, _ = replay_kinematics(model, qpos, np.concatenate([layout.root_body[:, None], layout.hand_bodies], axis=1))
+        yaw = qpos[:, layout.qpos[:, 2]]  # (T, n)
+        quat = np.zeros((T, n, 4))
+        quat[..., 2], quat[..., 3] = np.sin(0.5 * yaw), np.cos(0.5 * yaw)
+        return {"root_pos": xpos[:, :, 0], "root_quat": quat, "hand_pos": xpos[:, :, 1:]}
 
     def controls(self, actions: np.ndarray, yaw: np.ndarray, hand_q: np.ndarray) -> np.ndarray:
         """(E, n, 4) actuator controls: world vx, vy, yaw rate, hand slide target (rate

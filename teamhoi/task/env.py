@@ -127,6 +127,20 @@ class EnvStep:
     final_obs: AgentObs | None = None
 
 
+@dataclass(frozen=True)
+class EnvState:
+    """The state the last `reset()` / `step()` returned observations of (after any auto-reset),
+    as the task reads it: `CarryEnv.state`, or `CarryEnv.read_state()` read afresh from the
+    MjData. Its arrays are the environment's own, valid until the next step: read, do not write.
+    """
+
+    agents: AgentKinematics  # (E, n, ...): root position / rotation, hands, proprio or skeleton
+    table: TableState  # (E, ...): the table's centre pose and velocities
+    rim: np.ndarray  # (E, K, 3) the table's perimeter points in the world (spec 2)
+    rim_normals: np.ndarray  # (E, K, 2) their inward normals
+    perimeter_local: np.ndarray  # (K, 3) the perimeter points in the table's frame
+
+
 # Checkpoints name the environments' classes (teamhoi.rl.plain_state); older ones (pickled,
 # refused by --resume but read by tools) written before the AgentBody interface hold env._kin
 # under this name.
@@ -276,6 +290,26 @@ class CarryEnv:
             self.raw.read(self.datas, envs)
         raw = self.raw if envs is None else self.raw.subset(envs)
         return self.agents.kinematics(raw), self.agents.table_state(raw)
+
+    @property
+    def state(self) -> EnvState:
+        """The state of the last reset() / step() (`EnvState`); RuntimeError before reset()."""
+        if self._kin is None:
+            raise RuntimeError("call reset() before reading CarryEnv.state")
+        return self._state_of(self._kin, self._table_state)
+
+    def read_state(self) -> EnvState:
+        """The state read now from the MjData (what `state` holds unless the MjData were
+        written since the last step, e.g. by a test or a tool)."""
+        return self._state_of(*self._read())
+
+    def observe(self, state: EnvState) -> AgentObs:
+        """The observations (spec 4) of `state` with this env's targets and episode phase."""
+        return self._observe(dataclasses.replace(state.agents), state.table, state.rim)
+
+    def _state_of(self, kin: AgentKinematics, table: TableState) -> EnvState:
+        rim, normals = self._perimeter_world(table)
+        return EnvState(agents=kin, table=table, rim=rim, rim_normals=normals, perimeter_local=self._pts_local[0])
 
     def _rim_world(self, table: TableState) -> np.ndarray:
         return self._perimeter_world(table)[0]

@@ -146,7 +146,9 @@ def test_infos_carry_the_documented_keys():
 
     env = TeamHOIMultiAgentEnv({"team_sizes": [2], "body": "mover", "episode_length": 3})
     _, infos = env.reset(seed=0)
-    assert rllib_env.INFO_D_NP == "d_np" and '"d_np"' in rllib_env.__doc__
+    documented = rllib_env.__doc__.split("Infos per agent", 1)[1].split("Config keys", 1)[0]  # what the docstring names
+    for key in (rllib_env.INFO_D_NP, rllib_env.INFO_TEAM_SIZE, rllib_env.INFO_EPISODE_METRICS):
+        assert f'"{key}"' in documented, key
     assert all(set(infos[a]) == {"d_np", "team_size"} for a in env.agents)
     for step in range(3):
         _, _, _, trunc, infos = env.step({a: env.action_spaces[a].sample() for a in env.agents})

@@ -53,7 +53,7 @@ def test_reset_distribution_spec3():
     n, E = 8, 16
     env = CarryEnv(EnvConfig(team_size=n, table="rectangle", stage="stage2", num_envs=E, body="mover", seed=5))
     s = env.reset()
-    root = env._kin.root_pos.astype(np.float64)
+    root = env.state.agents.root_pos.astype(np.float64)
     np.testing.assert_allclose(np.linalg.norm(root[..., :2], axis=-1), 8.0, atol=1e-4)
     np.testing.assert_allclose(root[..., 2], 0.89, atol=1e-6)
     pair = np.linalg.norm(root[:, :, None, :2] - root[:, None, :, :2], axis=-1)
@@ -62,11 +62,11 @@ def test_reset_distribution_spec3():
     goal_dist = np.linalg.norm(env.target[:, :2], axis=-1)
     assert np.all((goal_dist >= 3.0) & (goal_dist <= 10.0))
     np.testing.assert_allclose(env.target[:, 2], 0.94)
-    np.testing.assert_allclose(env._table_state.pos, np.tile([0, 0, 0.85], (E, 1)), atol=1e-6)
+    np.testing.assert_allclose(env.state.table.pos, np.tile([0, 0, 0.85], (E, 1)), atol=1e-6)
     # random angles and yaws: not all the same across envs / agents
     ang = np.arctan2(root[..., 1], root[..., 0])
     assert np.std(ang) > 1.0
-    yaw = np.arctan2(env._kin.root_quat[..., 2], env._kin.root_quat[..., 3]) * 2
+    yaw = np.arctan2(env.state.agents.root_quat[..., 2], env.state.agents.root_quat[..., 3]) * 2
     assert np.std(np.sin(yaw)) > 0.3
     # stage2 goal multiplier 1: goal token is target - centre rotated into the heading frame
     np.testing.assert_allclose(np.linalg.norm(s.obs.goal[..., :2], axis=-1), np.repeat(goal_dist[:, None], n, 1), rtol=1e-4)
@@ -76,8 +76,8 @@ def test_reset_distribution_spec3():
 def test_humanoid_reset_state_and_amp_window_copies():
     env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=2, seed=0))
     s = env.reset()
-    np.testing.assert_allclose(env._kin.root_pos[..., 2], 0.89, atol=1e-6)
-    np.testing.assert_allclose(env._kin.body.dof_pos, 0.0, atol=1e-7)
+    np.testing.assert_allclose(env.state.agents.root_pos[..., 2], 0.89, atol=1e-6)
+    np.testing.assert_allclose(env.state.agents.body.dof_pos, 0.0, atol=1e-7)
     for k in range(1, 5):
         np.testing.assert_array_equal(s.amp_window[:, :, k], s.amp_window[:, :, 0])
     # stage 1: the goal multiplier 0 scales the goal TOKEN (the network); the observation is the
@@ -106,7 +106,7 @@ def test_truncation_auto_reset_and_episode_metrics():
         assert m.distance >= 3.0 - 0.5 and np.isnan(m.coop_ratio) and np.isnan(m.mean_abs_jerk)
         assert np.isfinite(m.return_mean)
     # observations are the first of the new episode: agents back on the 8 m circle
-    np.testing.assert_allclose(np.linalg.norm(env._kin.root_pos[..., :2], axis=-1), 8.0, atol=1e-4)
+    np.testing.assert_allclose(np.linalg.norm(env.state.agents.root_pos[..., :2], axis=-1), 8.0, atol=1e-4)
     assert (env.step_count == 0).all()
 
 
@@ -119,7 +119,7 @@ def test_table_drop_terminates_after_two_steps():
     env = CarryEnv(EnvConfig(team_size=1, table="round", stage="stage2", num_envs=2, body="mover", seed=0,
                              **OLDER_GRACE))
     env.reset()
-    tq = env._table_qpos
+    tq = env.agents.layout.table_qpos
     env.datas[0].qpos[tq + 2] = 0.5  # table centre below 0.70 m in env 0
     s = env.step(env.random_actions())
     assert not s.terminated.any(), "no termination in the first 2 steps"
@@ -191,11 +191,11 @@ def test_auto_reset_outputs_match_a_fresh_read(body):
     env.step_count[1] = 5  # env 1 ends at the next step, the others continue
     s = env.step(env.random_actions())
     assert s.done.tolist() == [False, True, False]
-    kin, table = env._read()
-    fresh = env._observe(kin, table, env._rim_world(table))
+    now = env.read_state()
+    fresh = env.observe(now)
     for f in ("proprio", "object", "goal", "teammates"):
         np.testing.assert_allclose(getattr(s.obs, f), getattr(fresh, f), atol=1e-6, err_msg=f)
-    rim = env._rim_world(table)
+    kin, rim = now.agents, now.rim
     d_np = np.min(np.linalg.norm(kin.root_pos[:, :, None, :2] - rim[:, None, :, :2], axis=-1), axis=-1)
     np.testing.assert_allclose(env.np_window[1], np.repeat(d_np[1][:, None], 5, 1), atol=1e-5)
     np.testing.assert_allclose(env.np_window[0, :, 0], d_np[0], atol=1e-5)

@@ -52,7 +52,7 @@ def test_spawns_lie_on_the_spec3_circle():
     assert d.min() >= SPAWN_MIN_SEPARATION
     env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=3, body="mover"))
     env.reset()
-    r = np.linalg.norm(env._kin.root_pos[..., :2], axis=-1)
+    r = np.linalg.norm(env.state.agents.root_pos[..., :2], axis=-1)
     np.testing.assert_allclose(r, SPAWN_RADIUS, atol=1e-5)
 
 

@@ -43,14 +43,14 @@ def test_physics_options_are_validated(field, value):
 def test_designated_points_are_one_to_one_ccw_and_fixed_per_episode():
     env = _env(n=4, E=4, task_variant="coohoi_star")
     env.reset()
-    fixed = R.coohoi_fixed_contact_points(env._pts_local[0], 4)
+    fixed = R.coohoi_fixed_contact_points(env.state.perimeter_local, 4)
     first = env.designated_idx.copy()
-    root = env._kin.root_pos[..., :2]
+    root = env.state.agents.root_pos[..., :2]
     for e in range(env.num_envs):
         assert sorted(first[e].tolist()) == sorted(fixed.tolist())  # a permutation: one point each
         # agents ranked counter-clockwise from the bottom-left get the points in the same rank
         agent_rank = np.argsort(R.ccw_order_from_bottom_left(root[e]))
-        pts = env._pts_local[0, first[e], :2]
+        pts = env.state.perimeter_local[first[e], :2]
         point_rank = np.argsort(R.ccw_order_from_bottom_left(pts))
         np.testing.assert_array_equal(agent_rank, point_rank)
     for _ in range(3):
@@ -68,8 +68,8 @@ def test_coohoi_rewards_replace_formation_and_position_terms():
     for name in FORMATION:
         assert np.all(getattr(t, name) == 0.0), name
     # the approach reward from the state the step ended in (no episode ended: 3 steps)
-    kin, table = env._kin, env._table_state
-    rim, _ = geo.perimeter_to_world(env._pts_local, env._nrm_local, table.pos, table.quat)
+    st = env.state
+    kin, table, rim = st.agents, st.table, st.rim
     des = geo.gather_points(rim[..., :2], env.designated_idx)
     expect = R.coohoi_approach_reward(kin.root_pos[..., :2].astype(np.float64), table.pos[:, :2], des)
     np.testing.assert_allclose(t.r_approach, expect, atol=1e-5)
@@ -118,8 +118,8 @@ def test_walking_terms_aim_at_the_designated_point():
 def test_object_observation_starts_at_the_designated_point():
     env = _env(n=2, E=2, task_variant="coohoi_star")
     s = env.reset()
-    kin, table = env._kin, env._table_state
-    rim, _ = geo.perimeter_to_world(env._pts_local, env._nrm_local, table.pos, table.quat)
+    st = env.state
+    kin, table, rim = st.agents, st.table, st.rim
     first = geo.gather_points(rim, env.designated_idx)  # (E, n, 3)
     yaw = rot.heading_angle(kin.root_quat.astype(np.float64))
     local = geo.to_heading_frame(yaw, first - kin.root_pos)
@@ -136,11 +136,11 @@ def _slide_distance(env: CarryEnv, speed: float = 1.0, steps: int = 60) -> float
     mujoco.mj_forward(m, d)
     for _ in range(30):  # let it settle on its legs
         mujoco.mj_step(m, d)
-    x0 = float(d.qpos[env._table_qpos])
+    x0 = float(d.qpos[env.agents.layout.table_qpos])
     d.qvel[env.agents.layout.table_dof] = speed
     for _ in range(steps):
         mujoco.mj_step(m, d)
-    return float(d.qpos[env._table_qpos]) - x0
+    return float(d.qpos[env.agents.layout.table_qpos]) - x0
 
 
 def test_frictionless_legs_let_the_table_slide():

@@ -1,4 +1,4 @@
-"""Every registered agent body (teamhoi.sim.bodies.BODIES) through the whole AgentBody
+"""Every registered agent body (teamhoi.constants.BODIES, simulated by teamhoi.sim.bodies.body_class) through the whole AgentBody
 interface: scene, layout, reset write, state read, actions, physics, fall test, touch geoms,
 AMP frames or none; and through CarryEnv, which drives it only by that interface."""
 
@@ -10,7 +10,8 @@ import pytest
 
 from teamhoi import rotations as rot
 from teamhoi.motion.amp import AMP_FRAME_DIM, amp_frames_from_body_state
-from teamhoi.sim.bodies import BODIES, BODY_KINDS, body_class, build_scene
+from teamhoi.constants import BODIES, BODY_KINDS
+from teamhoi.sim.bodies import body_class, build_scene
 from teamhoi.sim.body import AgentBody
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics
 from teamhoi.sim.scene import CONTROL_DT, agent_prefix
@@ -33,8 +34,10 @@ def _reset_all(body: AgentBody, datas: list[mujoco.MjData]) -> tuple[np.ndarray,
 
 def test_registry_names_its_bodies_and_rejects_others():
     assert BODY_KINDS == ("humanoid", "mover")
-    for name, cls in BODIES.items():
-        assert issubclass(cls, AgentBody) and cls.name == name and body_class(name) is cls
+    for name, kind in BODIES.items():
+        cls = body_class(name)
+        assert issubclass(cls, AgentBody) and cls.kind is kind and cls.name == name
+        assert (cls.action_dim, cls.proprio_dim, cls.has_amp) == (kind.action_dim, kind.proprio_dim, kind.has_amp)
     with pytest.raises(ValueError, match=r"body must be one of \('humanoid', 'mover'\), got 'robot'"):
         body_class("robot")
     with pytest.raises(ValueError, match="EnvConfig.body: 'robot' is not allowed; allowed values"):

@@ -59,4 +59,8 @@ def test_the_build_leaves_the_global_stream_as_seeded():
 def test_model_seeds_are_distinct_and_stable():
     seeds = {model_seed(s, name) for s in (0, 1, 2) for name in ("actor_critic", "discriminators")}
     assert len(seeds) == 6 and all(0 <= s < 2**63 for s in seeds)
-    assert model_seed(3, "actor_critic") == model_seed(3, "actor_critic")
+    # Stable across processes and versions: pinned values (a run's initial weights, and so
+    # `--seed` reproducibility across releases, depend on them; Python's salted hash() would
+    # give another value in every process).
+    assert model_seed(3, "actor_critic") == 7958025949903145447
+    assert model_seed(0, "discriminators") == 4670878423222491263
