@@ -583,73 +583,135 @@ def preset_smoke() -> TrainConfig:
     return cfg
 
 
-# Stage 1's weights (spec 5 / 9: walking terms 0.2, 0.4, 0.2; transport, align, putdown off)
-# with r_form doubled and the hand, contact and lift terms switched off: the mover is not
-# meant to lift the table here.
-MOVER_FORMATION_WEIGHTS = {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0}
+def _shaping(key: str, value: Any, why: str):
+    """A field of `MoverShaping`: the value the mover preset gives the run-config key `key`
+    and why; its limits are the key's own (declared once, in its section)."""
+    sec, name = key.split(".")
+    target = {f.name: f for f in dataclasses.fields(TrainConfig if sec == "train" else SECTIONS[sec])}[name]
+    meta = {**target.metadata, "help": why, "key": key}
+    if isinstance(value, (list, dict)):
+        return field(default_factory=lambda: copy.deepcopy(value), metadata=meta)
+    return field(default=value, metadata=meta)
+
+
+@dataclass
+class MoverShaping:
+    """The `mover_formation` preset's departures from the paper recipe (spec 8 / 9) beyond its
+    sizes: the knobs that only this preset moves, each with what it is and why, as one named
+    component of the preset. Each field is the value of the run-config key in its metadata
+    (`MoverShaping.keys()`), with that key's limits; `apply` writes them into a config. They stay
+    ordinary keys of their sections, so `--set ppo.team_noise_correlation=0` ablates one.
+
+    Sized for a 20-minute budget on 2 CPU cores (the humanoid presets assume days on a GPU) and
+    aimed at the one thing the benchmark scores, the formation. What each was measured against
+    is in docs/results/README.md ("mover-formation design choices"), the figures of the preset
+    itself in its benchmark table (`teamhoi bench mover-formation`, teamhoi.bench.mover).
+    """
+
+    # rewards and episodes
+    reward_weights: dict[str, float] = _shaping(
+        "envs.reward_weights", {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0},
+        "stage 1's walking terms (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and r_form at 1.2, twice stage 1's "
+        "0.6: for a pair every opposite placement is a local maximum for one agent's move, so the formation's "
+        "signal is weak next to the walking terms'. Hand / contact / lift off (weight 0: not computed), so only "
+        "the formation distinguishes places round the table")
+    fall_grace_steps: int = _shaping("envs.fall_grace_steps", 2, "the grace the benchmark was tuned with (the "
+                                                                 "paper recipe's, spec 3, is 1)")
+    grace_table_height: bool = _shaping("envs.grace_table_height", True, "the grace applied to the table-height test "
+                                                                         "too, as the benchmark was tuned (the "
+                                                                         "recipe: false)")
+    # samples
+    agents_per_group: int | None = _shaping("envs.agents_per_group", 32, "32 agents per (team size, table) group, "
+                                                                         "scaled per team size by team_size_share")
+    team_size_share: list[float] | None = _shaping(
+        "envs.team_size_share", [2.0, 1.0, 1.0, 0.7, 0.5],
+        "pairs, the hardest size, get twice the samples of three or four agents")
+    minibatch_unit: str = _shaping("ppo.minibatch_unit", "agent_samples", "minibatches of 2048 agent samples (not "
+                                                                         "environment rows)")
+    # optimisation
+    learning_rate: float = _shaping(
+        "ppo.learning_rate", 2e-4,
+        "not spec 8's 2e-5, tuned for a 28-DoF body and days of updates: the mover has 4 action dims and ~200 "
+        "updates in the budget")
+    learning_rate_schedule: str = _shaping("ppo.learning_rate_schedule", "linear",
+                                           "annealed linearly to 2e-5 (learning_rate_final 0.1), against a late "
+                                           "drift away from a formation found earlier")
+    policy_average_decay: float = _shaping("ppo.policy_average_decay", 0.95,
+                                           "the weights averaged over iterations (about the last 20), against the "
+                                           "same late drift")
+    select_best_window: int = _shaping("train.select_best_window", 20,
+                                       "the best snapshot of the run kept (teamhoi.train.selection): the run's "
+                                       "product is its best window of training episodes, not its last iterate")
+    max_grad_norm: float = _shaping("ppo.max_grad_norm", 1.0, "gradients clipped at norm 1 (spec 8: none)")
+    critic_coef: float = _shaping("ppo.critic_coef", 2.0, "critic loss weight 2 (spec 8: 5)")
+    value_norm_update: str = _shaping("ppo.value_norm_update", "returns", "the value normaliser follows the "
+                                                                         "returns only")
+    value_norm_clip: float | None = _shaping("ppo.value_norm_clip", None, "normalised values not clipped")
+    obs_norm_update: str = _shaping("ppo.obs_norm_update", "per_update", "observation statistics updated once per "
+                                                                        "update, not per minibatch")
+    # exploration
+    team_noise_correlation: float = _shaping(
+        "ppo.team_noise_correlation", 0.8,
+        "pairs explore with noise correlated between teammates (teamhoi.rl.exploration; not in the spec): a pair "
+        "standing opposite climbs only by turning round the table together, and independent tangential pushes "
+        "cancel on average")
+    team_noise_frame: str = _shaping("ppo.team_noise_frame", "table", "that noise in the table frame (the mover's "
+                                                                     "actions 0 and 1 are planar velocities)")
+    team_noise_team_sizes: list[int] | None = _shaping("ppo.team_noise_team_sizes", [2], "for pairs only")
+    # network
+    log_std: float = _shaping("network.log_std", -1.0, "the humanoid's -2.9 is for PD targets; the mover's actions "
+                                                      "are velocity commands")
+    obs_norm_parts: list[str] = _shaping(
+        "network.obs_norm_parts", ["proprio", "object", "goal", "teammates"],
+        "every observation part normalised (spec 4 normalises the humanoid's proprioception and the table; the "
+        "teammate parts, metres up to ~9, would dominate the mover's input)")
+    mirror_symmetry: bool = _shaping(
+        "network.mirror_symmetry", True,
+        "a mirror-symmetric actor and critic (teamhoi.nn.mirror; not in the spec): without it trained teams "
+        "turned round the table one way wherever they stood")
+    teammate_padding: str = _shaping("network.teammate_padding", "mask", "absent teammates masked out of attention "
+                                                                        "(the reference attends zero tokens)")
+    tokenizer_final_relu: bool = _shaping("network.tokenizer_final_relu", False, "no ReLU after the tokenizers' "
+                                                                                "last layer")
+    init: str = _shaping("network.init", "torch", "torch's default initialisation (not the reference's)")
+
+    def __post_init__(self) -> None:
+        validate_fields(self, "MoverShaping.")  # once, against each key's limits
+
+    @classmethod
+    def keys(cls) -> dict[str, str]:
+        """field name -> the run-config key it sets."""
+        return {f.name: f.metadata["key"] for f in dataclasses.fields(cls)}
+
+    def apply(self, cfg: TrainConfig) -> TrainConfig:
+        """Write every value into `cfg` (in place; validated with the config)."""
+        for name, key in self.keys().items():
+            sec, field_name = key.split(".")
+            setattr(cfg if sec == "train" else getattr(cfg, sec), field_name, copy.deepcopy(getattr(self, name)))
+        return cfg
 
 
 def preset_mover_formation() -> TrainConfig:
     """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
 
-    Team sizes 2..6 on the three default tables, zero-shot evaluation at 8. Sized for a
-    20-minute budget on 2 CPU cores (the humanoid presets assume days on a GPU), and aimed at
-    the one thing the benchmark scores, the formation. Each choice below says what it is and
-    why; what each was measured against is in docs/results/README.md ("mover-formation design
-    choices"), the figures of the preset itself in its benchmark table.
-
-    - rewards: stage 1's walking terms (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and r_form
-      at 1.2, twice stage 1's 0.6: for a pair every opposite placement is a local maximum for
-      one agent's move, so the formation's signal is weak next to the walking terms'. Hand /
-      contact / lift are off (weight 0: not computed), so only the formation distinguishes
-      places round the table;
-    - learning rate 2e-4 (not spec 8's 2e-5, tuned for a 28-DoF body and days of updates: the
-      mover has 4 action dims and ~200 updates in the budget), annealed linearly to 2e-5, and
-      the weights averaged over iterations (`ppo.policy_average_decay` 0.95, about the last 20):
-      both against a late drift away from a formation found earlier;
-    - the best snapshot of the run kept (`select_best_window` 20, teamhoi.train.selection): the
-      run's product is its best window of training episodes, not its last iterate;
-    - every observation part normalised (spec 4 normalises the humanoid's proprioception and the
-      table; the teammate parts, metres up to ~9, would dominate the mover's input);
-    - a small transformer (token 32, 2 layers, MLPs 64 / 128): on a CPU the update is the cost
-      per sample, and the task needs little capacity; log-std -1.0 (the humanoid's -2.9 is for
-      PD targets, the mover's actions are velocity commands); 240-step episodes (walk 7-8 m,
-      then spread); minibatches of 2048 agent samples, 4 epochs;
-    - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]:
-      pairs, the hardest size, get twice the samples of three or four agents;
-    - a mirror-symmetric actor and critic (`network.mirror_symmetry`, teamhoi.nn.mirror; not in
-      the spec): without it trained teams turned round the table one way wherever they stood;
-    - time-limit truncations bootstrapped (`ppo.bootstrap_truncated`): the critic cannot see the
-      time, so a return cut at the limit asks it for different values in the same state;
-    - pairs explore with noise correlated between teammates in the table frame
-      (`ppo.team_noise_correlation` 0.8, `team_noise_frame` 'table', `team_noise_team_sizes` [2];
-      teamhoi.rl.exploration; not in the spec): a pair standing opposite climbs only by turning
-      round the table together, and independent tangential pushes cancel on average;
-    - fall grace of 2 steps applied to the table-height test too: the settings the benchmark was
-      tuned with (the paper recipe's, spec 3, are 1 and false).
+    Team sizes 2..6 on the three default tables, zero-shot evaluation at 8. Sizes here: 240-step
+    episodes (walk 7-8 m, then spread), horizon 32, minibatches of 2048 agent samples, 4 epochs; a
+    small transformer (token 32, 2 layers, MLPs 64 / 128): on a CPU the update is the cost per
+    sample, and the task needs little capacity; AMP off (the mover has no style prior), so the
+    task reward alone. Time-limit truncations are bootstrapped (`ppo.bootstrap_truncated`, the
+    default): the critic cannot see the time. Every other departure from the recipe is
+    `MoverShaping`, with its reason.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
-                      output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
+                      output_dir="runs/mover_formation", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
-                               tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
-                               team_size_share=[2.0, 1.0, 1.0, 0.7, 0.5], episode_length=240,
-                               eval_team_sizes=[8], reward_weights=dict(MOVER_FORMATION_WEIGHTS))
-    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4,
-                        learning_rate_schedule="linear", learning_rate_final=0.1, policy_average_decay=0.95,
-                        critic_coef=2.0, max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
-                        style_reward_weight=0.0, bootstrap_truncated=True,
-                        team_noise_correlation=0.8, team_noise_frame="table", team_noise_team_sizes=[2],
-                        minibatch_unit="agent_samples", value_norm_update="returns", value_norm_clip=None,
-                        obs_norm_update="per_update")
+                               tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=240, eval_team_sizes=[8])
+    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate_final=0.1, bounds_loss_coef=10.0,
+                        task_reward_weight=1.0, style_reward_weight=0.0, bootstrap_truncated=True)
     cfg.amp = AMPConfig(enabled=False)
     cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
-                                head_hidden=[128, 128], log_std=-1.0, max_team_size=8,
-                                obs_norm_parts=["proprio", "object", "goal", "teammates"], mirror_symmetry=True,
-                                teammate_padding="mask", tokenizer_final_relu=False, init="torch")
-    # The benchmark was tuned with these, not with the paper recipe's (spec 3).
-    cfg.envs.fall_grace_steps = 2
-    cfg.envs.grace_table_height = True
-    return cfg
+                                head_hidden=[128, 128], max_team_size=8)
+    return MoverShaping().apply(cfg)
 
 
 PRESETS: dict[str, typing.Callable[[], TrainConfig]] = {

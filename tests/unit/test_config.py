@@ -209,6 +209,29 @@ def test_reward_weights_are_a_mapping_by_term_name(tmp_path):
     assert load_config("smoke", path).envs.reward_weights == {}
 
 
+def test_mover_shaping_holds_the_keys_only_the_mover_preset_moves():
+    """`MoverShaping`: every field sets a valid key to a value the defaults do not have and no
+    other preset gives it; the preset carries them all; each is validated against its key's
+    limits when the component is built."""
+    from teamhoi.config import PRESETS, ConfigError, MoverShaping, TrainConfig, load_config
+
+    def value(cfg, key):
+        sec, name = key.split(".")
+        return getattr(cfg if sec == "train" else getattr(cfg, sec), name)
+
+    shaping, mover, default = MoverShaping(), load_config("mover_formation"), TrainConfig()
+    others = [load_config(name) for name in PRESETS if name != "mover_formation"]
+    for name, key in MoverShaping.keys().items():
+        assert value(mover, key) == getattr(shaping, name), key
+        assert value(default, key) != getattr(shaping, name), f"{key}: the default already"
+        assert all(value(o, key) != getattr(shaping, name) for o in others), f"{key}: another preset moves it too"
+        assert dataclasses.fields(MoverShaping)[list(MoverShaping.keys()).index(name)].metadata["help"], key
+    with pytest.raises(ConfigError, match=r"^MoverShaping.learning_rate: -1.0 is out of range"):
+        MoverShaping(learning_rate=-1.0)
+    with pytest.raises(ConfigError, match=r"^MoverShaping.team_noise_frame: 'world' is not allowed"):
+        MoverShaping(team_noise_frame="world")
+
+
 def test_learner_group_addresses_are_host_port_or_null():
     cfg = load_config("smoke", None, ["learner.group_address=learner:29500", "amp.group_address=10.0.0.7:29501",
                                       "learner.group_timeout_s=30"])
