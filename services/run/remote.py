@@ -19,10 +19,12 @@ import json
 import logging
 import time
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 import grpc
 
 from services.update.chunk_service import Counters
+from services.wire.auth import client_channel
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
 from services.wire.proto import service_pb2, service_pb2_grpc
 
@@ -37,11 +39,39 @@ class _Port:
     port: int
 
 
+class ServiceView(Protocol):
+    """What the launcher watches of the learner or the discriminator, wherever it runs: the
+    service object itself (`ChunkService`, in this process: tests and benchmarks) or its
+    Status RPC (`RemoteService`: a supervised process, a container, another host)."""
+
+    name: str  # "learner" | "discriminator"
+    in_process: bool  # True: the service itself, its metrics served by this process
+    version: int
+    counters: Counters
+    stats_history: list[dict[str, float]]  # statistics of every update seen, in order
+    metrics_server: Any  # `.port`: the service's metrics port (0: none yet)
+
+    @property
+    def address(self) -> str: ...
+
+    @property
+    def failed(self) -> BaseException | None: ...
+
+    def refresh(self) -> None:
+        """Bring the view up to date (a no-op for the service itself)."""
+
+    def stop(self) -> None: ...
+
+
 class ServiceUnreachable(RuntimeError):
     """The service did not answer for longer than its bound (down_timeout_s)."""
 
 
 class RemoteService:
+    """A `ServiceView` of a service in another process, through its Status RPC."""
+
+    in_process = False
+
     def __init__(self, name: str, address: str, max_message_bytes: int, deadline_s: float,
                  auth_token: str | None = None, tls=None, down_timeout_s: float = 300.0):
         if name not in ("learner", "discriminator"):
@@ -50,7 +80,6 @@ class RemoteService:
         self.address = address
         self.deadline_s = deadline_s
         self.down_timeout_s = float(down_timeout_s)
-        from services.wire.auth import client_channel
 
         self.tls = tls
         self._channel = client_channel(address, channel_options(max_message_bytes), auth_token, tls)

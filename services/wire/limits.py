@@ -23,7 +23,11 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from services.wire.codec import ChunkSpec
+from teamhoi.config import envs_for_team_size
+from teamhoi.constants import body_kind
 from teamhoi.rl.columns import FIXED_SIZES
+from teamhoi.task.observation_bounds import observation_bounds
+from teamhoi.task.rewards import RewardWeights
 
 MiB = 1 << 20
 STYLE_PROB_FLOOR = 1e-4  # spec 6: r_style = -log(max(1 - D, 1e-4)) x scale
@@ -76,8 +80,6 @@ class InputLimits:
 def _task_reward_weight_sum(cfg) -> float:
     """Largest possible raw task reward: every spec 5 term lies in [0, 1] (kernels, products
     of kernels, clipped ratios), so r_task <= sum of the weights in force."""
-    from teamhoi.task.rewards import RewardWeights
-
     return RewardWeights.for_config(cfg.envs.stage, cfg.envs.reward_weights).total
 
 
@@ -89,8 +91,6 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
     Reward bounds have a margin of 2x + 1 (the coohoi variant and the locking rules reorder
     terms but never exceed the weight sum); what they exist to stop is values orders of
     magnitude outside, which poison GAE and the advantage statistics (spec 8)."""
-    from teamhoi.task.observation_bounds import observation_bounds
-
     ppo = cfg.ppo
     task = 2.0 * _task_reward_weight_sum(cfg) + 1.0
     style = -math.log(STYLE_PROB_FLOOR) * float(cfg.amp.style_reward_scale) * 1.01 + 1e-3
@@ -129,8 +129,6 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
 
 
 def _body_proprio_dim(cfg) -> int:
-    from teamhoi.constants import body_kind
-
     return body_kind(cfg.envs.body).proprio_dim
 
 
@@ -139,8 +137,6 @@ def _body_proprio_dim(cfg) -> int:
 
 def largest_messages(cfg, proprio_dim: int, action_dim: int) -> tuple[int, int]:
     """Upper bounds (bytes) of one TrajectoryChunk and one AmpWindowBatch of this config."""
-    from teamhoi.config import envs_for_team_size
-
     T = int(cfg.ppo.horizon)
     chunk, amp = 0, 0
     for n in cfg.envs.team_sizes:
@@ -226,11 +222,28 @@ def rollout_metrics_problem(metrics, limits: InputLimits) -> str | None:
     return None
 
 
+# Finished episodes one chunk carries at most (the actor leaves out more, with a warning; the
+# learner refuses more): an env group of E environments ends at most E episodes per step.
+MAX_EPISODE_ENDS_PER_CHUNK = 128
+# r_form is a convex combination of terms in [0, 1] (spec 5); the slack absorbs round-off.
+_R_FORM_SLACK = 1e-6
+
+
+def episode_ends_problem(values) -> str | None:
+    """Why a chunk's `episode_end_r_form` is not acceptable (None when it is): at most
+    MAX_EPISODE_ENDS_PER_CHUNK values, each in r_form's range [0, 1]. A forged value would
+    steer the snapshot selection (docs/reliability.md "Poisoning guard")."""
+    if len(values) > MAX_EPISODE_ENDS_PER_CHUNK:
+        return f"{len(values)} values; at most {MAX_EPISODE_ENDS_PER_CHUNK}"
+    for j, v in enumerate(values):
+        if not (-_R_FORM_SLACK <= v <= 1.0 + _R_FORM_SLACK):  # NaN fails too
+            return f"value {j} is {v!r}; r_form lies in [0, 1]"
+    return None
+
+
 def service_chunk_spec(cfg, proprio_dim: int, action_dim: int, log_std: float, limits: InputLimits) -> ChunkSpec:
     """What the services accept from this configuration: its team sizes, widths, horizon,
     group sizes and the value range of every column (docs/reliability.md)."""
-    from teamhoi.config import envs_for_team_size
-
     return ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=proprio_dim, action_dim=action_dim,
                      max_horizon=int(cfg.ppo.horizon),
                      max_num_envs=max(envs_for_team_size(cfg.envs, n) for n in cfg.envs.team_sizes),
