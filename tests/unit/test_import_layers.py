@@ -44,7 +44,9 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("run", ("services.run",)),
     # `python -m services.learner|discriminator`: the process entry points run services.run.serve
     ("entry points", ("services.learner.__main__", "services.discriminator.__main__")),
-    ("commands", ("teamhoi.commands", "teamhoi.cli")),
+    # the command line and, beside it, the benchmarks it dispatches to (experiments about the
+    # product: nothing below imports them, tests/unit/test_bench_apart.py)
+    ("commands", ("teamhoi.commands", "teamhoi.cli", "teamhoi.bench")),
 ]
 # Hosts are one layer but independent: none imports another.
 INDEPENDENT = ("services.actor", "services.learner", "services.discriminator", "services.evaluation")
