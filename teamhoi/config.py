@@ -24,7 +24,8 @@ Presets (spec 8 / 9 / 11):
 
 Override syntax: `section.field=value` (e.g. `ppo.learning_rate=1e-4`,
 `envs.team_sizes=[2,3,4]`, `train.seed=3`; top-level fields may also be given without the
-`train.` prefix). Values are parsed by the field's declared type.
+`train.` prefix); one entry of a mapping field as `section.field.name=value` (e.g.
+`envs.reward_weights.form=1.2`). Values are parsed by the field's declared type.
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from teamhoi.constants import BODIES, REWARD_TERMS, body_kind
 from teamhoi.nn.network_config import NetworkConfig
 from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.group_config import ReplicaGroupConfig
@@ -82,8 +84,6 @@ class TrainConfig:
     num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
     torch_threads: int = _f(0, min=0, max=256,
                             help="torch intra-op threads; 0 = leave torch's default")
-    eval_episodes: int = _f(0, min=0, max=10**6,
-                            help="episodes per eval group at the end of training (0 = no final eval)")
     select_best_window: int = _f(
         0, min=0, max=100000,
         help="keep the best snapshot of the run (teamhoi.train.selection): after every iteration, score "
@@ -141,6 +141,11 @@ class TrainConfig:
         _apply_mapping(cfg, data, "")
         return cfg.validate()
 
+    def uses_amp(self) -> bool:
+        """Whether the run trains with the AMP style prior (spec 6): amp.enabled and a body that
+        has one (`BodyKind.has_amp`; validation refuses amp.enabled for any other)."""
+        return bool(self.amp.enabled) and body_kind(self.envs.body).has_amp
+
     def resolved_device(self) -> str:
         if self.device != "auto":
             return self.device
@@ -180,9 +185,6 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
     e, n, a = cfg.envs, cfg.network, cfg.amp
     if len(set(e.team_sizes)) != len(e.team_sizes):
         raise ConfigError(f"envs.team_sizes: duplicate team sizes in {e.team_sizes}")
-    if e.reward_weights is not None and len(e.reward_weights) != 10:
-        raise ConfigError(f"envs.reward_weights: {e.reward_weights} has {len(e.reward_weights)} entries; expected 10 "
-                          "(pos, vel, face_ang, form, hand, contact, lift, transport, align, putdown) or null")
     _check_tables(e)  # first: it makes table files' paths absolute, so duplicates compare equal
     if len(set(e.tables)) != len(e.tables):
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
@@ -210,12 +212,17 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             raise ConfigError(f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
                               f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
                               "every (team size, table) group at least one")
-    if cfg.ppo.team_noise_frame == "table" and e.body != "mover":
-        raise ConfigError(f"ppo.team_noise_frame: 'table' needs envs.body='mover' (its actions 0 and 1 are planar "
-                          f"velocities), got envs.body={e.body!r}; allowed: 'heading', or body 'mover'")
-    if n.mirror_symmetry and e.body != "mover":
-        raise ConfigError(f"network.mirror_symmetry: true needs envs.body='mover' (the humanoid's left/right map "
-                          f"is not implemented), got envs.body={e.body!r}; allowed: false, or body 'mover'")
+    body = body_kind(e.body)
+    planar = [k for k, b in BODIES.items() if b.planar_actions]
+    if cfg.ppo.team_noise_frame == "table" and not body.planar_actions:
+        raise ConfigError(f"ppo.team_noise_frame: 'table' needs a body whose actions 0 and 1 are planar velocities "
+                          f"({', '.join(planar)}), got envs.body={e.body!r}; allowed: 'heading', or envs.body "
+                          + " / ".join(repr(k) for k in planar))
+    mirrored = [k for k, b in BODIES.items() if b.mirror]
+    if n.mirror_symmetry and not body.mirror:
+        raise ConfigError(f"network.mirror_symmetry: true needs a body with a left/right map "
+                          f"({', '.join(mirrored)}; the {e.body}'s is not implemented), got envs.body={e.body!r}; "
+                          "allowed: false, or envs.body " + " / ".join(repr(k) for k in mirrored))
     largest = max(e.team_sizes + e.eval_team_sizes)
     if n.max_team_size < largest:
         raise ConfigError(f"network.max_team_size: {n.max_team_size} is smaller than the largest "
@@ -230,8 +237,8 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         if problem:
             raise ConfigError(f"{key}: {group.group_address!r} {problem}; allowed: null (local followers) or "
                               "HOST:PORT with a port in [1, 65535]")
-    if e.body == "mover" and a.enabled:
-        raise ConfigError("amp.enabled: True is not allowed with envs.body='mover' (the mover has no AMP "
+    if a.enabled and not body.has_amp:
+        raise ConfigError(f"amp.enabled: True is not allowed with envs.body={e.body!r} (the {e.body} has no AMP "
                           "features); allowed values: False")
     if a.enabled:
         for key in ("far_motions", "near_motions"):
@@ -310,15 +317,17 @@ def _valid_keys() -> list[str]:
     return keys
 
 
-# Fields retired in issue 25 (experiments no preset used), with the value at which each was
-# a no-op. A run's saved config.yaml from before may still carry them: at that value they are
-# skipped (logged); any other value, and any `--set` of them, is an error (with the closest valid keys).
+# Fields retired in issue 25 (experiments no preset used) and issue 34 (train.eval_episodes:
+# nothing read it, no final evaluation ever ran), with the value at which each was a no-op.
+# A run's saved config.yaml from before may still carry them: at that value they are skipped
+# (logged); any other value, and any `--set` of them, is an error (with the closest valid keys).
 RETIRED_KEYS: dict[str, Any] = {
     "envs.still_weight": 0.0,
     "envs.spawn_radius": [8.0, 8.0],
     "ppo.clip_final": None,
     "ppo.log_std_final": None,
     "ppo.spread_shaping": 0.0,
+    "train.eval_episodes": 0,
 }
 
 
@@ -339,6 +348,15 @@ def _unknown_key_error(key: str) -> ConfigError:
     return ConfigError(f"unknown config key {key!r}{hint} ({KEYS_HINT})")
 
 
+def _retired_key(key: str) -> str | None:
+    """The RETIRED_KEYS entry `key` names (a top-level field may be given without `train.`)."""
+    key = key.strip()
+    for k in (key, f"train.{key}"):
+        if k in RETIRED_KEYS:
+            return k
+    return None
+
+
 def _retired_error(key: str) -> ConfigError:
     return ConfigError(f"config key {key!r} was retired (no preset used it; every run now has its no-op "
                        f"value {RETIRED_KEYS[key]!r}){did_you_mean(key, _valid_keys())} ({KEYS_HINT})")
@@ -346,8 +364,9 @@ def _retired_error(key: str) -> ConfigError:
 
 def _resolve_key(cfg: TrainConfig, key: str):
     """(object holding the field, field name, dotted path) for an override key."""
-    if key.strip() in RETIRED_KEYS:
-        raise _retired_error(key.strip())
+    retired = _retired_key(key)
+    if retired is not None:
+        raise _retired_error(retired)
     parts = key.strip().split(".")
     if len(parts) == 1:
         parts = ["train", parts[0]]
@@ -393,6 +412,15 @@ def parse_value(path: str, text: str, tp):
     inner, optional = unwrap_optional(tp)
     if optional and text.strip().lower() in ("none", "null", "~", ""):
         return None
+    if typing.get_origin(inner) is dict:  # a YAML flow mapping, e.g. {form: 1.2, lift: 0}
+        import yaml
+
+        try:
+            value = yaml.safe_load(text) if text.strip() else {}
+        except yaml.YAMLError:
+            raise ConfigError(f"{path}: cannot parse {text!r} as a mapping; expected e.g. {{name: 1.0}}, or "
+                              f"give one entry as {path}.NAME=VALUE") from None
+        return _coerce_yaml(path, {} if value is None else value, tp)
     if typing.get_origin(inner) is list:
         (item_tp,) = typing.get_args(inner)
         body = text.strip()
@@ -406,6 +434,18 @@ def parse_value(path: str, text: str, tp):
 def _coerce_yaml(path: str, value, tp):
     """YAML gives typed values already; only widen ints to floats (and ranges stay checked later)."""
     inner, _ = unwrap_optional(tp)
+    if typing.get_origin(inner) is dict:
+        _, item_tp = typing.get_args(inner)
+        if path == "envs.reward_weights" and value is None:  # a config.yaml from before issue 34
+            return {}
+        if path == "envs.reward_weights" and isinstance(value, list) and len(value) == len(REWARD_TERMS):
+            # Before issue 34 the weights were a positional list in spec 5's order: a saved
+            # config.yaml of such a run still loads (the ten names given, each its own value).
+            log.info("envs.reward_weights: positional list %s read as the mapping by term name", value)
+            value = dict(zip(REWARD_TERMS, value))
+        if isinstance(value, dict):
+            return {k: _coerce_yaml(f"{path}.{k}", v, item_tp) for k, v in value.items()}
+        return value
     if inner is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if inner is float and isinstance(value, str):  # YAML 1.1 reads `1e-4` as a string
@@ -418,8 +458,25 @@ def apply_override(cfg: TrainConfig, text: str) -> None:
     if "=" not in text:
         raise ConfigError(f"override {text!r}: expected KEY=VALUE, e.g. ppo.learning_rate=1e-4")
     key, value = text.split("=", 1)
+    head, _, entry = key.strip().rpartition(".")
+    if head.count(".") == 1 and head.split(".")[0] in SECTIONS and _is_mapping_field(cfg, head):
+        # one entry of a mapping field, e.g. envs.reward_weights.form=1.2 (its name checked at validation)
+        obj, name, path = _resolve_key(cfg, head)
+        item_tp = typing.get_args(unwrap_optional(field_type(type(obj), name))[0])[1]
+        setattr(obj, name, {**(getattr(obj, name) or {}),
+                            entry: _parse_scalar(f"{path}.{entry}", value, item_tp)})
+        return
     obj, name, path = _resolve_key(cfg, key)
     setattr(obj, name, parse_value(path, value, field_type(type(obj), name)))
+
+
+def _is_mapping_field(cfg: TrainConfig, key: str) -> bool:
+    """Whether `section.field` names a field of mapping type (e.g. envs.reward_weights)."""
+    sec, name = key.split(".")
+    cls = SECTIONS[sec]
+    if name not in {f.name for f in dataclasses.fields(cls)}:
+        return False
+    return typing.get_origin(unwrap_optional(field_type(cls, name))[0]) is dict
 
 
 def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
@@ -437,6 +494,9 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
                 setattr(obj, name, _coerce_yaml(path, v, field_type(type(obj), name)))
         else:
             k = key if key.startswith("train.") else f"train.{key}"
+            if k in RETIRED_KEYS and value == RETIRED_KEYS[k]:
+                log.info("%s: retired key %s at its no-op value %r skipped", source or "config", k, value)
+                continue
             obj, name, path = _resolve_key(cfg, k)
             setattr(obj, name, _coerce_yaml(path, value, field_type(type(obj), name)))
 
@@ -530,72 +590,135 @@ def preset_smoke() -> TrainConfig:
     return cfg
 
 
-# Stage-1 weights of the walking and formation terms (spec 5); the hand, contact and lift
-# terms are switched off for the mover, which is not meant to lift the table here.
-MOVER_FORMATION_WEIGHTS = (0.2, 0.4, 0.2, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+def _shaping(key: str, value: Any, why: str):
+    """A field of `MoverShaping`: the value the mover preset gives the run-config key `key`
+    and why; its limits are the key's own (declared once, in its section)."""
+    sec, name = key.split(".")
+    target = {f.name: f for f in dataclasses.fields(TrainConfig if sec == "train" else SECTIONS[sec])}[name]
+    meta = {**target.metadata, "help": why, "key": key}
+    if isinstance(value, (list, dict)):
+        return field(default_factory=lambda: copy.deepcopy(value), metadata=meta)
+    return field(default=value, metadata=meta)
+
+
+@dataclass
+class MoverShaping:
+    """The `mover_formation` preset's departures from the paper recipe (spec 8 / 9) beyond its
+    sizes: the knobs that only this preset moves, each with what it is and why, as one named
+    component of the preset. Each field is the value of the run-config key in its metadata
+    (`MoverShaping.keys()`), with that key's limits; `apply` writes them into a config. They stay
+    ordinary keys of their sections, so `--set ppo.team_noise_correlation=0` ablates one.
+
+    Sized for a 20-minute budget on 2 CPU cores (the humanoid presets assume days on a GPU) and
+    aimed at the one thing the benchmark scores, the formation. What each was measured against
+    is in docs/results/README.md ("mover-formation design choices"), the figures of the preset
+    itself in its benchmark table (`teamhoi bench mover-formation`, teamhoi.bench.mover).
+    """
+
+    # rewards and episodes
+    reward_weights: dict[str, float] = _shaping(
+        "envs.reward_weights", {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0},
+        "stage 1's walking terms (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and r_form at 1.2, twice stage 1's "
+        "0.6: for a pair every opposite placement is a local maximum for one agent's move, so the formation's "
+        "signal is weak next to the walking terms'. Hand / contact / lift off (weight 0: not computed), so only "
+        "the formation distinguishes places round the table")
+    fall_grace_steps: int = _shaping("envs.fall_grace_steps", 2, "the grace the benchmark was tuned with (the "
+                                                                 "paper recipe's, spec 3, is 1)")
+    grace_table_height: bool = _shaping("envs.grace_table_height", True, "the grace applied to the table-height test "
+                                                                         "too, as the benchmark was tuned (the "
+                                                                         "recipe: false)")
+    # samples
+    agents_per_group: int | None = _shaping("envs.agents_per_group", 32, "32 agents per (team size, table) group, "
+                                                                         "scaled per team size by team_size_share")
+    team_size_share: list[float] | None = _shaping(
+        "envs.team_size_share", [2.0, 1.0, 1.0, 0.7, 0.5],
+        "pairs, the hardest size, get twice the samples of three or four agents")
+    minibatch_unit: str = _shaping("ppo.minibatch_unit", "agent_samples", "minibatches of 2048 agent samples (not "
+                                                                         "environment rows)")
+    # optimisation
+    learning_rate: float = _shaping(
+        "ppo.learning_rate", 2e-4,
+        "not spec 8's 2e-5, tuned for a 28-DoF body and days of updates: the mover has 4 action dims and ~200 "
+        "updates in the budget")
+    learning_rate_schedule: str = _shaping("ppo.learning_rate_schedule", "linear",
+                                           "annealed linearly to 2e-5 (learning_rate_final 0.1), against a late "
+                                           "drift away from a formation found earlier")
+    policy_average_decay: float = _shaping("ppo.policy_average_decay", 0.95,
+                                           "the weights averaged over iterations (about the last 20), against the "
+                                           "same late drift")
+    select_best_window: int = _shaping("train.select_best_window", 20,
+                                       "the best snapshot of the run kept (teamhoi.train.selection): the run's "
+                                       "product is its best window of training episodes, not its last iterate")
+    max_grad_norm: float = _shaping("ppo.max_grad_norm", 1.0, "gradients clipped at norm 1 (spec 8: none)")
+    critic_coef: float = _shaping("ppo.critic_coef", 2.0, "critic loss weight 2 (spec 8: 5)")
+    value_norm_update: str = _shaping("ppo.value_norm_update", "returns", "the value normaliser follows the "
+                                                                         "returns only")
+    value_norm_clip: float | None = _shaping("ppo.value_norm_clip", None, "normalised values not clipped")
+    obs_norm_update: str = _shaping("ppo.obs_norm_update", "per_update", "observation statistics updated once per "
+                                                                        "update, not per minibatch")
+    # exploration
+    team_noise_correlation: float = _shaping(
+        "ppo.team_noise_correlation", 0.8,
+        "pairs explore with noise correlated between teammates (teamhoi.rl.exploration; not in the spec): a pair "
+        "standing opposite climbs only by turning round the table together, and independent tangential pushes "
+        "cancel on average")
+    team_noise_frame: str = _shaping("ppo.team_noise_frame", "table", "that noise in the table frame (the mover's "
+                                                                     "actions 0 and 1 are planar velocities)")
+    team_noise_team_sizes: list[int] | None = _shaping("ppo.team_noise_team_sizes", [2], "for pairs only")
+    # network
+    log_std: float = _shaping("network.log_std", -1.0, "the humanoid's -2.9 is for PD targets; the mover's actions "
+                                                      "are velocity commands")
+    obs_norm_parts: list[str] = _shaping(
+        "network.obs_norm_parts", ["proprio", "object", "goal", "teammates"],
+        "every observation part normalised (spec 4 normalises the humanoid's proprioception and the table; the "
+        "teammate parts, metres up to ~9, would dominate the mover's input)")
+    mirror_symmetry: bool = _shaping(
+        "network.mirror_symmetry", True,
+        "a mirror-symmetric actor and critic (teamhoi.nn.mirror; not in the spec): without it trained teams "
+        "turned round the table one way wherever they stood")
+    teammate_padding: str = _shaping("network.teammate_padding", "mask", "absent teammates masked out of attention "
+                                                                        "(the reference attends zero tokens)")
+    tokenizer_final_relu: bool = _shaping("network.tokenizer_final_relu", False, "no ReLU after the tokenizers' "
+                                                                                "last layer")
+    init: str = _shaping("network.init", "torch", "torch's default initialisation (not the reference's)")
+
+    def __post_init__(self) -> None:
+        validate_fields(self, "MoverShaping.")  # once, against each key's limits
+
+    @classmethod
+    def keys(cls) -> dict[str, str]:
+        """field name -> the run-config key it sets."""
+        return {f.name: f.metadata["key"] for f in dataclasses.fields(cls)}
+
+    def apply(self, cfg: TrainConfig) -> TrainConfig:
+        """Write every value into `cfg` (in place; validated with the config)."""
+        for name, key in self.keys().items():
+            sec, field_name = key.split(".")
+            setattr(cfg if sec == "train" else getattr(cfg, sec), field_name, copy.deepcopy(getattr(self, name)))
+        return cfg
 
 
 def preset_mover_formation() -> TrainConfig:
     """Formation-learning test with point-mass 'mover' bodies (`teamhoi bench mover-formation`).
 
-    Team sizes 2..6 on the three default tables, zero-shot evaluation at 8. Sized for a
-    20-minute budget on 2 CPU cores (the humanoid presets assume days on a GPU), and aimed at
-    the one thing the benchmark scores, the formation. Each choice below says what it is and
-    why; what each was measured against is in docs/results/README.md ("mover-formation design
-    choices"), the figures of the preset itself in its benchmark table.
-
-    - rewards: stage 1's walking terms (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and r_form
-      at 1.2, twice stage 1's 0.6: for a pair every opposite placement is a local maximum for
-      one agent's move, so the formation's signal is weak next to the walking terms'. Hand /
-      contact / lift are off (weight 0: not computed), so only the formation distinguishes
-      places round the table;
-    - learning rate 2e-4 (not spec 8's 2e-5, tuned for a 28-DoF body and days of updates: the
-      mover has 4 action dims and ~200 updates in the budget), annealed linearly to 2e-5, and
-      the weights averaged over iterations (`ppo.policy_average_decay` 0.95, about the last 20):
-      both against a late drift away from a formation found earlier;
-    - the best snapshot of the run kept (`select_best_window` 20, teamhoi.train.selection): the
-      run's product is its best window of training episodes, not its last iterate;
-    - every observation part normalised (spec 4 normalises the humanoid's proprioception and the
-      table; the teammate parts, metres up to ~9, would dominate the mover's input);
-    - a small transformer (token 32, 2 layers, MLPs 64 / 128): on a CPU the update is the cost
-      per sample, and the task needs little capacity; log-std -1.0 (the humanoid's -2.9 is for
-      PD targets, the mover's actions are velocity commands); 240-step episodes (walk 7-8 m,
-      then spread); minibatches of 2048 agent samples, 4 epochs;
-    - 32 agents per group scaled per team size by `envs.team_size_share` [2, 1, 1, 0.7, 0.5]:
-      pairs, the hardest size, get twice the samples of three or four agents;
-    - a mirror-symmetric actor and critic (`network.mirror_symmetry`, teamhoi.nn.mirror; not in
-      the spec): without it trained teams turned round the table one way wherever they stood;
-    - time-limit truncations bootstrapped (`ppo.bootstrap_truncated`): the critic cannot see the
-      time, so a return cut at the limit asks it for different values in the same state;
-    - pairs explore with noise correlated between teammates in the table frame
-      (`ppo.team_noise_correlation` 0.8, `team_noise_frame` 'table', `team_noise_team_sizes` [2];
-      teamhoi.rl.exploration; not in the spec): a pair standing opposite climbs only by turning
-      round the table together, and independent tangential pushes cancel on average;
-    - fall grace of 2 steps applied to the table-height test too: the settings the benchmark was
-      tuned with (the paper recipe's, spec 3, are 1 and false).
+    Team sizes 2..6 on the three default tables, zero-shot evaluation at 8. Sizes here: 240-step
+    episodes (walk 7-8 m, then spread), horizon 32, minibatches of 2048 agent samples, 4 epochs; a
+    small transformer (token 32, 2 layers, MLPs 64 / 128): on a CPU the update is the cost per
+    sample, and the task needs little capacity; AMP off (the mover has no style prior), so the
+    task reward alone. Time-limit truncations are bootstrapped (`ppo.bootstrap_truncated`, the
+    default): the critic cannot see the time. Every other departure from the recipe is
+    `MoverShaping`, with its reason.
     """
     cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
-                      output_dir="runs/mover_formation", torch_threads=1, select_best_window=20)
+                      output_dir="runs/mover_formation", torch_threads=1)
     cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
-                               tables=list(DEFAULT_TABLES), envs_per_group=8, agents_per_group=32,
-                               team_size_share=[2.0, 1.0, 1.0, 0.7, 0.5], episode_length=240,
-                               eval_team_sizes=[8], reward_weights=list(MOVER_FORMATION_WEIGHTS))
-    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate=2e-4,
-                        learning_rate_schedule="linear", learning_rate_final=0.1, policy_average_decay=0.95,
-                        critic_coef=2.0, max_grad_norm=1.0, bounds_loss_coef=10.0, task_reward_weight=1.0,
-                        style_reward_weight=0.0, bootstrap_truncated=True,
-                        team_noise_correlation=0.8, team_noise_frame="table", team_noise_team_sizes=[2],
-                        minibatch_unit="agent_samples", value_norm_update="returns", value_norm_clip=None,
-                        obs_norm_update="per_update")
+                               tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=240, eval_team_sizes=[8])
+    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate_final=0.1, bounds_loss_coef=10.0,
+                        task_reward_weight=1.0, style_reward_weight=0.0, bootstrap_truncated=True)
     cfg.amp = AMPConfig(enabled=False)
     cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
-                                head_hidden=[128, 128], log_std=-1.0, max_team_size=8,
-                                obs_norm_parts=["proprio", "object", "goal", "teammates"], mirror_symmetry=True,
-                                teammate_padding="mask", tokenizer_final_relu=False, init="torch")
-    # The benchmark was tuned with these, not with the paper recipe's (spec 3).
-    cfg.envs.fall_grace_steps = 2
-    cfg.envs.grace_table_height = True
-    return cfg
+                                head_hidden=[128, 128], max_team_size=8)
+    return MoverShaping().apply(cfg)
 
 
 PRESETS: dict[str, typing.Callable[[], TrainConfig]] = {

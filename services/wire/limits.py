@@ -24,9 +24,8 @@ import numpy as np
 
 from services.wire.codec import ChunkSpec
 from teamhoi.config import envs_for_team_size
-from teamhoi.constants import HUMANOID_PROPRIO_DIM
+from teamhoi.constants import body_kind
 from teamhoi.rl.columns import FIXED_SIZES
-from teamhoi.sim.mover import MOVER_PROPRIO_DIM
 from teamhoi.task.observation_bounds import observation_bounds
 from teamhoi.task.rewards import RewardWeights
 
@@ -87,11 +86,7 @@ class InputLimits:
 def _task_reward_weight_sum(cfg) -> float:
     """Largest possible raw task reward: every spec 5 term lies in [0, 1] (kernels, products
     of kernels, clipped ratios), so r_task <= sum of the weights in force."""
-    if cfg.envs.reward_weights is not None:
-        weights = RewardWeights(*cfg.envs.reward_weights)
-    else:
-        weights = RewardWeights.for_stage(cfg.envs.stage)
-    return weights.total
+    return RewardWeights.for_config(cfg.envs.stage, cfg.envs.reward_weights).total
 
 
 def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
@@ -140,7 +135,7 @@ def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
 
 
 def _body_proprio_dim(cfg) -> int:
-    return MOVER_PROPRIO_DIM if cfg.envs.body == "mover" else HUMANOID_PROPRIO_DIM
+    return body_kind(cfg.envs.body).proprio_dim
 
 
 # ------------------------------------------------------------------------------- message limit

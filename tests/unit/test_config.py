@@ -139,13 +139,21 @@ def test_round_trip_dict():
 
 @pytest.mark.parametrize("key,value", [("envs.still_weight", "0.5"), ("envs.spawn_radius", "[2.0,8.0]"),
                                        ("ppo.clip_final", "0.05"), ("ppo.log_std_final", "-2"),
-                                       ("ppo.spread_shaping", "2")])
+                                       ("ppo.spread_shaping", "2"), ("train.eval_episodes", "8")])
 def test_retired_keys_are_refused(key, value):
     from teamhoi.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match=rf"{key}' was retired.*teamhoi config show"):
         load_config("mover_formation", overrides=[f"{key}={value}"])
-    assert key.split(".")[1] not in {f.name for f in dataclasses.fields(C.SECTIONS[key.split(".")[0]])}
+    sec, name = key.split(".")
+    assert name not in {f.name for f in dataclasses.fields(C.SECTIONS.get(sec, C.TrainConfig))}
+
+
+def test_a_retired_top_level_key_is_named_without_its_section():
+    from teamhoi.config import ConfigError, load_config
+
+    with pytest.raises(ConfigError, match=r"^config key 'train.eval_episodes' was retired"):
+        load_config("smoke", overrides=["eval_episodes=4"])
 
 
 def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(tmp_path):
@@ -155,7 +163,7 @@ def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(
 
     from teamhoi.config import ConfigError, load_config
 
-    old = {"envs": {"still_weight": 0.0, "spawn_radius": [8.0, 8.0]},
+    old = {"envs": {"still_weight": 0.0, "spawn_radius": [8.0, 8.0]}, "eval_episodes": 0,
            "ppo": {"clip_final": None, "log_std_final": None, "spread_shaping": 0.0, "epochs": 3}}
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
@@ -163,6 +171,65 @@ def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(
     path.write_text(yaml.safe_dump({"ppo": {"spread_shaping": 2.0}}))
     with pytest.raises(ConfigError, match="ppo.spread_shaping' was retired"):
         load_config("mover_formation", path)
+    path.write_text(yaml.safe_dump({"eval_episodes": 5}))
+    with pytest.raises(ConfigError, match="train.eval_episodes' was retired"):
+        load_config("mover_formation", path)
+
+
+def test_reward_weights_are_a_mapping_by_term_name(tmp_path):
+    """`envs.reward_weights`: one term by `--set envs.reward_weights.NAME=W`, or a mapping (YAML
+    or `--set` flow); unknown names get one line listing the allowed ones; a saved config.yaml
+    with the old positional list of ten still loads, as the same weights by name."""
+    import yaml
+
+    from teamhoi.config import ConfigError, load_config
+    from teamhoi.constants import REWARD_TERMS
+
+    assert load_config("smoke").envs.reward_weights == {}
+    mover = load_config("mover_formation").envs.reward_weights
+    assert mover == {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0}
+    one = load_config("mover_formation", overrides=["envs.reward_weights.form=0.5"]).envs.reward_weights
+    assert one == {**mover, "form": 0.5}  # one entry changes that term only
+    flow = load_config("smoke", overrides=["envs.reward_weights={pos: 1, align: 0.3}"]).envs.reward_weights
+    assert flow == {"pos": 1.0, "align": 0.3} and isinstance(flow["pos"], float)
+    path = tmp_path / "w.yaml"
+    path.write_text(yaml.safe_dump({"envs": {"reward_weights": {"putdown": 2}}}))
+    assert load_config("mover_formation", path).envs.reward_weights == {"putdown": 2.0}  # a whole mapping replaces
+    with pytest.raises(ConfigError, match=r"^envs.reward_weights: unknown name 'frm'; allowed names: "
+                                          + ", ".join(REWARD_TERMS) + "$"):
+        load_config("smoke", overrides=["envs.reward_weights.frm=1"])
+    with pytest.raises(ConfigError, match=r"^envs.reward_weights.form: -1.0 is out of range"):
+        load_config("smoke", overrides=["envs.reward_weights.form=-1"])
+    with pytest.raises(ConfigError, match=r"^envs.reward_weights: expected a mapping of name -> float"):
+        load_config("smoke", overrides=["envs.reward_weights=[1, 2]"])
+    old = [0.2, 0.4, 0.2, 1.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]  # a config.yaml from before the mapping
+    path.write_text(yaml.safe_dump({"envs": {"reward_weights": old}}))
+    assert load_config("smoke", path).envs.reward_weights == dict(zip(REWARD_TERMS, old))
+    path.write_text(yaml.safe_dump({"envs": {"reward_weights": None}}))
+    assert load_config("smoke", path).envs.reward_weights == {}
+
+
+def test_mover_shaping_holds_the_keys_only_the_mover_preset_moves():
+    """`MoverShaping`: every field sets a valid key to a value the defaults do not have and no
+    other preset gives it; the preset carries them all; each is validated against its key's
+    limits when the component is built."""
+    from teamhoi.config import PRESETS, ConfigError, MoverShaping, TrainConfig, load_config
+
+    def value(cfg, key):
+        sec, name = key.split(".")
+        return getattr(cfg if sec == "train" else getattr(cfg, sec), name)
+
+    shaping, mover, default = MoverShaping(), load_config("mover_formation"), TrainConfig()
+    others = [load_config(name) for name in PRESETS if name != "mover_formation"]
+    for name, key in MoverShaping.keys().items():
+        assert value(mover, key) == getattr(shaping, name), key
+        assert value(default, key) != getattr(shaping, name), f"{key}: the default already"
+        assert all(value(o, key) != getattr(shaping, name) for o in others), f"{key}: another preset moves it too"
+        assert dataclasses.fields(MoverShaping)[list(MoverShaping.keys()).index(name)].metadata["help"], key
+    with pytest.raises(ConfigError, match=r"^MoverShaping.learning_rate: -1.0 is out of range"):
+        MoverShaping(learning_rate=-1.0)
+    with pytest.raises(ConfigError, match=r"^MoverShaping.team_noise_frame: 'world' is not allowed"):
+        MoverShaping(team_noise_frame="world")
 
 
 def test_learner_group_addresses_are_host_port_or_null():
