@@ -21,6 +21,8 @@ Presets (spec 8 / 9 / 11):
   smoke                             humanoid, CPU-sized: 3 iterations in well under a minute
   mover_formation                   point-mass "mover" bodies, team sizes 2..6, formation
                                     learning test (`teamhoi bench mover-formation`)
+  mover_stage1, _stage2, _finetune  the curriculum on movers (issue 35): spec 9's stages with
+                                    mover_formation's learner; `teamhoi train --curriculum mover`
 
 Override syntax: `section.field=value` (e.g. `ppo.learning_rate=1e-4`,
 `envs.team_sizes=[2,3,4]`, `train.seed=3`; top-level fields may also be given without the
@@ -615,6 +617,83 @@ def preset_summary(name: str) -> str:
     doc = (PRESETS[name].__doc__ or "").strip().splitlines()
     return (f"{e.body}, {teams}, {len(e.tables)} table(s), {per_group}/group, {cfg.iterations} it, "
             f"AMP {'on' if cfg.amp.enabled else 'off'} -- {doc[0] if doc else ''}")
+
+
+# ------------------------------------------------------------- the curriculum on movers (issue 35)
+
+# Team sizes and episode lengths of spec 9's three stages, the humanoid presets' (above).
+MOVER_STAGES: dict[str, tuple[list[int], int]] = {
+    "stage1": ([1, 2, 3, 4], 400),
+    "stage2": ([2, 3, 4], 600),
+    "finetune": ([2, 3, 4, 5, 6, 7, 8], 600),
+}
+
+
+def _mover_stage(stage: str) -> TrainConfig:
+    """Spec 9's `stage` on mover bodies: the mover_formation preset's learner and network,
+    the stage's recipe for everything the task is made of.
+
+    - what is learned is the humanoid stage's: its team sizes, episode length, stage (goal
+      multiplier of spec 9) and spec 5's weights of that stage (`envs.reward_weights` None: the
+      stage's own; mover_formation's doubled r_form and switched-off hand / contact / lift terms
+      were for a benchmark that scores the formation only); AMP off and no style reward (the
+      mover has no motion prior: spec 6 needs a humanoid);
+    - the tables and their termination are the humanoid stages' (spec 2 / 3): the three default
+      tables, fall grace and the table-height test at the recipe's values, not
+      mover_formation's benchmark settings (grace 2 on the table height too);
+    - the learner, network and exploration are mover_formation's (teamhoi.config
+      preset_mover_formation gives each one's reason and docs/results/README.md its
+      measurement): they are about the body (4 action dims, velocity commands, a CPU
+      budget), not about the task, with two exceptions:
+      * no best-snapshot selection (`select_best_window` 0): teamhoi.train.selection scores
+        the formation only, and a carrying policy is not judged by its formation;
+      * `envs.team_size_share` None (every team size the same agents per group) and the
+        correlated pair noise kept for pairs: the shares were tuned for sizes 2..6 and are not
+        defined for this stage's sizes; nothing about them is measured on the carry yet;
+    - masked teammate padding (mover_formation's) and `network.max_team_size` 16 in every
+      stage: the evaluation runs 12 and 16 movers zero-shot (spec 12, Table 4's large tables),
+      and a masked network pads nothing, so the bound costs nothing; the parameters do not
+      depend on it, so every stage starts from the previous one's weights (`train.init_from`),
+      as the humanoid curriculum does;
+    - iterations: a placeholder (the budget is the run's: `teamhoi bench mover-carry` sets each
+      stage's from its share of an agent-step budget, `--iterations-per-stage` for
+      `teamhoi train --curriculum mover`).
+    """
+    team_sizes, episode_length = MOVER_STAGES[stage]
+    cfg = preset_mover_formation()
+    cfg.preset = f"mover_{stage}"
+    cfg.output_dir = f"runs/mover_{stage}"
+    cfg.iterations = 200
+    cfg.select_best_window = 0
+    cfg.envs.stage = stage
+    cfg.envs.team_sizes = list(team_sizes)
+    cfg.envs.episode_length = episode_length
+    cfg.envs.team_size_share = None
+    cfg.envs.reward_weights = None
+    cfg.envs.eval_team_sizes = []
+    cfg.network.max_team_size = 16
+    cfg.envs.fall_grace_steps = 1  # spec 3, the humanoid stages' (EnvGroupsConfig's default)
+    cfg.envs.grace_table_height = False
+    return cfg
+
+
+def preset_mover_stage1() -> TrainConfig:
+    """Spec 9 stage 1 on movers: 1..4 agents, 400 steps, stage-1 rewards (no style reward)."""
+    return _mover_stage("stage1")
+
+
+def preset_mover_stage2() -> TrainConfig:
+    """Spec 9 stage 1+2 on movers: 2..4 agents, 600 steps, all ten task rewards."""
+    return _mover_stage("stage2")
+
+
+def preset_mover_finetune() -> TrainConfig:
+    """Spec 9 fine-tune on movers: 2..8 agents, 600 steps: the one policy for 2..8 movers."""
+    return _mover_stage("finetune")
+
+
+PRESETS.update({"mover_stage1": preset_mover_stage1, "mover_stage2": preset_mover_stage2,
+                "mover_finetune": preset_mover_finetune})
 
 
 # --------------------------------------------------------------------------- loading

@@ -12,6 +12,8 @@ import importlib
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "env": ("bench_env", "environment step vs raw mj_step, agent-steps/s per team size"),
     "learner": ("bench_learner", "PPO + discriminator update samples/s (CPU, and CUDA when present)"),
+    "mover-carry": ("bench_mover_carry", "learning test: the curriculum on movers, carry SR on the paper's grid "
+                                         "(issue 35)"),
     "mover-formation": ("bench_mover", "learning test: formation reward with mover bodies, n = 2..6 and zero-shot 8"),
     "pipeline": ("bench_pipeline", "local distributed mode vs single-process trainer, agent-steps/s"),
     "rllib": ("bench_rllib", "this project's sampler vs stock RLlib MultiAgentEnvRunners, agent-steps/s"),

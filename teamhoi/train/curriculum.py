@@ -1,6 +1,7 @@
 """`teamhoi train --curriculum paper`: the three stages of spec 9 as one chained run.
 
-    stage1 -> stage2 -> finetune
+    stage1 -> stage2 -> finetune                          (paper, humanoid)
+    mover_stage1 -> mover_stage2 -> mover_finetune        (mover: the same stages on movers)
 
 Each stage is its own run folder (`<output>/<stage>`), and each stage after the first
 starts from the previous stage's final checkpoint (`train.init_from`, teamhoi.train.init_from:
@@ -24,7 +25,12 @@ from pathlib import Path
 from teamhoi.config import ConfigError, TrainConfig, apply_override, apply_overrides, check_preset, load_config
 from teamhoi.train import checkpoint as ckpt
 
-CURRICULA: dict[str, tuple[str, ...]] = {"paper": ("stage1", "stage2", "finetune")}
+CURRICULA: dict[str, tuple[str, ...]] = {
+    "paper": ("stage1", "stage2", "finetune"),
+    # Spec 9's three stages on point-mass movers (issue 35; teamhoi.config._mover_stage): the
+    # whole task learned on a CPU, ending with one policy for 2..8 movers.
+    "mover": ("mover_stage1", "mover_stage2", "mover_finetune"),
+}
 
 # What `--preset-scale P` takes from preset P: how big a run is (environments, batch,
 # iterations, network and discriminator widths, buffers, torch threads), never what it learns (team sizes,
