@@ -1,8 +1,10 @@
 """`teamhoi bench mover-formation`: does the trainer LEARN? (issue #4 acceptance)
 
 Trains ONE policy with point-mass `mover` bodies on team sizes 2..6 over the three default
-tables (preset `mover_formation`, stage-1 rewards: walking + formation matter) for a wall-
-clock budget, then evaluates the end-of-episode formation reward r_form (spec 5) of every
+tables (preset `mover_formation`, stage-1 rewards: walking + formation matter) for a budget
+in agent-steps (`--budget-agent-steps`, default 2.85 M = 173 iterations of 16512: the median
+of the 20-minute runs in docs/results/README.md, 164-199 iterations; a budget in samples, so
+the figure does not depend on how fast a shared machine runs that day), then evaluates the end-of-episode formation reward r_form (spec 5) of every
 (team size, table) with the deterministic policy, also zero-shot at 8 agents, and divides
 each by the best achievable r_form of that table and team size (agents 0.3 m outside their
 perimeter points, best over the 64 points; recomputed here with the task package's search).
@@ -41,10 +43,18 @@ from pathlib import Path
 
 TRAINED_SIZES = (2, 3, 4, 5, 6)
 ZERO_SHOT = 8
+# What 20 minutes gave on the 2-core box before the budget was counted in agent-steps: the
+# ten runs of docs/results/README.md's table trained 164-199 iterations (2.7-3.3 M agent-steps,
+# 16512 per iteration), median 173; 2.85 M is 173 iterations (rounded up), the median run.
+DEFAULT_BUDGET_AGENT_STEPS = 2_850_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--minutes", type=float, default=20.0, help="training wall-clock budget (default 20)")
+    parser.add_argument("--budget-agent-steps", type=int, default=DEFAULT_BUDGET_AGENT_STEPS,
+                        help="training budget in agent-steps, rounded up to whole iterations (default 2.85 M: "
+                             "173 iterations, what 20 minutes gave on the 2-core box)")
+    parser.add_argument("--minutes", type=float, default=None,
+                        help="also stop after this many minutes of wall clock (default: no time limit)")
     parser.add_argument("--advantage-norm", choices=("team_size", "global"), default="team_size",
                         help="advantage normalisation: per team size (spec 8) or global (ablation)")
     parser.add_argument("--output", default=None, help="run folder (default runs/bench_mover_<norm>)")
@@ -148,21 +158,25 @@ def run(args: argparse.Namespace) -> int:
                  # torch_threads=1 silently overrode --threads
                  f"torch_threads={threads}"] + list(args.overrides)
     cfg = load_config("mover_formation", overrides=overrides)
-    budget = float(args.minutes) * 60.0
-    max_it = args.max_iterations or cfg.iterations
+    if args.budget_agent_steps < 1:
+        raise SystemExit(f"--budget-agent-steps must be >= 1, got {args.budget_agent_steps}")
+    per_iteration = sum(n * e for n, _, e in cfg.envs.group_envs()) * cfg.ppo.horizon
+    max_it = min(-(-args.budget_agent_steps // per_iteration), args.max_iterations or cfg.iterations)
+    budget = float(args.minutes) * 60.0 if args.minutes else float("inf")
     write_config(cfg, out)
     # A fresh run folder's history: the logger keeps records up to iteration 0 only.
     logger = TrainLogger(out, max_it, start_iteration=0, tracker=open_tracker(cfg, out))
     t0 = time.perf_counter()
     trainer = build_trainer(cfg, pipelined=args.trainer == "pipelined")
     groups = trainer.groups
-    logger.print(f"bench mover-formation: budget {args.minutes} min, trainer {args.trainer} "
+    logger.print(f"bench mover-formation: budget {args.budget_agent_steps} agent-steps ({max_it} iterations of "
+                 f"{per_iteration})" + (f" or {args.minutes} min" if args.minutes else "") + f", trainer {args.trainer} "
                  f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {groups}, "
                  f"threads {torch.get_num_threads()} per process, output {out}")
     try:
         while time.perf_counter() - t0 < budget and trainer.iteration_count < max_it:
-            # The run's progress for a scheduled learning rate: its share of the time budget
-            # (or of --max-iterations, whichever is further).
+            # The run's progress for a scheduled learning rate: its share of the iterations
+            # (or of the --minutes cap, whichever is further).
             trainer.progress = max((time.perf_counter() - t0) / budget, trainer.iteration_count / max_it)
             m = trainer.iteration()
             check_finite(m)

@@ -51,8 +51,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "discriminators; an empty AMP replay unless --set train.init_from_buffers=true; fresh "
                              "environments; iteration 0)")
     parser.add_argument("--curriculum", default=None, choices=("paper", "mover"),
-                        help="run the curriculum's stages in turn (paper: stage1 -> stage2 -> finetune, spec 9; mover: the "
-                             "same stages on movers, mover_stage1 -> mover_stage2 -> mover_finetune), "
+                        help="run the curriculum's stages in turn (paper: stage1 -> stage2 -> finetune, spec 9; "
+                             "mover: the same stages on movers, mover_stage1 -> mover_stage2 -> mover_finetune), "
                              "each in <output>/<stage> (default output runs/curriculum), each started from the "
                              "previous stage's final checkpoint; with --resume, continue the interrupted stage")
     parser.add_argument("--iterations-per-stage", default=None, metavar="A,B,C",

@@ -1,0 +1,108 @@
+"""The curriculum on movers (issue 35): `teamhoi train --curriculum mover` chains its three
+stages, and `teamhoi bench mover-carry` trains it within an agent-step budget and evaluates the
+final policy through `teamhoi eval --tables paper`, at a tiny size (one table, a few agents per
+group, short horizons). The learning figure itself is the benchmark's, not a test's. The
+presets' and the budget's arithmetic are checked without training (fast); the two runs train
+three stages each (about a minute on the 2-core box): `slow`."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+LAST = re.compile(r"^mover carry: SR n=2 (\S+), n=4 (\S+), n=8 (\S+); zero-shot 12 (\S+), 16 (\S+); minutes (\S+)$")
+# Every stage at a tiny size: one table, 2 agents per group (one environment), horizon 4.
+TINY = ["envs.tables=[square]", "envs.agents_per_group=2", "ppo.horizon=4", "ppo.minibatch_size=16",
+        "ppo.epochs=1"]
+
+
+def _env() -> dict:
+    return dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
+
+
+def _sets(items: list[str]) -> list[str]:
+    return [a for item in items for a in ("--set", item)]
+
+
+def test_mover_stages_follow_spec_9_on_movers():
+    from teamhoi.config import load_config
+    from teamhoi.task.rewards import RewardWeights
+    from teamhoi.train.curriculum import CURRICULA, plan
+
+    assert CURRICULA["mover"] == ("mover_stage1", "mover_stage2", "mover_finetune")
+    for name, sizes, length in (("stage1", [1, 2, 3, 4], 400), ("stage2", [2, 3, 4], 600),
+                                ("finetune", [2, 3, 4, 5, 6, 7, 8], 600)):
+        cfg, human = load_config(f"mover_{name}"), load_config(name)
+        # the humanoid stage's task: team sizes, episode length, stage, spec 5's weights, tables, termination
+        assert cfg.envs.body == "mover" and cfg.envs.stage == name == human.envs.stage
+        assert cfg.envs.team_sizes == sizes == human.envs.team_sizes and cfg.envs.episode_length == length
+        assert cfg.envs.reward_weights is None and RewardWeights.for_stage(name) == RewardWeights.for_stage(
+            human.envs.stage)
+        assert cfg.envs.tables == human.envs.tables
+        assert (cfg.envs.fall_grace_steps, cfg.envs.grace_table_height) == (
+            human.envs.fall_grace_steps, human.envs.grace_table_height)
+        assert not cfg.amp.enabled and cfg.ppo.style_reward_weight == 0.0 and cfg.select_best_window == 0
+        assert cfg.network.max_team_size == 16 and cfg.network.teammate_padding == "mask"
+    stages = plan("mover", "runs/x", [], iterations=[3, 2, 1])
+    assert [s.cfg.init_from for s in stages] == [None, "runs/x/mover_stage1", "runs/x/mover_stage2"]
+    assert [s.cfg.iterations for s in stages] == [3, 2, 1]
+
+
+def test_budget_in_agent_steps_sets_each_stages_iterations():
+    from teamhoi.commands.bench_mover_carry import agent_steps_per_iteration, eval_cells, stage_iterations
+    from teamhoi.config import load_config
+
+    cfgs = [load_config(f"mover_{s}") for s in ("stage1", "stage2", "finetune")]
+    per = [agent_steps_per_iteration(c) for c in cfgs]
+    its = stage_iterations(cfgs, 10_000_000, [0.4, 0.3, 0.3])
+    for p, k, share in zip(per, its, (0.4, 0.3, 0.3)):
+        assert abs(p * k - share * 10_000_000) <= p / 2
+    assert stage_iterations(cfgs, 1, [0.4, 0.3, 0.3]) == [1, 1, 1]
+    table1, others = eval_cells(None)
+    assert len(table1) == 9 and "large_*:16" in others and "heavy_*:2" in others and "square:2" not in others
+
+
+@pytest.mark.slow
+def test_train_curriculum_mover_chains_three_stages(tmp_path):
+    out = tmp_path / "cur"
+    proc = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--curriculum", "mover",
+         "--iterations-per-stage", "1,1,1", "--output", str(out), *_sets(TINY)],
+        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for stage in ("mover_stage1", "mover_stage2", "mover_finetune"):
+        assert list((out / stage).glob("ckpt_*.pt")), stage
+    assert "stage mover_finetune (1 iterations" in proc.stdout and f"from {out / 'mover_stage2'}" in proc.stdout
+    assert (out / "mover_finetune" / "policy.safetensors").is_file()
+
+
+@pytest.mark.slow
+def test_bench_mover_carry_tiny(tmp_path):
+    out = tmp_path / "bench"
+    proc = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "bench", "mover-carry", "--seed", "1", "--budget-agent-steps", "200",
+         "--output", str(out), "--table1-episodes", "1", "--episodes", "1", "--episode-length", "10",
+         "--eval-envs", "1", "--eval-sizes", "2,12", "--threads", "1", *_sets(TINY)],
+        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    lines = [line for line in proc.stdout.splitlines() if line.strip()]
+    m = LAST.match(lines[-1])
+    assert m, lines[-1]
+    data = json.loads((out / "carry.json").read_text())
+    # 200 agent-steps, shares 0.4 / 0.3 / 0.3; one iteration at this size (2 agents per group,
+    # horizon 4) is 4 x (1 x 2 + 2 + 3 + 4) = 44 agent-steps in stage 1 (sizes 1..4), 4 x 9 = 36
+    # in stage 2 (2..4) and 4 x 35 = 140 in fine-tune (2..8): round(80 / 44), round(60 / 36),
+    # round(60 / 140) -> at least 1
+    assert data["iterations"] == {"mover_stage1": 2, "mover_stage2": 2, "mover_finetune": 1}
+    cells = {(r["table"], r["team_size"]) for r in data["rows"]}
+    assert {("square", 2), ("rectangle", 2), ("round", 2), ("heavy_round", 2), ("large_square", 12)} <= cells
+    assert all(r["episodes"] == 1 for r in data["rows"])
+    assert abs(float(m.group(1)) - data["sr_table1"]["2"]) <= 6e-4 and m.group(2) == "nan"
+    assert (out / "eval_table1" / "tables.md").is_file() and (out / "eval_grid" / "tables.md").is_file()
