@@ -5,10 +5,12 @@
 #
 #   mkdir -p runs
 #   bash deploy/make-certs.sh          # once: CA, certificates and secrets into deploy/secrets
-#   TEAMHOI_UID=$(id -u) TEAMHOI_GID=$(id -g) docker compose up --build --scale ray-worker=2 \
-#       --exit-code-from launcher
+#   bash deploy/images.sh              # the images, no registry needed
+#   TEAMHOI_UID=$(id -u) TEAMHOI_GID=$(id -g) docker compose --env-file deploy/images.env up \
+#       --no-build --scale ray-worker=2 --exit-code-from launcher
 #   docker compose -f docker-compose.yml -f docker-compose.gpu.yml up ...   # learner/discriminator on a GPU
-#   open http://localhost:3000 (Grafana, admin / the password in deploy/secrets/grafana_admin_password)
+#   --profile grafana: Grafana too (an image from a registry);
+#   open http://localhost:3000 (admin / the password in deploy/secrets/grafana_admin_password)
 #
 # Least privilege (docs/reliability.md): every secret is a file (compose `secrets:`, from
 # TEAMHOI_SECRETS, default ./deploy/secrets, made by deploy/make-certs.sh) that only the
@@ -29,14 +31,19 @@
 # TEAMHOI_UID:TEAMHOI_GID. Every service ends by itself after the last iteration: the
 # launcher exits 0, the learner and discriminator write their final checkpoint and exit 0.
 #
-# deploy/cluster-in-a-box.sh runs the commands below as written (read from this file, with
-# ${VAR:-default} expanded as compose does) in one Linux network namespace per service;
-# tests/integration/test_cluster_in_a_box.py runs it in CI.
+# Where no registry is reachable: `bash deploy/images.sh` builds every image (base stand-ins
+# from Debian, the project image from a host wheelhouse) and writes deploy/images.env (the
+# image names: `docker compose --env-file deploy/images.env ...`). `bash deploy/compose-check.sh`
+# runs this file end to end and removes everything again; CI runs it
+# (tests/integration/test_compose_check.py). Compose 1.29 (Debian 12): add --compatibility
+# (deploy.replicas of the followers).
 
 x-teamhoi: &teamhoi
   build:
     context: .
     dockerfile: deploy/Dockerfile
+    args:
+      PYTHON_IMAGE: ${TEAMHOI_PYTHON_IMAGE:-python:3.11-slim-bookworm}
   image: teamhoi:latest
   user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"
   # No secret here: each service below adds the *_FILE variables of the secrets it mounts.
@@ -53,6 +60,8 @@ x-teamhoi: &teamhoi
     TEAMHOI_DEVICE: ${TEAMHOI_DEVICE:-auto}
     TEAMHOI_TORCH_THREADS: ${TEAMHOI_TORCH_THREADS:-}
     TEAMHOI_ACTOR_TIMEOUT_S: ${TEAMHOI_ACTOR_TIMEOUT_S:-120}
+    # how long the launcher waits for a restarting service to make progress again
+    TEAMHOI_SERVICE_DOWN_TIMEOUT_S: ${TEAMHOI_SERVICE_DOWN_TIMEOUT_S:-300}
     TEAMHOI_CLUSTER_SETTLE_S: ${TEAMHOI_CLUSTER_SETTLE_S:-10}
     TEAMHOI_FINAL_SCRAPE_S: ${TEAMHOI_FINAL_SCRAPE_S:-30}
     # Learner groups across containers (docs/services.md "Learner group"): N followers make
@@ -81,13 +90,16 @@ services:
   # TLS only; users from the ACL file (SHA-256 hashes): `default` may only PING (the health
   # check), every role's user has its rights (services/wire/credentials.py).
   redis:
-    image: redis:7
+    image: ${TEAMHOI_REDIS_IMAGE:-redis:7}
     user: "${TEAMHOI_UID:-1000}:${TEAMHOI_GID:-1000}"  # reads the secrets, owner-only files
     command: ["redis-server", "--port", "0", "--tls-port", "6379", "--tls-cert-file", "/run/secrets/redis_crt",
               "--tls-key-file", "/run/secrets/redis_key", "--tls-ca-cert-file", "/run/secrets/ca_crt",
               "--tls-auth-clients", "no", "--aclfile", "/run/secrets/redis_users_acl", "--protected-mode", "no",
               "--save", "", "--appendonly", "no"]
     secrets: [ca_crt, redis_crt, redis_key, redis_users_acl]
+    # Back after a crash, empty (no persistence: the weights are a cache the learner and
+    # discriminator publish again, docs/reliability.md); the users come from the ACL file.
+    restart: on-failure
     healthcheck:
       test: ["CMD", "redis-cli", "--tls", "--cacert", "/run/secrets/ca_crt", "-h", "localhost", "-p", "6379", "ping"]
       interval: 2s
@@ -240,17 +252,21 @@ services:
         condition: service_healthy
 
   prometheus:
-    image: prom/prometheus:v2.53.0
+    image: ${TEAMHOI_PROMETHEUS_IMAGE:-prom/prometheus:v2.53.0}
     entrypoint: ["/bin/prometheus"]
     command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
               "--web.listen-address=0.0.0.0:9090"]
     volumes:
       - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
       - ${TEAMHOI_RUNS:-./runs}:/runs:ro
-    ports: ["${TEAMHOI_PUBLISH_HOST:-127.0.0.1}:9090:9090"]
+    ports: ["${TEAMHOI_PUBLISH_HOST:-127.0.0.1}:${TEAMHOI_PROMETHEUS_PORT:-9090}:9090"]
 
+  # Behind a profile (`--profile grafana`): Grafana has no Debian, PyPI or npm build, so where
+  # no registry is reachable it cannot exist; deploy/compose-check.sh asks the compose
+  # Prometheus for every query of its provisioned dashboards instead.
   grafana:
     image: grafana/grafana:11.1.0
+    profiles: [grafana]
     environment:
       GF_SECURITY_ADMIN_PASSWORD__FILE: /run/secrets/grafana_admin_password
       GF_AUTH_ANONYMOUS_ENABLED: "false"

@@ -63,6 +63,27 @@ def _redis_errors() -> tuple[type[BaseException], ...]:
     return (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError, redis.exceptions.BusyLoadingError)
 
 
+def _progress_mark(progress):
+    """progress() or None when it cannot say (Redis away: no evidence either way)."""
+    if progress is None:
+        return None
+    try:
+        return progress()
+    except Exception:  # noqa: BLE001 - a failed look is no progress, never an error of the call
+        return None
+
+
+def prune_sent(sent: dict, oldest_version: int | None) -> None:
+    """Forget the chunk counts of policy versions older than `oldest_version` (the oldest
+    this round sent): versions only grow (a rewound learner is a new process whose dedup
+    table is empty), so an older key is never used again and the map stays one round's
+    groups instead of growing by them every iteration (issue 36)."""
+    if oldest_version is None:
+        return
+    for key in [k for k in sent if k[1] < oldest_version]:
+        del sent[key]
+
+
 def group_name(team_size: int, table: str) -> str:
     """The env group's id in ChunkId.env_group (unique within the actor, readable in logs);
     no one parses it: team size and table travel as the chunk's typed fields."""
@@ -94,6 +115,16 @@ class RolloutWorker:
         self._stop = threading.Event()
         self.incarnation = int(self._redis_retry(
             "incarnation", lambda: self.policy_store._r.incr(f"{settings.key_prefix}:actor:{actor_id}:incarnation"))) - 1
+        # Where this actor reads weights: its node's copy (one process per node fetches each
+        # version from Redis, services/weights/node_weights.py) or Redis itself.
+        self.policy_weights, self.disc_weights = self.policy_store, self.disc_store
+        if settings.node_weight_cache:
+            from services.weights.node_weights import NodeWeightCache
+
+            self.policy_weights = NodeWeightCache(self.policy_store, settings.weight_cache_root,
+                                                  poll_s=settings.weight_poll_s)
+            self.disc_weights = NodeWeightCache(self.disc_store, settings.weight_cache_root,
+                                                poll_s=settings.weight_poll_s)
         self.sampler = Sampler(self.cfg, actor_index=self.actor_index, team_sizes=self.team_sizes)
         self.groups = [group_name(g.team_size, g.table) for g in self.sampler.groups]
         opts = channel_options(settings.max_message_bytes)
@@ -131,13 +162,17 @@ class RolloutWorker:
         self.max_policy_lag = int(reply.max_policy_lag)
         return int(reply.policy_version)
 
-    def _call(self, method, request, deadline_s: float, service: str, attempts: int = 20):
+    def _call(self, method, request, deadline_s: float, service: str, attempts: int = 20, progress=None):
         """Unary call with a deadline; retries transient failures with capped back-off, and
-        waits out back-pressure (a retry-after answer) for up to weight_wait_timeout_s, as
-        long as it waits for new weights: a service that holds a chunk back longer is stuck."""
+        waits out back-pressure (a retry-after answer) for as long as the service makes
+        progress (`progress()`: a value that changes when it does, e.g. its published
+        version): a discriminator rounds behind holds the actor back, never ends the run
+        (issue 36). Without progress for weight_wait_timeout_s (as long as it waits for new
+        weights) the service is stuck and the call raises."""
         delay = 0.2
         attempt = 0
         held_since = None
+        seen = None
         while True:
             try:
                 return method(request, timeout=deadline_s)
@@ -145,9 +180,11 @@ class RolloutWorker:
                 wait = retry_after_s(exc)
                 if wait is not None and not self._stop.is_set():
                     now = time.monotonic()
-                    if held_since is None:
-                        held_since = now
-                        log.info("%s asks to wait (%s)", service, exc.details())
+                    mark = _progress_mark(progress)
+                    if held_since is None or (mark is not None and mark != seen):
+                        if held_since is None:
+                            log.info("%s asks to wait (%s)", service, exc.details())
+                        held_since, seen = now, mark
                     elif now - held_since > self.settings.weight_wait_timeout_s:
                         raise
                     self.metrics.backpressure_waits.labels(self.actor_id, service).inc()
@@ -210,17 +247,17 @@ class RolloutWorker:
         (max_policy_lag 0: the version this round must be collected with)."""
         t0 = time.perf_counter()
         if self._have_policy and self.sampler.policy_version >= min_version:
-            latest = self._redis_retry("policy", self.policy_store.latest_version)
+            latest = self._redis_retry("policy", self.policy_weights.latest_version)
             if latest is None or latest <= self.sampler.policy_version:
                 return  # within the lag and nothing newer announced (or Redis flushed): keep the weights
         while True:
-            self._redis_retry("policy", lambda: self.policy_store.wait_for_version(
+            self._redis_retry("policy", lambda: self.policy_weights.wait_for_version(
                 min_version, self.settings.weight_wait_timeout_s, poll_s=self.settings.weight_poll_s,
                 should_stop=lambda: self._stop.is_set() or self._learner_went_back()))
-            if self.policy_store.last_wait_polled:
+            if self.policy_weights.last_wait_polled:
                 self.metrics.weight_poll_fallbacks.inc()
             try:
-                header, state = self._redis_retry("policy", self.policy_store.fetch_state_dict)  # newest
+                header, state = self._redis_retry("policy", self.policy_weights.fetch_state_dict)  # newest
                 break
             except WeightNotFound:  # flushed between the wait and the fetch: wait for the re-publication
                 log.warning("policy weights vanished from Redis (flush?); waiting for the learner to re-publish")
@@ -233,7 +270,7 @@ class RolloutWorker:
     def _learner_went_back(self) -> bool:
         """Redis' newest policy is older than ours: the learner restarted from an older
         checkpoint (it published with rewind) and will never publish the version awaited."""
-        latest = self.policy_store.latest_version()
+        latest = self.policy_weights.latest_version()
         return latest is not None and latest < self.sampler.policy_version
 
     def _follow_learner_back(self) -> None:
@@ -251,11 +288,11 @@ class RolloutWorker:
         deadline = time.monotonic() + self.settings.weight_wait_timeout_s
         while True:
             try:
-                latest = self.disc_store.latest_version()
+                latest = self.disc_weights.latest_version()
                 if latest is not None and self._have_disc and latest <= self.sampler.discriminator_version:
                     return
                 if latest is not None:
-                    header, state = self.disc_store.fetch_state_dict(latest)
+                    header, state = self.disc_weights.fetch_state_dict(latest)
                     break
             except (WeightNotFound, *_redis_errors()) as exc:
                 log.warning("discriminator weights unavailable (%s)%s", exc,
@@ -293,13 +330,15 @@ class RolloutWorker:
             msg.episode_end_r_form.extend(episode_ends_to_send(result.final_r_form.get((group.team_size, group.table), [])))
             self._submit("learner", self.learner.SubmitChunk, msg)
             if self.disc is not None:
-                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta, compress=compress))
+                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta, compress=compress),
+                             progress=self.disc_store.latest_version)
             self._sent[seq_key] += 1
+        prune_sent(self._sent, min(c.policy_version for c in result.chunks) if result.chunks else None)
 
-    def _submit(self, service: str, method, msg) -> None:
+    def _submit(self, service: str, method, msg, progress=None) -> None:
         size = msg.ByteSize()
         try:
-            reply = self._call(method, msg, self.settings.submit_deadline_s, service)
+            reply = self._call(method, msg, self.settings.submit_deadline_s, service, progress=progress)
         except grpc.RpcError as exc:
             if exc.code() == grpc.StatusCode.FAILED_PRECONDITION:
                 # Deregistered after missing a batch deadline, or the service was restarted
@@ -360,6 +399,9 @@ class RolloutWorker:
 
     def close(self) -> None:
         self._stop.set()
+        for weights in {id(w): w for w in (self.policy_weights, self.disc_weights, self.policy_store,
+                                           self.disc_store)}.values():
+            weights.close()
         for ch in (self._learner_channel, self._disc_channel):
             if ch is not None:
                 ch.close()

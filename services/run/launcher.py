@@ -175,7 +175,9 @@ class ServiceRun:
             self.settings = replace(self.settings, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
         if self.settings.redis_url is None:
             # loopback only, one ACL user per role; this process keeps the admin's URL
-            self.redis = RedisServer(credentials=self.settings.credentials, prefix=self.settings.key_prefix).start()
+            # kept alive: a SIGKILLed Redis comes back on the same port with the same passwords
+            self.redis = RedisServer(credentials=self.settings.credentials,
+                                     prefix=self.settings.key_prefix).start().keep_alive()
             self.settings = replace(self.settings, redis_url=self.redis.url)
             log.info("started redis-server on %s:%d", self.redis.host, self.redis.port)
         n_actors = len(self.actor_team_sizes)
@@ -191,7 +193,8 @@ class ServiceRun:
         self._reset_redis_state()
         self._start_learner_groups(built)
 
-        limits = InputLimits.from_env()  # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...)
+        # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...), sized from the run
+        limits = InputLimits.from_env(actors=n_actors)
         self.learner = LearnerService(self.cfg, built.ppo, self.settings.for_role(Role.LEARNER), expected_actors=n_actors,
                                       run_dir=self.run_dir, callbacks=built.callbacks, limits=limits)
         self.learner.restore_counters(learner_counters)
@@ -574,10 +577,13 @@ class ServiceRun:
         rollout = {k: v for k, v in stats.items() if not k.startswith(("ppo/", "service/"))}
         m.update(rollout)
         m.update(_loss_prefixed({k: v for k, v in stats.items() if k.startswith("ppo/")}))
-        if self.disc is not None and len(self.disc.stats_history) > index:
+        if self.disc is not None and self.disc.stats_history.first_kept <= index < len(self.disc.stats_history):
             m.update(_loss_prefixed({k: v for k, v in self.disc.stats_history[index].items()
                                      if k.startswith("disc/")}))
-        samples = self.start_samples + sum(int(h.get("ppo/samples", 0)) for h in self.learner.stats_history[: index + 1])
+        # Cumulative from the previous record (records are made in update order, and after a
+        # redo the list is cut back with the history): O(1) per iteration, not O(iterations).
+        prev = self.records[index - 1].metrics["samples"] if 0 < index <= len(self.records) else self.start_samples
+        samples = int(prev) + int(stats.get("ppo/samples", 0))
         m.update({
             "iteration": self.start_updates + index + 1,
             "samples": samples,
@@ -625,6 +631,12 @@ class ServiceRun:
         if self._ray_started and ray.is_initialized():
             ray.shutdown()
             self._ray_started = False
+        if self.settings.node_weight_cache and self.settings.redis_url:
+            # this node's copies of the run's weights (Ray kills the actors: none closes its
+            # own; a folder another process still uses stays)
+            from services.weights.node_weights import remove_node_folder
+
+            remove_node_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
         if self.redis is not None:
             # interrupted: Redis holds nothing of record (persistence off), so no long grace
             self.redis.stop(5.0 if service_grace_s is None else 1.0)

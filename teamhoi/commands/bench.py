@@ -11,6 +11,8 @@ import importlib
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "env": ("bench_env", "environment step vs raw mj_step, agent-steps/s per team size"),
+    "fanout": ("bench_fanout", "Redis egress, peak memory and clients per weight version, N actors on M nodes"),
+    "ingest": ("bench_ingest", "learner + discriminator service CPU per agent-step and p99 Submit, fake actors"),
     "learner": ("bench_learner", "PPO + discriminator update samples/s (CPU, and CUDA when present)"),
     "mover-carry": ("bench_mover_carry", "learning test: the curriculum on movers, carry SR on the paper's grid "
                                          "(issue 35)"),

@@ -20,6 +20,8 @@ from teamhoi.sim.tables import DEFAULT_TABLES, is_table_path, list_tables
 # Task rewards: TeamHOI (spec 5) or the CooHOI* baseline (spec 11: fixed designated contact
 # points, approach-angle reward instead of the formation and walking-position terms).
 TASK_VARIANTS = ("teamhoi", "coohoi_star")
+# How an environment gets its team size: kept for the run, or redrawn at each reset (spec 3).
+TEAM_SIZE_DRAWS = ("fixed", "per_reset")
 MIN_EPISODE_LENGTH = 3  # an episode outlasts the longest fall grace of spec 3 (two steps)
 
 
@@ -112,8 +114,7 @@ class EnvGroupsConfig(EnvSettings):
 
     team_sizes: list[int] = _f(factory=lambda: [1, 2, 3, 4], item_min=1, item_max=MAX_TEAM_SIZE, nonempty=True,
                                help="team sizes trained; one env group per (team size, table). The "
-                                    "reference samples n per reset (spec 3); fixed groups give every "
-                                    "size the same share of samples and static array shapes")
+                                    "reference samples n per reset (spec 3): see team_size_draw")
     tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
                            help="tables: names under assets/tables (square, ...) or paths of table YAML files "
                                 "(teamhoi.sim.tables), one group per table and team size")
@@ -138,7 +139,16 @@ class EnvGroupsConfig(EnvSettings):
                                                   "gives the first size twice the samples; with total_envs the "
                                                   "environments are split over the sizes in these proportions (e.g. "
                                                   "their mean episode lengths: the share the reference's uniform "
-                                                  "draw at each reset gives a size in the long run); null = all 1")
+                                                  "draw at each reset gives a size in the long run, which "
+                                                  "team_size_draw='per_reset' follows instead); null = all 1")
+    team_size_draw: str = _f("fixed", choices=TEAM_SIZE_DRAWS,
+                             help="how environments get their team size: 'fixed' = every environment stays in "
+                                  "its (team size, table) group, so each size keeps the share `group_envs` gives "
+                                  "it; 'per_reset' = the reference's rule (spec 3): an environment that resets "
+                                  "draws its next team size uniformly from team_sizes and moves to that size's "
+                                  "group at the end of the iteration (teamhoi.rl.team_size_draw), so a size's "
+                                  "share of environments grows with its episode length. per_reset runs with "
+                                  "--single-process or --pipelined (the services' groups have static shapes)")
     reward_weights: list[float] | None = _f(None, item_min=0.0, item_max=100.0,
                                             help="override of the stage's ten task-reward weights, spec-5 order "
                                                  "[pos, vel, face_ang, form, hand, contact, lift, transport, "
