@@ -764,7 +764,7 @@ def _mover_stage(stage: str) -> TrainConfig:
     the stage's recipe for everything the task is made of.
 
     - what is learned is the humanoid stage's: its team sizes, episode length, stage (goal
-      multiplier of spec 9) and spec 5's weights of that stage (`envs.reward_weights` None: the
+      multiplier of spec 9) and spec 5's weights of that stage (`envs.reward_weights` empty: the
       stage's own; mover_formation's doubled r_form and switched-off hand / contact / lift terms
       were for a benchmark that scores the formation only); AMP off and no style reward (the
       mover has no motion prior: spec 6 needs a humanoid);
@@ -799,7 +799,7 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.envs.team_sizes = list(team_sizes)
     cfg.envs.episode_length = episode_length
     cfg.envs.team_size_share = None
-    cfg.envs.reward_weights = None
+    cfg.envs.reward_weights = {}  # empty mapping: every term at the stage's weight (spec 5)
     cfg.envs.eval_team_sizes = []
     cfg.network.max_team_size = 16
     cfg.envs.fall_grace_steps = 1  # spec 3, the humanoid stages' (EnvGroupsConfig's default)

@@ -43,7 +43,7 @@ def test_mover_stages_follow_spec_9_on_movers():
         # the humanoid stage's task: team sizes, episode length, stage, spec 5's weights, tables, termination
         assert cfg.envs.body == "mover" and cfg.envs.stage == name == human.envs.stage
         assert cfg.envs.team_sizes == sizes == human.envs.team_sizes and cfg.envs.episode_length == length
-        assert cfg.envs.reward_weights is None and RewardWeights.for_stage(name) == RewardWeights.for_stage(
+        assert cfg.envs.reward_weights == {} and RewardWeights.for_stage(name) == RewardWeights.for_stage(
             human.envs.stage)
         assert cfg.envs.tables == human.envs.tables
         assert (cfg.envs.fall_grace_steps, cfg.envs.grace_table_height) == (

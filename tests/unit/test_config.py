@@ -211,7 +211,8 @@ def test_reward_weights_are_a_mapping_by_term_name(tmp_path):
 
 def test_mover_shaping_holds_the_keys_only_the_mover_preset_moves():
     """`MoverShaping`: every field sets a valid key to a value the defaults do not have and no
-    other preset gives it; the preset carries them all; each is validated against its key's
+    humanoid preset gives it (the mover curriculum's stages start from mover_formation and
+    share its shaping on purpose); the preset carries them all; each is validated against its key's
     limits when the component is built."""
     from teamhoi.config import PRESETS, ConfigError, MoverShaping, TrainConfig, load_config
 
@@ -220,7 +221,7 @@ def test_mover_shaping_holds_the_keys_only_the_mover_preset_moves():
         return getattr(cfg if sec == "train" else getattr(cfg, sec), name)
 
     shaping, mover, default = MoverShaping(), load_config("mover_formation"), TrainConfig()
-    others = [load_config(name) for name in PRESETS if name != "mover_formation"]
+    others = [c for c in (load_config(name) for name in PRESETS) if c.envs.body != "mover"]
     for name, key in MoverShaping.keys().items():
         assert value(mover, key) == getattr(shaping, name), key
         assert value(default, key) != getattr(shaping, name), f"{key}: the default already"
