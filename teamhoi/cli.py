@@ -74,8 +74,9 @@ def version_text() -> str:
     commit = ""
     if (root / ".git").exists():
         try:
-            out = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty"], capture_output=True,
-                                 text=True, timeout=5)
+            out = subprocess.run(
+                ["git", "-C", str(root), "describe", "--always", "--dirty"], capture_output=True, text=True, timeout=5
+            )
             commit = f" (commit {out.stdout.strip()})" if out.returncode == 0 and out.stdout.strip() else ""
         except (OSError, subprocess.TimeoutExpired):
             commit = ""
@@ -108,13 +109,18 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     listed, their modules not imported)."""
     parser = argparse.ArgumentParser(prog="teamhoi", description=DESCRIPTION, formatter_class=HelpFormatter)
     parser.add_argument("--version", action=_VersionAction, help="print the version and exit")
-    parser.add_argument("--debug", action="store_true",
-                        help="show the traceback of an input error instead of its one-line message")
+    parser.add_argument(
+        "--debug", action="store_true", help="show the traceback of an input error instead of its one-line message"
+    )
     # --debug also after the command (`teamhoi train ... --debug`); SUPPRESS keeps the
     # top-level value when it is not given there.
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
-                        help="show the traceback of an input error instead of its one-line message")
+    common.add_argument(
+        "--debug",
+        action="store_true",
+        default=argparse.SUPPRESS,
+        help="show the traceback of an input error instead of its one-line message",
+    )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text, parents=[common])

@@ -59,6 +59,7 @@ MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 
 # --------------------------------------------------------------------------- sections
 
+
 @dataclass
 class LearnerGroupConfig(ReplicaGroupConfig):
     """The PPO learner as a group of replica processes (issue 27, docs/services.md); its
@@ -71,53 +72,74 @@ class TrainConfig:
 
     preset: str = _f("custom", help="name of the preset this config was built from (informational)")
     seed: int = _f(0, min=0, max=2**31 - 1, help="seed of every RNG (torch, numpy, envs, sampler)")
-    device: str = _f("cpu", choices=("cpu", "cuda", "auto"),
-                     help="torch device of the learner; 'auto' = cuda when available")
-    iterations: int = _f(1000, min=1, max=10**9,
-                         help="training iterations (one rollout of every env group + one update each)")
-    checkpoint_interval: int = _f(50, min=0, max=10**9,
-                                  help="write a checkpoint every K iterations (and at the end); 0 = only at the end")
+    device: str = _f(
+        "cpu", choices=("cpu", "cuda", "auto"), help="torch device of the learner; 'auto' = cuda when available"
+    )
+    iterations: int = _f(
+        1000, min=1, max=10**9, help="training iterations (one rollout of every env group + one update each)"
+    )
+    checkpoint_interval: int = _f(
+        50, min=0, max=10**9, help="write a checkpoint every K iterations (and at the end); 0 = only at the end"
+    )
     keep_checkpoints: int = _f(3, min=1, max=1000, help="checkpoints kept in the run folder (oldest deleted)")
     output_dir: str = _f("runs/default", help="run folder for checkpoints, metrics, logs and plots")
-    advantage_norm: str = _f("team_size", choices=("team_size", "global"),
-                             help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)")
-    max_policy_lag: int = _f(0, min=0, max=1000,
-                             help="accepted policy-version lag of a chunk (service), or 1 = collect the next batch while updating (pipelined trainer); 0 = synchronous PPO")
+    advantage_norm: str = _f(
+        "team_size",
+        choices=("team_size", "global"),
+        help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)",
+    )
+    max_policy_lag: int = _f(
+        0,
+        min=0,
+        max=1000,
+        help="accepted policy-version lag of a chunk (service), or 1 = collect the next batch while updating (pipelined trainer); 0 = synchronous PPO",
+    )
     num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
-    torch_threads: int = _f(0, min=0, max=256,
-                            help="torch intra-op threads; 0 = leave torch's default")
+    torch_threads: int = _f(0, min=0, max=256, help="torch intra-op threads; 0 = leave torch's default")
     select_best_window: int = _f(
-        0, min=0, max=100000,
+        0,
+        min=0,
+        max=100000,
         help="keep the best snapshot of the run (teamhoi.train.selection): after every iteration, score "
-             "the training episodes that ended in the last W iterations by the minimum over team sizes "
-             "of the mean over tables of end-of-episode r_form / best achievable, and keep the evaluated "
-             "weights (the average when ppo.policy_average_decay > 0) whenever the score is the best so "
-             "far; checkpoints carry them (selection.best_state) and evaluation uses them. Training "
-             "continues from the current weights. 0 (spec 8 has none): off")
+        "the training episodes that ended in the last W iterations by the minimum over team sizes "
+        "of the mean over tables of end-of-episode r_form / best achievable, and keep the evaluated "
+        "weights (the average when ppo.policy_average_decay > 0) whenever the score is the best so "
+        "far; checkpoints carry them (selection.best_state) and evaluation uses them. Training "
+        "continues from the current weights. 0 (spec 8 has none): off",
+    )
     init_from: str | None = _f(
         None,
         help="start from another run's learners (a run folder or checkpoint: actor-critic, normalisers, Adam, "
-             "both discriminators; their buffers with init_from_buffers; fresh environments, counters at 0; "
-             "spec 9's stage chaining, teamhoi.train.init_from); null = fresh weights")
+        "both discriminators; their buffers with init_from_buffers; fresh environments, counters at 0; "
+        "spec 9's stage chaining, teamhoi.train.init_from); null = fresh weights",
+    )
     init_from_buffers: bool = _f(
         False,
         help="with init_from: also take the source's AMP agent replay and (same motion sets) demo buffers; "
-             "false = the reference's stage change: an empty replay and fresh demo draws")
-    tracker: str = _f("none", choices=("none", "mlflow"),
-                      help="experiment tracker the run is also logged to (teamhoi.train.tracking): 'mlflow' "
-                           "(pip install 'teamhoi[tracking]') logs the config, every iteration's metrics, the "
-                           "learning curves and the run's status; 'none' = the run folder only")
-    tracker_uri: str | None = _f(None, help="with tracker=mlflow: the MLflow tracking URI (sqlite:///..., http://..., "
-                                            "...); null = the run's own SQLite store <run>/mlflow/mlflow.db")
+        "false = the reference's stage change: an empty replay and fresh demo draws",
+    )
+    tracker: str = _f(
+        "none",
+        choices=("none", "mlflow"),
+        help="experiment tracker the run is also logged to (teamhoi.train.tracking): 'mlflow' "
+        "(pip install 'teamhoi[tracking]') logs the config, every iteration's metrics, the "
+        "learning curves and the run's status; 'none' = the run folder only",
+    )
+    tracker_uri: str | None = _f(
+        None,
+        help="with tracker=mlflow: the MLflow tracking URI (sqlite:///..., http://..., "
+        "...); null = the run's own SQLite store <run>/mlflow/mlflow.db",
+    )
     envs: EnvGroupsConfig = field(default_factory=EnvGroupsConfig, metadata={"help": "environment groups"})
     ppo: PPOConfig = field(default_factory=PPOConfig, metadata={"help": "PPO"})
     amp: AMPConfig = field(default_factory=AMPConfig, metadata={"help": "AMP discriminators"})
     network: NetworkConfig = field(default_factory=NetworkConfig, metadata={"help": "actor/critic network"})
-    learner: LearnerGroupConfig = field(default_factory=LearnerGroupConfig,
-                                        metadata={"help": "PPO learner group (replica processes)"})
+    learner: LearnerGroupConfig = field(
+        default_factory=LearnerGroupConfig, metadata={"help": "PPO learner group (replica processes)"}
+    )
 
     # ------------------------------------------------------------------ helpers
-    def validate(self) -> "TrainConfig":
+    def validate(self) -> TrainConfig:
         _sync_run_level(self)
         validate_fields(self, "")
         for sec in SECTIONS:  # a section's own checks beyond its fields' (e.g. network.heads)
@@ -138,7 +160,7 @@ class TrainConfig:
         return out
 
     @classmethod
-    def from_dict(cls, data: dict) -> "TrainConfig":
+    def from_dict(cls, data: dict) -> TrainConfig:
         cfg = cls()
         _apply_mapping(cfg, data, "")
         return cfg.validate()
@@ -163,8 +185,13 @@ class TrainConfig:
         return p if p.is_absolute() or p.parent != Path(".") else MOTIONS_DIR / p
 
 
-SECTIONS = {"envs": EnvGroupsConfig, "ppo": PPOConfig, "amp": AMPConfig, "network": NetworkConfig,
-            "learner": LearnerGroupConfig}
+SECTIONS = {
+    "envs": EnvGroupsConfig,
+    "ppo": PPOConfig,
+    "amp": AMPConfig,
+    "network": NetworkConfig,
+    "learner": LearnerGroupConfig,
+}
 
 
 def _run_level_fields(cls) -> list[str]:
@@ -182,6 +209,7 @@ def _sync_run_level(cfg: TrainConfig) -> None:
 
 # --------------------------------------------------------------------------- validation
 
+
 def _validate_cross_fields(cfg: TrainConfig) -> None:
     """Constraints that involve more than one field."""
     e, n, a = cfg.envs, cfg.network, cfg.amp
@@ -192,56 +220,80 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
     if e.team_size_share is not None:
         if len(e.team_size_share) != len(e.team_sizes):
-            raise ConfigError(f"envs.team_size_share: {e.team_size_share} has {len(e.team_size_share)} entries; "
-                              f"expected one per envs.team_sizes entry ({len(e.team_sizes)}) or null")
+            raise ConfigError(
+                f"envs.team_size_share: {e.team_size_share} has {len(e.team_size_share)} entries; "
+                f"expected one per envs.team_sizes entry ({len(e.team_sizes)}) or null"
+            )
         if e.agents_per_group is None and e.total_envs is None:
-            raise ConfigError("envs.team_size_share: needs envs.agents_per_group or envs.total_envs (it scales "
-                              "agents or environments per team size); allowed: null, or set one of them")
+            raise ConfigError(
+                "envs.team_size_share: needs envs.agents_per_group or envs.total_envs (it scales "
+                "agents or environments per team size); allowed: null, or set one of them"
+            )
     if e.team_size_draw == "per_reset" and e.team_size_share is not None:
-        raise ConfigError(f"envs.team_size_share: {e.team_size_share} fixes each team size's share, but "
-                          "envs.team_size_draw='per_reset' lets the episode lengths set it; allowed: null with "
-                          "per_reset, or envs.team_size_draw='fixed'")
+        raise ConfigError(
+            f"envs.team_size_share: {e.team_size_share} fixes each team size's share, but "
+            "envs.team_size_draw='per_reset' lets the episode lengths set it; allowed: null with "
+            "per_reset, or envs.team_size_draw='fixed'"
+        )
     if e.total_envs is not None:
         if e.agents_per_group is not None:
-            raise ConfigError(f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "
-                              "size the groups; allowed: one of them, the other null")
+            raise ConfigError(
+                f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "
+                "size the groups; allowed: one of them, the other null"
+            )
         groups = len(e.team_sizes) * len(e.tables)  # every group needs one environment
         if e.total_envs < groups:
-            raise ConfigError(f"envs.total_envs: {e.total_envs} is fewer than the {groups} (team size, table) groups; "
-                              f"allowed: at least {groups}, or null")
+            raise ConfigError(
+                f"envs.total_envs: {e.total_envs} is fewer than the {groups} (team size, table) groups; "
+                f"allowed: at least {groups}, or null"
+            )
         empty = [(n, t) for n, t, envs in e.group_envs() if envs == 0]
         if empty:
-            raise ConfigError(f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
-                              f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
-                              "every (team size, table) group at least one")
+            raise ConfigError(
+                f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
+                f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
+                "every (team size, table) group at least one"
+            )
     body = body_kind(e.body)
     planar = [k for k, b in BODIES.items() if b.planar_actions]
     if cfg.ppo.team_noise_frame == "table" and not body.planar_actions:
-        raise ConfigError(f"ppo.team_noise_frame: 'table' needs a body whose actions 0 and 1 are planar velocities "
-                          f"({', '.join(planar)}), got envs.body={e.body!r}; allowed: 'heading', or envs.body "
-                          + " / ".join(repr(k) for k in planar))
+        raise ConfigError(
+            f"ppo.team_noise_frame: 'table' needs a body whose actions 0 and 1 are planar velocities "
+            f"({', '.join(planar)}), got envs.body={e.body!r}; allowed: 'heading', or envs.body "
+            + " / ".join(repr(k) for k in planar)
+        )
     mirrored = [k for k, b in BODIES.items() if b.mirror]
     if n.mirror_symmetry and not body.mirror:
-        raise ConfigError(f"network.mirror_symmetry: true needs a body with a left/right map "
-                          f"({', '.join(mirrored)}; the {e.body}'s is not implemented), got envs.body={e.body!r}; "
-                          "allowed: false, or envs.body " + " / ".join(repr(k) for k in mirrored))
+        raise ConfigError(
+            f"network.mirror_symmetry: true needs a body with a left/right map "
+            f"({', '.join(mirrored)}; the {e.body}'s is not implemented), got envs.body={e.body!r}; "
+            "allowed: false, or envs.body " + " / ".join(repr(k) for k in mirrored)
+        )
     largest = max(e.team_sizes + e.eval_team_sizes)
     if n.max_team_size < largest:
-        raise ConfigError(f"network.max_team_size: {n.max_team_size} is smaller than the largest "
-                          f"trained/evaluated team size {largest}; allowed range [{largest}, 64]")
+        raise ConfigError(
+            f"network.max_team_size: {n.max_team_size} is smaller than the largest "
+            f"trained/evaluated team size {largest}; allowed range [{largest}, 64]"
+        )
     # CooHOI* (spec 11) has no teammate tokens, so its network must not be asked to read
     # formation cues, and the TeamHOI network gets the TeamHOI task: the two go together.
     if (n.architecture == "coohoi_star") != (e.task_variant == "coohoi_star"):
-        raise ConfigError(f"envs.task_variant: {e.task_variant!r} does not match network.architecture="
-                          f"{n.architecture!r}; allowed: both 'coohoi_star' (spec 11) or both 'teamhoi'")
+        raise ConfigError(
+            f"envs.task_variant: {e.task_variant!r} does not match network.architecture="
+            f"{n.architecture!r}; allowed: both 'coohoi_star' (spec 11) or both 'teamhoi'"
+        )
     for key, group in (("learner.group_address", cfg.learner), ("amp.group_address", a)):
         problem = group_address_problem(group.group_address)
         if problem:
-            raise ConfigError(f"{key}: {group.group_address!r} {problem}; allowed: null (local followers) or "
-                              "HOST:PORT with a port in [1, 65535]")
+            raise ConfigError(
+                f"{key}: {group.group_address!r} {problem}; allowed: null (local followers) or "
+                "HOST:PORT with a port in [1, 65535]"
+            )
     if a.enabled and not body.has_amp:
-        raise ConfigError(f"amp.enabled: True is not allowed with envs.body={e.body!r} (the {e.body} has no AMP "
-                          "features); allowed values: False")
+        raise ConfigError(
+            f"amp.enabled: True is not allowed with envs.body={e.body!r} (the {e.body} has no AMP "
+            "features); allowed values: False"
+        )
     if a.enabled:
         for key in ("far_motions", "near_motions"):
             p = cfg.motion_path(getattr(a, key))
@@ -253,10 +305,17 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         # A preset run with fewer environments than the paper's (a CPU box): the whole batch
         # is then one minibatch per epoch. Said once, loudly, rather than refused, so that a
         # paper preset can be sized down in environments alone.
-        what = ("environment rows of one iteration (horizon x envs)" if rows
-                else "agent samples of one iteration (horizon x envs x sum(team sizes))")
-        log.warning("ppo.minibatch_size %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
-                    cfg.ppo.minibatch_size, samples, what)
+        what = (
+            "environment rows of one iteration (horizon x envs)"
+            if rows
+            else "agent samples of one iteration (horizon x envs x sum(team sizes))"
+        )
+        log.warning(
+            "ppo.minibatch_size %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
+            cfg.ppo.minibatch_size,
+            samples,
+            what,
+        )
 
 
 def _check_tables(e: EnvGroupsConfig) -> None:
@@ -269,9 +328,11 @@ def _check_tables(e: EnvGroupsConfig) -> None:
     for i, t in enumerate(e.tables):
         if not is_table_path(t):
             if t not in known:
-                raise ConfigError(f"envs.tables[{i}]: {t!r} is not allowed{did_you_mean(t, known) or ';'} allowed "
-                                  "values (assets/tables/*.yaml): " + ", ".join(known) + ", or the path of a "
-                                  "table YAML file")
+                raise ConfigError(
+                    f"envs.tables[{i}]: {t!r} is not allowed{did_you_mean(t, known) or ';'} allowed "
+                    "values (assets/tables/*.yaml): " + ", ".join(known) + ", or the path of a "
+                    "table YAML file"
+                )
         else:
             e.tables[i] = t = str(Path(t).expanduser().resolve())
         try:
@@ -312,6 +373,7 @@ def envs_for_team_size(e: EnvGroupsConfig, team_size: int) -> int:
 
 # --------------------------------------------------------------------------- overrides
 
+
 def _valid_keys() -> list[str]:
     keys = [f"train.{f.name}" for f in dataclasses.fields(TrainConfig) if f.name not in SECTIONS]
     for sec, cls in SECTIONS.items():
@@ -345,8 +407,11 @@ def _unknown_key_error(key: str) -> ConfigError:
     if not hint:
         sec = key.split(".")[0] if "." in key else "train"
         keys = [k for k in _valid_keys() if k.split(".")[0] == sec]
-        hint = (f"; the keys of {sec}: " + ", ".join(k.split(".", 1)[1] for k in keys) if keys
-                else "; the sections: " + ", ".join(["train", *SECTIONS]))
+        hint = (
+            f"; the keys of {sec}: " + ", ".join(k.split(".", 1)[1] for k in keys)
+            if keys
+            else "; the sections: " + ", ".join(["train", *SECTIONS])
+        )
     return ConfigError(f"unknown config key {key!r}{hint} ({KEYS_HINT})")
 
 
@@ -360,8 +425,10 @@ def _retired_key(key: str) -> str | None:
 
 
 def _retired_error(key: str) -> ConfigError:
-    return ConfigError(f"config key {key!r} was retired (no preset used it; every run now has its no-op "
-                       f"value {RETIRED_KEYS[key]!r}){did_you_mean(key, _valid_keys())} ({KEYS_HINT})")
+    return ConfigError(
+        f"config key {key!r} was retired (no preset used it; every run now has its no-op "
+        f"value {RETIRED_KEYS[key]!r}){did_you_mean(key, _valid_keys())} ({KEYS_HINT})"
+    )
 
 
 def _resolve_key(cfg: TrainConfig, key: str):
@@ -377,8 +444,11 @@ def _resolve_key(cfg: TrainConfig, key: str):
     sec, name = parts
     if sec in SECTIONS and name in _run_level_fields(SECTIONS[sec]):
         raise ConfigError(f"config key {key!r} is set from train.{name}; give train.{name} instead")
-    derived = {f.name: f.metadata["help"] for f in dataclasses.fields(SECTIONS[sec])
-               if f.metadata.get("derived")} if sec in SECTIONS else {}
+    derived = (
+        {f.name: f.metadata["help"] for f in dataclasses.fields(SECTIONS[sec]) if f.metadata.get("derived")}
+        if sec in SECTIONS
+        else {}
+    )
     if name in derived:
         raise ConfigError(f"config key {key!r} is not set in the run config: {derived[name]} ({KEYS_HINT})")
     obj = cfg if sec == "train" else getattr(cfg, sec, None) if sec in SECTIONS else None
@@ -420,8 +490,10 @@ def parse_value(path: str, text: str, tp):
         try:
             value = yaml.safe_load(text) if text.strip() else {}
         except yaml.YAMLError:
-            raise ConfigError(f"{path}: cannot parse {text!r} as a mapping; expected e.g. {{name: 1.0}}, or "
-                              f"give one entry as {path}.NAME=VALUE") from None
+            raise ConfigError(
+                f"{path}: cannot parse {text!r} as a mapping; expected e.g. {{name: 1.0}}, or "
+                f"give one entry as {path}.NAME=VALUE"
+            ) from None
         return _coerce_yaml(path, {} if value is None else value, tp)
     if typing.get_origin(inner) is list:
         (item_tp,) = typing.get_args(inner)
@@ -465,8 +537,7 @@ def apply_override(cfg: TrainConfig, text: str) -> None:
         # one entry of a mapping field, e.g. envs.reward_weights.form=1.2 (its name checked at validation)
         obj, name, path = _resolve_key(cfg, head)
         item_tp = typing.get_args(unwrap_optional(field_type(type(obj), name))[0])[1]
-        setattr(obj, name, {**(getattr(obj, name) or {}),
-                            entry: _parse_scalar(f"{path}.{entry}", value, item_tp)})
+        setattr(obj, name, {**(getattr(obj, name) or {}), entry: _parse_scalar(f"{path}.{entry}", value, item_tp)})
         return
     obj, name, path = _resolve_key(cfg, key)
     setattr(obj, name, parse_value(path, value, field_type(type(obj), name)))
@@ -505,6 +576,7 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
 
 # --------------------------------------------------------------------------- presets
 
+
 def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, minibatch: int) -> TrainConfig:
     stage1 = stage == "stage1"
     cfg = TrainConfig(preset=stage)
@@ -514,11 +586,19 @@ def _humanoid_stage(stage: str, team_sizes: list[int], episode_length: int, mini
     # Team sizes stay fixed per group (envs.team_size_draw 'fixed', equal shares): it runs in
     # every mode, the services included; 'per_reset' is the reference's draw at each reset
     # (spec 3, docs/method.md sections 3 and 14), in the local modes only.
-    cfg.envs = EnvGroupsConfig(body="humanoid", stage=stage, team_sizes=team_sizes,
-                               tables=list(DEFAULT_TABLES), total_envs=REFERENCE_ENVS, episode_length=episode_length)
+    cfg.envs = EnvGroupsConfig(
+        body="humanoid",
+        stage=stage,
+        team_sizes=team_sizes,
+        tables=list(DEFAULT_TABLES),
+        total_envs=REFERENCE_ENVS,
+        episode_length=episode_length,
+    )
     cfg.ppo = PPOConfig(minibatch_size=minibatch)
-    cfg.amp = AMPConfig(far_motions="far_table_stage1.yaml" if stage1 else "far_table.yaml",
-                        near_motions="near_table_stage1.yaml" if stage1 else "near_table.yaml")
+    cfg.amp = AMPConfig(
+        far_motions="far_table_stage1.yaml" if stage1 else "far_table.yaml",
+        near_motions="near_table_stage1.yaml" if stage1 else "near_table.yaml",
+    )
     # Spec 7: the reference zero-pads teammates to the stage's training maximum (3 tokens in
     # stages 1-2, 7 in fine-tune) and attends the padded tokens.
     cfg.network = NetworkConfig(teammate_padding="zero", max_team_size=max(team_sizes))
@@ -579,16 +659,26 @@ def preset_smoke() -> TrainConfig:
     """
     # One torch thread: on a shared CPU box two threads per process spin against each other.
     cfg = TrainConfig(preset="smoke", iterations=3, checkpoint_interval=2, output_dir="runs/smoke", torch_threads=1)
-    cfg.envs = EnvGroupsConfig(body="humanoid", stage="stage1", team_sizes=[1, 2], tables=["square"],
-                               envs_per_group=2, episode_length=64)
+    cfg.envs = EnvGroupsConfig(
+        body="humanoid", stage="stage1", team_sizes=[1, 2], tables=["square"], envs_per_group=2, episode_length=64
+    )
     cfg.ppo = PPOConfig(horizon=8, epochs=2, minibatch_size=16, learning_rate=1e-4)
     # Discriminator lr 1e-3: three tiny updates must already separate agent from demo windows.
     # full_min_samples 8: the reference's 500 far samples per step never occur at these sizes.
-    cfg.amp = AMPConfig(hidden_sizes=[128, 64], minibatch_size=32, epochs=2, learning_rate=1e-3,
-                        replay_size=2048, replay_keep_prob=0.5, demo_buffer_size=2048, demo_refresh=64,
-                        full_min_samples=8)
-    cfg.network = NetworkConfig(tokenizer_hidden=[64, 32], ffn_dim=64, num_layers=2, head_hidden=[64, 64],
-                                max_team_size=2)
+    cfg.amp = AMPConfig(
+        hidden_sizes=[128, 64],
+        minibatch_size=32,
+        epochs=2,
+        learning_rate=1e-3,
+        replay_size=2048,
+        replay_keep_prob=0.5,
+        demo_buffer_size=2048,
+        demo_refresh=64,
+        full_min_samples=8,
+    )
+    cfg.network = NetworkConfig(
+        tokenizer_hidden=[64, 32], ffn_dim=64, num_layers=2, head_hidden=[64, 64], max_team_size=2
+    )
     return cfg
 
 
@@ -619,69 +709,103 @@ class MoverShaping:
 
     # rewards and episodes
     reward_weights: dict[str, float] = _shaping(
-        "envs.reward_weights", {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0},
+        "envs.reward_weights",
+        {"form": 1.2, "hand": 0.0, "contact": 0.0, "lift": 0.0},
         "stage 1's walking terms (r_pos 0.2, r_vel 0.4, sqrt(r_face r_ang) 0.2) and r_form at 1.2, twice stage 1's "
         "0.6: for a pair every opposite placement is a local maximum for one agent's move, so the formation's "
         "signal is weak next to the walking terms'. Hand / contact / lift off (weight 0: not computed), so only "
-        "the formation distinguishes places round the table")
-    fall_grace_steps: int = _shaping("envs.fall_grace_steps", 2, "the grace the benchmark was tuned with (the "
-                                                                 "paper recipe's, spec 3, is 1)")
-    grace_table_height: bool = _shaping("envs.grace_table_height", True, "the grace applied to the table-height test "
-                                                                         "too, as the benchmark was tuned (the "
-                                                                         "recipe: false)")
+        "the formation distinguishes places round the table",
+    )
+    fall_grace_steps: int = _shaping(
+        "envs.fall_grace_steps", 2, "the grace the benchmark was tuned with (the paper recipe's, spec 3, is 1)"
+    )
+    grace_table_height: bool = _shaping(
+        "envs.grace_table_height",
+        True,
+        "the grace applied to the table-height test too, as the benchmark was tuned (the recipe: false)",
+    )
     # samples
-    agents_per_group: int | None = _shaping("envs.agents_per_group", 32, "32 agents per (team size, table) group, "
-                                                                         "scaled per team size by team_size_share")
+    agents_per_group: int | None = _shaping(
+        "envs.agents_per_group", 32, "32 agents per (team size, table) group, scaled per team size by team_size_share"
+    )
     team_size_share: list[float] | None = _shaping(
-        "envs.team_size_share", [2.0, 1.0, 1.0, 0.7, 0.5],
-        "pairs, the hardest size, get twice the samples of three or four agents")
-    minibatch_unit: str = _shaping("ppo.minibatch_unit", "agent_samples", "minibatches of 2048 agent samples (not "
-                                                                         "environment rows)")
+        "envs.team_size_share",
+        [2.0, 1.0, 1.0, 0.7, 0.5],
+        "pairs, the hardest size, get twice the samples of three or four agents",
+    )
+    minibatch_unit: str = _shaping(
+        "ppo.minibatch_unit", "agent_samples", "minibatches of 2048 agent samples (not environment rows)"
+    )
     # optimisation
     learning_rate: float = _shaping(
-        "ppo.learning_rate", 2e-4,
+        "ppo.learning_rate",
+        2e-4,
         "not spec 8's 2e-5, tuned for a 28-DoF body and days of updates: the mover has 4 action dims and ~200 "
-        "updates in the budget")
-    learning_rate_schedule: str = _shaping("ppo.learning_rate_schedule", "linear",
-                                           "annealed linearly to 2e-5 (learning_rate_final 0.1), against a late "
-                                           "drift away from a formation found earlier")
-    policy_average_decay: float = _shaping("ppo.policy_average_decay", 0.95,
-                                           "the weights averaged over iterations (about the last 20), against the "
-                                           "same late drift")
-    select_best_window: int = _shaping("train.select_best_window", 20,
-                                       "the best snapshot of the run kept (teamhoi.train.selection): the run's "
-                                       "product is its best window of training episodes, not its last iterate")
+        "updates in the budget",
+    )
+    learning_rate_schedule: str = _shaping(
+        "ppo.learning_rate_schedule",
+        "linear",
+        "annealed linearly to 2e-5 (learning_rate_final 0.1), against a late drift away from a formation found earlier",
+    )
+    policy_average_decay: float = _shaping(
+        "ppo.policy_average_decay",
+        0.95,
+        "the weights averaged over iterations (about the last 20), against the same late drift",
+    )
+    select_best_window: int = _shaping(
+        "train.select_best_window",
+        20,
+        "the best snapshot of the run kept (teamhoi.train.selection): the run's "
+        "product is its best window of training episodes, not its last iterate",
+    )
     max_grad_norm: float = _shaping("ppo.max_grad_norm", 1.0, "gradients clipped at norm 1 (spec 8: none)")
     critic_coef: float = _shaping("ppo.critic_coef", 2.0, "critic loss weight 2 (spec 8: 5)")
-    value_norm_update: str = _shaping("ppo.value_norm_update", "returns", "the value normaliser follows the "
-                                                                         "returns only")
+    value_norm_update: str = _shaping(
+        "ppo.value_norm_update", "returns", "the value normaliser follows the returns only"
+    )
     value_norm_clip: float | None = _shaping("ppo.value_norm_clip", None, "normalised values not clipped")
-    obs_norm_update: str = _shaping("ppo.obs_norm_update", "per_update", "observation statistics updated once per "
-                                                                        "update, not per minibatch")
+    obs_norm_update: str = _shaping(
+        "ppo.obs_norm_update", "per_update", "observation statistics updated once per update, not per minibatch"
+    )
     # exploration
     team_noise_correlation: float = _shaping(
-        "ppo.team_noise_correlation", 0.8,
+        "ppo.team_noise_correlation",
+        0.8,
         "pairs explore with noise correlated between teammates (teamhoi.rl.exploration; not in the spec): a pair "
         "standing opposite climbs only by turning round the table together, and independent tangential pushes "
-        "cancel on average")
-    team_noise_frame: str = _shaping("ppo.team_noise_frame", "table", "that noise in the table frame (the mover's "
-                                                                     "actions 0 and 1 are planar velocities)")
+        "cancel on average",
+    )
+    team_noise_frame: str = _shaping(
+        "ppo.team_noise_frame",
+        "table",
+        "that noise in the table frame (the mover's actions 0 and 1 are planar velocities)",
+    )
     team_noise_team_sizes: list[int] | None = _shaping("ppo.team_noise_team_sizes", [2], "for pairs only")
     # network
-    log_std: float = _shaping("network.log_std", -1.0, "the humanoid's -2.9 is for PD targets; the mover's actions "
-                                                      "are velocity commands")
+    log_std: float = _shaping(
+        "network.log_std", -1.0, "the humanoid's -2.9 is for PD targets; the mover's actions are velocity commands"
+    )
     obs_norm_parts: list[str] = _shaping(
-        "network.obs_norm_parts", ["proprio", "object", "goal", "teammates"],
+        "network.obs_norm_parts",
+        ["proprio", "object", "goal", "teammates"],
         "every observation part normalised (spec 4 normalises the humanoid's proprioception and the table; the "
-        "teammate parts, metres up to ~9, would dominate the mover's input)")
+        "teammate parts, metres up to ~9, would dominate the mover's input)",
+    )
     mirror_symmetry: bool = _shaping(
-        "network.mirror_symmetry", True,
+        "network.mirror_symmetry",
+        True,
         "a mirror-symmetric actor and critic (teamhoi.nn.mirror; not in the spec): without it trained teams "
-        "turned round the table one way wherever they stood")
-    teammate_padding: str = _shaping("network.teammate_padding", "mask", "absent teammates masked out of attention "
-                                                                        "(the reference attends zero tokens)")
-    tokenizer_final_relu: bool = _shaping("network.tokenizer_final_relu", False, "no ReLU after the tokenizers' "
-                                                                                "last layer")
+        "turned round the table one way wherever they stood",
+    )
+    teammate_padding: str = _shaping(
+        "network.teammate_padding",
+        "mask",
+        "absent teammates masked out of attention (the reference attends zero tokens)",
+    )
+    tokenizer_final_relu: bool = _shaping(
+        "network.tokenizer_final_relu", False, "no ReLU after the tokenizers' last layer"
+    )
     init: str = _shaping("network.init", "torch", "torch's default initialisation (not the reference's)")
 
     def __post_init__(self) -> None:
@@ -711,15 +835,36 @@ def preset_mover_formation() -> TrainConfig:
     default): the critic cannot see the time. Every other departure from the recipe is
     `MoverShaping`, with its reason.
     """
-    cfg = TrainConfig(preset="mover_formation", iterations=100000, checkpoint_interval=0,
-                      output_dir="runs/mover_formation", torch_threads=1)
-    cfg.envs = EnvGroupsConfig(body="mover", stage="stage1", team_sizes=[2, 3, 4, 5, 6],
-                               tables=list(DEFAULT_TABLES), envs_per_group=8, episode_length=240, eval_team_sizes=[8])
-    cfg.ppo = PPOConfig(horizon=32, epochs=4, minibatch_size=2048, learning_rate_final=0.1, bounds_loss_coef=10.0,
-                        task_reward_weight=1.0, style_reward_weight=0.0, bootstrap_truncated=True)
+    cfg = TrainConfig(
+        preset="mover_formation",
+        iterations=100000,
+        checkpoint_interval=0,
+        output_dir="runs/mover_formation",
+        torch_threads=1,
+    )
+    cfg.envs = EnvGroupsConfig(
+        body="mover",
+        stage="stage1",
+        team_sizes=[2, 3, 4, 5, 6],
+        tables=list(DEFAULT_TABLES),
+        envs_per_group=8,
+        episode_length=240,
+        eval_team_sizes=[8],
+    )
+    cfg.ppo = PPOConfig(
+        horizon=32,
+        epochs=4,
+        minibatch_size=2048,
+        learning_rate_final=0.1,
+        bounds_loss_coef=10.0,
+        task_reward_weight=1.0,
+        style_reward_weight=0.0,
+        bootstrap_truncated=True,
+    )
     cfg.amp = AMPConfig(enabled=False)
-    cfg.network = NetworkConfig(token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2,
-                                head_hidden=[128, 128], max_team_size=8)
+    cfg.network = NetworkConfig(
+        token_dim=32, tokenizer_hidden=[64], ffn_dim=64, num_layers=2, head_hidden=[128, 128], max_team_size=8
+    )
     return MoverShaping().apply(cfg)
 
 
@@ -741,12 +886,19 @@ def preset_summary(name: str) -> str:
     cfg = PRESETS[name]()
     e = cfg.envs
     sizes = e.team_sizes
-    teams = f"n={sizes[0]}" if len(sizes) == 1 else f"n={sizes[0]}..{sizes[-1]}" if sizes == list(
-        range(sizes[0], sizes[-1] + 1)) else "n=" + ",".join(map(str, sizes))
+    teams = (
+        f"n={sizes[0]}"
+        if len(sizes) == 1
+        else f"n={sizes[0]}..{sizes[-1]}"
+        if sizes == list(range(sizes[0], sizes[-1] + 1))
+        else "n=" + ",".join(map(str, sizes))
+    )
     per_group = f"{e.agents_per_group} agents" if e.agents_per_group else f"{e.envs_per_group} envs"
     doc = (PRESETS[name].__doc__ or "").strip().splitlines()
-    return (f"{e.body}, {teams}, {len(e.tables)} table(s), {per_group}/group, {cfg.iterations} it, "
-            f"AMP {'on' if cfg.amp.enabled else 'off'} -- {doc[0] if doc else ''}")
+    return (
+        f"{e.body}, {teams}, {len(e.tables)} table(s), {per_group}/group, {cfg.iterations} it, "
+        f"AMP {'on' if cfg.amp.enabled else 'off'} -- {doc[0] if doc else ''}"
+    )
 
 
 # ------------------------------------------------------------- the curriculum on movers (issue 35)
@@ -822,11 +974,13 @@ def preset_mover_finetune() -> TrainConfig:
     return _mover_stage("finetune")
 
 
-PRESETS.update({"mover_stage1": preset_mover_stage1, "mover_stage2": preset_mover_stage2,
-                "mover_finetune": preset_mover_finetune})
+PRESETS.update(
+    {"mover_stage1": preset_mover_stage1, "mover_stage2": preset_mover_stage2, "mover_finetune": preset_mover_finetune}
+)
 
 
 # --------------------------------------------------------------------------- loading
+
 
 def load_config(preset: str, yaml_path: str | Path | None = None, overrides: list[str] | None = None) -> TrainConfig:
     """Build a preset, apply a YAML file then KEY=VALUE overrides, validate once."""
@@ -837,12 +991,16 @@ def load_config(preset: str, yaml_path: str | Path | None = None, overrides: lis
 def check_preset(name: str, flag: str = "--preset") -> None:
     """A ConfigError naming the flag, the closest presets and all of them, unless `name` is one."""
     if name not in PRESETS:
-        raise ConfigError(f"{flag}: unknown preset {name!r}{did_you_mean(name, PRESETS) or ';'} allowed values: "
-                          + ", ".join(PRESETS) + " (`teamhoi config list` describes them)")
+        raise ConfigError(
+            f"{flag}: unknown preset {name!r}{did_you_mean(name, PRESETS) or ';'} allowed values: "
+            + ", ".join(PRESETS)
+            + " (`teamhoi config list` describes them)"
+        )
 
 
-def apply_overrides(cfg: TrainConfig, yaml_path: str | Path | None = None,
-                    overrides: list[str] | None = None) -> TrainConfig:
+def apply_overrides(
+    cfg: TrainConfig, yaml_path: str | Path | None = None, overrides: list[str] | None = None
+) -> TrainConfig:
     """Apply a YAML file then KEY=VALUE overrides to `cfg` in place; validate once.
 
     Sizing a preset by groups (`envs.envs_per_group` or `envs.agents_per_group` given here)
@@ -857,10 +1015,15 @@ def apply_overrides(cfg: TrainConfig, yaml_path: str | Path | None = None,
     for text in overrides or []:
         apply_override(cfg, text)
         given.add(text.split("=", 1)[0].strip())
-    if ("envs.envs_per_group" in given or "envs.agents_per_group" in given) and "envs.total_envs" not in given \
-            and cfg.envs.total_envs is not None:
-        log.info("envs.total_envs=%d of the preset replaced by the per-group size given (envs.total_envs=null)",
-                 cfg.envs.total_envs)
+    if (
+        ("envs.envs_per_group" in given or "envs.agents_per_group" in given)
+        and "envs.total_envs" not in given
+        and cfg.envs.total_envs is not None
+    ):
+        log.info(
+            "envs.total_envs=%d of the preset replaced by the per-group size given (envs.total_envs=null)",
+            cfg.envs.total_envs,
+        )
         cfg.envs.total_envs = None
     return cfg.validate()
 
@@ -872,8 +1035,14 @@ def read_yaml_file(path: str | Path, what: str) -> Any:
 
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"{what} {str(path)!r}: " + ("is a folder; expected a YAML file" if p.is_dir()
-                                                      else "no such file; expected a YAML file of config overrides"))
+        raise ConfigError(
+            f"{what} {str(path)!r}: "
+            + (
+                "is a folder; expected a YAML file"
+                if p.is_dir()
+                else "no such file; expected a YAML file of config overrides"
+            )
+        )
     try:
         with open(p) as fh:
             return yaml.safe_load(fh) or {}
@@ -891,17 +1060,22 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     Dedicated flags (--seed, --device, --iterations, --output, --num-actors,
     --advantage-norm, --init-from) are applied last, as overrides, so they win over the YAML file.
     """
-    return load_config(getattr(args, "preset", "smoke") or "smoke", getattr(args, "config", None),
-                       args_overrides(args))
+    return load_config(getattr(args, "preset", "smoke") or "smoke", getattr(args, "config", None), args_overrides(args))
 
 
 def args_overrides(args: argparse.Namespace) -> list[str]:
     """`--set` overrides followed by the dedicated flags' (see `config_from_args`)."""
     overrides = list(getattr(args, "overrides", None) or [])
-    flag_map = {"seed": "train.seed", "device": "train.device", "iterations": "train.iterations",
-                "output": "train.output_dir", "num_actors": "train.num_actors",
-                "advantage_norm": "train.advantage_norm", "init_from": "train.init_from",
-                "learner_replicas": "learner.replicas"}
+    flag_map = {
+        "seed": "train.seed",
+        "device": "train.device",
+        "iterations": "train.iterations",
+        "output": "train.output_dir",
+        "num_actors": "train.num_actors",
+        "advantage_norm": "train.advantage_norm",
+        "init_from": "train.init_from",
+        "learner_replicas": "learner.replicas",
+    }
     for attr, key in flag_map.items():
         v = getattr(args, attr, None)
         if v is not None:
@@ -919,8 +1093,10 @@ def describe(cfg_cls=TrainConfig, prefix: str = "") -> list[str]:
         if not is_key(f):
             continue
         tp = field_type(cfg_cls, f.name)
-        lines.append(f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {describe_limits(f.metadata)}): "
-                     f"{f.metadata.get('help', '')}")
+        lines.append(
+            f"{prefix}{f.name} ({getattr(tp, '__name__', str(tp))}; {describe_limits(f.metadata)}): "
+            f"{f.metadata.get('help', '')}"
+        )
     return lines
 
 

@@ -17,8 +17,18 @@ STAGES: tuple[str, ...] = ("stage1", "stage2", "finetune")
 
 # The ten task-reward terms' weights of spec 5 ("Total"), in the spec's order: the fields of
 # teamhoi.task.rewards.RewardWeights and the names `envs.reward_weights` accepts.
-REWARD_TERMS: tuple[str, ...] = ("pos", "vel", "face_ang", "form", "hand", "contact", "lift", "transport", "align",
-                                 "putdown")
+REWARD_TERMS: tuple[str, ...] = (
+    "pos",
+    "vel",
+    "face_ang",
+    "form",
+    "hand",
+    "contact",
+    "lift",
+    "transport",
+    "align",
+    "putdown",
+)
 
 # Largest team a scene is built for (the agent colours, tables and limits are sized for it).
 MAX_TEAM_SIZE = 16
@@ -72,12 +82,31 @@ MOVER_PROPRIO_DIM = 10
 
 # Agent bodies, the one registry: "humanoid" is the product (spec 1); "mover" the point-mass
 # test body. teamhoi.sim.bodies checks at import that every entry has exactly one simulation.
-BODIES: dict[str, BodyKind] = {k.name: k for k in (
-    BodyKind("humanoid", action_dim=28, proprio_dim=HUMANOID_PROPRIO_DIM, has_amp=True, skeleton=True, mirror=False,
-             planar_actions=False, help="the AMP humanoid (spec 1): 28 PD targets, style reward"),
-    BodyKind("mover", action_dim=MOVER_ACTION_DIM, proprio_dim=MOVER_PROPRIO_DIM, has_amp=False, skeleton=False,
-             mirror=True, planar_actions=True, help="fast point-mass test body without AMP: style reward 0"),
-)}
+BODIES: dict[str, BodyKind] = {
+    k.name: k
+    for k in (
+        BodyKind(
+            "humanoid",
+            action_dim=28,
+            proprio_dim=HUMANOID_PROPRIO_DIM,
+            has_amp=True,
+            skeleton=True,
+            mirror=False,
+            planar_actions=False,
+            help="the AMP humanoid (spec 1): 28 PD targets, style reward",
+        ),
+        BodyKind(
+            "mover",
+            action_dim=MOVER_ACTION_DIM,
+            proprio_dim=MOVER_PROPRIO_DIM,
+            has_amp=False,
+            skeleton=False,
+            mirror=True,
+            planar_actions=True,
+            help="fast point-mass test body without AMP: style reward 0",
+        ),
+    )
+}
 BODY_KINDS: tuple[str, ...] = tuple(BODIES)  # the names, for choices
 
 
@@ -86,6 +115,7 @@ def body_kind(name: str) -> BodyKind:
     if name not in BODIES:
         raise ValueError(f"body must be one of {BODY_KINDS}, got {name!r}")
     return BODIES[name]
+
 
 # Cameras of the video renderer (teamhoi.evaluation.video): the choices of every command that
 # renders (eval --camera, motions play --camera, play --camera).

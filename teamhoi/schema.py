@@ -29,11 +29,22 @@ class ConfigError(UserError):
     """A config value is unknown, mistyped or out of range (message names the field)."""
 
 
-def config_field(default: Any = dataclasses.MISSING, *, help: str, min: float | None = None,
-                 max: float | None = None, choices: tuple | None = None, factory: Any = None,
-                 item_min: float | None = None, item_max: float | None = None,
-                 item_choices: tuple | None = None, nonempty: bool = False, run_level: bool = False,
-                 derived: bool = False, keys: tuple[str, ...] | None = None):
+def config_field(
+    default: Any = dataclasses.MISSING,
+    *,
+    help: str,
+    min: float | None = None,
+    max: float | None = None,
+    choices: tuple | None = None,
+    factory: Any = None,
+    item_min: float | None = None,
+    item_max: float | None = None,
+    item_choices: tuple | None = None,
+    nonempty: bool = False,
+    run_level: bool = False,
+    derived: bool = False,
+    keys: tuple[str, ...] | None = None,
+):
     """A dataclass field with its help text and limits in metadata.
 
     `min`/`max` bound a number; `choices` a string; `item_*` bound each element of a list (or
@@ -45,9 +56,19 @@ def config_field(default: Any = dataclasses.MISSING, *, help: str, min: float | 
     section's `from_config` builder sets from the run (the body's dimensions, the stage,
     another section's value; its help says which).
     """
-    meta = {"help": help, "min": min, "max": max, "choices": choices, "item_min": item_min,
-            "item_max": item_max, "item_choices": item_choices, "nonempty": nonempty,
-            "run_level": run_level, "derived": derived, "keys": keys}
+    meta = {
+        "help": help,
+        "min": min,
+        "max": max,
+        "choices": choices,
+        "item_min": item_min,
+        "item_max": item_max,
+        "item_choices": item_choices,
+        "nonempty": nonempty,
+        "run_level": run_level,
+        "derived": derived,
+        "keys": keys,
+    }
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -63,13 +84,16 @@ def with_run_values(cls, section, **values: Any):
     set to `values`: what a component's `from_config` builder returns. TypeError for a section
     of another type; ValueError naming the allowed names for a key field or an unknown name."""
     if not isinstance(section, cls):
-        raise TypeError(f"{cls.__name__}.from_config: expected a section of type {cls.__name__}, "
-                        f"got {type(section).__name__}")
+        raise TypeError(
+            f"{cls.__name__}.from_config: expected a section of type {cls.__name__}, got {type(section).__name__}"
+        )
     allowed = {f.name for f in dataclasses.fields(cls) if not is_key(f)}
     unknown = sorted(set(values) - allowed)
     if unknown:
-        raise ValueError(f"{cls.__name__}.from_config: {unknown} are not run-level or derived settings "
-                         f"(section keys come from the section); allowed: {sorted(allowed)}")
+        raise ValueError(
+            f"{cls.__name__}.from_config: {unknown} are not run-level or derived settings "
+            f"(section keys come from the section); allowed: {sorted(allowed)}"
+        )
     return dataclasses.replace(section, **values)
 
 
@@ -97,8 +121,9 @@ def describe_limits(meta: dict) -> str:
     if meta.get("keys"):
         parts.append("keys " + ", ".join(meta["keys"]))
     if meta.get("item_min") is not None or meta.get("item_max") is not None:
-        parts.append(f"each {'value' if meta.get('keys') else 'item'} in [{meta.get('item_min')}, "
-                     f"{meta.get('item_max')}]")
+        parts.append(
+            f"each {'value' if meta.get('keys') else 'item'} in [{meta.get('item_min')}, {meta.get('item_max')}]"
+        )
     if meta.get("nonempty"):
         parts.append("non-empty")
     return "; ".join(parts) or "any value of the declared type"
@@ -116,8 +141,9 @@ def _check_value(path: str, value, tp, meta: dict) -> None:
         keys = meta.get("keys")
         if not isinstance(value, dict):
             example = f"{{{keys[0]}: 1.0}}" if keys else "{name: value}"
-            raise ConfigError(f"{path}: expected a mapping of name -> {item_tp.__name__} (e.g. {example}), "
-                              f"got {value!r}")
+            raise ConfigError(
+                f"{path}: expected a mapping of name -> {item_tp.__name__} (e.g. {example}), got {value!r}"
+            )
         for k, item in value.items():
             if keys is not None and k not in keys:
                 raise ConfigError(f"{path}: unknown name {k!r}; allowed names: " + ", ".join(keys))
@@ -130,9 +156,12 @@ def _check_value(path: str, value, tp, meta: dict) -> None:
         if meta.get("nonempty") and not value:
             raise ConfigError(f"{path}: must be a non-empty list")
         for i, item in enumerate(value):
-            _check_scalar(f"{path}[{i}]", item, item_tp,
-                          {"min": meta.get("item_min"), "max": meta.get("item_max"),
-                           "choices": meta.get("item_choices")})
+            _check_scalar(
+                f"{path}[{i}]",
+                item,
+                item_tp,
+                {"min": meta.get("item_min"), "max": meta.get("item_max"), "choices": meta.get("item_choices")},
+            )
         return
     _check_scalar(path, value, inner, meta)
 
@@ -152,8 +181,7 @@ def _check_scalar(path: str, value, tp, meta: dict) -> None:
         raise ConfigError(f"{path}: expected {tp.__name__}, got {value!r} ({type(value).__name__})")
     lo, hi, choices = meta.get("min"), meta.get("max"), meta.get("choices")
     if choices is not None and value not in choices:
-        raise ConfigError(f"{path}: {value!r} is not allowed; allowed values: "
-                          + ", ".join(repr(c) for c in choices))
+        raise ConfigError(f"{path}: {value!r} is not allowed; allowed values: " + ", ".join(repr(c) for c in choices))
     if lo is not None and value < lo or hi is not None and value > hi:
         raise ConfigError(f"{path}: {value!r} is out of range; allowed range [{lo}, {hi}]")
 

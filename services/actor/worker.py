@@ -93,15 +93,26 @@ def group_name(team_size: int, table: str) -> str:
 def episode_ends_to_send(values) -> list[float]:
     """One env group's finished episodes' r_form, at most what the learner accepts."""
     if len(values) > MAX_EPISODE_ENDS_PER_CHUNK:
-        log.warning("%d episodes ended in one env group's collect; the chunk carries the first %d for snapshot "
-                    "selection", len(values), MAX_EPISODE_ENDS_PER_CHUNK)
+        log.warning(
+            "%d episodes ended in one env group's collect; the chunk carries the first %d for snapshot selection",
+            len(values),
+            MAX_EPISODE_ENDS_PER_CHUNK,
+        )
         values = values[:MAX_EPISODE_ENDS_PER_CHUNK]
     return [float(v) for v in values]
 
 
 class RolloutWorker:
-    def __init__(self, cfg_dict: dict, actor_index: int, actor_id: str, team_sizes: list[int],
-                 settings: ServiceSettings, learner_address: str, discriminator_address: str | None):
+    def __init__(
+        self,
+        cfg_dict: dict,
+        actor_index: int,
+        actor_id: str,
+        team_sizes: list[int],
+        settings: ServiceSettings,
+        learner_address: str,
+        discriminator_address: str | None,
+    ):
         logging.basicConfig(level=settings.log_level, format=f"%(levelname)s {actor_id} %(name)s: %(message)s")
         self.cfg = TrainConfig.from_dict(cfg_dict)
         if self.cfg.torch_threads:
@@ -113,18 +124,27 @@ class RolloutWorker:
         self.policy_store = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix)
         self.disc_store = WeightStore(settings.redis_url, "discriminator", prefix=settings.key_prefix)
         self._stop = threading.Event()
-        self.incarnation = int(self._redis_retry(
-            "incarnation", lambda: self.policy_store._r.incr(f"{settings.key_prefix}:actor:{actor_id}:incarnation"))) - 1
+        self.incarnation = (
+            int(
+                self._redis_retry(
+                    "incarnation",
+                    lambda: self.policy_store._r.incr(f"{settings.key_prefix}:actor:{actor_id}:incarnation"),
+                )
+            )
+            - 1
+        )
         # Where this actor reads weights: its node's copy (one process per node fetches each
         # version from Redis, services/weights/node_weights.py) or Redis itself.
         self.policy_weights, self.disc_weights = self.policy_store, self.disc_store
         if settings.node_weight_cache:
             from services.weights.node_weights import NodeWeightCache
 
-            self.policy_weights = NodeWeightCache(self.policy_store, settings.weight_cache_root,
-                                                  poll_s=settings.weight_poll_s)
-            self.disc_weights = NodeWeightCache(self.disc_store, settings.weight_cache_root,
-                                                poll_s=settings.weight_poll_s)
+            self.policy_weights = NodeWeightCache(
+                self.policy_store, settings.weight_cache_root, poll_s=settings.weight_poll_s
+            )
+            self.disc_weights = NodeWeightCache(
+                self.disc_store, settings.weight_cache_root, poll_s=settings.weight_poll_s
+            )
         self.sampler = Sampler(self.cfg, actor_index=self.actor_index, team_sizes=self.team_sizes)
         self.groups = [group_name(g.team_size, g.table) for g in self.sampler.groups]
         opts = channel_options(settings.max_message_bytes)
@@ -132,19 +152,28 @@ class RolloutWorker:
         self._learner_channel = client_channel(learner_address, opts, settings.auth_token, settings.tls)
         self.learner = service_pb2_grpc.LearnerStub(self._learner_channel)
         self.use_disc = discriminator_address is not None and self.sampler.use_amp
-        self._disc_channel = client_channel(discriminator_address, opts, settings.auth_token, settings.tls) \
-            if self.use_disc else None
+        self._disc_channel = (
+            client_channel(discriminator_address, opts, settings.auth_token, settings.tls) if self.use_disc else None
+        )
         self.disc = service_pb2_grpc.DiscriminatorStub(self._disc_channel) if self.use_disc else None
         self.metrics = ActorMetrics(actor_id)
-        self.metrics_server = serve_metrics(self.metrics.registry, settings.metrics_host, 0) \
-            if settings.actor_metrics else None
+        self.metrics_server = (
+            serve_metrics(self.metrics.registry, settings.metrics_host, 0) if settings.actor_metrics else None
+        )
         self._sent: dict[tuple[str, int], int] = defaultdict(int)  # (group, version) -> chunks sent
         self.iterations_done = 0
         self.agent_steps = 0
         self.max_policy_lag = self.cfg.max_policy_lag
         self.next_round = self._register()
-        log.info("actor %s (index %d, incarnation %d, pid %d): groups %s, starts at policy v%d", actor_id,
-                 actor_index, self.incarnation, os.getpid(), self.groups, self.next_round)
+        log.info(
+            "actor %s (index %d, incarnation %d, pid %d): groups %s, starts at policy v%d",
+            actor_id,
+            actor_index,
+            self.incarnation,
+            os.getpid(),
+            self.groups,
+            self.next_round,
+        )
 
     # ------------------------------------------------------------------ control
     def _register_request(self) -> service_pb2.RegisterRequest:
@@ -195,8 +224,14 @@ class RolloutWorker:
                 attempt += 1
                 if exc.code() not in _RETRYABLE or attempt >= attempts or self._stop.is_set():
                     raise
-                log.warning("%s call failed (%s: %s); retry %d in %.1f s", service, exc.code().name,
-                            exc.details(), attempt, delay)
+                log.warning(
+                    "%s call failed (%s: %s); retry %d in %.1f s",
+                    service,
+                    exc.code().name,
+                    exc.details(),
+                    attempt,
+                    delay,
+                )
                 time.sleep(delay)
                 delay = min(delay * 2, 5.0)
 
@@ -211,8 +246,13 @@ class RolloutWorker:
             except _redis_errors() as exc:
                 if time.monotonic() > deadline or self._stop.is_set():
                     raise
-                log.warning("%s: Redis unreachable (%s: %s); keeping the current weights, retry in %.1f s", what,
-                            type(exc).__name__, exc, delay)
+                log.warning(
+                    "%s: Redis unreachable (%s: %s); keeping the current weights, retry in %.1f s",
+                    what,
+                    type(exc).__name__,
+                    exc,
+                    delay,
+                )
                 time.sleep(delay)
                 delay = min(2 * delay, 5.0)
 
@@ -234,10 +274,15 @@ class RolloutWorker:
 
     def status(self) -> dict[str, Any]:
         return {
-            "actor_id": self.actor_id, "incarnation": self.incarnation, "pid": os.getpid(),
-            "iterations": self.iterations_done, "agent_steps": self.agent_steps,
-            "policy_version": self.sampler.policy_version, "discriminator_version": self.sampler.discriminator_version,
-            "metrics_port": self.metrics_server.port if self.metrics_server else 0, "groups": list(self.groups),
+            "actor_id": self.actor_id,
+            "incarnation": self.incarnation,
+            "pid": os.getpid(),
+            "iterations": self.iterations_done,
+            "agent_steps": self.agent_steps,
+            "policy_version": self.sampler.policy_version,
+            "discriminator_version": self.sampler.discriminator_version,
+            "metrics_port": self.metrics_server.port if self.metrics_server else 0,
+            "groups": list(self.groups),
             "metrics_host": self._metrics_host(),
         }
 
@@ -251,9 +296,15 @@ class RolloutWorker:
             if latest is None or latest <= self.sampler.policy_version:
                 return  # within the lag and nothing newer announced (or Redis flushed): keep the weights
         while True:
-            self._redis_retry("policy", lambda: self.policy_weights.wait_for_version(
-                min_version, self.settings.weight_wait_timeout_s, poll_s=self.settings.weight_poll_s,
-                should_stop=lambda: self._stop.is_set() or self._learner_went_back()))
+            self._redis_retry(
+                "policy",
+                lambda: self.policy_weights.wait_for_version(
+                    min_version,
+                    self.settings.weight_wait_timeout_s,
+                    poll_s=self.settings.weight_poll_s,
+                    should_stop=lambda: self._stop.is_set() or self._learner_went_back(),
+                ),
+            )
             if self.policy_weights.last_wait_polled:
                 self.metrics.weight_poll_fallbacks.inc()
             try:
@@ -275,8 +326,12 @@ class RolloutWorker:
 
     def _follow_learner_back(self) -> None:
         served = self._register()
-        log.warning("learner serves v%d, older than this actor's v%d (restarted from a checkpoint); collecting "
-                    "with v%d", served, self.sampler.policy_version, served)
+        log.warning(
+            "learner serves v%d, older than this actor's v%d (restarted from a checkpoint); collecting with v%d",
+            served,
+            self.sampler.policy_version,
+            served,
+        )
         self.next_round = served
         self._have_policy = False
 
@@ -295,13 +350,18 @@ class RolloutWorker:
                     header, state = self.disc_weights.fetch_state_dict(latest)
                     break
             except (WeightNotFound, *_redis_errors()) as exc:
-                log.warning("discriminator weights unavailable (%s)%s", exc,
-                            "; keeping the ones in use" if self._have_disc else "")
+                log.warning(
+                    "discriminator weights unavailable (%s)%s",
+                    exc,
+                    "; keeping the ones in use" if self._have_disc else "",
+                )
             if self._have_disc:
                 return
             if time.monotonic() > deadline or self._stop.is_set():
-                raise TimeoutError("no discriminator weights in Redis within weight_wait_timeout_s: the "
-                                   "discriminator service publishes v0 at start")
+                raise TimeoutError(
+                    "no discriminator weights in Redis within weight_wait_timeout_s: the "
+                    "discriminator service publishes v0 at start"
+                )
             time.sleep(self.settings.weight_poll_s)
         self.sampler.set_discriminators(state, header.version)
         self._have_disc = True
@@ -327,11 +387,17 @@ class RolloutWorker:
                 msg.rollout_metrics.update({k: float(v) for k, v in result.metrics.items()})
                 msg.rollout_metrics["agent_steps"] = float(result.agent_steps)
             # this group's finished episodes, for the learner's snapshot selection
-            msg.episode_end_r_form.extend(episode_ends_to_send(result.final_r_form.get((group.team_size, group.table), [])))
+            msg.episode_end_r_form.extend(
+                episode_ends_to_send(result.final_r_form.get((group.team_size, group.table), []))
+            )
             self._submit("learner", self.learner.SubmitChunk, msg)
             if self.disc is not None:
-                self._submit("discriminator", self.disc.SubmitWindows, amp_to_proto(chunk, meta, compress=compress),
-                             progress=self.disc_store.latest_version)
+                self._submit(
+                    "discriminator",
+                    self.disc.SubmitWindows,
+                    amp_to_proto(chunk, meta, compress=compress),
+                    progress=self.disc_store.latest_version,
+                )
             self._sent[seq_key] += 1
         prune_sent(self._sent, min(c.policy_version for c in result.chunks) if result.chunks else None)
 
@@ -349,8 +415,13 @@ class RolloutWorker:
                 self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
                 served = self._register()
                 if served < self.sampler.policy_version:  # the learner went back: follow it
-                    log.warning("learner serves v%d, older than this actor's v%d (restarted from a checkpoint); "
-                                "collecting with v%d", served, self.sampler.policy_version, served)
+                    log.warning(
+                        "learner serves v%d, older than this actor's v%d (restarted from a checkpoint); "
+                        "collecting with v%d",
+                        served,
+                        self.sampler.policy_version,
+                        served,
+                    )
                     self.next_round = served
                     self._have_policy = False
                     self._rewound = True
@@ -399,8 +470,9 @@ class RolloutWorker:
 
     def close(self) -> None:
         self._stop.set()
-        for weights in {id(w): w for w in (self.policy_weights, self.disc_weights, self.policy_store,
-                                           self.disc_store)}.values():
+        for weights in {
+            id(w): w for w in (self.policy_weights, self.disc_weights, self.policy_store, self.disc_store)
+        }.values():
             weights.close()
         for ch in (self._learner_channel, self._disc_channel):
             if ch is not None:

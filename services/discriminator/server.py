@@ -38,21 +38,39 @@ class DiscriminatorService(ChunkService):
     name = "discriminator"
     grpc_service_name = DISCRIMINATOR_SERVICE
 
-    def __init__(self, cfg, disc, settings: ServiceSettings, expected_actors: int, proprio_dim: int,
-                 action_dim: int, start_round: int = 0, run_dir: str | Path | None = None,
-                 address: str | None = None, metrics_port: int | None = None, limits: InputLimits | None = None):
+    def __init__(
+        self,
+        cfg,
+        disc,
+        settings: ServiceSettings,
+        expected_actors: int,
+        proprio_dim: int,
+        action_dim: int,
+        start_round: int = 0,
+        run_dir: str | Path | None = None,
+        address: str | None = None,
+        metrics_port: int | None = None,
+        limits: InputLimits | None = None,
+    ):
         """cfg: TrainConfig; disc: a constructed (or resumed) DiscriminatorLearner;
         start_round: the policy version whose windows come first (0, or the resumed learner's)."""
         limits = (limits or InputLimits()).validate()
         spec = service_chunk_spec(cfg, proprio_dim, action_dim, cfg.network.log_std, limits)
-        store = WeightStore(settings.redis_url, "discriminator", prefix=settings.key_prefix,
-                            keep=settings.keep_versions)
+        store = WeightStore(
+            settings.redis_url, "discriminator", prefix=settings.key_prefix, keep=settings.keep_versions
+        )
         super().__init__(
-            settings, spec, store,
+            settings,
+            spec,
+            store,
             address=address or settings.discriminator_address,
             metrics_port=settings.discriminator_metrics_port if metrics_port is None else metrics_port,
-            expected_actors=expected_actors, max_policy_lag=cfg.max_policy_lag, accept_future=True,
-            start_round=start_round, start_version=int(disc.discriminator_version), limits=limits,
+            expected_actors=expected_actors,
+            max_policy_lag=cfg.max_policy_lag,
+            accept_future=True,
+            start_round=start_round,
+            start_version=int(disc.discriminator_version),
+            limits=limits,
             max_message_bytes=message_limit(cfg, proprio_dim, action_dim, limits, settings.max_message_bytes),
         )
         self.cfg = cfg
@@ -72,13 +90,19 @@ class DiscriminatorService(ChunkService):
         windows = [w for w, _ in batch.items]
         stats, flat = self.learning.update(windows)
         if int(self.disc.discriminator_version) != self.version + 1:
-            raise RuntimeError(f"DiscriminatorLearner.discriminator_version {self.disc.discriminator_version} != "
-                               f"service version {self.version} + 1 after an update")
+            raise RuntimeError(
+                f"DiscriminatorLearner.discriminator_version {self.disc.discriminator_version} != "
+                f"service version {self.version} + 1 after an update"
+            )
         self.count_samples(batch)
         flat["service/chunks"] = float(len(batch.items))
         flat["service/round"] = float(batch.round)
-        log.info("discriminator: update %d from %d windows (policy round %d)", self.version + 1,
-                 int(stats.samples_masked), batch.round)
+        log.info(
+            "discriminator: update %d from %d windows (policy round %d)",
+            self.version + 1,
+            int(stats.samples_masked),
+            batch.round,
+        )
         return flat
 
     def weights(self) -> dict[str, Any]:
@@ -100,19 +124,32 @@ class DiscriminatorService(ChunkService):
         # The last round of the run is policy version iterations - 1 (after a resume this
         # service's own update count can be a round behind the learner's).
         last_round = self.assembler.current >= self.cfg.iterations
-        if self.run_dir is None or not (force or last_round or (every and it % every == 0)
-                                        or self.checkpoint_due_by_time()):
+        if self.run_dir is None or not (
+            force or last_round or (every and it % every == 0) or self.checkpoint_due_by_time()
+        ):
             return False
 
-        save_checkpoint(self.run_dir / "discriminator", it, checkpoint_state(
-            "discriminator", self.cfg.to_dict(),
-            {**vars(self.counters), "updates": it, "round": self.assembler.current}, self.learning.state_dict(),
-        ), keep=self.cfg.keep_checkpoints, kind="discriminator")
+        save_checkpoint(
+            self.run_dir / "discriminator",
+            it,
+            checkpoint_state(
+                "discriminator",
+                self.cfg.to_dict(),
+                {**vars(self.counters), "updates": it, "round": self.assembler.current},
+                self.learning.state_dict(),
+            ),
+            keep=self.cfg.keep_checkpoints,
+            kind="discriminator",
+        )
         return True
 
     def register_reply(self) -> service_pb2.RegisterReply:
         return service_pb2.RegisterReply(discriminator_version=self.version, max_policy_lag=self.cfg.max_policy_lag)
 
     def add_servicer(self, server: grpc.Server) -> None:
-        add_unary_service(server, service_pb2.DESCRIPTOR, "Discriminator",
-                          {"Register": self.rpc_register, "SubmitWindows": self.rpc_submit, "Status": self.rpc_status})
+        add_unary_service(
+            server,
+            service_pb2.DESCRIPTOR,
+            "Discriminator",
+            {"Register": self.rpc_register, "SubmitWindows": self.rpc_submit, "Status": self.rpc_status},
+        )

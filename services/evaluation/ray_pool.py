@@ -19,8 +19,8 @@ import logging
 import os
 import socket
 from collections import deque
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import ray
 import torch
@@ -50,9 +50,16 @@ class EvalWorker:
         return f"{self.name}@{socket.gethostname()}:{os.getpid()}"
 
 
-def run_on_ray(plan: list[Shard], specs: list[PolicySpec], envs: list[EnvChoice], workers: int,
-               address: str | None = None, torch_threads: int = 1, max_retries: int = 2,
-               on_result: Callable[[ShardResult], None] | None = None) -> list[ShardResult]:  # fmt: skip
+def run_on_ray(
+    plan: list[Shard],
+    specs: list[PolicySpec],
+    envs: list[EnvChoice],
+    workers: int,
+    address: str | None = None,
+    torch_threads: int = 1,
+    max_retries: int = 2,
+    on_result: Callable[[ShardResult], None] | None = None,
+) -> list[ShardResult]:
     """Run every shard of `plan` on `workers` Ray workers; results in arrival order."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
@@ -104,8 +111,14 @@ def run_on_ray(plan: list[Shard], specs: list[PolicySpec], envs: list[EnvChoice]
                 n = tries[shard.key] = tries.get(shard.key, 0) + 1
                 if n > max_retries:
                     raise RuntimeError(f"evaluation shard {shard.key} failed {n} times on dying workers: {e}") from e
-                log.warning("evaluation worker died running shard %s (%s); starting a new worker and running the "
-                            "shard again (try %d of %d)", shard.key, type(e).__name__, n + 1, max_retries + 1)
+                log.warning(
+                    "evaluation worker died running shard %s (%s); starting a new worker and running the "
+                    "shard again (try %d of %d)",
+                    shard.key,
+                    type(e).__name__,
+                    n + 1,
+                    max_retries + 1,
+                )
                 ray.kill(actor, no_restart=True)
                 actor = new_worker()
                 queue.appendleft(shard)

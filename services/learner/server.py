@@ -29,14 +29,19 @@ import torch
 
 from services.update.chunk_service import ChunkService
 from services.update.learners import episode_ends_of_batch
-from services.weights.weight_store import WeightStore
+from services.weights.weight_store import WeightStore, cast_for_inference
 from services.wire.codec import ChunkKey, ChunkValidationError, proto_to_chunk
 from services.wire.grpc_util import LEARNER_SERVICE, add_unary_service
-from services.wire.limits import (InputLimits, MetricNames, episode_ends_problem, message_limit,
-                                  rollout_metrics_problem, service_chunk_spec)
+from services.wire.limits import (
+    InputLimits,
+    MetricNames,
+    episode_ends_problem,
+    message_limit,
+    rollout_metrics_problem,
+    service_chunk_spec,
+)
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightStore, cast_for_inference
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.task.observation_bounds import observation_bounds
 from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
@@ -61,9 +66,18 @@ class LearnerService(ChunkService):
     name = "learner"
     grpc_service_name = LEARNER_SERVICE
 
-    def __init__(self, cfg, ppo, settings: ServiceSettings, expected_actors: int, run_dir: str | Path | None = None,
-                 address: str | None = None, metrics_port: int | None = None, limits: InputLimits | None = None,
-                 callbacks: list | None = None):
+    def __init__(
+        self,
+        cfg,
+        ppo,
+        settings: ServiceSettings,
+        expected_actors: int,
+        run_dir: str | Path | None = None,
+        address: str | None = None,
+        metrics_port: int | None = None,
+        limits: InputLimits | None = None,
+        callbacks: list | None = None,
+    ):
         """cfg: TrainConfig; ppo: a constructed (or resumed) PPOLearner; callbacks: the run's
         trainer callbacks (`services.update.learners.RunLearners.callbacks`), run after every
         update as the trainers run them."""
@@ -73,11 +87,17 @@ class LearnerService(ChunkService):
         store = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix, keep=settings.keep_versions)
         start = int(ppo.policy_version)
         super().__init__(
-            settings, spec, store,
+            settings,
+            spec,
+            store,
             address=address or settings.learner_address,
             metrics_port=settings.learner_metrics_port if metrics_port is None else metrics_port,
-            expected_actors=expected_actors, max_policy_lag=cfg.max_policy_lag, accept_future=False,
-            start_round=start, start_version=start, limits=limits,
+            expected_actors=expected_actors,
+            max_policy_lag=cfg.max_policy_lag,
+            accept_future=False,
+            start_round=start,
+            start_version=start,
+            limits=limits,
             max_message_bytes=message_limit(cfg, net.proprio_dim, net.action_dim, limits, settings.max_message_bytes),
         )
         self.cfg = cfg
@@ -89,8 +109,10 @@ class LearnerService(ChunkService):
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.rollout_names = MetricNames(limits.max_rollout_metrics)  # the actors' names, bounded over the run
         bounds = observation_bounds(cfg, net.proprio_dim)
-        self.outlier_floors = {part: OUTLIER_FLOOR * torch.as_tensor(bounds.part(part), dtype=torch.float64)
-                               for part in ("proprio", "object", "goal", "teammates")}
+        self.outlier_floors = {
+            part: OUTLIER_FLOOR * torch.as_tensor(bounds.part(part), dtype=torch.float64)
+            for part in ("proprio", "object", "goal", "teammates")
+        }
         self.outlier_chunks = 0
 
     # hooks ------------------------------------------------------------------------------------
@@ -123,15 +145,28 @@ class LearnerService(ChunkService):
         keep, dropped = [], []
         for item, key in zip(batch.items, batch.keys):
             c = item[0].chunk
-            parts = {"proprio": torch.from_numpy(c.obs_proprio), "object": torch.from_numpy(c.obs_object),
-                     "goal": torch.from_numpy(c.obs_goal), "teammates": torch.from_numpy(c.obs_teammates)}
+            parts = {
+                "proprio": torch.from_numpy(c.obs_proprio),
+                "object": torch.from_numpy(c.obs_object),
+                "goal": torch.from_numpy(c.obs_goal),
+                "teammates": torch.from_numpy(c.obs_teammates),
+            }
             scores = norm.outlier_scores(parts, self.outlier_floors)
             worst = max(scores.items(), key=lambda kv: kv[1], default=("", 0.0))
             if worst[1] > OUTLIER_Z:
                 dropped.append(key)
-                log.warning("learner: dropped chunk %s/%s v%d seq %d from update %d: its %s observations stray %.3g "
-                            "floored standard deviations from the normaliser's (> %g)", key.actor_id, key.env_group,
-                            key.policy_version, key.sequence, self.version + 1, worst[0], worst[1], OUTLIER_Z)
+                log.warning(
+                    "learner: dropped chunk %s/%s v%d seq %d from update %d: its %s observations stray %.3g "
+                    "floored standard deviations from the normaliser's (> %g)",
+                    key.actor_id,
+                    key.env_group,
+                    key.policy_version,
+                    key.sequence,
+                    self.version + 1,
+                    worst[0],
+                    worst[1],
+                    OUTLIER_Z,
+                )
             else:
                 keep.append((item, key))
         if not dropped:
@@ -144,15 +179,20 @@ class LearnerService(ChunkService):
         batch, dropped = self.screen_outliers(batch)
         if not batch.items:  # every chunk an outlier: no update; the version advances with the same weights
             self.ppo.policy_version = self.version + 1
-            return {"service/outlier_chunks": float(len(dropped)), "service/chunks": 0.0,
-                    "service/round": float(batch.round)}
+            return {
+                "service/outlier_chunks": float(len(dropped)),
+                "service/chunks": 0.0,
+                "service/round": float(batch.round),
+            }
         chunks = [sub.chunk for sub, _ in batch.items]
         # the schedules' progress = updates done / iterations, as in the trainers
         # (teamhoi.train.core.TrainerCore.run_progress)
         stats, flat = self.learning.update(chunks, self.version / max(1, self.cfg.iterations))
         if int(self.ppo.policy_version) != self.version + 1:
-            raise RuntimeError(f"PPOLearner.policy_version {self.ppo.policy_version} != service version "
-                               f"{self.version} + 1 after an update")
+            raise RuntimeError(
+                f"PPOLearner.policy_version {self.ppo.policy_version} != service version "
+                f"{self.version} + 1 after an update"
+            )
         self.count_samples(batch)
         for n, count in stats.samples_per_team_size.items():
             self.metrics.samples_by_team_size.labels(str(n)).inc(count)
@@ -168,11 +208,17 @@ class LearnerService(ChunkService):
         if dropped:
             self.metrics.dropped_rollout_metrics.inc(dropped)
         flat.update(merge_rollout_metrics([m for m in kept if m]))
-        episode_ends = episode_ends_of_batch((sub.chunk.team_size, sub.chunk.table, sub.episode_ends)
-                                             for sub, _ in batch.items)
+        episode_ends = episode_ends_of_batch(
+            (sub.chunk.team_size, sub.chunk.table, sub.episode_ends) for sub, _ in batch.items
+        )
         flat.update(self.learning.after_update(self.version + 1, episode_ends))
-        log.info("learner: update %d from %d chunks, %d samples (%.2f s)", self.version + 1, len(chunks),
-                 stats.samples, stats.update_seconds)
+        log.info(
+            "learner: update %d from %d chunks, %d samples (%.2f s)",
+            self.version + 1,
+            len(chunks),
+            stats.samples,
+            stats.update_seconds,
+        )
         return flat
 
     def weights(self) -> dict[str, Any]:
@@ -181,20 +227,34 @@ class LearnerService(ChunkService):
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         every = self.cfg.checkpoint_interval
         it = updates
-        if self.run_dir is None or not (force or it >= self.cfg.iterations or (every and it % every == 0)
-                                        or self.checkpoint_due_by_time()):
+        if self.run_dir is None or not (
+            force or it >= self.cfg.iterations or (every and it % every == 0) or self.checkpoint_due_by_time()
+        ):
             return False
-        save_checkpoint(self.run_dir / "learner", it, checkpoint_state(
-            "learner", self.cfg.to_dict(), {**vars(self.counters), "updates": it}, self.learning.state_dict(),
-        ), keep=self.cfg.keep_checkpoints, kind="learner")
+        save_checkpoint(
+            self.run_dir / "learner",
+            it,
+            checkpoint_state(
+                "learner",
+                self.cfg.to_dict(),
+                {**vars(self.counters), "updates": it},
+                self.learning.state_dict(),
+            ),
+            keep=self.cfg.keep_checkpoints,
+            kind="learner",
+        )
         return True
 
     def register_reply(self) -> service_pb2.RegisterReply:
         return service_pb2.RegisterReply(policy_version=self.version, max_policy_lag=self.cfg.max_policy_lag)
 
     def add_servicer(self, server: grpc.Server) -> None:
-        add_unary_service(server, service_pb2.DESCRIPTOR, "Learner",
-                          {"Register": self.rpc_register, "SubmitChunk": self.rpc_submit, "Status": self.rpc_status})
+        add_unary_service(
+            server,
+            service_pb2.DESCRIPTOR,
+            "Learner",
+            {"Register": self.rpc_register, "SubmitChunk": self.rpc_submit, "Status": self.rpc_status},
+        )
 
 
 def merge_rollout_metrics(per_actor: list[dict[str, float]]) -> dict[str, float]:

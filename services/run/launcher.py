@@ -37,9 +37,10 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import urlsplit
 
 import grpc
@@ -99,17 +100,22 @@ def parse_actor_team_sizes(text: str | None, cfg, num_actors: int | None = None)
     except ValueError:
         raise ConfigError(f"--actor-team-sizes {text!r}: not integers; expected {form}") from None
     if num_actors is not None and len(per) != num_actors:
-        raise ConfigError(f"--actor-team-sizes {text!r}: {len(per)} lists for --num-actors {num_actors}; expected "
-                          "one list per actor")
+        raise ConfigError(
+            f"--actor-team-sizes {text!r}: {len(per)} lists for --num-actors {num_actors}; expected one list per actor"
+        )
     allowed = set(cfg.envs.team_sizes)
     for i, sizes in enumerate(per):
         if not sizes or set(sizes) - allowed or len(set(sizes)) != len(sizes):
-            raise ConfigError(f"--actor-team-sizes {text!r}: actor {i} team sizes {sizes} must be distinct and a "
-                              f"non-empty subset of envs.team_sizes {sorted(allowed)}")
+            raise ConfigError(
+                f"--actor-team-sizes {text!r}: actor {i} team sizes {sizes} must be distinct and a "
+                f"non-empty subset of envs.team_sizes {sorted(allowed)}"
+            )
     missing = allowed - {n for sizes in per for n in sizes}
     if missing:
-        raise ConfigError(f"--actor-team-sizes {text!r}: no actor holds team sizes {sorted(missing)} of "
-                          f"envs.team_sizes {sorted(allowed)}")
+        raise ConfigError(
+            f"--actor-team-sizes {text!r}: no actor holds team sizes {sorted(missing)} of "
+            f"envs.team_sizes {sorted(allowed)}"
+        )
     return per
 
 
@@ -151,7 +157,7 @@ class ServiceRun:
     _ray_started: bool = False
 
     # ------------------------------------------------------------------ start
-    def start(self) -> "ServiceRun":
+    def start(self) -> ServiceRun:
         if self.cfg.torch_threads:  # the services' learners run in this process
             torch.set_num_threads(self.cfg.torch_threads)
         # Ray first: its processes are forked before this process runs any gRPC threads.
@@ -175,8 +181,9 @@ class ServiceRun:
         if self.settings.redis_url is None:
             # loopback only, one ACL user per role; this process keeps the admin's URL
             # kept alive: a SIGKILLed Redis comes back on the same port with the same passwords
-            self.redis = RedisServer(credentials=self.settings.credentials,
-                                     prefix=self.settings.key_prefix).start().keep_alive()
+            self.redis = (
+                RedisServer(credentials=self.settings.credentials, prefix=self.settings.key_prefix).start().keep_alive()
+            )
             self.settings = replace(self.settings, redis_url=self.redis.url)
             log.info("started redis-server on %s:%d", self.redis.host, self.redis.port)
         n_actors = len(self.actor_team_sizes)
@@ -187,23 +194,38 @@ class ServiceRun:
         built = build_run_learners(self.cfg)
         learner_counters, disc_counters = self._load_checkpoints(built) if self.resume else ({}, {})
         if self.cfg.init_from and not self.resume:
-            record_init(self.run_dir or ".", init_learners(built.ppo, built.disc, load_init_source(self.cfg.init_from),
-                                                           self.cfg))
+            record_init(
+                self.run_dir or ".",
+                init_learners(built.ppo, built.disc, load_init_source(self.cfg.init_from), self.cfg),
+            )
         self._reset_redis_state()
         self._start_learner_groups(built)
 
         # the caps the supervised services read too ($TEAMHOI_MAX_ACTORS ...), sized from the run
         limits = InputLimits.from_env(actors=n_actors)
-        self.learner = LearnerService(self.cfg, built.ppo, self.settings.for_role(Role.LEARNER), expected_actors=n_actors,
-                                      run_dir=self.run_dir, callbacks=built.callbacks, limits=limits)
+        self.learner = LearnerService(
+            self.cfg,
+            built.ppo,
+            self.settings.for_role(Role.LEARNER),
+            expected_actors=n_actors,
+            run_dir=self.run_dir,
+            callbacks=built.callbacks,
+            limits=limits,
+        )
         self.learner.restore_counters(learner_counters)
         self.learner.start()
         if built.disc is not None:
-            self.disc = DiscriminatorService(self.cfg, built.disc, self.settings.for_role(Role.DISCRIMINATOR),
-                                             expected_actors=n_actors,
-                                             proprio_dim=built.proprio_dim, action_dim=built.action_dim,
-                                             start_round=int(built.ppo.policy_version), run_dir=self.run_dir,
-                                             limits=limits)
+            self.disc = DiscriminatorService(
+                self.cfg,
+                built.disc,
+                self.settings.for_role(Role.DISCRIMINATOR),
+                expected_actors=n_actors,
+                proprio_dim=built.proprio_dim,
+                action_dim=built.action_dim,
+                start_round=int(built.ppo.policy_version),
+                run_dir=self.run_dir,
+                limits=limits,
+            )
             self.disc.restore_counters(disc_counters)
             self.disc.start()
         self._start_actors()
@@ -212,8 +234,13 @@ class ServiceRun:
     def _start_learner_groups(self, built) -> None:
         """learner.replicas / amp.replicas > 1: the learners become rank 0 of local groups of
         follower processes (services.update.learner_group; docs/services.md)."""
-        self.groups = lead_groups(built, self.cfg, ("ppo", "disc"), join_timeout_s=self.settings.group_join_timeout_s,
-                                  secret=group_secret(self.settings))
+        self.groups = lead_groups(
+            built,
+            self.cfg,
+            ("ppo", "disc"),
+            join_timeout_s=self.settings.group_join_timeout_s,
+            secret=group_secret(self.settings),
+        )
 
     def _load_checkpoints(self, built) -> tuple[dict, dict]:
         """--resume: the learners' states from the newest checkpoints of the run folder.
@@ -241,8 +268,12 @@ class ServiceRun:
         self.start_updates = int(learner_counters.get("updates", 0))
         self.disc_start_updates = int(disc_counters.get("updates", 0))
         self.start_samples = int(learner_counters.get("samples", 0))
-        log.info("resuming at policy v%d (%d updates, %d samples)", built.ppo.policy_version, self.start_updates,
-                 self.start_samples)
+        log.info(
+            "resuming at policy v%d (%d updates, %d samples)",
+            built.ppo.policy_version,
+            self.start_updates,
+            self.start_samples,
+        )
         return learner_counters, disc_counters
 
     def _start_supervised_services(self) -> None:
@@ -256,21 +287,35 @@ class ServiceRun:
         if not self.resume:
             old = [str(index.newest(k).path) for k in kinds if index.newest(k)]
             if old:  # `teamhoi train` refuses such a folder before anything starts; this guards other callers
-                raise ValueError(f"{self.run_dir} already holds service checkpoints ({', '.join(old)}): pass --resume "
-                                 "to continue that run, or choose another --output")
+                raise ValueError(
+                    f"{self.run_dir} already holds service checkpoints ({', '.join(old)}): pass --resume "
+                    "to continue that run, or choose another --output"
+                )
         elif index.newest("learner") is None:
             raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
         write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
         # For `teamhoi status --run DIR` of this local run: the operator's token, readable by its owner only.
-        write_run_token(self.run_dir, self.settings.credentials.tokens.get(Role.OPERATOR, self.settings.auth_token) or "")
+        write_run_token(
+            self.run_dir, self.settings.credentials.tokens.get(Role.OPERATOR, self.settings.auth_token) or ""
+        )
         self._reset_redis_state()
-        self.supervisor = ServiceSupervisor(self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds,
-                                            on_change=self._services_changed)
+        self.supervisor = ServiceSupervisor(
+            self.cfg, self.settings, self.run_dir, len(self.actor_team_sizes), kinds, on_change=self._services_changed
+        )
         s = self.settings
         self.supervisor.start(in_turn=self.resume)  # resumed: the discriminator reads the learner's round
-        remotes = {kind: RemoteService(kind, svc.address, s.max_message_bytes, s.control_deadline_s, s.auth_token,
-                                       s.tls, down_timeout_s=s.service_down_timeout_s).wait_ready()
-                   for kind, svc in self.supervisor.services.items()}
+        remotes = {
+            kind: RemoteService(
+                kind,
+                svc.address,
+                s.max_message_bytes,
+                s.control_deadline_s,
+                s.auth_token,
+                s.tls,
+                down_timeout_s=s.service_down_timeout_s,
+            ).wait_ready()
+            for kind, svc in self.supervisor.services.items()
+        }
         self.learner, self.disc = remotes["learner"], remotes.get("discriminator")
         self.start_updates = int(self.learner.counters.updates)
         self.start_samples = int(self.learner.counters.samples)
@@ -298,16 +343,31 @@ class ServiceRun:
     def _attach_external_services(self) -> None:
         """Services started by `python -m services.learner|discriminator` (compose): watch them."""
         s = self.settings
-        self.learner = RemoteService("learner", s.learner_address, s.max_message_bytes, s.control_deadline_s,
-                                     s.auth_token, s.tls, down_timeout_s=s.service_down_timeout_s)
+        self.learner = RemoteService(
+            "learner",
+            s.learner_address,
+            s.max_message_bytes,
+            s.control_deadline_s,
+            s.auth_token,
+            s.tls,
+            down_timeout_s=s.service_down_timeout_s,
+        )
         self.learner.wait_ready()
         if self.cfg.uses_amp():
-            self.disc = RemoteService("discriminator", s.discriminator_address, s.max_message_bytes,
-                                      s.control_deadline_s, s.auth_token, s.tls,
-                                      down_timeout_s=s.service_down_timeout_s).wait_ready()
+            self.disc = RemoteService(
+                "discriminator",
+                s.discriminator_address,
+                s.max_message_bytes,
+                s.control_deadline_s,
+                s.auth_token,
+                s.tls,
+                down_timeout_s=s.service_down_timeout_s,
+            ).wait_ready()
         if self.learner.counters.updates:
-            raise RuntimeError(f"the learner at {s.learner_address} has already made {self.learner.counters.updates} "
-                               "updates; start fresh services (resuming external services is not implemented)")
+            raise RuntimeError(
+                f"the learner at {s.learner_address} has already made {self.learner.counters.updates} "
+                "updates; start fresh services (resuming external services is not implemented)"
+            )
 
     def _cluster_actor_count(self) -> int:
         """Actors the Ray cluster's CPUs hold, read once the CPU total has settled (workers
@@ -323,13 +383,20 @@ class ServiceRun:
             elif cpus >= per and time.monotonic() - since >= settle:
                 break
             if time.monotonic() > t_end:
-                raise RuntimeError(f"the Ray cluster offers {cpus:g} CPUs after 600 s; an actor needs "
-                                   f"actor_num_cpus={per:g} (start Ray workers with --num-cpus, $TEAMHOI_WORKER_CPUS)")
+                raise RuntimeError(
+                    f"the Ray cluster offers {cpus:g} CPUs after 600 s; an actor needs "
+                    f"actor_num_cpus={per:g} (start Ray workers with --num-cpus, $TEAMHOI_WORKER_CPUS)"
+                )
             time.sleep(0.5)
         n = int(cpus // per)
         nodes = sum(1 for node in ray.nodes() if node.get("Alive") and node.get("Resources", {}).get("CPU", 0) > 0)
-        log.warning("actor count from the Ray cluster: %d CPUs on %d nodes / actor_num_cpus %g = %d actors",
-                    int(cpus), nodes, per, n)
+        log.warning(
+            "actor count from the Ray cluster: %d CPUs on %d nodes / actor_num_cpus %g = %d actors",
+            int(cpus),
+            nodes,
+            per,
+            n,
+        )
         return n
 
     def _publish_actor_count(self) -> None:
@@ -361,8 +428,7 @@ class ServiceRun:
     def _actor_class(self):
         # Unlimited Ray restarts; run_until gives an actor up after actor_max_restarts crashes
         # within ACTOR_CRASH_WINDOW_S (a crash loop), not after that many per whole run.
-        opts = dict(num_cpus=self.settings.actor_num_cpus, max_restarts=-1,
-                    max_task_retries=0, max_concurrency=2)
+        opts = dict(num_cpus=self.settings.actor_num_cpus, max_restarts=-1, max_task_retries=0, max_concurrency=2)
         if self.settings.ray_address:  # a cluster: one actor per node before two on any (and restarts elsewhere)
             opts["scheduling_strategy"] = "SPREAD"
         opts.update(self.actor_options)
@@ -392,8 +458,14 @@ class ServiceRun:
         supervised services: their services.json entries, so both always agree)."""
         if self.supervisor is not None:
             doc = self.services_doc()
-            return [{"targets": [f"{doc[k]['address'].rpartition(':')[0]}:{doc[k]['metrics_port']}"],
-                     "labels": {"job": f"teamhoi-{k}"}} for k in ("learner", "discriminator") if doc.get(k)]
+            return [
+                {
+                    "targets": [f"{doc[k]['address'].rpartition(':')[0]}:{doc[k]['metrics_port']}"],
+                    "labels": {"job": f"teamhoi-{k}"},
+                }
+                for k in ("learner", "discriminator")
+                if doc.get(k)
+            ]
         groups = []
         for svc in (self.learner, self.disc):
             if svc is not None and svc.metrics_server is not None and svc.metrics_server.port:
@@ -415,26 +487,45 @@ class ServiceRun:
     def services_doc(self) -> dict:
         """services.json's content: pid is null for a process not on this host; the Redis URL
         is written without its password."""
+
         def entry(svc):
             if svc is None:
                 return None
             child = self.supervisor.services.get(svc.name) if self.supervisor is not None else None
             if child is not None:  # a supervised process of this host
-                return {"pid": child.pid, "address": child.address, "metrics_port": child.metrics_port,
-                        "incarnation": child.incarnation}
+                return {
+                    "pid": child.pid,
+                    "address": child.address,
+                    "metrics_port": child.metrics_port,
+                    "incarnation": child.incarnation,
+                }
             # not supervised here: the service itself, or a RemoteService of another container / host
-            return {"pid": os.getpid() if svc.in_process else None, "address": self.dial_address(svc.address),
-                    "metrics_port": svc.metrics_server.port if svc.metrics_server else 0, "incarnation": 0}
+            return {
+                "pid": os.getpid() if svc.in_process else None,
+                "address": self.dial_address(svc.address),
+                "metrics_port": svc.metrics_server.port if svc.metrics_server else 0,
+                "incarnation": 0,
+            }
 
-        doc = {"learner": entry(self.learner), "discriminator": entry(self.disc),
-               "redis": {"pid": self.redis.proc.pid if self.redis is not None and self.redis.proc else None,
-                         "url": redis_url_without_secret(self.settings.redis_url),
-                         "password_required": bool(urlsplit(self.settings.redis_url or "").password)}}
+        doc = {
+            "learner": entry(self.learner),
+            "discriminator": entry(self.disc),
+            "redis": {
+                "pid": self.redis.proc.pid if self.redis is not None and self.redis.proc else None,
+                "url": redis_url_without_secret(self.settings.redis_url),
+                "password_required": bool(urlsplit(self.settings.redis_url or "").password),
+            },
+        }
         return doc
 
     # ------------------------------------------------------------------ run
-    def run_until(self, iterations: int, on_iteration: Callable[[IterationRecord], None] | None = None,
-                  timeout_s: float | None = None, on_tick: Callable[["ServiceRun"], None] | None = None) -> None:
+    def run_until(
+        self,
+        iterations: int,
+        on_iteration: Callable[[IterationRecord], None] | None = None,
+        timeout_s: float | None = None,
+        on_tick: Callable[[ServiceRun], None] | None = None,
+    ) -> None:
         """Supervise until the learner has made `iterations` updates (its policy version
         reaches `iterations`)."""
         crashes: dict[int, list[float]] = {}  # actor -> times of its counted crashes
@@ -461,9 +552,13 @@ class ServiceRun:
                     raise RuntimeError(f"{svc.name} service failed: {svc.failed!r}") from svc.failed
             history = self.learner.stats_history
             if logged > len(history):  # the learner came back from an older checkpoint: it redoes these
-                log.warning("learner resumed at update %d: iterations %d..%d are redone", self.start_updates
-                            + len(history), self.start_updates + len(history) + 1, self.start_updates + logged)
-                del self.records[len(history):]
+                log.warning(
+                    "learner resumed at update %d: iterations %d..%d are redone",
+                    self.start_updates + len(history),
+                    self.start_updates + len(history) + 1,
+                    self.start_updates + logged,
+                )
+                del self.records[len(history) :]
                 logged = len(history)
             while logged < len(history):
                 now = time.perf_counter()
@@ -480,16 +575,18 @@ class ServiceRun:
             if targets is not None:
                 targets.tick()
             if deadline is not None and time.monotonic() > deadline:
-                raise TimeoutError(f"service run: {self.learner.counters.updates}/{iterations} updates after "
-                                   f"{timeout_s:.0f} s")
+                raise TimeoutError(
+                    f"service run: {self.learner.counters.updates}/{iterations} updates after {timeout_s:.0f} s"
+                )
             if not runs:
                 # Every actor has sent its last round; the learner is finishing its updates
                 # (or waiting out the deadline of an actor that died for good).
                 if all_done_at is None:
                     all_done_at = time.monotonic()
                 if time.monotonic() - all_done_at > self.settings.actor_timeout_s + 60:
-                    raise RuntimeError(f"every actor stopped, the learner is at {self.learner.counters.updates}"
-                                       f"/{iterations} updates")
+                    raise RuntimeError(
+                        f"every actor stopped, the learner is at {self.learner.counters.updates}/{iterations} updates"
+                    )
                 time.sleep(0.05)
                 continue
             done, _ = ray.wait(list(runs.values()), num_returns=1, timeout=0.2)
@@ -505,8 +602,10 @@ class ServiceRun:
                 except RayActorError as exc:  # includes ActorDiedError
                     if exc.actor_init_failed:  # a bug or bad config, not a crash: restarting cannot help
                         raise RuntimeError(f"actor-{i} failed to start: {exc}") from exc
-                    restarting = (isinstance(exc, ActorUnavailableError)
-                                  and time.monotonic() - last_crash.get(i, -1e9) < ACTOR_RESTART_GRACE_S)  # fmt: skip
+                    restarting = (
+                        isinstance(exc, ActorUnavailableError)
+                        and time.monotonic() - last_crash.get(i, -1e9) < ACTOR_RESTART_GRACE_S
+                    )
                     if restarting:  # the same incident: Ray is still bringing the actor back
                         time.sleep(0.5)
                         runs[i] = self.actors[i].run.remote(iterations)
@@ -516,14 +615,19 @@ class ServiceRun:
                     crashes[i] = recent
                     last_crash[i] = now
                     if len(recent) > self.settings.actor_max_restarts:
-                        log.error("actor-%d died %d times within %.0f s (actor_max_restarts %d): a crash loop; not "
-                                  "resubmitting: %s", i, len(recent), ACTOR_CRASH_WINDOW_S,
-                                  self.settings.actor_max_restarts, exc)
+                        log.error(
+                            "actor-%d died %d times within %.0f s (actor_max_restarts %d): a crash loop; not "
+                            "resubmitting: %s",
+                            i,
+                            len(recent),
+                            ACTOR_CRASH_WINDOW_S,
+                            self.settings.actor_max_restarts,
+                            exc,
+                        )
                         del runs[i]
                         continue
                     self.actor_restarts += 1
-                    log.warning("actor-%d crashed (%s); Ray restarts it, resubmitting its loop",
-                                i, type(exc).__name__)
+                    log.warning("actor-%d crashed (%s); Ray restarts it, resubmitting its loop", i, type(exc).__name__)
                     runs[i] = self.actors[i].run.remote(iterations)
         self._wait_discriminator(iterations)
 
@@ -532,8 +636,10 @@ class ServiceRun:
         ran out of retries while the service restarted): the actor is fine, its loop is
         resubmitted. Bounded: service_down_timeout_s without learner progress ends the run."""
         cause = getattr(exc, "cause", None)
-        if not (isinstance(cause, grpc.RpcError) and cause.code() in (grpc.StatusCode.UNAVAILABLE,
-                                                                       grpc.StatusCode.DEADLINE_EXCEEDED)):
+        if not (
+            isinstance(cause, grpc.RpcError)
+            and cause.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+        ):
             return False
         now, updates = time.monotonic(), int(self.learner.counters.updates)
         first = outage.get(i)
@@ -558,8 +664,11 @@ class ServiceRun:
             return
         target = self.disc_start_updates + iterations - self.start_updates
         deadline = time.monotonic() + timeout_s
-        while (self.disc.counters.updates < target and not self._disc_round_done(iterations)
-               and time.monotonic() < deadline):
+        while (
+            self.disc.counters.updates < target
+            and not self._disc_round_done(iterations)
+            and time.monotonic() < deadline
+        ):
             if self.supervisor is not None:
                 self.supervisor.poll()
             self.disc.refresh()
@@ -567,8 +676,12 @@ class ServiceRun:
                 raise RuntimeError(f"discriminator service failed: {self.disc.failed!r}") from self.disc.failed
             time.sleep(0.05)
         if self.disc.counters.updates < target:
-            log.warning("discriminator made %d of %d updates within %.0f s of the learner's last",
-                        self.disc.counters.updates, target, timeout_s)
+            log.warning(
+                "discriminator made %d of %d updates within %.0f s of the learner's last",
+                self.disc.counters.updates,
+                target,
+                timeout_s,
+            )
 
     def _record(self, index: int, stats: dict[str, float], dt: float) -> IterationRecord:
         # The trainers' names (teamhoi.train.core.update_metrics), so both modes log alike.
@@ -577,19 +690,22 @@ class ServiceRun:
         m.update(rollout)
         m.update(update_metrics(ppo={k: v for k, v in stats.items() if k.startswith("ppo/")}))
         if self.disc is not None and self.disc.stats_history.first_kept <= index < len(self.disc.stats_history):
-            m.update(update_metrics(disc={k: v for k, v in self.disc.stats_history[index].items()
-                                          if k.startswith("disc/")}))
+            m.update(
+                update_metrics(disc={k: v for k, v in self.disc.stats_history[index].items() if k.startswith("disc/")})
+            )
         # Cumulative from the previous record (records are made in update order, and after a
         # redo the list is cut back with the history): O(1) per iteration, not O(iterations).
         prev = self.records[index - 1].metrics["samples"] if 0 < index <= len(self.records) else self.start_samples
         samples = int(prev) + int(stats.get("ppo/samples", 0))
-        m.update({
-            "iteration": self.start_updates + index + 1,
-            "samples": samples,
-            "policy_version": int(stats.get("ppo/policy_version", self.start_updates + index + 1)),
-            "discriminator_version": self.disc.version if self.disc is not None else 0,
-            "samples_per_second": float(stats.get("ppo/samples", 0)) / max(dt, 1e-9),
-        })
+        m.update(
+            {
+                "iteration": self.start_updates + index + 1,
+                "samples": samples,
+                "policy_version": int(stats.get("ppo/policy_version", self.start_updates + index + 1)),
+                "discriminator_version": self.disc.version if self.disc is not None else 0,
+                "samples_per_second": float(stats.get("ppo/samples", 0)) / max(dt, 1e-9),
+            }
+        )
         return IterationRecord(self.start_updates + index + 1, m)
 
     # ------------------------------------------------------------------ stop
@@ -647,9 +763,11 @@ class ServiceRun:
         return int(self.learner.counters.samples)
 
     def done_line(self) -> str:
-        return (f"done: iterations={self.learner.counters.updates} samples={self.samples} "
-                f"policy_version={self.learner.version} "
-                f"discriminator_version={self.disc.version if self.disc is not None else 0}")
+        return (
+            f"done: iterations={self.learner.counters.updates} samples={self.samples} "
+            f"policy_version={self.learner.version} "
+            f"discriminator_version={self.disc.version if self.disc is not None else 0}"
+        )
 
 
 class PrometheusTargets:
@@ -712,31 +830,49 @@ class PrometheusTargets:
 def settings_for(cfg, args: argparse.Namespace, cluster: bool) -> ServiceSettings:
     base = ServiceSettings()
     if cluster:
-        base = replace(base, ray_address="auto", learner_address="0.0.0.0:50051",
-                       discriminator_address="0.0.0.0:50052", metrics_host="0.0.0.0",
-                       learner_metrics_port=9101, discriminator_metrics_port=9102)
+        base = replace(
+            base,
+            ray_address="auto",
+            learner_address="0.0.0.0:50051",
+            discriminator_address="0.0.0.0:50052",
+            metrics_host="0.0.0.0",
+            learner_metrics_port=9101,
+            discriminator_metrics_port=9102,
+        )
     s = ServiceSettings.from_env(base)
     if getattr(args, "redis_url", None):
         s = replace(s, redis_url=args.redis_url)
     if cluster and not s.redis_url:
         raise ValueError("--cluster needs a Redis: pass --redis-url or set $TEAMHOI_REDIS_URL")
     if cluster and not s.auth_token:
-        raise ValueError("--cluster needs the launcher's token: set $TEAMHOI_AUTH_TOKEN_FILE (or $TEAMHOI_AUTH_TOKEN; "
-                         "docs/reliability.md)")
+        raise ValueError(
+            "--cluster needs the launcher's token: set $TEAMHOI_AUTH_TOKEN_FILE (or $TEAMHOI_AUTH_TOKEN; "
+            "docs/reliability.md)"
+        )
     return s.validate()
 
 
 def _cluster_run_figures(cfg, args: argparse.Namespace, settings: ServiceSettings):
     """--cluster: the run figures of the environment the services share (settings.RUN_ENV)
     where the command line does not give them. Returns (cfg, actors_from_cluster)."""
-    given = {key: getattr(args, flag, None) for key, flag in
-             (("train.iterations", "iterations"), ("train.num_actors", "num_actors"), ("train.device", "device"))}
+    given = {
+        key: getattr(args, flag, None)
+        for key, flag in (
+            ("train.iterations", "iterations"),
+            ("train.num_actors", "num_actors"),
+            ("train.device", "device"),
+        )
+    }
     for text in run_overrides_from_env():
         if given.get(text.split("=", 1)[0]) is None:
             apply_override(cfg, text)
     cfg.validate()
-    from_cluster = (getattr(args, "num_actors", None) is None and num_actors_from_env() is None
-                    and not getattr(args, "actor_team_sizes", None) and bool(settings.ray_address))
+    from_cluster = (
+        getattr(args, "num_actors", None) is None
+        and num_actors_from_env() is None
+        and not getattr(args, "actor_team_sizes", None)
+        and bool(settings.ray_address)
+    )
     return cfg, from_cluster
 
 
@@ -750,8 +886,10 @@ def write_run_token(run_dir: Path, token: str) -> Path:
     try:
         fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o600)
     except FileExistsError:
-        raise RuntimeError(f"{path} was created by someone else while this run wrote its token; refusing to "
-                           "write the token (is the run folder writable by other users?)") from None
+        raise RuntimeError(
+            f"{path} was created by someone else while this run wrote its token; refusing to "
+            "write the token (is the run folder writable by other users?)"
+        ) from None
     with os.fdopen(fd, "w") as fh:
         os.fchmod(fd, 0o600)  # the mode whatever the umask
         fh.write(token)
@@ -780,8 +918,11 @@ def _report_interrupted(run: ServiceRun, run_dir: Path, signal_name: str, resume
     newest = run_index(run_dir).newest("learner")
     # The learner's own checkpoint, not the launcher's last view of it: a service finishes
     # the update it is in and checkpoints it when stopped.
-    where = f"newest checkpoint {newest.path} (update {newest.iteration}/{run.cfg.iterations})" if newest else \
-        "no checkpoint yet"
+    where = (
+        f"newest checkpoint {newest.path} (update {newest.iteration}/{run.cfg.iterations})"
+        if newest
+        else "no checkpoint yet"
+    )
     print(f"interrupted ({signal_name}): {where}", flush=True)
     if newest is not None and resume_command:
         print(f"resume with: {resume_command}", flush=True)
@@ -803,7 +944,6 @@ def use_run_ray_token() -> None:
     AuthenticationTokenLoader.instance().reset_cache()
 
 
-
 def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
     """Entry of `teamhoi train --local/--cluster` (teamhoi/commands/train.py). Exit 0, or
     130 / 143 after SIGINT / SIGTERM (services.run.shutdown: everything stopped within
@@ -820,8 +960,15 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
         raise ValueError("--resume with TEAMHOI_EXTERNAL_SERVICES: resume the services themselves (not implemented)")
     write_config(cfg, run_dir)
     update_index(run_dir, mode="cluster" if cluster else "local", iterations=cfg.iterations, state="running")
-    run = ServiceRun(cfg, settings, team_sizes, run_dir=run_dir, resume=resume,
-                     actors_from_cluster=actors_from_cluster, supervised=not cluster)
+    run = ServiceRun(
+        cfg,
+        settings,
+        team_sizes,
+        run_dir=run_dir,
+        resume=resume,
+        actors_from_cluster=actors_from_cluster,
+        supervised=not cluster,
+    )
     finished = False
     logger = None
     with stop_guard() as guard:
@@ -829,21 +976,30 @@ def launch(cfg, args: argparse.Namespace, cluster: bool) -> int:
         try:
             run.start()
             run.write_services_json(run_dir / "services.json")  # supervised: rewritten at every restart
-            logger = TrainLogger(run_dir, cfg.iterations, start_iteration=run.start_updates,
-                                 team_sizes=cfg.envs.team_sizes, config=cfg.to_dict(),
-                                 tracker=open_tracker(cfg, run_dir, resume))
+            logger = TrainLogger(
+                run_dir,
+                cfg.iterations,
+                start_iteration=run.start_updates,
+                team_sizes=cfg.envs.team_sizes,
+                config=cfg.to_dict(),
+                tracker=open_tracker(cfg, run_dir, resume),
+            )
             if resume:
                 logger.print(f"resumed from iteration {run.start_updates} ({run_dir})")
-            logger.print(f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
-                         f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={redis_url_without_secret(run.settings.redis_url)} "
-                         f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
-                         f"{run.disc.address if run.disc else '-'} output={run_dir}")
+            logger.print(
+                f"train: preset={cfg.preset} mode={'cluster' if cluster else 'local'} actors="
+                f"{len(run.actor_team_sizes)} team sizes per actor={run.actor_team_sizes} redis={redis_url_without_secret(run.settings.redis_url)} "
+                f"learner={run.learner.address} (metrics :{run.learner.metrics_server.port}) discriminator="
+                f"{run.disc.address if run.disc else '-'} output={run_dir}"
+            )
             logger.print(f"prometheus targets: {run_dir / 'prometheus_targets.json'} (kept current)")
             run.run_until(cfg.iterations, on_iteration=lambda rec: logger.log_iteration(rec.metrics))
             finished = True
             if run.settings.final_scrape_s > 0:
-                logger.print(f"keeping the actors up {run.settings.final_scrape_s:g} s for Prometheus' last scrape "
-                             "(TEAMHOI_FINAL_SCRAPE_S)")
+                logger.print(
+                    f"keeping the actors up {run.settings.final_scrape_s:g} s for Prometheus' last scrape "
+                    "(TEAMHOI_FINAL_SCRAPE_S)"
+                )
                 time.sleep(run.settings.final_scrape_s)
         except KeyboardInterrupt:
             print(f"interrupted ({guard.name or 'SIGINT'}): stopping actors, services and redis", flush=True)

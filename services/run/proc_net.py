@@ -15,7 +15,7 @@ TCP_LISTEN = "0A"
 def _address(hex_addr: str) -> str:
     raw = bytes.fromhex(hex_addr)
     # /proc prints each 32-bit word of the address in host (little-endian) byte order
-    address = ipaddress.ip_address(b"".join(raw[i:i + 4][::-1] for i in range(0, len(raw), 4)))
+    address = ipaddress.ip_address(b"".join(raw[i : i + 4][::-1] for i in range(0, len(raw), 4)))
     mapped = getattr(address, "ipv4_mapped", None)  # ::ffff:127.0.0.1 (a dual-stack socket's IPv4 bind)
     return str(mapped or address)
 

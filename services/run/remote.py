@@ -72,8 +72,16 @@ class RemoteService:
 
     in_process = False
 
-    def __init__(self, name: str, address: str, max_message_bytes: int, deadline_s: float,
-                 auth_token: str | None = None, tls=None, down_timeout_s: float = 300.0):
+    def __init__(
+        self,
+        name: str,
+        address: str,
+        max_message_bytes: int,
+        deadline_s: float,
+        auth_token: str | None = None,
+        tls=None,
+        down_timeout_s: float = 300.0,
+    ):
         if name not in ("learner", "discriminator"):
             raise ValueError(f"RemoteService name must be 'learner' or 'discriminator', got {name!r}")
         self.name = name
@@ -98,9 +106,10 @@ class RemoteService:
         self.redone_updates = 0  # updates the service made, lost (restart) and makes again
         self.lost_statistics = 0  # updates whose statistics died with a killed service before being read
 
-    def wait_ready(self, timeout_s: float = 120.0) -> "RemoteService":
-        wait_healthy(self.address, LEARNER_SERVICE if self.name == "learner" else DISCRIMINATOR_SERVICE, timeout_s,
-                     tls=self.tls)
+    def wait_ready(self, timeout_s: float = 120.0) -> RemoteService:
+        wait_healthy(
+            self.address, LEARNER_SERVICE if self.name == "learner" else DISCRIMINATOR_SERVICE, timeout_s, tls=self.tls
+        )
         self.refresh()
         return self
 
@@ -119,19 +128,32 @@ class RemoteService:
             now = time.monotonic()
             if self.down_since is None:
                 self.down_since = now
-                log.warning("%s at %s unreachable (%s); waiting up to %.0f s for it to come back", self.name,
-                            self.address, exc.code().name, self.down_timeout_s)
+                log.warning(
+                    "%s at %s unreachable (%s); waiting up to %.0f s for it to come back",
+                    self.name,
+                    self.address,
+                    exc.code().name,
+                    self.down_timeout_s,
+                )
             elif now - self.down_since > self.down_timeout_s:
-                raise ServiceUnreachable(f"{self.name} at {self.address} unreachable for {now - self.down_since:.0f} "
-                                         f"s (service_down_timeout_s {self.down_timeout_s:g})") from exc
+                raise ServiceUnreachable(
+                    f"{self.name} at {self.address} unreachable for {now - self.down_since:.0f} "
+                    f"s (service_down_timeout_s {self.down_timeout_s:g})"
+                ) from exc
             return
         if self.down_since is not None:
-            log.warning("%s at %s answers again (after %.1f s), at update %d", self.name, self.address,
-                        time.monotonic() - self.down_since, st.updates)
+            log.warning(
+                "%s at %s answers again (after %.1f s), at update %d",
+                self.name,
+                self.address,
+                time.monotonic() - self.down_since,
+                st.updates,
+            )
             self.down_since = None
         self.version = int(st.version)
-        self.counters = Counters(st.chunks_accepted, st.chunks_duplicate, st.chunks_stale, st.chunks_invalid,
-                                 st.samples, st.updates)
+        self.counters = Counters(
+            st.chunks_accepted, st.chunks_duplicate, st.chunks_stale, st.chunks_invalid, st.samples, st.updates
+        )
         self.metrics_server = _Port(int(st.metrics_port))
         if st.healthy:
             self.failing_since = None
@@ -144,8 +166,13 @@ class RemoteService:
         now = time.monotonic()
         if self.failing_since is None:
             self.failing_since = now
-            log.warning("%s at %s reports a failure (%s); waiting up to %.0f s for its restart", self.name,
-                        self.address, st.error[:300], self.down_timeout_s)
+            log.warning(
+                "%s at %s reports a failure (%s); waiting up to %.0f s for its restart",
+                self.name,
+                self.address,
+                st.error[:300],
+                self.down_timeout_s,
+            )
         elif now - self.failing_since > self.down_timeout_s:
             self.failed = RuntimeError(f"{self.name} at {self.address}: {st.error}")
 
@@ -161,8 +188,9 @@ class RemoteService:
             if st.updates < seen:  # restarted from an older checkpoint: it redoes these updates
                 redo = seen - int(st.updates)
                 self.redone_updates += redo
-                log.warning("%s is back at update %d (had made %d): %d updates are redone", self.name, st.updates,
-                            seen, redo)
+                log.warning(
+                    "%s is back at update %d (had made %d): %d updates are redone", self.name, st.updates, seen, redo
+                )
                 if st.updates < self.base:
                     self.base, self.stats_history = int(st.updates), StatsHistory()
                 else:

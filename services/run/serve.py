@@ -60,9 +60,13 @@ log = logging.getLogger(__name__)
 LINGER_AFTER_LAST_UPDATE_S = 300.0
 DONE_GRACE_S = 5.0
 
-CLUSTER_DEFAULTS = ServiceSettings(learner_address="0.0.0.0:50051", discriminator_address="0.0.0.0:50052",
-                                   metrics_host="0.0.0.0", learner_metrics_port=9101,
-                                   discriminator_metrics_port=9102)
+CLUSTER_DEFAULTS = ServiceSettings(
+    learner_address="0.0.0.0:50051",
+    discriminator_address="0.0.0.0:50052",
+    metrics_host="0.0.0.0",
+    learner_metrics_port=9101,
+    discriminator_metrics_port=9102,
+)
 
 
 def main(kind: str, argv: list[str] | None = None) -> int:
@@ -71,18 +75,26 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default=None)
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--output", default=None, help="run folder for this service's checkpoints")
-    parser.add_argument("--follow", default=None, metavar="HOST:PORT",
-                        help="run as a follower replica of the learner group whose leader (this service run with "
-                             "learner.group_address / amp.group_address = HOST:PORT) listens there; the run's config "
-                             "comes from the leader (--preset, --config, --set are ignored)")
+    parser.add_argument(
+        "--follow",
+        default=None,
+        metavar="HOST:PORT",
+        help="run as a follower replica of the learner group whose leader (this service run with "
+        "learner.group_address / amp.group_address = HOST:PORT) listens there; the run's config "
+        "comes from the leader (--preset, --config, --set are ignored)",
+    )
     args = parser.parse_args(argv)
     if args.follow is not None:
         return follow_main(kind, args.follow)
 
     # Precedence: the service's default device (auto) < the run figures of the environment <
     # --output / --set on the command line.
-    overrides = (["train.device=auto"] + run_overrides_from_env() + list(args.overrides)
-                 + ([f"train.output_dir={args.output}"] if args.output else []))
+    overrides = (
+        ["train.device=auto"]
+        + run_overrides_from_env()
+        + list(args.overrides)
+        + ([f"train.output_dir={args.output}"] if args.output else [])
+    )
     cfg = load_config(args.preset, args.config, overrides)
     settings = ServiceSettings.from_env(CLUSTER_DEFAULTS)
 
@@ -91,9 +103,11 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     if not settings.redis_url:
         raise SystemExit(f"services.{kind}: set $TEAMHOI_REDIS_URL (e.g. redis://redis:6379/0)")
     if not settings.caller_tokens():
-        raise SystemExit(f"services.{kind}: set the callers' tokens, $TEAMHOI_ACTOR_TOKEN_FILE, "
-                         "$TEAMHOI_LAUNCHER_TOKEN_FILE, $TEAMHOI_OPERATOR_TOKEN_FILE (or one $TEAMHOI_AUTH_TOKEN for "
-                         "every caller): every call to a service must carry one (docs/reliability.md)")
+        raise SystemExit(
+            f"services.{kind}: set the callers' tokens, $TEAMHOI_ACTOR_TOKEN_FILE, "
+            "$TEAMHOI_LAUNCHER_TOKEN_FILE, $TEAMHOI_OPERATOR_TOKEN_FILE (or one $TEAMHOI_AUTH_TOKEN for "
+            "every caller): every call to a service must carry one (docs/reliability.md)"
+        )
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
 
@@ -115,17 +129,30 @@ def main(kind: str, argv: list[str] | None = None) -> int:
 
     # learner.replicas / amp.replicas > 1: follower processes on this node, or joining the
     # group address from other nodes (docs/services.md "Learner group")
-    groups = lead_groups(built, cfg, ("ppo",) if kind == "learner" else ("disc",),
-                         join_timeout_s=settings.group_join_timeout_s, secret=group_secret(settings))
+    groups = lead_groups(
+        built,
+        cfg,
+        ("ppo",) if kind == "learner" else ("disc",),
+        join_timeout_s=settings.group_join_timeout_s,
+        secret=group_secret(settings),
+    )
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
     expected = fixed_actors if fixed_actors is not None else _UNKNOWN_ACTORS
     if kind == "learner":
-        svc = LearnerService(cfg, built.ppo, settings, expected_actors=expected, run_dir=run_dir,
-                              limits=limits, callbacks=built.callbacks)
+        svc = LearnerService(
+            cfg,
+            built.ppo,
+            settings,
+            expected_actors=expected,
+            run_dir=run_dir,
+            limits=limits,
+            callbacks=built.callbacks,
+        )
     else:
         if built.disc is None:
-            raise SystemExit("services.discriminator: this config trains no discriminators (amp.enabled false "
-                             "or the mover body)")
+            raise SystemExit(
+                "services.discriminator: this config trains no discriminators (amp.enabled false or the mover body)"
+            )
         start_round = 0
         if resumed is not None:
             policy = WeightStore(settings.redis_url, "policy", prefix=settings.key_prefix)
@@ -134,9 +161,17 @@ def main(kind: str, argv: list[str] | None = None) -> int:
             finally:
                 policy.close()
             start_round = max(int(resumed.get("round", 0)), int(live or 0))
-        svc = DiscriminatorService(cfg, built.disc, settings, expected_actors=expected,
-                                   proprio_dim=built.proprio_dim, action_dim=built.action_dim, run_dir=run_dir,
-                                   limits=limits, start_round=start_round)
+        svc = DiscriminatorService(
+            cfg,
+            built.disc,
+            settings,
+            expected_actors=expected,
+            proprio_dim=built.proprio_dim,
+            action_dim=built.action_dim,
+            run_dir=run_dir,
+            limits=limits,
+            start_round=start_round,
+        )
     if resumed is not None:
         svc.restore_counters(resumed.get("counters", {}))
     stop = threading.Event()
@@ -152,9 +187,12 @@ def main(kind: str, argv: list[str] | None = None) -> int:
     resumed_at = f" (resumed at update {svc.counters.updates})" if resumed is not None else ""
     if redone is not None:
         resumed_at += f", {redone} updates redone"
-    print(f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
-          f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
-          f"{fixed_actors if fixed_actors is not None else 'from the launcher'}", flush=True)
+    print(
+        f"{kind} serving on {svc.address}, metrics :{svc.metrics_server.port}, version {svc.version}{resumed_at}, "
+        f"device {cfg.resolved_device()}, iterations {cfg.iterations}, actors "
+        f"{fixed_actors if fixed_actors is not None else 'from the launcher'}",
+        flush=True,
+    )
     finished = False
     try:
         code = _serve_until_done(kind, svc, cfg, state, stop, fixed_actors is None)
@@ -195,8 +233,9 @@ def _redone_updates(kind: str, settings, built) -> int | None:
     version = int(built.ppo.policy_version) if kind == "learner" else int(built.disc.discriminator_version)
     store = None
     try:
-        store = WeightStore(settings.redis_url, "policy" if kind == "learner" else "discriminator",
-                            prefix=settings.key_prefix)
+        store = WeightStore(
+            settings.redis_url, "policy" if kind == "learner" else "discriminator", prefix=settings.key_prefix
+        )
         live = store.latest_version()
     except Exception as exc:  # noqa: BLE001 - a figure for the log only; the service starts anyway
         log.warning("%s: could not read the published version from Redis: %s", kind, type(exc).__name__)
@@ -223,13 +262,20 @@ def resume_learner(kind: str, built, run_dir: Path) -> dict | None:
         version = int(built.ppo.policy_version)
     else:
         if built.disc is None:
-            raise SystemExit(f"services.discriminator: {path} is a discriminator checkpoint but this config "
-                             "trains no discriminators")
+            raise SystemExit(
+                f"services.discriminator: {path} is a discriminator checkpoint but this config trains no discriminators"
+            )
         DiscriminatorLearning(built.disc).load_state_dict(state)
         version = int(built.disc.discriminator_version)
     counters = state.get("counters", {})
-    log.warning("%s: resuming from %s: version %d, %d updates, %d samples", kind, path, version,
-                int(counters.get("updates", 0)), int(counters.get("samples", 0)))
+    log.warning(
+        "%s: resuming from %s: version %d, %d updates, %d samples",
+        kind,
+        path,
+        version,
+        int(counters.get("updates", 0)),
+        int(counters.get("samples", 0)),
+    )
     return state
 
 
@@ -252,8 +298,11 @@ def _serve_until_done(kind: str, svc, cfg, state, stop: threading.Event, actors_
         if svc.counters.updates >= cfg.iterations:
             if last_update_at is None:
                 last_update_at = time.monotonic()
-                print(f"{kind}: last update {svc.counters.updates}/{cfg.iterations} done (final checkpoint in "
-                      f"{cfg.output_dir}); waiting for the launcher", flush=True)
+                print(
+                    f"{kind}: last update {svc.counters.updates}/{cfg.iterations} done (final checkpoint in "
+                    f"{cfg.output_dir}); waiting for the launcher",
+                    flush=True,
+                )
             if state.done():
                 # a moment for the launcher to exit first: `docker compose up
                 # --exit-code-from launcher` must see the launcher's exit, not this one
@@ -261,8 +310,11 @@ def _serve_until_done(kind: str, svc, cfg, state, stop: threading.Event, actors_
                 print(f"{kind}: run done, exiting", flush=True)
                 return 0
             if time.monotonic() - last_update_at > LINGER_AFTER_LAST_UPDATE_S:
-                log.warning("%s: no 'done' from the launcher %.0f s after the last update; exiting",
-                            kind, LINGER_AFTER_LAST_UPDATE_S)
+                log.warning(
+                    "%s: no 'done' from the launcher %.0f s after the last update; exiting",
+                    kind,
+                    LINGER_AFTER_LAST_UPDATE_S,
+                )
                 return 0
     print(f"{kind}: stopped by signal at update {svc.counters.updates}/{cfg.iterations}", flush=True)
     return 0

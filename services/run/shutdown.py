@@ -59,8 +59,8 @@ def _stat(pid: int) -> tuple[int, str, int, str] | None:
             raw = fh.read().decode(errors="replace")
     except OSError:
         return None
-    comm = raw[raw.index("(") + 1: raw.rindex(")")]
-    rest = raw[raw.rindex(")") + 2:].split()
+    comm = raw[raw.index("(") + 1 : raw.rindex(")")]
+    rest = raw[raw.rindex(")") + 2 :].split()
     return int(rest[1]), comm, int(rest[19]), rest[0]
 
 
@@ -116,7 +116,7 @@ class StopGuard:
     Use `stop_guard()`: the outermost one (a curriculum's, else the launcher's) owns the
     handlers, and on leaving stops what is left of the processes it has seen."""
 
-    _active: "StopGuard | None" = None
+    _active: StopGuard | None = None
 
     def __init__(self, hard_stop_s: float = HARD_STOP_S):
         self.hard_stop_s = hard_stop_s
@@ -127,7 +127,7 @@ class StopGuard:
         # Last words of a hard stop (the launcher's: the newest checkpoint, the resume command).
         self.farewell: Callable[[], None] | None = None
 
-    def __enter__(self) -> "StopGuard":
+    def __enter__(self) -> StopGuard:
         StopGuard._active = self
         self._install()
         return self
@@ -136,8 +136,11 @@ class StopGuard:
         try:
             left = reap(list(self.known.values()))
             if left:
-                log.warning("stopped %d process(es) the run left behind: %s", len(left),
-                            ", ".join(f"{p.name} ({p.pid})" for p in left))
+                log.warning(
+                    "stopped %d process(es) the run left behind: %s",
+                    len(left),
+                    ", ".join(f"{p.name} ({p.pid})" for p in left),
+                )
         finally:
             self._done.set()  # the orderly stop is over: the watchdog stands down
             for sig, handler in self._previous.items():

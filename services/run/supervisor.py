@@ -33,9 +33,9 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Callable
 
 from services.run.proc_net import listening_sockets
 from services.wire.credentials import Role
@@ -51,8 +51,10 @@ INTERRUPT_GRACE_S = 5.0  # the same after Ctrl-C / SIGTERM (services.run.shutdow
 
 
 PORTS_FD_VAR = "TEAMHOI_PORTS_FD"
-ADDRESS_VAR = {"learner": ("TEAMHOI_LEARNER_ADDRESS", "TEAMHOI_LEARNER_METRICS_PORT"),
-               "discriminator": ("TEAMHOI_DISCRIMINATOR_ADDRESS", "TEAMHOI_DISCRIMINATOR_METRICS_PORT")}
+ADDRESS_VAR = {
+    "learner": ("TEAMHOI_LEARNER_ADDRESS", "TEAMHOI_LEARNER_METRICS_PORT"),
+    "discriminator": ("TEAMHOI_DISCRIMINATOR_ADDRESS", "TEAMHOI_DISCRIMINATOR_METRICS_PORT"),
+}
 
 
 def report_ports(grpc_port: int, metrics_port: int, environ=os.environ) -> None:
@@ -77,9 +79,14 @@ def service_environment(settings: ServiceSettings, kind: str, num_actors: int, b
     caller's environment (the child takes them from the run's config.yaml). `settings` are the
     child's own (ServiceSettings.for_role): its Redis user, the callers' tokens it checks, and
     no secret of the caller's environment."""
-    env = {k: v for k, v in (os.environ if base_env is None else base_env).items()
-           if k not in RUN_ENV and k not in ServiceSettings.ENV.values() and k not in ServiceSettings.CREDENTIAL_ENV
-           and not k.startswith("RAY_AUTH_")}  # the services use no Ray: not its token either
+    env = {
+        k: v
+        for k, v in (os.environ if base_env is None else base_env).items()
+        if k not in RUN_ENV
+        and k not in ServiceSettings.ENV.values()
+        and k not in ServiceSettings.CREDENTIAL_ENV
+        and not k.startswith("RAY_AUTH_")
+    }  # the services use no Ray: not its token either
     env.update(settings.credentials.environment())
     for name, var in ServiceSettings.ENV.items():
         if name in ("ray_address", "external_services", "advertise_host"):
@@ -92,8 +99,9 @@ def service_environment(settings: ServiceSettings, kind: str, num_actors: int, b
     env["TEAMHOI_SUPERVISOR_PID"] = str(os.getpid())
     env["PYTHONUNBUFFERED"] = "1"
     repo = str(Path(__file__).resolve().parents[2])
-    env["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([repo] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep)
-                                                                 if p]))
+    env["PYTHONPATH"] = os.pathsep.join(
+        dict.fromkeys([repo] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    )
     return env
 
 
@@ -132,9 +140,15 @@ class SupervisedService:
             with open(self.log_path, "ab") as out:
                 out.write(f"--- {self.kind} incarnation {self.incarnation} ---\n".encode())
                 out.flush()
-                self.proc = subprocess.Popen(self.command, env={**self.env, PORTS_FD_VAR: str(write_end)}, stdout=out,
-                                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                             start_new_session=True, pass_fds=(write_end,))
+                self.proc = subprocess.Popen(
+                    self.command,
+                    env={**self.env, PORTS_FD_VAR: str(write_end)},
+                    stdout=out,
+                    stderr=subprocess.STDOUT,
+                    stdin=subprocess.DEVNULL,
+                    start_new_session=True,
+                    pass_fds=(write_end,),
+                )
         except BaseException:
             os.close(read_end)
             raise
@@ -144,8 +158,7 @@ class SupervisedService:
         self._ports_fd, self._ports_read = read_end, b""
         self.healthy = False
         self._started_at = time.monotonic()
-        log.info("started %s (pid %d, incarnation %d) on %s", self.kind, self.proc.pid, self.incarnation,
-                 self.address)
+        log.info("started %s (pid %d, incarnation %d) on %s", self.kind, self.proc.pid, self.incarnation, self.address)
 
     def _close_ports_pipe(self) -> None:
         if self._ports_fd is not None:
@@ -177,8 +190,15 @@ class SupervisedService:
             address_var, metrics_var = ADDRESS_VAR[self.kind]
             self.env = {**self.env, address_var: self.address, metrics_var: str(metrics_port)}
         elif (grpc_port, metrics_port) != (int(port), self.metrics_port):
-            log.error("%s (pid %d) bound ports %d / %d, not its service's %s / %d; killing it", self.kind,
-                      self.proc.pid, grpc_port, metrics_port, self.address, self.metrics_port)
+            log.error(
+                "%s (pid %d) bound ports %d / %d, not its service's %s / %d; killing it",
+                self.kind,
+                self.proc.pid,
+                grpc_port,
+                metrics_port,
+                self.address,
+                self.metrics_port,
+            )
             self.kill()
             return False
         return True
@@ -202,12 +222,16 @@ class SupervisedService:
         deadline = self._started_at + self.start_timeout_s
         while not self._check_health():
             if self.proc.poll() is not None:
-                raise ServiceCrashLoop(f"{self.kind} exited with code {self.proc.returncode} while starting; see "
-                                       f"{self.log_path}:\n{self.log_tail()}")
+                raise ServiceCrashLoop(
+                    f"{self.kind} exited with code {self.proc.returncode} while starting; see "
+                    f"{self.log_path}:\n{self.log_tail()}"
+                )
             if time.monotonic() > deadline:
                 self.kill()
-                raise ServiceCrashLoop(f"{self.kind} did not answer its health check within "
-                                       f"{self.start_timeout_s:g} s (service_start_timeout_s); see {self.log_path}")
+                raise ServiceCrashLoop(
+                    f"{self.kind} did not answer its health check within "
+                    f"{self.start_timeout_s:g} s (service_start_timeout_s); see {self.log_path}"
+                )
             time.sleep(0.2)
         self.healthy = True
 
@@ -223,23 +247,39 @@ class SupervisedService:
                 self._checked_at = now
                 self.healthy = self._check_health()
                 if self.healthy:
-                    log.warning("%s incarnation %d (pid %d) is serving again (%.1f s after its start)", self.kind,
-                                self.incarnation, self.proc.pid, now - self._started_at)
+                    log.warning(
+                        "%s incarnation %d (pid %d) is serving again (%.1f s after its start)",
+                        self.kind,
+                        self.incarnation,
+                        self.proc.pid,
+                        now - self._started_at,
+                    )
                 elif now - self._started_at > self.start_timeout_s:
-                    log.error("%s (pid %d) did not answer its health check within %.0f s; killing it", self.kind,
-                              self.proc.pid, self.start_timeout_s)
+                    log.error(
+                        "%s (pid %d) did not answer its health check within %.0f s; killing it",
+                        self.kind,
+                        self.proc.pid,
+                        self.start_timeout_s,
+                    )
                     self.kill()
             return False
         if code == 0 and finished:
             return False
         self.deaths = [t for t in self.deaths if now - t < RESTART_WINDOW_S] + [now]
         if len(self.deaths) > self.max_restarts:
-            raise ServiceCrashLoop(f"{self.kind} died {len(self.deaths)} times within {RESTART_WINDOW_S:.0f} s "
-                                   f"(service_max_restarts {self.max_restarts}); last exit code {code}; see "
-                                   f"{self.log_path}:\n{self.log_tail()}")
+            raise ServiceCrashLoop(
+                f"{self.kind} died {len(self.deaths)} times within {RESTART_WINDOW_S:.0f} s "
+                f"(service_max_restarts {self.max_restarts}); last exit code {code}; see "
+                f"{self.log_path}:\n{self.log_tail()}"
+            )
         how = f"signal {-code}" if code < 0 else f"exit code {code}"
-        log.warning("%s (pid %d, incarnation %d) died (%s); restarting it from its newest checkpoint", self.kind,
-                    self.proc.pid, self.incarnation, how)
+        log.warning(
+            "%s (pid %d, incarnation %d) died (%s); restarting it from its newest checkpoint",
+            self.kind,
+            self.proc.pid,
+            self.incarnation,
+            how,
+        )
         self.restarts += 1
         self.start()
         return True
@@ -273,8 +313,9 @@ class SupervisedService:
         try:
             self.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
         except subprocess.TimeoutExpired:
-            log.warning("%s (pid %d) did not leave within its stop grace after SIGTERM; killing it", self.kind,
-                        self.proc.pid)
+            log.warning(
+                "%s (pid %d) did not leave within its stop grace after SIGTERM; killing it", self.kind, self.proc.pid
+            )
             self.kill()
 
 
@@ -282,8 +323,15 @@ class ServiceSupervisor:
     """The supervised services of one local run; `on_change` runs after every (re)start
     (the launcher rewrites services.json)."""
 
-    def __init__(self, cfg, settings: ServiceSettings, run_dir: Path, num_actors: int, kinds: list[str],
-                 on_change: Callable[[], None] | None = None):
+    def __init__(
+        self,
+        cfg,
+        settings: ServiceSettings,
+        run_dir: Path,
+        num_actors: int,
+        kinds: list[str],
+        on_change: Callable[[], None] | None = None,
+    ):
         self.services: dict[str, SupervisedService] = {}
         self.on_change = on_change
         config_path = run_dir / "config.yaml"  # written by the launcher (write_config) before this
@@ -292,16 +340,38 @@ class ServiceSupervisor:
             address = f"127.0.0.1:{port}"
             s = settings
 
-            s = replace(s, metrics_host="127.0.0.1", learner_address=address if kind == "learner" else s.learner_address,
-                        discriminator_address=address if kind == "discriminator" else s.discriminator_address,
-                        learner_metrics_port=metrics_port if kind == "learner" else 0,
-                        discriminator_metrics_port=metrics_port if kind == "discriminator" else 0)
-            command = [sys.executable, "-m", f"services.{kind}", "--preset", cfg.preset, "--config", str(config_path),
-                       "--set", f"train.device={cfg.device}", "--output", str(run_dir)]
+            s = replace(
+                s,
+                metrics_host="127.0.0.1",
+                learner_address=address if kind == "learner" else s.learner_address,
+                discriminator_address=address if kind == "discriminator" else s.discriminator_address,
+                learner_metrics_port=metrics_port if kind == "learner" else 0,
+                discriminator_metrics_port=metrics_port if kind == "discriminator" else 0,
+            )
+            command = [
+                sys.executable,
+                "-m",
+                f"services.{kind}",
+                "--preset",
+                cfg.preset,
+                "--config",
+                str(config_path),
+                "--set",
+                f"train.device={cfg.device}",
+                "--output",
+                str(run_dir),
+            ]
             self.services[kind] = SupervisedService(
-                kind, address, metrics_port, command, service_environment(s.for_role(Role(kind)), kind, num_actors),
-                run_dir / "logs" / f"{kind}.log", settings.service_max_restarts, settings.service_start_timeout_s,
-                tls=settings.tls)
+                kind,
+                address,
+                metrics_port,
+                command,
+                service_environment(s.for_role(Role(kind)), kind, num_actors),
+                run_dir / "logs" / f"{kind}.log",
+                settings.service_max_restarts,
+                settings.service_start_timeout_s,
+                tls=settings.tls,
+            )
 
     def start(self, in_turn: bool) -> None:
         """Start every service and wait until each answers; `in_turn`: one after the other

@@ -109,8 +109,11 @@ class BatchAssembler(Generic[T]):
         self.max_future_rounds = int(max_future_rounds) if accept_future else 0
         # One chunk per round in the lag window (+ the future rounds a lagging discriminator
         # buffers): more from one (actor, group) can only be a client bug or an attack.
-        self.max_buffered_per_group = (int(max_buffered_per_group) if max_buffered_per_group is not None
-                                       else self.max_policy_lag + 1 + self.max_future_rounds)
+        self.max_buffered_per_group = (
+            int(max_buffered_per_group)
+            if max_buffered_per_group is not None
+            else self.max_policy_lag + 1 + self.max_future_rounds
+        )
         if self.max_buffered_per_group < 1:
             raise ValueError(f"max_buffered_per_group must be >= 1, got {self.max_buffered_per_group}")
         self._per_group: dict[tuple[str, str], int] = {}
@@ -266,7 +269,7 @@ class BatchAssembler(Generic[T]):
             if key.policy_version <= self.current:  # eligible for the round being assembled
                 have = self._have.get(group, 0)
                 self._have[group] = have + 1
-                if (not have and group in self._group_order and key.actor_id in self._delivered):
+                if not have and group in self._group_order and key.actor_id in self._delivered:
                     self._owed -= 1  # a registered group of a counted actor: it owes no more
                 if self._first_eligible is None or t < self._first_eligible:
                     self._first_eligible = t
@@ -303,7 +306,8 @@ class BatchAssembler(Generic[T]):
         """Counted actors with a group that has no eligible chunk (registered-only ones are not
         awaited: a registration alone must not hold a round). O(registered): at a take only."""
         return [
-            reg.actor_id for reg in self._registered.values()
+            reg.actor_id
+            for reg in self._registered.values()
             if reg.actor_id in self._delivered and any(not self._have.get((reg.actor_id, g)) for g in reg.groups)
         ]
 
@@ -344,8 +348,14 @@ class BatchAssembler(Generic[T]):
                 for a in timed_out:
                     self._deregister(a)
                 self.timed_out_total += len(timed_out)
-            eligible.sort(key=lambda b: (b[0].actor_id, self._group_order.get((b[0].actor_id, b[0].env_group), 0),
-                                         b[0].policy_version, b[0].sequence))
+            eligible.sort(
+                key=lambda b: (
+                    b[0].actor_id,
+                    self._group_order.get((b[0].actor_id, b[0].env_group), 0),
+                    b[0].policy_version,
+                    b[0].sequence,
+                )
+            )
             # One chunk per (actor, group) per update: an actor running ahead (max_policy_lag
             # > 0) keeps its newer chunks for the next updates, so every update is one
             # iteration of every actor.
@@ -393,7 +403,7 @@ class BatchAssembler(Generic[T]):
             return True
 
     def registered_groups(self) -> list[str]:
-        """"<actor id>/<env group>" of every registered actor's groups (the operator's view)."""
+        """ "<actor id>/<env group>" of every registered actor's groups (the operator's view)."""
         with self.lock:
             return [f"{a}/{g}" for a, reg in sorted(self._registered.items()) for g in reg.groups]
 

@@ -21,7 +21,6 @@ it (flush, restart), and a failed checkpoint write (disk full) is a warning and 
 from __future__ import annotations
 
 import collections
-import copy
 import json
 import logging
 import threading
@@ -125,8 +124,9 @@ COUNTED_OUTCOMES = frozenset(f.name for f in fields(Counters))
 def _announcement(header) -> service_pb2.WeightAnnouncement:
     if header is None:
         return service_pb2.WeightAnnouncement()
-    return service_pb2.WeightAnnouncement(name=header.name, version=header.version, step=header.step,
-                                          sha256=header.sha256, size_bytes=header.size_bytes)
+    return service_pb2.WeightAnnouncement(
+        name=header.name, version=header.version, step=header.step, sha256=header.sha256, size_bytes=header.size_bytes
+    )
 
 
 def submit_message_fields(grpc_service_name: str) -> list[str]:
@@ -143,26 +143,41 @@ class ChunkService:
     grpc_service_name: str = ""
     in_process = True  # the launcher's view of it is the service itself (services.run.remote.ServiceView)
 
-    def __init__(self, settings: ServiceSettings, spec: ChunkSpec, store: WeightStore, address: str,
-                 metrics_port: int, expected_actors: int, max_policy_lag: int, accept_future: bool,
-                 start_round: int = 0, start_version: int = 0, limits: InputLimits | None = None,
-                 max_message_bytes: int | None = None):
+    def __init__(
+        self,
+        settings: ServiceSettings,
+        spec: ChunkSpec,
+        store: WeightStore,
+        address: str,
+        metrics_port: int,
+        expected_actors: int,
+        max_policy_lag: int,
+        accept_future: bool,
+        start_round: int = 0,
+        start_version: int = 0,
+        limits: InputLimits | None = None,
+        max_message_bytes: int | None = None,
+    ):
         self.settings = settings
         self.spec = spec
         self.store = store
         self.limits = (limits or InputLimits()).validate()
         # The receive limit: derived from the configuration by the subclass (twice the largest
         # message, services.wire.limits.message_limit), never above the settings' ceiling.
-        self.max_message_bytes = min(int(max_message_bytes or settings.max_message_bytes),
-                                     int(settings.max_message_bytes))
+        self.max_message_bytes = min(
+            int(max_message_bytes or settings.max_message_bytes), int(settings.max_message_bytes)
+        )
         self.metrics = ChunkServiceMetrics(self.name)
         # Zeros for every field a refusal can name, from start-up: the dashboard's by-field
         # panel has series before the first refusal (as the chunk outcomes, docs/metrics.md).
         for field_name in submit_message_fields(self.grpc_service_name):
             self.metrics.invalid.labels(field_name)
         self.assembler: BatchAssembler[Any] = BatchAssembler(
-            max_policy_lag=max_policy_lag, expected_actors=expected_actors,
-            actor_timeout_s=settings.actor_timeout_s, accept_future=accept_future, start_round=start_round,
+            max_policy_lag=max_policy_lag,
+            expected_actors=expected_actors,
+            actor_timeout_s=settings.actor_timeout_s,
+            accept_future=accept_future,
+            start_round=start_round,
             max_future_rounds=self.limits.max_future_rounds,
         )
         self.counters = Counters()
@@ -228,10 +243,14 @@ class ChunkService:
         raise NotImplementedError
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> "ChunkService":
+    def start(self) -> ChunkService:
         self.publish(self.version, step=self.counters.updates)  # actors need it before their first rollout
-        self.server = make_server(self.max_message_bytes, self.settings.server_workers, self.settings.caller_tokens(),
-                                  max_concurrent_rpcs=self.max_concurrent_rpcs)
+        self.server = make_server(
+            self.max_message_bytes,
+            self.settings.server_workers,
+            self.settings.caller_tokens(),
+            max_concurrent_rpcs=self.max_concurrent_rpcs,
+        )
         self.add_servicer(self.server)
         self.health = add_health(self.server, self.grpc_service_name)
         host, self.port = bind(self.server, self._address, self.settings.tls)
@@ -242,8 +261,13 @@ class ChunkService:
         self._thread.start()
         self._watchdog = threading.Thread(target=self._watch_redis, name=f"{self.name}-redis-watch", daemon=True)
         self._watchdog.start()
-        log.info("%s service on %s (metrics :%d), version %d", self.name, self.address, self.metrics_server.port,
-                 self.version)
+        log.info(
+            "%s service on %s (metrics :%d), version %d",
+            self.name,
+            self.address,
+            self.metrics_server.port,
+            self.version,
+        )
         return self
 
     def stop(self, grace_s: float = 2.0) -> None:
@@ -257,8 +281,12 @@ class ChunkService:
             # Stopped (SIGTERM, Ctrl-C) between updates: the last completed update is
             # checkpointed, so a --resume loses nothing (an update cut short by the stop is
             # checkpointed in the loop itself, before its publish).
-            if (not self._thread.is_alive() and not self._in_update and self._failed is None
-                    and self.counters.updates > self._checkpointed_updates):
+            if (
+                not self._thread.is_alive()
+                and not self._in_update
+                and self._failed is None
+                and self.counters.updates > self._checkpointed_updates
+            ):
                 self._safe_checkpoint(self.counters.updates, force=True)
         if self._watchdog is not None:
             self._watchdog.join(timeout=10)
@@ -324,8 +352,7 @@ class ChunkService:
             self.metrics.republishes.inc()
             log.warning("%s: re-published v%d (Redis had lost it: flushed or restarted)", self.name, version)
         else:
-            log.info("%s: published v%d (%d B, sha256 %s..)", self.name, version, header.size_bytes,
-                     header.sha256[:12])
+            log.info("%s: published v%d (%d B, sha256 %s..)", self.name, version, header.size_bytes, header.sha256[:12])
 
     def _watch_redis(self) -> None:
         """Re-publish the current version when Redis no longer has it as `latest` (FLUSHALL,
@@ -366,8 +393,12 @@ class ChunkService:
                 self._checkpointed_updates = updates
         except Exception as exc:
             self.metrics.checkpoint_failures.inc()
-            log.warning("%s: checkpoint after update %d failed (%r); the previous checkpoint stays, training "
-                        "continues", self.name, updates, exc)
+            log.warning(
+                "%s: checkpoint after update %d failed (%r); the previous checkpoint stays, training continues",
+                self.name,
+                updates,
+                exc,
+            )
 
     # ------------------------------------------------------------------ poisoning guard
     def modules_to_check(self) -> dict[str, torch.nn.Module]:
@@ -409,8 +440,12 @@ class ChunkService:
             self._consecutive_errors = getattr(self, "_consecutive_errors", 0) + 1
             if self._consecutive_errors >= self.MAX_CONSECUTIVE_UPDATE_ERRORS:
                 raise
-            log.exception("%s: update of round %d raised (%d in a row); rolled back", self.name, batch.round,
-                          self._consecutive_errors)
+            log.exception(
+                "%s: update of round %d raised (%d in a row); rolled back",
+                self.name,
+                batch.round,
+                self._consecutive_errors,
+            )
             bad = [f"update raised {exc!r}"]
             if not self.count_samples_done(batch):
                 self.count_samples(batch)
@@ -420,11 +455,19 @@ class ChunkService:
         self.restore(snap)
         self.rejected_updates += 1
         self.metrics.rejected_updates.inc()
-        log.error("%s: update of round %d produced non-finite weights (%s%s); rolled back, v%d carries the "
-                  "previous weights", self.name, batch.round, ", ".join(bad[:3]), " ..." if len(bad) > 3 else "",
-                  self.version + 1)
-        return {"service/rejected_update": 1.0, "service/chunks": float(len(batch.items)),
-                "service/round": float(batch.round)}
+        log.error(
+            "%s: update of round %d produced non-finite weights (%s%s); rolled back, v%d carries the previous weights",
+            self.name,
+            batch.round,
+            ", ".join(bad[:3]),
+            " ..." if len(bad) > 3 else "",
+            self.version + 1,
+        )
+        return {
+            "service/rejected_update": 1.0,
+            "service/chunks": float(len(batch.items)),
+            "service/round": float(batch.round),
+        }
 
     def _update_loop(self) -> None:
         try:
@@ -436,13 +479,22 @@ class ChunkService:
                 self._in_update = True
                 if skipped > self._skipped_reported:
                     self.metrics.skipped_rounds.inc(skipped - self._skipped_reported)
-                    log.warning("%s: skipped %d round(s) no chunk arrived for (now at round %d)", self.name,
-                                skipped - self._skipped_reported, batch.round)
+                    log.warning(
+                        "%s: skipped %d round(s) no chunk arrived for (now at round %d)",
+                        self.name,
+                        skipped - self._skipped_reported,
+                        batch.round,
+                    )
                     self._skipped_reported = skipped
                 if batch.timed_out_actors:
                     self.metrics.actor_timeouts.inc(len(batch.timed_out_actors))
-                    log.warning("%s: update of round %d without actors %s (no chunk within %.0f s; deregistered)",
-                                self.name, batch.round, batch.timed_out_actors, self.settings.actor_timeout_s)
+                    log.warning(
+                        "%s: update of round %d without actors %s (no chunk within %.0f s; deregistered)",
+                        self.name,
+                        batch.round,
+                        batch.timed_out_actors,
+                        self.settings.actor_timeout_s,
+                    )
                 if batch.dropped_stale:
                     with self._lock:
                         self.counters.stale += batch.dropped_stale
@@ -481,8 +533,10 @@ class ChunkService:
         lim = self.limits
         if len(request.groups) > lim.max_groups_per_actor:
             self.metrics.refused_registrations.labels("groups").inc()
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                          f"groups: {len(request.groups)} env groups; at most {lim.max_groups_per_actor} per actor")
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"groups: {len(request.groups)} env groups; at most {lim.max_groups_per_actor} per actor",
+            )
         problem = id_problem(request.actor_id, lim)
         if problem is not None:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"actor_id: {problem}")
@@ -497,9 +551,10 @@ class ChunkService:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"groups.env_group: duplicates in {groups[:8]}")
         bad = [g.team_size for g in request.groups if g.team_size not in self.spec.team_sizes]
         if bad:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                          f"groups.team_size: {bad[:8]} not trained by this {self.name}; allowed "
-                          f"{list(self.spec.team_sizes)}")
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                f"groups.team_size: {bad[:8]} not trained by this {self.name}; allowed {list(self.spec.team_sizes)}",
+            )
         if request.incarnation < 0:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"incarnation: {request.incarnation} is negative")
         with self._lock:
@@ -518,21 +573,34 @@ class ChunkService:
                     self.metrics.evicted_registrations.inc()
                     n = self.assembler.evicted_total
                     if n & (n - 1) == 0:  # 1st, 2nd, 4th, 8th ...: a register flood must not flood the log
-                        log.warning("%s: registration table full (%d); evicted %r, which never sent a chunk "
-                                    "(%d evictions so far)", self.name, lim.max_actors, victim, n)
+                        log.warning(
+                            "%s: registration table full (%d); evicted %r, which never sent a chunk "
+                            "(%d evictions so far)",
+                            self.name,
+                            lim.max_actors,
+                            victim,
+                            n,
+                        )
             if request.actor_id not in self._actor_groups and len(self._actor_groups) >= lim.max_actors:
                 self.metrics.refused_registrations.labels("actors").inc()
-                context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                              f"actor_id: {lim.max_actors} actors already registered with the {self.name} "
-                              f"(InputLimits.max_actors)")
+                context.abort(
+                    grpc.StatusCode.RESOURCE_EXHAUSTED,
+                    f"actor_id: {lim.max_actors} actors already registered with the {self.name} "
+                    f"(InputLimits.max_actors)",
+                )
             self._actor_groups[request.actor_id] = {g.env_group: int(g.team_size) for g in request.groups}
             # Inside the lock: between the two tables a concurrent registration's prune above
             # would forget this actor's groups (seen with 1,024 actors registering at once:
             # their first chunks were refused as of unregistered groups).
             self.assembler.register(request.actor_id, request.incarnation, groups)
         self.metrics.registered_actors.set(self.assembler.registered_actors)
-        log.info("%s: actor %s (incarnation %d) registered groups %s", self.name, request.actor_id,
-                 request.incarnation, groups)
+        log.info(
+            "%s: actor %s (incarnation %d) registered groups %s",
+            self.name,
+            request.actor_id,
+            request.incarnation,
+            groups,
+        )
         return self.register_reply()
 
     def _refuse(self, context, request, err: ChunkValidationError):
@@ -551,8 +619,13 @@ class ChunkService:
             else:
                 self._suppressed_refusals += 1
         if not quiet:
-            log.warning("%s: refused chunk from %r: %s%s", self.name, (request.id.actor_id or "?")[:64], err,
-                        f" ({suppressed} more refusals not logged)" if suppressed else "")
+            log.warning(
+                "%s: refused chunk from %r: %s%s",
+                self.name,
+                (request.id.actor_id or "?")[:64],
+                err,
+                f" ({suppressed} more refusals not logged)" if suppressed else "",
+            )
         abort_invalid(context, err)
 
     def _count(self, outcome: str) -> None:
@@ -574,26 +647,40 @@ class ChunkService:
             # A deregistered (timed-out) or unknown actor must register (and so fetch the
             # newest weights) before its chunks count.
             self._count("unregistered")
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION,
-                          f"actor {actor_id[:self.limits.max_id_chars]!r} is not registered with the {self.name}; "
-                          "call Register first")
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"actor {actor_id[: self.limits.max_id_chars]!r} is not registered with the {self.name}; "
+                "call Register first",
+            )
         with self._lock:
             registered_n = self._actor_groups.get(actor_id, {}).get(env_group)
         if registered_n is None:
-            self._refuse(context, request, ChunkValidationError(
-                "id.env_group", f"{env_group[:self.limits.max_id_chars]!r} is not an env group actor {actor_id!r} "
-                                "registered"))
+            self._refuse(
+                context,
+                request,
+                ChunkValidationError(
+                    "id.env_group",
+                    f"{env_group[: self.limits.max_id_chars]!r} is not an env group actor {actor_id!r} registered",
+                ),
+            )
         if registered_n != request.team_size:
-            self._refuse(context, request, ChunkValidationError(
-                "team_size", f"{request.team_size}, but env group {env_group!r} was registered with team size "
-                             f"{registered_n}"))
+            self._refuse(
+                context,
+                request,
+                ChunkValidationError(
+                    "team_size",
+                    f"{request.team_size}, but env group {env_group!r} was registered with team size {registered_n}",
+                ),
+            )
         if not self.assembler.accept_future and request.id.policy_version > self.assembler.current:
             # The service is behind this actor: it was restarted from an older checkpoint.
             # The actor must register again and collect with the version served now.
             self._count("unregistered")
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION,
-                          f"policy_version {request.id.policy_version} is newer than this {self.name}'s round "
-                          f"{self.assembler.current} (restarted from a checkpoint?); call Register again")
+            context.abort(
+                grpc.StatusCode.FAILED_PRECONDITION,
+                f"policy_version {request.id.policy_version} is newer than this {self.name}'s round "
+                f"{self.assembler.current} (restarted from a checkpoint?); call Register again",
+            )
         if self.assembler.is_ahead(request.id.policy_version):
             self._ahead(context, request.id.policy_version)
         try:
@@ -602,16 +689,23 @@ class ChunkService:
             self._refuse(context, request, err)
         outcome = self.assembler.offer(key, (item, samples))
         if outcome == FUTURE:
-            self._refuse(context, request, ChunkValidationError(
-                "policy_version", f"{key.policy_version} is newer than this {self.name}'s round "
-                                  f"{self.assembler.current}"))
+            self._refuse(
+                context,
+                request,
+                ChunkValidationError(
+                    "policy_version",
+                    f"{key.policy_version} is newer than this {self.name}'s round {self.assembler.current}",
+                ),
+            )
         if outcome == AHEAD:
             self._ahead(context, key.policy_version)
         if outcome == OVERFLOW:
             self._count("overflow")
-            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED,
-                          f"env group {key.env_group!r} of actor {key.actor_id!r} already has "
-                          f"{self.assembler.max_buffered_per_group} chunks buffered (one per round an honest actor sends)")
+            context.abort(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"env group {key.env_group!r} of actor {key.actor_id!r} already has "
+                f"{self.assembler.max_buffered_per_group} chunks buffered (one per round an honest actor sends)",
+            )
         self._count(outcome)
         self.metrics.buffered_chunks.set(self.assembler.buffered)
         return service_pb2.SubmitReply(outcome=_OUTCOME[outcome], current_version=self.version)
@@ -620,25 +714,41 @@ class ChunkService:
         """Back-pressure (context.abort raises): the discriminator is more than
         max_future_rounds behind this chunk; the actor waits and sends it again."""
         self._count(AHEAD)
-        abort_retry_after(context, f"policy_version {policy_version} is more than {self.assembler.max_future_rounds} "
-                                   f"rounds ahead of this {self.name}'s round {self.assembler.current}; send it again "
-                                   "later", AHEAD_RETRY_S)
+        abort_retry_after(
+            context,
+            f"policy_version {policy_version} is more than {self.assembler.max_future_rounds} "
+            f"rounds ahead of this {self.name}'s round {self.assembler.current}; send it again "
+            "later",
+            AHEAD_RETRY_S,
+        )
 
     def rpc_status(self, request, context) -> service_pb2.ServiceStatus:
         with self._lock:
             c = self.counters
             return service_pb2.ServiceStatus(
-                service=self.name, version=self.version, updates=c.updates, chunks_accepted=c.accepted,
-                chunks_duplicate=c.duplicate, chunks_stale=c.stale, chunks_invalid=c.invalid, samples=c.samples,
-                registered_actors=self.assembler.registered_actors, buffered_chunks=self.assembler.buffered,
+                service=self.name,
+                version=self.version,
+                updates=c.updates,
+                chunks_accepted=c.accepted,
+                chunks_duplicate=c.duplicate,
+                chunks_stale=c.stale,
+                chunks_invalid=c.invalid,
+                samples=c.samples,
+                registered_actors=self.assembler.registered_actors,
+                buffered_chunks=self.assembler.buffered,
                 metrics_port=self.metrics_server.port if self.metrics_server else 0,
-                stats_json=json.dumps(self.last_stats), actors_timed_out=self.assembler.timed_out_total,
+                stats_json=json.dumps(self.last_stats),
+                actors_timed_out=self.assembler.timed_out_total,
                 # history_from counts updates of the whole run: a resumed service serves the
                 # updates it made itself (each carries service/update).
-                history_json=[json.dumps(h) for h in self.stats_history[
-                    max(0, request.history_from - self.history_start):][:_HISTORY_PAGE]]
-                if request.history_from >= 0 else [],
-                healthy=self._failed is None, error=repr(self._failed) if self._failed is not None else "",
+                history_json=[
+                    json.dumps(h)
+                    for h in self.stats_history[max(0, request.history_from - self.history_start) :][:_HISTORY_PAGE]
+                ]
+                if request.history_from >= 0
+                else [],
+                healthy=self._failed is None,
+                error=repr(self._failed) if self._failed is not None else "",
                 published=_announcement(self.last_header),
                 # Per-actor strings only when asked (`teamhoi status`): the launcher's monitor
                 # asks five times a second, and at thousands of actors the list is megabytes.

@@ -64,10 +64,22 @@ from teamhoi.rl.columns import FIXED_SIZES
 log = logging.getLogger(__name__)
 
 BACKENDS = ("gloo", "nccl")
-KINDS = {"ppo": ("learner", "learner.replicas", "learner.group_address", "learner.group_timeout_s",
-                 "TEAMHOI_LEARNER_FOLLOWERS"),
-         "disc": ("discriminator", "amp.replicas", "amp.group_address", "amp.group_timeout_s",
-                  "TEAMHOI_DISCRIMINATOR_FOLLOWERS")}
+KINDS = {
+    "ppo": (
+        "learner",
+        "learner.replicas",
+        "learner.group_address",
+        "learner.group_timeout_s",
+        "TEAMHOI_LEARNER_FOLLOWERS",
+    ),
+    "disc": (
+        "discriminator",
+        "amp.replicas",
+        "amp.group_address",
+        "amp.group_timeout_s",
+        "TEAMHOI_DISCRIMINATOR_FOLLOWERS",
+    ),
+}
 HEARTBEAT_S = 1.0  # a follower's beat; the leader calls a rank gone after 2.5 beats without one
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 
@@ -124,15 +136,23 @@ def listen_store(host: str, port: int, timeout: datetime.timedelta) -> dist.TCPS
     (issue 32), so the socket is bound here and handed over (`master_listen_fd`; the store
     owns it from then on and closes it when it is freed): no port is chosen first and bound
     later."""
-    family, kind, proto, _, addr = socket.getaddrinfo(host or None, port, type=socket.SOCK_STREAM,
-                                                      flags=socket.AI_PASSIVE)[0]
+    family, kind, proto, _, addr = socket.getaddrinfo(
+        host or None, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+    )[0]
     sock = socket.socket(family, kind, proto)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind(addr)
         sock.listen(512)
-        store = dist.TCPStore(host, int(sock.getsockname()[1]), None, True, timeout=timeout,
-                              wait_for_workers=False, master_listen_fd=sock.fileno())
+        store = dist.TCPStore(
+            host,
+            int(sock.getsockname()[1]),
+            None,
+            True,
+            timeout=timeout,
+            wait_for_workers=False,
+            master_listen_fd=sock.fileno(),
+        )
     except BaseException:
         sock.close()
         raise
@@ -152,9 +172,18 @@ class ProcessGroupReducer:
     (GroupLeader, follow); None opens one that waits for `world_size` members.
     `bind_host`: the address gloo listens on for its peers (default: the address's host)."""
 
-    def __init__(self, rank: int, world_size: int, address: str, backend: str = "gloo",
-                 device: str | torch.device = "cpu", timeout_s: float = 300.0, name: str = "learner",
-                 store=None, bind_host: str | None = None):
+    def __init__(
+        self,
+        rank: int,
+        world_size: int,
+        address: str,
+        backend: str = "gloo",
+        device: str | torch.device = "cpu",
+        timeout_s: float = 300.0,
+        name: str = "learner",
+        store=None,
+        bind_host: str | None = None,
+    ):
         if backend not in BACKENDS:
             raise ValueError(f"learner group backend must be one of {list(BACKENDS)}, got {backend!r}")
         if not 0 <= int(rank) < int(world_size):
@@ -177,7 +206,9 @@ class ProcessGroupReducer:
             )
         else:
             self._pg = gloo_group(store, name, self.rank, self.world_size, timeout, bind_host or host)
-        log.info("learner group %s: replica %d of %d joined %s (%s)", name, self.rank, self.world_size, address, backend)
+        log.info(
+            "learner group %s: replica %d of %d joined %s (%s)", name, self.rank, self.world_size, address, backend
+        )
 
     def _on_backend(self, tensor: torch.Tensor) -> torch.Tensor:
         """NCCL reduces only CUDA tensors: a CUDA copy of a CPU tensor there."""
@@ -198,8 +229,16 @@ class ProcessGroupReducer:
         self._store = None
 
 
-def _replica_main(rank: int, fn: Callable[..., Any], world_size: int, address: str, backend: str, device: str,
-                  threads: int, args: tuple) -> None:
+def _replica_main(
+    rank: int,
+    fn: Callable[..., Any],
+    world_size: int,
+    address: str,
+    backend: str,
+    device: str,
+    threads: int,
+    args: tuple,
+) -> None:
     if threads > 0:
         torch.set_num_threads(threads)
     host, port = split_address(address)
@@ -212,8 +251,14 @@ def _replica_main(rank: int, fn: Callable[..., Any], world_size: int, address: s
         reducer.close()
 
 
-def run_replicas(fn: Callable[..., Any], world_size: int, *args: Any, device: str = "cpu", threads: int = 0,
-                 backend: str | None = None) -> None:
+def run_replicas(
+    fn: Callable[..., Any],
+    world_size: int,
+    *args: Any,
+    device: str = "cpu",
+    threads: int = 0,
+    backend: str | None = None,
+) -> None:
     """Run `fn(reducer, *args)` in `world_size` new local processes, one replica each, and
     wait for all of them (an exception in any is raised here). `fn` must be importable
     (a module-level function); results travel back through files or queues it is given.
@@ -228,9 +273,12 @@ def run_replicas(fn: Callable[..., Any], world_size: int, *args: Any, device: st
     if threads > 0:
         os.environ["OMP_NUM_THREADS"] = str(threads)
     try:
-        torch.multiprocessing.spawn(_replica_main, args=(fn, world_size, address, backend or default_backend(device),
-                                                         device, threads, args),
-                                    nprocs=world_size, join=True)
+        torch.multiprocessing.spawn(
+            _replica_main,
+            args=(fn, world_size, address, backend or default_backend(device), device, threads, args),
+            nprocs=world_size,
+            join=True,
+        )
     finally:
         del store  # closes its listening socket
         if threads > 0:
@@ -249,8 +297,10 @@ def shard_sizes(weights: list[int], parts: int) -> list[int]:
     equal total weight; returns the run lengths. Contiguous runs keep the single learner's
     sample order (rank order = item order), which makes the group's update equal its."""
     if len(weights) < parts:
-        raise ValueError(f"learner group: {len(weights)} items for {parts} replicas; every replica needs one "
-                         "(fewer replicas, or more actors / environment groups per update)")
+        raise ValueError(
+            f"learner group: {len(weights)} items for {parts} replicas; every replica needs one "
+            "(fewer replicas, or more actors / environment groups per update)"
+        )
     total = float(sum(weights))
     sizes, start, acc = [], 0, 0.0
     for p in range(parts - 1):
@@ -351,8 +401,17 @@ class GroupLeader:
     (group_wire.group_key of the run's auth token); followers by address need it, local
     followers get a random one when it is None."""
 
-    def __init__(self, learner: Any, kind: str, replicas: int, cfg: Any, timeout_s: float = 300.0,
-                 address: str | None = None, join_timeout_s: float = 600.0, secret: bytes | None = None):
+    def __init__(
+        self,
+        learner: Any,
+        kind: str,
+        replicas: int,
+        cfg: Any,
+        timeout_s: float = 300.0,
+        address: str | None = None,
+        join_timeout_s: float = 600.0,
+        secret: bytes | None = None,
+    ):
         if kind not in KINDS:
             raise ValueError(f"GroupLeader kind must be one of {list(KINDS)}, got {kind!r}")
         service, size_key, address_key, timeout_key, followers_var = KINDS[kind]
@@ -361,53 +420,97 @@ class GroupLeader:
         external = address is not None
         if secret is None:
             if external:
-                raise LearnerGroupError(f"learner group {kind}: followers joining {address} ({address_key}) need the "
-                                        "group secret: set $TEAMHOI_GROUP_SECRET_FILE (compose secret group_secret, "
-                                        "deploy/make-certs.sh) or one shared $TEAMHOI_AUTH_TOKEN[_FILE] for the "
-                                        "service and its followers")
+                raise LearnerGroupError(
+                    f"learner group {kind}: followers joining {address} ({address_key}) need the "
+                    "group secret: set $TEAMHOI_GROUP_SECRET_FILE (compose secret group_secret, "
+                    "deploy/make-certs.sh) or one shared $TEAMHOI_AUTH_TOKEN[_FILE] for the "
+                    "service and its followers"
+                )
             secret = secrets.token_bytes(32)  # handed to the local followers by their parent only
         host, port = split_address(address, address_key) if external else ("127.0.0.1", 0)
         session = secrets.token_hex(16)
-        self.__dict__.update(learner=learner, kind=kind, replicas=int(replicas), external=external,
-                             timeout_s=float(timeout_s), join_timeout_s=float(join_timeout_s), procs=[],
-                             _fingerprint=None, _seq=0, _broken=None, _claims={}, _refused=set(),
-                             signer=Signer(secret, session), _updates=0,
-                             sent_bytes={r: 0 for r in range(1, int(replicas))})
+        self.__dict__.update(
+            learner=learner,
+            kind=kind,
+            replicas=int(replicas),
+            external=external,
+            timeout_s=float(timeout_s),
+            join_timeout_s=float(join_timeout_s),
+            procs=[],
+            _fingerprint=None,
+            _seq=0,
+            _broken=None,
+            _claims={},
+            _refused=set(),
+            signer=Signer(secret, session),
+            _updates=0,
+            sent_bytes={r: 0 for r in range(1, int(replicas))},
+        )
         timeout = datetime.timedelta(seconds=timeout_s)
         try:
             store = listen_store(host, port, timeout)
         except Exception as exc:  # the port is taken, the host is not this machine's
-            raise LearnerGroupError(f"learner group {kind}: cannot listen on {host}:{port} ({address_key}): "
-                                    f"{exc}") from exc
+            raise LearnerGroupError(
+                f"learner group {kind}: cannot listen on {host}:{port} ({address_key}): {exc}"
+            ) from exc
         if not external:
             address = f"127.0.0.1:{store.port}"
         self.__dict__.update(store=store, address=address)
         device = str(learner.device)
         backend = default_backend(device)
-        store.set("group/config", Signer(secret).sign("group/config", {
-            "session": session, "kind": kind, "world_size": self.replicas, "backend": backend, "device": device,
-            "timeout_s": float(timeout_s), "config": cfg.to_dict()}))
+        store.set(
+            "group/config",
+            Signer(secret).sign(
+                "group/config",
+                {
+                    "session": session,
+                    "kind": kind,
+                    "world_size": self.replicas,
+                    "backend": backend,
+                    "device": device,
+                    "timeout_s": float(timeout_s),
+                    "config": cfg.to_dict(),
+                },
+            ),
+        )
         if not external:
             ctx = mp.get_context("spawn")
-            self.procs.extend(ctx.Process(target=_local_follower_main, name=f"learner-group-{kind}-{r}", daemon=True,
-                                          args=(kind, address, join_timeout_s, secret)) for r in range(1, self.replicas))
+            self.procs.extend(
+                ctx.Process(
+                    target=_local_follower_main,
+                    name=f"learner-group-{kind}-{r}",
+                    daemon=True,
+                    args=(kind, address, join_timeout_s, secret),
+                )
+                for r in range(1, self.replicas)
+            )
             for p in self.procs:
                 p.start()
         self._wait_for_followers(service, size_key, followers_var)
         # Both groups in the order every follower opens them: the learner's reductions, then
         # the control messages (gloo also when the reductions run on NCCL).
         try:
-            self.__dict__["reducer"] = ProcessGroupReducer(0, self.replicas, address, backend, device,
-                                                           timeout_s=timeout_s, name="reduce", store=store,
-                                                           bind_host=host)
+            self.__dict__["reducer"] = ProcessGroupReducer(
+                0,
+                self.replicas,
+                address,
+                backend,
+                device,
+                timeout_s=timeout_s,
+                name="reduce",
+                store=store,
+                bind_host=host,
+            )
             self.__dict__["control"] = gloo_group(store, "control", 0, self.replicas, timeout, host)
         except Exception as exc:  # every follower joined the rendezvous, but not every pair connected
             self._stop_local()
             who = ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas))
-            raise LearnerGroupError(f"learner group {kind} ({size_key}={self.replicas}): the process group did not "
-                                    f"form on {address} with {who} within {timeout_s:g} s ({timeout_key}): {exc}; "
-                                    "every replica must reach every other one (a follower binds the address of "
-                                    "its route to the leader; $GLOO_SOCKET_IFNAME names an interface)") from exc
+            raise LearnerGroupError(
+                f"learner group {kind} ({size_key}={self.replicas}): the process group did not "
+                f"form on {address} with {who} within {timeout_s:g} s ({timeout_key}): {exc}; "
+                "every replica must reach every other one (a follower binds the address of "
+                "its route to the leader; $GLOO_SOCKET_IFNAME names an interface)"
+            ) from exc
         learner.reducer = self.reducer
         where = "local processes" if not external else "followers joined by address"
         log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)
@@ -433,8 +536,12 @@ class GroupLeader:
             claim = self._claims.get(r)
             if claim is None:
                 body = self._open(f"group/claim/{r}")
-                if not (isinstance(body, dict) and body.get("rank") == r and isinstance(body.get("nonce"), str)
-                        and isinstance(body.get("where"), str)):
+                if not (
+                    isinstance(body, dict)
+                    and body.get("rank") == r
+                    and isinstance(body.get("nonce"), str)
+                    and isinstance(body.get("where"), str)
+                ):
                     continue
                 claim = self._claims[r] = {"nonce": body["nonce"], "where": body["where"][:200], "ready": False}
             key = f"group/rank/{r}"
@@ -454,25 +561,36 @@ class GroupLeader:
             dead = [(p.name, p.exitcode) for p in self.procs if p.exitcode is not None]
             if dead:
                 self._stop_local()
-                raise LearnerGroupError(f"learner group {self.kind}: local follower process(es) {dead} (name, exit "
-                                        f"code) ended before joining {self.address}; see their log above")
+                raise LearnerGroupError(
+                    f"learner group {self.kind}: local follower process(es) {dead} (name, exit "
+                    f"code) ended before joining {self.address}; see their log above"
+                )
             if time.monotonic() > deadline:
                 # arrived: holds a confirmed rank; joined: built its learner too (follow)
                 arrived = len(self._claims)
                 missing = [r for r in range(1, self.replicas) if r not in self._claims]
-                how = (f"start {want - arrived} more with `python -m services.{service} --follow {self.address}` "
-                       f"(compose: ${followers_var}={want} sizes {service}-replica)" if self.external
-                       else "the local follower processes did not start in time")
+                how = (
+                    f"start {want - arrived} more with `python -m services.{service} --follow {self.address}` "
+                    f"(compose: ${followers_var}={want} sizes {service}-replica)"
+                    if self.external
+                    else "the local follower processes did not start in time"
+                )
                 if not missing:
                     how = "every follower arrived but not all built their learner in time: raise the timeout"
                 self._stop_local()
                 raise LearnerGroupError(
                     f"learner group {self.kind} ({size_key}={self.replicas}): {arrived} of {want} followers arrived "
                     f"at {self.address} within {self.join_timeout_s:.0f} s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S), {joined} "
-                    f"of them ready (learner built); missing rank(s) {missing}: {how}")
+                    f"of them ready (learner built); missing rank(s) {missing}: {how}"
+                )
             time.sleep(0.05)
-        log.info("learner group %s: %d followers joined %s: %s", self.kind, want, self.address,
-                 ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas)))
+        log.info(
+            "learner group %s: %d followers joined %s: %s",
+            self.kind,
+            want,
+            self.address,
+            ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas)),
+        )
 
     def _where(self, rank: int) -> str:
         claim = self._claims.get(rank)
@@ -495,10 +613,20 @@ class GroupLeader:
         seq = self._seq
         self.__dict__["_seq"] = seq + 1
         works = []
-        for rank, (data, header) in (messages.items() if isinstance(messages, dict) else messages):
+        for rank, (data, header) in messages.items() if isinstance(messages, dict) else messages:
             key = f"msg/{rank}/{seq}"
-            self.store.set(key, self.signer.sign(key, {"type": what, "header": int(header), "bytes": int(data.numel()),
-                                                       "mac": self.signer.payload_mac(key, data)}))
+            self.store.set(
+                key,
+                self.signer.sign(
+                    key,
+                    {
+                        "type": what,
+                        "header": int(header),
+                        "bytes": int(data.numel()),
+                        "mac": self.signer.payload_mac(key, data),
+                    },
+                ),
+            )
             self.sent_bytes[rank] += int(data.numel())  # message bytes to each follower, for the record
             works.append((self.control.send([data], rank, 0), data))  # the buffer lives until its send ends
         if not wait:
@@ -529,7 +657,7 @@ class GroupLeader:
             (chunks,) = args
             sizes = shard_sizes([c.num_agent_steps for c in chunks], self.replicas)
             cuts = np.cumsum([0, *sizes])
-            shards = [list(chunks[cuts[r]:cuts[r + 1]]) for r in range(self.replicas)]
+            shards = [list(chunks[cuts[r] : cuts[r + 1]]) for r in range(self.replicas)]
             messages = [{"progress": float(self.learner.progress), "shard": shard} for shard in shards]
         else:
             windows, far, row_sizes = args
@@ -538,8 +666,14 @@ class GroupLeader:
             row_cuts = np.cumsum([0, *sizes])
             win_cuts = np.concatenate([[0], np.cumsum(rows)])[row_cuts]
             w, f = np.asarray(windows, np.float32), np.asarray(far, bool)
-            shards = [(w[win_cuts[r]:win_cuts[r + 1]], f[win_cuts[r]:win_cuts[r + 1]], rows[row_cuts[r]:row_cuts[r + 1]])
-                      for r in range(self.replicas)]
+            shards = [
+                (
+                    w[win_cuts[r] : win_cuts[r + 1]],
+                    f[win_cuts[r] : win_cuts[r + 1]],
+                    rows[row_cuts[r] : row_cuts[r + 1]],
+                )
+                for r in range(self.replicas)
+            ]
             messages = [{"shard": shard} for shard in shards]
         try:
             self._sync()
@@ -575,8 +709,10 @@ class GroupLeader:
             what = f"follower {who} stopped (died, or hung past {timeout_key}={self.timeout_s:g} s)"
         else:
             what = "every follower is still alive (the failure is rank 0's or the network's)"
-        msg = (f"learner group {self.kind} ({size_key}={self.replicas}, {self.address}) failed in update "
-               f"{self._updates + 1}: {what}: {type(exc).__name__}: {exc}")
+        msg = (
+            f"learner group {self.kind} ({size_key}={self.replicas}, {self.address}) failed in update "
+            f"{self._updates + 1}: {what}: {type(exc).__name__}: {exc}"
+        )
         self.__dict__["_broken"] = msg
         log.error("%s", msg)
         return LearnerGroupError(msg)
@@ -609,7 +745,7 @@ class GroupLeader:
 def _stranger(exc: BaseException, raw: bytes) -> str:
     """A refusal's text: the reason, and what the value says of its writer (unverified)."""
     said = ""
-    for body in (bytes(raw), bytes(raw)[MAC_HEX + 1:]) if len(raw) < 4096 else ():  # unsigned, or signed wrongly
+    for body in (bytes(raw), bytes(raw)[MAC_HEX + 1 :]) if len(raw) < 4096 else ():  # unsigned, or signed wrongly
         try:
             body = json.loads(body)
         except ValueError:
@@ -628,8 +764,9 @@ def _local_follower_main(kind: str, address: str, join_timeout_s: float, secret:
     follow(kind, address, join_timeout_s=join_timeout_s, secret=secret)
 
 
-def _heartbeat(host: str, port: int, rank: int, timeout: datetime.timedelta, stop: threading.Event,
-               signer: Signer) -> None:
+def _heartbeat(
+    host: str, port: int, rank: int, timeout: datetime.timedelta, stop: threading.Event, signer: Signer
+) -> None:
     """Beat group/alive/<rank> (a signed count) on a connection of its own (a store client
     serialises its calls; the main thread's polls must not delay a beat)."""
     key = f"group/alive/{rank}"
@@ -668,18 +805,32 @@ def _wait_listening(host: str, port: int, deadline: float) -> None:
 
 def _group_config(body: Any) -> dict:
     """The signed group config's fields, each of its declared type (ForgedValue otherwise)."""
-    types = {"session": str, "kind": str, "world_size": int, "backend": str, "device": str, "timeout_s": float,
-             "config": dict}
+    types = {
+        "session": str,
+        "kind": str,
+        "world_size": int,
+        "backend": str,
+        "device": str,
+        "timeout_s": float,
+        "config": dict,
+    }
     if not isinstance(body, dict) or set(body) != set(types):
-        raise ForgedValue(f"group/config: fields {sorted(body) if isinstance(body, dict) else body!r}, expected "
-                          f"{sorted(types)}")
+        raise ForgedValue(
+            f"group/config: fields {sorted(body) if isinstance(body, dict) else body!r}, expected {sorted(types)}"
+        )
     for name, tp in types.items():
         if not isinstance(body[name], tp) or isinstance(body[name], bool):
             raise ForgedValue(f"group/config: {name} = {body[name]!r} is not a {tp.__name__}")
-    if body["kind"] not in KINDS or body["backend"] not in BACKENDS or body["world_size"] < 2 \
-            or not body["timeout_s"] > 0:
-        raise ForgedValue(f"group/config: kind {body['kind']!r}, backend {body['backend']!r}, world size "
-                          f"{body['world_size']}, timeout {body['timeout_s']}")
+    if (
+        body["kind"] not in KINDS
+        or body["backend"] not in BACKENDS
+        or body["world_size"] < 2
+        or not body["timeout_s"] > 0
+    ):
+        raise ForgedValue(
+            f"group/config: kind {body['kind']!r}, backend {body['backend']!r}, world size "
+            f"{body['world_size']}, timeout {body['timeout_s']}"
+        )
     return body
 
 
@@ -731,9 +882,11 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
     host, port = split_address(address, f"--follow of services.{service}")
     me = f"on {socket.gethostname()} pid {os.getpid()}"
     if not secret:
-        raise LearnerGroupError(f"learner group follower {me}: refused to join {address}: no group secret (set "
-                                "$TEAMHOI_GROUP_SECRET_FILE, the run's group_secret, or the one shared "
-                                "$TEAMHOI_AUTH_TOKEN[_FILE])")
+        raise LearnerGroupError(
+            f"learner group follower {me}: refused to join {address}: no group secret (set "
+            "$TEAMHOI_GROUP_SECRET_FILE, the run's group_secret, or the one shared "
+            "$TEAMHOI_AUTH_TOKEN[_FILE])"
+        )
     join = datetime.timedelta(seconds=join_timeout_s)
     deadline = time.monotonic() + join_timeout_s
     try:
@@ -742,19 +895,25 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
         store.wait(["group/config"])
         raw = store.get("group/config")
     except Exception as exc:
-        raise LearnerGroupError(f"learner group follower: no leader answered at {address} within {join_timeout_s:g} "
-                                f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}") from exc
+        raise LearnerGroupError(
+            f"learner group follower: no leader answered at {address} within {join_timeout_s:g} "
+            f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
+        ) from exc
     try:
         conf = _group_config(Signer(secret).open("group/config", raw))
     except (ForgedValue, ValueError) as exc:
-        raise LearnerGroupError(f"learner group follower {me}: refused to join {address}: its group/config is not "
-                                f"signed with this follower's group secret ({exc}): this follower's group secret (or "
-                                "shared auth token) is not the leader run's, or another process wrote the key; nothing "
-                                "of it was used") from exc
+        raise LearnerGroupError(
+            f"learner group follower {me}: refused to join {address}: its group/config is not "
+            f"signed with this follower's group secret ({exc}): this follower's group secret (or "
+            "shared auth token) is not the leader run's, or another process wrote the key; nothing "
+            "of it was used"
+        ) from exc
     leads, world_size = conf["kind"], conf["world_size"]
     if leads != kind:
-        raise LearnerGroupError(f"learner group follower: {address} leads a {KINDS[leads][0]!r} group, not a "
-                                f"{service!r} one (use python -m services.{KINDS[leads][0]} --follow)")
+        raise LearnerGroupError(
+            f"learner group follower: {address} leads a {KINDS[leads][0]!r} group, not a "
+            f"{service!r} one (use python -m services.{KINDS[leads][0]} --follow)"
+        )
     signer = Signer(secret, conf["session"])
     bind_host = source_address(host, port)
     where = f"on {socket.gethostname()} ({bind_host}) pid {os.getpid()}"
@@ -762,11 +921,15 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
         nonce = secrets.token_hex(16)  # names this follower's claims, confirmation and readiness
         rank = _claim_rank(store, signer, world_size, nonce, where, deadline)
     except Exception as exc:
-        raise LearnerGroupError(f"learner group follower {where}: no rank at {address} within {join_timeout_s:g} s "
-                                f"($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}") from exc
+        raise LearnerGroupError(
+            f"learner group follower {where}: no rank at {address} within {join_timeout_s:g} s "
+            f"($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
+        ) from exc
     if rank is None:
-        raise LearnerGroupError(f"learner group {kind} at {address} is full: {size_key}={world_size} has "
-                                f"{world_size - 1} followers already; start {world_size - 1} (${followers_var})")
+        raise LearnerGroupError(
+            f"learner group {kind} at {address} is full: {size_key}={world_size} has "
+            f"{world_size - 1} followers already; start {world_size - 1} (${followers_var})"
+        )
     backend, device, timeout_s = conf["backend"], conf["device"], conf["timeout_s"]
     timeout = datetime.timedelta(seconds=timeout_s)
 
@@ -775,8 +938,12 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
     # leader's choice and every replica must hold its tensors where that backend reduces.
     cfg.device = "cuda" if device.startswith("cuda") else "cpu"
     stop = threading.Event()
-    threading.Thread(target=_heartbeat, args=(host, port, rank, join, stop, signer), daemon=True,
-                     name=f"learner-group-{kind}-{rank}-heartbeat").start()
+    threading.Thread(
+        target=_heartbeat,
+        args=(host, port, rank, join, stop, signer),
+        daemon=True,
+        name=f"learner-group-{kind}-{rank}-heartbeat",
+    ).start()
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
 
@@ -789,14 +956,27 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
     try:
         ready_key = f"group/ready/{rank}"
         store.set(ready_key, signer.sign(ready_key, {"rank": rank, "nonce": nonce}))
-        reducer = ProcessGroupReducer(rank, world_size, address, backend, device, timeout_s=timeout_s, name="reduce",
-                                      store=store, bind_host=bind_host)
+        reducer = ProcessGroupReducer(
+            rank,
+            world_size,
+            address,
+            backend,
+            device,
+            timeout_s=timeout_s,
+            name="reduce",
+            store=store,
+            bind_host=bind_host,
+        )
         control = gloo_group(store, "control", rank, world_size, timeout, bind_host)
     except Exception as exc:  # the leader gave up waiting for the others, or cannot reach us back
         stop.set()
-        raise LearnerGroupError(f"learner group {kind} rank {rank}: the group of {world_size} did not form at "
-                                f"{address} within {timeout_s:g} s: {exc}") from exc
-    log.warning("learner group %s: follower rank %d of %d joined %s from %s", kind, rank, world_size, address, bind_host)
+        raise LearnerGroupError(
+            f"learner group {kind} rank {rank}: the group of {world_size} did not form at "
+            f"{address} within {timeout_s:g} s: {exc}"
+        ) from exc
+    log.warning(
+        "learner group %s: follower rank %d of %d joined %s from %s", kind, rank, world_size, address, bind_host
+    )
     learner.reducer = reducer
     seq = 0
     try:
@@ -812,8 +992,9 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
                 what, header, size, mac = _frame(signer.open(key, raw), limit)
             except ForgedValue as exc:
                 # Nothing is allocated from an unsigned frame; the leader's own follows.
-                log.warning("learner group %s rank %d: refused %s: %s; nothing allocated", kind, rank, key,
-                            _stranger(exc, raw))
+                log.warning(
+                    "learner group %s rank %d: refused %s: %s; nothing allocated", kind, rank, key, _stranger(exc, raw)
+                )
                 continue
             try:
                 data = torch.empty(size, dtype=torch.uint8)
@@ -833,8 +1014,10 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
                 else:
                     learner.update(*msg["shard"])
             except Exception as exc:  # a replica (rank 0 included) died or hung mid-update
-                raise LearnerGroupError(f"learner group {kind} rank {rank}: message {seq} from {address} "
-                                        f"failed: {type(exc).__name__}: {exc}") from exc
+                raise LearnerGroupError(
+                    f"learner group {kind} rank {rank}: message {seq} from {address} "
+                    f"failed: {type(exc).__name__}: {exc}"
+                ) from exc
     finally:
         stop.set()
         reducer.close()
@@ -843,13 +1026,19 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
 def _frame(body: Any, limit: int) -> tuple[str, int, int, str]:
     """A signed message frame's (type, header bytes, total bytes, payload HMAC), each checked:
     the total against `limit` (group_message_limit) before anything is allocated."""
-    if not (isinstance(body, dict) and set(body) == {"type", "header", "bytes", "mac"} and body["type"] in MESSAGE_TYPES
-            and isinstance(body["mac"], str)):
+    if not (
+        isinstance(body, dict)
+        and set(body) == {"type", "header", "bytes", "mac"}
+        and body["type"] in MESSAGE_TYPES
+        and isinstance(body["mac"], str)
+    ):
         raise ForgedValue(f"frame {str(body)[:120]} is not {{type in {list(MESSAGE_TYPES)}, header, bytes, mac}}")
     size, header = body["bytes"], body["header"]
     if not (isinstance(size, int) and isinstance(header, int) and 0 < header <= size <= limit):
-        raise ForgedValue(f"frame declares {size!r} bytes with a header of {header!r}; allowed: 0 < header <= "
-                          f"bytes <= {limit} (group_message_limit of this config)")
+        raise ForgedValue(
+            f"frame declares {size!r} bytes with a header of {header!r}; allowed: 0 < header <= "
+            f"bytes <= {limit} (group_message_limit of this config)"
+        )
     return body["type"], header, size, body["mac"]
 
 
@@ -861,8 +1050,9 @@ def group_secret(settings: Any) -> bytes | None:
     return group_key(secret) if secret else None
 
 
-def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: float = 600.0,
-                secret: bytes | None = None) -> list[GroupLeader]:
+def lead_groups(
+    built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: float = 600.0, secret: bytes | None = None
+) -> list[GroupLeader]:
     """For each of `kinds` ('ppo': learner.*, 'disc': amp.*) with replicas above 1, replace
     the built learner (services.update.learners.RunLearners) by a GroupLeader of that many
     replicas: local followers, or followers joining `group_address` (waited for up to
@@ -872,12 +1062,28 @@ def lead_groups(built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: fl
     leaders = []
     if "ppo" in kinds and cfg.learner.replicas > 1:
         g = cfg.learner
-        built.ppo = GroupLeader(built.ppo, "ppo", g.replicas, cfg, timeout_s=g.group_timeout_s,
-                                address=g.group_address, join_timeout_s=join_timeout_s, secret=secret)
+        built.ppo = GroupLeader(
+            built.ppo,
+            "ppo",
+            g.replicas,
+            cfg,
+            timeout_s=g.group_timeout_s,
+            address=g.group_address,
+            join_timeout_s=join_timeout_s,
+            secret=secret,
+        )
         leaders.append(built.ppo)
     if "disc" in kinds and built.disc is not None and cfg.amp.replicas > 1:
         g = cfg.amp
-        built.disc = GroupLeader(built.disc, "disc", g.replicas, cfg, timeout_s=g.group_timeout_s,
-                                 address=g.group_address, join_timeout_s=join_timeout_s, secret=secret)
+        built.disc = GroupLeader(
+            built.disc,
+            "disc",
+            g.replicas,
+            cfg,
+            timeout_s=g.group_timeout_s,
+            address=g.group_address,
+            join_timeout_s=join_timeout_s,
+            secret=secret,
+        )
         leaders.append(built.disc)
     return leaders

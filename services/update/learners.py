@@ -15,8 +15,9 @@ and `table`); the learner service gathers them per (team size, table)
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 from teamhoi.train.callbacks import build_callbacks
 from teamhoi.train.core import RunShape, build_learners
@@ -36,8 +37,9 @@ def build_run_learners(cfg) -> RunLearners:
     device = cfg.resolved_device()
     shape = RunShape.probe(cfg)
     ppo, disc = build_learners(cfg, shape, device)
-    return RunLearners(ppo, disc, shape.proprio_dim, shape.action_dim, device,
-                       build_callbacks(cfg, shape.selection_groups))
+    return RunLearners(
+        ppo, disc, shape.proprio_dim, shape.action_dim, device, build_callbacks(cfg, shape.selection_groups)
+    )
 
 
 def episode_ends_of_batch(chunks: Iterable[tuple[int, str, Sequence[float]]]) -> dict[tuple[int, str], list[float]]:

@@ -40,8 +40,9 @@ import os
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import urlsplit
 
 from services.weights.weight_store import WeightHeader, WeightNotFound, WeightStore, decode_state_dict
@@ -71,8 +72,10 @@ def _private_dir(path: Path) -> None:
         p.mkdir(mode=0o700, exist_ok=True)
         st = p.stat()
         if st.st_uid != os.getuid() or st.st_mode & 0o077:
-            raise PermissionError(f"weight cache folder {p} is not this user's own with mode 0700 "
-                                  f"(uid {st.st_uid}, mode {oct(st.st_mode & 0o777)}); remove it or set another root")
+            raise PermissionError(
+                f"weight cache folder {p} is not this user's own with mode 0700 "
+                f"(uid {st.st_uid}, mode {oct(st.st_mode & 0o777)}); remove it or set another root"
+            )
 
 
 def _write_atomic(folder: Path, name: str, data: bytes) -> None:
@@ -94,8 +97,14 @@ class NodeWeightCache:
     of WeightStore (latest_version, wait_for_version, fetch_bytes, fetch_state_dict) over the
     node's copy. Use one per process and weight set; close() when done."""
 
-    def __init__(self, store: WeightStore, root: str | None = None, keep: int = 2,
-                 poll_s: float = 1.0, local_poll_s: float = LOCAL_POLL_S):
+    def __init__(
+        self,
+        store: WeightStore,
+        root: str | None = None,
+        keep: int = 2,
+        poll_s: float = 1.0,
+        local_poll_s: float = LOCAL_POLL_S,
+    ):
         if keep < 1:
             raise ValueError(f"NodeWeightCache.keep must be >= 1, got {keep}")
         self.store = store
@@ -160,7 +169,6 @@ class NodeWeightCache:
             fcntl.flock(fd, fcntl.LOCK_UN)
             _remove_if_unused(self.folder, fd)
 
-
     # ------------------------------------------------------------------ leader
     def _try_lead(self) -> bool:
         """Become the node's leader if there is none (non-blocking)."""
@@ -179,7 +187,9 @@ class NodeWeightCache:
             log.warning("%s: node weight leader's first sync: %s: %s", self.name, type(exc).__name__, exc)
         self._leader = threading.Thread(target=self._lead, name=f"node-weights-{self.name}", daemon=True)
         self._leader.start()
-        log.info("%s: this process (pid %d) fetches the weights for node folder %s", self.name, os.getpid(), self.folder)
+        log.info(
+            "%s: this process (pid %d) fetches the weights for node folder %s", self.name, os.getpid(), self.folder
+        )
         return True
 
     @property
@@ -193,7 +203,9 @@ class NodeWeightCache:
                 self._follow_redis()
                 delay = 0.2
             except Exception as exc:  # Redis away or flushed: keep the copies, retry with back-off
-                log.warning("%s: node weight leader: %s: %s; retry in %.1f s", self.name, type(exc).__name__, exc, delay)
+                log.warning(
+                    "%s: node weight leader: %s: %s; retry in %.1f s", self.name, type(exc).__name__, exc, delay
+                )
                 self.store._drop_subscription()
                 self._stop.wait(delay)
                 delay = min(2 * delay, 5.0)
@@ -244,9 +256,16 @@ class NodeWeightCache:
             except FileNotFoundError:
                 return 0
 
-        others = sorted((p for p in glob.glob(str(self.folder / f"{glob.escape(self.name)}-v*.blob"))
-                         if os.path.basename(p) != keep_name), key=arrival, reverse=True)
-        for p in others[self.keep - 1:]:
+        others = sorted(
+            (
+                p
+                for p in glob.glob(str(self.folder / f"{glob.escape(self.name)}-v*.blob"))
+                if os.path.basename(p) != keep_name
+            ),
+            key=arrival,
+            reverse=True,
+        )
+        for p in others[self.keep - 1 :]:
             Path(p).unlink(missing_ok=True)
         for p in self.folder.glob(f".{self.name}*.tmp"):  # left by a leader that died mid-write
             try:
@@ -279,8 +298,9 @@ class NodeWeightCache:
         h = self._read_latest()
         return None if h is None else h.version
 
-    def wait_for_version(self, min_version: int, timeout_s: float, poll_s: float = 0.5,
-                         should_stop: Callable[[], bool] | None = None) -> int:
+    def wait_for_version(
+        self, min_version: int, timeout_s: float, poll_s: float = 0.5, should_stop: Callable[[], bool] | None = None
+    ) -> int:
         """Block until the node has a version >= min_version; returns it. Takes the leader's
         part over when its process died (checked every `poll_s`). TimeoutError after
         `timeout_s`, InterruptedError when `should_stop()`."""
@@ -293,8 +313,10 @@ class NodeWeightCache:
                 return latest
             now = time.monotonic()
             if now >= deadline:
-                raise TimeoutError(f"{self.name} v>={min_version} not on this node within {timeout_s:.0f} s "
-                                   f"(latest {latest}; node folder {self.folder})")
+                raise TimeoutError(
+                    f"{self.name} v>={min_version} not on this node within {timeout_s:.0f} s "
+                    f"(latest {latest}; node folder {self.folder})"
+                )
             if now >= next_check:
                 next_check = now + poll_s
                 if should_stop is not None and should_stop():
@@ -306,8 +328,10 @@ class NodeWeightCache:
         """(header, file) of the node's copy of `version` (default: the newest)."""
         header = self._read_latest()
         if header is None or (version is not None and header.version != version):
-            raise WeightNotFound(f"{self.name} v{'latest' if version is None else version} not in node folder "
-                                 f"{self.folder} (newest there: {None if header is None else header.version})")
+            raise WeightNotFound(
+                f"{self.name} v{'latest' if version is None else version} not in node folder "
+                f"{self.folder} (newest there: {None if header is None else header.version})"
+            )
         return header, self.folder / self._blob_name(header)
 
     def fetch_bytes(self, version: int | None = None) -> tuple[WeightHeader, bytes]:
@@ -322,8 +346,10 @@ class NodeWeightCache:
                     continue
                 return self.store.fetch_bytes(version)
             if len(blob) != header.size_bytes:
-                raise WeightNotFound(f"{self.name} v{header.version}: node copy {path} has {len(blob)} B, "
-                                     f"header says {header.size_bytes} B")
+                raise WeightNotFound(
+                    f"{self.name} v{header.version}: node copy {path} has {len(blob)} B, "
+                    f"header says {header.size_bytes} B"
+                )
             return header, blob
         return self.store.fetch_bytes(version)
 

@@ -59,9 +59,16 @@ def find_redis_server(executable: str = "redis-server") -> str:
 class RedisServer:
     """A redis-server child process. Use as a context manager or call start()/stop()."""
 
-    def __init__(self, port: int | None = None, host: str = "127.0.0.1", executable: str = "redis-server",
-                 password: str | None = None, credentials: RunCredentials | None = None, prefix: str = "teamhoi",
-                 tls: RedisTls | None = None):
+    def __init__(
+        self,
+        port: int | None = None,
+        host: str = "127.0.0.1",
+        executable: str = "redis-server",
+        password: str | None = None,
+        credentials: RunCredentials | None = None,
+        prefix: str = "teamhoi",
+        tls: RedisTls | None = None,
+    ):
         if password == "":
             raise ValueError("RedisServer: an empty admin password; pass None for a random one")
         self.password = password if password is not None else new_secret()
@@ -103,13 +110,42 @@ class RedisServer:
         fd = os.open(acl, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
         with os.fdopen(fd, "w") as fh:
             fh.write(acl_file_text(self.credentials, self.prefix, admin_password=self.password))
-        listen = ["--port", str(port)] if self.tls is None else [
-            "--port", "0", "--tls-port", str(port), "--tls-cert-file", self.tls.cert, "--tls-key-file", self.tls.key,
-            "--tls-ca-cert-file", self.tls.ca, "--tls-auth-clients", "no"]
-        return listen + ["--bind", self.host, "--save", "", "--appendonly", "no", "--dir", folder,
-                         "--protected-mode", "yes", "--loglevel", "warning", "--aclfile", str(acl)]
+        listen = (
+            ["--port", str(port)]
+            if self.tls is None
+            else [
+                "--port",
+                "0",
+                "--tls-port",
+                str(port),
+                "--tls-cert-file",
+                self.tls.cert,
+                "--tls-key-file",
+                self.tls.key,
+                "--tls-ca-cert-file",
+                self.tls.ca,
+                "--tls-auth-clients",
+                "no",
+            ]
+        )
+        return listen + [
+            "--bind",
+            self.host,
+            "--save",
+            "",
+            "--appendonly",
+            "no",
+            "--dir",
+            folder,
+            "--protected-mode",
+            "yes",
+            "--loglevel",
+            "warning",
+            "--aclfile",
+            str(acl),
+        ]
 
-    def start(self, timeout_s: float = 10.0) -> "RedisServer":
+    def start(self, timeout_s: float = 10.0) -> RedisServer:
         exe = find_redis_server(self.executable)
         requested = self.port
         attempts = 1 if requested is not None else 3  # a free port can be taken before redis binds it
@@ -119,14 +155,17 @@ class RedisServer:
             self._dir = tempfile.TemporaryDirectory(prefix="teamhoi-redis-")  # mode 0700
             self.proc = subprocess.Popen(
                 [exe] + self._args(port, self._dir.name),
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
                 # Own session: a Ctrl-C to the launcher's process group must not kill Redis
                 # before the services have stopped using it; stop() ends it.
                 start_new_session=True,
             )
             self.port = port
             if self._wait_ready(timeout_s):
-                log.info("redis-server pid %d on %s:%d (ACL users, passwords required)", self.proc.pid, self.host, self.port)
+                log.info(
+                    "redis-server pid %d on %s:%d (ACL users, passwords required)", self.proc.pid, self.host, self.port
+                )
                 return self
             err = self._kill()
             if attempt + 1 < attempts:
@@ -168,7 +207,7 @@ class RedisServer:
             self._dir = None
         return err
 
-    def keep_alive(self, poll_s: float = 0.5, max_restarts: int = 100) -> "RedisServer":
+    def keep_alive(self, poll_s: float = 0.5, max_restarts: int = 100) -> RedisServer:
         """Start the server again whenever its process dies (SIGKILL, the OOM killer) until
         stop(): on the same port, with the same users and passwords, so every client's URL
         stays valid and reconnects. Persistence is off, so it comes back empty; the weights
@@ -176,8 +215,9 @@ class RedisServer:
         (docs/reliability.md "Redis"). The launcher's local mode uses it for the Redis it
         started; a Redis the user gave (--redis-url) is the user's to keep up."""
         self._stopping.clear()
-        self._watcher = threading.Thread(target=self._watch, args=(poll_s, max_restarts), name="redis-keep-alive",
-                                         daemon=True)
+        self._watcher = threading.Thread(
+            target=self._watch, args=(poll_s, max_restarts), name="redis-keep-alive", daemon=True
+        )
         self._watcher.start()
         return self
 
@@ -187,8 +227,11 @@ class RedisServer:
                 if self._stopping.is_set() or self.proc is None or self.proc.poll() is None:
                     continue
                 if self.restarts >= max_restarts:
-                    log.error("redis-server exited %s; not restarted: %d restarts already", self.proc.returncode,
-                              self.restarts)
+                    log.error(
+                        "redis-server exited %s; not restarted: %d restarts already",
+                        self.proc.returncode,
+                        self.restarts,
+                    )
                     return
                 pid, code = self.proc.pid, self.proc.returncode
                 self._kill(0.0)
@@ -199,13 +242,23 @@ class RedisServer:
                         break
                     except RuntimeError as exc:
                         if attempt == 19:
-                            log.error("redis-server exited %s and could not be started again on port %d: %s",
-                                      code, self.port, exc)
+                            log.error(
+                                "redis-server exited %s and could not be started again on port %d: %s",
+                                code,
+                                self.port,
+                                exc,
+                            )
                             return
                         time.sleep(0.5)
-                log.warning("redis-server pid %d exited %s; started again on %s:%d (pid %d, same users and "
-                            "passwords, empty: the services publish their weights again)", pid, code, self.host,
-                            self.port, self.proc.pid)
+                log.warning(
+                    "redis-server pid %d exited %s; started again on %s:%d (pid %d, same users and "
+                    "passwords, empty: the services publish their weights again)",
+                    pid,
+                    code,
+                    self.host,
+                    self.port,
+                    self.proc.pid,
+                )
 
     def stop(self, grace_s: float = 5.0) -> None:
         """SIGTERM, SIGKILL after `grace_s` (a stopped or hung server does not hold a stop up)."""
@@ -218,7 +271,7 @@ class RedisServer:
             self._watcher.join(timeout=5.0)
             self._watcher = None
 
-    def __enter__(self) -> "RedisServer":
+    def __enter__(self) -> RedisServer:
         return self.start() if self.proc is None else self
 
     def __exit__(self, *exc) -> None:

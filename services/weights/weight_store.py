@@ -23,8 +23,9 @@ import json
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import redis
@@ -64,7 +65,7 @@ class WeightHeader:
         return json.dumps(asdict(self), sort_keys=True)
 
     @classmethod
-    def from_json(cls, text: str | bytes) -> "WeightHeader":
+    def from_json(cls, text: str | bytes) -> WeightHeader:
         d = json.loads(text)
         return cls(**{k: d[k] for k in cls.__dataclass_fields__})
 
@@ -161,8 +162,9 @@ def _redis_errors():
 class WeightStore:
     """Publish / fetch versioned weights of one weight set in Redis."""
 
-    def __init__(self, redis_url: str, name: str, prefix: str = "teamhoi", keep: int = 3,
-                 subscribe_per_wait: bool = False):
+    def __init__(
+        self, redis_url: str, name: str, prefix: str = "teamhoi", keep: int = 3, subscribe_per_wait: bool = False
+    ):
         """subscribe_per_wait: open and close a subscription in every wait_for_version, as
         before issue 36 (bench fanout --per-actor measures that behaviour); default one kept."""
         if keep < 1:
@@ -184,8 +186,9 @@ class WeightStore:
         return self._k("announce")
 
     # publish ------------------------------------------------------------------------------------
-    def publish_bytes(self, version: int, blob: bytes, step: int = 0, fmt: str = "safetensors",
-                      rewind: bool = False) -> WeightHeader:
+    def publish_bytes(
+        self, version: int, blob: bytes, step: int = 0, fmt: str = "safetensors", rewind: bool = False
+    ) -> WeightHeader:
         """Publish one version. rewind: first delete every version above it (left by an earlier
         incarnation of the publisher that got further than the checkpoint it resumed from), so
         the new one is `latest` and the newest kept; without it a lower version would be pruned
@@ -199,13 +202,19 @@ class WeightStore:
             raise WeightPermissionDenied(
                 f"Redis user {user!r} may not publish {self._k('*')} ({exc}): only the user of the service that "
                 f"publishes the {self.name} weights may, with the key prefix its ACL rules were drawn for ($TEAMHOI_KEY_PREFIX={self.prefix}; "
-                "deploy/make-certs.sh --prefix)") from None
+                "deploy/make-certs.sh --prefix)"
+            ) from None
 
     def _publish_bytes(self, version: int, blob: bytes, step: int, fmt: str, rewind: bool) -> WeightHeader:
         newer = self._r.zrangebyscore(self._k("versions"), f"({int(version)}", "+inf") if rewind else []
         header = WeightHeader(
-            name=self.name, version=int(version), step=int(step), sha256=hashlib.sha256(blob).hexdigest(),
-            size_bytes=len(blob), format=fmt, time=time.time(),
+            name=self.name,
+            version=int(version),
+            step=int(step),
+            sha256=hashlib.sha256(blob).hexdigest(),
+            size_bytes=len(blob),
+            format=fmt,
+            time=time.time(),
         )
         pipe = self._r.pipeline(transaction=True)
         for v in newer:
@@ -218,8 +227,12 @@ class WeightStore:
         pipe.set(self._k("latest"), str(version))
         pipe.execute()
         if newer:
-            log.warning("%s: removed versions %s above v%d (an earlier incarnation's)", self.name,
-                        [int(v) for v in newer], version)
+            log.warning(
+                "%s: removed versions %s above v%d (an earlier incarnation's)",
+                self.name,
+                [int(v) for v in newer],
+                version,
+            )
         self._r.publish(self.channel, header.to_json())
         self._prune()
         return header
@@ -273,7 +286,9 @@ class WeightStore:
         if version is None:
             version = self.latest_version()
             if version is None:
-                raise WeightNotFound(f"no {self.name} weights published yet at {redis_url_without_secret(self.redis_url)}")
+                raise WeightNotFound(
+                    f"no {self.name} weights published yet at {redis_url_without_secret(self.redis_url)}"
+                )
         pipe = self._r.pipeline(transaction=True)
         pipe.get(self._k("header", version))
         pipe.get(self._k("blob", version))

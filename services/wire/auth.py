@@ -22,9 +22,9 @@ from __future__ import annotations
 import hmac
 import ipaddress
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
 
 import grpc
 
@@ -51,7 +51,7 @@ def is_loopback(address: str) -> bool:
     host = address.rpartition(":")[0] if ":" in address else address
     for scheme in ("dns:///", "ipv4:", "ipv6:"):
         if host.startswith(scheme):
-            host = host[len(scheme):]
+            host = host[len(scheme) :]
     host = host.strip("[]")
     if host == "localhost":
         return True
@@ -68,7 +68,7 @@ class TlsFiles:
     ca: str | None = None  # what clients trust (PEM)
 
     @classmethod
-    def from_env(cls, environ=os.environ) -> "TlsFiles":
+    def from_env(cls, environ=os.environ) -> TlsFiles:
         t = cls(environ.get("TEAMHOI_TLS_CERT"), environ.get("TEAMHOI_TLS_KEY"), environ.get("TEAMHOI_TLS_CA"))
         if bool(t.cert) != bool(t.key):
             raise ValueError("$TEAMHOI_TLS_CERT and $TEAMHOI_TLS_KEY must be set together")
@@ -112,7 +112,7 @@ class TokenAuthInterceptor(grpc.ServerInterceptor):
         self._bad_token = _deny("authorization: wrong token")
 
     @staticmethod
-    def shared(token: str) -> "TokenAuthInterceptor":
+    def shared(token: str) -> TokenAuthInterceptor:
         return TokenAuthInterceptor({role: token for role in GRPC_CALLERS})
 
     def roles_of(self, sent: bytes) -> list[Role]:
@@ -135,8 +135,10 @@ class TokenAuthInterceptor(grpc.ServerInterceptor):
             return self._bad_token
         if not any(method in GRPC_RIGHTS[role] for role in roles):
             allowed = sorted(set().union(*(GRPC_RIGHTS[r] for r in roles)))
-            return _forbid(f"authorization: the {'/'.join(r.value for r in roles)} token may not call {method} "
-                           f"(it may call {', '.join(allowed)})")
+            return _forbid(
+                f"authorization: the {'/'.join(r.value for r in roles)} token may not call {method} "
+                f"(it may call {', '.join(allowed)})"
+            )
         return continuation(handler_call_details)
 
 
@@ -153,10 +155,18 @@ class _TokenClientInterceptor(grpc.UnaryUnaryClientInterceptor):
 
     def intercept_unary_unary(self, continuation, client_call_details, request):
         metadata = tuple(client_call_details.metadata or ()) + self._metadata
-        details = client_call_details._replace(metadata=metadata) if hasattr(client_call_details, "_replace") \
-            else _CallDetails(client_call_details.method, client_call_details.timeout, metadata,
-                              client_call_details.credentials, client_call_details.wait_for_ready,
-                              client_call_details.compression)
+        details = (
+            client_call_details._replace(metadata=metadata)
+            if hasattr(client_call_details, "_replace")
+            else _CallDetails(
+                client_call_details.method,
+                client_call_details.timeout,
+                metadata,
+                client_call_details.credentials,
+                client_call_details.wait_for_ready,
+                client_call_details.compression,
+            )
+        )
         return continuation(details, request)
 
 
@@ -184,7 +194,8 @@ def client_channel(address: str, options, token: str | None = None, tls: TlsFile
     if token and not is_loopback(address):
         raise PlaintextTokenRefused(
             f"refusing to send the bearer token in plaintext to {address}: set $TEAMHOI_TLS_CA (the CA of the "
-            "service's certificate, deploy/make-certs.sh) or dial a loopback address")
+            "service's certificate, deploy/make-certs.sh) or dial a loopback address"
+        )
     channel = grpc.insecure_channel(address, options=options)
     if token:
         channel = grpc.intercept_channel(channel, _TokenClientInterceptor(token))

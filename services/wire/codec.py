@@ -34,8 +34,14 @@ import numpy as np
 from services.wire.proto import tensor_pb2, trajectory_pb2
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.columns import BY_NAME, COLUMNS, FIXED_SIZES, Column
-from teamhoi.rl.wire import (OBJECT_STATE_COLUMNS, WindowFrames, frames_to_windows, perimeter_count,
-                             rebuild_object_columns, windows_to_frames)
+from teamhoi.rl.wire import (
+    OBJECT_STATE_COLUMNS,
+    WindowFrames,
+    frames_to_windows,
+    perimeter_count,
+    rebuild_object_columns,
+    windows_to_frames,
+)
 from teamhoi.sim.tables import list_tables
 
 # proto enum value <-> numpy dtype (always little-endian on the wire)
@@ -66,6 +72,7 @@ def dtype_name(code: int) -> str:
 # Both directions copy one byte plane at a time: numpy's strided 1-D byte copies are about
 # 4x faster than its copy of the transposed (N, itemsize) byte matrix (measured, issue 36).
 
+
 def shuffle_bytes(raw: np.ndarray) -> bytes:
     """(N,) array -> its bytes grouped by significance (byte 0 of every element, then byte 1...)."""
     size = raw.dtype.itemsize
@@ -85,8 +92,9 @@ def unshuffle_bytes(data: bytes, itemsize: int) -> np.ndarray:
     return out
 
 
-def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
-                      compress: bool = False) -> tensor_pb2.Tensor:
+def ndarray_to_tensor(
+    array: np.ndarray, out: tensor_pb2.Tensor | None = None, compress: bool = False
+) -> tensor_pb2.Tensor:
     """Encode an ndarray (any supported dtype) as a Tensor message (C order, little-endian);
     `compress`: ENCODING_SHUFFLE_LZ4 (tensor.proto), lossless."""
     a = np.asarray(array)
@@ -109,8 +117,9 @@ def ndarray_to_tensor(array: np.ndarray, out: tensor_pb2.Tensor | None = None,
     return t
 
 
-def _tensor_array(t: tensor_pb2.Tensor, field_name: str, nbytes: int, dt: np.dtype,
-                  shape: tuple[int, ...]) -> np.ndarray:
+def _tensor_array(
+    t: tensor_pb2.Tensor, field_name: str, nbytes: int, dt: np.dtype, shape: tuple[int, ...]
+) -> np.ndarray:
     """The elements of a Tensor whose shape says `nbytes`, as a new native-order array of
     `shape` (RAW: length checked by the caller; LZ4: decoded into at most that many bytes,
     and exactly that many or refused). One copy after LZ4: the unshuffle's transpose writes
@@ -119,8 +128,9 @@ def _tensor_array(t: tensor_pb2.Tensor, field_name: str, nbytes: int, dt: np.dty
     if t.encoding == tensor_pb2.ENCODING_RAW:
         return np.frombuffer(t.data, dtype=dt).reshape(shape).astype(native, copy=True)
     if t.encoding != tensor_pb2.ENCODING_SHUFFLE_LZ4:
-        raise ChunkValidationError(field_name, f"unknown encoding {t.encoding}; expected ENCODING_RAW (0) or "
-                                               "ENCODING_SHUFFLE_LZ4 (1)")
+        raise ChunkValidationError(
+            field_name, f"unknown encoding {t.encoding}; expected ENCODING_RAW (0) or ENCODING_SHUFFLE_LZ4 (1)"
+        )
     if nbytes == 0:
         return np.zeros(shape, dtype=native)
     try:  # LZ4's safe decoder: never writes beyond the nbytes the checked shape allows
@@ -176,8 +186,10 @@ def tensor_to_ndarray(
     if t.dtype not in _DTYPES:
         raise ChunkValidationError(field_name, f"dtype {dtype_name(t.dtype)} is not a supported tensor dtype")
     dt = _DTYPES[t.dtype]
-    if expected_dtype is not None and (dt.kind, dt.itemsize) != (np.dtype(expected_dtype).kind,
-                                                                 np.dtype(expected_dtype).itemsize):
+    if expected_dtype is not None and (dt.kind, dt.itemsize) != (
+        np.dtype(expected_dtype).kind,
+        np.dtype(expected_dtype).itemsize,
+    ):
         raise ChunkValidationError(
             field_name, f"dtype {dtype_name(t.dtype)} not allowed; expected {np.dtype(expected_dtype).name}"
         )
@@ -185,7 +197,8 @@ def tensor_to_ndarray(
     want_rank = len(expected_shape) if expected_shape is not None else None
     if rank > max_rank or (want_rank is not None and rank != want_rank):
         raise ChunkValidationError(
-            field_name, f"rank {rank}; expected {want_rank if want_rank is not None else f'<= {max_rank}'}")
+            field_name, f"rank {rank}; expected {want_rank if want_rank is not None else f'<= {max_rank}'}"
+        )
     shape = tuple(int(s) for s in t.shape)
     if any(s < 0 for s in shape):
         raise ChunkValidationError(field_name, f"negative dimension in shape {shape}")
@@ -193,7 +206,9 @@ def tensor_to_ndarray(
         raise ChunkValidationError(field_name, f"shape {shape} does not match expected {tuple(expected_shape)}")
     nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
     if t.encoding == tensor_pb2.ENCODING_RAW and len(t.data) != nbytes:
-        raise ChunkValidationError(field_name, f"{len(t.data)} data bytes for shape {shape} {dt.name}; expected {nbytes}")
+        raise ChunkValidationError(
+            field_name, f"{len(t.data)} data bytes for shape {shape} {dt.name}; expected {nbytes}"
+        )
     array = _tensor_array(t, field_name, nbytes, dt, shape)
     if dt.kind == "b" and array.size and int(array.view(np.uint8).max()) > 1:
         raise ChunkValidationError(field_name, "bool tensor holds bytes other than 0 and 1")
@@ -209,16 +224,22 @@ def tensor_to_ndarray(
             amin, amax = float(array.min()), float(array.max())
             if amin < lo or amax > hi:
                 raise ChunkValidationError(
-                    field_name, f"values in [{amin:.6g}, {amax:.6g}] leave the allowed range [{lo:.6g}, {hi:.6g}]")
+                    field_name, f"values in [{amin:.6g}, {amax:.6g}] leave the allowed range [{lo:.6g}, {hi:.6g}]"
+                )
         else:  # one range per element of the last axis (observation bounds of the body and task)
             bad = (array < lo) | (array > hi)
             if bad.any():
                 flat = int(np.flatnonzero(bad)[0])
                 j = flat % array.shape[-1]
-                lo_j, hi_j = float(np.broadcast_to(lo, array.shape[-1:])[j]), float(np.broadcast_to(hi, array.shape[-1:])[j])
+                lo_j, hi_j = (
+                    float(np.broadcast_to(lo, array.shape[-1:])[j]),
+                    float(np.broadcast_to(hi, array.shape[-1:])[j]),
+                )
                 raise ChunkValidationError(
-                    field_name, f"{int(bad.sum())} value(s) leave their element's range, first element {j}: "
-                                f"{float(array.reshape(-1)[flat]):.6g} not in [{lo_j:.6g}, {hi_j:.6g}]")
+                    field_name,
+                    f"{int(bad.sum())} value(s) leave their element's range, first element {j}: "
+                    f"{float(array.reshape(-1)[flat]):.6g} not in [{lo_j:.6g}, {hi_j:.6g}]",
+                )
     return array
 
 
@@ -297,7 +318,7 @@ class ChunkKey:
     sequence: int
 
     @classmethod
-    def from_proto(cls, msg: trajectory_pb2.ChunkId) -> "ChunkKey":
+    def from_proto(cls, msg: trajectory_pb2.ChunkId) -> ChunkKey:
         return cls(msg.actor_id, msg.env_group, int(msg.policy_version), int(msg.sequence))
 
 
@@ -319,8 +340,9 @@ def _fill_id(msg_id: trajectory_pb2.ChunkId, meta: ChunkMeta, policy_version: in
     msg_id.incarnation = int(meta.incarnation)
 
 
-def chunk_to_proto(chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = False,
-                   compress: bool = True) -> trajectory_pb2.TrajectoryChunk:
+def chunk_to_proto(
+    chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = False, compress: bool = True
+) -> trajectory_pb2.TrajectoryChunk:
     """Encode a RolloutChunk for the learner (AMP windows only when `include_amp`); every
     tensor ENCODING_SHUFFLE_LZ4 when `compress` (ServiceSettings.wire_compression)."""
     msg = trajectory_pb2.TrajectoryChunk()
@@ -389,7 +411,11 @@ def proto_to_chunk(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec) -> Roll
                 continue
             raise ChunkValidationError(col.name, "missing")
         arrays[col.name] = tensor_to_ndarray(
-            getattr(msg, col.name), col.name, col.dtype, expected_shape(col, sizes), require_finite=True,
+            getattr(msg, col.name),
+            col.name,
+            col.dtype,
+            expected_shape(col, sizes),
+            require_finite=True,
             bounds=spec.bound(col),
         )
     arrays.update(_decode_object_columns(msg, spec, sizes))
@@ -402,13 +428,21 @@ def proto_to_chunk(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec) -> Roll
     )
 
 
-def _decode_object_columns(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec,
-                           sizes: dict[str, int]) -> dict[str, np.ndarray | None]:
+def _decode_object_columns(
+    msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec, sizes: dict[str, int]
+) -> dict[str, np.ndarray | None]:
     """obs_object and obs_teammates: decoded, or rebuilt from the object state (then the
     state columns too); exactly one of the two forms must be present."""
+
     def decode(col: Column) -> np.ndarray:
-        return tensor_to_ndarray(getattr(msg, col.name), col.name, col.dtype, expected_shape(col, sizes),
-                                 require_finite=True, bounds=spec.bound(col))
+        return tensor_to_ndarray(
+            getattr(msg, col.name),
+            col.name,
+            col.dtype,
+            expected_shape(col, sizes),
+            require_finite=True,
+            bounds=spec.bound(col),
+        )
 
     sent = [c for c in OBJECT_STATE if msg.HasField(c.name)]
     if not sent:
@@ -420,12 +454,14 @@ def _decode_object_columns(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec,
         return out
     for col in OBJECT_STATE:
         if col not in sent:
-            raise ChunkValidationError(col.name, "missing (the object state needs all of "
-                                                 f"{list(OBJECT_STATE_COLUMNS)})")
+            raise ChunkValidationError(
+                col.name, f"missing (the object state needs all of {list(OBJECT_STATE_COLUMNS)})"
+            )
     for col in REBUILT_FROM_STATE:
         if msg.HasField(col.name):
-            raise ChunkValidationError(col.name, "sent together with the object state it is rebuilt from; "
-                                                 "send one of the two")
+            raise ChunkValidationError(
+                col.name, "sent together with the object state it is rebuilt from; send one of the two"
+            )
 
     # The perimeter comes from the table's file: only the run's tables (which may be table
     # files by path, teamhoi.sim.tables) are read, never a path a chunk names.
@@ -437,7 +473,8 @@ def _decode_object_columns(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec,
     if out["rim_roll"].size and int(out["rim_roll"].max()) >= k:
         raise ChunkValidationError("rim_roll", f"perimeter index {int(out['rim_roll'].max())} not in [0, {k})")
     out["obs_object"], out["obs_teammates"] = rebuild_object_columns(
-        msg.table, out["table_pose"], out["agent_roots"], out["hand_vectors"], out["rim_roll"])
+        msg.table, out["table_pose"], out["agent_roots"], out["hand_vectors"], out["rim_roll"]
+    )
     return out
 
 
@@ -459,10 +496,16 @@ class AmpWindows:
 # AmpWindowBatch fields of the frames form (teamhoi.rl.wire): (tensor field, symbolic shape)
 # of the AMP frames and of the d_np frames; K = resets inside the chunk, H = 4 older frames.
 _AMP_FRAME_FIELDS = {
-    "amp": (("amp_frames", ("T", "E", "n", "D")), ("amp_history", ("E", "n", "H", "D")),
-            ("amp_reset_frames", ("K", "n", "D"))),
-    "np_dist": (("np_dist_frames", ("T", "E", "n")), ("np_dist_history", ("E", "n", "H")),
-                ("np_dist_reset", ("K", "n"))),
+    "amp": (
+        ("amp_frames", ("T", "E", "n", "D")),
+        ("amp_history", ("E", "n", "H", "D")),
+        ("amp_reset_frames", ("K", "n", "D")),
+    ),
+    "np_dist": (
+        ("np_dist_frames", ("T", "E", "n")),
+        ("np_dist_history", ("E", "n", "H")),
+        ("np_dist_reset", ("K", "n")),
+    ),
 }
 _AMP_FRAME_DIM = FIXED_SIZES["W"] // FIXED_SIZES["F"]  # 125
 
@@ -512,10 +555,21 @@ def proto_to_amp(msg: trajectory_pb2.AmpWindowBatch, spec: ChunkSpec) -> AmpWind
     K = int(np.count_nonzero(dones[:-1]))
     sizes = {"T": T, "E": E, "n": n, "K": K, "D": _AMP_FRAME_DIM, "H": FIXED_SIZES["F"] - 1}
     rebuilt = []
-    for group, column in ((_AMP_FRAME_FIELDS["amp"], BY_NAME["amp_windows"]),
-                          (_AMP_FRAME_FIELDS["np_dist"], BY_NAME["np_dist_windows"])):
-        parts = [tensor_to_ndarray(getattr(msg, name), name, column.dtype, tuple(sizes[s] for s in shape),
-                                   require_finite=True, bounds=spec.bound(column)) for name, shape in group]
+    for group, column in (
+        (_AMP_FRAME_FIELDS["amp"], BY_NAME["amp_windows"]),
+        (_AMP_FRAME_FIELDS["np_dist"], BY_NAME["np_dist_windows"]),
+    ):
+        parts = [
+            tensor_to_ndarray(
+                getattr(msg, name),
+                name,
+                column.dtype,
+                tuple(sizes[s] for s in shape),
+                require_finite=True,
+                bounds=spec.bound(column),
+            )
+            for name, shape in group
+        ]
         if column.name == "np_dist_windows":
             parts = [p[..., None] for p in parts]
         rebuilt.append(frames_to_windows(WindowFrames(*parts), dones))

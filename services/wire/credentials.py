@@ -30,10 +30,10 @@ import hashlib
 import os
 import secrets
 import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Mapping
 from urllib.parse import parse_qsl, quote, urlencode, urlsplit, urlunsplit
 
 
@@ -50,8 +50,9 @@ _DISCRIMINATOR = "/teamhoi.v1.Discriminator/"
 # The gRPC methods each caller role may call (full method names, proto/teamhoi/v1/service.proto).
 # The services themselves call no gRPC method (they talk through Redis), so they hold no token.
 GRPC_RIGHTS: dict[Role, frozenset[str]] = {
-    Role.ACTOR: frozenset({_LEARNER + "Register", _LEARNER + "SubmitChunk",
-                           _DISCRIMINATOR + "Register", _DISCRIMINATOR + "SubmitWindows"}),
+    Role.ACTOR: frozenset(
+        {_LEARNER + "Register", _LEARNER + "SubmitChunk", _DISCRIMINATOR + "Register", _DISCRIMINATOR + "SubmitWindows"}
+    ),
     Role.LAUNCHER: frozenset({_LEARNER + "Status", _DISCRIMINATOR + "Status"}),
     Role.OPERATOR: frozenset({_LEARNER + "Status", _DISCRIMINATOR + "Status"}),
 }
@@ -71,22 +72,36 @@ def redis_acl_rules(role: Role, prefix: str) -> tuple[str, ...]:
     base = ("resetkeys", "resetchannels", "-@all")
     if role is Role.ACTOR:
         # read + subscribe to both weight sets; its own incarnation counter (actor/worker.py)
-        return base + (f"%R~{p}:policy:*", f"%R~{p}:discriminator:*", f"&{p}:policy:announce",
-                       f"&{p}:discriminator:announce") + _READ + _TRANSACTION + ("+subscribe", "+unsubscribe") \
+        return (
+            base
+            + (f"%R~{p}:policy:*", f"%R~{p}:discriminator:*", f"&{p}:policy:announce", f"&{p}:discriminator:announce")
+            + _READ
+            + _TRANSACTION
+            + ("+subscribe", "+unsubscribe")
             + (f"(~{p}:actor:* +incr +incrby)",)
+        )
     if role is Role.LEARNER:
         # writes the policy; clears the run keys of an earlier run at a fresh start (serve.py)
         return base + (f"~{p}:policy:*", f"~{p}:run:*", f"&{p}:policy:announce") + _READ + _TRANSACTION + _WRITE
     if role is Role.DISCRIMINATOR:
         # writes its weights; reads the policy's round (a resumed discriminator) and the run keys
-        return base + (f"~{p}:discriminator:*", f"%R~{p}:policy:*", f"%R~{p}:run:*",
-                       f"&{p}:discriminator:announce") + _READ + _TRANSACTION + _WRITE
+        return (
+            base
+            + (f"~{p}:discriminator:*", f"%R~{p}:policy:*", f"%R~{p}:run:*", f"&{p}:discriminator:announce")
+            + _READ
+            + _TRANSACTION
+            + _WRITE
+        )
     if role is Role.LAUNCHER:
         # publishes the actor count and "done" (run_state.py); reads the rest
         return base + (f"~{p}:run:*", f"%R~{p}:*") + _READ + _TRANSACTION + ("+set", "+del")
     if role is Role.OPERATOR:
-        return base + (f"%R~{p}:*", f"&{p}:*") + _READ + ("+subscribe", "+unsubscribe", "+type", "+strlen",
-                                                          "+zcard", "+ttl")
+        return (
+            base
+            + (f"%R~{p}:*", f"&{p}:*")
+            + _READ
+            + ("+subscribe", "+unsubscribe", "+type", "+strlen", "+zcard", "+ttl")
+        )
     raise ValueError(f"no Redis rules for role {role!r}")
 
 
@@ -134,28 +149,32 @@ class RunCredentials:
     group_secret: str | None = None
 
     def __repr__(self) -> str:
-        return (f"RunCredentials(tokens={sorted(r.value for r in self.tokens)}, "
-                f"redis_passwords={sorted(r.value for r in self.redis_passwords)}, "
-                f"group_secret={'set' if self.group_secret else None})")
+        return (
+            f"RunCredentials(tokens={sorted(r.value for r in self.tokens)}, "
+            f"redis_passwords={sorted(r.value for r in self.redis_passwords)}, "
+            f"group_secret={'set' if self.group_secret else None})"
+        )
 
     __str__ = __repr__
 
     @classmethod
-    def generate(cls) -> "RunCredentials":
+    def generate(cls) -> RunCredentials:
         """Fresh secrets for every role (local mode: per run, known to this process only)."""
         return cls({r: new_secret() for r in GRPC_CALLERS}, {r: new_secret() for r in Role}, new_secret())
 
     @classmethod
-    def from_env(cls, environ: Mapping[str, str] = os.environ) -> "RunCredentials":
+    def from_env(cls, environ: Mapping[str, str] = os.environ) -> RunCredentials:
         tokens = {r: v for r in GRPC_CALLERS if (v := secret_from_env(_token_var(r), environ))}
         passwords = {r: v for r in Role if (v := secret_from_env(_redis_var(r), environ))}
         return cls(tokens, passwords, secret_from_env(GROUP_SECRET_VAR, environ))
 
-    def only(self, tokens=(), redis_passwords=(), group_secret: bool = False) -> "RunCredentials":
+    def only(self, tokens=(), redis_passwords=(), group_secret: bool = False) -> RunCredentials:
         """The subset another process needs (what it does not use it does not get)."""
-        return RunCredentials({r: self.tokens[r] for r in tokens if r in self.tokens},
-                              {r: self.redis_passwords[r] for r in redis_passwords if r in self.redis_passwords},
-                              self.group_secret if group_secret else None)
+        return RunCredentials(
+            {r: self.tokens[r] for r in tokens if r in self.tokens},
+            {r: self.redis_passwords[r] for r in redis_passwords if r in self.redis_passwords},
+            self.group_secret if group_secret else None,
+        )
 
     def environment(self) -> dict[str, str]:
         """The variables that give a child process these credentials (from_env reads them)."""
@@ -192,8 +211,11 @@ def redis_url_without_secret(url: str | None) -> str:
         return ""
     u = urlsplit(url)
     pairs = parse_qsl(u.query, keep_blank_values=True)
-    query = urlencode([(k, "***" if k == "password" else v) for k, v in pairs], safe="*") \
-        if any(k == "password" for k, _ in pairs) else u.query  # e.g. ssl_ca_certs=/path kept as written
+    query = (
+        urlencode([(k, "***" if k == "password" else v) for k, v in pairs], safe="*")
+        if any(k == "password" for k, _ in pairs)
+        else u.query
+    )  # e.g. ssl_ca_certs=/path kept as written
     netloc = u.netloc
     if u.password is not None:
         host = f"{u.hostname}:{u.port}" if u.port else (u.hostname or "")
@@ -217,8 +239,9 @@ def acl_file_text(credentials: RunCredentials, prefix: str, admin_password: str 
     for role in Role:
         password = credentials.redis_passwords.get(role)
         if password:
-            lines.append(" ".join(["user", role.value, "on", f"#{sha256_hex(password)}",
-                                   *redis_acl_rules(role, prefix)]))
+            lines.append(
+                " ".join(["user", role.value, "on", f"#{sha256_hex(password)}", *redis_acl_rules(role, prefix)])
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -249,12 +272,16 @@ def write_secrets(directory: Path, prefix: str = "teamhoi") -> list[Path]:
     token and Grafana's admin password. Refuses to overwrite an existing file."""
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
-    taken = [p.name for p in directory.iterdir()
-             if p.name in {ACL_FILE, *OTHER_SECRETS} | {token_file(r) for r in GRPC_CALLERS}
-             | {redis_password_file(r) for r in Role}]
+    taken = [
+        p.name
+        for p in directory.iterdir()
+        if p.name
+        in {ACL_FILE, *OTHER_SECRETS} | {token_file(r) for r in GRPC_CALLERS} | {redis_password_file(r) for r in Role}
+    ]
     if taken:
-        raise FileExistsError(f"{directory} already holds secrets ({', '.join(sorted(taken))}); remove them to draw "
-                              "new ones")
+        raise FileExistsError(
+            f"{directory} already holds secrets ({', '.join(sorted(taken))}); remove them to draw new ones"
+        )
     creds = RunCredentials.generate()
     written = []
     for role, token in creds.tokens.items():
@@ -272,13 +299,17 @@ def write_secrets(directory: Path, prefix: str = "teamhoi") -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m services.wire.credentials",
-                                     description="draw the secrets of a docker-compose.yml deployment")
+    parser = argparse.ArgumentParser(
+        prog="python -m services.wire.credentials", description="draw the secrets of a docker-compose.yml deployment"
+    )
     sub = parser.add_subparsers(dest="cmd", required=True)
     w = sub.add_parser("write", help="tokens, Redis passwords, the Redis ACL file, the Ray token, Grafana's password")
     w.add_argument("directory")
-    w.add_argument("--prefix", default=os.environ.get("TEAMHOI_KEY_PREFIX", "teamhoi"),
-                   help="the Redis key prefix the ACL rules name ($TEAMHOI_KEY_PREFIX, default teamhoi)")
+    w.add_argument(
+        "--prefix",
+        default=os.environ.get("TEAMHOI_KEY_PREFIX", "teamhoi"),
+        help="the Redis key prefix the ACL rules name ($TEAMHOI_KEY_PREFIX, default teamhoi)",
+    )
     args = parser.parse_args(argv)
     try:
         written = write_secrets(Path(args.directory), args.prefix)

@@ -45,11 +45,16 @@ MAX_RANK = 8
 MAC_HEX = 64  # hex digits of an HMAC-SHA256
 # dtype name -> (torch dtype, numpy dtype or None). Little-endian hosts only (x86, arm64).
 DTYPES: dict[str, tuple[torch.dtype, np.dtype | None]] = {
-    "float32": (torch.float32, np.dtype("<f4")), "float64": (torch.float64, np.dtype("<f8")),
-    "float16": (torch.float16, np.dtype("<f2")), "bfloat16": (torch.bfloat16, None),
-    "int64": (torch.int64, np.dtype("<i8")), "int32": (torch.int32, np.dtype("<i4")),
-    "int16": (torch.int16, np.dtype("<i2")), "int8": (torch.int8, np.dtype("i1")),
-    "uint8": (torch.uint8, np.dtype("u1")), "bool": (torch.bool, np.dtype("bool")),
+    "float32": (torch.float32, np.dtype("<f4")),
+    "float64": (torch.float64, np.dtype("<f8")),
+    "float16": (torch.float16, np.dtype("<f2")),
+    "bfloat16": (torch.bfloat16, None),
+    "int64": (torch.int64, np.dtype("<i8")),
+    "int32": (torch.int32, np.dtype("<i4")),
+    "int16": (torch.int16, np.dtype("<i2")),
+    "int8": (torch.int8, np.dtype("i1")),
+    "uint8": (torch.uint8, np.dtype("u1")),
+    "bool": (torch.bool, np.dtype("bool")),
 }
 _TORCH_NAME = {t: name for name, (t, _) in DTYPES.items()}
 _NUMPY_NAME = {n: name for name, (_, n) in DTYPES.items() if n is not None}
@@ -81,8 +86,9 @@ class Signer:
     group secret itself (the config); else the session's key."""
 
     def __init__(self, secret: bytes, session: str | None = None):
-        self.key = secret if session is None else hmac.new(secret, b"session\0" + session.encode(),
-                                                           hashlib.sha256).digest()
+        self.key = (
+            secret if session is None else hmac.new(secret, b"session\0" + session.encode(), hashlib.sha256).digest()
+        )
 
     def sign(self, name: str, obj: Any) -> bytes:
         body = json.dumps(obj, separators=(",", ":")).encode()
@@ -90,7 +96,7 @@ class Signer:
 
     def open(self, name: str, raw: bytes) -> Any:
         raw = bytes(raw)
-        sent, dot, body = raw[:MAC_HEX], raw[MAC_HEX:MAC_HEX + 1], raw[MAC_HEX + 1:]
+        sent, dot, body = raw[:MAC_HEX], raw[MAC_HEX : MAC_HEX + 1], raw[MAC_HEX + 1 :]
         if dot != b"." or not hmac.compare_digest(sent, _mac(self.key, name, body).encode()):
             raise ForgedValue(f"{name}: {len(raw)} bytes not signed with this group's secret")
         return json.loads(body)
@@ -160,9 +166,9 @@ def pack(obj: Any) -> tuple[torch.Tensor, int]:
     header = json.dumps({"tree": tree, "tensors": table}, separators=(",", ":")).encode()
     start = _align(len(header))
     buffer = torch.zeros(start + (table[-1][2] + table[-1][3] if table else 0), dtype=torch.uint8)
-    buffer[:len(header)] = torch.frombuffer(bytearray(header), dtype=torch.uint8)
+    buffer[: len(header)] = torch.frombuffer(bytearray(header), dtype=torch.uint8)
     for (_, _, off, nbytes), t in zip(table, tensors):
-        buffer[start + off:start + off + nbytes] = _flat_bytes(t)
+        buffer[start + off : start + off + nbytes] = _flat_bytes(t)
     return buffer, len(header)
 
 
@@ -180,8 +186,9 @@ def _views(table: Any, buffer: torch.Tensor, header_bytes: int) -> list[tuple[st
     total, start, out = int(buffer.numel()) - base, 0, []
     for i, entry in enumerate(table):
         if not (isinstance(entry, list) and len(entry) == 4 and entry[0] in DTYPES and isinstance(entry[1], list)):
-            raise ForgedValue(f"group message: tensor {i}: {str(entry)[:80]} is not [dtype in {sorted(DTYPES)}, "
-                              "shape, offset, bytes]")
+            raise ForgedValue(
+                f"group message: tensor {i}: {str(entry)[:80]} is not [dtype in {sorted(DTYPES)}, shape, offset, bytes]"
+            )
         name, shape, off, nbytes = entry
         if len(shape) > MAX_RANK:
             raise ForgedValue(f"group message: tensor {i}: rank {len(shape)} > {MAX_RANK}")
@@ -196,7 +203,7 @@ def _views(table: Any, buffer: torch.Tensor, header_bytes: int) -> list[tuple[st
         if off % ALIGN:
             raise ForgedValue(f"group message: tensor {i}: offset {off} not {ALIGN}-byte aligned")
         start = off + nbytes
-        out.append((name, buffer[base + off:base + off + nbytes].view(torch_dtype).reshape(dims)))
+        out.append((name, buffer[base + off : base + off + nbytes].view(torch_dtype).reshape(dims)))
     return out
 
 
@@ -205,7 +212,7 @@ def _decode(node: Any, views: list[tuple[str, torch.Tensor]]) -> Any:
         return node
     if not (isinstance(node, dict) and len(node) == 1):
         raise ForgedValue(f"group message: {str(node)[:80]} is not a tree node")
-    (tag, value), = node.items()
+    ((tag, value),) = node.items()
     if tag in ("T", "N"):
         index = _int(value, "group message: tensor reference", 0, len(views) - 1)
         name, view = views[index]

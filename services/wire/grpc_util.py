@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from concurrent import futures
-from typing import Callable
 
 import grpc
 from google.protobuf import message_factory
@@ -33,8 +33,9 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
     ]
 
 
-def make_server(max_message_bytes: int, workers: int, caller_tokens=None,
-                max_concurrent_rpcs: int | None = None) -> grpc.Server:
+def make_server(
+    max_message_bytes: int, workers: int, caller_tokens=None, max_concurrent_rpcs: int | None = None
+) -> grpc.Server:
     """A gRPC server; with `caller_tokens` (role -> token, ServiceSettings.caller_tokens) every
     call but health checks must carry a role's token and call a method of that role (auth.py).
     `max_concurrent_rpcs`: calls beyond it are answered RESOURCE_EXHAUSTED at once, which
@@ -148,8 +149,9 @@ def _refusing_undecodable(fn: Callable):
     def handler(request, context):
         if isinstance(request, _Undecodable):
             context.set_trailing_metadata((("teamhoi-invalid-field", "message"),))
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT,
-                          f"message: not a valid {request.type_name} protobuf ({request.error})")
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT, f"message: not a valid {request.type_name} protobuf ({request.error})"
+            )
         return fn(request, context)
 
     return handler
@@ -171,6 +173,8 @@ def add_unary_service(server: grpc.Server, file_descriptor, service: str, bodies
         req_cls = message_factory.GetMessageClass(method.input_type)
         resp_cls = message_factory.GetMessageClass(method.output_type)
         handlers[name] = grpc.unary_unary_rpc_method_handler(
-            _refusing_undecodable(bodies[name]), request_deserializer=_tolerant_parser(req_cls),
-            response_serializer=resp_cls.SerializeToString)
+            _refusing_undecodable(bodies[name]),
+            request_deserializer=_tolerant_parser(req_cls),
+            response_serializer=resp_cls.SerializeToString,
+        )
     server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(desc.full_name, handlers),))

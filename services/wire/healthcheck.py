@@ -22,8 +22,10 @@ import sys
 from services.wire.auth import TlsFiles
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health
 
-SERVICES = {"learner": (LEARNER_SERVICE, "TEAMHOI_LEARNER_ADDRESS", "127.0.0.1:50051"),
-            "discriminator": (DISCRIMINATOR_SERVICE, "TEAMHOI_DISCRIMINATOR_ADDRESS", "127.0.0.1:50052")}
+SERVICES = {
+    "learner": (LEARNER_SERVICE, "TEAMHOI_LEARNER_ADDRESS", "127.0.0.1:50051"),
+    "discriminator": (DISCRIMINATOR_SERVICE, "TEAMHOI_DISCRIMINATOR_ADDRESS", "127.0.0.1:50052"),
+}
 
 
 def ray_node_joined(head: str, timeout_s: float = 5.0) -> bool:
@@ -51,8 +53,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ray-node: {'joined' if ok else 'not joined'} {argv[1]}")
         return 0 if ok else 1
     if not argv or argv[0] not in SERVICES or len(argv) > 2:
-        print(f"usage: python -m services.wire.healthcheck {{{'|'.join(SERVICES)}}} [HOST:PORT] | ray-node HEAD:PORT",
-              file=sys.stderr)
+        print(
+            f"usage: python -m services.wire.healthcheck {{{'|'.join(SERVICES)}}} [HOST:PORT] | ray-node HEAD:PORT",
+            file=sys.stderr,
+        )
         return 2
     name, var, default = SERVICES[argv[0]]
     address = argv[1] if len(argv) > 1 else os.environ.get(var) or default

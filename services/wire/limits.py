@@ -53,7 +53,7 @@ class InputLimits:
 
     ENV_PREFIX = "TEAMHOI_"
 
-    def validate(self) -> "InputLimits":
+    def validate(self) -> InputLimits:
         for f in fields(self):
             v = getattr(self, f.name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 1):
@@ -61,7 +61,7 @@ class InputLimits:
         return self
 
     @classmethod
-    def from_env(cls, environ=os.environ, actors: int | None = None) -> "InputLimits":
+    def from_env(cls, environ=os.environ, actors: int | None = None) -> InputLimits:
         """The caps of $TEAMHOI_<NAME>; `actors` (the run's actor count, when known): without
         $TEAMHOI_MAX_ACTORS the actor cap is sized from it (twice the count, at least the
         default), so a run of thousands of actors is not walled at 256 in any layout
@@ -89,8 +89,9 @@ def _task_reward_weight_sum(cfg) -> float:
     return RewardWeights.for_config(cfg.envs.stage, cfg.envs.reward_weights).total
 
 
-def value_bounds(cfg, log_std: float, action_dim: int, limits: InputLimits,
-                 proprio_dim: int | None = None) -> dict[str, tuple]:
+def value_bounds(
+    cfg, log_std: float, action_dim: int, limits: InputLimits, proprio_dim: int | None = None
+) -> dict[str, tuple]:
     """(low, high) per bound symbol of `teamhoi.rl.columns.BOUND_HELP` for this configuration;
     observation symbols hold per-element arrays over the last axis (`observation_bounds`).
 
@@ -171,8 +172,9 @@ _METRIC_KEY = re.compile(r"^[A-Za-z0-9_./-]{1,96}$")
 # Names the learner and the launcher's record own: an actor's rollout metrics must not
 # overwrite them (merge_rollout_metrics, ServiceRun._record).
 RESERVED_METRIC_PREFIXES = ("ppo/", "service/", "disc/", "loss/", "rollout/agent_steps")
-RESERVED_METRIC_NAMES = frozenset({"iteration", "samples", "policy_version", "discriminator_version",
-                                   "samples_per_second"})
+RESERVED_METRIC_NAMES = frozenset(
+    {"iteration", "samples", "policy_version", "discriminator_version", "samples_per_second"}
+)
 
 
 def id_problem(value: str, limits: InputLimits) -> str | None:
@@ -250,8 +252,13 @@ def episode_ends_problem(values) -> str | None:
 def service_chunk_spec(cfg, proprio_dim: int, action_dim: int, log_std: float, limits: InputLimits) -> ChunkSpec:
     """What the services accept from this configuration: its team sizes, widths, horizon,
     group sizes and the value range of every column (docs/reliability.md)."""
-    return ChunkSpec(team_sizes=tuple(cfg.envs.team_sizes), proprio_dim=proprio_dim, action_dim=action_dim,
-                     max_horizon=int(cfg.ppo.horizon),
-                     max_num_envs=max(envs_for_team_size(cfg.envs, n) for n in cfg.envs.team_sizes),
-                     bounds=value_bounds(cfg, log_std, action_dim, limits, proprio_dim), max_id_chars=limits.max_id_chars,
-                     tables=tuple(cfg.envs.tables))
+    return ChunkSpec(
+        team_sizes=tuple(cfg.envs.team_sizes),
+        proprio_dim=proprio_dim,
+        action_dim=action_dim,
+        max_horizon=int(cfg.ppo.horizon),
+        max_num_envs=max(envs_for_team_size(cfg.envs, n) for n in cfg.envs.team_sizes),
+        bounds=value_bounds(cfg, log_std, action_dim, limits, proprio_dim),
+        max_id_chars=limits.max_id_chars,
+        tables=tuple(cfg.envs.tables),
+    )

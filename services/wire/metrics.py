@@ -54,56 +54,98 @@ class ChunkServiceMetrics:
         self.registry = registry if registry is not None else CollectorRegistry()
         p = f"teamhoi_{service}_"
         r = self.registry
-        self.chunks = Counter(p + "chunks", "Chunks received, by outcome "
-                              "(accepted|duplicate|stale|invalid|overflow|unregistered|ahead: too far ahead, the "
-                              "actor waits and sends it again)",
-                              ["outcome"], registry=r)
+        self.chunks = Counter(
+            p + "chunks",
+            "Chunks received, by outcome "
+            "(accepted|duplicate|stale|invalid|overflow|unregistered|ahead: too far ahead, the "
+            "actor waits and sends it again)",
+            ["outcome"],
+            registry=r,
+        )
         for o in SUBMIT_OUTCOMES:
             self.chunks.labels(o)  # export zeros from the start: rate() needs the series to exist
-        self.invalid = Counter(p + "invalid_chunks", "Chunks refused with INVALID_ARGUMENT, by offending field",
-                               ["field"], registry=r)
+        self.invalid = Counter(
+            p + "invalid_chunks", "Chunks refused with INVALID_ARGUMENT, by offending field", ["field"], registry=r
+        )
         self.received_bytes = Counter(p + "received_bytes", "Serialized bytes of chunks received", registry=r)
-        self.chunk_bytes = Histogram(p + "chunk_bytes", "Serialized size of one received chunk",
-                                     buckets=_BYTES_BUCKETS, registry=r)
+        self.chunk_bytes = Histogram(
+            p + "chunk_bytes", "Serialized size of one received chunk", buckets=_BYTES_BUCKETS, registry=r
+        )
         self.samples = Counter(p + "samples", "Agent samples consumed by updates", registry=r)
-        self.samples_by_team_size = Counter(p + "team_size_samples", "Agent samples consumed, by team size",
-                                            ["team_size"], registry=r)
+        self.samples_by_team_size = Counter(
+            p + "team_size_samples", "Agent samples consumed, by team size", ["team_size"], registry=r
+        )
         self.updates = Counter(p + "updates", "Completed updates", registry=r)
-        self.update_seconds = Histogram(p + "update_seconds", "Wall time of one update",
-                                        buckets=_SECONDS_BUCKETS, registry=r)
-        self.wait_seconds = Histogram(p + "batch_wait_seconds", "Time from the first chunk of a batch to the update",
-                                      buckets=_SECONDS_BUCKETS, registry=r)
-        self.publish_seconds = Histogram(p + "publish_seconds", "Wall time of publishing one weight version to Redis",
-                                         buckets=_SECONDS_BUCKETS, registry=r)
+        self.update_seconds = Histogram(
+            p + "update_seconds", "Wall time of one update", buckets=_SECONDS_BUCKETS, registry=r
+        )
+        self.wait_seconds = Histogram(
+            p + "batch_wait_seconds",
+            "Time from the first chunk of a batch to the update",
+            buckets=_SECONDS_BUCKETS,
+            registry=r,
+        )
+        self.publish_seconds = Histogram(
+            p + "publish_seconds",
+            "Wall time of publishing one weight version to Redis",
+            buckets=_SECONDS_BUCKETS,
+            registry=r,
+        )
         self.version = Gauge(p + "version", "Newest published weight version", registry=r)
         self.publish_bytes = Gauge(p + "weights_bytes", "Size of the last published weight blob", registry=r)
         self.registered_actors = Gauge(p + "registered_actors", "Actors currently registered", registry=r)
         self.buffered_chunks = Gauge(p + "buffered_chunks", "Chunks waiting for the next update", registry=r)
-        self.actor_timeouts = Counter(p + "actor_timeouts", "Actors deregistered for missing a batch deadline",
-                                      registry=r)
+        self.actor_timeouts = Counter(
+            p + "actor_timeouts", "Actors deregistered for missing a batch deadline", registry=r
+        )
         # docs/reliability.md: faults survived, each counted
-        self.rejected_updates = Counter(p + "rejected_updates", "Updates rolled back: non-finite weights after "
-                                        "the update (never published or checkpointed)", registry=r)
-        self.publish_failures = Counter(p + "publish_failures", "Weight publications that failed and were retried",
-                                        registry=r)
-        self.republishes = Counter(p + "republishes", "Current weights re-published because Redis lost them "
-                                   "(latest missing or lower: flush, restart)", registry=r)
-        self.checkpoint_failures = Counter(p + "checkpoint_failures", "Checkpoint writes that failed (disk full, "
-                                           "I/O error); the previous checkpoint stays", registry=r)
-        self.refused_registrations = Counter(p + "refused_registrations", "Register calls refused, by reason",
-                                             ["reason"], registry=r)
-        self.evicted_registrations = Counter(p + "evicted_registrations", "Registrations that never delivered a "
-                                             "chunk, removed to make room for a new one (table full)", registry=r)
-        self.outlier_chunks = Counter(p + "outlier_chunks", "Chunks dropped from an update: their observations "
-                                      "stray too far from the observation normaliser's statistics (learner)",
-                                      registry=r)
-        self.skipped_rounds = Counter(p + "skipped_rounds", "Rounds no chunk arrived for, skipped after the "
-                                      "round deadline (discriminator)", registry=r)
-        self.stat = Gauge(p + "update_stat", "Scalar statistics of the last update (loss terms etc.)",
-                          ["stat"], registry=r)
-        self.dropped_rollout_metrics = Counter(p + "dropped_rollout_metrics", "Rollout-metric names of chunks "
-                                               "dropped: beyond the run's max_rollout_metrics distinct names (no new "
-                                               "label, no history field)", registry=r)
+        self.rejected_updates = Counter(
+            p + "rejected_updates",
+            "Updates rolled back: non-finite weights after the update (never published or checkpointed)",
+            registry=r,
+        )
+        self.publish_failures = Counter(
+            p + "publish_failures", "Weight publications that failed and were retried", registry=r
+        )
+        self.republishes = Counter(
+            p + "republishes",
+            "Current weights re-published because Redis lost them (latest missing or lower: flush, restart)",
+            registry=r,
+        )
+        self.checkpoint_failures = Counter(
+            p + "checkpoint_failures",
+            "Checkpoint writes that failed (disk full, I/O error); the previous checkpoint stays",
+            registry=r,
+        )
+        self.refused_registrations = Counter(
+            p + "refused_registrations", "Register calls refused, by reason", ["reason"], registry=r
+        )
+        self.evicted_registrations = Counter(
+            p + "evicted_registrations",
+            "Registrations that never delivered a chunk, removed to make room for a new one (table full)",
+            registry=r,
+        )
+        self.outlier_chunks = Counter(
+            p + "outlier_chunks",
+            "Chunks dropped from an update: their observations "
+            "stray too far from the observation normaliser's statistics (learner)",
+            registry=r,
+        )
+        self.skipped_rounds = Counter(
+            p + "skipped_rounds",
+            "Rounds no chunk arrived for, skipped after the round deadline (discriminator)",
+            registry=r,
+        )
+        self.stat = Gauge(
+            p + "update_stat", "Scalar statistics of the last update (loss terms etc.)", ["stat"], registry=r
+        )
+        self.dropped_rollout_metrics = Counter(
+            p + "dropped_rollout_metrics",
+            "Rollout-metric names of chunks "
+            "dropped: beyond the run's max_rollout_metrics distinct names (no new "
+            "label, no history field)",
+            registry=r,
+        )
         self._stat_names: set[str] = set()
 
     def set_update_stats(self, stats: dict[str, float]) -> None:
@@ -126,23 +168,48 @@ class ActorMetrics:
         self.registry = registry if registry is not None else CollectorRegistry()
         r, p = self.registry, "teamhoi_actor_"
         self.agent_steps = Counter(p + "agent_steps", "Agent steps simulated", ["actor"], registry=r).labels(actor_id)
-        self.chunks_sent = Counter(p + "chunks_sent", "Messages sent, by destination service and outcome",
-                                   ["actor", "service", "outcome"], registry=r)
-        self.backpressure_waits = Counter(p + "backpressure_waits", "Waits before sending a message again because "
-                                          "the service asked to (too far ahead of its round)",
-                                          ["actor", "service"], registry=r)
-        self.sent_bytes = Counter(p + "sent_bytes", "Serialized bytes sent, by service",
-                                  ["actor", "service"], registry=r)
-        self.weight_fetches = Counter(p + "weight_fetches", "Weight sets fetched from Redis, by name",
-                                      ["actor", "name"], registry=r)
-        self.weight_poll_fallbacks = Counter(p + "weight_poll_fallbacks",
-                                             "Waits for weights that ended by polling, not by announcement",
-                                             ["actor"], registry=r).labels(actor_id)
-        self.rollout_seconds = Histogram(p + "rollout_seconds", "Wall time of one rollout (all env groups)",
-                                         ["actor"], buckets=_SECONDS_BUCKETS, registry=r).labels(actor_id)
-        self.wait_seconds = Histogram(p + "weight_wait_seconds", "Time blocked waiting for new policy weights",
-                                      ["actor"], buckets=_SECONDS_BUCKETS, registry=r).labels(actor_id)
-        self.policy_version = Gauge(p + "policy_version", "Policy version in use", ["actor"], registry=r).labels(actor_id)
-        self.discriminator_version = Gauge(p + "discriminator_version", "Discriminator version in use",
-                                           ["actor"], registry=r).labels(actor_id)
+        self.chunks_sent = Counter(
+            p + "chunks_sent",
+            "Messages sent, by destination service and outcome",
+            ["actor", "service", "outcome"],
+            registry=r,
+        )
+        self.backpressure_waits = Counter(
+            p + "backpressure_waits",
+            "Waits before sending a message again because the service asked to (too far ahead of its round)",
+            ["actor", "service"],
+            registry=r,
+        )
+        self.sent_bytes = Counter(
+            p + "sent_bytes", "Serialized bytes sent, by service", ["actor", "service"], registry=r
+        )
+        self.weight_fetches = Counter(
+            p + "weight_fetches", "Weight sets fetched from Redis, by name", ["actor", "name"], registry=r
+        )
+        self.weight_poll_fallbacks = Counter(
+            p + "weight_poll_fallbacks",
+            "Waits for weights that ended by polling, not by announcement",
+            ["actor"],
+            registry=r,
+        ).labels(actor_id)
+        self.rollout_seconds = Histogram(
+            p + "rollout_seconds",
+            "Wall time of one rollout (all env groups)",
+            ["actor"],
+            buckets=_SECONDS_BUCKETS,
+            registry=r,
+        ).labels(actor_id)
+        self.wait_seconds = Histogram(
+            p + "weight_wait_seconds",
+            "Time blocked waiting for new policy weights",
+            ["actor"],
+            buckets=_SECONDS_BUCKETS,
+            registry=r,
+        ).labels(actor_id)
+        self.policy_version = Gauge(p + "policy_version", "Policy version in use", ["actor"], registry=r).labels(
+            actor_id
+        )
+        self.discriminator_version = Gauge(
+            p + "discriminator_version", "Discriminator version in use", ["actor"], registry=r
+        ).labels(actor_id)
         self.actor_id = actor_id

@@ -13,8 +13,15 @@ import os
 from dataclasses import dataclass, field, fields, replace
 
 from services.wire.auth import TlsFiles
-from services.wire.credentials import (GRPC_CALLERS, Role, RunCredentials, credential_variables, redis_url_as,
-                                       redis_url_without_secret, secret_from_env)
+from services.wire.credentials import (
+    GRPC_CALLERS,
+    Role,
+    RunCredentials,
+    credential_variables,
+    redis_url_as,
+    redis_url_without_secret,
+    secret_from_env,
+)
 
 log = logging.getLogger(__name__)
 
@@ -129,14 +136,15 @@ class ServiceSettings:
             return {role: self.auth_token for role in GRPC_CALLERS}  # one token, every caller's rights
         return None
 
-    def for_role(self, role: Role) -> "ServiceSettings":
+    def for_role(self, role: Role) -> ServiceSettings:
         """The settings of a process of `role` started by this one: its own Redis user and
         token, and of the other roles' secrets only those it uses (actors none, services the
         callers' tokens they check, the learner groups' secret). A secret this process does not hold stays as it is (a
         user's --redis-url, one shared token)."""
         password = self.credentials.redis_passwords.get(role)
-        redis_url = redis_url_as(self.redis_url, role.value, password) if password and self.redis_url \
-            else self.redis_url
+        redis_url = (
+            redis_url_as(self.redis_url, role.value, password) if password and self.redis_url else self.redis_url
+        )
         if role in GRPC_CALLERS:  # a caller: its own token, no other secret
             token = self.credentials.tokens.get(role, self.auth_token)
             keep = RunCredentials()
@@ -145,23 +153,32 @@ class ServiceSettings:
             keep = self.credentials.only(tokens=GRPC_CALLERS, group_secret=True)  # and leads its learner group
         return replace(self, redis_url=redis_url, auth_token=token, credentials=keep)
 
-    def validate(self) -> "ServiceSettings":
+    def validate(self) -> ServiceSettings:
         for name in ("learner_address", "discriminator_address"):
             v = getattr(self, name)
             host, _, port = v.rpartition(":")
             if not host or not port.isdigit():
                 raise ValueError(f"ServiceSettings.{name}: {v!r} is not host:port")
         if self.inference_dtype not in INFERENCE_DTYPES:
-            raise ValueError(f"ServiceSettings.inference_dtype: {self.inference_dtype!r}; allowed "
-                             f"{', '.join(INFERENCE_DTYPES)}")
+            raise ValueError(
+                f"ServiceSettings.inference_dtype: {self.inference_dtype!r}; allowed {', '.join(INFERENCE_DTYPES)}"
+            )
         if self.log_level not in ("DEBUG", "INFO", "WARNING", "ERROR"):
             raise ValueError(f"ServiceSettings.log_level: {self.log_level!r}; allowed DEBUG, INFO, WARNING, ERROR")
         for name in ("keep_versions", "max_message_bytes", "server_workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ServiceSettings.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("submit_deadline_s", "control_deadline_s", "actor_timeout_s", "weight_wait_timeout_s",
-                     "weight_poll_s", "actor_num_cpus", "service_start_timeout_s", "service_down_timeout_s",
-                     "group_join_timeout_s"):
+        for name in (
+            "submit_deadline_s",
+            "control_deadline_s",
+            "actor_timeout_s",
+            "weight_wait_timeout_s",
+            "weight_poll_s",
+            "actor_num_cpus",
+            "service_start_timeout_s",
+            "service_down_timeout_s",
+            "group_join_timeout_s",
+        ):
             if getattr(self, name) <= 0:
                 raise ValueError(f"ServiceSettings.{name} must be > 0, got {getattr(self, name)}")
         for name in ("cluster_settle_s", "final_scrape_s", "service_max_restarts"):
@@ -201,12 +218,16 @@ class ServiceSettings:
     }
     # Read by from_env besides ENV: this process's token file, Redis user and password, and the
     # other roles' secrets (credentials.RunCredentials.from_env).
-    CREDENTIAL_ENV = ("TEAMHOI_AUTH_TOKEN_FILE", "TEAMHOI_REDIS_USER", "TEAMHOI_REDIS_PASSWORD",
-                      "TEAMHOI_REDIS_PASSWORD_FILE") + credential_variables()
+    CREDENTIAL_ENV = (
+        "TEAMHOI_AUTH_TOKEN_FILE",
+        "TEAMHOI_REDIS_USER",
+        "TEAMHOI_REDIS_PASSWORD",
+        "TEAMHOI_REDIS_PASSWORD_FILE",
+    ) + credential_variables()
     SECRETS = ("auth_token",)  # never logged; a redis URL is logged without its password
 
     @classmethod
-    def from_env(cls, base: "ServiceSettings | None" = None, environ=os.environ) -> "ServiceSettings":
+    def from_env(cls, base: ServiceSettings | None = None, environ=os.environ) -> ServiceSettings:
         base = base or cls()
         types = {f.name: f.type for f in fields(cls)}
         changes = {}
@@ -220,9 +241,16 @@ class ServiceSettings:
                     changes[name] = raw.lower() in ("1", "true", "yes")
                 else:
                     changes[name] = float(raw) if "float" in str(tp) else int(raw) if tp in (int, "int") else raw
-                log.info("service setting %s = %r (from $%s)", name,
-                         "<secret>" if name in cls.SECRETS else redis_url_without_secret(changes[name])
-                         if name == "redis_url" else changes[name], var)
+                log.info(
+                    "service setting %s = %r (from $%s)",
+                    name,
+                    "<secret>"
+                    if name in cls.SECRETS
+                    else redis_url_without_secret(changes[name])
+                    if name == "redis_url"
+                    else changes[name],
+                    var,
+                )
         if "auth_token" not in changes and environ.get("TEAMHOI_AUTH_TOKEN_FILE"):
             changes["auth_token"] = secret_from_env("TEAMHOI_AUTH_TOKEN", environ)
             log.info("service setting auth_token = <secret> (from $TEAMHOI_AUTH_TOKEN_FILE)")
@@ -234,8 +262,10 @@ class ServiceSettings:
             if not url:
                 raise ValueError("$TEAMHOI_REDIS_PASSWORD[_FILE] is set but $TEAMHOI_REDIS_URL is not")
             changes["redis_url"] = redis_url_as(url, environ.get("TEAMHOI_REDIS_USER", "default"), redis_password)
-            log.info("service setting redis_url = %s (user and password from the environment)",
-                     redis_url_without_secret(changes["redis_url"]))
+            log.info(
+                "service setting redis_url = %s (user and password from the environment)",
+                redis_url_without_secret(changes["redis_url"]),
+            )
         credentials = RunCredentials.from_env(environ)
         if credentials:
             changes["credentials"] = credentials
@@ -291,8 +321,10 @@ def run_overrides_from_env(environ=os.environ) -> list[str]:
         if not raw:
             continue
         if not raw.isdigit():
-            raise ValueError(f"${var}: {raw!r} is not a non-negative integer (followers of the group; the group "
-                             f"is {key} = followers + 1; 0 or empty = the config's {key})")
+            raise ValueError(
+                f"${var}: {raw!r} is not a non-negative integer (followers of the group; the group "
+                f"is {key} = followers + 1; 0 or empty = the config's {key})"
+            )
         if int(raw) > 0:
             out.append(f"{key}={int(raw) + 1}")
             log.info("run figure %s = %d (from $%s = %s followers)", key, int(raw) + 1, var, raw)
@@ -305,6 +337,8 @@ def num_actors_from_env(environ=os.environ) -> int | None:
     if not raw:
         return None
     if not raw.isdigit() or int(raw) < 1:
-        raise ValueError(f"$TEAMHOI_NUM_ACTORS: {raw!r} is not a positive integer (empty = one actor per "
-                         "actor_num_cpus of the Ray cluster's CPUs)")
+        raise ValueError(
+            f"$TEAMHOI_NUM_ACTORS: {raw!r} is not a positive integer (empty = one actor per "
+            "actor_num_cpus of the Ray cluster's CPUs)"
+        )
     return int(raw)

@@ -31,15 +31,24 @@ from teamhoi.constants import BODY_KINDS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--team-sizes", type=team_sizes, default=[1, 2, 4, 8], help="comma-separated n (default 1,2,4,8)")
-    parser.add_argument("--num-envs", type=positive_int, default=64, help="environments per CarryEnv (default 64, envs_per_group of the stage presets)")
+    parser.add_argument(
+        "--team-sizes", type=team_sizes, default=[1, 2, 4, 8], help="comma-separated n (default 1,2,4,8)"
+    )
+    parser.add_argument(
+        "--num-envs",
+        type=positive_int,
+        default=64,
+        help="environments per CarryEnv (default 64, envs_per_group of the stage presets)",
+    )
     parser.add_argument("--steps", type=positive_int, default=30, help="control steps per timed run (default 30)")
     parser.add_argument("--repeats", type=positive_int, default=3, help="alternating raw/env repeats; medians reported")
     parser.add_argument("--table", default="round", help="table name (assets/tables), default round")
     parser.add_argument("--body", default="humanoid", choices=list(BODY_KINDS), help="agent body (default humanoid)")
     parser.add_argument("--stage", default="stage2", choices=["stage1", "stage2", "finetune"])
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--profile", action="store_true", help="print a cProfile summary of the env step for the largest n")
+    parser.add_argument(
+        "--profile", action="store_true", help="print a cProfile summary of the env step for the largest n"
+    )
 
 
 def _time_raw(model, datas, substeps: int, steps: int) -> float:
@@ -64,8 +73,18 @@ def bench_team_size(n: int, args: argparse.Namespace) -> dict:
 
     from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
 
-    env = CarryEnv(EnvConfig(team_size=n, table=args.table, stage=args.stage, num_envs=args.num_envs, body=args.body,
-                             seed=args.seed, fall_grace_steps=NO_TERMINATION_STEPS, grace_table_height=True))
+    env = CarryEnv(
+        EnvConfig(
+            team_size=n,
+            table=args.table,
+            stage=args.stage,
+            num_envs=args.num_envs,
+            body=args.body,
+            seed=args.seed,
+            fall_grace_steps=NO_TERMINATION_STEPS,
+            grace_table_height=True,
+        )
+    )
     env.reset()
     rng = np.random.default_rng(args.seed)
     E, S = args.num_envs, args.steps
@@ -86,27 +105,36 @@ def bench_team_size(n: int, args: argparse.Namespace) -> dict:
     agent_steps = S * E * n
     ratios = [p / t for p, t in zip(phys_times, env_times)]  # per run: env rate / raw rate
     return {
-        "n": n, "E": E, "substeps": env.physics.substeps,
+        "n": n,
+        "E": E,
+        "substeps": env.physics.substeps,
         "raw": agent_steps / statistics.median(phys_times),
         "raw_copies": agent_steps / statistics.median(copy_times),
         "env": agent_steps / statistics.median(env_times),
         "ratio": statistics.median(ratios),
-        "env_obj": env, "actions": actions,
-    }  # fmt: skip
+        "env_obj": env,
+        "actions": actions,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
     import mujoco
 
-    print(f"bench env: body={args.body} table={args.table} stage={args.stage} E={args.num_envs} steps={args.steps} "
-          f"repeats={args.repeats} (medians; one process, one core; MuJoCo {mujoco.__version__})")  # fmt: skip
+    print(
+        f"bench env: body={args.body} table={args.table} stage={args.stage} E={args.num_envs} steps={args.steps} "
+        f"repeats={args.repeats} (medians; one process, one core; MuJoCo {mujoco.__version__})"
+    )
     rows = []
     for n in args.team_sizes:
         r = bench_team_size(n, args)
         rows.append(r)
-    print(f"{'n':>3} {'E':>4} {'substeps':>8} {'raw':>10} {'raw(copies)':>12} {'env':>10} {'env/raw':>8}   (agent-steps/s)")
+    print(
+        f"{'n':>3} {'E':>4} {'substeps':>8} {'raw':>10} {'raw(copies)':>12} {'env':>10} {'env/raw':>8}   (agent-steps/s)"
+    )
     for r in rows:
-        print(f"{r['n']:>3} {r['E']:>4} {r['substeps']:>8} {r['raw']:>10.0f} {r['raw_copies']:>12.0f} {r['env']:>10.0f} {r['ratio']:>8.3f}")
+        print(
+            f"{r['n']:>3} {r['E']:>4} {r['substeps']:>8} {r['raw']:>10.0f} {r['raw_copies']:>12.0f} {r['env']:>10.0f} {r['ratio']:>8.3f}"
+        )
     if args.profile:
         import cProfile
         import pstats

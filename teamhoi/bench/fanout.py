@@ -53,18 +53,39 @@ def _counts(text: str) -> list[int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--readers", type=_counts, default=[64, 256, 1024], metavar="N,N,...",
-                        help="actor (reader) counts (default 64,256,1024)")
-    parser.add_argument("--nodes", type=_counts, default=[1, 4, 16], metavar="M,M,...",
-                        help="node counts the readers are spread over (default 1,4,16)")
+    parser.add_argument(
+        "--readers",
+        type=_counts,
+        default=[64, 256, 1024],
+        metavar="N,N,...",
+        help="actor (reader) counts (default 64,256,1024)",
+    )
+    parser.add_argument(
+        "--nodes",
+        type=_counts,
+        default=[1, 4, 16],
+        metavar="M,M,...",
+        help="node counts the readers are spread over (default 1,4,16)",
+    )
     parser.add_argument("--versions", type=positive_int, default=3, help="versions published per setting (default 3)")
     parser.add_argument("--preset", default="stage1", help="config preset whose models give the blobs (default stage1)")
-    parser.add_argument("--inference-dtype", default="float32", choices=("float32", "bfloat16", "float16"),
-                        help="the blob actors load (ServiceSettings.inference_dtype; default float32)")
-    parser.add_argument("--per-actor", action="store_true",
-                        help="the behaviour before issue 36: every reader fetches from Redis, a subscription per wait")
-    parser.add_argument("--memory-budget-mb", type=positive_int, default=4096,
-                        help="skip settings estimated above this much memory (default 4096)")
+    parser.add_argument(
+        "--inference-dtype",
+        default="float32",
+        choices=("float32", "bfloat16", "float16"),
+        help="the blob actors load (ServiceSettings.inference_dtype; default float32)",
+    )
+    parser.add_argument(
+        "--per-actor",
+        action="store_true",
+        help="the behaviour before issue 36: every reader fetches from Redis, a subscription per wait",
+    )
+    parser.add_argument(
+        "--memory-budget-mb",
+        type=positive_int,
+        default=4096,
+        help="skip settings estimated above this much memory (default 4096)",
+    )
     parser.add_argument("--timeout-s", type=positive_int, default=600, help="limit per version (default 600)")
 
 
@@ -86,7 +107,9 @@ def _blobs(preset: str, dtype: str) -> tuple[bytes, bytes]:
     policy, _ = encode_state_dict(cast_for_inference(model.inference_state_dict(), dtype))
     discs = b""
     if body.has_amp and cfg.amp.enabled:
-        discs, _ = encode_state_dict(cast_for_inference(build_inference_discriminators(cfg).inference_state_dict(), dtype))
+        discs, _ = encode_state_dict(
+            cast_for_inference(build_inference_discriminators(cfg).inference_state_dict(), dtype)
+        )
     return policy, discs
 
 
@@ -94,8 +117,17 @@ class _Reader(threading.Thread):
     """One actor's weight traffic: RolloutWorker.__init__ (incarnation), _sync_policy and
     _sync_discriminators, with max_policy_lag 0."""
 
-    def __init__(self, index: int, url: str, prefix: str, node_root: str | None, versions: int,
-                 progress: "_Progress", timeout_s: float, poll_s: float):
+    def __init__(
+        self,
+        index: int,
+        url: str,
+        prefix: str,
+        node_root: str | None,
+        versions: int,
+        progress: _Progress,
+        timeout_s: float,
+        poll_s: float,
+    ):
         super().__init__(name=f"reader-{index}", daemon=True)
         self.index, self.url, self.prefix, self.node_root = index, url, prefix, node_root
         self.versions, self.progress, self.timeout_s, self.poll_s = versions, progress, timeout_s, poll_s
@@ -135,8 +167,12 @@ class _Reader(threading.Thread):
         self.ready.set()
         have_policy = have_disc = -1
         for k in range(self.versions + 1):
-            pw.wait_for_version(k, self.timeout_s, poll_s=self.poll_s,
-                                should_stop=lambda: self.progress.failed or _went_back(pw, have_policy))
+            pw.wait_for_version(
+                k,
+                self.timeout_s,
+                poll_s=self.poll_s,
+                should_stop=lambda have=have_policy: self.progress.failed or _went_back(pw, have),
+            )
             header = self._take(pw, None)
             have_policy = header.version
             # the actor takes the newest discriminator weights without waiting (its very first
@@ -144,8 +180,9 @@ class _Reader(threading.Thread):
             # version is done when every reader holds both: the same Redis calls (the
             # discriminators are published first), a node-local wait where the node's leader
             # is still writing them
-            latest = dw.wait_for_version(k, self.timeout_s, poll_s=self.poll_s,
-                                         should_stop=lambda: self.progress.failed)
+            latest = dw.wait_for_version(
+                k, self.timeout_s, poll_s=self.poll_s, should_stop=lambda: self.progress.failed
+            )
             if latest > have_disc:
                 have_disc = self._take(dw, latest).version
             self.progress.done(self.index, have_policy, have_disc)
@@ -195,8 +232,10 @@ class _Progress:
             while not self.failed and (min(self.policy) < version or min(self.disc) < version):
                 left = deadline - time.monotonic()
                 if left <= 0:
-                    raise TimeoutError(f"readers did not all take v{version} within {timeout_s:.0f} s "
-                                       f"({sum(p >= version for p in self.policy)}/{len(self.policy)} did)")
+                    raise TimeoutError(
+                        f"readers did not all take v{version} within {timeout_s:.0f} s "
+                        f"({sum(p >= version for p in self.policy)}/{len(self.policy)} did)"
+                    )
                 self.cond.wait(min(left, 1.0))
 
 
@@ -204,8 +243,9 @@ def _info(client, section: str) -> dict:
     return client.info(section)
 
 
-def run_setting(readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: int, per_actor: bool,
-                timeout_s: float) -> dict:
+def run_setting(
+    readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: int, per_actor: bool, timeout_s: float
+) -> dict:
     import redis
 
     from services.weights.node_weights import default_cache_root
@@ -218,7 +258,10 @@ def run_setting(readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: 
     threads: list[_Reader] = []
     with RedisServer() as server:
         admin = redis.Redis.from_url(server.url)
-        pub = [WeightStore(server.url, "policy", prefix=prefix), WeightStore(server.url, "discriminator", prefix=prefix)]
+        pub = [
+            WeightStore(server.url, "policy", prefix=prefix),
+            WeightStore(server.url, "discriminator", prefix=prefix),
+        ]
         try:
             for store, blob in zip(pub, blobs):
                 store.publish_bytes(0, blob)
@@ -254,7 +297,9 @@ def run_setting(readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: 
             seconds = (time.perf_counter() - t0) / versions
             errors = [t.error for t in threads if t.error is not None]
             if errors or progress.failed:
-                raise RuntimeError(f"{len(errors)} reader(s) failed, first: {errors[0]!r}" if errors else "readers failed")
+                raise RuntimeError(
+                    f"{len(errors)} reader(s) failed, first: {errors[0]!r}" if errors else "readers failed"
+                )
         finally:
             progress.fail() if threads else None  # stops the waits of readers still in one
             for t in threads:
@@ -266,9 +311,16 @@ def run_setting(readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: 
         time.sleep(0.2)
         mem = _info(admin, "memory")
         admin.close()
-    return {"readers": readers, "nodes": nodes, "blob": sum(map(len, blobs)), "egress": sum(egress) / len(egress),
-            "peak": int(mem["used_memory_peak"]), "data": int(mem["used_memory"]), "clients": clients,
-            "seconds": seconds}
+    return {
+        "readers": readers,
+        "nodes": nodes,
+        "blob": sum(map(len, blobs)),
+        "egress": sum(egress) / len(egress),
+        "peak": int(mem["used_memory_peak"]),
+        "data": int(mem["used_memory"]),
+        "clients": clients,
+        "seconds": seconds,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
@@ -276,10 +328,14 @@ def run(args: argparse.Namespace) -> int:
     blobs = _blobs(args.preset, args.inference_dtype)
     blob = sum(map(len, blobs))
     mode = "per-actor fetch, a subscription per wait (before issue 36)" if args.per_actor else "node cache"
-    print(f"blobs: policy {len(blobs[0]) / MB:.2f} MB + discriminators {len(blobs[1]) / MB:.2f} MB "
-          f"({args.inference_dtype}); mode: {mode}; {args.versions} versions per setting")
-    print(f"{'readers':>7} {'nodes':>5} {'blob MB':>8} {'egress MB/version':>18} {'/ (nodes x blob)':>16} "
-          f"{'peak MB':>8} {'data MB':>8} {'clients':>7} {'s/version':>9}")
+    print(
+        f"blobs: policy {len(blobs[0]) / MB:.2f} MB + discriminators {len(blobs[1]) / MB:.2f} MB "
+        f"({args.inference_dtype}); mode: {mode}; {args.versions} versions per setting"
+    )
+    print(
+        f"{'readers':>7} {'nodes':>5} {'blob MB':>8} {'egress MB/version':>18} {'/ (nodes x blob)':>16} "
+        f"{'peak MB':>8} {'data MB':>8} {'clients':>7} {'s/version':>9}"
+    )
     last = None
     for readers in args.readers:
         for nodes in args.nodes:
@@ -288,21 +344,28 @@ def run(args: argparse.Namespace) -> int:
             fetchers = readers if args.per_actor else nodes
             estimate = (2 * fetchers + (0 if args.per_actor else 2 * nodes) + 4) * blob / MB
             if estimate > args.memory_budget_mb:
-                print(f"{readers:>7} {nodes:>5} skipped: ~{estimate:.0f} MB estimated > --memory-budget-mb "
-                      f"{args.memory_budget_mb}")
+                print(
+                    f"{readers:>7} {nodes:>5} skipped: ~{estimate:.0f} MB estimated > --memory-budget-mb "
+                    f"{args.memory_budget_mb}"
+                )
                 continue
             try:
                 r = run_setting(readers, nodes, blobs, args.versions, args.per_actor, args.timeout_s)
             except (RuntimeError, TimeoutError, OSError) as exc:
                 print(f"{readers:>7} {nodes:>5} failed: {exc}")
                 return 1
-            print(f"{readers:>7} {nodes:>5} {r['blob'] / MB:>8.2f} {r['egress'] / MB:>18.2f} "
-                  f"{r['egress'] / (nodes * r['blob']):>16.3f} {r['peak'] / MB:>8.1f} {r['data'] / MB:>8.1f} "
-                  f"{r['clients']:>7} {r['seconds']:>9.2f}", flush=True)
+            print(
+                f"{readers:>7} {nodes:>5} {r['blob'] / MB:>8.2f} {r['egress'] / MB:>18.2f} "
+                f"{r['egress'] / (nodes * r['blob']):>16.3f} {r['peak'] / MB:>8.1f} {r['data'] / MB:>8.1f} "
+                f"{r['clients']:>7} {r['seconds']:>9.2f}",
+                flush=True,
+            )
             last = r
     if last is None:
         print("bench fanout: no setting ran (each was skipped)")
         return 1
-    print(f"fanout: {last['readers']} readers on {last['nodes']} nodes, egress {last['egress'] / MB:.2f} MB per "
-          f"version (blob {last['blob'] / MB:.2f} MB), peak memory {last['peak'] / MB:.1f} MB")
+    print(
+        f"fanout: {last['readers']} readers on {last['nodes']} nodes, egress {last['egress'] / MB:.2f} MB per "
+        f"version (blob {last['blob'] / MB:.2f} MB), peak memory {last['peak'] / MB:.1f} MB"
+    )
     return 0

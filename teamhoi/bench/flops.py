@@ -39,8 +39,9 @@ def _cpu_flash_attention_flops(query_shape, key_shape, value_shape, *args, out_s
     return sdpa_flop_count(query_shape, key_shape, value_shape)
 
 
-def _cpu_flash_attention_backward_flops(grad_out_shape, query_shape, key_shape, value_shape, *args,
-                                        out_shape=None, **kwargs) -> int:
+def _cpu_flash_attention_backward_flops(
+    grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs
+) -> int:
     from torch.utils.flop_counter import sdpa_backward_flop_count
 
     return sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
@@ -53,8 +54,10 @@ def flop_formulas() -> dict:
 
     aten = torch.ops.aten
     formulas = dict(flop_registry)
-    for name, f in (("_scaled_dot_product_flash_attention_for_cpu", _cpu_flash_attention_flops),
-                    ("_scaled_dot_product_flash_attention_for_cpu_backward", _cpu_flash_attention_backward_flops)):
+    for name, f in (
+        ("_scaled_dot_product_flash_attention_for_cpu", _cpu_flash_attention_flops),
+        ("_scaled_dot_product_flash_attention_for_cpu_backward", _cpu_flash_attention_backward_flops),
+    ):
         if hasattr(aten, name):
             formulas[getattr(aten, name)] = shape_wrapper(f)
     return formulas
@@ -117,8 +120,9 @@ def linear_gemms(rows: int, in_dim: int, out_dim: int) -> list[GemmShape]:
     return [GemmShape(rows, in_dim, out_dim), GemmShape(rows, out_dim, in_dim), GemmShape(out_dim, rows, in_dim)]
 
 
-def learner_gemm_shapes(net_cfg, minibatch: int, disc_hidden: Iterable[int] = (1024, 512),
-                        amp_dim: int = 625) -> list[GemmShape]:
+def learner_gemm_shapes(
+    net_cfg, minibatch: int, disc_hidden: Iterable[int] = (1024, 512), amp_dim: int = 625
+) -> list[GemmShape]:
     """Every distinct GEMM of a PPO minibatch of `minibatch` agent samples (actor-critic,
     spec 7) and of a discriminator step on 2 x minibatch agent windows (current + replay)
     and as many demo windows (spec 6; `disc_hidden` empty: no discriminator), forward and
@@ -168,8 +172,9 @@ def time_gemm(shape: GemmShape, device: str = "cpu", min_seconds: float = 0.05, 
     return shape.flops / best
 
 
-def matmul_peak(shapes: Iterable[GemmShape], device: str = "cpu", min_seconds: float = 0.05,
-                dtype=torch.float32) -> PeakResult:
+def matmul_peak(
+    shapes: Iterable[GemmShape], device: str = "cpu", min_seconds: float = 0.05, dtype=torch.float32
+) -> PeakResult:
     """The best measured FLOP/s over `shapes` at the current torch thread count."""
     rates = {s: time_gemm(s, device, min_seconds, dtype) for s in shapes}
     if not rates:
@@ -224,8 +229,9 @@ def update_flops(ppo, disc, chunks) -> int:
     return flops
 
 
-def update_efficiency(ppo, disc, chunks, seconds: float, minibatch: int, peak_dtype=torch.float32,
-                      before: list[dict] | None = None) -> UpdateEfficiency:
+def update_efficiency(
+    ppo, disc, chunks, seconds: float, minibatch: int, peak_dtype=torch.float32, before: list[dict] | None = None
+) -> UpdateEfficiency:
     """Counts the FLOPs of the timed update of `chunks` and measures the peak on the
     learner's GEMM shapes. `before`: `learner_snapshot(ppo, disc)` taken just before that
     timed update; the learners are restored to it and the update is repeated under the

@@ -51,33 +51,60 @@ AUTOCASTS = ("none", "bf16")  # teamhoi.rl.ppo.AUTOCASTS (not imported here: the
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--devices", "--device", dest="devices", default="auto",
-                        help="comma list of torch devices, or 'auto' = cpu plus cuda when available")
-    parser.add_argument("--autocast", choices=AUTOCASTS, default="none",
-                        help="mixed precision of the learners' forward passes "
-                             "(PPOConfig / AMPConfig.autocast)")
-    parser.add_argument("--no-peak", dest="peak", action="store_false",
-                        help="skip the FLOP count and the matmul-peak measurement (saves one update and ~10 s)")
+    parser.add_argument(
+        "--devices",
+        "--device",
+        dest="devices",
+        default="auto",
+        help="comma list of torch devices, or 'auto' = cpu plus cuda when available",
+    )
+    parser.add_argument(
+        "--autocast",
+        choices=AUTOCASTS,
+        default="none",
+        help="mixed precision of the learners' forward passes (PPOConfig / AMPConfig.autocast)",
+    )
+    parser.add_argument(
+        "--no-peak",
+        dest="peak",
+        action="store_false",
+        help="skip the FLOP count and the matmul-peak measurement (saves one update and ~10 s)",
+    )
     parser.add_argument("--team-sizes", default="2,3,4", help="team sizes of the env groups (one group each)")
-    parser.add_argument("--envs-per-group", type=int, default=8,
-                        help="environments per group (default 8: 2304 samples with team sizes 2,3,4)")
+    parser.add_argument(
+        "--envs-per-group",
+        type=int,
+        default=8,
+        help="environments per group (default 8: 2304 samples with team sizes 2,3,4)",
+    )
     parser.add_argument("--horizon", type=int, default=32, help="steps per environment (spec 8: 32)")
     parser.add_argument("--minibatch", type=int, default=4096, help="PPO and discriminator minibatch (agent samples)")
     parser.add_argument("--epochs", type=int, default=6, help="PPO and discriminator epochs (spec 8: 6)")
     parser.add_argument("--repeats", type=int, default=1, help="timed updates per device (median reported)")
-    parser.add_argument("--demo-buffer", type=int, default=20_000,
-                        help="demo buffer windows (spec: 200k; smaller here only to save memory and "
-                             "start-up time, sampling cost does not depend on it)")
+    parser.add_argument(
+        "--demo-buffer",
+        type=int,
+        default=20_000,
+        help="demo buffer windows (spec: 200k; smaller here only to save memory and "
+        "start-up time, sampling cost does not depend on it)",
+    )
     parser.add_argument("--padding", choices=("zero", "mask"), default="zero", help="teammate padding mode")
     parser.add_argument("--max-team-size", type=int, default=8, help="network max_team_size")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 = torch default)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--replicas", default="",
-                        help="comma list of learner-group sizes (e.g. 1,2): measure K replica processes of one "
-                             "torch thread each on CPU instead of --devices (issue 27)")
-    parser.add_argument("--rounds", type=int, default=1,
-                        help="--replicas: measure every K this many times, in turn (K=1, K=2, K=1, ...), and "
-                             "report medians over the rounds: on a shared machine load drifts between runs")
+    parser.add_argument(
+        "--replicas",
+        default="",
+        help="comma list of learner-group sizes (e.g. 1,2): measure K replica processes of one "
+        "torch thread each on CPU instead of --devices (issue 27)",
+    )
+    parser.add_argument(
+        "--rounds",
+        type=int,
+        default=1,
+        help="--replicas: measure every K this many times, in turn (K=1, K=2, K=1, ...), and "
+        "report medians over the rounds: on a shared machine load drifts between runs",
+    )
 
 
 def _devices(spec: str) -> list[str]:
@@ -106,17 +133,28 @@ def synthetic_chunks(model, team_sizes, E: int, T: int, rng: np.random.Generator
             out = model.act(inp, generator=g if torch.device(device).type == "cpu" else None)
         rewards = rng.random((T, E, n), dtype=np.float32)
         np_dist = np.abs(rng.normal(1.2, 0.8, size=(T, E, n, 5))).astype(np.float32)
-        chunks.append(RolloutChunk(
-            team_size=n, table="square", policy_version=0, discriminator_version=0,
-            obs_proprio=obs["proprio"], obs_object=obs["object"], obs_goal=obs["goal"], obs_teammates=obs["teammates"],
-            actions=out.actions.cpu().numpy().reshape(T, E, n, A),
-            log_probs=out.log_probs.cpu().numpy().reshape(T, E, n),
-            values=out.values.cpu().numpy().reshape(T, E, n),
-            task_rewards=rewards, style_rewards=rewards, rewards=rewards,
-            dones=rng.random((T, E)) < 1.0 / 300.0,
-            bootstrap_values=rng.random((E, n), dtype=np.float32),
-            amp_windows=f(T, E, n, 625), np_dist_windows=np_dist,
-        ))
+        chunks.append(
+            RolloutChunk(
+                team_size=n,
+                table="square",
+                policy_version=0,
+                discriminator_version=0,
+                obs_proprio=obs["proprio"],
+                obs_object=obs["object"],
+                obs_goal=obs["goal"],
+                obs_teammates=obs["teammates"],
+                actions=out.actions.cpu().numpy().reshape(T, E, n, A),
+                log_probs=out.log_probs.cpu().numpy().reshape(T, E, n),
+                values=out.values.cpu().numpy().reshape(T, E, n),
+                task_rewards=rewards,
+                style_rewards=rewards,
+                rewards=rewards,
+                dones=rng.random((T, E)) < 1.0 / 300.0,
+                bootstrap_values=rng.random((E, n), dtype=np.float32),
+                amp_windows=f(T, E, n, 625),
+                np_dist_windows=np_dist,
+            )
+        )
     return chunks
 
 
@@ -153,26 +191,45 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
         t_ppo.append(t1 - t0)
         t_disc.append(t2 - t1)
     mp, md = statistics.median(t_ppo), statistics.median(t_disc)
-    result = dict(samples=samples, ppo_s=mp, disc_s=md, ppo_sps=samples / mp, disc_sps=samples / md,
-                  learner_sps=samples / (mp + md))
+    result = dict(
+        samples=samples,
+        ppo_s=mp,
+        disc_s=md,
+        ppo_sps=samples / mp,
+        disc_sps=samples / md,
+        learner_sps=samples / (mp + md),
+    )
     if args.peak:
         result.update(efficiency_of(ppo, disc, chunks, mp + md, min(args.minibatch, samples), args.autocast, before))
     return result
 
 
-def efficiency_of(ppo, disc, chunks, seconds: float, minibatch: int, autocast: str,
-                  before: list[dict] | None = None) -> dict[str, float]:
+def efficiency_of(
+    ppo, disc, chunks, seconds: float, minibatch: int, autocast: str, before: list[dict] | None = None
+) -> dict[str, float]:
     """FLOPs of the timed update that started from `before` (`bench_flops.update_efficiency`),
     achieved FLOP/s, the matmul peak and the fraction of it."""
     import torch
 
     from teamhoi.bench.flops import update_efficiency
 
-    eff = update_efficiency(ppo, disc, chunks, seconds, minibatch,
-                            peak_dtype=torch.bfloat16 if autocast == "bf16" else torch.float32, before=before)
+    eff = update_efficiency(
+        ppo,
+        disc,
+        chunks,
+        seconds,
+        minibatch,
+        peak_dtype=torch.bfloat16 if autocast == "bf16" else torch.float32,
+        before=before,
+    )
     best = eff.peak.best
-    return dict(gflop=eff.flops / 1e9, gflops=eff.flops_per_s / 1e9, peak_gflops=eff.peak.flops_per_s / 1e9,
-                peak_shape=f"{best.m}x{best.k}x{best.n}", fraction_of_peak=eff.fraction)
+    return dict(
+        gflop=eff.flops / 1e9,
+        gflops=eff.flops_per_s / 1e9,
+        peak_gflops=eff.peak.flops_per_s / 1e9,
+        peak_shape=f"{best.m}x{best.k}x{best.n}",
+        fraction_of_peak=eff.fraction,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -184,26 +241,37 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     team_sizes = [int(x) for x in args.team_sizes.split(",") if x.strip()]
     if not team_sizes or min(team_sizes) < 1 or max(team_sizes) > args.max_team_size:
-        raise SystemExit(f"--team-sizes must be integers in 1..--max-team-size ({args.max_team_size}), got {args.team_sizes!r}")
+        raise SystemExit(
+            f"--team-sizes must be integers in 1..--max-team-size ({args.max_team_size}), got {args.team_sizes!r}"
+        )
     devices = _devices(args.devices)
-    print(f"learner benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon {args.horizon}, "
-          f"minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, autocast {args.autocast}, torch threads "
-          f"{torch.get_num_threads()}, median of {args.repeats}")
+    print(
+        f"learner benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon {args.horizon}, "
+        f"minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, autocast {args.autocast}, torch threads "
+        f"{torch.get_num_threads()}, median of {args.repeats}"
+    )
     print(f"{'device':<8} {'samples':>8} {'ppo s':>8} {'disc s':>8} {'ppo sps':>9} {'disc sps':>9} {'learner sps':>12}")
     results = {}
     for dev in devices:
         r = bench_device(dev, args, team_sizes)
         results[dev] = r
-        print(f"{dev:<8} {r['samples']:>8d} {r['ppo_s']:>8.2f} {r['disc_s']:>8.2f} {r['ppo_sps']:>9.0f} "
-              f"{r['disc_sps']:>9.0f} {r['learner_sps']:>12.0f}", flush=True)
+        print(
+            f"{dev:<8} {r['samples']:>8d} {r['ppo_s']:>8.2f} {r['disc_s']:>8.2f} {r['ppo_sps']:>9.0f} "
+            f"{r['disc_sps']:>9.0f} {r['learner_sps']:>12.0f}",
+            flush=True,
+        )
     if args.peak:
-        print("FLOPs: matmul-class operators of one PPO + discriminator update, counted with "
-              "torch.utils.flop_counter's formulas; peak: best torch.mm rate on the learner's GEMM shapes "
-              "(teamhoi.bench.flops)")
+        print(
+            "FLOPs: matmul-class operators of one PPO + discriminator update, counted with "
+            "torch.utils.flop_counter's formulas; peak: best torch.mm rate on the learner's GEMM shapes "
+            "(teamhoi.bench.flops)"
+        )
         print(f"{'device':<8} {'GFLOP':>8} {'GFLOP/s':>8} {'peak GFLOP/s':>13} {'peak shape':>16} {'fraction':>9}")
         for dev, r in results.items():
-            print(f"{dev:<8} {r['gflop']:>8.1f} {r['gflops']:>8.1f} {r['peak_gflops']:>13.1f} {r['peak_shape']:>16} "
-                  f"{r['fraction_of_peak']:>9.3f}")
+            print(
+                f"{dev:<8} {r['gflop']:>8.1f} {r['gflops']:>8.1f} {r['peak_gflops']:>13.1f} {r['peak_shape']:>16} "
+                f"{r['fraction_of_peak']:>9.3f}"
+            )
         print(f"fraction of peak: {results[devices[-1]]['fraction_of_peak']:.3f} ({devices[-1]})")
     last = devices[-1]
     print(f"learner samples/s: {results[last]['learner_sps']:.0f} ({last})")
@@ -217,7 +285,9 @@ def run(args: argparse.Namespace) -> int:
 def _team_sizes(args: argparse.Namespace) -> list[int]:
     team_sizes = [int(x) for x in args.team_sizes.split(",") if x.strip()]
     if not team_sizes or min(team_sizes) < 1 or max(team_sizes) > args.max_team_size:
-        raise SystemExit(f"--team-sizes must be integers in 1..--max-team-size ({args.max_team_size}), got {args.team_sizes!r}")
+        raise SystemExit(
+            f"--team-sizes must be integers in 1..--max-team-size ({args.max_team_size}), got {args.team_sizes!r}"
+        )
     return team_sizes
 
 
@@ -232,18 +302,41 @@ def _learners(args: argparse.Namespace, reducer=None, device: str = "cpu", autoc
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(args.seed)
-    ppo = PPOLearner(_network_config(args), PPOConfig(minibatch_size=args.minibatch, epochs=args.epochs, device=device, seed=args.seed,
-                                    minibatch_unit="agent_samples", max_grad_norm=1.0, value_norm_update="returns",
-                                    autocast=autocast), reducer=reducer)
+    ppo = PPOLearner(
+        _network_config(args),
+        PPOConfig(
+            minibatch_size=args.minibatch,
+            epochs=args.epochs,
+            device=device,
+            seed=args.seed,
+            minibatch_unit="agent_samples",
+            max_grad_norm=1.0,
+            value_norm_update="returns",
+            autocast=autocast,
+        ),
+        reducer=reducer,
+    )
 
     def demo(count, r):
         return r.standard_normal((count, 625), dtype=np.float32)
 
     disc = DiscriminatorLearner(
-        AMPConfig(minibatch_size=args.minibatch, epochs=args.epochs, demo_buffer_size=args.demo_buffer,
-                  device=device, seed=args.seed, autocast=autocast, schedule="epochs", max_grad_norm=1.0,
-                  full_min_samples=0, logit_init_scale=None),
-        demo, demo, reducer=reducer)
+        AMPConfig(
+            minibatch_size=args.minibatch,
+            epochs=args.epochs,
+            demo_buffer_size=args.demo_buffer,
+            device=device,
+            seed=args.seed,
+            autocast=autocast,
+            schedule="epochs",
+            max_grad_norm=1.0,
+            full_min_samples=0,
+            logit_init_scale=None,
+        ),
+        demo,
+        demo,
+        reducer=reducer,
+    )
     return ppo, disc
 
 
@@ -335,8 +428,15 @@ def _network_config(args: argparse.Namespace):
     same FLOPs either way."""
     from teamhoi.nn.actor_critic import NetworkConfig
 
-    return NetworkConfig(proprio_dim=223, action_dim=28, teammate_padding=args.padding, max_team_size=args.max_team_size,
-                         init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    return NetworkConfig(
+        proprio_dim=223,
+        action_dim=28,
+        teammate_padding=args.padding,
+        max_team_size=args.max_team_size,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
 
 
 GROUP_LEGEND = """\
@@ -365,8 +465,10 @@ def _group_row(K: int, r: dict, one: dict | None, counted: dict, peak: float | N
         gemm = f"{K * counted['peak_each'] / peak:>10.2f}"
     else:
         flop_cols, gemm = f"{'-':>7} {'-':>12}", f"{'-':>10}"
-    return (f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rate:>10.0f} {ratio} {flop_cols} "
-            f"{r['cpu_seconds']:>6.2f} {r['idle_seconds']:>6.2f} {cpu_ratio} {gemm} {r['other_cores']:>11.2f}")
+    return (
+        f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rate:>10.0f} {ratio} {flop_cols} "
+        f"{r['cpu_seconds']:>6.2f} {r['idle_seconds']:>6.2f} {cpu_ratio} {gemm} {r['other_cores']:>11.2f}"
+    )
 
 
 def run_group(args: argparse.Namespace) -> int:
@@ -390,27 +492,35 @@ def run_group(args: argparse.Namespace) -> int:
         raise SystemExit(f"--rounds must be an integer >= 1, got {args.rounds}")
     for K in sizes:
         if args.envs_per_group % K:
-            raise SystemExit(f"--envs-per-group {args.envs_per_group} must be a multiple of every --replicas value "
-                             f"(each replica takes 1/K of every environment group), got K = {K}")
+            raise SystemExit(
+                f"--envs-per-group {args.envs_per_group} must be a multiple of every --replicas value "
+                f"(each replica takes 1/K of every environment group), got K = {K}"
+            )
     torch.set_num_threads(1)
     args = argparse.Namespace(**{k: v for k, v in vars(args).items() if not callable(v)})  # picklable for the replicas
     cores = os.cpu_count() or 0
-    print(f"learner group benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon "
-          f"{args.horizon}, minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, cpu ({cores} "
-          f"cores), one torch thread per replica, every K in fresh processes, median of {args.repeats}", flush=True)
+    print(
+        f"learner group benchmark: team sizes {team_sizes}, {args.envs_per_group} envs/group, horizon "
+        f"{args.horizon}, minibatch {args.minibatch}, epochs {args.epochs}, padding {args.padding}, cpu ({cores} "
+        f"cores), one torch thread per replica, every K in fresh processes, median of {args.repeats}",
+        flush=True,
+    )
     if max(sizes) > cores:
         print(f"warning: {max(sizes)} replicas on {cores} cores: replicas share cores, the scaling is not the group's")
     peak = None
     if args.peak:
         samples = args.envs_per_group * args.horizon * sum(team_sizes)
-        shapes = learner_gemm_shapes(_network_config(args), min(args.minibatch, samples),
-                                     AMPConfig().hidden_sizes)
+        shapes = learner_gemm_shapes(_network_config(args), min(args.minibatch, samples), AMPConfig().hidden_sizes)
         peak = matmul_peak(shapes).flops_per_s
-        print(f"fp32 matmul peak of one thread alone (best over the learner's GEMM shapes): {peak / 1e9:.1f} GFLOP/s",
-              flush=True)
+        print(
+            f"fp32 matmul peak of one thread alone (best over the learner's GEMM shapes): {peak / 1e9:.1f} GFLOP/s",
+            flush=True,
+        )
     print(GROUP_LEGEND)
-    print(f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'GFLOP':>7} "
-          f"{'frac of peak':>12} {'cpu s':>6} {'idle s':>6} {'cpu x one':>9} {'gemm x one':>10} {'other cores':>11}")
+    print(
+        f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'GFLOP':>7} "
+        f"{'frac of peak':>12} {'cpu s':>6} {'idle s':>6} {'cpu x one':>9} {'gemm x one':>10} {'other cores':>11}"
+    )
     runs: dict[int, list[dict]] = {K: [] for K in sizes}
     with tempfile.TemporaryDirectory(prefix="teamhoi-bench-group-") as tmp:
         for rnd in range(args.rounds):
@@ -428,11 +538,15 @@ def run_group(args: argparse.Namespace) -> int:
                 one = runs[1][rnd] if len(runs.get(1, [])) > rnd else None  # K = 1 of this round
                 print(_group_row(K, runs[K][-1], one, runs[K][0], peak), flush=True)
     if args.rounds > 1:
-        print(f"median of the {args.rounds} rounds (every round measures every K in turn, so the machine's drifts "
-              "reach every K alike):")
+        print(
+            f"median of the {args.rounds} rounds (every round measures every K in turn, so the machine's drifts "
+            "reach every K alike):"
+        )
         for K in sizes:
-            med = {k: statistics.median(r[k] for r in runs[K])
-                   for k in ("seconds", "cpu_seconds", "idle_seconds", "other_cores")}
+            med = {
+                k: statistics.median(r[k] for r in runs[K])
+                for k in ("seconds", "cpu_seconds", "idle_seconds", "other_cores")
+            }
             med["samples"] = runs[K][0]["samples"]
             base = None
             if 1 in runs:
@@ -443,8 +557,9 @@ def run_group(args: argparse.Namespace) -> int:
     seconds = {K: statistics.median(r["seconds"] for r in runs[K]) for K in sizes}
     rate = {K: runs[K][0]["samples"] / seconds[K] for K in sizes}
     if 1 in runs and args.rounds > 1:
-        per_round = ", ".join(f"{b['seconds'] / a['seconds'] * a['samples'] / b['samples']:.2f}"
-                              for a, b in zip(runs[top], runs[1]))
+        per_round = ", ".join(
+            f"{b['seconds'] / a['seconds'] * a['samples'] / b['samples']:.2f}" for a, b in zip(runs[top], runs[1])
+        )
         print(f"scaling of {top} replicas in each round: {per_round}")
     scale = f"{rate[top] / rate[1]:.2f}" if 1 in rate else "n/a (no K = 1 run)"
     frac = "n/a (--no-peak)"

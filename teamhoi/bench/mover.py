@@ -50,28 +50,54 @@ DEFAULT_BUDGET_AGENT_STEPS = 2_850_000
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--budget-agent-steps", type=int, default=DEFAULT_BUDGET_AGENT_STEPS,
-                        help="training budget in agent-steps, rounded up to whole iterations (default 2.85 M: "
-                             "173 iterations, what 20 minutes gave on the 2-core box)")
-    parser.add_argument("--minutes", type=float, default=None,
-                        help="also stop after this many minutes of wall clock (default: no time limit)")
-    parser.add_argument("--advantage-norm", choices=("team_size", "global"), default="team_size",
-                        help="advantage normalisation: per team size (spec 8) or global (ablation)")
+    parser.add_argument(
+        "--budget-agent-steps",
+        type=int,
+        default=DEFAULT_BUDGET_AGENT_STEPS,
+        help="training budget in agent-steps, rounded up to whole iterations (default 2.85 M: "
+        "173 iterations, what 20 minutes gave on the 2-core box)",
+    )
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        default=None,
+        help="also stop after this many minutes of wall clock (default: no time limit)",
+    )
+    parser.add_argument(
+        "--advantage-norm",
+        choices=("team_size", "global"),
+        default="team_size",
+        help="advantage normalisation: per team size (spec 8) or global (ablation)",
+    )
     parser.add_argument("--output", default=None, help="run folder (default runs/bench_mover_<norm>)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eval-envs", type=int, default=16, help="evaluation environments per (team size, table)")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch intra-op threads per process (default: with --trainer single every core this "
-                             "process may use, i.e. the issue's 2 cores, which shortens the update; with --trainer "
-                             "pipelined 1 per process, as its two processes use the two cores). Give 1 when two "
-                             "benchmarks share a 2-core machine")
-    parser.add_argument("--trainer", choices=("single", "pipelined"), default="single",
-                        help="single (default): everything in one process, synchronous PPO; pipelined: the sampler "
-                             "in a second process collects the next batch while the learner updates "
-                             "(max_policy_lag 1, both cores busy; within seed noise of single, measured)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads per process (default: with --trainer single every core this "
+        "process may use, i.e. the issue's 2 cores, which shortens the update; with --trainer "
+        "pipelined 1 per process, as its two processes use the two cores). Give 1 when two "
+        "benchmarks share a 2-core machine",
+    )
+    parser.add_argument(
+        "--trainer",
+        choices=("single", "pipelined"),
+        default="single",
+        help="single (default): everything in one process, synchronous PPO; pipelined: the sampler "
+        "in a second process collects the next batch while the learner updates "
+        "(max_policy_lag 1, both cores busy; within seed noise of single, measured)",
+    )
     parser.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a field of the mover_formation preset (repeatable)")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a field of the mover_formation preset (repeatable)",
+    )
 
 
 def best_achievable(table: str, team_size: int) -> float:
@@ -151,12 +177,16 @@ def run(args: argparse.Namespace) -> int:
     threads = bench_threads(args.threads, args.trainer)
     torch.set_num_threads(threads)
     out = Path(args.output or f"runs/bench_mover_{args.advantage_norm}")
-    overrides = [f"advantage_norm={args.advantage_norm}", f"seed={args.seed}", f"output_dir={out}",
-                 f"envs.team_sizes={list(TRAINED_SIZES)}",
-                 f"max_policy_lag={1 if args.trainer == 'pipelined' else 0}",
-                 # the trainer sets its threads from the config: without this the preset's
-                 # torch_threads=1 silently overrode --threads
-                 f"torch_threads={threads}"] + list(args.overrides)
+    overrides = [
+        f"advantage_norm={args.advantage_norm}",
+        f"seed={args.seed}",
+        f"output_dir={out}",
+        f"envs.team_sizes={list(TRAINED_SIZES)}",
+        f"max_policy_lag={1 if args.trainer == 'pipelined' else 0}",
+        # the trainer sets its threads from the config: without this the preset's
+        # torch_threads=1 silently overrode --threads
+        f"torch_threads={threads}",
+    ] + list(args.overrides)
     cfg = load_config("mover_formation", overrides=overrides)
     if args.budget_agent_steps < 1:
         raise SystemExit(f"--budget-agent-steps must be >= 1, got {args.budget_agent_steps}")
@@ -169,10 +199,12 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     trainer = build_trainer(cfg, pipelined=args.trainer == "pipelined")
     groups = trainer.groups
-    logger.print(f"bench mover-formation: budget {args.budget_agent_steps} agent-steps ({max_it} iterations of "
-                 f"{per_iteration})" + (f" or {args.minutes} min" if args.minutes else "") + f", trainer {args.trainer} "
-                 f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {groups}, "
-                 f"threads {torch.get_num_threads()} per process, output {out}")
+    logger.print(
+        f"bench mover-formation: budget {args.budget_agent_steps} agent-steps ({max_it} iterations of "
+        f"{per_iteration})" + (f" or {args.minutes} min" if args.minutes else "") + f", trainer {args.trainer} "
+        f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {groups}, "
+        f"threads {torch.get_num_threads()} per process, output {out}"
+    )
     try:
         # The training loop of `teamhoi train`, within the time budget: the run's progress for
         # a scheduled learning rate is its share of the budget (or of --max-iterations,
@@ -194,50 +226,78 @@ def run(args: argparse.Namespace) -> int:
     final_by_n = last_by_n = None
     if weights_kind == "selected" and averaged:
         # The same episodes with the run's final averaged weights, for the comparison.
-        _, final_by_n = summarise(evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs,
-                                           seed=cfg.seed + 12345), cfg.envs.tables)
+        _, final_by_n = summarise(
+            evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs, seed=cfg.seed + 12345),
+            cfg.envs.tables,
+        )
     if averaged or weights_kind == "selected":
         # The same episodes (same seed) with the last iterate's weights, for the comparison.
-        _, last_by_n = summarise(evaluate(cfg, trainer.learner.inference_state_dict(), eval_sizes, args.eval_envs,
-                                          seed=cfg.seed + 12345), cfg.envs.tables)
+        _, last_by_n = summarise(
+            evaluate(cfg, trainer.learner.inference_state_dict(), eval_sizes, args.eval_envs, seed=cfg.seed + 12345),
+            cfg.envs.tables,
+        )
     # The same spawns with actions SAMPLED from the evaluated policy's Gaussian (the policy PPO
     # optimised). With the mover preset's large std (log-std -1) the mean action is a different
     # policy, one that can settle where sampling keeps improving the formation (measured,
     # docs/results/README.md), so both figures are reported.
-    _, sampled_by_n = summarise(evaluate(cfg, weights, eval_sizes, args.eval_envs,
-                                         seed=cfg.seed + 12345, deterministic=False), cfg.envs.tables)
+    _, sampled_by_n = summarise(
+        evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=cfg.seed + 12345, deterministic=False), cfg.envs.tables
+    )
     selector = trainer.selector
-    print(f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
-          f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy"
-          + (f", weights averaged over iterations (decay {cfg.ppo.policy_average_decay})" if averaged else "")
-          + (f"; selected snapshot of iteration {selector.best_iteration} (training-window score "
-             f"{selector.best_score:.3f}, window {selector.window})" if weights_kind == "selected" else ""))
+    print(
+        f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
+        f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy"
+        + (f", weights averaged over iterations (decay {cfg.ppo.policy_average_decay})" if averaged else "")
+        + (
+            f"; selected snapshot of iteration {selector.best_iteration} (training-window score "
+            f"{selector.best_score:.3f}, window {selector.window})"
+            if weights_kind == "selected"
+            else ""
+        )
+    )
     print(f"{'n':>3} {'table':>10} {'r_form_end':>10} {'best':>6} {'ratio':>6} {'episodes':>8}")
     for r in rows:
-        print(f"{r['team_size']:>3} {r['table']:>10} {r['final/r_form']:>10.3f} {r['best_r_form']:>6.3f} "
-              f"{r['ratio']:>6.3f} {r['num_episodes']:>8}")
+        print(
+            f"{r['team_size']:>3} {r['table']:>10} {r['final/r_form']:>10.3f} {r['best_r_form']:>6.3f} "
+            f"{r['ratio']:>6.3f} {r['num_episodes']:>8}"
+        )
     print("mean ratio over tables: " + ", ".join(f"n={n}: {v:.3f}" for n, v in by_n.items()))
     if final_by_n is not None:
-        print("final averaged weights instead (same episodes): "
-              + ", ".join(f"n={n}: {v:.3f}" for n, v in final_by_n.items())
-              + f" | min trained {min(final_by_n[n] for n in TRAINED_SIZES):.3f}")
+        print(
+            "final averaged weights instead (same episodes): "
+            + ", ".join(f"n={n}: {v:.3f}" for n, v in final_by_n.items())
+            + f" | min trained {min(final_by_n[n] for n in TRAINED_SIZES):.3f}"
+        )
     if last_by_n is not None:
-        print("last iterate's weights instead (same episodes): "
-              + ", ".join(f"n={n}: {v:.3f}" for n, v in last_by_n.items()))
-    print("sampled actions instead (the policy as trained, same spawns): "
-          + ", ".join(f"n={n}: {v:.3f}" for n, v in sampled_by_n.items()))
+        print(
+            "last iterate's weights instead (same episodes): "
+            + ", ".join(f"n={n}: {v:.3f}" for n, v in last_by_n.items())
+        )
+    print(
+        "sampled actions instead (the policy as trained, same spawns): "
+        + ", ".join(f"n={n}: {v:.3f}" for n, v in sampled_by_n.items())
+    )
     with open(out / "eval.json", "w") as fh:
-        json.dump({"rows": rows, "mean_ratio_by_team_size": by_n, "iterations": trainer.iteration_count,
-                   "samples": trainer.samples, "train_seconds": train_s,
-                   "advantage_norm": cfg.advantage_norm,
-                   "policy_average_decay": cfg.ppo.policy_average_decay,
-                   "weights": weights_kind,
-                   "select_best_window": cfg.select_best_window,
-                   "selected_iteration": selector.best_iteration if selector is not None else None,
-                   "selected_score": selector.best_score if selector is not None else None,
-                   "final_average_mean_ratio_by_team_size": final_by_n,
-                   "last_iterate_mean_ratio_by_team_size": last_by_n,
-                   "sampled_mean_ratio_by_team_size": sampled_by_n}, fh, indent=1)
+        json.dump(
+            {
+                "rows": rows,
+                "mean_ratio_by_team_size": by_n,
+                "iterations": trainer.iteration_count,
+                "samples": trainer.samples,
+                "train_seconds": train_s,
+                "advantage_norm": cfg.advantage_norm,
+                "policy_average_decay": cfg.ppo.policy_average_decay,
+                "weights": weights_kind,
+                "select_best_window": cfg.select_best_window,
+                "selected_iteration": selector.best_iteration if selector is not None else None,
+                "selected_score": selector.best_score if selector is not None else None,
+                "final_average_mean_ratio_by_team_size": final_by_n,
+                "last_iterate_mean_ratio_by_team_size": last_by_n,
+                "sampled_mean_ratio_by_team_size": sampled_by_n,
+            },
+            fh,
+            indent=1,
+        )
     plot_ratios(rows, out / "formation_ratio.png", f"mover formation, advantage_norm={cfg.advantage_norm}")
     print(f"learning curves: {out / 'learning_curves.png'}; ratios: {out / 'formation_ratio.png'}")
     min_trained = min(by_n[n] for n in TRAINED_SIZES)

@@ -54,23 +54,48 @@ PHASE_TERMS = ("pos", "vel", "form", "hand", "contact", "lift", "transport", "al
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--budget-agent-steps", type=int, default=DEFAULT_BUDGET,
-                        help="training budget over the three stages, in agent-steps (default 10M, ~70 min here)")
-    parser.add_argument("--stage-shares", default=",".join(map(str, DEFAULT_SHARES)), metavar="A,B,C",
-                        help="shares of the budget of stage 1, stage 2 and fine-tune")
+    parser.add_argument(
+        "--budget-agent-steps",
+        type=int,
+        default=DEFAULT_BUDGET,
+        help="training budget over the three stages, in agent-steps (default 10M, ~70 min here)",
+    )
+    parser.add_argument(
+        "--stage-shares",
+        default=",".join(map(str, DEFAULT_SHARES)),
+        metavar="A,B,C",
+        help="shares of the budget of stage 1, stage 2 and fine-tune",
+    )
     parser.add_argument("--output", default=None, help="folder of the run (default runs/bench_mover_carry_s<seed>)")
-    parser.add_argument("--table1-episodes", type=int, default=48,
-                        help="episodes per shape of the Table 1 cells (2, 4, 8 agents, normal tables; default 48, "
-                             "144 pooled)")
+    parser.add_argument(
+        "--table1-episodes",
+        type=int,
+        default=48,
+        help="episodes per shape of the Table 1 cells (2, 4, 8 agents, normal tables; default 48, 144 pooled)",
+    )
     parser.add_argument("--episodes", type=int, default=20, help="episodes of every other cell (default 20)")
     parser.add_argument("--episode-length", type=int, default=600, help="evaluation episode length (spec 10: 600)")
-    parser.add_argument("--eval-sizes", default=None, metavar="N,..",
-                        help="evaluate only these team sizes (a small run; default the whole grid)")
+    parser.add_argument(
+        "--eval-sizes",
+        default=None,
+        metavar="N,..",
+        help="evaluate only these team sizes (a small run; default the whole grid)",
+    )
     parser.add_argument("--eval-envs", type=int, default=16, help="parallel environments per evaluation shard")
-    parser.add_argument("--threads", type=int, default=None,
-                        help="torch threads (default: every core this process may use; 1 when sharing the box)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a field of every stage's preset (repeatable), e.g. envs.agents_per_group=8")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: every core this process may use; 1 when sharing the box)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a field of every stage's preset (repeatable), e.g. envs.agents_per_group=8",
+    )
 
 
 def _shares(text: str) -> list[float]:
@@ -79,8 +104,9 @@ def _shares(text: str) -> list[float]:
     except ValueError:
         vals = []
     if len(vals) != 3 or min(vals) <= 0:
-        raise SystemExit(f"teamhoi bench mover-carry: --stage-shares must be three positive numbers, e.g. "
-                         f"0.4,0.3,0.3; got {text!r}")
+        raise SystemExit(
+            f"teamhoi bench mover-carry: --stage-shares must be three positive numbers, e.g. 0.4,0.3,0.3; got {text!r}"
+        )
     total = sum(vals)
     return [v / total for v in vals]
 
@@ -105,17 +131,40 @@ def eval_cells(sizes: list[int] | None) -> tuple[list[str], list[str]]:
     return table1, others
 
 
-def run_eval(checkpoint: Path, cells: list[str], episodes: int, out: Path, args: argparse.Namespace,
-             threads: int) -> list[dict]:
+def run_eval(
+    checkpoint: Path, cells: list[str], episodes: int, out: Path, args: argparse.Namespace, threads: int
+) -> list[dict]:
     """`teamhoi eval --tables paper` on these cells; its result rows (one per table and size)."""
     from teamhoi.commands import eval as eval_cmd
 
     parser = argparse.ArgumentParser()
     eval_cmd.add_arguments(parser)
-    argv = ["--checkpoint", str(checkpoint), "--tables", "paper", "--paper-tables", "1,3,4", "--cells", ",".join(cells),
-            "--episodes", str(episodes), "--episode-length", str(args.episode_length), "--num-envs",
-            str(args.eval_envs), "--seed", str(args.seed + 12345), "--threads", str(threads), "--out", str(out),
-            "--force", "--json", str(out / "results.json"), "--no-progress"]
+    argv = [
+        "--checkpoint",
+        str(checkpoint),
+        "--tables",
+        "paper",
+        "--paper-tables",
+        "1,3,4",
+        "--cells",
+        ",".join(cells),
+        "--episodes",
+        str(episodes),
+        "--episode-length",
+        str(args.episode_length),
+        "--num-envs",
+        str(args.eval_envs),
+        "--seed",
+        str(args.seed + 12345),
+        "--threads",
+        str(threads),
+        "--out",
+        str(out),
+        "--force",
+        "--json",
+        str(out / "results.json"),
+        "--no-progress",
+    ]
     rc = eval_cmd.run(parser.parse_args(argv))
     if rc != 0:
         raise SystemExit(f"teamhoi bench mover-carry: the evaluation of {cells} failed (exit {rc})")
@@ -144,7 +193,7 @@ def stage_phase_summary(run_dir: Path, last: int = 10) -> dict[str, float]:
     for r in recs:
         for k, v in r.items():
             if k.startswith("success/") and isinstance(v, (int, float)):
-                out.setdefault(k, []).append(v)  # type: ignore[union-attr]
+                out.setdefault(k, []).append(v)
     return {k: (sum(v) / len(v) if isinstance(v, list) else v) for k, v in out.items()}
 
 
@@ -160,8 +209,9 @@ def run(args: argparse.Namespace) -> int:
     from teamhoi.train.loop import train_local
 
     if args.budget_agent_steps < 1 or args.table1_episodes < 1 or args.episodes < 1:
-        raise SystemExit("teamhoi bench mover-carry: --budget-agent-steps, --table1-episodes and --episodes must be "
-                         ">= 1")
+        raise SystemExit(
+            "teamhoi bench mover-carry: --budget-agent-steps, --table1-episodes and --episodes must be >= 1"
+        )
     shares = _shares(args.stage_shares)
     sizes = None if args.eval_sizes is None else [int(x) for x in args.eval_sizes.split(",") if x.strip()]
     threads = bench_threads(args.threads, "single")
@@ -171,10 +221,16 @@ def run(args: argparse.Namespace) -> int:
     cfgs = [st.cfg for st in plan("mover", str(out), overrides)]
     iterations = stage_iterations(cfgs, args.budget_agent_steps, shares)
     stages = plan("mover", str(out), overrides, iterations=iterations)
-    print(f"bench mover-carry: budget {args.budget_agent_steps} agent-steps, shares "
-          + "/".join(f"{s:.2f}" for s in shares) + ", iterations per stage "
-          + ", ".join(f"{st.name} {st.cfg.iterations} ({agent_steps_per_iteration(st.cfg)} agent-steps each)"
-                      for st in stages) + f", threads {threads}, output {out}", flush=True)
+    print(
+        f"bench mover-carry: budget {args.budget_agent_steps} agent-steps, shares "
+        + "/".join(f"{s:.2f}" for s in shares)
+        + ", iterations per stage "
+        + ", ".join(
+            f"{st.name} {st.cfg.iterations} ({agent_steps_per_iteration(st.cfg)} agent-steps each)" for st in stages
+        )
+        + f", threads {threads}, output {out}",
+        flush=True,
+    )
     t0 = time.perf_counter()
     stage_s = {}
     for st in stages:
@@ -196,32 +252,55 @@ def run(args: argparse.Namespace) -> int:
         rows += run_eval(final, others, args.episodes, out / "eval_grid", args, threads)
     minutes = (time.perf_counter() - t0) / 60.0
 
-    print(f"\ntrained {CURRICULA['mover']} in {train_s / 60:.1f} min ("
-          + ", ".join(f"{k} {v / 60:.1f}" for k, v in stage_s.items()) + ")")
-    print("reward terms of each stage's last 10 iterations (phases: approach pos/vel, formation form, "
-          "hands hand/contact, lift, carry transport/align, put-down putdown):")
+    print(
+        f"\ntrained {CURRICULA['mover']} in {train_s / 60:.1f} min ("
+        + ", ".join(f"{k} {v / 60:.1f}" for k, v in stage_s.items())
+        + ")"
+    )
+    print(
+        "reward terms of each stage's last 10 iterations (phases: approach pos/vel, formation form, "
+        "hands hand/contact, lift, carry transport/align, put-down putdown):"
+    )
     print(f"{'stage':>15} " + " ".join(f"{t:>9}" for t in PHASE_TERMS) + "   success by n")
     for name, p in phases.items():
         succ = ", ".join(f"{k.split('/')[1]} {v:.2f}" for k, v in sorted(p.items()) if k.startswith("success/"))
-        print(f"{name:>15} " + " ".join(f"{p.get('reward/r_' + t, math.nan):>9.3f}" for t in PHASE_TERMS) + f"   {succ}")
-    print("\nevaluation (SR; d: final distance to the goal, m; carried: share of episodes with a transport window, "
-          "i.e. the table lifted above 0.86 m and moved 0.2 m, spec 10; length: mean steps):")
+        print(
+            f"{name:>15} " + " ".join(f"{p.get('reward/r_' + t, math.nan):>9.3f}" for t in PHASE_TERMS) + f"   {succ}"
+        )
+    print(
+        "\nevaluation (SR; d: final distance to the goal, m; carried: share of episodes with a transport window, "
+        "i.e. the table lifted above 0.86 m and moved 0.2 m, spec 10; length: mean steps):"
+    )
     print(f"{'table':>16} {'n':>3} {'episodes':>8} {'SR':>6} {'d':>7} {'carried':>8} {'length':>7}")
     for r in sorted(rows, key=lambda r: (r["team_size"], r["table"])):
         carried = r["episodes_with_window"] / r["episodes"] if r["episodes"] else math.nan
         d = r["distance_mean"] if r["distance_mean"] is not None else math.nan
         length = r["length_mean"] if r["length_mean"] is not None else math.nan
-        print(f"{r['table']:>16} {r['team_size']:>3} {r['episodes']:>8} {r['success_rate']:>6.3f} {d:>7.3f} "
-              f"{carried:>8.3f} {length:>7.1f}")
+        print(
+            f"{r['table']:>16} {r['team_size']:>3} {r['episodes']:>8} {r['success_rate']:>6.3f} {d:>7.3f} "
+            f"{carried:>8.3f} {length:>7.1f}"
+        )
     sr = {n: pooled(rows, n, SHAPES) for n in TABLE1_SIZES}
     zs = {n: pooled(rows, n, tuple(f"large_{s}" for s in SHAPES)) for n in ZERO_SHOT}
-    summary = {"seed": args.seed, "budget_agent_steps": args.budget_agent_steps, "shares": shares,
-               "iterations": {st.name: st.cfg.iterations for st in stages},
-               "stage_seconds": stage_s, "train_seconds": train_s, "minutes": minutes,
-               "phases": phases, "sr_table1": sr, "sr_zero_shot": zs, "rows": rows}
+    summary = {
+        "seed": args.seed,
+        "budget_agent_steps": args.budget_agent_steps,
+        "shares": shares,
+        "iterations": {st.name: st.cfg.iterations for st in stages},
+        "stage_seconds": stage_s,
+        "train_seconds": train_s,
+        "minutes": minutes,
+        "phases": phases,
+        "sr_table1": sr,
+        "sr_zero_shot": zs,
+        "rows": rows,
+    }
     (out / "carry.json").write_text(json.dumps(summary, indent=1, default=lambda x: None))
-    print(f"summary: {out / 'carry.json'}; tables: {out / 'eval_table1' / 'tables.md'}, "
-          f"{out / 'eval_grid' / 'tables.md'}")
-    print(f"mover carry: SR n=2 {_fmt(sr[2])}, n=4 {_fmt(sr[4])}, n=8 {_fmt(sr[8])}; "
-          f"zero-shot 12 {_fmt(zs[12])}, 16 {_fmt(zs[16])}; minutes {minutes:.1f}")
+    print(
+        f"summary: {out / 'carry.json'}; tables: {out / 'eval_table1' / 'tables.md'}, {out / 'eval_grid' / 'tables.md'}"
+    )
+    print(
+        f"mover carry: SR n=2 {_fmt(sr[2])}, n=4 {_fmt(sr[4])}, n=8 {_fmt(sr[8])}; "
+        f"zero-shot 12 {_fmt(zs[12])}, 16 {_fmt(zs[16])}; minutes {minutes:.1f}"
+    )
     return 0

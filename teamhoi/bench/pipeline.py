@@ -31,13 +31,19 @@ from teamhoi.commands.argtypes import positive_int, team_sizes
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="smoke", help="config preset (default: smoke)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override (repeatable)")
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)"
+    )
     parser.add_argument("--iterations", type=int, default=6, help="iterations per run (default 6; first is warm-up)")
     parser.add_argument("--num-actors", type=int, default=2, help="rollout actors of the service run (default 2)")
     parser.add_argument("--output", default="runs/bench_pipeline", help="run folder root")
-    parser.add_argument("--team-sizes", type=team_sizes, default=None, metavar="N,N,...",
-                        help="team sizes of the wire figures (default: the preset's)")
+    parser.add_argument(
+        "--team-sizes",
+        type=team_sizes,
+        default=None,
+        metavar="N,N,...",
+        help="team sizes of the wire figures (default: the preset's)",
+    )
     parser.add_argument("--wire-envs", type=positive_int, default=2, help="environments of each wire chunk (default 2)")
     parser.add_argument("--wire-horizon", type=positive_int, default=32, help="steps of each wire chunk (default 32)")
 
@@ -101,8 +107,9 @@ def _wire_figures(run, num_actors: int, seconds: float, iterations: int) -> dict
         out[f"{svc.name} bytes/message"] = b / max(n, 1.0)
         out[f"{svc.name} bytes/agent-step"] = b / max(svc.counters.samples, 1)
         # messages of the timed iterations only (the first is warm-up)
-        out[f"{svc.name} messages/s per actor"] = (n * iterations / max(svc.counters.updates, 1)) / max(
-            seconds, 1e-9) / num_actors
+        out[f"{svc.name} messages/s per actor"] = (
+            (n * iterations / max(svc.counters.updates, 1)) / max(seconds, 1e-9) / num_actors
+        )
     return out
 
 
@@ -124,15 +131,20 @@ def chunk_wire_bytes(cfg, team_size: int, num_envs: int, horizon: int) -> dict[s
     steps = chunk.num_agent_steps
     meta = ChunkMeta(actor_id="bench-0", env_group=f"n{team_size}/{chunk.table}")
     full = dataclasses.replace(chunk, **{name: None for name in OBJECT_STATE_COLUMNS})
-    out = {"learner": chunk_to_proto(chunk, meta).ByteSize() / steps,
-           "learner_raw": chunk_to_proto(chunk, meta, compress=False).ByteSize() / steps,
-           "learner_before": chunk_to_proto(full, meta, compress=False).ByteSize() / steps,
-           "discriminator": 0.0, "discriminator_raw": 0.0, "discriminator_before": 0.0}
+    out = {
+        "learner": chunk_to_proto(chunk, meta).ByteSize() / steps,
+        "learner_raw": chunk_to_proto(chunk, meta, compress=False).ByteSize() / steps,
+        "learner_before": chunk_to_proto(full, meta, compress=False).ByteSize() / steps,
+        "discriminator": 0.0,
+        "discriminator_raw": 0.0,
+        "discriminator_before": 0.0,
+    }
     if chunk.amp_windows is not None:
         out["discriminator"] = amp_to_proto(chunk, meta).ByteSize() / steps
         out["discriminator_raw"] = amp_to_proto(chunk, meta, compress=False).ByteSize() / steps
-        out["discriminator_before"] = (np.asarray(chunk.amp_windows, np.float32).nbytes
-                                       + np.asarray(chunk.np_dist_windows, np.float32).nbytes) / steps
+        out["discriminator_before"] = (
+            np.asarray(chunk.amp_windows, np.float32).nbytes + np.asarray(chunk.np_dist_windows, np.float32).nbytes
+        ) / steps
     return out
 
 
@@ -140,16 +152,22 @@ def print_wire_table(cfg, team_sizes: list[int], num_envs: int, horizon: int) ->
     import dataclasses
 
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, max_team_size=max(team_sizes)))
-    print(f"wire bytes per agent-step, one sampled chunk per team size (E={num_envs}, T={horizon}): "
-          "before = full obs columns / AMP windows; raw = object state / AMP frames; sent = raw + LZ4")
-    print(f"{'n':>3} {'learner before':>15} {'raw':>7} {'sent':>7} {'discr. before':>14} {'raw':>7} {'sent':>7} "
-          f"{'total sent':>11}")
+    print(
+        f"wire bytes per agent-step, one sampled chunk per team size (E={num_envs}, T={horizon}): "
+        "before = full obs columns / AMP windows; raw = object state / AMP frames; sent = raw + LZ4"
+    )
+    print(
+        f"{'n':>3} {'learner before':>15} {'raw':>7} {'sent':>7} {'discr. before':>14} {'raw':>7} {'sent':>7} "
+        f"{'total sent':>11}"
+    )
     last = None
     for n in team_sizes:
         b = chunk_wire_bytes(cfg, n, num_envs, horizon)
-        print(f"{n:>3} {b['learner_before']:>15.1f} {b['learner_raw']:>7.1f} {b['learner']:>7.1f} "
-              f"{b['discriminator_before']:>14.1f} {b['discriminator_raw']:>7.1f} {b['discriminator']:>7.1f} "
-              f"{b['learner'] + b['discriminator']:>11.1f}")
+        print(
+            f"{n:>3} {b['learner_before']:>15.1f} {b['learner_raw']:>7.1f} {b['learner']:>7.1f} "
+            f"{b['discriminator_before']:>14.1f} {b['discriminator_raw']:>7.1f} {b['discriminator']:>7.1f} "
+            f"{b['learner'] + b['discriminator']:>11.1f}"
+        )
         last = (n, b["learner"], b["discriminator"])
     print(f"wire: n={last[0]} learner {last[1]:.0f} B, discriminator {last[2]:.0f} B per agent-step")
 
@@ -163,8 +181,11 @@ def run(args: argparse.Namespace) -> int:
     # One torch thread per process in both runs unless overridden: Ray gives each actor one
     # CPU (OMP_NUM_THREADS=1), and on a small shared machine torch's default thread count makes
     # the single process several times slower, which would flatter the ratio.
-    over = ["train.torch_threads=1"] + list(args.overrides) + [
-        f"train.iterations={args.iterations}", f"train.num_actors={args.num_actors}", "train.checkpoint_interval=0"]
+    over = (
+        ["train.torch_threads=1"]
+        + list(args.overrides)
+        + [f"train.iterations={args.iterations}", f"train.num_actors={args.num_actors}", "train.checkpoint_interval=0"]
+    )
     cfg_sp = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/single_process"])
     cfg_svc = load_config(args.preset, overrides=over + [f"train.output_dir={args.output}/service"])
     sp_rate, sp_total = run_single_process(cfg_sp)
@@ -174,8 +195,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'local service':<16} {svc_rate:>24.1f} {svc_total:>10d}   ({args.num_actors} actors)")
     for k, v in wire.items():
         print(f"{k:<40} {v:>12.1f}")
-    print(f"(preset {args.preset}, {args.iterations} iterations, torch_threads={cfg_sp.torch_threads}, "
-          f"{os.cpu_count()} CPUs; medians excluding the first iteration)")
+    print(
+        f"(preset {args.preset}, {args.iterations} iterations, torch_threads={cfg_sp.torch_threads}, "
+        f"{os.cpu_count()} CPUs; medians excluding the first iteration)"
+    )
     print(f"pipeline/single-process ratio: {svc_rate / sp_rate:.3f}")
     print_wire_table(cfg_sp, args.team_sizes or list(cfg_sp.envs.team_sizes), args.wire_envs, args.wire_horizon)
     return 0

@@ -46,20 +46,33 @@ RLLIB_MODULES = ("teamhoi", "ppo-mlp")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--team-sizes", type=team_sizes, default=[2, 4, 8], help="comma-separated n (default 2,4,8)")
-    parser.add_argument("--num-workers", type=positive_int, default=2,
-                        help="CPU workers (Ray actors, one CPU each) per system (default 2)")
+    parser.add_argument(
+        "--num-workers",
+        type=positive_int,
+        default=2,
+        help="CPU workers (Ray actors, one CPU each) per system (default 2)",
+    )
     parser.add_argument("--num-envs", type=positive_int, default=8, help="environments per worker (default 8)")
     parser.add_argument("--steps", type=positive_int, default=24, help="control steps per timed run (default 24)")
     parser.add_argument("--repeats", type=positive_int, default=2, help="alternating ours/rllib runs; medians reported")
-    parser.add_argument("--preset", default="finetune",
-                        help="config preset of the network and stage (default finetune: paper network, 2..8 agents)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override (repeatable)")
+    parser.add_argument(
+        "--preset",
+        default="finetune",
+        help="config preset of the network and stage (default finetune: paper network, 2..8 agents)",
+    )
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)"
+    )
     parser.add_argument("--table", default="round", help="table name (assets/tables), default round")
-    parser.add_argument("--body", default="humanoid", choices=["humanoid", "mover"],
-                        help="agent body (default humanoid)")
-    parser.add_argument("--rllib-module", default="teamhoi", choices=RLLIB_MODULES,
-                        help="RLModule of the RLlib side (default teamhoi: this project's actor-critic)")
+    parser.add_argument(
+        "--body", default="humanoid", choices=["humanoid", "mover"], help="agent body (default humanoid)"
+    )
+    parser.add_argument(
+        "--rllib-module",
+        default="teamhoi",
+        choices=RLLIB_MODULES,
+        help="RLModule of the RLlib side (default teamhoi: this project's actor-critic)",
+    )
     parser.add_argument("--seed", type=int, default=0)
 
 
@@ -69,12 +82,22 @@ def bench_config(args: argparse.Namespace):
 
     # E environments per team size on both sides: no per-size shares or agent budgets; no
     # staggered first episodes (the wrapper's copies all start at step 0).
-    over = ["train.torch_threads=1", "amp.enabled=false", "envs.team_size_share=null", "envs.agents_per_group=null",
-            "envs.eval_team_sizes=[]", "envs.stagger_episodes=false",
-            "ppo.task_reward_weight=1.0", "ppo.style_reward_weight=0.0",
-            f"envs.body={args.body}", f"envs.tables=[{args.table}]", f"envs.envs_per_group={args.num_envs}",
-            f"envs.team_sizes=[{','.join(map(str, args.team_sizes))}]",
-            f"network.max_team_size={max(args.team_sizes)}", f"train.seed={args.seed}"] + list(args.overrides)
+    over = [
+        "train.torch_threads=1",
+        "amp.enabled=false",
+        "envs.team_size_share=null",
+        "envs.agents_per_group=null",
+        "envs.eval_team_sizes=[]",
+        "envs.stagger_episodes=false",
+        "ppo.task_reward_weight=1.0",
+        "ppo.style_reward_weight=0.0",
+        f"envs.body={args.body}",
+        f"envs.tables=[{args.table}]",
+        f"envs.envs_per_group={args.num_envs}",
+        f"envs.team_sizes=[{','.join(map(str, args.team_sizes))}]",
+        f"network.max_team_size={max(args.team_sizes)}",
+        f"train.seed={args.seed}",
+    ] + list(args.overrides)
     return load_config(args.preset, overrides=over)
 
 
@@ -107,8 +130,9 @@ class SamplingHost:
         if self.runner is not None:
             self.runner.stop()
         self.sampler = Sampler(self.cfg, actor_index=self.worker_index - 1, team_sizes=[team_size])
-        self.runner = MultiAgentEnvRunner(config=self.rllib_config(team_size), worker_index=self.worker_index,
-                                          num_workers=self.num_workers)
+        self.runner = MultiAgentEnvRunner(
+            config=self.rllib_config(team_size), worker_index=self.worker_index, num_workers=self.num_workers
+        )
         self._instrument()
         module = self.runner.module["shared"]
         if self.rllib_module == "teamhoi":  # the same weights as our sampler's inference copy
@@ -117,9 +141,14 @@ class SamplingHost:
 
         params = sum(p.numel() for p in module.parameters())
         ours = sum(p.numel() for p in self.sampler.policy.parameters())
-        return {"pid": os.getpid(), "torch_threads": torch.get_num_threads(), "rllib_params": int(params),
-                "ours_params": int(ours), "rllib_envs": int(self.runner.num_envs),
-                "ours_envs": sum(g.num_envs for g in self.sampler.groups)}
+        return {
+            "pid": os.getpid(),
+            "torch_threads": torch.get_num_threads(),
+            "rllib_params": int(params),
+            "ours_params": int(ours),
+            "rllib_envs": int(self.runner.num_envs),
+            "ours_envs": sum(g.num_envs for g in self.sampler.groups),
+        }
 
     def rllib_config(self, team_size: int):
         from ray.rllib.algorithms.ppo import PPOConfig
@@ -130,23 +159,35 @@ class SamplingHost:
         from teamhoi.rl.rollout import network_config
 
         cfg = self.cfg
-        env_config = {"team_sizes": [team_size], "max_team_size": team_size, "table": cfg.envs.tables[0],
-                      "stage": cfg.envs.stage, "body": cfg.envs.body, "seed": cfg.seed,
-                      "episode_length": cfg.envs.episode_length}  # fmt: skip
+        env_config = {
+            "team_sizes": [team_size],
+            "max_team_size": team_size,
+            "table": cfg.envs.tables[0],
+            "stage": cfg.envs.stage,
+            "body": cfg.envs.body,
+            "seed": cfg.seed,
+            "episode_length": cfg.envs.episode_length,
+        }
         if self.rllib_module == "teamhoi":
             from teamhoi.integrations.rllib_module import TeamHOIActorCriticModule, model_config_for
 
             net = network_config(cfg, self.sampler.obs_dims.proprio, self.sampler.action_dim)
-            spec = RLModuleSpec(module_class=TeamHOIActorCriticModule,
-                                model_config=model_config_for(net, team_size, values_at_sampling=True))
+            spec = RLModuleSpec(
+                module_class=TeamHOIActorCriticModule,
+                model_config=model_config_for(net, team_size, values_at_sampling=True),
+            )
         else:
             spec = RLModuleSpec()  # PPO's default: DefaultPPOTorchRLModule, 256 x 256 MLP
         return (
             PPOConfig()
             .api_stack(enable_rl_module_and_learner=True, enable_env_runner_and_connector_v2=True)
             .environment(TeamHOIMultiAgentEnv, env_config=env_config)
-            .env_runners(num_env_runners=self.num_workers, num_envs_per_env_runner=cfg.envs.envs_per_group,
-                         num_cpus_per_env_runner=1, rollout_fragment_length=cfg.ppo.horizon)
+            .env_runners(
+                num_env_runners=self.num_workers,
+                num_envs_per_env_runner=cfg.envs.envs_per_group,
+                num_cpus_per_env_runner=1,
+                rollout_fragment_length=cfg.ppo.horizon,
+            )
             .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, *a, **k: "shared")
             .rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": spec}))
         )
@@ -179,6 +220,7 @@ class SamplingHost:
                     return fn(*a, **k)
                 finally:
                     self._clock[key] += time.perf_counter() - t0
+
             return wrapper
 
         self.runner.env.step = timed(self.runner.env.step, "env")
@@ -193,8 +235,13 @@ def _timed(hosts, method: str, steps: int) -> dict[str, float]:
     t0 = time.perf_counter()
     parts = ray.get([getattr(h, method).remote(steps) for h in hosts])
     wall = time.perf_counter() - t0
-    return {"steps": sum(p[0] for p in parts), "wall": wall, "host": sum(p[1] for p in parts),
-            "env": sum(p[2] for p in parts), "net": sum(p[3] for p in parts)}
+    return {
+        "steps": sum(p[0] for p in parts),
+        "wall": wall,
+        "host": sum(p[1] for p in parts),
+        "env": sum(p[2] for p in parts),
+        "net": sum(p[3] for p in parts),
+    }
 
 
 def _median_run(runs: list[dict[str, float]]) -> dict[str, float]:
@@ -221,8 +268,10 @@ def run(args: argparse.Namespace) -> int:
     ray.init(num_cpus=args.num_workers, include_dashboard=False, logging_level=logging.WARNING)
     try:
         remote_host = ray.remote(num_cpus=1)(SamplingHost)
-        hosts = [remote_host.remote(cfg.to_dict(), i + 1, args.num_workers, args.rllib_module)
-                 for i in range(args.num_workers)]
+        hosts = [
+            remote_host.remote(cfg.to_dict(), i + 1, args.num_workers, args.rllib_module)
+            for i in range(args.num_workers)
+        ]
         rows = []
         for n in args.team_sizes:
             info = ray.get([h.build.remote(n) for h in hosts])
@@ -237,25 +286,36 @@ def run(args: argparse.Namespace) -> int:
         ray.shutdown()
     load = os.getloadavg()
     i0 = rows[0]["info"]
-    print(f"bench rllib: body={args.body} table={args.table} preset={args.preset} stage={cfg.envs.stage} "
-          f"workers={args.num_workers} (1 CPU, {i0['torch_threads']} torch thread each) "
-          f"envs/worker={args.num_envs} steps/run={args.steps} repeats={args.repeats} (medians)")
-    print(f"ours: teamhoi Sampler, actor+critic per step ({i0['ours_params']} parameters); "
-          f"rllib: MultiAgentEnvRunner, RLModule {args.rllib_module!r} ({i0['rllib_params']} parameters"
-          + (", the same network and weights, actor+critic per step)" if args.rllib_module == "teamhoi"
-             else ", actor only during sampling)"))
+    print(
+        f"bench rllib: body={args.body} table={args.table} preset={args.preset} stage={cfg.envs.stage} "
+        f"workers={args.num_workers} (1 CPU, {i0['torch_threads']} torch thread each) "
+        f"envs/worker={args.num_envs} steps/run={args.steps} repeats={args.repeats} (medians)"
+    )
+    print(
+        f"ours: teamhoi Sampler, actor+critic per step ({i0['ours_params']} parameters); "
+        f"rllib: MultiAgentEnvRunner, RLModule {args.rllib_module!r} ({i0['rllib_params']} parameters"
+        + (
+            ", the same network and weights, actor+critic per step)"
+            if args.rllib_module == "teamhoi"
+            else ", actor only during sampling)"
+        )
+    )
     print(f"{'':>3} {'agent-steps/s':^32}   {'worker ms per 1000 agent-steps: env / network / rest':^44}")
     print(f"{'n':>3} {'ours':>10} {'rllib':>10} {'ours/rllib':>10}   {'ours':^20}   {'rllib':^20}")
     for r in rows:
         o, rl = (r[k]["steps"] / r[k]["wall"] for k in ("ours", "rllib"))
         split = "   ".join("{:>6.0f} {:>6.0f} {:>6.0f}".format(*_per_kilo_step(r[k])) for k in ("ours", "rllib"))
         print(f"{r['n']:>3} {o:>10.1f} {rl:>10.1f} {o / rl:>10.3f}   {split}")
-    print("(env: CarryEnv steps, ours E environments per call, rllib the vector env's step over E one-episode "
-          "copies; network: the policy forward; rest: ours buffers and noise, rllib connectors, action sampling "
-          "and episode bookkeeping)")
+    print(
+        "(env: CarryEnv steps, ours E environments per call, rllib the vector env's step over E one-episode "
+        "copies; network: the policy forward; rest: ours buffers and noise, rllib connectors, action sampling "
+        "and episode bookkeeping)"
+    )
     ours = sum(r["ours"]["steps"] for r in rows) / sum(r["ours"]["wall"] for r in rows)
     rllib = sum(r["rllib"]["steps"] for r in rows) / sum(r["rllib"]["wall"] for r in rows)
-    print(f"({os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; "
-          f"wall {time.perf_counter() - t_start:.0f} s)")
+    print(
+        f"({os.cpu_count()} CPUs, load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; "
+        f"wall {time.perf_counter() - t_start:.0f} s)"
+    )
     print(f"rllib: ours {ours:.1f} agent-steps/s, rllib {rllib:.1f}, ratio {ours / rllib:.3f}")
     return 0

@@ -21,19 +21,32 @@ import json
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="config_command", required=True, metavar="SUBCOMMAND")
-    sub.add_parser("list", help="one line per preset: its sizes and what it is for",
-                   description="the presets of --preset (teamhoi.config.PRESETS), one line each")
+    sub.add_parser(
+        "list",
+        help="one line per preset: its sizes and what it is for",
+        description="the presets of --preset (teamhoi.config.PRESETS), one line each",
+    )
     show = sub.add_parser("show", help="print the resolved configuration", description=__doc__.splitlines()[0])
     show.add_argument("--preset", default="smoke", help="config preset (`teamhoi config list`)")
     show.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
-    show.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                      help="override one config field (repeatable)")
+    show.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one config field (repeatable)",
+    )
     show.add_argument("--preset-scale", default=None, metavar="PRESET", help="the sizes of PRESET (as train)")
-    show.add_argument("--init-from", default=None, metavar="RUN_OR_CHECKPOINT",
-                      help="also list what starting from this run changes")
+    show.add_argument(
+        "--init-from", default=None, metavar="RUN_OR_CHECKPOINT", help="also list what starting from this run changes"
+    )
     show.add_argument("--format", choices=("yaml", "json"), default="yaml", help="output format")
-    show.add_argument("--schedule", action="store_true",
-                      help="print only the batch of one iteration (a dry run of the learner's minibatch split)")
+    show.add_argument(
+        "--schedule",
+        action="store_true",
+        help="print only the batch of one iteration (a dry run of the learner's minibatch split)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -48,18 +61,23 @@ def run(args: argparse.Namespace) -> int:
 
         print(iteration_schedule(cfg).line())
         if cfg.envs.team_size_draw == "per_reset":  # teamhoi.rl.team_size_draw
-            print("schedule: envs.team_size_draw=per_reset moves environments between team sizes at each iteration's "
-                  "end: the rows stay, the agent-steps (and counts sized by agent samples) vary; the figures above "
-                  "are the first iteration's")
+            print(
+                "schedule: envs.team_size_draw=per_reset moves environments between team sizes at each iteration's "
+                "end: the rows stay, the agent-steps (and counts sized by agent samples) vary; the figures above "
+                "are the first iteration's"
+            )
         return 0
     out: dict = cfg.to_dict()
     if args.init_from:
         from teamhoi.train.init_from import config_changes, load_init_source
 
         src = load_init_source(args.init_from)
-        out["init_from_changes"] = {"source": src.description, "source_iteration": src.iteration,
-                                    "source_preset": src.config.get("preset"),
-                                    "fields": config_changes(src.config, cfg)}
+        out["init_from_changes"] = {
+            "source": src.description,
+            "source_iteration": src.iteration,
+            "source_preset": src.config.get("preset"),
+            "fields": config_changes(src.config, cfg),
+        }
     if args.format == "json":
         print(json.dumps(out, indent=2))
     else:

@@ -21,9 +21,9 @@ from __future__ import annotations
 import argparse
 import re
 import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -105,8 +105,14 @@ def _amp_row(file: str, name: str, ours: np.ndarray | None, ref: np.ndarray) -> 
         err_gen = float(frames[..., ~jv].max())
         err_jv = float(frames[..., jv].max())
         ok = err_gen <= TOL_AMP and err_jv <= TOL_AMP_JOINT_VEL
-        return Row(file, name, err_gen, f"{TOL_AMP:g} / jv {TOL_AMP_JOINT_VEL:g}", ok,
-                   f"joint-velocity entries max {err_jv:.2e}")  # fmt: skip
+        return Row(
+            file,
+            name,
+            err_gen,
+            f"{TOL_AMP:g} / jv {TOL_AMP_JOINT_VEL:g}",
+            ok,
+            f"joint-velocity entries max {err_jv:.2e}",
+        )
     e = float(err.max()) if err.size else 0.0
     return Row(file, name, e, tol_text, e <= TOL_AMP)
 
@@ -119,20 +125,22 @@ def _quat_err(ours: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 def _outputs(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    return {k[len("out_"):]: v for k, v in data.items() if k.startswith("out_")}
+    return {k[len("out_") :]: v for k, v in data.items() if k.startswith("out_")}
 
 
 # ---- per-file checkers ---------------------------------------------------------------------------
 
 
 def check_rewards(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Row]:
-    from teamhoi.task.rewards import RewardInputs, RewardWeights, compute_rewards
     from teamhoi.task import geometry as geo
+    from teamhoi.task.rewards import RewardInputs, RewardWeights, compute_rewards
 
     inputs = RewardInputs.from_arrays(data)
     terms = compute_rewards(inputs, RewardWeights.stage2()).as_dict()
     pts, nrm, _ = geo.perimeter_points_batch(inputs.table_kind, inputs.table_size)
-    terms["rim_world"], _ = geo.perimeter_to_world(pts, nrm, geo.as_f64(inputs.table_pos), geo.as_f64(inputs.table_quat))
+    terms["rim_world"], _ = geo.perimeter_to_world(
+        pts, nrm, geo.as_f64(inputs.table_pos), geo.as_f64(inputs.table_quat)
+    )
     return [_abs_row(file, name, terms.get(name), ref, TOL_TASK) for name, ref in _outputs(data).items()]
 
 
@@ -141,21 +149,26 @@ def check_obs(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Row]:
     from teamhoi.task.observations import proprio_from_arrays, task_obs_from_arrays
 
     ours = {
-        "proprio": proprio_from_arrays(data["in_body_pos"], data["in_body_quat"], data["in_body_vel"],
-                                       data["in_body_angvel"]),  # fmt: skip
+        "proprio": proprio_from_arrays(
+            data["in_body_pos"], data["in_body_quat"], data["in_body_vel"], data["in_body_angvel"]
+        ),
         "task_obs": task_obs_from_arrays(data).flat(),
     }
     pts, nrm, _ = geo.perimeter_points_batch(data["in_table_kind"], data["in_table_size"])
-    ours["rim_world"], _ = geo.perimeter_to_world(pts, nrm, geo.as_f64(data["in_table_pos"]),
-                                                  geo.as_f64(data["in_table_quat"]))  # fmt: skip
+    ours["rim_world"], _ = geo.perimeter_to_world(
+        pts, nrm, geo.as_f64(data["in_table_pos"]), geo.as_f64(data["in_table_quat"])
+    )
     return [_abs_row(file, name, ours.get(name), ref, TOL_TASK) for name, ref in _outputs(data).items()]
 
 
 def check_jerk(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Row]:
     from teamhoi.task.metrics import mean_abs_jerk
 
-    ours = {"mean_abs_jerk": mean_abs_jerk(data["in_rim_traj"], data["in_start"], data["in_end"],
-                                           float(np.asarray(data["in_delta_t"])))}  # fmt: skip
+    ours = {
+        "mean_abs_jerk": mean_abs_jerk(
+            data["in_rim_traj"], data["in_start"], data["in_end"], float(np.asarray(data["in_delta_t"]))
+        )
+    }
     rows = []
     for name, ref in _outputs(data).items():
         if name in ours:
@@ -213,8 +226,11 @@ def check_file(path: Path, clips_dir: Path | None = None) -> list[Row]:
     except Exception as exc:  # a corrupt or unreadable file is a failed check, not a crash
         return [Row(path.name, "-", None, "-", False, f"cannot read: {type(exc).__name__}: {exc}")]
     try:
-        rows = (check_amp(path.name, data, path.parent, clips_dir) if checker is check_amp
-                else checker(path.name, data, path.parent))
+        rows = (
+            check_amp(path.name, data, path.parent, clips_dir)
+            if checker is check_amp
+            else checker(path.name, data, path.parent)
+        )
     except Exception as exc:
         last = traceback.extract_tb(exc.__traceback__)[-1]
         where = f"{Path(last.filename).name}:{last.lineno}"
@@ -228,11 +244,15 @@ def check_file(path: Path, clips_dir: Path | None = None) -> list[Row]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("dir", nargs="?", default=str(DEFAULT_DIR),
-                        help=f"folder of reference *.npz files (default: {DEFAULT_DIR})")  # fmt: skip
-    parser.add_argument("--clips", default=None,
-                        help="folder of the CMU AMP clips amp_features.npz was computed from (default: DIR/../motions/cmu_amp; "
-                             "for the shipped vectors the checkout's sibling shared/motions/cmu_amp); without them that file is skipped")  # fmt: skip
+    parser.add_argument(
+        "dir", nargs="?", default=str(DEFAULT_DIR), help=f"folder of reference *.npz files (default: {DEFAULT_DIR})"
+    )
+    parser.add_argument(
+        "--clips",
+        default=None,
+        help="folder of the CMU AMP clips amp_features.npz was computed from (default: DIR/../motions/cmu_amp; "
+        "for the shipped vectors the checkout's sibling shared/motions/cmu_amp); without them that file is skipped",
+    )
     parser.add_argument("--failures-only", action="store_true", help="print only the rows that are not ok")
 
 
@@ -247,11 +267,19 @@ def print_rows(rows: list[Row], failures_only: bool = False) -> None:
         from rich.table import Table
     except ImportError:  # rich is a pinned dependency; plain text keeps the command usable without it
         for r in shown:
-            print(f"{r.file:20s} {r.name:24s} {_fmt_err(r.error):>10s} {r.tol:>16s} {'ok' if r.ok else 'FAIL':4s} {r.note}")
+            print(
+                f"{r.file:20s} {r.name:24s} {_fmt_err(r.error):>10s} {r.tol:>16s} {'ok' if r.ok else 'FAIL':4s} {r.note}"
+            )
         return
     table = Table(title="conformance", show_lines=False)
-    for col, just in (("file", "left"), ("array", "left"), ("max error", "right"), ("tolerance", "right"),
-                      ("ok", "center"), ("note", "left")):  # fmt: skip
+    for col, just in (
+        ("file", "left"),
+        ("array", "left"),
+        ("max error", "right"),
+        ("tolerance", "right"),
+        ("ok", "center"),
+        ("note", "left"),
+    ):
         table.add_column(col, justify=just)
     for r in shown:
         table.add_row(r.file, r.name, _fmt_err(r.error), r.tol, "ok" if r.ok else "[bold red]FAIL[/]", r.note)

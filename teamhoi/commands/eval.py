@@ -49,84 +49,177 @@ def _name_list(text: str) -> list[str]:
 def _patterns(text: str) -> list[str]:
     pats = [x.strip() for x in text.split(",") if x.strip()]
     if not pats or any(":" not in p for p in pats):
-        raise argparse.ArgumentTypeError(f"--cells must be comma-separated TABLE:N patterns (fnmatch), e.g. "
-                                         f"'large_*:16,square:*'; got {text!r}")  # fmt: skip
+        raise argparse.ArgumentTypeError(
+            f"--cells must be comma-separated TABLE:N patterns (fnmatch), e.g. 'large_*:16,square:*'; got {text!r}"
+        )
     return pats
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     src = parser.add_mutually_exclusive_group(required=True)
-    src.add_argument("--checkpoint", metavar="PATH_OR_RUN_DIR",
-                     help="training checkpoint (ckpt_*.pt), deployable policy (policy.safetensors + policy.json) "
-                          "or run folder (its newest checkpoint: a --single-process / --pipelined run's, or a "
-                          "--local / --cluster run's learner/)")
-    src.add_argument("--random-policy", action="store_true",
-                     help="uniform random actions: a labelled baseline / smoke test, not a trained policy")
-    parser.add_argument("--baseline", action="append", default=[], metavar="CHECKPOINT",
-                        help="also evaluate this checkpoint (e.g. a CooHOI* model) on the same episodes and add "
-                             "its columns; repeatable (CooHOI*-2, -4, -8); a coohoi_star_<k> preset gets the "
-                             "paper's CooHOI*-k figures beside it")
-    parser.add_argument("--team-sizes", type=team_sizes, default=None,
-                        help="comma-separated n (default 2,4,8); with --tables paper: keep only these sizes")
-    parser.add_argument("--tables", type=_name_list, default=None,
-                        help="'paper' (the grids of the paper's Tables 1, 3, 4; see --paper-tables) or "
-                             "comma-separated tables: names (assets/tables; default square,rectangle,round) or "
-                             "paths of table YAML files")
+    src.add_argument(
+        "--checkpoint",
+        metavar="PATH_OR_RUN_DIR",
+        help="training checkpoint (ckpt_*.pt), deployable policy (policy.safetensors + policy.json) "
+        "or run folder (its newest checkpoint: a --single-process / --pipelined run's, or a "
+        "--local / --cluster run's learner/)",
+    )
+    src.add_argument(
+        "--random-policy",
+        action="store_true",
+        help="uniform random actions: a labelled baseline / smoke test, not a trained policy",
+    )
+    parser.add_argument(
+        "--baseline",
+        action="append",
+        default=[],
+        metavar="CHECKPOINT",
+        help="also evaluate this checkpoint (e.g. a CooHOI* model) on the same episodes and add "
+        "its columns; repeatable (CooHOI*-2, -4, -8); a coohoi_star_<k> preset gets the "
+        "paper's CooHOI*-k figures beside it",
+    )
+    parser.add_argument(
+        "--team-sizes",
+        type=team_sizes,
+        default=None,
+        help="comma-separated n (default 2,4,8); with --tables paper: keep only these sizes",
+    )
+    parser.add_argument(
+        "--tables",
+        type=_name_list,
+        default=None,
+        help="'paper' (the grids of the paper's Tables 1, 3, 4; see --paper-tables) or "
+        "comma-separated tables: names (assets/tables; default square,rectangle,round) or "
+        "paths of table YAML files",
+    )
     parser.add_argument("--paper-tables", default="1,3,4", help="with --tables paper: which tables (default 1,3,4)")
-    parser.add_argument("--cells", type=_patterns, default=None,
-                        help="keep only the cells whose TABLE:N matches one of these fnmatch patterns, e.g. "
-                             "'large_*:16,square:*'")
-    parser.add_argument("--episodes", type=positive_int, default=100,
-                        help="episodes per (table, team size) (default 100; the paper uses 10,000)")
-    parser.add_argument("--shard-episodes", type=positive_int, default=64,
-                        help="episodes per shard, the unit of work of a worker (default 64)")
-    parser.add_argument("--out", metavar="DIR", default=None,
-                        help="write DIR/tables.md and DIR/tables.json (and each finished shard in DIR/shards/)")
-    parser.add_argument("--resume", action="store_true",
-                        help="with --out: take the shards an earlier run of the same command finished from "
-                             "DIR/shards/ and run only the others")
-    parser.add_argument("--force", action="store_true",
-                        help="with --out: replace the tables.md / tables.json an earlier evaluation wrote there "
-                             "(without it such a DIR is refused)")
+    parser.add_argument(
+        "--cells",
+        type=_patterns,
+        default=None,
+        help="keep only the cells whose TABLE:N matches one of these fnmatch patterns, e.g. 'large_*:16,square:*'",
+    )
+    parser.add_argument(
+        "--episodes",
+        type=positive_int,
+        default=100,
+        help="episodes per (table, team size) (default 100; the paper uses 10,000)",
+    )
+    parser.add_argument(
+        "--shard-episodes",
+        type=positive_int,
+        default=64,
+        help="episodes per shard, the unit of work of a worker (default 64)",
+    )
+    parser.add_argument(
+        "--out",
+        metavar="DIR",
+        default=None,
+        help="write DIR/tables.md and DIR/tables.json (and each finished shard in DIR/shards/)",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="with --out: take the shards an earlier run of the same command finished from "
+        "DIR/shards/ and run only the others",
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="with --out: replace the tables.md / tables.json an earlier evaluation wrote there "
+        "(without it such a DIR is refused)",
+    )
     parser.add_argument("--ray", action="store_true", help="run the shards on Ray workers (each its own process)")
     parser.add_argument("--workers", type=positive_int, default=2, help="Ray workers (default 2)")
-    parser.add_argument("--ray-address", default=None,
-                        help="join a running Ray cluster ('auto' or HOST:PORT; default: start a local Ray with one "
-                             "CPU per worker); its nodes must read the checkpoint paths")
-    parser.add_argument("--body", choices=list(BODY_KINDS), default=None,
-                        help="agent body (default: the checkpoint's; humanoid for --random-policy)")
-    parser.add_argument("--stage", choices=list(STAGES), default=None,
-                        help="environment stage (goal multiplier, reward weights; default: the checkpoint's, "
-                             "finetune for --random-policy)")
-    parser.add_argument("--task-variant", choices=["teamhoi", "coohoi_star"], default=None,
-                        help="task observations/rewards (default: the checkpoint's; teamhoi for --random-policy)")
-    parser.add_argument("--episode-length", type=positive_int, default=600,
-                        help="control steps per episode (default 600: the metrics of spec 10)")
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        help="join a running Ray cluster ('auto' or HOST:PORT; default: start a local Ray with one "
+        "CPU per worker); its nodes must read the checkpoint paths",
+    )
+    parser.add_argument(
+        "--body",
+        choices=list(BODY_KINDS),
+        default=None,
+        help="agent body (default: the checkpoint's; humanoid for --random-policy)",
+    )
+    parser.add_argument(
+        "--stage",
+        choices=list(STAGES),
+        default=None,
+        help="environment stage (goal multiplier, reward weights; default: the checkpoint's, "
+        "finetune for --random-policy)",
+    )
+    parser.add_argument(
+        "--task-variant",
+        choices=["teamhoi", "coohoi_star"],
+        default=None,
+        help="task observations/rewards (default: the checkpoint's; teamhoi for --random-policy)",
+    )
+    parser.add_argument(
+        "--episode-length",
+        type=positive_int,
+        default=600,
+        help="control steps per episode (default 600: the metrics of spec 10)",
+    )
     parser.add_argument("--deterministic", action="store_true", help="mean actions instead of sampling")
-    parser.add_argument("--last-iterate", action="store_true",
-                        help="a checkpoint with averaged weights (ppo.policy_average_decay > 0): evaluate the last "
-                             "iterate's weights instead of the average (same as --weights last)")
-    parser.add_argument("--weights", choices=["trained", "average", "last"], default="trained",
-                        help="which weights of the checkpoint: 'trained' (default) = the snapshot select_best_window "
-                             "kept when the run selected one, else the average when kept, else the last weights; "
-                             "'average' = the Polyak average; 'last' = the last iterate")
-    parser.add_argument("--num-envs", type=positive_int, default=16, help="parallel environments per shard (default 16)")
+    parser.add_argument(
+        "--last-iterate",
+        action="store_true",
+        help="a checkpoint with averaged weights (ppo.policy_average_decay > 0): evaluate the last "
+        "iterate's weights instead of the average (same as --weights last)",
+    )
+    parser.add_argument(
+        "--weights",
+        choices=["trained", "average", "last"],
+        default="trained",
+        help="which weights of the checkpoint: 'trained' (default) = the snapshot select_best_window "
+        "kept when the run selected one, else the average when kept, else the last weights; "
+        "'average' = the Polyak average; 'last' = the last iterate",
+    )
+    parser.add_argument(
+        "--num-envs", type=positive_int, default=16, help="parallel environments per shard (default 16)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the reset distribution and action noise")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads per process (default 1)")
-    parser.add_argument("--export", metavar="DIR", default=None,
-                        help="write each evaluated episode's motion: scene.npz, agent_<i>.bvh, table.bvh/.csv")
-    parser.add_argument("--export-episodes", type=positive_int, default=None,
-                        help="export only the first K episodes of each cell (default: all)")
-    parser.add_argument("--video", metavar="OUT.mp4", default=None,
-                        help="also render evaluated episodes of one cell (--video-cell) as MP4")
+    parser.add_argument(
+        "--export",
+        metavar="DIR",
+        default=None,
+        help="write each evaluated episode's motion: scene.npz, agent_<i>.bvh, table.bvh/.csv",
+    )
+    parser.add_argument(
+        "--export-episodes",
+        type=positive_int,
+        default=None,
+        help="export only the first K episodes of each cell (default: all)",
+    )
+    parser.add_argument(
+        "--video",
+        metavar="OUT.mp4",
+        default=None,
+        help="also render evaluated episodes of one cell (--video-cell) as MP4",
+    )
     parser.add_argument("--video-episodes", type=positive_int, default=1, help="episodes in the video (default 1)")
-    parser.add_argument("--video-layout", choices=["tile", "sequence"], default="tile",
-                        help="several episodes side by side (tile, default) or one after another")
-    parser.add_argument("--camera", choices=VIDEO_CAMERAS, default="follow",
-                        help="follow the team, table and goal (default); 'team': closer, the agents and the table "
-                             "only; from straight above; or fixed on the first frame")
-    parser.add_argument("--video-cell", default=None, metavar="TABLE:N",
-                        help="which cell the video shows (default: the first evaluated)")
+    parser.add_argument(
+        "--video-layout",
+        choices=["tile", "sequence"],
+        default="tile",
+        help="several episodes side by side (tile, default) or one after another",
+    )
+    parser.add_argument(
+        "--camera",
+        choices=VIDEO_CAMERAS,
+        default="follow",
+        help="follow the team, table and goal (default); 'team': closer, the agents and the table "
+        "only; from straight above; or fixed on the first frame",
+    )
+    parser.add_argument(
+        "--video-cell",
+        default=None,
+        metavar="TABLE:N",
+        help="which cell the video shows (default: the first evaluated)",
+    )
     parser.add_argument("--video-size", default="640x360", help="video WIDTHxHEIGHT (default 640x360)")
     parser.add_argument("--json", metavar="OUT.json", default=None, help="write the results as JSON")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -189,33 +282,56 @@ def _policies(args):
     if args.random_policy:
         body = args.body or "humanoid"
         spec = PolicySpec("random", action_dim=body_kind(body).action_dim, seed=args.seed)
-        env = EnvChoice(args.stage or "finetune", body, args.task_variant or "teamhoi", args.episode_length,
-                        args.num_envs)  # fmt: skip
+        env = EnvChoice(
+            args.stage or "finetune", body, args.task_variant or "teamhoi", args.episode_length, args.num_envs
+        )
         pol = spec.build()
         out.append((spec, pol, env, PolicyColumn(pol.label, "TeamHOI", pol.describe())))
     for k, path in enumerate(([args.checkpoint] if args.checkpoint else []) + list(args.baseline)):
-        spec = PolicySpec("checkpoint", path=str(path), deterministic=args.deterministic, weights=weights,
-                          seed=args.seed)  # fmt: skip
+        spec = PolicySpec(
+            "checkpoint", path=str(path), deterministic=args.deterministic, weights=weights, seed=args.seed
+        )
         pol = spec.build()
         main = k == 0 and not args.random_policy
         body = (args.body if main else None) or pol.body
-        env = EnvChoice((args.stage if main else None) or pol.stage, body,
-                        (args.task_variant if main else None) or pol.task_variant, args.episode_length,
-                        args.num_envs)  # fmt: skip
+        env = EnvChoice(
+            (args.stage if main else None) or pol.stage,
+            body,
+            (args.task_variant if main else None) or pol.task_variant,
+            args.episode_length,
+            args.num_envs,
+        )
         preset = str(pol.config.get("preset", ""))
-        paper = "TeamHOI" if main else (f"CooHOI*-{preset.rsplit('_', 1)[1]}" if preset.startswith("coohoi_star_")
-                                        else None)  # fmt: skip
+        paper = (
+            "TeamHOI"
+            if main
+            else (f"CooHOI*-{preset.rsplit('_', 1)[1]}" if preset.startswith("coohoi_star_") else None)
+        )
         out.append((spec, pol, env, PolicyColumn(pol.label, paper, pol.describe())))
     return out
 
 
 def _progress(total: int, enabled: bool):
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    return Progress(TextColumn("[bold]eval[/] {task.description}"), BarColumn(), MofNCompleteColumn(),
-                    TextColumn("episodes"), TimeElapsedColumn(), TimeRemainingColumn(),
-                    console=Console(stderr=True), disable=not enabled)  # fmt: skip
+    return Progress(
+        TextColumn("[bold]eval[/] {task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("episodes"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        disable=not enabled,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -249,8 +365,10 @@ def _run(args: argparse.Namespace, video_size) -> int:
     if args.out and not (args.resume or args.force):
         held = [name for name in ("tables.md", "tables.json") if os.path.exists(os.path.join(args.out, name))]
         if held:  # refused before anything is evaluated or written
-            raise _Usage(f"--out {args.out} already holds {' and '.join(held)} of an earlier evaluation: pass --force "
-                         "to replace them, --resume to finish that evaluation, or choose another --out")
+            raise _Usage(
+                f"--out {args.out} already holds {' and '.join(held)} of an earlier evaluation: pass --force "
+                "to replace them, --resume to finish that evaluation, or choose another --out"
+            )
     try:
         runs = _policies(args)
     except (FileNotFoundError, ValueError) as e:
@@ -263,8 +381,10 @@ def _run(args: argparse.Namespace, video_size) -> int:
         table = str(Path(table).resolve()) if is_table_path(table) else table  # as the cells hold it
         video_cell = Cell(table, int(n)) if n.isdigit() else None
         if video_cell not in cells:
-            raise _Usage(f"--video-cell {args.video_cell!r} is not an evaluated cell; evaluated: "
-                         f"{[c.key for c in cells][:12]}{' ...' if len(cells) > 12 else ''}")  # fmt: skip
+            raise _Usage(
+                f"--video-cell {args.video_cell!r} is not an evaluated cell; evaluated: "
+                f"{[c.key for c in cells][:12]}{' ...' if len(cells) > 12 else ''}"
+            )
     record: dict = {}
     if args.export:
         k = min(args.episodes, args.export_episodes or args.episodes)
@@ -274,8 +394,11 @@ def _run(args: argparse.Namespace, video_size) -> int:
     plan = plan_shards(len(runs), cells, args.episodes, args.shard_episodes, args.seed, record)
     env0 = runs[0][2]
     shards_dir = os.path.join(args.out, "shards") if args.out else None
-    run_key = {"policies": [r[3].description for r in runs], "envs": [asdict(r[2]) for r in runs],
-               "threads": args.threads}  # fmt: skip
+    run_key = {
+        "policies": [r[3].description for r in runs],
+        "envs": [asdict(r[2]) for r in runs],
+        "threads": args.threads,
+    }
     resumed = []
     if args.resume:
         try:
@@ -287,9 +410,11 @@ def _run(args: argparse.Namespace, video_size) -> int:
     for i, (_, pol, env, _) in enumerate(runs):
         print(f"policy {i}{' (baseline)' if i else ''}: {pol.label}")
         print(f"  settings: body {env.body}, stage {env.stage}, task variant {env.task_variant}")
-    print(f"grid: {len(cells)} cell(s), {args.episodes} episodes of {args.episode_length} steps each, "
-          f"{len(plan)} shard(s) of <= {args.shard_episodes} episodes, {args.num_envs} envs per shard, seed {args.seed}"
-          + (f", on {args.workers} Ray worker(s)" if args.ray else ", in this process"))  # fmt: skip
+    print(
+        f"grid: {len(cells)} cell(s), {args.episodes} episodes of {args.episode_length} steps each, "
+        f"{len(plan)} shard(s) of <= {args.shard_episodes} episodes, {args.num_envs} envs per shard, seed {args.seed}"
+        + (f", on {args.workers} Ray worker(s)" if args.ray else ", in this process")
+    )
 
     exported: list[dict] = []
     video_recs: dict[int, object] = {}
@@ -314,8 +439,9 @@ def _run(args: argparse.Namespace, video_size) -> int:
     total = sum(s.episodes for s in plan)
     t0 = time.perf_counter()
     with _progress(total, not args.no_progress) as bar:
-        task = bar.add_task(f"{len(resumed)}/{len(plan)} shards", total=total,
-                            completed=sum(r.shard.episodes for r in resumed))  # fmt: skip
+        task = bar.add_task(
+            f"{len(resumed)}/{len(plan)} shards", total=total, completed=sum(r.shard.episodes for r in resumed)
+        )
         done_shards = [len(resumed)]
 
         def on_result(r) -> None:
@@ -334,11 +460,23 @@ def _run(args: argparse.Namespace, video_size) -> int:
         elif args.ray:
             from services.evaluation.ray_pool import run_on_ray
 
-            results = run_on_ray(todo, [r[0] for r in runs], [r[2] for r in runs], args.workers,
-                                 address=args.ray_address, torch_threads=args.threads, on_result=on_result)  # fmt: skip
+            results = run_on_ray(
+                todo,
+                [r[0] for r in runs],
+                [r[2] for r in runs],
+                args.workers,
+                address=args.ray_address,
+                torch_threads=args.threads,
+                on_result=on_result,
+            )
         else:
-            results = run_local(todo, [r[1] for r in runs], [r[2] for r in runs], on_result=on_result,
-                                progress=lambda k: bar.advance(task, k))  # fmt: skip
+            results = run_local(
+                todo,
+                [r[1] for r in runs],
+                [r[2] for r in runs],
+                on_result=on_result,
+                progress=lambda k: bar.advance(task, k),
+            )
     merged = merge(plan, resumed + results)
     seconds = time.perf_counter() - t0
 
@@ -356,20 +494,32 @@ def _run(args: argparse.Namespace, video_size) -> int:
         return 2
     print()
     print(format_table(rows))
-    print(f"\n{len(rows)} configuration(s) in {seconds:.1f} s. SR: success rate with a 95% "
-          "Wilson interval; d: final distance (0.03 m for successes); t_coop and |J| over the episodes with a "
-          "transport window ('windows'), the others left out (spec 10).")  # fmt: skip
+    print(
+        f"\n{len(rows)} configuration(s) in {seconds:.1f} s. SR: success rate with a 95% "
+        "Wilson interval; d: final distance (0.03 m for successes); t_coop and |J| over the episodes with a "
+        "transport window ('windows'), the others left out (spec 10)."
+    )
     for error in sorted({e for c in cells if (e := merged[(0, c)].error)}):
         keys = [c.key for c in cells if merged[(0, c)].error == error]
         print(f"not evaluated ({len(keys)} cell(s): {', '.join(keys)}): {error}")
     if args.random_policy:
         print("NOTE: these are the figures of a RANDOM policy (baseline / smoke test), not of a trained one.")
 
-    settings = {"body": env0.body, "stage": env0.stage, "task_variant": env0.task_variant, "episodes": args.episodes,
-                "episode_length": args.episode_length, "num_envs": args.num_envs, "seed": args.seed,
-                "deterministic": bool(args.deterministic), "shard_episodes": args.shard_episodes,
-                "runner": f"ray ({args.workers} workers)" if args.ray else "local (one process)",
-                "cells": [c.key for c in cells], "paper_tables": numbers, "seconds": seconds}  # fmt: skip
+    settings = {
+        "body": env0.body,
+        "stage": env0.stage,
+        "task_variant": env0.task_variant,
+        "episodes": args.episodes,
+        "episode_length": args.episode_length,
+        "num_envs": args.num_envs,
+        "seed": args.seed,
+        "deterministic": bool(args.deterministic),
+        "shard_episodes": args.shard_episodes,
+        "runner": f"ray ({args.workers} workers)" if args.ray else "local (one process)",
+        "cells": [c.key for c in cells],
+        "paper_tables": numbers,
+        "seconds": seconds,
+    }
     if args.out:
         doc = build_document(merged, [r[3] for r in runs], numbers, None if numbers else cells, settings)
         js, md = write_tables(doc, args.out)
@@ -397,21 +547,33 @@ def _run(args: argparse.Namespace, video_size) -> int:
         recs = [video_recs[i] for i in sorted(video_recs)]
         short = "random policy" if args.random_policy else f"{os.path.basename(str(runs[0][1].path))}"
         try:
-            video = render_recordings(recs, args.video, width=video_size[0], height=video_size[1],
-                                      camera=args.camera, layout=args.video_layout, title=short,
-                                      episode_length=args.episode_length)  # fmt: skip
+            video = render_recordings(
+                recs,
+                args.video,
+                width=video_size[0],
+                height=video_size[1],
+                camera=args.camera,
+                layout=args.video_layout,
+                title=short,
+                episode_length=args.episode_length,
+            )
         except RuntimeError as e:
             print(f"teamhoi eval: {e}", file=sys.stderr)
             return 1
-        print(f"video: {video['frames']} frames of {len(recs)} episode(s) of {video_cell.key} "
-              f"({args.video_layout}, camera {args.camera}) written to {video['path']}")  # fmt: skip
+        print(
+            f"video: {video['frames']} frames of {len(recs)} episode(s) of {video_cell.key} "
+            f"({args.video_layout}, camera {args.camera}) written to {video['path']}"
+        )
 
     if args.json:
         doc = {
             "policy": runs[0][3].description,
             "baselines": [r[3].description for r in runs[1:]],
-            "settings": settings | {"team_sizes": sorted({c.team_size for c in cells}),
-                                    "tables": list(dict.fromkeys(c.table for c in cells))},
+            "settings": settings
+            | {
+                "team_sizes": sorted({c.team_size for c in cells}),
+                "tables": list(dict.fromkeys(c.table for c in cells)),
+            },
             "results": rows,
             "episodes": episodes_out,
             "video": None if video is None else {"path": video["path"], "frames": video["frames"]},

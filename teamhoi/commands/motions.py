@@ -43,9 +43,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("src", type=Path)
     p.add_argument("dst", type=Path, help="output clip (.npz ours, .bvh, or .npy poselib)")
     p.add_argument("--bvh-map", type=Path, default=None, help="BVH joint mapping YAML (default: our own BVH naming)")
-    p.add_argument("--subject-leg-length", type=float, default=None, help="AMASS: subject hip-to-ankle length in m (default 0.90)")
+    p.add_argument(
+        "--subject-leg-length", type=float, default=None, help="AMASS: subject hip-to-ankle length in m (default 0.90)"
+    )
     p.add_argument("--agent", type=int, default=None, help="team rollout .npz: which agent")
-    p.add_argument("--trim", type=float, nargs=2, metavar=("START", "END"), default=None, help="keep START..END seconds")
+    p.add_argument(
+        "--trim", type=float, nargs=2, metavar=("START", "END"), default=None, help="keep START..END seconds"
+    )
     p.add_argument("--reverse", action="store_true", help="time reversal (e.g. backward walking)")
     p.add_argument("--mirror", action="store_true", help="left-right mirror")
     p.add_argument("--fps", type=float, default=None, help="resample to this frame rate")
@@ -67,8 +71,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--height", type=int, default=480)
     p.add_argument("--fps", type=float, default=30.0, help="video frame rate (clip is sampled at it)")
     p.add_argument("--agent", type=int, default=None, help="team rollout .npz: which agent")
-    p.add_argument("--camera", choices=VIDEO_CAMERAS, default="follow",
-                   help="eval scene .npz without --agent: camera of the team video")
+    p.add_argument(
+        "--camera",
+        choices=VIDEO_CAMERAS,
+        default="follow",
+        help="eval scene .npz without --agent: camera of the team video",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -129,10 +137,13 @@ def _info(args) -> int:
         q = evaluate(clip)
         fails = q.failures()
         quality_failures += bool(fails)
-        viol = f"{q.limit_violation_frames}" + (f" ({q.max_limit_violation_deg:.0f}d)" if q.limit_violation_frames else "")
+        viol = f"{q.limit_violation_frames}" + (
+            f" ({q.max_limit_violation_deg:.0f}d)" if q.limit_violation_frames else ""
+        )
         print(
             f"{path.name:24s} {w:4g} {q.frames:6d} {q.fps:5g} {q.duration:6.2f} {q.speed:6.2f} {q.steps:5d} "
-            f"{100 * q.max_skate:8.2f} {viol:>10s} {100 * q.min_foot_height:11.2f}  " + ("ok" if not fails else "FAIL: " + "; ".join(fails))
+            f"{100 * q.max_skate:8.2f} {viol:>10s} {100 * q.min_foot_height:11.2f}  "
+            + ("ok" if not fails else "FAIL: " + "; ".join(fails))
         )
     print(f"{len(paths)} clips, {load_errors} failed to load, {quality_failures} failed quality checks")
     if load_errors:
@@ -212,8 +223,11 @@ def _export(args) -> int:
         from teamhoi.evaluation.export import export_scene_bvh
 
         if args.dst.suffix.lower() != ".bvh":
-            print(f"error: {args.dst}: a whole scene exports as .bvh (one per agent); for one agent's .npz "
-                  "pass --agent I", file=sys.stderr)  # fmt: skip
+            print(
+                f"error: {args.dst}: a whole scene exports as .bvh (one per agent); for one agent's .npz "
+                "pass --agent I",
+                file=sys.stderr,
+            )
             return 1
         try:
             paths = export_scene_bvh(args.src, args.dst)
@@ -237,7 +251,10 @@ def _synth(args) -> int:
             q = evaluate(load_clip(path))
             fails = q.failures()
             bad += bool(fails)
-            print(f"{path.name:26s} {q.frames:4d} frames, skate {100 * q.max_skate:.2f} cm, min foot {100 * q.min_foot_height:.2f} cm  " + ("ok" if not fails else "FAIL: " + "; ".join(fails)))
+            print(
+                f"{path.name:26s} {q.frames:4d} frames, skate {100 * q.max_skate:.2f} cm, min foot {100 * q.min_foot_height:.2f} cm  "
+                + ("ok" if not fails else "FAIL: " + "; ".join(fails))
+            )
         else:
             print(f"{path.name}")
     print(f"wrote {len(written)} files to {args.out}")
@@ -250,13 +267,22 @@ def _play_scene(args) -> int:
 
     try:
         rec = load_scene(args.file)
-        info = render_recordings([rec], args.out, width=args.width, height=args.height, fps=args.fps,
-                                 camera=args.camera, title=args.file.parent.name)  # fmt: skip
+        info = render_recordings(
+            [rec],
+            args.out,
+            width=args.width,
+            height=args.height,
+            fps=args.fps,
+            camera=args.camera,
+            title=args.file.parent.name,
+        )
     except (ValueError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(f"wrote {args.out}: {info['frames']} frames {args.width}x{args.height} of the {rec.team_size}-agent "
-          f"{rec.table} scene, camera {args.camera}")  # fmt: skip
+    print(
+        f"wrote {args.out}: {info['frames']} frames {args.width}x{args.height} of the {rec.team_size}-agent "
+        f"{rec.table} scene, camera {args.camera}"
+    )
     return 0
 
 
@@ -278,5 +304,7 @@ def _play(args) -> int:
     except RuntimeError as e:  # rendering backend problems (no OSMesa/EGL)
         print(f"error: {e}", file=sys.stderr)
         return 1
-    print(f"wrote {args.out}: {info['frames']} frames {args.width}x{args.height} at {args.fps:g} fps, max FK error {100 * info['max_fk_error']:.3f} cm")
+    print(
+        f"wrote {args.out}: {info['frames']} frames {args.width}x{args.height} at {args.fps:g} fps, max FK error {100 * info['max_fk_error']:.3f} cm"
+    )
     return 0

@@ -25,24 +25,40 @@ from teamhoi.errors import UserError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, metavar="PATH_OR_RUN_DIR",
-                        help="training checkpoint (ckpt_*.pt), policy.safetensors or run folder (its newest)")
-    parser.add_argument("--team-size", type=positive_int, required=True, metavar="N",
-                        help=f"agents in the team (1..{MAX_TEAM_SIZE}; sizes the policy was not trained on are "
-                             "zero-shot)")
+    parser.add_argument(
+        "--checkpoint",
+        required=True,
+        metavar="PATH_OR_RUN_DIR",
+        help="training checkpoint (ckpt_*.pt), policy.safetensors or run folder (its newest)",
+    )
+    parser.add_argument(
+        "--team-size",
+        type=positive_int,
+        required=True,
+        metavar="N",
+        help=f"agents in the team (1..{MAX_TEAM_SIZE}; sizes the policy was not trained on are zero-shot)",
+    )
     parser.add_argument("--table", default="square", help="table: a name (assets/tables) or a table YAML file's path")
     parser.add_argument("--episodes", type=positive_int, default=1, help="episodes shown side by side")
     parser.add_argument("--out", default=None, metavar="OUT.mp4", help="video file (default: play_<table>_n<N>.mp4)")
-    parser.add_argument("--camera", choices=VIDEO_CAMERAS, default="follow",
-                        help="follow the team, table and goal; 'team': closer, the agents and the table only; "
-                             "from straight above; or fixed on the first frame")
+    parser.add_argument(
+        "--camera",
+        choices=VIDEO_CAMERAS,
+        default="follow",
+        help="follow the team, table and goal; 'team': closer, the agents and the table only; "
+        "from straight above; or fixed on the first frame",
+    )
     parser.add_argument("--video-size", default="640x360", metavar="WxH", help="video size")
     parser.add_argument("--episode-length", type=positive_int, default=600, help="control steps per episode")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episodes' resets and action noise")
-    parser.add_argument("--stochastic", action="store_true",
-                        help="sample actions as in training instead of taking the mean action")
-    parser.add_argument("--viewer", action="store_true",
-                        help="also replay the first episode in MuJoCo's interactive viewer (needs a display)")
+    parser.add_argument(
+        "--stochastic", action="store_true", help="sample actions as in training instead of taking the mean action"
+    )
+    parser.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also replay the first episode in MuJoCo's interactive viewer (needs a display)",
+    )
 
 
 def has_display() -> bool:
@@ -51,11 +67,33 @@ def has_display() -> bool:
 
 def eval_argv(args: argparse.Namespace, out: str, export_dir: str | None) -> list[str]:
     """The `teamhoi eval` command line of a play."""
-    argv = ["--checkpoint", args.checkpoint, "--team-sizes", str(args.team_size), "--tables", args.table,
-            "--episodes", str(args.episodes), "--shard-episodes", str(args.episodes),
-            "--num-envs", str(args.episodes), "--episode-length", str(args.episode_length), "--seed", str(args.seed),
-            "--video", out, "--video-episodes", str(args.episodes), "--camera", args.camera,
-            "--video-size", args.video_size, "--no-progress"]
+    argv = [
+        "--checkpoint",
+        args.checkpoint,
+        "--team-sizes",
+        str(args.team_size),
+        "--tables",
+        args.table,
+        "--episodes",
+        str(args.episodes),
+        "--shard-episodes",
+        str(args.episodes),
+        "--num-envs",
+        str(args.episodes),
+        "--episode-length",
+        str(args.episode_length),
+        "--seed",
+        str(args.seed),
+        "--video",
+        out,
+        "--video-episodes",
+        str(args.episodes),
+        "--camera",
+        args.camera,
+        "--video-size",
+        args.video_size,
+        "--no-progress",
+    ]
     if not args.stochastic:
         argv.append("--deterministic")
     if export_dir:
@@ -69,11 +107,14 @@ def run(args: argparse.Namespace) -> int:
     if args.team_size > MAX_TEAM_SIZE:
         raise UserError(f"--team-size {args.team_size}: allowed 1..{MAX_TEAM_SIZE}")
     if args.viewer and not has_display():
-        raise UserError("--viewer: no display ($DISPLAY / $WAYLAND_DISPLAY unset); the MP4 (--out) is the way to "
-                        "watch here")
+        raise UserError(
+            "--viewer: no display ($DISPLAY / $WAYLAND_DISPLAY unset); the MP4 (--out) is the way to watch here"
+        )
     if not Path(args.checkpoint).exists():
-        raise UserError(f"--checkpoint {args.checkpoint!r}: no such file or folder; expected a run folder, a "
-                        "ckpt_*.pt file or a policy.safetensors")
+        raise UserError(
+            f"--checkpoint {args.checkpoint!r}: no such file or folder; expected a run folder, a "
+            "ckpt_*.pt file or a policy.safetensors"
+        )
     out = args.out or f"play_{args.table}_n{args.team_size}.mp4"
     parser = argparse.ArgumentParser(prog="teamhoi play")
     eval_command.add_arguments(parser)

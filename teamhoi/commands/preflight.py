@@ -58,8 +58,10 @@ def check_team_size_draw(cfg) -> None:
     (teamhoi.rl.team_size_draw); the services size their limits, registrations and buffers
     from the config's fixed groups, so it runs in the local modes only."""
     if cfg.envs.team_size_draw != "fixed":
-        raise UserError(f"envs.team_size_draw={cfg.envs.team_size_draw!r} runs with --single-process or --pipelined "
-                        "(the services' env groups have fixed sizes); allowed in the service modes: 'fixed'")
+        raise UserError(
+            f"envs.team_size_draw={cfg.envs.team_size_draw!r} runs with --single-process or --pipelined "
+            "(the services' env groups have fixed sizes); allowed in the service modes: 'fixed'"
+        )
 
 
 def check_output(output_dir: str) -> None:
@@ -91,8 +93,10 @@ def check_device(device: str) -> None:
     import torch
 
     if not torch.cuda.is_available():
-        raise UserError("--device cuda: torch sees no CUDA GPU on this machine (torch.cuda.is_available() is "
-                        f"False, torch {torch.__version__}); allowed here: cpu, or auto (cuda when there is one)")
+        raise UserError(
+            "--device cuda: torch sees no CUDA GPU on this machine (torch.cuda.is_available() is "
+            f"False, torch {torch.__version__}); allowed here: cpu, or auto (cuda when there is one)"
+        )
 
 
 def check_resume_folder(output_dir: str, service: bool) -> None:
@@ -106,8 +110,10 @@ def check_resume_folder(output_dir: str, service: bool) -> None:
     index = run_index(run)
     kinds = ["trainer"] if index.of_kind("trainer") else ["learner", "discriminator"]
     if not index.of_kind(kinds[0]):
-        raise UserError(f"--resume: {output_dir!r} holds no checkpoint (ckpt_*.pt, or learner/ckpt_*.pt of a "
-                        "service run); expected the folder of a run that saved one")
+        raise UserError(
+            f"--resume: {output_dir!r} holds no checkpoint (ckpt_*.pt, or learner/ckpt_*.pt of a "
+            "service run); expected the folder of a run that saved one"
+        )
     for kind in kinds:
         entries = index.of_kind(kind)
         if entries:
@@ -126,8 +132,9 @@ def _check_some_checkpoint_loads(folder: Path, paths: list[Path]) -> None:
         except CheckpointError as e:
             problems.append(e)
     if problems:
-        raise UserError(f"--resume: none of the {len(paths)} checkpoint(s) in {str(folder)!r} loads; the newest: "
-                        f"{problems[0]}")
+        raise UserError(
+            f"--resume: none of the {len(paths)} checkpoint(s) in {str(folder)!r} loads; the newest: {problems[0]}"
+        )
 
 
 def check_init_from(source: str, cfg=None) -> None:
@@ -148,8 +155,9 @@ def check_init_from(source: str, cfg=None) -> None:
     from teamhoi.train.core import RunShape
 
     shape = RunShape.probe(cfg)
-    check_same_tensors(build_actor_critic(cfg, shape.proprio_dim, shape.action_dim).state_dict(),
-                       src.learner["model"], "actor-critic")
+    check_same_tensors(
+        build_actor_critic(cfg, shape.proprio_dim, shape.action_dim).state_dict(), src.learner["model"], "actor-critic"
+    )
 
 
 def check_actor_team_sizes(args: argparse.Namespace, cfg) -> None:
@@ -176,11 +184,15 @@ def check_motions(cfg) -> None:
             raise UserError(f"amp.{key}: {e}") from e
         for i, entry in enumerate(entries):
             if not entry.file.is_file():
-                raise UserError(f"amp.{key}: {str(path)!r} motions[{i}].file names {str(entry.file)!r}, which does "
-                                "not exist; expected a motion clip (.npz, .npy, .bvh) beside the YAML or by "
-                                "absolute path")
+                raise UserError(
+                    f"amp.{key}: {str(path)!r} motions[{i}].file names {str(entry.file)!r}, which does "
+                    "not exist; expected a motion clip (.npz, .npy, .bvh) beside the YAML or by "
+                    "absolute path"
+                )
             try:
                 load_clip(entry.file)
             except (MotionError, OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-                raise UserError(f"amp.{key}: {str(path)!r} motions[{i}].file {str(entry.file)!r} does not load as "
-                                f"a motion clip: {' '.join(str(e).split())[:200]}") from e
+                raise UserError(
+                    f"amp.{key}: {str(path)!r} motions[{i}].file {str(entry.file)!r} does not load as "
+                    f"a motion clip: {' '.join(str(e).split())[:200]}"
+                ) from e

@@ -26,14 +26,30 @@ import time
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", default=None, metavar="DIR",
-                        help="a run folder: addresses from its services.json (instead of --learner/--discriminator)")
-    parser.add_argument("--learner", default=None, metavar="HOST:PORT",
-                        help="the learner's gRPC address (compose: learner:50051 from inside the compose network)")
-    parser.add_argument("--discriminator", default=None, metavar="HOST:PORT",
-                        help="also the discriminator's (compose: discriminator:50052)")
-    parser.add_argument("--interval", type=float, default=2.0,
-                        help="seconds between the two Status calls that give samples/s (default 2)")
+    parser.add_argument(
+        "--run",
+        default=None,
+        metavar="DIR",
+        help="a run folder: addresses from its services.json (instead of --learner/--discriminator)",
+    )
+    parser.add_argument(
+        "--learner",
+        default=None,
+        metavar="HOST:PORT",
+        help="the learner's gRPC address (compose: learner:50051 from inside the compose network)",
+    )
+    parser.add_argument(
+        "--discriminator",
+        default=None,
+        metavar="HOST:PORT",
+        help="also the discriminator's (compose: discriminator:50052)",
+    )
+    parser.add_argument(
+        "--interval",
+        type=float,
+        default=2.0,
+        help="seconds between the two Status calls that give samples/s (default 2)",
+    )
     parser.add_argument("--timeout", type=float, default=10.0, help="deadline of one Status call in seconds")
     parser.add_argument("--stats", type=int, default=12, help="statistics of the last update to print (0 = none)")
 
@@ -47,10 +63,9 @@ def _address(text: str, flag: str) -> str:
 
 def _ask(name: str, address: str, timeout_s: float, token: str | None = None):
 
-    from services.wire.proto import service_pb2, service_pb2_grpc
-
     from services.wire.auth import TlsFiles, client_channel, token_from_env
     from services.wire.credentials import secret_from_env
+    from services.wire.proto import service_pb2, service_pb2_grpc
 
     # The services refuse calls without a caller's token (docs/reliability.md): the operator's,
     # $TEAMHOI_OPERATOR_TOKEN[_FILE] (or $TEAMHOI_AUTH_TOKEN[_FILE]); TLS with $TEAMHOI_TLS_CA.
@@ -65,11 +80,13 @@ def describe(name: str, address: str, first, second, dt: float, max_stats: int) 
     rate = (second.samples - first.samples) / dt if dt > 0 else float("nan")
     upd_rate = (second.updates - first.updates) / dt * 60 if dt > 0 else float("nan")
     state = "healthy" if second.healthy else f"FAILED: {second.error}"
-    lines = [f"{name} {address}: {state}, version {second.version}, updates {second.updates} "
-             f"({upd_rate:.1f}/min), samples {second.samples} ({rate:.1f}/s over {dt:.1f} s), metrics :{second.metrics_port}",
-             f"  actors registered {second.registered_actors} (timed out {second.actors_timed_out}), buffered chunks "
-             f"{second.buffered_chunks}; chunks accepted {second.chunks_accepted}, duplicate {second.chunks_duplicate}, "
-             f"stale {second.chunks_stale}, invalid {second.chunks_invalid}"]
+    lines = [
+        f"{name} {address}: {state}, version {second.version}, updates {second.updates} "
+        f"({upd_rate:.1f}/min), samples {second.samples} ({rate:.1f}/s over {dt:.1f} s), metrics :{second.metrics_port}",
+        f"  actors registered {second.registered_actors} (timed out {second.actors_timed_out}), buffered chunks "
+        f"{second.buffered_chunks}; chunks accepted {second.chunks_accepted}, duplicate {second.chunks_duplicate}, "
+        f"stale {second.chunks_stale}, invalid {second.chunks_invalid}",
+    ]
     groups: dict[str, list[str]] = {}
     for item in second.registered_groups:
         actor, _, group = item.partition("/")
@@ -79,8 +96,10 @@ def describe(name: str, address: str, first, second, dt: float, max_stats: int) 
     stats = json.loads(second.stats_json or "{}")
     if stats and max_stats:
         keys = sorted(stats)[:max_stats]
-        shown = " | ".join(f"{k} {stats[k]:.4g}" if isinstance(stats[k], float) and math.isfinite(stats[k])
-                           else f"{k} {stats[k]}" for k in keys)
+        shown = " | ".join(
+            f"{k} {stats[k]:.4g}" if isinstance(stats[k], float) and math.isfinite(stats[k]) else f"{k} {stats[k]}"
+            for k in keys
+        )
         more = f" (+{len(stats) - len(keys)} more)" if len(stats) > len(keys) else ""
         lines.append(f"  last update: {shown}{more}")
     return lines
@@ -93,8 +112,10 @@ def from_run_folder(run_dir: str) -> tuple[list[tuple[str, str]], str | None]:
 
     path = Path(run_dir) / "services.json"
     if not path.is_file():
-        raise SystemExit(f"teamhoi status: --run {run_dir}: no services.json (not a distributed run folder, or it "
-                         "has not started yet)")
+        raise SystemExit(
+            f"teamhoi status: --run {run_dir}: no services.json (not a distributed run folder, or it "
+            "has not started yet)"
+        )
     where = json.loads(path.read_text())
     targets = []
     for name in ("learner", "discriminator"):
@@ -146,7 +167,9 @@ def run(args: argparse.Namespace) -> int:
         for line in lines:
             print(line)
         # A run that is over has no services to ask; a single-process run never has any.
-        if state in ("finished", "interrupted") or (state is not None and not (Path(args.run) / "services.json").is_file()):
+        if state in ("finished", "interrupted") or (
+            state is not None and not (Path(args.run) / "services.json").is_file()
+        ):
             return 0
         targets, token = from_run_folder(args.run)
     else:

@@ -26,52 +26,92 @@ from teamhoi.train.run_folder import OutputChoice, point_latest, remove_replaced
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--single-process", action="store_true", help="run everything in this process")
-    mode.add_argument("--pipelined", action="store_true",
-                      help="single node, two processes: the sampler collects ahead while the learner updates")
+    mode.add_argument(
+        "--pipelined",
+        action="store_true",
+        help="single node, two processes: the sampler collects ahead while the learner updates",
+    )
     mode.add_argument("--local", action="store_true", help="local single-node service (the default)")
     mode.add_argument("--cluster", action="store_true", help="service on a cluster; addresses from config/env")
     parser.add_argument("--preset", default="smoke", help="config preset (`teamhoi config list`)")
     parser.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
     parser.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
         help="override one config field, e.g. --set ppo.learning_rate=1e-4 (repeatable)",
     )
     parser.add_argument("--iterations", type=int, default=None, help="stop after N iterations (default: the preset's)")
-    parser.add_argument("--output", default=None,
-                        help="run folder for checkpoints, logs and plots; one that holds a run is refused unless "
-                             "--resume or --force (default: the preset's folder, e.g. runs/smoke, or the first free "
-                             "runs/smoke-<k> when that holds a run; runs/latest points at the newest)")
-    parser.add_argument("--resume", action="store_true",
-                        help="continue the run in --output (default: the newest run of the preset's folder) from its "
-                             "newest checkpoint that loads")
-    parser.add_argument("--force", action="store_true",
-                        help="delete the run that --output holds and start a new one there")
-    parser.add_argument("--init-from", default=None, metavar="RUN_OR_CHECKPOINT",
-                        help="start this run from another run's learners (weights, optimiser, normalisers, "
-                             "discriminators; an empty AMP replay unless --set train.init_from_buffers=true; fresh "
-                             "environments; iteration 0)")
-    parser.add_argument("--curriculum", default=None, choices=("paper", "mover"),
-                        help="run the curriculum's stages in turn (paper: stage1 -> stage2 -> finetune, spec 9; "
-                             "mover: the same stages on movers, mover_stage1 -> mover_stage2 -> mover_finetune), "
-                             "each in <output>/<stage> (default output runs/curriculum), each started from the "
-                             "previous stage's final checkpoint; with --resume, continue the interrupted stage")
-    parser.add_argument("--iterations-per-stage", default=None, metavar="A,B,C",
-                        help="with --curriculum: iterations of each stage")
-    parser.add_argument("--preset-scale", default=None, metavar="PRESET",
-                        help="the sizes of PRESET (environments, batch, iterations, network widths; "
-                             "teamhoi.train.curriculum.SCALE_FIELDS) on the chosen preset's recipe, e.g. smoke")
+    parser.add_argument(
+        "--output",
+        default=None,
+        help="run folder for checkpoints, logs and plots; one that holds a run is refused unless "
+        "--resume or --force (default: the preset's folder, e.g. runs/smoke, or the first free "
+        "runs/smoke-<k> when that holds a run; runs/latest points at the newest)",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run in --output (default: the newest run of the preset's folder) from its "
+        "newest checkpoint that loads",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="delete the run that --output holds and start a new one there"
+    )
+    parser.add_argument(
+        "--init-from",
+        default=None,
+        metavar="RUN_OR_CHECKPOINT",
+        help="start this run from another run's learners (weights, optimiser, normalisers, "
+        "discriminators; an empty AMP replay unless --set train.init_from_buffers=true; fresh "
+        "environments; iteration 0)",
+    )
+    parser.add_argument(
+        "--curriculum",
+        default=None,
+        choices=("paper", "mover"),
+        help="run the curriculum's stages in turn (paper: stage1 -> stage2 -> finetune, spec 9; "
+        "mover: the same stages on movers, mover_stage1 -> mover_stage2 -> mover_finetune), "
+        "each in <output>/<stage> (default output runs/curriculum), each started from the "
+        "previous stage's final checkpoint; with --resume, continue the interrupted stage",
+    )
+    parser.add_argument(
+        "--iterations-per-stage", default=None, metavar="A,B,C", help="with --curriculum: iterations of each stage"
+    )
+    parser.add_argument(
+        "--preset-scale",
+        default=None,
+        metavar="PRESET",
+        help="the sizes of PRESET (environments, batch, iterations, network widths; "
+        "teamhoi.train.curriculum.SCALE_FIELDS) on the chosen preset's recipe, e.g. smoke",
+    )
     parser.add_argument("--seed", type=int, default=None, help="override the preset's seed")
     parser.add_argument("--device", default=None, help="torch device for the learner: cpu, cuda, or auto")
     parser.add_argument("--redis-url", default=None, help="(--local/--cluster) use this Redis instead of starting one")
     parser.add_argument("--num-actors", type=int, default=None, help="(--local/--cluster) number of rollout actors")
-    parser.add_argument("--actor-team-sizes", default=None, metavar="SIZES",
-                        help="(--local/--cluster) team sizes of each actor's env groups, one comma list per "
-                             "actor separated by ';', e.g. '1,2,3;2,4' (default: every actor holds all)")
-    parser.add_argument("--learner-replicas", type=int, default=None, metavar="K",
-                        help="(--local) the PPO learner as K replica processes (learner.replicas; amp.replicas for "
-                             "the discriminator): the same update, its work shared (docs/services.md)")
-    parser.add_argument("--advantage-norm", choices=("team_size", "global"), default=None,
-                        help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)")
+    parser.add_argument(
+        "--actor-team-sizes",
+        default=None,
+        metavar="SIZES",
+        help="(--local/--cluster) team sizes of each actor's env groups, one comma list per "
+        "actor separated by ';', e.g. '1,2,3;2,4' (default: every actor holds all)",
+    )
+    parser.add_argument(
+        "--learner-replicas",
+        type=int,
+        default=None,
+        metavar="K",
+        help="(--local) the PPO learner as K replica processes (learner.replicas; amp.replicas for "
+        "the discriminator): the same update, its work shared (docs/services.md)",
+    )
+    parser.add_argument(
+        "--advantage-norm",
+        choices=("team_size", "global"),
+        default=None,
+        help="advantage normalisation: per team size (TeamHOI, spec 8) or global (ablation)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -114,10 +154,12 @@ def _refuse_compose_resume(args: argparse.Namespace) -> None:
     if ServiceSettings.from_env().external_services:
         from teamhoi.errors import UserError
 
-        raise UserError("--resume with TEAMHOI_EXTERNAL_SERVICES (a compose run) is refused: the learner and the "
-                        "discriminator resume by themselves from their folders when their containers restart "
-                        "(restart: on-failure); a compose run that was taken down cannot be continued from the "
-                        "launcher: start a new one (another TEAMHOI_RUNS folder, or remove runs/cluster)")
+        raise UserError(
+            "--resume with TEAMHOI_EXTERNAL_SERVICES (a compose run) is refused: the learner and the "
+            "discriminator resume by themselves from their folders when their containers restart "
+            "(restart: on-failure); a compose run that was taken down cannot be continued from the "
+            "launcher: start a new one (another TEAMHOI_RUNS folder, or remove runs/cluster)"
+        )
 
 
 def _output_given(args: argparse.Namespace) -> bool:
@@ -130,8 +172,9 @@ def _output_given(args: argparse.Namespace) -> bool:
 def _choose_output(args: argparse.Namespace, output: str, holds=None) -> OutputChoice:
     """The run folder of this command, decided (teamhoi.commands.preflight.check_run_folder:
     a folder holding a run is refused unless --resume / --force) before anything is written."""
-    return check_run_folder(output, explicit=_output_given(args), resume=bool(args.resume), force=bool(args.force),
-                            holds=holds)
+    return check_run_folder(
+        output, explicit=_output_given(args), resume=bool(args.resume), force=bool(args.force), holds=holds
+    )
 
 
 def _claim_output(args: argparse.Namespace, choice: OutputChoice) -> Path:
@@ -152,10 +195,20 @@ def resume_command(args: argparse.Namespace, output: str) -> str:
     --force; else the mode, preset and run folder."""
     argv = sys.argv[1:]
     if argv[:1] != ["train"]:
-        mode = next((f"--{m.replace('_', '-')}" for m in ("single_process", "pipelined", "cluster", "local")
-                     if getattr(args, m, False)), None)
-        argv = ["train"] + ([mode] if mode else []) + ["--preset", args.preset] + (
-            ["--curriculum", args.curriculum] if args.curriculum else [])
+        mode = next(
+            (
+                f"--{m.replace('_', '-')}"
+                for m in ("single_process", "pipelined", "cluster", "local")
+                if getattr(args, m, False)
+            ),
+            None,
+        )
+        argv = (
+            ["train"]
+            + ([mode] if mode else [])
+            + ["--preset", args.preset]
+            + (["--curriculum", args.curriculum] if args.curriculum else [])
+        )
     kept, skip = [], False
     for a in argv:
         if skip:
@@ -174,13 +227,14 @@ def run_curriculum(args: argparse.Namespace) -> int:
     """--curriculum: each stage in turn (teamhoi.train.curriculum); stops at the first
     stage that does not exit 0."""
     from teamhoi.config import ConfigError
-    from teamhoi.train.tracking import require_tracker
     from teamhoi.train.curriculum import CURRICULA, parse_iterations, plan
     from teamhoi.train.run_folder import run_contents
+    from teamhoi.train.tracking import require_tracker
 
     if args.init_from:
-        raise ConfigError("--init-from: not with --curriculum (its first stage starts fresh, the others from "
-                          "their predecessor)")
+        raise ConfigError(
+            "--init-from: not with --curriculum (its first stage starts fresh, the others from their predecessor)"
+        )
     from teamhoi.config import args_overrides
 
     per_stage = parse_iterations(args.iterations_per_stage)
@@ -189,13 +243,20 @@ def run_curriculum(args: argparse.Namespace) -> int:
     if args.iterations is not None and per_stage is None:
         per_stage = [args.iterations] * 3
     if args.curriculum not in CURRICULA:
-        raise ConfigError(f"--curriculum: unknown curriculum {args.curriculum!r}; allowed values: "
-                          + ", ".join(CURRICULA))
-    choice = _choose_output(args, args.output or "runs/curriculum", holds=lambda d: [
-        f"{stage}/{name}" for stage in CURRICULA[args.curriculum] for name in run_contents(Path(d) / stage)])
+        raise ConfigError(
+            f"--curriculum: unknown curriculum {args.curriculum!r}; allowed values: " + ", ".join(CURRICULA)
+        )
+    choice = _choose_output(
+        args,
+        args.output or "runs/curriculum",
+        holds=lambda d: [
+            f"{stage}/{name}" for stage in CURRICULA[args.curriculum] for name in run_contents(Path(d) / stage)
+        ],
+    )
     root = choice.path
-    stages = plan(args.curriculum, str(root), overrides, args.config, per_stage, args.preset_scale,
-                  resume=bool(args.resume))
+    stages = plan(
+        args.curriculum, str(root), overrides, args.config, per_stage, args.preset_scale, resume=bool(args.resume)
+    )
     for i, st in enumerate(stages):  # a later stage's source is its predecessor's run, not written yet
         check_train(args, st.cfg, resume=st.resume, check_source=i == 0)
     _claim_output(args, choice)
@@ -235,10 +296,18 @@ def _curriculum_ray(cfg, args: argparse.Namespace) -> bool:
 
 def _run_stages(args: argparse.Namespace, stages) -> int:
     for st in stages:
-        how = ("resuming its run" if st.resume else
-               f"from {st.cfg.init_from}" if st.cfg.init_from else "from fresh weights")
-        print(f"curriculum {args.curriculum}: stage {st.name} ({st.cfg.iterations} iterations, {st.cfg.output_dir}, "
-              f"{how})", flush=True)
+        how = (
+            "resuming its run"
+            if st.resume
+            else f"from {st.cfg.init_from}"
+            if st.cfg.init_from
+            else "from fresh weights"
+        )
+        print(
+            f"curriculum {args.curriculum}: stage {st.name} ({st.cfg.iterations} iterations, {st.cfg.output_dir}, "
+            f"{how})",
+            flush=True,
+        )
         rc = run_config(st.cfg, argparse.Namespace(**{**vars(args), "resume": st.resume}))
         if rc != 0:
             return rc
@@ -265,8 +334,10 @@ def _one_learner_process(cfg, mode: str) -> None:
 
     for key, k in (("learner.replicas", cfg.learner.replicas), ("amp.replicas", cfg.amp.replicas)):
         if k != 1:
-            raise ConfigError(f"{key}={k}: learner groups run in the service modes (--local, --cluster), not with {mode}; "
-                              "allowed here: 1")
+            raise ConfigError(
+                f"{key}={k}: learner groups run in the service modes (--local, --cluster), not with {mode}; "
+                "allowed here: 1"
+            )
 
 
 def _new_run_folder(output_dir: str, init_from: str) -> str:

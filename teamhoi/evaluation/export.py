@@ -79,8 +79,9 @@ class RecordingCarryEnv(CarryEnv):
             if self._frames[e]:  # an episode was running: datas[e] still holds its final state
                 self._frames[e].append(self.datas[e].qpos.copy())
                 # cfg.table, not the spec's name: a table file's path, so the scene can be rebuilt
-                self._finished[e] = SceneRecording(self.cfg.table, self.team_size, self.cfg.body,
-                                                   np.stack(self._frames[e]), self._targets[e].copy())  # fmt: skip
+                self._finished[e] = SceneRecording(
+                    self.cfg.table, self.team_size, self.cfg.body, np.stack(self._frames[e]), self._targets[e].copy()
+                )
         super()._reset_envs(envs)
         for e in np.asarray(envs).tolist():
             self._frames[e] = [self.datas[e].qpos.copy()]
@@ -120,8 +121,10 @@ def scene_arrays(rec: SceneRecording) -> dict[str, np.ndarray]:
 
     model, lay = scene_model(rec.team_size, rec.table, rec.body)
     if rec.qpos.shape[1] != model.nq:
-        raise ValueError(f"recording has qpos of width {rec.qpos.shape[1]}, the {rec.table} n={rec.team_size} "
-                         f"{rec.body} scene {model.nq}")  # fmt: skip
+        raise ValueError(
+            f"recording has qpos of width {rec.qpos.shape[1]}, the {rec.table} n={rec.team_size} "
+            f"{rec.body} scene {model.nq}"
+        )
     tq = lay.table_qpos
     out = {
         "table_pos": rec.qpos[:, tq : tq + 3].copy(),
@@ -162,14 +165,21 @@ def agent_clips(arrays: dict[str, np.ndarray], fps: float, name: str = "agent") 
     from teamhoi.motion.clip import Clip
 
     n = arrays["root_pos"].shape[1]
-    return [Clip(fps=fps, root_pos=np.asarray(arrays["root_pos"][:, i], dtype=np.float64),
-                 root_quat=np.asarray(arrays["root_quat"][:, i], dtype=np.float64),
-                 dof_pos=np.asarray(arrays["dof_pos"][:, i], dtype=np.float64), name=f"{name}_{i}")
-            for i in range(n)]  # fmt: skip
+    return [
+        Clip(
+            fps=fps,
+            root_pos=np.asarray(arrays["root_pos"][:, i], dtype=np.float64),
+            root_quat=np.asarray(arrays["root_quat"][:, i], dtype=np.float64),
+            dof_pos=np.asarray(arrays["dof_pos"][:, i], dtype=np.float64),
+            name=f"{name}_{i}",
+        )
+        for i in range(n)
+    ]
 
 
-def write_table_files(folder: Path, fps: float, pos: np.ndarray, quat: np.ndarray, size: tuple[float, ...],
-                      stem: str = "table") -> list[Path]:  # fmt: skip
+def write_table_files(
+    folder: Path, fps: float, pos: np.ndarray, quat: np.ndarray, size: tuple[float, ...], stem: str = "table"
+) -> list[Path]:
     """`<stem>.bvh` (one joint) and `<stem>.csv` of the table's trajectory."""
     from teamhoi.motion.formats.bvh import save_rigid
 
@@ -199,13 +209,25 @@ def write_episode(rec: SceneRecording, folder: str | Path) -> dict[str, Any]:
             bvh.save(clip, folder / f"agent_{i}.bvh")
             files.append(f"agent_{i}.bvh")
     else:
-        log.info("%s: %s bodies have no humanoid skeleton; no agent BVH written (scene.npz has their root "
-                 "and their own arrays)", folder, rec.body)  # fmt: skip
-    table_paths = write_table_files(folder, rec.fps, arrays["table_pos"], arrays["table_quat"],
-                                    load_table(rec.table).size)  # fmt: skip
+        log.info(
+            "%s: %s bodies have no humanoid skeleton; no agent BVH written (scene.npz has their root "
+            "and their own arrays)",
+            folder,
+            rec.body,
+        )
+    table_paths = write_table_files(
+        folder, rec.fps, arrays["table_pos"], arrays["table_quat"], load_table(rec.table).size
+    )
     files += [p.name for p in table_paths]
-    return {"path": str(folder), "files": files, "frames": rec.num_frames, "table": rec.table,
-            "team_size": rec.team_size, "body": rec.body, "metrics": json_safe(rec.metrics)}  # fmt: skip
+    return {
+        "path": str(folder),
+        "files": files,
+        "frames": rec.num_frames,
+        "table": rec.table,
+        "team_size": rec.team_size,
+        "body": rec.body,
+        "metrics": json_safe(rec.metrics),
+    }
 
 
 def episode_folder(out: str | Path, table: str, team_size: int, index: int, policy_tag: str = "") -> Path:
@@ -239,9 +261,15 @@ def load_scene(path: str | Path) -> SceneRecording:
     for key in ("qpos", "target_pos", "team_size", "table_name", "body", "fps"):
         if key not in d:
             raise ValueError(f"{p}: scene file lacks {key!r}")
-    return SceneRecording(table=str(d["table_name"]), team_size=int(d["team_size"]), body=str(d["body"]),
-                          qpos=d["qpos"].astype(np.float64), target=d["target_pos"].astype(np.float64),
-                          fps=float(d["fps"]), metrics=json.loads(str(d.get("metrics_json", "{}"))))  # fmt: skip
+    return SceneRecording(
+        table=str(d["table_name"]),
+        team_size=int(d["team_size"]),
+        body=str(d["body"]),
+        qpos=d["qpos"].astype(np.float64),
+        target=d["target_pos"].astype(np.float64),
+        fps=float(d["fps"]),
+        metrics=json.loads(str(d.get("metrics_json", "{}"))),
+    )
 
 
 def export_scene_bvh(scene_path: str | Path, dst: str | Path) -> list[Path]:
@@ -261,6 +289,12 @@ def export_scene_bvh(scene_path: str | Path, dst: str | Path) -> list[Path]:
         p = dst.with_name(f"{dst.stem}_agent{i}.bvh")
         bvh.save(clip, p)
         out.append(p)
-    out += write_table_files(dst.parent, rec.fps, arrays["table_pos"], arrays["table_quat"],
-                             load_table(rec.table).size, stem=f"{dst.stem}_table")  # fmt: skip
+    out += write_table_files(
+        dst.parent,
+        rec.fps,
+        arrays["table_pos"],
+        arrays["table_quat"],
+        load_table(rec.table).size,
+        stem=f"{dst.stem}_table",
+    )
     return out

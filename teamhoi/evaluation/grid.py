@@ -70,15 +70,25 @@ class PaperTable:
 
 
 PAPER_TABLES: dict[int, PaperTable] = {
-    1: PaperTable(1, "Table 1: 2 / 4 / 8 agents, normal and 5x heavy tables",
-                  (Section("normal", (2, 4, 8)), Section("heavy", (2, 4, 8))), METRICS),
-    3: PaperTable(3, "Table 3: every team size 2..8, normal and 5x heavy tables",
-                  (Section("normal", (2, 3, 4, 5, 6, 7, 8)), Section("heavy", (2, 3, 4, 5, 6, 7, 8))),
-                  ("success_rate", "distance")),
-    4: PaperTable(4, "Table 4: zero-shot table sizes (small, large), up to 12 and 16 agents",
-                  (Section("small", (2, 3, 4, 8)), Section("large", (2, 3, 4, 8, 12, 16))),
-                  ("success_rate", "coop_ratio")),
-}  # fmt: skip
+    1: PaperTable(
+        1,
+        "Table 1: 2 / 4 / 8 agents, normal and 5x heavy tables",
+        (Section("normal", (2, 4, 8)), Section("heavy", (2, 4, 8))),
+        METRICS,
+    ),
+    3: PaperTable(
+        3,
+        "Table 3: every team size 2..8, normal and 5x heavy tables",
+        (Section("normal", (2, 3, 4, 5, 6, 7, 8)), Section("heavy", (2, 3, 4, 5, 6, 7, 8))),
+        ("success_rate", "distance"),
+    ),
+    4: PaperTable(
+        4,
+        "Table 4: zero-shot table sizes (small, large), up to 12 and 16 agents",
+        (Section("small", (2, 3, 4, 8)), Section("large", (2, 3, 4, 8, 12, 16))),
+        ("success_rate", "coop_ratio"),
+    ),
+}
 
 
 @dataclass(frozen=True)
@@ -99,13 +109,24 @@ def reported_figures(path: str | Path = PAPER_RESULTS_YAML) -> tuple[ReportedFig
     for i, row in enumerate(doc["figures"]):
         unknown = set(row) - keys - set(METRICS)
         if unknown or not keys <= set(row):
-            raise ValueError(f"{path}: figure {i}: needs {sorted(keys)} and metrics from {list(METRICS)}; "
-                             f"unknown {sorted(unknown)}, missing {sorted(keys - set(row))}")  # fmt: skip
+            raise ValueError(
+                f"{path}: figure {i}: needs {sorted(keys)} and metrics from {list(METRICS)}; "
+                f"unknown {sorted(unknown)}, missing {sorted(keys - set(row))}"
+            )
         if row["condition"] not in CONDITION_PREFIX or row["paper_table"] not in PAPER_TABLES:
-            raise ValueError(f"{path}: figure {i}: condition must be one of {list(CONDITION_PREFIX)} and "
-                             f"paper_table one of {list(PAPER_TABLES)}, got {row}")  # fmt: skip
-        out.append(ReportedFigure(int(row["paper_table"]), str(row["method"]), str(row["condition"]),
-                                  int(row["team_size"]), {m: float(row[m]) for m in METRICS if m in row}))  # fmt: skip
+            raise ValueError(
+                f"{path}: figure {i}: condition must be one of {list(CONDITION_PREFIX)} and "
+                f"paper_table one of {list(PAPER_TABLES)}, got {row}"
+            )
+        out.append(
+            ReportedFigure(
+                int(row["paper_table"]),
+                str(row["method"]),
+                str(row["condition"]),
+                int(row["team_size"]),
+                {m: float(row[m]) for m in METRICS if m in row},
+            )
+        )
     return tuple(out)
 
 

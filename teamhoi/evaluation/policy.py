@@ -21,7 +21,6 @@ from teamhoi.constants import goal_multiplier
 log = logging.getLogger(__name__)
 
 
-
 class EvalPolicy(Protocol):
     """What the evaluation loop needs of a policy."""
 
@@ -81,8 +80,10 @@ def resolve_checkpoint(path: str | Path) -> Path:
         if found is None and (p / POLICY_FILE).is_file():
             return p / POLICY_FILE
         if found is None:
-            raise FileNotFoundError(f"--checkpoint {p}: the folder holds no checkpoint (ckpt_<iteration>.pt, "
-                                    f"learner/ckpt_<iteration>.pt) and no {POLICY_FILE}")
+            raise FileNotFoundError(
+                f"--checkpoint {p}: the folder holds no checkpoint (ckpt_<iteration>.pt, "
+                f"learner/ckpt_<iteration>.pt) and no {POLICY_FILE}"
+            )
         return found.path
     if not p.is_file():
         raise FileNotFoundError(f"--checkpoint {p}: no such file or folder")
@@ -95,18 +96,30 @@ def _policy_as_checkpoint(path: Path) -> dict[str, Any]:
     from teamhoi.train.policy_export import load_policy
 
     tensors, meta = load_policy(path)
-    config = {"preset": meta.get("preset"),
-              "envs": {"stage": meta["stage"], "body": meta["body"], "task_variant": meta["task_variant"]}}
-    return {"config": config, "iteration": meta.get("iteration", -1),
-            "learner": {"model": tensors, "network_config": meta["network_config"]}}
+    config = {
+        "preset": meta.get("preset"),
+        "envs": {"stage": meta["stage"], "body": meta["body"], "task_variant": meta["task_variant"]},
+    }
+    return {
+        "config": config,
+        "iteration": meta.get("iteration", -1),
+        "learner": {"model": tensors, "network_config": meta["network_config"]},
+    }
 
 
 class CheckpointPolicy:
     """The ActorCritic of a training checkpoint, run on CPU (one forward pass per step for all
     E x n agents of an environment batch)."""
 
-    def __init__(self, path: str | Path, deterministic: bool = False, seed: int = 0, torch_threads: int | None = None,
-                 last_iterate: bool = False, weights: str = "trained"):
+    def __init__(
+        self,
+        path: str | Path,
+        deterministic: bool = False,
+        seed: int = 0,
+        torch_threads: int | None = None,
+        last_iterate: bool = False,
+        weights: str = "trained",
+    ):
         import torch
 
         from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig
@@ -115,12 +128,17 @@ class CheckpointPolicy:
         if torch_threads is not None:
             torch.set_num_threads(int(torch_threads))
         self.path = resolve_checkpoint(path)
-        ckpt = (_policy_as_checkpoint(self.path) if self.path.suffix == ".safetensors"
-                else load_checkpoint(self.path, map_location="cpu"))
+        ckpt = (
+            _policy_as_checkpoint(self.path)
+            if self.path.suffix == ".safetensors"
+            else load_checkpoint(self.path, map_location="cpu")
+        )
         missing = [k for k in ("config", "learner") if k not in ckpt]
         if missing or "model" not in ckpt["learner"] or "network_config" not in ckpt["learner"]:
-            raise ValueError(f"{self.path}: not a TeamHOI training checkpoint (needs config, learner.model and "
-                             f"learner.network_config; has {sorted(ckpt)})")  # fmt: skip
+            raise ValueError(
+                f"{self.path}: not a TeamHOI training checkpoint (needs config, learner.model and "
+                f"learner.network_config; has {sorted(ckpt)})"
+            )
         self.config: dict[str, Any] = ckpt["config"]
         self.iteration = int(ckpt.get("iteration", -1))
         self.net_cfg = NetworkConfig.from_dict(dict(ckpt["learner"]["network_config"]))
@@ -130,10 +148,15 @@ class CheckpointPolicy:
         self.averaged = self.weights_kind == "averaged"
         selection = ckpt.get("selection") or {}
         if which == "last" and ckpt["learner"].get("average") is None and not selection.get("best_state"):
-            log.info("checkpoint %s has neither averaged nor selected weights: --last-iterate changes nothing", self.path)
+            log.info(
+                "checkpoint %s has neither averaged nor selected weights: --last-iterate changes nothing", self.path
+            )
         if which == "trained" and self.weights_kind != "selected" and selection.get("window"):
-            log.info("checkpoint %s selected no snapshot (no window with every team size and table): using %s "
-                     "weights", self.path, self.weights_kind)
+            log.info(
+                "checkpoint %s selected no snapshot (no window with every team size and table): using %s weights",
+                self.path,
+                self.weights_kind,
+            )
         selected_it = selection.get("best_iteration")
         if self.path.suffix == ".safetensors":  # the actor alone: no critic, no value normaliser
             missing, unexpected = self.model.load_state_dict(state_weights, strict=False)
@@ -150,18 +173,27 @@ class CheckpointPolicy:
         self.model.goal_multiplier = goal_multiplier(self.stage)
         # CooHOI* checkpoints need the CooHOI* observations (designated point first); the run
         # config says so once it carries envs.task_variant, else the architecture implies it.
-        self.task_variant = str(envs.get("task_variant", "coohoi_star" if self.net_cfg.architecture == "coohoi_star"
-                                         else "teamhoi"))  # fmt: skip
+        self.task_variant = str(
+            envs.get("task_variant", "coohoi_star" if self.net_cfg.architecture == "coohoi_star" else "teamhoi")
+        )
         if "task_variant" not in envs:
-            log.info("checkpoint config has no envs.task_variant: using %r (network architecture %r)",
-                     self.task_variant, self.net_cfg.architecture)  # fmt: skip
+            log.info(
+                "checkpoint config has no envs.task_variant: using %r (network architecture %r)",
+                self.task_variant,
+                self.net_cfg.architecture,
+            )
         self.deterministic = bool(deterministic)
         self.generator = torch.Generator().manual_seed(int(seed))
         mode = "deterministic (mean actions)" if deterministic else "stochastic (Gaussian, fixed log-std)"
-        weights = {"selected": f"selected weights (best training window, iteration {selected_it})",
-                   "averaged": "averaged weights", "last": "last weights"}[self.weights_kind]
-        self.label = (f"checkpoint {self.path} (iteration {self.iteration}, preset {self.config.get('preset', '?')}, "
-                      f"stage {self.stage}, architecture {self.net_cfg.architecture}, {weights}), {mode}")  # fmt: skip
+        weights = {
+            "selected": f"selected weights (best training window, iteration {selected_it})",
+            "averaged": "averaged weights",
+            "last": "last weights",
+        }[self.weights_kind]
+        self.label = (
+            f"checkpoint {self.path} (iteration {self.iteration}, preset {self.config.get('preset', '?')}, "
+            f"stage {self.stage}, architecture {self.net_cfg.architecture}, {weights}), {mode}"
+        )
 
     def reseed(self, seed: int) -> None:
         """Restart the action-noise generator (each evaluation shard starts from its own seed)."""
@@ -169,22 +201,35 @@ class CheckpointPolicy:
 
     def describe(self) -> dict[str, Any]:
         return {
-            "kind": "checkpoint", "label": self.label, "path": str(self.path), "iteration": self.iteration,
-            "preset": self.config.get("preset"), "stage": self.stage, "body": self.body,
-            "architecture": self.net_cfg.architecture, "teammate_padding": self.net_cfg.teammate_padding,
-            "max_team_size": self.net_cfg.max_team_size, "task_variant": self.task_variant,
-            "deterministic": self.deterministic, "averaged_weights": self.averaged, "weights": self.weights_kind,
-        }  # fmt: skip
+            "kind": "checkpoint",
+            "label": self.label,
+            "path": str(self.path),
+            "iteration": self.iteration,
+            "preset": self.config.get("preset"),
+            "stage": self.stage,
+            "body": self.body,
+            "architecture": self.net_cfg.architecture,
+            "teammate_padding": self.net_cfg.teammate_padding,
+            "max_team_size": self.net_cfg.max_team_size,
+            "task_variant": self.task_variant,
+            "deterministic": self.deterministic,
+            "averaged_weights": self.averaged,
+            "weights": self.weights_kind,
+        }
 
     def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None:
         c = self.net_cfg
         if proprio_dim != c.proprio_dim or action_dim != c.action_dim:
-            raise ValueError(f"checkpoint network has proprio {c.proprio_dim} / action {c.action_dim} dims, the "
-                             f"environment {proprio_dim} / {action_dim}: pick the --body it was trained with "
-                             f"({self.body})")  # fmt: skip
+            raise ValueError(
+                f"checkpoint network has proprio {c.proprio_dim} / action {c.action_dim} dims, the "
+                f"environment {proprio_dim} / {action_dim}: pick the --body it was trained with "
+                f"({self.body})"
+            )
         if c.uses_teammates and team_size > c.max_team_size:  # the network refuses wider inputs (prepare)
-            raise ValueError(f"team size {team_size} exceeds the checkpoint's max_team_size {c.max_team_size} "
-                             f"({c.teammate_padding}-padded teammates): evaluate team sizes up to that")  # fmt: skip
+            raise ValueError(
+                f"team size {team_size} exceeds the checkpoint's max_team_size {c.max_team_size} "
+                f"({c.teammate_padding}-padded teammates): evaluate team sizes up to that"
+            )
 
     def actions(self, obs: Any, team_size: int) -> np.ndarray:
         import torch

@@ -66,7 +66,7 @@ def episode_quota(episodes: int, num_envs: int) -> np.ndarray:
     e = min(num_envs, episodes)
     m = -(-episodes // e)
     quota = np.full(e, m, dtype=np.int64)
-    quota[episodes - e * (m - 1):] = m - 1
+    quota[episodes - e * (m - 1) :] = m - 1
     return quota
 
 
@@ -74,10 +74,21 @@ def make_env(s: EvalSettings, num_envs: int, auto_reset: bool = True, env_class=
     from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
 
     cls = CarryEnv if env_class is None else env_class
-    return cls(EnvConfig(team_size=s.team_size, table=s.table, stage=s.stage, num_envs=num_envs, body=s.body,
-                         seed=s.seed, episode_length=s.episode_length, task_variant=s.task_variant,
-                         auto_reset=auto_reset, fall_grace_steps=NO_TERMINATION_STEPS,
-                         grace_table_height=True))  # fmt: skip
+    return cls(
+        EnvConfig(
+            team_size=s.team_size,
+            table=s.table,
+            stage=s.stage,
+            num_envs=num_envs,
+            body=s.body,
+            seed=s.seed,
+            episode_length=s.episode_length,
+            task_variant=s.task_variant,
+            auto_reset=auto_reset,
+            fall_grace_steps=NO_TERMINATION_STEPS,
+            grace_table_height=True,
+        )
+    )
 
 
 @dataclass
@@ -162,7 +173,7 @@ def mean_interval(x: list[float]) -> list[float]:
     means = np.empty(BOOTSTRAP_RESAMPLES)
     for start in range(0, BOOTSTRAP_RESAMPLES, per_call):
         k = min(per_call, BOOTSTRAP_RESAMPLES - start)
-        means[start:start + k] = v[rng.integers(0, v.size, size=(k, v.size))].mean(axis=1)
+        means[start : start + k] = v[rng.integers(0, v.size, size=(k, v.size))].mean(axis=1)
     lo, hi = np.percentile(means, [2.5, 97.5])
     return [float(lo), float(hi)]
 
@@ -220,8 +231,10 @@ def _fmt(v: float, scale: float = 1.0, digits: int = 2) -> str:
 def format_table(rows: list[dict[str, Any]]) -> str:
     """Rows in the layout of the paper's Table 1 (SR % / d m, t_coop %, |J| m/s^3) plus the SR
     interval and the number of episodes with a transport window (those that enter t_coop, |J|)."""
-    head = f"{'table':<12} {'n':>2} {'episodes':>8} {'SR %':>6} {'SR 95% CI':>15} {'d m':>6} " \
-           f"{'t_coop %':>8} {'|J| m/s^3':>10} {'windows':>7} {'length':>7}"  # fmt: skip
+    head = (
+        f"{'table':<12} {'n':>2} {'episodes':>8} {'SR %':>6} {'SR 95% CI':>15} {'d m':>6} "
+        f"{'t_coop %':>8} {'|J| m/s^3':>10} {'windows':>7} {'length':>7}"
+    )
     lines = [head, "-" * len(head)]
     for r in rows:
         lo, hi = r["success_ci95"]

@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import json
 import zlib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -72,8 +73,14 @@ def shard_seed(seed: int, cell: Cell, index: int) -> int:
     return int(ss.generate_state(1)[0])
 
 
-def plan_shards(num_policies: int, cells: list[Cell], episodes: int, shard_episodes: int = DEFAULT_SHARD_EPISODES,
-                seed: int = 0, record: dict[Cell, int] | None = None) -> list[Shard]:  # fmt: skip
+def plan_shards(
+    num_policies: int,
+    cells: list[Cell],
+    episodes: int,
+    shard_episodes: int = DEFAULT_SHARD_EPISODES,
+    seed: int = 0,
+    record: dict[Cell, int] | None = None,
+) -> list[Shard]:
     """Every shard of every (policy, cell); `record[cell]`: episodes of the cell (its first, in
     cell order) whose motion is kept, for the evaluated policy (index 0) only."""
     if episodes < 1 or shard_episodes < 1:
@@ -90,13 +97,22 @@ def plan_shards(num_policies: int, cells: list[Cell], episodes: int, shard_episo
 
 
 def shard_settings(shard: Shard, env: EnvChoice) -> EvalSettings:
-    return EvalSettings(team_size=shard.cell.team_size, table=shard.cell.table, episodes=shard.episodes,
-                        stage=env.stage, body=env.body, task_variant=env.task_variant,
-                        episode_length=env.episode_length, num_envs=env.num_envs, seed=shard.seed)  # fmt: skip
+    return EvalSettings(
+        team_size=shard.cell.team_size,
+        table=shard.cell.table,
+        episodes=shard.episodes,
+        stage=env.stage,
+        body=env.body,
+        task_variant=env.task_variant,
+        episode_length=env.episode_length,
+        num_envs=env.num_envs,
+        seed=shard.seed,
+    )
 
 
-def run_shard(policy: Any, shard: Shard, env: EnvChoice, progress: Callable[[int], None] | None = None,
-              worker: str = "") -> ShardResult:  # fmt: skip
+def run_shard(
+    policy: Any, shard: Shard, env: EnvChoice, progress: Callable[[int], None] | None = None, worker: str = ""
+) -> ShardResult:
     """Run one shard with `policy` (restarted from the shard's seed). A policy that cannot run
     this cell (e.g. more agents than a zero-padded checkpoint's max_team_size) gives a result
     with `error` set and no episodes, so the other cells still complete."""
@@ -122,7 +138,7 @@ def run_shard(policy: Any, shard: Shard, env: EnvChoice, progress: Callable[[int
 
         recording_env = RecordingCarryEnv
     eps = run_episode_results(policy, s, tick, recording_env=recording_env)
-    for r in eps[shard.record:]:
+    for r in eps[shard.record :]:
         r.recording = None
     return ShardResult(shard, eps, time.perf_counter() - t0, worker)
 
@@ -176,10 +192,13 @@ def merge(plan: list[Shard], results: list[ShardResult]) -> dict[tuple[int, Cell
     return out
 
 
-
-def run_local(plan: list[Shard], policies: list[Any], envs: list[EnvChoice],
-              on_result: Callable[[ShardResult], None] | None = None,
-              progress: Callable[[int], None] | None = None) -> list[ShardResult]:  # fmt: skip
+def run_local(
+    plan: list[Shard],
+    policies: list[Any],
+    envs: list[EnvChoice],
+    on_result: Callable[[ShardResult], None] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[ShardResult]:
     """Every shard of `plan` in this process, in plan order (the reference the Ray pool of
     services/evaluation must match exactly). `progress(k)`: k more episodes finished."""
     results = []
@@ -197,7 +216,10 @@ def run_local(plan: list[Shard], policies: list[Any], envs: list[EnvChoice],
 def shard_path(folder: str | Path, shard: Shard) -> Path:
     from teamhoi.sim.tables import table_label
 
-    return Path(folder) / f"p{shard.policy}_{table_label(shard.cell.table)}_n{shard.cell.team_size}_s{shard.index:05d}.json"
+    return (
+        Path(folder)
+        / f"p{shard.policy}_{table_label(shard.cell.table)}_n{shard.cell.team_size}_s{shard.index:05d}.json"
+    )
 
 
 def save_shard(folder: str | Path, result: ShardResult, run_key: dict[str, Any]) -> Path:
@@ -206,9 +228,14 @@ def save_shard(folder: str | Path, result: ShardResult, run_key: dict[str, Any])
     another key refuses the file."""
     p = shard_path(folder, result.shard)
     p.parent.mkdir(parents=True, exist_ok=True)
-    doc = {"run": run_key, "shard": {**asdict(result.shard), "cell": asdict(result.shard.cell)},
-           "error": result.error, "seconds": result.seconds, "worker": result.worker,
-           "episodes": [{"ordinal": r.ordinal, **asdict(r.metrics)} for r in result.episodes]}  # fmt: skip
+    doc = {
+        "run": run_key,
+        "shard": {**asdict(result.shard), "cell": asdict(result.shard.cell)},
+        "error": result.error,
+        "seconds": result.seconds,
+        "worker": result.worker,
+        "episodes": [{"ordinal": r.ordinal, **asdict(r.metrics)} for r in result.episodes],
+    }
     tmp = p.with_name(p.name + ".tmp")
     tmp.write_text(json.dumps(doc))  # NaN (no transport window) is written as NaN and read back as such
     tmp.replace(p)
@@ -229,9 +256,13 @@ def load_shards(folder: str | Path, plan: list[Shard], run_key: dict[str, Any]) 
         doc = json.loads(p.read_text())
         saved = doc["shard"]
         if doc["run"] != json.loads(json.dumps(run_key)) or Shard(**{**saved, "cell": Cell(**saved["cell"])}) != s:
-            raise ValueError(f"{p}: a shard of another evaluation (other policy, settings or seed); resume with the "
-                             "same command line, or write to a new --out folder")  # fmt: skip
-        eps = [EpisodeResult(EpisodeMetrics(**{k: v for k, v in e.items() if k != "ordinal"}), e["ordinal"])
-               for e in doc["episodes"]]  # fmt: skip
+            raise ValueError(
+                f"{p}: a shard of another evaluation (other policy, settings or seed); resume with the "
+                "same command line, or write to a new --out folder"
+            )
+        eps = [
+            EpisodeResult(EpisodeMetrics(**{k: v for k, v in e.items() if k != "ordinal"}), e["ordinal"])
+            for e in doc["episodes"]
+        ]
         out.append(ShardResult(s, eps, float(doc["seconds"]), str(doc["worker"]), doc["error"]))
     return out

@@ -44,10 +44,12 @@ INTERVALS = {
 }
 UNITS = {"success_rate": "%", "distance": "m", "coop_ratio": "%", "mean_abs_jerk": "m/s^3"}
 # summary key of each metric's value and interval, and its scale to the paper's units
-_SUMMARY_KEYS = {"success_rate": ("success_rate", "success_ci95", 100.0),
-                 "distance": ("distance_mean", "distance_ci95", 1.0),
-                 "coop_ratio": ("coop_ratio_mean", "coop_ratio_ci95", 100.0),
-                 "mean_abs_jerk": ("mean_abs_jerk", "mean_abs_jerk_ci95", 1.0)}  # fmt: skip
+_SUMMARY_KEYS = {
+    "success_rate": ("success_rate", "success_ci95", 100.0),
+    "distance": ("distance_mean", "distance_ci95", 1.0),
+    "coop_ratio": ("coop_ratio_mean", "coop_ratio_ci95", 100.0),
+    "mean_abs_jerk": ("mean_abs_jerk", "mean_abs_jerk_ci95", 1.0),
+}
 
 
 @dataclass(frozen=True)
@@ -72,8 +74,7 @@ def metric_values(summary: dict[str, Any] | None) -> dict[str, dict[str, Any]]:
             out[m] = {"value": None, "ci95": [None, None]}
             continue
         v, ci = _finite(summary[key]), [_finite(x) for x in summary[ci_key]]
-        out[m] = {"value": None if v is None else v * scale,
-                  "ci95": [None if x is None else x * scale for x in ci]}  # fmt: skip
+        out[m] = {"value": None if v is None else v * scale, "ci95": [None if x is None else x * scale for x in ci]}
     return out
 
 
@@ -89,20 +90,37 @@ def _pooled(cells: list[CellEpisodes | None], team_size: int, label: str) -> tup
 
 
 def _row(section: Section, team_size: int, shape: str, table_number: int | None, per_policy: list[dict]) -> dict:
-    return {"paper_table": table_number, "condition": section.condition, "team_size": team_size, "shape": shape,
-            "policies": per_policy}  # fmt: skip
+    return {
+        "paper_table": table_number,
+        "condition": section.condition,
+        "team_size": team_size,
+        "shape": shape,
+        "policies": per_policy,
+    }
 
 
-def build_document(merged: dict[tuple[int, Cell], CellEpisodes], policies: list[PolicyColumn],
-                   table_numbers: list[int] | None, custom_cells: list[Cell] | None,
-                   settings: dict[str, Any]) -> dict[str, Any]:  # fmt: skip
+def build_document(
+    merged: dict[tuple[int, Cell], CellEpisodes],
+    policies: list[PolicyColumn],
+    table_numbers: list[int] | None,
+    custom_cells: list[Cell] | None,
+    settings: dict[str, Any],
+) -> dict[str, Any]:
     """The tables.json document (module docstring). `table_numbers`: paper tables to lay out;
     `custom_cells`: a plain grid instead (one row per cell, no paper columns)."""
     cells_out = []
     for (p, cell), ce in sorted(merged.items(), key=lambda kv: (kv[0][0], kv[0][1])):
         s = None if ce.error else summarize([r.metrics for r in ce.episodes], cell.team_size, cell.table)
-        cells_out.append({"policy": p, "table": cell.table, "team_size": cell.team_size, "error": ce.error,
-                          "seconds": ce.seconds, "summary": s})  # fmt: skip
+        cells_out.append(
+            {
+                "policy": p,
+                "table": cell.table,
+                "team_size": cell.team_size,
+                "error": ce.error,
+                "seconds": ce.seconds,
+                "summary": s,
+            }
+        )
     tables = []
     for number in table_numbers or []:
         pt = PAPER_TABLES[number]
@@ -120,15 +138,24 @@ def build_document(merged: dict[tuple[int, Cell], CellEpisodes], policies: list[
                         if shape == "all":
                             summary, error = _pooled(got, n, f"{section.condition} (3 shapes)")
                         else:
-                            summary = None if got[0] is None or got[0].error else summarize(
-                                [r.metrics for r in got[0].episodes], n, cs[0].table)
+                            summary = (
+                                None
+                                if got[0] is None or got[0].error
+                                else summarize([r.metrics for r in got[0].episodes], n, cs[0].table)
+                            )
                             error = "not evaluated" if got[0] is None else got[0].error
                         paper = {}
                         if shape == "all" and col.paper_method:
                             paper = reported(number, col.paper_method, section.condition, n)
-                        per_policy.append({"policy": p, "episodes": None if summary is None else summary["episodes"],
-                                           "error": error, "ours": metric_values(summary),
-                                           "paper": {m: paper.get(m) for m in METRICS}})  # fmt: skip
+                        per_policy.append(
+                            {
+                                "policy": p,
+                                "episodes": None if summary is None else summary["episodes"],
+                                "error": error,
+                                "ours": metric_values(summary),
+                                "paper": {m: paper.get(m) for m in METRICS},
+                            }
+                        )
                     rows.append(_row(section, n, shape, number, per_policy))
         tables.append({"number": number, "title": pt.title, "metrics": list(pt.metrics), "rows": rows})
     if custom_cells:
@@ -137,13 +164,29 @@ def build_document(merged: dict[tuple[int, Cell], CellEpisodes], policies: list[
             per_policy = []
             for p in range(len(policies)):
                 ce = merged.get((p, c))
-                summary = None if ce is None or ce.error else summarize([r.metrics for r in ce.episodes],
-                                                                        c.team_size, c.table)  # fmt: skip
-                per_policy.append({"policy": p, "episodes": None if summary is None else summary["episodes"],
-                                   "error": None if ce is None else ce.error, "ours": metric_values(summary),
-                                   "paper": {m: None for m in METRICS}})  # fmt: skip
-            rows.append({"paper_table": None, "condition": "custom", "team_size": c.team_size, "shape": c.table,
-                         "policies": per_policy})  # fmt: skip
+                summary = (
+                    None
+                    if ce is None or ce.error
+                    else summarize([r.metrics for r in ce.episodes], c.team_size, c.table)
+                )
+                per_policy.append(
+                    {
+                        "policy": p,
+                        "episodes": None if summary is None else summary["episodes"],
+                        "error": None if ce is None else ce.error,
+                        "ours": metric_values(summary),
+                        "paper": {m: None for m in METRICS},
+                    }
+                )
+            rows.append(
+                {
+                    "paper_table": None,
+                    "condition": "custom",
+                    "team_size": c.team_size,
+                    "shape": c.table,
+                    "policies": per_policy,
+                }
+            )
         tables.append({"number": None, "title": "Evaluated configurations", "metrics": list(METRICS), "rows": rows})
     return {
         "format": FORMAT,
@@ -151,8 +194,10 @@ def build_document(merged: dict[tuple[int, Cell], CellEpisodes], policies: list[
         "units": UNITS,
         "intervals": INTERVALS,
         "settings": settings,
-        "policies": [{"index": i, "label": c.label, "paper_method": c.paper_method, "description": c.description}
-                     for i, c in enumerate(policies)],  # fmt: skip
+        "policies": [
+            {"index": i, "label": c.label, "paper_method": c.paper_method, "description": c.description}
+            for i, c in enumerate(policies)
+        ],
         "cells": cells_out,
         "tables": tables,
     }
@@ -165,7 +210,7 @@ OUTSIDE = "†"
 MARKS = {
     NOT_REPORTED: "not reported: the paper gives no figure for this row",
     UNDEFINED: "not defined for these episodes: t_coop and |J| need at least one episode with a transport "
-               "window; an interval needs at least 2 values (`[n/a]`)",
+    "window; an interval needs at least 2 values (`[n/a]`)",
     NOT_EVALUATED: "the policy did not run this cell (the reason is under the table)",
     OUTSIDE: "after a gap: the paper's figure lies outside this run's 95% interval",
 }
@@ -177,8 +222,12 @@ _DEFINITIONS = {
     "coop_ratio": "cooperative time ratio: share of the transport window in which every agent holds the table",
     "mean_abs_jerk": "mean absolute jerk of the table's perimeter points over the transport window",
 }
-_RANGES = {"success_rate": "within [0, 100]", "distance": "never below 0", "coop_ratio": "within [0, 100]",
-           "mean_abs_jerk": "never below 0"}
+_RANGES = {
+    "success_rate": "within [0, 100]",
+    "distance": "never below 0",
+    "coop_ratio": "within [0, 100]",
+    "mean_abs_jerk": "never below 0",
+}
 
 
 def _num(v: float | None, digits: int) -> str:
@@ -215,8 +264,10 @@ def legend(doc: dict[str, Any], metrics: list[str]) -> list[str]:
     out = ["## Legend", ""]
     for m in metrics:
         unit = "percentage points" if UNITS[m] == "%" else UNITS[m]
-        out.append(f"- **{_label(m)}**: {_DEFINITIONS[m]}. `value [lo, hi]`: this run's figure and its "
-                   f"{doc['intervals'][m]}, {_RANGES[m]}; gap in {unit}.")
+        out.append(
+            f"- **{_label(m)}**: {_DEFINITIONS[m]}. `value [lo, hi]`: this run's figure and its "
+            f"{doc['intervals'][m]}, {_RANGES[m]}; gap in {unit}."
+        )
     out += [
         "- **paper (M)**: the figure the paper reports for method M. The paper gives one figure per team size "
         "over its mixed-shape evaluation, so it sits on the `all (3 shapes)` line (this run's episodes of the "
@@ -231,8 +282,10 @@ def legend(doc: dict[str, Any], metrics: list[str]) -> list[str]:
         "(under about 20) it is too narrow (with 2 it is their range): read it as their spread then.",
     ]
     out += [f"- `{mark}`: {text}" for mark, text in MARKS.items()]
-    out += ["- Definitions: docs/method.md, section 10 (Metrics); the paper's figures: section 12 (Reported "
-            "results).", ""]
+    out += [
+        "- Definitions: docs/method.md, section 10 (Metrics); the paper's figures: section 12 (Reported results).",
+        "",
+    ]
     return out
 
 
@@ -246,9 +299,13 @@ def render_markdown(doc: dict[str, Any]) -> str:
         paper = f"; paper column: {p['paper_method']}" if p["paper_method"] else "; no paper figures"
         out.append(f"- policy {p['index']} ({role}): {p['label']}{paper}")
     s = doc["settings"]
-    out += [f"- {s.get('episodes')} episodes per cell of {s.get('episode_length')} steps, seed {s.get('seed')}, "
-            f"body {s.get('body')}; shards of {s.get('shard_episodes')} episodes, run {s.get('runner')}",
-            f"- paper figures: {doc['paper_source']}", "- every column and mark: see the legend at the end", ""]
+    out += [
+        f"- {s.get('episodes')} episodes per cell of {s.get('episode_length')} steps, seed {s.get('seed')}, "
+        f"body {s.get('body')}; shards of {s.get('shard_episodes')} episodes, run {s.get('runner')}",
+        f"- paper figures: {doc['paper_source']}",
+        "- every column and mark: see the legend at the end",
+        "",
+    ]
     used: list[str] = []
     for t in doc["tables"]:
         out.append(f"## {t['title']}")
@@ -295,7 +352,10 @@ def write_tables(doc: dict[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
-    for name, text in (("tables.json", json.dumps(json_safe(doc), indent=1, allow_nan=False)), ("tables.md", render_markdown(doc))):
+    for name, text in (
+        ("tables.json", json.dumps(json_safe(doc), indent=1, allow_nan=False)),
+        ("tables.md", render_markdown(doc)),
+    ):
         p = out_dir / name
         tmp = p.with_name(p.name + ".tmp")
         tmp.write_text(text + ("\n" if not text.endswith("\n") else ""))

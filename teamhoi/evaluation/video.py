@@ -55,15 +55,35 @@ AZIMUTH = 135.0
 GOAL_RADIUS = 0.3  # m, the goal disc drawn on the floor (a point of the follow camera's fit)
 HOLD_S = 1.0  # s the last frame of an episode is held with its outcome
 # episode outcomes, with the colour of their caption (RGB)
-OUTCOME_COLOURS = {"SUCCESS": (90, 230, 110), "FELL": (255, 90, 80), "TABLE OUT": (255, 150, 60),
-                   "TIMEOUT": (255, 210, 80), "ENDED": (220, 220, 220)}
+OUTCOME_COLOURS = {
+    "SUCCESS": (90, 230, 110),
+    "FELL": (255, 90, 80),
+    "TABLE OUT": (255, 150, 60),
+    "TIMEOUT": (255, 210, 80),
+    "ENDED": (220, 220, 220),
+}
 # 16 distinguishable colours (one per agent, up to MAX_TEAM_SIZE), RGBA
-AGENT_COLOURS = np.array([
-    (0.90, 0.20, 0.20), (0.20, 0.45, 0.90), (0.95, 0.75, 0.10), (0.20, 0.70, 0.30),
-    (0.65, 0.30, 0.80), (0.95, 0.50, 0.10), (0.10, 0.75, 0.80), (0.90, 0.40, 0.70),
-    (0.55, 0.35, 0.15), (0.60, 0.80, 0.20), (0.15, 0.25, 0.55), (0.85, 0.85, 0.85),
-    (0.50, 0.10, 0.20), (0.10, 0.45, 0.35), (0.75, 0.60, 0.45), (0.35, 0.35, 0.35),
-], dtype=np.float32)  # fmt: skip
+AGENT_COLOURS = np.array(
+    [
+        (0.90, 0.20, 0.20),
+        (0.20, 0.45, 0.90),
+        (0.95, 0.75, 0.10),
+        (0.20, 0.70, 0.30),
+        (0.65, 0.30, 0.80),
+        (0.95, 0.50, 0.10),
+        (0.10, 0.75, 0.80),
+        (0.90, 0.40, 0.70),
+        (0.55, 0.35, 0.15),
+        (0.60, 0.80, 0.20),
+        (0.15, 0.25, 0.55),
+        (0.85, 0.85, 0.85),
+        (0.50, 0.10, 0.20),
+        (0.10, 0.45, 0.35),
+        (0.75, 0.60, 0.45),
+        (0.35, 0.35, 0.35),
+    ],
+    dtype=np.float32,
+)
 
 
 def camera_axes(azimuth_deg: float, elevation_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -75,8 +95,15 @@ def camera_axes(azimuth_deg: float, elevation_deg: float) -> tuple[np.ndarray, n
     return forward, up, np.cross(forward, up)
 
 
-def fit_distance(centres: np.ndarray, radii: np.ndarray, lookat: np.ndarray, axes, fovy_deg: float,
-                 aspect: float, margin: float = FIT_MARGIN) -> float:
+def fit_distance(
+    centres: np.ndarray,
+    radii: np.ndarray,
+    lookat: np.ndarray,
+    axes,
+    fovy_deg: float,
+    aspect: float,
+    margin: float = FIT_MARGIN,
+) -> float:
     """The smallest distance from `lookat` (along -forward) at which every sphere (centres
     (k, 3), radii (k,)) is inside the image: for each, |lateral offset| + r <= tan(half fov) /
     margin * (depth - r), vertically with fovy and horizontally with aspect * tan(fovy / 2)."""
@@ -89,9 +116,16 @@ def fit_distance(centres: np.ndarray, radii: np.ndarray, lookat: np.ndarray, axe
     return float(need.max())
 
 
-def fit_free_camera(centres: np.ndarray, radii: np.ndarray, azimuth_deg: float, elevation_deg: float,
-                    fovy_deg: float, aspect: float, lookat: np.ndarray | None = None,
-                    min_distance: float = 0.0) -> tuple[np.ndarray, float]:
+def fit_free_camera(
+    centres: np.ndarray,
+    radii: np.ndarray,
+    azimuth_deg: float,
+    elevation_deg: float,
+    fovy_deg: float,
+    aspect: float,
+    lookat: np.ndarray | None = None,
+    min_distance: float = 0.0,
+) -> tuple[np.ndarray, float]:
     """(lookat (3,), distance) of a free camera at this azimuth / elevation that keeps every
     sphere in the image (`fit_distance`). Without `lookat`, the target is the spheres' bounding
     box centre moved so that their projection is centred in the image (two refinements)."""
@@ -142,8 +176,9 @@ class TrackingCamera:
         return look, dist
 
 
-def view_spheres(model, data, agent_geoms: list[np.ndarray], table_geoms: np.ndarray, target: np.ndarray,
-                 with_goal: bool) -> tuple[np.ndarray, np.ndarray]:
+def view_spheres(
+    model, data, agent_geoms: list[np.ndarray], table_geoms: np.ndarray, target: np.ndarray, with_goal: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """Bounding spheres (centres (k, 3), radii (k,)) a camera keeps in view: every agent's
     geoms and the table's (at `data`'s pose), and with `with_goal` the goal disc."""
     geoms = np.concatenate(list(agent_geoms) + [table_geoms])
@@ -204,8 +239,10 @@ class SceneRenderer:
         try:
             self.renderer = mujoco.Renderer(m, height=height, width=width)
         except Exception as e:  # noqa: BLE001 - GL backend problems are reported clearly
-            raise RuntimeError(f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
-                               f"(try MUJOCO_GL=egl or MUJOCO_GL=osmesa): {e}") from e  # fmt: skip
+            raise RuntimeError(
+                f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
+                f"(try MUJOCO_GL=egl or MUJOCO_GL=osmesa): {e}"
+            ) from e
         self.camera_mode = camera
         self.tracker = TrackingCamera(camera, float(m.vis.global_.fovy), width / height)
         self.cam = mujoco.MjvCamera()
@@ -215,8 +252,9 @@ class SceneRenderer:
         self.tracker.reset()
 
     def _aim(self, target: np.ndarray) -> None:
-        centres, radii = view_spheres(self.model, self.data, self.agent_geoms, self.table_geoms, target,
-                                      with_goal=self.camera_mode != "team")
+        centres, radii = view_spheres(
+            self.model, self.data, self.agent_geoms, self.table_geoms, target, with_goal=self.camera_mode != "team"
+        )
         look, dist = self.tracker.aim(centres, radii)
         self.cam.azimuth, self.cam.elevation = self.tracker.azimuth, self.tracker.elevation
         self.cam.lookat[:] = look
@@ -245,9 +283,14 @@ def _add_goal_marker(mujoco, scene, target: np.ndarray) -> None:
     if scene.ngeom >= scene.maxgeom:
         return
     g = scene.geoms[scene.ngeom]
-    mujoco.mjv_initGeom(g, int(mujoco.mjtGeom.mjGEOM_CYLINDER), np.array([0.3, 0.005, 0.0]),
-                        np.array([target[0], target[1], 0.005]), np.eye(3).reshape(-1),
-                        np.array([0.1, 0.9, 0.2, 0.8], dtype=np.float32))  # fmt: skip
+    mujoco.mjv_initGeom(
+        g,
+        int(mujoco.mjtGeom.mjGEOM_CYLINDER),
+        np.array([0.3, 0.005, 0.0]),
+        np.array([target[0], target[1], 0.005]),
+        np.eye(3).reshape(-1),
+        np.array([0.1, 0.9, 0.2, 0.8], dtype=np.float32),
+    )
     scene.ngeom += 1
 
 
@@ -309,10 +352,19 @@ def outcome_text(outcome: str, metrics: dict[str, Any]) -> str:
     """The held frame's caption: the outcome, the step it ended at and the final distance."""
     steps = metrics.get("length")
     d = metrics.get("distance")
-    detail = {"SUCCESS": "table at the goal", "FELL": "an agent fell", "TABLE OUT": "table dropped or lifted too high",
-              "TIMEOUT": "time limit reached", "ENDED": "episode ended early"}[outcome]
+    detail = {
+        "SUCCESS": "table at the goal",
+        "FELL": "an agent fell",
+        "TABLE OUT": "table dropped or lifted too high",
+        "TIMEOUT": "time limit reached",
+        "ENDED": "episode ended early",
+    }[outcome]
     where = f" at step {steps}" if steps is not None else ""
-    dist = f", {d:.2f} m from the goal" if isinstance(d, (int, float)) and math.isfinite(d) and outcome != "SUCCESS" else ""
+    dist = (
+        f", {d:.2f} m from the goal"
+        if isinstance(d, (int, float)) and math.isfinite(d) and outcome != "SUCCESS"
+        else ""
+    )
     return f"{outcome}: {detail}{where}{dist}"
 
 
@@ -351,10 +403,18 @@ def _grid(k: int) -> tuple[int, int]:
     return math.ceil(k / cols), cols
 
 
-def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, height: int = 360,
-                      fps: float = 30.0, camera: str = "follow", layout: str = "tile",
-                      title: str = "", hold_s: float = HOLD_S,
-                      episode_length: int | None = None) -> dict[str, Any]:  # fmt: skip
+def render_recordings(
+    recordings: list[Any],
+    out: str | Path,
+    width: int = 640,
+    height: int = 360,
+    fps: float = 30.0,
+    camera: str = "follow",
+    layout: str = "tile",
+    title: str = "",
+    hold_s: float = HOLD_S,
+    episode_length: int | None = None,
+) -> dict[str, Any]:
     """Write the episodes (teamhoi.evaluation.export.SceneRecording, all of one scene: same
     team size, table and body) as one MP4 (module docstring). After each episode's last frame
     ("sequence") or after the last frame of the longest ("tile"), round(hold_s * fps) more
@@ -394,8 +454,11 @@ def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, 
                         last = t == rec.num_frames - 1
                         img = renderers[0].render(rec.qpos[t], rec.target)
                         shown = ended + [bool(rec.metrics.get("success"))] if last else ended
-                        lines = [head, f"episode {k + 1}/{len(recordings)} | step {t}/{rec.num_frames - 1}",
-                                 _sr_text(shown) + (f" | {outcomes[k]}" if last else "")]  # fmt: skip
+                        lines = [
+                            head,
+                            f"episode {k + 1}/{len(recordings)} | step {t}/{rec.num_frames - 1}",
+                            _sr_text(shown) + (f" | {outcomes[k]}" if last else ""),
+                        ]
                         frame = draw_caption(img, lines)
                         writer.append_data(frame)
                         frames += 1
@@ -418,10 +481,13 @@ def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, 
                         label = [f"episode {k + 1}" + (f": {outcomes[k]}" if t >= rec.num_frames - 1 else "")]
                         tile = draw_caption(img, label, bottom=True)
                         if holding:
-                            tile = draw_outcome(tile, outcomes[k] if len(recordings) > 1 else
-                                                outcome_text(outcomes[k], rec.metrics), outcomes[k])
+                            tile = draw_outcome(
+                                tile,
+                                outcomes[k] if len(recordings) > 1 else outcome_text(outcomes[k], rec.metrics),
+                                outcomes[k],
+                            )
                         r_, c_ = divmod(k, cols)
-                        canvas[r_ * th:(r_ + 1) * th, c_ * tw:(c_ + 1) * tw] = tile
+                        canvas[r_ * th : (r_ + 1) * th, c_ * tw : (c_ + 1) * tw] = tile
                     banner = [f"{head} | step {min(t, T - 1)}/{T - 1}", _sr_text(ended)]
                     frame = draw_caption(canvas, banner)
                     for _ in range(hold if holding else 1):
@@ -431,5 +497,12 @@ def render_recordings(recordings: list[Any], out: str | Path, width: int = 640, 
         for ren in renderers:
             ren.close()
     log.info("video: %d frames of %d episode(s) written to %s", frames, len(recordings), out)
-    return {"path": str(out), "frames": frames, "layout": layout, "camera": camera, "episodes": len(recordings),
-            "hold_frames": hold, "outcomes": outcomes}
+    return {
+        "path": str(out),
+        "frames": frames,
+        "layout": layout,
+        "camera": camera,
+        "episodes": len(recordings),
+        "hold_frames": hold,
+        "outcomes": outcomes,
+    }

@@ -56,8 +56,14 @@ from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from teamhoi.task.env import NO_TERMINATION_STEPS, AgentObs, CarryEnv, EnvConfig
 
 CONFIG_KEYS = ("team_sizes", "max_team_size", "table", "stage", "body", "seed", "episode_length")
-DEFAULTS: dict[str, Any] = {"team_sizes": [2, 3, 4], "table": "round", "stage": "stage2", "body": "humanoid",
-                            "seed": 0, "episode_length": None}  # fmt: skip
+DEFAULTS: dict[str, Any] = {
+    "team_sizes": [2, 3, 4],
+    "table": "round",
+    "stage": "stage2",
+    "body": "humanoid",
+    "seed": 0,
+    "episode_length": None,
+}
 
 INFO_D_NP = "d_np"  # per-agent info key: distance to the nearest perimeter point (spec 5)
 INFO_TEAM_SIZE = "team_size"
@@ -92,9 +98,9 @@ def flatten_agent_obs(obs: AgentObs, max_team_size: int) -> np.ndarray:
     mask = np.zeros((n, N - 1), dtype=np.float32)
     mask[:, : n - 1] = 1.0
     count = np.full((n, 1), n / N, dtype=np.float32)
-    return np.concatenate(
-        [obs.proprio[0], obs.object[0], obs.goal[0], tm.reshape(n, -1), mask, count], axis=-1
-    ).astype(np.float32)
+    return np.concatenate([obs.proprio[0], obs.object[0], obs.goal[0], tm.reshape(n, -1), mask, count], axis=-1).astype(
+        np.float32
+    )
 
 
 class TeamHOIMultiAgentEnv(MultiAgentEnv):
@@ -177,7 +183,8 @@ class TeamHOIMultiAgentEnv(MultiAgentEnv):
             if int(seed) < 0:
                 raise ValueError(f"TeamHOIMultiAgentEnv.reset: seed must be >= 0, got {seed}")
             self._rng, env_seeds = self._generators(
-                copy_seed_sequence(seed, self.worker_index, self.vector_index, self.copy_ordinal))
+                copy_seed_sequence(seed, self.worker_index, self.vector_index, self.copy_ordinal)
+            )
             for n, env in self._envs.items():
                 env.seed(env_seeds[n])
         n = int(self._rng.choice(self.team_sizes))

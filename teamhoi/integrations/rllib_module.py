@@ -48,8 +48,11 @@ OBJECT_DIM, GOAL_DIM, TEAMMATE_DIM = 201, 3, 9
 
 def model_config_for(network: NetworkConfig, max_team_size: int, values_at_sampling: bool = False) -> dict[str, Any]:
     """The model_config of this module for a NetworkConfig and an env's max_team_size."""
-    return {"network": network.to_dict(), "max_team_size": int(max_team_size),
-            "values_at_sampling": bool(values_at_sampling)}  # fmt: skip
+    return {
+        "network": network.to_dict(),
+        "max_team_size": int(max_team_size),
+        "values_at_sampling": bool(values_at_sampling),
+    }
 
 
 class TeamHOIActorCriticModule(TorchRLModule, ValueFunctionAPI):
@@ -60,8 +63,10 @@ class TeamHOIActorCriticModule(TorchRLModule, ValueFunctionAPI):
         # The algorithm merges its own defaults in (PPO: vf_share_layers); those are allowed.
         unknown = sorted(set(mc) - set(MODEL_CONFIG_KEYS) - {f.name for f in dataclasses.fields(DefaultModelConfig)})
         if unknown or "network" not in mc or "max_team_size" not in mc:
-            raise ValueError(f"TeamHOIActorCriticModule: model_config needs 'network' and 'max_team_size' "
-                             f"(optional 'values_at_sampling'); unknown keys {unknown}")  # fmt: skip
+            raise ValueError(
+                f"TeamHOIActorCriticModule: model_config needs 'network' and 'max_team_size' "
+                f"(optional 'values_at_sampling'); unknown keys {unknown}"
+            )
         self.net = ActorCritic(NetworkConfig.from_dict(dict(mc["network"])))
         self.values_at_sampling = bool(mc.get("values_at_sampling", False))
         N = int(mc["max_team_size"])
@@ -72,11 +77,14 @@ class TeamHOIActorCriticModule(TorchRLModule, ValueFunctionAPI):
         expected = sum(cuts)
         obs_dim = int(self.observation_space.shape[0])
         if obs_dim != expected:
-            raise ValueError(f"TeamHOIActorCriticModule: observation size {obs_dim} does not match the wrapper layout "
-                             f"of proprio_dim={P}, max_team_size={N} ({expected})")  # fmt: skip
+            raise ValueError(
+                f"TeamHOIActorCriticModule: observation size {obs_dim} does not match the wrapper layout "
+                f"of proprio_dim={P}, max_team_size={N} ({expected})"
+            )
         if int(self.action_space.shape[0]) != A:
-            raise ValueError(f"TeamHOIActorCriticModule: action size {self.action_space.shape[0]} != network "
-                             f"action_dim {A}")  # fmt: skip
+            raise ValueError(
+                f"TeamHOIActorCriticModule: action size {self.action_space.shape[0]} != network action_dim {A}"
+            )
 
     def policy_input(self, obs: torch.Tensor) -> PolicyInput:
         """Flat (B, D) observations -> the network's PolicyInput (teammate mask from the layout)."""
@@ -95,8 +103,10 @@ class TeamHOIActorCriticModule(TorchRLModule, ValueFunctionAPI):
         if not self.values_at_sampling:
             return self._forward(batch)
         mean, v_norm = self.net._heads(self.policy_input(batch[Columns.OBS]), actor=True, critic=True)
-        return {Columns.ACTION_DIST_INPUTS: self._dist_inputs(mean),
-                Columns.VF_PREDS: self.net.denormalize_value(v_norm)}  # fmt: skip
+        return {
+            Columns.ACTION_DIST_INPUTS: self._dist_inputs(mean),
+            Columns.VF_PREDS: self.net.denormalize_value(v_norm),
+        }
 
     def compute_values(self, batch: dict[str, Any], embeddings: Any = None) -> torch.Tensor:
         return self.net.value(self.policy_input(batch[Columns.OBS]))

@@ -59,7 +59,9 @@ KEY_POS = slice(113, 125)
 def _arm_mask_indices() -> np.ndarray:
     """Indices zeroed by the masked feature (spec 6): the arms' 6D values (25..48), their
     8 joint velocities (91..98) and the two hand positions (113..118)."""
-    arm_joints = [i for i, j in enumerate(H.JOINTS) if j.name in ("right_shoulder", "right_elbow", "left_shoulder", "left_elbow")]
+    arm_joints = [
+        i for i, j in enumerate(H.JOINTS) if j.name in ("right_shoulder", "right_elbow", "left_shoulder", "left_elbow")
+    ]
     rot = [JOINT_ROT.start + 6 * j + k for j in arm_joints for k in range(6)]
     vel = [JOINT_VEL.start + d for j in arm_joints for d in range(H.DOF_OFFSETS[j], H.DOF_OFFSETS[j + 1])]
     hands = [KEY_POS.start + 3 * H.KEY_BODY_NAMES.index(b) + k for b in ("right_hand", "left_hand") for k in range(3)]
@@ -103,7 +105,9 @@ def amp_frame_features(
     joint_quat = np.asarray(joint_quat, dtype=np.float64)
     # 1-DoF joints are described by their rotation about y only (spec 6).
     joint_rot = joint_quat.copy()
-    joint_rot[..., S.ONE_DOF_JOINTS, :] = R.quat_about_axis(R.quat_y_angle(joint_quat[..., S.ONE_DOF_JOINTS, :]), R.Y_AXIS)
+    joint_rot[..., S.ONE_DOF_JOINTS, :] = R.quat_about_axis(
+        R.quat_y_angle(joint_quat[..., S.ONE_DOF_JOINTS, :]), R.Y_AXIS
+    )
     joint_feat = R.quat_to_tan_norm(joint_rot).reshape(lead + (6 * S.NUM_JOINTS,))
     joint_vel = S.joint_vel_to_dof_vel(np.asarray(joint_ang_vel, dtype=np.float64))
 
@@ -114,7 +118,7 @@ def amp_frame_features(
     return out.astype(np.float32)
 
 
-def amp_frames_from_body_state(body_state: "BodyState") -> np.ndarray:
+def amp_frames_from_body_state(body_state: BodyState) -> np.ndarray:
     """(E, n, 125) float32 AMP frames of every agent, from the simulator's body state.
 
     Vectorised over environments and agents (called every control step). Joint rotations

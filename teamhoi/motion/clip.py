@@ -162,7 +162,7 @@ class Clip:
     def frame(self, i: int) -> ClipSample:
         return self.sample(np.array([i * self.dt]))
 
-    def with_arrays(self, **changes) -> "Clip":
+    def with_arrays(self, **changes) -> Clip:
         """A new clip with some defining arrays replaced (derived caches rebuilt)."""
         base = dict(
             fps=self.fps,

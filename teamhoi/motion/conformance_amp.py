@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.amp import mask_arm_features
 from teamhoi.motion.dataset import clip_windows
 from teamhoi.motion.formats import poselib
-from teamhoi import rotations as R
 
 CONFORMANCE_CLIPS = ("walk", "run", "hop")
 

@@ -99,7 +99,9 @@ class MotionDataset:
             raise MotionError(f"{source or 'MotionDataset'}: no clips")
         w = np.asarray(weights, dtype=np.float64)
         if w.shape != (len(clips),) or np.any(~np.isfinite(w)) or np.any(w <= 0):
-            raise MotionError(f"{source or 'MotionDataset'}: weights must be {len(clips)} positive numbers, got {w.tolist()}")
+            raise MotionError(
+                f"{source or 'MotionDataset'}: weights must be {len(clips)} positive numbers, got {w.tolist()}"
+            )
         self.clips = list(clips)
         self.weights = w
         self.probs = w / w.sum()
@@ -107,7 +109,7 @@ class MotionDataset:
         self.table = FrameTable(self.clips)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> "MotionDataset":
+    def from_yaml(cls, path: str | Path) -> MotionDataset:
         from teamhoi.motion.formats import load_clip
 
         entries = read_dataset_yaml(path)
@@ -115,7 +117,7 @@ class MotionDataset:
         return cls(clips, [e.weight for e in entries], source=str(path))
 
     @classmethod
-    def from_path(cls, path: str | Path) -> "MotionDataset":
+    def from_path(cls, path: str | Path) -> MotionDataset:
         """A dataset YAML, or a single clip file (weight 1)."""
         path = Path(path)
         if path.suffix.lower() in (".yaml", ".yml"):

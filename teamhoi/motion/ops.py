@@ -70,7 +70,11 @@ def mirror(clip: Clip, name: str | None = None) -> Clip:
     root_quat = clip.root_quat * np.array([-1.0, 1.0, -1.0, 1.0])
     dof = clip.dof_pos[:, _MIRROR_PERM] * _MIRROR_SIGN
     return clip.with_arrays(
-        root_pos=root_pos, root_quat=root_quat, dof_pos=dof, stored_root_lin_vel=None, stored_root_ang_vel=None,
+        root_pos=root_pos,
+        root_quat=root_quat,
+        dof_pos=dof,
+        stored_root_lin_vel=None,
+        stored_root_ang_vel=None,
         name=name or f"{clip.name}_mirrored",
     )
 
@@ -83,8 +87,12 @@ def resample(clip: Clip, fps: float, name: str | None = None) -> Clip:
     t = np.arange(n) / fps
     s = clip.sample(t)
     return Clip(
-        fps=float(fps), root_pos=s.root_pos, root_quat=s.root_quat, dof_pos=S.joint_quat_to_dof(s.joint_quat),
-        name=name or clip.name, source=clip.source,
+        fps=float(fps),
+        root_pos=s.root_pos,
+        root_quat=s.root_quat,
+        dof_pos=S.joint_quat_to_dof(s.joint_quat),
+        name=name or clip.name,
+        source=clip.source,
     )
 
 
@@ -119,6 +127,14 @@ def align_start(clip: Clip) -> Clip:
     pos = clip.root_pos - np.array([clip.root_pos[0, 0], clip.root_pos[0, 1], 0.0])
     pos = R.quat_rotate(np.broadcast_to(q_inv, pos.shape[:-1] + (4,)), pos)
     quat = R.quat_mul(np.broadcast_to(q_inv, clip.root_quat.shape), clip.root_quat)
-    lin = None if clip.stored_root_lin_vel is None else R.quat_rotate(np.broadcast_to(q_inv, pos.shape[:-1] + (4,)), clip.stored_root_lin_vel)
-    ang = None if clip.stored_root_ang_vel is None else R.quat_rotate(np.broadcast_to(q_inv, pos.shape[:-1] + (4,)), clip.stored_root_ang_vel)
+    lin = (
+        None
+        if clip.stored_root_lin_vel is None
+        else R.quat_rotate(np.broadcast_to(q_inv, pos.shape[:-1] + (4,)), clip.stored_root_lin_vel)
+    )
+    ang = (
+        None
+        if clip.stored_root_ang_vel is None
+        else R.quat_rotate(np.broadcast_to(q_inv, pos.shape[:-1] + (4,)), clip.stored_root_ang_vel)
+    )
     return clip.with_arrays(root_pos=pos, root_quat=quat, stored_root_lin_vel=lin, stored_root_ang_vel=ang)

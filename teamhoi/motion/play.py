@@ -46,7 +46,9 @@ class KinematicHumanoid:
 
         spec = scene.humanoid_spec()
         scene.add_floor(spec)
-        spec.worldbody.add_light(pos=[0.0, 0.0, 4.0], dir=[0.0, 0.0, -1.0], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+        spec.worldbody.add_light(
+            pos=[0.0, 0.0, 4.0], dir=[0.0, 0.0, -1.0], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+        )
         spec.visual.headlight.ambient = [0.35, 0.35, 0.35]
         spec.visual.headlight.diffuse = [0.6, 0.6, 0.6]
         spec.visual.global_.offwidth = max(width, 640)

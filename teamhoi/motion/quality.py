@@ -78,13 +78,17 @@ class ClipQuality:
     def failures(self) -> list[str]:
         out = []
         if not self.skating_ok:
-            out.append(f"foot skating {100 * self.max_skate:.1f} cm/step >= {100 * self.thresholds.max_skate_per_step:.0f} cm")
+            out.append(
+                f"foot skating {100 * self.max_skate:.1f} cm/step >= {100 * self.thresholds.max_skate_per_step:.0f} cm"
+            )
         if not self.limits_ok:
             out.append(
                 f"joint limits violated in {self.limit_violation_frames} frames (worst {self.worst_dof} by {self.max_limit_violation_deg:.1f} deg)"
             )
         if not self.ground_ok:
-            out.append(f"ground penetration {100 * -self.min_foot_height:.1f} cm > {100 * self.thresholds.max_penetration:.0f} cm")
+            out.append(
+                f"ground penetration {100 * -self.min_foot_height:.1f} cm > {100 * self.thresholds.max_penetration:.0f} cm"
+            )
         return out
 
 
@@ -93,7 +97,9 @@ def foot_corners_world(clip: Clip) -> np.ndarray:
     ids = list(H.FOOT_BODY_IDS)
     pos = clip.body_pos[:, ids]  # (T, 2, 3)
     quat = clip.body_quat[:, ids]  # (T, 2, 4)
-    return pos[:, :, None, :] + R.quat_rotate(quat[:, :, None, :], np.broadcast_to(FOOT_CORNERS, quat.shape[:2] + (8, 3)))
+    return pos[:, :, None, :] + R.quat_rotate(
+        quat[:, :, None, :], np.broadcast_to(FOOT_CORNERS, quat.shape[:2] + (8, 3))
+    )
 
 
 def contact_segments(in_contact: np.ndarray) -> list[tuple[int, int]]:

@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from teamhoi.motion import ops
 from teamhoi import rotations as R
+from teamhoi.motion import ops
 from teamhoi.motion.clip import Clip
 from teamhoi.motion.quality import FOOT_BOX_CENTER, FOOT_BOX_HALF, FOOT_SOLE_Z
 from teamhoi.sim import humanoid_spec as H
@@ -176,7 +176,9 @@ def _flat_ankle(xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     return np.concatenate((xy, np.full(xy.shape[:-1] + (1,), ANKLE_HEIGHT)), axis=-1)
 
 
-def _pivot_ankle(xy: np.ndarray, yaw: np.ndarray, pitch: np.ndarray, pivot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _pivot_ankle(
+    xy: np.ndarray, yaw: np.ndarray, pitch: np.ndarray, pivot: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Ankle position and foot rotation when the flat foot at (xy, yaw) is pitched about one
     of its sole edges (`pivot`, foot frame), the edge staying where it was."""
     q_yaw = R.quat_about_axis(yaw, 2)
@@ -273,7 +275,9 @@ def gait_pose(p: GaitParams, t: np.ndarray) -> _Pose:
     q_pelvis = R.quat_about_axis(yaw + yaw_osc, 2)
 
     # Height: the highest pelvis with both ankles within reach, bounded by pelvis_height.
-    hips = xy[:, None, :] + R.quat_rotate(q_pelvis[:, None, :], np.broadcast_to(_hip_offsets(), (len(t), 2, 3)))[..., :2]
+    hips = (
+        xy[:, None, :] + R.quat_rotate(q_pelvis[:, None, :], np.broadcast_to(_hip_offsets(), (len(t), 2, 3)))[..., :2]
+    )
     horiz2 = np.sum((ankle[..., :2] - hips) ** 2, axis=-1)
     reach_z = ankle[..., 2] + np.sqrt(np.maximum(LEG_REACH**2 - horiz2, 0.0))
     z_max = np.minimum(p.pelvis_height, reach_z.min(axis=1))
@@ -327,7 +331,9 @@ def solve_legs(pose: _Pose, dof: np.ndarray) -> None:
     """Hip (3), knee (1) and ankle (3) hinge values reaching the ankle targets (in place)."""
     T = pose.pelvis_pos.shape[0]
     for side, name in enumerate(SIDES):
-        hip = pose.pelvis_pos + R.quat_rotate(pose.pelvis_quat, np.broadcast_to(H.BODY_OFFSETS[_BODY[f"{name}_thigh"]], (T, 3)))
+        hip = pose.pelvis_pos + R.quat_rotate(
+            pose.pelvis_quat, np.broadcast_to(H.BODY_OFFSETS[_BODY[f"{name}_thigh"]], (T, 3))
+        )
         hint = R.quat_rotate(pose.foot_quat[:, side], np.broadcast_to([0.0, 1.0, 0.0], (T, 3)))
         hint[:, 2] = 0.0  # knee axis horizontal, along the foot's lateral direction
         q_thigh, knee = two_link_ik(hip, pose.ankle_pos[:, side], THIGH, SHIN, hint, bend_sign=1.0)
@@ -348,7 +354,9 @@ def solve_arms(pelvis_pos, pelvis_quat, dof, hand_targets: np.ndarray) -> None:
     T = pelvis_pos.shape[0]
     torso_pos, torso_q = _torso_frame(pelvis_pos, pelvis_quat, dof)
     for side, name in enumerate(SIDES):
-        shoulder = torso_pos + R.quat_rotate(torso_q, np.broadcast_to(H.BODY_OFFSETS[_BODY[f"{name}_upper_arm"]], (T, 3)))
+        shoulder = torso_pos + R.quat_rotate(
+            torso_q, np.broadcast_to(H.BODY_OFFSETS[_BODY[f"{name}_upper_arm"]], (T, 3))
+        )
         # elbow axis: the torso's lateral axis tilted so the elbows point back and out
         hint_local = np.array([0.0, 1.0, 0.0]) + np.array([0.0, 0.0, 0.35 * SIDE_SIGN[side]])
         hint = R.quat_rotate(torso_q, np.broadcast_to(hint_local / np.linalg.norm(hint_local), (T, 3)))
@@ -381,7 +389,14 @@ def locomotion_clip(p: GaitParams) -> Clip:
     dof = np.zeros((len(t), H.NUM_DOF))
     _upper_body_walk(p, t, dof)
     solve_legs(pose, dof)
-    return Clip(fps=FPS, root_pos=pose.pelvis_pos, root_quat=pose.pelvis_quat, dof_pos=dof, name=p.name, source=f"synth:{p.name}")
+    return Clip(
+        fps=FPS,
+        root_pos=pose.pelvis_pos,
+        root_quat=pose.pelvis_quat,
+        dof_pos=dof,
+        name=p.name,
+        source=f"synth:{p.name}",
+    )
 
 
 # ---- bend down to lift --------------------------------------------------------------------
@@ -416,7 +431,18 @@ def lift_clip(p: LiftParams = LiftParams()) -> Clip:
     keys = [0.0, 0.4, 1.5, 2.0, 3.2, p.duration]
     pelvis = np.zeros((T, 3))
     pelvis[:, 0] = _keyframes(t, keys, [0.0, 0.0, -0.07, -0.07, -0.01, -0.01])
-    pelvis[:, 2] = _keyframes(t, keys, [p.stand_height, p.stand_height, p.squat_height, p.squat_height, p.stand_height - 0.005, p.stand_height - 0.005])
+    pelvis[:, 2] = _keyframes(
+        t,
+        keys,
+        [
+            p.stand_height,
+            p.stand_height,
+            p.squat_height,
+            p.squat_height,
+            p.stand_height - 0.005,
+            p.stand_height - 0.005,
+        ],
+    )
     pelvis_pitch = _keyframes(t, keys, [0.0, 0.0, 0.3, 0.3, 0.05, 0.05])
     q_pelvis = R.quat_about_axis(pelvis_pitch, 1)
     dof = np.zeros((T, H.NUM_DOF))
@@ -447,6 +473,7 @@ def lift_clip(p: LiftParams = LiftParams()) -> Clip:
 
 # ---- the built-in set ---------------------------------------------------------------------
 
+
 def _walk(name: str, v: float, cycle: float, **kw) -> GaitParams:
     return GaitParams(name=name, speed_forward=v, cycle=cycle, lean=0.04 + 0.05 * v, arm_swing=0.12 + 0.22 * v, **kw)
 
@@ -457,26 +484,83 @@ FORWARD_WALKS = (
     _walk("walk_forward_1.4", 1.4, 0.95, toe_off_pitch=0.5, heel_strike_pitch=0.25, pelvis_height=0.85),
 )
 TURN_LEFT = (
-    GaitParams(name="turn_left_walk", speed_forward=0.8, yaw_rate=0.6, cycle=1.2, toe_off_pitch=0.2, heel_strike_pitch=0.1, lean=0.08, arm_swing=0.25, duration=5.0),
-    GaitParams(name="turn_left_in_place", yaw_rate=0.9, cycle=1.1, duty=0.65, step_width=0.11, toe_off_pitch=0.0, heel_strike_pitch=0.0, clearance=0.06, lean=0.04, arm_swing=0.05, sway=0.015, pelvis_yaw_osc=0.0, duration=4.0),
+    GaitParams(
+        name="turn_left_walk",
+        speed_forward=0.8,
+        yaw_rate=0.6,
+        cycle=1.2,
+        toe_off_pitch=0.2,
+        heel_strike_pitch=0.1,
+        lean=0.08,
+        arm_swing=0.25,
+        duration=5.0,
+    ),
+    GaitParams(
+        name="turn_left_in_place",
+        yaw_rate=0.9,
+        cycle=1.1,
+        duty=0.65,
+        step_width=0.11,
+        toe_off_pitch=0.0,
+        heel_strike_pitch=0.0,
+        clearance=0.06,
+        lean=0.04,
+        arm_swing=0.05,
+        sway=0.015,
+        pelvis_yaw_osc=0.0,
+        duration=4.0,
+    ),
 )
 SIDESTEP_LEFT = GaitParams(
-    name="sidestep_left", speed_side=0.4, cycle=0.8, duty=0.62, step_width=0.15, clearance=0.06,
-    toe_off_pitch=0.0, heel_strike_pitch=0.0, sway=0.0, pelvis_yaw_osc=0.0, lean=0.05, arm_swing=0.0, duration=4.0,
+    name="sidestep_left",
+    speed_side=0.4,
+    cycle=0.8,
+    duty=0.62,
+    step_width=0.15,
+    clearance=0.06,
+    toe_off_pitch=0.0,
+    heel_strike_pitch=0.0,
+    sway=0.0,
+    pelvis_yaw_osc=0.0,
+    lean=0.05,
+    arm_swing=0.0,
+    duration=4.0,
 )
 START_STOP = GaitParams(
-    name="walk_start_stop", speed_forward=1.0, cycle=1.12, toe_off_pitch=0.3, heel_strike_pitch=0.15, pelvis_height=0.86,
-    lean=0.08, arm_swing=0.3, duration=7.0, speed_keys=((0.0, 0.0), (1.0, 0.0), (2.6, 1.0), (4.4, 1.0), (6.0, 0.0), (7.0, 0.0)),
+    name="walk_start_stop",
+    speed_forward=1.0,
+    cycle=1.12,
+    toe_off_pitch=0.3,
+    heel_strike_pitch=0.15,
+    pelvis_height=0.86,
+    lean=0.08,
+    arm_swing=0.3,
+    duration=7.0,
+    speed_keys=((0.0, 0.0), (1.0, 0.0), (2.6, 1.0), (4.4, 1.0), (6.0, 0.0), (7.0, 0.0)),
 )
-STAND = GaitParams(name="stand", stepping=False, step_width=0.11, lean=0.04, arm_swing=0.0, pelvis_height=0.865, duration=4.0)
+STAND = GaitParams(
+    name="stand", stepping=False, step_width=0.11, lean=0.04, arm_swing=0.0, pelvis_height=0.865, duration=4.0
+)
 
 
 def _stand_clip() -> Clip:
     clip = locomotion_clip(STAND)
     # Quiet standing: slow postural sway of the pelvis (a few mm), feet planted by the IK.
     t = np.arange(clip.num_frames) / clip.fps
-    pelvis = clip.root_pos + np.stack((0.01 * np.sin(2 * np.pi * t / 3.7), 0.008 * np.sin(2 * np.pi * t / 4.3 + 1.0), 0.004 * np.sin(2 * np.pi * t / 2.9)), axis=-1)
-    pose = _Pose(pelvis, clip.root_quat, np.stack([_foot_targets(STAND, s, t)[0] for s in (0, 1)], 1), np.stack([_foot_targets(STAND, s, t)[1] for s in (0, 1)], 1))
+    pelvis = clip.root_pos + np.stack(
+        (
+            0.01 * np.sin(2 * np.pi * t / 3.7),
+            0.008 * np.sin(2 * np.pi * t / 4.3 + 1.0),
+            0.004 * np.sin(2 * np.pi * t / 2.9),
+        ),
+        axis=-1,
+    )
+    pose = _Pose(
+        pelvis,
+        clip.root_quat,
+        np.stack([_foot_targets(STAND, s, t)[0] for s in (0, 1)], 1),
+        np.stack([_foot_targets(STAND, s, t)[1] for s in (0, 1)], 1),
+    )
     dof = clip.dof_pos.copy()
     solve_legs(pose, dof)
     return clip.with_arrays(root_pos=pelvis, dof_pos=dof)

@@ -28,8 +28,8 @@ from torch import nn
 from teamhoi.nn.backbone import TeamBackbone
 from teamhoi.nn.mirror import ObservationMirror
 from teamhoi.nn.network_config import MIRROR_BODY, NetworkConfig  # noqa: F401  (re-exported: the network's API)
-from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, Tokenizers, mlp
 from teamhoi.nn.normalizers import ObservationNormalizer, RunningMeanStd
+from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, Tokenizers, mlp
 
 # ---------------------------------------------------------------------------------------
 # Batches of agent observations
@@ -52,13 +52,13 @@ class PolicyInput:
     def batch_size(self) -> int:
         return int(self.proprio.shape[0])
 
-    def to(self, device: torch.device | str) -> "PolicyInput":
+    def to(self, device: torch.device | str) -> PolicyInput:
         return PolicyInput(*(getattr(self, f.name).to(device) for f in fields(self)))
 
-    def index(self, idx: torch.Tensor) -> "PolicyInput":
+    def index(self, idx: torch.Tensor) -> PolicyInput:
         return PolicyInput(*(getattr(self, f.name)[idx] for f in fields(self)))
 
-    def pad_teammates(self, m: int) -> "PolicyInput":
+    def pad_teammates(self, m: int) -> PolicyInput:
         """Zero-pad (never truncate) the teammate axis to m slots."""
         M = self.teammates.shape[1]
         if m < M:
@@ -118,7 +118,9 @@ def concat_inputs(inputs: Sequence[PolicyInput], pad_to: int | None = None) -> P
     return PolicyInput(*(torch.cat([getattr(x, f.name) for x in padded], dim=0) for f in fields(PolicyInput)))
 
 
-def pack_observations(groups: Sequence[Any], pad_to: int | None = None, device: torch.device | str = "cpu") -> PolicyInput:
+def pack_observations(
+    groups: Sequence[Any], pad_to: int | None = None, device: torch.device | str = "cpu"
+) -> PolicyInput:
     """Observation groups of different team sizes -> one padded PolicyInput.
 
     Each group is anything with attributes `proprio, object, goal, teammates` (e.g. the
@@ -147,11 +149,19 @@ class TransformerNet(nn.Module):
         cfg.require_dims()
         reference = cfg.init == "reference"
         self.tokenizers = Tokenizers(
-            cfg.proprio_dim, OBJECT_DIM, GOAL_DIM, TEAMMATE_DIM, cfg.token_dim, cfg.tokenizer_hidden,
-            use_teammates=cfg.uses_teammates, final_relu=cfg.tokenizer_final_relu, zero_biases=reference,
+            cfg.proprio_dim,
+            OBJECT_DIM,
+            GOAL_DIM,
+            TEAMMATE_DIM,
+            cfg.token_dim,
+            cfg.tokenizer_hidden,
+            use_teammates=cfg.uses_teammates,
+            final_relu=cfg.tokenizer_final_relu,
+            zero_biases=reference,
         )
-        self.backbone = TeamBackbone(cfg.layer_kinds, cfg.token_dim, cfg.heads, cfg.ffn_dim, cfg.teammate_padding,
-                                     torch_mha_init=reference)
+        self.backbone = TeamBackbone(
+            cfg.layer_kinds, cfg.token_dim, cfg.heads, cfg.ffn_dim, cfg.teammate_padding, torch_mha_init=reference
+        )
         self.head = mlp(cfg.token_dim, cfg.head_hidden, out_dim)
         if reference:
             # The reference's Composer: "default" weight init (torch's), every bias 0.
@@ -165,8 +175,9 @@ class TransformerNet(nn.Module):
 
     def forward(self, proprio, object, goal, teammates, teammate_mask, goal_multiplier: float) -> torch.Tensor:
         # "mask" mode: padded teammate slots are never attended, so they are not encoded either.
-        agent, tm = self.tokenizers(proprio, object, goal, teammates, goal_multiplier,
-                                    teammate_mask if self.mask_padding else None)
+        agent, tm = self.tokenizers(
+            proprio, object, goal, teammates, goal_multiplier, teammate_mask if self.mask_padding else None
+        )
         x = self.backbone(agent, tm, teammate_mask, first_token_only=True)
         return self.head(x[:, 0])  # the action token (index 0)
 
@@ -267,8 +278,13 @@ class ActorCritic(nn.Module):
         if self.mirror is not None:
             inp = self.prepare(inp)
             mp, mo, mg, mt = self.mirror.observe(inp.proprio, inp.object, inp.goal, inp.teammates)
-            inp = PolicyInput(torch.cat([inp.proprio, mp]), torch.cat([inp.object, mo]), torch.cat([inp.goal, mg]),
-                              torch.cat([inp.teammates, mt]), torch.cat([inp.teammate_mask, inp.teammate_mask]))  # fmt: skip
+            inp = PolicyInput(
+                torch.cat([inp.proprio, mp]),
+                torch.cat([inp.object, mo]),
+                torch.cat([inp.goal, mg]),
+                torch.cat([inp.teammates, mt]),
+                torch.cat([inp.teammate_mask, inp.teammate_mask]),
+            )
         x = self._normalized(inp)
         mean = self.actor(*x, self.goal_multiplier) if actor else None
         v = self.critic(*x, self.goal_multiplier).squeeze(-1) if critic else None
@@ -301,8 +317,13 @@ class ActorCritic(nn.Module):
         return gaussian_log_prob(actions, mean, self.log_std), v, mean
 
     @torch.no_grad()
-    def act(self, inp: PolicyInput, generator: torch.Generator | None = None, deterministic: bool = False,
-            noise: torch.Tensor | None = None) -> ActOutput:
+    def act(
+        self,
+        inp: PolicyInput,
+        generator: torch.Generator | None = None,
+        deterministic: bool = False,
+        noise: torch.Tensor | None = None,
+    ) -> ActOutput:
         """Sample actions for samplers: a = mean + exp(log_std) * eps (un-clipped; the env
         clips to [-1, 1]); deterministic=True returns the mean (evaluation). `noise` (B, A):
         the standard-normal eps to use (each element marginally N(0, 1), e.g. correlated
@@ -313,7 +334,9 @@ class ActorCritic(nn.Module):
         else:
             if noise is not None:
                 if noise.shape != mean.shape:
-                    raise ValueError(f"noise must have the actions' shape {tuple(mean.shape)}, got {tuple(noise.shape)}")
+                    raise ValueError(
+                        f"noise must have the actions' shape {tuple(mean.shape)}, got {tuple(noise.shape)}"
+                    )
                 eps = noise.to(device=mean.device, dtype=mean.dtype)
             else:
                 eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)

@@ -63,7 +63,7 @@ class MultiHeadAttention(nn.Module):
         stacked = torch.empty(3 * self.dim, self.dim)
         nn.init.xavier_uniform_(stacked)
         for i, lin in enumerate((self.q, self.k, self.v)):
-            lin.weight.copy_(stacked[i * self.dim:(i + 1) * self.dim])
+            lin.weight.copy_(stacked[i * self.dim : (i + 1) * self.dim])
             nn.init.zeros_(lin.bias)
         nn.init.zeros_(self.out.bias)
 

@@ -17,8 +17,8 @@ from typing import Any
 import torch
 from torch import nn
 
-from teamhoi.nn.tokenizers import mlp
 from teamhoi.nn.normalizers import RunningMeanStd
+from teamhoi.nn.tokenizers import mlp
 
 AMP_INPUT_DIM = 625  # spec 6: 5 frames x 125
 DISC_HIDDEN: tuple[int, ...] = (1024, 512)
@@ -28,8 +28,13 @@ class Discriminator(nn.Module):
     """logit = MLP(normalize(x)). `trunk` holds the hidden layers, `logit` the last linear
     layer (its weights get the logit regularisation of spec 6)."""
 
-    def __init__(self, input_dim: int = AMP_INPUT_DIM, hidden: Sequence[int] = DISC_HIDDEN, norm_clip: float | None = 5.0,
-                 logit_init_scale: float | None = None):
+    def __init__(
+        self,
+        input_dim: int = AMP_INPUT_DIM,
+        hidden: Sequence[int] = DISC_HIDDEN,
+        norm_clip: float | None = 5.0,
+        logit_init_scale: float | None = None,
+    ):
         super().__init__()
         self.input_dim = int(input_dim)
         self.normalizer = RunningMeanStd(self.input_dim, clip=norm_clip)
@@ -80,7 +85,9 @@ def style_reward_from_logits(logits: torch.Tensor, scale: float = STYLE_REWARD_S
     return -torch.log(torch.clamp_min(1.0 - torch.sigmoid(logits), STYLE_PROB_FLOOR)) * scale
 
 
-def style_blend(np_dist_windows: torch.Tensor, distance: float = BLEND_DISTANCE, sharpness: float = BLEND_SHARPNESS) -> torch.Tensor:
+def style_blend(
+    np_dist_windows: torch.Tensor, distance: float = BLEND_DISTANCE, sharpness: float = BLEND_SHARPNESS
+) -> torch.Tensor:
     """b = mean over the window's frames of sigmoid(15 (1.0 - d_np)): 1 near the table, 0 far.
     np_dist_windows (..., 5) -> (...)."""
     return torch.sigmoid(sharpness * (distance - np_dist_windows)).mean(dim=-1)

@@ -42,8 +42,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from teamhoi.task.geometry import NUM_PERIMETER_POINTS
 from teamhoi.constants import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM
+from teamhoi.task.geometry import NUM_PERIMETER_POINTS
 
 
 def _signed(perm: list[int], sign: list[float]) -> tuple[np.ndarray, np.ndarray]:
@@ -102,12 +102,16 @@ class ObservationMirror(nn.Module):
     def __init__(self, body: str, proprio_dim: int, action_dim: int):
         super().__init__()
         if body != "mover":
-            raise ValueError(f"mirror symmetry: body must be 'mover' (the humanoid's left/right map is not "
-                             f"implemented), got {body!r}")  # fmt: skip
+            raise ValueError(
+                f"mirror symmetry: body must be 'mover' (the humanoid's left/right map is not "
+                f"implemented), got {body!r}"
+            )
         pm, am = MOVER_PROPRIO_MIRROR, MOVER_ACTION_MIRROR
         if proprio_dim != len(pm[0]) or action_dim != len(am[0]):
-            raise ValueError(f"mirror symmetry 'mover' needs proprio_dim {len(pm[0])} and action_dim "
-                             f"{len(am[0])}, got {proprio_dim} and {action_dim}")  # fmt: skip
+            raise ValueError(
+                f"mirror symmetry 'mover' needs proprio_dim {len(pm[0])} and action_dim "
+                f"{len(am[0])}, got {proprio_dim} and {action_dim}"
+            )
         self.proprio = SignedPermutation(*pm)
         self.object = SignedPermutation(*object_mirror())
         self.goal = SignedPermutation(*GOAL_MIRROR)

@@ -70,7 +70,7 @@ def gather_cat(reducer: Reducer, local: torch.Tensor) -> tuple[torch.Tensor, int
     total = int(sum(counts))
     work_dtype = torch.float64 if not torch.is_floating_point(local) else local.dtype
     out = torch.zeros((total, *local.shape[1:]), dtype=work_dtype, device=local.device)
-    out[offset: offset + local.shape[0]] = local.to(work_dtype)
+    out[offset : offset + local.shape[0]] = local.to(work_dtype)
     reducer.sum_(out)
     return out.to(local.dtype), offset
 
@@ -81,20 +81,25 @@ def moments(reducer: Reducer, flat: torch.Tensor) -> tuple[torch.Tensor, torch.T
     (two passes, so the variance does not suffer the cancellation of sum(x^2) - n mean^2)."""
     flat = flat.to(torch.float64)
     shape = flat.shape[1:]
-    head = torch.cat([torch.tensor([float(flat.shape[0])], dtype=torch.float64, device=flat.device),
-                      flat.sum(dim=0).reshape(-1)])
+    head = torch.cat(
+        [torch.tensor([float(flat.shape[0])], dtype=torch.float64, device=flat.device), flat.sum(dim=0).reshape(-1)]
+    )
     reducer.sum_(head)
     count = head[0]
     if float(count) == 0.0:
-        return count, torch.zeros(shape, dtype=torch.float64, device=flat.device), \
-            torch.zeros(shape, dtype=torch.float64, device=flat.device)
+        return (
+            count,
+            torch.zeros(shape, dtype=torch.float64, device=flat.device),
+            torch.zeros(shape, dtype=torch.float64, device=flat.device),
+        )
     mean = (head[1:] / count).reshape(shape)
     m2 = reducer.sum_((flat - mean).square().sum(dim=0))
     return count, mean, m2 / count
 
 
-def group_moments(reducer: Reducer, x: torch.Tensor, labels: torch.Tensor,
-                  num_labels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def group_moments(
+    reducer: Reducer, x: torch.Tensor, labels: torch.Tensor, num_labels: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per label value l in 0..num_labels-1: (count, mean, sum of squared deviations) of the
     1-D `x[labels == l]` over every replica, each a float64 (num_labels,) tensor."""
     x64 = x.detach().to(torch.float64)
@@ -125,8 +130,9 @@ def sum_gradients(reducer: Reducer, params: Iterable[torch.nn.Parameter]) -> Non
     if not params:
         return
     dtype, device = params[0].dtype, params[0].device
-    parts = [p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=dtype, device=device)
-             for p in params]
+    parts = [
+        p.grad.reshape(-1) if p.grad is not None else torch.zeros(p.numel(), dtype=dtype, device=device) for p in params
+    ]
     parts.append(torch.tensor([float(p.grad is not None) for p in params], dtype=dtype, device=device))
     flat = reducer.sum_(torch.cat(parts))
     total = flat.numel() - len(params)

@@ -102,7 +102,9 @@ class WindowBuffer:
     batch larger than the capacity is subsampled to `capacity` windows first.
     """
 
-    def __init__(self, capacity: int, dim: int = AMP_INPUT_DIM, keep_prob: float = 1.0, device: torch.device | str = "cpu"):
+    def __init__(
+        self, capacity: int, dim: int = AMP_INPUT_DIM, keep_prob: float = 1.0, device: torch.device | str = "cpu"
+    ):
         self.capacity, self.dim, self.keep_prob = int(capacity), int(dim), float(keep_prob)
         self.device = torch.device(device)
         self.data: torch.Tensor | None = None  # allocated on first store
@@ -114,8 +116,9 @@ class WindowBuffer:
     def __len__(self) -> int:
         return self.size
 
-    def keep_mask(self, count: int, generator: torch.Generator,
-                  row_sizes: torch.Tensor | np.ndarray | None = None) -> torch.Tensor | None:
+    def keep_mask(
+        self, count: int, generator: torch.Generator, row_sizes: torch.Tensor | np.ndarray | None = None
+    ) -> torch.Tensor | None:
         """Which windows of an offer of `count` `store` keeps ((count,) bool on the CPU, drawn
         with store's generator calls), None: all. A learner-group replica draws it (every
         replica the same) and gathers only the kept windows (DiscriminatorLearner.update), then
@@ -128,14 +131,23 @@ class WindowBuffer:
         keep_row = torch.rand(int(sizes.shape[0]), generator=generator) < self.keep_prob
         return torch.repeat_interleave(keep_row, sizes)
 
-    def store(self, x: torch.Tensor, generator: torch.Generator, row_sizes: torch.Tensor | np.ndarray | None = None,
-              flags: torch.Tensor | None = None, kept: bool = False) -> int:
+    def store(
+        self,
+        x: torch.Tensor,
+        generator: torch.Generator,
+        row_sizes: torch.Tensor | np.ndarray | None = None,
+        flags: torch.Tensor | None = None,
+        kept: bool = False,
+    ) -> int:
         """Offer windows x (N, dim), rows of `row_sizes` agents (contiguous; None: one window
         per row) with per-window `flags` (N,) bool (None: False); returns how many were written.
         kept: x is what `keep_mask` kept of an offer (its draw already made)."""
         x = x.detach().to(self.device, torch.float32).reshape(-1, self.dim)
-        f = (torch.zeros(x.shape[0], dtype=torch.bool, device=self.device) if flags is None
-             else flags.detach().to(self.device, torch.bool).reshape(-1))
+        f = (
+            torch.zeros(x.shape[0], dtype=torch.bool, device=self.device)
+            if flags is None
+            else flags.detach().to(self.device, torch.bool).reshape(-1)
+        )
         keep = None if kept else self.keep_mask(int(x.shape[0]), generator, row_sizes)
         if keep is not None:
             keep = keep.to(self.device)
@@ -184,8 +196,14 @@ class WindowBuffer:
     def state_dict(self) -> dict[str, Any]:
         data = None if self.data is None else self.data[: self.size].cpu().clone()
         flags = None if self.flags is None else self.flags[: self.size].cpu().clone()
-        return {"data": data, "flags": flags, "size": self.size, "head": self.head, "total_stored": self.total_stored,
-                "capacity": self.capacity}
+        return {
+            "data": data,
+            "flags": flags,
+            "size": self.size,
+            "head": self.head,
+            "total_stored": self.total_stored,
+            "capacity": self.capacity,
+        }
 
     def adopt(self, sd: dict[str, Any]) -> None:
         """Take another buffer's windows (`state_dict()` of any capacity): the newest
@@ -200,8 +218,8 @@ class WindowBuffer:
         if int(sd["size"]) == int(sd["capacity"]):  # full: oldest at head
             h = int(sd["head"])
             data, flags = torch.cat([data[h:], data[:h]]), torch.cat([flags[h:], flags[:h]])
-        data = data[-self.capacity:].to(self.device, torch.float32)
-        flags = flags[-self.capacity:].to(self.device, torch.bool)
+        data = data[-self.capacity :].to(self.device, torch.float32)
+        flags = flags[-self.capacity :].to(self.device, torch.bool)
         self.data = torch.empty(self.capacity, self.dim, dtype=torch.float32, device=self.device)
         self.flags = torch.zeros(self.capacity, dtype=torch.bool, device=self.device)
         n = int(data.shape[0])
@@ -237,9 +255,15 @@ class DiscLossTerms:
     demo_logits: torch.Tensor
 
 
-def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Tensor, cfg: AMPConfig,
-                       agent_total: int | None = None, demo_total: int | None = None,
-                       penalties: bool = True) -> DiscLossTerms:
+def discriminator_loss(
+    disc: Discriminator,
+    agent: torch.Tensor,
+    demo: torch.Tensor,
+    cfg: AMPConfig,
+    agent_total: int | None = None,
+    demo_total: int | None = None,
+    penalties: bool = True,
+) -> DiscLossTerms:
     """The spec-6 loss of one discriminator (module docstring) on raw agent / demo inputs
     (already masked for D_masked).
 
@@ -248,6 +272,7 @@ def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Ten
     (that count), so the replicas' losses add up to the minibatch's, and the parameter
     penalties are added on one replica only (`penalties`). None: the rows are the whole
     minibatch (plain means)."""
+
     def mean_over(x: torch.Tensor, total: int | None) -> torch.Tensor:
         return x.mean() if total is None else x.sum() / total
 
@@ -255,7 +280,9 @@ def discriminator_loss(disc: Discriminator, agent: torch.Tensor, demo: torch.Ten
     demo_norm = disc.normalize(demo).detach().requires_grad_(True)
     demo_logits = disc.logits_from_normalized(demo_norm)
     # BCE with logits: target 0 -> softplus(l); target 1 -> softplus(-l).
-    logistic = 0.5 * (mean_over(F.softplus(agent_logits), agent_total) + mean_over(F.softplus(-demo_logits), demo_total))
+    logistic = 0.5 * (
+        mean_over(F.softplus(agent_logits), agent_total) + mean_over(F.softplus(-demo_logits), demo_total)
+    )
     (grad,) = torch.autograd.grad(demo_logits.sum(), demo_norm, create_graph=True)
     gp = mean_over(grad.square().sum(dim=-1), demo_total)
     logit_reg = disc.logit.weight.square().sum()
@@ -321,21 +348,25 @@ class DiscriminatorLearner:
     buffers are filled to `demo_buffer_size` at construction.
     """
 
-    def __init__(self, cfg: AMPConfig, demo_full: DemoSampler, demo_masked: DemoSampler,
-                 reducer: Reducer | None = None):
+    def __init__(
+        self, cfg: AMPConfig, demo_full: DemoSampler, demo_masked: DemoSampler, reducer: Reducer | None = None
+    ):
         """`reducer`: one replica of a learner group (`teamhoi.nn.reducer`, `update`):
         `update` takes this replica's shard of the windows; every replica must be built with
         the same config and demo samplers (identical demo buffers)."""
         self.cfg = cfg
         self.reducer = reducer
         self.device = resolve_device(cfg.device)
-        self.model = DiscriminatorPair(cfg.hidden_sizes, cfg.style_reward_scale,
-                                       logit_init_scale=cfg.logit_init_scale).to(self.device)
+        self.model = DiscriminatorPair(
+            cfg.hidden_sizes, cfg.style_reward_scale, logit_init_scale=cfg.logit_init_scale
+        ).to(self.device)
         # foreach: multi-tensor Adam kernels (as in PPOLearner), the same arithmetic bit for bit.
-        self.opt_full = torch.optim.Adam(self.model.full.parameters(), lr=cfg.learning_rate, eps=DISC_ADAM_EPS,
-                                         foreach=True)
-        self.opt_masked = torch.optim.Adam(self.model.masked.parameters(), lr=cfg.learning_rate, eps=DISC_ADAM_EPS,
-                                           foreach=True)
+        self.opt_full = torch.optim.Adam(
+            self.model.full.parameters(), lr=cfg.learning_rate, eps=DISC_ADAM_EPS, foreach=True
+        )
+        self.opt_masked = torch.optim.Adam(
+            self.model.masked.parameters(), lr=cfg.learning_rate, eps=DISC_ADAM_EPS, foreach=True
+        )
         self.demo_full, self.demo_masked = demo_full, demo_masked
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(cfg.seed))
@@ -373,8 +404,12 @@ class DiscriminatorLearner:
         """True when this learner is one replica of a learner group of more than one."""
         return is_group(self.reducer)
 
-    def update(self, agent_windows: torch.Tensor | np.ndarray, far: torch.Tensor | np.ndarray,
-               row_sizes: np.ndarray | None = None) -> DiscriminatorStats:
+    def update(
+        self,
+        agent_windows: torch.Tensor | np.ndarray,
+        far: torch.Tensor | np.ndarray,
+        row_sizes: np.ndarray | None = None,
+    ) -> DiscriminatorStats:
         """agent_windows (N, 625) raw; far (N,) bool = all 5 frames beyond FAR_DISTANCE (spec 6: 1 m);
         row_sizes (R,): agents of each environment row, rows contiguous in agent_windows
         (`row_sizes_of`); None = one window per row.
@@ -396,9 +431,15 @@ class DiscriminatorLearner:
         far = torch.as_tensor(far, dtype=torch.bool).to(self.device).reshape(-1)
         if far.shape[0] != x.shape[0]:
             raise ValueError(f"DiscriminatorLearner.update: {x.shape[0]} windows but {far.shape[0]} far flags")
-        sizes = torch.ones(x.shape[0], dtype=torch.int64) if row_sizes is None else torch.as_tensor(row_sizes, dtype=torch.int64)
+        sizes = (
+            torch.ones(x.shape[0], dtype=torch.int64)
+            if row_sizes is None
+            else torch.as_tensor(row_sizes, dtype=torch.int64)
+        )
         if int(sizes.sum()) != int(x.shape[0]):
-            raise ValueError(f"DiscriminatorLearner.update: row_sizes sum to {int(sizes.sum())}, not {x.shape[0]} windows")
+            raise ValueError(
+                f"DiscriminatorLearner.update: row_sizes sum to {int(sizes.sum())}, not {x.shape[0]} windows"
+            )
         self.model.train()
         self._refill_demos(cfg.demo_refresh)
         if self.group:
@@ -417,10 +458,12 @@ class DiscriminatorLearner:
             x_masked = masked_input(x)
             self._update_normalizer(self.model.full, x_full, n_far, self.demo_buf_full)
             self._update_normalizer(self.model.masked, x_masked, N, self.demo_buf_masked)
-            res_full = self._train_epochs(self.model.full, self.opt_full, x_full, far_offset, n_far,
-                                          self.demo_buf_full, masked=False)
-            res_masked = self._train_epochs(self.model.masked, self.opt_masked, x_masked, offset, N,
-                                            self.demo_buf_masked, masked=True)
+            res_full = self._train_epochs(
+                self.model.full, self.opt_full, x_full, far_offset, n_far, self.demo_buf_full, masked=False
+            )
+            res_masked = self._train_epochs(
+                self.model.masked, self.opt_masked, x_masked, offset, N, self.demo_buf_masked, masked=True
+            )
         # raw windows (masked when drawn for D_masked), far flags for D_full, kept row by row;
         # a group's replay is replicated: every replica stores the group's windows, in rank order.
         # Once the replay is full it keeps each row with probability replay_keep_prob (~1 %): the
@@ -430,7 +473,7 @@ class DiscriminatorLearner:
             if keep is None:
                 x_kept, far_kept = gather_cat(R, x)[0], far_all
             else:
-                x_kept = gather_cat(R, x[keep[offset: offset + int(x.shape[0])].to(x.device)])[0]
+                x_kept = gather_cat(R, x[keep[offset : offset + int(x.shape[0])].to(x.device)])[0]
                 far_kept = far_all[keep]
             self.replay.store(x_kept, self.generator, flags=far_kept.to(x_kept.device), kept=True)
         else:
@@ -461,7 +504,7 @@ class DiscriminatorLearner:
         if not self.group:
             return x
         m, k, r = int(x.shape[0]), int(self.reducer.world_size), int(self.reducer.rank)
-        return x[r * m // k: (r + 1) * m // k]
+        return x[r * m // k : (r + 1) * m // k]
 
     def _share(self, buf: WindowBuffer, count: int) -> torch.Tensor:
         """This replica's slice of `buf.sample(count, generator)` without gathering the other
@@ -469,8 +512,9 @@ class DiscriminatorLearner:
         keeps the single learner's random stream), the copy is this replica's 1/K of it."""
         return buf.take(self._slice(buf.sample_indices(count, self.generator)))
 
-    def _update_normalizer(self, disc: Discriminator, agent: torch.Tensor, agent_total: int,
-                           demo_buf: WindowBuffer) -> None:
+    def _update_normalizer(
+        self, disc: Discriminator, agent: torch.Tensor, agent_total: int, demo_buf: WindowBuffer
+    ) -> None:
         """Fold this replica's agent rows (`agent_total` over the group) and its share of as
         many demo windows into `disc`'s input normaliser (moments over the group)."""
         if agent_total == 0:
@@ -483,8 +527,9 @@ class DiscriminatorLearner:
         cfg = self.cfg
         return ppo_gradient_steps(cfg.ppo_epochs, num_rows, num_samples, cfg.ppo_minibatch_size, cfg.ppo_minibatch_unit)
 
-    def _train_per_ppo_minibatch(self, x: torch.Tensor, offset: int, far_all: torch.Tensor,
-                                 sizes: torch.Tensor) -> tuple[dict[str, float], dict[str, float]]:
+    def _train_per_ppo_minibatch(
+        self, x: torch.Tensor, offset: int, far_all: torch.Tensor, sizes: torch.Tensor
+    ) -> tuple[dict[str, float], dict[str, float]]:
         """The reference's schedule (module docstring, step 3): one step of each
         discriminator per PPO minibatch, D_full only where enough of the step is far.
 
@@ -506,7 +551,7 @@ class DiscriminatorLearner:
         rows_per_step = min(int(sizes.shape[0]), max(1, int(cfg.ppo_rows_factor * cfg.minibatch_size)))
         acc = {"full": _StepSums(self.device, self.group), "masked": _StepSums(self.device, self.group)}
         local = (offset, offset + int(x.shape[0]))
-        far_local = far_all[local[0]:local[1]].to(self.device)
+        far_local = far_all[local[0] : local[1]].to(self.device)
         for _ in range(self.ppo_steps(int(sizes.shape[0]), N)):
             rows = torch.randperm(int(sizes.shape[0]), generator=gen)[:rows_per_step]
             gidx = row_agent_indices(starts[rows], sizes[rows])
@@ -533,23 +578,40 @@ class DiscriminatorLearner:
                 cur_far, rep_far = cur[cur_is_far], rep[rep_is_far]
                 demo_far = self._share(self.demo_buf_full, n_far)
                 enough_replay = n_rep_far > cfg.full_min_samples
-                self.model.full.normalizer.update(torch.cat([cur_far, rep_far, demo_far] if enough_replay
-                                                            else [cur_far, demo_far]), reducer=self._reducer)
+                self.model.full.normalizer.update(
+                    torch.cat([cur_far, rep_far, demo_far] if enough_replay else [cur_far, demo_far]),
+                    reducer=self._reducer,
+                )
                 if enough_replay:
-                    self._step(self.model.full, self.opt_full, torch.cat([cur_far, rep_far]), demo_far,
-                               n_far + n_rep_far, n_far, acc["full"])
+                    self._step(
+                        self.model.full,
+                        self.opt_full,
+                        torch.cat([cur_far, rep_far]),
+                        demo_far,
+                        n_far + n_rep_far,
+                        n_far,
+                        acc["full"],
+                    )
         return acc["full"].means(self._reducer), acc["masked"].means(self._reducer)
 
-    def _step(self, disc, opt, agent: torch.Tensor, demo: torch.Tensor, agent_total: int, demo_total: int,
-              acc: "_StepSums") -> None:
+    def _step(
+        self, disc, opt, agent: torch.Tensor, demo: torch.Tensor, agent_total: int, demo_total: int, acc: _StepSums
+    ) -> None:
         """One Adam step of spec 6's loss on this replica's rows of a minibatch of
         `agent_total` agent and `demo_total` demo rows: the loss of a group's replica is its
         share of the minibatch's (`discriminator_loss`), the gradients are summed over the
         group, then clipped and applied as by a single learner."""
         group = self.group
         with autocast_context(self.device, self.cfg.autocast):
-            terms = discriminator_loss(disc, agent, demo, self.cfg, agent_total if group else None,
-                                       demo_total if group else None, penalties=not group or self.reducer.rank == 0)
+            terms = discriminator_loss(
+                disc,
+                agent,
+                demo,
+                self.cfg,
+                agent_total if group else None,
+                demo_total if group else None,
+                penalties=not group or self.reducer.rank == 0,
+            )
         opt.zero_grad(set_to_none=True)
         terms.total.backward()
         if group:
@@ -558,8 +620,9 @@ class DiscriminatorLearner:
         opt.step()
         acc.add(terms, agent_total, demo_total)
 
-    def _train_epochs(self, disc, opt, cur: torch.Tensor, offset: int, total: int, demo_buf: WindowBuffer,
-                      masked: bool) -> dict[str, float]:
+    def _train_epochs(
+        self, disc, opt, cur: torch.Tensor, offset: int, total: int, demo_buf: WindowBuffer, masked: bool
+    ) -> dict[str, float]:
         """Schedule 'epochs': `epochs` passes over the current windows (`cur`: this
         replica's rows offset.. of the group's `total`); each minibatch is joined by as many
         replay draws (D_full: the far ones among them) and matched by as many demo windows."""
@@ -620,7 +683,9 @@ class DiscriminatorLearner:
             if name in sd:
                 getattr(self, name).load_state_dict(sd[name])
             elif sd.get("buffers", True):
-                log.warning("DiscriminatorLearner.load_state_dict: no %s in the checkpoint; keeping the current buffer", name)
+                log.warning(
+                    "DiscriminatorLearner.load_state_dict: no %s in the checkpoint; keeping the current buffer", name
+                )
 
 
 class _StepSums:
@@ -639,12 +704,29 @@ class _StepSums:
     def add(self, terms: DiscLossTerms, agent_total: int, demo_total: int) -> None:
         a, d = terms.agent_logits, terms.demo_logits
         if self.group:
-            part = torch.stack([terms.total.detach(), terms.logistic.detach(), terms.grad_penalty.detach(),
-                                (a < 0).float().sum() / agent_total, (d > 0).float().sum() / demo_total,
-                                a.sum() / agent_total, d.sum() / demo_total])
+            part = torch.stack(
+                [
+                    terms.total.detach(),
+                    terms.logistic.detach(),
+                    terms.grad_penalty.detach(),
+                    (a < 0).float().sum() / agent_total,
+                    (d > 0).float().sum() / demo_total,
+                    a.sum() / agent_total,
+                    d.sum() / demo_total,
+                ]
+            )
         else:
-            part = torch.stack([terms.total.detach(), terms.logistic.detach(), terms.grad_penalty.detach(),
-                                (a < 0).float().mean(), (d > 0).float().mean(), a.mean(), d.mean()])
+            part = torch.stack(
+                [
+                    terms.total.detach(),
+                    terms.logistic.detach(),
+                    terms.grad_penalty.detach(),
+                    (a < 0).float().mean(),
+                    (d > 0).float().mean(),
+                    a.mean(),
+                    d.mean(),
+                ]
+            )
         self.sums += part.to(self.sums.dtype)
         self.steps += 1
 
@@ -663,8 +745,10 @@ def windows_of_chunks(chunks: Sequence[Any]) -> tuple[torch.Tensor, torch.Tensor
     ws, ds = [], []
     for c in chunks:
         if c.amp_windows is None or c.np_dist_windows is None:
-            raise ValueError(f"chunk (team_size={getattr(c, 'team_size', '?')}, table={getattr(c, 'table', '?')}) "
-                             "has no AMP windows (mover body?)")
+            raise ValueError(
+                f"chunk (team_size={getattr(c, 'team_size', '?')}, table={getattr(c, 'table', '?')}) "
+                "has no AMP windows (mover body?)"
+            )
         ws.append(np.asarray(c.amp_windows, np.float32).reshape(-1, AMP_INPUT_DIM))
         ds.append(np.asarray(c.np_dist_windows, np.float32).reshape(ws[-1].shape[0], -1))
     windows = torch.from_numpy(np.concatenate(ws))

@@ -54,30 +54,71 @@ META_FIELDS: tuple[str, ...] = ("team_size", "table", "policy_version", "discrim
 COLUMNS: tuple[Column, ...] = (
     Column("obs_proprio", F32, ("T", "E", "n", "P"), help="raw proprioception (spec 4.1)", bound="obs_proprio"),
     Column("obs_object", F32, ("T", "E", "n", "O"), help="raw object-token input (spec 4.2)", bound="obs_object"),
-    Column("obs_goal", F32, ("T", "E", "n", "G"), help="goal-token input, goal multiplier applied (spec 4.3)",
-           bound="obs_goal"),
-    Column("obs_teammates", F32, ("T", "E", "n", "m", "M"), help="teammate cues, self dropped (spec 4.4)",
-           bound="obs_teammates"),
+    Column(
+        "obs_goal",
+        F32,
+        ("T", "E", "n", "G"),
+        help="goal-token input, goal multiplier applied (spec 4.3)",
+        bound="obs_goal",
+    ),
+    Column(
+        "obs_teammates",
+        F32,
+        ("T", "E", "n", "m", "M"),
+        help="teammate cues, self dropped (spec 4.4)",
+        bound="obs_teammates",
+    ),
     Column("actions", F32, ("T", "E", "n", "A"), help="sampled actions, before clipping", bound="action"),
     Column("log_probs", F32, ("T", "E", "n"), help="log pi(a|s) under policy_version", bound="log_prob"),
     Column("values", F32, ("T", "E", "n"), help="critic values, de-normalised", bound="value"),
     Column("task_rewards", F32, ("T", "E", "n"), help="raw weighted task reward (spec 5)", bound="task_reward"),
-    Column("style_rewards", F32, ("T", "E", "n"), help="blended style reward (spec 6); 0 for the mover",
-           bound="style_reward"),
+    Column(
+        "style_rewards",
+        F32,
+        ("T", "E", "n"),
+        help="blended style reward (spec 6); 0 for the mover",
+        bound="style_reward",
+    ),
     Column("rewards", F32, ("T", "E", "n"), help="combined reward used by PPO (spec 5)", bound="reward"),
     Column("dones", np.dtype(np.bool_), ("T", "E"), help="episode ended with step t"),
     Column("bootstrap_values", F32, ("E", "n"), help="de-normalised values after the last step", bound="value"),
-    Column("amp_windows", F32, ("T", "E", "n", "W"), optional=True, help="agent AMP windows (spec 6)", bound="amp_frame"),
-    Column("np_dist_windows", F32, ("T", "E", "n", "F"), optional=True, help="d_np of the window frames",
-           bound="distance"),
-    Column("table_pose", F64, ("T", "E", "Q"), optional=True, help="table position | quaternion (object state)",
-           bound="table_pose"),
-    Column("agent_roots", F64, ("T", "E", "n", "R"), optional=True,
-           help="root position | heading yaw of every agent (object state)", bound="agent_roots"),
-    Column("hand_vectors", F32, ("T", "E", "n", "V"), optional=True,
-           help="nearest perimeter point -> hand, world axes (object state, spec 4.2)", bound="hand_vectors"),
-    Column("rim_roll", np.dtype(np.uint8), ("T", "E", "n"), optional=True,
-           help="perimeter index shown first in the object token (object state)"),
+    Column(
+        "amp_windows", F32, ("T", "E", "n", "W"), optional=True, help="agent AMP windows (spec 6)", bound="amp_frame"
+    ),
+    Column(
+        "np_dist_windows", F32, ("T", "E", "n", "F"), optional=True, help="d_np of the window frames", bound="distance"
+    ),
+    Column(
+        "table_pose",
+        F64,
+        ("T", "E", "Q"),
+        optional=True,
+        help="table position | quaternion (object state)",
+        bound="table_pose",
+    ),
+    Column(
+        "agent_roots",
+        F64,
+        ("T", "E", "n", "R"),
+        optional=True,
+        help="root position | heading yaw of every agent (object state)",
+        bound="agent_roots",
+    ),
+    Column(
+        "hand_vectors",
+        F32,
+        ("T", "E", "n", "V"),
+        optional=True,
+        help="nearest perimeter point -> hand, world axes (object state, spec 4.2)",
+        bound="hand_vectors",
+    ),
+    Column(
+        "rim_roll",
+        np.dtype(np.uint8),
+        ("T", "E", "n"),
+        optional=True,
+        help="perimeter index shown first in the object token (object state)",
+    ),
 )
 
 BOUND_HELP: dict[str, str] = {
@@ -135,5 +176,7 @@ def check_chunk(chunk) -> None:
             raise ValueError(f"column {col.name}: rank {arr.ndim}, expected {col.rank} {col.shape}")
         for sym, size in zip(col.shape, arr.shape):
             if sizes.setdefault(sym, size) != size:
-                raise ValueError(f"column {col.name}: dimension {sym} is {size}, expected {sizes[sym]} "
-                                 f"(shape {arr.shape}, symbols {col.shape})")
+                raise ValueError(
+                    f"column {col.name}: dimension {sym} is {size}, expected {sizes[sym]} "
+                    f"(shape {arr.shape}, symbols {col.shape})"
+                )

@@ -28,16 +28,18 @@ TEAM_NOISE_FRAMES = ("heading", "table")
 class ExplorationNoise(Protocol):
     """Draws eps (B, A) for the flat agent batch `inp` of `groups` [(num_envs, team_size)]."""
 
-    def sample(self, inp: Any, groups: list[tuple[int, int]], action_dim: int,
-               generator: torch.Generator) -> torch.Tensor: ...
+    def sample(
+        self, inp: Any, groups: list[tuple[int, int]], action_dim: int, generator: torch.Generator
+    ) -> torch.Tensor: ...
 
 
 @dataclass(frozen=True)
 class IndependentNoise:
     """i.i.d. standard-normal eps for every agent and action dimension (spec 8)."""
 
-    def sample(self, inp: Any, groups: list[tuple[int, int]], action_dim: int,
-               generator: torch.Generator) -> torch.Tensor:
+    def sample(
+        self, inp: Any, groups: list[tuple[int, int]], action_dim: int, generator: torch.Generator
+    ) -> torch.Tensor:
         rows = sum(e * n for e, n in groups)
         return torch.randn((rows, action_dim), generator=generator, dtype=torch.float32)
 
@@ -61,8 +63,9 @@ class TeamCorrelatedNoise:
         if self.frame not in TEAM_NOISE_FRAMES:
             raise ValueError(f"team_noise_frame must be one of {list(TEAM_NOISE_FRAMES)}, got {self.frame!r}")
 
-    def sample(self, inp: Any, groups: list[tuple[int, int]], action_dim: int,
-               generator: torch.Generator) -> torch.Tensor:
+    def sample(
+        self, inp: Any, groups: list[tuple[int, int]], action_dim: int, generator: torch.Generator
+    ) -> torch.Tensor:
         inward = inp.object[:, :2] if self.frame == "table" else None
         sizes = None if self.team_sizes is None else list(self.team_sizes)
         return team_correlated_noise(groups, action_dim, self.rho, generator, inward=inward, team_sizes=sizes)
@@ -78,9 +81,14 @@ def exploration_noise(ppo: Any) -> ExplorationNoise:
     return TeamCorrelatedNoise(rho, ppo.team_noise_frame, None if sizes is None else tuple(sizes))
 
 
-def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: float,
-                          generator: torch.Generator | None = None, inward: torch.Tensor | None = None,
-                          team_sizes: list[int] | None = None) -> torch.Tensor:
+def team_correlated_noise(
+    groups: list[tuple[int, int]],
+    action_dim: int,
+    rho: float,
+    generator: torch.Generator | None = None,
+    inward: torch.Tensor | None = None,
+    team_sizes: list[int] | None = None,
+) -> torch.Tensor:
     """Standard-normal exploration noise (B, A), correlated between the agents of one env.
 
     groups: (num_envs, team_size) per group, in the sampler's flat row order (env-major, then
@@ -110,15 +118,17 @@ def team_correlated_noise(groups: list[tuple[int, int]], action_dim: int, rho: f
     total = sum(e * n for e, n in groups)
     if inward is not None:
         if action_dim < 2 or tuple(inward.shape) != (total, 2):
-            raise ValueError(f"team_correlated_noise: inward must be ({total}, 2) with action_dim >= 2, "
-                             f"got {tuple(inward.shape)} and {action_dim}")
+            raise ValueError(
+                f"team_correlated_noise: inward must be ({total}, 2) with action_dim >= 2, "
+                f"got {tuple(inward.shape)} and {action_dim}"
+            )
     parts, row = [], 0
     for num_envs, team_size in groups:
         team = torch.randn((num_envs, 1, action_dim), generator=generator).expand(num_envs, team_size, action_dim)
         own = torch.randn((num_envs, team_size, action_dim), generator=generator)
         r = rho if team_sizes is None or team_size in team_sizes else 0.0
         if inward is not None:
-            c = inward[row:row + num_envs * team_size].reshape(num_envs, team_size, 2).to(team.dtype)
+            c = inward[row : row + num_envs * team_size].reshape(num_envs, team_size, 2).to(team.dtype)
             c = c / torch.linalg.vector_norm(c, dim=-1, keepdim=True).clamp_min(1e-6)
             t = torch.stack([-c[..., 1], c[..., 0]], dim=-1)
             planar = team[..., 0:1] * c + team[..., 1:2] * t

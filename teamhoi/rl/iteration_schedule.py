@@ -43,9 +43,11 @@ class IterationSchedule:
     discriminator_steps: int  # D_masked's steps (D_full's at most as many); 0 without AMP
 
     def line(self) -> str:
-        return (f"schedule: envs {self.envs}, rows per iteration {self.rows}, agent-steps per iteration "
-                f"{self.agent_steps}, minibatches per epoch {self.minibatches_per_epoch}, discriminator steps per "
-                f"iteration {self.discriminator_steps}")
+        return (
+            f"schedule: envs {self.envs}, rows per iteration {self.rows}, agent-steps per iteration "
+            f"{self.agent_steps}, minibatches per epoch {self.minibatches_per_epoch}, discriminator steps per "
+            f"iteration {self.discriminator_steps}"
+        )
 
 
 def batch_rows(groups: list[tuple[int, str, int]], horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -78,7 +80,13 @@ def iteration_schedule(cfg, seed: int = 0) -> IterationSchedule:
     else:  # "epochs": passes over the iteration's agent windows (DiscriminatorLearner._train_epochs)
         d_steps = amp.epochs * max(1, math.ceil(samples / amp.minibatch_size))
     return IterationSchedule(
-        groups=tuple(groups), envs=sum(e for _, _, e in groups), rows=rows, agent_steps=samples,
-        minibatches_per_epoch=num_mb, minibatch_rows=mb_rows, minibatch_agent_steps=mb_samples,
+        groups=tuple(groups),
+        envs=sum(e for _, _, e in groups),
+        rows=rows,
+        agent_steps=samples,
+        minibatches_per_epoch=num_mb,
+        minibatch_rows=mb_rows,
+        minibatch_agent_steps=mb_samples,
         ppo_steps=ppo_gradient_steps(ppo.epochs, rows, samples, ppo.minibatch_size, ppo.minibatch_unit),
-        discriminator_steps=d_steps)
+        discriminator_steps=d_steps,
+    )

@@ -89,8 +89,9 @@ class _Capture:
             return {_TAG: "np_scalar", "value": np.array(v)}
         if isinstance(v, np.dtype):
             return {_TAG: "dtype", "name": v.str}
-        if isinstance(v, (type, types.FunctionType, types.BuiltinFunctionType, types.MethodType, types.ModuleType)) \
-                or _is_mj(v, "MjModel"):
+        if isinstance(
+            v, (type, types.FunctionType, types.BuiltinFunctionType, types.MethodType, types.ModuleType)
+        ) or _is_mj(v, "MjModel"):
             return {_TAG: "fresh"}
         ref = self.memo.get(id(v))
         if ref is not None:
@@ -117,18 +118,32 @@ class _Capture:
             spec = mj.mjtState.mjSTATE_INTEGRATION
             state = np.empty(mj.mj_stateSize(v.model, spec))
             mj.mj_getState(v.model, v, state, spec)
-            return {_TAG: "mjdata", "id": idx, "arrays": {k: a.copy() for k, a in _mjdata_arrays(v).items() if a.size},
-                    "state": state, "time": float(v.time)}
+            return {
+                _TAG: "mjdata",
+                "id": idx,
+                "arrays": {k: a.copy() for k, a in _mjdata_arrays(v).items() if a.size},
+                "state": state,
+                "time": float(v.time),
+            }
         cls = type(v)
         if not cls.__module__.startswith("teamhoi."):
-            raise PlainStateError(f"{cls.__module__}.{cls.__qualname__} cannot be stored as plain data (only "
-                                  "teamhoi classes, numpy, torch, MuJoCo data and builtins)")
-        fields = v.__getstate__() if hasattr(cls, "__getstate__") and cls.__getstate__ is not object.__getstate__ \
+            raise PlainStateError(
+                f"{cls.__module__}.{cls.__qualname__} cannot be stored as plain data (only "
+                "teamhoi classes, numpy, torch, MuJoCo data and builtins)"
+            )
+        fields = (
+            v.__getstate__()
+            if hasattr(cls, "__getstate__") and cls.__getstate__ is not object.__getstate__
             else vars(v)
+        )
         if not isinstance(fields, dict):
             raise PlainStateError(f"{cls.__qualname__}.__getstate__ returned {type(fields).__name__}, not a dict")
-        return {_TAG: "object", "id": idx, "class": f"{cls.__module__}:{cls.__qualname__}",
-                "fields": {k: self.encode(x) for k, x in fields.items()}}
+        return {
+            _TAG: "object",
+            "id": idx,
+            "class": f"{cls.__module__}:{cls.__qualname__}",
+            "fields": {k: self.encode(x) for k, x in fields.items()},
+        }
 
 
 def _resolve_class(name: str) -> type:
@@ -165,8 +180,10 @@ class _Restore:
             return p["value"]
         if kind == "fresh":
             if fresh is None:
-                raise PlainStateError("a model / class / function is taken from the freshly built object, which "
-                                      "has none here (configuration differs from the checkpoint's?)")
+                raise PlainStateError(
+                    "a model / class / function is taken from the freshly built object, which "
+                    "has none here (configuration differs from the checkpoint's?)"
+                )
             return fresh
         if kind == "ref":
             return self.objects[p["id"]]
@@ -193,8 +210,11 @@ class _Restore:
             name = p["state"].get("bit_generator")
             if name not in _BIT_GENERATORS:
                 raise PlainStateError(f"bit generator {name!r}; allowed {list(_BIT_GENERATORS)}")
-            g = fresh if isinstance(fresh, np.random.Generator) and type(fresh.bit_generator).__name__ == name \
+            g = (
+                fresh
+                if isinstance(fresh, np.random.Generator) and type(fresh.bit_generator).__name__ == name
                 else np.random.Generator(getattr(np.random, name)())
+            )
             g.bit_generator.state = p["state"]
             self.objects[idx] = g
             return g
@@ -208,8 +228,9 @@ class _Restore:
                 if dst is not None and dst.shape == arr.shape:
                     dst[...] = arr
             fresh.time = p["time"]
-            mj.mj_setState(fresh.model, fresh, np.asarray(p["state"], dtype=np.float64),
-                           mj.mjtState.mjSTATE_INTEGRATION)
+            mj.mj_setState(
+                fresh.model, fresh, np.asarray(p["state"], dtype=np.float64), mj.mjtState.mjSTATE_INTEGRATION
+            )
             self.objects[idx] = fresh
             return fresh
         if kind == "object":
@@ -218,8 +239,7 @@ class _Restore:
             self.objects[idx] = inst
             current = vars(fresh) if inst is fresh else {}
             fields = {k: self.decode(v, current.get(k)) for k, v in p["fields"].items()}
-            if hasattr(cls, "__setstate__") and getattr(cls, "__setstate__") is not getattr(object, "__setstate__",
-                                                                                             None):
+            if hasattr(cls, "__setstate__") and cls.__setstate__ is not getattr(object, "__setstate__", None):
                 inst.__setstate__(fields)
             else:
                 inst.__dict__.update(fields)

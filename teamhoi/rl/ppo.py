@@ -49,14 +49,31 @@ from teamhoi.rl.schedule import Schedule
 log = logging.getLogger(__name__)
 
 
-def _update_stats(version: int, m: dict[str, float], ev: float, before: dict, after: dict, ret_stats: dict,
-                  samples: int, stale_fraction: float, steps: int, seconds: float, epochs: int) -> "PPOStats":
+def _update_stats(
+    version: int,
+    m: dict[str, float],
+    ev: float,
+    before: dict,
+    after: dict,
+    ret_stats: dict,
+    samples: int,
+    stale_fraction: float,
+    steps: int,
+    seconds: float,
+    epochs: int,
+) -> PPOStats:
     """PPOStats of one update (the one-learner and the learner-group paths alike): `m` the
     per-minibatch means of the losses, KL, clip fraction and gradient norm; `before`,
     `after`, `ret_stats` per team size (mean, std, count)."""
     return PPOStats(
-        policy_version=version, policy_loss=m["policy"], value_loss=m["value"], bounds_loss=m["bounds"],
-        total_loss=m["total"], approx_kl=m["kl"], clip_fraction=m["clipfrac"], explained_variance=ev,
+        policy_version=version,
+        policy_loss=m["policy"],
+        value_loss=m["value"],
+        bounds_loss=m["bounds"],
+        total_loss=m["total"],
+        approx_kl=m["kl"],
+        clip_fraction=m["clipfrac"],
+        explained_variance=ev,
         grad_norm=m["grad"],
         advantage_mean_before={n: s[0] for n, s in before.items()},
         advantage_std_before={n: s[1] for n, s in before.items()},
@@ -64,8 +81,12 @@ def _update_stats(version: int, m: dict[str, float], ev: float, before: dict, af
         advantage_std_after={n: s[1] for n, s in after.items()},
         return_mean={n: s[0] for n, s in ret_stats.items()},
         samples_per_team_size={n: s[2] for n, s in before.items()},
-        samples=samples, stale_fraction=stale_fraction, minibatches=steps, update_seconds=seconds,
-        samples_per_s=samples / seconds, sample_passes_per_s=samples * epochs / seconds,
+        samples=samples,
+        stale_fraction=stale_fraction,
+        minibatches=steps,
+        update_seconds=seconds,
+        samples_per_s=samples / seconds,
+        sample_passes_per_s=samples * epochs / seconds,
     )
 
 
@@ -90,15 +111,13 @@ def resolve_device(device: str) -> torch.device:
     raise ValueError(f"device must be one of {list(DEVICES)} (or 'cuda:N'), got {device!r}")
 
 
-
-
-def learning_rate_schedule(cfg: "PPOConfig") -> Schedule:
+def learning_rate_schedule(cfg: PPOConfig) -> Schedule:
     """The learning rate over the run (`Schedule`): constant (spec 8), or linear down to
     learning_rate * learning_rate_final at the end of the run."""
     return Schedule(float(cfg.learning_rate), cfg.learning_rate_schedule, float(cfg.learning_rate_final))
 
 
-def scheduled_learning_rate(cfg: "PPOConfig", progress: float) -> float:
+def scheduled_learning_rate(cfg: PPOConfig, progress: float) -> float:
     """Learning rate at `progress` in [0, 1] of the run (clamped), see `learning_rate_schedule`."""
     return learning_rate_schedule(cfg).at(progress)
 
@@ -113,8 +132,13 @@ MAX_LOG_RATIO = 50.0
 STALE_WEIGHT_MAX = 2.0
 
 
-def clipped_surrogate_loss(log_probs: torch.Tensor, old_log_probs: torch.Tensor, advantages: torch.Tensor, clip: float,
-                           weights: torch.Tensor | None = None) -> torch.Tensor:
+def clipped_surrogate_loss(
+    log_probs: torch.Tensor,
+    old_log_probs: torch.Tensor,
+    advantages: torch.Tensor,
+    clip: float,
+    weights: torch.Tensor | None = None,
+) -> torch.Tensor:
     """mean(max(-A r, -A clip(r, 1-eps, 1+eps))), r = exp(logp - logp_old).
 
     `weights` (optional, detached): per-sample behaviour-correction weights of the decoupled
@@ -280,8 +304,9 @@ def sum_rows_before(reducer: Reducer, count: int) -> int:
     return int(reducer.sum_(counts)[: int(reducer.rank)].sum())
 
 
-def _group_stats(reducer: Reducer, x: torch.Tensor, team_sizes: torch.Tensor,
-                 labels: int) -> dict[int, tuple[float, float, int]]:
+def _group_stats(
+    reducer: Reducer, x: torch.Tensor, team_sizes: torch.Tensor, labels: int
+) -> dict[int, tuple[float, float, int]]:
     """`group_mean_std` over every replica's samples (unbiased std, 0 for one sample)."""
     count, mean, ss = group_moments(reducer, x, team_sizes, labels)
     out = {}
@@ -291,8 +316,9 @@ def _group_stats(reducer: Reducer, x: torch.Tensor, team_sizes: torch.Tensor,
     return out
 
 
-def _normalize_advantages_group(reducer: Reducer, adv: torch.Tensor, team_sizes: torch.Tensor, labels: int,
-                                mode: str) -> torch.Tensor:
+def _normalize_advantages_group(
+    reducer: Reducer, adv: torch.Tensor, team_sizes: torch.Tensor, labels: int, mode: str
+) -> torch.Tensor:
     """`normalize_advantages` with the mean / std (ddof 1) of every replica's samples: per
     team size (spec 8), over all samples ('global'), or none."""
     if mode == "none":
@@ -305,15 +331,17 @@ def _normalize_advantages_group(reducer: Reducer, adv: torch.Tensor, team_sizes:
     return ((adv.to(torch.float64) - mean[lab]) / (std[lab] + ADV_EPS)).to(adv.dtype)
 
 
-def _team_stats(reducer: Reducer, x: torch.Tensor, team_sizes: torch.Tensor,
-               labels: int) -> dict[int, tuple[float, float, int]]:
+def _team_stats(
+    reducer: Reducer, x: torch.Tensor, team_sizes: torch.Tensor, labels: int
+) -> dict[int, tuple[float, float, int]]:
     """Per team size (mean, std, count) of the update's samples: `group_mean_std` for one
     learner, `_group_stats` over every replica of a group."""
     return _group_stats(reducer, x, team_sizes, labels) if is_group(reducer) else group_mean_std(x, team_sizes)
 
 
-def _normalized_advantages(reducer: Reducer, adv: torch.Tensor, team_sizes: torch.Tensor, labels: int,
-                           mode: str) -> torch.Tensor:
+def _normalized_advantages(
+    reducer: Reducer, adv: torch.Tensor, team_sizes: torch.Tensor, labels: int, mode: str
+) -> torch.Tensor:
     """`normalize_advantages` for one learner, `_normalize_advantages_group` for a group."""
     if is_group(reducer):
         return _normalize_advantages_group(reducer, adv, team_sizes, labels, mode)
@@ -346,8 +374,9 @@ def ppo_gradient_steps(epochs: int, num_rows: int, num_samples: int, minibatch_s
     return int(epochs) * minibatches_per_epoch(num_rows, num_samples, minibatch_size, unit)
 
 
-def row_minibatches(row_starts: torch.Tensor, row_sizes: torch.Tensor, num_mb: int,
-                    generator: torch.Generator) -> list[torch.Tensor]:
+def row_minibatches(
+    row_starts: torch.Tensor, row_sizes: torch.Tensor, num_mb: int, generator: torch.Generator
+) -> list[torch.Tensor]:
     """Shuffle the environment rows and split them into `num_mb` minibatches; each is
     returned as the indices of its rows' agent samples (spec 8: the reference's minibatch
     counts rows of its padded agent slots; a row's agents stay together)."""
@@ -367,13 +396,21 @@ def _check_chunk(c: RolloutChunk, action_dim: int) -> None:
         raise ValueError(f"RolloutChunk.team_size={c.team_size} but actions have n={n} (shape {c.actions.shape})")
     if c.actions.shape[3] != action_dim:
         raise ValueError(f"RolloutChunk.actions width {c.actions.shape[3]} != NetworkConfig.action_dim {action_dim}")
-    expect = {"log_probs": (T, E, n), "values": (T, E, n), "rewards": (T, E, n), "dones": (T, E), "bootstrap_values": (E, n)}
+    expect = {
+        "log_probs": (T, E, n),
+        "values": (T, E, n),
+        "rewards": (T, E, n),
+        "dones": (T, E),
+        "bootstrap_values": (E, n),
+    }
     for name, shape in expect.items():
         got = tuple(np.shape(getattr(c, name)))
         if got != shape:
             raise ValueError(f"RolloutChunk.{name} has shape {got}, expected {shape}")
     if c.obs_teammates.shape[:4] != (T, E, n, n - 1):
-        raise ValueError(f"RolloutChunk.obs_teammates has shape {c.obs_teammates.shape}, expected ({T}, {E}, {n}, {n - 1}, 9)")
+        raise ValueError(
+            f"RolloutChunk.obs_teammates has shape {c.obs_teammates.shape}, expected ({T}, {E}, {n}, {n - 1}, 9)"
+        )
 
 
 def build_batch(chunks: Sequence[RolloutChunk], cfg: PPOConfig, action_dim: int, device: torch.device) -> PPOBatch:
@@ -433,8 +470,13 @@ class PPOLearner:
     ckpt = learner.state_dict(); learner.load_state_dict(ckpt)   # bit-exact resume
     """
 
-    def __init__(self, net_cfg: NetworkConfig, cfg: PPOConfig | None = None, model: ActorCritic | None = None,
-                 reducer: Reducer | None = None):
+    def __init__(
+        self,
+        net_cfg: NetworkConfig,
+        cfg: PPOConfig | None = None,
+        model: ActorCritic | None = None,
+        reducer: Reducer | None = None,
+    ):
         """`reducer`: this learner is one replica of a learner group (`teamhoi.nn.reducer`);
         `update` then takes this replica's shard of the chunks and every replica applies
         the update of all shards together (`update_batch`). None: one learner, a group of one."""
@@ -447,8 +489,9 @@ class PPOLearner:
             log.info("NetworkConfig.value_norm is False: the critic learns raw returns")
         # foreach: one multi-tensor kernel per Adam operation instead of one per parameter
         # (torch's default on CUDA, not on CPU); the same arithmetic, bit for bit.
-        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.cfg.learning_rate, eps=self.cfg.adam_eps,
-                                          foreach=True)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=self.cfg.learning_rate, eps=self.cfg.adam_eps, foreach=True
+        )
         # CPU generator: the same shuffles on any device, and its state is checkpointed.
         self.generator = torch.Generator(device="cpu")
         self.generator.manual_seed(int(self.cfg.seed))
@@ -496,8 +539,10 @@ class PPOLearner:
         model.train()
         labels = int(self.net_cfg.max_team_size) + 1
         if group and batch.size and int(batch.team_sizes.max()) >= labels:
-            raise ValueError(f"PPOLearner: team size {int(batch.team_sizes.max())} > NetworkConfig.max_team_size "
-                             f"{self.net_cfg.max_team_size}")
+            raise ValueError(
+                f"PPOLearner: team size {int(batch.team_sizes.max())} > NetworkConfig.max_team_size "
+                f"{self.net_cfg.max_team_size}"
+            )
         row_sizes = batch.row_sizes if batch.row_sizes is not None else torch.ones(batch.size, dtype=torch.int64)
         all_row_sizes = gather_cat(R, row_sizes.to(torch.int64))[0] if group else row_sizes.to(torch.int64)
         N = int(all_row_sizes.sum())
@@ -539,19 +584,37 @@ class PPOLearner:
                 share = idx.numel() / max(1, global_idx.numel())  # this replica's rows / the minibatch's
                 if per_minibatch_norm:  # every replica takes part, with its rows of the minibatch
                     mb = obs.index(idx)
-                    model.obs_normalizer.update(mb.proprio, mb.object, mb.goal, mb.teammates, mb.teammate_mask,
-                                                reducer=R)
+                    model.obs_normalizer.update(
+                        mb.proprio, mb.object, mb.goal, mb.teammates, mb.teammate_mask, reducer=R
+                    )
                 self.optimizer.zero_grad(set_to_none=True)
                 if idx.numel():
                     with autocast_context(self.device, cfg.autocast):
                         logp, v, mean = model.evaluate(obs.index(idx), batch.actions[idx])
                         old = prox_log_probs[idx]
-                        losses = ppo_loss(logp, old, adv[idx], v, returns_n[idx], mean, cfg,
-                                          None if weights is None else weights[idx], clip)
+                        losses = ppo_loss(
+                            logp,
+                            old,
+                            adv[idx],
+                            v,
+                            returns_n[idx],
+                            mean,
+                            cfg,
+                            None if weights is None else weights[idx],
+                            clip,
+                        )
                     (losses.total * share).backward()
                     with torch.no_grad():
-                        part = torch.stack([losses.policy, losses.value, losses.bounds, losses.total,
-                                            approx_kl(logp, old), clip_fraction(logp, old, clip)]).detach()
+                        part = torch.stack(
+                            [
+                                losses.policy,
+                                losses.value,
+                                losses.bounds,
+                                losses.total,
+                                approx_kl(logp, old),
+                                clip_fraction(logp, old, clip),
+                            ]
+                        ).detach()
                         sums[: len(keys)] += part.to(sums.dtype) * share
                 if group:
                     sum_gradients(R, model.parameters())
@@ -564,8 +627,7 @@ class PPOLearner:
         R.sum_(sums)
         if not per_minibatch_norm:
             inp = batch.obs
-            model.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask,
-                                        reducer=R)
+            model.obs_normalizer.update(inp.proprio, inp.object, inp.goal, inp.teammates, inp.teammate_mask, reducer=R)
         self.policy_version += 1
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -573,8 +635,9 @@ class PPOLearner:
         m = {k: float(sums[i]) / steps for i, k in enumerate(keys)}
         m["grad"] = float(grad_sum) / steps
         stale_fraction = float(sums[len(keys)]) / max(1, N) if group else stale_local
-        return _update_stats(self.policy_version, m, ev, before, after, ret_stats, N, stale_fraction, steps, dt,
-                             cfg.epochs)
+        return _update_stats(
+            self.policy_version, m, ev, before, after, ret_stats, N, stale_fraction, steps, dt, cfg.epochs
+        )
 
     def _proximal(self, batch: PPOBatch, obs: PolicyInput) -> tuple[torch.Tensor, torch.Tensor | None, float]:
         """Log-probs the clipped ratio is taken against, and behaviour-correction weights.
@@ -640,7 +703,11 @@ class PPOLearner:
         if saved is not None:
             saved_cfg = NetworkConfig.from_dict(saved)
             if saved_cfg != self.net_cfg:
-                diff = {k: (v, getattr(self.net_cfg, k)) for k, v in asdict(saved_cfg).items() if getattr(self.net_cfg, k) != v}
+                diff = {
+                    k: (v, getattr(self.net_cfg, k))
+                    for k, v in asdict(saved_cfg).items()
+                    if getattr(self.net_cfg, k) != v
+                }
                 # goal_multiplier is a stage setting, not an architectural one.
                 diff.pop("goal_multiplier", None)
                 if diff:

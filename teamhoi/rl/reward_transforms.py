@@ -31,10 +31,14 @@ class RewardTransform:
     bootstrap_truncated: bool
 
     @classmethod
-    def from_config(cls, ppo: Any) -> "RewardTransform":
+    def from_config(cls, ppo: Any) -> RewardTransform:
         """From a run config's PPO section."""
-        return cls(float(ppo.task_reward_weight), float(ppo.style_reward_weight), float(ppo.gamma),
-                   bool(ppo.bootstrap_truncated))
+        return cls(
+            float(ppo.task_reward_weight),
+            float(ppo.style_reward_weight),
+            float(ppo.gamma),
+            bool(ppo.bootstrap_truncated),
+        )
 
     def combined(self, task: np.ndarray, style: np.ndarray, truncation_values: np.ndarray | None) -> np.ndarray:
         """(E, n) float32 PPO reward of one step; `truncation_values`: V(last observation) of the

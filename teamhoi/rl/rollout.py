@@ -36,7 +36,6 @@ bit-exactly.
 from __future__ import annotations
 
 import logging
-import math
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -62,15 +61,16 @@ class GroupSpec:
     num_envs: int
 
 
-def group_specs(cfg: TrainConfig, team_sizes: list[int] | None = None,
-                num_envs: int | None = None) -> list[GroupSpec]:
+def group_specs(cfg: TrainConfig, team_sizes: list[int] | None = None, num_envs: int | None = None) -> list[GroupSpec]:
     """The (team size, table) groups of a config, team size major: the config's layout
     (`EnvGroupsConfig.group_envs`) for its own groups, `num_envs` each when given."""
     sizes = cfg.envs.team_sizes if team_sizes is None else team_sizes
     layout = {(n, t): e for n, t, e in cfg.envs.group_envs()}
-    return [GroupSpec(n, t, num_envs if num_envs is not None
-                      else layout.get((n, t), cfg.envs.envs_for_team_size(n)))
-            for n in sizes for t in cfg.envs.tables]
+    return [
+        GroupSpec(n, t, num_envs if num_envs is not None else layout.get((n, t), cfg.envs.envs_for_team_size(n)))
+        for n in sizes
+        for t in cfg.envs.tables
+    ]
 
 
 def env_seed(base_seed: int, actor_index: int, group_index: int) -> int:
@@ -113,8 +113,15 @@ class Sampler:
     team_sizes / num_envs: override the config's groups (evaluation at other team sizes).
     """
 
-    def __init__(self, cfg: TrainConfig, actor_index: int = 0, team_sizes: list[int] | None = None,
-                 num_envs: int | None = None, episode_length: int | None = None, seed: int | None = None):
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        actor_index: int = 0,
+        team_sizes: list[int] | None = None,
+        num_envs: int | None = None,
+        episode_length: int | None = None,
+        seed: int | None = None,
+    ):
         from teamhoi.task.env import CarryEnv
 
         self.cfg = cfg
@@ -123,9 +130,19 @@ class Sampler:
         self.groups = group_specs(cfg, team_sizes, num_envs)
         ep_len = cfg.envs.episode_length if episode_length is None else episode_length
         amp_clip = cfg.amp.agent_frame_clip if cfg.amp.enabled else None
-        self.envs = [CarryEnv(cfg.envs.env_config(g.team_size, g.table, g.num_envs, env_seed(base_seed, actor_index, i),
-                                                  episode_length=ep_len, amp_frame_clip=amp_clip))
-                     for i, g in enumerate(self.groups)]
+        self.envs = [
+            CarryEnv(
+                cfg.envs.env_config(
+                    g.team_size,
+                    g.table,
+                    g.num_envs,
+                    env_seed(base_seed, actor_index, i),
+                    episode_length=ep_len,
+                    amp_frame_clip=amp_clip,
+                )
+            )
+            for i, g in enumerate(self.groups)
+        ]
         if cfg.envs.reward_weights:  # each CarryEnv applies them (EnvConfig.reward_weights)
             log.info("task reward weights overridden by envs.reward_weights: %s", self.envs[0].weights)
         self.obs_dims = self.envs[0].obs_dims
@@ -133,8 +150,10 @@ class Sampler:
         self.use_amp = cfg.uses_amp()
         self.max_team = max(g.team_size for g in self.groups)
         if cfg.network.max_team_size < self.max_team:
-            raise ValueError(f"network.max_team_size={cfg.network.max_team_size} is smaller than the largest "
-                             f"team of this sampler ({self.max_team}); raise network.max_team_size")
+            raise ValueError(
+                f"network.max_team_size={cfg.network.max_team_size} is smaller than the largest "
+                f"team of this sampler ({self.max_team}); raise network.max_team_size"
+            )
         self.pad_teammates = self.max_team - 1
         self.generator = torch.Generator().manual_seed(env_seed(base_seed, actor_index, 999_983))
         self.exploration: ExplorationNoise = exploration_noise(cfg.ppo)
@@ -150,8 +169,11 @@ class Sampler:
         if cfg.envs.team_size_draw == "per_reset" and team_sizes is None and num_envs is None:
             from teamhoi.rl.team_size_draw import TeamSizeRedraw
 
-            self.redraw = TeamSizeRedraw([(g.team_size, g.table) for g in self.groups],
-                                         [g.num_envs for g in self.groups], env_seed(base_seed, actor_index, 999_979))
+            self.redraw = TeamSizeRedraw(
+                [(g.team_size, g.table) for g in self.groups],
+                [g.num_envs for g in self.groups],
+                env_seed(base_seed, actor_index, 999_979),
+            )
         if cfg.envs.stagger_episodes:
             for i, env in enumerate(self.envs):
                 stagger_first_episode(env, np.random.default_rng([env_seed(base_seed, actor_index, i), 7]))
@@ -184,8 +206,13 @@ class Sampler:
     @torch.no_grad()
     def _infer(self, deterministic: bool):
         inp, spans = self._flat_obs()
-        noise = None if deterministic else self.exploration.sample(
-            inp, [(g.num_envs, g.team_size) for g in self.groups], self.action_dim, self.generator)
+        noise = (
+            None
+            if deterministic
+            else self.exploration.sample(
+                inp, [(g.num_envs, g.team_size) for g in self.groups], self.action_dim, self.generator
+            )
+        )
         out = self.policy.act(inp, generator=self.generator, deterministic=deterministic, noise=noise)
         return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
 
@@ -209,8 +236,11 @@ class Sampler:
             picks.append(np.flatnonzero(trunc))
         if not any(len(p) for p in picks):
             return [None] * len(steps)
-        groups = [{k: getattr(s.final_obs, k)[p] for k in ("proprio", "object", "goal", "teammates")}
-                  for s, p in zip(steps, picks) if len(p)]  # fmt: skip
+        groups = [
+            {k: getattr(s.final_obs, k)[p] for k in ("proprio", "object", "goal", "teammates")}
+            for s, p in zip(steps, picks)
+            if len(p)
+        ]
         values = self.policy.value(pack_observations(groups, pad_to=self.pad_teammates)).numpy()
         out: list[np.ndarray | None] = []
         start = 0
@@ -219,7 +249,7 @@ class Sampler:
                 out.append(None)
                 continue
             v = np.zeros((g.num_envs, g.team_size), np.float32)
-            v[p] = values[start:start + len(p) * g.team_size].reshape(len(p), g.team_size)
+            v[p] = values[start : start + len(p) * g.team_size].reshape(len(p), g.team_size)
             start += len(p) * g.team_size
             out.append(v)
         return out
@@ -235,7 +265,7 @@ class Sampler:
         out, start = [], 0
         for g in self.groups:
             B = g.num_envs * g.team_size
-            out.append(r[start:start + B].reshape(g.num_envs, g.team_size).astype(np.float32))
+            out.append(r[start : start + B].reshape(g.num_envs, g.team_size).astype(np.float32))
             start += B
         return out
 
@@ -252,8 +282,9 @@ class Sampler:
             steps = self._act(buf, actions, logp, values, spans, acc)
             t0 = time.perf_counter()
             styles = self._style_rewards(steps)
-            truncation = (self._truncation_values(steps) if self.reward_transform.bootstrap_truncated
-                          else [None] * len(steps))
+            truncation = (
+                self._truncation_values(steps) if self.reward_transform.bootstrap_truncated else [None] * len(steps)
+            )
             acc.t_net += time.perf_counter() - t0
             for gi, (g, step) in enumerate(zip(self.groups, steps)):
                 self._record_outcome(buf[gi], g, step, styles[gi], truncation[gi], acc)
@@ -264,8 +295,13 @@ class Sampler:
         metrics = self._collection_metrics(acc)
         if self.redraw is not None:
             metrics.update(self._regroup())
-        return SampleResult(chunks=chunks, metrics=metrics, agent_steps=acc.term_count,
-                            episodes=acc.episodes, final_r_form=dict(acc.final_form))
+        return SampleResult(
+            chunks=chunks,
+            metrics=metrics,
+            agent_steps=acc.term_count,
+            episodes=acc.episodes,
+            final_r_form=dict(acc.final_form),
+        )
 
     def _regroup(self) -> dict[str, float]:
         """envs.team_size_draw='per_reset': move the environments that drew another team size
@@ -283,7 +319,7 @@ class Sampler:
             out[f"team_size_draw/envs_n{n}"] = float(sum(g.num_envs for g in self.groups if g.team_size == n))
         return out
 
-    def _act(self, buf, actions, logp, values, spans, acc: "_Accumulator") -> list:
+    def _act(self, buf, actions, logp, values, spans, acc: _Accumulator) -> list:
         """Record each group's inputs and sampled outputs, step its environments with the
         actions clipped to [-1, 1]; the groups' EnvSteps."""
         steps = []
@@ -307,8 +343,9 @@ class Sampler:
             acc.t_sim += time.perf_counter() - t0
         return steps
 
-    def _record_outcome(self, rec, g: GroupSpec, step, style: np.ndarray, truncation_values: np.ndarray | None,
-                        acc: "_Accumulator") -> None:
+    def _record_outcome(
+        self, rec, g: GroupSpec, step, style: np.ndarray, truncation_values: np.ndarray | None, acc: _Accumulator
+    ) -> None:
         """One group's rewards (raw and combined, `reward_transform`), dones, AMP windows, and
         its share of the metrics."""
         task = np.asarray(step.task_reward, np.float32)
@@ -339,34 +376,45 @@ class Sampler:
             rec = buf[gi]
             a, b = spans[gi]
             stack = {k: np.stack(v, axis=0) for k, v in rec.items()}
-            chunks.append(RolloutChunk(
-                team_size=g.team_size, table=g.table, policy_version=self.policy_version,
-                discriminator_version=self.discriminator_version,
-                obs_proprio=stack["obs_proprio"].astype(np.float32, copy=False),
-                obs_object=stack["obs_object"].astype(np.float32, copy=False),
-                obs_goal=stack["obs_goal"].astype(np.float32, copy=False),
-                obs_teammates=stack["obs_teammates"].astype(np.float32, copy=False),
-                actions=stack["actions"].astype(np.float32, copy=False),
-                log_probs=stack["log_probs"].astype(np.float32, copy=False),
-                values=stack["values"].astype(np.float32, copy=False),
-                task_rewards=stack["task_rewards"], style_rewards=stack["style_rewards"],
-                rewards=stack["rewards"], dones=stack["dones"].astype(bool),
-                bootstrap_values=boot[a:b].reshape(g.num_envs, g.team_size).astype(np.float32),
-                amp_windows=stack["amp_windows"].astype(np.float32, copy=False) if self.use_amp else None,
-                np_dist_windows=stack["np_dist_windows"].astype(np.float32, copy=False) if self.use_amp else None,
-                # (every step's, or none: a sampler resumed from a checkpoint written before
-                # AgentObs had the state sends its first chunk with the full columns)
-                **{name: stack[name] for name in OBJECT_STATE_COLUMNS if len(rec.get(name, ())) == len(rec["actions"])},
-            ))
+            chunks.append(
+                RolloutChunk(
+                    team_size=g.team_size,
+                    table=g.table,
+                    policy_version=self.policy_version,
+                    discriminator_version=self.discriminator_version,
+                    obs_proprio=stack["obs_proprio"].astype(np.float32, copy=False),
+                    obs_object=stack["obs_object"].astype(np.float32, copy=False),
+                    obs_goal=stack["obs_goal"].astype(np.float32, copy=False),
+                    obs_teammates=stack["obs_teammates"].astype(np.float32, copy=False),
+                    actions=stack["actions"].astype(np.float32, copy=False),
+                    log_probs=stack["log_probs"].astype(np.float32, copy=False),
+                    values=stack["values"].astype(np.float32, copy=False),
+                    task_rewards=stack["task_rewards"],
+                    style_rewards=stack["style_rewards"],
+                    rewards=stack["rewards"],
+                    dones=stack["dones"].astype(bool),
+                    bootstrap_values=boot[a:b].reshape(g.num_envs, g.team_size).astype(np.float32),
+                    amp_windows=stack["amp_windows"].astype(np.float32, copy=False) if self.use_amp else None,
+                    np_dist_windows=stack["np_dist_windows"].astype(np.float32, copy=False) if self.use_amp else None,
+                    # (every step's, or none: a sampler resumed from a checkpoint written before
+                    # AgentObs had the state sends its first chunk with the full columns)
+                    **{
+                        name: stack[name]
+                        for name in OBJECT_STATE_COLUMNS
+                        if len(rec.get(name, ())) == len(rec["actions"])
+                    },
+                )
+            )
         return chunks
 
-    def _collection_metrics(self, acc: "_Accumulator") -> dict[str, float]:
+    def _collection_metrics(self, acc: _Accumulator) -> dict[str, float]:
         """Reward-term means per agent step, timing, episode statistics, end-of-episode r_form."""
         metrics = {f"reward/{k}": v / max(acc.term_count, 1) for k, v in acc.term_sums.items()}
         metrics["time/sim_s"] = acc.t_sim
         metrics["time/inference_s"] = acc.t_net
-        metrics["reward/combined"] = self.reward_transform.combined_mean(metrics.get("reward/task", 0.0),
-                                                                         metrics.get("reward/style", 0.0))
+        metrics["reward/combined"] = self.reward_transform.combined_mean(
+            metrics.get("reward/task", 0.0), metrics.get("reward/style", 0.0)
+        )
         metrics.update(episode_statistics(acc.episodes))
         final_form = acc.final_form
         for n in sorted({n for n, _ in final_form}):
@@ -410,8 +458,12 @@ class Sampler:
             t += 1
         out = []
         for gi, g in enumerate(self.groups):
-            rec = {"team_size": g.team_size, "table": g.table, "num_episodes": int(finished[gi].sum()),
-                   "length": float(lengths[gi][finished[gi]].mean()) if finished[gi].any() else float("nan")}
+            rec = {
+                "team_size": g.team_size,
+                "table": g.table,
+                "num_episodes": int(finished[gi].sum()),
+                "length": float(lengths[gi][finished[gi]].mean()) if finished[gi].any() else float("nan"),
+            }
             for name, vals in finals[gi].items():
                 rec[f"final/{name}"] = float(np.mean(vals))
             if episodes[gi]:
@@ -440,14 +492,18 @@ class Sampler:
         from teamhoi.rl import plain_state
 
         if isinstance(state["envs"], (bytes, bytearray)):
-            raise ValueError("sampler.envs: this checkpoint stores the environments pickled (written before "
-                             "checkpoints became plain data); resuming would unpickle them, which is refused. "
-                             "Continue from its weights with --init-from RUN (a new run folder) instead")
+            raise ValueError(
+                "sampler.envs: this checkpoint stores the environments pickled (written before "
+                "checkpoints became plain data); resuming would unpickle them, which is refused. "
+                "Continue from its weights with --init-from RUN (a new run folder) instead"
+            )
         if self.redraw is not None:
             draw = state.get("team_size_draw")
             if draw is None:
-                raise ValueError("sampler: this checkpoint was written with envs.team_size_draw='fixed', the config "
-                                 "says 'per_reset'; resume with the checkpoint's setting")
+                raise ValueError(
+                    "sampler: this checkpoint was written with envs.team_size_draw='fixed', the config "
+                    "says 'per_reset'; resume with the checkpoint's setting"
+                )
             # the fresh environments take the checkpoint's group sizes first, so that every
             # saved MjData has its counterpart to be restored onto
             for gi, e in enumerate(draw["num_envs"]):
@@ -457,8 +513,10 @@ class Sampler:
                     self.groups[gi] = GroupSpec(g.team_size, g.table, int(e))
             self.redraw.load_state_dict(draw)
         elif "team_size_draw" in state:
-            raise ValueError("sampler: this checkpoint was written with envs.team_size_draw='per_reset', the config "
-                             "says 'fixed'; resume with the checkpoint's setting")
+            raise ValueError(
+                "sampler: this checkpoint was written with envs.team_size_draw='per_reset', the config "
+                "says 'fixed'; resume with the checkpoint's setting"
+            )
         self.envs = plain_state.restore(state["envs"], self.envs)
         self._pending = plain_state.restore(state["pending"], self._pending)
         self.generator.set_state(state["generator"])
@@ -497,6 +555,7 @@ def episode_statistics(episodes: list[Any]) -> dict[str, float]:
 
 # ---------------------------------------------------------------------- model builders
 
+
 def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
     """The run's `NetworkConfig` (teamhoi.nn.network_config): its `network` section with the
     values the run derives beside it, the body's dimensions, the stage's goal multiplier
@@ -504,9 +563,14 @@ def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
     from teamhoi.nn.network_config import NetworkConfig
 
     return NetworkConfig.from_config(
-        cfg.network, proprio_dim=int(proprio_dim), action_dim=int(action_dim),
-        goal_multiplier=goal_multiplier(cfg.envs.stage), value_norm=cfg.ppo.value_normalization,
-        value_norm_clip=cfg.ppo.value_norm_clip, obs_normalization=cfg.ppo.obs_normalization)
+        cfg.network,
+        proprio_dim=int(proprio_dim),
+        action_dim=int(action_dim),
+        goal_multiplier=goal_multiplier(cfg.envs.stage),
+        value_norm=cfg.ppo.value_normalization,
+        value_norm_clip=cfg.ppo.value_norm_clip,
+        obs_normalization=cfg.ppo.obs_normalization,
+    )
 
 
 def build_actor_critic(cfg: TrainConfig, proprio_dim: int, action_dim: int):

@@ -92,8 +92,12 @@ class TeamSizeRedraw:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        return {"rng": self.rng.bit_generator.state, "pending": [p.tolist() for p in self.pending],
-                "num_envs": [int(len(p)) for p in self.pending], "moved": self.moved}
+        return {
+            "rng": self.rng.bit_generator.state,
+            "pending": [p.tolist() for p in self.pending],
+            "num_envs": [int(len(p)) for p in self.pending],
+            "moved": self.moved,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.rng.bit_generator.state = state["rng"]

@@ -53,8 +53,11 @@ def reset_rows(dones: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def split_windows(windows: np.ndarray, dones: np.ndarray) -> WindowFrames:
     """(T, E, n, F, D) windows + (T, E) dones -> WindowFrames (no check; see `windows_to_frames`)."""
     t, e = reset_rows(dones)
-    return WindowFrames(frames=windows[:, :, :, 0].copy(), history=windows[0, :, :, 1:].copy(),
-                        reset_frames=windows[t + 1, e, :, 1].copy())
+    return WindowFrames(
+        frames=windows[:, :, :, 0].copy(),
+        history=windows[0, :, :, 1:].copy(),
+        reset_frames=windows[t + 1, e, :, 1].copy(),
+    )
 
 
 def rebuild_windows(compact: WindowFrames, dones: np.ndarray) -> np.ndarray:
@@ -86,8 +89,10 @@ def windows_to_frames(windows: np.ndarray, dones: np.ndarray, frame_dim: int) ->
     full = windows.reshape(T, E, n, W // frame_dim, frame_dim)
     compact = split_windows(full, dones)
     if not np.array_equal(rebuild_windows(compact, dones), full):
-        raise ValueError("windows do not follow the environment's newest-first shift with resets "
-                         "(teamhoi.rl.wire): they cannot travel as frames")
+        raise ValueError(
+            "windows do not follow the environment's newest-first shift with resets "
+            "(teamhoi.rl.wire): they cannot travel as frames"
+        )
     return compact
 
 
@@ -136,8 +141,9 @@ def perimeter_count(table: str) -> int:
     return int(_table_perimeter(table)[0].shape[0])
 
 
-def rebuild_object_columns(table: str, table_pose: np.ndarray, agent_roots: np.ndarray, hand_vectors: np.ndarray,
-                           rim_roll: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def rebuild_object_columns(
+    table: str, table_pose: np.ndarray, agent_roots: np.ndarray, hand_vectors: np.ndarray, rim_roll: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(obs_object (T, E, n, 201), obs_teammates (T, E, n, n - 1, 9)) float32 from the
     object-state columns (`object_state_columns`, stacked over T) of a chunk of `table`.
 
@@ -158,11 +164,12 @@ def rebuild_object_columns(table: str, table_pose: np.ndarray, agent_roots: np.n
     table_quat = np.ascontiguousarray(pose[:, 3:])
     rim, _ = geo.perimeter_to_world(pts_local, nrm_local, table_pos, table_quat)
     state = obs_mod.ObjectState(
-        table_pos=table_pos, root_pos=np.ascontiguousarray(roots[..., :3]),
+        table_pos=table_pos,
+        root_pos=np.ascontiguousarray(roots[..., :3]),
         yaw=np.ascontiguousarray(roots[..., 3]),
         roll_start=np.asarray(rim_roll, dtype=np.int64).reshape(rows, n),
-        hand_vectors=np.asarray(hand_vectors).reshape(rows, n, -1))
+        hand_vectors=np.asarray(hand_vectors).reshape(rows, n, -1),
+    )
     objects = obs_mod.object_obs_from_state(state, rim).reshape(T, E, n, obs_mod.OBJECT_DIM)
     mates = obs_mod.drop_self(obs_mod.teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw))
     return objects, mates.reshape(T, E, n, n - 1, obs_mod.TEAMMATE_DIM)
-

@@ -21,8 +21,10 @@ from teamhoi.sim.tables import TableSpec
 
 _IMPLEMENTATIONS: dict[str, type[AgentBody]] = {cls.kind.name: cls for cls in (HumanoidBatch, MoverBatch)}
 if tuple(_IMPLEMENTATIONS) != BODY_KINDS or any(c.kind is not BODIES[k] for k, c in _IMPLEMENTATIONS.items()):
-    raise ImportError(f"teamhoi.sim.bodies implements {tuple(_IMPLEMENTATIONS)}; teamhoi.constants.BODIES "
-                      f"registers {BODY_KINDS}: give every registered body exactly one AgentBody class")
+    raise ImportError(
+        f"teamhoi.sim.bodies implements {tuple(_IMPLEMENTATIONS)}; teamhoi.constants.BODIES "
+        f"registers {BODY_KINDS}: give every registered body exactly one AgentBody class"
+    )
 
 
 def body_class(kind: str) -> type[AgentBody]:

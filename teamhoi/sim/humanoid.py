@@ -28,8 +28,8 @@ from typing import ClassVar
 import mujoco
 import numpy as np
 
-from teamhoi.sim import humanoid_spec as hs
 from teamhoi.constants import BODIES, BodyKind
+from teamhoi.sim import humanoid_spec as hs
 from teamhoi.sim.body import AgentBody, replay_kinematics
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics, wxyz_to_xyzw
 from teamhoi.sim.scene import HumanoidLayout, PhysicsSetting, humanoid_layout, humanoid_spec
@@ -84,7 +84,7 @@ class HumanoidBatch(AgentBody):
         return humanoid_spec()
 
     @classmethod
-    def create(cls, model: mujoco.MjModel, team_size: int, num_envs: int) -> "HumanoidBatch":
+    def create(cls, model: mujoco.MjModel, team_size: int, num_envs: int) -> HumanoidBatch:
         return cls(model=model, layout=humanoid_layout(model, team_size), num_envs=num_envs)
 
     @staticmethod
@@ -98,9 +98,13 @@ class HumanoidBatch(AgentBody):
         T, n = qpos.shape[0], layout.team_size
         xpos, xquat = replay_kinematics(model, qpos, layout.body_ids)
         root = qpos[:, layout.root_qpos[:, None] + np.arange(7)]  # (T, n, 7) free joints
-        return {"root_pos": root[..., :3], "root_quat": wxyz_to_xyzw(root[..., 3:]),
-                "dof_pos": qpos[:, layout.hinge_qpos].reshape(T, n, -1), "body_pos": xpos,
-                "body_quat": wxyz_to_xyzw(xquat)}
+        return {
+            "root_pos": root[..., :3],
+            "root_quat": wxyz_to_xyzw(root[..., 3:]),
+            "dof_pos": qpos[:, layout.hinge_qpos].reshape(T, n, -1),
+            "body_pos": xpos,
+            "body_quat": wxyz_to_xyzw(xquat),
+        }
 
     @staticmethod
     def scene_names() -> dict[str, np.ndarray]:
@@ -127,8 +131,9 @@ class HumanoidBatch(AgentBody):
         a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
         return self.offset + self.scale * a
 
-    def apply_actions(self, datas: list[mujoco.MjData], actions: np.ndarray,
-                      raw: RawStateBuffers | None = None) -> None:  # fmt: skip
+    def apply_actions(
+        self, datas: list[mujoco.MjData], actions: np.ndarray, raw: RawStateBuffers | None = None
+    ) -> None:
         """PD targets of the actions into every MjData (`raw` unused: the targets need no state)."""
         targets = self.pd_targets(actions).reshape(len(datas), -1)
         for e, d in enumerate(datas):

@@ -99,9 +99,7 @@ DOF_OFFSETS: tuple[int, ...] = tuple(int(x) for x in np.cumsum([0] + [j.num_dof 
 assert DOF_OFFSETS == (0, 3, 6, 9, 10, 13, 14, 17, 18, 21, 24, 25, 28)
 
 # Per-DoF hinge names as used in the MJCF ("abdomen_x", ..., "right_elbow", ...).
-DOF_NAMES: tuple[str, ...] = tuple(
-    (f"{j.name}_{ax}" if j.num_dof == 3 else j.name) for j in JOINTS for ax in j.axes
-)
+DOF_NAMES: tuple[str, ...] = tuple((f"{j.name}_{ax}" if j.num_dof == 3 else j.name) for j in JOINTS for ax in j.axes)
 
 DOF_LOW: np.ndarray = np.deg2rad(np.array([r[0] for j in JOINTS for r in j.range_deg], dtype=np.float64))
 DOF_HIGH: np.ndarray = np.deg2rad(np.array([r[1] for j in JOINTS for r in j.range_deg], dtype=np.float64))

@@ -107,9 +107,15 @@ def mover_spec() -> mujoco.MjSpec:
     )
     # a nose, so the heading is visible in renders; it does not collide
     root.add_geom(
-        name="nose", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.05, 0, 0], pos=[MOVER_RADIUS, 0, 0.7],
-        contype=0, conaffinity=0, mass=0.01, rgba=[0.9, 0.9, 0.2, 1.0],
-    )  # fmt: skip
+        name="nose",
+        type=mujoco.mjtGeom.mjGEOM_SPHERE,
+        size=[0.05, 0, 0],
+        pos=[MOVER_RADIUS, 0, 0.7],
+        contype=0,
+        conaffinity=0,
+        mass=0.01,
+        rgba=[0.9, 0.9, 0.2, 1.0],
+    )
     hands = root.add_body(name="hands", pos=[0.0, 0.0, HAND_HEIGHT_DEFAULT - MOVER_ROOT_HEIGHT])
     hands.add_joint(
         name="hand_z",
@@ -129,7 +135,11 @@ def mover_spec() -> mujoco.MjSpec:
             friction=[1.0, 0.005, 0.0001],
             rgba=[0.9, 0.5, 0.3, 1.0],
         )
-    for jn, kv, f in (("root_x", BASE_KV, BASE_FORCE), ("root_y", BASE_KV, BASE_FORCE), ("root_yaw", YAW_KV, YAW_TORQUE)):
+    for jn, kv, f in (
+        ("root_x", BASE_KV, BASE_FORCE),
+        ("root_y", BASE_KV, BASE_FORCE),
+        ("root_yaw", YAW_KV, YAW_TORQUE),
+    ):
         a = spec.add_actuator(name=jn, target=jn, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         a.set_to_velocity(kv=kv)
         a.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
@@ -165,7 +175,10 @@ def mover_layout(model: mujoco.MjModel, team_size: int) -> MoverLayout:
     if (joints < 0).any():
         raise KeyError("scene is not a mover scene (missing a{i}/root_x ... joints)")
     acts = np.array(
-        [[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, agent_prefix(i) + j) for j in MOVER_JOINTS] for i in range(team_size)]
+        [
+            [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, agent_prefix(i) + j) for j in MOVER_JOINTS]
+            for i in range(team_size)
+        ]
     )
     tb, tq, td, _ = table_indices(model)
     return MoverLayout(
@@ -202,7 +215,7 @@ class MoverBatch(AgentBody):
         return mover_spec()
 
     @classmethod
-    def create(cls, model: mujoco.MjModel, team_size: int, num_envs: int) -> "MoverBatch":
+    def create(cls, model: mujoco.MjModel, team_size: int, num_envs: int) -> MoverBatch:
         return cls(model=model, layout=mover_layout(model, team_size), num_envs=num_envs)
 
     @staticmethod
@@ -213,7 +226,9 @@ class MoverBatch(AgentBody):
     def replay_arrays(model: mujoco.MjModel, layout: MoverLayout, qpos: np.ndarray) -> dict[str, np.ndarray]:
         """Root position and heading, and both hands' world positions (no skeleton)."""
         T, n = qpos.shape[0], layout.team_size
-        xpos, _ = replay_kinematics(model, qpos, np.concatenate([layout.root_body[:, None], layout.hand_bodies], axis=1))
+        xpos, _ = replay_kinematics(
+            model, qpos, np.concatenate([layout.root_body[:, None], layout.hand_bodies], axis=1)
+        )
         yaw = qpos[:, layout.qpos[:, 2]]  # (T, n)
         quat = np.zeros((T, n, 4))
         quat[..., 2], quat[..., 3] = np.sin(0.5 * yaw), np.cos(0.5 * yaw)

@@ -81,7 +81,7 @@ class RawStateBuffers:
         for f in self.FIELDS:
             getattr(self, f)[e] = views[f][e]
 
-    def subset(self, envs: np.ndarray) -> "RawStateBuffers":
+    def subset(self, envs: np.ndarray) -> RawStateBuffers:
         """A copy holding only the rows `envs` (same model)."""
         out = object.__new__(RawStateBuffers)
         for name in self.FIELDS:

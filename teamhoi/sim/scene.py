@@ -75,20 +75,41 @@ def decorate_for_rendering(spec: mujoco.MjSpec) -> None:
     directional light that casts shadows, following the table (mode "track": a fixed offset
     from it in world orientation) so the team's shadows fall wherever it carries the table.
     The training scenes (`assemble_scene_spec`) stay exactly as built, so no figure changes."""
-    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D, builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
-                     rgb1=[0.42, 0.45, 0.48], rgb2=[0.36, 0.39, 0.42], mark=mujoco.mjtMark.mjMARK_EDGE,
-                     markrgb=[0.6, 0.63, 0.66], width=512, height=512)
+    spec.add_texture(
+        name="grid",
+        type=mujoco.mjtTexture.mjTEXTURE_2D,
+        builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+        rgb1=[0.42, 0.45, 0.48],
+        rgb2=[0.36, 0.39, 0.42],
+        mark=mujoco.mjtMark.mjMARK_EDGE,
+        markrgb=[0.6, 0.63, 0.66],
+        width=512,
+        height=512,
+    )
     # texuniform: texrepeat counts repeats per metre; a checker texture holds 2 x 2 squares
-    spec.add_material(name="grid", textures=["", "grid"], texrepeat=[0.5 / GRID_CELL, 0.5 / GRID_CELL],
-                      texuniform=True, reflectance=0.0)
+    spec.add_material(
+        name="grid",
+        textures=["", "grid"],
+        texrepeat=[0.5 / GRID_CELL, 0.5 / GRID_CELL],
+        texuniform=True,
+        reflectance=0.0,
+    )
     floor = next(g for g in spec.geoms if g.name == "floor")
     floor.material = "grid"
     floor.rgba = [1.0, 1.0, 1.0, 1.0]  # the texture's own colours
     floor.size = [RENDER_FLOOR_HALF_SIZE, RENDER_FLOOR_HALF_SIZE, floor.size[2]]
     table = next(b for b in spec.bodies if b.name == "table")
-    table.add_light(name="sun", mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACK, type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
-                    pos=[-1.5, -5.5, 10.0], dir=[0.15, 0.55, -1.0], castshadow=True,
-                    diffuse=[0.75, 0.75, 0.75], ambient=[0.05, 0.05, 0.05], specular=[0.1, 0.1, 0.1])
+    table.add_light(
+        name="sun",
+        mode=mujoco.mjtCamLight.mjCAMLIGHT_TRACK,
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+        pos=[-1.5, -5.5, 10.0],
+        dir=[0.15, 0.55, -1.0],
+        castshadow=True,
+        diffuse=[0.75, 0.75, 0.75],
+        ambient=[0.05, 0.05, 0.05],
+        specular=[0.1, 0.1, 0.1],
+    )
     spec.visual.quality.shadowsize = 4096
 
 
@@ -171,8 +192,13 @@ def humanoid_spec() -> mujoco.MjSpec:
     return mujoco.MjSpec.from_file(str(HUMANOID_XML))
 
 
-def assemble_scene_spec(team_size: int, table: str | TableSpec, agent_spec: Callable[[], mujoco.MjSpec],
-                        physics: PhysicsSetting, body_name: str) -> mujoco.MjSpec:  # fmt: skip
+def assemble_scene_spec(
+    team_size: int,
+    table: str | TableSpec,
+    agent_spec: Callable[[], mujoco.MjSpec],
+    physics: PhysicsSetting,
+    body_name: str,
+) -> mujoco.MjSpec:
     """MjSpec of one environment: floor, table, `team_size` agents prefixed "a{i}/", each a
     fresh `agent_spec()`, stepped by `physics`. teamhoi.sim.bodies.build_scene_spec picks
     the agent spec and physics of a registered body by name."""
@@ -243,7 +269,10 @@ def humanoid_layout(model: mujoco.MjModel, team_size: int) -> HumanoidLayout:
     root_j = [_id(model, J, agent_prefix(i) + "root") for i in range(team_size)]
     hinge_j = np.array([[_id(model, J, agent_prefix(i) + d) for d in hs.DOF_NAMES] for i in range(team_size)])
     act = np.array(
-        [[_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, agent_prefix(i) + d) for d in hs.DOF_NAMES] for i in range(team_size)]
+        [
+            [_id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, agent_prefix(i) + d) for d in hs.DOF_NAMES]
+            for i in range(team_size)
+        ]
     )
     tb, tq, td, tg = table_indices(model)
     return HumanoidLayout(

@@ -40,8 +40,9 @@ class BodyState:
 
     def concat(self, other: BodyState) -> BodyState:
         """The rows of self followed by the rows of other."""
-        return BodyState(*(np.concatenate([getattr(self, f.name), getattr(other, f.name)])
-                           for f in dataclasses.fields(self)))  # fmt: skip
+        return BodyState(
+            *(np.concatenate([getattr(self, f.name), getattr(other, f.name)]) for f in dataclasses.fields(self))
+        )
 
     def write_rows(self, envs: np.ndarray, sub: BodyState) -> None:
         _write_rows(self, envs, sub)

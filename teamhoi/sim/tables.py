@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass, fields
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import yaml
@@ -52,7 +52,9 @@ class TableSpec:
         if len(self.leg_size) != 2 or min(self.leg_size) <= 0:
             raise ValueError(f"table {self.name!r}: leg_size must be two positive numbers, got {self.leg_size!r}")
         if not 0 < self.leg_inset < min(self.size) / 2:
-            raise ValueError(f"table {self.name!r}: leg_inset must be in (0, {min(self.size) / 2}), got {self.leg_inset!r}")
+            raise ValueError(
+                f"table {self.name!r}: leg_inset must be in (0, {min(self.size) / 2}), got {self.leg_inset!r}"
+            )
 
     @property
     def standing_centre_height(self) -> float:
@@ -96,7 +98,7 @@ def list_tables() -> list[str]:
     return sorted(p.stem for p in TABLES_DIR.glob("*.yaml"))
 
 
-@lru_cache(maxsize=None)
+@cache
 def load_table(name: str) -> TableSpec:
     """Load a table (a name under assets/tables or a table file's path) as a validated TableSpec."""
     path = table_file(name)

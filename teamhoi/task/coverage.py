@@ -50,7 +50,9 @@ class CoverageFrame:
             if getattr(self, name).shape != shape:
                 raise ValueError(f"CoverageFrame.{name} must be {shape}, got {getattr(self, name).shape}")
         if np.any(self.extents <= 0):
-            raise ValueError("CoverageFrame.extents must be > 0 (the centre of mass must lie inside the footprint hull)")
+            raise ValueError(
+                "CoverageFrame.extents must be > 0 (the centre of mass must lie inside the footprint hull)"
+            )
 
     @property
     def directions(self) -> np.ndarray:

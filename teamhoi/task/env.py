@@ -56,9 +56,9 @@ from teamhoi.task.rewards import (
     RewardInputs,
     RewardTerms,
     RewardWeights,
+    compute_rewards,
     coohoi_assign_contact_points,
     coohoi_fixed_contact_points,
-    compute_rewards,
 )
 
 log = logging.getLogger(__name__)
@@ -79,10 +79,11 @@ TABLE_MAX_HEIGHT = 1.30
 # `teamhoi eval`, the RLlib wrapper and `bench env` keep this setting explicitly.
 NO_TERMINATION_STEPS = 2
 PUTDOWN_RADIUS = 0.03
-_DIVERGENCE_WARNINGS = [int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
-                                          mujoco.mjtWarning.mjWARN_BADQACC)]  # fmt: skip
+_DIVERGENCE_WARNINGS = [
+    int(w)
+    for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL, mujoco.mjtWarning.mjWARN_BADQACC)
+]
 COOP_HAND_DIST = 0.12  # spec 10: t_coop needs every hand this close (metrics.cooperative_step)
-
 
 
 # ---------------------------------------------------------------------------------------------
@@ -173,8 +174,9 @@ def _scaled_table(table: TableSpec, mass_scale: float) -> TableSpec:
 # ---------------------------------------------------------------------------------------------
 
 
-def sample_spawn_angles(rng: np.random.Generator, n: int, radius: float = SPAWN_RADIUS,
-                        min_sep: float = SPAWN_MIN_SEPARATION) -> np.ndarray:  # fmt: skip
+def sample_spawn_angles(
+    rng: np.random.Generator, n: int, radius: float = SPAWN_RADIUS, min_sep: float = SPAWN_MIN_SEPARATION
+) -> np.ndarray:
     """n uniform angles on the spawn circle, resampled until every pair of agents is at least
     `min_sep` apart (chord length 2 r sin(dtheta / 2), spec 3)."""
     for _ in range(MAX_SPAWN_TRIES):
@@ -186,7 +188,9 @@ def sample_spawn_angles(rng: np.random.Generator, n: int, radius: float = SPAWN_
         np.fill_diagonal(chord, np.inf)
         if chord.min() >= min_sep:
             return th
-    raise RuntimeError(f"could not place {n} agents {min_sep} m apart on a {radius} m circle in {MAX_SPAWN_TRIES} tries")
+    raise RuntimeError(
+        f"could not place {n} agents {min_sep} m apart on a {radius} m circle in {MAX_SPAWN_TRIES} tries"
+    )
 
 
 def sample_spawn_positions(rng: np.random.Generator, n: int, min_sep: float = SPAWN_MIN_SEPARATION) -> np.ndarray:
@@ -228,7 +232,9 @@ class CarryEnv:
         scene = build_scene_spec(n, self.table, cfg.body)
         if cfg.table_leg_friction is not None:
             set_table_leg_friction(scene, float(cfg.table_leg_friction))
-            log.info("table legs: friction %.3g in every contact (EnvConfig.table_leg_friction)", cfg.table_leg_friction)
+            log.info(
+                "table legs: friction %.3g in every contact (EnvConfig.table_leg_friction)", cfg.table_leg_friction
+            )
         self.model = scene.compile()
         self.datas = [mujoco.MjData(self.model) for _ in range(E)]
         self.raw = RawStateBuffers(self.model, E)
@@ -324,14 +330,16 @@ class CarryEnv:
     def _perimeter_world(self, table: TableState) -> tuple[np.ndarray, np.ndarray]:
         """World perimeter points (rows, K, 3) and inward normals (rows, K, 2) (spec 2)."""
         k = table.pos.shape[0]  # all environments, or a reset subset
-        return geo.perimeter_to_world(self._pts_local[:k], self._nrm_local[:k], geo.as_f64(table.pos),
-                                      geo.as_f64(table.quat))  # fmt: skip
+        return geo.perimeter_to_world(
+            self._pts_local[:k], self._nrm_local[:k], geo.as_f64(table.pos), geo.as_f64(table.quat)
+        )
 
     def _observe(self, kin: AgentKinematics, table: TableState, rim: np.ndarray) -> AgentObs:
         # CooHOI*: each agent sees the perimeter rolled to its designated point (object_obs)
         roll = self.designated_idx if self.coohoi else None
-        t = obs_mod.task_obs(table.pos, rim, kin.root_pos, kin.root_quat, kin.hand_pos, self.target, self.putdown,
-                             roll_start=roll)  # fmt: skip
+        t = obs_mod.task_obs(
+            table.pos, rim, kin.root_pos, kin.root_quat, kin.hand_pos, self.target, self.putdown, roll_start=roll
+        )
         # The goal OBSERVATION is the real goal in every stage; the stage's multiplier (spec 4.3 / 9)
         # scales only the goal TOKEN inside the network (teamhoi.nn.tokenizers), as the reference
         # does. Zeroing it here too would teach the goal normaliser mean 0 and variance ~0 in
@@ -378,8 +386,9 @@ class CarryEnv:
         """(n,) perimeter index designated to each agent for the episode (CooHOI*, spec 11),
         from the spawn positions and the reset pose of the table (upright, zero yaw)."""
         pts_world_xy = self._pts_local[0, :, :2] + table_pos[:2]
-        return coohoi_assign_contact_points(root_xy[None], table_pos[None, :2], self._coohoi_points,
-                                            pts_world_xy[None])[0]  # fmt: skip
+        return coohoi_assign_contact_points(
+            root_xy[None], table_pos[None, :2], self._coohoi_points, pts_world_xy[None]
+        )[0]
 
     def seed(self, seed: int) -> None:
         """Restart the reset-distribution generator (the next reset() draws from it)."""
@@ -419,8 +428,19 @@ class CarryEnv:
     # Everything else per environment is rebuilt there (MjData list, raw buffers, table
     # geometry, the body's batch size, the episode tracker's own rows); tests check that no
     # (E, ...) array is left out (tests/unit/test_team_size_draw.py).
-    _PER_ENV_ROWS = ("target", "putdown", "step_count", "_needs_reset", "prev_root_pos", "np_window", "amp_window",
-                     "designated_idx", "_warning_counts", "_diverged_now", "_fell_now")
+    _PER_ENV_ROWS = (
+        "target",
+        "putdown",
+        "step_count",
+        "_needs_reset",
+        "prev_root_pos",
+        "np_window",
+        "amp_window",
+        "designated_idx",
+        "_warning_counts",
+        "_diverged_now",
+        "_fell_now",
+    )
 
     def regroup(self, keep: np.ndarray, add: int) -> EnvStep:
         """Keep the environments `keep` (in that order; their MjData, episode state and
@@ -444,7 +464,7 @@ class CarryEnv:
         self.datas = [self.datas[i] for i in keep] + [mujoco.MjData(self.model) for _ in range(add)]
         self.__dict__.pop("_warn_views", None)  # views of the old list's MjData
         self.raw = RawStateBuffers(self.model, E)
-        self.agents = dataclasses.replace(self.agents, num_envs=E)
+        self.agents = dataclasses.replace(self.agents, num_envs=E)  # type: ignore[type-var]  # every body is a dataclass; AgentBody, their ABC, is not
         self.tracker.regroup(keep, add)
         self._table_rows(E)
         self.num_envs = E
@@ -541,8 +561,11 @@ class CarryEnv:
         self._warning_counts = counts
         if self._diverged_now.any():
             self.diverged += int(self._diverged_now.sum())
-            log.warning("physics diverged in environments %s (total %d); terminating those episodes",
-                        np.flatnonzero(self._diverged_now).tolist(), self.diverged)  # fmt: skip
+            log.warning(
+                "physics diverged in environments %s (total %d); terminating those episodes",
+                np.flatnonzero(self._diverged_now).tolist(),
+                self.diverged,
+            )
 
     def _terminated(self, kin: AgentKinematics, table: TableState) -> np.ndarray:
         """Spec 3: any agent fallen, or the table centre below 0.70 m / above 1.30 m; falls
@@ -580,8 +603,9 @@ class CarryEnv:
         self.step_count += 1
         self.putdown |= np.linalg.norm(table.pos[:, :2] - self.target[:, :2], axis=-1) < PUTDOWN_RADIUS
 
-    def _rewards(self, kin: AgentKinematics, table: TableState, rim: np.ndarray,
-                 rim_normals: np.ndarray) -> RewardTerms:  # fmt: skip
+    def _rewards(
+        self, kin: AgentKinematics, table: TableState, rim: np.ndarray, rim_normals: np.ndarray
+    ) -> RewardTerms:
         """Task reward terms of the post-step state (spec 5, the stage's weights)."""
         return compute_rewards(
             RewardInputs(
@@ -605,9 +629,14 @@ class CarryEnv:
     def _track(self, table: TableState, rim: np.ndarray, terms: RewardTerms) -> None:
         """Per-episode metrics of the step (spec 10)."""
         self.tracker.update(
-            table_pos=table.pos, target_pos=self.target, rim_world=rim, hand_dist=terms.hand_dist,
-            touching=self._touching(terms), putdown=self.putdown, task_reward=terms.total,
-        )  # fmt: skip
+            table_pos=table.pos,
+            target_pos=self.target,
+            rim_world=rim,
+            hand_dist=terms.hand_dist,
+            touching=self._touching(terms),
+            putdown=self.putdown,
+            task_reward=terms.total,
+        )
 
     def _finish_episodes(self, done_envs: np.ndarray) -> list[EpisodeMetrics]:
         """Metrics of the episodes that ended (with whether a fall ended them); without
@@ -623,8 +652,9 @@ class CarryEnv:
         self._reset_envs(done_envs)
         return self._read(done_envs)
 
-    def _push_windows(self, np_dist: np.ndarray, kin: AgentKinematics,
-                      sub_kin: AgentKinematics | None) -> np.ndarray | None:  # fmt: skip
+    def _push_windows(
+        self, np_dist: np.ndarray, kin: AgentKinematics, sub_kin: AgentKinematics | None
+    ) -> np.ndarray | None:
         """Shift the post-step, pre-reset d_np and AMP frames into the windows (newest first).
         One AMP feature call covers the pre-reset frames of every environment and the reset
         frames of the reset ones (`sub_kin`, None when none was reset); the latter are
@@ -642,8 +672,16 @@ class CarryEnv:
             self.amp_window[:, :, 0] = frames
         return amp_reset
 
-    def _restart_rows(self, done_envs: np.ndarray, kin: AgentKinematics, table: TableState, sub_kin: AgentKinematics,
-                      sub_table: TableState, rim: np.ndarray, amp_reset: np.ndarray | None) -> np.ndarray:  # fmt: skip
+    def _restart_rows(
+        self,
+        done_envs: np.ndarray,
+        kin: AgentKinematics,
+        table: TableState,
+        sub_kin: AgentKinematics,
+        sub_table: TableState,
+        rim: np.ndarray,
+        amp_reset: np.ndarray | None,
+    ) -> np.ndarray:
         """Make the rows of the reset environments their new episode's first state (the
         returned observations, the windows after a reset); returns the rim with those rows."""
         kin.write_rows(done_envs, sub_kin)

@@ -29,39 +29,66 @@ MIN_EPISODE_LENGTH = 3  # an episode outlasts the longest fall grace of spec 3 (
 class EnvSettings:
     """What every environment of a run shares."""
 
-    body: str = _f("humanoid", choices=BODY_KINDS,
-                   help="agent body: 'humanoid' (spec 1, AMP style reward) or 'mover' (fast "
-                        "point-mass test body without AMP: style reward 0)")
-    stage: str = _f("stage1", choices=STAGES,
-                    help="curriculum stage (spec 9): selects reward weights, goal multiplier "
-                         "and default episode length in the environment")
-    episode_length: int | None = _f(None, min=MIN_EPISODE_LENGTH, max=100000,
-                                    help="control steps per episode; null = the stage's default "
-                                         "(spec 3: 400 in stage 1, 600 otherwise)")
-    task_variant: str = _f("teamhoi", choices=TASK_VARIANTS,
-                           help="task rewards/observations: 'teamhoi' (spec 5) or 'coohoi_star' (spec 11: fixed "
-                                "contact point per agent, approach-angle reward instead of formation and walking "
-                                "position)")
-    table_leg_friction: float | None = _f(None, min=0.0, max=10.0,
-                                          help="friction of the table legs; null = spec 1 (1.0); 0 = frictionless "
-                                               "(CooHOI* stage 1, spec 11)")
-    table_mass_scale: float = _f(1.0, min=0.01, max=100.0,
-                                 help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)")
-    fall_grace_steps: int = _f(1, min=0, max=100,
-                               help="steps at the start of an episode in which a fall does not end it: 1 = the "
-                                    "reference (falls count from the second step, `progress_buf > 1` in its "
-                                    "humanoid_multi_amp_teamhoi_task.py); 2 = spec 3's older text (from the third)")
-    reward_weights: dict[str, float] = _f(factory=dict, keys=REWARD_TERMS, item_min=0.0, item_max=100.0,
-                                          help="task-reward weights by term name (spec 5), each replacing the "
-                                               "stage's weight of that term (spec 9), e.g. {form: 1.2, lift: 0} or "
-                                               "--set envs.reward_weights.form=1.2 (that term only; a whole "
-                                               "mapping given replaces the preset's); terms not named keep the "
-                                               "stage's weight; a zero weight's term is not computed; {} = the "
-                                               "stage's weights")
-    grace_table_height: bool = _f(False,
-                                  help="apply fall_grace_steps to the table-height test too (table centre below "
-                                       "0.70 m / above 1.30 m); false = the reference, which tests the table from "
-                                       "the first step")
+    body: str = _f(
+        "humanoid",
+        choices=BODY_KINDS,
+        help="agent body: 'humanoid' (spec 1, AMP style reward) or 'mover' (fast "
+        "point-mass test body without AMP: style reward 0)",
+    )
+    stage: str = _f(
+        "stage1",
+        choices=STAGES,
+        help="curriculum stage (spec 9): selects reward weights, goal multiplier "
+        "and default episode length in the environment",
+    )
+    episode_length: int | None = _f(
+        None,
+        min=MIN_EPISODE_LENGTH,
+        max=100000,
+        help="control steps per episode; null = the stage's default (spec 3: 400 in stage 1, 600 otherwise)",
+    )
+    task_variant: str = _f(
+        "teamhoi",
+        choices=TASK_VARIANTS,
+        help="task rewards/observations: 'teamhoi' (spec 5) or 'coohoi_star' (spec 11: fixed "
+        "contact point per agent, approach-angle reward instead of formation and walking "
+        "position)",
+    )
+    table_leg_friction: float | None = _f(
+        None,
+        min=0.0,
+        max=10.0,
+        help="friction of the table legs; null = spec 1 (1.0); 0 = frictionless (CooHOI* stage 1, spec 11)",
+    )
+    table_mass_scale: float = _f(
+        1.0, min=0.01, max=100.0, help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)"
+    )
+    fall_grace_steps: int = _f(
+        1,
+        min=0,
+        max=100,
+        help="steps at the start of an episode in which a fall does not end it: 1 = the "
+        "reference (falls count from the second step, `progress_buf > 1` in its "
+        "humanoid_multi_amp_teamhoi_task.py); 2 = spec 3's older text (from the third)",
+    )
+    reward_weights: dict[str, float] = _f(
+        factory=dict,
+        keys=REWARD_TERMS,
+        item_min=0.0,
+        item_max=100.0,
+        help="task-reward weights by term name (spec 5), each replacing the "
+        "stage's weight of that term (spec 9), e.g. {form: 1.2, lift: 0} or "
+        "--set envs.reward_weights.form=1.2 (that term only; a whole "
+        "mapping given replaces the preset's); terms not named keep the "
+        "stage's weight; a zero weight's term is not computed; {} = the "
+        "stage's weights",
+    )
+    grace_table_height: bool = _f(
+        False,
+        help="apply fall_grace_steps to the table-height test too (table centre below "
+        "0.70 m / above 1.30 m); false = the reference, which tests the table from "
+        "the first step",
+    )
 
     @property
     def resolved_episode_length(self) -> int:
@@ -81,11 +108,15 @@ class EnvConfig(EnvSettings):
     table: str = _f(help="table name (assets/tables/<name>.yaml)")
     num_envs: int = _f(min=1, max=1 << 20, help="environments E stepped together")
     seed: int = _f(0, min=0, help="seed of the reset draws (spawn angles, headings, goals)")
-    auto_reset: bool = _f(True, help="reset finished environments inside step(); false: their observations are "
-                                     "the episode's final ones and the caller resets (the RLlib wrapper, which "
-                                     "needs the terminal observation)")
-    amp_frame_clip: float | None = _f(None, min=1e-6, help="agent AMP frames clamped to [-c, c] (spec 6 / the "
-                                                           "reference: 10); null = not clamped")
+    auto_reset: bool = _f(
+        True,
+        help="reset finished environments inside step(); false: their observations are "
+        "the episode's final ones and the caller resets (the RLlib wrapper, which "
+        "needs the terminal observation)",
+    )
+    amp_frame_clip: float | None = _f(
+        None, min=1e-6, help="agent AMP frames clamped to [-c, c] (spec 6 / the reference: 10); null = not clamped"
+    )
 
     def __post_init__(self) -> None:
         self.validate()
@@ -94,8 +125,10 @@ class EnvConfig(EnvSettings):
         validate_fields(self, "EnvConfig.")
         tables = list_tables()
         if not is_table_path(self.table) and self.table not in tables:  # a table file: loaded by the env
-            raise ConfigError(f"EnvConfig.table: {self.table!r} is not allowed; allowed values "
-                              "(assets/tables/*.yaml): " + ", ".join(tables))
+            raise ConfigError(
+                f"EnvConfig.table: {self.table!r} is not allowed; allowed values "
+                "(assets/tables/*.yaml): " + ", ".join(tables)
+            )
 
 
 def _even_split(total: int, parts: int) -> list[int]:
@@ -119,50 +152,83 @@ def _weighted_split(total: int, weights: list[float]) -> list[int]:
 class EnvGroupsConfig(EnvSettings):
     """The environment groups: one CarryEnv per (team size, table) pair (spec 3)."""
 
-    team_sizes: list[int] = _f(factory=lambda: [1, 2, 3, 4], item_min=1, item_max=MAX_TEAM_SIZE, nonempty=True,
-                               help="team sizes trained; one env group per (team size, table). The "
-                                    "reference samples n per reset (spec 3): see team_size_draw")
-    tables: list[str] = _f(factory=lambda: list(DEFAULT_TABLES), nonempty=True,
-                           help="tables: names under assets/tables (square, ...) or paths of table YAML files "
-                                "(teamhoi.sim.tables), one group per table and team size")
-    envs_per_group: int = _f(64, min=1, max=65536,
-                             help="parallel environments in each (team size, table) group (unused when "
-                                  "agents_per_group or total_envs is set)")
-    agents_per_group: int | None = _f(None, min=1, max=1 << 20,
-                                      help="balance the team sizes: when set, a group of team size n gets "
-                                           "ceil(agents_per_group / n) environments (about the same number of "
-                                           "agent samples per team size) instead of envs_per_group; null = "
-                                           "envs_per_group environments in every group")
-    total_envs: int | None = _f(None, min=1, max=1 << 20,
-                                help="environments of one iteration in all, split as evenly as possible over the team "
-                                     "sizes, then each size's over the tables (`group_envs`; where they do not "
-                                     "divide, the first sizes / tables get one more); the reference trains 1024 "
-                                     "(its README's --num_envs); null = envs_per_group (or agents_per_group) per group. A "
-                                     "per-group size given with --set or a YAML file replaces a preset's total_envs "
-                                     "unless total_envs is given too")
-    team_size_share: list[float] | None = _f(None, item_min=0.1, item_max=10.0,
-                                             help="one factor per entry of team_sizes (same order): with "
-                                                  "agents_per_group it scales that team size's agents, e.g. [2, 1, 1] "
-                                                  "gives the first size twice the samples; with total_envs the "
-                                                  "environments are split over the sizes in these proportions (e.g. "
-                                                  "their mean episode lengths: the share the reference's uniform "
-                                                  "draw at each reset gives a size in the long run, which "
-                                                  "team_size_draw='per_reset' follows instead); null = all 1")
-    team_size_draw: str = _f("fixed", choices=TEAM_SIZE_DRAWS,
-                             help="how environments get their team size: 'fixed' = every environment stays in "
-                                  "its (team size, table) group, so each size keeps the share `group_envs` gives "
-                                  "it; 'per_reset' = the reference's rule (spec 3): an environment that resets "
-                                  "draws its next team size uniformly from team_sizes and moves to that size's "
-                                  "group at the end of the iteration (teamhoi.rl.team_size_draw), so a size's "
-                                  "share of environments grows with its episode length. per_reset runs with "
-                                  "--single-process or --pipelined (the services' groups have static shapes)")
-    stagger_episodes: bool = _f(True,
-                                help="start each environment's FIRST episode at a random step of its length, "
-                                     "so resets spread over time (IsaacGym practice); otherwise every "
-                                     "environment resets together and each iteration's batch holds one "
-                                     "phase of the episode (e.g. only the approach)")
-    eval_team_sizes: list[int] = _f(factory=list, item_min=1, item_max=MAX_TEAM_SIZE,
-                                    help="extra team sizes evaluated zero-shot (not trained), e.g. [8]")
+    team_sizes: list[int] = _f(
+        factory=lambda: [1, 2, 3, 4],
+        item_min=1,
+        item_max=MAX_TEAM_SIZE,
+        nonempty=True,
+        help="team sizes trained; one env group per (team size, table). The "
+        "reference samples n per reset (spec 3): see team_size_draw",
+    )
+    tables: list[str] = _f(
+        factory=lambda: list(DEFAULT_TABLES),
+        nonempty=True,
+        help="tables: names under assets/tables (square, ...) or paths of table YAML files "
+        "(teamhoi.sim.tables), one group per table and team size",
+    )
+    envs_per_group: int = _f(
+        64,
+        min=1,
+        max=65536,
+        help="parallel environments in each (team size, table) group (unused when "
+        "agents_per_group or total_envs is set)",
+    )
+    agents_per_group: int | None = _f(
+        None,
+        min=1,
+        max=1 << 20,
+        help="balance the team sizes: when set, a group of team size n gets "
+        "ceil(agents_per_group / n) environments (about the same number of "
+        "agent samples per team size) instead of envs_per_group; null = "
+        "envs_per_group environments in every group",
+    )
+    total_envs: int | None = _f(
+        None,
+        min=1,
+        max=1 << 20,
+        help="environments of one iteration in all, split as evenly as possible over the team "
+        "sizes, then each size's over the tables (`group_envs`; where they do not "
+        "divide, the first sizes / tables get one more); the reference trains 1024 "
+        "(its README's --num_envs); null = envs_per_group (or agents_per_group) per group. A "
+        "per-group size given with --set or a YAML file replaces a preset's total_envs "
+        "unless total_envs is given too",
+    )
+    team_size_share: list[float] | None = _f(
+        None,
+        item_min=0.1,
+        item_max=10.0,
+        help="one factor per entry of team_sizes (same order): with "
+        "agents_per_group it scales that team size's agents, e.g. [2, 1, 1] "
+        "gives the first size twice the samples; with total_envs the "
+        "environments are split over the sizes in these proportions (e.g. "
+        "their mean episode lengths: the share the reference's uniform "
+        "draw at each reset gives a size in the long run, which "
+        "team_size_draw='per_reset' follows instead); null = all 1",
+    )
+    team_size_draw: str = _f(
+        "fixed",
+        choices=TEAM_SIZE_DRAWS,
+        help="how environments get their team size: 'fixed' = every environment stays in "
+        "its (team size, table) group, so each size keeps the share `group_envs` gives "
+        "it; 'per_reset' = the reference's rule (spec 3): an environment that resets "
+        "draws its next team size uniformly from team_sizes and moves to that size's "
+        "group at the end of the iteration (teamhoi.rl.team_size_draw), so a size's "
+        "share of environments grows with its episode length. per_reset runs with "
+        "--single-process or --pipelined (the services' groups have static shapes)",
+    )
+    stagger_episodes: bool = _f(
+        True,
+        help="start each environment's FIRST episode at a random step of its length, "
+        "so resets spread over time (IsaacGym practice); otherwise every "
+        "environment resets together and each iteration's batch holds one "
+        "phase of the episode (e.g. only the approach)",
+    )
+    eval_team_sizes: list[int] = _f(
+        factory=list,
+        item_min=1,
+        item_max=MAX_TEAM_SIZE,
+        help="extra team sizes evaluated zero-shot (not trained), e.g. [8]",
+    )
 
     def group_envs(self) -> list[tuple[int, str, int]]:
         """(team size, table, environments) of every group, team size major: the one place
@@ -198,11 +264,19 @@ class EnvGroupsConfig(EnvSettings):
             agents = int(round(agents * self.team_size_share[self.team_sizes.index(team_size)]))
         return max(1, -(-agents // team_size))
 
-    def env_config(self, team_size: int, table: str, num_envs: int, seed: int, episode_length: int | None = None,
-                   amp_frame_clip: float | None = None) -> EnvConfig:
+    def env_config(
+        self,
+        team_size: int,
+        table: str,
+        num_envs: int,
+        seed: int,
+        episode_length: int | None = None,
+        amp_frame_clip: float | None = None,
+    ) -> EnvConfig:
         """The EnvConfig of one group: these settings, for `team_size` agents at `table`."""
         shared = shared_settings(self)
         if episode_length is not None:
             shared["episode_length"] = episode_length
-        return EnvConfig(**shared, team_size=team_size, table=table, num_envs=num_envs, seed=seed,
-                         amp_frame_clip=amp_frame_clip)
+        return EnvConfig(
+            **shared, team_size=team_size, table=table, num_envs=num_envs, seed=seed, amp_frame_clip=amp_frame_clip
+        )

@@ -52,8 +52,9 @@ def _rotation_symmetry(kind: str | int, size: tuple[float, float], k: int) -> in
     return k // 2 if k % 2 == 0 else k
 
 
-def formation_scores(points_local: np.ndarray, normals_local: np.ndarray, span: np.ndarray,
-                     idx: np.ndarray, batch: int = 20000) -> np.ndarray:  # fmt: skip
+def formation_scores(
+    points_local: np.ndarray, normals_local: np.ndarray, span: np.ndarray, idx: np.ndarray, batch: int = 20000
+) -> np.ndarray:
     """Team-mean r_form of B placements idx (B, n) of agents 0.3 m outside their points."""
     idx = np.asarray(idx, dtype=np.int64)
     b, n = idx.shape
@@ -87,18 +88,28 @@ def _count_exhaustive(k: int, n: int, sym: int) -> int:
     return sum(math.comb(k - 1 - f, n - 1) for f in range(sym))
 
 
-def best_formation(kind: str | int, size: tuple[float, float], n: int, *, k: int = geo.NUM_PERIMETER_POINTS,
-                   exhaustive_limit: int = 300_000, max_step: int = 4) -> FormationBest:  # fmt: skip
+def best_formation(
+    kind: str | int,
+    size: tuple[float, float],
+    n: int,
+    *,
+    k: int = geo.NUM_PERIMETER_POINTS,
+    exhaustive_limit: int = 300_000,
+    max_step: int = 4,
+) -> FormationBest:
     """Best team-mean r_form of n agents around a table (see module docstring). Cached: the
     benchmark asks for the same (table, n) once per evaluated row."""
     if n < 1 or n > k:
         raise ValueError(f"team size n must be in 1..{k}, got {n}")
-    return _best_formation_cached(kind, (float(size[0]), float(size[1])), int(n), int(k), int(exhaustive_limit), int(max_step))
+    return _best_formation_cached(
+        kind, (float(size[0]), float(size[1])), int(n), int(k), int(exhaustive_limit), int(max_step)
+    )
 
 
 @functools.lru_cache(maxsize=256)
-def _best_formation_cached(kind: str | int, size: tuple[float, float], n: int, k: int, exhaustive_limit: int,
-                           max_step: int) -> FormationBest:  # fmt: skip
+def _best_formation_cached(
+    kind: str | int, size: tuple[float, float], n: int, k: int, exhaustive_limit: int, max_step: int
+) -> FormationBest:
     pts, nrm, span = geo.perimeter_points(kind, size, k)
     if n == 1:
         return FormationBest(1.0, (0,), True, 1)  # r_cov = r_ang = 1 for a single agent
@@ -137,8 +148,9 @@ def _best_formation_cached(kind: str | int, size: tuple[float, float], n: int, k
     return FormationBest(float(best_val), tuple(sorted(int(v) for v in best_set)), False, evaluated)
 
 
-def best_even_formation(kind: str | int, size: tuple[float, float], n: int, *,
-                        k: int = geo.NUM_PERIMETER_POINTS) -> FormationBest:  # fmt: skip
+def best_even_formation(
+    kind: str | int, size: tuple[float, float], n: int, *, k: int = geo.NUM_PERIMETER_POINTS
+) -> FormationBest:
     """Best team-mean r_form over EVENLY SPACED placements only (indices round(i k / n) + s for
     every rotation s). A lower bound of `best_formation`; for the round table with n = 5 it is
     0.955 while uneven placements reach 0.969 (the exhaustive optimum)."""
@@ -154,8 +166,9 @@ def best_even_formation(kind: str | int, size: tuple[float, float], n: int, *,
     return FormationBest(float(scores[best]), tuple(sorted(int(v) for v in starts[best])), False, len(starts))
 
 
-def best_rotation_blind_formation(kind: str | int, size: tuple[float, float], n: int, *,
-                                  k: int = geo.NUM_PERIMETER_POINTS, max_team_size: int = 3) -> FormationBest:  # fmt: skip
+def best_rotation_blind_formation(
+    kind: str | int, size: tuple[float, float], n: int, *, k: int = geo.NUM_PERIMETER_POINTS, max_team_size: int = 3
+) -> FormationBest:
     """Best team-mean r_form a policy can EXPECT on a round table when it cannot see the
     table's yaw: the best relative placement, averaged over all k rotations of it.
 

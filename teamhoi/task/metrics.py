@@ -193,9 +193,17 @@ class EpisodeTracker:
             self._jerk_sum[full] += np.abs(jerk).mean(axis=(1, 2))
             self._jerk_cnt[full] += 1
 
-    def update(self, *, table_pos: np.ndarray, target_pos: np.ndarray, rim_world: np.ndarray,
-               hand_dist: np.ndarray, touching: np.ndarray, putdown: np.ndarray,
-               task_reward: np.ndarray) -> None:  # fmt: skip
+    def update(
+        self,
+        *,
+        table_pos: np.ndarray,
+        target_pos: np.ndarray,
+        rim_world: np.ndarray,
+        hand_dist: np.ndarray,
+        touching: np.ndarray,
+        putdown: np.ndarray,
+        task_reward: np.ndarray,
+    ) -> None:
         """Account one control step of all environments.
 
         Args: table_pos (E, 3); target_pos (E, 3); rim_world (E, K, 3); hand_dist (E, n, 2)
@@ -238,10 +246,15 @@ class EpisodeTracker:
             coop = self._coop_steps[i] / self._window_steps[i] if self._window_steps[i] > 0 else float("nan")
             out.append(
                 EpisodeMetrics(
-                    env_index=i, team_size=self.team_size, table=self.table, length=int(self._length[i]),
-                    success=ok, distance=float(SUCCESS_DIST if ok else self._last_dist[i]),
-                    coop_ratio=float(coop), mean_abs_jerk=float(jerk),
+                    env_index=i,
+                    team_size=self.team_size,
+                    table=self.table,
+                    length=int(self._length[i]),
+                    success=ok,
+                    distance=float(SUCCESS_DIST if ok else self._last_dist[i]),
+                    coop_ratio=float(coop),
+                    mean_abs_jerk=float(jerk),
                     return_mean=float(self._return[i].mean()),
-                )  # fmt: skip
+                )
             )
         return out

@@ -83,24 +83,46 @@ class ObservationBounds:
 
 def _humanoid_proprio(extent: float) -> np.ndarray:
     n = hs.NUM_BODIES
-    return np.concatenate([[ROOT_HEIGHT_MAX], np.full(3 * (n - 1), extent), np.full(6 * n, 1.0 + EPS),
-                           np.full(3 * n, LINEAR_SPEED_MAX), np.full(3 * n, ANGULAR_SPEED_MAX)])
+    return np.concatenate(
+        [
+            [ROOT_HEIGHT_MAX],
+            np.full(3 * (n - 1), extent),
+            np.full(6 * n, 1.0 + EPS),
+            np.full(3 * n, LINEAR_SPEED_MAX),
+            np.full(3 * n, ANGULAR_SPEED_MAX),
+        ]
+    )
 
 
 def _mover_proprio() -> np.ndarray:
     from teamhoi.sim import mover
 
     # root velocity xy (2), yaw rate (1), both hands relative to the root (6), hand slide rate (1)
-    hand_reach = BODY_MARGIN * (math.hypot(mover.HAND_FORWARD, mover.HAND_HALF_SEPARATION)
-                                + mover.HAND_HEIGHT_DEFAULT + mover.HAND_HEIGHT_RANGE)
-    return np.concatenate([np.full(2, VELOCITY_MARGIN * mover.MAX_SPEED), [VELOCITY_MARGIN * mover.MAX_YAW_RATE],
-                           np.full(6, hand_reach), [VELOCITY_MARGIN * mover.HAND_TARGET_MAX_LEAD / (1 / 60.0)]])
+    hand_reach = BODY_MARGIN * (
+        math.hypot(mover.HAND_FORWARD, mover.HAND_HALF_SEPARATION) + mover.HAND_HEIGHT_DEFAULT + mover.HAND_HEIGHT_RANGE
+    )
+    return np.concatenate(
+        [
+            np.full(2, VELOCITY_MARGIN * mover.MAX_SPEED),
+            [VELOCITY_MARGIN * mover.MAX_YAW_RATE],
+            np.full(6, hand_reach),
+            [VELOCITY_MARGIN * mover.HAND_TARGET_MAX_LEAD / (1 / 60.0)],
+        ]
+    )
 
 
 def _amp_frame(extent: float, clip: float | None) -> np.ndarray:
-    b = np.concatenate([[ROOT_HEIGHT_MAX], np.full(6, 1.0 + EPS), np.full(3, LINEAR_SPEED_MAX),
-                        np.full(3, ANGULAR_SPEED_MAX), np.full(6 * hs.NUM_JOINTS, 1.0 + EPS),
-                        np.full(hs.NUM_DOF, 2 * ANGULAR_SPEED_MAX), np.full(3 * len(hs.KEY_BODY_NAMES), extent)])
+    b = np.concatenate(
+        [
+            [ROOT_HEIGHT_MAX],
+            np.full(6, 1.0 + EPS),
+            np.full(3, LINEAR_SPEED_MAX),
+            np.full(3, ANGULAR_SPEED_MAX),
+            np.full(6 * hs.NUM_JOINTS, 1.0 + EPS),
+            np.full(hs.NUM_DOF, 2 * ANGULAR_SPEED_MAX),
+            np.full(3 * len(hs.KEY_BODY_NAMES), extent),
+        ]
+    )
     return np.minimum(b, clip) if clip is not None else b
 
 
@@ -123,8 +145,10 @@ def observation_bounds(cfg, proprio_dim: int) -> ObservationBounds:
         proprio, speed = _humanoid_proprio(extent), HUMANOID_TRAVEL_SPEED
         clip = cfg.amp.agent_frame_clip if cfg.amp.enabled else None
     if proprio.shape[0] != proprio_dim:
-        raise ValueError(f"observation_bounds: the {envs.body} body has {proprio.shape[0]} proprio values, the "
-                         f"network expects {proprio_dim}")
+        raise ValueError(
+            f"observation_bounds: the {envs.body} body has {proprio.shape[0]} proprio values, the "
+            f"network expects {proprio_dim}"
+        )
     from teamhoi.constants import EPISODE_LENGTH
 
     steps = envs.episode_length if envs.episode_length is not None else EPISODE_LENGTH[envs.stage]

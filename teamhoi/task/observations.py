@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from teamhoi import rotations as rot
+
 # GOAL_DIM and OBJECT_DIM are read as observations.GOAL_DIM / .OBJECT_DIM (task/env.py, rl/wire.py):
 # explicit re-exports, which the linter does not remove as unused.
 from teamhoi.constants import GOAL_DIM as GOAL_DIM
@@ -47,8 +48,9 @@ def _heading_yaw(root_quat: np.ndarray) -> np.ndarray:
 # ---- proprioception (spec 4.1) ------------------------------------------------------------------
 
 
-def proprio_from_arrays(body_pos: np.ndarray, body_quat: np.ndarray, body_vel: np.ndarray,
-                        body_ang_vel: np.ndarray) -> np.ndarray:  # fmt: skip
+def proprio_from_arrays(
+    body_pos: np.ndarray, body_quat: np.ndarray, body_vel: np.ndarray, body_ang_vel: np.ndarray
+) -> np.ndarray:
     """Self proprioception (E, n, 223) from (E, n, 15, 3 / 4) body arrays (body 0 = root)."""
     pos, quat = geo.as_f64(body_pos), geo.as_f64(body_quat)
     vel, ang = geo.as_f64(body_vel), geo.as_f64(body_ang_vel)
@@ -78,8 +80,9 @@ def proprio_from_arrays(body_pos: np.ndarray, body_quat: np.ndarray, body_vel: n
 
 def proprio(body_state: BodyState) -> np.ndarray:
     """Self proprioception (E, n, 223) of every agent (spec 4.1)."""
-    return proprio_from_arrays(body_state.body_pos, body_state.body_quat, body_state.body_lin_vel,
-                               body_state.body_ang_vel)  # fmt: skip
+    return proprio_from_arrays(
+        body_state.body_pos, body_state.body_quat, body_state.body_lin_vel, body_state.body_ang_vel
+    )
 
 
 # ---- task observations (spec 4.2 - 4.4) ---------------------------------------------------------
@@ -93,7 +96,7 @@ class TaskObs:
     object: np.ndarray
     goal: np.ndarray
     teammates: np.ndarray
-    state: "ObjectState | None" = None  # what `object` and `teammates` were computed from
+    state: ObjectState | None = None  # what `object` and `teammates` were computed from
 
     def flat(self) -> np.ndarray:
         """The conformance layout (E, n, 204 + 9 n): object | goal | teammate blocks, the
@@ -119,8 +122,14 @@ class ObjectState:
     hand_vectors: np.ndarray  # (E, n, 6) float32: nearest perimeter point -> hand, left first
 
 
-def object_state(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
-                 hand_pos: np.ndarray, roll_start: np.ndarray | None = None) -> ObjectState:  # fmt: skip
+def object_state(
+    table_pos: np.ndarray,
+    rim_world: np.ndarray,
+    root_pos: np.ndarray,
+    root_quat: np.ndarray,
+    hand_pos: np.ndarray,
+    roll_start: np.ndarray | None = None,
+) -> ObjectState:
     """The `ObjectState` of the agents (arguments as in `object_obs`)."""
     table_pos, rim = geo.as_f64(table_pos), geo.as_f64(rim_world)
     root, hands = geo.as_f64(root_pos), geo.as_f64(hand_pos)
@@ -138,8 +147,13 @@ def object_state(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndar
     # reproduce (`out_task_obs[..., 195:201]`), leave them unrotated; we follow the vectors.
     hidx, _ = geo.nearest_perimeter_index_3d(hands.reshape(e, n * 2, 3), rim)
     hand_vec = hands - geo.gather_points(rim, hidx).reshape(e, n, 2, 3)
-    return ObjectState(table_pos=table_pos.copy(), root_pos=root.copy(), yaw=_heading_yaw(root_quat),
-                       roll_start=near, hand_vectors=hand_vec.reshape(e, n, 6).astype(np.float32))
+    return ObjectState(
+        table_pos=table_pos.copy(),
+        root_pos=root.copy(),
+        yaw=_heading_yaw(root_quat),
+        roll_start=near,
+        hand_vectors=hand_vec.reshape(e, n, 6).astype(np.float32),
+    )
 
 
 def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarray:
@@ -168,7 +182,7 @@ def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarr
     dy = np.take(doubled[1], idx)
     dy -= root[..., 1, None]
     c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
-    rim_out = out[..., 3:3 + 3 * k]
+    rim_out = out[..., 3 : 3 + 3 * k]
     rim_out.shape = (e, n, k, 3)  # a view (raises rather than copy)
     tmp = c * dx
     tmp += s * dy
@@ -179,12 +193,18 @@ def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarr
     dz = np.take(doubled[2], idx, out=dx)
     dz -= root[..., 2, None]
     rim_out[..., 2] = dz
-    out[..., 3 + 3 * k:] = geo.as_f64(state.hand_vectors)
+    out[..., 3 + 3 * k :] = geo.as_f64(state.hand_vectors)
     return out
 
 
-def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
-               hand_pos: np.ndarray, roll_start: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+def object_obs(
+    table_pos: np.ndarray,
+    rim_world: np.ndarray,
+    root_pos: np.ndarray,
+    root_quat: np.ndarray,
+    hand_pos: np.ndarray,
+    roll_start: np.ndarray | None = None,
+) -> np.ndarray:
     """Object token input (E, n, 201) (spec 4.2).
 
     Args: table_pos (E, 3); rim_world (E, 64, 3) perimeter points in index order; root_pos
@@ -197,8 +217,9 @@ def object_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarra
     return object_obs_from_state(state, rim_world)
 
 
-def goal_obs(table_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray, root_quat: np.ndarray,
-             hand_pos: np.ndarray) -> np.ndarray:  # fmt: skip
+def goal_obs(
+    table_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray, root_quat: np.ndarray, hand_pos: np.ndarray
+) -> np.ndarray:
     """Goal token input (E, n, 3) (spec 4.3), before the stage's goal multiplier.
 
     Before putdown: (target - c) in xy with z = 0; during putdown the target height is 0.78
@@ -259,9 +280,16 @@ def drop_self(teammates: np.ndarray) -> np.ndarray:
     return teammates[:, keep].reshape(e, n, n - 1, teammates.shape[-1])
 
 
-def task_obs(table_pos: np.ndarray, rim_world: np.ndarray, root_pos: np.ndarray, root_quat: np.ndarray,
-             hand_pos: np.ndarray, target_pos: np.ndarray, putdown: np.ndarray,
-             roll_start: np.ndarray | None = None) -> TaskObs:  # fmt: skip
+def task_obs(
+    table_pos: np.ndarray,
+    rim_world: np.ndarray,
+    root_pos: np.ndarray,
+    root_quat: np.ndarray,
+    hand_pos: np.ndarray,
+    target_pos: np.ndarray,
+    putdown: np.ndarray,
+    roll_start: np.ndarray | None = None,
+) -> TaskObs:
     """All task observation parts (spec 4.2 - 4.4); `rim_world` (E, 64, 3) from
     `geometry.perimeter_to_world` (the environment computes it once per step); `roll_start`
     as in `object_obs` (None: the nearest point first, spec 4.2)."""
@@ -278,5 +306,12 @@ def task_obs_from_arrays(data: dict[str, np.ndarray]) -> TaskObs:
     """`task_obs` from the conformance layout (`in_table_kind`, `in_table_size`, ...)."""
     pts, nrm, _ = geo.perimeter_points_batch(data["in_table_kind"], data["in_table_size"])
     rim, _ = geo.perimeter_to_world(pts, nrm, geo.as_f64(data["in_table_pos"]), geo.as_f64(data["in_table_quat"]))
-    return task_obs(data["in_table_pos"], rim, data["in_root_pos"], data["in_root_quat"], data["in_hand_pos"],
-                    data["in_target_pos"], data["in_putdown"])  # fmt: skip
+    return task_obs(
+        data["in_table_pos"],
+        rim,
+        data["in_root_pos"],
+        data["in_root_quat"],
+        data["in_hand_pos"],
+        data["in_target_pos"],
+        data["in_putdown"],
+    )

@@ -56,9 +56,20 @@ PUTDOWN_VEL_SCALE = 2.0
 PUTDOWN_HEIGHT_WEIGHT, PUTDOWN_VEL_WEIGHT = 0.8, 0.2
 
 TERM_NAMES: tuple[str, ...] = (
-    "r_pos", "r_vel", "r_face", "r_ang", "r_cov", "r_form", "r_hand",
-    "r_contact", "r_lift", "r_transport", "r_align", "r_putdown", "r_approach",
-)  # fmt: skip
+    "r_pos",
+    "r_vel",
+    "r_face",
+    "r_ang",
+    "r_cov",
+    "r_form",
+    "r_hand",
+    "r_contact",
+    "r_lift",
+    "r_transport",
+    "r_align",
+    "r_putdown",
+    "r_approach",
+)
 
 
 # ---- weights ----------------------------------------------------------------------------------
@@ -83,6 +94,7 @@ class RewardWeights:
     transport: float = 1.0
     align: float = 0.4
     putdown: float = 1.0
+
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -187,10 +199,16 @@ class RewardInputs:
         if n < 1:
             raise ValueError("RewardInputs.root_pos: team size n must be >= 1")
         expected = {
-            "table_kind": (e,), "table_size": (e, 2), "table_pos": (e, 3), "table_quat": (e, 4),
-            "prev_root_pos": (e, n, 3), "root_quat": (e, n, 4), "hand_pos": (e, n, 2, 3),
-            "target_pos": (e, 3), "putdown": (e,),
-        }  # fmt: skip
+            "table_kind": (e,),
+            "table_size": (e, 2),
+            "table_pos": (e, 3),
+            "table_quat": (e, 4),
+            "prev_root_pos": (e, n, 3),
+            "root_quat": (e, n, 4),
+            "hand_pos": (e, n, 2, 3),
+            "target_pos": (e, 3),
+            "putdown": (e,),
+        }
         for name, shape in expected.items():
             got = np.shape(getattr(self, name))
             if got != shape:
@@ -207,17 +225,31 @@ class RewardInputs:
         if self.designated_idx is not None:
             idx = np.asarray(self.designated_idx)
             if idx.shape != (e, n) or not np.issubdtype(idx.dtype, np.integer):
-                raise ValueError(f"RewardInputs.designated_idx must be None or an integer array of shape {(e, n)}, "
-                                 f"got {idx.dtype} {idx.shape}")  # fmt: skip
+                raise ValueError(
+                    f"RewardInputs.designated_idx must be None or an integer array of shape {(e, n)}, "
+                    f"got {idx.dtype} {idx.shape}"
+                )
             if idx.size and (idx.min() < 0 or idx.max() >= geo.NUM_PERIMETER_POINTS):
-                raise ValueError(f"RewardInputs.designated_idx must index the {geo.NUM_PERIMETER_POINTS} perimeter "
-                                 f"points (0..{geo.NUM_PERIMETER_POINTS - 1}), got {idx.min()}..{idx.max()}")  # fmt: skip
+                raise ValueError(
+                    f"RewardInputs.designated_idx must index the {geo.NUM_PERIMETER_POINTS} perimeter "
+                    f"points (0..{geo.NUM_PERIMETER_POINTS - 1}), got {idx.min()}..{idx.max()}"
+                )
 
     @classmethod
     def from_arrays(cls, data: dict[str, np.ndarray]) -> RewardInputs:
         """Build from the conformance file layout (`in_table_kind`, ..., `in_dt`)."""
-        names = ["table_kind", "table_size", "table_pos", "table_quat", "root_pos", "prev_root_pos",
-                 "root_quat", "hand_pos", "target_pos", "putdown"]  # fmt: skip
+        names = [
+            "table_kind",
+            "table_size",
+            "table_pos",
+            "table_quat",
+            "root_pos",
+            "prev_root_pos",
+            "root_quat",
+            "hand_pos",
+            "target_pos",
+            "putdown",
+        ]
         missing = [f"in_{k}" for k in names + ["dt"] if f"in_{k}" not in data]
         if missing:
             raise KeyError(f"reward inputs missing arrays: {missing}")
@@ -301,11 +333,23 @@ def derive_scene(inp: RewardInputs) -> SceneGeometry:
     hand_dist = hdist.reshape(e, n, 2)
     contact = hand_dist < CONTACT_DIST
     return SceneGeometry(
-        rim_world=rim, normals_world=nrm, points_local=pts_local, span=span, root_xy=root_xy,
-        centre_xy=table_pos[:, :2], near_idx=near_idx, np_dist=np_dist, near_normal=near_normal,
-        velocity=velocity, heading=heading, hand_pos=hands, hand_near_point=hand_near,
-        hand_dist=hand_dist, hand_contact=contact, team_carrying=contact.all(axis=(1, 2)),
-    )  # fmt: skip
+        rim_world=rim,
+        normals_world=nrm,
+        points_local=pts_local,
+        span=span,
+        root_xy=root_xy,
+        centre_xy=table_pos[:, :2],
+        near_idx=near_idx,
+        np_dist=np_dist,
+        near_normal=near_normal,
+        velocity=velocity,
+        heading=heading,
+        hand_pos=hands,
+        hand_near_point=hand_near,
+        hand_dist=hand_dist,
+        hand_contact=contact,
+        team_carrying=contact.all(axis=(1, 2)),
+    )
 
 
 def _unit(v: np.ndarray, eps: float = 1e-9) -> np.ndarray:
@@ -342,8 +386,9 @@ def r_vel(velocity: np.ndarray, near_normal: np.ndarray, np_dist: np.ndarray) ->
     return np.where(near_condition(np_dist), 1.0, r)
 
 
-def r_face(heading: np.ndarray, near_normal: np.ndarray, root_xy: np.ndarray, centre_xy: np.ndarray,
-           np_dist: np.ndarray) -> np.ndarray:  # fmt: skip
+def r_face(
+    heading: np.ndarray, near_normal: np.ndarray, root_xy: np.ndarray, centre_xy: np.ndarray, np_dist: np.ndarray
+) -> np.ndarray:
     """Facing (spec 5): face the rim's inward normal when near, the table centre when far.
 
     r_f1 = max(0, f . N), r_f2 = max(0, f . unit(c - p)), w = sigmoid(10 (d_np - 1)),
@@ -421,8 +466,7 @@ def r_form(r_cov_shared: np.ndarray, r_ang_agent: np.ndarray) -> np.ndarray:
 # ---- hand and contact terms ---------------------------------------------------------------------
 
 
-def r_hand(hand_pos: np.ndarray, hand_near_point: np.ndarray, hand_dist: np.ndarray,
-           np_dist: np.ndarray) -> np.ndarray:  # fmt: skip
+def r_hand(hand_pos: np.ndarray, hand_near_point: np.ndarray, hand_dist: np.ndarray, np_dist: np.ndarray) -> np.ndarray:
     """Hand preparation (spec 5): both hands close to the rim, from above, 0.4-0.6 m apart,
     level; zero when the agent is farther than 1 m from the rim.
 
@@ -462,8 +506,9 @@ def r_transport(centre_xy: np.ndarray, target_xy: np.ndarray, team_carrying: np.
     return np.where(team_carrying, np.exp(-TRANSPORT_SCALE * dist2), 0.0)
 
 
-def r_align(root_pos: np.ndarray, heading: np.ndarray, table_pos: np.ndarray, target_pos: np.ndarray,
-            team_carrying: np.ndarray) -> np.ndarray:  # fmt: skip
+def r_align(
+    root_pos: np.ndarray, heading: np.ndarray, table_pos: np.ndarray, target_pos: np.ndarray, team_carrying: np.ndarray
+) -> np.ndarray:
     """Carry alignment (spec 5, shared; gated like r_transport): the agent farthest (3D root
     distance) from the target should face the carrying direction: max(0, f_far . unit(target -
     c)) in xy; 1 once the table centre is within 0.5 m (xy) of the target. Returns (E,)."""
@@ -560,8 +605,16 @@ def required_terms(w: RewardWeights) -> set[str]:
 
 # Terms held at 1 during the putdown phase (spec 5; only when the putdown weight is non-zero).
 PUTDOWN_HELD_TERMS: tuple[str, ...] = (
-    "r_hand", "r_contact", "r_transport", "r_lift", "r_align", "r_form", "r_ang", "r_cov", "r_face",
-)  # fmt: skip
+    "r_hand",
+    "r_contact",
+    "r_transport",
+    "r_lift",
+    "r_align",
+    "r_form",
+    "r_ang",
+    "r_cov",
+    "r_face",
+)
 
 
 def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms:
@@ -708,8 +761,9 @@ def coohoi_fixed_contact_points(points_local: np.ndarray, n: int) -> np.ndarray:
     return (np.arange(n) * k) // n
 
 
-def coohoi_assign_contact_points(root_xy: np.ndarray, centre_xy: np.ndarray, point_idx: np.ndarray,
-                                 points_world_xy: np.ndarray) -> np.ndarray:  # fmt: skip
+def coohoi_assign_contact_points(
+    root_xy: np.ndarray, centre_xy: np.ndarray, point_idx: np.ndarray, points_world_xy: np.ndarray
+) -> np.ndarray:
     """One-to-one assignment of designated points to agents (spec 11): both the agents (by
     their angle about the object centre) and the points are sorted counter-clockwise from the
     bottom-left and matched in that order.

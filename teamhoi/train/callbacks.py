@@ -17,8 +17,9 @@ None for the averaging, whose average is the learner's own `average` entry, chec
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol
 
 import torch
 
@@ -105,8 +106,10 @@ class SnapshotSelection:
 
     def after_update(self, event: UpdateEvent) -> dict[str, float]:
         if event.episode_ends is None:
-            raise ValueError("select_best_window needs the end-of-episode r_form of every batch; this host "
-                             "passed none (UpdateEvent.episode_ends)")
+            raise ValueError(
+                "select_best_window needs the end-of-episode r_form of every batch; this host "
+                "passed none (UpdateEvent.episode_ends)"
+            )
         judged = self.selector.observe(event.iteration, event.episode_ends, event.learner.evaluation_state_dict)
         return self.selector.metrics(judged)
 

@@ -79,14 +79,22 @@ SCHEMA = "teamhoi-checkpoint"
 SCHEMA_VERSION = 2
 
 
-def checkpoint_state(kind: str, config: dict[str, Any], counters: dict[str, Any], parts: dict[str, Any]) -> dict[str, Any]:
+def checkpoint_state(
+    kind: str, config: dict[str, Any], counters: dict[str, Any], parts: dict[str, Any]
+) -> dict[str, Any]:
     """The content of a checkpoint of `kind` in the one schema (module docstring):
     `parts` are the learner component's entries the writer hosts (`learner` and the
     callbacks', `discriminators`, `sampler`); `iteration` and `rng` are added on save."""
     if kind not in KINDS:
         raise ValueError(f"checkpoint kind must be one of {list(KINDS)}, got {kind!r}")
-    return {"schema": SCHEMA, "schema_version": SCHEMA_VERSION, "kind": kind, "config": config,
-            "counters": dict(counters), **parts}
+    return {
+        "schema": SCHEMA,
+        "schema_version": SCHEMA_VERSION,
+        "kind": kind,
+        "config": config,
+        "counters": dict(counters),
+        **parts,
+    }
 
 
 def _kind_of_v1(state: dict[str, Any]) -> str:
@@ -104,8 +112,11 @@ def upgrade(state: dict[str, Any], path: str | Path = "checkpoint") -> dict[str,
     CheckpointError for a newer one."""
     version = state.get("schema_version", 1)
     if not isinstance(version, int) or version < 1 or version > SCHEMA_VERSION:
-        raise CheckpointError(path, f"checkpoint schema {version!r}: this teamhoi reads schemas 1..{SCHEMA_VERSION} "
-                              "(written by a newer teamhoi? upgrade teamhoi to read it)")
+        raise CheckpointError(
+            path,
+            f"checkpoint schema {version!r}: this teamhoi reads schemas 1..{SCHEMA_VERSION} "
+            "(written by a newer teamhoi? upgrade teamhoi to read it)",
+        )
     if version == SCHEMA_VERSION:
         return state
     out = dict(state)
@@ -146,8 +157,9 @@ def atomic_torch_save(obj: Any, path: str | Path) -> Path:
     return atomic_write(path, lambda fh: torch.save(obj, fh))
 
 
-def save_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3,
-                    kind: str = "trainer") -> Path:
+def save_checkpoint(
+    run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3, kind: str = "trainer"
+) -> Path:
     """Write `state` (+ iteration, + global RNG states) as the checkpoint of `iteration`.
 
     Keeps the newest `keep` checkpoints and deletes older ones (after the new one is durable),
@@ -186,8 +198,22 @@ def safe_globals() -> list[Any]:
     from teamhoi.rl.rollout import SampleResult
     from teamhoi.task.metrics import EpisodeMetrics
 
-    dtypes = [type(np.dtype(t)) for t in (np.float32, np.float64, np.int32, np.int64, np.uint32, np.uint64,
-                                          np.bool_, np.uint8, np.int8, np.int16, np.float16)]
+    dtypes = [
+        type(np.dtype(t))
+        for t in (
+            np.float32,
+            np.float64,
+            np.int32,
+            np.int64,
+            np.uint32,
+            np.uint64,
+            np.bool_,
+            np.uint8,
+            np.int8,
+            np.int16,
+            np.float16,
+        )
+    ]
     # The pipelined trainer's batch collected ahead (`pending_batch`): plain dataclasses of
     # arrays, rebuilt field by field (no code of theirs runs on load). `bytes`: an empty
     # bytes value in it pickles as the call `bytes()` (pickle protocol 2), which runs no code.
@@ -221,20 +247,29 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
     if not zipfile.is_zipfile(p):  # torch.save writes a zip archive whose index is at its end
         with open(p, "rb") as fh:
             head = fh.read(4)
-        raise CheckpointError(p, (
-            "truncated (a zip archive without its end: an interrupted copy or write?)" if head == b"PK\x03\x04"
-            else f"not a torch checkpoint (torch.save writes a zip archive; this file starts with {head!r})"))
+        raise CheckpointError(
+            p,
+            (
+                "truncated (a zip archive without its end: an interrupted copy or write?)"
+                if head == b"PK\x03\x04"
+                else f"not a torch checkpoint (torch.save writes a zip archive; this file starts with {head!r})"
+            ),
+        )
     try:
         with torch.serialization.safe_globals(safe_globals()):
             state = torch.load(p, map_location=map_location, weights_only=True, mmap=mmap)
     except (RuntimeError, EOFError, KeyError, ValueError, pickle.UnpicklingError, OSError, zipfile.BadZipFile) as e:
         cause = " ".join(str(e).split())[:200] or type(e).__name__
-        raise CheckpointError(p, "not a readable torch checkpoint (truncated, or not one "
-                              f"written by teamhoi train): {type(e).__name__}: {cause}") from e
+        raise CheckpointError(
+            p,
+            "not a readable torch checkpoint (truncated, or not one "
+            f"written by teamhoi train): {type(e).__name__}: {cause}",
+        ) from e
     if not isinstance(state, dict) or "iteration" not in state:
         what = f"a dict with keys {sorted(map(str, state))[:6]}" if isinstance(state, dict) else type(state).__name__
-        raise CheckpointError(p, f"holds {what}, not a teamhoi training checkpoint "
-                              "(expected the keys iteration, config, learner, ...)")
+        raise CheckpointError(
+            p, f"holds {what}, not a teamhoi training checkpoint (expected the keys iteration, config, learner, ...)"
+        )
     return upgrade(state, p)
 
 
@@ -247,8 +282,13 @@ def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -
     return load_checkpoint(p, map_location)
 
 
-def load_newest(run_dir: str | Path, kind: str = "trainer", map_location: str | torch.device = "cpu",
-                announce=print, mmap: bool = False) -> tuple[CheckpointEntry, dict[str, Any]] | None:
+def load_newest(
+    run_dir: str | Path,
+    kind: str = "trainer",
+    map_location: str | torch.device = "cpu",
+    announce=print,
+    mmap: bool = False,
+) -> tuple[CheckpointEntry, dict[str, Any]] | None:
     """The newest checkpoint of `kind` in the run folder that loads, with its entry; None
     when the run has none of that kind. A newer file that does not load (`load_checkpoint`'s
     CheckpointError: truncated, empty, not a checkpoint) is skipped with one line naming it,
@@ -265,11 +305,16 @@ def load_newest(run_dir: str | Path, kind: str = "trainer", map_location: str | 
             failures.append(f"{entry.path} ({exc.problem})")
             continue
         if failures:
-            announce(f"checkpoint {failures[0]} does not load; taking the newest that does: {entry.path} "
-                     f"(iteration {entry.iteration})")
+            announce(
+                f"checkpoint {failures[0]} does not load; taking the newest that does: {entry.path} "
+                f"(iteration {entry.iteration})"
+            )
         return entry, state
-    raise CheckpointError(kind_folder(run_dir, kind), f"none of the {len(entries)} checkpoint(s) loads: "
-                          + "; ".join(failures), what=f"the {kind} checkpoints in")
+    raise CheckpointError(
+        kind_folder(run_dir, kind),
+        f"none of the {len(entries)} checkpoint(s) loads: " + "; ".join(failures),
+        what=f"the {kind} checkpoints in",
+    )
 
 
 WEIGHT_CHOICES = ("trained", "average", "last")

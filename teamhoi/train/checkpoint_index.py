@@ -105,10 +105,17 @@ class RunIndex:
         return [k for k in KINDS if self.of_kind(k)]
 
     def to_json(self) -> dict:
-        return {"format": INDEX_FORMAT, "version": INDEX_VERSION, "mode": self.mode, "iterations": self.iterations,
-                "state": self.state,
-                "checkpoints": [{"kind": e.kind, "iteration": e.iteration,
-                                 "path": os.path.relpath(e.path, self.run_dir)} for e in self.entries]}
+        return {
+            "format": INDEX_FORMAT,
+            "version": INDEX_VERSION,
+            "mode": self.mode,
+            "iterations": self.iterations,
+            "state": self.state,
+            "checkpoints": [
+                {"kind": e.kind, "iteration": e.iteration, "path": os.path.relpath(e.path, self.run_dir)}
+                for e in self.entries
+            ],
+        }
 
 
 def _scan(run_dir: Path) -> list[CheckpointEntry]:
@@ -127,8 +134,9 @@ def read_index(run_dir: str | Path) -> RunIndex | None:
             raise ValueError(f"format {doc.get('format')!r}")
         if doc.get("version") != INDEX_VERSION:
             raise ValueError(f"version {doc.get('version')!r}, this teamhoi reads version {INDEX_VERSION}")
-        entries = [CheckpointEntry(str(c["kind"]), int(c["iteration"]), run_dir / str(c["path"]))
-                   for c in doc["checkpoints"]]
+        entries = [
+            CheckpointEntry(str(c["kind"]), int(c["iteration"]), run_dir / str(c["path"])) for c in doc["checkpoints"]
+        ]
         state = str(doc.get("state", "running"))
         if state not in RUN_STATES or any(e.kind not in KINDS for e in entries):
             raise ValueError(f"state {state!r} / kinds {sorted({e.kind for e in entries})}")
@@ -155,8 +163,14 @@ def _locked(run_dir: Path):
         os.close(fd)  # releases the lock
 
 
-def update_index(run_dir: str | Path, *, kind: str | None = None, mode: str | None = None,
-                 iterations: int | None = None, state: str | None = None) -> RunIndex:
+def update_index(
+    run_dir: str | Path,
+    *,
+    kind: str | None = None,
+    mode: str | None = None,
+    iterations: int | None = None,
+    state: str | None = None,
+) -> RunIndex:
     """Rewrite the index: the entries of `kind` re-read from its folder (after a save and
     prune), and `mode` / `iterations` / `state` where given. Atomic, under the folder's lock."""
     run_dir = Path(run_dir)
@@ -172,7 +186,8 @@ def update_index(run_dir: str | Path, *, kind: str | None = None, mode: str | No
             index = RunIndex(run_dir, _scan(run_dir))
         if kind is not None:
             index.entries = [e for e in index.entries if e.kind != kind] + [
-                CheckpointEntry(kind, it, p) for it, p in list_checkpoints(kind_folder(run_dir, kind))]
+                CheckpointEntry(kind, it, p) for it, p in list_checkpoints(kind_folder(run_dir, kind))
+            ]
             index.entries.sort(key=lambda e: (KINDS.index(e.kind), e.iteration))
         index.mode = mode if mode is not None else index.mode
         index.iterations = int(iterations) if iterations is not None else index.iterations

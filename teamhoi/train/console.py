@@ -60,7 +60,7 @@ def clock(seconds: float | None) -> str:
     d, s = divmod(s, 86400)
     h, s = divmod(s, 3600)
     m, s = divmod(s, 60)
-    return (f"{d}d {h:02d}:{m:02d}:{s:02d}" if d else f"{h}:{m:02d}:{s:02d}")
+    return f"{d}d {h:02d}:{m:02d}:{s:02d}" if d else f"{h}:{m:02d}:{s:02d}"
 
 
 def percent(v: float | None) -> str:
@@ -106,8 +106,16 @@ class ConsoleTable:
 
     def columns(self) -> list[Column]:
         width = max(len(f"{self.total_iterations}/{self.total_iterations}"), 4)
-        cols = [Column("iter", width, "<"), Column("agent-steps", 11), Column("elapsed", 8), Column("ETA", 8),
-                Column("steps/s", 7), Column("SR", 6), Column("return", 7), Column("ep-len", 6)]
+        cols = [
+            Column("iter", width, "<"),
+            Column("agent-steps", 11),
+            Column("elapsed", 8),
+            Column("ETA", 8),
+            Column("steps/s", 7),
+            Column("SR", 6),
+            Column("return", 7),
+            Column("ep-len", 6),
+        ]
         return cols + [Column(f"fall n{n}", max(7, len(f"fall n{n}"))) for n in self.team_sizes or []]
 
     def _line(self, cells: list[str]) -> str:
@@ -129,8 +137,15 @@ class ConsoleTable:
         done = it - self.start_iteration
         eta = elapsed_s / done * (self.total_iterations - it) if done > 0 else None
         sizes = self.team_sizes or []
-        cells = [f"{it}/{self.total_iterations}", si(_number(metrics, "samples")), clock(elapsed_s), clock(eta),
-                 si(_number(metrics, "samples_per_second")), percent(_number(metrics, "success_rate")),
-                 fixed(episode_mean(metrics, "return", sizes)), fixed(episode_mean(metrics, "episode_length", sizes))]
+        cells = [
+            f"{it}/{self.total_iterations}",
+            si(_number(metrics, "samples")),
+            clock(elapsed_s),
+            clock(eta),
+            si(_number(metrics, "samples_per_second")),
+            percent(_number(metrics, "success_rate")),
+            fixed(episode_mean(metrics, "return", sizes)),
+            fixed(episode_mean(metrics, "episode_length", sizes)),
+        ]
         cells += [percent(_number(metrics, f"fall_rate/n{n}")) for n in sizes]
         return self._line(cells)

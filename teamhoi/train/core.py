@@ -62,12 +62,16 @@ class RunShape:
     groups: tuple[tuple[int, str, int], ...]  # (team_size, table, num_envs) per env group
 
     @classmethod
-    def of_sampler(cls, sampler) -> "RunShape":
-        return cls(int(sampler.obs_dims.proprio), int(sampler.action_dim), bool(sampler.use_amp),
-                   tuple((int(g.team_size), str(g.table), int(g.num_envs)) for g in sampler.groups))
+    def of_sampler(cls, sampler) -> RunShape:
+        return cls(
+            int(sampler.obs_dims.proprio),
+            int(sampler.action_dim),
+            bool(sampler.use_amp),
+            tuple((int(g.team_size), str(g.table), int(g.num_envs)) for g in sampler.groups),
+        )
 
     @classmethod
-    def probe(cls, cfg: TrainConfig) -> "RunShape":
+    def probe(cls, cfg: TrainConfig) -> RunShape:
         """The shape of `cfg`'s run read from a one-environment-per-group sampler (hosts that
         hold no sampler: the services); the group sizes are the config's."""
         from teamhoi.rl.rollout import Sampler, group_specs
@@ -75,8 +79,12 @@ class RunShape:
         probe = Sampler(cfg, num_envs=1)
         shape = cls.of_sampler(probe)
         del probe
-        return cls(shape.proprio_dim, shape.action_dim, shape.use_amp,
-                   tuple((g.team_size, g.table, g.num_envs) for g in group_specs(cfg)))
+        return cls(
+            shape.proprio_dim,
+            shape.action_dim,
+            shape.use_amp,
+            tuple((g.team_size, g.table, g.num_envs) for g in group_specs(cfg)),
+        )
 
     @property
     def selection_groups(self) -> list[tuple[int, str]]:
@@ -109,8 +117,9 @@ def build_discriminator_learner(cfg: TrainConfig, device: str):
     near = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.near_motions))
     # The per-PPO-minibatch schedule (spec 6 / 8) follows the PPO section's minibatching.
     # The replay holds amp.replay_size environment rows of the run's mean team size.
-    dcfg = AMPConfig.from_config(cfg.amp, ppo=cfg.ppo, agents_per_row=cfg.envs.agents_per_row(), device=device,
-                                 seed=cfg.seed)
+    dcfg = AMPConfig.from_config(
+        cfg.amp, ppo=cfg.ppo, agents_per_row=cfg.envs.agents_per_row(), device=device, seed=cfg.seed
+    )
     return DiscriminatorLearner(dcfg, demo_full=far.sample_windows, demo_masked=near.sample_windows)
 
 
@@ -330,8 +339,14 @@ class TrainerCore:
         self.iteration_count += 1
         self.samples += result.agent_steps
         metrics.update(self.policy.after_update(self.iteration_count, result.final_r_form))
-        metrics.update({"iteration": self.iteration_count, "samples": self.samples,
-                        "policy_version": self.policy_version, "discriminator_version": self.discriminator_version})
+        metrics.update(
+            {
+                "iteration": self.iteration_count,
+                "samples": self.samples,
+                "policy_version": self.policy_version,
+                "discriminator_version": self.discriminator_version,
+            }
+        )
         return metrics
 
     def trained_weights(self) -> tuple[dict[str, Any], str]:
@@ -349,11 +364,15 @@ class TrainerCore:
         counters, the learner component's parts (`learner` and the callbacks',
         `discriminators`), the sampler and the global RNG states (`iteration` is added by
         `checkpoint.save_checkpoint`)."""
-        parts: dict[str, Any] = {"selection": None, **self.policy.state_dict(),
-                                 "discriminators": self.disc.state_dict() if self.disc is not None else None,
-                                 "sampler": sampler_state}
-        state = ckpt.checkpoint_state("trainer", self.cfg.to_dict(),
-                                      {"updates": self.iteration_count, "samples": self.samples}, parts)
+        parts: dict[str, Any] = {
+            "selection": None,
+            **self.policy.state_dict(),
+            "discriminators": self.disc.state_dict() if self.disc is not None else None,
+            "sampler": sampler_state,
+        }
+        state = ckpt.checkpoint_state(
+            "trainer", self.cfg.to_dict(), {"updates": self.iteration_count, "samples": self.samples}, parts
+        )
         state["rng"] = ckpt.capture_rng_state()
         return state
 
@@ -371,8 +390,9 @@ class TrainerCore:
         ckpt.restore_rng_state(state["rng"])
 
     def save(self, run_dir, sampler_state: Any):
-        return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(sampler_state),
-                                    keep=self.cfg.keep_checkpoints)
+        return ckpt.save_checkpoint(
+            run_dir, self.iteration_count, self.state_dict(sampler_state), keep=self.cfg.keep_checkpoints
+        )
 
 
 class CoreHost:

@@ -39,8 +39,16 @@ SCALE_FIELDS: dict[str, tuple[str, ...]] = {
     "train": ("iterations", "checkpoint_interval", "torch_threads"),
     "envs": ("tables", "envs_per_group", "agents_per_group", "total_envs"),
     "ppo": ("horizon", "epochs", "minibatch_size"),
-    "amp": ("hidden_sizes", "minibatch_size", "epochs", "replay_size", "replay_keep_prob", "demo_buffer_size",
-            "demo_refresh", "full_min_samples"),
+    "amp": (
+        "hidden_sizes",
+        "minibatch_size",
+        "epochs",
+        "replay_size",
+        "replay_keep_prob",
+        "demo_buffer_size",
+        "demo_refresh",
+        "full_min_samples",
+    ),
     "network": ("token_dim", "tokenizer_hidden", "ffn_dim", "num_layers", "head_hidden"),
 }
 
@@ -67,8 +75,9 @@ def scale_to(cfg: TrainConfig, scale_preset: str) -> TrainConfig:
     return out.validate()
 
 
-def scaled_config(preset: str, scale: str | None, yaml_path: str | None = None,
-                  overrides: list[str] | None = None) -> TrainConfig:
+def scaled_config(
+    preset: str, scale: str | None, yaml_path: str | None = None, overrides: list[str] | None = None
+) -> TrainConfig:
     """Preset, then the sizes of `scale` (when given), then the YAML file and the overrides,
     which therefore win over the scale preset."""
     cfg = load_config(preset)
@@ -85,16 +94,25 @@ def completed_iterations(run_dir: str | Path) -> int:
     return newest.iteration if newest else 0
 
 
-def plan(name: str, output: str, overrides: list[str], yaml_path: str | None = None,
-         iterations: list[int] | None = None, scale: str | None = None, resume: bool = False) -> list[Stage]:
+def plan(
+    name: str,
+    output: str,
+    overrides: list[str],
+    yaml_path: str | None = None,
+    iterations: list[int] | None = None,
+    scale: str | None = None,
+    resume: bool = False,
+) -> list[Stage]:
     """The stages of curriculum `name`, each its config; with `resume`, the finished stages
     are left out and the interrupted one is marked for resume."""
     if name not in CURRICULA:
         raise ConfigError(f"--curriculum: unknown curriculum {name!r}; allowed values: " + ", ".join(CURRICULA))
     names = CURRICULA[name]
     if iterations is not None and len(iterations) != len(names):
-        raise ConfigError(f"--iterations-per-stage: {len(iterations)} values for the {len(names)} stages "
-                          f"{', '.join(names)}; give one positive integer per stage, e.g. 1000,1000,500")
+        raise ConfigError(
+            f"--iterations-per-stage: {len(iterations)} values for the {len(names)} stages "
+            f"{', '.join(names)}; give one positive integer per stage, e.g. 1000,1000,500"
+        )
     stages: list[Stage] = []
     previous: Path | None = None
     for i, stage in enumerate(names):

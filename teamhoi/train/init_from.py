@@ -63,8 +63,9 @@ def load_init_source(path: str | Path, mmap: bool = False, announce=print) -> In
     (the early check of `teamhoi.commands.preflight`)."""
     p = Path(path)
     if not p.exists():
-        raise InitFromError(f"--init-from {str(p)!r}: no such file or folder; expected a run folder or a "
-                            "ckpt_*.pt file")
+        raise InitFromError(
+            f"--init-from {str(p)!r}: no such file or folder; expected a run folder or a ckpt_*.pt file"
+        )
     if p.is_dir():
         kinds = ckpt.run_index(p).kinds
         if "trainer" not in kinds and "learner" in kinds:  # a service run: learner/ + discriminator/
@@ -74,20 +75,28 @@ def load_init_source(path: str | Path, mmap: bool = False, announce=print) -> In
             if found is not None:
                 dstate = found[1].get("discriminators")
                 desc += f" + {found[0].path}"
-            return InitSource(desc, lstate["learner"], dstate, int(lstate.get("iteration", -1)),
-                              dict(lstate.get("config") or {}))
+            return InitSource(
+                desc, lstate["learner"], dstate, int(lstate.get("iteration", -1)), dict(lstate.get("config") or {})
+            )
         found = ckpt.load_newest(p, "trainer", mmap=mmap, announce=announce)
         if found is None:
-            raise InitFromError(f"--init-from {p}: no training checkpoint (ckpt_*.pt) there; expected a run folder "
-                                "(ckpt_*.pt, a service run's learner/ckpt_*.pt, listed in checkpoints.json) or a "
-                                "ckpt_*.pt file")
+            raise InitFromError(
+                f"--init-from {p}: no training checkpoint (ckpt_*.pt) there; expected a run folder "
+                "(ckpt_*.pt, a service run's learner/ckpt_*.pt, listed in checkpoints.json) or a "
+                "ckpt_*.pt file"
+            )
         f, state = found[0].path, found[1]
     else:
         f, state = p, ckpt.load_checkpoint(p, mmap=mmap)
     if "learner" not in state:
         raise InitFromError(f"--init-from {f}: not a TeamHOI training checkpoint (keys {sorted(state)})")
-    return InitSource(str(f), state["learner"], state.get("discriminators"), int(state.get("iteration", -1)),
-                      dict(state.get("config") or {}))
+    return InitSource(
+        str(f),
+        state["learner"],
+        state.get("discriminators"),
+        int(state.get("iteration", -1)),
+        dict(state.get("config") or {}),
+    )
 
 
 def check_same_tensors(current: dict[str, Any], source: dict[str, Any], what: str) -> None:
@@ -96,8 +105,10 @@ def check_same_tensors(current: dict[str, Any], source: dict[str, Any], what: st
         if key not in source:
             raise InitFromError(f"--init-from: {what} tensor {key!r} (shape {tuple(t.shape)}) is missing in the source")
         if tuple(source[key].shape) != tuple(t.shape):
-            raise InitFromError(f"--init-from: {what} tensor {key!r} has shape {tuple(source[key].shape)} in the "
-                                f"source but {tuple(t.shape)} in this run's network")
+            raise InitFromError(
+                f"--init-from: {what} tensor {key!r} has shape {tuple(source[key].shape)} in the "
+                f"source but {tuple(t.shape)} in this run's network"
+            )
     extra = sorted(set(source) - set(current))
     if extra:
         raise InitFromError(f"--init-from: the source's {what} has tensor {extra[0]!r} that this run's network lacks")
@@ -112,12 +123,19 @@ def init_learners(ppo, disc, source: InitSource, cfg) -> dict[str, Any]:
     for group in ppo.optimizer.param_groups:  # this run's rate (its schedule sets it every update too)
         group["lr"] = float(cfg.ppo.learning_rate)
     taken = ["actor", "critic", "action_log_std", "observation normaliser", "value normaliser", "PPO Adam state"]
-    skipped = ["counters (iteration, samples, policy_version start at 0)", "environments (fresh)",
-               "shuffling generators", "Polyak average", "selected snapshot"]
+    skipped = [
+        "counters (iteration, samples, policy_version start at 0)",
+        "environments (fresh)",
+        "shuffling generators",
+        "Polyak average",
+        "selected snapshot",
+    ]
     if disc is not None:
         if source.discriminators is None:
-            raise InitFromError("--init-from: this run trains AMP discriminators but the source has none (mover "
-                                "body or AMP off); allowed: a source run of a humanoid preset")
+            raise InitFromError(
+                "--init-from: this run trains AMP discriminators but the source has none (mover "
+                "body or AMP off); allowed: a source run of a humanoid preset"
+            )
         d = source.discriminators
         check_same_tensors(disc.model.state_dict(), d["model"], "discriminator")
         disc.model.load_state_dict(d["model"])
@@ -130,8 +148,10 @@ def init_learners(ppo, disc, source: InitSource, cfg) -> dict[str, Any]:
         if not cfg.init_from_buffers:
             # The reference starts every stage with an empty agent replay and freshly drawn
             # demo buffers (a new process: its _build_amp_buffers / _init_amp_demo_buf).
-            skipped.append("agent replay and demo buffers (train.init_from_buffers false: the new run starts "
-                           "with an empty replay and fresh demo draws, as the reference's stages do)")
+            skipped.append(
+                "agent replay and demo buffers (train.init_from_buffers false: the new run starts "
+                "with an empty replay and fresh demo draws, as the reference's stages do)"
+            )
         else:
             if d.get("replay") is not None:
                 disc.replay.adopt(d["replay"])
@@ -139,23 +159,32 @@ def init_learners(ppo, disc, source: InitSource, cfg) -> dict[str, Any]:
             else:
                 skipped.append("replay buffer (the source has none of this layout)")
             src_amp = source.config.get("amp", {})
-            same_demos = (src_amp.get("far_motions") == cfg.amp.far_motions
-                          and src_amp.get("near_motions") == cfg.amp.near_motions)
+            same_demos = (
+                src_amp.get("far_motions") == cfg.amp.far_motions
+                and src_amp.get("near_motions") == cfg.amp.near_motions
+            )
             if same_demos and d.get("demo_buf_full") is not None:
                 for name in ("demo_buf_full", "demo_buf_masked"):
                     getattr(disc, name).adopt(d[name])
                 taken.append("demo buffers")
             else:
-                skipped.append(f"demo buffers (the source drew them from {src_amp.get('far_motions')} / "
-                               f"{src_amp.get('near_motions')}, this stage uses {cfg.amp.far_motions} / "
-                               f"{cfg.amp.near_motions}: fresh draws)")
+                skipped.append(
+                    f"demo buffers (the source drew them from {src_amp.get('far_motions')} / "
+                    f"{src_amp.get('near_motions')}, this stage uses {cfg.amp.far_motions} / "
+                    f"{cfg.amp.near_motions}: fresh draws)"
+                )
     elif source.discriminators is not None:
         skipped.append("discriminators (this run trains none)")
-    return {"source": source.description, "source_iteration": source.iteration,
-            "source_preset": source.config.get("preset"), "taken": taken, "not_taken": skipped,
-            # What this run starts from, to compare with the source's final weights.
-            "start_weights_sha256": state_digest(ppo.model.state_dict()),
-            "start_discriminators_sha256": state_digest(disc.model.state_dict()) if disc is not None else None}
+    return {
+        "source": source.description,
+        "source_iteration": source.iteration,
+        "source_preset": source.config.get("preset"),
+        "taken": taken,
+        "not_taken": skipped,
+        # What this run starts from, to compare with the source's final weights.
+        "start_weights_sha256": state_digest(ppo.model.state_dict()),
+        "start_discriminators_sha256": state_digest(disc.model.state_dict()) if disc is not None else None,
+    }
 
 
 def config_changes(source_config: dict[str, Any], cfg) -> list[str]:
@@ -196,9 +225,11 @@ def source_folder(path: str | Path) -> Path:
 
 
 def describe(record: dict[str, Any]) -> str:
-    return (f"init-from: {record['source']} (iteration {record['source_iteration']}, preset "
-            f"{record['source_preset']}): took {', '.join(record['taken'])}; not taken: "
-            f"{', '.join(record['not_taken'])}")
+    return (
+        f"init-from: {record['source']} (iteration {record['source_iteration']}, preset "
+        f"{record['source_preset']}): took {', '.join(record['taken'])}; not taken: "
+        f"{', '.join(record['not_taken'])}"
+    )
 
 
 def record_init(run_dir: str | Path, record: dict[str, Any]) -> Path:

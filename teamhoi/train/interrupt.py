@@ -32,7 +32,7 @@ class StopRequest:
         self._announce = announce
         self._previous: dict[int, object] = {}
 
-    def __enter__(self) -> "StopRequest":
+    def __enter__(self) -> StopRequest:
         if threading.current_thread() is threading.main_thread():  # signal handlers live in the main thread
             for sig in SIGNALS:
                 self._previous[sig] = signal.signal(sig, self._handle)
@@ -43,8 +43,10 @@ class StopRequest:
             raise KeyboardInterrupt(f"{signal.Signals(signum).name} again")
         self.signum = signum
         name = signal.Signals(signum).name
-        self._announce(f"{name}: stopping after the iteration in progress, which is checkpointed ({name} again: "
-                       "stop at once, from the newest checkpoint on disk)")
+        self._announce(
+            f"{name}: stopping after the iteration in progress, which is checkpointed ({name} again: "
+            "stop at once, from the newest checkpoint on disk)"
+        )
 
     def __exit__(self, *exc) -> None:
         for sig, handler in self._previous.items():

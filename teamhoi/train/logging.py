@@ -40,9 +40,17 @@ from teamhoi.train.tracking import ExperimentTracker, RunStatus
 
 
 class TrainLogger:
-    def __init__(self, run_dir: str | Path, total_iterations: int, start_iteration: int = 0,
-                 quiet: bool = False, plot_every_s: float = 60.0, team_sizes: list[int] | None = None,
-                 config: dict[str, Any] | None = None, tracker: ExperimentTracker | None = None):
+    def __init__(
+        self,
+        run_dir: str | Path,
+        total_iterations: int,
+        start_iteration: int = 0,
+        quiet: bool = False,
+        plot_every_s: float = 60.0,
+        team_sizes: list[int] | None = None,
+        config: dict[str, Any] | None = None,
+        tracker: ExperimentTracker | None = None,
+    ):
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.jsonl_path = self.run_dir / "metrics.jsonl"
@@ -64,7 +72,8 @@ class TrainLogger:
         # no longer re-reads the whole metrics.jsonl every plot_every_s (issue 36: O(run
         # length) every minute, in the launcher's loop); read once here (a resumed run).
         self._plot_points: list[dict[str, Any]] = (
-            [_plot_point(r) for r in self.records()] if plot_every_s and self.jsonl_path.exists() else [])
+            [_plot_point(r) for r in self.records()] if plot_every_s and self.jsonl_path.exists() else []
+        )
         self._plot_points = _thin_plot_points(self._plot_points)
         self._t0 = time.perf_counter()
         # The headline figures in fixed columns (teamhoi.train.console); every metric goes to the files.
@@ -72,11 +81,24 @@ class TrainLogger:
         self._progress = None
         self._task = None
         if sys.stdout.isatty() and not quiet:
-            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                                       TimeRemainingColumn)
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
-            self._progress = Progress(TextColumn("train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                                      TextColumn("ETA"), TimeRemainingColumn(), transient=True)
+            self._progress = Progress(
+                TextColumn("train"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeElapsedColumn(),
+                TextColumn("ETA"),
+                TimeRemainingColumn(),
+                transient=True,
+            )
             self._progress.start()
             self._task = self._progress.add_task("train", total=total_iterations, completed=start_iteration)
 
@@ -103,8 +125,10 @@ class TrainLogger:
             print(text, flush=True)
 
     def log_iteration(self, metrics: dict[str, Any]) -> None:
-        clean = {k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (int, bool)) else v)
-                 for k, v in metrics.items()}
+        clean = {
+            k: (float(v) if hasattr(v, "__float__") and not isinstance(v, (int, bool)) else v)
+            for k, v in metrics.items()
+        }
         self._fh.write(json.dumps(clean, allow_nan=True) + "\n")
         self._fh.flush()
         step = int(clean.get("iteration", 0))
@@ -244,16 +268,21 @@ def learning_curves_figure(records: list[dict[str, Any]], title: str = ""):
     for ax, (name, ks, ylim) in zip(axes.flat, panels):
         drawn = 0
         for k in ks:
-            pts = [(r[x_key], r[k]) for r in records
-                   if x_key in r and isinstance(r.get(k), (int, float)) and not _isnan(r[k])]
+            pts = [
+                (r[x_key], r[k])
+                for r in records
+                if x_key in r and isinstance(r.get(k), (int, float)) and not _isnan(r[k])
+            ]
             if not pts:
                 continue
             xs, ys = zip(*pts)
             # the pooled success rate in black, dashed: visible over the per-team-size lines it averages
-            style = dict(color="k", linestyle="--", label="all team sizes") if k == "success_rate" else \
-                dict(label=k.split("/", 1)[-1])
-            ax.plot(xs, ys, linewidth=1.2, marker="o" if len(pts) <= MARKER_POINTS else None, markersize=3.5,
-                    **style)
+            style = (
+                dict(color="k", linestyle="--", label="all team sizes")
+                if k == "success_rate"
+                else dict(label=k.split("/", 1)[-1])
+            )
+            ax.plot(xs, ys, linewidth=1.2, marker="o" if len(pts) <= MARKER_POINTS else None, markersize=3.5, **style)
             drawn += 1
         ax.set_title(name, fontsize=10)
         ax.set_xlabel(f"agent {x_key}" if x_key == "samples" else x_key, fontsize=8)
@@ -263,13 +292,21 @@ def learning_curves_figure(records: list[dict[str, Any]], title: str = ""):
         if ylim is not None:
             ax.set_ylim(*ylim)
         if not drawn:
-            ax.text(0.5, 0.5, "no episode has ended yet" if name in ALWAYS_SHOWN else "no finite values yet",
-                    transform=ax.transAxes, ha="center", va="center", fontsize=9, color="0.4")
+            ax.text(
+                0.5,
+                0.5,
+                "no episode has ended yet" if name in ALWAYS_SHOWN else "no finite values yet",
+                transform=ax.transAxes,
+                ha="center",
+                va="center",
+                fontsize=9,
+                color="0.4",
+            )
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
         if drawn > 1 or (drawn == 1 and name in ALWAYS_SHOWN):
             ax.legend(fontsize=6, ncol=2)
-    for ax in list(axes.flat)[len(panels):]:
+    for ax in list(axes.flat)[len(panels) :]:
         ax.axis("off")
     if title:
         fig.suptitle(title)
@@ -282,8 +319,9 @@ PLOT_POINTS = 2048  # records the periodic plot keeps (thinned by halves beyond 
 
 def _plot_point(record: dict[str, Any]) -> dict[str, Any]:
     """The entries of a metrics record that the learning-curve panels draw (`_FAMILIES`)."""
-    return {k: v for k, v in record.items()
-            if k in ("iteration", "samples") or any(pred(k) for _, pred, _ in _FAMILIES)}
+    return {
+        k: v for k, v in record.items() if k in ("iteration", "samples") or any(pred(k) for _, pred, _ in _FAMILIES)
+    }
 
 
 def _thin_plot_points(points: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -68,24 +68,43 @@ def train_local(cfg: TrainConfig, args: argparse.Namespace | None = None, pipeli
         try:
             trainer = build_trainer(cfg, pipelined)
             try:
-                return _train_loop(cfg, trainer, run_dir, bool(getattr(args, "resume", False)), stop,
-                                   "pipelined" if pipelined else "single-process", resume_command)
+                return _train_loop(
+                    cfg,
+                    trainer,
+                    run_dir,
+                    bool(getattr(args, "resume", False)),
+                    stop,
+                    "pipelined" if pipelined else "single-process",
+                    resume_command,
+                )
             finally:
                 trainer.close()
         except KeyboardInterrupt:  # a second signal: the iteration in progress is given up
             newest = ckpt.run_index(run_dir).newest("trainer")
             if (run_dir / INDEX_NAME).is_file():  # a run that had not started yet leaves no folder behind
                 update_index(run_dir, state="interrupted")
-            print(f"interrupted ({stop.name or 'SIGINT'} twice): the iteration in progress is not checkpointed; "
-                  f"newest checkpoint: {newest.path if newest else 'none'}", flush=True)
+            print(
+                f"interrupted ({stop.name or 'SIGINT'} twice): the iteration in progress is not checkpointed; "
+                f"newest checkpoint: {newest.path if newest else 'none'}",
+                flush=True,
+            )
             if newest is not None and resume_command:
                 print(f"resume with: {resume_command}", flush=True)
             return exit_code(stop.signum or signal.SIGINT)
 
 
-def run_iterations(trainer, logger, run_dir: Path, iterations: int, checkpoint_interval: int = 0, *,
-                   stop: StopRequest | None = None, budget_s: float | None = None, started: float | None = None,
-                   saved_at: int = -1) -> None:
+def run_iterations(
+    trainer,
+    logger,
+    run_dir: Path,
+    iterations: int,
+    checkpoint_interval: int = 0,
+    *,
+    stop: StopRequest | None = None,
+    budget_s: float | None = None,
+    started: float | None = None,
+    saved_at: int = -1,
+) -> None:
     """The training loop of every local run (`teamhoi train`, `teamhoi bench mover-formation`):
     iterate until `iterations`, a stop request, or `budget_s` seconds of wall clock; check
     every iteration's losses are finite, log it, checkpoint every `checkpoint_interval` and
@@ -98,8 +117,11 @@ def run_iterations(trainer, logger, run_dir: Path, iterations: int, checkpoint_i
     budget counts from (default: now). `saved_at`: the iteration already on disk (a resumed
     run's)."""
     t0 = time.perf_counter() if started is None else started
-    while trainer.iteration_count < iterations and (stop is None or stop.signum is None) \
-            and (budget_s is None or time.perf_counter() - t0 < budget_s):
+    while (
+        trainer.iteration_count < iterations
+        and (stop is None or stop.signum is None)
+        and (budget_s is None or time.perf_counter() - t0 < budget_s)
+    ):
         if budget_s is not None:
             trainer.progress = max((time.perf_counter() - t0) / budget_s, trainer.iteration_count / iterations)
         metrics = trainer.iteration()
@@ -115,8 +137,9 @@ def run_iterations(trainer, logger, run_dir: Path, iterations: int, checkpoint_i
         trainer.save(run_dir)
 
 
-def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: StopRequest, mode: str,
-                resume_command: str | None) -> int:
+def _train_loop(
+    cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: StopRequest, mode: str, resume_command: str | None
+) -> int:
     if resume:
         found = ckpt.load_newest(run_dir, "trainer")
         if found is None:
@@ -131,27 +154,46 @@ def _train_loop(cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: St
         trainer.sync_sampler()
     write_config(cfg, run_dir)
     update_index(run_dir, mode=mode, iterations=cfg.iterations, state="running")
-    logger = TrainLogger(run_dir, cfg.iterations, start_iteration=trainer.iteration_count,
-                         team_sizes=cfg.envs.team_sizes, config=cfg.to_dict(),
-                         tracker=open_tracker(cfg, run_dir, resume))
-    logger.print(f"train: preset={cfg.preset} body={cfg.envs.body} groups={trainer.groups} "
-                 f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
-                 f"device={trainer.device} output={run_dir}")
+    logger = TrainLogger(
+        run_dir,
+        cfg.iterations,
+        start_iteration=trainer.iteration_count,
+        team_sizes=cfg.envs.team_sizes,
+        config=cfg.to_dict(),
+        tracker=open_tracker(cfg, run_dir, resume),
+    )
+    logger.print(
+        f"train: preset={cfg.preset} body={cfg.envs.body} groups={trainer.groups} "
+        f"trainer={type(trainer).__name__} max_policy_lag={cfg.max_policy_lag} "
+        f"device={trainer.device} output={run_dir}"
+    )
     try:
-        run_iterations(trainer, logger, run_dir, cfg.iterations, cfg.checkpoint_interval, stop=stop,
-                       saved_at=trainer.iteration_count if resume else -1)
+        run_iterations(
+            trainer,
+            logger,
+            run_dir,
+            cfg.iterations,
+            cfg.checkpoint_interval,
+            stop=stop,
+            saved_at=trainer.iteration_count if resume else -1,
+        )
     finally:
         logger.close(plot=True, interrupted=stop.signum is not None and trainer.iteration_count < cfg.iterations)
     newest = ckpt.run_index(run_dir).newest("trainer")
     if stop.signum is not None and trainer.iteration_count < cfg.iterations:
         update_index(run_dir, state="interrupted")
-        print(f"interrupted ({stop.name}) after iteration {trainer.iteration_count}/{cfg.iterations}: checkpoint "
-              f"{newest.path if newest else 'none'}", flush=True)
+        print(
+            f"interrupted ({stop.name}) after iteration {trainer.iteration_count}/{cfg.iterations}: checkpoint "
+            f"{newest.path if newest else 'none'}",
+            flush=True,
+        )
         if resume_command and newest is not None:
             print(f"resume with: {resume_command}", flush=True)
         return exit_code(stop.signum)
     update_index(run_dir, state="finished")
-    print(f"done: iterations={trainer.iteration_count} samples={trainer.samples} "
-          f"policy_version={trainer.policy_version} discriminator_version={trainer.discriminator_version}",
-          flush=True)
+    print(
+        f"done: iterations={trainer.iteration_count} samples={trainer.samples} "
+        f"policy_version={trainer.policy_version} discriminator_version={trainer.discriminator_version}",
+        flush=True,
+    )
     return 0

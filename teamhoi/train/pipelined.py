@@ -94,15 +94,18 @@ class PipelinedTrainer(CoreHost):
 
     def __init__(self, cfg: TrainConfig):
         if cfg.max_policy_lag not in PIPELINE_LAGS:
-            raise ValueError(f"max_policy_lag={cfg.max_policy_lag}: the pipelined trainer overlaps one batch, "
-                             f"allowed values {list(PIPELINE_LAGS)} (0 = no overlap, 1 = collect while updating)")
+            raise ValueError(
+                f"max_policy_lag={cfg.max_policy_lag}: the pipelined trainer overlaps one batch, "
+                f"allowed values {list(PIPELINE_LAGS)} (0 = no overlap, 1 = collect while updating)"
+            )
         self.lag = int(cfg.max_policy_lag)
         threads = cfg.torch_threads or 1
         torch.set_num_threads(threads)
         ctx = mp.get_context("spawn")  # no fork of a process that already runs torch / MuJoCo
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_sampler_process, args=(child, cfg.to_dict(), threads),
-                                 name="teamhoi-sampler", daemon=True)
+        self._proc = ctx.Process(
+            target=_sampler_process, args=(child, cfg.to_dict(), threads), name="teamhoi-sampler", daemon=True
+        )
         self._proc.start()
         child.close()
         self.core = TrainerCore(cfg, self._expect("ready"))
@@ -115,9 +118,11 @@ class PipelinedTrainer(CoreHost):
             got, payload = self._conn.recv()
         except EOFError:
             self._proc.join(timeout=5)
-            raise RuntimeError(f"sampler process exited (exit code {self._proc.exitcode}) without answering; "
-                               "a script that builds a PipelinedTrainer needs an `if __name__ == '__main__':` "
-                               "guard (the child is spawned)") from None
+            raise RuntimeError(
+                f"sampler process exited (exit code {self._proc.exitcode}) without answering; "
+                "a script that builds a PipelinedTrainer needs an `if __name__ == '__main__':` "
+                "guard (the child is spawned)"
+            ) from None
         if got == "error":
             raise RuntimeError(f"sampler process failed:\n{payload}")
         if got != kind:
@@ -129,8 +134,12 @@ class PipelinedTrainer(CoreHost):
 
     def _request_collect(self) -> None:
         policy, disc = self.core.weights()
-        payload = {"policy": policy, "policy_version": self.policy_version,
-                   "discriminators": disc, "discriminator_version": self.discriminator_version}
+        payload = {
+            "policy": policy,
+            "policy_version": self.policy_version,
+            "discriminators": disc,
+            "discriminator_version": self.discriminator_version,
+        }
         self._conn.send(("collect", payload))
         self._in_flight = True
 
@@ -208,7 +217,7 @@ class PipelinedTrainer(CoreHost):
             self._proc.join(timeout=10)
         self._proc = None
 
-    def __enter__(self) -> "PipelinedTrainer":
+    def __enter__(self) -> PipelinedTrainer:
         return self
 
     def __exit__(self, *exc) -> None:

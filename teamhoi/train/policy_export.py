@@ -31,17 +31,20 @@ POLICY_KEYS = ("action_log_std",)
 
 def policy_tensors(model_state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """The acting part of an ActorCritic state dict (contiguous CPU copies)."""
-    return {k: v.detach().cpu().contiguous().clone() for k, v in model_state.items()
-            if k.startswith(POLICY_PREFIXES) or k in POLICY_KEYS}
+    return {
+        k: v.detach().cpu().contiguous().clone()
+        for k, v in model_state.items()
+        if k.startswith(POLICY_PREFIXES) or k in POLICY_KEYS
+    }
 
 
 def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kind: str, run_dir: str | Path) -> Path:
     """Write `policy.safetensors` + `policy.json` of a checkpoint payload into `run_dir`;
     `weights`, `kind`: its evaluation weights (`teamhoi.train.checkpoint.evaluation_weights`)."""
+    from importlib.metadata import PackageNotFoundError, version
+
     import safetensors
     from safetensors.torch import save
-
-    from importlib.metadata import PackageNotFoundError, version
 
     run_dir = Path(run_dir)
     tensors = policy_tensors(weights)
@@ -57,16 +60,24 @@ def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kin
         "format": FORMAT,
         "network_config": net,
         "observation_layout": {
-            "proprio": int(net["proprio_dim"]), "object": OBJECT_DIM, "goal": GOAL_DIM, "teammate": TEAMMATE_DIM,
-            "normalised_parts": list(net.get("obs_norm_parts", [])), "teammate_padding": net["teammate_padding"],
-            "max_team_size": int(net["max_team_size"]), "action": int(net["action_dim"]),
+            "proprio": int(net["proprio_dim"]),
+            "object": OBJECT_DIM,
+            "goal": GOAL_DIM,
+            "teammate": TEAMMATE_DIM,
+            "normalised_parts": list(net.get("obs_norm_parts", [])),
+            "teammate_padding": net["teammate_padding"],
+            "max_team_size": int(net["max_team_size"]),
+            "action": int(net["action_dim"]),
         },
         "goal_multiplier": goal_multiplier(stage),
-        "stage": stage, "body": envs.get("body", "humanoid"), "task_variant": envs.get("task_variant", "teamhoi"),
-        "preset": config.get("preset"), "iteration": int(payload.get("iteration", -1)),
-        "policy_version": int(payload["learner"].get("policy_version", -1)), "weights": kind,
-        "versions": {"teamhoi": teamhoi_version, "torch": torch.__version__,
-                     "safetensors": safetensors.__version__},
+        "stage": stage,
+        "body": envs.get("body", "humanoid"),
+        "task_variant": envs.get("task_variant", "teamhoi"),
+        "preset": config.get("preset"),
+        "iteration": int(payload.get("iteration", -1)),
+        "policy_version": int(payload["learner"].get("policy_version", -1)),
+        "weights": kind,
+        "versions": {"teamhoi": teamhoi_version, "torch": torch.__version__, "safetensors": safetensors.__version__},
     }
     atomic_write(run_dir / POLICY_FILE, lambda fh: fh.write(save(tensors, metadata={"format": FORMAT})))
     atomic_write(run_dir / POLICY_META, lambda fh: fh.write((json.dumps(meta, indent=2) + "\n").encode()))

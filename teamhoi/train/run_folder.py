@@ -40,8 +40,9 @@ def run_contents(folder: str | Path) -> list[str]:
     for kind in KINDS:
         entries = index.of_kind(kind)
         if entries:
-            found.append(os.path.relpath(entries[-1].path, d) + (f" (+{len(entries) - 1} older)"
-                                                                 if len(entries) > 1 else ""))
+            found.append(
+                os.path.relpath(entries[-1].path, d) + (f" (+{len(entries) - 1} older)" if len(entries) > 1 else "")
+            )
     return found
 
 
@@ -64,16 +65,18 @@ def _numbered_runs(base: Path) -> list[Path]:
     """base, base-2, base-3, ... as far as they exist."""
     out, k = [], 1
     pattern = re.compile(rf"^{re.escape(base.name)}-(\d+)$")
-    ks = [int(m.group(1)) for p in (base.parent.iterdir() if base.parent.is_dir() else [])
-          if (m := pattern.match(p.name))]
+    ks = [
+        int(m.group(1)) for p in (base.parent.iterdir() if base.parent.is_dir() else []) if (m := pattern.match(p.name))
+    ]
     for k in [1] + sorted(ks):
         if numbered(base, k).is_dir():
             out.append(numbered(base, k))
     return out
 
 
-def choose_output(output: str | Path, *, explicit: bool, resume: bool, force: bool,
-                  holds=run_contents, flag: str = "--output") -> OutputChoice:
+def choose_output(
+    output: str | Path, *, explicit: bool, resume: bool, force: bool, holds=run_contents, flag: str = "--output"
+) -> OutputChoice:
     """The run folder to write (module docstring); RunFolderError instead of overwriting.
     `holds(folder)`: what of a run the folder holds (a curriculum passes its stages')."""
     base = Path(output)
@@ -83,11 +86,15 @@ def choose_output(output: str | Path, *, explicit: bool, resume: bool, force: bo
         candidates = [base] if explicit else [p for p in _numbered_runs(base) if holds(p)]
         target = candidates[-1] if candidates else base
         if not target.is_dir():
-            raise RunFolderError(f"--resume: the run folder {str(target)!r} ({flag}) does not exist; expected the "
-                                 "folder of the run to continue")
+            raise RunFolderError(
+                f"--resume: the run folder {str(target)!r} ({flag}) does not exist; expected the "
+                "folder of the run to continue"
+            )
         if not holds(target):
-            raise RunFolderError(f"--resume: {target} holds no run to continue (no checkpoint, no {INDEX_NAME}); "
-                                 f"start a new run without --resume")
+            raise RunFolderError(
+                f"--resume: {target} holds no run to continue (no checkpoint, no {INDEX_NAME}); "
+                f"start a new run without --resume"
+            )
         note = None if explicit or target == base else f"resume: continuing the newest run of {base}: {target}"
         return OutputChoice(target, note)
     found = holds(base)
@@ -97,8 +104,10 @@ def choose_output(output: str | Path, *, explicit: bool, resume: bool, force: bo
         _check_removable(base)
         return OutputChoice(base, f"--force: removed the earlier run in {base} ({', '.join(found)})", replace=True)
     if explicit:
-        raise RunFolderError(f"{flag} {base} already holds a run ({', '.join(found)}): pass --resume to continue it, "
-                             f"--force to replace it, or choose another {flag}")
+        raise RunFolderError(
+            f"{flag} {base} already holds a run ({', '.join(found)}): pass --resume to continue it, "
+            f"--force to replace it, or choose another {flag}"
+        )
     k = 2
     while numbered(base, k).exists():
         k += 1
@@ -119,8 +128,10 @@ def _check_removable(folder: Path) -> None:
     """--force deletes a run folder: never the working directory, a folder above it or $HOME."""
     here, home, target = Path.cwd().resolve(), Path.home().resolve(), folder.resolve()
     if target == home or target == Path(target.anchor) or target == here or target in here.parents:
-        raise RunFolderError(f"--force: {folder} is the working directory, a folder above it or $HOME; "
-                             "it is not deleted: choose a run folder below it")
+        raise RunFolderError(
+            f"--force: {folder} is the working directory, a folder above it or $HOME; "
+            "it is not deleted: choose a run folder below it"
+        )
 
 
 def point_latest(run_dir: str | Path) -> Path | None:
@@ -148,8 +159,12 @@ def resume_source(run_dir: str | Path, service: bool) -> None:
     if not kinds:
         return
     if service and "learner" not in kinds:
-        raise RunFolderError(f"--resume: {run_dir} is a --single-process / --pipelined run ({kind_folder(run_dir, 'trainer')}"
-                             "/ckpt_*.pt); resume it with --single-process or --pipelined")
+        raise RunFolderError(
+            f"--resume: {run_dir} is a --single-process / --pipelined run ({kind_folder(run_dir, 'trainer')}"
+            "/ckpt_*.pt); resume it with --single-process or --pipelined"
+        )
     if not service and "trainer" not in kinds:
-        raise RunFolderError(f"--resume: {run_dir} is a service run ({kind_folder(run_dir, 'learner')}/ckpt_*.pt); "
-                             "resume it with --local or --cluster")
+        raise RunFolderError(
+            f"--resume: {run_dir} is a service run ({kind_folder(run_dir, 'learner')}/ckpt_*.pt); "
+            "resume it with --local or --cluster"
+        )

@@ -23,11 +23,11 @@ checkpoint).
 from __future__ import annotations
 
 import collections
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import torch
-
 
 GroupKey = tuple[int, str]  # (team_size, table)
 
@@ -79,19 +79,26 @@ class BestPolicySelector:
             by_size[g[0]].append(sum(vals) / len(vals) / self.best_value[g])
         return min(sum(v) / len(v) for v in by_size.values())
 
-    def observe(self, iteration: int, final_r_form: dict[GroupKey, list[float]],
-                snapshot: Callable[[], dict[str, torch.Tensor]]) -> SelectionScore:
+    def observe(
+        self, iteration: int, final_r_form: dict[GroupKey, list[float]], snapshot: Callable[[], dict[str, torch.Tensor]]
+    ) -> SelectionScore:
         """Fold one iteration's finished episodes in; when the window's score is the best so
         far, keep `snapshot()` (called only then) as the selected weights."""
-        self._history.append({(int(n), str(t)): [float(x) for x in v]
-                              for (n, t), v in final_r_form.items() if (int(n), str(t)) in self.best_value})
+        self._history.append(
+            {
+                (int(n), str(t)): [float(x) for x in v]
+                for (n, t), v in final_r_form.items()
+                if (int(n), str(t)) in self.best_value
+            }
+        )
         s = self.score()
         improved = s is not None and (self.best_score is None or s > self.best_score)
         if improved:
             self.best_score, self.best_iteration = float(s), int(iteration)
             self.best_state = {k: v.detach().cpu().clone() for k, v in snapshot().items()}
-        return SelectionScore(score=s, best_score=self.best_score, best_iteration=self.best_iteration,
-                              improved=improved)
+        return SelectionScore(
+            score=s, best_score=self.best_score, best_iteration=self.best_iteration, improved=improved
+        )
 
     def metrics(self, result: SelectionScore) -> dict[str, float]:
         out: dict[str, float] = {}
@@ -104,9 +111,13 @@ class BestPolicySelector:
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
-        return {"window": self.window, "history": [dict(h) for h in self._history],
-                "best_score": self.best_score, "best_iteration": self.best_iteration,
-                "best_state": self.best_state}
+        return {
+            "window": self.window,
+            "history": [dict(h) for h in self._history],
+            "best_score": self.best_score,
+            "best_iteration": self.best_iteration,
+            "best_state": self.best_state,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         if int(state["window"]) != self.window:

@@ -93,8 +93,10 @@ def require_tracker(cfg: TrainConfig) -> None:
         return
     missing = [name for name in _REQUIRED if importlib.util.find_spec(name) is None]
     if missing:
-        raise ConfigError(f"train.tracker='mlflow': {', '.join(missing)} not installed; install the tracker with "
-                          f"{INSTALL_HINT}, or set tracker=none")
+        raise ConfigError(
+            f"train.tracker='mlflow': {', '.join(missing)} not installed; install the tracker with "
+            f"{INSTALL_HINT}, or set tracker=none"
+        )
 
 
 class MlflowTracker:
@@ -124,8 +126,11 @@ class MlflowTracker:
         else:  # the run's own store keeps its artifacts beside it (MLflow's default: ./mlruns of the cwd)
             location = (folder / "artifacts").resolve().as_uri() if cfg.tracker_uri is None else None
             experiment_id = self.client.create_experiment(EXPERIMENT, artifact_location=location)
-        run = self.client.create_run(experiment_id, run_name=self.run_dir.name,
-                                     tags={"teamhoi.preset": cfg.preset, "teamhoi.run_dir": str(self.run_dir.resolve())})
+        run = self.client.create_run(
+            experiment_id,
+            run_name=self.run_dir.name,
+            tags={"teamhoi.preset": cfg.preset, "teamhoi.run_dir": str(self.run_dir.resolve())},
+        )
         self.run_id = run.info.run_id
         id_file.write_text(self.run_id + "\n")
         params = [self._param(k, v) for k, v in flatten_config(cfg).items()]
@@ -134,8 +139,11 @@ class MlflowTracker:
     def log_iteration(self, record: Mapping[str, Any]) -> None:
         step = int(record.get("iteration", 0))
         now = int(time.time() * 1000)
-        metrics = [self._metric(k, float(v), now, step) for k, v in record.items()
-                   if k != "iteration" and isinstance(v, (int, float)) and not isinstance(v, bool)]
+        metrics = [
+            self._metric(k, float(v), now, step)
+            for k, v in record.items()
+            if k != "iteration" and isinstance(v, (int, float)) and not isinstance(v, bool)
+        ]
         if metrics:
             self.client.log_batch(self.run_id, metrics=metrics)
 

@@ -26,10 +26,29 @@ def test_bench_mover_formation_one_iteration(tmp_path):
     out = tmp_path / "bench"
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "teamhoi.cli", "bench", "mover-formation", "--max-iterations", "1", "--eval-envs", "1",
-         "--output", str(out), "--set", "envs.agents_per_group=8",
-         "--threads", "2"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "teamhoi.cli",
+            "bench",
+            "mover-formation",
+            "--max-iterations",
+            "1",
+            "--eval-envs",
+            "1",
+            "--output",
+            str(out),
+            "--set",
+            "envs.agents_per_group=8",
+            "--threads",
+            "2",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     lines = [l for l in proc.stdout.splitlines() if l.strip()]
     m = LAST.match(lines[-1])
@@ -64,10 +83,31 @@ def test_bench_mover_formation_evaluates_the_selected_snapshot(tmp_path):
     out = tmp_path / "bench"
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "teamhoi.cli", "bench", "mover-formation", "--max-iterations", "2", "--eval-envs", "1",
-         "--output", str(out), "--set", "envs.agents_per_group=8",
-         "--set", "envs.episode_length=12", "--set", "select_best_window=1"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+        [
+            sys.executable,
+            "-m",
+            "teamhoi.cli",
+            "bench",
+            "mover-formation",
+            "--max-iterations",
+            "2",
+            "--eval-envs",
+            "1",
+            "--output",
+            str(out),
+            "--set",
+            "envs.agents_per_group=8",
+            "--set",
+            "envs.episode_length=12",
+            "--set",
+            "select_best_window=1",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     data = json.loads((out / "eval.json").read_text())
     assert data["weights"] == "selected" and data["select_best_window"] == 1

@@ -19,8 +19,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[2]
 LAST = re.compile(r"^mover carry: SR n=2 (\S+), n=4 (\S+), n=8 (\S+); zero-shot 12 (\S+), 16 (\S+); minutes (\S+)$")
 # Every stage at a tiny size: one table, 2 agents per group (one environment), horizon 4.
-TINY = ["envs.tables=[square]", "envs.agents_per_group=2", "ppo.horizon=4", "ppo.minibatch_size=16",
-        "ppo.epochs=1"]
+TINY = ["envs.tables=[square]", "envs.agents_per_group=2", "ppo.horizon=4", "ppo.minibatch_size=16", "ppo.epochs=1"]
 
 
 def _env() -> dict:
@@ -37,17 +36,23 @@ def test_mover_stages_follow_spec_9_on_movers():
     from teamhoi.train.curriculum import CURRICULA, plan
 
     assert CURRICULA["mover"] == ("mover_stage1", "mover_stage2", "mover_finetune")
-    for name, sizes, length in (("stage1", [1, 2, 3, 4], 400), ("stage2", [2, 3, 4], 600),
-                                ("finetune", [2, 3, 4, 5, 6, 7, 8], 600)):
+    for name, sizes, length in (
+        ("stage1", [1, 2, 3, 4], 400),
+        ("stage2", [2, 3, 4], 600),
+        ("finetune", [2, 3, 4, 5, 6, 7, 8], 600),
+    ):
         cfg, human = load_config(f"mover_{name}"), load_config(name)
         # the humanoid stage's task: team sizes, episode length, stage, spec 5's weights, tables, termination
         assert cfg.envs.body == "mover" and cfg.envs.stage == name == human.envs.stage
         assert cfg.envs.team_sizes == sizes == human.envs.team_sizes and cfg.envs.episode_length == length
         assert cfg.envs.reward_weights == {} and RewardWeights.for_stage(name) == RewardWeights.for_stage(
-            human.envs.stage)
+            human.envs.stage
+        )
         assert cfg.envs.tables == human.envs.tables
         assert (cfg.envs.fall_grace_steps, cfg.envs.grace_table_height) == (
-            human.envs.fall_grace_steps, human.envs.grace_table_height)
+            human.envs.fall_grace_steps,
+            human.envs.grace_table_height,
+        )
         assert not cfg.amp.enabled and cfg.ppo.style_reward_weight == 0.0 and cfg.select_best_window == 0
         assert cfg.network.max_team_size == 16 and cfg.network.teammate_padding == "mask"
     stages = plan("mover", "runs/x", [], iterations=[3, 2, 1])
@@ -73,9 +78,26 @@ def test_budget_in_agent_steps_sets_each_stages_iterations():
 def test_train_curriculum_mover_chains_three_stages(tmp_path):
     out = tmp_path / "cur"
     proc = subprocess.run(
-        [sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--curriculum", "mover",
-         "--iterations-per-stage", "1,1,1", "--output", str(out), *_sets(TINY)],
-        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "teamhoi.cli",
+            "train",
+            "--single-process",
+            "--curriculum",
+            "mover",
+            "--iterations-per-stage",
+            "1,1,1",
+            "--output",
+            str(out),
+            *_sets(TINY),
+        ],
+        cwd=tmp_path,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     for stage in ("mover_stage1", "mover_stage2", "mover_finetune"):
         assert list((out / stage).glob("ckpt_*.pt")), stage
@@ -87,10 +109,38 @@ def test_train_curriculum_mover_chains_three_stages(tmp_path):
 def test_bench_mover_carry_tiny(tmp_path):
     out = tmp_path / "bench"
     proc = subprocess.run(
-        [sys.executable, "-m", "teamhoi.cli", "bench", "mover-carry", "--seed", "1", "--budget-agent-steps", "200",
-         "--output", str(out), "--table1-episodes", "1", "--episodes", "1", "--episode-length", "10",
-         "--eval-envs", "1", "--eval-sizes", "2,12", "--threads", "1", *_sets(TINY)],
-        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
+        [
+            sys.executable,
+            "-m",
+            "teamhoi.cli",
+            "bench",
+            "mover-carry",
+            "--seed",
+            "1",
+            "--budget-agent-steps",
+            "200",
+            "--output",
+            str(out),
+            "--table1-episodes",
+            "1",
+            "--episodes",
+            "1",
+            "--episode-length",
+            "10",
+            "--eval-envs",
+            "1",
+            "--eval-sizes",
+            "2,12",
+            "--threads",
+            "1",
+            *_sets(TINY),
+        ],
+        cwd=tmp_path,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     lines = [line for line in proc.stdout.splitlines() if line.strip()]
     m = LAST.match(lines[-1])

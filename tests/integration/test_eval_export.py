@@ -21,13 +21,23 @@ import pytest
 from teamhoi.evaluation import video as V
 
 REPO = Path(__file__).resolve().parents[2]
-ENV = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1",
-           PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))  # fmt: skip
+ENV = dict(
+    os.environ,
+    MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
+    OMP_NUM_THREADS="1",
+    PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+)
 
 
 def teamhoi(*args, timeout=600):
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", *map(str, args)], cwd=REPO, env=ENV,
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", *map(str, args)],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def skip_without_gl(r):
@@ -38,9 +48,25 @@ def skip_without_gl(r):
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
     out = tmp_path_factory.mktemp("export")
-    r = teamhoi("eval", "--random-policy", "--tables", "rectangle", "--team-sizes", "3", "--episodes", "3",
-                "--episode-length", "40", "--num-envs", "2", "--export", out / "motion", "--json", out / "eval.json",
-                "--no-progress")  # fmt: skip
+    r = teamhoi(
+        "eval",
+        "--random-policy",
+        "--tables",
+        "rectangle",
+        "--team-sizes",
+        "3",
+        "--episodes",
+        "3",
+        "--episode-length",
+        "40",
+        "--num-envs",
+        "2",
+        "--export",
+        out / "motion",
+        "--json",
+        out / "eval.json",
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     return out
 
@@ -56,8 +82,14 @@ def test_export_writes_every_episode_and_bvh_round_trips(exported):
     # the exported episodes are the evaluated ones: same metrics, same order
     assert [e["metrics"] for e in manifest["episodes"]] == doc["episodes"]
     folder = exported / "motion" / "rectangle_n3" / "episode_00001"
-    assert sorted(p.name for p in folder.iterdir()) == ["agent_0.bvh", "agent_1.bvh", "agent_2.bvh", "scene.npz",
-                                                        "table.bvh", "table.csv"]  # fmt: skip
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "agent_0.bvh",
+        "agent_1.bvh",
+        "agent_2.bvh",
+        "scene.npz",
+        "table.bvh",
+        "table.csv",
+    ]
     rec = load_scene(folder / "scene.npz")
     assert (rec.team_size, rec.table, rec.body) == (3, "rectangle", "humanoid")
     assert rec.num_frames == rec.metrics["length"] + 1  # the reset state and every step's
@@ -116,8 +148,19 @@ def test_motions_export_and_play_read_the_scene(exported, tmp_path):
 
     a, b = bvh.load(tmp_path / "one.bvh"), bvh.load(folder / "agent_1.bvh")
     assert np.abs(a.dof_pos - b.dof_pos).max() < 1e-5
-    r = teamhoi("motions", "play", folder / "scene.npz", "--out", tmp_path / "team.mp4", "--width", "96",
-                "--height", "64", "--camera", "top")  # fmt: skip
+    r = teamhoi(
+        "motions",
+        "play",
+        folder / "scene.npz",
+        "--out",
+        tmp_path / "team.mp4",
+        "--width",
+        "96",
+        "--height",
+        "64",
+        "--camera",
+        "top",
+    )
     skip_without_gl(r)
     assert r.returncode == 0, r.stderr
     import imageio.v2 as imageio
@@ -148,10 +191,33 @@ def test_video_tiles_and_sequences_several_episodes(tmp_path):
 
     for layout in ("tile", "sequence"):
         out_mp4, out_json = tmp_path / f"{layout}.mp4", tmp_path / f"{layout}.json"
-        r = teamhoi("eval", "--random-policy", "--tables", "square", "--team-sizes", "2", "--episodes", "3",
-                    "--episode-length", "20", "--num-envs", "3", "--video", out_mp4, "--video-episodes", "3",
-                    "--video-layout", layout, "--camera", "fixed", "--video-size", "128x96", "--json", out_json,
-                    "--no-progress")  # fmt: skip
+        r = teamhoi(
+            "eval",
+            "--random-policy",
+            "--tables",
+            "square",
+            "--team-sizes",
+            "2",
+            "--episodes",
+            "3",
+            "--episode-length",
+            "20",
+            "--num-envs",
+            "3",
+            "--video",
+            out_mp4,
+            "--video-episodes",
+            "3",
+            "--video-layout",
+            layout,
+            "--camera",
+            "fixed",
+            "--video-size",
+            "128x96",
+            "--json",
+            out_json,
+            "--no-progress",
+        )
         skip_without_gl(r)
         assert r.returncode == 0, r.stderr[-2000:]
         episodes = json.loads(out_json.read_text())["episodes"]

@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import asdict
 import re
 import subprocess
 import sys
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +27,14 @@ def exact(x) -> str:
 
 
 def teamhoi(*args, timeout=600):
-    r = subprocess.run([sys.executable, "-m", "teamhoi.cli", *map(str, args)], cwd=REPO, env=ENV,
-                       capture_output=True, text=True, timeout=timeout)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", *map(str, args)],
+        cwd=REPO,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     return r
 
 
@@ -37,11 +43,35 @@ def mover_checkpoint(tmp_path_factory):
     """A mover policy trained for 2 iterations by `teamhoi train --single-process` (seconds):
     a real checkpoint of the trainer, max_team_size 8, stage 1."""
     out = tmp_path_factory.mktemp("mover_run")
-    r = teamhoi("train", "--single-process", "--preset", "mover_formation", "--iterations", "2", "--output", out,
-                "--set", "envs.team_sizes=[2,3]", "--set", "envs.tables=[square]",
-                "--set", "envs.agents_per_group=null", "--set", "envs.team_size_share=null",
-                "--set", "envs.envs_per_group=2", "--set", "envs.eval_team_sizes=[]", "--set", "ppo.horizon=8",
-                "--set", "ppo.minibatch_size=32", "--set", "checkpoint_interval=1", timeout=300)  # fmt: skip
+    r = teamhoi(
+        "train",
+        "--single-process",
+        "--preset",
+        "mover_formation",
+        "--iterations",
+        "2",
+        "--output",
+        out,
+        "--set",
+        "envs.team_sizes=[2,3]",
+        "--set",
+        "envs.tables=[square]",
+        "--set",
+        "envs.agents_per_group=null",
+        "--set",
+        "envs.team_size_share=null",
+        "--set",
+        "envs.envs_per_group=2",
+        "--set",
+        "envs.eval_team_sizes=[]",
+        "--set",
+        "ppo.horizon=8",
+        "--set",
+        "ppo.minibatch_size=32",
+        "--set",
+        "checkpoint_interval=1",
+        timeout=300,
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     assert (out / "ckpt_00000002.pt").is_file()
     return out
@@ -59,16 +89,20 @@ def test_paper_tables_random_policy_full_grid(tmp_path):
     assert doc["intervals"]["success_rate"] == "95% Wilson score interval"
     assert len(doc["cells"]) == 72 and all(c["summary"]["episodes"] == 4 and not c["error"] for c in doc["cells"])
     assert [t["number"] for t in doc["tables"]] == [1, 3, 4]
-    by = {(t["number"], row["condition"], row["team_size"], row["shape"]): row["policies"][0]
-          for t in doc["tables"] for row in t["rows"]}  # fmt: skip
+    by = {
+        (t["number"], row["condition"], row["team_size"], row["shape"]): row["policies"][0]
+        for t in doc["tables"]
+        for row in t["rows"]
+    }
     assert len([k for k in by if k[0] == 1]) == 2 * 3 * 4  # 2 conditions x 3 sizes x (all + 3 shapes)
     assert len([k for k in by if k[0] == 4]) == (4 + 6) * 4
     # the paper's figures sit on the pooled line, next to this run's figure with its interval
-    for key, paper in {(1, "normal", 2, "all"): {"success_rate": 99.1, "distance": 0.06, "coop_ratio": 95.2,
-                                                  "mean_abs_jerk": 51.0},
-                       (1, "heavy", 8, "all"): {"success_rate": 81.1, "distance": 0.49},
-                       (3, "normal", 5, "all"): {"success_rate": 99.5},
-                       (4, "large", 16, "all"): {"success_rate": 74.5, "coop_ratio": 15.1}}.items():  # fmt: skip
+    for key, paper in {
+        (1, "normal", 2, "all"): {"success_rate": 99.1, "distance": 0.06, "coop_ratio": 95.2, "mean_abs_jerk": 51.0},
+        (1, "heavy", 8, "all"): {"success_rate": 81.1, "distance": 0.49},
+        (3, "normal", 5, "all"): {"success_rate": 99.5},
+        (4, "large", 16, "all"): {"success_rate": 74.5, "coop_ratio": 15.1},
+    }.items():
         row = by[key]
         assert {m: v for m, v in row["paper"].items() if v is not None} == paper
         assert row["episodes"] == 12  # 3 shapes x 4 episodes, pooled
@@ -108,8 +142,7 @@ def test_mover_checkpoint_on_ray_matches_one_worker_and_one_process(mover_checkp
     from teamhoi.evaluation.shards import EnvChoice, merge, plan_shards, run_local
 
     cells = [G.Cell("square", 2), G.Cell("round", 3), G.Cell("large_square", 16)]
-    specs = [PolicySpec("checkpoint", path=str(mover_checkpoint), seed=3),
-             PolicySpec("random", action_dim=4, seed=3)]  # fmt: skip
+    specs = [PolicySpec("checkpoint", path=str(mover_checkpoint), seed=3), PolicySpec("random", action_dim=4, seed=3)]
     envs = [EnvChoice("stage1", "mover", "teamhoi", episode_length=30, num_envs=2)] * 2
     plan = plan_shards(2, cells, episodes=4, shard_episodes=2, seed=11, record={cells[1]: 3})
     assert len(plan) == 2 * 3 * 2
@@ -137,7 +170,9 @@ def test_mover_checkpoint_on_ray_matches_one_worker_and_one_process(mover_checkp
         assert ref.error is None and len(ref.episodes) == 4
         figures = exact(summarize([r.metrics for r in ref.episodes], cell.team_size, cell.table))
         for m in merged[:2]:
-            assert exact([asdict(r.metrics) for r in m[key].episodes]) == exact([asdict(r.metrics) for r in ref.episodes])
+            assert exact([asdict(r.metrics) for r in m[key].episodes]) == exact(
+                [asdict(r.metrics) for r in ref.episodes]
+            )
             assert exact(summarize([r.metrics for r in m[key].episodes], cell.team_size, cell.table)) == figures
     # the recorded motion came back from the workers, identical
     recs = [[r.recording for r in m[(0, cells[1])].episodes] for m in merged]
@@ -152,17 +187,40 @@ def test_paper_tables_with_a_checkpoint_and_baseline_on_ray(mover_checkpoint, tm
     """The command line: --ray with a progress of shards, a --baseline column group, a cell
     filter, and a checkpoint that cannot run 16 agents: those cells are marked, the rest filled."""
     out = tmp_path / "t"
-    r = teamhoi("eval", "--tables", "paper", "--paper-tables", "1,4", "--checkpoint", mover_checkpoint,
-                "--baseline", mover_checkpoint, "--cells", "square:2,rectangle:2,round:2,large_*:16",
-                "--episodes", "2", "--episode-length", "30", "--num-envs", "2", "--ray", "--workers", "2",
-                "--out", out, "--no-progress")  # fmt: skip
+    r = teamhoi(
+        "eval",
+        "--tables",
+        "paper",
+        "--paper-tables",
+        "1,4",
+        "--checkpoint",
+        mover_checkpoint,
+        "--baseline",
+        mover_checkpoint,
+        "--cells",
+        "square:2,rectangle:2,round:2,large_*:16",
+        "--episodes",
+        "2",
+        "--episode-length",
+        "30",
+        "--num-envs",
+        "2",
+        "--ray",
+        "--workers",
+        "2",
+        "--out",
+        out,
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     doc = json.loads((out / "tables.json").read_text())
     assert doc["settings"]["runner"] == "ray (2 workers)" and len(doc["policies"]) == 2
-    rows = {(t["number"], row["condition"], row["team_size"], row["shape"]): row for t in doc["tables"]
-            for row in t["rows"]}  # fmt: skip
+    rows = {
+        (t["number"], row["condition"], row["team_size"], row["shape"]): row for t in doc["tables"] for row in t["rows"]
+    }
     assert set(rows) == {(1, "normal", 2, s) for s in ("all", "square", "rectangle", "round")} | {
-        (4, "large", 16, s) for s in ("all", "large_square", "large_rectangle", "large_round")}
+        (4, "large", 16, s) for s in ("all", "large_square", "large_rectangle", "large_round")
+    }
     two = rows[(1, "normal", 2, "all")]["policies"]
     assert two[0]["episodes"] == 6 and two[0]["paper"]["success_rate"] == 99.1
     assert two[1]["ours"] == two[0]["ours"]  # the same checkpoint on the same episodes

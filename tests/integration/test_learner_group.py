@@ -12,9 +12,10 @@ import torch
 # The spawned replicas unpickle this module's functions, so they take the shared helpers as
 # plain functions from tests/conftest.py (on sys.path under pytest), not as fixtures.
 from conftest import _make_chunks, _net_cfg  # noqa: E402
+
 from services.update.learner_group import run_replicas  # noqa: E402
-from teamhoi.rl.ppo import PPOConfig, PPOLearner  # noqa: E402
 from teamhoi.nn.reducer import LOCAL, gather_cat, group_moments, moments  # noqa: E402
+from teamhoi.rl.ppo import PPOConfig, PPOLearner  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -26,8 +27,17 @@ torch.set_num_threads(1)
 # the learning rate whatever its sign, so the 1e-5 weight tolerance needs lr * steps
 # below it on those; every other parameter moves by ~1e-3.
 PPO_SETTINGS = [
-    dict(minibatch_unit="agent_samples", advantage_norm="team_size", value_norm_update="values_and_returns",
-         epochs=2, minibatch_size=40, learning_rate=1e-4, max_grad_norm=1.0, seed=3, obs_norm_update="per_update"),
+    dict(
+        minibatch_unit="agent_samples",
+        advantage_norm="team_size",
+        value_norm_update="values_and_returns",
+        epochs=2,
+        minibatch_size=40,
+        learning_rate=1e-4,
+        max_grad_norm=1.0,
+        seed=3,
+        obs_norm_update="per_update",
+    ),
     dict(minibatch_unit="env_rows", advantage_norm="global", epochs=2, minibatch_size=9, learning_rate=1e-4, seed=4),
 ]
 NET_SETTINGS = [dict(), dict(obs_norm_parts=("proprio", "teammates"))]
@@ -87,8 +97,9 @@ def test_ppo_two_replicas_equal_one(group_dir):
             noise = 2 * PPO_SETTINGS[i]["learning_rate"] * sum(b.minibatches for b in ref_stats)
             for k, v in ref_sd.items():
                 tol = max(1e-5, noise) if k.endswith("attn.k.bias") else 1e-5
-                assert torch.allclose(sd[k].double(), v.double(), atol=tol, rtol=0), \
+                assert torch.allclose(sd[k].double(), v.double(), atol=tol, rtol=0), (
                     f"setting {i} rank {rank}: {k} differs by {float((sd[k].double() - v.double()).abs().max())}"
+                )
             for a, b in zip(stats, ref_stats):
                 assert a.samples == b.samples == 120
                 assert a.minibatches == b.minibatches
@@ -97,8 +108,14 @@ def test_ppo_two_replicas_equal_one(group_dir):
                     assert a.advantage_mean_before[n] == pytest.approx(b.advantage_mean_before[n], abs=1e-5)
                     assert a.advantage_std_before[n] == pytest.approx(b.advantage_std_before[n], rel=1e-5)
                     assert a.advantage_std_after[n] == pytest.approx(b.advantage_std_after[n], rel=1e-4, abs=1e-6)
-                for name in ("policy_loss", "value_loss", "approx_kl", "grad_norm", "explained_variance",
-                             "stale_fraction"):
+                for name in (
+                    "policy_loss",
+                    "value_loss",
+                    "approx_kl",
+                    "grad_norm",
+                    "explained_variance",
+                    "stale_fraction",
+                ):
                     assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-4, abs=1e-6), name
         # The update moved the weights (the equality above is not that of two untouched nets).
         start = _learner(i).model.state_dict()
@@ -111,8 +128,11 @@ def test_local_reducer_helpers_are_identities():
     cat, off = gather_cat(LOCAL, x)
     assert off == 0 and torch.equal(cat, x)
     count, mean, var = moments(LOCAL, x)
-    assert float(count) == 5 and torch.allclose(mean, x.double().mean(0)) and \
-        torch.allclose(var, x.double().var(0, unbiased=False))
+    assert (
+        float(count) == 5
+        and torch.allclose(mean, x.double().mean(0))
+        and torch.allclose(var, x.double().var(0, unbiased=False))
+    )
     labels = torch.tensor([1, 1, 2, 2, 2])
     c, m, ss = group_moments(LOCAL, x[:, 0], labels, 3)
     assert c.tolist() == [0, 2, 3] and m[1] == 1.0 and m[2] == 6.0
@@ -122,8 +142,14 @@ def test_local_reducer_helpers_are_identities():
 # -- discriminator --------------------------------------------------------------------
 
 AMP_SETTINGS = [
-    dict(schedule="per_ppo_minibatch", minibatch_size=16, ppo_rows_factor=1.5, ppo_epochs=2, ppo_minibatch_size=20,
-         full_min_samples=3),
+    dict(
+        schedule="per_ppo_minibatch",
+        minibatch_size=16,
+        ppo_rows_factor=1.5,
+        ppo_epochs=2,
+        ppo_minibatch_size=20,
+        full_min_samples=3,
+    ),
     dict(schedule="epochs", minibatch_size=24, epochs=2),
 ]
 
@@ -140,8 +166,16 @@ def _disc(i, reducer=None):
     # Grad-norm 1, torch's logit init, no far-sample gate unless a setting has one: the
     # settings this test was written with.
     settings = {"max_grad_norm": 1.0, "logit_init_scale": None, "full_min_samples": 0, **AMP_SETTINGS[i]}
-    cfg = AMPConfig(hidden_sizes=(32, 16), learning_rate=1e-3, replay_size=500, replay_keep_prob=0.5,
-                    demo_buffer_size=300, demo_refresh=32, seed=7 + i, **settings)
+    cfg = AMPConfig(
+        hidden_sizes=(32, 16),
+        learning_rate=1e-3,
+        replay_size=500,
+        replay_keep_prob=0.5,
+        demo_buffer_size=300,
+        demo_refresh=32,
+        seed=7 + i,
+        **settings,
+    )
     return DiscriminatorLearner(cfg, _demo, _demo, reducer=reducer)
 
 
@@ -173,8 +207,9 @@ def test_discriminator_two_replicas_equal_one(group_dir):
         for rank in range(2):
             sd, stats = torch.load(tmp_path / f"amp_rank{rank}.pt", weights_only=False)[i]
             for k, v in ref_sd.items():
-                assert torch.allclose(sd[k].double(), v.double(), atol=1e-5, rtol=0), \
+                assert torch.allclose(sd[k].double(), v.double(), atol=1e-5, rtol=0), (
                     f"setting {i} rank {rank}: {k} differs by {float((sd[k].double() - v.double()).abs().max())}"
+                )
             for a, b in zip(stats, ref_stats):
                 for name in ("samples_full", "samples_masked", "steps_full", "steps_masked", "replay_size_full"):
                     assert getattr(a, name) == getattr(b, name), name
@@ -193,13 +228,29 @@ def test_bench_learner_replicas_tiny(capsys):
 
     parser = argparse.ArgumentParser()
     bench_learner.add_arguments(parser)
-    argv = ["--replicas", "1,2", "--team-sizes", "1,3", "--envs-per-group", "2", "--horizon", "4",
-            "--minibatch", "64", "--epochs", "1", "--demo-buffer", "256"]
+    argv = [
+        "--replicas",
+        "1,2",
+        "--team-sizes",
+        "1,3",
+        "--envs-per-group",
+        "2",
+        "--horizon",
+        "4",
+        "--minibatch",
+        "64",
+        "--epochs",
+        "1",
+        "--demo-buffer",
+        "256",
+    ]
     with pytest.raises(SystemExit, match="--rounds must be an integer >= 1, got 0"):
         bench_learner.run(parser.parse_args([*argv, "--rounds", "0"]))
     assert bench_learner.run(parser.parse_args([*argv, "--rounds", "2"])) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert re.fullmatch(r"learner scaling: 2 replicas \d+\.\d\d x one; fraction of peak \d+\.\d\d", lines[-1]), lines[-1]
+    assert re.fullmatch(r"learner scaling: 2 replicas \d+\.\d\d x one; fraction of peak \d+\.\d\d", lines[-1]), lines[
+        -1
+    ]
     assert re.fullmatch(r"scaling of 2 replicas in each round: \d+\.\d\d, \d+\.\d\d", lines[-2]), lines[-2]
     rows = [ln.split() for ln in lines if re.match(r"\s+[12]\s+32\s", ln)]
     # Both group sizes update the same 32 samples: round 1, round 2, then the medians.

@@ -50,9 +50,9 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     sys.path.insert(0, str(REPO / "tests"))
     from conftest import _make_chunks
 
-    from services.wire.group_wire import group_key, pack
     from services.update.learner_group import GroupLeader, LearnerGroupError
     from services.update.learners import build_run_learners
+    from services.wire.group_wire import group_key, pack
 
     torch.set_num_threads(1)
     address = f"{LEADER_IP}:{port}"
@@ -75,13 +75,21 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
         half = int(pack({"progress": 0.0, "shard": chunks[2:]})[0].numel())
         whole = int(pack({"progress": 0.0, "shard": chunks})[0].numel())
         ref_stats = [one.update(chunks) for _ in range(2)]
-        torch.save({"start": start, "stats": stats, "ref_stats": ref_stats, "ref": one.model.state_dict(),
-                    "model": built.ppo.model.state_dict(), "lr": cfg.ppo.learning_rate,
-                    "bytes": (update_bytes, half, whole)}, out / "equal.pt")
+        torch.save(
+            {
+                "start": start,
+                "stats": stats,
+                "ref_stats": ref_stats,
+                "ref": one.model.state_dict(),
+                "model": built.ppo.model.state_dict(),
+                "lr": cfg.ppo.learning_rate,
+                "bytes": (update_bytes, half, whole),
+            },
+            out / "equal.pt",
+        )
         return
     spare = copy.deepcopy(built.ppo)  # the learner of the second group (one reducer per learner)
-    killed = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}",
-                         secret=secret)
+    killed = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=f"{LEADER_IP}:{second_port}", secret=secret)
     hung = GroupLeader(spare, "ppo", 2, cfg, timeout_s=5.0, address=f"{LEADER_IP}:{second_port + 1}", secret=secret)
     killed.update(chunks)
     hung.update(chunks)
@@ -153,20 +161,34 @@ RUN_TOKEN = secrets.token_urlsafe(32)  # the run's auth token: the group secret 
 
 
 def _env() -> dict[str, str]:
-    return dict(os.environ, OMP_NUM_THREADS="1", TEAMHOI_LOG_LEVEL="WARNING", PYTHONUNBUFFERED="1",
-                TEAMHOI_GROUP_JOIN_TIMEOUT_S="60", TEAMHOI_AUTH_TOKEN=RUN_TOKEN)
+    return dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        TEAMHOI_LOG_LEVEL="WARNING",
+        PYTHONUNBUFFERED="1",
+        TEAMHOI_GROUP_JOIN_TIMEOUT_S="60",
+        TEAMHOI_AUTH_TOKEN=RUN_TOKEN,
+    )
 
 
 def _start_leader(ns: str, mode: str, out: Path, port: int, second_port: int = 0) -> subprocess.Popen:
-    return subprocess.Popen(["ip", "netns", "exec", ns, PYTHON, __file__, "leader", mode, str(out), str(port),
-                             str(second_port)], cwd=REPO, env=_env(), stdout=open(out / f"leader-{mode}.log", "w"),
-                            stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        ["ip", "netns", "exec", ns, PYTHON, __file__, "leader", mode, str(out), str(port), str(second_port)],
+        cwd=REPO,
+        env=_env(),
+        stdout=open(out / f"leader-{mode}.log", "w"),
+        stderr=subprocess.STDOUT,
+    )
 
 
 def _start_follower(ns: str, port: int, log: Path) -> subprocess.Popen:
-    return subprocess.Popen(["ip", "netns", "exec", ns, PYTHON, "-m", "services.learner", "--follow",
-                             f"{LEADER_IP}:{port}"], cwd=REPO, env=_env(), stdout=open(log, "w"),
-                            stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        ["ip", "netns", "exec", ns, PYTHON, "-m", "services.learner", "--follow", f"{LEADER_IP}:{port}"],
+        cwd=REPO,
+        env=_env(),
+        stdout=open(log, "w"),
+        stderr=subprocess.STDOUT,
+    )
 
 
 def _wait(p: subprocess.Popen, log: Path, timeout: float = 90) -> int:
@@ -207,8 +229,9 @@ def test_two_node_group_update_equals_one_learner(two_nodes, tmp_path):
         tol = max(1e-5, noise) if rounding_only else 1e-5
         noisy += [k] if rounding_only else []
         got = saved["model"][k]
-        assert torch.allclose(got.double(), v.double(), atol=tol, rtol=0), \
+        assert torch.allclose(got.double(), v.double(), atol=tol, rtol=0), (
             f"{k} differs by {float((got.double() - v.double()).abs().max())} (tolerance {tol:g})"
+        )
     assert all(re.search(r"attn\.[qk]\.", k) for k in noisy) and len(noisy) <= len(ref) // 10, noisy
     moved = max(float((ref[k] - saved["start"][k]).abs().max()) for k in ref if torch.is_floating_point(ref[k]))
     assert moved > 1e-4  # the update moved the weights: not the equality of two untouched nets
@@ -249,20 +272,28 @@ def test_a_follower_that_never_arrives_dies_or_hangs_ends_the_group_with_its_ran
     assert 5.0 <= result["join_s"] < 15.0, result
     # The lone follower then loses its leader's rendezvous and exits 1 with a message, not a hang.
     assert _wait(lone, lone_log, timeout=60) == 1, lone_log.read_text()[-3000:]
-    assert f"learner replica: learner group ppo rank 1: the group of 3 did not form at {LEADER_IP}:29521" in \
-        lone_log.read_text(), lone_log.read_text()[-3000:]
+    assert (
+        f"learner replica: learner group ppo rank 1: the group of 3 did not form at {LEADER_IP}:29521"
+        in lone_log.read_text()
+    ), lone_log.read_text()[-3000:]
 
     # Dies: the next update ends at once (not at the 60 s collective timeout) naming rank 1
     # and where it ran; the group refuses every later update.
     kill = result["kill"]
-    assert re.search(rf"learner group ppo \(learner\.replicas=2, {LEADER_IP}:29522\) failed in update 2: "
-                     rf"follower rank 1 on \S+ \({FOLLOWER_IP}\) pid \d+ stopped", kill), kill
+    assert re.search(
+        rf"learner group ppo \(learner\.replicas=2, {LEADER_IP}:29522\) failed in update 2: "
+        rf"follower rank 1 on \S+ \({FOLLOWER_IP}\) pid \d+ stopped",
+        kill,
+    ), kill
     assert result["kill_s"] < 15.0, result
     # Hangs: the update waits the group's collective timeout (5 s here), then names rank 1.
     hang = result["hang"]
-    assert re.search(rf"learner group ppo \(learner\.replicas=2, {LEADER_IP}:29523\) failed in update 2: "
-                     rf"follower rank 1 on \S+ \({FOLLOWER_IP}\) pid {sleeper.pid} stopped \(died, or hung past "
-                     r"learner\.group_timeout_s=5 s\)", hang), hang
+    assert re.search(
+        rf"learner group ppo \(learner\.replicas=2, {LEADER_IP}:29523\) failed in update 2: "
+        rf"follower rank 1 on \S+ \({FOLLOWER_IP}\) pid {sleeper.pid} stopped \(died, or hung past "
+        r"learner\.group_timeout_s=5 s\)",
+        hang,
+    ), hang
     assert "Timed out" in hang and 5.0 <= result["hang_s"] < 15.0, result
     sleeper.kill()
     assert "is broken since an earlier update" in result["after"]

@@ -27,16 +27,14 @@ import threading
 import time
 from pathlib import Path
 
-import pytest
-import torch
 import torch.distributed as dist
-
 from conftest import _make_chunks
-from services.wire.group_wire import group_key
+
+from services.run.proc_net import listening_sockets
 from services.update.learner_group import GroupLeader
 from services.update.learners import build_run_learners
-from services.run.proc_net import listening_sockets
 from services.weights.redis_server import free_port
+from services.wire.group_wire import group_key
 from teamhoi.config import load_config
 
 REPO = Path(__file__).resolve().parents[2]
@@ -56,12 +54,22 @@ class _Planted:
 
 def _follower(address: str, log: Path, token: str | None) -> subprocess.Popen:
     env = {k: v for k, v in os.environ.items() if not k.startswith("TEAMHOI_AUTH_TOKEN")}
-    env.update(OMP_NUM_THREADS="1", TEAMHOI_LOG_LEVEL="WARNING", PYTHONUNBUFFERED="1", TEAMHOI_GROUP_JOIN_TIMEOUT_S="120",
-               PYTHONPATH=str(REPO))
+    env.update(
+        OMP_NUM_THREADS="1",
+        TEAMHOI_LOG_LEVEL="WARNING",
+        PYTHONUNBUFFERED="1",
+        TEAMHOI_GROUP_JOIN_TIMEOUT_S="120",
+        PYTHONPATH=str(REPO),
+    )
     if token is not None:
         env["TEAMHOI_AUTH_TOKEN"] = token
-    return subprocess.Popen([PYTHON, "-m", "services.learner", "--follow", address], cwd=REPO, env=env,
-                            stdout=open(log, "w"), stderr=subprocess.STDOUT)
+    return subprocess.Popen(
+        [PYTHON, "-m", "services.learner", "--follow", address],
+        cwd=REPO,
+        env=env,
+        stdout=open(log, "w"),
+        stderr=subprocess.STDOUT,
+    )
 
 
 def _ended(p: subprocess.Popen, log: Path, timeout: float = 180) -> int:
@@ -104,8 +112,9 @@ def test_outsiders_of_the_rendezvous_run_nothing_fill_no_rank_and_feed_nothing(t
 
     def lead():
         try:
-            made["leader"] = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address,
-                                         join_timeout_s=240.0, secret=group_key(token))
+            made["leader"] = GroupLeader(
+                built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address, join_timeout_s=240.0, secret=group_key(token)
+            )
         except Exception as exc:  # reported by the assertion below
             made["error"] = exc
 
@@ -132,10 +141,14 @@ def test_outsiders_of_the_rendezvous_run_nothing_fill_no_rank_and_feed_nothing(t
     log2, log3 = tmp_path / "no-secret.log", tmp_path / "wrong-secret.log"
     none, wrong = _follower(address, log2, None), _follower(address, log3, secrets.token_urlsafe(32))
     assert _ended(none, log2) == 1 and _ended(wrong, log3) == 1
-    assert f"learner replica: learner group follower on {os.uname().nodename} pid {none.pid}: refused to join " \
-           f"{address}: no group secret" in log2.read_text(), log2.read_text()[-2000:]
-    assert f"pid {wrong.pid}: refused to join {address}: its group/config is not signed with this follower's group " \
-           "secret" in log3.read_text(), log3.read_text()[-2000:]
+    assert (
+        f"learner replica: learner group follower on {os.uname().nodename} pid {none.pid}: refused to join "
+        f"{address}: no group secret" in log2.read_text()
+    ), log2.read_text()[-2000:]
+    assert (
+        f"pid {wrong.pid}: refused to join {address}: its group/config is not signed with this follower's group "
+        "secret" in log3.read_text()
+    ), log3.read_text()[-2000:]
 
     # 3. The genuine follower takes rank 1 over the junk claim and the bumped counter.
     log4 = tmp_path / "genuine.log"
@@ -197,8 +210,9 @@ def test_a_failing_leader_leaves_its_follower_to_be_restarted(tmp_path):
     built = build_run_learners(cfg)
     log = tmp_path / "follower.log"
     follower = _follower(address, log, token)
-    leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address, join_timeout_s=240.0,
-                         secret=group_key(token))
+    leader = GroupLeader(
+        built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=address, join_timeout_s=240.0, secret=group_key(token)
+    )
     leader.update(_make_chunks(built.ppo.model, team_sizes=(1, 2), T=4, E=3, seed=1))
     leader.close(stop_followers=False)
     assert _ended(follower, log) == 1, log.read_text()[-3000:]

@@ -18,14 +18,20 @@ import pytest
 import redis as redis_lib
 import torch
 
+from services.weights.redis_server import RedisServer, RedisTls
+from services.weights.weight_store import WeightStore
 from services.wire.auth import PlaintextTokenRefused, TlsFiles, client_channel
-from services.wire.credentials import (GRPC_CALLERS, GRPC_RIGHTS, Role, RunCredentials, redis_url_without_secret,
-                                         secret_from_env)
+from services.wire.credentials import (
+    GRPC_CALLERS,
+    GRPC_RIGHTS,
+    Role,
+    RunCredentials,
+    redis_url_without_secret,
+    secret_from_env,
+)
 from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
 from services.wire.proto import service_pb2, service_pb2_grpc, trajectory_pb2
-from services.weights.redis_server import RedisServer, RedisTls
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightStore
 
 pytestmark = pytest.mark.integration
 
@@ -51,8 +57,9 @@ def certs(tmp_path_factory):
     if shutil.which("openssl") is None:
         pytest.skip("openssl missing")
     out = tmp_path_factory.mktemp("secrets") / "s"
-    r = subprocess.run(["bash", "deploy/make-certs.sh", str(out)], cwd=REPO, capture_output=True, text=True,
-                       timeout=120)
+    r = subprocess.run(
+        ["bash", "deploy/make-certs.sh", str(out)], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     return out
 
@@ -84,17 +91,24 @@ def test_redis_users_per_role_can_do_only_their_part(acl_redis):
     assert actor_policy.wait_for_version(1, timeout_s=5) == 1
     a = _client(acl_redis, Role.ACTOR)
     assert a.incr(f"{PREFIX}:actor:actor-0:incarnation") == 1
-    for attempt in (lambda: a.set(f"{p}:latest", "99"), lambda: a.delete(f"{p}:latest", f"{p}:blob:1"),
-                    lambda: a.publish(f"{p}:announce", "{}"), lambda: actor_policy.publish_bytes(2, b"evil"),
-                    lambda: a.set(f"{PREFIX}:discriminator:latest", "9"), lambda: a.flushall(),
-                    lambda: a.set(f"{PREFIX}:actor:actor-0:incarnation", "0"), lambda: a.keys("*"),
-                    lambda: a.get(f"{PREFIX}:run:num_actors")):
+    for attempt in (
+        lambda: a.set(f"{p}:latest", "99"),
+        lambda: a.delete(f"{p}:latest", f"{p}:blob:1"),
+        lambda: a.publish(f"{p}:announce", "{}"),
+        lambda: actor_policy.publish_bytes(2, b"evil"),
+        lambda: a.set(f"{PREFIX}:discriminator:latest", "9"),
+        lambda: a.flushall(),
+        lambda: a.set(f"{PREFIX}:actor:actor-0:incarnation", "0"),
+        lambda: a.keys("*"),
+        lambda: a.get(f"{PREFIX}:run:num_actors"),
+    ):
         _denied(attempt)
 
     # learner: its own keys only
     lrn = _client(acl_redis, Role.LEARNER)
-    assert "no permissions to access one of the keys" in _denied(lambda: disc.__class__(
-        acl_redis.url_for(Role.LEARNER), "discriminator", prefix=PREFIX).publish_bytes(2, b"x"))
+    assert "no permissions to access one of the keys" in _denied(
+        lambda: disc.__class__(acl_redis.url_for(Role.LEARNER), "discriminator", prefix=PREFIX).publish_bytes(2, b"x")
+    )
     _denied(lambda: lrn.delete(f"{PREFIX}:discriminator:latest"))
     _denied(lambda: lrn.publish(f"{PREFIX}:discriminator:announce", "{}"))
     _denied(lambda: lrn.config_get("*"))
@@ -113,8 +127,11 @@ def test_redis_users_per_role_can_do_only_their_part(acl_redis):
     # operator: reads, writes nothing
     op = _client(acl_redis, Role.OPERATOR)
     assert op.get(f"{p}:latest") == b"1" and op.zrange(f"{p}:versions", 0, -1) == [b"1"]
-    for attempt in (lambda: op.set(f"{p}:latest", "5"), lambda: op.delete(f"{PREFIX}:run:done"),
-                    lambda: op.incr(f"{PREFIX}:actor:x:incarnation")):
+    for attempt in (
+        lambda: op.set(f"{p}:latest", "5"),
+        lambda: op.delete(f"{PREFIX}:run:done"),
+        lambda: op.incr(f"{PREFIX}:actor:x:incarnation"),
+    ):
         _denied(attempt)
     # nothing any of them tried changed the weights
     assert policy.latest_version() == 1 and policy.fetch_bytes()[1] == b"policy-v1"
@@ -149,9 +166,20 @@ def _learner(redis_url, settings: ServiceSettings, prefix: str = PREFIX):
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(0)
-    net = NetworkConfig(proprio_dim=10, action_dim=5, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    net = NetworkConfig(
+        proprio_dim=10,
+        action_dim=5,
+        token_dim=8,
+        tokenizer_hidden=(8,),
+        num_layers=2,
+        heads=2,
+        ffn_dim=8,
+        head_hidden=(8,),
+        max_team_size=4,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     cfg = TrainConfig()
     cfg.envs.body = "mover"  # the network's proprio width (observation bounds are the body's)
     cfg.envs.team_sizes = [1, 2]
@@ -171,9 +199,11 @@ def _calls(address: str, token: str | None, tls: TlsFiles | None = None) -> dict
     out = {}
     with client_channel(address, channel_options(16 << 20), token, tls) as ch:
         stub = service_pb2_grpc.LearnerStub(ch)
-        for name, call, req in (("Register", stub.Register, _register_request()),
-                                ("SubmitChunk", stub.SubmitChunk, trajectory_pb2.TrajectoryChunk()),
-                                ("Status", stub.Status, service_pb2.StatusRequest())):
+        for name, call, req in (
+            ("Register", stub.Register, _register_request()),
+            ("SubmitChunk", stub.SubmitChunk, trajectory_pb2.TrajectoryChunk()),
+            ("Status", stub.Status, service_pb2.StatusRequest()),
+        ):
             try:
                 call(req, timeout=20)
                 out[name] = grpc.StatusCode.OK
@@ -195,15 +225,20 @@ def test_each_caller_role_calls_only_its_methods(acl_redis, creds):
         assert actor["Register"] == grpc.StatusCode.OK and actor["Status"] == denied
         assert actor["SubmitChunk"] not in (denied, grpc.StatusCode.UNAUTHENTICATED), actor
         for role in (Role.LAUNCHER, Role.OPERATOR):
-            assert _calls(svc.address, creds.tokens[role]) == {"Register": denied, "SubmitChunk": denied,
-                                                                "Status": grpc.StatusCode.OK}, role
+            assert _calls(svc.address, creds.tokens[role]) == {
+                "Register": denied,
+                "SubmitChunk": denied,
+                "Status": grpc.StatusCode.OK,
+            }, role
         for token in (None, "not-a-token", acl_redis.password):
             assert set(_calls(svc.address, token).values()) == {grpc.StatusCode.UNAUTHENTICATED}
         with client_channel(svc.address, None, creds.tokens[Role.OPERATOR]) as ch:
             with pytest.raises(grpc.RpcError) as e:
                 service_pb2_grpc.LearnerStub(ch).Register(service_pb2.RegisterRequest(actor_id="x"), timeout=20)
-        assert e.value.code() == denied and "the operator token may not call /teamhoi.v1.Learner/Register" \
-            in e.value.details()
+        assert (
+            e.value.code() == denied
+            and "the operator token may not call /teamhoi.v1.Learner/Register" in e.value.details()
+        )
         assert check_health(svc.address, LEARNER_SERVICE) == "SERVING"  # probes need no token
         assert svc.assembler.registered_actors == 1  # only the actor's Register got in
     finally:
@@ -226,9 +261,16 @@ def test_discriminator_methods_per_caller_role(creds):
         return fn
 
     server = make_server(16 << 20, 2, ServiceSettings(credentials=creds.only(tokens=GRPC_CALLERS)).caller_tokens())
-    add_unary_service(server, service_pb2.DESCRIPTOR, "Discriminator", {
-        "Register": body(service_pb2.RegisterReply()), "SubmitWindows": body(service_pb2.SubmitReply()),
-        "Status": body(service_pb2.ServiceStatus())})
+    add_unary_service(
+        server,
+        service_pb2.DESCRIPTOR,
+        "Discriminator",
+        {
+            "Register": body(service_pb2.RegisterReply()),
+            "SubmitWindows": body(service_pb2.SubmitReply()),
+            "Status": body(service_pb2.ServiceStatus()),
+        },
+    )
     host, port = bind(server, "127.0.0.1:0")
     server.start()
     ok, denied = grpc.StatusCode.OK, grpc.StatusCode.PERMISSION_DENIED
@@ -238,9 +280,11 @@ def test_discriminator_methods_per_caller_role(creds):
             with client_channel(f"{host}:{port}", None, creds.tokens[role]) as ch:
                 stub = service_pb2_grpc.DiscriminatorStub(ch)
                 out = {}
-                for name, call, req in (("Register", stub.Register, service_pb2.RegisterRequest()),
-                                        ("SubmitWindows", stub.SubmitWindows, trajectory_pb2.AmpWindowBatch()),
-                                        ("Status", stub.Status, service_pb2.StatusRequest())):
+                for name, call, req in (
+                    ("Register", stub.Register, service_pb2.RegisterRequest()),
+                    ("SubmitWindows", stub.SubmitWindows, trajectory_pb2.AmpWindowBatch()),
+                    ("Status", stub.Status, service_pb2.StatusRequest()),
+                ):
                     try:
                         call(req, timeout=20)
                         out[name] = ok
@@ -280,7 +324,7 @@ def test_grpc_rights_name_every_method_of_the_proto_and_no_other():
 
     methods = {f"/{s.full_name}/{m.name}" for s in pb.DESCRIPTOR.services_by_name.values() for m in s.methods}
     granted = set().union(*GRPC_RIGHTS.values())
-    assert granted == methods, (granted ^ methods)
+    assert granted == methods, granted ^ methods
     assert not GRPC_RIGHTS[Role.ACTOR] & GRPC_RIGHTS[Role.OPERATOR]  # an actor's token asks no Status
     assert set(GRPC_CALLERS) == {Role.ACTOR, Role.LAUNCHER, Role.OPERATOR}
 
@@ -292,9 +336,11 @@ def test_no_token_in_plaintext_to_another_host():
     for address in ("192.0.2.7:50051", "learner:50051", "[2001:db8::1]:50051", "dns:///learner:50051"):
         with pytest.raises(PlaintextTokenRefused) as e:
             client_channel(address, None, "tok")
-        assert str(e.value) == (f"refusing to send the bearer token in plaintext to {address}: set $TEAMHOI_TLS_CA "
-                                "(the CA of the service's certificate, deploy/make-certs.sh) or dial a loopback "
-                                "address")
+        assert str(e.value) == (
+            f"refusing to send the bearer token in plaintext to {address}: set $TEAMHOI_TLS_CA "
+            "(the CA of the service's certificate, deploy/make-certs.sh) or dial a loopback "
+            "address"
+        )
         client_channel(address, None, None).close()
     for address in ("127.0.0.1:1", "127.8.9.10:1", "localhost:1", "[::1]:1", "unix:/tmp/x.sock"):
         client_channel(address, None, "tok").close()
@@ -305,7 +351,9 @@ def test_grpc_tls_with_the_scripts_certificates(acl_redis, creds, certs):
     trusts the script's CA calls it with its token as call credentials; a plaintext client
     gets nothing; a certificate for another name is refused."""
     launcher = ServiceSettings(redis_url=acl_redis.url, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
-    s = replace(launcher.for_role(Role.LEARNER), tls_cert=str(certs / "learner.crt"), tls_key=str(certs / "learner.key"))
+    s = replace(
+        launcher.for_role(Role.LEARNER), tls_cert=str(certs / "learner.crt"), tls_key=str(certs / "learner.key")
+    )
     svc = _learner(s.redis_url, s)
     ca = TlsFiles(ca=str(certs / "ca.crt"))
     try:
@@ -350,23 +398,27 @@ def test_redis_tls_with_the_scripts_certificates(creds, certs):
 
 def test_secrets_from_files_and_never_in_reprs(tmp_path, certs):
     token = (certs / "actor_token").read_text().strip()
-    env = {"TEAMHOI_REDIS_URL": "rediss://redis:6379/0?ssl_ca_certs=/run/secrets/ca.crt",
-           "TEAMHOI_REDIS_USER": "learner", "TEAMHOI_REDIS_PASSWORD_FILE": str(certs / "redis_learner_password"),
-           "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
-           "TEAMHOI_LAUNCHER_TOKEN_FILE": str(certs / "launcher_token"),
-           "TEAMHOI_OPERATOR_TOKEN_FILE": str(certs / "operator_token"),
-           "TEAMHOI_GROUP_SECRET_FILE": str(certs / "group_secret")}
+    env = {
+        "TEAMHOI_REDIS_URL": "rediss://redis:6379/0?ssl_ca_certs=/run/secrets/ca.crt",
+        "TEAMHOI_REDIS_USER": "learner",
+        "TEAMHOI_REDIS_PASSWORD_FILE": str(certs / "redis_learner_password"),
+        "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
+        "TEAMHOI_LAUNCHER_TOKEN_FILE": str(certs / "launcher_token"),
+        "TEAMHOI_OPERATOR_TOKEN_FILE": str(certs / "operator_token"),
+        "TEAMHOI_GROUP_SECRET_FILE": str(certs / "group_secret"),
+    }
     s = ServiceSettings.from_env(environ=env)
     group = (certs / "group_secret").read_text().strip()
     assert s.credentials.group_secret == group
     password = (certs / "redis_learner_password").read_text().strip()
-    assert redis_url_without_secret(s.redis_url) == \
-        "rediss://learner:***@redis:6379/0?ssl_ca_certs=/run/secrets/ca.crt"
+    assert redis_url_without_secret(s.redis_url) == "rediss://learner:***@redis:6379/0?ssl_ca_certs=/run/secrets/ca.crt"
     assert s.caller_tokens()[Role.ACTOR] == token and s.auth_token is None
     for text in (repr(s), str(s), repr(s.credentials)):
         assert token not in text and password not in text and group not in text, text
-    assert repr(s.credentials) == \
-        "RunCredentials(tokens=['actor', 'launcher', 'operator'], redis_passwords=[], group_secret=set)"
+    assert (
+        repr(s.credentials)
+        == "RunCredentials(tokens=['actor', 'launcher', 'operator'], redis_passwords=[], group_secret=set)"
+    )
     (tmp_path / "empty").write_text("\n")
     with pytest.raises(ValueError, match=r"^\$TEAMHOI_ACTOR_TOKEN_FILE: .*empty$"):
         secret_from_env("TEAMHOI_ACTOR_TOKEN", {"TEAMHOI_ACTOR_TOKEN_FILE": str(tmp_path / "empty")})
@@ -374,8 +426,9 @@ def test_secrets_from_files_and_never_in_reprs(tmp_path, certs):
         secret_from_env("TEAMHOI_ACTOR_TOKEN", {"TEAMHOI_ACTOR_TOKEN_FILE": str(tmp_path / "missing")})
     # an actor started by the launcher gets its own token and Redis user and nothing else
     creds = RunCredentials.generate()
-    launcher = ServiceSettings(redis_url="redis://:admin@127.0.0.1:1/0", credentials=creds,
-                               auth_token=creds.tokens[Role.LAUNCHER])
+    launcher = ServiceSettings(
+        redis_url="redis://:admin@127.0.0.1:1/0", credentials=creds, auth_token=creds.tokens[Role.LAUNCHER]
+    )
     actor = launcher.for_role(Role.ACTOR)
     assert actor.auth_token == creds.tokens[Role.ACTOR] and not actor.credentials
     assert actor.redis_url.startswith("redis://actor:") and "admin" not in actor.redis_url
@@ -389,12 +442,23 @@ def test_credentials_leave_the_environment_once_read(certs):
     learner-group followers it spawns inherit none."""
     from services.wire.settings import scrub_credentials
 
-    env = {"TEAMHOI_REDIS_URL": "redis://redis:6379/0", "TEAMHOI_REDIS_USER": "learner",
-           "TEAMHOI_REDIS_PASSWORD": "pw-1", "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
-           "TEAMHOI_AUTH_TOKEN": "tok-2", "TEAMHOI_ITERATIONS": "5", "PATH": "/bin"}
+    env = {
+        "TEAMHOI_REDIS_URL": "redis://redis:6379/0",
+        "TEAMHOI_REDIS_USER": "learner",
+        "TEAMHOI_REDIS_PASSWORD": "pw-1",
+        "TEAMHOI_ACTOR_TOKEN_FILE": str(certs / "actor_token"),
+        "TEAMHOI_AUTH_TOKEN": "tok-2",
+        "TEAMHOI_ITERATIONS": "5",
+        "PATH": "/bin",
+    }
     s = ServiceSettings.from_env(environ=env)
-    assert sorted(scrub_credentials(env)) == ["TEAMHOI_ACTOR_TOKEN_FILE", "TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD",
-                                              "TEAMHOI_REDIS_URL", "TEAMHOI_REDIS_USER"]
+    assert sorted(scrub_credentials(env)) == [
+        "TEAMHOI_ACTOR_TOKEN_FILE",
+        "TEAMHOI_AUTH_TOKEN",
+        "TEAMHOI_REDIS_PASSWORD",
+        "TEAMHOI_REDIS_URL",
+        "TEAMHOI_REDIS_USER",
+    ]
     assert env == {"TEAMHOI_ITERATIONS": "5", "PATH": "/bin"}
     assert s.auth_token == "tok-2" and s.redis_url == "redis://learner:pw-1@redis:6379/0"
     assert s.caller_tokens()[Role.ACTOR] == (certs / "actor_token").read_text()
@@ -421,8 +485,9 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
 
     iterations = 3
     cfg = tiny_cfg(tmp_path / "run", iterations)
-    run = ServiceRun(cfg, ServiceSettings(key_prefix="lp-run"), [[1, 2]], run_dir=tmp_path / "run",
-                     manage_ray=False, supervised=True)
+    run = ServiceRun(
+        cfg, ServiceSettings(key_prefix="lp-run"), [[1, 2]], run_dir=tmp_path / "run", manage_ray=False, supervised=True
+    )
     try:
         run.start()
         run.run_until(iterations, timeout_s=400)
@@ -439,7 +504,8 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
     assert set(envs) == {"learner", "discriminator"}
     for kind, env in envs.items():
         assert env["TEAMHOI_REDIS_URL"].startswith(f"redis://{kind}:"), redis_url_without_secret(
-            env["TEAMHOI_REDIS_URL"])
+            env["TEAMHOI_REDIS_URL"]
+        )
         values = "\n".join(env.values())
         others = [r for r, pw in creds.redis_passwords.items() if pw in values and r.value != kind]
         assert not others, others

@@ -19,7 +19,7 @@ pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
 
-SCRIPT = r'''
+SCRIPT = r"""
 import json, os, subprocess, sys
 from services.run.launcher import start_ray
 from services.wire.settings import ServiceSettings
@@ -44,7 +44,7 @@ for name, extra in (("shared", {}), ("wrong", {"RAY_AUTH_TOKEN": "not-the-token"
     out["joins"][name] = p.returncode == 0 and "JOINED" in p.stdout
 ray.shutdown()
 print("RESULT " + json.dumps(out))
-'''
+"""
 
 
 def test_local_ray_uses_a_token_of_its_own_run(tmp_path):
@@ -56,8 +56,9 @@ def test_local_ray_uses_a_token_of_its_own_run(tmp_path):
     env.update(HOME=str(home), PYTHONPATH=str(REPO), OMP_NUM_THREADS="1")
     runs = []
     for _ in range(2):
-        p = subprocess.run([sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True, text=True,
-                           timeout=600)
+        p = subprocess.run(
+            [sys.executable, "-c", SCRIPT], cwd=REPO, env=env, capture_output=True, text=True, timeout=600
+        )
         lines = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
         assert p.returncode == 0 and lines, p.stdout[-2000:] + p.stderr[-3000:]
         runs.append(json.loads(lines[0][7:]))

@@ -41,8 +41,12 @@ def _info_reply_bytes(client) -> int:
 
 
 def _readers(server, prefix, roots, count, **kw):
-    return [NodeWeightCache(WeightStore(server.url, "policy", prefix=prefix), roots[i % len(roots)],
-                            poll_s=0.2, local_poll_s=0.01, **kw) for i in range(count)]
+    return [
+        NodeWeightCache(
+            WeightStore(server.url, "policy", prefix=prefix), roots[i % len(roots)], poll_s=0.2, local_poll_s=0.01, **kw
+        )
+        for i in range(count)
+    ]
 
 
 def _close(readers):
@@ -92,7 +96,7 @@ def test_a_dead_leader_is_replaced_and_rewinds_and_flushes_are_followed(server, 
         leader.close()  # its process "dies": the lock is free
         pub.publish_bytes(1, b"v1")
         assert follower.wait_for_version(1, timeout_s=10) == 1  # took over within a poll period
-        assert follower.is_leader and follower.fetch_bytes() [1] == b"v1"
+        assert follower.is_leader and follower.fetch_bytes()[1] == b"v1"
         # a learner restarted from an older checkpoint publishes v0 again with rewind
         pub.publish_bytes(0, b"v0-again", rewind=True)
         deadline = time.monotonic() + 10

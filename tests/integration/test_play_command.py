@@ -13,13 +13,23 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-ENV = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1",
-           PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))  # fmt: skip
+ENV = dict(
+    os.environ,
+    MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
+    OMP_NUM_THREADS="1",
+    PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+)
 
 
 def teamhoi(cwd, *args, env=ENV, timeout=600):
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", *map(str, args)], cwd=cwd, env=env,
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", *map(str, args)],
+        cwd=cwd,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +43,9 @@ def run_dir(tmp_path_factory):
 def test_play_renders_the_policy_to_an_mp4(run_dir):
     import imageio.v3 as iio
 
-    r = teamhoi(run_dir, "play", "--checkpoint", "runs/one", "--team-size", "2", "--episode-length", "30",
-                "--out", "two.mp4")
+    r = teamhoi(
+        run_dir, "play", "--checkpoint", "runs/one", "--team-size", "2", "--episode-length", "30", "--out", "two.mp4"
+    )
     if r.returncode != 0 and "offscreen rendering failed" in r.stderr:
         pytest.skip(f"no offscreen GL backend ({ENV['MUJOCO_GL']}): {r.stderr.strip().splitlines()[-1]}")
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
@@ -50,11 +61,12 @@ def test_play_renders_the_policy_to_an_mp4(run_dir):
 
 def test_viewer_without_a_display_is_refused_before_anything_runs(run_dir):
     env = {k: v for k, v in ENV.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    r = teamhoi(run_dir, "play", "--checkpoint", "runs/one", "--team-size", "2", "--viewer", "--out", "v.mp4",
-                env=env)
+    r = teamhoi(run_dir, "play", "--checkpoint", "runs/one", "--team-size", "2", "--viewer", "--out", "v.mp4", env=env)
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert r.stderr.strip() == ("teamhoi play: error: --viewer: no display ($DISPLAY / $WAYLAND_DISPLAY unset); the "
-                                "MP4 (--out) is the way to watch here (--debug for the traceback)")
+    assert r.stderr.strip() == (
+        "teamhoi play: error: --viewer: no display ($DISPLAY / $WAYLAND_DISPLAY unset); the "
+        "MP4 (--out) is the way to watch here (--debug for the traceback)"
+    )
     assert not (run_dir / "v.mp4").exists()
 
 
@@ -69,8 +81,25 @@ def test_eval_and_play_on_a_table_file_outside_the_assets(run_dir):
     text = (TABLES_DIR / "square.yaml").read_text().replace("name: square", "name: desk")
     (run_dir / "mine" / "desk.yaml").write_text(text)
     desk = str((run_dir / "mine" / "desk.yaml").resolve())
-    r = teamhoi(run_dir, "eval", "--checkpoint", "runs/one", "--tables", "mine/desk.yaml", "--team-sizes", "2",
-                "--episodes", "2", "--episode-length", "30", "--out", "ev", "--export", "ev/motion", "--no-progress")
+    r = teamhoi(
+        run_dir,
+        "eval",
+        "--checkpoint",
+        "runs/one",
+        "--tables",
+        "mine/desk.yaml",
+        "--team-sizes",
+        "2",
+        "--episodes",
+        "2",
+        "--episode-length",
+        "30",
+        "--out",
+        "ev",
+        "--export",
+        "ev/motion",
+        "--no-progress",
+    )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     doc = json.loads((run_dir / "ev" / "tables.json").read_text())
     assert desk in json.dumps(doc)

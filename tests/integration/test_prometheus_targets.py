@@ -48,13 +48,17 @@ def test_targets_follow_actors_that_start_slowly_and_die(tmp_path):
     try:
         cls = ray.remote(num_cpus=0, max_concurrency=2)(FakeActor)
         fast, slow = cls.remote(9001, 0.0), cls.remote(9002, 4.0)
-        run = SimpleNamespace(actors=[fast, slow], service_targets=lambda: [
-            {"targets": ["learner:9101"], "labels": {"job": "teamhoi-learner"}}])
+        run = SimpleNamespace(
+            actors=[fast, slow],
+            service_targets=lambda: [{"targets": ["learner:9101"], "labels": {"job": "teamhoi-learner"}}],
+        )
         path = tmp_path / "prometheus_targets.json"
         keeper = PrometheusTargets(run, path, period_s=0.2, answer_s=0.5)
         _tick_until(keeper, path, ["10.0.0.1:9001"])  # the slow one has not answered yet
-        assert json.loads(path.read_text())[0] == {"targets": ["learner:9101"],
-                                                 "labels": {"job": "teamhoi-learner", "run": tmp_path.name}}
+        assert json.loads(path.read_text())[0] == {
+            "targets": ["learner:9101"],
+            "labels": {"job": "teamhoi-learner", "run": tmp_path.name},
+        }
         _tick_until(keeper, path, ["10.0.0.1:9001", "10.0.0.1:9002"])
         # every group names its run (the folder of the file): the dashboard's `run` variable
         assert {g["labels"]["run"] for g in json.loads(path.read_text())} == {tmp_path.name}

@@ -57,7 +57,7 @@ def test_variable_team_sizes_padding_and_episode_end():
             count, mask = o[-1], o[-1 - 3 : -1]
             assert count == pytest.approx(n / 4)
             np.testing.assert_array_equal(mask, [1.0] * (n - 1) + [0.0] * (4 - n))
-        for t in range(5):
+        for _t in range(5):
             actions = {a: env.action_spaces[a].sample() for a in env.agents}
             obs, rew, term, trunc, infos = env.step(actions)
             assert set(rew) == set(env.agents) and all(isinstance(r, float) for r in rew.values())
@@ -102,6 +102,7 @@ def test_rllib_multi_agent_env_runner_samples_episodes():
 
 
 # --------------------------------------------------------------------- issue 27: seeds, info keys, stock PPO
+
 
 def _first_obs(env, **reset_kwargs) -> np.ndarray:
     obs, _ = env.reset(**reset_kwargs)
@@ -150,7 +151,7 @@ def test_infos_carry_the_documented_keys():
     for key in (rllib_env.INFO_D_NP, rllib_env.INFO_TEAM_SIZE, rllib_env.INFO_EPISODE_METRICS):
         assert f'"{key}"' in documented, key
     assert all(set(infos[a]) == {"d_np", "team_size"} for a in env.agents)
-    for step in range(3):
+    for _step in range(3):
         _, _, _, trunc, infos = env.step({a: env.action_spaces[a].sample() for a in env.agents})
     for a in env.agents:
         assert set(infos[a]) == {"d_np", "team_size", "episode_metrics"}
@@ -174,8 +175,10 @@ def _mover_ppo_config():
 
     return (
         PPOConfig()
-        .environment(TeamHOIMultiAgentEnv, env_config={"team_sizes": [2, 3], "body": "mover", "stage": "stage1",
-                                                       "episode_length": 50})
+        .environment(
+            TeamHOIMultiAgentEnv,
+            env_config={"team_sizes": [2, 3], "body": "mover", "stage": "stage1", "episode_length": 50},
+        )
         .env_runners(num_env_runners=0, num_envs_per_env_runner=2, rollout_fragment_length=50)
         .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, episode, **kwargs: "shared")
         .training(train_batch_size_per_learner=200, minibatch_size=100, num_epochs=2, lr=3e-4)
@@ -213,9 +216,18 @@ def test_ppo_trains_the_project_actor_critic_as_an_rl_module(ray_one_cpu):
     from teamhoi.integrations.rllib_module import TeamHOIActorCriticModule, model_config_for
     from teamhoi.nn.actor_critic import NetworkConfig
 
-    net = NetworkConfig(proprio_dim=10, action_dim=4, tokenizer_hidden=(32,), ffn_dim=32, num_layers=2,
-                        head_hidden=(32,), max_team_size=3,
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    net = NetworkConfig(
+        proprio_dim=10,
+        action_dim=4,
+        tokenizer_hidden=(32,),
+        ffn_dim=32,
+        num_layers=2,
+        head_hidden=(32,),
+        max_team_size=3,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     spec = RLModuleSpec(module_class=TeamHOIActorCriticModule, model_config=model_config_for(net, 3))
     config = _mover_ppo_config().rl_module(rl_module_spec=MultiRLModuleSpec(rl_module_specs={"shared": spec}))
     result, changed = _train(config, 1)

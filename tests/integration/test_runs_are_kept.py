@@ -31,8 +31,14 @@ pytestmark = pytest.mark.integration
 
 
 def _teamhoi(*args, cwd: Path, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True, timeout=timeout, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    return subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", *map(str, args)],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
 
 
 def _digest(folder: Path) -> str:
@@ -65,21 +71,29 @@ def test_a_run_is_never_overwritten_in_any_mode(tmp_path):
     assert _digest(runs / "smoke") == before
     held = "config.yaml, checkpoints.json, metrics.jsonl, ckpt_00000001.pt"
     for mode in ("--single-process", "--pipelined", "--local", "--cluster"):
-        r = _teamhoi("train", mode, "--preset", "smoke", "--output", "runs/smoke", "--set", "ppo.learning_rate=1e-5",
-                     cwd=tmp_path)
+        r = _teamhoi(
+            "train",
+            mode,
+            "--preset",
+            "smoke",
+            "--output",
+            "runs/smoke",
+            "--set",
+            "ppo.learning_rate=1e-5",
+            cwd=tmp_path,
+        )
         assert r.returncode == 2, (mode, r.stdout[-2000:], r.stderr[-2000:])
         assert r.stderr.strip().splitlines() == [
             f"teamhoi train: error: --output runs/smoke already holds a run ({held}): pass --resume to "
-            "continue it, --force to replace it, or choose another --output (--debug for the traceback)"], (
-            mode, r.stderr)
+            "continue it, --force to replace it, or choose another --output (--debug for the traceback)"
+        ], (mode, r.stderr)
         assert "train:" not in r.stdout and "redis" not in r.stdout, (mode, r.stdout)  # nothing started
         assert _digest(runs / "smoke") == before, mode
     # A curriculum's root holding a stage's run is refused the same way.
     shutil.copytree(runs / "smoke", tmp_path / "cur" / "stage1", symlinks=True)
     cur = _digest(tmp_path / "cur")
     for mode in ("--single-process", "--local"):
-        r = _teamhoi("train", mode, "--curriculum", "paper", "--preset-scale", "smoke", "--output", "cur",
-                     cwd=tmp_path)
+        r = _teamhoi("train", mode, "--curriculum", "paper", "--preset-scale", "smoke", "--output", "cur", cwd=tmp_path)
         assert r.returncode == 2 and "--output cur already holds a run (stage1/config.yaml, " in r.stderr, r.stderr
         assert _digest(tmp_path / "cur") == cur
     # --force replaces the run, said in one line; nothing of the old run is left to mix in.
@@ -91,10 +105,14 @@ def test_a_run_is_never_overwritten_in_any_mode(tmp_path):
     # status of a finished run: its final checkpoint, exit 0
     r = _teamhoi("status", "--run", "runs/smoke", cwd=tmp_path)
     assert r.returncode == 0 and r.stdout.strip() == (
-        "run runs/smoke (single-process): finished 1/1, final checkpoint runs/smoke/ckpt_00000001.pt"), r.stdout
+        "run runs/smoke (single-process): finished 1/1, final checkpoint runs/smoke/ckpt_00000001.pt"
+    ), r.stdout
     r = _teamhoi("train", "--single-process", "--output", "runs/none", "--resume", cwd=tmp_path)
-    assert r.returncode == 2 and "--resume: the run folder 'runs/none' (--output) does not exist" in r.stderr and not (
-        runs / "none").exists()
+    assert (
+        r.returncode == 2
+        and "--resume: the run folder 'runs/none' (--output) does not exist" in r.stderr
+        and not (runs / "none").exists()
+    )
 
 
 def test_eval_out_refuses_an_earlier_evaluation(tmp_path):
@@ -102,12 +120,28 @@ def test_eval_out_refuses_an_earlier_evaluation(tmp_path):
     out.mkdir()
     (out / "tables.md").write_text("my earlier table\n")
     before = _digest(out)
-    base = ["eval", "--random-policy", "--tables", "square", "--team-sizes", "2", "--episodes", "1",
-            "--episode-length", "5", "--num-envs", "1", "--out", out, "--no-progress"]
+    base = [
+        "eval",
+        "--random-policy",
+        "--tables",
+        "square",
+        "--team-sizes",
+        "2",
+        "--episodes",
+        "1",
+        "--episode-length",
+        "5",
+        "--num-envs",
+        "1",
+        "--out",
+        out,
+        "--no-progress",
+    ]
     r = _teamhoi(*base, cwd=tmp_path)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         f"teamhoi eval: --out {out} already holds tables.md of an earlier evaluation: pass --force to replace "
-        "them, --resume to finish that evaluation, or choose another --out"], r.stderr
+        "them, --resume to finish that evaluation, or choose another --out"
+    ], r.stderr
     assert _digest(out) == before
     r = _teamhoi(*base, "--force", cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -117,8 +151,15 @@ def test_eval_out_refuses_an_earlier_evaluation(tmp_path):
 def _interrupt(cmd: list[str], cwd: Path, after_row: int, sig: int, group: bool = False):
     """Start `cmd`, send `sig` once the console row of iteration `after_row` is printed
     (teamhoi.train.console: the row starts `<it>/<total> `); (exit code, output)."""
-    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         env=dict(os.environ, PYTHONUNBUFFERED="1"), start_new_session=True)
+    p = subprocess.Popen(
+        cmd,
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        start_new_session=True,
+    )
     lines = []
     try:
         for line in p.stdout:
@@ -135,8 +176,21 @@ def _interrupt(cmd: list[str], cwd: Path, after_row: int, sig: int, group: bool 
 
 @pytest.mark.parametrize("mode", ["--single-process", "--pipelined"])
 def test_ctrl_c_and_sigterm_checkpoint_the_last_iteration_and_print_the_resume_command(tmp_path, mode):
-    cmd = [sys.executable, "-m", "teamhoi.cli", "train", mode, "--preset", "smoke", "--iterations", "1000",
-           "--output", "run", "--set", "checkpoint_interval=0"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "teamhoi.cli",
+        "train",
+        mode,
+        "--preset",
+        "smoke",
+        "--iterations",
+        "1000",
+        "--output",
+        "run",
+        "--set",
+        "checkpoint_interval=0",
+    ]
     # a terminal's Ctrl-C reaches the whole process group (the pipelined sampler too)
     code, out = _interrupt(cmd, tmp_path, 1, signal.SIGINT, group=True)
     assert code == 130, out[-3000:]
@@ -149,12 +203,12 @@ def test_ctrl_c_and_sigterm_checkpoint_the_last_iteration_and_print_the_resume_c
     assert m.group(2) == f"run/ckpt_{done:08d}.pt" and (tmp_path / m.group(2)).is_file()
     assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == done  # nothing logged is lost
     resume = re.search(r"^resume with: (.+)$", out, re.M).group(1)
-    assert resume == (f"teamhoi train {mode} --preset smoke --iterations 1000 --set checkpoint_interval=0 "
-                      "--output run --resume")
+    assert resume == (
+        f"teamhoi train {mode} --preset smoke --iterations 1000 --set checkpoint_interval=0 --output run --resume"
+    )
     # The printed command continues the run; SIGTERM (docker stop, a scheduler) ends it as cleanly.
     argv = shlex.split(resume)
-    code, out = _interrupt([sys.executable, "-m", "teamhoi.cli", *argv[1:]], tmp_path, done + 1,
-                           signal.SIGTERM)
+    code, out = _interrupt([sys.executable, "-m", "teamhoi.cli", *argv[1:]], tmp_path, done + 1, signal.SIGTERM)
     assert code == 143, out[-3000:]
     assert f"resumed from iteration {done} (run/ckpt_{done:08d}.pt)" in out and "Traceback" not in out
     later = int(re.search(r"^interrupted \(SIGTERM\) after iteration (\d+)/1000", out, re.M).group(1))

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import subprocess
 import threading
-import time
 from dataclasses import replace
 
 import grpc
@@ -15,10 +14,10 @@ import pytest
 import redis as redis_lib
 import torch
 
+from services.weights.redis_server import RedisServer
 from services.wire.auth import TlsFiles, client_channel
 from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
 from services.wire.proto import service_pb2, service_pb2_grpc, trajectory_pb2
-from services.weights.redis_server import RedisServer
 from services.wire.settings import ServiceSettings
 
 pytestmark = pytest.mark.integration
@@ -39,16 +38,28 @@ def make_learner(redis_url, limits=None, **settings):
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(0)
-    net = NetworkConfig(proprio_dim=10, action_dim=5, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    net = NetworkConfig(
+        proprio_dim=10,
+        action_dim=5,
+        token_dim=8,
+        tokenizer_hidden=(8,),
+        num_layers=2,
+        heads=2,
+        ffn_dim=8,
+        head_hidden=(8,),
+        max_team_size=4,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     cfg = TrainConfig()
     cfg.envs.body = "mover"  # the network's proprio width (observation bounds are the body's)
     cfg.envs.team_sizes = [1, 2]
     cfg.checkpoint_interval = 0
     s = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-auth", **settings)
-    return LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1,
-                          limits=limits).start()
+    return LearnerService(
+        cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1, limits=limits
+    ).start()
 
 
 def _status(address, token=None, tls=None):
@@ -65,8 +76,10 @@ def test_calls_need_the_token(redis_server):
             assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED and why in e.value.details()
             with client_channel(svc.address, None, token) as ch:  # Register and Submit as well
                 stub = service_pb2_grpc.LearnerStub(ch)
-                for call, req in ((stub.Register, service_pb2.RegisterRequest(actor_id="intruder")),
-                                  (stub.SubmitChunk, trajectory_pb2.TrajectoryChunk())):
+                for call, req in (
+                    (stub.Register, service_pb2.RegisterRequest(actor_id="intruder")),
+                    (stub.SubmitChunk, trajectory_pb2.TrajectoryChunk()),
+                ):
                     with pytest.raises(grpc.RpcError) as e:
                         call(req, timeout=10)
                     assert e.value.code() == grpc.StatusCode.UNAUTHENTICATED
@@ -88,9 +101,28 @@ def test_redis_needs_the_password(redis_server):
 
 def test_tls_from_certificate_files(redis_server, tmp_path):
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
-    r = subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out",
-                        str(cert), "-days", "1", "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1"],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            str(key),
+            "-out",
+            str(cert),
+            "-days",
+            "1",
+            "-subj",
+            "/CN=localhost",
+            "-addext",
+            "subjectAltName=IP:127.0.0.1",
+        ],
+        capture_output=True,
+        text=True,
+    )
     if r.returncode != 0:
         pytest.skip(f"openssl cannot make a test certificate: {r.stderr[-300:]}")
     svc = make_learner(redis_server.url, auth_token=TOKEN, tls_cert=str(cert), tls_key=str(key))
@@ -115,8 +147,12 @@ def test_compose_requires_the_secrets():
     compose = yaml.safe_load((Path(__file__).resolve().parents[2] / "docker-compose.yml").read_text())
     svc = compose["services"]
     env = svc["learner"]["environment"]
-    for var in ("TEAMHOI_ACTOR_TOKEN_FILE", "TEAMHOI_LAUNCHER_TOKEN_FILE", "TEAMHOI_OPERATOR_TOKEN_FILE",
-                "TEAMHOI_REDIS_PASSWORD_FILE"):
+    for var in (
+        "TEAMHOI_ACTOR_TOKEN_FILE",
+        "TEAMHOI_LAUNCHER_TOKEN_FILE",
+        "TEAMHOI_OPERATOR_TOKEN_FILE",
+        "TEAMHOI_REDIS_PASSWORD_FILE",
+    ):
         assert env[var].startswith("/run/secrets/"), var
     assert "TEAMHOI_AUTH_TOKEN" not in env and "TEAMHOI_REDIS_PASSWORD" not in env
     assert svc["launcher"]["environment"]["RAY_AUTH_MODE"] == "token"
@@ -150,8 +186,9 @@ def test_the_verdict_on_a_call_without_the_token_comes_before_its_request_is_rea
             with grpc.insecure_channel(svc.address, channel_options(16 << 20)) as ch:
                 held = _HeldStream(b"\0" * (6 << 20))
                 metadata = () if token is None else (("authorization", f"Bearer {token}"),)
-                call = ch.stream_unary("/teamhoi.v1.Learner/SubmitChunk").future(iter(held), timeout=60,
-                                                                                 metadata=metadata)
+                call = ch.stream_unary("/teamhoi.v1.Learner/SubmitChunk").future(
+                    iter(held), timeout=60, metadata=metadata
+                )
                 exc = call.exception(timeout=90)
                 answered_while_held = not held.release.is_set()
                 held.release.set()
@@ -181,8 +218,9 @@ def test_calls_beyond_the_concurrency_bound_are_refused_at_once(redis_server):
         return b"done"
 
     server = make_server(1 << 20, workers=4, max_concurrent_rpcs=3)  # no interceptor: /test.Hold is no role's
-    server.add_generic_rpc_handlers([grpc.method_handlers_generic_handler(
-        "test.Hold", {"Hold": grpc.unary_unary_rpc_method_handler(hold)})])
+    server.add_generic_rpc_handlers(
+        [grpc.method_handlers_generic_handler("test.Hold", {"Hold": grpc.unary_unary_rpc_method_handler(hold)})]
+    )
     port = server.add_insecure_port("127.0.0.1:0")
     server.start()
     try:

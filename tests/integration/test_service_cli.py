@@ -12,7 +12,6 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -23,17 +22,38 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def _start(tmp_path, iterations, *extra):
-    cmd = [sys.executable, "-m", "teamhoi.cli", "train", "--local", "--preset", "smoke",
-           "--iterations", str(iterations), "--output", str(tmp_path / "run"), "--set", "torch_threads=1", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "teamhoi.cli",
+        "train",
+        "--local",
+        "--preset",
+        "smoke",
+        "--iterations",
+        str(iterations),
+        "--output",
+        str(tmp_path / "run"),
+        "--set",
+        "torch_threads=1",
+        *extra,
+    ]
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
-                            start_new_session=True)
+    return subprocess.Popen(
+        cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, start_new_session=True
+    )
 
 
 def _teamhoi(*args) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("TEAMHOI_AUTH_TOKEN")}
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", *map(str, args)], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", *map(str, args)],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def _digest(folder: Path) -> str:
@@ -61,7 +81,9 @@ def test_train_local_smoke_exits_zero_and_resumes(tmp_path):
     assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == 2
     targets = json.loads((tmp_path / "run" / "prometheus_targets.json").read_text())
     jobs = {g["labels"]["job"]: g["targets"] for g in targets}
-    assert set(jobs) == {"teamhoi-learner", "teamhoi-discriminator", "teamhoi-actor"} and len(jobs["teamhoi-actor"]) == 2
+    assert (
+        set(jobs) == {"teamhoi-learner", "teamhoi-discriminator", "teamhoi-actor"} and len(jobs["teamhoi-actor"]) == 2
+    )
     # services.json (docs/reliability.md): where each part lives; secrets never written or printed.
     where = json.loads((tmp_path / "run" / "services.json").read_text())
     # the services are their own processes (the supervisor's children), incarnation 0: none died
@@ -77,8 +99,22 @@ def test_train_local_smoke_exits_zero_and_resumes(tmp_path):
         f"run {tmp_path / 'run'} (local): finished 2/2, final checkpoint {tmp_path / 'run/learner/ckpt_00000002.pt'}"
     ), status.stdout + status.stderr
     # `eval --checkpoint RUN` finds the learner service's checkpoint of a local run.
-    ev = _teamhoi("eval", "--checkpoint", tmp_path / "run", "--tables", "square", "--team-sizes", "1", "--episodes",
-                  "1", "--episode-length", "5", "--num-envs", "1", "--no-progress")
+    ev = _teamhoi(
+        "eval",
+        "--checkpoint",
+        tmp_path / "run",
+        "--tables",
+        "square",
+        "--team-sizes",
+        "1",
+        "--episodes",
+        "1",
+        "--episode-length",
+        "5",
+        "--num-envs",
+        "1",
+        "--no-progress",
+    )
     assert ev.returncode == 0 and "run/learner/ckpt_00000002.pt" in ev.stdout, ev.stdout[-2000:] + ev.stderr[-2000:]
     # The same command again is refused before Ray or Redis start, and nothing is rewritten.
     before = _digest(tmp_path / "run")
@@ -122,8 +158,9 @@ def _assert_stopped(tree, out: str, code: int, signal_name: str, run_dir: Path) 
     index = read_index(run_dir)
     newest = index.newest("learner")
     assert index.state == "interrupted" and newest is not None and newest.path.is_file()
-    assert re.search(rf"^resume with: teamhoi train --local .*--output {re.escape(str(run_dir))} --resume$", out,
-                     re.M), out[-3000:]
+    assert re.search(
+        rf"^resume with: teamhoi train --local .*--output {re.escape(str(run_dir))} --resume$", out, re.M
+    ), out[-3000:]
 
 
 def test_ctrl_c_stops_everything(tmp_path):
@@ -138,8 +175,14 @@ def test_ctrl_c_stops_everything(tmp_path):
         assert redis_port is not None and _port_open(redis_port)
         # `teamhoi status --run DIR`: addresses from services.json, the local run's token file
         env = {k: v for k, v in os.environ.items() if not k.startswith("TEAMHOI_AUTH_TOKEN")}
-        status = subprocess.run([sys.executable, "-m", "teamhoi.cli", "status", "--run", str(tmp_path / "run"),
-                                 "--interval", "0.5"], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+        status = subprocess.run(
+            [sys.executable, "-m", "teamhoi.cli", "status", "--run", str(tmp_path / "run"), "--interval", "0.5"],
+            cwd=REPO,
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert status.returncode == 0, status.stdout + status.stderr
         assert re.search(r"^run .* \(local\): running, newest checkpoint", status.stdout, re.M), status.stdout
         assert re.search(r"^learner: pid \d+, incarnation 0, 127\.0\.0\.1:\d+$", status.stdout, re.M), status.stdout

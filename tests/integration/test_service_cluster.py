@@ -23,21 +23,48 @@ REPO = Path(__file__).resolve().parents[2]
 
 def test_cluster_mode_with_external_services(tmp_path):
     with RedisServer() as redis:
-        env = dict(os.environ, PYTHONUNBUFFERED="1", TEAMHOI_REDIS_URL=redis.url,
-                   TEAMHOI_LEARNER_ADDRESS=f"127.0.0.1:{free_port()}",
-                   TEAMHOI_DISCRIMINATOR_ADDRESS=f"127.0.0.1:{free_port()}",
-                   TEAMHOI_LEARNER_METRICS_PORT="0", TEAMHOI_DISCRIMINATOR_METRICS_PORT="0",
-                   TEAMHOI_METRICS_HOST="127.0.0.1", TEAMHOI_AUTH_TOKEN="cluster-test-token")
-        common = ["--preset", "smoke", "--set", "torch_threads=1", "--set", "iterations=2",
-                  "--output", str(tmp_path / "run")]
-        services = [subprocess.Popen([sys.executable, "-m", f"services.{kind}", *common], cwd=REPO, env=env,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-                    for kind in ("learner", "discriminator")]
+        env = dict(
+            os.environ,
+            PYTHONUNBUFFERED="1",
+            TEAMHOI_REDIS_URL=redis.url,
+            TEAMHOI_LEARNER_ADDRESS=f"127.0.0.1:{free_port()}",
+            TEAMHOI_DISCRIMINATOR_ADDRESS=f"127.0.0.1:{free_port()}",
+            TEAMHOI_LEARNER_METRICS_PORT="0",
+            TEAMHOI_DISCRIMINATOR_METRICS_PORT="0",
+            TEAMHOI_METRICS_HOST="127.0.0.1",
+            TEAMHOI_AUTH_TOKEN="cluster-test-token",
+        )
+        common = [
+            "--preset",
+            "smoke",
+            "--set",
+            "torch_threads=1",
+            "--set",
+            "iterations=2",
+            "--output",
+            str(tmp_path / "run"),
+        ]
+        services = [
+            subprocess.Popen(
+                [sys.executable, "-m", f"services.{kind}", *common],
+                cwd=REPO,
+                env=env,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
+            for kind in ("learner", "discriminator")
+        ]
         try:
             launcher = subprocess.run(
                 [sys.executable, "-m", "teamhoi.cli", "train", "--cluster", *common],
-                cwd=REPO, env=dict(env, TEAMHOI_EXTERNAL_SERVICES="1", TEAMHOI_RAY_ADDRESS=""),
-                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=240)
+                cwd=REPO,
+                env=dict(env, TEAMHOI_EXTERNAL_SERVICES="1", TEAMHOI_RAY_ADDRESS=""),
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+                timeout=240,
+            )
         finally:
             for p in services:
                 p.send_signal(signal.SIGTERM)

@@ -24,19 +24,19 @@ import os
 import subprocess
 import sys
 import time
-import lz4.block
 from pathlib import Path
 
 import grpc
+import lz4.block
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from services.weights.redis_server import RedisServer, free_port
 from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, check_health, wait_healthy
 from services.wire.proto import service_pb2, tensor_pb2
-from services.weights.redis_server import RedisServer, free_port
 
 pytestmark = pytest.mark.integration
 
@@ -45,13 +45,36 @@ EXAMPLES = 1000  # hostile messages per service (hypothesis examples)
 MEMORY_BOUND_MIB = 64
 MAX_ACTORS = 4
 TOKEN = "fuzz-token"
-ALLOWED = {grpc.StatusCode.INVALID_ARGUMENT, grpc.StatusCode.FAILED_PRECONDITION,
-           grpc.StatusCode.RESOURCE_EXHAUSTED, grpc.StatusCode.UNAUTHENTICATED}
-FLOAT_COLUMNS = ("obs_proprio", "obs_object", "obs_goal", "obs_teammates", "actions", "log_probs", "values",
-                 "task_rewards", "style_rewards", "rewards", "bootstrap_values", "table_pose", "agent_roots",
-                 "hand_vectors")
-AMP_FLOAT_COLUMNS = ("amp_frames", "amp_history", "amp_reset_frames", "np_dist_frames", "np_dist_history",
-                     "np_dist_reset")
+ALLOWED = {
+    grpc.StatusCode.INVALID_ARGUMENT,
+    grpc.StatusCode.FAILED_PRECONDITION,
+    grpc.StatusCode.RESOURCE_EXHAUSTED,
+    grpc.StatusCode.UNAUTHENTICATED,
+}
+FLOAT_COLUMNS = (
+    "obs_proprio",
+    "obs_object",
+    "obs_goal",
+    "obs_teammates",
+    "actions",
+    "log_probs",
+    "values",
+    "task_rewards",
+    "style_rewards",
+    "rewards",
+    "bootstrap_values",
+    "table_pose",
+    "agent_roots",
+    "hand_vectors",
+)
+AMP_FLOAT_COLUMNS = (
+    "amp_frames",
+    "amp_history",
+    "amp_reset_frames",
+    "np_dist_frames",
+    "np_dist_history",
+    "np_dist_reset",
+)
 _FLOAT_DTYPES = {tensor_pb2.DTYPE_FLOAT32: np.float32, tensor_pb2.DTYPE_FLOAT64: np.float64}
 
 
@@ -69,17 +92,22 @@ class Live:
         self.kind, self.proc, self.address = kind, proc, address
         from services.wire.auth import client_channel
 
-        self.channel = client_channel(address, [("grpc.max_send_message_length", 64 << 20),
-                                                ("grpc.max_receive_message_length", 64 << 20)], TOKEN)
+        self.channel = client_channel(
+            address, [("grpc.max_send_message_length", 64 << 20), ("grpc.max_receive_message_length", 64 << 20)], TOKEN
+        )
         svc = "teamhoi.v1.Learner" if kind == "learner" else "teamhoi.v1.Discriminator"
         submit = "SubmitChunk" if kind == "learner" else "SubmitWindows"
         self.methods = {name: self.channel.unary_unary(f"/{svc}/{name}") for name in ("Register", "Submit", "Status")}
         self.methods["Submit"] = self.channel.unary_unary(f"/{svc}/{submit}")
         # intruders: no token, a wrong token
         self.intruders = [client_channel(address, None), client_channel(address, None, "not-the-token")]
-        self.intruder_methods = [{name: ch.unary_unary(f"/{svc}/{m}") for name, m in
-                                  (("Register", "Register"), ("Submit", submit), ("Status", "Status"))}
-                                 for ch in self.intruders]
+        self.intruder_methods = [
+            {
+                name: ch.unary_unary(f"/{svc}/{m}")
+                for name, m in (("Register", "Register"), ("Submit", submit), ("Status", "Status"))
+            }
+            for ch in self.intruders
+        ]
         self.sent = 0
         self.codes: dict[str, int] = {}
 
@@ -108,10 +136,17 @@ def live(tmp_path_factory):
     groups = [(f"n{g.team_size}/{g.table}", g.team_size, g.table) for g in sampler.groups]
     with RedisServer() as redis:
         procs = {}
-        env = dict(os.environ, PYTHONUNBUFFERED="1", TEAMHOI_REDIS_URL=redis.url, TEAMHOI_METRICS_HOST="127.0.0.1",
-                   TEAMHOI_LEARNER_METRICS_PORT="0", TEAMHOI_DISCRIMINATOR_METRICS_PORT="0",
-                   TEAMHOI_MAX_ACTORS=str(MAX_ACTORS), TEAMHOI_ACTOR_TIMEOUT_S="3600",
-                   TEAMHOI_AUTH_TOKEN=TOKEN)
+        env = dict(
+            os.environ,
+            PYTHONUNBUFFERED="1",
+            TEAMHOI_REDIS_URL=redis.url,
+            TEAMHOI_METRICS_HOST="127.0.0.1",
+            TEAMHOI_LEARNER_METRICS_PORT="0",
+            TEAMHOI_DISCRIMINATOR_METRICS_PORT="0",
+            TEAMHOI_MAX_ACTORS=str(MAX_ACTORS),
+            TEAMHOI_ACTOR_TIMEOUT_S="3600",
+            TEAMHOI_AUTH_TOKEN=TOKEN,
+        )
         addresses = {}
         for kind in ("learner", "discriminator"):
             addresses[kind] = f"127.0.0.1:{free_port()}"
@@ -119,9 +154,23 @@ def live(tmp_path_factory):
         logs = {}
         for kind in ("learner", "discriminator"):
             logs[kind] = open(run / f"{kind}.log", "w")  # a file, not a pipe nobody drains
-            procs[kind] = subprocess.Popen([sys.executable, "-m", f"services.{kind}", "--preset", "smoke", "--set",
-                                            "torch_threads=1", "--output", str(run)], cwd=REPO, env=env,
-                                           stdout=logs[kind], stderr=subprocess.STDOUT)
+            procs[kind] = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    f"services.{kind}",
+                    "--preset",
+                    "smoke",
+                    "--set",
+                    "torch_threads=1",
+                    "--output",
+                    str(run),
+                ],
+                cwd=REPO,
+                env=env,
+                stdout=logs[kind],
+                stderr=subprocess.STDOUT,
+            )
         try:
             wait_healthy(addresses["learner"], LEARNER_SERVICE, timeout_s=120)
             wait_healthy(addresses["discriminator"], DISCRIMINATOR_SERVICE, timeout_s=120)
@@ -172,14 +221,38 @@ def base_message(lv: Live, result, groups, sequence: int, compress: bool = False
     mutations edit the elements themselves."""
     meta = ChunkMeta("fuzz-0", groups[0][0], sequence=sequence)
     chunk = result.chunks[0]
-    return chunk_to_proto(chunk, meta, compress=compress) if lv.kind == "learner" else \
-        amp_to_proto(chunk, meta, compress=compress)
+    return (
+        chunk_to_proto(chunk, meta, compress=compress)
+        if lv.kind == "learner"
+        else amp_to_proto(chunk, meta, compress=compress)
+    )
 
 
-KINDS = ("random_bytes", "truncated", "huge_rank", "huge_dims", "wrong_dtype", "team_size", "future_version",
-         "extreme_value", "nan", "unknown_field", "unregistered", "long_id", "metrics", "register_flood",
-         "register_groups", "register_bad_team", "data_length", "oversized", "no_token", "wrong_token",
-         "lz4_bomb", "lz4_garbage", "object_state")
+KINDS = (
+    "random_bytes",
+    "truncated",
+    "huge_rank",
+    "huge_dims",
+    "wrong_dtype",
+    "team_size",
+    "future_version",
+    "extreme_value",
+    "nan",
+    "unknown_field",
+    "unregistered",
+    "long_id",
+    "metrics",
+    "register_flood",
+    "register_groups",
+    "register_bad_team",
+    "data_length",
+    "oversized",
+    "no_token",
+    "wrong_token",
+    "lz4_bomb",
+    "lz4_garbage",
+    "object_state",
+)
 
 
 def hostile(lv: Live, result, groups, kind: str, a: int, b: int, x: float, blob: bytes) -> tuple[str, bytes]:
@@ -214,8 +287,13 @@ def hostile(lv: Live, result, groups, kind: str, a: int, b: int, x: float, blob:
         col.data = lz4.block.compress(bytes((1 + a % 16) << 20), store_size=False)
     elif kind == "lz4_garbage":  # a corrupt, truncated or trailing-junk LZ4 block
         variant = a % 3
-        col.data = blob if variant == 0 else col.data[: max(1, len(col.data) // 2)] if variant == 1 else \
-            col.data + blob[:1] + b"x"
+        col.data = (
+            blob
+            if variant == 0
+            else col.data[: max(1, len(col.data) // 2)]
+            if variant == 1
+            else col.data + blob[:1] + b"x"
+        )
     elif kind == "object_state":
         if lv.kind == "learner":
             variant = a % 3
@@ -274,10 +352,16 @@ def _fuzz(lv: Live, result, groups):
     rss0 = rss_mib(lv.proc.pid)
     half: list[float] = []
 
-    @settings(max_examples=EXAMPLES, deadline=None, database=None, derandomize=True,
-              suppress_health_check=list(HealthCheck))
-    @given(kind=st.sampled_from(KINDS), a=st.integers(0, 2**31), b=st.integers(0, 2**16),
-           x=st.floats(-1e6, 1e6, allow_nan=False), blob=st.binary(max_size=512))
+    @settings(
+        max_examples=EXAMPLES, deadline=None, database=None, derandomize=True, suppress_health_check=list(HealthCheck)
+    )
+    @given(
+        kind=st.sampled_from(KINDS),
+        a=st.integers(0, 2**31),
+        b=st.integers(0, 2**16),
+        x=st.floats(-1e6, 1e6, allow_nan=False),
+        blob=st.binary(max_size=512),
+    )
     def one(kind, a, b, x, blob):
         method, payload = hostile(lv, result, groups, kind, a, b, x, blob)
         if kind in ("no_token", "wrong_token"):  # a valid message (Status) from someone without the token
@@ -293,9 +377,11 @@ def _fuzz(lv: Live, result, groups):
     one()
     elapsed = time.perf_counter() - t0
     growth = rss_mib(lv.proc.pid) - rss0
-    print(f"\n{lv.kind}: {lv.sent} hostile messages in {elapsed:.1f} s, refusals {lv.codes}, "
-          f"RSS {rss0:.0f} MiB -> {half[0]:.0f} MiB after {EXAMPLES // 2} -> {rss0 + growth:.0f} MiB "
-          f"(+{growth:.1f} MiB)")
+    print(
+        f"\n{lv.kind}: {lv.sent} hostile messages in {elapsed:.1f} s, refusals {lv.codes}, "
+        f"RSS {rss0:.0f} MiB -> {half[0]:.0f} MiB after {EXAMPLES // 2} -> {rss0 + growth:.0f} MiB "
+        f"(+{growth:.1f} MiB)"
+    )
     assert lv.sent >= EXAMPLES
     assert lv.proc.poll() is None
     assert check_health(lv.address, "") == "SERVING"

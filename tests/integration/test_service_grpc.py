@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import torch
 
+from services.weights.redis_server import RedisServer
+from services.weights.weight_store import WeightStore
 from services.wire.codec import ChunkMeta, chunk_to_proto, ndarray_to_tensor
 from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
 from services.wire.proto import service_pb2, service_pb2_grpc
-from services.weights.redis_server import RedisServer
 from services.wire.settings import ServiceSettings
-from services.weights.weight_store import WeightStore
 from teamhoi.rl.batch import RolloutChunk
 
 pytestmark = pytest.mark.integration
@@ -35,24 +35,38 @@ def redis_url():
 
 @pytest.fixture()
 def learner(redis_url, request):
+    from services.learner.server import LearnerService
     from teamhoi.config import TrainConfig
     from teamhoi.nn.actor_critic import NetworkConfig
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
-    from services.learner.server import LearnerService
 
     torch.manual_seed(0)
     torch.set_num_threads(1)
-    net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    net = NetworkConfig(
+        proprio_dim=P,
+        action_dim=A,
+        token_dim=8,
+        tokenizer_hidden=(8,),
+        num_layers=2,
+        heads=2,
+        ffn_dim=8,
+        head_hidden=(8,),
+        max_team_size=4,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     ppo = PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1))
     cfg = TrainConfig()
     cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1, 2, 3]
     cfg.envs.envs_per_group = 400  # the big chunk below: the services accept what the config produces
     cfg.checkpoint_interval = 0
-    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix=f"t-{request.node.name}",
-                       actor_timeout_s=getattr(request, "param", 120.0))
+    settings = replace(
+        ServiceSettings(redis_url=redis_url),
+        key_prefix=f"t-{request.node.name}",
+        actor_timeout_s=getattr(request, "param", 120.0),
+    )
     svc = LearnerService(cfg, ppo, settings, expected_actors=1).start()
     yield svc
     svc.stop()
@@ -72,11 +86,24 @@ def make_chunk(T=4, E=3, n=2, seed=0, policy_version=0) -> RolloutChunk:
         return rng.uniform(-0.9, 0.9, shape).astype(np.float32)
 
     return RolloutChunk(
-        team_size=n, table="square", policy_version=policy_version, discriminator_version=0,
-        obs_proprio=obs(T, E, n, P), obs_object=obs(T, E, n, 201), obs_goal=obs(T, E, n, 3),
-        obs_teammates=obs(T, E, n, n - 1, 9), actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
-        task_rewards=f(T, E, n), style_rewards=np.abs(f(T, E, n)), rewards=f(T, E, n), dones=rng.random((T, E)) < 0.3,
-        bootstrap_values=f(E, n), amp_windows=None, np_dist_windows=None,
+        team_size=n,
+        table="square",
+        policy_version=policy_version,
+        discriminator_version=0,
+        obs_proprio=obs(T, E, n, P),
+        obs_object=obs(T, E, n, 201),
+        obs_goal=obs(T, E, n, 3),
+        obs_teammates=obs(T, E, n, n - 1, 9),
+        actions=f(T, E, n, A),
+        log_probs=f(T, E, n),
+        values=f(T, E, n),
+        task_rewards=f(T, E, n),
+        style_rewards=np.abs(f(T, E, n)),
+        rewards=f(T, E, n),
+        dones=rng.random((T, E)) < 0.3,
+        bootstrap_values=f(E, n),
+        amp_windows=None,
+        np_dist_windows=None,
     )
 
 
@@ -192,8 +219,10 @@ def test_malformed_chunks_refused_counted_and_service_keeps_serving(learner):
         # the learner went back (restarted from a checkpoint): the actor must register again.
         assert stub.SubmitChunk(small, timeout=10).outcome == service_pb2.SUBMIT_STALE
         with pytest.raises(grpc.RpcError) as e:
-            stub.SubmitChunk(chunk_to_proto(replace(make_chunk(n=1), policy_version=5),
-                                            ChunkMeta("actor-0", "n1/square")), timeout=10)
+            stub.SubmitChunk(
+                chunk_to_proto(replace(make_chunk(n=1), policy_version=5), ChunkMeta("actor-0", "n1/square")),
+                timeout=10,
+            )
         assert e.value.code() == grpc.StatusCode.FAILED_PRECONDITION and "Register again" in e.value.details()
 
 
@@ -207,8 +236,9 @@ def test_dead_actor_does_not_stall_the_learner(learner):
         stub.SubmitChunk(chunk_to_proto(make_chunk(n=2), ChunkMeta("actor-1", "n2/square")), timeout=10)
         _status_after(stub, 1)
         # round 1: actor-1, which delivered in round 0, "dies" without sending
-        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=1), ChunkMeta("actor-0", "n1/square")),
-                         timeout=10)
+        stub.SubmitChunk(
+            chunk_to_proto(make_chunk(n=1, policy_version=1), ChunkMeta("actor-0", "n1/square")), timeout=10
+        )
         store = WeightStore(learner.settings.redis_url, "policy", prefix=learner.settings.key_prefix)
         assert store.wait_for_version(2, timeout_s=30) == 2  # after the 1 s deadline, without actor-1
         st = _status_after(stub, 2)
@@ -236,8 +266,9 @@ def test_registration_that_never_delivers_costs_nothing(learner):
         assert st.updates == 1 and st.actors_timed_out == 0
         for v in (1, 2):  # and after it, registering again before every round
             _register(stub, "fake", (("n1/square", 1), ("n2/square", 2)))
-            stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=v), ChunkMeta("actor-0", "n1/square")),
-                             timeout=10)
+            stub.SubmitChunk(
+                chunk_to_proto(make_chunk(n=1, policy_version=v), ChunkMeta("actor-0", "n1/square")), timeout=10
+            )
             st = _status_after(stub, v + 1, timeout_s=60)
             assert st.updates == v + 1 and st.actors_timed_out == 0
         waits = [h["service/round"] for h in map(json.loads, st.history_json)]
@@ -248,11 +279,13 @@ def test_registration_that_never_delivers_costs_nothing(learner):
         _register(stub, "actor-new", (("n2/square", 2),))  # table full (actor-0, fake, idle-1): evicts fake
         snapshot = learner.assembler.snapshot()
         assert snapshot["registered"] == ["actor-0", "actor-new", "idle-1"] and snapshot["evicted_total"] == 1
-        stub.SubmitChunk(chunk_to_proto(make_chunk(n=2, policy_version=3), ChunkMeta("actor-new", "n2/square")),
-                         timeout=10)
+        stub.SubmitChunk(
+            chunk_to_proto(make_chunk(n=2, policy_version=3), ChunkMeta("actor-new", "n2/square")), timeout=10
+        )
         _register(stub, "actor-2", (("n1/square", 1),))  # evicts idle-1, then delivers
-        stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, policy_version=3), ChunkMeta("actor-2", "n1/square")),
-                         timeout=10)
+        stub.SubmitChunk(
+            chunk_to_proto(make_chunk(n=1, policy_version=3), ChunkMeta("actor-2", "n1/square")), timeout=10
+        )
         with pytest.raises(grpc.RpcError) as e:  # every registered actor has delivered: the cap holds
             _register(stub, "idle-3", (("n1/square", 1),))
         assert e.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
@@ -275,9 +308,20 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
     from teamhoi.train.checkpoint import load_latest
 
     torch.manual_seed(0)
-    net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    net = NetworkConfig(
+        proprio_dim=P,
+        action_dim=A,
+        token_dim=8,
+        tokenizer_hidden=(8,),
+        num_layers=2,
+        heads=2,
+        ffn_dim=8,
+        head_hidden=(8,),
+        max_team_size=4,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     diverging = PPOConfig(minibatch_size=64, epochs=3)
     diverging.learning_rate = 1e30  # past the config's limit on purpose: the update must blow up
     ppo = PPOLearner(net, diverging)
@@ -292,8 +336,9 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
         with ch:
             _register(stub, "actor-0", (("n1/square", 1), ("n2/square", 2)))
             for n in (1, 2):
-                stub.SubmitChunk(chunk_to_proto(make_chunk(n=n, seed=n), ChunkMeta("actor-0", f"n{n}/square")),
-                                 timeout=30)
+                stub.SubmitChunk(
+                    chunk_to_proto(make_chunk(n=n, seed=n), ChunkMeta("actor-0", f"n{n}/square")), timeout=30
+                )
             st = _status_after(stub, 1)
         store = WeightStore(redis_url, "policy", prefix="t-rollback")
         _, v0 = store.fetch_state_dict(0)
@@ -316,8 +361,9 @@ def _tmpfs(path, size: str):
     import subprocess
 
     path.mkdir(parents=True, exist_ok=True)
-    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True,
-                       text=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True, text=True
+    )
     if r.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({r.stderr.strip()})")
     return path
@@ -338,17 +384,29 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
     disk = _tmpfs(tmp_path / "disk", "3m")
     try:
         torch.manual_seed(0)
-        net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                            ffn_dim=8, head_hidden=(8,), max_team_size=4,
-                            init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+        net = NetworkConfig(
+            proprio_dim=P,
+            action_dim=A,
+            token_dim=8,
+            tokenizer_hidden=(8,),
+            num_layers=2,
+            heads=2,
+            ffn_dim=8,
+            head_hidden=(8,),
+            max_team_size=4,
+            init="torch",
+            tokenizer_final_relu=False,
+            obs_norm_parts=["proprio"],
+        )
         cfg = TrainConfig()
         cfg.envs.body = "mover"  # the network's proprio width P
         cfg.envs.team_sizes = [1]
         cfg.checkpoint_interval = 1
         cfg.keep_checkpoints = 3
         settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-disk")
-        svc = LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), settings,
-                             expected_actors=1, run_dir=disk).start()
+        svc = LearnerService(
+            cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), settings, expected_actors=1, run_dir=disk
+        ).start()
         try:
             ch, stub = _stub(svc)
             with ch:
@@ -356,8 +414,7 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
                 for v in range(3):
                     if v == 1:  # fill the disk after the first checkpoint
                         (disk / "filler").write_bytes(b"\0" * 64 * 1024)
-                        subprocess.run(["dd", "if=/dev/zero", f"of={disk / 'filler2'}", "bs=64k"],
-                                       capture_output=True)
+                        subprocess.run(["dd", "if=/dev/zero", f"of={disk / 'filler2'}", "bs=64k"], capture_output=True)
                     chunk = replace(make_chunk(n=1, seed=v), policy_version=v)
                     stub.SubmitChunk(chunk_to_proto(chunk, ChunkMeta("actor-0", "n1/square")), timeout=30)
                     st = _status_after(stub, v + 1)
@@ -414,16 +471,28 @@ def test_time_based_checkpoints(redis_url, tmp_path):
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
     from teamhoi.train.checkpoint import list_checkpoints
 
-    net = NetworkConfig(proprio_dim=P, action_dim=A, token_dim=8, tokenizer_hidden=(8,), num_layers=2, heads=2,
-                        ffn_dim=8, head_hidden=(8,), max_team_size=4,
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    net = NetworkConfig(
+        proprio_dim=P,
+        action_dim=A,
+        token_dim=8,
+        tokenizer_hidden=(8,),
+        num_layers=2,
+        heads=2,
+        ffn_dim=8,
+        head_hidden=(8,),
+        max_team_size=4,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     cfg = TrainConfig()
     cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1]
     cfg.checkpoint_interval = 0
     settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-timeckpt", checkpoint_every_s=0.5)
-    svc = LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), settings,
-                         expected_actors=1, run_dir=tmp_path)
+    svc = LearnerService(
+        cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), settings, expected_actors=1, run_dir=tmp_path
+    )
     svc.start()
     try:
         ch, stub = _stub(svc)
@@ -432,8 +501,10 @@ def test_time_based_checkpoints(redis_url, tmp_path):
             time.sleep(0.6)
             stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=30)
             _status_after(stub, 1)
-            stub.SubmitChunk(chunk_to_proto(replace(make_chunk(n=1), policy_version=1),
-                                            ChunkMeta("actor-0", "n1/square")), timeout=30)
+            stub.SubmitChunk(
+                chunk_to_proto(replace(make_chunk(n=1), policy_version=1), ChunkMeta("actor-0", "n1/square")),
+                timeout=30,
+            )
             _status_after(stub, 2)  # right after the first checkpoint: not due
             during = [it for it, _ in list_checkpoints(tmp_path / "learner")]
     finally:
@@ -451,15 +522,21 @@ def test_invented_rollout_metric_names_are_bounded_over_the_run(learner):
     ch, stub = _stub(learner)
 
     def stat_labels():
-        return {s.labels["stat"] for m in learner.metrics.registry.collect() if m.name == "teamhoi_learner_update_stat"
-                for s in m.samples}
+        return {
+            s.labels["stat"]
+            for m in learner.metrics.registry.collect()
+            if m.name == "teamhoi_learner_update_stat"
+            for s in m.samples
+        }
 
     labels = []
     with ch:
         _register(stub)
         for rnd in range(3):
             for n, group in ((1, "n1/square"), (2, "n2/square")):
-                msg = chunk_to_proto(make_chunk(n=n, policy_version=rnd, seed=rnd), ChunkMeta("actor-0", group, sequence=rnd))
+                msg = chunk_to_proto(
+                    make_chunk(n=n, policy_version=rnd, seed=rnd), ChunkMeta("actor-0", group, sequence=rnd)
+                )
                 msg.rollout_metrics["reward/task"] = 0.5  # what every honest chunk carries
                 for i in range(200):  # 200 names of its own per chunk and round
                     msg.rollout_metrics[f"junk/r{rnd}n{n}/{i}"] = 1.0
@@ -507,8 +584,9 @@ def test_six_chunk_poisoning_probe_moves_the_normaliser_less_than_2x(learner, sc
     with ch:
         _register(stub, "actor-0", (("n1/square", 1),))
         for v in range(3):  # honest rounds: the normaliser's statistics
-            stub.SubmitChunk(chunk_to_proto(make_chunk(n=1, seed=v, policy_version=v), ChunkMeta("actor-0", "n1/square")),
-                             timeout=10)
+            stub.SubmitChunk(
+                chunk_to_proto(make_chunk(n=1, seed=v, policy_version=v), ChunkMeta("actor-0", "n1/square")), timeout=10
+            )
             _status_after(stub, v + 1)
         var0, unguarded = norm.var.clone(), copy.deepcopy(norm)
         groups = [(f"p{i}/square", 1) for i in range(6)]
@@ -522,8 +600,9 @@ def test_six_chunk_poisoning_probe_moves_the_normaliser_less_than_2x(learner, sc
         st = _status_after(stub, 4)
         text = scrape(st.metrics_port)
     ratio = float((norm.var / var0).max())
-    rows = [torch.from_numpy(honest.obs_proprio.reshape(-1, P))] + \
-        [torch.from_numpy(c.obs_proprio.reshape(-1, P)) for c, _ in poison]
+    rows = [torch.from_numpy(honest.obs_proprio.reshape(-1, P))] + [
+        torch.from_numpy(c.obs_proprio.reshape(-1, P)) for c, _ in poison
+    ]
     unguarded.update(torch.cat(rows))
     unguarded_ratio = float((unguarded.var / var0).max())
     print(f"\nproprio variance, max ratio over elements: guarded {ratio:.3f}, unguarded {unguarded_ratio:.3g}")

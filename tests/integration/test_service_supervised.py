@@ -15,7 +15,6 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -26,18 +25,38 @@ from services.wire.settings import ServiceSettings
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
-TINY = ["envs.tables=[square]", "envs.envs_per_group=1", "envs.episode_length=12", "ppo.horizon=4",
-        "ppo.minibatch_size=8", "ppo.epochs=1", "network.tokenizer_hidden=[16]", "network.ffn_dim=16",
-        "network.num_layers=2", "network.head_hidden=[16]", "network.token_dim=16", "network.max_team_size=4",
-        "torch_threads=1", "amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1",
-        "amp.replay_size=256", "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
+TINY = [
+    "envs.tables=[square]",
+    "envs.envs_per_group=1",
+    "envs.episode_length=12",
+    "ppo.horizon=4",
+    "ppo.minibatch_size=8",
+    "ppo.epochs=1",
+    "network.tokenizer_hidden=[16]",
+    "network.ffn_dim=16",
+    "network.num_layers=2",
+    "network.head_hidden=[16]",
+    "network.token_dim=16",
+    "network.max_team_size=4",
+    "torch_threads=1",
+    "amp.hidden_sizes=[32,16]",
+    "amp.minibatch_size=16",
+    "amp.epochs=1",
+    "amp.replay_size=256",
+    "amp.demo_buffer_size=256",
+    "amp.demo_refresh=16",
+    "amp.replay_keep_prob=0.5",
+]
 
 
 def tiny_cfg(out, iterations, **extra):
     from teamhoi.config import load_config
 
-    over = TINY + ["envs.team_sizes=[1,2]", f"iterations={iterations}", f"output_dir={out}"] + \
-        [f"{k}={v}" for k, v in extra.items()]
+    over = (
+        TINY
+        + ["envs.team_sizes=[1,2]", f"iterations={iterations}", f"output_dir={out}"]
+        + [f"{k}={v}" for k, v in extra.items()]
+    )
     return load_config("smoke", overrides=over)
 
 
@@ -119,10 +138,23 @@ def _learner_checkpoint(run_dir: Path, version: int, samples: int):
     cfg = tiny_cfg(run_dir, iterations=10)
     built = build_run_learners(cfg)
     built.ppo.policy_version = version
-    save_checkpoint(run_dir / "learner", version, {
-        "config": cfg.to_dict(), "learner": built.ppo.state_dict(),
-        "counters": {"accepted": 2 * version, "duplicate": 0, "stale": 0, "invalid": 0, "samples": samples,
-                     "updates": version}}, keep=3)
+    save_checkpoint(
+        run_dir / "learner",
+        version,
+        {
+            "config": cfg.to_dict(),
+            "learner": built.ppo.state_dict(),
+            "counters": {
+                "accepted": 2 * version,
+                "duplicate": 0,
+                "stale": 0,
+                "invalid": 0,
+                "samples": samples,
+                "updates": version,
+            },
+        },
+        keep=3,
+    )
     return cfg
 
 
@@ -143,11 +175,27 @@ def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(scrap
         for v in (3, 4, 5):  # what the dead incarnation had published
             store.publish_bytes(v, b"old", fmt="safetensors")
         port, metrics_port = free_port(), free_port()
-        env = dict(os.environ, PYTHONUNBUFFERED="1", TEAMHOI_REDIS_URL=redis.url, TEAMHOI_KEY_PREFIX="restart",
-                   TEAMHOI_LEARNER_ADDRESS=f"127.0.0.1:{port}", TEAMHOI_LEARNER_METRICS_PORT=str(metrics_port),
-                   TEAMHOI_METRICS_HOST="127.0.0.1", TEAMHOI_AUTH_TOKEN="restart-token", TEAMHOI_NUM_ACTORS="1")
-        cmd = [sys.executable, "-m", "services.learner", "--preset", "smoke", "--output", str(run_dir),
-               *[a for o in TINY + ["envs.team_sizes=[1,2]", "iterations=10"] for a in ("--set", o)]]
+        env = dict(
+            os.environ,
+            PYTHONUNBUFFERED="1",
+            TEAMHOI_REDIS_URL=redis.url,
+            TEAMHOI_KEY_PREFIX="restart",
+            TEAMHOI_LEARNER_ADDRESS=f"127.0.0.1:{port}",
+            TEAMHOI_LEARNER_METRICS_PORT=str(metrics_port),
+            TEAMHOI_METRICS_HOST="127.0.0.1",
+            TEAMHOI_AUTH_TOKEN="restart-token",
+            TEAMHOI_NUM_ACTORS="1",
+        )
+        cmd = [
+            sys.executable,
+            "-m",
+            "services.learner",
+            "--preset",
+            "smoke",
+            "--output",
+            str(run_dir),
+            *[a for o in TINY + ["envs.team_sizes=[1,2]", "iterations=10"] for a in ("--set", o)],
+        ]
         for attempt in range(2):
             p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
             try:
@@ -174,9 +222,16 @@ def test_crash_loop_ends_with_a_clear_error(tmp_path):
     ServiceCrashLoop names it, its exit code and its log."""
     from services.run.supervisor import ServiceCrashLoop, SupervisedService
 
-    svc = SupervisedService("learner", f"127.0.0.1:{free_port()}", free_port(),
-                            [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"], dict(os.environ),
-                            tmp_path / "logs" / "learner.log", max_restarts=2, start_timeout_s=30)
+    svc = SupervisedService(
+        "learner",
+        f"127.0.0.1:{free_port()}",
+        free_port(),
+        [sys.executable, "-c", "import sys; print('boom'); sys.exit(3)"],
+        dict(os.environ),
+        tmp_path / "logs" / "learner.log",
+        max_restarts=2,
+        start_timeout_s=30,
+    )
     svc.start()
     restarts = 0
     with pytest.raises(ServiceCrashLoop, match=r"learner died 3 times .*service_max_restarts 2.*exit code 3"):
@@ -188,7 +243,7 @@ def test_crash_loop_ends_with_a_clear_error(tmp_path):
     assert svc.log_path.read_text().count("boom") == 3
 
 
-_MINI_SERVICE = r'''
+_MINI_SERVICE = r"""
 import os, socket, time
 from services.wire.grpc_util import LEARNER_SERVICE, add_health, bind, make_server
 from services.run.supervisor import report_ports
@@ -200,7 +255,7 @@ metrics = socket.create_server(("127.0.0.1", int(os.environ["TEAMHOI_LEARNER_MET
 server.start()
 report_ports(port, metrics.getsockname()[1])
 time.sleep(3600)
-'''
+"""
 
 
 def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_path):
@@ -211,14 +266,28 @@ def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_p
     port must be the child's own, /proc); the restart cannot bind and the run ends."""
     import grpc
 
-    from services.wire.grpc_util import LEARNER_SERVICE, add_health, check_health
     from services.run.proc_net import listening_sockets
     from services.run.supervisor import ServiceCrashLoop, SupervisedService
+    from services.wire.grpc_util import LEARNER_SERVICE, add_health, check_health
 
-    env = dict(os.environ, TEAMHOI_LEARNER_ADDRESS="127.0.0.1:0", TEAMHOI_LEARNER_METRICS_PORT="0",
-               PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1", TEAMHOI_AUTH_TOKEN="supervised-token-in-env")
-    svc = SupervisedService("learner", "127.0.0.1:0", 0, [sys.executable, "-c", _MINI_SERVICE], env,
-                            tmp_path / "logs" / "learner.log", max_restarts=1, start_timeout_s=60)
+    env = dict(
+        os.environ,
+        TEAMHOI_LEARNER_ADDRESS="127.0.0.1:0",
+        TEAMHOI_LEARNER_METRICS_PORT="0",
+        PYTHONPATH=str(REPO),
+        PYTHONUNBUFFERED="1",
+        TEAMHOI_AUTH_TOKEN="supervised-token-in-env",
+    )
+    svc = SupervisedService(
+        "learner",
+        "127.0.0.1:0",
+        0,
+        [sys.executable, "-c", _MINI_SERVICE],
+        env,
+        tmp_path / "logs" / "learner.log",
+        max_restarts=1,
+        start_timeout_s=60,
+    )
     assert "supervised-token-in-env" not in repr(svc)  # its environment holds the secrets: not in its repr
     svc.start()
     svc.wait_healthy()

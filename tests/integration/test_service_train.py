@@ -31,19 +31,39 @@ from services.wire.settings import ServiceSettings
 
 pytestmark = pytest.mark.integration
 
-TINY = ["envs.tables=[square]", "envs.envs_per_group=1", "envs.episode_length=12", "ppo.horizon=4",
-        "ppo.minibatch_size=8", "ppo.epochs=1", "network.tokenizer_hidden=[16]", "network.ffn_dim=16",
-        "network.num_layers=2", "network.head_hidden=[16]", "network.token_dim=16", "network.max_team_size=4",
-        "checkpoint_interval=0",
-        "torch_threads=1", "amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1",
-        "amp.replay_size=256", "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
+TINY = [
+    "envs.tables=[square]",
+    "envs.envs_per_group=1",
+    "envs.episode_length=12",
+    "ppo.horizon=4",
+    "ppo.minibatch_size=8",
+    "ppo.epochs=1",
+    "network.tokenizer_hidden=[16]",
+    "network.ffn_dim=16",
+    "network.num_layers=2",
+    "network.head_hidden=[16]",
+    "network.token_dim=16",
+    "network.max_team_size=4",
+    "checkpoint_interval=0",
+    "torch_threads=1",
+    "amp.hidden_sizes=[32,16]",
+    "amp.minibatch_size=16",
+    "amp.epochs=1",
+    "amp.replay_size=256",
+    "amp.demo_buffer_size=256",
+    "amp.demo_refresh=16",
+    "amp.replay_keep_prob=0.5",
+]
 
 
 def tiny_cfg(tmp_path, team_sizes, iterations, **extra):
     from teamhoi.config import load_config
 
-    over = TINY + [f"envs.team_sizes={list(team_sizes)}", f"iterations={iterations}",
-                   f"output_dir={tmp_path}"] + [f"{k}={v}" for k, v in extra.items()]
+    over = (
+        TINY
+        + [f"envs.team_sizes={list(team_sizes)}", f"iterations={iterations}", f"output_dir={tmp_path}"]
+        + [f"{k}={v}" for k, v in extra.items()]
+    )
     return load_config("smoke", overrides=over)
 
 
@@ -113,7 +133,9 @@ def test_two_actors_three_iterations(scrape, metric, ray_session, redis_url, tmp
     assert metric(disc_text, 'teamhoi_discriminator_chunks_total{outcome="accepted"}') == 3 * per_iter_chunks
     # The display records carry the single-process trainer's keys.
     assert [r.metrics["policy_version"] for r in run.records] == [1, 2, 3]
-    assert run.done_line() == f"done: iterations=3 samples={3 * per_iter_samples} policy_version=3 discriminator_version=3"
+    assert (
+        run.done_line() == f"done: iterations=3 samples={3 * per_iter_samples} policy_version=3 discriminator_version=3"
+    )
 
 
 def test_killed_actor_is_restarted_and_training_continues(ray_session, redis_url, tmp_path):
@@ -185,8 +207,14 @@ def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path
 
     skip = ("update_seconds", "samples_per_s", "sample_passes_per_s")
     keys = [k for k in service if k.startswith(("ppo/", "loss/ppo", "reward/")) and not k.endswith(skip)]
-    for required in ("ppo/advantage_mean_before/n1", "ppo/advantage_std_before/n2", "ppo/return_mean/n2",
-                     "ppo/samples", "reward/task", "reward/style"):
+    for required in (
+        "ppo/advantage_mean_before/n1",
+        "ppo/advantage_std_before/n2",
+        "ppo/return_mean/n2",
+        "ppo/samples",
+        "reward/task",
+        "reward/style",
+    ):
         assert required in keys, required
     assert sum(k.startswith("loss/ppo") for k in keys) >= 3  # policy, value, bounds, total losses
     for k in keys:
@@ -250,8 +278,7 @@ def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
         assert below["60.0"] == below["+Inf"] == 4, (name, below)
 
 
-def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url, tmp_path, monkeypatch, scrape,
-                                                         metric):
+def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url, tmp_path, monkeypatch, scrape, metric):
     """issue 32 item 2: a discriminator slower than the learner (its updates delayed, at most
     1 round buffered ahead) holds the actors back (RESOURCE_EXHAUSTED with a retry-after,
     which they wait on) instead of ending their loops: the run ends with every update of both
@@ -266,8 +293,10 @@ def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url,
         # until the learner has run so far ahead that an actor was told to wait (bounded), the
         # others 0.5 s; so the back-pressure is exercised however fast this machine is.
         deadline = time.monotonic() + 120
-        while (not self.metrics.registry.get_sample_value("teamhoi_discriminator_chunks_total", {"outcome": "ahead"})
-               and time.monotonic() < deadline):
+        while (
+            not self.metrics.registry.get_sample_value("teamhoi_discriminator_chunks_total", {"outcome": "ahead"})
+            and time.monotonic() < deadline
+        ):
             time.sleep(0.05)
         time.sleep(0.5)
         return stats
@@ -316,8 +345,9 @@ def test_redis_killed_and_restarted_mid_run(scrape, metric, ray_session, tmp_pat
         run.start()
         run.run_until(6, on_tick=fault, timeout_s=300)
         failures = metric(scrape(run.learner.metrics_server.port), "teamhoi_learner_publish_failures_total ")
-        republished = (metric(scrape(run.learner.metrics_server.port), "teamhoi_learner_republishes_total ")
-                       + metric(scrape(run.disc.metrics_server.port), "teamhoi_discriminator_republishes_total "))
+        republished = metric(scrape(run.learner.metrics_server.port), "teamhoi_learner_republishes_total ") + metric(
+            scrape(run.disc.metrics_server.port), "teamhoi_discriminator_republishes_total "
+        )
     finally:
         run.stop()
         server.stop()
@@ -367,8 +397,13 @@ def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, red
 
     extra = dict(seed=5, select_best_window=2, **{"ppo.policy_average_decay": 0.5, "envs.episode_length": 8})
     cfg = tiny_cfg(tmp_path / "svc", [1, 2], iterations=4, **extra)
-    run = ServiceRun(cfg, ServiceSettings(redis_url=redis_url, key_prefix="callbacks"), [[1, 2]],
-                     run_dir=tmp_path / "svc", manage_ray=False)
+    run = ServiceRun(
+        cfg,
+        ServiceSettings(redis_url=redis_url, key_prefix="callbacks"),
+        [[1, 2]],
+        run_dir=tmp_path / "svc",
+        manage_ray=False,
+    )
     try:
         run.start()
         run.run_until(4, timeout_s=240)
@@ -402,6 +437,7 @@ def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, red
 # groups of local follower processes, and the first update equals the single-process
 # trainer's (same seed, max_policy_lag 0), as the one-process service's does above.
 
+
 def test_first_iteration_with_two_replicas_matches_single_process(ray_session, redis_url, tmp_path):
     from teamhoi.train.single_process import SingleProcessTrainer
 
@@ -434,10 +470,14 @@ def test_first_iteration_with_two_replicas_matches_single_process(ray_session, r
     for group_learner, one in ((run.learner.ppo.learner, trainer.learner), (run.disc.disc.learner, trainer.disc)):
         ref = one.model.state_dict()
         opt = getattr(one, "optimizer", None)
-        noise = 0.0 if opt is None else 2.0 * opt.param_groups[0]["lr"] * max(
-            float(st["step"]) for st in opt.state.values())
+        noise = (
+            0.0
+            if opt is None
+            else 2.0 * opt.param_groups[0]["lr"] * max(float(st["step"]) for st in opt.state.values())
+        )
         for k, v in group_learner.model.state_dict().items():
             tol = max(1e-5, noise) if k.endswith("attn.k.bias") else 1e-5
-            assert torch.allclose(v.double(), ref[k].double(), atol=tol, rtol=0), \
+            assert torch.allclose(v.double(), ref[k].double(), atol=tol, rtol=0), (
                 f"{k} differs by {float((v.double() - ref[k].double()).abs().max())}"
+            )
     assert run.disc.disc.discriminator_version == 1

@@ -108,9 +108,9 @@ def test_weight_store_never_unpickles_code(server, tmp_path):
 def test_the_redis_password_is_in_no_exception_text_or_repr(server):
     """WeightNotFound names the Redis it asked without its password; repr(ServiceSettings)
     masks the password and the token (issue 32 item 5)."""
+    from services.weights.weight_store import WeightNotFound
     from services.wire.credentials import redis_url_without_secret
     from services.wire.settings import ServiceSettings
-    from services.weights.weight_store import WeightNotFound
 
     assert server.password and server.password in server.url
     store = WeightStore(server.url, "policy", prefix="t-secret-text")
@@ -122,6 +122,10 @@ def test_the_redis_password_is_in_no_exception_text_or_repr(server):
     assert server.password not in text and "the-grpc-token" not in text
     assert "auth_token='<secret>'" in text and f"redis_url='redis://:***@127.0.0.1:{server.port}/0'" in text, text
     assert "redis_url=None" in repr(ServiceSettings()) and "auth_token=None" in repr(ServiceSettings())
-    for url, shown in (("redis://u:pw@h:1/0", "redis://u:***@h:1/0"), ("redis://h:1/0?password=pw&db=2",
-                       "redis://h:1/0?password=***&db=2"), ("redis://h:1/0", "redis://h:1/0"), (None, "")):
+    for url, shown in (
+        ("redis://u:pw@h:1/0", "redis://u:***@h:1/0"),
+        ("redis://h:1/0?password=pw&db=2", "redis://h:1/0?password=***&db=2"),
+        ("redis://h:1/0", "redis://h:1/0"),
+        (None, ""),
+    ):
         assert redis_url_without_secret(url) == shown

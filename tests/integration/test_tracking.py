@@ -16,8 +16,16 @@ from mlflow.tracking import MlflowClient  # the [tracking] extra: in the test pi
 
 from teamhoi.config import TrainConfig
 from teamhoi.train.logging import TrainLogger
-from teamhoi.train.tracking import (EXPERIMENT, RUN_ID_FILE, TRACKER_DIR, MlflowTracker, RunStatus, flatten_config,
-                                    open_tracker, store_uri)
+from teamhoi.train.tracking import (
+    EXPERIMENT,
+    RUN_ID_FILE,
+    TRACKER_DIR,
+    MlflowTracker,
+    RunStatus,
+    flatten_config,
+    open_tracker,
+    store_uri,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -27,8 +35,14 @@ def _env() -> dict:
 
 
 def _train(args, cwd: Path, timeout=240):
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", "train", "--single-process", *args],
-                          cwd=cwd, env=_env(), capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "train", "--single-process", *args],
+        cwd=cwd,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def _only_run(client: MlflowClient):
@@ -79,14 +93,33 @@ def test_tracker_off_by_default_writes_nothing_and_loads_no_mlflow(tmp_path):
     if not (REPO / "assets" / "motions" / "far_table_stage1.yaml").exists():
         pytest.skip("built-in motion sets (assets/motions/*.yaml) not present")
     out = tmp_path / "run"
-    code = ("import sys\n"
-            "from teamhoi.cli import main\n"
-            "rc = main(sys.argv[1:])\n"
-            "print('mlflow loaded:', 'mlflow' in sys.modules)\n"
-            "sys.exit(rc)\n")
-    proc = subprocess.run([sys.executable, "-c", code, "train", "--single-process", "--preset", "smoke",
-                           "--iterations", "1", "--output", str(out)],
-                          cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=240)
+    code = (
+        "import sys\n"
+        "from teamhoi.cli import main\n"
+        "rc = main(sys.argv[1:])\n"
+        "print('mlflow loaded:', 'mlflow' in sys.modules)\n"
+        "sys.exit(rc)\n"
+    )
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code,
+            "train",
+            "--single-process",
+            "--preset",
+            "smoke",
+            "--iterations",
+            "1",
+            "--output",
+            str(out),
+        ],
+        cwd=tmp_path,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert "mlflow loaded: False" in proc.stdout
     assert (out / "metrics.jsonl").is_file()
@@ -97,12 +130,29 @@ def test_tracker_off_by_default_writes_nothing_and_loads_no_mlflow(tmp_path):
 def test_missing_mlflow_is_one_line_before_anything_is_written(tmp_path):
     out = tmp_path / "run"
     # sys.modules['mlflow'] = None: the interpreter treats mlflow as not installed (find_spec -> None)
-    code = ("import sys; sys.modules['mlflow'] = None\n"
-            "from teamhoi.cli import main\n"
-            "sys.exit(main(sys.argv[1:]))\n")
-    proc = subprocess.run([sys.executable, "-c", code, "train", "--single-process", "--preset", "smoke",
-                           "--iterations", "1", "--output", str(out), "--set", "tracker=mlflow"],
-                          cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)
+    code = "import sys; sys.modules['mlflow'] = None\nfrom teamhoi.cli import main\nsys.exit(main(sys.argv[1:]))\n"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-c",
+            code,
+            "train",
+            "--single-process",
+            "--preset",
+            "smoke",
+            "--iterations",
+            "1",
+            "--output",
+            str(out),
+            "--set",
+            "tracker=mlflow",
+        ],
+        cwd=tmp_path,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2, proc.stdout[-3000:] + proc.stderr[-3000:]
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
@@ -111,8 +161,11 @@ def test_missing_mlflow_is_one_line_before_anything_is_written(tmp_path):
 
 
 def test_unknown_tracker_names_the_allowed_values(tmp_path):
-    proc = _train(["--preset", "smoke", "--iterations", "1", "--output", str(tmp_path / "run"),
-                   "--set", "tracker=wandb"], tmp_path, timeout=120)
+    proc = _train(
+        ["--preset", "smoke", "--iterations", "1", "--output", str(tmp_path / "run"), "--set", "tracker=wandb"],
+        tmp_path,
+        timeout=120,
+    )
     assert proc.returncode == 2
     assert "tracker: 'wandb' is not allowed; allowed values: 'none', 'mlflow'" in proc.stderr
 
@@ -161,8 +214,15 @@ def test_resume_continues_the_same_mlflow_run(tmp_path):
 def _signal_after(cmd: list[str], cwd: Path, after_line: str, sig: int) -> tuple[int, str]:
     """Run `cmd`, send `sig` once a line starts with `after_line`; (exit code, output).
     (tests/integration/test_runs_are_kept.py checks the console and the checkpoints of this.)"""
-    p = subprocess.Popen(cmd, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                         env=dict(_env(), PYTHONUNBUFFERED="1"), start_new_session=True)
+    p = subprocess.Popen(
+        cmd,
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=dict(_env(), PYTHONUNBUFFERED="1"),
+        start_new_session=True,
+    )
     lines = []
     try:
         for line in p.stdout:  # a line never seen: the run's 1000 iterations end it (the asserts fail)
@@ -180,8 +240,23 @@ def _signal_after(cmd: list[str], cwd: Path, after_line: str, sig: int) -> tuple
 def test_ctrl_c_is_killed_and_resume_continues_the_mlflow_run(tmp_path):
     if not (REPO / "assets" / "motions" / "far_table_stage1.yaml").exists():
         pytest.skip("built-in motion sets (assets/motions/*.yaml) not present")
-    cmd = [sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--preset", "smoke", "--iterations",
-           "1000", "--output", "run", "--set", "checkpoint_interval=0", "--set", "tracker=mlflow"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "teamhoi.cli",
+        "train",
+        "--single-process",
+        "--preset",
+        "smoke",
+        "--iterations",
+        "1000",
+        "--output",
+        "run",
+        "--set",
+        "checkpoint_interval=0",
+        "--set",
+        "tracker=mlflow",
+    ]
     code, out = _signal_after(cmd, tmp_path, "1/1000 ", signal.SIGINT)  # the console's first row
     assert code == 130, out[-3000:]
     run_dir = tmp_path / "run"

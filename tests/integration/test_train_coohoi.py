@@ -30,9 +30,25 @@ def test_coohoi_star_preset_uses_the_coohoi_task(tmp_path):
     (tmp_path / "small.yaml").write_text(SMALL)
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
     proc = subprocess.run(
-        [sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--preset", "coohoi_star_2",
-         "--config", str(tmp_path / "small.yaml"), "--output", str(tmp_path / "run")],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=180)
+        [
+            sys.executable,
+            "-m",
+            "teamhoi.cli",
+            "train",
+            "--single-process",
+            "--preset",
+            "coohoi_star_2",
+            "--config",
+            str(tmp_path / "small.yaml"),
+            "--output",
+            str(tmp_path / "run"),
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert proc.stdout.strip().splitlines()[-1].startswith("done: iterations=1 ")
     record = json.loads((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()[-1])

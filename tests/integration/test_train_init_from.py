@@ -61,8 +61,9 @@ def test_init_takes_weights_optimiser_normalisers_discriminators_and_buffers(smo
     cwd, _, _ = smoke_runs
     src = load_checkpoint(cwd / "runs/smoke/ckpt_00000002.pt")
     # Another padding maximum and team sizes than the source: no tensor changes (spec 7).
-    cfg = load_config("smoke", overrides=["envs.team_sizes=[2,3]", "network.max_team_size=4",
-                                          f"train.output_dir={cwd / 'other'}"])
+    cfg = load_config(
+        "smoke", overrides=["envs.team_sizes=[2,3]", "network.max_team_size=4", f"train.output_dir={cwd / 'other'}"]
+    )
     trainer = SingleProcessTrainer(cfg)
     init_learners(trainer.learner, trainer.disc, load_init_source(cwd / "runs/smoke"), cfg)
     trainer.sync_sampler()
@@ -85,13 +86,29 @@ def test_init_takes_weights_optimiser_normalisers_discriminators_and_buffers(smo
 
 def test_incompatible_network_fails_with_one_line_naming_the_tensor(smoke_runs):
     cwd, _, _ = smoke_runs
-    cmd = [sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--preset", "smoke", "--init-from",
-           "runs/smoke", "--set", "network.ffn_dim=32", "--output", "runs/wider"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "teamhoi.cli",
+        "train",
+        "--single-process",
+        "--preset",
+        "smoke",
+        "--init-from",
+        "runs/smoke",
+        "--set",
+        "network.ffn_dim=32",
+        "--output",
+        "runs/wider",
+    ]
     out = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
     assert out.returncode == 2
     errors = [line for line in out.stderr.splitlines() if "teamhoi train: error:" in line]
     assert len(errors) == 1 and "Traceback" not in out.stderr
-    assert "actor-critic tensor 'actor.backbone.blocks.0.ffn.0.weight' has shape (64, 64) in the source but (32, 64)" in errors[0]
+    assert (
+        "actor-critic tensor 'actor.backbone.blocks.0.ffn.0.weight' has shape (64, 64) in the source but (32, 64)"
+        in errors[0]
+    )
 
 
 def test_policy_safetensors_is_the_actor_and_eval_accepts_it(smoke_runs):
@@ -133,24 +150,52 @@ def test_checkpoints_load_weights_only(tmp_path):
 def test_curriculum_chains_the_stages_and_resumes_the_interrupted_one(tmp_path):
     from teamhoi.train.curriculum import completed_iterations, plan
 
-    out = _train("--curriculum", "paper", "--preset-scale", "smoke", "--iterations-per-stage", "1,2,1",
-                 "--set", "checkpoint_interval=1", "--output", str(tmp_path / "cur"), cwd=tmp_path)
+    out = _train(
+        "--curriculum",
+        "paper",
+        "--preset-scale",
+        "smoke",
+        "--iterations-per-stage",
+        "1,2,1",
+        "--set",
+        "checkpoint_interval=1",
+        "--output",
+        str(tmp_path / "cur"),
+        cwd=tmp_path,
+    )
     lines = out.stdout.strip().splitlines()
     assert lines[-1].startswith("done: iterations=1 ")  # the last stage's done line ends it
     for stage, prev in (("stage2", "stage1"), ("finetune", "stage2")):
         record = json.loads((tmp_path / "cur" / stage / "init_from.json").read_text())
         assert f"cur/{prev}/ckpt_" in record["source"]
     assert [completed_iterations(tmp_path / "cur" / s) for s in ("stage1", "stage2", "finetune")] == [1, 2, 1]
-    assert plan("paper", str(tmp_path / "cur"), ["checkpoint_interval=1"], iterations=[1, 2, 1], scale="smoke",
-                  resume=True) == []
+    assert (
+        plan(
+            "paper", str(tmp_path / "cur"), ["checkpoint_interval=1"], iterations=[1, 2, 1], scale="smoke", resume=True
+        )
+        == []
+    )
     # Interrupt stage 2 after its first iteration: resume continues it, then runs fine-tune afresh.
     (tmp_path / "cur/stage2/ckpt_00000002.pt").unlink()
     assert completed_iterations(tmp_path / "cur/stage2") == 1
-    stages = plan("paper", str(tmp_path / "cur"), ["checkpoint_interval=1"], iterations=[1, 2, 1], scale="smoke",
-                  resume=True)
+    stages = plan(
+        "paper", str(tmp_path / "cur"), ["checkpoint_interval=1"], iterations=[1, 2, 1], scale="smoke", resume=True
+    )
     assert [(s.name, s.resume) for s in stages] == [("stage2", True), ("finetune", False)]
     assert stages[1].cfg.init_from == str(tmp_path / "cur" / "stage2")
-    out = _train("--curriculum", "paper", "--preset-scale", "smoke", "--iterations-per-stage", "1,2,1",
-                 "--set", "checkpoint_interval=1", "--output", str(tmp_path / "cur"), "--resume", cwd=tmp_path)
+    out = _train(
+        "--curriculum",
+        "paper",
+        "--preset-scale",
+        "smoke",
+        "--iterations-per-stage",
+        "1,2,1",
+        "--set",
+        "checkpoint_interval=1",
+        "--output",
+        str(tmp_path / "cur"),
+        "--resume",
+        cwd=tmp_path,
+    )
     assert "resumed from iteration 1" in out.stdout and "stage stage1" not in out.stdout
     assert completed_iterations(tmp_path / "cur/stage2") == 2

@@ -18,14 +18,35 @@ import torch
 
 from teamhoi import config as C
 
-TINY = ["envs.team_sizes=[2,3]", "envs.team_size_share=null", "envs.tables=[square]", "envs.envs_per_group=2",
-        "envs.agents_per_group=6",
-        "envs.episode_length=10", "ppo.horizon=6", "ppo.minibatch_size=16", "ppo.epochs=2",
-        "network.tokenizer_hidden=[16]", "network.ffn_dim=16", "network.num_layers=2", "network.head_hidden=[16]",
-        "network.token_dim=16", "checkpoint_interval=0", "torch_threads=1", "network.max_team_size=3",
-        "envs.eval_team_sizes=[]"]
-HUMANOID_TINY = ["amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1", "amp.replay_size=256",
-                 "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
+TINY = [
+    "envs.team_sizes=[2,3]",
+    "envs.team_size_share=null",
+    "envs.tables=[square]",
+    "envs.envs_per_group=2",
+    "envs.agents_per_group=6",
+    "envs.episode_length=10",
+    "ppo.horizon=6",
+    "ppo.minibatch_size=16",
+    "ppo.epochs=2",
+    "network.tokenizer_hidden=[16]",
+    "network.ffn_dim=16",
+    "network.num_layers=2",
+    "network.head_hidden=[16]",
+    "network.token_dim=16",
+    "checkpoint_interval=0",
+    "torch_threads=1",
+    "network.max_team_size=3",
+    "envs.eval_team_sizes=[]",
+]
+HUMANOID_TINY = [
+    "amp.hidden_sizes=[32,16]",
+    "amp.minibatch_size=16",
+    "amp.epochs=1",
+    "amp.replay_size=256",
+    "amp.demo_buffer_size=256",
+    "amp.demo_refresh=16",
+    "amp.replay_keep_prob=0.5",
+]
 
 
 def _cfg(tmp_path, lag: int, body: str = "mover", draw: str = "fixed"):
@@ -33,8 +54,10 @@ def _cfg(tmp_path, lag: int, body: str = "mover", draw: str = "fixed"):
     extra = [] if body == "mover" else HUMANOID_TINY
     if body == "humanoid" and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
-    return C.load_config(preset, overrides=TINY + extra + [f"output_dir={tmp_path}", f"max_policy_lag={lag}",
-                                                          f"envs.team_size_draw={draw}"])
+    return C.load_config(
+        preset,
+        overrides=TINY + extra + [f"output_dir={tmp_path}", f"max_policy_lag={lag}", f"envs.team_size_draw={draw}"],
+    )
 
 
 def _params(trainer) -> list[torch.Tensor]:

@@ -18,31 +18,59 @@ import torch
 from teamhoi import config as C
 from teamhoi.train import checkpoint as ckpt
 
-TINY = ["envs.team_sizes=[1,3]", "envs.team_size_share=null", "envs.tables=[square]", "envs.envs_per_group=2",
-        "envs.episode_length=10",
-        "ppo.horizon=6", "ppo.minibatch_size=16", "ppo.epochs=2", "network.tokenizer_hidden=[16]",
-        "network.ffn_dim=16", "network.num_layers=2", "network.head_hidden=[16]", "network.token_dim=16",
-        "checkpoint_interval=0", "torch_threads=1", "network.max_team_size=3"]
-HUMANOID_TINY = ["amp.hidden_sizes=[32,16]", "amp.minibatch_size=16", "amp.epochs=1", "amp.replay_size=256",
-                 "amp.demo_buffer_size=256", "amp.demo_refresh=16", "amp.replay_keep_prob=0.5"]
+TINY = [
+    "envs.team_sizes=[1,3]",
+    "envs.team_size_share=null",
+    "envs.tables=[square]",
+    "envs.envs_per_group=2",
+    "envs.episode_length=10",
+    "ppo.horizon=6",
+    "ppo.minibatch_size=16",
+    "ppo.epochs=2",
+    "network.tokenizer_hidden=[16]",
+    "network.ffn_dim=16",
+    "network.num_layers=2",
+    "network.head_hidden=[16]",
+    "network.token_dim=16",
+    "checkpoint_interval=0",
+    "torch_threads=1",
+    "network.max_team_size=3",
+]
+HUMANOID_TINY = [
+    "amp.hidden_sizes=[32,16]",
+    "amp.minibatch_size=16",
+    "amp.epochs=1",
+    "amp.replay_size=256",
+    "amp.demo_buffer_size=256",
+    "amp.demo_refresh=16",
+    "amp.replay_keep_prob=0.5",
+]
 
 
 # Team-correlated exploration noise, and a learning rate that changes every iteration.
-SCHEDULED_TEAM_NOISE = ["ppo.team_noise_correlation=0.5", "ppo.learning_rate_schedule=linear",
-                        "ppo.learning_rate_final=0.2"]
+SCHEDULED_TEAM_NOISE = [
+    "ppo.team_noise_correlation=0.5",
+    "ppo.learning_rate_schedule=linear",
+    "ppo.learning_rate_final=0.2",
+]
 
 
 def _cfg(body: str, tmp_path, iterations: int):
     preset = "mover_formation" if body.startswith("mover") else "smoke"
-    extra = {"mover": [], "mover_team_noise": SCHEDULED_TEAM_NOISE,
-             "mover_select_best": ["select_best_window=2"],
-             # the groups change size between iterations (teamhoi.rl.team_size_draw)
-             "mover_per_reset": ["envs.team_size_draw=per_reset"],
-             "humanoid_per_reset": HUMANOID_TINY + ["envs.team_size_draw=per_reset"]}.get(body, HUMANOID_TINY)
+    extra = {
+        "mover": [],
+        "mover_team_noise": SCHEDULED_TEAM_NOISE,
+        "mover_select_best": ["select_best_window=2"],
+        # the groups change size between iterations (teamhoi.rl.team_size_draw)
+        "mover_per_reset": ["envs.team_size_draw=per_reset"],
+        "humanoid_per_reset": HUMANOID_TINY + ["envs.team_size_draw=per_reset"],
+    }.get(body, HUMANOID_TINY)
     if body.startswith("humanoid") and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
-    return C.load_config(preset, overrides=TINY + extra + [f"iterations={iterations}", f"output_dir={tmp_path}",
-                                                          "envs.eval_team_sizes=[]"])
+    return C.load_config(
+        preset,
+        overrides=TINY + extra + [f"iterations={iterations}", f"output_dir={tmp_path}", "envs.eval_team_sizes=[]"],
+    )
 
 
 def _all_tensors(trainer) -> dict[str, torch.Tensor]:
@@ -78,8 +106,9 @@ def _flatten(obj, prefix):
     return out
 
 
-@pytest.mark.parametrize("body", ["mover", "humanoid", "mover_team_noise", "mover_select_best", "mover_per_reset",
-                                  "humanoid_per_reset"])
+@pytest.mark.parametrize(
+    "body", ["mover", "humanoid", "mover_team_noise", "mover_select_best", "mover_per_reset", "humanoid_per_reset"]
+)
 def test_resume_is_bit_exact(body, tmp_path):
     from teamhoi.train.single_process import SingleProcessTrainer
 
@@ -145,7 +174,9 @@ def test_checkpoint_files_are_atomic_and_pruned(tmp_path):
     assert names == ["checkpoints.json", ckpt.checkpoint_name(4), ckpt.checkpoint_name(5)]
     # the index lists exactly the checkpoints kept (teamhoi.train.checkpoint_index)
     assert [(e.kind, e.iteration, e.path.name) for e in ckpt.run_index(tmp_path).entries] == [
-        ("trainer", 4, ckpt.checkpoint_name(4)), ("trainer", 5, ckpt.checkpoint_name(5))]
+        ("trainer", 4, ckpt.checkpoint_name(4)),
+        ("trainer", 5, ckpt.checkpoint_name(5)),
+    ]
     (tmp_path / "ckpt_00000009.pt.abc.tmp").write_bytes(b"partial")  # debris of a crash
     state = ckpt.load_latest(tmp_path)
     assert state["iteration"] == 5 and int(state["x"]) == 5 and "rng" in state

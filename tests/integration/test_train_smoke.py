@@ -24,8 +24,14 @@ DONE = re.compile(r"^done: iterations=(\d+) samples=(\d+) policy_version=(\d+) d
 
 def _run(args, tmp_path, timeout=120, mode="--single-process"):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", "train", mode, *args],
-                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "train", mode, *args],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def test_smoke_preset_three_iterations(tmp_path):
@@ -60,8 +66,11 @@ def test_smoke_preset_three_iterations(tmp_path):
 
 
 def test_bad_override_fails_with_clear_message(tmp_path):
-    proc = _run(["--preset", "mover_formation", "--set", "ppo.clip=7", "--iterations", "1",
-                 "--output", str(tmp_path / "x")], tmp_path, timeout=60)
+    proc = _run(
+        ["--preset", "mover_formation", "--set", "ppo.clip=7", "--iterations", "1", "--output", str(tmp_path / "x")],
+        tmp_path,
+        timeout=60,
+    )
     assert proc.returncode != 0
     assert "ppo.clip: 7.0 is out of range; allowed range [1e-06, 1.0]" in proc.stderr
 

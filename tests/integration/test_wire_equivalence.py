@@ -12,8 +12,7 @@ import numpy as np
 import torch
 
 from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto, proto_to_amp, proto_to_chunk
-from services.wire.limits import InputLimits
-from services.wire.limits import service_chunk_spec
+from services.wire.limits import InputLimits, service_chunk_spec
 from teamhoi.config import load_config
 from teamhoi.rl.rollout import Sampler, build_actor_critic
 from teamhoi.train.core import build_discriminator_learner, build_ppo_learner, seed_everything
@@ -30,15 +29,21 @@ def _state_bits(state: dict) -> dict[str, np.ndarray]:
 
 
 def test_lean_wire_update_equals_in_process_update(tmp_path):
-    cfg = load_config("smoke", overrides=["envs.team_sizes=[1, 3]", "network.max_team_size=3",
-                                          "envs.episode_length=5", f"output_dir={tmp_path}"])
+    cfg = load_config(
+        "smoke",
+        overrides=[
+            "envs.team_sizes=[1, 3]",
+            "network.max_team_size=3",
+            "envs.episode_length=5",
+            f"output_dir={tmp_path}",
+        ],
+    )
     seed_everything(cfg.seed)
     sampler = Sampler(cfg)
     chunks = sampler.collect().chunks
     assert any(c.dones[:-1].any() for c in chunks), "no reset inside the chunks: the test would miss resets"
 
-    spec = service_chunk_spec(cfg, sampler.obs_dims.proprio, sampler.action_dim, cfg.network.log_std,
-                              InputLimits())
+    spec = service_chunk_spec(cfg, sampler.obs_dims.proprio, sampler.action_dim, cfg.network.log_std, InputLimits())
     learner_in, disc_in = [], []
     for c in chunks:
         meta = ChunkMeta(actor_id="actor-0", env_group=f"n{c.team_size}/{c.table}")

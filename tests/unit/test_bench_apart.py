@@ -34,10 +34,16 @@ def test_every_benchmark_is_a_module_of_the_bench_package():
 
 
 def test_the_product_imports_nothing_from_the_benchmarks():
-    product = [p for root in ("teamhoi", "services") for p in (REPO / root).rglob("*.py")
-               if "bench" not in p.relative_to(REPO).parts[:2] and p != DISPATCHER and "proto_gen" not in p.parts]
+    product = [
+        p
+        for root in ("teamhoi", "services")
+        for p in (REPO / root).rglob("*.py")
+        if "bench" not in p.relative_to(REPO).parts[:2] and p != DISPATCHER and "proto_gen" not in p.parts
+    ]
     assert len(product) > 50
-    offenders = {str(p.relative_to(REPO)): sorted(m for m in _imported_modules(p) if m.startswith("teamhoi.bench"))
-                 for p in product}
+    offenders = {
+        str(p.relative_to(REPO)): sorted(m for m in _imported_modules(p) if m.startswith("teamhoi.bench"))
+        for p in product
+    }
     assert {k: v for k, v in offenders.items() if v} == {}
     assert any(m.startswith("teamhoi.bench") for m in _imported_modules(DISPATCHER))

@@ -65,9 +65,19 @@ def _tiny_discriminator(seed=0):
     torch.manual_seed(seed)
     # the learner's settings of this test before AMPConfig was the one schema (epochs schedule,
     # grad-norm 1, torch's logit init)
-    cfg = AMPConfig(hidden_sizes=[32, 16], minibatch_size=16, epochs=2, replay_size=200, demo_buffer_size=100,
-                    demo_refresh=8, seed=seed, schedule="epochs", max_grad_norm=1.0, full_min_samples=0,
-                    logit_init_scale=None)
+    cfg = AMPConfig(
+        hidden_sizes=[32, 16],
+        minibatch_size=16,
+        epochs=2,
+        replay_size=200,
+        demo_buffer_size=100,
+        demo_refresh=8,
+        seed=seed,
+        schedule="epochs",
+        max_grad_norm=1.0,
+        full_min_samples=0,
+        logit_init_scale=None,
+    )
     return DiscriminatorLearner(cfg, demo, demo)
 
 

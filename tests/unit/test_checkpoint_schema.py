@@ -108,8 +108,9 @@ def test_every_kind_is_written_in_the_one_schema(tmp_path):
 
 
 def test_a_newer_schema_is_refused_in_one_line(tmp_path):
-    ckpt.atomic_torch_save({"iteration": 1, "schema": "teamhoi-checkpoint", "schema_version": 99},
-                           tmp_path / "ckpt_00000001.pt")
+    ckpt.atomic_torch_save(
+        {"iteration": 1, "schema": "teamhoi-checkpoint", "schema_version": 99}, tmp_path / "ckpt_00000001.pt"
+    )
     with pytest.raises(ckpt.CheckpointError) as e:
         ckpt.load_checkpoint(tmp_path / "ckpt_00000001.pt")
     assert "checkpoint schema 99: this teamhoi reads schemas 1..2" in str(e.value) and "\n" not in str(e.value)
@@ -131,7 +132,9 @@ def test_the_components_roll_an_update_back_through_their_state_dicts(v1_runs):
     assert "replay" not in snaps[1]["discriminators"]  # the buffers are data, not rolled back
     result = trainer.sampler.collect()
     core.learn(result)
-    moved = [k for k, v in core.learner.model.state_dict().items() if not torch.equal(v, snaps[0]["learner"]["model"][k])]
+    moved = [
+        k for k, v in core.learner.model.state_dict().items() if not torch.equal(v, snaps[0]["learner"]["model"][k])
+    ]
     assert moved
     replay_after = core.disc.replay.state_dict()
     core.policy.restore(snaps[0])

@@ -32,7 +32,9 @@ def test_config_list_one_line_per_preset(capsys):
     assert [line.split()[0] for line in lines] == list(PRESETS)
     by_name = {line.split()[0]: line for line in lines}
     assert "humanoid, n=1..2, 1 table(s), 2 envs/group, 3 it, AMP on -- Humanoid, CPU-sized" in by_name["smoke"]
-    assert "n=2..8" in by_name["finetune"] and "n=4," in by_name["coohoi_star_4"] and "CooHOI*" in by_name["coohoi_star_4"]
+    assert (
+        "n=2..8" in by_name["finetune"] and "n=4," in by_name["coohoi_star_4"] and "CooHOI*" in by_name["coohoi_star_4"]
+    )
     assert "mover, n=2..6" in by_name["mover_formation"] and "AMP off" in by_name["mover_formation"]
 
 
@@ -49,8 +51,14 @@ def test_help_shows_defaults_once(capsys):
 
 def test_top_level_help_is_for_users(capsys):
     top = _help(capsys, [])
-    for text in ("teamhoi config list", "teamhoi train --single-process --preset smoke",
-                 "teamhoi play --checkpoint", "teamhoi train --curriculum paper", "--version", "--debug"):
+    for text in (
+        "teamhoi config list",
+        "teamhoi train --single-process --preset smoke",
+        "teamhoi play --checkpoint",
+        "teamhoi train --curriculum paper",
+        "--version",
+        "--debug",
+    ):
         assert text in top, text
     commands = [a for a in build_parser()._actions if a.dest == "command"][0].choices
     assert {"train", "eval", "play", "config", "status"} <= set(commands)
@@ -59,7 +67,9 @@ def test_top_level_help_is_for_users(capsys):
 def test_mistyped_command_says_did_you_mean(capsys):
     assert main(["trian", "--preset", "smoke"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == ("teamhoi: unknown command 'trian'; did you mean train? commands: train, eval, play, status, "
-                   "config, motions, conformance, bench")
+    assert err == (
+        "teamhoi: unknown command 'trian'; did you mean train? commands: train, eval, play, status, "
+        "config, motions, conformance, bench"
+    )
     assert main(["--debug", "xyzzy"]) == 2
     assert "unknown command 'xyzzy'; commands: train," in capsys.readouterr().err

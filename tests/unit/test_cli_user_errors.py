@@ -106,13 +106,16 @@ def test_resume_where_no_checkpoint_loads(cwd, capsys):
     assert "ckpt_00000004.pt': the file is empty" in line
 
 
-@pytest.mark.parametrize("damage, fragment", [
-    ("truncated", "truncated (a zip archive without its end"),
-    ("empty", "the file is empty"),
-    ("pickle", "not a torch checkpoint (torch.save writes a zip archive; this file starts with b'\\x80"),
-    ("foreign_torch", "holds a dict with keys ['weight'], not a teamhoi training checkpoint"),
-    ("no_learner", "not a TeamHOI training checkpoint (keys ['config', 'iteration'])"),
-])
+@pytest.mark.parametrize(
+    "damage, fragment",
+    [
+        ("truncated", "truncated (a zip archive without its end"),
+        ("empty", "the file is empty"),
+        ("pickle", "not a torch checkpoint (torch.save writes a zip archive; this file starts with b'\\x80"),
+        ("foreign_torch", "holds a dict with keys ['weight'], not a teamhoi training checkpoint"),
+        ("no_learner", "not a TeamHOI training checkpoint (keys ['config', 'iteration'])"),
+    ],
+)
 def test_unreadable_init_from_checkpoint(cwd, capsys, damage, fragment):
     path = cwd / "src" / "ckpt_00000001.pt"
     path.parent.mkdir()
@@ -156,14 +159,27 @@ def test_cuda_without_a_gpu(cwd, capsys):
     assert "--device cuda: torch sees no CUDA GPU on this machine" in line and "allowed here: cpu, or auto" in line
 
 
-@pytest.mark.parametrize("sizes, fragment", [
-    ("a;b", "--actor-team-sizes 'a;b': not integers; expected one comma list of team sizes per actor"),
-    ("1;3", "actor 1 team sizes [3] must be distinct and a non-empty subset of envs.team_sizes [1, 2]"),
-    ("1;1", "no actor holds team sizes [2] of envs.team_sizes [1, 2]"),
-])
+@pytest.mark.parametrize(
+    "sizes, fragment",
+    [
+        ("a;b", "--actor-team-sizes 'a;b': not integers; expected one comma list of team sizes per actor"),
+        ("1;3", "actor 1 team sizes [3] must be distinct and a non-empty subset of envs.team_sizes [1, 2]"),
+        ("1;1", "no actor holds team sizes [2] of envs.team_sizes [1, 2]"),
+    ],
+)
 def test_bad_actor_team_sizes_before_ray_starts(cwd, capsys, sizes, fragment):
-    argv = ["train", "--local", "--preset", "smoke", "--output", "runs/new", "--num-actors", "2",
-            "--actor-team-sizes", sizes]
+    argv = [
+        "train",
+        "--local",
+        "--preset",
+        "smoke",
+        "--output",
+        "runs/new",
+        "--num-actors",
+        "2",
+        "--actor-team-sizes",
+        sizes,
+    ]
     assert fragment in _one_line_error(capsys, argv, cwd)
 
 
@@ -226,10 +242,13 @@ def test_table_file_with_negative_mass(cwd, capsys):
     assert f"envs.tables[0]: {cwd}/tables/desk.yaml: table 'desk': top_mass must be > 0, got -3.0" in line
 
 
-@pytest.mark.parametrize("table, fragment", [
-    ("tables/nope.yaml", "table file '{cwd}/tables/nope.yaml' does not exist"),
-    ("sqare", "envs.tables[0]: 'sqare' is not allowed; did you mean square? allowed values"),
-])
+@pytest.mark.parametrize(
+    "table, fragment",
+    [
+        ("tables/nope.yaml", "table file '{cwd}/tables/nope.yaml' does not exist"),
+        ("sqare", "envs.tables[0]: 'sqare' is not allowed; did you mean square? allowed values"),
+    ],
+)
 def test_unknown_tables(cwd, capsys, table, fragment):
     line = _one_line_error(capsys, SP + ["--set", f"envs.tables=[{table}]"], cwd)
     assert fragment.format(cwd=cwd) in line
@@ -278,6 +297,7 @@ def test_resume_of_a_compose_run_is_refused_with_what_to_do(cwd, capsys, monkeyp
     TEAMHOI_EXTERNAL_SERVICES) is refused before anything starts, saying how the services
     resume and what to do instead (issue 38)."""
     monkeypatch.setenv("TEAMHOI_EXTERNAL_SERVICES", "1")
-    line = _one_line_error(capsys, ["train", "--cluster", "--resume", "--preset", "smoke", "--output", "runs/cluster"],
-                           cwd)
+    line = _one_line_error(
+        capsys, ["train", "--cluster", "--resume", "--preset", "smoke", "--output", "runs/cluster"], cwd
+    )
     assert "resume by themselves" in line and "start a new one" in line

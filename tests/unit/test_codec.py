@@ -27,9 +27,11 @@ SPEC = ChunkSpec(team_sizes=(1, 2, 3), proprio_dim=P, action_dim=A)
 
 def rule_windows(rng, T, E, n, D, dones) -> np.ndarray:
     """Random (T, E, n, 5 D) windows that follow the environment's shift-and-reset rule."""
-    frames = WindowFrames(rng.standard_normal((T, E, n, D)).astype(np.float32),
-                          rng.standard_normal((E, n, 4, D)).astype(np.float32),
-                          rng.standard_normal((int(dones[:-1].sum()), n, D)).astype(np.float32))
+    frames = WindowFrames(
+        rng.standard_normal((T, E, n, D)).astype(np.float32),
+        rng.standard_normal((E, n, 4, D)).astype(np.float32),
+        rng.standard_normal((int(dones[:-1].sum()), n, D)).astype(np.float32),
+    )
     return frames_to_windows(frames, dones)
 
 
@@ -47,16 +49,30 @@ def make_chunk(T=4, E=3, n=2, seed=0, amp=True, policy_version=7, object_state=F
     if object_state:
         quat = rng.standard_normal((T, E, 4))
         quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
-        state = dict(table_pose=np.concatenate([rng.standard_normal((T, E, 3)), quat], axis=-1),
-                     agent_roots=rng.standard_normal((T, E, n, 4)), hand_vectors=f(T, E, n, 6),
-                     rim_roll=rng.integers(0, 64, (T, E, n)).astype(np.uint8))
+        state = dict(
+            table_pose=np.concatenate([rng.standard_normal((T, E, 3)), quat], axis=-1),
+            agent_roots=rng.standard_normal((T, E, n, 4)),
+            hand_vectors=f(T, E, n, 6),
+            rim_roll=rng.integers(0, 64, (T, E, n)).astype(np.uint8),
+        )
         obs_object, obs_teammates = rebuild_object_columns("square", **state)
     return RolloutChunk(
-        team_size=n, table="square", policy_version=policy_version, discriminator_version=3,
-        obs_proprio=f(T, E, n, P), obs_object=obs_object, obs_goal=f(T, E, n, 3),
-        obs_teammates=obs_teammates, actions=f(T, E, n, A), log_probs=f(T, E, n), values=f(T, E, n),
-        task_rewards=f(T, E, n), style_rewards=f(T, E, n), rewards=f(T, E, n),
-        dones=dones, bootstrap_values=f(E, n),
+        team_size=n,
+        table="square",
+        policy_version=policy_version,
+        discriminator_version=3,
+        obs_proprio=f(T, E, n, P),
+        obs_object=obs_object,
+        obs_goal=f(T, E, n, 3),
+        obs_teammates=obs_teammates,
+        actions=f(T, E, n, A),
+        log_probs=f(T, E, n),
+        values=f(T, E, n),
+        task_rewards=f(T, E, n),
+        style_rewards=f(T, E, n),
+        rewards=f(T, E, n),
+        dones=dones,
+        bootstrap_values=f(E, n),
         amp_windows=rule_windows(rng, T, E, n, 125, dones) if amp else None,
         np_dist_windows=np.abs(rule_windows(rng, T, E, n, 1, dones)) if amp else None,
         **state,
@@ -181,8 +197,9 @@ def test_compressed_tensor_must_decode_to_exactly_its_shape():
     import lz4.block
 
     def tensor(payload: bytes, shape) -> tensor_pb2.Tensor:
-        return tensor_pb2.Tensor(dtype=tensor_pb2.DTYPE_FLOAT32, shape=list(shape), data=payload,
-                                 encoding=tensor_pb2.ENCODING_SHUFFLE_LZ4)
+        return tensor_pb2.Tensor(
+            dtype=tensor_pb2.DTYPE_FLOAT32, shape=list(shape), data=payload, encoding=tensor_pb2.ENCODING_SHUFFLE_LZ4
+        )
 
     def block(raw: bytes) -> bytes:
         return lz4.block.compress(raw, store_size=False)
@@ -240,12 +257,15 @@ def test_amp_roundtrip_and_validation():
         amp_to_proto(make_chunk(amp=False), META)
 
 
-@pytest.mark.parametrize("field,value,match", [
-    ("amp_reset_frames", np.zeros((99, 3, 125), np.float32), "shape"),  # K must match the dones
-    ("amp_history", np.zeros((3, 3, 5, 125), np.float32), "shape"),
-    ("dones", np.zeros((4, 3, 1), bool), "rank"),
-    ("amp_frames", np.full((4, 3, 3, 125), np.nan, np.float32), "non-finite"),
-])
+@pytest.mark.parametrize(
+    "field,value,match",
+    [
+        ("amp_reset_frames", np.zeros((99, 3, 125), np.float32), "shape"),  # K must match the dones
+        ("amp_history", np.zeros((3, 3, 5, 125), np.float32), "shape"),
+        ("dones", np.zeros((4, 3, 1), bool), "rank"),
+        ("amp_frames", np.full((4, 3, 3, 125), np.nan, np.float32), "non-finite"),
+    ],
+)
 def test_amp_frames_are_checked_before_use(field, value, match):
     msg = amp_to_proto(make_chunk(n=3), META)
     ndarray_to_tensor(value, getattr(msg, field))
@@ -293,10 +313,14 @@ def test_object_state_is_validated():
     assert _lean_malformed(roll_out_of_range).field == "rim_roll"
     assert _lean_malformed(lambda m: setattr(m, "table", "../../etc/passwd")).field == "table"
     assert _lean_malformed(lambda m: m.ClearField("hand_vectors")).field == "hand_vectors"
-    assert _lean_malformed(
-        lambda m: ndarray_to_tensor(np.zeros((4, 3, 3, 4), np.float32), m.agent_roots)).field == "agent_roots"
-    assert _lean_malformed(
-        lambda m: ndarray_to_tensor(np.zeros((4, 3, 8), np.float64), m.table_pose)).field == "table_pose"
+    assert (
+        _lean_malformed(lambda m: ndarray_to_tensor(np.zeros((4, 3, 3, 4), np.float32), m.agent_roots)).field
+        == "agent_roots"
+    )
+    assert (
+        _lean_malformed(lambda m: ndarray_to_tensor(np.zeros((4, 3, 8), np.float64), m.table_pose)).field
+        == "table_pose"
+    )
     both = _lean_malformed(lambda m: ndarray_to_tensor(np.zeros((4, 3, 3, 201), np.float32), m.obs_object))
     assert both.field == "obs_object" and "one of the two" in str(both)
 

@@ -15,6 +15,8 @@ def test_build_from_scratch(tmp_path):
     for p in files:
         text = p.read_text()
         assert "from teamhoi.v1 import" not in text, p.name  # would resolve to the library package
-    assert "from services.wire.proto_gen.teamhoi.v1 import trajectory_pb2" in (
-        out / "teamhoi" / "v1" / "service_pb2_grpc.py").read_text()
+    assert (
+        "from services.wire.proto_gen.teamhoi.v1 import trajectory_pb2"
+        in (out / "teamhoi" / "v1" / "service_pb2_grpc.py").read_text()
+    )
     assert (out / "teamhoi" / "v1" / "__init__.py").exists()

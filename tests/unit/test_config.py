@@ -12,8 +12,10 @@ from teamhoi.config import ConfigError, load_config
 
 
 def _motions_present() -> bool:
-    return all((C.MOTIONS_DIR / n).exists() for n in
-               ("far_table.yaml", "near_table.yaml", "far_table_stage1.yaml", "near_table_stage1.yaml"))
+    return all(
+        (C.MOTIONS_DIR / n).exists()
+        for n in ("far_table.yaml", "near_table.yaml", "far_table_stage1.yaml", "near_table_stage1.yaml")
+    )
 
 
 @pytest.mark.parametrize("name", sorted(C.PRESETS))
@@ -47,17 +49,20 @@ def test_every_field_has_help_text():
     assert any("learning_rate" in line for line in C.describe())
 
 
-@pytest.mark.parametrize("override, fragment", [
-    ("ppo.clip=1.5", "ppo.clip: 1.5 is out of range; allowed range [1e-06, 1.0]"),
-    ("envs.body=robot", "envs.body: 'robot' is not allowed; allowed values: 'humanoid', 'mover'"),
-    ("advantage_norm=batch", "advantage_norm: 'batch' is not allowed"),
-    ("envs.team_sizes=[2,0]", "envs.team_sizes[1]: 0 is out of range"),
-    ("envs.envs_per_group=many", "envs.envs_per_group: cannot parse 'many' as int"),
-    ("ppo.minibatch_size=100000000", "ppo.minibatch_size"),
-    ("amp.enabled=true", "amp.enabled: True is not allowed with envs.body='mover'"),
-    ("envs.tables=[square,hexagon]", "envs.tables[1]: 'hexagon' is not allowed; allowed values"),
-    ("network.heads=3", "network.heads: 3 must divide network.token_dim=32"),
-])
+@pytest.mark.parametrize(
+    "override, fragment",
+    [
+        ("ppo.clip=1.5", "ppo.clip: 1.5 is out of range; allowed range [1e-06, 1.0]"),
+        ("envs.body=robot", "envs.body: 'robot' is not allowed; allowed values: 'humanoid', 'mover'"),
+        ("advantage_norm=batch", "advantage_norm: 'batch' is not allowed"),
+        ("envs.team_sizes=[2,0]", "envs.team_sizes[1]: 0 is out of range"),
+        ("envs.envs_per_group=many", "envs.envs_per_group: cannot parse 'many' as int"),
+        ("ppo.minibatch_size=100000000", "ppo.minibatch_size"),
+        ("amp.enabled=true", "amp.enabled: True is not allowed with envs.body='mover'"),
+        ("envs.tables=[square,hexagon]", "envs.tables[1]: 'hexagon' is not allowed; allowed values"),
+        ("network.heads=3", "network.heads: 3 must divide network.token_dim=32"),
+    ],
+)
 def test_bad_values_name_field_and_limits(override, fragment):
     with pytest.raises(ConfigError) as e:
         load_config("mover_formation", overrides=[override])
@@ -84,17 +89,27 @@ def test_unknown_key_suggests_the_closest_keys_not_all_of_them():
 
 
 def test_unknown_preset():
-    with pytest.raises(ConfigError, match="unknown preset 'stage9'; did you mean stage2 or stage1.*teamhoi config list"):
+    with pytest.raises(
+        ConfigError, match="unknown preset 'stage9'; did you mean stage2 or stage1.*teamhoi config list"
+    ):
         load_config("stage9")
     with pytest.raises(ConfigError, match="unknown preset 'robot'; allowed values: stage1"):
         load_config("robot")
 
 
 def test_cli_overrides_are_typed():
-    cfg = load_config("mover_formation", overrides=[
-        "ppo.learning_rate=1e-3", "envs.team_sizes=[2, 3]", "envs.team_size_share=null", "seed=7",
-        "envs.episode_length=null",
-        "ppo.value_normalization=false", "envs.tables=square,round"])
+    cfg = load_config(
+        "mover_formation",
+        overrides=[
+            "ppo.learning_rate=1e-3",
+            "envs.team_sizes=[2, 3]",
+            "envs.team_size_share=null",
+            "seed=7",
+            "envs.episode_length=null",
+            "ppo.value_normalization=false",
+            "envs.tables=square,round",
+        ],
+    )
     assert cfg.ppo.learning_rate == 1e-3 and isinstance(cfg.ppo.learning_rate, float)
     assert cfg.envs.team_sizes == [2, 3] and cfg.seed == 7 and cfg.envs.episode_length is None
     assert cfg.ppo.value_normalization is False and cfg.envs.tables == ["square", "round"]
@@ -104,8 +119,11 @@ def test_mover_preset_share_needs_one_entry_per_team_size():
     # The preset gives pairs twice the samples (envs.team_size_share, one factor per team size).
     cfg = load_config("mover_formation")
     assert cfg.envs.team_sizes == [2, 3, 4, 5, 6] and cfg.envs.team_size_share == [2.0, 1.0, 1.0, 0.7, 0.5]
-    with pytest.raises(ConfigError, match=r"envs.team_size_share: .* has 5 entries; expected one per "
-                                          r"envs.team_sizes entry \(2\) or null"):
+    with pytest.raises(
+        ConfigError,
+        match=r"envs.team_size_share: .* has 5 entries; expected one per "
+        r"envs.team_sizes entry \(2\) or null",
+    ):
         load_config("mover_formation", overrides=["envs.team_sizes=[2,3]"])
     kept = load_config("mover_formation", overrides=["envs.team_sizes=[2,3]", "envs.team_size_share=[3,1]"])
     assert C.envs_for_team_size(kept.envs, 2) == 48 and C.envs_for_team_size(kept.envs, 3) == 11
@@ -113,8 +131,9 @@ def test_mover_preset_share_needs_one_entry_per_team_size():
 
 def test_yaml_file_then_cli(tmp_path):
     p = tmp_path / "o.yaml"
-    p.write_text("seed: 11\nppo:\n  learning_rate: 1e-3\n  epochs: 2\n"
-                 "envs:\n  team_sizes: [3, 4]\n  team_size_share: null\n")
+    p.write_text(
+        "seed: 11\nppo:\n  learning_rate: 1e-3\n  epochs: 2\nenvs:\n  team_sizes: [3, 4]\n  team_size_share: null\n"
+    )
     cfg = load_config("mover_formation", yaml_path=p, overrides=["ppo.epochs=3"])
     assert cfg.seed == 11 and cfg.ppo.learning_rate == 1e-3 and cfg.envs.team_sizes == [3, 4]
     assert cfg.ppo.epochs == 3  # the command line wins over the file
@@ -125,9 +144,19 @@ def test_yaml_file_then_cli(tmp_path):
 
 
 def test_config_from_args_flags_win():
-    args = argparse.Namespace(preset="mover_formation", config=None, overrides=["seed=3"], iterations=5,
-                              output="/tmp/x", resume=False, seed=9, device=None, redis_url=None,
-                              num_actors=None, advantage_norm="global")
+    args = argparse.Namespace(
+        preset="mover_formation",
+        config=None,
+        overrides=["seed=3"],
+        iterations=5,
+        output="/tmp/x",
+        resume=False,
+        seed=9,
+        device=None,
+        redis_url=None,
+        num_actors=None,
+        advantage_norm="global",
+    )
     cfg = C.config_from_args(args)
     assert (cfg.seed, cfg.iterations, cfg.output_dir, cfg.advantage_norm) == (9, 5, "/tmp/x", "global")
 
@@ -137,9 +166,17 @@ def test_round_trip_dict():
     assert C.TrainConfig.from_dict(cfg.to_dict()) == cfg
 
 
-@pytest.mark.parametrize("key,value", [("envs.still_weight", "0.5"), ("envs.spawn_radius", "[2.0,8.0]"),
-                                       ("ppo.clip_final", "0.05"), ("ppo.log_std_final", "-2"),
-                                       ("ppo.spread_shaping", "2"), ("train.eval_episodes", "8")])
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("envs.still_weight", "0.5"),
+        ("envs.spawn_radius", "[2.0,8.0]"),
+        ("ppo.clip_final", "0.05"),
+        ("ppo.log_std_final", "-2"),
+        ("ppo.spread_shaping", "2"),
+        ("train.eval_episodes", "8"),
+    ],
+)
 def test_retired_keys_are_refused(key, value):
     from teamhoi.config import ConfigError, load_config
 
@@ -163,8 +200,11 @@ def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(
 
     from teamhoi.config import ConfigError, load_config
 
-    old = {"envs": {"still_weight": 0.0, "spawn_radius": [8.0, 8.0]}, "eval_episodes": 0,
-           "ppo": {"clip_final": None, "log_std_final": None, "spread_shaping": 0.0, "epochs": 3}}
+    old = {
+        "envs": {"still_weight": 0.0, "spawn_radius": [8.0, 8.0]},
+        "eval_episodes": 0,
+        "ppo": {"clip_final": None, "log_std_final": None, "spread_shaping": 0.0, "epochs": 3},
+    }
     path = tmp_path / "old.yaml"
     path.write_text(yaml.safe_dump(old))
     assert load_config("mover_formation", path).ppo.epochs == 3
@@ -195,8 +235,9 @@ def test_reward_weights_are_a_mapping_by_term_name(tmp_path):
     path = tmp_path / "w.yaml"
     path.write_text(yaml.safe_dump({"envs": {"reward_weights": {"putdown": 2}}}))
     assert load_config("mover_formation", path).envs.reward_weights == {"putdown": 2.0}  # a whole mapping replaces
-    with pytest.raises(ConfigError, match=r"^envs.reward_weights: unknown name 'frm'; allowed names: "
-                                          + ", ".join(REWARD_TERMS) + "$"):
+    with pytest.raises(
+        ConfigError, match=r"^envs.reward_weights: unknown name 'frm'; allowed names: " + ", ".join(REWARD_TERMS) + "$"
+    ):
         load_config("smoke", overrides=["envs.reward_weights.frm=1"])
     with pytest.raises(ConfigError, match=r"^envs.reward_weights.form: -1.0 is out of range"):
         load_config("smoke", overrides=["envs.reward_weights.form=-1"])
@@ -234,13 +275,20 @@ def test_mover_shaping_holds_the_keys_only_the_mover_preset_moves():
 
 
 def test_learner_group_addresses_are_host_port_or_null():
-    cfg = load_config("smoke", None, ["learner.group_address=learner:29500", "amp.group_address=10.0.0.7:29501",
-                                      "learner.group_timeout_s=30"])
+    cfg = load_config(
+        "smoke",
+        None,
+        ["learner.group_address=learner:29500", "amp.group_address=10.0.0.7:29501", "learner.group_timeout_s=30"],
+    )
     assert cfg.learner.group_address == "learner:29500" and cfg.amp.group_address == "10.0.0.7:29501"
     assert cfg.learner.group_timeout_s == 30.0
     assert load_config("smoke").learner.group_address is None  # local followers by default
-    for bad, why in (("learner", "is not HOST:PORT"), (":29500", "is not HOST:PORT"),
-                     ("learner:0", "has port '0'"), ("learner:http", "has port 'http'")):
+    for bad, why in (
+        ("learner", "is not HOST:PORT"),
+        (":29500", "is not HOST:PORT"),
+        ("learner:0", "has port '0'"),
+        ("learner:http", "has port 'http'"),
+    ):
         with pytest.raises(ConfigError, match=rf"learner.group_address: '{bad}' {why}.*allowed: null"):
             load_config("smoke", None, [f"learner.group_address={bad}"])
     with pytest.raises(ConfigError, match="amp.group_address: 'x:70000' has port '70000'"):

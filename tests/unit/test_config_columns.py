@@ -14,12 +14,22 @@ from teamhoi.rl.batch import RolloutChunk
 def _chunk(T=3, E=2, n=3, P=10, A=4, amp=True) -> RolloutChunk:
     f = np.float32
     return RolloutChunk(
-        team_size=n, table="square", policy_version=1, discriminator_version=2,
-        obs_proprio=np.zeros((T, E, n, P), f), obs_object=np.zeros((T, E, n, 201), f),
-        obs_goal=np.zeros((T, E, n, 3), f), obs_teammates=np.zeros((T, E, n, n - 1, 9), f),
-        actions=np.zeros((T, E, n, A), f), log_probs=np.zeros((T, E, n), f), values=np.zeros((T, E, n), f),
-        task_rewards=np.zeros((T, E, n), f), style_rewards=np.zeros((T, E, n), f), rewards=np.zeros((T, E, n), f),
-        dones=np.zeros((T, E), bool), bootstrap_values=np.zeros((E, n), f),
+        team_size=n,
+        table="square",
+        policy_version=1,
+        discriminator_version=2,
+        obs_proprio=np.zeros((T, E, n, P), f),
+        obs_object=np.zeros((T, E, n, 201), f),
+        obs_goal=np.zeros((T, E, n, 3), f),
+        obs_teammates=np.zeros((T, E, n, n - 1, 9), f),
+        actions=np.zeros((T, E, n, A), f),
+        log_probs=np.zeros((T, E, n), f),
+        values=np.zeros((T, E, n), f),
+        task_rewards=np.zeros((T, E, n), f),
+        style_rewards=np.zeros((T, E, n), f),
+        rewards=np.zeros((T, E, n), f),
+        dones=np.zeros((T, E), bool),
+        bootstrap_values=np.zeros((E, n), f),
         amp_windows=np.zeros((T, E, n, 625), f) if amp else None,
         np_dist_windows=np.zeros((T, E, n, 5), f) if amp else None,
     )
@@ -50,8 +60,16 @@ def sampled_chunks():
     from teamhoi.config import load_config
     from teamhoi.rl.rollout import Sampler
 
-    cfg = load_config("mover_formation", overrides=["envs.team_sizes=[1,3]", "envs.team_size_share=null", "envs.tables=[square]",
-                                                    "envs.envs_per_group=2", "ppo.horizon=2"])
+    cfg = load_config(
+        "mover_formation",
+        overrides=[
+            "envs.team_sizes=[1,3]",
+            "envs.team_size_share=null",
+            "envs.tables=[square]",
+            "envs.envs_per_group=2",
+            "ppo.horizon=2",
+        ],
+    )
     return Sampler(cfg).collect().chunks
 
 
@@ -62,8 +80,15 @@ def test_the_table_describes_the_chunks_a_sampler_makes(sampled_chunks):
     for chunk in sampled_chunks:
         assert col.check_chunk(chunk) is None
         T, E, n = chunk.dones.shape + (chunk.team_size,)
-        sizes = {**col.FIXED_SIZES, "T": T, "E": E, "n": n, "m": n - 1,
-                 "P": chunk.obs_proprio.shape[-1], "A": chunk.actions.shape[-1]}
+        sizes = {
+            **col.FIXED_SIZES,
+            "T": T,
+            "E": E,
+            "n": n,
+            "m": n - 1,
+            "P": chunk.obs_proprio.shape[-1],
+            "A": chunk.actions.shape[-1],
+        }
         assert T == 2 and E >= 1
         for c in col.COLUMNS:
             arr = getattr(chunk, c.name)
@@ -83,13 +108,16 @@ def test_check_chunk_accepts_the_edge_shapes_and_refuses_a_mutated_one():
         col.check_chunk(c)
 
 
-@pytest.mark.parametrize("name, bad, fragment", [
-    ("log_probs", np.zeros((3, 2, 3), np.float64), "dtype float64"),
-    ("values", np.zeros((3, 2), np.float32), "rank 2"),
-    ("obs_teammates", np.zeros((3, 2, 3, 3, 9), np.float32), "dimension m is 3, expected 2"),
-    ("bootstrap_values", np.zeros((5, 3), np.float32), "dimension E is 5, expected 2"),
-    ("actions", None, "missing"),
-])
+@pytest.mark.parametrize(
+    "name, bad, fragment",
+    [
+        ("log_probs", np.zeros((3, 2, 3), np.float64), "dtype float64"),
+        ("values", np.zeros((3, 2), np.float32), "rank 2"),
+        ("obs_teammates", np.zeros((3, 2, 3, 3, 9), np.float32), "dimension m is 3, expected 2"),
+        ("bootstrap_values", np.zeros((5, 3), np.float32), "dimension E is 5, expected 2"),
+        ("actions", None, "missing"),
+    ],
+)
 def test_check_chunk_names_the_bad_column(name, bad, fragment):
     c = _chunk()
     setattr(c, name, bad)

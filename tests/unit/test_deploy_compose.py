@@ -42,8 +42,18 @@ def _compose() -> dict:
 def test_compose_has_every_role_and_mounted_files_exist():
     compose = _compose()
     services = compose["services"]
-    for role in ("redis", "learner", "discriminator", "learner-replica", "discriminator-replica", "ray-head",
-                 "ray-worker", "launcher", "prometheus", "grafana"):
+    for role in (
+        "redis",
+        "learner",
+        "discriminator",
+        "learner-replica",
+        "discriminator-replica",
+        "ray-head",
+        "ray-worker",
+        "launcher",
+        "prometheus",
+        "grafana",
+    ):
         assert role in services, f"docker-compose.yml lacks service {role!r}"
     for name, svc in services.items():
         build = svc.get("build")
@@ -57,17 +67,19 @@ def test_compose_has_every_role_and_mounted_files_exist():
                 assert (REPO / src).exists(), f"{name}: mounted path {src} does not exist"
             else:
                 assert src in compose.get("volumes", {}), f"{name}: named volume {src!r} not declared"
-        for dep in (svc.get("depends_on") or {}):
+        for dep in svc.get("depends_on") or {}:
             assert dep in services, f"{name} depends on unknown service {dep!r}"
 
 
 def test_compose_commands_and_environment_match_the_code():
     from services.wire.settings import FOLLOWER_ENV, RUN_ENV, ServiceSettings
 
-    known_vars = set(ServiceSettings.ENV.values()) | set(RUN_ENV) | set(FOLLOWER_ENV) | set(ServiceSettings.CREDENTIAL_ENV)
+    known_vars = (
+        set(ServiceSettings.ENV.values()) | set(RUN_ENV) | set(FOLLOWER_ENV) | set(ServiceSettings.CREDENTIAL_ENV)
+    )
     services = _compose()["services"]
     for name, svc in services.items():
-        for var in (svc.get("environment") or {}):
+        for var in svc.get("environment") or {}:
             if var.startswith("TEAMHOI_"):
                 assert var in known_vars, f"{name}: {var} is not read by ServiceSettings.from_env"
         cmd = svc.get("command") or []
@@ -77,8 +89,11 @@ def test_compose_commands_and_environment_match_the_code():
     from teamhoi.config import PRESETS
 
     raw = yaml.safe_load((REPO / "docker-compose.yml").read_text())["services"]
-    presets = {name: svc["command"][svc["command"].index("--preset") + 1] for name, svc in raw.items()
-               if "--preset" in (svc.get("command") or [])}
+    presets = {
+        name: svc["command"][svc["command"].index("--preset") + 1]
+        for name, svc in raw.items()
+        if "--preset" in (svc.get("command") or [])
+    }
     assert presets == {"learner": "${TEAMHOI_PRESET:-stage1}", "discriminator": "${TEAMHOI_PRESET:-stage1}"}
     assert services["learner"]["command"][4] in PRESETS
     launcher = " ".join(services["launcher"]["command"])
@@ -93,15 +108,15 @@ def test_replica_services_follow_their_leaders_group_address_sized_by_one_variab
     """learner-replica / discriminator-replica dial the address their leader's config listens
     on (TEAMHOI_*_GROUP_ADDRESS -> learner.group_address / amp.group_address), and the count
     of replica containers is the variable that makes the leader's group N + 1 replicas."""
-    from teamhoi.config import load_config
-
     from services.update.learner_group import split_address
     from services.wire.settings import FOLLOWER_ENV, RUN_ENV, run_overrides_from_env
+    from teamhoi.config import load_config
 
     raw = yaml.safe_load((REPO / "docker-compose.yml").read_text())["services"]
-    for leader, replica, var, prefix in (("learner", "learner-replica", "TEAMHOI_LEARNER_FOLLOWERS", "LEARNER"),
-                                         ("discriminator", "discriminator-replica", "TEAMHOI_DISCRIMINATOR_FOLLOWERS",
-                                          "DISCRIMINATOR")):
+    for leader, replica, var, prefix in (
+        ("learner", "learner-replica", "TEAMHOI_LEARNER_FOLLOWERS", "LEARNER"),
+        ("discriminator", "discriminator-replica", "TEAMHOI_DISCRIMINATOR_FOLLOWERS", "DISCRIMINATOR"),
+    ):
         address_var = f"TEAMHOI_{prefix}_GROUP_ADDRESS"
         assert raw[replica]["deploy"]["replicas"] == f"${{{var}:-0}}", raw[replica]
         assert raw[replica]["depends_on"] == {leader: {"condition": "service_started"}}  # not healthy: a deadlock
@@ -138,8 +153,11 @@ def _exported_metric_names() -> set[str]:
     from services.wire.metrics import ActorMetrics, ChunkServiceMetrics
 
     names: set[str] = set()
-    for make in (lambda r: ChunkServiceMetrics("learner", r), lambda r: ChunkServiceMetrics("discriminator", r),
-                 lambda r: ActorMetrics("actor-0", r)):
+    for make in (
+        lambda r: ChunkServiceMetrics("learner", r),
+        lambda r: ChunkServiceMetrics("discriminator", r),
+        lambda r: ActorMetrics("actor-0", r),
+    ):
         reg = CollectorRegistry()
         make(reg)
         for family in reg.collect():
@@ -180,7 +198,8 @@ def test_prometheus_scrapes_the_service_ports_of_cluster_mode():
     env = _compose()["services"]["learner"]["environment"]
     assert jobs["teamhoi-learner"]["static_configs"][0]["targets"] == [f"learner:{env['TEAMHOI_LEARNER_METRICS_PORT']}"]
     assert jobs["teamhoi-discriminator"]["static_configs"][0]["targets"] == [
-        f"discriminator:{env['TEAMHOI_DISCRIMINATOR_METRICS_PORT']}"]
+        f"discriminator:{env['TEAMHOI_DISCRIMINATOR_METRICS_PORT']}"
+    ]
     assert "metrics_host" in {f for f in ServiceSettings.__dataclass_fields__}
 
 
@@ -264,16 +283,23 @@ def test_docs_metrics_formulas_aggregate_before_arithmetic():
 def test_dashboard_has_the_panels_a_user_looks_for_first():
     from teamhoi.rl.rollout import episode_statistics
 
-    panels = {p["title"]: [t["expr"] for t in p.get("targets", [])]
-              for p in json.loads((REPO / "deploy/grafana/dashboards/teamhoi-training.json").read_text())["panels"]}
+    panels = {
+        p["title"]: [t["expr"] for t in p.get("targets", [])]
+        for p in json.loads((REPO / "deploy/grafana/dashboards/teamhoi-training.json").read_text())["panels"]
+    }
+
     # The per-team-size statistics the panels select are the names the rollouts report.
     class Ep:
         team_size, return_mean, length, success, fell = 2, 1.0, 10, True, False
 
     stats = set(episode_statistics([Ep()]))
-    for title, stat in (("Success rate by team size", "success/n2"), ("Episode return by team size", "return/n2"),
-                        ("Episode length by team size", "episode_length/n2"), ("Fall rate by team size", "fall_rate/n2"),
-                        ("Episodes ended per update by team size", "episodes/n2")):
+    for title, stat in (
+        ("Success rate by team size", "success/n2"),
+        ("Episode return by team size", "return/n2"),
+        ("Episode length by team size", "episode_length/n2"),
+        ("Fall rate by team size", "fall_rate/n2"),
+        ("Episodes ended per update by team size", "episodes/n2"),
+    ):
         pattern = re.search(r'stat=~"([^"]+)"', panels[title][0]).group(1)
         assert re.fullmatch(pattern, stat) and stat in stats, (title, pattern)
     assert any('up{job="teamhoi-actor", ' in e for e in panels["Actors alive"])
@@ -286,9 +312,20 @@ def test_dashboard_has_the_panels_a_user_looks_for_first():
 def test_compose_interpolation_follows_the_specification():
     box = _compose_file()
     env = {"SET": "x", "EMPTY": ""}
-    cases = {"${SET}": "x", "$SET": "x", "${UNSET:-d}": "d", "${EMPTY:-d}": "d", "${EMPTY-d}": "",
-             "${UNSET-d}": "d", "${SET:+alt}": "alt", "${EMPTY:+alt}": "", "${EMPTY+alt}": "alt",
-             "$$SET": "$SET", "a${UNSET:-${SET}}b": "axb", "--n=${UNSET:-2}": "--n=2"}
+    cases = {
+        "${SET}": "x",
+        "$SET": "x",
+        "${UNSET:-d}": "d",
+        "${EMPTY:-d}": "d",
+        "${EMPTY-d}": "",
+        "${UNSET-d}": "d",
+        "${SET:+alt}": "alt",
+        "${EMPTY:+alt}": "",
+        "${EMPTY+alt}": "alt",
+        "$$SET": "$SET",
+        "a${UNSET:-${SET}}b": "axb",
+        "--n=${UNSET:-2}": "--n=2",
+    }
     for text, want in cases.items():
         assert box.interpolate(text, env) == want, text
     with pytest.raises(ValueError, match="UNSET must be set"):
@@ -320,13 +357,20 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
         assert listed == used, f"{name}: mounts {sorted(listed)}, uses {sorted(used)}"
         assert listed <= set(compose["secrets"]), name
     assert services["learner-replica"]["secrets"] == services["discriminator-replica"]["secrets"] == ["group_secret"]
-    assert [n for n, s in services.items() if "group_secret" in (s.get("secrets") or [])] == \
-        ["learner", "discriminator", "learner-replica", "discriminator-replica"]
+    assert [n for n, s in services.items() if "group_secret" in (s.get("secrets") or [])] == [
+        "learner",
+        "discriminator",
+        "learner-replica",
+        "discriminator-replica",
+    ]
     assert set(services["ray-worker"]["secrets"]) == {"ray_token", "ca_crt"}
     assert set(services["ray-head"]["secrets"]) == {"ray_token"}
     assert [n for n, s in services.items() if "redis_actor_password" in (s.get("secrets") or [])] == ["launcher"]
-    assert [n for n, s in services.items() if "actor_token" in (s.get("secrets") or [])] == \
-        ["learner", "discriminator", "launcher"]
+    assert [n for n, s in services.items() if "actor_token" in (s.get("secrets") or [])] == [
+        "learner",
+        "discriminator",
+        "launcher",
+    ]
     for name in ("ray-head", "ray-worker", "learner-replica", "discriminator-replica"):
         assert "TEAMHOI_REDIS_URL" not in services[name]["environment"], name
     # each process's Redis user is its role's
@@ -339,8 +383,9 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
     # the script makes every file the compose file mounts
     if shutil.which("openssl") is None:
         pytest.skip("openssl missing (deploy/make-certs.sh needs it)")
-    r = subprocess.run(["bash", "deploy/make-certs.sh", str(tmp_path / "s")], cwd=REPO, capture_output=True,
-                       text=True, timeout=120)
+    r = subprocess.run(
+        ["bash", "deploy/make-certs.sh", str(tmp_path / "s")], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
     assert r.returncode == 0, r.stderr
     made = _compose_file().load_compose(REPO / "docker-compose.yml", {"TEAMHOI_SECRETS": str(tmp_path / "s")})
     missing = [n for n, s in made["secrets"].items() if not Path(s["file"]).is_file()]
@@ -355,14 +400,19 @@ def test_compose_tls_and_redis_acl_wiring():
     services = _compose()["services"]
     redis_cmd = services["redis"]["command"]
     flag = {redis_cmd[i]: redis_cmd[i + 1] for i in range(1, len(redis_cmd) - 1) if redis_cmd[i].startswith("--")}
-    assert flag["--port"] == "0" and flag["--tls-port"] == "6379" and flag["--aclfile"] == "/run/secrets/redis_users_acl"
+    assert (
+        flag["--port"] == "0" and flag["--tls-port"] == "6379" and flag["--aclfile"] == "/run/secrets/redis_users_acl"
+    )
     assert "--requirepass" not in redis_cmd
     assert flag["--tls-cert-file"] == "/run/secrets/redis_crt" and flag["--tls-ca-cert-file"] == "/run/secrets/ca_crt"
     hc = services["redis"]["healthcheck"]["test"]
     assert "--tls" in hc and hc[hc.index("--cacert") + 1] == "/run/secrets/ca_crt"
     for name in ("learner", "discriminator"):
         env = services[name]["environment"]
-        assert (env["TEAMHOI_TLS_CERT"], env["TEAMHOI_TLS_KEY"]) == (f"/run/secrets/{name}_crt", f"/run/secrets/{name}_key")
+        assert (env["TEAMHOI_TLS_CERT"], env["TEAMHOI_TLS_KEY"]) == (
+            f"/run/secrets/{name}_crt",
+            f"/run/secrets/{name}_key",
+        )
     for name in ("learner", "discriminator", "launcher"):
         env = services[name]["environment"]
         assert env["TEAMHOI_REDIS_URL"] == "rediss://redis:6379/0?ssl_ca_certs=/run/secrets/ca_crt", name

@@ -17,8 +17,10 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[2]
 # The secrets the compose file requires (${VAR:?...}); a user exports them before `docker compose up`.
-COMPOSE_SECRETS = {name: "test-secret" for name in ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD",
-                                                  "TEAMHOI_RAY_AUTH_TOKEN", "GRAFANA_ADMIN_PASSWORD")}
+COMPOSE_SECRETS = {
+    name: "test-secret"
+    for name in ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD", "TEAMHOI_RAY_AUTH_TOKEN", "GRAFANA_ADMIN_PASSWORD")
+}
 BIN = Path(sys.executable).parent
 
 
@@ -30,16 +32,27 @@ def _tool(name: str) -> str:
 
 
 def test_compose_files_match_the_compose_specification_schema():
-    r = subprocess.run([_tool("check-jsonschema"), "--builtin-schema", "vendor.compose-spec",
-                        "docker-compose.yml", "docker-compose.gpu.yml"], cwd=REPO, capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            _tool("check-jsonschema"),
+            "--builtin-schema",
+            "vendor.compose-spec",
+            "docker-compose.yml",
+            "docker-compose.gpu.yml",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_compose_schema_check_can_fail(tmp_path):
     bad = tmp_path / "compose.yml"
     bad.write_text("services:\n  learner:\n    imagez: teamhoi\n    depends_on: 3\n")
-    r = subprocess.run([_tool("check-jsonschema"), "--builtin-schema", "vendor.compose-spec", str(bad)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [_tool("check-jsonschema"), "--builtin-schema", "vendor.compose-spec", str(bad)], capture_output=True, text=True
+    )
     assert r.returncode != 0
 
 
@@ -49,8 +62,12 @@ def test_dockerfile_passes_hadolint():
 
 
 def test_prometheus_config_passes_promtool():
-    r = subprocess.run([_tool("promtool"), "check", "config", "deploy/prometheus/prometheus.yml"], cwd=REPO,
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [_tool("promtool"), "check", "config", "deploy/prometheus/prometheus.yml"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0 and "SUCCESS" in r.stdout + r.stderr, r.stdout + r.stderr
 
 
@@ -114,8 +131,9 @@ def test_lock_files_pin_exactly_what_the_set_up_venv_holds():
     locked = {**_lock("deploy/requirements.lock"), **_lock("deploy/requirements-test.lock")}
     # the venv's own site-packages only: Ray puts its vendored packages on sys.path once imported
     site = sysconfig.get_paths()["purelib"]
-    installed = {_normal(d.metadata["Name"]): d.version.split("+")[0]
-                 for d in importlib.metadata.distributions(path=[site])}
+    installed = {
+        _normal(d.metadata["Name"]): d.version.split("+")[0] for d in importlib.metadata.distributions(path=[site])
+    }
     installed.pop("teamhoi", None)
     installed.pop("pip", None)
     wrong = {n: (v, installed.get(n)) for n, v in locked.items() if installed.get(n) != v}
@@ -142,8 +160,15 @@ def test_every_teamhoi_service_restarts_on_failure_and_services_have_grpc_health
         _sys.path.pop(0)
     services = compose_file.load_compose(REPO / "docker-compose.yml", COMPOSE_SECRETS)["services"]
     teamhoi = [n for n, s in services.items() if s.get("image") == "teamhoi:latest"]
-    assert set(teamhoi) == {"learner", "discriminator", "learner-replica", "discriminator-replica", "ray-head",
-                            "ray-worker", "launcher"}
+    assert set(teamhoi) == {
+        "learner",
+        "discriminator",
+        "learner-replica",
+        "discriminator-replica",
+        "ray-head",
+        "ray-worker",
+        "launcher",
+    }
     for name in teamhoi:
         assert services[name]["restart"] == "on-failure", name
     for name in ("learner", "discriminator"):

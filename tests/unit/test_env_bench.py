@@ -14,7 +14,9 @@ def test_bench_env_prints_table_and_min_ratio(capsys):
     mj_step calls are part of every env step, so it lies in (0, 1]); with one repeat it is
     exactly env rate / raw rate of the same row; the last line is the minimum over rows."""
     parser = build_parser()
-    args = parser.parse_args(["bench", "env", "--team-sizes", "1,2", "--num-envs", "2", "--steps", "3", "--repeats", "1"])
+    args = parser.parse_args(
+        ["bench", "env", "--team-sizes", "1,2", "--num-envs", "2", "--steps", "3", "--repeats", "1"]
+    )
     assert args._run(args) == 0
     out = capsys.readouterr().out.strip().splitlines()
     rows = [l.split() for l in out if re.match(r"^\s+[12]\s+2\s+6\s", l)]

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from teamhoi.sim.tables import DEFAULT_TABLES
 from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
 from teamhoi.task.rewards import TERM_NAMES
-from teamhoi.sim.tables import DEFAULT_TABLES
 
 
 def _check_step(env: CarryEnv, s, E: int, n: int) -> None:
@@ -69,7 +69,9 @@ def test_reset_distribution_spec3():
     yaw = np.arctan2(env.state.agents.root_quat[..., 2], env.state.agents.root_quat[..., 3]) * 2
     assert np.std(np.sin(yaw)) > 0.3
     # stage2 goal multiplier 1: goal token is target - centre rotated into the heading frame
-    np.testing.assert_allclose(np.linalg.norm(s.obs.goal[..., :2], axis=-1), np.repeat(goal_dist[:, None], n, 1), rtol=1e-4)
+    np.testing.assert_allclose(
+        np.linalg.norm(s.obs.goal[..., :2], axis=-1), np.repeat(goal_dist[:, None], n, 1), rtol=1e-4
+    )
     np.testing.assert_allclose(s.np_dist_window, np.repeat(s.np_dist[..., None], 5, axis=-1))
 
 
@@ -82,7 +84,9 @@ def test_humanoid_reset_state_and_amp_window_copies():
         np.testing.assert_array_equal(s.amp_window[:, :, k], s.amp_window[:, :, 0])
     # stage 1: the goal multiplier 0 scales the goal TOKEN (the network); the observation is the
     # real goal, 3..10 m away (issue 33: the goal normaliser learns real goals in stage 1 too)
-    assert np.all((np.linalg.norm(s.obs.goal[..., :2], axis=-1) > 2.9) & (np.linalg.norm(s.obs.goal[..., :2], axis=-1) < 10.1))
+    assert np.all(
+        (np.linalg.norm(s.obs.goal[..., :2], axis=-1) > 2.9) & (np.linalg.norm(s.obs.goal[..., :2], axis=-1) < 10.1)
+    )
     s1 = env.step(np.zeros((2, 2, 28), np.float32))
     np.testing.assert_array_equal(s1.amp_window[:, :, 1], s.amp_window[:, :, 0])  # newest first
     assert not s1.amp_window[:, :, 0].tolist() == s.amp_window[:, :, 0].tolist()
@@ -93,7 +97,9 @@ def test_humanoid_reset_state_and_amp_window_copies():
 
 def test_truncation_auto_reset_and_episode_metrics():
     E, L = 3, 5
-    env = CarryEnv(EnvConfig(team_size=2, table="round", stage="stage2", num_envs=E, body="mover", seed=1, episode_length=L))
+    env = CarryEnv(
+        EnvConfig(team_size=2, table="round", stage="stage2", num_envs=E, body="mover", seed=1, episode_length=L)
+    )
     env.reset()
     for _t in range(L - 1):
         s = env.step(env.random_actions())
@@ -116,8 +122,9 @@ OLDER_GRACE = dict(fall_grace_steps=NO_TERMINATION_STEPS, grace_table_height=Tru
 
 
 def test_table_drop_terminates_after_two_steps():
-    env = CarryEnv(EnvConfig(team_size=1, table="round", stage="stage2", num_envs=2, body="mover", seed=0,
-                             **OLDER_GRACE))
+    env = CarryEnv(
+        EnvConfig(team_size=1, table="round", stage="stage2", num_envs=2, body="mover", seed=0, **OLDER_GRACE)
+    )
     env.reset()
     tq = env.agents.layout.table_qpos
     env.datas[0].qpos[tq + 2] = 0.5  # table centre below 0.70 m in env 0
@@ -184,7 +191,9 @@ def test_auto_reset_outputs_match_a_fresh_read(body):
     from teamhoi.motion.amp import amp_frames_from_body_state
 
     E = 3
-    env = CarryEnv(EnvConfig(team_size=2, table="rectangle", stage="stage2", num_envs=E, body=body, seed=2, episode_length=6))
+    env = CarryEnv(
+        EnvConfig(team_size=2, table="rectangle", stage="stage2", num_envs=E, body=body, seed=2, episode_length=6)
+    )
     env.reset()
     for _ in range(3):
         env.step(env.random_actions())

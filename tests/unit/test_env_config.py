@@ -19,8 +19,14 @@ def _cfg(**kw):
         (dict(team_size=0), r"EnvConfig.team_size: 0 is out of range; allowed range \[1, 16\]"),
         (dict(team_size=17), r"EnvConfig.team_size: 17 is out of range; allowed range \[1, 16\]"),
         (dict(team_size=2.0), r"EnvConfig.team_size"),
-        (dict(table="kitchen"), r"EnvConfig.table: 'kitchen' is not allowed; allowed values .*rectangle.*round.*square"),
-        (dict(stage="stage3"), r"EnvConfig.stage: 'stage3' is not allowed; allowed values: 'stage1', 'stage2', 'finetune'"),
+        (
+            dict(table="kitchen"),
+            r"EnvConfig.table: 'kitchen' is not allowed; allowed values .*rectangle.*round.*square",
+        ),
+        (
+            dict(stage="stage3"),
+            r"EnvConfig.stage: 'stage3' is not allowed; allowed values: 'stage1', 'stage2', 'finetune'",
+        ),
         (dict(num_envs=0), r"EnvConfig.num_envs: 0 is out of range"),
         (dict(body="robot"), r"EnvConfig.body: 'robot' is not allowed; allowed values: 'humanoid', 'mover'"),
         (dict(episode_length=2), r"EnvConfig.episode_length: 2 is out of range"),
@@ -64,9 +70,17 @@ def test_every_shared_setting_reaches_each_group_environment():
     from teamhoi.config import load_config
     from teamhoi.task.env_config import EnvSettings
 
-    cfg = load_config("smoke", overrides=["envs.stage=stage2", "envs.episode_length=77", "envs.table_mass_scale=0.5",
-                                          "envs.table_leg_friction=0.0", "envs.fall_grace_steps=3",
-                                          "envs.grace_table_height=true"])
+    cfg = load_config(
+        "smoke",
+        overrides=[
+            "envs.stage=stage2",
+            "envs.episode_length=77",
+            "envs.table_mass_scale=0.5",
+            "envs.table_leg_friction=0.0",
+            "envs.fall_grace_steps=3",
+            "envs.grace_table_height=true",
+        ],
+    )
     env = cfg.envs.env_config(2, "square", 4, seed=11)
     for f in dataclasses.fields(EnvSettings):
         assert getattr(env, f.name) == getattr(cfg.envs, f.name), f.name

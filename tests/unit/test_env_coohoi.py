@@ -25,13 +25,23 @@ def _env(body="mover", n=4, table="rectangle", stage="stage2", E=3, **kw) -> Car
 
 def test_task_variant_is_validated_with_the_allowed_values():
     assert EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1).task_variant == "teamhoi"
-    with pytest.raises(ValueError, match=r"task_variant: 'coohoi' is not allowed; allowed values: 'teamhoi', 'coohoi_star'"):
+    with pytest.raises(
+        ValueError, match=r"task_variant: 'coohoi' is not allowed; allowed values: 'teamhoi', 'coohoi_star'"
+    ):
         EnvConfig(team_size=2, table="square", stage="stage1", num_envs=1, task_variant="coohoi")
 
 
-@pytest.mark.parametrize("field,value", [("table_leg_friction", -0.1), ("table_leg_friction", float("nan")),
-                                         ("table_leg_friction", True), ("table_mass_scale", 0.0),
-                                         ("table_mass_scale", -1.0), ("table_mass_scale", "half")])  # fmt: skip
+@pytest.mark.parametrize(
+    "field,value",
+    [
+        ("table_leg_friction", -0.1),
+        ("table_leg_friction", float("nan")),
+        ("table_leg_friction", True),
+        ("table_mass_scale", 0.0),
+        ("table_mass_scale", -1.0),
+        ("table_mass_scale", "half"),
+    ],
+)
 def test_physics_options_are_validated(field, value):
     with pytest.raises(ValueError, match=f"EnvConfig.{field}"):
         EnvConfig(team_size=1, table="square", stage="stage1", num_envs=1, **{field: value})
@@ -75,9 +85,17 @@ def test_coohoi_rewards_replace_formation_and_position_terms():
     np.testing.assert_allclose(t.r_approach, expect, atol=1e-5)
     assert np.all((t.r_approach >= 0) & (t.r_approach <= 1))
     w = env.weights
-    total = ((w.pos + w.form) * t.r_approach + w.vel * t.r_vel + w.face_ang * t.r_face + w.hand * t.r_hand
-             + w.contact * t.r_contact + w.lift * t.r_lift + w.transport * t.r_transport + w.align * t.r_align
-             + w.putdown * t.r_putdown)  # fmt: skip
+    total = (
+        (w.pos + w.form) * t.r_approach
+        + w.vel * t.r_vel
+        + w.face_ang * t.r_face
+        + w.hand * t.r_hand
+        + w.contact * t.r_contact
+        + w.lift * t.r_lift
+        + w.transport * t.r_transport
+        + w.align * t.r_align
+        + w.putdown * t.r_putdown
+    )
     np.testing.assert_allclose(s.task_reward, total, atol=1e-5)
 
 
@@ -102,12 +120,19 @@ def test_walking_terms_aim_at_the_designated_point():
     other = np.array([3.0, 3.0])  # a second agent far away, designated point 42
     rp = np.array([[[*root_xy, 0.9], [*other, 0.9]]])
     inp = R.RewardInputs(
-        table_kind=np.array([0]), table_size=np.array([[1.6, 1.6]]), table_pos=np.array([[0.0, 0.0, 0.84]]),
-        table_quat=np.array([[0.0, 0.0, 0.0, 1.0]]), root_pos=rp, prev_root_pos=rp.copy(),
-        root_quat=np.tile([0.0, 0.0, 0.0, 1.0], (1, 2, 1)), hand_pos=np.tile(rp[:, :, None], (1, 1, 2, 1)),
-        target_pos=np.array([[5.0, 0.0, 0.94]]), putdown=np.array([False]), dt=1 / 30,
+        table_kind=np.array([0]),
+        table_size=np.array([[1.6, 1.6]]),
+        table_pos=np.array([[0.0, 0.0, 0.84]]),
+        table_quat=np.array([[0.0, 0.0, 0.0, 1.0]]),
+        root_pos=rp,
+        prev_root_pos=rp.copy(),
+        root_quat=np.tile([0.0, 0.0, 0.0, 1.0], (1, 2, 1)),
+        hand_pos=np.tile(rp[:, :, None], (1, 1, 2, 1)),
+        target_pos=np.array([[5.0, 0.0, 0.94]]),
+        putdown=np.array([False]),
+        dt=1 / 30,
         designated_idx=np.array([[des, 42]]),
-    )  # fmt: skip
+    )
     t = R.compute_rewards(inp, R.RewardWeights.stage1())
     assert t.r_vel[0, 0] == pytest.approx(1.0) and t.r_approach[0, 0] == pytest.approx(1.0, abs=1e-6)
     assert t.r_vel[0, 1] == 0.0  # standing still far away: no approach speed
@@ -119,7 +144,7 @@ def test_object_observation_starts_at_the_designated_point():
     env = _env(n=2, E=2, task_variant="coohoi_star")
     s = env.reset()
     st = env.state
-    kin, table, rim = st.agents, st.table, st.rim
+    kin, rim = st.agents, st.rim
     first = geo.gather_points(rim, env.designated_idx)  # (E, n, 3)
     yaw = rot.heading_angle(kin.root_quat.astype(np.float64))
     local = geo.to_heading_frame(yaw, first - kin.root_pos)

@@ -22,6 +22,10 @@ def test_typed_field_round_trips_and_groups_by_team_size_and_table():
     msg.episode_end_r_form.extend([0.5, 0.75])
     back = trajectory_pb2.TrajectoryChunk.FromString(msg.SerializeToString())
     assert list(back.episode_end_r_form) == [0.5, 0.75]
-    chunks = [(back.team_size, back.table, back.episode_end_r_form), (2, "round", [0.1]), (3, "square", [0.25]),
-              (2, "square", [])]
+    chunks = [
+        (back.team_size, back.table, back.episode_end_r_form),
+        (2, "round", [0.1]),
+        (3, "square", [0.25]),
+        (2, "square", []),
+    ]
     assert episode_ends_of_batch(chunks) == {(3, "square"): [0.5, 0.75, 0.25], (2, "round"): [0.1]}

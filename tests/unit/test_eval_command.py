@@ -19,9 +19,29 @@ REPO = Path(__file__).resolve().parents[2]
 def test_eval_random_policy_writes_json_and_video(tmp_path):
     out_json, out_mp4 = tmp_path / "eval.json", tmp_path / "team.mp4"
     env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), OMP_NUM_THREADS="1")
-    cmd = [sys.executable, "-m", "teamhoi.cli", "eval", "--random-policy", "--team-sizes", "2,3",
-           "--tables", "square", "--episodes", "3", "--episode-length", "30", "--num-envs", "2",
-           "--json", str(out_json), "--video", str(out_mp4), "--video-size", "96x64"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "teamhoi.cli",
+        "eval",
+        "--random-policy",
+        "--team-sizes",
+        "2,3",
+        "--tables",
+        "square",
+        "--episodes",
+        "3",
+        "--episode-length",
+        "30",
+        "--num-envs",
+        "2",
+        "--json",
+        str(out_json),
+        "--video",
+        str(out_mp4),
+        "--video-size",
+        "96x64",
+    ]
     r = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     if r.returncode != 0 and "offscreen rendering failed" in r.stderr:
         pytest.skip(f"no offscreen GL backend ({env['MUJOCO_GL']}): {r.stderr.strip().splitlines()[-1]}")
@@ -47,11 +67,21 @@ def test_eval_random_policy_writes_json_and_video(tmp_path):
 
 
 def test_eval_rejects_bad_arguments():
-    r = subprocess.run([sys.executable, "-m", "teamhoi.cli", "eval", "--random-policy", "--tables", "sofa"],
-                       cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "eval", "--random-policy", "--tables", "sofa"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "unknown table(s) ['sofa']" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "teamhoi.cli", "eval", "--checkpoint", "/nonexistent/run"],
-                       cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "eval", "--checkpoint", "/nonexistent/run"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "no such file or folder" in r.stderr
 
 
@@ -59,9 +89,30 @@ def test_eval_resumes_from_the_finished_shards(tmp_path):
     """--out keeps each finished shard; --resume takes them and runs only the missing ones: the
     same tables. A shard of other settings is refused, not mixed in."""
     out = tmp_path / "run"
-    base = [sys.executable, "-m", "teamhoi.cli", "eval", "--random-policy", "--tables", "paper", "--paper-tables", "1",
-            "--cells", "square:2,rectangle:2,round:2", "--episodes", "4", "--shard-episodes", "2", "--num-envs", "2",
-            "--episode-length", "30", "--out", str(out), "--no-progress"]  # fmt: skip
+    base = [
+        sys.executable,
+        "-m",
+        "teamhoi.cli",
+        "eval",
+        "--random-policy",
+        "--tables",
+        "paper",
+        "--paper-tables",
+        "1",
+        "--cells",
+        "square:2,rectangle:2,round:2",
+        "--episodes",
+        "4",
+        "--shard-episodes",
+        "2",
+        "--num-envs",
+        "2",
+        "--episode-length",
+        "30",
+        "--out",
+        str(out),
+        "--no-progress",
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
 
     def run(*extra):

@@ -29,8 +29,12 @@ def test_paper_grid_has_every_cell_of_tables_1_3_4_once():
 
 
 def test_reported_figures_are_the_spec_12_numbers():
-    assert G.reported(1, "TeamHOI", "normal", 8) == {"success_rate": 97.5, "distance": 0.18, "coop_ratio": 90.1,
-                                                     "mean_abs_jerk": 34.2}  # fmt: skip
+    assert G.reported(1, "TeamHOI", "normal", 8) == {
+        "success_rate": 97.5,
+        "distance": 0.18,
+        "coop_ratio": 90.1,
+        "mean_abs_jerk": 34.2,
+    }
     assert G.reported(1, "TeamHOI", "heavy", 4) == {"success_rate": 3.5, "distance": 4.78}
     assert G.reported(1, "CooHOI*-8", "normal", 2) == {"success_rate": 29.4, "distance": 3.60}
     assert G.reported(3, "TeamHOI", "normal", 7) == {"success_rate": 98.6}
@@ -53,7 +57,10 @@ def test_shards_depend_only_on_seed_cell_and_index():
     cells = [G.Cell("square", 2), G.Cell("large_round", 16)]
     plan = plan_shards(2, cells, episodes=10, shard_episodes=4, seed=7, record={cells[0]: 5})
     assert [(s.policy, s.cell.key, s.first_episode, s.episodes) for s in plan[:3]] == [
-        (0, "square:2", 0, 4), (0, "square:2", 4, 4), (0, "square:2", 8, 2)]  # fmt: skip
+        (0, "square:2", 0, 4),
+        (0, "square:2", 4, 4),
+        (0, "square:2", 8, 2),
+    ]
     assert [s.record for s in plan if s.policy == 0 and s.cell == cells[0]] == [4, 1, 0]
     assert all(s.record == 0 for s in plan if s.policy == 1)  # only the evaluated policy is recorded
     # the same episodes for every policy (paired comparison), different ones across cells / shards
@@ -65,9 +72,23 @@ def test_shards_depend_only_on_seed_cell_and_index():
 
 
 def _result(shard, k0=0):
-    eps = [EpisodeResult(EpisodeMetrics(env_index=i, team_size=shard.cell.team_size, table=shard.cell.table,
-                                        length=10 + k0 + i, success=bool(i % 2), distance=float(i), coop_ratio=0.5,
-                                        mean_abs_jerk=1.0, return_mean=0.0), 0) for i in range(shard.episodes)]
+    eps = [
+        EpisodeResult(
+            EpisodeMetrics(
+                env_index=i,
+                team_size=shard.cell.team_size,
+                table=shard.cell.table,
+                length=10 + k0 + i,
+                success=bool(i % 2),
+                distance=float(i),
+                coop_ratio=0.5,
+                mean_abs_jerk=1.0,
+                return_mean=0.0,
+            ),
+            0,
+        )
+        for i in range(shard.episodes)
+    ]
     return ShardResult(shard, eps, worker="w")
 
 
@@ -117,6 +138,8 @@ def test_mean_interval_is_a_percentile_bootstrap_inside_the_quantitys_range():
     big = np.random.default_rng(4).normal(5.0, 1.0, size=5000)  # large n: close to the normal interval
     lo, hi = mean_interval(list(big))
     half = 1.96 * big.std(ddof=1) / np.sqrt(big.size)
-    assert lo == pytest.approx(big.mean() - half, abs=0.2 * half) and hi == pytest.approx(big.mean() + half, abs=0.2 * half)
+    assert lo == pytest.approx(big.mean() - half, abs=0.2 * half) and hi == pytest.approx(
+        big.mean() + half, abs=0.2 * half
+    )
     assert all(math.isnan(t) for t in mean_interval([3.0]))
     assert mean_interval([2.0, 2.0]) == [2.0, 2.0]

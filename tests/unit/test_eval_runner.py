@@ -38,8 +38,17 @@ def test_episode_quota_is_balanced_and_exact(episodes, envs):
 
 
 def _ep(success, dist, coop, jerk, length=600):
-    return EpisodeMetrics(env_index=0, team_size=2, table="square", length=length, success=success,
-                          distance=dist, coop_ratio=coop, mean_abs_jerk=jerk, return_mean=1.0)  # fmt: skip
+    return EpisodeMetrics(
+        env_index=0,
+        team_size=2,
+        table="square",
+        length=length,
+        success=success,
+        distance=dist,
+        coop_ratio=coop,
+        mean_abs_jerk=jerk,
+        return_mean=1.0,
+    )
 
 
 def test_summary_leaves_out_episodes_without_a_transport_window():
@@ -56,8 +65,9 @@ def test_summary_leaves_out_episodes_without_a_transport_window():
 
 
 def test_random_policy_metrics_have_the_right_ranges():
-    s = EvalSettings(team_size=3, table="round", episodes=5, stage="finetune", body="mover", episode_length=20,
-                     num_envs=3, seed=1)  # fmt: skip
+    s = EvalSettings(
+        team_size=3, table="round", episodes=5, stage="finetune", body="mover", episode_length=20, num_envs=3, seed=1
+    )
     eps = run_episodes(RandomPolicy(action_dim=4, seed=1), s)
     assert len(eps) == 5
     counts = np.bincount([m.env_index for m in eps], minlength=3)
@@ -78,12 +88,26 @@ def _write_checkpoint(run_dir, architecture="teamhoi"):
     from teamhoi.train.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
-    cfg = NetworkConfig(proprio_dim=10, action_dim=4, architecture=architecture, max_team_size=4, token_dim=16,
-                        tokenizer_hidden=(16,), num_layers=2, heads=2, ffn_dim=32, head_hidden=(32,),
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])  # fmt: skip
+    cfg = NetworkConfig(
+        proprio_dim=10,
+        action_dim=4,
+        architecture=architecture,
+        max_team_size=4,
+        token_dim=16,
+        tokenizer_hidden=(16,),
+        num_layers=2,
+        heads=2,
+        ffn_dim=32,
+        head_hidden=(32,),
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     model = ActorCritic(cfg)
-    state = {"config": {"preset": "test", "envs": {"stage": "stage2", "body": "mover"}},
-             "learner": {"model": model.state_dict(), "network_config": asdict(cfg)}}  # fmt: skip
+    state = {
+        "config": {"preset": "test", "envs": {"stage": "stage2", "body": "mover"}},
+        "learner": {"model": model.state_dict(), "network_config": asdict(cfg)},
+    }
     save_checkpoint(run_dir, 3, state)
     return model
 
@@ -98,8 +122,9 @@ def test_checkpoint_policy_loads_the_newest_checkpoint_of_a_run_folder(tmp_path)
     assert pol.task_variant == "teamhoi" and "deterministic" in pol.label
     for a, b in zip(model.state_dict().values(), pol.model.state_dict().values()):
         torch.testing.assert_close(a, b)
-    s = EvalSettings(team_size=2, table="square", episodes=2, stage="stage2", body="mover", episode_length=8,
-                     num_envs=2)  # fmt: skip
+    s = EvalSettings(
+        team_size=2, table="square", episodes=2, stage="stage2", body="mover", episode_length=8, num_envs=2
+    )
     eps = run_episodes(pol, s)
     assert len(eps) == 2 and all(m.length == 8 for m in eps)  # movers do not fall: truncated
     with pytest.raises(ValueError, match="max_team_size 4"):

@@ -23,8 +23,17 @@ def _episodes(table: str, n: int, rng: np.random.Generator, count: int, windows:
         distance = 0.03 if success else float(rng.choice([0.05, 0.1, 9.0], p=[0.5, 0.3, 0.2]))
         coop = float(rng.choice([0.0, 1.0, 0.02])) if windows and i % 2 == 0 else float("nan")
         jerk = float(rng.exponential(5.0)) if not np.isnan(coop) else float("nan")
-        m = EpisodeMetrics(env_index=i, team_size=n, table=table, length=30, success=success, distance=distance,
-                           coop_ratio=coop, mean_abs_jerk=jerk, return_mean=1.0)
+        m = EpisodeMetrics(
+            env_index=i,
+            team_size=n,
+            table=table,
+            length=30,
+            success=success,
+            distance=distance,
+            coop_ratio=coop,
+            mean_abs_jerk=jerk,
+            return_mean=1.0,
+        )
         out.append(EpisodeResult(m, 0))
     return out
 
@@ -41,8 +50,14 @@ def _document(error_cell: Cell | None = None) -> dict:
                 ce = CellEpisodes(0, c, [], error="team of 4 > max_team_size 2")
             merged[(0, c)] = ce
     pol = [T.PolicyColumn("checkpoint x", "TeamHOI", {"kind": "checkpoint"})]
-    settings = {"episodes": 5, "episode_length": 30, "seed": 0, "body": "humanoid", "shard_episodes": 64,
-                "runner": "local"}
+    settings = {
+        "episodes": 5,
+        "episode_length": 30,
+        "seed": 0,
+        "body": "humanoid",
+        "shard_episodes": 64,
+        "runner": "local",
+    }
     return T.build_document(merged, pol, [1], None, settings)
 
 
@@ -54,8 +69,12 @@ def _md_rows(md: str) -> tuple[list[str], list[list[str]]]:
 
 def test_intervals_stay_inside_each_quantitys_range():
     doc = _document()
-    lo_bounds = {"success_rate": (0.0, 100.0), "distance": (0.0, None), "coop_ratio": (0.0, 100.0),
-                 "mean_abs_jerk": (0.0, None)}
+    lo_bounds = {
+        "success_rate": (0.0, 100.0),
+        "distance": (0.0, None),
+        "coop_ratio": (0.0, 100.0),
+        "mean_abs_jerk": (0.0, None),
+    }
     checked = 0
     for t in doc["tables"]:
         for row in t["rows"]:
@@ -104,11 +123,21 @@ def test_not_reported_undefined_and_not_evaluated_have_their_own_marks_and_a_leg
     assert pooled4[col["SR % (95% CI)"]] == T.NOT_EVALUATED  # one shape missing
     assert next(r for r in rows if r[:3] == ["normal", "4", "round"])[3] == T.NOT_EVALUATED
     assert "Not evaluated: team of 4 > max_team_size 2" in md
-    legend = md[md.index("## Legend"):]
+    legend = md[md.index("## Legend") :]
     for mark in T.MARKS:
         assert f"`{mark}`" in legend, mark
-    for word in ("SR %", "d m", "t_coop %", "paper (M)", "gap", "transport window", "Wilson",
-                 "percentile-bootstrap", "never below 0", "within [0, 100]"):
+    for word in (
+        "SR %",
+        "d m",
+        "t_coop %",
+        "paper (M)",
+        "gap",
+        "transport window",
+        "Wilson",
+        "percentile-bootstrap",
+        "never below 0",
+        "within [0, 100]",
+    ):
         assert word in legend, word
     assert not re.search(r"\bspec \d", md)  # section references name their document
     assert "docs/method.md, section 10" in legend

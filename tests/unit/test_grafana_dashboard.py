@@ -38,8 +38,10 @@ def _exprs(title: str) -> list[str]:
 
 def _scrape(port: int) -> dict[str, float]:
     text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10).read().decode()
-    return {m.group(1): float(m.group(2))
-            for m in re.finditer(r'^teamhoi_learner_update_stat\{stat="([^"]+)"\} (\S+)$', text, re.M)}
+    return {
+        m.group(1): float(m.group(2))
+        for m in re.finditer(r'^teamhoi_learner_update_stat\{stat="([^"]+)"\} (\S+)$', text, re.M)
+    }
 
 
 def test_update_stats_missing_from_an_update_are_removed_from_the_scrape():
@@ -64,7 +66,7 @@ def test_every_query_carries_the_run_job_and_instance_variables():
     for name, v in variables.items():
         assert v["type"] == "query" and v["includeAll"] and v["allValue"] == ".*", name
         assert v["query"]["query"].startswith("label_values(") and v["query"]["query"].endswith(f", {name})")
-    assert '$run' in variables["job"]["query"]["query"] and '$job' in variables["instance"]["query"]["query"]
+    assert "$run" in variables["job"]["query"]["query"] and "$job" in variables["instance"]["query"]["query"]
     n = 0
     for p in dash["panels"]:
         for t in p.get("targets", []):
@@ -76,14 +78,19 @@ def test_every_query_carries_the_run_job_and_instance_variables():
 
 def test_percent_panels_span_0_to_100_percent():
     percent = {t: p for t, p in _panels().items() if p["fieldConfig"]["defaults"]["unit"] == "percentunit"}
-    assert {"Success rate by team size", "Fall rate by team size", "Discriminator accuracies",
-            "Dropped fraction"} <= set(percent)
+    assert {
+        "Success rate by team size",
+        "Fall rate by team size",
+        "Discriminator accuracies",
+        "Dropped fraction",
+    } <= set(percent)
     for title, p in percent.items():
         d = p["fieldConfig"]["defaults"]
         assert (d.get("min"), d.get("max")) == (0, 1), title
 
 
 # ---- the queries on Prometheus' engine ---------------------------------------------------------
+
 
 def _promtool() -> str:
     path = shutil.which("promtool", path=f"{BIN}:/usr/bin:/bin")
@@ -106,67 +113,115 @@ def _series() -> list[dict]:
     out = []
     for run, scale in (("a", 1.0), ("b", 2.0)):
         lab = f'{LEARNER}, run="{run}"'
-        for stat, v in (("success/n2", 0.5), ("success/n3", 0.25), ("success_rate", 0.4), ("fall_rate/n2", 0.2),
-                        ("fall_rate/n3", 0.6), ("episodes/n2", 8), ("episodes/n3", 4), ("reward/r_form", 0.3),
-                        ("reward/r_hand", 0.1), ("reward/task", 0.9), ("reward/style", 0.7),
-                        ("reward/combined", 0.8)):
+        for stat, v in (
+            ("success/n2", 0.5),
+            ("success/n3", 0.25),
+            ("success_rate", 0.4),
+            ("fall_rate/n2", 0.2),
+            ("fall_rate/n3", 0.6),
+            ("episodes/n2", 8),
+            ("episodes/n3", 4),
+            ("reward/r_form", 0.3),
+            ("reward/r_hand", 0.1),
+            ("reward/task", 0.9),
+            ("reward/style", 0.7),
+            ("reward/combined", 0.8),
+        ):
             out.append({"series": f'teamhoi_learner_update_stat{{{lab}, stat="{stat}"}}', "values": f"{v * scale}x10"})
     lab = f'{DISC}, run="a"'
     # 10 updates a minute: 9 within 0.1 s, 1 between 1 and 2.5 s -> p50 in the 0.1 bucket, p95 above 1 s
     for le, per_min in (("0.05", 0), ("0.1", 9), ("1", 9), ("2.5", 10), ("+Inf", 10)):
-        out.append({"series": f'teamhoi_discriminator_update_seconds_bucket{{{lab}, le="{le}"}}',
-                    "values": f"0+{per_min}x10"})
+        out.append(
+            {"series": f'teamhoi_discriminator_update_seconds_bucket{{{lab}, le="{le}"}}', "values": f"0+{per_min}x10"}
+        )
     return out
 
 
 def _run_promtool(tmp_path: Path, tests: list[dict]) -> subprocess.CompletedProcess:
-    doc = {"rule_files": [], "evaluation_interval": "1m",
-           "tests": [{"interval": "1m", "input_series": _series(), "promql_expr_test": tests}]}
+    doc = {
+        "rule_files": [],
+        "evaluation_interval": "1m",
+        "tests": [{"interval": "1m", "input_series": _series(), "promql_expr_test": tests}],
+    }
     path = tmp_path / "dashboard_test.yml"
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     return subprocess.run([_promtool(), "test", "rules", str(path)], capture_output=True, text=True, cwd=tmp_path)
 
 
 def _samples(run: str, stats: dict[str, float]) -> list[dict]:
-    return [{"labels": f'teamhoi_learner_update_stat{{{LEARNER}, run="{run}", stat="{s}"}}', "value": v}
-            for s, v in stats.items()]
+    return [
+        {"labels": f'teamhoi_learner_update_stat{{{LEARNER}, run="{run}", stat="{s}"}}', "value": v}
+        for s, v in stats.items()
+    ]
 
 
 def test_the_panels_select_what_their_titles_say_on_prometheus(tmp_path):
     reward_terms = _exprs("Task reward terms (reward/r_<term>)")
     totals = _exprs("Rewards: task, style, combined")
     tests = [
-        {"expr": _concrete(_exprs("Fall rate by team size")[0], run="a"), "eval_time": "5m",
-         "exp_samples": _samples("a", {"fall_rate/n2": 0.2, "fall_rate/n3": 0.6})},
-        {"expr": _concrete(_exprs("Episodes ended per update by team size")[0], run="b"), "eval_time": "5m",
-         "exp_samples": _samples("b", {"episodes/n2": 16, "episodes/n3": 8})},
+        {
+            "expr": _concrete(_exprs("Fall rate by team size")[0], run="a"),
+            "eval_time": "5m",
+            "exp_samples": _samples("a", {"fall_rate/n2": 0.2, "fall_rate/n3": 0.6}),
+        },
+        {
+            "expr": _concrete(_exprs("Episodes ended per update by team size")[0], run="b"),
+            "eval_time": "5m",
+            "exp_samples": _samples("b", {"episodes/n2": 16, "episodes/n3": 8}),
+        },
         # the terms, not the totals (reward/task etc. matched "reward/.*" before)
-        {"expr": _concrete(reward_terms[0], run="a"), "eval_time": "5m",
-         "exp_samples": _samples("a", {"reward/r_form": 0.3, "reward/r_hand": 0.1})},
-        {"expr": _concrete(totals[0], run="a"), "eval_time": "5m",
-         "exp_samples": _samples("a", {"reward/task": 0.9, "reward/style": 0.7, "reward/combined": 0.8})},
-        {"expr": _concrete(_exprs("Success rate by team size")[0], run="b"), "eval_time": "5m",
-         "exp_samples": _samples("b", {"success/n2": 1.0, "success/n3": 0.5})},
+        {
+            "expr": _concrete(reward_terms[0], run="a"),
+            "eval_time": "5m",
+            "exp_samples": _samples("a", {"reward/r_form": 0.3, "reward/r_hand": 0.1}),
+        },
+        {
+            "expr": _concrete(totals[0], run="a"),
+            "eval_time": "5m",
+            "exp_samples": _samples("a", {"reward/task": 0.9, "reward/style": 0.7, "reward/combined": 0.8}),
+        },
+        {
+            "expr": _concrete(_exprs("Success rate by team size")[0], run="b"),
+            "eval_time": "5m",
+            "exp_samples": _samples("b", {"success/n2": 1.0, "success/n3": 0.5}),
+        },
         # the job variable: a learner query with job = discriminator selects nothing
-        {"expr": _concrete(_exprs("Success rate by team size")[1], job="teamhoi-discriminator"),
-         "eval_time": "5m", "exp_samples": []},
-        {"expr": _concrete(_exprs("Success rate by team size")[1], run=".*", instance="learner:9101"),
-         "eval_time": "5m", "exp_samples": _samples("a", {"success_rate": 0.4}) + _samples("b", {"success_rate": 0.8})},
+        {
+            "expr": _concrete(_exprs("Success rate by team size")[1], job="teamhoi-discriminator"),
+            "eval_time": "5m",
+            "exp_samples": [],
+        },
+        {
+            "expr": _concrete(_exprs("Success rate by team size")[1], run=".*", instance="learner:9101"),
+            "eval_time": "5m",
+            "exp_samples": _samples("a", {"success_rate": 0.4}) + _samples("b", {"success_rate": 0.8}),
+        },
     ]
     r = _run_promtool(tmp_path, tests)
     assert r.returncode == 0 and "SUCCESS" in r.stdout + r.stderr, r.stdout + r.stderr
 
 
 def test_the_discriminator_p95_panel_query_on_prometheus(tmp_path):
-    exprs = dict(zip([t["legendFormat"] for t in _panels()["Update time p50 / p95"]["targets"]],
-                     _exprs("Update time p50 / p95")))
+    exprs = dict(
+        zip([t["legendFormat"] for t in _panels()["Update time p50 / p95"]["targets"]], _exprs("Update time p50 / p95"))
+    )
     assert {"PPO p50", "PPO p95", "discriminator p50", "discriminator p95"} <= set(exprs)
     # p95 of 10 updates a minute with one in (1, 2.5] s: linear interpolation in that bucket
     p95 = 1 + (2.5 - 1) * (0.95 * 10 - 9) / (10 - 9)
     p50 = 0.05 + (0.1 - 0.05) * (0.5 * 10 - 0) / 9
-    tests = [{"expr": _concrete(exprs["discriminator p95"]), "eval_time": "8m", "exp_samples": [{"labels": "{}", "value": p95}]},
-             {"expr": _concrete(exprs["discriminator p50"]), "eval_time": "8m", "exp_samples": [{"labels": "{}", "value": p50}]},
-             {"expr": _concrete(exprs["discriminator p95"], run="b"), "eval_time": "8m", "exp_samples": []}]
+    tests = [
+        {
+            "expr": _concrete(exprs["discriminator p95"]),
+            "eval_time": "8m",
+            "exp_samples": [{"labels": "{}", "value": p95}],
+        },
+        {
+            "expr": _concrete(exprs["discriminator p50"]),
+            "eval_time": "8m",
+            "exp_samples": [{"labels": "{}", "value": p50}],
+        },
+        {"expr": _concrete(exprs["discriminator p95"], run="b"), "eval_time": "8m", "exp_samples": []},
+    ]
     r = _run_promtool(tmp_path, tests)
     assert r.returncode == 0 and "SUCCESS" in r.stdout + r.stderr, r.stdout + r.stderr
 
@@ -174,8 +229,10 @@ def test_the_discriminator_p95_panel_query_on_prometheus(tmp_path):
 def test_a_wrong_expectation_fails_promtool(tmp_path):
     """The check above can fail: the old reward-terms query matched the totals too."""
     old = _concrete('teamhoi_learner_update_stat{stat=~"reward/.*", run=~"$run"}', run="a")
-    r = _run_promtool(tmp_path, [{"expr": old, "eval_time": "5m",
-                                  "exp_samples": _samples("a", {"reward/r_form": 0.3, "reward/r_hand": 0.1})}])
+    r = _run_promtool(
+        tmp_path,
+        [{"expr": old, "eval_time": "5m", "exp_samples": _samples("a", {"reward/r_form": 0.3, "reward/r_hand": 0.1})}],
+    )
     assert r.returncode != 0 and "reward/task" in r.stdout + r.stderr
 
 
@@ -187,8 +244,10 @@ def test_compose_check_asks_prometheus_for_every_query_with_the_variables_at_all
         import compose_file
     finally:
         sys.path.pop(0)
-    secrets = {n: "x" for n in ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD", "TEAMHOI_RAY_AUTH_TOKEN",
-                                "GRAFANA_ADMIN_PASSWORD")}
+    secrets = {
+        n: "x"
+        for n in ("TEAMHOI_AUTH_TOKEN", "TEAMHOI_REDIS_PASSWORD", "TEAMHOI_RAY_AUTH_TOKEN", "GRAFANA_ADMIN_PASSWORD")
+    }
     queries = compose_file.dashboard_queries(compose_file.load_compose(REPO / "docker-compose.yml", secrets))
     assert len(queries) == sum(len(p.get("targets", [])) for p in _dashboard()["panels"])
     for _, panel, expr in queries:

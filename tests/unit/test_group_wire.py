@@ -11,18 +11,24 @@ import math
 import numpy as np
 import pytest
 import torch
-
 from conftest import _make_chunks, _net_cfg
-from services.wire.group_wire import ALIGN, ForgedValue, Signer, group_key, pack, unpack
+
 from services.update.learner_group import _frame
+from services.wire.group_wire import ALIGN, ForgedValue, Signer, group_key, pack, unpack
 
 
 def test_signed_values_refuse_changes_other_keys_other_sessions_and_other_secrets():
     signer = Signer(group_key("run-token"), "session-a")
     value = signer.sign("group/rank/1", {"rank": 1, "nonce": "n"})
     assert signer.open("group/rank/1", value) == {"rank": 1, "nonce": "n"}
-    forged = [value.replace(b'"rank":1', b'"rank":2'), value[:-1], b"", b"x" * 200, value[1:],
-              json.dumps({"rank": 1, "nonce": "n"}).encode()]
+    forged = [
+        value.replace(b'"rank":1', b'"rank":2'),
+        value[:-1],
+        b"",
+        b"x" * 200,
+        value[1:],
+        json.dumps({"rank": 1, "nonce": "n"}).encode(),
+    ]
     for raw in forged:
         with pytest.raises(ForgedValue, match="not signed with this group's secret"):
             signer.open("group/rank/1", raw)
@@ -42,11 +48,21 @@ def test_messages_round_trip_state_and_chunks_exactly():
 
     model = ActorCritic(_net_cfg())
     chunks = _make_chunks(model, team_sizes=(1, 3), T=4, E=2, seed=3)
-    state = {"model": model.state_dict(), "opt": {"state": {0: {"step": torch.tensor(3.0)}}, "groups": [(0.9, 0.999)]},
-             "rng": {"state": 2**100 + 7, "inc": 5}, "version": 4, "none": None, "nan": math.nan, "flag": True,
-             "bf16": torch.ones(3, dtype=torch.bfloat16), "empty": torch.empty(0, 5), "scalar": torch.tensor(2.5)}
-    buffer, header = pack({"state": state, "shard": chunks, "windows": (np.ones((3, 625), np.float32),
-                                                                       np.array([True, False, True]))})
+    state = {
+        "model": model.state_dict(),
+        "opt": {"state": {0: {"step": torch.tensor(3.0)}}, "groups": [(0.9, 0.999)]},
+        "rng": {"state": 2**100 + 7, "inc": 5},
+        "version": 4,
+        "none": None,
+        "nan": math.nan,
+        "flag": True,
+        "bf16": torch.ones(3, dtype=torch.bfloat16),
+        "empty": torch.empty(0, 5),
+        "scalar": torch.tensor(2.5),
+    }
+    buffer, header = pack(
+        {"state": state, "shard": chunks, "windows": (np.ones((3, 625), np.float32), np.array([True, False, True]))}
+    )
     back = unpack(buffer, header)
     for k, v in state["model"].items():
         assert torch.equal(back["state"]["model"][k], v) and back["state"]["model"][k].dtype == v.dtype, k
@@ -73,19 +89,22 @@ def _forge(header: dict, payload: int) -> tuple[torch.Tensor, int]:
     raw = json.dumps(header).encode()
     start = (len(raw) + ALIGN - 1) // ALIGN * ALIGN
     buffer = torch.zeros(start + payload, dtype=torch.uint8)
-    buffer[:len(raw)] = torch.frombuffer(bytearray(raw), dtype=torch.uint8)
+    buffer[: len(raw)] = torch.frombuffer(bytearray(raw), dtype=torch.uint8)
     return buffer, len(raw)
 
 
-@pytest.mark.parametrize("entry, why", [
-    (["object", [2], 0, 16], "is not \\[dtype"),
-    (["float32", [2] * 9, 0, 16], "rank 9 > 8"),
-    (["float32", [10**12], 0, 16], "shape: 1000000000000 is not an integer"),
-    (["float32", [4], 0, 8], "8 bytes for shape \\[4\\] of float32 \\(16\\)"),
-    (["float32", [4], 64, 16], "offset: 64 is not an integer in \\[0, 48\\]"),
-    (["float32", [2], 4, 8], "not 64-byte aligned"),
-    (["float32", [-1], 0, 16], "shape: -1"),
-])
+@pytest.mark.parametrize(
+    "entry, why",
+    [
+        (["object", [2], 0, 16], "is not \\[dtype"),
+        (["float32", [2] * 9, 0, 16], "rank 9 > 8"),
+        (["float32", [10**12], 0, 16], "shape: 1000000000000 is not an integer"),
+        (["float32", [4], 0, 8], "8 bytes for shape \\[4\\] of float32 \\(16\\)"),
+        (["float32", [4], 64, 16], "offset: 64 is not an integer in \\[0, 48\\]"),
+        (["float32", [2], 4, 8], "not 64-byte aligned"),
+        (["float32", [-1], 0, 16], "shape: -1"),
+    ],
+)
 def test_every_declared_figure_is_checked_before_a_view(entry, why):
     buffer, header = _forge({"tree": {"T": 0}, "tensors": [entry]}, 64)
     with pytest.raises(ForgedValue, match=why):
@@ -93,8 +112,12 @@ def test_every_declared_figure_is_checked_before_a_view(entry, why):
 
 
 def test_unknown_nodes_and_references_are_refused():
-    for tree, why in (({"T": 1}, "tensor reference: 1"), ({"X": 0}, "unknown node 'X'"),
-                      ({"C": {"evil": 1}}, "unknown node 'C'"), ({"a": 1, "b": 2}, "not a tree node")):
+    for tree, why in (
+        ({"T": 1}, "tensor reference: 1"),
+        ({"X": 0}, "unknown node 'X'"),
+        ({"C": {"evil": 1}}, "unknown node 'C'"),
+        ({"a": 1, "b": 2}, "not a tree node"),
+    ):
         buffer, header = _forge({"tree": tree, "tensors": [["uint8", [1], 0, 1]]}, 64)
         with pytest.raises(ForgedValue, match=why):
             unpack(buffer, header)

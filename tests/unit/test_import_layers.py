@@ -28,8 +28,10 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("task", ("teamhoi.task",)),
     ("nn", ("teamhoi.nn",)),
     # the sections teamhoi.config composes (torch-free schema modules of rl)
-    ("config sections", ("teamhoi.rl.ppo_config", "teamhoi.rl.amp_config", "teamhoi.rl.group_config",
-                         "teamhoi.rl.schedule")),
+    (
+        "config sections",
+        ("teamhoi.rl.ppo_config", "teamhoi.rl.amp_config", "teamhoi.rl.group_config", "teamhoi.rl.schedule"),
+    ),
     ("config", ("teamhoi.config",)),
     ("rl", ("teamhoi.rl",)),
     ("train", ("teamhoi.train",)),

@@ -87,8 +87,9 @@ def test_style_rewards_within_the_stated_tolerance(sampled, dtype):
     sampler, _ = sampled
     rel_tol = TOLERANCE[dtype][2]
     cfg = sampler.cfg
-    windows = torch.as_tensor(MotionDataset.from_yaml(cfg.motion_path(cfg.amp.far_motions))
-                              .sample_windows(512, np.random.default_rng(0)))
+    windows = torch.as_tensor(
+        MotionDataset.from_yaml(cfg.motion_path(cfg.amp.far_motions)).sample_windows(512, np.random.default_rng(0))
+    )
     d_np = torch.rand(len(windows), 5, generator=torch.Generator().manual_seed(2))
     full = sampler.discriminators
     _, state = _roundtrip(full.state_dict(), dtype)
@@ -97,4 +98,3 @@ def test_style_rewards_within_the_stated_tolerance(sampled, dtype):
     r32, r = full.style_reward(windows, d_np), low.style_reward(windows, d_np)
     spread = float(r32.max() - r32.min()) or 1.0
     assert float((r32 - r).abs().max()) <= rel_tol * spread
-

@@ -5,8 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teamhoi.motion import amp
 from teamhoi import rotations as R
+from teamhoi.motion import amp
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.formats import load_clip
 from teamhoi.sim import humanoid_spec as H
@@ -17,7 +17,9 @@ SHARED = REPO.parent / "shared"
 CMU = SHARED / "motions" / "cmu_amp"
 CONFORMANCE = REPO / "tests" / "conformance" / "amp_features.npz"  # tracked with the project
 # The CMU clips are not redistributed with the project: tests that need them skip without them.
-needs_shared = pytest.mark.skipif(not CMU.is_dir(), reason=f"CMU reference clips not found at {CMU} (not shipped with the project)")
+needs_shared = pytest.mark.skipif(
+    not CMU.is_dir(), reason=f"CMU reference clips not found at {CMU} (not shipped with the project)"
+)
 
 
 def test_arm_mask_indices_match_spec():
@@ -78,7 +80,9 @@ def _body_state_from_clip(clip, frames):
     lin = np.zeros(pos.shape)
     lin[:, 0] = clip.root_lin_vel[frames]
     add = lambda a: a.reshape((2, -1) + a.shape[1:]).astype(np.float32)  # noqa: E731  (E=2, n=...)
-    return BodyState(add(pos), add(quat), add(lin), add(ang), add(clip.dof_pos[frames]), add(np.zeros((len(frames), 28))))
+    return BodyState(
+        add(pos), add(quat), add(lin), add(ang), add(clip.dof_pos[frames]), add(np.zeros((len(frames), 28)))
+    )
 
 
 def test_simulator_path_equals_clip_path():

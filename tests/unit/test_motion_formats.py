@@ -6,8 +6,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teamhoi.motion import ops
 from teamhoi import rotations as R
+from teamhoi.motion import ops
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import MotionError
 from teamhoi.motion.dataset import MotionDataset
@@ -43,7 +43,7 @@ def test_reference_dataset_yaml_layout_loads_unchanged(tmp_path):
     for name in ("walk", "run"):
         shutil.copy(CMU / f"amp_humanoid_{name}.npy", tmp_path / f"amp_humanoid_{name}.npy")
     (tmp_path / "dataset_amp_humanoid.yaml").write_text(
-        "motions:\n  - file: \"amp_humanoid_walk.npy\"\n    weight: 0.5\n  - file: \"amp_humanoid_run.npy\"\n    weight: 1.5\n"
+        'motions:\n  - file: "amp_humanoid_walk.npy"\n    weight: 0.5\n  - file: "amp_humanoid_run.npy"\n    weight: 1.5\n'
     )
     ds = MotionDataset.from_yaml(tmp_path / "dataset_amp_humanoid.yaml")
     assert len(ds) == 2
@@ -91,11 +91,22 @@ def test_bvh_foreign_convention_with_mapping(tmp_path):
     # A y-up BVH, centimetres, other joint names, one frame with the left knee bent 40 deg
     # about the BVH's lateral axis (x when facing +z with y up).
     names = {j.name: f"J_{j.body}" for j in H.JOINTS}
-    lines = ["HIERARCHY", "ROOT Hips", "{", "  OFFSET 0 0 0", "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation"]
+    lines = [
+        "HIERARCHY",
+        "ROOT Hips",
+        "{",
+        "  OFFSET 0 0 0",
+        "  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation",
+    ]
 
     def joint(name, children, depth):
         ind = "  " * depth
-        out = [f"{ind}JOINT {name}", f"{ind}{{", f"{ind}  OFFSET 0 -10 0", f"{ind}  CHANNELS 3 Zrotation Xrotation Yrotation"]
+        out = [
+            f"{ind}JOINT {name}",
+            f"{ind}{{",
+            f"{ind}  OFFSET 0 -10 0",
+            f"{ind}  CHANNELS 3 Zrotation Xrotation Yrotation",
+        ]
         for c in children:
             out += joint(c, [], depth + 1)
         if not children:
@@ -209,7 +220,10 @@ def test_ops_reverse_mirror_trim_resample():
     np.testing.assert_allclose(twice.body_pos, clip.body_pos, atol=1e-12)
     m = ops.mirror(clip)
     # mirrored bodies: y negated, left and right swapped
-    swap = [H.BODY_NAMES.index(n.replace("right_", "X").replace("left_", "right_").replace("X", "left_")) for n in H.BODY_NAMES]
+    swap = [
+        H.BODY_NAMES.index(n.replace("right_", "X").replace("left_", "right_").replace("X", "left_"))
+        for n in H.BODY_NAMES
+    ]
     np.testing.assert_allclose(m.body_pos, clip.body_pos[:, swap] * [1, -1, 1], atol=1e-9)
     # a left turn mirrored turns right
     assert R.heading_angle(clip.root_quat[-1]) > 1.0 and R.heading_angle(m.root_quat[-1]) < -1.0

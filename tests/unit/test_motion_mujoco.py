@@ -31,8 +31,14 @@ def test_mujoco_playback_matches_clip_forward_kinematics():
 
 
 def _run_cli(*args, env=None):
-    return subprocess.run([sys.executable, "-m", "teamhoi.cli", "motions", *args], cwd=REPO, capture_output=True, text=True,
-                          env=env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "motions", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
 
 
 def test_cli_info_strict_builtin_sets():
@@ -47,7 +53,9 @@ def test_cli_info_fails_on_corrupt_file(tmp_path, capsys):
 
     bad = tmp_path / "bad.npz"
     bad.write_bytes(b"not a zip")
-    (tmp_path / "set.yaml").write_text(f"motions:\n  - file: bad.npz\n    weight: 1\n  - file: {REPO / 'assets' / 'motions' / 'stand.npz'}\n    weight: 1\n")
+    (tmp_path / "set.yaml").write_text(
+        f"motions:\n  - file: bad.npz\n    weight: 1\n  - file: {REPO / 'assets' / 'motions' / 'stand.npz'}\n    weight: 1\n"
+    )
     assert cli.main(["motions", "info", str(tmp_path / "set.yaml")]) == 1
     out = capsys.readouterr().out
     assert "LOAD ERROR" in out and "bad.npz" in out
@@ -90,7 +98,9 @@ def _sim_vs_clip_errors(clip, humanoid, every):
         humanoid.set_pose(clip.root_pos[t], clip.root_quat[t], clip.dof_pos[t])
         d.qvel[:] = 0.0
         d.qvel[root_dof : root_dof + 3] = clip.root_lin_vel[t]  # free joint: world linear
-        d.qvel[root_dof + 3 : root_dof + 6] = R.quat_rotate_inverse(clip.root_quat[t], clip.root_ang_vel[t])  # local angular
+        d.qvel[root_dof + 3 : root_dof + 6] = R.quat_rotate_inverse(
+            clip.root_quat[t], clip.root_ang_vel[t]
+        )  # local angular
         d.qvel[dof_adr] = hinge_rate[t]
         mujoco.mj_forward(m, d)
         a, v = [], []
@@ -102,8 +112,11 @@ def _sim_vs_clip_errors(clip, humanoid, every):
         quat.append(humanoid.body_quat_xyzw())
         ang.append(a)
         lin.append(v)
-    bs = BodyState(*(np.asarray(x, dtype=np.float32)[None] for x in (pos, quat, lin, ang)),
-                   dof_pos=clip.dof_pos[frames][None].astype(np.float32), dof_vel=hinge_rate[frames][None].astype(np.float32))
+    bs = BodyState(
+        *(np.asarray(x, dtype=np.float32)[None] for x in (pos, quat, lin, ang)),
+        dof_pos=clip.dof_pos[frames][None].astype(np.float32),
+        dof_vel=hinge_rate[frames][None].astype(np.float32),
+    )
     sim = amp_frames_from_body_state(bs)[0]
     assert sim.shape == (len(frames), 125)
     return np.abs(sim - amp_frames_from_clip_sample(clip.sample(frames / clip.fps)))

@@ -19,8 +19,16 @@ P, A = 12, 4
 
 
 def small_cfg(**kw) -> NetworkConfig:
-    base = dict(proprio_dim=P, action_dim=A, tokenizer_hidden=(32, 32), head_hidden=(64, 32), ffn_dim=64,
-                init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    base = dict(
+        proprio_dim=P,
+        action_dim=A,
+        tokenizer_hidden=(32, 32),
+        head_hidden=(64, 32),
+        ffn_dim=64,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     base.update(kw)
     return NetworkConfig(**base)
 
@@ -36,8 +44,11 @@ def make_model(seed=0, **kw) -> ActorCritic:
 
 def random_input(B: int, M: int, g: torch.Generator) -> PolicyInput:
     return PolicyInput(
-        torch.randn(B, P, generator=g), torch.randn(B, 201, generator=g), torch.randn(B, 3, generator=g),
-        torch.randn(B, M, 9, generator=g), torch.ones(B, M, dtype=torch.bool),
+        torch.randn(B, P, generator=g),
+        torch.randn(B, 201, generator=g),
+        torch.randn(B, 3, generator=g),
+        torch.randn(B, M, 9, generator=g),
+        torch.ones(B, M, dtype=torch.bool),
     )
 
 
@@ -86,8 +97,14 @@ def test_gradients_finite_for_team_sizes_1_to_16(padding):
     g = torch.Generator().manual_seed(7)
     groups = []
     for n in range(1, 17):
-        groups.append(dict(proprio=torch.randn(1, n, P, generator=g), object=torch.randn(1, n, 201, generator=g),
-                           goal=torch.randn(1, n, 3, generator=g), teammates=torch.randn(1, n, n - 1, 9, generator=g)))
+        groups.append(
+            dict(
+                proprio=torch.randn(1, n, P, generator=g),
+                object=torch.randn(1, n, 201, generator=g),
+                goal=torch.randn(1, n, 3, generator=g),
+                teammates=torch.randn(1, n, n - 1, 9, generator=g),
+            )
+        )
     inp = pack_observations(groups)
     assert inp.batch_size == sum(range(1, 17)) and inp.teammates.shape[1] == 15
     actions = torch.randn(inp.batch_size, A, generator=g)
@@ -103,12 +120,22 @@ def test_mask_mode_single_agent_skips_cross_attention():
     m = make_model(teammate_padding="mask", max_team_size=4)
     g = torch.Generator().manual_seed(8)
     single = random_input(3, 0, g)
-    mixed = pack_observations([
-        dict(proprio=single.proprio[:, None], object=single.object[:, None], goal=single.goal[:, None],
-             teammates=torch.zeros(3, 1, 0, 9)),
-        dict(proprio=torch.randn(2, 3, P, generator=g), object=torch.randn(2, 3, 201, generator=g),
-             goal=torch.randn(2, 3, 3, generator=g), teammates=torch.randn(2, 3, 2, 9, generator=g)),
-    ])
+    mixed = pack_observations(
+        [
+            dict(
+                proprio=single.proprio[:, None],
+                object=single.object[:, None],
+                goal=single.goal[:, None],
+                teammates=torch.zeros(3, 1, 0, 9),
+            ),
+            dict(
+                proprio=torch.randn(2, 3, P, generator=g),
+                object=torch.randn(2, 3, 201, generator=g),
+                goal=torch.randn(2, 3, 3, generator=g),
+                teammates=torch.randn(2, 3, 2, 9, generator=g),
+            ),
+        ]
+    )
     with torch.no_grad():
         alone = m.actor_mean(single)
         together = m.actor_mean(mixed)[:3]
@@ -138,8 +165,11 @@ def test_goal_multiplier_zero_removes_goal_information():
 
 
 def test_paper_sized_network_shapes():
-    m = ActorCritic(NetworkConfig(proprio_dim=223, action_dim=28, init="torch", tokenizer_final_relu=False,
-                                  obs_norm_parts=["proprio"]))
+    m = ActorCritic(
+        NetworkConfig(
+            proprio_dim=223, action_dim=28, init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"]
+        )
+    )
     assert m.actor.tokenizers.self_mlp[0].in_features == 223
     assert [l.out_features for l in m.actor.head if isinstance(l, torch.nn.Linear)] == [1024, 512, 28]
     assert m.actor.backbone.kinds == ("S", "C", "S", "C", "S", "C")
@@ -150,8 +180,9 @@ def test_paper_sized_network_shapes():
 
 def test_act_log_prob_and_inference_round_trip():
     m = make_model(teammate_padding="zero", max_team_size=4)
-    inp = flatten_agent_obs(np.random.randn(2, 3, P), np.random.randn(2, 3, 201), np.random.randn(2, 3, 3),
-                            np.random.randn(2, 3, 2, 9))
+    inp = flatten_agent_obs(
+        np.random.randn(2, 3, P), np.random.randn(2, 3, 201), np.random.randn(2, 3, 3), np.random.randn(2, 3, 2, 9)
+    )
     out = m.act(inp, generator=torch.Generator().manual_seed(0))
     std = np.exp(-2.9)
     z = ((out.actions - out.mean) / std).numpy()
@@ -174,8 +205,14 @@ def test_bad_config_names_field():
 def test_pack_observations_rows_and_mask():
     groups = []
     for n, E in ((1, 2), (3, 1), (2, 2)):
-        groups.append(dict(proprio=np.full((E, n, P), n, np.float32), object=np.zeros((E, n, 201), np.float32),
-                           goal=np.zeros((E, n, 3), np.float32), teammates=np.full((E, n, n - 1, 9), n, np.float32)))
+        groups.append(
+            dict(
+                proprio=np.full((E, n, P), n, np.float32),
+                object=np.zeros((E, n, 201), np.float32),
+                goal=np.zeros((E, n, 3), np.float32),
+                teammates=np.full((E, n, n - 1, 9), n, np.float32),
+            )
+        )
     inp = pack_observations(groups)
     assert inp.batch_size == 2 + 3 + 4 and inp.teammates.shape == (9, 2, 9)
     assert inp.proprio[:, 0].tolist() == [1, 1, 3, 3, 3, 2, 2, 2, 2]

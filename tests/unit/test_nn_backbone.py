@@ -25,9 +25,12 @@ def test_self_attention_block_matches_torch_encoder_layer():
     ref = nn.TransformerEncoderLayer(64, 2, 512, dropout=0.0, activation="relu", batch_first=True, norm_first=False)
     _copy_into_torch(block, ref.self_attn)
     with torch.no_grad():
-        ref.linear1.weight.copy_(block.ffn[0].weight); ref.linear1.bias.copy_(block.ffn[0].bias)
-        ref.linear2.weight.copy_(block.ffn[2].weight); ref.linear2.bias.copy_(block.ffn[2].bias)
-        ref.norm1.load_state_dict(block.norm1.state_dict()); ref.norm2.load_state_dict(block.norm2.state_dict())
+        ref.linear1.weight.copy_(block.ffn[0].weight)
+        ref.linear1.bias.copy_(block.ffn[0].bias)
+        ref.linear2.weight.copy_(block.ffn[2].weight)
+        ref.linear2.bias.copy_(block.ffn[2].bias)
+        ref.norm1.load_state_dict(block.norm1.state_dict())
+        ref.norm2.load_state_dict(block.norm2.state_dict())
     ref.eval()
     x = torch.randn(5, 4, 64)
     with torch.no_grad():

@@ -65,8 +65,15 @@ def ref_backbone(bb, agent, teammates, mask):
 def ref_net(net: TransformerNet, proprio, obj, goal, teammates, mask, goal_multiplier):
     tok = net.tokenizers
     B = proprio.shape[0]
-    agent = torch.stack([tok.action_token.expand(B, -1), ref_mlp(tok.self_mlp, proprio), ref_mlp(tok.object_mlp, obj),
-                         ref_mlp(tok.goal_mlp, goal) * goal_multiplier], dim=1)
+    agent = torch.stack(
+        [
+            tok.action_token.expand(B, -1),
+            ref_mlp(tok.self_mlp, proprio),
+            ref_mlp(tok.object_mlp, obj),
+            ref_mlp(tok.goal_mlp, goal) * goal_multiplier,
+        ],
+        dim=1,
+    )
     tm = ref_mlp(tok.teammate_mlp, teammates)
     return ref_mlp(net.head, ref_backbone(net.backbone, agent, tm, mask))
 
@@ -84,8 +91,13 @@ def batch(team_sizes, per_size, padding, gen):
         rows.append(tm)
         masks.append(m)
     B = per_size * len(team_sizes)
-    return (torch.randn(B, P, generator=gen), torch.randn(B, 201, generator=gen), torch.randn(B, 3, generator=gen),
-            torch.cat(rows), torch.cat(masks))
+    return (
+        torch.randn(B, P, generator=gen),
+        torch.randn(B, 201, generator=gen),
+        torch.randn(B, 3, generator=gen),
+        torch.cat(rows),
+        torch.cat(masks),
+    )
 
 
 def grads(net, out, weight):
@@ -97,9 +109,18 @@ def grads(net, out, weight):
 def small_net(padding):
     """Paper token width and heads (d = 64, 2 heads: the fused products' shapes), narrower
     MLPs (test speed)."""
-    cfg = NetworkConfig(proprio_dim=31, action_dim=5, teammate_padding=padding, max_team_size=8,
-                        tokenizer_hidden=(32, 16), ffn_dim=96, head_hidden=(48, 24),
-                        init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])
+    cfg = NetworkConfig(
+        proprio_dim=31,
+        action_dim=5,
+        teammate_padding=padding,
+        max_team_size=8,
+        tokenizer_hidden=(32, 16),
+        ffn_dim=96,
+        head_hidden=(48, 24),
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     torch.manual_seed(0)
     net = TransformerNet(cfg, cfg.action_dim)
     net.cfg = cfg
@@ -108,8 +129,11 @@ def small_net(padding):
 
 NETS = {p: small_net(p) for p in ("zero", "mask")}
 
-CASES = [("zero", [n]) for n in range(1, 9)] + [("mask", [n]) for n in range(1, 9)] + \
-        [("zero", list(range(1, 9))), ("mask", list(range(1, 9))), ("mask", [1, 2])]
+CASES = (
+    [("zero", [n]) for n in range(1, 9)]
+    + [("mask", [n]) for n in range(1, 9)]
+    + [("zero", list(range(1, 9))), ("mask", list(range(1, 9))), ("mask", [1, 2])]
+)
 
 
 @pytest.mark.parametrize("padding,team_sizes", CASES)
@@ -133,8 +157,12 @@ def test_optimised_forward_backward_equals_reference(padding, team_sizes):
 def test_checkpoint_keys_unchanged():
     """The fused products read the separate q / k / v parameters: the state-dict layout is the
     one older checkpoints have."""
-    net = TransformerNet(NetworkConfig(proprio_dim=31, action_dim=5,
-                                       init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"]), 5)
+    net = TransformerNet(
+        NetworkConfig(
+            proprio_dim=31, action_dim=5, init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"]
+        ),
+        5,
+    )
     keys = set(net.state_dict())
     for i in range(6):
         for proj in ("q", "k", "v", "out"):

@@ -30,8 +30,11 @@ def _apply(m, x):
     return x[..., perm] * sign
 
 
-@pytest.mark.parametrize("m", [object_mirror(), GOAL_MIRROR, TEAMMATE_MIRROR, MOVER_PROPRIO_MIRROR,
-                               MOVER_ACTION_MIRROR], ids=["object", "goal", "teammates", "proprio", "action"])  # fmt: skip
+@pytest.mark.parametrize(
+    "m",
+    [object_mirror(), GOAL_MIRROR, TEAMMATE_MIRROR, MOVER_PROPRIO_MIRROR, MOVER_ACTION_MIRROR],
+    ids=["object", "goal", "teammates", "proprio", "action"],
+)
 def test_every_map_is_an_involution(m):
     x = np.random.default_rng(0).normal(size=(5, len(m[0])))
     np.testing.assert_array_equal(_apply(m, _apply(m, x)), x)
@@ -47,8 +50,9 @@ def _observe(b, raw, table, target):
     return kin.proprio[0], t.object[0], t.goal[0], obs_mod.drop_self(t.teammates)[0]
 
 
-@pytest.mark.parametrize("table, atol, hand_atol", [("square", 2e-3, 2e-3), ("round", 2e-3, 2e-3),
-                                                   ("rectangle", 2.5e-2, 0.11)])  # fmt: skip
+@pytest.mark.parametrize(
+    "table, atol, hand_atol", [("square", 2e-3, 2e-3), ("round", 2e-3, 2e-3), ("rectangle", 2.5e-2, 0.11)]
+)
 def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_atol, mover_scene):
     """Movers walk into the table and push it; the scene reflected in the world x axis
     (through the table centre), driven by the mirrored actions, must observe exactly the
@@ -72,7 +76,7 @@ def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_at
             mujoco.mj_kinematics(m, d)
             raw.read([d])
     tq = scenes[0][1].layout.table_qpos
-    assert np.linalg.norm(scenes[0][2].qpos[tq:tq + 2]) > 0.01, "the movers pushed the table"
+    assert np.linalg.norm(scenes[0][2].qpos[tq : tq + 2]) > 0.01, "the movers pushed the table"
     orig = _observe(scenes[0][1], scenes[0][3], table, target)
     mirr = _observe(scenes[1][1], scenes[1][3], table, target * np.array([1.0, -1.0, 1.0]))
     maps = (MOVER_PROPRIO_MIRROR, object_mirror(), GOAL_MIRROR, TEAMMATE_MIRROR)
@@ -85,9 +89,19 @@ def test_maps_equal_the_observations_of_the_reflected_scene(table, atol, hand_at
 
 
 def _net(**kw):
-    base = dict(proprio_dim=10, action_dim=4, token_dim=16, tokenizer_hidden=(16,), ffn_dim=16, num_layers=2,
-                head_hidden=(16,), max_team_size=4, init="torch", tokenizer_final_relu=False,
-                obs_norm_parts=["proprio"])
+    base = dict(
+        proprio_dim=10,
+        action_dim=4,
+        token_dim=16,
+        tokenizer_hidden=(16,),
+        ffn_dim=16,
+        num_layers=2,
+        head_hidden=(16,),
+        max_team_size=4,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
     cfg = NetworkConfig(**{**base, **kw})
     torch.manual_seed(0)
     return ActorCritic(cfg)
@@ -132,9 +146,15 @@ def test_symmetric_policy_has_no_sideways_command_on_a_symmetric_input():
     straight ahead) gets zero leftward velocity and yaw rate."""
     net = _net(mirror_symmetry=True)
     inp = _inputs(b=1, mates=1)
-    inp = flatten_agent_obs(*(0.5 * (x + y) for x, y in zip(
-        (inp.proprio, inp.object, inp.goal, inp.teammates),
-        (lambda q: (q.proprio, q.object, q.goal, q.teammates))(_mirrored(inp)))))  # fmt: skip
+    inp = flatten_agent_obs(
+        *(
+            0.5 * (x + y)
+            for x, y in zip(
+                (inp.proprio, inp.object, inp.goal, inp.teammates),
+                (lambda q: (q.proprio, q.object, q.goal, q.teammates))(_mirrored(inp)),
+            )
+        )
+    )
     with torch.no_grad():
         m = net.actor_mean(inp)[0]
     assert abs(float(m[1])) < 1e-6 and abs(float(m[2])) < 1e-6

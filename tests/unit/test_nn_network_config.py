@@ -19,11 +19,28 @@ torch.set_num_threads(1)
 
 # learner.network_config of a mover_formation checkpoint written before the schemas were
 # merged (tuples, the mirror named by its body), exactly as torch.load returns it.
-OLD_MOVER = {"proprio_dim": 10, "action_dim": 4, "architecture": "teamhoi", "teammate_padding": "mask",
-             "max_team_size": 8, "token_dim": 32, "tokenizer_hidden": (64,), "num_layers": 2, "heads": 2,
-             "ffn_dim": 64, "head_hidden": (128, 128), "log_std": -1.0, "goal_multiplier": 0.0,
-             "obs_norm_parts": ("proprio", "object", "goal", "teammates"), "obs_norm_clip": 5.0, "value_norm": True,
-             "value_norm_clip": None, "tokenizer_final_relu": False, "init": "torch", "mirror_symmetry": "mover"}
+OLD_MOVER = {
+    "proprio_dim": 10,
+    "action_dim": 4,
+    "architecture": "teamhoi",
+    "teammate_padding": "mask",
+    "max_team_size": 8,
+    "token_dim": 32,
+    "tokenizer_hidden": (64,),
+    "num_layers": 2,
+    "heads": 2,
+    "ffn_dim": 64,
+    "head_hidden": (128, 128),
+    "log_std": -1.0,
+    "goal_multiplier": 0.0,
+    "obs_norm_parts": ("proprio", "object", "goal", "teammates"),
+    "obs_norm_clip": 5.0,
+    "value_norm": True,
+    "value_norm_clip": None,
+    "tokenizer_final_relu": False,
+    "init": "torch",
+    "mirror_symmetry": "mover",
+}
 
 
 def test_the_run_configs_network_section_is_the_networks_config():
@@ -42,10 +59,13 @@ def test_the_builder_sets_the_run_derived_fields():
     assert (net.proprio_dim, net.action_dim, net.goal_multiplier) == (223, 28, 0.0)  # stage 1: no goal (spec 9)
     assert (net.value_norm, net.value_norm_clip) == (True, 3.0)
     assert net.obs_norm_parts == ["proprio", "object", "goal"]
-    assert dataclasses.replace(net, proprio_dim=None, action_dim=None, goal_multiplier=1.0,
-                               value_norm_clip=None) == cfg.network  # every key straight from the section
-    off = network_config(load_config("stage2", overrides=["ppo.obs_normalization=false",
-                                                          "ppo.value_normalization=false"]), 223, 28)
+    assert (
+        dataclasses.replace(net, proprio_dim=None, action_dim=None, goal_multiplier=1.0, value_norm_clip=None)
+        == cfg.network
+    )  # every key straight from the section
+    off = network_config(
+        load_config("stage2", overrides=["ppo.obs_normalization=false", "ppo.value_normalization=false"]), 223, 28
+    )
     assert (off.obs_norm_parts, off.value_norm, off.goal_multiplier) == ([], False, 1.0)
     with pytest.raises(ValueError, match="not run-level or derived.*allowed: \\['action_dim'"):
         NetworkConfig.from_config(cfg.network, token_dim=8)
@@ -80,11 +100,18 @@ def test_an_old_stored_config_loads_and_is_written_back_in_the_same_form():
 def test_a_stored_config_without_the_later_fields_gets_the_values_of_its_time():
     """Fields added after a checkpoint was written take the defaults the network had then,
     not today's method defaults."""
-    early = {k: v for k, v in OLD_MOVER.items()
-             if k not in ("tokenizer_final_relu", "init", "mirror_symmetry", "obs_norm_parts")}
+    early = {
+        k: v
+        for k, v in OLD_MOVER.items()
+        if k not in ("tokenizer_final_relu", "init", "mirror_symmetry", "obs_norm_parts")
+    }
     got = NetworkConfig.from_dict(early)
-    assert (got.tokenizer_final_relu, got.init, got.mirror_symmetry, got.obs_norm_parts) == \
-        (False, "torch", False, ["proprio"])
+    assert (got.tokenizer_final_relu, got.init, got.mirror_symmetry, got.obs_norm_parts) == (
+        False,
+        "torch",
+        False,
+        ["proprio"],
+    )
     assert NetworkConfig.from_dict({}).proprio_dim == STORED_DEFAULTS["proprio_dim"] == 223
     with pytest.raises(ValueError, match="unknown field\\(s\\) \\['width'\\]"):
         NetworkConfig.from_dict({**OLD_MOVER, "width": 3})

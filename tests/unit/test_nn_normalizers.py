@@ -64,8 +64,13 @@ def test_outlier_scores_judge_a_chunk_against_the_statistics():
     floors = {"proprio": torch.full((4,), 0.1)}
     assert norm.outlier_scores({"proprio": torch.randn(16, 4)}, floors) == {}  # no statistics yet
     z = torch.zeros(1, 0, 9)
-    norm.update(torch.randn(4096, 4), torch.zeros(4096, 201), torch.zeros(4096, 3), z.expand(4096, 0, 9),
-                torch.zeros(4096, 0, dtype=torch.bool))
+    norm.update(
+        torch.randn(4096, 4),
+        torch.zeros(4096, 201),
+        torch.zeros(4096, 3),
+        z.expand(4096, 0, 9),
+        torch.zeros(4096, 0, dtype=torch.bool),
+    )
     honest = norm.outlier_scores({"proprio": torch.randn(64, 4)}, floors)["proprio"]
     assert 0.8 < honest < 1.5
     far = torch.randn(64, 4)

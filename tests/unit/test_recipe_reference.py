@@ -39,20 +39,42 @@ RECIPE = [
     ("gradient clipping", "ppo.max_grad_norm", _per(0.0), f"{CFG}: grad_norm 1.0, truncate_grads False"),
     ("gradient clipping (D)", "amp.max_grad_norm", _per(0.0), f"{TRANS}: D trained in the PPO step, never clipped"),
     ("minibatch unit", "ppo.minibatch_unit", _per("env_rows"), f"{AGENT}: minibatch_size counts env rows x slots"),
-    ("minibatch", "ppo.minibatch_size", _per(16384, 8192, lambda n: 16384 if n <= 4 else 8192),
-     f"{CFG}: minibatch_size 16384; {AGENT}: 8192 when num_agents > 4"),
-    ("input normalisation", "network.obs_norm_parts", _per(["proprio", "object", "goal"]),
-     f"{AGENT}: RunningMeanStd over self_obs_size (427 entries)"),
+    (
+        "minibatch",
+        "ppo.minibatch_size",
+        _per(16384, 8192, lambda n: 16384 if n <= 4 else 8192),
+        f"{CFG}: minibatch_size 16384; {AGENT}: 8192 when num_agents > 4",
+    ),
+    (
+        "input normalisation",
+        "network.obs_norm_parts",
+        _per(["proprio", "object", "goal"]),
+        f"{AGENT}: RunningMeanStd over self_obs_size (427 entries)",
+    ),
     ("input clamp", "network.obs_norm_clip", _per(5.0), "rl_games running_mean_std: clamp +-5"),
-    ("value normalisation", "ppo.value_norm_update", _per("values_and_returns"),
-     f"{AGENT}: value_mean_std(values) then value_mean_std(returns)"),
+    (
+        "value normalisation",
+        "ppo.value_norm_update",
+        _per("values_and_returns"),
+        f"{AGENT}: value_mean_std(values) then value_mean_std(returns)",
+    ),
     ("value clamp", "ppo.value_norm_clip", _per(5.0), "rl_games running_mean_std: clamp +-5"),
     ("time-limit truncation", "ppo.bootstrap_truncated", _per(True), f"{AGENT}: next_vals *= (1 - terminate)"),
-    ("discriminator schedule", "amp.schedule", _per("per_ppo_minibatch"), f"{TRANS}: calc_gradients, one D loss per PPO mb"),
+    (
+        "discriminator schedule",
+        "amp.schedule",
+        _per("per_ppo_minibatch"),
+        f"{TRANS}: calc_gradients, one D loss per PPO mb",
+    ),
     ("D rows per step", "amp.ppo_rows_factor", _per(1.5), f"{TRANS}: amp_multiplier = 1.5"),
     ("D demo windows", "amp.minibatch_size", _per(4096), f"{CFG}: amp_minibatch_size 4096"),
     ("D_full far samples", "amp.full_min_samples", _per(500), f"{TRANS}: n_outside > 500"),
-    ("tokeniser last layer", "network.tokenizer_final_relu", _per(True), f"{NET}: _build_mlp units + [64], relu after each"),
+    (
+        "tokeniser last layer",
+        "network.tokenizer_final_relu",
+        _per(True),
+        f"{NET}: _build_mlp units + [64], relu after each",
+    ),
     ("initialisation", "network.init", _per("reference"), f"{NET}: torch.nn.init.zeros_(m.bias) in the tokenisers"),
     ("D logit init", "amp.logit_init_scale", _per(1.0), f"{NET}: uniform_(_disc_logits.weight, -1, 1)"),
     ("teammate padding", "network.teammate_padding", _per("zero"), f"{NET}: zero pad to training num_humanoids"),
@@ -67,10 +89,18 @@ RECIPE = [
 ]
 
 # The mover preset (`teamhoi bench mover-formation`) keeps the values it was tuned with.
-MOVER = {"ppo.max_grad_norm": 1.0, "ppo.minibatch_unit": "agent_samples", "ppo.value_norm_update": "returns",
-         "ppo.value_norm_clip": None, "network.tokenizer_final_relu": False, "network.init": "torch",
-         "network.teammate_padding": "mask", "envs.fall_grace_steps": 2, "envs.grace_table_height": True,
-         "ppo.bootstrap_truncated": True}
+MOVER = {
+    "ppo.max_grad_norm": 1.0,
+    "ppo.minibatch_unit": "agent_samples",
+    "ppo.value_norm_update": "returns",
+    "ppo.value_norm_clip": None,
+    "network.tokenizer_final_relu": False,
+    "network.init": "torch",
+    "network.teammate_padding": "mask",
+    "envs.fall_grace_steps": 2,
+    "envs.grace_table_height": True,
+    "ppo.bootstrap_truncated": True,
+}
 
 
 def _get(cfg, key):
@@ -100,29 +130,47 @@ def _chunks(T=4, E=3, sizes=(1, 2, 3), seed=0):
     rng = np.random.default_rng(seed)
     out = []
     for n in sizes:
-        out.append(RolloutChunk(
-            team_size=n, table="square", policy_version=0, discriminator_version=0,
-            obs_proprio=rng.normal(size=(T, E, n, 223)).astype(np.float32),
-            obs_object=rng.normal(size=(T, E, n, 201)).astype(np.float32),
-            obs_goal=rng.normal(size=(T, E, n, 3)).astype(np.float32),
-            obs_teammates=rng.normal(size=(T, E, n, n - 1, 9)).astype(np.float32),
-            actions=rng.normal(size=(T, E, n, 28)).astype(np.float32) * 0.1,
-            log_probs=rng.normal(size=(T, E, n)).astype(np.float32),
-            values=rng.normal(size=(T, E, n)).astype(np.float32),
-            rewards=rng.random(size=(T, E, n)).astype(np.float32),
-            dones=np.zeros((T, E), bool), bootstrap_values=np.zeros((E, n), np.float32),
-            task_rewards=np.zeros((T, E, n), np.float32), style_rewards=np.zeros((T, E, n), np.float32),
-            amp_windows=None, np_dist_windows=None,
-        ))
+        out.append(
+            RolloutChunk(
+                team_size=n,
+                table="square",
+                policy_version=0,
+                discriminator_version=0,
+                obs_proprio=rng.normal(size=(T, E, n, 223)).astype(np.float32),
+                obs_object=rng.normal(size=(T, E, n, 201)).astype(np.float32),
+                obs_goal=rng.normal(size=(T, E, n, 3)).astype(np.float32),
+                obs_teammates=rng.normal(size=(T, E, n, n - 1, 9)).astype(np.float32),
+                actions=rng.normal(size=(T, E, n, 28)).astype(np.float32) * 0.1,
+                log_probs=rng.normal(size=(T, E, n)).astype(np.float32),
+                values=rng.normal(size=(T, E, n)).astype(np.float32),
+                rewards=rng.random(size=(T, E, n)).astype(np.float32),
+                dones=np.zeros((T, E), bool),
+                bootstrap_values=np.zeros((E, n), np.float32),
+                task_rewards=np.zeros((T, E, n), np.float32),
+                style_rewards=np.zeros((T, E, n), np.float32),
+                amp_windows=None,
+                np_dist_windows=None,
+            )
+        )
     return out
 
 
 def _small_net():
     from teamhoi.nn.actor_critic import NetworkConfig
 
-    return NetworkConfig(proprio_dim=223, action_dim=28, tokenizer_hidden=(16,), token_dim=8, ffn_dim=16,
-                         num_layers=2, head_hidden=(16,), max_team_size=4, init="torch", tokenizer_final_relu=False,
-                         obs_norm_parts=["proprio"])
+    return NetworkConfig(
+        proprio_dim=223,
+        action_dim=28,
+        tokenizer_hidden=(16,),
+        token_dim=8,
+        ffn_dim=16,
+        num_layers=2,
+        head_hidden=(16,),
+        max_team_size=4,
+        init="torch",
+        tokenizer_final_relu=False,
+        obs_norm_parts=["proprio"],
+    )
 
 
 def test_env_row_minibatches_keep_each_rows_agents_together():
@@ -199,9 +247,19 @@ def test_discriminator_steps_once_per_ppo_minibatch_and_gates_d_full():
     def demos(count, rng):
         return rng.normal(size=(count, AMP_INPUT_DIM)).astype(np.float32)
 
-    cfg = AMPConfig(hidden_sizes=(32, 16), minibatch_size=8, replay_size=512, demo_buffer_size=256,
-                    demo_refresh=8, schedule="per_ppo_minibatch", ppo_epochs=3, ppo_minibatch_size=10,
-                    full_min_samples=4, max_grad_norm=1.0, logit_init_scale=None)
+    cfg = AMPConfig(
+        hidden_sizes=(32, 16),
+        minibatch_size=8,
+        replay_size=512,
+        demo_buffer_size=256,
+        demo_refresh=8,
+        schedule="per_ppo_minibatch",
+        ppo_epochs=3,
+        ppo_minibatch_size=10,
+        full_min_samples=4,
+        max_grad_norm=1.0,
+        logit_init_scale=None,
+    )
     learner = DiscriminatorLearner(cfg, demo_full=demos, demo_masked=demos)
     rows = np.array([1, 2, 3] * 10)  # 30 environment rows, 60 windows
     x = torch.randn(int(rows.sum()), AMP_INPUT_DIM)
@@ -240,9 +298,11 @@ def test_agent_amp_frames_are_clamped_and_falls_count_from_the_second_step():
 # --------------------------------------------------------------------------- the recipe's effects (issue 33)
 
 REFERENCE_SCHEDULE = {  # envs, rows, minibatches per epoch, rows per minibatch, discriminator steps
-    "stage1": (1024, 32768, 2, 16384, 12), "stage2": (1024, 32768, 2, 16384, 12),
+    "stage1": (1024, 32768, 2, 16384, 12),
+    "stage2": (1024, 32768, 2, 16384, 12),
     "finetune": (1024, 32768, 4, 8192, 24),
-    "coohoi_star_2": (1024, 32768, 2, 16384, 12), "coohoi_star_4": (1024, 32768, 2, 16384, 12),
+    "coohoi_star_2": (1024, 32768, 2, 16384, 12),
+    "coohoi_star_4": (1024, 32768, 2, 16384, 12),
     "coohoi_star_8": (1024, 32768, 4, 8192, 24),
 }
 
@@ -271,11 +331,21 @@ def test_schedule_line_of_config_show(capsys):
 
     from teamhoi.commands import config as config_cmd
 
-    args = argparse.Namespace(config_command="show", preset="finetune", config=None, overrides=[], preset_scale=None,
-                              init_from=None, format="yaml", schedule=True)
+    args = argparse.Namespace(
+        config_command="show",
+        preset="finetune",
+        config=None,
+        overrides=[],
+        preset_scale=None,
+        init_from=None,
+        format="yaml",
+        schedule=True,
+    )
     assert config_cmd.run(args) == 0
-    assert capsys.readouterr().out == ("schedule: envs 1024, rows per iteration 32768, agent-steps per iteration "
-                                       "163680, minibatches per epoch 4, discriminator steps per iteration 24\n")
+    assert capsys.readouterr().out == (
+        "schedule: envs 1024, rows per iteration 32768, agent-steps per iteration "
+        "163680, minibatches per epoch 4, discriminator steps per iteration 24\n"
+    )
 
 
 def test_the_dry_run_counts_what_the_learners_do():
@@ -284,8 +354,17 @@ def test_the_dry_run_counts_what_the_learners_do():
     from teamhoi.rl.iteration_schedule import iteration_schedule
     from teamhoi.rl.ppo import PPOLearner
 
-    cfg = load_config("smoke", overrides=["envs.team_sizes=[1,2,3]", "envs.envs_per_group=3", "ppo.horizon=4",
-                                          "ppo.minibatch_size=10", "ppo.epochs=2", "network.max_team_size=3"])
+    cfg = load_config(
+        "smoke",
+        overrides=[
+            "envs.team_sizes=[1,2,3]",
+            "envs.envs_per_group=3",
+            "ppo.horizon=4",
+            "ppo.minibatch_size=10",
+            "ppo.epochs=2",
+            "network.max_team_size=3",
+        ],
+    )
     s = iteration_schedule(cfg)
     assert (s.rows, s.agent_steps, s.minibatches_per_epoch) == (36, 72, 4)
     learner = PPOLearner(_small_net(), cfg.ppo)
@@ -319,9 +398,18 @@ def _ratio_learner(**kw):
     def demos(count, rng):
         return rng.normal(size=(count, AMP_INPUT_DIM)).astype(np.float32)
 
-    cfg = AMPConfig(hidden_sizes=(32, 16), minibatch_size=40, replay_size=400, replay_keep_prob=0.5,
-                    demo_buffer_size=256, demo_refresh=8, ppo_epochs=2, ppo_minibatch_size=30, full_min_samples=10,
-                    **kw)
+    cfg = AMPConfig(
+        hidden_sizes=(32, 16),
+        minibatch_size=40,
+        replay_size=400,
+        replay_keep_prob=0.5,
+        demo_buffer_size=256,
+        demo_refresh=8,
+        ppo_epochs=2,
+        ppo_minibatch_size=30,
+        full_min_samples=10,
+        **kw,
+    )
     return DiscriminatorLearner(cfg, demo_full=demos, demo_masked=demos)
 
 
@@ -360,15 +448,24 @@ def test_stage_change_starts_with_empty_buffers_unless_asked(tmp_path):
     from teamhoi.train.init_from import init_learners, load_init_source
     from teamhoi.train.single_process import SingleProcessTrainer
 
-    tiny = ["amp.hidden_sizes=[32,16]", "amp.replay_size=256", "amp.demo_buffer_size=256", "amp.demo_refresh=16",
-            "train.iterations=1", "train.checkpoint_interval=0"]
+    tiny = [
+        "amp.hidden_sizes=[32,16]",
+        "amp.replay_size=256",
+        "amp.demo_buffer_size=256",
+        "amp.demo_refresh=16",
+        "train.iterations=1",
+        "train.checkpoint_interval=0",
+    ]
     src = SingleProcessTrainer(load_config("smoke", overrides=tiny + [f"train.output_dir={tmp_path / 'a'}"]))
     src.iteration()
     src.save(tmp_path / "a")
     assert len(src.disc.replay) > 0
     for take, expected in ((False, 0), (True, len(src.disc.replay))):
-        cfg = load_config("smoke", overrides=tiny + [f"train.output_dir={tmp_path / str(take)}",
-                                                     f"train.init_from_buffers={str(take).lower()}"])
+        cfg = load_config(
+            "smoke",
+            overrides=tiny
+            + [f"train.output_dir={tmp_path / str(take)}", f"train.init_from_buffers={str(take).lower()}"],
+        )
         trainer = SingleProcessTrainer(cfg)
         record = init_learners(trainer.learner, trainer.disc, load_init_source(tmp_path / "a"), cfg)
         assert len(trainer.disc.replay) == expected, record
@@ -393,7 +490,9 @@ def test_initial_biases_and_tokens_are_the_references():
             assert bound * 0.95 < float(w.abs().max()) <= bound
     assert float(model.critic.tokenizers.action_token.abs().max()) == 0  # never initialised in the reference
     assert 0 < float(model.actor.tokenizers.action_token.abs().max()) < 0.2  # trunc_normal_(std=0.02)
-    pair = DiscriminatorPair(cfg.amp.hidden_sizes, logit_init_scale=cfg.amp.logit_init_scale)  # as the learner builds it
+    pair = DiscriminatorPair(
+        cfg.amp.hidden_sizes, logit_init_scale=cfg.amp.logit_init_scale
+    )  # as the learner builds it
     for disc in (pair.full, pair.masked):
         trunk = [m for m in disc.trunk.modules() if isinstance(m, torch.nn.Linear)]
         assert len(trunk) == 2 and all(float(m.bias.abs().max()) == 0 for m in trunk)
@@ -434,15 +533,35 @@ def test_chained_stage_two_starts_with_real_goal_statistics(tmp_path):
     from teamhoi.train.curriculum import scaled_config
     from teamhoi.train.init_from import state_digest
 
-    out = subprocess.run([sys.executable, "-m", "teamhoi.cli", "train", "--single-process", "--curriculum", "paper",
-                          "--preset-scale", "smoke", "--iterations-per-stage", "2,1,1", "--output", "cur"],
-                         cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "teamhoi.cli",
+            "train",
+            "--single-process",
+            "--curriculum",
+            "paper",
+            "--preset-scale",
+            "smoke",
+            "--iterations-per-stage",
+            "2,1,1",
+            "--output",
+            "cur",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     final1 = load_checkpoint(tmp_path / "cur/stage1/ckpt_00000002.pt")["learner"]["model"]
     record = json.loads((tmp_path / "cur/stage2/init_from.json").read_text())
     assert record["start_weights_sha256"] == state_digest(final1)  # stage 2 starts from these statistics
     goal = RunningMeanStd(3)
-    goal.load_state_dict({k.rsplit(".", 1)[1]: v for k, v in final1.items() if k.startswith("obs_normalizer.norms.goal.")})
+    goal.load_state_dict(
+        {k.rsplit(".", 1)[1]: v for k, v in final1.items() if k.startswith("obs_normalizer.norms.goal.")}
+    )
     # Goals lie 3..10 m away in a random direction: each horizontal axis has variance ~ E[r^2] / 2 = 23.
     stage1 = scaled_config("stage1", "smoke")  # every agent sample of stage 1, once per epoch (per minibatch)
     assert float(goal.count) == 2 * stage1.ppo.epochs * iteration_schedule(stage1).agent_steps

@@ -71,9 +71,20 @@ def _demo(offset):
 
 
 def small_learner(seed=0, **kw):
-    base = dict(hidden_sizes=(32, 16), minibatch_size=32, epochs=2, replay_size=200, demo_buffer_size=300,
-                demo_refresh=16, learning_rate=1e-3, seed=seed, schedule="epochs", max_grad_norm=1.0,
-                full_min_samples=0, logit_init_scale=None)
+    base = dict(
+        hidden_sizes=(32, 16),
+        minibatch_size=32,
+        epochs=2,
+        replay_size=200,
+        demo_buffer_size=300,
+        demo_refresh=16,
+        learning_rate=1e-3,
+        seed=seed,
+        schedule="epochs",
+        max_grad_norm=1.0,
+        full_min_samples=0,
+        logit_init_scale=None,
+    )
     base.update(kw)
     return DiscriminatorLearner(AMPConfig(**base), _demo(1.0), _demo(-1.0))
 
@@ -149,9 +160,24 @@ def test_config_from_run_config_section():
     cfg = AMPConfig.from_config(run.amp, ppo=run.ppo, device="cpu", seed=run.seed)
     assert (cfg.ppo_epochs, cfg.ppo_minibatch_size, cfg.ppo_minibatch_unit) == (3, 16, "agent_samples")
     assert (cfg.device, cfg.seed, run.amp.seed) == ("cpu", 4, 4)  # seed: run-level, synced from train.seed
-    for name in ("learning_rate", "loss_weight", "gradient_penalty", "logit_reg", "weight_decay", "minibatch_size",
-                 "replay_size", "replay_keep_prob", "demo_buffer_size", "demo_refresh", "style_reward_scale",
-                 "hidden_sizes", "full_min_samples", "schedule", "max_grad_norm", "logit_init_scale"):
+    for name in (
+        "learning_rate",
+        "loss_weight",
+        "gradient_penalty",
+        "logit_reg",
+        "weight_decay",
+        "minibatch_size",
+        "replay_size",
+        "replay_keep_prob",
+        "demo_buffer_size",
+        "demo_refresh",
+        "style_reward_scale",
+        "hidden_sizes",
+        "full_min_samples",
+        "schedule",
+        "max_grad_norm",
+        "logit_init_scale",
+    ):
         assert getattr(cfg, name) == getattr(run.amp, name), name
     keys = run.to_dict()["amp"]
     assert not {"ppo_epochs", "ppo_minibatch_size", "ppo_minibatch_unit", "device", "seed"} & set(keys)

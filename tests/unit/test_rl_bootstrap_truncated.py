@@ -12,8 +12,18 @@ from teamhoi.task.env import CarryEnv, EnvConfig
 
 
 def _env(auto_reset: bool) -> CarryEnv:
-    return CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=2, body="mover", seed=4,
-                              episode_length=6, auto_reset=auto_reset))  # fmt: skip
+    return CarryEnv(
+        EnvConfig(
+            team_size=2,
+            table="square",
+            stage="stage1",
+            num_envs=2,
+            body="mover",
+            seed=4,
+            episode_length=6,
+            auto_reset=auto_reset,
+        )
+    )
 
 
 def test_final_obs_is_the_pre_reset_observation_of_a_truncated_episode():
@@ -35,11 +45,19 @@ def test_final_obs_is_the_pre_reset_observation_of_a_truncated_episode():
 def _collect(bootstrap: bool):
     from teamhoi.rl.rollout import Sampler
 
-    cfg = load_config("mover_formation", overrides=[
-        f"ppo.bootstrap_truncated={str(bootstrap).lower()}", "envs.team_sizes=[2,3]", "envs.team_size_share=null",
-        "envs.tables=[square]",
-        "envs.episode_length=10", "envs.stagger_episodes=false", "envs.agents_per_group=null",
-        "ppo.minibatch_size=64"])  # fmt: skip
+    cfg = load_config(
+        "mover_formation",
+        overrides=[
+            f"ppo.bootstrap_truncated={str(bootstrap).lower()}",
+            "envs.team_sizes=[2,3]",
+            "envs.team_size_share=null",
+            "envs.tables=[square]",
+            "envs.episode_length=10",
+            "envs.stagger_episodes=false",
+            "envs.agents_per_group=null",
+            "ppo.minibatch_size=64",
+        ],
+    )
     torch.manual_seed(0)
     sampler = Sampler(cfg, num_envs=2, seed=0)
     torch.manual_seed(1)
@@ -53,11 +71,13 @@ def _collect(bootstrap: bool):
     finals = []
     orig_step = [env.step for env in sampler.envs]
     for env, step in zip(sampler.envs, orig_step):
+
         def wrapped(a, step=step, env=env):
             out = step(a)
             if out.final_obs is not None:
                 finals.append((env.team_size, out.final_obs))
             return out
+
         env.step = wrapped
     return cfg, model, sampler.collect(horizon=12), finals
 

@@ -18,8 +18,9 @@ def test_the_config_picks_the_model():
     assert exploration_noise(load_config("smoke").ppo) == IndependentNoise()
     mover = exploration_noise(load_config("mover_formation").ppo)
     assert mover == TeamCorrelatedNoise(0.8, "table", (2,))
-    heading = exploration_noise(load_config("mover_formation", overrides=["ppo.team_noise_frame=heading",
-                                                                          "ppo.team_noise_team_sizes=null"]).ppo)
+    heading = exploration_noise(
+        load_config("mover_formation", overrides=["ppo.team_noise_frame=heading", "ppo.team_noise_team_sizes=null"]).ppo
+    )
     assert heading == TeamCorrelatedNoise(0.8, "heading", None)
     with pytest.raises(ValueError, match="team_noise_frame"):
         TeamCorrelatedNoise(0.5, "world")
@@ -29,13 +30,27 @@ def test_the_config_picks_the_model():
 
 def _model_and_input(rows_per_env=3, envs=2, P=12, A=4):
     torch.manual_seed(0)
-    m = ActorCritic(NetworkConfig(proprio_dim=P, action_dim=A, tokenizer_hidden=(16,), head_hidden=(32,),
-                                  ffn_dim=32, log_std=-1.0,
-                                  init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])).eval()
+    m = ActorCritic(
+        NetworkConfig(
+            proprio_dim=P,
+            action_dim=A,
+            tokenizer_hidden=(16,),
+            head_hidden=(32,),
+            ffn_dim=32,
+            log_std=-1.0,
+            init="torch",
+            tokenizer_final_relu=False,
+            obs_norm_parts=["proprio"],
+        )
+    ).eval()
     rng = np.random.default_rng(0)
     n = rows_per_env
-    inp = flatten_agent_obs(rng.normal(size=(envs, n, P)), rng.normal(size=(envs, n, 201)),
-                            rng.normal(size=(envs, n, 3)), rng.normal(size=(envs, n, n - 1, 9)))
+    inp = flatten_agent_obs(
+        rng.normal(size=(envs, n, P)),
+        rng.normal(size=(envs, n, 201)),
+        rng.normal(size=(envs, n, 3)),
+        rng.normal(size=(envs, n, n - 1, 9)),
+    )
     return m, inp
 
 
@@ -54,8 +69,9 @@ def test_team_correlated_model_is_the_function_with_the_table_vector():
     m, inp = _model_and_input()
     model = TeamCorrelatedNoise(0.8, "table", (3,))
     a = model.sample(inp, [(2, 3)], 4, torch.Generator().manual_seed(3))
-    b = team_correlated_noise([(2, 3)], 4, 0.8, torch.Generator().manual_seed(3), inward=inp.object[:, :2],
-                              team_sizes=[3])
+    b = team_correlated_noise(
+        [(2, 3)], 4, 0.8, torch.Generator().manual_seed(3), inward=inp.object[:, :2], team_sizes=[3]
+    )
     assert torch.equal(a, b)
     # another team size listed: the same draws, no team component
     c = TeamCorrelatedNoise(0.8, "table", (2,)).sample(inp, [(2, 3)], 4, torch.Generator().manual_seed(3))

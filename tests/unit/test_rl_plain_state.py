@@ -14,9 +14,21 @@ import torch
 
 from teamhoi.rl import plain_state
 
-CFG = ["envs.team_sizes=[2]", "envs.team_size_share=null", "envs.tables=[square]", "envs.envs_per_group=2", "envs.episode_length=10",
-       "ppo.horizon=4", "network.tokenizer_hidden=[16]", "network.ffn_dim=16", "network.num_layers=2",
-       "network.head_hidden=[16]", "network.token_dim=16", "network.max_team_size=4", "envs.eval_team_sizes=[]"]
+CFG = [
+    "envs.team_sizes=[2]",
+    "envs.team_size_share=null",
+    "envs.tables=[square]",
+    "envs.envs_per_group=2",
+    "envs.episode_length=10",
+    "ppo.horizon=4",
+    "network.tokenizer_hidden=[16]",
+    "network.ffn_dim=16",
+    "network.num_layers=2",
+    "network.head_hidden=[16]",
+    "network.token_dim=16",
+    "network.max_team_size=4",
+    "envs.eval_team_sizes=[]",
+]
 
 
 def _sampler():

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-
 import io
 import math
 
@@ -15,14 +14,22 @@ from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, flatten_agent_ob
 from teamhoi.rl.ppo import PPOConfig, PPOLearner, action_bounds_loss, approx_kl, ppo_loss
 
 torch.set_num_threads(1)
+
+
 def learner_cfg(**kw) -> PPOConfig:
     """PPOConfig with agent-sample minibatches, returns-only value statistics, grad-norm 1 and
     the observation normaliser folded in after the epochs: the setting these tests count
     minibatches, ratios and normaliser updates for (the spec defaults are env rows, values and
     returns, no clip, the observation statistics updated per minibatch)."""
-    return PPOConfig(**{"minibatch_unit": "agent_samples", "value_norm_update": "returns", "max_grad_norm": 1.0,
-                        "obs_norm_update": "per_update", **kw})
-
+    return PPOConfig(
+        **{
+            "minibatch_unit": "agent_samples",
+            "value_norm_update": "returns",
+            "max_grad_norm": 1.0,
+            "obs_norm_update": "per_update",
+            **kw,
+        }
+    )
 
 
 def test_ppo_loss_hand_computed():
@@ -85,8 +92,10 @@ def test_per_minibatch_observation_statistics_come_before_each_loss(net_cfg, mak
     every minibatch's observations are folded in before its loss, so after the update the
     normaliser has counted every sample once per epoch, and the first ratio already moved."""
     torch.manual_seed(0)
-    learner = PPOLearner(net_cfg(obs_norm_parts=("proprio",)),
-                         learner_cfg(epochs=2, minibatch_size=10_000, obs_norm_update="per_minibatch"))
+    learner = PPOLearner(
+        net_cfg(obs_norm_parts=("proprio",)),
+        learner_cfg(epochs=2, minibatch_size=10_000, obs_norm_update="per_minibatch"),
+    )
     chunks = make_chunks(learner.model)
     stats = learner.update(chunks)
     n_agents = sum(c.num_agent_steps for c in chunks)
@@ -180,7 +189,9 @@ def test_weighted_surrogate_hand_computed():
     w = torch.tensor([2.0, 0.5, 1.0])
     expect = (2.0 * -1.0 + 0.5 * -1.2 + 1.0 * 0.8) / 3
     assert abs(float(clipped_surrogate_loss(logp, prox, adv, 0.2, w)) - expect) < 1e-6
-    assert float(clipped_surrogate_loss(logp, prox, adv, 0.2, None)) == float(clipped_surrogate_loss(logp, prox, adv, 0.2))
+    assert float(clipped_surrogate_loss(logp, prox, adv, 0.2, None)) == float(
+        clipped_surrogate_loss(logp, prox, adv, 0.2)
+    )
 
 
 def test_stale_chunks_use_the_current_policy_as_proximal(net_cfg, make_chunks):
@@ -229,10 +240,22 @@ def test_learning_rate_schedule_constant_and_linear():
 
 def test_set_progress_sets_the_optimiser_learning_rate():
     torch.manual_seed(0)
-    model = ActorCritic(NetworkConfig(proprio_dim=12, action_dim=4, tokenizer_hidden=(16,), head_hidden=(16,),
-                                      ffn_dim=16,
-                                      init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"]))
-    learner = PPOLearner(model.cfg, learner_cfg(learning_rate=1e-3, learning_rate_schedule="linear",
-                                              learning_rate_final=0.0), model=model)
+    model = ActorCritic(
+        NetworkConfig(
+            proprio_dim=12,
+            action_dim=4,
+            tokenizer_hidden=(16,),
+            head_hidden=(16,),
+            ffn_dim=16,
+            init="torch",
+            tokenizer_final_relu=False,
+            obs_norm_parts=["proprio"],
+        )
+    )
+    learner = PPOLearner(
+        model.cfg,
+        learner_cfg(learning_rate=1e-3, learning_rate_schedule="linear", learning_rate_final=0.0),
+        model=model,
+    )
     assert learner.set_progress(0.75) == pytest.approx(2.5e-4)
     assert all(g["lr"] == pytest.approx(2.5e-4) for g in learner.optimizer.param_groups)

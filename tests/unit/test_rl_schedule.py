@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from teamhoi.rl.ppo_config import PPOConfig
 from teamhoi.rl.ppo import learning_rate_schedule
+from teamhoi.rl.ppo_config import PPOConfig
 from teamhoi.rl.schedule import Schedule
 
 

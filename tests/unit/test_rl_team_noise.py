@@ -42,11 +42,22 @@ def test_bad_rho_is_rejected_with_the_field_name():
 def test_act_uses_given_noise_and_marginal_log_prob():
     P, A = 12, 4
     torch.manual_seed(0)
-    m = ActorCritic(NetworkConfig(proprio_dim=P, action_dim=A, tokenizer_hidden=(16,), head_hidden=(32,),
-                                  ffn_dim=32, log_std=-1.0,
-                                  init="torch", tokenizer_final_relu=False, obs_norm_parts=["proprio"])).eval()
-    inp = flatten_agent_obs(np.random.randn(2, 3, P), np.random.randn(2, 3, 201), np.random.randn(2, 3, 3),
-                            np.random.randn(2, 3, 2, 9))
+    m = ActorCritic(
+        NetworkConfig(
+            proprio_dim=P,
+            action_dim=A,
+            tokenizer_hidden=(16,),
+            head_hidden=(32,),
+            ffn_dim=32,
+            log_std=-1.0,
+            init="torch",
+            tokenizer_final_relu=False,
+            obs_norm_parts=["proprio"],
+        )
+    ).eval()
+    inp = flatten_agent_obs(
+        np.random.randn(2, 3, P), np.random.randn(2, 3, 201), np.random.randn(2, 3, 3), np.random.randn(2, 3, 2, 9)
+    )
     noise = team_correlated_noise([(2, 3)], A, 1.0, torch.Generator().manual_seed(1))
     out = m.act(inp, noise=noise)
     std = np.exp(-1.0)
@@ -68,10 +79,17 @@ def test_sampler_on_mover_envs_correlates_teammates_only_when_asked(rho):
     agent of an environment has the same log-prob at every step; with rho = 0 none do."""
     from teamhoi.rl.rollout import Sampler
 
-    cfg = load_config("mover_formation", overrides=[f"ppo.team_noise_correlation={rho}", "envs.team_sizes=[2,3]",
-                                                    "ppo.team_noise_frame=heading", "ppo.team_noise_team_sizes=null",
-                                                    "envs.team_size_share=null",
-                                                    "envs.tables=[square]"])
+    cfg = load_config(
+        "mover_formation",
+        overrides=[
+            f"ppo.team_noise_correlation={rho}",
+            "envs.team_sizes=[2,3]",
+            "ppo.team_noise_frame=heading",
+            "ppo.team_noise_team_sizes=null",
+            "envs.team_size_share=null",
+            "envs.tables=[square]",
+        ],
+    )
     sampler = Sampler(cfg, num_envs=2, seed=0)
     res = sampler.collect(horizon=3)
     for chunk in res.chunks:
@@ -100,10 +118,20 @@ def test_table_frame_moves_the_team_the_same_way_round_the_table_whatever_its_fa
     pos = 1.3 * np.stack([np.cos(angle), np.sin(angle)], -1)
     to_centre_world = -pos
     c, s = np.cos(-yaw), np.sin(-yaw)  # world -> heading frame
-    inward = np.stack([c * to_centre_world[..., 0] - s * to_centre_world[..., 1],
-                       s * to_centre_world[..., 0] + c * to_centre_world[..., 1]], -1)
-    eps = team_correlated_noise([(E, n)], 4, 1.0, torch.Generator().manual_seed(2),
-                                inward=torch.as_tensor(inward.reshape(E * n, 2), dtype=torch.float32)).numpy()
+    inward = np.stack(
+        [
+            c * to_centre_world[..., 0] - s * to_centre_world[..., 1],
+            s * to_centre_world[..., 0] + c * to_centre_world[..., 1],
+        ],
+        -1,
+    )
+    eps = team_correlated_noise(
+        [(E, n)],
+        4,
+        1.0,
+        torch.Generator().manual_seed(2),
+        inward=torch.as_tensor(inward.reshape(E * n, 2), dtype=torch.float32),
+    ).numpy()
     push = _world_planar(eps.reshape(E, n, 4)[..., :2], yaw)
     radial_out = pos / np.linalg.norm(pos, axis=-1, keepdims=True)
     ccw = np.stack([-radial_out[..., 1], radial_out[..., 0]], -1)
@@ -121,8 +149,7 @@ def test_table_frame_marginals_and_team_size_filter():
     groups = [(3000, 2), (1500, 4)]
     B = 3000 * 2 + 1500 * 4
     inward = torch.as_tensor(rng.normal(size=(B, 2)) * 2.0, dtype=torch.float32)
-    eps = team_correlated_noise(groups, 4, 0.8, torch.Generator().manual_seed(5), inward=inward,
-                                team_sizes=[2]).numpy()
+    eps = team_correlated_noise(groups, 4, 0.8, torch.Generator().manual_seed(5), inward=inward, team_sizes=[2]).numpy()
     assert abs(eps.mean()) < 0.03 and abs(eps.std() - 1.0) < 0.03
     assert abs(np.corrcoef(eps[:, 0], eps[:, 1])[0, 1]) < 0.03  # the rotation keeps dims uncorrelated
     pairs = eps[:6000].reshape(3000, 2, 4)
@@ -148,9 +175,17 @@ def test_sampler_table_frame_on_mover_envs_only_for_the_listed_team_size():
     at every step while three agents do not."""
     from teamhoi.rl.rollout import Sampler
 
-    cfg = load_config("mover_formation", overrides=["ppo.team_noise_correlation=1.0", "ppo.team_noise_frame=table",
-                                                    "ppo.team_noise_team_sizes=[2]", "envs.team_sizes=[2,3]",
-                                                    "envs.team_size_share=null", "envs.tables=[square]"])
+    cfg = load_config(
+        "mover_formation",
+        overrides=[
+            "ppo.team_noise_correlation=1.0",
+            "ppo.team_noise_frame=table",
+            "ppo.team_noise_team_sizes=[2]",
+            "envs.team_sizes=[2,3]",
+            "envs.team_size_share=null",
+            "envs.tables=[square]",
+        ],
+    )
     sampler = Sampler(cfg, num_envs=2, seed=0)
     res = sampler.collect(horizon=3)
     for chunk in res.chunks:

@@ -38,9 +38,12 @@ def test_windows_rebuild_exactly_across_resets(pattern):
     frames = rng.standard_normal((T, E, n, D)).astype(np.float32)
     reset = rng.standard_normal((T, E, n, D)).astype(np.float32)
     first = rng.standard_normal((E, n, 5, D)).astype(np.float32)
-    dones = {"random": rng.random((T, E)) < 0.3, "none": np.zeros((T, E), bool),
-             "every_step": np.ones((T, E), bool),
-             "first_and_last": np.isin(np.arange(T), [0, T - 1])[:, None] & np.ones((T, E), bool)}[pattern]
+    dones = {
+        "random": rng.random((T, E)) < 0.3,
+        "none": np.zeros((T, E), bool),
+        "every_step": np.ones((T, E), bool),
+        "first_and_last": np.isin(np.arange(T), [0, T - 1])[:, None] & np.ones((T, E), bool),
+    }[pattern]
     windows = env_rule_windows(frames, reset, dones, first)
     compact = split_windows(windows, dones)
     assert compact.reset_frames.shape == (int(dones[:-1].sum()), n, D)
@@ -59,8 +62,18 @@ def test_windows_not_made_by_the_rule_are_refused():
 def _roll_env(body: str, n: int, steps: int, task_variant: str = "teamhoi", table: str = "square"):
     from teamhoi.task.env import CarryEnv, EnvConfig
 
-    env = CarryEnv(EnvConfig(team_size=n, table=table, stage="stage2", num_envs=3, body=body, seed=5, episode_length=4,
-                             task_variant=task_variant))
+    env = CarryEnv(
+        EnvConfig(
+            team_size=n,
+            table=table,
+            stage="stage2",
+            num_envs=3,
+            body=body,
+            seed=5,
+            episode_length=4,
+            task_variant=task_variant,
+        )
+    )
     obs = [env.reset().obs]
     dones = []
     rng = np.random.default_rng(0)
@@ -71,9 +84,15 @@ def _roll_env(body: str, n: int, steps: int, task_variant: str = "teamhoi", tabl
     return obs, np.array(dones)
 
 
-@pytest.mark.parametrize("body,n,variant,table", [("mover", 3, "teamhoi", "square"), ("mover", 1, "teamhoi", "round"),
-                                                   ("mover", 2, "coohoi_star", "square"),
-                                                   ("humanoid", 2, "teamhoi", "square")])
+@pytest.mark.parametrize(
+    "body,n,variant,table",
+    [
+        ("mover", 3, "teamhoi", "square"),
+        ("mover", 1, "teamhoi", "round"),
+        ("mover", 2, "coohoi_star", "square"),
+        ("humanoid", 2, "teamhoi", "square"),
+    ],
+)
 def test_object_columns_rebuild_to_the_env_bits(body, n, variant, table):
     """Over steps with resets (episodes of 4 steps), the rebuilt object token and teammate
     cues are the environment's own, bit for bit."""
@@ -92,8 +111,7 @@ def test_object_columns_rebuild_to_the_env_bits(body, n, variant, table):
 def test_object_state_columns_are_copies():
     obs, _ = _roll_env("mover", 2, 1)
     cols = object_state_columns(obs[-1])
-    assert not any(np.shares_memory(cols["agent_roots"], getattr(obs[-1].object_state, f))
-                   for f in ("root_pos", "yaw"))
+    assert not any(np.shares_memory(cols["agent_roots"], getattr(obs[-1].object_state, f)) for f in ("root_pos", "yaw"))
     assert cols["table_pose"].dtype == np.float64 and cols["rim_roll"].dtype == np.uint8
 
 
@@ -109,11 +127,19 @@ def _stepwise_rebuild(table, table_pose, agent_roots, hand_vectors, rim_roll):
     objects, mates = [], []
     for t in range(T):
         table_pos = np.ascontiguousarray(table_pose[t, :, :3])
-        rim, _ = geo.perimeter_to_world(np.broadcast_to(pts, (E,) + pts.shape), np.broadcast_to(nrm, (E,) + nrm.shape),
-                                        table_pos, np.ascontiguousarray(table_pose[t, :, 3:]))
-        state = obs_mod.ObjectState(table_pos=table_pos, root_pos=np.ascontiguousarray(agent_roots[t, ..., :3]),
-                                    yaw=np.ascontiguousarray(agent_roots[t, ..., 3]),
-                                    roll_start=rim_roll[t].astype(np.int64), hand_vectors=hand_vectors[t])
+        rim, _ = geo.perimeter_to_world(
+            np.broadcast_to(pts, (E,) + pts.shape),
+            np.broadcast_to(nrm, (E,) + nrm.shape),
+            table_pos,
+            np.ascontiguousarray(table_pose[t, :, 3:]),
+        )
+        state = obs_mod.ObjectState(
+            table_pos=table_pos,
+            root_pos=np.ascontiguousarray(agent_roots[t, ..., :3]),
+            yaw=np.ascontiguousarray(agent_roots[t, ..., 3]),
+            roll_start=rim_roll[t].astype(np.int64),
+            hand_vectors=hand_vectors[t],
+        )
         objects.append(obs_mod.object_obs_from_state(state, rim))
         mates.append(obs_mod.drop_self(obs_mod.teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw)))
     return np.stack(objects), np.stack(mates)
@@ -130,10 +156,12 @@ def test_one_call_rebuild_equals_the_step_by_step_one(table, n, E):
     quat = quat_about_axis(rng.uniform(-np.pi, np.pi, (T, E)), Z_AXIS)
     quat = quat + rng.normal(0, 0.05, quat.shape)  # tilted tables too
     quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
-    cols = {"table_pose": np.concatenate([rng.normal(0, 2, (T, E, 3)), quat], axis=-1),
-            "agent_roots": np.concatenate([rng.normal(0, 2, (T, E, n, 3)), rng.uniform(-4, 4, (T, E, n, 1))], axis=-1),
-            "hand_vectors": rng.normal(0, 0.3, (T, E, n, 6)).astype(np.float32),
-            "rim_roll": rng.integers(0, perimeter_count(table), (T, E, n)).astype(np.uint8)}
+    cols = {
+        "table_pose": np.concatenate([rng.normal(0, 2, (T, E, 3)), quat], axis=-1),
+        "agent_roots": np.concatenate([rng.normal(0, 2, (T, E, n, 3)), rng.uniform(-4, 4, (T, E, n, 1))], axis=-1),
+        "hand_vectors": rng.normal(0, 0.3, (T, E, n, 6)).astype(np.float32),
+        "rim_roll": rng.integers(0, perimeter_count(table), (T, E, n)).astype(np.uint8),
+    }
     objects, mates = rebuild_object_columns(table, **cols)
     want_obj, want_mates = _stepwise_rebuild(table, **cols)
     assert objects.shape == want_obj.shape and mates.shape == want_mates.shape

@@ -30,14 +30,18 @@ def test_index_lists_every_kind_relative_to_the_run(tmp_path):
     assert doc["format"] == "teamhoi-checkpoints" and doc["version"] == 1
     assert (doc["mode"], doc["iterations"], doc["state"]) == ("local", 2, "finished")
     assert [(c["kind"], c["iteration"], c["path"]) for c in doc["checkpoints"]] == [
-        ("learner", 1, "learner/ckpt_00000001.pt"), ("learner", 2, "learner/ckpt_00000002.pt"),
-        ("discriminator", 2, "discriminator/ckpt_00000002.pt")]
+        ("learner", 1, "learner/ckpt_00000001.pt"),
+        ("learner", 2, "learner/ckpt_00000002.pt"),
+        ("discriminator", 2, "discriminator/ckpt_00000002.pt"),
+    ]
     # a moved run folder reads the same (paths are relative)
     moved = tmp_path / "moved"
     run.rename(moved)
     index = read_index(moved)
     assert index.newest("learner").path == moved / "learner" / "ckpt_00000002.pt" and index.kinds == [
-        "learner", "discriminator"]
+        "learner",
+        "discriminator",
+    ]
 
 
 def _hammer(run, kind, n):
@@ -57,13 +61,16 @@ def test_two_processes_updating_one_index_lose_no_entry(tmp_path):
         p.join(timeout=300)
         assert p.exitcode == 0
     index = read_index(run)
-    assert [(e.kind, e.iteration) for e in index.entries] == [("learner", 11), ("learner", 12),
-                                                               ("discriminator", 11), ("discriminator", 12)]
+    assert [(e.kind, e.iteration) for e in index.entries] == [
+        ("learner", 11),
+        ("learner", 12),
+        ("discriminator", 11),
+        ("discriminator", 12),
+    ]
 
 
 def test_a_foreign_index_is_one_line(tmp_path):
-    (tmp_path / INDEX_NAME).write_text(json.dumps({"format": "teamhoi-checkpoints", "version": 99,
-                                                   "checkpoints": []}))
+    (tmp_path / INDEX_NAME).write_text(json.dumps({"format": "teamhoi-checkpoints", "version": 99, "checkpoints": []}))
     with pytest.raises(RunFolderError, match=r"checkpoints.json: not a teamhoi-checkpoints v1 index \(version 99"):
         read_index(tmp_path)
 
@@ -74,8 +81,10 @@ def test_an_explicit_output_holding_a_run_is_refused(tmp_path):
     (run / "config.yaml").write_text("seed: 0\n")
     with pytest.raises(RunFolderError) as e:
         choose_output(run, explicit=True, resume=False, force=False)
-    assert str(e.value) == (f"--output {run} already holds a run (config.yaml, checkpoints.json, ckpt_00000002.pt): "
-                            "pass --resume to continue it, --force to replace it, or choose another --output")
+    assert str(e.value) == (
+        f"--output {run} already holds a run (config.yaml, checkpoints.json, ckpt_00000002.pt): "
+        "pass --resume to continue it, --force to replace it, or choose another --output"
+    )
     assert choose_output(run, explicit=True, resume=True, force=False).path == run
     with pytest.raises(RunFolderError, match="--resume and --force: choose one"):
         choose_output(run, explicit=True, resume=True, force=True)
@@ -139,14 +148,21 @@ def test_resume_in_the_other_mode_is_refused(tmp_path):
 def test_resume_falls_back_past_a_damaged_newest_checkpoint(tmp_path, damage):
     _save(tmp_path, 1)
     newest = _save(tmp_path, 2)
-    {"truncated": lambda: newest.write_bytes(newest.read_bytes()[:1000]),
-     "empty": lambda: newest.write_bytes(b""),
-     "foreign": lambda: torch.save({101: "not a checkpoint"}, newest)}[damage]()
+    {
+        "truncated": lambda: newest.write_bytes(newest.read_bytes()[:1000]),
+        "empty": lambda: newest.write_bytes(b""),
+        "foreign": lambda: torch.save({101: "not a checkpoint"}, newest),
+    }[damage]()
     said = []
     entry, state = ckpt.load_newest(tmp_path, announce=said.append)
     assert entry.iteration == 1 and int(state["x"]) == 1
-    assert len(said) == 1 and said[0].startswith(f"checkpoint {newest} (") and said[0].endswith(
-        f"does not load; taking the newest that does: {tmp_path / 'ckpt_00000001.pt'} (iteration 1)")
+    assert (
+        len(said) == 1
+        and said[0].startswith(f"checkpoint {newest} (")
+        and said[0].endswith(
+            f"does not load; taking the newest that does: {tmp_path / 'ckpt_00000001.pt'} (iteration 1)"
+        )
+    )
     (tmp_path / "ckpt_00000001.pt").write_bytes(b"")
     with pytest.raises(ckpt.CheckpointError, match=r"none of the 2 checkpoint\(s\) loads"):
         ckpt.load_newest(tmp_path, announce=said.append)

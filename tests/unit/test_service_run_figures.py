@@ -39,12 +39,20 @@ def test_status_lines_from_two_answers():
 
     first = service_pb2.ServiceStatus(service="learner", version=3, updates=3, samples=300, healthy=True)
     second = service_pb2.ServiceStatus(
-        service="learner", version=5, updates=5, samples=700, registered_actors=2, healthy=True, metrics_port=9101,
+        service="learner",
+        version=5,
+        updates=5,
+        samples=700,
+        registered_actors=2,
+        healthy=True,
+        metrics_port=9101,
         registered_groups=["actor-0/n1/square", "actor-0/n2/square", "actor-1/n1/square"],
-        stats_json=json.dumps({"ppo/policy_loss": 0.125, "success_rate": 0.5}))
+        stats_json=json.dumps({"ppo/policy_loss": 0.125, "success_rate": 0.5}),
+    )
     lines = describe("learner", "learner:50051", first, second, dt=2.0, max_stats=5)
-    assert lines[0].startswith("learner learner:50051: healthy, version 5, updates 5 (60.0/min), samples 700 "
-                               "(200.0/s over 2.0 s)")
+    assert lines[0].startswith(
+        "learner learner:50051: healthy, version 5, updates 5 (60.0/min), samples 700 (200.0/s over 2.0 s)"
+    )
     assert "actors registered 2" in lines[1]
     assert lines[2] == "  groups: actor-0: n1/square, n2/square; actor-1: n1/square"
     assert lines[3] == "  last update: ppo/policy_loss 0.125 | success_rate 0.5"

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from teamhoi import rotations as rot
-from teamhoi.motion.amp import AMP_FRAME_DIM, amp_frames_from_body_state
 from teamhoi.constants import BODIES, BODY_KINDS
+from teamhoi.motion.amp import AMP_FRAME_DIM, amp_frames_from_body_state
 from teamhoi.sim.bodies import body_class, build_scene
 from teamhoi.sim.body import AgentBody
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics

@@ -68,7 +68,7 @@ def test_random_actions_stay_finite_n8(mover_scene):
 
 
 def _table_yaw(d, tq):
-    w, x, y, z = d.qpos[tq + 3:tq + 7]
+    w, x, y, z = d.qpos[tq + 3 : tq + 7]
     return np.degrees(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
 
 

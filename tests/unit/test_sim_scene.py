@@ -67,7 +67,13 @@ def test_agents_collide_with_each_other_and_the_table():
     mujoco.mj_forward(m, d)
     bodies = {tuple(sorted((m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]))) for c in d.contact}
     agent = {b: i for i in range(2) for b in lay.body_ids[i]}
-    pairs = {(agent.get(a, "table" if a == lay.table_body else "world"), agent.get(b, "table" if b == lay.table_body else "world")) for a, b in bodies}
+    pairs = {
+        (
+            agent.get(a, "table" if a == lay.table_body else "world"),
+            agent.get(b, "table" if b == lay.table_body else "world"),
+        )
+        for a, b in bodies
+    }
     assert any({p[0], p[1]} == {0, 1} for p in pairs), pairs
     assert any("table" in p and 0 in p for p in pairs), pairs
 

@@ -46,11 +46,14 @@ def test_ray_hits_match_scipy_convex_hull():
 
 def test_degenerate_candidate_sets():
     f = C.default_coverage_frame(np.array([[1.0, 1.0]] * 3))
-    pts = np.array([
-        [[-1, 0], [1, 0], [-1, 0], [1, 0]],  # a segment through the centre along x (duplicates)
-        [[0, 0], [0, 0], [0, 0], [0, 0]],  # all at the centre
-        [[-1, 0], [-0.5, 0], [0.5, 0], [1, 0]],  # collinear along x
-    ], dtype=float)  # fmt: skip
+    pts = np.array(
+        [
+            [[-1, 0], [1, 0], [-1, 0], [1, 0]],  # a segment through the centre along x (duplicates)
+            [[0, 0], [0, 0], [0, 0], [0, 0]],  # all at the centre
+            [[-1, 0], [-0.5, 0], [0.5, 0], [1, 0]],  # collinear along x
+        ],
+        dtype=float,
+    )
     hits = C.coverage_ray_hits(pts, f)
     np.testing.assert_allclose(hits[0], [1, 1, 0, 0], atol=1e-12)
     np.testing.assert_allclose(hits[1], [0, 0, 0, 0], atol=1e-12)

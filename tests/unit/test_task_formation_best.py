@@ -18,9 +18,7 @@ EXPECTED = {
 }
 
 
-@pytest.mark.parametrize(
-    "table,n", [(t, n) for t, row in EXPECTED.items() for n in row], ids=lambda v: str(v)
-)
+@pytest.mark.parametrize("table,n", [(t, n) for t, row in EXPECTED.items() for n in row], ids=lambda v: str(v))
 def test_best_formation_figures(table, n):
     kind, size = TABLES[table]
     best = best_formation(kind, size, n)

@@ -94,8 +94,9 @@ def test_heading_frame_is_the_inverse_heading_rotation():
     rng = np.random.default_rng(0)
     q = _random_quats(rng, (50,))
     v = rng.normal(size=(50, 3))
-    np.testing.assert_allclose(geo.to_heading_frame(rot.heading_angle(q), v),
-                               rot.quat_rotate(rot.heading_quat_inv(q), v), atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(
+        geo.to_heading_frame(rot.heading_angle(q), v), rot.quat_rotate(rot.heading_quat_inv(q), v), atol=1e-12
+    )
 
 
 def test_nearest_point_by_xy_and_3d():

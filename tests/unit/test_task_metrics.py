@@ -44,7 +44,9 @@ def test_success_distance_and_coop_helpers():
     hd = np.array([[[0.05, 0.1]], [[0.05, 0.13]]])
     assert M.cooperative_step(hd, np.array([True, True])).tolist() == [True, False]
     assert M.cooperative_step(hd, np.array([False, True])).tolist() == [False, False]
-    r = M.cooperative_time_ratio(np.array([[1, 0, 1, 1], [1, 1, 1, 1]], bool), np.array([[1, 1, 1, 0], [0, 0, 0, 0]], bool))
+    r = M.cooperative_time_ratio(
+        np.array([[1, 0, 1, 1], [1, 1, 1, 1]], bool), np.array([[1, 1, 1, 0], [0, 0, 0, 0]], bool)
+    )
     np.testing.assert_allclose(r[0], 2 / 3)
     assert math.isnan(r[1])
 
@@ -72,10 +74,19 @@ def test_tracker_matches_the_batch_definitions():
     tr = M.EpisodeTracker(1, 2, "square", DT)
     tr.reset(np.array([0]), np.array([[0.0, 0.0, 0.85]]))
     for t in range(steps):
-        tr.update(table_pos=table[t][None], target_pos=target, rim_world=rim[t][None], hand_dist=hand[t][None],
-                  touching=np.array([True]), putdown=putdown[t][None], task_reward=np.array([[1.0, 3.0]]))  # fmt: skip
+        tr.update(
+            table_pos=table[t][None],
+            target_pos=target,
+            rim_world=rim[t][None],
+            hand_dist=hand[t][None],
+            touching=np.array([True]),
+            putdown=putdown[t][None],
+            task_reward=np.array([[1.0, 3.0]]),
+        )
     (m,) = tr.finish(np.array([0]))
-    np.testing.assert_allclose(m.mean_abs_jerk, M.mean_abs_jerk(rim[None], np.array([open_at]), np.array([putdown_at]), DT)[0], rtol=1e-9)
+    np.testing.assert_allclose(
+        m.mean_abs_jerk, M.mean_abs_jerk(rim[None], np.array([open_at]), np.array([putdown_at]), DT)[0], rtol=1e-9
+    )
     window = putdown_at - open_at
     np.testing.assert_allclose(m.coop_ratio, (window - 3) / window)
     assert m.length == steps and m.team_size == 2 and m.table == "square"
@@ -89,17 +100,29 @@ def test_tracker_without_window_and_reset():
     tr = M.EpisodeTracker(2, 1, "round", DT)
     tr.reset(np.array([0, 1]), np.zeros((2, 3)))
     for _ in range(5):
-        tr.update(table_pos=np.array([[0, 0, 0.84], [0, 0, 0.84]]), target_pos=np.array([[0.01, 0, 0.94], [3, 0, 0.94]]),
-                  rim_world=np.zeros((2, 64, 3)), hand_dist=np.ones((2, 1, 2)), touching=np.zeros(2, bool),
-                  putdown=np.zeros(2, bool), task_reward=np.ones((2, 1)))  # fmt: skip
+        tr.update(
+            table_pos=np.array([[0, 0, 0.84], [0, 0, 0.84]]),
+            target_pos=np.array([[0.01, 0, 0.94], [3, 0, 0.94]]),
+            rim_world=np.zeros((2, 64, 3)),
+            hand_dist=np.ones((2, 1, 2)),
+            touching=np.zeros(2, bool),
+            putdown=np.zeros(2, bool),
+            task_reward=np.ones((2, 1)),
+        )
     m0, m1 = tr.finish(np.array([0, 1]))
     assert math.isnan(m0.mean_abs_jerk) and math.isnan(m0.coop_ratio)
     assert m0.success and m0.distance == 0.03
     assert not m1.success and m1.distance == pytest.approx(3.0)
     tr.reset(np.array([1]), np.zeros((1, 3)))
-    tr.update(table_pos=np.zeros((2, 3)), target_pos=np.ones((2, 3)), rim_world=np.zeros((2, 64, 3)),
-              hand_dist=np.ones((2, 1, 2)), touching=np.zeros(2, bool), putdown=np.zeros(2, bool),
-              task_reward=np.ones((2, 1)))  # fmt: skip
+    tr.update(
+        table_pos=np.zeros((2, 3)),
+        target_pos=np.ones((2, 3)),
+        rim_world=np.zeros((2, 64, 3)),
+        hand_dist=np.ones((2, 1, 2)),
+        touching=np.zeros(2, bool),
+        putdown=np.zeros(2, bool),
+        task_reward=np.ones((2, 1)),
+    )
     (m1b,) = tr.finish(np.array([1]))
     assert m1b.length == 1 and m1b.return_mean == 1.0
 

@@ -28,7 +28,9 @@ def test_longest_chain_is_the_hand_s():
 
 @pytest.mark.parametrize("body", ["humanoid", "mover"])
 def test_rollouts_stay_inside_the_bounds(body):
-    over = ["torch_threads=1", "envs.envs_per_group=4"] + (["envs.body=mover", "amp.enabled=false"] if body == "mover" else [])
+    over = ["torch_threads=1", "envs.envs_per_group=4"] + (
+        ["envs.body=mover", "amp.enabled=false"] if body == "mover" else []
+    )
     cfg = load_config("smoke", None, over)
     sampler = Sampler(cfg)
     b = observation_bounds(cfg, sampler.obs_dims.proprio)
@@ -36,11 +38,18 @@ def test_rollouts_stay_inside_the_bounds(body):
     worst: dict[str, float] = {}
     for _ in range(3):
         for c in sampler.collect().chunks:
-            cols = {"obs_proprio": (c.obs_proprio, b.proprio), "obs_object": (c.obs_object, b.object),
-                    "obs_goal": (c.obs_goal, b.goal), "obs_teammates": (c.obs_teammates, b.teammates)}
+            cols = {
+                "obs_proprio": (c.obs_proprio, b.proprio),
+                "obs_object": (c.obs_object, b.object),
+                "obs_goal": (c.obs_goal, b.goal),
+                "obs_teammates": (c.obs_teammates, b.teammates),
+            }
             if c.table_pose is not None:
-                cols.update(table_pose=(c.table_pose, b.table_pose), agent_roots=(c.agent_roots, b.agent_roots),
-                            hand_vectors=(c.hand_vectors, b.hand_vectors))
+                cols.update(
+                    table_pose=(c.table_pose, b.table_pose),
+                    agent_roots=(c.agent_roots, b.agent_roots),
+                    hand_vectors=(c.hand_vectors, b.hand_vectors),
+                )
             if c.amp_windows is not None:
                 frames = c.amp_windows.reshape(*c.amp_windows.shape[:-1], 5, 125)
                 cols.update(amp_frame=(frames, b.amp_frame), np_dist=(c.np_dist_windows, b.distance))

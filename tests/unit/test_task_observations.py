@@ -15,9 +15,13 @@ def _body_state(rng: np.random.Generator, e: int, n: int) -> BodyState:
     q = rng.normal(size=(e, n, 15, 4))
     q /= np.linalg.norm(q, axis=-1, keepdims=True)
     return BodyState(
-        body_pos=rng.normal(size=(e, n, 15, 3)), body_quat=q, body_lin_vel=rng.normal(size=(e, n, 15, 3)),
-        body_ang_vel=rng.normal(size=(e, n, 15, 3)), dof_pos=np.zeros((e, n, 28)), dof_vel=np.zeros((e, n, 28)),
-    )  # fmt: skip
+        body_pos=rng.normal(size=(e, n, 15, 3)),
+        body_quat=q,
+        body_lin_vel=rng.normal(size=(e, n, 15, 3)),
+        body_ang_vel=rng.normal(size=(e, n, 15, 3)),
+        dof_pos=np.zeros((e, n, 28)),
+        dof_vel=np.zeros((e, n, 28)),
+    )
 
 
 def test_proprio_layout_hand_worked():
@@ -49,9 +53,11 @@ def test_proprio_is_invariant_to_yaw_and_position_except_the_root_rotation():
     moved = BodyState(
         body_pos=rot.quat_rotate(turn, s.body_pos) + np.array([3.0, -1.0, 0.0]),
         body_quat=rot.quat_mul(np.broadcast_to(turn, s.body_quat.shape), s.body_quat),
-        body_lin_vel=rot.quat_rotate(turn, s.body_lin_vel), body_ang_vel=rot.quat_rotate(turn, s.body_ang_vel),
-        dof_pos=s.dof_pos, dof_vel=s.dof_vel,
-    )  # fmt: skip
+        body_lin_vel=rot.quat_rotate(turn, s.body_lin_vel),
+        body_ang_vel=rot.quat_rotate(turn, s.body_ang_vel),
+        dof_pos=s.dof_pos,
+        dof_vel=s.dof_vel,
+    )
     p1 = O.proprio(moved)
     keep = np.ones(223, dtype=bool)
     keep[43:49] = False  # the root's global rotation changes
@@ -112,7 +118,9 @@ def test_teammate_obs_blocks_and_layouts():
     np.testing.assert_allclose(abs(tm[0, 0, 1, 0]), np.pi, atol=1e-6)  # opposite: angle pi
     np.testing.assert_allclose(tm[0, 0, 2, 0], np.pi / 2, atol=1e-6)  # agent 2 is 90 deg ccw of 0
     np.testing.assert_allclose(tm[0, 0, 1, 1:3], [4.0, 0.0], atol=1e-5)  # 4 m straight ahead of agent 0
-    np.testing.assert_allclose(tm[0, 0, 1, 3:9], rot.quat_to_tan_norm(rot.quat_about_axis(np.array(-np.pi), rot.Z_AXIS)), atol=1e-6)
+    np.testing.assert_allclose(
+        tm[0, 0, 1, 3:9], rot.quat_to_tan_norm(rot.quat_about_axis(np.array(-np.pi), rot.Z_AXIS)), atol=1e-6
+    )
     dropped = O.drop_self(tm)
     assert dropped.shape == (1, 3, 2, 9)
     np.testing.assert_array_equal(dropped[0, 1], tm[0, 1, [0, 2]])
@@ -160,9 +168,13 @@ def test_object_obs_from_state_equals_the_plain_form_bit_for_bit(e, n):
     rng = np.random.default_rng(e * 10 + n)
     k = 64
     rim = rng.normal(0, 1.5, (e, k, 3))
-    state = O.ObjectState(table_pos=rng.normal(0, 2, (e, 3)), root_pos=rng.normal(0, 2, (e, n, 3)),
-                          yaw=rng.uniform(-7, 7, (e, n)), roll_start=rng.integers(0, k, (e, n)),
-                          hand_vectors=rng.normal(0, 0.3, (e, n, 6)).astype(np.float32))
+    state = O.ObjectState(
+        table_pos=rng.normal(0, 2, (e, 3)),
+        root_pos=rng.normal(0, 2, (e, n, 3)),
+        yaw=rng.uniform(-7, 7, (e, n)),
+        roll_start=rng.integers(0, k, (e, n)),
+        hand_vectors=rng.normal(0, 0.3, (e, n, 6)).astype(np.float32),
+    )
     got, want = O.object_obs_from_state(state, rim), _plain_object_obs(state, rim)
     assert got.dtype == np.float32 and got.shape == want.shape == (e, n, 201)
     assert np.array_equal(got.view(np.uint32), want.view(np.uint32))

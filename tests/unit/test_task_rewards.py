@@ -17,13 +17,27 @@ DT = 1.0 / 30.0
 TABLE_Z = 0.85
 
 
-def _scene(kind: str, size: tuple[float, float], root_xy, yaw=None, hands=None, prev_xy=None,
-           target=(5.0, 0.0, 0.94), putdown=False, table_z=TABLE_Z, table_yaw=0.0) -> RewardInputs:  # fmt: skip
+def _scene(
+    kind: str,
+    size: tuple[float, float],
+    root_xy,
+    yaw=None,
+    hands=None,
+    prev_xy=None,
+    target=(5.0, 0.0, 0.94),
+    putdown=False,
+    table_z=TABLE_Z,
+    table_yaw=0.0,
+) -> RewardInputs:
     """One scene (E = 1): table at the origin (height table_z), agents at root_xy (n, 2)."""
     root_xy = np.asarray(root_xy, dtype=np.float64).reshape(-1, 2)
     n = root_xy.shape[0]
     root = np.concatenate([root_xy, np.full((n, 1), 0.9)], axis=1)[None]
-    prev = root.copy() if prev_xy is None else np.concatenate([np.asarray(prev_xy, float).reshape(n, 2), np.full((n, 1), 0.9)], 1)[None]
+    prev = (
+        root.copy()
+        if prev_xy is None
+        else np.concatenate([np.asarray(prev_xy, float).reshape(n, 2), np.full((n, 1), 0.9)], 1)[None]
+    )
     if yaw is None:  # face the table centre
         yaw = np.arctan2(-root_xy[:, 1], -root_xy[:, 0])
     quat = rot.quat_about_axis(np.asarray(yaw, dtype=np.float64).reshape(n), rot.Z_AXIS)[None]
@@ -35,10 +49,14 @@ def _scene(kind: str, size: tuple[float, float], root_xy, yaw=None, hands=None, 
         table_size=np.array([size], dtype=np.float64),
         table_pos=np.array([[0.0, 0.0, table_z]]),
         table_quat=rot.quat_about_axis(np.array([table_yaw]), rot.Z_AXIS),
-        root_pos=root, prev_root_pos=prev, root_quat=quat,
+        root_pos=root,
+        prev_root_pos=prev,
+        root_quat=quat,
         hand_pos=np.asarray(hands, dtype=np.float64).reshape(1, n, 2, 3),
-        target_pos=np.array([target], dtype=np.float64), putdown=np.array([putdown]), dt=DT,
-    )  # fmt: skip
+        target_pos=np.array([target], dtype=np.float64),
+        putdown=np.array([putdown]),
+        dt=DT,
+    )
 
 
 def _outside(kind, size, idx, gap=0.3):
@@ -111,8 +129,9 @@ def test_angular_gaps_hand_worked():
 
 
 def test_r_pos_near_condition_and_shape():
-    np.testing.assert_allclose(R.r_pos(np.array([0.3, 0.45, 0.1, 0.6, 2.0])),
-                               [1.0, 1.0, 1.0, math.exp(-2 * 0.09), math.exp(-2 * 1.7**2)])  # fmt: skip
+    np.testing.assert_allclose(
+        R.r_pos(np.array([0.3, 0.45, 0.1, 0.6, 2.0])), [1.0, 1.0, 1.0, math.exp(-2 * 0.09), math.exp(-2 * 1.7**2)]
+    )
 
 
 def test_r_vel_band_sign_and_near_lock():
@@ -194,8 +213,16 @@ def test_hand_terms_hand_worked():
 
 def _carrying_scene(idx, putdown=False, target=(2.0, 0.0, 0.94), kind="box", size=(1.6, 1.6), yaw=None):
     tz = 0.97
-    return _scene(kind, size, _outside(kind, size, idx), yaw=yaw, hands=_gripping_hands(kind, size, idx, 0.01, tz),
-                  table_z=tz, target=target, putdown=putdown)  # fmt: skip
+    return _scene(
+        kind,
+        size,
+        _outside(kind, size, idx),
+        yaw=yaw,
+        hands=_gripping_hands(kind, size, idx, 0.01, tz),
+        table_z=tz,
+        target=target,
+        putdown=putdown,
+    )
 
 
 def test_transport_and_align_need_the_whole_team_carrying():
@@ -260,8 +287,9 @@ def test_putdown_hand_height_term():
     r = R.r_putdown(hands, on_table, vel, np.array([True]))
     np.testing.assert_allclose(r, 0.8 * math.exp(-5 * 0.2) + 0.2)
     released = np.array([[[0.08, 0.2]]])
-    np.testing.assert_allclose(R.r_putdown(hands, released, np.array([[[1.0, 0.0]]]), np.array([True])),
-                               0.8 + 0.2 * math.exp(-2.0))  # fmt: skip
+    np.testing.assert_allclose(
+        R.r_putdown(hands, released, np.array([[[1.0, 0.0]]]), np.array([True])), 0.8 + 0.2 * math.exp(-2.0)
+    )
     assert R.r_putdown(hands, on_table, vel, np.array([False]))[0, 0] == 0.0
 
 
@@ -302,9 +330,18 @@ def test_total_is_the_raw_weighted_sum():
     inp = _scene("round", (2.0, 2.0), pos, yaw=rng.uniform(-3, 3, 3), prev_xy=pos - rng.normal(size=(3, 2)) * 0.05)
     w = RewardWeights()
     t = compute_rewards(inp, w)
-    expected = (w.pos * t.r_pos + w.vel * t.r_vel + w.face_ang * np.sqrt(t.r_face * t.r_ang) + w.form * t.r_form
-                + w.hand * t.r_hand * t.r_cov + w.contact * t.r_contact + w.lift * t.r_lift * t.r_cov
-                + w.transport * t.r_transport + w.align * t.r_align + w.putdown * t.r_putdown)  # fmt: skip
+    expected = (
+        w.pos * t.r_pos
+        + w.vel * t.r_vel
+        + w.face_ang * np.sqrt(t.r_face * t.r_ang)
+        + w.form * t.r_form
+        + w.hand * t.r_hand * t.r_cov
+        + w.contact * t.r_contact
+        + w.lift * t.r_lift * t.r_cov
+        + w.transport * t.r_transport
+        + w.align * t.r_align
+        + w.putdown * t.r_putdown
+    )
     np.testing.assert_allclose(t.total, expected, rtol=1e-6)
     assert t.total.dtype == np.float32 and t.total.shape == (1, 3)
 
@@ -336,8 +373,14 @@ def test_rotated_table_gives_the_same_rewards():
     xy = _outside("box", size, [3, 20, 41]) + rng.normal(scale=0.2, size=(3, 2))
     base = _scene("box", size, xy, yaw=rng.uniform(-3, 3, 3))
     a = 0.9
-    turned = _scene("box", size, rot.rotate_2d(xy, np.array(a)), yaw=rot.heading_angle(base.root_quat[0]) + a,
-                    table_yaw=a, target=tuple(rot.rotate_2d(base.target_pos[0, :2], np.array(a))) + (0.94,))  # fmt: skip
+    turned = _scene(
+        "box",
+        size,
+        rot.rotate_2d(xy, np.array(a)),
+        yaw=rot.heading_angle(base.root_quat[0]) + a,
+        table_yaw=a,
+        target=tuple(rot.rotate_2d(base.target_pos[0, :2], np.array(a))) + (0.94,),
+    )
     t0, t1 = compute_rewards(base, RewardWeights()), compute_rewards(turned, RewardWeights())
     for name in R.TERM_NAMES + ("total", "np_dist"):
         np.testing.assert_allclose(getattr(t1, name), getattr(t0, name), atol=1e-5, err_msg=name)
@@ -367,19 +410,40 @@ def test_one_weighted_sum_serves_both_totals_and_their_needed_terms():
     rng = np.random.default_rng(5)
     t = {name: rng.uniform(0, 1, (2, 3)) for name in R.TERM_NAMES}
     w = RewardWeights()
-    teamhoi = (w.pos * t["r_pos"] + w.vel * t["r_vel"] + w.face_ang * np.sqrt(t["r_face"] * t["r_ang"])
-               + w.form * t["r_form"] + w.hand * t["r_hand"] * t["r_cov"] + w.contact * t["r_contact"]
-               + w.lift * t["r_lift"] * t["r_cov"] + w.transport * t["r_transport"] + w.align * t["r_align"]
-               + w.putdown * t["r_putdown"])  # fmt: skip
+    teamhoi = (
+        w.pos * t["r_pos"]
+        + w.vel * t["r_vel"]
+        + w.face_ang * np.sqrt(t["r_face"] * t["r_ang"])
+        + w.form * t["r_form"]
+        + w.hand * t["r_hand"] * t["r_cov"]
+        + w.contact * t["r_contact"]
+        + w.lift * t["r_lift"] * t["r_cov"]
+        + w.transport * t["r_transport"]
+        + w.align * t["r_align"]
+        + w.putdown * t["r_putdown"]
+    )
     np.testing.assert_allclose(R.total_reward(t, w), teamhoi, rtol=1e-12)
-    coohoi = ((w.pos + w.form) * t["r_approach"] + w.vel * t["r_vel"] + w.face_ang * t["r_face"]
-              + w.hand * t["r_hand"] + w.contact * t["r_contact"] + w.lift * t["r_lift"]
-              + w.transport * t["r_transport"] + w.align * t["r_align"] + w.putdown * t["r_putdown"])  # fmt: skip
+    coohoi = (
+        (w.pos + w.form) * t["r_approach"]
+        + w.vel * t["r_vel"]
+        + w.face_ang * t["r_face"]
+        + w.hand * t["r_hand"]
+        + w.contact * t["r_contact"]
+        + w.lift * t["r_lift"]
+        + w.transport * t["r_transport"]
+        + w.align * t["r_align"]
+        + w.putdown * t["r_putdown"]
+    )
     np.testing.assert_allclose(R.coohoi_total_reward(t, w), coohoi, rtol=1e-12)
     # each weight alone needs its product's terms (and r_form its inputs r_cov, r_ang)
     zero = {f.name: 0.0 for f in dataclasses.fields(RewardWeights)}
-    alone = {"pos": {"r_pos"}, "face_ang": {"r_face", "r_ang"}, "form": {"r_form", "r_cov", "r_ang"},
-             "hand": {"r_hand", "r_cov"}, "lift": {"r_lift", "r_cov"}}  # fmt: skip
+    alone = {
+        "pos": {"r_pos"},
+        "face_ang": {"r_face", "r_ang"},
+        "form": {"r_form", "r_cov", "r_ang"},
+        "hand": {"r_hand", "r_cov"},
+        "lift": {"r_lift", "r_cov"},
+    }
     for name, need in alone.items():
         only = RewardWeights(**{**zero, name: 1.0})
         assert R.required_terms(only) == need, name

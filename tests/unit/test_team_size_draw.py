@@ -13,9 +13,19 @@ import torch
 
 from teamhoi.config import ConfigError, load_config
 
-SMALL = ["envs.team_size_share=null", "envs.agents_per_group=null", "envs.tables=[square]",
-         "network.tokenizer_hidden=[16]", "network.ffn_dim=16", "network.num_layers=2", "network.head_hidden=[16]",
-         "network.token_dim=16", "network.max_team_size=3", "envs.eval_team_sizes=[]", "torch_threads=1"]
+SMALL = [
+    "envs.team_size_share=null",
+    "envs.agents_per_group=null",
+    "envs.tables=[square]",
+    "network.tokenizer_hidden=[16]",
+    "network.ffn_dim=16",
+    "network.num_layers=2",
+    "network.head_hidden=[16]",
+    "network.token_dim=16",
+    "network.max_team_size=3",
+    "envs.eval_team_sizes=[]",
+    "torch_threads=1",
+]
 
 
 @pytest.fixture(autouse=True)
@@ -84,8 +94,14 @@ def test_share_of_environment_steps_follows_episode_length():
     from teamhoi.rl.rollout import Sampler
 
     T, K = 2, 2
-    cfg = _cfg("envs.team_sizes=[1,2]", "envs.envs_per_group=16", "envs.episode_length=20", f"ppo.horizon={T}",
-               "envs.stagger_episodes=false", "envs.team_size_draw=per_reset")
+    cfg = _cfg(
+        "envs.team_sizes=[1,2]",
+        "envs.envs_per_group=16",
+        "envs.episode_length=20",
+        f"ppo.horizon={T}",
+        "envs.stagger_episodes=false",
+        "envs.team_size_draw=per_reset",
+    )
     sampler = Sampler(cfg)
     sampler.envs[0].episode_length = 4  # the one-agent group's episodes end after 4 steps (a test env setting)
     steps, lengths = defaultdict(int), defaultdict(list)
@@ -113,8 +129,13 @@ def test_share_of_environment_steps_follows_episode_length():
 def test_draws_are_deterministic_under_a_seed():
     from teamhoi.rl.rollout import Sampler
 
-    cfg = _cfg("envs.team_sizes=[1,3]", "envs.envs_per_group=3", "envs.episode_length=5", "ppo.horizon=3",
-               "envs.team_size_draw=per_reset")
+    cfg = _cfg(
+        "envs.team_sizes=[1,3]",
+        "envs.envs_per_group=3",
+        "envs.episode_length=5",
+        "ppo.horizon=3",
+        "envs.team_size_draw=per_reset",
+    )
     runs = []
     for _ in range(2):
         s = Sampler(cfg)

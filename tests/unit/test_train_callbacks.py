@@ -12,7 +12,6 @@ from teamhoi.nn.actor_critic import ActorCritic, flatten_agent_obs
 from teamhoi.rl.ppo import PPOConfig, PPOLearner
 from teamhoi.train.callbacks import PolicyAveraging, UpdateEvent, build_callbacks, run_callbacks
 
-
 torch.set_num_threads(1)
 
 
@@ -64,8 +63,9 @@ def test_average_is_the_exponential_moving_average_of_the_iterates(net_cfg, make
     policy = ActorCritic(net_cfg())
     policy.load_inference_state_dict(avg)
     with torch.no_grad():
-        assert not torch.allclose(policy.act(inp, deterministic=True).mean,
-                                  learner.model.act(inp, deterministic=True).mean)
+        assert not torch.allclose(
+            policy.act(inp, deterministic=True).mean, learner.model.act(inp, deterministic=True).mean
+        )
 
 
 def test_average_survives_a_checkpoint_round_trip_bit_exactly(net_cfg, make_chunks):

@@ -15,14 +15,30 @@ from teamhoi.train.logging import TrainLogger, flat_config
 
 def _first_update(i: int) -> dict:
     """An iteration before any episode ended: NaN discriminator stats, no episode figures."""
-    return {"iteration": i, "samples": 48 * i, "samples_per_second": 81.6, "disc/agent_accuracy_full": float("nan"),
-            "reward/task": 0.31, "loss/ppo_total_loss": 5.1, "ppo/samples_per_team_size/n1": 16.0}
+    return {
+        "iteration": i,
+        "samples": 48 * i,
+        "samples_per_second": 81.6,
+        "disc/agent_accuracy_full": float("nan"),
+        "reward/task": 0.31,
+        "loss/ppo_total_loss": 5.1,
+        "ppo/samples_per_team_size/n1": 16.0,
+    }
 
 
 def _with_episodes(i: int) -> dict:
-    return {**_first_update(i), "return/n1": 12.0, "episode_length/n1": 20.0, "episodes/n1": 2.0,
-            "fall_rate/n1": 1.0, "return/n2": 4.0, "episode_length/n2": 30.0, "episodes/n2": 6.0,
-            "fall_rate/n2": 0.5, "success_rate": 0.125}
+    return {
+        **_first_update(i),
+        "return/n1": 12.0,
+        "episode_length/n1": 20.0,
+        "episodes/n1": 2.0,
+        "fall_rate/n1": 1.0,
+        "return/n2": 4.0,
+        "episode_length/n2": 30.0,
+        "episodes/n2": 6.0,
+        "fall_rate/n2": 0.5,
+        "success_rate": 0.125,
+    }
 
 
 def _cells(line: str) -> list[str]:
@@ -35,8 +51,20 @@ def test_rows_have_fixed_columns_and_dashes_not_nan():
     later = table.lines(_with_episodes(10), elapsed_s=20.0)
     header, row1, row10 = first[0], first[1], later[0]
     assert len(later) == 1  # the header once, not per row
-    assert _cells(header) == ["iter", "agent-steps", "elapsed", "ETA", "steps/s", "SR", "return", "ep-len",
-                              "fall", "n1", "fall", "n2"]
+    assert _cells(header) == [
+        "iter",
+        "agent-steps",
+        "elapsed",
+        "ETA",
+        "steps/s",
+        "SR",
+        "return",
+        "ep-len",
+        "fall",
+        "n1",
+        "fall",
+        "n2",
+    ]
     assert "nan" not in (row1 + row10).lower()
     # Before any episode ended: every episode figure is '-'.
     assert _cells(row1) == ["1/1000", "48", "0:00:02", "0:33:18", "82", "-", "-", "-", "-", "-"]

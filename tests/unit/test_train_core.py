@@ -12,9 +12,18 @@ from teamhoi.train.core import RunShape, build_learners, model_seed
 
 torch.set_num_threads(1)
 
-SMALL = ["network.tokenizer_hidden=[16]", "network.ffn_dim=16", "network.num_layers=2", "network.head_hidden=[16]",
-         "network.token_dim=16", "network.max_team_size=4", "amp.hidden_sizes=[32,16]", "amp.replay_size=256",
-         "amp.demo_buffer_size=256", "amp.demo_refresh=16"]
+SMALL = [
+    "network.tokenizer_hidden=[16]",
+    "network.ffn_dim=16",
+    "network.num_layers=2",
+    "network.head_hidden=[16]",
+    "network.token_dim=16",
+    "network.max_team_size=4",
+    "amp.hidden_sizes=[32,16]",
+    "amp.replay_size=256",
+    "amp.demo_buffer_size=256",
+    "amp.demo_refresh=16",
+]
 SHAPE = RunShape(proprio_dim=223, action_dim=28, use_amp=True, groups=((1, "square", 2), (2, "square", 2)))
 
 

@@ -11,8 +11,17 @@ from teamhoi.train.logging import TrainLogger
 
 
 def _records(n):
-    return [{"iteration": i, "samples": 100 * i, "reward/task": 0.1 * i, "return/n2": 2.0 + i,
-             "samples_per_second": 50.0, "note": "text"} for i in range(1, n + 1)]
+    return [
+        {
+            "iteration": i,
+            "samples": 100 * i,
+            "reward/task": 0.1 * i,
+            "return/n2": 2.0 + i,
+            "samples_per_second": 50.0,
+            "note": "text",
+        }
+        for i in range(1, n + 1)
+    ]
 
 
 def test_event_files_hold_the_scalars_of_metrics_jsonl(tmp_path):
@@ -24,8 +33,9 @@ def test_event_files_hold_the_scalars_of_metrics_jsonl(tmp_path):
     ea.Reload()  # while the run goes on: flushed each iteration
     jsonl = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     for key in ("samples", "reward/task", "return/n2", "samples_per_second"):
-        assert [(e.step, round(e.value, 5)) for e in ea.Scalars(key)] == \
-            [(r["iteration"], round(r[key], 5)) for r in jsonl], key
+        assert [(e.step, round(e.value, 5)) for e in ea.Scalars(key)] == [
+            (r["iteration"], round(r[key], 5)) for r in jsonl
+        ], key
     assert "note" not in ea.Tags()["scalars"] and "iteration" not in ea.Tags()["scalars"]
     log.close(plot=False)
 
@@ -85,8 +95,16 @@ def test_one_point_series_are_drawn_with_markers_and_rates_per_team_size():
     from teamhoi.train.logging import MARKER_POINTS, learning_curves_figure
 
     recs = _records(3)
-    recs[-1] |= {"success/n2": 0.5, "success/n3": 0.25, "success_rate": 0.4, "fall_rate/n2": 0.5,
-                 "fall_rate/n3": 0.75, "episodes/n2": 4.0, "episodes/n3": 4.0, "reward/r_form": 0.3}
+    recs[-1] |= {
+        "success/n2": 0.5,
+        "success/n3": 0.25,
+        "success_rate": 0.4,
+        "fall_rate/n2": 0.5,
+        "fall_rate/n3": 0.75,
+        "episodes/n2": 4.0,
+        "episodes/n3": 4.0,
+        "reward/r_form": 0.3,
+    }
     fig = learning_curves_figure(recs)
     axes = {ax.get_title(): ax for ax in fig.axes if ax.axison}
     success = {ln.get_label(): ln for ln in axes["success rate"].get_lines()}

@@ -29,8 +29,9 @@ def test_score_is_min_over_sizes_of_mean_over_tables_of_ratio():
     sel = _selector(window=3)
     snap, _ = _snap(1.0)
     # n=2: square mean(0.2, 0.4)/0.5 = 0.6, round 0.9/1.0 = 0.9 -> 0.75
-    r = sel.observe(1, {(2, "square"): [0.2, 0.4], (2, "round"): [0.9], (3, "square"): [0.4], (3, "round"): [0.1, 0.3]},
-                    snap)
+    r = sel.observe(
+        1, {(2, "square"): [0.2, 0.4], (2, "round"): [0.9], (3, "square"): [0.4], (3, "round"): [0.1, 0.3]}, snap
+    )
     # n=3: square 0.4/0.8 = 0.5, round 0.2/0.4 = 0.5 -> 0.5; n=2 0.75 -> min 0.5
     assert r.score == pytest.approx(0.5)
     assert r.improved and r.best_iteration == 1

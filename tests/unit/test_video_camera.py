@@ -91,8 +91,9 @@ def test_the_team_camera_is_closer_than_follow_when_the_goal_is_far():
     dists = {}
     for camera in ("team", "follow"):
         tracker = V.TrackingCamera(camera, model.vis.global_.fovy, WIDTH / HEIGHT)
-        dists[camera] = tracker.aim(*V.view_spheres(model, data, agent_geoms, table_geoms, far_goal,
-                                                    with_goal=camera != "team"))[1]
+        dists[camera] = tracker.aim(
+            *V.view_spheres(model, data, agent_geoms, table_geoms, far_goal, with_goal=camera != "team")
+        )[1]
     assert dists["team"] < 0.7 * dists["follow"], dists
 
 
@@ -133,14 +134,17 @@ def test_grid_and_light_are_on_the_render_model_only():
     assert train.opt.timestep == model.opt.timestep
 
 
-@pytest.mark.parametrize("metrics, z, length, want", [
-    ({"success": True, "fell": True, "length": 30}, 0.9, 600, "SUCCESS"),
-    ({"success": False, "fell": True, "length": 14}, 0.85, 600, "FELL"),
-    ({"success": False, "fell": False, "length": 50}, 0.4, 600, "TABLE OUT"),
-    ({"success": False, "fell": False, "length": 600}, 0.85, 600, "TIMEOUT"),
-    ({"success": False, "fell": False, "length": 60}, 0.85, None, "TIMEOUT"),
-    ({"success": False, "fell": False, "length": 60}, 0.85, 600, "ENDED"),
-])
+@pytest.mark.parametrize(
+    "metrics, z, length, want",
+    [
+        ({"success": True, "fell": True, "length": 30}, 0.9, 600, "SUCCESS"),
+        ({"success": False, "fell": True, "length": 14}, 0.85, 600, "FELL"),
+        ({"success": False, "fell": False, "length": 50}, 0.4, 600, "TABLE OUT"),
+        ({"success": False, "fell": False, "length": 600}, 0.85, 600, "TIMEOUT"),
+        ({"success": False, "fell": False, "length": 60}, 0.85, None, "TIMEOUT"),
+        ({"success": False, "fell": False, "length": 60}, 0.85, 600, "ENDED"),
+    ],
+)
 def test_episode_outcome(metrics, z, length, want):
     assert V.episode_outcome(metrics, z, length) == want
     text = V.outcome_text(want, metrics | {"distance": 2.345})

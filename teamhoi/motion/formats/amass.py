@@ -45,9 +45,28 @@ from teamhoi.motion.clip import Clip, MotionError
 from teamhoi.sim import humanoid_spec as H
 
 SMPL_BODY_JOINTS = (
-    "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
-    "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar", "right_collar", "head",
-    "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
+    "pelvis",
+    "left_hip",
+    "right_hip",
+    "spine1",
+    "left_knee",
+    "right_knee",
+    "spine2",
+    "left_ankle",
+    "right_ankle",
+    "spine3",
+    "left_foot",
+    "right_foot",
+    "neck",
+    "left_collar",
+    "right_collar",
+    "head",
+    "left_shoulder",
+    "right_shoulder",
+    "left_elbow",
+    "right_elbow",
+    "left_wrist",
+    "right_wrist",
 )
 _J = {n: i for i, n in enumerate(SMPL_BODY_JOINTS)}
 # our joint name -> SMPL joints whose local rotations are composed (parent first)
@@ -66,7 +85,9 @@ JOINT_MAP: dict[str, tuple[str, ...]] = {
     "left_ankle": ("left_ankle",),
 }
 C_SMPL_TO_OURS = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-OUR_LEG_LENGTH = float(-H.BODY_OFFSETS[H.BODY_NAMES.index("right_shin"), 2] - H.BODY_OFFSETS[H.BODY_NAMES.index("right_foot"), 2])
+OUR_LEG_LENGTH = float(
+    -H.BODY_OFFSETS[H.BODY_NAMES.index("right_shin"), 2] - H.BODY_OFFSETS[H.BODY_NAMES.index("right_foot"), 2]
+)
 DEFAULT_SUBJECT_LEG_LENGTH = 0.90
 
 
@@ -91,8 +112,15 @@ def is_amass_file(path: str | Path) -> bool:
         return False
 
 
-def smpl_to_clip(poses: np.ndarray, trans: np.ndarray, fps: float, subject_leg_length: float = DEFAULT_SUBJECT_LEG_LENGTH,
-                 name: str = "", source: str = "", ground: bool = True) -> Clip:
+def smpl_to_clip(
+    poses: np.ndarray,
+    trans: np.ndarray,
+    fps: float,
+    subject_leg_length: float = DEFAULT_SUBJECT_LEG_LENGTH,
+    name: str = "",
+    source: str = "",
+    ground: bool = True,
+) -> Clip:
     where = source or name or "<amass>"
     poses = np.asarray(poses, dtype=np.float64)
     trans = np.asarray(trans, dtype=np.float64)
@@ -123,7 +151,14 @@ def smpl_to_clip(poses: np.ndarray, trans: np.ndarray, fps: float, subject_leg_l
         joint_quat[:, j] = R.quat_mul(R.quat_mul(R.quat_conjugate(REST_ALIGNMENT[p]), q), REST_ALIGNMENT[b])
     S.warn_one_dof_residual(joint_quat, where)
     scale = OUR_LEG_LENGTH / subject_leg_length
-    clip = Clip(fps=fps, root_pos=trans * scale, root_quat=root_quat, dof_pos=S.joint_quat_to_dof(joint_quat), name=name, source=source)
+    clip = Clip(
+        fps=fps,
+        root_pos=trans * scale,
+        root_quat=root_quat,
+        dof_pos=S.joint_quat_to_dof(joint_quat),
+        name=name,
+        source=source,
+    )
     if ground:
         from teamhoi.motion import ops
 
@@ -144,4 +179,6 @@ def load(path: str | Path, subject_leg_length: float = DEFAULT_SUBJECT_LEG_LENGT
     fps_key = next((k for k in ("mocap_framerate", "mocap_frame_rate") if k in d), None)
     if fps_key is None:
         raise MotionError(f"{path}: AMASS file lacks 'mocap_framerate'")
-    return smpl_to_clip(d["poses"], d["trans"], float(d[fps_key]), subject_leg_length, name=path.stem, source=str(path), ground=ground)
+    return smpl_to_clip(
+        d["poses"], d["trans"], float(d[fps_key]), subject_leg_length, name=path.stem, source=str(path), ground=ground
+    )

@@ -42,9 +42,13 @@ from teamhoi.sim import humanoid_spec as H
 
 _AXES = {"x": 0, "y": 1, "z": 2}
 # End sites of our export (m, in the last body's frame).
-_END_SITES = {"head": (0.0, 0.0, 0.27), "right_lower_arm": tuple(H.BODY_OFFSETS[H.BODY_NAMES.index("right_hand")]),
-              "left_lower_arm": tuple(H.BODY_OFFSETS[H.BODY_NAMES.index("left_hand")]),
-              "right_foot": (0.1335, 0.0, -0.05), "left_foot": (0.1335, 0.0, -0.05)}
+_END_SITES = {
+    "head": (0.0, 0.0, 0.27),
+    "right_lower_arm": tuple(H.BODY_OFFSETS[H.BODY_NAMES.index("right_hand")]),
+    "left_lower_arm": tuple(H.BODY_OFFSETS[H.BODY_NAMES.index("left_hand")]),
+    "right_foot": (0.1335, 0.0, -0.05),
+    "left_foot": (0.1335, 0.0, -0.05),
+}
 EXPORT_BODIES = tuple(b for b in H.BODY_NAMES if b not in ("right_hand", "left_hand"))
 
 
@@ -88,7 +92,9 @@ def parse(text: str, where: str = "<bvh>") -> BvhData:
         try:
             v = float(tokens[pos])
         except (IndexError, ValueError) as e:
-            raise MotionError(f"{where}: BVH syntax: expected a number, got '{tokens[pos] if pos < len(tokens) else 'EOF'}'") from e
+            raise MotionError(
+                f"{where}: BVH syntax: expected a number, got '{tokens[pos] if pos < len(tokens) else 'EOF'}'"
+            ) from e
         pos += 1
         return v
 
@@ -192,7 +198,9 @@ class BvhMapping:
     def axis_change(self) -> np.ndarray:
         """C (3, 3): rows are our x, y, z axes written in BVH coordinates."""
         if self.up_axis not in _AXES or self.forward_axis not in _AXES or self.up_axis == self.forward_axis:
-            raise MotionError(f"BVH mapping: up_axis/forward_axis must be two different of x, y, z, got {self.up_axis!r}, {self.forward_axis!r}")
+            raise MotionError(
+                f"BVH mapping: up_axis/forward_axis must be two different of x, y, z, got {self.up_axis!r}, {self.forward_axis!r}"
+            )
         ex = np.eye(3)[_AXES[self.forward_axis]]
         ez = np.eye(3)[_AXES[self.up_axis]]
         ey = np.cross(ez, ex)
@@ -227,7 +235,9 @@ def read_mapping(path: str | Path) -> BvhMapping:
     names = [j.name for j in H.JOINTS]
     if not isinstance(joints, dict) or set(joints) != set(names):
         got = sorted(joints) if isinstance(joints, dict) else joints
-        raise MotionError(f"{path}: 'joints' must map every one of our joints {names} to a list of BVH joints, got {got}")
+        raise MotionError(
+            f"{path}: 'joints' must map every one of our joints {names} to a list of BVH joints, got {got}"
+        )
     m = BvhMapping(
         up_axis=str(doc.get("up_axis", "y")),
         forward_axis=str(doc.get("forward_axis", "z")),
@@ -257,7 +267,9 @@ def load(path: str | Path, mapping: str | Path | BvhMapping | None = None) -> Cl
         idx = {name: [data.index(b) for b in chain] for name, chain in m.joints.items()}
     except KeyError as e:
         names = [j.name for j in data.joints]
-        raise MotionError(f"{path}: wrong skeleton: BVH joint {e} named by the mapping is not in the file (joints: {names})") from e
+        raise MotionError(
+            f"{path}: wrong skeleton: BVH joint {e} named by the mapping is not in the file (joints: {names})"
+        ) from e
     if root_i != 0:
         raise MotionError(f"{path}: mapping root '{m.root}' is not the BVH root '{data.joints[0].name}'")
     C = m.axis_change()
@@ -278,8 +290,14 @@ def load(path: str | Path, mapping: str | Path | BvhMapping | None = None) -> Cl
     fps = 1.0 / data.frame_time
     if abs(fps - round(fps)) < 1e-4 * fps:  # "Frame Time: 0.01666667" means 60 fps
         fps = float(round(fps))
-    return Clip(fps=fps, root_pos=pos, root_quat=root_quat, dof_pos=S.joint_quat_to_dof_in_range(joint_quat),
-                name=path.stem, source=str(path))
+    return Clip(
+        fps=fps,
+        root_pos=pos,
+        root_quat=root_quat,
+        dof_pos=S.joint_quat_to_dof_in_range(joint_quat),
+        name=path.stem,
+        source=str(path),
+    )
 
 
 # ---- export ----------------------------------------------------------------------------------
@@ -288,7 +306,10 @@ def load(path: str | Path, mapping: str | Path | BvhMapping | None = None) -> Cl
 def save(clip: Clip, path: str | Path) -> None:
     """Write the clip as BVH in our convention (module doc); hinge angles are the channels."""
     lines = ["HIERARCHY"]
-    children = {b: [c for c in EXPORT_BODIES if H.BODY_PARENTS[H.BODY_NAMES.index(c)] == H.BODY_NAMES.index(b)] for b in EXPORT_BODIES}
+    children = {
+        b: [c for c in EXPORT_BODIES if H.BODY_PARENTS[H.BODY_NAMES.index(c)] == H.BODY_NAMES.index(b)]
+        for b in EXPORT_BODIES
+    }
 
     def emit(body: str, depth: int) -> None:
         ind = "  " * depth
@@ -296,13 +317,19 @@ def save(clip: Clip, path: str | Path) -> None:
         lines.append(f"{ind}{'ROOT' if depth == 0 else 'JOINT'} {body}")
         lines.append(f"{ind}{{")
         lines.append(f"{ind}  OFFSET {off[0]:.6f} {off[1]:.6f} {off[2]:.6f}")
-        ch = "CHANNELS 6 Xposition Yposition Zposition Xrotation Yrotation Zrotation" if depth == 0 else "CHANNELS 3 Xrotation Yrotation Zrotation"
+        ch = (
+            "CHANNELS 6 Xposition Yposition Zposition Xrotation Yrotation Zrotation"
+            if depth == 0
+            else "CHANNELS 3 Xrotation Yrotation Zrotation"
+        )
         lines.append(f"{ind}  {ch}")
         for c in children[body]:
             emit(c, depth + 1)
         if body in _END_SITES:
             e = _END_SITES[body]
-            lines.extend([f"{ind}  End Site", f"{ind}  {{", f"{ind}    OFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}", f"{ind}  }}"])
+            lines.extend(
+                [f"{ind}  End Site", f"{ind}  {{", f"{ind}    OFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}", f"{ind}  }}"]
+            )
         lines.append(f"{ind}}}")
 
     emit("pelvis", 0)
@@ -345,29 +372,53 @@ def save_rollout(path: str | Path, fps: float, body_pos: np.ndarray, body_quat: 
     body_pos = np.asarray(body_pos, dtype=np.float64)
     body_quat = np.asarray(body_quat, dtype=np.float64)
     if body_pos.ndim != 4 or body_pos.shape[2:] != (H.NUM_BODIES, 3) or body_quat.shape != body_pos.shape[:3] + (4,):
-        raise MotionError(f"{path}: rollout needs body_pos (T, n, 15, 3) and body_quat (T, n, 15, 4), got {body_pos.shape}, {body_quat.shape}")
+        raise MotionError(
+            f"{path}: rollout needs body_pos (T, n, 15, 3) and body_quat (T, n, 15, 4), got {body_pos.shape}, {body_quat.shape}"
+        )
     out = []
     for i in range(body_pos.shape[1]):
         q = R.quat_normalize(body_quat[:, i])
-        clip = Clip(fps=fps, root_pos=body_pos[:, i, 0], root_quat=q[:, 0],
-                    dof_pos=S.joint_quat_to_dof(S.joint_quat_from_body_quat(q)), name=f"{path.stem}_agent{i}")
+        clip = Clip(
+            fps=fps,
+            root_pos=body_pos[:, i, 0],
+            root_quat=q[:, 0],
+            dof_pos=S.joint_quat_to_dof(S.joint_quat_from_body_quat(q)),
+            name=f"{path.stem}_agent{i}",
+        )
         p = path.with_name(f"{path.stem}_agent{i}.bvh")
         save(clip, p)
         out.append(p)
     return out
 
 
-def save_rigid(path: str | Path, name: str, fps: float, pos: np.ndarray, quat: np.ndarray,
-               end_site: tuple[float, float, float] = (0.1, 0.0, 0.0)) -> None:
+def save_rigid(
+    path: str | Path,
+    name: str,
+    fps: float,
+    pos: np.ndarray,
+    quat: np.ndarray,
+    end_site: tuple[float, float, float] = (0.1, 0.0, 0.0),
+) -> None:
     """A rigid body's trajectory (pos (T, 3) world, quat (T, 4) xyzw) as a one-joint BVH in the
     convention of `save`: z up, metres, channels position + `Xrotation Yrotation Zrotation`
     (R = Rx Ry Rz, the hinge decomposition), so an animation tool can parent a mesh to it."""
     pos = np.asarray(pos, dtype=np.float64)
     rot = np.rad2deg(R.quat_to_hinge_xyz(np.asarray(quat, dtype=np.float64)))
     e = end_site
-    lines = ["HIERARCHY", f"ROOT {name}", "{", "  OFFSET 0.000000 0.000000 0.000000",
-             "  CHANNELS 6 Xposition Yposition Zposition Xrotation Yrotation Zrotation",
-             "  End Site", "  {", f"    OFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}", "  }", "}",
-             "MOTION", f"Frames: {pos.shape[0]}", f"Frame Time: {1.0 / fps:.8f}"]
+    lines = [
+        "HIERARCHY",
+        f"ROOT {name}",
+        "{",
+        "  OFFSET 0.000000 0.000000 0.000000",
+        "  CHANNELS 6 Xposition Yposition Zposition Xrotation Yrotation Zrotation",
+        "  End Site",
+        "  {",
+        f"    OFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}",
+        "  }",
+        "}",
+        "MOTION",
+        f"Frames: {pos.shape[0]}",
+        f"Frame Time: {1.0 / fps:.8f}",
+    ]
     lines += [" ".join(f"{v:.6f}" for v in (*pos[t], *rot[t])) for t in range(pos.shape[0])]
     Path(path).write_text("\n".join(lines) + "\n")

@@ -71,12 +71,16 @@ def save(clip: Clip, path: str | Path, with_bodies: bool = True) -> None:
     write_npz_deterministic(path, clip_arrays(clip, with_bodies))
 
 
-def save_rollout(path: str | Path, fps: float, body_pos: np.ndarray, body_quat: np.ndarray, dof_pos: np.ndarray | None = None) -> None:
+def save_rollout(
+    path: str | Path, fps: float, body_pos: np.ndarray, body_quat: np.ndarray, dof_pos: np.ndarray | None = None
+) -> None:
     """Body transforms of a simulated team: body_pos (T, n, 15, 3), body_quat (T, n, 15, 4)."""
     body_pos = np.asarray(body_pos, dtype=np.float32)
     body_quat = np.asarray(body_quat, dtype=np.float32)
     if body_pos.ndim != 4 or body_pos.shape[2:] != (H.NUM_BODIES, 3) or body_quat.shape != body_pos.shape[:3] + (4,):
-        raise MotionError(f"{path}: rollout needs body_pos (T, n, 15, 3) and body_quat (T, n, 15, 4), got {body_pos.shape}, {body_quat.shape}")
+        raise MotionError(
+            f"{path}: rollout needs body_pos (T, n, 15, 3) and body_quat (T, n, 15, 4), got {body_pos.shape}, {body_quat.shape}"
+        )
     arrays = {
         "format": np.array(FORMAT),
         "fps": np.array(float(fps)),
@@ -101,14 +105,18 @@ def load(path: str | Path, agent: int | None = None) -> Clip:
         raise MotionError(f"{path}: not a readable .npz file ({type(e).__name__}: {e})") from e
     fmt = str(d.get("format", ""))
     if fmt != FORMAT:
-        raise MotionError(f"{path}: not a teamhoi motion file (format={fmt!r}, expected {FORMAT!r}; AMASS files need 'poses' and 'trans')")
+        raise MotionError(
+            f"{path}: not a teamhoi motion file (format={fmt!r}, expected {FORMAT!r}; AMASS files need 'poses' and 'trans')"
+        )
     for key in ("fps", "root_pos", "root_quat"):
         if key not in d:
             raise MotionError(f"{path}: missing '{key}'")
     if "dof_names" in d and tuple(str(x) for x in d["dof_names"]) != H.DOF_NAMES:
         raise MotionError(f"{path}: wrong skeleton: dof_names {list(d['dof_names'])} differ from {list(H.DOF_NAMES)}")
     if "body_names" in d and tuple(str(x) for x in d["body_names"]) != H.BODY_NAMES:
-        raise MotionError(f"{path}: wrong skeleton: body_names {list(d['body_names'])} differ from {list(H.BODY_NAMES)}")
+        raise MotionError(
+            f"{path}: wrong skeleton: body_names {list(d['body_names'])} differ from {list(H.BODY_NAMES)}"
+        )
     root_pos = d["root_pos"]
     team = root_pos.ndim == 3
     if team:

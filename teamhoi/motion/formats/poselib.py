@@ -40,10 +40,14 @@ def check_skeleton(tree: dict, where: Path) -> None:
     """Raise unless the file's skeleton is the 15-body AMP humanoid of spec 1."""
     names = list(tree.get("node_names", []))
     if names != list(H.BODY_NAMES):
-        raise MotionError(f"{where}: wrong skeleton: bodies {names} (expected the 15-body AMP humanoid {list(H.BODY_NAMES)})")
+        raise MotionError(
+            f"{where}: wrong skeleton: bodies {names} (expected the 15-body AMP humanoid {list(H.BODY_NAMES)})"
+        )
     parents = _arr(tree, "parent_indices", where).astype(np.int64)
     if tuple(parents.tolist()) != H.BODY_PARENTS:
-        raise MotionError(f"{where}: wrong skeleton: parent indices {parents.tolist()}, expected {list(H.BODY_PARENTS)}")
+        raise MotionError(
+            f"{where}: wrong skeleton: parent indices {parents.tolist()}, expected {list(H.BODY_PARENTS)}"
+        )
     offsets = _arr(tree, "local_translation", where).astype(np.float64)
     if offsets.shape != (H.NUM_BODIES, 3):
         raise MotionError(f"{where}: wrong skeleton: local_translation shape {offsets.shape}, expected (15, 3)")
@@ -81,7 +85,9 @@ def load(path: str | Path) -> Clip:
         raise MotionError(f"{path}: root_translation has shape {root.shape}, expected ({rot.shape[0]}, 3)")
     for key, arr in (("rotation", rot), ("root_translation", root)):
         if not np.all(np.isfinite(arr)):
-            raise MotionError(f"{path}: {key} contains NaN/inf (first at {tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])})")
+            raise MotionError(
+                f"{path}: {key} contains NaN/inf (first at {tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])})"
+            )
     norms = np.linalg.norm(rot, axis=-1)
     if np.any(norms < 1e-6):
         raise MotionError(f"{path}: rotation contains zero quaternions")
@@ -118,7 +124,9 @@ def save(clip: Clip, path: str | Path) -> None:
     local = S.joint_quat_to_local_rot(clip.joint_quat, clip.root_quat).astype(np.float32)
     body_pos = clip.body_pos
     vel = np.gradient(body_pos, clip.dt, axis=0).astype(np.float32)
-    ang = np.stack([world_angular_velocity(clip.body_quat[:, b], clip.dt) for b in range(H.NUM_BODIES)], axis=1).astype(np.float32)
+    ang = np.stack([world_angular_velocity(clip.body_quat[:, b], clip.dt) for b in range(H.NUM_BODIES)], axis=1).astype(
+        np.float32
+    )
     vel[:, 0] = clip.root_lin_vel
     ang[:, 0] = clip.root_ang_vel
     f32 = {"dtype": "float32"}
@@ -138,4 +146,3 @@ def save(clip: Clip, path: str | Path) -> None:
         "__name__": "SkeletonMotion",
     }
     np.save(Path(path), d, allow_pickle=True)
-

@@ -1,10 +1,11 @@
-from services.common.proto_gen.teamhoi.v1 import trajectory_pb2 as _trajectory_pb2
-from google.protobuf.internal import containers as _containers
-from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from collections.abc import Iterable as _Iterable
+from collections.abc import Mapping as _Mapping
+from typing import ClassVar as _ClassVar
+
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Iterable as _Iterable, Mapping as _Mapping
-from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
@@ -14,6 +15,7 @@ class SubmitOutcome(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     SUBMIT_ACCEPTED: _ClassVar[SubmitOutcome]
     SUBMIT_DUPLICATE: _ClassVar[SubmitOutcome]
     SUBMIT_STALE: _ClassVar[SubmitOutcome]
+
 SUBMIT_OUTCOME_UNSPECIFIED: SubmitOutcome
 SUBMIT_ACCEPTED: SubmitOutcome
 SUBMIT_DUPLICATE: SubmitOutcome
@@ -31,7 +33,14 @@ class WeightAnnouncement(_message.Message):
     step: int
     sha256: str
     size_bytes: int
-    def __init__(self, name: _Optional[str] = ..., version: _Optional[int] = ..., step: _Optional[int] = ..., sha256: _Optional[str] = ..., size_bytes: _Optional[int] = ...) -> None: ...
+    def __init__(
+        self,
+        name: str | None = ...,
+        version: int | None = ...,
+        step: int | None = ...,
+        sha256: str | None = ...,
+        size_bytes: int | None = ...,
+    ) -> None: ...
 
 class EnvGroupSpec(_message.Message):
     __slots__ = ("env_group", "team_size", "num_envs", "table")
@@ -43,7 +52,13 @@ class EnvGroupSpec(_message.Message):
     team_size: int
     num_envs: int
     table: str
-    def __init__(self, env_group: _Optional[str] = ..., team_size: _Optional[int] = ..., num_envs: _Optional[int] = ..., table: _Optional[str] = ...) -> None: ...
+    def __init__(
+        self,
+        env_group: str | None = ...,
+        team_size: int | None = ...,
+        num_envs: int | None = ...,
+        table: str | None = ...,
+    ) -> None: ...
 
 class RegisterRequest(_message.Message):
     __slots__ = ("actor_id", "incarnation", "groups")
@@ -53,7 +68,12 @@ class RegisterRequest(_message.Message):
     actor_id: str
     incarnation: int
     groups: _containers.RepeatedCompositeFieldContainer[EnvGroupSpec]
-    def __init__(self, actor_id: _Optional[str] = ..., incarnation: _Optional[int] = ..., groups: _Optional[_Iterable[_Union[EnvGroupSpec, _Mapping]]] = ...) -> None: ...
+    def __init__(
+        self,
+        actor_id: str | None = ...,
+        incarnation: int | None = ...,
+        groups: _Iterable[EnvGroupSpec | _Mapping] | None = ...,
+    ) -> None: ...
 
 class RegisterReply(_message.Message):
     __slots__ = ("policy_version", "discriminator_version", "max_policy_lag")
@@ -63,7 +83,12 @@ class RegisterReply(_message.Message):
     policy_version: int
     discriminator_version: int
     max_policy_lag: int
-    def __init__(self, policy_version: _Optional[int] = ..., discriminator_version: _Optional[int] = ..., max_policy_lag: _Optional[int] = ...) -> None: ...
+    def __init__(
+        self,
+        policy_version: int | None = ...,
+        discriminator_version: int | None = ...,
+        max_policy_lag: int | None = ...,
+    ) -> None: ...
 
 class SubmitReply(_message.Message):
     __slots__ = ("outcome", "current_version")
@@ -71,7 +96,7 @@ class SubmitReply(_message.Message):
     CURRENT_VERSION_FIELD_NUMBER: _ClassVar[int]
     outcome: SubmitOutcome
     current_version: int
-    def __init__(self, outcome: _Optional[_Union[SubmitOutcome, str]] = ..., current_version: _Optional[int] = ...) -> None: ...
+    def __init__(self, outcome: SubmitOutcome | str | None = ..., current_version: int | None = ...) -> None: ...
 
 class StatusRequest(_message.Message):
     __slots__ = ("history_from", "include_groups")
@@ -79,10 +104,29 @@ class StatusRequest(_message.Message):
     INCLUDE_GROUPS_FIELD_NUMBER: _ClassVar[int]
     history_from: int
     include_groups: bool
-    def __init__(self, history_from: _Optional[int] = ..., include_groups: _Optional[bool] = ...) -> None: ...
+    def __init__(self, history_from: int | None = ..., include_groups: bool | None = ...) -> None: ...
 
 class ServiceStatus(_message.Message):
-    __slots__ = ("service", "version", "updates", "chunks_accepted", "chunks_duplicate", "chunks_stale", "chunks_invalid", "samples", "registered_actors", "buffered_chunks", "metrics_port", "stats_json", "actors_timed_out", "history_json", "healthy", "error", "published", "registered_groups")
+    __slots__ = (
+        "service",
+        "version",
+        "updates",
+        "chunks_accepted",
+        "chunks_duplicate",
+        "chunks_stale",
+        "chunks_invalid",
+        "samples",
+        "registered_actors",
+        "buffered_chunks",
+        "metrics_port",
+        "stats_json",
+        "actors_timed_out",
+        "history_json",
+        "healthy",
+        "error",
+        "published",
+        "registered_groups",
+    )
     SERVICE_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     UPDATES_FIELD_NUMBER: _ClassVar[int]
@@ -119,4 +163,24 @@ class ServiceStatus(_message.Message):
     error: str
     published: WeightAnnouncement
     registered_groups: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, service: _Optional[str] = ..., version: _Optional[int] = ..., updates: _Optional[int] = ..., chunks_accepted: _Optional[int] = ..., chunks_duplicate: _Optional[int] = ..., chunks_stale: _Optional[int] = ..., chunks_invalid: _Optional[int] = ..., samples: _Optional[int] = ..., registered_actors: _Optional[int] = ..., buffered_chunks: _Optional[int] = ..., metrics_port: _Optional[int] = ..., stats_json: _Optional[str] = ..., actors_timed_out: _Optional[int] = ..., history_json: _Optional[_Iterable[str]] = ..., healthy: _Optional[bool] = ..., error: _Optional[str] = ..., published: _Optional[_Union[WeightAnnouncement, _Mapping]] = ..., registered_groups: _Optional[_Iterable[str]] = ...) -> None: ...
+    def __init__(
+        self,
+        service: str | None = ...,
+        version: int | None = ...,
+        updates: int | None = ...,
+        chunks_accepted: int | None = ...,
+        chunks_duplicate: int | None = ...,
+        chunks_stale: int | None = ...,
+        chunks_invalid: int | None = ...,
+        samples: int | None = ...,
+        registered_actors: int | None = ...,
+        buffered_chunks: int | None = ...,
+        metrics_port: int | None = ...,
+        stats_json: str | None = ...,
+        actors_timed_out: int | None = ...,
+        history_json: _Iterable[str] | None = ...,
+        healthy: bool | None = ...,
+        error: str | None = ...,
+        published: WeightAnnouncement | _Mapping | None = ...,
+        registered_groups: _Iterable[str] | None = ...,
+    ) -> None: ...

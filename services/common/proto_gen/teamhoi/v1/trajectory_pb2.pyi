@@ -1,9 +1,11 @@
-from services.common.proto_gen.teamhoi.v1 import tensor_pb2 as _tensor_pb2
-from google.protobuf.internal import containers as _containers
+from collections.abc import Mapping as _Mapping
+from typing import ClassVar as _ClassVar
+
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Mapping as _Mapping
-from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+from google.protobuf.internal import containers as _containers
+
+from services.common.proto_gen.teamhoi.v1 import tensor_pb2 as _tensor_pb2
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
@@ -19,17 +21,52 @@ class ChunkId(_message.Message):
     policy_version: int
     sequence: int
     incarnation: int
-    def __init__(self, actor_id: _Optional[str] = ..., env_group: _Optional[str] = ..., policy_version: _Optional[int] = ..., sequence: _Optional[int] = ..., incarnation: _Optional[int] = ...) -> None: ...
+    def __init__(
+        self,
+        actor_id: str | None = ...,
+        env_group: str | None = ...,
+        policy_version: int | None = ...,
+        sequence: int | None = ...,
+        incarnation: int | None = ...,
+    ) -> None: ...
 
 class TrajectoryChunk(_message.Message):
-    __slots__ = ("id", "team_size", "table", "policy_version", "discriminator_version", "horizon", "num_envs", "obs_proprio", "obs_object", "obs_goal", "obs_teammates", "actions", "log_probs", "values", "task_rewards", "style_rewards", "rewards", "dones", "bootstrap_values", "amp_windows", "np_dist_windows", "table_pose", "agent_roots", "hand_vectors", "rim_roll", "rollout_metrics")
+    __slots__ = (
+        "id",
+        "team_size",
+        "table",
+        "policy_version",
+        "discriminator_version",
+        "horizon",
+        "num_envs",
+        "obs_proprio",
+        "obs_object",
+        "obs_goal",
+        "obs_teammates",
+        "actions",
+        "log_probs",
+        "values",
+        "task_rewards",
+        "style_rewards",
+        "rewards",
+        "dones",
+        "bootstrap_values",
+        "amp_windows",
+        "np_dist_windows",
+        "table_pose",
+        "agent_roots",
+        "hand_vectors",
+        "rim_roll",
+        "rollout_metrics",
+    )
     class RolloutMetricsEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
         VALUE_FIELD_NUMBER: _ClassVar[int]
         key: str
         value: float
-        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+        def __init__(self, key: str | None = ..., value: float | None = ...) -> None: ...
+
     ID_FIELD_NUMBER: _ClassVar[int]
     TEAM_SIZE_FIELD_NUMBER: _ClassVar[int]
     TABLE_FIELD_NUMBER: _ClassVar[int]
@@ -82,10 +119,49 @@ class TrajectoryChunk(_message.Message):
     hand_vectors: _tensor_pb2.Tensor
     rim_roll: _tensor_pb2.Tensor
     rollout_metrics: _containers.ScalarMap[str, float]
-    def __init__(self, id: _Optional[_Union[ChunkId, _Mapping]] = ..., team_size: _Optional[int] = ..., table: _Optional[str] = ..., policy_version: _Optional[int] = ..., discriminator_version: _Optional[int] = ..., horizon: _Optional[int] = ..., num_envs: _Optional[int] = ..., obs_proprio: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs_object: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs_goal: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., obs_teammates: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., actions: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., log_probs: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., values: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., task_rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., style_rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rewards: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., dones: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., bootstrap_values: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., amp_windows: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., np_dist_windows: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., table_pose: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., agent_roots: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., hand_vectors: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rim_roll: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., rollout_metrics: _Optional[_Mapping[str, float]] = ...) -> None: ...
+    def __init__(
+        self,
+        id: ChunkId | _Mapping | None = ...,
+        team_size: int | None = ...,
+        table: str | None = ...,
+        policy_version: int | None = ...,
+        discriminator_version: int | None = ...,
+        horizon: int | None = ...,
+        num_envs: int | None = ...,
+        obs_proprio: _tensor_pb2.Tensor | _Mapping | None = ...,
+        obs_object: _tensor_pb2.Tensor | _Mapping | None = ...,
+        obs_goal: _tensor_pb2.Tensor | _Mapping | None = ...,
+        obs_teammates: _tensor_pb2.Tensor | _Mapping | None = ...,
+        actions: _tensor_pb2.Tensor | _Mapping | None = ...,
+        log_probs: _tensor_pb2.Tensor | _Mapping | None = ...,
+        values: _tensor_pb2.Tensor | _Mapping | None = ...,
+        task_rewards: _tensor_pb2.Tensor | _Mapping | None = ...,
+        style_rewards: _tensor_pb2.Tensor | _Mapping | None = ...,
+        rewards: _tensor_pb2.Tensor | _Mapping | None = ...,
+        dones: _tensor_pb2.Tensor | _Mapping | None = ...,
+        bootstrap_values: _tensor_pb2.Tensor | _Mapping | None = ...,
+        amp_windows: _tensor_pb2.Tensor | _Mapping | None = ...,
+        np_dist_windows: _tensor_pb2.Tensor | _Mapping | None = ...,
+        table_pose: _tensor_pb2.Tensor | _Mapping | None = ...,
+        agent_roots: _tensor_pb2.Tensor | _Mapping | None = ...,
+        hand_vectors: _tensor_pb2.Tensor | _Mapping | None = ...,
+        rim_roll: _tensor_pb2.Tensor | _Mapping | None = ...,
+        rollout_metrics: _Mapping[str, float] | None = ...,
+    ) -> None: ...
 
 class AmpWindowBatch(_message.Message):
-    __slots__ = ("id", "team_size", "discriminator_version", "dones", "amp_frames", "amp_history", "amp_reset_frames", "np_dist_frames", "np_dist_history", "np_dist_reset")
+    __slots__ = (
+        "id",
+        "team_size",
+        "discriminator_version",
+        "dones",
+        "amp_frames",
+        "amp_history",
+        "amp_reset_frames",
+        "np_dist_frames",
+        "np_dist_history",
+        "np_dist_reset",
+    )
     ID_FIELD_NUMBER: _ClassVar[int]
     TEAM_SIZE_FIELD_NUMBER: _ClassVar[int]
     DISCRIMINATOR_VERSION_FIELD_NUMBER: _ClassVar[int]
@@ -106,4 +182,16 @@ class AmpWindowBatch(_message.Message):
     np_dist_frames: _tensor_pb2.Tensor
     np_dist_history: _tensor_pb2.Tensor
     np_dist_reset: _tensor_pb2.Tensor
-    def __init__(self, id: _Optional[_Union[ChunkId, _Mapping]] = ..., team_size: _Optional[int] = ..., discriminator_version: _Optional[int] = ..., dones: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., amp_frames: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., amp_history: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., amp_reset_frames: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., np_dist_frames: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., np_dist_history: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ..., np_dist_reset: _Optional[_Union[_tensor_pb2.Tensor, _Mapping]] = ...) -> None: ...
+    def __init__(
+        self,
+        id: ChunkId | _Mapping | None = ...,
+        team_size: int | None = ...,
+        discriminator_version: int | None = ...,
+        dones: _tensor_pb2.Tensor | _Mapping | None = ...,
+        amp_frames: _tensor_pb2.Tensor | _Mapping | None = ...,
+        amp_history: _tensor_pb2.Tensor | _Mapping | None = ...,
+        amp_reset_frames: _tensor_pb2.Tensor | _Mapping | None = ...,
+        np_dist_frames: _tensor_pb2.Tensor | _Mapping | None = ...,
+        np_dist_history: _tensor_pb2.Tensor | _Mapping | None = ...,
+        np_dist_reset: _tensor_pb2.Tensor | _Mapping | None = ...,
+    ) -> None: ...
