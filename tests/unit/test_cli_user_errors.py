@@ -113,7 +113,7 @@ def test_resume_where_no_checkpoint_loads(cwd, capsys):
         ("empty", "the file is empty"),
         ("pickle", "not a torch checkpoint (torch.save writes a zip archive; this file starts with b'\\x80"),
         ("foreign_torch", "holds a dict with keys ['weight'], not a teamhoi training checkpoint"),
-        ("no_learner", "not a TeamHOI training checkpoint (keys ['config', 'iteration'])"),
+        ("no_learner", "not a TeamHOI training checkpoint (keys ['config', 'counters', 'iteration', 'kind', 'schema'"),
     ],
 )
 def test_unreadable_init_from_checkpoint(cwd, capsys, damage, fragment):

@@ -420,9 +420,9 @@ def test_discriminator_replay_to_current_is_one_to_one_and_normalisers_see_all_t
     steps = []
     inner = learner._step
 
-    def record(disc, opt, agent, demo, acc):
+    def record(disc, opt, agent, demo, agent_total, demo_total, acc):
         steps.append((disc is learner.model.full, int(agent.shape[0]), int(demo.shape[0])))
-        inner(disc, opt, agent, demo, acc)
+        inner(disc, opt, agent, demo, agent_total, demo_total, acc)
 
     learner._step = record
     rng = np.random.default_rng(0)
