@@ -489,7 +489,7 @@ def test_time_based_checkpoints(redis_url, tmp_path):
     cfg.envs.body = "mover"  # the network's proprio width P
     cfg.envs.team_sizes = [1]
     cfg.checkpoint_interval = 0
-    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-timeckpt", checkpoint_every_s=0.5)
+    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-timeckpt", checkpoint_every_s=5.0)
     svc = LearnerService(
         cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), settings, expected_actors=1, run_dir=tmp_path
     )
@@ -498,7 +498,9 @@ def test_time_based_checkpoints(redis_url, tmp_path):
         ch, stub = _stub(svc)
         with ch:
             _register(stub, "actor-0", (("n1/square", 1),))
-            time.sleep(0.6)
+            # 5 s, not 0.5: on a loaded machine the second update can come more than half a
+            # second after the first checkpoint, which would make it due too
+            time.sleep(5.1)
             stub.SubmitChunk(chunk_to_proto(make_chunk(n=1), ChunkMeta("actor-0", "n1/square")), timeout=30)
             _status_after(stub, 1)
             stub.SubmitChunk(
