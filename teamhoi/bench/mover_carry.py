@@ -36,10 +36,11 @@ import math
 import time
 from pathlib import Path
 
-# 10 M agent-steps: about 70 minutes of training on the 2-core box at the mover_formation
-# preset's ~2,400 agent-steps/s (16512 per iteration, ~6.9 s each: docs/results/README.md),
-# which leaves the evaluation room within the issue's 90 minutes.
-DEFAULT_BUDGET = 10_000_000
+# 8 M agent-steps: about 55 minutes of training on the 2-core box at the mover_formation
+# preset's ~2,400 agent-steps/s (16512 per iteration, ~6.9 s each: docs/results/README.md);
+# the evaluation grid takes most of the rest of the issue's 90 minutes (a 10 M budget was
+# estimated at 100-110 minutes in all).
+DEFAULT_BUDGET = 8_000_000
 # Shares of the budget per stage. Stage 1 (approach, formation, hands, lift) is where the
 # humanoid curriculum spends most; fine-tune sees every size 2..8 and the carry of stage 2.
 # Not tuned (issue 35: the tuning is the next step's).
@@ -58,7 +59,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--budget-agent-steps",
         type=int,
         default=DEFAULT_BUDGET,
-        help="training budget over the three stages, in agent-steps (default 10M, ~70 min here)",
+        help="training budget over the three stages, in agent-steps (default 8M, ~55 min of training here)",
     )
     parser.add_argument(
         "--stage-shares",
