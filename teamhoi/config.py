@@ -23,6 +23,8 @@ Presets (spec 8 / 9 / 11):
                                     learning test (`teamhoi bench mover-formation`)
   mover_stage1, _stage2, _finetune  the curriculum on movers (issue 35): spec 9's stages with
                                     mover_formation's learner; `teamhoi train --curriculum mover`
+  mover_coohoi_star_<n>_<stage>     CooHOI*-n (n = 2, 4, 8) on movers, the same three stages
+                                    (spec 11: stage 1 a single agent); `--curriculum mover_coohoi_star_<n>`
 
 Override syntax: `section.field=value` (e.g. `ppo.learning_rate=1e-4`,
 `envs.team_sizes=[2,3,4]`, `train.seed=3`; top-level fields may also be given without the
@@ -976,6 +978,57 @@ def preset_mover_finetune() -> TrainConfig:
 
 PRESETS.update(
     {"mover_stage1": preset_mover_stage1, "mover_stage2": preset_mover_stage2, "mover_finetune": preset_mover_finetune}
+)
+
+# The team sizes of spec 11's CooHOI* models (one model each, Table 1).
+COOHOI_TEAM_SIZES = (2, 4, 8)
+
+
+def mover_coohoi_preset(n: int, stage: str) -> str:
+    """Name of CooHOI*-n's preset of mover curriculum stage `stage` (e.g. mover_coohoi_star_4_stage2)."""
+    return f"mover_coohoi_star_{n}_{stage}"
+
+
+def _mover_coohoi_stage(n: int, stage: str) -> TrainConfig:
+    """Spec 11's CooHOI*-n baseline on movers, stage `stage` of the mover curriculum: the same
+    learner, network sizes, rewards of the stage and tables as TeamHOI's mover stage (so that
+    Table 1's comparison differs in the method only), with spec 11's changes:
+
+    - the CooHOI* network (self-attention only, no teammate tokens) and task (fixed contact
+      points assigned one-to-one, the approach-angle reward instead of the formation and
+      walking-position terms);
+    - stage 1 trains a single agent with frictionless table legs and half the table mass;
+      stage 2 and fine-tune train team size n only (one model per team size).
+    """
+    cfg = _mover_stage(stage)
+    cfg.preset = mover_coohoi_preset(n, stage)
+    cfg.output_dir = f"runs/{cfg.preset}"
+    cfg.network.architecture = "coohoi_star"
+    cfg.envs.task_variant = "coohoi_star"
+    if stage == "stage1":
+        cfg.envs.team_sizes = [1]
+        cfg.envs.table_leg_friction = 0.0
+        cfg.envs.table_mass_scale = 0.5
+    else:
+        cfg.envs.team_sizes = [n]
+    return cfg
+
+
+def _coohoi_preset_function(n: int, stage: str) -> typing.Callable[[], TrainConfig]:
+    def preset() -> TrainConfig:
+        return _mover_coohoi_stage(n, stage)
+
+    what = "a single agent, frictionless legs, half table mass" if stage == "stage1" else f"{n} agents"
+    preset.__doc__ = f"Spec 11 CooHOI*-{n} on movers, mover curriculum {stage}: {what}."
+    return preset
+
+
+PRESETS.update(
+    {
+        mover_coohoi_preset(n, stage): _coohoi_preset_function(n, stage)
+        for n in COOHOI_TEAM_SIZES
+        for stage in MOVER_STAGES
+    }
 )
 
 

@@ -9,6 +9,7 @@ or over the grids of the paper's tables (spec 12) side by side with the reported
     teamhoi eval ... --video out.mp4 [--video-episodes 4 --video-layout tile|sequence]
                  [--camera follow|team|top|fixed] [--video-cell square:4]
     teamhoi eval --random-policy --team-sizes 2 --episodes 8      # labelled baseline / smoke run
+    teamhoi eval --team-sizes 4 --tables square --episodes 4      # the shipped mover team (assets/policies)
 
 Episodes of every cell run in shards of --shard-episodes, each seeded from (seed, cell, shard)
 alone (teamhoi.evaluation.shards): in this process, or spread over Ray workers with --ray; the
@@ -56,13 +57,14 @@ def _patterns(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    src = parser.add_mutually_exclusive_group(required=True)
+    src = parser.add_mutually_exclusive_group()
     src.add_argument(
         "--checkpoint",
         metavar="PATH_OR_RUN_DIR",
         help="training checkpoint (ckpt_*.pt), deployable policy (policy.safetensors + policy.json) "
         "or run folder (its newest checkpoint: a --single-process / --pipelined run's, or a "
-        "--local / --cluster run's learner/)",
+        "--local / --cluster run's learner/); default: the trained mover team shipped under "
+        "assets/policies/mover_carry/ (teamhoi.train.policy_export.SHIPPED_POLICY)",
     )
     src.add_argument(
         "--random-policy",
@@ -276,8 +278,11 @@ def _policies(args):
     from teamhoi.evaluation.policy import PolicySpec
     from teamhoi.evaluation.shards import EnvChoice
     from teamhoi.evaluation.tables import PolicyColumn
+    from teamhoi.train.policy_export import default_policy
 
     weights = "last" if args.last_iterate else args.weights
+    if not args.random_policy and not args.checkpoint:
+        args.checkpoint = str(default_policy())  # FileNotFoundError (one line) when none is shipped
     out = []
     if args.random_policy:
         body = args.body or "humanoid"

@@ -27,9 +27,10 @@ from teamhoi.errors import UserError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--checkpoint",
-        required=True,
+        default=None,
         metavar="PATH_OR_RUN_DIR",
-        help="training checkpoint (ckpt_*.pt), policy.safetensors or run folder (its newest)",
+        help="training checkpoint (ckpt_*.pt), policy.safetensors or run folder (its newest); default: the "
+        "trained mover team shipped under assets/policies/mover_carry/",
     )
     parser.add_argument(
         "--team-size",
@@ -110,6 +111,13 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(
             "--viewer: no display ($DISPLAY / $WAYLAND_DISPLAY unset); the MP4 (--out) is the way to watch here"
         )
+    if args.checkpoint is None:
+        from teamhoi.train.policy_export import default_policy
+
+        try:
+            args.checkpoint = str(default_policy())
+        except FileNotFoundError as e:
+            raise UserError(str(e)) from None
     if not Path(args.checkpoint).exists():
         raise UserError(
             f"--checkpoint {args.checkpoint!r}: no such file or folder; expected a run folder, a "

@@ -71,9 +71,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--curriculum",
         default=None,
-        choices=("paper", "mover"),
+        metavar="NAME",
+        # checked against teamhoi.train.curriculum.CURRICULA in run_curriculum (importing it
+        # here would load torch for every `teamhoi --help`)
         help="run the curriculum's stages in turn (paper: stage1 -> stage2 -> finetune, spec 9; "
-        "mover: the same stages on movers, mover_stage1 -> mover_stage2 -> mover_finetune), "
+        "mover: the same stages on movers, mover_stage1 -> mover_stage2 -> mover_finetune; "
+        "mover_coohoi_star_2 / _4 / _8: CooHOI*-n on movers, spec 11), "
         "each in <output>/<stage> (default output runs/curriculum), each started from the "
         "previous stage's final checkpoint; with --resume, continue the interrupted stage",
     )

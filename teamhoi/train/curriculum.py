@@ -2,6 +2,7 @@
 
     stage1 -> stage2 -> finetune                          (paper, humanoid)
     mover_stage1 -> mover_stage2 -> mover_finetune        (mover: the same stages on movers)
+    mover_coohoi_star_<n>_stage1 -> .._stage2 -> .._finetune   (CooHOI*-n on movers, n = 2, 4, 8)
 
 Each stage is its own run folder (`<output>/<stage>`), and each stage after the first
 starts from the previous stage's final checkpoint (`train.init_from`, teamhoi.train.init_from:
@@ -22,7 +23,17 @@ import copy
 from dataclasses import dataclass
 from pathlib import Path
 
-from teamhoi.config import ConfigError, TrainConfig, apply_override, apply_overrides, check_preset, load_config
+from teamhoi.config import (
+    COOHOI_TEAM_SIZES,
+    MOVER_STAGES,
+    ConfigError,
+    TrainConfig,
+    apply_override,
+    apply_overrides,
+    check_preset,
+    load_config,
+    mover_coohoi_preset,
+)
 from teamhoi.train import checkpoint as ckpt
 
 CURRICULA: dict[str, tuple[str, ...]] = {
@@ -30,6 +41,9 @@ CURRICULA: dict[str, tuple[str, ...]] = {
     # Spec 9's three stages on point-mass movers (issue 35; teamhoi.config._mover_stage): the
     # whole task learned on a CPU, ending with one policy for 2..8 movers.
     "mover": ("mover_stage1", "mover_stage2", "mover_finetune"),
+    # Spec 11's CooHOI*-n on movers, the same three stages (teamhoi.config _mover_coohoi_stage):
+    # the baseline of `teamhoi bench mover-carry --baseline coohoi` (Table 1).
+    **{f"mover_coohoi_star_{n}": tuple(mover_coohoi_preset(n, s) for s in MOVER_STAGES) for n in COOHOI_TEAM_SIZES},
 }
 
 # What `--preset-scale P` takes from preset P: how big a run is (environments, batch,

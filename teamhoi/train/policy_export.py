@@ -24,6 +24,11 @@ from teamhoi.train.atomic import atomic_write
 POLICY_FILE = "policy.safetensors"
 POLICY_META = "policy.json"
 FORMAT = "teamhoi-policy/1"
+# The trained mover team shipped with the project (issue 35): `teamhoi eval` and `teamhoi play`
+# use it when no --checkpoint is given; written by `teamhoi bench mover-carry-report RUN --ship`.
+SHIPPED_POLICY = Path(__file__).resolve().parents[2] / "assets" / "policies" / "mover_carry" / POLICY_FILE
+# The most a shipped policy may take in the tree (issue 35: 4 MB); fp16 above it.
+SHIPPED_MAX_BYTES = 4 * 1024 * 1024
 # State-dict prefixes of the ActorCritic that acting needs (teamhoi.nn.actor_critic).
 POLICY_PREFIXES = ("actor.", "obs_normalizer.")
 POLICY_KEYS = ("action_log_std",)
@@ -85,7 +90,8 @@ def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kin
 
 
 def load_policy(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-    """(tensors, meta) of a `policy.safetensors` (its `policy.json` beside it)."""
+    """(tensors, meta) of a `policy.safetensors` (its `policy.json` beside it); the floating
+    tensors in float32 whatever they were stored as (a shipped policy may be fp16)."""
     from safetensors.torch import load_file
 
     p = Path(path)
@@ -95,4 +101,48 @@ def load_policy(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, An
     meta = json.loads(meta_path.read_text())
     if meta.get("format") != FORMAT:
         raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
-    return load_file(str(p)), meta
+    tensors = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(p)).items()}
+    return tensors, meta
+
+
+def ship_policy(source: str | Path, dest_dir: str | Path, max_bytes: int = SHIPPED_MAX_BYTES) -> Path:
+    """Copy the deployable policy of `source` (a run folder, a checkpoint in one, or a
+    policy.safetensors) into `dest_dir` as policy.safetensors + policy.json; stored in fp16 when
+    float32 would exceed `max_bytes` (policy.json's `stored_dtype` says which), refused when
+    even fp16 does."""
+    from safetensors.torch import save
+
+    src = Path(source)
+    if src.is_dir():
+        src = src / POLICY_FILE
+    elif src.suffix != ".safetensors":  # a checkpoint: its run folder holds the policy (save_checkpoint:
+        # the checkpoint's folder, or a service run's root above learner/)
+        src = next((d / POLICY_FILE for d in (src.parent, src.parent.parent) if (d / POLICY_FILE).is_file()), src)
+    if not src.is_file() or src.suffix != ".safetensors":
+        raise FileNotFoundError(f"{source}: no {POLICY_FILE} (every checkpoint of a run writes one into its folder)")
+    tensors, meta = load_policy(src)
+    dtype = "float32"
+    blob = save(tensors, metadata={"format": FORMAT})
+    if len(blob) > max_bytes:
+        dtype = "float16"
+        tensors = {k: v.half() if v.is_floating_point() else v for k, v in tensors.items()}
+        blob = save(tensors, metadata={"format": FORMAT})
+    if len(blob) > max_bytes:
+        raise ValueError(f"{src}: {len(blob)} bytes even in fp16, over the {max_bytes} allowed for a shipped policy")
+    dest = Path(dest_dir)
+    dest.mkdir(parents=True, exist_ok=True)
+    meta = {**meta, "stored_dtype": dtype, "shipped_from": str(src)}
+    atomic_write(dest / POLICY_FILE, lambda fh: fh.write(blob))
+    atomic_write(dest / POLICY_META, lambda fh: fh.write((json.dumps(meta, indent=2) + "\n").encode()))
+    return dest / POLICY_FILE
+
+
+def default_policy() -> Path:
+    """The policy `teamhoi eval` / `teamhoi play` run without --checkpoint: the shipped one;
+    FileNotFoundError naming it and how to get one when it is absent."""
+    if not SHIPPED_POLICY.is_file():
+        raise FileNotFoundError(
+            f"no --checkpoint given and no shipped policy at {SHIPPED_POLICY}: pass --checkpoint RUN_OR_FILE, "
+            "or train one (`teamhoi bench mover-carry`) and ship it (`teamhoi bench mover-carry-report RUN --ship`)"
+        )
+    return SHIPPED_POLICY
