@@ -359,7 +359,10 @@ def train_model(model: Model, base: list[str], args: argparse.Namespace, shares:
     cfgs = [st.cfg for st in plan(model.curriculum, str(model.folder), overrides)]
     iterations = stage_iterations(cfgs, args.budget_agent_steps, shares)
     stages = plan(model.curriculum, str(model.folder), overrides, iterations=iterations)
-    todo = {st.name: st for st in plan(model.curriculum, str(model.folder), overrides, iterations, resume=args.resume)}
+    todo = {
+        st.name: st
+        for st in plan(model.curriculum, str(model.folder), overrides, iterations=iterations, resume=args.resume)
+    }
     print(
         f"bench mover-carry: {model.label} (curriculum {model.curriculum}"
         + (f", {' '.join(model.overrides)}" if model.overrides else "")
