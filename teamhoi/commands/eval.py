@@ -26,6 +26,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import sys
 import time
 from dataclasses import asdict
@@ -306,14 +307,17 @@ def _policies(args):
             args.episode_length,
             args.num_envs,
         )
-        preset = str(pol.config.get("preset", ""))
-        paper = (
-            "TeamHOI"
-            if main
-            else (f"CooHOI*-{preset.rsplit('_', 1)[1]}" if preset.startswith("coohoi_star_") else None)
-        )
+        paper = paper_method(str(pol.config.get("preset", "")), main)
         out.append((spec, pol, env, PolicyColumn(pol.label, paper, pol.describe())))
     return out
+
+
+def paper_method(preset: str, main: bool) -> str | None:
+    """The paper's method whose figures go beside a checkpoint: CooHOI*-k for a CooHOI* preset
+    (coohoi_star_<k>, or the mover curriculum's mover_coohoi_star_<k>_<stage>), else TeamHOI for
+    the evaluated policy and none for another baseline."""
+    m = re.match(r"(?:mover_)?coohoi_star_(\d+)", preset)
+    return f"CooHOI*-{m.group(1)}" if m else ("TeamHOI" if main else None)
 
 
 def _progress(total: int, enabled: bool):

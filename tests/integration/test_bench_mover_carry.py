@@ -156,3 +156,78 @@ def test_bench_mover_carry_tiny(tmp_path):
     assert all(r["episodes"] == 1 for r in data["rows"])
     assert abs(float(m.group(1)) - data["sr_table1"]["2"]) <= 6e-4 and m.group(2) == "nan"
     assert (out / "eval_table1" / "tables.md").is_file() and (out / "eval_grid" / "tables.md").is_file()
+
+
+def _bench(out: Path, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
+    argv = [sys.executable, "-m", "teamhoi.cli", "bench", "mover-carry", "--seed", "1"]
+    argv += ["--budget-agent-steps", "100", "--output", str(out), "--table1-episodes", "1", "--episodes", "1"]
+    argv += ["--episode-length", "10", "--eval-envs", "1", "--eval-sizes", "2,12", "--threads", "1"]
+    return subprocess.run(
+        [*argv, *extra, *_sets(TINY)], cwd=cwd, env=_env(), capture_output=True, text=True, timeout=1800
+    )
+
+
+@pytest.mark.slow
+def test_bench_mover_carry_baseline_resume_and_report(tmp_path):
+    """Issue 35 items 3 and 4 end to end at a tiny size: TeamHOI, CooHOI*-2/-4/-8 and the
+    no-formation ablation each trained on the same 100 agent-steps and evaluated on the same
+    cells and seeds; `--resume` trains nothing again and reads the evaluations back; the
+    report writes the table, the curves and the frame strip."""
+    out = tmp_path / "bench"
+    proc = _bench(out, tmp_path, "--baseline", "coohoi", "--no-formation")
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert LAST.match(proc.stdout.strip().splitlines()[-1])
+    data = json.loads((out / "carry.json").read_text())
+    labels = ["CooHOI*-2", "CooHOI*-4", "CooHOI*-8", "TeamHOI w/o r_form"]
+    assert data["label"] == "TeamHOI" and [o["label"] for o in data["others"]] == labels
+    # the same budget per model: CooHOI*-n's stage 1 is one agent (2 envs x 4 steps = 8
+    # agent-steps an iteration: round(40 / 8) = 5), its later stages n agents
+    assert data["others"][0]["iterations"] == {
+        "mover_coohoi_star_2_stage1": 5,
+        "mover_coohoi_star_2_stage2": 4,
+        "mover_coohoi_star_2_finetune": 4,
+    }
+    assert data["others"][3]["iterations"] == data["iterations"]
+    for o in data["others"]:
+        assert Path(o["final"]).parent == Path(o["folder"])
+        assert {(r["table"], r["team_size"]) for r in o["rows"]} == {(r["table"], r["team_size"]) for r in data["rows"]}
+    settings = [
+        json.loads((Path(e["folder"]) / "eval_table1" / "tables.json").read_text())["settings"]
+        for e in [data, *data["others"]]
+    ]
+    assert len({(s["seed"], s["episodes"], s["episode_length"], tuple(s["cells"])) for s in settings}) == 1
+    assert [s["task_variant"] for s in settings] == ["teamhoi", *["coohoi_star"] * 3, "teamhoi"]
+    table = (out / "comparison.md").read_text().splitlines()
+    assert [line.split(" | ")[0] for line in table[2:7]] == [f"| {m} (mover, this run)" for m in ["TeamHOI", *labels]]
+    assert "| CooHOI*-8 (humanoid, paper) | 29.4 | 52.4 | 42.2 | n.r. | n.r. |" in table
+
+    again = _bench(out, tmp_path, "--baseline", "coohoi", "--no-formation", "--resume")
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert again.stdout.count("(finished)") == 15 and "checkpoint written" not in again.stdout + again.stderr
+    assert json.loads((out / "carry.json").read_text())["others"][1]["rows"] == data["others"][1]["rows"]
+    held = _bench(out, tmp_path)
+    assert held.returncode != 0 and "already holds a run" in held.stderr and "--resume" in held.stderr
+
+    results = tmp_path / "results"
+    env = dict(_env(), MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
+    rep = subprocess.run(
+        [sys.executable, "-m", "teamhoi.cli", "bench", "mover-carry-report", str(out), "--out", str(results)]
+        + ["--episode-length", "10", "--tile", "128x72"],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    if rep.returncode != 0 and "offscreen rendering failed" in rep.stderr:
+        pytest.skip(f"no offscreen GL backend ({env['MUJOCO_GL']}): {rep.stderr.strip().splitlines()[-1]}")
+    assert rep.returncode == 0, rep.stdout[-3000:] + rep.stderr[-3000:]
+    md = (results / "mover_carry.md").read_text()
+    assert "| CooHOI*-4 (mover, this run) |" in md and "| TeamHOI (humanoid, paper) | 99.1 |" in md
+    assert (results / "mover_carry_curves.png").stat().st_size > 10_000
+    assert (results / "mover_carry_curves_coohoi_2.png").is_file()
+    strip = results / "mover_carry_frames.png"
+    assert 0 < strip.stat().st_size <= 1_000_000
+    from PIL import Image
+
+    assert Image.open(strip).size == (5 * 128, 3 * 72)  # 5 frames of 2, 4 and 8 movers

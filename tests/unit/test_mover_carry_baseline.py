@@ -173,7 +173,7 @@ def test_report_refuses_a_folder_without_carry_json(tmp_path):
 
 def test_curves_plot_every_stage(tmp_path):
     stages = []
-    for k, name in enumerate(("mover_stage1", "mover_stage2")):
+    for name in ("mover_stage1", "mover_stage2"):
         d = tmp_path / name
         d.mkdir()
         recs = [{"samples": 100 * i, "success/n2": 0.1 * i, "reward/r_lift": 0.05 * i} for i in range(1, 4)]
@@ -182,3 +182,13 @@ def test_curves_plot_every_stage(tmp_path):
     png = R.plot_curves("TeamHOI", stages, tmp_path)
     assert png.name == "mover_carry_curves.png" and png.stat().st_size > 10_000
     assert R.curves_name("CooHOI*-4") == "mover_carry_curves_coohoi_4.png"
+
+
+def test_eval_puts_the_coohoi_figures_beside_a_coohoi_checkpoint():
+    from teamhoi.commands.eval import paper_method
+
+    # the bench evaluates each CooHOI* model as the main policy of its own `teamhoi eval`
+    assert paper_method("mover_coohoi_star_4_finetune", main=True) == "CooHOI*-4"
+    assert paper_method("coohoi_star_8", main=False) == "CooHOI*-8"
+    assert paper_method("mover_finetune", main=True) == "TeamHOI"
+    assert paper_method("mover_finetune", main=False) is None
