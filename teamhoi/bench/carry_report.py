@@ -107,6 +107,11 @@ def curves_name(label: str) -> str:
     return "mover_carry_curves.png" if label == "TeamHOI" else f"mover_carry_curves_{_slug(label)}.png"
 
 
+def _marks(pts: list) -> dict[str, Any]:
+    """Markers on a curve of few points (a short stage's single point is otherwise invisible)."""
+    return {"marker": "o", "markersize": 3} if len(pts) < 20 else {}
+
+
 def plot_curves(label: str, stages: list[tuple[str, Path]], out: Path) -> Path:
     """One column per stage: success rate per team size (top) and the phase reward terms
     (bottom, PHASE_TERMS: approach, formation, hands, lift, carry, put-down) against the
@@ -126,11 +131,11 @@ def plot_curves(label: str, stages: list[tuple[str, Path]], out: Path) -> Path:
         for n in sizes:
             pts = [(xi, r[f"success/n{n}"]) for xi, r in zip(x, recs) if isinstance(r.get(f"success/n{n}"), float)]
             if pts:
-                top.plot([p[0] / 1e6 for p in pts], [p[1] for p in pts], label=f"n={n}", lw=1.2)
+                top.plot([p[0] / 1e6 for p in pts], [p[1] for p in pts], label=f"n={n}", lw=1.2, **_marks(pts))
         for term in PHASE_TERMS:
             pts = [(xi, r[f"reward/r_{term}"]) for xi, r in zip(x, recs) if f"reward/r_{term}" in r]
             if pts:
-                bottom.plot([p[0] / 1e6 for p in pts], [p[1] for p in pts], label=f"r_{term}", lw=1.0)
+                bottom.plot([p[0] / 1e6 for p in pts], [p[1] for p in pts], label=f"r_{term}", lw=1.0, **_marks(pts))
         top.set_title(f"{label}: {name} ({len(recs)} iterations)", fontsize=10)
         top.set_ylim(-0.02, 1.02)
         bottom.set_ylim(-0.02, 1.02)
@@ -139,15 +144,18 @@ def plot_curves(label: str, stages: list[tuple[str, Path]], out: Path) -> Path:
             top.text(0.5, 0.5, "no metrics.jsonl", transform=top.transAxes, ha="center")
         if x:
             offset = x[-1]
-        for ax in (top, bottom):
+        for ax, where in (
+            (top, {"loc": "upper left"}),
+            (bottom, {"loc": "upper center", "bbox_to_anchor": (0.5, -0.2)}),
+        ):
             ax.grid(alpha=0.3)
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7, loc="upper left", ncol=2)
+            if ax.get_legend_handles_labels()[0]:  # the terms' legend below the axes: the curves fill the top
+                ax.legend(fontsize=7, ncol=5 if ax is bottom else 2, **where)
     axes[0][0].set_ylabel("training success rate\n(episodes ended in the iteration)")
     axes[1][0].set_ylabel("mean reward term per agent-step")
     fig.tight_layout()
     path = out / curves_name(label)
-    fig.savefig(path, dpi=90)
+    fig.savefig(path, dpi=90, bbox_inches="tight")
     plt.close(fig)
     return path
 
