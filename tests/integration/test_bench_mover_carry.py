@@ -167,9 +167,13 @@ def _bench(out: Path, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.slow
+@pytest.mark.manual
 def test_bench_mover_carry_baseline_resume_and_report(tmp_path):
-    """Issue 35 items 3 and 4 end to end at a tiny size: TeamHOI, CooHOI*-2/-4/-8 and the
+    """Manual, not slow: five models' trainings and evaluations take ~30 min on the 2-core CI
+    machine even at this size (mostly start-up and evaluation), a third of CI's budget; the
+    argument handling and table assembly have fast tests in test_mover_carry_baseline.py.
+
+    Issue 35 items 3 and 4 end to end at a tiny size: TeamHOI, CooHOI*-2/-4/-8 and the
     no-formation ablation each trained on the same 100 agent-steps and evaluated on the same
     cells and seeds; `--resume` trains nothing again and reads the evaluations back; the
     report writes the table, the curves and the frame strip."""
