@@ -34,6 +34,7 @@ import torch
 from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
 from services.update.learner_group import LearnerGroupError
 from services.weights.weight_store import WeightPermissionDenied, WeightStore, encode_state_dict
+from services.wire.allocator import keep_freed_memory
 from services.wire.codec import ChunkKey, ChunkSpec, ChunkValidationError
 from services.wire.grpc_util import abort_invalid, abort_retry_after, add_health, bind, make_server, set_not_serving
 from services.wire.limits import InputLimits, id_problem
@@ -244,6 +245,7 @@ class ChunkService:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ChunkService:
+        keep_freed_memory()  # before the first chunk: its buffers are reused, not re-faulted
         self.publish(self.version, step=self.counters.updates)  # actors need it before their first rollout
         self.server = make_server(
             self.max_message_bytes,

@@ -246,20 +246,61 @@ def teammate_obs(table_pos: np.ndarray, root_pos: np.ndarray, root_quat: np.ndar
 
 
 def teammate_obs_from_state(table_pos: np.ndarray, root_pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """`teammate_obs` from the roots' heading angles (E, n) (an `ObjectState`'s fields)."""
+    """`teammate_obs` from the roots' heading angles (E, n) (an `ObjectState`'s fields).
+
+    Written straight into the float32 output, one plane at a time: the float64 operations of
+    the plain form (the angle from `np.sum` of the unit vectors' products, `geometry.
+    to_heading_frame` of the root differences, `rotations.quat_to_tan_norm` of
+    `quat_about_axis(relative yaw, z)`) on the same operands, so the same bits, with the
+    terms the z-axis quaternion makes constant (x = y = +0) folded: each stays an operation
+    on signed zeros where its sign can show (issue 36: the learner rebuilds these cues for
+    every agent-step it receives; tests/unit/test_task_observations.py holds the plain form
+    it must equal, signed zeros included)."""
     table_pos, root, yaw = geo.as_f64(table_pos), geo.as_f64(root_pos), geo.as_f64(yaw)
+    e, n = root.shape[:2]
+    out = np.empty((e, n, n, TEAMMATE_DIM), dtype=np.float32)
     rel = root[..., :2] - table_pos[:, None, :2]
     u = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
-    ui, uj = u[:, :, None, :], u[:, None, :, :]
-    cross = ui[..., 0] * uj[..., 1] - ui[..., 1] * uj[..., 0]
-    dot = np.sum(ui * uj, axis=-1)
-    angle = np.arctan2(cross, dot)  # (E, n, n)
-    diff = root[:, None, :, :] - root[:, :, None, :]  # [e, i, j] = root_j - root_i
-    offset = geo.to_heading_frame(yaw[:, :, None], diff)[..., :2]
-    rel_yaw = yaw[:, None, :] - yaw[:, :, None]  # heading_j relative to heading_i
-    rel_rot = rot.quat_to_tan_norm(rot.quat_about_axis(rel_yaw, rot.Z_AXIS))
-    out = np.concatenate([angle[..., None], offset, rel_rot], axis=-1)
-    return out.astype(np.float32)
+    uix, uiy = u[:, :, None, 0], u[:, :, None, 1]  # observer i
+    ujx, ujy = u[:, None, :, 0], u[:, None, :, 1]  # agent j
+    cross = uix * ujy
+    cross -= uiy * ujx
+    dot = uix * ujx
+    dot += uiy * ujy
+    dot += 0.0  # np.sum starts from +0: a -0 product sum becomes +0 (arctan2 tells them apart)
+    out[..., 0] = np.arctan2(cross, dot)
+    # j's root minus i's root in i's heading frame (x, y only: z is not shown)
+    dx = root[:, None, :, 0] - root[:, :, None, 0]
+    dy = root[:, None, :, 1] - root[:, :, None, 1]
+    c, s = np.cos(yaw)[:, :, None], np.sin(yaw)[:, :, None]
+    tmp = c * dx
+    tmp += s * dy
+    out[..., 1] = tmp
+    np.multiply(c, dy, out=tmp)
+    tmp -= s * dx
+    out[..., 2] = tmp
+    # quat_to_tan_norm of (x, y, z, w) = (0, 0, sin(h), cos(h)), h = half the relative yaw
+    half = yaw[:, None, :] - yaw[:, :, None]  # heading_j relative to heading_i
+    half *= 0.5
+    z, w = np.sin(half), np.cos(half)
+    zero_z, zero_w = 0.0 * z, w * 0.0  # x * z and w * y: zeros carrying the signs of z and w
+    np.multiply(z, z, out=tmp)  # 1 - 2 (y y + z z), with y y + z z = z z (+0 + a square)
+    tmp *= 2.0
+    np.subtract(1.0, tmp, out=tmp)
+    out[..., 3] = tmp
+    np.multiply(w, z, out=tmp)  # 2 (x y + w z), x y = +0
+    tmp += 0.0
+    tmp *= 2.0
+    out[..., 4] = tmp
+    np.subtract(zero_z, zero_w, out=tmp)  # 2 (x z - w y), and 2 (y z - w x) is the same
+    tmp *= 2.0
+    out[..., 5] = tmp
+    out[..., 7] = tmp
+    np.add(zero_z, zero_w, out=tmp)  # 2 (x z + w y)
+    tmp *= 2.0
+    out[..., 6] = tmp
+    out[..., 8] = 1.0  # 1 - 2 (x x + y y) = 1 - 2 (+0)
+    return out
 
 
 def observer_first(teammates: np.ndarray) -> np.ndarray:

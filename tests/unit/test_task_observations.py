@@ -178,3 +178,42 @@ def test_object_obs_from_state_equals_the_plain_form_bit_for_bit(e, n):
     got, want = O.object_obs_from_state(state, rim), _plain_object_obs(state, rim)
     assert got.dtype == np.float32 and got.shape == want.shape == (e, n, 201)
     assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+
+
+def _plain_teammate_obs(table_pos, root_pos, yaw):
+    """The teammate cues as spec 4.4 states them, written plainly (the form before issue 36's
+    second pass): the fast `teammate_obs_from_state` must give these bits."""
+    table_pos, root, yaw = geo.as_f64(table_pos), geo.as_f64(root_pos), geo.as_f64(yaw)
+    rel = root[..., :2] - table_pos[:, None, :2]
+    u = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
+    ui, uj = u[:, :, None, :], u[:, None, :, :]
+    cross = ui[..., 0] * uj[..., 1] - ui[..., 1] * uj[..., 0]
+    angle = np.arctan2(cross, np.sum(ui * uj, axis=-1))
+    diff = root[:, None, :, :] - root[:, :, None, :]
+    offset = geo.to_heading_frame(yaw[:, :, None], diff)[..., :2]
+    rel_rot = rot.quat_to_tan_norm(rot.quat_about_axis(yaw[:, None, :] - yaw[:, :, None], rot.Z_AXIS))
+    return np.concatenate([angle[..., None], offset, rel_rot], axis=-1).astype(np.float32)
+
+
+@pytest.mark.parametrize("e,n", [(1, 1), (5, 3), (7, 8), (33, 2)])
+def test_teammate_obs_from_state_equals_the_plain_form_bit_for_bit(e, n):
+    rng = np.random.default_rng(e * 10 + n)
+    table_pos = rng.normal(0, 2, (e, 3))
+    root = rng.normal(0, 2, (e, n, 3))
+    yaw = rng.uniform(-7, 7, (e, n))
+    # Signed zeros and coincidences, where a folded term could differ in sign: yaws of -0 and
+    # +0 (relative yaw -0, whose quaternion's zeros carry its sign), relative yaws of 2 pi
+    # (cos of the half angle negative), roots on one another, a root on the table's centre
+    # at (-0, -0) (a unit vector of signed zeros: its dot products with an agent in the first
+    # quadrant are -0).
+    yaw[0, 0] = -0.0
+    table_pos[-1, :2] = 0.0
+    root[-1, 0, :2] = -0.0
+    if n > 1:
+        yaw[0, 1] = 0.0
+        root[0, 1] = root[0, 0]
+        yaw[-1, -1] = yaw[-1, 0] + 2 * np.pi
+        root[-1, 1, :2] = (1.0, 2.0)
+    got, want = O.teammate_obs_from_state(table_pos, root, yaw), _plain_teammate_obs(table_pos, root, yaw)
+    assert got.dtype == np.float32 and got.shape == want.shape == (e, n, n, O.TEAMMATE_DIM)
+    assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
