@@ -26,6 +26,7 @@ by its length alone), shapes before byte counts, byte counts before any array is
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import lz4.block
@@ -144,30 +145,44 @@ def _tensor_array(
     return unshuffle_bytes(raw, dt.itemsize).view(dt).reshape(shape).astype(native, copy=False)
 
 
+# Rows folded into this many blocks before the per-element min / max (`_column_min_max`).
+_FOLD = 64
+
+
+def _column_min_max(array: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Minimum and maximum per element of the last axis of `array`. A reduction over the
+    rows of a narrow (R, C) array runs R inner loops of length C; with the rows folded into
+    g blocks (g divides R) it is one reduction over g long rows, then one over R / g rows of
+    C: the same extrema (a min / max does not depend on the order it visits values in, and
+    NaN propagates through both), 2-6x less CPU at C = 3..223 (issue 36)."""
+    c = array.shape[-1]
+    r = array.size // c
+    g = math.gcd(r, _FOLD)
+    blocks = array.reshape(g, -1)
+    return blocks.min(axis=0).reshape(-1, c).min(axis=0), blocks.max(axis=0).reshape(-1, c).max(axis=0)
+
+
 def _finite_and_in_range(array: np.ndarray, require_finite: bool, bounds) -> bool:
     """True when the float `array` is finite (if required) and within `bounds` (if given),
     judged from its minimum and maximum (per element of the last axis for per-element
     bounds): two read passes, no array-sized temporaries. NaN propagates through min / max
     and an infinity is a minimum or a maximum, so a non-finite min / max is exactly a
-    non-finite array. False: the exact checks find and name the offending values."""
+    non-finite array. False: the exact checks find and name the offending values.
+
+    Ndarray methods and scalar comparisons (the same operands and promotions as before)
+    instead of np.any / np.isfinite on 0-d results: a chunk has a dozen small columns, and
+    numpy's per-call overhead was a measurable part of their decode (issue 36)."""
     if not array.size:
         return True
-    per_element = bounds is not None and (np.ndim(bounds[0]) or np.ndim(bounds[1]))
-    if per_element:
-        rows = array.reshape(-1, array.shape[-1])
-        lo_seen, hi_seen = rows.min(axis=0), rows.max(axis=0)
-    else:
-        lo_seen, hi_seen = array.min(), array.max()
-    finite = bool(np.isfinite(lo_seen).all() and np.isfinite(hi_seen).all())
-    if require_finite and not finite:
-        return False
-    if bounds is not None:
-        if not finite:  # NaN compares False: let the exact element-wise check judge
-            return False
-        lo, hi = bounds
-        if bool(np.any(lo_seen < lo)) or bool(np.any(hi_seen > hi)):
-            return False
-    return True
+    if bounds is not None and (np.ndim(bounds[0]) or np.ndim(bounds[1])):  # one range per element
+        lo_seen, hi_seen = _column_min_max(array)
+        if not (np.isfinite(lo_seen).all() and np.isfinite(hi_seen).all()):
+            return False  # NaN compares False: the exact element-wise check judges
+        return not ((lo_seen < bounds[0]).any() or (hi_seen > bounds[1]).any())
+    lo_seen, hi_seen = array.min(), array.max()
+    if not (math.isfinite(lo_seen) and math.isfinite(hi_seen)):
+        return not require_finite and bounds is None
+    return bounds is None or not (lo_seen < bounds[0] or hi_seen > bounds[1])
 
 
 def tensor_to_ndarray(
@@ -187,12 +202,10 @@ def tensor_to_ndarray(
         raise ChunkValidationError(field_name, f"dtype {dtype_name(t.dtype)} is not a supported tensor dtype")
     dt = _DTYPES[t.dtype]
     if expected_dtype is not None and (dt.kind, dt.itemsize) != (
-        np.dtype(expected_dtype).kind,
-        np.dtype(expected_dtype).itemsize,
+        (want := np.dtype(expected_dtype)).kind,
+        want.itemsize,
     ):
-        raise ChunkValidationError(
-            field_name, f"dtype {dtype_name(t.dtype)} not allowed; expected {np.dtype(expected_dtype).name}"
-        )
+        raise ChunkValidationError(field_name, f"dtype {dtype_name(t.dtype)} not allowed; expected {want.name}")
     rank = len(t.shape)  # before reading the list: a hostile shape may hold millions of entries
     want_rank = len(expected_shape) if expected_shape is not None else None
     if rank > max_rank or (want_rank is not None and rank != want_rank):
@@ -288,6 +301,9 @@ AMP_COLUMNS: tuple[Column, ...] = (BY_NAME["amp_windows"], BY_NAME["np_dist_wind
 # from it (teamhoi.rl.wire); one without (not made by a sampler) sends the columns.
 OBJECT_STATE: tuple[Column, ...] = tuple(BY_NAME[name] for name in OBJECT_STATE_COLUMNS)
 REBUILT_FROM_STATE: tuple[Column, ...] = (BY_NAME["obs_object"], BY_NAME["obs_teammates"])
+# The columns decoded as they are, in either form (fixed at import: comparing Column
+# dataclasses per chunk was part of the decode's fixed cost, issue 36).
+_DIRECT_COLUMNS: tuple[Column, ...] = tuple(c for c in COLUMNS if c not in REBUILT_FROM_STATE + OBJECT_STATE)
 
 
 def learner_wire_columns(chunk: RolloutChunk) -> tuple[Column, ...]:
@@ -402,9 +418,7 @@ def proto_to_chunk(msg: trajectory_pb2.TrajectoryChunk, spec: ChunkSpec) -> Roll
         raise ChunkValidationError("discriminator_version", f"negative ({msg.discriminator_version})")
     sizes = spec.sizes(T, E, n)
     arrays: dict[str, np.ndarray | None] = {}
-    for col in COLUMNS:
-        if col in REBUILT_FROM_STATE or col in OBJECT_STATE:
-            continue
+    for col in _DIRECT_COLUMNS:
         if not msg.HasField(col.name):
             if col.optional:
                 arrays[col.name] = None
