@@ -55,6 +55,7 @@ _DTYPES: dict[int, np.dtype] = {
     tensor_pb2.DTYPE_UINT8: np.dtype("u1"),
     tensor_pb2.DTYPE_FLOAT16: np.dtype("<f2"),
 }
+_NATIVE: dict[np.dtype, np.dtype] = {dt: dt.newbyteorder("=") for dt in _DTYPES.values()}
 _DTYPE_BY_KIND: dict[tuple[str, int], int] = {(dt.kind, dt.itemsize): code for code, dt in _DTYPES.items()}
 
 
@@ -125,7 +126,7 @@ def _tensor_array(
     `shape` (RAW: length checked by the caller; LZ4: decoded into at most that many bytes,
     and exactly that many or refused). One copy after LZ4: the unshuffle's transpose writes
     the array itself (issue 36: the decode made three copies of every column)."""
-    native = dt.newbyteorder("=")
+    native = _NATIVE[dt]
     if t.encoding == tensor_pb2.ENCODING_RAW:
         return np.frombuffer(t.data, dtype=dt).reshape(shape).astype(native, copy=True)
     if t.encoding != tensor_pb2.ENCODING_SHUFFLE_LZ4:
@@ -174,7 +175,7 @@ def _finite_and_in_range(array: np.ndarray, require_finite: bool, bounds) -> boo
     numpy's per-call overhead was a measurable part of their decode (issue 36)."""
     if not array.size:
         return True
-    if bounds is not None and (np.ndim(bounds[0]) or np.ndim(bounds[1])):  # one range per element
+    if bounds is not None and (getattr(bounds[0], "ndim", 0) or getattr(bounds[1], "ndim", 0)):  # per element
         lo_seen, hi_seen = _column_min_max(array)
         if not (np.isfinite(lo_seen).all() and np.isfinite(hi_seen).all()):
             return False  # NaN compares False: the exact element-wise check judges
@@ -212,12 +213,13 @@ def tensor_to_ndarray(
         raise ChunkValidationError(
             field_name, f"rank {rank}; expected {want_rank if want_rank is not None else f'<= {max_rank}'}"
         )
-    shape = tuple(int(s) for s in t.shape)
-    if any(s < 0 for s in shape):
+    shape = tuple(t.shape)  # Python ints (int64 on the wire)
+    if expected_shape is not None:
+        if shape != tuple(expected_shape):  # expected sizes are >= 0: a negative one differs
+            raise ChunkValidationError(field_name, f"shape {shape} does not match expected {tuple(expected_shape)}")
+    elif any(s < 0 for s in shape):
         raise ChunkValidationError(field_name, f"negative dimension in shape {shape}")
-    if expected_shape is not None and shape != tuple(expected_shape):
-        raise ChunkValidationError(field_name, f"shape {shape} does not match expected {tuple(expected_shape)}")
-    nbytes = int(np.prod(shape, dtype=np.int64)) * dt.itemsize
+    nbytes = math.prod(shape) * dt.itemsize  # exact (Python ints): no int64 wrap-around
     if t.encoding == tensor_pb2.ENCODING_RAW and len(t.data) != nbytes:
         raise ChunkValidationError(
             field_name, f"{len(t.data)} data bytes for shape {shape} {dt.name}; expected {nbytes}"
