@@ -63,7 +63,21 @@ MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 @dataclass
 class LearnerGroupConfig(ReplicaGroupConfig):
     """The PPO learner as a group of replica processes (issue 27, docs/services.md); its
-    fields are `teamhoi.rl.group_config.ReplicaGroupConfig`'s, which the `amp` section shares."""
+    fields are `teamhoi.rl.group_config.ReplicaGroupConfig`'s, which the `amp` section shares,
+    and the minibatch of each replica."""
+
+    minibatch_per_replica: int = _f(
+        0,
+        min=0,
+        max=1 << 22,
+        help="learner group: units (ppo.minibatch_unit) each of the `replicas` replicas keeps per "
+        "gradient step, so one step covers minibatch_per_replica x replicas and K GPUs each keep "
+        "a full minibatch (issue 36; an epoch then has ~1/K as many steps, and the discriminator's "
+        "per-PPO-minibatch schedule as many as the PPO learner). Every layout, --single-process "
+        "included, runs that same step, so the update does not depend on the layout. 0 = the "
+        "step is ppo.minibatch_size split over the replicas (spec 8's update whatever the "
+        "replica count; beyond K ~ 8-16 each replica's share is too small to fill a GPU)",
+    )
 
 
 @dataclass
@@ -164,6 +178,14 @@ class TrainConfig:
         cfg = cls()
         _apply_mapping(cfg, data, "")
         return cfg.validate()
+
+    def ppo_step_minibatch(self) -> int:
+        """Units (ppo.minibatch_unit) of one PPO gradient step over the whole learner: spec 8's
+        ppo.minibatch_size, or learner.minibatch_per_replica x learner.replicas (each replica
+        keeps a full minibatch, LearnerGroupConfig). The PPO learner, the discriminator's
+        per-PPO-minibatch schedule and the dry run (`config show --schedule`) all count with it."""
+        per_replica = int(self.learner.minibatch_per_replica)
+        return per_replica * int(self.learner.replicas) if per_replica else int(self.ppo.minibatch_size)
 
     def uses_amp(self) -> bool:
         """Whether the run trains with the AMP style prior (spec 6): amp.enabled and a body that
@@ -301,7 +323,8 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
                 raise ConfigError(f"amp.{key}: motion set {str(p)!r} does not exist")
     rows = cfg.ppo.minibatch_unit == "env_rows"
     samples = cfg.ppo.horizon * sum((1 if rows else n) * envs for n, _, envs in e.group_envs())
-    if cfg.ppo.minibatch_size > samples:
+    step = cfg.ppo_step_minibatch()
+    if step > samples:
         # A preset run with fewer environments than the paper's (a CPU box): the whole batch
         # is then one minibatch per epoch. Said once, loudly, rather than refused, so that a
         # paper preset can be sized down in environments alone.
@@ -311,8 +334,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             else "agent samples of one iteration (horizon x envs x sum(team sizes))"
         )
         log.warning(
-            "ppo.minibatch_size %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
-            cfg.ppo.minibatch_size,
+            "the PPO minibatch (%s) %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
+            "learner.minibatch_per_replica x learner.replicas" if cfg.learner.minibatch_per_replica else "ppo.minibatch_size",
+            step,
             samples,
             what,
         )

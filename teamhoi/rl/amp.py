@@ -13,7 +13,8 @@ One update (`DiscriminatorLearner.update(agent_windows, far, row_sizes)`):
 2. schedule "per_ppo_minibatch" (spec 6 / 8, the reference): one step per PPO minibatch
    of this iteration (ppo_epochs x ceil(rows / ppo_minibatch_size),
    `teamhoi.rl.ppo.ppo_gradient_steps`); each step takes the agents of `ppo_rows_factor` x
-   minibatch_size random environment rows plus as many replay windows (replay : current
+   minibatch_size random distinct environment rows (consecutive blocks of one permutation
+   per sweep over the rows, `teamhoi.rl.ppo.RowBlocks`) plus as many replay windows (replay : current
    1 : 1; the current windows again while the replay is empty, as the reference does). D_masked
    trains on all of them, masked, against minibatch_size demo windows; D_full on the far ones
    of each, only when more than `full_min_samples` of the current AND of the replay windows
@@ -65,7 +66,14 @@ from teamhoi.nn.discriminator import (  # noqa: F401  (re-exported: the sampler-
 from teamhoi.nn.reducer import LOCAL, Reducer, gather_cat, is_group, sum_gradients
 from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.batch import RolloutChunk
-from teamhoi.rl.ppo import autocast_context, clip_gradients, ppo_gradient_steps, resolve_device, row_agent_indices
+from teamhoi.rl.ppo import (
+    RowBlocks,
+    autocast_context,
+    clip_gradients,
+    ppo_gradient_steps,
+    resolve_device,
+    row_agent_indices,
+)
 
 log = logging.getLogger(__name__)
 
@@ -533,8 +541,9 @@ class DiscriminatorLearner:
         """The reference's schedule (module docstring, step 3): one step of each
         discriminator per PPO minibatch, D_full only where enough of the step is far.
 
-        Each step draws `ppo_rows_factor` x minibatch_size random environment rows of the
-        iteration (their agents' windows: the current samples) and as many replay windows
+        Each step draws `ppo_rows_factor` x minibatch_size random distinct environment rows
+        of the iteration (the next block of a permutation drawn once per sweep over the rows,
+        `RowBlocks`; their agents' windows: the current samples) and as many replay windows
         (the reference: the same number of replay rows; with an empty replay, the current
         windows themselves, as the reference uses its current batch then). D_masked: all of
         them, masked, against minibatch_size demo windows. D_full: the far ones of each, when
@@ -552,8 +561,11 @@ class DiscriminatorLearner:
         acc = {"full": _StepSums(self.device, self.group), "masked": _StepSums(self.device, self.group)}
         local = (offset, offset + int(x.shape[0]))
         far_local = far_all[local[0] : local[1]].to(self.device)
+        # The steps' rows: consecutive blocks of one permutation per sweep over the rows, not
+        # a full permutation per step (issue 36).
+        blocks = RowBlocks(int(sizes.shape[0]), rows_per_step, gen)
         for _ in range(self.ppo_steps(int(sizes.shape[0]), N)):
-            rows = torch.randperm(int(sizes.shape[0]), generator=gen)[:rows_per_step]
+            rows = blocks.next()
             gidx = row_agent_indices(starts[rows], sizes[rows])
             if self.group:
                 gidx_own = gidx[(gidx >= local[0]) & (gidx < local[1])] - offset

@@ -141,7 +141,7 @@ class AMPConfig(ReplicaGroupConfig):
         min=1,
         max=1 << 22,
         derived=True,
-        help="schedule 'per_ppo_minibatch': PPO minibatch size (from ppo.minibatch_size)",
+        help="schedule 'per_ppo_minibatch': PPO minibatch size (from the PPO learner's step, PPOConfig.step_minibatch)",
     )
     ppo_minibatch_unit: str = _f(
         "env_rows",
@@ -190,7 +190,7 @@ class AMPConfig(ReplicaGroupConfig):
             cls,
             section,
             ppo_epochs=ppo.epochs,
-            ppo_minibatch_size=ppo.minibatch_size,
+            ppo_minibatch_size=ppo.step_minibatch(),
             ppo_minibatch_unit=ppo.minibatch_unit,
             replay_agents_per_row=float(agents_per_row),
             **run_level,

@@ -63,8 +63,8 @@ def iteration_schedule(cfg, seed: int = 0) -> IterationSchedule:
     T = int(cfg.ppo.horizon)
     starts, sizes = batch_rows(groups, T)
     rows, samples = int(sizes.shape[0]), int(sizes.sum())
-    ppo = cfg.ppo
-    num_mb = minibatches_per_epoch(rows, samples, ppo.minibatch_size, ppo.minibatch_unit)
+    ppo, step = cfg.ppo, cfg.ppo_step_minibatch()
+    num_mb = minibatches_per_epoch(rows, samples, step, ppo.minibatch_unit)
     gen = torch.Generator().manual_seed(int(seed))
     if ppo.minibatch_unit == "env_rows":
         splits = row_minibatches(starts, sizes, num_mb, gen)
@@ -76,7 +76,7 @@ def iteration_schedule(cfg, seed: int = 0) -> IterationSchedule:
     if not amp.enabled:
         d_steps = 0
     elif amp.schedule == "per_ppo_minibatch":
-        d_steps = ppo_gradient_steps(ppo.epochs, rows, samples, ppo.minibatch_size, ppo.minibatch_unit)
+        d_steps = ppo_gradient_steps(ppo.epochs, rows, samples, step, ppo.minibatch_unit)
     else:  # "epochs": passes over the iteration's agent windows (DiscriminatorLearner._train_epochs)
         d_steps = amp.epochs * max(1, math.ceil(samples / amp.minibatch_size))
     return IterationSchedule(
@@ -87,6 +87,6 @@ def iteration_schedule(cfg, seed: int = 0) -> IterationSchedule:
         minibatches_per_epoch=num_mb,
         minibatch_rows=mb_rows,
         minibatch_agent_steps=mb_samples,
-        ppo_steps=ppo_gradient_steps(ppo.epochs, rows, samples, ppo.minibatch_size, ppo.minibatch_unit),
+        ppo_steps=ppo_gradient_steps(ppo.epochs, rows, samples, step, ppo.minibatch_unit),
         discriminator_steps=d_steps,
     )

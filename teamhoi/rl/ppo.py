@@ -384,6 +384,32 @@ def row_minibatches(
     return [row_agent_indices(row_starts[rows], row_sizes[rows]) for rows in torch.tensor_split(perm, num_mb)]
 
 
+class RowBlocks:
+    """Blocks of `block` distinct rows out of `rows`, for a sampler that takes a few rows per
+    step (the discriminator's per-PPO-minibatch schedule, spec 6): one permutation per sweep,
+    sliced into consecutive blocks, a new sweep drawn when fewer than `block` rows are left.
+    A block's rows are distinct (as a slice of a fresh permutation per step was) and one
+    sweep's blocks are disjoint; the cost is O(rows) per sweep, O(block) per step amortised,
+    not O(rows) per step (issue 36). Everything is drawn from `generator`, so a run is the same
+    under its seed and a resume (the generator's state is checkpointed) is bit-exact."""
+
+    def __init__(self, rows: int, block: int, generator: torch.Generator):
+        if not 1 <= int(block) <= int(rows):
+            raise ValueError(f"RowBlocks: block {block} is out of range; allowed range [1, rows={rows}]")
+        self.rows, self.block, self.generator = int(rows), int(block), generator
+        self._perm = torch.empty(0, dtype=torch.int64)
+        self._pos = 0
+
+    def next(self) -> torch.Tensor:
+        """The next block (block,) of row indices."""
+        if self._pos + self.block > int(self._perm.numel()):
+            self._perm = torch.randperm(self.rows, generator=self.generator)
+            self._pos = 0
+        out = self._perm[self._pos : self._pos + self.block]
+        self._pos += self.block
+        return out
+
+
 def row_agent_indices(starts: torch.Tensor, sizes: torch.Tensor) -> torch.Tensor:
     """Indices of the agent samples of the given rows (row r: starts[r] .. starts[r] + sizes[r] - 1)."""
     first = torch.repeat_interleave(starts, sizes)
@@ -563,7 +589,7 @@ class PPOLearner:
         prox_log_probs, weights, stale_local = self._proximal(batch, obs)
 
         by_rows = cfg.minibatch_unit == "env_rows" and batch.row_sizes is not None
-        num_mb = minibatches_per_epoch(int(all_row_sizes.shape[0]), N, cfg.minibatch_size, cfg.minibatch_unit)
+        num_mb = minibatches_per_epoch(int(all_row_sizes.shape[0]), N, cfg.step_minibatch(), cfg.minibatch_unit)
         per_minibatch_norm = cfg.obs_norm_update == "per_minibatch"
         all_row_starts = torch.cumsum(all_row_sizes, 0) - all_row_sizes
         clip = self.clip

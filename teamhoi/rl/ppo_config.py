@@ -175,6 +175,14 @@ class PPOConfig:
         "cpu", run_level=True, help="torch device of the learner (from train.device): cpu, cuda, cuda:N or auto"
     )
     seed: int = _f(0, min=0, max=2**31 - 1, run_level=True, help="seed of the minibatch shuffling (from train.seed)")
+    step_minibatch_size: int = _f(
+        0,
+        min=0,
+        max=1 << 32,
+        derived=True,
+        help="units of one gradient step over the whole learner (from TrainConfig.ppo_step_minibatch: "
+        "learner.minibatch_per_replica x learner.replicas); 0 = minibatch_size",
+    )
     autocast: str = _f(
         "none",
         choices=AUTOCASTS,
@@ -190,6 +198,11 @@ class PPOConfig:
         validate_fields(self, "ppo.")
         check_device("ppo.device", self.device)
         return self
+
+    def step_minibatch(self) -> int:
+        """Units (minibatch_unit) of one gradient step over the whole learner: a learner group
+        whose replicas each keep a full minibatch steps over more (`step_minibatch_size`)."""
+        return int(self.step_minibatch_size or self.minibatch_size)
 
     @classmethod
     def from_config(cls, section: PPOConfig, **run_level: Any) -> PPOConfig:

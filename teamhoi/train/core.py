@@ -98,12 +98,25 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def build_ppo_learner(cfg: TrainConfig, model, device: str):
-    """The PPOLearner with the run's PPO section, advantage normalisation, device and seed."""
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+def ppo_learner_config(cfg: TrainConfig, device: str):
+    """The PPO learner's PPOConfig: the run's PPO section with the advantage normalisation,
+    device, seed and the step of the whole learner (`TrainConfig.ppo_step_minibatch`)."""
+    from teamhoi.rl.ppo_config import PPOConfig
 
-    ppo_cfg = PPOConfig.from_config(cfg.ppo, advantage_norm=cfg.advantage_norm, device=device, seed=cfg.seed)
-    return PPOLearner(model.cfg, ppo_cfg, model=model)
+    return PPOConfig.from_config(
+        cfg.ppo,
+        advantage_norm=cfg.advantage_norm,
+        device=device,
+        seed=cfg.seed,
+        step_minibatch_size=cfg.ppo_step_minibatch(),
+    )
+
+
+def build_ppo_learner(cfg: TrainConfig, model, device: str):
+    """The PPOLearner of the run (`ppo_learner_config`)."""
+    from teamhoi.rl.ppo import PPOLearner
+
+    return PPOLearner(model.cfg, ppo_learner_config(cfg, device), model=model)
 
 
 def build_discriminator_learner(cfg: TrainConfig, device: str):
@@ -118,7 +131,11 @@ def build_discriminator_learner(cfg: TrainConfig, device: str):
     # The per-PPO-minibatch schedule (spec 6 / 8) follows the PPO section's minibatching.
     # The replay holds amp.replay_size environment rows of the run's mean team size.
     dcfg = AMPConfig.from_config(
-        cfg.amp, ppo=cfg.ppo, agents_per_row=cfg.envs.agents_per_row(), device=device, seed=cfg.seed
+        cfg.amp,
+        ppo=ppo_learner_config(cfg, device),
+        agents_per_row=cfg.envs.agents_per_row(),
+        device=device,
+        seed=cfg.seed,
     )
     return DiscriminatorLearner(dcfg, demo_full=far.sample_windows, demo_masked=near.sample_windows)
 

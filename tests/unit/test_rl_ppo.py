@@ -259,3 +259,30 @@ def test_set_progress_sets_the_optimiser_learning_rate():
     )
     assert learner.set_progress(0.75) == pytest.approx(2.5e-4)
     assert all(g["lr"] == pytest.approx(2.5e-4) for g in learner.optimizer.param_groups)
+
+
+def test_row_blocks_slice_one_permutation_per_sweep():
+    """The discriminator's per-step rows (issue 36): each block's rows are distinct, one
+    sweep's blocks are disjoint and cover `block * (rows // block)` rows of ONE permutation
+    (the generator advances once per sweep, not once per block), and the draws repeat under
+    the same seed."""
+    from teamhoi.rl.ppo import RowBlocks
+
+    rows, block = 1000, 64
+    gen = torch.Generator().manual_seed(7)
+    blocks = RowBlocks(rows, block, gen)
+    first = blocks.next()
+    after_one_permutation = gen.get_state()
+    sweep = [first] + [blocks.next() for _ in range(rows // block - 1)]
+    # No further draw within the sweep: the generator is where one permutation left it.
+    assert torch.equal(gen.get_state(), after_one_permutation)
+    flat = torch.cat(sweep)
+    assert flat.numel() == block * (rows // block) and flat.unique().numel() == flat.numel()
+    assert torch.equal(flat, torch.randperm(rows, generator=torch.Generator().manual_seed(7))[: flat.numel()])
+    nxt = blocks.next()  # fewer than `block` rows left: a new sweep
+    assert not torch.equal(gen.get_state(), after_one_permutation)
+    assert nxt.unique().numel() == block and int(nxt.min()) >= 0 and int(nxt.max()) < rows
+    again = RowBlocks(rows, block, torch.Generator().manual_seed(7))
+    assert all(torch.equal(b, again.next()) for b in [*sweep, nxt])
+    with pytest.raises(ValueError, match="block 0 is out of range"):
+        RowBlocks(rows, 0, gen)
