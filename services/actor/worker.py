@@ -30,7 +30,6 @@ import logging
 import os
 import threading
 import time
-from collections import defaultdict
 from typing import Any
 
 import grpc
@@ -73,15 +72,49 @@ def _progress_mark(progress):
         return None
 
 
-def prune_sent(sent: dict, oldest_version: int | None) -> None:
-    """Forget the chunk counts of policy versions older than `oldest_version` (the oldest
-    this round sent): versions only grow (a rewound learner is a new process whose dedup
-    table is empty), so an older key is never used again and the map stays one round's
-    groups instead of growing by them every iteration (issue 36)."""
-    if oldest_version is None:
-        return
-    for key in [k for k in sent if k[1] < oldest_version]:
-        del sent[key]
+class ChunkSequences:
+    """The `sequence` of every chunk an actor sends: the last part of its dedup key (actor,
+    env group, policy version, sequence; docs/services.md), the chunk's index among its
+    (env group, policy version)'s in this incarnation, so a restarted actor re-sending a
+    version its previous incarnation sent is a DUPLICATE.
+
+    Bounded (issue 36): within one timeline versions only grow, so after each round the
+    counts of versions older than the oldest it sent are forgotten (`prune`) and the map
+    holds one round's groups. A rewound learner (restarted from an older checkpoint) takes the
+    actor back to versions it sent before, whose counts are gone: `rewind` starts a new
+    timeline whose sequences lie past every one of the earlier timelines (the timeline's
+    index above the low TIMELINE_SHIFT bits), so a discriminator that kept running, whose
+    dedup table still holds what this actor sent at those versions, accepts the new
+    timeline's chunks instead of calling them DUPLICATE."""
+
+    TIMELINE_SHIFT = 32  # a timeline's chunks per (group, version) stay far below 2**32
+
+    def __init__(self) -> None:
+        self._counts: dict[tuple[str, int], int] = {}
+        self.timeline = 0
+
+    def __len__(self) -> int:
+        return len(self._counts)
+
+    def next(self, group: str, version: int) -> int:
+        """The sequence of the next chunk of (group, version)."""
+        return (self.timeline << self.TIMELINE_SHIFT) + self._counts.get((group, version), 0)
+
+    def sent(self, group: str, version: int) -> None:
+        """One chunk of (group, version) went out."""
+        self._counts[(group, version)] = self._counts.get((group, version), 0) + 1
+
+    def prune(self, oldest_version: int | None) -> None:
+        """Forget the counts of versions older than `oldest_version` (the oldest this round sent)."""
+        if oldest_version is None:
+            return
+        for key in [k for k in self._counts if k[1] < oldest_version]:
+            del self._counts[key]
+
+    def rewind(self) -> None:
+        """The learner went back to an older version: a new timeline (class docstring)."""
+        self.timeline += 1
+        self._counts.clear()
 
 
 def group_name(team_size: int, table: str) -> str:
@@ -160,7 +193,7 @@ class RolloutWorker:
         self.metrics_server = (
             serve_metrics(self.metrics.registry, settings.metrics_host, 0) if settings.actor_metrics else None
         )
-        self._sent: dict[tuple[str, int], int] = defaultdict(int)  # (group, version) -> chunks sent
+        self._sent = ChunkSequences()
         self.iterations_done = 0
         self.agent_steps = 0
         self.max_policy_lag = self.cfg.max_policy_lag
@@ -325,7 +358,11 @@ class RolloutWorker:
         return latest is not None and latest < self.sampler.policy_version
 
     def _follow_learner_back(self) -> None:
-        served = self._register()
+        self._go_back(self._register())
+
+    def _go_back(self, served: int) -> None:
+        """Collect with the older version `served` of a learner restarted from a checkpoint,
+        in a new timeline of chunk sequences (`ChunkSequences.rewind`)."""
         log.warning(
             "learner serves v%d, older than this actor's v%d (restarted from a checkpoint); collecting with v%d",
             served,
@@ -334,6 +371,7 @@ class RolloutWorker:
         )
         self.next_round = served
         self._have_policy = False
+        self._sent.rewind()
 
     def _sync_discriminators(self) -> None:
         """Take the newest discriminator weights without waiting; keep the ones in use when
@@ -379,8 +417,9 @@ class RolloutWorker:
         for gi, (chunk, name, group) in enumerate(zip(result.chunks, self.groups, self.sampler.groups)):
             if self._rewound:  # the rest of this round belongs to a timeline the learner forgot
                 break
-            seq_key = (name, chunk.policy_version)
-            meta = ChunkMeta(self.actor_id, name, sequence=self._sent[seq_key], incarnation=self.incarnation)
+            meta = ChunkMeta(
+                self.actor_id, name, sequence=self._sent.next(name, chunk.policy_version), incarnation=self.incarnation
+            )
             compress = self.settings.wire_compression
             msg = chunk_to_proto(chunk, meta, compress=compress)
             if gi == 0:
@@ -398,8 +437,8 @@ class RolloutWorker:
                     amp_to_proto(chunk, meta, compress=compress),
                     progress=self.disc_store.latest_version,
                 )
-            self._sent[seq_key] += 1
-        prune_sent(self._sent, min(c.policy_version for c in result.chunks) if result.chunks else None)
+            self._sent.sent(name, chunk.policy_version)
+        self._sent.prune(min(c.policy_version for c in result.chunks) if result.chunks else None)
 
     def _submit(self, service: str, method, msg, progress=None) -> None:
         size = msg.ByteSize()
@@ -415,15 +454,7 @@ class RolloutWorker:
                 self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
                 served = self._register()
                 if served < self.sampler.policy_version:  # the learner went back: follow it
-                    log.warning(
-                        "learner serves v%d, older than this actor's v%d (restarted from a checkpoint); "
-                        "collecting with v%d",
-                        served,
-                        self.sampler.policy_version,
-                        served,
-                    )
-                    self.next_round = served
-                    self._have_policy = False
+                    self._go_back(served)
                     self._rewound = True
                     return
                 self.next_round = max(self.next_round, served)

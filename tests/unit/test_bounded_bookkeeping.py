@@ -6,8 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from services.actor.worker import prune_sent
-from services.update.assembler import ACCEPTED, BatchAssembler
+from services.actor.worker import ChunkSequences
+from services.update.assembler import ACCEPTED, DUPLICATE, BatchAssembler
 from services.update.chunk_service import STATS_KEPT, StatsHistory
 from services.wire.codec import ChunkKey
 from services.wire.limits import InputLimits
@@ -64,12 +64,38 @@ def test_assembler_owed_count_follows_deregistration_and_re_registration():
 
 
 def test_actor_sequence_map_is_pruned_to_the_current_versions():
-    sent: dict[tuple[str, int], int] = {}
+    seqs = ChunkSequences()
     for version in range(10_000):
         for g in ("n2/square", "n8/round"):
-            sent[(g, version)] = sent.get((g, version), 0) + 1
-        prune_sent(sent, version)
-    assert sorted(sent) == [("n2/square", 9999), ("n8/round", 9999)]
+            assert seqs.next(g, version) == 0  # the first chunk of each version
+            seqs.sent(g, version)
+        seqs.prune(version)
+    assert len(seqs) == 2 and seqs.next("n2/square", 9999) == 1
+
+
+def test_rewound_actor_is_not_a_duplicate_to_a_discriminator_that_kept_running():
+    """A learner restarted from an older checkpoint takes the actor back to versions it sent
+    before (their counts pruned); the discriminator service kept running, its dedup table
+    holding what the actor sent then: the new timeline's chunks are ACCEPTED, while a
+    restarted actor (a new incarnation) re-sending a version is still a DUPLICATE."""
+    disc = BatchAssembler(expected_actors=1, actor_timeout_s=1e6, accept_future=True)
+    disc.register("a", 0, ["g"], now=0.0)
+    seqs = ChunkSequences()
+
+    def send(version: int, sequences: ChunkSequences) -> str:
+        out = disc.offer(ChunkKey("a", "g", version, sequences.next("g", version)), None, now=0.0)
+        sequences.sent("g", version)
+        sequences.prune(version)
+        return out
+
+    assert [send(v, seqs) for v in range(4)] == [ACCEPTED] * 4
+    disc.take(now=0.0)  # the discriminator runs behind: round 0 done, versions 1..3 buffered
+    assert disc.current == 1
+    seqs.rewind()  # the learner went back to version 2 (its checkpoint)
+    assert send(2, seqs) == ACCEPTED and send(3, seqs) == ACCEPTED
+    seqs.rewind()  # and back again: a third timeline, past both earlier ones
+    assert send(2, seqs) == ACCEPTED
+    assert send(2, ChunkSequences()) == DUPLICATE  # a restarted actor's re-send
 
 
 def test_actor_cap_sized_from_the_run_unless_set():
