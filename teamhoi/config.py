@@ -55,6 +55,10 @@ log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
+# Actors from which a service run is a large cluster (docs/services.md "Large clusters"): one
+# slow actor then holds every synchronous round, so lag 1 with a straggler cut-off is the
+# documented setting, and the learner service says so when a run this large has neither.
+LARGE_CLUSTER_ACTORS = 64
 
 
 # --------------------------------------------------------------------------- sections
@@ -106,7 +110,27 @@ class TrainConfig:
         0,
         min=0,
         max=1000,
-        help="accepted policy-version lag of a chunk (service), or 1 = collect the next batch while updating (pipelined trainer); 0 = synchronous PPO",
+        help="accepted policy-version lag of a chunk (service), or 1 = collect the next batch while updating "
+        "(pipelined trainer); 0 = synchronous PPO. 1 (the decoupled objective, spec 8) with round_quorum < 1 "
+        "is the default for large clusters (docs/services.md 'Large clusters'): a warning says so from "
+        f"{LARGE_CLUSTER_ACTORS} actors",
+    )
+    round_quorum: float = _f(
+        1.0,
+        min=0.01,
+        max=1.0,
+        help="(service) straggler cut-off: a round closes once this fraction of the counted actors' "
+        "(actor, env group) chunks arrived; the rest stay registered and, with max_policy_lag >= 1, "
+        "their late chunks go into the next round (services/update/assembler.py 'Stragglers'). 1 = "
+        "every round waits for every actor (up to $TEAMHOI_ACTOR_TIMEOUT_S). Large clusters "
+        "(docs/services.md 'Large clusters'): max_policy_lag 1 with round_quorum 0.95",
+    )
+    straggler_deadline_s: float = _f(
+        0.0,
+        min=0.0,
+        max=86400.0,
+        help="(service) straggler cut-off by time: a round closes this many seconds after its first "
+        "chunk with whatever arrived (the late actors stay registered, as with round_quorum); 0 = none",
     )
     num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
     torch_threads: int = _f(0, min=0, max=256, help="torch intra-op threads; 0 = leave torch's default")

@@ -68,6 +68,8 @@ class DiscriminatorService(ChunkService):
             expected_actors=expected_actors,
             max_policy_lag=cfg.max_policy_lag,
             accept_future=True,
+            round_quorum=cfg.round_quorum,
+            straggler_deadline_s=cfg.straggler_deadline_s,
             start_round=start_round,
             start_version=int(disc.discriminator_version),
             limits=limits,

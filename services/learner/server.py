@@ -42,6 +42,7 @@ from services.wire.limits import (
 )
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
+from teamhoi.config import LARGE_CLUSTER_ACTORS
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.task.observation_bounds import observation_bounds
 from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
@@ -95,12 +96,23 @@ class LearnerService(ChunkService):
             expected_actors=expected_actors,
             max_policy_lag=cfg.max_policy_lag,
             accept_future=False,
+            round_quorum=cfg.round_quorum,
+            straggler_deadline_s=cfg.straggler_deadline_s,
             start_round=start,
             start_version=start,
             limits=limits,
             max_message_bytes=message_limit(cfg, net.proprio_dim, net.action_dim, limits, settings.max_message_bytes),
         )
         self.cfg = cfg
+        if expected_actors >= LARGE_CLUSTER_ACTORS and (cfg.max_policy_lag == 0 or cfg.round_quorum == 1.0):
+            log.warning(
+                "learner: %d actors with max_policy_lag=%d and round_quorum=%g: every round waits for the "
+                "slowest actor; large clusters run max_policy_lag=1 with round_quorum=0.95 "
+                "(docs/services.md 'Large clusters')",
+                expected_actors,
+                cfg.max_policy_lag,
+                cfg.round_quorum,
+            )
         # The policy half of the learner component the trainers host (teamhoi.train.core):
         # the same update, callbacks and state; this service adds the transport.
         self.learning = PolicyLearning(ppo, callbacks)

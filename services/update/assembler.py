@@ -35,6 +35,14 @@ one deadline, not one per round. Each update takes at most one chunk per (actor,
 the oldest; an actor running ahead (max_policy_lag > 0) keeps the rest buffered for the next
 updates.
 
+Stragglers (issue 36). With `round_quorum` q < 1 a round closes once all but (1 - q) of the
+counted (actor, env group) pairs have a chunk, and with `straggler_deadline_s` > 0 once the
+oldest eligible chunk has waited that long, whichever comes first; the actors it did not
+wait for stay registered and counted (they are slow, not gone): with max_policy_lag >= 1
+their late chunk is taken by the next round (the decoupled objective weighs it), with lag 0
+it is STALE. A straggler that still owes a round actor_timeout_s after it first did is
+deregistered as at the deadline below. q = 1 and no deadline: every round waits for all.
+
 Every round is bounded whatever any caller does: when the oldest buffered chunk of the round
 has waited `actor_timeout_s`, counted actors that still owe a chunk are deregistered
 (counted; a restarted actor registers again) and the batch goes ahead with the chunks
@@ -52,6 +60,7 @@ round, in `take`.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from dataclasses import dataclass, field
@@ -82,6 +91,7 @@ class Batch(Generic[T]):
     wait_s: float  # first buffered chunk -> ready
     timed_out_actors: list[str] = field(default_factory=list)
     dropped_stale: int = 0  # buffered chunks that fell out of the lag window at this take
+    stragglers: int = 0  # counted actors the straggler cut-off did not wait for (still registered)
 
 
 class BatchAssembler(Generic[T]):
@@ -95,6 +105,8 @@ class BatchAssembler(Generic[T]):
         max_future_rounds: int = 8,
         max_buffered_per_group: int | None = None,
         remember_delivered: int = 4096,
+        round_quorum: float = 1.0,
+        straggler_deadline_s: float = 0.0,
     ):
         if max_policy_lag < 0:
             raise ValueError(f"max_policy_lag must be >= 0, got {max_policy_lag}")
@@ -102,6 +114,12 @@ class BatchAssembler(Generic[T]):
             raise ValueError(f"expected_actors must be >= 1, got {expected_actors}")
         if actor_timeout_s <= 0:
             raise ValueError(f"actor_timeout_s must be > 0, got {actor_timeout_s}")
+        if not 0.0 < round_quorum <= 1.0:
+            raise ValueError(f"round_quorum: {round_quorum} is out of range; allowed range (0, 1]")
+        if straggler_deadline_s < 0:
+            raise ValueError(f"straggler_deadline_s: {straggler_deadline_s} is out of range; allowed range [0, inf)")
+        self.round_quorum = float(round_quorum)
+        self.straggler_deadline_s = float(straggler_deadline_s)
         self.max_policy_lag = int(max_policy_lag)
         self.expected_actors = int(expected_actors)
         self.actor_timeout_s = float(actor_timeout_s)
@@ -136,7 +154,12 @@ class BatchAssembler(Generic[T]):
         # actors; arrival of the oldest eligible chunk and of the oldest buffered one.
         self._have: dict[tuple[str, str], int] = {}
         self._owed = 0
+        self._pairs = 0  # registered (actor, group) pairs of counted actors: what a round owes in all
         self._n_counted = 0
+        # Stragglers the cut-off went ahead without: when each first owed a round. One still
+        # owing actor_timeout_s later is deregistered as at a deadline (a dead actor does not
+        # hold a share of the quorum for ever).
+        self._owing_since: dict[str, float] = {}
         self._first_eligible: float | None = None
         self._first_buffered: float | None = None
         self.lock = threading.Condition()
@@ -168,12 +191,14 @@ class BatchAssembler(Generic[T]):
         if actor_id in self._registered and actor_id in self._delivered:
             self._n_counted += 1
             self._owed += self._owed_by(actor_id)
+            self._pairs += len(self._registered[actor_id].groups)
 
     def _uncount(self, actor_id: str) -> None:
         """Before `actor_id`'s registration changes or goes: take out what it owed."""
         if actor_id in self._registered and actor_id in self._delivered:
             self._n_counted -= 1
             self._owed -= self._owed_by(actor_id)
+            self._pairs -= len(self._registered[actor_id].groups)
 
     def _recount(self) -> None:
         """Everything the counts hold, from the buffer and the tables (once per round)."""
@@ -190,6 +215,7 @@ class BatchAssembler(Generic[T]):
         counted = [a for a in self._registered if a in self._delivered]
         self._n_counted = len(counted)
         self._owed = sum(self._owed_by(a) for a in counted)
+        self._pairs = sum(len(self._registered[a].groups) for a in counted)
 
     def is_registered(self, actor_id: str) -> bool:
         with self.lock:
@@ -329,9 +355,17 @@ class BatchAssembler(Generic[T]):
             self._skip_empty_rounds(now)
             if self._first_eligible is None:
                 return False
-            if self._owed == 0 and self._enough_actors():
-                return True
-            return now - self._first_eligible >= self.actor_timeout_s
+            return self._cut_off(now) or now - self._first_eligible >= self.actor_timeout_s
+
+    def _cut_off(self, now: float) -> bool:
+        """The round may close with the chunks present (module docstring "Stragglers"): every
+        counted (actor, group) delivered, or all but (1 - round_quorum) of them, or the oldest
+        eligible chunk has waited straggler_deadline_s (> 0). O(1)."""
+        if not self._enough_actors() or self._first_eligible is None:
+            return False
+        if self._owed <= math.floor((1.0 - self.round_quorum) * self._pairs + 1e-9):
+            return True
+        return self.straggler_deadline_s > 0 and now - self._first_eligible >= self.straggler_deadline_s
 
     def take(self, now: float | None = None) -> Batch[T]:
         """Remove and return the ready batch, deregistering actors that missed the deadline,
@@ -342,12 +376,22 @@ class BatchAssembler(Generic[T]):
             if not eligible:
                 raise RuntimeError("take() called with no eligible chunks; check ready() first")
             timed_out: list[str] = []
+            missing: list[str] = []
             complete = self._owed == 0 and self._enough_actors()
             if not complete:
-                timed_out = self._missing()
+                missing = self._missing()
+                if self._cut_off(now):  # stragglers stay registered, unless late for actor_timeout_s
+                    start = self._first_eligible if self._first_eligible is not None else now
+                    for a in missing:
+                        self._owing_since.setdefault(a, start)
+                    timed_out = [a for a in missing if now - self._owing_since[a] >= self.actor_timeout_s]
+                else:  # the actor deadline: whoever owes a chunk is deregistered
+                    timed_out = missing
                 for a in timed_out:
                     self._deregister(a)
                 self.timed_out_total += len(timed_out)
+            late = set(missing) - set(timed_out)
+            self._owing_since = {a: t for a, t in self._owing_since.items() if a in late}
             eligible.sort(
                 key=lambda b: (
                     b[0].actor_id,
@@ -372,6 +416,7 @@ class BatchAssembler(Generic[T]):
                 keys=[b[0] for b in chosen],
                 wait_s=now - min(b[2] for b in chosen),
                 timed_out_actors=timed_out,
+                stragglers=len(late),
             )
             self.current += 1
             self.batches_taken += 1

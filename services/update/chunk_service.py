@@ -153,6 +153,8 @@ class ChunkService:
         expected_actors: int,
         max_policy_lag: int,
         accept_future: bool,
+        round_quorum: float = 1.0,
+        straggler_deadline_s: float = 0.0,
         start_round: int = 0,
         start_version: int = 0,
         limits: InputLimits | None = None,
@@ -179,6 +181,8 @@ class ChunkService:
             accept_future=accept_future,
             start_round=start_round,
             max_future_rounds=self.limits.max_future_rounds,
+            round_quorum=round_quorum,
+            straggler_deadline_s=straggler_deadline_s,
         )
         self.counters = Counters()
         self.version = int(start_version)
@@ -494,6 +498,13 @@ class ChunkService:
                         batch.round,
                         batch.timed_out_actors,
                         self.settings.actor_timeout_s,
+                    )
+                if batch.stragglers:
+                    log.info(
+                        "%s: round %d closed without %d straggling actor(s) (round_quorum / straggler_deadline_s)",
+                        self.name,
+                        batch.round,
+                        batch.stragglers,
                     )
                 if batch.dropped_stale:
                     with self._lock:
