@@ -28,7 +28,7 @@ from services.wire.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
 from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
+from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state
 from teamhoi.train.core import DiscriminatorLearning
 
 log = logging.getLogger(__name__)
@@ -81,6 +81,9 @@ class DiscriminatorService(ChunkService):
         self.learning = DiscriminatorLearning(disc)
         self.disc = disc
         self.run_dir = Path(run_dir) if run_dir is not None else None
+        # Checkpoints leave the update loop as a snapshot (the learner's state owns its
+        # tensors) and are written on this thread (issue 36: the buffers made each one ~2 GB).
+        self.checkpoint_writer = CheckpointWriter("discriminator-checkpoint")
 
     def decode(self, request):
         w = proto_to_amp(request, self.spec)
@@ -131,7 +134,7 @@ class DiscriminatorService(ChunkService):
         ):
             return False
 
-        save_checkpoint(
+        self.checkpoint_writer.submit(
             self.run_dir / "discriminator",
             it,
             checkpoint_state(
@@ -144,6 +147,9 @@ class DiscriminatorService(ChunkService):
             kind="discriminator",
         )
         return True
+
+    def finish_checkpoints(self) -> None:
+        self.checkpoint_writer.flush()
 
     def register_reply(self) -> service_pb2.RegisterReply:
         return service_pb2.RegisterReply(discriminator_version=self.version, max_policy_lag=self.cfg.max_policy_lag)

@@ -230,8 +230,13 @@ class ChunkService:
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         """Write a checkpoint when due (every checkpoint_interval updates, the last one, or
         checkpoint_due_by_time()) or `force`d (the service is stopping); `updates` = updates
-        done including this one. True if written."""
+        done including this one. True if written (or handed to a background writer, whose
+        failure the next call raises; `finish_checkpoints` waits for it)."""
         return False
+
+    def finish_checkpoints(self) -> None:
+        """Wait for checkpoints still being written (raises a failed write's error); the
+        service calls it when it stops. Inline writers have nothing to wait for."""
 
     @property
     def max_concurrent_rpcs(self) -> int:
@@ -292,6 +297,11 @@ class ChunkService:
                 and self.counters.updates > self._checkpointed_updates
             ):
                 self._safe_checkpoint(self.counters.updates, force=True)
+        try:
+            self.finish_checkpoints()
+        except Exception as exc:  # noqa: BLE001 - as _safe_checkpoint: the previous checkpoint stays
+            self.metrics.checkpoint_failures.inc()
+            log.warning("%s: the last checkpoint write failed (%r); the previous checkpoint stays", self.name, exc)
         if self._watchdog is not None:
             self._watchdog.join(timeout=10)
         if self.metrics_server is not None:

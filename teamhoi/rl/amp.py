@@ -40,6 +40,7 @@ An update without any far agent window leaves D_full unchanged (and reports NaN 
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -668,11 +669,14 @@ class DiscriminatorLearner:
         return self.model.inference_state_dict()
 
     def state_dict(self, include_buffers: bool = True) -> dict[str, Any]:
-        """For a bit-exact resume include the buffers (up to ~4 x 500 MB at paper sizes)."""
+        """For a bit-exact resume include the buffers (up to ~4 x 500 MB at paper sizes).
+        The state owns its tensors (the weights and Adam moments copied, the buffers' windows
+        copied by `WindowBuffer.state_dict`): later updates do not change it, so a background
+        writer (`teamhoi.train.checkpoint.CheckpointWriter`) can save it while training goes on."""
         sd: dict[str, Any] = {
-            "model": self.model.state_dict(),
-            "opt_full": self.opt_full.state_dict(),
-            "opt_masked": self.opt_masked.state_dict(),
+            "model": copy.deepcopy(self.model.state_dict()),
+            "opt_full": copy.deepcopy(self.opt_full.state_dict()),
+            "opt_masked": copy.deepcopy(self.opt_masked.state_dict()),
             "generator": self.generator.get_state(),
             "rng": self.rng.bit_generator.state,
             "discriminator_version": self.discriminator_version,

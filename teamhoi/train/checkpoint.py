@@ -51,6 +51,7 @@ from __future__ import annotations
 import logging
 import pickle
 import random
+import threading
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -187,6 +188,85 @@ def save_checkpoint(
     update_index(run_root, kind=kind)
     log.info("checkpoint written: %s", path)
     return path
+
+
+class CheckpointWriter:
+    """Writes checkpoints (`save_checkpoint`) on one background thread, so that the loop that
+    makes them pays only for the snapshot: the discriminator service's checkpoint carries
+    its replay and demo buffers (~2 GB at paper sizes) and, written inline every
+    `checkpoint_every_s`, held every update behind torch.save + fsync (issue 36).
+
+    `submit` takes a state that owns its tensors (nothing the caller mutates afterwards:
+    `DiscriminatorLearner.state_dict` copies what it does not own) and captures the global
+    RNG states at once, as an inline save would. At most one write runs and one waits: a
+    state submitted while another waits replaces it (the newest state is what a resume
+    wants; `superseded` counts them), so memory holds at most two snapshots whatever the
+    disk's pace. A failed write (disk full) is raised by the next `submit` or by `flush`,
+    naming its iteration; the checkpoints already on disk stay."""
+
+    def __init__(self, name: str = "checkpoint"):
+        self.name = name
+        self._cond = threading.Condition()
+        self._pending: tuple[Any, ...] | None = None
+        self._busy = False
+        self._error: BaseException | None = None
+        self.written = 0
+        self.superseded = 0
+        self._thread: threading.Thread | None = None
+
+    def submit(
+        self, run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3, kind: str = "trainer"
+    ) -> None:
+        payload = dict(state)
+        payload.setdefault("rng", capture_rng_state())
+        with self._cond:
+            self._raise_error()
+            if self._pending is not None:
+                self.superseded += 1
+            self._pending = (run_dir, int(iteration), payload, keep, kind)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name=f"{self.name}-writer", daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    @property
+    def idle(self) -> bool:
+        """Nothing waiting or being written."""
+        with self._cond:
+            return self._pending is None and not self._busy
+
+    def flush(self, timeout_s: float | None = None) -> bool:
+        """Wait until every submitted state is written (False: `timeout_s` passed first);
+        raises a failed write's error."""
+        with self._cond:
+            done = self._cond.wait_for(lambda: self._pending is None and not self._busy, timeout=timeout_s)
+            self._raise_error()
+            return bool(done)
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                if self._pending is None:
+                    return  # the thread ends when idle; the next submit starts another
+                job, self._pending, self._busy = self._pending, None, True
+            error: BaseException | None = None
+            try:
+                save_checkpoint(*job)
+            except Exception as exc:  # noqa: BLE001 - reported to the caller, never lost
+                error = RuntimeError(f"{self.name}: writing the checkpoint of iteration {job[1]} failed: {exc!r}")
+                error.__cause__ = exc
+            with self._cond:
+                self._busy = False
+                if error is None:
+                    self.written += 1
+                else:
+                    self._error = error
+                self._cond.notify_all()
 
 
 def safe_globals() -> list[Any]:

@@ -210,3 +210,56 @@ def test_replay_keep_mask_then_kept_store_equals_storing_the_offer():
     assert torch.equal(a.data, b.data) and torch.equal(a.flags, b.flags)
     assert (a.head, a.size, a.total_stored) == (b.head, b.size, b.total_stored)
     assert torch.equal(ga.get_state(), gb.get_state())
+
+
+def test_background_checkpoint_holds_the_state_at_submit_and_resumes_bit_exact(tmp_path):
+    """The discriminator service's checkpoints leave the update loop as a snapshot written on
+    a background thread (issue 36): the file is the state when it was submitted even though
+    the learner updates on at once, and a learner resumed from it continues bit-exact."""
+    from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state, list_checkpoints, load_checkpoint
+
+    torch.manual_seed(0)
+    a = small_learner(seed=4, schedule="per_ppo_minibatch", ppo_minibatch_size=16, ppo_epochs=2)
+    rng = np.random.default_rng(3)
+    w = [rng.normal(size=(64, 625)).astype(np.float32) for _ in range(2)]
+    f = [rng.random(64) < 0.5 for _ in range(2)]
+    a.update(w[0], f[0])
+    writer = CheckpointWriter("disc")
+    folder = tmp_path / "discriminator"
+    writer.submit(
+        folder,
+        1,
+        checkpoint_state("discriminator", {}, {"updates": 1}, {"discriminators": a.state_dict()}),
+        kind="discriminator",
+    )
+    sa = a.update(w[1], f[1])  # in place, while the writer may still be saving
+    assert writer.flush(timeout_s=120) and writer.written == 1 and writer.idle
+    b = small_learner(seed=5, schedule="per_ppo_minibatch", ppo_minibatch_size=16, ppo_epochs=2)
+    b.load_state_dict(load_checkpoint(list_checkpoints(folder)[-1][1])["discriminators"])
+    sb = b.update(w[1], f[1])
+    assert sa.loss_masked == sb.loss_masked and b.discriminator_version == 2
+    for (k, x), (_, y) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
+        assert torch.equal(x, y), k
+    assert torch.equal(a.replay.data[: len(a.replay)], b.replay.data[: len(b.replay)])
+
+
+def test_background_checkpoints_stay_bounded_and_report_failures(tmp_path):
+    """Submits faster than the disk: at most one write runs and one waits (the newest
+    replaces a waiting one), `keep` files stay; a failed write is raised naming its iteration."""
+    from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state, list_checkpoints
+
+    writer = CheckpointWriter("disc")
+    state = checkpoint_state("discriminator", {}, {"updates": 0}, {"discriminators": {"x": torch.zeros(1 << 20)}})
+    for it in range(1, 41):
+        writer.submit(tmp_path / "discriminator", it, state, keep=2, kind="discriminator")
+    assert writer.flush(timeout_s=120)
+    assert writer.written + writer.superseded == 40 and writer.written >= 1
+    ckpts = list_checkpoints(tmp_path / "discriminator")
+    assert len(ckpts) <= 2 and ckpts[-1][0] == 40  # the newest always written
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("")
+    writer.submit(blocker / "discriminator", 41, state, kind="discriminator")
+    with pytest.raises(RuntimeError, match="checkpoint of iteration 41 failed"):
+        writer.flush(timeout_s=120)
+    writer.submit(tmp_path / "discriminator", 42, state, keep=2, kind="discriminator")  # the error was reported once
+    assert writer.flush(timeout_s=120) and list_checkpoints(tmp_path / "discriminator")[-1][0] == 42
