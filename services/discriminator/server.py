@@ -28,6 +28,8 @@ from services.wire.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
 from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
+from teamhoi.rl.amp import BUFFERS
+from teamhoi.train.buffer_segments import BufferSegments
 from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state
 from teamhoi.train.core import DiscriminatorLearning
 
@@ -84,6 +86,9 @@ class DiscriminatorService(ChunkService):
         # Checkpoints leave the update loop as a snapshot (the learner's state owns its
         # tensors) and are written on this thread (issue 36: the buffers made each one ~2 GB).
         self.checkpoint_writer = CheckpointWriter("discriminator-checkpoint")
+        # The replay and demo buffers as segment files, each written once: a checkpoint
+        # copies and writes only the segments changed since the last one on disk.
+        self.buffer_segments = BufferSegments()
 
     def decode(self, request):
         w = proto_to_amp(request, self.spec)
@@ -134,6 +139,10 @@ class DiscriminatorService(ChunkService):
         ):
             return False
 
+        parts = self.learning.state_dict(include_buffers=False)
+        entries, files = self.buffer_segments.snapshot({name: getattr(self.disc, name) for name in BUFFERS}, it)
+        parts["discriminators"].pop("buffers")
+        parts["discriminators"].update(entries)
         self.checkpoint_writer.submit(
             self.run_dir / "discriminator",
             it,
@@ -141,10 +150,12 @@ class DiscriminatorService(ChunkService):
                 "discriminator",
                 self.cfg.to_dict(),
                 {**vars(self.counters), "updates": it, "round": self.assembler.current},
-                self.learning.state_dict(),
+                parts,
             ),
             keep=self.cfg.keep_checkpoints,
             kind="discriminator",
+            segment_files=files,
+            written=lambda: self.buffer_segments.committed(entries),
         )
         return True
 

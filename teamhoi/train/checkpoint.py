@@ -53,6 +53,7 @@ import pickle
 import random
 import threading
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +61,7 @@ import numpy as np
 import torch
 
 from teamhoi.errors import UserError
+from teamhoi.train.buffer_segments import buffer_entries, prune_segments, resolve_segments, write_segments
 from teamhoi.train.atomic import atomic_write
 
 # checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
@@ -215,15 +217,26 @@ class CheckpointWriter:
         self._thread: threading.Thread | None = None
 
     def submit(
-        self, run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3, kind: str = "trainer"
+        self,
+        run_dir: str | Path,
+        iteration: int,
+        state: dict[str, Any],
+        keep: int = 3,
+        kind: str = "trainer",
+        segment_files: dict[str, Any] | None = None,
+        written: Callable[[], None] | None = None,
     ) -> None:
+        """Save `state` as the checkpoint of `iteration` (as `save_checkpoint`) on the writer's
+        thread. `segment_files`: the buffer segment files its buffer entries name that are not
+        on disk yet (`teamhoi.train.buffer_segments`), written first; the segments no kept
+        checkpoint names are deleted after. `written`: called once the checkpoint is on disk."""
         payload = dict(state)
         payload.setdefault("rng", capture_rng_state())
         with self._cond:
             self._raise_error()
             if self._pending is not None:
                 self.superseded += 1
-            self._pending = (run_dir, int(iteration), payload, keep, kind)
+            self._pending = (Path(run_dir), int(iteration), payload, keep, kind, segment_files, written)
             if self._thread is None or not self._thread.is_alive():
                 self._thread = threading.Thread(target=self._run, name=f"{self.name}-writer", daemon=True)
                 self._thread.start()
@@ -255,10 +268,18 @@ class CheckpointWriter:
                     return  # the thread ends when idle; the next submit starts another
                 job, self._pending, self._busy = self._pending, None, True
             error: BaseException | None = None
+            run_dir, iteration, payload, keep, kind, files, written = job
             try:
-                save_checkpoint(*job)
+                if files is not None:
+                    named = [n for e in buffer_entries(payload).values() for n in e["segments"]]
+                    write_segments(run_dir, files, named)
+                save_checkpoint(run_dir, iteration, payload, keep=keep, kind=kind)
+                if files is not None:
+                    prune_segments(run_dir)
+                if written is not None:
+                    written()
             except Exception as exc:  # noqa: BLE001 - reported to the caller, never lost
-                error = RuntimeError(f"{self.name}: writing the checkpoint of iteration {job[1]} failed: {exc!r}")
+                error = RuntimeError(f"{self.name}: writing the checkpoint of iteration {iteration} failed: {exc!r}")
                 error.__cause__ = exc
             with self._cond:
                 self._busy = False
@@ -350,6 +371,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
         raise CheckpointError(
             p, f"holds {what}, not a teamhoi training checkpoint (expected the keys iteration, config, learner, ...)"
         )
+    try:  # buffers kept as segment files beside it (teamhoi.train.buffer_segments)
+        resolve_segments(state, p.parent)
+    except (FileNotFoundError, RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
+        raise CheckpointError(p, f"its buffer segments do not load: {e}") from e
     return upgrade(state, p)
 
 

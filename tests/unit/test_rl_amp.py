@@ -263,3 +263,47 @@ def test_background_checkpoints_stay_bounded_and_report_failures(tmp_path):
         writer.flush(timeout_s=120)
     writer.submit(tmp_path / "discriminator", 42, state, keep=2, kind="discriminator")  # the error was reported once
     assert writer.flush(timeout_s=120) and list_checkpoints(tmp_path / "discriminator")[-1][0] == 42
+
+
+def test_buffer_segments_written_once_and_resume_bit_exact(tmp_path):
+    """The discriminator service's buffers as segment files (issue 36): after the first
+    checkpoint each one writes only the segments its update changed, the segment folder holds
+    what the kept checkpoints name (flat over many checkpoints), and a learner loaded from
+    the newest (`load_checkpoint` puts the buffers back) continues bit-exact."""
+    from teamhoi.rl.amp import BUFFERS
+    from teamhoi.train.buffer_segments import SEGMENTS_DIR, BufferSegments
+    from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state, list_checkpoints, load_checkpoint
+
+    kw = dict(replay_size=400, demo_buffer_size=320, demo_refresh=16, replay_keep_prob=0.05)
+    torch.manual_seed(0)
+    a = small_learner(seed=4, **kw)
+    rng = np.random.default_rng(3)
+    segments, writer, folder = BufferSegments(segment_rows=16), CheckpointWriter("disc"), tmp_path / "discriminator"
+    copied, files_seen, held = [], [], []
+    for it in range(1, 31):
+        a.update(rng.normal(size=(48, 625)).astype(np.float32), rng.random(48) < 0.5)
+        parts = {"discriminators": a.state_dict(include_buffers=False)}
+        entries, files = segments.snapshot({n: getattr(a, n) for n in BUFFERS}, it)
+        parts["discriminators"].pop("buffers")
+        parts["discriminators"].update(entries)
+        state = checkpoint_state("discriminator", {}, {"updates": it}, parts)
+        writer.submit(
+            folder, it, state, keep=2, kind="discriminator", segment_files=files, written=lambda e=entries: segments.committed(e)
+        )
+        assert writer.flush(timeout_s=120)
+        copied.append(sum(int(seg["data"].shape[0]) for seg in files.values()))
+        files_seen.append(len(list((folder / SEGMENTS_DIR).iterdir())))
+        held.append(sum(len(getattr(a, n)) for n in BUFFERS))
+    assert copied[0] == held[0]  # the first checkpoint writes everything
+    # Later ones: the demo refresh (16 rows into each demo buffer) and the replay's kept rows,
+    # a few 16-row segments each, far below the buffers' rows.
+    assert max(copied[-10:]) <= 8 * 16 < held[-1]
+    total_segments = sum(-(-len(getattr(a, n)) // 16) for n in BUFFERS)
+    assert max(files_seen[-10:]) <= 2 * total_segments  # what the two kept checkpoints name
+    a_next = a.update(w := rng.normal(size=(48, 625)).astype(np.float32), f := rng.random(48) < 0.5)
+    b = small_learner(seed=9, **kw)
+    b.load_state_dict(load_checkpoint(list_checkpoints(folder)[-1][1])["discriminators"])
+    b_next = b.update(w, f)
+    assert a_next.loss_masked == b_next.loss_masked
+    for n in BUFFERS:
+        assert torch.equal(getattr(a, n).data, getattr(b, n).data), n
