@@ -359,7 +359,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
         )
         log.warning(
             "the PPO minibatch (%s) %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
-            "learner.minibatch_per_replica x learner.replicas" if cfg.learner.minibatch_per_replica else "ppo.minibatch_size",
+            "learner.minibatch_per_replica x learner.replicas"
+            if cfg.learner.minibatch_per_replica
+            else "ppo.minibatch_size",
             step,
             samples,
             what,

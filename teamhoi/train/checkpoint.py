@@ -61,8 +61,8 @@ import numpy as np
 import torch
 
 from teamhoi.errors import UserError
-from teamhoi.train.buffer_segments import buffer_entries, prune_segments, resolve_segments, write_segments
 from teamhoi.train.atomic import atomic_write
+from teamhoi.train.buffer_segments import buffer_entries, prune_segments, resolve_segments, write_segments
 
 # checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
 from teamhoi.train.checkpoint_index import (  # noqa: F401

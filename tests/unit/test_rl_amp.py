@@ -288,7 +288,13 @@ def test_buffer_segments_written_once_and_resume_bit_exact(tmp_path):
         parts["discriminators"].update(entries)
         state = checkpoint_state("discriminator", {}, {"updates": it}, parts)
         writer.submit(
-            folder, it, state, keep=2, kind="discriminator", segment_files=files, written=lambda e=entries: segments.committed(e)
+            folder,
+            it,
+            state,
+            keep=2,
+            kind="discriminator",
+            segment_files=files,
+            written=lambda e=entries: segments.committed(e),
         )
         assert writer.flush(timeout_s=120)
         copied.append(sum(int(seg["data"].shape[0]) for seg in files.values()))
