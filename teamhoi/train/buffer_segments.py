@@ -28,6 +28,8 @@ from typing import Any
 
 import torch
 
+from teamhoi.train.atomic import atomic_write
+
 SEGMENT_ROWS = 8192  # 20 MB of 625-float windows: a few per update at paper sizes
 SEGMENTS_DIR = "segments"
 
@@ -109,12 +111,10 @@ def buffer_entries(state: dict[str, Any]) -> dict[str, dict[str, Any]]:
 def write_segments(folder: Path, files: dict[str, dict[str, torch.Tensor]], named: list[str]) -> None:
     """Write `files` into `folder`/segments (atomically each) and check that every other
     file a checkpoint names (`named`) is there, before that checkpoint is written."""
-    from teamhoi.train.checkpoint import atomic_torch_save
-
     seg_dir = Path(folder) / SEGMENTS_DIR
     seg_dir.mkdir(parents=True, exist_ok=True)
     for name, tensors in files.items():
-        atomic_torch_save(tensors, seg_dir / name)
+        atomic_write(seg_dir / name, lambda fh, t=tensors: torch.save(t, fh))
     missing = [n for n in named if n not in files and not (seg_dir / n).is_file()]
     if missing:
         raise FileNotFoundError(f"{seg_dir}: the segment files {missing[:3]} a checkpoint names are gone")
@@ -135,22 +135,13 @@ def resolve_segments(state: dict[str, Any], folder: Path) -> None:
         entry["flags"] = torch.cat([p["flags"] for p in parts]) if parts else None
 
 
-def prune_segments(folder: Path) -> int:
-    """Delete the segment files no checkpoint of `folder` names (after checkpoints were
-    pruned, and debris of a failed write); returns how many were deleted."""
-    from teamhoi.train.checkpoint import list_checkpoints
-
+def prune_segments(folder: Path, named: set[str]) -> int:
+    """Delete the segment files of `folder`/segments that no kept checkpoint names (`named`:
+    the names its checkpoints' buffer entries hold; pruned checkpoints' files, debris of a
+    failed write); returns how many were deleted."""
     seg_dir = Path(folder) / SEGMENTS_DIR
     if not seg_dir.is_dir():
         return 0
-    from teamhoi.train.checkpoint import safe_globals
-
-    named: set[str] = set()
-    for _, path in list_checkpoints(folder):
-        with torch.serialization.safe_globals(safe_globals()):
-            state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-        for entry in buffer_entries(state).values():
-            named.update(entry["segments"])
     gone = 0
     for p in seg_dir.iterdir():
         if p.name not in named:

@@ -275,7 +275,7 @@ class CheckpointWriter:
                     write_segments(run_dir, files, named)
                 save_checkpoint(run_dir, iteration, payload, keep=keep, kind=kind)
                 if files is not None:
-                    prune_segments(run_dir)
+                    prune_segments(run_dir, segments_named(run_dir))
                 if written is not None:
                     written()
             except Exception as exc:  # noqa: BLE001 - reported to the caller, never lost
@@ -288,6 +288,17 @@ class CheckpointWriter:
                 else:
                     self._error = error
                 self._cond.notify_all()
+
+
+def segments_named(folder: str | Path) -> set[str]:
+    """The buffer segment files the checkpoints of `folder` name (teamhoi.train.buffer_segments)."""
+    named: set[str] = set()
+    for _, path in list_checkpoints(folder):
+        with torch.serialization.safe_globals(safe_globals()):
+            state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        for entry in buffer_entries(state).values():
+            named.update(entry["segments"])
+    return named
 
 
 def safe_globals() -> list[Any]:
