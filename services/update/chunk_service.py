@@ -154,6 +154,8 @@ class ChunkService:
         expected_actors: int,
         max_policy_lag: int,
         accept_future: bool,
+        round_quorum: float = 1.0,
+        straggler_deadline_s: float = 0.0,
         start_round: int = 0,
         start_version: int = 0,
         limits: InputLimits | None = None,
@@ -180,6 +182,8 @@ class ChunkService:
             accept_future=accept_future,
             start_round=start_round,
             max_future_rounds=self.limits.max_future_rounds,
+            round_quorum=round_quorum,
+            straggler_deadline_s=straggler_deadline_s,
         )
         self.counters = Counters()
         self.version = int(start_version)
@@ -227,8 +231,13 @@ class ChunkService:
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         """Write a checkpoint when due (every checkpoint_interval updates, the last one, or
         checkpoint_due_by_time()) or `force`d (the service is stopping); `updates` = updates
-        done including this one. True if written."""
+        done including this one. True if written (or handed to a background writer, whose
+        failure the next call raises; `finish_checkpoints` waits for it)."""
         return False
+
+    def finish_checkpoints(self) -> None:
+        """Wait for checkpoints still being written (raises a failed write's error); the
+        service calls it when it stops. Inline writers have nothing to wait for."""
 
     @property
     def max_concurrent_rpcs(self) -> int:
@@ -290,6 +299,11 @@ class ChunkService:
                 and self.counters.updates > self._checkpointed_updates
             ):
                 self._safe_checkpoint(self.counters.updates, force=True)
+        try:
+            self.finish_checkpoints()
+        except Exception as exc:  # noqa: BLE001 - as _safe_checkpoint: the previous checkpoint stays
+            self.metrics.checkpoint_failures.inc()
+            log.warning("%s: the last checkpoint write failed (%r); the previous checkpoint stays", self.name, exc)
         if self._watchdog is not None:
             self._watchdog.join(timeout=10)
         if self.metrics_server is not None:
@@ -496,6 +510,13 @@ class ChunkService:
                         batch.round,
                         batch.timed_out_actors,
                         self.settings.actor_timeout_s,
+                    )
+                if batch.stragglers:
+                    log.info(
+                        "%s: round %d closed without %d straggling actor(s) (round_quorum / straggler_deadline_s)",
+                        self.name,
+                        batch.round,
+                        batch.stragglers,
                     )
                 if batch.dropped_stale:
                     with self._lock:
