@@ -4,7 +4,8 @@ One module per `teamhoi bench NAME` (the registry is `BENCHMARKS` below): `env` 
 step vs raw mj_step), `learner` (PPO + discriminator update rate, with `flops`, its FLOP
 counts and matmul peak), `mover` (`mover-formation`: the formation learning test with the
 point-mass mover body), `pipeline` (local distributed mode vs the single-process trainer) and
-`rllib` (this project's sampler vs stock RLlib runners), `mover_carry` (`mover-carry`: the curriculum on movers and the carry SR on the paper's grid), `ingest` (the services' CPU per
+`rllib` (this project's sampler vs stock RLlib runners), `mover_carry` (`mover-carry`: the curriculum on movers and the carry SR on the paper's grid), `mover_script`
+(`mover-script`: the same task driven by a scripted mover team, whether it is physically solvable), `ingest` (the services' CPU per
 agent-step fed by fake actors) and `fanout` (Redis egress per weight version, N readers on M
 nodes).
 
@@ -23,6 +24,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "ingest": ("ingest", "learner + discriminator service CPU per agent-step and p99 Submit, fake actors"),
     "learner": ("learner", "PPO + discriminator update samples/s (CPU, and CUDA when present)"),
     "mover-carry": ("mover_carry", "learning test: the curriculum on movers, carry SR on the paper's grid (issue 35)"),
+    "mover-script": ("mover_script", "the carry task driven by a scripted mover team: phases reached, SR (issue 35)"),
     "mover-formation": ("mover", "learning test: formation reward with mover bodies, n = 2..6 and zero-shot 8"),
     "pipeline": ("pipeline", "local distributed mode vs single-process trainer, agent-steps/s"),
     "rllib": ("rllib", "this project's sampler vs stock RLlib MultiAgentEnvRunners, agent-steps/s"),

@@ -151,6 +151,29 @@ def mover_spec() -> mujoco.MjSpec:
     return spec
 
 
+def hand_lift_force(gain: float = 1.0) -> float:
+    """N: the most one mover's hand slide pushes up at rest, with its servo's kp and kv scaled by
+    `gain` (EnvSettings.mover_hand_gain): kp x HAND_TARGET_MAX_LEAD (the target leads the hand by
+    at most that) up to the actuator's HAND_FORCE, less the hands' own weight."""
+    return min(HAND_FORCE, gain * HAND_KP * HAND_TARGET_MAX_LEAD) - HAND_MASS * 9.81
+
+
+def set_hand_gain(spec: mujoco.MjSpec, gain: float) -> None:
+    """Scale the hand slide servos' kp and kv of every mover in a scene spec by `gain`
+    (EnvSettings.mover_hand_gain): the stall force kp x lead grows with it while the no-load
+    speed kp x lead / kv and the time constant kv / kp stay. ValueError when the scene has no
+    mover (another body) or the gain is not a positive finite number."""
+    if not np.isfinite(gain) or gain <= 0:
+        raise ValueError(f"mover_hand_gain must be a finite number > 0, got {gain!r}")
+    hands = [a for a in spec.actuators if a.name.endswith("/hand_z")]
+    if not hands:
+        raise ValueError("mover_hand_gain: the scene has no mover hand slides (a{i}/hand_z); it applies to body 'mover' only")
+    for a in hands:
+        a.gainprm[0] *= gain
+        a.biasprm[1] *= gain
+        a.biasprm[2] *= gain
+
+
 @dataclass(frozen=True)
 class MoverLayout:
     team_size: int
@@ -312,5 +335,7 @@ __all__ = [
     "MOVER_PHYSICS",
     "MOVER_PROPRIO_DIM",
     "MoverBatch",
+    "hand_lift_force",
     "mover_spec",
+    "set_hand_gain",
 ]

@@ -41,6 +41,7 @@ import numpy as np
 
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
 from teamhoi.sim.bodies import body_class, build_scene_spec
+from teamhoi.sim.mover import set_hand_gain
 from teamhoi.sim.body import AgentBody
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics
 from teamhoi.sim.scene import CONTROL_DT, set_table_leg_friction
@@ -235,6 +236,9 @@ class CarryEnv:
             log.info(
                 "table legs: friction %.3g in every contact (EnvConfig.table_leg_friction)", cfg.table_leg_friction
             )
+        if cfg.mover_hand_gain != 1.0:
+            set_hand_gain(scene, float(cfg.mover_hand_gain))
+            log.info("mover hands: servo kp and kv x %.3g (EnvConfig.mover_hand_gain)", cfg.mover_hand_gain)
         self.model = scene.compile()
         self.datas = [mujoco.MjData(self.model) for _ in range(E)]
         self.raw = RawStateBuffers(self.model, E)

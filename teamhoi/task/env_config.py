@@ -60,6 +60,16 @@ class EnvSettings:
         max=10.0,
         help="friction of the table legs; null = spec 1 (1.0); 0 = frictionless (CooHOI* stage 1, spec 11)",
     )
+    mover_hand_gain: float = _f(
+        1.0,
+        min=0.25,
+        max=8.0,
+        help="body 'mover' only: scale of its hand slide servo's stiffness and damping together (kp 4000 N/m, "
+        "kv 400 N s/m at 1: same speed and time constant at any scale). The servo's target leads the hand by at "
+        "most 0.08 m, so at 1 a hand pushes up with at most 4000 x 0.08 = 320 N, not its 500 N force limit: two "
+        "movers (2 x 300 N net) cannot lift a 64 kg square table (631 N). 2 reaches the limit (480 N net per "
+        "mover; `teamhoi bench mover-script`, docs/results/README.md)",
+    )
     table_mass_scale: float = _f(
         1.0, min=0.01, max=100.0, help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)"
     )
