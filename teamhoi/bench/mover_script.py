@@ -34,11 +34,9 @@ the lift: the table's weight and the most the team's hands push up (teamhoi.sim.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
 from teamhoi import rotations as rot
@@ -67,7 +65,7 @@ YAW_GAIN = 5.0  # 1/s
 STAND_TOL, STAND_YAW_TOL = 0.03, np.radians(3.0)
 LIFT_POINT_HEIGHT = LIFT_HEIGHT  # spec 3: the held points at 0.94 m while carrying
 LIFT_START_HEIGHT = 0.76  # hand centre just under the top's bottom face (0.82 - 0.04 - 0.02)
-LIFT_RATE = 0.1  # m/s
+LIFT_RATE = 0.2  # m/s
 LIFT_PATIENCE_STEPS = 60  # 2 s: a table the hands cannot lift is carried (dragged) from here
 CARRY_GAIN, CARRY_SPEED = 1.0, 1.0  # the table's commanded velocity: gain 1/s, at most 1 m/s
 CARRY_ACCEL = 1.0  # m/s^2: a 64 kg table needs 64 N of the hands' friction for it
@@ -133,7 +131,11 @@ def plan_stands(points_local: np.ndarray, n: int) -> list[Stand]:
                 c = int(order[(first + step) % len(order)])
                 ahead = (mids[c] - mids[chosen[-1]]) % K
                 behind = (mids[chosen[0]] - mids[c]) % K
-                if ahead < gap or behind < gap or (mids[c] - mids[chosen[0]]) % K < (mids[chosen[-1]] - mids[chosen[0]]) % K:
+                if (
+                    ahead < gap
+                    or behind < gap
+                    or (mids[c] - mids[chosen[0]]) % K < (mids[chosen[-1]] - mids[chosen[0]]) % K
+                ):
                     continue
                 if any(margin[c] & points[o] for o in chosen) or any(
                     np.linalg.norm(stands[c].root_xy - stands[o].root_xy) < 0.5 for o in chosen
@@ -382,7 +384,9 @@ def run_script(
     env = CarryEnv(cfg)
     team = ScriptedTeam(env)
     t0 = time.process_time()
-    reached, success, steps = [], [], []
+    reached: list[np.ndarray] = []
+    success: list[bool] = []
+    steps: list[int] = []
     env.reset()
     team.start(np.arange(E))
     while len(success) < episodes:
@@ -418,7 +422,9 @@ def _csv(text: str, cast, what: str, allowed: str) -> list:
     except ValueError:
         vals = []
     if not vals:
-        raise SystemExit(f"teamhoi bench mover-script: {what} must be a comma-separated list of {allowed}; got {text!r}")
+        raise SystemExit(
+            f"teamhoi bench mover-script: {what} must be a comma-separated list of {allowed}; got {text!r}"
+        )
     return vals
 
 

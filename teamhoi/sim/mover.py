@@ -167,7 +167,9 @@ def set_hand_gain(spec: mujoco.MjSpec, gain: float) -> None:
         raise ValueError(f"mover_hand_gain must be a finite number > 0, got {gain!r}")
     hands = [a for a in spec.actuators if a.name.endswith("/hand_z")]
     if not hands:
-        raise ValueError("mover_hand_gain: the scene has no mover hand slides (a{i}/hand_z); it applies to body 'mover' only")
+        raise ValueError(
+            "mover_hand_gain: the scene has no mover hand slides (a{i}/hand_z); it applies to body 'mover' only"
+        )
     for a in hands:
         a.gainprm[0] *= gain
         a.biasprm[1] *= gain

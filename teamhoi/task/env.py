@@ -41,8 +41,8 @@ import numpy as np
 
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
 from teamhoi.sim.bodies import body_class, build_scene_spec
-from teamhoi.sim.mover import set_hand_gain
 from teamhoi.sim.body import AgentBody
+from teamhoi.sim.mover import set_hand_gain
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics
 from teamhoi.sim.scene import CONTROL_DT, set_table_leg_friction
 from teamhoi.sim.state import AgentKinematics, BodyState, TableState
