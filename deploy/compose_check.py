@@ -44,6 +44,9 @@ from compose_file import REPO, dashboard_queries, load_compose  # noqa: E402
 DONE = re.compile(r"done: iterations=(\d+) samples=(\d+) policy_version=(\d+) discriminator_version=(\d+)")
 # Kill candidates (compose service names); a follower only when the run has one.
 CHAOS_SERVICES = ("ray-worker", "learner", "discriminator", "redis", "learner-replica")
+# The run-folder folder each service checkpoints into (teamhoi.train.checkpoint_index's layout,
+# services.run.serve.CHECKPOINT_KIND; this script runs outside the image, without teamhoi).
+CHECKPOINT_KIND = {"learner": "policy", "discriminator": "discriminator"}
 
 
 def say(msg: str) -> None:
@@ -243,7 +246,7 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     for service in ("learner", "discriminator"):
         for cid in compose.containers(service):
             code = wait_exit(cid, 180)
-            ckpts = sorted((run_dir / service).glob("ckpt_*.pt"))
+            ckpts = sorted((run_dir / CHECKPOINT_KIND[service]).glob("ckpt_*.pt"))
             say(
                 f"{name_of(cid)} exited {code}, restarts {inspect(cid, '{{.RestartCount}}')}; "
                 f"final checkpoint {ckpts[-1].name if ckpts else 'MISSING'}"

@@ -130,7 +130,7 @@ class DiscriminatorService(ChunkService):
             return False
 
         save_checkpoint(
-            self.run_dir / "discriminator",
+            self.run_dir,
             it,
             checkpoint_state(
                 "discriminator",

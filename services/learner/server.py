@@ -232,16 +232,16 @@ class LearnerService(ChunkService):
         ):
             return False
         save_checkpoint(
-            self.run_dir / "learner",
+            self.run_dir,
             it,
             checkpoint_state(
-                "learner",
+                "policy",
                 self.cfg.to_dict(),
                 {**vars(self.counters), "updates": it},
                 self.learning.state_dict(),
             ),
             keep=self.cfg.keep_checkpoints,
-            kind="learner",
+            kind="policy",
         )
         return True
 

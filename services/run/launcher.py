@@ -65,7 +65,7 @@ from services.wire.limits import InputLimits
 from services.wire.settings import ServiceSettings, num_actors_from_env, run_overrides_from_env
 from teamhoi.config import ConfigError, apply_override
 from teamhoi.train.checkpoint import load_newest
-from teamhoi.train.checkpoint_index import run_index, update_index
+from teamhoi.train.checkpoint_index import newest_checkpoint, run_index, update_index
 from teamhoi.train.core import DiscriminatorLearning, PolicyLearning, update_metrics
 from teamhoi.train.init_from import init_learners, load_init_source, record_init
 from teamhoi.train.logging import TrainLogger
@@ -252,9 +252,9 @@ class ServiceRun:
         new episodes: unlike --single-process, a resumed service run is not bit-exact."""
         if self.run_dir is None:
             raise ValueError("resume needs a run folder (train.output_dir)")
-        found = load_newest(self.run_dir, "learner")
+        found = load_newest(self.run_dir, "policy")
         if found is None:
-            raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
+            raise FileNotFoundError(f"--resume: no policy checkpoint (policy/ckpt_*.pt) in {self.run_dir}")
         state = found[1]
         PolicyLearning(built.ppo, built.callbacks).load_state_dict(state)  # the learner service's component
         learner_counters = dict(state.get("counters", {}))
@@ -282,7 +282,7 @@ class ServiceRun:
         restart). A fresh run refuses a folder that already holds service checkpoints."""
         if self.run_dir is None:
             raise ValueError("supervised services need a run folder (train.output_dir)")
-        kinds = ["learner"] + (["discriminator"] if self.cfg.uses_amp() else [])
+        kinds = ["policy"] + (["discriminator"] if self.cfg.uses_amp() else [])
         index = run_index(self.run_dir)
         if not self.resume:
             old = [str(index.newest(k).path) for k in kinds if index.newest(k)]
@@ -291,8 +291,8 @@ class ServiceRun:
                     f"{self.run_dir} already holds service checkpoints ({', '.join(old)}): pass --resume "
                     "to continue that run, or choose another --output"
                 )
-        elif index.newest("learner") is None:
-            raise FileNotFoundError(f"--resume: no learner checkpoint (ckpt_*.pt) in {self.run_dir / 'learner'}")
+        elif index.newest("policy") is None:
+            raise FileNotFoundError(f"--resume: no policy checkpoint (policy/ckpt_*.pt) in {self.run_dir}")
         write_config(self.cfg, self.run_dir)  # what the service processes load (--config)
         # For `teamhoi status --run DIR` of this local run: the operator's token, readable by its owner only.
         write_run_token(
@@ -915,7 +915,7 @@ def start_ray(settings: ServiceSettings, num_actors: int) -> None:
 def _report_interrupted(run: ServiceRun, run_dir: Path, signal_name: str, resume_command: str | None) -> None:
     """Mark the run interrupted in its index; print its newest checkpoint and how to resume it."""
     update_index(run_dir, state="interrupted")
-    newest = run_index(run_dir).newest("learner")
+    newest = newest_checkpoint(run_dir)
     # The learner's own checkpoint, not the launcher's last view of it: a service finishes
     # the update it is in and checkpoints it when stopped.
     where = (

@@ -18,7 +18,8 @@ The run ends by itself: after the last iteration's update (and its final checkpo
 service waits for the launcher's "done" (services.run.run_state) and exits 0; SIGTERM /
 SIGINT stop it earlier (exit 0 too: an operator's stop is not a failure).
 
-Restarts (docs/reliability.md): when `<output>/<kind>/` holds a checkpoint the service resumes
+Restarts (docs/reliability.md): when the run folder holds a checkpoint of the service's kind
+(`<output>/policy/` for the learner, `<output>/discriminator/`) the service resumes
 from the newest one (weights, optimiser, RNG, counters), so a process restarted after a crash
 (the local supervisor, compose `restart: on-failure`) continues where its last checkpoint
 left off instead of at v0; it publishes that version with rewind (versions above it, left by
@@ -246,12 +247,17 @@ def _redone_updates(kind: str, settings, built) -> int | None:
     return None if live is None else max(0, int(live) - version)
 
 
+# The checkpoint kind each service writes and resumes from (teamhoi.train.checkpoint_index).
+CHECKPOINT_KIND = {"learner": "policy", "discriminator": "discriminator"}
+
+
 def resume_learner(kind: str, built, run_dir: Path) -> dict | None:
-    """Load the newest checkpoint of `<run_dir>/<kind>/` that loads into the built learner
-    (weights_only load, teamhoi.train.checkpoint.load_newest). Returns the checkpoint (counters, round), or None when
-    the folder holds none (a fresh start at v0)."""
+    """Load the newest checkpoint of the service's kind in the run folder (`<run>/policy/`
+    for the learner, `<run>/discriminator/`; an earlier layout's too) that loads into the
+    built learner (weights_only load, teamhoi.train.checkpoint.load_newest). Returns the
+    checkpoint (counters, round), or None when the run holds none (a fresh start at v0)."""
     # The newest that loads: a truncated newest file beside a good older one falls back (said in one line).
-    found = load_newest(run_dir, kind, announce=lambda line: log.warning("%s: %s", kind, line))
+    found = load_newest(run_dir, CHECKPOINT_KIND[kind], announce=lambda line: log.warning("%s: %s", kind, line))
     if found is None:
         return None
     path, state = found[0].path, found[1]

@@ -20,7 +20,7 @@ import zipfile
 from pathlib import Path
 
 from teamhoi.errors import UserError
-from teamhoi.train.checkpoint_index import kind_folder, run_index
+from teamhoi.train.checkpoint_index import KINDS, run_index
 from teamhoi.train.run_folder import OutputChoice, choose_output, resume_source, run_contents
 
 
@@ -100,24 +100,23 @@ def check_device(device: str) -> None:
 
 
 def check_resume_folder(output_dir: str, service: bool) -> None:
-    """`--resume` needs the folder of a run of this mode (`resume_source`: a service run's
-    learner/ and discriminator/, a --single-process / --pipelined run's own folder) whose
-    checkpoint index (teamhoi.train.checkpoint_index) lists a checkpoint that loads, of each
-    kind it has. Which one it continues from is the trainer's choice (`load_newest` skips a
-    newer one that does not load, saying so); this only refuses a folder where none would do."""
+    """`--resume` needs the folder of a run of this mode (`resume_source`) whose checkpoint
+    index (teamhoi.train.checkpoint_index) lists a policy checkpoint that loads, and a
+    discriminator checkpoint that loads when it lists any. Which one it continues from is the
+    trainer's choice (`load_newest` skips a newer one that does not load, saying so); this
+    only refuses a folder where none would do."""
     run = Path(output_dir)  # there: check_run_folder (choose_output) refused a missing one
     resume_source(run, service)
     index = run_index(run)
-    kinds = ["trainer"] if index.of_kind("trainer") else ["learner", "discriminator"]
-    if not index.of_kind(kinds[0]):
+    if not index.of_kind("policy"):
         raise UserError(
-            f"--resume: {output_dir!r} holds no checkpoint (ckpt_*.pt, or learner/ckpt_*.pt of a "
-            "service run); expected the folder of a run that saved one"
+            f"--resume: {output_dir!r} holds no checkpoint (policy/ckpt_*.pt, or an earlier layout's "
+            "ckpt_*.pt, learner/ckpt_*.pt); expected the folder of a run that saved one"
         )
-    for kind in kinds:
+    for kind in KINDS:
         entries = index.of_kind(kind)
         if entries:
-            _check_some_checkpoint_loads(kind_folder(run, kind), [e.path for e in entries])
+            _check_some_checkpoint_loads(entries[-1].path.parent, [e.path for e in entries])
 
 
 def _check_some_checkpoint_loads(folder: Path, paths: list[Path]) -> None:

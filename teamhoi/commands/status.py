@@ -133,13 +133,12 @@ def from_run_folder(run_dir: str) -> tuple[list[tuple[str, str]], str | None]:
 def run_folder_state(run_dir: str) -> tuple[str | None, list[str]]:
     """(the run's state in its checkpoint index, the lines saying it): how far the run got,
     its newest checkpoint (teamhoi.train.checkpoint_index). (None, []) without an index."""
-    from teamhoi.train.checkpoint_index import read_index
+    from teamhoi.train.checkpoint_index import newest_checkpoint, read_index
 
     index = read_index(run_dir)
     if index is None:
         return None, []
-    kind = "learner" if "learner" in index.kinds else "trainer"
-    newest = index.newest(kind)
+    newest = newest_checkpoint(run_dir)
     done = newest.iteration if newest else 0
     total = index.iterations if index.iterations is not None else "?"
     where = f"{'final' if index.state == 'finished' else 'newest'} checkpoint {newest.path if newest else 'none'}"

@@ -67,22 +67,20 @@ class RandomPolicy:
 
 def resolve_checkpoint(path: str | Path) -> Path:
     """A checkpoint file (`ckpt_*.pt` or `policy.safetensors`), or a run folder's newest
-    checkpoint from its index (teamhoi.train.checkpoint_index: the trainer's of a
-    single-process / pipelined run, the learner's of a service run), else its
-    `policy.safetensors`; clear errors otherwise."""
-    from teamhoi.train.checkpoint import run_index
+    checkpoint from its index (teamhoi.train.checkpoint_index.newest_checkpoint, any mode's
+    run), else its `policy.safetensors`; clear errors otherwise."""
+    from teamhoi.train.checkpoint import newest_checkpoint
     from teamhoi.train.policy_export import POLICY_FILE
 
     p = Path(path)
     if p.is_dir():
-        index = run_index(p)
-        found = index.newest("trainer") or index.newest("learner")
+        found = newest_checkpoint(p)
         if found is None and (p / POLICY_FILE).is_file():
             return p / POLICY_FILE
         if found is None:
             raise FileNotFoundError(
-                f"--checkpoint {p}: the folder holds no checkpoint (ckpt_<iteration>.pt, "
-                f"learner/ckpt_<iteration>.pt) and no {POLICY_FILE}"
+                f"--checkpoint {p}: the folder holds no checkpoint (policy/ckpt_<iteration>.pt, or an "
+                f"earlier layout's ckpt_<iteration>.pt, learner/ckpt_<iteration>.pt) and no {POLICY_FILE}"
             )
         return found.path
     if not p.is_file():

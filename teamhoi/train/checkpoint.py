@@ -1,33 +1,39 @@
 """Atomic training checkpoints that make a resumed run bit-exact (issue #4 part 5).
 
 A checkpoint is one `torch.save` file `ckpt_<iteration:08d>.pt` in the folder of its kind
-(`teamhoi.train.checkpoint_index`: the run folder for "trainer", `learner/`,
-`discriminator/`), one schema for every kind (`SCHEMA_VERSION` 2):
+(the one run-folder layout of every mode, `teamhoi.train.checkpoint_index`: `<run>/policy/`,
+`<run>/discriminator/`), in one schema (`SCHEMA_VERSION` 3):
 
-    schema: "teamhoi-checkpoint"  schema_version: 2   kind: trainer | learner | discriminator
+    schema: "teamhoi-checkpoint"  schema_version: 3   kind: policy | discriminator
     iteration: int                config: the TrainConfig as a dict
     counters: {"updates": int, "samples": int, ...}    (a service adds its own counters;
                                                         the discriminator its policy "round")
     rng: python, numpy and torch global RNG states
-    and the parts of the learner component the writer hosts (teamhoi.train.core), under the
-    same names in every kind:
-    learner: PPOLearner.state_dict()   + the callbacks' entries (selection, ...)   trainer, learner
-    discriminators: DiscriminatorLearner.state_dict() (None without AMP)            trainer, discriminator
-    sampler: the sampler's state (environments mid-episode, their RNGs, the pending
-             observations, the action-noise generator)                           trainer
+    and the parts of the learner component its kind holds (teamhoi.train.core), under the
+    same names whichever mode wrote them:
+    policy:        learner: PPOLearner.state_dict() + the callbacks' entries (selection, ...);
+                   sampler: the sampler's state (environments mid-episode, their RNGs, the
+                   pending observations, the action-noise generator), when a trainer wrote it
+    discriminator: discriminators: DiscriminatorLearner.state_dict()
 
-Everything a run's future depends on is in a trainer checkpoint, so N iterations straight
-== N/2 + resume + N/2, tensor for tensor. Checkpoints of schema 1 (written before
-`schema_version` existed: the trainer's `samples` at the top, the discriminator's `round`
-beside its counters, no `kind`) load through `upgrade` into schema 2
-(tests/unit/test_checkpoint_schema.py keeps files of each kind written by the schema-1
-writers); a schema newer than this teamhoi reads is refused in one line.
+A trainer (--single-process / --pipelined) checkpoints an iteration as both kinds
+(`save_trainer_checkpoint`: the discriminator's file first, the policy's last, so a policy
+checkpoint on disk has its discriminators beside it) and `load_newest(...,
+with_discriminators=True)` joins them again; everything a run's future depends on is in the
+pair, so N iterations straight == N/2 + resume + N/2, tensor for tensor.
+
+Earlier schemas load through `upgrade`: schema 2 named the writer in `kind` (trainer |
+learner | discriminator; a trainer's one file held policy and discriminators, and becomes a
+policy checkpoint that still holds them); schema 1 (before `schema_version`: the trainer's
+`samples` at the top, the discriminator's `round` beside its counters, no `kind`) first
+becomes schema 2 (tests/unit/test_checkpoint_schema.py keeps files of each kind written by
+the schema-1 writers). A schema newer than this teamhoi reads is refused in one line.
 
 Atomicity: write to a temporary file in the SAME folder (so the rename cannot cross file
 systems), flush + fsync it, `os.replace` it onto the final name, then fsync the folder so
 the rename itself is durable. A crash leaves either the old set of checkpoints or the new
 one, never a truncated file under a checkpoint name. Stale `*.tmp` files from a crash are
-ignored by `latest_checkpoint` and removed by the next save.
+ignored by the index and removed by the next save.
 
 Loading uses `torch.load(weights_only=True)` with the few non-tensor globals a training
 checkpoint holds allow-listed (`safe_globals()`: numpy arrays and dtypes of the RNG states
@@ -40,10 +46,10 @@ their weights still load (`--init-from`, `teamhoi eval`), `--resume` refuses the
 Every save (and prune) rewrites the run's index, `checkpoints.json`
 (`teamhoi.train.checkpoint_index`), which readers go by; `load_newest(run, kind)` loads the
 newest checkpoint of a kind that loads, naming and skipping a newer one that does not
-(truncated, empty, not a checkpoint): what `--resume` and a restarted service use.
+(truncated, empty, not a checkpoint): what `--resume`, `--init-from` and a restarted service use.
 
-With every checkpoint the deployable policy is written too (`teamhoi.train.policy_export`):
-`policy.safetensors` (actor + observation normaliser + log-std) and `policy.json`.
+With every policy checkpoint the deployable policy is written too (`teamhoi.train.policy_export`):
+`<run>/policy.safetensors` (actor + observation normaliser + log-std) and `<run>/policy.json`.
 """
 
 from __future__ import annotations
@@ -61,7 +67,7 @@ import torch
 from teamhoi.errors import UserError
 from teamhoi.train.atomic import atomic_write
 
-# checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
+# checkpoint_name, list_checkpoints, newest_checkpoint are re-exported: the layout lives with the index.
 from teamhoi.train.checkpoint_index import (  # noqa: F401
     KINDS,
     CheckpointEntry,
@@ -69,6 +75,7 @@ from teamhoi.train.checkpoint_index import (  # noqa: F401
     checkpoint_name,
     kind_folder,
     list_checkpoints,
+    newest_checkpoint,
     run_index,
     update_index,
 )
@@ -76,15 +83,17 @@ from teamhoi.train.checkpoint_index import (  # noqa: F401
 log = logging.getLogger(__name__)
 
 SCHEMA = "teamhoi-checkpoint"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+# Schema 2 named the writer in `kind`; the kind of checkpoint each writer's file is now.
+_V2_KINDS = {"trainer": "policy", "learner": "policy", "discriminator": "discriminator"}
 
 
 def checkpoint_state(
     kind: str, config: dict[str, Any], counters: dict[str, Any], parts: dict[str, Any]
 ) -> dict[str, Any]:
     """The content of a checkpoint of `kind` in the one schema (module docstring):
-    `parts` are the learner component's entries the writer hosts (`learner` and the
-    callbacks', `discriminators`, `sampler`); `iteration` and `rng` are added on save."""
+    `parts` are the learner component's entries of that kind (`learner` and the callbacks',
+    `sampler`; `discriminators`); `iteration` and `rng` are added on save."""
     if kind not in KINDS:
         raise ValueError(f"checkpoint kind must be one of {list(KINDS)}, got {kind!r}")
     return {
@@ -120,14 +129,17 @@ def upgrade(state: dict[str, Any], path: str | Path = "checkpoint") -> dict[str,
     if version == SCHEMA_VERSION:
         return state
     out = dict(state)
-    kind = _kind_of_v1(out)
-    counters = dict(out.pop("counters", None) or {})
-    counters.setdefault("updates", int(out["iteration"]))
-    if "samples" in out:  # the trainers kept theirs at the top
-        counters["samples"] = int(out.pop("samples"))
-    if "round" in out:  # the discriminator service kept its policy round beside its counters
-        counters["round"] = int(out.pop("round"))
-    out.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, kind=kind, counters=counters)
+    if version == 1:
+        counters = dict(out.pop("counters", None) or {})
+        counters.setdefault("updates", int(out["iteration"]))
+        if "samples" in out:  # the trainers kept theirs at the top
+            counters["samples"] = int(out.pop("samples"))
+        if "round" in out:  # the discriminator service kept its policy round beside its counters
+            counters["round"] = int(out.pop("round"))
+        out.update(kind=_kind_of_v1(out), counters=counters)
+    # schema 2 -> 3: the writer's name becomes the kind of checkpoint (a trainer's one file
+    # is a policy checkpoint that also holds the discriminators, which readers take from it)
+    out.update(schema=SCHEMA, schema_version=SCHEMA_VERSION, kind=_V2_KINDS.get(str(out.get("kind")), "policy"))
     return out
 
 
@@ -147,46 +159,55 @@ def restore_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["torch_cuda"])
 
 
-def latest_checkpoint(run_dir: str | Path) -> Path | None:
-    ckpts = list_checkpoints(run_dir)
-    return ckpts[-1][1] if ckpts else None
-
-
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
     """torch.save `obj` to `path` atomically (teamhoi.train.atomic)."""
     return atomic_write(path, lambda fh: torch.save(obj, fh))
 
 
 def save_checkpoint(
-    run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3, kind: str = "trainer"
+    run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3, kind: str = "policy"
 ) -> Path:
-    """Write `state` (+ iteration, + global RNG states) as the checkpoint of `iteration`.
+    """Write `state` (+ iteration, + global RNG states) as the checkpoint of `kind` of
+    `iteration` into the run folder `run_dir` (`<run>/<kind>/`, teamhoi.train.checkpoint_index).
 
-    Keeps the newest `keep` checkpoints and deletes older ones (after the new one is durable),
-    then rewrites the run's index (teamhoi.train.checkpoint_index). `run_dir` is the folder of
-    the checkpoints: the run folder for kind "trainer", `<run>/learner` or
-    `<run>/discriminator` for the services' kinds (the index lives in the run folder above).
+    Keeps the newest `keep` checkpoints of the kind's folder and deletes older ones (after the
+    new one is durable; an earlier layout's files are never deleted), then rewrites the run's
+    index. A policy checkpoint (one holding `learner`) also writes the deployable policy.
     """
     if keep < 1:
         raise ValueError(f"keep: {keep} is out of range; allowed range [1, inf)")
     run_dir = Path(run_dir)
+    folder = kind_folder(run_dir, kind)
     payload = dict(state)
     payload["iteration"] = int(iteration)
     payload.setdefault("rng", capture_rng_state())
-    path = atomic_torch_save(payload, run_dir / checkpoint_name(iteration))
-    run_root = run_dir if kind == "trainer" else run_dir.parent
-    if "learner" in payload:  # the deployable policy, in the run folder whichever kind holds the policy
+    path = atomic_torch_save(payload, folder / checkpoint_name(iteration))
+    if "learner" in payload:
         from teamhoi.train.policy_export import export_policy
 
-        export_policy(payload, *evaluation_weights(payload), run_root)
-    for p in run_dir.glob("ckpt_*.tmp"):  # debris of an earlier crash
+        export_policy(payload, *evaluation_weights(payload), run_dir)
+    for p in folder.glob("ckpt_*.tmp"):  # debris of an earlier crash
         p.unlink(missing_ok=True)
-    ckpts = list_checkpoints(run_dir)
+    ckpts = list_checkpoints(folder)
     for _, old in ckpts[:-keep]:
         old.unlink(missing_ok=True)
-    update_index(run_root, kind=kind)
+    update_index(run_dir, kind=kind)
     log.info("checkpoint written: %s", path)
     return path
+
+
+def save_trainer_checkpoint(run_dir: str | Path, iteration: int, state: dict[str, Any], keep: int = 3) -> Path:
+    """A trainer's state (a policy checkpoint's content with its `discriminators`, as
+    `TrainerCore.state_dict` builds it) as the two checkpoints of the layout: the
+    discriminators' first (when AMP is on), then the policy's, which completes the
+    iteration (module docstring). Returns the policy checkpoint."""
+    policy = dict(state)
+    discriminators = policy.pop("discriminators", None)
+    if discriminators is not None:
+        disc = checkpoint_state("discriminator", policy["config"], policy["counters"], {"discriminators": discriminators})
+        disc["rng"] = policy.get("rng") or capture_rng_state()
+        save_checkpoint(run_dir, iteration, disc, keep, kind="discriminator")
+    return save_checkpoint(run_dir, iteration, policy, keep, kind="policy")
 
 
 def safe_globals() -> list[Any]:
@@ -273,36 +294,35 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
     return upgrade(state, p)
 
 
-def load_latest(run_dir: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any] | None:
-    """The newest checkpoint of the folder, or None when there is none."""
-    p = latest_checkpoint(run_dir)
-    if p is None:
-        return None
-    log.info("loading checkpoint %s", p)
-    return load_checkpoint(p, map_location)
-
-
 def load_newest(
     run_dir: str | Path,
-    kind: str = "trainer",
+    kind: str = "policy",
     map_location: str | torch.device = "cpu",
     announce=print,
     mmap: bool = False,
+    with_discriminators: bool = False,
 ) -> tuple[CheckpointEntry, dict[str, Any]] | None:
     """The newest checkpoint of `kind` in the run folder that loads, with its entry; None
     when the run has none of that kind. A newer file that does not load (`load_checkpoint`'s
     CheckpointError: truncated, empty, not a checkpoint) is skipped with one line naming it,
     its problem and the one taken instead (`announce`); CheckpointError when none of them loads.
-    `mmap`: as load_checkpoint."""
+    `mmap`: as load_checkpoint. `with_discriminators` (the --resume of a trainer that trains
+    discriminators): the policy checkpoint joined with the discriminator checkpoint of the
+    same iteration under `discriminators` (an earlier layout's one file holds both); an
+    iteration whose discriminator checkpoint is missing or does not load is skipped like a
+    policy checkpoint that does not load."""
     entries = run_index(run_dir).of_kind(kind)
     if not entries:
         return None
+    discs = {e.iteration: e for e in run_index(run_dir).of_kind("discriminator")} if with_discriminators else {}
     failures = []
     for entry in reversed(entries):
         try:
             state = load_checkpoint(entry.path, map_location, mmap=mmap)
+            if with_discriminators and state.get("discriminators") is None:
+                state["discriminators"] = _discriminators_of(entry, discs.get(entry.iteration), map_location, mmap)
         except CheckpointError as exc:
-            failures.append(f"{entry.path} ({exc.problem})")
+            failures.append(f"{exc.path} ({exc.problem})")
             continue
         if failures:
             announce(
@@ -315,6 +335,21 @@ def load_newest(
         f"none of the {len(entries)} checkpoint(s) loads: " + "; ".join(failures),
         what=f"the {kind} checkpoints in",
     )
+
+
+def _discriminators_of(
+    policy: CheckpointEntry, entry: CheckpointEntry | None, map_location, mmap: bool
+) -> dict[str, Any]:
+    """The discriminators of a trainer's iteration; CheckpointError when its discriminator
+    checkpoint is missing, does not load or holds none."""
+    if entry is None:
+        raise CheckpointError(
+            policy.path, f"no discriminator checkpoint of iteration {policy.iteration} beside it (discriminator/)"
+        )
+    found = load_checkpoint(entry.path, map_location, mmap=mmap).get("discriminators")
+    if found is None:
+        raise CheckpointError(entry.path, "holds no discriminators")
+    return found
 
 
 WEIGHT_CHOICES = ("trained", "average", "last")

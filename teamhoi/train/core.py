@@ -360,10 +360,11 @@ class TrainerCore:
 
     # ------------------------------------------------------------------ state
     def state_dict(self, sampler_state: Any) -> dict[str, Any]:
-        """A trainer checkpoint's content (`teamhoi.train.checkpoint`'s schema): config,
-        counters, the learner component's parts (`learner` and the callbacks',
-        `discriminators`), the sampler and the global RNG states (`iteration` is added by
-        `checkpoint.save_checkpoint`)."""
+        """A trainer checkpoint's content (`teamhoi.train.checkpoint`'s schema): a policy
+        checkpoint's (config, counters, `learner` and the callbacks' parts, the sampler and
+        the global RNG states) with the `discriminators` beside them, which
+        `checkpoint.save_trainer_checkpoint` writes as the discriminator checkpoint
+        (`iteration` is added on save)."""
         parts: dict[str, Any] = {
             "selection": None,
             **self.policy.state_dict(),
@@ -371,7 +372,7 @@ class TrainerCore:
             "sampler": sampler_state,
         }
         state = ckpt.checkpoint_state(
-            "trainer", self.cfg.to_dict(), {"updates": self.iteration_count, "samples": self.samples}, parts
+            "policy", self.cfg.to_dict(), {"updates": self.iteration_count, "samples": self.samples}, parts
         )
         state["rng"] = ckpt.capture_rng_state()
         return state
@@ -390,7 +391,7 @@ class TrainerCore:
         ckpt.restore_rng_state(state["rng"])
 
     def save(self, run_dir, sampler_state: Any):
-        return ckpt.save_checkpoint(
+        return ckpt.save_trainer_checkpoint(
             run_dir, self.iteration_count, self.state_dict(sampler_state), keep=self.cfg.keep_checkpoints
         )
 

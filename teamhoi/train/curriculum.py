@@ -87,10 +87,9 @@ def scaled_config(
 
 
 def completed_iterations(run_dir: str | Path) -> int:
-    """Iterations of the newest checkpoint of a run folder (its index: the trainer's, or the
-    learner service's), 0 when there is none."""
-    index = ckpt.run_index(run_dir)
-    newest = index.newest("trainer") or index.newest("learner")
+    """Iterations of the newest checkpoint of a run folder (its index, any mode's), 0 when
+    there is none."""
+    newest = ckpt.newest_checkpoint(run_dir)
     return newest.iteration if newest else 0
 
 

@@ -17,8 +17,8 @@ The stage's padding maximum, team sizes, tables and episode length may differ fr
 source's: none of them changes a tensor (no positional embedding, spec 7). A network of
 other widths fails with one line naming the first tensor whose shape differs.
 
-Sources: a single-process / pipelined run folder or its `ckpt_*.pt`, or a service run folder
-(`learner/` and `discriminator/` checkpoints). Loaded with `weights_only=True`
+Sources: a run folder of any mode (its `policy/` and `discriminator/` checkpoints, or an
+earlier layout's, teamhoi.train.checkpoint_index) or one checkpoint file. Loaded with `weights_only=True`
 (`teamhoi.train.checkpoint.load_checkpoint`); the source's pickled environments are never
 unpickled.
 """
@@ -35,6 +35,7 @@ import torch
 
 from teamhoi.config import ConfigError
 from teamhoi.train import checkpoint as ckpt
+from teamhoi.train.checkpoint_index import run_folder_of
 
 log = logging.getLogger(__name__)
 
@@ -57,32 +58,23 @@ class InitSource:
 
 
 def load_init_source(path: str | Path, mmap: bool = False, announce=print) -> InitSource:
-    """The learners of a run folder (single-process, pipelined or service: its checkpoint
-    index, teamhoi.train.checkpoint_index; the newest checkpoint that loads, a newer one that
-    does not named through `announce`) or checkpoint file. `mmap`: tensors mapped, not read
-    (the early check of `teamhoi.commands.preflight`)."""
+    """The learners of a run folder, any mode's (its checkpoint index,
+    teamhoi.train.checkpoint_index: the newest policy checkpoint that loads and the newest
+    discriminator checkpoint, a newer one that does not load named through `announce`), or
+    of a checkpoint file (with the discriminator checkpoint of its iteration in its run
+    folder, when there is one). `mmap`: tensors mapped, not read (the early check of
+    `teamhoi.commands.preflight`)."""
     p = Path(path)
     if not p.exists():
         raise InitFromError(
             f"--init-from {str(p)!r}: no such file or folder; expected a run folder or a ckpt_*.pt file"
         )
     if p.is_dir():
-        kinds = ckpt.run_index(p).kinds
-        if "trainer" not in kinds and "learner" in kinds:  # a service run: learner/ + discriminator/
-            lentry, lstate = ckpt.load_newest(p, "learner", mmap=mmap, announce=announce)
-            dstate, desc = None, f"{lentry.path}"
-            found = ckpt.load_newest(p, "discriminator", mmap=mmap, announce=announce)
-            if found is not None:
-                dstate = found[1].get("discriminators")
-                desc += f" + {found[0].path}"
-            return InitSource(
-                desc, lstate["learner"], dstate, int(lstate.get("iteration", -1)), dict(lstate.get("config") or {})
-            )
-        found = ckpt.load_newest(p, "trainer", mmap=mmap, announce=announce)
+        found = ckpt.load_newest(p, "policy", mmap=mmap, announce=announce)
         if found is None:
             raise InitFromError(
-                f"--init-from {p}: no training checkpoint (ckpt_*.pt) there; expected a run folder "
-                "(ckpt_*.pt, a service run's learner/ckpt_*.pt, listed in checkpoints.json) or a "
+                f"--init-from {p}: no training checkpoint there; expected a run folder (policy/ckpt_*.pt "
+                "listed in checkpoints.json, or an earlier layout's ckpt_*.pt, learner/ckpt_*.pt) or a "
                 "ckpt_*.pt file"
             )
         f, state = found[0].path, found[1]
@@ -90,13 +82,29 @@ def load_init_source(path: str | Path, mmap: bool = False, announce=print) -> In
         f, state = p, ckpt.load_checkpoint(p, mmap=mmap)
     if "learner" not in state:
         raise InitFromError(f"--init-from {f}: not a TeamHOI training checkpoint (keys {sorted(state)})")
+    desc, discriminators = str(f), state.get("discriminators")  # an earlier layout's one file holds both
+    if discriminators is None:
+        disc = _discriminator_checkpoint(p, int(state.get("iteration", -1)), mmap, announce)
+        if disc is not None and disc[0] != f:
+            discriminators, desc = disc[1].get("discriminators"), f"{desc} + {disc[0]}"
     return InitSource(
-        str(f),
+        desc,
         state["learner"],
-        state.get("discriminators"),
+        discriminators,
         int(state.get("iteration", -1)),
         dict(state.get("config") or {}),
     )
+
+
+def _discriminator_checkpoint(source: Path, iteration: int, mmap: bool, announce) -> tuple[Path, dict] | None:
+    """(path, state) of the discriminators beside a policy checkpoint: a run folder's newest
+    that loads, a checkpoint file's run folder's of the same iteration; None without one."""
+    if source.is_dir():
+        found = ckpt.load_newest(source, "discriminator", mmap=mmap, announce=announce)
+        return None if found is None else (found[0].path, found[1])
+    index = ckpt.run_index(run_folder_of(source))
+    entry = next((e for e in index.of_kind("discriminator") if e.iteration == iteration), None)
+    return None if entry is None else (entry.path, ckpt.load_checkpoint(entry.path, mmap=mmap))
 
 
 def check_same_tensors(current: dict[str, Any], source: dict[str, Any], what: str) -> None:
@@ -217,11 +225,9 @@ def state_digest(state: dict[str, Any]) -> str:
 
 
 def source_folder(path: str | Path) -> Path:
-    """The run folder an --init-from argument names (a checkpoint's folder; a service run's
-    `learner/` checkpoint belongs to the folder above)."""
+    """The run folder an --init-from argument names (itself, or a checkpoint file's run)."""
     p = Path(path).resolve()
-    folder = p.parent if p.is_file() else p
-    return folder.parent if folder.name in ("learner", "discriminator") else folder
+    return run_folder_of(p) if p.is_file() else p
 
 
 def describe(record: dict[str, Any]) -> str:

@@ -5,8 +5,9 @@ Builds the host (`SingleProcessTrainer` or `PipelinedTrainer`, both driving the 
 run (`init_from`), and runs iterations until `train.iterations`, logging each and
 checkpointing every `checkpoint_interval` and at the end.
 
-Run folder (`train.output_dir`): `config.yaml`, `ckpt_<it>.pt` (`teamhoi.train.checkpoint`)
-listed in `checkpoints.json` (`teamhoi.train.checkpoint_index`), `metrics.jsonl` /
+Run folder (`train.output_dir`, the layout of every mode: teamhoi.train.checkpoint_index):
+`config.yaml`, `policy/ckpt_<it>.pt` and `discriminator/ckpt_<it>.pt` (`teamhoi.train.checkpoint`)
+listed in `checkpoints.json`, `metrics.jsonl` /
 `metrics.csv`, `learning_curves.png` (`teamhoi.train.logging`). The last printed line is
 `done: iterations=N samples=S policy_version=V discriminator_version=W`; after Ctrl-C or
 SIGTERM (teamhoi.train.interrupt) it is the command that resumes the run, exit 130 / 143.
@@ -80,7 +81,7 @@ def train_local(cfg: TrainConfig, args: argparse.Namespace | None = None, pipeli
             finally:
                 trainer.close()
         except KeyboardInterrupt:  # a second signal: the iteration in progress is given up
-            newest = ckpt.run_index(run_dir).newest("trainer")
+            newest = ckpt.newest_checkpoint(run_dir)
             if (run_dir / INDEX_NAME).is_file():  # a run that had not started yet leaves no folder behind
                 update_index(run_dir, state="interrupted")
             print(
@@ -141,10 +142,15 @@ def _train_loop(
     cfg: TrainConfig, trainer, run_dir: Path, resume: bool, stop: StopRequest, mode: str, resume_command: str | None
 ) -> int:
     if resume:
-        found = ckpt.load_newest(run_dir, "trainer")
+        found = ckpt.load_newest(run_dir, "policy", with_discriminators=trainer.disc is not None)
         if found is None:
-            raise ckpt.RunFolderError(f"--resume: no checkpoint (ckpt_*.pt) in {run_dir}")
+            raise ckpt.RunFolderError(f"--resume: no policy checkpoint (policy/ckpt_*.pt) in {run_dir}")
         entry, state = found
+        if "sampler" not in state:  # the services' learner writes no sampler (teamhoi.train.checkpoint)
+            raise ckpt.RunFolderError(
+                f"--resume: {entry.path} is a service run's checkpoint (no sampler state); "
+                "resume it with --local or --cluster"
+            )
         trainer.load_state_dict(state)
         print(f"resumed from iteration {trainer.iteration_count} ({entry.path})", flush=True)
     elif cfg.init_from:
@@ -179,7 +185,7 @@ def _train_loop(
         )
     finally:
         logger.close(plot=True, interrupted=stop.signum is not None and trainer.iteration_count < cfg.iterations)
-    newest = ckpt.run_index(run_dir).newest("trainer")
+    newest = ckpt.newest_checkpoint(run_dir)
     if stop.signum is not None and trainer.iteration_count < cfg.iterations:
         update_index(run_dir, state="interrupted")
         print(

@@ -199,7 +199,9 @@ class PipelinedTrainer(CoreHost):
     def save(self, run_dir) -> Any:
         from teamhoi.train import checkpoint as ckpt
 
-        return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints)
+        return ckpt.save_trainer_checkpoint(
+            run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints
+        )
 
     def close(self) -> None:
         """Stop the sampler process (idempotent)."""

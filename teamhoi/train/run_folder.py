@@ -23,7 +23,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from teamhoi.train.checkpoint_index import INDEX_NAME, KINDS, RunFolderError, kind_folder, run_index
+from teamhoi.train.checkpoint_index import INDEX_NAME, KINDS, RunFolderError, run_index
 
 LATEST = "latest"
 # What makes a folder hold a run (beyond checkpoints): the files every mode writes first.
@@ -36,10 +36,11 @@ def run_contents(folder: str | Path) -> list[str]:
     if not d.is_dir():
         return []
     found = [name for name in RUN_FILES if (d / name).is_file()]
-    index = run_index(d)
+    index, seen = run_index(d), set()
     for kind in KINDS:
         entries = index.of_kind(kind)
-        if entries:
+        if entries and entries[-1].path not in seen:  # an earlier trainer's file is listed under both kinds
+            seen.add(entries[-1].path)
             found.append(
                 os.path.relpath(entries[-1].path, d) + (f" (+{len(entries) - 1} older)" if len(entries) > 1 else "")
             )
@@ -153,18 +154,15 @@ def point_latest(run_dir: str | Path) -> Path | None:
 
 
 def resume_source(run_dir: str | Path, service: bool) -> None:
-    """--resume in a mode that can read the folder's checkpoints (a service run's learner/ is
-    not a --single-process run's trainer checkpoint, and the other way round)."""
-    kinds = run_index(run_dir).kinds
-    if not kinds:
+    """--resume in a mode that can continue the folder's run: a trainer's checkpoints hold
+    the sampler a service run's lack, and the services continue their own runs (the run's
+    mode in its index, or the folder an earlier layout wrote; teamhoi.train.checkpoint_index)."""
+    by_trainer = run_index(run_dir).written_by_trainer()
+    if by_trainer is None:
         return
-    if service and "learner" not in kinds:
+    if service and by_trainer:
         raise RunFolderError(
-            f"--resume: {run_dir} is a --single-process / --pipelined run ({kind_folder(run_dir, 'trainer')}"
-            "/ckpt_*.pt); resume it with --single-process or --pipelined"
+            f"--resume: {run_dir} is a --single-process / --pipelined run; resume it with --single-process or --pipelined"
         )
-    if not service and "trainer" not in kinds:
-        raise RunFolderError(
-            f"--resume: {run_dir} is a service run ({kind_folder(run_dir, 'learner')}/ckpt_*.pt); "
-            "resume it with --local or --cluster"
-        )
+    if not service and not by_trainer:
+        raise RunFolderError(f"--resume: {run_dir} is a service run; resume it with --local or --cluster")

@@ -13,7 +13,8 @@ It is the reference the distributed service must match: the service runs the sam
 
 With `max_policy_lag = 0` this is synchronous PPO: every chunk is on-policy.
 
-Run folder (`train.output_dir`): `config.yaml`, `ckpt_<it>.pt` (see
+Run folder (`train.output_dir`, the layout of every mode: teamhoi.train.checkpoint_index):
+`config.yaml`, `policy/ckpt_<it>.pt` + `discriminator/ckpt_<it>.pt` (see
 `teamhoi.train.checkpoint`), `metrics.jsonl` / `metrics.csv`, `learning_curves.png`
 (`teamhoi.train.loop`).
 """

@@ -16,37 +16,43 @@ from teamhoi.train.checkpoint_index import INDEX_NAME, RunFolderError, read_inde
 from teamhoi.train.run_folder import choose_output, point_latest, remove_replaced_run, resume_source, run_contents
 
 
-def _save(folder, it, kind="trainer", keep=3):
-    return ckpt.save_checkpoint(folder, it, {"x": torch.tensor([it])}, keep=keep, kind=kind)
+def _save(run, it, kind="policy", keep=3):
+    return ckpt.save_checkpoint(run, it, {"x": torch.tensor([it])}, keep=keep, kind=kind)
+
+
+def _save_in_an_earlier_layout(folder, it):
+    """A checkpoint file where an earlier layout's writer put it (the run root, learner/)."""
+    return ckpt.atomic_torch_save({"x": torch.tensor([it]), "iteration": it}, folder / ckpt.checkpoint_name(it))
 
 
 def test_index_lists_every_kind_relative_to_the_run(tmp_path):
     run = tmp_path / "run"
-    _save(run / "learner", 1, "learner")
-    _save(run / "learner", 2, "learner")
-    _save(run / "discriminator", 2, "discriminator")
+    _save(run, 1, "policy")
+    _save(run, 2, "policy")
+    _save(run, 2, "discriminator")
     update_index(run, mode="local", iterations=2, state="finished")
     doc = json.loads((run / INDEX_NAME).read_text())
-    assert doc["format"] == "teamhoi-checkpoints" and doc["version"] == 1
+    assert doc["format"] == "teamhoi-checkpoints" and doc["version"] == 2
     assert (doc["mode"], doc["iterations"], doc["state"]) == ("local", 2, "finished")
     assert [(c["kind"], c["iteration"], c["path"]) for c in doc["checkpoints"]] == [
-        ("learner", 1, "learner/ckpt_00000001.pt"),
-        ("learner", 2, "learner/ckpt_00000002.pt"),
+        ("policy", 1, "policy/ckpt_00000001.pt"),
+        ("policy", 2, "policy/ckpt_00000002.pt"),
         ("discriminator", 2, "discriminator/ckpt_00000002.pt"),
     ]
     # a moved run folder reads the same (paths are relative)
     moved = tmp_path / "moved"
     run.rename(moved)
     index = read_index(moved)
-    assert index.newest("learner").path == moved / "learner" / "ckpt_00000002.pt" and index.kinds == [
-        "learner",
+    assert index.newest("policy").path == moved / "policy" / "ckpt_00000002.pt" and index.kinds == [
+        "policy",
         "discriminator",
     ]
+    assert ckpt.newest_checkpoint(moved) == index.newest("policy")
 
 
 def _hammer(run, kind, n):
     for it in range(1, n + 1):
-        _save(run if kind == "trainer" else run / kind, it, kind, keep=2)
+        _save(run, it, kind, keep=2)
 
 
 def test_two_processes_updating_one_index_lose_no_entry(tmp_path):
@@ -54,7 +60,7 @@ def test_two_processes_updating_one_index_lose_no_entry(tmp_path):
     run = tmp_path / "run"
     run.mkdir()
     ctx = mp.get_context("spawn")
-    procs = [ctx.Process(target=_hammer, args=(run, kind, 12)) for kind in ("learner", "discriminator")]
+    procs = [ctx.Process(target=_hammer, args=(run, kind, 12)) for kind in ("policy", "discriminator")]
     for p in procs:
         p.start()
     for p in procs:
@@ -62,8 +68,8 @@ def test_two_processes_updating_one_index_lose_no_entry(tmp_path):
         assert p.exitcode == 0
     index = read_index(run)
     assert [(e.kind, e.iteration) for e in index.entries] == [
-        ("learner", 11),
-        ("learner", 12),
+        ("policy", 11),
+        ("policy", 12),
         ("discriminator", 11),
         ("discriminator", 12),
     ]
@@ -71,7 +77,7 @@ def test_two_processes_updating_one_index_lose_no_entry(tmp_path):
 
 def test_a_foreign_index_is_one_line(tmp_path):
     (tmp_path / INDEX_NAME).write_text(json.dumps({"format": "teamhoi-checkpoints", "version": 99, "checkpoints": []}))
-    with pytest.raises(RunFolderError, match=r"checkpoints.json: not a teamhoi-checkpoints v1 index \(version 99"):
+    with pytest.raises(RunFolderError, match=r"checkpoints.json: not a teamhoi-checkpoints index of version 1..2 \(version 99"):
         read_index(tmp_path)
 
 
@@ -82,7 +88,7 @@ def test_an_explicit_output_holding_a_run_is_refused(tmp_path):
     with pytest.raises(RunFolderError) as e:
         choose_output(run, explicit=True, resume=False, force=False)
     assert str(e.value) == (
-        f"--output {run} already holds a run (config.yaml, checkpoints.json, ckpt_00000002.pt): "
+        f"--output {run} already holds a run (config.yaml, checkpoints.json, policy/ckpt_00000002.pt): "
         "pass --resume to continue it, --force to replace it, or choose another --output"
     )
     assert choose_output(run, explicit=True, resume=True, force=False).path == run
@@ -110,7 +116,7 @@ def test_default_output_is_numbered_resume_takes_the_newest_and_latest_follows(t
     link = point_latest(second.path)
     assert link == tmp_path / "runs" / "latest" and os.readlink(link) == "smoke-2"
     point_latest(base)
-    assert os.readlink(link) == "smoke" and (link / "ckpt_00000001.pt").is_file()
+    assert os.readlink(link) == "smoke" and (link / "policy" / "ckpt_00000001.pt").is_file()
     # never in the working directory itself, never over a real folder named latest
     assert point_latest(tmp_path / "here") is None
     (tmp_path / "other" / "latest").mkdir(parents=True)
@@ -121,7 +127,9 @@ def test_force_deletes_the_run_but_never_the_working_directory(tmp_path, monkeyp
     run = tmp_path / "run"
     _save(run, 3)
     choice = choose_output(run, explicit=True, resume=False, force=True)
-    assert choice.note.startswith(f"--force: removed the earlier run in {run} (checkpoints.json, ckpt_00000003.pt")
+    assert choice.note.startswith(
+        f"--force: removed the earlier run in {run} (checkpoints.json, policy/ckpt_00000003.pt"
+    )
     assert choice.replace and run.exists()  # deciding deletes nothing (the checks come first)
     remove_replaced_run(choice)
     assert not run.exists()
@@ -129,19 +137,52 @@ def test_force_deletes_the_run_but_never_the_working_directory(tmp_path, monkeyp
     _save(tmp_path, 1)
     with pytest.raises(RunFolderError, match="is the working directory"):
         choose_output(tmp_path, explicit=True, resume=False, force=True)
-    assert (tmp_path / "ckpt_00000001.pt").is_file()
+    assert (tmp_path / "policy" / "ckpt_00000001.pt").is_file()
 
 
-def test_resume_in_the_other_mode_is_refused(tmp_path):
-    _save(tmp_path / "sp", 1)
-    _save(tmp_path / "svc" / "learner", 1, "learner")
+@pytest.mark.parametrize("layout", ["this", "earlier"])
+def test_resume_in_the_other_mode_is_refused(tmp_path, layout):
+    """By the run's mode in its index, or by the folder an earlier layout's writer used (the
+    trainers' run root, the learner service's learner/)."""
+    sp, svc = tmp_path / "sp", tmp_path / "svc"
+    if layout == "this":
+        _save(sp, 1)
+        _save(svc, 1)
+        update_index(sp, mode="pipelined")
+        update_index(svc, mode="cluster")
+    else:
+        sp.mkdir()
+        (svc / "learner").mkdir(parents=True)
+        _save_in_an_earlier_layout(sp, 1)
+        _save_in_an_earlier_layout(svc / "learner", 1)
     with pytest.raises(RunFolderError, match="is a --single-process / --pipelined run"):
-        resume_source(tmp_path / "sp", service=True)
-    with pytest.raises(RunFolderError, match="is a service run .*resume it with --local or --cluster"):
-        resume_source(tmp_path / "svc", service=False)
-    resume_source(tmp_path / "sp", service=False)
-    resume_source(tmp_path / "svc", service=True)
-    assert run_contents(tmp_path / "svc") == ["checkpoints.json", "learner/ckpt_00000001.pt"]
+        resume_source(sp, service=True)
+    with pytest.raises(RunFolderError, match="is a service run; resume it with --local or --cluster"):
+        resume_source(svc, service=False)
+    resume_source(sp, service=False)
+    resume_source(svc, service=True)
+    held = "policy/ckpt_00000001.pt" if layout == "this" else "learner/ckpt_00000001.pt"
+    assert run_contents(svc)[-1] == held
+
+
+def test_a_run_in_an_earlier_layout_is_refused_as_output_and_kept_when_continued(tmp_path):
+    """An earlier trainer's run (one file per iteration at the run root, policy and
+    discriminators together) is a run: a fresh `--output` there is refused; a continued run
+    writes this layout beside it and deletes none of the old files, even past `keep`."""
+    run = tmp_path / "old"
+    run.mkdir()
+    old = [_save_in_an_earlier_layout(run, it) for it in (1, 2)]
+    with pytest.raises(RunFolderError) as e:
+        choose_output(run, explicit=True, resume=False, force=False)
+    assert str(e.value).startswith(f"--output {run} already holds a run (ckpt_00000002.pt (+1 older)): pass --resume")
+    index = read_index(run) or ckpt.run_index(run)
+    assert [(x.kind, x.iteration) for x in index.of_kind("discriminator")] == [("discriminator", 1), ("discriminator", 2)]
+    for it in (3, 4, 5):
+        _save(run, it, keep=1)
+    assert all(p.is_file() for p in old)
+    index = read_index(run)
+    assert [(x.iteration, x.path) for x in index.of_kind("policy")] == [(1, old[0]), (2, old[1]), (5, run / "policy" / "ckpt_00000005.pt")]
+    assert ckpt.newest_checkpoint(run).path == run / "policy" / "ckpt_00000005.pt"
 
 
 @pytest.mark.parametrize("damage", ["truncated", "empty", "foreign"])
@@ -160,9 +201,9 @@ def test_resume_falls_back_past_a_damaged_newest_checkpoint(tmp_path, damage):
         len(said) == 1
         and said[0].startswith(f"checkpoint {newest} (")
         and said[0].endswith(
-            f"does not load; taking the newest that does: {tmp_path / 'ckpt_00000001.pt'} (iteration 1)"
+            f"does not load; taking the newest that does: {tmp_path / 'policy' / 'ckpt_00000001.pt'} (iteration 1)"
         )
     )
-    (tmp_path / "ckpt_00000001.pt").write_bytes(b"")
+    (tmp_path / "policy" / "ckpt_00000001.pt").write_bytes(b"")
     with pytest.raises(ckpt.CheckpointError, match=r"none of the 2 checkpoint\(s\) loads"):
         ckpt.load_newest(tmp_path, announce=said.append)
