@@ -344,7 +344,7 @@ def _discriminators_of(
     checkpoint is missing, does not load or holds none."""
     if entry is None:
         raise CheckpointError(
-            policy.path, f"no discriminator checkpoint of iteration {policy.iteration} beside it (discriminator/)"
+            policy.path, f"no discriminator checkpoint of iteration {policy.iteration} beside it"
         )
     found = load_checkpoint(entry.path, map_location, mmap=mmap).get("discriminators")
     if found is None:

@@ -116,7 +116,7 @@ def test_bench_mover_formation_evaluates_the_selected_snapshot(tmp_path):
     assert sorted(final) == [2, 3, 4, 5, 6, 8]
     assert "selected snapshot of iteration" in proc.stdout and "final averaged weights instead" in proc.stdout
     # The checkpoint carries the snapshot, and `teamhoi eval` would load it.
-    from teamhoi.train.checkpoint import evaluation_weights, load_latest
+    from teamhoi.train.checkpoint import evaluation_weights, load_newest
 
-    weights, kind = evaluation_weights(load_latest(out))
+    weights, kind = evaluation_weights(load_newest(out)[1])
     assert kind == "selected" and weights

@@ -100,7 +100,7 @@ def test_train_curriculum_mover_chains_three_stages(tmp_path):
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     for stage in ("mover_stage1", "mover_stage2", "mover_finetune"):
-        assert list((out / stage).glob("ckpt_*.pt")), stage
+        assert list((out / stage / "policy").glob("ckpt_*.pt")), stage
     assert "stage mover_finetune (1 iterations" in proc.stdout and f"from {out / 'mover_stage2'}" in proc.stdout
     assert (out / "mover_finetune" / "policy.safetensors").is_file()
 

@@ -73,7 +73,7 @@ def mover_checkpoint(tmp_path_factory):
         timeout=300,
     )
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert (out / "ckpt_00000002.pt").is_file()
+    assert (out / "policy" / "ckpt_00000002.pt").is_file()
     return out
 
 

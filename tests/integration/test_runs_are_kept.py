@@ -67,9 +67,9 @@ def test_a_run_is_never_overwritten_in_any_mode(tmp_path):
     # No --output: the preset's folder holds a run, so a fresh numbered one is taken.
     second = _train(cwd=tmp_path)
     assert "output: runs/smoke holds an earlier run; this run writes to runs/smoke-2" in second.stdout
-    assert os.readlink(runs / "latest") == "smoke-2" and (runs / "smoke-2" / "ckpt_00000001.pt").is_file()
+    assert os.readlink(runs / "latest") == "smoke-2" and (runs / "smoke-2" / "policy" / "ckpt_00000001.pt").is_file()
     assert _digest(runs / "smoke") == before
-    held = "config.yaml, checkpoints.json, metrics.jsonl, ckpt_00000001.pt"
+    held = "config.yaml, checkpoints.json, metrics.jsonl, policy/ckpt_00000001.pt, discriminator/ckpt_00000001.pt"
     for mode in ("--single-process", "--pipelined", "--local", "--cluster"):
         r = _teamhoi(
             "train",
@@ -101,11 +101,11 @@ def test_a_run_is_never_overwritten_in_any_mode(tmp_path):
     assert "--force: removed the earlier run in runs/smoke (config.yaml, checkpoints.json" in r.stdout
     assert "learning_rate: 1.0e-05" in (runs / "smoke" / "config.yaml").read_text()
     assert (runs / "smoke" / "metrics.jsonl").read_text().count("\n") == 1
-    assert [e.iteration for e in read_index(runs / "smoke").entries] == [1]
+    assert [(e.kind, e.iteration) for e in read_index(runs / "smoke").entries] == [("policy", 1), ("discriminator", 1)]
     # status of a finished run: its final checkpoint, exit 0
     r = _teamhoi("status", "--run", "runs/smoke", cwd=tmp_path)
     assert r.returncode == 0 and r.stdout.strip() == (
-        "run runs/smoke (single-process): finished 1/1, final checkpoint runs/smoke/ckpt_00000001.pt"
+        "run runs/smoke (single-process): finished 1/1, final checkpoint runs/smoke/policy/ckpt_00000001.pt"
     ), r.stdout
     r = _teamhoi("train", "--single-process", "--output", "runs/none", "--resume", cwd=tmp_path)
     assert (
@@ -199,8 +199,8 @@ def test_ctrl_c_and_sigterm_checkpoint_the_last_iteration_and_print_the_resume_c
     assert m, out[-3000:]
     done = int(m.group(1))
     index = read_index(tmp_path / "run")
-    assert index.state == "interrupted" and [e.iteration for e in index.entries] == [done]
-    assert m.group(2) == f"run/ckpt_{done:08d}.pt" and (tmp_path / m.group(2)).is_file()
+    assert index.state == "interrupted" and [e.iteration for e in index.entries] == [done, done]
+    assert m.group(2) == f"run/policy/ckpt_{done:08d}.pt" and (tmp_path / m.group(2)).is_file()
     assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == done  # nothing logged is lost
     resume = re.search(r"^resume with: (.+)$", out, re.M).group(1)
     assert resume == (
@@ -210,7 +210,7 @@ def test_ctrl_c_and_sigterm_checkpoint_the_last_iteration_and_print_the_resume_c
     argv = shlex.split(resume)
     code, out = _interrupt([sys.executable, "-m", "teamhoi.cli", *argv[1:]], tmp_path, done + 1, signal.SIGTERM)
     assert code == 143, out[-3000:]
-    assert f"resumed from iteration {done} (run/ckpt_{done:08d}.pt)" in out and "Traceback" not in out
+    assert f"resumed from iteration {done} (run/policy/ckpt_{done:08d}.pt)" in out and "Traceback" not in out
     later = int(re.search(r"^interrupted \(SIGTERM\) after iteration (\d+)/1000", out, re.M).group(1))
-    assert later > done and read_index(tmp_path / "run").newest("trainer").iteration == later
+    assert later > done and read_index(tmp_path / "run").newest("policy").iteration == later
     assert json.loads((tmp_path / "run" / "checkpoints.json").read_text())["mode"] == mode.lstrip("-")

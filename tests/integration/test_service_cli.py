@@ -96,9 +96,9 @@ def test_train_local_smoke_exits_zero_and_resumes(tmp_path):
     # A finished run: `status --run` reports it from the checkpoint index, no service to ask.
     status = _teamhoi("status", "--run", tmp_path / "run")
     assert status.returncode == 0 and status.stdout.strip() == (
-        f"run {tmp_path / 'run'} (local): finished 2/2, final checkpoint {tmp_path / 'run/learner/ckpt_00000002.pt'}"
+        f"run {tmp_path / 'run'} (local): finished 2/2, final checkpoint {tmp_path / 'run/policy/ckpt_00000002.pt'}"
     ), status.stdout + status.stderr
-    # `eval --checkpoint RUN` finds the learner service's checkpoint of a local run.
+    # `eval --checkpoint RUN` finds the learner service's checkpoint of a local run (the one layout).
     ev = _teamhoi(
         "eval",
         "--checkpoint",
@@ -115,13 +115,13 @@ def test_train_local_smoke_exits_zero_and_resumes(tmp_path):
         "1",
         "--no-progress",
     )
-    assert ev.returncode == 0 and "run/learner/ckpt_00000002.pt" in ev.stdout, ev.stdout[-2000:] + ev.stderr[-2000:]
+    assert ev.returncode == 0 and "run/policy/ckpt_00000002.pt" in ev.stdout, ev.stdout[-2000:] + ev.stderr[-2000:]
     # The same command again is refused before Ray or Redis start, and nothing is rewritten.
     before = _digest(tmp_path / "run")
     p = _start(tmp_path, 2, "--set", "ppo.learning_rate=1e-5")
     out, _ = p.communicate(timeout=240)
     assert p.returncode == 2 and f"--output {tmp_path / 'run'} already holds a run (config.yaml, " in out, out[-2000:]
-    assert "learner/ckpt_00000002.pt, discriminator/ckpt_00000002.pt): pass --resume" in out and "redis" not in out
+    assert "policy/ckpt_00000002.pt, discriminator/ckpt_00000002.pt): pass --resume" in out and "redis" not in out
     assert _digest(tmp_path / "run") == before
     # --resume continues from the final checkpoints of both services.
     p = _start(tmp_path, 3, "--resume")
@@ -156,7 +156,7 @@ def _assert_stopped(tree, out: str, code: int, signal_name: str, run_dir: Path) 
     assert {"redis-server", "raylet", "gcs_server"} <= {p.name for p in tree}  # the tree was seen whole
     assert f"interrupted ({signal_name})" in out and "Traceback" not in out, out[-3000:]
     index = read_index(run_dir)
-    newest = index.newest("learner")
+    newest = index.newest("policy")
     assert index.state == "interrupted" and newest is not None and newest.path.is_file()
     assert re.search(
         rf"^resume with: teamhoi train --local .*--output {re.escape(str(run_dir))} --resume$", out, re.M

@@ -76,4 +76,4 @@ def test_cluster_mode_with_external_services(tmp_path):
         for p, out in zip(services, outs):
             assert p.returncode == 0, out[-3000:]
             assert "serving on 127.0.0.1:" in out
-        assert (tmp_path / "run" / "learner").is_dir()  # the learner process checkpointed its final update
+        assert (tmp_path / "run" / "policy").is_dir()  # the learner process checkpointed its final update

@@ -305,7 +305,7 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
     from teamhoi.config import TrainConfig
     from teamhoi.nn.actor_critic import NetworkConfig
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
-    from teamhoi.train.checkpoint import load_latest
+    from teamhoi.train.checkpoint import load_newest
 
     torch.manual_seed(0)
     net = NetworkConfig(
@@ -351,7 +351,7 @@ def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_pat
     assert "teamhoi_learner_rejected_updates_total 1.0" in text
     for k, t in v1.items():  # v1 = v0's weights, finite
         assert torch.isfinite(t).all() and torch.equal(t, v0[k]), k
-    ckpt = load_latest(tmp_path / "learner")
+    ckpt = load_newest(tmp_path)[1]
     assert ckpt["iteration"] == 1
     assert all(torch.isfinite(t).all() for t in ckpt["learner"]["model"].values() if t.is_floating_point())
 
@@ -379,7 +379,7 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
     from teamhoi.config import TrainConfig
     from teamhoi.nn.actor_critic import NetworkConfig
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
-    from teamhoi.train.checkpoint import list_checkpoints, load_latest
+    from teamhoi.train.checkpoint import list_checkpoints, load_newest
 
     disk = _tmpfs(tmp_path / "disk", "3m")
     try:
@@ -423,9 +423,9 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
         finally:
             svc.stop()
         assert "teamhoi_learner_checkpoint_failures_total 2.0" in text  # updates 2 and 3
-        assert [it for it, _ in list_checkpoints(disk / "learner")] == [1]
-        assert load_latest(disk / "learner")["iteration"] == 1
-        assert not list((disk / "learner").glob("*.tmp"))  # no half-written debris left behind
+        assert [it for it, _ in list_checkpoints(disk / "policy")] == [1]
+        assert load_newest(disk)[1]["iteration"] == 1
+        assert not list((disk / "policy").glob("*.tmp"))  # no half-written debris left behind
     finally:
         subprocess.run(["umount", "-l", str(disk)], capture_output=True)
 
@@ -446,19 +446,20 @@ def test_checkpoint_write_killed_midway_leaves_previous_loadable(tmp_path):
     import sys
     import time
 
-    from teamhoi.train.checkpoint import load_latest
+    from teamhoi.train.checkpoint import load_newest
 
-    run = tmp_path / "learner"
+    run = tmp_path / "run"
+    folder = run / "policy"  # the run folder's layout (teamhoi.train.checkpoint_index)
     p = subprocess.Popen([sys.executable, "-c", KILLED_WRITER, str(run)], stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "first"
     deadline = time.monotonic() + 60
-    while not list(run.glob("ckpt_00000002*.tmp")) and time.monotonic() < deadline:
+    while not list(folder.glob("ckpt_00000002*.tmp")) and time.monotonic() < deadline:
         time.sleep(0.005)
-    assert list(run.glob("ckpt_00000002*.tmp")), "the second write never started"
+    assert list(folder.glob("ckpt_00000002*.tmp")), "the second write never started"
     p.send_signal(signal.SIGKILL)
     p.wait(timeout=30)
-    assert not (run / "ckpt_00000002.pt").exists()
-    state = load_latest(run)
+    assert not (folder / "ckpt_00000002.pt").exists()
+    state = load_newest(run)[1]
     assert state["iteration"] == 1 and torch.equal(state["w"], torch.ones(4))
 
 
@@ -508,12 +509,12 @@ def test_time_based_checkpoints(redis_url, tmp_path):
                 timeout=30,
             )
             _status_after(stub, 2)  # right after the first checkpoint: not due
-            during = [it for it, _ in list_checkpoints(tmp_path / "learner")]
+            during = [it for it, _ in list_checkpoints(tmp_path / "policy")]
     finally:
         svc.stop()
     assert during == [1]
     # stopping checkpoints the last completed update (a resume loses nothing)
-    assert [it for it, _ in list_checkpoints(tmp_path / "learner")] == [1, 2]
+    assert [it for it, _ in list_checkpoints(tmp_path / "policy")] == [1, 2]
 
 
 def test_invented_rollout_metric_names_are_bounded_over_the_run(learner):

@@ -139,7 +139,7 @@ def _learner_checkpoint(run_dir: Path, version: int, samples: int):
     built = build_run_learners(cfg)
     built.ppo.policy_version = version
     save_checkpoint(
-        run_dir / "learner",
+        run_dir,
         version,
         {
             "config": cfg.to_dict(),

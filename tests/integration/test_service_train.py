@@ -392,7 +392,7 @@ def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, red
     (sent by the actor with each group's chunk), the average in the learner checkpoint, the
     selection state beside it, and the `ppo/clip` / `selection/*` statistics logged."""
     from services.run.launcher import ServiceRun
-    from teamhoi.train.checkpoint import load_latest
+    from teamhoi.train.checkpoint import load_newest
     from teamhoi.train.single_process import SingleProcessTrainer
 
     extra = dict(seed=5, select_best_window=2, **{"ppo.policy_average_decay": 0.5, "envs.episode_length": 8})
@@ -409,7 +409,7 @@ def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, red
         run.run_until(4, timeout_s=240)
     finally:
         run.stop()
-    state = load_latest(tmp_path / "svc" / "learner")
+    state = load_newest(tmp_path / "svc")[1]
     assert state["learner"]["average"] is not None
     history = state["selection"]["history"]
     assert len(history) == 2 and state["selection"]["window"] == 2

@@ -34,32 +34,36 @@ def smoke_runs(tmp_path_factory):
 
 
 def test_second_run_starts_from_the_first_runs_final_weights(smoke_runs):
-    from teamhoi.train.checkpoint import load_checkpoint
+    from teamhoi.train.checkpoint import load_checkpoint, load_newest
     from teamhoi.train.init_from import state_digest
 
     cwd, first, second = smoke_runs
-    assert "init-from: runs/smoke/ckpt_00000002.pt (iteration 2, preset smoke): took actor, critic" in second.stdout
+    assert (
+        "init-from: runs/smoke/policy/ckpt_00000002.pt + runs/smoke/discriminator/ckpt_00000002.pt (iteration 2, "
+        "preset smoke): took actor, critic"
+    ) in second.stdout
     assert second.stdout.strip().splitlines()[-1].startswith("done: iterations=2")
     # The source folder is kept intact; the new run has its own.
     assert "runs/smoke holds the source run; this run writes to runs/smoke-init1" in second.stdout
-    final = load_checkpoint(cwd / "runs/smoke/ckpt_00000002.pt")
+    final = load_newest(cwd / "runs/smoke", with_discriminators=True)[1]
+    assert final["iteration"] == 2
     record = json.loads((cwd / "runs/smoke-init1/init_from.json").read_text())
     assert record["source_iteration"] == 2
     assert record["start_weights_sha256"] == state_digest(final["learner"]["model"])
     assert record["start_discriminators_sha256"] == state_digest(final["discriminators"]["model"])
     # ... and the second run moved on from there (its counters restarted at 0).
-    later = load_checkpoint(cwd / "runs/smoke-init1/ckpt_00000002.pt")
+    later = load_checkpoint(cwd / "runs/smoke-init1/policy/ckpt_00000002.pt")
     assert later["iteration"] == 2 and later["learner"]["policy_version"] == 2
     assert state_digest(later["learner"]["model"]) != record["start_weights_sha256"]
 
 
 def test_init_takes_weights_optimiser_normalisers_discriminators_and_buffers(smoke_runs):
-    from teamhoi.train.checkpoint import load_checkpoint
+    from teamhoi.train.checkpoint import load_newest
     from teamhoi.train.init_from import init_learners, load_init_source
     from teamhoi.train.single_process import SingleProcessTrainer
 
     cwd, _, _ = smoke_runs
-    src = load_checkpoint(cwd / "runs/smoke/ckpt_00000002.pt")
+    src = load_newest(cwd / "runs/smoke", with_discriminators=True)[1]
     # Another padding maximum and team sizes than the source: no tensor changes (spec 7).
     cfg = load_config(
         "smoke", overrides=["envs.team_sizes=[2,3]", "network.max_team_size=4", f"train.output_dir={cwd / 'other'}"]
@@ -121,12 +125,12 @@ def test_policy_safetensors_is_the_actor_and_eval_accepts_it(smoke_runs):
     run = cwd / "runs/smoke"
     tensors = load_file(str(run / "policy.safetensors"))
     meta = json.loads((run / "policy.json").read_text())
-    model = load_checkpoint(run / "ckpt_00000002.pt")["learner"]["model"]
+    model = load_checkpoint(run / "policy/ckpt_00000002.pt")["learner"]["model"]
     assert set(tensors) == {k for k in model if k.startswith(("actor.", "obs_normalizer.")) or k == "action_log_std"}
     for k, v in tensors.items():
         assert torch.equal(v, model[k]), k
     assert meta["iteration"] == 2 and meta["network_config"]["max_team_size"] == 2 and meta["stage"] == "stage1"
-    a = CheckpointPolicy(run / "ckpt_00000002.pt", deterministic=True)
+    a = CheckpointPolicy(run / "policy/ckpt_00000002.pt", deterministic=True)
     b = CheckpointPolicy(run / "policy.safetensors", deterministic=True)
     from teamhoi.task.env import CarryEnv, EnvConfig
 
@@ -167,7 +171,7 @@ def test_curriculum_chains_the_stages_and_resumes_the_interrupted_one(tmp_path):
     assert lines[-1].startswith("done: iterations=1 ")  # the last stage's done line ends it
     for stage, prev in (("stage2", "stage1"), ("finetune", "stage2")):
         record = json.loads((tmp_path / "cur" / stage / "init_from.json").read_text())
-        assert f"cur/{prev}/ckpt_" in record["source"]
+        assert f"cur/{prev}/policy/ckpt_" in record["source"]
     assert [completed_iterations(tmp_path / "cur" / s) for s in ("stage1", "stage2", "finetune")] == [1, 2, 1]
     assert (
         plan(
@@ -176,7 +180,7 @@ def test_curriculum_chains_the_stages_and_resumes_the_interrupted_one(tmp_path):
         == []
     )
     # Interrupt stage 2 after its first iteration: resume continues it, then runs fine-tune afresh.
-    (tmp_path / "cur/stage2/ckpt_00000002.pt").unlink()
+    (tmp_path / "cur/stage2/policy/ckpt_00000002.pt").unlink()
     assert completed_iterations(tmp_path / "cur/stage2") == 1
     stages = plan(
         "paper", str(tmp_path / "cur"), ["checkpoint_interval=1"], iterations=[1, 2, 1], scale="smoke", resume=True

@@ -119,7 +119,9 @@ def test_lag1_resume_is_bit_exact(body, tmp_path):
     torch.manual_seed(12345)  # disturb the global RNGs: only the checkpoint may make it agree
     np.random.seed(54321)
     with PipelinedTrainer(_cfg(tmp_path / "b", 1, body)) as resumed:
-        resumed.load_state_dict(ckpt.load_latest(tmp_path / "b"))
+        resumed.load_state_dict(
+            ckpt.load_newest(tmp_path / "b", "policy", with_discriminators=resumed.disc is not None)[1]
+        )
         assert resumed.iteration_count == N // 2
         last_b = [resumed.iteration() for _ in range(N - N // 2)][-1]
         assert _same(params_a, _params(resumed))

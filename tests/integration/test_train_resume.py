@@ -9,6 +9,7 @@ the last iteration's rewards must be identical, not just close.
 
 from __future__ import annotations
 
+import json
 import random
 
 import numpy as np
@@ -120,18 +121,31 @@ def test_resume_is_bit_exact(body, tmp_path):
     for _ in range(N // 2):
         half.iteration()
     path = half.save(tmp_path / "b")
-    assert path.name == ckpt.checkpoint_name(N // 2)
+    assert path == tmp_path / "b" / "policy" / ckpt.checkpoint_name(N // 2)
+    assert (tmp_path / "b" / "discriminator" / path.name).is_file() == (half.disc is not None)
     del half
 
-    # Disturb every global RNG: the resumed run must not depend on where they happen to be.
+    resumed = _resume(_cfg(body, tmp_path / "b", N), tmp_path / "b")
+    assert resumed.iteration_count == N // 2
+    last_b = [resumed.iteration() for _ in range(N - N // 2)][-1]
+    _assert_same_run(body, straight, resumed, last_a, last_b)
+
+
+def _resume(cfg, run):
+    """A trainer built from scratch after every global RNG was disturbed (the resumed run must
+    not depend on where they happen to be), loaded as `teamhoi train --resume` loads it."""
+    from teamhoi.train.single_process import SingleProcessTrainer
+
     torch.manual_seed(12345)
     np.random.seed(12345)
     random.seed(12345)
-    resumed = SingleProcessTrainer(_cfg(body, tmp_path / "b", N))
-    resumed.load_state_dict(ckpt.load_latest(tmp_path / "b"))
-    assert resumed.iteration_count == N // 2
-    last_b = [resumed.iteration() for _ in range(N - N // 2)][-1]
+    resumed = SingleProcessTrainer(cfg)
+    resumed.load_state_dict(ckpt.load_newest(run, "policy", with_discriminators=resumed.disc is not None)[1])
+    return resumed
 
+
+def _assert_same_run(body, straight, resumed, last_a, last_b):
+    N = straight.iteration_count
     a, b = _all_tensors(straight), _all_tensors(resumed)
     assert a.keys() == b.keys() and len(a) > 10
     if body == "mover_select_best":
@@ -146,6 +160,64 @@ def test_resume_is_bit_exact(body, tmp_path):
         assert last_a["team_size_draw/moved"] == last_b["team_size_draw/moved"]
         assert [g.num_envs for g in straight.sampler.groups] == [g.num_envs for g in resumed.sampler.groups]
         assert last_a["team_size_draw/moved"] > 0
+
+
+def test_a_run_in_the_earlier_single_process_layout_resumes_bit_exactly(tmp_path):
+    """The trainers' layout before this one (checkpoint schema 2): one file per iteration at
+    the run root holding policy and discriminators (kind "trainer"), listed in a version-1
+    index. It resumes bit-exactly; the continued run writes policy/ and discriminator/ and
+    leaves the old file as it was."""
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    N, run = 4, tmp_path / "b"
+    straight = SingleProcessTrainer(_cfg("humanoid", tmp_path / "a", N))
+    last_a = [straight.iteration() for _ in range(N)][-1]
+    half = SingleProcessTrainer(_cfg("humanoid", run, N))
+    for _ in range(N // 2):
+        half.iteration()
+    # the schema-2 trainer's writer: its state (policy and discriminators in one) at the run root
+    state = {**half.state_dict(), "schema_version": 2, "kind": "trainer", "iteration": N // 2}
+    old = run / ckpt.checkpoint_name(N // 2)
+    run.mkdir(parents=True)
+    ckpt.atomic_torch_save(state, old)
+    entries = [{"kind": "trainer", "iteration": N // 2, "path": old.name}]
+    index = {"format": "teamhoi-checkpoints", "version": 1, "mode": "single-process", "iterations": N}
+    (run / "checkpoints.json").write_text(json.dumps({**index, "state": "interrupted", "checkpoints": entries}))
+    written = old.read_bytes()
+    del half, state
+
+    resumed = _resume(_cfg("humanoid", run, N), run)
+    assert resumed.iteration_count == N // 2
+    last_b = [resumed.iteration() for _ in range(N - N // 2)][-1]
+    _assert_same_run("humanoid", straight, resumed, last_a, last_b)
+    resumed.save(run)
+    assert old.read_bytes() == written
+    doc = json.loads((run / "checkpoints.json").read_text())
+    assert doc["version"] == 2 and [(c["kind"], c["iteration"], c["path"]) for c in doc["checkpoints"]] == [
+        ("policy", N // 2, old.name),
+        ("policy", N, f"policy/{ckpt.checkpoint_name(N)}"),
+        ("discriminator", N // 2, old.name),
+        ("discriminator", N, f"discriminator/{ckpt.checkpoint_name(N)}"),
+    ]
+
+
+def test_a_policy_checkpoint_without_its_discriminators_is_skipped(tmp_path):
+    """A trainer writes an iteration's discriminator checkpoint before its policy checkpoint;
+    an iteration whose discriminator file is gone (or does not load) is passed over, said in
+    one line, for the newest complete pair."""
+    for it in (1, 2):
+        ckpt.save_checkpoint(tmp_path, it, {"discriminators": {"w": torch.tensor([it])}}, kind="discriminator")
+    for it in (1, 2, 3):  # plain tensors for the policy parts (no `learner`: no deployable policy)
+        ckpt.save_checkpoint(tmp_path, it, {"x": torch.tensor([it])})
+    (tmp_path / "discriminator" / ckpt.checkpoint_name(2)).write_bytes(b"")
+    said: list[str] = []
+    entry, state = ckpt.load_newest(tmp_path, with_discriminators=True, announce=said.append)
+    assert entry.iteration == 1 and int(state["x"]) == 1 and int(state["discriminators"]["w"]) == 1
+    assert said == [
+        f"checkpoint {tmp_path / 'policy' / ckpt.checkpoint_name(3)} (no discriminator checkpoint of iteration 3 "
+        f"beside it) does not load; taking the newest that does: "
+        f"{tmp_path / 'policy' / ckpt.checkpoint_name(1)} (iteration 1)"
+    ]
 
 
 def test_restoring_only_the_learner_is_not_enough(tmp_path):
@@ -170,13 +242,14 @@ def test_restoring_only_the_learner_is_not_enough(tmp_path):
 def test_checkpoint_files_are_atomic_and_pruned(tmp_path):
     for it in range(1, 6):
         ckpt.save_checkpoint(tmp_path, it, {"x": torch.tensor([it])}, keep=2)
-    names = sorted(p.name for p in tmp_path.iterdir())
-    assert names == ["checkpoints.json", ckpt.checkpoint_name(4), ckpt.checkpoint_name(5)]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoints.json", "policy"]
+    names = sorted(p.name for p in (tmp_path / "policy").iterdir())
+    assert names == [ckpt.checkpoint_name(4), ckpt.checkpoint_name(5)]
     # the index lists exactly the checkpoints kept (teamhoi.train.checkpoint_index)
     assert [(e.kind, e.iteration, e.path.name) for e in ckpt.run_index(tmp_path).entries] == [
-        ("trainer", 4, ckpt.checkpoint_name(4)),
-        ("trainer", 5, ckpt.checkpoint_name(5)),
+        ("policy", 4, ckpt.checkpoint_name(4)),
+        ("policy", 5, ckpt.checkpoint_name(5)),
     ]
-    (tmp_path / "ckpt_00000009.pt.abc.tmp").write_bytes(b"partial")  # debris of a crash
-    state = ckpt.load_latest(tmp_path)
+    (tmp_path / "policy" / "ckpt_00000009.pt.abc.tmp").write_bytes(b"partial")  # debris of a crash
+    state = ckpt.load_newest(tmp_path)[1]
     assert state["iteration"] == 5 and int(state["x"]) == 5 and "rng" in state

@@ -61,7 +61,8 @@ def test_smoke_preset_three_iterations(tmp_path):
         a, d = last.get(f"disc/agent_accuracy_{which}"), last.get(f"disc/demo_accuracy_{which}")
         if a is not None and d is not None and math.isfinite(a) and math.isfinite(d):
             assert 0.5 * (a + d) > 0.5, (which, a, d)
-    assert (out / "ckpt_00000003.pt").exists() and (out / "learning_curves.png").exists()
+    assert (out / "policy" / "ckpt_00000003.pt").exists() and (out / "learning_curves.png").exists()
+    assert (out / "discriminator" / "ckpt_00000003.pt").exists()  # the run's layout (checkpoint_index)
     assert (out / "metrics.csv").exists() and (out / "config.yaml").exists()
 
 
@@ -90,4 +91,4 @@ def test_pipelined_smoke_three_iterations(tmp_path):
     assert [r["policy_lag"] for r in records] == [0.0, 1.0, 1.0]
     for r in records:
         assert all(math.isfinite(v) for k, v in r.items() if k.startswith("loss/"))
-    assert (out / "ckpt_00000003.pt").exists()
+    assert (out / "policy" / "ckpt_00000003.pt").exists()

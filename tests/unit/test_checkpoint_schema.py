@@ -1,5 +1,6 @@
-"""One checkpoint schema for every kind (teamhoi.train.checkpoint, issue 34 item 2), and the
-checkpoints written before it still load.
+"""One checkpoint schema and one run-folder layout for every mode (teamhoi.train.checkpoint,
+teamhoi.train.checkpoint_index, issue 34 item 2), and the checkpoints and layouts written
+before them still load and resume.
 
 `tests/fixtures/v1_runs.tar.gz` holds run folders written by the schema-1 writers (the
 trainer's, the learner service's and the discriminator service's own, see
@@ -36,12 +37,12 @@ def _config(state) -> TrainConfig:
     return cfg
 
 
-def test_schema_1_checkpoints_load_as_schema_2(v1_runs):
-    trainer = ckpt.load_newest(v1_runs / "trainer", "trainer")[1]
-    learner = ckpt.load_newest(v1_runs / "service", "learner")[1]
+def test_schema_1_checkpoints_load_in_the_current_schema(v1_runs):
+    trainer = ckpt.load_newest(v1_runs / "trainer", "policy")[1]
+    learner = ckpt.load_newest(v1_runs / "service", "policy")[1]
     disc = ckpt.load_newest(v1_runs / "service", "discriminator")[1]
-    for state, kind in ((trainer, "trainer"), (learner, "learner"), (disc, "discriminator")):
-        assert (state["schema"], state["schema_version"], state["kind"]) == ("teamhoi-checkpoint", 2, kind)
+    for state, kind in ((trainer, "policy"), (learner, "policy"), (disc, "discriminator")):
+        assert (state["schema"], state["schema_version"], state["kind"]) == ("teamhoi-checkpoint", 3, kind)
         assert state["iteration"] == 1 and state["counters"]["updates"] == 1, kind
     # the trainer's `samples` and the discriminator's `round` moved into the counters
     assert "samples" not in trainer and trainer["counters"]["samples"] > 0
@@ -56,7 +57,7 @@ def test_schema_1_checkpoints_load_as_schema_2(v1_runs):
 def test_schema_1_trainer_checkpoint_resumes(v1_runs):
     from teamhoi.train.single_process import SingleProcessTrainer
 
-    state = ckpt.load_newest(v1_runs / "trainer", "trainer")[1]
+    state = ckpt.load_newest(v1_runs / "trainer", "policy", with_discriminators=True)[1]
     cfg = _config(state)
     cfg.output_dir = str(v1_runs / "resumed")
     cfg.iterations = 2
@@ -67,16 +68,19 @@ def test_schema_1_trainer_checkpoint_resumes(v1_runs):
     metrics = trainer.iteration()
     assert metrics["iteration"] == 2 and metrics["samples"] > state["counters"]["samples"]
     path = trainer.save(v1_runs / "resumed")
+    assert path == v1_runs / "resumed" / "policy" / "ckpt_00000002.pt"
     again = ckpt.load_checkpoint(path)
-    assert again["schema_version"] == ckpt.SCHEMA_VERSION and again["kind"] == "trainer"
-    assert again["counters"] == {"updates": 2, "samples": metrics["samples"]}
+    assert again["schema_version"] == ckpt.SCHEMA_VERSION and again["kind"] == "policy"
+    assert again["counters"] == {"updates": 2, "samples": metrics["samples"]} and "discriminators" not in again
+    disc = ckpt.load_checkpoint(v1_runs / "resumed" / "discriminator" / "ckpt_00000002.pt")
+    assert disc["kind"] == "discriminator" and disc["discriminators"]["discriminator_version"] == 2
 
 
 def test_schema_1_service_checkpoints_restore_the_components(v1_runs):
     from teamhoi.train.callbacks import build_callbacks
     from teamhoi.train.core import DiscriminatorLearning, PolicyLearning, RunShape, build_learners
 
-    learner_state = ckpt.load_newest(v1_runs / "service", "learner")[1]
+    learner_state = ckpt.load_newest(v1_runs / "service", "policy")[1]
     disc_state = ckpt.load_newest(v1_runs / "service", "discriminator")[1]
     cfg = _config(learner_state)
     shape = RunShape.probe(cfg)
@@ -89,22 +93,30 @@ def test_schema_1_service_checkpoints_restore_the_components(v1_runs):
         assert torch.equal(ppo.model.state_dict()[k], v), k
 
 
-def test_index_of_a_schema_1_run_is_read_as_written(v1_runs):
-    index = run_index(v1_runs / "service")
-    assert index.kinds == ["learner", "discriminator"]
-    assert index.newest("learner").path == v1_runs / "service" / "learner" / "ckpt_00000001.pt"
-    assert run_index(v1_runs / "trainer").newest("trainer").path.name == "ckpt_00000001.pt"
+def test_the_version_1_index_of_an_earlier_layout_is_read_in_this_layouts_kinds(v1_runs):
+    """The fixture's index files are version 1 (kinds trainer / learner / discriminator); a
+    trainer's one file at the run root holds policy and discriminators, so it is both."""
+    service = run_index(v1_runs / "service")
+    assert service.kinds == ["policy", "discriminator"] and service.written_by_trainer() is False
+    assert ckpt.newest_checkpoint(v1_runs / "service").path == v1_runs / "service" / "learner" / "ckpt_00000001.pt"
+    assert service.newest("discriminator").path == v1_runs / "service" / "discriminator" / "ckpt_00000001.pt"
+    trainer = run_index(v1_runs / "trainer")
+    root_file = v1_runs / "trainer" / "ckpt_00000001.pt"
+    assert trainer.newest("policy").path == trainer.newest("discriminator").path == root_file
+    assert trainer.written_by_trainer() is True
 
 
-def test_every_kind_is_written_in_the_one_schema(tmp_path):
+def test_every_kind_is_written_in_the_one_schema_into_its_folder(tmp_path):
     run = tmp_path / "run"
-    for kind, folder in (("trainer", run), ("learner", run / "learner"), ("discriminator", run / "discriminator")):
+    for kind in ckpt.KINDS:
         state = ckpt.checkpoint_state(kind, {"seed": 0}, {"updates": 3, "samples": 12}, {"x": torch.ones(2)})
-        ckpt.save_checkpoint(folder, 3, state, kind=kind)
-        back = ckpt.load_checkpoint(folder / ckpt.checkpoint_name(3))
-        assert (back["schema_version"], back["kind"], back["counters"]) == (2, kind, {"updates": 3, "samples": 12})
+        ckpt.save_checkpoint(run, 3, state, kind=kind)
+        back = ckpt.load_checkpoint(run / kind / ckpt.checkpoint_name(3))
+        assert (back["schema_version"], back["kind"], back["counters"]) == (3, kind, {"updates": 3, "samples": 12})
         assert set(back) == {"schema", "schema_version", "kind", "config", "counters", "x", "iteration", "rng"}
-    assert run_index(run).kinds == ["trainer", "learner", "discriminator"]
+    assert run_index(run).kinds == ["policy", "discriminator"]
+    with pytest.raises(ValueError, match=r"checkpoint kind must be one of \['policy', 'discriminator'\], got 'trainer'"):
+        ckpt.checkpoint_state("trainer", {}, {}, {})
 
 
 def test_a_newer_schema_is_refused_in_one_line(tmp_path):
@@ -113,7 +125,7 @@ def test_a_newer_schema_is_refused_in_one_line(tmp_path):
     )
     with pytest.raises(ckpt.CheckpointError) as e:
         ckpt.load_checkpoint(tmp_path / "ckpt_00000001.pt")
-    assert "checkpoint schema 99: this teamhoi reads schemas 1..2" in str(e.value) and "\n" not in str(e.value)
+    assert "checkpoint schema 99: this teamhoi reads schemas 1..3" in str(e.value) and "\n" not in str(e.value)
 
 
 def test_the_components_roll_an_update_back_through_their_state_dicts(v1_runs):
@@ -122,7 +134,7 @@ def test_the_components_roll_an_update_back_through_their_state_dicts(v1_runs):
     trainer core hosts too), buffers kept as they are."""
     from teamhoi.train.single_process import SingleProcessTrainer
 
-    state = ckpt.load_newest(v1_runs / "trainer", "trainer")[1]
+    state = ckpt.load_newest(v1_runs / "trainer", "policy")[1]
     cfg = _config(state)
     cfg.output_dir = str(v1_runs / "rollback")
     trainer = SingleProcessTrainer(cfg)

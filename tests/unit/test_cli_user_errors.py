@@ -63,7 +63,7 @@ def test_missing_init_from(cwd, capsys):
 def test_init_from_folder_without_checkpoints(cwd, capsys):
     (cwd / "runs/empty").mkdir(parents=True)
     line = _one_line_error(capsys, SP + ["--init-from", "runs/empty"], cwd)
-    assert "--init-from runs/empty: no training checkpoint (ckpt_*.pt) there" in line
+    assert "--init-from runs/empty: no training checkpoint there; expected a run folder (policy/ckpt_*.pt" in line
 
 
 def test_missing_config_file(cwd, capsys):
@@ -92,7 +92,7 @@ def test_resume_of_a_folder_without_checkpoints(cwd, capsys):
     (cwd / "runs/started").mkdir(parents=True)
     (cwd / "runs/started/config.yaml").write_text("preset: smoke\n")
     line = _one_line_error(capsys, SP[:-1] + ["runs/started", "--resume"], cwd)
-    assert "--resume: 'runs/started' holds no checkpoint (ckpt_*.pt, or learner/ckpt_*.pt" in line
+    assert "--resume: 'runs/started' holds no checkpoint (policy/ckpt_*.pt, or an earlier layout's ckpt_*.pt" in line
 
 
 def test_resume_where_no_checkpoint_loads(cwd, capsys):

@@ -118,7 +118,7 @@ def test_checkpoint_policy_loads_the_newest_checkpoint_of_a_run_folder(tmp_path)
         resolve_checkpoint(tmp_path)
     model = _write_checkpoint(tmp_path)
     pol = CheckpointPolicy(tmp_path, deterministic=True)
-    assert pol.path.name == "ckpt_00000003.pt" and pol.iteration == 3 and pol.stage == "stage2"
+    assert pol.path == tmp_path / "policy" / "ckpt_00000003.pt" and pol.iteration == 3 and pol.stage == "stage2"
     assert pol.task_variant == "teamhoi" and "deterministic" in pol.label
     for a, b in zip(model.state_dict().values(), pol.model.state_dict().values()):
         torch.testing.assert_close(a, b)
@@ -143,7 +143,7 @@ def test_coohoi_checkpoint_evaluates_with_the_coohoi_task(tmp_path):
 def test_checkpoint_with_averaged_weights_evaluates_the_average(tmp_path):
     torch.set_num_threads(1)
     model = _write_checkpoint(tmp_path)
-    ckpt_path = tmp_path / "ckpt_00000003.pt"
+    ckpt_path = tmp_path / "policy" / "ckpt_00000003.pt"
     state = torch.load(ckpt_path, weights_only=False)
     average = {k: (v + 0.5 if torch.is_floating_point(v) else v) for k, v in state["learner"]["model"].items()}
     state["learner"]["average"] = average
@@ -162,7 +162,7 @@ def test_checkpoint_with_a_selected_snapshot_evaluates_it_by_default(tmp_path):
     """select_best_window's snapshot is the run's product; --weights average / last pick the others."""
     torch.set_num_threads(1)
     model = _write_checkpoint(tmp_path)
-    ckpt_path = tmp_path / "ckpt_00000003.pt"
+    ckpt_path = tmp_path / "policy" / "ckpt_00000003.pt"
     state = torch.load(ckpt_path, weights_only=False)
     shift = lambda d, x: {k: (v + x if torch.is_floating_point(v) else v) for k, v in d.items()}  # noqa: E731
     state["learner"]["average"] = shift(state["learner"]["model"], 0.5)

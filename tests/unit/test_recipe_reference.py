@@ -555,7 +555,7 @@ def test_chained_stage_two_starts_with_real_goal_statistics(tmp_path):
         timeout=900,
     )
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    final1 = load_checkpoint(tmp_path / "cur/stage1/ckpt_00000002.pt")["learner"]["model"]
+    final1 = load_checkpoint(tmp_path / "cur/stage1/policy/ckpt_00000002.pt")["learner"]["model"]
     record = json.loads((tmp_path / "cur/stage2/init_from.json").read_text())
     assert record["start_weights_sha256"] == state_digest(final1)  # stage 2 starts from these statistics
     goal = RunningMeanStd(3)
