@@ -204,7 +204,9 @@ def save_trainer_checkpoint(run_dir: str | Path, iteration: int, state: dict[str
     policy = dict(state)
     discriminators = policy.pop("discriminators", None)
     if discriminators is not None:
-        disc = checkpoint_state("discriminator", policy["config"], policy["counters"], {"discriminators": discriminators})
+        disc = checkpoint_state(
+            "discriminator", policy["config"], policy["counters"], {"discriminators": discriminators}
+        )
         disc["rng"] = policy.get("rng") or capture_rng_state()
         save_checkpoint(run_dir, iteration, disc, keep, kind="discriminator")
     return save_checkpoint(run_dir, iteration, policy, keep, kind="policy")
@@ -343,9 +345,7 @@ def _discriminators_of(
     """The discriminators of a trainer's iteration; CheckpointError when its discriminator
     checkpoint is missing, does not load or holds none."""
     if entry is None:
-        raise CheckpointError(
-            policy.path, f"no discriminator checkpoint of iteration {policy.iteration} beside it"
-        )
+        raise CheckpointError(policy.path, f"no discriminator checkpoint of iteration {policy.iteration} beside it")
     found = load_checkpoint(entry.path, map_location, mmap=mmap).get("discriminators")
     if found is None:
         raise CheckpointError(entry.path, "holds no discriminators")

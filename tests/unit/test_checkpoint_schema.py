@@ -115,7 +115,9 @@ def test_every_kind_is_written_in_the_one_schema_into_its_folder(tmp_path):
         assert (back["schema_version"], back["kind"], back["counters"]) == (3, kind, {"updates": 3, "samples": 12})
         assert set(back) == {"schema", "schema_version", "kind", "config", "counters", "x", "iteration", "rng"}
     assert run_index(run).kinds == ["policy", "discriminator"]
-    with pytest.raises(ValueError, match=r"checkpoint kind must be one of \['policy', 'discriminator'\], got 'trainer'"):
+    with pytest.raises(
+        ValueError, match=r"checkpoint kind must be one of \['policy', 'discriminator'\], got 'trainer'"
+    ):
         ckpt.checkpoint_state("trainer", {}, {}, {})
 
 

@@ -77,7 +77,9 @@ def test_two_processes_updating_one_index_lose_no_entry(tmp_path):
 
 def test_a_foreign_index_is_one_line(tmp_path):
     (tmp_path / INDEX_NAME).write_text(json.dumps({"format": "teamhoi-checkpoints", "version": 99, "checkpoints": []}))
-    with pytest.raises(RunFolderError, match=r"checkpoints.json: not a teamhoi-checkpoints index of version 1..2 \(version 99"):
+    with pytest.raises(
+        RunFolderError, match=r"checkpoints.json: not a teamhoi-checkpoints index of version 1..2 \(version 99"
+    ):
         read_index(tmp_path)
 
 
@@ -176,12 +178,19 @@ def test_a_run_in_an_earlier_layout_is_refused_as_output_and_kept_when_continued
         choose_output(run, explicit=True, resume=False, force=False)
     assert str(e.value).startswith(f"--output {run} already holds a run (ckpt_00000002.pt (+1 older)): pass --resume")
     index = read_index(run) or ckpt.run_index(run)
-    assert [(x.kind, x.iteration) for x in index.of_kind("discriminator")] == [("discriminator", 1), ("discriminator", 2)]
+    assert [(x.kind, x.iteration) for x in index.of_kind("discriminator")] == [
+        ("discriminator", 1),
+        ("discriminator", 2),
+    ]
     for it in (3, 4, 5):
         _save(run, it, keep=1)
     assert all(p.is_file() for p in old)
     index = read_index(run)
-    assert [(x.iteration, x.path) for x in index.of_kind("policy")] == [(1, old[0]), (2, old[1]), (5, run / "policy" / "ckpt_00000005.pt")]
+    assert [(x.iteration, x.path) for x in index.of_kind("policy")] == [
+        (1, old[0]),
+        (2, old[1]),
+        (5, run / "policy" / "ckpt_00000005.pt"),
+    ]
     assert ckpt.newest_checkpoint(run).path == run / "policy" / "ckpt_00000005.pt"
 
 
