@@ -1,5 +1,6 @@
-"""The deployable policy of a run: `policy.safetensors` + `policy.json`, written with every
-checkpoint (`teamhoi.train.checkpoint.save_checkpoint`) and read by `teamhoi eval --checkpoint`.
+"""The deployable policy of a run: `<run>/policy.safetensors` + `<run>/policy.json`, written
+with every policy checkpoint (`teamhoi.train.checkpoint.save_checkpoint`, in every mode) and
+read by `teamhoi eval --checkpoint`.
 
 `policy.safetensors` holds the actor (tokenisers, backbone, head), the observation normaliser
 and the action log-std: exactly what acting needs (spec 4, 7), no critic, optimiser or

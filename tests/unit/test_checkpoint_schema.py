@@ -159,3 +159,21 @@ def test_the_components_roll_an_update_back_through_their_state_dicts(v1_runs):
         assert torch.equal(v, snaps[1]["discriminators"]["model"][k]), k
     assert (core.learner.policy_version, core.disc.discriminator_version) == (1, 1)
     assert torch.equal(core.disc.replay.state_dict()["data"], replay_after["data"])
+
+
+@pytest.mark.parametrize("source", ["service", "service/learner/ckpt_00000001.pt", "trainer"])
+def test_init_from_takes_policy_and_discriminators_from_any_layout(v1_runs, source):
+    """A run folder (the newest of each kind) or one policy checkpoint file (the
+    discriminators of its iteration in its run folder), in the earlier layouts too."""
+    from teamhoi.train.init_from import load_init_source, source_folder
+
+    src = load_init_source(v1_runs / source)
+    disc = ckpt.load_checkpoint(
+        v1_runs / ("trainer/ckpt_00000001.pt" if source == "trainer" else "service/discriminator/ckpt_00000001.pt")
+    )
+    assert src.iteration == 1 and {"model", "optimizer"} <= src.learner.keys()
+    assert src.discriminators is not None
+    for k, v in disc["discriminators"]["model"].items():
+        assert torch.equal(src.discriminators["model"][k], v), k
+    assert (" + " in src.description) == (source != "trainer")  # an earlier trainer's one file holds both
+    assert source_folder(v1_runs / source) == (v1_runs / source.split("/")[0]).resolve()
