@@ -144,7 +144,7 @@ class DiscriminatorService(ChunkService):
         parts["discriminators"].pop("buffers")
         parts["discriminators"].update(entries)
         self.checkpoint_writer.submit(
-            self.run_dir / "discriminator",
+            self.run_dir,
             it,
             checkpoint_state(
                 "discriminator",

@@ -62,10 +62,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     src.add_argument(
         "--checkpoint",
         metavar="PATH_OR_RUN_DIR",
-        help="training checkpoint (ckpt_*.pt), deployable policy (policy.safetensors + policy.json) "
-        "or run folder (its newest checkpoint: a --single-process / --pipelined run's, or a "
-        "--local / --cluster run's learner/); default: the trained mover team shipped under "
-        "assets/policies/mover_carry/ (teamhoi.train.policy_export.SHIPPED_POLICY)",
+        help="training checkpoint (policy/ckpt_*.pt), deployable policy (policy.safetensors + "
+        "policy.json) or run folder of any mode (its newest policy checkpoint); default: the "
+        "trained mover team shipped under assets/policies/mover_carry/ "
+        "(teamhoi.train.policy_export.SHIPPED_POLICY)",
     )
     src.add_argument(
         "--random-policy",

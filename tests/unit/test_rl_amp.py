@@ -227,7 +227,7 @@ def test_background_checkpoint_holds_the_state_at_submit_and_resumes_bit_exact(t
     writer = CheckpointWriter("disc")
     folder = tmp_path / "discriminator"
     writer.submit(
-        folder,
+        tmp_path,
         1,
         checkpoint_state("discriminator", {}, {"updates": 1}, {"discriminators": a.state_dict()}),
         kind="discriminator",
@@ -251,17 +251,17 @@ def test_background_checkpoints_stay_bounded_and_report_failures(tmp_path):
     writer = CheckpointWriter("disc")
     state = checkpoint_state("discriminator", {}, {"updates": 0}, {"discriminators": {"x": torch.zeros(1 << 20)}})
     for it in range(1, 41):
-        writer.submit(tmp_path / "discriminator", it, state, keep=2, kind="discriminator")
+        writer.submit(tmp_path, it, state, keep=2, kind="discriminator")
     assert writer.flush(timeout_s=120)
     assert writer.written + writer.superseded == 40 and writer.written >= 1
     ckpts = list_checkpoints(tmp_path / "discriminator")
     assert len(ckpts) <= 2 and ckpts[-1][0] == 40  # the newest always written
     blocker = tmp_path / "not_a_folder"
     blocker.write_text("")
-    writer.submit(blocker / "discriminator", 41, state, kind="discriminator")
+    writer.submit(blocker, 41, state, kind="discriminator")
     with pytest.raises(RuntimeError, match="checkpoint of iteration 41 failed"):
         writer.flush(timeout_s=120)
-    writer.submit(tmp_path / "discriminator", 42, state, keep=2, kind="discriminator")  # the error was reported once
+    writer.submit(tmp_path, 42, state, keep=2, kind="discriminator")  # the error was reported once
     assert writer.flush(timeout_s=120) and list_checkpoints(tmp_path / "discriminator")[-1][0] == 42
 
 
@@ -288,7 +288,7 @@ def test_buffer_segments_written_once_and_resume_bit_exact(tmp_path):
         parts["discriminators"].update(entries)
         state = checkpoint_state("discriminator", {}, {"updates": it}, parts)
         writer.submit(
-            folder,
+            tmp_path,
             it,
             state,
             keep=2,
