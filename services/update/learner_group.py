@@ -24,9 +24,13 @@ device, timeout and the run's TrainConfig as JSON (a follower needs no preset of
 Ranks: a follower claims the first free slot `group/claim/<r>` (compare-and-set; a value
 not signed by a follower of this session is taken over, so no outsider can fill the group),
 the leader confirms the first genuine claim of each slot in `group/rank/<r>` (rewritten if
-tampered with), the follower says it is ready in `group/ready/<r>` and beats
-`group/alive/<r>` once a second (the leader names a dead or hung rank by the beat that
-stopped). Messages to follower r: the key `msg/<r>/<seq>` holds the signed frame (message
+tampered with), the follower says it is ready in `group/ready/<r>`. Each follower
+incarnation beats `group/alive/<nonce>` once a second from the moment it read the config
+(the leader names a dead or hung rank by the beat that stopped). Before the group forms,
+a claim whose beat stood still for CLAIM_STALE_S is freed by the leader, and a joining
+follower waits for such a slot instead of calling the group full; a follower whose leader
+goes away before the group formed joins the leader's next incarnation: a follower killed in
+any phase (its leader re-forming, restarting) rejoins as a new incarnation (issue 38). Messages to follower r: the key `msg/<r>/<seq>` holds the signed frame (message
 type, header and total bytes, the payload's HMAC); the follower checks the frame, then the
 byte count against a limit derived from the config, allocates, receives the bytes over a gloo
 control group (point to point; CPU, also beside an NCCL group), checks the payload's HMAC and
@@ -37,6 +41,7 @@ See docs/services.md ("Learner group") and docs/reliability.md.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import hashlib
 import hmac
@@ -81,6 +86,11 @@ KINDS = {
     ),
 }
 HEARTBEAT_S = 1.0  # a follower's beat; the leader calls a rank gone after 2.5 beats without one
+# A rank slot claimed before the group formed is freed (and a joining follower stops waiting
+# for it) when its holder's beat stood still this long: generous against a loaded machine's
+# scheduling delays (a live follower beats every HEARTBEAT_S from a thread of its own), short
+# against a container's restart (starting Python and torch alone takes longer here).
+CLAIM_STALE_S = 10 * HEARTBEAT_S
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 
 
@@ -344,9 +354,12 @@ def _full_state(learner: Any) -> dict:
 MESSAGE_TYPES = ("state", "update", "stop")
 
 
-def _beat(store, signer: Signer, rank: int) -> int:
-    """Follower `rank`'s signed heartbeat count (-1: none, or not signed by it)."""
-    key = f"group/alive/{rank}"
+def _beat(store, signer: Signer, nonce: str) -> int:
+    """The signed heartbeat count of the follower incarnation named `nonce` (-1: none, or
+    not signed for this session). Keyed by the incarnation, not the rank: a follower beats
+    from the moment it read the config, before it holds a rank, so a claim whose writer was
+    killed at any point is seen to be dead (its beat stops or never starts)."""
+    key = f"group/alive/{nonce}"
     try:
         if not store.check([key]):
             return -1
@@ -530,10 +543,20 @@ class GroupLeader:
 
     def _admit(self) -> int:
         """One pass over the rank slots: confirm the first genuine claim of each (rewriting a
-        confirmation someone overwrote); returns how many confirmed ranks are ready."""
+        confirmation someone overwrote) and free the slot of a claimant whose beat stopped
+        (killed while it built its learner or joined: its restart, a new incarnation, must
+        be able to take the slot; issue 38); returns how many confirmed ranks are ready."""
         ready = 0
+        now = time.monotonic()
         for r in range(1, self.replicas):
             claim = self._claims.get(r)
+            if claim is not None:
+                beat = _beat(self.store, self.signer, claim["nonce"])
+                if beat != claim["beat"]:
+                    claim["beat"], claim["beat_at"] = beat, now
+                elif now - claim["beat_at"] > CLAIM_STALE_S:
+                    self._free(r, claim)
+                    claim = None
             if claim is None:
                 body = self._open(f"group/claim/{r}")
                 if not (
@@ -543,7 +566,13 @@ class GroupLeader:
                     and isinstance(body.get("where"), str)
                 ):
                     continue
-                claim = self._claims[r] = {"nonce": body["nonce"], "where": body["where"][:200], "ready": False}
+                claim = self._claims[r] = {
+                    "nonce": body["nonce"],
+                    "where": body["where"][:200],
+                    "ready": False,
+                    "beat": _beat(self.store, self.signer, body["nonce"]),
+                    "beat_at": now,
+                }
             key = f"group/rank/{r}"
             confirm = self.signer.sign(key, {"rank": r, "nonce": claim["nonce"]})
             if not (self.store.check([key]) and self.store.get(key) == confirm):
@@ -553,6 +582,26 @@ class GroupLeader:
                 claim["ready"] = isinstance(body, dict) and body.get("nonce") == claim["nonce"]
             ready += claim["ready"]
         return ready
+
+    def _free(self, rank: int, claim: dict) -> None:
+        """Give up rank `rank`'s claimant, whose beat stood still for CLAIM_STALE_S: its
+        confirmation, readiness and (still its) claim are deleted, so the next genuine claim
+        takes the slot. Only before the group forms: after that a dead replica fails the
+        next update (the service restarts, a new session)."""
+        log.warning(
+            "learner group %s: rank %d's follower %s stopped beating for %.0f s before the group formed "
+            "(killed or hung); its slot is free for the next follower (its restart)",
+            self.kind,
+            rank,
+            claim["where"],
+            CLAIM_STALE_S,
+        )
+        del self._claims[rank]
+        for key in (f"group/rank/{rank}", f"group/ready/{rank}"):
+            self.store.delete_key(key)
+        body = self._open(f"group/claim/{rank}")
+        if isinstance(body, dict) and body.get("nonce") == claim["nonce"]:
+            self.store.delete_key(f"group/claim/{rank}")
 
     def _wait_for_followers(self, service: str, size_key: str, followers_var: str) -> None:
         want = self.replicas - 1
@@ -694,9 +743,10 @@ class GroupLeader:
     def _silent_ranks(self) -> list[int]:
         """Followers whose signed heartbeat stopped (2.5 beats without one) or whose local process ended."""
         ranks = range(1, self.replicas)
-        before = [_beat(self.store, self.signer, r) for r in ranks]
+        nonces = [self._claims[r]["nonce"] for r in ranks]
+        before = [_beat(self.store, self.signer, n) for n in nonces]
         time.sleep(2.5 * HEARTBEAT_S)
-        return [r for r, b in zip(ranks, before) if _beat(self.store, self.signer, r) <= b]
+        return [r for r, n, b in zip(ranks, nonces, before) if _beat(self.store, self.signer, n) <= b]
 
     def _group_failed(self, exc: BaseException) -> LearnerGroupError:
         _, size_key, _, timeout_key, _ = KINDS[self.kind]
@@ -765,19 +815,21 @@ def _local_follower_main(kind: str, address: str, join_timeout_s: float, secret:
 
 
 def _heartbeat(
-    host: str, port: int, rank: int, timeout: datetime.timedelta, stop: threading.Event, signer: Signer
+    host: str, port: int, nonce: str, timeout: datetime.timedelta, stop: threading.Event, signer: Signer
 ) -> None:
-    """Beat group/alive/<rank> (a signed count) on a connection of its own (a store client
-    serialises its calls; the main thread's polls must not delay a beat)."""
-    key = f"group/alive/{rank}"
+    """Beat group/alive/<nonce> (a signed count, the first at once) on a connection of its
+    own (a store client serialises its calls; the main thread's polls must not delay a beat)."""
+    key = f"group/alive/{nonce}"
     try:
         store = dist.TCPStore(host, port, None, False, timeout=timeout)
         n = 0
-        while not stop.wait(HEARTBEAT_S):
-            n += 1
+        while True:
             store.set(key, signer.sign(key, {"n": n}))
+            if stop.wait(HEARTBEAT_S):
+                return
+            n += 1
     except Exception as exc:  # the leader is gone: the main loop fails on its own next call
-        log.warning("learner group follower %d: heartbeat stopped: %s", rank, exc)
+        log.warning("learner group follower %s: heartbeat stopped: %s", nonce[:8], exc)
 
 
 def _poll(store, key: str) -> None:
@@ -834,51 +886,120 @@ def _group_config(body: Any) -> dict:
     return body
 
 
+def _confirmed(store, signer: Signer, rank: int) -> str | None:
+    """The incarnation (nonce) the leader confirmed for `rank` (None: none yet, or an
+    outsider's value: the leader rewrites its own)."""
+    key = f"group/rank/{rank}"
+    if not store.check([key]):
+        return None
+    try:
+        body = signer.open(key, store.get(key))
+    except ForgedValue:
+        return None
+    nonce = body.get("nonce") if isinstance(body, dict) and body.get("rank") == rank else None
+    return nonce if isinstance(nonce, str) else None
+
+
 def _claim_rank(store, signer: Signer, world_size: int, nonce: str, where: str, deadline: float) -> int | None:
-    """The rank slot the leader confirms for this follower (None: every slot is held by a
-    genuine follower). A slot whose claim is not signed for this session (an outsider's
-    write) is taken over by compare-and-set; the leader's confirmation decides between two
-    genuine claims of one slot."""
-    for r in range(1, world_size):
-        key = f"group/claim/{r}"
-        mine = signer.sign(key, {"rank": r, "nonce": nonce, "where": where})
-        held = store.compare_set(key, "", mine)
-        for _ in range(1000):
-            if held == mine:
-                break
-            try:
-                signer.open(key, held)
-                break  # another genuine follower's
-            except ForgedValue:
-                held = store.compare_set(key, held, mine)
-        if held != mine:
-            continue
-        confirm_key = f"group/rank/{r}"
-        while True:
-            if store.check([confirm_key]):
+    """The rank slot the leader confirms for this follower incarnation (`nonce`); None: every
+    slot is held by a live follower (the group is full). A slot whose claim is not signed
+    for this session (an outsider's write) is taken over by compare-and-set; the leader's
+    confirmation decides between two genuine claims of one slot. A slot held by another
+    incarnation counts as full only while that one beats: a holder whose beat stands still
+    (a follower killed while the group formed, whose restart this may be) is waited out,
+    since the leader frees its slot after CLAIM_STALE_S (GroupLeader._free), or the leader
+    itself is gone and this follower joins its next incarnation (issue 38). Raises
+    TimeoutError at `deadline`."""
+    beats: dict[str, tuple[int, float, bool]] = {}  # holder -> (beat, when it last changed, seen changing)
+    told: set[str] = set()  # stale holders already logged
+    while True:
+        undecided = False  # a slot may still become ours
+        for r in range(1, world_size):
+            key = f"group/claim/{r}"
+            mine = signer.sign(key, {"rank": r, "nonce": nonce, "where": where})
+            held = store.compare_set(key, "", mine)
+            for _ in range(1000):
+                if held == mine:
+                    break
                 try:
-                    body = signer.open(confirm_key, store.get(confirm_key))
-                    if isinstance(body, dict) and body.get("rank") == r:
-                        if body.get("nonce") == nonce:
-                            return r
-                        break  # the leader gave the slot to a follower that claimed it before
+                    signer.open(key, held)
+                    break  # another genuine follower's
                 except ForgedValue:
-                    pass  # an outsider's: the leader rewrites its own
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"the leader did not confirm rank {r}")
-            time.sleep(0.05)
-    return None
+                    held = store.compare_set(key, held, mine)
+            if held == mine:
+                holder = _confirmed(store, signer, r)
+                if holder == nonce:
+                    return r
+                if holder is None:  # the leader has not confirmed it yet
+                    undecided = True
+                    continue
+            else:
+                try:
+                    body = signer.open(key, held)
+                    holder = body.get("nonce") if isinstance(body, dict) else None
+                except ForgedValue:  # an outsider won every compare-and-set above: try again
+                    holder = None
+                if not isinstance(holder, str):
+                    undecided = True
+                    continue
+            beat, now = _beat(store, signer, holder), time.monotonic()
+            last = beats.get(holder)
+            if last is None or beat != last[0]:
+                beats[holder] = (beat, now, last is not None)
+            last = beats[holder]
+            if not (last[2] and now - last[1] <= CLAIM_STALE_S):  # not seen beating (yet), or stopped
+                undecided = True
+                if now - last[1] > CLAIM_STALE_S and holder not in told:
+                    told.add(holder)
+                    log.warning(
+                        "learner group follower %s: rank %d is held by an incarnation whose beat stood still "
+                        "for %.0f s (killed?); waiting for the leader to free the slot",
+                        where,
+                        r,
+                        CLAIM_STALE_S,
+                    )
+        if not undecided:
+            return None
+        if time.monotonic() > deadline:
+            raise TimeoutError("every rank slot stayed held by a claim the leader did not free")
+        time.sleep(0.1)
+
+
+class _LeaderLost(Exception):
+    """The leader's rendezvous went away before this follower's group formed (the leader
+    restarted, or failed while this follower waited for a rank): join its next incarnation."""
+
+
+@dataclasses.dataclass
+class _Session:
+    """What a follower holds once the leader of one session confirmed its rank, it built its
+    learner and said it is ready."""
+
+    store: Any
+    signer: Signer
+    rank: int
+    world_size: int
+    backend: str
+    device: str
+    timeout_s: float
+    bind_host: str
+    learner: Any
+    limit: int
+    stop: threading.Event
 
 
 def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes | None = None) -> int:
     """A follower replica: join the group rank 0 leads at `address` (a rank slot, the run's
     config from its store, both signed with the group secret `secret`), build the run's
     learner as the service does, then follow rank 0's signed messages: 'state' (full
-    state), 'update' (progress, shard), 'stop'. Returns 0 after 'stop'; a leader that dies,
-    a failed update, a missing or wrong secret raise."""
+    state), 'update' (progress, shard), 'stop'. Returns 0 after 'stop'; a leader that dies
+    once the group formed, a failed update, a missing or wrong secret raise. A leader lost
+    before the group formed (it restarted, or failed while this follower waited for a rank)
+    is no error: the follower joins its next incarnation at the same address, within
+    join_timeout_s (issue 38: whatever phase the group is in, a restarted follower rejoins)."""
     if kind not in KINDS:
         raise ValueError(f"learner group kind must be one of {list(KINDS)}, got {kind!r}")
-    service, size_key, _, _, followers_var = KINDS[kind]
+    service = KINDS[kind][0]
     host, port = split_address(address, f"--follow of services.{service}")
     me = f"on {socket.gethostname()} pid {os.getpid()}"
     if not secret:
@@ -887,75 +1008,32 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
             "$TEAMHOI_GROUP_SECRET_FILE, the run's group_secret, or the one shared "
             "$TEAMHOI_AUTH_TOKEN[_FILE])"
         )
-    join = datetime.timedelta(seconds=join_timeout_s)
     deadline = time.monotonic() + join_timeout_s
-    try:
-        _wait_listening(host, port, deadline)
-        store = dist.TCPStore(host, port, None, False, timeout=join)
-        store.wait(["group/config"])
-        raw = store.get("group/config")
-    except Exception as exc:
-        raise LearnerGroupError(
-            f"learner group follower: no leader answered at {address} within {join_timeout_s:g} "
-            f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
-        ) from exc
-    try:
-        conf = _group_config(Signer(secret).open("group/config", raw))
-    except (ForgedValue, ValueError) as exc:
-        raise LearnerGroupError(
-            f"learner group follower {me}: refused to join {address}: its group/config is not "
-            f"signed with this follower's group secret ({exc}): this follower's group secret (or "
-            "shared auth token) is not the leader run's, or another process wrote the key; nothing "
-            "of it was used"
-        ) from exc
-    leads, world_size = conf["kind"], conf["world_size"]
-    if leads != kind:
-        raise LearnerGroupError(
-            f"learner group follower: {address} leads a {KINDS[leads][0]!r} group, not a "
-            f"{service!r} one (use python -m services.{KINDS[leads][0]} --follow)"
-        )
-    signer = Signer(secret, conf["session"])
-    bind_host = source_address(host, port)
-    where = f"on {socket.gethostname()} ({bind_host}) pid {os.getpid()}"
-    try:
-        nonce = secrets.token_hex(16)  # names this follower's claims, confirmation and readiness
-        rank = _claim_rank(store, signer, world_size, nonce, where, deadline)
-    except Exception as exc:
-        raise LearnerGroupError(
-            f"learner group follower {where}: no rank at {address} within {join_timeout_s:g} s "
-            f"($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
-        ) from exc
-    if rank is None:
-        raise LearnerGroupError(
-            f"learner group {kind} at {address} is full: {size_key}={world_size} has "
-            f"{world_size - 1} followers already; start {world_size - 1} (${followers_var})"
-        )
-    backend, device, timeout_s = conf["backend"], conf["device"], conf["timeout_s"]
+    built: dict = {}  # the learner built for the leader's config: kept across its incarnations
+    while True:
+        try:
+            session = _join_session(kind, address, secret, join_timeout_s, deadline, built)
+            break
+        except _LeaderLost as exc:
+            if time.monotonic() > deadline:
+                raise LearnerGroupError(
+                    f"learner group follower {me}: no leader answered at {address} within {join_timeout_s:g} "
+                    f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
+                ) from exc
+            log.warning(
+                "learner group %s follower %s: the leader at %s went away before the group formed (%s); "
+                "joining its next incarnation",
+                kind,
+                me,
+                address,
+                exc,
+            )
+            time.sleep(0.5)
+    store, signer, rank, world_size = session.store, session.signer, session.rank, session.world_size
+    backend, device, timeout_s, bind_host = session.backend, session.device, session.timeout_s, session.bind_host
+    learner, limit, stop = session.learner, session.limit, session.stop
     timeout = datetime.timedelta(seconds=timeout_s)
-
-    cfg = TrainConfig.from_dict(conf["config"])
-    # The leader's device kind, not this node's `auto`: the backend (NCCL or gloo) is the
-    # leader's choice and every replica must hold its tensors where that backend reduces.
-    cfg.device = "cuda" if device.startswith("cuda") else "cpu"
-    stop = threading.Event()
-    threading.Thread(
-        target=_heartbeat,
-        args=(host, port, rank, join, stop, signer),
-        daemon=True,
-        name=f"learner-group-{kind}-{rank}-heartbeat",
-    ).start()
-    if cfg.torch_threads:
-        torch.set_num_threads(cfg.torch_threads)
-
-    # Built before joining: the leader's first message then finds every replica ready, and
-    # the build's time counts against the join timeout, not against the collective one.
-    built = build_run_learners(cfg)
-    learner = built.ppo if kind == "ppo" else built.disc
-    limit = group_message_limit(kind, cfg, learner, built.proprio_dim, built.action_dim)
-    del built  # the other learner (and its buffers) is rank 0's business
     try:
-        ready_key = f"group/ready/{rank}"
-        store.set(ready_key, signer.sign(ready_key, {"rank": rank, "nonce": nonce}))
         reducer = ProcessGroupReducer(
             rank,
             world_size,
@@ -1021,6 +1099,123 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
     finally:
         stop.set()
         reducer.close()
+
+
+def _join_session(
+    kind: str, address: str, secret: bytes, join_timeout_s: float, deadline: float, built: dict
+) -> _Session:
+    """Join the session of the leader listening at `address` now: its signed config, a rank
+    slot (claimed, confirmed), the learner (built once per config, `built`), readiness said.
+    Raises _LeaderLost when the leader's store fails meanwhile, LearnerGroupError for what
+    no retry mends (no leader at all by `deadline`, a config not signed with `secret`,
+    another kind of group, a full group)."""
+    service, size_key, _, _, followers_var = KINDS[kind]
+    host, port = split_address(address, f"--follow of services.{service}")
+    me = f"on {socket.gethostname()} pid {os.getpid()}"
+    join = datetime.timedelta(seconds=join_timeout_s)
+    try:
+        _wait_listening(host, port, deadline)
+    except TimeoutError as exc:
+        raise LearnerGroupError(
+            f"learner group follower: no leader answered at {address} within {join_timeout_s:g} "
+            f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
+        ) from exc
+    try:
+        store = dist.TCPStore(host, port, None, False, timeout=join)
+        store.wait(["group/config"])
+        raw = store.get("group/config")
+    except Exception as exc:  # it stopped listening again: restarting
+        raise _LeaderLost(str(exc)) from exc
+    try:
+        conf = _group_config(Signer(secret).open("group/config", raw))
+    except (ForgedValue, ValueError) as exc:
+        raise LearnerGroupError(
+            f"learner group follower {me}: refused to join {address}: its group/config is not "
+            f"signed with this follower's group secret ({exc}): this follower's group secret (or "
+            "shared auth token) is not the leader run's, or another process wrote the key; nothing "
+            "of it was used"
+        ) from exc
+    leads, world_size = conf["kind"], conf["world_size"]
+    if leads != kind:
+        raise LearnerGroupError(
+            f"learner group follower: {address} leads a {KINDS[leads][0]!r} group, not a "
+            f"{service!r} one (use python -m services.{KINDS[leads][0]} --follow)"
+        )
+    signer = Signer(secret, conf["session"])
+    bind_host = source_address(host, port)
+    where = f"on {socket.gethostname()} ({bind_host}) pid {os.getpid()}"
+    nonce = secrets.token_hex(16)  # names this incarnation's beat, claims, confirmation and readiness
+    # Beating from now on, before any claim: a claim whose writer dies at any later point is
+    # seen to be dead (its beat stops), and the leader frees its slot for the next one.
+    stop = threading.Event()
+    threading.Thread(
+        target=_heartbeat,
+        args=(host, port, nonce, join, stop, signer),
+        daemon=True,
+        name=f"learner-group-{kind}-{nonce[:8]}-heartbeat",
+    ).start()
+
+    def claim() -> int:
+        try:
+            rank = _claim_rank(store, signer, world_size, nonce, where, deadline)
+        except TimeoutError as exc:
+            stop.set()
+            raise LearnerGroupError(
+                f"learner group follower {where}: no rank at {address} within {join_timeout_s:g} s "
+                f"($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
+            ) from exc
+        except Exception as exc:  # the store failed: the leader is gone
+            stop.set()
+            raise _LeaderLost(str(exc)) from exc
+        if rank is None:
+            stop.set()
+            raise LearnerGroupError(
+                f"learner group {kind} at {address} is full: {size_key}={world_size} has "
+                f"{world_size - 1} followers already; start {world_size - 1} (${followers_var})"
+            )
+        return rank
+
+    claim()  # a slot first: a follower too many learns it before it builds anything
+    device = conf["device"]
+    key = json.dumps(conf["config"], sort_keys=True) + device
+    if built.get("key") != key:
+        cfg = TrainConfig.from_dict(conf["config"])
+        # The leader's device kind, not this node's `auto`: the backend (NCCL or gloo) is the
+        # leader's choice and every replica must hold its tensors where that backend reduces.
+        cfg.device = "cuda" if device.startswith("cuda") else "cpu"
+        if cfg.torch_threads:
+            torch.set_num_threads(cfg.torch_threads)
+        # Built before joining: the leader's first message then finds every replica ready, and
+        # the build's time counts against the join timeout, not against the collective one.
+        run = build_run_learners(cfg)
+        learner = run.ppo if kind == "ppo" else run.disc
+        built.clear()
+        built.update(
+            key=key, learner=learner, limit=group_message_limit(kind, cfg, learner, run.proprio_dim, run.action_dim)
+        )
+        del run  # the other learner (and its buffers) is rank 0's business
+    # The slot again (at once when it is still this follower's: a leader that took this
+    # one for dead while it built its learner gave the slot up; another one is claimed).
+    rank = claim()
+    ready_key = f"group/ready/{rank}"
+    try:
+        store.set(ready_key, signer.sign(ready_key, {"rank": rank, "nonce": nonce}))
+    except Exception as exc:
+        stop.set()
+        raise _LeaderLost(str(exc)) from exc
+    return _Session(
+        store=store,
+        signer=signer,
+        rank=rank,
+        world_size=world_size,
+        backend=conf["backend"],
+        device=device,
+        timeout_s=conf["timeout_s"],
+        bind_host=bind_host,
+        learner=built["learner"],
+        limit=built["limit"],
+        stop=stop,
+    )
 
 
 def _frame(body: Any, limit: int) -> tuple[str, int, int, str]:
