@@ -161,6 +161,8 @@ class RolloutWorker:
             serve_metrics(self.metrics.registry, settings.metrics_host, 0) if settings.actor_metrics else None
         )
         self._sent: dict[tuple[str, int], int] = defaultdict(int)  # (group, version) -> chunks sent
+        self._last_round: dict[str, list] = {}  # service -> the messages of the round sent last
+        self._marks: dict[str, tuple[int, float] | None] = {}  # service -> its publication seen last
         self.iterations_done = 0
         self.agent_steps = 0
         self.max_policy_lag = self.cfg.max_policy_lag
@@ -376,6 +378,10 @@ class RolloutWorker:
 
     def _send(self, result) -> None:
         self._rewound = False
+        # What this round sends, kept until the next round: the last round's messages are
+        # sent again to a service incarnation that lost them (`_await_the_end`).
+        self._last_round = {"learner": [], "discriminator": []}
+        self._marks = {service: self._publication(service) for service in self._last_round}
         for gi, (chunk, name, group) in enumerate(zip(result.chunks, self.groups, self.sampler.groups)):
             if self._rewound:  # the rest of this round belongs to a timeline the learner forgot
                 break
@@ -390,18 +396,19 @@ class RolloutWorker:
             msg.episode_end_r_form.extend(
                 episode_ends_to_send(result.final_r_form.get((group.team_size, group.table), []))
             )
+            self._last_round["learner"].append(msg)
             self._submit("learner", self.learner.SubmitChunk, msg)
             if self.disc is not None:
-                self._submit(
-                    "discriminator",
-                    self.disc.SubmitWindows,
-                    amp_to_proto(chunk, meta, compress=compress),
-                    progress=self.disc_store.latest_version,
-                )
+                windows = amp_to_proto(chunk, meta, compress=compress)
+                self._last_round["discriminator"].append(windows)
+                self._submit("discriminator", self.disc.SubmitWindows, windows, progress=self.disc_store.latest_version)
             self._sent[seq_key] += 1
         prune_sent(self._sent, min(c.policy_version for c in result.chunks) if result.chunks else None)
 
-    def _submit(self, service: str, method, msg, progress=None) -> None:
+    def _submit(self, service: str, method, msg, progress=None) -> str | None:
+        """Send one message; returns its outcome ("accepted", "duplicate", "stale"), None when
+        the service would not take it (registered again and the learner went back:
+        `_rewound`; or unregistered twice)."""
         size = msg.ByteSize()
         try:
             reply = self._call(method, msg, self.settings.submit_deadline_s, service, progress=progress)
@@ -425,7 +432,7 @@ class RolloutWorker:
                     self.next_round = served
                     self._have_policy = False
                     self._rewound = True
-                    return
+                    return None
                 self.next_round = max(self.next_round, served)
                 try:
                     reply = self._call(method, msg, self.settings.submit_deadline_s, service)
@@ -433,21 +440,97 @@ class RolloutWorker:
                     if again.code() != grpc.StatusCode.FAILED_PRECONDITION:
                         raise
                     self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
-                    return
+                    return None
             else:
                 raise
         outcome = service_pb2.SubmitOutcome.Name(reply.outcome).removeprefix("SUBMIT_").lower()
         self.metrics.chunks_sent.labels(self.actor_id, service, outcome).inc()
         self.metrics.sent_bytes.labels(self.actor_id, service).inc(size)
+        return outcome
+
+    # ------------------------------------------------------------------ the end of the run
+    def _publication(self, service: str) -> tuple[int, float] | None:
+        """(version, time) of the service's newest publication in Redis (None: none, Redis
+        away, or no discriminator): a service publishes at every update and once at every
+        start (the version it resumed, docs/reliability.md), so a change tells that it
+        moved on or that a new incarnation came up."""
+        if service == "discriminator" and self.disc is None:
+            return None
+        store = self.policy_store if service == "learner" else self.disc_store
+        try:
+            latest = store.latest_version()
+            if latest is None:
+                return None
+            header = store.header(latest)
+        except (WeightNotFound, *_redis_errors()):
+            return None
+        return header.version, header.time
+
+    def _resend_last_round(self, service: str) -> None:
+        """The last round's messages to `service` again: the first one as a probe (a service
+        that has it answers DUPLICATE or STALE: nothing more is sent); when it was missing
+        (ACCEPTED, after registering with a restarted service) every other one too."""
+        msgs = self._last_round.get(service, [])
+        if not msgs:
+            return
+        method = self.learner.SubmitChunk if service == "learner" else self.disc.SubmitWindows
+        progress = self.disc_store.latest_version if service == "discriminator" else None
+        outcome = self._submit(service, method, msgs[0], progress=progress)
+        if outcome != "accepted" or self._rewound:
+            return
+        log.warning("%s restarted after this actor's last round: sent it again (%d messages)", service, len(msgs))
+        for msg in msgs[1:]:
+            if self._submit(service, method, msg, progress=progress) is None and self._rewound:
+                return
+
+    def _await_the_end(self) -> bool:
+        """After the run's last round: stay until stop() (the launcher stops the actors once
+        the learner made its final update and the discriminator trained on the last round),
+        so that a service restarted meanwhile still gets that round (docs/reliability.md,
+        issue 38). A restarted service publishes the version it resumed at start: a
+        publication of the same or a lower version than seen before is answered by sending
+        that service the last round again (the first message as a probe); a learner that
+        came back older than this actor's policy is followed back and the rounds from there
+        are collected again. Updates (a higher version) send nothing: a run without restarts
+        sends no message twice. Returns False to collect again, True to leave (stopped, or
+        weight_wait_timeout_s passed: the launcher is gone)."""
+        deadline = time.monotonic() + self.settings.weight_wait_timeout_s
+        while not self._stop.is_set():
+            if time.monotonic() > deadline:
+                log.warning(
+                    "actor %s: not stopped within weight_wait_timeout_s after its last round; leaving",
+                    self.actor_id,
+                )
+                return True
+            for service in ("learner", "discriminator"):
+                mark, seen = self._publication(service), self._marks.get(service)
+                if mark is None or mark == seen:
+                    continue
+                self._marks[service] = mark
+                if service == "learner" and mark[0] < self.sampler.policy_version:
+                    self._follow_learner_back()  # restarted from an older checkpoint
+                    return False
+                # A higher version is an update (it had what it needed); the same or a lower
+                # one published anew is a start: a restart that resumed a checkpoint (or the
+                # watchdog after Redis lost the weights: the probe then finds the round there).
+                if seen is None or mark[0] <= seen[0]:
+                    self._resend_last_round(service)
+                    if self._rewound:
+                        return False
+            self._stop.wait(self.settings.weight_poll_s)
+        return True
 
     # ------------------------------------------------------------------ main loop
     def run(self, max_rounds: int | None = None) -> dict[str, Any]:
-        """Collect and stream until `stop()`, or until the round would reach `max_rounds`
-        (= the run's iteration budget: the learner makes no version >= it)."""
+        """Collect and stream until `stop()`; after the round before `max_rounds` (= the
+        run's iteration budget: the learner makes no version >= it) stay, sending the last
+        round again to a service that restarted, until `stop()` (`_await_the_end`)."""
         while not self._stop.is_set():
             k = self.next_round
             if max_rounds is not None and k >= max_rounds:
-                break
+                if self._await_the_end():
+                    break
+                continue
             try:
                 self._sync_policy(max(k - self.max_policy_lag, 0))
             except InterruptedError:

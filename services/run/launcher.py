@@ -658,10 +658,15 @@ class ServiceRun:
         h = self.disc.stats_history
         return bool(h) and h[-1].get("service/round", -1) >= iterations - 1
 
-    def _wait_discriminator(self, iterations: int, timeout_s: float = 120.0) -> None:
-        """The discriminator may lag the learner: let it finish the last round's windows."""
+    def _wait_discriminator(self, iterations: int, timeout_s: float | None = None) -> None:
+        """The discriminator may lag the learner: let it finish the last round's windows.
+        Bounded like any wait for a service (service_down_timeout_s): a discriminator that
+        restarts now resumes and gets the last round again from the actors, which stay until
+        the run stops them (issue 38)."""
         if self.disc is None:
             return
+        if timeout_s is None:
+            timeout_s = self.settings.service_down_timeout_s
         target = self.disc_start_updates + iterations - self.start_updates
         deadline = time.monotonic() + timeout_s
         while (

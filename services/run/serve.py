@@ -160,7 +160,11 @@ def main(kind: str, argv: list[str] | None = None) -> int:
                 live = policy.latest_version()
             finally:
                 policy.close()
-            start_round = max(int(resumed.get("round", 0)), int(live or 0))
+            # The round the actors collect (the learner's newest version), but never past the
+            # run's last round: a discriminator restarted after the learner's final update must
+            # still train on that round, whose windows the actors send it again (they stay until
+            # the launcher stops them, services.actor.worker `_await_the_end`; issue 38).
+            start_round = max(int(resumed.get("round", 0)), min(int(live or 0), cfg.iterations - 1))
         svc = DiscriminatorService(
             cfg,
             built.disc,

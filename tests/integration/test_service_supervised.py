@@ -315,3 +315,56 @@ def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_p
     finally:
         squatter.stop(0)
         svc.stop()
+
+
+def test_services_sigkilled_after_the_last_round_finish_the_run(ray_session, tmp_path):
+    """issue 38, docs/reliability.md: the learner SIGKILLed after the actors sent the run's
+    last round, during its final update, and the discriminator SIGKILLed holding that round's
+    windows before it trained on them. Both resume (checkpoints every update: the learner at
+    the last round's version, the discriminator capped at the last round) and get the round
+    again from the actors, which stay after their last round until the run stops them and
+    answer a restarted service's start-up publication by sending it once more: the run ends
+    with the learner's final update and the discriminator trained on the last round, not
+    with "every actor stopped" or the launcher's warning. Slow updates (many epochs) hold
+    the window between the round's arrival and its update open for the kills."""
+    from services.run.launcher import ServiceRun
+
+    iterations, per_round = 4, 2  # one actor, env groups n1 and n2: two messages per service and round
+    cfg = tiny_cfg(tmp_path / "run", iterations, checkpoint_interval=1, **{"ppo.epochs": 60, "amp.epochs": 60})
+    with RedisServer() as redis:
+        # a short actor_timeout_s: before issue 38, the run ended with "every actor stopped" after it + 60 s
+        settings = ServiceSettings(redis_url=redis.url, key_prefix="lastround", actor_timeout_s=20.0)
+        run = ServiceRun(cfg, settings, [[1, 2]], run_dir=tmp_path / "run", manage_ray=False, supervised=True)
+        killed: dict[str, dict] = {}
+
+        def kill(r):
+            last = iterations * per_round  # every message of every round arrived
+            lrn, disc = r.learner, r.disc
+            if "learner" not in killed and lrn.counters.updates == iterations - 1 and lrn.counters.accepted >= last:
+                killed["learner"] = {"updates": lrn.counters.updates, "accepted": lrn.counters.accepted}
+                os.kill(r.supervisor.services["learner"].pid, signal.SIGKILL)
+            trained = [h.get("service/round", -1) for h in disc.stats_history]
+            if (
+                "discriminator" not in killed
+                and disc.counters.accepted >= last
+                and max(trained, default=-1) < iterations - 1
+            ):
+                killed["discriminator"] = {"rounds": trained, "accepted": disc.counters.accepted}
+                os.kill(r.supervisor.services["discriminator"].pid, signal.SIGKILL)
+
+        try:
+            run.start()
+            run.run_until(iterations, on_tick=kill, timeout_s=900)
+            run._wait_discriminator(iterations)
+            incarnations = {k: s.incarnation for k, s in run.supervisor.services.items()}
+        finally:
+            run.stop()
+
+    assert set(killed) == {"learner", "discriminator"}, killed
+    assert incarnations == {"learner": 1, "discriminator": 1}, incarnations
+    # The learner made its final update once restarted (resumed at update 3, the round sent again).
+    assert run.learner.counters.updates == iterations and run.learner.version == iterations
+    assert [r.metrics["iteration"] for r in run.records] == list(range(1, iterations + 1))
+    # The restarted discriminator trained on the last round (its windows sent again).
+    assert run.disc.stats_history[-1]["service/round"] == iterations - 1, list(run.disc.stats_history)
+    assert run.learner.counters.invalid == 0 and run.disc.counters.invalid == 0
