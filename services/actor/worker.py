@@ -162,7 +162,7 @@ class RolloutWorker:
         )
         self._sent: dict[tuple[str, int], int] = defaultdict(int)  # (group, version) -> chunks sent
         self._last_round: dict[str, list] = {}  # service -> the messages of the round sent last
-        self._marks: dict[str, tuple[int, float] | None] = {}  # service -> its publication seen last
+        self._marks: dict[str, tuple[int, float, bool] | None] = {}  # service -> its publication seen last
         self.iterations_done = 0
         self.agent_steps = 0
         self.max_policy_lag = self.cfg.max_policy_lag
@@ -449,11 +449,10 @@ class RolloutWorker:
         return outcome
 
     # ------------------------------------------------------------------ the end of the run
-    def _publication(self, service: str) -> tuple[int, float] | None:
-        """(version, time) of the service's newest publication in Redis (None: none, Redis
-        away, or no discriminator): a service publishes at every update and once at every
-        start (the version it resumed, docs/reliability.md), so a change tells that it
-        moved on or that a new incarnation came up."""
+    def _publication(self, service: str) -> tuple[int, float, bool] | None:
+        """(version, time, start) of the service's newest publication in Redis (None: none,
+        Redis away, or no discriminator): a service publishes at every update and once at
+        every start, marked so (WeightHeader.start: the version it began or resumed at)."""
         if service == "discriminator" and self.disc is None:
             return None
         store = self.policy_store if service == "learner" else self.disc_store
@@ -464,7 +463,7 @@ class RolloutWorker:
             header = store.header(latest)
         except (WeightNotFound, *_redis_errors()):
             return None
-        return header.version, header.time
+        return header.version, header.time, header.start
 
     def _resend_last_round(self, service: str) -> None:
         """The last round's messages to `service` again: the first one as a probe (a service
@@ -487,13 +486,14 @@ class RolloutWorker:
         """After the run's last round: stay until stop() (the launcher stops the actors once
         the learner made its final update and the discriminator trained on the last round),
         so that a service restarted meanwhile still gets that round (docs/reliability.md,
-        issue 38). A restarted service publishes the version it resumed at start: a
-        publication of the same or a lower version than seen before is answered by sending
-        that service the last round again (the first message as a probe); a learner that
-        came back older than this actor's policy is followed back and the rounds from there
-        are collected again. Updates (a higher version) send nothing: a run without restarts
-        sends no message twice. Returns False to collect again, True to leave (stopped, or
-        weight_wait_timeout_s passed: the launcher is gone)."""
+        issue 38). A (re)started service's first publication is marked a start
+        (WeightHeader.start) and stays the newest until its next update, which needs the
+        round: a start not seen before is answered by sending that service the last round
+        again (the first message as a probe); a learner that came back older than this
+        actor's policy is followed back and the rounds from there are collected again.
+        Updates send nothing: a run without restarts sends no message twice. Returns False
+        to collect again, True to leave (stopped, or weight_wait_timeout_s passed: the
+        launcher is gone)."""
         deadline = time.monotonic() + self.settings.weight_wait_timeout_s
         while not self._stop.is_set():
             if time.monotonic() > deadline:
@@ -510,10 +510,9 @@ class RolloutWorker:
                 if service == "learner" and mark[0] < self.sampler.policy_version:
                     self._follow_learner_back()  # restarted from an older checkpoint
                     return False
-                # A higher version is an update (it had what it needed); the same or a lower
-                # one published anew is a start: a restart that resumed a checkpoint (or the
-                # watchdog after Redis lost the weights: the probe then finds the round there).
-                if seen is None or mark[0] <= seen[0]:
+                # A start's publication: a new incarnation, which may lack the round (an
+                # update's or the Redis watchdog's re-publication is the same process's).
+                if mark[2]:
                     self._resend_last_round(service)
                     if self._rewound:
                         return False

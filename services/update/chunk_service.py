@@ -244,7 +244,9 @@ class ChunkService:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ChunkService:
-        self.publish(self.version, step=self.counters.updates)  # actors need it before their first rollout
+        # actors need it before their first rollout; marked a start: after their last round
+        # they send a restarted service that round again
+        self.publish(self.version, step=self.counters.updates, start=True)
         self.server = make_server(
             self.max_message_bytes,
             self.settings.server_workers,
@@ -319,13 +321,16 @@ class ChunkService:
     def failed(self) -> BaseException | None:
         return self._failed
 
-    def publish(self, version: int, step: int = 0) -> None:
+    def publish(self, version: int, step: int = 0, start: bool = False) -> None:
         """Publish `version`, retrying (capped back-off) while Redis is unreachable: a Redis
-        restart must cost a wait, not the update loop. Gives up only when the service stops."""
+        restart must cost a wait, not the update loop. Gives up only when the service stops.
+        start: the service's first publication (WeightHeader.start)."""
         blob, fmt = encode_state_dict(self.weights())
-        self._publish_blob(version, step, blob, fmt)
+        self._publish_blob(version, step, blob, fmt, start=start)
 
-    def _publish_blob(self, version: int, step: int, blob: bytes, fmt: str, republish: bool = False) -> None:
+    def _publish_blob(
+        self, version: int, step: int, blob: bytes, fmt: str, republish: bool = False, start: bool = False
+    ) -> None:
         delay = 0.2
         while True:
             try:
@@ -333,7 +338,7 @@ class ChunkService:
                     # rewind: a version above ours in Redis was left by an earlier incarnation
                     # of this service (resumed from an older checkpoint); it is deleted so
                     # `latest` is ours and pruning never removes what we serve.
-                    header = self.store.publish_bytes(version, blob, step=step, fmt=fmt, rewind=True)
+                    header = self.store.publish_bytes(version, blob, step=step, fmt=fmt, rewind=True, start=start)
                     self._last_blob = (version, step, blob, fmt)
                 break
             except WeightPermissionDenied:  # this process's Redis user may not write: configuration, no retry

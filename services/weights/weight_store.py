@@ -3,7 +3,7 @@
 Layout for a weight set NAME ("policy", "discriminator") under a key prefix P:
 
     P:NAME:blob:<version>     the bytes (safetensors of a flat tensor dict, see encode_state_dict)
-    P:NAME:header:<version>   JSON {"name", "version", "step", "sha256", "size_bytes", "format", "time"}
+    P:NAME:header:<version>   JSON {"name", "version", "step", "sha256", "size_bytes", "format", "time", "start"}
     P:NAME:versions           sorted set of published versions (score = version)
     P:NAME:latest             the newest version (integer string)
     channel P:NAME:announce   a JSON header is published after blob, header and latest are set
@@ -60,6 +60,10 @@ class WeightHeader:
     size_bytes: int
     format: str  # "safetensors" | "torch"
     time: float
+    # Published by a service's start (the version it began or resumed at), not by an update
+    # or a re-publication: actors send a restarted service the run's last round again
+    # (services.actor.worker `_await_the_end`, issue 38).
+    start: bool = False
 
     def to_json(self) -> str:
         return json.dumps(asdict(self), sort_keys=True)
@@ -67,7 +71,7 @@ class WeightHeader:
     @classmethod
     def from_json(cls, text: str | bytes) -> WeightHeader:
         d = json.loads(text)
-        return cls(**{k: d[k] for k in cls.__dataclass_fields__})
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d or k != "start"})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -187,16 +191,23 @@ class WeightStore:
 
     # publish ------------------------------------------------------------------------------------
     def publish_bytes(
-        self, version: int, blob: bytes, step: int = 0, fmt: str = "safetensors", rewind: bool = False
+        self,
+        version: int,
+        blob: bytes,
+        step: int = 0,
+        fmt: str = "safetensors",
+        rewind: bool = False,
+        start: bool = False,
     ) -> WeightHeader:
         """Publish one version. rewind: first delete every version above it (left by an earlier
         incarnation of the publisher that got further than the checkpoint it resumed from), so
         the new one is `latest` and the newest kept; without it a lower version would be pruned
-        at once and readers would fetch the dead incarnation's weights."""
+        at once and readers would fetch the dead incarnation's weights. start: the header's
+        `start` (the publisher's first publication after it started)."""
         if version < 0:
             raise ValueError(f"version must be >= 0, got {version}")
         try:
-            return self._publish_bytes(version, blob, step, fmt, rewind)
+            return self._publish_bytes(version, blob, step, fmt, rewind, start)
         except _redis_errors().NoPermissionError as exc:
             user = self._r.connection_pool.connection_kwargs.get("username") or "default"
             raise WeightPermissionDenied(
@@ -205,7 +216,7 @@ class WeightStore:
                 "deploy/make-certs.sh --prefix)"
             ) from None
 
-    def _publish_bytes(self, version: int, blob: bytes, step: int, fmt: str, rewind: bool) -> WeightHeader:
+    def _publish_bytes(self, version: int, blob: bytes, step: int, fmt: str, rewind: bool, start: bool) -> WeightHeader:
         newer = self._r.zrangebyscore(self._k("versions"), f"({int(version)}", "+inf") if rewind else []
         header = WeightHeader(
             name=self.name,
@@ -215,6 +226,7 @@ class WeightStore:
             size_bytes=len(blob),
             format=fmt,
             time=time.time(),
+            start=bool(start),
         )
         pipe = self._r.pipeline(transaction=True)
         for v in newer:
