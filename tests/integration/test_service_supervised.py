@@ -317,54 +317,135 @@ def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_p
         svc.stop()
 
 
-def test_services_sigkilled_after_the_last_round_finish_the_run(ray_session, tmp_path):
-    """issue 38, docs/reliability.md: the learner SIGKILLed after the actors sent the run's
+def test_services_sigkilled_after_the_last_round_finish_the_run(tmp_path, caplog):
+    """issue 38, docs/reliability.md: the learner SIGKILLed after the actor sent the run's
     last round, during its final update, and the discriminator SIGKILLed holding that round's
-    windows before it trained on them. Both resume (checkpoints every update: the learner at
-    the last round's version, the discriminator capped at the last round) and get the round
-    again from the actors, which stay after their last round until the run stops them and
-    answer a restarted service's start-up publication by sending it once more: the run ends
-    with the learner's final update and the discriminator trained on the last round, not
-    with "every actor stopped" or the launcher's warning. Slow updates (many epochs) hold
-    the window between the round's arrival and its update open for the kills."""
-    from services.run.launcher import ServiceRun
+    windows before it trained on them; each is started again on its folder (as its supervisor
+    or compose would). Both resume (checkpoints every update: the learner at the last round's
+    version, the discriminator's first round capped at the last one) and get the round again
+    from the actor, which stays after its last round until it is stopped and answers a
+    restarted service's start-up publication by sending the round once more: the learner
+    makes its final update and the discriminator trains on the last round. Before issue 38
+    the actor left after its last round and both waited in vain. Real processes (Redis, both
+    services); the actor is a RolloutWorker in this process (no Ray: its start-up alone
+    exceeds Ray's 30 s raylet wait on the loaded shared machine). Slow updates (many epochs)
+    hold the window between the round's arrival and its update open for the kills."""
+    import logging
+    import threading
 
+    from services.actor.worker import RolloutWorker
+    from services.run.remote import RemoteService
+    from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, wait_healthy
+
+    caplog.set_level(logging.WARNING, logger="services.actor.worker")
     iterations, per_round = 4, 2  # one actor, env groups n1 and n2: two messages per service and round
-    cfg = tiny_cfg(tmp_path / "run", iterations, checkpoint_interval=1, **{"ppo.epochs": 60, "amp.epochs": 60})
+    run_dir = tmp_path / "run"
+    over = TINY + ["envs.team_sizes=[1,2]", f"iterations={iterations}", "checkpoint_interval=1"]
+    over += ["ppo.epochs=60", "amp.epochs=60"]
+    cfg = tiny_cfg(run_dir, iterations, checkpoint_interval=1, **{"ppo.epochs": 60, "amp.epochs": 60})
+    token = "last-round-token"
+    ports = {k: free_port() for k in ("learner", "discriminator", "learner_m", "discriminator_m")}
+    addr = {k: f"127.0.0.1:{ports[k]}" for k in ("learner", "discriminator")}
     with RedisServer() as redis:
-        # a short actor_timeout_s: before issue 38, the run ended with "every actor stopped" after it + 60 s
-        settings = ServiceSettings(redis_url=redis.url, key_prefix="lastround", actor_timeout_s=20.0)
-        run = ServiceRun(cfg, settings, [[1, 2]], run_dir=tmp_path / "run", manage_ray=False, supervised=True)
+        env = dict(
+            os.environ,
+            PYTHONUNBUFFERED="1",
+            PYTHONPATH=str(REPO),
+            OMP_NUM_THREADS="1",
+            TEAMHOI_REDIS_URL=redis.url,
+            TEAMHOI_KEY_PREFIX="lastround",
+            TEAMHOI_LEARNER_ADDRESS=addr["learner"],
+            TEAMHOI_DISCRIMINATOR_ADDRESS=addr["discriminator"],
+            TEAMHOI_LEARNER_METRICS_PORT=str(ports["learner_m"]),
+            TEAMHOI_DISCRIMINATOR_METRICS_PORT=str(ports["discriminator_m"]),
+            TEAMHOI_METRICS_HOST="127.0.0.1",
+            TEAMHOI_AUTH_TOKEN=token,
+            TEAMHOI_NUM_ACTORS="1",
+            TEAMHOI_LOG_LEVEL="WARNING",
+        )
+        procs: dict[str, list[subprocess.Popen]] = {"learner": [], "discriminator": []}
+
+        def start(kind: str) -> None:
+            log = open(tmp_path / f"{kind}-{len(procs[kind])}.log", "w")
+            cmd = [sys.executable, "-m", f"services.{kind}", "--preset", "smoke", "--output", str(run_dir)]
+            procs[kind].append(
+                subprocess.Popen(
+                    cmd + [a for o in over for a in ("--set", o)], cwd=REPO, env=env, stdout=log, stderr=log
+                )
+            )
+
+        def logs(kind: str) -> str:
+            return "".join((tmp_path / f"{kind}-{i}.log").read_text() for i in range(len(procs[kind])))
+
+        views = {
+            k: RemoteService(k, addr[k], 1 << 24, 5.0, token, down_timeout_s=600) for k in ("learner", "discriminator")
+        }
+        worker = None
         killed: dict[str, dict] = {}
-
-        def kill(r):
-            last = iterations * per_round  # every message of every round arrived
-            lrn, disc = r.learner, r.disc
-            if "learner" not in killed and lrn.counters.updates == iterations - 1 and lrn.counters.accepted >= last:
-                killed["learner"] = {"updates": lrn.counters.updates, "accepted": lrn.counters.accepted}
-                os.kill(r.supervisor.services["learner"].pid, signal.SIGKILL)
-            trained = [h.get("service/round", -1) for h in disc.stats_history]
-            if (
-                "discriminator" not in killed
-                and disc.counters.accepted >= last
-                and max(trained, default=-1) < iterations - 1
-            ):
-                killed["discriminator"] = {"rounds": trained, "accepted": disc.counters.accepted}
-                os.kill(r.supervisor.services["discriminator"].pid, signal.SIGKILL)
-
         try:
-            run.start()
-            run.run_until(iterations, on_tick=kill, timeout_s=900)
-            run._wait_discriminator(iterations)
-            incarnations = {k: s.incarnation for k, s in run.supervisor.services.items()}
-        finally:
-            run.stop()
+            for kind in procs:
+                start(kind)
+            wait_healthy(addr["learner"], LEARNER_SERVICE, 900)  # a loaded machine: minutes
+            wait_healthy(addr["discriminator"], DISCRIMINATOR_SERVICE, 900)
+            settings = ServiceSettings(
+                redis_url=redis.url, key_prefix="lastround", auth_token=token, node_weight_cache=False
+            )
+            worker = RolloutWorker(
+                cfg.to_dict(), 0, "actor-0", [1, 2], settings, addr["learner"], addr["discriminator"]
+            )
+            ended: dict = {}
 
+            def act():
+                try:
+                    ended["status"] = worker.run(iterations)
+                except BaseException as exc:  # reported below
+                    ended["error"] = exc
+
+            actor = threading.Thread(target=act, daemon=True)
+            actor.start()
+            last = iterations * per_round  # every message of every round arrived
+            deadline = time.monotonic() + 1500
+            while True:
+                for v in views.values():
+                    v.refresh()
+                lrn, disc = views["learner"], views["discriminator"]
+                trained = [h.get("service/round", -1) for h in disc.stats_history]
+                if lrn.counters.updates >= iterations and max(trained, default=-1) >= iterations - 1:
+                    break
+                for kind, due in (
+                    ("learner", lrn.counters.updates == iterations - 1 and lrn.counters.accepted >= last),
+                    ("discriminator", disc.counters.accepted >= last and max(trained, default=-1) < iterations - 1),
+                ):
+                    if due and kind not in killed:
+                        killed[kind] = {"updates": views[kind].counters.updates, "trained": trained}
+                        procs[kind][-1].kill()
+                        procs[kind][-1].wait()
+                        start(kind)  # what its supervisor / compose does
+                assert "error" not in ended, ended
+                assert time.monotonic() < deadline, (killed, lrn.counters, trained, logs("learner")[-3000:])
+                time.sleep(0.1)
+            assert actor.is_alive(), f"the actor left by itself: {ended}"  # it stays until stopped
+            worker.stop()
+            actor.join(timeout=120)
+            assert ended.get("status") is not None, ended
+        finally:
+            if worker is not None:
+                worker.stop()
+                worker.close()
+            for ps in procs.values():
+                for p in ps:
+                    if p.poll() is None:
+                        p.send_signal(signal.SIGTERM)
+                        try:
+                            p.wait(timeout=60)
+                        except subprocess.TimeoutExpired:
+                            p.kill()
     assert set(killed) == {"learner", "discriminator"}, killed
-    assert incarnations == {"learner": 1, "discriminator": 1}, incarnations
-    # The learner made its final update once restarted (resumed at update 3, the round sent again).
-    assert run.learner.counters.updates == iterations and run.learner.version == iterations
-    assert [r.metrics["iteration"] for r in run.records] == list(range(1, iterations + 1))
-    # The restarted discriminator trained on the last round (its windows sent again).
-    assert run.disc.stats_history[-1]["service/round"] == iterations - 1, list(run.disc.stats_history)
-    assert run.learner.counters.invalid == 0 and run.disc.counters.invalid == 0
+    assert killed["learner"]["updates"] == iterations - 1, killed
+    # Both resumed from a checkpoint and were sent the last round again by the actor.
+    assert "version 3 (resumed at update 3)" in logs("learner"), logs("learner")[-3000:]
+    assert "resumed at update" in logs("discriminator"), logs("discriminator")[-3000:]
+    said = [r.getMessage() for r in caplog.records]
+    for kind in ("learner", "discriminator"):
+        assert any(m.startswith(f"{kind} restarted after this actor's last round: sent it again") for m in said), said
+    assert views["discriminator"].stats_history[-1]["service/round"] == iterations - 1
