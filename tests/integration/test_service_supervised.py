@@ -421,10 +421,11 @@ def test_services_sigkilled_after_the_last_round_finish_the_run(tmp_path, caplog
                         procs[kind][-1].kill()
                         procs[kind][-1].wait()
                         start(kind)  # what its supervisor / compose does
-                assert "error" not in ended, ended
+                assert actor.is_alive(), (
+                    f"the actor left before it was stopped: {ended}"
+                )  # it stays after its last round
                 assert time.monotonic() < deadline, (killed, lrn.counters, trained, logs("learner")[-3000:])
                 time.sleep(0.1)
-            assert actor.is_alive(), f"the actor left by itself: {ended}"  # it stays until stopped
             worker.stop()
             actor.join(timeout=120)
             assert ended.get("status") is not None, ended
