@@ -23,6 +23,8 @@ Presets (spec 8 / 9 / 11):
                                     learning test (`teamhoi bench mover-formation`)
   mover_stage1, _stage2, _finetune  the curriculum on movers (issue 35): spec 9's stages with
                                     mover_formation's learner; `teamhoi train --curriculum mover`
+  mover_coohoi_star_<n>_<stage>     CooHOI*-n (n = 2, 4, 8) on movers, the same three stages
+                                    (spec 11: stage 1 a single agent); `--curriculum mover_coohoi_star_<n>`
 
 Override syntax: `section.field=value` (e.g. `ppo.learning_rate=1e-4`,
 `envs.team_sizes=[2,3,4]`, `train.seed=3`; top-level fields may also be given without the
@@ -55,6 +57,10 @@ log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
+# Actors from which a service run is a large cluster (docs/services.md "Large clusters"): one
+# slow actor then holds every synchronous round, so lag 1 with a straggler cut-off is the
+# documented setting, and the learner service says so when a run this large has neither.
+LARGE_CLUSTER_ACTORS = 64
 
 
 # --------------------------------------------------------------------------- sections
@@ -63,7 +69,21 @@ MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
 @dataclass
 class LearnerGroupConfig(ReplicaGroupConfig):
     """The PPO learner as a group of replica processes (issue 27, docs/services.md); its
-    fields are `teamhoi.rl.group_config.ReplicaGroupConfig`'s, which the `amp` section shares."""
+    fields are `teamhoi.rl.group_config.ReplicaGroupConfig`'s, which the `amp` section shares,
+    and the minibatch of each replica."""
+
+    minibatch_per_replica: int = _f(
+        0,
+        min=0,
+        max=1 << 22,
+        help="learner group: units (ppo.minibatch_unit) each of the `replicas` replicas keeps per "
+        "gradient step, so one step covers minibatch_per_replica x replicas and K GPUs each keep "
+        "a full minibatch (issue 36; an epoch then has ~1/K as many steps, and the discriminator's "
+        "per-PPO-minibatch schedule as many as the PPO learner). Every layout, --single-process "
+        "included, runs that same step, so the update does not depend on the layout. 0 = the "
+        "step is ppo.minibatch_size split over the replicas (spec 8's update whatever the "
+        "replica count; beyond K ~ 8-16 each replica's share is too small to fill a GPU)",
+    )
 
 
 @dataclass
@@ -92,7 +112,27 @@ class TrainConfig:
         0,
         min=0,
         max=1000,
-        help="accepted policy-version lag of a chunk (service), or 1 = collect the next batch while updating (pipelined trainer); 0 = synchronous PPO",
+        help="accepted policy-version lag of a chunk (service), or 1 = collect the next batch while updating "
+        "(pipelined trainer); 0 = synchronous PPO. 1 (the decoupled objective, spec 8) with round_quorum < 1 "
+        "is the default for large clusters (docs/services.md 'Large clusters'): a warning says so from "
+        f"{LARGE_CLUSTER_ACTORS} actors",
+    )
+    round_quorum: float = _f(
+        1.0,
+        min=0.01,
+        max=1.0,
+        help="(service) straggler cut-off: a round closes once this fraction of the counted actors' "
+        "(actor, env group) chunks arrived; the rest stay registered and, with max_policy_lag >= 1, "
+        "their late chunks go into the next round (services/update/assembler.py 'Stragglers'). 1 = "
+        "every round waits for every actor (up to $TEAMHOI_ACTOR_TIMEOUT_S). Large clusters "
+        "(docs/services.md 'Large clusters'): max_policy_lag 1 with round_quorum 0.95",
+    )
+    straggler_deadline_s: float = _f(
+        0.0,
+        min=0.0,
+        max=86400.0,
+        help="(service) straggler cut-off by time: a round closes this many seconds after its first "
+        "chunk with whatever arrived (the late actors stay registered, as with round_quorum); 0 = none",
     )
     num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
     torch_threads: int = _f(0, min=0, max=256, help="torch intra-op threads; 0 = leave torch's default")
@@ -164,6 +204,14 @@ class TrainConfig:
         cfg = cls()
         _apply_mapping(cfg, data, "")
         return cfg.validate()
+
+    def ppo_step_minibatch(self) -> int:
+        """Units (ppo.minibatch_unit) of one PPO gradient step over the whole learner: spec 8's
+        ppo.minibatch_size, or learner.minibatch_per_replica x learner.replicas (each replica
+        keeps a full minibatch, LearnerGroupConfig). The PPO learner, the discriminator's
+        per-PPO-minibatch schedule and the dry run (`config show --schedule`) all count with it."""
+        per_replica = int(self.learner.minibatch_per_replica)
+        return per_replica * int(self.learner.replicas) if per_replica else int(self.ppo.minibatch_size)
 
     def uses_amp(self) -> bool:
         """Whether the run trains with the AMP style prior (spec 6): amp.enabled and a body that
@@ -301,7 +349,8 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
                 raise ConfigError(f"amp.{key}: motion set {str(p)!r} does not exist")
     rows = cfg.ppo.minibatch_unit == "env_rows"
     samples = cfg.ppo.horizon * sum((1 if rows else n) * envs for n, _, envs in e.group_envs())
-    if cfg.ppo.minibatch_size > samples:
+    step = cfg.ppo_step_minibatch()
+    if step > samples:
         # A preset run with fewer environments than the paper's (a CPU box): the whole batch
         # is then one minibatch per epoch. Said once, loudly, rather than refused, so that a
         # paper preset can be sized down in environments alone.
@@ -311,8 +360,11 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             else "agent samples of one iteration (horizon x envs x sum(team sizes))"
         )
         log.warning(
-            "ppo.minibatch_size %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
-            cfg.ppo.minibatch_size,
+            "the PPO minibatch (%s) %d exceeds the %d %s: every epoch is ONE minibatch of the whole batch",
+            "learner.minibatch_per_replica x learner.replicas"
+            if cfg.learner.minibatch_per_replica
+            else "ppo.minibatch_size",
+            step,
             samples,
             what,
         )
@@ -976,6 +1028,57 @@ def preset_mover_finetune() -> TrainConfig:
 
 PRESETS.update(
     {"mover_stage1": preset_mover_stage1, "mover_stage2": preset_mover_stage2, "mover_finetune": preset_mover_finetune}
+)
+
+# The team sizes of spec 11's CooHOI* models (one model each, Table 1).
+COOHOI_TEAM_SIZES = (2, 4, 8)
+
+
+def mover_coohoi_preset(n: int, stage: str) -> str:
+    """Name of CooHOI*-n's preset of mover curriculum stage `stage` (e.g. mover_coohoi_star_4_stage2)."""
+    return f"mover_coohoi_star_{n}_{stage}"
+
+
+def _mover_coohoi_stage(n: int, stage: str) -> TrainConfig:
+    """Spec 11's CooHOI*-n baseline on movers, stage `stage` of the mover curriculum: the same
+    learner, network sizes, rewards of the stage and tables as TeamHOI's mover stage (so that
+    Table 1's comparison differs in the method only), with spec 11's changes:
+
+    - the CooHOI* network (self-attention only, no teammate tokens) and task (fixed contact
+      points assigned one-to-one, the approach-angle reward instead of the formation and
+      walking-position terms);
+    - stage 1 trains a single agent with frictionless table legs and half the table mass;
+      stage 2 and fine-tune train team size n only (one model per team size).
+    """
+    cfg = _mover_stage(stage)
+    cfg.preset = mover_coohoi_preset(n, stage)
+    cfg.output_dir = f"runs/{cfg.preset}"
+    cfg.network.architecture = "coohoi_star"
+    cfg.envs.task_variant = "coohoi_star"
+    if stage == "stage1":
+        cfg.envs.team_sizes = [1]
+        cfg.envs.table_leg_friction = 0.0
+        cfg.envs.table_mass_scale = 0.5
+    else:
+        cfg.envs.team_sizes = [n]
+    return cfg
+
+
+def _coohoi_preset_function(n: int, stage: str) -> typing.Callable[[], TrainConfig]:
+    def preset() -> TrainConfig:
+        return _mover_coohoi_stage(n, stage)
+
+    what = "a single agent, frictionless legs, half table mass" if stage == "stage1" else f"{n} agents"
+    preset.__doc__ = f"Spec 11 CooHOI*-{n} on movers, mover curriculum {stage}: {what}."
+    return preset
+
+
+PRESETS.update(
+    {
+        mover_coohoi_preset(n, stage): _coohoi_preset_function(n, stage)
+        for n in COOHOI_TEAM_SIZES
+        for stage in MOVER_STAGES
+    }
 )
 
 

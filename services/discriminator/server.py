@@ -28,7 +28,9 @@ from services.wire.grpc_util import DISCRIMINATOR_SERVICE, add_unary_service
 from services.wire.limits import InputLimits, message_limit, service_chunk_spec
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
-from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
+from teamhoi.rl.amp import BUFFERS
+from teamhoi.train.buffer_segments import BufferSegments
+from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state
 from teamhoi.train.core import DiscriminatorLearning
 
 log = logging.getLogger(__name__)
@@ -68,6 +70,8 @@ class DiscriminatorService(ChunkService):
             expected_actors=expected_actors,
             max_policy_lag=cfg.max_policy_lag,
             accept_future=True,
+            round_quorum=cfg.round_quorum,
+            straggler_deadline_s=cfg.straggler_deadline_s,
             start_round=start_round,
             start_version=int(disc.discriminator_version),
             limits=limits,
@@ -79,6 +83,12 @@ class DiscriminatorService(ChunkService):
         self.learning = DiscriminatorLearning(disc)
         self.disc = disc
         self.run_dir = Path(run_dir) if run_dir is not None else None
+        # Checkpoints leave the update loop as a snapshot (the learner's state owns its
+        # tensors) and are written on this thread (issue 36: the buffers made each one ~2 GB).
+        self.checkpoint_writer = CheckpointWriter("discriminator-checkpoint")
+        # The replay and demo buffers as segment files, each written once: a checkpoint
+        # copies and writes only the segments changed since the last one on disk.
+        self.buffer_segments = BufferSegments()
 
     def decode(self, request):
         w = proto_to_amp(request, self.spec)
@@ -129,19 +139,28 @@ class DiscriminatorService(ChunkService):
         ):
             return False
 
-        save_checkpoint(
+        parts = self.learning.state_dict(include_buffers=False)
+        entries, files = self.buffer_segments.snapshot({name: getattr(self.disc, name) for name in BUFFERS}, it)
+        parts["discriminators"].pop("buffers")
+        parts["discriminators"].update(entries)
+        self.checkpoint_writer.submit(
             self.run_dir / "discriminator",
             it,
             checkpoint_state(
                 "discriminator",
                 self.cfg.to_dict(),
                 {**vars(self.counters), "updates": it, "round": self.assembler.current},
-                self.learning.state_dict(),
+                parts,
             ),
             keep=self.cfg.keep_checkpoints,
             kind="discriminator",
+            segment_files=files,
+            written=lambda: self.buffer_segments.committed(entries),
         )
         return True
+
+    def finish_checkpoints(self) -> None:
+        self.checkpoint_writer.flush()
 
     def register_reply(self) -> service_pb2.RegisterReply:
         return service_pb2.RegisterReply(discriminator_version=self.version, max_policy_lag=self.cfg.max_policy_lag)

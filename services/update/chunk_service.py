@@ -34,6 +34,7 @@ import torch
 from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
 from services.update.learner_group import LearnerGroupError
 from services.weights.weight_store import WeightPermissionDenied, WeightStore, encode_state_dict
+from services.wire.allocator import keep_freed_memory
 from services.wire.codec import ChunkKey, ChunkSpec, ChunkValidationError
 from services.wire.grpc_util import abort_invalid, abort_retry_after, add_health, bind, make_server, set_not_serving
 from services.wire.limits import InputLimits, id_problem
@@ -153,6 +154,8 @@ class ChunkService:
         expected_actors: int,
         max_policy_lag: int,
         accept_future: bool,
+        round_quorum: float = 1.0,
+        straggler_deadline_s: float = 0.0,
         start_round: int = 0,
         start_version: int = 0,
         limits: InputLimits | None = None,
@@ -179,6 +182,8 @@ class ChunkService:
             accept_future=accept_future,
             start_round=start_round,
             max_future_rounds=self.limits.max_future_rounds,
+            round_quorum=round_quorum,
+            straggler_deadline_s=straggler_deadline_s,
         )
         self.counters = Counters()
         self.version = int(start_version)
@@ -226,8 +231,13 @@ class ChunkService:
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         """Write a checkpoint when due (every checkpoint_interval updates, the last one, or
         checkpoint_due_by_time()) or `force`d (the service is stopping); `updates` = updates
-        done including this one. True if written."""
+        done including this one. True if written (or handed to a background writer, whose
+        failure the next call raises; `finish_checkpoints` waits for it)."""
         return False
+
+    def finish_checkpoints(self) -> None:
+        """Wait for checkpoints still being written (raises a failed write's error); the
+        service calls it when it stops. Inline writers have nothing to wait for."""
 
     @property
     def max_concurrent_rpcs(self) -> int:
@@ -244,6 +254,7 @@ class ChunkService:
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> ChunkService:
+        keep_freed_memory()  # before the first chunk: its buffers are reused, not re-faulted
         # actors need it before their first rollout; marked a start: after their last round
         # they send a restarted service that round again
         self.publish(self.version, step=self.counters.updates, start=True)
@@ -290,6 +301,11 @@ class ChunkService:
                 and self.counters.updates > self._checkpointed_updates
             ):
                 self._safe_checkpoint(self.counters.updates, force=True)
+        try:
+            self.finish_checkpoints()
+        except Exception as exc:  # noqa: BLE001 - as _safe_checkpoint: the previous checkpoint stays
+            self.metrics.checkpoint_failures.inc()
+            log.warning("%s: the last checkpoint write failed (%r); the previous checkpoint stays", self.name, exc)
         if self._watchdog is not None:
             self._watchdog.join(timeout=10)
         if self.metrics_server is not None:
@@ -499,6 +515,13 @@ class ChunkService:
                         batch.round,
                         batch.timed_out_actors,
                         self.settings.actor_timeout_s,
+                    )
+                if batch.stragglers:
+                    log.info(
+                        "%s: round %d closed without %d straggling actor(s) (round_quorum / straggler_deadline_s)",
+                        self.name,
+                        batch.round,
+                        batch.stragglers,
                     )
                 if batch.dropped_stale:
                     with self._lock:

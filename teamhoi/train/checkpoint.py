@@ -51,7 +51,9 @@ from __future__ import annotations
 import logging
 import pickle
 import random
+import threading
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +62,7 @@ import torch
 
 from teamhoi.errors import UserError
 from teamhoi.train.atomic import atomic_write
+from teamhoi.train.buffer_segments import buffer_entries, prune_segments, resolve_segments, write_segments
 
 # checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
 from teamhoi.train.checkpoint_index import (  # noqa: F401
@@ -189,6 +192,115 @@ def save_checkpoint(
     return path
 
 
+class CheckpointWriter:
+    """Writes checkpoints (`save_checkpoint`) on one background thread, so that the loop that
+    makes them pays only for the snapshot: the discriminator service's checkpoint carries
+    its replay and demo buffers (~2 GB at paper sizes) and, written inline every
+    `checkpoint_every_s`, held every update behind torch.save + fsync (issue 36).
+
+    `submit` takes a state that owns its tensors (nothing the caller mutates afterwards:
+    `DiscriminatorLearner.state_dict` copies what it does not own) and captures the global
+    RNG states at once, as an inline save would. At most one write runs and one waits: a
+    state submitted while another waits replaces it (the newest state is what a resume
+    wants; `superseded` counts them), so memory holds at most two snapshots whatever the
+    disk's pace. A failed write (disk full) is raised by the next `submit` or by `flush`,
+    naming its iteration; the checkpoints already on disk stay."""
+
+    def __init__(self, name: str = "checkpoint"):
+        self.name = name
+        self._cond = threading.Condition()
+        self._pending: tuple[Any, ...] | None = None
+        self._busy = False
+        self._error: BaseException | None = None
+        self.written = 0
+        self.superseded = 0
+        self._thread: threading.Thread | None = None
+
+    def submit(
+        self,
+        run_dir: str | Path,
+        iteration: int,
+        state: dict[str, Any],
+        keep: int = 3,
+        kind: str = "trainer",
+        segment_files: dict[str, Any] | None = None,
+        written: Callable[[], None] | None = None,
+    ) -> None:
+        """Save `state` as the checkpoint of `iteration` (as `save_checkpoint`) on the writer's
+        thread. `segment_files`: the buffer segment files its buffer entries name that are not
+        on disk yet (`teamhoi.train.buffer_segments`), written first; the segments no kept
+        checkpoint names are deleted after. `written`: called once the checkpoint is on disk."""
+        payload = dict(state)
+        payload.setdefault("rng", capture_rng_state())
+        with self._cond:
+            self._raise_error()
+            if self._pending is not None:
+                self.superseded += 1
+            self._pending = (Path(run_dir), int(iteration), payload, keep, kind, segment_files, written)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name=f"{self.name}-writer", daemon=True)
+                self._thread.start()
+            self._cond.notify_all()
+
+    @property
+    def idle(self) -> bool:
+        """Nothing waiting or being written."""
+        with self._cond:
+            return self._pending is None and not self._busy
+
+    def flush(self, timeout_s: float | None = None) -> bool:
+        """Wait until every submitted state is written (False: `timeout_s` passed first);
+        raises a failed write's error."""
+        with self._cond:
+            done = self._cond.wait_for(lambda: self._pending is None and not self._busy, timeout=timeout_s)
+            self._raise_error()
+            return bool(done)
+
+    def _raise_error(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                if self._pending is None:
+                    return  # the thread ends when idle; the next submit starts another
+                job, self._pending, self._busy = self._pending, None, True
+            error: BaseException | None = None
+            run_dir, iteration, payload, keep, kind, files, written = job
+            try:
+                if files is not None:
+                    named = [n for e in buffer_entries(payload).values() for n in e["segments"]]
+                    write_segments(run_dir, files, named)
+                save_checkpoint(run_dir, iteration, payload, keep=keep, kind=kind)
+                if files is not None:
+                    prune_segments(run_dir, segments_named(run_dir))
+                if written is not None:
+                    written()
+            except Exception as exc:  # noqa: BLE001 - reported to the caller, never lost
+                error = RuntimeError(f"{self.name}: writing the checkpoint of iteration {iteration} failed: {exc!r}")
+                error.__cause__ = exc
+            with self._cond:
+                self._busy = False
+                if error is None:
+                    self.written += 1
+                else:
+                    self._error = error
+                self._cond.notify_all()
+
+
+def segments_named(folder: str | Path) -> set[str]:
+    """The buffer segment files the checkpoints of `folder` name (teamhoi.train.buffer_segments)."""
+    named: set[str] = set()
+    for _, path in list_checkpoints(folder):
+        with torch.serialization.safe_globals(safe_globals()):
+            state = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        for entry in buffer_entries(state).values():
+            named.update(entry["segments"])
+    return named
+
+
 def safe_globals() -> list[Any]:
     """The non-tensor globals a training checkpoint needs beyond torch's weights-only
     defaults: numpy's array reconstruction and dtypes (numpy RNG states, pending batches)."""
@@ -270,6 +382,10 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu", 
         raise CheckpointError(
             p, f"holds {what}, not a teamhoi training checkpoint (expected the keys iteration, config, learner, ...)"
         )
+    try:  # buffers kept as segment files beside it (teamhoi.train.buffer_segments)
+        resolve_segments(state, p.parent)
+    except (FileNotFoundError, RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
+        raise CheckpointError(p, f"its buffer segments do not load: {e}") from e
     return upgrade(state, p)
 
 
