@@ -15,7 +15,7 @@ ACTORS = ("a", "b", "c", "d")
 
 
 def _assembler(**kw) -> BatchAssembler:
-    a = BatchAssembler(expected_actors=len(ACTORS), actor_timeout_s=100.0, **kw)
+    a: BatchAssembler = BatchAssembler(expected_actors=len(ACTORS), actor_timeout_s=100.0, **kw)
     for x in ACTORS:
         a.register(x, 0, ["g"], now=0.0)
     for x in ACTORS:  # round 0: everyone
