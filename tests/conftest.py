@@ -6,6 +6,7 @@ parameter; no test module imports another).
   log-probs and values come from `model`, as a sampler's would;
 - `mover_scene(n, table, root_xy, yaw)`: one mover scene in MuJoCo after a reset write,
   `(model, MoverBatch, MjData, RawStateBuffers)` with the raw state read;
+- `ray_session` / `ray_session_two_cpus`: a local Ray of one / two CPUs for a test module;
 - `scrape(port)`: the text a service's Prometheus endpoint serves on loopback, and
   `metric(text, line_prefix)`: the value of the first exported line with that prefix (an
   AssertionError naming it when it is not exported).
@@ -142,14 +143,24 @@ def metric():
     return _metric
 
 
-@pytest.fixture(scope="module")
-def ray_session():
-    """A local Ray of one CPU for a test module (test_service_train.py has its own of two);
-    its workers import this repository, as the launcher's own session does."""
+def _local_ray(num_cpus: int):
+    """A local Ray whose workers import this repository, as the launcher's own session does."""
     ray = pytest.importorskip("ray")
     import services.run.launcher as launcher
 
     os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
-    ray.init(num_cpus=1, include_dashboard=False, logging_level="WARNING")
+    ray.init(num_cpus=num_cpus, include_dashboard=False, logging_level="WARNING")
     yield ray
     ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    """A local Ray of one CPU for a test module."""
+    yield from _local_ray(1)
+
+
+@pytest.fixture(scope="module")
+def ray_session_two_cpus():
+    """A local Ray of two CPUs, for a module whose runs hold two actors at once."""
+    yield from _local_ray(2)

@@ -17,53 +17,29 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 BENCH_ARGS = "--team-sizes 1,3 --envs-per-group 1 --horizon 2 --minibatch 16 --epochs 1 --demo-buffer 64 --threads 1"
-TINY_TRAIN = [
-    "envs.tables=[square]",
-    "envs.envs_per_group=1",
-    "envs.episode_length=12",
-    "ppo.horizon=4",
-    "ppo.minibatch_size=8",
-    "ppo.epochs=1",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
-    "network.max_team_size=4",
-    "checkpoint_interval=0",
-    "torch_threads=1",
-    "amp.hidden_sizes=[32,16]",
-    "amp.minibatch_size=16",
-    "amp.epochs=1",
-    "amp.replay_size=256",
-    "amp.demo_buffer_size=256",
-    "amp.demo_refresh=16",
-    "envs.team_sizes=[1,2]",
-]
 
 
-def run_check(tmp_path, steps: str, iterations: int = 1, timeout: int = 300) -> tuple[int, str]:
+def run_check(tmp_path, steps: str, timeout: int = 300, **env) -> subprocess.CompletedProcess:
+    """scripts/device-check.sh on the CPU with `STEPS=steps` and the bench's tiny sizes; `env`:
+    more of its variables (ITERATIONS, TRAIN_ARGS, or BENCH_ARGS instead of the tiny ones)."""
     bin_dir = Path(sys.executable).parent
-    env = dict(
+    base = dict(
         os.environ,
         DEVICE="cpu",
         STEPS=steps,
-        ITERATIONS=str(iterations),
         BENCH_ARGS=BENCH_ARGS,
-        TRAIN_ARGS=" ".join(["--num-actors 1"] + [f"--set {s}" for s in TINY_TRAIN]),
         OUT_DIR=str(tmp_path),
         PY=sys.executable,
         TEAMHOI=str(bin_dir / "teamhoi"),
     )
-    proc = subprocess.run(
+    return subprocess.run(
         ["bash", str(REPO / "scripts" / "device-check.sh")],
         cwd=REPO,
-        env=env,
+        env=base | env,
         capture_output=True,
         text=True,
         timeout=timeout,
     )
-    return proc.returncode, proc.stdout
 
 
 def table_rows(out: str) -> dict[str, str]:
@@ -73,8 +49,9 @@ def table_rows(out: str) -> dict[str, str]:
 
 
 def test_device_check_bench_steps_on_cpu(tmp_path):
-    rc, out = run_check(tmp_path, "bench")
-    assert rc == 0, out
+    proc = run_check(tmp_path, "bench")
+    out = proc.stdout
+    assert proc.returncode == 0, out
     assert "DEVICE=cpu" in out
     rows = table_rows(out)
     assert set(rows) == {"bench learner fp32", "bench learner bf16 autocast"}, rows
@@ -87,29 +64,19 @@ def test_device_check_bench_steps_on_cpu(tmp_path):
 
 def test_device_check_reports_a_failed_step(tmp_path):
     """A failing step shows FAIL in the table and makes the exit status non-zero."""
-    env_bad = dict(os.environ)
-    env_bad["BENCH_ARGS"] = "--team-sizes 9"  # outside 1..max-team-size: the bench refuses
-    bin_dir = Path(sys.executable).parent
-    env_bad.update(
-        DEVICE="cpu", STEPS="bench", OUT_DIR=str(tmp_path), PY=sys.executable, TEAMHOI=str(bin_dir / "teamhoi")
-    )
-    proc = subprocess.run(
-        ["bash", str(REPO / "scripts" / "device-check.sh")],
-        cwd=REPO,
-        env=env_bad,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    proc = run_check(tmp_path, "bench", timeout=120, BENCH_ARGS="--team-sizes 9")  # outside 1..max-team-size
     assert proc.returncode == 1, proc.stdout
     assert all(" FAIL " in rest for rest in table_rows(proc.stdout).values()), proc.stdout
 
 
 @pytest.mark.slow
 @pytest.mark.integration
-def test_device_check_all_steps_on_cpu(tmp_path):
-    rc, out = run_check(tmp_path, "bench,train,equivalence", iterations=1, timeout=900)
-    assert rc == 0, out
+def test_device_check_all_steps_on_cpu(tiny_overrides, tmp_path):
+    train = tiny_overrides + ["checkpoint_interval=0", "envs.team_sizes=[1,2]"]
+    train_args = " ".join(["--num-actors 1"] + [f"--set {s}" for s in train])
+    proc = run_check(tmp_path, "bench,train,equivalence", timeout=900, ITERATIONS="1", TRAIN_ARGS=train_args)
+    out = proc.stdout
+    assert proc.returncode == 0, out
     rows = table_rows(out)
     assert set(rows) == {"bench learner fp32", "bench learner bf16 autocast", "train --local", "equivalence test"}
     assert "1 of 1 iterations logged" in rows["train --local"]

@@ -16,7 +16,6 @@ from pathlib import Path
 import grpc
 import pytest
 import redis as redis_lib
-import torch
 
 from services.weights.redis_server import RedisServer, RedisTls
 from services.weights.weight_store import WeightStore
@@ -159,33 +158,14 @@ def test_redis_passwords_never_on_the_command_line(acl_redis, creds):
     assert acl_redis.password not in repr(acl_redis) and "actor" in repr(acl_redis)
 
 
-def _learner(redis_url, settings: ServiceSettings, prefix: str = PREFIX):
-    from services.learner.server import LearnerService
-    from teamhoi.config import TrainConfig
-    from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
+@pytest.fixture
+def learner(tiny_learner):
+    """A tiny learner service with `settings` (a role's credentials) under `prefix`."""
 
-    torch.manual_seed(0)
-    net = NetworkConfig(
-        proprio_dim=10,
-        action_dim=5,
-        token_dim=8,
-        tokenizer_hidden=(8,),
-        num_layers=2,
-        heads=2,
-        ffn_dim=8,
-        head_hidden=(8,),
-        max_team_size=4,
-        init="torch",
-        tokenizer_final_relu=False,
-        obs_norm_parts=["proprio"],
-    )
-    cfg = TrainConfig()
-    cfg.envs.body = "mover"  # the network's proprio width (observation bounds are the body's)
-    cfg.envs.team_sizes = [1, 2]
-    cfg.checkpoint_interval = 0
-    s = replace(settings, redis_url=redis_url, key_prefix=prefix)
-    return LearnerService(cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1).start()
+    def make(settings: ServiceSettings, prefix: str = PREFIX):
+        return tiny_learner(replace(settings, key_prefix=prefix))
+
+    return make
 
 
 def _register_request() -> service_pb2.RegisterRequest:
@@ -212,13 +192,13 @@ def _calls(address: str, token: str | None, tls: TlsFiles | None = None) -> dict
     return out
 
 
-def test_each_caller_role_calls_only_its_methods(acl_redis, creds):
+def test_each_caller_role_calls_only_its_methods(learner, acl_redis, creds):
     """A learner that holds the three callers' tokens (as the supervised child does): the
     actor's token registers and submits (an empty chunk is refused on its content, not its
     rights) but cannot ask Status; the launcher's and the operator's ask Status and nothing else."""
     launcher = ServiceSettings(redis_url=acl_redis.url, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
     learner_settings = launcher.for_role(Role.LEARNER)
-    svc = _learner(learner_settings.redis_url, learner_settings)
+    svc = learner(learner_settings)
     denied = grpc.StatusCode.PERMISSION_DENIED
     try:
         actor = _calls(svc.address, creds.tokens[Role.ACTOR])
@@ -299,7 +279,7 @@ def test_discriminator_methods_per_caller_role(creds):
     assert sorted(served) == ["AmpWindowBatch", "RegisterRequest", "StatusRequest", "StatusRequest"]
 
 
-def test_a_service_whose_redis_user_may_not_publish_fails_at_once_naming_it(acl_redis, creds):
+def test_a_service_whose_redis_user_may_not_publish_fails_at_once_naming_it(learner, acl_redis, creds):
     """A learner under another key prefix than its ACL rules (or with another role's user) is
     a configuration error: its first publication raises at start, naming the user, the keys
     and the setting, instead of retrying as it does while Redis is down."""
@@ -308,7 +288,7 @@ def test_a_service_whose_redis_user_may_not_publish_fails_at_once_naming_it(acl_
     launcher = ServiceSettings(redis_url=acl_redis.url, credentials=creds, auth_token=creds.tokens[Role.LAUNCHER])
     s = launcher.for_role(Role.LEARNER)
     with pytest.raises(WeightPermissionDenied) as e:  # the learner service's start
-        _learner(s.redis_url, s, prefix="another-prefix")
+        learner(s, prefix="another-prefix")
     errors = [(Role.LEARNER, "another-prefix", e)]
     with pytest.raises(WeightPermissionDenied) as e:  # the discriminator's user writing the policy
         WeightStore(launcher.for_role(Role.DISCRIMINATOR).redis_url, "policy", prefix=PREFIX).publish_bytes(0, b"x")
@@ -346,7 +326,7 @@ def test_no_token_in_plaintext_to_another_host():
         client_channel(address, None, "tok").close()
 
 
-def test_grpc_tls_with_the_scripts_certificates(acl_redis, creds, certs):
+def test_grpc_tls_with_the_scripts_certificates(learner, acl_redis, creds, certs):
     """The learner serves TLS with deploy/make-certs.sh's learner certificate; a client that
     trusts the script's CA calls it with its token as call credentials; a plaintext client
     gets nothing; a certificate for another name is refused."""
@@ -354,7 +334,7 @@ def test_grpc_tls_with_the_scripts_certificates(acl_redis, creds, certs):
     s = replace(
         launcher.for_role(Role.LEARNER), tls_cert=str(certs / "learner.crt"), tls_key=str(certs / "learner.key")
     )
-    svc = _learner(s.redis_url, s)
+    svc = learner(s)
     ca = TlsFiles(ca=str(certs / "ca.crt"))
     try:
         host_port = svc.address.replace("0.0.0.0", "127.0.0.1")
@@ -476,12 +456,11 @@ def test_make_certs_refuses_to_overwrite(certs):
     assert not [p for p in certs.glob("*password") if p.read_text().strip() in text]
 
 
-def test_local_run_processes_get_only_their_secrets(ray_session, tmp_path):
+def test_local_run_processes_get_only_their_secrets(ray_session, tiny_cfg, tmp_path):
     """A supervised local run with its own ACL'd redis-server trains to its end; the learner
     and discriminator children's environments hold their own Redis user and the callers'
     tokens, none of the other roles' passwords, and the actors' settings only theirs."""
     from services.run.launcher import ServiceRun
-    from tests.integration.test_service_supervised import tiny_cfg
 
     iterations = 3
     cfg = tiny_cfg(tmp_path / "run", iterations)

@@ -12,9 +12,7 @@ from dataclasses import replace
 import grpc
 import pytest
 import redis as redis_lib
-import torch
 
-from services.weights.redis_server import RedisServer
 from services.wire.auth import TlsFiles, client_channel
 from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
 from services.wire.proto import service_pb2, service_pb2_grpc, trajectory_pb2
@@ -25,41 +23,15 @@ pytestmark = pytest.mark.integration
 TOKEN = "s3cret-token"
 
 
-@pytest.fixture(scope="module")
-def redis_server():
-    with RedisServer() as r:
-        yield r
+@pytest.fixture
+def make_learner(tiny_learner):
+    """A tiny learner service on `redis_url` with `settings` (token, TLS, workers) of its own."""
 
+    def make(redis_url, limits=None, **settings):
+        s = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-auth", **settings)
+        return tiny_learner(s, limits=limits)
 
-def make_learner(redis_url, limits=None, **settings):
-    from services.learner.server import LearnerService
-    from teamhoi.config import TrainConfig
-    from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
-
-    torch.manual_seed(0)
-    net = NetworkConfig(
-        proprio_dim=10,
-        action_dim=5,
-        token_dim=8,
-        tokenizer_hidden=(8,),
-        num_layers=2,
-        heads=2,
-        ffn_dim=8,
-        head_hidden=(8,),
-        max_team_size=4,
-        init="torch",
-        tokenizer_final_relu=False,
-        obs_norm_parts=["proprio"],
-    )
-    cfg = TrainConfig()
-    cfg.envs.body = "mover"  # the network's proprio width (observation bounds are the body's)
-    cfg.envs.team_sizes = [1, 2]
-    cfg.checkpoint_interval = 0
-    s = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-auth", **settings)
-    return LearnerService(
-        cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), s, expected_actors=1, limits=limits
-    ).start()
+    return make
 
 
 def _status(address, token=None, tls=None):
@@ -67,7 +39,7 @@ def _status(address, token=None, tls=None):
         return service_pb2_grpc.LearnerStub(ch).Status(service_pb2.StatusRequest(), timeout=10)
 
 
-def test_calls_need_the_token(redis_server):
+def test_calls_need_the_token(make_learner, redis_server):
     svc = make_learner(redis_server.url, auth_token=TOKEN)
     try:
         for token, why in ((None, "missing"), ("wrong", "wrong token")):
@@ -99,7 +71,7 @@ def test_redis_needs_the_password(redis_server):
     assert redis_lib.Redis.from_url(redis_server.url).ping()
 
 
-def test_tls_from_certificate_files(redis_server, tmp_path):
+def test_tls_from_certificate_files(make_learner, redis_server, tmp_path):
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
     r = subprocess.run(
         [
@@ -177,7 +149,7 @@ class _HeldStream:
         yield self.message
 
 
-def test_the_verdict_on_a_call_without_the_token_comes_before_its_request_is_read(redis_server):
+def test_the_verdict_on_a_call_without_the_token_comes_before_its_request_is_read(make_learner, redis_server):
     """UNAUTHENTICATED arrives while the caller is still sending: the refusal reads no request
     (issue 32 item 5: a 6 MiB call without a token was read before the verdict)."""
     svc = make_learner(redis_server.url, auth_token=TOKEN)
@@ -198,7 +170,7 @@ def test_the_verdict_on_a_call_without_the_token_comes_before_its_request_is_rea
         svc.stop()
 
 
-def test_calls_beyond_the_concurrency_bound_are_refused_at_once(redis_server):
+def test_calls_beyond_the_concurrency_bound_are_refused_at_once(make_learner, redis_server):
     """A server of make_server(max_concurrent_rpcs=3) with three calls in flight answers the
     next RESOURCE_EXHAUSTED without waiting, so the requests in memory stay bounded; the
     services bound theirs at 2 x max_actors + server_workers."""

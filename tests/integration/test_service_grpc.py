@@ -16,63 +16,33 @@ import numpy as np
 import pytest
 import torch
 
-from services.weights.redis_server import RedisServer
 from services.weights.weight_store import WeightStore
 from services.wire.codec import ChunkMeta, chunk_to_proto, ndarray_to_tensor
 from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
 from services.wire.proto import service_pb2, service_pb2_grpc
 from services.wire.settings import ServiceSettings
+from teamhoi.constants import BODIES
 from teamhoi.rl.batch import RolloutChunk
+from teamhoi.rl.ppo import PPOConfig
 
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture(scope="module")
-def redis_url():
-    with RedisServer() as r:
-        yield r.url
-
-
 @pytest.fixture()
-def learner(redis_url, request):
-    from services.learner.server import LearnerService
-    from teamhoi.config import TrainConfig
-    from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
-
-    torch.manual_seed(0)
+def learner(redis_url, tiny_learner, request):
     torch.set_num_threads(1)
-    net = NetworkConfig(
-        proprio_dim=P,
-        action_dim=A,
-        token_dim=8,
-        tokenizer_hidden=(8,),
-        num_layers=2,
-        heads=2,
-        ffn_dim=8,
-        head_hidden=(8,),
-        max_team_size=4,
-        init="torch",
-        tokenizer_final_relu=False,
-        obs_norm_parts=["proprio"],
-    )
-    ppo = PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1))
-    cfg = TrainConfig()
-    cfg.envs.body = "mover"  # the network's proprio width P
-    cfg.envs.team_sizes = [1, 2, 3]
-    cfg.envs.envs_per_group = 400  # the big chunk below: the services accept what the config produces
-    cfg.checkpoint_interval = 0
     settings = replace(
         ServiceSettings(redis_url=redis_url),
         key_prefix=f"t-{request.node.name}",
         actor_timeout_s=getattr(request, "param", 120.0),
     )
-    svc = LearnerService(cfg, ppo, settings, expected_actors=1).start()
+    # the big chunk below: the services accept what the config produces
+    svc = tiny_learner(settings, (1, 2, 3), ["envs.envs_per_group=400"])
     yield svc
     svc.stop()
 
 
-P, A = 10, 5  # proprio / action widths of the tiny network below: the mover body's (cfg.envs.body)
+P, A = BODIES["mover"].proprio_dim, BODIES["mover"].action_dim  # tiny_learner's network's widths
 
 
 def make_chunk(T=4, E=3, n=2, seed=0, policy_version=0) -> RolloutChunk:
@@ -297,40 +267,16 @@ def test_registration_that_never_delivers_costs_nothing(learner):
         assert "teamhoi_learner_evicted_registrations_total 2.0" in text
 
 
-def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tmp_path):
+def test_non_finite_update_is_rolled_back_and_never_published(redis_url, tiny_learner, tmp_path):
     """Poisoning guard (docs/reliability.md): an update that leaves any weight non-finite (here a
     learning rate that overflows float32) is rolled back and counted; the version still
     advances, carrying the previous weights, and what is published and checkpointed is finite."""
-    from services.learner.server import LearnerService
-    from teamhoi.config import TrainConfig
-    from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
     from teamhoi.train.checkpoint import load_latest
 
-    torch.manual_seed(0)
-    net = NetworkConfig(
-        proprio_dim=P,
-        action_dim=A,
-        token_dim=8,
-        tokenizer_hidden=(8,),
-        num_layers=2,
-        heads=2,
-        ffn_dim=8,
-        head_hidden=(8,),
-        max_team_size=4,
-        init="torch",
-        tokenizer_final_relu=False,
-        obs_norm_parts=["proprio"],
-    )
     diverging = PPOConfig(minibatch_size=64, epochs=3)
     diverging.learning_rate = 1e30  # past the config's limit on purpose: the update must blow up
-    ppo = PPOLearner(net, diverging)
-    cfg = TrainConfig()
-    cfg.envs.body = "mover"  # the network's proprio width P
-    cfg.envs.team_sizes = [1, 2]
-    cfg.checkpoint_interval = 1
     settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-rollback")
-    svc = LearnerService(cfg, ppo, settings, expected_actors=1, run_dir=tmp_path).start()
+    svc = tiny_learner(settings, (1, 2), ["checkpoint_interval=1"], ppo=diverging, run_dir=tmp_path)
     try:
         ch, stub = _stub(svc)
         with ch:
@@ -369,44 +315,18 @@ def _tmpfs(path, size: str):
     return path
 
 
-def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tmp_path):
+def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tiny_learner, tmp_path):
     """The learner's run folder on a 3 MiB tmpfs: the checkpoint of update 1 is written, then the
     disk is filled; the checkpoint of update 2 fails (warning + teamhoi_learner_checkpoint_failures_
     total), training goes on to update 3, and the newest loadable checkpoint is still update 1's."""
     import subprocess
 
-    from services.learner.server import LearnerService
-    from teamhoi.config import TrainConfig
-    from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
     from teamhoi.train.checkpoint import list_checkpoints, load_latest
 
     disk = _tmpfs(tmp_path / "disk", "3m")
     try:
-        torch.manual_seed(0)
-        net = NetworkConfig(
-            proprio_dim=P,
-            action_dim=A,
-            token_dim=8,
-            tokenizer_hidden=(8,),
-            num_layers=2,
-            heads=2,
-            ffn_dim=8,
-            head_hidden=(8,),
-            max_team_size=4,
-            init="torch",
-            tokenizer_final_relu=False,
-            obs_norm_parts=["proprio"],
-        )
-        cfg = TrainConfig()
-        cfg.envs.body = "mover"  # the network's proprio width P
-        cfg.envs.team_sizes = [1]
-        cfg.checkpoint_interval = 1
-        cfg.keep_checkpoints = 3
         settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-disk")
-        svc = LearnerService(
-            cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), settings, expected_actors=1, run_dir=disk
-        ).start()
+        svc = tiny_learner(settings, (1,), ["checkpoint_interval=1", "keep_checkpoints=3"], run_dir=disk)
         try:
             ch, stub = _stub(svc)
             with ch:
@@ -462,38 +382,13 @@ def test_checkpoint_write_killed_midway_leaves_previous_loadable(tmp_path):
     assert state["iteration"] == 1 and torch.equal(state["w"], torch.ones(4))
 
 
-def test_time_based_checkpoints(redis_url, tmp_path):
+def test_time_based_checkpoints(redis_url, tiny_learner, tmp_path):
     """checkpoint_interval 0 (no iteration checkpoints) but checkpoint_every_s: the update after
     that much time is checkpointed."""
-    from services.learner.server import LearnerService
-    from teamhoi.config import TrainConfig
-    from teamhoi.nn.actor_critic import NetworkConfig
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
     from teamhoi.train.checkpoint import list_checkpoints
 
-    net = NetworkConfig(
-        proprio_dim=P,
-        action_dim=A,
-        token_dim=8,
-        tokenizer_hidden=(8,),
-        num_layers=2,
-        heads=2,
-        ffn_dim=8,
-        head_hidden=(8,),
-        max_team_size=4,
-        init="torch",
-        tokenizer_final_relu=False,
-        obs_norm_parts=["proprio"],
-    )
-    cfg = TrainConfig()
-    cfg.envs.body = "mover"  # the network's proprio width P
-    cfg.envs.team_sizes = [1]
-    cfg.checkpoint_interval = 0
     settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-timeckpt", checkpoint_every_s=5.0)
-    svc = LearnerService(
-        cfg, PPOLearner(net, PPOConfig(minibatch_size=64, epochs=1)), settings, expected_actors=1, run_dir=tmp_path
-    )
-    svc.start()
+    svc = tiny_learner(settings, (1,), run_dir=tmp_path)
     try:
         ch, stub = _stub(svc)
         with ch:

@@ -4,7 +4,8 @@ supervisor, SIGKILLed for real mid-run; `python -m services.learner` restarted o
 folder resumes at its checkpoint; a crash loop ends with a clear error.
 
 The run test shares nothing with test_service_train.py (own Ray session, own redis-server);
-it uses the smoke preset shrunk as there and a handful of iterations.
+it uses the same shrunk smoke preset (tests/integration/conftest.py `tiny_cfg`) and a handful
+of iterations.
 """
 
 from __future__ import annotations
@@ -25,42 +26,9 @@ from services.wire.settings import ServiceSettings
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
-TINY = [
-    "envs.tables=[square]",
-    "envs.envs_per_group=1",
-    "envs.episode_length=12",
-    "ppo.horizon=4",
-    "ppo.minibatch_size=8",
-    "ppo.epochs=1",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
-    "network.max_team_size=4",
-    "torch_threads=1",
-    "amp.hidden_sizes=[32,16]",
-    "amp.minibatch_size=16",
-    "amp.epochs=1",
-    "amp.replay_size=256",
-    "amp.demo_buffer_size=256",
-    "amp.demo_refresh=16",
-    "amp.replay_keep_prob=0.5",
-]
 
 
-def tiny_cfg(out, iterations, **extra):
-    from teamhoi.config import load_config
-
-    over = (
-        TINY
-        + ["envs.team_sizes=[1,2]", f"iterations={iterations}", f"output_dir={out}"]
-        + [f"{k}={v}" for k, v in extra.items()]
-    )
-    return load_config("smoke", overrides=over)
-
-
-def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_session, tmp_path):
+def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_session, tiny_cfg, tmp_path):
     """SIGKILL of the learner process after update 3, then of the discriminator's once the
     restarted learner is at update 4 (checkpoints every 2 updates): each is restarted from its newest checkpoint, the run
     reaches its last iteration, at most one checkpoint interval is redone, and the sample
@@ -68,7 +36,7 @@ def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_sessio
     from services.run.launcher import ServiceRun
 
     iterations, interval = 8, 2
-    cfg = tiny_cfg(tmp_path / "run", iterations, checkpoint_interval=interval)
+    cfg = tiny_cfg(tmp_path / "run", iterations=iterations, checkpoint_interval=interval)
     with RedisServer() as redis:
         settings = ServiceSettings(redis_url=redis.url, key_prefix="supervised")
         run = ServiceRun(cfg, settings, [[1, 2]], run_dir=tmp_path / "run", manage_ray=False, supervised=True)
@@ -130,12 +98,11 @@ def test_learner_then_discriminator_sigkilled_mid_run(scrape, metric, ray_sessio
     assert c.invalid == 0 and d.invalid == 0
 
 
-def _learner_checkpoint(run_dir: Path, version: int, samples: int):
-    """A learner checkpoint at `version`, as the service writes it."""
+def _learner_checkpoint(cfg, run_dir: Path, version: int, samples: int):
+    """A learner checkpoint of `cfg` at `version`, as the service writes it."""
     from services.update.learners import build_run_learners
     from teamhoi.train.checkpoint import save_checkpoint
 
-    cfg = tiny_cfg(run_dir, iterations=10)
     built = build_run_learners(cfg)
     built.ppo.policy_version = version
     save_checkpoint(
@@ -158,7 +125,9 @@ def _learner_checkpoint(run_dir: Path, version: int, samples: int):
     return cfg
 
 
-def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(scrape, metric, tmp_path):
+def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(
+    scrape, metric, tiny_cfg, tiny_overrides, tmp_path
+):
     """`python -m services.learner` on a folder with a checkpoint at v3, against a Redis that an
     earlier incarnation left at v5: it serves v3 (not v0), publishes v3 with v4, v5 deleted,
     its counters and Prometheus counters continue from the checkpoint; SIGKILLed and started
@@ -169,7 +138,7 @@ def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(scrap
     from services.weights.weight_store import WeightStore
 
     run_dir = tmp_path / "run"
-    _learner_checkpoint(run_dir, version=3, samples=123)
+    _learner_checkpoint(tiny_cfg(run_dir, iterations=10), run_dir, version=3, samples=123)
     with RedisServer() as redis:
         store = WeightStore(redis.url, "policy", prefix="restart", keep=3)
         for v in (3, 4, 5):  # what the dead incarnation had published
@@ -194,7 +163,7 @@ def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(scrap
             "smoke",
             "--output",
             str(run_dir),
-            *[a for o in TINY + ["envs.team_sizes=[1,2]", "iterations=10"] for a in ("--set", o)],
+            *[a for o in tiny_overrides + ["envs.team_sizes=[1,2]", "iterations=10"] for a in ("--set", o)],
         ]
         for attempt in range(2):
             p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -16,6 +16,7 @@ slow part); every test uses its own Redis key prefix.
 
 from __future__ import annotations
 
+import functools
 import os
 import signal
 import time
@@ -31,58 +32,11 @@ from services.wire.settings import ServiceSettings
 
 pytestmark = pytest.mark.integration
 
-TINY = [
-    "envs.tables=[square]",
-    "envs.envs_per_group=1",
-    "envs.episode_length=12",
-    "ppo.horizon=4",
-    "ppo.minibatch_size=8",
-    "ppo.epochs=1",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
-    "network.max_team_size=4",
-    "checkpoint_interval=0",
-    "torch_threads=1",
-    "amp.hidden_sizes=[32,16]",
-    "amp.minibatch_size=16",
-    "amp.epochs=1",
-    "amp.replay_size=256",
-    "amp.demo_buffer_size=256",
-    "amp.demo_refresh=16",
-    "amp.replay_keep_prob=0.5",
-]
 
-
-def tiny_cfg(tmp_path, team_sizes, iterations, **extra):
-    from teamhoi.config import load_config
-
-    over = (
-        TINY
-        + [f"envs.team_sizes={list(team_sizes)}", f"iterations={iterations}", f"output_dir={tmp_path}"]
-        + [f"{k}={v}" for k, v in extra.items()]
-    )
-    return load_config("smoke", overrides=over)
-
-
-@pytest.fixture(scope="module")
-def ray_session():
-    ray = pytest.importorskip("ray")
-    import services.run.launcher as launcher
-
-    # Workers must import this repository (the launcher does the same for its own session).
-    os.environ["PYTHONPATH"] = os.pathsep.join([str(launcher.REPO_ROOT), os.environ.get("PYTHONPATH", "")])
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    yield ray
-    ray.shutdown()
-
-
-@pytest.fixture(scope="module")
-def redis_url():
-    with RedisServer() as r:
-        yield r.url
+@pytest.fixture
+def tiny_cfg(tiny_cfg):
+    """The shared shrunk smoke preset without iteration checkpoints (none of these runs resumes)."""
+    return functools.partial(tiny_cfg, checkpoint_interval=0)
 
 
 def service_run(cfg, redis_url, actor_team_sizes, prefix, **settings):
@@ -92,14 +46,14 @@ def service_run(cfg, redis_url, actor_team_sizes, prefix, **settings):
     return ServiceRun(cfg, s, actor_team_sizes, manage_ray=False)
 
 
-def test_two_actors_three_iterations(scrape, metric, ray_session, redis_url, tmp_path):
+def test_two_actors_three_iterations(scrape, metric, ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     cfg = tiny_cfg(tmp_path, [1, 2, 3, 4], iterations=3)
     groups = {"actor-0": [1, 2, 3], "actor-1": [2, 4]}
     run = service_run(cfg, redis_url, list(groups.values()), "accept")
     try:
         run.start()
         run.run_until(3, timeout_s=240)
-        actor_status = ray_session.get([a.status.remote() for a in run.actors], timeout=30)
+        actor_status = ray_session_two_cpus.get([a.status.remote() for a in run.actors], timeout=30)
         learner_text = scrape(run.learner.metrics_server.port)
         disc_text = scrape(run.disc.metrics_server.port)
     finally:
@@ -138,7 +92,7 @@ def test_two_actors_three_iterations(scrape, metric, ray_session, redis_url, tmp
     )
 
 
-def test_killed_actor_is_restarted_and_training_continues(ray_session, redis_url, tmp_path):
+def test_killed_actor_is_restarted_and_training_continues(ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     """One actor SIGKILLed 5 times in one run (docs/reliability.md): Ray restarts it each time,
     training goes on, and no chunk is counted twice."""
     cfg = tiny_cfg(tmp_path, [1, 2], iterations=7)
@@ -148,7 +102,7 @@ def test_killed_actor_is_restarted_and_training_continues(ray_session, redis_url
     def kill(r):  # one kill per update from update 1 on, until 5 kills
         if len(kills) < 5 and r.learner.counters.updates >= len(kills) + 1:
             try:
-                pid = ray_session.get(r.actors[1].pid.remote(), timeout=60)
+                pid = ray_session_two_cpus.get(r.actors[1].pid.remote(), timeout=60)
             except Exception:  # still restarting from the previous kill
                 return
             if pid not in kills:
@@ -158,7 +112,7 @@ def test_killed_actor_is_restarted_and_training_continues(ray_session, redis_url
     try:
         run.start()
         run.run_until(7, on_tick=kill, timeout_s=420)
-        status = ray_session.get(run.actors[1].status.remote(), timeout=60)
+        status = ray_session_two_cpus.get(run.actors[1].status.remote(), timeout=60)
     finally:
         run.stop()
     assert len(kills) == 5, kills
@@ -172,7 +126,7 @@ def test_killed_actor_is_restarted_and_training_continues(ray_session, redis_url
     assert run.learner.assembler.timed_out_total == 0
 
 
-def test_policy_lag_one_trains_with_bounded_lag(ray_session, redis_url, tmp_path):
+def test_policy_lag_one_trains_with_bounded_lag(ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     cfg = tiny_cfg(tmp_path, [1, 2], iterations=4, max_policy_lag=1)
     run = service_run(cfg, redis_url, [[1, 2], [2]], "lag")
     try:
@@ -186,7 +140,7 @@ def test_policy_lag_one_trains_with_bounded_lag(ray_session, redis_url, tmp_path
     assert max(lags) <= 1 and all(h["service/chunks"] == 3 for h in run.learner.stats_history)
 
 
-def test_first_iteration_matches_single_process(ray_session, redis_url, tmp_path):
+def test_first_iteration_matches_single_process(ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     """TEAMHOI_TEST_DEVICE (default cpu): the learners' device in both runs
     (scripts/device-check.sh runs this test on cuda)."""
     from teamhoi.train.single_process import SingleProcessTrainer
@@ -238,7 +192,7 @@ def _register_fake(svc, token: str, groups) -> None:
         stub_cls(ch).Register(req, timeout=10)
 
 
-def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
+def test_fake_registrations_hold_no_round(ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     """issue 32 item 2: a fake actor registered with the learner and with the discriminator
     before every update (actor_timeout_s 120 s) costs no round a deadline: the run ends with
     every update, no actor is timed out, and no round waited anywhere near 120 s."""
@@ -278,7 +232,9 @@ def test_fake_registrations_hold_no_round(ray_session, redis_url, tmp_path):
         assert below["60.0"] == below["+Inf"] == 4, (name, below)
 
 
-def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url, tmp_path, monkeypatch, scrape, metric):
+def test_slow_discriminator_is_back_pressure_not_the_end(
+    ray_session_two_cpus, redis_url, tmp_path, monkeypatch, scrape, metric, tiny_cfg
+):
     """issue 32 item 2: a discriminator slower than the learner (its updates delayed, at most
     1 round buffered ahead) holds the actors back (RESOURCE_EXHAUSTED with a retry-after,
     which they wait on) instead of ending their loops: the run ends with every update of both
@@ -323,7 +279,7 @@ def test_slow_discriminator_is_back_pressure_not_the_end(ray_session, redis_url,
     assert all(h["service/outlier_chunks"] == 0 for h in run.learner.stats_history)
 
 
-def test_redis_killed_and_restarted_mid_run(scrape, metric, ray_session, tmp_path):
+def test_redis_killed_and_restarted_mid_run(scrape, metric, ray_session_two_cpus, tmp_path, tiny_cfg):
     server = RedisServer().start()
     port, password = server.port, server.password
     cfg = tiny_cfg(tmp_path, [1, 2], iterations=6)
@@ -359,7 +315,7 @@ def test_redis_killed_and_restarted_mid_run(scrape, metric, ray_session, tmp_pat
     assert run.learner.counters.invalid == 0
 
 
-def test_flushall_mid_run(scrape, metric, ray_session, tmp_path):
+def test_flushall_mid_run(scrape, metric, ray_session_two_cpus, tmp_path, tiny_cfg):
     with RedisServer() as server:
         cfg = tiny_cfg(tmp_path, [1, 2], iterations=5)
         run = service_run(cfg, server.url, [[1, 2]], "flush")
@@ -386,7 +342,7 @@ def test_flushall_mid_run(scrape, metric, ray_session, tmp_path):
 # ---------------------------------------------------------------------------- trainer callbacks
 
 
-def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, redis_url, tmp_path):
+def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     """Polyak averaging and snapshot selection (teamhoi.train.callbacks) run in the learner
     service after every update as in the single-process trainer: the same judged episodes
     (sent by the actor with each group's chunk), the average in the learner checkpoint, the
@@ -438,7 +394,7 @@ def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session, red
 # trainer's (same seed, max_policy_lag 0), as the one-process service's does above.
 
 
-def test_first_iteration_with_two_replicas_matches_single_process(ray_session, redis_url, tmp_path):
+def test_first_iteration_with_two_replicas_matches_single_process(ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     from teamhoi.train.single_process import SingleProcessTrainer
 
     cfg = tiny_cfg(tmp_path / "svc", [1, 2], iterations=1, seed=3, **{"learner.replicas": 2, "amp.replicas": 2})
