@@ -59,6 +59,17 @@ OBS_PARTS: tuple[str, ...] = ("proprio", "object", "goal", "teammates")
 
 
 @dataclass(frozen=True)
+class BodyMirror:
+    """A body's left-right reflection (teamhoi.nn.mirror): out[..., i] = x[..., perm[i]] * sign[i]
+    on its proprio values and on its actions."""
+
+    proprio_perm: tuple[int, ...]
+    proprio_sign: tuple[float, ...]
+    action_perm: tuple[int, ...]
+    action_sign: tuple[float, ...]
+
+
+@dataclass(frozen=True)
 class BodyKind:
     """What the layers above the simulation need to know of an agent body, without MuJoCo:
     every per-body decision (the config's checks, the AMP services, the evaluation's
@@ -71,7 +82,7 @@ class BodyKind:
     proprio_dim: int  # P of AgentObs.proprio (spec 4.1 for the humanoid)
     has_amp: bool  # the AMP style prior applies (spec 6): AMP frames, discriminators and their service
     skeleton: bool  # the humanoid skeleton: one BVH per agent, dof/body arrays in scene.npz (motions export)
-    mirror: bool  # a left/right map of its proprio and actions exists (network.mirror_symmetry, teamhoi.nn.mirror)
+    mirror: BodyMirror | None  # its left/right map, where one exists (network.mirror_symmetry, teamhoi.nn.mirror)
     planar_actions: bool  # actions 0 and 1 are planar velocities (ppo.team_noise_frame 'table')
     help: str
 
@@ -79,6 +90,15 @@ class BodyKind:
 # The mover's widths (teamhoi.sim.mover: velocity commands, heading-frame proprioception).
 MOVER_ACTION_DIM = 4
 MOVER_PROPRIO_DIM = 10
+MOVER_MIRROR = BodyMirror(
+    # proprio: v_fwd, v_left, yaw rate | left hand xyz | right hand xyz | hand slide rate; the
+    # heading frame's y is negated and the hands swap
+    proprio_perm=(0, 1, 2, 6, 7, 8, 3, 4, 5, 9),
+    proprio_sign=(1.0, -1.0, -1.0, 1.0, -1.0, 1.0, 1.0, -1.0, 1.0, 1.0),
+    # action: forward, leftward, yaw rate, hand height
+    action_perm=(0, 1, 2, 3),
+    action_sign=(1.0, -1.0, -1.0, 1.0),
+)
 
 # Agent bodies, the one registry: "humanoid" is the product (spec 1); "mover" the point-mass
 # test body. teamhoi.sim.bodies checks at import that every entry has exactly one simulation.
@@ -91,7 +111,7 @@ BODIES: dict[str, BodyKind] = {
             proprio_dim=HUMANOID_PROPRIO_DIM,
             has_amp=True,
             skeleton=True,
-            mirror=False,
+            mirror=None,  # the left/right bodies and joints' map is not implemented
             planar_actions=False,
             help="the AMP humanoid (spec 1): 28 PD targets, style reward",
         ),
@@ -101,7 +121,7 @@ BODIES: dict[str, BodyKind] = {
             proprio_dim=MOVER_PROPRIO_DIM,
             has_amp=False,
             skeleton=False,
-            mirror=True,
+            mirror=MOVER_MIRROR,
             planar_actions=True,
             help="fast point-mass test body without AMP: style reward 0",
         ),

@@ -96,13 +96,12 @@ def _blobs(preset: str, dtype: str) -> tuple[bytes, bytes]:
     from services.weights.weight_store import cast_for_inference, encode_state_dict
     from teamhoi.config import PRESETS
     from teamhoi.rl.rollout import build_actor_critic, build_inference_discriminators
-    from teamhoi.sim.humanoid import HumanoidBatch
-    from teamhoi.sim.mover import MoverBatch
+    from teamhoi.sim.bodies import body_class
 
     if preset not in PRESETS:
         raise SystemExit(f"bench fanout: unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
     cfg = PRESETS[preset]()
-    body = {"humanoid": HumanoidBatch, "mover": MoverBatch}[cfg.envs.body]
+    body = body_class(cfg.envs.body)
     model = build_actor_critic(cfg, body.proprio_dim, body.action_dim)
     policy, _ = encode_state_dict(cast_for_inference(model.inference_state_dict(), dtype))
     discs = b""

@@ -40,6 +40,7 @@ import os
 import time
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
+from teamhoi.constants import BODY_KINDS
 
 RLLIB_MODULES = ("teamhoi", "ppo-mlp")
 
@@ -64,9 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help="config override (repeatable)"
     )
     parser.add_argument("--table", default="round", help="table name (assets/tables), default round")
-    parser.add_argument(
-        "--body", default="humanoid", choices=["humanoid", "mover"], help="agent body (default humanoid)"
-    )
+    parser.add_argument("--body", default="humanoid", choices=list(BODY_KINDS), help="agent body (default humanoid)")
     parser.add_argument(
         "--rllib-module",
         default="teamhoi",

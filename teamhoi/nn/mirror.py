@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from teamhoi.constants import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM
+from teamhoi.constants import BODIES, GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, body_kind
 from teamhoi.task.geometry import NUM_PERIMETER_POINTS
 
 
@@ -71,10 +71,19 @@ def object_mirror(k: int = NUM_PERIMETER_POINTS) -> tuple[np.ndarray, np.ndarray
 GOAL_MIRROR = _signed([0, 1, 2], [1.0, -1.0, 1.0])  # target - centre in the heading frame
 # angle | offset x, y | relative heading 6D: R x-axis (cos, sin, 0), R z-axis (0, 0, 1)
 TEAMMATE_MIRROR = _signed(list(range(TEAMMATE_DIM)), [-1.0, 1.0, -1.0, 1.0, -1.0, 1.0, 1.0, 1.0, 1.0])
-# mover proprio: v_fwd, v_left, yaw rate | left hand xyz | right hand xyz | hand slide rate
-MOVER_PROPRIO_MIRROR = _signed([0, 1, 2, 6, 7, 8, 3, 4, 5, 9], [1, -1, -1, 1, -1, 1, 1, -1, 1, 1])
-# mover action: forward, leftward, yaw rate, hand height
-MOVER_ACTION_MIRROR = _signed([0, 1, 2, 3], [1.0, -1.0, -1.0, 1.0])
+
+
+def body_maps(body: str) -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """(perm, sign) of the registered body's proprio and of its actions (its BodyKind.mirror);
+    ValueError naming the bodies that have one otherwise."""
+    mirror = body_kind(body).mirror
+    if mirror is None:
+        mirrored = [k for k, b in BODIES.items() if b.mirror is not None]
+        raise ValueError(f"mirror symmetry: body must be one of {mirrored} (a left/right map), got {body!r}")
+    return (
+        _signed(list(mirror.proprio_perm), list(mirror.proprio_sign)),
+        _signed(list(mirror.action_perm), list(mirror.action_sign)),
+    )
 
 
 class SignedPermutation(nn.Module):
@@ -101,15 +110,10 @@ class ObservationMirror(nn.Module):
 
     def __init__(self, body: str, proprio_dim: int, action_dim: int):
         super().__init__()
-        if body != "mover":
-            raise ValueError(
-                f"mirror symmetry: body must be 'mover' (the humanoid's left/right map is not "
-                f"implemented), got {body!r}"
-            )
-        pm, am = MOVER_PROPRIO_MIRROR, MOVER_ACTION_MIRROR
+        pm, am = body_maps(body)
         if proprio_dim != len(pm[0]) or action_dim != len(am[0]):
             raise ValueError(
-                f"mirror symmetry 'mover' needs proprio_dim {len(pm[0])} and action_dim "
+                f"mirror symmetry {body!r} needs proprio_dim {len(pm[0])} and action_dim "
                 f"{len(am[0])}, got {proprio_dim} and {action_dim}"
             )
         self.proprio = SignedPermutation(*pm)

@@ -22,16 +22,20 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from teamhoi.constants import HUMANOID_PROPRIO_DIM, OBS_PARTS
+from teamhoi.constants import BODIES, HUMANOID_PROPRIO_DIM, OBS_PARTS
 from teamhoi.schema import ConfigError, validate_fields, with_run_values
 from teamhoi.schema import config_field as _f
 
 ARCHITECTURES: tuple[str, ...] = ("teamhoi", "coohoi_star")
 TEAMMATE_PADDINGS: tuple[str, ...] = ("mask", "zero")
 INITS: tuple[str, ...] = ("reference", "torch")
-# The one body whose left-right reflection is implemented (teamhoi.nn.mirror); a stored config
-# names it, or "none".
-MIRROR_BODY = "mover"
+# The one registered body with a left-right reflection (BodyKind.mirror, teamhoi.nn.mirror):
+# a network config does not name its body, so a stored one names this body, or "none". A
+# second mirrored body needs the network's body in its config first.
+_MIRRORED = [k for k, b in BODIES.items() if b.mirror is not None]
+if len(_MIRRORED) != 1:
+    raise ImportError(f"network.mirror_symmetry assumes one mirrored body; teamhoi.constants.BODIES has {_MIRRORED}")
+MIRROR_BODY = _MIRRORED[0]
 STORED_MIRROR = {"none": False, MIRROR_BODY: True}
 # Values of the fields a stored network config may lack (written before the field existed):
 # the defaults its network was built with then. Every other field's default is unchanged.

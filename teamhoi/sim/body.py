@@ -58,6 +58,7 @@ class AgentBody(abc.ABC):
     proprio_dim: ClassVar[int]  # P of AgentObs.proprio (E, n, P)
     touch_body_names: ClassVar[tuple[str, ...]]  # per agent, without the "a{i}/" prefix
     has_amp: ClassVar[bool]  # True: AgentKinematics.body is set and AMP frames exist
+    travel_speed: ClassVar[float]  # m/s over the ground at most (observation bounds: world reach)
 
     model: mujoco.MjModel
     layout: Any
@@ -105,6 +106,12 @@ class AgentBody(abc.ABC):
         """One environment's reset state (spec 3): agent i's root at root_xy[i] (n, 2) facing
         yaw[i] (n,), at rest in its default pose; the table upright at table_pos (3,), at
         rest; the kinematics refreshed so the state can be read at once."""
+
+    @staticmethod
+    @abc.abstractmethod
+    def proprio_bounds() -> np.ndarray:
+        """(proprio_dim,) |x| <= b per element of its proprioception, from what its physics can
+        reach (teamhoi.sim.reach; teamhoi.task.observation_bounds)."""
 
     # ---- export of a recorded episode -----------------------------------------------------------
 

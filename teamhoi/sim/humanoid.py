@@ -32,6 +32,7 @@ from teamhoi.constants import BODIES, BodyKind
 from teamhoi.sim import humanoid_spec as hs
 from teamhoi.sim.body import AgentBody, replay_kinematics
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics, wxyz_to_xyzw
+from teamhoi.sim.reach import ANGULAR_SPEED_MAX, EPS, LINEAR_SPEED_MAX, ROOT_HEIGHT_MAX, skeleton_extent
 from teamhoi.sim.scene import HumanoidLayout, PhysicsSetting, humanoid_layout, humanoid_spec
 from teamhoi.sim.state import AgentKinematics, BodyState
 
@@ -74,10 +75,25 @@ class HumanoidBatch(AgentBody):
     # spec 10: hands and forearms count as touching the table
     touch_body_names: ClassVar[tuple[str, ...]] = ("left_hand", "right_hand", "left_lower_arm", "right_lower_arm")
     has_amp: ClassVar[bool] = kind.has_amp
+    travel_speed: ClassVar[float] = 10.0  # m/s, a sprinter's; the carrying task walks at about 1 m/s
 
     model: mujoco.MjModel
     layout: HumanoidLayout
     num_envs: int
+
+    @staticmethod
+    def proprio_bounds() -> np.ndarray:
+        # root height | body positions relative to the root | rotations 6D | linear and angular velocities
+        n = hs.NUM_BODIES
+        return np.concatenate(
+            [
+                [ROOT_HEIGHT_MAX],
+                np.full(3 * (n - 1), skeleton_extent()),
+                np.full(6 * n, 1.0 + EPS),
+                np.full(3 * n, LINEAR_SPEED_MAX),
+                np.full(3 * n, ANGULAR_SPEED_MAX),
+            ]
+        )
 
     @staticmethod
     def agent_spec() -> mujoco.MjSpec:

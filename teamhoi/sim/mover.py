@@ -35,6 +35,7 @@ constant to 2 x timestep) the movers cannot lift the table (docs/results/README.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -45,6 +46,7 @@ from teamhoi import rotations as rot
 from teamhoi.constants import BODIES, MOVER_ACTION_DIM, MOVER_PROPRIO_DIM, BodyKind
 from teamhoi.sim.body import AgentBody, replay_kinematics
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics
+from teamhoi.sim.reach import BODY_MARGIN, VELOCITY_MARGIN
 from teamhoi.sim.scene import PhysicsSetting, agent_prefix, table_indices
 from teamhoi.sim.state import AgentKinematics
 
@@ -205,10 +207,26 @@ class MoverBatch(AgentBody):
     proprio_dim: ClassVar[int] = kind.proprio_dim  # MOVER_PROPRIO_DIM
     touch_body_names: ClassVar[tuple[str, ...]] = ("left_hand", "right_hand")  # the hand spheres
     has_amp: ClassVar[bool] = kind.has_amp  # False: no style prior, amp_window is None
+    travel_speed: ClassVar[float] = MAX_SPEED
 
     model: mujoco.MjModel
     layout: MoverLayout
     num_envs: int
+
+    @staticmethod
+    def proprio_bounds() -> np.ndarray:
+        # root velocity xy (2), yaw rate (1), both hands relative to the root (6), hand slide rate (1)
+        hand_reach = BODY_MARGIN * (
+            math.hypot(HAND_FORWARD, HAND_HALF_SEPARATION) + HAND_HEIGHT_DEFAULT + HAND_HEIGHT_RANGE
+        )
+        return np.concatenate(
+            [
+                np.full(2, VELOCITY_MARGIN * MAX_SPEED),
+                [VELOCITY_MARGIN * MAX_YAW_RATE],
+                np.full(6, hand_reach),
+                [VELOCITY_MARGIN * HAND_TARGET_MAX_LEAD / (1 / 60.0)],
+            ]
+        )
 
     @staticmethod
     def agent_spec() -> mujoco.MjSpec:

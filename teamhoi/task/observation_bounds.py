@@ -25,7 +25,9 @@ each element is bounded by what produces it, with a margin:
 - AMP frames (spec 6): the same figures per feature slice, capped by the configured agent
   frame clip.
 
-Pure data and numpy: no sockets, no MuJoCo model is built.
+Each body's proprio bounds and top speed are its simulation's (`AgentBody.proprio_bounds`,
+`travel_speed`; the figures in teamhoi.sim.reach). Pure data and numpy: no sockets, no MuJoCo
+model is built.
 """
 
 from __future__ import annotations
@@ -35,29 +37,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teamhoi.constants import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, goal_multiplier
+from teamhoi.constants import EPISODE_LENGTH, GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, goal_multiplier
 from teamhoi.sim import humanoid_spec as hs
+from teamhoi.sim.bodies import body_class
+from teamhoi.sim.reach import ANGULAR_SPEED_MAX, EPS, LINEAR_SPEED_MAX, ROOT_HEIGHT_MAX, skeleton_extent
+from teamhoi.sim.tables import load_table
 
-EPS = 1e-3  # rounding of float32 unit vectors and angles
-BODY_MARGIN = 1.25
-ROOT_HEIGHT_MAX = 3.0  # m; standing root 0.89 m (spec 1)
-LINEAR_SPEED_MAX = 100.0  # m/s of any humanoid body
-ANGULAR_SPEED_MAX = 500.0  # rad/s of any humanoid body; joint velocities: twice (relative of two bodies)
-HUMANOID_TRAVEL_SPEED = 10.0  # m/s, a sprinter's; the carrying task walks at about 1 m/s
-VELOCITY_MARGIN = 4.0  # x the mover's actuated limits
 TRAVEL_MARGIN = 2.0
 SPAWN_RADIUS = 8.0  # spec 3 (teamhoi.task.env.SPAWN_RADIUS)
 GOAL_DISTANCE_MAX = 10.0  # spec 3 (teamhoi.task.env.GOAL_DIST_RANGE)
 CONTROL_DT = 1.0 / 30.0  # spec 1
-
-
-def longest_chain() -> float:
-    """Upper bound of any humanoid body's distance from the root: the sum of the link offsets
-    on its path to the root (the triangle inequality; the links are rigid)."""
-    lengths = np.zeros(hs.NUM_BODIES)
-    for b in range(1, hs.NUM_BODIES):
-        lengths[b] = lengths[hs.BODY_PARENTS[b]] + float(np.linalg.norm(hs.BODY_OFFSETS[b]))
-    return float(lengths.max())
 
 
 @dataclass(frozen=True)
@@ -81,36 +70,6 @@ class ObservationBounds:
         return getattr(self, name)
 
 
-def _humanoid_proprio(extent: float) -> np.ndarray:
-    n = hs.NUM_BODIES
-    return np.concatenate(
-        [
-            [ROOT_HEIGHT_MAX],
-            np.full(3 * (n - 1), extent),
-            np.full(6 * n, 1.0 + EPS),
-            np.full(3 * n, LINEAR_SPEED_MAX),
-            np.full(3 * n, ANGULAR_SPEED_MAX),
-        ]
-    )
-
-
-def _mover_proprio() -> np.ndarray:
-    from teamhoi.sim import mover
-
-    # root velocity xy (2), yaw rate (1), both hands relative to the root (6), hand slide rate (1)
-    hand_reach = BODY_MARGIN * (
-        math.hypot(mover.HAND_FORWARD, mover.HAND_HALF_SEPARATION) + mover.HAND_HEIGHT_DEFAULT + mover.HAND_HEIGHT_RANGE
-    )
-    return np.concatenate(
-        [
-            np.full(2, VELOCITY_MARGIN * mover.MAX_SPEED),
-            [VELOCITY_MARGIN * mover.MAX_YAW_RATE],
-            np.full(6, hand_reach),
-            [VELOCITY_MARGIN * mover.HAND_TARGET_MAX_LEAD / (1 / 60.0)],
-        ]
-    )
-
-
 def _amp_frame(extent: float, clip: float | None) -> np.ndarray:
     b = np.concatenate(
         [
@@ -127,8 +86,6 @@ def _amp_frame(extent: float, clip: float | None) -> np.ndarray:
 
 
 def _largest_table_radius(tables: list[str]) -> float:
-    from teamhoi.sim.tables import load_table
-
     return max(0.5 * math.hypot(*load_table(t).size) for t in tables)
 
 
@@ -136,21 +93,15 @@ def observation_bounds(cfg, proprio_dim: int) -> ObservationBounds:
     """The bounds of a run (`TrainConfig`): its body, stage, episode length, tables and AMP
     frame clip. `proprio_dim` must be the body's (a mismatch is a configuration error)."""
     envs = cfg.envs
-    extent = BODY_MARGIN * longest_chain()
-    if envs.body == "mover":
-        from teamhoi.sim import mover
-
-        proprio, speed, clip = _mover_proprio(), mover.MAX_SPEED, None
-    else:
-        proprio, speed = _humanoid_proprio(extent), HUMANOID_TRAVEL_SPEED
-        clip = cfg.amp.agent_frame_clip if cfg.amp.enabled else None
+    extent = skeleton_extent()
+    body = body_class(envs.body)
+    proprio, speed = body.proprio_bounds(), body.travel_speed
+    clip = cfg.amp.agent_frame_clip if body.has_amp and cfg.amp.enabled else None
     if proprio.shape[0] != proprio_dim:
         raise ValueError(
             f"observation_bounds: the {envs.body} body has {proprio.shape[0]} proprio values, the "
             f"network expects {proprio_dim}"
         )
-    from teamhoi.constants import EPISODE_LENGTH
-
     steps = envs.episode_length if envs.episode_length is not None else EPISODE_LENGTH[envs.stage]
     reach = SPAWN_RADIUS + GOAL_DISTANCE_MAX + TRAVEL_MARGIN * speed * steps * CONTROL_DT
     table = _largest_table_radius(list(envs.tables))

@@ -12,17 +12,18 @@ from teamhoi.config import ConfigError, load_config
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, flatten_agent_obs
 from teamhoi.nn.mirror import (
     GOAL_MIRROR,
-    MOVER_ACTION_MIRROR,
-    MOVER_PROPRIO_MIRROR,
     TEAMMATE_MIRROR,
     ObservationMirror,
     SignedPermutation,
+    body_maps,
     object_mirror,
 )
 from teamhoi.sim.mover import MOVER_PHYSICS
 from teamhoi.sim.tables import load_table
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as obs_mod
+
+MOVER_PROPRIO_MIRROR, MOVER_ACTION_MIRROR = body_maps("mover")  # the registry's map (BODIES["mover"].mirror)
 
 
 def _apply(m, x):

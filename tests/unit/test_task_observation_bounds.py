@@ -10,7 +10,8 @@ import pytest
 from teamhoi.config import load_config
 from teamhoi.rl.rollout import Sampler
 from teamhoi.sim import humanoid_spec as hs
-from teamhoi.task.observation_bounds import BODY_MARGIN, longest_chain, observation_bounds
+from teamhoi.sim.reach import BODY_MARGIN, longest_chain
+from teamhoi.task.observation_bounds import observation_bounds
 
 # An honest rollout uses at most this fraction of any element's bound, except where the bound
 # is an exact figure (unit vectors <= 1, angles <= pi) or the AMP agent frame clip (reached by
