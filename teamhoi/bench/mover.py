@@ -41,6 +41,8 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 TRAINED_SIZES = (2, 3, 4, 5, 6)
 ZERO_SHOT = 8
 # What 20 minutes gave on the 2-core box before the budget was counted in agent-steps: the
@@ -109,11 +111,36 @@ def best_achievable(table: str, team_size: int) -> float:
 
 
 def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, deterministic: bool = True) -> list[dict]:
-    from teamhoi.rl.rollout import Sampler
+    """The first episode of each of `num_envs` environments per (team size, table) of the run's
+    environment settings (spec 3 spawns, seeded as a sampler's), run by the evaluation loop
+    (`teamhoi.evaluation.runner.run_env_episodes`). Per group: team_size, table, num_episodes,
+    length, `final/<term>` (the reward terms of the episodes' last steps, e.g. `final/r_form`)
+    and success. Sampled actions draw the run's exploration noise (`deterministic` False)."""
+    from teamhoi.evaluation.policy import ModelPolicy
+    from teamhoi.evaluation.runner import run_env_episodes
+    from teamhoi.rl.exploration import exploration_noise
+    from teamhoi.rl.rollout import build_inference_policy, carry_envs, env_seed, group_specs
 
-    sampler = Sampler(cfg, team_sizes=list(team_sizes), num_envs=num_envs, seed=seed)  # spec 3 spawns
-    sampler.set_policy(policy_state, 0)
-    return sampler.evaluate_episodes(deterministic=deterministic)
+    groups = group_specs(cfg, list(team_sizes), num_envs)
+    envs = carry_envs(cfg, groups, seed)
+    model = build_inference_policy(cfg, envs[0].obs_dims, envs[0].action_dim)
+    model.load_inference_state_dict(policy_state)
+    noise = exploration_noise(cfg.ppo)
+    policy = ModelPolicy(model, cfg.envs.body, deterministic, env_seed(seed, 0, 999_983), noise)
+    out = []
+    for g, env in zip(groups, envs):
+        results = run_env_episodes(policy, env, np.ones(g.num_envs, np.int64))
+        rec = {
+            "team_size": g.team_size,
+            "table": g.table,
+            "num_episodes": len(results),
+            "length": float(np.mean([r.metrics.length for r in results])),
+        }
+        for name in results[0].final_terms:
+            rec[f"final/{name}"] = float(np.mean([r.final_terms[name] for r in results]))
+        rec["success"] = float(np.mean([bool(r.metrics.success) for r in results]))
+        out.append(rec)
+    return out
 
 
 def summarise(results: list[dict], tables: list[str]) -> tuple[list[dict], dict[int, float]]:

@@ -107,9 +107,62 @@ def _policy_as_checkpoint(path: Path) -> dict[str, Any]:
     }
 
 
-class CheckpointPolicy:
-    """The ActorCritic of a training checkpoint, run on CPU (one forward pass per step for all
-    E x n agents of an environment batch)."""
+class ModelPolicy:
+    """An ActorCritic's actions, run on CPU (one forward pass per step for all E x n agents of
+    an environment batch): its mean (`deterministic`) or a draw from its Gaussian. `noise`: the
+    run's exploration noise for the draws (teamhoi.rl.exploration, e.g. team-correlated, as
+    the sampler explores); None: i.i.d. standard-normal draws."""
+
+    def __init__(self, model: Any, body: str, deterministic: bool = False, seed: int = 0, noise: Any = None):
+        import torch  # deferred: PolicySpec and RandomPolicy serve without torch (services.evaluation.ray_pool)
+
+        self.model, self.net_cfg, self.body = model, model.cfg, body
+        self.deterministic, self.noise = bool(deterministic), noise
+        self.generator = torch.Generator().manual_seed(int(seed))
+        mode = "deterministic (mean actions)" if deterministic else "stochastic (Gaussian, fixed log-std)"
+        self.label = f"{body} policy in memory, {mode}"
+
+    def reseed(self, seed: int) -> None:
+        """Restart the action-noise generator (each evaluation shard starts from its own seed)."""
+        self.generator.manual_seed(int(seed))
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": "model", "label": self.label, "body": self.body, "deterministic": self.deterministic}
+
+    def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None:
+        c = self.net_cfg
+        if proprio_dim != c.proprio_dim or action_dim != c.action_dim:
+            raise ValueError(
+                f"checkpoint network has proprio {c.proprio_dim} / action {c.action_dim} dims, the "
+                f"environment {proprio_dim} / {action_dim}: pick the --body it was trained with "
+                f"({self.body})"
+            )
+        if c.uses_teammates and team_size > c.max_team_size:  # the network refuses wider inputs (prepare)
+            raise ValueError(
+                f"team size {team_size} exceeds the checkpoint's max_team_size {c.max_team_size} "
+                f"({c.teammate_padding}-padded teammates): evaluate team sizes up to that"
+            )
+
+    def actions(self, obs: Any, team_size: int) -> np.ndarray:
+        import torch  # deferred with the network (see __init__)
+
+        from teamhoi.nn.actor_critic import pack_observations
+
+        e = obs.proprio.shape[0]
+        with torch.no_grad():
+            inp = pack_observations([obs])
+            noise = (
+                None
+                if self.deterministic or self.noise is None
+                else self.noise.sample(inp, [(e, team_size)], self.net_cfg.action_dim, self.generator)
+            )
+            out = self.model.act(inp, generator=self.generator, deterministic=self.deterministic, noise=noise)
+        a = out.actions.numpy().reshape(e, team_size, -1)
+        return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+
+class CheckpointPolicy(ModelPolicy):
+    """The ActorCritic of a training checkpoint (a `ModelPolicy` of its trained weights)."""
 
     def __init__(
         self,
@@ -182,8 +235,7 @@ class CheckpointPolicy:
                 self.task_variant,
                 self.net_cfg.architecture,
             )
-        self.deterministic = bool(deterministic)
-        self.generator = torch.Generator().manual_seed(int(seed))
+        super().__init__(self.model, self.body, deterministic, seed)
         mode = "deterministic (mean actions)" if deterministic else "stochastic (Gaussian, fixed log-std)"
         weights = {
             "selected": f"selected weights (best training window, iteration {selected_it})",
@@ -194,10 +246,6 @@ class CheckpointPolicy:
             f"checkpoint {self.path} (iteration {self.iteration}, preset {self.config.get('preset', '?')}, "
             f"stage {self.stage}, architecture {self.net_cfg.architecture}, {weights}), {mode}"
         )
-
-    def reseed(self, seed: int) -> None:
-        """Restart the action-noise generator (each evaluation shard starts from its own seed)."""
-        self.generator.manual_seed(int(seed))
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -216,31 +264,6 @@ class CheckpointPolicy:
             "averaged_weights": self.averaged,
             "weights": self.weights_kind,
         }
-
-    def check_compatible(self, team_size: int, proprio_dim: int, action_dim: int) -> None:
-        c = self.net_cfg
-        if proprio_dim != c.proprio_dim or action_dim != c.action_dim:
-            raise ValueError(
-                f"checkpoint network has proprio {c.proprio_dim} / action {c.action_dim} dims, the "
-                f"environment {proprio_dim} / {action_dim}: pick the --body it was trained with "
-                f"({self.body})"
-            )
-        if c.uses_teammates and team_size > c.max_team_size:  # the network refuses wider inputs (prepare)
-            raise ValueError(
-                f"team size {team_size} exceeds the checkpoint's max_team_size {c.max_team_size} "
-                f"({c.teammate_padding}-padded teammates): evaluate team sizes up to that"
-            )
-
-    def actions(self, obs: Any, team_size: int) -> np.ndarray:
-        import torch
-
-        from teamhoi.nn.actor_critic import pack_observations
-
-        with torch.no_grad():
-            inp = pack_observations([obs])
-            out = self.model.act(inp, generator=self.generator, deterministic=self.deterministic)
-        a = out.actions.numpy().reshape(obs.proprio.shape[0], team_size, -1)
-        return np.clip(a, -1.0, 1.0).astype(np.float32)
 
 
 @dataclass(frozen=True)

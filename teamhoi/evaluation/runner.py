@@ -17,7 +17,7 @@ stays inside the quantity's range (d, |J| >= 0; t_coop in [0, 1]).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -94,47 +94,61 @@ def make_env(s: EvalSettings, num_envs: int, auto_reset: bool = True, env_class=
 @dataclass
 class EpisodeResult:
     """One evaluated episode: its metrics, which episode of its environment it was (0, 1, ...),
-    and, when recorded, its motion (teamhoi.evaluation.export.SceneRecording)."""
+    the reward terms of its last step (team means, e.g. `r_form`: the end-of-episode formation
+    of spec 5) and, when recorded, its motion (teamhoi.evaluation.export.SceneRecording)."""
 
     metrics: Any  # teamhoi.task.metrics.EpisodeMetrics
     ordinal: int
     recording: Any = None
+    final_terms: dict[str, float] = field(default_factory=dict)
 
 
-def run_episode_results(policy: Any, s: EvalSettings, progress=None, recording_env=None) -> list[EpisodeResult]:
-    """Exactly `s.episodes` episodes of `policy` on `s` (see the module docstring), in a fixed
-    order that does not depend on which episode ended first: by environment, then by episode
-    of that environment. `recording_env`: an environment class that records every episode's
-    motion (teamhoi.evaluation.export.RecordingCarryEnv, which steps exactly as CarryEnv);
-    each kept episode then carries its recording."""
-    quota = episode_quota(s.episodes, s.num_envs)
-    record = recording_env is not None
-    env = make_env(s, len(quota), env_class=recording_env)
-    policy.check_compatible(s.team_size, env.obs_dims.proprio, env.action_dim)
+def run_env_episodes(
+    policy: Any, env: Any, quota: np.ndarray, progress=None, record: bool = False
+) -> list[EpisodeResult]:
+    """The evaluation loop: step `env` (a CarryEnv of len(quota) environments, auto-reset,
+    its team size `env.cfg.team_size`) with `policy` from a fresh reset until environment i
+    has finished quota[i] episodes, keeping exactly those (its first ones), by environment,
+    then by episode of that environment. `record`: `env` records every episode's motion
+    (teamhoi.evaluation.export.RecordingCarryEnv); each kept episode then carries its recording."""
+    team_size = int(env.cfg.team_size)
+    policy.check_compatible(team_size, env.obs_dims.proprio, env.action_dim)
     step = env.reset()
     got = np.zeros(len(quota), dtype=np.int64)
     kept: list[EpisodeResult] = []
-    max_steps = int(quota.max()) * s.episode_length + 1  # every episode ends by truncation
+    total = int(quota.sum())
+    max_steps = int(quota.max()) * int(env.episode_length) + 1  # every episode ends by truncation
     for _ in range(max_steps):
         if (got >= quota).all():
             break
-        step = env.step(policy.actions(step.obs, s.team_size))
+        step = env.step(policy.actions(step.obs, team_size))
         for m in step.episode_metrics:
             i = int(m.env_index)
             if got[i] < quota[i]:
                 rec = env.take_recording(i) if record else None
                 if rec is not None:
                     rec.metrics = asdict(m)
-                kept.append(EpisodeResult(m, int(got[i]), rec))
+                terms = {name: float(np.mean(getattr(step.rewards, name)[i])) for name in step.rewards.computed}
+                kept.append(EpisodeResult(m, int(got[i]), rec, terms))
             got[i] += 1
         if record:
             env.discard_finished()  # episodes beyond an environment's quota
         if progress is not None and step.episode_metrics:
-            progress(int(np.minimum(got, quota).sum()), s.episodes)
-    if len(kept) != s.episodes:
-        raise RuntimeError(f"evaluation collected {len(kept)} episodes, expected {s.episodes}")
+            progress(int(np.minimum(got, quota).sum()), total)
+    if len(kept) != total:
+        raise RuntimeError(f"evaluation collected {len(kept)} episodes, expected {total}")
     kept.sort(key=lambda r: (int(r.metrics.env_index), r.ordinal))
     return kept
+
+
+def run_episode_results(policy: Any, s: EvalSettings, progress=None, recording_env=None) -> list[EpisodeResult]:
+    """Exactly `s.episodes` episodes of `policy` on `s` (see the module docstring), in a fixed
+    order that does not depend on which episode ended first (`run_env_episodes`).
+    `recording_env`: an environment class that records every episode's motion
+    (teamhoi.evaluation.export.RecordingCarryEnv, which steps exactly as CarryEnv)."""
+    quota = episode_quota(s.episodes, s.num_envs)
+    env = make_env(s, len(quota), env_class=recording_env)
+    return run_env_episodes(policy, env, quota, progress, record=recording_env is not None)
 
 
 def run_episodes(policy: Any, s: EvalSettings, progress=None) -> list[Any]:

@@ -50,6 +50,7 @@ from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.exploration import ExplorationNoise, exploration_noise
 from teamhoi.rl.reward_transforms import RewardTransform
 from teamhoi.rl.wire import OBJECT_STATE_COLUMNS, object_state_columns
+from teamhoi.task.env import CarryEnv
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,28 @@ def group_specs(cfg: TrainConfig, team_sizes: list[int] | None = None, num_envs:
 def env_seed(base_seed: int, actor_index: int, group_index: int) -> int:
     """Distinct, reproducible seed per (run seed, actor, group)."""
     return int((base_seed * 1_000_003 + actor_index * 10_007 + group_index * 101 + 17) % (2**31 - 1))
+
+
+def carry_envs(
+    cfg: TrainConfig, groups: list[GroupSpec], base_seed: int, actor_index: int = 0, episode_length: int | None = None
+) -> list[CarryEnv]:
+    """One CarryEnv of the run's environment settings per group, seeded by (run seed, actor,
+    group index) (`env_seed`); `episode_length` replaces the config's."""
+    ep_len = cfg.envs.episode_length if episode_length is None else episode_length
+    amp_clip = cfg.amp.agent_frame_clip if cfg.amp.enabled else None
+    return [
+        CarryEnv(
+            cfg.envs.env_config(
+                g.team_size,
+                g.table,
+                g.num_envs,
+                env_seed(base_seed, actor_index, i),
+                episode_length=ep_len,
+                amp_frame_clip=amp_clip,
+            )
+        )
+        for i, g in enumerate(groups)
+    ]
 
 
 @dataclass
@@ -122,27 +145,11 @@ class Sampler:
         episode_length: int | None = None,
         seed: int | None = None,
     ):
-        from teamhoi.task.env import CarryEnv
-
         self.cfg = cfg
         self.actor_index = actor_index
         base_seed = cfg.seed if seed is None else seed
         self.groups = group_specs(cfg, team_sizes, num_envs)
-        ep_len = cfg.envs.episode_length if episode_length is None else episode_length
-        amp_clip = cfg.amp.agent_frame_clip if cfg.amp.enabled else None
-        self.envs = [
-            CarryEnv(
-                cfg.envs.env_config(
-                    g.team_size,
-                    g.table,
-                    g.num_envs,
-                    env_seed(base_seed, actor_index, i),
-                    episode_length=ep_len,
-                    amp_frame_clip=amp_clip,
-                )
-            )
-            for i, g in enumerate(self.groups)
-        ]
+        self.envs = carry_envs(cfg, self.groups, base_seed, actor_index, episode_length)
         if cfg.envs.reward_weights:  # each CarryEnv applies them (EnvConfig.reward_weights)
             log.info("task reward weights overridden by envs.reward_weights: %s", self.envs[0].weights)
         self.obs_dims = self.envs[0].obs_dims
@@ -420,56 +427,6 @@ class Sampler:
         for n in sorted({n for n, _ in final_form}):
             metrics[f"final_r_form/n{n}"] = float(np.mean([x for (m, _), v in final_form.items() if m == n for x in v]))
         return metrics
-
-    # ------------------------------------------------------------------ evaluation
-    @torch.no_grad()
-    def evaluate_episodes(self, deterministic: bool = True, max_steps: int | None = None) -> list[dict[str, Any]]:
-        """Run every environment from a fresh reset until its first episode ends and report,
-        per group, the reward terms of that final step (end-of-episode r_form etc.), plus
-        the finished episodes' metrics. For evaluation samplers only: the envs are reset.
-
-        Returns one dict per group: team_size, table, num_episodes, `final/<term>` means
-        over environments (e.g. `final/r_form`), success, length.
-        """
-        self._pending = [env.reset() for env in self.envs]
-        finals: list[dict[str, list]] = [defaultdict(list) for _ in self.groups]
-        finished = [np.zeros(g.num_envs, bool) for g in self.groups]
-        lengths = [np.zeros(g.num_envs, np.int64) for g in self.groups]
-        episodes: list[list[Any]] = [[] for _ in self.groups]  # EpisodeMetrics of each group
-        limit = max_steps or 10**7
-        t = 0
-        while not all(f.all() for f in finished) and t < limit:
-            actions, _, _, spans = self._infer(deterministic)
-            steps = []
-            for gi, (g, env, (a, b)) in enumerate(zip(self.groups, self.envs, spans)):
-                act = actions[a:b].reshape(g.num_envs, g.team_size, -1)
-                step = env.step(np.clip(act, -1.0, 1.0).astype(np.float32))
-                steps.append(step)
-                done = np.asarray(step.terminated) | np.asarray(step.truncated)
-                lengths[gi][~finished[gi]] += 1
-                new = done & ~finished[gi]
-                if new.any():
-                    for name in step.rewards.computed:
-                        finals[gi][name] += np.asarray(getattr(step.rewards, name))[new].mean(axis=1).tolist()
-                    first = {int(i) for i in np.nonzero(new)[0]}
-                    episodes[gi] += [m for m in step.episode_metrics if int(m.env_index) in first]
-                finished[gi] |= done
-            self._pending = steps
-            t += 1
-        out = []
-        for gi, g in enumerate(self.groups):
-            rec = {
-                "team_size": g.team_size,
-                "table": g.table,
-                "num_episodes": int(finished[gi].sum()),
-                "length": float(lengths[gi][finished[gi]].mean()) if finished[gi].any() else float("nan"),
-            }
-            for name, vals in finals[gi].items():
-                rec[f"final/{name}"] = float(np.mean(vals))
-            if episodes[gi]:
-                rec["success"] = float(np.mean([bool(m.success) for m in episodes[gi]]))
-            out.append(rec)
-        return out
 
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
