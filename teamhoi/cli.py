@@ -64,6 +64,7 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
 
 def version_text() -> str:
     """`teamhoi --version`: the package version and, in a git checkout, the commit."""
+    # deferred: the cli imports a command when it runs
     from importlib.metadata import PackageNotFoundError, version
 
     try:
@@ -141,6 +142,7 @@ def _command_word(argv: list[str]) -> str | None:
 
 def _unknown_command(argv: list[str]) -> str | None:
     """The one-line error of a mistyped command (argparse of Python 3.11 suggests none)."""
+    # deferred: the cli imports a command when it runs
     from teamhoi.config import did_you_mean
 
     word = _command_word(argv)
@@ -150,6 +152,7 @@ def _unknown_command(argv: list[str]) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    # deferred: the cli imports a command when it runs
     from teamhoi.errors import UserError
 
     argv = sys.argv[1:] if argv is None else list(argv)

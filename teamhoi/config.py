@@ -35,11 +35,14 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
+import difflib
 import logging
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import yaml
 
 from teamhoi.constants import BODIES, REWARD_TERMS, body_kind
 from teamhoi.nn.network_config import NetworkConfig
@@ -48,7 +51,7 @@ from teamhoi.rl.group_config import ReplicaGroupConfig
 from teamhoi.rl.ppo_config import PPOConfig
 from teamhoi.schema import ConfigError, describe_limits, field_type, is_key, unwrap_optional, validate_fields
 from teamhoi.schema import config_field as _f
-from teamhoi.sim.tables import DEFAULT_TABLES
+from teamhoi.sim.tables import DEFAULT_TABLES, is_table_path, list_tables, load_table
 from teamhoi.task.env_config import EnvGroupsConfig
 
 log = logging.getLogger(__name__)
@@ -173,6 +176,7 @@ class TrainConfig:
     def resolved_device(self) -> str:
         if self.device != "auto":
             return self.device
+        # deferred: torch: heavy, loaded only where this runs (the module imports without it)
         import torch
 
         dev = "cuda" if torch.cuda.is_available() else "cpu"
@@ -322,7 +326,6 @@ def _check_tables(e: EnvGroupsConfig) -> None:
     """Every envs.tables entry names a table of assets/tables or a table file that loads
     (teamhoi.sim.tables). A table file's path is made absolute here, once: the rollout actors
     and services that build its environments may run in another working directory."""
-    from teamhoi.sim.tables import is_table_path, list_tables, load_table  # stdlib + yaml only
 
     known = list_tables()
     for i, t in enumerate(e.tables):
@@ -343,7 +346,6 @@ def _check_tables(e: EnvGroupsConfig) -> None:
 
 def did_you_mean(word: str, choices: typing.Iterable[str]) -> str:
     """'; did you mean X?' (or 'X or Y?') for the choices closest to a mistyped word (difflib), else ''."""
-    import difflib
 
     choices = list(choices)
     close = difflib.get_close_matches(word, choices, n=3, cutoff=0.6)
@@ -485,8 +487,6 @@ def parse_value(path: str, text: str, tp):
     if optional and text.strip().lower() in ("none", "null", "~", ""):
         return None
     if typing.get_origin(inner) is dict:  # a YAML flow mapping, e.g. {form: 1.2, lift: 0}
-        import yaml
-
         try:
             value = yaml.safe_load(text) if text.strip() else {}
         except yaml.YAMLError:
@@ -1031,7 +1031,6 @@ def apply_overrides(
 def read_yaml_file(path: str | Path, what: str) -> Any:
     """The YAML document of a file the user named (`what`: the flag), or one ConfigError line:
     the file is missing or not a file, or the parser's problem and its line and column."""
-    import yaml
 
     p = Path(path)
     if not p.is_file():

@@ -21,6 +21,8 @@ team sizes.
 from __future__ import annotations
 
 import argparse
+import cProfile
+import pstats
 import statistics
 import time
 
@@ -52,6 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _time_raw(model, datas, substeps: int, steps: int) -> float:
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     import mujoco
 
     t0 = time.perf_counter()
@@ -69,6 +72,7 @@ def _time_env(env, actions: np.ndarray) -> float:
 
 
 def bench_team_size(n: int, args: argparse.Namespace) -> dict:
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     import mujoco
 
     from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
@@ -118,6 +122,7 @@ def bench_team_size(n: int, args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     import mujoco
 
     print(
@@ -136,9 +141,6 @@ def run(args: argparse.Namespace) -> int:
             f"{r['n']:>3} {r['E']:>4} {r['substeps']:>8} {r['raw']:>10.0f} {r['raw_copies']:>12.0f} {r['env']:>10.0f} {r['ratio']:>8.3f}"
         )
     if args.profile:
-        import cProfile
-        import pstats
-
         big = max(rows, key=lambda r: r["n"])
         prof = cProfile.Profile()
         prof.enable()

@@ -38,6 +38,7 @@ import threading
 import time
 
 from teamhoi.commands.argtypes import positive_int
+from teamhoi.config import PRESETS
 
 MB = 1e6
 
@@ -93,8 +94,8 @@ def _blobs(preset: str, dtype: str) -> tuple[bytes, bytes]:
     """(policy, discriminator) blobs as the services publish them for this preset's models:
     the actor-critic's and the discriminator pair's inference state dicts (the learners'
     `inference_state_dict` is their model's), with the body's dimensions, no environment built."""
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.weights.weight_store import cast_for_inference, encode_state_dict
-    from teamhoi.config import PRESETS
     from teamhoi.rl.rollout import build_actor_critic, build_inference_discriminators
     from teamhoi.sim.bodies import body_class
 
@@ -148,6 +149,7 @@ class _Reader(threading.Thread):
                     pass
 
     def _run(self) -> None:
+        # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
         from services.weights.node_weights import NodeWeightCache
         from services.weights.weight_store import WeightStore
 
@@ -190,6 +192,7 @@ class _Reader(threading.Thread):
     def _take(weights, version):
         """The actor's fetch_state_dict without the decoding: from Redis the bytes, from the
         node's copy its file (checked for size)."""
+        # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
         from services.weights.node_weights import NodeWeightCache
 
         if isinstance(weights, NodeWeightCache):
@@ -245,6 +248,7 @@ def _info(client, section: str) -> dict:
 def run_setting(
     readers: int, nodes: int, blobs: tuple[bytes, bytes], versions: int, per_actor: bool, timeout_s: float
 ) -> dict:
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     import redis
 
     from services.weights.node_weights import default_cache_root

@@ -31,10 +31,13 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import flop_registry, sdpa_backward_flop_count, sdpa_flop_count, shape_wrapper
+
+from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM
 
 
 def _cpu_flash_attention_flops(query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs) -> int:
-    from torch.utils.flop_counter import sdpa_flop_count
 
     return sdpa_flop_count(query_shape, key_shape, value_shape)
 
@@ -42,7 +45,6 @@ def _cpu_flash_attention_flops(query_shape, key_shape, value_shape, *args, out_s
 def _cpu_flash_attention_backward_flops(
     grad_out_shape, query_shape, key_shape, value_shape, *args, out_shape=None, **kwargs
 ) -> int:
-    from torch.utils.flop_counter import sdpa_backward_flop_count
 
     return sdpa_backward_flop_count(grad_out_shape, query_shape, key_shape, value_shape)
 
@@ -50,7 +52,6 @@ def _cpu_flash_attention_backward_flops(
 def flop_formulas() -> dict:
     """torch's FLOP formulas per operator (`torch.utils.flop_counter.flop_registry`) plus
     the CPU flash-attention kernels torch has none for."""
-    from torch.utils.flop_counter import flop_registry, shape_wrapper
 
     aten = torch.ops.aten
     formulas = dict(flop_registry)
@@ -69,7 +70,6 @@ def counted_flops(fn: Callable[[], object]) -> int:
     A dispatch mode applying `flop_formulas()` to every operator: `FlopCounterMode` itself
     also installs module hooks that `torch.autograd.grad` (the gradient penalty of spec 6)
     does not support."""
-    from torch.utils._python_dispatch import TorchDispatchMode
 
     formulas = flop_formulas()
 
@@ -127,7 +127,6 @@ def learner_gemm_shapes(
     spec 7) and of a discriminator step on 2 x minibatch agent windows (current + replay)
     and as many demo windows (spec 6; `disc_hidden` empty: no discriminator), forward and
     backward."""
-    from teamhoi.nn.tokenizers import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM
 
     B, D = int(minibatch), int(net_cfg.token_dim)
     layers: list[tuple[int, int, int]] = []  # (rows, in, out)

@@ -26,11 +26,17 @@ stream's figure, per stream as issue 36 states its goal; the table has both and 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import logging
 import multiprocessing as mp
 import os
+import random
+import resource
 import time
+from types import SimpleNamespace
 
 from teamhoi.commands.argtypes import positive_int
+from teamhoi.config import TrainConfig, load_config
 
 LOOPBACK = "127.0.0.1"
 
@@ -82,6 +88,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _stub_services():
     """The two service classes with the update stubbed out (module docstring)."""
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     import torch
 
     from services.discriminator.server import DiscriminatorService
@@ -141,14 +148,11 @@ def _serve(
     conn,
 ) -> None:
     """One stub service in this (spawned) process; answers 'cpu' and 'stop' on `conn`."""
-    import logging
-    import resource
-    from types import SimpleNamespace
 
     logging.basicConfig(level=logging.WARNING)
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.wire.limits import InputLimits
     from services.wire.settings import ServiceSettings
-    from teamhoi.config import TrainConfig
 
     cfg = TrainConfig.from_dict(cfg_dict)
     proprio_dim, action_dim = dims
@@ -213,10 +217,8 @@ def _fake_actors(
     count: int, ports: tuple[int, int], payload: dict, rounds: int, spread_s: float, time_limit_s: float, conn
 ) -> None:
     """`count` asyncio actors (module docstring); reports per-Submit latencies on `conn`."""
-    import asyncio
-    import random
-    import resource
 
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     import grpc
 
     from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options
@@ -326,6 +328,7 @@ def _fake_actors(
 
 def _payload(cfg, team_size: int, num_envs: int, horizon: int) -> tuple[dict, tuple[int, int]]:
     """One real chunk, collected by a sampler and encoded as the actor encodes it."""
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.actor.worker import group_name
     from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
     from services.wire.limits import InputLimits, message_limit
@@ -426,10 +429,9 @@ def measure(
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
 
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.weights.redis_server import RedisServer
-    from teamhoi.config import load_config
 
     logging.basicConfig(level=logging.WARNING)
     if args.spread_s < 0 or args.time_limit_s <= 0:

@@ -41,11 +41,17 @@ Last line: `learner scaling: K replicas R x one; fraction of peak F` for the lar
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import tempfile
 import time
+from dataclasses import replace
 
 import numpy as np
+
+from teamhoi.rl.amp_config import AMPConfig
+from teamhoi.rl.batch import RolloutChunk
 
 AUTOCASTS = ("none", "bf16")  # teamhoi.rl.ppo.AUTOCASTS (not imported here: the CLI parses without torch)
 
@@ -108,6 +114,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _devices(spec: str) -> list[str]:
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
     if spec == "auto":
@@ -117,10 +124,10 @@ def _devices(spec: str) -> list[str]:
 
 def synthetic_chunks(model, team_sizes, E: int, T: int, rng: np.random.Generator, device):
     """Humanoid-shaped RolloutChunks whose actions / log-probs / values come from `model`."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
     from teamhoi.nn.actor_critic import flatten_agent_obs
-    from teamhoi.rl.batch import RolloutChunk
 
     P, A = model.cfg.proprio_dim, model.cfg.action_dim
     chunks = []
@@ -161,12 +168,12 @@ def synthetic_chunks(model, team_sizes, E: int, T: int, rng: np.random.Generator
 def on_policy(chunks, version: int):
     """The chunks as collected by policy `version`: an on-policy update (spec 8's loss, no
     proximal re-evaluation of stale samples)."""
-    from dataclasses import replace
 
     return [replace(c, policy_version=version) for c in chunks]
 
 
 def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -> dict[str, float]:
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.bench.flops import learner_snapshot
 
     ppo, disc = _learners(args, device=device, autocast=args.autocast)
@@ -209,6 +216,7 @@ def efficiency_of(
 ) -> dict[str, float]:
     """FLOPs of the timed update that started from `before` (`bench_flops.update_efficiency`),
     achieved FLOP/s, the matmul peak and the fraction of it."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
     from teamhoi.bench.flops import update_efficiency
@@ -233,6 +241,7 @@ def efficiency_of(
 
 
 def run(args: argparse.Namespace) -> int:
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
     if args.replicas:
@@ -295,10 +304,10 @@ def _learners(args: argparse.Namespace, reducer=None, device: str = "cpu", autoc
     """The benchmark's PPO and discriminator learners, for every mode of the bench (same
     seed: same weights everywhere): agent-sample minibatches, returns-only value
     statistics, grad-norm 1 (the learner's settings these figures were first taken with)."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
     from teamhoi.rl.amp import DiscriminatorLearner
-    from teamhoi.rl.amp_config import AMPConfig
     from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     torch.manual_seed(args.seed)
@@ -358,6 +367,7 @@ def machine_cpu_seconds() -> tuple[float, float] | None:
 
 def _per_replica(reducer, values: list[float]) -> list[list[float]]:
     """Every replica's `values`, in rank order (one reduction)."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
     table = torch.zeros(int(reducer.world_size), len(values), dtype=torch.float64)
@@ -372,8 +382,8 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
     --peak, the last timed update once more under the FLOP counter (every replica restored
     to the state it started from) and then the one-thread matmul peak measured by every
     replica at once. Rank 0 writes the figures."""
-    import json
 
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.bench.flops import (
         learner_gemm_shapes,
         learner_snapshot,
@@ -426,6 +436,7 @@ def _network_config(args: argparse.Namespace):
     """The paper-sized network with the settings these figures were first taken with (torch
     init, linear last tokeniser layer, proprioception normalised), not the method's defaults;
     same FLOPs either way."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.nn.actor_critic import NetworkConfig
 
     return NetworkConfig(
@@ -472,14 +483,12 @@ def _group_row(K: int, r: dict, one: dict | None, counted: dict, peak: float | N
 
 
 def run_group(args: argparse.Namespace) -> int:
-    import json
-    import tempfile
 
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     import torch
 
     from services.update.learner_group import run_replicas
     from teamhoi.bench.flops import learner_gemm_shapes, matmul_peak
-    from teamhoi.rl.amp_config import AMPConfig
 
     team_sizes = _team_sizes(args)
     try:

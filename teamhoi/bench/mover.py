@@ -43,6 +43,12 @@ from pathlib import Path
 
 import numpy as np
 
+from teamhoi.config import load_config
+from teamhoi.evaluation.policy import ModelPolicy
+from teamhoi.evaluation.runner import run_env_episodes
+from teamhoi.train.logging import TrainLogger
+from teamhoi.train.tracking import open_tracker
+
 TRAINED_SIZES = (2, 3, 4, 5, 6)
 ZERO_SHOT = 8
 # What 20 minutes gave on the 2-core box before the budget was counted in agent-steps: the
@@ -105,6 +111,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def best_achievable(table: str, team_size: int) -> float:
     """Best r_form for this table and team size (search over the 64 perimeter points, agents
     0.3 m outside their points): the task package's function."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.selection import formation_best_of
 
     return formation_best_of(team_size, table)
@@ -116,8 +123,7 @@ def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, determinis
     (`teamhoi.evaluation.runner.run_env_episodes`). Per group: team_size, table, num_episodes,
     length, `final/<term>` (the reward terms of the episodes' last steps, e.g. `final/r_form`)
     and success. Sampled actions draw the run's exploration noise (`deterministic` False)."""
-    from teamhoi.evaluation.policy import ModelPolicy
-    from teamhoi.evaluation.runner import run_env_episodes
+    # deferred: mujoco, torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.rl.exploration import exploration_noise
     from teamhoi.rl.rollout import build_inference_policy, carry_envs, env_seed, group_specs
 
@@ -156,11 +162,11 @@ def summarise(results: list[dict], tables: list[str]) -> tuple[list[dict], dict[
 
 
 def plot_ratios(rows: list[dict], path: Path, title: str) -> None:
+    # deferred: matplotlib: heavy, loaded only where this runs (the module imports without it)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     tables = sorted({r["table"] for r in rows})
     sizes = sorted({r["team_size"] for r in rows})
@@ -194,12 +200,10 @@ def bench_threads(requested: int | None, trainer: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
-    from teamhoi.config import load_config
-    from teamhoi.train.logging import TrainLogger
     from teamhoi.train.loop import build_trainer, run_iterations, write_config
-    from teamhoi.train.tracking import open_tracker
 
     threads = bench_threads(args.threads, args.trainer)
     torch.set_num_threads(threads)

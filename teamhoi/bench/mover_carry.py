@@ -36,6 +36,9 @@ import math
 import time
 from pathlib import Path
 
+from teamhoi.bench.mover import bench_threads
+from teamhoi.commands import eval as eval_cmd
+
 # 8 M agent-steps: about 55 minutes of training on the 2-core box at the mover_formation
 # preset's ~2,400 agent-steps/s (16512 per iteration, ~6.9 s each: docs/results/README.md);
 # the evaluation grid takes most of the rest of the issue's 90 minutes (a 10 M budget was
@@ -136,7 +139,6 @@ def run_eval(
     checkpoint: Path, cells: list[str], episodes: int, out: Path, args: argparse.Namespace, threads: int
 ) -> list[dict]:
     """`teamhoi eval --tables paper` on these cells; its result rows (one per table and size)."""
-    from teamhoi.commands import eval as eval_cmd
 
     parser = argparse.ArgumentParser()
     eval_cmd.add_arguments(parser)
@@ -203,9 +205,9 @@ def _fmt(x: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
-    from teamhoi.bench.mover import bench_threads
     from teamhoi.train.curriculum import CURRICULA, plan
     from teamhoi.train.loop import train_local
 

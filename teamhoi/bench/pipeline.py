@@ -22,11 +22,17 @@ issue #27). Last line:
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import logging
 import os
 import statistics
 import time
 
+import numpy as np
+
 from teamhoi.commands.argtypes import positive_int, team_sizes
+from teamhoi.config import load_config
+from teamhoi.rl.wire import OBJECT_STATE_COLUMNS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,6 +61,7 @@ def _median_rate(samples: list[float], seconds: list[float]) -> float:
 
 
 def run_single_process(cfg) -> tuple[float, int]:
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.single_process import SingleProcessTrainer
 
     trainer = SingleProcessTrainer(cfg)
@@ -69,6 +76,7 @@ def run_single_process(cfg) -> tuple[float, int]:
 
 
 def run_service(cfg, num_actors: int) -> tuple[float, int]:
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.run.launcher import ServiceRun
     from services.wire.settings import ServiceSettings
 
@@ -118,13 +126,10 @@ def chunk_wire_bytes(cfg, team_size: int, num_envs: int, horizon: int) -> dict[s
     sends it (`learner` / `discriminator`: object state / AMP frames, LZ4), the same
     uncompressed (`*_raw`), and the payload before issue #27 (`*_before`: full obs columns /
     AMP windows, raw)."""
-    import dataclasses
 
-    import numpy as np
-
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
     from teamhoi.rl.rollout import Sampler
-    from teamhoi.rl.wire import OBJECT_STATE_COLUMNS
 
     sampler = Sampler(cfg, team_sizes=[team_size], num_envs=num_envs)
     chunk = sampler.collect(horizon=horizon).chunks[0]
@@ -149,7 +154,6 @@ def chunk_wire_bytes(cfg, team_size: int, num_envs: int, horizon: int) -> dict[s
 
 
 def print_wire_table(cfg, team_sizes: list[int], num_envs: int, horizon: int) -> None:
-    import dataclasses
 
     cfg = dataclasses.replace(cfg, network=dataclasses.replace(cfg.network, max_team_size=max(team_sizes)))
     print(
@@ -173,9 +177,6 @@ def print_wire_table(cfg, team_sizes: list[int], num_envs: int, horizon: int) ->
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
-    from teamhoi.config import load_config
 
     logging.basicConfig(level=logging.WARNING)
     # One torch thread per process in both runs unless overridden: Ray gives each actor one

@@ -36,10 +36,12 @@ agent-steps over the sum of their median run times).
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import time
 
 from teamhoi.commands.argtypes import positive_int, team_sizes
+from teamhoi.config import TrainConfig, load_config
 from teamhoi.constants import BODY_KINDS
 
 RLLIB_MODULES = ("teamhoi", "ppo-mlp")
@@ -77,7 +79,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def bench_config(args: argparse.Namespace):
     """The TrainConfig both sides build their networks and environments from."""
-    from teamhoi.config import load_config
 
     # E environments per team size on both sides: no per-size shares or agent budgets; no
     # staggered first episodes (the wrapper's copies all start at step 0).
@@ -105,11 +106,9 @@ class SamplingHost:
     for one team size at a time (wrapped with ray.remote(num_cpus=1) by `run`)."""
 
     def __init__(self, cfg_dict: dict, worker_index: int, num_workers: int, rllib_module: str):
-        import logging
 
+        # deferred: torch: heavy, loaded only where this runs (the module imports without it)
         import torch
-
-        from teamhoi.config import TrainConfig
 
         logging.getLogger("teamhoi.config").setLevel(logging.ERROR)  # see `run`
         torch.set_num_threads(1)
@@ -122,6 +121,7 @@ class SamplingHost:
 
     def build(self, team_size: int) -> dict:
         """Build both samplers for one team size; returns what the bench prints about them."""
+        # deferred: mujoco, ray, torch: heavy, loaded only where this runs (the module imports without it)
         from ray.rllib.env.multi_agent_env_runner import MultiAgentEnvRunner
 
         from teamhoi.rl.rollout import Sampler
@@ -150,6 +150,7 @@ class SamplingHost:
         }
 
     def rllib_config(self, team_size: int):
+        # deferred: gymnasium, mujoco, ray, torch: heavy, loaded only where this runs (the module imports without it)
         from ray.rllib.algorithms.ppo import PPOConfig
         from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
         from ray.rllib.core.rl_module.rl_module import RLModuleSpec
@@ -229,6 +230,7 @@ class SamplingHost:
 def _timed(hosts, method: str, steps: int) -> dict[str, float]:
     """One run of `method` on every host at once: agent-steps, driver wall time, and the
     hosts' summed seconds in the call, in env steps and in network forwards."""
+    # deferred: ray: heavy, loaded only where this runs (the module imports without it)
     import ray
 
     t0 = time.perf_counter()
@@ -255,8 +257,8 @@ def _per_kilo_step(run: dict[str, float]) -> tuple[float, float, float]:
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
 
+    # deferred: ray: heavy, loaded only where this runs (the module imports without it)
     import ray
 
     logging.basicConfig(level=logging.WARNING)

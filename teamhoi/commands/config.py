@@ -18,6 +18,10 @@ from __future__ import annotations
 import argparse
 import json
 
+import yaml
+
+from teamhoi.config import PRESETS, args_overrides, preset_summary
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="config_command", required=True, metavar="SUBCOMMAND")
@@ -52,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.config_command == "list":
         return list_presets()
-    from teamhoi.config import args_overrides
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.curriculum import scaled_config
 
     cfg = scaled_config(args.preset, args.preset_scale, args.config, args_overrides(args))
@@ -81,14 +85,11 @@ def run(args: argparse.Namespace) -> int:
     if args.format == "json":
         print(json.dumps(out, indent=2))
     else:
-        import yaml
-
         print(yaml.safe_dump(out, sort_keys=False), end="")
     return 0
 
 
 def list_presets() -> int:
-    from teamhoi.config import PRESETS, preset_summary
 
     width = max(map(len, PRESETS))
     for name in PRESETS:

@@ -27,6 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
+from teamhoi.task import geometry as geo
+from teamhoi.task.metrics import mean_abs_jerk
+from teamhoi.task.observations import proprio_from_arrays, task_obs_from_arrays
+from teamhoi.task.rewards import RewardInputs, RewardWeights, compute_rewards
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 # The public reference vectors ship with the project (data only); a private set of the same
 # layout can be checked by passing its folder.
@@ -132,8 +137,6 @@ def _outputs(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def check_rewards(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Row]:
-    from teamhoi.task import geometry as geo
-    from teamhoi.task.rewards import RewardInputs, RewardWeights, compute_rewards
 
     inputs = RewardInputs.from_arrays(data)
     terms = compute_rewards(inputs, RewardWeights.stage2()).as_dict()
@@ -145,8 +148,6 @@ def check_rewards(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Ro
 
 
 def check_obs(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Row]:
-    from teamhoi.task import geometry as geo
-    from teamhoi.task.observations import proprio_from_arrays, task_obs_from_arrays
 
     ours = {
         "proprio": proprio_from_arrays(
@@ -162,7 +163,6 @@ def check_obs(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Row]:
 
 
 def check_jerk(file: str, data: dict[str, np.ndarray], _dir: Path) -> list[Row]:
-    from teamhoi.task.metrics import mean_abs_jerk
 
     ours = {
         "mean_abs_jerk": mean_abs_jerk(
@@ -195,6 +195,7 @@ def default_clips_dir(directory: Path) -> Path:
 def check_amp(file: str, data: dict[str, np.ndarray], directory: Path, clips_dir: Path | None = None) -> list[Row]:
     expected = {k: v for k, v in data.items() if k.endswith(AMP_SUFFIXES)}
     try:
+        # deferred: an optional dependency
         from teamhoi.motion.conformance_amp import amp_conformance_outputs
     except ImportError as exc:
         return [Row(file, name, None, "-", False, f"not implemented ({exc})") for name in expected]
@@ -263,6 +264,7 @@ def _fmt_err(e: float | None) -> str:
 def print_rows(rows: list[Row], failures_only: bool = False) -> None:
     shown = [r for r in rows if not (failures_only and r.ok)]
     try:
+        # deferred: an optional dependency
         from rich.console import Console
         from rich.table import Table
     except ImportError:  # rich is a pinned dependency; plain text keeps the command usable without it

@@ -30,8 +30,19 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
 from teamhoi.commands.argtypes import positive_int, team_sizes
 from teamhoi.constants import BODY_KINDS, STAGES, VIDEO_CAMERAS, body_kind
+from teamhoi.evaluation import grid as G
+from teamhoi.evaluation.grid import Cell
+from teamhoi.evaluation.policy import PolicySpec
+from teamhoi.evaluation.runner import episode_records, format_table, json_safe, summarize
+from teamhoi.evaluation.shards import EnvChoice, load_shards, merge, plan_shards, run_local, save_shard
+from teamhoi.evaluation.tables import PolicyColumn, build_document, render_markdown, write_tables
+from teamhoi.evaluation.video import render_recordings
+from teamhoi.sim.tables import is_table_path, list_tables, load_table
 
 log = logging.getLogger(__name__)
 
@@ -241,8 +252,6 @@ class _Usage(Exception):
 
 def _grid(args):
     """(cells, paper table numbers or None)."""
-    from teamhoi.evaluation import grid as G
-    from teamhoi.sim.tables import is_table_path, list_tables, load_table
 
     if args.tables == ["paper"]:
         try:
@@ -273,9 +282,6 @@ def _grid(args):
 
 def _policies(args):
     """([(PolicySpec, policy, EnvChoice, PolicyColumn)], body) of the evaluated policy and baselines."""
-    from teamhoi.evaluation.policy import PolicySpec
-    from teamhoi.evaluation.shards import EnvChoice
-    from teamhoi.evaluation.tables import PolicyColumn
 
     weights = "last" if args.last_iterate else args.weights
     out = []
@@ -312,15 +318,6 @@ def _policies(args):
 
 
 def _progress(total: int, enabled: bool):
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
 
     return Progress(
         TextColumn("[bold]eval[/] {task.description}"),
@@ -349,12 +346,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, video_size) -> int:
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     import torch
-
-    from teamhoi.evaluation.grid import Cell
-    from teamhoi.evaluation.runner import episode_records, format_table, json_safe, summarize
-    from teamhoi.evaluation.shards import load_shards, merge, plan_shards, run_local, save_shard
-    from teamhoi.evaluation.tables import build_document, render_markdown, write_tables
 
     torch.set_num_threads(args.threads)
     cells, numbers = _grid(args)
@@ -375,8 +368,6 @@ def _run(args: argparse.Namespace, video_size) -> int:
         raise _Usage(str(e)) from None
     video_cell = cells[0]
     if args.video_cell:
-        from teamhoi.sim.tables import is_table_path
-
         table, _, n = args.video_cell.rpartition(":")
         table = str(Path(table).resolve()) if is_table_path(table) else table  # as the cells hold it
         video_cell = Cell(table, int(n)) if n.isdigit() else None
@@ -422,6 +413,7 @@ def _run(args: argparse.Namespace, video_size) -> int:
 
     def keep_recordings(r) -> None:
         """Write export files as shards arrive (bounded memory); keep the video's episodes."""
+        # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.evaluation.export import episode_folder, write_episode
 
         cell = r.shard.cell
@@ -539,8 +531,6 @@ def _run(args: argparse.Namespace, video_size) -> int:
 
     video = None
     if args.video:
-        from teamhoi.evaluation.video import render_recordings
-
         if merged[(0, video_cell)].error:
             print(f"teamhoi eval: no video: {video_cell.key} was not evaluated", file=sys.stderr)
             return 1

@@ -23,6 +23,13 @@ import sys
 from pathlib import Path
 
 from teamhoi.constants import VIDEO_CAMERAS
+from teamhoi.evaluation.video import render_recordings
+from teamhoi.motion import ops, synth
+from teamhoi.motion.clip import MotionError
+from teamhoi.motion.dataset import read_dataset_yaml
+from teamhoi.motion.formats import amass, load_clip, save_clip
+from teamhoi.motion.play import offscreen_mujoco, render_clip
+from teamhoi.motion.quality import evaluate
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MOTIONS_DIR = REPO_ROOT / "assets" / "motions"
@@ -88,7 +95,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _list(args) -> int:
-    from teamhoi.motion.dataset import read_dataset_yaml
 
     folder = Path(args.dir)
     if not folder.is_dir():
@@ -106,7 +112,6 @@ def _list(args) -> int:
 
 
 def _clip_paths(file: Path) -> tuple[list[Path], list[float]]:
-    from teamhoi.motion.dataset import read_dataset_yaml
 
     if file.suffix.lower() in (".yaml", ".yml"):
         entries = read_dataset_yaml(file)
@@ -115,8 +120,6 @@ def _clip_paths(file: Path) -> tuple[list[Path], list[float]]:
 
 
 def _info(args) -> int:
-    from teamhoi.motion.clip import MotionError
-    from teamhoi.motion.quality import evaluate
 
     try:
         paths, weights = _clip_paths(args.file)
@@ -154,15 +157,12 @@ def _info(args) -> int:
 
 
 def _load(src: Path, args):
-    from teamhoi.motion.formats import load_clip
 
     kwargs = {}
     ext = src.suffix.lower()
     if ext == ".bvh" and getattr(args, "bvh_map", None) is not None:
         kwargs["mapping"] = args.bvh_map
     if ext == ".npz":
-        from teamhoi.motion.formats import amass
-
         if amass.is_amass_file(src):
             if getattr(args, "subject_leg_length", None) is not None:
                 kwargs["subject_leg_length"] = args.subject_leg_length
@@ -174,8 +174,6 @@ def _load(src: Path, args):
 def _load_edit_save(args, edit=None) -> int:
     """Load args.src, apply `edit` (Clip -> Clip) if given, write args.dst: the body of both
     `import` and `export`. A MotionError is printed and gives exit status 1."""
-    from teamhoi.motion.clip import MotionError
-    from teamhoi.motion.formats import save_clip
 
     try:
         clip = _load(args.src, args)
@@ -190,7 +188,6 @@ def _load_edit_save(args, edit=None) -> int:
 
 
 def _import(args) -> int:
-    from teamhoi.motion import ops
 
     def edit(clip):
         if args.trim is not None:
@@ -210,6 +207,7 @@ def _import(args) -> int:
 
 def _is_scene(args) -> bool:
     """An eval scene file (teamhoi eval --export) read as a whole team (no --agent)."""
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.evaluation.export import is_scene_file
 
     return getattr(args, "agent", None) is None and is_scene_file(getattr(args, "src", None) or args.file)
@@ -220,6 +218,7 @@ def _export(args) -> int:
         print(f"error: {args.dst}: export writes .bvh or .npz", file=sys.stderr)
         return 1
     if _is_scene(args):
+        # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.evaluation.export import export_scene_bvh
 
         if args.dst.suffix.lower() != ".bvh":
@@ -240,9 +239,6 @@ def _export(args) -> int:
 
 
 def _synth(args) -> int:
-    from teamhoi.motion import synth
-    from teamhoi.motion.formats import load_clip
-    from teamhoi.motion.quality import evaluate
 
     written = synth.write_builtin_set(args.out)
     bad = 0
@@ -262,8 +258,8 @@ def _synth(args) -> int:
 
 
 def _play_scene(args) -> int:
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.evaluation.export import load_scene
-    from teamhoi.evaluation.video import render_recordings
 
     try:
         rec = load_scene(args.file)
@@ -287,11 +283,8 @@ def _play_scene(args) -> int:
 
 
 def _play(args) -> int:
-    from teamhoi.motion.play import offscreen_mujoco
 
     offscreen_mujoco()  # before the scene check below imports MuJoCo
-    from teamhoi.motion.clip import MotionError
-    from teamhoi.motion.play import render_clip
 
     if _is_scene(args):
         return _play_scene(args)

@@ -19,6 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from teamhoi.commands import eval as eval_command
 from teamhoi.commands.argtypes import positive_int
 from teamhoi.constants import MAX_TEAM_SIZE, VIDEO_CAMERAS
 from teamhoi.errors import UserError
@@ -102,7 +103,6 @@ def eval_argv(args: argparse.Namespace, out: str, export_dir: str | None) -> lis
 
 
 def run(args: argparse.Namespace) -> int:
-    from teamhoi.commands import eval as eval_command
 
     if args.team_size > MAX_TEAM_SIZE:
         raise UserError(f"--team-size {args.team_size}: allowed 1..{MAX_TEAM_SIZE}")
@@ -128,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
 def view_scene(scene_npz: Path) -> None:
     """Replay a recorded episode (scene.npz of `teamhoi eval --export`) in MuJoCo's passive
     viewer at its recorded rate, until the window is closed."""
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     import mujoco
     import mujoco.viewer
 

@@ -20,6 +20,9 @@ import zipfile
 from pathlib import Path
 
 from teamhoi.errors import UserError
+from teamhoi.motion.clip import MotionError
+from teamhoi.motion.dataset import read_dataset_yaml
+from teamhoi.motion.formats import load_clip
 from teamhoi.train.checkpoint_index import kind_folder, run_index
 from teamhoi.train.run_folder import OutputChoice, choose_output, resume_source, run_contents
 
@@ -75,6 +78,7 @@ def check_service_settings(args: argparse.Namespace, cfg) -> None:
     """The service modes' settings (addresses, Redis, the shared secret for --cluster; from
     the flags and TEAMHOI_* environment, `services.wire.settings`) are complete and valid,
     and --local without --redis-url finds the redis-server it starts."""
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.run.launcher import settings_for
     from services.weights.redis_server import find_redis_server
 
@@ -90,6 +94,7 @@ def check_device(device: str) -> None:
     """`cuda` needs a GPU torch can see ('auto' falls back to the CPU, said in the log)."""
     if device != "cuda":
         return
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
     if not torch.cuda.is_available():
@@ -122,6 +127,7 @@ def check_resume_folder(output_dir: str, service: bool) -> None:
 
 def _check_some_checkpoint_loads(folder: Path, paths: list[Path]) -> None:
     """One of the checkpoints (oldest first) loads (tensors mapped), else the newest one's problem."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.checkpoint import CheckpointError, load_checkpoint  # torch: only when a run is checked
 
     problems = []
@@ -145,6 +151,7 @@ def check_init_from(source: str, cfg=None) -> None:
     after Ray and Redis started) its actor-critic must also fit this run's network, tensor for
     tensor (`check_same_tensors`, on a network built from the config); the single-process hosts
     check that themselves when they load it, before they write anything."""
+    # deferred: mujoco, torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.init_from import check_same_tensors, load_init_source
 
     # The fallback past a damaged newest checkpoint is said once, by the run's own load.
@@ -162,6 +169,7 @@ def check_init_from(source: str, cfg=None) -> None:
 
 def check_actor_team_sizes(args: argparse.Namespace, cfg) -> None:
     """The service modes' --actor-team-sizes parse and cover envs.team_sizes."""
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.run.launcher import parse_actor_team_sizes
 
     parse_actor_team_sizes(getattr(args, "actor_team_sizes", None), cfg, getattr(args, "num_actors", None))
@@ -172,9 +180,6 @@ def check_motions(cfg) -> None:
     discriminator service would otherwise crash-loop on it after the start-up)."""
     if not cfg.amp.enabled:
         return
-    from teamhoi.motion.clip import MotionError
-    from teamhoi.motion.dataset import read_dataset_yaml
-    from teamhoi.motion.formats import load_clip
 
     for key in ("far_motions", "near_motions"):
         path = cfg.motion_path(getattr(cfg.amp, key))

@@ -22,7 +22,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import time
+from pathlib import Path
+
+from teamhoi.train.checkpoint_index import read_index
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -63,6 +67,7 @@ def _address(text: str, flag: str) -> str:
 
 def _ask(name: str, address: str, timeout_s: float, token: str | None = None):
 
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.wire.auth import TlsFiles, client_channel, token_from_env
     from services.wire.credentials import secret_from_env
     from services.wire.proto import service_pb2, service_pb2_grpc
@@ -107,8 +112,6 @@ def describe(name: str, address: str, first, second, dt: float, max_stats: int) 
 
 def from_run_folder(run_dir: str) -> tuple[list[tuple[str, str]], str | None]:
     """(service, address) of a run folder's services.json, and its local token (or None)."""
-    import os
-    from pathlib import Path
 
     path = Path(run_dir) / "services.json"
     if not path.is_file():
@@ -133,7 +136,6 @@ def from_run_folder(run_dir: str) -> tuple[list[tuple[str, str]], str | None]:
 def run_folder_state(run_dir: str) -> tuple[str | None, list[str]]:
     """(the run's state in its checkpoint index, the lines saying it): how far the run got,
     its newest checkpoint (teamhoi.train.checkpoint_index). (None, []) without an index."""
-    from teamhoi.train.checkpoint_index import read_index
 
     index = read_index(run_dir)
     if index is None:
@@ -161,8 +163,6 @@ def _why(exc: Exception) -> str:
 def run(args: argparse.Namespace) -> int:
     token = None
     if args.run:
-        from pathlib import Path
-
         state, lines = run_folder_state(args.run)
         for line in lines:
             print(line)

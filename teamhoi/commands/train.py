@@ -20,7 +20,10 @@ import sys
 from pathlib import Path
 
 from teamhoi.commands.preflight import check_run_folder, check_train
-from teamhoi.train.run_folder import OutputChoice, point_latest, remove_replaced_run
+from teamhoi.config import ConfigError, args_overrides, config_from_args
+from teamhoi.errors import UserError
+from teamhoi.train.run_folder import OutputChoice, point_latest, remove_replaced_run, run_contents
+from teamhoi.train.tracking import require_tracker
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -115,18 +118,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from teamhoi.config import config_from_args
-    from teamhoi.train.tracking import require_tracker
 
     _refuse_compose_resume(args)
     if args.curriculum:
         return run_curriculum(args)
     if args.iterations_per_stage:
-        from teamhoi.config import ConfigError
-
         raise ConfigError("--iterations-per-stage: only with --curriculum (use --iterations for one run)")
     if args.preset_scale:  # the preset's recipe at another preset's sizes; --set and flags win
-        from teamhoi.config import args_overrides
+        # deferred: torch: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.train.curriculum import scaled_config
 
         cfg = scaled_config(args.preset, args.preset_scale, args.config, args_overrides(args))
@@ -149,11 +148,10 @@ def _refuse_compose_resume(args: argparse.Namespace) -> None:
     (services/run/serve.py), and the launcher holds nothing to resume (docs/reliability.md)."""
     if not (getattr(args, "resume", False) and getattr(args, "cluster", False)):
         return
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.wire.settings import ServiceSettings
 
     if ServiceSettings.from_env().external_services:
-        from teamhoi.errors import UserError
-
         raise UserError(
             "--resume with TEAMHOI_EXTERNAL_SERVICES (a compose run) is refused: the learner and the "
             "discriminator resume by themselves from their folders when their containers restart "
@@ -226,16 +224,13 @@ def resume_command(args: argparse.Namespace, output: str) -> str:
 def run_curriculum(args: argparse.Namespace) -> int:
     """--curriculum: each stage in turn (teamhoi.train.curriculum); stops at the first
     stage that does not exit 0."""
-    from teamhoi.config import ConfigError
+    # deferred: services, torch load only when this runs (this module is imported without them); an optional dependency
     from teamhoi.train.curriculum import CURRICULA, parse_iterations, plan
-    from teamhoi.train.run_folder import run_contents
-    from teamhoi.train.tracking import require_tracker
 
     if args.init_from:
         raise ConfigError(
             "--init-from: not with --curriculum (its first stage starts fresh, the others from their predecessor)"
         )
-    from teamhoi.config import args_overrides
 
     per_stage = parse_iterations(args.iterations_per_stage)
     # The run folders are the curriculum's; --iterations counts for every stage.
@@ -285,6 +280,7 @@ def _curriculum_ray(cfg, args: argparse.Namespace) -> bool:
     leaves it up), so a stage does not pay for Ray's start. True when started here."""
     if args.single_process or args.pipelined:
         return False
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.run.launcher import parse_actor_team_sizes, settings_for, start_ray
 
     settings = settings_for(cfg, args, bool(args.cluster))
@@ -323,6 +319,7 @@ def run_config(cfg, args: argparse.Namespace) -> int:
         if args.pipelined and not any(o.startswith("max_policy_lag=") for o in args.overrides):
             cfg.max_policy_lag = 1
         return int(train_local(cfg, args, pipelined=bool(args.pipelined)) or 0)
+    # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.run.launcher import launch
 
     return int(launch(cfg, args, cluster=bool(args.cluster)) or 0)
@@ -330,7 +327,6 @@ def run_config(cfg, args: argparse.Namespace) -> int:
 
 def _one_learner_process(cfg, mode: str) -> None:
     """Learner groups run in the service modes only (--local, --cluster; services.update.learner_group)."""
-    from teamhoi.config import ConfigError
 
     for key, k in (("learner.replicas", cfg.learner.replicas), ("amp.replicas", cfg.amp.replicas)):
         if k != 1:
@@ -344,6 +340,7 @@ def _new_run_folder(output_dir: str, init_from: str) -> str:
     """The run folder of an --init-from run: `output_dir`, unless that is the source's own
     folder (e.g. `--preset smoke --init-from runs/smoke`), which is kept intact: then the
     first free `<output_dir>-init<k>`."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.init_from import source_folder
 
     out = Path(output_dir)

@@ -38,6 +38,13 @@ import numpy as np
 
 from teamhoi.constants import body_kind
 from teamhoi.evaluation.runner import json_safe
+from teamhoi.motion.clip import Clip
+from teamhoi.motion.formats import bvh, npz
+from teamhoi.motion.formats.bvh import save_rigid
+from teamhoi.motion.formats.npz import write_npz_deterministic
+from teamhoi.sim.bodies import body_class, build_scene
+from teamhoi.sim.raw_state import wxyz_to_xyzw
+from teamhoi.sim.tables import load_table, table_label
 from teamhoi.task.env import CarryEnv
 
 log = logging.getLogger(__name__)
@@ -107,7 +114,6 @@ class RecordingCarryEnv(CarryEnv):
 @lru_cache(maxsize=8)
 def scene_model(team_size: int, table: str, body: str):
     """(MjModel, layout) of a scene, as CarryEnv builds it (masses do not enter kinematics)."""
-    from teamhoi.sim.bodies import body_class, build_scene
 
     model = build_scene(team_size, table, body)
     return model, body_class(body).scene_layout(model, team_size)
@@ -116,8 +122,6 @@ def scene_model(team_size: int, table: str, body: str):
 def scene_arrays(rec: SceneRecording) -> dict[str, np.ndarray]:
     """Semantic arrays of a recording (module docstring, scene.npz), by replaying its qpos:
     the table's and the target here, the agents' by their body (`AgentBody.replay_arrays`)."""
-    from teamhoi.sim.bodies import body_class
-    from teamhoi.sim.raw_state import wxyz_to_xyzw
 
     model, lay = scene_model(rec.team_size, rec.table, rec.body)
     if rec.qpos.shape[1] != model.nq:
@@ -139,8 +143,6 @@ def scene_arrays(rec: SceneRecording) -> dict[str, np.ndarray]:
 
 
 def scene_npz_arrays(rec: SceneRecording, arrays: dict[str, np.ndarray] | None = None) -> dict[str, np.ndarray]:
-    from teamhoi.motion.formats import npz
-    from teamhoi.sim.bodies import body_class
 
     a = scene_arrays(rec) if arrays is None else arrays
     skeleton = body_kind(rec.body).skeleton
@@ -162,7 +164,6 @@ def scene_npz_arrays(rec: SceneRecording, arrays: dict[str, np.ndarray] | None =
 
 def agent_clips(arrays: dict[str, np.ndarray], fps: float, name: str = "agent") -> list:
     """One teamhoi.motion.clip.Clip per humanoid agent (float64, exact hinge values)."""
-    from teamhoi.motion.clip import Clip
 
     n = arrays["root_pos"].shape[1]
     return [
@@ -181,7 +182,6 @@ def write_table_files(
     folder: Path, fps: float, pos: np.ndarray, quat: np.ndarray, size: tuple[float, ...], stem: str = "table"
 ) -> list[Path]:
     """`<stem>.bvh` (one joint) and `<stem>.csv` of the table's trajectory."""
-    from teamhoi.motion.formats.bvh import save_rigid
 
     folder.mkdir(parents=True, exist_ok=True)
     bvh_path, csv_path = folder / f"{stem}.bvh", folder / f"{stem}.csv"
@@ -195,9 +195,6 @@ def write_table_files(
 
 def write_episode(rec: SceneRecording, folder: str | Path) -> dict[str, Any]:
     """Write one episode's files (module docstring) into `folder`; returns the manifest entry."""
-    from teamhoi.motion.formats import bvh
-    from teamhoi.motion.formats.npz import write_npz_deterministic
-    from teamhoi.sim.tables import load_table
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -231,7 +228,6 @@ def write_episode(rec: SceneRecording, folder: str | Path) -> dict[str, Any]:
 
 
 def episode_folder(out: str | Path, table: str, team_size: int, index: int, policy_tag: str = "") -> Path:
-    from teamhoi.sim.tables import table_label
 
     sub = f"{table_label(table)}_n{team_size}" + (f"_{policy_tag}" if policy_tag else "")
     return Path(out) / sub / f"episode_{index:05d}"
@@ -275,8 +271,6 @@ def load_scene(path: str | Path) -> SceneRecording:
 def export_scene_bvh(scene_path: str | Path, dst: str | Path) -> list[Path]:
     """`teamhoi motions export scene.npz DST.bvh`: `<DST stem>_agent<i>.bvh` for every agent and
     `<DST stem>_table.bvh` / `.csv` next to DST."""
-    from teamhoi.motion.formats import bvh
-    from teamhoi.sim.tables import load_table
 
     rec = load_scene(scene_path)
     if not body_kind(rec.body).skeleton:

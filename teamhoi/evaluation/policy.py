@@ -70,6 +70,7 @@ def resolve_checkpoint(path: str | Path) -> Path:
     checkpoint from its index (teamhoi.train.checkpoint_index: the trainer's of a
     single-process / pipelined run, the learner's of a service run), else its
     `policy.safetensors`; clear errors otherwise."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.checkpoint import run_index
     from teamhoi.train.policy_export import POLICY_FILE
 
@@ -93,6 +94,7 @@ def resolve_checkpoint(path: str | Path) -> Path:
 def _policy_as_checkpoint(path: Path) -> dict[str, Any]:
     """A `policy.safetensors` (+ policy.json) in the shape of a training checkpoint's parts
     that CheckpointPolicy reads (config, learner.model, learner.network_config)."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.train.policy_export import load_policy
 
     tensors, meta = load_policy(path)
@@ -173,6 +175,7 @@ class CheckpointPolicy(ModelPolicy):
         last_iterate: bool = False,
         weights: str = "trained",
     ):
+        # deferred: torch: heavy, loaded only where this runs (the module imports without it)
         import torch
 
         from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig

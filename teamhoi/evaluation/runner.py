@@ -71,6 +71,7 @@ def episode_quota(episodes: int, num_envs: int) -> np.ndarray:
 
 
 def make_env(s: EvalSettings, num_envs: int, auto_reset: bool = True, env_class=None):
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.task.env import NO_TERMINATION_STEPS, CarryEnv, EnvConfig
 
     cls = CarryEnv if env_class is None else env_class

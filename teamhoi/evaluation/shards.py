@@ -17,6 +17,7 @@ figures are bit-identical for any worker count.
 from __future__ import annotations
 
 import json
+import time
 import zlib
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -25,8 +26,11 @@ from typing import Any
 
 import numpy as np
 
+from teamhoi.constants import body_kind
 from teamhoi.evaluation.grid import Cell
 from teamhoi.evaluation.runner import EpisodeResult, EvalSettings, run_episode_results
+from teamhoi.sim.tables import table_label
+from teamhoi.task.metrics import EpisodeMetrics
 
 DEFAULT_SHARD_EPISODES = 64
 
@@ -116,7 +120,6 @@ def run_shard(
     """Run one shard with `policy` (restarted from the shard's seed). A policy that cannot run
     this cell (e.g. more agents than a zero-padded checkpoint's max_team_size) gives a result
     with `error` set and no episodes, so the other cells still complete."""
-    import time
 
     t0 = time.perf_counter()
     s = shard_settings(shard, env)
@@ -134,6 +137,7 @@ def run_shard(
 
     recording_env = None
     if shard.record > 0:
+        # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.evaluation.export import RecordingCarryEnv
 
         recording_env = RecordingCarryEnv
@@ -145,7 +149,6 @@ def run_shard(
 
 def _env_dims(s: EvalSettings) -> tuple[int, int]:
     """(proprio, action) dims of the body, without building an environment."""
-    from teamhoi.constants import body_kind
 
     kind = body_kind(s.body)
     return kind.proprio_dim, kind.action_dim
@@ -214,7 +217,6 @@ def run_local(
 
 
 def shard_path(folder: str | Path, shard: Shard) -> Path:
-    from teamhoi.sim.tables import table_label
 
     return (
         Path(folder)
@@ -246,7 +248,6 @@ def load_shards(folder: str | Path, plan: list[Shard], run_key: dict[str, Any]) 
     """The finished shards of `plan` found in `folder` (see save_shard). Shards that keep
     their motion (record > 0) are never taken from disk: recordings are not stored. A file of
     another run (other key or shard plan) is an error, never silently mixed in."""
-    from teamhoi.task.metrics import EpisodeMetrics
 
     out = []
     for s in plan:

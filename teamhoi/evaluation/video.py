@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from teamhoi.constants import VIDEO_CAMERAS
+from teamhoi.motion.play import offscreen_mujoco
 
 log = logging.getLogger(__name__)
 
@@ -194,6 +195,7 @@ def render_model(team_size: int, table: str, body: str):
     rendering only: the training scene's spec with teamhoi.sim.scene.decorate_for_rendering
     (floor grid, shadow light), each agent in its AGENT_COLOURS colour, a far clipping plane
     beyond the wide floor, the shadow map kept around the table and a dim headlight."""
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     import mujoco
 
     from teamhoi.evaluation.export import scene_model
@@ -226,7 +228,6 @@ class SceneRenderer:
     def __init__(self, team_size: int, table: str, body: str, width: int, height: int, camera: str = "follow"):
         if camera not in CAMERAS:
             raise ValueError(f"camera must be one of {list(CAMERAS)}, got {camera!r}")
-        from teamhoi.motion.play import offscreen_mujoco
 
         mujoco = self.mujoco = offscreen_mujoco()
         self.model, self.layout, self.agent_geoms, self.table_geoms = render_model(team_size, table, body)
@@ -298,6 +299,7 @@ def _add_goal_marker(mujoco, scene, target: np.ndarray) -> None:
 
 
 def _font(size: int):
+    # deferred: PIL load only when this runs (this module is imported without them); an optional dependency
     from PIL import ImageFont
 
     try:
@@ -313,6 +315,7 @@ def _font(size: int):
 def draw_caption(frame: np.ndarray, lines: list[str], bottom: bool = False, colour=(255, 255, 255)) -> np.ndarray:
     """The lines written at the top-left (or bottom-left) on a dark band, in a font scaled to
     the frame height."""
+    # deferred: PIL: heavy, loaded only where this runs (the module imports without it)
     from PIL import Image, ImageDraw
 
     img = Image.fromarray(frame)
@@ -335,6 +338,7 @@ def episode_outcome(metrics: dict[str, Any], final_table_height: float, episode_
     spec 3's termination); else TABLE OUT (the centre below 0.70 m or above 1.30 m); else
     TIMEOUT when the episode ran its full length (`episode_length`, or unknown); else ENDED
     (an early end with neither, e.g. diverged physics)."""
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.task.env import TABLE_MAX_HEIGHT, TABLE_MIN_HEIGHT
 
     if metrics.get("success"):
@@ -370,6 +374,7 @@ def outcome_text(outcome: str, metrics: dict[str, Any]) -> str:
 
 def draw_outcome(frame: np.ndarray, text: str, outcome: str) -> np.ndarray:
     """`text` large, centred on a dark band across the middle of the frame, in the outcome's colour."""
+    # deferred: PIL: heavy, loaded only where this runs (the module imports without it)
     from PIL import Image, ImageDraw
 
     img = Image.fromarray(frame)
@@ -421,6 +426,7 @@ def render_recordings(
     frames hold it with the outcome written large; `episode_length`: the episodes' step limit,
     which tells TIMEOUT from an early end (unknown: an end with no other cause is a TIMEOUT).
     Returns path, frames, layout, camera, episodes, hold_frames, outcomes."""
+    # deferred: imageio: heavy, loaded only where this runs (the module imports without it)
     import imageio.v2 as imageio
 
     if not recordings:

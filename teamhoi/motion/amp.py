@@ -171,6 +171,7 @@ def mask_arm_features(x: np.ndarray) -> np.ndarray:
 def _keep_like(frames):
     if isinstance(frames, np.ndarray):
         return _FRAME_KEEP.astype(frames.dtype)
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch  # only when given a tensor
 
     return torch.as_tensor(_FRAME_KEEP, dtype=frames.dtype, device=frames.device)

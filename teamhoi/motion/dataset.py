@@ -19,9 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_FRAME_DT, AMP_WINDOW, amp_frames_from_clip_sample, mask_arm_features
 from teamhoi.motion.clip import Clip, FrameTable, MotionError
+from teamhoi.motion.formats import load_clip
 
 log = logging.getLogger(__name__)
 WINDOW_OFFSETS = -AMP_FRAME_DT * np.arange(AMP_WINDOW)  # newest first
@@ -60,7 +62,6 @@ class MotionEntry:
 
 def read_dataset_yaml(path: str | Path) -> list[MotionEntry]:
     """Parse and validate a dataset YAML; errors name the file, the entry and the field."""
-    import yaml
 
     path = Path(path)
     if not path.exists():
@@ -110,7 +111,6 @@ class MotionDataset:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> MotionDataset:
-        from teamhoi.motion.formats import load_clip
 
         entries = read_dataset_yaml(path)
         clips = [load_clip(e.file) for e in entries]
@@ -122,7 +122,6 @@ class MotionDataset:
         path = Path(path)
         if path.suffix.lower() in (".yaml", ".yml"):
             return cls.from_yaml(path)
-        from teamhoi.motion.formats import load_clip
 
         return cls([load_clip(path)], [1.0], source=str(path))
 

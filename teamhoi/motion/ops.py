@@ -12,6 +12,7 @@ import numpy as np
 from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import Clip, MotionError
+from teamhoi.motion.quality import foot_corners_world
 from teamhoi.sim import humanoid_spec as H
 
 
@@ -98,7 +99,6 @@ def resample(clip: Clip, fps: float, name: str | None = None) -> Clip:
 
 def lowest_foot_heights(clip: Clip) -> np.ndarray:
     """(T,) height of the lowest foot-box corner per frame."""
-    from teamhoi.motion.quality import foot_corners_world
 
     return foot_corners_world(clip)[..., 2].min(axis=(1, 2))
 

@@ -32,6 +32,7 @@ def offscreen_mujoco():
     if "MUJOCO_GL" not in os.environ:
         os.environ["MUJOCO_GL"] = "egl"
         log.warning("MUJOCO_GL not set: using 'egl' for offscreen rendering (set MUJOCO_GL=osmesa to use OSMesa)")
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     import mujoco
 
     return mujoco
@@ -42,6 +43,7 @@ class KinematicHumanoid:
 
     def __init__(self, width: int = 640, height: int = 480, prefix: str = ""):
         mujoco = offscreen_mujoco()
+        # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.sim import scene
 
         spec = scene.humanoid_spec()
@@ -104,6 +106,7 @@ def fk_errors(clip: Clip, humanoid: KinematicHumanoid | None = None) -> np.ndarr
 
 def render_clip(clip: Clip, out: str | Path, width: int = 640, height: int = 480, fps: float = 30.0) -> dict:
     """Write an MP4 of the humanoid following the clip (camera tracking the root)."""
+    # deferred: imageio: heavy, loaded only where this runs (the module imports without it)
     import imageio.v2 as imageio
 
     humanoid = KinematicHumanoid(width, height)

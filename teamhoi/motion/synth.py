@@ -38,6 +38,7 @@ import numpy as np
 from teamhoi import rotations as R
 from teamhoi.motion import ops
 from teamhoi.motion.clip import Clip
+from teamhoi.motion.formats import npz
 from teamhoi.motion.quality import FOOT_BOX_CENTER, FOOT_BOX_HALF, FOOT_SOLE_Z
 from teamhoi.sim import humanoid_spec as H
 
@@ -615,7 +616,6 @@ SYNTH_COMMAND = "teamhoi motions synth --out assets/motions"
 
 def write_builtin_set(out_dir: str | Path) -> list[Path]:
     """Generate every clip (`<name>.npz`) and the four dataset YAML files into out_dir."""
-    from teamhoi.motion.formats import npz
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

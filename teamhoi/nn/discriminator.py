@@ -17,6 +17,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from teamhoi.motion.amp import mask_arm_features
 from teamhoi.nn.normalizers import RunningMeanStd
 from teamhoi.nn.tokenizers import mlp
 
@@ -106,7 +107,6 @@ def far_from_table(np_dist_windows: torch.Tensor, distance: float = FAR_DISTANCE
 
 def masked_input(windows: torch.Tensor) -> torch.Tensor:
     """The D_masked input: arm entries zeroed before normalisation (spec 6)."""
-    from teamhoi.motion.amp import mask_arm_features  # numpy-only module, written with the AMP features
 
     return mask_arm_features(windows)
 

@@ -164,6 +164,7 @@ class NetworkConfig:
         if self.token_dim % self.heads:
             raise ConfigError(f"network.heads: {self.heads} must divide network.token_dim={self.token_dim}")
         if self.mirror_symmetry and self.proprio_dim is not None and self.action_dim is not None:
+            # deferred: torch: heavy, loaded only where this runs (the module imports without it)
             from teamhoi.nn.mirror import ObservationMirror  # torch: only for a built network's config
 
             try:

@@ -30,6 +30,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from teamhoi.rl.batch import RolloutChunk
+
 
 @dataclass(frozen=True)
 class Column:
@@ -147,7 +149,6 @@ FIXED_SIZES = {"O": 201, "G": 3, "M": 9, "W": 625, "F": 5, "Q": 7, "R": 4, "V": 
 
 def _assert_matches_batch() -> None:
     """The table must name exactly the array fields of RolloutChunk (checked at import)."""
-    from teamhoi.rl.batch import RolloutChunk
 
     names = [f.name for f in fields(RolloutChunk) if f.name not in META_FIELDS]
     if tuple(names) != COLUMN_NAMES:

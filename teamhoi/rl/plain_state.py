@@ -53,6 +53,7 @@ def restore(plain: Any, fresh: Any = None) -> Any:
 
 
 def _mujoco():
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     import mujoco
 
     return mujoco

@@ -46,9 +46,14 @@ import torch
 
 from teamhoi.config import TrainConfig
 from teamhoi.constants import goal_multiplier
+from teamhoi.nn.actor_critic import ActorCritic, pack_observations
+from teamhoi.nn.discriminator import build_discriminators
+from teamhoi.nn.network_config import NetworkConfig
+from teamhoi.rl import plain_state
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.rl.exploration import ExplorationNoise, exploration_noise
 from teamhoi.rl.reward_transforms import RewardTransform
+from teamhoi.rl.team_size_draw import TeamSizeRedraw
 from teamhoi.rl.wire import OBJECT_STATE_COLUMNS, object_state_columns
 from teamhoi.task.env import CarryEnv
 
@@ -174,8 +179,6 @@ class Sampler:
         # groups only (an evaluation sampler's team sizes / environments are fixed)
         self.redraw = None
         if cfg.envs.team_size_draw == "per_reset" and team_sizes is None and num_envs is None:
-            from teamhoi.rl.team_size_draw import TeamSizeRedraw
-
             self.redraw = TeamSizeRedraw(
                 [(g.team_size, g.table) for g in self.groups],
                 [g.num_envs for g in self.groups],
@@ -201,7 +204,6 @@ class Sampler:
         """The pending observations of every group as ONE agent batch (teammates padded with
         a mask to the largest team; the model pads further in 'zero' mode) + each group's
         (start, stop) rows."""
-        from teamhoi.nn.actor_critic import pack_observations
 
         inp = pack_observations([s.obs for s in self._pending], pad_to=self.pad_teammates)
         spans, start = [], 0
@@ -233,7 +235,6 @@ class Sampler:
         """Per group: (E, n) de-normalised V(last observation) of the environments this step
         truncated by the time limit (zeros for the others), or None when none did; one
         critic forward over every group's truncated agents (ppo.bootstrap_truncated)."""
-        from teamhoi.nn.actor_critic import pack_observations
 
         picks = []
         for step in steps:
@@ -431,7 +432,6 @@ class Sampler:
     # ------------------------------------------------------------------ state
     def state_dict(self) -> dict[str, Any]:
         """Everything the sampler's future depends on (for bit-exact resume)."""
-        from teamhoi.rl import plain_state
 
         state = {
             "envs": plain_state.capture(self.envs),
@@ -446,7 +446,6 @@ class Sampler:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore onto this sampler's freshly built environments (same configuration)."""
-        from teamhoi.rl import plain_state
 
         if isinstance(state["envs"], (bytes, bytearray)):
             raise ValueError(
@@ -517,7 +516,6 @@ def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
     """The run's `NetworkConfig` (teamhoi.nn.network_config): its `network` section with the
     values the run derives beside it, the body's dimensions, the stage's goal multiplier
     (spec 4.3 / 9) and PPO's observation / value normalisation switches."""
-    from teamhoi.nn.network_config import NetworkConfig
 
     return NetworkConfig.from_config(
         cfg.network,
@@ -531,7 +529,6 @@ def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
 
 
 def build_actor_critic(cfg: TrainConfig, proprio_dim: int, action_dim: int):
-    from teamhoi.nn.actor_critic import ActorCritic
 
     return ActorCritic(network_config(cfg, proprio_dim, action_dim))
 
@@ -545,7 +542,6 @@ def build_inference_policy(cfg: TrainConfig, obs_dims, action_dim: int):
 
 
 def build_inference_discriminators(cfg: TrainConfig):
-    from teamhoi.nn.discriminator import build_discriminators
 
     model = build_discriminators(cfg.amp)
     model.eval()

@@ -32,6 +32,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from teamhoi.sim.tables import load_table
 from teamhoi.task import geometry as geo
 from teamhoi.task import observations as obs_mod
 
@@ -129,7 +130,6 @@ def object_state_columns(obs) -> dict[str, np.ndarray]:
 @lru_cache(maxsize=64)
 def _table_perimeter(table: str) -> tuple[np.ndarray, np.ndarray]:
     """Local perimeter points and normals of a table by name (spec 2), as the env has them."""
-    from teamhoi.sim.tables import load_table
 
     spec = load_table(table)
     pts, nrm, _ = geo.perimeter_points(spec.kind, spec.size)

@@ -57,8 +57,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy._core.multiarray import _reconstruct
 
 from teamhoi.errors import UserError
+from teamhoi.rl.batch import RolloutChunk
+from teamhoi.task.metrics import EpisodeMetrics
 from teamhoi.train.atomic import atomic_write
 
 # checkpoint_name and list_checkpoints are re-exported: the folder scan lives with the index.
@@ -72,6 +75,7 @@ from teamhoi.train.checkpoint_index import (  # noqa: F401
     run_index,
     update_index,
 )
+from teamhoi.train.policy_export import export_policy
 
 log = logging.getLogger(__name__)
 
@@ -176,8 +180,6 @@ def save_checkpoint(
     path = atomic_torch_save(payload, run_dir / checkpoint_name(iteration))
     run_root = run_dir if kind == "trainer" else run_dir.parent
     if "learner" in payload:  # the deployable policy, in the run folder whichever kind holds the policy
-        from teamhoi.train.policy_export import export_policy
-
         export_policy(payload, *evaluation_weights(payload), run_root)
     for p in run_dir.glob("ckpt_*.tmp"):  # debris of an earlier crash
         p.unlink(missing_ok=True)
@@ -192,11 +194,9 @@ def save_checkpoint(
 def safe_globals() -> list[Any]:
     """The non-tensor globals a training checkpoint needs beyond torch's weights-only
     defaults: numpy's array reconstruction and dtypes (numpy RNG states, pending batches)."""
-    from numpy._core.multiarray import _reconstruct
 
-    from teamhoi.rl.batch import RolloutChunk
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.rl.rollout import SampleResult
-    from teamhoi.task.metrics import EpisodeMetrics
 
     dtypes = [
         type(np.dtype(t))

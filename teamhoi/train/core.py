@@ -39,8 +39,13 @@ import numpy as np
 import torch
 
 from teamhoi.config import TrainConfig
+from teamhoi.motion.dataset import MotionDataset
+from teamhoi.rl.amp import DiscriminatorLearner, windows_of_chunks
+from teamhoi.rl.amp_config import AMPConfig
+from teamhoi.rl.ppo import PPOConfig, PPOLearner
 from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.callbacks import (
+    SnapshotSelection,
     UpdateEvent,
     build_callbacks,
     callback_states,
@@ -74,6 +79,7 @@ class RunShape:
     def probe(cls, cfg: TrainConfig) -> RunShape:
         """The shape of `cfg`'s run read from a one-environment-per-group sampler (hosts that
         hold no sampler: the services); the group sizes are the config's."""
+        # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.rl.rollout import Sampler, group_specs
 
         probe = Sampler(cfg, num_envs=1)
@@ -100,7 +106,6 @@ def seed_everything(seed: int) -> None:
 
 def build_ppo_learner(cfg: TrainConfig, model, device: str):
     """The PPOLearner with the run's PPO section, advantage normalisation, device and seed."""
-    from teamhoi.rl.ppo import PPOConfig, PPOLearner
 
     ppo_cfg = PPOConfig.from_config(cfg.ppo, advantage_norm=cfg.advantage_norm, device=device, seed=cfg.seed)
     return PPOLearner(model.cfg, ppo_cfg, model=model)
@@ -109,9 +114,6 @@ def build_ppo_learner(cfg: TrainConfig, model, device: str):
 def build_discriminator_learner(cfg: TrainConfig, device: str):
     """The DiscriminatorLearner: D_full on the far-table set, D_masked on the near-table set
     of the stage (spec 6 / 9), demo windows drawn from the motion datasets."""
-    from teamhoi.motion.dataset import MotionDataset
-    from teamhoi.rl.amp import DiscriminatorLearner
-    from teamhoi.rl.amp_config import AMPConfig
 
     far = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.far_motions))
     near = MotionDataset.from_yaml(cfg.motion_path(cfg.amp.near_motions))
@@ -151,6 +153,7 @@ def build_learners(cfg: TrainConfig, shape: RunShape, device: str):
     built, nor on anything built before them (a host's sampler, a probe, another run in the
     same process): every host gets the same v0 from the same seed. The global RNGs are
     seeded too, for anything else that draws from them."""
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.rl.rollout import build_actor_critic
 
     seed_everything(cfg.seed)
@@ -262,7 +265,6 @@ class DiscriminatorLearning:
         """One update on the AMP windows of `chunks` (anything with `amp_windows` and
         `np_dist_windows`: rollout chunks, or the windows the service receives):
         (DiscriminatorStats, its `disc/*` scalars)."""
-        from teamhoi.rl.amp import windows_of_chunks
 
         # `disc.update` itself: a learner group's leader (services.update.learner_group)
         # stands in for the learner there and shards the windows to its followers.
@@ -449,7 +451,6 @@ class CoreHost:
     @property
     def selector(self):
         """The run's `BestPolicySelector` (select_best_window > 0), else None."""
-        from teamhoi.train.callbacks import SnapshotSelection
 
         return next((cb.selector for cb in self.core.callbacks if isinstance(cb, SnapshotSelection)), None)
 

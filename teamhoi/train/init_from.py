@@ -25,6 +25,7 @@ unpickled.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from dataclasses import dataclass, field
@@ -206,7 +207,6 @@ def config_changes(source_config: dict[str, Any], cfg) -> list[str]:
 
 def state_digest(state: dict[str, Any]) -> str:
     """SHA-256 over a state dict's keys, dtypes, shapes and bytes (sorted by key)."""
-    import hashlib
 
     h = hashlib.sha256()
     for key in sorted(state):

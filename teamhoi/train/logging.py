@@ -35,6 +35,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import yaml
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
 from teamhoi.train.console import ConsoleTable
 from teamhoi.train.tracking import ExperimentTracker, RunStatus
 
@@ -61,6 +64,7 @@ class TrainLogger:
         self.tracker = tracker
         self._truncate_history(start_iteration)
         self._fh = open(self.jsonl_path, "a")
+        # deferred: torch: heavy, loaded only where this runs (the module imports without it)
         from torch.utils.tensorboard import SummaryWriter
 
         self._tb = SummaryWriter(str(self.run_dir), purge_step=start_iteration + 1 if start_iteration else None)
@@ -81,15 +85,6 @@ class TrainLogger:
         self._progress = None
         self._task = None
         if sys.stdout.isatty() and not quiet:
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
             self._progress = Progress(
                 TextColumn("train"),
                 BarColumn(),
@@ -213,7 +208,7 @@ def flat_config(config: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def write_tensorboard_config(writer, config: dict[str, Any]) -> None:
     """The run's configuration in its event file: every key as a hyperparameter (the HParams
     tab, against the HPARAM_METRICS scalars of the same run) and the whole as YAML text."""
-    import yaml
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from torch.utils.tensorboard.summary import hparams
 
     for summary in hparams(flat_config(config), {k: 0.0 for k in HPARAM_METRICS}):
@@ -252,6 +247,7 @@ MARKER_POINTS = 60
 def learning_curves_figure(records: list[dict[str, Any]], title: str = ""):
     """The matplotlib Figure of `plot_learning_curves` (module docstring): one panel per metric
     family, x = agent samples (or iteration), every panel over the run's whole x range."""
+    # deferred: matplotlib: heavy, loaded only where this runs (the module imports without it)
     import matplotlib
 
     matplotlib.use("Agg")
@@ -334,6 +330,7 @@ def _thin_plot_points(points: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 def plot_learning_curves(records: list[dict[str, Any]], path: str | Path, title: str = "") -> Path:
     """Write `learning_curves_figure(records, title)` to `path` (PNG), atomically."""
+    # deferred: matplotlib: heavy, loaded only where this runs (the module imports without it)
     import matplotlib.pyplot as plt
 
     fig = learning_curves_figure(records, title)

@@ -22,11 +22,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 from teamhoi.config import TrainConfig
 from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.checkpoint_index import INDEX_NAME, update_index
+from teamhoi.train.init_from import init_learners, load_init_source, record_init
 from teamhoi.train.interrupt import StopRequest, exit_code
 from teamhoi.train.logging import TrainLogger
+from teamhoi.train.pipelined import PipelinedTrainer
+from teamhoi.train.single_process import SingleProcessTrainer
 from teamhoi.train.tracking import open_tracker
 
 
@@ -38,7 +43,6 @@ def check_finite(metrics: dict[str, Any]) -> None:
 
 
 def write_config(cfg: TrainConfig, run_dir: Path) -> None:
-    import yaml
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -49,10 +53,7 @@ def write_config(cfg: TrainConfig, run_dir: Path) -> None:
 def build_trainer(cfg: TrainConfig, pipelined: bool):
     """The local host of `cfg`'s run: the sampler in this process or in a child process."""
     if pipelined:
-        from teamhoi.train.pipelined import PipelinedTrainer
-
         return PipelinedTrainer(cfg)
-    from teamhoi.train.single_process import SingleProcessTrainer
 
     return SingleProcessTrainer(cfg)
 
@@ -148,8 +149,6 @@ def _train_loop(
         trainer.load_state_dict(state)
         print(f"resumed from iteration {trainer.iteration_count} ({entry.path})", flush=True)
     elif cfg.init_from:
-        from teamhoi.train.init_from import init_learners, load_init_source, record_init
-
         record_init(run_dir, init_learners(trainer.learner, trainer.disc, load_init_source(cfg.init_from), cfg))
         trainer.sync_sampler()
     write_config(cfg, run_dir)

@@ -40,6 +40,7 @@ from typing import Any
 import torch
 
 from teamhoi.config import TrainConfig
+from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.core import CoreHost, RunShape, TrainerCore, iteration_timing
 
 log = logging.getLogger(__name__)
@@ -56,6 +57,7 @@ def _sampler_process(conn, cfg_dict: dict, torch_threads: int) -> None:
         signal.signal(sig, signal.SIG_IGN)
     try:
         torch.set_num_threads(max(1, torch_threads))
+        # deferred: an optional dependency
         from teamhoi.rl.rollout import Sampler
 
         cfg = TrainConfig.from_dict(cfg_dict)
@@ -197,7 +199,6 @@ class PipelinedTrainer(CoreHost):
         self.core.load_counters(state)
 
     def save(self, run_dir) -> Any:
-        from teamhoi.train import checkpoint as ckpt
 
         return ckpt.save_checkpoint(run_dir, self.iteration_count, self.state_dict(), keep=self.cfg.keep_checkpoints)
 

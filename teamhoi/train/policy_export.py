@@ -13,6 +13,7 @@ task variant and the versions that wrote it.
 from __future__ import annotations
 
 import json
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -41,8 +42,8 @@ def policy_tensors(model_state: dict[str, torch.Tensor]) -> dict[str, torch.Tens
 def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kind: str, run_dir: str | Path) -> Path:
     """Write `policy.safetensors` + `policy.json` of a checkpoint payload into `run_dir`;
     `weights`, `kind`: its evaluation weights (`teamhoi.train.checkpoint.evaluation_weights`)."""
-    from importlib.metadata import PackageNotFoundError, version
 
+    # deferred: safetensors: heavy, loaded only where this runs (the module imports without it)
     import safetensors
     from safetensors.torch import save
 
@@ -86,6 +87,7 @@ def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kin
 
 def load_policy(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """(tensors, meta) of a `policy.safetensors` (its `policy.json` beside it)."""
+    # deferred: safetensors: heavy, loaded only where this runs (the module imports without it)
     from safetensors.torch import load_file
 
     p = Path(path)

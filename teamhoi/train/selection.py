@@ -29,6 +29,9 @@ from typing import Any
 
 import torch
 
+from teamhoi.sim.tables import load_table
+from teamhoi.task.formation_best import best_formation
+
 GroupKey = tuple[int, str]  # (team_size, table)
 
 
@@ -130,8 +133,6 @@ class BestPolicySelector:
 
 def formation_best_of(team_size: int, table: str) -> float:
     """Best achievable r_form of a default table name and team size (the benchmark's)."""
-    from teamhoi.sim.tables import load_table
-    from teamhoi.task.formation_best import best_formation
 
     spec = load_table(table)
     return float(best_formation(spec.kind, tuple(spec.size), team_size).value)

@@ -34,6 +34,7 @@ class SingleProcessTrainer(CoreHost):
     """Sampler + trainer core of one run; `iteration()` does one collect + update."""
 
     def __init__(self, cfg: TrainConfig):
+        # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.rl.rollout import Sampler
 
         if cfg.torch_threads:

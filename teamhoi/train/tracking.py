@@ -105,6 +105,7 @@ class MlflowTracker:
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool):
         # Imported here, not at module top: mlflow is optional and heavy (module docstring).
+        # deferred: mlflow: heavy, loaded only where this runs (the module imports without it)
         from mlflow.entities import Metric, Param
         from mlflow.tracking import MlflowClient
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from teamhoi.motion.clip import Clip, MotionError
+from teamhoi.motion.formats import amass, bvh, npz, poselib
 
 READERS = {".npy": "poselib", ".npz": "npz", ".bvh": "bvh"}
 
@@ -19,18 +20,12 @@ def load_clip(path: str | Path, **kwargs) -> Clip:
         raise MotionError(f"{path}: file not found")
     ext = path.suffix.lower()
     if ext == ".npy":
-        from teamhoi.motion.formats import poselib
-
         return poselib.load(path)
     if ext == ".npz":
-        from teamhoi.motion.formats import amass, npz
-
         if amass.is_amass_file(path):
             return amass.load(path, **kwargs)
         return npz.load(path, **kwargs)
     if ext == ".bvh":
-        from teamhoi.motion.formats import bvh
-
         return bvh.load(path, **kwargs)
     raise MotionError(f"{path}: unknown motion file type {ext!r}; allowed: .npy (poselib), .npz (ours or AMASS), .bvh")
 
@@ -39,16 +34,10 @@ def save_clip(clip: Clip, path: str | Path, **kwargs) -> None:
     path = Path(path)
     ext = path.suffix.lower()
     if ext == ".npz":
-        from teamhoi.motion.formats import npz
-
         npz.save(clip, path)
     elif ext == ".bvh":
-        from teamhoi.motion.formats import bvh
-
         bvh.save(clip, path, **kwargs)
     elif ext == ".npy":
-        from teamhoi.motion.formats import poselib
-
         poselib.save(clip, path)
     else:
         raise MotionError(f"{path}: cannot write {ext!r}; allowed: .npz, .bvh, .npy (poselib)")

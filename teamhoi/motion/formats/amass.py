@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from teamhoi import rotations as R
+from teamhoi.motion import ops
 from teamhoi.motion import skeleton as S
 from teamhoi.motion.clip import Clip, MotionError
 from teamhoi.sim import humanoid_spec as H
@@ -160,8 +161,6 @@ def smpl_to_clip(
         source=source,
     )
     if ground:
-        from teamhoi.motion import ops
-
         clip = ops.ground_align(clip, mode="percentile")
     return clip
 

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from teamhoi import rotations as R
 from teamhoi.motion import skeleton as S
@@ -218,7 +219,6 @@ class BvhMapping:
 
 
 def read_mapping(path: str | Path) -> BvhMapping:
-    import yaml
 
     path = Path(path)
     try:
