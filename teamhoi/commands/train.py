@@ -224,7 +224,7 @@ def resume_command(args: argparse.Namespace, output: str) -> str:
 def run_curriculum(args: argparse.Namespace) -> int:
     """--curriculum: each stage in turn (teamhoi.train.curriculum); stops at the first
     stage that does not exit 0."""
-    # deferred: services, torch load only when this runs (this module is imported without them); an optional dependency
+    # deferred: torch and the services (heavy), loaded only where this runs
     from teamhoi.train.curriculum import CURRICULA, parse_iterations, plan
 
     if args.init_from:

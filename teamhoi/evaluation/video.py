@@ -299,7 +299,7 @@ def _add_goal_marker(mujoco, scene, target: np.ndarray) -> None:
 
 
 def _font(size: int):
-    # deferred: PIL load only when this runs (this module is imported without them); an optional dependency
+    # deferred: PIL (optional, heavy), loaded only where this runs
     from PIL import ImageFont
 
     try:
