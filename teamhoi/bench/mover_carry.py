@@ -56,6 +56,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from teamhoi.bench.mover import bench_threads
+from teamhoi.commands import eval as eval_cmd
+
 # 8 M agent-steps: about 55 minutes of training on the 2-core box at the mover_formation
 # preset's ~2,400 agent-steps/s (16512 per iteration, ~6.9 s each: docs/results/README.md);
 # the evaluation grid takes most of the rest of the issue's 90 minutes (a 10 M budget was
@@ -203,7 +206,6 @@ def run_eval(
 ) -> list[dict]:
     """`teamhoi eval --tables paper` on these cells; its result rows (one per table and size).
     The seed is the bench's for every model, so every model plays the same episodes."""
-    from teamhoi.commands import eval as eval_cmd
 
     parser = argparse.ArgumentParser()
     eval_cmd.add_arguments(parser)
@@ -433,8 +435,6 @@ def print_model(label: str, phases: dict[str, dict], rows: list[dict]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import torch
-
-    from teamhoi.bench.mover import bench_threads
 
     if args.budget_agent_steps < 1 or args.table1_episodes < 1 or args.episodes < 1:
         raise SystemExit(

@@ -65,8 +65,11 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy._core.multiarray import _reconstruct
 
 from teamhoi.errors import UserError
+from teamhoi.rl.batch import RolloutChunk
+from teamhoi.task.metrics import EpisodeMetrics
 from teamhoi.train.atomic import atomic_write
 from teamhoi.train.buffer_segments import buffer_entries, prune_segments, resolve_segments, write_segments
 
@@ -332,11 +335,9 @@ def save_trainer_checkpoint(run_dir: str | Path, iteration: int, state: dict[str
 def safe_globals() -> list[Any]:
     """The non-tensor globals a training checkpoint needs beyond torch's weights-only
     defaults: numpy's array reconstruction and dtypes (numpy RNG states, pending batches)."""
-    from numpy._core.multiarray import _reconstruct
 
-    from teamhoi.rl.batch import RolloutChunk
+    # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.rl.rollout import SampleResult
-    from teamhoi.task.metrics import EpisodeMetrics
 
     dtypes = [
         type(np.dtype(t))
