@@ -12,11 +12,21 @@
 
 Both keys are removed by the services when they start, so a reused Redis cannot end or
 size a new run with an old run's values.
+
+The two reads the services poll every second (`num_actors`, `done`) answer "not known yet"
+(None, False) while Redis is unreachable, and the poll asks again a second later: a
+restarting Redis (chaos, issue 38: SIGKILLed, its compose DNS name gone until it is back)
+must not end a learner whose update loop is healthy, which then redid its updates since
+the last checkpoint.
 """
 
 from __future__ import annotations
 
+import logging
+
 import redis
+
+log = logging.getLogger(__name__)
 
 
 class RunState:
@@ -24,6 +34,21 @@ class RunState:
         self._r = redis.Redis.from_url(redis_url)
         self._num_actors = f"{prefix}:run:num_actors"
         self._done = f"{prefix}:run:done"
+        self._unreachable = False  # logged once per outage
+
+    def _polled(self, read, unknown):
+        """`read()`, or `unknown` while Redis cannot be reached (module docstring)."""
+        try:
+            value = read()
+        except (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError) as exc:
+            if not self._unreachable:
+                log.warning("run state: Redis unreachable (%s); asking again every poll", exc)
+            self._unreachable = True
+            return unknown
+        if self._unreachable:
+            log.warning("run state: Redis reachable again")
+        self._unreachable = False
+        return value
 
     def reset(self) -> None:
         self._r.delete(self._num_actors, self._done)
@@ -32,14 +57,14 @@ class RunState:
         self._r.set(self._num_actors, int(n))
 
     def num_actors(self) -> int | None:
-        raw = self._r.get(self._num_actors)
+        raw = self._polled(lambda: self._r.get(self._num_actors), None)
         return None if raw is None else int(raw)
 
     def mark_done(self) -> None:
         self._r.set(self._done, 1)
 
     def done(self) -> bool:
-        return bool(self._r.exists(self._done))
+        return bool(self._polled(lambda: self._r.exists(self._done), False))
 
     def close(self) -> None:
         self._r.close()
