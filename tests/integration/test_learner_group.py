@@ -10,8 +10,8 @@ import pytest
 import torch
 
 # The spawned replicas unpickle this module's functions, so they take the shared helpers as
-# plain functions from tests/conftest.py (on sys.path under pytest), not as fixtures.
-from conftest import _make_chunks, _net_cfg  # noqa: E402
+# plain functions from tests/chunk_factory.py (on sys.path under pytest), not as fixtures.
+from chunk_factory import _make_chunks, _net_cfg  # noqa: E402
 
 from services.update.learner_group import run_replicas  # noqa: E402
 from teamhoi.nn.reducer import LOCAL, gather_cat, group_moments, moments  # noqa: E402

@@ -48,7 +48,7 @@ def _leader(mode: str, out: Path, port: int, second_port: int) -> None:
     stops (SIGSTOP: hung) between two updates, then a group of 3 with one follower (the
     join times out)."""
     sys.path.insert(0, str(REPO / "tests"))
-    from conftest import _make_chunks
+    from chunk_factory import _make_chunks
 
     from services.update.learner_group import GroupLeader, LearnerGroupError
     from services.update.learners import build_run_learners

@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 
 import torch.distributed as dist
-from conftest import _make_chunks
+from chunk_factory import _make_chunks
 
 from services.run.proc_net import listening_sockets
 from services.update.learner_group import GroupLeader

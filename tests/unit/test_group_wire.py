@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import _make_chunks, _net_cfg
+from chunk_factory import _make_chunks, _net_cfg
 
 from services.update.learner_group import _frame
 from services.wire.group_wire import ALIGN, ForgedValue, Signer, group_key, pack, unpack
