@@ -55,6 +55,7 @@ from services.discriminator.server import DiscriminatorService
 from services.learner.server import LearnerService
 from services.run.remote import RemoteService, ServiceView
 from services.run.run_state import RunState
+from services.run.serve import CHECKPOINT_KIND
 from services.run.shutdown import StopGuard, stop_guard
 from services.run.supervisor import INTERRUPT_GRACE_S, ServiceSupervisor
 from services.update.learner_group import group_secret, lead_groups
@@ -282,10 +283,10 @@ class ServiceRun:
         restart). A fresh run refuses a folder that already holds service checkpoints."""
         if self.run_dir is None:
             raise ValueError("supervised services need a run folder (train.output_dir)")
-        kinds = ["policy"] + (["discriminator"] if self.cfg.uses_amp() else [])
+        kinds = ["learner"] + (["discriminator"] if self.cfg.uses_amp() else [])  # the services
         index = run_index(self.run_dir)
         if not self.resume:
-            old = [str(index.newest(k).path) for k in kinds if index.newest(k)]
+            old = [str(c.path) for k in kinds if (c := index.newest(CHECKPOINT_KIND[k]))]
             if old:  # `teamhoi train` refuses such a folder before anything starts; this guards other callers
                 raise ValueError(
                     f"{self.run_dir} already holds service checkpoints ({', '.join(old)}): pass --resume "
