@@ -463,7 +463,7 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tiny_cfg, tmp_p
     from services.run.launcher import ServiceRun
 
     iterations = 3
-    cfg = tiny_cfg(tmp_path / "run", iterations)
+    cfg = tiny_cfg(tmp_path / "run", iterations=iterations)
     run = ServiceRun(
         cfg, ServiceSettings(key_prefix="lp-run"), [[1, 2]], run_dir=tmp_path / "run", manage_ray=False, supervised=True
     )
