@@ -930,9 +930,9 @@ def _claim_rank(store, signer: Signer, world_size: int, nonce: str, where: str, 
                 holder = _confirmed(store, signer, r)
                 if holder == nonce:
                     return r
-                if holder is None:  # the leader has not confirmed it yet
-                    undecided = True
-                    continue
+                if holder is None:  # the leader has not confirmed it yet: hold this one slot only
+                    undecided = True  # (claiming on would take a second rank for this one follower)
+                    break
             else:
                 try:
                     body = signer.open(key, held)
