@@ -93,7 +93,7 @@ def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kin
 
 def load_policy(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
     """(tensors, meta) of a `policy.safetensors` (its `policy.json` beside it); the floating
-    tensors in float32 whatever they were stored as (a shipped policy may be fp16)."""
+    half-precision tensors of a shipped fp16 policy widened to float32, the others as stored."""
     from safetensors.torch import load_file
 
     p = Path(path)
@@ -103,7 +103,10 @@ def load_policy(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, An
     meta = json.loads(meta_path.read_text())
     if meta.get("format") != FORMAT:
         raise ValueError(f"{meta_path}: format {meta.get('format')!r}, expected {FORMAT!r}")
-    tensors = {k: v.float() if v.is_floating_point() else v for k, v in load_file(str(p)).items()}
+    # Only half-precision tensors (a shipped fp16 policy) are widened: float32 and float64 ones
+    # (the normalisers' statistics) load as stored, so a policy acts as its checkpoint does.
+    half = (torch.float16, torch.bfloat16)
+    tensors = {k: v.float() if v.dtype in half else v for k, v in load_file(str(p)).items()}
     return tensors, meta
 
 
