@@ -963,6 +963,17 @@ MOVER_STAGES: dict[str, tuple[list[int], int]] = {
 }
 
 
+# The mover body as the carry needs it (issue 35, docs/results/mover_carry.md "body options"):
+# - hand servo gain 2: at 1 a hand pushes up with at most 320 N (kp x the 0.08 m target lead),
+#   so a pair (601 N net) cannot lift the square table (631 N); at 2 each mover lifts 480 N net
+#   (`teamhoi bench mover-script --hand-gains 1,2`);
+# - grip point level with the perimeter points (teamhoi.sim.mover GRIP_HEIGHT_LEVEL): with the
+#   sphere's centre, a hand pressing on the underside is in spec 5's contact only within
+#   +-2.6 cm, and the first full run reached r_hand 0.6 but r_contact and r_lift about 0.1.
+MOVER_CARRY_HAND_GAIN = 2.0
+MOVER_CARRY_GRIP_HEIGHT = 0.03
+
+
 def _mover_stage(stage: str) -> TrainConfig:
     """Spec 9's `stage` on mover bodies: the mover_formation preset's learner and network,
     the stage's recipe for everything the task is made of.
@@ -989,6 +1000,9 @@ def _mover_stage(stage: str) -> TrainConfig:
       and a masked network pads nothing, so the bound costs nothing; the parameters do not
       depend on it, so every stage starts from the previous one's weights (`train.init_from`),
       as the humanoid curriculum does;
+    - the mover body as the carry needs it (MOVER_CARRY_HAND_GAIN, MOVER_CARRY_GRIP_HEIGHT):
+      hands strong enough for a pair to lift a table, and a grip point where spec 5's contact
+      can be held;
     - iterations: a placeholder (the budget is the run's: `teamhoi bench mover-carry` sets each
       stage's from its share of an agent-step budget, `--iterations-per-stage` for
       `teamhoi train --curriculum mover`).
@@ -1008,6 +1022,8 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.network.max_team_size = 16
     cfg.envs.fall_grace_steps = 1  # spec 3, the humanoid stages' (EnvGroupsConfig's default)
     cfg.envs.grace_table_height = False
+    cfg.envs.mover_hand_gain = MOVER_CARRY_HAND_GAIN
+    cfg.envs.mover_grip_height = MOVER_CARRY_GRIP_HEIGHT
     return cfg
 
 

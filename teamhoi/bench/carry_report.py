@@ -181,7 +181,7 @@ def record_episode(policy_path: Path, team_size: int, table: str, episode_length
     policy = spec.build()
     cell = Cell(table, team_size)
     (shard,) = plan_shards(1, [cell], 1, 1, seed, {cell: 1})
-    env = EnvChoice(policy.stage, policy.body, policy.task_variant, episode_length, 1)
+    env = EnvChoice(policy.stage, policy.body, policy.task_variant, episode_length, 1, policy.body_options)
     result = run_shard(policy, shard, env)
     if result.error:
         raise SystemExit(f"teamhoi bench mover-carry-report: {cell.key}: {result.error}")

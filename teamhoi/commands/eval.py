@@ -312,6 +312,7 @@ def _policies(args):
             (args.task_variant if main else None) or pol.task_variant,
             args.episode_length,
             args.num_envs,
+            pol.body_options,
         )
         paper = paper_method(str(pol.config.get("preset", "")), main)
         out.append((spec, pol, env, PolicyColumn(pol.label, paper, pol.describe())))
@@ -409,7 +410,11 @@ def _run(args: argparse.Namespace, video_size) -> int:
     todo = [s for s in plan if s.key not in {r.shard.key for r in resumed}]
     for i, (_, pol, env, _) in enumerate(runs):
         print(f"policy {i}{' (baseline)' if i else ''}: {pol.label}")
-        print(f"  settings: body {env.body}, stage {env.stage}, task variant {env.task_variant}")
+        options = env.body_options.describe()
+        print(
+            f"  settings: body {env.body}{f' ({options})' if options else ''}, stage {env.stage}, "
+            f"task variant {env.task_variant}"
+        )
     print(
         f"grid: {len(cells)} cell(s), {args.episodes} episodes of {args.episode_length} steps each, "
         f"{len(plan)} shard(s) of <= {args.shard_episodes} episodes, {args.num_envs} envs per shard, seed {args.seed}"
@@ -510,6 +515,7 @@ def _run(args: argparse.Namespace, video_size) -> int:
         "body": env0.body,
         "stage": env0.stage,
         "task_variant": env0.task_variant,
+        "body_options": env0.body_options.as_dict(),
         "episodes": args.episodes,
         "episode_length": args.episode_length,
         "num_envs": args.num_envs,

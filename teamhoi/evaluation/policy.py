@@ -17,6 +17,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from teamhoi.constants import goal_multiplier
+from teamhoi.task.env_config import BodyOptions
 
 log = logging.getLogger(__name__)
 
@@ -97,7 +98,12 @@ def _policy_as_checkpoint(path: Path) -> dict[str, Any]:
     tensors, meta = load_policy(path)
     config = {
         "preset": meta.get("preset"),
-        "envs": {"stage": meta["stage"], "body": meta["body"], "task_variant": meta["task_variant"]},
+        "envs": {
+            "stage": meta["stage"],
+            "body": meta["body"],
+            "task_variant": meta["task_variant"],
+            **meta.get("body_options", {}),  # absent in policies exported before body options existed
+        },
     }
     return {
         "config": config,
@@ -222,6 +228,7 @@ class CheckpointPolicy(ModelPolicy):
         envs = self.config.get("envs", {})
         self.stage = str(envs.get("stage", "finetune"))
         self.body = str(envs.get("body", "humanoid"))
+        self.body_options = BodyOptions.from_envs(envs)  # the body it was trained with
         # The goal multiplier is a stage setting, not saved with the weights (spec 4.3 / 9).
         self.model.goal_multiplier = goal_multiplier(self.stage)
         # CooHOI* checkpoints need the CooHOI* observations (designated point first); the run
@@ -256,6 +263,7 @@ class CheckpointPolicy(ModelPolicy):
             "preset": self.config.get("preset"),
             "stage": self.stage,
             "body": self.body,
+            "body_options": self.body_options.as_dict(),
             "architecture": self.net_cfg.architecture,
             "teammate_padding": self.net_cfg.teammate_padding,
             "max_team_size": self.net_cfg.max_team_size,

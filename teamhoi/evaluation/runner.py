@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from teamhoi.task.env_config import BodyOptions
+
 SPEC_EPISODE_LENGTH = 600  # spec 10: metrics are defined on 600-step episodes
 Z_95 = 1.959963984540054  # two-sided 95% normal quantile
 
@@ -37,6 +39,7 @@ class EvalSettings:
     episode_length: int = SPEC_EPISODE_LENGTH
     num_envs: int = 16
     seed: int = 0
+    body_options: BodyOptions = field(default_factory=BodyOptions)
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -88,6 +91,7 @@ def make_env(s: EvalSettings, num_envs: int, auto_reset: bool = True, env_class=
             auto_reset=auto_reset,
             fall_grace_steps=NO_TERMINATION_STEPS,
             grace_table_height=True,
+            **s.body_options.as_dict(),
         )
     )
 

@@ -30,6 +30,7 @@ from teamhoi.constants import body_kind
 from teamhoi.evaluation.grid import Cell
 from teamhoi.evaluation.runner import EpisodeResult, EvalSettings, run_episode_results
 from teamhoi.sim.tables import table_label
+from teamhoi.task.env_config import BodyOptions
 from teamhoi.task.metrics import EpisodeMetrics
 
 DEFAULT_SHARD_EPISODES = 64
@@ -44,6 +45,7 @@ class EnvChoice:
     task_variant: str = "teamhoi"
     episode_length: int = 600
     num_envs: int = 16
+    body_options: BodyOptions = field(default_factory=BodyOptions)  # the policy's (teamhoi.task.env_config)
 
 
 @dataclass(frozen=True)
@@ -111,6 +113,7 @@ def shard_settings(shard: Shard, env: EnvChoice) -> EvalSettings:
         episode_length=env.episode_length,
         num_envs=env.num_envs,
         seed=shard.seed,
+        body_options=env.body_options,
     )
 
 

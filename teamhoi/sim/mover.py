@@ -85,6 +85,12 @@ HAND_KV = 400.0  # time constant kv / kp = 0.1 s
 HAND_TARGET_MAX_LEAD = 0.08
 HAND_FORCE = 500.0  # N: eight hands lift a 5x heavy round table (~380 kg) only together
 HAND_MASS = 2.0
+# The grip point that puts a hand pressing on the top's underside level with the perimeter
+# points (spec 2: 0.01 m below the bottom face; the sphere's centre is then 0.03 m below
+# them): EnvSettings.mover_grip_height. With the centre as the hand's position, spec 5's
+# contact (e_k < 0.04 m) leaves a pressing hand +-0.026 m of xy, so the root must stand within
+# about +-2.6 cm of its spot while r_pos pays fully over 0.1-0.5 m; level, +-0.04 m.
+GRIP_HEIGHT_LEVEL = 0.03
 
 # The widths are declared with the body's kind (teamhoi.constants.BODIES["mover"]).
 MOVER_JOINTS = ("root_x", "root_y", "root_yaw", "hand_z")
@@ -176,6 +182,25 @@ def set_hand_gain(spec: mujoco.MjSpec, gain: float) -> None:
         a.gainprm[0] *= gain
         a.biasprm[1] *= gain
         a.biasprm[2] *= gain
+
+
+def set_grip_height(spec: mujoco.MjSpec, height: float) -> None:
+    """Make every mover hand's reported position (its body frame: `kinematics().hand_pos`, so
+    observations, rewards, metrics, recordings) a grip point `height` m above its sphere's centre
+    (EnvSettings.mover_grip_height, GRIP_HEIGHT_LEVEL): each hand body moves up by `height` and
+    its sphere down by as much, so the sphere, its mass and every contact stay where they were.
+    ValueError when the scene has no mover or the height is outside [0, HAND_RADIUS]."""
+    if not np.isfinite(height) or not 0.0 <= height <= HAND_RADIUS:
+        raise ValueError(f"mover_grip_height must be within [0, {HAND_RADIUS}] m, got {height!r}")
+    hands = [b for b in spec.bodies if b.name.endswith(("/left_hand", "/right_hand"))]
+    if not hands:
+        raise ValueError(
+            "mover_grip_height: the scene has no mover hands (a{i}/left_hand); it applies to body 'mover' only"
+        )
+    for b in hands:
+        b.pos = [b.pos[0], b.pos[1], b.pos[2] + height]
+        for g in b.geoms:
+            g.pos = [g.pos[0], g.pos[1], g.pos[2] - height]
 
 
 @dataclass(frozen=True)
@@ -357,5 +382,6 @@ __all__ = [
     "MoverBatch",
     "hand_lift_force",
     "mover_spec",
+    "set_grip_height",
     "set_hand_gain",
 ]

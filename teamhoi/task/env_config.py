@@ -10,7 +10,9 @@ Free of MuJoCo and torch, so that building and validating a run config stays lig
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from typing import Any
 
 from teamhoi.constants import BODY_KINDS, EPISODE_LENGTH, MAX_TEAM_SIZE, REWARD_TERMS, STAGES
 from teamhoi.schema import ConfigError, validate_fields
@@ -70,6 +72,16 @@ class EnvSettings:
         "movers (2 x 300 N net) cannot lift a 64 kg square table (631 N). 2 reaches the limit (480 N net per "
         "mover; `teamhoi bench mover-script`, docs/results/README.md)",
     )
+    mover_grip_height: float = _f(
+        0.0,
+        min=0.0,
+        max=0.04,
+        help="body 'mover' only: height (m) above each hand sphere's centre of the point reported as the hand's "
+        "position (observations, spec 5's e_k, spec 10's metrics); the sphere and its contacts stay. 0 = the "
+        "centre. 0.03 puts a hand pressing on the top's underside level with the perimeter points (0.01 m below "
+        "it, spec 2), so spec 5's contact (e_k < 0.04) leaves it +-4 cm instead of +-2.6 cm "
+        "(teamhoi.sim.mover GRIP_HEIGHT_LEVEL, docs/results/mover_carry.md)",
+    )
     table_mass_scale: float = _f(
         1.0, min=0.01, max=100.0, help="scale of every table mass (CooHOI* stage 1 uses 0.5, spec 11)"
     )
@@ -108,6 +120,31 @@ class EnvSettings:
 def shared_settings(settings: EnvSettings) -> dict:
     """The `EnvSettings` fields of any of its extensions, by name."""
     return {f.name: getattr(settings, f.name) for f in fields(EnvSettings)}
+
+
+@dataclass(frozen=True)
+class BodyOptions:
+    """The settings of EnvSettings that change the body's physics or what it reports. A policy
+    acts on the body it was trained with, so evaluation, play and video take these from its
+    checkpoint (or policy.json), never from their defaults."""
+
+    mover_hand_gain: float = 1.0
+    mover_grip_height: float = 0.0
+
+    @classmethod
+    def from_envs(cls, envs: Mapping[str, Any]) -> BodyOptions:
+        """From a run config's `envs` section (or policy.json's `body_options`); absent keys
+        (checkpoints from before an option existed) at their defaults."""
+        return cls(**{f.name: float(envs.get(f.name, f.default)) for f in fields(cls)})
+
+    def as_dict(self) -> dict[str, float]:
+        return {f.name: float(getattr(self, f.name)) for f in fields(self)}
+
+    def describe(self) -> str:
+        """The options that differ from the defaults, e.g. 'mover_hand_gain 2' ('' when none)."""
+        return ", ".join(
+            f"{f.name} {getattr(self, f.name):g}" for f in fields(self) if getattr(self, f.name) != f.default
+        )
 
 
 @dataclass(kw_only=True)

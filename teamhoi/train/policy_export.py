@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 from teamhoi.constants import GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, goal_multiplier
+from teamhoi.task.env_config import BodyOptions
 from teamhoi.train.atomic import atomic_write
 
 POLICY_FILE = "policy.safetensors"
@@ -80,6 +81,7 @@ def export_policy(payload: dict[str, Any], weights: dict[str, torch.Tensor], kin
         "stage": stage,
         "body": envs.get("body", "humanoid"),
         "task_variant": envs.get("task_variant", "teamhoi"),
+        "body_options": BodyOptions.from_envs(envs).as_dict(),
         "preset": config.get("preset"),
         "iteration": int(payload.get("iteration", -1)),
         "policy_version": int(payload["learner"].get("policy_version", -1)),
