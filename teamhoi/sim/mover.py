@@ -192,7 +192,9 @@ def set_grip_height(spec: mujoco.MjSpec, height: float) -> None:
     ValueError when the scene has no mover or the height is outside [0, HAND_RADIUS]."""
     if not np.isfinite(height) or not 0.0 <= height <= HAND_RADIUS:
         raise ValueError(f"mover_grip_height must be within [0, {HAND_RADIUS}] m, got {height!r}")
-    hands = [b for b in spec.bodies if b.name.endswith(("/left_hand", "/right_hand"))]
+    # a mover is known by its hand slide (a humanoid's hands bear the same names)
+    movers = {a.name[: -len("hand_z")] for a in spec.actuators if a.name.endswith("/hand_z")}
+    hands = [b for b in spec.bodies if b.name in {m + h for m in movers for h in ("left_hand", "right_hand")}]
     if not hands:
         raise ValueError(
             "mover_grip_height: the scene has no mover hands (a{i}/left_hand); it applies to body 'mover' only"

@@ -92,3 +92,65 @@ def test_walking_along_the_rim_with_neutral_hands_leaves_the_table(hand_action, 
         assert turned > 5.0
     else:
         assert turned < 1.0
+
+
+def _pressing_hand_dist(grip: float, normal_offset: float, steps: int = 45) -> tuple[np.ndarray, np.ndarray]:
+    """(hand_dist (2,), qpos) of one mover pressing up under the -x side of a heavy square table
+    (too heavy for one mover: it stays level), its root `normal_offset` m out from the spot
+    0.30 m from the perimeter points (hands over them), its left hand over a point."""
+    from teamhoi.sim.tables import load_table
+    from teamhoi.task import geometry as geo
+    from teamhoi.task.env import CarryEnv
+    from teamhoi.task.env_config import EnvConfig
+
+    env = CarryEnv(
+        EnvConfig(
+            body="mover",
+            stage="finetune",
+            team_size=1,
+            table="heavy_square",
+            num_envs=1,
+            mover_hand_gain=2.0,
+            mover_grip_height=grip,
+            fall_grace_steps=100,
+        )
+    )
+    env.reset()
+    tab = load_table("heavy_square")
+    pts, _, _ = geo.perimeter_points_batch(np.array([0]), np.array([tab.size]))
+    hx = tab.size[0] / 2 - geo.PERIMETER_INSET
+    side = pts[0][np.abs(pts[0][:, 0] + hx) < 1e-9]
+    y0 = side[np.argmin(np.abs(side[:, 1] - 0.25)), 1]
+    d, tq = env.datas[0], env.agents.layout.table_qpos
+    tp = d.qpos[tq : tq + 3].copy()
+    env.agents.write_reset(d, np.array([[tp[0] - hx - 0.30 - normal_offset, tp[1] + y0 - 0.25]]), np.zeros(1), tp)
+    a = np.zeros((1, 1, 4))
+    a[..., 3] = _hand_action(HAND_HEIGHT_DEFAULT + 0.25)  # up against the underside
+    for _ in range(steps):
+        out = env.step(a)
+    return out.rewards.hand_dist[0, 0], d.qpos.copy()
+
+
+def test_grip_point_level_with_the_rim_widens_the_contact_window_and_moves_nothing():
+    from teamhoi.sim.mover import GRIP_HEIGHT_LEVEL
+
+    centre, q0 = _pressing_hand_dist(0.0, 0.0)
+    level, q1 = _pressing_hand_dist(GRIP_HEIGHT_LEVEL, 0.0)
+    # the same physics (the spheres did not move), only the reported hand position
+    np.testing.assert_allclose(q0, q1, atol=1e-9)
+    assert centre[0] == pytest.approx(GRIP_HEIGHT_LEVEL, abs=0.005)  # the centre is 3 cm below the point
+    assert level[0] < 0.01  # the grip point is on it
+    # 3 cm too close to the table: in spec 5's contact (e < 0.04) only with the grip point
+    assert (_pressing_hand_dist(0.0, -0.03)[0][0] >= 0.04) and (
+        _pressing_hand_dist(GRIP_HEIGHT_LEVEL, -0.03)[0][0] < 0.04
+    )
+
+
+def test_grip_height_is_refused_for_the_humanoid_and_outside_the_sphere():
+    from teamhoi.task.env import CarryEnv
+    from teamhoi.task.env_config import EnvConfig
+
+    with pytest.raises(ValueError, match="mover_grip_height"):
+        CarryEnv(EnvConfig(body="humanoid", team_size=1, table="square", num_envs=1, mover_grip_height=0.03))
+    with pytest.raises(Exception, match="mover_grip_height"):
+        EnvConfig(body="mover", team_size=1, table="square", num_envs=1, mover_grip_height=0.05)
