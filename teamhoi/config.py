@@ -970,7 +970,15 @@ MOVER_STAGES: dict[str, tuple[list[int], int]] = {
 # - grip point level with the perimeter points (teamhoi.sim.mover GRIP_HEIGHT_LEVEL): with the
 #   sphere's centre, a hand pressing on the underside is in spec 5's contact only within
 #   +-2.6 cm, and the first full run reached r_hand 0.6 but r_contact and r_lift about 0.1.
+# - hands 0.25 m forward (teamhoi.sim.mover set_hand_forward): a mover walked into the table
+#   rests with its disc on the edge (d_np 0.22), its hands at 0.30 m then 0.08 m inside the
+#   points: e 0.085, r_contact 0 with no slope and r_hand's proximity ~0.65 (the first run's
+#   r_hand 0.57). At 0.25 they rest 0.03 m inside a box table's points (r_contact ~0.5, contact
+#   one step back) and on a round table's (its rim curves 0.03 m away over the hands' 0.25 m);
+#   0.22 would put them on a box's points but outside the round rim (the scripted team lifts
+#   no round table at 0.22, every one at 0.25: docs/results/README.md).
 MOVER_CARRY_HAND_GAIN = 2.0
+MOVER_CARRY_HAND_FORWARD = 0.25
 MOVER_CARRY_GRIP_HEIGHT = 0.03
 
 
@@ -1000,9 +1008,10 @@ def _mover_stage(stage: str) -> TrainConfig:
       and a masked network pads nothing, so the bound costs nothing; the parameters do not
       depend on it, so every stage starts from the previous one's weights (`train.init_from`),
       as the humanoid curriculum does;
-    - the mover body as the carry needs it (MOVER_CARRY_HAND_GAIN, MOVER_CARRY_GRIP_HEIGHT):
-      hands strong enough for a pair to lift a table, and a grip point where spec 5's contact
-      can be held;
+    - the mover body as the carry needs it (MOVER_CARRY_HAND_GAIN, _HAND_FORWARD,
+      _GRIP_HEIGHT): hands strong enough for a pair to lift a table, on the perimeter points
+      where a mover walked into the table rests, with a grip point where spec 5's contact can be
+      held;
     - iterations: a placeholder (the budget is the run's: `teamhoi bench mover-carry` sets each
       stage's from its share of an agent-step budget, `--iterations-per-stage` for
       `teamhoi train --curriculum mover`).
@@ -1023,6 +1032,7 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.envs.fall_grace_steps = 1  # spec 3, the humanoid stages' (EnvGroupsConfig's default)
     cfg.envs.grace_table_height = False
     cfg.envs.mover_hand_gain = MOVER_CARRY_HAND_GAIN
+    cfg.envs.mover_hand_forward = MOVER_CARRY_HAND_FORWARD
     cfg.envs.mover_grip_height = MOVER_CARRY_GRIP_HEIGHT
     return cfg
 

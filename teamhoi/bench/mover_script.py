@@ -50,7 +50,6 @@ from teamhoi.task.rewards import CONTACT_DIST, LIFT_HEIGHT
 # ---- the plan ------------------------------------------------------------------------------------
 
 GRIP_SPAN = 2 * mv.HAND_HALF_SEPARATION  # the mover's hands are 0.5 m apart
-STAND_GAP = mv.HAND_FORWARD  # root this far out from the grip's midpoint: hands on the points
 MAX_GRIP_SAG = 0.04  # m: the points under a grip lie this close to its chord
 # each hand at most this far (xy) from its point: a hand under the top is 0.03 m below the
 # point (spec 2: points 0.01 m below the bottom face; hand radius 0.04), and contact is e < 0.04
@@ -110,17 +109,18 @@ def grip_chords(points_local: np.ndarray) -> list[tuple[int, int, float]]:
     return out
 
 
-def plan_stands(points_local: np.ndarray, n: int) -> list[Stand]:
+def plan_stands(points_local: np.ndarray, n: int, hand_forward: float = mv.HAND_FORWARD) -> list[Stand]:
     """n stands spread round the rim: n grips (`grip_chords`) whose midpoints are as evenly
     spaced as the rim allows (the largest smallest gap between neighbours' midpoints, in
     perimeter indices, found greedily for each first grip), with a free perimeter point
     between two grips (neighbours' hands, 0.08 m across, stay apart) and roots at least 0.5 m
-    apart (two movers' discs are 0.4 m across)."""
+    apart (two movers' discs are 0.4 m across). Each root stands `hand_forward` (the body's
+    EnvSettings.mover_hand_forward) out from its grip's midpoint: hands on the points."""
     K = len(points_local)
     chords = grip_chords(points_local)
     mids = np.array([(k + _span(k, j, K) / 2) % K for k, j, _ in chords])
     order = np.argsort(mids, kind="stable")
-    stands = [_stand_of(points_local, k, j) for k, j, _ in chords]
+    stands = [_stand_of(points_local, k, j, hand_forward) for k, j, _ in chords]
     points = [{p % K for p in range(k, k + _span(k, j, K) + 1)} for k, j, _ in chords]
     margin = [{(k - 1) % K, (j + 1) % K} | p for (k, j, _), p in zip(chords, points)]
 
@@ -163,14 +163,14 @@ def _wrap_index(d: float, K: int) -> float:
     return (d + K / 2) % K - K / 2
 
 
-def _stand_of(points_local: np.ndarray, k: int, j: int) -> Stand:
+def _stand_of(points_local: np.ndarray, k: int, j: int, hand_forward: float) -> Stand:
     """The mover whose left hand is on point k and right hand on point j (k before j
     counter-clockwise: facing in, the left hand is the clockwise one)."""
     a, b = points_local[k, :2], points_local[j, :2]
     t = (b - a) / np.linalg.norm(b - a)
     inward = np.array([-t[1], t[0]])  # +90 degrees: into the table for the ccw order (spec 2)
     mid = 0.5 * (a + b)
-    return Stand(root_xy=mid - STAND_GAP * inward, yaw=float(np.arctan2(inward[1], inward[0])), points=(k, j))
+    return Stand(root_xy=mid - hand_forward * inward, yaw=float(np.arctan2(inward[1], inward[0])), points=(k, j))
 
 
 def assign_stands(root_xy: np.ndarray, centre_xy: np.ndarray, stands: list[Stand]) -> np.ndarray:
@@ -198,7 +198,7 @@ class ScriptedTeam:
             raise ValueError(f"ScriptedTeam drives movers; the env's body is {env.cfg.body!r}")
         self.env = env
         E, n = env.num_envs, env.team_size
-        self.stands = plan_stands(env._pts_local[0], n)
+        self.stands = plan_stands(env._pts_local[0], n, env.cfg.mover_hand_forward)
         self.stand_xy = np.stack([s.root_xy for s in self.stands])  # (n, 2) table frame
         self.stand_yaw = np.array([s.yaw for s in self.stands])
         ext = np.abs(env._pts_local[0, :, :2]).max(axis=0)

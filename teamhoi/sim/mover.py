@@ -192,17 +192,39 @@ def set_grip_height(spec: mujoco.MjSpec, height: float) -> None:
     ValueError when the scene has no mover or the height is outside [0, HAND_RADIUS]."""
     if not np.isfinite(height) or not 0.0 <= height <= HAND_RADIUS:
         raise ValueError(f"mover_grip_height must be within [0, {HAND_RADIUS}] m, got {height!r}")
-    # a mover is known by its hand slide (a humanoid's hands bear the same names)
-    movers = {a.name[: -len("hand_z")] for a in spec.actuators if a.name.endswith("/hand_z")}
-    hands = [b for b in spec.bodies if b.name in {m + h for m in movers for h in ("left_hand", "right_hand")}]
-    if not hands:
-        raise ValueError(
-            "mover_grip_height: the scene has no mover hands (a{i}/left_hand); it applies to body 'mover' only"
-        )
-    for b in hands:
+    for b in _mover_hand_bodies(spec, "mover_grip_height"):
         b.pos = [b.pos[0], b.pos[1], b.pos[2] + height]
         for g in b.geoms:
             g.pos = [g.pos[0], g.pos[1], g.pos[2] - height]
+
+
+def set_hand_forward(spec: mujoco.MjSpec, forward: float) -> None:
+    """Put every mover's hands `forward` m in front of its root axis instead of HAND_FORWARD
+    (EnvSettings.mover_hand_forward). A mover walked into a table rests with its disc against
+    the edge, d_np = MOVER_RADIUS + PERIMETER_INSET = 0.22 m; with hands 0.30 m forward they
+    are then 0.08 m inside the perimeter points, out of spec 5's contact (e < 0.04) and of
+    r_contact's slope, so that resting place is an attractor without contact. At 0.22 it
+    puts them on a box table's points, but a round rim curves ~0.03 m away over the hands'
+    0.5 m and they miss it; at 0.25 they are 0.03 m inside a box's points and on a round
+    one's. Below 0.24 the hand spheres overlap the disc, which they never touch (a body's
+    geoms do not collide with its parent's: the hands are welded to the slide body under the
+    root). ValueError
+    when the scene has no mover or `forward` is outside [MOVER_RADIUS, HAND_FORWARD]."""
+    if not np.isfinite(forward) or not MOVER_RADIUS <= forward <= HAND_FORWARD:
+        raise ValueError(f"mover_hand_forward must be within [{MOVER_RADIUS}, {HAND_FORWARD}] m, got {forward!r}")
+    for b in _mover_hand_bodies(spec, "mover_hand_forward"):
+        b.pos = [forward, b.pos[1], b.pos[2]]
+
+
+def _mover_hand_bodies(spec: mujoco.MjSpec, option: str) -> list:
+    """The hand bodies (a{i}/left_hand, a{i}/right_hand) of every mover in a scene spec; a
+    mover is known by its hand slide (a humanoid's hands bear the same names). ValueError
+    naming `option` when there is none."""
+    movers = {a.name[: -len("hand_z")] for a in spec.actuators if a.name.endswith("/hand_z")}
+    hands = [b for b in spec.bodies if b.name in {m + h for m in movers for h in ("left_hand", "right_hand")}]
+    if not hands:
+        raise ValueError(f"{option}: the scene has no mover hands (a{{i}}/left_hand); it applies to body 'mover' only")
+    return hands
 
 
 @dataclass(frozen=True)
@@ -385,5 +407,6 @@ __all__ = [
     "hand_lift_force",
     "mover_spec",
     "set_grip_height",
+    "set_hand_forward",
     "set_hand_gain",
 ]

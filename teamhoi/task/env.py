@@ -42,7 +42,7 @@ import numpy as np
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
 from teamhoi.sim.bodies import body_class, build_scene_spec
 from teamhoi.sim.body import AgentBody
-from teamhoi.sim.mover import set_grip_height, set_hand_gain
+from teamhoi.sim.mover import HAND_FORWARD, set_grip_height, set_hand_forward, set_hand_gain
 from teamhoi.sim.raw_state import RawStateBuffers, refresh_kinematics
 from teamhoi.sim.scene import CONTROL_DT, set_table_leg_friction
 from teamhoi.sim.state import AgentKinematics, BodyState, TableState
@@ -239,6 +239,9 @@ class CarryEnv:
         if cfg.mover_hand_gain != 1.0:
             set_hand_gain(scene, float(cfg.mover_hand_gain))
             log.info("mover hands: servo kp and kv x %.3g (EnvConfig.mover_hand_gain)", cfg.mover_hand_gain)
+        if cfg.mover_hand_forward != HAND_FORWARD:
+            set_hand_forward(scene, float(cfg.mover_hand_forward))
+            log.info("mover hands: %.3g m in front of the root (EnvConfig.mover_hand_forward)", cfg.mover_hand_forward)
         if cfg.mover_grip_height != 0.0:
             set_grip_height(scene, float(cfg.mover_grip_height))
             log.info(

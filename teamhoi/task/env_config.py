@@ -72,6 +72,15 @@ class EnvSettings:
         "movers (2 x 300 N net) cannot lift a 64 kg square table (631 N). 2 reaches the limit (480 N net per "
         "mover; `teamhoi bench mover-script`, docs/results/README.md)",
     )
+    mover_hand_forward: float = _f(
+        0.30,
+        min=0.20,
+        max=0.30,
+        help="body 'mover' only: distance (m) of its hands in front of its root axis (0.30 as built, "
+        "teamhoi.sim.mover HAND_FORWARD). A mover walked into a table rests with its disc on the edge (d_np 0.22), "
+        "its hands 0.30 forward then 0.08 m inside the perimeter points, out of spec 5's contact; 0.25 puts them "
+        "0.03 m inside a box table's points and on a round table's (teamhoi.sim.mover set_hand_forward)",
+    )
     mover_grip_height: float = _f(
         0.0,
         min=0.0,
@@ -129,6 +138,7 @@ class BodyOptions:
     checkpoint (or policy.json), never from their defaults."""
 
     mover_hand_gain: float = 1.0
+    mover_hand_forward: float = 0.30
     mover_grip_height: float = 0.0
 
     @classmethod
