@@ -154,3 +154,48 @@ def test_grip_height_is_refused_for_the_humanoid_and_outside_the_sphere():
         CarryEnv(EnvConfig(body="humanoid", team_size=1, table="square", num_envs=1, mover_grip_height=0.03))
     with pytest.raises(Exception, match="mover_grip_height"):
         EnvConfig(body="mover", team_size=1, table="square", num_envs=1, mover_grip_height=0.05)
+
+
+def _walked_into_the_table(hand_forward: float) -> np.ndarray:
+    """Hand distances e_k (2,) of a mover that walked straight into a square table's side and
+    raised its hands under the top (grip point level, hand gain 2)."""
+    from teamhoi.task.env import CarryEnv
+    from teamhoi.task.env_config import EnvConfig
+
+    env = CarryEnv(
+        EnvConfig(
+            body="mover",
+            stage="finetune",
+            team_size=1,
+            table="heavy_square",
+            num_envs=1,
+            mover_hand_gain=2.0,
+            mover_hand_forward=hand_forward,
+            mover_grip_height=0.03,
+            fall_grace_steps=100,
+        )
+    )
+    env.reset()
+    d, tq = env.datas[0], env.agents.layout.table_qpos
+    tp = d.qpos[tq : tq + 3].copy()
+    env.agents.write_reset(d, np.array([[tp[0] - 1.6, tp[1] + 0.01]]), np.zeros(1), tp)
+    a = np.zeros((1, 1, 4))
+    a[..., 0], a[..., 3] = 0.3, -0.2  # walk in, hands low
+    for _ in range(40):
+        out = env.step(a)
+    assert out.np_dist[0, 0] == pytest.approx(0.22, abs=0.01)  # resting with its disc on the edge
+    a[..., 0], a[..., 3] = 0.0, _hand_action(HAND_HEIGHT_DEFAULT + 0.25)
+    for _ in range(30):
+        out = env.step(a)
+    return out.rewards.hand_dist[0, 0]
+
+
+def test_hands_nearer_the_root_reach_the_rim_where_a_mover_rests_against_the_table():
+    # as built (0.30) the resting hands are 0.08 m inside the points: beyond r_contact's 0.06
+    assert (_walked_into_the_table(0.30) > 0.06).all()
+    # 0.25: within r_contact's slope (e < 0.06), a step or a slide from spec 5's contact (e < 0.04)
+    assert (_walked_into_the_table(0.25) < 0.055).all()
+    with pytest.raises(Exception, match="mover_hand_forward"):
+        from teamhoi.task.env_config import EnvConfig
+
+        EnvConfig(body="mover", team_size=1, table="square", num_envs=1, mover_hand_forward=0.35)
