@@ -45,7 +45,7 @@ from services.wire.settings import ServiceSettings
 from teamhoi.config import LARGE_CLUSTER_ACTORS
 from teamhoi.rl.batch import RolloutChunk
 from teamhoi.task.observation_bounds import observation_bounds
-from teamhoi.train.checkpoint import checkpoint_state, save_checkpoint
+from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state
 from teamhoi.train.core import PolicyLearning
 
 log = logging.getLogger(__name__)
@@ -119,6 +119,10 @@ class LearnerService(ChunkService):
         self.ppo = ppo
         self.callbacks = self.learning.callbacks
         self.run_dir = Path(run_dir) if run_dir is not None else None
+        # Checkpoints are written off the update path, as the discriminator's are (issue 36):
+        # the update pays for a detached copy of the state (~3x the policy's weights with
+        # Adam's moments), not for torch.save + fsync.
+        self.checkpoint_writer = CheckpointWriter("learner-checkpoint")
         self.rollout_names = MetricNames(limits.max_rollout_metrics)  # the actors' names, bounded over the run
         bounds = observation_bounds(cfg, net.proprio_dim)
         self.outlier_floors = {
@@ -243,19 +247,22 @@ class LearnerService(ChunkService):
             force or it >= self.cfg.iterations or (every and it % every == 0) or self.checkpoint_due_by_time()
         ):
             return False
-        save_checkpoint(
+        self.checkpoint_writer.submit(
             self.run_dir,
             it,
             checkpoint_state(
                 "policy",
                 self.cfg.to_dict(),
                 {**vars(self.counters), "updates": it},
-                self.learning.state_dict(),
+                self.learning.snapshot(),  # owns its tensors: the next update does not change it
             ),
             keep=self.cfg.keep_checkpoints,
             kind="policy",
         )
         return True
+
+    def finish_checkpoints(self) -> None:
+        self.checkpoint_writer.flush()
 
     def register_reply(self) -> service_pb2.RegisterReply:
         return service_pb2.RegisterReply(policy_version=self.version, max_policy_lag=self.cfg.max_policy_lag)

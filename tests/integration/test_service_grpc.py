@@ -315,10 +315,12 @@ def _tmpfs(path, size: str):
     return path
 
 
-def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tiny_learner, tmp_path):
+def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tiny_learner, tmp_path, caplog):
     """The learner's run folder on a 3 MiB tmpfs: the checkpoint of update 1 is written, then the
     disk is filled; the checkpoint of update 2 fails (warning + teamhoi_learner_checkpoint_failures_
-    total), training goes on to update 3, and the newest loadable checkpoint is still update 1's."""
+    total), training goes on to update 3, and the newest loadable checkpoint is still update 1's.
+    Checkpoints are written in the background (CheckpointWriter): a failed write is reported by
+    the next checkpoint's submit (update 3's, which is then not written) and by the stop's."""
     import subprocess
 
     from teamhoi.train.checkpoint import list_checkpoints, load_newest
@@ -339,10 +341,14 @@ def test_full_disk_checkpoint_is_a_warning_and_a_metric(redis_url, tiny_learner,
                     stub.SubmitChunk(chunk_to_proto(chunk, ChunkMeta("actor-0", "n1/square")), timeout=30)
                     st = _status_after(stub, v + 1)
                     assert st.updates == v + 1 and st.healthy
+                    deadline = time.monotonic() + 60
+                    while not svc.checkpoint_writer.idle and time.monotonic() < deadline:
+                        time.sleep(0.01)  # this update's write is done (or failed) before the next
             text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
         finally:
             svc.stop()
-        assert "teamhoi_learner_checkpoint_failures_total 2.0" in text  # updates 2 and 3
+        assert "teamhoi_learner_checkpoint_failures_total 1.0" in text  # update 2's, reported with update 3's
+        assert "the last checkpoint write failed" in caplog.text  # the stop's checkpoint of update 3
         assert [it for it, _ in list_checkpoints(disk / "policy")] == [1]
         assert load_newest(disk)[1]["iteration"] == 1
         assert not list((disk / "policy").glob("*.tmp"))  # no half-written debris left behind
@@ -404,6 +410,7 @@ def test_time_based_checkpoints(redis_url, tiny_learner, tmp_path):
                 timeout=30,
             )
             _status_after(stub, 2)  # right after the first checkpoint: not due
+            assert svc.checkpoint_writer.flush(timeout_s=60)  # written in the background
             during = [it for it, _ in list_checkpoints(tmp_path / "policy")]
     finally:
         svc.stop()
@@ -510,3 +517,25 @@ def test_six_chunk_poisoning_probe_moves_the_normaliser_less_than_2x(learner, sc
     assert stats["service/rejected_update"] == 0.0  # dropped, not rolled back
     assert metric(text, "teamhoi_learner_outlier_chunks_total") == 6
     assert all(json.loads(h)["service/outlier_chunks"] == 0.0 for h in st.history_json[:3])  # honest: none
+
+
+def test_a_background_checkpoint_holds_the_state_of_its_update(redis_url, tiny_learner, tmp_path):
+    """The learner's checkpoint is written off the update path: what it holds is the state when
+    it was taken, not what later updates make of the live tensors."""
+    from teamhoi.train.checkpoint import load_newest
+
+    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix="t-bgckpt")
+    svc = tiny_learner(settings, (1,), run_dir=tmp_path)
+    try:
+        before = {k: v.clone() for k, v in svc.ppo.model.state_dict().items()}
+        assert svc.checkpoint(1, force=True)
+        with torch.no_grad():  # what the next update would do to the live weights, at once
+            for p in svc.ppo.model.parameters():
+                p.add_(1.0)
+        assert svc.checkpoint_writer.flush(timeout_s=60)
+    finally:
+        svc.stop()
+    saved = load_newest(tmp_path)[1]["learner"]["model"]
+    assert saved.keys() == before.keys()
+    for k, t in before.items():
+        assert torch.equal(saved[k], t), k
