@@ -128,6 +128,9 @@ class DiscriminatorService(ChunkService):
         self.learning.restore(snap)
         self.disc.discriminator_version = int(snap["discriminators"]["discriminator_version"]) + 1
 
+    def trained_learner(self):
+        return self.disc
+
     def checkpoint(self, updates: int, force: bool = False) -> bool:
         every = self.cfg.checkpoint_interval
         it = updates

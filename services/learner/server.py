@@ -150,6 +150,9 @@ class LearnerService(ChunkService):
         # The version advances anyway: actors wait for it; it carries the previous weights.
         self.ppo.policy_version = int(snap["learner"]["policy_version"]) + 1
 
+    def trained_learner(self):
+        return self.ppo
+
     def screen_outliers(self, batch):
         """The batch without the chunks whose observations are outliers of the normaliser's
         statistics (module docstring); returns (batch, dropped keys)."""

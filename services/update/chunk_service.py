@@ -32,7 +32,7 @@ import grpc
 import torch
 
 from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
-from services.update.learner_group import LearnerGroupError
+from services.update.learner_group import GroupLeader, LearnerGroupError
 from services.weights.weight_store import WeightPermissionDenied, WeightStore, encode_state_dict
 from services.wire.allocator import keep_freed_memory
 from services.wire.codec import ChunkKey, ChunkSpec, ChunkValidationError
@@ -143,6 +143,7 @@ class ChunkService:
     name: str = ""
     grpc_service_name: str = ""
     in_process = True  # the launcher's view of it is the service itself (services.run.remote.ServiceView)
+    learning: Any  # the subclass's teamhoi.train.core PolicyLearning / DiscriminatorLearning
 
     def __init__(
         self,
@@ -433,6 +434,10 @@ class ChunkService:
     def restore(self, snap: Any) -> None:
         raise NotImplementedError
 
+    def trained_learner(self) -> Any:
+        """The learner the updates run on (a GroupLeader when it leads a learner group; subclass)."""
+        raise NotImplementedError
+
     def non_finite_weights(self) -> list[str]:
         bad = []
         for mod_name, mod in self.modules_to_check().items():
@@ -448,11 +453,21 @@ class ChunkService:
         version still advances (actors wait for it) but carries the previous weights, and the
         rejected update is counted (teamhoi_<svc>_rejected_updates_total). An update that
         raises MAX_CONSECUTIVE_UPDATE_ERRORS times in a row fails the service, and so does
-        at once a learner group that lost a replica (LearnerGroupError: rolling back cannot
-        mend the group; a restart from the checkpoint builds a new one, docs/reliability.md)."""
+        at once a learner group that lost a replica and cannot re-form (LearnerGroupError).
+        A group whose follower was killed re-forms with the follower's restart
+        (GroupLeader.recover); the update is then made again from the state before it, so a
+        killed follower costs no update and no service restart (issue 38)."""
         snap = self.snapshot()
         try:
-            stats = self.update(batch)
+            try:
+                stats = self.update(batch)
+            except LearnerGroupError:
+                group = self.trained_learner()
+                if not (isinstance(group, GroupLeader) and group.recover()):
+                    raise
+                log.warning("%s: update of round %d made again on the re-formed learner group", self.name, batch.round)
+                self.learning.restore(snap)
+                stats = self.update(batch)
             bad = self.non_finite_weights()
             self._consecutive_errors = 0
         except LearnerGroupError:

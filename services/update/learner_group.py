@@ -351,7 +351,29 @@ def _full_state(learner: Any) -> dict:
     return learner.state_dict()
 
 
-MESSAGE_TYPES = ("state", "update", "stop")
+MESSAGE_TYPES = ("state", "update", "reform", "stop")
+
+
+def epoch_name(epoch: int, name: str) -> str:
+    """A rendezvous key or process-group prefix of the group's `epoch`: the group re-forms
+    under a new epoch when a follower died after it formed (GroupLeader._reform), so no key
+    or gloo pair of the group before (a frame the dead follower never read) is met again.
+    Epoch 0 keeps the plain names."""
+    return name if epoch == 0 else f"epoch/{epoch}/{name}"
+
+
+def member_nonces(body: Any, world_size: int) -> dict[int, str] | None:
+    """The {rank: incarnation} of a signed `group/form` value (None: not one)."""
+    members = body.get("members") if isinstance(body, dict) else None
+    if not (isinstance(members, dict) and len(members) == world_size - 1):
+        return None
+    try:
+        out = {int(r): n for r, n in members.items()}
+    except (TypeError, ValueError):
+        return None
+    if sorted(out) != list(range(1, world_size)) or not all(isinstance(n, str) for n in out.values()):
+        return None
+    return out
 
 
 def _beat(store, signer: Signer, nonce: str) -> int:
@@ -458,6 +480,12 @@ class GroupLeader:
             signer=Signer(secret, session),
             _updates=0,
             sent_bytes={r: 0 for r in range(1, int(replicas))},
+            epoch=0,  # the group's formations: +1 each time it re-forms (epoch_name)
+            _lock=threading.Lock(),  # an update, or a re-forming: never both
+            _closing=threading.Event(),
+            _lost=[],  # the followers the failed update found silent (recover)
+            _secret=secret,
+            _watcher=None,
         )
         timeout = datetime.timedelta(seconds=timeout_s)
         try:
@@ -487,46 +515,54 @@ class GroupLeader:
             ),
         )
         if not external:
-            ctx = mp.get_context("spawn")
-            self.procs.extend(
-                ctx.Process(
-                    target=_local_follower_main,
-                    name=f"learner-group-{kind}-{r}",
-                    daemon=True,
-                    args=(kind, address, join_timeout_s, secret),
-                )
-                for r in range(1, self.replicas)
-            )
-            for p in self.procs:
-                p.start()
-        self._wait_for_followers(service, size_key, followers_var)
-        # Both groups in the order every follower opens them: the learner's reductions, then
-        # the control messages (gloo also when the reductions run on NCCL).
+            for r in range(1, self.replicas):
+                self._start_local_follower(r)
+        self._wait_for_followers()
+        self._form()
+        where = "local processes" if not external else "followers joined by address"
+        log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)
+        # Watches the followers' beats while no update runs: a follower that died after the
+        # group formed is dropped and its rank given to its restart (issue 38).
+        watcher = threading.Thread(target=self._watch, daemon=True, name=f"learner-group-{kind}-watch")
+        self.__dict__["_watcher"] = watcher
+        watcher.start()
+
+    def _form(self) -> None:
+        """Open this epoch's process groups with the admitted followers: `group/form` (signed:
+        the epoch's rank -> incarnation) tells each to open them, then both groups in the
+        order every follower opens them (the learner's reductions, then the control
+        messages: gloo also when the reductions run on NCCL). The next update sends every
+        follower the full state first (a new incarnation holds none)."""
+        _, size_key, _, timeout_key, _ = KINDS[self.kind]
+        epoch, host = self.epoch, split_address(self.address)[0]
+        timeout = datetime.timedelta(seconds=self.timeout_s)
+        key = epoch_name(epoch, "group/form")
+        members = {str(r): self._claims[r]["nonce"] for r in range(1, self.replicas)}
+        self.store.set(key, self.signer.sign(key, {"epoch": epoch, "members": members}))
         try:
-            self.__dict__["reducer"] = ProcessGroupReducer(
+            reducer = ProcessGroupReducer(
                 0,
                 self.replicas,
-                address,
-                backend,
-                device,
-                timeout_s=timeout_s,
-                name="reduce",
-                store=store,
+                self.address,
+                default_backend(str(self.learner.device)),
+                str(self.learner.device),
+                timeout_s=self.timeout_s,
+                name=epoch_name(epoch, "reduce"),
+                store=self.store,
                 bind_host=host,
             )
-            self.__dict__["control"] = gloo_group(store, "control", 0, self.replicas, timeout, host)
+            control = gloo_group(self.store, epoch_name(epoch, "control"), 0, self.replicas, timeout, host)
         except Exception as exc:  # every follower joined the rendezvous, but not every pair connected
             self._stop_local()
             who = ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas))
             raise LearnerGroupError(
-                f"learner group {kind} ({size_key}={self.replicas}): the process group did not "
-                f"form on {address} with {who} within {timeout_s:g} s ({timeout_key}): {exc}; "
+                f"learner group {self.kind} ({size_key}={self.replicas}): the process group did not "
+                f"form on {self.address} with {who} within {self.timeout_s:g} s ({timeout_key}): {exc}; "
                 "every replica must reach every other one (a follower binds the address of "
                 "its route to the leader; $GLOO_SOCKET_IFNAME names an interface)"
             ) from exc
-        learner.reducer = self.reducer
-        where = "local processes" if not external else "followers joined by address"
-        log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)
+        self.__dict__.update(reducer=reducer, control=control, _seq=0, _fingerprint=None)
+        self.learner.reducer = reducer
 
     def _open(self, key: str) -> Any:
         """The signed value under `key` (None: absent or not signed for this session)."""
@@ -541,22 +577,28 @@ class GroupLeader:
                 log.warning("learner group %s: refused %s: %s", self.kind, key, _stranger(exc, raw))
             return None
 
+    def _stood_still(self, claim: dict, now: float) -> bool:
+        """Whether `claim`'s follower beat stood still for CLAIM_STALE_S (its beat read now,
+        and the moment it last changed kept in the claim)."""
+        beat = _beat(self.store, self.signer, claim["nonce"])
+        if beat != claim["beat"]:
+            claim["beat"], claim["beat_at"] = beat, now
+            return False
+        return now - claim["beat_at"] > CLAIM_STALE_S
+
     def _admit(self) -> int:
-        """One pass over the rank slots: confirm the first genuine claim of each (rewriting a
-        confirmation someone overwrote) and free the slot of a claimant whose beat stopped
-        (killed while it built its learner or joined: its restart, a new incarnation, must
-        be able to take the slot; issue 38); returns how many confirmed ranks are ready."""
+        """One pass over the rank slots: confirm the first genuine claim of each for this
+        epoch (rewriting a confirmation someone overwrote) and free the slot of a claimant
+        whose beat stopped (killed while it built its learner or joined: its restart, a new
+        incarnation, must be able to take the slot; issue 38); returns how many confirmed
+        ranks are ready."""
         ready = 0
         now = time.monotonic()
         for r in range(1, self.replicas):
             claim = self._claims.get(r)
-            if claim is not None:
-                beat = _beat(self.store, self.signer, claim["nonce"])
-                if beat != claim["beat"]:
-                    claim["beat"], claim["beat_at"] = beat, now
-                elif now - claim["beat_at"] > CLAIM_STALE_S:
-                    self._free(r, claim)
-                    claim = None
+            if claim is not None and self._stood_still(claim, now):
+                self._free(r, claim, "before the group formed")
+                claim = None
             if claim is None:
                 body = self._open(f"group/claim/{r}")
                 if not (
@@ -574,7 +616,7 @@ class GroupLeader:
                     "beat_at": now,
                 }
             key = f"group/rank/{r}"
-            confirm = self.signer.sign(key, {"rank": r, "nonce": claim["nonce"]})
+            confirm = self.signer.sign(key, {"rank": r, "nonce": claim["nonce"], "epoch": self.epoch})
             if not (self.store.check([key]) and self.store.get(key) == confirm):
                 self.store.set(key, confirm)
             if not claim["ready"]:
@@ -583,18 +625,18 @@ class GroupLeader:
             ready += claim["ready"]
         return ready
 
-    def _free(self, rank: int, claim: dict) -> None:
-        """Give up rank `rank`'s claimant, whose beat stood still for CLAIM_STALE_S: its
-        confirmation, readiness and (still its) claim are deleted, so the next genuine claim
-        takes the slot. Only before the group forms: after that a dead replica fails the
-        next update (the service restarts, a new session)."""
+    def _free(self, rank: int, claim: dict, when: str) -> None:
+        """Give up rank `rank`'s claimant, whose beat stood still for CLAIM_STALE_S (`when`:
+        before or after the group formed): its confirmation, readiness and (still its) claim
+        are deleted, so the next genuine claim takes the slot."""
         log.warning(
-            "learner group %s: rank %d's follower %s stopped beating for %.0f s before the group formed "
+            "learner group %s: rank %d's follower %s stopped beating for %.0f s %s "
             "(killed or hung); its slot is free for the next follower (its restart)",
             self.kind,
             rank,
             claim["where"],
             CLAIM_STALE_S,
+            when,
         )
         del self._claims[rank]
         for key in (f"group/rank/{rank}", f"group/ready/{rank}"):
@@ -603,10 +645,25 @@ class GroupLeader:
         if isinstance(body, dict) and body.get("nonce") == claim["nonce"]:
             self.store.delete_key(f"group/claim/{rank}")
 
-    def _wait_for_followers(self, service: str, size_key: str, followers_var: str) -> None:
+    def _start_local_follower(self, rank: int) -> None:
+        """A local follower process (learner.group_address null), for `rank`'s slot (it claims
+        the first free one); the group secret passes to it from this process only."""
+        p = mp.get_context("spawn").Process(
+            target=_local_follower_main,
+            name=f"learner-group-{self.kind}-{rank}",
+            daemon=True,
+            args=(self.kind, self.address, self.join_timeout_s, self._secret),
+        )
+        p.start()
+        self.procs.append(p)
+
+    def _wait_for_followers(self) -> None:
+        service, size_key, _, _, followers_var = KINDS[self.kind]
         want = self.replicas - 1
         deadline = time.monotonic() + self.join_timeout_s
         while (joined := self._admit()) < want:
+            if self._closing.is_set():
+                raise LearnerGroupError(f"learner group {self.kind}: closed while waiting for its followers")
             dead = [(p.name, p.exitcode) for p in self.procs if p.exitcode is not None]
             if dead:
                 self._stop_local()
@@ -641,6 +698,74 @@ class GroupLeader:
             ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas)),
         )
 
+    # re-forming ------------------------------------------------------------------------------
+    def _watch(self) -> None:
+        """While no update runs: a follower whose beat stood still for CLAIM_STALE_S (killed
+        between two updates, e.g. while the service waits for a round) is dropped and the
+        group re-formed with its restart, which would otherwise wait for its rank for ever
+        (issue 38's chaos run stalled so)."""
+        claims = self._claims
+        while not self._closing.wait(HEARTBEAT_S):
+            if not self._lock.acquire(blocking=False):
+                continue  # an update runs: it meets a dead follower itself
+            try:
+                if self._closing.is_set() or self._broken is not None:
+                    return
+                now = time.monotonic()
+                lost = [r for r in range(1, self.replicas) if self._stood_still(claims[r], now)]
+                if lost:
+                    self._reform(lost, "after the group formed")
+            except Exception as exc:  # the store or the re-forming failed: the next update says so
+                if self._broken is None:
+                    self.__dict__["_broken"] = f"re-forming the group failed: {type(exc).__name__}: {exc}"
+                log.error("learner group %s: %s", self.kind, self._broken)
+                return
+            finally:
+                self._lock.release()
+
+    def _reform(self, lost: list[int], when: str) -> None:
+        """Drop the followers of `lost` ranks, re-form the group under the next epoch with
+        their restarts (waited for up to join_timeout_s, LearnerGroupError after that) and the
+        followers still alive (told by a 'reform' message, they wait for the new epoch's
+        `group/form`). The next update sends every follower the full state."""
+        survivors = [r for r in range(1, self.replicas) if r not in lost]
+        epoch = self.epoch + 1
+        for r in survivors:
+            try:
+                self._send("reform", [(r, pack({"epoch": epoch}))])
+            except Exception as exc:  # it went too: its beat stops, and the slot is freed below
+                log.warning("learner group %s: rank %d missed the re-forming message: %s", self.kind, r, exc)
+        for r in lost:
+            self._free(r, self._claims[r], when)
+        self.reducer.close()
+        self.__dict__.update(epoch=epoch, control=None)
+        # local followers: whatever process ended is started again (nobody else restarts it)
+        for p in [p for p in self.procs if p.exitcode is not None]:
+            self.procs.remove(p)
+            self._start_local_follower(int(p.name.rsplit("-", 1)[1]))
+        self._wait_for_followers()
+        self._form()
+        log.warning(
+            "learner group %s: re-formed (epoch %d) with %s",
+            self.kind,
+            epoch,
+            ", ".join(f"rank {r} {self._where(r)}" for r in range(1, self.replicas)),
+        )
+
+    def recover(self) -> bool:
+        """After an update that failed (LearnerGroupError) because followers stopped (killed):
+        re-form the group with their restarts; True when it did, and the caller, holding the
+        learner's state from before that update, restores it and updates again. False when
+        the failure was not a follower's (rank 0's, the network's): nothing is mended."""
+        with self._lock:
+            if self._broken is None or not self._lost or self._closing.is_set():
+                return False
+            lost = list(self._lost)
+            self.__dict__["_lost"] = []
+            self._reform(lost, "in update")
+            self.__dict__["_broken"] = None
+            return True
+
     def _where(self, rank: int) -> str:
         claim = self._claims.get(rank)
         return claim["where"] if claim else "(unknown)"
@@ -654,7 +779,7 @@ class GroupLeader:
     # messages --------------------------------------------------------------------------------
     def _send(self, what: str, messages: Any, wait: bool = True) -> list:
         """One message (group_wire.pack: buffer, header bytes) to each follower rank: its
-        signed frame under msg/<rank>/<seq> (the follower polls the store for it), the bytes
+        signed frame under msg/<rank>/<seq> of the epoch (the follower polls the store for it), the bytes
         point to point. `messages`: {rank: packed} or (rank, packed) pairs, packed one after
         another as they are sent: each follower starts on its message as soon as it is out,
         not after every follower's is packed (issue 36). wait=False: returns the sends'
@@ -663,7 +788,7 @@ class GroupLeader:
         self.__dict__["_seq"] = seq + 1
         works = []
         for rank, (data, header) in messages.items() if isinstance(messages, dict) else messages:
-            key = f"msg/{rank}/{seq}"
+            key = epoch_name(self.epoch, f"msg/{rank}/{seq}")
             self.store.set(
                 key,
                 self.signer.sign(
@@ -699,7 +824,12 @@ class GroupLeader:
     def update(self, *args: Any) -> Any:
         """PPO: update(chunks); discriminator: update(windows (N, 625), far (N,), row_sizes (R,)).
         Raises LearnerGroupError (naming the group and the missing ranks) when a follower
-        died or hung: the group left its lock step and cannot update again."""
+        died or hung: the group left its lock step and cannot update again until `recover`
+        re-formed it."""
+        with self._lock:
+            return self._update(*args)
+
+    def _update(self, *args: Any) -> Any:
         if self._broken is not None:
             raise LearnerGroupError(f"learner group {self.kind} is broken since an earlier update: {self._broken}")
         if self.kind == "ppo":
@@ -754,6 +884,7 @@ class GroupLeader:
             silent = self._silent_ranks()
         except Exception as probe:  # the store itself failed: nothing more to tell
             silent, exc = [], RuntimeError(f"{exc}; the rendezvous store failed too: {probe}")
+        self.__dict__["_lost"] = silent
         if silent:
             who = ", ".join(f"rank {r} {self._where(r)}" for r in silent)
             what = f"follower {who} stopped (died, or hung past {timeout_key}={self.timeout_s:g} s)"
@@ -773,6 +904,9 @@ class GroupLeader:
         follower finds the leader gone and exits 1, so its supervisor (compose `restart:
         on-failure`) starts it again to join the leader's next incarnation; a follower that
         exited 0 would not be restarted, and the restarted leader would wait for it in vain."""
+        self._closing.set()
+        if self._watcher is not None:
+            self._watcher.join(timeout=2 * HEARTBEAT_S + CLAIM_STALE_S)
         if self._broken is None and stop_followers:
             try:
                 self._to_all("stop", None)
@@ -832,13 +966,19 @@ def _heartbeat(
         log.warning("learner group follower %s: heartbeat stopped: %s", nonce[:8], exc)
 
 
-def _poll(store, key: str) -> None:
+def _poll(store, key: str, still_member: Callable[[], bool] | None = None) -> None:
     """Wait for `key` by polling (a timed-out TCPStore wait leaves its answer in the socket):
-    as long as the leader lives; its death breaks the connection and raises here."""
-    delay = 0.001
+    as long as the leader lives; its death breaks the connection and raises here.
+    `still_member`, asked once a second: False (the leader dropped this follower, taking
+    it for dead) raises _Dropped."""
+    delay, asked = 0.001, time.monotonic()
     while not store.check([key]):
         time.sleep(delay)
         delay = min(0.05, delay * 2)
+        if still_member is not None and time.monotonic() - asked > HEARTBEAT_S:
+            asked = time.monotonic()
+            if not still_member():
+                raise _Dropped(f"waiting for {key}, this follower's rank was given up by the leader")
 
 
 def _wait_listening(host: str, port: int, deadline: float) -> None:
@@ -886,9 +1026,9 @@ def _group_config(body: Any) -> dict:
     return body
 
 
-def _confirmed(store, signer: Signer, rank: int) -> str | None:
-    """The incarnation (nonce) the leader confirmed for `rank` (None: none yet, or an
-    outsider's value: the leader rewrites its own)."""
+def _confirmed(store, signer: Signer, rank: int) -> tuple[str, int] | None:
+    """The incarnation (nonce) the leader confirmed for `rank` and the group epoch it will
+    join (None: none yet, or an outsider's value: the leader rewrites its own)."""
     key = f"group/rank/{rank}"
     if not store.check([key]):
         return None
@@ -896,8 +1036,35 @@ def _confirmed(store, signer: Signer, rank: int) -> str | None:
         body = signer.open(key, store.get(key))
     except ForgedValue:
         return None
-    nonce = body.get("nonce") if isinstance(body, dict) and body.get("rank") == rank else None
-    return nonce if isinstance(nonce, str) else None
+    if not (isinstance(body, dict) and body.get("rank") == rank):
+        return None
+    nonce, epoch = body.get("nonce"), body.get("epoch")
+    if not isinstance(nonce, str) or not isinstance(epoch, int) or isinstance(epoch, bool) or epoch < 0:
+        return None
+    return nonce, epoch
+
+
+def _await_form(store, signer: Signer, epoch: int, rank: int, nonce: str, world_size: int) -> None:
+    """Until the leader's signed `group/form` of `epoch` names this incarnation for `rank`
+    (the leader opens the epoch's process groups then); _Dropped when it names another
+    one, or the leader gave this follower's rank up meanwhile."""
+    key = epoch_name(epoch, "group/form")
+    refused = False
+    while True:
+        _poll(store, key, lambda: (_confirmed(store, signer, rank) or ("",))[0] == nonce)
+        try:
+            body = signer.open(key, store.get(key))
+            members = member_nonces(body, world_size) if body.get("epoch") == epoch else None
+        except (ForgedValue, AttributeError) as exc:
+            members = None
+            if not refused:
+                refused = True
+                log.warning("learner group follower: refused %s: %s", key, exc)
+        if members is not None:
+            if members[rank] != nonce:
+                raise _Dropped(f"{key} gives rank {rank} to another incarnation")
+            return
+        time.sleep(0.1)
 
 
 def _claim_rank(store, signer: Signer, world_size: int, nonce: str, where: str, deadline: float) -> int | None:
@@ -927,7 +1094,8 @@ def _claim_rank(store, signer: Signer, world_size: int, nonce: str, where: str, 
                 except ForgedValue:
                     held = store.compare_set(key, held, mine)
             if held == mine:
-                holder = _confirmed(store, signer, r)
+                confirmed = _confirmed(store, signer, r)
+                holder = confirmed[0] if confirmed else None
                 if holder == nonce:
                     return r
                 if holder is None:  # the leader has not confirmed it yet: hold this one slot only
@@ -970,6 +1138,11 @@ class _LeaderLost(Exception):
     restarted, or failed while this follower waited for a rank): join its next incarnation."""
 
 
+class _Dropped(Exception):
+    """The leader gave this follower's rank up (its beat stood still past CLAIM_STALE_S:
+    hung or stopped): it must not open a group whose rank another incarnation holds."""
+
+
 @dataclasses.dataclass
 class _Session:
     """What a follower holds once the leader of one session confirmed its rank, it built its
@@ -986,6 +1159,8 @@ class _Session:
     learner: Any
     limit: int
     stop: threading.Event
+    nonce: str  # this incarnation's
+    epoch: int  # the group formation it joined (epoch_name)
 
 
 def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes | None = None) -> int:
@@ -1014,56 +1189,39 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
         try:
             session = _join_session(kind, address, secret, join_timeout_s, deadline, built)
             break
-        except _LeaderLost as exc:
+        except (_LeaderLost, _Dropped) as exc:
             if time.monotonic() > deadline:
                 raise LearnerGroupError(
                     f"learner group follower {me}: no leader answered at {address} within {join_timeout_s:g} "
                     f"s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S): {exc}"
                 ) from exc
-            log.warning(
-                "learner group %s follower %s: the leader at %s went away before the group formed (%s); "
-                "joining its next incarnation",
-                kind,
-                me,
-                address,
-                exc,
-            )
+            if isinstance(exc, _LeaderLost):
+                what = (
+                    f"the leader at {address} went away before the group formed ({exc}); joining its next incarnation"
+                )
+            else:
+                what = f"dropped by the leader before the group formed ({exc}); joining again"
+            log.warning("learner group %s follower %s: %s", kind, me, what)
             time.sleep(0.5)
     store, signer, rank, world_size = session.store, session.signer, session.rank, session.world_size
-    backend, device, timeout_s, bind_host = session.backend, session.device, session.timeout_s, session.bind_host
-    learner, limit, stop = session.learner, session.limit, session.stop
-    timeout = datetime.timedelta(seconds=timeout_s)
-    try:
-        reducer = ProcessGroupReducer(
-            rank,
-            world_size,
-            address,
-            backend,
-            device,
-            timeout_s=timeout_s,
-            name="reduce",
-            store=store,
-            bind_host=bind_host,
-        )
-        control = gloo_group(store, "control", rank, world_size, timeout, bind_host)
-    except Exception as exc:  # the leader gave up waiting for the others, or cannot reach us back
-        stop.set()
-        raise LearnerGroupError(
-            f"learner group {kind} rank {rank}: the group of {world_size} did not form at "
-            f"{address} within {timeout_s:g} s: {exc}"
-        ) from exc
-    log.warning(
-        "learner group %s: follower rank %d of %d joined %s from %s", kind, rank, world_size, address, bind_host
-    )
+    learner, limit, stop, epoch = session.learner, session.limit, session.stop, session.epoch
+
+    def still_member() -> bool:
+        confirmed = _confirmed(store, signer, rank)
+        return confirmed is not None and confirmed[0] == session.nonce
+
+    reducer, control = _open_groups(kind, address, session, epoch)
     learner.reducer = reducer
     seq = 0
     try:
         while True:
-            key = f"msg/{rank}/{seq}"
+            key = epoch_name(epoch, f"msg/{rank}/{seq}")
             try:
-                _poll(store, key)
+                _poll(store, key, still_member)
                 raw = store.get(key)
                 store.delete_key(key)
+            except _Dropped as exc:
+                raise LearnerGroupError(f"learner group {kind} rank {rank}: dropped by the leader: {exc}") from exc
             except Exception as exc:
                 raise LearnerGroupError(f"learner group {kind} rank {rank}: leader at {address} gone: {exc}") from exc
             try:
@@ -1084,7 +1242,15 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
                     log.warning("learner group %s rank %d: stopped by the leader after %d messages", kind, rank, seq)
                     return 0
                 msg = unpack(data, header)
-                if what == "state":
+                if what == "reform":
+                    # another follower died: the group opens again under the next epoch with its restart
+                    epoch, seq = int(msg["epoch"]), 0
+                    reducer.close()
+                    log.warning("learner group %s rank %d: re-forming (epoch %d)", kind, rank, epoch)
+                    _await_form(store, signer, epoch, rank, session.nonce, world_size)
+                    reducer, control = _open_groups(kind, address, session, epoch)
+                    learner.reducer = reducer
+                elif what == "state":
                     learner.load_state_dict(msg)
                 elif kind == "ppo":
                     learner.set_progress(msg["progress"])
@@ -1099,6 +1265,43 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
     finally:
         stop.set()
         reducer.close()
+
+
+def _open_groups(kind: str, address: str, session: _Session, epoch: int) -> tuple[ProcessGroupReducer, Any]:
+    """This follower's two process groups of `epoch` (the reductions, the control messages),
+    in the leader's order (GroupLeader._form)."""
+    timeout = datetime.timedelta(seconds=session.timeout_s)
+    try:
+        reducer = ProcessGroupReducer(
+            session.rank,
+            session.world_size,
+            address,
+            session.backend,
+            session.device,
+            timeout_s=session.timeout_s,
+            name=epoch_name(epoch, "reduce"),
+            store=session.store,
+            bind_host=session.bind_host,
+        )
+        control = gloo_group(
+            session.store, epoch_name(epoch, "control"), session.rank, session.world_size, timeout, session.bind_host
+        )
+    except Exception as exc:  # the leader gave up waiting for the others, or cannot reach us back
+        session.stop.set()
+        raise LearnerGroupError(
+            f"learner group {kind} rank {session.rank}: the group of {session.world_size} did not form at "
+            f"{address} within {session.timeout_s:g} s: {exc}"
+        ) from exc
+    log.warning(
+        "learner group %s: follower rank %d of %d joined %s from %s (epoch %d)",
+        kind,
+        session.rank,
+        session.world_size,
+        address,
+        session.bind_host,
+        epoch,
+    )
+    return reducer, control
 
 
 def _join_session(
@@ -1200,6 +1403,14 @@ def _join_session(
     ready_key = f"group/ready/{rank}"
     try:
         store.set(ready_key, signer.sign(ready_key, {"rank": rank, "nonce": nonce}))
+        confirmed = _confirmed(store, signer, rank)
+        if confirmed is None or confirmed[0] != nonce:
+            raise _Dropped(f"rank {rank} was given up by the leader while this follower said it is ready")
+        epoch = confirmed[1]
+        _await_form(store, signer, epoch, rank, nonce, world_size)
+    except _Dropped:
+        stop.set()
+        raise
     except Exception as exc:
         stop.set()
         raise _LeaderLost(str(exc)) from exc
@@ -1215,6 +1426,8 @@ def _join_session(
         learner=built["learner"],
         limit=built["limit"],
         stop=stop,
+        nonce=nonce,
+        epoch=epoch,
     )
 
 

@@ -5,10 +5,11 @@ learner service (`python -m services.learner`, learner.replicas=2 on a group add
 its follower (`python -m services.learner --follow`) restarted on failure by a thread of
 this test as compose's `restart: on-failure` does:
 
-1. the group formed, the follower is SIGKILLed: its restart finds rank 1 held by the dead
-   incarnation; it waits (the holder's beat stood still) instead of calling the group full;
-2. the leader is SIGKILLed (what its next update's failure does) and started again: the
-   waiting follower joins the new incarnation without a restart of its own;
+1. the group formed, the follower is SIGKILLed: the leader (the same process, serving on)
+   drops it once its beat stood still for CLAIM_STALE_S and re-forms the group with its
+   restart (epoch 1; before, the restart waited for rank 1 for ever);
+2. the leader is SIGKILLed (what its next update's failure does): the follower finds it
+   gone and exits 1, its restart waits for the leader's next incarnation;
 3. that follower is SIGKILLed once it holds its rank in the re-forming group, before it is
    ready (it is building its learner): the leader frees the slot after CLAIM_STALE_S, the
    follower's restart takes it, the group forms and the learner serves;
@@ -17,6 +18,7 @@ this test as compose's `restart: on-failure` does:
 
 from __future__ import annotations
 
+import copy
 import datetime
 import json
 import os
@@ -28,12 +30,17 @@ import time
 from pathlib import Path
 
 import pytest
+import torch
 import torch.distributed as dist
+from chunk_factory import _make_chunks
 
-from services.update.learner_group import CLAIM_STALE_S
+from services.update.learner_group import CLAIM_STALE_S, GroupLeader, LearnerGroupError
+from services.update.learners import build_run_learners
 from services.weights.redis_server import RedisServer, free_port
-from services.wire.group_wire import MAC_HEX
+from services.wire.group_wire import MAC_HEX, group_key
 from services.wire.grpc_util import LEARNER_SERVICE, check_health
+from teamhoi.config import load_config
+from teamhoi.train.core import PolicyLearning
 
 pytestmark = pytest.mark.integration
 
@@ -225,20 +232,25 @@ def test_a_follower_killed_in_any_phase_rejoins(tmp_path):
             _serving(address, first, leaders[0][1], timeout=300)
             followers.wait_for("follower rank 1 of 2 joined", timeout=60)
 
-            # 1. The group formed; the follower dies; its restart waits for the dead holder's slot.
+            # 1. The group formed; the follower dies; the leader re-forms with its restart.
             followers.current.kill()
-            followers.wait_for("waiting for the leader to free the slot", timeout=180)
-            waiting = followers.current
+            followers.wait_for("from 127.0.0.1 (epoch 1)", timeout=240)
+            assert first.poll() is None and _serving(address, first, leaders[0][1], timeout=10) < 10
+            text = leaders[0][1].read_text()
+            assert f"for {CLAIM_STALE_S:.0f} s after the group formed" in text, text[-3000:]
 
-            # 2. The leader dies and restarts: the waiting follower joins its next incarnation.
+            # 2. The leader dies: the follower exits 1 and its restart waits for the next leader.
             first.kill()
             first.wait()
+            deadline = time.monotonic() + 60
+            while len(followers.procs) < 3:
+                assert time.monotonic() < deadline, followers.all_logs()[-3000:]
+                time.sleep(0.1)
+            waiting = followers.current
             second = start_leader()
-            followers.wait_for("joining its next incarnation", timeout=60)
-            assert followers.current is waiting  # the same process: no restart was needed
 
-            # 3. Killed while the restarted leader's group re-forms (rank 1 confirmed, learner
-            # not built yet): the leader frees the slot, the follower's restart joins.
+            # 3. Killed while the restarted leader's group forms (rank 1 confirmed, learner not
+            # built yet): the leader frees the slot, the follower's restart joins.
             assert _kill_once_it_holds_rank_1(group_port, waiting, timeout=180)
             took = _serving(address, second, leaders[1][1], timeout=240)
             assert took < 200, took
@@ -262,4 +274,70 @@ def test_a_follower_killed_in_any_phase_rejoins(tmp_path):
                     p.kill()
                     p.wait()
     assert "is full" not in followers.all_logs()
-    assert len(followers.procs) == 3, [p.returncode for p in followers.procs]  # killed twice, started twice
+    assert len(followers.procs) == 4, [p.returncode for p in followers.procs]  # killed twice, lost its leader once
+
+
+def test_a_formed_group_reforms_with_the_restart_of_a_killed_follower(tmp_path):
+    """Issue 38's stall: a follower killed after its group formed left rank 1 to its dead
+    incarnation, and its restart waited for the slot for ever. The leader (GroupLeader in
+    this process, the smoke preset's PPO learner, learner.replicas=2 on loopback) now drops
+    the follower whose beat stood still and re-forms the group with its restart:
+
+    1. killed between two updates (the service waits for a round): the leader re-forms by
+       itself (epoch 1); the next update runs on the new follower, which got the full state;
+    2. killed just before an update: the update fails naming the rank, `recover` re-forms
+       (epoch 2), and the update made again from the state before it succeeds.
+    Every update's statistics equal one learner's on the same chunks (the group's update is
+    the single learner's, test_learner_group_nodes.py)."""
+    torch.set_num_threads(1)
+    group = f"127.0.0.1:{free_port()}"
+    cfg = load_config(
+        "smoke",
+        None,
+        ["train.torch_threads=1", "amp.enabled=false", f"learner.group_address={group}", "learner.replicas=2"],
+    )
+    built = build_run_learners(cfg)
+    chunks = _make_chunks(built.ppo.model, team_sizes=(1, 2, 2, 1), T=8, E=3, seed=5)
+    one = copy.deepcopy(built.ppo)  # the one-learner reference: the same start, no group
+    followers = Restarted(group, tmp_path)
+    leader = None
+    try:
+        leader = GroupLeader(built.ppo, "ppo", 2, cfg, timeout_s=60.0, address=group, secret=group_key(TOKEN))
+        learning = PolicyLearning(leader)
+        stats = [leader.update(chunks)]
+        first = followers.current
+
+        # 1. Killed while no update runs: re-formed by the leader alone, with the restart.
+        first.kill()
+        first.wait()
+        second = followers.wait_for("from 127.0.0.1 (epoch 1)", timeout=240)
+        assert second is not first and leader.epoch == 1
+        stats.append(leader.update(chunks))
+
+        # 2. Killed just before an update: that update fails; recover re-forms; made again.
+        snap = learning.snapshot()
+        second.kill()
+        second.wait()
+        with pytest.raises(LearnerGroupError, match="follower rank 1 .* stopped"):
+            leader.update(chunks)
+        assert leader.recover()
+        assert leader.epoch == 2
+        learning.restore(snap)
+        stats.append(leader.update(chunks))
+        third = followers.current
+        assert third is not second and "(epoch 2)" in followers.log()
+
+        ref = [one.update(chunks) for _ in stats]
+        for a, b in zip(stats, ref):
+            assert a.samples == b.samples and a.minibatches == b.minibatches
+            for name in ("policy_loss", "value_loss", "approx_kl", "grad_norm"):
+                assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-3, abs=1e-6), name
+        leader.close()
+        assert third.wait(timeout=60) == 0, followers.log()[-3000:]
+        assert "stopped by the leader" in followers.log()
+    finally:
+        followers.stop()
+        if leader is not None and leader._broken is None and not leader._closing.is_set():
+            leader.close(stop_followers=False)
+    assert "is full" not in followers.all_logs()
+    assert len(followers.procs) == 3, [p.returncode for p in followers.procs]
