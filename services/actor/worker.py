@@ -337,7 +337,7 @@ class RolloutWorker:
                     min_version,
                     self.settings.weight_wait_timeout_s,
                     poll_s=self.settings.weight_poll_s,
-                    should_stop=lambda: self._stop.is_set() or self._learner_went_back(),
+                    should_stop=lambda: self._stop.is_set() or self._learner_went_back() or self._new_start(),
                 ),
             )
             if self.policy_weights.last_wait_polled:
@@ -358,6 +358,40 @@ class RolloutWorker:
         checkpoint (it published with rewind) and will never publish the version awaited."""
         latest = self.policy_weights.latest_version()
         return latest is not None and latest < self.sampler.policy_version
+
+    def _new_start(self) -> bool:
+        """A service's newest publication is a start (a new incarnation, WeightHeader.start)
+        not seen since this actor sent its last round: that incarnation may lack the round
+        (it died with the process that had it), and would wait for it while this actor waits
+        for the version that round makes (issue 38: a learner resumed at the version it had
+        published). `_answer_restarts` sends the round again."""
+        if not any(self._last_round.values()):
+            return False
+        for service in ("learner", "discriminator"):
+            mark = self._publication(service)
+            if mark is not None and mark[2] and mark != self._marks.get(service):
+                return True
+        return False
+
+    def _answer_restarts(self) -> bool:
+        """Each service's newest publication against the one seen last: a learner that came
+        back older than this actor's policy is followed back, a (re)start's publication (an
+        update's or the Redis watchdog's re-publication is the same process's) is answered by
+        sending that service the last round again (the first message as a probe). Returns
+        True when this actor collects again from an older version (rewound)."""
+        for service in ("learner", "discriminator"):
+            mark, seen = self._publication(service), self._marks.get(service)
+            if mark is None or mark == seen:
+                continue
+            self._marks[service] = mark
+            if service == "learner" and mark[0] < self.sampler.policy_version:
+                self._follow_learner_back()  # restarted from an older checkpoint
+                return True
+            if mark[2]:
+                self._resend_last_round(service)
+                if self._rewound:
+                    return True
+        return False
 
     def _follow_learner_back(self) -> None:
         self._go_back(self._register())
@@ -533,20 +567,8 @@ class RolloutWorker:
                     self.actor_id,
                 )
                 return True
-            for service in ("learner", "discriminator"):
-                mark, seen = self._publication(service), self._marks.get(service)
-                if mark is None or mark == seen:
-                    continue
-                self._marks[service] = mark
-                if service == "learner" and mark[0] < self.sampler.policy_version:
-                    self._follow_learner_back()  # restarted from an older checkpoint
-                    return False
-                # A start's publication: a new incarnation, which may lack the round (an
-                # update's or the Redis watchdog's re-publication is the same process's).
-                if mark[2]:
-                    self._resend_last_round(service)
-                    if self._rewound:
-                        return False
+            if self._answer_restarts():
+                return False
             self._stop.wait(self.settings.weight_poll_s)
         return True
 
@@ -566,7 +588,10 @@ class RolloutWorker:
             except InterruptedError:
                 if self._stop.is_set():
                     break
-                self._follow_learner_back()  # waiting for a version the restarted learner will not make
+                if self._learner_went_back():
+                    self._follow_learner_back()  # waiting for a version the restarted learner will not make
+                else:
+                    self._answer_restarts()  # a restarted service lacks the round sent last: again
                 continue
             self._sync_discriminators()
             t0 = time.perf_counter()

@@ -539,6 +539,7 @@ class ServiceRun:
         last_crash: dict[int, float] = {}
         all_done_at: float | None = None
         targets = PrometheusTargets(self, self.run_dir / "prometheus_targets.json") if self.run_dir else None
+        stalls = StallReport(self.settings.stall_report_s)
         runs = {i: a.run.remote(iterations) for i, a in enumerate(self.actors)}
         logged = len(self.records)
         t_last = time.perf_counter()
@@ -551,6 +552,8 @@ class ServiceRun:
                     svc.refresh()  # a RemoteService tolerates a service that is down (ServiceUnreachable past the bound)
                 if svc is not None and svc.failed is not None:
                     raise RuntimeError(f"{svc.name} service failed: {svc.failed!r}") from svc.failed
+                if svc is not None:
+                    stalls.check(svc, time.monotonic())
             history = self.learner.stats_history
             if logged > len(history):  # the learner came back from an older checkpoint: it redoes these
                 log.warning(
@@ -774,6 +777,37 @@ class ServiceRun:
             f"policy_version={self.learner.version} "
             f"discriminator_version={self.disc.version if self.disc is not None else 0}"
         )
+
+
+@dataclass
+class StallReport:
+    """Logs what a service's round waits for (RoundState.describe: the owed chunks per actor)
+    once it made no update for `every_s`, and again every `every_s` while it stays so: a
+    stalled run names the actors it waits for (issue 38's chaos stall could not be told
+    apart). Asks the service only then (Status stays cheap on the hot path, issue 36)."""
+
+    every_s: float
+    _updates: dict[str, int] = field(default_factory=dict)
+    _since: dict[str, float] = field(default_factory=dict)
+    _reported: dict[str, float] = field(default_factory=dict)
+    reports: list[str] = field(default_factory=list)  # the lines logged, newest last (a few kept)
+
+    def check(self, svc: ServiceView, now: float) -> None:
+        name, updates = svc.name, svc.counters.updates
+        if self._updates.get(name) != updates:
+            self._updates[name] = updates
+            self._since[name] = self._reported[name] = now
+            return
+        if now - self._reported[name] < self.every_s or getattr(svc, "is_down", False):
+            return  # a service that does not answer has its own warning (RemoteService.refresh)
+        self._reported[name] = now
+        state = svc.round_state()
+        line = (
+            f"{name}: no update for {now - self._since[name]:.0f} s (at update {updates}): "
+            f"{state.describe() if state is not None else 'its Status does not answer'}"
+        )
+        log.warning("%s", line)
+        self.reports = [*self.reports[-9:], line]
 
 
 class PrometheusTargets:

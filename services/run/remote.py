@@ -23,10 +23,12 @@ from typing import Any, Protocol
 
 import grpc
 
+from services.update.assembler import RoundState
 from services.update.chunk_service import Counters, StatsHistory
 from services.wire.auth import client_channel
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
 from services.wire.proto import service_pb2, service_pb2_grpc
+from services.wire.round_state import round_state_from_proto
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +61,9 @@ class ServiceView(Protocol):
 
     def refresh(self) -> None:
         """Bring the view up to date (a no-op for the service itself)."""
+
+    def round_state(self) -> RoundState | None:
+        """What the service's round being assembled waits for (None: it does not answer)."""
 
     def stop(self) -> None: ...
 
@@ -175,6 +180,17 @@ class RemoteService:
             )
         elif now - self.failing_since > self.down_timeout_s:
             self.failed = RuntimeError(f"{self.name} at {self.address}: {st.error}")
+
+    def round_state(self) -> RoundState | None:
+        try:
+            st = self._stub.Status(
+                service_pb2.StatusRequest(history_from=-1, include_round=True), timeout=self.deadline_s
+            )
+        except grpc.RpcError as exc:
+            if exc.code() not in _UNREACHABLE:
+                raise
+            return None
+        return round_state_from_proto(st.round_state)
 
     def _status(self, history_from: int):
         return self._stub.Status(service_pb2.StatusRequest(history_from=history_from), timeout=self.deadline_s)

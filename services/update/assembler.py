@@ -94,6 +94,62 @@ class Batch(Generic[T]):
     stragglers: int = 0  # counted actors the straggler cut-off did not wait for (still registered)
 
 
+@dataclass(frozen=True)
+class ActorOwing:
+    """One registered actor in the round being assembled (`BatchAssembler.round_state`)."""
+
+    actor_id: str
+    counted: bool  # it delivered: rounds wait for it (a registration alone is awaited by none)
+    owed_groups: tuple[str, ...]  # its env groups without a chunk of the round (<= current)
+    buffered: int  # its chunks buffered, any round
+
+
+# At most this many actors named in one line (a stalled round at thousands of actors).
+NAMED_ACTORS = 12
+
+
+@dataclass(frozen=True)
+class RoundState:
+    """What the round being assembled waits for: built only on request (Status with
+    include_round, the launcher's report when no update came for a while), never per chunk."""
+
+    round: int
+    expected_actors: int  # counted actors the first update still waits for (0 after it)
+    counted: int
+    oldest_wait_s: float  # since the oldest chunk of the round arrived; -1: none arrived yet
+    actor_timeout_s: float
+    actors: tuple[ActorOwing, ...]
+
+    def waits_for(self) -> list[ActorOwing]:
+        """Counted actors that owe the round a chunk."""
+        return [a for a in self.actors if a.counted and a.owed_groups]
+
+    def describe(self) -> str:
+        """One line: the round, whom it waits for (owed groups), the registrations it does not
+        wait for, and how long the oldest chunk has waited against the actor deadline."""
+        owing = self.waits_for()
+        named = ", ".join(
+            f"{a.actor_id} (owes {', '.join(a.owed_groups)}; buffered {a.buffered})" for a in owing[:NAMED_ACTORS]
+        )
+        if len(owing) > NAMED_ACTORS:
+            named += f", +{len(owing) - NAMED_ACTORS} more"
+        if owing:
+            text = f"round {self.round} waits for {len(owing)} of {self.counted} counted actors: {named}"
+        elif self.expected_actors > self.counted:
+            text = f"round {self.round} waits for {self.expected_actors - self.counted} more actors to deliver (first update)"
+        else:
+            text = f"round {self.round} owes nothing: it closes at the next check"
+        idle = [a.actor_id for a in self.actors if not a.counted]
+        if idle:
+            more = f", +{len(idle) - NAMED_ACTORS} more" if len(idle) > NAMED_ACTORS else ""
+            text += f"; registered, not delivered (not awaited): {', '.join(idle[:NAMED_ACTORS])}{more}"
+        if self.oldest_wait_s < 0:
+            text += "; no chunk of the round has arrived (the actor deadline starts with the first)"
+        else:
+            text += f"; its oldest chunk waited {self.oldest_wait_s:.0f} s of actor_timeout_s {self.actor_timeout_s:g}"
+        return text
+
+
 class BatchAssembler(Generic[T]):
     def __init__(
         self,
@@ -451,6 +507,32 @@ class BatchAssembler(Generic[T]):
         """ "<actor id>/<env group>" of every registered actor's groups (the operator's view)."""
         with self.lock:
             return [f"{a}/{g}" for a, reg in sorted(self._registered.items()) for g in reg.groups]
+
+    def round_state(self, now: float | None = None) -> RoundState:
+        """The round being assembled, per registered actor (O(registered + buffered): on
+        request only, see RoundState)."""
+        with self.lock:
+            now = time.monotonic() if now is None else now
+            buffered: dict[str, int] = {}
+            for k, _, _ in self._buffer:
+                buffered[k.actor_id] = buffered.get(k.actor_id, 0) + 1
+            actors = tuple(
+                ActorOwing(
+                    actor_id=a,
+                    counted=a in self._delivered,
+                    owed_groups=tuple(g for g in reg.groups if not self._have.get((a, g))),
+                    buffered=buffered.get(a, 0),
+                )
+                for a, reg in sorted(self._registered.items())
+            )
+            return RoundState(
+                round=self.current,
+                expected_actors=0 if self.batches_taken else self.expected_actors,
+                counted=self._n_counted,
+                oldest_wait_s=-1.0 if self._first_eligible is None else now - self._first_eligible,
+                actor_timeout_s=self.actor_timeout_s,
+                actors=actors,
+            )
 
     def snapshot(self) -> dict[str, Any]:
         with self.lock:

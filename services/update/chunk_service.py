@@ -31,7 +31,17 @@ from typing import Any
 import grpc
 import torch
 
-from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, Batch, BatchAssembler
+from services.update.assembler import (
+    ACCEPTED,
+    AHEAD,
+    DUPLICATE,
+    FUTURE,
+    OVERFLOW,
+    STALE,
+    Batch,
+    BatchAssembler,
+    RoundState,
+)
 from services.update.learner_group import GroupLeader, LearnerGroupError
 from services.weights.weight_store import WeightPermissionDenied, WeightStore, encode_state_dict
 from services.wire.allocator import keep_freed_memory
@@ -40,6 +50,7 @@ from services.wire.grpc_util import abort_invalid, abort_retry_after, add_health
 from services.wire.limits import InputLimits, id_problem
 from services.wire.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
 from services.wire.proto import service_pb2
+from services.wire.round_state import round_state_to_proto
 from services.wire.settings import ServiceSettings
 
 log = logging.getLogger(__name__)
@@ -796,7 +807,12 @@ class ChunkService:
                 # Per-actor strings only when asked (`teamhoi status`): the launcher's monitor
                 # asks five times a second, and at thousands of actors the list is megabytes.
                 registered_groups=self.assembler.registered_groups() if request.include_groups else [],
+                round_state=round_state_to_proto(self.assembler.round_state()) if request.include_round else None,
             )
+
+    def round_state(self) -> RoundState | None:
+        """What the round being assembled waits for (ServiceView; built on request only)."""
+        return self.assembler.round_state()
 
     def count_samples_done(self, batch: Batch) -> bool:
         return getattr(self, "_counted_round", None) == batch.round

@@ -84,6 +84,9 @@ class ServiceSettings:
     service_max_restarts: int = 5
     service_start_timeout_s: float = 300.0
     service_down_timeout_s: float = 300.0
+    # A service that made no update for this long: the launcher logs what its round waits
+    # for (the owed chunks per actor, Status include_round), again every period it stays so.
+    stall_report_s: float = 60.0
     # Learner groups: a follower (`python -m services.learner --follow HOST:PORT`) waits this
     # long for its leader's rendezvous to answer (it may start first), and a leader this long
     # for its followers to join (start, fetch the config, build their learners).
@@ -177,6 +180,7 @@ class ServiceSettings:
             "actor_num_cpus",
             "service_start_timeout_s",
             "service_down_timeout_s",
+            "stall_report_s",
             "group_join_timeout_s",
         ):
             if getattr(self, name) <= 0:
@@ -203,6 +207,7 @@ class ServiceSettings:
         "service_max_restarts": "TEAMHOI_SERVICE_MAX_RESTARTS",
         "service_start_timeout_s": "TEAMHOI_SERVICE_START_TIMEOUT_S",
         "service_down_timeout_s": "TEAMHOI_SERVICE_DOWN_TIMEOUT_S",
+        "stall_report_s": "TEAMHOI_STALL_REPORT_S",
         "log_level": "TEAMHOI_LOG_LEVEL",
         "group_join_timeout_s": "TEAMHOI_GROUP_JOIN_TIMEOUT_S",
         "actor_num_cpus": "TEAMHOI_ACTOR_NUM_CPUS",

@@ -77,7 +77,9 @@ def _ask(name: str, address: str, timeout_s: float, token: str | None = None):
     token = token or token_from_env() or secret_from_env("TEAMHOI_OPERATOR_TOKEN")
     with client_channel(address, options=[], token=token, tls=TlsFiles.from_env()) as channel:
         stub = (service_pb2_grpc.LearnerStub if name == "learner" else service_pb2_grpc.DiscriminatorStub)(channel)
-        return stub.Status(service_pb2.StatusRequest(history_from=-1, include_groups=True), timeout=timeout_s)
+        return stub.Status(
+            service_pb2.StatusRequest(history_from=-1, include_groups=True, include_round=True), timeout=timeout_s
+        )
 
 
 def describe(name: str, address: str, first, second, dt: float, max_stats: int) -> list[str]:
@@ -98,6 +100,10 @@ def describe(name: str, address: str, first, second, dt: float, max_stats: int) 
         groups.setdefault(actor, []).append(group)
     if groups:
         lines.append("  groups: " + "; ".join(f"{a}: {', '.join(g)}" for a, g in groups.items()))
+    if second.HasField("round_state"):
+        from services.wire.round_state import round_state_from_proto  # with the services (_ask)
+
+        lines.append("  " + round_state_from_proto(second.round_state).describe())
     stats = json.loads(second.stats_json or "{}")
     if stats and max_stats:
         keys = sorted(stats)[:max_stats]

@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 import torch
 
+from services.run.launcher import StallReport
+from services.run.remote import RemoteService
 from services.weights.weight_store import WeightStore
 from services.wire.codec import ChunkMeta, chunk_to_proto, ndarray_to_tensor
 from services.wire.grpc_util import LEARNER_SERVICE, channel_options, check_health
@@ -263,6 +265,22 @@ def test_registration_that_never_delivers_costs_nothing(learner):
         assert not st.registered_groups  # a monitor's poll carries no per-actor strings (issue 36)
         groups = stub.Status(service_pb2.StatusRequest(include_groups=True), timeout=5).registered_groups
         assert "actor-new/n2/square" in groups and "actor-2/n1/square" in groups
+        # What the round waits for (issue 38), on request only: round 3 waits for actor-0's
+        # n1/square; the launcher's stall report names it, through Status as for a container.
+        assert not st.HasField("round_state")
+        remote = RemoteService("learner", learner.address, learner.settings.max_message_bytes, 5.0)
+        remote.refresh()
+        state = remote.round_state()
+        assert state is not None and (state.round, state.counted) == (3, 3)
+        assert [(o.actor_id, o.owed_groups, o.buffered) for o in state.waits_for()] == [("actor-0", ("n1/square",), 0)]
+        report = StallReport(every_s=0.5)
+        report.check(remote, now=0.0)
+        report.check(remote, now=1.0)
+        assert report.reports[-1].startswith(
+            "learner: no update for 1 s (at update 3): round 3 waits for 1 of 3 counted actors: "
+            "actor-0 (owes n1/square; buffered 0); its oldest chunk waited "
+        ), report.reports
+        remote.stop()
         text = urllib.request.urlopen(f"http://127.0.0.1:{st.metrics_port}/metrics", timeout=5).read().decode()
         assert "teamhoi_learner_evicted_registrations_total 2.0" in text
 

@@ -286,6 +286,133 @@ def test_ports_are_bound_by_the_child_and_a_squatter_is_never_taken_for_it(tmp_p
         svc.stop()
 
 
+class ServiceProcesses:
+    """The learner and the discriminator as `python -m services.<kind>` on one run folder,
+    started again after a SIGKILL as their supervisor or compose would; each start with its
+    own log (`<kind>-<i>.log`)."""
+
+    def __init__(self, tmp_path: Path, run_dir: Path, over: list[str], redis_url: str, prefix: str, token: str):
+        self.tmp_path, self.run_dir, self.over = tmp_path, run_dir, over
+        ports = {k: free_port() for k in ("learner", "discriminator", "learner_m", "discriminator_m")}
+        self.addr = {k: f"127.0.0.1:{ports[k]}" for k in ("learner", "discriminator")}
+        self.env = dict(
+            os.environ,
+            PYTHONUNBUFFERED="1",
+            PYTHONPATH=str(REPO),
+            OMP_NUM_THREADS="1",
+            TEAMHOI_REDIS_URL=redis_url,
+            TEAMHOI_KEY_PREFIX=prefix,
+            TEAMHOI_LEARNER_ADDRESS=self.addr["learner"],
+            TEAMHOI_DISCRIMINATOR_ADDRESS=self.addr["discriminator"],
+            TEAMHOI_LEARNER_METRICS_PORT=str(ports["learner_m"]),
+            TEAMHOI_DISCRIMINATOR_METRICS_PORT=str(ports["discriminator_m"]),
+            TEAMHOI_METRICS_HOST="127.0.0.1",
+            TEAMHOI_AUTH_TOKEN=token,
+            TEAMHOI_NUM_ACTORS="1",
+            TEAMHOI_LOG_LEVEL="WARNING",
+        )
+        self.procs: dict[str, list[subprocess.Popen]] = {"learner": [], "discriminator": []}
+
+    def start(self, kind: str) -> None:
+        log = open(self.tmp_path / f"{kind}-{len(self.procs[kind])}.log", "w")
+        cmd = [sys.executable, "-m", f"services.{kind}", "--preset", "smoke", "--output", str(self.run_dir)]
+        self.procs[kind].append(
+            subprocess.Popen(
+                cmd + [a for o in self.over for a in ("--set", o)], cwd=REPO, env=self.env, stdout=log, stderr=log
+            )
+        )
+
+    def restart(self, kind: str) -> None:
+        """SIGKILL the newest process of `kind` and start it again."""
+        self.procs[kind][-1].kill()
+        self.procs[kind][-1].wait()
+        self.start(kind)
+
+    def logs(self, kind: str) -> str:
+        return "".join((self.tmp_path / f"{kind}-{i}.log").read_text() for i in range(len(self.procs[kind])))
+
+    def stop(self) -> None:
+        for ps in self.procs.values():
+            for p in ps:
+                if p.poll() is None:
+                    p.send_signal(signal.SIGTERM)
+                    try:
+                        p.wait(timeout=60)
+                    except subprocess.TimeoutExpired:
+                        p.kill()
+
+
+def test_learner_restarted_at_the_version_it_had_published_gets_the_round_again(
+    tiny_cfg, tiny_overrides, tmp_path, caplog
+):
+    """issue 38's chaos stall, the actor side: the learner SIGKILLed during update 2, after the
+    actor sent round 1 and while it waits for v2; restarted on its folder it resumes at its
+    checkpoint of update 1, the version it had published, and waits for round 1, which died
+    with the killed process. The actor sees the restart's start-up publication (a new
+    incarnation) while it waits, and sends it round 1 again: the run goes on to its end.
+    Before, each waited for the other (the actor for v2 up to weight_wait_timeout_s, 30 min)."""
+    import logging
+    import threading
+
+    from services.actor.worker import RolloutWorker
+    from services.run.remote import RemoteService
+    from services.wire.grpc_util import LEARNER_SERVICE, wait_healthy
+
+    caplog.set_level(logging.WARNING, logger="services.actor.worker")
+    iterations, per_round = 4, 2  # one actor, env groups n1 and n2
+    run_dir = tmp_path / "run"
+    extra = {"checkpoint_interval": 1, "ppo.epochs": 60, "amp.enabled": "false"}  # slow updates: time to kill
+    over = (
+        tiny_overrides + ["envs.team_sizes=[1,2]", f"iterations={iterations}"] + [f"{k}={v}" for k, v in extra.items()]
+    )
+    cfg = tiny_cfg(run_dir, iterations=iterations, **extra)
+    token = "mid-run-token"
+    with RedisServer() as redis:
+        services = ServiceProcesses(tmp_path, run_dir, over, redis.url, "midrun", token)
+        view = RemoteService("learner", services.addr["learner"], 1 << 24, 5.0, token, down_timeout_s=600)
+        worker = None
+        killed_at = None
+        try:
+            services.start("learner")
+            wait_healthy(services.addr["learner"], LEARNER_SERVICE, 900)  # a loaded machine: minutes
+            settings = ServiceSettings(
+                redis_url=redis.url, key_prefix="midrun", auth_token=token, node_weight_cache=False
+            )
+            worker = RolloutWorker(cfg.to_dict(), 0, "actor-0", [1, 2], settings, services.addr["learner"], None)
+            ended: dict = {}
+
+            def act():
+                try:
+                    ended["status"] = worker.run(iterations)
+                except BaseException as exc:  # reported below
+                    ended["error"] = exc
+
+            actor = threading.Thread(target=act, daemon=True)
+            actor.start()
+            deadline = time.monotonic() + 1200
+            while view.counters.updates < iterations:
+                view.refresh()
+                if killed_at is None and view.counters.updates == 1 and view.counters.accepted >= 2 * per_round:
+                    killed_at = view.counters.updates  # round 1 arrived, update 2 runs: kill it
+                    services.restart("learner")
+                assert actor.is_alive(), f"the actor ended: {ended}"
+                assert time.monotonic() < deadline, (killed_at, view.counters, services.logs("learner")[-3000:])
+                time.sleep(0.1)
+            worker.stop()
+            actor.join(timeout=120)
+            assert ended.get("status") is not None, ended
+        finally:
+            if worker is not None:
+                worker.stop()
+                worker.close()
+            view.stop()
+            services.stop()
+    assert killed_at == 1
+    assert "version 1 (resumed at update 1)" in services.logs("learner"), services.logs("learner")[-3000:]
+    said = [r.getMessage() for r in caplog.records]
+    assert any(m.startswith("learner restarted after this actor's last round: sent it again") for m in said), said
+
+
 def test_services_sigkilled_after_the_last_round_finish_the_run(tiny_cfg, tiny_overrides, tmp_path, caplog):
     """issue 38, docs/reliability.md: the learner SIGKILLed after the actor sent the run's
     last round, during its final update, and the discriminator SIGKILLed holding that round's
@@ -313,39 +440,9 @@ def test_services_sigkilled_after_the_last_round_finish_the_run(tiny_cfg, tiny_o
     over += ["ppo.epochs=60", "amp.epochs=60"]
     cfg = tiny_cfg(run_dir, iterations=iterations, checkpoint_interval=1, **{"ppo.epochs": 60, "amp.epochs": 60})
     token = "last-round-token"
-    ports = {k: free_port() for k in ("learner", "discriminator", "learner_m", "discriminator_m")}
-    addr = {k: f"127.0.0.1:{ports[k]}" for k in ("learner", "discriminator")}
     with RedisServer() as redis:
-        env = dict(
-            os.environ,
-            PYTHONUNBUFFERED="1",
-            PYTHONPATH=str(REPO),
-            OMP_NUM_THREADS="1",
-            TEAMHOI_REDIS_URL=redis.url,
-            TEAMHOI_KEY_PREFIX="lastround",
-            TEAMHOI_LEARNER_ADDRESS=addr["learner"],
-            TEAMHOI_DISCRIMINATOR_ADDRESS=addr["discriminator"],
-            TEAMHOI_LEARNER_METRICS_PORT=str(ports["learner_m"]),
-            TEAMHOI_DISCRIMINATOR_METRICS_PORT=str(ports["discriminator_m"]),
-            TEAMHOI_METRICS_HOST="127.0.0.1",
-            TEAMHOI_AUTH_TOKEN=token,
-            TEAMHOI_NUM_ACTORS="1",
-            TEAMHOI_LOG_LEVEL="WARNING",
-        )
-        procs: dict[str, list[subprocess.Popen]] = {"learner": [], "discriminator": []}
-
-        def start(kind: str) -> None:
-            log = open(tmp_path / f"{kind}-{len(procs[kind])}.log", "w")
-            cmd = [sys.executable, "-m", f"services.{kind}", "--preset", "smoke", "--output", str(run_dir)]
-            procs[kind].append(
-                subprocess.Popen(
-                    cmd + [a for o in over for a in ("--set", o)], cwd=REPO, env=env, stdout=log, stderr=log
-                )
-            )
-
-        def logs(kind: str) -> str:
-            return "".join((tmp_path / f"{kind}-{i}.log").read_text() for i in range(len(procs[kind])))
-
+        services = ServiceProcesses(tmp_path, run_dir, over, redis.url, "lastround", token)
+        addr, procs, start, logs = services.addr, services.procs, services.start, services.logs
         views = {
             k: RemoteService(k, addr[k], 1 << 24, 5.0, token, down_timeout_s=600) for k in ("learner", "discriminator")
         }
@@ -387,9 +484,7 @@ def test_services_sigkilled_after_the_last_round_finish_the_run(tiny_cfg, tiny_o
                 ):
                     if due and kind not in killed:
                         killed[kind] = {"updates": views[kind].counters.updates, "trained": trained}
-                        procs[kind][-1].kill()
-                        procs[kind][-1].wait()
-                        start(kind)  # what its supervisor / compose does
+                        services.restart(kind)  # what its supervisor / compose does
                 assert actor.is_alive(), (
                     f"the actor left before it was stopped: {ended}"
                 )  # it stays after its last round
@@ -402,14 +497,7 @@ def test_services_sigkilled_after_the_last_round_finish_the_run(tiny_cfg, tiny_o
             if worker is not None:
                 worker.stop()
                 worker.close()
-            for ps in procs.values():
-                for p in ps:
-                    if p.poll() is None:
-                        p.send_signal(signal.SIGTERM)
-                        try:
-                            p.wait(timeout=60)
-                        except subprocess.TimeoutExpired:
-                            p.kill()
+            services.stop()
     assert set(killed) == {"learner", "discriminator"}, killed
     assert killed["learner"]["updates"] == iterations - 1, killed
     # Both resumed from a checkpoint and were sent the last round again by the actor.

@@ -214,3 +214,33 @@ def test_discriminator_skips_a_round_nobody_sent_after_the_deadline():
     assert d.ready(now=10.0) and d.skipped_rounds_total == 2
     b = d.take(now=10.0)
     assert b.round == 2 and b.items == ["r2"] and d.current == 3
+
+
+def test_round_state_names_the_owed_groups_per_actor():
+    """Issue 38: a stalled round tells whom it waits for (built on request only)."""
+    a = two_actors()
+    a.register("idle", 0, ["n9"], now=0.0)  # registered, never delivered: awaited by no round
+    state = a.round_state(now=5.0)
+    assert state.round == 0 and state.counted == 0 and state.expected_actors == 2 and state.oldest_wait_s == -1.0
+    assert state.waits_for() == []  # nobody delivered: the first update waits for 2 actors
+    assert "round 0 waits for 2 more actors to deliver (first update)" in state.describe()
+    assert "no chunk of the round has arrived" in state.describe()
+    a.offer(key("a0", "n1", 0), "x", now=1.0)
+    a.offer(key("a0", "n2", 0), "y", now=1.0)
+    a.offer(key("a1", "n4", 0), "z", now=2.0)
+    state = a.round_state(now=7.0)
+    assert [(o.actor_id, o.counted, o.owed_groups, o.buffered) for o in state.actors] == [
+        ("a0", True, (), 2),
+        ("a1", True, ("n2",), 1),
+        ("idle", False, ("n9",), 0),
+    ]
+    assert [o.actor_id for o in state.waits_for()] == ["a1"]
+    assert state.describe() == (
+        "round 0 waits for 1 of 2 counted actors: a1 (owes n2; buffered 1); registered, not delivered "
+        "(not awaited): idle; its oldest chunk waited 6 s of actor_timeout_s 10"
+    )
+    a.offer(key("a1", "n2", 0), "w", now=7.0)
+    a.take(now=8.0)
+    state = a.round_state(now=9.0)  # round 1: every counted group owes it a chunk again
+    assert state.round == 1 and state.expected_actors == 0
+    assert [o.owed_groups for o in state.waits_for()] == [("n1", "n2"), ("n2", "n4")]
