@@ -15,6 +15,9 @@
 # Grafana is behind its profile (no image can exist here); its dashboards' queries are asked
 # of the compose Prometheus instead (deploy/compose_check.py).
 #
+# TEAMHOI_COMPOSE_LOGS=DIR keeps every container's whole log in DIR (written before the
+# teardown; the launcher's includes its stall reports: what a round waits for, per actor).
+#
 # Teardown on success, failure and Ctrl-C (trap): `compose down -v` (containers, networks,
 # volumes), then the dockerd it started and its whole data root, and the scratch folder.
 # A daemon that was already running is kept, with its images.

@@ -298,6 +298,15 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     return (0 if with_data == len(queries) and not leaks else 1), line
 
 
+def save_logs(compose: Compose, directory: Path) -> None:
+    """Every container's whole log (each incarnation's, as `docker logs` keeps them) into
+    `directory`/<container name>.log ($TEAMHOI_COMPOSE_LOGS; no secret is in any, step 5)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    for cid in compose.containers():
+        (directory / f"{name_of(cid)}.log").write_text(logs(cid))
+    say(f"container logs in {directory}")
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="deploy/compose_check.py")
     p.add_argument("--compose", required=True, help="the compose command, e.g. 'docker-compose --compatibility'")
@@ -322,6 +331,9 @@ def main(argv: list[str] | None = None) -> int:
             say(f"--- {name_of(cid)} ({inspect(cid, '{{.State.Status}} {{.State.ExitCode}}')}), last lines")
             print("\n".join(logs(cid).splitlines()[-12:]), flush=True)
         return 1
+    finally:
+        if os.environ.get("TEAMHOI_COMPOSE_LOGS"):  # kept past the teardown, to read a run afterwards
+            save_logs(Compose(args.compose.split(), args.project), Path(os.environ["TEAMHOI_COMPOSE_LOGS"]))
     if line and args.line_file:
         Path(args.line_file).write_text(line + "\n")
     elif line:
