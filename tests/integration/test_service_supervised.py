@@ -342,6 +342,24 @@ class ServiceProcesses:
                         p.kill()
 
 
+def _run_in_thread(worker, iterations: int):
+    """`worker.run(iterations)` in a daemon thread; returns it and a dict that gets the
+    status it returned ("status") or what it raised ("error")."""
+    import threading
+
+    ended: dict = {}
+
+    def act():
+        try:
+            ended["status"] = worker.run(iterations)
+        except BaseException as exc:  # reported by the caller
+            ended["error"] = exc
+
+    actor = threading.Thread(target=act, daemon=True)
+    actor.start()
+    return actor, ended
+
+
 def test_learner_restarted_at_the_version_it_had_published_gets_the_round_again(
     tiny_cfg, tiny_overrides, tmp_path, caplog
 ):
@@ -352,7 +370,6 @@ def test_learner_restarted_at_the_version_it_had_published_gets_the_round_again(
     incarnation) while it waits, and sends it round 1 again: the run goes on to its end.
     Before, each waited for the other (the actor for v2 up to weight_wait_timeout_s, 30 min)."""
     import logging
-    import threading
 
     from services.actor.worker import RolloutWorker
     from services.run.remote import RemoteService
@@ -379,16 +396,7 @@ def test_learner_restarted_at_the_version_it_had_published_gets_the_round_again(
                 redis_url=redis.url, key_prefix="midrun", auth_token=token, node_weight_cache=False
             )
             worker = RolloutWorker(cfg.to_dict(), 0, "actor-0", [1, 2], settings, services.addr["learner"], None)
-            ended: dict = {}
-
-            def act():
-                try:
-                    ended["status"] = worker.run(iterations)
-                except BaseException as exc:  # reported below
-                    ended["error"] = exc
-
-            actor = threading.Thread(target=act, daemon=True)
-            actor.start()
+            actor, ended = _run_in_thread(worker, iterations)
             deadline = time.monotonic() + 1200
             while view.counters.updates < iterations:
                 view.refresh()
@@ -427,7 +435,6 @@ def test_services_sigkilled_after_the_last_round_finish_the_run(tiny_cfg, tiny_o
     exceeds Ray's 30 s raylet wait on the loaded shared machine). Slow updates (many epochs)
     hold the window between the round's arrival and its update open for the kills."""
     import logging
-    import threading
 
     from services.actor.worker import RolloutWorker
     from services.run.remote import RemoteService
@@ -459,16 +466,7 @@ def test_services_sigkilled_after_the_last_round_finish_the_run(tiny_cfg, tiny_o
             worker = RolloutWorker(
                 cfg.to_dict(), 0, "actor-0", [1, 2], settings, addr["learner"], addr["discriminator"]
             )
-            ended: dict = {}
-
-            def act():
-                try:
-                    ended["status"] = worker.run(iterations)
-                except BaseException as exc:  # reported below
-                    ended["error"] = exc
-
-            actor = threading.Thread(target=act, daemon=True)
-            actor.start()
+            actor, ended = _run_in_thread(worker, iterations)
             last = iterations * per_round  # every message of every round arrived
             deadline = time.monotonic() + 1500
             while True:
