@@ -1101,6 +1101,22 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
         reducer.close()
 
 
+READY_GATE_ENV = "TEAMHOI_GROUP_READY_GATE"
+
+
+def _hold_at_gate(deadline: float) -> None:
+    """While the file named by $TEAMHOI_GROUP_READY_GATE exists (and the join deadline has
+    not passed), a follower that holds its confirmed rank waits before it says it is ready,
+    still beating. It makes the phase "rank confirmed, learner not ready" one that lasts
+    until whoever holds the gate removes the file: a chaos test SIGKILLs a follower in that
+    phase every time instead of racing a build that a cached learner makes instant."""
+    gate = os.environ.get(READY_GATE_ENV, "").strip()
+    if not gate:
+        return
+    while os.path.exists(gate) and time.monotonic() < deadline:
+        time.sleep(0.05)
+
+
 def _join_session(
     kind: str, address: str, secret: bytes, join_timeout_s: float, deadline: float, built: dict
 ) -> _Session:
@@ -1197,6 +1213,7 @@ def _join_session(
     # The slot again (at once when it is still this follower's: a leader that took this
     # one for dead while it built its learner gave the slot up; another one is claimed).
     rank = claim()
+    _hold_at_gate(deadline)
     ready_key = f"group/ready/{rank}"
     try:
         store.set(ready_key, signer.sign(ready_key, {"rank": rank, "nonce": nonce}))

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_settings import TINY_AMP, TINY_NETWORK
 
 from services.learner.server import LearnerService
 from services.weights.redis_server import RedisServer
@@ -34,20 +35,10 @@ TINY_RUN = [
     "ppo.horizon=4",
     "ppo.minibatch_size=8",
     "ppo.epochs=1",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
+    *TINY_NETWORK,
     "network.max_team_size=4",
     "torch_threads=1",
-    "amp.hidden_sizes=[32,16]",
-    "amp.minibatch_size=16",
-    "amp.epochs=1",
-    "amp.replay_size=256",
-    "amp.demo_buffer_size=256",
-    "amp.demo_refresh=16",
-    "amp.replay_keep_prob=0.5",
+    *TINY_AMP,
 ]
 
 

@@ -10,8 +10,11 @@ this test as compose's `restart: on-failure` does:
 2. the leader is SIGKILLed (what its next update's failure does) and started again: the
    waiting follower joins the new incarnation without a restart of its own;
 3. that follower is SIGKILLed once it holds its rank in the re-forming group, before it is
-   ready (it is building its learner): the leader frees the slot after CLAIM_STALE_S, the
-   follower's restart takes it, the group forms and the learner serves;
+   ready: the leader frees the slot after CLAIM_STALE_S, the follower's restart takes it,
+   the group forms and the learner serves. The follower reuses the learner it built for the
+   first leader, so "rank confirmed, not ready" would last microseconds; the test holds it
+   there with the ready gate ($TEAMHOI_GROUP_READY_GATE, a file it creates and removes), so
+   the kill lands in that phase every run;
 4. SIGTERM ends the learner; its follower is stopped with exit 0 and not restarted.
 """
 
@@ -29,8 +32,9 @@ from pathlib import Path
 
 import pytest
 import torch.distributed as dist
+from tiny_settings import set_args
 
-from services.update.learner_group import CLAIM_STALE_S
+from services.update.learner_group import CLAIM_STALE_S, READY_GATE_ENV
 from services.weights.redis_server import RedisServer, free_port
 from services.wire.group_wire import MAC_HEX
 from services.wire.grpc_util import LEARNER_SERVICE, check_health
@@ -39,29 +43,17 @@ pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[2]
 PYTHON = str(REPO / ".venv" / "bin" / "python") if (REPO / ".venv" / "bin" / "python").exists() else sys.executable
-TINY = [
-    "envs.tables=[square]",
-    "envs.envs_per_group=1",
-    "envs.team_sizes=[1,2]",
-    "ppo.horizon=4",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
-    "network.max_team_size=4",
-    "torch_threads=1",
-    "amp.enabled=false",
-]
 TOKEN = "rejoin-test-token"  # the run's one token: the group secret derives from it
 
 
 class Restarted:
     """The follower under `restart: on-failure`: started again 1 s after a non-zero exit,
-    each incarnation with its own log; stops restarting after an exit 0 or `stop()`."""
+    each incarnation with its own log; stops restarting after an exit 0 or `stop()`. Every
+    incarnation waits before it says it is ready while the file `gate` exists
+    ($TEAMHOI_GROUP_READY_GATE): the test holds a follower in the phase it kills it in."""
 
-    def __init__(self, address: str, logs: Path):
-        self.address, self.logs = address, logs
+    def __init__(self, address: str, logs: Path, gate: Path):
+        self.address, self.logs, self.gate = address, logs, gate
         self.procs: list[subprocess.Popen] = []
         self._halt = threading.Event()
         self._lock = threading.Lock()
@@ -78,6 +70,7 @@ class Restarted:
             TEAMHOI_LOG_LEVEL="WARNING",
             TEAMHOI_AUTH_TOKEN=TOKEN,
             TEAMHOI_GROUP_JOIN_TIMEOUT_S="600",
+            **{READY_GATE_ENV: str(self.gate)},
         )
         log = self.logs / f"follower-{len(self.procs)}.log"
         p = subprocess.Popen(
@@ -155,7 +148,8 @@ def _body(raw: bytes) -> dict:
 
 def _kill_once_it_holds_rank_1(group_port: int, follower: subprocess.Popen, timeout: float) -> bool:
     """SIGKILL `follower` as soon as the leader confirmed it rank 1; returns whether it was
-    not ready yet (still building its learner) at that moment."""
+    not ready yet at that moment (the caller holds it at the ready gate: its learner, built
+    for the first leader, is reused at once, so without the gate it would be ready already)."""
     deadline = time.monotonic() + timeout
     while True:
         try:
@@ -180,7 +174,7 @@ def _kill_once_it_holds_rank_1(group_port: int, follower: subprocess.Popen, time
         time.sleep(0.005)
 
 
-def test_a_follower_killed_in_any_phase_rejoins(tmp_path):
+def test_a_follower_killed_in_any_phase_rejoins(tiny_overrides, tmp_path):
     port, metrics_port, group_port = free_port(), free_port(), free_port()
     address, group = f"127.0.0.1:{port}", f"127.0.0.1:{group_port}"
     with RedisServer() as redis:
@@ -209,7 +203,7 @@ def test_a_follower_killed_in_any_phase_rejoins(tmp_path):
             log = logs / f"learner-{len(leaders)}.log"
             p = subprocess.Popen(
                 [PYTHON, "-m", "services.learner", "--preset", "smoke", "--output", str(run_dir)]
-                + [a for o in TINY for a in ("--set", o)]
+                + set_args(tiny_overrides + ["envs.team_sizes=[1,2]", "amp.enabled=false"])
                 + over,
                 cwd=REPO,
                 env=env,
@@ -219,7 +213,8 @@ def test_a_follower_killed_in_any_phase_rejoins(tmp_path):
             leaders.append((p, log))
             return p
 
-        followers = Restarted(group, logs)
+        gate = tmp_path / "ready-gate"  # absent: followers say they are ready at once
+        followers = Restarted(group, logs, gate)
         try:
             first = start_leader()
             _serving(address, first, leaders[0][1], timeout=300)
@@ -230,16 +225,19 @@ def test_a_follower_killed_in_any_phase_rejoins(tmp_path):
             followers.wait_for("waiting for the leader to free the slot", timeout=180)
             waiting = followers.current
 
-            # 2. The leader dies and restarts: the waiting follower joins its next incarnation.
+            # 2. The leader dies and restarts: the waiting follower joins its next incarnation
+            # (and, the gate closed, holds there once its rank is confirmed: phase 3's window).
+            gate.touch()
             first.kill()
             first.wait()
             second = start_leader()
             followers.wait_for("joining its next incarnation", timeout=60)
             assert followers.current is waiting  # the same process: no restart was needed
 
-            # 3. Killed while the restarted leader's group re-forms (rank 1 confirmed, learner
-            # not built yet): the leader frees the slot, the follower's restart joins.
+            # 3. Killed while the restarted leader's group re-forms (rank 1 confirmed, held at
+            # the gate, not ready): the leader frees the slot, the follower's restart joins.
             assert _kill_once_it_holds_rank_1(group_port, waiting, timeout=180)
+            gate.unlink()  # the restart goes on to ready
             took = _serving(address, second, leaders[1][1], timeout=240)
             assert took < 200, took
             joined = followers.wait_for("follower rank 1 of 2 joined", timeout=60)
