@@ -45,7 +45,7 @@ import numpy as np
 
 from teamhoi.config import load_config
 from teamhoi.evaluation.policy import ModelPolicy
-from teamhoi.evaluation.runner import run_env_episodes
+from teamhoi.evaluation.runner import run_group_episodes
 from teamhoi.train.logging import TrainLogger
 from teamhoi.train.tracking import open_tracker
 
@@ -120,7 +120,7 @@ def best_achievable(table: str, team_size: int) -> float:
 def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, deterministic: bool = True) -> list[dict]:
     """The first episode of each of `num_envs` environments per (team size, table) of the run's
     environment settings (spec 3 spawns, seeded as a sampler's), run by the evaluation loop
-    (`teamhoi.evaluation.runner.run_env_episodes`). Per group: team_size, table, num_episodes,
+    (`teamhoi.evaluation.runner.run_group_episodes`: one forward a step for every group). Per group: team_size, table, num_episodes,
     length, `final/<term>` (the reward terms of the episodes' last steps, e.g. `final/r_form`)
     and success. Sampled actions draw the run's exploration noise (`deterministic` False)."""
     # deferred: mujoco, torch: heavy, loaded only where this runs (the module imports without it)
@@ -134,8 +134,7 @@ def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, determinis
     noise = exploration_noise(cfg.ppo)
     policy = ModelPolicy(model, cfg.envs.body, deterministic, env_seed(seed, 0, 999_983), noise)
     out = []
-    for g, env in zip(groups, envs):
-        results = run_env_episodes(policy, env, np.ones(g.num_envs, np.int64))
+    for g, results in zip(groups, run_group_episodes(policy, envs, [np.ones(g.num_envs, np.int64) for g in groups])):
         rec = {
             "team_size": g.team_size,
             "table": g.table,

@@ -10,6 +10,7 @@ resolves to its newest checkpoint.
 from __future__ import annotations
 
 import logging
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -32,8 +33,9 @@ class EvalPolicy(Protocol):
 
     def reseed(self, seed: int) -> None: ...
 
-    def actions(self, obs: Any, team_size: int) -> np.ndarray:
-        """(E, n, A) float32 actions in [-1, 1] for the environment's AgentObs."""
+    def group_actions(self, groups: Sequence[tuple[Any, int]]) -> list[np.ndarray]:
+        """For each (AgentObs, team size n) of E environments, its (E, n, A) float32 actions in
+        [-1, 1]: one call for every environment batch the evaluation loop steps."""
         ...
 
 
@@ -60,9 +62,11 @@ class RandomPolicy:
         if action_dim != self.action_dim:
             raise ValueError(f"random policy built for action_dim {self.action_dim}, environment has {action_dim}")
 
-    def actions(self, obs: Any, team_size: int) -> np.ndarray:
-        e = obs.proprio.shape[0]
-        return self._rng.uniform(-1.0, 1.0, size=(e, team_size, self.action_dim)).astype(np.float32)
+    def group_actions(self, groups: Sequence[tuple[Any, int]]) -> list[np.ndarray]:
+        return [
+            self._rng.uniform(-1.0, 1.0, size=(obs.proprio.shape[0], n, self.action_dim)).astype(np.float32)
+            for obs, n in groups
+        ]
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -107,10 +111,12 @@ def _policy_as_checkpoint(path: Path) -> dict[str, Any]:
 
 
 class ModelPolicy:
-    """An ActorCritic's actions, run on CPU (one forward pass per step for all E x n agents of
-    an environment batch): its mean (`deterministic`) or a draw from its Gaussian. `noise`: the
-    run's exploration noise for the draws (teamhoi.rl.exploration, e.g. team-correlated, as
-    the sampler explores); None: i.i.d. standard-normal draws."""
+    """An ActorCritic's actions, run on CPU: its mean (`deterministic`) or a draw from its
+    Gaussian. One forward pass per step for the agents of every environment batch stepped
+    (`group_actions`), as the sampler infers for all its groups at once: per batch, a forward
+    costs about as much for a few agents as for a few hundred. `noise`: the run's exploration
+    noise for the draws (teamhoi.rl.exploration, e.g. team-correlated, as the sampler
+    explores); None: i.i.d. standard-normal draws."""
 
     def __init__(self, model: Any, body: str, deterministic: bool = False, seed: int = 0, noise: Any = None):
         import torch  # deferred: PolicySpec and RandomPolicy serve without torch (services.evaluation.ray_pool)
@@ -142,22 +148,28 @@ class ModelPolicy:
                 f"({c.teammate_padding}-padded teammates): evaluate team sizes up to that"
             )
 
-    def actions(self, obs: Any, team_size: int) -> np.ndarray:
+    def group_actions(self, groups: Sequence[tuple[Any, int]]) -> list[np.ndarray]:
         import torch  # deferred with the network (see __init__)
 
         from teamhoi.nn.actor_critic import pack_observations
 
-        e = obs.proprio.shape[0]
+        shapes = [(obs.proprio.shape[0], n) for obs, n in groups]
         with torch.no_grad():
-            inp = pack_observations([obs])
+            # Every batch padded to the network's widest teammate set, as the training sampler
+            # pads (Sampler.pad_teammates): an agent's action then depends on its observation
+            # alone, bit for bit, not on which other batches share the forward (with masked
+            # padding the attention's rounding follows the padded width, ~1e-8).
+            c = self.net_cfg
+            inp = pack_observations([obs for obs, _ in groups], pad_to=c.max_teammates if c.uses_teammates else None)
             noise = (
                 None
                 if self.deterministic or self.noise is None
-                else self.noise.sample(inp, [(e, team_size)], self.net_cfg.action_dim, self.generator)
+                else self.noise.sample(inp, shapes, self.net_cfg.action_dim, self.generator)
             )
             out = self.model.act(inp, generator=self.generator, deterministic=self.deterministic, noise=noise)
-        a = out.actions.numpy().reshape(e, team_size, -1)
-        return np.clip(a, -1.0, 1.0).astype(np.float32)
+        flat = np.clip(out.actions.numpy(), -1.0, 1.0).astype(np.float32)
+        bounds = np.cumsum([0] + [e * n for e, n in shapes])
+        return [flat[a:b].reshape(e, n, -1) for (a, b), (e, n) in zip(zip(bounds[:-1], bounds[1:]), shapes)]
 
 
 class CheckpointPolicy(ModelPolicy):

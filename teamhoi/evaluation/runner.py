@@ -17,6 +17,7 @@ stays inside the quantity's range (d, |J| >= 0; t_coop in [0, 1]).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -104,42 +105,75 @@ class EpisodeResult:
     final_terms: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass
+class _GroupEpisodes:
+    """One environment batch's progress in `run_group_episodes`: episodes finished per
+    environment, those kept, its last step and how many steps it may still take."""
+
+    env: Any
+    quota: np.ndarray
+    step: Any
+    steps_left: int
+    got: np.ndarray
+    kept: list[EpisodeResult] = field(default_factory=list)
+
+    @property
+    def running(self) -> bool:
+        return self.steps_left > 0 and bool((self.got < self.quota).any())
+
+
+def run_group_episodes(
+    policy: Any, envs: Sequence[Any], quotas: Sequence[np.ndarray], progress=None, record: bool = False
+) -> list[list[EpisodeResult]]:
+    """The evaluation loop: step each of `envs` (CarryEnvs, auto-reset, each of its own team
+    size `env.cfg.team_size`; quotas[k] has one entry per environment of envs[k]) with `policy`
+    from a fresh reset until environment i of envs[k] has finished quotas[k][i] episodes,
+    keeping exactly those (its first ones), by environment, then by episode of that
+    environment; per env batch, in the order of `envs`. Every step takes one policy call for
+    all the batches still running (`group_actions`: one forward, as the sampler infers), and
+    a batch that has its episodes is stepped no further. `record`: the envs record every
+    episode's motion (teamhoi.evaluation.export.RecordingCarryEnv); each kept episode then
+    carries its recording."""
+    groups = []
+    for env, quota in zip(envs, quotas, strict=True):
+        policy.check_compatible(int(env.cfg.team_size), env.obs_dims.proprio, env.action_dim)
+        # every episode ends by truncation: quota.max() episodes take at most this many steps
+        steps = int(quota.max()) * int(env.episode_length) + 1
+        groups.append(_GroupEpisodes(env, quota, env.reset(), steps, np.zeros(len(quota), dtype=np.int64)))
+    total = int(sum(int(q.sum()) for q in quotas))
+    while running := [g for g in groups if g.running]:
+        actions = policy.group_actions([(g.step.obs, int(g.env.cfg.team_size)) for g in running])
+        ended = False
+        for g, action in zip(running, actions):
+            g.step, g.steps_left = g.env.step(action), g.steps_left - 1
+            for m in g.step.episode_metrics:
+                i = int(m.env_index)
+                if g.got[i] < g.quota[i]:
+                    rec = g.env.take_recording(i) if record else None
+                    if rec is not None:
+                        rec.metrics = asdict(m)
+                    rewards = g.step.rewards
+                    terms = {name: float(np.mean(getattr(rewards, name)[i])) for name in rewards.computed}
+                    g.kept.append(EpisodeResult(m, int(g.got[i]), rec, terms))
+                g.got[i] += 1
+                ended = True
+            if record:
+                g.env.discard_finished()  # episodes beyond an environment's quota
+        if progress is not None and ended:
+            progress(int(sum(int(np.minimum(g.got, g.quota).sum()) for g in groups)), total)
+    out = []
+    for g in groups:
+        if len(g.kept) != int(g.quota.sum()):
+            raise RuntimeError(f"evaluation collected {len(g.kept)} episodes, expected {int(g.quota.sum())}")
+        out.append(sorted(g.kept, key=lambda r: (int(r.metrics.env_index), r.ordinal)))
+    return out
+
+
 def run_env_episodes(
     policy: Any, env: Any, quota: np.ndarray, progress=None, record: bool = False
 ) -> list[EpisodeResult]:
-    """The evaluation loop: step `env` (a CarryEnv of len(quota) environments, auto-reset,
-    its team size `env.cfg.team_size`) with `policy` from a fresh reset until environment i
-    has finished quota[i] episodes, keeping exactly those (its first ones), by environment,
-    then by episode of that environment. `record`: `env` records every episode's motion
-    (teamhoi.evaluation.export.RecordingCarryEnv); each kept episode then carries its recording."""
-    team_size = int(env.cfg.team_size)
-    policy.check_compatible(team_size, env.obs_dims.proprio, env.action_dim)
-    step = env.reset()
-    got = np.zeros(len(quota), dtype=np.int64)
-    kept: list[EpisodeResult] = []
-    total = int(quota.sum())
-    max_steps = int(quota.max()) * int(env.episode_length) + 1  # every episode ends by truncation
-    for _ in range(max_steps):
-        if (got >= quota).all():
-            break
-        step = env.step(policy.actions(step.obs, team_size))
-        for m in step.episode_metrics:
-            i = int(m.env_index)
-            if got[i] < quota[i]:
-                rec = env.take_recording(i) if record else None
-                if rec is not None:
-                    rec.metrics = asdict(m)
-                terms = {name: float(np.mean(getattr(step.rewards, name)[i])) for name in step.rewards.computed}
-                kept.append(EpisodeResult(m, int(got[i]), rec, terms))
-            got[i] += 1
-        if record:
-            env.discard_finished()  # episodes beyond an environment's quota
-        if progress is not None and step.episode_metrics:
-            progress(int(np.minimum(got, quota).sum()), total)
-    if len(kept) != total:
-        raise RuntimeError(f"evaluation collected {len(kept)} episodes, expected {total}")
-    kept.sort(key=lambda r: (int(r.metrics.env_index), r.ordinal))
-    return kept
+    """`run_group_episodes` of one environment batch."""
+    return run_group_episodes(policy, [env], [quota], progress, record)[0]
 
 
 def run_episode_results(policy: Any, s: EvalSettings, progress=None, recording_env=None) -> list[EpisodeResult]:

@@ -136,7 +136,7 @@ def test_policy_safetensors_is_the_actor_and_eval_accepts_it(smoke_runs):
 
     env = CarryEnv(EnvConfig(team_size=2, table="square", stage="stage1", num_envs=2))
     obs = env.reset().obs
-    assert np.array_equal(a.actions(obs, 2), b.actions(obs, 2))
+    assert np.array_equal(a.group_actions([(obs, 2)])[0], b.group_actions([(obs, 2)])[0])
 
 
 def test_checkpoints_load_weights_only(tmp_path):

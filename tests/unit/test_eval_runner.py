@@ -182,3 +182,42 @@ def test_checkpoint_with_a_selected_snapshot_evaluates_it_by_default(tmp_path):
         torch.testing.assert_close(v, model.state_dict()[k])
     with pytest.raises(ValueError, match="weights must be one of"):
         CheckpointPolicy(tmp_path, weights="best")
+
+
+def test_one_forward_for_every_group_keeps_each_groups_episodes():
+    """`run_group_episodes` (one policy forward a step for every env batch) keeps, per batch,
+    the episodes and metrics of running that batch alone (one forward per group), bit for bit.
+    The preset's network with teams of 3 and 8: batched, the trios' teammates are padded to 7
+    (masked), and the attention's rounding follows the padded width unless every forward pads
+    to the network's widest; the trios, with fewer episodes to finish, drop out while the
+    eights run on alone."""
+    from teamhoi.config import load_config
+    from teamhoi.evaluation.policy import ModelPolicy
+    from teamhoi.evaluation.runner import run_env_episodes, run_group_episodes
+    from teamhoi.rl.rollout import build_inference_policy, carry_envs, group_specs
+
+    torch.set_num_threads(1)
+    cfg = load_config(
+        "mover_formation",
+        overrides=[
+            "envs.tables=[square]",
+            "envs.team_sizes=[3,8]",
+            "envs.team_size_share=null",
+            "envs.episode_length=6",
+            "envs.eval_team_sizes=[]",
+        ],
+    )
+    groups = group_specs(cfg, [3, 8], 2)
+    quotas = [np.array([1, 1]), np.array([3, 2])]
+    envs = carry_envs(cfg, groups, 5)
+    torch.manual_seed(0)
+    model = build_inference_policy(cfg, envs[0].obs_dims, envs[0].action_dim)
+    policy = ModelPolicy(model, "mover", deterministic=True)
+    batched = run_group_episodes(policy, envs, quotas)
+    alone = [run_env_episodes(policy, env, q) for env, q in zip(carry_envs(cfg, groups, 5), quotas)]
+
+    def kept(results) -> str:  # repr: exact floats, and NaN (a metric without a transport window) equals itself
+        return repr([(asdict(r.metrics), r.ordinal, r.final_terms) for r in results])
+
+    assert [len(r) for r in batched] == [2, 5]
+    assert [kept(r) for r in batched] == [kept(r) for r in alone]
