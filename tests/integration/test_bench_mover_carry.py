@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from tiny_settings import set_args
 
 REPO = Path(__file__).resolve().parents[2]
 LAST = re.compile(r"^mover carry: SR n=2 (\S+), n=4 (\S+), n=8 (\S+); zero-shot 12 (\S+), 16 (\S+); minutes (\S+)$")
@@ -24,10 +25,6 @@ TINY = ["envs.tables=[square]", "envs.agents_per_group=2", "ppo.horizon=4", "ppo
 
 def _env() -> dict:
     return dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
-
-
-def _sets(items: list[str]) -> list[str]:
-    return [a for item in items for a in ("--set", item)]
 
 
 def test_mover_stages_follow_spec_9_on_movers():
@@ -90,7 +87,7 @@ def test_train_curriculum_mover_chains_three_stages(tmp_path):
             "1,1,1",
             "--output",
             str(out),
-            *_sets(TINY),
+            *set_args(TINY),
         ],
         cwd=tmp_path,
         env=_env(),
@@ -133,7 +130,7 @@ def test_bench_mover_carry_tiny(tmp_path):
             "2,12",
             "--threads",
             "1",
-            *_sets(TINY),
+            *set_args(TINY),
         ],
         cwd=tmp_path,
         env=_env(),
@@ -163,7 +160,7 @@ def _bench(out: Path, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
     argv += ["--budget-agent-steps", "100", "--output", str(out), "--table1-episodes", "1", "--episodes", "1"]
     argv += ["--episode-length", "10", "--eval-envs", "1", "--eval-sizes", "2,12", "--threads", "1"]
     return subprocess.run(
-        [*argv, *extra, *_sets(TINY)], cwd=cwd, env=_env(), capture_output=True, text=True, timeout=1800
+        [*argv, *extra, *set_args(TINY)], cwd=cwd, env=_env(), capture_output=True, text=True, timeout=1800
     )
 
 

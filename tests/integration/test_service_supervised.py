@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
+from tiny_settings import set_args
 
 from services.weights.redis_server import RedisServer, free_port
 from services.wire.settings import ServiceSettings
@@ -163,7 +164,7 @@ def test_learner_process_restarted_on_its_folder_resumes_at_the_checkpoint(
             "smoke",
             "--output",
             str(run_dir),
-            *[a for o in tiny_overrides + ["envs.team_sizes=[1,2]", "iterations=10"] for a in ("--set", o)],
+            *set_args(tiny_overrides + ["envs.team_sizes=[1,2]", "iterations=10"]),
         ]
         for attempt in range(2):
             p = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -337,11 +338,7 @@ def test_services_sigkilled_after_the_last_round_finish_the_run(tiny_cfg, tiny_o
         def start(kind: str) -> None:
             log = open(tmp_path / f"{kind}-{len(procs[kind])}.log", "w")
             cmd = [sys.executable, "-m", f"services.{kind}", "--preset", "smoke", "--output", str(run_dir)]
-            procs[kind].append(
-                subprocess.Popen(
-                    cmd + [a for o in over for a in ("--set", o)], cwd=REPO, env=env, stdout=log, stderr=log
-                )
-            )
+            procs[kind].append(subprocess.Popen(cmd + set_args(over), cwd=REPO, env=env, stdout=log, stderr=log))
 
         def logs(kind: str) -> str:
             return "".join((tmp_path / f"{kind}-{i}.log").read_text() for i in range(len(procs[kind])))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tiny_settings import TINY_AMP, TINY_NETWORK
 
 from teamhoi import config as C
 
@@ -28,30 +29,17 @@ TINY = [
     "ppo.horizon=6",
     "ppo.minibatch_size=16",
     "ppo.epochs=2",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
+    *TINY_NETWORK,
     "checkpoint_interval=0",
     "torch_threads=1",
     "network.max_team_size=3",
     "envs.eval_team_sizes=[]",
 ]
-HUMANOID_TINY = [
-    "amp.hidden_sizes=[32,16]",
-    "amp.minibatch_size=16",
-    "amp.epochs=1",
-    "amp.replay_size=256",
-    "amp.demo_buffer_size=256",
-    "amp.demo_refresh=16",
-    "amp.replay_keep_prob=0.5",
-]
 
 
 def _cfg(tmp_path, lag: int, body: str = "mover", draw: str = "fixed"):
     preset = "mover_formation" if body == "mover" else "smoke"
-    extra = [] if body == "mover" else HUMANOID_TINY
+    extra = [] if body == "mover" else TINY_AMP
     if body == "humanoid" and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
     return C.load_config(

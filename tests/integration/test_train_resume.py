@@ -15,6 +15,7 @@ import random
 import numpy as np
 import pytest
 import torch
+from tiny_settings import TINY_AMP, TINY_NETWORK
 
 from teamhoi import config as C
 from teamhoi.train import checkpoint as ckpt
@@ -28,23 +29,10 @@ TINY = [
     "ppo.horizon=6",
     "ppo.minibatch_size=16",
     "ppo.epochs=2",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
+    *TINY_NETWORK,
     "checkpoint_interval=0",
     "torch_threads=1",
     "network.max_team_size=3",
-]
-HUMANOID_TINY = [
-    "amp.hidden_sizes=[32,16]",
-    "amp.minibatch_size=16",
-    "amp.epochs=1",
-    "amp.replay_size=256",
-    "amp.demo_buffer_size=256",
-    "amp.demo_refresh=16",
-    "amp.replay_keep_prob=0.5",
 ]
 
 
@@ -64,8 +52,8 @@ def _cfg(body: str, tmp_path, iterations: int):
         "mover_select_best": ["select_best_window=2"],
         # the groups change size between iterations (teamhoi.rl.team_size_draw)
         "mover_per_reset": ["envs.team_size_draw=per_reset"],
-        "humanoid_per_reset": HUMANOID_TINY + ["envs.team_size_draw=per_reset"],
-    }.get(body, HUMANOID_TINY)
+        "humanoid_per_reset": TINY_AMP + ["envs.team_size_draw=per_reset"],
+    }.get(body, TINY_AMP)
     if body.startswith("humanoid") and not C.MOTIONS_DIR.joinpath("far_table_stage1.yaml").exists():
         pytest.skip("assets/motions/far_table_stage1.yaml not present")
     return C.load_config(

@@ -11,6 +11,7 @@ import pickle
 import numpy as np
 import pytest
 import torch
+from tiny_settings import TINY_NETWORK
 
 from teamhoi.rl import plain_state
 
@@ -21,11 +22,7 @@ CFG = [
     "envs.envs_per_group=2",
     "envs.episode_length=10",
     "ppo.horizon=4",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
+    *TINY_NETWORK,
     "network.max_team_size=4",
     "envs.eval_team_sizes=[]",
 ]

@@ -10,6 +10,7 @@ from collections import defaultdict
 import numpy as np
 import pytest
 import torch
+from tiny_settings import TINY_NETWORK
 
 from teamhoi.config import ConfigError, load_config
 
@@ -17,11 +18,7 @@ SMALL = [
     "envs.team_size_share=null",
     "envs.agents_per_group=null",
     "envs.tables=[square]",
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
+    *TINY_NETWORK,
     "network.max_team_size=3",
     "envs.eval_team_sizes=[]",
     "torch_threads=1",

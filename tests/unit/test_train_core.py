@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import torch
+from tiny_settings import TINY_NETWORK
 
 from teamhoi.config import load_config
 from teamhoi.train.core import RunShape, build_learners, model_seed
@@ -13,11 +14,7 @@ from teamhoi.train.core import RunShape, build_learners, model_seed
 torch.set_num_threads(1)
 
 SMALL = [
-    "network.tokenizer_hidden=[16]",
-    "network.ffn_dim=16",
-    "network.num_layers=2",
-    "network.head_hidden=[16]",
-    "network.token_dim=16",
+    *TINY_NETWORK,
     "network.max_team_size=4",
     "amp.hidden_sizes=[32,16]",
     "amp.replay_size=256",
