@@ -5,6 +5,9 @@ states only what it sets differently (its team sizes, horizon, epochs: what its 
 - `TINY_NETWORK`: a 16-wide, two-layer actor-critic (`network.*`; `network.max_team_size` is
   left to the module: it bounds the team sizes the module draws);
 - `TINY_AMP`: small discriminators, replay and demo buffers, one epoch (`amp.*`);
+- `TINY_TRAINER`: a trainer of a few seconds an iteration for bit-exactness checks (one
+  table, two environments a group, 10-step episodes, horizon 6, two epochs of 16-sample
+  minibatches, team sizes up to 3, no checkpoints, one thread); the module adds its team sizes;
 - `set_args(overrides)`: the same overrides as a service or CLI process's `--set` arguments.
 """
 
@@ -27,6 +30,19 @@ TINY_AMP = [
     "amp.demo_buffer_size=256",
     "amp.demo_refresh=16",
     "amp.replay_keep_prob=0.5",
+]
+TINY_TRAINER = [
+    "envs.team_size_share=null",
+    "envs.tables=[square]",
+    "envs.envs_per_group=2",
+    "envs.episode_length=10",
+    "ppo.horizon=6",
+    "ppo.minibatch_size=16",
+    "ppo.epochs=2",
+    *TINY_NETWORK,
+    "network.max_team_size=3",
+    "checkpoint_interval=0",
+    "torch_threads=1",
 ]
 
 

@@ -15,26 +15,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from tiny_settings import TINY_AMP, TINY_NETWORK
+from tiny_settings import TINY_AMP, TINY_TRAINER
 
 from teamhoi import config as C
 
-TINY = [
-    "envs.team_sizes=[2,3]",
-    "envs.team_size_share=null",
-    "envs.tables=[square]",
-    "envs.envs_per_group=2",
-    "envs.agents_per_group=6",
-    "envs.episode_length=10",
-    "ppo.horizon=6",
-    "ppo.minibatch_size=16",
-    "ppo.epochs=2",
-    *TINY_NETWORK,
-    "checkpoint_interval=0",
-    "torch_threads=1",
-    "network.max_team_size=3",
-    "envs.eval_team_sizes=[]",
-]
+TINY = ["envs.team_sizes=[2,3]", *TINY_TRAINER, "envs.agents_per_group=6", "envs.eval_team_sizes=[]"]
 
 
 def _cfg(tmp_path, lag: int, body: str = "mover", draw: str = "fixed"):

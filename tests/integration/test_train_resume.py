@@ -15,25 +15,12 @@ import random
 import numpy as np
 import pytest
 import torch
-from tiny_settings import TINY_AMP, TINY_NETWORK
+from tiny_settings import TINY_AMP, TINY_TRAINER
 
 from teamhoi import config as C
 from teamhoi.train import checkpoint as ckpt
 
-TINY = [
-    "envs.team_sizes=[1,3]",
-    "envs.team_size_share=null",
-    "envs.tables=[square]",
-    "envs.envs_per_group=2",
-    "envs.episode_length=10",
-    "ppo.horizon=6",
-    "ppo.minibatch_size=16",
-    "ppo.epochs=2",
-    *TINY_NETWORK,
-    "checkpoint_interval=0",
-    "torch_threads=1",
-    "network.max_team_size=3",
-]
+TINY = ["envs.team_sizes=[1,3]", *TINY_TRAINER]
 
 
 # Team-correlated exploration noise, and a learning rate that changes every iteration.
