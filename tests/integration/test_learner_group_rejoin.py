@@ -57,9 +57,10 @@ class Restarted:
     """The follower under `restart: on-failure`: started again 1 s after a non-zero exit,
     each incarnation with its own log; stops restarting after an exit 0 or `stop()`. Every
     incarnation waits before it says it is ready while the file `gate` exists
-    ($TEAMHOI_GROUP_READY_GATE): the test holds a follower in the phase it kills it in."""
+    ($TEAMHOI_GROUP_READY_GATE; None: no gate): the test holds a follower in the phase it
+    kills it in."""
 
-    def __init__(self, address: str, logs: Path, gate: Path):
+    def __init__(self, address: str, logs: Path, gate: Path | None = None):
         self.address, self.logs, self.gate = address, logs, gate
         self.procs: list[subprocess.Popen] = []
         self._halt = threading.Event()
@@ -77,7 +78,7 @@ class Restarted:
             TEAMHOI_LOG_LEVEL="WARNING",
             TEAMHOI_AUTH_TOKEN=TOKEN,
             TEAMHOI_GROUP_JOIN_TIMEOUT_S="600",
-            **{READY_GATE_ENV: str(self.gate)},
+            **({READY_GATE_ENV: str(self.gate)} if self.gate is not None else {}),
         )
         log = self.logs / f"follower-{len(self.procs)}.log"
         p = subprocess.Popen(
