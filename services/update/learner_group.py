@@ -61,6 +61,7 @@ import torch
 import torch.distributed as dist
 
 from services.update.learners import build_run_learners
+from services.wire.allocator import keep_freed_memory
 from services.wire.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
 from services.wire.limits import InputLimits, largest_messages
 from teamhoi.config import TrainConfig, envs_for_team_size
@@ -251,6 +252,10 @@ def _replica_main(
 ) -> None:
     if threads > 0:
         torch.set_num_threads(threads)
+    # As the learner service's own process (ChunkService.start): freed activation and
+    # gradient blocks (16-19 MB at the 4,096-sample minibatch) stay in the heap for the next
+    # minibatch instead of being unmapped and faulted in again (services.wire.allocator).
+    keep_freed_memory()
     host, port = split_address(address)
     store = dist.TCPStore(host, port, None, False, timeout=datetime.timedelta(seconds=300))
     reducer = ProcessGroupReducer(rank, world_size, address, backend=backend, device=device, store=store)

@@ -28,6 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from teamhoi.nn.network_config import TEAMMATE_PADDINGS
+from teamhoi.nn.tokenizers import mlp
 
 TeammatePadding = Literal["mask", "zero"]
 
@@ -98,7 +99,7 @@ class AttentionBlock(nn.Module):
         super().__init__()
         self.attn = MultiHeadAttention(dim, heads, torch_mha_init)
         self.norm1 = nn.LayerNorm(dim)
-        self.ffn = nn.Sequential(nn.Linear(dim, ffn_dim), nn.ReLU(inplace=True), nn.Linear(ffn_dim, dim))
+        self.ffn = mlp(dim, (ffn_dim,), dim)  # Linear, in-place ReLU, Linear (RowwiseSequential)
         self.norm2 = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, kv: torch.Tensor, key_valid: torch.Tensor | None = None) -> torch.Tensor:

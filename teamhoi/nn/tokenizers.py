@@ -24,10 +24,29 @@ TOKEN_DIM = 64
 TOKENIZER_HIDDEN: tuple[int, ...] = (256, 128)  # spec 7
 
 
-def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool = False) -> nn.Sequential:
+class RowwiseSequential(nn.Sequential):
+    """`nn.Sequential` of row-wise layers run on its input's rows as one 2-D (rows,
+    features) tensor; the output gets the input's leading shape back.
+
+    Why: a Linear of a contiguous 3-D input returns a VIEW of its 2-D product, and an
+    in-place ReLU on a view makes autograd rebase the view's history (CopySlices): its
+    backward zero-fills a buffer of the whole activation, clones it and copies it three more
+    times. On the 2-D product itself the in-place ReLU costs no copy. The products are the
+    same `addmm` calls (aten::linear folds a contiguous 3-D input to this 2-D view), so the
+    values are bit-identical; the parameter names are nn.Sequential's (checkpoints load)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:
+            return super().forward(x)
+        y = super().forward(x.reshape(-1, x.shape[-1]))
+        return y.view(*x.shape[:-1], y.shape[-1])
+
+
+def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool = False) -> RowwiseSequential:
     """Linear layers in_dim -> hidden... -> out_dim with ReLU between them (and after the
     last one when `final_activation`). The ReLUs work in place on their Linear's output
-    (which nothing else reads): one activation tensor less per layer."""
+    (which nothing else reads): one activation tensor less per layer; `RowwiseSequential`
+    keeps that output a tensor of its own for inputs of any rank."""
     if in_dim <= 0 or out_dim <= 0:
         raise ValueError(f"mlp: in_dim and out_dim must be positive, got {in_dim}, {out_dim}")
     layers: list[nn.Module] = []
@@ -36,7 +55,7 @@ def mlp(in_dim: int, hidden: Sequence[int], out_dim: int, final_activation: bool
         layers.append(nn.Linear(dims[i], dims[i + 1]))
         if i < len(dims) - 2 or final_activation:
             layers.append(nn.ReLU(inplace=True))
-    return nn.Sequential(*layers)
+    return RowwiseSequential(*layers)
 
 
 class Tokenizers(nn.Module):

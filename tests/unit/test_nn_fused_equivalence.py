@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from teamhoi.nn.actor_critic import NetworkConfig, TransformerNet
+from teamhoi.nn.tokenizers import mlp
 
 TOL = 1e-5
 
@@ -168,3 +169,50 @@ def test_checkpoint_keys_unchanged():
         for proj in ("q", "k", "v", "out"):
             assert f"backbone.blocks.{i}.attn.{proj}.weight" in keys and f"backbone.blocks.{i}.attn.{proj}.bias" in keys
     assert not any("qkv" in k for k in keys)
+
+
+def graph_node_names(out: torch.Tensor) -> set[str]:
+    """Names of every autograd node `out` depends on."""
+    seen, stack, names = set(), [out.grad_fn], set()
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        names.add(type(node).__name__)
+        stack.extend(next_fn for next_fn, _ in node.next_functions)
+    return names
+
+
+@pytest.mark.parametrize("padding", ["zero", "mask"])
+def test_no_in_place_op_on_a_view_in_the_network_graph(padding):
+    """An in-place ReLU on the view a Linear returns for a 3-D input makes autograd rebase the
+    view (CopySlices / AsStridedBackward0: a zero-filled copy of the activation and three more
+    copies in backward, 20 % of the paper-sized PPO update); the feed-forward and teammate MLPs
+    run on 2-D rows instead (tokenizers.RowwiseSequential)."""
+    net = NETS[padding]
+    x = batch([2, 3, 8], 4, padding, torch.Generator().manual_seed(1))
+    names = graph_node_names(net(*x, 1.0))
+    assert "AddmmBackward0" in names
+    assert not names & {"CopySlices", "AsStridedBackward0"}, sorted(names)
+
+
+def test_rowwise_mlp_is_bit_identical_to_sequential_on_3d_input():
+    """The same products and ReLUs as nn.Sequential over the same layers, value for value and
+    gradient for gradient (torch.equal, not a tolerance): what the learner learns is unchanged."""
+    torch.manual_seed(0)
+    rowwise = mlp(9, (32, 16), 64)
+    plain = nn.Sequential(*rowwise)  # the same Linear modules, applied to the 3-D input
+    x = torch.randn(6, 7, 9, requires_grad=True)
+    weight = torch.randn(6, 7, 64)
+    results = []
+    for net in (rowwise, plain):
+        net.zero_grad(set_to_none=True)
+        x.grad = None
+        out = net(x)
+        (out * weight).sum().backward()
+        results.append((out.detach(), x.grad.clone(), [p.grad.clone() for p in net.parameters()]))
+    (out_a, gx_a, gp_a), (out_b, gx_b, gp_b) = results
+    assert out_a.shape == (6, 7, 64)
+    assert torch.equal(out_a, out_b) and torch.equal(gx_a, gx_b)
+    assert all(torch.equal(a, b) for a, b in zip(gp_a, gp_b))
