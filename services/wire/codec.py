@@ -17,7 +17,8 @@ field, so the gRPC servers can answer INVALID_ARGUMENT with a useful message:
 Lean forms (docs/services.md "wire format", teamhoi.rl.wire): a learner chunk carries the
 object state instead of `obs_object` / `obs_teammates` (rebuilt here, exactly), an AMP
 batch carries frames instead of windows (rebuilt here, exactly), and tensors may be
-byte-shuffled LZ4 blocks (`Tensor.encoding`), decoded into at most the checked size.
+LZ4 blocks of the bytes, shuffled by significance or as they are (`Tensor.encoding`),
+decoded into at most the checked size.
 
 Memory: nothing is allocated from a declared size before it is checked. The rank is
 compared before the shape list is read (a packed shape of millions of entries is refused
@@ -57,6 +58,7 @@ _DTYPES: dict[int, np.dtype] = {
 }
 _NATIVE: dict[np.dtype, np.dtype] = {dt: dt.newbyteorder("=") for dt in _DTYPES.values()}
 _DTYPE_BY_KIND: dict[tuple[str, int], int] = {(dt.kind, dt.itemsize): code for code, dt in _DTYPES.items()}
+_LZ4_ENCODINGS = (tensor_pb2.ENCODING_SHUFFLE_LZ4, tensor_pb2.ENCODING_LZ4)
 
 
 class ChunkValidationError(ValueError):
@@ -98,7 +100,7 @@ def ndarray_to_tensor(
     array: np.ndarray, out: tensor_pb2.Tensor | None = None, compress: bool = False
 ) -> tensor_pb2.Tensor:
     """Encode an ndarray (any supported dtype) as a Tensor message (C order, little-endian);
-    `compress`: ENCODING_SHUFFLE_LZ4 (tensor.proto), lossless."""
+    `compress`: an LZ4 encoding (tensor.proto; `_smallest_cheap_encoding` picks which), lossless."""
     a = np.asarray(array)
     key = (a.dtype.kind, a.dtype.itemsize)
     if key not in _DTYPE_BY_KIND:
@@ -110,13 +112,35 @@ def ndarray_to_tensor(
     del t.shape[:]
     t.shape.extend(int(s) for s in a.shape)
     flat = np.ascontiguousarray(a, dtype=wire).reshape(-1)
-    if compress:
-        t.encoding = tensor_pb2.ENCODING_SHUFFLE_LZ4
-        t.data = lz4.block.compress(shuffle_bytes(flat), store_size=False)
-    else:
-        t.encoding = tensor_pb2.ENCODING_RAW
-        t.data = flat.tobytes()
+    t.encoding, t.data = _smallest_cheap_encoding(flat) if compress else (tensor_pb2.ENCODING_RAW, flat.tobytes())
     return t
+
+
+# The shuffled block is sent only where it is at most this fraction of the better of the
+# plain block and the raw bytes: its receiver pays one more pass over the tensor (the
+# unshuffle, ~0.35 ms per MB here, about what receiving 0.35 MB more over gRPC costs), so a
+# few per cent fewer bytes do not pay for it. On the bench's humanoid chunk (n = 8) the
+# observations' shuffle saved 5 % (754 against 796 KB) for 0.34 us per agent-step of the
+# learner's decode; the rewards' and values' 22 % are kept (issue 36).
+SHUFFLE_WORTH = 0.9
+
+
+def _smallest_cheap_encoding(flat: np.ndarray) -> tuple[int, bytes]:
+    """(encoding, data) of a contiguous little-endian (N,) array for `ndarray_to_tensor(...,
+    compress=True)`: the shuffled LZ4 block where it saves enough (SHUFFLE_WORTH), else the
+    plain LZ4 block where it is smaller than the raw bytes, else the raw bytes. Lossless
+    each way; the sender compresses twice (LZ4 compresses at several hundred MB/s: a few
+    us per agent-step against the ~700 us an actor core spends sampling one)."""
+    raw = flat.tobytes()
+    plain = lz4.block.compress(raw, store_size=False)
+    best_unshuffled = min(len(plain), len(raw))
+    if flat.dtype.itemsize > 1:  # a one-byte tensor's shuffle is the identity
+        shuffled = lz4.block.compress(shuffle_bytes(flat), store_size=False)
+        if len(shuffled) <= SHUFFLE_WORTH * best_unshuffled:
+            return tensor_pb2.ENCODING_SHUFFLE_LZ4, shuffled
+    if len(plain) < len(raw):
+        return tensor_pb2.ENCODING_LZ4, plain
+    return tensor_pb2.ENCODING_RAW, raw
 
 
 def _tensor_array(
@@ -124,25 +148,27 @@ def _tensor_array(
 ) -> np.ndarray:
     """The elements of a Tensor whose shape says `nbytes`, as a new native-order array of
     `shape` (RAW: length checked by the caller; LZ4: decoded into at most that many bytes,
-    and exactly that many or refused). One copy after LZ4: the unshuffle's transpose writes
+    and exactly that many or refused). ENCODING_LZ4: the array is LZ4's output buffer (a
+    bytearray, so writable), no copy; shuffled: one copy, the unshuffle's transpose writes
     the array itself (issue 36: the decode made three copies of every column)."""
     native = _NATIVE[dt]
     if t.encoding == tensor_pb2.ENCODING_RAW:
         return np.frombuffer(t.data, dtype=dt).reshape(shape).astype(native, copy=True)
-    if t.encoding != tensor_pb2.ENCODING_SHUFFLE_LZ4:
+    if t.encoding not in _LZ4_ENCODINGS:
         raise ChunkValidationError(
-            field_name, f"unknown encoding {t.encoding}; expected ENCODING_RAW (0) or ENCODING_SHUFFLE_LZ4 (1)"
+            field_name,
+            f"unknown encoding {t.encoding}; expected ENCODING_RAW (0), ENCODING_SHUFFLE_LZ4 (1) or ENCODING_LZ4 (2)",
         )
     if nbytes == 0:
         return np.zeros(shape, dtype=native)
     try:  # LZ4's safe decoder: never writes beyond the nbytes the checked shape allows
-        raw = lz4.block.decompress(t.data, uncompressed_size=nbytes)
+        raw = lz4.block.decompress(t.data, uncompressed_size=nbytes, return_bytearray=True)
     except lz4.block.LZ4BlockError as e:
         raise ChunkValidationError(field_name, f"LZ4 block does not decode to {nbytes} bytes ({e})") from None
     if len(raw) != nbytes:
         raise ChunkValidationError(field_name, f"LZ4 block decodes to {len(raw)} bytes; expected exactly {nbytes}")
-    if dt.itemsize == 1:
-        return np.frombuffer(raw, dtype=dt).reshape(shape).copy()
+    if t.encoding == tensor_pb2.ENCODING_LZ4 or dt.itemsize == 1:
+        return np.frombuffer(raw, dtype=dt).reshape(shape).astype(native, copy=False)
     return unshuffle_bytes(raw, dt.itemsize).view(dt).reshape(shape).astype(native, copy=False)
 
 
@@ -362,7 +388,7 @@ def chunk_to_proto(
     chunk: RolloutChunk, meta: ChunkMeta, include_amp: bool = False, compress: bool = True
 ) -> trajectory_pb2.TrajectoryChunk:
     """Encode a RolloutChunk for the learner (AMP windows only when `include_amp`); every
-    tensor ENCODING_SHUFFLE_LZ4 when `compress` (ServiceSettings.wire_compression)."""
+    tensor LZ4-compressed when `compress` (ServiceSettings.wire_compression; `ndarray_to_tensor`)."""
     msg = trajectory_pb2.TrajectoryChunk()
     _fill_id(msg.id, meta, chunk.policy_version)
     msg.team_size = int(chunk.team_size)

@@ -51,8 +51,8 @@ class ServiceSettings:
     # default leaves 16x headroom and anything larger is refused by gRPC before decoding.
     max_message_bytes: int = 256 * MiB
     submit_deadline_s: float = 60.0  # client deadline of SubmitChunk / SubmitWindows
-    # Actors send every chunk tensor byte-shuffled + LZ4 (tensor.proto ENCODING_SHUFFLE_LZ4,
-    # lossless: ~20 % fewer bytes at ~1 GB/s); services accept both encodings.
+    # Actors send every chunk tensor LZ4-compressed (tensor.proto: byte-shuffled where that
+    # saves >= 10 %, else plain LZ4, else raw; lossless); services accept every encoding.
     wire_compression: bool = True
     control_deadline_s: float = 10.0  # Register / Status / health
     server_workers: int = 8  # gRPC handler threads per service

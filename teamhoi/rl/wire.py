@@ -153,16 +153,15 @@ def rebuild_object_columns(
     values are the bits the environment computed step by step (tests/unit/test_rl_wire.py:
     against the environment, and against a step-by-step rebuild at T = 32, E = 16). One call instead of T: the decode cost per
     agent-step no longer carries T times the functions' fixed cost (issue 36)."""
-    pts, nrm = _table_perimeter(table)
+    pts, _ = _table_perimeter(table)
     T, E, n = agent_roots.shape[:3]
     rows = T * E
     pts_local = np.broadcast_to(pts, (rows,) + pts.shape)  # as CarryEnv holds them, one per row
-    nrm_local = np.broadcast_to(nrm, (rows,) + nrm.shape)
     pose = np.asarray(table_pose, dtype=np.float64).reshape(rows, -1)
     roots = np.asarray(agent_roots, dtype=np.float64).reshape(rows, n, -1)
     table_pos = np.ascontiguousarray(pose[:, :3])
     table_quat = np.ascontiguousarray(pose[:, 3:])
-    rim, _ = geo.perimeter_to_world(pts_local, nrm_local, table_pos, table_quat)
+    rim = geo.perimeter_points_to_world(pts_local, table_pos, table_quat)
     state = obs_mod.ObjectState(
         table_pos=table_pos,
         root_pos=np.ascontiguousarray(roots[..., :3]),

@@ -180,9 +180,14 @@ def perimeter_to_world(
     Points (E, K, 3) are moved by the full pose; normals (E, K, 2) by the table's yaw only
     (they stay horizontal even when the table tilts).
     """
-    pts = np.matmul(points_local, np.swapaxes(rot.quat_to_matrix(table_quat), -1, -2)) + table_pos[:, None, :]
     nrm = rot.rotate_2d(normals_local, rot.heading_angle(table_quat)[:, None])
-    return pts, nrm
+    return perimeter_points_to_world(points_local, table_pos, table_quat), nrm
+
+
+def perimeter_points_to_world(points_local: np.ndarray, table_pos: np.ndarray, table_quat: np.ndarray) -> np.ndarray:
+    """The points of `perimeter_to_world` alone (E, K, 3): what the object token needs (the
+    learner's rebuild of it skips the normals' rotation, issue 36)."""
+    return np.matmul(points_local, np.swapaxes(rot.quat_to_matrix(table_quat), -1, -2)) + table_pos[:, None, :]
 
 
 def world_to_table_xy(xy: np.ndarray, table_pos: np.ndarray, table_quat: np.ndarray) -> np.ndarray:

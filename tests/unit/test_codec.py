@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import lz4.block
 import numpy as np
 import pytest
 
 from services.wire.codec import (
+    SHUFFLE_WORTH,
+    _finite_and_in_range,
     ChunkMeta,
     ChunkSpec,
     ChunkValidationError,
@@ -14,6 +17,7 @@ from services.wire.codec import (
     ndarray_to_tensor,
     proto_to_amp,
     proto_to_chunk,
+    shuffle_bytes,
     tensor_to_ndarray,
 )
 from services.wire.proto import tensor_pb2, trajectory_pb2
@@ -182,24 +186,63 @@ def test_bool_bytes_must_be_zero_or_one():
         assert e.value.field == "dones"
 
 
+LZ4_ENCODINGS = (tensor_pb2.ENCODING_SHUFFLE_LZ4, tensor_pb2.ENCODING_LZ4)
+
+
+def lz4_tensor(a: np.ndarray, encoding: int) -> tensor_pb2.Tensor:
+    """`a` in the given LZ4 encoding, whichever the encoder would choose."""
+    flat = np.ascontiguousarray(a).reshape(-1)
+    raw = shuffle_bytes(flat) if encoding == tensor_pb2.ENCODING_SHUFFLE_LZ4 else flat.tobytes()
+    t = ndarray_to_tensor(a)
+    t.encoding, t.data = encoding, lz4.block.compress(raw, store_size=False)
+    return t
+
+
+@pytest.mark.parametrize("encoding", LZ4_ENCODINGS)
 @pytest.mark.parametrize("dtype", [np.float32, np.float64, np.uint8, np.bool_, np.int64])
-def test_compressed_tensor_roundtrip_is_exact(dtype):
+def test_compressed_tensor_roundtrip_is_exact(dtype, encoding):
     a = (np.random.default_rng(0).standard_normal((3, 5, 7)) * 10).astype(dtype)
-    t = roundtrip(ndarray_to_tensor(a, compress=True))
-    assert t.encoding == tensor_pb2.ENCODING_SHUFFLE_LZ4
-    b = tensor_to_ndarray(t, "x", expected_dtype=np.dtype(dtype), expected_shape=(3, 5, 7))
-    assert b.dtype == a.dtype and np.array_equal(a.view(np.uint8), b.view(np.uint8))
-    empty = tensor_to_ndarray(roundtrip(ndarray_to_tensor(np.zeros((0, 4), dtype), compress=True)), "x")
+    for t in (roundtrip(ndarray_to_tensor(a, compress=True)), roundtrip(lz4_tensor(a, encoding))):
+        b = tensor_to_ndarray(t, "x", expected_dtype=np.dtype(dtype), expected_shape=(3, 5, 7))
+        assert b.dtype == a.dtype and np.array_equal(a.view(np.uint8), b.view(np.uint8))
+        assert b.flags.writeable  # the learner may normalise in place
+    empty = tensor_to_ndarray(roundtrip(lz4_tensor(np.zeros((0, 4), dtype), encoding)), "x")
     assert empty.shape == (0, 4)
 
 
-def test_compressed_tensor_must_decode_to_exactly_its_shape():
-    import lz4.block
+def test_encoder_shuffles_only_where_it_saves_enough():
+    """The shuffled block where it is <= SHUFFLE_WORTH of the better unshuffled form, plain
+    LZ4 where that is smaller than the raw bytes, else raw; each decodes to the same bits."""
+    rng = np.random.default_rng(1)
+    cases = {
+        "smooth": np.linspace(1, 2, 4096, dtype=np.float32),  # the exponent bytes repeat
+        "constant": np.zeros(4096, np.float32),  # LZ4 alone takes it to almost nothing
+        "noise": rng.integers(0, 256, 4096).astype(np.uint8),  # nothing compresses it
+    }
+    chosen = {}
+    for name, a in cases.items():
+        t = roundtrip(ndarray_to_tensor(a, compress=True))
+        raw = a.tobytes()
+        plain = len(lz4.block.compress(raw, store_size=False))
+        shuffled = len(lz4.block.compress(shuffle_bytes(a), store_size=False))
+        if a.dtype.itemsize > 1 and shuffled <= SHUFFLE_WORTH * min(plain, len(raw)):
+            want = tensor_pb2.ENCODING_SHUFFLE_LZ4
+        else:
+            want = tensor_pb2.ENCODING_LZ4 if plain < len(raw) else tensor_pb2.ENCODING_RAW
+        assert t.encoding == want, name
+        chosen[name] = t.encoding
+        assert np.array_equal(tensor_to_ndarray(t, name).view(np.uint8), a.view(np.uint8))
+    assert chosen == {
+        "smooth": tensor_pb2.ENCODING_SHUFFLE_LZ4,
+        "constant": tensor_pb2.ENCODING_LZ4,
+        "noise": tensor_pb2.ENCODING_RAW,
+    }
 
+
+@pytest.mark.parametrize("encoding", LZ4_ENCODINGS)
+def test_compressed_tensor_must_decode_to_exactly_its_shape(encoding):
     def tensor(payload: bytes, shape) -> tensor_pb2.Tensor:
-        return tensor_pb2.Tensor(
-            dtype=tensor_pb2.DTYPE_FLOAT32, shape=list(shape), data=payload, encoding=tensor_pb2.ENCODING_SHUFFLE_LZ4
-        )
+        return tensor_pb2.Tensor(dtype=tensor_pb2.DTYPE_FLOAT32, shape=list(shape), data=payload, encoding=encoding)
 
     def block(raw: bytes) -> bytes:
         return lz4.block.compress(raw, store_size=False)
@@ -220,10 +263,47 @@ def test_compressed_tensor_must_decode_to_exactly_its_shape():
         tensor_to_ndarray(t, "values")
 
 
+# Shapes of the min / max judgement: unfolded rows, rows folded by 64 (128 = 2 x 64) and a
+# row count sharing only a factor with 64 (96: folded by 32).
+@pytest.mark.parametrize("shape", [(5, 3), (128, 3), (96, 2)])
+@pytest.mark.parametrize("check", ["finite", "scalar bounds", "per-element bounds"])
+def test_finiteness_from_min_max_refuses_nan_and_infinities_in_any_position(shape, check):
+    """`tensor_to_ndarray` judges finiteness from the min / max it needs for the bounds
+    anyway: NaN propagates through np.min / np.max and an infinity is a minimum or a
+    maximum, so min and max are finite exactly when every value is. A NaN, +inf or -inf in
+    every position (alone, and beside a value of the other kinds) is refused with the exact
+    check's message; the finite array is accepted."""
+    rng = np.random.default_rng(2)
+    base = rng.uniform(-1, 1, shape).astype(np.float32)
+    bounds = {
+        "finite": None,
+        "scalar bounds": (-2.0, 2.0),
+        "per-element bounds": (np.full(shape[-1], -2.0), np.full(shape[-1], 2.0)),
+    }[check]
+
+    def decode(a):
+        return tensor_to_ndarray(ndarray_to_tensor(a), "values", np.float32, shape, True, bounds)
+
+    assert np.array_equal(decode(base), base) and _finite_and_in_range(base, True, bounds)
+    others = (np.nan, np.inf, -np.inf)
+    for bad in others:
+        for pos in range(base.size):
+            for other in (None,) + others:
+                a = base.copy()
+                if other is not None:  # a second non-finite value elsewhere
+                    a.reshape(-1)[(pos + 1 + base.size // 2) % base.size] = other
+                a.reshape(-1)[pos] = bad
+                assert not _finite_and_in_range(a, True, bounds), (bad, pos, other)
+                if pos in (0, base.size // 2, base.size - 1) and other is None:  # the refusal itself
+                    with pytest.raises(ChunkValidationError, match="non-finite") as e:
+                        decode(a)
+                    assert e.value.field == "values"
+
+
 def test_uncompressed_chunks_are_accepted_too():
     c = make_chunk(n=2, object_state=True)
     raw, packed = chunk_to_proto(c, META, compress=False), chunk_to_proto(c, META)
-    assert raw.obs_proprio.encoding == tensor_pb2.ENCODING_RAW and packed.ByteSize() != raw.ByteSize()
+    assert raw.obs_proprio.encoding == tensor_pb2.ENCODING_RAW and packed.ByteSize() <= raw.ByteSize()
     for msg in (raw, packed):
         assert np.array_equal(proto_to_chunk(roundtrip(msg), SPEC).obs_object, c.obs_object)
     w = proto_to_amp(roundtrip(amp_to_proto(c, META, compress=False)), SPEC)
