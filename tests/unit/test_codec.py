@@ -8,10 +8,10 @@ import pytest
 
 from services.wire.codec import (
     SHUFFLE_WORTH,
-    _finite_and_in_range,
     ChunkMeta,
     ChunkSpec,
     ChunkValidationError,
+    _finite_and_in_range,
     amp_to_proto,
     chunk_to_proto,
     ndarray_to_tensor,
