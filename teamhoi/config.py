@@ -265,6 +265,12 @@ def _sync_run_level(cfg: TrainConfig) -> None:
 def _validate_cross_fields(cfg: TrainConfig) -> None:
     """Constraints that involve more than one field."""
     e, n, a = cfg.envs, cfg.network, cfg.amp
+    if cfg.ppo.values_from == "learner" and cfg.max_policy_lag != 0:
+        # The learner's critic is the one that sampled only for chunks of its own version.
+        raise ConfigError(
+            f"ppo.values_from='learner' needs max_policy_lag 0 (got {cfg.max_policy_lag}): a chunk of an older "
+            "policy version would get a newer critic's values; allowed: max_policy_lag=0, or ppo.values_from=sampler"
+        )
     if len(set(e.team_sizes)) != len(e.team_sizes):
         raise ConfigError(f"envs.team_sizes: duplicate team sizes in {e.team_sizes}")
     _check_tables(e)  # first: it makes table files' paths absolute, so duplicates compare equal

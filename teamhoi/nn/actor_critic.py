@@ -323,12 +323,15 @@ class ActorCritic(nn.Module):
         generator: torch.Generator | None = None,
         deterministic: bool = False,
         noise: torch.Tensor | None = None,
+        values: bool = True,
     ) -> ActOutput:
         """Sample actions for samplers: a = mean + exp(log_std) * eps (un-clipped; the env
         clips to [-1, 1]); deterministic=True returns the mean (evaluation). `noise` (B, A):
         the standard-normal eps to use (each element marginally N(0, 1), e.g. correlated
-        between teammates); None draws it i.i.d. from `generator`."""
-        mean, v_norm = self._heads(inp, actor=True, critic=True)
+        between teammates); None draws it i.i.d. from `generator`. `values=False` skips the
+        critic (ppo.values_from='learner'): the values are zeros, the actions and log-probs
+        the same bits (the actor's path and the generator's draws do not depend on it)."""
+        mean, v_norm = self._heads(inp, actor=True, critic=values)
         if deterministic:
             actions = mean
         else:
@@ -341,7 +344,7 @@ class ActorCritic(nn.Module):
             else:
                 eps = torch.randn(mean.shape, generator=generator, device=mean.device, dtype=mean.dtype)
             actions = mean + math.exp(self.log_std) * eps
-        v = self.denormalize_value(v_norm)
+        v = mean.new_zeros(mean.shape[0]) if v_norm is None else self.denormalize_value(v_norm)
         return ActOutput(actions, gaussian_log_prob(actions, mean, self.log_std), v, mean)
 
     # -- weights for samplers ------------------------------------------------------------

@@ -5,7 +5,9 @@ Library code: no sockets, no Ray. The single-process trainer calls `PPOLearner.u
 directly; the learner service (`services/learner`) wraps the same object.
 
 Order of one update (`PPOLearner.update(chunks)`):
-1. per chunk: GAE on the combined reward with the chunk's de-normalised values (spec 8);
+1. per chunk: GAE on the combined reward with the chunk's de-normalised values (spec 8;
+   with `ppo.values_from` 'learner' this learner's critic evaluates them first,
+   `with_critic_values`: the samplers ran the actor alone);
 2. flatten every (t, env, agent) into one agent sample (spec 8: each agent is a sample);
 3. normalise advantages per team size (or globally / not, `advantage_norm`);
 4. fold this update's de-normalised sampled values (`ppo.value_norm_update`
@@ -33,7 +35,7 @@ import logging
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import numpy as np
@@ -542,8 +544,28 @@ class PPOLearner:
     # -- update --------------------------------------------------------------------------
     def update(self, chunks: Sequence[RolloutChunk]) -> PPOStats:
         t0 = time.perf_counter()
+        if self.cfg.values_from == "learner":
+            chunks = [self.with_critic_values(c) for c in chunks]
         batch = build_batch(chunks, self.cfg, self.net_cfg.action_dim, self.device)
         return self.update_batch(batch, t0)
+
+    @torch.no_grad()
+    def with_critic_values(self, chunk: RolloutChunk) -> RolloutChunk:
+        """ppo.values_from='learner': `chunk` with its values V(s_t) (de-normalised, spec 8)
+        from this learner's critic, before the update touches the weights or the normalisers,
+        i.e. the critic of the version that sampled it; the sampler ran the actor alone. In
+        blocks of `minibatch_size` agents (memory); a chunk of another version is refused."""
+        if chunk.policy_version != self.policy_version:
+            raise ValueError(
+                f"ppo.values_from='learner': a chunk of policy version {chunk.policy_version} reached the learner "
+                f"at version {self.policy_version}; its values need the critic that sampled it (max_policy_lag 0)"
+            )
+        inp = flatten_agent_obs(
+            chunk.obs_proprio, chunk.obs_object, chunk.obs_goal, chunk.obs_teammates, device=self.device
+        )
+        rows = torch.arange(inp.batch_size, device=self.device)
+        values = torch.cat([self.model.value(inp.index(idx)) for idx in torch.split(rows, self.cfg.minibatch_size)])
+        return replace(chunk, values=values.cpu().numpy().reshape(chunk.log_probs.shape))
 
     def update_batch(self, batch: PPOBatch, t0: float | None = None) -> PPOStats:
         """One update on `batch`. A single learner is a learner group of one: with a group

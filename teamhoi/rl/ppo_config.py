@@ -25,6 +25,7 @@ MINIBATCH_UNITS = ("env_rows", "agent_samples")
 VALUE_NORM_UPDATES = ("values_and_returns", "returns")
 OBS_NORM_UPDATES = ("per_minibatch", "per_update")
 TEAM_NOISE_FRAMES = ("heading", "table")
+VALUES_FROM = ("sampler", "learner")
 
 
 def check_device(path: str, device: str) -> None:
@@ -182,6 +183,16 @@ class PPOConfig:
         derived=True,
         help="units of one gradient step over the whole learner (from TrainConfig.ppo_step_minibatch: "
         "learner.minibatch_per_replica x learner.replicas); 0 = minibatch_size",
+    )
+    values_from: str = _f(
+        "sampler",
+        choices=VALUES_FROM,
+        help="who evaluates the critic on the sampled observations (RolloutChunk.values, GAE's V(s_t), spec 8): "
+        "'sampler' (every control step, beside the actor) or 'learner' (once per update, in batches, "
+        "with the same weights: needs max_policy_lag 0; the samplers then run the actor alone, about "
+        "half their inference, and chunks carry zeros as values). The values agree to float rounding "
+        "(a different batch shape; bit-equal in this CPU's test), so a run is reproducible with either "
+        "but not bit-identical across them. 'sampler' in every preset",
     )
     autocast: str = _f(
         "none",

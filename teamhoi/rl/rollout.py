@@ -12,11 +12,12 @@ evaluated in ONE batched forward pass (teammate tokens padded to the largest tea
 batch with a key-padding mask, or zero-padded to `network.max_team_size` in "zero" mode,
 spec 7), then actions are split back and each group is stepped.
 
-One control step of `collect()`: `_infer` (one forward; the exploration noise of
-`teamhoi.rl.exploration`), `_act` (record inputs, step the environments), the style rewards
-and the truncation values, `_record_outcome` per group (rewards combined by
-`teamhoi.rl.reward_transforms.RewardTransform`, the one place the PPO reward is made), then
-`_chunks` and `_collection_metrics` at the end.
+One control step of `collect()`: `_infer` (one forward of actor and critic, or of the actor
+alone with `ppo.values_from` 'learner': its learner evaluates the critic once per update and
+the chunks' values are zeros; the exploration noise of `teamhoi.rl.exploration`), `_act`
+(record inputs, step the environments), the style rewards and the truncation values,
+`_record_outcome` per group (rewards combined by `teamhoi.rl.reward_transforms.RewardTransform`,
+the one place the PPO reward is made), then `_chunks` and `_collection_metrics` at the end.
 
 Rewards (spec 5, 6): the style reward is the spec-6 blend of D_full on the full AMP window
 and D_masked on the arm-masked window, computed with the discriminator snapshot the
@@ -222,7 +223,13 @@ class Sampler:
                 inp, [(g.num_envs, g.team_size) for g in self.groups], self.action_dim, self.generator
             )
         )
-        out = self.policy.act(inp, generator=self.generator, deterministic=deterministic, noise=noise)
+        out = self.policy.act(
+            inp,
+            generator=self.generator,
+            deterministic=deterministic,
+            noise=noise,
+            values=self.cfg.ppo.values_from == "sampler",
+        )
         return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
 
     @torch.no_grad()

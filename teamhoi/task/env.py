@@ -267,9 +267,11 @@ class CarryEnv:
         self.tracker = EpisodeTracker(E, n, self.table.name, CONTROL_DT)  # spec 10
         self._action_rng = np.random.default_rng([cfg.seed, 1])
         self._kin: AgentKinematics | None = None
-        # wall time spent inside mj_step (the raw physics of this env's own states), for
-        # `teamhoi bench env`; two perf_counter calls per step
+        # wall and CPU (this thread's) time spent inside mj_step (the raw physics of this env's
+        # own states), for `teamhoi bench env`; two perf_counter and two thread_time calls per
+        # environment and step. CPU time is the figure a shared machine does not spoil.
         self.physics_seconds = 0.0
+        self.physics_cpu_seconds = 0.0
         self.diverged = 0  # episodes ended because the physics diverged (see _check_divergence)
         self._warning_counts = np.zeros(E, dtype=np.int64)
         self._diverged_now = np.zeros(E, dtype=bool)
@@ -529,17 +531,19 @@ class CarryEnv:
 
     def _physics(self) -> None:
         m, k, datas = self.model, self.physics.substeps, self.datas
-        perf, raw, spent = time.perf_counter, self.raw, 0.0
+        perf, cpu, raw, spent, spent_cpu = time.perf_counter, time.thread_time, self.raw, 0.0, 0.0
         for e, d in enumerate(datas):
-            t0 = perf()
+            t0, c0 = perf(), cpu()
             mujoco.mj_step(m, d, nstep=k)
-            spent += perf() - t0  # only mj_step counts as physics (teamhoi bench env)
+            spent_cpu += cpu() - c0  # only mj_step counts as physics (teamhoi bench env)
+            spent += perf() - t0
             # While this MjData is still in cache: positions, com and velocities of the
             # post-step instant (after mj_step MuJoCo's xpos / cvel still describe the start of
             # the last substep), then the copy of the state the task reads (_read(raw_ready=True)).
             refresh_kinematics(m, d)
             raw.read_row(datas, e)
         self.physics_seconds += spent
+        self.physics_cpu_seconds += spent_cpu
         self._check_divergence()
 
     def _warning_views(self) -> list[np.ndarray]:
