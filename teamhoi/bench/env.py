@@ -223,7 +223,7 @@ def bench_sampling(n: int, args: argparse.Namespace) -> dict:
     sampler.policy.critic.forward = _cpu_timed(sampler.policy.critic.forward, sections, "critic")
     if sampler.discriminators is not None:
         sampler.discriminators.style_reward = _cpu_timed(sampler.discriminators.style_reward, sections, "style")
-    sampler._chunks = _cpu_timed(sampler._chunks, sections, "chunks")  # type: ignore[method-assign]
+    sampler._chunks = _cpu_timed(sampler._chunks, sections, "chunks")
     sampler.collect(horizon=2)  # warm-up: first-call allocations
     runs = []
     for _ in range(args.repeats):
