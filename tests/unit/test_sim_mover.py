@@ -94,12 +94,9 @@ def test_walking_along_the_rim_with_neutral_hands_leaves_the_table(hand_action, 
         assert turned < 1.0
 
 
-def _pressing_hand_dist(grip: float, normal_offset: float, steps: int = 45) -> tuple[np.ndarray, np.ndarray]:
-    """(hand_dist (2,), qpos) of one mover pressing up under the -x side of a heavy square table
-    (too heavy for one mover: it stays level), its root `normal_offset` m out from the spot
-    0.30 m from the perimeter points (hands over them), its left hand over a point."""
-    from teamhoi.sim.tables import load_table
-    from teamhoi.task import geometry as geo
+def _heavy_table_mover(**body_options):
+    """A reset CarryEnv of one mover (hand gain 2, `body_options`) and a heavy square table,
+    too heavy for one mover to lift: it stays level while the hands press under it."""
     from teamhoi.task.env import CarryEnv
     from teamhoi.task.env_config import EnvConfig
 
@@ -111,11 +108,22 @@ def _pressing_hand_dist(grip: float, normal_offset: float, steps: int = 45) -> t
             table="heavy_square",
             num_envs=1,
             mover_hand_gain=2.0,
-            mover_grip_height=grip,
             fall_grace_steps=100,
+            **body_options,
         )
     )
     env.reset()
+    return env
+
+
+def _pressing_hand_dist(grip: float, normal_offset: float, steps: int = 45) -> tuple[np.ndarray, np.ndarray]:
+    """(hand_dist (2,), qpos) of one mover pressing up under the -x side of a heavy square table
+    (too heavy for one mover: it stays level), its root `normal_offset` m out from the spot
+    0.30 m from the perimeter points (hands over them), its left hand over a point."""
+    from teamhoi.sim.tables import load_table
+    from teamhoi.task import geometry as geo
+
+    env = _heavy_table_mover(mover_grip_height=grip)
     tab = load_table("heavy_square")
     pts, _, _ = geo.perimeter_points_batch(np.array([0]), np.array([tab.size]))
     hx = tab.size[0] / 2 - geo.PERIMETER_INSET
@@ -159,23 +167,7 @@ def test_grip_height_is_refused_for_the_humanoid_and_outside_the_sphere():
 def _walked_into_the_table(hand_forward: float) -> np.ndarray:
     """Hand distances e_k (2,) of a mover that walked straight into a square table's side and
     raised its hands under the top (grip point level, hand gain 2)."""
-    from teamhoi.task.env import CarryEnv
-    from teamhoi.task.env_config import EnvConfig
-
-    env = CarryEnv(
-        EnvConfig(
-            body="mover",
-            stage="finetune",
-            team_size=1,
-            table="heavy_square",
-            num_envs=1,
-            mover_hand_gain=2.0,
-            mover_hand_forward=hand_forward,
-            mover_grip_height=0.03,
-            fall_grace_steps=100,
-        )
-    )
-    env.reset()
+    env = _heavy_table_mover(mover_hand_forward=hand_forward, mover_grip_height=0.03)
     d, tq = env.datas[0], env.agents.layout.table_qpos
     tp = d.qpos[tq : tq + 3].copy()
     env.agents.write_reset(d, np.array([[tp[0] - 1.6, tp[1] + 0.01]]), np.zeros(1), tp)
