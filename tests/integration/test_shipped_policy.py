@@ -71,7 +71,7 @@ def test_an_export_ships_in_fp16_and_eval_finds_it_by_default(tmp_path, monkeypa
     doc = json.loads(out.read_text())
     assert doc["policy"]["path"] == str(shipped) and doc["policy"]["body"] == "mover"
     # the body it was trained with (the mover stages' hand gain and grip point), not the defaults
-    trained = {"mover_hand_gain": 2.0, "mover_grip_height": 0.03}
+    trained = {"mover_hand_gain": 2.0, "mover_hand_forward": 0.25, "mover_grip_height": 0.03}
     assert meta["body_options"] == trained and doc["policy"]["body_options"] == trained
     assert doc["settings"]["body_options"] == trained
     assert doc["results"][0]["team_size"] == 4 and doc["results"][0]["episodes"] == 1
