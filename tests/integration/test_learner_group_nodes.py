@@ -270,12 +270,13 @@ def test_a_follower_that_never_arrives_dies_or_hangs_ends_the_group_with_its_ran
     assert "missing rank(s) [2]" in join and "within 5 s ($TEAMHOI_GROUP_JOIN_TIMEOUT_S)" in join, join
     assert f"python -m services.learner --follow {LEADER_IP}:29521" in join, join
     assert 5.0 <= result["join_s"] < 15.0, result
-    # The lone follower then loses its leader's rendezvous and exits 1 with a message, not a hang.
-    assert _wait(lone, lone_log, timeout=60) == 1, lone_log.read_text()[-3000:]
-    assert (
-        f"learner replica: learner group ppo rank 1: the group of 3 did not form at {LEADER_IP}:29521"
-        in lone_log.read_text()
-    ), lone_log.read_text()[-3000:]
+    # The lone follower then loses its leader's rendezvous before the group formed: it waits for
+    # the leader's next incarnation (compose restarts it) for its join timeout, then exits 1
+    # with a message, not a hang.
+    assert _wait(lone, lone_log, timeout=120) == 1, lone_log.read_text()[-3000:]
+    text = lone_log.read_text()
+    assert f"the leader at {LEADER_IP}:29521 went away before the group formed" in text, text[-3000:]
+    assert f"no leader answered at {LEADER_IP}:29521 within" in text, text[-3000:]
 
     # Dies: the next update ends at once (not at the 60 s collective timeout) naming rank 1
     # and where it ran; the group refuses every later update.
