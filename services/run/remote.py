@@ -25,10 +25,10 @@ import grpc
 
 from services.update.assembler import RoundState
 from services.update.chunk_service import Counters, StatsHistory
+from services.update.round_state import round_state_from_proto
 from services.wire.auth import client_channel
 from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options, wait_healthy
 from services.wire.proto import service_pb2, service_pb2_grpc
-from services.wire.round_state import round_state_from_proto
 
 log = logging.getLogger(__name__)
 

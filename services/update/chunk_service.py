@@ -43,6 +43,7 @@ from services.update.assembler import (
     RoundState,
 )
 from services.update.learner_group import GroupLeader, LearnerGroupError
+from services.update.round_state import round_state_to_proto
 from services.weights.weight_store import WeightPermissionDenied, WeightStore, encode_state_dict
 from services.wire.allocator import keep_freed_memory
 from services.wire.codec import ChunkKey, ChunkSpec, ChunkValidationError
@@ -50,7 +51,6 @@ from services.wire.grpc_util import abort_invalid, abort_retry_after, add_health
 from services.wire.limits import InputLimits, id_problem
 from services.wire.metrics import ChunkServiceMetrics, MetricsServer, serve_metrics
 from services.wire.proto import service_pb2
-from services.wire.round_state import round_state_to_proto
 from services.wire.settings import ServiceSettings
 
 log = logging.getLogger(__name__)

@@ -101,7 +101,7 @@ def describe(name: str, address: str, first, second, dt: float, max_stats: int) 
     if groups:
         lines.append("  groups: " + "; ".join(f"{a}: {', '.join(g)}" for a, g in groups.items()))
     if second.HasField("round_state"):
-        from services.wire.round_state import round_state_from_proto  # with the services (_ask)
+        from services.update.round_state import round_state_from_proto  # with the services (_ask)
 
         lines.append("  " + round_state_from_proto(second.round_state).describe())
     stats = json.loads(second.stats_json or "{}")
