@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from teamhoi.commands.argtypes import positive_int, team_sizes
+from teamhoi.commands.argtypes import add_overrides_argument, positive_int, team_sizes
 from teamhoi.config import load_config
 from teamhoi.constants import BODY_KINDS
 
@@ -76,14 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--sampling-preset", default="finetune", help="config preset of the sampler (default finetune: AMP on)"
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="config override of the sampler (repeatable), e.g. amp.enabled=false",
-    )
+    add_overrides_argument(parser, "config override of the sampler (repeatable), e.g. amp.enabled=false")
 
 
 def _time_raw(model, datas, substeps: int, steps: int) -> float:

@@ -43,6 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
+from teamhoi.commands.argtypes import add_overrides_argument
 from teamhoi.config import load_config
 from teamhoi.evaluation.policy import ModelPolicy
 from teamhoi.evaluation.runner import run_group_episodes
@@ -98,14 +99,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "(max_policy_lag 1, both cores busy; within seed noise of single, measured)",
     )
     parser.add_argument("--max-iterations", type=int, default=None, help="also stop after this many iterations")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a field of the mover_formation preset (repeatable)",
-    )
+    add_overrides_argument(parser, "override a field of the mover_formation preset (repeatable)")
 
 
 def best_achievable(table: str, team_size: int) -> float:

@@ -58,6 +58,7 @@ from typing import Any
 
 from teamhoi.bench.mover import bench_threads
 from teamhoi.commands import eval as eval_cmd
+from teamhoi.commands.argtypes import add_overrides_argument
 
 # 8 M agent-steps: about 55 minutes of training on the 2-core box at the mover_formation
 # preset's ~2,400 agent-steps/s (16512 per iteration, ~6.9 s each: docs/results/README.md);
@@ -158,13 +159,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue the bench in --output: finished stages are not trained again, the interrupted one is "
         "resumed, finished evaluation shards are read back",
     )
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a field of every stage's preset (repeatable), e.g. envs.agents_per_group=8",
+    add_overrides_argument(
+        parser, "override a field of every stage's preset (repeatable), e.g. envs.agents_per_group=8"
     )
 
 

@@ -20,6 +20,7 @@ import json
 
 import yaml
 
+from teamhoi.commands.argtypes import add_overrides_argument
 from teamhoi.config import PRESETS, args_overrides, preset_summary
 
 
@@ -33,14 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     show = sub.add_parser("show", help="print the resolved configuration", description=__doc__.splitlines()[0])
     show.add_argument("--preset", default="smoke", help="config preset (`teamhoi config list`)")
     show.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
-    show.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one config field (repeatable)",
-    )
+    add_overrides_argument(show, "override one config field (repeatable)")
     show.add_argument("--preset-scale", default=None, metavar="PRESET", help="the sizes of PRESET (as train)")
     show.add_argument(
         "--init-from", default=None, metavar="RUN_OR_CHECKPOINT", help="also list what starting from this run changes"

@@ -19,6 +19,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from teamhoi.commands.argtypes import add_overrides_argument
 from teamhoi.commands.preflight import check_run_folder, check_train
 from teamhoi.config import ConfigError, args_overrides, config_from_args
 from teamhoi.errors import UserError
@@ -38,14 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode.add_argument("--cluster", action="store_true", help="service on a cluster; addresses from config/env")
     parser.add_argument("--preset", default="smoke", help="config preset (`teamhoi config list`)")
     parser.add_argument("--config", default=None, help="YAML file of overrides applied on top of the preset")
-    parser.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one config field, e.g. --set ppo.learning_rate=1e-4 (repeatable)",
-    )
+    add_overrides_argument(parser, "override one config field, e.g. --set ppo.learning_rate=1e-4 (repeatable)")
     parser.add_argument("--iterations", type=int, default=None, help="stop after N iterations (default: the preset's)")
     parser.add_argument(
         "--output",
