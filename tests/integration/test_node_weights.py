@@ -140,6 +140,15 @@ def _subscribers(client, channel: str) -> int:
     return int(dict(client.pubsub_numsub(channel))[channel.encode()])
 
 
+def _subscribers_after_close(client, channel: str, timeout_s: float = 10.0) -> int:
+    """Redis drops a closed connection's subscriptions when its event loop reads the close, which
+    on a loaded machine can come after the test's next command on another connection."""
+    deadline = time.monotonic() + timeout_s
+    while (n := _subscribers(client, channel)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return n
+
+
 def test_one_subscription_per_store_not_one_per_wait(server):
     admin = redis.Redis.from_url(server.url)
     pub = WeightStore(server.url, "policy", prefix="nw4")
@@ -163,9 +172,10 @@ def test_one_subscription_per_store_not_one_per_wait(server):
     assert _subscribers(admin, waiter.channel) == 1  # kept between waits
     assert len(set(clients)) == 1  # no connection opened per wait
     waiter.close()
-    assert _subscribers(admin, waiter.channel) == 0
+    assert _subscribers_after_close(admin, waiter.channel) == 0
     before = WeightStore(server.url, "policy", prefix="nw4", subscribe_per_wait=True)  # the old behaviour
-    assert before.wait_for_version(3, timeout_s=5) == 3 and _subscribers(admin, before.channel) == 0
+    assert before.wait_for_version(3, timeout_s=5) == 3
+    assert _subscribers_after_close(admin, before.channel) == 0
     before.close()
     pub.close()
 
