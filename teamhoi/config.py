@@ -987,6 +987,17 @@ MOVER_CARRY_HAND_GAIN = 2.0
 MOVER_CARRY_HAND_FORWARD = 0.25
 MOVER_CARRY_GRIP_HEIGHT = 0.03
 
+# Each stage's exploration std (network.log_std; spec 7 fixes it, the humanoid's -2.9 in every
+# stage, and `--init-from` gives each stage its own, teamhoi.train.init_from). mover_formation's
+# -1.0 (std 0.37 on each action in [-1, 1]) jitters a hand by several cm, against spec 5's 4 cm
+# contact: a scripted team that knows the task (`teamhoi bench mover-script --carry-body
+# --hand-gains 2 --action-noise ...`, docs/results/README.md "exploration noise against the
+# contact tolerance") never has every hand in contact at 0.37, and no 8-team reaches its stands
+# at 0.2; at 0.1 it lifts and carries (transport window) every table at n = 2..8. Stage 1
+# (walking, formation, first contact; 1..4 agents) at 0.2, where n <= 4 still lift; the stages
+# that carry (r_transport and r_align are gated on every hand in contact) at 0.1.
+MOVER_STAGE_LOG_STD: dict[str, float] = {"stage1": -1.6, "stage2": -2.3, "finetune": -2.3}
+
 
 def _mover_stage(stage: str) -> TrainConfig:
     """Spec 9's `stage` on mover bodies: the mover_formation preset's learner and network,
@@ -1018,6 +1029,8 @@ def _mover_stage(stage: str) -> TrainConfig:
       _GRIP_HEIGHT): hands strong enough for a pair to lift a table, on the perimeter points
       where a mover walked into the table rests, with a grip point where spec 5's contact can be
       held;
+    - exploration narrowed stage by stage (MOVER_STAGE_LOG_STD, not mover_formation's -1.0):
+      noise that a team which knows the task can still hold contact under;
     - iterations: a placeholder (the budget is the run's: `teamhoi bench mover-carry` sets each
       stage's from its share of an agent-step budget, `--iterations-per-stage` for
       `teamhoi train --curriculum mover`).
@@ -1040,6 +1053,7 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.envs.mover_hand_gain = MOVER_CARRY_HAND_GAIN
     cfg.envs.mover_hand_forward = MOVER_CARRY_HAND_FORWARD
     cfg.envs.mover_grip_height = MOVER_CARRY_GRIP_HEIGHT
+    cfg.network.log_std = MOVER_STAGE_LOG_STD[stage]
     return cfg
 
 

@@ -65,10 +65,12 @@ from teamhoi.commands.argtypes import add_overrides_argument
 # the evaluation grid takes most of the rest of the issue's 90 minutes (a 10 M budget was
 # estimated at 100-110 minutes in all).
 DEFAULT_BUDGET = 8_000_000
-# Shares of the budget per stage. Stage 1 (approach, formation, hands, lift) is where the
-# humanoid curriculum spends most; fine-tune sees every size 2..8 and the carry of stage 2.
-# Not tuned (issue 35: the tuning is the next step's).
-DEFAULT_SHARES = (0.4, 0.3, 0.3)
+# Shares of the budget per stage. In the second tuning run (0.4, 0.3, 0.3 of 8 M) stage 1's
+# terms stood still after its first ~1 M agent-steps (r_form 0.72-0.76, r_hand 0.19), while
+# stage 2's r_hand, r_contact and r_lift still rose at its end and fine-tune's too
+# (docs/results/mover_carry.md, its curves): the lift and the carry are learnt in the two
+# stages that see them, so they get 0.4 each.
+DEFAULT_SHARES = (0.2, 0.4, 0.4)
 TABLE1_SIZES = (2, 4, 8)
 SHAPES = ("square", "rectangle", "round")
 ZERO_SHOT = (12, 16)
@@ -171,7 +173,7 @@ def _shares(text: str) -> list[float]:
         vals = []
     if len(vals) != 3 or min(vals) <= 0:
         raise SystemExit(
-            f"teamhoi bench mover-carry: --stage-shares must be three positive numbers, e.g. 0.4,0.3,0.3; got {text!r}"
+            f"teamhoi bench mover-carry: --stage-shares must be three positive numbers, e.g. 0.2,0.4,0.4; got {text!r}"
         )
     total = sum(vals)
     return [v / total for v in vals]

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from teamhoi import rotations as rot
+from teamhoi.config import MOVER_CARRY_GRIP_HEIGHT, MOVER_CARRY_HAND_FORWARD
 from teamhoi.sim import mover as mv
 from teamhoi.sim.tables import load_table
 from teamhoi.task.env import CarryEnv
@@ -366,10 +367,15 @@ def run_script(
     seed: int = 0,
     episode_length: int = 600,
     num_envs: int | None = None,
+    action_noise_std: float = 0.0,
     **env_overrides,
 ) -> ScriptResult:
     """`episodes` scripted episodes of `team_size` movers with `table` in CarryEnv (stage
-    finetune: every reward term; spec 10 success from the env's own metrics)."""
+    finetune: every reward term; spec 10 success from the env's own metrics).
+
+    `action_noise_std` > 0 adds Gaussian noise of that std to every action dimension, un-clipped,
+    as a policy's sampling does (a = mean + exp(log_std) eps, teamhoi.nn.actor_critic): how much
+    of the task a team that knows it still does under a given exploration noise."""
     E = int(num_envs or episodes)
     cfg = EnvConfig(
         body="mover",
@@ -383,6 +389,7 @@ def run_script(
     )
     env = CarryEnv(cfg)
     team = ScriptedTeam(env)
+    noise = np.random.default_rng(seed + 7919)
     t0 = time.process_time()
     reached: list[np.ndarray] = []
     success: list[bool] = []
@@ -390,7 +397,10 @@ def run_script(
     env.reset()
     team.start(np.arange(E))
     while len(success) < episodes:
-        out = env.step(team.act())
+        actions = team.act()
+        if action_noise_std > 0:
+            actions = actions + action_noise_std * noise.standard_normal(actions.shape)
+        out = env.step(actions)
         done = np.array([m.env_index for m in out.episode_metrics], dtype=np.int64)
         for m in out.episode_metrics:
             if len(success) < episodes:
@@ -437,6 +447,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="G,..",
         help="envs.mover_hand_gain values to run the grid with (default 1, the body as it is; e.g. 1,2)",
     )
+    parser.add_argument(
+        "--action-noise",
+        default="0",
+        metavar="S,..",
+        help="std of Gaussian noise added to every action (a policy's exp(network.log_std)) to run the grid with "
+        "(default 0; e.g. 0,0.135,0.2,0.37: the carry stages' stds)",
+    )
+    parser.add_argument(
+        "--carry-body",
+        action="store_true",
+        help="the body of the carry presets (teamhoi.config MOVER_CARRY_HAND_FORWARD and _GRIP_HEIGHT; the hand "
+        "gain stays --hand-gains') instead of the body as built",
+    )
     parser.add_argument("--episodes", type=int, default=8, help="episodes per (team size, table) cell")
     parser.add_argument("--episode-length", type=int, default=600, help="control steps per episode (spec 10: 600)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the env's reset draws")
@@ -446,41 +469,62 @@ def run(args: argparse.Namespace) -> int:
     sizes = _csv(args.sizes, int, "--sizes", "team sizes 1..16")
     tables = _csv(args.tables, str, "--tables", "table names")
     gains = _csv(args.hand_gains, float, "--hand-gains", "positive numbers")
+    noises = _csv(args.action_noise, float, "--action-noise", "numbers >= 0")
+    if any(not np.isfinite(x) or x < 0 for x in noises):
+        raise SystemExit(f"teamhoi bench mover-script: --action-noise must be numbers >= 0; got {args.action_noise!r}")
+    body: dict[str, float] = {}
+    if args.carry_body:
+        body = {"mover_hand_forward": MOVER_CARRY_HAND_FORWARD, "mover_grip_height": MOVER_CARRY_GRIP_HEIGHT}
     if args.episodes < 1:
         raise SystemExit(f"teamhoi bench mover-script: --episodes must be >= 1, got {args.episodes}")
-    print(f"scripted movers, {args.episodes} episodes per cell of {args.episode_length} steps, seed {args.seed}")
+    print(
+        f"scripted movers, {args.episodes} episodes per cell of {args.episode_length} steps, seed {args.seed}, "
+        f"body {'of the carry presets ' + str(body) if body else 'as built'}"
+    )
     head = (
-        f"{'gain':>4} {'table':<16} {'n':>2} {'weight N':>8} {'lift N':>7}  "
+        f"{'gain':>4} {'noise':>5} {'table':<16} {'n':>2} {'weight N':>8} {'lift N':>7}  "
         + " ".join(f"{p:>8}" for p in PHASES)
         + "  cpu s"
     )
     print(head)
-    results: dict[tuple[float, str, int], ScriptResult] = {}
+    results: dict[tuple[float, float, str, int], ScriptResult] = {}
     for gain in gains:
-        for table in tables:
-            for n in sizes:
-                r = run_script(
-                    n, table, args.episodes, seed=args.seed, episode_length=args.episode_length, mover_hand_gain=gain
-                )
-                results[gain, table, n] = r
-                rates = " ".join(f"{r.rate(p):8.2f}" for p in PHASES)
-                lift = n * mv.hand_lift_force(gain)
-                print(
-                    f"{gain:4.3g} {table:<16} {n:>2} {table_weight(table):8.0f} {lift:7.0f}  {rates}  {r.cpu_s:5.1f}",
-                    flush=True,
-                )
+        for noise in noises:
+            for table in tables:
+                for n in sizes:
+                    r = run_script(
+                        n,
+                        table,
+                        args.episodes,
+                        seed=args.seed,
+                        episode_length=args.episode_length,
+                        action_noise_std=noise,
+                        mover_hand_gain=gain,
+                        **body,
+                    )
+                    results[gain, noise, table, n] = r
+                    rates = " ".join(f"{r.rate(p):8.2f}" for p in PHASES)
+                    lift = n * mv.hand_lift_force(gain)
+                    print(
+                        f"{gain:4.3g} {noise:5.3g} {table:<16} {n:>2} {table_weight(table):8.0f} {lift:7.0f}  "
+                        f"{rates}  {r.cpu_s:5.1f}",
+                        flush=True,
+                    )
 
-    def pooled(gain: float, n: int, tabs: list[str]) -> str:
-        rs = [results[gain, t, n] for t in tabs if (gain, t, n) in results]
+    def pooled(gain: float, noise: float, n: int, tabs: list[str]) -> str:
+        rs = [results[gain, noise, t, n] for t in tabs if (gain, noise, t, n) in results]
         return f"{np.mean(np.concatenate([r.success for r in rs])):.2f}" if rs else "-"
 
     normal = [t for t in tables if not t.startswith("heavy")]
     heavy = [t for t in tables if t.startswith("heavy")]
     for gain in gains:
-        print(
-            f"mover script (hand gain {gain:g}): SR "
-            + ", ".join(f"n={n} {pooled(gain, n, normal)}" for n in sizes)
-            + " (normal tables); heavy "
-            + ", ".join(f"n={n} {pooled(gain, n, heavy)}" for n in sizes)
-        )
+        for noise in noises:
+            print(
+                f"mover script (hand gain {gain:g}"
+                + (f", action noise {noise:g}" if noise else "")
+                + "): SR "
+                + ", ".join(f"n={n} {pooled(gain, noise, n, normal)}" for n in sizes)
+                + " (normal tables); heavy "
+                + ", ".join(f"n={n} {pooled(gain, noise, n, heavy)}" for n in sizes)
+            )
     return 0

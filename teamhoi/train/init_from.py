@@ -4,14 +4,17 @@ Spec 9: each curriculum stage STARTS FROM THE PREVIOUS STAGE'S CHECKPOINT (weigh
 optimiser, normalisers and discriminators; the environments start fresh). `--resume` is not
 that: it continues the same run, environments, counters and RNG streams included.
 
-Taken from the source: the actor-critic (actor, critic, action log-std, observation and value
-normalisers), its Adam state, both discriminators with their input normalisers and Adam
+Taken from the source: the actor-critic (actor, critic, observation and value normalisers),
+its Adam state, both discriminators with their input normalisers and Adam
 states. The agent replay and the demo buffers start empty / freshly drawn, as each of the
 reference's stages does (a new process); `train.init_from_buffers: true` takes the replay
 too, and the demo buffers when the source drew them from the same reference sets (a stage
 with another motion set, spec 9, keeps its own fresh draws). Not taken: the iteration /
 sample counters and versions (all start at 0), the environments, the shuffling generators,
-the Polyak average and the selected snapshot.
+the Polyak average and the selected snapshot, and the action log-std: spec 7's std is fixed,
+not learned, so each stage explores with its own `network.log_std` (the humanoid stages all
+use -2.9, so for them nothing changes; the mover stages narrow it as the task asks for more
+precision, teamhoi.config MOVER_STAGE_LOG_STD), as the learning rate is the stage's own.
 
 The stage's padding maximum, team sizes, tables and episode length may differ from the
 source's: none of them changes a tensor (no positional embedding, spec 7). A network of
@@ -131,8 +134,11 @@ def init_learners(ppo, disc, source: InitSource, cfg) -> dict[str, Any]:
     ppo.optimizer.load_state_dict(source.learner["optimizer"])
     for group in ppo.optimizer.param_groups:  # this run's rate (its schedule sets it every update too)
         group["lr"] = float(cfg.ppo.learning_rate)
-    taken = ["actor", "critic", "action_log_std", "observation normaliser", "value normaliser", "PPO Adam state"]
+    source_log_std = ppo.model.log_std
+    ppo.model.set_log_std(float(cfg.network.log_std))  # spec 7: fixed, the stage's own (module docstring)
+    taken = ["actor", "critic", "observation normaliser", "value normaliser", "PPO Adam state"]
     skipped = [
+        f"action log-std (this run's network.log_std {cfg.network.log_std:g}; the source's {source_log_std:g})",
         "counters (iteration, samples, policy_version start at 0)",
         "environments (fresh)",
         "shuffling generators",

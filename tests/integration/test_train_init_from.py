@@ -88,6 +88,27 @@ def test_init_takes_weights_optimiser_normalisers_discriminators_and_buffers(smo
     assert trainer.iteration_count == 0 and trainer.learner.policy_version == 0
 
 
+def test_each_stage_explores_with_its_own_log_std(smoke_runs):
+    """Spec 7's std is fixed, not learned: a stage that sets another `network.log_std` explores
+    with it from its first step (teamhoi.config MOVER_STAGE_LOG_STD), everything else taken."""
+    from teamhoi.train.checkpoint import load_newest
+    from teamhoi.train.init_from import init_learners, load_init_source
+    from teamhoi.train.single_process import SingleProcessTrainer
+
+    cwd, _, _ = smoke_runs
+    src = load_newest(cwd / "runs/smoke", with_discriminators=True)[1]["learner"]["model"]
+    cfg = load_config("smoke", overrides=["network.log_std=-2.0", f"train.output_dir={cwd / 'narrow'}"])
+    trainer = SingleProcessTrainer(cfg)
+    record = init_learners(trainer.learner, trainer.disc, load_init_source(cwd / "runs/smoke"), cfg)
+    trainer.sync_sampler()
+    assert float(src["action_log_std"]) != -2.0
+    assert trainer.learner.model.log_std == -2.0 and trainer.sampler.policy.log_std == -2.0
+    assert any(t.startswith("action log-std (this run's network.log_std -2") for t in record["not_taken"])
+    for k, v in src.items():
+        if k != "action_log_std":
+            assert torch.equal(trainer.learner.model.state_dict()[k], v), k
+
+
 def test_incompatible_network_fails_with_one_line_naming_the_tensor(smoke_runs):
     cwd, _, _ = smoke_runs
     cmd = [

@@ -49,3 +49,24 @@ def test_hand_gain_refused_for_the_humanoid():
 
     with pytest.raises(ValueError, match="mover_hand_gain"):
         CarryEnv(EnvConfig(body="humanoid", team_size=1, table="square", num_envs=1, mover_hand_gain=2.0))
+
+
+def test_exploration_noise_of_mover_formation_keeps_a_team_out_of_contact():
+    """The measurement behind teamhoi.config MOVER_STAGE_LOG_STD: at std 0.37 (log_std -1)
+    the team that knows the task never has every hand in contact; without noise it does."""
+    from teamhoi.config import MOVER_CARRY_GRIP_HEIGHT, MOVER_CARRY_HAND_FORWARD
+
+    body = {"mover_hand_gain": 2.0, "mover_hand_forward": MOVER_CARRY_HAND_FORWARD}
+    body["mover_grip_height"] = MOVER_CARRY_GRIP_HEIGHT
+    quiet = run_script(2, "square", episodes=2, seed=0, episode_length=300, **body)
+    noisy = run_script(2, "square", episodes=2, seed=0, episode_length=300, action_noise_std=0.37, **body)
+    assert quiet.rate("contact") == 1.0
+    assert noisy.rate("contact") == 0.0
+
+
+def test_action_noise_refused_when_negative(capsys):
+    from teamhoi.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["bench", "mover-script", "--action-noise", "0,-0.1"])
+    assert "--action-noise must be numbers >= 0" in str(e.value)
