@@ -45,6 +45,7 @@ from services.discriminator.server import DiscriminatorService
 from services.learner.server import LearnerService
 from services.run.run_state import RunState
 from services.run.supervisor import report_ports
+from services.update.assembler import UNKNOWN_ACTORS
 from services.update.learner_group import LearnerGroupError, follow, group_secret, lead_groups
 from services.update.learners import build_run_learners
 from services.weights.weight_store import WeightPermissionDenied, WeightStore
@@ -138,7 +139,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         secret=group_secret(settings),
     )
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
-    expected = fixed_actors if fixed_actors is not None else _UNKNOWN_ACTORS
+    expected = fixed_actors if fixed_actors is not None else UNKNOWN_ACTORS
     if kind == "learner":
         svc = LearnerService(
             cfg,
@@ -208,9 +209,6 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         for group in groups:
             group.close(stop_followers=finished)  # a failing leader leaves its followers to be restarted
         state.close()
-
-
-_UNKNOWN_ACTORS = 1 << 30
 
 
 def follow_main(kind: str, address: str) -> int:
@@ -300,7 +298,7 @@ def _serve_until_done(kind: str, svc, cfg, state, stop: threading.Event, actors_
         if svc.failed is not None:
             log.error("%s update loop failed: %r", kind, svc.failed)
             return 1
-        if actors_from_launcher and svc.assembler.expected_actors == _UNKNOWN_ACTORS:
+        if actors_from_launcher and svc.assembler.expected_actors == UNKNOWN_ACTORS:
             n = state.num_actors()
             if n is not None:
                 svc.assembler.expected_actors = n

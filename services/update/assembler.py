@@ -107,6 +107,11 @@ class ActorOwing:
 # At most this many actors named in one line (a stalled round at thousands of actors).
 NAMED_ACTORS = 12
 
+# `expected_actors` of a service that does not know yet how many actors the run has (a
+# cluster service, restarted or not, before the launcher publishes the count: services.run.serve):
+# no first update can start until it does.
+UNKNOWN_ACTORS = 1 << 30
+
 
 @dataclass(frozen=True)
 class RoundState:
@@ -135,6 +140,11 @@ class RoundState:
             named += f", +{len(owing) - NAMED_ACTORS} more"
         if owing:
             text = f"round {self.round} waits for {len(owing)} of {self.counted} counted actors: {named}"
+        elif self.expected_actors >= UNKNOWN_ACTORS:
+            text = (
+                f"round {self.round} waits for the launcher's count of actors before its first update "
+                f"({self.counted} counted so far)"
+            )
         elif self.expected_actors > self.counted:
             text = f"round {self.round} waits for {self.expected_actors - self.counted} more actors to deliver (first update)"
         else:

@@ -5,7 +5,16 @@ from __future__ import annotations
 
 import pytest
 
-from services.update.assembler import ACCEPTED, AHEAD, DUPLICATE, FUTURE, OVERFLOW, STALE, BatchAssembler
+from services.update.assembler import (
+    ACCEPTED,
+    AHEAD,
+    DUPLICATE,
+    FUTURE,
+    OVERFLOW,
+    STALE,
+    UNKNOWN_ACTORS,
+    BatchAssembler,
+)
 from services.wire.codec import ChunkKey
 
 
@@ -225,6 +234,11 @@ def test_round_state_names_the_owed_groups_per_actor():
     assert state.waits_for() == []  # nobody delivered: the first update waits for 2 actors
     assert "round 0 waits for 2 more actors to deliver (first update)" in state.describe()
     assert "no chunk of the round has arrived" in state.describe()
+    # a cluster service before the launcher's count (restarted mid-run, too): no made-up number
+    waiting = BatchAssembler(expected_actors=UNKNOWN_ACTORS, actor_timeout_s=10.0).round_state(now=0.0)
+    assert "round 0 waits for the launcher's count of actors before its first update (0 counted so far)" in (
+        waiting.describe()
+    )
     a.offer(key("a0", "n1", 0), "x", now=1.0)
     a.offer(key("a0", "n2", 0), "y", now=1.0)
     a.offer(key("a1", "n4", 0), "z", now=2.0)
