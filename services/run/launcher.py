@@ -54,7 +54,7 @@ from services.actor.worker import RolloutWorker
 from services.discriminator.server import DiscriminatorService
 from services.learner.server import LearnerService
 from services.run.remote import RemoteService, ServiceView
-from services.run.run_state import RunState
+from services.run.run_state import ActorCountKeeper, RunState
 from services.run.serve import CHECKPOINT_KIND
 from services.run.shutdown import StopGuard, stop_guard
 from services.run.supervisor import INTERRUPT_GRACE_S, ServiceSupervisor
@@ -529,6 +529,31 @@ class ServiceRun:
     ) -> None:
         """Supervise until the learner has made `iterations` updates (its policy version
         reaches `iterations`)."""
+        targets = PrometheusTargets(self, self.run_dir / "prometheus_targets.json") if self.run_dir else None
+        stalls = StallReport(self.settings.stall_report_s)
+        count_keeper = None
+        if self.settings.external_services:  # the services wait for the count (run_state.py)
+            run_state = RunState(self.settings.redis_url, self.settings.key_prefix)
+            count_keeper = ActorCountKeeper(run_state, len(self.actor_team_sizes))
+        try:
+            self._supervise(iterations, on_iteration, timeout_s, on_tick, targets, stalls, count_keeper)
+        finally:
+            if count_keeper is not None:
+                count_keeper.state.close()
+        self._wait_discriminator(iterations)
+
+    def _supervise(
+        self,
+        iterations: int,
+        on_iteration: Callable[[IterationRecord], None] | None,
+        timeout_s: float | None,
+        on_tick: Callable[[ServiceRun], None] | None,
+        targets: PrometheusTargets | None,
+        stalls: StallReport,
+        count_keeper: ActorCountKeeper | None,
+    ) -> None:
+        """`run_until`'s loop: restarts, records, stall reports, the actor count, until the
+        learner has made `iterations` updates."""
         crashes: dict[int, list[float]] = {}  # actor -> times of its counted crashes
         # actor -> (time, learner updates) of the first of its loops that failed because a
         # service did not answer, until the learner makes progress again
@@ -538,8 +563,6 @@ class ServiceRun:
         # (measured: four in 5 s exhausted max_restarts 3 while the actor was still coming up).
         last_crash: dict[int, float] = {}
         all_done_at: float | None = None
-        targets = PrometheusTargets(self, self.run_dir / "prometheus_targets.json") if self.run_dir else None
-        stalls = StallReport(self.settings.stall_report_s)
         runs = {i: a.run.remote(iterations) for i, a in enumerate(self.actors)}
         logged = len(self.records)
         t_last = time.perf_counter()
@@ -554,6 +577,8 @@ class ServiceRun:
                     raise RuntimeError(f"{svc.name} service failed: {svc.failed!r}") from svc.failed
                 if svc is not None:
                     stalls.check(svc, time.monotonic())
+            if count_keeper is not None:
+                count_keeper.tick(time.monotonic())
             history = self.learner.stats_history
             if logged > len(history):  # the learner came back from an older checkpoint: it redoes these
                 log.warning(
@@ -633,7 +658,6 @@ class ServiceRun:
                     self.actor_restarts += 1
                     log.warning("actor-%d crashed (%s); Ray restarts it, resubmitting its loop", i, type(exc).__name__)
                     runs[i] = self.actors[i].run.remote(iterations)
-        self._wait_discriminator(iterations)
 
     def _service_outage(self, i: int, exc, outage: dict[int, tuple[float, int]]) -> bool:
         """True when actor i's loop failed only because a service did not answer (its calls
