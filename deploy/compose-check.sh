@@ -56,7 +56,10 @@ PROJECT="teamhoi-check-$$"
 COMPOSE=()
 STATUS=1
 cleanup() {
-  trap - INT TERM
+  # A second INT / TERM must not cut the teardown short: one that came while `down` ran left
+  # the started dockerd and its data root behind (seen: TERM to the check's python, then to
+  # its shell). The teardown is bounded (down -t 10, engine_stop's wait), so it is ignored.
+  trap '' INT TERM
   if [ ${#COMPOSE[@]} -gt 0 ]; then
     "${COMPOSE[@]}" -p "$PROJECT" -f docker-compose.yml down -v --remove-orphans -t 10 >/dev/null 2>&1 || true
     left="$(docker ps -aq --filter "label=com.docker.compose.project=$PROJECT" 2>/dev/null | wc -l)"
