@@ -143,11 +143,11 @@ def test_bench_mover_carry_tiny(tmp_path):
     m = LAST.match(lines[-1])
     assert m, lines[-1]
     data = json.loads((out / "carry.json").read_text())
-    # 200 agent-steps, shares 0.4 / 0.3 / 0.3; one iteration at this size (2 agents per group,
-    # horizon 4) is 4 x (1 x 2 + 2 + 3 + 4) = 44 agent-steps in stage 1 (sizes 1..4), 4 x 9 = 36
-    # in stage 2 (2..4) and 4 x 35 = 140 in fine-tune (2..8): round(80 / 44), round(60 / 36),
-    # round(60 / 140) -> at least 1
-    assert data["iterations"] == {"mover_stage1": 2, "mover_stage2": 2, "mover_finetune": 1}
+    # 200 agent-steps, shares 0.2 / 0.4 / 0.4 (DEFAULT_SHARES); one iteration at this size (2
+    # agents per group, horizon 4) is 4 x (1 x 2 + 2 + 3 + 4) = 44 agent-steps in stage 1 (sizes
+    # 1..4), 4 x 9 = 36 in stage 2 (2..4) and 4 x 35 = 140 in fine-tune (2..8): round(40 / 44),
+    # round(80 / 36), round(80 / 140) -> at least 1
+    assert data["iterations"] == {"mover_stage1": 1, "mover_stage2": 2, "mover_finetune": 1}
     cells = {(r["table"], r["team_size"]) for r in data["rows"]}
     assert {("square", 2), ("rectangle", 2), ("round", 2), ("heavy_round", 2), ("large_square", 12)} <= cells
     assert all(r["episodes"] == 1 for r in data["rows"])
