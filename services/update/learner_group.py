@@ -12,7 +12,9 @@ library).
 - `GroupLeader` is rank 0 in the service's process: it opens the group's rendezvous (a
   TCPStore), either spawns K-1 local followers (`learner.group_address` null) or waits for
   K-1 followers that join it by address (`python -m services.learner --follow HOST:PORT`,
-  `follow`), then sends each follower only its own shard of every update.
+  `follow`), then sends each follower only its own shard of every update. A PPO follower
+  serves the chunks of its own env groups too (sharded ingress, services.update.shard_ingress):
+  its shard's message then names them rather than carrying them.
 
 Rendezvous (one TCPStore per group, on the leader, listening only on the group's address:
 loopback in local mode) and protocol, without pickle (services.wire.group_wire; issue 32):
@@ -414,8 +416,10 @@ def group_message_limit(kind: str, cfg: Any, learner: Any, proprio_dim: int, act
 class GroupLeader:
     """Rank 0 of a learner group in the service's process: stands in for the PPOLearner
     (kind 'ppo') or DiscriminatorLearner (kind 'disc') the service holds. `update` sends
-    every follower its own shard (contiguous, balanced by samples) and updates on shard 0;
-    every other attribute is the wrapped learner's.
+    every follower its own shard (contiguous, balanced by samples; `shard_plan`) and updates
+    on shard 0; every other attribute is the wrapped learner's. A PPO group's followers take
+    the chunks of the env groups they own themselves (`ingress`, services.update.shard_ingress):
+    their shard's message names those chunks instead of carrying them.
 
     address None: spawn replicas - 1 local followers, the rendezvous on a loopback port the
     kernel picks; "HOST:PORT": listen there (only there). Either way wait up to
@@ -581,7 +585,8 @@ class GroupLeader:
                         f"{self.join_timeout_s:g} s"
                     )
                 time.sleep(0.05)
-        self.ingress.open_epoch(epoch_name(self.epoch, ""), found)
+        holders = {r: self._claims[r]["nonce"] for r in range(1, self.replicas)}
+        self.ingress.open_epoch(epoch_name(self.epoch, ""), found, holders)
         log.info("learner group %s: follower ingress at %s", self.kind, found)
 
     def _open(self, key: str) -> Any:
@@ -858,8 +863,23 @@ class GroupLeader:
             # chunks: RolloutChunks (rank 0 holds them) and HeldChunks (a follower does: its
             # message names them instead of carrying them; services.update.shard_ingress)
             (chunks,) = args
+            # held by a follower that died since (the update is made again after re-forming)
+            kept = [c for c in chunks if not isinstance(c, HeldChunk) or c.holder == self._claims[c.rank]["nonce"]]
+            if len(kept) < len(chunks):
+                log.warning(
+                    "learner group ppo update %d: %d chunk(s) held by restarted followers are lost; updating without them",
+                    self._updates + 1,
+                    len(chunks) - len(kept),
+                )
+            chunks = kept
             holders = [c.rank if isinstance(c, HeldChunk) else 0 for c in chunks]
-            ranks, _ = shard_plan(holders, [c.num_agent_steps for c in chunks], self.replicas)
+            ranks, in_order = shard_plan(holders, [c.num_agent_steps for c in chunks], self.replicas)
+            if not in_order:
+                log.warning(
+                    "learner group ppo update %d: the followers' chunks are not in batch order (actors "
+                    "routed by different ownership maps this round): each replica updates on what it holds",
+                    self._updates + 1,
+                )
             shards = [[c for c, r in zip(chunks, ranks) if r == p] for p in range(self.replicas)]
             newest = max(c.policy_version for c in chunks)
             messages = [

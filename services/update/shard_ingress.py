@@ -87,6 +87,7 @@ class HeldChunk:
     team_size: int
     table: str
     num_agent_steps: int
+    holder: str = ""  # the follower incarnation (nonce) that holds it: a restarted one does not
 
     @property
     def policy_version(self) -> int:
@@ -161,13 +162,15 @@ def shard_sizes(weights: list[int], parts: int) -> list[int]:
 
 class OwnerMap:
     """Rank 0's ownership of the registered (actor, env group) pairs (module docstring).
-    `addresses[r]`: the gRPC address of replica r's ingress ("" for rank 0 itself)."""
+    `addresses[r]`: the gRPC address of replica r's ingress ("" for rank 0 itself): the
+    list itself, which a re-formed group updates in place (a restarted follower's new port)."""
 
     def __init__(self, addresses: list[str]):
         if not addresses or addresses[0] != "":
             raise ValueError(f"OwnerMap: addresses[0] must be rank 0's own, '' (got {addresses[:1]})")
-        self.addresses = list(addresses)
-        self.version = 0
+        self.addresses = addresses
+        self._version = 0
+        self._addressed = tuple(addresses)
         self._groups: dict[str, tuple[tuple[str, int, int], ...]] = {}  # actor -> ((group, team size, weight), ...)
         self._owner: dict[tuple[str, str], int] = {}
         self._lock = threading.Lock()
@@ -175,6 +178,14 @@ class OwnerMap:
     @property
     def replicas(self) -> int:
         return len(self.addresses)
+
+    @property
+    def version(self) -> int:
+        """Grows when an owner or an owner's address changed: actors route anew."""
+        if tuple(self.addresses) != self._addressed:
+            self._addressed = tuple(self.addresses)
+            self._version += 1
+        return self._version
 
     def register(self, actor_id: str, groups: list[tuple[str, int, int]]) -> tuple[list[str], int]:
         """Register `actor_id`'s groups ((env group, team size, weight) in its order); returns
@@ -185,12 +196,6 @@ class OwnerMap:
                 self._groups[actor_id] = entry
                 self._recompute()
             return [self.addresses[self._owner[(actor_id, g)]] for g, _, _ in groups], self.version
-
-    def forget(self, actor_ids: list[str]) -> None:
-        """Actors deregistered for good (evicted): their groups weigh no more (next change)."""
-        with self._lock:
-            for a in actor_ids:
-                self._groups.pop(a, None)
 
     def _recompute(self) -> None:
         pairs = [(a, g, n, w) for a in sorted(self._groups) for g, n, w in self._groups[a]]
@@ -203,7 +208,7 @@ class OwnerMap:
         owner = {(a, g): r for (a, g, _, _), r in zip(pairs, ranks)}
         if owner != self._owner:
             self._owner = owner
-            self.version += 1
+            self._version += 1
 
     def follower_tables(self) -> dict[int, dict[str, Any]]:
         """Per follower rank, the pairs it owns ({actor: {group: team size}}) and the version."""
@@ -278,6 +283,7 @@ class LeaderIngress:
         # What each follower received (its receipts: chunks and message bytes), for the record.
         self.received = {r: {"chunks": 0, "bytes": 0} for r in range(1, self.replicas)}
         self._prefix = ""
+        self._holders: dict[int, str] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._tables: dict[int, dict] | None = None
@@ -285,11 +291,13 @@ class LeaderIngress:
         self._thread = threading.Thread(target=self._read, daemon=True, name="learner-ingress-receipts")
         self._thread.start()
 
-    def open_epoch(self, prefix: str, addresses: dict[int, str]) -> None:
-        """A (re-)formed group: its followers' ingress addresses, their receipts from 0."""
+    def open_epoch(self, prefix: str, addresses: dict[int, str], holders: dict[int, str]) -> None:
+        """A (re-)formed group: its followers' ingress addresses and incarnations (nonces),
+        their receipts from 0."""
         with self._lock:
             self._prefix = prefix
             self._next = {r: 0 for r in range(1, self.replicas)}
+            self._holders = dict(holders)
             for r, a in addresses.items():
                 self.addresses[r] = a
             if self._tables is not None:
@@ -329,7 +337,7 @@ class LeaderIngress:
     def _deliver(self, rank: int, key: str, raw: bytes) -> None:
         try:
             body = self.signer.open(key, raw)
-            held, extra = receipt_from_json(rank, body)
+            held, extra = receipt_from_json(rank, self._holders[rank], body)
         except (ForgedValue, KeyError, TypeError, ValueError) as exc:
             log.warning("learner ingress: refused receipt %s: %s", key, exc)
             return
@@ -358,12 +366,12 @@ def receipt_to_json(held: HeldChunk, metrics: dict, ends: tuple, outlier: tuple[
     }
 
 
-def receipt_from_json(rank: int, body: Any) -> tuple[HeldChunk, dict]:
+def receipt_from_json(rank: int, holder: str, body: Any) -> tuple[HeldChunk, dict]:
     """A signed receipt's HeldChunk and its small fields (each of its declared type)."""
     a, g, v, s = body["key"]
     if not (isinstance(a, str) and isinstance(g, str) and isinstance(v, int) and isinstance(s, int)):
         raise ValueError(f"receipt key {body['key']!r}")
-    held = HeldChunk(rank, ChunkKey(a, g, v, s), int(body["team_size"]), str(body["table"]), int(body["steps"]))
+    held = HeldChunk(rank, ChunkKey(a, g, v, s), int(body["team_size"]), str(body["table"]), int(body["steps"]), holder)
     extra = {
         "metrics": {str(m): float(x) for m, x in dict(body["metrics"]).items()},
         "ends": tuple(float(x) for x in body["ends"]),
