@@ -79,15 +79,16 @@ def _chunk(cfg, proprio: int, action: int, n: int, seed: int, version: int) -> R
 class Group:
     """The learner service with its PPO group (replicas from the config) on loopback."""
 
-    def __init__(self, cfg, redis_url: str, prefix: str, actor_timeout_s: float = 120.0):
+    def __init__(self, cfg, redis_url: str, prefix: str, actor_timeout_s: float = 120.0, actors: int = len(ACTORS)):
         torch.set_num_threads(1)
         self.cfg = cfg
         built = build_run_learners(cfg)
         self.reference = copy.deepcopy(built.ppo)  # one learner from the same start
         self.dims = (built.proprio_dim, built.action_dim)
         settings = replace(ServiceSettings(redis_url=redis_url), key_prefix=prefix, actor_timeout_s=actor_timeout_s)
-        self.leaders = lead_groups(built, cfg, ("ppo",), join_timeout_s=180.0, ingress_settings=settings)
-        self.svc = LearnerService(cfg, built.ppo, settings, expected_actors=len(ACTORS)).start()
+        self.settings = settings
+        self.leaders = lead_groups(built, cfg, ("ppo",), join_timeout_s=900.0, ingress_settings=settings)
+        self.svc = LearnerService(cfg, built.ppo, settings, expected_actors=actors).start()
         self.channels: dict[str, grpc.Channel] = {}
 
     def stub(self, address: str = ""):
@@ -152,8 +153,9 @@ def _assert_equal_to_one_learner(group: Group, batches: list[list[RolloutChunk]]
 def group(tiny_cfg, tmp_path, redis_url, request):
     made = []
 
-    def make(replicas: int = 2, actor_timeout_s: float = 120.0) -> Group:
-        made.append(Group(_cfg(tiny_cfg, tmp_path, replicas), redis_url, f"t-{request.node.name}", actor_timeout_s))
+    def make(replicas: int = 2, actor_timeout_s: float = 120.0, actors: int = len(ACTORS)) -> Group:
+        cfg = _cfg(tiny_cfg, tmp_path, replicas)
+        made.append(Group(cfg, redis_url, f"t-{request.node.name}", actor_timeout_s, actors))
         return made[-1]
 
     yield make
@@ -224,3 +226,27 @@ def test_an_actor_killed_mid_round_is_deregistered_and_the_round_goes_ahead(grou
         assert g.send(a, gr, c, routes[a][gr]) == service_pb2.SUBMIT_ACCEPTED
     g.wait_updates(2, timeout_s=60)
     assert g.svc.last_stats["service/chunks"] == len(ACTORS) * len(GROUPS)
+
+
+def test_a_rollout_worker_routes_each_group_to_its_owner(group):
+    """The actor itself (services.actor.worker.RolloutWorker, in this process: real MuJoCo
+    environments, weights from Redis): its n2 group is the follower's, its n1 rank 0's."""
+    import threading
+
+    from services.actor.worker import RolloutWorker
+
+    g = group(2, actors=1)
+    settings = replace(g.settings, node_weight_cache=False)
+    worker = RolloutWorker(g.cfg.to_dict(), 0, "actor-0", list(TEAM_SIZES), settings, g.svc.address, None)
+    ended: dict = {}
+    thread = threading.Thread(target=lambda: ended.update(status=worker.run(max_rounds=2)), daemon=True)
+    try:
+        assert [worker._routes[gr] is worker.learner for gr in GROUPS] == [True, False]
+        thread.start()
+        g.wait_updates(2, timeout_s=600)
+    finally:
+        worker.stop()
+        thread.join(timeout=120)
+        worker.close()
+    assert g.leaders[0].ingress.received[1]["chunks"] == 2  # its n2 chunk of both rounds
+    assert g.svc.counters.accepted == 4 and g.svc.last_stats["service/chunks"] == 2
