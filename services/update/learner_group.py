@@ -578,7 +578,14 @@ class GroupLeader:
                 if isinstance(body, dict) and body.get("nonce") == self._claims[r]["nonce"]:
                     found[r] = str(body["address"])
             if len(found) < self.replicas - 1:
-                if time.monotonic() > deadline:
+                now = time.monotonic()
+                lost = [
+                    r for r in range(1, self.replicas) if r not in found and self._stood_still(self._claims[r], now)
+                ]
+                if lost:  # killed before it served: re-formed with its restart, whose ingress is awaited there
+                    self._reform(lost, "before its chunk ingress opened")
+                    return
+                if now > deadline:
                     missing = [r for r in range(1, self.replicas) if r not in found]
                     raise LearnerGroupError(
                         f"learner group {self.kind}: follower rank(s) {missing} opened no chunk ingress within "
