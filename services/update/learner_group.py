@@ -72,6 +72,7 @@ from services.update.shard_ingress import (
     shard_sizes,
 )
 from services.wire.allocator import keep_freed_memory
+from services.wire.auth import is_loopback
 from services.wire.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
 from services.wire.limits import InputLimits, largest_messages
 from services.wire.settings import ServiceSettings
@@ -1359,8 +1360,13 @@ def follow(
 
 def _open_ingress(kind: str, host: str, port: int, session: _Session, settings: ServiceSettings) -> FollowerIngress:
     """This PPO follower's chunk ingress, its address published (signed, with this
-    incarnation's nonce) for the leader to hand to the actors."""
+    incarnation's nonce) for the leader to hand to the actors. A follower that holds no
+    caller's token (a compose replica mounts the group secret only) must not serve actors off
+    loopback unauthenticated: it publishes "" (rank 0 takes its groups' chunks and forwards
+    its shard, as before sharded ingress) and serves on loopback only."""
     timeout = datetime.timedelta(seconds=session.timeout_s)
+    serve_host = settings.learner_address.rpartition(":")[0] or "127.0.0.1"
+    authenticated = bool(settings.caller_tokens()) or is_loopback(f"{serve_host}:0")
     try:
         ingress = FollowerIngress(
             lambda: dist.TCPStore(host, port, None, False, timeout=timeout),
@@ -1370,16 +1376,25 @@ def _open_ingress(kind: str, host: str, port: int, session: _Session, settings: 
             session.learner,
             *session.dims,
             settings,
+            serve_host if authenticated else "127.0.0.1",
         )
     except Exception as exc:  # the port, the certificate: nothing this follower can serve with
         session.stop.set()
         raise LearnerGroupError(f"learner group {kind} rank {session.rank}: no chunk ingress: {exc}") from exc
     ingress.open_epoch(epoch_name(session.epoch, ""))
     advertised = session.bind_host if ingress.host in WILDCARD_HOSTS else ingress.host
-    where = f"{advertised}:{ingress.port}"
+    where = f"{advertised}:{ingress.port}" if authenticated else ""
     key = address_key(session.rank)
     session.store.set(key, session.signer.sign(key, {"address": where, "nonce": session.nonce}))
-    log.warning("learner group %s rank %d: chunk ingress on %s", kind, session.rank, where)
+    if authenticated:
+        log.warning("learner group %s rank %d: chunk ingress on %s", kind, session.rank, where)
+    else:
+        log.warning(
+            "learner group %s rank %d: no caller tokens ($TEAMHOI_ACTOR_TOKEN_FILE): actors send this "
+            "replica's chunks to rank 0, which forwards its shard",
+            kind,
+            session.rank,
+        )
     return ingress
 
 

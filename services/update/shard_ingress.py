@@ -399,6 +399,7 @@ class FollowerIngress:
         proprio_dim: int,
         action_dim: int,
         settings: Any,
+        bind_host: str,
     ):
         from services.wire.limits import message_limit, service_chunk_spec
 
@@ -438,7 +439,7 @@ class FollowerIngress:
             {"Register": self._not_here, "SubmitChunk": self.rpc_submit, "Status": self._not_here},
         )
         add_health(self.server, LEARNER_SERVICE)
-        self.host, self.port = bind(self.server, settings.learner_address.rpartition(":")[0] + ":0", settings.tls)
+        self.host, self.port = bind(self.server, f"{bind_host}:0", settings.tls)
         self.server.start()
 
     def open_epoch(self, prefix: str) -> None:
