@@ -518,9 +518,10 @@ class GroupLeader:
         self._wait_for_followers()
         self._form()
         if kind == "ppo":  # the followers' chunk ingress (services.update.shard_ingress)
-            host = split_address(address)[0]
+            # the port, not the store: the rendezvous stops listening once the group frees it
+            host, store_port = split_address(address)[0], int(store.port)
             self.__dict__["ingress"] = LeaderIngress(
-                lambda: dist.TCPStore(host, store.port, None, False, timeout=timeout), self.signer, self.replicas
+                lambda: dist.TCPStore(host, store_port, None, False, timeout=timeout), self.signer, self.replicas
             )
             self._open_ingress()
         where = "local processes" if not external else "followers joined by address"
