@@ -6,12 +6,13 @@ limits in the field metadata (teamhoi.schema): `envs` = teamhoi.task.env_config.
 teamhoi.nn.network_config.NetworkConfig; each is also its component's settings (the PPO learner,
 the discriminator learner, the actor-critic), whose `from_config` adds what the run supplies
 beside the section's keys (run-level train.* values, the body's dimensions, the stage, another
-section's values). `learner` is declared here. This module keeps the cross-field validation, the
-overrides and the presets;
-validation, error messages and `teamhoi config show` all come from the declarations. A config
-is validated once, when it is built by `load_config` (and again by `TrainConfig.validate()` if
-a caller mutates it by hand); an invalid value raises `ConfigError` naming the dotted field,
-the bad value and what is allowed.
+section's values). `learner` and `shaping` (the mechanisms that are not in the method, which
+only the mover presets switch on: `ShapingConfig`) are declared here. This module keeps the
+cross-field validation, the overrides and the presets; validation, error messages and
+`teamhoi config show` all come from the declarations. A config is validated once, when it is
+built by `load_config` (and again by `TrainConfig.validate()` if a caller mutates it by hand);
+an invalid value raises `ConfigError` naming the dotted field, the bad value and what is
+allowed.
 
 Presets (spec 8 / 9 / 11):
   stage1, stage2, finetune          the TeamHOI curriculum (humanoid, AMP on), with the reference
@@ -89,6 +90,79 @@ class LearnerGroupConfig(ReplicaGroupConfig):
     )
 
 
+# Frames of the team component of the correlated exploration noise (teamhoi.rl.exploration).
+TEAM_NOISE_FRAMES = ("heading", "table")
+
+
+@dataclass
+class ShapingConfig:
+    """The `shaping` section: mechanisms that are not in the method (spec 1-13) and that only
+    the mover presets switch on (`MoverShaping`). Every default is off, i.e. the method, so
+    the other sections hold what the spec defines and a reader sees the departures here, in
+    one place. The components that implement them read `cfg.shaping` (the sampler's noise,
+    the trainer callbacks, the environments' termination, the network builder's mirror).
+    Why the mover uses each, and what it was measured against: docs/results/README.md
+    ("mover-formation design choices")."""
+
+    team_noise_correlation: float = _f(
+        0.0,
+        min=0.0,
+        max=1.0,
+        help="correlation rho of the exploration noise between the agents of one environment: "
+        "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
+        "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
+        "noise; > 0 makes agents facing the table turn round it together (teamhoi.rl.exploration)",
+    )
+    team_noise_frame: str = _f(
+        "heading",
+        choices=TEAM_NOISE_FRAMES,
+        help="frame of the team component of the correlated noise: 'heading' (every action dim in each "
+        "agent's heading frame), or 'table' (mover only: the planar velocity dims' team component is "
+        "drawn as radial / tangential about the table centre and rotated into each agent's heading "
+        "frame, so one draw moves the whole team round the table the same way whichever way each agent "
+        "faces; the other dims as 'heading')",
+    )
+    team_noise_team_sizes: list[int] | None = _f(
+        None,
+        item_min=1,
+        item_max=16,
+        help="team sizes whose environments get the correlated noise (the others independent noise); "
+        "null = every team size",
+    )
+    mirror_symmetry: bool = _f(
+        False,
+        help="make the actor mirror-equivariant and the critic mirror-invariant by construction "
+        "(left-right reflection of the scene, teamhoi.nn.mirror; the network's "
+        "NetworkConfig.mirror_symmetry, stored with its checkpoints); mover body only. false (spec 7): off",
+    )
+    policy_average_decay: float = _f(
+        0.0,
+        min=0.0,
+        max=0.999,
+        help="exponential moving average of the actor-critic's weights and normalisers, updated after "
+        "every PPO iteration with this decay (Polyak averaging of the iterates, teamhoi.train.callbacks); "
+        "the average is what evaluation uses (checkpoint field learner.average) while training samples "
+        "with the current weights. 0 (spec 8 has none): off",
+    )
+    select_best_window: int = _f(
+        0,
+        min=0,
+        max=100000,
+        help="keep the best snapshot of the run (teamhoi.train.selection): after every iteration, score "
+        "the training episodes that ended in the last W iterations by the minimum over team sizes "
+        "of the mean over tables of end-of-episode r_form / best achievable, and keep the evaluated "
+        "weights (the average when shaping.policy_average_decay > 0) whenever the score is the best so "
+        "far; checkpoints carry them (selection.best_state) and evaluation uses them. Training "
+        "continues from the current weights. 0 (spec 8 has none): off",
+    )
+    grace_table_height: bool = _f(
+        False,
+        help="apply envs.fall_grace_steps to the table-height test too (table centre below 0.70 m / "
+        "above 1.30 m; the environments' EnvConfig.grace_table_height); false = spec 3 as corrected "
+        "on 2026-12-18 (the reference tests the table from the first step)",
+    )
+
+
 @dataclass
 class TrainConfig:
     """One training run: the sections above plus run-level settings."""
@@ -139,17 +213,6 @@ class TrainConfig:
     )
     num_actors: int = _f(2, min=1, max=4096, help="(service) number of Ray rollout actors")
     torch_threads: int = _f(0, min=0, max=256, help="torch intra-op threads; 0 = leave torch's default")
-    select_best_window: int = _f(
-        0,
-        min=0,
-        max=100000,
-        help="keep the best snapshot of the run (teamhoi.train.selection): after every iteration, score "
-        "the training episodes that ended in the last W iterations by the minimum over team sizes "
-        "of the mean over tables of end-of-episode r_form / best achievable, and keep the evaluated "
-        "weights (the average when ppo.policy_average_decay > 0) whenever the score is the best so "
-        "far; checkpoints carry them (selection.best_state) and evaluation uses them. Training "
-        "continues from the current weights. 0 (spec 8 has none): off",
-    )
     init_from: str | None = _f(
         None,
         help="start from another run's learners (a run folder or checkpoint: actor-critic, normalisers, Adam, "
@@ -179,6 +242,9 @@ class TrainConfig:
     network: NetworkConfig = field(default_factory=NetworkConfig, metadata={"help": "actor/critic network"})
     learner: LearnerGroupConfig = field(
         default_factory=LearnerGroupConfig, metadata={"help": "PPO learner group (replica processes)"}
+    )
+    shaping: ShapingConfig = field(
+        default_factory=ShapingConfig, metadata={"help": "mechanisms not in the method (mover presets only)"}
     )
 
     # ------------------------------------------------------------------ helpers
@@ -243,6 +309,7 @@ SECTIONS = {
     "amp": AMPConfig,
     "network": NetworkConfig,
     "learner": LearnerGroupConfig,
+    "shaping": ShapingConfig,
 }
 
 
@@ -264,7 +331,7 @@ def _sync_run_level(cfg: TrainConfig) -> None:
 
 def _validate_cross_fields(cfg: TrainConfig) -> None:
     """Constraints that involve more than one field."""
-    e, n, a = cfg.envs, cfg.network, cfg.amp
+    e, n, a, s = cfg.envs, cfg.network, cfg.amp, cfg.shaping
     if cfg.ppo.values_from == "learner" and cfg.max_policy_lag != 0:
         # The learner's critic is the one that sampled only for chunks of its own version.
         raise ConfigError(
@@ -314,16 +381,16 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             )
     body = body_kind(e.body)
     planar = [k for k, b in BODIES.items() if b.planar_actions]
-    if cfg.ppo.team_noise_frame == "table" and not body.planar_actions:
+    if s.team_noise_frame == "table" and not body.planar_actions:
         raise ConfigError(
-            f"ppo.team_noise_frame: 'table' needs a body whose actions 0 and 1 are planar velocities "
+            f"shaping.team_noise_frame: 'table' needs a body whose actions 0 and 1 are planar velocities "
             f"({', '.join(planar)}), got envs.body={e.body!r}; allowed: 'heading', or envs.body "
             + " / ".join(repr(k) for k in planar)
         )
     mirrored = [k for k, b in BODIES.items() if b.mirror]
-    if n.mirror_symmetry and not body.mirror:
+    if s.mirror_symmetry and not body.mirror:
         raise ConfigError(
-            f"network.mirror_symmetry: true needs a body with a left/right map "
+            f"shaping.mirror_symmetry: true needs a body with a left/right map "
             f"({', '.join(mirrored)}; the {e.body}'s is not implemented), got envs.body={e.body!r}; "
             "allowed: false, or envs.body " + " / ".join(repr(k) for k in mirrored)
         )
@@ -455,6 +522,20 @@ RETIRED_KEYS: dict[str, Any] = {
 }
 
 
+# Keys moved in issue 34 from the recipe's sections into `shaping` (ShapingConfig: mechanisms
+# not in the method), old key -> new key. A run's saved config.yaml from before still loads,
+# each value at its new key (logged); a `--set` of an old key is an error naming the new one.
+MOVED_KEYS: dict[str, str] = {
+    "ppo.team_noise_correlation": "shaping.team_noise_correlation",
+    "ppo.team_noise_frame": "shaping.team_noise_frame",
+    "ppo.team_noise_team_sizes": "shaping.team_noise_team_sizes",
+    "network.mirror_symmetry": "shaping.mirror_symmetry",
+    "ppo.policy_average_decay": "shaping.policy_average_decay",
+    "train.select_best_window": "shaping.select_best_window",
+    "envs.grace_table_height": "shaping.grace_table_height",
+}
+
+
 # Where the valid keys are listed, instead of listing ~100 of them in an error.
 KEYS_HINT = "`teamhoi config show` prints every key with its value"
 
@@ -475,11 +556,12 @@ def _unknown_key_error(key: str) -> ConfigError:
     return ConfigError(f"unknown config key {key!r}{hint} ({KEYS_HINT})")
 
 
-def _retired_key(key: str) -> str | None:
-    """The RETIRED_KEYS entry `key` names (a top-level field may be given without `train.`)."""
+def _listed_key(key: str, listed: dict[str, Any]) -> str | None:
+    """The entry of `listed` (RETIRED_KEYS, MOVED_KEYS) that `key` names (a top-level field
+    may be given without `train.`)."""
     key = key.strip()
     for k in (key, f"train.{key}"):
-        if k in RETIRED_KEYS:
+        if k in listed:
             return k
     return None
 
@@ -493,9 +575,15 @@ def _retired_error(key: str) -> ConfigError:
 
 def _resolve_key(cfg: TrainConfig, key: str):
     """(object holding the field, field name, dotted path) for an override key."""
-    retired = _retired_key(key)
+    retired = _listed_key(key, RETIRED_KEYS)
     if retired is not None:
         raise _retired_error(retired)
+    moved = _listed_key(key, MOVED_KEYS)
+    if moved is not None:
+        raise ConfigError(
+            f"config key {moved!r} moved to {MOVED_KEYS[moved]!r} (a mechanism not in the method: the "
+            f"`shaping` section); give {MOVED_KEYS[moved]} instead ({KEYS_HINT})"
+        )
     parts = key.strip().split(".")
     if len(parts) == 1:
         parts = ["train", parts[0]]
@@ -618,18 +706,23 @@ def _apply_mapping(cfg: TrainConfig, data: dict, source: str) -> None:
             if not isinstance(value, dict):
                 raise ConfigError(f"{key}: expected a mapping of fields, got {value!r}")
             for sub, v in value.items():
-                if f"{key}.{sub}" in RETIRED_KEYS and v == RETIRED_KEYS[f"{key}.{sub}"]:
-                    log.info("%s: retired key %s.%s at its no-op value %r skipped", source or "config", key, sub, v)
-                    continue
-                obj, name, path = _resolve_key(cfg, f"{key}.{sub}")
-                setattr(obj, name, _coerce_yaml(path, v, field_type(type(obj), name)))
+                _apply_saved_key(cfg, f"{key}.{sub}", v, source)
         else:
-            k = key if key.startswith("train.") else f"train.{key}"
-            if k in RETIRED_KEYS and value == RETIRED_KEYS[k]:
-                log.info("%s: retired key %s at its no-op value %r skipped", source or "config", k, value)
-                continue
-            obj, name, path = _resolve_key(cfg, k)
-            setattr(obj, name, _coerce_yaml(path, value, field_type(type(obj), name)))
+            _apply_saved_key(cfg, key if key.startswith("train.") else f"train.{key}", value, source)
+
+
+def _apply_saved_key(cfg: TrainConfig, key: str, value: Any, source: str) -> None:
+    """One `section.field` of a YAML mapping (a --config file, a saved config.yaml, a config
+    dict): a retired key at its no-op value is skipped and a moved key goes to its new place
+    (both logged, so that an older run's config still loads); any other key is set."""
+    if key in RETIRED_KEYS and value == RETIRED_KEYS[key]:
+        log.info("%s: retired key %s at its no-op value %r skipped", source or "config", key, value)
+        return
+    if key in MOVED_KEYS:
+        log.info("%s: key %s moved to %s (issue 34): %r set there", source or "config", key, MOVED_KEYS[key], value)
+        key = MOVED_KEYS[key]
+    obj, name, path = _resolve_key(cfg, key)
+    setattr(obj, name, _coerce_yaml(path, value, field_type(type(obj), name)))
 
 
 # --------------------------------------------------------------------------- presets
@@ -756,8 +849,11 @@ class MoverShaping:
     """The `mover_formation` preset's departures from the paper recipe (spec 8 / 9) beyond its
     sizes: the knobs that only this preset moves, each with what it is and why, as one named
     component of the preset. Each field is the value of the run-config key in its metadata
-    (`MoverShaping.keys()`), with that key's limits; `apply` writes them into a config. They stay
-    ordinary keys of their sections, so `--set ppo.team_noise_correlation=0` ablates one.
+    (`MoverShaping.keys()`), with that key's limits; `apply` writes them into a config. The
+    mechanisms that are not in the method are keys of the `shaping` section (ShapingConfig,
+    off by default); the rest are values of spec-defined keys of their own sections (the
+    learning rate, the critic weight, ...). Each is an ordinary key, so
+    `--set shaping.team_noise_correlation=0` ablates one.
 
     Sized for a 20-minute budget on 2 CPU cores (the humanoid presets assume days on a GPU) and
     aimed at the one thing the benchmark scores, the formation. What each was measured against
@@ -778,7 +874,7 @@ class MoverShaping:
         "envs.fall_grace_steps", 2, "the grace the benchmark was tuned with (the paper recipe's, spec 3, is 1)"
     )
     grace_table_height: bool = _shaping(
-        "envs.grace_table_height",
+        "shaping.grace_table_height",
         True,
         "the grace applied to the table-height test too, as the benchmark was tuned (the recipe: false)",
     )
@@ -807,12 +903,12 @@ class MoverShaping:
         "annealed linearly to 2e-5 (learning_rate_final 0.1), against a late drift away from a formation found earlier",
     )
     policy_average_decay: float = _shaping(
-        "ppo.policy_average_decay",
+        "shaping.policy_average_decay",
         0.95,
         "the weights averaged over iterations (about the last 20), against the same late drift",
     )
     select_best_window: int = _shaping(
-        "train.select_best_window",
+        "shaping.select_best_window",
         20,
         "the best snapshot of the run kept (teamhoi.train.selection): the run's "
         "product is its best window of training episodes, not its last iterate",
@@ -828,18 +924,18 @@ class MoverShaping:
     )
     # exploration
     team_noise_correlation: float = _shaping(
-        "ppo.team_noise_correlation",
+        "shaping.team_noise_correlation",
         0.8,
         "pairs explore with noise correlated between teammates (teamhoi.rl.exploration; not in the spec): a pair "
         "standing opposite climbs only by turning round the table together, and independent tangential pushes "
         "cancel on average",
     )
     team_noise_frame: str = _shaping(
-        "ppo.team_noise_frame",
+        "shaping.team_noise_frame",
         "table",
         "that noise in the table frame (the mover's actions 0 and 1 are planar velocities)",
     )
-    team_noise_team_sizes: list[int] | None = _shaping("ppo.team_noise_team_sizes", [2], "for pairs only")
+    team_noise_team_sizes: list[int] | None = _shaping("shaping.team_noise_team_sizes", [2], "for pairs only")
     # network
     log_std: float = _shaping(
         "network.log_std", -1.0, "the humanoid's -2.9 is for PD targets; the mover's actions are velocity commands"
@@ -851,7 +947,7 @@ class MoverShaping:
         "teammate parts, metres up to ~9, would dominate the mover's input)",
     )
     mirror_symmetry: bool = _shaping(
-        "network.mirror_symmetry",
+        "shaping.mirror_symmetry",
         True,
         "a mirror-symmetric actor and critic (teamhoi.nn.mirror; not in the spec): without it trained teams "
         "turned round the table one way wherever they stood",
@@ -1027,7 +1123,7 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.preset = f"mover_{stage}"
     cfg.output_dir = f"runs/mover_{stage}"
     cfg.iterations = 200
-    cfg.select_best_window = 0
+    cfg.shaping.select_best_window = 0
     cfg.envs.stage = stage
     cfg.envs.team_sizes = list(team_sizes)
     cfg.envs.episode_length = episode_length
@@ -1036,7 +1132,7 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.envs.eval_team_sizes = []
     cfg.network.max_team_size = 16
     cfg.envs.fall_grace_steps = 1  # spec 3, the humanoid stages' (EnvGroupsConfig's default)
-    cfg.envs.grace_table_height = False
+    cfg.shaping.grace_table_height = False
     cfg.envs.mover_hand_gain = MOVER_CARRY_HAND_GAIN
     cfg.envs.mover_hand_forward = MOVER_CARRY_HAND_FORWARD
     cfg.envs.mover_grip_height = MOVER_CARRY_GRIP_HEIGHT

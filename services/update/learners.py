@@ -6,7 +6,7 @@ With the same seed the service starts from the same weights as every other mode
 batch statistics in the first iteration, tested). The shape of the run comes from a
 one-environment-per-group probe sampler (`RunShape.probe`).
 
-Snapshot selection (`select_best_window`, a trainer callback) judges the end-of-episode
+Snapshot selection (`shaping.select_best_window`, a trainer callback) judges the end-of-episode
 r_form of the episodes that finished in each batch. An actor sends those of each env group
 with that group's chunk (`TrajectoryChunk.episode_end_r_form`, beside its typed `team_size`
 and `table`); the learner service gathers them per (team size, table)

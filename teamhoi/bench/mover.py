@@ -16,7 +16,7 @@ decoupled PPO objective, `PPOLearner._proximal`): more samples in the same budge
 figure within seed noise of single (docs/results/README.md).
 
 The evaluated policy is the run's product (`teamhoi.train.core.TrainerCore.trained_weights`):
-the snapshot the preset's `select_best_window` kept, judged on training episodes only
+the snapshot the preset's `shaping.select_best_window` kept, judged on training episodes only
 (`teamhoi.train.selection`), else the Polyak average of the iterates, else the last weights.
 The final average and the last iterate are evaluated on the same episodes beside it (printed
 and in eval.json as `final_average_mean_ratio_by_team_size`, `last_iterate_...`).
@@ -125,7 +125,7 @@ def evaluate(cfg, policy_state, team_sizes, num_envs: int, seed: int, determinis
     envs = carry_envs(cfg, groups, seed)
     model = build_inference_policy(cfg, envs[0].obs_dims, envs[0].action_dim)
     model.load_inference_state_dict(policy_state)
-    noise = exploration_noise(cfg.ppo)
+    noise = exploration_noise(cfg.shaping)
     policy = ModelPolicy(model, cfg.envs.body, deterministic, env_seed(seed, 0, 999_983), noise)
     out = []
     for g, results in zip(groups, run_group_episodes(policy, envs, [np.ones(g.num_envs, np.int64) for g in groups])):
@@ -242,7 +242,7 @@ def run(args: argparse.Namespace) -> int:
     averaged = trainer.learner.average is not None
     # The figure is the trained policy's, what a checkpoint's user evaluates: the snapshot
     # `select_best_window` kept (judged on training episodes only, teamhoi.train.selection),
-    # else the Polyak average of the iterates when ppo.policy_average_decay > 0, else the
+    # else the Polyak average of the iterates when shaping.policy_average_decay > 0, else the
     # last weights.
     weights, weights_kind = trainer.trained_weights()
     results = evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=cfg.seed + 12345)
@@ -271,7 +271,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
         f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy"
-        + (f", weights averaged over iterations (decay {cfg.ppo.policy_average_decay})" if averaged else "")
+        + (f", weights averaged over iterations (decay {cfg.shaping.policy_average_decay})" if averaged else "")
         + (
             f"; selected snapshot of iteration {selector.best_iteration} (training-window score "
             f"{selector.best_score:.3f}, window {selector.window})"
@@ -310,9 +310,9 @@ def run(args: argparse.Namespace) -> int:
                 "samples": trainer.samples,
                 "train_seconds": train_s,
                 "advantage_norm": cfg.advantage_norm,
-                "policy_average_decay": cfg.ppo.policy_average_decay,
+                "policy_average_decay": cfg.shaping.policy_average_decay,
                 "weights": weights_kind,
-                "select_best_window": cfg.select_best_window,
+                "select_best_window": cfg.shaping.select_best_window,
                 "selected_iteration": selector.best_iteration if selector is not None else None,
                 "selected_score": selector.best_score if selector is not None else None,
                 "final_average_mean_ratio_by_team_size": final_by_n,

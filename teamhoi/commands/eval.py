@@ -180,7 +180,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--last-iterate",
         action="store_true",
-        help="a checkpoint with averaged weights (ppo.policy_average_decay > 0): evaluate the last "
+        help="a checkpoint with averaged weights (shaping.policy_average_decay > 0): evaluate the last "
         "iterate's weights instead of the average (same as --weights last)",
     )
     parser.add_argument(

@@ -2,9 +2,10 @@
 config (teamhoi.config composes it as `TrainConfig.network`) and by the network
 (`teamhoi.nn.actor_critic.ActorCritic`), and stored in every checkpoint.
 
-The section's keys are the architecture; five more fields are `derived` (not keys): the body's
-`proprio_dim` / `action_dim`, the stage's `goal_multiplier`, and PPO's value-normaliser
-switches. `NetworkConfig.from_config` is the one builder that fills them in
+The section's keys are the architecture of spec 7; six more fields are `derived` (not keys):
+the body's `proprio_dim` / `action_dim`, the stage's `goal_multiplier`, PPO's value-normaliser
+switches and `mirror_symmetry` (not in the spec: the run config's `shaping.mirror_symmetry`).
+`NetworkConfig.from_config` is the one builder that fills them in
 (teamhoi.rl.rollout.network_config calls it with a run config's values).
 
 Checkpoints (`learner.network_config`) and policy.json keep the form they have always had
@@ -111,13 +112,14 @@ class NetworkConfig:
         "token at 0; 'torch': torch's default init everywhere",
     )
     obs_norm_clip: float = _f(5.0, min=0.0, max=1e6, help="clip of normalised observations (rl_games: 5)")
+    # Derived: set by from_config for a run (not keys of the section).
     mirror_symmetry: bool = _f(
         False,
+        derived=True,
         help="make the actor mirror-equivariant and the critic mirror-invariant by "
         "construction (left-right reflection of the scene, teamhoi.nn.mirror; "
-        "not in the spec); mover body only",
+        "not in the spec); mover body only: from shaping.mirror_symmetry",
     )
-    # Derived: set by from_config for a run (not keys of the section).
     proprio_dim: int | None = _f(
         None,
         min=1,

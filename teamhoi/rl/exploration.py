@@ -7,11 +7,11 @@ PPO ratio and the deterministic evaluation do not depend on which model collecte
 
 - `IndependentNoise`: i.i.d. eps (spec 8), the default;
 - `TeamCorrelatedNoise`: eps correlated between the agents of one environment
-  (`ppo.team_noise_correlation` > 0; not in the spec), in each agent's heading frame or, for
+  (`shaping.team_noise_correlation` > 0; not in the spec), in each agent's heading frame or, for
   the mover, its planar part in the table frame. Why the mover preset uses it:
   docs/results/README.md (mover-formation design choices).
 
-`exploration_noise(cfg.ppo)` picks the model from the run config's PPO section.
+`exploration_noise(cfg.shaping)` picks the model from the run config's `shaping` section.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any, Protocol
 
 import torch
 
-TEAM_NOISE_FRAMES = ("heading", "table")
+from teamhoi.config import TEAM_NOISE_FRAMES, ShapingConfig
 
 
 class ExplorationNoise(Protocol):
@@ -71,14 +71,14 @@ class TeamCorrelatedNoise:
         return team_correlated_noise(groups, action_dim, self.rho, generator, inward=inward, team_sizes=sizes)
 
 
-def exploration_noise(ppo: Any) -> ExplorationNoise:
-    """The noise model of a run config's PPO section: team-correlated when
-    `team_noise_correlation` > 0, else independent."""
-    rho = float(ppo.team_noise_correlation)
+def exploration_noise(shaping: ShapingConfig) -> ExplorationNoise:
+    """The noise model of a run config's `shaping` section: team-correlated when
+    `team_noise_correlation` > 0, else independent (spec 8)."""
+    rho = float(shaping.team_noise_correlation)
     if rho <= 0.0:
         return IndependentNoise()
-    sizes = ppo.team_noise_team_sizes
-    return TeamCorrelatedNoise(rho, ppo.team_noise_frame, None if sizes is None else tuple(sizes))
+    sizes = shaping.team_noise_team_sizes
+    return TeamCorrelatedNoise(rho, shaping.team_noise_frame, None if sizes is None else tuple(sizes))
 
 
 def team_correlated_noise(

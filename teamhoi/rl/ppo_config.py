@@ -24,7 +24,6 @@ AUTOCASTS = ("none", "bf16")
 MINIBATCH_UNITS = ("env_rows", "agent_samples")
 VALUE_NORM_UPDATES = ("values_and_returns", "returns")
 OBS_NORM_UPDATES = ("per_minibatch", "per_update")
-TEAM_NOISE_FRAMES = ("heading", "table")
 VALUES_FROM = ("sampler", "learner")
 
 
@@ -38,9 +37,8 @@ def check_device(path: str, device: str) -> None:
 class PPOConfig:
     """The `ppo` section of the run config and the settings of `PPOLearner` (spec 8).
 
-    The learner reads the update's figures; the sampler reads `horizon`, the reward weighting
-    and truncation bootstrap (teamhoi.rl.reward_transforms) and the exploration noise
-    (teamhoi.rl.exploration). `advantage_norm`, `device` and `seed` are run-level settings
+    The learner reads the update's figures; the sampler reads `horizon` and the reward weighting
+    and truncation bootstrap (teamhoi.rl.reward_transforms). `advantage_norm`, `device` and `seed` are run-level settings
     (`train.*`): a run's learner gets them through `from_config`.
     """
 
@@ -94,15 +92,6 @@ class PPOConfig:
         help="gradient-norm clip of the PPO step; 0 = none (spec 8 / the reference: grad_norm "
         "1.0 with truncate_grads False, never applied)",
     )
-    policy_average_decay: float = _f(
-        0.0,
-        min=0.0,
-        max=0.999,
-        help="exponential moving average of the actor-critic's weights and normalisers, updated after "
-        "every PPO iteration with this decay (Polyak averaging of the iterates); the average is "
-        "what evaluation uses (checkpoint field learner.average) while training samples with the "
-        "current weights. 0 (spec 8 has none): off",
-    )
     critic_coef: float = _f(5.0, min=0.0, max=1e4, help="critic loss weight (spec 8: 5)")
     bounds_loss_coef: float = _f(
         10.0,
@@ -140,31 +129,6 @@ class PPOConfig:
         min=0.0,
         max=1.0,
         help="weight of r_style in the combined reward (spec 5: 0.5); unused for the mover body, which has no AMP",
-    )
-    team_noise_correlation: float = _f(
-        0.0,
-        min=0.0,
-        max=1.0,
-        help="correlation rho of the exploration noise between the agents of one environment: "
-        "eps = sqrt(rho) z_team + sqrt(1 - rho) z_agent, in each agent's heading frame (every "
-        "agent's marginal stays N(mean, std), so log-probs are unchanged). 0 (spec 8): independent "
-        "noise; > 0 makes agents facing the table turn round it together (teamhoi.rl.exploration)",
-    )
-    team_noise_frame: str = _f(
-        "heading",
-        choices=TEAM_NOISE_FRAMES,
-        help="frame of the team component of the correlated noise: 'heading' (every action dim in each "
-        "agent's heading frame), or 'table' (mover only: the planar velocity dims' team component is "
-        "drawn as radial / tangential about the table centre and rotated into each agent's heading "
-        "frame, so one draw moves the whole team round the table the same way whichever way each agent "
-        "faces; the other dims as 'heading')",
-    )
-    team_noise_team_sizes: list[int] | None = _f(
-        None,
-        item_min=1,
-        item_max=16,
-        help="team sizes whose environments get the correlated noise (the others independent noise); "
-        "null = every team size",
     )
     advantage_norm: str = _f(
         "team_size",

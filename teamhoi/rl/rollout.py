@@ -101,6 +101,7 @@ def carry_envs(
                 env_seed(base_seed, actor_index, i),
                 episode_length=ep_len,
                 amp_frame_clip=amp_clip,
+                grace_table_height=cfg.shaping.grace_table_height,
             )
         )
         for i, g in enumerate(groups)
@@ -169,7 +170,7 @@ class Sampler:
             )
         self.pad_teammates = self.max_team - 1
         self.generator = torch.Generator().manual_seed(env_seed(base_seed, actor_index, 999_983))
-        self.exploration: ExplorationNoise = exploration_noise(cfg.ppo)
+        self.exploration: ExplorationNoise = exploration_noise(cfg.shaping)
         self.reward_transform = RewardTransform.from_config(cfg.ppo)
         self.policy = build_inference_policy(cfg, self.obs_dims, self.action_dim)
         self.discriminators = build_inference_discriminators(cfg) if self.use_amp else None
@@ -522,7 +523,8 @@ def episode_statistics(episodes: list[Any]) -> dict[str, float]:
 def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
     """The run's `NetworkConfig` (teamhoi.nn.network_config): its `network` section with the
     values the run derives beside it, the body's dimensions, the stage's goal multiplier
-    (spec 4.3 / 9) and PPO's observation / value normalisation switches."""
+    (spec 4.3 / 9), PPO's observation / value normalisation switches and the mirror symmetry
+    (`shaping.mirror_symmetry`, not in the spec)."""
 
     return NetworkConfig.from_config(
         cfg.network,
@@ -532,6 +534,7 @@ def network_config(cfg: TrainConfig, proprio_dim: int, action_dim: int):
         value_norm=cfg.ppo.value_normalization,
         value_norm_clip=cfg.ppo.value_norm_clip,
         obs_normalization=cfg.ppo.obs_normalization,
+        mirror_symmetry=cfg.shaping.mirror_symmetry,
     )
 
 

@@ -114,12 +114,6 @@ class EnvSettings:
         "stage's weight; a zero weight's term is not computed; {} = the "
         "stage's weights",
     )
-    grace_table_height: bool = _f(
-        False,
-        help="apply fall_grace_steps to the table-height test too (table centre below "
-        "0.70 m / above 1.30 m); false = the reference, which tests the table from "
-        "the first step",
-    )
 
     @property
     def resolved_episode_length(self) -> int:
@@ -173,6 +167,15 @@ class EnvConfig(EnvSettings):
     )
     amp_frame_clip: float | None = _f(
         None, min=1e-6, help="agent AMP frames clamped to [-c, c] (spec 6 / the reference: 10); null = not clamped"
+    )
+    # Not in the method, so not a key of the run config's `envs` section: a run sets it from
+    # `shaping.grace_table_height`; the evaluation environments, which end no episode early,
+    # set it with fall_grace_steps = NO_TERMINATION_STEPS.
+    grace_table_height: bool = _f(
+        False,
+        help="apply fall_grace_steps to the table-height test too (table centre below "
+        "0.70 m / above 1.30 m); false = the reference, which tests the table from "
+        "the first step",
     )
 
     def __post_init__(self) -> None:
@@ -329,11 +332,18 @@ class EnvGroupsConfig(EnvSettings):
         seed: int,
         episode_length: int | None = None,
         amp_frame_clip: float | None = None,
+        grace_table_height: bool = False,
     ) -> EnvConfig:
         """The EnvConfig of one group: these settings, for `team_size` agents at `table`."""
         shared = shared_settings(self)
         if episode_length is not None:
             shared["episode_length"] = episode_length
         return EnvConfig(
-            **shared, team_size=team_size, table=table, num_envs=num_envs, seed=seed, amp_frame_clip=amp_frame_clip
+            **shared,
+            team_size=team_size,
+            table=table,
+            num_envs=num_envs,
+            seed=seed,
+            amp_frame_clip=amp_frame_clip,
+            grace_table_height=grace_table_height,
         )

@@ -1,9 +1,10 @@
 """Trainer callbacks: what every host runs after each policy update, the same way.
 
-Two parts of the method sit around the PPO update rather than inside it (docs/method.md,
-"Training"): the Polyak average of the iterates that evaluation uses
-(`ppo.policy_average_decay`) and the best-snapshot keeper judged on the training episodes
-(`select_best_window`, `teamhoi.train.selection`). Each is a `TrainerCallback`; the hosts
+Two mechanisms sit around the PPO update rather than inside it: the Polyak average of the
+iterates that evaluation uses (`shaping.policy_average_decay`) and the best-snapshot keeper
+judged on the training episodes (`shaping.select_best_window`, `teamhoi.train.selection`).
+Neither is in the method (spec 8); the mover presets switch them on (teamhoi.config
+ShapingConfig). Each is a `TrainerCallback`; the hosts
 (the single-process and pipelined trainers through `teamhoi.train.core.TrainerCore`, the
 learner service through `services.update.learners`) build them with `build_callbacks(cfg,
 groups)` and call `after_update` once per update, in list order (averaging before
@@ -53,7 +54,7 @@ class TrainerCallback(Protocol):
 
 
 class PolicyAveraging:
-    """avg <- d avg + (1 - d) theta after each update (`ppo.policy_average_decay` d > 0).
+    """avg <- d avg + (1 - d) theta after each update (`shaping.policy_average_decay` d > 0).
 
     Weights AND normaliser statistics are averaged, so the averaged network sees inputs
     scaled as its weights expect; the first update starts the average at the current
@@ -65,7 +66,7 @@ class PolicyAveraging:
 
     def __init__(self, decay: float):
         if not 0.0 < float(decay) < 1.0:
-            raise ValueError(f"ppo.policy_average_decay must lie in (0, 1) to average, got {decay}")
+            raise ValueError(f"shaping.policy_average_decay must lie in (0, 1) to average, got {decay}")
         self.decay = float(decay)
 
     def after_update(self, event: UpdateEvent) -> dict[str, float]:
@@ -126,10 +127,10 @@ class SnapshotSelection:
 def build_callbacks(cfg, groups: Sequence[GroupKey]) -> list[TrainerCallback]:
     """The run's callbacks, in the order they run: averaging, then selection."""
     out: list[TrainerCallback] = []
-    if cfg.ppo.policy_average_decay > 0:
-        out.append(PolicyAveraging(cfg.ppo.policy_average_decay))
-    if cfg.select_best_window:
-        out.append(SnapshotSelection(cfg.select_best_window, groups))
+    if cfg.shaping.policy_average_decay > 0:
+        out.append(PolicyAveraging(cfg.shaping.policy_average_decay))
+    if cfg.shaping.select_best_window:
+        out.append(SnapshotSelection(cfg.shaping.select_best_window, groups))
     return out
 
 

@@ -483,7 +483,7 @@ def evaluation_weights(state: dict[str, Any], which: str = "trained") -> tuple[d
 
     which='trained' (default): the run's product, i.e. the snapshot `select_best_window` kept
     (`selection.best_state`, teamhoi.train.selection) when the run selected one, else the
-    Polyak average of the iterates (`learner.average`, ppo.policy_average_decay > 0) when it
+    Polyak average of the iterates (`learner.average`, shaping.policy_average_decay > 0) when it
     kept one, else the last weights (`learner.model`). 'average': the average (else the last
     weights); 'last': the last iterate's weights."""
     if which not in WEIGHT_CHOICES:

@@ -1,4 +1,4 @@
-"""Keep the best policy of a run, judged on its own training episodes (`select_best_window`).
+"""Keep the best policy of a run, judged on its own training episodes (`shaping.select_best_window`).
 
 PPO's last iterate is not always its best: on the mover benchmark three to five agents can
 reach their formation by the middle of a 20-minute run and slide away from it afterwards

@@ -100,7 +100,7 @@ def test_bench_mover_formation_evaluates_the_selected_snapshot(tmp_path):
             "--set",
             "envs.episode_length=12",
             "--set",
-            "select_best_window=1",
+            "shaping.select_best_window=1",
         ],
         cwd=tmp_path,
         env=env,

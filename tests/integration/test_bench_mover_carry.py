@@ -46,11 +46,11 @@ def test_mover_stages_follow_spec_9_on_movers():
             human.envs.stage
         )
         assert cfg.envs.tables == human.envs.tables
-        assert (cfg.envs.fall_grace_steps, cfg.envs.grace_table_height) == (
+        assert (cfg.envs.fall_grace_steps, cfg.shaping.grace_table_height) == (
             human.envs.fall_grace_steps,
-            human.envs.grace_table_height,
+            human.shaping.grace_table_height,
         )
-        assert not cfg.amp.enabled and cfg.ppo.style_reward_weight == 0.0 and cfg.select_best_window == 0
+        assert not cfg.amp.enabled and cfg.ppo.style_reward_weight == 0.0 and cfg.shaping.select_best_window == 0
         assert cfg.network.max_team_size == 16 and cfg.network.teammate_padding == "mask"
     stages = plan("mover", "runs/x", [], iterations=[3, 2, 1])
     assert [s.cfg.init_from for s in stages] == [None, "runs/x/mover_stage1", "runs/x/mover_stage2"]

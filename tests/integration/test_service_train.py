@@ -351,7 +351,7 @@ def test_service_runs_the_trainer_callbacks_as_the_trainer_does(ray_session_two_
     from teamhoi.train.checkpoint import load_newest
     from teamhoi.train.single_process import SingleProcessTrainer
 
-    extra = dict(seed=5, select_best_window=2, **{"ppo.policy_average_decay": 0.5, "envs.episode_length": 8})
+    extra = {"seed": 5, "shaping.select_best_window": 2, "shaping.policy_average_decay": 0.5, "envs.episode_length": 8}
     cfg = tiny_cfg(tmp_path / "svc", [1, 2], iterations=4, **extra)
     run = ServiceRun(
         cfg,

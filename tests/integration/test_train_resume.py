@@ -25,7 +25,7 @@ TINY = ["envs.team_sizes=[1,3]", *TINY_TRAINER]
 
 # Team-correlated exploration noise, and a learning rate that changes every iteration.
 SCHEDULED_TEAM_NOISE = [
-    "ppo.team_noise_correlation=0.5",
+    "shaping.team_noise_correlation=0.5",
     "ppo.learning_rate_schedule=linear",
     "ppo.learning_rate_final=0.2",
 ]
@@ -36,7 +36,7 @@ def _cfg(body: str, tmp_path, iterations: int):
     extra = {
         "mover": [],
         "mover_team_noise": SCHEDULED_TEAM_NOISE,
-        "mover_select_best": ["select_best_window=2"],
+        "mover_select_best": ["shaping.select_best_window=2"],
         # the groups change size between iterations (teamhoi.rl.team_size_draw)
         "mover_per_reset": ["envs.team_size_draw=per_reset"],
         "humanoid_per_reset": TINY_AMP + ["envs.team_size_draw=per_reset"],

@@ -9,6 +9,7 @@ import pytest
 
 from teamhoi import config as C
 from teamhoi.config import ConfigError, load_config
+from teamhoi.schema import is_key
 
 
 def _motions_present() -> bool:
@@ -214,6 +215,55 @@ def test_an_old_config_yaml_with_retired_keys_at_their_no_op_values_still_loads(
     path.write_text(yaml.safe_dump({"eval_episodes": 5}))
     with pytest.raises(ConfigError, match="train.eval_episodes' was retired"):
         load_config("mover_formation", path)
+
+
+def test_the_mechanisms_not_in_the_method_are_the_shaping_section(tmp_path, caplog):
+    """Issue 34: the `shaping` keys are off by default and in every non-mover preset, so the
+    recipe's sections hold the spec's keys only; an old key given with --set is refused with
+    one line naming its new key; a config.yaml saved before (old keys) loads, each value at its
+    new key, logged."""
+    import logging
+
+    import yaml
+
+    shaping_keys = {f"shaping.{f.name}" for f in dataclasses.fields(C.ShapingConfig)}
+    assert set(C.MOVED_KEYS.values()) == shaping_keys
+    for old in C.MOVED_KEYS:  # gone from its old section
+        sec, name = old.split(".")
+        assert name not in {f.name for f in dataclasses.fields(C.SECTIONS.get(sec, C.TrainConfig)) if is_key(f)}
+    for name in C.PRESETS:
+        if not name.startswith("mover"):
+            assert load_config(name).shaping == C.ShapingConfig(), name
+    with pytest.raises(
+        ConfigError,
+        match=r"^config key 'ppo.team_noise_correlation' moved to 'shaping.team_noise_correlation' .*; give "
+        r"shaping.team_noise_correlation instead",
+    ):
+        load_config("mover_formation", overrides=["ppo.team_noise_correlation=0"])
+    with pytest.raises(ConfigError, match=r"^config key 'train.select_best_window' moved to 'shaping.select"):
+        load_config("mover_formation", overrides=["select_best_window=3"])
+    old = {
+        "select_best_window": 7,
+        "ppo": {"policy_average_decay": 0.5, "team_noise_correlation": 0.3, "team_noise_frame": "heading"},
+        "network": {"mirror_symmetry": False},
+        "envs": {"grace_table_height": False, "episode_length": 100},
+    }
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(old))
+    with caplog.at_level(logging.INFO, logger="teamhoi.config"):
+        cfg = load_config("mover_formation", path)
+    assert cfg.shaping == C.ShapingConfig(
+        team_noise_correlation=0.3,
+        team_noise_frame="heading",
+        team_noise_team_sizes=[2],
+        mirror_symmetry=False,
+        policy_average_decay=0.5,
+        select_best_window=7,
+        grace_table_height=False,
+    )
+    assert cfg.envs.episode_length == 100
+    assert "key ppo.policy_average_decay moved to shaping.policy_average_decay" in caplog.text
+    assert C.TrainConfig.from_dict(old).shaping.select_best_window == 7  # a checkpoint's config dict
 
 
 def test_reward_weights_are_a_mapping_by_term_name(tmp_path):

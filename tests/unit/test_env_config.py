@@ -78,7 +78,6 @@ def test_every_shared_setting_reaches_each_group_environment():
             "envs.table_mass_scale=0.5",
             "envs.table_leg_friction=0.0",
             "envs.fall_grace_steps=3",
-            "envs.grace_table_height=true",
         ],
     )
     env = cfg.envs.env_config(2, "square", 4, seed=11)
@@ -86,3 +85,16 @@ def test_every_shared_setting_reaches_each_group_environment():
         assert getattr(env, f.name) == getattr(cfg.envs, f.name), f.name
     assert (env.team_size, env.table, env.num_envs, env.seed) == (2, "square", 4, 11)
     assert cfg.envs.env_config(2, "square", 4, seed=11, episode_length=9).episode_length == 9
+
+
+def test_the_table_height_grace_reaches_the_environments_from_the_shaping_section():
+    """`shaping.grace_table_height` (not in the method, so not an `envs` key) is what every
+    group's CarryEnv of a run gets as EnvConfig.grace_table_height."""
+    from teamhoi.config import load_config
+    from teamhoi.rl.rollout import carry_envs, group_specs
+
+    for overrides, grace in (([], True), (["shaping.grace_table_height=false"], False)):
+        cfg = load_config("mover_formation", overrides=overrides)
+        (env,) = carry_envs(cfg, group_specs(cfg, num_envs=1)[:1], base_seed=0)
+        assert env.cfg.grace_table_height is grace
+    assert load_config("smoke").envs.env_config(2, "square", 4, seed=0).grace_table_height is False

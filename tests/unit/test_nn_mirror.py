@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from teamhoi.config import ConfigError, load_config
+from teamhoi.constants import BODIES
 from teamhoi.nn.actor_critic import ActorCritic, NetworkConfig, flatten_agent_obs
 from teamhoi.nn.mirror import (
     GOAL_MIRROR,
@@ -18,6 +19,7 @@ from teamhoi.nn.mirror import (
     body_maps,
     object_mirror,
 )
+from teamhoi.rl.rollout import network_config
 from teamhoi.sim.mover import MOVER_PHYSICS
 from teamhoi.sim.tables import load_table
 from teamhoi.task import geometry as geo
@@ -163,8 +165,8 @@ def test_symmetric_policy_has_no_sideways_command_on_a_symmetric_input():
 
 
 def test_mirror_symmetry_is_rejected_for_the_humanoid():
-    with pytest.raises(ConfigError, match="network.mirror_symmetry"):
-        load_config("stage1", overrides=["network.mirror_symmetry=true"])
+    with pytest.raises(ConfigError, match=r"^shaping.mirror_symmetry: true needs a body with a left/right map"):
+        load_config("stage1", overrides=["shaping.mirror_symmetry=true"])
     with pytest.raises(ValueError, match="mirror_symmetry: mirror symmetry 'mover' needs proprio_dim"):
         NetworkConfig(proprio_dim=223, action_dim=28, mirror_symmetry=True)
     with pytest.raises(ValueError, match="network.mirror_symmetry: expected bool"):
@@ -175,8 +177,11 @@ def test_mirror_symmetry_is_rejected_for_the_humanoid():
 
 
 def test_mover_preset_uses_mirror_symmetry_and_checkpoints_stay_compatible():
-    assert load_config("mover_formation").network.mirror_symmetry is True
-    assert load_config("stage1").network.mirror_symmetry is False
-    assert load_config("mover_formation", overrides=["network.mirror_symmetry=false"]).network.mirror_symmetry is False
+    mover_dims = (BODIES["mover"].proprio_dim, BODIES["mover"].action_dim)
+    # the run config's shaping.mirror_symmetry is the network's (NetworkConfig, stored with it)
+    assert network_config(load_config("mover_formation"), *mover_dims).mirror_symmetry is True
+    assert network_config(load_config("stage1"), 223, 28).mirror_symmetry is False
+    off = load_config("mover_formation", overrides=["shaping.mirror_symmetry=false"])
+    assert network_config(off, *mover_dims).mirror_symmetry is False
     plain, sym = _net(), _net(mirror_symmetry=True)
     assert set(plain.state_dict()) == set(sym.state_dict()), "the maps are not saved"

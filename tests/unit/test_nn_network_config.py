@@ -49,7 +49,8 @@ def test_the_run_configs_network_section_is_the_networks_config():
     assert isinstance(section, NetworkConfig) and section.proprio_dim is None  # derived: not known yet
     keys = set(load_config("stage1").to_dict()["network"])
     derived = {f.name for f in dataclasses.fields(NetworkConfig) if f.metadata.get("derived")}
-    assert derived == {"proprio_dim", "action_dim", "goal_multiplier", "value_norm", "value_norm_clip"}
+    # mirror_symmetry: not in the spec, so the run config's key is shaping.mirror_symmetry
+    assert derived == {"proprio_dim", "action_dim", "goal_multiplier", "value_norm", "value_norm_clip", "mirror_symmetry"}
     assert not keys & derived and keys | derived == {f.name for f in dataclasses.fields(NetworkConfig)}
 
 

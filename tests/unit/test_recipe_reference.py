@@ -81,7 +81,7 @@ RECIPE = [
     ("padding maximum", "network.max_team_size", _per(4, 8, lambda n: n), f"{NET}: 3 teammate tokens (stages 1-2), 7"),
     ("agent AMP frames", "amp.agent_frame_clip", _per(10.0), f"{AMP_ENV}: amp_obs.clamp(min=-10, max=10)"),
     ("fall gate", "envs.fall_grace_steps", _per(1), f"{TASK}: has_failed *= (progress_buf > 1)"),
-    ("fall gate (table)", "envs.grace_table_height", _per(False), f"{TASK}: table height test not gated"),
+    ("fall gate (table)", "shaping.grace_table_height", _per(False), f"{TASK}: table height test not gated"),
     ("PPO epochs", "ppo.epochs", _per(6), f"{CFG}: mini_epochs 6"),
     ("learning rate", "ppo.learning_rate", _per(2e-5), f"{CFG}: learning_rate 2e-5, lr_schedule constant"),
     ("horizon", "ppo.horizon", _per(32), f"{CFG}: horizon_length 32"),
@@ -98,7 +98,7 @@ MOVER = {
     "network.init": "torch",
     "network.teammate_padding": "mask",
     "envs.fall_grace_steps": 2,
-    "envs.grace_table_height": True,
+    "shaping.grace_table_height": True,
     "ppo.bootstrap_truncated": True,
 }
 

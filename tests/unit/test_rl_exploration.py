@@ -15,11 +15,11 @@ torch.set_num_threads(1)
 
 
 def test_the_config_picks_the_model():
-    assert exploration_noise(load_config("smoke").ppo) == IndependentNoise()
-    mover = exploration_noise(load_config("mover_formation").ppo)
+    assert exploration_noise(load_config("smoke").shaping) == IndependentNoise()
+    mover = exploration_noise(load_config("mover_formation").shaping)
     assert mover == TeamCorrelatedNoise(0.8, "table", (2,))
     heading = exploration_noise(
-        load_config("mover_formation", overrides=["ppo.team_noise_frame=heading", "ppo.team_noise_team_sizes=null"]).ppo
+        load_config("mover_formation", overrides=["shaping.team_noise_frame=heading", "shaping.team_noise_team_sizes=null"]).shaping
     )
     assert heading == TeamCorrelatedNoise(0.8, "heading", None)
     with pytest.raises(ValueError, match="team_noise_frame"):

@@ -1,4 +1,4 @@
-"""Team-correlated exploration noise (`ppo.team_noise_correlation`, teamhoi.rl.exploration)."""
+"""Team-correlated exploration noise (`shaping.team_noise_correlation`, teamhoi.rl.exploration)."""
 
 from __future__ import annotations
 
@@ -36,7 +36,7 @@ def test_bad_rho_is_rejected_with_the_field_name():
     with pytest.raises(ValueError, match="team_noise_correlation"):
         team_correlated_noise([(1, 2)], 4, 1.5)
     with pytest.raises(ConfigError, match="team_noise_correlation"):
-        load_config("mover_formation", overrides=["ppo.team_noise_correlation=-0.1"])
+        load_config("mover_formation", overrides=["shaping.team_noise_correlation=-0.1"])
 
 
 def test_act_uses_given_noise_and_marginal_log_prob():
@@ -82,10 +82,10 @@ def test_sampler_on_mover_envs_correlates_teammates_only_when_asked(rho):
     cfg = load_config(
         "mover_formation",
         overrides=[
-            f"ppo.team_noise_correlation={rho}",
+            f"shaping.team_noise_correlation={rho}",
             "envs.team_sizes=[2,3]",
-            "ppo.team_noise_frame=heading",
-            "ppo.team_noise_team_sizes=null",
+            "shaping.team_noise_frame=heading",
+            "shaping.team_noise_team_sizes=null",
             "envs.team_size_share=null",
             "envs.tables=[square]",
         ],
@@ -162,11 +162,11 @@ def test_table_frame_marginals_and_team_size_filter():
 
 def test_table_frame_needs_the_mover():
     with pytest.raises(ConfigError, match="team_noise_frame"):
-        load_config("smoke", overrides=["ppo.team_noise_frame=table"])
+        load_config("smoke", overrides=["shaping.team_noise_frame=table"])
     with pytest.raises(ConfigError, match="team_noise_frame"):
-        load_config("mover_formation", overrides=["ppo.team_noise_frame=polar"])
-    cfg = load_config("mover_formation", overrides=["ppo.team_noise_frame=table", "ppo.team_noise_team_sizes=[2]"])
-    assert cfg.ppo.team_noise_frame == "table" and cfg.ppo.team_noise_team_sizes == [2]
+        load_config("mover_formation", overrides=["shaping.team_noise_frame=polar"])
+    cfg = load_config("mover_formation", overrides=["shaping.team_noise_frame=table", "shaping.team_noise_team_sizes=[2]"])
+    assert cfg.shaping.team_noise_frame == "table" and cfg.shaping.team_noise_team_sizes == [2]
 
 
 def test_sampler_table_frame_on_mover_envs_only_for_the_listed_team_size():
@@ -178,9 +178,9 @@ def test_sampler_table_frame_on_mover_envs_only_for_the_listed_team_size():
     cfg = load_config(
         "mover_formation",
         overrides=[
-            "ppo.team_noise_correlation=1.0",
-            "ppo.team_noise_frame=table",
-            "ppo.team_noise_team_sizes=[2]",
+            "shaping.team_noise_correlation=1.0",
+            "shaping.team_noise_frame=table",
+            "shaping.team_noise_team_sizes=[2]",
             "envs.team_sizes=[2,3]",
             "envs.team_size_share=null",
             "envs.tables=[square]",

@@ -1,5 +1,5 @@
 """Trainer callbacks (teamhoi.train.callbacks): Polyak averaging of the PPO iterates
-(`ppo.policy_average_decay`) and the snapshot selection hook, as every host runs them."""
+(`shaping.policy_average_decay`) and the snapshot selection hook, as every host runs them."""
 
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def test_bad_decay_names_the_field():
     from teamhoi.config import ConfigError, load_config
 
     with pytest.raises(ConfigError, match="policy_average_decay"):
-        load_config("smoke", overrides=["ppo.policy_average_decay=1.5"])
+        load_config("smoke", overrides=["shaping.policy_average_decay=1.5"])
 
 
 def test_selection_callback_refuses_a_host_without_episode_ends(net_cfg, make_chunks):
