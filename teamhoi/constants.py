@@ -82,8 +82,8 @@ class BodyKind:
     proprio_dim: int  # P of AgentObs.proprio (spec 4.1 for the humanoid)
     has_amp: bool  # the AMP style prior applies (spec 6): AMP frames, discriminators and their service
     skeleton: bool  # the humanoid skeleton: one BVH per agent, dof/body arrays in scene.npz (motions export)
-    mirror: BodyMirror | None  # its left/right map, where one exists (network.mirror_symmetry, teamhoi.nn.mirror)
-    planar_actions: bool  # actions 0 and 1 are planar velocities (ppo.team_noise_frame 'table')
+    mirror: BodyMirror | None  # its left/right map, where one exists (shaping.mirror_symmetry, teamhoi.nn.mirror)
+    planar_actions: bool  # actions 0 and 1 are planar velocities (shaping.team_noise_frame 'table')
     help: str
 
 

@@ -8,9 +8,9 @@ table's axes with the min of the two rays per axis, r_ang swaps g+ and g-, the w
 and facing terms use distances and dot products. A policy that is optimal for the task can
 therefore be taken mirror-equivariant, pi(M_o o) = M_a pi(o), and its value invariant.
 
-`network.mirror_symmetry` true (teamhoi.nn.network_config; mover body) builds the actor and
-critic symmetric by construction (`ActorCritic`): mean(o) = (mu(o) + M_a mu(M_o o)) / 2 and value(o) =
-(V(o) + V(M_o o)) / 2. Why (docs/results/README.md): trained pairs kept
+`NetworkConfig.mirror_symmetry` true (the run config's `shaping.mirror_symmetry`; mover body)
+builds the actor and critic symmetric by construction (`ActorCritic`): mean(o) =
+(mu(o) + M_a mu(M_o o)) / 2 and value(o) = (V(o) + V(M_o o)) / 2. Why (docs/results/README.md): trained pairs kept
 turning the same way round the table wherever they stood, and teams of 3-5 drifted 6-19
 degrees in the last 2 s, so the final placement was left to chance. The rolled
 counter-clockwise perimeter list gives a plain network a handedness; the symmetric one
