@@ -50,7 +50,14 @@ def test_the_run_configs_network_section_is_the_networks_config():
     keys = set(load_config("stage1").to_dict()["network"])
     derived = {f.name for f in dataclasses.fields(NetworkConfig) if f.metadata.get("derived")}
     # mirror_symmetry: not in the spec, so the run config's key is shaping.mirror_symmetry
-    assert derived == {"proprio_dim", "action_dim", "goal_multiplier", "value_norm", "value_norm_clip", "mirror_symmetry"}
+    assert derived == {
+        "proprio_dim",
+        "action_dim",
+        "goal_multiplier",
+        "value_norm",
+        "value_norm_clip",
+        "mirror_symmetry",
+    }
     assert not keys & derived and keys | derived == {f.name for f in dataclasses.fields(NetworkConfig)}
 
 

@@ -19,7 +19,9 @@ def test_the_config_picks_the_model():
     mover = exploration_noise(load_config("mover_formation").shaping)
     assert mover == TeamCorrelatedNoise(0.8, "table", (2,))
     heading = exploration_noise(
-        load_config("mover_formation", overrides=["shaping.team_noise_frame=heading", "shaping.team_noise_team_sizes=null"]).shaping
+        load_config(
+            "mover_formation", overrides=["shaping.team_noise_frame=heading", "shaping.team_noise_team_sizes=null"]
+        ).shaping
     )
     assert heading == TeamCorrelatedNoise(0.8, "heading", None)
     with pytest.raises(ValueError, match="team_noise_frame"):

@@ -165,7 +165,9 @@ def test_table_frame_needs_the_mover():
         load_config("smoke", overrides=["shaping.team_noise_frame=table"])
     with pytest.raises(ConfigError, match="team_noise_frame"):
         load_config("mover_formation", overrides=["shaping.team_noise_frame=polar"])
-    cfg = load_config("mover_formation", overrides=["shaping.team_noise_frame=table", "shaping.team_noise_team_sizes=[2]"])
+    cfg = load_config(
+        "mover_formation", overrides=["shaping.team_noise_frame=table", "shaping.team_noise_team_sizes=[2]"]
+    )
     assert cfg.shaping.team_noise_frame == "table" and cfg.shaping.team_noise_team_sizes == [2]
 
 
