@@ -28,6 +28,7 @@ unpickled.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import logging
@@ -37,7 +38,7 @@ from typing import Any
 
 import torch
 
-from teamhoi.config import ConfigError
+from teamhoi.config import MOVED_KEYS, ConfigError
 from teamhoi.train import checkpoint as ckpt
 from teamhoi.train.checkpoint_index import run_folder_of
 
@@ -204,7 +205,9 @@ def init_learners(ppo, disc, source: InitSource, cfg) -> dict[str, Any]:
 
 def config_changes(source_config: dict[str, Any], cfg) -> list[str]:
     """`section.field: source -> this run` for every field the two configs set differently
-    (what starting this run from the source changes; `teamhoi config show --init-from`)."""
+    (what starting this run from the source changes; `teamhoi config show --init-from`). A
+    source saved before a key moved (MOVED_KEYS) is compared at the key's new place."""
+    source_config = _at_new_places(source_config)
     mine = cfg.to_dict()
     out = []
     for section, values in mine.items():
@@ -216,6 +219,19 @@ def config_changes(source_config: dict[str, Any], cfg) -> list[str]:
                     out.append(f"{section}.{k}: {old!r} -> {v!r}")
         elif theirs != values:
             out.append(f"{section}: {theirs!r} -> {values!r}")
+    return out
+
+
+def _at_new_places(config: dict[str, Any]) -> dict[str, Any]:
+    """A copy of a saved config dict with each moved key (MOVED_KEYS) at its new place; the
+    `train` section is the dict's top level."""
+    out = copy.deepcopy(config)
+    for old, new in MOVED_KEYS.items():
+        (old_sec, old_key), (new_sec, new_key) = old.split("."), new.split(".")
+        holder = out if old_sec == "train" else out.get(old_sec)
+        if isinstance(holder, dict) and old_key in holder:
+            target = out if new_sec == "train" else out.setdefault(new_sec, {})
+            target.setdefault(new_key, holder.pop(old_key))
     return out
 
 

@@ -345,3 +345,19 @@ def test_learner_group_addresses_are_host_port_or_null():
         load_config("smoke", None, ["amp.group_address=x:70000"])
     with pytest.raises(ConfigError, match="learner.group_timeout_s"):
         load_config("smoke", None, ["learner.group_timeout_s=0"])
+
+
+def test_init_from_changes_compare_a_moved_key_at_its_new_place():
+    """`config show --init-from` of a source saved before issue 34 moved a key: no made-up
+    change `None -> value` for the moved key, a real difference still shown."""
+    from teamhoi.train.init_from import config_changes
+
+    cfg = load_config("mover_formation")
+    saved = cfg.to_dict()
+    saved["ppo"]["team_noise_correlation"] = saved["shaping"].pop("team_noise_correlation")
+    saved["select_best_window"] = saved["shaping"].pop("select_best_window")
+    assert config_changes(saved, cfg) == []
+    saved["ppo"]["team_noise_correlation"] = 0.5
+    assert config_changes(saved, cfg) == [
+        f"shaping.team_noise_correlation: 0.5 -> {cfg.shaping.team_noise_correlation!r}"
+    ]
