@@ -29,8 +29,10 @@ import os
 import re
 import sys
 import time
-from dataclasses import asdict
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -39,9 +41,19 @@ from teamhoi.commands.argtypes import positive_int, team_sizes
 from teamhoi.constants import BODY_KINDS, STAGES, VIDEO_CAMERAS, body_kind
 from teamhoi.evaluation import grid as G
 from teamhoi.evaluation.grid import Cell
-from teamhoi.evaluation.policy import PolicySpec
+from teamhoi.evaluation.policy import EvalPolicy, PolicySpec
 from teamhoi.evaluation.runner import episode_records, format_table, json_safe, summarize
-from teamhoi.evaluation.shards import EnvChoice, load_shards, merge, plan_shards, run_local, save_shard
+from teamhoi.evaluation.shards import (
+    CellEpisodes,
+    EnvChoice,
+    Shard,
+    ShardResult,
+    load_shards,
+    merge,
+    plan_shards,
+    run_local,
+    save_shard,
+)
 from teamhoi.evaluation.tables import PolicyColumn, build_document, render_markdown, write_tables
 from teamhoi.evaluation.video import render_recordings
 from teamhoi.sim.tables import is_table_path, list_tables, load_table
@@ -69,6 +81,22 @@ def _patterns(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # in this order in --help and its usage line: each helper adds a run of neighbouring flags
+    _add_policy_arguments(parser)
+    _add_grid_arguments(parser)
+    _add_out_arguments(parser)
+    _add_ray_arguments(parser)
+    _add_environment_arguments(parser)
+    _add_weights_arguments(parser)
+    _add_runner_arguments(parser)
+    _add_export_arguments(parser)
+    _add_video_arguments(parser)
+    parser.add_argument("--json", metavar="OUT.json", default=None, help="write the results as JSON")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def _add_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    """The evaluated policy and its baselines."""
     src = parser.add_mutually_exclusive_group()
     src.add_argument(
         "--checkpoint",
@@ -92,6 +120,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "its columns; repeatable (CooHOI*-2, -4, -8); a coohoi_star_<k> preset gets the "
         "paper's CooHOI*-k figures beside it",
     )
+
+
+def _add_grid_arguments(parser: argparse.ArgumentParser) -> None:
+    """The cells (table, team size) evaluated and the episodes of each."""
     parser.add_argument(
         "--team-sizes",
         type=team_sizes,
@@ -125,6 +157,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=64,
         help="episodes per shard, the unit of work of a worker (default 64)",
     )
+
+
+def _add_out_arguments(parser: argparse.ArgumentParser) -> None:
+    """The tables' folder and what happens to an earlier evaluation there."""
     parser.add_argument(
         "--out",
         metavar="DIR",
@@ -143,6 +179,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="with --out: replace the tables.md / tables.json an earlier evaluation wrote there "
         "(without it such a DIR is refused)",
     )
+
+
+def _add_ray_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ray", action="store_true", help="run the shards on Ray workers (each its own process)")
     parser.add_argument("--workers", type=positive_int, default=2, help="Ray workers (default 2)")
     parser.add_argument(
@@ -151,6 +190,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="join a running Ray cluster ('auto' or HOST:PORT; default: start a local Ray with one "
         "CPU per worker); its nodes must read the checkpoint paths",
     )
+
+
+def _add_environment_arguments(parser: argparse.ArgumentParser) -> None:
+    """The environment the evaluated policy runs in (by default its checkpoint's)."""
     parser.add_argument(
         "--body",
         choices=list(BODY_KINDS),
@@ -176,6 +219,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=600,
         help="control steps per episode (default 600: the metrics of spec 10)",
     )
+
+
+def _add_weights_arguments(parser: argparse.ArgumentParser) -> None:
+    """Which of a checkpoint's weights act, and how."""
     parser.add_argument("--deterministic", action="store_true", help="mean actions instead of sampling")
     parser.add_argument(
         "--last-iterate",
@@ -191,11 +238,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "kept when the run selected one, else the average when kept, else the last weights; "
         "'average' = the Polyak average; 'last' = the last iterate",
     )
+
+
+def _add_runner_arguments(parser: argparse.ArgumentParser) -> None:
+    """How each shard runs: its environments, seed and threads."""
     parser.add_argument(
         "--num-envs", type=positive_int, default=16, help="parallel environments per shard (default 16)"
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the reset distribution and action noise")
     parser.add_argument("--threads", type=positive_int, default=1, help="torch CPU threads per process (default 1)")
+
+
+def _add_export_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--export",
         metavar="DIR",
@@ -208,6 +262,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="export only the first K episodes of each cell (default: all)",
     )
+
+
+def _add_video_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--video",
         metavar="OUT.mp4",
@@ -235,8 +292,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="which cell the video shows (default: the first evaluated)",
     )
     parser.add_argument("--video-size", default="640x360", help="video WIDTHxHEIGHT (default 640x360)")
-    parser.add_argument("--json", metavar="OUT.json", default=None, help="write the results as JSON")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def _video_size(text: str) -> tuple[int, int]:
@@ -355,60 +410,141 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
 
-def _run(args: argparse.Namespace, video_size) -> int:
+@dataclass
+class _Setup:
+    """What the arguments decide before any episode runs."""
+
+    cells: list[Cell]
+    paper_numbers: list[int] | None  # the paper tables laid out, or None for a plain grid
+    runs: list[tuple[PolicySpec, EvalPolicy, EnvChoice, PolicyColumn]]  # the evaluated policy first
+    video_cell: Cell
+    plan: list[Shard]
+    shards_dir: str | None  # where finished shards are saved (with --out)
+    run_key: dict[str, Any]  # what a saved shard must match to be resumed
+    resumed: list[ShardResult]  # the shards taken from an earlier run (--resume)
+
+    @property
+    def todo(self) -> list[Shard]:
+        done = {r.shard.key for r in self.resumed}
+        return [s for s in self.plan if s.key not in done]
+
+
+@dataclass
+class _Evaluation:
+    """The evaluation's result: the merged episodes and the per-cell figures of the evaluated policy."""
+
+    merged: dict[tuple[int, Cell], CellEpisodes]
+    rows: list[dict[str, Any]]  # one summary row per evaluated cell of policy 0
+    episodes: list[dict[str, Any]]  # every episode's metrics of those cells
+    seconds: float
+    exported: list[dict[str, Any]]  # one entry per exported episode, in arrival order
+    video_recordings: dict[int, Any]  # the video cell's recordings by episode index
+
+
+def _run(args: argparse.Namespace, video_size: tuple[int, int] | None) -> int:
     # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     import torch
 
     torch.set_num_threads(args.threads)
+    setup = _setup(args)
+    _print_setup(args, setup)
+    result = _evaluate(args, setup)
+    if not result.rows:
+        print(f"teamhoi eval: no cell could be evaluated: {result.merged[(0, setup.cells[0])].error}", file=sys.stderr)
+        return 2
+    _print_summary(args, setup, result)
+    settings = _settings(args, setup, result.seconds)
+    if args.out:
+        _write_tables(args, setup, result, settings)
+    if args.export:
+        _write_export_index(args, setup, result)
+    video = None
+    if args.video:
+        assert video_size is not None  # run() parses --video-size whenever --video is given
+        video = _write_video(args, setup, result, video_size)
+        if video is None:
+            return 1
+    if args.json:
+        _write_json(args, setup, result, settings, video)
+    return 0
+
+
+def _setup(args: argparse.Namespace) -> _Setup:
+    """The grid, the policies, the video cell and the shard plan, or _Usage for a bad argument
+    (refused before anything is evaluated or written)."""
     cells, numbers = _grid(args)
-    if args.tables == ["paper"] and not args.out:
-        raise _Usage("--tables paper needs --out DIR (tables.md and tables.json are written there)")
-    if args.resume and not args.out:
-        raise _Usage("--resume needs --out DIR (the folder of the run to resume)")
-    if args.out and not (args.resume or args.force):
-        held = [name for name in ("tables.md", "tables.json") if os.path.exists(os.path.join(args.out, name))]
-        if held:  # refused before anything is evaluated or written
-            raise _Usage(
-                f"--out {args.out} already holds {' and '.join(held)} of an earlier evaluation: pass --force "
-                "to replace them, --resume to finish that evaluation, or choose another --out"
-            )
+    _check_out(args)
     try:
         runs = _policies(args)
     except (FileNotFoundError, ValueError) as e:
         raise _Usage(str(e)) from None
-    video_cell = cells[0]
-    if args.video_cell:
-        table, _, n = args.video_cell.rpartition(":")
-        table = str(Path(table).resolve()) if is_table_path(table) else table  # as the cells hold it
-        video_cell = Cell(table, int(n)) if n.isdigit() else None
-        if video_cell not in cells:
-            raise _Usage(
-                f"--video-cell {args.video_cell!r} is not an evaluated cell; evaluated: "
-                f"{[c.key for c in cells][:12]}{' ...' if len(cells) > 12 else ''}"
-            )
-    record: dict = {}
-    if args.export:
-        k = min(args.episodes, args.export_episodes or args.episodes)
-        record = {c: k for c in cells}
-    if args.video:
-        record[video_cell] = max(record.get(video_cell, 0), min(args.video_episodes, args.episodes))
-    plan = plan_shards(len(runs), cells, args.episodes, args.shard_episodes, args.seed, record)
-    env0 = runs[0][2]
+    video_cell = _video_cell(args, cells)
+    plan = plan_shards(
+        len(runs), cells, args.episodes, args.shard_episodes, args.seed, _recorded(args, cells, video_cell)
+    )
     shards_dir = os.path.join(args.out, "shards") if args.out else None
     run_key = {
         "policies": [r[3].description for r in runs],
         "envs": [asdict(r[2]) for r in runs],
         "threads": args.threads,
     }
-    resumed = []
+    resumed: list[ShardResult] = []
     if args.resume:
         try:
             resumed = load_shards(shards_dir, plan, run_key)
         except ValueError as e:
             raise _Usage(str(e)) from None
         print(f"resume: {len(resumed)} of {len(plan)} shard(s) taken from {shards_dir}")
-    todo = [s for s in plan if s.key not in {r.shard.key for r in resumed}]
-    for i, (_, pol, env, _) in enumerate(runs):
+    return _Setup(cells, numbers, runs, video_cell, plan, shards_dir, run_key, resumed)
+
+
+def _check_out(args: argparse.Namespace) -> None:
+    """The refusals of --out, --resume and --force."""
+    if args.tables == ["paper"] and not args.out:
+        raise _Usage("--tables paper needs --out DIR (tables.md and tables.json are written there)")
+    if args.resume and not args.out:
+        raise _Usage("--resume needs --out DIR (the folder of the run to resume)")
+    if args.out and not (args.resume or args.force):
+        held = [name for name in ("tables.md", "tables.json") if os.path.exists(os.path.join(args.out, name))]
+        if held:
+            raise _Usage(
+                f"--out {args.out} already holds {' and '.join(held)} of an earlier evaluation: pass --force "
+                "to replace them, --resume to finish that evaluation, or choose another --out"
+            )
+
+
+def _video_cell(args: argparse.Namespace, cells: list[Cell]) -> Cell:
+    """The cell --video-cell names (one of the evaluated), by default the first evaluated."""
+    if not args.video_cell:
+        return cells[0]
+    table, _, n = args.video_cell.rpartition(":")
+    table = str(Path(table).resolve()) if is_table_path(table) else table  # as the cells hold it
+    video_cell = Cell(table, int(n)) if n.isdigit() else None
+    if video_cell is None or video_cell not in cells:
+        raise _Usage(
+            f"--video-cell {args.video_cell!r} is not an evaluated cell; evaluated: "
+            f"{[c.key for c in cells][:12]}{' ...' if len(cells) > 12 else ''}"
+        )
+    return video_cell
+
+
+def _export_count(args: argparse.Namespace) -> int:
+    """How many of each cell's first episodes --export writes (0 without --export)."""
+    return min(args.episodes, args.export_episodes or args.episodes) if args.export else 0
+
+
+def _recorded(args: argparse.Namespace, cells: list[Cell], video_cell: Cell) -> dict[Cell, int]:
+    """The recording plan: how many of each cell's first episodes keep their motion (export, video)."""
+    record: dict[Cell, int] = {}
+    if args.export:
+        record = {c: _export_count(args) for c in cells}
+    if args.video:
+        record[video_cell] = max(record.get(video_cell, 0), min(args.video_episodes, args.episodes))
+    return record
+
+
+def _print_setup(args: argparse.Namespace, setup: _Setup) -> None:
+    for i, (_, pol, env, _) in enumerate(setup.runs):
         print(f"policy {i}{' (baseline)' if i else ''}: {pol.label}")
         options = env.body_options.describe()
         print(
@@ -416,16 +552,19 @@ def _run(args: argparse.Namespace, video_size) -> int:
             f"task variant {env.task_variant}"
         )
     print(
-        f"grid: {len(cells)} cell(s), {args.episodes} episodes of {args.episode_length} steps each, "
-        f"{len(plan)} shard(s) of <= {args.shard_episodes} episodes, {args.num_envs} envs per shard, seed {args.seed}"
-        + (f", on {args.workers} Ray worker(s)" if args.ray else ", in this process")
+        f"grid: {len(setup.cells)} cell(s), {args.episodes} episodes of {args.episode_length} steps each, "
+        f"{len(setup.plan)} shard(s) of <= {args.shard_episodes} episodes, {args.num_envs} envs per shard, "
+        f"seed {args.seed}" + (f", on {args.workers} Ray worker(s)" if args.ray else ", in this process")
     )
 
-    exported: list[dict] = []
-    video_recs: dict[int, object] = {}
-    export_k = min(args.episodes, args.export_episodes or args.episodes) if args.export else 0
 
-    def keep_recordings(r) -> None:
+def _evaluate(args: argparse.Namespace, setup: _Setup) -> _Evaluation:
+    """Run the shards not resumed, with a progress bar; export files are written as shards arrive."""
+    exported: list[dict[str, Any]] = []
+    video_recordings: dict[int, Any] = {}
+    export_k = _export_count(args)
+
+    def keep_recordings(r: ShardResult) -> None:
         """Write export files as shards arrive (bounded memory); keep the video's episodes."""
         # deferred: mujoco: heavy, loaded only where this runs (the module imports without it)
         from teamhoi.evaluation.export import episode_folder, write_episode
@@ -438,10 +577,11 @@ def _run(args: argparse.Namespace, video_size) -> int:
             if index < export_k:
                 entry = write_episode(ep.recording, episode_folder(args.export, cell.table, cell.team_size, index))
                 exported.append({"cell": cell.key, "episode": index, **entry})
-            if args.video and cell == video_cell and index < args.video_episodes:
-                video_recs[index] = ep.recording
+            if args.video and cell == setup.video_cell and index < args.video_episodes:
+                video_recordings[index] = ep.recording
             ep.recording = None
 
+    plan, resumed = setup.plan, setup.resumed
     total = sum(s.episodes for s in plan)
     t0 = time.perf_counter()
     with _progress(total, not args.no_progress) as bar:
@@ -450,10 +590,10 @@ def _run(args: argparse.Namespace, video_size) -> int:
         )
         done_shards = [len(resumed)]
 
-        def on_result(r) -> None:
+        def on_result(r: ShardResult) -> None:
             keep_recordings(r)
-            if shards_dir:
-                save_shard(shards_dir, r, run_key)
+            if setup.shards_dir:
+                save_shard(setup.shards_dir, r, setup.run_key)
             done_shards[0] += 1
             if args.ray or r.error is not None:  # local shards advance the bar episode by episode
                 bar.advance(task, r.shard.episodes)
@@ -461,32 +601,46 @@ def _run(args: argparse.Namespace, video_size) -> int:
             if r.error is not None and r.shard.index == 0:
                 log.warning("policy %d, %s: not evaluated: %s", r.shard.policy, r.shard.cell.key, r.error)
 
-        if not todo:
-            results = []
-        elif args.ray:
-            from services.evaluation.ray_pool import run_on_ray
-
-            results = run_on_ray(
-                todo,
-                [r[0] for r in runs],
-                [r[2] for r in runs],
-                args.workers,
-                address=args.ray_address,
-                torch_threads=args.threads,
-                on_result=on_result,
-            )
-        else:
-            results = run_local(
-                todo,
-                [r[1] for r in runs],
-                [r[2] for r in runs],
-                on_result=on_result,
-                progress=lambda k: bar.advance(task, k),
-            )
+        results = _run_shards(args, setup, on_result, progress=lambda k: bar.advance(task, k))
     merged = merge(plan, resumed + results)
     seconds = time.perf_counter() - t0
+    rows, episodes = _summary_rows(setup.cells, merged)
+    return _Evaluation(merged, rows, episodes, seconds, exported, video_recordings)
 
-    rows, episodes_out = [], []
+
+def _run_shards(
+    args: argparse.Namespace,
+    setup: _Setup,
+    on_result: Callable[[ShardResult], None],
+    progress: Callable[[int], None],
+) -> list[ShardResult]:
+    """The shards still to do, on Ray workers (--ray) or in this process."""
+    todo = setup.todo
+    if not todo:
+        return []
+    if args.ray:
+        from services.evaluation.ray_pool import run_on_ray
+
+        return run_on_ray(
+            todo,
+            [r[0] for r in setup.runs],
+            [r[2] for r in setup.runs],
+            args.workers,
+            address=args.ray_address,
+            torch_threads=args.threads,
+            on_result=on_result,
+        )
+    return run_local(
+        todo, [r[1] for r in setup.runs], [r[2] for r in setup.runs], on_result=on_result, progress=progress
+    )
+
+
+def _summary_rows(
+    cells: list[Cell], merged: dict[tuple[int, Cell], CellEpisodes]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """(one summary row per cell the evaluated policy ran on, every episode's metrics of those cells)."""
+    rows: list[dict[str, Any]] = []
+    episodes: list[dict[str, Any]] = []
     for c in cells:
         ce = merged[(0, c)]
         if ce.error:
@@ -494,14 +648,16 @@ def _run(args: argparse.Namespace, video_size) -> int:
         row = summarize([r.metrics for r in ce.episodes], c.team_size, c.table)
         row["seconds"] = ce.seconds
         rows.append(row)
-        episodes_out += episode_records([r.metrics for r in ce.episodes])
-    if not rows:
-        print(f"teamhoi eval: no cell could be evaluated: {merged[(0, cells[0])].error}", file=sys.stderr)
-        return 2
+        episodes += episode_records([r.metrics for r in ce.episodes])
+    return rows, episodes
+
+
+def _print_summary(args: argparse.Namespace, setup: _Setup, result: _Evaluation) -> None:
+    cells, merged = setup.cells, result.merged
     print()
-    print(format_table(rows))
+    print(format_table(result.rows))
     print(
-        f"\n{len(rows)} configuration(s) in {seconds:.1f} s. SR: success rate with a 95% "
+        f"\n{len(result.rows)} configuration(s) in {result.seconds:.1f} s. SR: success rate with a 95% "
         "Wilson interval; d: final distance (0.03 m for successes); t_coop and |J| over the episodes with a "
         "transport window ('windows'), the others left out (spec 10)."
     )
@@ -511,7 +667,11 @@ def _run(args: argparse.Namespace, video_size) -> int:
     if args.random_policy:
         print("NOTE: these are the figures of a RANDOM policy (baseline / smoke test), not of a trained one.")
 
-    settings = {
+
+def _settings(args: argparse.Namespace, setup: _Setup, seconds: float) -> dict[str, Any]:
+    """The settings tables.json and --json record (those of the evaluated policy's environment)."""
+    env0 = setup.runs[0][2]
+    return {
         "body": env0.body,
         "stage": env0.stage,
         "task_variant": env0.task_variant,
@@ -523,68 +683,87 @@ def _run(args: argparse.Namespace, video_size) -> int:
         "deterministic": bool(args.deterministic),
         "shard_episodes": args.shard_episodes,
         "runner": f"ray ({args.workers} workers)" if args.ray else "local (one process)",
-        "cells": [c.key for c in cells],
-        "paper_tables": numbers,
+        "cells": [c.key for c in setup.cells],
+        "paper_tables": setup.paper_numbers,
         "seconds": seconds,
     }
-    if args.out:
-        doc = build_document(merged, [r[3] for r in runs], numbers, None if numbers else cells, settings)
-        js, md = write_tables(doc, args.out)
-        if numbers:
-            print()
-            print(render_markdown(doc))
-        print(f"tables written to {md} and {js}")
 
-    if args.export:
-        order = {c.key: i for i, c in enumerate(cells)}
-        exported.sort(key=lambda e: (order[e["cell"]], e["episode"]))  # Ray results arrive in any order
-        manifest = os.path.join(args.export, "export.json")
-        os.makedirs(args.export, exist_ok=True)
-        with open(manifest, "w") as fh:
-            json.dump(json_safe({"policy": runs[0][3].description, "episodes": exported}), fh, indent=1)
-        print(f"export: {len(exported)} episode(s) written under {args.export} (index {manifest})")
 
-    video = None
-    if args.video:
-        if merged[(0, video_cell)].error:
-            print(f"teamhoi eval: no video: {video_cell.key} was not evaluated", file=sys.stderr)
-            return 1
-        recs = [video_recs[i] for i in sorted(video_recs)]
-        short = "random policy" if args.random_policy else f"{os.path.basename(str(runs[0][1].path))}"
-        try:
-            video = render_recordings(
-                recs,
-                args.video,
-                width=video_size[0],
-                height=video_size[1],
-                camera=args.camera,
-                layout=args.video_layout,
-                title=short,
-                episode_length=args.episode_length,
-            )
-        except RuntimeError as e:
-            print(f"teamhoi eval: {e}", file=sys.stderr)
-            return 1
-        print(
-            f"video: {video['frames']} frames of {len(recs)} episode(s) of {video_cell.key} "
-            f"({args.video_layout}, camera {args.camera}) written to {video['path']}"
+def _write_tables(args: argparse.Namespace, setup: _Setup, result: _Evaluation, settings: dict[str, Any]) -> None:
+    """--out: DIR/tables.json and DIR/tables.md (printed too for the paper's tables)."""
+    numbers = setup.paper_numbers
+    doc = build_document(result.merged, [r[3] for r in setup.runs], numbers, None if numbers else setup.cells, settings)
+    js, md = write_tables(doc, args.out)
+    if numbers:
+        print()
+        print(render_markdown(doc))
+    print(f"tables written to {md} and {js}")
+
+
+def _write_export_index(args: argparse.Namespace, setup: _Setup, result: _Evaluation) -> None:
+    """--export: DIR/export.json, the index of the episode folders written during the evaluation."""
+    order = {c.key: i for i, c in enumerate(setup.cells)}
+    exported = result.exported
+    exported.sort(key=lambda e: (order[e["cell"]], e["episode"]))  # Ray results arrive in any order
+    manifest = os.path.join(args.export, "export.json")
+    os.makedirs(args.export, exist_ok=True)
+    with open(manifest, "w") as fh:
+        json.dump(json_safe({"policy": setup.runs[0][3].description, "episodes": exported}), fh, indent=1)
+    print(f"export: {len(exported)} episode(s) written under {args.export} (index {manifest})")
+
+
+def _write_video(
+    args: argparse.Namespace, setup: _Setup, result: _Evaluation, video_size: tuple[int, int]
+) -> dict[str, Any] | None:
+    """--video: the MP4 of the video cell's episodes; None (said on stderr) when it cannot be made."""
+    video_cell = setup.video_cell
+    if result.merged[(0, video_cell)].error:
+        print(f"teamhoi eval: no video: {video_cell.key} was not evaluated", file=sys.stderr)
+        return None
+    recs = [result.video_recordings[i] for i in sorted(result.video_recordings)]
+    short = "random policy" if args.random_policy else f"{os.path.basename(str(setup.runs[0][1].path))}"
+    try:
+        video = render_recordings(
+            recs,
+            args.video,
+            width=video_size[0],
+            height=video_size[1],
+            camera=args.camera,
+            layout=args.video_layout,
+            title=short,
+            episode_length=args.episode_length,
         )
+    except RuntimeError as e:
+        print(f"teamhoi eval: {e}", file=sys.stderr)
+        return None
+    print(
+        f"video: {video['frames']} frames of {len(recs)} episode(s) of {video_cell.key} "
+        f"({args.video_layout}, camera {args.camera}) written to {video['path']}"
+    )
+    return video
 
-    if args.json:
-        doc = {
-            "policy": runs[0][3].description,
-            "baselines": [r[3].description for r in runs[1:]],
-            "settings": settings
-            | {
-                "team_sizes": sorted({c.team_size for c in cells}),
-                "tables": list(dict.fromkeys(c.table for c in cells)),
-            },
-            "results": rows,
-            "episodes": episodes_out,
-            "video": None if video is None else {"path": video["path"], "frames": video["frames"]},
-        }
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(json_safe(doc), fh, indent=1)
-        print(f"results written to {args.json}")
-    return 0
+
+def _write_json(
+    args: argparse.Namespace,
+    setup: _Setup,
+    result: _Evaluation,
+    settings: dict[str, Any],
+    video: dict[str, Any] | None,
+) -> None:
+    cells = setup.cells
+    doc = {
+        "policy": setup.runs[0][3].description,
+        "baselines": [r[3].description for r in setup.runs[1:]],
+        "settings": settings
+        | {
+            "team_sizes": sorted({c.team_size for c in cells}),
+            "tables": list(dict.fromkeys(c.table for c in cells)),
+        },
+        "results": result.rows,
+        "episodes": result.episodes,
+        "video": None if video is None else {"path": video["path"], "frames": video["frames"]},
+    }
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+    with open(args.json, "w") as fh:
+        json.dump(json_safe(doc), fh, indent=1)
+    print(f"results written to {args.json}")
