@@ -39,6 +39,7 @@ import argparse
 import json
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -192,16 +193,42 @@ def bench_threads(requested: int | None, trainer: str) -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
+@dataclass
+class _Figures:
+    """The formation ratios of the trained policy and of the weights compared with it."""
+
+    weights_kind: str  # which weights the run's product is (TrainerCore.trained_weights)
+    averaged: bool  # the learner kept a Polyak average of the iterates
+    rows: list[dict]  # one per (team size, table), deterministic actions
+    by_n: dict[int, float]  # mean ratio over the tables, per team size: the pass figure
+    final_by_n: dict[int, float] | None  # the final averaged weights (when a snapshot was selected)
+    last_by_n: dict[int, float] | None  # the last iterate's weights (when it is not the product)
+    sampled_by_n: dict[int, float]  # the product's weights with sampled actions
+
+
 def run(args: argparse.Namespace) -> int:
     # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     import torch
 
-    from teamhoi.train.loop import build_trainer, run_iterations, write_config
-
     threads = bench_threads(args.threads, args.trainer)
     torch.set_num_threads(threads)
     out = Path(args.output or f"runs/bench_mover_{args.advantage_norm}")
-    overrides = [
+    cfg = load_config("mover_formation", overrides=_overrides(args, out, threads))
+    trainer, train_s = _train(args, cfg, out)
+    figures = _evaluate_trained(args, cfg, trainer)
+    _print_figures(args, cfg, trainer, train_s, figures)
+    _write_eval_json(out / "eval.json", cfg, trainer, train_s, figures)
+    plot_ratios(figures.rows, out / "formation_ratio.png", f"mover formation, advantage_norm={cfg.advantage_norm}")
+    print(f"learning curves: {out / 'learning_curves.png'}; ratios: {out / 'formation_ratio.png'}")
+    by_n = figures.by_n
+    min_trained = min(by_n[n] for n in TRAINED_SIZES)
+    print(f"mover formation: min trained {min_trained:.3f}, zero-shot 8 {by_n[ZERO_SHOT]:.3f}")
+    return 0
+
+
+def _overrides(args: argparse.Namespace, out: Path, threads: int) -> list[str]:
+    """The bench's settings over the mover_formation preset, then the user's --set."""
+    return [
         f"advantage_norm={args.advantage_norm}",
         f"seed={args.seed}",
         f"output_dir={out}",
@@ -211,7 +238,15 @@ def run(args: argparse.Namespace) -> int:
         # torch_threads=1 silently overrode --threads
         f"torch_threads={threads}",
     ] + list(args.overrides)
-    cfg = load_config("mover_formation", overrides=overrides)
+
+
+def _train(args: argparse.Namespace, cfg, out: Path):
+    """(the closed trainer, its training seconds) after training within the budget."""
+    # deferred: torch: heavy, loaded only where this runs (the module imports without it)
+    import torch
+
+    from teamhoi.train.loop import build_trainer, run_iterations, write_config
+
     if args.budget_agent_steps < 1:
         raise SystemExit(f"--budget-agent-steps must be >= 1, got {args.budget_agent_steps}")
     per_iteration = sum(n * e for n, _, e in cfg.envs.group_envs()) * cfg.ppo.horizon
@@ -222,11 +257,10 @@ def run(args: argparse.Namespace) -> int:
     logger = TrainLogger(out, max_it, start_iteration=0, tracker=open_tracker(cfg, out))
     t0 = time.perf_counter()
     trainer = build_trainer(cfg, pipelined=args.trainer == "pipelined")
-    groups = trainer.groups
     logger.print(
         f"bench mover-formation: budget {args.budget_agent_steps} agent-steps ({max_it} iterations of "
         f"{per_iteration})" + (f" or {args.minutes} min" if args.minutes else "") + f", trainer {args.trainer} "
-        f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {groups}, "
+        f"(max_policy_lag {cfg.max_policy_lag}), advantage_norm={cfg.advantage_norm}, groups {trainer.groups}, "
         f"threads {torch.get_num_threads()} per process, output {out}"
     )
     try:
@@ -238,26 +272,32 @@ def run(args: argparse.Namespace) -> int:
     finally:
         logger.close(plot=True)
         trainer.close()
+    return trainer, train_s
+
+
+def _evaluate_trained(args: argparse.Namespace, cfg, trainer) -> _Figures:
+    """The trained policy's ratios at every size (zero-shot 8 included), and those of the weights
+    compared with it, all on the same spawns (same seed)."""
     eval_sizes = list(TRAINED_SIZES) + [ZERO_SHOT]
+    seed = cfg.seed + 12345
     averaged = trainer.learner.average is not None
     # The figure is the trained policy's, what a checkpoint's user evaluates: the snapshot
     # `select_best_window` kept (judged on training episodes only, teamhoi.train.selection),
     # else the Polyak average of the iterates when shaping.policy_average_decay > 0, else the
     # last weights.
     weights, weights_kind = trainer.trained_weights()
-    results = evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=cfg.seed + 12345)
-    rows, by_n = summarise(results, cfg.envs.tables)
+    rows, by_n = summarise(evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=seed), cfg.envs.tables)
     final_by_n = last_by_n = None
     if weights_kind == "selected" and averaged:
         # The same episodes with the run's final averaged weights, for the comparison.
         _, final_by_n = summarise(
-            evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs, seed=cfg.seed + 12345),
+            evaluate(cfg, trainer.learner.evaluation_state_dict(), eval_sizes, args.eval_envs, seed=seed),
             cfg.envs.tables,
         )
     if averaged or weights_kind == "selected":
         # The same episodes (same seed) with the last iterate's weights, for the comparison.
         _, last_by_n = summarise(
-            evaluate(cfg, trainer.learner.inference_state_dict(), eval_sizes, args.eval_envs, seed=cfg.seed + 12345),
+            evaluate(cfg, trainer.learner.inference_state_dict(), eval_sizes, args.eval_envs, seed=seed),
             cfg.envs.tables,
         )
     # The same spawns with actions SAMPLED from the evaluated policy's Gaussian (the policy PPO
@@ -265,65 +305,69 @@ def run(args: argparse.Namespace) -> int:
     # policy, one that can settle where sampling keeps improving the formation (measured,
     # docs/results/README.md), so both figures are reported.
     _, sampled_by_n = summarise(
-        evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=cfg.seed + 12345, deterministic=False), cfg.envs.tables
+        evaluate(cfg, weights, eval_sizes, args.eval_envs, seed=seed, deterministic=False), cfg.envs.tables
     )
+    return _Figures(weights_kind, averaged, rows, by_n, final_by_n, last_by_n, sampled_by_n)
+
+
+def _print_figures(args: argparse.Namespace, cfg, trainer, train_s: float, figures: _Figures) -> None:
     selector = trainer.selector
     print(
         f"\ntrained {trainer.iteration_count} iterations, {trainer.samples} agent-steps in {train_s / 60:.1f} min "
         f"(trainer {args.trainer}); evaluation: {args.eval_envs} envs per (n, table), deterministic policy"
-        + (f", weights averaged over iterations (decay {cfg.shaping.policy_average_decay})" if averaged else "")
+        + (f", weights averaged over iterations (decay {cfg.shaping.policy_average_decay})" if figures.averaged else "")
         + (
             f"; selected snapshot of iteration {selector.best_iteration} (training-window score "
             f"{selector.best_score:.3f}, window {selector.window})"
-            if weights_kind == "selected"
+            if figures.weights_kind == "selected"
             else ""
         )
     )
     print(f"{'n':>3} {'table':>10} {'r_form_end':>10} {'best':>6} {'ratio':>6} {'episodes':>8}")
-    for r in rows:
+    for r in figures.rows:
         print(
             f"{r['team_size']:>3} {r['table']:>10} {r['final/r_form']:>10.3f} {r['best_r_form']:>6.3f} "
             f"{r['ratio']:>6.3f} {r['num_episodes']:>8}"
         )
-    print("mean ratio over tables: " + ", ".join(f"n={n}: {v:.3f}" for n, v in by_n.items()))
-    if final_by_n is not None:
+    print("mean ratio over tables: " + ", ".join(f"n={n}: {v:.3f}" for n, v in figures.by_n.items()))
+    if figures.final_by_n is not None:
+        final_by_n = figures.final_by_n
         print(
             "final averaged weights instead (same episodes): "
             + ", ".join(f"n={n}: {v:.3f}" for n, v in final_by_n.items())
             + f" | min trained {min(final_by_n[n] for n in TRAINED_SIZES):.3f}"
         )
-    if last_by_n is not None:
+    if figures.last_by_n is not None:
         print(
             "last iterate's weights instead (same episodes): "
-            + ", ".join(f"n={n}: {v:.3f}" for n, v in last_by_n.items())
+            + ", ".join(f"n={n}: {v:.3f}" for n, v in figures.last_by_n.items())
         )
     print(
         "sampled actions instead (the policy as trained, same spawns): "
-        + ", ".join(f"n={n}: {v:.3f}" for n, v in sampled_by_n.items())
+        + ", ".join(f"n={n}: {v:.3f}" for n, v in figures.sampled_by_n.items())
     )
-    with open(out / "eval.json", "w") as fh:
+
+
+def _write_eval_json(path: Path, cfg, trainer, train_s: float, figures: _Figures) -> None:
+    selector = trainer.selector
+    with open(path, "w") as fh:
         json.dump(
             {
-                "rows": rows,
-                "mean_ratio_by_team_size": by_n,
+                "rows": figures.rows,
+                "mean_ratio_by_team_size": figures.by_n,
                 "iterations": trainer.iteration_count,
                 "samples": trainer.samples,
                 "train_seconds": train_s,
                 "advantage_norm": cfg.advantage_norm,
                 "policy_average_decay": cfg.shaping.policy_average_decay,
-                "weights": weights_kind,
+                "weights": figures.weights_kind,
                 "select_best_window": cfg.shaping.select_best_window,
                 "selected_iteration": selector.best_iteration if selector is not None else None,
                 "selected_score": selector.best_score if selector is not None else None,
-                "final_average_mean_ratio_by_team_size": final_by_n,
-                "last_iterate_mean_ratio_by_team_size": last_by_n,
-                "sampled_mean_ratio_by_team_size": sampled_by_n,
+                "final_average_mean_ratio_by_team_size": figures.final_by_n,
+                "last_iterate_mean_ratio_by_team_size": figures.last_by_n,
+                "sampled_mean_ratio_by_team_size": figures.sampled_by_n,
             },
             fh,
             indent=1,
         )
-    plot_ratios(rows, out / "formation_ratio.png", f"mover formation, advantage_norm={cfg.advantage_norm}")
-    print(f"learning curves: {out / 'learning_curves.png'}; ratios: {out / 'formation_ratio.png'}")
-    min_trained = min(by_n[n] for n in TRAINED_SIZES)
-    print(f"mover formation: min trained {min_trained:.3f}, zero-shot 8 {by_n[ZERO_SHOT]:.3f}")
-    return 0
