@@ -330,19 +330,37 @@ def _sync_run_level(cfg: TrainConfig) -> None:
 
 
 def _validate_cross_fields(cfg: TrainConfig) -> None:
-    """Constraints that involve more than one field."""
-    e, n, a, s = cfg.envs, cfg.network, cfg.amp, cfg.shaping
+    """Constraints that involve more than one field, checked in this order (the first broken
+    one is the error raised)."""
+    _check_values_from(cfg)
+    _check_team_sizes_and_tables(cfg.envs)
+    _check_team_size_share(cfg.envs)
+    _check_total_envs(cfg.envs)
+    _check_body_shaping(cfg.envs, cfg.shaping)
+    _check_network(cfg.envs, cfg.network)
+    _check_group_addresses(cfg)
+    _check_amp(cfg)
+    _warn_whole_batch_minibatch(cfg)
+
+
+def _check_values_from(cfg: TrainConfig) -> None:
     if cfg.ppo.values_from == "learner" and cfg.max_policy_lag != 0:
         # The learner's critic is the one that sampled only for chunks of its own version.
         raise ConfigError(
             f"ppo.values_from='learner' needs max_policy_lag 0 (got {cfg.max_policy_lag}): a chunk of an older "
             "policy version would get a newer critic's values; allowed: max_policy_lag=0, or ppo.values_from=sampler"
         )
+
+
+def _check_team_sizes_and_tables(e: EnvGroupsConfig) -> None:
     if len(set(e.team_sizes)) != len(e.team_sizes):
         raise ConfigError(f"envs.team_sizes: duplicate team sizes in {e.team_sizes}")
     _check_tables(e)  # first: it makes table files' paths absolute, so duplicates compare equal
     if len(set(e.tables)) != len(e.tables):
         raise ConfigError(f"envs.tables: duplicate tables in {e.tables}")
+
+
+def _check_team_size_share(e: EnvGroupsConfig) -> None:
     if e.team_size_share is not None:
         if len(e.team_size_share) != len(e.team_sizes):
             raise ConfigError(
@@ -360,25 +378,33 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             "envs.team_size_draw='per_reset' lets the episode lengths set it; allowed: null with "
             "per_reset, or envs.team_size_draw='fixed'"
         )
-    if e.total_envs is not None:
-        if e.agents_per_group is not None:
-            raise ConfigError(
-                f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "
-                "size the groups; allowed: one of them, the other null"
-            )
-        groups = len(e.team_sizes) * len(e.tables)  # every group needs one environment
-        if e.total_envs < groups:
-            raise ConfigError(
-                f"envs.total_envs: {e.total_envs} is fewer than the {groups} (team size, table) groups; "
-                f"allowed: at least {groups}, or null"
-            )
-        empty = [(n, t) for n, t, envs in e.group_envs() if envs == 0]
-        if empty:
-            raise ConfigError(
-                f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
-                f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
-                "every (team size, table) group at least one"
-            )
+
+
+def _check_total_envs(e: EnvGroupsConfig) -> None:
+    if e.total_envs is None:
+        return
+    if e.agents_per_group is not None:
+        raise ConfigError(
+            f"envs.total_envs: {e.total_envs} and envs.agents_per_group {e.agents_per_group} both "
+            "size the groups; allowed: one of them, the other null"
+        )
+    groups = len(e.team_sizes) * len(e.tables)  # every group needs one environment
+    if e.total_envs < groups:
+        raise ConfigError(
+            f"envs.total_envs: {e.total_envs} is fewer than the {groups} (team size, table) groups; "
+            f"allowed: at least {groups}, or null"
+        )
+    empty = [(n, t) for n, t, envs in e.group_envs() if envs == 0]
+    if empty:
+        raise ConfigError(
+            f"envs.team_size_share: {e.team_size_share} leaves the groups {empty} of "
+            f"envs.total_envs={e.total_envs} without an environment; allowed: shares that give "
+            "every (team size, table) group at least one"
+        )
+
+
+def _check_body_shaping(e: EnvGroupsConfig, s: ShapingConfig) -> None:
+    """The shaping mechanisms that only some bodies support."""
     body = body_kind(e.body)
     planar = [k for k, b in BODIES.items() if b.planar_actions]
     if s.team_noise_frame == "table" and not body.planar_actions:
@@ -394,6 +420,9 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             f"({', '.join(mirrored)}; the {e.body}'s is not implemented), got envs.body={e.body!r}; "
             "allowed: false, or envs.body " + " / ".join(repr(k) for k in mirrored)
         )
+
+
+def _check_network(e: EnvGroupsConfig, n: NetworkConfig) -> None:
     largest = max(e.team_sizes + e.eval_team_sizes)
     if n.max_team_size < largest:
         raise ConfigError(
@@ -407,14 +436,21 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             f"envs.task_variant: {e.task_variant!r} does not match network.architecture="
             f"{n.architecture!r}; allowed: both 'coohoi_star' (spec 11) or both 'teamhoi'"
         )
-    for key, group in (("learner.group_address", cfg.learner), ("amp.group_address", a)):
+
+
+def _check_group_addresses(cfg: TrainConfig) -> None:
+    for key, group in (("learner.group_address", cfg.learner), ("amp.group_address", cfg.amp)):
         problem = group_address_problem(group.group_address)
         if problem:
             raise ConfigError(
                 f"{key}: {group.group_address!r} {problem}; allowed: null (local followers) or "
                 "HOST:PORT with a port in [1, 65535]"
             )
-    if a.enabled and not body.has_amp:
+
+
+def _check_amp(cfg: TrainConfig) -> None:
+    e, a = cfg.envs, cfg.amp
+    if a.enabled and not body_kind(e.body).has_amp:
         raise ConfigError(
             f"amp.enabled: True is not allowed with envs.body={e.body!r} (the {e.body} has no AMP "
             "features); allowed values: False"
@@ -424,8 +460,11 @@ def _validate_cross_fields(cfg: TrainConfig) -> None:
             p = cfg.motion_path(getattr(a, key))
             if not p.exists():
                 raise ConfigError(f"amp.{key}: motion set {str(p)!r} does not exist")
+
+
+def _warn_whole_batch_minibatch(cfg: TrainConfig) -> None:
     rows = cfg.ppo.minibatch_unit == "env_rows"
-    samples = cfg.ppo.horizon * sum((1 if rows else n) * envs for n, _, envs in e.group_envs())
+    samples = cfg.ppo.horizon * sum((1 if rows else n) * envs for n, _, envs in cfg.envs.group_envs())
     step = cfg.ppo_step_minibatch()
     if step > samples:
         # A preset run with fewer environments than the paper's (a CPU box): the whole batch
