@@ -429,16 +429,7 @@ def render_recordings(
     # deferred: imageio: heavy, loaded only where this runs (the module imports without it)
     import imageio.v2 as imageio
 
-    if not recordings:
-        raise ValueError("render_recordings needs at least one recording")
-    if layout not in LAYOUTS:
-        raise ValueError(f"layout must be one of {list(LAYOUTS)}, got {layout!r}")
-    if not (math.isfinite(hold_s) and hold_s >= 0):
-        raise ValueError(f"hold_s must be a number of seconds >= 0, got {hold_s!r}")
-    first = recordings[0]
-    scene = (first.team_size, first.table, first.body)
-    if any((r.team_size, r.table, r.body) != scene for r in recordings):
-        raise ValueError("render_recordings: every recording must be of the same team size, table and body")
+    scene = _check_recordings(recordings, layout, hold_s)
     n, table, _ = scene
     rows, cols = _grid(len(recordings)) if layout == "tile" else (1, 1)
     tw, th = width // cols, height // rows
@@ -449,56 +440,12 @@ def render_recordings(
     head = (title + " | " if title else "") + f"n={n} | {table}"
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    frames = 0
     try:
         with imageio.get_writer(str(out), fps=fps, codec="libx264", macro_block_size=1) as writer:
             if layout == "sequence":
-                ended: list[bool] = []
-                for k, rec in enumerate(recordings):
-                    renderers[0].reset_camera()
-                    for t in range(rec.num_frames):
-                        last = t == rec.num_frames - 1
-                        img = renderers[0].render(rec.qpos[t], rec.target)
-                        shown = ended + [bool(rec.metrics.get("success"))] if last else ended
-                        lines = [
-                            head,
-                            f"episode {k + 1}/{len(recordings)} | step {t}/{rec.num_frames - 1}",
-                            _sr_text(shown) + (f" | {outcomes[k]}" if last else ""),
-                        ]
-                        frame = draw_caption(img, lines)
-                        writer.append_data(frame)
-                        frames += 1
-                    held = draw_outcome(frame, outcome_text(outcomes[k], rec.metrics), outcomes[k])
-                    for _ in range(hold):
-                        writer.append_data(held)
-                    frames += hold
-                    ended.append(bool(rec.metrics.get("success")))
+                frames = _write_sequence(writer, recordings, renderers[0], outcomes, head, hold)
             else:
-                T = max(r.num_frames for r in recordings)
-                canvas = np.zeros((rows * th, cols * tw, 3), dtype=np.uint8)
-                latest: list[np.ndarray | None] = [None] * len(recordings)  # each tile's latest render
-                for t in range(T + (1 if hold else 0)):
-                    holding = t == T  # the hold: every tile's last frame with its outcome, written once
-                    ended = [bool(r.metrics.get("success")) for r in recordings if min(t, T - 1) >= r.num_frames - 1]
-                    for k, (rec, ren) in enumerate(zip(recordings, renderers)):
-                        if not holding:
-                            latest[k] = ren.render(rec.qpos[min(t, rec.num_frames - 1)], rec.target)
-                        img = latest[k]
-                        label = [f"episode {k + 1}" + (f": {outcomes[k]}" if t >= rec.num_frames - 1 else "")]
-                        tile = draw_caption(img, label, bottom=True)
-                        if holding:
-                            tile = draw_outcome(
-                                tile,
-                                outcomes[k] if len(recordings) > 1 else outcome_text(outcomes[k], rec.metrics),
-                                outcomes[k],
-                            )
-                        r_, c_ = divmod(k, cols)
-                        canvas[r_ * th : (r_ + 1) * th, c_ * tw : (c_ + 1) * tw] = tile
-                    banner = [f"{head} | step {min(t, T - 1)}/{T - 1}", _sr_text(ended)]
-                    frame = draw_caption(canvas, banner)
-                    for _ in range(hold if holding else 1):
-                        writer.append_data(frame)
-                    frames += hold if holding else 1
+                frames = _write_tiles(writer, recordings, renderers, outcomes, head, hold, (rows, cols), (tw, th))
     finally:
         for ren in renderers:
             ren.close()
@@ -512,3 +459,91 @@ def render_recordings(
         "hold_frames": hold,
         "outcomes": outcomes,
     }
+
+
+def _check_recordings(recordings: list[Any], layout: str, hold_s: float) -> tuple[int, str, str]:
+    """The recordings' one scene (team size, table, body); ValueError for arguments no video is made of."""
+    if not recordings:
+        raise ValueError("render_recordings needs at least one recording")
+    if layout not in LAYOUTS:
+        raise ValueError(f"layout must be one of {list(LAYOUTS)}, got {layout!r}")
+    if not (math.isfinite(hold_s) and hold_s >= 0):
+        raise ValueError(f"hold_s must be a number of seconds >= 0, got {hold_s!r}")
+    first = recordings[0]
+    scene = (first.team_size, first.table, first.body)
+    if any((r.team_size, r.table, r.body) != scene for r in recordings):
+        raise ValueError("render_recordings: every recording must be of the same team size, table and body")
+    return scene
+
+
+def _write_sequence(
+    writer: Any, recordings: list[Any], renderer: SceneRenderer, outcomes: list[str], head: str, hold: int
+) -> int:
+    """The "sequence" layout: one episode after another, each held `hold` frames with its
+    outcome; returns the frames written."""
+    frames = 0
+    ended: list[bool] = []
+    for k, rec in enumerate(recordings):
+        renderer.reset_camera()
+        for t in range(rec.num_frames):
+            last = t == rec.num_frames - 1
+            img = renderer.render(rec.qpos[t], rec.target)
+            shown = ended + [bool(rec.metrics.get("success"))] if last else ended
+            lines = [
+                head,
+                f"episode {k + 1}/{len(recordings)} | step {t}/{rec.num_frames - 1}",
+                _sr_text(shown) + (f" | {outcomes[k]}" if last else ""),
+            ]
+            frame = draw_caption(img, lines)
+            writer.append_data(frame)
+            frames += 1
+        held = draw_outcome(frame, outcome_text(outcomes[k], rec.metrics), outcomes[k])
+        for _ in range(hold):
+            writer.append_data(held)
+        frames += hold
+        ended.append(bool(rec.metrics.get("success")))
+    return frames
+
+
+def _write_tiles(
+    writer: Any,
+    recordings: list[Any],
+    renderers: list[SceneRenderer],
+    outcomes: list[str],
+    head: str,
+    hold: int,
+    grid: tuple[int, int],
+    tile_size: tuple[int, int],
+) -> int:
+    """The "tile" layout: the episodes side by side on a (rows, cols) grid of (width, height)
+    tiles, each showing its last frame once it ended, all held `hold` frames with their outcomes
+    after the longest; returns the frames written."""
+    rows, cols = grid
+    tw, th = tile_size
+    frames = 0
+    T = max(r.num_frames for r in recordings)
+    canvas = np.zeros((rows * th, cols * tw, 3), dtype=np.uint8)
+    latest: list[np.ndarray | None] = [None] * len(recordings)  # each tile's latest render
+    for t in range(T + (1 if hold else 0)):
+        holding = t == T  # the hold: every tile's last frame with its outcome, written once
+        ended = [bool(r.metrics.get("success")) for r in recordings if min(t, T - 1) >= r.num_frames - 1]
+        for k, (rec, ren) in enumerate(zip(recordings, renderers)):
+            if not holding:
+                latest[k] = ren.render(rec.qpos[min(t, rec.num_frames - 1)], rec.target)
+            img = latest[k]
+            label = [f"episode {k + 1}" + (f": {outcomes[k]}" if t >= rec.num_frames - 1 else "")]
+            tile = draw_caption(img, label, bottom=True)
+            if holding:
+                tile = draw_outcome(
+                    tile,
+                    outcomes[k] if len(recordings) > 1 else outcome_text(outcomes[k], rec.metrics),
+                    outcomes[k],
+                )
+            r_, c_ = divmod(k, cols)
+            canvas[r_ * th : (r_ + 1) * th, c_ * tw : (c_ + 1) * tw] = tile
+        banner = [f"{head} | step {min(t, T - 1)}/{T - 1}", _sr_text(ended)]
+        frame = draw_caption(canvas, banner)
+        for _ in range(hold if holding else 1):
+            writer.append_data(frame)
+        frames += hold if holding else 1
+    return frames
