@@ -108,86 +108,10 @@ def build_document(
 ) -> dict[str, Any]:
     """The tables.json document (module docstring). `table_numbers`: paper tables to lay out;
     `custom_cells`: a plain grid instead (one row per cell, no paper columns)."""
-    cells_out = []
-    for (p, cell), ce in sorted(merged.items(), key=lambda kv: (kv[0][0], kv[0][1])):
-        s = None if ce.error else summarize([r.metrics for r in ce.episodes], cell.team_size, cell.table)
-        cells_out.append(
-            {
-                "policy": p,
-                "table": cell.table,
-                "team_size": cell.team_size,
-                "error": ce.error,
-                "seconds": ce.seconds,
-                "summary": s,
-            }
-        )
-    tables = []
-    for number in table_numbers or []:
-        pt = PAPER_TABLES[number]
-        rows = []
-        for section in pt.sections:
-            for n in section.team_sizes:
-                shape_cells = [Cell(t, n) for t in section.tables()]
-                lines = [("all", shape_cells)] + [(c.table, [c]) for c in shape_cells]
-                for shape, cs in lines:
-                    if not all((0, c) in merged for c in cs):
-                        continue  # filtered out by --cells (a pooled line needs all three shapes)
-                    per_policy = []
-                    for p, col in enumerate(policies):
-                        got = [merged.get((p, c)) for c in cs]
-                        if shape == "all":
-                            summary, error = _pooled(got, n, f"{section.condition} (3 shapes)")
-                        else:
-                            summary = (
-                                None
-                                if got[0] is None or got[0].error
-                                else summarize([r.metrics for r in got[0].episodes], n, cs[0].table)
-                            )
-                            error = "not evaluated" if got[0] is None else got[0].error
-                        paper = {}
-                        if shape == "all" and col.paper_method:
-                            paper = reported(number, col.paper_method, section.condition, n)
-                        per_policy.append(
-                            {
-                                "policy": p,
-                                "episodes": None if summary is None else summary["episodes"],
-                                "error": error,
-                                "ours": metric_values(summary),
-                                "paper": {m: paper.get(m) for m in METRICS},
-                            }
-                        )
-                    rows.append(_row(section, n, shape, number, per_policy))
-        tables.append({"number": number, "title": pt.title, "metrics": list(pt.metrics), "rows": rows})
+    cells_out = _cell_entries(merged)
+    tables = [_paper_table(number, merged, policies) for number in table_numbers or []]
     if custom_cells:
-        rows = []
-        for c in custom_cells:
-            per_policy = []
-            for p in range(len(policies)):
-                ce = merged.get((p, c))
-                summary = (
-                    None
-                    if ce is None or ce.error
-                    else summarize([r.metrics for r in ce.episodes], c.team_size, c.table)
-                )
-                per_policy.append(
-                    {
-                        "policy": p,
-                        "episodes": None if summary is None else summary["episodes"],
-                        "error": None if ce is None else ce.error,
-                        "ours": metric_values(summary),
-                        "paper": {m: None for m in METRICS},
-                    }
-                )
-            rows.append(
-                {
-                    "paper_table": None,
-                    "condition": "custom",
-                    "team_size": c.team_size,
-                    "shape": c.table,
-                    "policies": per_policy,
-                }
-            )
-        tables.append({"number": None, "title": "Evaluated configurations", "metrics": list(METRICS), "rows": rows})
+        tables.append(_custom_table(custom_cells, merged, len(policies)))
     return {
         "format": FORMAT,
         "paper_source": paper_source(),
@@ -201,6 +125,106 @@ def build_document(
         "cells": cells_out,
         "tables": tables,
     }
+
+
+def _cell_entries(merged: dict[tuple[int, Cell], CellEpisodes]) -> list[dict[str, Any]]:
+    """The document's "cells": every (policy, cell) in policy then cell order, with its summary."""
+    cells_out = []
+    for (p, cell), ce in sorted(merged.items(), key=lambda kv: (kv[0][0], kv[0][1])):
+        s = None if ce.error else summarize([r.metrics for r in ce.episodes], cell.team_size, cell.table)
+        cells_out.append(
+            {
+                "policy": p,
+                "table": cell.table,
+                "team_size": cell.team_size,
+                "error": ce.error,
+                "seconds": ce.seconds,
+                "summary": s,
+            }
+        )
+    return cells_out
+
+
+def _policy_entry(p: int, summary: dict | None, error: str | None, paper: dict[str, Any]) -> dict[str, Any]:
+    """One policy's figures on one row: this run's (with intervals) and the paper's."""
+    return {
+        "policy": p,
+        "episodes": None if summary is None else summary["episodes"],
+        "error": error,
+        "ours": metric_values(summary),
+        "paper": {m: paper.get(m) for m in METRICS},
+    }
+
+
+def _paper_table(
+    number: int, merged: dict[tuple[int, Cell], CellEpisodes], policies: list[PolicyColumn]
+) -> dict[str, Any]:
+    """One paper table: per condition and team size the pooled line, then one line per shape."""
+    pt = PAPER_TABLES[number]
+    rows = []
+    for section in pt.sections:
+        for n in section.team_sizes:
+            shape_cells = [Cell(t, n) for t in section.tables()]
+            lines = [("all", shape_cells)] + [(c.table, [c]) for c in shape_cells]
+            for shape, cs in lines:
+                if not all((0, c) in merged for c in cs):
+                    continue  # filtered out by --cells (a pooled line needs all three shapes)
+                per_policy = [
+                    _paper_line_entry(number, section, shape, cs, p, col, merged) for p, col in enumerate(policies)
+                ]
+                rows.append(_row(section, n, shape, number, per_policy))
+    return {"number": number, "title": pt.title, "metrics": list(pt.metrics), "rows": rows}
+
+
+def _paper_line_entry(
+    number: int,
+    section: Section,
+    shape: str,
+    cs: list[Cell],
+    p: int,
+    col: PolicyColumn,
+    merged: dict[tuple[int, Cell], CellEpisodes],
+) -> dict[str, Any]:
+    """Policy p's entry on a paper table's line: the shapes `cs` pooled ("all", with the
+    paper's figure when the policy has a paper method) or one shape."""
+    n = cs[0].team_size
+    got = [merged.get((p, c)) for c in cs]
+    if shape == "all":
+        summary, error = _pooled(got, n, f"{section.condition} (3 shapes)")
+    else:
+        summary = (
+            None if got[0] is None or got[0].error else summarize([r.metrics for r in got[0].episodes], n, cs[0].table)
+        )
+        error = "not evaluated" if got[0] is None else got[0].error
+    paper = {}
+    if shape == "all" and col.paper_method:
+        paper = reported(number, col.paper_method, section.condition, n)
+    return _policy_entry(p, summary, error, paper)
+
+
+def _custom_table(
+    custom_cells: list[Cell], merged: dict[tuple[int, Cell], CellEpisodes], num_policies: int
+) -> dict[str, Any]:
+    """The plain grid: one row per cell, no paper figures."""
+    rows = []
+    for c in custom_cells:
+        per_policy = []
+        for p in range(num_policies):
+            ce = merged.get((p, c))
+            summary = (
+                None if ce is None or ce.error else summarize([r.metrics for r in ce.episodes], c.team_size, c.table)
+            )
+            per_policy.append(_policy_entry(p, summary, None if ce is None else ce.error, {}))
+        rows.append(
+            {
+                "paper_table": None,
+                "condition": "custom",
+                "team_size": c.team_size,
+                "shape": c.table,
+                "policies": per_policy,
+            }
+        )
+    return {"number": None, "title": "Evaluated configurations", "metrics": list(METRICS), "rows": rows}
 
 
 NOT_REPORTED = "n.r."
