@@ -36,6 +36,7 @@ import threading
 import time
 import urllib.parse
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -128,9 +129,29 @@ def secret_values(directory: Path) -> list[str]:
     return out
 
 
+class KillOrder:
+    """Which service the chaos kills next: rounds in which every candidate is picked once, in
+    a random order. A plain random pick per kill can miss a service for a whole run (seed 0
+    never picked the learner in its first 17 kills), so a 10-minute run would not show that
+    service coming back. A candidate with no running container at its turn (still
+    restarting) keeps its place in the round and is taken at a later kill."""
+
+    def __init__(self, services: list[str], rng: random.Random):
+        self.services, self.rng = list(services), rng
+        self.pending: list[str] = []
+
+    def next(self, has_running: Callable[[str], bool]) -> str | None:
+        if not self.pending:
+            self.pending = self.rng.sample(self.services, len(self.services))
+        for i, service in enumerate(self.pending):
+            if has_running(service):
+                return self.pending.pop(i)
+        return None  # every remaining one is down at the moment: try again at the next kill
+
+
 class Chaos(threading.Thread):
-    """Every `every_s` seconds, SIGKILL one running container picked at random among the
-    candidates: the container's init process, from the host. Its PID namespace goes with it
+    """Every `every_s` seconds, SIGKILL one running container of the next service in the
+    KillOrder (a random container of it): the container's init process, from the host. Its PID namespace goes with it
     (the kernel kills every process of the container at once, as a crash would), the engine
     sees exit 137, and the restart policy applies. Not `docker kill`: the engine takes that
     for an operator's stop and the restart policy ignores the container (Docker 20.10, seen
@@ -140,15 +161,19 @@ class Chaos(threading.Thread):
         super().__init__(daemon=True)
         self.compose, self.every_s, self.services = compose, every_s, services
         self.rng = random.Random(seed)
+        self.order = KillOrder(services, self.rng)
         self.stop = threading.Event()
         self.kills: list[tuple[float, str]] = []
 
     def run(self) -> None:
         while not self.stop.wait(self.every_s):
-            service = self.rng.choice(self.services)
+            service = self.order.next(lambda s: bool(self.compose.containers(s, all_=False)))
+            if service is None:
+                continue
             running = self.compose.containers(service, all_=False)
             if not running:
-                continue  # down at the moment (restarting, or ended): pick again next time
+                self.order.pending.insert(0, service)  # went down since the pick: keep its turn
+                continue
             cid = self.rng.choice(running)
             name = name_of(cid)
             pid = int(inspect(cid, "{{.State.Pid}}") or 0)

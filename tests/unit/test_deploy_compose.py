@@ -422,3 +422,35 @@ def test_compose_tls_and_redis_acl_wiring():
     from services.wire.auth import is_loopback
 
     assert not is_loopback(services["launcher"]["environment"]["TEAMHOI_LEARNER_ADDRESS"])
+
+
+def _compose_check():
+    """deploy/compose_check.py, imported as the script runs it (deploy/ on the path)."""
+    sys.path.insert(0, str(REPO / "deploy"))
+    try:
+        import compose_check
+    finally:
+        sys.path.pop(0)
+    return compose_check
+
+
+def test_chaos_kills_every_service_once_per_round_and_a_down_one_later():
+    """The chaos run's kill order: every candidate once per round, in a random order (a plain
+    random pick per kill missed the learner for 17 kills with seed 0), and a service with no
+    running container at its turn is taken at a later kill of the same round."""
+    import random
+
+    cc = _compose_check()
+    services = list(cc.CHAOS_SERVICES)
+    for seed in range(20):
+        order = cc.KillOrder(services, random.Random(seed))
+        picks = [order.next(lambda s: True) for _ in range(3 * len(services))]
+        for r in range(3):
+            assert sorted(picks[r * len(services) : (r + 1) * len(services)]) == sorted(services), (seed, picks)
+    order = cc.KillOrder(services, random.Random(0))
+    down = {"learner"}
+    first = [order.next(lambda s: s not in down) for _ in range(len(services) - 1)]
+    assert "learner" not in first and len(set(first)) == len(services) - 1
+    assert order.next(lambda s: s not in down) is None  # only the down one is left in this round
+    down.clear()
+    assert order.next(lambda s: s not in down) == "learner"
