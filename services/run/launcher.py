@@ -708,7 +708,14 @@ class ServiceRun:
             if self.disc.failed is not None:
                 raise RuntimeError(f"discriminator service failed: {self.disc.failed!r}") from self.disc.failed
             time.sleep(0.05)
-        if self.disc.counters.updates < target:
+        if self.disc.counters.updates < target and self._disc_round_done(iterations):
+            log.info(
+                "discriminator trained the last round in %d of %d updates (a restart skipped the rounds "
+                "whose windows died with it)",
+                self.disc.counters.updates,
+                target,
+            )
+        elif self.disc.counters.updates < target:
             log.warning(
                 "discriminator made %d of %d updates within %.0f s of the learner's last",
                 self.disc.counters.updates,

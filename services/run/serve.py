@@ -46,6 +46,7 @@ from services.learner.server import LearnerService
 from services.run.run_state import RunState
 from services.run.supervisor import report_ports
 from services.update.assembler import UNKNOWN_ACTORS
+from services.update.chunk_service import trained_to_the_end
 from services.update.learner_group import LearnerGroupError, follow, group_secret, lead_groups
 from services.update.learners import build_run_learners
 from services.weights.weight_store import WeightPermissionDenied, WeightStore
@@ -303,12 +304,12 @@ def _serve_until_done(kind: str, svc, cfg, state, stop: threading.Event, actors_
             if n is not None:
                 svc.assembler.expected_actors = n
                 print(f"{kind}: {n} actors (from the launcher)", flush=True)
-        if svc.counters.updates >= cfg.iterations:
+        if trained_to_the_end(svc.counters.updates, svc.last_stats, cfg.iterations):
             if last_update_at is None:
                 last_update_at = time.monotonic()
                 print(
-                    f"{kind}: last update {svc.counters.updates}/{cfg.iterations} done (final checkpoint in "
-                    f"{cfg.output_dir}); waiting for the launcher",
+                    f"{kind}: last update {svc.counters.updates}/{cfg.iterations} done, the run's last round "
+                    f"(final checkpoint in {cfg.output_dir}); waiting for the launcher",
                     flush=True,
                 )
             if state.done():

@@ -148,6 +148,15 @@ def submit_message_fields(grpc_service_name: str) -> list[str]:
     return [f.name for f in submit.input_type.fields]
 
 
+def trained_to_the_end(updates: int, last_stats: dict[str, float], iterations: int) -> bool:
+    """Whether a service has trained the run's last round (policy version iterations - 1). Its
+    update count says so too, except after a restart: a resumed discriminator skips the round
+    whose windows died with the killed process, so it ends the run one update short (issue 38:
+    a chaos run's discriminator at 299 of 300 waited to the end for an update that could not
+    come). The serve loop's exit and the launcher's wait both ask this."""
+    return updates >= iterations or last_stats.get("service/round", -1.0) >= iterations - 1
+
+
 class ChunkService:
     """Base class; see the module docstring. `name` is 'learner' or 'discriminator'."""
 
