@@ -181,12 +181,13 @@ def test_bench_mover_carry_baseline_resume_and_report(tmp_path):
     data = json.loads((out / "carry.json").read_text())
     labels = ["CooHOI*-2", "CooHOI*-4", "CooHOI*-8", "TeamHOI w/o r_form"]
     assert data["label"] == "TeamHOI" and [o["label"] for o in data["others"]] == labels
-    # the same budget per model: CooHOI*-n's stage 1 is one agent (2 envs x 4 steps = 8
-    # agent-steps an iteration: round(40 / 8) = 5), its later stages n agents
+    # the same budget per model (the default shares 0.2 / 0.4 / 0.4 of 100 agent-steps):
+    # CooHOI*-n's stage 1 is one agent (2 envs x 4 steps = 8 agent-steps an iteration:
+    # round(20 / 8) = 2), its later stages n agents
     assert data["others"][0]["iterations"] == {
-        "mover_coohoi_star_2_stage1": 5,
-        "mover_coohoi_star_2_stage2": 4,
-        "mover_coohoi_star_2_finetune": 4,
+        "mover_coohoi_star_2_stage1": 2,
+        "mover_coohoi_star_2_stage2": 5,
+        "mover_coohoi_star_2_finetune": 5,
     }
     assert data["others"][3]["iterations"] == data["iterations"]
     for o in data["others"]:
