@@ -8,6 +8,7 @@ metrics the services really export.
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import json
 import re
@@ -24,14 +25,18 @@ REPO = Path(__file__).resolve().parents[2]
 COMPOSE_SECRETS: dict[str, str] = {}
 
 
-def _compose_file():
-    """deploy/compose_file.py: the compose file as compose reads it (interpolation, merge keys)."""
+def _deploy_module(name: str):
+    """A module of deploy/, imported as its scripts run it (deploy/ on the path)."""
     sys.path.insert(0, str(REPO / "deploy"))
     try:
-        import compose_file
+        return importlib.import_module(name)
     finally:
         sys.path.pop(0)
-    return compose_file
+
+
+def _compose_file():
+    """deploy/compose_file.py: the compose file as compose reads it (interpolation, merge keys)."""
+    return _deploy_module("compose_file")
 
 
 def _compose() -> dict:
@@ -424,23 +429,13 @@ def test_compose_tls_and_redis_acl_wiring():
     assert not is_loopback(services["launcher"]["environment"]["TEAMHOI_LEARNER_ADDRESS"])
 
 
-def _compose_check():
-    """deploy/compose_check.py, imported as the script runs it (deploy/ on the path)."""
-    sys.path.insert(0, str(REPO / "deploy"))
-    try:
-        import compose_check
-    finally:
-        sys.path.pop(0)
-    return compose_check
-
-
 def test_chaos_kills_every_service_once_per_round_and_a_down_one_later():
     """The chaos run's kill order: every candidate once per round, in a random order (a plain
     random pick per kill missed the learner for 17 kills with seed 0), and a service with no
     running container at its turn is taken at a later kill of the same round."""
     import random
 
-    cc = _compose_check()
+    cc = _deploy_module("compose_check")
     services = list(cc.CHAOS_SERVICES)
     for seed in range(20):
         order = cc.KillOrder(services, random.Random(seed))
