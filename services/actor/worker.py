@@ -184,6 +184,12 @@ class RolloutWorker:
 
         self._learner_channel = client_channel(learner_address, opts, settings.auth_token, settings.tls)
         self.learner = service_pb2_grpc.LearnerStub(self._learner_channel)
+        # Sharded ingress (docs/services.md): the learner replica that owns each env group,
+        # from the Register reply ("" = rank 0, the learner above); one channel per replica.
+        self._routes: dict[str, Any] = {}
+        self._replica_channels: dict[str, tuple[grpc.Channel, Any]] = {}
+        self._map_version = 0  # the ownership the routes follow
+        self._map_seen = 0  # the newest one a reply named
         self.use_disc = discriminator_address is not None and self.sampler.use_amp
         self._disc_channel = (
             client_channel(discriminator_address, opts, settings.auth_token, settings.tls) if self.use_disc else None
@@ -221,10 +227,34 @@ class RolloutWorker:
         """Register with both services; returns the policy version to collect with next."""
         req = self._register_request()
         reply = self._call(self.learner.Register, req, self.settings.control_deadline_s, "learner")
+        self._route(reply)
         if self.disc is not None:
             self._call(self.disc.Register, req, self.settings.control_deadline_s, "discriminator")
         self.max_policy_lag = int(reply.max_policy_lag)
         return int(reply.policy_version)
+
+    def _route(self, reply: service_pb2.RegisterReply) -> None:
+        """Each env group's chunks to the replica the learner's reply names (a learner that
+        names none, or "": to the learner itself)."""
+        addresses = list(reply.shard_addresses) or [""] * len(self.groups)
+        if len(addresses) != len(self.groups):
+            raise RuntimeError(f"learner named {len(addresses)} shard addresses for {len(self.groups)} env groups")
+        opts = channel_options(self.settings.max_message_bytes)
+        for address in set(addresses) - set(self._replica_channels) - {""}:
+            channel = client_channel(address, opts, self.settings.auth_token, self.settings.tls)
+            self._replica_channels[address] = (channel, service_pb2_grpc.LearnerStub(channel))
+        for address in set(self._replica_channels) - set(addresses):
+            self._replica_channels.pop(address)[0].close()
+        self._routes = {
+            name: self._replica_channels[a][1] if a else self.learner for name, a in zip(self.groups, addresses)
+        }
+        self._map_version = self._map_seen = max(self._map_seen, int(reply.shard_map_version))
+
+    def _reroute(self) -> None:
+        """A reply named a newer ownership than the routes follow: register with the learner
+        again (between rounds) for the new addresses."""
+        reply = self._call(self.learner.Register, self._register_request(), self.settings.control_deadline_s, "learner")
+        self._route(reply)
 
     def _call(self, method, request, deadline_s: float, service: str, attempts: int = 20, progress=None):
         """Unary call with a deadline; retries transient failures with capped back-off, and
@@ -470,21 +500,43 @@ class RolloutWorker:
                 episode_ends_to_send(result.final_r_form.get((group.team_size, group.table), []))
             )
             self._last_round["learner"].append(msg)
-            self._submit("learner", self.learner.SubmitChunk, msg)
+            self._submit_chunk(msg)
             if self.disc is not None:
                 windows = amp_to_proto(chunk, meta, compress=compress)
                 self._last_round["discriminator"].append(windows)
                 self._submit("discriminator", self.disc.SubmitWindows, windows, progress=self.disc_store.latest_version)
             self._sent.sent(name, chunk.policy_version)
         self._sent.prune(min(c.policy_version for c in result.chunks) if result.chunks else None)
+        if self._map_seen > self._map_version:
+            self._reroute()
 
-    def _submit(self, service: str, method, msg, progress=None) -> str | None:
+    def _submit_chunk(self, msg) -> str | None:
+        """One TrajectoryChunk to its env group's owner; to the learner (rank 0) when that
+        replica does not answer (it restarted elsewhere: the learner takes any group's chunk)
+        or no longer owns the group after registering again."""
+        stub = self._routes.get(msg.id.env_group, self.learner)
+        if stub is not self.learner:
+            try:
+                outcome = self._submit("learner", stub.SubmitChunk, msg, attempts=3)
+            except grpc.RpcError as exc:
+                if exc.code() not in _RETRYABLE:
+                    raise
+                log.warning("learner replica unreachable (%s); sending to the learner", exc.code().name)
+                self._routes[msg.id.env_group] = self.learner
+                outcome = None
+            if outcome is not None or self._rewound:
+                return outcome
+        return self._submit("learner", self.learner.SubmitChunk, msg)
+
+    def _submit(self, service: str, method, msg, progress=None, attempts: int = 20) -> str | None:
         """Send one message; returns its outcome ("accepted", "duplicate", "stale"), None when
         the service would not take it (registered again and the learner went back:
         `_rewound`; or unregistered twice)."""
         size = msg.ByteSize()
         try:
-            reply = self._call(method, msg, self.settings.submit_deadline_s, service, progress=progress)
+            reply = self._call(
+                method, msg, self.settings.submit_deadline_s, service, attempts=attempts, progress=progress
+            )
         except grpc.RpcError as exc:
             if exc.code() == grpc.StatusCode.FAILED_PRECONDITION:
                 # Deregistered after missing a batch deadline, or the service was restarted
@@ -508,6 +560,7 @@ class RolloutWorker:
                     return None
             else:
                 raise
+        self._map_seen = max(self._map_seen, int(reply.shard_map_version))
         outcome = service_pb2.SubmitOutcome.Name(reply.outcome).removeprefix("SUBMIT_").lower()
         self.metrics.chunks_sent.labels(self.actor_id, service, outcome).inc()
         self.metrics.sent_bytes.labels(self.actor_id, service).inc(size)
@@ -537,14 +590,19 @@ class RolloutWorker:
         msgs = self._last_round.get(service, [])
         if not msgs:
             return
-        method = self.learner.SubmitChunk if service == "learner" else self.disc.SubmitWindows
         progress = self.disc_store.latest_version if service == "discriminator" else None
-        outcome = self._submit(service, method, msgs[0], progress=progress)
+
+        def submit(msg):
+            if service == "learner":
+                return self._submit_chunk(msg)
+            return self._submit(service, self.disc.SubmitWindows, msg, progress=progress)
+
+        outcome = submit(msgs[0])
         if outcome != "accepted" or self._rewound:
             return
         log.warning("%s restarted after this actor's last round: sent it again (%d messages)", service, len(msgs))
         for msg in msgs[1:]:
-            if self._submit(service, method, msg, progress=progress) is None and self._rewound:
+            if submit(msg) is None and self._rewound:
                 return
 
     def _await_the_end(self) -> bool:
@@ -612,7 +670,7 @@ class RolloutWorker:
             id(w): w for w in (self.policy_weights, self.disc_weights, self.policy_store, self.disc_store)
         }.values():
             weights.close()
-        for ch in (self._learner_channel, self._disc_channel):
+        for ch in (self._learner_channel, self._disc_channel, *(c for c, _ in self._replica_channels.values())):
             if ch is not None:
                 ch.close()
         if self.metrics_server is not None:

@@ -165,7 +165,7 @@ class DiscriminatorService(ChunkService):
     def finish_checkpoints(self) -> None:
         self.checkpoint_writer.flush()
 
-    def register_reply(self) -> service_pb2.RegisterReply:
+    def register_reply(self, request: service_pb2.RegisterRequest) -> service_pb2.RegisterReply:
         return service_pb2.RegisterReply(discriminator_version=self.version, max_policy_lag=self.cfg.max_policy_lag)
 
     def add_servicer(self, server: grpc.Server) -> None:

@@ -25,42 +25,29 @@ from pathlib import Path
 from typing import Any
 
 import grpc
-import torch
 
 from services.update.chunk_service import ChunkService
 from services.update.learners import episode_ends_of_batch
-from services.weights.weight_store import WeightStore, cast_for_inference
-from services.wire.codec import ChunkKey, ChunkValidationError, proto_to_chunk
-from services.wire.grpc_util import LEARNER_SERVICE, add_unary_service
-from services.wire.limits import (
-    InputLimits,
-    MetricNames,
-    episode_ends_problem,
-    message_limit,
-    rollout_metrics_problem,
-    service_chunk_spec,
+from services.update.shard_ingress import (
+    HeldChunk,
+    OwnerMap,
+    Submitted,
+    decode_learner_chunk,
+    outlier_floors,
+    worst_outlier,
 )
+from services.weights.weight_store import WeightStore, cast_for_inference
+from services.wire.grpc_util import LEARNER_SERVICE, add_unary_service
+from services.wire.limits import InputLimits, MetricNames, message_limit, service_chunk_spec
 from services.wire.proto import service_pb2
 from services.wire.settings import ServiceSettings
 from teamhoi.config import LARGE_CLUSTER_ACTORS
-from teamhoi.rl.batch import RolloutChunk
-from teamhoi.task.observation_bounds import observation_bounds
 from teamhoi.train.checkpoint import CheckpointWriter, checkpoint_state
 from teamhoi.train.core import PolicyLearning
 
 log = logging.getLogger(__name__)
 
 OUTLIER_Z = 8.0  # honest chunks score <= ~5 (tests/unit/test_nn_normalizers.py, measured rollouts)
-OUTLIER_FLOOR = 0.1  # of the element's bound (teamhoi.task.observation_bounds)
-
-
-@dataclasses.dataclass(frozen=True)
-class Submitted:
-    """One accepted TrajectoryChunk as the update uses it."""
-
-    chunk: RolloutChunk
-    rollout_metrics: dict[str, float]  # the actor's collect() metrics (on its first env group's chunk)
-    episode_ends: tuple[float, ...]  # r_form at the end of each episode of this env group in this collect
 
 
 class LearnerService(ChunkService):
@@ -124,24 +111,37 @@ class LearnerService(ChunkService):
         # Adam's moments), not for torch.save + fsync.
         self.checkpoint_writer = CheckpointWriter("learner-checkpoint")
         self.rollout_names = MetricNames(limits.max_rollout_metrics)  # the actors' names, bounded over the run
-        bounds = observation_bounds(cfg, net.proprio_dim)
-        self.outlier_floors = {
-            part: OUTLIER_FLOOR * torch.as_tensor(bounds.part(part), dtype=torch.float64)
-            for part in ("proprio", "object", "goal", "teammates")
-        }
+        self.outlier_floors = outlier_floors(cfg, net.proprio_dim)
         self.outlier_chunks = 0
+        # Sharded ingress (services.update.shard_ingress): the owner of every registered env
+        # group. A learner group's followers take the chunks of theirs (their receipts enter
+        # this service's assembler); a learner of one replica owns every group.
+        self.ingress = getattr(ppo, "ingress", None)
+        self.owners = OwnerMap(self.ingress.addresses if self.ingress is not None else [""])
+        if self.ingress is not None:
+            self.ingress.on_receipt = self._on_receipt
 
     # hooks ------------------------------------------------------------------------------------
     def decode(self, request):
-        problem = rollout_metrics_problem(request.rollout_metrics, self.limits)
-        if problem is not None:
-            raise ChunkValidationError("rollout_metrics", problem)
-        problem = episode_ends_problem(request.episode_end_r_form)
-        if problem is not None:
-            raise ChunkValidationError("episode_end_r_form", problem)
-        chunk = proto_to_chunk(request, self.spec)
-        item = Submitted(chunk, dict(request.rollout_metrics), tuple(request.episode_end_r_form))
-        return ChunkKey.from_proto(request.id), item, chunk.num_agent_steps
+        key, chunk, metrics, ends = decode_learner_chunk(request, self.spec, self.limits)
+        # screened at the update, against the normaliser of that moment (screen_outliers)
+        return key, Submitted(chunk, metrics, ends, outlier=None), chunk.num_agent_steps
+
+    def _on_receipt(self, held: HeldChunk, extra: dict) -> None:
+        """A follower took a chunk of a group it owns (LeaderIngress): into the round as if
+        it had come here, with the checks a Submit makes of its sender."""
+        key = held.key
+        with self._lock:
+            registered_n = self._actor_groups.get(key.actor_id, {}).get(key.env_group)
+        if not self.assembler.is_registered(key.actor_id) or registered_n != held.team_size:
+            self._count("unregistered")
+            return
+        item = Submitted(held, extra["metrics"], extra["ends"], outlier=extra["outlier"])
+        self._count(self.assembler.offer(key, (item, held.num_agent_steps)))
+
+    @property
+    def shard_map_version(self) -> int:
+        return self.owners.version
 
     def modules_to_check(self):
         return {"model": self.ppo.model}
@@ -163,15 +163,9 @@ class LearnerService(ChunkService):
         norm = self.ppo.model.obs_normalizer
         keep, dropped = [], []
         for item, key in zip(batch.items, batch.keys):
-            c = item[0].chunk
-            parts = {
-                "proprio": torch.from_numpy(c.obs_proprio),
-                "object": torch.from_numpy(c.obs_object),
-                "goal": torch.from_numpy(c.obs_goal),
-                "teammates": torch.from_numpy(c.obs_teammates),
-            }
-            scores = norm.outlier_scores(parts, self.outlier_floors)
-            worst = max(scores.items(), key=lambda kv: kv[1], default=("", 0.0))
+            sub = item[0]
+            # a follower's chunk was screened where it arrived, with the same normaliser
+            worst = sub.outlier if sub.outlier is not None else worst_outlier(norm, self.outlier_floors, sub.chunk)
             if worst[1] > OUTLIER_Z:
                 dropped.append(key)
                 log.warning(
@@ -267,8 +261,20 @@ class LearnerService(ChunkService):
     def finish_checkpoints(self) -> None:
         self.checkpoint_writer.flush()
 
-    def register_reply(self) -> service_pb2.RegisterReply:
-        return service_pb2.RegisterReply(policy_version=self.version, max_policy_lag=self.cfg.max_policy_lag)
+    def register_reply(self, request: service_pb2.RegisterRequest) -> service_pb2.RegisterReply:
+        before = self.owners.version
+        addresses, version = self.owners.register(
+            request.actor_id,
+            [(g.env_group, int(g.team_size), int(g.team_size) * max(1, g.num_envs)) for g in request.groups],
+        )
+        if self.ingress is not None and version != before:
+            self.ingress.publish(self.owners.follower_tables())  # before the reply: the actor's chunks follow
+        return service_pb2.RegisterReply(
+            policy_version=self.version,
+            max_policy_lag=self.cfg.max_policy_lag,
+            shard_addresses=addresses,
+            shard_map_version=version,
+        )
 
     def add_servicer(self, server: grpc.Server) -> None:
         add_unary_service(

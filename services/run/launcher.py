@@ -241,6 +241,7 @@ class ServiceRun:
             ("ppo", "disc"),
             join_timeout_s=self.settings.group_join_timeout_s,
             secret=group_secret(self.settings),
+            ingress_settings=self.settings.for_role(Role.LEARNER),
         )
 
     def _load_checkpoints(self, built) -> tuple[dict, dict]:

@@ -138,6 +138,7 @@ def main(kind: str, argv: list[str] | None = None) -> int:
         ("ppo",) if kind == "learner" else ("disc",),
         join_timeout_s=settings.group_join_timeout_s,
         secret=group_secret(settings),
+        ingress_settings=settings,
     )
     # Until the launcher publishes the count (TEAMHOI_NUM_ACTORS empty) no first update can start.
     expected = fixed_actors if fixed_actors is not None else UNKNOWN_ACTORS
@@ -222,7 +223,13 @@ def follow_main(kind: str, address: str) -> int:
     group = {"learner": "ppo", "discriminator": "disc"}[kind]
     print(f"{kind} replica: following the {kind} group at {address}", flush=True)
     try:
-        return follow(group, address, join_timeout_s=settings.group_join_timeout_s, secret=group_secret(settings))
+        return follow(
+            group,
+            address,
+            join_timeout_s=settings.group_join_timeout_s,
+            secret=group_secret(settings),
+            settings=settings,
+        )
     except LearnerGroupError as exc:
         print(f"{kind} replica: {exc}", flush=True)
         return 1

@@ -267,8 +267,13 @@ class ChunkService:
         at once (docs/reliability.md "Bounded memory on every input")."""
         return 2 * self.limits.max_actors + self.settings.server_workers
 
-    def register_reply(self) -> service_pb2.RegisterReply:
+    def register_reply(self, request: service_pb2.RegisterRequest) -> service_pb2.RegisterReply:
         raise NotImplementedError
+
+    @property
+    def shard_map_version(self) -> int:
+        """The ownership of env groups actors route by (the learner's; 0: none)."""
+        return 0
 
     def add_servicer(self, server: grpc.Server) -> None:
         raise NotImplementedError
@@ -664,7 +669,7 @@ class ChunkService:
             request.incarnation,
             groups,
         )
-        return self.register_reply()
+        return self.register_reply(request)
 
     def _refuse(self, context, request, err: ChunkValidationError):
         """Count and answer INVALID_ARGUMENT naming the field (context.abort raises)."""
@@ -771,7 +776,9 @@ class ChunkService:
             )
         self._count(outcome)
         self.metrics.buffered_chunks.set(self.assembler.buffered)
-        return service_pb2.SubmitReply(outcome=_OUTCOME[outcome], current_version=self.version)
+        return service_pb2.SubmitReply(
+            outcome=_OUTCOME[outcome], current_version=self.version, shard_map_version=self.shard_map_version
+        )
 
     def _ahead(self, context, policy_version: int):
         """Back-pressure (context.abort raises): the discriminator is more than

@@ -12,7 +12,9 @@ library).
 - `GroupLeader` is rank 0 in the service's process: it opens the group's rendezvous (a
   TCPStore), either spawns K-1 local followers (`learner.group_address` null) or waits for
   K-1 followers that join it by address (`python -m services.learner --follow HOST:PORT`,
-  `follow`), then sends each follower only its own shard of every update.
+  `follow`), then sends each follower only its own shard of every update. A PPO follower
+  serves the chunks of its own env groups too (sharded ingress, services.update.shard_ingress):
+  its shard's message then names them rather than carrying them.
 
 Rendezvous (one TCPStore per group, on the leader, listening only on the group's address:
 loopback in local mode) and protocol, without pickle (services.wire.group_wire; issue 32):
@@ -61,9 +63,19 @@ import torch
 import torch.distributed as dist
 
 from services.update.learners import build_run_learners
+from services.update.shard_ingress import (
+    FollowerIngress,
+    HeldChunk,
+    LeaderIngress,
+    address_key,
+    shard_plan,
+    shard_sizes,
+)
 from services.wire.allocator import keep_freed_memory
+from services.wire.auth import is_loopback
 from services.wire.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
 from services.wire.limits import InputLimits, largest_messages
+from services.wire.settings import ServiceSettings
 from teamhoi.config import TrainConfig, envs_for_team_size
 from teamhoi.rl.columns import FIXED_SIZES
 
@@ -307,31 +319,6 @@ def run_replicas(
 # The service's learner as rank 0 of a group of follower processes (local or on other nodes)
 
 
-def shard_sizes(weights: list[int], parts: int) -> list[int]:
-    """Split items of `weights` (in order) into `parts` contiguous non-empty runs of about
-    equal total weight; returns the run lengths. Contiguous runs keep the single learner's
-    sample order (rank order = item order), which makes the group's update equal its."""
-    if len(weights) < parts:
-        raise ValueError(
-            f"learner group: {len(weights)} items for {parts} replicas; every replica needs one "
-            "(fewer replicas, or more actors / environment groups per update)"
-        )
-    total = float(sum(weights))
-    sizes, start, acc = [], 0, 0.0
-    for p in range(parts - 1):
-        target = total * (p + 1) / parts
-        end = start + 1
-        acc += weights[start]
-        # keep adding while that brings the cut nearer the target and leaves one item per later part
-        while end < len(weights) - (parts - 1 - p) and abs(acc + weights[end] - target) <= abs(acc - target):
-            acc += weights[end]
-            end += 1
-        sizes.append(end - start)
-        start = end
-    sizes.append(len(weights) - start)
-    return sizes
-
-
 def state_fingerprint(learner: Any) -> str:
     """Digest of everything an update reads (weights, normalisers, optimiser step counts,
     generators, version): the leader resends its state when this changed outside an update
@@ -430,8 +417,10 @@ def group_message_limit(kind: str, cfg: Any, learner: Any, proprio_dim: int, act
 class GroupLeader:
     """Rank 0 of a learner group in the service's process: stands in for the PPOLearner
     (kind 'ppo') or DiscriminatorLearner (kind 'disc') the service holds. `update` sends
-    every follower its own shard (contiguous, balanced by samples) and updates on shard 0;
-    every other attribute is the wrapped learner's.
+    every follower its own shard (contiguous, balanced by samples; `shard_plan`) and updates
+    on shard 0; every other attribute is the wrapped learner's. A PPO group's followers take
+    the chunks of the env groups they own themselves (`ingress`, services.update.shard_ingress):
+    their shard's message names those chunks instead of carrying them.
 
     address None: spawn replicas - 1 local followers, the rendezvous on a loopback port the
     kernel picks; "HOST:PORT": listen there (only there). Either way wait up to
@@ -451,6 +440,7 @@ class GroupLeader:
         address: str | None = None,
         join_timeout_s: float = 600.0,
         secret: bytes | None = None,
+        ingress_settings: ServiceSettings | None = None,
     ):
         if kind not in KINDS:
             raise ValueError(f"GroupLeader kind must be one of {list(KINDS)}, got {kind!r}")
@@ -491,6 +481,9 @@ class GroupLeader:
             _lost=[],  # the followers the failed update found silent (recover)
             _secret=secret,
             _watcher=None,
+            # the settings a local PPO follower serves its ingress with (its tokens, TLS, host)
+            _ingress_settings=ingress_settings or ServiceSettings(),
+            ingress=None,
         )
         timeout = datetime.timedelta(seconds=timeout_s)
         try:
@@ -524,6 +517,13 @@ class GroupLeader:
                 self._start_local_follower(r)
         self._wait_for_followers()
         self._form()
+        if kind == "ppo":  # the followers' chunk ingress (services.update.shard_ingress)
+            # the port, not the store: the rendezvous stops listening once the group frees it
+            host, store_port = split_address(address)[0], int(store.port)
+            self.__dict__["ingress"] = LeaderIngress(
+                lambda: dist.TCPStore(host, store_port, None, False, timeout=timeout), self.signer, self.replicas
+            )
+            self._open_ingress()
         where = "local processes" if not external else "followers joined by address"
         log.info("learner group %s: %d replicas on %s (%s)", kind, self.replicas, address, where)
         # Watches the followers' beats while no update runs: a follower that died after the
@@ -568,6 +568,35 @@ class GroupLeader:
             ) from exc
         self.__dict__.update(reducer=reducer, control=control, _seq=0, _fingerprint=None)
         self.learner.reducer = reducer
+
+    def _open_ingress(self) -> None:
+        """The PPO followers' ingress addresses of this epoch (each incarnation publishes its
+        own once its groups opened), waited for up to join_timeout_s."""
+        deadline = time.monotonic() + self.join_timeout_s
+        found: dict[int, str] = {}
+        while len(found) < self.replicas - 1:
+            for r in range(1, self.replicas):
+                body = self._open(address_key(r))
+                if isinstance(body, dict) and body.get("nonce") == self._claims[r]["nonce"]:
+                    found[r] = str(body["address"])
+            if len(found) < self.replicas - 1:
+                now = time.monotonic()
+                lost = [
+                    r for r in range(1, self.replicas) if r not in found and self._stood_still(self._claims[r], now)
+                ]
+                if lost:  # killed before it served: re-formed with its restart, whose ingress is awaited there
+                    self._reform(lost, "before its chunk ingress opened")
+                    return
+                if now > deadline:
+                    missing = [r for r in range(1, self.replicas) if r not in found]
+                    raise LearnerGroupError(
+                        f"learner group {self.kind}: follower rank(s) {missing} opened no chunk ingress within "
+                        f"{self.join_timeout_s:g} s"
+                    )
+                time.sleep(0.05)
+        holders = {r: self._claims[r]["nonce"] for r in range(1, self.replicas)}
+        self.ingress.open_epoch(epoch_name(self.epoch, ""), found, holders)
+        log.info("learner group %s: follower ingress at %s", self.kind, found)
 
     def _open(self, key: str) -> Any:
         """The signed value under `key` (None: absent or not signed for this session)."""
@@ -657,7 +686,7 @@ class GroupLeader:
             target=_local_follower_main,
             name=f"learner-group-{self.kind}-{rank}",
             daemon=True,
-            args=(self.kind, self.address, self.join_timeout_s, self._secret),
+            args=(self.kind, self.address, self.join_timeout_s, self._secret, self._ingress_settings),
         )
         p.start()
         self.procs.append(p)
@@ -750,6 +779,8 @@ class GroupLeader:
             self._start_local_follower(int(p.name.rsplit("-", 1)[1]))
         self._wait_for_followers()
         self._form()
+        if self.ingress is not None:
+            self._open_ingress()
         log.warning(
             "learner group %s: re-formed (epoch %d) with %s",
             self.kind,
@@ -838,11 +869,36 @@ class GroupLeader:
         if self._broken is not None:
             raise LearnerGroupError(f"learner group {self.kind} is broken since an earlier update: {self._broken}")
         if self.kind == "ppo":
+            # chunks: RolloutChunks (rank 0 holds them) and HeldChunks (a follower does: its
+            # message names them instead of carrying them; services.update.shard_ingress)
             (chunks,) = args
-            sizes = shard_sizes([c.num_agent_steps for c in chunks], self.replicas)
-            cuts = np.cumsum([0, *sizes])
-            shards = [list(chunks[cuts[r] : cuts[r + 1]]) for r in range(self.replicas)]
-            messages = [{"progress": float(self.learner.progress), "shard": shard} for shard in shards]
+            # held by a follower that died since (the update is made again after re-forming)
+            kept = [c for c in chunks if not isinstance(c, HeldChunk) or c.holder == self._claims[c.rank]["nonce"]]
+            if len(kept) < len(chunks):
+                log.warning(
+                    "learner group ppo update %d: %d chunk(s) held by restarted followers are lost; updating without them",
+                    self._updates + 1,
+                    len(chunks) - len(kept),
+                )
+            chunks = kept
+            holders = [c.rank if isinstance(c, HeldChunk) else 0 for c in chunks]
+            ranks, in_order = shard_plan(holders, [c.num_agent_steps for c in chunks], self.replicas)
+            if not in_order:
+                log.warning(
+                    "learner group ppo update %d: the followers' chunks are not in batch order (actors "
+                    "routed by different ownership maps this round): each replica updates on what it holds",
+                    self._updates + 1,
+                )
+            shards = [[c for c, r in zip(chunks, ranks) if r == p] for p in range(self.replicas)]
+            newest = max(c.policy_version for c in chunks)
+            messages = [
+                {
+                    "progress": float(self.learner.progress),
+                    "newest": int(newest),
+                    "shard": [_held_ref(c) if isinstance(c, HeldChunk) else c for c in shard],
+                }
+                for shard in shards
+            ]
         else:
             windows, far, row_sizes = args
             rows = np.asarray(row_sizes, dtype=np.int64)
@@ -912,6 +968,8 @@ class GroupLeader:
         self._closing.set()
         if self._watcher is not None:
             self._watcher.join(timeout=2 * HEARTBEAT_S + CLAIM_STALE_S)
+        if self.ingress is not None:
+            self.ingress.close()
         if self._broken is None and stop_followers:
             try:
                 self._to_all("stop", None)
@@ -931,6 +989,12 @@ class GroupLeader:
                 p.join(timeout=10)
 
 
+def _held_ref(c: HeldChunk) -> dict:
+    """What an update message says of a chunk its follower holds: the chunk's id."""
+    k = c.key
+    return {"held": [k.actor_id, k.env_group, k.policy_version, k.sequence]}
+
+
 def _stranger(exc: BaseException, raw: bytes) -> str:
     """A refusal's text: the reason, and what the value says of its writer (unverified)."""
     said = ""
@@ -948,9 +1012,11 @@ def _stranger(exc: BaseException, raw: bytes) -> str:
 # Followers
 
 
-def _local_follower_main(kind: str, address: str, join_timeout_s: float, secret: bytes) -> None:
+def _local_follower_main(
+    kind: str, address: str, join_timeout_s: float, secret: bytes, settings: ServiceSettings
+) -> None:
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s learner-group-{kind} %(levelname)s %(message)s")
-    follow(kind, address, join_timeout_s=join_timeout_s, secret=secret)
+    follow(kind, address, join_timeout_s=join_timeout_s, secret=secret, settings=settings)
 
 
 def _heartbeat(
@@ -1163,12 +1229,20 @@ class _Session:
     bind_host: str
     learner: Any
     limit: int
+    cfg: Any  # the run's TrainConfig, from the leader's signed config
+    dims: tuple[int, int]  # (proprio, action) widths of the learner
     stop: threading.Event
     nonce: str  # this incarnation's
     epoch: int  # the group formation it joined (epoch_name)
 
 
-def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes | None = None) -> int:
+def follow(
+    kind: str,
+    address: str,
+    join_timeout_s: float = 600.0,
+    secret: bytes | None = None,
+    settings: ServiceSettings | None = None,
+) -> int:
     """A follower replica: join the group rank 0 leads at `address` (a rank slot, the run's
     config from its store, both signed with the group secret `secret`), build the run's
     learner as the service does, then follow rank 0's signed messages: 'state' (full
@@ -1176,7 +1250,9 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
     once the group formed, a failed update, a missing or wrong secret raise. A leader lost
     before the group formed (it restarted, or failed while this follower waited for a rank)
     is no error: the follower joins its next incarnation at the same address, within
-    join_timeout_s (issue 38: whatever phase the group is in, a restarted follower rejoins)."""
+    join_timeout_s (issue 38: whatever phase the group is in, a restarted follower rejoins).
+    A PPO follower also serves the chunks of the env groups it owns (`FollowerIngress`, on
+    `settings`' learner host, a port the kernel picks; default settings: loopback)."""
     if kind not in KINDS:
         raise ValueError(f"learner group kind must be one of {list(KINDS)}, got {kind!r}")
     service = KINDS[kind][0]
@@ -1217,6 +1293,7 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
 
     reducer, control = _open_groups(kind, address, session, epoch)
     learner.reducer = reducer
+    ingress = _open_ingress(kind, host, port, session, settings or ServiceSettings()) if kind == "ppo" else None
     seq = 0
     try:
         while True:
@@ -1255,11 +1332,19 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
                     _await_form(store, signer, epoch, rank, session.nonce, world_size)
                     reducer, control = _open_groups(kind, address, session, epoch)
                     learner.reducer = reducer
+                    if ingress is not None:
+                        ingress.open_epoch(epoch_name(epoch, ""))
+                elif ingress is not None:  # PPO: the normaliser its screening reads changes
+                    with ingress.learner_lock:
+                        if what == "state":
+                            learner.load_state_dict(msg)
+                        else:
+                            learner.set_progress(msg["progress"])
+                            learner.update([ingress.take(c) if isinstance(c, dict) else c for c in msg["shard"]])
+                    if what == "update":
+                        ingress.prune(msg["newest"])
                 elif what == "state":
                     learner.load_state_dict(msg)
-                elif kind == "ppo":
-                    learner.set_progress(msg["progress"])
-                    learner.update(msg["shard"])
                 else:
                     learner.update(*msg["shard"])
             except Exception as exc:  # a replica (rank 0 included) died or hung mid-update
@@ -1270,6 +1355,48 @@ def follow(kind: str, address: str, join_timeout_s: float = 600.0, secret: bytes
     finally:
         stop.set()
         reducer.close()
+        if ingress is not None:
+            ingress.stop()
+
+
+def _open_ingress(kind: str, host: str, port: int, session: _Session, settings: ServiceSettings) -> FollowerIngress:
+    """This PPO follower's chunk ingress, its address published (signed, with this
+    incarnation's nonce) for the leader to hand to the actors. A follower that holds no
+    caller's token (a compose replica mounts the group secret only) must not serve actors off
+    loopback unauthenticated: it publishes "" (rank 0 takes its groups' chunks and forwards
+    its shard, as before sharded ingress) and serves on loopback only."""
+    timeout = datetime.timedelta(seconds=session.timeout_s)
+    serve_host = settings.learner_address.rpartition(":")[0] or "127.0.0.1"
+    authenticated = bool(settings.caller_tokens()) or is_loopback(f"{serve_host}:0")
+    try:
+        ingress = FollowerIngress(
+            lambda: dist.TCPStore(host, port, None, False, timeout=timeout),
+            session.signer,
+            session.rank,
+            session.cfg,
+            session.learner,
+            *session.dims,
+            settings,
+            serve_host if authenticated else "127.0.0.1",
+        )
+    except Exception as exc:  # the port, the certificate: nothing this follower can serve with
+        session.stop.set()
+        raise LearnerGroupError(f"learner group {kind} rank {session.rank}: no chunk ingress: {exc}") from exc
+    ingress.open_epoch(epoch_name(session.epoch, ""))
+    advertised = session.bind_host if ingress.host in WILDCARD_HOSTS else ingress.host
+    where = f"{advertised}:{ingress.port}" if authenticated else ""
+    key = address_key(session.rank)
+    session.store.set(key, session.signer.sign(key, {"address": where, "nonce": session.nonce}))
+    if authenticated:
+        log.warning("learner group %s rank %d: chunk ingress on %s", kind, session.rank, where)
+    else:
+        log.warning(
+            "learner group %s rank %d: no caller tokens ($TEAMHOI_ACTOR_TOKEN_FILE): actors send this "
+            "replica's chunks to rank 0, which forwards its shard",
+            kind,
+            session.rank,
+        )
+    return ingress
 
 
 def _open_groups(kind: str, address: str, session: _Session, epoch: int) -> tuple[ProcessGroupReducer, Any]:
@@ -1415,7 +1542,11 @@ def _join_session(
         learner = run.ppo if kind == "ppo" else run.disc
         built.clear()
         built.update(
-            key=key, learner=learner, limit=group_message_limit(kind, cfg, learner, run.proprio_dim, run.action_dim)
+            key=key,
+            learner=learner,
+            limit=group_message_limit(kind, cfg, learner, run.proprio_dim, run.action_dim),
+            cfg=cfg,
+            dims=(run.proprio_dim, run.action_dim),
         )
         del run  # the other learner (and its buffers) is rank 0's business
     # The slot again (at once when it is still this follower's: a leader that took this
@@ -1447,6 +1578,8 @@ def _join_session(
         bind_host=bind_host,
         learner=built["learner"],
         limit=built["limit"],
+        cfg=built["cfg"],
+        dims=built["dims"],
         stop=stop,
         nonce=nonce,
         epoch=epoch,
@@ -1481,14 +1614,20 @@ def group_secret(settings: Any) -> bytes | None:
 
 
 def lead_groups(
-    built: Any, cfg: Any, kinds: tuple[str, ...], join_timeout_s: float = 600.0, secret: bytes | None = None
+    built: Any,
+    cfg: Any,
+    kinds: tuple[str, ...],
+    join_timeout_s: float = 600.0,
+    secret: bytes | None = None,
+    ingress_settings: ServiceSettings | None = None,
 ) -> list[GroupLeader]:
     """For each of `kinds` ('ppo': learner.*, 'disc': amp.*) with replicas above 1, replace
     the built learner (services.update.learners.RunLearners) by a GroupLeader of that many
     replicas: local followers, or followers joining `group_address` (waited for up to
     join_timeout_s, ServiceSettings.group_join_timeout_s); returns the leaders (close them
     when the service stops). `secret`: the group secret (`group_secret(settings)`; None:
-    local followers only, with a random one)."""
+    local followers only, with a random one). `ingress_settings`: the learner service's, which
+    its local PPO followers serve their chunk ingress with."""
     leaders = []
     if "ppo" in kinds and cfg.learner.replicas > 1:
         g = cfg.learner
@@ -1501,6 +1640,7 @@ def lead_groups(
             address=g.group_address,
             join_timeout_s=join_timeout_s,
             secret=secret,
+            ingress_settings=ingress_settings,
         )
         leaders.append(built.ppo)
     if "disc" in kinds and built.disc is not None and cfg.amp.replicas > 1:
