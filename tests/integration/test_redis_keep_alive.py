@@ -28,11 +28,19 @@ def server():
 
 
 def _wait_new_pid(srv: RedisServer, old: int, timeout_s: float = 15.0) -> int:
+    """The pid of the server that replaced `old`, once the watcher's restart has finished: it
+    holds the server's lock from the death until the new process answers. Without that wait
+    the next kill could hit the new process while the watcher still waited for it to answer;
+    the watcher then starts it again inside the same restart (counted once), which made this
+    test flaky on a loaded machine."""
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
         proc = srv.proc
         if proc is not None and proc.pid != old and proc.poll() is None:
-            return proc.pid
+            with srv._lock:  # the restart in progress, if any, is over
+                proc = srv.proc
+            if proc is not None and proc.poll() is None:
+                return proc.pid
         time.sleep(0.05)
     raise AssertionError(f"redis-server pid {old} was not replaced in {timeout_s} s")
 
