@@ -58,6 +58,7 @@ from services.run.run_state import ActorCountKeeper, RunState
 from services.run.serve import CHECKPOINT_KIND
 from services.run.shutdown import StopGuard, stop_guard
 from services.run.supervisor import INTERRUPT_GRACE_S, ServiceSupervisor
+from services.update.chunk_service import trained_last_round
 from services.update.learner_group import group_secret, lead_groups
 from services.update.learners import build_run_learners
 from services.weights.redis_server import RedisServer
@@ -685,7 +686,7 @@ class ServiceRun:
         """The discriminator trained on the last policy round (after a restart it skips the
         rounds whose windows died with it, so its update count may stay below the learner's)."""
         h = self.disc.stats_history
-        return bool(h) and h[-1].get("service/round", -1) >= iterations - 1
+        return bool(h) and trained_last_round(h[-1], iterations)
 
     def _wait_discriminator(self, iterations: int, timeout_s: float | None = None) -> None:
         """The discriminator may lag the learner: let it finish the last round's windows.

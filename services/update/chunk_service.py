@@ -154,7 +154,13 @@ def trained_to_the_end(updates: int, last_stats: dict[str, float], iterations: i
     whose windows died with the killed process, so it ends the run one update short (issue 38:
     a chaos run's discriminator at 299 of 300 waited to the end for an update that could not
     come). The serve loop's exit and the launcher's wait both ask this."""
-    return updates >= iterations or last_stats.get("service/round", -1.0) >= iterations - 1
+    return updates >= iterations or trained_last_round(last_stats, iterations)
+
+
+def trained_last_round(update_stats: dict[str, float], iterations: int) -> bool:
+    """Whether the update these statistics came from trained the run's last round (policy
+    version iterations - 1): a service's own update, or one the launcher reads back."""
+    return update_stats.get("service/round", -1.0) >= iterations - 1
 
 
 class ChunkService:
