@@ -47,7 +47,7 @@ from typing import Any
 
 import yaml
 
-from teamhoi.constants import BODIES, REWARD_TERMS, body_kind
+from teamhoi.constants import BODIES, GOAL_DISTANCE_RANGE, REWARD_TERMS, body_kind
 from teamhoi.nn.network_config import NetworkConfig
 from teamhoi.rl.amp_config import AMPConfig
 from teamhoi.rl.group_config import ReplicaGroupConfig
@@ -55,7 +55,7 @@ from teamhoi.rl.ppo_config import PPOConfig
 from teamhoi.schema import ConfigError, describe_limits, field_type, is_key, unwrap_optional, validate_fields
 from teamhoi.schema import config_field as _f
 from teamhoi.sim.tables import DEFAULT_TABLES, is_table_path, list_tables, load_table
-from teamhoi.task.env_config import EnvGroupsConfig
+from teamhoi.task.env_config import EnvGroupsConfig, check_goal_distance_range
 
 log = logging.getLogger(__name__)
 
@@ -161,6 +161,18 @@ class ShapingConfig:
         "above 1.30 m; the environments' EnvConfig.grace_table_height); false = spec 3 as corrected "
         "on 2026-12-18 (the reference tests the table from the first step)",
     )
+    goal_distance_range: list[float] | None = _f(
+        None,
+        item_min=0.0,
+        item_max=GOAL_DISTANCE_RANGE[1],
+        help="[low, high] m: the training environments draw the goal's distance from the table uniformly "
+        "in this range (the environments' EnvConfig.goal_distance_range; a curriculum over goal distances, "
+        "the mover stages' MOVER_STAGE_GOAL_DISTANCE); evaluation keeps spec 3's draw. null = spec 3's "
+        "3..10 m",
+    )
+
+    def validate(self) -> None:
+        check_goal_distance_range(self.goal_distance_range, "shaping.goal_distance_range")
 
 
 @dataclass
@@ -1133,6 +1145,21 @@ MOVER_CARRY_GRIP_HEIGHT = 0.03
 # that carry (r_transport and r_align are gated on every hand in contact) at 0.1.
 MOVER_STAGE_LOG_STD: dict[str, float] = {"stage1": -1.6, "stage2": -2.3, "finetune": -2.3}
 
+# Each stage's goal distances (shaping.goal_distance_range; spec 3 draws 3..10 m in every
+# stage). r_transport = exp(-0.15 d^2) pays 0.26 at 3 m, 0.024 at 5 m, 6e-4 at 7 m: run 4 of
+# `bench mover-carry` (docs/results/README.md) learned to lift at every size but a team holding
+# the table was paid almost nothing for moving it toward a goal beyond ~4 m, and its final
+# distances were the spawn draw's. So stage 2, the first that pays the carry, draws goals where
+# the term has a slope from the start (0.5..3 m: 0.96..0.26, and the put-down phase within
+# reach), and fine-tune the whole range below spec 3's upper end, where the short carries stay
+# in the mix while the far ones are learned from them (the return of a carry that ends near the
+# goal is the critic's from the start). Stage 1 pays no carry: spec 3.
+MOVER_STAGE_GOAL_DISTANCE: dict[str, list[float] | None] = {
+    "stage1": None,
+    "stage2": [0.5, 3.0],
+    "finetune": [0.5, GOAL_DISTANCE_RANGE[1]],
+}
+
 
 def _mover_stage(stage: str) -> TrainConfig:
     """Spec 9's `stage` on mover bodies: the mover_formation preset's learner and network,
@@ -1166,6 +1193,9 @@ def _mover_stage(stage: str) -> TrainConfig:
       held;
     - exploration narrowed stage by stage (MOVER_STAGE_LOG_STD, not mover_formation's -1.0):
       noise that a team which knows the task can still hold contact under;
+    - goals nearer in the stages that pay the carry (MOVER_STAGE_GOAL_DISTANCE): a curriculum
+      over spec 3's goal distances, so that r_transport has a slope where the team holds the
+      table; the evaluation draws spec 3's;
     - iterations: a placeholder (the budget is the run's: `teamhoi bench mover-carry` sets each
       stage's from its share of an agent-step budget, `--iterations-per-stage` for
       `teamhoi train --curriculum mover`).
@@ -1189,6 +1219,7 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.envs.mover_hand_forward = MOVER_CARRY_HAND_FORWARD
     cfg.envs.mover_grip_height = MOVER_CARRY_GRIP_HEIGHT
     cfg.network.log_std = MOVER_STAGE_LOG_STD[stage]
+    cfg.shaping.goal_distance_range = copy.deepcopy(MOVER_STAGE_GOAL_DISTANCE[stage])
     return cfg
 
 

@@ -53,6 +53,10 @@ def goal_multiplier(stage: str) -> float:
 HUMANOID_PROPRIO_DIM = 223
 OBJECT_DIM = 201  # table centre (3) + 64 perimeter points (192) + nearest point -> hand vectors (6)
 GOAL_DIM = 3  # target - table centre
+# Spec 3: the table-centre goal's distance from the start, uniform in [3, 10] m. The upper end
+# also bounds the goal observation (teamhoi.task.observation_bounds), so no setting may draw
+# beyond it (`shaping.goal_distance_range`).
+GOAL_DISTANCE_RANGE: tuple[float, float] = (3.0, 10.0)
 TEAMMATE_DIM = 9  # angle about the centre (1) + relative root xy (2) + relative heading 6D (6)
 # The observation parts a network may normalise (teamhoi.nn.normalizers, network.obs_norm_parts).
 OBS_PARTS: tuple[str, ...] = ("proprio", "object", "goal", "teammates")

@@ -102,6 +102,7 @@ def carry_envs(
                 episode_length=ep_len,
                 amp_frame_clip=amp_clip,
                 grace_table_height=cfg.shaping.grace_table_height,
+                goal_distance_range=cfg.shaping.goal_distance_range,
             )
         )
         for i, g in enumerate(groups)

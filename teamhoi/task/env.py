@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from teamhoi.constants import GOAL_DISTANCE_RANGE
 from teamhoi.motion.amp import AMP_FRAME_DIM, AMP_WINDOW, amp_frames_from_body_state
 from teamhoi.sim.bodies import body_class, build_scene_spec
 from teamhoi.sim.body import AgentBody
@@ -69,7 +70,6 @@ log = logging.getLogger(__name__)
 SPAWN_RADIUS = 8.0
 SPAWN_MIN_SEPARATION = 0.4
 TABLE_RESET_HEIGHT = 0.85
-GOAL_DIST_RANGE = (3.0, 10.0)
 TARGET_HEIGHT = 0.94
 MAX_SPAWN_TRIES = 10_000
 # spec 3: termination
@@ -201,10 +201,13 @@ def sample_spawn_positions(rng: np.random.Generator, n: int, min_sep: float = SP
     return SPAWN_RADIUS * np.stack([np.cos(th), np.sin(th)], axis=-1)
 
 
-def sample_goal(rng: np.random.Generator, start_xy: np.ndarray) -> np.ndarray:
-    """Goal of the table centre: uniform direction, distance uniform in 3..10 m (spec 3)."""
+def sample_goal(
+    rng: np.random.Generator, start_xy: np.ndarray, distance_range: tuple[float, float] = GOAL_DISTANCE_RANGE
+) -> np.ndarray:
+    """Goal of the table centre: uniform direction, distance uniform in `distance_range`
+    (spec 3: 3..10 m)."""
     phi = rng.uniform(-np.pi, np.pi)
-    dist = rng.uniform(*GOAL_DIST_RANGE)
+    dist = rng.uniform(*distance_range)
     return np.array([start_xy[0] + dist * np.cos(phi), start_xy[1] + dist * np.sin(phi), TARGET_HEIGHT])
 
 
@@ -229,6 +232,9 @@ class CarryEnv:
         body_cls = body_class(cfg.body)
         self.physics = body_cls.physics
         self.rng = np.random.default_rng(cfg.seed)
+        self.goal_distance_range: tuple[float, float] = (
+            GOAL_DISTANCE_RANGE if cfg.goal_distance_range is None else tuple(cfg.goal_distance_range)
+        )
 
         scene = build_scene_spec(n, self.table, cfg.body)
         if cfg.table_leg_friction is not None:
@@ -387,7 +393,7 @@ class CarryEnv:
         for e in envs:
             root_xy = sample_spawn_positions(self.rng, n) + table_pos[:2]
             yaw = self.rng.uniform(-np.pi, np.pi, size=n)
-            self.target[e] = sample_goal(self.rng, table_pos[:2])
+            self.target[e] = sample_goal(self.rng, table_pos[:2], self.goal_distance_range)
             if self.coohoi:
                 self.designated_idx[e] = self._assign_designated(root_xy, table_pos)
             self.agents.write_reset(self.datas[e], root_xy, yaw, table_pos)

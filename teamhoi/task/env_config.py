@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
-from teamhoi.constants import BODY_KINDS, EPISODE_LENGTH, MAX_TEAM_SIZE, REWARD_TERMS, STAGES
+from teamhoi.constants import BODY_KINDS, EPISODE_LENGTH, GOAL_DISTANCE_RANGE, MAX_TEAM_SIZE, REWARD_TERMS, STAGES
 from teamhoi.schema import ConfigError, validate_fields
 from teamhoi.schema import config_field as _f
 from teamhoi.sim.tables import DEFAULT_TABLES, is_table_path, list_tables
@@ -177,18 +177,37 @@ class EnvConfig(EnvSettings):
         "0.70 m / above 1.30 m); false = the reference, which tests the table from "
         "the first step",
     )
+    # Not in the method either: a run sets it from `shaping.goal_distance_range`; the
+    # evaluation environments keep spec 3's draw.
+    goal_distance_range: list[float] | None = _f(
+        None,
+        item_min=0.0,
+        item_max=GOAL_DISTANCE_RANGE[1],
+        help="[low, high] m of the uniform draw of the goal's distance from the table; null = spec 3's 3..10 m",
+    )
 
     def __post_init__(self) -> None:
         self.validate()
 
     def validate(self) -> None:
         validate_fields(self, "EnvConfig.")
+        check_goal_distance_range(self.goal_distance_range, "EnvConfig.goal_distance_range")
         tables = list_tables()
         if not is_table_path(self.table) and self.table not in tables:  # a table file: loaded by the env
             raise ConfigError(
                 f"EnvConfig.table: {self.table!r} is not allowed; allowed values "
                 "(assets/tables/*.yaml): " + ", ".join(tables)
             )
+
+
+def check_goal_distance_range(value: list[float] | None, name: str) -> None:
+    """A goal-distance draw is null or [low, high] with low <= high (each item's bounds are
+    its field's)."""
+    if value is not None and (len(value) != 2 or value[0] > value[1]):
+        raise ConfigError(
+            f"{name}: {list(value)} is not allowed; allowed: null (spec 3's {GOAL_DISTANCE_RANGE[0]:g}.."
+            f"{GOAL_DISTANCE_RANGE[1]:g} m) or [low, high] with 0 <= low <= high <= {GOAL_DISTANCE_RANGE[1]:g}"
+        )
 
 
 def _even_split(total: int, parts: int) -> list[int]:
@@ -333,6 +352,7 @@ class EnvGroupsConfig(EnvSettings):
         episode_length: int | None = None,
         amp_frame_clip: float | None = None,
         grace_table_height: bool = False,
+        goal_distance_range: list[float] | None = None,
     ) -> EnvConfig:
         """The EnvConfig of one group: these settings, for `team_size` agents at `table`."""
         shared = shared_settings(self)
@@ -346,4 +366,5 @@ class EnvGroupsConfig(EnvSettings):
             seed=seed,
             amp_frame_clip=amp_frame_clip,
             grace_table_height=grace_table_height,
+            goal_distance_range=goal_distance_range,
         )

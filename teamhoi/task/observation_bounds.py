@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from teamhoi.constants import EPISODE_LENGTH, GOAL_DIM, OBJECT_DIM, TEAMMATE_DIM, goal_multiplier
+from teamhoi.constants import EPISODE_LENGTH, GOAL_DIM, GOAL_DISTANCE_RANGE, OBJECT_DIM, TEAMMATE_DIM, goal_multiplier
 from teamhoi.sim import humanoid_spec as hs
 from teamhoi.sim.bodies import body_class
 from teamhoi.sim.reach import ANGULAR_SPEED_MAX, EPS, LINEAR_SPEED_MAX, ROOT_HEIGHT_MAX, skeleton_extent
@@ -45,7 +45,7 @@ from teamhoi.sim.tables import load_table
 
 TRAVEL_MARGIN = 2.0
 SPAWN_RADIUS = 8.0  # spec 3 (teamhoi.task.env.SPAWN_RADIUS)
-GOAL_DISTANCE_MAX = 10.0  # spec 3 (teamhoi.task.env.GOAL_DIST_RANGE)
+GOAL_DISTANCE_MAX = GOAL_DISTANCE_RANGE[1]  # spec 3
 CONTROL_DT = 1.0 / 30.0  # spec 1
 
 

@@ -227,7 +227,9 @@ def test_the_mechanisms_not_in_the_method_are_the_shaping_section(tmp_path, capl
     import yaml
 
     shaping_keys = {f"shaping.{f.name}" for f in dataclasses.fields(C.ShapingConfig)}
-    assert set(C.MOVED_KEYS.values()) == shaping_keys
+    # every moved key is a shaping key; the ones added since were born in the section
+    assert shaping_keys - set(C.MOVED_KEYS.values()) == {"shaping.goal_distance_range"}
+    assert set(C.MOVED_KEYS.values()) <= shaping_keys
     for old in C.MOVED_KEYS:  # gone from its old section
         sec, name = old.split(".")
         assert name not in {f.name for f in dataclasses.fields(C.SECTIONS.get(sec, C.TrainConfig)) if is_key(f)}

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 
+from teamhoi.schema import ConfigError
 from teamhoi.task.env import EnvConfig
 
 
@@ -65,7 +69,6 @@ def test_spawns_lie_on_the_spec3_circle():
 def test_every_shared_setting_reaches_each_group_environment():
     """EnvGroupsConfig and EnvConfig extend one EnvSettings: each of its fields, set to a
     non-default value in the run config, arrives unchanged in every group's EnvConfig."""
-    import dataclasses
 
     from teamhoi.config import load_config
     from teamhoi.task.env_config import EnvSettings
@@ -98,3 +101,33 @@ def test_the_table_height_grace_reaches_the_environments_from_the_shaping_sectio
         (env,) = carry_envs(cfg, group_specs(cfg, num_envs=1)[:1], base_seed=0)
         assert env.cfg.grace_table_height is grace
     assert load_config("smoke").envs.env_config(2, "square", 4, seed=0).grace_table_height is False
+
+
+def test_the_goal_distance_curriculum_reaches_the_training_environments_and_not_the_evaluation():
+    """`shaping.goal_distance_range` (not in the method) is the training environments' goal draw:
+    the mover stages that pay the carry draw nearer goals (MOVER_STAGE_GOAL_DISTANCE), every
+    other preset and the evaluation's environments keep spec 3's 3..10 m."""
+    from teamhoi.config import MOVER_STAGE_GOAL_DISTANCE, load_config
+    from teamhoi.evaluation.runner import EvalSettings, make_env
+    from teamhoi.rl.rollout import carry_envs, group_specs
+
+    assert MOVER_STAGE_GOAL_DISTANCE == {"stage1": None, "stage2": [0.5, 3.0], "finetune": [0.5, 10.0]}
+    for preset, expected in (("mover_stage2", [0.5, 3.0]), ("mover_formation", None), ("smoke", None)):
+        cfg = load_config(preset)
+        (env,) = carry_envs(cfg, group_specs(cfg, num_envs=1)[:1], base_seed=0)
+        assert env.cfg.goal_distance_range == expected, preset
+    cfg = load_config("mover_stage2", overrides=["shaping.goal_distance_range=[1.0,1.5]"])
+    (env,) = carry_envs(cfg, group_specs(cfg, num_envs=8)[:1], base_seed=3)
+    env.reset()
+    dist = np.linalg.norm(env.target[:, :2] - env.state.table.pos[:, :2], axis=-1)
+    assert np.all((dist >= 1.0) & (dist <= 1.5)), dist
+    evaluation_env = make_env(EvalSettings(team_size=2, table="square", episodes=2, body="mover"), num_envs=2)
+    assert evaluation_env.cfg.goal_distance_range is None and evaluation_env.goal_distance_range == (3.0, 10.0)
+
+
+@pytest.mark.parametrize("value", ["[3.0,1.0]", "[1.0]", "[0.5,11.0]", "[-1.0,2.0]"])
+def test_a_goal_distance_range_that_is_not_low_high_within_spec_3s_bound_is_one_error_line(value):
+    from teamhoi.config import load_config
+
+    with pytest.raises(ConfigError, match=r"shaping\.goal_distance_range"):
+        load_config("mover_stage2", overrides=[f"shaping.goal_distance_range={value}"])
