@@ -11,7 +11,8 @@ realistic.
 
     learner samples/s = samples / (PPO update seconds + discriminator update seconds)
 
-Medians over `--repeats` timed updates after a small warm-up update. Then (unless
+Medians over `--repeats` timed updates after an untimed warm-up update (`warm_up`: the PPO
+learner's on the timed batch, the discriminators' on a small one). Then (unless
 `--no-peak`) the last timed update is repeated under the FLOP counter from the state it
 started in (a snapshot of both learners: the same minibatches and replay fill, so the
 counted work is the timed work; the discriminator's rows double once its replay holds
@@ -34,8 +35,8 @@ descheduled), the GEMM peak K replicas reach at the same time (`gemm x one`: wha
 cores give at all) and the CPU other processes took meanwhile (`other cores`, /proc/stat).
 `--rounds R` measures every K R times in turn (K = 1, K = 2, K = 1, ...) and adds the
 medians and the scaling of each round: on a shared machine the load drifts between runs.
-Last line: `learner scaling: K replicas R x one; fraction of peak F` for the largest K
-(medians over the rounds).
+Last line: `learner scaling: K replicas R x one; fraction of peak F (by CPU seconds C)` for
+the largest K (medians over the rounds).
 """
 
 from __future__ import annotations
@@ -172,6 +173,22 @@ def on_policy(chunks, version: int):
     return [replace(c, policy_version=version) for c in chunks]
 
 
+def warm_up(ppo, disc, chunks, team_sizes: list[int], rng: np.random.Generator) -> None:
+    """The untimed update before the timed ones (kernels, allocator, CUDA context): the PPO
+    learner on the timed batch itself, the discriminators on a small batch.
+
+    Why the PPO learner on the full batch: its first update at a minibatch size touches that
+    minibatch's activation and gradient memory (about 0.7 GB at the 4,096-sample default)
+    for the first time, and the kernel's page faults were 0.7 of its 9.2 CPU s (issue 36,
+    one thread: 190 k minor faults in the first full-size update after a small warm-up, 11 k
+    in the second, none from the third, with `keep_freed_memory`); a learner service pays
+    that once, on its first iteration, so the timed update is the second one, as every later
+    one. The discriminators' first update faults little (1.4 k) and a small warm-up leaves
+    their replay as it was, so their timed work (and FLOPs) are those of earlier figures."""
+    ppo.update(on_policy(chunks, ppo.policy_version))
+    disc.update_from_chunks(synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device))
+
+
 def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -> dict[str, float]:
     # deferred: torch: heavy, loaded only where this runs (the module imports without it)
     from teamhoi.bench.flops import learner_snapshot
@@ -180,10 +197,7 @@ def bench_device(device: str, args: argparse.Namespace, team_sizes: list[int]) -
     rng = np.random.default_rng(args.seed)
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group, args.horizon, rng, ppo.device)
     samples = sum(c.num_agent_steps for c in chunks)
-    # Warm-up (kernels, allocator, CUDA context) on a small batch, not timed.
-    warm = synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device)
-    ppo.update(on_policy(warm, ppo.policy_version))
-    disc.update_from_chunks(warm)
+    warm_up(ppo, disc, chunks, team_sizes, rng)
     t_ppo, t_disc = [], []
     before = None
     for _ in range(args.repeats):
@@ -377,7 +391,7 @@ def _per_replica(reducer, values: list[float]) -> list[list[float]]:
 
 def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out_path: str) -> None:
     """One replica of a benchmarked group (K = 1: one learner, no group): its share of every
-    environment group, a warm-up update, then `--repeats` timed updates, each measured in
+    environment group, the warm-up update (`warm_up`), then `--repeats` timed updates, each measured in
     wall and CPU seconds on every replica and in CPU seconds of the whole machine; with
     --peak, the last timed update once more under the FLOP counter (every replica restored
     to the state it started from) and then the one-thread matmul peak measured by every
@@ -397,9 +411,7 @@ def _group_replica(reducer, args: argparse.Namespace, team_sizes: list[int], out
     rng = np.random.default_rng(args.seed + 1000 * int(reducer.rank))
     chunks = synthetic_chunks(ppo.model, team_sizes, args.envs_per_group // K, args.horizon, rng, ppo.device)
     samples = sum(c.num_agent_steps for c in chunks) * K
-    warm = synthetic_chunks(ppo.model, team_sizes[:1], 1, 4, rng, ppo.device)
-    ppo.update(on_policy(warm, ppo.policy_version))
-    disc.update_from_chunks(warm)
+    warm_up(ppo, disc, chunks, team_sizes, rng)
     updates = []  # per timed update: (wall s, CPU s, machine busy s, machine steal s) of every replica
     before = None
     for _ in range(args.repeats):
@@ -454,6 +466,9 @@ GROUP_LEGEND = """\
   update s     rank 0's wall seconds of one update (PPO + discriminators; median of --repeats)
   GFLOP        counted on a repeat of that update from the same state (bench_flops), all replicas
   frac of peak GFLOP / update s / (K x the one-thread matmul peak above)
+  cpu frac     GFLOP / cpu s / (K x that peak): the fraction by CPU seconds, which other processes
+               on the machine inflate less than the wall seconds (a replica waiting or descheduled
+               costs it nothing)
   cpu s        CPU seconds of the busiest replica in the update (all its threads, gloo's included)
   idle s       update s minus a replica's CPU seconds, mean over replicas: waiting for the others at
                an all-reduce, or runnable but descheduled (other processes, hypervisor steal)
@@ -465,6 +480,13 @@ GROUP_LEGEND = """\
                those of a quiet machine"""
 
 
+def cpu_fraction(flops: float, cpu_seconds: float, K: int, peak: float) -> float:
+    """The fraction of K threads' matmul peak by the busiest replica's CPU seconds: the
+    figure of a replica that neither waited nor was descheduled (the replicas advance in
+    lockstep, so the busiest one sets the pace)."""
+    return flops / cpu_seconds / (K * peak)
+
+
 def _group_row(K: int, r: dict, one: dict | None, counted: dict, peak: float | None) -> str:
     """One row of the group table: figures `r` of K replicas, `one` those of K = 1 (None:
     not measured), `counted` the run of this K that holds its FLOPs and concurrent peak."""
@@ -472,10 +494,13 @@ def _group_row(K: int, r: dict, one: dict | None, counted: dict, peak: float | N
     ratio = f"{rate / (one['samples'] / one['seconds']):6.2f}" if one else f"{'-':>6}"
     cpu_ratio = f"{one['cpu_seconds'] / r['cpu_seconds']:9.2f}" if one else f"{'-':>9}"
     if peak is not None and "flops" in counted:
-        flop_cols = f"{counted['flops'] / 1e9:>7.1f} {counted['flops'] / r['seconds'] / (K * peak):>12.2f}"
+        flop_cols = (
+            f"{counted['flops'] / 1e9:>7.1f} {counted['flops'] / r['seconds'] / (K * peak):>12.2f} "
+            f"{cpu_fraction(counted['flops'], r['cpu_seconds'], K, peak):>8.2f}"
+        )
         gemm = f"{K * counted['peak_each'] / peak:>10.2f}"
     else:
-        flop_cols, gemm = f"{'-':>7} {'-':>12}", f"{'-':>10}"
+        flop_cols, gemm = f"{'-':>7} {'-':>12} {'-':>8}", f"{'-':>10}"
     return (
         f"{K:>8d} {r['samples']:>8d} {r['seconds']:>9.2f} {rate:>10.0f} {ratio} {flop_cols} "
         f"{r['cpu_seconds']:>6.2f} {r['idle_seconds']:>6.2f} {cpu_ratio} {gemm} {r['other_cores']:>11.2f}"
@@ -528,7 +553,7 @@ def run_group(args: argparse.Namespace) -> int:
     print(GROUP_LEGEND)
     print(
         f"{'replicas':>8} {'samples':>8} {'update s':>9} {'samples/s':>10} {'x one':>6} {'GFLOP':>7} "
-        f"{'frac of peak':>12} {'cpu s':>6} {'idle s':>6} {'cpu x one':>9} {'gemm x one':>10} {'other cores':>11}"
+        f"{'frac of peak':>12} {'cpu frac':>8} {'cpu s':>6} {'idle s':>6} {'cpu x one':>9} {'gemm x one':>10} {'other cores':>11}"
     )
     runs: dict[int, list[dict]] = {K: [] for K in sizes}
     with tempfile.TemporaryDirectory(prefix="teamhoi-bench-group-") as tmp:
@@ -573,6 +598,10 @@ def run_group(args: argparse.Namespace) -> int:
     scale = f"{rate[top] / rate[1]:.2f}" if 1 in rate else "n/a (no K = 1 run)"
     frac = "n/a (--no-peak)"
     if peak is not None:
-        frac = f"{runs[top][0]['flops'] / seconds[top] / (top * peak):.2f}"
+        cpu_s = statistics.median(r["cpu_seconds"] for r in runs[top])
+        frac = (
+            f"{runs[top][0]['flops'] / seconds[top] / (top * peak):.2f} "
+            f"(by CPU seconds {cpu_fraction(runs[top][0]['flops'], cpu_s, top, peak):.2f})"
+        )
     print(f"learner scaling: {top} replicas {scale} x one; fraction of peak {frac}")
     return 0

@@ -248,9 +248,10 @@ def test_bench_learner_replicas_tiny(capsys):
         bench_learner.run(parser.parse_args([*argv, "--rounds", "0"]))
     assert bench_learner.run(parser.parse_args([*argv, "--rounds", "2"])) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert re.fullmatch(r"learner scaling: 2 replicas \d+\.\d\d x one; fraction of peak \d+\.\d\d", lines[-1]), lines[
-        -1
-    ]
+    assert re.fullmatch(
+        r"learner scaling: 2 replicas \d+\.\d\d x one; fraction of peak \d+\.\d\d \(by CPU seconds \d+\.\d\d\)",
+        lines[-1],
+    ), lines[-1]
     assert re.fullmatch(r"scaling of 2 replicas in each round: \d+\.\d\d, \d+\.\d\d", lines[-2]), lines[-2]
     rows = [ln.split() for ln in lines if re.match(r"\s+[12]\s+32\s", ln)]
     # Both group sizes update the same 32 samples: round 1, round 2, then the medians.
@@ -258,6 +259,13 @@ def test_bench_learner_replicas_tiny(capsys):
     for k in ("1", "2"):  # the GFLOP of K's timed update, counted in round 1, shown on each of its rows
         gflop = {r[5] for r in rows if r[0] == k}
         assert len(gflop) == 1 and float(gflop.pop()) > 0
+    peak = float(next(re.search(r": (\d+\.\d) GFLOP/s", ln).group(1) for ln in lines if "matmul peak" in ln))
+    for r in rows:  # cpu frac = GFLOP / the busiest replica's cpu s / (K x the one-thread peak)
+        gflop, cpu_s, K = float(r[5]), float(r[8]), int(r[0])
+        # the bounds the printed (rounded) figures allow
+        low = (gflop - 0.05) / (cpu_s + 0.005) / (K * (peak + 0.05))
+        high = (gflop + 0.05) / max(cpu_s - 0.005, 1e-9) / (K * (peak - 0.05))
+        assert low - 0.005 <= float(r[7]) <= high + 0.005, (r, peak)
 
 
 def test_shard_sizes_contiguous_balanced_and_refusing_empty_replicas():
