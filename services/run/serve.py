@@ -169,6 +169,14 @@ def main(kind: str, argv: list[str] | None = None) -> int:
             # still train on that round, whose windows the actors send it again (they stay until
             # the launcher stops them, services.actor.worker `_await_the_end`; issue 38).
             start_round = max(int(resumed.get("round", 0)), min(int(live or 0), cfg.iterations - 1))
+            skipped = start_round - int(resumed.get("round", 0))
+            if skipped > 0:  # their windows died with the process; the learner trained those rounds once
+                log.info(
+                    "discriminator: resumed at round %d, the actors collect round %d: %d round(s) skipped",
+                    int(resumed.get("round", 0)),
+                    start_round,
+                    skipped,
+                )
         svc = DiscriminatorService(
             cfg,
             built.disc,
