@@ -38,7 +38,7 @@ import redis
 import torch
 
 from services.weights.weight_store import WeightNotFound, WeightStore
-from services.wire.auth import client_channel
+from services.wire.auth import client_channel, target_host
 from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
 from services.wire.grpc_util import channel_options, retry_after_s
 from services.wire.limits import MAX_EPISODE_ENDS_PER_CHUNK
@@ -185,7 +185,10 @@ class RolloutWorker:
         self._learner_channel = client_channel(learner_address, opts, settings.auth_token, settings.tls)
         self.learner = service_pb2_grpc.LearnerStub(self._learner_channel)
         # Sharded ingress (docs/services.md): the learner replica that owns each env group,
-        # from the Register reply ("" = rank 0, the learner above); one channel per replica.
+        # from the Register reply ("" = rank 0, the learner above); one channel per replica,
+        # which verifies the replica's certificate as the learner's (the group's identity: a
+        # replica's address is picked when it starts, no certificate can name it).
+        self._learner_tls_name = target_host(learner_address)
         self._routes: dict[str, Any] = {}
         self._replica_channels: dict[str, tuple[grpc.Channel, Any]] = {}
         self._map_version = 0  # the ownership the routes follow
@@ -241,7 +244,9 @@ class RolloutWorker:
             raise RuntimeError(f"learner named {len(addresses)} shard addresses for {len(self.groups)} env groups")
         opts = channel_options(self.settings.max_message_bytes)
         for address in set(addresses) - set(self._replica_channels) - {""}:
-            channel = client_channel(address, opts, self.settings.auth_token, self.settings.tls)
+            channel = client_channel(
+                address, opts, self.settings.auth_token, self.settings.tls, tls_name=self._learner_tls_name
+            )
             self._replica_channels[address] = (channel, service_pb2_grpc.LearnerStub(channel))
         for address in set(self._replica_channels) - set(addresses):
             self._replica_channels.pop(address)[0].close()

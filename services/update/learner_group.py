@@ -72,7 +72,7 @@ from services.update.shard_ingress import (
     shard_sizes,
 )
 from services.wire.allocator import keep_freed_memory
-from services.wire.auth import is_loopback
+from services.wire.auth import TlsFiles, TlsUnavailable, is_loopback
 from services.wire.group_wire import MAC_HEX, ForgedValue, Signer, group_key, pack, unpack
 from services.wire.limits import InputLimits, largest_messages
 from services.wire.settings import ServiceSettings
@@ -459,6 +459,10 @@ class GroupLeader:
             secret = secrets.token_bytes(32)  # handed to the local followers by their parent only
         host, port = split_address(address, address_key) if external else ("127.0.0.1", 0)
         session = secrets.token_hex(16)
+        # The learner's certificate (SHA-256), "" when it serves plaintext: a PPO follower
+        # serves its chunk ingress with the same certificate or not at all (_open_ingress).
+        ingress_settings = ingress_settings or ServiceSettings()
+        tls = ingress_settings.tls.certificate_sha256() if kind == "ppo" else ""
         self.__dict__.update(
             learner=learner,
             kind=kind,
@@ -482,7 +486,8 @@ class GroupLeader:
             _secret=secret,
             _watcher=None,
             # the settings a local PPO follower serves its ingress with (its tokens, TLS, host)
-            _ingress_settings=ingress_settings or ServiceSettings(),
+            _ingress_settings=ingress_settings,
+            tls=tls,
             ingress=None,
         )
         timeout = datetime.timedelta(seconds=timeout_s)
@@ -509,6 +514,7 @@ class GroupLeader:
                     "device": device,
                     "timeout_s": float(timeout_s),
                     "config": cfg.to_dict(),
+                    "tls": tls,
                 },
             ),
         )
@@ -579,6 +585,15 @@ class GroupLeader:
                 body = self._open(address_key(r))
                 if isinstance(body, dict) and body.get("nonce") == self._claims[r]["nonce"]:
                     found[r] = str(body["address"])
+                    # never hand actors a replica that does not serve the learner's certificate
+                    if found[r] and body.get("tls") != self.tls:
+                        log.warning(
+                            "learner group %s: rank %d serves its ingress without the learner's certificate; "
+                            "rank 0 takes its groups' chunks",
+                            self.kind,
+                            r,
+                        )
+                        found[r] = ""
             if len(found) < self.replicas - 1:
                 now = time.monotonic()
                 lost = [
@@ -1076,6 +1091,7 @@ def _group_config(body: Any) -> dict:
         "device": str,
         "timeout_s": float,
         "config": dict,
+        "tls": str,
     }
     if not isinstance(body, dict) or set(body) != set(types):
         raise ForgedValue(
@@ -1234,6 +1250,7 @@ class _Session:
     stop: threading.Event
     nonce: str  # this incarnation's
     epoch: int  # the group formation it joined (epoch_name)
+    tls: str  # the learner's certificate (SHA-256; "": plaintext), from the signed config
 
 
 def follow(
@@ -1361,13 +1378,20 @@ def follow(
 
 def _open_ingress(kind: str, host: str, port: int, session: _Session, settings: ServiceSettings) -> FollowerIngress:
     """This PPO follower's chunk ingress, its address published (signed, with this
-    incarnation's nonce) for the leader to hand to the actors. A follower that holds no
-    caller's token (a compose replica mounts the group secret only) must not serve actors off
-    loopback unauthenticated: it publishes "" (rank 0 takes its groups' chunks and forwards
-    its shard, as before sharded ingress) and serves on loopback only."""
+    incarnation's nonce and the certificate it serves) for the leader to hand to the actors.
+    It serves as the learner does (docs/services.md "Sharded ingress"), or publishes "" and
+    serves no port at all (rank 0 takes its groups' chunks and forwards its shard, as before
+    sharded ingress), saying why in one line: when it holds no caller's token (a compose
+    replica mounts the group secret only) it must not serve actors off loopback
+    unauthenticated; when the learner serves TLS it must serve the learner's certificate,
+    never plaintext (`ingress_tls`)."""
     timeout = datetime.timedelta(seconds=session.timeout_s)
     serve_host = settings.learner_address.rpartition(":")[0] or "127.0.0.1"
-    authenticated = bool(settings.caller_tokens()) or is_loopback(f"{serve_host}:0")
+    refusal = ""
+    if not (settings.caller_tokens() or is_loopback(f"{serve_host}:0")):
+        refusal = "no caller tokens ($TEAMHOI_ACTOR_TOKEN_FILE)"
+    tls, why = ingress_tls(session.tls, settings)
+    refusal = refusal or why
     try:
         ingress = FollowerIngress(
             lambda: dist.TCPStore(host, port, None, False, timeout=timeout),
@@ -1377,26 +1401,59 @@ def _open_ingress(kind: str, host: str, port: int, session: _Session, settings: 
             session.learner,
             *session.dims,
             settings,
-            serve_host if authenticated else "127.0.0.1",
+            None if refusal else serve_host,
+            tls,
         )
-    except Exception as exc:  # the port, the certificate: nothing this follower can serve with
+    except Exception as exc:  # the port: nothing this follower can serve with
         session.stop.set()
         raise LearnerGroupError(f"learner group {kind} rank {session.rank}: no chunk ingress: {exc}") from exc
     ingress.open_epoch(epoch_name(session.epoch, ""))
     advertised = session.bind_host if ingress.host in WILDCARD_HOSTS else ingress.host
-    where = f"{advertised}:{ingress.port}" if authenticated else ""
+    where = "" if refusal else f"{advertised}:{ingress.port}"
     key = address_key(session.rank)
-    session.store.set(key, session.signer.sign(key, {"address": where, "nonce": session.nonce}))
-    if authenticated:
-        log.warning("learner group %s rank %d: chunk ingress on %s", kind, session.rank, where)
-    else:
+    body = {"address": where, "nonce": session.nonce, "tls": session.tls if where else ""}
+    session.store.set(key, session.signer.sign(key, body))
+    if refusal:
         log.warning(
-            "learner group %s rank %d: no caller tokens ($TEAMHOI_ACTOR_TOKEN_FILE): actors send this "
-            "replica's chunks to rank 0, which forwards its shard",
+            "learner group %s rank %d: %s: no chunk ingress; actors send this replica's chunks to rank 0, "
+            "which forwards its shard",
             kind,
             session.rank,
+            refusal,
+        )
+    else:
+        log.warning(
+            "learner group %s rank %d: chunk ingress on %s (%s)",
+            kind,
+            session.rank,
+            where,
+            "TLS, the learner's certificate" if tls else "plaintext",
         )
     return ingress
+
+
+def ingress_tls(learner_tls: str, settings: ServiceSettings) -> tuple[TlsFiles | None, str]:
+    """(the TLS a follower's ingress serves with `settings`, "" or why it cannot serve) when
+    its learner serves the certificate of SHA-256 `learner_tls` ("": plaintext). The learner's
+    certificate is the group's identity: actors verify a replica as the learner (its address
+    is picked when it starts: no certificate could name it), so a replica of a TLS learner
+    serves that very certificate (local followers get the learner's files from their parent,
+    `--follow` reads $TEAMHOI_TLS_CERT / $TEAMHOI_TLS_KEY). A plaintext learner's replicas
+    serve plaintext too: its actors hold no CA to verify one with."""
+    if not learner_tls:
+        return None, ""
+    tls = settings.tls
+    try:
+        if not tls.cert:
+            raise TlsUnavailable("the learner serves TLS and this replica has no certificate ($TEAMHOI_TLS_CERT)")
+        if tls.certificate_sha256() != learner_tls:
+            raise TlsUnavailable(
+                f"its certificate {tls.cert} is not the learner's (actors verify a replica as the learner)"
+            )
+        tls.server_credentials()  # readable, and the key is the certificate's
+    except TlsUnavailable as exc:
+        return None, str(exc)
+    return tls, ""
 
 
 def _open_groups(kind: str, address: str, session: _Session, epoch: int) -> tuple[ProcessGroupReducer, Any]:
@@ -1583,6 +1640,7 @@ def _join_session(
         stop=stop,
         nonce=nonce,
         epoch=epoch,
+        tls=conf["tls"],
     )
 
 

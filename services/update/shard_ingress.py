@@ -399,7 +399,8 @@ class FollowerIngress:
         proprio_dim: int,
         action_dim: int,
         settings: Any,
-        bind_host: str,
+        bind_host: str | None,
+        tls: Any = None,
     ):
         from services.wire.limits import message_limit, service_chunk_spec
 
@@ -425,6 +426,12 @@ class FollowerIngress:
         self._seq = 0
         self.received_chunks = 0
         self.received_bytes = 0
+        # bind_host None: no port at all (the follower publishes no address, learner_group
+        # ._open_ingress); its chunks come from rank 0 inside the update messages.
+        self.server: grpc.Server | None = None
+        self.host, self.port = "", 0
+        if bind_host is None:
+            return
         limit = message_limit(cfg, proprio_dim, action_dim, self.limits, settings.max_message_bytes)
         self.server = make_server(
             limit,
@@ -439,7 +446,7 @@ class FollowerIngress:
             {"Register": self._not_here, "SubmitChunk": self.rpc_submit, "Status": self._not_here},
         )
         add_health(self.server, LEARNER_SERVICE)
-        self.host, self.port = bind(self.server, f"{bind_host}:0", settings.tls)
+        self.host, self.port = bind(self.server, f"{bind_host}:0", tls)  # tls: auth.TlsFiles, None = plaintext
         self.server.start()
 
     def open_epoch(self, prefix: str) -> None:
@@ -448,7 +455,8 @@ class FollowerIngress:
             self._prefix, self._seq = prefix, 0
 
     def stop(self) -> None:
-        self.server.stop(1.0).wait(2.0)
+        if self.server is not None:
+            self.server.stop(1.0).wait(2.0)
 
     def _not_here(self, request, context):
         context.abort(

@@ -15,13 +15,18 @@ secrets' sources.
   draws every role's per run, so it needs no set-up.
 - TLS: server certificate and key files (`$TEAMHOI_TLS_CERT`, `$TEAMHOI_TLS_KEY`), clients
   verify with `$TEAMHOI_TLS_CA` (deploy/make-certs.sh makes them for docker-compose.yml).
+  A learner group's replicas serve the learner's certificate (its identity: `certificate_sha256`)
+  and a client verifies one against the learner's name (`client_channel(tls_name=...)`,
+  docs/services.md "Sharded ingress").
 """
 
 from __future__ import annotations
 
+import hashlib
 import hmac
 import ipaddress
 import os
+import ssl
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,9 +43,23 @@ class PlaintextTokenRefused(ValueError):
     """A bearer token would have been sent unencrypted to another host."""
 
 
+class TlsUnavailable(ValueError):
+    """A server's TLS certificate or key cannot be served (unreadable, not PEM, not a pair)."""
+
+
 def token_from_env(environ=os.environ) -> str | None:
     """$TEAMHOI_AUTH_TOKEN, else the stripped content of $TEAMHOI_AUTH_TOKEN_FILE, else None."""
     return secret_from_env("TEAMHOI_AUTH_TOKEN", environ)
+
+
+def target_host(address: str) -> str:
+    """The host of a gRPC target HOST:PORT (dns:///, ipv4:, ipv6: and IPv6 brackets removed):
+    the name a TLS client verifies the server's certificate against."""
+    host = address.rpartition(":")[0] if ":" in address else address
+    for scheme in ("dns:///", "ipv4:", "ipv6:"):
+        if host.startswith(scheme):
+            host = host[len(scheme) :]
+    return host.strip("[]")
 
 
 def is_loopback(address: str) -> bool:
@@ -48,11 +67,7 @@ def is_loopback(address: str) -> bool:
     localhost. Other names are not resolved: what they resolve to can change."""
     if address.startswith(("unix:", "unix-abstract:")):
         return True
-    host = address.rpartition(":")[0] if ":" in address else address
-    for scheme in ("dns:///", "ipv4:", "ipv6:"):
-        if host.startswith(scheme):
-            host = host[len(scheme) :]
-    host = host.strip("[]")
+    host = target_host(address)
     if host == "localhost":
         return True
     try:
@@ -75,9 +90,40 @@ class TlsFiles:
         return t
 
     def server_credentials(self) -> grpc.ServerCredentials | None:
+        """None without a certificate; TlsUnavailable (one line: the files and why) when the
+        files cannot be read, are not PEM, or the key is not the certificate's: gRPC itself
+        would only fail at the first handshake."""
         if not self.cert:
             return None
-        return grpc.ssl_server_credentials([(Path(self.key).read_bytes(), Path(self.cert).read_bytes())])
+        if not self.key:
+            raise TlsUnavailable(f"TLS: certificate {self.cert} without a key ($TEAMHOI_TLS_KEY)")
+        try:
+            cert, key = Path(self.cert).read_bytes(), Path(self.key).read_bytes()
+            # the pair checked by OpenSSL (a password callback: never a prompt for an encrypted key)
+            ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER).load_cert_chain(self.cert, self.key, password=lambda: b"")
+        except OSError as exc:  # ssl.SSLError is one
+            why = f"{exc.strerror} ({exc.filename})" if exc.filename else (exc.strerror or str(exc))
+            raise TlsUnavailable(f"TLS: cannot serve with certificate {self.cert} and key {self.key}: {why}") from None
+        return grpc.ssl_server_credentials([(key, cert)])
+
+    def certificate_sha256(self) -> str:
+        """SHA-256 (hex) of the server certificate (the chain's first, DER), "" without one: the
+        identity a learner group's replicas share (docs/services.md "Sharded ingress")."""
+        if not self.cert:
+            return ""
+        begin, end = "-----BEGIN CERTIFICATE-----", "-----END CERTIFICATE-----"
+        try:
+            pem = Path(self.cert).read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise TlsUnavailable(f"TLS: cannot read certificate {self.cert}: {exc}") from None
+        start, stop = pem.find(begin), pem.find(end)
+        if start < 0 or stop < start:
+            raise TlsUnavailable(f"TLS: {self.cert} holds no PEM certificate")
+        try:
+            der = ssl.PEM_cert_to_DER_cert(pem[start : stop + len(end)])
+        except ValueError as exc:
+            raise TlsUnavailable(f"TLS: {self.cert}: {exc}") from None
+        return hashlib.sha256(der).hexdigest()
 
     def channel_credentials(self) -> grpc.ChannelCredentials | None:
         if not self.ca:
@@ -180,16 +226,23 @@ class _CallDetails(grpc.ClientCallDetails):
     compression: object
 
 
-def client_channel(address: str, options, token: str | None = None, tls: TlsFiles | None = None) -> grpc.Channel:
+def client_channel(
+    address: str, options, token: str | None = None, tls: TlsFiles | None = None, tls_name: str | None = None
+) -> grpc.Channel:
     """A channel to a service: TLS when `tls.ca` is set, the token on every call when given.
 
     With TLS the token travels as gRPC call credentials (which gRPC itself sends only over a
     secure channel); without, only to a loopback address: a token for another host over
-    plaintext is refused here, before any connection (PlaintextTokenRefused)."""
+    plaintext is refused here, before any connection (PlaintextTokenRefused).
+    `tls_name`: the name the server's certificate must carry, when not `address`'s host: a
+    learner replica at an address it was handed presents the learner's certificate and is
+    verified as the learner (the chain against the CA as always; never unverified)."""
     creds = tls.channel_credentials() if tls is not None else None
     if creds is not None:
         if token:
             creds = grpc.composite_channel_credentials(creds, grpc.access_token_call_credentials(token))
+        if tls_name:
+            options = list(options or []) + [("grpc.ssl_target_name_override", tls_name)]
         return grpc.secure_channel(address, creds, options=options)
     if token and not is_loopback(address):
         raise PlaintextTokenRefused(

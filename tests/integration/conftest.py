@@ -8,10 +8,13 @@ names the helper it uses as a parameter; no test module imports another).
 - `tiny_learner(settings, team_sizes, overrides, ppo, run_dir, limits)`: a started
   `LearnerService` around a tiny PPO network of the mover body's widths
   (`BODIES["mover"]`), its Redis URL and key prefix from `settings`;
+- `self_signed_cert(directory, san)`: a TLS certificate and its key made by openssl (its own
+  CA: a client trusts the certificate file itself), `san` its subjectAltName;
 """
 
 from __future__ import annotations
 
+import subprocess
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -106,3 +109,20 @@ def _tiny_learner(
 @pytest.fixture
 def tiny_learner():
     return _tiny_learner
+
+
+def _self_signed_cert(directory: Path, san: str = "IP:127.0.0.1") -> tuple[Path, Path]:
+    """(certificate, key) files in `directory`, made by openssl: self-signed (the certificate
+    is its own CA), CN=localhost, subjectAltName `san`; skips the test without openssl."""
+    cert, key = Path(directory) / "cert.pem", Path(directory) / "key.pem"
+    cmd = ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert)]
+    cmd += ["-days", "1", "-subj", "/CN=localhost", "-addext", f"subjectAltName={san}"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"openssl cannot make a test certificate: {r.stderr[-300:]}")
+    return cert, key
+
+
+@pytest.fixture
+def self_signed_cert():
+    return _self_signed_cert

@@ -5,7 +5,6 @@ from certificate files (a plaintext client cannot talk to a TLS service)."""
 
 from __future__ import annotations
 
-import subprocess
 import threading
 from dataclasses import replace
 
@@ -71,32 +70,8 @@ def test_redis_needs_the_password(redis_server):
     assert redis_lib.Redis.from_url(redis_server.url).ping()
 
 
-def test_tls_from_certificate_files(make_learner, redis_server, tmp_path):
-    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
-    r = subprocess.run(
-        [
-            "openssl",
-            "req",
-            "-x509",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            str(key),
-            "-out",
-            str(cert),
-            "-days",
-            "1",
-            "-subj",
-            "/CN=localhost",
-            "-addext",
-            "subjectAltName=IP:127.0.0.1",
-        ],
-        capture_output=True,
-        text=True,
-    )
-    if r.returncode != 0:
-        pytest.skip(f"openssl cannot make a test certificate: {r.stderr[-300:]}")
+def test_tls_from_certificate_files(make_learner, redis_server, tmp_path, self_signed_cert):
+    cert, key = self_signed_cert(tmp_path)
     svc = make_learner(redis_server.url, auth_token=TOKEN, tls_cert=str(cert), tls_key=str(key))
     try:
         assert _status(svc.address, TOKEN, TlsFiles(ca=str(cert))).service == "learner"

@@ -4,7 +4,9 @@ clients over real gRPC. The Register reply names each env group's owner; a clien
 sends each chunk to it reaches the follower directly (rank 0 receives none of the follower's
 chunk bytes) and the update equals one learner's on the same chunks; a client that ignores
 the addresses (an actor of before) sends everything to rank 0 and trains the same; a client
-that stops mid-round (killed) is deregistered at the deadline and the round goes ahead."""
+that stops mid-round (killed) is deregistered at the deadline and the round goes ahead. With
+TLS (a certificate made by openssl) the follower serves the learner's certificate and the actor
+verifies it as the learner; a follower that cannot serve it publishes no address."""
 
 from __future__ import annotations
 
@@ -20,6 +22,7 @@ import torch
 from services.learner.server import LearnerService
 from services.update.learner_group import lead_groups
 from services.update.learners import build_run_learners
+from services.wire.auth import client_channel
 from services.wire.codec import ChunkMeta, chunk_to_proto
 from services.wire.grpc_util import channel_options
 from services.wire.proto import service_pb2, service_pb2_grpc
@@ -79,22 +82,39 @@ def _chunk(cfg, proprio: int, action: int, n: int, seed: int, version: int) -> R
 class Group:
     """The learner service with its PPO group (replicas from the config) on loopback."""
 
-    def __init__(self, cfg, redis_url: str, prefix: str, actor_timeout_s: float = 120.0, actors: int = len(ACTORS)):
+    def __init__(
+        self,
+        cfg,
+        redis_url: str,
+        prefix: str,
+        actor_timeout_s: float = 120.0,
+        actors: int = len(ACTORS),
+        follower: dict | None = None,
+        **changes,
+    ):
+        """`changes`: of the service's settings (token, TLS); `follower`: of the settings its
+        local followers get on top of those."""
         torch.set_num_threads(1)
         self.cfg = cfg
         built = build_run_learners(cfg)
         self.reference = copy.deepcopy(built.ppo)  # one learner from the same start
         self.dims = (built.proprio_dim, built.action_dim)
-        settings = replace(ServiceSettings(redis_url=redis_url), key_prefix=prefix, actor_timeout_s=actor_timeout_s)
+        settings = replace(
+            ServiceSettings(redis_url=redis_url), key_prefix=prefix, actor_timeout_s=actor_timeout_s, **changes
+        )
         self.settings = settings
-        self.leaders = lead_groups(built, cfg, ("ppo",), join_timeout_s=900.0, ingress_settings=settings)
+        self.leaders = lead_groups(
+            built, cfg, ("ppo",), join_timeout_s=900.0, ingress_settings=replace(settings, **(follower or {}))
+        )
         self.svc = LearnerService(cfg, built.ppo, settings, expected_actors=actors).start()
         self.channels: dict[str, grpc.Channel] = {}
 
     def stub(self, address: str = ""):
         address = address or self.svc.address
         if address not in self.channels:
-            self.channels[address] = grpc.insecure_channel(address, options=channel_options(1 << 28))
+            self.channels[address] = client_channel(
+                address, channel_options(1 << 28), self.settings.auth_token, self.settings.tls
+            )
         return service_pb2_grpc.LearnerStub(self.channels[address])
 
     def register(self, actor: str, incarnation: int = 0) -> list[str]:
@@ -153,9 +173,9 @@ def _assert_equal_to_one_learner(group: Group, batches: list[list[RolloutChunk]]
 def group(tiny_cfg, tmp_path, redis_url, request):
     made = []
 
-    def make(replicas: int = 2, actor_timeout_s: float = 120.0, actors: int = len(ACTORS)) -> Group:
+    def make(replicas: int = 2, actor_timeout_s: float = 120.0, actors: int = len(ACTORS), **changes) -> Group:
         cfg = _cfg(tiny_cfg, tmp_path, replicas)
-        made.append(Group(cfg, redis_url, f"t-{request.node.name}", actor_timeout_s, actors))
+        made.append(Group(cfg, redis_url, f"t-{request.node.name}", actor_timeout_s, actors, **changes))
         return made[-1]
 
     yield make
@@ -250,3 +270,99 @@ def test_a_rollout_worker_routes_each_group_to_its_owner(group):
         worker.close()
     assert g.leaders[0].ingress.received[1]["chunks"] == 2  # its n2 chunk of both rounds
     assert g.svc.counters.accepted == 4 and g.svc.last_stats["service/chunks"] == 2
+
+
+TOKEN = "t0ken"
+
+
+def _tls(cert, key) -> dict:
+    """The service's settings for TLS with `cert` (which the clients trust: it is its own CA)."""
+    return {"auth_token": TOKEN, "tls_cert": str(cert), "tls_key": str(key), "tls_ca": str(cert)}
+
+
+def test_with_tls_the_follower_serves_the_learners_certificate_and_the_actor_verifies_it_as_the_learner(
+    group, self_signed_cert, tmp_path
+):
+    """The certificate names the learner only ("localhost", as a deployment's names `learner`);
+    the follower serves it at 127.0.0.1:PORT, an address it does not name. The actor
+    (RolloutWorker, dialing the learner as localhost) verifies the follower as the learner: its
+    n2 chunk reaches the follower over TLS and rank 0 receives only its n1 chunk (a failed
+    handshake would have sent n2 to rank 0 too). A plaintext client and a TLS client that
+    verifies the follower by its own address are refused."""
+    from services.actor.worker import RolloutWorker
+
+    cert, key = self_signed_cert(tmp_path, "DNS:localhost")
+    g = group(2, actors=1, **_tls(cert, key))
+    follower = g.leaders[0].ingress.addresses[1]
+    assert follower.startswith("127.0.0.1:")
+    learner = g.svc.address.replace("127.0.0.1", "localhost")
+    worker = RolloutWorker(
+        g.cfg.to_dict(), 0, "actor-0", list(TEAM_SIZES), replace(g.settings, node_weight_cache=False), learner, None
+    )
+    msgs = {
+        gr: chunk_to_proto(_chunk(g.cfg, *g.dims, n, seed=n, version=0), ChunkMeta("actor-0", gr))
+        for gr, n in zip(GROUPS, TEAM_SIZES)
+    }
+    try:
+        assert [worker._routes[gr] is worker.learner for gr in GROUPS] == [True, False]
+        for msg in msgs.values():
+            assert worker._submit_chunk(msg) == "accepted"
+        g.wait_updates(1)
+    finally:
+        worker.close()
+    assert g.leaders[0].ingress.received[1] == {"chunks": 1, "bytes": msgs[GROUPS[1]].ByteSize()}
+    assert g.rank0_bytes() == msgs[GROUPS[0]].ByteSize()
+    opts = channel_options(1 << 28)
+    for why, channel in (
+        ("plaintext", client_channel(follower, opts, TOKEN)),  # loopback: the token may, the port refuses
+        ("verified as 127.0.0.1", client_channel(follower, opts, TOKEN, g.settings.tls)),
+    ):
+        with channel, pytest.raises(grpc.RpcError) as e:
+            service_pb2_grpc.LearnerStub(channel).SubmitChunk(msgs[GROUPS[1]], timeout=30)
+        assert e.value.code() == grpc.StatusCode.UNAVAILABLE, (why, e.value)
+    assert g.leaders[0].ingress.received[1]["chunks"] == 1
+
+
+def test_a_follower_that_cannot_serve_tls_publishes_no_address(group, self_signed_cert, tmp_path, capfd):
+    """The learner serves TLS; its follower's key is missing: the follower serves no port and
+    publishes "" (rank 0 takes every chunk), saying why in one line; the service registers and
+    trains as before sharded ingress."""
+    cert, key = self_signed_cert(tmp_path)
+    g = group(2, follower={"tls_key": str(tmp_path / "absent.key")}, **_tls(cert, key))
+    assert g.leaders[0].ingress.addresses == ["", ""]
+    err = capfd.readouterr().err
+    lines = [line for line in err.splitlines() if "no chunk ingress" in line]
+    assert len(lines) == 1 and "absent.key" in lines[0], err[-2000:]
+    for a in ACTORS:
+        assert g.register(a) == ["", ""]
+    chunks = g.chunks(0, seed=5)
+    for (a, gr), c in chunks.items():
+        assert g.send(a, gr, c, "") == service_pb2.SUBMIT_ACCEPTED
+    g.wait_updates(1)
+    assert g.leaders[0].ingress.received[1] == {"chunks": 0, "bytes": 0}
+
+
+def test_a_follower_serves_tls_with_the_learners_certificate_only(self_signed_cert, tmp_path):
+    """`ingress_tls`, what a follower serves with (a `--follow` replica reads its own files):
+    a plaintext learner's replica serves plaintext, even with a certificate of its own; a TLS
+    learner's serves the very same certificate or nothing, and says why."""
+    from services.update.learner_group import ingress_tls
+
+    cert, key = self_signed_cert(tmp_path)
+    (tmp_path / "other").mkdir()
+    other_cert, other_key = self_signed_cert(tmp_path / "other", "DNS:localhost")
+    base = ServiceSettings()
+    learner = replace(base, tls_cert=str(cert), tls_key=str(key)).tls.certificate_sha256()
+    assert len(learner) == 64 and learner != replace(base, tls_cert=str(other_cert)).tls.certificate_sha256()
+    mine = replace(base, tls_cert=str(cert), tls_key=str(key))
+    assert ingress_tls("", mine) == (None, "")
+    assert ingress_tls(learner, mine) == (mine.tls, "")
+    for settings, why in (
+        (base, "this replica has no certificate ($TEAMHOI_TLS_CERT)"),
+        (replace(mine, tls_key=str(tmp_path / "absent.key")), f"No such file or directory ({tmp_path / 'absent.key'})"),
+        (replace(mine, tls_key=str(other_key)), "KEY_VALUES_MISMATCH"),  # the key of another certificate
+        (replace(mine, tls_cert=str(other_cert), tls_key=str(other_key)), f"{other_cert} is not the learner's"),
+        (replace(mine, tls_cert=str(key)), "holds no PEM certificate"),
+    ):
+        tls, refusal = ingress_tls(learner, settings)
+        assert tls is None and why in refusal and "\n" not in refusal, (why, refusal)
