@@ -47,7 +47,7 @@ def test_bench_mover_formation_one_iteration(tmp_path):
         env=env,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=900,  # two torch threads on a loaded 2-core box: one iteration took 81 s beside a benchmark
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     lines = [l for l in proc.stdout.splitlines() if l.strip()]
@@ -106,7 +106,7 @@ def test_bench_mover_formation_evaluates_the_selected_snapshot(tmp_path):
         env=env,
         capture_output=True,
         text=True,
-        timeout=300,
+        timeout=900,  # two torch threads on a loaded 2-core box: one iteration took 81 s beside a benchmark
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     data = json.loads((out / "eval.json").read_text())
