@@ -203,7 +203,12 @@ def run_eval(
     checkpoint: Path, cells: list[str], episodes: int, out: Path, args: argparse.Namespace, threads: int
 ) -> list[dict]:
     """`teamhoi eval --tables paper` on these cells; its result rows (one per table and size).
-    The seed is the bench's for every model, so every model plays the same episodes."""
+    The seed is the bench's for every model, so every model plays the same episodes. Mean
+    actions (`--deterministic`): the reference evaluates with its rl_games player, whose
+    default is the mean action (`determenistic` True; its configs set no player section),
+    and the spec (10) is silent; a sampled evaluation adds the training std to every action
+    against the 0.03 m success and 0.04 m contact (docs/results/README.md, "exploration noise
+    against the contact tolerance")."""
 
     parser = argparse.ArgumentParser()
     eval_cmd.add_arguments(parser)
@@ -232,6 +237,7 @@ def run_eval(
         "--json",
         str(out / "results.json"),
         "--no-progress",
+        "--deterministic",
     ]
     rc = eval_cmd.run(parser.parse_args(argv))
     if rc != 0:

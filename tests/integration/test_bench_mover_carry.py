@@ -153,6 +153,8 @@ def test_bench_mover_carry_tiny(tmp_path):
     assert all(r["episodes"] == 1 for r in data["rows"])
     assert abs(float(m.group(1)) - data["sr_table1"]["2"]) <= 6e-4 and m.group(2) == "nan"
     assert (out / "eval_table1" / "tables.md").is_file() and (out / "eval_grid" / "tables.md").is_file()
+    for part in ("eval_table1", "eval_grid"):  # mean actions, as the reference's player evaluates
+        assert json.loads((out / part / "results.json").read_text())["settings"]["deterministic"] is True
 
 
 def _bench(out: Path, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
