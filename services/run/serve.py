@@ -168,14 +168,14 @@ def main(kind: str, argv: list[str] | None = None) -> int:
             # run's last round: a discriminator restarted after the learner's final update must
             # still train on that round, whose windows the actors send it again (they stay until
             # the launcher stops them, services.actor.worker `_await_the_end`; issue 38).
-            start_round = max(int(resumed.get("round", 0)), min(int(live or 0), cfg.iterations - 1))
-            skipped = start_round - int(resumed.get("round", 0))
-            if skipped > 0:  # their windows died with the process; the learner trained those rounds once
+            resumed_round = int(resumed.get("round", 0))
+            start_round = max(resumed_round, min(int(live or 0), cfg.iterations - 1))
+            if start_round > resumed_round:  # their windows died with the process; the learner trained them once
                 log.info(
                     "discriminator: resumed at round %d, the actors collect round %d: %d round(s) skipped",
-                    int(resumed.get("round", 0)),
+                    resumed_round,
                     start_round,
-                    skipped,
+                    start_round - resumed_round,
                 )
         svc = DiscriminatorService(
             cfg,

@@ -480,11 +480,11 @@ GROUP_LEGEND = """\
                those of a quiet machine"""
 
 
-def cpu_fraction(flops: float, cpu_seconds: float, K: int, peak: float) -> float:
-    """The fraction of K threads' matmul peak by the busiest replica's CPU seconds: the
-    figure of a replica that neither waited nor was descheduled (the replicas advance in
-    lockstep, so the busiest one sets the pace)."""
-    return flops / cpu_seconds / (K * peak)
+def peak_fraction(flops: float, seconds: float, K: int, peak: float) -> float:
+    """The fraction of K threads' matmul peak that `flops` in `seconds` reach: by wall seconds,
+    or by the busiest replica's CPU seconds (the figure of a replica that neither waited nor
+    was descheduled; the replicas advance in lockstep, so the busiest one sets the pace)."""
+    return flops / seconds / (K * peak)
 
 
 def _group_row(K: int, r: dict, one: dict | None, counted: dict, peak: float | None) -> str:
@@ -495,8 +495,8 @@ def _group_row(K: int, r: dict, one: dict | None, counted: dict, peak: float | N
     cpu_ratio = f"{one['cpu_seconds'] / r['cpu_seconds']:9.2f}" if one else f"{'-':>9}"
     if peak is not None and "flops" in counted:
         flop_cols = (
-            f"{counted['flops'] / 1e9:>7.1f} {counted['flops'] / r['seconds'] / (K * peak):>12.2f} "
-            f"{cpu_fraction(counted['flops'], r['cpu_seconds'], K, peak):>8.2f}"
+            f"{counted['flops'] / 1e9:>7.1f} {peak_fraction(counted['flops'], r['seconds'], K, peak):>12.2f} "
+            f"{peak_fraction(counted['flops'], r['cpu_seconds'], K, peak):>8.2f}"
         )
         gemm = f"{K * counted['peak_each'] / peak:>10.2f}"
     else:
@@ -600,8 +600,8 @@ def run_group(args: argparse.Namespace) -> int:
     if peak is not None:
         cpu_s = statistics.median(r["cpu_seconds"] for r in runs[top])
         frac = (
-            f"{runs[top][0]['flops'] / seconds[top] / (top * peak):.2f} "
-            f"(by CPU seconds {cpu_fraction(runs[top][0]['flops'], cpu_s, top, peak):.2f})"
+            f"{peak_fraction(runs[top][0]['flops'], seconds[top], top, peak):.2f} "
+            f"(by CPU seconds {peak_fraction(runs[top][0]['flops'], cpu_s, top, peak):.2f})"
         )
     print(f"learner scaling: {top} replicas {scale} x one; fraction of peak {frac}")
     return 0
