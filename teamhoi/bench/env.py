@@ -25,9 +25,9 @@ the figures are CPU time of this one process (time.process_time: not spoiled by 
 machine): sampling = agent-steps / CPU seconds of `collect`, physics = agent-steps / CPU
 seconds inside its mj_step calls (CarryEnv.physics_cpu_seconds, the same states), ratio =
 sampling / physics. A second table splits the CPU per 1000 agent-steps into physics, the
-rest of the env step, the actor and critic forwards, the discriminators' style reward,
-chunk assembly (`Sampler._chunks`, with the bootstrap values) and the rest (noise, buffers,
-Python). Last line then: `sampling: X agent-steps/s per core at n=N, physics Y, ratio R`
+rest of the env step, the actor and critic forwards, the discriminators' style rewards
+(`Sampler._horizon_style_rewards`), chunk assembly (`Sampler._chunks`) and the rest (noise,
+buffers, Python). Last line then: `sampling: X agent-steps/s per core at n=N, physics Y, ratio R`
 for the largest team size.
 """
 
@@ -214,8 +214,8 @@ def bench_sampling(n: int, args: argparse.Namespace) -> dict:
         env.step = _cpu_timed(env.step, sections, "env")
     sampler.policy.actor.forward = _cpu_timed(sampler.policy.actor.forward, sections, "actor")
     sampler.policy.critic.forward = _cpu_timed(sampler.policy.critic.forward, sections, "critic")
-    if sampler.discriminators is not None:
-        sampler.discriminators.style_reward = _cpu_timed(sampler.discriminators.style_reward, sections, "style")
+    sampler.policy.values_by_block = _cpu_timed(sampler.policy.values_by_block, sections, "critic")
+    sampler._horizon_style_rewards = _cpu_timed(sampler._horizon_style_rewards, sections, "style")
     sampler._chunks = _cpu_timed(sampler._chunks, sections, "chunks")
     sampler.collect(horizon=2)  # warm-up: first-call allocations
     runs = []

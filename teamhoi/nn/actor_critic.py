@@ -174,12 +174,15 @@ class TransformerNet(nn.Module):
         self.mask_padding = cfg.teammate_padding == "mask"
 
     def forward(self, proprio, object, goal, teammates, teammate_mask, goal_multiplier: float) -> torch.Tensor:
+        return self.head(self.action_token(proprio, object, goal, teammates, teammate_mask, goal_multiplier))
+
+    def action_token(self, proprio, object, goal, teammates, teammate_mask, goal_multiplier: float) -> torch.Tensor:
+        """The backbone's output at the action token (index 0), (B, D): what the head reads."""
         # "mask" mode: padded teammate slots are never attended, so they are not encoded either.
         agent, tm = self.tokenizers(
             proprio, object, goal, teammates, goal_multiplier, teammate_mask if self.mask_padding else None
         )
-        x = self.backbone(agent, tm, teammate_mask, first_token_only=True)
-        return self.head(x[:, 0])  # the action token (index 0)
+        return self.backbone(agent, tm, teammate_mask, first_token_only=True)[:, 0]
 
 
 @dataclass
@@ -275,17 +278,7 @@ class ActorCritic(nn.Module):
         With mirror symmetry both nets also see the reflected batch (one forward of 2B rows):
         mean = (mu(o) + M_a mu(M_o o)) / 2, value = (V(o) + V(M_o o)) / 2 (`teamhoi.nn.mirror`)."""
         B = inp.batch_size
-        if self.mirror is not None:
-            inp = self.prepare(inp)
-            mp, mo, mg, mt = self.mirror.observe(inp.proprio, inp.object, inp.goal, inp.teammates)
-            inp = PolicyInput(
-                torch.cat([inp.proprio, mp]),
-                torch.cat([inp.object, mo]),
-                torch.cat([inp.goal, mg]),
-                torch.cat([inp.teammates, mt]),
-                torch.cat([inp.teammate_mask, inp.teammate_mask]),
-            )
-        x = self._normalized(inp)
+        x = self._normalized(self._with_mirrored(inp))
         mean = self.actor(*x, self.goal_multiplier) if actor else None
         v = self.critic(*x, self.goal_multiplier).squeeze(-1) if critic else None
         if self.mirror is not None:
@@ -294,6 +287,20 @@ class ActorCritic(nn.Module):
             if v is not None:
                 v = 0.5 * (v[:B] + v[B:])
         return mean, v
+
+    def _with_mirrored(self, inp: PolicyInput) -> PolicyInput:
+        """With mirror symmetry: the batch followed by its reflection (2B rows); else inp."""
+        if self.mirror is None:
+            return inp
+        inp = self.prepare(inp)
+        mp, mo, mg, mt = self.mirror.observe(inp.proprio, inp.object, inp.goal, inp.teammates)
+        return PolicyInput(
+            torch.cat([inp.proprio, mp]),
+            torch.cat([inp.object, mo]),
+            torch.cat([inp.goal, mg]),
+            torch.cat([inp.teammates, mt]),
+            torch.cat([inp.teammate_mask, inp.teammate_mask]),
+        )
 
     def actor_mean(self, inp: PolicyInput) -> torch.Tensor:
         return self._heads(inp, actor=True, critic=False)[0]
@@ -310,6 +317,33 @@ class ActorCritic(nn.Module):
     def value(self, inp: PolicyInput) -> torch.Tensor:
         """De-normalised value (reward units), as stored in RolloutChunk.values."""
         return self.denormalize_value(self.value_normalized(inp))
+
+    @torch.no_grad()
+    def values_by_block(self, inp: PolicyInput, rows: int) -> torch.Tensor:
+        """`value` of each block of `rows` consecutive rows of inp as if it were a batch of
+        its own (the same bits), in one pass over all rows (a sampler's critic over a
+        horizon: `teamhoi.rl.rollout.Sampler._horizon_values`).
+
+        Why it is the same: every layer up to the head's last computes a row from that row
+        alone (GEMM rows, row-wise layer norms, attention per agent and head). The last, a
+        GEMM with ONE output column, is not: its kernel takes rows in groups, and a row's
+        place in the batch changes its rounding, so it runs per block, on a copy of the
+        block's rows (a fresh, aligned buffer, as the per-block forward had)."""
+        B = inp.batch_size
+        if B % rows:
+            raise ValueError(f"values_by_block: {B} rows are not whole blocks of {rows}")
+        net = self.critic
+        hidden = net.head[:-1](net.action_token(*self._normalized(self._with_mirrored(inp)), self.goal_multiplier))
+        out = []
+        for start in range(0, B, rows):
+            block = hidden[start : start + rows]
+            if self.mirror is not None:  # the block and its reflection, as `_heads` batches them
+                block = torch.cat([block, hidden[B + start : B + start + rows]])
+            v = net.head[-1](block.clone()).squeeze(-1)
+            if self.mirror is not None:
+                v = 0.5 * (v[:rows] + v[rows:])
+            out.append(self.denormalize_value(v))
+        return torch.cat(out)
 
     def evaluate(self, inp: PolicyInput, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(log_probs (B,), normalised values (B,), means (B, A)) with gradients (learner)."""

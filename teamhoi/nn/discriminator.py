@@ -59,6 +59,14 @@ class Discriminator(nn.Module):
         normalised input as the differentiation variable)."""
         return self.logit(self.trunk(xn)).squeeze(-1)
 
+    def logits_by_block(self, x: torch.Tensor, rows: int) -> list[torch.Tensor]:
+        """forward(x) of each block of `rows` consecutive rows as if it were a call of its
+        own (the same bits): the trunk on all rows at once (row-wise), the logit layer, a
+        GEMM with one output column whose rounding depends on a row's place in the batch,
+        per block on a fresh copy of its rows (`ActorCritic.values_by_block`)."""
+        hidden = self.trunk(self.normalize(x))
+        return [self.logit(hidden[s : s + rows].clone()).squeeze(-1) for s in range(0, hidden.shape[0], rows)]
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Raw (un-normalised) inputs (N, input_dim) -> logits (N,)."""
         if x.shape[-1] != self.input_dim:
@@ -144,11 +152,33 @@ class DiscriminatorPair(nn.Module):
         return self.full(windows), self.masked(masked_input(windows))
 
     def style_reward_terms(self, windows: torch.Tensor, np_dist_windows: torch.Tensor) -> StyleReward:
-        lf, lm = self.logits(windows)
-        r_full = style_reward_from_logits(lf, self.style_reward_scale)
-        r_masked = style_reward_from_logits(lm, self.style_reward_scale)
+        return self.terms_from_logits(*self.logits(windows), np_dist_windows)
+
+    def terms_from_logits(
+        self, full_logits: torch.Tensor, masked_logits: torch.Tensor, np_dist_windows: torch.Tensor
+    ) -> StyleReward:
+        """The spec-6 terms from the two discriminators' logits (N,) and d_np (N, 5)."""
+        r_full = style_reward_from_logits(full_logits, self.style_reward_scale)
+        r_masked = style_reward_from_logits(masked_logits, self.style_reward_scale)
         b = style_blend(np_dist_windows)
         return StyleReward(r_full, r_masked, b, blend_style_rewards(r_full, r_masked, b))
+
+    @torch.no_grad()
+    def style_rewards_by_block(self, windows: torch.Tensor, np_dist_windows: torch.Tensor, rows: int) -> torch.Tensor:
+        """`style_reward` of each block of `rows` consecutive rows as if it were a call of its
+        own (the same bits), with one trunk pass per discriminator over all rows (a sampler's
+        horizon: `teamhoi.rl.rollout.Sampler._horizon_style_rewards`); the reward formula runs
+        per block, so its element-wise kernels see the shapes of a per-block call."""
+        if windows.shape[0] % rows:
+            raise ValueError(f"style_rewards_by_block: {windows.shape[0]} rows are not whole blocks of {rows}")
+        full = self.full.logits_by_block(windows, rows)
+        masked = self.masked.logits_by_block(masked_input(windows), rows)
+        return torch.cat(
+            [
+                self.terms_from_logits(f, m, np_dist_windows[i * rows : (i + 1) * rows]).r_style
+                for i, (f, m) in enumerate(zip(full, masked))
+            ]
+        )
 
     @torch.no_grad()
     def style_reward(self, windows: torch.Tensor, np_dist_windows: torch.Tensor) -> torch.Tensor:

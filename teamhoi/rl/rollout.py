@@ -60,6 +60,13 @@ from teamhoi.task.env import CarryEnv
 
 log = logging.getLogger(__name__)
 
+# Agent rows per batch of the critic's and the discriminators' passes over a horizon
+# (`Sampler._horizon_pieces`). Measured on the fine-tune network (one core): per agent the
+# critic costs 0.67-0.75 of a 64-row forward from 256 to 1,024 rows per batch and more again
+# at 2,048 (its activations, 4 tokens x 512 floats per row in the feed-forward, leave the
+# caches); 512 rows keep a batch's activations near 4 MB.
+HORIZON_ROWS = 512
+
 
 @dataclass(frozen=True)
 class GroupSpec:
@@ -219,6 +226,8 @@ class Sampler:
 
     @torch.no_grad()
     def _infer(self, deterministic: bool):
+        """The actor's actions and log-probs for the pending observations (the critic runs
+        once per horizon: `_horizon_values`)."""
         inp, spans = self._flat_obs()
         noise = (
             None
@@ -232,14 +241,66 @@ class Sampler:
             generator=self.generator,
             deterministic=deterministic,
             noise=noise,
-            values=self.cfg.ppo.values_from == "sampler",
+            values=False,
         )
-        return out.actions.numpy(), out.log_probs.numpy(), out.values.numpy(), spans
+        return out.actions.numpy(), out.log_probs.numpy(), spans
+
+    def _horizon_pieces(self, steps: list[int]) -> list[list[int]]:
+        """`steps` cut into runs of whole steps of at most `HORIZON_ROWS` agent rows (one step
+        at least): the batches of the critic's and the discriminators' horizon passes.
+
+        Only with one intra-op thread (a rollout actor's: one CPU each): there a GEMM's row
+        does not depend on the rows batched with it, with several threads the kernels split
+        the rows between the threads by the batch's size, so a row's rounding would change
+        with the batch; one step per batch keeps the per-step bits there."""
+        rows = sum(g.num_envs * g.team_size for g in self.groups)
+        per_step = max(1, HORIZON_ROWS // rows) if torch.get_num_threads() == 1 else 1
+        return [steps[i : i + per_step] for i in range(0, len(steps), per_step)]
+
+    def _split_rows(self, rows: np.ndarray, steps: list[int], out: list[list]) -> None:
+        """Append each (step, group)'s (E, n) block of `rows` (step major, then group, each
+        group in C order, as batched) to out[group]."""
+        start = 0
+        for _t in steps:
+            for gi, g in enumerate(self.groups):
+                stop = start + g.num_envs * g.team_size
+                out[gi].append(rows[start:stop].reshape(g.num_envs, g.team_size))
+                start = stop
 
     @torch.no_grad()
-    def _values(self):
-        inp, spans = self._flat_obs()
-        return self.policy.value(inp).numpy(), spans
+    def _horizon_values(self, buf) -> list[np.ndarray]:
+        """The critic over the whole horizon, after the last step: each group's V(s_t) of
+        every recorded step into buf's "values" (de-normalised; zeros with ppo.values_from
+        'learner', whose learner evaluates them), and the returned V(pending observation)
+        per group, (E, n): the bootstrap values.
+
+        Nothing during the rollout reads V(s_t), so the critic runs here, on batches of
+        whole steps (`_horizon_pieces`), instead of once per step on one step's rows: fewer,
+        fuller GEMMs (docs/results/README.md "bench env --sampling"). The values are the
+        same bits as per-step forwards (`ActorCritic.values_by_block`, one block per step;
+        tests/unit/test_horizon_passes.py)."""
+        T = len(buf[0]["actions"])
+        obs_parts = ("proprio", "object", "goal", "teammates")
+
+        def step_obs(t: int, gi: int):
+            if t == T:  # the pending observations
+                return self._pending[gi].obs
+            return {k: buf[gi]["obs_" + k][t] for k in obs_parts}
+
+        sampler_valued = self.cfg.ppo.values_from == "sampler"
+        steps = list(range(T)) + [T] if sampler_valued else [T]
+        rows = sum(g.num_envs * g.team_size for g in self.groups)
+        values: list[list[np.ndarray]] = [[] for _ in self.groups]
+        for piece in self._horizon_pieces(steps):
+            inp = pack_observations(
+                [step_obs(t, gi) for t in piece for gi in range(len(self.groups))], pad_to=self.pad_teammates
+            )
+            self._split_rows(self.policy.values_by_block(inp, rows).numpy(), piece, values)
+        for gi, g in enumerate(self.groups):
+            buf[gi]["values"] = (
+                values[gi][:T] if sampler_valued else [np.zeros((g.num_envs, g.team_size), np.float32)] * T
+            )
+        return [v[-1] for v in values]
 
     @torch.no_grad()
     def _truncation_values(self, steps) -> list[np.ndarray | None]:
@@ -274,18 +335,23 @@ class Sampler:
         return out
 
     @torch.no_grad()
-    def _style_rewards(self, steps) -> list[np.ndarray]:
-        """Spec 6 blended style reward per group, (E, n), from the post-step AMP windows."""
+    def _horizon_style_rewards(self, buf) -> list[list[np.ndarray]]:
+        """Spec 6 blended style reward of every recorded step, per group a list over the
+        steps of (E, n), from the post-step AMP windows. As the critic's (`_horizon_values`):
+        the discriminators run after the last step, on batches of whole steps, the same bits
+        as per step (`DiscriminatorPair.style_rewards_by_block`, one block per step)."""
+        T = len(buf[0]["task_rewards"])
         if not self.use_amp:
-            return [np.zeros((g.num_envs, g.team_size), np.float32) for g in self.groups]
-        windows = np.concatenate([s.amp_window.reshape(-1, 625) for s in steps], axis=0)
-        np_dist = np.concatenate([s.np_dist_window.reshape(-1, s.np_dist_window.shape[-1]) for s in steps], axis=0)
-        r = self.discriminators.style_reward(torch.from_numpy(windows), torch.from_numpy(np_dist)).numpy()
-        out, start = [], 0
-        for g in self.groups:
-            B = g.num_envs * g.team_size
-            out.append(r[start : start + B].reshape(g.num_envs, g.team_size).astype(np.float32))
-            start += B
+            return [[np.zeros((g.num_envs, g.team_size), np.float32)] * T for g in self.groups]
+        groups = range(len(self.groups))
+        rows = sum(g.num_envs * g.team_size for g in self.groups)
+        out: list[list[np.ndarray]] = [[] for _ in self.groups]
+        for piece in self._horizon_pieces(list(range(T))):
+            windows = np.concatenate([buf[gi]["amp_windows"][t].reshape(-1, 625) for t in piece for gi in groups])
+            dist = [buf[gi]["np_dist_windows"][t] for t in piece for gi in groups]
+            np_dist = np.concatenate([d.reshape(-1, d.shape[-1]) for d in dist])
+            r = self.discriminators.style_rewards_by_block(torch.from_numpy(windows), torch.from_numpy(np_dist), rows)
+            self._split_rows(r.numpy().astype(np.float32), piece, out)
         return out
 
     # ------------------------------------------------------------------ rollout
@@ -294,23 +360,27 @@ class Sampler:
         T = self.cfg.ppo.horizon if horizon is None else horizon
         buf: list[dict[str, list]] = [defaultdict(list) for _ in self.groups]
         acc = _Accumulator()
+        truncation: list[list[np.ndarray | None]] = []  # per step, per group (`_truncation_values`)
         for _t in range(T):
             t0 = time.perf_counter()
-            actions, logp, values, spans = self._infer(deterministic)
+            actions, logp, spans = self._infer(deterministic)
             acc.t_net += time.perf_counter() - t0
-            steps = self._act(buf, actions, logp, values, spans, acc)
+            steps = self._act(buf, actions, logp, spans, acc)
             t0 = time.perf_counter()
-            styles = self._style_rewards(steps)
-            truncation = (
+            truncation.append(
                 self._truncation_values(steps) if self.reward_transform.bootstrap_truncated else [None] * len(steps)
             )
             acc.t_net += time.perf_counter() - t0
             for gi, (g, step) in enumerate(zip(self.groups, steps)):
-                self._record_outcome(buf[gi], g, step, styles[gi], truncation[gi], acc)
+                self._record_outcome(buf[gi], g, step, acc)
                 if self.redraw is not None:
                     self.redraw.observe(gi, step.done)
             self._pending = steps
-        chunks = self._chunks(buf)
+        t0 = time.perf_counter()
+        bootstrap = self._horizon_values(buf)
+        self._record_rewards(buf, self._horizon_style_rewards(buf), truncation, acc)
+        acc.t_net += time.perf_counter() - t0
+        chunks = self._chunks(buf, bootstrap)
         metrics = self._collection_metrics(acc)
         if self.redraw is not None:
             metrics.update(self._regroup())
@@ -338,7 +408,7 @@ class Sampler:
             out[f"team_size_draw/envs_n{n}"] = float(sum(g.num_envs for g in self.groups if g.team_size == n))
         return out
 
-    def _act(self, buf, actions, logp, values, spans, acc: _Accumulator) -> list:
+    def _act(self, buf, actions, logp, spans, acc: _Accumulator) -> list:
         """Record each group's inputs and sampled outputs, step its environments with the
         actions clipped to [-1, 1]; the groups' EnvSteps."""
         steps = []
@@ -356,21 +426,16 @@ class Sampler:
                     rec[name].append(value)
             rec["actions"].append(act)
             rec["log_probs"].append(logp[a:b].reshape(E, n))
-            rec["values"].append(values[a:b].reshape(E, n))
             t0 = time.perf_counter()
             steps.append(env.step(np.clip(act, -1.0, 1.0).astype(np.float32)))
             acc.t_sim += time.perf_counter() - t0
         return steps
 
-    def _record_outcome(
-        self, rec, g: GroupSpec, step, style: np.ndarray, truncation_values: np.ndarray | None, acc: _Accumulator
-    ) -> None:
-        """One group's rewards (raw and combined, `reward_transform`), dones, AMP windows, and
-        its share of the metrics."""
+    def _record_outcome(self, rec, g: GroupSpec, step, acc: _Accumulator) -> None:
+        """One group's task rewards, dones, AMP windows, and its share of the metrics (the
+        style rewards and the combined reward follow after the last step: `_record_rewards`)."""
         task = np.asarray(step.task_reward, np.float32)
         rec["task_rewards"].append(task)
-        rec["style_rewards"].append(style)
-        rec["rewards"].append(self.reward_transform.combined(task, style, truncation_values))
         done = np.asarray(step.terminated) | np.asarray(step.truncated)
         rec["dones"].append(done)
         if self.use_amp:
@@ -380,20 +445,29 @@ class Sampler:
         for name in terms.computed:
             acc.term_sums[name] += float(np.asarray(getattr(terms, name), np.float64).sum())
         acc.term_sums["task"] += float(task.sum())
-        acc.term_sums["style"] += float(style.sum())
         acc.term_count += g.num_envs * g.team_size
         if done.any():
             acc.final_form[(g.team_size, g.table)] += np.asarray(terms.r_form)[done].mean(axis=1).tolist()
         acc.episodes += list(step.episode_metrics)
 
-    def _chunks(self, buf) -> list[RolloutChunk]:
-        """One RolloutChunk per group from the recorded steps, with V(next observation) as
-        the bootstrap values."""
-        boot, spans = self._values()
+    def _record_rewards(
+        self, buf, styles: list[list[np.ndarray]], truncation: list[list[np.ndarray | None]], acc: _Accumulator
+    ) -> None:
+        """Each step's style rewards and combined PPO reward (`reward_transform`) per group,
+        and the style reward's share of the metrics, step by step as the steps ran."""
+        for t, truncated in enumerate(truncation):
+            for gi, rec in enumerate(buf):
+                style = styles[gi][t]
+                rec["style_rewards"].append(style)
+                rec["rewards"].append(self.reward_transform.combined(rec["task_rewards"][t], style, truncated[gi]))
+                acc.term_sums["style"] += float(style.sum())
+
+    def _chunks(self, buf, bootstrap: list[np.ndarray]) -> list[RolloutChunk]:
+        """One RolloutChunk per group from the recorded steps, with V(next observation)
+        (`bootstrap`, per group) as the bootstrap values."""
         chunks = []
         for gi, g in enumerate(self.groups):
             rec = buf[gi]
-            a, b = spans[gi]
             stack = {k: np.stack(v, axis=0) for k, v in rec.items()}
             chunks.append(
                 RolloutChunk(
@@ -412,7 +486,7 @@ class Sampler:
                     style_rewards=stack["style_rewards"],
                     rewards=stack["rewards"],
                     dones=stack["dones"].astype(bool),
-                    bootstrap_values=boot[a:b].reshape(g.num_envs, g.team_size).astype(np.float32),
+                    bootstrap_values=bootstrap[gi].astype(np.float32),
                     amp_windows=stack["amp_windows"].astype(np.float32, copy=False) if self.use_amp else None,
                     np_dist_windows=stack["np_dist_windows"].astype(np.float32, copy=False) if self.use_amp else None,
                     # (every step's, or none: a sampler resumed from a checkpoint written before
