@@ -12,12 +12,15 @@ evaluated in ONE batched forward pass (teammate tokens padded to the largest tea
 batch with a key-padding mask, or zero-padded to `network.max_team_size` in "zero" mode,
 spec 7), then actions are split back and each group is stepped.
 
-One control step of `collect()`: `_infer` (one forward of actor and critic, or of the actor
-alone with `ppo.values_from` 'learner': its learner evaluates the critic once per update and
-the chunks' values are zeros; the exploration noise of `teamhoi.rl.exploration`), `_act`
-(record inputs, step the environments), the style rewards and the truncation values,
-`_record_outcome` per group (rewards combined by `teamhoi.rl.reward_transforms.RewardTransform`,
-the one place the PPO reward is made), then `_chunks` and `_collection_metrics` at the end.
+One control step of `collect()`: `_infer` (one forward of the actor; the exploration noise of
+`teamhoi.rl.exploration`), `_act` (record inputs, step the environments), the truncation
+values, `_record_outcome` per group. After the last step, the horizon passes: the critic
+(`_horizon_values`: every step's V(s_t) and the bootstrap values; with `ppo.values_from`
+'learner' only the bootstrap values, the learner evaluates the rest once per update and the
+chunks' values are zeros) and the discriminators (`_horizon_style_rewards`), each on batches of
+whole steps with the same bits as per-step forwards (nothing during the rollout reads them);
+then `_record_rewards` (rewards combined by `teamhoi.rl.reward_transforms.RewardTransform`,
+the one place the PPO reward is made), `_chunks` and `_collection_metrics`.
 
 Rewards (spec 5, 6): the style reward is the spec-6 blend of D_full on the full AMP window
 and D_masked on the arm-masked window, computed with the discriminator snapshot the
