@@ -333,7 +333,8 @@ class ActorCritic(nn.Module):
         if B % rows:
             raise ValueError(f"values_by_block: {B} rows are not whole blocks of {rows}")
         net = self.critic
-        hidden = net.head[:-1](net.action_token(*self._normalized(self._with_mirrored(inp)), self.goal_multiplier))
+        proprio, obj, goal, teammates, mask = self._normalized(self._with_mirrored(inp))
+        hidden = net.head[:-1](net.action_token(proprio, obj, goal, teammates, mask, self.goal_multiplier))
         out = []
         for start in range(0, B, rows):
             block = hidden[start : start + rows]
