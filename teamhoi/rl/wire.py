@@ -170,5 +170,5 @@ def rebuild_object_columns(
         hand_vectors=np.asarray(hand_vectors).reshape(rows, n, -1),
     )
     objects = obs_mod.object_obs_from_state(state, rim).reshape(T, E, n, obs_mod.OBJECT_DIM)
-    mates = obs_mod.drop_self(obs_mod.teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw))
+    mates = obs_mod.teammate_obs_from_state(state.table_pos, state.root_pos, state.yaw, include_self=False)
     return objects, mates.reshape(T, E, n, n - 1, obs_mod.TEAMMATE_DIM)

@@ -187,7 +187,13 @@ def perimeter_to_world(
 def perimeter_points_to_world(points_local: np.ndarray, table_pos: np.ndarray, table_quat: np.ndarray) -> np.ndarray:
     """The points of `perimeter_to_world` alone (E, K, 3): what the object token needs (the
     learner's rebuild of it skips the normals' rotation, issue 36)."""
-    return np.matmul(points_local, np.swapaxes(rot.quat_to_matrix(table_quat), -1, -2)) + table_pos[:, None, :]
+    world = np.matmul(points_local, np.swapaxes(rot.quat_to_matrix(table_quat), -1, -2))
+    world = world.astype(np.result_type(world, table_pos), copy=False)
+    # + table_pos[:, None, :], one coordinate at a time: the same sums, in loops of K values
+    # instead of 3 (half the CPU of the broadcast add at K = 64; issue 36)
+    for p in range(world.shape[-1]):
+        world[..., p] += table_pos[:, p, None]
+    return world
 
 
 def world_to_table_xy(xy: np.ndarray, table_pos: np.ndarray, table_quat: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ The conformance `out_task_obs` is object | goal | teammates flattened (204 + 9 n
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -156,43 +157,61 @@ def object_state(
     )
 
 
+def _turn_into(c: np.ndarray, s: np.ndarray, dx: np.ndarray, dy: np.ndarray, out_x, out_y) -> None:
+    """Write (c dx + s dy, c dy - s dx) into `out_x`, `out_y` (float32 views): the float64
+    operations of `geometry.to_heading_frame` in its order, so its bits, given the cosine and
+    sine of the yaw (computed once for everything an agent's frame turns)."""
+    a = c * dx
+    b = s * dy
+    a += b
+    out_x[...] = a
+    np.multiply(c, dy, out=a)
+    np.multiply(s, dx, out=b)
+    a -= b
+    out_y[...] = a
+
+
 def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarray:
     """Object token input (E, n, 201) float32 of an `ObjectState` and the (E, K, 3) world
     perimeter of the table (spec 4.2).
 
-    The rolled perimeter is gathered one coordinate plane at a time from the perimeter laid
-    out twice (index start .. start + K - 1, no modulo array) and rotated into the heading
-    frame straight into the float32 output: the float64 operations of `geometry.
-    to_heading_frame` on the same operands, so the same bits, with about a third of the
-    array passes (issue 36: the learner rebuilds this column for every agent-step it
-    receives; tests/unit/test_task_observations.py holds the plain form it must equal)."""
+    The float64 operations of the plain form (`geometry.to_heading_frame` of the rolled
+    perimeter minus the root, tests/unit/test_task_observations.py holds it) on the same
+    operands, so the same bits, laid out for numpy (issue 36: the learner rebuilds this
+    column for every agent-step it receives): each agent's rolled perimeter is one window
+    of the perimeter laid out twice, gathered a coordinate plane at a time as contiguous
+    (A, K) rows straight from a strided window view (no index array, no modulo), with the
+    yaw's cosine and sine computed once for the centre and the points. Fewer and smaller
+    temporaries beat fewer numpy calls here: the decode shares the core's caches with
+    everything else the service does (spreading the cosine over the rows to make every
+    multiply contiguous was 5 % slower in the whole decode, though faster alone)."""
     rim, root, yaw = geo.as_f64(rim_world), geo.as_f64(state.root_pos), geo.as_f64(state.yaw)
     e, n = root.shape[:2]
     k = rim.shape[1]
+    agents = e * n
     out = np.empty((e, n, 3 + 3 * k + 6), dtype=np.float32)
-    centre = np.broadcast_to(geo.as_f64(state.table_pos)[:, None, :], (e, n, 3)).copy()
-    centre[..., 2] = OBJECT_CENTRE_HEIGHT
-    out[..., :3] = geo.to_heading_frame(yaw, centre - root)
-    start = np.asarray(state.roll_start, dtype=np.int64) % k  # (E, n)
-    planes = np.moveaxis(rim, -1, 0)  # (3, E, K)
-    doubled = np.concatenate([planes, planes], axis=-1).reshape(3, -1)  # (3, E * 2K)
-    idx = (np.arange(e)[:, None] * (2 * k) + start)[..., None] + np.arange(k)  # (E, n, K)
-    dx = np.take(doubled[0], idx)
-    dx -= root[..., 0, None]
-    dy = np.take(doubled[1], idx)
-    dy -= root[..., 1, None]
-    c, s = np.cos(yaw)[..., None], np.sin(yaw)[..., None]
+    c, s = np.cos(yaw), np.sin(yaw)
+    table_pos = geo.as_f64(state.table_pos)
+    # the centre with z := 1.0, minus the root, turned
+    _turn_into(c, s, table_pos[:, None, 0] - root[..., 0], table_pos[:, None, 1] - root[..., 1], out[..., 0], out[..., 1])
+    out[..., 2] = OBJECT_CENTRE_HEIGHT - root[..., 2]
+    start = np.asarray(state.roll_start, dtype=np.int64).reshape(agents) % k
+    doubled = np.empty((3, e, 2 * k))  # C order: each window below is k contiguous values
+    doubled[..., :k] = doubled[..., k:] = np.moveaxis(rim, -1, 0)
+    windows = np.lib.stride_tricks.sliding_window_view(doubled, k, axis=-1)  # [p, row, i] = points i .. i + k - 1
+    row = np.repeat(np.arange(e), n)
+    root_planes = root.reshape(agents, 3, 1)
+
+    def rolled_minus_root(p: int) -> np.ndarray:  # (A, K) contiguous: plane p of the rolled points - the root
+        d = windows[p][row, start]
+        d -= root_planes[:, p]
+        return d
+
     rim_out = out[..., 3 : 3 + 3 * k]
-    rim_out.shape = (e, n, k, 3)  # a view (raises rather than copy)
-    tmp = c * dx
-    tmp += s * dy
-    rim_out[..., 0] = tmp
-    np.multiply(c, dy, out=tmp)
-    tmp -= s * dx
-    rim_out[..., 1] = tmp
-    dz = np.take(doubled[2], idx, out=dx)
-    dz -= root[..., 2, None]
-    rim_out[..., 2] = dz
+    rim_out.shape = (agents, k, 3)  # a view (raises rather than copy)
+    c, s = c.reshape(agents, 1), s.reshape(agents, 1)
+    _turn_into(c, s, rolled_minus_root(0), rolled_minus_root(1), rim_out[..., 0], rim_out[..., 1])
+    rim_out[..., 2] = rolled_minus_root(2)
     out[..., 3 + 3 * k :] = geo.as_f64(state.hand_vectors)
     return out
 
@@ -245,61 +264,76 @@ def teammate_obs(table_pos: np.ndarray, root_pos: np.ndarray, root_quat: np.ndar
     return teammate_obs_from_state(table_pos, root_pos, _heading_yaw(root_quat))
 
 
-def teammate_obs_from_state(table_pos: np.ndarray, root_pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
-    """`teammate_obs` from the roots' heading angles (E, n) (an `ObjectState`'s fields).
+@lru_cache(maxsize=32)
+def _pairs(n: int, include_self: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(observer i, agent j) of every teammate block, in the [i, j] order of the output:
+    all n x n, or without each observer's own block (i != j)."""
+    keep = np.ones((n, n), dtype=bool) if include_self else ~np.eye(n, dtype=bool)
+    i, j = np.nonzero(keep)
+    i.flags.writeable = j.flags.writeable = False  # shared by every call (the cache)
+    return i, j
 
-    Written straight into the float32 output, one plane at a time: the float64 operations of
-    the plain form (the angle from `np.sum` of the unit vectors' products, `geometry.
-    to_heading_frame` of the root differences, `rotations.quat_to_tan_norm` of
-    `quat_about_axis(relative yaw, z)`) on the same operands, so the same bits, with the
-    terms the z-axis quaternion makes constant (x = y = +0) folded: each stays an operation
-    on signed zeros where its sign can show (issue 36: the learner rebuilds these cues for
-    every agent-step it receives; tests/unit/test_task_observations.py holds the plain form
-    it must equal, signed zeros included)."""
+
+def teammate_obs_from_state(
+    table_pos: np.ndarray, root_pos: np.ndarray, yaw: np.ndarray, include_self: bool = True
+) -> np.ndarray:
+    """`teammate_obs` from the roots' heading angles (E, n) (an `ObjectState`'s fields):
+    (E, n, n, 9), or with `include_self=False` (E, n, n - 1, 9) without each observer's own
+    block (what `drop_self` leaves, computed without it: the network sees only teammates).
+
+    Written straight into the float32 output, one plane at a time over the (observer,
+    agent) pairs laid out flat: the float64 operations of the plain form (the angle from
+    `np.sum` of the unit vectors' products, `geometry.to_heading_frame` of the root
+    differences, `rotations.quat_to_tan_norm` of `quat_about_axis(relative yaw, z)`) on the
+    same operands, so the same bits, with the terms the z-axis quaternion makes constant
+    (x = y = +0) folded: each stays an operation on signed zeros where its sign can show,
+    and a factor 2 of a signed zero is left out (exact). Issue 36: the learner rebuilds
+    these cues for every agent-step it receives; the pairs without the own blocks save
+    their sine, cosine and arctangent (most of the cost); tests/unit/test_task_observations.py
+    holds the plain form it must equal, signed zeros included."""
     table_pos, root, yaw = geo.as_f64(table_pos), geo.as_f64(root_pos), geo.as_f64(yaw)
     e, n = root.shape[:2]
-    out = np.empty((e, n, n, TEAMMATE_DIM), dtype=np.float32)
+    m = n if include_self else n - 1
+    i, j = _pairs(n, include_self)
+    out = np.empty((e, n, m, TEAMMATE_DIM), dtype=np.float32)
+    flat = out.reshape(e, n * m, TEAMMATE_DIM)  # a view: pairs in [i, j] order
     rel = root[..., :2] - table_pos[:, None, :2]
     u = rel / np.maximum(np.linalg.norm(rel, axis=-1, keepdims=True), 1e-9)
-    uix, uiy = u[:, :, None, 0], u[:, :, None, 1]  # observer i
-    ujx, ujy = u[:, None, :, 0], u[:, None, :, 1]  # agent j
+    ux, uy = u[..., 0], u[..., 1]
+    uix, uiy, ujx, ujy = ux[:, i], uy[:, i], ux[:, j], uy[:, j]  # observer i, agent j
     cross = uix * ujy
-    cross -= uiy * ujx
-    dot = uix * ujx
-    dot += uiy * ujy
+    tmp = uiy * ujx
+    cross -= tmp
+    dot = np.multiply(uix, ujx, out=uix)
+    np.multiply(uiy, ujy, out=tmp)
+    dot += tmp
     dot += 0.0  # np.sum starts from +0: a -0 product sum becomes +0 (arctan2 tells them apart)
-    out[..., 0] = np.arctan2(cross, dot)
+    flat[..., 0] = np.arctan2(cross, dot, out=cross)
     # j's root minus i's root in i's heading frame (x, y only: z is not shown)
-    dx = root[:, None, :, 0] - root[:, :, None, 0]
-    dy = root[:, None, :, 1] - root[:, :, None, 1]
-    c, s = np.cos(yaw)[:, :, None], np.sin(yaw)[:, :, None]
-    tmp = c * dx
-    tmp += s * dy
-    out[..., 1] = tmp
-    np.multiply(c, dy, out=tmp)
-    tmp -= s * dx
-    out[..., 2] = tmp
+    rx, ry = root[..., 0], root[..., 1]
+    c, s = np.cos(yaw), np.sin(yaw)
+    _turn_into(c[:, i], s[:, i], rx[:, j] - rx[:, i], ry[:, j] - ry[:, i], flat[..., 1], flat[..., 2])
     # quat_to_tan_norm of (x, y, z, w) = (0, 0, sin(h), cos(h)), h = half the relative yaw
-    half = yaw[:, None, :] - yaw[:, :, None]  # heading_j relative to heading_i
+    half = yaw[:, j] - yaw[:, i]  # heading_j relative to heading_i
     half *= 0.5
-    z, w = np.sin(half), np.cos(half)
-    zero_z, zero_w = 0.0 * z, w * 0.0  # x * z and w * y: zeros carrying the signs of z and w
+    z = np.sin(half)
+    w = np.cos(half, out=half)
     np.multiply(z, z, out=tmp)  # 1 - 2 (y y + z z), with y y + z z = z z (+0 + a square)
     tmp *= 2.0
     np.subtract(1.0, tmp, out=tmp)
-    out[..., 3] = tmp
+    flat[..., 3] = tmp
     np.multiply(w, z, out=tmp)  # 2 (x y + w z), x y = +0
     tmp += 0.0
     tmp *= 2.0
-    out[..., 4] = tmp
+    flat[..., 4] = tmp
+    zero_z = np.multiply(0.0, z, out=z)  # x * z and w * y: zeros carrying the signs of z and w
+    zero_w = np.multiply(w, 0.0, out=w)
     np.subtract(zero_z, zero_w, out=tmp)  # 2 (x z - w y), and 2 (y z - w x) is the same
-    tmp *= 2.0
-    out[..., 5] = tmp
-    out[..., 7] = tmp
+    flat[..., 5] = tmp
+    flat[..., 7] = tmp
     np.add(zero_z, zero_w, out=tmp)  # 2 (x z + w y)
-    tmp *= 2.0
-    out[..., 6] = tmp
-    out[..., 8] = 1.0  # 1 - 2 (x x + y y) = 1 - 2 (+0)
+    flat[..., 6] = tmp
+    flat[..., 8] = 1.0  # 1 - 2 (x x + y y) = 1 - 2 (+0)
     return out
 
 
