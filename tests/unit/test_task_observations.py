@@ -217,3 +217,24 @@ def test_teammate_obs_from_state_equals_the_plain_form_bit_for_bit(e, n):
     got, want = O.teammate_obs_from_state(table_pos, root, yaw), _plain_teammate_obs(table_pos, root, yaw)
     assert got.dtype == np.float32 and got.shape == want.shape == (e, n, n, O.TEAMMATE_DIM)
     assert np.array_equal(got.view(np.uint32), want.view(np.uint32))
+    # without the own blocks (what the learner's rebuild asks for): drop_self of the same bits
+    others = O.teammate_obs_from_state(table_pos, root, yaw, include_self=False)
+    assert others.shape == (e, n, n - 1, O.TEAMMATE_DIM)
+    assert np.array_equal(others.view(np.uint32), O.drop_self(want).view(np.uint32))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_perimeter_points_to_world_equals_the_plain_form_bit_for_bit(dtype):
+    """The world perimeter adds the table's position one coordinate at a time (issue 36):
+    the bits and the dtype of the plain broadcast add, tilted tables included."""
+    rng = np.random.default_rng(4)
+    e = 9
+    pts, _, _ = geo.perimeter_points("box", (1.6, 0.9))
+    quat = rng.normal(size=(e, 4))
+    quat /= np.linalg.norm(quat, axis=-1, keepdims=True)
+    table_pos = rng.normal(0, 3, (e, 3))
+    pts_e = np.broadcast_to(pts.astype(dtype), (e,) + pts.shape)
+    got = geo.perimeter_points_to_world(pts_e, table_pos, quat.astype(dtype))
+    want = np.matmul(pts_e, np.swapaxes(rot.quat_to_matrix(quat.astype(dtype)), -1, -2)) + table_pos[:, None, :]
+    assert got.dtype == want.dtype == np.float64 and got.shape == want.shape == (e, pts.shape[0], 3)
+    assert np.array_equal(got.view(np.uint64), want.view(np.uint64))
