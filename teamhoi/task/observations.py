@@ -193,7 +193,9 @@ def object_obs_from_state(state: ObjectState, rim_world: np.ndarray) -> np.ndarr
     c, s = np.cos(yaw), np.sin(yaw)
     table_pos = geo.as_f64(state.table_pos)
     # the centre with z := 1.0, minus the root, turned
-    _turn_into(c, s, table_pos[:, None, 0] - root[..., 0], table_pos[:, None, 1] - root[..., 1], out[..., 0], out[..., 1])
+    _turn_into(
+        c, s, table_pos[:, None, 0] - root[..., 0], table_pos[:, None, 1] - root[..., 1], out[..., 0], out[..., 1]
+    )
     out[..., 2] = OBJECT_CENTRE_HEIGHT - root[..., 2]
     start = np.asarray(state.roll_start, dtype=np.int64).reshape(agents) % k
     doubled = np.empty((3, e, 2 * k))  # C order: each window below is k contiguous values
