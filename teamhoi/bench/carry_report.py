@@ -303,8 +303,7 @@ def results_markdown(run_dir: Path, doc: dict[str, Any], pictures: dict[str, str
         "## Which phase the training reaches",
         "",
         "Mean reward terms of each stage's last 10 iterations (approach r_pos / r_vel, formation r_form, "
-        "hands r_hand / r_contact, lift r_lift, carry r_transport / r_align, put-down r_putdown; the carry "
-        "shaping terms r_progress / r_place where their weights are set, '-' where not).",
+        "hands r_hand / r_contact, lift r_lift, carry r_transport / r_align, put-down r_putdown).",
         "",
     ]
     for e in entries:

@@ -75,9 +75,8 @@ TABLE1_SIZES = (2, 4, 8)
 SHAPES = ("square", "rectangle", "round")
 ZERO_SHOT = (12, 16)
 # Reward terms printed per stage, in the order of the task's phases (spec 5).
-PHASE_TERMS = ("pos", "vel", "form", "hand", "contact", "lift", "transport", "align", "putdown", "progress", "place")
-# (the sampler logs each as reward/r_<term>, the terms it computes only: r_progress / r_place, the carry
-# shaping terms, where their weights are set)
+PHASE_TERMS = ("pos", "vel", "form", "hand", "contact", "lift", "transport", "align", "putdown")
+# (the sampler logs each as reward/r_<term>)
 BASELINES = ("coohoi",)
 # The paper's ablation "w/o formation reward": r_form's weight 0 in every stage (spec 5 / 9).
 NO_FORMATION = ("envs.reward_weights.form=0",)
