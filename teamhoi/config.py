@@ -171,24 +171,6 @@ class ShapingConfig:
         "3..10 m",
     )
 
-    carry_progress_weight: float = _f(
-        0.0,
-        min=0.0,
-        max=10.0,
-        help="weight of r_progress, the team's mean velocity towards the goal over 1 m/s clipped to "
-        "[-1, 1] while the whole team holds the table (teamhoi.task.rewards; the environments' "
-        "EnvConfig.carry_progress_weight): pays the carry at every goal distance, where r_transport "
-        "vanishes beyond ~5 m. 0 (spec 5): off",
-    )
-    placement_weight: float = _f(
-        0.0,
-        min=0.0,
-        max=10.0,
-        help="weight of r_place = exp(-d / 0.2 m) while the whole team holds the table (d: table centre "
-        "to goal, xy; teamhoi.task.rewards; EnvConfig.placement_weight): steep within the last half "
-        "metre, where r_transport is flat and spec 10's success needs 0.03 m. 0 (spec 5): off",
-    )
-
     def validate(self) -> None:
         check_goal_distance_range(self.goal_distance_range, "shaping.goal_distance_range")
 
@@ -1178,20 +1160,6 @@ MOVER_STAGE_GOAL_DISTANCE: dict[str, list[float] | None] = {
     "finetune": [0.5, GOAL_DISTANCE_RANGE[1]],
 }
 
-# Each stage's carry shaping weights (shaping.carry_progress_weight, shaping.placement_weight;
-# spec 5 has neither). Run 5 (docs/results/README.md) carried in stage 2 (r_transport 0.107
-# against run 4's 0.006) but fell back in the fine-tune over 0.5..10 m goals (0.015) and placed
-# nothing: r_transport vanishes beyond ~5 m and is flat within the last half metre (0.96 at
-# 0.5 m), where spec 10's success needs 0.03 m. r_progress pays the speed towards the goal at
-# every distance, r_place the last half metre (exp(-d / 0.2 m)); weights beside r_transport's 1:
-# the placement as much as the transport, the progress half (it pays moving, not arriving).
-# Stage 1 pays no carry.
-MOVER_STAGE_CARRY_SHAPING: dict[str, tuple[float, float]] = {
-    "stage1": (0.0, 0.0),
-    "stage2": (0.5, 1.0),
-    "finetune": (0.5, 1.0),
-}
-
 
 def _mover_stage(stage: str) -> TrainConfig:
     """Spec 9's `stage` on mover bodies: the mover_formation preset's learner and network,
@@ -1228,8 +1196,6 @@ def _mover_stage(stage: str) -> TrainConfig:
     - goals nearer in the stages that pay the carry (MOVER_STAGE_GOAL_DISTANCE): a curriculum
       over spec 3's goal distances, so that r_transport has a slope where the team holds the
       table; the evaluation draws spec 3's;
-    - carry shaping in the stages that pay the carry (MOVER_STAGE_CARRY_SHAPING): r_progress
-      for the far goals, r_place for the last half metre;
     - iterations: a placeholder (the budget is the run's: `teamhoi bench mover-carry` sets each
       stage's from its share of an agent-step budget, `--iterations-per-stage` for
       `teamhoi train --curriculum mover`).
@@ -1254,7 +1220,6 @@ def _mover_stage(stage: str) -> TrainConfig:
     cfg.envs.mover_grip_height = MOVER_CARRY_GRIP_HEIGHT
     cfg.network.log_std = MOVER_STAGE_LOG_STD[stage]
     cfg.shaping.goal_distance_range = copy.deepcopy(MOVER_STAGE_GOAL_DISTANCE[stage])
-    cfg.shaping.carry_progress_weight, cfg.shaping.placement_weight = MOVER_STAGE_CARRY_SHAPING[stage]
     return cfg
 
 

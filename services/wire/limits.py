@@ -85,14 +85,8 @@ class InputLimits:
 
 def _task_reward_weight_sum(cfg) -> float:
     """Largest possible raw task reward: every spec 5 term lies in [0, 1] (kernels, products
-    of kernels, clipped ratios) and each carry shaping term in [-1, 1], so |r_task| <= sum of
-    the weights in force."""
-    return RewardWeights.for_config(
-        cfg.envs.stage,
-        cfg.envs.reward_weights,
-        progress=cfg.shaping.carry_progress_weight,
-        place=cfg.shaping.placement_weight,
-    ).total
+    of kernels, clipped ratios), so r_task <= sum of the weights in force."""
+    return RewardWeights.for_config(cfg.envs.stage, cfg.envs.reward_weights).total
 
 
 def value_bounds(

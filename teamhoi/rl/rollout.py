@@ -113,8 +113,6 @@ def carry_envs(
                 amp_frame_clip=amp_clip,
                 grace_table_height=cfg.shaping.grace_table_height,
                 goal_distance_range=cfg.shaping.goal_distance_range,
-                carry_progress_weight=cfg.shaping.carry_progress_weight,
-                placement_weight=cfg.shaping.placement_weight,
             )
         )
         for i, g in enumerate(groups)

@@ -227,10 +227,8 @@ class CarryEnv:
         self.table: TableSpec = _scaled_table(load_table(cfg.table), float(cfg.table_mass_scale))
         self.episode_length = cfg.resolved_episode_length
         # The weights compute_rewards uses each step: the stage's (spec 9), terms named in
-        # cfg.reward_weights replaced (envs.reward_weights), and the carry shaping weights.
-        self.weights = RewardWeights.for_config(
-            cfg.stage, cfg.reward_weights, progress=cfg.carry_progress_weight, place=cfg.placement_weight
-        )
+        # cfg.reward_weights replaced (envs.reward_weights).
+        self.weights = RewardWeights.for_config(cfg.stage, cfg.reward_weights)
         body_cls = body_class(cfg.body)
         self.physics = body_cls.physics
         self.rng = np.random.default_rng(cfg.seed)

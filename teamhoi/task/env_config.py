@@ -185,14 +185,6 @@ class EnvConfig(EnvSettings):
         item_max=GOAL_DISTANCE_RANGE[1],
         help="[low, high] m of the uniform draw of the goal's distance from the table; null = spec 3's 3..10 m",
     )
-    # Not in the method either: a run sets them from `shaping.carry_progress_weight` /
-    # `shaping.placement_weight`; the evaluation environments keep spec 5's total.
-    carry_progress_weight: float = _f(
-        0.0, min=0.0, max=10.0, help="weight of the carry shaping term r_progress (teamhoi.task.rewards); 0 = spec 5"
-    )
-    placement_weight: float = _f(
-        0.0, min=0.0, max=10.0, help="weight of the carry shaping term r_place (teamhoi.task.rewards); 0 = spec 5"
-    )
 
     def __post_init__(self) -> None:
         self.validate()
@@ -361,8 +353,6 @@ class EnvGroupsConfig(EnvSettings):
         amp_frame_clip: float | None = None,
         grace_table_height: bool = False,
         goal_distance_range: list[float] | None = None,
-        carry_progress_weight: float = 0.0,
-        placement_weight: float = 0.0,
     ) -> EnvConfig:
         """The EnvConfig of one group: these settings, for `team_size` agents at `table`."""
         shared = shared_settings(self)
@@ -377,6 +367,4 @@ class EnvGroupsConfig(EnvSettings):
             amp_frame_clip=amp_frame_clip,
             grace_table_height=grace_table_height,
             goal_distance_range=goal_distance_range,
-            carry_progress_weight=carry_progress_weight,
-            placement_weight=placement_weight,
         )

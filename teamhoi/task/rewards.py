@@ -55,12 +55,6 @@ PUTDOWN_RELEASE_DIST = 0.07  # hand-height term is 1 once no hand is within 0.07
 PUTDOWN_VEL_SCALE = 2.0
 PUTDOWN_HEIGHT_WEIGHT, PUTDOWN_VEL_WEIGHT = 0.8, 0.2
 
-# ---- constants of the carry shaping terms (not in the method; shaping.carry_progress_weight /
-# shaping.placement_weight, both 0 in every spec preset) ----------------------------------------
-PROGRESS_SPEED = 1.0  # r_progress = clip(v_team . unit(target - c) / 1 m/s, -1, 1): spec 3's 10 m goal
-# in 10 of a fine-tune episode's 20 s
-PLACE_LENGTH = 0.2  # r_place = exp(-d / 0.2 m): 0.86 at spec 10's 0.03 m, 0.08 at 0.5 m
-
 TERM_NAMES: tuple[str, ...] = (
     "r_pos",
     "r_vel",
@@ -75,8 +69,6 @@ TERM_NAMES: tuple[str, ...] = (
     "r_align",
     "r_putdown",
     "r_approach",
-    "r_progress",
-    "r_place",
 )
 
 
@@ -85,8 +77,7 @@ TERM_NAMES: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class RewardWeights:
-    """The ten weights of the total task reward (spec 5 "Total"), in the spec's order, and
-    the two carry shaping weights (not in the method, 0 by default).
+    """The ten weights of the total task reward (spec 5 "Total"), in the spec's order.
 
     total = pos r_pos + vel r_vel + face_ang sqrt(r_face r_ang) + form r_form
             + hand (r_hand r_cov) + contact r_contact + lift (r_lift r_cov)
@@ -103,11 +94,6 @@ class RewardWeights:
     transport: float = 1.0
     align: float = 0.4
     putdown: float = 1.0
-    # Not in the method (spec 5 has the ten above): the carry shaping terms' weights, 0 unless a
-    # run sets shaping.carry_progress_weight / shaping.placement_weight (the mover stages'
-    # MOVER_STAGE_CARRY_SHAPING); not keys of envs.reward_weights.
-    progress: float = 0.0
-    place: float = 0.0
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
@@ -138,17 +124,14 @@ class RewardWeights:
         return table[stage]()
 
     @classmethod
-    def for_config(
-        cls, stage: str, overrides: dict[str, float] | None = None, progress: float = 0.0, place: float = 0.0
-    ) -> RewardWeights:
+    def for_config(cls, stage: str, overrides: dict[str, float] | None = None) -> RewardWeights:
         """The stage's weights with the terms named in `overrides` (`envs.reward_weights`)
-        replaced and the carry shaping weights set; ValueError naming the allowed terms for
-        an unknown name."""
+        replaced; ValueError naming the allowed terms for an unknown name."""
         overrides = dict(overrides or {})
         unknown = sorted(set(overrides) - set(REWARD_TERMS))
         if unknown:
             raise ValueError(f"unknown reward term(s) {unknown}; allowed: {', '.join(REWARD_TERMS)}")
-        return dataclasses.replace(cls.for_stage(stage), **overrides, progress=progress, place=place)
+        return dataclasses.replace(cls.for_stage(stage), **overrides)
 
     def as_array(self) -> np.ndarray:
         return np.array([getattr(self, f.name) for f in dataclasses.fields(self)])
@@ -292,8 +275,6 @@ class RewardTerms:
     r_align: np.ndarray  # shared
     r_putdown: np.ndarray
     r_approach: np.ndarray  # CooHOI* approach-angle reward (spec 11); zeros for TeamHOI
-    r_progress: np.ndarray  # shared; carry shaping, zeros unless its weight is set
-    r_place: np.ndarray  # shared; carry shaping, zeros unless its weight is set
     total: np.ndarray  # raw weighted sum (not divided by sum(w))
     np_dist: np.ndarray  # (E, n) xy distance root -> nearest perimeter point
     hand_dist: np.ndarray  # (E, n, 2) 3D distance hand -> its nearest perimeter point
@@ -551,31 +532,6 @@ def r_putdown(hand_pos: np.ndarray, hand_dist: np.ndarray, velocity: np.ndarray,
     return np.where(putdown[:, None], r, 0.0)
 
 
-# ---- carry shaping terms (shared; not in the method) ---------------------------------------------
-#
-# Why (docs/results/README.md, "goal distances in the carry stages"): r_transport =
-# exp(-0.15 d^2) pays 6e-4 at 7 m and is flat near the goal (0.96 at 0.5 m), while success
-# (spec 10) needs the centre within 0.03 m. Run 5's fine-tune over 0.5..10 m goals fell back to
-# r_transport 0.015, and no episode was placed. r_progress pays the team's speed towards the goal
-# at every distance; r_place is steep where r_transport is flat. Both are gated like r_transport.
-
-
-def r_progress(
-    velocity: np.ndarray, centre_xy: np.ndarray, target_xy: np.ndarray, team_carrying: np.ndarray
-) -> np.ndarray:
-    """Carry progress (shaping): the team's mean root velocity along unit(target - c), over
-    1 m/s, clipped to [-1, 1], while the whole team holds the table; else 0. Returns (E,)."""
-    towards = np.einsum("ec,ec->e", velocity.mean(axis=1), _unit(target_xy - centre_xy))
-    return np.where(team_carrying, np.clip(towards / PROGRESS_SPEED, -1.0, 1.0), 0.0)
-
-
-def r_place(centre_xy: np.ndarray, target_xy: np.ndarray, team_carrying: np.ndarray) -> np.ndarray:
-    """Placement (shaping): exp(-|target_xy - c_xy| / 0.2 m) while the whole team holds the
-    table, else 0. Returns (E,)."""
-    dist = np.linalg.norm(target_xy - centre_xy, axis=-1)
-    return np.where(team_carrying, np.exp(-dist / PLACE_LENGTH), 0.0)
-
-
 # ---- total --------------------------------------------------------------------------------------
 
 
@@ -634,8 +590,6 @@ def teamhoi_parts(w: RewardWeights) -> list[WeightedTerm]:
         WeightedTerm(w.transport, ("r_transport",)),
         WeightedTerm(w.align, ("r_align",)),
         WeightedTerm(w.putdown, ("r_putdown",)),
-        WeightedTerm(w.progress, ("r_progress",)),
-        WeightedTerm(w.place, ("r_place",)),
     ]
 
 
@@ -660,8 +614,6 @@ PUTDOWN_HELD_TERMS: tuple[str, ...] = (
     "r_ang",
     "r_cov",
     "r_face",
-    "r_progress",
-    "r_place",
 )
 
 
@@ -673,8 +625,7 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
     - r_pos is 1 while the whole team carries (every hand in contact), only when the transport
       weight is non-zero;
     - in the putdown phase r_hand, r_contact, r_transport, r_lift, r_align, r_form, r_ang,
-      r_cov and r_face are held at 1, only when the putdown weight is non-zero (and so are the
-      carry shaping terms r_progress and r_place, as r_transport is).
+      r_cov and r_face are held at 1, only when the putdown weight is non-zero.
 
     With `inputs.designated_idx` set, the CooHOI* variant of spec 11 is computed instead
     (see `coohoi_required_terms` / `coohoi_total_reward` for our reading of the spec):
@@ -727,11 +678,6 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
     if "r_align" in need:
         r = r_align(geo.as_f64(inputs.root_pos), g.heading, geo.as_f64(inputs.table_pos), target, g.team_carrying)
         t["r_align"] = np.broadcast_to(r[:, None], (e, n))
-    if "r_progress" in need:
-        r = r_progress(g.velocity, g.centre_xy, target[:, :2], g.team_carrying)
-        t["r_progress"] = np.broadcast_to(r[:, None], (e, n))
-    if "r_place" in need:
-        t["r_place"] = np.broadcast_to(r_place(g.centre_xy, target[:, :2], g.team_carrying)[:, None], (e, n))
     putdown = np.asarray(inputs.putdown, dtype=bool)
     if "r_putdown" in need:
         t["r_putdown"] = r_putdown(g.hand_pos, g.hand_dist, g.velocity, putdown)
@@ -769,8 +715,7 @@ def compute_rewards(inputs: RewardInputs, weights: RewardWeights) -> RewardTerms
 def coohoi_parts(w: RewardWeights) -> list[WeightedTerm]:
     """The summands of the CooHOI* total (spec 11, read as documented above):
     (w_pos + w_form) r_approach + w_vel r_vel + w_face_ang r_face + w_hand r_hand
-    + w_contact r_contact + w_lift r_lift + w_tr r_tr + w_al r_al + w_put r_put, and the
-    carry shaping terms as in TeamHOI's total."""
+    + w_contact r_contact + w_lift r_lift + w_tr r_tr + w_al r_al + w_put r_put."""
     return [
         WeightedTerm(w.pos + w.form, ("r_approach",)),
         WeightedTerm(w.vel, ("r_vel",)),
@@ -781,8 +726,6 @@ def coohoi_parts(w: RewardWeights) -> list[WeightedTerm]:
         WeightedTerm(w.transport, ("r_transport",)),
         WeightedTerm(w.align, ("r_align",)),
         WeightedTerm(w.putdown, ("r_putdown",)),
-        WeightedTerm(w.progress, ("r_progress",)),
-        WeightedTerm(w.place, ("r_place",)),
     ]
 
 

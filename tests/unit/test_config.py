@@ -228,11 +228,7 @@ def test_the_mechanisms_not_in_the_method_are_the_shaping_section(tmp_path, capl
 
     shaping_keys = {f"shaping.{f.name}" for f in dataclasses.fields(C.ShapingConfig)}
     # every moved key is a shaping key; the ones added since were born in the section
-    assert shaping_keys - set(C.MOVED_KEYS.values()) == {
-        "shaping.goal_distance_range",
-        "shaping.carry_progress_weight",
-        "shaping.placement_weight",
-    }
+    assert shaping_keys - set(C.MOVED_KEYS.values()) == {"shaping.goal_distance_range"}
     assert set(C.MOVED_KEYS.values()) <= shaping_keys
     for old in C.MOVED_KEYS:  # gone from its old section
         sec, name = old.split(".")

@@ -125,28 +125,6 @@ def test_the_goal_distance_curriculum_reaches_the_training_environments_and_not_
     assert evaluation_env.cfg.goal_distance_range is None and evaluation_env.goal_distance_range == (3.0, 10.0)
 
 
-def test_the_carry_shaping_weights_reach_the_training_environments_and_not_the_evaluation():
-    """`shaping.carry_progress_weight` / `shaping.placement_weight` (not in the method) are the
-    weights of r_progress / r_place in the training environments' total: on in the mover stages
-    that pay the carry (MOVER_STAGE_CARRY_SHAPING), off everywhere else and in the evaluation."""
-    from teamhoi.config import MOVER_STAGE_CARRY_SHAPING, load_config
-    from teamhoi.evaluation.runner import EvalSettings, make_env
-    from teamhoi.rl.rollout import carry_envs, group_specs
-
-    assert MOVER_STAGE_CARRY_SHAPING == {"stage1": (0.0, 0.0), "stage2": (0.5, 1.0), "finetune": (0.5, 1.0)}
-    for preset, expected in (("mover_stage2", (0.5, 1.0)), ("mover_stage1", (0.0, 0.0)), ("smoke", (0.0, 0.0))):
-        cfg = load_config(preset)
-        (env,) = carry_envs(cfg, group_specs(cfg, num_envs=1)[:1], base_seed=0)
-        assert (env.weights.progress, env.weights.place) == expected, preset
-    cfg = load_config("mover_finetune", overrides=["shaping.placement_weight=2.5"])
-    (env,) = carry_envs(cfg, group_specs(cfg, num_envs=1)[:1], base_seed=0)
-    assert (env.weights.progress, env.weights.place) == (0.5, 2.5)
-    evaluation_env = make_env(EvalSettings(team_size=2, table="square", episodes=2, body="mover"), num_envs=2)
-    assert (evaluation_env.weights.progress, evaluation_env.weights.place) == (0.0, 0.0)
-    with pytest.raises(ConfigError, match=r"shaping\.placement_weight"):
-        load_config("mover_stage2", overrides=["shaping.placement_weight=-1"])
-
-
 @pytest.mark.parametrize("value", ["[3.0,1.0]", "[1.0]", "[0.5,11.0]", "[-1.0,2.0]"])
 def test_a_goal_distance_range_that_is_not_low_high_within_spec_3s_bound_is_one_error_line(value):
     from teamhoi.config import load_config

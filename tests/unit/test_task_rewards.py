@@ -252,34 +252,6 @@ def test_align_hand_worked_and_done_radius():
     assert R.r_align(root, heading, table, near_target, np.array([False]))[0] == 0.0
 
 
-def test_carry_shaping_terms_hand_worked():
-    vel = np.array([[[0.3, 0.4], [0.5, 0.0]]])  # team mean (0.4, 0.2) m/s
-    centre, target = np.array([[1.0, 1.0]]), np.array([[4.0, 5.0]])  # unit(target - c) = (0.6, 0.8)
-    np.testing.assert_allclose(R.r_progress(vel, centre, target, np.array([True])), [0.4 * 0.6 + 0.2 * 0.8])
-    np.testing.assert_allclose(R.r_progress(-10 * vel, centre, target, np.array([True])), [-1.0])  # clipped
-    assert R.r_progress(vel, centre, target, np.array([False]))[0] == 0.0
-    np.testing.assert_allclose(R.r_place(centre, target, np.array([True])), [math.exp(-5.0 / 0.2)])
-    np.testing.assert_allclose(R.r_place(target + [0.03, 0.0], target, np.array([True])), [math.exp(-0.15)])
-    assert R.r_place(target, target, np.array([False]))[0] == 0.0
-
-
-def test_carry_shaping_terms_are_off_in_the_method_and_add_their_weights():
-    idx = [8, 24, 40, 56]
-    inp = _carrying_scene(idx)
-    inp.prev_root_pos[..., 0] -= 0.5 * DT  # the team moves +x (towards the target) at 0.5 m/s
-    spec = compute_rewards(inp, RewardWeights())
-    assert "r_progress" not in spec.computed and "r_place" not in spec.computed
-    assert (spec.r_progress == 0).all() and (spec.r_place == 0).all()
-    shaped = compute_rewards(inp, RewardWeights(progress=0.5, place=2.0))
-    np.testing.assert_allclose(shaped.r_progress, 0.5, rtol=1e-5)
-    np.testing.assert_allclose(shaped.r_place, math.exp(-2.0 / 0.2), rtol=1e-5)
-    np.testing.assert_allclose(shaped.total, spec.total + 0.5 * 0.5 + 2.0 * math.exp(-2.0 / 0.2), rtol=1e-5)
-    w = RewardWeights.for_config("stage2", {"lift": 0.5}, progress=0.5, place=2.0)
-    assert (w.lift, w.progress, w.place) == (0.5, 0.5, 2.0)
-    with pytest.raises(ValueError, match="unknown reward term"):
-        RewardWeights.for_config("stage2", {"place": 1.0})  # shaping.placement_weight, not envs.reward_weights
-
-
 def test_stage1_does_not_lock_r_pos_while_carrying():
     t = compute_rewards(_carrying_scene([8, 24, 40, 56]), RewardWeights.stage1())
     np.testing.assert_allclose(t.np_dist, 0.3, atol=1e-6)
@@ -297,7 +269,7 @@ def test_stage1_does_not_lock_r_pos_while_carrying():
 def test_putdown_terms_and_holding_rule():
     idx = [8, 24, 40, 56]
     inp = _scene("box", (1.6, 1.6), _outside("box", (1.6, 1.6), idx), putdown=True, target=(0.0, 0.0, 0.94))
-    t = compute_rewards(inp, RewardWeights(progress=0.5, place=1.0))  # every held term computed
+    t = compute_rewards(inp, RewardWeights())
     # hands far from the table (released) and standing still: 0.8 * 1 + 0.2 * 1
     np.testing.assert_allclose(t.r_putdown, 1.0, atol=1e-9)
     for name in R.PUTDOWN_HELD_TERMS:
@@ -325,8 +297,7 @@ def test_putdown_hand_height_term():
 
 
 def test_stage_weight_tables():
-    # spec 5's ten, then the two carry shaping weights (off)
-    assert RewardWeights().as_array().tolist() == [0.2, 0.4, 0.2, 0.6, 0.7, 0.7, 0.7, 1.0, 0.4, 1.0, 0.0, 0.0]
+    assert RewardWeights().as_array().tolist() == [0.2, 0.4, 0.2, 0.6, 0.7, 0.7, 0.7, 1.0, 0.4, 1.0]
     assert RewardWeights.stage2() == RewardWeights.finetune() == RewardWeights()
     s1 = RewardWeights.stage1()
     assert (s1.transport, s1.align, s1.putdown) == (0.0, 0.0, 0.0)
@@ -345,10 +316,9 @@ def test_weights_by_term_name():
 
     from teamhoi.constants import REWARD_TERMS
 
-    # spec 5's ten first; the carry shaping weights after them are not keys of envs.reward_weights
-    assert tuple(f.name for f in dataclasses.fields(RewardWeights)) == (*REWARD_TERMS, "progress", "place")
+    assert tuple(f.name for f in dataclasses.fields(RewardWeights)) == REWARD_TERMS
     w = RewardWeights.for_config("stage1", {"form": 1.2, "lift": 0.0})
-    assert w.as_array().tolist() == [0.2, 0.4, 0.2, 1.2, 0.7, 0.7, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    assert w.as_array().tolist() == [0.2, 0.4, 0.2, 1.2, 0.7, 0.7, 0.0, 0.0, 0.0, 0.0]
     assert RewardWeights.for_config("stage2", {}) == RewardWeights.for_config("stage2") == RewardWeights()
     with pytest.raises(ValueError, match=r"unknown reward term\(s\) \['frm'\]; allowed: pos, vel"):
         RewardWeights.for_config("stage1", {"frm": 1.0})
