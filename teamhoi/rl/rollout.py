@@ -246,6 +246,11 @@ class Sampler:
         )
         return out.actions.numpy(), out.log_probs.numpy(), spans
 
+    @property
+    def _rows_per_step(self) -> int:
+        """Agent rows of one control step over every group (the groups' current layout)."""
+        return sum(g.num_envs * g.team_size for g in self.groups)
+
     def _horizon_pieces(self, steps: list[int]) -> list[list[int]]:
         """`steps` cut into runs of whole steps of at most `HORIZON_ROWS` agent rows (one step
         at least): the batches of the critic's and the discriminators' horizon passes.
@@ -254,7 +259,7 @@ class Sampler:
         does not depend on the rows batched with it, with several threads the kernels split
         the rows between the threads by the batch's size, so a row's rounding would change
         with the batch; one step per batch keeps the per-step bits there."""
-        rows = sum(g.num_envs * g.team_size for g in self.groups)
+        rows = self._rows_per_step
         per_step = max(1, HORIZON_ROWS // rows) if torch.get_num_threads() == 1 else 1
         return [steps[i : i + per_step] for i in range(0, len(steps), per_step)]
 
@@ -290,7 +295,7 @@ class Sampler:
 
         sampler_valued = self.cfg.ppo.values_from == "sampler"
         steps = list(range(T)) + [T] if sampler_valued else [T]
-        rows = sum(g.num_envs * g.team_size for g in self.groups)
+        rows = self._rows_per_step
         values: list[list[np.ndarray]] = [[] for _ in self.groups]
         for piece in self._horizon_pieces(steps):
             inp = pack_observations(
@@ -345,7 +350,7 @@ class Sampler:
         if not self.use_amp:
             return [[np.zeros((g.num_envs, g.team_size), np.float32)] * T for g in self.groups]
         groups = range(len(self.groups))
-        rows = sum(g.num_envs * g.team_size for g in self.groups)
+        rows = self._rows_per_step
         out: list[list[np.ndarray]] = [[] for _ in self.groups]
         for piece in self._horizon_pieces(list(range(T))):
             windows = np.concatenate([buf[gi]["amp_windows"][t].reshape(-1, 625) for t in piece for gi in groups])
