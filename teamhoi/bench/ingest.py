@@ -21,6 +21,12 @@ sensitive to the machine's load). Bounded: `--rounds` rounds per count and
 `--time-limit-s` per count. Last line:
 `ingest: 4096 actors X us/agent-step (64 actors Y), p99 submit Z ms` (X and Y: the costlier
 stream's figure, per stream as issue 36 states its goal; the table has both and their sum).
+
+Before the counts, the transport's own share: a bare gRPC server (the services' server
+options and handler threads, no servicer: it answers every call with an empty reply, its
+request never parsed) receives the same two messages `TRANSPORT_SENDS` times each from one
+client, and its CPU-seconds per agent-step are printed as the floor that no decode or
+servicer work can go below (`transport: ...`).
 """
 
 from __future__ import annotations
@@ -323,6 +329,76 @@ def _fake_actors(
     conn.send(("done", lat, done, errors))
 
 
+# ---------------------------------------------------------------------------- transport floor
+
+TRANSPORT_SENDS = 60  # messages of each stream sent to the bare server (after 10 unmeasured)
+
+
+def _bare_server(max_message_bytes: int, workers: int, conn) -> None:
+    """A gRPC server with the services' options that answers SubmitChunk and SubmitWindows
+    with an empty reply and reads nothing of the request (`_transport_floor`)."""
+    # deferred: grpc, loaded only where this runs
+    import grpc
+
+    from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, bind, make_server
+
+    def empty(request: bytes, context) -> bytes:
+        return b""
+
+    server = make_server(max_message_bytes, workers)
+    for service, method in ((LEARNER_SERVICE, "SubmitChunk"), (DISCRIMINATOR_SERVICE, "SubmitWindows")):
+        handler = grpc.unary_unary_rpc_method_handler(empty)  # no (de)serialisers: raw bytes both ways
+        server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(service, {method: handler}),))
+    _, port = bind(server, f"{LOOPBACK}:0")
+    server.start()
+    conn.send(port)
+    try:
+        while conn.recv() == "cpu":
+            conn.send(time.process_time())
+    finally:
+        server.stop(0)
+
+
+def _transport_floor(payload: dict, workers: int) -> dict[str, float]:
+    """Server CPU-seconds per agent-step of receiving each stream's message over loopback
+    gRPC and nothing else (module docstring), per stream ("learner", "discriminator")."""
+    # deferred: grpc, loaded only where this runs
+    import grpc
+
+    from services.wire.grpc_util import DISCRIMINATOR_SERVICE, LEARNER_SERVICE, channel_options
+
+    ctx = mp.get_context("spawn")
+    a, b = ctx.Pipe()
+    proc = ctx.Process(target=_bare_server, args=(payload["max_message_bytes"], workers, b), daemon=True)
+    proc.start()
+    out = {}
+    try:
+        if not a.poll(120):
+            raise RuntimeError("the bare gRPC server did not start within 120 s")
+        port = a.recv()
+        with grpc.insecure_channel(f"{LOOPBACK}:{port}", options=channel_options(payload["max_message_bytes"])) as ch:
+            for stream, service, method, key in (
+                ("learner", LEARNER_SERVICE, "SubmitChunk", "learner"),
+                ("discriminator", DISCRIMINATOR_SERVICE, "SubmitWindows", "amp"),
+            ):
+                call = ch.unary_unary(f"/{service}/{method}")
+                for _ in range(10):
+                    call(payload[key], timeout=60)
+                a.send("cpu")
+                before = a.recv()
+                for _ in range(TRANSPORT_SENDS):
+                    call(payload[key], timeout=60)
+                a.send("cpu")
+                out[stream] = 1e6 * (a.recv() - before) / (TRANSPORT_SENDS * payload["steps"])
+    finally:
+        a.send("stop")
+        proc.join(timeout=10)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(timeout=5)
+    return out
+
+
 # ---------------------------------------------------------------------------- orchestration
 
 
@@ -432,6 +508,7 @@ def run(args: argparse.Namespace) -> int:
 
     # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     from services.weights.redis_server import RedisServer
+    from services.wire.settings import ServiceSettings
 
     logging.basicConfig(level=logging.WARNING)
     if args.spread_s < 0 or args.time_limit_s <= 0:
@@ -447,6 +524,12 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"chunk: n={args.team_size}, E={args.envs}, T={args.horizon} ({payload['steps']} agent-steps); learner "
         f"{len(payload['learner'])} B, discriminator {len(payload['amp'])} B; {os.cpu_count()} CPUs"
+    )
+    floor = _transport_floor(payload, ServiceSettings().server_workers)
+    print(
+        f"transport: a bare gRPC server receiving the same messages (no decode, no servicer): learner "
+        f"{floor['learner']:.2f} us/agent-step, discriminator {floor['discriminator']:.2f}",
+        flush=True,
     )
     print(
         f"{'actors':>7} {'rounds':>6} {'learner us/step':>16} {'ms/chunk':>9} {'discr. us/step':>15} "
