@@ -20,7 +20,9 @@
 # launcher and operators Status) and each role its own Redis user (redis_users.acl: hashes;
 # actors read the weights, each service writes only its own keys). The actors' token and Redis
 # password reach them from the launcher through Ray: the Ray workers hold only the Ray token and
-# the CA; the learner-group followers hold only the group secret. Ray runs with token auth; only Grafana and
+# the CA; the discriminator-group followers hold only the group secret, the learner-group
+# followers the group secret and what their chunk ingress serves actors with (the actors'
+# token, the learner's certificate and key). Ray runs with token auth; only Grafana and
 # Prometheus are published, on loopback unless TEAMHOI_PUBLISH_HOST says otherwise; Grafana
 # has no anonymous access.
 #
@@ -161,15 +163,24 @@ services:
   # Follower replicas of the learner group: each joins the learner's group rendezvous with the
   # run's group secret (every rendezvous value and message is signed with a key derived from
   # it), takes a rank slot and the run's config from the learner (no preset of its own), then
-  # updates on its shard of every batch. 0 by default; they need no Redis, no token and no
-  # certificate: the group secret is the one secret they mount.
+  # updates on its shard of every batch. 0 by default. Each also serves the actors' SubmitChunk
+  # for the env groups it owns (docs/services.md "Sharded ingress"), as the learner does: the
+  # actors' token (it answers SubmitChunk only: no launcher or operator token) and the
+  # learner's own certificate and key (actors verify a replica as `learner`; its address is
+  # picked at start, no certificate could name it). No Redis, no CA (it dials nothing over TLS).
   learner-replica:
     <<: *teamhoi
     command: ["python", "-m", "services.learner", "--follow", "${TEAMHOI_LEARNER_GROUP_ADDRESS-learner:29500}"]
     environment:
       <<: *teamhoi-env
+      # its ingress binds every interface on a port the kernel picks and publishes this
+      # container's address on the route to the learner (learner_group._open_ingress)
+      TEAMHOI_LEARNER_ADDRESS: 0.0.0.0:50051
       TEAMHOI_GROUP_SECRET_FILE: /run/secrets/group_secret
-    secrets: [group_secret]
+      TEAMHOI_ACTOR_TOKEN_FILE: /run/secrets/actor_token
+      TEAMHOI_TLS_CERT: /run/secrets/learner_crt
+      TEAMHOI_TLS_KEY: /run/secrets/learner_key
+    secrets: [group_secret, actor_token, learner_crt, learner_key]
     deploy:
       replicas: ${TEAMHOI_LEARNER_FOLLOWERS:-0}
     depends_on:

@@ -195,6 +195,40 @@ def redone_updates(service_logs: str) -> tuple[int, int]:
     return sum(found), len(found)
 
 
+# A learner-group follower's chunk ingress (services/update/learner_group.py: the line when it
+# opens, once per incarnation, and its count when it ends).
+INGRESS_OPENED = re.compile(r"chunk ingress on (\S+) \(([^)]*)\)")
+INGRESS_REFUSED = re.compile(r": ([^\n]*): no chunk ingress;")
+INGRESS_TOOK = re.compile(r"chunk ingress took (\d+) chunks \((\d+) bytes\) from actors directly")
+INGRESS_TLS = "TLS, the learner's certificate"
+
+
+def replica_ingress(replica_logs: str) -> str:
+    """What a learner-replica's chunk ingress did (docs/services.md "Sharded ingress"): it must
+    have opened with TLS (the learner's certificate) in every incarnation and taken chunks
+    from the actors itself, not only rank 0's forwards; RuntimeError (one line) otherwise."""
+    refused = INGRESS_REFUSED.findall(replica_logs)
+    if refused:
+        raise RuntimeError(f"a learner-replica opened no chunk ingress: {refused[-1]}")
+    opened = INGRESS_OPENED.findall(replica_logs)
+    if not opened:
+        raise RuntimeError("a learner-replica never said 'chunk ingress on ...' (did it join its group?)")
+    plain = [where for where, how in opened if how != INGRESS_TLS]
+    if plain:
+        raise RuntimeError(f"a learner-replica served its chunk ingress on {plain[-1]} without the learner's TLS")
+    took = [(int(c), int(b)) for c, b in INGRESS_TOOK.findall(replica_logs)]
+    chunks, size = sum(c for c, _ in took), sum(b for _, b in took)
+    if chunks == 0:
+        raise RuntimeError(
+            f"a learner-replica's chunk ingress ({opened[-1][0]}) took no chunk from the actors "
+            f"({len(took)} of {len(opened)} incarnations reported a count): every chunk went to rank 0"
+        )
+    return (
+        f"chunk ingress on {opened[-1][0]} ({INGRESS_TLS}; {len(opened)} incarnations), "
+        f"took {chunks} chunks ({size / 1e6:.1f} MB) from actors directly"
+    )
+
+
 def run(args: argparse.Namespace) -> tuple[int, str | None]:
     compose = Compose(args.compose.split(), args.project)
     env = dict(os.environ)
@@ -284,6 +318,8 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
             say(f"{name_of(cid)} exited {code}, restarts {inspect(cid, '{{.RestartCount}}')}")
             if code != 0:
                 raise RuntimeError(f"{name_of(cid)}: exit {code}:\n{logs(cid)[-3000:]}")
+    for cid in compose.containers("learner-replica"):
+        say(f"{name_of(cid)}: {replica_ingress(logs(cid))}")
     end = time.time()
     # Per Ray worker container: the agent steps of the actors Prometheus scraped there.
     steps = promql_range(port, "sum by (instance) (teamhoi_actor_agent_steps_total)", t0, end)

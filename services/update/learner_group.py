@@ -1373,6 +1373,16 @@ def follow(
         stop.set()
         reducer.close()
         if ingress is not None:
+            if ingress.server is not None:
+                # what it served itself, not rank 0's forwards (deploy/compose_check.py reads it)
+                took = ingress.counts()
+                log.warning(
+                    "learner group %s rank %d: chunk ingress took %d chunks (%d bytes) from actors directly",
+                    kind,
+                    rank,
+                    took["chunks"],
+                    took["bytes"],
+                )
             ingress.stop()
 
 

@@ -108,6 +108,7 @@ class Group:
         )
         self.svc = LearnerService(cfg, built.ppo, settings, expected_actors=actors).start()
         self.channels: dict[str, grpc.Channel] = {}
+        self.closed = False
 
     def stub(self, address: str = ""):
         address = address or self.svc.address
@@ -145,6 +146,9 @@ class Group:
         return float(self.svc.metrics.registry.get_sample_value("teamhoi_learner_received_bytes_total") or 0.0)
 
     def close(self) -> None:
+        if self.closed:  # a test that reads what the followers say at their end closes first
+            return
+        self.closed = True
         for ch in self.channels.values():
             ch.close()
         self.svc.stop()
@@ -281,7 +285,7 @@ def _tls(cert, key) -> dict:
 
 
 def test_with_tls_the_follower_serves_the_learners_certificate_and_the_actor_verifies_it_as_the_learner(
-    group, self_signed_cert, tmp_path
+    group, self_signed_cert, tmp_path, capfd
 ):
     """The certificate names the learner only ("localhost", as a deployment's names `learner`);
     the follower serves it at 127.0.0.1:PORT, an address it does not name. The actor
@@ -321,6 +325,12 @@ def test_with_tls_the_follower_serves_the_learners_certificate_and_the_actor_ver
             service_pb2_grpc.LearnerStub(channel).SubmitChunk(msgs[GROUPS[1]], timeout=30)
         assert e.value.code() == grpc.StatusCode.UNAVAILABLE, (why, e.value)
     assert g.leaders[0].ingress.received[1]["chunks"] == 1
+    # At its end the follower says what it took itself (deploy/compose_check.py reads it).
+    g.close()
+    err = capfd.readouterr().err
+    assert "chunk ingress on 127.0.0.1:" in err and "(TLS, the learner's certificate)" in err, err[-2000:]
+    took = f"chunk ingress took 1 chunks ({msgs[GROUPS[1]].ByteSize()} bytes) from actors directly"
+    assert took in err, err[-2000:]
 
 
 def test_a_follower_that_cannot_serve_tls_publishes_no_address(group, self_signed_cert, tmp_path, capfd):

@@ -361,7 +361,12 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
         used = _secret_paths(svc) | ({"ca_crt"} if name == "ray-worker" else set())  # the actors' settings name it
         assert listed == used, f"{name}: mounts {sorted(listed)}, uses {sorted(used)}"
         assert listed <= set(compose["secrets"]), name
-    assert services["learner-replica"]["secrets"] == services["discriminator-replica"]["secrets"] == ["group_secret"]
+    # A learner-group follower serves the actors' SubmitChunk for the env groups it owns
+    # (docs/services.md "Sharded ingress"): the actors' token (SubmitChunk is the only method
+    # it answers: no launcher or operator token) and the learner's very certificate and key
+    # (actors verify a replica as the learner). A discriminator follower serves nothing.
+    assert services["learner-replica"]["secrets"] == ["group_secret", "actor_token", "learner_crt", "learner_key"]
+    assert services["discriminator-replica"]["secrets"] == ["group_secret"]
     assert [n for n, s in services.items() if "group_secret" in (s.get("secrets") or [])] == [
         "learner",
         "discriminator",
@@ -374,7 +379,19 @@ def test_compose_secrets_are_files_mounted_only_where_used(tmp_path):
     assert [n for n, s in services.items() if "actor_token" in (s.get("secrets") or [])] == [
         "learner",
         "discriminator",
+        "learner-replica",
         "launcher",
+    ]
+    for token in ("launcher_token", "operator_token"):  # only the services that answer Status
+        assert [n for n, s in services.items() if token in (s.get("secrets") or [])] == [
+            "learner",
+            "discriminator",
+            *(["launcher"] if token == "launcher_token" else []),
+        ], token
+    # the learner's key: the learner and its followers' chunk ingress only
+    assert [n for n, s in services.items() if "learner_key" in (s.get("secrets") or [])] == [
+        "learner",
+        "learner-replica",
     ]
     for name in ("ray-head", "ray-worker", "learner-replica", "discriminator-replica"):
         assert "TEAMHOI_REDIS_URL" not in services[name]["environment"], name
@@ -418,6 +435,13 @@ def test_compose_tls_and_redis_acl_wiring():
             f"/run/secrets/{name}_crt",
             f"/run/secrets/{name}_key",
         )
+    # A learner-group follower's chunk ingress serves the learner's very certificate
+    # (learner_group.ingress_tls) on every interface of its container, and publishes the
+    # container's address on the route to the learner: "learner" there is another container.
+    env = services["learner-replica"]["environment"]
+    assert (env["TEAMHOI_TLS_CERT"], env["TEAMHOI_TLS_KEY"]) == ("/run/secrets/learner_crt", "/run/secrets/learner_key")
+    assert env["TEAMHOI_LEARNER_ADDRESS"].rpartition(":")[0] == "0.0.0.0"
+    assert "TEAMHOI_TLS_CERT" not in services["discriminator-replica"]["environment"]
     for name in ("learner", "discriminator", "launcher"):
         env = services[name]["environment"]
         assert env["TEAMHOI_REDIS_URL"] == "rediss://redis:6379/0?ssl_ca_certs=/run/secrets/ca_crt", name
@@ -427,6 +451,32 @@ def test_compose_tls_and_redis_acl_wiring():
     from services.wire.auth import is_loopback
 
     assert not is_loopback(services["launcher"]["environment"]["TEAMHOI_LEARNER_ADDRESS"])
+
+
+def test_compose_check_requires_a_learner_replica_to_take_chunks_itself_over_tls():
+    """deploy/compose_check.py reads a learner-replica's log: its chunk ingress opened with
+    the learner's certificate (services/update/learner_group.py's lines) and took chunks from
+    the actors itself, summed over its incarnations; anything else is one line saying why."""
+    cc = _deploy_module("compose_check")
+    prefix = "WARNING learner-replica services.update.learner_group: learner group ppo rank 1: "
+    opened = prefix + "chunk ingress on 172.18.0.7:41231 (TLS, the learner's certificate)\n"
+    took = prefix + "chunk ingress took {} chunks ({} bytes) from actors directly\n"
+    said = cc.replica_ingress(opened + took.format(3, 2_000_000) + opened + took.format(27, 18_000_000))
+    assert said == (
+        "chunk ingress on 172.18.0.7:41231 (TLS, the learner's certificate; 2 incarnations), "
+        "took 30 chunks (20.0 MB) from actors directly"
+    )
+    refused = prefix + "no caller tokens ($TEAMHOI_ACTOR_TOKEN_FILE): no chunk ingress; actors send ...\n"
+    plaintext = prefix + "chunk ingress on 172.18.0.7:41231 (plaintext)\n"
+    for text, why in (
+        (refused, r"opened no chunk ingress: .*no caller tokens \(\$TEAMHOI_ACTOR_TOKEN_FILE\)$"),
+        ("", "never said 'chunk ingress on"),
+        (plaintext + took.format(5, 10), "without the learner's TLS"),
+        (opened + took.format(0, 0), "took no chunk from the actors .*every chunk went to rank 0"),
+        (opened, r"\(0 of 1 incarnations reported a count\)"),
+    ):
+        with pytest.raises(RuntimeError, match=why):
+            cc.replica_ingress(text)
 
 
 def test_chaos_kills_every_service_once_per_round_and_a_down_one_later():
