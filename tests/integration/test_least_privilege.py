@@ -494,3 +494,46 @@ def test_local_run_processes_get_only_their_secrets(ray_session, tiny_cfg, tmp_p
     assert actor_settings.auth_token == creds.tokens[Role.ACTOR] and not actor_settings.credentials
     assert actor_settings.redis_url.startswith("redis://actor:")
     assert (tmp_path / "run" / ".auth_token").read_text() == creds.tokens[Role.OPERATOR]
+
+
+def _compose_settings(service: str, certs: Path) -> ServiceSettings:
+    """A compose service's settings as its `python -m services.*` reads them: the environment
+    docker-compose.yml gives it, each /run/secrets/<name> at the file make-certs.sh wrote."""
+    import sys
+
+    from services.run.serve import CLUSTER_DEFAULTS
+
+    sys.path.insert(0, str(REPO / "deploy"))
+    try:
+        from compose_file import load_compose
+    finally:
+        sys.path.pop(0)
+    compose = load_compose(REPO / "docker-compose.yml", {"TEAMHOI_SECRETS": str(certs)})
+    mounted = {name: compose["secrets"][name]["file"] for name in compose["services"][service]["secrets"]}
+    env = {
+        var: mounted[value.removeprefix("/run/secrets/")] if value.startswith("/run/secrets/") else value
+        for var, value in compose["services"][service]["environment"].items()
+    }
+    return ServiceSettings.from_env(CLUSTER_DEFAULTS, environ=env)
+
+
+def test_a_compose_learner_replica_holds_what_its_chunk_ingress_serves_with_and_nothing_more(certs):
+    """A learner-group follower of the compose file serves the actors' SubmitChunk for its env
+    groups (docs/services.md "Sharded ingress"): the actors' token is the only caller token it
+    accepts (it answers no Register or Status, so no launcher or operator token), it serves the
+    learner's very certificate (learner_group.ingress_tls), binds every interface of its
+    container, and holds no Redis password and no CA. A discriminator follower serves nothing:
+    the group secret is all it holds."""
+    from services.update.learner_group import ingress_tls
+
+    replica = _compose_settings("learner-replica", certs)
+    learner = _compose_settings("learner", certs)
+    assert replica.caller_tokens() == {Role.ACTOR: (certs / "actor_token").read_text().strip()}
+    assert replica.credentials.group_secret == (certs / "group_secret").read_text().strip()
+    assert repr(replica.credentials) == "RunCredentials(tokens=['actor'], redis_passwords=[], group_secret=set)"
+    assert replica.redis_url is None and replica.tls.ca is None
+    assert ingress_tls(learner.tls.certificate_sha256(), replica) == (replica.tls, "")
+    assert replica.learner_address.rpartition(":")[0] == "0.0.0.0"
+    disc = _compose_settings("discriminator-replica", certs)
+    assert repr(disc.credentials) == "RunCredentials(tokens=[], redis_passwords=[], group_secret=set)"
+    assert disc.caller_tokens() is None and not disc.tls.cert
