@@ -24,13 +24,15 @@
 #
 # Last line: compose: containers=C iterations=I panels with data=P/Q image MB=S
 #   (--chaos adds: kills=K redone updates=R)
-# Exit 0 only when the run ended at the requested iterations and P = Q; exit 3 (one line
+# Exit 0 only when the run ended at the requested iterations and P = Q, and each
+# learner-replica (TEAMHOI_LEARNER_FOLLOWERS, 1 unless set; 0: none) served its chunk ingress
+# with the learner's certificate and took chunks from the actors itself; exit 3 (one line
 # saying why) when no engine can be had here.
 #
 # --chaos: a run of at least M minutes (default 10: TEAMHOI_ITERATIONS sized for it unless
 # set) with a `docker kill` of a random container among ray-worker, learner, discriminator,
-# redis and the learner-group follower (TEAMHOI_LEARNER_FOLLOWERS=1) every K s (default 90:
-# a learner restart with its group's re-forming takes 1-2 min on 2 loaded cores, and kills
+# redis and the learner-group follower every K s (default 90: a learner restart with its
+# group's re-forming takes 1-2 min on 2 loaded cores, and kills
 # faster than that starve the run; the launcher then waits up to TEAMHOI_SERVICE_DOWN_TIMEOUT_S,
 # 900 s here, for progress).
 set -euo pipefail
@@ -102,9 +104,11 @@ export TEAMHOI_WORKER_CPUS="${TEAMHOI_WORKER_CPUS:-1}"
 export TEAMHOI_TORCH_THREADS="${TEAMHOI_TORCH_THREADS:-1}"
 export TEAMHOI_CLUSTER_SETTLE_S="${TEAMHOI_CLUSTER_SETTLE_S:-5}"
 export TEAMHOI_FINAL_SCRAPE_S="${TEAMHOI_FINAL_SCRAPE_S:-20}"
+# One learner-group follower (a learner-replica container): the group across containers and
+# its chunk ingress, which compose_check.py requires to take chunks over TLS; 0: none.
+export TEAMHOI_LEARNER_FOLLOWERS="${TEAMHOI_LEARNER_FOLLOWERS:-1}"
 CHECK_ARGS=()
 if [ -n "$CHAOS" ]; then
-  export TEAMHOI_LEARNER_FOLLOWERS="${TEAMHOI_LEARNER_FOLLOWERS:-1}"
   export TEAMHOI_SERVICE_DOWN_TIMEOUT_S="${TEAMHOI_SERVICE_DOWN_TIMEOUT_S:-900}"
   # A smoke iteration takes ~1-3 s in these containers on 2 shared cores: enough for M minutes.
   export TEAMHOI_ITERATIONS="${TEAMHOI_ITERATIONS:-$(( MINUTES * 60 / 2 ))}"

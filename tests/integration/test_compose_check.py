@@ -1,6 +1,7 @@
 """docker-compose.yml for real (issue 38): deploy/compose-check.sh builds the images where no
 registry is reachable, runs the compose file on a Docker engine (installed and started when
-absent), trains a short smoke run to the launcher's exit 0, asks the compose Prometheus for
+absent), trains a short smoke run (a learner group of 2 across containers, the follower taking its
+chunks from the actors itself) to the launcher's exit 0, asks the compose Prometheus for
 every Grafana panel query, and removes everything: containers, networks, volumes, the dockerd
 it started and its data root. Skipped only where no engine can be had (not root, no apt-get),
 with the script's reason."""
@@ -65,8 +66,14 @@ def _check(tmp_path: Path, *args: str, timeout: float, **env: str) -> tuple[re.M
 def test_compose_check_trains_to_the_end_and_every_panel_has_data(tmp_path):
     m, out = _check(tmp_path, timeout=3600)
     containers, iterations, with_data, panels, mb = map(int, m.groups()[:5])
-    # redis, prometheus, ray-head, 2 ray-workers, learner, discriminator, launcher
-    assert containers == 8 and iterations == 60, out[-3000:]
+    # redis, prometheus, ray-head, 2 ray-workers, learner, its learner-replica, discriminator, launcher
+    assert containers == 9 and iterations == 60, out[-3000:]
+    # the replica's own chunk ingress took chunks from the actors, over TLS (compose_check.py)
+    assert re.search(
+        r"learner-replica[-_]1: chunk ingress on \S+ \(TLS, the learner's certificate; \d+ incarnations\), "
+        r"took [1-9]\d* chunks",
+        out,
+    ), out[-3000:]
     assert with_data == panels > 30
     assert 0 < mb < 5000  # the CPU image; the CUDA build of torch makes it ~7 GB
     assert re.search(r"learner[-_]1 exited 0, restarts 0; final checkpoint ckpt_00000060\.pt", out)
