@@ -30,6 +30,8 @@ import logging
 import os
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import grpc
@@ -43,7 +45,7 @@ from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
 from services.wire.grpc_util import channel_options, retry_after_s
 from services.wire.limits import MAX_EPISODE_ENDS_PER_CHUNK
 from services.wire.metrics import ActorMetrics, serve_metrics
-from services.wire.proto import service_pb2, service_pb2_grpc
+from services.wire.proto import service_pb2, service_pb2_grpc, trajectory_pb2
 from services.wire.settings import ServiceSettings
 from teamhoi.config import TrainConfig
 from teamhoi.rl.rollout import Sampler
@@ -135,6 +137,58 @@ def episode_ends_to_send(values) -> list[float]:
     return [float(v) for v in values]
 
 
+@dataclass(frozen=True)
+class RoundMessage:
+    """One env group's share of a round: its TrajectoryChunk for the learner and, with a
+    discriminator, its AmpWindowBatch (both encoded, compressed as the settings say)."""
+
+    env_group: str
+    policy_version: int
+    chunk: trajectory_pb2.TrajectoryChunk
+    windows: trajectory_pb2.AmpWindowBatch | None
+
+
+class RoundSender:
+    """The Submits of one round in a background thread, while the actor collects the next
+    (issue 36: under max_policy_lag >= 1 round k+1 may be collected with the weights round k
+    was, so the actor need not wait for round k's replies). At most one round in flight:
+    `start` of the next waits for the previous one (bounded memory: one round's messages).
+    An error of the thread is kept and raised by `wait` in the caller's thread, the actor's
+    main loop (never swallowed)."""
+
+    def __init__(self, name: str) -> None:
+        self._name = name
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def start(self, send: Callable[[], None]) -> None:
+        if self._thread is not None:
+            raise RuntimeError("a round is still in flight: wait() for it first")
+
+        def run() -> None:
+            try:
+                send()
+            except BaseException as exc:  # noqa: BLE001 - raised again in the main loop by wait()
+                self._error = exc
+
+        self._thread = threading.Thread(target=run, name=self._name, daemon=True)
+        self._thread.start()
+
+    def wait(self) -> None:
+        """Until the round in flight (if any) is sent; raises what its thread raised."""
+        self.join()
+        self._thread = None
+        error, self._error = self._error, None
+        if error is not None:
+            raise error
+
+    def join(self) -> None:
+        """Until the round in flight is sent (stop / close: its error, if any, stays for `wait`)."""
+        thread = self._thread
+        if thread is not None:
+            thread.join()
+
+
 class RolloutWorker:
     def __init__(
         self,
@@ -205,6 +259,7 @@ class RolloutWorker:
         self._sent = ChunkSequences()
         self._last_round: dict[str, list] = {}  # service -> the messages of the round sent last
         self._marks: dict[str, tuple[int, float, bool] | None] = {}  # service -> its publication seen last
+        self._sender = RoundSender(f"{actor_id}-send")
         self.iterations_done = 0
         self.agent_steps = 0
         self.max_policy_lag = self.cfg.max_policy_lag
@@ -341,6 +396,7 @@ class RolloutWorker:
 
     def stop(self) -> None:
         self._stop.set()
+        self._sender.join()  # its retries end on the stop; what it raised, run() raises
 
     def status(self) -> dict[str, Any]:
         return {
@@ -424,7 +480,7 @@ class RolloutWorker:
                 return True
             if mark[2]:
                 self._resend_last_round(service)
-                if self._rewound:
+                if self._follow_registration():
                     return True
         return False
 
@@ -481,21 +537,22 @@ class RolloutWorker:
     _have_disc = False
 
     # ------------------------------------------------------------------ streaming
-    _rewound = False
+    # Set by the round's Submits (the sender thread, `_submit`), read by the main loop after
+    # the round is sent (`_follow_registration`): the Submits touch nothing the main loop
+    # uses while it collects (the sampler, next_round, the policy it holds).
+    _rewound = False  # the learner went back: the rest of this round belongs to a forgotten timeline
+    _served: int | None = None  # the learner's version when a Submit registered again
+    _round_version = 0  # the policy version the round being sent was collected with
 
-    def _send(self, result) -> None:
-        self._rewound = False
-        # What this round sends, kept until the next round: the last round's messages are
-        # sent again to a service incarnation that lost them (`_await_the_end`).
-        self._last_round = {"learner": [], "discriminator": []}
-        self._marks = {service: self._publication(service) for service in self._last_round}
-        for gi, (chunk, name, group) in enumerate(zip(result.chunks, self.groups, self.sampler.groups)):
-            if self._rewound:  # the rest of this round belongs to a timeline the learner forgot
-                break
+    def _encode(self, result, groups) -> list[RoundMessage]:
+        """The round's messages, one per env group (`groups`: the sampler's at the end of the
+        collect); the first chunk carries the rollout metrics."""
+        messages = []
+        compress = self.settings.wire_compression
+        for gi, (chunk, name, group) in enumerate(zip(result.chunks, self.groups, groups)):
             meta = ChunkMeta(
                 self.actor_id, name, sequence=self._sent.next(name, chunk.policy_version), incarnation=self.incarnation
             )
-            compress = self.settings.wire_compression
             msg = chunk_to_proto(chunk, meta, compress=compress)
             if gi == 0:
                 msg.rollout_metrics.update({k: float(v) for k, v in result.metrics.items()})
@@ -504,14 +561,57 @@ class RolloutWorker:
             msg.episode_end_r_form.extend(
                 episode_ends_to_send(result.final_r_form.get((group.team_size, group.table), []))
             )
-            self._last_round["learner"].append(msg)
-            self._submit_chunk(msg)
-            if self.disc is not None:
-                windows = amp_to_proto(chunk, meta, compress=compress)
-                self._last_round["discriminator"].append(windows)
-                self._submit("discriminator", self.disc.SubmitWindows, windows, progress=self.disc_store.latest_version)
-            self._sent.sent(name, chunk.policy_version)
-        self._sent.prune(min(c.policy_version for c in result.chunks) if result.chunks else None)
+            windows = amp_to_proto(chunk, meta, compress=compress) if self.disc is not None else None
+            messages.append(RoundMessage(name, chunk.policy_version, msg, windows))
+        return messages
+
+    def _start_send(self, result) -> None:
+        """Send `result` from the sender thread (`RoundSender`); the round before must have
+        been waited for (`_finish_send`)."""
+        self._rewound = False
+        self._served = None
+        self._round_version = self.sampler.policy_version
+        # What this round sends, kept until the next round: the last round's messages are
+        # sent again to a service incarnation that lost them (`_await_the_end`).
+        self._last_round = {"learner": [], "discriminator": []}
+        self._marks = {service: self._publication(service) for service in self._last_round}
+        groups = list(self.sampler.groups)  # the next collect may regroup (team_size_draw)
+        oldest = min((c.policy_version for c in result.chunks), default=None)
+        self._sender.start(lambda: self._send(self._encode(result, groups), oldest))
+
+    def _finish_send(self) -> bool:
+        """Wait for the round in flight (raising what its thread raised) and follow what its
+        Submits learnt; True when the learner went back (the round collected meanwhile, if
+        any, belongs to the timeline it forgot: collect again from `next_round`)."""
+        self._sender.wait()
+        return self._follow_registration()
+
+    def _follow_registration(self) -> bool:
+        """A Submit registered again (`_served`): follow a learner that serves an older
+        version than the policy this actor holds (`_go_back`; True), or start the next round
+        no earlier than the version it serves."""
+        served, self._served = self._served, None
+        if served is None:
+            return False
+        if served < self.sampler.policy_version:
+            self._go_back(served)
+            return True
+        self.next_round = max(self.next_round, served)
+        return False
+
+    def _send(self, messages: list[RoundMessage], oldest_version: int | None) -> None:
+        for message in messages:
+            if self._rewound:  # the rest of this round belongs to a timeline the learner forgot
+                break
+            self._last_round["learner"].append(message.chunk)
+            self._submit_chunk(message.chunk)
+            if message.windows is not None:
+                self._last_round["discriminator"].append(message.windows)
+                self._submit(
+                    "discriminator", self.disc.SubmitWindows, message.windows, progress=self.disc_store.latest_version
+                )
+            self._sent.sent(message.env_group, message.policy_version)
+        self._sent.prune(oldest_version)
         if self._map_seen > self._map_version:
             self._reroute()
 
@@ -536,7 +636,7 @@ class RolloutWorker:
     def _submit(self, service: str, method, msg, progress=None, attempts: int = 20) -> str | None:
         """Send one message; returns its outcome ("accepted", "duplicate", "stale"), None when
         the service would not take it (registered again and the learner went back:
-        `_rewound`; or unregistered twice)."""
+        `_rewound`, `_served`; or unregistered twice)."""
         size = msg.ByteSize()
         try:
             reply = self._call(
@@ -550,12 +650,12 @@ class RolloutWorker:
                 # restarted service still needs it; a round that is gone answers STALE).
                 log.warning("%s: %s; registering again", service, exc.details())
                 self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
-                served = self._register()
-                if served < self.sampler.policy_version:  # the learner went back: follow it
-                    self._go_back(served)
+                # The main loop follows the served version once the round is sent
+                # (`_follow_registration`): it may be collecting the next round meanwhile.
+                self._served = self._register()
+                if self._served < self._round_version:  # the learner went back: stop this round
                     self._rewound = True
                     return None
-                self.next_round = max(self.next_round, served)
                 try:
                     reply = self._call(method, msg, self.settings.submit_deadline_s, service)
                 except grpc.RpcError as again:
@@ -643,12 +743,18 @@ class RolloutWorker:
         while not self._stop.is_set():
             k = self.next_round
             if max_rounds is not None and k >= max_rounds:
+                if self._finish_send():
+                    continue  # the last round's Submits found the learner gone back
                 if self._await_the_end():
                     break
                 continue
             try:
                 self._sync_policy(max(k - self.max_policy_lag, 0))
             except InterruptedError:
+                # the services are looked at once the round in flight is sent: its Submits
+                # may be registering again, sending to the same services
+                if self._finish_send():
+                    continue
                 if self._stop.is_set():
                     break
                 if self._learner_went_back():
@@ -661,16 +767,24 @@ class RolloutWorker:
             result = self.sampler.collect()
             self.metrics.rollout_seconds.observe(time.perf_counter() - t0)
             self.metrics.agent_steps.inc(result.agent_steps)
-            self._send(result)
+            # Round k-1's Submits ran while round k was collected (max_policy_lag >= 1; under
+            # lag 0 they were waited for below). One round in flight at most.
+            if self._finish_send():
+                continue  # the learner went back: round k belongs to the timeline it forgot
+            self._start_send(result)
             self.iterations_done += 1
             self.agent_steps += result.agent_steps
-            # Round k is done; a restarted actor may have been handed a newer version than k.
-            if not self._rewound:
-                self.next_round = max(self.next_round, k + 1, self.sampler.policy_version + 1)
+            # Round k is done; a restarted actor may have been handed a newer version than k
+            # (a learner gone back, found by its Submits, sets next_round back: _go_back).
+            self.next_round = max(self.next_round, k + 1, self.sampler.policy_version + 1)
+            if self.max_policy_lag == 0:
+                self._finish_send()  # lag 0: the next round needs the version this one makes
+        self._finish_send()
         return self.status()
 
     def close(self) -> None:
         self._stop.set()
+        self._sender.join()  # before its channels close under it
         for weights in {
             id(w): w for w in (self.policy_weights, self.disc_weights, self.policy_store, self.disc_store)
         }.values():

@@ -1,0 +1,169 @@
+"""Actors submit while the next collection runs (issue 36, docs/services.md "Large clusters"):
+a real learner service (gRPC on loopback, a redis-server) whose SubmitChunk is slowed, and a
+RolloutWorker in this process (real MuJoCo environments, weights from Redis). Under
+max_policy_lag 1 the actor collects round k+1 while round k's Submits wait for their replies
+(one round in flight), and the learner gets every chunk exactly once, in order; under lag 0
+no collect starts before the round before it is sent (the next round needs the version it
+makes)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field, replace
+
+import pytest
+
+from services.learner.server import LearnerService
+from services.update.learners import build_run_learners
+from services.wire.proto import service_pb2
+from services.wire.settings import ServiceSettings
+
+pytestmark = pytest.mark.integration
+
+TEAM_SIZES = [1, 2]
+# The held Submit gives up after this (the test then fails), below the actor's deadline for it
+# (no retry: each chunk is sent once); minutes, for a loaded machine.
+HOLD_TIMEOUT_S = 300.0
+SUBMIT_DEADLINE_S = 600.0
+
+
+@dataclass
+class SubmitLog:
+    """What the slowed service saw: each Submit's chunk id and outcome, in arrival order, and
+    how often a Submit and a collect of the actor were under way together."""
+
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    in_flight: int = 0
+    collecting: bool = False
+    collects_done: int = 0
+    overlaps: int = 0  # a Submit arrived during a collect, or a collect started during a Submit
+    collects_done_while_held: int = 0
+    received: list[tuple[str, int, int, str]] = field(default_factory=list)  # group, version, sequence, outcome
+    next_collect_done: threading.Condition = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.next_collect_done = threading.Condition(self.lock)
+
+
+def _slowed_learner(monkeypatch, submits: SubmitLog, hold_first: bool, delay_s: float):
+    """LearnerService.rpc_submit after `delay_s`; with `hold_first` the first Submit (round 0's
+    first chunk) waits, besides, until the actor has collected round 1: an actor that waited
+    for round 0's replies before collecting again never gets there (the hold times out)."""
+    real_submit = LearnerService.rpc_submit
+
+    def slowed_submit(self, request, context):
+        with submits.lock:
+            submits.in_flight += 1
+            submits.overlaps += submits.collecting
+            if hold_first and not submits.received and submits.in_flight == 1:
+                submits.next_collect_done.wait_for(lambda: submits.collects_done >= 2, HOLD_TIMEOUT_S)
+                submits.collects_done_while_held = submits.collects_done
+        try:
+            time.sleep(delay_s)
+            reply = real_submit(self, request, context)
+        finally:
+            with submits.lock:
+                submits.in_flight -= 1
+        outcome = service_pb2.SubmitOutcome.Name(reply.outcome)
+        with submits.lock:
+            submits.received.append((request.id.env_group, request.id.policy_version, request.id.sequence, outcome))
+        return reply
+
+    monkeypatch.setattr(LearnerService, "rpc_submit", slowed_submit)
+
+
+def _observe_collects(worker, submits: SubmitLog) -> None:
+    real_collect = worker.sampler.collect
+
+    def collect(*args, **kwargs):
+        with submits.lock:
+            submits.collecting = True
+            submits.overlaps += bool(submits.in_flight)
+        try:
+            return real_collect(*args, **kwargs)
+        finally:
+            with submits.lock:
+                submits.collecting = False
+                submits.collects_done += 1
+                submits.next_collect_done.notify_all()
+
+    worker.sampler.collect = collect
+
+
+def _run(tiny_cfg, tmp_path, redis_url, prefix: str, lag: int, iterations: int, submits: SubmitLog):
+    """The learner service and one actor (its collects observed) for `iterations` rounds;
+    returns the service, stopped."""
+    from services.actor.worker import RolloutWorker
+
+    cfg = tiny_cfg(tmp_path, TEAM_SIZES, iterations=iterations, max_policy_lag=lag, **{"amp.enabled": "false"})
+    settings = replace(
+        ServiceSettings(redis_url=redis_url),
+        key_prefix=prefix,
+        node_weight_cache=False,
+        submit_deadline_s=SUBMIT_DEADLINE_S,
+    )
+    svc = LearnerService(cfg, build_run_learners(cfg).ppo, settings, expected_actors=1).start()
+    worker = None
+    ended: dict = {}
+    thread = None
+    try:
+        worker = RolloutWorker(cfg.to_dict(), 0, "actor-0", TEAM_SIZES, settings, svc.address, None)
+        assert worker.max_policy_lag == lag
+        _observe_collects(worker, submits)
+
+        def act():
+            try:
+                ended["status"] = worker.run(max_rounds=iterations)
+            except BaseException as exc:  # reported below
+                ended["error"] = exc
+
+        thread = threading.Thread(target=act, daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 900
+        while svc.counters.updates < iterations:
+            assert svc.failed is None, svc.failed
+            assert thread.is_alive(), ended
+            assert time.monotonic() < deadline, (svc.counters, ended)
+            time.sleep(0.05)
+    finally:
+        if worker is not None:
+            worker.stop()
+            if thread is not None:
+                thread.join(timeout=120)
+            worker.close()
+        svc.stop()
+    assert "error" not in ended, ended
+    return svc
+
+
+def _assert_each_chunk_once_in_order(submits: SubmitLog, iterations: int) -> None:
+    for group in {g for g, *_ in submits.received}:
+        ids = [(v, s) for g, v, s, _ in submits.received if g == group]
+        assert len(ids) == iterations and ids == sorted(set(ids)), (group, ids)
+    assert {o for *_, o in submits.received} == {"SUBMIT_ACCEPTED"}, submits.received
+    assert len(submits.received) == iterations * len(TEAM_SIZES)
+
+
+def test_with_lag_1_the_actor_collects_the_next_round_while_its_submits_wait(
+    tiny_cfg, tmp_path, redis_url, monkeypatch
+):
+    iterations = 4
+    submits = SubmitLog()
+    _slowed_learner(monkeypatch, submits, hold_first=True, delay_s=0.5)
+    svc = _run(tiny_cfg, tmp_path, redis_url, "overlap-lag1", 1, iterations, submits)
+    # round 1 was collected while round 0's first Submit waited for its reply
+    assert submits.collects_done_while_held >= 2 and submits.overlaps >= 1, submits
+    _assert_each_chunk_once_in_order(submits, iterations)
+    assert svc.counters.accepted == iterations * len(TEAM_SIZES) and svc.counters.duplicate == 0
+    assert svc.counters.updates == iterations
+
+
+def test_with_lag_0_no_collect_starts_while_a_submit_waits(tiny_cfg, tmp_path, redis_url, monkeypatch):
+    iterations = 3
+    submits = SubmitLog()
+    _slowed_learner(monkeypatch, submits, hold_first=False, delay_s=0.5)
+    svc = _run(tiny_cfg, tmp_path, redis_url, "overlap-lag0", 0, iterations, submits)
+    assert submits.collects_done == iterations and submits.overlaps == 0, submits
+    _assert_each_chunk_once_in_order(submits, iterations)
+    assert svc.counters.accepted == iterations * len(TEAM_SIZES) and svc.counters.updates == iterations
