@@ -329,9 +329,11 @@ class WeightStore:
         its lifetime (issue 36: a subscription per wait meant a new Redis connection per
         actor per version, against Redis' 10,000 clients); also polls `latest` every
         `poll_s` seconds, so a missed message (sent between waits, connection blip) only
-        costs one poll period. Announcements queued since the last wait are older than
-        `latest`, which is read first. Uses of the polling path are logged. Raises
-        TimeoutError after `timeout_s`.
+        costs one poll period. An announcement only wakes the wait; the version is the one
+        `latest` names: the subscription queues every announcement since the last wait, and
+        a publisher restarted from an older checkpoint (rewind) removed the versions the
+        older ones name, so a wait for one of those must go on until it is made again.
+        Uses of the polling path are logged. Raises TimeoutError after `timeout_s`.
         """
         self.last_wait_polled = False
         deadline = time.monotonic() + timeout_s
@@ -349,11 +351,10 @@ class WeightStore:
                 if should_stop is not None and should_stop():
                     raise InterruptedError(f"stopped while waiting for {self.name} v>={min_version}")
                 msg = pubsub.get_message(timeout=min(poll_s, remaining))
-                if msg is not None and msg.get("type") == "message":
-                    v = WeightHeader.from_json(msg["data"]).version
-                    if v >= min_version:
-                        return v
-                elif msg is None:
+                if msg is not None:
+                    while pubsub.get_message(timeout=0) is not None:
+                        pass  # the rest queued: `latest`, read next, is what the newest of them left
+                else:
                     latest = self.latest_version()
                     if latest is not None and latest >= min_version:
                         log.info("%s v%d found by polling (no announcement received)", self.name, latest)

@@ -4,13 +4,15 @@ RolloutWorker in this process (real MuJoCo environments, weights from Redis). Un
 max_policy_lag 1 the actor collects round k+1 while round k's Submits wait for their replies
 (one round in flight), and the learner gets every chunk exactly once, in order; under lag 0
 no collect starts before the round before it is sent (the next round needs the version it
-makes)."""
+makes); under lag 1 a learner restarted from an older checkpoint mid-round is followed back
+once the round in flight is sent."""
 
 from __future__ import annotations
 
 import threading
 import time
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import pytest
 
@@ -28,6 +30,14 @@ HOLD_TIMEOUT_S = 300.0
 SUBMIT_DEADLINE_S = 600.0
 
 
+class Received(NamedTuple):
+    service: int  # id() of the LearnerService that answered
+    env_group: str
+    policy_version: int
+    sequence: int
+    outcome: str
+
+
 @dataclass
 class SubmitLog:
     """What the slowed service saw: each Submit's chunk id and outcome, in arrival order, and
@@ -39,7 +49,7 @@ class SubmitLog:
     collects_done: int = 0
     overlaps: int = 0  # a Submit arrived during a collect, or a collect started during a Submit
     collects_done_while_held: int = 0
-    received: list[tuple[str, int, int, str]] = field(default_factory=list)  # group, version, sequence, outcome
+    received: list[Received] = field(default_factory=list)  # in arrival order
     next_collect_done: threading.Condition = field(init=False)
 
     def __post_init__(self) -> None:
@@ -67,7 +77,9 @@ def _slowed_learner(monkeypatch, submits: SubmitLog, hold_first: bool, delay_s: 
                 submits.in_flight -= 1
         outcome = service_pb2.SubmitOutcome.Name(reply.outcome)
         with submits.lock:
-            submits.received.append((request.id.env_group, request.id.policy_version, request.id.sequence, outcome))
+            submits.received.append(
+                Received(id(self), request.id.env_group, request.id.policy_version, request.id.sequence, outcome)
+            )
         return reply
 
     monkeypatch.setattr(LearnerService, "rpc_submit", slowed_submit)
@@ -91,9 +103,28 @@ def _observe_collects(worker, submits: SubmitLog) -> None:
     worker.sampler.collect = collect
 
 
-def _run(tiny_cfg, tmp_path, redis_url, prefix: str, lag: int, iterations: int, submits: SubmitLog):
-    """The learner service and one actor (its collects observed) for `iterations` rounds;
-    returns the service, stopped."""
+def _learner(cfg, settings, version: int = 0, address: str | None = None) -> LearnerService:
+    """A learner service at `version` (a learner restarted from its checkpoint of that version
+    serves it: it publishes it with rewind, as a start)."""
+    built = build_run_learners(cfg)
+    built.ppo.policy_version = version
+    return LearnerService(cfg, built.ppo, settings, expected_actors=1, address=address).start()
+
+
+def _run(
+    tiny_cfg,
+    tmp_path,
+    redis_url,
+    prefix: str,
+    lag: int,
+    iterations: int,
+    submits: SubmitLog,
+    back_to: tuple[int, int] | None = None,
+):
+    """The learner service and one actor (its collects observed) until the service made
+    version `iterations`; returns the service, stopped. `back_to` (after, version): once the
+    service made `after` updates it is stopped and one restarted from a checkpoint of
+    `version` serves on its address instead (the learner went back)."""
     from services.actor.worker import RolloutWorker
 
     cfg = tiny_cfg(tmp_path, TEAM_SIZES, iterations=iterations, max_policy_lag=lag, **{"amp.enabled": "false"})
@@ -103,7 +134,7 @@ def _run(tiny_cfg, tmp_path, redis_url, prefix: str, lag: int, iterations: int, 
         node_weight_cache=False,
         submit_deadline_s=SUBMIT_DEADLINE_S,
     )
-    svc = LearnerService(cfg, build_run_learners(cfg).ppo, settings, expected_actors=1).start()
+    svc = _learner(cfg, settings)
     worker = None
     ended: dict = {}
     thread = None
@@ -121,8 +152,12 @@ def _run(tiny_cfg, tmp_path, redis_url, prefix: str, lag: int, iterations: int, 
         thread = threading.Thread(target=act, daemon=True)
         thread.start()
         deadline = time.monotonic() + 900
-        while svc.counters.updates < iterations:
+        while svc.version < iterations:
             assert svc.failed is None, svc.failed
+            if back_to is not None and svc.counters.updates >= back_to[0]:
+                svc.stop()
+                svc = _learner(cfg, settings, back_to[1], svc.address)
+                back_to = None
             assert thread.is_alive(), ended
             assert time.monotonic() < deadline, (svc.counters, ended)
             time.sleep(0.05)
@@ -137,12 +172,13 @@ def _run(tiny_cfg, tmp_path, redis_url, prefix: str, lag: int, iterations: int, 
     return svc
 
 
-def _assert_each_chunk_once_in_order(submits: SubmitLog, iterations: int) -> None:
-    for group in {g for g, *_ in submits.received}:
-        ids = [(v, s) for g, v, s, _ in submits.received if g == group]
-        assert len(ids) == iterations and ids == sorted(set(ids)), (group, ids)
-    assert {o for *_, o in submits.received} == {"SUBMIT_ACCEPTED"}, submits.received
-    assert len(submits.received) == iterations * len(TEAM_SIZES)
+def _assert_each_chunk_once_in_order(received: list[Received], rounds: int) -> None:
+    """`rounds` chunks of each env group, in the order they were made, all accepted."""
+    for group in {r.env_group for r in received}:
+        ids = [(r.policy_version, r.sequence) for r in received if r.env_group == group]
+        assert len(ids) == rounds and ids == sorted(set(ids)), (group, ids)
+    assert {r.outcome for r in received} == {"SUBMIT_ACCEPTED"}, received
+    assert len(received) == rounds * len(TEAM_SIZES)
 
 
 def test_with_lag_1_the_actor_collects_the_next_round_while_its_submits_wait(
@@ -154,7 +190,7 @@ def test_with_lag_1_the_actor_collects_the_next_round_while_its_submits_wait(
     svc = _run(tiny_cfg, tmp_path, redis_url, "overlap-lag1", 1, iterations, submits)
     # round 1 was collected while round 0's first Submit waited for its reply
     assert submits.collects_done_while_held >= 2 and submits.overlaps >= 1, submits
-    _assert_each_chunk_once_in_order(submits, iterations)
+    _assert_each_chunk_once_in_order(submits.received, iterations)
     assert svc.counters.accepted == iterations * len(TEAM_SIZES) and svc.counters.duplicate == 0
     assert svc.counters.updates == iterations
 
@@ -165,5 +201,27 @@ def test_with_lag_0_no_collect_starts_while_a_submit_waits(tiny_cfg, tmp_path, r
     _slowed_learner(monkeypatch, submits, hold_first=False, delay_s=0.5)
     svc = _run(tiny_cfg, tmp_path, redis_url, "overlap-lag0", 0, iterations, submits)
     assert submits.collects_done == iterations and submits.overlaps == 0, submits
-    _assert_each_chunk_once_in_order(submits, iterations)
+    _assert_each_chunk_once_in_order(submits.received, iterations)
     assert svc.counters.accepted == iterations * len(TEAM_SIZES) and svc.counters.updates == iterations
+
+
+def test_with_lag_1_a_learner_gone_back_mid_round_is_followed_and_gets_each_chunk_once(
+    tiny_cfg, tmp_path, redis_url, monkeypatch, caplog
+):
+    """The learner stopped after update 3 (Submits in flight or the next round being
+    collected) and restarted from its checkpoint of version 1: the actor's Submits find it
+    (unregistered: register again, it serves v1), the main loop follows it back once the round
+    in flight is sent, drops the round collected meanwhile (the timeline the learner forgot)
+    and collects again from v1; the restarted learner gets each of those rounds' chunks once,
+    in order, and goes on to the end."""
+    import logging
+
+    caplog.set_level(logging.WARNING, logger="services.actor.worker")
+    iterations = 5
+    submits = SubmitLog()
+    _slowed_learner(monkeypatch, submits, hold_first=False, delay_s=0.5)
+    svc = _run(tiny_cfg, tmp_path, redis_url, "overlap-back", 1, iterations, submits, back_to=(3, 1))
+    assert svc.version == iterations and svc.counters.updates == iterations - 1
+    said = [r.getMessage() for r in caplog.records]
+    assert any(m.startswith("learner serves v1, older than this actor's") for m in said), said
+    _assert_each_chunk_once_in_order([r for r in submits.received if r.service == id(svc)], iterations - 1)

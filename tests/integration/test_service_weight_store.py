@@ -76,6 +76,29 @@ def test_announcement_wakes_waiter_and_poll_fallback(server):
         s.wait_for_version(2, timeout_s=0.5, poll_s=0.1)
 
 
+def test_a_wait_is_not_ended_by_announcements_of_versions_a_rewind_removed(server):
+    """A reader's kept subscription queues the announcements made while it does not wait
+    (an actor within its policy lag); the publisher, restarted from its checkpoint of v1,
+    publishes v1 again (rewind): a wait for v2 goes on until the new v2 is made, instead of
+    ending on the queued announcement of the removed one (the actor would collect the round
+    with v1, older than its lag allows)."""
+    pub = WeightStore(server.url, "policy", prefix="ws-rewind")
+    reader = WeightStore(server.url, "policy", prefix="ws-rewind")
+    pub.publish_bytes(0, b"v0")
+    threading.Timer(0.3, lambda: pub.publish_bytes(1, b"v1")).start()
+    assert reader.wait_for_version(1, timeout_s=20, poll_s=10.0) == 1  # the subscription is live
+    for v in (2, 3):
+        pub.publish_bytes(v, f"v{v}".encode())
+    pub.publish_bytes(1, b"v1-again", rewind=True, start=True)
+    with pytest.raises(TimeoutError):
+        reader.wait_for_version(2, timeout_s=1.0, poll_s=10.0)
+    threading.Timer(0.3, lambda: pub.publish_bytes(2, b"v2-again")).start()
+    assert reader.wait_for_version(2, timeout_s=20, poll_s=10.0) == 2
+    assert reader.fetch_bytes()[1] == b"v2-again"
+    reader.close()
+    pub.close()
+
+
 class _Exploit:
     """Pickles into a call of os.system: what a hostile writer to Redis could store."""
 
