@@ -50,6 +50,10 @@ class SubmitLog:
     overlaps: int = 0  # a Submit arrived during a collect, or a collect started during a Submit
     collects_done_while_held: int = 0
     received: list[Received] = field(default_factory=list)  # in arrival order
+    # Submits to a service that made this many updates wait until `restarting` (the test
+    # stops it then): it makes no later update, however fast the actor.
+    hold_after_updates: int | None = None
+    restarting: threading.Event = field(default_factory=threading.Event)
     next_collect_done: threading.Condition = field(init=False)
 
     def __post_init__(self) -> None:
@@ -69,6 +73,8 @@ def _slowed_learner(monkeypatch, submits: SubmitLog, hold_first: bool, delay_s: 
             if hold_first and not submits.received and submits.in_flight == 1:
                 submits.next_collect_done.wait_for(lambda: submits.collects_done >= 2, HOLD_TIMEOUT_S)
                 submits.collects_done_while_held = submits.collects_done
+        if submits.hold_after_updates is not None and self.counters.updates >= submits.hold_after_updates:
+            submits.restarting.wait(HOLD_TIMEOUT_S)
         try:
             time.sleep(delay_s)
             reply = real_submit(self, request, context)
@@ -135,6 +141,8 @@ def _run(
         submit_deadline_s=SUBMIT_DEADLINE_S,
     )
     svc = _learner(cfg, settings)
+    if back_to is not None:
+        submits.hold_after_updates = back_to[0]
     worker = None
     ended: dict = {}
     thread = None
@@ -154,7 +162,10 @@ def _run(
         deadline = time.monotonic() + 900
         while svc.version < iterations:
             assert svc.failed is None, svc.failed
+            # a chunk older than the lag allows: collected with weights the actor should not use
+            assert all(r.outcome != "SUBMIT_STALE" for r in submits.received), submits.received
             if back_to is not None and svc.counters.updates >= back_to[0]:
+                submits.restarting.set()
                 svc.stop()
                 svc = _learner(cfg, settings, back_to[1], svc.address)
                 back_to = None
@@ -205,22 +216,25 @@ def test_with_lag_0_no_collect_starts_while_a_submit_waits(tiny_cfg, tmp_path, r
     assert svc.counters.accepted == iterations * len(TEAM_SIZES) and svc.counters.updates == iterations
 
 
+@pytest.mark.parametrize("delay_s", [0.5, 0.05])
 def test_with_lag_1_a_learner_gone_back_mid_round_is_followed_and_gets_each_chunk_once(
-    tiny_cfg, tmp_path, redis_url, monkeypatch, caplog
+    tiny_cfg, tmp_path, redis_url, monkeypatch, caplog, delay_s
 ):
     """The learner stopped after update 3 (Submits in flight or the next round being
     collected) and restarted from its checkpoint of version 1: the actor's Submits find it
     (unregistered: register again, it serves v1), the main loop follows it back once the round
     in flight is sent, drops the round collected meanwhile (the timeline the learner forgot)
     and collects again from v1; the restarted learner gets each of those rounds' chunks once,
-    in order, and goes on to the end."""
+    in order, and goes on to the end. Submits slowed by `delay_s`: 0.5 s, the actor collects
+    while they wait; 0.05 s, it seldom waits for weights within its lag, so its subscription
+    holds announcements of versions the restart removed (none may end its wait for v2)."""
     import logging
 
     caplog.set_level(logging.WARNING, logger="services.actor.worker")
     iterations = 5
     submits = SubmitLog()
-    _slowed_learner(monkeypatch, submits, hold_first=False, delay_s=0.5)
-    svc = _run(tiny_cfg, tmp_path, redis_url, "overlap-back", 1, iterations, submits, back_to=(3, 1))
+    _slowed_learner(monkeypatch, submits, hold_first=False, delay_s=delay_s)
+    svc = _run(tiny_cfg, tmp_path, redis_url, f"overlap-back-{delay_s}", 1, iterations, submits, back_to=(3, 1))
     assert svc.version == iterations and svc.counters.updates == iterations - 1
     said = [r.getMessage() for r in caplog.records]
     assert any(m.startswith("learner serves v1, older than this actor's") for m in said), said
