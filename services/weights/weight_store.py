@@ -21,7 +21,6 @@ import hashlib
 import io
 import json
 import logging
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -393,39 +392,3 @@ class WeightStore:
     def close(self) -> None:
         self._drop_subscription()
         self._r.close()
-
-
-class AnnouncementListener:
-    """Background thread that remembers the newest announced version of a weight set."""
-
-    def __init__(self, store: WeightStore):
-        self.store = store
-        self.latest: int | None = store.latest_version()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"announce-{store.name}", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        pubsub = self.store._r.pubsub(ignore_subscribe_messages=True)
-        pubsub.subscribe(self.store.channel)
-        try:
-            while not self._stop.is_set():
-                try:
-                    msg = pubsub.get_message(timeout=0.5)
-                except Exception as exc:  # connection lost: fall back to polling, say so
-                    log.warning("announcement listener for %s: %s; polling latest", self.store.name, exc)
-                    time.sleep(0.5)
-                    try:
-                        self.latest = self.store.latest_version()
-                    except Exception:
-                        pass
-                    continue
-                if msg is not None and msg.get("type") == "message":
-                    v = WeightHeader.from_json(msg["data"]).version
-                    self.latest = v if self.latest is None else max(self.latest, v)
-        finally:
-            pubsub.close()
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2)
