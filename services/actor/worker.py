@@ -435,9 +435,20 @@ class RolloutWorker:
                 self.metrics.weight_poll_fallbacks.inc()
             try:
                 header, state = self._redis_retry("policy", self.policy_weights.fetch_state_dict)  # newest
-                break
             except WeightNotFound:  # flushed between the wait and the fetch: wait for the re-publication
                 log.warning("policy weights vanished from Redis (flush?); waiting for the learner to re-publish")
+                continue
+            if header.version >= min_version:
+                break
+            # A learner restarted from an older checkpoint published with rewind between the
+            # wait and the fetch: the newest is older than this round may use. Wait again (it
+            # ends when the learner makes min_version anew, or at once when it is older than
+            # the policy held: `_learner_went_back`, followed by the main loop).
+            log.warning(
+                "policy v%d fetched, older than the v%d waited for (the learner went back meanwhile); waiting again",
+                header.version,
+                min_version,
+            )
         self.sampler.set_policy(state, header.version)
         self._have_policy = True
         self.metrics.wait_seconds.observe(time.perf_counter() - t0)

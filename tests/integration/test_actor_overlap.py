@@ -239,3 +239,53 @@ def test_with_lag_1_a_learner_gone_back_mid_round_is_followed_and_gets_each_chun
     said = [r.getMessage() for r in caplog.records]
     assert any(m.startswith("learner serves v1, older than this actor's") for m in said), said
     _assert_each_chunk_once_in_order([r for r in submits.received if r.service == id(svc)], iterations - 1)
+
+
+def test_a_rewind_between_the_wait_and_the_fetch_is_waited_out(tiny_cfg, tmp_path, redis_url, caplog):
+    """The wait for v2 ended, then a learner restarted from its checkpoint of v1 published it
+    with rewind before the actor fetched: the newest is v1, older than the round may use. The
+    actor does not collect with it: it waits again until v2 is made anew, and uses that."""
+    import logging
+
+    from services.actor.worker import RolloutWorker
+    from services.weights.weight_store import WeightStore
+
+    caplog.set_level(logging.WARNING, logger="services.actor.worker")
+    prefix = "overlap-fetch-rewind"
+    cfg = tiny_cfg(tmp_path, TEAM_SIZES, iterations=3, max_policy_lag=0, **{"amp.enabled": "false"})
+    settings = replace(ServiceSettings(redis_url=redis_url), key_prefix=prefix, node_weight_cache=False)
+    svc = _learner(cfg, settings)
+    store = WeightStore(redis_url, "policy", prefix=prefix)
+    worker = None
+    republisher = None
+    try:
+        worker = RolloutWorker(cfg.to_dict(), 0, "actor-0", TEAM_SIZES, settings, svc.address, None)
+        _, blob = store.fetch_bytes(0)
+        store.publish_bytes(1, blob)
+        store.publish_bytes(2, blob)
+        waits = []
+        real_wait = worker.policy_weights.wait_for_version
+
+        def wait_then_go_back(*args, **kwargs):
+            result = real_wait(*args, **kwargs)
+            if not waits:  # the learner went back to v1 after this wait ended, and makes v2 again later
+                store.publish_bytes(1, blob, rewind=True, start=True)
+                nonlocal republisher
+                republisher = threading.Timer(0.5, lambda: store.publish_bytes(2, blob))
+                republisher.start()
+            waits.append(store.latest_version())  # what the fetch after this wait finds
+            return result
+
+        worker.policy_weights.wait_for_version = wait_then_go_back
+        worker._sync_policy(2)
+        assert worker.sampler.policy_version == 2
+        assert waits == [1, 2], waits  # the first wait's v2 gone at its fetch; the second wait's made anew
+        said = [r.getMessage() for r in caplog.records]
+        assert any(m.startswith("policy v1 fetched, older than the v2 waited for") for m in said), said
+    finally:
+        if republisher is not None:
+            republisher.join(timeout=30)
+        if worker is not None:
+            worker.close()
+        store.close()
+        svc.stop()
