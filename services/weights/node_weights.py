@@ -23,8 +23,10 @@ process's own memory: its sha256 was checked when it crossed the network, reader
 size. Redis egress per version is then nodes x blob (plus one announcement and header per
 node), and Redis' peak memory no longer grows with the actor count.
 
-A "node" is whatever shares the folder: the processes of one machine (Ray's actors on a
-node), or of one container (each has its own /dev/shm). The leader follows `latest` in
+The folder's helpers (owner-only creation, atomic writes, users.lock) are
+services/wire/node_folder.py's, shared with the node's actor metrics. A "node" is whatever
+shares the folder: the processes of one machine (Ray's actors on a node), or of one
+container (each has its own /dev/shm). The leader follows `latest` in
 Redis, also downwards (a learner that restarted from an older checkpoint publishes with
 rewind), so readers see what an actor reading Redis would. The last process to close the
 folder removes it; a node whose processes all died leaves at most `keep` versions behind.
@@ -34,62 +36,31 @@ from __future__ import annotations
 
 import fcntl
 import glob
-import hashlib
 import logging
 import os
-import tempfile
 import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
 
 from services.weights.weight_store import WeightHeader, WeightNotFound, WeightStore, decode_state_dict
+from services.wire.node_folder import (
+    join_folder,
+    leave_folder,
+    node_folder,
+    remove_folder_if_unused,
+    write_atomic,
+)
 
 log = logging.getLogger(__name__)
 
 LOCAL_POLL_S = 0.05  # how often a waiting reader looks at <name>.latest
 
 
-def default_cache_root() -> str:
-    """Shared memory where the OS has it (Linux /dev/shm), else the temporary folder."""
-    return "/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir()
-
-
-def cache_folder(root: str, redis_url: str, prefix: str) -> Path:
-    """The folder of one Redis (host, port, database) and key prefix under `root`: runs that
-    share a node but not a Redis never see each other's copies. The password is no part of it."""
-    u = urlsplit(redis_url)
-    key = hashlib.sha256(f"{u.hostname}:{u.port}{u.path}|{prefix}".encode()).hexdigest()[:16]
-    return Path(root) / f"teamhoi-weights-{os.getuid()}" / key
-
-
-def _private_dir(path: Path) -> None:
-    """Create `path` (and its parent) owner-only, or refuse one that another user could write."""
-    path.parent.parent.mkdir(parents=True, exist_ok=True)  # the root (/dev/shm, or a folder given)
-    for p in (path.parent, path):
-        p.mkdir(mode=0o700, exist_ok=True)
-        st = p.stat()
-        if st.st_uid != os.getuid() or st.st_mode & 0o077:
-            raise PermissionError(
-                f"weight cache folder {p} is not this user's own with mode 0700 "
-                f"(uid {st.st_uid}, mode {oct(st.st_mode & 0o777)}); remove it or set another root"
-            )
-
-
-def _write_atomic(folder: Path, name: str, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, folder / name)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+def cache_folder(root: str | None, redis_url: str, prefix: str) -> Path:
+    """The weights folder of one Redis and key prefix under `root` (node_folder.node_folder)."""
+    return node_folder("weights", root, redis_url, prefix)
 
 
 class NodeWeightCache:
@@ -112,7 +83,7 @@ class NodeWeightCache:
         self.keep = keep
         self.poll_s = poll_s  # the leader's poll of Redis' `latest` (missed announcements)
         self.local_poll_s = local_poll_s
-        self.folder = cache_folder(root or default_cache_root(), store.redis_url, store.prefix)
+        self.folder = cache_folder(root, store.redis_url, store.prefix)
         self.last_wait_polled = False
         self.fetches = 0  # versions this process fetched from Redis (as the leader)
         self._stop = threading.Event()
@@ -121,7 +92,7 @@ class NodeWeightCache:
         self._seen: tuple[int, int] | None = None  # (inode, mtime_ns) of the last <name>.latest read
         self._header: WeightHeader | None = None
         self._distrust: tuple[int, int] | None = None
-        self._users_fd = self._join()
+        self._users_fd = join_folder(self.folder)
         self._check_against_redis()
         if not self._try_lead():
             # a follower talks to Redis no more (the leader does): its idle connections go (a
@@ -143,31 +114,10 @@ class NodeWeightCache:
             self._distrust = self._seen
 
     # ------------------------------------------------------------------ folder membership
-    def _join(self) -> int:
-        """Hold a shared lock on users.lock. The last process to leave removes the folder; a
-        lock taken on a users.lock that was removed meanwhile is retried on a new folder."""
-        for _ in range(10):
-            _private_dir(self.folder)
-            path = self.folder / "users.lock"
-            try:
-                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
-            except FileNotFoundError:  # the folder was removed after we made sure of it
-                continue
-            fcntl.flock(fd, fcntl.LOCK_SH)
-            try:
-                same = os.stat(path).st_ino == os.fstat(fd).st_ino
-            except FileNotFoundError:
-                same = False
-            if same:
-                return fd
-            os.close(fd)
-        raise RuntimeError(f"weight cache folder {self.folder} keeps being removed under this process")
-
     def _leave(self) -> None:
         fd, self._users_fd = self._users_fd, None
         if fd is not None:
-            fcntl.flock(fd, fcntl.LOCK_UN)
-            _remove_if_unused(self.folder, fd)
+            leave_folder(self.folder, fd)
 
     # ------------------------------------------------------------------ leader
     def _try_lead(self) -> bool:
@@ -238,8 +188,8 @@ class NodeWeightCache:
         except WeightNotFound:  # pruned meanwhile: the newest instead
             header, blob = self.store.fetch_bytes(None)
         self.fetches += 1
-        _write_atomic(self.folder, self._blob_name(header), blob)
-        _write_atomic(self.folder, f"{self.name}.latest", header.to_json().encode())
+        write_atomic(self.folder, self._blob_name(header), blob)
+        write_atomic(self.folder, f"{self.name}.latest", header.to_json().encode())
         self._prune(header)
 
     def _blob_name(self, header: WeightHeader) -> str:
@@ -367,43 +317,8 @@ class NodeWeightCache:
         self._leave()
 
 
-def _remove_if_unused(folder: Path, fd: int, wait_s: float = 0.0) -> bool:
-    """Remove `folder` when no process holds users.lock (`fd`, open on it, is closed here).
-    users.lock goes last, so a joiner that locked it meanwhile sees it gone and starts over;
-    rmdir, not rmtree: a folder a new joiner already uses stays."""
-    deadline = time.monotonic() + wait_s
-    try:
-        while True:
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:  # others still use it
-                if time.monotonic() >= deadline:
-                    return False
-                time.sleep(0.1)
-        for p in folder.iterdir():
-            if p.name != "users.lock":
-                p.unlink(missing_ok=True)
-        (folder / "users.lock").unlink(missing_ok=True)
-        try:
-            folder.rmdir()
-        except OSError:
-            pass
-        return True
-    finally:
-        os.close(fd)
-
-
 def remove_node_folder(root: str | None, redis_url: str, prefix: str, wait_s: float = 5.0) -> bool:
     """Remove this node's copies of one Redis' weights once no process uses them (the local
     launcher at the end of a run: its redis-server, and so the folder's key, dies with it;
     actors killed by Ray never close theirs). False: still in use after `wait_s`."""
-    folder = cache_folder(root or default_cache_root(), redis_url, prefix)
-    try:
-        fd = os.open(folder / "users.lock", os.O_RDWR)
-    except FileNotFoundError:
-        return True
-    removed = _remove_if_unused(folder, fd, wait_s)
-    if not removed:
-        log.warning("weight cache folder %s still in use after %.0f s; left in place", folder, wait_s)
-    return removed
+    return remove_folder_if_unused(cache_folder(root, redis_url, prefix), wait_s)

@@ -251,9 +251,9 @@ def run_setting(
     # deferred: the services (grpc, redis, torch...): heavy, loaded only where this runs
     import redis
 
-    from services.weights.node_weights import default_cache_root
     from services.weights.redis_server import RedisServer
     from services.weights.weight_store import WeightStore
+    from services.wire.node_folder import default_cache_root
 
     prefix = "fanout"
     poll_s = 1.0  # ServiceSettings.weight_poll_s
