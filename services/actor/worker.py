@@ -44,7 +44,8 @@ from services.wire.auth import client_channel, target_host
 from services.wire.codec import ChunkMeta, amp_to_proto, chunk_to_proto
 from services.wire.grpc_util import channel_options, retry_after_s
 from services.wire.limits import MAX_EPISODE_ENDS_PER_CHUNK
-from services.wire.metrics import ActorMetrics, serve_metrics
+from services.wire.metrics import ActorMetrics
+from services.wire.node_metrics import NodeMetrics, metrics_folder
 from services.wire.proto import service_pb2, service_pb2_grpc, trajectory_pb2
 from services.wire.settings import ServiceSettings
 from teamhoi.config import TrainConfig
@@ -252,9 +253,17 @@ class RolloutWorker:
             client_channel(discriminator_address, opts, settings.auth_token, settings.tls) if self.use_disc else None
         )
         self.disc = service_pb2_grpc.DiscriminatorStub(self._disc_channel) if self.use_disc else None
-        self.metrics = ActorMetrics(actor_id)
-        self.metrics_server = (
-            serve_metrics(self.metrics.registry, settings.metrics_host, 0) if settings.actor_metrics else None
+        # This process's metrics, served summed with the other actors of its node by one of
+        # them (services/wire/node_metrics.py): the series do not grow with the actor count.
+        self.metrics = ActorMetrics()
+        self.node_metrics = (
+            NodeMetrics(
+                self.metrics.registry,
+                metrics_folder(settings.weight_cache_root, settings.redis_url, settings.key_prefix),
+                settings.metrics_host,
+            )
+            if settings.actor_metrics
+            else None
         )
         self._sent = ChunkSequences()
         self._last_round: dict[str, list] = {}  # service -> the messages of the round sent last
@@ -341,7 +350,7 @@ class RolloutWorker:
                         held_since, seen = now, mark
                     elif now - held_since > self.settings.weight_wait_timeout_s:
                         raise
-                    self.metrics.backpressure_waits.labels(self.actor_id, service).inc()
+                    self.metrics.backpressure_waits.labels(service).inc()
                     # the service's hint, doubled while it keeps asking, at most the cap
                     time.sleep(min(max(wait, delay), BACKPRESSURE_MAX_DELAY_S))
                     delay = min(delay * 2, BACKPRESSURE_MAX_DELAY_S)
@@ -382,7 +391,7 @@ class RolloutWorker:
                 delay = min(2 * delay, 5.0)
 
     def _metrics_host(self) -> str:
-        """Where Prometheus reaches this actor's metrics (its node's IP when bound to a wildcard)."""
+        """Where Prometheus reaches its node's actor metrics (the node's IP when bound to a wildcard)."""
         host = self.settings.metrics_host
         if host in ("0.0.0.0", "::", ""):
             try:
@@ -390,6 +399,12 @@ class RolloutWorker:
             except Exception:  # not inside Ray (unit use): the loopback is all there is
                 return "127.0.0.1"
         return host
+
+    def _publish_metrics(self) -> None:
+        """This process's samples to its node's folder (after every round); it serves the
+        node's endpoint if no process does (its leader died)."""
+        if self.node_metrics is not None:
+            self.node_metrics.publish()
 
     def pid(self) -> int:
         return os.getpid()
@@ -407,7 +422,9 @@ class RolloutWorker:
             "agent_steps": self.agent_steps,
             "policy_version": self.sampler.policy_version,
             "discriminator_version": self.sampler.discriminator_version,
-            "metrics_port": self.metrics_server.port if self.metrics_server else 0,
+            # the node's endpoint in the process that serves it (node_metrics), 0 in the others:
+            # Prometheus scrapes one target per node
+            "metrics_port": self.node_metrics.port if self.node_metrics else 0,
             "groups": list(self.groups),
             "metrics_host": self._metrics_host(),
         }
@@ -441,7 +458,7 @@ class RolloutWorker:
         self.sampler.set_policy(state, header.version)
         self._have_policy = True
         self.metrics.wait_seconds.observe(time.perf_counter() - t0)
-        self.metrics.weight_fetches.labels(self.actor_id, "policy").inc()
+        self.metrics.weight_fetches.labels("policy").inc()
         self.metrics.policy_version.set(header.version)
 
     def _learner_went_back(self) -> bool:
@@ -530,7 +547,7 @@ class RolloutWorker:
             time.sleep(self.settings.weight_poll_s)
         self.sampler.set_discriminators(state, header.version)
         self._have_disc = True
-        self.metrics.weight_fetches.labels(self.actor_id, "discriminator").inc()
+        self.metrics.weight_fetches.labels("discriminator").inc()
         self.metrics.discriminator_version.set(header.version)
 
     _have_policy = False
@@ -649,7 +666,7 @@ class RolloutWorker:
                 # again, then send this chunk once more unless the learner went back (a
                 # restarted service still needs it; a round that is gone answers STALE).
                 log.warning("%s: %s; registering again", service, exc.details())
-                self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
+                self.metrics.chunks_sent.labels(service, "unregistered").inc()
                 # The main loop follows the served version once the round is sent
                 # (`_follow_registration`): it may be collecting the next round meanwhile.
                 self._served = self._register()
@@ -661,14 +678,14 @@ class RolloutWorker:
                 except grpc.RpcError as again:
                     if again.code() != grpc.StatusCode.FAILED_PRECONDITION:
                         raise
-                    self.metrics.chunks_sent.labels(self.actor_id, service, "unregistered").inc()
+                    self.metrics.chunks_sent.labels(service, "unregistered").inc()
                     return None
             else:
                 raise
         self._map_seen = max(self._map_seen, int(reply.shard_map_version))
         outcome = service_pb2.SubmitOutcome.Name(reply.outcome).removeprefix("SUBMIT_").lower()
-        self.metrics.chunks_sent.labels(self.actor_id, service, outcome).inc()
-        self.metrics.sent_bytes.labels(self.actor_id, service).inc(size)
+        self.metrics.chunks_sent.labels(service, outcome).inc()
+        self.metrics.sent_bytes.labels(service).inc(size)
         return outcome
 
     # ------------------------------------------------------------------ the end of the run
@@ -732,6 +749,7 @@ class RolloutWorker:
                 return True
             if self._answer_restarts():
                 return False
+            self._publish_metrics()  # the last round's sends; the node's endpoint if its leader died
             self._stop.wait(self.settings.weight_poll_s)
         return True
 
@@ -774,6 +792,7 @@ class RolloutWorker:
             self._start_send(result)
             self.iterations_done += 1
             self.agent_steps += result.agent_steps
+            self._publish_metrics()
             # Round k is done; a restarted actor may have been handed a newer version than k
             # (a learner gone back, found by its Submits, sets next_round back: _go_back).
             self.next_round = max(self.next_round, k + 1, self.sampler.policy_version + 1)
@@ -792,5 +811,5 @@ class RolloutWorker:
         for ch in (self._learner_channel, self._disc_channel, *(c for c, _ in self._replica_channels.values())):
             if ch is not None:
                 ch.close()
-        if self.metrics_server is not None:
-            self.metrics_server.stop()
+        if self.node_metrics is not None:
+            self.node_metrics.close()

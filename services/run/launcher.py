@@ -794,6 +794,14 @@ class ServiceRun:
             from services.weights.node_weights import remove_node_folder
 
             remove_node_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
+        if self.settings.actor_metrics and self.settings.redis_url:
+            # the same for this node's actor metrics (services/wire/node_metrics.py)
+            from services.wire.node_folder import remove_folder_if_unused
+            from services.wire.node_metrics import metrics_folder
+
+            remove_folder_if_unused(
+                metrics_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
+            )
         if self.redis is not None:
             # interrupted: Redis holds nothing of record (persistence off), so no long grace
             self.redis.stop(5.0 if service_grace_s is None else 1.0)

@@ -6,7 +6,9 @@ port (0 = a free port; the port is reported by the service's Status RPC and logg
 
 Names: `teamhoi_<service>_<what>[_total|_seconds|_bytes]`, service in {learner,
 discriminator, actor}. The learner and the discriminator share the chunk-intake metrics
-(`ChunkServiceMetrics`) so one dashboard panel works for both.
+(`ChunkServiceMetrics`) so one dashboard panel works for both. Rollout actors do not serve
+their own registries: one process per node serves the node's sums
+(services/wire/node_metrics.py).
 """
 
 from __future__ import annotations
@@ -162,54 +164,40 @@ class ChunkServiceMetrics:
 
 
 class ActorMetrics:
-    """Metrics of one rollout actor (label `actor` = its stable id)."""
+    """Metrics of one rollout actor process. No label names the actor: the node's actors are
+    served summed (services/wire/node_metrics.py), so the series do not grow with them."""
 
-    def __init__(self, actor_id: str, registry: CollectorRegistry | None = None):
+    def __init__(self, registry: CollectorRegistry | None = None):
         self.registry = registry if registry is not None else CollectorRegistry()
         r, p = self.registry, "teamhoi_actor_"
-        self.agent_steps = Counter(p + "agent_steps", "Agent steps simulated", ["actor"], registry=r).labels(actor_id)
+        self.agent_steps = Counter(p + "agent_steps", "Agent steps simulated", registry=r)
         self.chunks_sent = Counter(
             p + "chunks_sent",
             "Messages sent, by destination service and outcome",
-            ["actor", "service", "outcome"],
+            ["service", "outcome"],
             registry=r,
         )
         self.backpressure_waits = Counter(
             p + "backpressure_waits",
             "Waits before sending a message again because the service asked to (too far ahead of its round)",
-            ["actor", "service"],
+            ["service"],
             registry=r,
         )
-        self.sent_bytes = Counter(
-            p + "sent_bytes", "Serialized bytes sent, by service", ["actor", "service"], registry=r
-        )
+        self.sent_bytes = Counter(p + "sent_bytes", "Serialized bytes sent, by service", ["service"], registry=r)
         self.weight_fetches = Counter(
-            p + "weight_fetches", "Weight sets fetched from Redis, by name", ["actor", "name"], registry=r
+            p + "weight_fetches", "Weight sets fetched from Redis, by name", ["name"], registry=r
         )
         self.weight_poll_fallbacks = Counter(
-            p + "weight_poll_fallbacks",
-            "Waits for weights that ended by polling, not by announcement",
-            ["actor"],
-            registry=r,
-        ).labels(actor_id)
+            p + "weight_poll_fallbacks", "Waits for weights that ended by polling, not by announcement", registry=r
+        )
         self.rollout_seconds = Histogram(
-            p + "rollout_seconds",
-            "Wall time of one rollout (all env groups)",
-            ["actor"],
-            buckets=_SECONDS_BUCKETS,
-            registry=r,
-        ).labels(actor_id)
+            p + "rollout_seconds", "Wall time of one rollout (all env groups)", buckets=_SECONDS_BUCKETS, registry=r
+        )
         self.wait_seconds = Histogram(
             p + "weight_wait_seconds",
             "Time blocked waiting for new policy weights",
-            ["actor"],
             buckets=_SECONDS_BUCKETS,
             registry=r,
-        ).labels(actor_id)
-        self.policy_version = Gauge(p + "policy_version", "Policy version in use", ["actor"], registry=r).labels(
-            actor_id
         )
-        self.discriminator_version = Gauge(
-            p + "discriminator_version", "Discriminator version in use", ["actor"], registry=r
-        ).labels(actor_id)
-        self.actor_id = actor_id
+        self.policy_version = Gauge(p + "policy_version", "Policy version in use", registry=r)
+        self.discriminator_version = Gauge(p + "discriminator_version", "Discriminator version in use", registry=r)

@@ -40,7 +40,9 @@ class ServiceSettings:
     advertise_host: str | None = None
     learner_metrics_port: int = 0  # 0 = free port (reported by Status and logged)
     discriminator_metrics_port: int = 0
-    actor_metrics: bool = True  # each actor serves its own metrics on a free port
+    # The actors' metrics, summed per node: one actor process of each node serves them on a
+    # free port (services/wire/node_metrics.py; their folder is under weight_cache_root too).
+    actor_metrics: bool = True
     # cluster: the services run in their own processes (python -m services.learner /
     # services.discriminator); the launcher only starts actors and watches Status.
     external_services: bool = False
