@@ -62,14 +62,16 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
                 "Actors alive",
                 "short",
                 [
-                    ('sum(up{job="teamhoi-actor"})', "scraped and up"),
+                    # one scrape target per node (services/wire/node_metrics.py)
+                    ('sum(up{job="teamhoi-actor"})', "nodes scraped and up"),
+                    ("sum(teamhoi_actor_processes)", "actor processes on those nodes"),
                     ("max(teamhoi_learner_registered_actors)", "registered at the learner"),
                 ],
             ),
             (
-                "Agent samples/s by actor",
+                "Agent samples/s by node",
                 "ops",
-                [("sum by (actor) (rate(teamhoi_actor_agent_steps_total[1m]))", "{{actor}}")],
+                [("sum by (instance) (rate(teamhoi_actor_agent_steps_total[1m]))", "{{instance}}")],
             ),
             (
                 "Update time split (mean per update)",
@@ -146,12 +148,12 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
                 ],
             ),
             (
-                "Actor wait for weights p95",
+                "Actor wait for weights p95 by node",
                 "s",
                 [
                     (
-                        "histogram_quantile(0.95, sum by (le, actor) (rate(teamhoi_actor_weight_wait_seconds_bucket[5m])))",
-                        "{{actor}}",
+                        "histogram_quantile(0.95, sum by (le, instance) (rate(teamhoi_actor_weight_wait_seconds_bucket[5m])))",
+                        "{{instance}}",
                     ),
                 ],
             ),
@@ -242,7 +244,8 @@ ROWS: list[tuple[str, list[tuple[str, str, list[tuple[str, str]]]]]] = [
 
 # Dashboard variables (a multi-value pick, "All" = every value): `run` (the run folder's name,
 # a target label: services/run/launcher.py PrometheusTargets, deploy/prometheus), `job`
-# (teamhoi-learner / -discriminator / -actor) and `instance` (host:port of one process).
+# (teamhoi-learner / -discriminator / -actor) and `instance` (host:port of one service, or of
+# one node's actors).
 VARIABLES = (
     ("run", 'label_values(up{job=~"teamhoi-.*"}, run)'),
     ("job", 'label_values(up{job=~"teamhoi-.*", run=~"$run"}, job)'),

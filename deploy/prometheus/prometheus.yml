@@ -1,9 +1,11 @@
 # Scrapes the TeamHOI services of the compose cluster (docker-compose.yml).
 # The learner and discriminator have fixed ports (9101 / 9102, ServiceSettings cluster
-# defaults); rollout actors bind free ports on the Ray workers, so the launcher keeps their
-# endpoints in <run>/prometheus_targets.json (file_sd format, rewritten as actors register,
-# die and come back), which this container reads from the shared runs volume. Prometheus
-# globs only the last path element of a file_sd path, so the compose run folder is named.
+# defaults); the rollout actors of each Ray worker (node) are served summed by one of them
+# on a free port (services/wire/node_metrics.py: one target per node, whatever its actor
+# count), so the launcher keeps those endpoints in <run>/prometheus_targets.json (file_sd
+# format, rewritten as nodes' endpoints come, go and move), which this container reads from
+# the shared runs volume. Prometheus globs only the last path element of a file_sd path, so
+# the compose run folder is named.
 # Checked by `promtool check config` (tests/unit/test_deploy_tools.py).
 global:
   scrape_interval: 5s
@@ -23,7 +25,7 @@ scrape_configs:
       - files: ["/runs/cluster/prometheus_targets.json"]
         refresh_interval: 10s
     relabel_configs:
-      # prometheus_targets.json also lists the two services; keep only the actors here.
+      # prometheus_targets.json also lists the two services; keep only the actors' nodes here.
       - source_labels: [job]
         regex: teamhoi-actor
         action: keep

@@ -156,16 +156,23 @@ def _exported_metric_names() -> set[str]:
     from prometheus_client import CollectorRegistry
 
     from services.wire.metrics import ActorMetrics, ChunkServiceMetrics
+    from services.wire.node_metrics import Family, NodeView, add_counts, node_families, snapshot
+
+    def node_endpoint(reg):
+        """What a node's actor endpoint serves (services/wire/node_metrics.py), one actor there."""
+        ActorMetrics(reg)
+        actor = snapshot(reg)
+        counts: dict[str, Family] = {}
+        add_counts(counts, actor)
+        return node_families(NodeView([actor], counts))
 
     names: set[str] = set()
-    for make in (
-        lambda r: ChunkServiceMetrics("learner", r),
-        lambda r: ChunkServiceMetrics("discriminator", r),
-        lambda r: ActorMetrics("actor-0", r),
+    for families in (
+        lambda r: ChunkServiceMetrics("learner", r).registry.collect(),
+        lambda r: ChunkServiceMetrics("discriminator", r).registry.collect(),
+        node_endpoint,
     ):
-        reg = CollectorRegistry()
-        make(reg)
-        for family in reg.collect():
+        for family in families(CollectorRegistry()):
             names.add(family.name)
             names.update(s.name for s in family.samples)
             # A labelled metric with no children yet has no samples: name its series by type.
@@ -308,7 +315,8 @@ def test_dashboard_has_the_panels_a_user_looks_for_first():
         pattern = re.search(r'stat=~"([^"]+)"', panels[title][0]).group(1)
         assert re.fullmatch(pattern, stat) and stat in stats, (title, pattern)
     assert any('up{job="teamhoi-actor", ' in e for e in panels["Actors alive"])
-    assert "teamhoi_actor_agent_steps_total" in panels["Agent samples/s by actor"][0]
+    assert "teamhoi_actor_agent_steps_total" in panels["Agent samples/s by node"][0]
+    assert any("teamhoi_actor_processes" in e for e in panels["Actors alive"])
     split = panels["Update time split (mean per update)"]
     for metric in ("batch_wait_seconds", "update_seconds", "publish_seconds"):
         assert any(f"teamhoi_learner_{metric}_sum" in e for e in split), metric
