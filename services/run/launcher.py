@@ -857,8 +857,10 @@ class PrometheusTargets:
 
     Every `period_s` each actor is asked for its status (non-blocking: `tick()` is called from
     the supervision loop); the file is rewritten, atomically, whenever the set of answering
-    actors' endpoints changes. An actor that starts slowly appears once it answers, a dead
-    one drops out, a restarted one (new node, new port) comes back under its new address.
+    endpoints changes. One actor per node serves the node's metrics (services/wire/node_metrics.py;
+    the others answer port 0), so there is one target per node. A node whose serving actor
+    starts slowly appears once it answers; when that actor dies, another of the node takes
+    over within a round (on the same port where it is free) and the node comes back.
     """
 
     def __init__(self, run: ServiceRun, path: Path, period_s: float = 2.0, answer_s: float = 1.5):

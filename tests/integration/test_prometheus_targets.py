@@ -1,5 +1,6 @@
-"""<run>/prometheus_targets.json follows the actors as they come and go (real Ray actors):
-a slowly starting actor appears once it answers, a killed one drops out."""
+"""<run>/prometheus_targets.json follows the actors' node endpoints as they come and go (real
+Ray actors): a slowly starting one appears once it answers, a killed one drops out, an actor
+that answers port 0 (not its node's leader) is no target."""
 
 from __future__ import annotations
 
@@ -48,8 +49,11 @@ def test_targets_follow_actors_that_start_slowly_and_die(tmp_path):
     try:
         cls = ray.remote(num_cpus=0, max_concurrency=2)(FakeActor)
         fast, slow = cls.remote(9001, 0.0), cls.remote(9002, 4.0)
+        # an actor that does not serve its node's endpoint (services/wire/node_metrics.py)
+        # answers port 0: never a target
+        follower = cls.remote(0, 0.0)
         run = SimpleNamespace(
-            actors=[fast, slow],
+            actors=[fast, slow, follower],
             service_targets=lambda: [{"targets": ["learner:9101"], "labels": {"job": "teamhoi-learner"}}],
         )
         path = tmp_path / "prometheus_targets.json"

@@ -81,8 +81,9 @@ def test_train_local_smoke_exits_zero_and_resumes(tmp_path):
     assert (tmp_path / "run" / "metrics.jsonl").read_text().count("\n") == 2
     targets = json.loads((tmp_path / "run" / "prometheus_targets.json").read_text())
     jobs = {g["labels"]["job"]: g["targets"] for g in targets}
+    # the two actors share this machine: one endpoint serves both (services/wire/node_metrics.py)
     assert (
-        set(jobs) == {"teamhoi-learner", "teamhoi-discriminator", "teamhoi-actor"} and len(jobs["teamhoi-actor"]) == 2
+        set(jobs) == {"teamhoi-learner", "teamhoi-discriminator", "teamhoi-actor"} and len(jobs["teamhoi-actor"]) == 1
     )
     # services.json (docs/reliability.md): where each part lives; secrets never written or printed.
     where = json.loads((tmp_path / "run" / "services.json").read_text())

@@ -3,7 +3,8 @@ gRPC services on loopback, a local Ray cluster and real rollout actors (MuJoCo C
 
 - acceptance: 2 actors with team sizes {1,2,3} and {2,4} train 3 iterations; both weight
   versions advance; advantages are normalised within each team size; every chunk sent is
-  accepted exactly once (learner, discriminator, actor and Prometheus counters agree);
+  accepted exactly once (learner, discriminator, actor and Prometheus counters agree, the
+  actors' counters as their node's one endpoint sums them);
 - a killed actor process is restarted by Ray and training goes on, with no chunk counted twice;
 - with the same seed and max_policy_lag 0 the first PPO update sees the same batch as the
   single-process trainer's;
@@ -28,6 +29,7 @@ import redis as redis_lib
 import torch
 
 from services.weights.redis_server import RedisServer
+from services.wire.node_metrics import metrics_folder
 from services.wire.settings import ServiceSettings
 
 pytestmark = pytest.mark.integration
@@ -50,18 +52,29 @@ def test_two_actors_three_iterations(scrape, metric, ray_session_two_cpus, redis
     cfg = tiny_cfg(tmp_path, [1, 2, 3, 4], iterations=3)
     groups = {"actor-0": [1, 2, 3], "actor-1": [2, 4]}
     run = service_run(cfg, redis_url, list(groups.values()), "accept")
+    T, E = cfg.ppo.horizon, cfg.envs.envs_per_group
+    per_iter_chunks = sum(len(v) for v in groups.values())
+    per_iter_samples = sum(T * E * n for sizes in groups.values() for n in sizes)
     try:
         run.start()
         run.run_until(3, timeout_s=240)
         actor_status = ray_session_two_cpus.get([a.status.remote() for a in run.actors], timeout=30)
         learner_text = scrape(run.learner.metrics_server.port)
         disc_text = scrape(run.disc.metrics_server.port)
+        # the actors' node endpoint (services/wire/node_metrics.py): one of the two serves it;
+        # the last round's sends reach its file within a poll of the actor's wait at the end
+        node_ports = [s["metrics_port"] for s in actor_status if s["metrics_port"]]
+        assert len(node_ports) == 1, actor_status
+        accepted = 'teamhoi_actor_chunks_sent_total{outcome="accepted",service="learner"}'
+        deadline = time.monotonic() + 15
+        while True:
+            node_text = scrape(node_ports[0])
+            if metric(node_text, accepted) == 3 * per_iter_chunks or time.monotonic() > deadline:
+                break
+            time.sleep(0.2)
     finally:
         run.stop()
 
-    T, E = cfg.ppo.horizon, cfg.envs.envs_per_group
-    per_iter_chunks = sum(len(v) for v in groups.values())
-    per_iter_samples = sum(T * E * n for sizes in groups.values() for n in sizes)
     # Versions advanced: 3 PPO updates, 3 discriminator updates, published to Redis.
     assert run.learner.version == 3 and run.learner.store.latest_version() == 3
     assert run.disc.version == 3 and run.disc.store.latest_version() == 3
@@ -85,6 +98,14 @@ def test_two_actors_three_iterations(scrape, metric, ray_session_two_cpus, redis
     assert metric(learner_text, "teamhoi_learner_samples_total") == 3 * per_iter_samples
     assert metric(learner_text, "teamhoi_learner_version") == 3
     assert metric(disc_text, 'teamhoi_discriminator_chunks_total{outcome="accepted"}') == 3 * per_iter_chunks
+    # the node's sums over both actors: no series per actor
+    assert metric(node_text, accepted) == 3 * per_iter_chunks
+    assert metric(node_text, "teamhoi_actor_agent_steps_total") == 3 * per_iter_samples
+    assert metric(node_text, "teamhoi_actor_processes") == 2
+    assert metric(node_text, 'teamhoi_actor_policy_version{stat="min"}') >= 2
+    assert "actor=" not in node_text
+    # the run's end removed the node's metrics folder (Ray killed the actors; none closed it)
+    assert not metrics_folder(None, redis_url, "accept").exists()
     # The display records carry the single-process trainer's keys.
     assert [r.metrics["policy_version"] for r in run.records] == [1, 2, 3]
     assert (
