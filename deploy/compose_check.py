@@ -321,7 +321,7 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     for cid in compose.containers("learner-replica"):
         say(f"{name_of(cid)}: {replica_ingress(logs(cid))}")
     end = time.time()
-    # Per Ray worker container: the agent steps of the actors Prometheus scraped there.
+    # Per Ray worker container (one endpoint each, its actors summed): the agent steps there.
     steps = promql_range(port, "sum by (instance) (teamhoi_actor_agent_steps_total)", t0, end)
     for s in steps:
         say(f"actors at {s['metric'].get('instance')}: agent steps {int(max(float(v) for _, v in s['values']))}")
