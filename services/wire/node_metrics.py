@@ -100,7 +100,9 @@ def snapshot(registry: CollectorRegistry) -> dict[str, Family]:
     out = {}
     for m in registry.collect():
         if m.type not in (*SUMMED_TYPES, "gauge"):
-            raise ValueError(f"actor metric {m.name} is a {m.type}; node metrics sum counters and histograms only")
+            raise ValueError(
+                f"actor metric {m.name} is a {m.type}; node metrics take counters, histograms and gauges only"
+            )
         samples = {
             (s.name, tuple(sorted(s.labels.items()))): s.value for s in m.samples if not s.name.endswith("_created")
         }
