@@ -794,6 +794,14 @@ class ServiceRun:
             from services.weights.node_weights import remove_node_folder
 
             remove_node_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
+        if self.settings.actor_metrics and self.settings.redis_url:
+            # the same for this node's actor metrics (services/wire/node_metrics.py)
+            from services.wire.node_folder import remove_folder_if_unused
+            from services.wire.node_metrics import metrics_folder
+
+            remove_folder_if_unused(
+                metrics_folder(self.settings.weight_cache_root, self.settings.redis_url, self.settings.key_prefix)
+            )
         if self.redis is not None:
             # interrupted: Redis holds nothing of record (persistence off), so no long grace
             self.redis.stop(5.0 if service_grace_s is None else 1.0)
@@ -849,8 +857,10 @@ class PrometheusTargets:
 
     Every `period_s` each actor is asked for its status (non-blocking: `tick()` is called from
     the supervision loop); the file is rewritten, atomically, whenever the set of answering
-    actors' endpoints changes. An actor that starts slowly appears once it answers, a dead
-    one drops out, a restarted one (new node, new port) comes back under its new address.
+    endpoints changes. One actor per node serves the node's metrics (services/wire/node_metrics.py;
+    the others answer port 0), so there is one target per node. A node whose serving actor
+    starts slowly appears once it answers; when that actor dies, another of the node takes
+    over within a round (on the same port where it is free) and the node comes back.
     """
 
     def __init__(self, run: ServiceRun, path: Path, period_s: float = 2.0, answer_s: float = 1.5):
