@@ -12,7 +12,8 @@ The folder is the user's own (mode 0700, checked): what is in it is trusted like
 process's own memory. Files are replaced with write_atomic (a temporary file renamed into
 place), so a reader sees the old or the new content, never a torn one. The last process to
 leave removes the folder (leave_folder); one whose processes all died leaves it behind until
-the launcher removes it (remove_folder_if_unused) or a new process joins it.
+the launcher removes it (remove_folder_if_unused) or a new process joins it (the node's
+metrics remove such a folder first: remove_abandoned).
 """
 
 from __future__ import annotations
@@ -123,6 +124,16 @@ def remove_if_unused(folder: Path, fd: int, wait_s: float = 0.0) -> bool:
         return True
     finally:
         os.close(fd)
+
+
+def remove_abandoned(folder: Path) -> bool:
+    """Remove `folder` if no process uses it now: what is in it was left by a node whose
+    processes all died (a crash, or an earlier run on this Redis and key prefix)."""
+    try:
+        fd = os.open(folder / "users.lock", os.O_RDWR)
+    except FileNotFoundError:
+        return False
+    return remove_if_unused(folder, fd)
 
 
 def remove_folder_if_unused(folder: Path, wait_s: float = 5.0) -> bool:

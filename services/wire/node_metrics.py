@@ -53,7 +53,7 @@ from prometheus_client import CollectorRegistry
 from prometheus_client.metrics_core import Metric
 
 from services.wire.metrics import MetricsServer, serve_metrics
-from services.wire.node_folder import join_folder, leave_folder, node_folder, write_atomic
+from services.wire.node_folder import join_folder, leave_folder, node_folder, remove_abandoned, write_atomic
 
 PROCESSES_METRIC = "teamhoi_actor_processes"
 FOLDED = "folded.json"
@@ -278,6 +278,10 @@ class NodeMetrics:
         self.registry, self.folder, self.host = registry, folder, host
         self.proc = f"proc-{os.getpid()}-{secrets.token_hex(4)}"
         self._lock = threading.Lock()  # one writer of this process's file; scrapes vs folding
+        # A folder no process uses holds the counts of a node whose processes all died (a
+        # crash; an earlier run on this Redis and key prefix): not this node's, now. Its sums
+        # start again from zero, which Prometheus reads as the counter reset of a restart.
+        remove_abandoned(folder)
         self._users_fd: int | None = join_folder(folder)
         # the .alive lock before the first snapshot: a process whose file the leader sees is
         # known alive or gone, never half-started
