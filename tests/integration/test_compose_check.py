@@ -37,7 +37,8 @@ def _check(tmp_path: Path, *args: str, timeout: float, **env: str) -> tuple[re.M
     out = r.stdout + r.stderr
     if r.returncode == 3:
         pytest.skip(r.stderr.strip().splitlines()[-1])
-    assert r.returncode == 0, out[-8000:]
+    # stdout has the check's own lines (the FAILED ones); stderr the builds' pip and apt chatter
+    assert r.returncode == 0, r.stdout[-6000:] + "\n--- stderr (tail) ---\n" + r.stderr[-2000:]
     m = LAST.fullmatch(r.stdout.strip().splitlines()[-1])
     assert m, out[-3000:]
     # The figures for the record (pytest -rP shows them): build times, image size, the last line.
