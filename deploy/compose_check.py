@@ -104,6 +104,21 @@ def wait_exit(cid: str, timeout_s: float) -> int | None:
         time.sleep(2.0)
 
 
+def launcher_exit(cid: str, timeout_s: float) -> int | None:
+    """wait_exit for the launcher, which no check kills: a restart means it failed, and its
+    next incarnation only refuses the run folder the first one left (restart: on-failure;
+    `--resume` of a compose run is refused), so the check ends at once with the first
+    incarnation's logs instead of waiting out its timeout."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        if int(inspect(cid, "{{.RestartCount}}") or 0) > 0:
+            raise RuntimeError(f"the launcher failed and was restarted by compose:\n{logs(cid)[-6000:]}")
+        code = wait_exit(cid, 0)
+        if code is not None or time.monotonic() >= t_end:
+            return code
+        time.sleep(2.0)
+
+
 def promql_range(port: int, expr: str, start: float, end: float, step: float = 5.0) -> list:
     q = urllib.parse.urlencode({"query": expr, "start": f"{start:.3f}", "end": f"{end:.3f}", "step": step})
     with urllib.request.urlopen(f"http://127.0.0.1:{port}/api/v1/query_range?{q}", timeout=60) as resp:
@@ -252,10 +267,10 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
     metrics = run_dir / "metrics.jsonl"
     t_end = time.monotonic() + 900
     while time.monotonic() < t_end and (not metrics.exists() or metrics.read_text().count("\n") < 2):
-        if wait_exit(launcher, 0) is not None:
+        if launcher_exit(launcher, 0) is not None:
             break
         time.sleep(2.0)
-    if wait_exit(launcher, 0) is not None:
+    if launcher_exit(launcher, 0) is not None:
         raise RuntimeError(
             f"the launcher exited {wait_exit(launcher, 0)} before its second iteration:\n{logs(launcher)[-3000:]}"
         )
@@ -286,10 +301,12 @@ def run(args: argparse.Namespace) -> tuple[int, str | None]:
         chaos = Chaos(compose, args.chaos_every, services, args.seed)
         say(f"chaos: a SIGKILL every {args.chaos_every:.0f} s among {services}")
         chaos.start()
-    rc = wait_exit(launcher, args.timeout)
-    if chaos:
-        chaos.stop.set()
-        chaos.join()
+    try:
+        rc = launcher_exit(launcher, args.timeout)
+    finally:
+        if chaos:
+            chaos.stop.set()
+            chaos.join()
     text = logs(launcher)
     print("\n".join("launcher| " + line for line in text.splitlines()[-10:]), flush=True)
     if rc is None:

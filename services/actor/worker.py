@@ -650,7 +650,10 @@ class RolloutWorker:
         stub = self._routes.get(msg.id.env_group, self.learner)
         if stub is not self.learner:
             try:
-                outcome = self._submit("learner", stub.SubmitChunk, msg, attempts=3)
+                # not sent again on this stub after registering again: the new reply may
+                # name other owners, and the registration closes the channels of replicas
+                # it no longer names (this one's among them)
+                outcome = self._submit("learner", stub.SubmitChunk, msg, attempts=3, again_after_register=False)
             except grpc.RpcError as exc:
                 if exc.code() not in _RETRYABLE:
                     raise
@@ -661,10 +664,13 @@ class RolloutWorker:
                 return outcome
         return self._submit("learner", self.learner.SubmitChunk, msg)
 
-    def _submit(self, service: str, method, msg, progress=None, attempts: int = 20) -> str | None:
+    def _submit(
+        self, service: str, method, msg, progress=None, attempts: int = 20, again_after_register: bool = True
+    ) -> str | None:
         """Send one message; returns its outcome ("accepted", "duplicate", "stale"), None when
         the service would not take it (registered again and the learner went back:
-        `_rewound`, `_served`; or unregistered twice)."""
+        `_rewound`, `_served`; or unregistered twice; or registered again with
+        `again_after_register` off: the caller sends it where the new routes say)."""
         size = msg.ByteSize()
         try:
             reply = self._call(
@@ -683,6 +689,8 @@ class RolloutWorker:
                 self._served = self._register()
                 if self._served < self._round_version:  # the learner went back: stop this round
                     self._rewound = True
+                    return None
+                if not again_after_register:
                     return None
                 try:
                     reply = self._call(method, msg, self.settings.submit_deadline_s, service)

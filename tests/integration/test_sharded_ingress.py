@@ -276,6 +276,54 @@ def test_a_rollout_worker_routes_each_group_to_its_owner(group):
     assert g.svc.counters.accepted == 4 and g.svc.last_stats["service/chunks"] == 2
 
 
+def test_a_chunk_refused_by_a_replica_the_new_registration_no_longer_names_goes_to_rank_0(group, caplog):
+    """The actor's route for its n1 group points at a replica address that the learner's reply
+    does not name (an ownership that changed: the compose check's actor met it): that replica
+    refuses the chunk (FAILED_PRECONDITION, not its group), the actor registers again, which
+    closes that replica's channel, and sends the chunk to rank 0, not again on the closed
+    channel (it raised "Cannot invoke RPC on closed channel!" and ended the run)."""
+    import logging
+    import threading
+
+    from services.actor.worker import RolloutWorker
+
+    caplog.set_level(logging.WARNING, logger="services.actor.worker")
+    g = group(2, actors=1)
+    settings = replace(g.settings, node_weight_cache=False)
+    worker = RolloutWorker(g.cfg.to_dict(), 0, "actor-0", list(TEAM_SIZES), settings, g.svc.address, None)
+    (follower,) = worker._replica_channels
+    alias = "localhost:" + follower.rpartition(":")[2]  # the same replica under an address no reply names
+    channel = client_channel(alias, channel_options(1 << 28), settings.auth_token, settings.tls)
+    worker._replica_channels[alias] = (channel, service_pb2_grpc.LearnerStub(channel))
+    worker._routes[GROUPS[0]] = worker._replica_channels[alias][1]
+    ended: dict = {}
+
+    def act():
+        try:
+            ended["status"] = worker.run(max_rounds=2)
+        except BaseException as exc:  # reported below
+            ended["error"] = exc
+
+    thread = threading.Thread(target=act, daemon=True)
+    try:
+        thread.start()
+        deadline = time.monotonic() + 600
+        while g.svc.counters.updates < 2:
+            assert "error" not in ended, ended  # the actor's run ended in an error
+            assert g.svc.failed is None and time.monotonic() < deadline, (g.svc.failed, g.svc.counters)
+            time.sleep(0.05)
+    finally:
+        worker.stop()
+        thread.join(timeout=120)
+        worker.close()
+    assert "error" not in ended, ended
+    assert alias not in worker._replica_channels and worker._routes[GROUPS[0]] is worker.learner
+    said = [r.getMessage() for r in caplog.records]
+    assert any("is not owned by learner replica 1" in m and m.endswith("registering again") for m in said), said
+    assert g.leaders[0].ingress.received[1]["chunks"] == 2  # its own n2 chunk of both rounds
+    assert g.svc.counters.accepted == 4
+
+
 TOKEN = "t0ken"
 
 
