@@ -113,6 +113,18 @@ def test_two_actors_three_iterations(scrape, metric, ray_session_two_cpus, redis
     )
 
 
+def _status_once_up(ray, actor, timeout_s: float = 300.0) -> dict:
+    """The actor's status(); an actor that is still restarting (a kill that came with the last
+    update, on a loaded machine) is asked again until it answers."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            return ray.get(actor.status.remote(), timeout=60)
+        except ray.exceptions.ActorUnavailableError:
+            assert time.monotonic() < deadline, f"the actor did not come back within {timeout_s:.0f} s"
+            time.sleep(1.0)
+
+
 def test_killed_actor_is_restarted_and_training_continues(ray_session_two_cpus, redis_url, tmp_path, tiny_cfg):
     """One actor SIGKILLed 5 times in one run (docs/reliability.md): Ray restarts it each time,
     training goes on, and no chunk is counted twice."""
@@ -133,7 +145,7 @@ def test_killed_actor_is_restarted_and_training_continues(ray_session_two_cpus, 
     try:
         run.start()
         run.run_until(7, on_tick=kill, timeout_s=420)
-        status = ray_session_two_cpus.get(run.actors[1].status.remote(), timeout=60)
+        status = _status_once_up(ray_session_two_cpus, run.actors[1])
     finally:
         run.stop()
     assert len(kills) == 5, kills
