@@ -244,13 +244,15 @@ def test_fake_registrations_hold_no_round(ray_session_two_cpus, redis_url, tmp_p
 
     try:
         run.start()
-        run.run_until(4, on_tick=fake, timeout_s=200)  # a stalled round alone would take 120 s
+        # on_iteration too: it sees every update, where a loaded machine's ticks can miss some
+        # (CI: updates 2..4 between two ticks, 2 fakes)
+        run.run_until(4, on_tick=fake, on_iteration=lambda rec: fake(run), timeout_s=200)  # a stalled round: 120 s
         run._wait_discriminator(4)
         snaps = {svc.name: svc.assembler.snapshot() for svc in (run.learner, run.disc)}
         waits = {svc.name: [svc.metrics.wait_seconds.collect()[0]] for svc in (run.learner, run.disc)}
     finally:
         run.stop()
-    assert len(fakes) == 3
+    assert len(fakes) == 3 and fakes[0] == 0, fakes  # the first before update 1: every update had one registered
     assert run.learner.counters.updates == 4 and run.disc.counters.updates == 4
     for name, snap in snaps.items():
         assert "fake-actor" in snap["registered"] and "fake-actor" not in snap["counted"], (name, snap)
