@@ -34,7 +34,6 @@ folder removes it; a node whose processes all died leaves at most `keep` version
 
 from __future__ import annotations
 
-import fcntl
 import glob
 import logging
 import os
@@ -50,6 +49,7 @@ from services.wire.node_folder import (
     leave_folder,
     node_folder,
     remove_folder_if_unused,
+    try_lock,
     write_atomic,
 )
 
@@ -124,11 +124,8 @@ class NodeWeightCache:
         """Become the node's leader if there is none (non-blocking)."""
         if self._leader_fd is not None:
             return True
-        fd = os.open(self.folder / f"{self.name}.leader", os.O_RDWR | os.O_CREAT, 0o600)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
+        fd = try_lock(self.folder / f"{self.name}.leader")
+        if fd is None:
             return False
         self._leader_fd = fd
         try:  # the folder is current before this process (or its node) reads it

@@ -72,6 +72,19 @@ def write_atomic(folder: Path, name: str, data: bytes) -> None:
         raise
 
 
+def try_lock(path: Path) -> int | None:
+    """An exclusive lock on `path` (created owner-only), non-blocking: its fd, held until
+    closed or until the process dies (the kernel releases it then); None while another
+    process holds it."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(fd)
+        return None
+    return fd
+
+
 def join_folder(folder: Path) -> int:
     """Hold a shared lock on `folder`/users.lock (returns its fd, for leave_folder). A lock
     taken on a users.lock that was removed meanwhile is retried on a new folder."""

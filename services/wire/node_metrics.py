@@ -53,7 +53,7 @@ from prometheus_client import CollectorRegistry
 from prometheus_client.metrics_core import Metric
 
 from services.wire.metrics import MetricsServer, serve_metrics
-from services.wire.node_folder import join_folder, leave_folder, node_folder, remove_abandoned, write_atomic
+from services.wire.node_folder import join_folder, leave_folder, node_folder, remove_abandoned, try_lock, write_atomic
 
 PROCESSES_METRIC = "teamhoi_actor_processes"
 FOLDED = "folded.json"
@@ -310,11 +310,8 @@ class NodeMetrics:
     def _try_lead(self) -> None:
         if self._leader_fd is not None:
             return
-        fd = os.open(self.folder / LEADER, os.O_RDWR | os.O_CREAT, 0o600)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            os.close(fd)
+        fd = try_lock(self.folder / LEADER)
+        if fd is None:
             return
         self._leader_fd = fd  # held until close or death: the kernel releases it then
         registry = CollectorRegistry(auto_describe=False)
